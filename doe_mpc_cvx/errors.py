@@ -1,0 +1,43 @@
+"""Typed exceptions of doe_mpc_cvx.
+
+Every message says what is wrong and what to change, so that the command line can print it as one line
+without a traceback.
+"""
+
+from __future__ import annotations
+
+
+class DoeMpcError(Exception):
+    """Base class of every error the package raises on purpose."""
+
+
+class ModelError(DoeMpcError, ValueError):
+    """A model parameter or operating point is not physical (for example a negative volume)."""
+
+
+class ControllerError(DoeMpcError, ValueError):
+    """The controller cannot be built as asked (weights, horizon, limits, penalty ``r``)."""
+
+
+class HessianNotPositiveDefiniteError(ControllerError):
+    """The folded QP Hessian ``Phi' Q Phi + r I`` (paper eq. 21) is not positive definite for the chosen ``r``."""
+
+    def __init__(self, r: float, r_min: float) -> None:
+        self.r = r
+        self.r_min = r_min
+        super().__init__(
+            f"input-increment penalty r = {r:.6g} makes the QP Hessian indefinite: r must exceed "
+            f"r_min = {r_min:.6g}; set r above it or use r: auto"
+        )
+
+
+class NotDppError(ControllerError):
+    """The cvxpy problem is not DPP, so it would be recompiled at every step."""
+
+
+class SignalError(DoeMpcError, ValueError):
+    """An input, reference or disturbance signal is malformed (wrong length, NaN, outside its limits)."""
+
+
+class ConfigError(DoeMpcError):
+    """A study configuration is invalid; the message names the file, the key path, the value and what is allowed."""

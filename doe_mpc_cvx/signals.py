@@ -1,0 +1,69 @@
+"""Benchmark and classic excitation signals (paper section 3, Fig. 3).
+
+Signals are absolute input sequences, one value per sample of ``dt`` seconds; value ``u_k`` is held over
+``[k dt, (k+1) dt)`` and the experiment starts at the model's steady operating point ``u0``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .errors import SignalError
+from .models import CathodeModel
+from .sensitivity import DEFAULT_DT
+
+
+def staircase(
+    start: float,
+    levels: Sequence[float],
+    dwell_s: float,
+    rate_per_s: float,
+    dt: float = DEFAULT_DT,
+) -> np.ndarray:
+    """Ramp from ``start`` to each level in turn at ``rate_per_s``, then hold it for ``dwell_s``.
+
+    Each ramp takes ``ceil(|step| / (rate dt))`` samples of equal increments, so the rate limit holds exactly.
+    """
+    if rate_per_s <= 0 or dwell_s < 0 or dt <= 0:
+        raise SignalError(
+            f"staircase needs rate_per_s > 0, dwell_s >= 0 and dt > 0 (got {rate_per_s}, {dwell_s}, {dt})"
+        )
+    if len(levels) == 0:
+        raise SignalError("staircase needs at least one level")
+    max_step = rate_per_s * dt
+    dwell = int(round(dwell_s / dt))
+    pieces: list[np.ndarray] = []
+    previous = float(start)
+    for level in levels:
+        n_ramp = int(np.ceil(abs(level - previous) / max_step - 1e-9))
+        if n_ramp:
+            pieces.append(np.linspace(previous, level, n_ramp + 1)[1:])
+        pieces.append(np.full(dwell, float(level)))
+        previous = float(level)
+    return np.concatenate(pieces)
+
+
+def polarization_curve(
+    model: CathodeModel | None = None,
+    high: float = 350.0,
+    step: float = 50.0,
+    dwell_s: float = 8.0,
+    rate_per_s: float = 10.0,
+    dt: float = DEFAULT_DT,
+) -> np.ndarray:
+    """Polarization-curve staircase over the operating range (DESIGN.md section 6, the paper's Fig. 3).
+
+    From the operating point ``u0`` up to ``high`` in ``step`` levels and back down to ``u0``, each level held
+    ``dwell_s`` after a ramp at ``rate_per_s``. Defaults: 50 A to 350 A in 50 A levels and back, 8 s dwell,
+    10 A/s, i.e. 12 levels, 156 s, 1560 samples.
+    """
+    low = (model or CathodeModel()).u0
+    if step <= 0 or high <= low:
+        raise SignalError(f"polarization curve needs step > 0 and high > u0 (got step={step}, high={high}, u0={low})")
+    up = list(np.arange(low + step, high + 1e-9, step))
+    if not np.isclose(up[-1], high):
+        up.append(high)
+    down = [*up[-2::-1], low]
+    return staircase(low, [*up, *down], dwell_s, rate_per_s, dt)
