@@ -1,0 +1,97 @@
+"""Shared fixtures and independent reference implementations used as test oracles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+import doe_mpc_cvx as dmc
+
+
+def exact_cathode_pressure(model: dmc.CathodeModel, u: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """Closed-form step response of the affine cathode ODE, sample by sample, from its own steady state.
+
+    Independent of the package's discretisation: ``m(t+dt) = m_eq(I) + (m - m_eq(I)) exp(-c g dt)``.
+    """
+    a = model.c * model.g
+    m = model.operating_point().x0[0]
+    out = np.empty(len(u))
+    for k, current in enumerate(u):
+        m_eq = (model.k * current + model.c * model.p_atm) / a
+        m = m_eq + (m - m_eq) * np.exp(-a * dt)
+        out[k] = model.g * m
+    return out
+
+
+def exact_lti_outputs(ss_fn, theta: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """Outputs of ``dx = A x + B u~, y~ = C x`` by ``expm([[A, B], [0, 0]] dt)``, a different route than eq. (6)."""
+    ss = ss_fn(theta)
+    n, m = ss.B.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = ss.A
+    block[:n, n:] = ss.B
+    e = scipy.linalg.expm(block * dt)
+    x = np.zeros(n)
+    y = []
+    for uk in u:
+        x = e[:n, :n] @ x + e[:n, n:] @ uk
+        y.append(ss.C @ x)
+    return np.array(y)
+
+
+def random_input(rng: np.random.Generator, n: int) -> np.ndarray:
+    return np.clip(50.0 + np.cumsum(rng.uniform(-3.0, 3.0, n)), 0.0, 350.0)
+
+
+def augmented_trajectory(disc, aug, u):
+    """Step-by-step augmented states built from a simulation of eqs. (7a)-(7d)."""
+    u_dev = u - disc.u0[0]
+    x, xi = np.zeros(1), np.zeros((1, 1))
+    x_prev, xi_prev = x.copy(), xi.copy()
+    states, outputs = [], []
+    for k in range(len(u)):
+        psi_dev = disc.C_th[0] @ x + xi[0] @ disc.C.T
+        states.append(aug.state(x - x_prev, xi - xi_prev, disc.C @ x, psi_dev))
+        outputs.append(np.concatenate([disc.C @ x, psi_dev + disc.psi0[0]]))
+        x_prev, xi_prev = x, xi
+        xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ np.atleast_1d(u_dev[k])
+        x = disc.Ad @ x + disc.Bd @ np.atleast_1d(u_dev[k])
+    return np.array(states), np.array(outputs)
+
+
+@pytest.fixture(scope="session")
+def model() -> dmc.CathodeModel:
+    return dmc.CathodeModel()
+
+
+@pytest.fixture(scope="session")
+def benchmark(model: dmc.CathodeModel) -> np.ndarray:
+    return dmc.polarization_curve(model)
+
+
+def independent_predictions(model, param, u_hist, horizon, scale=1000.0):
+    """Free responses and response matrices of pressure and relative sensitivity over the horizon.
+
+    Built by brute force from the exact sensitivity simulation (eqs. 7a-7d) with unit input increments, so it
+    shares no code with the condensed predictions of eq. (19). ``u_hist`` is the applied input so far.
+    """
+    disc = dmc.discretise(model, param)
+    theta = model.parameter(param)
+    u_prev = u_hist[-1]
+
+    def future(du):
+        u_future = u_prev + np.cumsum(du)
+        y, psi = disc.simulate(np.concatenate([u_hist, u_future]))
+        return y[len(u_hist) :, 0] / scale, psi[len(u_hist) :, 0, 0] * theta / scale
+
+    y_free, psi_free = future(np.zeros(horizon))
+    phi_y = np.empty((horizon, horizon))
+    phi_psi = np.empty((horizon, horizon))
+    for j in range(horizon):
+        e = np.zeros(horizon)
+        e[j] = 1.0
+        y_j, psi_j = future(e)
+        phi_y[:, j] = y_j - y_free
+        phi_psi[:, j] = psi_j - psi_free
+    return y_free, psi_free, phi_y, phi_psi
