@@ -17,7 +17,14 @@ from .models import CathodeModel, LinearGreyBoxModel, OperatingPoint, StateSpace
 from .mpc import DoeMpc, Limits, MpcStep, QpData
 from .sensitivity import AugmentedModel, DiscreteSensitivityModel, Predictions, condense, discretise, fisher_information
 from .signals import polarization_curve, staircase
-from .simulate import ClosedLoopResult, InputStep, applied_current, benchmark_reference, output_response, run_closed_loop
+from .simulate import (
+    ClosedLoopResult,
+    InputStep,
+    applied_current,
+    benchmark_reference,
+    output_response,
+    run_closed_loop,
+)
 
 __all__ = [
     "AugmentedModel",

@@ -33,7 +33,7 @@ def staircase(
     if len(levels) == 0:
         raise SignalError("staircase needs at least one level")
     max_step = rate_per_s * dt
-    dwell = int(round(dwell_s / dt))
+    dwell = round(dwell_s / dt)
     pieces: list[np.ndarray] = []
     previous = float(start)
     for level in levels:

@@ -9,6 +9,7 @@ from a copy of its own model driven by the current actually applied. The stack c
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -18,6 +19,9 @@ from .models import LinearGreyBoxModel
 from .mpc import DoeMpc, Limits
 from .sensitivity import discretise
 from .signals import polarization_curve
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass(frozen=True)
@@ -76,8 +80,9 @@ class ClosedLoopResult:
     status: tuple[str, ...]
     fisher: float
     disturbance: str
-    y0: float
-    psi0: float
+    disturbance_t: float | None
+    theta: float
+    plant: LinearGreyBoxModel
     limits: Limits = field(default_factory=Limits)
 
     @property
@@ -117,11 +122,14 @@ class ClosedLoopResult:
             }
         )
 
-    def plot(self, benchmark: np.ndarray | None = None, disturbance_t: float | None = None):  # noqa: ANN201
-        """The paper's Fig. 2 layout: pressure with reference, current, sensitivity. Returns the figure."""
+    def plot(self, benchmark_u: np.ndarray | None = None) -> Figure:
+        """The paper's Fig. 2 layout: pressure with reference, current, sensitivity; returns the figure.
+
+        ``benchmark_u`` (the benchmark's applied current) adds the benchmark's current and sensitivity.
+        """
         from .plots import plot_closed_loop
 
-        return plot_closed_loop(self, benchmark=benchmark, disturbance_t=disturbance_t)
+        return plot_closed_loop(self, benchmark_u=benchmark_u)
 
 
 def benchmark_reference(model: LinearGreyBoxModel, dt: float) -> np.ndarray:
@@ -148,8 +156,8 @@ def run_closed_loop(
     disturbance
         Input disturbance unknown to the controller, or None.
     reference
-        Absolute output reference for samples ``1 .. n_steps`` (longer is cut, shorter is held at its last
-        value); default: the benchmark's pressure response.
+        Absolute output reference for samples ``1 .. n_steps`` and the horizon's preview beyond (held at its last
+        value where it ends); default: the benchmark's pressure response.
     n_steps
         Experiment length; default: the reference's length (1560 samples for the benchmark).
     plant
@@ -167,7 +175,8 @@ def run_closed_loop(
     if n < 1:
         raise SignalError(f"n_steps = {n_steps} must be at least 1")
     horizon = controller.horizon
-    ref = np.concatenate([reference[:n], np.full(max(0, n - reference.size) + horizon, reference[min(n, reference.size) - 1])])
+    # preview beyond the reference's end holds its last value
+    ref = np.concatenate([reference, np.full(max(0, n + horizon - reference.size), reference[-1])])
     d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
     lim = controller.limits
     sens = controller.disc
@@ -224,7 +233,8 @@ def run_closed_loop(
         status=tuple(status),
         fisher=float(np.sum(psi[:, 0, 0] ** 2)),
         disturbance=describe_disturbance(disturbance),
-        y0=float(plant_disc.y0[0]),
-        psi0=float(plant_disc.psi0[0, 0]),
+        disturbance_t=None if disturbance is None else disturbance.t,
+        theta=float(plant_disc.theta[0]),
+        plant=plant,
         limits=lim,
     )

@@ -1,6 +1,6 @@
 import cvxpy as cp
-import numpy as np
 import daqp
+import numpy as np
 import pytest
 from conftest import augmented_trajectory, independent_predictions, random_input
 

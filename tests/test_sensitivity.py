@@ -106,7 +106,8 @@ def test_matrix_code_paths_match_finite_differences_on_a_random_mimo_model():
     for i in range(2):
         h = np.zeros(2)
         h[i] = 1e-6
-        fd = (exact_lti_outputs(model._ss, theta + h, u, 0.05) - exact_lti_outputs(model._ss, theta - h, u, 0.05)) / 2e-6
+        plus, minus = (exact_lti_outputs(model._ss, theta + s * h, u, 0.05) for s in (1, -1))
+        fd = (plus - minus) / 2e-6
         assert np.max(np.abs(psi[:, i] - fd)) / np.max(np.abs(fd)) < 1e-6
 
 

@@ -1,0 +1,95 @@
+"""The paper study as a user runs it: YAML in, summary.csv, summary.md, time series and figures out."""
+
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.config import load_study
+
+DESIGN_COLUMNS = [
+    "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
+    "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures",
+]
+
+SMALL = """
+study: small
+n_steps: 150
+controller: {horizon: 15, q_R: 1.0}
+runs:
+  - controller: {param: c, q_I: 0.06}
+  - controller: {param: V, q_I: 1.0e+4}
+  - controller: {param: V, q_I: 1.0e+4, r: 1.0}
+sweep:
+  disturbance: [null, {t: 5.0, amplitude: -50.0}]
+"""
+
+
+def test_paper_config_expands_to_both_parameters_and_both_scenarios():
+    study = load_study("experiments/paper.yaml")
+    keys = sorted((c.controller.param, c.disturbance is None) for c in study.runs)
+    assert keys == [("V", False), ("V", True), ("c", False), ("c", True)]
+    assert len({c.run_id() for c in study.runs}) == 4
+
+
+def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path):
+    config = tmp_path / "small.yaml"
+    config.write_text(SMALL)
+    assert main(["run", str(config), "--out", str(tmp_path / "results"), "--quiet"]) == 0
+    folder = tmp_path / "results" / "small"
+    table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
+    assert list(table.columns[: len(DESIGN_COLUMNS)]) == DESIGN_COLUMNS
+    assert len(table) == 6
+    refused = table[table["r"].astype(str) == "1.0"]
+    assert len(refused) == 2 and refused["error"].str.contains("r_min").all()
+    done = table[table["error"] == ""]
+    assert len(done) == 4 and (done["n_steps"].astype(int) == 150).all()
+    assert set(done["disturbance"]) == {"none", "step -50 A at 5 s"}
+    for run_id in done["run_id"]:
+        assert (folder / "timeseries" / f"{run_id}.csv").stat().st_size > 0
+        assert (folder / "figures" / f"{run_id}.png").stat().st_size > 0
+    assert (folder / "fig2_none.png").exists() and (folder / "fig3_benchmark.png").exists()
+    assert "fisher_gain_pct" in (folder / "summary.md").read_text()
+    assert not list(folder.rglob(".*.csv")) and not list(folder.rglob(".*.png"))  # no temporary files left
+
+
+def test_same_config_gives_the_same_numbers(tmp_path):
+    config = tmp_path / "small.yaml"
+    config.write_text(SMALL.replace("n_steps: 150", "n_steps: 60"))
+    for out in ("a", "b"):
+        assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet"]) == 0
+    drop = ["solve_ms_median", "solve_ms_p95"]
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv").drop(columns=drop),
+                                  pd.read_csv(tmp_path / "b/small/summary.csv").drop(columns=drop))
+
+
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ("study: x\ncontroller: {q_I: -1}\n", "controller.q_I = -1: Input should be greater than or equal to 0"),
+        ("study: x\ncontroler: {q_I: 1}\n", "controler"),
+        ("study: x\nmodel: {V: -0.01}\n", "model.V = -0.01"),
+        ("study: x\nlimits: {u_min: 300, u_max: 200}\n", "u_min = 300.0 must be below u_max = 200.0"),
+        ("study: x\nsweep: {controller.q_I: []}\n", "sweep.controller.q_I"),
+        ("study: x\nruns:\n  - controller: {param: T}\n", "runs[0].controller.param"),
+        ("study: x\ncontroller: {q_I: [1\n", "YAML syntax error at line"),
+        ("controller: {}\n", "missing key 'study'"),
+        ("study: x\nsweep: {controller.nope: [1]}\n", "controller.nope"),
+    ],
+)
+def test_config_mistakes_give_one_line_errors_and_exit_2(tmp_path, capsys, text, message):
+    config = tmp_path / "bad.yaml"
+    config.write_text(text)
+    assert main(["run", str(config), "--out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and str(config) in err
+    assert message in err
+
+
+def test_missing_file_and_module_entry_point(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "doe_mpc_cvx", "run", str(tmp_path / "none.yaml")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "no such file" in proc.stderr and "Traceback" not in proc.stderr
