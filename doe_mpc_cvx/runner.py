@@ -65,7 +65,7 @@ class Experiment:
         c = self.config.controller
         return DoeMpc(
             self.model, param=c.param, q_R=c.q_R, q_I=c.q_I, r=c.r, horizon=c.horizon, sigma=c.sigma,
-            limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty,
+            limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty, backend=c.backend,
         )
 
     def benchmark_applied(self) -> np.ndarray:

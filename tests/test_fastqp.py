@@ -1,0 +1,197 @@
+"""The fast backend (``FastQp`` on the compiled cvxpy problem) against cvxpy solving the same problem.
+
+The reference is the controller's own cvxpy problem solved by Clarabel with tight tolerances: at Clarabel's
+default tolerances the c study's QP (``r`` just above ``r_min``, condition number about 1e6) is solved to about
+1e-2 A only, so a 1e-6 comparison needs the tight reference. Where even the tight reference differs by more than
+1e-6, the fast solution must be feasible and at least as good in cvxpy's own objective: then the gap is the
+reference's inaccuracy, not the fast path's.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from conftest import augmented_trajectory
+
+import doe_mpc_cvx as dmc
+from doe_mpc_cvx.fastqp import FastQp
+
+TIGHT = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11, "max_iter": 500}
+#: The paper experiment is driven by the fast path at every sample; the tight cvxpy reference is solved at every
+#: CHECK_STRIDE-th sample (still spread over all 1560 samples), which keeps the four runs to a few seconds each.
+CHECK_STRIDE = 4
+
+
+def reference_plan(ctrl: dmc.DoeMpc) -> np.ndarray:
+    """The plan of the controller's cvxpy problem at its current Parameter values, solved tightly."""
+    try:
+        ctrl.problem.solve(solver=cp.CLARABEL, **TIGHT)
+    except cp.error.SolverError:  # Clarabel occasionally stalls short of 1e-11; 1e-9 is then its best
+        ctrl.problem.solve(solver=cp.CLARABEL, **{key: 1e-9 for key in TIGHT if key.startswith("tol")})
+    assert ctrl.problem.status == cp.OPTIMAL, ctrl.problem.status
+    return np.array(ctrl.du.value)
+
+
+def objective_and_violation(ctrl: dmc.DoeMpc, du: np.ndarray) -> tuple[float, float]:
+    """cvxpy's objective and largest constraint violation for a plan, with the smallest feasible slack."""
+    y_pred = ctrl.y_free.value + ctrl.qp.Phi_R @ du
+    ctrl.du.value = du
+    ctrl.slack.value = np.maximum(0.0, np.maximum(y_pred - ctrl.y_hi.value, ctrl.y_lo.value - y_pred))
+    return float(ctrl.problem.objective.value), max(float(np.max(c.violation())) for c in ctrl.problem.constraints)
+
+
+def assert_equal_or_better(ctrl: dmc.DoeMpc, du: np.ndarray, reference: np.ndarray, atol: float) -> None:
+    """The fast plan's first move equals the reference's to ``atol``, or the reference is the less optimal one."""
+    if abs(du[0] - reference[0]) <= atol:
+        return
+    fast_obj, fast_violation = objective_and_violation(ctrl, du)
+    ref_obj, _ = objective_and_violation(ctrl, reference)
+    assert fast_violation < 1e-7 and fast_obj <= ref_obj + 1e-12 * abs(ref_obj), (du[0] - reference[0], fast_obj,
+                                                                                  ref_obj)
+
+
+class Checked:
+    """A fast controller that, every CHECK_STRIDE-th step, also solves its cvxpy problem and records the gaps."""
+
+    def __init__(self, fast: dmc.DoeMpc) -> None:
+        self.fast = fast
+        self.gaps: list[float] = []
+        self.plan_gaps: list[float] = []
+        self.calls = 0
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.fast, name)
+
+    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
+        step = self.fast.solve(state, u_prev, y_ref)
+        assert step.ok, step.status
+        if self.calls % CHECK_STRIDE == 0:
+            plan = reference_plan(self.fast)
+            assert_equal_or_better(self.fast, step.du_plan, plan, atol=1e-6)
+            self.gaps.append(abs(step.du_plan[0] - plan[0]))
+            self.plan_gaps.append(float(np.abs(step.du_plan - plan).max()))
+        self.calls += 1
+        return step
+
+
+@pytest.mark.parametrize("param,q_I", [("c", 0.06), ("V", 5e4)])
+@pytest.mark.parametrize("disturbance", [None, dmc.InputStep(70.0, -50.0)], ids=["none", "step"])
+def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, param, q_I, disturbance):
+    checked = Checked(dmc.DoeMpc(model, param=param, q_I=q_I, backend="daqp"))
+    result = dmc.run_closed_loop(model, checked, disturbance=disturbance)
+    assert result.n_steps == 1560 and result.solver_failures == 0
+    assert len(checked.gaps) == 1560 // CHECK_STRIDE
+    assert np.mean(np.array(checked.gaps) < 1e-6) > 0.99  # the applied moves; the rest: see the module docstring
+    assert max(checked.plan_gaps) < 1e-3  # the plan's tail lies in weakly curved directions of the c study
+
+
+def test_both_backends_give_the_same_experiment_on_a_well_conditioned_study(model):
+    """End to end with cvxpy's default tolerances: the V study (q_I = 1e4) over 300 samples, same currents."""
+    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b), n_steps=300)
+            for b in ("cvxpy", "daqp")]
+    np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-5)
+    assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-7)
+
+
+def random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max):
+    """A fast controller, an augmented state after a random history near ``level`` and a reference."""
+    fast = dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=dmc.Limits(y_max=y_max), backend="daqp")
+    ramp = np.linspace(50.0, level, 60)
+    u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
+    states, _ = augmented_trajectory(fast.disc, fast.augmented, np.append(u_hist, u_hist[-1]))
+    y_ref = fast.disc.y0[0] + (level - 50.0) * 150.0 + ref_offset + rng.normal(0, 3000.0, horizon)
+    return fast, states[len(u_hist)], u_hist[-1], y_ref
+
+
+CASES = [  # param, q_I, u level of the history, reference offset (Pa), y_max (Pa): rate, amplitude, slack active
+    ("V", 3e4, 200.0, 0.0, 160e3),
+    ("V", 1e3, 345.0, 20000.0, 160e3),
+    ("c", 0.1, 60.0, -15000.0, 160e3),
+    ("c", 0.05, 5.0, -30000.0, 160e3),
+    ("V", 0.0, 150.0, 8000.0, 160e3),
+    ("c", 0.06, 300.0, 0.0, 140e3),  # the pressure starts above y_max: the soft limit needs slack
+    ("V", 1e4, 300.0, 0.0, 140e3),
+]
+
+
+@pytest.mark.parametrize("horizon", [20, 50])
+def test_fast_moves_equal_cvxpy_at_random_states_with_constraints_active(model, horizon):
+    rng = np.random.default_rng(horizon)
+    active = {"rate": 0, "amplitude": 0, "slack": 0}
+    for param, q_I, level, ref_offset, y_max in CASES:
+        for _ in range(3):
+            fast, state, u_prev, y_ref = random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max)
+            step = fast.solve(state, u_prev, y_ref)
+            assert step.ok, step.status
+            reference = reference_plan(fast)
+            assert_equal_or_better(fast, step.du_plan, reference, atol=1e-6)
+            np.testing.assert_allclose(step.du_plan, reference, atol=1e-5)
+            u_plan = u_prev + np.cumsum(step.du_plan)
+            active["rate"] += bool(np.isclose(np.abs(step.du_plan).max(), 1.0, atol=1e-7))
+            active["amplitude"] += bool(np.isclose(u_plan, 0.0, atol=1e-6).any()
+                                        or np.isclose(u_plan, 350.0, atol=1e-6).any())
+            active["slack"] += step.slack_max > 1e-3
+    assert all(count > 0 for count in active.values()), active
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "daqp"])
+def test_an_infeasible_step_is_reported_not_raised(model, backend):
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=20, backend=backend)
+    state = np.zeros(ctrl.augmented.A.shape[0])
+    step = ctrl.solve(state, 1000.0, np.full(20, 110000.0))  # 1000 A cannot reach 350 A in 20 steps of 1 A
+    assert not step.ok and step.status == cp.INFEASIBLE and np.isnan(step.u_cmd)
+
+
+def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
+    """u_max = 40 A below the 50 A start, 5-step horizon: the first steps are infeasible on both backends."""
+    limits = dmc.Limits(u_max=40.0)
+    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e3, horizon=5, limits=limits,
+                                                  backend=b), n_steps=40) for b in ("cvxpy", "daqp")]
+    assert runs[0].solver_failures > 0
+    assert runs[1].status == runs[0].status
+    np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-6)
+
+
+def test_infinite_data_gives_a_failed_solve(model):
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp")
+    ctrl.g.value = np.full(10, np.inf)
+    ctrl.u_prev.value, ctrl.y_free.value = 50.0, np.zeros(10)
+    solution = ctrl._fast.solve()
+    assert not solution.ok and solution.status.startswith("invalid_data")
+
+
+def test_a_generic_dpp_qp_with_equalities_abs_and_parametric_bounds():
+    """FastQp knows nothing about the MPC: a least-squares problem with norm1, equality, bounds and Parameters."""
+    rng = np.random.default_rng(3)
+    n, m = 8, 12
+    x, y = cp.Variable(n, name="x"), cp.Variable(3, nonneg=True, name="y")
+    b, lo, hi, cap = cp.Parameter(m), cp.Parameter(n), cp.Parameter(n), cp.Parameter(nonneg=True)
+    M, E = rng.normal(size=(m, n)), rng.normal(size=(2, n))
+    objective = cp.sum_squares(M @ x - b) + cp.norm1(x) + cp.sum(y) + 0.1 * cp.sum_squares(y)
+    constraints = [E @ x == y[:2] - 1.0, x >= lo, x <= hi, cp.abs(x[:3]) <= cap, cp.sum(y) <= 10.0]
+    problem = cp.Problem(cp.Minimize(objective), constraints)
+    lo.value, hi.value, cap.value, b.value = -np.ones(n), np.ones(n), 0.5, np.zeros(m)
+    fast = FastQp(problem)
+    for _ in range(5):
+        b.value = rng.normal(size=m) * 3
+        lo.value = -rng.uniform(0.2, 1.0, n)
+        hi.value = rng.uniform(0.2, 1.0, n)
+        cap.value = rng.uniform(0.1, 0.6)
+        solution = fast.solve()
+        problem.solve(solver=cp.CLARABEL, **TIGHT)
+        assert solution.ok, solution.status
+        np.testing.assert_allclose(fast.value(x, solution), x.value, atol=1e-6)
+        np.testing.assert_allclose(fast.value(y, solution), y.value, atol=1e-6)
+
+
+def test_a_parameter_in_a_matrix_is_refused_with_a_hint():
+    x, a = cp.Variable(2), cp.Parameter(2, value=np.ones(2))
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x) + x[0]), [a @ x <= 1.0])
+    with pytest.raises(dmc.ControllerError, match=r"multiplies a variable.*backend='cvxpy'"):
+        FastQp(problem)
+
+
+def test_unknown_backend_is_refused(model):
+    with pytest.raises(dmc.ControllerError, match=r"backend = 'osqp'.*'cvxpy'.*'daqp'"):
+        dmc.DoeMpc(model, backend="osqp")
