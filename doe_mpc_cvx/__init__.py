@@ -8,13 +8,14 @@ from .errors import (
     ConfigError,
     ControllerError,
     DoeMpcError,
+    ExecutorError,
     HessianNotPositiveDefiniteError,
     ModelError,
     NotDppError,
     SignalError,
 )
 from .models import CathodeModel, LinearGreyBoxModel, OperatingPoint, StateSpace
-from .mpc import DoeMpc, Limits, MpcStep, QpData
+from .mpc import DoeMpc, Limits, MpcStep, QpData, RMinFactor
 from .sensitivity import AugmentedModel, DiscreteSensitivityModel, Predictions, condense, discretise, fisher_information
 from .signals import polarization_curve, staircase
 from .simulate import (
@@ -35,6 +36,7 @@ __all__ = [
     "DiscreteSensitivityModel",
     "DoeMpc",
     "DoeMpcError",
+    "ExecutorError",
     "HessianNotPositiveDefiniteError",
     "InputStep",
     "Limits",
@@ -45,6 +47,7 @@ __all__ = [
     "OperatingPoint",
     "Predictions",
     "QpData",
+    "RMinFactor",
     "SignalError",
     "StateSpace",
     "applied_current",

@@ -1,42 +1,114 @@
-"""Command line: ``doe-mpc run experiments/<study>.yaml`` (also ``python -m doe_mpc_cvx run ...``)."""
+"""Command line: ``doe-mpc run|validate|show`` (also ``python -m doe_mpc_cvx ...``).
+
+``run CONFIG...`` validates every file, then runs each study (cached points are reused); ``validate CONFIG...``
+checks files and every point's controller without running; ``show STUDY_OR_PATH`` prints a study's summary table.
+A user's mistake prints one line ``error: ...`` and exits with status 2, never a traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from .errors import DoeMpcError
+import pandas as pd
+
+from .errors import ConfigError, DoeMpcError
+
+SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
+                "max_slack_kpa", "solver_failures", "error")
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="doe-mpc", description="Optimal design of experiments MPC studies.")
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run one or more study files and write results/<study>/")
+    run = sub.add_parser("run", help="run study files and write results/<study>/")
     run.add_argument("configs", nargs="+", type=Path, help="study YAML files")
     run.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
+    run.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                     help="local worker processes (default: number of cores)")
+    run.add_argument("--force", action="store_true", help="recompute every point, ignoring the cache")
+    run.add_argument("--executor", choices=("local", "dask"), default="local",
+                     help="local cores (default) or a Dask distributed cluster")
+    run.add_argument("--scheduler", help="Dask scheduler address for --executor dask, e.g. tcp://host:8786")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    validate = sub.add_parser("validate", help="check study files and every point's controller without running")
+    validate.add_argument("configs", nargs="+", type=Path, help="study YAML files")
+    show = sub.add_parser("show", help="print a study's summary table")
+    show.add_argument("target", help="a study name, its results folder, its summary.csv or its YAML file")
+    show.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
     return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .runner import RunOptions
+    from .studies import load
+
+    loaded = [load(path) for path in args.configs]  # validate every file before running any
+    options = RunOptions(out_root=args.out, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
+                         force=args.force, progress=not args.quiet)
+    for kind, study in loaded:
+        report = kind.run(study, options)
+        print(report.describe(study.study))
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from .studies import load
+
+    problems = []
+    for path in args.configs:
+        kind, study = load(path)
+        found = kind.check(study)
+        problems += found
+        if not found:
+            print(f"{path}: ok, study {study.study!r}, {len(getattr(study, 'runs', ()))} points")
+    for line in problems:
+        print(f"error: {line}", file=sys.stderr)
+    return 2 if problems else 0
+
+
+def summary_path(target: str, out_root: Path) -> Path:
+    """``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file."""
+    path = Path(target)
+    if path.suffix in (".yaml", ".yml"):
+        from .studies import load
+
+        return out_root / load(path)[1].study / "summary.csv"
+    if path.suffix == ".csv":
+        return path
+    return (path if path.is_dir() else out_root / target) / "summary.csv"
+
+
+def _show(args: argparse.Namespace) -> int:
+    path = summary_path(args.target, args.out)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
+    from .runner import SUMMARY_COLUMNS
+
+    table = pd.read_csv(path)
+    first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys
+    shown = [*dict.fromkeys(["run_id", *first, *(c for c in SHOW_COLUMNS if c in table)])]
+    with pd.option_context("display.width", 200, "display.max_columns", None, "display.max_colwidth", 60):
+        print(table[shown].to_string(index=False, na_rep="", float_format=lambda v: f"{v:.4g}"))
+    return 0
+
+
+COMMANDS = {"run": _run, "validate": _validate, "show": _show}
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; a user's mistake prints one line ``error: ...`` and returns 2, never a traceback."""
     args = _parser().parse_args(argv)
-    from .config import load_study
-    from .runner import run_study
-
     try:
-        studies = [load_study(path) for path in args.configs]  # validate every file before running any
-        for study in studies:
-            folder = run_study(study, args.out, progress=not args.quiet)
-            print(f"{study.study}: results in {folder}/ (summary.csv, summary.md, figures)")
+        return COMMANDS[args.command](args)
     except DoeMpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: finished files are kept; run the same command again to continue", file=sys.stderr)
+        print("interrupted: finished points are cached; run the same command again to continue", file=sys.stderr)
         return 130
-    return 0
 
 
 if __name__ == "__main__":

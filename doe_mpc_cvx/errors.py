@@ -41,3 +41,7 @@ class SignalError(DoeMpcError, ValueError):
 
 class ConfigError(DoeMpcError):
     """A study configuration is invalid; the message names the file, the key path, the value and what is allowed."""
+
+
+class ExecutorError(DoeMpcError):
+    """The executor of a study cannot run as asked (missing optional extra, unreachable Dask scheduler)."""

@@ -32,6 +32,21 @@ SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 
 
 @dataclass(frozen=True)
+class RMinFactor:
+    """Input-increment penalty as a multiple of ``r_min``: ``r = factor * r_min + R_AUTO_FLOOR * lambda_max``.
+
+    ``r = "auto"`` is ``RMinFactor(R_AUTO_FACTOR)``. The floor keeps ``H`` positive definite when ``r_min = 0``
+    (``q_I = 0``), so any ``factor > 1`` gives a convex QP.
+    """
+
+    factor: float
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.factor) and self.factor > 1.0):
+            raise ControllerError(f"r_min_factor = {self.factor!r} must be a number above 1 (r must exceed r_min)")
+
+
+@dataclass(frozen=True)
 class Limits:
     """Test-bench limits in absolute units (paper eq. 23 converted, DESIGN.md section 2).
 
@@ -108,8 +123,9 @@ class DoeMpc:
     q_I
         Weight of the Fisher information of the relative sensitivity ``theta dy/dtheta`` (eq. 17).
     r
-        Input-increment penalty ``R = r I``: ``"auto"`` (just above ``r_min``, see :data:`R_AUTO_FACTOR`) or a
-        number that must exceed ``r_min = max(0, -lambda_min(Phi' Q Phi))``.
+        Input-increment penalty ``R = r I``: ``"auto"`` (just above ``r_min``, see :data:`R_AUTO_FACTOR`), a
+        multiple of ``r_min`` (:class:`RMinFactor`) or a number that must exceed
+        ``r_min = max(0, -lambda_min(Phi' Q Phi))``.
     horizon
         Prediction and control horizon N (paper: 50).
     sigma
@@ -130,7 +146,7 @@ class DoeMpc:
         param: str = "V",
         q_R: float = 1.0,
         q_I: float = 0.0,
-        r: float | Literal["auto"] = "auto",
+        r: float | Literal["auto"] | RMinFactor = "auto",
         horizon: int = 50,
         sigma: float = 1000.0,
         limits: Limits | None = None,
@@ -202,11 +218,13 @@ class DoeMpc:
         lam_max_tracking = float(np.linalg.eigvalsh(tracking)[-1]) if self.q_R > 0 else float(abs(lam).max())
         return max(0.0, float(-lam[0])), folded, lam_max_tracking
 
-    def _choose_r(self, r: float | str, lam_max: float) -> float:
+    def _choose_r(self, r: float | str | RMinFactor, lam_max: float) -> float:
         if isinstance(r, str):
             if r != "auto":
                 raise ControllerError(f"r = {r!r}: use 'auto' or a number above r_min = {self.r_min:.6g}")
-            return R_AUTO_FACTOR * self.r_min + R_AUTO_FLOOR * lam_max
+            r = RMinFactor(R_AUTO_FACTOR)
+        if isinstance(r, RMinFactor):
+            return r.factor * self.r_min + R_AUTO_FLOOR * lam_max
         if not np.isfinite(r) or r <= self.r_min:
             raise HessianNotPositiveDefiniteError(float(r), self.r_min)
         return float(r)

@@ -1,4 +1,8 @@
-"""Study outputs, all written atomically: ``summary.csv``, ``summary.md``, time series and figures."""
+"""Study outputs, all written atomically: ``summary.csv``, ``summary.md``, time series and figures.
+
+Everything here is computed from finished points (:class:`~doe_mpc_cvx.runner.RunOutcome`, fresh or cached), so
+the table and the figures can be regenerated from the cache without solving again.
+"""
 
 from __future__ import annotations
 
@@ -8,13 +12,17 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pandas as pd
 
-from .config import StudyConfig
+from .config import StudyConfig, value_label
 from .runner import SUMMARY_COLUMNS, RunOutcome
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+#: The sweep keys a heat map is drawn over (rows, columns).
+HEATMAP_KEYS = ("controller.q_I", "controller.r")
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -44,51 +52,112 @@ def _slug(text: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-." else "_" for ch in text).strip("_")
 
 
-def summary_frame(outcomes: Sequence[RunOutcome]) -> pd.DataFrame:
-    return pd.DataFrame([o.row for o in outcomes], columns=list(SUMMARY_COLUMNS))
+def sweep_columns(study: StudyConfig) -> list[str]:
+    """The study's sweep keys that are not already summary columns (``disturbance`` is one)."""
+    return [key for key in study.sweep_keys if key not in SUMMARY_COLUMNS]
+
+
+def summary_frame(study: StudyConfig, outcomes: Sequence[RunOutcome]) -> pd.DataFrame:
+    """One row per point: DESIGN.md section 7 columns, ``hessian_min_eig``, the sweep keys, then ``error``."""
+    extra = sweep_columns(study)
+    rows = [o.row | {key: value_label(o.config.value_at(key)) for key in extra} for o in outcomes]
+    return pd.DataFrame(rows, columns=[*SUMMARY_COLUMNS[:-1], *extra, "error"])
+
+
+def _cell(value: object) -> str:
+    if isinstance(value, float | np.floating):
+        return "" if pd.isna(value) else f"{value:.4g}"
+    return str(value).replace("|", "\\|")
+
+
+def markdown_table(table: pd.DataFrame) -> list[str]:
+    """A pandas table as Markdown lines (numbers with four significant digits)."""
+    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
+    lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return lines
+
+
+def best_rows(study: StudyConfig, table: pd.DataFrame) -> pd.DataFrame:
+    """Per parameter and disturbance, the finished run with the largest gain within ``best_max_rmse_kpa``."""
+    ok = table[table["error"] == ""]
+    limit = study.outputs.best_max_rmse_kpa
+    if limit is not None:
+        ok = ok[ok["tracking_rmse_kpa"] <= limit]
+    if ok.empty:
+        return ok
+    index = ok.groupby(["param", "disturbance"], sort=False)["fisher_gain_pct"].idxmax()
+    return ok.loc[index]
 
 
 def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
-    """The table of Fisher-information gains against the benchmark, per parameter and disturbance."""
-    cols = ["run_id", "param", "disturbance", "q_I", "r", "fisher_gain_pct", "tracking_rmse_kpa", "max_slack_kpa",
-            "solve_ms_median", "solve_ms_p95", "solver_failures", "error"]
-    shown = table[cols].copy()
+    """The table of Fisher-information gains against the benchmark, and the best run per parameter."""
+    cols = ["run_id", "param", "disturbance", *sweep_columns(study), "q_I", "r", "fisher_gain_pct",
+            "tracking_rmse_kpa", "max_slack_kpa", "solve_ms_median", "solve_ms_p95", "solver_failures", "error"]
+    cols = list(dict.fromkeys(cols))
     lines = [f"# Study `{study.study}`", "", study.description.strip(), "",
              "Fisher-information gain of each DOE-MPC experiment over the polarization-curve benchmark of the same "
-             "length under the same disturbance.", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for _, row in shown.iterrows():
-        cells = []
-        for col in cols:
-            value = row[col]
-            if isinstance(value, float):
-                cells.append("" if pd.isna(value) else f"{value:.4g}")
-            else:
-                cells.append(str(value))
-        lines.append("| " + " | ".join(cells) + " |")
+             "length under the same disturbance.", "", *markdown_table(table[cols])]
+    best = best_rows(study, table)
+    if len(table) > len(best) > 0:
+        limit = study.outputs.best_max_rmse_kpa
+        within = "" if limit is None else f" with tracking RMSE <= {limit:g} kPa"
+        lines += ["", f"## Best run per parameter and disturbance (largest gain{within})", "",
+                  *markdown_table(best[["param", "disturbance", "q_I", "r", "fisher_gain_pct", "tracking_rmse_kpa",
+                                        "run_id"]])]
     return "\n".join(lines) + "\n"
 
 
 def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path) -> Path:
-    """Write ``summary.csv``, ``summary.md``, ``timeseries/<run_id>.csv`` and the figures of a study."""
-    from .plots import plot_benchmark, plot_closed_loop, plot_paper_figure
-
-    table = summary_frame(outcomes)
+    """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs``."""
+    table = summary_frame(study, outcomes)
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"))
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)))
     finished = [o for o in outcomes if o.result is not None]
-    for o in finished:
-        frame = o.result.to_frame()
-        atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False))
-        save_figure(folder / "figures" / f"{o.run_id}.png", plot_closed_loop(o.result, o.benchmark_u))
+    if study.outputs.timeseries:
+        for o in finished:
+            frame = o.result.to_frame()
+            atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False))
+    _write_figures(study, table, finished, folder)
+    return folder
+
+
+def _write_figures(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path) -> None:
+    from .plots import plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
+
+    figures = set(study.outputs.figures)
+    if "runs" in figures:
+        for o in finished:
+            save_figure(folder / "figures" / f"{o.run_id}.png", plot_closed_loop(o.result, o.benchmark_u))
     by_disturbance: dict[str, list[RunOutcome]] = {}
     for o in finished:
         by_disturbance.setdefault(o.result.disturbance, []).append(o)
-    for dist, group in by_disturbance.items():
-        fig = plot_paper_figure([o.result for o in group], [o.benchmark_u for o in group])
-        save_figure(folder / f"fig2_{_slug(dist)}.png", fig)
-    undisturbed = [o for o in finished if o.result.disturbance == "none"]
-    if undisturbed:
+    if "paper" in figures:
+        for dist, group in by_disturbance.items():
+            fig = plot_paper_figure([o.result for o in group], [o.benchmark_u for o in group])
+            save_figure(folder / f"fig2_{_slug(dist)}.png", fig)
+    undisturbed = by_disturbance.get("none")
+    if "benchmark" in figures and undisturbed:
         o = undisturbed[0]
         save_figure(folder / "fig3_benchmark.png", plot_benchmark(o.benchmark_u, o.result.y_ref, o.result.dt))
-    return folder
+    r_key = "controller.r" if "controller.r" in table else "r"
+    for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
+        name = f"{param}_{_slug(str(dist))}"
+        ok = group[group["error"] == ""]
+        if "pareto" in figures and not ok.empty:
+            fig = plot_pareto(ok["tracking_rmse_kpa"].to_numpy(float), ok["fisher_gain_pct"].to_numpy(float),
+                              ok[r_key].astype(str).tolist(), ok["q_I"].to_numpy(float), f"{param}, {dist}")
+            save_figure(folder / f"pareto_{name}.png", fig)
+        if "heatmap" in figures and all(key in table for key in HEATMAP_KEYS):
+            grid = group.pivot_table(index=HEATMAP_KEYS[0], columns=HEATMAP_KEYS[1], values="fisher_gain_pct",
+                                     aggfunc="first", dropna=False, sort=False)
+            rows = sorted(grid.index, key=float)
+            cols = list(dict.fromkeys(group[HEATMAP_KEYS[1]]))
+            grid = grid.reindex(index=rows, columns=cols)
+            fig = plot_heatmap(grid.to_numpy(float), rows, cols, HEATMAP_KEYS, f"{param}, {dist}")
+            save_figure(folder / f"heatmap_{name}.png", fig)
+    if "best" in figures:
+        by_id = {o.run_id: o for o in finished}
+        for _, row in best_rows(study, table).iterrows():
+            o = by_id[row["run_id"]]
+            name = f"{row['param']}_{_slug(str(row['disturbance']))}"
+            save_figure(folder / f"best_{name}.png", plot_closed_loop(o.result, o.benchmark_u))

@@ -1,4 +1,4 @@
-"""Figures: the closed loop in the paper's Fig. 2 layout and the benchmark of its Fig. 3."""
+"""Figures: the closed loop in the paper's Fig. 2 layout, the benchmark of its Fig. 3, and sweep summaries."""
 
 from __future__ import annotations
 
@@ -91,5 +91,57 @@ def plot_benchmark(u: np.ndarray, y: np.ndarray, dt: float) -> Figure:
     ax_y.set_xlabel("t (s)")
     for ax in (ax_u, ax_y):
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def pareto_front(rmse: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Indices of the non-dominated points (no other point tracks at least as well with a larger gain), by RMSE."""
+    order = np.lexsort((-gain, rmse))
+    front, best = [], -np.inf
+    for i in order:
+        if gain[i] > best:
+            front.append(i)
+            best = gain[i]
+    return np.array(front, dtype=int)
+
+
+def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I: np.ndarray, title: str) -> Figure:
+    """Fisher-information gain against tracking RMSE, one marker per ``r``, each point labelled by ``q_I``.
+
+    The Pareto front (the best gain for a given tracking error) is drawn as a line through its points.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    markers = "osD^v<>Xp*"
+    for i, label in enumerate(dict.fromkeys(r_labels)):
+        mask = np.array([r == label for r in r_labels])
+        ax.scatter(rmse[mask], gain[mask], marker=markers[i % len(markers)], s=40, label=f"r = {label}", zorder=3)
+    front = pareto_front(rmse, gain)
+    ax.plot(rmse[front], gain[front], color="0.3", lw=1.0, ls="--", label="Pareto front", zorder=2)
+    for x, y, q in zip(rmse, gain, q_I, strict=True):
+        ax.annotate(f"q_I={q:g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("tracking RMSE (kPa)")
+    ax.set_ylabel("Fisher-information gain over benchmark (%)")
+    ax.set_title(f"Information against tracking: {title}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_heatmap(gain: np.ndarray, row_labels: Sequence[str], col_labels: Sequence[str], axis_names: Sequence[str],
+                 title: str) -> Figure:
+    """Fisher-information gain (%) over a grid (rows: ``q_I``, columns: ``r``); failed points are blank."""
+    fig, ax = plt.subplots(figsize=(1.6 * len(col_labels) + 2.5, 0.6 * len(row_labels) + 2.0))
+    image = ax.imshow(np.ma.masked_invalid(gain), cmap="viridis", aspect="auto")
+    for (i, j), value in np.ndenumerate(gain):
+        ax.text(j, i, "error" if np.isnan(value) else f"{value:+.1f} %", ha="center", va="center", fontsize=8,
+                color="k" if np.isnan(value) else "w")
+    ax.set_xticks(range(len(col_labels)), labels=col_labels, fontsize=8)
+    ax.set_yticks(range(len(row_labels)), labels=row_labels, fontsize=8)
+    ax.set_xlabel(axis_names[1])
+    ax.set_ylabel(axis_names[0])
+    ax.set_title(f"FI gain over benchmark (%): {title}")
+    fig.colorbar(image, ax=ax, label="gain (%)")
     fig.tight_layout()
     return fig

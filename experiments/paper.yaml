@@ -15,6 +15,7 @@ controller:
   horizon: 50
   sigma: 1000.0                # Pa: q_I is per kPa^2 of relative sensitivity
   solver: CLARABEL
+outputs: {timeseries: true, figures: [runs, paper, benchmark]}
 runs:
   - controller: {param: c, q_I: 0.06}
   - controller: {param: V, q_I: 5.0e+4}

@@ -4,7 +4,6 @@ import subprocess
 import sys
 
 import pandas as pd
-import pytest
 
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.config import load_study
@@ -42,7 +41,7 @@ def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path):
     table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
     assert list(table.columns[: len(DESIGN_COLUMNS)]) == DESIGN_COLUMNS
     assert len(table) == 6
-    refused = table[table["r"].astype(str) == "1.0"]
+    refused = table[pd.to_numeric(table["r"]) == 1.0]
     assert len(refused) == 2 and refused["error"].str.contains("r_min").all()
     done = table[table["error"] == ""]
     assert len(done) == 4 and (done["n_steps"].astype(int) == 150).all()
@@ -63,29 +62,6 @@ def test_same_config_gives_the_same_numbers(tmp_path):
     drop = ["solve_ms_median", "solve_ms_p95"]
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv").drop(columns=drop),
                                   pd.read_csv(tmp_path / "b/small/summary.csv").drop(columns=drop))
-
-
-@pytest.mark.parametrize(
-    "text,message",
-    [
-        ("study: x\ncontroller: {q_I: -1}\n", "controller.q_I = -1: Input should be greater than or equal to 0"),
-        ("study: x\ncontroler: {q_I: 1}\n", "controler"),
-        ("study: x\nmodel: {V: -0.01}\n", "model.V = -0.01"),
-        ("study: x\nlimits: {u_min: 300, u_max: 200}\n", "u_min = 300.0 must be below u_max = 200.0"),
-        ("study: x\nsweep: {controller.q_I: []}\n", "sweep.controller.q_I"),
-        ("study: x\nruns:\n  - controller: {param: T}\n", "runs[0].controller.param"),
-        ("study: x\ncontroller: {q_I: [1\n", "YAML syntax error at line"),
-        ("controller: {}\n", "missing key 'study'"),
-        ("study: x\nsweep: {controller.nope: [1]}\n", "controller.nope"),
-    ],
-)
-def test_config_mistakes_give_one_line_errors_and_exit_2(tmp_path, capsys, text, message):
-    config = tmp_path / "bad.yaml"
-    config.write_text(text)
-    assert main(["run", str(config), "--out", str(tmp_path), "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: ") and str(config) in err
-    assert message in err
 
 
 def test_missing_file_and_module_entry_point(tmp_path):

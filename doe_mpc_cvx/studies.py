@@ -1,0 +1,48 @@
+"""Study kinds, chosen by a study file's top-level ``kind:`` key (default ``doe``).
+
+Each kind says how to validate a parsed file, how to check it without running, and how to run it. Adding a kind
+(for instance a validation study) is one :func:`register` call; the command line dispatches through this table.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .config import read_yaml, study_from_dict
+from .errors import ConfigError
+from .runner import RunOptions, StudyReport, check_study, run_study
+
+
+@dataclass(frozen=True)
+class StudyKind:
+    """How one kind of study is validated (``parse``), checked without running (``check``) and run (``run``).
+
+    ``parse(raw, path)`` returns a study object with a ``study`` attribute (its name, the results folder);
+    ``check(study)`` returns one message per problem it finds; ``run(study, options)`` writes the results.
+    """
+
+    parse: Callable[[dict[str, Any], Path], Any]
+    check: Callable[[Any], list[str]]
+    run: Callable[[Any, RunOptions], StudyReport]
+
+
+STUDY_KINDS: dict[str, StudyKind] = {"doe": StudyKind(study_from_dict, check_study, run_study)}
+
+
+def register(name: str, kind: StudyKind) -> None:
+    """Make ``kind: <name>`` study files loadable."""
+    STUDY_KINDS[name] = kind
+
+
+def load(path: str | Path) -> tuple[StudyKind, Any]:
+    """Read a study file and validate it with the parser of its ``kind``."""
+    path = Path(path)
+    raw = read_yaml(path)
+    name = raw.get("kind", "doe")
+    kind = STUDY_KINDS.get(name) if isinstance(name, str) else None
+    if kind is None:
+        raise ConfigError(f"{path}: kind = {name!r}: unknown study kind; use one of {', '.join(STUDY_KINDS)}")
+    return kind, kind.parse(raw, path)
