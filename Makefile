@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 
 experiments: $(STAMP)
 	$(PY) -m doe_mpc_cvx run experiments/*.yaml
+	@echo "tables and figures are in results/<study>/; print one with: $(PY) -m doe_mpc_cvx show <study>"
 
 test: $(STAMP)
 	$(PY) -m pytest -q
