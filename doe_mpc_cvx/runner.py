@@ -52,6 +52,11 @@ def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarra
     return np.interp(t, times, values)
 
 
+def _disturbance(config: RunConfig) -> InputStep | None:
+    dist = config.disturbance
+    return None if dist is None else InputStep(t=dist.t, amplitude=dist.amplitude)
+
+
 @dataclass(frozen=True)
 class Experiment:
     """One resolved experiment, ready to run: models, controller settings, benchmark and reference."""
@@ -76,9 +81,7 @@ class Experiment:
         benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
         benchmark_u = benchmark_u[:n_steps]
         reference = reference_for(config, model, benchmark_u)
-        dist = config.disturbance
-        disturbance = None if dist is None else InputStep(t=dist.t, amplitude=dist.amplitude)
-        return cls(config, model, plant, limits, benchmark_u, reference, disturbance)
+        return cls(config, model, plant, limits, benchmark_u, reference, _disturbance(config))
 
     def controller(self) -> DoeMpc:
         """The compiled DOE MPC of this experiment (raises :class:`~doe_mpc_cvx.errors.ControllerError`)."""
@@ -118,7 +121,7 @@ def _base_row(config: RunConfig) -> dict[str, object]:
     return row | {
         "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": c.q_I,
         "r": value_label(config.value_at("controller.r")), "error": "",
-        "disturbance": describe_disturbance(Experiment.from_config(config).disturbance),
+        "disturbance": describe_disturbance(_disturbance(config)),
     }
 
 

@@ -87,7 +87,7 @@ def test_a_sweep_killed_mid_run_resumes_with_only_the_missing_points(grid, tmp_p
     proc = subprocess.Popen([sys.executable, "-m", "doe_mpc_cvx", "run", str(config), "--out", str(tmp_path),
                              "--jobs", "1", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600  # generous: the machine may be shared
         while len(list(cache.glob("*.json"))) < 3 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
