@@ -26,8 +26,8 @@ from .models import LinearGreyBoxModel
 from .sensitivity import DEFAULT_DT, AugmentedModel, Predictions, condense, discretise
 
 #: ``r = "auto"`` gives ``R_AUTO_FACTOR * r_min + R_AUTO_FLOOR * lambda_max(q_R Phi_R' Phi_R)``, so the Hessian's
-#: smallest eigenvalue is at least 1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
-R_AUTO_FACTOR = 1.01
+#: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
+R_AUTO_FACTOR = 1.001
 R_AUTO_FLOOR = 1e-6
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 #: Solve paths of :class:`DoeMpc`: ``"cvxpy"`` calls ``problem.solve(solver=...)``; ``"daqp"`` solves the same

@@ -18,6 +18,6 @@ controller:
 outputs: {timeseries: true, figures: [runs, paper, benchmark]}
 runs:
   - controller: {param: c, q_I: 0.06}
-  - controller: {param: V, q_I: 5.0e+4}
+  - controller: {param: V, q_I: 2.5e+4}
 sweep:
   disturbance: [null, {t: 70.0, amplitude: -50.0}]
