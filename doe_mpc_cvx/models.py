@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Protocol, Self, runtime_checkable
+from functools import cached_property
+from typing import TYPE_CHECKING, Protocol, Self, runtime_checkable
 
 import numpy as np
 
-from .errors import ModelError
+from .errors import ControllerError, ModelError
+
+if TYPE_CHECKING:
+    from .greybox import GreyBoxModel
 
 FARADAY = 96485.33212  # C/mol
 GAS_CONSTANT = 8.314462618  # J/(mol K)
@@ -56,6 +60,57 @@ class OperatingPoint:
     x0: np.ndarray
     u0: np.ndarray
     y0: np.ndarray
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bench limits in absolute units: per input ``u_min, u_max`` and ``du_dt_max`` (per second), per output
+    ``y_min, y_max``; each a number (the same for every channel) or one value per channel.
+
+    The input limits and the rate limit are hard constraints on the commanded input; the output limits are soft
+    (slack with an exact L1 penalty), so that every step stays feasible after a disturbance. A model gives its
+    bench's defaults through ``default_limits()``; the field defaults are the cathode bench of the paper (eq. 23
+    in absolute units, DESIGN.md section 2).
+    """
+
+    u_min: float | tuple[float, ...] = 0.0
+    u_max: float | tuple[float, ...] = 350.0
+    du_dt_max: float | tuple[float, ...] = 10.0
+    y_min: float | tuple[float, ...] = 101325.0
+    y_max: float | tuple[float, ...] = 160000.0
+
+    def __post_init__(self) -> None:
+        if not np.all(np.asarray(self.u_min) < np.asarray(self.u_max)):
+            raise ControllerError(f"limits.u_min = {self.u_min} must be below limits.u_max = {self.u_max}")
+        if not np.all(np.asarray(self.y_min) < np.asarray(self.y_max)):
+            raise ControllerError(f"limits.y_min = {self.y_min} must be below limits.y_max = {self.y_max}")
+        if not np.all(np.asarray(self.du_dt_max) > 0):
+            raise ControllerError(f"limits.du_dt_max = {self.du_dt_max} must be positive (units per second)")
+
+    @classmethod
+    def unbounded(cls, n_inputs: int, n_outputs: int) -> Limits:
+        """Practically no limits (1e9 in model units), for models that give none."""
+        big = 1e9
+        return cls(u_min=(-big,) * n_inputs, u_max=(big,) * n_inputs, du_dt_max=(big,) * n_inputs,
+                   y_min=(-big,) * n_outputs, y_max=(big,) * n_outputs)
+
+    def inputs(self, n_inputs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``u_min, u_max, du_dt_max`` as arrays of one value per input."""
+        return tuple(_per_channel(v, n_inputs, name) for v, name in  # type: ignore[return-value]
+                     ((self.u_min, "u_min"), (self.u_max, "u_max"), (self.du_dt_max, "du_dt_max")))
+
+    def outputs(self, n_outputs: int) -> tuple[np.ndarray, np.ndarray]:
+        """``y_min, y_max`` as arrays of one value per output."""
+        return _per_channel(self.y_min, n_outputs, "y_min"), _per_channel(self.y_max, n_outputs, "y_max")
+
+
+def _per_channel(value: float | tuple[float, ...], size: int, name: str) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.size == 1:
+        return np.full(size, arr[0])
+    if arr.size != size:
+        raise ControllerError(f"limits.{name} = {value} has {arr.size} values; give one or {size}")
+    return arr
 
 
 @runtime_checkable
@@ -131,40 +186,73 @@ class CathodeModel:
         """Pressure time constant ``1 / (c g)``, s."""
         return 1.0 / (self.c * self.g)
 
-    # --- LinearGreyBoxModel -----------------------------------------------------------------------------------
+    # --- the cathode as one instance of the general grey-box API -------------------------------------------
+    @cached_property
+    def greybox(self) -> GreyBoxModel:
+        """The cathode as a :class:`~doe_mpc_cvx.greybox.GreyBoxModel` in ``theta = (c, V)``, with the analytic
+        derivatives of DESIGN.md section 2 (``check_derivatives`` verifies them against finite differences)."""
+        from .greybox import GreyBoxModel, ModelInfo
+
+        k, rt_m = self.k, GAS_CONSTANT * self.T / MOLAR_MASS_AIR
+
+        def matrices(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            c, v = th
+            g = rt_m / v
+            return np.array([[-c * g]]), np.array([[k]]), np.array([[g]])
+
+        def operating_point(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            c, v = th
+            y0 = self.p_atm + k * self.u0 / c
+            return np.array([y0 * v / rt_m]), np.array([y0])
+
+        def derivatives(th: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            c, v = th
+            g = rt_m / v
+            d_a = np.array([[[-g]], [[c * g / v]]])
+            d_c = np.array([[[0.0]], [[-g / v]]])
+            d_y0 = np.array([[-k * self.u0 / c**2], [0.0]])
+            return d_a, np.zeros((2, 1, 1)), d_c, d_y0
+
+        info = ModelInfo(input_names=("I",), output_names=("p_ca",), input_units=("A",), output_units=("kPa",),
+                         output_scale=(1000.0,), limits=Limits())
+        return GreyBoxModel.linear(matrices, {"c": self.c, "V": self.V}, n_inputs=1,
+                                   operating_point=operating_point, u0=self.u0, derivatives=derivatives, info=info)
+
+    # --- LinearGreyBoxModel (delegated to the general model) ---------------------------------------------------
     @property
     def param_names(self) -> tuple[str, ...]:
-        return ("c", "V")
+        return self.greybox.param_names
 
     def parameter(self, name: str) -> float:
         self._check_param(name)
-        return float(getattr(self, name))
+        return self.greybox.parameter(name)
 
     def state_space(self) -> StateSpace:
         """``A_c = -c g``, ``b_c = k``, ``c_m = g`` (eq. 3, exact: the model is affine)."""
-        g = self.g
-        return StateSpace(A=np.array([[-self.c * g]]), B=np.array([[self.k]]), C=np.array([[g]]))
+        return self.greybox.state_space()
 
     def state_space_derivative(self, name: str) -> StateSpace:
         """``A_c,c = -g``, ``A_c,V = c g / V``, ``c_m,c = 0``, ``c_m,V = -g / V``, ``b_c,theta = 0``."""
         self._check_param(name)
-        g = self.g
-        if name == "c":
-            return StateSpace(A=np.array([[-g]]), B=np.zeros((1, 1)), C=np.zeros((1, 1)))
-        return StateSpace(A=np.array([[self.c * g / self.V]]), B=np.zeros((1, 1)), C=np.array([[-g / self.V]]))
+        return self.greybox.state_space_derivative(name)
 
     def operating_point(self) -> OperatingPoint:
         """``y0 = p_atm + k u0 / c`` and ``x0 = y0 V M_air / (R T)``."""
-        y0 = self.p_atm + self.k * self.u0 / self.c
-        x0 = y0 / self.g
-        return OperatingPoint(x0=np.array([x0]), u0=np.array([self.u0]), y0=np.array([y0]))
+        return self.greybox.operating_point()
 
     def operating_point_sensitivity(self, name: str) -> np.ndarray:
         """``psi_0 = dy0/dtheta``: ``-k u0 / c**2`` for ``c``, ``0`` for ``V``."""
         self._check_param(name)
-        if name == "c":
-            return np.array([-self.k * self.u0 / self.c**2])
-        return np.zeros(1)
+        return self.greybox.operating_point_sensitivity(name)
+
+    @property
+    def output_scale(self) -> np.ndarray:
+        """Pressure in kPa inside the QP."""
+        return self.greybox.output_scale
+
+    def default_limits(self) -> Limits:
+        """The paper's bench limits (eq. 23 in absolute units)."""
+        return self.greybox.default_limits()
 
     def with_parameters(self, **values: float) -> Self:
         """A copy with some fields replaced, e.g. a plant whose true ``V`` differs from the guess."""

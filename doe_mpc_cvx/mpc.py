@@ -1,19 +1,44 @@
-"""The optimal-design-of-experiments MPC: one convex QP per step (paper eqs. 17-23).
+"""The optimal-design-of-experiments MPC: one convex QP per step (paper eqs. 17-23, extended to MIMO and P > 1).
 
-The objective (21) ``(Y_ref - Y)' Q (Y_ref - Y) + dU' R dU`` with ``-q_I / sigma**2`` on the sensitivity rows of
-``Q`` is folded into the single quadratic ``dU' H dU + g' dU`` with ``H = Phi' Q Phi + r I``. ``H`` is constant
-for a controller, so it enters cvxpy through its Cholesky factor (``sum_squares(L' dU)``, DCP has no concave
-quadratic), while everything that changes per step (``g``, the previous command, the free output response and
-the bounds) is a :class:`cvxpy.Parameter`. The problem is compiled once and is DPP; a step only sets values.
+The objective (21) ``(Y_ref - Y)' Q (Y_ref - Y) + dU' R dU`` with negative weights on the sensitivity rows of
+``Q`` is folded into the single quadratic ``dU' H dU + g' dU`` with ``H = Phi' Q Phi + r I``. DCP has no concave
+quadratic, so ``H`` enters cvxpy through its Cholesky factor (``sum_squares(L' dU)``); everything that changes per
+step (``g``, the previous command, the free output response, the bounds, and, when ``H`` changes, ``L'`` and the
+output response ``Phi_R``) is a :class:`cvxpy.Parameter`. The problem is compiled once and is DPP; a step only sets
+values.
 
-Scaling inside the QP: outputs in ``y_scale`` units (kPa for the cathode, ``y_scale = 1000`` Pa) and relative
-sensitivities ``theta * dy/dtheta`` in the same units; the weights ``q_R`` and ``q_I`` refer to those units, and
-``q_I`` is divided by ``(sigma / y_scale)**2`` as in eq. (17).
+Several parameters: the information term is ``q_I tr(W M_pred(dU))`` with ``M_pred`` the predicted
+Fisher-information matrix of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``)
+and ``W`` the weight of the optimality criterion, the gradient of the criterion at
+``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex QP):
+
+========  ===================================  =============================================
+criterion ``W``                                ``tr(W dM)`` is to first order
+========  ===================================  =============================================
+trace     ``diag(weights)`` (constant)         the weighted sum of the parameters' information
+D         ``M0^-1``                            the gain of ``log det M``
+A         ``M0^-2 / tr(M0^-1)``                the relative decrease of ``tr(M^-1)``
+E         ``v v' / lambda_min(M0)``            the relative gain of ``lambda_min(M)``
+========  ===================================  =============================================
+
+(the A and E weights are the criteria's gradients scaled by positive numbers, so that ``q_I`` has the same meaning
+for every criterion: the weight of a relative improvement). When ``W`` changes, ``H`` changes: ``r_min`` and the
+Hessian check are recomputed at every step (eigenvalues of an ``N m x N m`` matrix).
+
+Units inside the QP: outputs in ``y_scale`` units (kPa for the cathode) for tracking; the information is
+dimensionless (relative sensitivities ``theta dy/dtheta`` whitened by the noise ``sigma``), so for one parameter
+``q_I tr(W M) = q_I theta**2 sum psi**2 / sigma**2`` as in eq. (17).
+
+Nonlinear models (:class:`~doe_mpc_cvx.greybox.NonlinearModel`): successive linearisation. Before each solve the
+closed loop calls :meth:`DoeMpc.linearise` at the measured state, the last input and the current sensitivities; the
+velocity form of the augmented model (eq. 18) then predicts from the measured increments, so the linearisation
+point need not be a steady state, and it moves along the trajectory.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -21,58 +46,56 @@ import cvxpy as cp
 import numpy as np
 
 from .errors import ControllerError, HessianNotPositiveDefiniteError, NotDppError
-from .models import LinearGreyBoxModel
-from .sensitivity import DEFAULT_DT, AugmentedModel, Predictions, condense, discretise
+from .greybox import NonlinearModel
+from .models import Limits, LinearGreyBoxModel, StateSpace
+from .sensitivity import (
+    DEFAULT_DT,
+    AugmentedModel,
+    DiscreteSensitivityModel,
+    Predictions,
+    condense,
+    discretise,
+    discretise_matrices,
+    noise_whitener,
+)
+
+__all__ = ["CRITERIA", "DoeMpc", "Limits", "MpcStep", "QpData", "criterion_weight"]
 
 #: ``r = "auto"`` gives ``R_AUTO_FACTOR * r_min + R_AUTO_FLOOR * lambda_max(q_R Phi_R' Phi_R)``, so the Hessian's
 #: smallest eigenvalue is at least 1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
 R_AUTO_FACTOR = 1.01
 R_AUTO_FLOOR = 1e-6
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Test-bench limits in absolute units (paper eq. 23 converted, DESIGN.md section 2).
-
-    The current limits and the rate limit are hard constraints on the commanded current; the pressure limits are
-    soft (slack with an exact L1 penalty), so that every step stays feasible after a disturbance.
-    """
-
-    u_min: float = 0.0
-    u_max: float = 350.0
-    du_dt_max: float = 10.0
-    y_min: float = 101325.0
-    y_max: float = 160000.0
-
-    def __post_init__(self) -> None:
-        if not self.u_min < self.u_max:
-            raise ControllerError(f"limits.u_min = {self.u_min} must be below limits.u_max = {self.u_max}")
-        if not self.y_min < self.y_max:
-            raise ControllerError(f"limits.y_min = {self.y_min} must be below limits.y_max = {self.y_max}")
-        if not self.du_dt_max > 0:
-            raise ControllerError(f"limits.du_dt_max = {self.du_dt_max} must be positive (units per second)")
+Criterion = Literal["trace", "D", "A", "E"]
+CRITERIA: tuple[str, ...] = ("trace", "D", "A", "E")
 
 
 @dataclass(frozen=True)
 class MpcStep:
-    """The outcome of one QP solve: the planned increments and what the solver said."""
+    """The outcome of one QP solve: the planned increments (flat, step-major), the command and the solver's word.
+
+    ``r`` and ``r_min`` are the input penalty and its lower bound of this step (they change with ``W``).
+    """
 
     du_plan: np.ndarray
-    u_cmd: float
+    u_cmd: np.ndarray
     ok: bool
     status: str
     slack_max: float
     solve_time_s: float
+    r: float = float("nan")
+    r_min: float = float("nan")
 
 
 @dataclass(frozen=True)
 class QpData:
-    """The folded QP of one controller in its own units, for inspection and independent re-solves.
+    """The folded QP of one step in its own units, for inspection and independent re-solves.
 
     ``min dU' H dU + g' dU + rho 1's`` s.t. ``|dU| <= du_max``, ``u_min <= u_prev + T dU <= u_max``,
-    ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with ``g = 2 (q_R Phi_R' (y_free - y_ref) - w
-    Phi_I' psi_free)`` (all outputs scaled by ``y_scale``; ``w = q_I / (sigma / y_scale)**2``).
+    ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with ``g = 2 (q_R Phi_R' (y_free - y_ref) - w_I
+    Phi_I' (F_I x + offset_I))``. Tracking rows are in ``y_scale`` units; the information rows ``Phi_I, F_I,
+    offset_I`` are the relative, noise-whitened sensitivities weighted by ``W^(1/2)`` per step, so that
+    ``w_I |Phi_I dU + ..|^2 = q_I tr(W M_pred)``.
     """
 
     H: np.ndarray
@@ -86,6 +109,7 @@ class QpData:
     w_I: float
     r: float
     rho: float
+    W: np.ndarray
 
     def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray) -> np.ndarray:
         """``g`` for an augmented state and a reference (deviation, scaled units) over the horizon."""
@@ -94,50 +118,91 @@ class QpData:
         return 2.0 * (self.q_R * self.Phi_R.T @ e_r - self.w_I * self.Phi_I.T @ psi_free)
 
 
+def criterion_weight(criterion: str, fim: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The weight ``W`` of the linearised criterion at the (relative) information ``fim`` (module table)."""
+    if criterion == "trace":
+        return np.diag(np.ones(fim.shape[0]) if weights is None else weights)
+    lam, vec = np.linalg.eigh(fim)
+    if lam[0] <= 0:
+        raise ControllerError(f"the information matrix is singular (smallest eigenvalue {lam[0]:.3g}); "
+                              "use a positive prior for the D-, A- and E-criteria")
+    if criterion == "D":
+        return (vec / lam) @ vec.T
+    if criterion == "A":
+        return (vec / lam**2) @ vec.T / np.sum(1.0 / lam)
+    return np.outer(vec[:, 0], vec[:, 0]) / lam[0]
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Tracking and (unweighted) information rows of the condensed predictions, in QP units."""
+
+    Phi_R: np.ndarray
+    F_R: np.ndarray
+    Phi_Z: np.ndarray  # (N, P, p, nu): relative, whitened sensitivities per step, parameter and output
+    F_Z: np.ndarray  # (N, P, p, nx)
+    off_Z: np.ndarray  # (N, P, p)
+    tracking: np.ndarray  # q_R Phi_R' Phi_R
+
+
 class DoeMpc:
-    """DOE MPC for one parameter of a single-input single-output model (paper eqs. 17-22).
+    """DOE MPC for one or several parameters of a (MIMO, possibly nonlinear) grey-box model (eqs. 17-22).
+
+    The paper's single-parameter SISO controller is ``DoeMpc(model, param="V", q_R, q_I, r="auto")``.
 
     Parameters
     ----------
     model
         The controller's model at the current parameter guess.
     param
-        Parameter whose Fisher information is maximised (``"c"`` or ``"V"`` for the cathode).
+        Parameter name(s) whose information is maximised; default all of the model's.
     q_R
         Weight of the squared tracking error, per (y_scale unit)^2 (kPa^2 for the cathode).
     q_I
-        Weight of the Fisher information of the relative sensitivity ``theta dy/dtheta`` (eq. 17).
+        Weight of the information term ``tr(W M_pred)`` (eq. 17; see the module table for ``W``).
     r
         Input-increment penalty ``R = r I``: ``"auto"`` (just above ``r_min``, see :data:`R_AUTO_FACTOR`) or a
-        number that must exceed ``r_min = max(0, -lambda_min(Phi' Q Phi))``.
+        number that must exceed ``r_min = max(0, -lambda_min(Phi' Q Phi))``. With a changing ``W`` a number is a
+        floor: at a step where it does not exceed ``r_min`` the automatic value is used (reported in the step).
     horizon
         Prediction and control horizon N (paper: 50).
     sigma
-        Output-noise standard deviation in output units (Pa): ``Q_I = q_I / sigma**2`` (eq. 17) in scaled units.
+        Output noise: a standard deviation (all outputs), one per output, or the covariance, in output units;
+        default one ``y_scale`` unit per output (1 kPa for the cathode).
     limits
-        Bench limits; see :class:`Limits`.
+        Bench limits; default the model's ``default_limits()``.
     solver
         Any cvxpy QP solver name; Clarabel by default.
     slack_penalty
-        Exact L1 penalty per scaled output unit of pressure-limit violation and prediction step.
+        Exact L1 penalty per scaled output unit of output-limit violation and prediction step.
     y_scale
-        Output units per QP unit (1000: pressure in kPa).
+        Output units per QP unit, per output; default the model's ``output_scale`` (1000 Pa: kPa).
+    criterion
+        ``"trace"`` (the paper's for one parameter), ``"D"``, ``"A"`` or ``"E"``.
+    weights
+        Per-parameter weights of the trace criterion (default ones).
+    prior
+        Prior relative information ``prior * I`` added to ``M0`` for D, A, E: 1 means each parameter known to
+        +-100 % before the experiment, which keeps ``M0`` invertible at the start.
     """
 
     def __init__(
         self,
         model: LinearGreyBoxModel,
-        param: str = "V",
+        param: str | Sequence[str] | None = None,
         q_R: float = 1.0,
         q_I: float = 0.0,
         r: float | Literal["auto"] = "auto",
         horizon: int = 50,
-        sigma: float = 1000.0,
+        sigma: float | Sequence[float] | np.ndarray | None = None,
         limits: Limits | None = None,
         solver: str = "CLARABEL",
         slack_penalty: float = 1e4,
-        y_scale: float = 1000.0,
+        y_scale: float | Sequence[float] | None = None,
         dt: float = DEFAULT_DT,
+        criterion: Criterion = "trace",
+        weights: Sequence[float] | None = None,
+        prior: float = 1.0,
     ) -> None:
         if not (np.isfinite(q_R) and q_R >= 0 and np.isfinite(q_I) and q_I >= 0):
             raise ControllerError(f"weights q_R = {q_R}, q_I = {q_I} must be finite and >= 0")
@@ -145,59 +210,108 @@ class DoeMpc:
             raise ControllerError("q_R and q_I are both 0: the QP has no objective; set q_R > 0")
         if not isinstance(horizon, int | np.integer) or horizon < 1:
             raise ControllerError(f"horizon = {horizon!r} must be an integer >= 1")
-        if not (np.isfinite(sigma) and sigma > 0):
-            raise ControllerError(f"sigma = {sigma!r} must be a positive noise standard deviation")
         if solver.upper() not in cp.installed_solvers():
             raise ControllerError(f"solver {solver!r} is not installed; installed: {', '.join(cp.installed_solvers())}")
+        if criterion not in CRITERIA:
+            raise ControllerError(f"criterion = {criterion!r}: use one of {', '.join(CRITERIA)}")
+        if not (np.isfinite(prior) and prior >= 0) or (criterion != "trace" and prior <= 0):
+            raise ControllerError(f"prior = {prior!r} must be > 0 for the D-, A- and E-criteria (and >= 0)")
         self.model = model
         self.param = param
+        self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
+            (param,) if isinstance(param, str) else tuple(param))
         self.q_R = float(q_R)
         self.q_I = float(q_I)
         self.horizon = int(horizon)
-        self.sigma = float(sigma)
-        self.limits = limits or Limits()
         self.solver = solver.upper()
         self.dt = float(dt)
-        self.y_scale = float(y_scale)
-        self.disc = discretise(model, param, dt)
-        if self.disc.n_inputs != 1 or self.disc.n_outputs != 1:
-            raise ControllerError("DoeMpc handles one input and one output; the model has "
-                                  f"{self.disc.n_inputs} inputs and {self.disc.n_outputs} outputs")
-        self.augmented = AugmentedModel.from_discrete(self.disc)
-        self.predictions: Predictions = condense(self.augmented, self.horizon)
-        self.r_min, hessian_tracking, hessian_lambda_max = self._r_min()
-        self.r = self._choose_r(r, hessian_lambda_max)
-        self.hessian = hessian_tracking + self.r * np.eye(self.horizon)
-        self.hessian_eigenvalues = np.linalg.eigvalsh(self.hessian)
-        if self.hessian_eigenvalues[0] <= 0:
-            raise HessianNotPositiveDefiniteError(self.r, self.r_min)
-        self.qp = QpData(
-            H=self.hessian,
-            Phi_R=self._phi_r,
-            F_R=self._f_r,
-            Phi_I=self._phi_i,
-            F_I=self._f_i,
-            offset_I=self._offset_i,
-            T=np.tril(np.ones((self.horizon, self.horizon))),
-            q_R=self.q_R,
-            w_I=self._w_i,
-            r=self.r,
-            rho=float(slack_penalty),
-        )
+        self.criterion = criterion
+        self.prior = float(prior)
+        self.nonlinear = isinstance(model, NonlinearModel) and model.is_nonlinear
+        self.disc: DiscreteSensitivityModel = discretise(model, self.params, dt)
+        self.n_inputs, self.n_outputs = self.disc.n_inputs, self.disc.n_outputs
+        p = self.n_outputs
+        self.limits = limits or _default_limits(model, self.n_inputs, p)
+        self.y_scale = _per_output(y_scale if y_scale is not None else getattr(model, "output_scale", 1.0), p,
+                                   "y_scale")
+        self.sigma = self.y_scale if sigma is None else sigma
+        if np.ndim(self.sigma) == 0 and not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise ControllerError(f"sigma = {self.sigma!r} must be a positive noise standard deviation")
+        self._whiten = noise_whitener(self.sigma, p)
+        self.trace_weights = None if weights is None else np.asarray(weights, dtype=float)
+        if self.trace_weights is not None and (self.trace_weights.shape != (len(self.params),)
+                                               or np.any(self.trace_weights < 0)):
+            raise ControllerError(f"weights = {weights!r}: give one weight >= 0 per parameter {self.params}")
+        self.varying = criterion != "trace" or self.nonlinear
+        self.y_point = self.disc.y0
+        self._set_predictions(self.disc)
+        # initial W at the steady operating point, no information so far and a zero plan
+        self.weight = self._weight(np.zeros(self.augmented.A.shape[0]), None, np.zeros(self.n_vars))
+        self.r_min, folded, lam_max = self._r_min(self.weight)
+        self._r_given = r
+        self.r = self._choose_r(r, lam_max)
+        self._set_hessian(folded, self.r)
+        self.qp = self._qp_data(float(slack_penalty))
         self._build_problem()
 
-    # --- construction -----------------------------------------------------------------------------------------
-    def _r_min(self) -> tuple[float, np.ndarray, float]:
-        pred = self.predictions
-        rel = self.disc.theta[0] / self.y_scale
-        self._phi_r = pred.Phi[pred.rows(0)] / self.y_scale
-        self._f_r = pred.F[pred.rows(0)] / self.y_scale
-        self._phi_i = pred.Phi[pred.rows(1)] * rel
-        self._f_i = pred.F[pred.rows(1)] * rel
-        self._offset_i = pred.offset[pred.rows(1)] * rel
-        self._w_i = self.q_I / (self.sigma / self.y_scale) ** 2
-        tracking = self.q_R * self._phi_r.T @ self._phi_r
-        folded = tracking - self._w_i * self._phi_i.T @ self._phi_i
+    # --- predictions and the folded Hessian -------------------------------------------------------------------
+    @property
+    def n_vars(self) -> int:
+        """Number of decision increments ``N m``."""
+        return self.horizon * self.n_inputs
+
+    def _set_predictions(self, disc: DiscreteSensitivityModel) -> None:
+        self.disc = disc
+        self.augmented = AugmentedModel.from_discrete(disc)
+        self.predictions: Predictions = condense(self.augmented, self.horizon)
+        pred, p, n_p, n = self.predictions, self.n_outputs, len(self.params), self.horizon
+        scale = np.tile(1.0 / self.y_scale, n)[:, None]
+        phi_r, f_r = pred.Phi[pred.rows(0)] * scale, pred.F[pred.rows(0)] * scale
+        info = np.concatenate([pred.rows(1 + i).reshape(n, p) for i in range(n_p)], axis=1).ravel()
+        # relative (theta_i) and whitened (S^-1 per output) sensitivities, shaped (N, P, p, .)
+        rel = disc.theta[None, :, None]
+
+        def rows(mat: np.ndarray) -> np.ndarray:
+            blocks = mat[info].reshape(n, n_p, p, *mat.shape[1:])
+            return np.einsum("ab,kib...->kia...", self._whiten, blocks) * rel.reshape(1, n_p, 1, *([1] * (
+                mat.ndim - 1)))
+
+        self._rows = _Rows(Phi_R=phi_r, F_R=f_r, Phi_Z=rows(pred.Phi), F_Z=rows(pred.F), off_Z=rows(pred.offset),
+                           tracking=self.q_R * phi_r.T @ phi_r)
+
+    def predicted_information(self, state: np.ndarray, plan: np.ndarray) -> np.ndarray:
+        """Relative FIM ``M_pred`` of the horizon for the augmented ``state`` and increments ``plan`` (N m)."""
+        z = self._rows.F_Z @ state + self._rows.Phi_Z @ plan + self._rows.off_Z
+        return np.einsum("kio,kjo->ij", z, z)
+
+    def information_increment(self, psi: np.ndarray) -> np.ndarray:
+        """Relative FIM of one sample with total sensitivities ``psi`` (P, p) (one term of eq. 5)."""
+        z = self._whiten @ (np.asarray(psi).reshape(len(self.params), self.n_outputs) * self.disc.theta[:, None]).T
+        return z.T @ z
+
+    def _weight(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> np.ndarray:
+        if self.criterion == "trace":
+            return criterion_weight("trace", np.eye(len(self.params)), self.trace_weights)
+        fim = self.prior * np.eye(len(self.params)) + self.predicted_information(state, plan)
+        if information is not None:
+            fim = fim + information
+        return criterion_weight(self.criterion, fim)
+
+    def _weighted_rows(self, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lam, vec = np.linalg.eigh(weight)
+        root = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
+        rows = self._rows
+
+        def flat(blocks: np.ndarray) -> np.ndarray:
+            weighted = np.einsum("ij,kjo...->kio...", root, blocks)
+            return weighted.reshape(-1, *blocks.shape[3:])
+
+        return flat(rows.Phi_Z), flat(rows.F_Z), flat(rows.off_Z)
+
+    def _r_min(self, weight: np.ndarray) -> tuple[float, np.ndarray, float]:
+        phi_i, _, _ = self._weighted_rows(weight)
+        tracking = self._rows.tracking
+        folded = tracking - self.q_I * phi_i.T @ phi_i
         lam = np.linalg.eigvalsh(folded)
         lam_max_tracking = float(np.linalg.eigvalsh(tracking)[-1]) if self.q_R > 0 else float(abs(lam).max())
         return max(0.0, float(-lam[0])), folded, lam_max_tracking
@@ -211,44 +325,94 @@ class DoeMpc:
             raise HessianNotPositiveDefiniteError(float(r), self.r_min)
         return float(r)
 
+    def _set_hessian(self, folded: np.ndarray, r: float) -> None:
+        self.hessian = folded + r * np.eye(self.n_vars)
+        self.hessian_eigenvalues = np.linalg.eigvalsh(self.hessian)
+        if self.hessian_eigenvalues[0] <= 0:
+            raise HessianNotPositiveDefiniteError(r, self.r_min)
+
+    def _qp_data(self, rho: float) -> QpData:
+        phi_i, f_i, off_i = self._weighted_rows(self.weight)
+        return QpData(
+            H=self.hessian, Phi_R=self._rows.Phi_R, F_R=self._rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
+            T=np.kron(np.tril(np.ones((self.horizon, self.horizon))), np.eye(self.n_inputs)), q_R=self.q_R,
+            w_I=self.q_I, r=self.r, rho=rho, W=self.weight,
+        )
+
+    # --- the cvxpy problem, compiled once -----------------------------------------------------------------
     def _build_problem(self) -> None:
-        n = self.horizon
-        qp = self.qp
-        lim = self.limits
-        self.du = cp.Variable(n, name="du")
-        self.slack = cp.Variable(n, nonneg=True, name="slack")
-        self.g = cp.Parameter(n, name="g")
-        self.u_prev = cp.Parameter(name="u_prev")
-        self.y_free = cp.Parameter(n, name="y_free")
-        self.u_lo = cp.Parameter(value=lim.u_min, name="u_min")
-        self.u_hi = cp.Parameter(value=lim.u_max, name="u_max")
-        self.du_hi = cp.Parameter(nonneg=True, value=lim.du_dt_max * self.dt, name="du_max")
-        self.y_lo = cp.Parameter(n, name="y_lo")
-        self.y_hi = cp.Parameter(n, name="y_hi")
-        cholesky = np.linalg.cholesky(qp.H)
-        objective = cp.sum_squares(cholesky.T @ self.du) + self.g @ self.du + qp.rho * cp.sum(self.slack)
-        u_cmd = self.u_prev + qp.T @ self.du
-        y_pred = self.y_free + qp.Phi_R @ self.du
+        n, m, p, nu = self.horizon, self.n_inputs, self.n_outputs, self.n_vars
+        qp, lim = self.qp, self.limits
+        u_min, u_max, du_dt_max = lim.inputs(m)
+        repeat = np.kron(np.ones((n, 1)), np.eye(m))  # one value per input -> every step
+        self.du = cp.Variable(nu, name="du")
+        self.slack = cp.Variable(n * p, nonneg=True, name="slack")
+        self.g = cp.Parameter(nu, name="g")
+        self.u_prev = cp.Parameter(m, name="u_prev")
+        self.y_free = cp.Parameter(n * p, name="y_free")
+        self.u_lo = cp.Parameter(m, value=u_min, name="u_min")
+        self.u_hi = cp.Parameter(m, value=u_max, name="u_max")
+        self.du_hi = cp.Parameter(m, nonneg=True, value=du_dt_max * self.dt, name="du_max")
+        self.y_lo = cp.Parameter(n * p, name="y_lo")
+        self.y_hi = cp.Parameter(n * p, name="y_hi")
+        factor = np.linalg.cholesky(qp.H).T
+        if self.varying:  # H changes with W (and with the linearisation): its factor is a parameter
+            self.hessian_factor = cp.Parameter((nu, nu), name="hessian_factor", value=factor)
+            factor = self.hessian_factor
+        phi_r: np.ndarray | cp.Parameter = qp.Phi_R
+        if self.nonlinear:
+            self.output_response = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
+            phi_r = self.output_response
+        objective = cp.sum_squares(factor @ self.du) + self.g @ self.du + qp.rho * cp.sum(self.slack)
+        u_cmd = repeat @ self.u_prev + qp.T @ self.du
+        y_pred = self.y_free + phi_r @ self.du
         constraints = [
-            cp.abs(self.du) <= self.du_hi,
-            u_cmd >= self.u_lo,
-            u_cmd <= self.u_hi,
+            cp.abs(self.du) <= repeat @ self.du_hi,
+            u_cmd >= repeat @ self.u_lo,
+            u_cmd <= repeat @ self.u_hi,
             y_pred >= self.y_lo - self.slack,
             y_pred <= self.y_hi + self.slack,
         ]
         self.problem = cp.Problem(cp.Minimize(objective), constraints)
         if not self.problem.is_dpp():
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
-        y0 = self.disc.y0[0]
-        self.y_lo.value = np.full(n, (lim.y_min - y0) / self.y_scale)
-        self.y_hi.value = np.full(n, (lim.y_max - y0) / self.y_scale)
+        self._set_output_bounds()
+
+    def _set_output_bounds(self) -> None:
+        y_min, y_max = self.limits.outputs(self.n_outputs)
+        self.y_lo.value = np.tile((y_min - self.y_point) / self.y_scale, self.horizon)
+        self.y_hi.value = np.tile((y_max - self.y_point) / self.y_scale, self.horizon)
 
     # --- per step ---------------------------------------------------------------------------------------------
-    def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
-        """Absolute reference over the horizon (output units) to scaled deviations from ``y0``."""
-        return (np.asarray(y_ref, dtype=float).reshape(self.horizon) - self.disc.y0[0]) / self.y_scale
+    def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray, psi: np.ndarray) -> None:
+        """Successive linearisation: the model and its sensitivity model at the measured state ``x``, the last input
+        ``u`` and the state sensitivities ``xi`` (P, n), with current total output sensitivities ``psi`` (P, p).
 
-    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> MpcStep:
+        Afterwards the augmented state is ``[x_k - x_{k-1}, xi_k - xi_{k-1}, 0, 0]`` (velocity form of eq. 18:
+        outputs and sensitivities are predicted from their current values).
+        """
+        if not self.nonlinear:
+            raise ControllerError("linearise() is for nonlinear models; a linear model's predictions are fixed")
+        index = [self.model.param_names.index(name) for name in self.params]
+        full_xi = np.zeros((len(self.model.param_names), np.size(x)))
+        full_xi[index] = xi
+        ss, d = self.model.linearise(np.asarray(x, float), np.atleast_1d(np.asarray(u, float)), full_xi)
+        sub = StateSpace(A=d.A[index], B=d.B[index], C=d.C[index])
+        y, _ = self.model.output(np.asarray(x, float))
+        self.y_point = y
+        self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self.disc.theta,
+                                                  u0=np.atleast_1d(u), y0=y))
+        self._set_output_bounds()
+
+    def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
+        """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
+        ref = np.asarray(y_ref, dtype=float).reshape(self.horizon, self.n_outputs)
+        return ((ref - self.y_point) / self.y_scale).ravel()
+
+    def solve(
+        self, state: np.ndarray, u_prev: float | np.ndarray, y_ref: np.ndarray,
+        information: np.ndarray | None = None, plan: np.ndarray | None = None,
+    ) -> MpcStep:
         """Solve the QP (22) for augmented state ``[dx, dxi, y~, psi~]`` (eq. 18), previous command and reference.
 
         Parameters
@@ -258,11 +422,19 @@ class DoeMpc:
         u_prev
             The previous commanded input (absolute), to which the rate and amplitude limits refer.
         y_ref
-            Absolute output reference for steps ``k+1 .. k+N``.
+            Absolute output reference for steps ``k+1 .. k+N``, shape (N,) or (N, p).
+        information
+            Relative FIM collected so far (P, P), for the D-, A- and E-criteria (sum of
+            :meth:`information_increment`); default none.
+        plan
+            The previous plan shifted by one step (N m), where the criterion is linearised; default zeros.
         """
+        u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
+        if self.varying:
+            self._update_hessian(state, information, np.zeros(self.n_vars) if plan is None else plan)
         ref = self.reference_deviation(y_ref)
         self.g.value = self.qp.linear_term(state, ref)
-        self.u_prev.value = float(u_prev)
+        self.u_prev.value = u_prev
         self.y_free.value = self.qp.F_R @ state
         start = time.perf_counter()
         try:
@@ -274,22 +446,54 @@ class DoeMpc:
         du = self.du.value
         ok = status in SOLVED and du is not None and bool(np.all(np.isfinite(du)))
         if not ok:
-            return MpcStep(np.full(self.horizon, np.nan), float("nan"), False, status, float("nan"), elapsed)
+            return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False, status,
+                           float("nan"), elapsed, self.r, self.r_min)
         slack = self.slack.value
         return MpcStep(
             du_plan=np.array(du),
-            u_cmd=float(u_prev + du[0]),
+            u_cmd=u_prev + du[: self.n_inputs],
             ok=True,
             status=status,
             slack_max=float(np.max(slack)) if slack is not None else 0.0,
             solve_time_s=elapsed,
+            r=self.r,
+            r_min=self.r_min,
         )
 
-    def fallback(self, previous_plan: np.ndarray, u_prev: float) -> np.ndarray:
+    def _update_hessian(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> None:
+        """New ``W`` at ``M0``, then ``r_min``, ``r`` and ``H`` (and its factor and ``Phi_R`` in the problem)."""
+        self.weight = self._weight(state, information, plan)
+        self.r_min, folded, lam_max = self._r_min(self.weight)
+        auto = R_AUTO_FACTOR * self.r_min + R_AUTO_FLOOR * lam_max
+        given = self._r_given
+        self.r = auto if isinstance(given, str) or given <= self.r_min else max(float(given), auto)
+        self._set_hessian(folded, self.r)
+        self.qp = self._qp_data(self.qp.rho)
+        self.hessian_factor.value = np.linalg.cholesky(self.hessian).T
+        if self.nonlinear:
+            self.output_response.value = self.qp.Phi_R
+
+    def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""
-        lim = self.limits
-        plan = np.append(np.nan_to_num(previous_plan[1:]), 0.0)
-        du_max = lim.du_dt_max * self.dt
-        plan[0] = np.clip(plan[0], -du_max, du_max)
-        plan[0] = np.clip(u_prev + plan[0], lim.u_min, lim.u_max) - u_prev
+        m = self.n_inputs
+        u_min, u_max, du_dt_max = self.limits.inputs(m)
+        plan = np.append(np.nan_to_num(previous_plan[m:]), np.zeros(m))
+        du_max = du_dt_max * self.dt
+        first = np.clip(plan[:m], -du_max, du_max)
+        u_prev = np.atleast_1d(u_prev)
+        plan[:m] = np.clip(u_prev + first, u_min, u_max) - u_prev
         return plan
+
+
+def _default_limits(model: LinearGreyBoxModel, m: int, p: int) -> Limits:
+    default = getattr(model, "default_limits", None)
+    return default() if default is not None else Limits.unbounded(m, p)
+
+
+def _per_output(value: float | Sequence[float] | np.ndarray, p: int, name: str) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.size == 1:
+        arr = np.full(p, arr[0])
+    if arr.shape != (p,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ControllerError(f"{name} = {value!r} must be one positive number or one per output ({p})")
+    return arr

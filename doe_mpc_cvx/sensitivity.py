@@ -19,7 +19,7 @@ import numpy as np
 import scipy.linalg
 
 from .errors import SignalError
-from .models import LinearGreyBoxModel
+from .models import LinearGreyBoxModel, StateSpace
 
 DEFAULT_DT = 0.1  # s, the paper's sample time
 
@@ -110,82 +110,124 @@ def as_input_matrix(u: np.ndarray | Sequence[float], n_inputs: int) -> np.ndarra
 def discretise(
     model: LinearGreyBoxModel, params: str | Sequence[str] | None = None, dt: float = DEFAULT_DT
 ) -> DiscreteSensitivityModel:
-    """Zero-order-hold discretisation of the model and its sensitivity model by the block exponential (eq. 6).
+    """Zero-order-hold discretisation of the model and its sensitivity model at the operating point (eq. 6)."""
+    names = _param_tuple(model, params)
+    derivs = [model.state_space_derivative(name) for name in names]
+    stacked = StateSpace(A=np.array([d.A for d in derivs]), B=np.array([d.B for d in derivs]),
+                         C=np.array([d.C for d in derivs]))
+    op = model.operating_point()
+    return discretise_matrices(
+        model.state_space(), stacked, names, dt,
+        psi0=np.array([np.asarray(model.operating_point_sensitivity(p), dtype=float) for p in names]),
+        theta=np.array([model.parameter(p) for p in names]), u0=op.u0, y0=op.y0,
+    )
+
+
+def discretise_matrices(
+    ss: StateSpace, derivs: StateSpace, params: tuple[str, ...], dt: float, psi0: np.ndarray, theta: np.ndarray,
+    u0: np.ndarray, y0: np.ndarray,
+) -> DiscreteSensitivityModel:
+    """Block exponential (eq. 6) of a model ``ss`` and its stacked parameter derivatives ``derivs`` (P, ..).
 
     ``expm([[A, 0, B], [A_th, A, B_th], [0, 0, 0]] dt)`` holds ``Ad`` and ``Bd`` in its first block row and
-    ``Ad_th`` and ``Bd_th`` in its second, exactly.
+    ``Ad_th`` and ``Bd_th`` in its second, exactly. Also used at every step of successive linearisation, with
+    the sensitivity model linearised along the trajectory (:meth:`GreyBoxModel.linearise`).
     """
-    names = _param_tuple(model, params)
     if not np.isfinite(dt) or dt <= 0:
         raise SignalError(f"sample time dt = {dt!r} s must be positive")
-    ss = model.state_space()
     n, m = ss.n_states, ss.n_inputs
-    ad_th, bd_th, c_th, psi0 = [], [], [], []
+    ad_th, bd_th = [], []
     ad = bd = np.empty(0)
-    for name in names:
-        d = model.state_space_derivative(name)
+    for i in range(len(params)):
         block = np.zeros((2 * n + m, 2 * n + m))
         block[:n, :n] = ss.A
         block[:n, 2 * n :] = ss.B
-        block[n : 2 * n, :n] = d.A
+        block[n : 2 * n, :n] = derivs.A[i]
         block[n : 2 * n, n : 2 * n] = ss.A
-        block[n : 2 * n, 2 * n :] = d.B
+        block[n : 2 * n, 2 * n :] = derivs.B[i]
         e = scipy.linalg.expm(block * dt)
         ad, bd = e[:n, :n], e[:n, 2 * n :]
         ad_th.append(e[n : 2 * n, :n])
         bd_th.append(e[n : 2 * n, 2 * n :])
-        c_th.append(d.C)
-        psi0.append(np.asarray(model.operating_point_sensitivity(name), dtype=float))
-    op = model.operating_point()
     return DiscreteSensitivityModel(
-        params=names,
-        dt=float(dt),
-        Ad=ad,
-        Bd=bd,
-        C=ss.C,
-        Ad_th=np.array(ad_th),
-        Bd_th=np.array(bd_th),
-        C_th=np.array(c_th),
-        psi0=np.array(psi0),
-        theta=np.array([model.parameter(p) for p in names]),
-        u0=np.asarray(op.u0, dtype=float),
-        y0=np.asarray(op.y0, dtype=float),
+        params=params, dt=float(dt), Ad=ad, Bd=bd, C=ss.C, Ad_th=np.array(ad_th), Bd_th=np.array(bd_th),
+        C_th=np.asarray(derivs.C, dtype=float), psi0=np.asarray(psi0, dtype=float),
+        theta=np.asarray(theta, dtype=float), u0=np.asarray(u0, dtype=float), y0=np.asarray(y0, dtype=float),
     )
+
+
+def output_sensitivities(
+    model: LinearGreyBoxModel, u: np.ndarray | Sequence[float], params: str | Sequence[str] | None = None,
+    dt: float = DEFAULT_DT,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Outputs (N, p) and total output sensitivities (N, P, p) of an experiment from the steady operating point.
+
+    Linear models: the exact ZOH sensitivity model (eqs. 6-7). Nonlinear models: the nonlinear equations, with
+    the sensitivities propagated through the integrator (:meth:`GreyBoxModel.simulate`).
+    """
+    names = _param_tuple(model, params)
+    if getattr(model, "is_nonlinear", False):
+        u_arr = as_input_matrix(u, model.operating_point().u0.size)
+        y, psi, _ = model.simulate(u_arr, dt)
+        index = [model.param_names.index(p) for p in names]
+        return y, psi[:, index]
+    return discretise(model, names, dt).simulate(np.asarray(u, dtype=float))
+
+
+def noise_whitener(sigma: float | Sequence[float] | np.ndarray, n_outputs: int) -> np.ndarray:
+    """``S^-1`` with ``S S' = Sigma`` for a noise standard deviation (scalar), one per output, or a covariance.
+
+    The Fisher-information matrix of eq. (5) generalises to ``sum_k Psi_k' Sigma^-1 Psi_k = sum_k |S^-1 Psi_k|^2``.
+    """
+    arr = np.asarray(sigma, dtype=float)
+    if arr.ndim == 0 or arr.shape == (n_outputs,):
+        std = np.full(n_outputs, float(arr)) if arr.ndim == 0 else arr
+        if not np.all(np.isfinite(std)) or np.any(std <= 0):
+            raise SignalError(f"noise standard deviation sigma = {sigma!r} must be positive")
+        return np.diag(1.0 / std)
+    if arr.shape != (n_outputs, n_outputs) or not np.allclose(arr, arr.T):
+        raise SignalError(f"sigma has shape {arr.shape}: give a scalar, {n_outputs} standard deviations or a "
+                          f"symmetric {n_outputs}x{n_outputs} covariance matrix")
+    try:
+        return np.linalg.inv(np.linalg.cholesky(arr))
+    except np.linalg.LinAlgError:
+        raise SignalError("the noise covariance sigma is not positive definite") from None
 
 
 def fisher_information(
     model: LinearGreyBoxModel,
     u: np.ndarray | Sequence[float],
     param: str | Sequence[str],
-    sigma: float = 1.0,
+    sigma: float | Sequence[float] | np.ndarray = 1.0,
     relative: bool = False,
     dt: float = DEFAULT_DT,
 ) -> float | np.ndarray:
     """Sampled Fisher information of an experiment started at the steady operating point (eq. 5).
 
-    ``FI = sum_{k=1..N} psi_k**2 / sigma**2`` with ``psi_k = dy_k/dtheta`` the total output sensitivity after
-    input ``u_{k-1}``. For several parameters the same sum of outer products gives the Fisher-information matrix.
+    ``FIM = sum_{k=1..N} Psi_k' Sigma^-1 Psi_k`` with ``Psi_k`` (p, P) the total output sensitivities
+    ``dy_k/dtheta`` after input ``u_{k-1}``; for one output and one parameter ``sum psi_k**2 / sigma**2``.
 
     Parameters
     ----------
     model
-        The plant model at the parameter values where the information is evaluated.
+        The plant model at the parameter values where the information is evaluated (linear or nonlinear).
     u
-        Absolute input sequence (A for the cathode), one value per sample.
+        Absolute input sequence, one value (or row of m values) per sample.
     param
         One parameter name (returns a float) or several (returns the (P, P) matrix).
     sigma
-        Standard deviation of the output noise, in output units (Pa for the cathode).
+        Output noise: a standard deviation for every output, one per output, or the (p, p) covariance, in output
+        units (Pa for the cathode).
     relative
         If true, the information of ``log theta``: ``theta_i theta_j FIM_ij``.
     """
-    if not np.isfinite(sigma) or sigma <= 0:
-        raise SignalError(f"noise standard deviation sigma = {sigma!r} must be positive")
-    disc = discretise(model, param, dt)
-    _, psi = disc.simulate(np.asarray(u, dtype=float))
-    fim = np.einsum("kio,kjo->ij", psi, psi) / sigma**2
+    y, psi = output_sensitivities(model, u, param, dt)
+    whiten = noise_whitener(sigma, y.shape[1])
+    white = np.einsum("ab,kib->kia", whiten, psi)
+    fim = np.einsum("kio,kjo->ij", white, white)
     if relative:
-        fim = fim * np.outer(disc.theta, disc.theta)
+        theta = np.array([model.parameter(p) for p in _param_tuple(model, param)])
+        fim = fim * np.outer(theta, theta)
     return float(fim[0, 0]) if isinstance(param, str) else fim
 
 

@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 
 from .errors import SignalError
-from .models import LinearGreyBoxModel
-from .mpc import DoeMpc, Limits
-from .sensitivity import discretise
+from .models import Limits, LinearGreyBoxModel
+from .mpc import DoeMpc
+from .sensitivity import discretise, output_sensitivities
 from .signals import polarization_curve
 
 if TYPE_CHECKING:
@@ -84,10 +84,18 @@ class ClosedLoopResult:
     theta: float
     plant: LinearGreyBoxModel
     limits: Limits = field(default_factory=Limits)
+    fim: np.ndarray | None = None
+    r: np.ndarray | None = None
+
+    @property
+    def tracking_rmse(self) -> np.ndarray:
+        """Root-mean-square tracking error per output, in output units."""
+        err = np.asarray(self.y - self.y_ref).reshape(self.n_steps, -1)
+        return np.sqrt(np.mean(err**2, axis=0))
 
     @property
     def n_steps(self) -> int:
-        return int(self.u.size)
+        return int(self.u.shape[0])
 
     @property
     def t(self) -> np.ndarray:
@@ -147,17 +155,22 @@ def run_closed_loop(
 ) -> ClosedLoopResult:
     """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
 
+    Linear plants are simulated exactly (ZOH), nonlinear ones by their equations (RK4 within the ZOH interval); a
+    nonlinear controller model is re-linearised at every step (successive linearisation, :meth:`DoeMpc.linearise`).
+    The controller counts the information collected so far (its own sensitivity model driven by the applied input)
+    and linearises the criterion around it plus the previous plan's prediction.
+
     Parameters
     ----------
     model
-        The controller's model (its parameter guess); also gives the default reference.
+        The controller's model (its parameter guess); for one output also gives the default reference.
     controller
         A compiled :class:`DoeMpc`.
     disturbance
-        Input disturbance unknown to the controller, or None.
+        Input disturbance unknown to the controller (added to every input), or None.
     reference
         Absolute output reference for samples ``1 .. n_steps`` and the horizon's preview beyond (held at its last
-        value where it ends); default: the benchmark's pressure response.
+        value where it ends), shape (N,) or (N, p); default (one output only): the benchmark's response.
     n_steps
         Experiment length; default: the reference's length (1560 samples for the benchmark).
     plant
@@ -165,76 +178,142 @@ def run_closed_loop(
     """
     dt = controller.dt
     plant = plant or model
+    m, p, params = controller.n_inputs, controller.n_outputs, controller.params
     if reference is None:
+        if p != 1:
+            raise SignalError(f"the model has {p} outputs: give a reference of shape (N, {p})")
         reference = benchmark_reference(model, dt)
-    reference = np.asarray(reference, dtype=float).ravel()
+    reference = np.asarray(reference, dtype=float).reshape(-1, p)
     if reference.size == 0 or not np.all(np.isfinite(reference)):
-        bad = int(np.flatnonzero(~np.isfinite(reference))[0]) if reference.size else 0
+        bad = int(np.flatnonzero(~np.isfinite(reference).all(axis=1))[0]) if reference.size else 0
         raise SignalError(f"reference is empty or not finite (sample {bad + 1}); give finite output values")
-    n = int(n_steps or reference.size)
+    n = int(n_steps or reference.shape[0])
     if n < 1:
         raise SignalError(f"n_steps = {n_steps} must be at least 1")
     horizon = controller.horizon
     # preview beyond the reference's end holds its last value
-    ref = np.concatenate([reference, np.full(max(0, n + horizon - reference.size), reference[-1])])
+    ref = np.concatenate([reference, np.repeat(reference[-1:], max(0, n + horizon - reference.shape[0]), axis=0)])
     d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
     lim = controller.limits
-    sens = controller.disc
-    plant_disc = discretise(plant, controller.param, dt)
+    u_min, u_max, _ = lim.inputs(m)
+    plant_sim = _Simulator(plant, params, dt)
+    model_sim = _Simulator(model, params, dt)
+    x, x_prev = plant_sim.x.copy(), plant_sim.x.copy()
+    xi, xi_prev = model_sim.xi.copy(), model_sim.xi.copy()
+    y_meas = plant_sim.output(x)
+    u_cmd_prev = np.array(controller.disc.u0 if not controller.nonlinear else model.operating_point().u0, float)
+    u_applied_prev = u_cmd_prev.copy()
+    plan = np.zeros(controller.n_vars)
+    information = np.zeros((len(params), len(params)))
 
-    plant_op = plant.operating_point()
-    x = np.array(plant_op.x0, dtype=float)
-    x_prev = x.copy()
-    xm = np.zeros(sens.n_states)  # controller's sensitivity-model copy, deviation state
-    xi = np.zeros((1, sens.n_states))
-    xi_prev = xi.copy()
-    y_meas = plant_disc.y0 + plant_disc.C @ (x - plant_op.x0)
-    u_cmd_prev = float(sens.u0[0])
-    plan = np.zeros(horizon)
-
-    u_cmd = np.empty(n)
-    u_app = np.empty(n)
-    y = np.empty(n)
+    u_cmd = np.empty((n, m))
+    u_app = np.empty((n, m))
+    y = np.empty((n, p))
     slack = np.zeros(n)
     times = np.empty(n)
+    r_used = np.empty(n)
     status: list[str] = []
     for k in range(n):
-        psi_dev = sens.C_th[0] @ xm + xi[0] @ sens.C.T
-        state = controller.augmented.state(x - x_prev, xi - xi_prev, y_meas - sens.y0, psi_dev)
-        step = controller.solve(state, u_cmd_prev, ref[k : k + horizon])
+        psi_now = model_sim.psi(xi)
+        if controller.nonlinear:
+            controller.linearise(x, u_applied_prev, xi, psi_now)
+            state = controller.augmented.state(x - x_prev, xi - xi_prev, np.zeros(p), np.zeros(psi_now.shape))
+        else:
+            sens = controller.disc
+            state = controller.augmented.state(x - x_prev, xi - xi_prev, y_meas - sens.y0, psi_now - sens.psi0)
+        shifted = np.append(plan[m:], np.zeros(m))
+        step = controller.solve(state, u_cmd_prev, ref[k : k + horizon], information=information, plan=shifted)
         plan = step.du_plan if step.ok else controller.fallback(plan, u_cmd_prev)
         status.append(step.status)
         slack[k] = step.slack_max if step.ok else np.nan
         times[k] = step.solve_time_s
-        u_cmd[k] = u_cmd_prev + plan[0]
-        u_app[k] = np.clip(u_cmd[k] + d[k], lim.u_min, lim.u_max)
-        # plant, exact ZOH
-        x_prev = x
-        x = plant_op.x0 + plant_disc.Ad @ (x - plant_op.x0) + plant_disc.Bd @ (np.atleast_1d(u_app[k]) - plant_op.u0)
-        y_meas = plant_disc.y0 + plant_disc.C @ (x - plant_op.x0)
-        y[k] = y_meas[0]
-        # controller's sensitivity model, driven by the applied current (eqs. 7a, 7c)
-        u_dev = np.atleast_1d(u_app[k]) - sens.u0
+        r_used[k] = controller.r
+        u_cmd[k] = u_cmd_prev + plan[:m]
+        u_app[k] = np.clip(u_cmd[k] + d[k], u_min, u_max)
+        x_prev, x = x, plant_sim.step(x, u_app[k])
+        y_meas = plant_sim.output(x)
+        y[k] = y_meas
+        # the controller's sensitivity model, driven by the applied input (eqs. 7a, 7c)
         xi_prev = xi
-        xi = sens.Ad_th @ xm + xi @ sens.Ad.T + sens.Bd_th @ u_dev
-        xm = sens.Ad @ xm + sens.Bd @ u_dev
+        xi = model_sim.step_sensitivity(u_app[k])
+        information = information + controller.information_increment(model_sim.psi(xi))
         u_cmd_prev = u_cmd[k]
-    _, psi = plant_disc.simulate(u_app)
+        u_applied_prev = u_app[k]
+    _, psi = output_sensitivities(plant, u_app if m > 1 else u_app[:, 0], params, dt)
+    fim = np.einsum("kio,kjo->ij", psi, psi)
+    single = m == 1 and p == 1 and len(params) == 1
     return ClosedLoopResult(
-        param=controller.param,
+        param=controller.param if isinstance(controller.param, str) else ",".join(params),
         dt=dt,
-        u_cmd=u_cmd,
-        u=u_app,
-        y=y,
-        y_ref=ref[:n],
-        psi=psi[:, 0, 0],
+        u_cmd=u_cmd[:, 0] if m == 1 else u_cmd,
+        u=u_app[:, 0] if m == 1 else u_app,
+        y=y[:, 0] if p == 1 else y,
+        y_ref=ref[:n, 0] if p == 1 else ref[:n],
+        psi=psi[:, 0, 0] if single else psi,
         slack_kpa=slack,
         solve_times_s=times,
         status=tuple(status),
-        fisher=float(np.sum(psi[:, 0, 0] ** 2)),
+        fisher=float(fim[0, 0]) if len(params) == 1 else float("nan"),
         disturbance=describe_disturbance(disturbance),
         disturbance_t=None if disturbance is None else disturbance.t,
-        theta=float(plant_disc.theta[0]),
+        theta=float(plant.parameter(params[0])),
         plant=plant,
         limits=lim,
+        fim=fim,
+        r=r_used,
     )
+
+
+class _Simulator:
+    """A model started at its steady state, stepped by exact ZOH (linear) or RK4 (nonlinear), with sensitivities.
+
+    ``x`` is the absolute state; ``xi`` (P, n) the total state sensitivities for a nonlinear model (from
+    ``dx0/dtheta``) and the deviation sensitivities of eq. (7c) for a linear one (from 0).
+    """
+
+    def __init__(self, model: LinearGreyBoxModel, params: tuple[str, ...], dt: float) -> None:
+        self.model, self.dt = model, dt
+        self.nonlinear = bool(getattr(model, "is_nonlinear", False))
+        op = model.operating_point()
+        self.x = np.array(op.x0, dtype=float)
+        if self.nonlinear:
+            self.index = [model.param_names.index(name) for name in params]
+            self.full_xi = model.steady_state_sensitivity()
+            self.xi = self.full_xi[self.index]
+        else:
+            self.disc = discretise(model, params, dt)
+            self.x0 = self.x.copy()
+            self.xi = np.zeros((len(params), self.disc.n_states))
+        self._xs = self.x.copy()
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The next absolute state after input ``u`` held for ``dt``."""
+        if self.nonlinear:
+            return self.model.rk4_step(x, u, self.dt)[0]
+        disc = self.disc
+        return self.x0 + disc.Ad @ (x - self.x0) + disc.Bd @ (u - disc.u0)
+
+    def output(self, x: np.ndarray) -> np.ndarray:
+        if self.nonlinear:
+            return self.model.output(x)[0]
+        return self.disc.y0 + self.disc.C @ (x - self.x0)
+
+    def step_sensitivity(self, u: np.ndarray) -> np.ndarray:
+        """Advance the model's own state and sensitivities by input ``u``; return the new ``xi`` (P, n)."""
+        if self.nonlinear:
+            self._xs, self.full_xi = self.model.rk4_step(self._xs, u, self.dt, self.full_xi)
+            self.xi = self.full_xi[self.index]
+            return self.xi
+        disc, x_dev = self.disc, self._xs - self.x0
+        u_dev = u - disc.u0
+        self.xi = disc.Ad_th @ x_dev + self.xi @ disc.Ad.T + disc.Bd_th @ u_dev  # eq. (7c), uses x_k
+        self._xs = self.x0 + disc.Ad @ x_dev + disc.Bd @ u_dev  # eq. (7a)
+        return self.xi
+
+    def psi(self, xi: np.ndarray) -> np.ndarray:
+        """Total output sensitivities (P, p) of the model's own state with state sensitivities ``xi``."""
+        if self.nonlinear:
+            _, psi = self.model.output(self._xs, self.full_xi)
+            return psi[self.index]
+        disc = self.disc
+        return disc.psi0 + disc.C_th @ (self._xs - self.x0) + xi @ disc.C.T
