@@ -13,10 +13,20 @@ from .errors import (
     NotDppError,
     SignalError,
 )
-from .models import CathodeModel, LinearGreyBoxModel, OperatingPoint, StateSpace
-from .mpc import DoeMpc, Limits, MpcStep, QpData
-from .sensitivity import AugmentedModel, DiscreteSensitivityModel, Predictions, condense, discretise, fisher_information
-from .signals import polarization_curve, staircase
+from .greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
+from .models import CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
+from .mpc import CRITERIA, DoeMpc, MpcStep, QpData, criterion_weight
+from .quadtank import quadruple_tank
+from .sensitivity import (
+    AugmentedModel,
+    DiscreteSensitivityModel,
+    Predictions,
+    condense,
+    discretise,
+    fisher_information,
+    output_sensitivities,
+)
+from .signals import polarization_curve, random_steps, staircase
 from .simulate import (
     ClosedLoopResult,
     InputStep,
@@ -27,19 +37,23 @@ from .simulate import (
 )
 
 __all__ = [
+    "CRITERIA",
     "AugmentedModel",
     "CathodeModel",
     "ClosedLoopResult",
     "ConfigError",
     "ControllerError",
+    "DerivativeCheck",
     "DiscreteSensitivityModel",
     "DoeMpc",
     "DoeMpcError",
+    "GreyBoxModel",
     "HessianNotPositiveDefiniteError",
     "InputStep",
     "Limits",
     "LinearGreyBoxModel",
     "ModelError",
+    "ModelInfo",
     "MpcStep",
     "NotDppError",
     "OperatingPoint",
@@ -49,11 +63,16 @@ __all__ = [
     "StateSpace",
     "applied_current",
     "benchmark_reference",
+    "check_derivatives",
     "condense",
+    "criterion_weight",
     "discretise",
     "fisher_information",
     "output_response",
+    "output_sensitivities",
     "polarization_curve",
+    "quadruple_tank",
+    "random_steps",
     "run_closed_loop",
     "staircase",
 ]

@@ -23,10 +23,16 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; a user's mistake prints one line ``error: ...`` and returns 2, never a traceback."""
     args = _parser().parse_args(argv)
     from .config import load_study
+    from .multistudy import is_multi_study, load_multi_config, run_multi_study
     from .runner import run_study
 
     try:
-        studies = [load_study(path) for path in args.configs]  # validate every file before running any
+        multi = [path for path in args.configs if is_multi_study(path)]  # `kind: multi`: several parameters
+        for path in multi:
+            load_multi_config(path)
+        studies = [load_study(path) for path in args.configs if path not in multi]  # validate all before running
+        for path in multi:
+            print(f"{path}: results in {run_multi_study(path, args.out)}/ (summary.csv, summary.md, figures)")
         for study in studies:
             folder = run_study(study, args.out, progress=not args.quiet)
             print(f"{study.study}: results in {folder}/ (summary.csv, summary.md, figures)")

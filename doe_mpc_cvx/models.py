@@ -4,7 +4,9 @@ The sensitivity machinery (:mod:`doe_mpc_cvx.sensitivity`) is written against ma
 anything that satisfies :class:`LinearGreyBoxModel`, i.e. it gives its continuous-time deviation model
 ``dx~/dt = A x~ + B u~``, ``y~ = C x~`` around a steady operating point (paper eq. 3), the derivatives of
 ``A, B, C`` with respect to each unknown parameter, and the operating point with its output sensitivity.
-:class:`CathodeModel` is the paper's PEM fuel-cell cathode, one instance of that protocol.
+:class:`CathodeModel` is the paper's PEM fuel-cell cathode: its physical keywords build one instance of the
+general :class:`~doe_mpc_cvx.greybox.GreyBoxModel` (matrices of ``theta = (c, V)``), to which it delegates.
+:class:`Limits` are a bench's limits; a model gives its defaults through ``default_limits()``.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from .errors import ControllerError, ModelError
 
 if TYPE_CHECKING:
-    from .greybox import GreyBoxModel
+    from .greybox import GreyBoxModel, ModelInfo
 
 FARADAY = 96485.33212  # C/mol
 GAS_CONSTANT = 8.314462618  # J/(mol K)
@@ -89,8 +91,9 @@ class Limits:
 
     @classmethod
     def unbounded(cls, n_inputs: int, n_outputs: int) -> Limits:
-        """Practically no limits (1e9 in model units), for models that give none."""
-        big = 1e9
+        """Wide limits (1e4 model units) for models that give none; give real ones (interior-point solvers lose
+        accuracy with bounds far beyond the signals' scale)."""
+        big = 1e4
         return cls(u_min=(-big,) * n_inputs, u_max=(big,) * n_inputs, du_dt_max=(big,) * n_inputs,
                    y_min=(-big,) * n_outputs, y_max=(big,) * n_outputs)
 
@@ -244,6 +247,11 @@ class CathodeModel:
         """``psi_0 = dy0/dtheta``: ``-k u0 / c**2`` for ``c``, ``0`` for ``V``."""
         self._check_param(name)
         return self.greybox.operating_point_sensitivity(name)
+
+    @property
+    def info(self) -> ModelInfo:
+        """Names, units (kPa inside the QP), output scale and the bench's limits."""
+        return self.greybox.info
 
     @property
     def output_scale(self) -> np.ndarray:

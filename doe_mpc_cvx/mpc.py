@@ -162,7 +162,11 @@ class DoeMpc:
         Weight of the information term ``tr(W M_pred)`` (eq. 17; see the module table for ``W``).
     r
         Input-increment penalty ``R = r I``: ``"auto"`` (just above ``r_min``, see :data:`R_AUTO_FACTOR`) or a
-        number that must exceed ``r_min = max(0, -lambda_min(Phi' Q Phi))``. With a changing ``W`` a number is a
+        number that must exceed ``r_min = max(0, -lambda_min(Phi' Q Phi))``. ``"spectral"``: the smallest
+        ``R >= 0`` with the same margin in every direction, ``R = sum over the concave eigendirections v_i of
+        Phi' Q Phi of 1.01 |lambda_i| v_i v_i'`` plus the floor: a scalar ``r`` set by the most concave direction
+        (one parameter's) over-damps every other (another parameter's); ``ctrl.r`` then reports the largest
+        eigenvalue of ``R``. With a changing ``W`` a number is a
         floor: at a step where it does not exceed ``r_min`` the automatic value is used (reported in the step).
     horizon
         Prediction and control horizon N (paper: 50).
@@ -182,8 +186,10 @@ class DoeMpc:
     weights
         Per-parameter weights of the trace criterion (default ones).
     prior
-        Prior relative information ``prior * I`` added to ``M0`` for D, A, E: 1 means each parameter known to
-        +-100 % before the experiment, which keeps ``M0`` invertible at the start.
+        Prior relative information added to ``M0`` for D, A, E: a number ``s`` means ``s I`` (1: each parameter
+        known to +-100 % before the experiment, which keeps ``M0`` invertible at the start), or a (P, P) matrix,
+        e.g. the information of the nominal experiment the design replaces, which linearises the criterion
+        around the experiment's expected final information rather than its first samples.
     """
 
     def __init__(
@@ -202,7 +208,7 @@ class DoeMpc:
         dt: float = DEFAULT_DT,
         criterion: Criterion = "trace",
         weights: Sequence[float] | None = None,
-        prior: float = 1.0,
+        prior: float | np.ndarray = 1.0,
     ) -> None:
         if not (np.isfinite(q_R) and q_R >= 0 and np.isfinite(q_I) and q_I >= 0):
             raise ControllerError(f"weights q_R = {q_R}, q_I = {q_I} must be finite and >= 0")
@@ -214,8 +220,6 @@ class DoeMpc:
             raise ControllerError(f"solver {solver!r} is not installed; installed: {', '.join(cp.installed_solvers())}")
         if criterion not in CRITERIA:
             raise ControllerError(f"criterion = {criterion!r}: use one of {', '.join(CRITERIA)}")
-        if not (np.isfinite(prior) and prior >= 0) or (criterion != "trace" and prior <= 0):
-            raise ControllerError(f"prior = {prior!r} must be > 0 for the D-, A- and E-criteria (and >= 0)")
         self.model = model
         self.param = param
         self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
@@ -226,7 +230,6 @@ class DoeMpc:
         self.solver = solver.upper()
         self.dt = float(dt)
         self.criterion = criterion
-        self.prior = float(prior)
         self.nonlinear = isinstance(model, NonlinearModel) and model.is_nonlinear
         self.disc: DiscreteSensitivityModel = discretise(model, self.params, dt)
         self.n_inputs, self.n_outputs = self.disc.n_inputs, self.disc.n_outputs
@@ -238,6 +241,7 @@ class DoeMpc:
         if np.ndim(self.sigma) == 0 and not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ControllerError(f"sigma = {self.sigma!r} must be a positive noise standard deviation")
         self._whiten = noise_whitener(self.sigma, p)
+        self.prior = _prior_matrix(prior, len(self.params), criterion)
         self.trace_weights = None if weights is None else np.asarray(weights, dtype=float)
         if self.trace_weights is not None and (self.trace_weights.shape != (len(self.params),)
                                                or np.any(self.trace_weights < 0)):
@@ -292,7 +296,7 @@ class DoeMpc:
     def _weight(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> np.ndarray:
         if self.criterion == "trace":
             return criterion_weight("trace", np.eye(len(self.params)), self.trace_weights)
-        fim = self.prior * np.eye(len(self.params)) + self.predicted_information(state, plan)
+        fim = self.prior + self.predicted_information(state, plan)
         if information is not None:
             fim = fim + information
         return criterion_weight(self.criterion, fim)
@@ -318,15 +322,21 @@ class DoeMpc:
 
     def _choose_r(self, r: float | str, lam_max: float) -> float:
         if isinstance(r, str):
-            if r != "auto":
-                raise ControllerError(f"r = {r!r}: use 'auto' or a number above r_min = {self.r_min:.6g}")
-            return R_AUTO_FACTOR * self.r_min + R_AUTO_FLOOR * lam_max
+            if r not in ("auto", "spectral"):
+                raise ControllerError(f"r = {r!r}: use 'auto', 'spectral' or a number above r_min = {self.r_min:.6g}")
+            self._floor = R_AUTO_FLOOR * lam_max
+            return R_AUTO_FACTOR * self.r_min + self._floor
         if not np.isfinite(r) or r <= self.r_min:
             raise HessianNotPositiveDefiniteError(float(r), self.r_min)
         return float(r)
 
     def _set_hessian(self, folded: np.ndarray, r: float) -> None:
-        self.hessian = folded + r * np.eye(self.n_vars)
+        if self._r_given == "spectral":  # R compensates each concave direction of the folded Hessian by itself
+            lam, vec = np.linalg.eigh(folded)
+            margin = np.where(lam < 0, (R_AUTO_FACTOR - 1.0) * -lam, lam) + self._floor
+            self.hessian = (vec * margin) @ vec.T
+        else:
+            self.hessian = folded + r * np.eye(self.n_vars)
         self.hessian_eigenvalues = np.linalg.eigvalsh(self.hessian)
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(r, self.r_min)
@@ -464,7 +474,8 @@ class DoeMpc:
         """New ``W`` at ``M0``, then ``r_min``, ``r`` and ``H`` (and its factor and ``Phi_R`` in the problem)."""
         self.weight = self._weight(state, information, plan)
         self.r_min, folded, lam_max = self._r_min(self.weight)
-        auto = R_AUTO_FACTOR * self.r_min + R_AUTO_FLOOR * lam_max
+        self._floor = R_AUTO_FLOOR * lam_max
+        auto = R_AUTO_FACTOR * self.r_min + self._floor
         given = self._r_given
         self.r = auto if isinstance(given, str) or given <= self.r_min else max(float(given), auto)
         self._set_hessian(folded, self.r)
@@ -483,6 +494,18 @@ class DoeMpc:
         u_prev = np.atleast_1d(u_prev)
         plan[:m] = np.clip(u_prev + first, u_min, u_max) - u_prev
         return plan
+
+
+def _prior_matrix(prior: float | np.ndarray, n_params: int, criterion: str) -> np.ndarray:
+    arr = np.asarray(prior, dtype=float)
+    matrix = arr * np.eye(n_params) if arr.ndim == 0 else arr
+    if matrix.shape != (n_params, n_params) or not np.all(np.isfinite(matrix)) or not np.allclose(matrix, matrix.T):
+        raise ControllerError(f"prior must be a number or a symmetric {n_params}x{n_params} matrix (got {arr.shape})")
+    lam = np.linalg.eigvalsh(matrix)
+    if lam[0] < 0 or (criterion != "trace" and lam[0] <= 0):
+        raise ControllerError(f"prior has smallest eigenvalue {lam[0]:.3g}: it must be positive definite for the "
+                              "D-, A- and E-criteria (and positive semidefinite)")
+    return matrix
 
 
 def _default_limits(model: LinearGreyBoxModel, m: int, p: int) -> Limits:

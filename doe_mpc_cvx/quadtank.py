@@ -47,7 +47,7 @@ def _dynamics(h: np.ndarray, v: np.ndarray, th: np.ndarray) -> np.ndarray:
 
 
 def _levels(h: np.ndarray, th: np.ndarray) -> np.ndarray:
-    return h[:2] + 0.0 * th[0]
+    return h[:2]
 
 
 def quadruple_tank(

@@ -67,3 +67,40 @@ def polarization_curve(
         up.append(high)
     down = [*up[-2::-1], low]
     return staircase(low, [*up, *down], dwell_s, rate_per_s, dt)
+
+
+def random_steps(
+    n_steps: int,
+    low: Sequence[float],
+    high: Sequence[float],
+    min_dwell_s: float,
+    max_dwell_s: float,
+    rate_per_s: Sequence[float],
+    start: Sequence[float],
+    seed: int = 0,
+    dt: float = DEFAULT_DT,
+) -> np.ndarray:
+    """Amplitude-modulated random steps (APRBS), a classic identification excitation, one column per input.
+
+    Each input independently holds a level drawn uniformly in ``[low, high]`` for a dwell drawn uniformly in
+    ``[min_dwell_s, max_dwell_s]``, and moves to the next level at its rate limit, starting from ``start``.
+    """
+    low_a, high_a = np.atleast_1d(np.asarray(low, float)), np.atleast_1d(np.asarray(high, float))
+    rate, first = np.atleast_1d(np.asarray(rate_per_s, float)), np.atleast_1d(np.asarray(start, float))
+    if n_steps < 1 or not np.all(low_a < high_a) or np.any(rate <= 0) or not 0 < min_dwell_s <= max_dwell_s:
+        raise SignalError(f"random_steps needs n_steps >= 1, low < high, rate > 0 and 0 < min_dwell <= max_dwell "
+                          f"(got {n_steps}, {low}, {high}, {rate_per_s}, {min_dwell_s}, {max_dwell_s})")
+    rng = np.random.default_rng(seed)
+    out = np.empty((n_steps, low_a.size))
+    for j in range(low_a.size):
+        u, k, target, hold = first[j], 0, first[j], 0
+        while k < n_steps:
+            if hold == 0:
+                target = rng.uniform(low_a[j], high_a[j])
+                hold = max(1, round(rng.uniform(min_dwell_s, max_dwell_s) / dt))
+            u = u + np.clip(target - u, -rate[j] * dt, rate[j] * dt)
+            out[k, j] = u
+            k += 1
+            if np.isclose(u, target):
+                hold -= 1
+    return out

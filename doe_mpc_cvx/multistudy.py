@@ -1,0 +1,288 @@
+"""Several-parameter studies (``kind: multi`` YAML): D-, A-, E-optimal and trace designs against a benchmark.
+
+A study names a model (``cathode`` with its keywords, or ``quadtank``), a benchmark experiment (the polarization
+curve, or classic random steps scaled to stay within the output limits open loop), a reference, the parameters
+whose Fisher-information matrix is reported, and the runs (criterion, parameters optimised, ``q_I``). Every run
+has the benchmark's length and limits. It writes ``results/<study>/summary.csv`` and ``summary.md`` (log det,
+trace and smallest eigenvalue of the relative FIM, gains against the benchmark, tracking RMSE, limits kept) and
+figures. The FIM is computed from the input actually applied, with the plant's exact (or nonlinear) sensitivities.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
+
+from .errors import ConfigError, DoeMpcError
+from .models import CathodeModel, LinearGreyBoxModel
+from .mpc import CRITERIA, DoeMpc
+from .quadtank import quadruple_tank
+from .sensitivity import fisher_information, output_sensitivities
+from .signals import polarization_curve, random_steps
+from .simulate import ClosedLoopResult, run_closed_loop
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MultiModelConfig(_Strict):
+    """``kind`` and the model's keywords (cathode: ``c, V, T, stoichiometry, n_cells, u0, p_atm``; quadtank:
+    parameter values ``a1..a4, gamma1, gamma2``)."""
+
+    kind: Literal["cathode", "quadtank"] = "cathode"
+    values: dict[str, float] = {}
+
+
+class BenchmarkChoice(_Strict):
+    """``polarization_curve`` (cathode) or ``random_steps`` (APRBS within the input limits, amplitude halved until
+    the open-loop outputs stay within their limits)."""
+
+    kind: Literal["polarization_curve", "random_steps"] = "polarization_curve"
+    seed: int = 0
+    min_dwell_s: PositiveFloat = 20.0
+    max_dwell_s: PositiveFloat = 80.0
+
+
+class ControllerChoice(_Strict):
+    """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
+    (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``."""
+
+    q_R: float = Field(1.0, ge=0.0)
+    horizon: int = Field(50, ge=1, le=500)
+    r: Literal["auto", "spectral"] | PositiveFloat = "auto"
+    solver: str = "CLARABEL"
+    prior: PositiveFloat | Literal["benchmark"] = 1.0
+
+
+class MultiRun(_Strict):
+    """One design: its name, criterion, the parameters it optimises (default: the study's), ``q_I`` and optionally
+    its own input penalty ``r``."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    criterion: Literal["trace", "D", "A", "E"] = "D"
+    params: tuple[str, ...] | None = None
+    q_I: float = Field(ge=0.0)
+    weights: tuple[float, ...] | None = None
+    r: Literal["auto", "spectral"] | PositiveFloat | None = None
+
+
+class MultiStudyConfig(_Strict):
+    """A validated ``kind: multi`` study."""
+
+    kind: Literal["multi"]
+    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    description: str = ""
+    model: MultiModelConfig = MultiModelConfig()
+    params: tuple[str, ...]
+    dt: PositiveFloat = 0.1
+    n_steps: PositiveInt | None = None
+    benchmark: BenchmarkChoice = BenchmarkChoice()
+    reference: Literal["benchmark", "operating_point"] = "benchmark"
+    controller: ControllerChoice = ControllerChoice()
+    runs: tuple[MultiRun, ...] = Field(min_length=1)
+
+
+def is_multi_study(path: str | Path) -> bool:
+    """True if the YAML file at ``path`` says ``kind: multi`` (unreadable files are left to the other loader)."""
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(raw, dict) and raw.get("kind") == "multi"
+
+
+def load_multi_config(path: str | Path) -> MultiStudyConfig:
+    """Read and validate a ``kind: multi`` study; raise :class:`ConfigError` with one line naming what to change."""
+    path = Path(path)
+    try:
+        raw: Any = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file; give the path of a study YAML file") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: YAML syntax error: {str(exc).splitlines()[0]}") from None
+    try:
+        config = MultiStudyConfig.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        key = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        raise ConfigError(f"{path}: {key}: {first['msg']}") from None
+    model = build_model(config.model)
+    for name in config.params + tuple(p for run in config.runs for p in (run.params or ())):
+        if name not in model.param_names:
+            raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(model.param_names)}")
+    return config
+
+
+def build_model(config: MultiModelConfig) -> LinearGreyBoxModel:
+    """The study's model from its configuration; a bad keyword or value is a :class:`ConfigError`."""
+    try:
+        if config.kind == "cathode":
+            return CathodeModel(**config.values)
+        return quadruple_tank(config.values)
+    except (TypeError, DoeMpcError) as exc:
+        raise ConfigError(f"model.values = {config.values!r}: {exc}") from None
+
+
+def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel) -> np.ndarray:
+    """The benchmark's input (N, m), of the study's length, within the limits (see :class:`BenchmarkChoice`)."""
+    bench, dt = config.benchmark, config.dt
+    if bench.kind == "polarization_curve":
+        u = polarization_curve(model, dt=dt)[:, None]  # type: ignore[arg-type]
+        n = config.n_steps or u.shape[0]
+        return np.concatenate([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
+    limits = model.default_limits()  # type: ignore[attr-defined]
+    op = model.operating_point()
+    m, p = op.u0.size, op.y0.size
+    u_min, u_max, rate = limits.inputs(m)
+    y_min, y_max = limits.outputs(p)
+    n = config.n_steps or 600
+    for shrink in 0.5 ** np.arange(8):  # largest amplitude whose open-loop response stays within the limits
+        low, high = op.u0 - shrink * (op.u0 - u_min), op.u0 + shrink * (u_max - op.u0)
+        u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt)
+        y, _ = output_sensitivities(model, u, model.param_names[:1], dt)
+        if np.all(y >= y_min) and np.all(y <= y_max):
+            return u
+    raise ConfigError("benchmark.random_steps: no amplitude keeps the outputs within their limits")
+
+
+def fim_stats(fim: np.ndarray) -> dict[str, float]:
+    """log det, trace and smallest eigenvalue of a (relative) FIM."""
+    return {"logdet": float(np.linalg.slogdet(fim)[1]), "trace": float(np.trace(fim)),
+            "lambda_min": float(np.linalg.eigvalsh(fim)[0])}
+
+
+def run_multi_study(config_path: str | Path, out_root: str | Path) -> Path:
+    """Run every design of a ``kind: multi`` study and write its outputs; return ``out_root / study``."""
+    config = load_multi_config(config_path)
+    model = build_model(config.model)
+    dt = config.dt
+    u_bench = benchmark_input(config, model)
+    n = u_bench.shape[0]
+    sigma = model.output_scale  # type: ignore[attr-defined]
+    y_bench, _ = output_sensitivities(model, u_bench if u_bench.shape[1] > 1 else u_bench[:, 0], config.params, dt)
+    reference = y_bench if config.reference == "benchmark" else np.tile(model.operating_point().y0, (n, 1))
+    limits = model.default_limits()  # type: ignore[attr-defined]
+    y_min, y_max = limits.outputs(reference.shape[1])
+
+    def fim_of(u: np.ndarray) -> np.ndarray:
+        return np.asarray(fisher_information(model, u if u.shape[1] > 1 else u[:, 0], list(config.params),
+                                             sigma=sigma, relative=True, dt=dt))
+
+    bench_fim = fim_of(u_bench)
+    bench_stats = fim_stats(bench_fim)
+    rows: list[dict[str, object]] = [{
+        "run": "benchmark", "criterion": "-", "params": ",".join(config.params), "q_I": 0.0, "r": "-",
+        **bench_stats,
+        "logdet_gain_vs_benchmark": 0.0, "tracking_rmse": _fmt(np.sqrt(np.mean((y_bench - reference) ** 2, axis=0))),
+        "outputs_within_limits": bool(np.all(y_bench >= y_min - 1e-9) and np.all(y_bench <= y_max + 1e-9)),
+        "solver_failures": 0, "n_steps": n, "solve_ms_median": np.nan, "error": "",
+    }]
+    results: dict[str, ClosedLoopResult] = {}
+    c = config.controller
+    for run in config.runs:
+        row: dict[str, object] = {"run": run.name, "criterion": run.criterion,
+                                  "params": ",".join(run.params or config.params), "q_I": run.q_I,
+                                  "r": str(run.r or c.r), "error": ""}
+        params = list(run.params or config.params)
+        index = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
+        prior = bench_fim[np.ix_(index, index)] if c.prior == "benchmark" and index is not None else c.prior
+        try:
+            ctrl = DoeMpc(model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
+                          solver=c.solver, dt=dt, criterion=run.criterion, weights=run.weights,
+                          prior=1.0 if isinstance(prior, str) else prior)
+            res = run_closed_loop(model, ctrl, reference=reference, n_steps=n)
+        except DoeMpcError as exc:
+            rows.append(row | {"error": str(exc)})
+            continue
+        results[run.name] = res
+        u = np.asarray(res.u).reshape(n, -1)
+        y = np.asarray(res.y).reshape(n, -1)
+        stats = fim_stats(fim_of(u))
+        rows.append(row | stats | {
+            "logdet_gain_vs_benchmark": stats["logdet"] - bench_stats["logdet"],
+            "tracking_rmse": _fmt(res.tracking_rmse),
+            "outputs_within_limits": bool(np.all(y >= y_min - 1e-6) and np.all(y <= y_max + 1e-6)),
+            "solver_failures": res.solver_failures, "n_steps": res.n_steps,
+            "solve_ms_median": float(np.median(res.solve_times_s) * 1e3),
+        })
+    table = pd.DataFrame(rows)
+    folder = Path(out_root) / config.study
+    folder.mkdir(parents=True, exist_ok=True)
+    table.to_csv(folder / "summary.csv", index=False)
+    (folder / "summary.md").write_text(_markdown(config, table))
+    _figures(config, model, u_bench, y_bench, reference, results, folder)
+    return folder
+
+
+def _fmt(values: np.ndarray) -> str:
+    return " ".join(f"{v:.4g}" for v in np.atleast_1d(values))
+
+
+def _markdown(config: MultiStudyConfig, table: pd.DataFrame) -> str:
+    cols = ["run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "trace", "lambda_min",
+            "tracking_rmse", "outputs_within_limits", "solver_failures"]
+    lines = [f"# {config.study}", "", config.description.strip(), "",
+             f"Relative FIM of ({', '.join(config.params)}), noise one output-scale unit per output, "
+             f"{int(table['n_steps'].iloc[0])} samples of {config.dt:g} s; tracking RMSE per output in model units.",
+             "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for _, r in table.iterrows():
+        cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    errors = table[table["error"] != ""]
+    lines += ["", *(f"- {r['run']}: {r['error']}" for _, r in errors.iterrows())]
+    return "\n".join(lines) + "\n"
+
+
+def _figures(config: MultiStudyConfig, model: LinearGreyBoxModel, u_bench: np.ndarray, y_bench: np.ndarray,
+             reference: np.ndarray, results: dict[str, ClosedLoopResult], folder: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    info = model.info  # type: ignore[attr-defined]
+    p, m = y_bench.shape[1], u_bench.shape[1]
+    scale = model.output_scale  # type: ignore[attr-defined]
+    t = np.arange(u_bench.shape[0]) * config.dt
+    fig, axes = plt.subplots(p + m, 1, figsize=(10, 2.2 * (p + m)), sharex=True)
+    for j in range(p):
+        ax = axes[j]
+        ax.plot(t, reference[:, j] / scale[j], color="k", lw=0.8, ls="--", label="reference")
+        ax.plot(t, y_bench[:, j] / scale[j], color="0.5", lw=1.0, label="benchmark")
+        for name, res in results.items():
+            ax.plot(t, np.asarray(res.y).reshape(len(t), -1)[:, j] / scale[j], lw=0.7, label=name)
+        lo, hi = model.default_limits().outputs(p)  # type: ignore[attr-defined]
+        for bound in (lo[j], hi[j]):
+            ax.axhline(bound / scale[j], color="0.7", lw=0.6, ls=":")
+        ax.set_ylabel(f"{info.output_names[j]} ({info.output_units[j] if info.output_units else ''})")
+    for j in range(m):
+        ax = axes[p + j]
+        ax.step(t, u_bench[:, j], where="post", color="0.5", lw=1.0, label="benchmark")
+        for name, res in results.items():
+            ax.step(t, np.asarray(res.u).reshape(len(t), -1)[:, j], where="post", lw=0.7, label=name)
+        ax.set_ylabel(f"{info.input_names[j]} ({info.input_units[j] if info.input_units else ''})")
+    axes[0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(folder / "timeseries.png", dpi=110)
+    plt.close(fig)
+
+    table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
+    done = table[table["error"] == ""]
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    ax.bar(done["run"], done["logdet"].astype(float), color=["0.5", *["tab:blue"] * (len(done) - 1)])
+    ax.set_ylabel("log det FIM (relative)")
+    ax.set_ylim(float(done["logdet"].astype(float).min()) - 1.0, float(done["logdet"].astype(float).max()) + 0.5)
+    ax.set_title(f"{config.study}: D-criterion of every design against the benchmark")
+    fig.tight_layout()
+    fig.savefig(folder / "logdet.png", dpi=110)
+    plt.close(fig)
+
+
+__all__ = ["CRITERIA", "MultiStudyConfig", "is_multi_study", "load_multi_config", "run_multi_study"]
