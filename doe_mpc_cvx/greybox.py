@@ -118,7 +118,6 @@ class GreyBoxModel:
     derivatives: MatrixDerivatives | None = None
     f: ArrayFn | None = None
     g: ArrayFn | None = None
-    x0_guess: np.ndarray | None = None
     substeps: int = 10
     _x0: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
@@ -205,7 +204,7 @@ class GreyBoxModel:
             raise ModelError(f"substeps = {substeps!r} must be an integer >= 1")
         model = cls(
             param_names=names, theta=values, u0=u0_arr, info=info or _default_info(u0_arr.size, y.size), f=f, g=g,
-            x0_guess=guess, substeps=substeps,
+            substeps=substeps,
         )
         return model._with_steady_state(guess)
 

@@ -321,10 +321,10 @@ class DoeMpc:
         return max(0.0, float(-lam[0])), folded, lam_max_tracking
 
     def _choose_r(self, r: float | str, lam_max: float) -> float:
+        self._floor = R_AUTO_FLOOR * lam_max
         if isinstance(r, str):
             if r not in ("auto", "spectral"):
                 raise ControllerError(f"r = {r!r}: use 'auto', 'spectral' or a number above r_min = {self.r_min:.6g}")
-            self._floor = R_AUTO_FLOOR * lam_max
             return R_AUTO_FACTOR * self.r_min + self._floor
         if not np.isfinite(r) or r <= self.r_min:
             raise HessianNotPositiveDefiniteError(float(r), self.r_min)
@@ -477,7 +477,7 @@ class DoeMpc:
         self._floor = R_AUTO_FLOOR * lam_max
         auto = R_AUTO_FACTOR * self.r_min + self._floor
         given = self._r_given
-        self.r = auto if isinstance(given, str) or given <= self.r_min else max(float(given), auto)
+        self.r = float(given) if not isinstance(given, str) and given > self.r_min else auto
         self._set_hessian(folded, self.r)
         self.qp = self._qp_data(self.qp.rho)
         self.hessian_factor.value = np.linalg.cholesky(self.hessian).T

@@ -114,21 +114,23 @@ class ClosedLoopResult:
         return float(np.nanmax(self.slack_kpa)) if self.slack_kpa.size else 0.0
 
     def to_frame(self) -> pd.DataFrame:
-        """One row per sample: time, commanded and applied current, output and reference, sensitivity, solver."""
-        return pd.DataFrame(
-            {
-                "t_s": self.t,
-                "u_cmd": self.u_cmd,
-                "u": self.u,
-                "t_next_s": self.t + self.dt,
-                "y": self.y,
-                "y_ref": self.y_ref,
-                f"psi_{self.param}": self.psi,
-                "slack_kpa": self.slack_kpa,
-                "solve_ms": self.solve_times_s * 1e3,
-                "status": list(self.status),
-            }
-        )
+        """One row per sample: time, commanded and applied input, output and reference, sensitivity, solver.
+
+        With several inputs, outputs or parameters the columns are numbered: ``u1``, ``y2``, ``psi_V_y1``, ...
+        """
+        columns: dict[str, object] = {"t_s": self.t}
+        for name, values in (("u_cmd", self.u_cmd), ("u", self.u)):
+            columns |= _numbered(name, values)
+        columns["t_next_s"] = self.t + self.dt
+        for name, values in (("y", self.y), ("y_ref", self.y_ref)):
+            columns |= _numbered(name, values)
+        if np.ndim(self.psi) == 1:
+            columns[f"psi_{self.param}"] = self.psi
+        else:
+            for i, param in enumerate(self.param.split(",")):
+                columns |= _numbered(f"psi_{param}_y", self.psi[:, i], always=True)
+        columns |= {"slack_kpa": self.slack_kpa, "solve_ms": self.solve_times_s * 1e3, "status": list(self.status)}
+        return pd.DataFrame(columns)
 
     def plot(self, benchmark_u: np.ndarray | None = None) -> Figure:
         """The paper's Fig. 2 layout: pressure with reference, current, sensitivity; returns the figure.
@@ -138,6 +140,14 @@ class ClosedLoopResult:
         from .plots import plot_closed_loop
 
         return plot_closed_loop(self, benchmark_u=benchmark_u)
+
+
+def _numbered(name: str, values: np.ndarray, always: bool = False) -> dict[str, np.ndarray]:
+    arr = np.asarray(values)
+    if arr.ndim == 1 and not always:
+        return {name: arr}
+    arr = arr.reshape(arr.shape[0], -1)
+    return {f"{name}{j + 1}": arr[:, j] for j in range(arr.shape[1])}
 
 
 def benchmark_reference(model: LinearGreyBoxModel, dt: float) -> np.ndarray:
