@@ -4,8 +4,9 @@ A study names a model (``cathode`` with its keywords, or ``quadtank``), a benchm
 curve, or classic random steps scaled to stay within the output limits open loop), a reference, the parameters
 whose Fisher-information matrix is reported, and the runs (criterion, parameters optimised, ``q_I``). Every run
 has the benchmark's length and limits. It writes ``results/<study>/summary.csv`` and ``summary.md`` (log det,
-trace and smallest eigenvalue of the relative FIM, gains against the benchmark, tracking RMSE, limits kept) and
-figures. The FIM is computed from the input actually applied, with the plant's exact (or nonlinear) sensitivities.
+trace and smallest eigenvalue of the relative FIM, gains against the benchmark, tracking RMSE in the QP's output
+units, limits kept) and figures (``timeseries.png``, ``logdet.png``). The FIM is computed from the input actually
+applied, with the plant's exact (or nonlinear) sensitivities.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
 
 from .errors import ConfigError, DoeMpcError
+from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
 from .quadtank import quadruple_tank
@@ -179,7 +181,8 @@ def run_multi_study(config_path: str | Path, out_root: str | Path) -> Path:
     rows: list[dict[str, object]] = [{
         "run": "benchmark", "criterion": "-", "params": ",".join(config.params), "q_I": 0.0, "r": "-",
         **bench_stats,
-        "logdet_gain_vs_benchmark": 0.0, "tracking_rmse": _fmt(np.sqrt(np.mean((y_bench - reference) ** 2, axis=0))),
+        "logdet_gain_vs_benchmark": 0.0,
+        "tracking_rmse": _fmt(np.sqrt(np.mean((y_bench - reference) ** 2, axis=0)) / sigma),
         "outputs_within_limits": bool(np.all(y_bench >= y_min - 1e-9) and np.all(y_bench <= y_max + 1e-9)),
         "solver_failures": 0, "n_steps": n, "solve_ms_median": np.nan, "error": "",
     }]
@@ -206,7 +209,7 @@ def run_multi_study(config_path: str | Path, out_root: str | Path) -> Path:
         stats = fim_stats(fim_of(u))
         rows.append(row | stats | {
             "logdet_gain_vs_benchmark": stats["logdet"] - bench_stats["logdet"],
-            "tracking_rmse": _fmt(res.tracking_rmse),
+            "tracking_rmse": _fmt(res.tracking_rmse / sigma),
             "outputs_within_limits": bool(np.all(y >= y_min - 1e-6) and np.all(y <= y_max + 1e-6)),
             "solver_failures": res.solver_failures, "n_steps": res.n_steps,
             "solve_ms_median": float(np.median(res.solve_times_s) * 1e3),
@@ -215,7 +218,7 @@ def run_multi_study(config_path: str | Path, out_root: str | Path) -> Path:
     folder = Path(out_root) / config.study
     folder.mkdir(parents=True, exist_ok=True)
     table.to_csv(folder / "summary.csv", index=False)
-    (folder / "summary.md").write_text(_markdown(config, table))
+    (folder / "summary.md").write_text(_markdown(config, table, model.info))  # type: ignore[attr-defined]
     _figures(config, model, u_bench, y_bench, reference, results, folder)
     return folder
 
@@ -224,12 +227,13 @@ def _fmt(values: np.ndarray) -> str:
     return " ".join(f"{v:.4g}" for v in np.atleast_1d(values))
 
 
-def _markdown(config: MultiStudyConfig, table: pd.DataFrame) -> str:
+def _markdown(config: MultiStudyConfig, table: pd.DataFrame, info: ModelInfo) -> str:
     cols = ["run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "trace", "lambda_min",
             "tracking_rmse", "outputs_within_limits", "solver_failures"]
     lines = [f"# {config.study}", "", config.description.strip(), "",
              f"Relative FIM of ({', '.join(config.params)}), noise one output-scale unit per output, "
-             f"{int(table['n_steps'].iloc[0])} samples of {config.dt:g} s; tracking RMSE per output in model units.",
+             f"{int(table['n_steps'].iloc[0])} samples of {config.dt:g} s; tracking RMSE per output in "
+             f"{', '.join(info.output_units) or 'output-scale units'}.",
              "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for _, r in table.iterrows():
         cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
