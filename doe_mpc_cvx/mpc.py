@@ -272,13 +272,11 @@ class DoeMpc:
         scale = np.tile(1.0 / self.y_scale, n)[:, None]
         phi_r, f_r = pred.Phi[pred.rows(0)] * scale, pred.F[pred.rows(0)] * scale
         info = np.concatenate([pred.rows(1 + i).reshape(n, p) for i in range(n_p)], axis=1).ravel()
-        # relative (theta_i) and whitened (S^-1 per output) sensitivities, shaped (N, P, p, .)
-        rel = disc.theta[None, :, None]
-
+        # relative (theta_i) and whitened (S^-1 per output) sensitivities, shaped (N, P, p, ..)
         def rows(mat: np.ndarray) -> np.ndarray:
             blocks = mat[info].reshape(n, n_p, p, *mat.shape[1:])
-            return np.einsum("ab,kib...->kia...", self._whiten, blocks) * rel.reshape(1, n_p, 1, *([1] * (
-                mat.ndim - 1)))
+            theta = disc.theta.reshape(1, n_p, 1, *([1] * (mat.ndim - 1)))
+            return np.einsum("ab,kib...->kia...", self._whiten, blocks) * theta
 
         self._rows = _Rows(Phi_R=phi_r, F_R=f_r, Phi_Z=rows(pred.Phi), F_Z=rows(pred.F), off_Z=rows(pred.offset),
                            tracking=self.q_R * phi_r.T @ phi_r)
