@@ -343,7 +343,8 @@ def _submodel(model: type[BaseModel], loc: Sequence[Any]) -> type[BaseModel] | N
     return model
 
 
-def _one_line(path: Path, where: str, error: ValidationError, root: type[BaseModel]) -> ConfigError:
+def one_line_error(path: Path, where: str, error: ValidationError, root: type[BaseModel]) -> ConfigError:
+    """One line naming the file, the key path, the value and what is allowed, for a pydantic error."""
     first = error.errors()[0]
     parts = [p for p in first["loc"] if not str(p).startswith("function-")]
     key = ".".join(str(p) for p in (where, *parts) if p != "")
@@ -389,7 +390,7 @@ def _validate_run(tree: dict[str, Any], path: Path, where: str) -> RunConfig:
     try:
         return RunConfig.model_validate(tree, context={"base_dir": path.parent})
     except ValidationError as exc:
-        raise _one_line(path, where, exc, RunConfig) from None
+        raise one_line_error(path, where, exc, RunConfig) from None
 
 
 def _sweep_grid(raw: Any, path: Path) -> dict[str, list[Any]]:
@@ -450,4 +451,4 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
             source=path,
         )
     except ValidationError as exc:
-        raise _one_line(path, "", exc, StudyConfig) from None
+        raise one_line_error(path, "", exc, StudyConfig) from None

@@ -13,6 +13,7 @@ from typing import Any
 
 from .config import read_yaml, study_from_dict
 from .errors import ConfigError
+from .multistudy import parse_multi_study, run_multi_study
 from .runner import RunOptions, StudyReport, check_study, run_study
 
 
@@ -29,7 +30,14 @@ class StudyKind:
     run: Callable[[Any, RunOptions], StudyReport]
 
 
-STUDY_KINDS: dict[str, StudyKind] = {"doe": StudyKind(study_from_dict, check_study, run_study)}
+def _no_check(_: Any) -> list[str]:
+    return []
+
+
+STUDY_KINDS: dict[str, StudyKind] = {
+    "doe": StudyKind(study_from_dict, check_study, run_study),
+    "multi": StudyKind(parse_multi_study, _no_check, run_multi_study),
+}
 
 
 def register(name: str, kind: StudyKind) -> None:
