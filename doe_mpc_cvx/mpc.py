@@ -185,9 +185,10 @@ class DoeMpc:
         multiple of ``r_min`` (:class:`RMinFactor`) or a number that must exceed
         ``r_min = max(0, -lambda_min(Phi' Q Phi))``. ``"spectral"``: the smallest ``R >= 0`` with the same margin
         in every direction, ``R = sum over the concave eigendirections v_i of Phi' Q Phi of
-        (R_AUTO_FACTOR - 1) |lambda_i| v_i v_i'`` added to them, plus the floor: a scalar ``r`` set by the most
-        concave direction (one parameter's) over-damps every other (another parameter's); ``ctrl.r`` then reports
-        the largest eigenvalue of ``R``. With a changing ``W`` a number is a floor: at a step where it does not exceed ``r_min`` the automatic value is used (reported in the step).
+        R_AUTO_FACTOR |lambda_i| v_i v_i'`` plus the floor: a scalar ``r`` set by the most concave direction (one
+        parameter's) over-damps every other (another parameter's); ``ctrl.r`` then reports the largest eigenvalue
+        of ``R``. With a changing ``W`` a number is a floor: at a step where it does not exceed ``r_min`` the
+        automatic value is used (reported in the step).
     horizon
         Prediction and control horizon N (paper: 50).
     sigma
