@@ -63,8 +63,9 @@ class Checked:
     def __getattr__(self, name: str) -> object:
         return getattr(self.fast, name)
 
-    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
-        step = self.fast.solve(state, u_prev, y_ref)
+    def solve(self, state: np.ndarray, u_prev: np.ndarray, y_ref: np.ndarray, information: np.ndarray | None = None,
+              plan: np.ndarray | None = None) -> dmc.MpcStep:
+        step = self.fast.solve(state, u_prev, y_ref, information, plan)
         assert step.ok, step.status
         if self.calls % CHECK_STRIDE == 0:
             plan = reference_plan(self.fast)
