@@ -190,6 +190,12 @@ class CathodeModel:
         return 1.0 / (self.c * self.g)
 
     # --- the cathode as one instance of the general grey-box API -------------------------------------------
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle the fields only: the cached :attr:`greybox` holds local functions (process pools, caches)."""
+        state = dict(self.__dict__)
+        state.pop("greybox", None)
+        return state
+
     @cached_property
     def greybox(self) -> GreyBoxModel:
         """The cathode as a :class:`~doe_mpc_cvx.greybox.GreyBoxModel` in ``theta = (c, V)``, with the analytic

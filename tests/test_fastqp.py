@@ -88,8 +88,10 @@ def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, param, q_I, dis
 
 
 def test_both_backends_give_the_same_experiment_on_a_well_conditioned_study(model):
-    """End to end with cvxpy's default tolerances: the V study (q_I = 1e4) over 300 samples, same currents."""
-    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b), n_steps=300)
+    """End to end with cvxpy's default tolerances: the V study (q_I = 1e4, r = 1.01 r_min, so that the Hessian is
+    well conditioned) over 300 samples, same currents."""
+    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, r=dmc.RMinFactor(1.01), backend=b),
+                                n_steps=300)
             for b in ("cvxpy", "daqp")]
     np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-5)
     assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-7)
@@ -157,7 +159,7 @@ def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
 def test_infinite_data_gives_a_failed_solve(model):
     ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp")
     ctrl.g.value = np.full(10, np.inf)
-    ctrl.u_prev.value, ctrl.y_free.value = 50.0, np.zeros(10)
+    ctrl.u_prev.value, ctrl.y_free.value = np.array([50.0]), np.zeros(10)
     solution = ctrl._fast.solve()
     assert not solution.ok and solution.status.startswith("invalid_data")
 
