@@ -8,6 +8,7 @@ from a copy of its own model driven by the current actually applied. The stack c
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -17,7 +18,7 @@ import pandas as pd
 from .errors import SignalError
 from .models import LinearGreyBoxModel
 from .mpc import DoeMpc, Limits
-from .sensitivity import discretise
+from .sensitivity import DiscreteSensitivityModel, discretise
 from .signals import polarization_curve
 
 if TYPE_CHECKING:
@@ -132,6 +133,19 @@ class ClosedLoopResult:
         return plot_closed_loop(self, benchmark_u=benchmark_u)
 
 
+def _replay_sensitivity(sens: DiscreteSensitivityModel, u_applied: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Deviation state ``x_k`` and sensitivity states ``xi_k``, ``xi_{k-1}`` after the applied inputs (eqs. 7a, 7c)."""
+    xm = np.zeros(sens.n_states)
+    xi = np.zeros((1, sens.n_states))
+    xi_prev = xi.copy()
+    for u_k in u_applied:
+        u_dev = np.atleast_1d(u_k) - sens.u0
+        xi_prev = xi
+        xi = sens.Ad_th @ xm + xi @ sens.Ad.T + sens.Bd_th @ u_dev
+        xm = sens.Ad @ xm + sens.Bd @ u_dev
+    return xm, xi, xi_prev
+
+
 def benchmark_reference(model: LinearGreyBoxModel, dt: float) -> np.ndarray:
     """Default reference: the pressure response of the polarization-curve benchmark (DESIGN.md section 6)."""
     return output_response(model, polarization_curve(model, dt=dt), dt)
@@ -144,6 +158,7 @@ def run_closed_loop(
     reference: np.ndarray | None = None,
     n_steps: int | None = None,
     plant: LinearGreyBoxModel | None = None,
+    retune: Callable[[int, np.ndarray, np.ndarray], DoeMpc | None] | None = None,
 ) -> ClosedLoopResult:
     """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
 
@@ -162,6 +177,10 @@ def run_closed_loop(
         Experiment length; default: the reference's length (1560 samples for the benchmark).
     plant
         The true plant; default ``model`` (no mismatch).
+    retune
+        Optional hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``; if it returns a controller
+        (same parameter and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over and its
+        sensitivity-model copy is replayed over the current applied so far (adaptive design).
     """
     dt = controller.dt
     plant = plant or model
@@ -199,6 +218,12 @@ def run_closed_loop(
     times = np.empty(n)
     status: list[str] = []
     for k in range(n):
+        new = retune(k, u_app[:k], y[:k]) if retune is not None else None
+        if new is not None:
+            if new.param != controller.param or new.horizon != horizon:
+                raise SignalError("retune must return a controller for the same parameter and horizon")
+            controller, sens = new, new.disc
+            xm, xi, xi_prev = _replay_sensitivity(sens, u_app[:k])
         psi_dev = sens.C_th[0] @ xm + xi[0] @ sens.C.T
         state = controller.augmented.state(x - x_prev, xi - xi_prev, y_meas - sens.y0, psi_dev)
         step = controller.solve(state, u_cmd_prev, ref[k : k + horizon])

@@ -1,0 +1,295 @@
+"""The information ceiling: how much Fisher information any admissible experiment of a given length can carry.
+
+Setting
+-------
+An experiment is an absolute current ``u = (u_0 .. u_{N-1})`` from the steady operating point ``u0`` in the
+admissible polytope (the bench limits of eq. 23)
+
+    P = { u : u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= r  (k = 0 .. N-1, u_{-1} = u0) },   r = du_dt_max dt.
+
+For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.responses`):
+
+    psi_k(u) = psi0 + sum_{i=0}^{k-1} g_i (u_{k-1-i} - u0),         k = 1 .. N,                      (C1)
+
+with ``g_i`` the sensitivity impulse response. The Fisher information ``FI(u) = sum_k psi_k(u)^2 / sigma^2``
+(eq. 5) is a convex quadratic, so its maximum over ``P`` is attained at a vertex; maximising a convex function over
+a polytope is NP-hard in general, hence an upper bound and an achievable design.
+
+Upper bound (the ceiling)
+-------------------------
+Maximising each term separately can only help: ``max_P FI <= sum_k max_P psi_k^2 / sigma^2``, and since ``psi_k``
+is affine, ``max_P psi_k^2 = max(M_k^2, m_k^2)`` with ``M_k = max_P psi_k`` and ``m_k = min_P psi_k`` (the square
+of an affine function on an interval peaks at an end). So the ceiling is
+
+    FI_ceil = sum_k max(M_k^2, m_k^2) / sigma^2,                                                         (C2)
+
+two linear programs per sample. They are made cheap by two exact structural facts:
+
+* *Window with a rigorous tail.* ``g_i`` decays geometrically (the plant is stable), so split (C1) at a window
+  ``W``: the last ``W`` inputs enter the LP, and the older ones contribute at most
+  ``tau_k = sum_{i=W}^{k-1} |g_i| max(u_max - u0, u0 - u_min)`` in magnitude. ``M_k`` is bounded by the window LP's
+  maximum plus ``tau_k`` (``m_k`` by its minimum minus ``tau_k``), so (C2) stays a valid upper bound for any ``W``;
+  ``W`` is chosen so that ``tau`` is below ``1e-9`` of the total (the bound is then tight to that accuracy).
+* *Projection of a chain.* The constraints of ``P`` only couple consecutive samples, so the projection of ``P`` on
+  the window ``(u_s .. u_{k-1})`` is the window's own chain constraints plus ``u_s`` in its reachable interval
+  ``[max(u_min, u0 - r (s+1)), min(u_max, u0 + r (s+1))]``. The window LP is therefore exact, it only depends on
+  the window length and that interval, and once the interval covers ``[u_min, u_max]`` every later sample has the
+  same LP: about ``W + (u_max - u_min) / r`` distinct LPs of ``W`` variables, solved by HiGHS.
+
+If ``g`` has one sign (the nozzle coefficient ``c`` of the cathode: more current, more pressure, more information),
+the componentwise largest admissible input (a ramp at the rate limit to ``u_max``) maximises every ``psi_k`` at
+once, and the smallest one minimises every ``psi_k``; the bound is then attained whenever one side gives the larger
+square at every sample, and the best design below meets it.
+
+Lower bound (the best design found)
+-----------------------------------
+Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (one LP of
+``N`` variables, ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j) + grad'(u^{j+1} - u^j)
+>= FI(u^j)``, so the information never decreases; iterations stop when it stalls. Run from several starts (the
+benchmark, designed experiments, ramps to either limit, random admissible inputs), the best result is an
+admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse
+
+from .errors import SignalError
+from .excitation import limit_violation
+from .models import LinearGreyBoxModel
+from .mpc import Limits
+from .responses import impulse_responses
+from .sensitivity import DEFAULT_DT, discretise
+
+#: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
+WINDOW_TAIL_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class SensitivityAffine:
+    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), over ``len(g)`` samples."""
+
+    param: str
+    g: np.ndarray
+    psi0: float
+    u0: float
+
+    @classmethod
+    def from_model(cls, model: LinearGreyBoxModel, param: str, n: int, dt: float = DEFAULT_DT) -> SensitivityAffine:
+        resp = impulse_responses(discretise(model, param, dt), n)
+        if resp.h_psi.shape[2:] != (1, 1):
+            raise SignalError("the information ceiling handles one input and one output")
+        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]))
+
+    def psi(self, u: np.ndarray) -> np.ndarray:
+        """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g))."""
+        u = np.asarray(u, dtype=float).ravel()
+        return self.psi0 + np.convolve(self.g[: u.size], u - self.u0)[: u.size]
+
+    def gradient(self, u: np.ndarray, sigma: float) -> np.ndarray:
+        """``d FI / du = 2 G' psi / sigma^2`` (``G`` the lower-triangular Toeplitz matrix of ``g``)."""
+        p = self.psi(u)
+        return 2.0 * np.convolve(p[::-1], self.g[: p.size])[: p.size][::-1] / sigma**2
+
+
+@dataclass(frozen=True)
+class InformationCeiling:
+    """Ceiling (C2) and best design found for one parameter over ``n_steps`` samples (module docstring).
+
+    Attributes
+    ----------
+    psi_max, psi_min
+        Upper bound on ``max_P psi_k`` and lower bound on ``min_P psi_k`` per sample (tail included).
+    ceiling
+        ``sum_k max(psi_max^2, psi_min^2) / sigma^2``: no admissible experiment has more information.
+    best_u, best
+        The best admissible design found by successive linearisation and its information (a lower bound on the
+        true maximum).
+    window
+        Number of recent inputs in the per-sample LPs; older ones enter through the tail bound.
+    """
+
+    param: str
+    sigma: float
+    psi_max: np.ndarray
+    psi_min: np.ndarray
+    ceiling: float
+    best_u: np.ndarray
+    best: float
+    window: int
+    n_lps: int
+
+    @property
+    def per_sample(self) -> np.ndarray:
+        """Per-sample bound ``max(psi_max^2, psi_min^2) / sigma^2`` on each term of the information."""
+        return np.maximum(self.psi_max**2, self.psi_min**2) / self.sigma**2
+
+    @property
+    def gap(self) -> float:
+        """``best / ceiling``: 1 means the ceiling is attained (the bound is exact)."""
+        return self.best / self.ceiling
+
+
+def _chain_constraints(n: int, rate: float) -> tuple[scipy.sparse.csr_array, np.ndarray]:
+    """``|v_t - v_{t-1}| <= rate`` for ``t = 1 .. n-1`` as ``A v <= b``."""
+    if n == 1:
+        return scipy.sparse.csr_array((0, 1)), np.zeros(0)
+    diff = scipy.sparse.diags_array([-np.ones(n - 1), np.ones(n - 1)], offsets=[0, 1], shape=(n - 1, n))
+    return scipy.sparse.vstack([diff, -diff]).tocsr(), np.full(2 * (n - 1), rate)
+
+
+def chain_lp(w: np.ndarray, first: tuple[float, float], limits: Limits, dt: float) -> tuple[float, np.ndarray]:
+    """``max w' v`` over ``v_0 in first``, ``u_min <= v_t <= u_max``, ``|v_t - v_{t-1}| <= du_dt_max dt``."""
+    n = w.size
+    a_ub, b_ub = _chain_constraints(n, limits.du_dt_max * dt)
+    bounds = np.tile([limits.u_min, limits.u_max], (n, 1))
+    bounds[0] = first
+    x = _lp_argmax(w, a_ub, b_ub, bounds)
+    return float(w @ x), x
+
+
+def _lp_argmax(w: np.ndarray, a_ub: scipy.sparse.csr_array, b_ub: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """A vertex maximising ``w' v`` s.t. ``A v <= b`` and the bounds; ``w`` is normalised for HiGHS's tolerances."""
+    scale = np.abs(w).max()
+    if scale == 0:
+        return bounds[:, 0].copy()
+    sol = scipy.optimize.linprog(-w / scale, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    if sol.status != 0:
+        raise SignalError(f"linear program over the admissible inputs failed: {sol.message}")
+    return np.clip(sol.x, bounds[:, 0], bounds[:, 1])
+
+
+def reachable(steps: int, u_start: float, limits: Limits, dt: float) -> tuple[float, float]:
+    """Interval of currents reachable ``steps`` samples after ``u_start`` within the limits."""
+    span = limits.du_dt_max * dt * steps
+    return max(limits.u_min, u_start - span), min(limits.u_max, u_start + span)
+
+
+def _auto_window(g: np.ndarray) -> int:
+    tail = np.cumsum(np.abs(g)[::-1])[::-1]  # tail[i] = sum_{j >= i} |g_j|
+    small = np.flatnonzero(tail <= WINDOW_TAIL_TOL * tail[0])
+    return int(small[0]) if small.size else g.size
+
+
+def sensitivity_bounds(
+    affine: SensitivityAffine, limits: Limits, window: int | None = None, dt: float = DEFAULT_DT
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed chain LPs (module docstring).
+
+    Returns the two bounds (N,), the window used and the number of LPs solved.
+    """
+    g, u0 = affine.g, affine.u0
+    n = g.size
+    w_len = min(n, window or _auto_window(g))
+    if w_len < 1:
+        raise SignalError(f"window = {window} must be at least 1 sample")
+    spread = max(limits.u_max - u0, u0 - limits.u_min)
+    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
+    cache: dict[tuple[int, float, float], tuple[float, float]] = {}
+    psi_max = np.empty(n)
+    psi_min = np.empty(n)
+    for s in range(n):  # sample s + 1 depends on u_0 .. u_s
+        width = min(s + 1, w_len)
+        start = s - width + 1
+        first = reachable(start + 1, u0, limits, dt)
+        key = (width, *first)
+        if key not in cache:
+            w = g[:width][::-1]  # v_t = u_{start + t} has weight g_{width - 1 - t}
+            hi, _ = chain_lp(w, first, limits, dt)
+            lo, _ = chain_lp(-w, first, limits, dt)
+            cache[key] = (hi, -lo)
+        hi, lo = cache[key]
+        offset = affine.psi0 - u0 * g[:width].sum()
+        tail = spread * (abs_cum[s + 1] - abs_cum[width])
+        psi_max[s] = offset + hi + tail
+        psi_min[s] = offset + lo - tail
+    return psi_max, psi_min, w_len, 2 * len(cache)
+
+
+def best_design(
+    affine: SensitivityAffine,
+    limits: Limits,
+    starts: Sequence[np.ndarray],
+    sigma: float = 1.0,
+    max_iter: int = 100,
+    dt: float = DEFAULT_DT,
+) -> tuple[np.ndarray, float]:
+    """Successive linearisation from each admissible start (module docstring); the best design and its FI."""
+    n = affine.g.size
+    a_ub, b_ub = _chain_constraints(n, limits.du_dt_max * dt)
+    bounds = np.tile([limits.u_min, limits.u_max], (n, 1))
+    bounds[0] = reachable(1, affine.u0, limits, dt)
+    best_u, best = np.empty(0), -np.inf
+    for start in starts:
+        u = np.asarray(start, dtype=float).ravel()
+        if u.size != n or limit_violation(u, affine.u0, limits, dt) > 1e-9:
+            raise SignalError(f"start of {u.size} samples is not an admissible experiment of {n} samples")
+        fi = float(np.sum(affine.psi(u) ** 2)) / sigma**2
+        for _ in range(max_iter):
+            candidate = _lp_argmax(affine.gradient(u, sigma), a_ub, b_ub, bounds)
+            fi_new = float(np.sum(affine.psi(candidate) ** 2)) / sigma**2
+            if fi_new <= fi * (1.0 + 1e-10):
+                break
+            u, fi = candidate, fi_new
+        if fi > best:
+            best_u, best = u, fi
+    return best_u, best
+
+
+def information_ceiling(
+    model: LinearGreyBoxModel,
+    param: str,
+    n_steps: int,
+    limits: Limits | None = None,
+    sigma: float = 1.0,
+    starts: Sequence[np.ndarray] = (),
+    n_random_starts: int = 2,
+    seed: int = 0,
+    window: int | None = None,
+    dt: float = DEFAULT_DT,
+) -> InformationCeiling:
+    """Ceiling (C2) and best design found for ``param`` over ``n_steps`` samples within ``limits``.
+
+    Parameters
+    ----------
+    model
+        The plant at the parameter values where the information is evaluated.
+    starts
+        Extra admissible starting designs for the successive linearisation (for instance the benchmark and the
+        DOE MPC's experiment); ramps to either current limit and ``n_random_starts`` random admissible inputs
+        (seeded) are always tried.
+    window
+        Inputs per LP (default: automatic, tail below :data:`WINDOW_TAIL_TOL`); any value gives a valid bound.
+    """
+    lim = limits or Limits()
+    affine = SensitivityAffine.from_model(model, param, n_steps, dt)
+    psi_max, psi_min, w_len, n_lps = sensitivity_bounds(affine, lim, window, dt)
+    rng = np.random.default_rng(seed)
+    r = lim.du_dt_max * dt
+    ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max),
+             np.clip(affine.u0 - r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max)]
+    randoms = [random_admissible(rng, n_steps, affine.u0, lim, dt) for _ in range(n_random_starts)]
+    best_u, best = best_design(affine, lim, [*starts, *ramps, *randoms], sigma, dt=dt)
+    ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
+    return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_lps)
+
+
+def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits,
+                      dt: float = DEFAULT_DT) -> np.ndarray:
+    """A random admissible input: increments uniform in ``[-r, r]``, clipped to the current limits.
+
+    Clipping ``u_{k-1} + du`` to ``[u_min, u_max]`` moves it towards ``u_{k-1}``, which lies inside, so the rate
+    limit still holds.
+    """
+    r = limits.du_dt_max * dt
+    out = np.empty(n)
+    previous = u_start
+    for k, du in enumerate(rng.uniform(-r, r, n)):
+        previous = min(max(previous + du, limits.u_min), limits.u_max)
+        out[k] = previous
+    return out

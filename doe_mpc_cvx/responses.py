@@ -1,0 +1,106 @@
+"""Convolution form of the output and sensitivity model: ``y = y0 + h * u~`` and ``psi = psi0 + g * u~``.
+
+For fixed parameters the sensitivity model of eqs. (7a)-(7d) is a linear time-invariant system in the input
+deviation ``u~_k = u_k - u0`` with state ``z = [x, xi_1, .., xi_P]``:
+
+    z+ = A_z z + B_z u~,   A_z = [[Ad, 0], [Ad_th_i, Ad]],   B_z = [Bd; Bd_th_i]            (eqs. 7a, 7c)
+    [y~; psi_i - psi0_i] = C_z z,   C_z = [[C, 0], [C_th_i, C]]                              (eqs. 7b, 7d)
+
+so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j} u~_j`` with Markov parameters
+``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence. This module computes the
+Markov parameters (powers of ``A_z`` by doubling, a few batched products instead of one Python step per sample)
+and the responses by direct convolution. It gives the same numbers as
+:meth:`~doe_mpc_cvx.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) about ten times
+faster, which is what the Monte Carlo identification (:mod:`doe_mpc_cvx.identify`) needs, and the affine
+structure ``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.ceiling`) is built on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .sensitivity import DiscreteSensitivityModel, as_input_matrix
+
+
+@dataclass(frozen=True)
+class ImpulseResponses:
+    """Markov parameters of outputs and sensitivities over ``n`` samples.
+
+    Attributes
+    ----------
+    h_y
+        ``dy_{k}/du_{k-1-i}`` for ``i = 0 .. n-1``, shape (n, p, m).
+    h_psi
+        ``dpsi_{k}/du_{k-1-i}``, shape (n, P, p, m): the sensitivity impulse response ``g`` of each parameter.
+    y0, psi0, u0
+        Operating point: outputs (p,), sensitivities (P, p) and inputs (m,).
+    """
+
+    h_y: np.ndarray
+    h_psi: np.ndarray
+    y0: np.ndarray
+    psi0: np.ndarray
+    u0: np.ndarray
+
+    @property
+    def n_samples(self) -> int:
+        return self.h_y.shape[0]
+
+    def respond(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (N, p) and sensitivities (N, P, p) for absolute inputs ``u_0 .. u_{N-1}``, ``N <= n``.
+
+        Same convention as :meth:`DiscreteSensitivityModel.simulate`: sample ``k`` follows ``u_{k-1}``.
+        """
+        n_in = self.h_y.shape[2]
+        u_dev = as_input_matrix(u, n_in) - self.u0
+        n = u_dev.shape[0]
+        if n > self.n_samples:
+            raise ValueError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
+        y = np.tile(self.y0, (n, 1))
+        psi = np.tile(self.psi0, (n, 1, 1))
+        for j in range(n_in):
+            for o in range(y.shape[1]):
+                y[:, o] += np.convolve(self.h_y[:n, o, j], u_dev[:, j])[:n]
+                for i in range(psi.shape[1]):
+                    psi[:, i, o] += np.convolve(self.h_psi[:n, i, o, j], u_dev[:, j])[:n]
+        return y, psi
+
+
+def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponses:
+    """Markov parameters ``H_i = C_z A_z^i B_z``, ``i = 0 .. n-1``, of the sensitivity model (module docstring).
+
+    Powers of ``A_z`` are built by doubling: ``A_z^(j + 2^l) = A_z^j A_z^(2^l)`` for all ``j < 2^l`` at once.
+    """
+    if n < 1:
+        raise ValueError(f"number of samples n = {n} must be at least 1")
+    ns, m, p, n_par = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
+    nz = ns * (1 + n_par)
+    a = np.zeros((nz, nz))
+    b = np.zeros((nz, m))
+    c = np.zeros((p * (1 + n_par), nz))
+    a[:ns, :ns] = disc.Ad
+    b[:ns] = disc.Bd
+    c[:p, :ns] = disc.C
+    for i in range(n_par):
+        rows = slice(ns * (1 + i), ns * (2 + i))
+        a[rows, :ns] = disc.Ad_th[i]
+        a[rows, rows] = disc.Ad
+        b[rows] = disc.Bd_th[i]
+        out = slice(p * (1 + i), p * (2 + i))
+        c[out, :ns] = disc.C_th[i]
+        c[out, rows] = disc.C
+    powers = np.eye(nz)[None]
+    step = a
+    while powers.shape[0] < n:
+        powers = np.concatenate([powers, powers @ step])
+        step = step @ step
+    markov = c @ powers[:n] @ b  # (n, p (1 + P), m)
+    return ImpulseResponses(
+        h_y=markov[:, :p],
+        h_psi=markov[:, p:].reshape(n, n_par, p, m),
+        y0=np.asarray(disc.y0, dtype=float),
+        psi0=np.asarray(disc.psi0, dtype=float).reshape(n_par, p),
+        u0=np.asarray(disc.u0, dtype=float),
+    )
