@@ -24,9 +24,16 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from .config import load_study
     from .runner import run_study
+    from .validation import declares_validation, load_validation_config, run_validation_study
 
     try:
-        studies = [load_study(path) for path in args.configs]  # validate every file before running any
+        validations = [path for path in args.configs if declares_validation(path)]  # kind: validation
+        for path in validations:
+            load_validation_config(path)
+        # validate every file before running any
+        studies = [load_study(path) for path in args.configs if path not in validations]
+        for path in validations:
+            print(f"{path}: results in {run_validation_study(path, args.out)}/ (summary.csv, summary.md, figures)")
         for study in studies:
             folder = run_study(study, args.out, progress=not args.quiet)
             print(f"{study.study}: results in {folder}/ (summary.csv, summary.md, figures)")

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ import scipy.optimize
 
 from .errors import SignalError
 from .models import LinearGreyBoxModel
+from .outputs import atomic_write
 from .responses import impulse_responses
 from .sensitivity import DEFAULT_DT, discretise, fisher_information
 
@@ -246,14 +246,9 @@ def _cached_chunk(chunk: _Chunk, cache_dir: Path | None) -> np.ndarray | None:
 
 
 def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> None:
-    if cache_dir is None:
-        return
-    folder = cache_dir / _chunk_key(chunk)
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-    with os.fdopen(fd, "wb") as handle:
-        np.save(handle, values)
-    os.replace(tmp, folder / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy")
+    if cache_dir is not None:
+        path = cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
+        atomic_write(path, lambda tmp: np.save(tmp, values))
 
 
 def monte_carlo(

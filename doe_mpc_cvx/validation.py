@@ -1,0 +1,572 @@
+"""The validation study: do designed experiments really identify better, against classic signals and the ceiling?
+
+For every experiment (the polarization-curve benchmark, DOE MPC designs, classic excitations of
+:mod:`doe_mpc_cvx.excitation`) of the benchmark's length and within the same limits, the study reports
+
+* the Fisher information of each parameter (eq. 5) with the pressure-noise ``sigma`` and the D-criterion
+  ``log det FIM``, the gain over the benchmark on the same plant, and *achieved / ceiling*: the information as a
+  fraction of the information ceiling of :mod:`doe_mpc_cvx.ceiling` (no admissible experiment can exceed 1);
+* the identification check of :mod:`doe_mpc_cvx.identify`: ``M`` noisy repetitions identified by output-error
+  least squares, empirical standard deviation and bias next to the Cramer-Rao bound, and the ratio of each
+  design's empirical spread to the benchmark's next to the factor its information predicts;
+* tracking (RMSE of the plant's pressure against the benchmark's pressure response on the same plant, kPa) and
+  the limits (largest amplitude or rate violation, pressure range);
+* plant-model mismatch: a DOE design built on the nominal guess run on a plant whose parameters differ, next to
+  the oracle design (controller built on the true plant) and an adaptive design that re-estimates ``(c, V)`` from
+  the noisy data every ``update_every_s`` and rebuilds its controller (:func:`run_adaptive`).
+
+Experiments are undisturbed (the input disturbance of the paper study is not admissible: it is an unrate-limited
+step), so every applied current lies in the admissible polytope and the ceiling applies. The DOE closed loop runs
+on noise-free measurements; the Monte Carlo adds noise to the pressure of the resulting fixed experiment.
+
+Entry points: :func:`load_validation_config` and :func:`run_validation_study` (``kind: validation`` YAML files).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+import numpy as np
+import pandas as pd
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+
+from .ceiling import InformationCeiling, information_ceiling
+from .config import BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig
+from .errors import ConfigError
+from .excitation import aprbs, chirp, limit_violation, multisine, prbs
+from .identify import MonteCarloResult, fit_output_error, monte_carlo, plot_estimates, realisation_rng
+from .models import CathodeModel
+from .mpc import DoeMpc, Limits
+from .outputs import atomic_write, save_figure
+from .sensitivity import DEFAULT_DT, fisher_information
+from .signals import polarization_curve
+from .simulate import ClosedLoopResult, output_response, run_closed_loop
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+PARAMS = ("c", "V")
+
+
+# --- schema ----------------------------------------------------------------------------------------------------
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PolarizationDesign(_Strict):
+    """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
+
+    signal: Literal["polarization"]
+    name: str = "polarization"
+
+
+class DoeDesign(_Strict):
+    """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
+
+    signal: Literal["doe"]
+    name: str
+    param: Literal["c", "V"]
+    q_I: float = Field(ge=0.0)
+
+
+class PrbsDesign(_Strict):
+    signal: Literal["prbs"]
+    name: str = "prbs"
+    low: float = Field(100.0, ge=0.0)
+    high: PositiveFloat = 300.0
+    bit_s: PositiveFloat = 4.0
+    seed: int = 1
+
+
+class AprbsDesign(_Strict):
+    signal: Literal["aprbs"]
+    name: str = "aprbs"
+    low: float = Field(50.0, ge=0.0)
+    high: PositiveFloat = 350.0
+    min_hold_s: PositiveFloat = 2.0
+    max_hold_s: PositiveFloat = 10.0
+    seed: int = 2
+
+
+class MultisineDesign(_Strict):
+    signal: Literal["multisine"]
+    name: str = "multisine"
+    low: float = Field(50.0, ge=0.0)
+    high: PositiveFloat = 350.0
+    f_min_hz: PositiveFloat = 0.01
+    f_max_hz: PositiveFloat = 0.1
+    n_tones: PositiveInt = 10
+
+
+class ChirpDesign(_Strict):
+    signal: Literal["chirp"]
+    name: str = "chirp"
+    low: float = Field(50.0, ge=0.0)
+    high: PositiveFloat = 350.0
+    f0_hz: PositiveFloat = 0.005
+    f1_hz: PositiveFloat = 0.2
+
+
+Design = Annotated[
+    PolarizationDesign | DoeDesign | PrbsDesign | AprbsDesign | MultisineDesign | ChirpDesign,
+    Field(discriminator="signal"),
+]
+
+
+class MonteCarloConfig(_Strict):
+    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.identify.monte_carlo`)."""
+
+    n_realisations: int = Field(200, ge=2)
+    seed: int = 20230707
+    guess_spread: float = Field(0.3, ge=0.0, lt=1.0)
+    chunk_size: PositiveInt = 25
+    workers: PositiveInt | None = None
+
+
+class MismatchCase(_Strict):
+    """A DOE design of ``designs`` (by name) run on a plant whose parameters differ from the guess."""
+
+    design: str
+    plant: PlantConfig
+
+
+class MismatchConfig(_Strict):
+    """Mismatch cases and the adaptive design's re-estimation period."""
+
+    cases: tuple[MismatchCase, ...] = ()
+    adaptive: bool = True
+    update_every_s: PositiveFloat = 10.0
+
+
+class CeilingConfig(_Strict):
+    """Random admissible starts of the offline best design (:func:`doe_mpc_cvx.ceiling.information_ceiling`)."""
+
+    n_random_starts: int = Field(2, ge=0)
+    seed: int = 0
+
+
+class ValidationConfig(_Strict):
+    """A validation study file (``kind: validation``)."""
+
+    kind: Literal["validation"]
+    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    description: str = ""
+    model: ModelConfig = ModelConfig()
+    benchmark: BenchmarkConfig = BenchmarkConfig()
+    limits: LimitsConfig = LimitsConfig()
+    controller: ControllerConfig = ControllerConfig()
+    sigma: PositiveFloat = 100.0
+    monte_carlo: MonteCarloConfig = MonteCarloConfig()
+    designs: tuple[Design, ...]
+    mismatch: MismatchConfig = MismatchConfig()
+    ceiling: CeilingConfig = CeilingConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ValidationConfig:
+        names = [d.name for d in self.designs]
+        duplicate = next((n for n in names if names.count(n) > 1), None)
+        if duplicate is not None:
+            raise ValueError(f"design name {duplicate!r} is used twice; names must be unique")
+        if not any(isinstance(d, PolarizationDesign) for d in self.designs):
+            raise ValueError("designs must include the benchmark ({signal: polarization}) to compare with")
+        doe = {d.name for d in self.designs if isinstance(d, DoeDesign)}
+        for case in self.mismatch.cases:
+            if case.design not in doe:
+                raise ValueError(f"mismatch case design {case.design!r} is not a doe design; these are: {sorted(doe)}")
+        return self
+
+
+def declares_validation(path: Path) -> bool:
+    """True if ``path`` is a YAML mapping whose top-level ``kind`` is ``validation`` (False on any read error)."""
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(raw, dict) and raw.get("kind") == "validation"
+
+
+def load_validation_config(path: Path) -> ValidationConfig:
+    """Read and validate a validation study file; raise :class:`ConfigError` with one line naming what to change."""
+    path = Path(path)
+    try:
+        raw: Any = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file; give the path of a validation study YAML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}: YAML syntax error{where}: {getattr(exc, 'problem', None) or exc}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
+    try:
+        return ValidationConfig.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        key = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        value = first.get("input")
+        shown = "" if isinstance(value, dict | list) else f" = {value!r}"
+        raise ConfigError(f"{path}: {key}{shown}: {first['msg'].removeprefix('Value error, ')}") from None
+
+
+# --- adaptive design -------------------------------------------------------------------------------------------
+@dataclass
+class AdaptiveRetuner:
+    """``retune`` hook of :func:`~doe_mpc_cvx.simulate.run_closed_loop` for the adaptive design.
+
+    Every ``every`` samples it fits ``(c, V)`` to the noisy pressure so far (output-error least squares from the
+    current guess) and returns a controller rebuilt on the new estimate. It is stateful: ``model`` is the current
+    guess and ``history`` the estimates ``(k, c, V)``.
+    """
+
+    model: CathodeModel
+    make_controller: Callable[[CathodeModel], DoeMpc]
+    noise: np.ndarray
+    every: int
+    sigma: float
+    history: list[tuple[int, float, float]] = field(default_factory=list)
+
+    def __call__(self, k: int, u: np.ndarray, y: np.ndarray) -> DoeMpc | None:
+        if k == 0 or k % self.every:
+            return None
+        theta0 = [self.model.parameter(p) for p in PARAMS]
+        fit = fit_output_error(self.model, u, y + self.noise[:k], theta0, PARAMS, self.sigma)
+        if not fit.success:
+            return None
+        self.model = self.model.with_parameters(**dict(zip(PARAMS, fit.theta.tolist(), strict=True)))
+        self.history.append((k, *fit.theta.tolist()))
+        return self.make_controller(self.model)
+
+
+@dataclass(frozen=True)
+class AdaptiveResult:
+    """An adaptive closed loop and the parameter estimates ``(k, c, V)`` it switched to."""
+
+    result: ClosedLoopResult
+    history: tuple[tuple[int, float, float], ...]
+
+
+def run_adaptive(
+    model: CathodeModel,
+    plant: CathodeModel,
+    make_controller: Callable[[CathodeModel], DoeMpc],
+    reference: np.ndarray,
+    n_steps: int,
+    sigma: float,
+    update_every_s: float,
+    seed: int,
+) -> AdaptiveResult:
+    """DOE MPC that re-estimates ``(c, V)`` from noisy pressure every ``update_every_s`` and rebuilds itself.
+
+    The controller starts from ``model`` (the guess) and runs on ``plant``; its measurements for control are
+    noise-free as in :func:`run_closed_loop`, while the estimator sees the pressure plus ``N(0, sigma^2)`` noise
+    drawn from ``seed``.
+    """
+    ctrl = make_controller(model)
+    noise = sigma * realisation_rng(seed, 0).standard_normal(n_steps)
+    every = max(1, round(update_every_s / ctrl.dt))
+    retuner = AdaptiveRetuner(model, make_controller, noise, every, sigma)
+    result = run_closed_loop(model, ctrl, None, reference, n_steps, plant, retune=retuner)
+    return AdaptiveResult(result, tuple(retuner.history))
+
+
+# --- the study -------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment of the study: its applied current on a plant, and how it was made."""
+
+    name: str
+    case: str
+    plant: CathodeModel
+    u: np.ndarray
+    adaptive_history: tuple[tuple[int, float, float], ...] = ()
+
+
+class _Study:
+    """Builds, runs and scores the experiments of one :class:`ValidationConfig`."""
+
+    def __init__(self, cfg: ValidationConfig, folder: Path) -> None:
+        self.cfg = cfg
+        self.folder = folder
+        self.cache = folder / "cache"
+        self.model = CathodeModel(**cfg.model.model_dump())
+        self.limits = Limits(**cfg.limits.model_dump())
+        b = cfg.benchmark
+        self.benchmark_u = polarization_curve(self.model, b.high, b.step, b.dwell_s, b.rate_per_s, DEFAULT_DT)
+        self.n = self.benchmark_u.size
+        self.u0 = self.model.u0
+        self.reference = output_response(self.model, self.benchmark_u, DEFAULT_DT)
+
+    # experiments
+    def controller(self, model: CathodeModel, design: DoeDesign) -> DoeMpc:
+        c = self.cfg.controller
+        return DoeMpc(model, param=design.param, q_R=c.q_R, q_I=design.q_I, r=c.r, horizon=c.horizon,
+                      sigma=c.sigma, limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty)
+
+    def _cached_u(self, key: dict[str, Any], compute: Callable[[], np.ndarray]) -> np.ndarray:
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        path = self.cache / "experiments" / f"{digest}.npy"
+        if path.exists():
+            return np.load(path)
+        u = compute()
+        atomic_write(path, lambda tmp: np.save(tmp, u))
+        return u
+
+    def design_u(self, design: Design) -> np.ndarray:
+        n, u0, lim = self.n, self.u0, self.limits
+        if isinstance(design, PolarizationDesign):
+            return self.benchmark_u
+        if isinstance(design, PrbsDesign):
+            return prbs(n, u0, lim, design.low, design.high, design.bit_s, design.seed)
+        if isinstance(design, AprbsDesign):
+            return aprbs(n, u0, lim, design.low, design.high, design.min_hold_s, design.max_hold_s, design.seed)
+        if isinstance(design, MultisineDesign):
+            return multisine(n, u0, lim, design.low, design.high, design.f_min_hz, design.f_max_hz, design.n_tones)
+        if isinstance(design, ChirpDesign):
+            return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz)
+        return self.doe_u(design, self.model)
+
+    def _key(self, design: DoeDesign, plant: CathodeModel, mode: str) -> dict[str, Any]:
+        return {"design": design.model_dump(), "controller": self.cfg.controller.model_dump(), "mode": mode,
+                "model": self.cfg.model.model_dump(), "limits": self.cfg.limits.model_dump(),
+                "benchmark": self.cfg.benchmark.model_dump(), "plant": repr(plant)}
+
+    def doe_u(self, design: DoeDesign, plant: CathodeModel, oracle: bool = False) -> np.ndarray:
+        """Applied current of the DOE MPC on ``plant``; ``oracle`` builds the controller on the plant itself.
+
+        The pressure reference is the same for every variant: the benchmark's response on the nominal guess
+        (the profile the user asked for), so that only the controller's model differs.
+        """
+        guess = plant if oracle else self.model
+
+        def run() -> np.ndarray:
+            ctrl = self.controller(guess, design)
+            return run_closed_loop(guess, ctrl, None, self.reference, self.n, plant).u
+
+        return self._cached_u(self._key(design, plant, "oracle" if oracle else "guess"), run)
+
+    def adaptive(self, design: DoeDesign, plant: CathodeModel) -> Experiment:
+        holder: dict[str, AdaptiveResult] = {}
+        mc = self.cfg.monte_carlo
+
+        def run() -> np.ndarray:
+            holder["r"] = run_adaptive(self.model, plant, lambda m: self.controller(m, design), self.reference, self.n,
+                                       self.cfg.sigma, self.cfg.mismatch.update_every_s, mc.seed + 1)
+            return np.column_stack([holder["r"].result.u, _history_column(holder["r"].history, self.n)])
+
+        key = self._key(design, plant, f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{mc.seed}")
+        stacked = self._cached_u(key, run)
+        return Experiment(f"{design.name} adaptive", _case(plant, self.model), plant, stacked[:, 0],
+                          _history_from_column(stacked[:, 1:]))
+
+    def experiments(self) -> list[Experiment]:
+        out = [Experiment(d.name, "nominal", self.model, self.design_u(d)) for d in self.cfg.designs]
+        doe = {d.name: d for d in self.cfg.designs if isinstance(d, DoeDesign)}
+        for case in self.cfg.mismatch.cases:
+            plant = self.model.with_parameters(**case.plant.model_dump(exclude_none=True))
+            label = _case(plant, self.model)
+            design = doe[case.design]
+            if not any(e.case == label and e.name == "polarization" for e in out):
+                out.append(Experiment("polarization", label, plant, self.benchmark_u))
+            out.append(Experiment(f"{design.name} guess", label, plant, self.doe_u(design, plant)))
+            out.append(Experiment(f"{design.name} oracle", label, plant, self.doe_u(design, plant, oracle=True)))
+            if self.cfg.mismatch.adaptive:
+                out.append(self.adaptive(design, plant))
+        return out
+
+    # scoring
+    def ceilings(self, experiments: list[Experiment]) -> dict[tuple[str, str], InformationCeiling]:
+        out: dict[tuple[str, str], InformationCeiling] = {}
+        for case in dict.fromkeys(e.case for e in experiments):
+            group = [e for e in experiments if e.case == case]
+            starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits) <= 1e-9]
+            for p in PARAMS:
+                out[(case, p)] = information_ceiling(
+                    group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
+                    self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed,
+                )
+        return out
+
+    def identify(self, exp: Experiment) -> MonteCarloResult:
+        mc = self.cfg.monte_carlo
+        return monte_carlo(exp.plant, exp.u, mc.n_realisations, self.cfg.sigma, mc.seed, PARAMS, mc.guess_spread,
+                           mc.chunk_size, mc.workers, self.cache / "monte_carlo")
+
+    def row(self, exp: Experiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
+            bench: MonteCarloResult) -> dict[str, object]:
+        y = output_response(exp.plant, exp.u, DEFAULT_DT)
+        y_bench = output_response(exp.plant, self.benchmark_u, DEFAULT_DT)
+        row: dict[str, object] = {
+            "design": exp.name, "plant": exp.case, "n_steps": exp.u.size,
+            "tracking_rmse_kpa": float(np.sqrt(np.mean((y - y_bench) ** 2)) / 1000.0),
+            "limit_violation_a": limit_violation(exp.u, self.u0, self.limits),
+            "u_min_a": float(exp.u.min()), "u_max_a": float(exp.u.max()),
+            "y_min_kpa": float(y.min() / 1000), "y_max_kpa": float(y.max() / 1000),
+            "log_det_fim": float(np.linalg.slogdet(mc.fim)[1]),
+        }
+        for i, p in enumerate(PARAMS):
+            ceil = ceilings[(exp.case, p)]
+            fi = float(mc.fim[i, i])
+            row |= {
+                f"fisher_{p}": fi,
+                f"fisher_gain_{p}_pct": 100.0 * (fi / bench.fim[i, i] - 1.0),
+                f"ceiling_{p}": ceil.ceiling,
+                f"achieved_over_ceiling_{p}": fi / ceil.ceiling,
+                f"crb_{p}_rel_pct": 100.0 * mc.crb[i] / mc.theta_true[i],
+                f"std_{p}_rel_pct": 100.0 * mc.std[i] / mc.theta_true[i],
+                f"bias_{p}_rel_pct": 100.0 * mc.bias[i] / mc.theta_true[i],
+                f"std_over_crb_{p}": float(mc.std_over_crb[i]),
+                f"std_{p}_vs_polarization": float(mc.std[i] / bench.std[i]),
+                f"crb_{p}_vs_polarization": float(mc.crb[i] / bench.crb[i]),
+                f"fi_{p}_predicted_factor": float(np.sqrt(bench.fim[i, i] / fi)),
+            }
+        row |= {"n_realisations": mc.n_realisations, "fits_failed": mc.n_failed}
+        if exp.adaptive_history:
+            k, c, v = exp.adaptive_history[-1]
+            row["adaptive_final_estimate"] = f"c={c:.4g}, V={v:.4g} at {k * DEFAULT_DT:g} s"
+        return row
+
+
+def _case(plant: CathodeModel, guess: CathodeModel) -> str:
+    diffs = [f"{p}={plant.parameter(p):.4g}" for p in PARAMS if plant.parameter(p) != guess.parameter(p)]
+    return "nominal" if not diffs else " ".join(diffs)
+
+
+def _history_column(history: tuple[tuple[int, float, float], ...], n: int) -> np.ndarray:
+    """Adaptive estimates as columns beside the current: rows ``k`` of an update hold ``(1, c, V)``."""
+    out = np.zeros((n, 3))
+    for k, c, v in history:
+        out[k] = (1.0, c, v)
+    return out
+
+
+def _history_from_column(cols: np.ndarray) -> tuple[tuple[int, float, float], ...]:
+    return tuple((int(k), float(cols[k, 1]), float(cols[k, 2])) for k in np.flatnonzero(cols[:, 0] > 0))
+
+
+SUMMARY_MD_COLUMNS = (
+    "design", "plant", "fisher_gain_c_pct", "achieved_over_ceiling_c", "fisher_gain_V_pct", "achieved_over_ceiling_V",
+    "std_c_rel_pct", "crb_c_rel_pct", "std_over_crb_c", "std_V_rel_pct", "crb_V_rel_pct", "std_over_crb_V",
+    "std_V_vs_polarization", "fi_V_predicted_factor", "tracking_rmse_kpa", "limit_violation_a",
+)
+
+
+def summary_markdown(cfg: ValidationConfig, table: pd.DataFrame, ceilings: dict[tuple[str, str], InformationCeiling],
+                     ) -> str:
+    """``summary.md``: the main columns of ``summary.csv`` and the ceilings with their best designs."""
+    lines = [f"# {cfg.study}", "", cfg.description.strip(), "",
+             f"sigma = {cfg.sigma:g} Pa, {cfg.monte_carlo.n_realisations} noise realisations per experiment; "
+             "std/CRB in % of the true value; achieved/ceiling is the Fisher information over the information "
+             "ceiling of the same plant and length.", "",
+             "| " + " | ".join(SUMMARY_MD_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_MD_COLUMNS)]
+    for _, r in table.iterrows():
+        cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in SUMMARY_MD_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| plant | param | ceiling | best design found | best / ceiling | window | LPs |",
+              "|---|---|---|---|---|---|---|"]
+    for (case, p), c in ceilings.items():
+        lines.append(f"| {case} | {p} | {c.ceiling:.5g} | {c.best:.5g} | {c.gap:.4f} | {c.window} | {c.n_lps} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_validation_study(config_path: Path, out_root: Path) -> Path:
+    """Run a ``kind: validation`` study file and write ``out_root/<study>/``; return that folder.
+
+    Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
+    currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
+    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes.
+    """
+    cfg = load_validation_config(config_path)
+    folder = Path(out_root) / cfg.study
+    study = _Study(cfg, folder)
+    experiments = study.experiments()
+    ceilings = study.ceilings(experiments)
+    results = [study.identify(e) for e in experiments]
+    bench = {e.case: r for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
+    rows = [study.row(e, r, ceilings, bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+    table = pd.DataFrame(rows)
+    atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False))
+    atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)))
+    nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
+    frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT} | {f"{e.name} [{e.case}]": e.u for e in experiments})
+    atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False))
+    save_figure(folder / "identification.png", plot_identification([e.name for e, _ in nominal],
+                                                                   [r for _, r in nominal]))
+    shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
+             {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
+    save_figure(folder / "estimates.png", plot_estimates(shown))
+    save_figure(folder / "excitations.png", plot_excitations([e for e, _ in nominal], study.limits))
+    save_figure(folder / "ceiling.png", plot_ceiling([e for e, _ in nominal], ceilings, "nominal"))
+    return folder
+
+
+# --- figures ---------------------------------------------------------------------------------------------------
+def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Figure:
+    """Empirical standard deviation (bars) and Cramer-Rao bound (markers) of each parameter, in % of its value."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.8))
+    x = np.arange(len(names))
+    for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
+        std = [100 * r.std[i] / r.theta_true[i] for r in results]
+        crb = [100 * r.crb[i] / r.theta_true[i] for r in results]
+        ax.bar(x, std, color="tab:blue", alpha=0.7, label="empirical std (M noise realisations)")
+        ax.plot(x, crb, "o", color="tab:red", label="Cramer-Rao bound")
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"std of {p} estimate (% of {p})")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_excitations(experiments: list[Experiment], limits: Limits) -> Figure:
+    """Current of every experiment and its relative V sensitivity ``V dp/dV`` (kPa)."""
+    import matplotlib.pyplot as plt
+
+    from .plots import relative_sensitivity_kpa
+
+    fig, axes = plt.subplots(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
+    for ax, e in zip(axes[:, 0], experiments, strict=True):
+        t = np.arange(e.u.size) * DEFAULT_DT
+        ax.step(t, e.u, where="post", color="tab:blue", lw=0.8)
+        ax.set_ylim(limits.u_min - 10, limits.u_max + 10)
+        ax.set_ylabel("I (A)")
+        twin = ax.twinx()
+        twin.plot(t + DEFAULT_DT, relative_sensitivity_kpa(e.plant, e.u, "V", DEFAULT_DT), color="tab:orange",
+                  lw=0.6)
+        twin.set_ylabel("V dp/dV (kPa)", fontsize=7, color="tab:orange")
+        ax.set_title(e.name, fontsize=8, loc="left")
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    return fig
+
+
+def plot_ceiling(experiments: list[Experiment], ceilings: dict[tuple[str, str], InformationCeiling],
+                 case: str) -> Figure:
+    """Fisher information of each experiment as a fraction of the ceiling, with the best design found."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.6))
+    for ax, p in zip(axes, PARAMS, strict=True):
+        ceil = ceilings[(case, p)]
+        names = [e.name for e in experiments] + ["best found offline"]
+        values = [fisher_information(e.plant, e.u, p, sigma=ceil.sigma) / ceil.ceiling for e in experiments]
+        values.append(ceil.gap)
+        ax.barh(names, values, color=["tab:blue"] * len(experiments) + ["tab:green"])
+        ax.axvline(1.0, color="tab:red", lw=1.2, label="ceiling (no admissible design exceeds it)")
+        ax.set_xlim(0, 1.05)
+        ax.set_xlabel(f"Fisher information of {p} / ceiling")
+        ax.tick_params(axis="y", labelsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,122 @@
+"""The information ceiling against brute force on short horizons and against random admissible designs."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import doe_mpc_cvx as dmc
+from doe_mpc_cvx.ceiling import SensitivityAffine, information_ceiling, random_admissible, sensitivity_bounds
+from doe_mpc_cvx.excitation import limit_violation
+
+MODEL = dmc.CathodeModel()
+N_SHORT = 8
+
+
+def _grid_inputs(limits: dmc.Limits, n: int) -> np.ndarray:
+    """Every input with increments in {-r, -r/2, 0, r/2, r} that stays within the current limits.
+
+    With integer bounds and r = 1 A every vertex of the admissible polytope is such an input (each vertex solves
+    n active constraints u_k = bound or u_k - u_{k-1} = +-r, whose solutions are integers), so the largest value
+    of a convex function over this grid is its exact maximum over the polytope.
+    """
+    r = limits.du_dt_max * 0.1
+    steps = np.array(list(itertools.product([-r, -r / 2, 0.0, r / 2, r], repeat=n)))
+    u = MODEL.u0 + np.cumsum(steps, axis=1)
+    keep = np.all((u >= limits.u_min - 1e-12) & (u <= limits.u_max + 1e-12), axis=1)
+    return u[keep]
+
+
+def _psi_all(model: dmc.CathodeModel, param: str, u: np.ndarray) -> np.ndarray:
+    """Sensitivities of many inputs from the step-by-step simulation: by linearity in the input, the response
+    to unit impulses (one ``simulate`` each) gives them all, independently of the package's convolution form."""
+    disc = dmc.discretise(model, param)
+    n = u.shape[1]
+    base = disc.simulate(np.full(n, model.u0))[1][:, 0, 0]
+    g = np.empty((n, n))
+    for j in range(n):
+        g[:, j] = disc.simulate(model.u0 + np.eye(n)[j])[1][:, 0, 0] - base
+    return base + (u - model.u0) @ g.T
+
+
+@pytest.mark.parametrize("limits", [dmc.Limits(), dmc.Limits(u_min=48.0, u_max=52.0)], ids=["rate", "rate+amp"])
+@pytest.mark.parametrize("param", ["c", "V"])
+def test_per_sample_bounds_equal_brute_force_and_ceiling_bounds_every_design(param, limits) -> None:
+    grid = _grid_inputs(limits, N_SHORT)
+    psi = _psi_all(MODEL, param, grid)
+    affine = SensitivityAffine.from_model(MODEL, param, N_SHORT)
+    psi_max, psi_min, window, _ = sensitivity_bounds(affine, limits)
+    assert window == N_SHORT  # no truncation: the per-sample LPs are exact
+    scale = np.abs(psi).max()
+    np.testing.assert_allclose(psi_max, psi.max(axis=0), atol=1e-9 * scale)
+    np.testing.assert_allclose(psi_min, psi.min(axis=0), atol=1e-9 * scale)
+    ceil = information_ceiling(MODEL, param, N_SHORT, limits)
+    fi = np.sum(psi**2, axis=1)
+    true_max = fi.max()
+    assert ceil.best <= true_max * (1 + 1e-9)
+    assert true_max <= ceil.ceiling * (1 + 1e-9)
+    assert limit_violation(ceil.best_u, MODEL.u0, limits) <= 1e-9
+    # a truncated window keeps the bound valid through its tail term
+    t_max, t_min, _, _ = sensitivity_bounds(affine, limits, window=3)
+    assert np.all(t_max >= psi.max(axis=0) - 1e-9 * scale)
+    assert np.all(t_min <= psi.min(axis=0) + 1e-9 * scale)
+
+
+def test_single_signed_sensitivity_makes_the_ceiling_exact_for_c() -> None:
+    affine = SensitivityAffine.from_model(MODEL, "c", 300)
+    assert np.all(affine.g < 0)  # more current, more pressure, more |dp/dc|
+    ceil = information_ceiling(MODEL, "c", 300)
+    assert ceil.gap == pytest.approx(1.0, rel=1e-9)
+    np.testing.assert_allclose(ceil.best_u, np.minimum(MODEL.u0 + np.arange(1, 301), 350.0))
+
+
+def test_affine_form_and_gradient() -> None:
+    rng = np.random.default_rng(2)
+    u = random_admissible(rng, 120, MODEL.u0, dmc.Limits())
+    for param in ("c", "V"):
+        affine = SensitivityAffine.from_model(MODEL, param, 120)
+        ref = _psi_all(MODEL, param, u[None])[0]
+        np.testing.assert_allclose(affine.psi(u), ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+        grad = affine.gradient(u, sigma=100.0)
+        for j in (0, 57, 119):
+            h = np.zeros(120)
+            h[j] = 1e-3
+            fd = (np.sum(affine.psi(u + h) ** 2) - np.sum(affine.psi(u - h) ** 2)) / (2e-3 * 100.0**2)
+            assert grad[j] == pytest.approx(fd, rel=1e-6, abs=1e-9 * np.abs(grad).max())
+
+
+N_LONG = 700  # beyond the 300 samples the rate needs to cross the current range: every LP structure occurs
+
+
+@pytest.fixture(scope="module")
+def full_ceilings() -> dict[str, dmc.ceiling.InformationCeiling]:
+    bench = dmc.polarization_curve(MODEL)[:N_LONG]
+    return {p: information_ceiling(MODEL, p, N_LONG, starts=[bench], n_random_starts=0) for p in ("c", "V")}
+
+
+def test_ceiling_on_a_long_horizon(full_ceilings) -> None:
+    bench = dmc.polarization_curve(MODEL)[:N_LONG]
+    for p, ceil in full_ceilings.items():
+        fi = dmc.fisher_information(MODEL, bench, p)
+        assert fi <= ceil.best <= ceil.ceiling * (1 + 1e-12)
+        assert fi / ceil.ceiling < 0.5  # the benchmark is far from the best admissible experiment
+    assert full_ceilings["V"].gap > 0.85  # the best design found nearly meets the bound: it is not loose
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), scale=st.floats(0.05, 1.0))
+def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed, scale) -> None:
+    rng = np.random.default_rng(seed)
+    lim = dmc.Limits()
+    u = random_admissible(rng, N_LONG, MODEL.u0, dmc.Limits(du_dt_max=10.0 * scale))
+    if rng.random() < 0.5:  # bang-bang rate moves reach vertices of the polytope
+        u = np.clip(MODEL.u0 + np.cumsum(rng.choice([-1.0, 1.0], N_LONG)), 0.0, 350.0)
+    assert limit_violation(u, MODEL.u0, lim) <= 1e-12
+    for p, ceil in full_ceilings.items():
+        psi = SensitivityAffine.from_model(MODEL, p, N_LONG).psi(u)
+        assert np.all(psi**2 <= ceil.per_sample * (1 + 1e-9))
+        assert np.sum(psi**2) <= ceil.ceiling
