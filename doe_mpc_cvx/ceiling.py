@@ -7,6 +7,10 @@ admissible polytope (the bench limits of eq. 23)
 
     P = { u : u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= r  (k = 0 .. N-1, u_{-1} = u0) },   r = du_dt_max dt.
 
+The pressure limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (on the
+default cathode they are implied anyway, since the steady pressure at 350 A is 153.7 kPa < 160 kPa and the first-
+order response does not overshoot).
+
 For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.responses`):
 
     psi_k(u) = psi0 + sum_{i=0}^{k-1} g_i (u_{k-1-i} - u0),         k = 1 .. N,                      (C1)

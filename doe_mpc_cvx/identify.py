@@ -16,15 +16,19 @@ information of a parameter should shrink its empirical spread by ``sqrt`` of the
 :func:`monte_carlo` repeats the fit for ``M`` noise realisations. Realisation ``j`` draws its noise and its
 perturbed initial guess from ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is
 split; chunks of realisations run in parallel on local cores and each finished chunk is cached atomically, so an
-interrupted study resumes where it stopped.
+interrupted study resumes where it stopped. The workers are spawned with single-threaded BLAS
+(:func:`worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the same cores made them an
+order of magnitude slower.
 """
 
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
 import os
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -251,6 +255,32 @@ def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> N
         atomic_write(path, lambda tmp: np.save(tmp, values))
 
 
+#: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
+SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextmanager
+def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
+    """A process pool of ``n_workers`` (default: the local core count) spawned with :data:`SINGLE_THREAD_ENV`.
+
+    The variables are set only while the pool starts its workers and restored afterwards.
+    """
+    workers = n_workers or os.cpu_count() or 1
+    saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
+    os.environ.update(SINGLE_THREAD_ENV)
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        list(pool.map(int, range(workers)))  # start every worker now, under the single-thread environment
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    with pool:
+        yield pool
+
+
 def monte_carlo(
     plant: LinearGreyBoxModel,
     u: np.ndarray,
@@ -263,6 +293,7 @@ def monte_carlo(
     n_workers: int | None = None,
     cache_dir: Path | None = None,
     dt: float = DEFAULT_DT,
+    executor: Executor | None = None,
 ) -> MonteCarloResult:
     """Identify ``params`` from ``n_realisations`` noisy repetitions of one experiment (module docstring).
 
@@ -284,6 +315,9 @@ def monte_carlo(
         Realisations per task and worker processes (default: the local core count; 1 runs in this process).
     cache_dir
         Folder for per-chunk results (written atomically); existing chunks are reused.
+    executor
+        A pool to run the chunks on (e.g. one :func:`worker_pool` shared by a whole study); overrides
+        ``n_workers``.
     """
     if n_realisations < 2:
         raise SignalError(f"n_realisations = {n_realisations}: need at least 2 to estimate a standard deviation")
@@ -304,17 +338,21 @@ def monte_carlo(
             todo.append(chunk)
         else:
             results[chunk.start] = cached
-    workers = min(n_workers or os.cpu_count() or 1, max(1, len(todo)))
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+    def finish(chunk: _Chunk, values: np.ndarray) -> None:
+        _store_chunk(chunk, cache_dir, values)
+        results[chunk.start] = values
+
+    workers = min(n_workers or os.cpu_count() or 1, len(todo))
+    if executor is not None and todo:
+        for chunk, values in zip(todo, executor.map(_run_chunk, todo), strict=True):
+            finish(chunk, values)
+    elif workers > 1:
+        with worker_pool(workers) as pool:
             for chunk, values in zip(todo, pool.map(_run_chunk, todo), strict=True):
-                _store_chunk(chunk, cache_dir, values)
-                results[chunk.start] = values
+                finish(chunk, values)
     else:
         for chunk in todo:
-            values = _run_chunk(chunk)
-            _store_chunk(chunk, cache_dir, values)
-            results[chunk.start] = values
+            finish(chunk, _run_chunk(chunk))
     estimates = np.concatenate([results[c.start] for c in chunks])
     fim = np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt))
     theta_true = np.array([plant.parameter(p) for p in names])
@@ -329,7 +367,8 @@ def plot_estimates(results: dict[str, MonteCarloResult]) -> Figure:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False, sharex=True,
+                             sharey=True)
     angle = np.linspace(0.0, 2.0 * np.pi, 200)
     chi2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
     for ax, (label, res) in zip(axes[0], results.items(), strict=True):

@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -40,7 +41,7 @@ from .ceiling import InformationCeiling, information_ceiling
 from .config import BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig
 from .errors import ConfigError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
-from .identify import MonteCarloResult, fit_output_error, monte_carlo, plot_estimates, realisation_rng
+from .identify import MonteCarloResult, fit_output_error, monte_carlo, plot_estimates, realisation_rng, worker_pool
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
 from .outputs import atomic_write, save_figure
@@ -394,10 +395,18 @@ class _Study:
                 )
         return out
 
-    def identify(self, exp: Experiment) -> MonteCarloResult:
+    def identify(self, experiments: list[Experiment]) -> list[MonteCarloResult]:
         mc = self.cfg.monte_carlo
-        return monte_carlo(exp.plant, exp.u, mc.n_realisations, self.cfg.sigma, mc.seed, PARAMS, mc.guess_spread,
-                           mc.chunk_size, mc.workers, self.cache / "monte_carlo")
+
+        def run(executor: Executor | None) -> list[MonteCarloResult]:
+            return [monte_carlo(e.plant, e.u, mc.n_realisations, self.cfg.sigma, mc.seed, PARAMS, mc.guess_spread,
+                                mc.chunk_size, 1, self.cache / "monte_carlo", executor=executor)
+                    for e in experiments]
+
+        if mc.workers == 1:
+            return run(None)
+        with worker_pool(mc.workers) as pool:
+            return run(pool)
 
     def row(self, exp: Experiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             bench: MonteCarloResult) -> dict[str, object]:
@@ -488,7 +497,7 @@ def run_validation_study(config_path: Path, out_root: Path) -> Path:
     study = _Study(cfg, folder)
     experiments = study.experiments()
     ceilings = study.ceilings(experiments)
-    results = [study.identify(e) for e in experiments]
+    results = study.identify(experiments)
     bench = {e.case: r for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
     rows = [study.row(e, r, ceilings, bench[e.case]) for e, r in zip(experiments, results, strict=True)]
     table = pd.DataFrame(rows)
@@ -520,7 +529,6 @@ def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Fi
         ax.bar(x, std, color="tab:blue", alpha=0.7, label="empirical std (M noise realisations)")
         ax.plot(x, crb, "o", color="tab:red", label="Cramer-Rao bound")
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
-        ax.set_yscale("log")
         ax.set_ylabel(f"std of {p} estimate (% of {p})")
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=7)
