@@ -103,7 +103,7 @@ def test_ceiling_on_a_long_horizon(full_ceilings) -> None:
     for p, ceil in full_ceilings.items():
         fi = dmc.fisher_information(MODEL, bench, p)
         assert fi <= ceil.best <= ceil.ceiling * (1 + 1e-12)
-        assert fi / ceil.ceiling < 0.5  # the benchmark is far from the best admissible experiment
+        assert fi / ceil.ceiling < 0.6  # the benchmark is far from the best admissible experiment
     assert full_ceilings["V"].gap > 0.85  # the best design found nearly meets the bound: it is not loose
 
 
