@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import SignalError
 from .sensitivity import DiscreteSensitivityModel, as_input_matrix
 
 
@@ -57,7 +58,7 @@ class ImpulseResponses:
         u_dev = as_input_matrix(u, n_in) - self.u0
         n = u_dev.shape[0]
         if n > self.n_samples:
-            raise ValueError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
+            raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
         y = np.tile(self.y0, (n, 1))
         psi = np.tile(self.psi0, (n, 1, 1))
         for j in range(n_in):
@@ -74,7 +75,7 @@ def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponse
     Powers of ``A_z`` are built by doubling: ``A_z^(j + 2^l) = A_z^j A_z^(2^l)`` for all ``j < 2^l`` at once.
     """
     if n < 1:
-        raise ValueError(f"number of samples n = {n} must be at least 1")
+        raise SignalError(f"number of samples n = {n} must be at least 1")
     ns, m, p, n_par = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
     nz = ns * (1 + n_par)
     a = np.zeros((nz, nz))

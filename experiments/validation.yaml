@@ -2,8 +2,9 @@
 # information promises? Each experiment (benchmark, DOE MPC for c and for V, classic excitations) has the
 # benchmark's length (1560 samples) and respects the bench limits; 200 noisy repetitions of each are identified by
 # output-error least squares and compared with the Cramer-Rao bound; every information is also shown as a fraction
-# of the information ceiling. Mismatch: the V design built on the nominal guess runs on plants with V -30 % / +30 %
-# and c -30 % / +30 %, next to the oracle design and an adaptive design that re-estimates (c, V) every 10 s.
+# of the information ceiling. Mismatch: the V design built on the nominal guess runs on plants with V -30 % / +30 %,
+# the c design on plants with c -30 % / +30 %, each next to the oracle design (controller built on the true plant)
+# and an adaptive design that re-estimates (c, V) from the noisy pressure every 10 s.
 kind: validation
 study: validation
 description: >
