@@ -205,6 +205,12 @@ def load_validation_config(path: Path) -> ValidationConfig:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ConfigError(f"{path}: YAML syntax error{where}: {getattr(exc, 'problem', None) or exc}") from None
+    return validation_from_dict(raw, path)
+
+
+def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationConfig:
+    """Validate a parsed ``kind: validation`` mapping; raise :class:`ConfigError` with one line."""
+    path = Path(path)
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
     try:
@@ -492,7 +498,11 @@ def run_validation_study(config_path: Path, out_root: Path) -> Path:
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
     ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes.
     """
-    cfg = load_validation_config(config_path)
+    return run_validation(load_validation_config(config_path), out_root)
+
+
+def run_validation(cfg: ValidationConfig, out_root: Path) -> Path:
+    """Run a validated study (see :func:`run_validation_study`) and return its results folder."""
     folder = Path(out_root) / cfg.study
     study = _Study(cfg, folder)
     experiments = study.experiments()
