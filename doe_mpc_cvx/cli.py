@@ -63,7 +63,8 @@ def _validate(args: argparse.Namespace) -> int:
         found = kind.check(study)
         problems += found
         if not found:
-            print(f"{path}: ok, study {study.study!r}, {len(getattr(study, 'runs', ()))} points")
+            points = getattr(study, 'runs', None) or getattr(study, 'designs', ())
+            print(f"{path}: ok, study {study.study!r}, {len(points)} points")
     for line in problems:
         print(f"error: {line}", file=sys.stderr)
     return 2 if problems else 0

@@ -8,6 +8,7 @@ from a copy of its own model driven by the current actually applied. The stack c
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -162,6 +163,7 @@ def run_closed_loop(
     reference: np.ndarray | None = None,
     n_steps: int | None = None,
     plant: LinearGreyBoxModel | None = None,
+    retune: Callable[[int, np.ndarray, np.ndarray], DoeMpc | None] | None = None,
 ) -> ClosedLoopResult:
     """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
 
@@ -185,6 +187,11 @@ def run_closed_loop(
         Experiment length; default: the reference's length (1560 samples for the benchmark).
     plant
         The true plant; default ``model`` (no mismatch).
+    retune
+        Optional hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``; if it returns a controller
+        (same parameters and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over and its
+        sensitivity-model copy and the information so far are replayed over the inputs applied so far (adaptive
+        design).
     """
     dt = controller.dt
     plant = plant or model
@@ -224,6 +231,12 @@ def run_closed_loop(
     r_used = np.empty(n)
     status: list[str] = []
     for k in range(n):
+        new = retune(k, u_app[:k].reshape(k, m), y[:k].reshape(k, p)) if retune is not None else None
+        if new is not None:
+            if new.params != params or new.horizon != horizon:
+                raise SignalError("retune must return a controller for the same parameters and horizon")
+            controller = new
+            model_sim, xi, xi_prev, information = _replay(new, u_app[:k], dt)
         psi_now = model_sim.psi(xi)
         if controller.nonlinear:
             controller.linearise(x, u_applied_prev, xi, psi_now)
@@ -272,6 +285,19 @@ def run_closed_loop(
         fim=fim,
         r=r_used,
     )
+
+
+def _replay(controller: DoeMpc, u_applied: np.ndarray, dt: float) -> tuple[_Simulator, np.ndarray, np.ndarray,
+                                                                             np.ndarray]:
+    """A fresh sensitivity-model copy of ``controller.model`` driven by the inputs applied so far: the simulator,
+    ``xi_k``, ``xi_{k-1}`` and the information collected (eqs. 7a, 7c, 5)."""
+    sim = _Simulator(controller.model, controller.params, dt)
+    xi = xi_prev = sim.xi.copy()
+    information = np.zeros((len(controller.params), len(controller.params)))
+    for u_k in u_applied:
+        xi_prev, xi = xi, sim.step_sensitivity(u_k)
+        information = information + controller.information_increment(sim.psi(xi))
+    return sim, xi, xi_prev, information
 
 
 class _Simulator:
