@@ -231,7 +231,7 @@ def run_closed_loop(
     r_used = np.empty(n)
     status: list[str] = []
     for k in range(n):
-        new = retune(k, u_app[:k].reshape(k, m), y[:k].reshape(k, p)) if retune is not None else None
+        new = retune(k, _squeeze(u_app[:k]), _squeeze(y[:k])) if retune is not None else None
         if new is not None:
             if new.params != params or new.horizon != horizon:
                 raise SignalError("retune must return a controller for the same parameters and horizon")
@@ -285,6 +285,11 @@ def run_closed_loop(
         fim=fim,
         r=r_used,
     )
+
+
+def _squeeze(samples: np.ndarray) -> np.ndarray:
+    """(k, 1) -> (k,): single-input or single-output series are one-dimensional, as in :class:`ClosedLoopResult`."""
+    return samples[:, 0] if samples.shape[1] == 1 else samples
 
 
 def _replay(controller: DoeMpc, u_applied: np.ndarray, dt: float) -> tuple[_Simulator, np.ndarray, np.ndarray,
