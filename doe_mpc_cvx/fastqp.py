@@ -289,33 +289,20 @@ class _Reduction:
             x_from_p[basis] = -a_b_inv @ b_map[:n_eq]
         # rows G z + h(p) >= 0: inequalities, then bounds of eliminated variables
         lb_rows, ub_rows = basis[has_lb[basis]], basis[has_ub[basis]]
-        G = np.vstack([A[n_eq:] @ x_from_z, x_from_z[lb_rows], -x_from_z[ub_rows]])
-        h = np.vstack([b_map[n_eq:] + A[n_eq:] @ x_from_p, x_from_p[lb_rows] - lb_map[lb_rows],
+        A_in = sp.csr_array(A[n_eq:])  # cvxpy's rows are sparse: the products below are the bulk of the work
+        G = np.vstack([A_in @ x_from_z, x_from_z[lb_rows], -x_from_z[ub_rows]])
+        h = np.vstack([b_map[n_eq:] + A_in @ x_from_p, x_from_p[lb_rows] - lb_map[lb_rows],
                        ub_map[ub_rows] - x_from_p[ub_rows]])
         H = x_from_z.T @ P @ x_from_z
         f_map = x_from_z.T @ (q_map + P @ x_from_p)
         z_lb, z_ub = lb_map[free], ub_map[free]
         # 2. Fourier-Motzkin on cost-free auxiliaries that no user variable depends on
-        keep = np.ones(free.size, dtype=bool)
         scale_h = np.abs(H).max(initial=1.0)
-        for j in range(free.size):
-            aux = not user[free[j]] and not np.any(x_from_z[user, j])
-            cost_free = not np.any(np.abs(H[j]) > ZERO_TOL * scale_h) and not np.any(f_map[j])
-            if not (aux and cost_free):
-                continue
-            bound_rows, bound_h = _bounds_as_rows(j, free.size, z_lb[j], z_ub[j], has_lb[free[j]], has_ub[free[j]])
-            G_j, h_j = np.vstack([G, bound_rows]), np.vstack([h, bound_h])
-            col = G_j[:, j]
-            tol = ZERO_TOL * np.abs(G_j).max(initial=1.0)
-            pos, neg, rest = np.flatnonzero(col > tol), np.flatnonzero(col < -tol), np.abs(col) <= tol
-            if pos.size * neg.size > pos.size + neg.size:
-                continue
-            pairs = [(r, s) for r in pos for s in neg]
-            G = np.vstack([G_j[rest]] + [(-col[s]) * G_j[r] + col[r] * G_j[s] for r, s in pairs])
-            h = np.vstack([h_j[rest]] + [(-col[s]) * h_j[r] + col[r] * h_j[s] for r, s in pairs])
-            G[:, j] = 0.0
-            keep[j] = False
-            has_lb[free[j]] = has_ub[free[j]] = False
+        candidates = np.flatnonzero(~user[free] & ~x_from_z[user].any(axis=0)
+                                    & ~(np.abs(H) > ZERO_TOL * scale_h).any(axis=1) & ~f_map.any(axis=1))
+        G, h, removed = _eliminate_auxiliaries(G, h, candidates, z_lb, z_ub, has_lb[free], has_ub[free])
+        keep = ~removed
+        has_lb[free[removed]] = has_ub[free[removed]] = False
         # 3. rows without variables are conditions on p alone; a row on one variable becomes its simple bound
         #    where it has none on that side; the other rows are scaled to unit norm
         G, z_lb, z_ub, z_has_lb, z_has_ub = G[:, keep], z_lb[keep], z_ub[keep], has_lb[free][keep], has_ub[free][keep]
@@ -345,6 +332,45 @@ class _Reduction:
             conditions=conditions,
             condition_tol=1e-9 * max(1.0, float(np.abs(conditions).max(initial=0.0))),
         )
+
+
+def _eliminate_auxiliaries(
+    G: np.ndarray, h: np.ndarray, candidates: np.ndarray, lb: np.ndarray, ub: np.ndarray, has_lb: np.ndarray,
+    has_ub: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fourier-Motzkin elimination of the ``candidates`` among ``z`` from ``G z + h(p) >= 0``, in bulk.
+
+    A candidate is eliminated only when that does not add rows (``n_pos * n_neg <= n_pos + n_neg`` of the rows
+    on it, its simple bounds included). Candidates whose rows involve no other candidate are eliminated together
+    in one pass, each from its own rows only; a candidate that shares a row with another one is eliminated alone.
+    Returns the new rows and the mask of the eliminated variables (their columns of ``G`` are zero).
+    """
+    removed = np.zeros(G.shape[1], dtype=bool)
+    remaining = np.asarray(candidates, dtype=int)
+    while remaining.size:
+        tol = ZERO_TOL * np.abs(G).max(initial=1.0)
+        touches = np.abs(G[:, remaining]) > tol
+        isolated = ~touches[touches.sum(axis=1) > 1].any(axis=0)
+        batch = remaining[isolated] if isolated.any() else remaining[:1]
+        drop = np.zeros(G.shape[0], dtype=bool)
+        new_G, new_h = [], []
+        for j in batch:
+            rows = np.flatnonzero(np.abs(G[:, j]) > tol)
+            bound_rows, bound_h = _bounds_as_rows(j, G.shape[1], lb[j], ub[j], has_lb[j], has_ub[j])
+            G_j, h_j = np.vstack([G[rows], bound_rows]), np.vstack([h[rows], bound_h])
+            col = G_j[:, j]
+            pos, neg = np.flatnonzero(col > 0), np.flatnonzero(col < 0)
+            if pos.size * neg.size > pos.size + neg.size:
+                continue
+            r, s = (idx.ravel() for idx in np.meshgrid(pos, neg, indexing="ij"))
+            new_G.append(-col[s, None] * G_j[r] + col[r, None] * G_j[s])
+            new_h.append(-col[s, None] * h_j[r] + col[r, None] * h_j[s])
+            drop[rows] = removed[j] = True
+        G = np.vstack([G[~drop], *new_G])
+        h = np.vstack([h[~drop], *new_h])
+        G[:, removed] = 0.0
+        remaining = np.setdiff1d(remaining, batch)
+    return G, h, removed
 
 
 def _bounds_as_rows(

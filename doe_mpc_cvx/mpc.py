@@ -9,6 +9,13 @@ the bounds) is a :class:`cvxpy.Parameter`. The problem is compiled once and is D
 Scaling inside the QP: outputs in ``y_scale`` units (kPa for the cathode, ``y_scale = 1000`` Pa) and relative
 sensitivities ``theta * dy/dtheta`` in the same units; the weights ``q_R`` and ``q_I`` refer to those units, and
 ``q_I`` is divided by ``(sigma / y_scale)**2`` as in eq. (17).
+
+The soft pressure limits cost ``rho * sum(s) + SLACK_CURVATURE * rho * sum_squares(s)`` for the slack ``s`` (scaled
+units). The L1 term is the exact penalty: no step that can keep the limits uses slack, and such steps are unchanged
+by the small quadratic term (its gradient vanishes at ``s = 0``). A step that needs slack pays the marginal price
+``rho (1 + 2e-6 s)`` instead of ``rho``, i.e. under 0.02 % more for ``s < 100`` kPa. The quadratic term makes the
+Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no proximal iterations (measured:
+DAQP's iterations per step halve and the fast path's median solve time drops by about a third).
 """
 
 from __future__ import annotations
@@ -29,6 +36,14 @@ from .sensitivity import DEFAULT_DT, AugmentedModel, Predictions, condense, disc
 #: smallest eigenvalue is at least 1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
 R_AUTO_FACTOR = 1.01
 R_AUTO_FLOOR = 1e-6
+#: Curvature of the slack cost relative to its exact L1 penalty ``rho`` (see the module docstring).
+SLACK_CURVATURE = 1e-6
+#: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
+#: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
+#: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A, for about twice the solve
+#: time. On the V study (larger objective) a few steps then stop at the floating-point floor and are reported
+#: ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a ``tol_feas`` below 1e-10 makes Clarabel fail.
+CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 #: Solve paths of :class:`DoeMpc`: ``"cvxpy"`` calls ``problem.solve(solver=...)``; ``"daqp"`` solves the same
 #: compiled problem through :class:`~doe_mpc_cvx.fastqp.FastQp` (about 100x faster, equal moves to 1e-6).
@@ -74,9 +89,10 @@ class MpcStep:
 class QpData:
     """The folded QP of one controller in its own units, for inspection and independent re-solves.
 
-    ``min dU' H dU + g' dU + rho 1's`` s.t. ``|dU| <= du_max``, ``u_min <= u_prev + T dU <= u_max``,
-    ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with ``g = 2 (q_R Phi_R' (y_free - y_ref) - w
-    Phi_I' psi_free)`` (all outputs scaled by ``y_scale``; ``w = q_I / (sigma / y_scale)**2``).
+    ``min dU' H dU + g' dU + rho (1's + SLACK_CURVATURE s's)`` s.t. ``|dU| <= du_max``,
+    ``u_min <= u_prev + T dU <= u_max``, ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with
+    ``g = 2 (q_R Phi_R' (y_free - y_ref) - w Phi_I' psi_free)`` (all outputs scaled by ``y_scale``;
+    ``w = q_I / (sigma / y_scale)**2``).
     """
 
     H: np.ndarray
@@ -121,13 +137,14 @@ class DoeMpc:
     limits
         Bench limits; see :class:`Limits`.
     solver
-        Any cvxpy QP solver name; Clarabel by default. Used by ``backend="cvxpy"``.
+        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``.
     backend
         ``"cvxpy"`` (default: ``problem.solve`` with ``solver``) or ``"daqp"`` (the compiled problem's matrices
         and Parameter maps extracted once, solved by a warm-started DAQP model; see :mod:`doe_mpc_cvx.fastqp`).
         Both solve the one cvxpy problem in :attr:`problem`.
     slack_penalty
-        Exact L1 penalty per scaled output unit of pressure-limit violation and prediction step.
+        Exact L1 penalty ``rho`` per scaled output unit of pressure-limit violation and prediction step (plus the
+        small quadratic term :data:`SLACK_CURVATURE` ``* rho * s**2``, see the module docstring).
     y_scale
         Output units per QP unit (1000: pressure in kPa).
     """
@@ -240,7 +257,8 @@ class DoeMpc:
         self.y_lo = cp.Parameter(n, name="y_lo")
         self.y_hi = cp.Parameter(n, name="y_hi")
         cholesky = np.linalg.cholesky(qp.H)
-        objective = cp.sum_squares(cholesky.T @ self.du) + self.g @ self.du + qp.rho * cp.sum(self.slack)
+        slack_cost = qp.rho * (cp.sum(self.slack) + SLACK_CURVATURE * cp.sum_squares(self.slack))
+        objective = cp.sum_squares(cholesky.T @ self.du) + self.g @ self.du + slack_cost
         u_cmd = self.u_prev + qp.T @ self.du
         y_pred = self.y_free + qp.Phi_R @ self.du
         constraints = [
@@ -295,7 +313,8 @@ class DoeMpc:
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
         try:
-            self.problem.solve(solver=self.solver, warm_start=True)
+            options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
+            self.problem.solve(solver=self.solver, warm_start=True, **options)
         except cp.error.SolverError as exc:
             return f"solver_error: {exc}".splitlines()[0], None, None
         return str(self.problem.status), self.du.value, self.slack.value

@@ -1,10 +1,10 @@
-"""The fast backend (``FastQp`` on the compiled cvxpy problem) against cvxpy solving the same problem.
+"""The fast backend (``FastQp`` on the compiled cvxpy problem) against the cvxpy backend at the same states.
 
-The reference is the controller's own cvxpy problem solved by Clarabel with tight tolerances: at Clarabel's
-default tolerances the c study's QP (``r`` just above ``r_min``, condition number about 1e6) is solved to about
-1e-2 A only, so a 1e-6 comparison needs the tight reference. Where even the tight reference differs by more than
-1e-6, the fast solution must be feasible and at least as good in cvxpy's own objective: then the gap is the
-reference's inaccuracy, not the fast path's.
+Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by Clarabel at
+:data:`doe_mpc_cvx.mpc.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper experiment is
+driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the same study.
+A cvxpy solve costs 10-30 ms here, so re-solving all 4 x 1560 states would take 1-3 minutes: each run re-solves
+every STRIDE-th state, with a different offset per run, so that together the four runs check every sample index.
 """
 
 from __future__ import annotations
@@ -16,48 +16,21 @@ from conftest import augmented_trajectory
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.fastqp import FastQp
+from doe_mpc_cvx.mpc import CLARABEL_OPTIONS
 
-TIGHT = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11, "max_iter": 500}
-#: The paper experiment is driven by the fast path at every sample; the tight cvxpy reference is solved at every
-#: CHECK_STRIDE-th sample (still spread over all 1560 samples), which keeps the four runs to a few seconds each.
-CHECK_STRIDE = 4
-
-
-def reference_plan(ctrl: dmc.DoeMpc) -> np.ndarray:
-    """The plan of the controller's cvxpy problem at its current Parameter values, solved tightly."""
-    try:
-        ctrl.problem.solve(solver=cp.CLARABEL, **TIGHT)
-    except cp.error.SolverError:  # Clarabel occasionally stalls short of 1e-11; 1e-9 is then its best
-        ctrl.problem.solve(solver=cp.CLARABEL, **{key: 1e-9 for key in TIGHT if key.startswith("tol")})
-    assert ctrl.problem.status == cp.OPTIMAL, ctrl.problem.status
-    return np.array(ctrl.du.value)
-
-
-def objective_and_violation(ctrl: dmc.DoeMpc, du: np.ndarray) -> tuple[float, float]:
-    """cvxpy's objective and largest constraint violation for a plan, with the smallest feasible slack."""
-    y_pred = ctrl.y_free.value + ctrl.qp.Phi_R @ du
-    ctrl.du.value = du
-    ctrl.slack.value = np.maximum(0.0, np.maximum(y_pred - ctrl.y_hi.value, ctrl.y_lo.value - y_pred))
-    return float(ctrl.problem.objective.value), max(float(np.max(c.violation())) for c in ctrl.problem.constraints)
-
-
-def assert_equal_or_better(ctrl: dmc.DoeMpc, du: np.ndarray, reference: np.ndarray, atol: float) -> None:
-    """The fast plan's first move equals the reference's to ``atol``, or the reference is the less optimal one."""
-    if abs(du[0] - reference[0]) <= atol:
-        return
-    fast_obj, fast_violation = objective_and_violation(ctrl, du)
-    ref_obj, _ = objective_and_violation(ctrl, reference)
-    assert fast_violation < 1e-7 and fast_obj <= ref_obj + 1e-12 * abs(ref_obj), (du[0] - reference[0], fast_obj,
-                                                                                  ref_obj)
+STRIDE = 4
+PAPER_RUNS = [("c", 0.06, None), ("c", 0.06, dmc.InputStep(70.0, -50.0)), ("V", 5e4, None),
+              ("V", 5e4, dmc.InputStep(70.0, -50.0))]
 
 
 class Checked:
-    """A fast controller that, every CHECK_STRIDE-th step, also solves its cvxpy problem and records the gaps."""
+    """A fast controller whose states are re-solved by a cvxpy-backend twin at samples ``offset + k STRIDE``."""
 
-    def __init__(self, fast: dmc.DoeMpc) -> None:
+    def __init__(self, fast: dmc.DoeMpc, reference: dmc.DoeMpc, offset: int) -> None:
         self.fast = fast
+        self.reference = reference
+        self.offset = offset
         self.gaps: list[float] = []
-        self.plan_gaps: list[float] = []
         self.calls = 0
 
     def __getattr__(self, name: str) -> object:
@@ -65,43 +38,43 @@ class Checked:
 
     def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
         step = self.fast.solve(state, u_prev, y_ref)
-        assert step.ok, step.status
-        if self.calls % CHECK_STRIDE == 0:
-            plan = reference_plan(self.fast)
-            assert_equal_or_better(self.fast, step.du_plan, plan, atol=1e-6)
-            self.gaps.append(abs(step.du_plan[0] - plan[0]))
-            self.plan_gaps.append(float(np.abs(step.du_plan - plan).max()))
+        if self.calls % STRIDE == self.offset:
+            expected = self.reference.solve(state, u_prev, y_ref)
+            assert step.ok and expected.ok, (step.status, expected.status)
+            self.gaps.append(abs(step.du_plan[0] - expected.du_plan[0]))
         self.calls += 1
         return step
 
 
-@pytest.mark.parametrize("param,q_I", [("c", 0.06), ("V", 5e4)])
-@pytest.mark.parametrize("disturbance", [None, dmc.InputStep(70.0, -50.0)], ids=["none", "step"])
-def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, param, q_I, disturbance):
-    checked = Checked(dmc.DoeMpc(model, param=param, q_I=q_I, backend="daqp"))
+@pytest.mark.parametrize("offset", range(len(PAPER_RUNS)))
+def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, offset):
+    param, q_I, disturbance = PAPER_RUNS[offset]
+    checked = Checked(dmc.DoeMpc(model, param=param, q_I=q_I, backend="daqp"),
+                      dmc.DoeMpc(model, param=param, q_I=q_I, backend="cvxpy"), offset % STRIDE)
     result = dmc.run_closed_loop(model, checked, disturbance=disturbance)
     assert result.n_steps == 1560 and result.solver_failures == 0
-    assert len(checked.gaps) == 1560 // CHECK_STRIDE
-    assert np.mean(np.array(checked.gaps) < 1e-6) > 0.99  # the applied moves; the rest: see the module docstring
-    assert max(checked.plan_gaps) < 1e-3  # the plan's tail lies in weakly curved directions of the c study
+    assert len(checked.gaps) == 1560 // STRIDE
+    assert max(checked.gaps) <= 1e-6
 
 
-def test_both_backends_give_the_same_experiment_on_a_well_conditioned_study(model):
-    """End to end with cvxpy's default tolerances: the V study (q_I = 1e4) over 300 samples, same currents."""
+def test_both_backends_give_the_same_experiment(model):
+    """The other direction, end to end: each backend drives its own loop (V study, 300 samples), same currents."""
     runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b), n_steps=300)
             for b in ("cvxpy", "daqp")]
-    np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-5)
-    assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-7)
+    np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-6)
+    assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-8)
 
 
 def random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max):
-    """A fast controller, an augmented state after a random history near ``level`` and a reference."""
-    fast = dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=dmc.Limits(y_max=y_max), backend="daqp")
+    """Fast and cvxpy controllers, an augmented state after a random history near ``level`` and a reference."""
+    limits = dmc.Limits(y_max=y_max)
+    fast, reference = (dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=limits, backend=b)
+                       for b in ("daqp", "cvxpy"))
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
     states, _ = augmented_trajectory(fast.disc, fast.augmented, np.append(u_hist, u_hist[-1]))
     y_ref = fast.disc.y0[0] + (level - 50.0) * 150.0 + ref_offset + rng.normal(0, 3000.0, horizon)
-    return fast, states[len(u_hist)], u_hist[-1], y_ref
+    return fast, reference, states[len(u_hist)], u_hist[-1], y_ref
 
 
 CASES = [  # param, q_I, u level of the history, reference offset (Pa), y_max (Pa): rate, amplitude, slack active
@@ -121,12 +94,13 @@ def test_fast_moves_equal_cvxpy_at_random_states_with_constraints_active(model, 
     active = {"rate": 0, "amplitude": 0, "slack": 0}
     for param, q_I, level, ref_offset, y_max in CASES:
         for _ in range(3):
-            fast, state, u_prev, y_ref = random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max)
-            step = fast.solve(state, u_prev, y_ref)
-            assert step.ok, step.status
-            reference = reference_plan(fast)
-            assert_equal_or_better(fast, step.du_plan, reference, atol=1e-6)
-            np.testing.assert_allclose(step.du_plan, reference, atol=1e-5)
+            fast, reference, state, u_prev, y_ref = random_case(model, rng, param, q_I, horizon, level, ref_offset,
+                                                                y_max)
+            step, expected = fast.solve(state, u_prev, y_ref), reference.solve(state, u_prev, y_ref)
+            assert step.ok and expected.ok, (step.status, expected.status)
+            assert abs(step.du_plan[0] - expected.du_plan[0]) <= 1e-6
+            np.testing.assert_allclose(step.du_plan, expected.du_plan, atol=1e-5)
+            assert step.slack_max == pytest.approx(expected.slack_max, abs=1e-6)
             u_plan = u_prev + np.cumsum(step.du_plan)
             active["rate"] += bool(np.isclose(np.abs(step.du_plan).max(), 1.0, atol=1e-7))
             active["amplitude"] += bool(np.isclose(u_plan, 0.0, atol=1e-6).any()
@@ -179,7 +153,7 @@ def test_a_generic_dpp_qp_with_equalities_abs_and_parametric_bounds():
         hi.value = rng.uniform(0.2, 1.0, n)
         cap.value = rng.uniform(0.1, 0.6)
         solution = fast.solve()
-        problem.solve(solver=cp.CLARABEL, **TIGHT)
+        problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTIONS)
         assert solution.ok, solution.status
         np.testing.assert_allclose(fast.value(x, solution), x.value, atol=1e-6)
         np.testing.assert_allclose(fast.value(y, solution), y.value, atol=1e-6)

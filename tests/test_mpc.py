@@ -15,7 +15,8 @@ def solve_independently(model, param, u_hist, u_cmd_prev, y_ref, q_R, q_I, r, ho
     H = q_R * phi_y.T @ phi_y - w * phi_psi.T @ phi_psi + r * np.eye(horizon)
     g = 2 * (q_R * phi_y.T @ (y_free - ref) - w * phi_psi.T @ psi_free)
     n = horizon
-    H_full = np.block([[2 * H, np.zeros((n, n))], [np.zeros((n, n)), np.zeros((n, n))]])
+    slack_hessian = 2 * rho * dmc.mpc.SLACK_CURVATURE * np.eye(n)  # the small quadratic slack cost
+    H_full = np.block([[2 * H, np.zeros((n, n))], [np.zeros((n, n)), slack_hessian]])
     f = np.concatenate([g, rho * np.ones(n)])
     zero, tri = np.zeros((n, n)), np.tril(np.ones((n, n)))
     du_max = limits.du_dt_max * 0.1
