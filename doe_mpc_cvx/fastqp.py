@@ -127,6 +127,12 @@ class FastQp:
         n_eq = prog.cone_dims.zero
         reduced = _Reduction.from_program(P, q_map, A, b_map, lb_map, ub_map, n_eq, user)
         self._reduction = reduced
+        # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
+        # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
+        self._recovery = {
+            vid: (sp.csr_array(reduced.x_from_z[col : col + size]), sp.csr_array(reduced.x_from_p[col : col + size]))
+            for vid, (col, size) in self._var_cols.items() if vid in user_ids
+        }
         self._n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
         self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
@@ -199,12 +205,10 @@ class FastQp:
 
     def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
-        if variable.id not in self._var_cols:
+        if variable.id not in self._recovery:
             raise ControllerError(f"variable {variable.name()!r} is not a variable of this problem")
-        col, size = self._var_cols[variable.id]
-        red = self._reduction
-        rows = slice(col, col + size)
-        flat = red.x_from_z[rows] @ solution.z + red.x_from_p[rows] @ solution.param_vector
+        from_z, from_p = self._recovery[variable.id]
+        flat = from_z @ solution.z + from_p @ solution.param_vector
         return np.reshape(flat, variable.shape, order="F")
 
 

@@ -40,9 +40,10 @@ R_AUTO_FLOOR = 1e-6
 SLACK_CURVATURE = 1e-6
 #: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
 #: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
-#: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A, for about twice the solve
-#: time. On the V study (larger objective) a few steps then stop at the floating-point floor and are reported
-#: ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a ``tol_feas`` below 1e-10 makes Clarabel fail.
+#: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A, for about 10 % more
+#: solve time (measured over the paper's states). On the V study (larger objective) a few steps then stop at the
+#: floating-point floor and are reported ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a
+#: ``tol_feas`` below 1e-10 makes Clarabel fail.
 CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 #: Solve paths of :class:`DoeMpc`: ``"cvxpy"`` calls ``problem.solve(solver=...)``; ``"daqp"`` solves the same
