@@ -3,7 +3,9 @@
 Writes ``results/bench/latency.csv``, ``results/bench/scaling.csv``, ``results/bench/latency.png`` and prints the
 README table. Every variant replays the same QPs: the states, previous commands and references met by the fast
 path over the paper's V experiment (q_I = 5e4, undisturbed, 1560 samples). Slow variants use the first
-``steps`` samples only (column ``steps``).
+``steps`` samples only (column ``steps``). ``results/bench/nlp.csv`` compares the Fisher information and the
+per-step time of the NLP peer (CasADi + IPOPT, the DOE objective without convexification) with ours over the
+first ``NLP_STEPS`` samples. Scaling times are measured without ``tracemalloc``; peak memory in a separate pass.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import time
 import tracemalloc
 from pathlib import Path
 
+import casadi
 import daqp
 import matplotlib
 
@@ -25,6 +28,9 @@ import doe_mpc_cvx as dmc
 OUT = Path("results/bench")
 STEPS = {"cvxpy + Clarabel, compiled once": 300, "cvxpy + OSQP, compiled once": 300, "cvxpy rebuilt every step": 40,
          "fast path (backend='daqp')": 1560, "raw DAQP on the extracted QP": 1560}
+#: The NLP peer (about 10-50 ms per step, depending on the load) runs over the first NLP_STEPS samples of the
+#: V experiment.
+NLP_STEPS = 500
 
 
 class Recorder:
@@ -40,6 +46,77 @@ class Recorder:
     def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
         self.calls.append((state.copy(), u_prev, y_ref.copy()))
         return self.ctrl.solve(state, u_prev, y_ref)
+
+
+class NlpPeer:
+    """The DOE objective without the convexification, as a do-mpc user would write it, solved by IPOPT.
+
+    CasADi ``Opti`` with inputs, states and sensitivities as variables (multiple shooting on the exact ZOH model
+    and sensitivity model, eqs. 7a-7d), the concave ``-w psi**2`` information term as it is, the increment
+    penalty ``r`` chosen freely (no ``r > r_min`` requirement), the same soft pressure limits with the L1 slack
+    penalty, and the previous solution as initial guess. Written for the one-state cathode model.
+    """
+
+    def __init__(self, ctrl: dmc.DoeMpc, r: float) -> None:
+        disc, n, ys = ctrl.disc, ctrl.horizon, ctrl.y_scale
+        if disc.n_states != 1:
+            raise ValueError("the NLP peer is written for the one-state cathode model")
+        self.ctrl, self.r = ctrl, float(r)
+        ad, bd, c = float(disc.Ad[0, 0]), float(disc.Bd[0, 0]), float(disc.C[0, 0])
+        ad_th, bd_th, c_th = float(disc.Ad_th[0, 0, 0]), float(disc.Bd_th[0, 0, 0]), float(disc.C_th[0, 0, 0])
+        theta, u0, y0, psi0 = float(disc.theta[0]), float(disc.u0[0]), float(disc.y0[0]), float(disc.psi0[0, 0])
+        self._sx, self._sxi = ys / c, ys / (theta * c)  # states scaled so that c x and theta c xi are in kPa
+        opti = casadi.Opti()
+        u, x, xi, s = opti.variable(n), opti.variable(n + 1), opti.variable(n + 1), opti.variable(n)
+        self._x0, self._xi0, self._u_prev = opti.parameter(), opti.parameter(), opti.parameter()
+        self._ref = opti.parameter(n)
+        sx, sxi = self._sx, self._sxi
+        opti.subject_to([x[0] == self._x0, xi[0] == self._xi0])
+        for k in range(n):
+            u_dev = u[k] - u0
+            opti.subject_to(x[k + 1] == ad * x[k] + bd / sx * u_dev)
+            opti.subject_to(xi[k + 1] == ad_th * sx / sxi * x[k] + ad * xi[k] + bd_th / sxi * u_dev)
+        y = x[1:]  # kPa deviation from y0
+        psi = theta * psi0 / ys + c_th * sx * theta / ys * x[1:] + xi[1:]
+        du = u - casadi.vertcat(self._u_prev, u[:-1])
+        lim = ctrl.limits
+        y_lo, y_hi = (lim.y_min - y0) / ys, (lim.y_max - y0) / ys
+        opti.minimize(ctrl.q_R * casadi.sumsqr(y - self._ref) - ctrl.qp.w_I * casadi.sumsqr(psi)
+                      + self.r * casadi.sumsqr(du) + ctrl.qp.rho * casadi.sum1(s))
+        du_max = lim.du_dt_max * ctrl.dt
+        opti.subject_to([opti.bounded(-du_max, du, du_max), opti.bounded(lim.u_min, u, lim.u_max), s >= 0,
+                         y >= y_lo - s, y <= y_hi + s])
+        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-8})
+        self._opti, self._u, self._du, self._s = opti, u, du, s
+        self._guess: np.ndarray | None = None
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.ctrl, name)
+
+    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
+        """One IPOPT solve from the augmented state ``[dx, dxi, y~, psi~]`` (absolute states recovered)."""
+        disc, opti = self.ctrl.disc, self._opti
+        x_dev = state[2] / disc.C[0, 0]
+        xi_dev = (state[3] - disc.C_th[0, 0, 0] * x_dev) / disc.C[0, 0]
+        opti.set_value(self._x0, x_dev / self._sx)
+        opti.set_value(self._xi0, xi_dev / self._sxi)
+        opti.set_value(self._u_prev, u_prev)
+        opti.set_value(self._ref, self.ctrl.reference_deviation(y_ref))
+        opti.set_initial(opti.x, self._guess if self._guess is not None else 0.0)
+        if self._guess is None:
+            opti.set_initial(self._u, u_prev)
+        start = time.perf_counter()
+        try:
+            sol = opti.solve()
+        except RuntimeError:  # IPOPT did not converge: a failed step, the closed loop applies its fallback
+            self._guess = None
+            status = str(opti.return_status())
+            elapsed = time.perf_counter() - start
+            return dmc.MpcStep(np.full(self.ctrl.horizon, np.nan), float("nan"), False, status, float("nan"), elapsed)
+        elapsed = time.perf_counter() - start
+        self._guess = np.asarray(sol.value(opti.x)).ravel()
+        du = np.asarray(sol.value(self._du)).ravel()
+        return dmc.MpcStep(du, float(u_prev + du[0]), True, "optimal", float(np.max(sol.value(self._s))), elapsed)
 
 
 def controller(model: dmc.CathodeModel, horizon: int = 50, **kwargs: object) -> dmc.DoeMpc:
@@ -82,21 +159,46 @@ def raw_daqp(model: dmc.CathodeModel, calls: list, n: int) -> np.ndarray:
     return np.array(times)
 
 
+def peak_memory_mib(model: dmc.CathodeModel, horizon: int, backend: str, steps: int) -> float:
+    """Peak traced memory (MiB) of building a controller and running ``steps`` samples, in its own pass."""
+    tracemalloc.start()
+    dmc.run_closed_loop(model, controller(model, horizon=horizon, backend=backend), n_steps=steps)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return peak / 2**20
+
+
 def scaling(model: dmc.CathodeModel, horizons: tuple[int, ...], n_steps: int) -> pd.DataFrame:
+    """Build time, per-step solve time (no tracemalloc) and peak memory (a separate 5-step pass) per horizon."""
     rows = []
     for horizon in horizons:
-        for backend, steps in (("daqp", n_steps), ("cvxpy", 20)):
-            tracemalloc.start()
+        for backend, steps in (("daqp", n_steps), ("cvxpy", 20 if horizon <= 100 else 5)):
             start = time.perf_counter()
             ctrl = controller(model, horizon=horizon, backend=backend)
             build_s = time.perf_counter() - start
             res = dmc.run_closed_loop(model, ctrl, n_steps=steps)
-            _, peak = tracemalloc.get_traced_memory()
-            tracemalloc.stop()
             t = res.solve_times_s * 1e3
             rows.append({"formulation": f"condensed, backend={backend}", "N": horizon, "steps": steps,
                          "build_s": build_s, "median_ms": np.median(t), "p95_ms": np.percentile(t, 95),
-                         "max_ms": t.max(), "peak_mib": peak / 2**20, "failures": res.solver_failures})
+                         "max_ms": t.max(), "peak_mib": peak_memory_mib(model, horizon, backend, 5),
+                         "failures": res.solver_failures})
+    return pd.DataFrame(rows)
+
+
+def nlp_comparison(model: dmc.CathodeModel, n_steps: int) -> pd.DataFrame:
+    """Fisher information, tracking and per-step time of ours and of the NLP peer over the first ``n_steps``."""
+    fi_bench = dmc.fisher_information(model, dmc.polarization_curve(model)[:n_steps], "V")
+    ours = controller(model, backend="daqp")
+    runs = {"DOE MPC QP, fast path": ours,
+            "NLP CasADi + IPOPT, r = ours (convex)": NlpPeer(controller(model), ours.r),
+            "NLP CasADi + IPOPT, r = r_min / 2 (nonconvex)": NlpPeer(controller(model), 0.5 * ours.r_min)}
+    rows = []
+    for name, ctrl in runs.items():
+        res = dmc.run_closed_loop(model, ctrl, n_steps=n_steps)
+        t = res.solve_times_s * 1e3
+        rows.append({"variant": name, "steps": n_steps, "median_ms": np.median(t), "p95_ms": np.percentile(t, 95),
+                     "fisher": res.fisher, "fisher_gain_pct": 100 * (res.fisher / fi_bench - 1),
+                     "tracking_rmse_kpa": res.tracking_rmse_kpa, "failures": res.solver_failures})
     return pd.DataFrame(rows)
 
 
@@ -124,6 +226,8 @@ def main() -> None:
     latency.to_csv(OUT / "latency.csv", index=False, float_format="%.6g")
     scale = scaling(model, (25, 50, 100, 200, 400), 200)
     scale.to_csv(OUT / "scaling.csv", index=False, float_format="%.6g")
+    nlp = nlp_comparison(model, NLP_STEPS)
+    nlp.to_csv(OUT / "nlp.csv", index=False, float_format="%.6g")
     fig, (ax_l, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
     ax_l.barh(latency["variant"], latency["median_ms"], xerr=None, color="tab:blue")
     ax_l.set_xscale("log")
@@ -138,6 +242,7 @@ def main() -> None:
     fig.savefig(OUT / "latency.png", dpi=120)
     print(latency.to_markdown(index=False, floatfmt=".4g"))
     print(scale.to_markdown(index=False, floatfmt=".4g"))
+    print(nlp.to_markdown(index=False, floatfmt=".4g"))
 
 
 if __name__ == "__main__":

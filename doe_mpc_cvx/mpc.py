@@ -15,7 +15,7 @@ units). The L1 term is the exact penalty: no step that can keep the limits uses 
 by the small quadratic term (its gradient vanishes at ``s = 0``). A step that needs slack pays the marginal price
 ``rho (1 + 2e-6 s)`` instead of ``rho``, i.e. under 0.02 % more for ``s < 100`` kPa. The quadratic term makes the
 Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no proximal iterations (measured:
-DAQP's iterations per step halve and the fast path's median solve time drops by about a third).
+DAQP's median iterations per step fall from 3 to 1 and the fast path's median solve time roughly halves).
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by Clarabel at
 :data:`doe_mpc_cvx.mpc.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper experiment is
 driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the same study.
-A cvxpy solve costs 10-30 ms here, so re-solving all 4 x 1560 states would take 1-3 minutes: each run re-solves
-every STRIDE-th state, with a different offset per run, so that together the four runs check every sample index.
+A cvxpy solve costs 8-30 ms here: re-solving all 4 x 1560 states took 110 s on this (shared) 2-core machine, so
+each run re-solves every STRIDE-th state (about 40 s for the four), with a different offset per run, so that
+together the four runs check every sample index.
 """
 
 from __future__ import annotations
