@@ -17,6 +17,7 @@ from pathlib import Path
 import casadi
 import daqp
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -202,6 +203,25 @@ def nlp_comparison(model: dmc.CathodeModel, n_steps: int) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def plot(latency: pd.DataFrame, scale: pd.DataFrame) -> plt.Figure:
+    """Median latency per variant (left) and per-step time against the horizon per formulation (right)."""
+    fig, (ax_l, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
+    ax_l.barh(latency["variant"], latency["median_ms"], color="tab:blue")
+    ax_l.set_xscale("log")
+    ax_l.set_xlabel("median solve time per step (ms)")
+    for formulation, group in scale.groupby("formulation"):
+        ax_s.loglog(group["N"], group["median_ms"], "o-", label=formulation)
+    horizons = sorted(scale["N"].unique())
+    ax_s.set_xticks(horizons, [str(n) for n in horizons])
+    ax_s.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax_s.set_xlabel("horizon N")
+    ax_s.set_ylabel("median solve time per step (ms)")
+    ax_s.legend(fontsize=8)
+    ax_s.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    return fig
+
+
 def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     model = dmc.CathodeModel()
@@ -228,18 +248,7 @@ def main() -> None:
     scale.to_csv(OUT / "scaling.csv", index=False, float_format="%.6g")
     nlp = nlp_comparison(model, NLP_STEPS)
     nlp.to_csv(OUT / "nlp.csv", index=False, float_format="%.6g")
-    fig, (ax_l, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
-    ax_l.barh(latency["variant"], latency["median_ms"], xerr=None, color="tab:blue")
-    ax_l.set_xscale("log")
-    ax_l.set_xlabel("median solve time per step (ms)")
-    for formulation, group in scale.groupby("formulation"):
-        ax_s.loglog(group["N"], group["median_ms"], "o-", label=formulation)
-    ax_s.set_xlabel("horizon N")
-    ax_s.set_ylabel("median solve time per step (ms)")
-    ax_s.legend(fontsize=8)
-    ax_s.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(OUT / "latency.png", dpi=120)
+    plot(latency, scale).savefig(OUT / "latency.png", dpi=120)
     print(latency.to_markdown(index=False, floatfmt=".4g"))
     print(scale.to_markdown(index=False, floatfmt=".4g"))
     print(nlp.to_markdown(index=False, floatfmt=".4g"))
