@@ -127,6 +127,12 @@ class FastQp:
         n_eq = prog.cone_dims.zero
         reduced = _Reduction.from_program(P, q_map, A, b_map, lb_map, ub_map, n_eq, user)
         self._reduction = reduced
+        # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
+        # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
+        self._recovery = {
+            vid: (sp.csr_array(reduced.x_from_z[col : col + size]), sp.csr_array(reduced.x_from_p[col : col + size]))
+            for vid, (col, size) in self._var_cols.items() if vid in user_ids
+        }
         self._n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
         self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
@@ -199,12 +205,10 @@ class FastQp:
 
     def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
-        if variable.id not in self._var_cols:
+        if variable.id not in self._recovery:
             raise ControllerError(f"variable {variable.name()!r} is not a variable of this problem")
-        col, size = self._var_cols[variable.id]
-        red = self._reduction
-        rows = slice(col, col + size)
-        flat = red.x_from_z[rows] @ solution.z + red.x_from_p[rows] @ solution.param_vector
+        from_z, from_p = self._recovery[variable.id]
+        flat = from_z @ solution.z + from_p @ solution.param_vector
         return np.reshape(flat, variable.shape, order="F")
 
 
@@ -289,33 +293,20 @@ class _Reduction:
             x_from_p[basis] = -a_b_inv @ b_map[:n_eq]
         # rows G z + h(p) >= 0: inequalities, then bounds of eliminated variables
         lb_rows, ub_rows = basis[has_lb[basis]], basis[has_ub[basis]]
-        G = np.vstack([A[n_eq:] @ x_from_z, x_from_z[lb_rows], -x_from_z[ub_rows]])
-        h = np.vstack([b_map[n_eq:] + A[n_eq:] @ x_from_p, x_from_p[lb_rows] - lb_map[lb_rows],
+        A_in = sp.csr_array(A[n_eq:])  # cvxpy's rows are sparse: the products below are the bulk of the work
+        G = np.vstack([A_in @ x_from_z, x_from_z[lb_rows], -x_from_z[ub_rows]])
+        h = np.vstack([b_map[n_eq:] + A_in @ x_from_p, x_from_p[lb_rows] - lb_map[lb_rows],
                        ub_map[ub_rows] - x_from_p[ub_rows]])
         H = x_from_z.T @ P @ x_from_z
         f_map = x_from_z.T @ (q_map + P @ x_from_p)
         z_lb, z_ub = lb_map[free], ub_map[free]
         # 2. Fourier-Motzkin on cost-free auxiliaries that no user variable depends on
-        keep = np.ones(free.size, dtype=bool)
         scale_h = np.abs(H).max(initial=1.0)
-        for j in range(free.size):
-            aux = not user[free[j]] and not np.any(x_from_z[user, j])
-            cost_free = not np.any(np.abs(H[j]) > ZERO_TOL * scale_h) and not np.any(f_map[j])
-            if not (aux and cost_free):
-                continue
-            bound_rows, bound_h = _bounds_as_rows(j, free.size, z_lb[j], z_ub[j], has_lb[free[j]], has_ub[free[j]])
-            G_j, h_j = np.vstack([G, bound_rows]), np.vstack([h, bound_h])
-            col = G_j[:, j]
-            tol = ZERO_TOL * np.abs(G_j).max(initial=1.0)
-            pos, neg, rest = np.flatnonzero(col > tol), np.flatnonzero(col < -tol), np.abs(col) <= tol
-            if pos.size * neg.size > pos.size + neg.size:
-                continue
-            pairs = [(r, s) for r in pos for s in neg]
-            G = np.vstack([G_j[rest]] + [(-col[s]) * G_j[r] + col[r] * G_j[s] for r, s in pairs])
-            h = np.vstack([h_j[rest]] + [(-col[s]) * h_j[r] + col[r] * h_j[s] for r, s in pairs])
-            G[:, j] = 0.0
-            keep[j] = False
-            has_lb[free[j]] = has_ub[free[j]] = False
+        candidates = np.flatnonzero(~user[free] & ~x_from_z[user].any(axis=0)
+                                    & ~(np.abs(H) > ZERO_TOL * scale_h).any(axis=1) & ~f_map.any(axis=1))
+        G, h, removed = _eliminate_auxiliaries(G, h, candidates, z_lb, z_ub, has_lb[free], has_ub[free])
+        keep = ~removed
+        has_lb[free[removed]] = has_ub[free[removed]] = False
         # 3. rows without variables are conditions on p alone; a row on one variable becomes its simple bound
         #    where it has none on that side; the other rows are scaled to unit norm
         G, z_lb, z_ub, z_has_lb, z_has_ub = G[:, keep], z_lb[keep], z_ub[keep], has_lb[free][keep], has_ub[free][keep]
@@ -345,6 +336,45 @@ class _Reduction:
             conditions=conditions,
             condition_tol=1e-9 * max(1.0, float(np.abs(conditions).max(initial=0.0))),
         )
+
+
+def _eliminate_auxiliaries(
+    G: np.ndarray, h: np.ndarray, candidates: np.ndarray, lb: np.ndarray, ub: np.ndarray, has_lb: np.ndarray,
+    has_ub: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fourier-Motzkin elimination of the ``candidates`` among ``z`` from ``G z + h(p) >= 0``, in bulk.
+
+    A candidate is eliminated only when that does not add rows (``n_pos * n_neg <= n_pos + n_neg`` of the rows
+    on it, its simple bounds included). Candidates whose rows involve no other candidate are eliminated together
+    in one pass, each from its own rows only; a candidate that shares a row with another one is eliminated alone.
+    Returns the new rows and the mask of the eliminated variables (their columns of ``G`` are zero).
+    """
+    removed = np.zeros(G.shape[1], dtype=bool)
+    remaining = np.asarray(candidates, dtype=int)
+    while remaining.size:
+        tol = ZERO_TOL * np.abs(G).max(initial=1.0)
+        touches = np.abs(G[:, remaining]) > tol
+        isolated = ~touches[touches.sum(axis=1) > 1].any(axis=0)
+        batch = remaining[isolated] if isolated.any() else remaining[:1]
+        drop = np.zeros(G.shape[0], dtype=bool)
+        new_G, new_h = [], []
+        for j in batch:
+            rows = np.flatnonzero(np.abs(G[:, j]) > tol)
+            bound_rows, bound_h = _bounds_as_rows(j, G.shape[1], lb[j], ub[j], has_lb[j], has_ub[j])
+            G_j, h_j = np.vstack([G[rows], bound_rows]), np.vstack([h[rows], bound_h])
+            col = G_j[:, j]
+            pos, neg = np.flatnonzero(col > 0), np.flatnonzero(col < 0)
+            if pos.size * neg.size > pos.size + neg.size:
+                continue
+            r, s = (idx.ravel() for idx in np.meshgrid(pos, neg, indexing="ij"))
+            new_G.append(-col[s, None] * G_j[r] + col[r, None] * G_j[s])
+            new_h.append(-col[s, None] * h_j[r] + col[r, None] * h_j[s])
+            drop[rows] = removed[j] = True
+        G = np.vstack([G[~drop], *new_G])
+        h = np.vstack([h[~drop], *new_h])
+        G[:, removed] = 0.0
+        remaining = np.setdiff1d(remaining, batch)
+    return G, h, removed
 
 
 def _bounds_as_rows(

@@ -12,27 +12,13 @@ Fisher-information matrix of the horizon (relative, noise-whitened: ``theta_i th
 and ``W`` the weight of the optimality criterion, the gradient of the criterion at
 ``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex QP):
 
-========  ===================================  =============================================
-criterion ``W``                                ``tr(W dM)`` is to first order
-========  ===================================  =============================================
-trace     ``diag(weights)`` (constant)         the weighted sum of the parameters' information
-D         ``M0^-1``                            the gain of ``log det M``
-A         ``M0^-2 / tr(M0^-1)``                the relative decrease of ``tr(M^-1)``
-E         ``v v' / lambda_min(M0)``            the relative gain of ``lambda_min(M)``
-========  ===================================  =============================================
-
-(the A and E weights are the criteria's gradients scaled by positive numbers, so that ``q_I`` has the same meaning
-for every criterion: the weight of a relative improvement). When ``W`` changes, ``H`` changes: ``r_min`` and the
-Hessian check are recomputed at every step (eigenvalues of an ``N m x N m`` matrix).
-
-Units inside the QP: outputs in ``y_scale`` units (kPa for the cathode) for tracking; the information is
-dimensionless (relative sensitivities ``theta dy/dtheta`` whitened by the noise ``sigma``), so for one parameter
-``q_I tr(W M) = q_I theta**2 sum psi**2 / sigma**2`` as in eq. (17).
-
-Nonlinear models (:class:`~doe_mpc_cvx.greybox.NonlinearModel`): successive linearisation. Before each solve the
-closed loop calls :meth:`DoeMpc.linearise` at the measured state, the last input and the current sensitivities; the
-velocity form of the augmented model (eq. 18) then predicts from the measured increments, so the linearisation
-point need not be a steady state, and it moves along the trajectory.
+========  ===================================  ======================================
+The soft output limits cost ``rho * sum(s) + SLACK_CURVATURE * rho * sum_squares(s)`` for the slack ``s`` (scaled
+units). The L1 term is the exact penalty: no step that can keep the limits uses slack, and such steps are unchanged
+by the small quadratic term (its gradient vanishes at ``s = 0``). A step that needs slack pays the marginal price
+``rho (1 + 2e-6 s)`` instead of ``rho``, i.e. under 0.02 % more for ``s < 100`` kPa. The quadratic term makes the
+Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no proximal iterations (measured:
+DAQP's median iterations per step fall from 3 to 1 and the fast path's median solve time roughly halves).
 """
 
 from __future__ import annotations
@@ -66,6 +52,15 @@ __all__ = ["BACKENDS", "CRITERIA", "DoeMpc", "Limits", "MpcStep", "QpData", "RMi
 #: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
 R_AUTO_FACTOR = 1.001
 R_AUTO_FLOOR = 1e-6
+#: Curvature of the slack cost relative to its exact L1 penalty ``rho`` (see the module docstring).
+SLACK_CURVATURE = 1e-6
+#: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
+#: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
+#: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A, for about 10 % more
+#: solve time (measured over the paper's states). On the V study (larger objective) a few steps then stop at the
+#: floating-point floor and are reported ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a
+#: ``tol_feas`` below 1e-10 makes Clarabel fail.
+CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 Criterion = Literal["trace", "D", "A", "E"]
 CRITERIA: tuple[str, ...] = ("trace", "D", "A", "E")
@@ -111,8 +106,8 @@ class MpcStep:
 class QpData:
     """The folded QP of one step in its own units, for inspection and independent re-solves.
 
-    ``min dU' H dU + g' dU + rho 1's`` s.t. ``|dU| <= du_max``, ``u_min <= u_prev + T dU <= u_max``,
-    ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with ``g = 2 (q_R Phi_R' (y_free - y_ref) - w_I
+    ``min dU' H dU + g' dU + rho (1's + SLACK_CURVATURE s's)`` s.t. ``|dU| <= du_max``,
+    ``u_min <= u_prev + T dU <= u_max``, ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with ``g = 2 (q_R Phi_R' (y_free - y_ref) - w_I
     Phi_I' (F_I x + offset_I))``. Tracking rows are in ``y_scale`` units; the information rows ``Phi_I, F_I,
     offset_I`` are the relative, noise-whitened sensitivities weighted by ``W^(1/2)`` per step, so that
     ``w_I |Phi_I dU + ..|^2 = q_I tr(W M_pred)``.
@@ -197,14 +192,15 @@ class DoeMpc:
     limits
         Bench limits; default the model's ``default_limits()``.
     solver
-        Any cvxpy QP solver name; Clarabel by default. Used by ``backend="cvxpy"``.
+        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``.
     backend
         ``"cvxpy"`` (default: ``problem.solve`` with ``solver``) or ``"daqp"`` (the compiled problem's matrices
         and Parameter maps extracted once, solved by a warm-started DAQP model; see :mod:`doe_mpc_cvx.fastqp`).
         Both solve the one cvxpy problem in :attr:`problem`; ``"daqp"`` needs a constant Hessian (trace criterion,
         linear model).
     slack_penalty
-        Exact L1 penalty per scaled output unit of output-limit violation and prediction step.
+        Exact L1 penalty ``rho`` per scaled output unit of output-limit violation and prediction step (plus the
+        small quadratic term :data:`SLACK_CURVATURE` ``* rho * s**2``, see the module docstring).
     y_scale
         Output units per QP unit, per output; default the model's ``output_scale`` (1000 Pa: kPa).
     criterion
@@ -409,7 +405,8 @@ class DoeMpc:
         if self.nonlinear:
             self.output_response = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
             phi_r = self.output_response
-        objective = cp.sum_squares(factor @ self.du) + self.g @ self.du + qp.rho * cp.sum(self.slack)
+        slack_cost = qp.rho * (cp.sum(self.slack) + SLACK_CURVATURE * cp.sum_squares(self.slack))
+        objective = cp.sum_squares(factor @ self.du) + self.g @ self.du + slack_cost
         u_cmd = repeat @ self.u_prev + qp.T @ self.du
         y_pred = self.y_free + phi_r @ self.du
         constraints = [
@@ -502,7 +499,8 @@ class DoeMpc:
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
         try:
-            self.problem.solve(solver=self.solver, warm_start=True)
+            options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
+            self.problem.solve(solver=self.solver, warm_start=True, **options)
         except cp.error.SolverError as exc:
             return f"solver_error: {exc}".splitlines()[0], None, None
         return str(self.problem.status), self.du.value, self.slack.value
