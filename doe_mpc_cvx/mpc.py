@@ -109,8 +109,8 @@ class QpData:
     ``min dU' H dU + g' dU + rho (1's + SLACK_CURVATURE s's)`` s.t. ``|dU| <= du_max``,
     ``u_min <= u_prev + T dU <= u_max``, ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with
     ``g = 2 (q_R Phi_R' (y_free - y_ref) - w_I Phi_I' (F_I x + offset_I))``. Tracking rows are in ``y_scale`` units;
-    the information rows ``Phi_I, F_I, offset_I`` are the relative, noise-whitened sensitivities weighted by ``W^(1/2)`` per step, so that
-    ``w_I |Phi_I dU + ..|^2 = q_I tr(W M_pred)``.
+    the information rows ``Phi_I, F_I, offset_I`` are the relative, noise-whitened sensitivities weighted by
+    ``W^(1/2)`` per step, so that ``w_I |Phi_I dU + ..|^2 = q_I tr(W M_pred)``.
     """
 
     H: np.ndarray
