@@ -3,6 +3,11 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The QPs and models here are small: multithreaded BLAS only adds overhead (measured on this 2-core machine:
+# 200 steps of the D-optimal cathode design took 18.6 s with the default threads, 8.1 s with one).
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
+export MKL_NUM_THREADS ?= 1
 
 .PHONY: experiments test lint bench clean
 

@@ -24,6 +24,7 @@ DAQP's median iterations per step fall from 3 to 1 and the fast path's median so
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -498,9 +499,11 @@ class DoeMpc:
         )
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
+        options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
         try:
-            options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
-            self.problem.solve(solver=self.solver, warm_start=True, **options)
+            with warnings.catch_warnings():  # "solution may be inaccurate": the status says so, step by step
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=self.solver, warm_start=True, **options)
         except cp.error.SolverError as exc:
             return f"solver_error: {exc}".splitlines()[0], None, None
         return str(self.problem.status), self.du.value, self.slack.value

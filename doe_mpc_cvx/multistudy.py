@@ -11,6 +11,8 @@ applied, with the plant's exact (or nonlinear) sensitivities.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 from .config import one_line_error, read_yaml
 from .errors import ConfigError, DoeMpcError
 from .greybox import ModelInfo
+from .identify import worker_pool
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
 from .outputs import atomic_write, save_figure
@@ -28,7 +31,7 @@ from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport
 from .sensitivity import fisher_information, output_sensitivities
 from .signals import polarization_curve, random_steps
-from .simulate import ClosedLoopResult, run_closed_loop
+from .simulate import run_closed_loop
 
 
 class _Strict(BaseModel):
@@ -55,13 +58,15 @@ class BenchmarkChoice(_Strict):
 
 class ControllerChoice(_Strict):
     """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
-    (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``."""
+    (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` takes the fast path
+    (``daqp``) where the Hessian is constant (trace criterion, linear model) and ``cvxpy`` elsewhere."""
 
     q_R: float = Field(1.0, ge=0.0)
     horizon: int = Field(50, ge=1, le=500)
     r: Literal["auto", "spectral"] | PositiveFloat = "auto"
     solver: str = "CLARABEL"
     prior: PositiveFloat | Literal["benchmark"] = 1.0
+    backend: Literal["auto", "cvxpy", "daqp"] = "auto"
 
 
 class MultiRun(_Strict):
@@ -151,66 +156,110 @@ def fim_stats(fim: np.ndarray) -> dict[str, float]:
             "lambda_min": float(np.linalg.eigvalsh(fim)[0])}
 
 
+@dataclass(frozen=True)
+class _Setting:
+    """What every design of a study shares: model, benchmark, reference, limits and the benchmark's information.
+
+    Built from the configuration alone (:meth:`build`), so a worker process rebuilds it instead of receiving the
+    model (user models hold local functions, which do not pickle).
+    """
+
+    config: MultiStudyConfig
+    model: LinearGreyBoxModel
+    u_bench: np.ndarray
+    y_bench: np.ndarray
+    reference: np.ndarray
+    sigma: np.ndarray
+    y_min: np.ndarray
+    y_max: np.ndarray
+    bench_fim: np.ndarray
+
+    @classmethod
+    def build(cls, config: MultiStudyConfig) -> _Setting:
+        model = build_model(config.model)
+        u_bench = benchmark_input(config, model)
+        n = u_bench.shape[0]
+        y_bench, _ = output_sensitivities(model, _series(u_bench), config.params, config.dt)
+        reference = y_bench if config.reference == "benchmark" else np.tile(model.operating_point().y0, (n, 1))
+        y_min, y_max = model.default_limits().outputs(reference.shape[1])  # type: ignore[attr-defined]
+        setting = cls(config, model, u_bench, y_bench, reference, model.output_scale,  # type: ignore[attr-defined]
+                      y_min, y_max, np.empty((0, 0)))
+        return dataclasses.replace(setting, bench_fim=setting.fim_of(u_bench))
+
+    def fim_of(self, u: np.ndarray) -> np.ndarray:
+        """Relative FIM of the study's parameters for an applied input (N, m)."""
+        return np.asarray(fisher_information(self.model, _series(u), list(self.config.params), sigma=self.sigma,
+                                             relative=True, dt=self.config.dt))
+
+    def within_limits(self, y: np.ndarray, tol: float) -> bool:
+        return bool(np.all(y >= self.y_min - tol) and np.all(y <= self.y_max + tol))
+
+
+def _series(u: np.ndarray) -> np.ndarray:
+    return u if u.shape[1] > 1 else u[:, 0]
+
+
+def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object], np.ndarray | None,
+                                                                np.ndarray | None]:
+    """One design of the study (in a worker process): its summary row and its applied input and outputs."""
+    setting = _Setting.build(config)
+    run, c = config.runs[index], config.controller
+    model, n = setting.model, setting.u_bench.shape[0]
+    params = list(run.params or config.params)
+    row: dict[str, object] = {"run": run.name, "criterion": run.criterion, "params": ",".join(params),
+                              "q_I": run.q_I, "r": str(run.r or c.r), "error": ""}
+    index_in_study = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
+    prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
+    if c.prior == "benchmark" and index_in_study is not None:
+        prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
+    constant_hessian = run.criterion == "trace" and not getattr(model, "is_nonlinear", False)
+    backend = c.backend if c.backend != "auto" else ("daqp" if constant_hessian else "cvxpy")
+    try:
+        ctrl = DoeMpc(model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
+                      solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
+                      backend=backend)
+        res = run_closed_loop(model, ctrl, reference=setting.reference, n_steps=n)
+    except DoeMpcError as exc:
+        return row | {"error": str(exc)}, None, None
+    u, y = np.asarray(res.u).reshape(n, -1), np.asarray(res.y).reshape(n, -1)
+    stats = fim_stats(setting.fim_of(u))
+    return row | stats | {
+        "logdet_gain_vs_benchmark": stats["logdet"] - fim_stats(setting.bench_fim)["logdet"],
+        "tracking_rmse": _fmt(res.tracking_rmse / setting.sigma),
+        "outputs_within_limits": setting.within_limits(y, 1e-6),
+        "solver_failures": res.solver_failures, "n_steps": res.n_steps,
+        "solve_ms_median": float(np.median(res.solve_times_s) * 1e3),
+    }, u, y
+
+
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
-    """Run every design of a ``kind: multi`` study and write its outputs under ``options.out_root / study``."""
-    model = build_model(config.model)
-    dt = config.dt
-    u_bench = benchmark_input(config, model)
-    n = u_bench.shape[0]
-    sigma = model.output_scale  # type: ignore[attr-defined]
-    y_bench, _ = output_sensitivities(model, u_bench if u_bench.shape[1] > 1 else u_bench[:, 0], config.params, dt)
-    reference = y_bench if config.reference == "benchmark" else np.tile(model.operating_point().y0, (n, 1))
-    limits = model.default_limits()  # type: ignore[attr-defined]
-    y_min, y_max = limits.outputs(reference.shape[1])
-
-    def fim_of(u: np.ndarray) -> np.ndarray:
-        return np.asarray(fisher_information(model, u if u.shape[1] > 1 else u[:, 0], list(config.params),
-                                             sigma=sigma, relative=True, dt=dt))
-
-    bench_fim = fim_of(u_bench)
-    bench_stats = fim_stats(bench_fim)
+    """Run every design of a ``kind: multi`` study (on ``options.jobs`` local processes) and write its outputs
+    under ``options.out_root / study``."""
+    setting = _Setting.build(config)
+    y_bench, n = setting.y_bench, setting.u_bench.shape[0]
     rows: list[dict[str, object]] = [{
         "run": "benchmark", "criterion": "-", "params": ",".join(config.params), "q_I": 0.0, "r": "-",
-        **bench_stats,
+        **fim_stats(setting.bench_fim),
         "logdet_gain_vs_benchmark": 0.0,
-        "tracking_rmse": _fmt(np.sqrt(np.mean((y_bench - reference) ** 2, axis=0)) / sigma),
-        "outputs_within_limits": bool(np.all(y_bench >= y_min - 1e-9) and np.all(y_bench <= y_max + 1e-9)),
+        "tracking_rmse": _fmt(np.sqrt(np.mean((y_bench - setting.reference) ** 2, axis=0)) / setting.sigma),
+        "outputs_within_limits": setting.within_limits(y_bench, 1e-9),
         "solver_failures": 0, "n_steps": n, "solve_ms_median": np.nan, "error": "",
     }]
-    results: dict[str, ClosedLoopResult] = {}
-    c = config.controller
-    for run in config.runs:
-        row: dict[str, object] = {"run": run.name, "criterion": run.criterion,
-                                  "params": ",".join(run.params or config.params), "q_I": run.q_I,
-                                  "r": str(run.r or c.r), "error": ""}
-        params = list(run.params or config.params)
-        index = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
-        prior = bench_fim[np.ix_(index, index)] if c.prior == "benchmark" and index is not None else c.prior
-        try:
-            ctrl = DoeMpc(model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
-                          solver=c.solver, dt=dt, criterion=run.criterion, weights=run.weights,
-                          prior=1.0 if isinstance(prior, str) else prior)
-            res = run_closed_loop(model, ctrl, reference=reference, n_steps=n)
-        except DoeMpcError as exc:
-            rows.append(row | {"error": str(exc)})
-            continue
-        results[run.name] = res
-        u = np.asarray(res.u).reshape(n, -1)
-        y = np.asarray(res.y).reshape(n, -1)
-        stats = fim_stats(fim_of(u))
-        rows.append(row | stats | {
-            "logdet_gain_vs_benchmark": stats["logdet"] - bench_stats["logdet"],
-            "tracking_rmse": _fmt(res.tracking_rmse / sigma),
-            "outputs_within_limits": bool(np.all(y >= y_min - 1e-6) and np.all(y <= y_max + 1e-6)),
-            "solver_failures": res.solver_failures, "n_steps": res.n_steps,
-            "solve_ms_median": float(np.median(res.solve_times_s) * 1e3),
-        })
+    designs = range(len(config.runs))
+    jobs = min(options.jobs, len(config.runs))
+    if jobs > 1:
+        with worker_pool(jobs) as pool:  # spawned, single-threaded BLAS: small matrices, one core per design
+            outcomes = list(pool.map(_run_design, [config] * len(config.runs), designs))
+    else:
+        outcomes = [_run_design(config, i) for i in designs]
+    rows += [row for row, _, _ in outcomes]
+    trajectories = {run.name: (u, y) for run, (_, u, y) in zip(config.runs, outcomes, strict=True) if u is not None}
     table = pd.DataFrame(rows)
     folder = Path(options.out_root) / config.study
     atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False))
-    markdown = _markdown(config, table, model.info)  # type: ignore[attr-defined]
+    markdown = _markdown(config, table, setting.model.info)  # type: ignore[attr-defined]
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown))
-    _figures(config, model, u_bench, y_bench, reference, results, table, folder)
+    _figures(setting, trajectories, table, folder)
     failed = int((table["error"] != "").sum())
     return StudyReport(folder=folder, computed=len(config.runs) - failed, cached=0, failed=failed)
 
@@ -235,9 +284,12 @@ def _markdown(config: MultiStudyConfig, table: pd.DataFrame, info: ModelInfo) ->
     return "\n".join(lines) + "\n"
 
 
-def _figures(config: MultiStudyConfig, model: LinearGreyBoxModel, u_bench: np.ndarray, y_bench: np.ndarray,
-             reference: np.ndarray, results: dict[str, ClosedLoopResult], table: pd.DataFrame, folder: Path) -> None:
+def _figures(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
+             folder: Path) -> None:
     import matplotlib.pyplot as plt
+
+    config, model = setting.config, setting.model
+    u_bench, y_bench, reference = setting.u_bench, setting.y_bench, setting.reference
 
     info = model.info  # type: ignore[attr-defined]
     p, m = y_bench.shape[1], u_bench.shape[1]
@@ -248,8 +300,8 @@ def _figures(config: MultiStudyConfig, model: LinearGreyBoxModel, u_bench: np.nd
         ax = axes[j]
         ax.plot(t, reference[:, j] / scale[j], color="k", lw=0.8, ls="--", label="reference")
         ax.plot(t, y_bench[:, j] / scale[j], color="0.5", lw=1.0, label="benchmark")
-        for name, res in results.items():
-            ax.plot(t, np.asarray(res.y).reshape(len(t), -1)[:, j] / scale[j], lw=0.7, label=name)
+        for name, (_, y) in trajectories.items():
+            ax.plot(t, y[:, j] / scale[j], lw=0.7, label=name)
         lo, hi = model.default_limits().outputs(p)  # type: ignore[attr-defined]
         for bound in (lo[j], hi[j]):
             ax.axhline(bound / scale[j], color="0.7", lw=0.6, ls=":")
@@ -257,8 +309,8 @@ def _figures(config: MultiStudyConfig, model: LinearGreyBoxModel, u_bench: np.nd
     for j in range(m):
         ax = axes[p + j]
         ax.step(t, u_bench[:, j], where="post", color="0.5", lw=1.0, label="benchmark")
-        for name, res in results.items():
-            ax.step(t, np.asarray(res.u).reshape(len(t), -1)[:, j], where="post", lw=0.7, label=name)
+        for name, (u, _) in trajectories.items():
+            ax.step(t, u[:, j], where="post", lw=0.7, label=name)
         ax.set_ylabel(f"{info.input_names[j]} ({info.input_units[j] if info.input_units else ''})")
     axes[0].legend(loc="upper right", fontsize=7, ncol=3)
     axes[-1].set_xlabel("t (s)")

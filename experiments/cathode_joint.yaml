@@ -15,7 +15,7 @@ reference: benchmark
 controller: {q_R: 1.0, horizon: 50, r: auto, prior: benchmark}
 runs:
   - {name: single_c, criterion: trace, params: [c], q_I: 0.06}
-  - {name: single_V, criterion: trace, params: [V], q_I: 5.0e+4}
+  - {name: single_V, criterion: trace, params: [V], q_I: 2.5e+4}
   - {name: trace, criterion: trace, q_I: 0.06}
   - {name: D, criterion: D, q_I: 5.0e+6, r: spectral}
   - {name: A, criterion: A, q_I: 5.0e+6, r: spectral}

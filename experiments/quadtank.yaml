@@ -18,4 +18,3 @@ runs:
   - {name: D, criterion: D, q_I: 300.0}
   - {name: D_strong, criterion: D, q_I: 1000.0}
   - {name: A, criterion: A, q_I: 3000.0}
-  - {name: E, criterion: E, q_I: 3000.0}
