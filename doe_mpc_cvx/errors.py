@@ -45,3 +45,16 @@ class ConfigError(DoeMpcError):
 
 class ExecutorError(DoeMpcError):
     """The executor of a study cannot run as asked (missing optional extra, unreachable Dask scheduler)."""
+
+
+class IllConditionedHessianWarning(UserWarning):
+    """The QP Hessian's condition number exceeds :data:`~doe_mpc_cvx.mpc.HESSIAN_COND_WARN`: moves may be inaccurate."""
+
+    def __init__(self, cond: float, threshold: float, r: float, r_min: float) -> None:
+        self.cond = cond
+        super().__init__(
+            f"QP Hessian condition number {cond:.3g} exceeds {threshold:.0e}, so its positive-definiteness margin and "
+            f"the solver's moves may be inaccurate: raise r further above r_min = {r_min:.6g} (now r - r_min = "
+            f"{r - r_min:.3g}; r: auto gives cond about 1e3-1e5) or rescale the outputs (y_scale) and weights so "
+            "that the tracking and information terms are of order one"
+        )

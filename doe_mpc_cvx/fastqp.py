@@ -45,6 +45,7 @@ DAQP_STATUS = {
     -4: cp.USER_LIMIT,
     -5: "solver_error: nonconvex",
     -6: cp.INFEASIBLE,
+    -7: cp.USER_LIMIT,  # time limit reached
 }
 #: Relative tolerance below which a coefficient counts as zero during the reduction.
 ZERO_TOL = 1e-12
@@ -92,6 +93,8 @@ class FastQp:
         DAQP's primal feasibility tolerance.
     iter_limit
         DAQP's iteration limit; a solve that reaches it reports ``user_limit`` and ``ok=False``.
+    time_limit_s
+        DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
 
     Raises
     ------
@@ -99,7 +102,9 @@ class FastQp:
         If the problem is not DPP, is not a QP, or a Parameter multiplies a variable (then use cvxpy itself).
     """
 
-    def __init__(self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000) -> None:
+    def __init__(
+        self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
+    ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
         unset = [p for p in problem.parameters() if p.value is None]
@@ -138,7 +143,8 @@ class FastQp:
         self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
         self._split = (self._n_z, 2 * self._n_z + reduced.A.shape[0])
         self._model = daqp.Model()
-        self._model.settings = {**self._model.settings, "primal_tol": primal_tol, "iter_limit": iter_limit}
+        self._model.settings = {**self._model.settings, "primal_tol": primal_tol, "iter_limit": iter_limit,
+                                "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
         self._upper = np.full(self._n_z + reduced.A.shape[0], DAQP_INF)
         qp = self.dense_qp(np.eye(self._n_params)[-1])
         exitflag, _ = self._model.setup(qp.H, qp.f, qp.A, qp.upper, qp.lower)

@@ -24,6 +24,7 @@ DAQP's median iterations per step fall from 3 to 1 and the fast path's median so
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -31,7 +32,7 @@ from typing import Literal
 import cvxpy as cp
 import numpy as np
 
-from .errors import ControllerError, HessianNotPositiveDefiniteError, NotDppError
+from .errors import ControllerError, HessianNotPositiveDefiniteError, IllConditionedHessianWarning, NotDppError
 from .fastqp import FastQp
 from .greybox import NonlinearModel
 from .models import Limits, LinearGreyBoxModel, StateSpace
@@ -46,7 +47,7 @@ from .sensitivity import (
     noise_whitener,
 )
 
-__all__ = ["BACKENDS", "CRITERIA", "DoeMpc", "Limits", "MpcStep", "QpData", "RMinFactor", "criterion_weight"]
+__all__ = ["BACKENDS", "CRITERIA", "HESSIAN_COND_WARN", "DoeMpc", "Limits", "MpcStep", "QpData", "RMinFactor", "criterion_weight"]
 
 #: ``r = "auto"`` gives ``R_AUTO_FACTOR * r_min + R_AUTO_FLOOR * lambda_max(q_R Phi_R' Phi_R)``, so the Hessian's
 #: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
@@ -62,6 +63,19 @@ SLACK_CURVATURE = 1e-6
 #: ``tol_feas`` below 1e-10 makes Clarabel fail.
 CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+#: Exceptions of a solver call that end the step as a counted failure (the fallback move is applied and the
+#: exception's type and text become the step's status) instead of ending the experiment: the solver's own error
+#: and the numerical errors a solver binding raises (``ArithmeticError``, ``ValueError`` and numpy's
+#: ``LinAlgError``). Anything else (``TypeError``, ``AttributeError``, ...) is a programming error and propagates.
+SOLVER_EXCEPTIONS = (cp.error.SolverError, ArithmeticError, ValueError)
+#: :class:`~doe_mpc_cvx.errors.IllConditionedHessianWarning` is emitted when ``cond(H)`` exceeds this at
+#: construction. Measured on the paper's V controller (``r = r_min (1 + eps)``, N = 30, 80 closed-loop steps): the
+#: DAQP and Clarabel moves still agree to 1e-6 A at ``cond = 1e13`` (the rate limits are active), but ``lambda_min``
+#: is computed only to about ``1e-16 cond`` relative, so above 1e10 the positive-definiteness margin that ``r``
+#: states is known to worse than 1e-6 and, a few decades on, the Cholesky factor of ``H`` fails.
+HESSIAN_COND_WARN = 1e10
+#: cvxpy solvers whose per-solve time budget :class:`DoeMpc` can set (``time_limit_s``), and the option's name.
+TIME_LIMIT_OPTION = {"CLARABEL": "time_limit"}
 Criterion = Literal["trace", "D", "A", "E"]
 CRITERIA: tuple[str, ...] = ("trace", "D", "A", "E")
 #: Solve paths of :class:`DoeMpc`: ``"cvxpy"`` calls ``problem.solve(solver=...)``; ``"daqp"`` solves the same
@@ -207,6 +221,10 @@ class DoeMpc:
         ``"trace"`` (the paper's for one parameter), ``"D"``, ``"A"`` or ``"E"``.
     weights
         Per-parameter weights of the trace criterion (default ones).
+    time_limit_s
+        Wall-clock budget of one solve in seconds (default none): a step that exceeds it ends with status
+        ``user_limit`` and applies the fallback move (:meth:`fallback`). Passed to DAQP (``backend="daqp"``) or to
+        Clarabel (``backend="cvxpy"``; other cvxpy solvers are refused).
     prior
         Prior relative information added to ``M0`` for D, A, E: a number ``s`` means ``s I`` (1: each parameter
         known to +-100 % before the experiment, which keeps ``M0`` invertible at the start), or a (P, P) matrix,
@@ -232,6 +250,7 @@ class DoeMpc:
         weights: Sequence[float] | None = None,
         prior: float | np.ndarray = 1.0,
         backend: Literal["cvxpy", "daqp"] = "cvxpy",
+        time_limit_s: float | None = None,
     ) -> None:
         if not (np.isfinite(q_R) and q_R >= 0 and np.isfinite(q_I) and q_I >= 0):
             raise ControllerError(f"weights q_R = {q_R}, q_I = {q_I} must be finite and >= 0")
@@ -246,6 +265,12 @@ class DoeMpc:
         if backend not in BACKENDS:
             raise ControllerError(f"backend = {backend!r}: use 'cvxpy' (problem.solve with solver=...) or 'daqp' "
                                   "(the fast path on the same compiled problem)")
+        if time_limit_s is not None and not (np.isfinite(time_limit_s) and time_limit_s > 0):
+            raise ControllerError(f"time_limit_s = {time_limit_s!r} must be a positive number of seconds or None")
+        if time_limit_s is not None and backend == "cvxpy" and solver.upper() not in TIME_LIMIT_OPTION:
+            raise ControllerError(f"time_limit_s needs backend 'daqp' or solver {', '.join(TIME_LIMIT_OPTION)}; "
+                                  f"solver {solver!r} has no time budget here: drop time_limit_s or change solver")
+        self.time_limit_s = time_limit_s
         self.model = model
         self.param = param
         self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
@@ -282,19 +307,28 @@ class DoeMpc:
         self._r_given = r
         self.r = self._choose_r(r, lam_max)
         self._set_hessian(folded, self.r)
+        if self.hessian_condition > HESSIAN_COND_WARN:
+            warnings.warn(IllConditionedHessianWarning(self.hessian_condition, HESSIAN_COND_WARN, self.r,
+                                                       self.r_min), stacklevel=2)
         self.qp = self._qp_data(float(slack_penalty))
         self._build_problem()
         if backend == "daqp" and self.varying:
             raise ControllerError(f"backend = 'daqp' needs a constant Hessian; criterion {criterion!r}"
                                   f"{' of a nonlinear model' if self.nonlinear else ''} changes it at every step: "
                                   "use backend = 'cvxpy'")
-        self._fast = FastQp(self.problem) if backend == "daqp" else None
+        self._fast = FastQp(self.problem, time_limit_s=time_limit_s) if backend == "daqp" else None
 
     # --- predictions and the folded Hessian -------------------------------------------------------------------
     @property
     def n_vars(self) -> int:
         """Number of decision increments ``N m``."""
         return self.horizon * self.n_inputs
+
+    @property
+    def hessian_condition(self) -> float:
+        """Condition number ``lambda_max(H) / lambda_min(H)`` of the current QP Hessian (2-norm)."""
+        lam = self.hessian_eigenvalues
+        return float(lam[-1] / lam[0])
 
     def _set_predictions(self, disc: DiscreteSensitivityModel) -> None:
         self.disc = disc
@@ -480,9 +514,14 @@ class DoeMpc:
         self.u_prev.value = u_prev
         self.y_free.value = self.qp.F_R @ state
         start = time.perf_counter()
-        status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
+        try:
+            status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
+        except SOLVER_EXCEPTIONS as exc:
+            status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
         elapsed = time.perf_counter() - start
         ok = status in SOLVED and du is not None and bool(np.all(np.isfinite(du)))
+        if status in SOLVED and not ok:
+            status = f"invalid_solution: status {status} but the moves are not finite"
         if not ok:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False, status,
                            float("nan"), elapsed, self.r, self.r_min)
@@ -498,11 +537,10 @@ class DoeMpc:
         )
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
-        try:
-            options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
-            self.problem.solve(solver=self.solver, warm_start=True, **options)
-        except cp.error.SolverError as exc:
-            return f"solver_error: {exc}".splitlines()[0], None, None
+        options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
+        if self.time_limit_s is not None:
+            options = {**options, TIME_LIMIT_OPTION[self.solver]: self.time_limit_s}
+        self.problem.solve(solver=self.solver, warm_start=True, **options)
         return str(self.problem.status), self.du.value, self.slack.value
 
     def _solve_fast(self, fast: FastQp) -> tuple[str, np.ndarray | None, np.ndarray | None]:

@@ -201,9 +201,9 @@ def run_closed_loop(
             raise SignalError(f"the model has {p} outputs: give a reference of shape (N, {p})")
         reference = benchmark_reference(model, dt)
     reference = np.asarray(reference, dtype=float).reshape(-1, p)
-    if reference.size == 0 or not np.all(np.isfinite(reference)):
-        bad = int(np.flatnonzero(~np.isfinite(reference).all(axis=1))[0]) if reference.size else 0
-        raise SignalError(f"reference is empty or not finite (sample {bad + 1}); give finite output values")
+    if reference.size == 0:
+        raise SignalError("reference is empty; give one finite output value per sample")
+    _check_finite("reference", reference, dt)
     n = int(n_steps or reference.shape[0])
     if n < 1:
         raise SignalError(f"n_steps = {n_steps} must be at least 1")
@@ -255,6 +255,8 @@ def run_closed_loop(
         u_app[k] = np.clip(u_cmd[k] + d[k], u_min, u_max)
         x_prev, x = x, plant_sim.step(x, u_app[k])
         y_meas = plant_sim.output(x)
+        _check_finite("measured plant state", x[None], dt, k + 1)
+        _check_finite("measured plant output", y_meas[None], dt, k + 1)
         y[k] = y_meas
         # the controller's sensitivity model, driven by the applied input (eqs. 7a, 7c)
         xi_prev = xi
@@ -303,6 +305,20 @@ def _replay(controller: DoeMpc, u_applied: np.ndarray, dt: float) -> tuple[_Simu
         xi_prev, xi = xi, sim.step_sensitivity(u_k)
         information = information + controller.information_increment(sim.psi(xi))
     return sim, xi, xi_prev, information
+
+
+def _check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int = 1) -> None:
+    """Raise :class:`SignalError` naming the quantity, the sample and its time at the first non-finite row.
+
+    ``rows`` has one row per sample, from sample ``first_sample`` on (sample ``k`` is at ``t = k dt``).
+    """
+    finite = np.isfinite(rows).all(axis=1)
+    if finite.all():
+        return
+    row = int(np.flatnonzero(~finite)[0])
+    sample = first_sample + row
+    raise SignalError(f"{quantity} is {rows[row].tolist()} at sample {sample} (t = {sample * dt:g} s): not finite; "
+                      "check the plant model and its parameters, the sensor signal or the reference for NaN or inf")
 
 
 class _Simulator:
