@@ -1,0 +1,74 @@
+"""Fault injection for the solver call of :class:`~doe_mpc_cvx.mpc.DoeMpc` (both backends), shared by the tests."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from doe_mpc_cvx.mpc import DoeMpc
+from doe_mpc_cvx.simulate import ClosedLoopResult
+
+#: The faults, and the status prefix each one leaves in the step.
+FAULTS = {
+    "value_error": "solver_error: ValueError",
+    "arithmetic_error": "solver_error: ZeroDivisionError",
+    "solver_error": "solver_error: SolverError",
+    "infeasible": "infeasible",
+    "nan": "invalid_solution",
+    "timeout": "user_limit",
+}
+
+
+@dataclass
+class FaultInjector:
+    """Replaces ``DoeMpc._solve_cvxpy`` and ``DoeMpc._solve_fast``: at each call a seeded draw decides whether the
+    real solve runs or one of :data:`FAULTS` happens instead (a raise, an infeasible or user_limit status as the
+    solver reports it, or NaN moves with an optimal status)."""
+
+    rate: float
+    seed: int = 0
+    injected: list[str] = field(default_factory=list)
+    calls: int = 0
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+
+    def wrap(self, solve: Callable[..., tuple]) -> Callable[..., tuple]:
+        def faulty(ctrl: DoeMpc, *args: object) -> tuple:
+            self.calls += 1
+            if self._rng.random() >= self.rate:
+                return solve(ctrl, *args)
+            kind = str(self._rng.choice(list(FAULTS)))
+            self.injected.append(kind)
+            if kind == "value_error":
+                raise ValueError("injected: binding rejected the data")
+            if kind == "arithmetic_error":
+                raise ZeroDivisionError("injected: division by zero in the binding")
+            if kind == "solver_error":
+                raise cp.error.SolverError("injected: the solver crashed")
+            if kind == "infeasible":
+                return cp.INFEASIBLE, None, None
+            if kind == "timeout":
+                return cp.USER_LIMIT, None, None
+            return cp.OPTIMAL, np.full(ctrl.n_vars, np.nan), np.zeros(ctrl.horizon)
+
+        return faulty
+
+    def install(self, monkeypatch: pytest.MonkeyPatch) -> FaultInjector:
+        monkeypatch.setattr(DoeMpc, "_solve_cvxpy", self.wrap(DoeMpc._solve_cvxpy))
+        monkeypatch.setattr(DoeMpc, "_solve_fast", self.wrap(DoeMpc._solve_fast))
+        return self
+
+
+def assert_within_limits(res: ClosedLoopResult, u0: float) -> None:
+    """Commanded and applied inputs within amplitude and rate limits at every step (SISO result from ``u0``)."""
+    lim, tol = res.limits, 1e-6
+    rate = np.abs(np.diff(np.concatenate([[u0], res.u_cmd])))
+    assert np.all(np.isfinite(res.u_cmd)) and np.all(np.isfinite(res.u))
+    assert rate.max() <= lim.du_dt_max * res.dt + tol
+    assert res.u_cmd.min() >= lim.u_min - tol and res.u_cmd.max() <= lim.u_max + tol
+    assert res.u.min() >= lim.u_min - tol and res.u.max() <= lim.u_max + tol
