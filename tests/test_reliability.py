@@ -146,7 +146,7 @@ def assert_complete_files(folder):
     return table.assign(error=table["error"].astype(object).fillna(""))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGINT, pytest.param(signal.SIGKILL, marks=pytest.mark.stress)])
 def test_an_interrupted_parallel_sweep_exits_cleanly_and_resumes_to_identical_results(tmp_path, sig):
     config = tmp_path / "grid.yaml"
     config.write_text(GRID)
