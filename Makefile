@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: experiments test lint bench clean
+.PHONY: experiments test stress lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ experiments: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+stress: $(STAMP)
+	$(PY) -m pytest -q -m stress
+	@echo "figures in results/stress/summary.csv"
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'

@@ -47,7 +47,8 @@ from .sensitivity import (
     noise_whitener,
 )
 
-__all__ = ["BACKENDS", "CRITERIA", "HESSIAN_COND_WARN", "DoeMpc", "Limits", "MpcStep", "QpData", "RMinFactor", "criterion_weight"]
+__all__ = ["BACKENDS", "CRITERIA", "HESSIAN_COND_WARN", "DoeMpc", "Limits", "MpcStep", "QpData", "RMinFactor",
+           "criterion_weight"]
 
 #: ``r = "auto"`` gives ``R_AUTO_FACTOR * r_min + R_AUTO_FLOOR * lambda_max(q_R Phi_R' Phi_R)``, so the Hessian's
 #: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
