@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: experiments test lint bench clean
+.PHONY: experiments test stress lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ experiments: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+stress: $(STAMP)
+	$(PY) -m pytest -q -m stress
+	@echo "figures in results/stress/summary.csv"
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
