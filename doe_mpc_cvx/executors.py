@@ -6,13 +6,13 @@ independent and carry their whole configuration, so a worker needs only the inst
 
 from __future__ import annotations
 
-import signal
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from .config import RunConfig
 from .errors import ExecutorError
 from .runner import RunOutcome, run_point
+from .workers import ignore_interrupt, terminate
 
 EXECUTORS = ("local", "dask")
 
@@ -46,18 +46,13 @@ def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: s
         yield from _process_pool(configs, jobs)
 
 
-def _ignore_interrupt() -> None:
-    """Worker initializer: Ctrl-C is for the parent, which stops the pool (a worker would die mid-queue)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _process_pool(configs: Sequence[RunConfig], jobs: int) -> Iterator[RunOutcome]:
     """Run points on worker processes; if the caller stops early (Ctrl-C, an error), the workers are terminated.
 
     Without that, an interrupted parent waits for the points still running (or, with workers that received the
     SIGINT of a terminal's Ctrl-C themselves, for a pool that cannot shut down: measured to hang for minutes).
     """
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(configs)), initializer=_ignore_interrupt)
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(configs)), initializer=ignore_interrupt)
     complete = False
     try:
         futures = [pool.submit(run_point, config) for config in configs]
@@ -65,11 +60,10 @@ def _process_pool(configs: Sequence[RunConfig], jobs: int) -> Iterator[RunOutcom
             yield future.result()
         complete = True
     finally:
-        if not complete:
-            # ProcessPoolExecutor has no public terminate before Python 3.14 (terminate_workers)
-            for process in list(getattr(pool, "_processes", {}).values()):
-                process.terminate()
-        pool.shutdown(wait=complete, cancel_futures=True)
+        if complete:
+            pool.shutdown(wait=True)
+        else:
+            terminate(pool)
 
 
 def _dask(configs: Sequence[RunConfig], scheduler: str | None) -> Iterator[RunOutcome]:

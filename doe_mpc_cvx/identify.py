@@ -17,18 +17,16 @@ information of a parameter should shrink its empirical spread by ``sqrt`` of the
 perturbed initial guess from ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is
 split; chunks of realisations run in parallel on local cores and each finished chunk is cached atomically, so an
 interrupted study resumes where it stopped. The workers are spawned with single-threaded BLAS
-(:func:`worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the same cores made them an
-order of magnitude slower.
+(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the
+same cores made them an order of magnitude slower.
 """
 
 from __future__ import annotations
 
 import hashlib
-import multiprocessing
 import os
-from collections.abc import Iterator, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor
-from contextlib import contextmanager
+from collections.abc import Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -42,6 +40,7 @@ from .models import LinearGreyBoxModel
 from .outputs import atomic_write
 from .responses import impulse_responses
 from .sensitivity import DEFAULT_DT, discretise, fisher_information
+from .workers import worker_pool
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -255,32 +254,6 @@ def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> N
         atomic_write(path, lambda tmp: np.save(tmp, values))
 
 
-#: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
-SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-
-@contextmanager
-def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
-    """A process pool of ``n_workers`` (default: the local core count) spawned with :data:`SINGLE_THREAD_ENV`.
-
-    The variables are set only while the pool starts its workers and restored afterwards.
-    """
-    workers = n_workers or os.cpu_count() or 1
-    saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
-    os.environ.update(SINGLE_THREAD_ENV)
-    try:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-        list(pool.map(int, range(workers)))  # start every worker now, under the single-thread environment
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-    with pool:
-        yield pool
-
-
 def monte_carlo(
     plant: LinearGreyBoxModel,
     u: np.ndarray,
@@ -316,8 +289,8 @@ def monte_carlo(
     cache_dir
         Folder for per-chunk results (written atomically); existing chunks are reused.
     executor
-        A pool to run the chunks on (e.g. one :func:`worker_pool` shared by a whole study); overrides
-        ``n_workers``.
+        A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
+        study); overrides ``n_workers``.
     """
     if n_realisations < 2:
         raise SignalError(f"n_realisations = {n_realisations}: need at least 2 to estimate a standard deviation")

@@ -23,7 +23,6 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 from .config import one_line_error, read_yaml
 from .errors import ConfigError, DoeMpcError
 from .greybox import ModelInfo
-from .identify import worker_pool
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
 from .outputs import atomic_write, save_figure
@@ -32,6 +31,7 @@ from .runner import RunOptions, StudyReport
 from .sensitivity import fisher_information, output_sensitivities
 from .signals import polarization_curve, random_steps
 from .simulate import run_closed_loop
+from .workers import worker_pool
 
 
 class _Strict(BaseModel):

@@ -40,7 +40,7 @@ from .ceiling import InformationCeiling, information_ceiling
 from .config import BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
 from .errors import ConfigError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
-from .identify import MonteCarloResult, fit_output_error, monte_carlo, plot_estimates, realisation_rng, worker_pool
+from .identify import MonteCarloResult, fit_output_error, monte_carlo, plot_estimates, realisation_rng
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
 from .outputs import atomic_write, save_figure
@@ -48,6 +48,7 @@ from .runner import RunOptions, StudyReport
 from .sensitivity import DEFAULT_DT, fisher_information
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
+from .workers import worker_pool
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

@@ -112,7 +112,7 @@ n_steps: 150
 controller: {param: V, horizon: 30, backend: cvxpy}
 outputs: {figures: []}
 sweep:
-  controller.q_I: [0.0, 1.0e+4, 2.0e+4, 3.0e+4]
+  controller.q_I: [0.0, 5.0e+3, 1.0e+4, 1.5e+4, 2.0e+4, 2.5e+4, 3.0e+4, 3.5e+4]
 """
 TIMING = ["solve_ms_median", "solve_ms_p95"]
 
@@ -156,7 +156,7 @@ def test_an_interrupted_parallel_sweep_exits_cleanly_and_resumes_to_identical_re
         assert err == "interrupted: finished points are cached; run the same command again to continue\n"
     else:
         assert code == -signal.SIGKILL
-    assert 1 <= cached < 4 and not (tmp_path / "cut" / "grid" / "summary.csv").exists()
+    assert 1 <= cached < 8 and not (tmp_path / "cut" / "grid" / "summary.csv").exists()
     assert not [p for p in (tmp_path / "cut").rglob(".*") if p.is_file()]
     assert _cli(config, tmp_path / "cut", 2).wait() == 0
     assert main(["run", str(config), "--out", str(tmp_path / "full"), "--jobs", "1", "--quiet"]) == 0

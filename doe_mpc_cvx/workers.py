@@ -1,0 +1,60 @@
+"""Local worker processes: single-threaded BLAS, Ctrl-C left to the parent, terminated when the parent stops early.
+
+Every process pool of the package (study points, Monte Carlo chunks, several-parameter designs) is built from
+these pieces. The models and QPs are small, so BLAS threads only compete for the same cores; and a worker that
+receives a terminal's Ctrl-C itself dies mid-queue, while a parent that waits for busy workers after an interrupt
+was measured to hang for minutes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+
+#: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
+SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def ignore_interrupt() -> None:
+    """Worker initializer: Ctrl-C is for the parent, which stops the pool."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def terminate(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool's workers now, dropping what they run (the parent stops early: Ctrl-C, an error)."""
+    # ProcessPoolExecutor has no public terminate before Python 3.14 (terminate_workers)
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+@contextmanager
+def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``n_workers`` (default: the local core count) spawned with :data:`SINGLE_THREAD_ENV`.
+
+    The variables are set only while the pool starts its workers and restored afterwards. The workers ignore
+    SIGINT; if the body raises (including ``KeyboardInterrupt``) they are terminated instead of awaited.
+    """
+    workers = n_workers or os.cpu_count() or 1
+    saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
+    os.environ.update(SINGLE_THREAD_ENV)
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=ignore_interrupt)
+        list(pool.map(int, range(workers)))  # start every worker now, under the single-thread environment
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    try:
+        yield pool
+    except BaseException:
+        terminate(pool)
+        raise
+    pool.shutdown(wait=True)
