@@ -151,17 +151,6 @@ class FastQp:
         if exitflag < 0:
             raise ControllerError(f"DAQP could not set up the reduced QP (exit flag {exitflag}); use backend='cvxpy'")
 
-    # --- sizes, for inspection and benchmarks --------------------------------------------------------------
-    @property
-    def n_variables(self) -> int:
-        """Number of variables of the reduced QP DAQP solves."""
-        return self._n_z
-
-    @property
-    def n_rows(self) -> int:
-        """Number of general constraint rows of the reduced QP (simple bounds not counted)."""
-        return int(self._reduction.A.shape[0])
-
     # --- per solve ------------------------------------------------------------------------------------------
     def param_vector(self) -> np.ndarray:
         """The current Parameter values stacked as cvxpy does (column-major), with a trailing 1."""
