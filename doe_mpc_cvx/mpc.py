@@ -80,8 +80,9 @@ TIME_LIMIT_OPTION = {"CLARABEL": "time_limit"}
 Criterion = Literal["trace", "D", "A", "E"]
 CRITERIA: tuple[str, ...] = ("trace", "D", "A", "E")
 #: Solve paths of :class:`DoeMpc`: ``"cvxpy"`` calls ``problem.solve(solver=...)``; ``"daqp"`` solves the same
-#: compiled problem through :class:`~doe_mpc_cvx.fastqp.FastQp` (about 100x faster, equal moves to 1e-6). The fast
-#: path needs a constant Hessian: the trace criterion of a linear model (the paper's controller).
+#: compiled problem through :class:`~doe_mpc_cvx.fastqp.FastQp` (about 100x faster on the paper's controller, 7x
+#: on the D-, A-, E-criteria and nonlinear models whose Hessian factor and output response are Parameters; equal
+#: moves to 1e-6).
 BACKENDS = ("cvxpy", "daqp")
 
 
@@ -211,8 +212,9 @@ class DoeMpc:
     backend
         ``"cvxpy"`` (default: ``problem.solve`` with ``solver``) or ``"daqp"`` (the compiled problem's matrices
         and Parameter maps extracted once, solved by a warm-started DAQP model; see :mod:`doe_mpc_cvx.fastqp`).
-        Both solve the one cvxpy problem in :attr:`problem`; ``"daqp"`` needs a constant Hessian (trace criterion,
-        linear model).
+        Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model. The fast path
+        hands each step's Parameter values to DAQP directly, skipping cvxpy's checks; the Parameters themselves
+        then keep their construction values.
     slack_penalty
         Exact L1 penalty ``rho`` per scaled output unit of output-limit violation and prediction step (plus the
         small quadratic term :data:`SLACK_CURVATURE` ``* rho * s**2``, see the module docstring).
@@ -313,10 +315,6 @@ class DoeMpc:
                                                        self.r_min), stacklevel=2)
         self.qp = self._qp_data(float(slack_penalty))
         self._build_problem()
-        if backend == "daqp" and self.varying:
-            raise ControllerError(f"backend = 'daqp' needs a constant Hessian; criterion {criterion!r}"
-                                  f"{' of a nonlinear model' if self.nonlinear else ''} changes it at every step: "
-                                  "use backend = 'cvxpy'")
         self._fast = FastQp(self.problem, time_limit_s=time_limit_s) if backend == "daqp" else None
 
     # --- predictions and the folded Hessian -------------------------------------------------------------------
@@ -452,6 +450,8 @@ class DoeMpc:
             y_pred <= self.y_hi + self.slack,
         ]
         self.problem = cp.Problem(cp.Minimize(objective), constraints)
+        # this step's Parameter values by id: set on the Parameters for cvxpy, handed unchecked to the fast path
+        self._step_values: dict[int, np.ndarray] = {}
         if not self.problem.is_dpp():
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         self._set_output_bounds()
@@ -511,9 +511,9 @@ class DoeMpc:
         if self.varying:
             self._update_hessian(state, information, np.zeros(self.n_vars) if plan is None else plan)
         ref = self.reference_deviation(y_ref)
-        self.g.value = self.qp.linear_term(state, ref)
-        self.u_prev.value = u_prev
-        self.y_free.value = self.qp.F_R @ state
+        self._step_values[self.g.id] = self.qp.linear_term(state, ref)
+        self._step_values[self.u_prev.id] = u_prev
+        self._step_values[self.y_free.id] = self.qp.F_R @ state
         start = time.perf_counter()
         try:
             status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
@@ -538,6 +538,9 @@ class DoeMpc:
         )
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
+        for param in self.problem.parameters():
+            if param.id in self._step_values:
+                param.value = self._step_values[param.id]
         options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
         if self.time_limit_s is not None:
             options = {**options, TIME_LIMIT_OPTION[self.solver]: self.time_limit_s}
@@ -547,7 +550,7 @@ class DoeMpc:
         return str(self.problem.status), self.du.value, self.slack.value
 
     def _solve_fast(self, fast: FastQp) -> tuple[str, np.ndarray | None, np.ndarray | None]:
-        solution = fast.solve()
+        solution = fast.solve(self._step_values)
         if not solution.ok:
             return solution.status, None, None
         return solution.status, fast.value(self.du, solution), fast.value(self.slack, solution)
@@ -563,9 +566,9 @@ class DoeMpc:
         self.r = float(given) if isinstance(given, int | float) and given > self.r_min else automatic
         self._set_hessian(folded, self.r)
         self.qp = self._qp_data(self.qp.rho)
-        self.hessian_factor.value = np.linalg.cholesky(self.hessian).T
+        self._step_values[self.hessian_factor.id] = np.linalg.cholesky(self.hessian).T
         if self.nonlinear:
-            self.output_response.value = self.qp.Phi_R
+            self._step_values[self.output_response.id] = self.qp.Phi_R
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""

@@ -58,8 +58,8 @@ class BenchmarkChoice(_Strict):
 
 class ControllerChoice(_Strict):
     """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
-    (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` takes the fast path
-    (``daqp``) where the Hessian is constant (trace criterion, linear model) and ``cvxpy`` elsewhere."""
+    (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is the fast
+    path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py)."""
 
     q_R: float = Field(1.0, ge=0.0)
     horizon: int = Field(50, ge=1, le=500)
@@ -212,8 +212,7 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
     prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
     if c.prior == "benchmark" and index_in_study is not None:
         prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
-    constant_hessian = run.criterion == "trace" and not getattr(model, "is_nonlinear", False)
-    backend = c.backend if c.backend != "auto" else ("daqp" if constant_hessian else "cvxpy")
+    backend = "daqp" if c.backend == "auto" else c.backend
     try:
         ctrl = DoeMpc(model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
                       solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,

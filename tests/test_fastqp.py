@@ -41,11 +41,17 @@ class Checked:
               plan: np.ndarray | None = None) -> dmc.MpcStep:
         step = self.fast.solve(state, u_prev, y_ref, information, plan)
         if self.calls % STRIDE == self.offset:
-            expected = self.reference.solve(state, u_prev, y_ref)
+            expected = self.reference.solve(state, u_prev, y_ref, information, plan)
             assert step.ok and expected.ok, (step.status, expected.status)
-            self.gaps.append(abs(step.du_plan[0] - expected.du_plan[0]))
+            m = self.fast.n_inputs
+            self.gaps.append(float(np.max(np.abs(step.du_plan[:m] - expected.du_plan[:m]))))
         self.calls += 1
         return step
+
+    def linearise(self, *args: np.ndarray) -> None:
+        """Successive linearisation: both controllers at the same point."""
+        self.fast.linearise(*args)
+        self.reference.linearise(*args)
 
 
 @pytest.mark.parametrize("offset", range(len(PAPER_RUNS)))
@@ -161,11 +167,53 @@ def test_a_generic_dpp_qp_with_equalities_abs_and_parametric_bounds():
         np.testing.assert_allclose(fast.value(y, solution), y.value, atol=1e-6)
 
 
-def test_a_parameter_in_a_matrix_is_refused_with_a_hint():
-    x, a = cp.Variable(2), cp.Parameter(2, value=np.ones(2))
-    problem = cp.Problem(cp.Minimize(cp.sum_squares(x) + x[0]), [a @ x <= 1.0])
-    with pytest.raises(dmc.ControllerError, match=r"multiplies a variable.*backend='cvxpy'"):
+def test_parameters_that_multiply_variables_in_the_objective_and_the_rows():
+    """A Parameter factor in a least-squares term (an equality cvxpy adds) and a Parameter row, against Clarabel."""
+    rng = np.random.default_rng(5)
+    n, m = 6, 9
+    x, s = cp.Variable(n, name="x"), cp.Variable(2, nonneg=True, name="s")
+    L, row, b, cap = cp.Parameter((m, n)), cp.Parameter((2, n)), cp.Parameter(m), cp.Parameter(2)
+    objective = cp.sum_squares(L @ x - b) + 0.1 * cp.sum_squares(x) + cp.sum(s) + 0.01 * cp.sum_squares(s)
+    problem = cp.Problem(cp.Minimize(objective), [row @ x <= cap + s, cp.abs(x) <= 1.0])
+    assert problem.is_dpp()
+    fast = None
+    for _ in range(6):
+        L.value, row.value = rng.normal(size=(m, n)), rng.normal(size=(2, n))
+        b.value, cap.value = 3 * rng.normal(size=m), rng.normal(size=2)
+        fast = fast or FastQp(problem)
+        solution = fast.solve()
+        problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTIONS)
+        assert solution.ok, solution.status
+        np.testing.assert_allclose(fast.value(x, solution), x.value, atol=1e-6)
+        np.testing.assert_allclose(fast.value(s, solution), s.value, atol=1e-6)
+
+
+def test_a_parameter_coefficient_in_an_equality_that_defines_a_variable_is_refused_with_a_hint():
+    x, y, a = cp.Variable(2), cp.Variable(2), cp.Parameter(2, value=np.ones(2))
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x) + cp.sum_squares(y) + x[0]), [x == cp.multiply(a, y)])
+    with pytest.raises(dmc.ControllerError, match=r"Parameter-dependent coefficient.*backend='cvxpy'"):
         FastQp(problem)
+
+
+@pytest.mark.parametrize("criterion", ["D", "E"])
+def test_fast_moves_equal_cvxpy_for_a_criterion_that_changes_the_hessian(model, criterion):
+    """D/E designs of (c, V): the Hessian factor is a Parameter; every STRIDE-th state of 150 is re-solved."""
+    kwargs = {"param": ["c", "V"], "criterion": criterion, "q_I": 5e6, "r": "spectral", "horizon": 20}
+    checked = Checked(dmc.DoeMpc(model, backend="daqp", **kwargs), dmc.DoeMpc(model, backend="cvxpy", **kwargs), 0)
+    result = dmc.run_closed_loop(model, checked, n_steps=150)
+    assert result.solver_failures == 0 and len(checked.gaps) == len(range(0, 150, STRIDE))
+    assert max(checked.gaps) <= 1e-6
+
+
+def test_fast_moves_equal_cvxpy_on_the_nonlinear_quadruple_tank():
+    """Successive linearisation: the output rows Phi_R and the Hessian factor change at every step."""
+    plant = dmc.quadruple_tank()
+    kwargs = {"criterion": "D", "q_I": 300.0, "r": "spectral", "horizon": 10, "dt": 1.0, "prior": 1.0}
+    checked = Checked(dmc.DoeMpc(plant, backend="daqp", **kwargs), dmc.DoeMpc(plant, backend="cvxpy", **kwargs), 1)
+    reference = np.tile(plant.operating_point().y0, (60, 1))  # hold the levels at the operating point
+    result = dmc.run_closed_loop(plant, checked, reference=reference, n_steps=60)
+    assert result.solver_failures == 0 and len(checked.gaps) == len(range(1, 60, STRIDE))
+    assert max(checked.gaps) <= 1e-6
 
 
 def test_unknown_backend_is_refused(model):
