@@ -1,17 +1,19 @@
 """Per-step latency of the DOE MPC's solve paths over the paper's closed loop, and scaling with the horizon.
 
 Writes ``results/bench/latency.csv``, ``results/bench/scaling.csv``, ``results/bench/latency.png`` and prints the
-README table. Every variant replays the same QPs: the states, previous commands and references met by the fast
+README tables. Every variant replays the same QPs: the states, previous commands and references met by the fast
 path over the paper's V experiment (q_I = 5e4, undisturbed, 1560 samples). Slow variants use the first
 ``steps`` samples only (column ``steps``). ``results/bench/nlp.csv`` compares the Fisher information and the
 per-step time of the NLP peer (CasADi + IPOPT, the DOE objective without convexification) with ours over the
-first ``NLP_STEPS`` samples. Scaling times are measured without ``tracemalloc``; peak memory in a separate pass.
+first ``NLP_STEPS`` samples. The scaling with the horizon compares the condensed QP (both backends) with the sparse
+formulation (states as variables, IPOPT); peak memory is measured as resident-set growth in a fresh process.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
-import tracemalloc
 from pathlib import Path
 
 import casadi
@@ -44,7 +46,8 @@ class Recorder:
     def __getattr__(self, name: str) -> object:
         return getattr(self.ctrl, name)
 
-    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
+    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray, **_: object) -> dmc.MpcStep:
+        """Records the call; the trace criterion of the V study needs no information or plan."""
         self.calls.append((state.copy(), u_prev, y_ref.copy()))
         return self.ctrl.solve(state, u_prev, y_ref)
 
@@ -94,9 +97,11 @@ class NlpPeer:
     def __getattr__(self, name: str) -> object:
         return getattr(self.ctrl, name)
 
-    def solve(self, state: np.ndarray, u_prev: float, y_ref: np.ndarray) -> dmc.MpcStep:
-        """One IPOPT solve from the augmented state ``[dx, dxi, y~, psi~]`` (absolute states recovered)."""
+    def solve(self, state: np.ndarray, u_prev: np.ndarray, y_ref: np.ndarray, **_: object) -> dmc.MpcStep:
+        """One IPOPT solve from the augmented state ``[dx, dxi, y~, psi~]`` (absolute states recovered); the
+        closed loop's information and plan are for the D-, A-, E-criteria, not this trace criterion."""
         disc, opti = self.ctrl.disc, self._opti
+        u_prev = float(np.ravel(u_prev)[0])
         x_dev = state[2] / disc.C[0, 0]
         xi_dev = (state[3] - disc.C_th[0, 0, 0] * x_dev) / disc.C[0, 0]
         opti.set_value(self._x0, x_dev / self._sx)
@@ -113,11 +118,12 @@ class NlpPeer:
             self._guess = None
             status = str(opti.return_status())
             elapsed = time.perf_counter() - start
-            return dmc.MpcStep(np.full(self.ctrl.horizon, np.nan), float("nan"), False, status, float("nan"), elapsed)
+            return dmc.MpcStep(np.full(self.ctrl.horizon, np.nan), np.full(1, np.nan), False, status, float("nan"),
+                               elapsed)
         elapsed = time.perf_counter() - start
         self._guess = np.asarray(sol.value(opti.x)).ravel()
         du = np.asarray(sol.value(self._du)).ravel()
-        return dmc.MpcStep(du, float(u_prev + du[0]), True, "optimal", float(np.max(sol.value(self._s))), elapsed)
+        return dmc.MpcStep(du, u_prev + du[:1], True, "optimal", float(np.max(sol.value(self._s))), elapsed)
 
 
 def controller(model: dmc.CathodeModel, horizon: int = 50, **kwargs: object) -> dmc.DoeMpc:
@@ -160,29 +166,64 @@ def raw_daqp(model: dmc.CathodeModel, calls: list, n: int) -> np.ndarray:
     return np.array(times)
 
 
-def peak_memory_mib(model: dmc.CathodeModel, horizon: int, backend: str, steps: int) -> float:
-    """Peak traced memory (MiB) of building a controller and running ``steps`` samples, in its own pass."""
-    tracemalloc.start()
-    dmc.run_closed_loop(model, controller(model, horizon=horizon, backend=backend), n_steps=steps)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    return peak / 2**20
+#: Formulations of the scaling figure: the condensed QP on both backends, and the sparse one (inputs, states and
+#: sensitivities as variables, the dynamics as equalities) that IPOPT solves with a sparse KKT factorisation.
+FORMULATIONS = ("condensed, backend=daqp", "condensed, backend=cvxpy", "sparse (states as variables), IPOPT")
+
+
+def scaled_controller(model: dmc.CathodeModel, formulation: str, horizon: int) -> dmc.DoeMpc | NlpPeer:
+    """The V controller of ``horizon`` in one formulation. The sparse one keeps our ``r > r_min``: its objective
+    is then convex on the dynamics' subspace (the condensed QP is its reduction there), so IPOPT's optimum is the
+    QP's, although the concave information term makes it non-DCP for cvxpy."""
+    if formulation.startswith("sparse"):
+        ctrl = controller(model, horizon=horizon)
+        return NlpPeer(ctrl, ctrl.r)
+    return controller(model, horizon=horizon, backend=formulation.split("=")[1])
+
+
+def peak_rss_mib(formulation: str, horizon: int, steps: int) -> float:
+    """Peak resident memory (MiB) of building a controller and running ``steps`` samples, above the resident
+    memory before, in a fresh process (RSS also counts the C/C++ allocations of IPOPT, Clarabel and DAQP that
+    tracemalloc misses)."""
+    out = subprocess.run([sys.executable, __file__, "--peak-rss", formulation, str(horizon), str(steps)],
+                         check=True, capture_output=True, text=True)
+    return float(out.stdout.split()[-1])
+
+
+def _status_kib(key: str) -> int:
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith(key))
+
+
+def _print_peak_rss(formulation: str, horizon: int, steps: int) -> None:
+    """Linux: ``VmHWM`` (peak RSS) is reset through ``/proc/self/clear_refs`` once the libraries are warm."""
+    model = dmc.CathodeModel()
+    dmc.run_closed_loop(model, scaled_controller(model, formulation, 5), n_steps=2)  # imports and solver set-up
+    with open("/proc/self/clear_refs", "w") as clear:
+        clear.write("5")
+    before = _status_kib("VmRSS")
+    dmc.run_closed_loop(model, scaled_controller(model, formulation, horizon), n_steps=steps)
+    print((_status_kib("VmHWM") - before) / 1024)
 
 
 def scaling(model: dmc.CathodeModel, horizons: tuple[int, ...], n_steps: int) -> pd.DataFrame:
-    """Build time, per-step solve time (no tracemalloc) and peak memory (a separate 5-step pass) per horizon."""
+    """Build time, per-step solve time and peak memory (a separate 5-step process) per formulation and horizon,
+    and the largest difference of each formulation's currents from the fast path's over the same steps."""
     rows = []
     for horizon in horizons:
-        for backend, steps in (("daqp", n_steps), ("cvxpy", 20 if horizon <= 100 else 5)):
+        reference_u = None
+        for formulation in FORMULATIONS:
+            steps = n_steps if "daqp" in formulation else 20 if horizon <= 100 else 5
             start = time.perf_counter()
-            ctrl = controller(model, horizon=horizon, backend=backend)
+            ctrl = scaled_controller(model, formulation, horizon)
             build_s = time.perf_counter() - start
             res = dmc.run_closed_loop(model, ctrl, n_steps=steps)
+            reference_u = res.u_cmd if reference_u is None else reference_u
             t = res.solve_times_s * 1e3
-            rows.append({"formulation": f"condensed, backend={backend}", "N": horizon, "steps": steps,
-                         "build_s": build_s, "median_ms": np.median(t), "p95_ms": np.percentile(t, 95),
-                         "max_ms": t.max(), "peak_mib": peak_memory_mib(model, horizon, backend, 5),
-                         "failures": res.solver_failures})
+            rows.append({"formulation": formulation, "N": horizon, "steps": steps, "build_s": build_s,
+                         "median_ms": np.median(t), "p95_ms": np.percentile(t, 95), "max_ms": t.max(),
+                         "peak_rss_mib": peak_rss_mib(formulation, horizon, 5), "failures": res.solver_failures,
+                         "max_u_gap_vs_fast_a": float(np.max(np.abs(res.u_cmd - reference_u[:steps])))})
     return pd.DataFrame(rows)
 
 
@@ -204,20 +245,22 @@ def nlp_comparison(model: dmc.CathodeModel, n_steps: int) -> pd.DataFrame:
 
 
 def plot(latency: pd.DataFrame, scale: pd.DataFrame) -> plt.Figure:
-    """Median latency per variant (left) and per-step time against the horizon per formulation (right)."""
-    fig, (ax_l, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
+    """Median latency per variant (left), and per-step time and peak memory against the horizon per formulation."""
+    fig, (ax_l, ax_s, ax_m) = plt.subplots(1, 3, figsize=(16, 4))
     ax_l.barh(latency["variant"], latency["median_ms"], color="tab:blue")
     ax_l.set_xscale("log")
     ax_l.set_xlabel("median solve time per step (ms)")
-    for formulation, group in scale.groupby("formulation"):
-        ax_s.loglog(group["N"], group["median_ms"], "o-", label=formulation)
     horizons = sorted(scale["N"].unique())
-    ax_s.set_xticks(horizons, [str(n) for n in horizons])
-    ax_s.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    ax_s.set_xlabel("horizon N")
-    ax_s.set_ylabel("median solve time per step (ms)")
+    for ax, column, label in ((ax_s, "median_ms", "median solve time per step (ms)"),
+                              (ax_m, "peak_rss_mib", "peak memory growth, build + 5 steps (MiB)")):
+        for formulation, group in scale.groupby("formulation"):
+            ax.loglog(group["N"], group[column], "o-", label=formulation)
+        ax.set_xticks(horizons, [str(n) for n in horizons])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xlabel("horizon N")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
     ax_s.legend(fontsize=8)
-    ax_s.grid(alpha=0.3, which="both")
     fig.tight_layout()
     return fig
 
@@ -255,4 +298,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--peak-rss"]:
+        _print_peak_rss(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    else:
+        main()
