@@ -219,3 +219,19 @@ def test_fast_moves_equal_cvxpy_on_the_nonlinear_quadruple_tank():
 def test_unknown_backend_is_refused(model):
     with pytest.raises(dmc.ControllerError, match=r"backend = 'osqp'.*'cvxpy'.*'daqp'"):
         dmc.DoeMpc(model, backend="osqp")
+
+
+@pytest.mark.parametrize("kwargs", [{"param": "V", "q_I": 2.5e4},
+                                    {"param": ["c", "V"], "criterion": "D", "q_I": 5e6, "r": "spectral"}])
+def test_the_dense_qp_of_the_last_solve_reproduces_its_moves(model, kwargs):
+    """dense_qp() is the QP DAQP solved at the last step (whose Parameter values bypassed cvxpy), solved afresh."""
+    import daqp
+
+    ctrl = dmc.DoeMpc(model, horizon=15, backend="daqp", **kwargs)
+    result = dmc.run_closed_loop(model, ctrl, n_steps=30)
+    qp = ctrl._fast.dense_qp()
+    z, _, exitflag, _ = daqp.solve(qp.H, qp.f, qp.A, qp.upper, qp.lower)
+    assert exitflag == 1
+    solution = ctrl._fast.solve(ctrl._step_values)
+    np.testing.assert_allclose(np.asarray(z), solution.z, atol=1e-9)
+    assert result.solver_failures == 0
