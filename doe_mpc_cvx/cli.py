@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from contextlib import ExitStack
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -44,13 +46,17 @@ def _parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     from .runner import RunOptions
     from .studies import load
+    from .workers import worker_pool
 
     loaded = [load(path) for path in args.configs]  # validate every file before running any
     options = RunOptions(out_root=args.out, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                          force=args.force, progress=not args.quiet)
-    for kind, study in loaded:
-        report = kind.run(study, options)
-        print(report.describe(study.study))
+    with ExitStack() as stack:
+        if args.executor == "local" and args.jobs > 1:  # one pool for every study: its workers start once
+            options = replace(options, pool=stack.enter_context(worker_pool(args.jobs)))
+        for kind, study in loaded:
+            report = kind.run(study, options)
+            print(report.describe(study.study))
     return 0
 
 

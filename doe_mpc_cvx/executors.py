@@ -7,17 +7,18 @@ independent and carry their whole configuration, so a worker needs only the inst
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, as_completed
 
 from .config import RunConfig
 from .errors import ExecutorError
 from .runner import RunOutcome, run_point
-from .workers import ignore_interrupt, terminate
+from .workers import reuse_or_start
 
 EXECUTORS = ("local", "dask")
 
 
-def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: str | None) -> Iterator[RunOutcome]:
+def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: str | None,
+            pool: Executor | None = None) -> Iterator[RunOutcome]:
     """Run every point and yield its outcome as soon as it is done.
 
     Parameters
@@ -30,6 +31,8 @@ def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: s
         Number of local worker processes (ignored by ``dask``, whose cluster decides).
     scheduler
         Address of the Dask scheduler, e.g. ``tcp://10.0.0.5:8786`` (``dask`` only).
+    pool
+        Local worker pool to use (``local``, ``jobs > 1``); default: a new one for these points.
     """
     if executor not in EXECUTORS:
         raise ExecutorError(f"executor {executor!r} is unknown; use one of {', '.join(EXECUTORS)}")
@@ -43,27 +46,16 @@ def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: s
         for config in configs:
             yield run_point(config)
     else:
-        yield from _process_pool(configs, jobs)
+        yield from _process_pool(configs, jobs, pool)
 
 
-def _process_pool(configs: Sequence[RunConfig], jobs: int) -> Iterator[RunOutcome]:
-    """Run points on worker processes; if the caller stops early (Ctrl-C, an error), the workers are terminated.
-
-    Without that, an interrupted parent waits for the points still running (or, with workers that received the
-    SIGINT of a terminal's Ctrl-C themselves, for a pool that cannot shut down: measured to hang for minutes).
-    """
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(configs)), initializer=ignore_interrupt)
-    complete = False
-    try:
-        futures = [pool.submit(run_point, config) for config in configs]
+def _process_pool(configs: Sequence[RunConfig], jobs: int, pool: Executor | None) -> Iterator[RunOutcome]:
+    """Run points on worker processes (:func:`~doe_mpc_cvx.workers.worker_pool`: a caller that stops early,
+    by Ctrl-C or an error, terminates them instead of waiting for the points still running)."""
+    with reuse_or_start(pool, min(jobs, len(configs))) as workers:
+        futures = [workers.submit(run_point, config) for config in configs]
         for future in as_completed(futures):
             yield future.result()
-        complete = True
-    finally:
-        if complete:
-            pool.shutdown(wait=True)
-        else:
-            terminate(pool)
 
 
 def _dask(configs: Sequence[RunConfig], scheduler: str | None) -> Iterator[RunOutcome]:

@@ -31,7 +31,7 @@ from .runner import RunOptions, StudyReport
 from .sensitivity import fisher_information, output_sensitivities
 from .signals import polarization_curve, random_steps
 from .simulate import run_closed_loop
-from .workers import worker_pool
+from .workers import reuse_or_start
 
 
 class _Strict(BaseModel):
@@ -247,7 +247,7 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     designs = range(len(config.runs))
     jobs = min(options.jobs, len(config.runs))
     if jobs > 1:
-        with worker_pool(jobs) as pool:  # spawned, single-threaded BLAS: small matrices, one core per design
+        with reuse_or_start(options.pool, jobs) as pool:  # single-threaded BLAS: small matrices, a core per design
             outcomes = list(pool.map(_run_design, [config] * len(config.runs), designs))
     else:
         outcomes = [_run_design(config, i) for i in designs]

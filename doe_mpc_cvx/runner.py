@@ -10,6 +10,7 @@ points from the study's cache (:mod:`~doe_mpc_cvx.cache`), computes the others o
 from __future__ import annotations
 
 import os
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -183,6 +184,7 @@ class RunOptions:
     scheduler: str | None = None
     force: bool = False
     progress: bool = True
+    pool: Executor | None = None  # local workers shared by a command's studies (None: each starts its own)
 
 
 @dataclass(frozen=True)
@@ -218,7 +220,7 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
     n_cached = len(done)
     todo = list({c.run_id(): c for c in study.runs if c.run_id() not in done}.values())
     with tqdm(total=len(todo), desc=study.study, disable=not options.progress or not todo) as bar:
-        for outcome in compute(todo, options.executor, options.jobs, options.scheduler):
+        for outcome in compute(todo, options.executor, options.jobs, options.scheduler, options.pool):
             if outcome.final:
                 cache.store(outcome)
             done[outcome.run_id] = outcome

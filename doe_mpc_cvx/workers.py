@@ -1,9 +1,9 @@
 """Local worker processes: single-threaded BLAS, Ctrl-C left to the parent, terminated when the parent stops early.
 
 Every process pool of the package (study points, Monte Carlo chunks, several-parameter designs) is built from
-these pieces. The models and QPs are small, so BLAS threads only compete for the same cores; and a worker that
-receives a terminal's Ctrl-C itself dies mid-queue, while a parent that waits for busy workers after an interrupt
-was measured to hang for minutes.
+these pieces; the command line starts one and shares it between all the studies it runs. The models and QPs are
+small, so BLAS threads only compete for the same cores; and a worker that receives a terminal's Ctrl-C itself dies
+mid-queue, while a parent that waits for busy workers after an interrupt was measured to hang for minutes.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import multiprocessing
 import os
 import signal
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import contextmanager
 
 #: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
@@ -58,3 +58,14 @@ def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
         terminate(pool)
         raise
     pool.shutdown(wait=True)
+
+
+@contextmanager
+def reuse_or_start(pool: Executor | None, n_workers: int) -> Iterator[Executor]:
+    """``pool`` (one pool shared by the studies of a command: workers start once, about 3 s of imports each
+    time) or, without one, a new :func:`worker_pool` of ``n_workers`` for the duration of the block."""
+    if pool is not None:
+        yield pool
+        return
+    with worker_pool(n_workers) as new:
+        yield new
