@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -25,13 +25,16 @@ from .errors import ConfigError, DoeMpcError
 from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
-from .outputs import atomic_write, save_figure
+from .outputs import FigureJob, atomic_write, render_figures
 from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport
 from .sensitivity import fisher_information, output_sensitivities
 from .signals import polarization_curve, random_steps
 from .simulate import run_closed_loop
 from .workers import reuse_or_start
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 class _Strict(BaseModel):
@@ -258,7 +261,7 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False))
     markdown = _markdown(config, table, setting.model.info)  # type: ignore[attr-defined]
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown))
-    _figures(setting, trajectories, table, folder)
+    render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool)
     failed = int((table["error"] != "").sum())
     return StudyReport(folder=folder, computed=len(config.runs) - failed, cached=0, failed=failed)
 
@@ -283,17 +286,36 @@ def _markdown(config: MultiStudyConfig, table: pd.DataFrame, info: ModelInfo) ->
     return "\n".join(lines) + "\n"
 
 
-def _figures(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
-             folder: Path) -> None:
+def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
+                 folder: Path) -> list[FigureJob]:
+    done = table[table["error"] == ""]
+    model, p = setting.model, setting.y_bench.shape[1]
+    channels = Channels(model.info, np.asarray(model.output_scale, float),  # type: ignore[attr-defined]
+                        *model.default_limits().outputs(p))  # type: ignore[attr-defined]
+    t = np.arange(setting.u_bench.shape[0]) * setting.config.dt
+    return [FigureJob(folder / "timeseries.png", plot_trajectories,
+                      (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories)),
+            FigureJob(folder / "logdet.png", plot_logdet, (setting.config.study, done["run"].tolist(),
+                                                            done["logdet"].to_numpy(float)))]
+
+
+@dataclass(frozen=True)
+class Channels:
+    """Names and units of a model's channels, its output scale and output limits (what a figure labels)."""
+
+    info: ModelInfo
+    scale: np.ndarray
+    y_min: np.ndarray
+    y_max: np.ndarray
+
+
+def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, y_bench: np.ndarray,
+                      u_bench: np.ndarray, trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Figure:
+    """Outputs (with reference, benchmark and limits) and inputs of every design, one axis per channel."""
     import matplotlib.pyplot as plt
 
-    config, model = setting.config, setting.model
-    u_bench, y_bench, reference = setting.u_bench, setting.y_bench, setting.reference
-
-    info = model.info  # type: ignore[attr-defined]
+    info, scale = channels.info, channels.scale
     p, m = y_bench.shape[1], u_bench.shape[1]
-    scale = model.output_scale  # type: ignore[attr-defined]
-    t = np.arange(u_bench.shape[0]) * config.dt
     fig, axes = plt.subplots(p + m, 1, figsize=(10, 2.2 * (p + m)), sharex=True)
     for j in range(p):
         ax = axes[j]
@@ -301,8 +323,7 @@ def _figures(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.nda
         ax.plot(t, y_bench[:, j] / scale[j], color="0.5", lw=1.0, label="benchmark")
         for name, (_, y) in trajectories.items():
             ax.plot(t, y[:, j] / scale[j], lw=0.7, label=name)
-        lo, hi = model.default_limits().outputs(p)  # type: ignore[attr-defined]
-        for bound in (lo[j], hi[j]):
+        for bound in (channels.y_min[j], channels.y_max[j]):
             ax.axhline(bound / scale[j], color="0.7", lw=0.6, ls=":")
         ax.set_ylabel(f"{info.output_names[j]} ({info.output_units[j] if info.output_units else ''})")
     for j in range(m):
@@ -314,16 +335,20 @@ def _figures(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.nda
     axes[0].legend(loc="upper right", fontsize=7, ncol=3)
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
-    save_figure(folder / "timeseries.png", fig)
+    return fig
 
-    done = table[table["error"] == ""]
+
+def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
+    """The D-criterion of every design (the benchmark first, in grey)."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(7, 3.2))
-    ax.bar(done["run"], done["logdet"].astype(float), color=["0.5", *["tab:blue"] * (len(done) - 1)])
+    ax.bar(runs, logdet, color=["0.5", *["tab:blue"] * (len(runs) - 1)])
     ax.set_ylabel("log det FIM (relative)")
-    ax.set_ylim(float(done["logdet"].astype(float).min()) - 1.0, float(done["logdet"].astype(float).max()) + 0.5)
-    ax.set_title(f"{config.study}: D-criterion of every design against the benchmark")
+    ax.set_ylim(float(logdet.min()) - 1.0, float(logdet.max()) + 0.5)
+    ax.set_title(f"{study}: D-criterion of every design against the benchmark")
     fig.tight_layout()
-    save_figure(folder / "logdet.png", fig)
+    return fig
 
 
 __all__ = ["CRITERIA", "MultiStudyConfig", "load_multi_config", "parse_multi_study", "run_multi_study"]

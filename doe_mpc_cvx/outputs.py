@@ -9,8 +9,10 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -46,6 +48,30 @@ def save_figure(path: Path, fig: Figure) -> None:
         atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     finally:
         plt.close(fig)
+
+
+@dataclass(frozen=True)
+class FigureJob:
+    """A figure to draw and save: ``draw(*args)`` (a module-level function, so that a worker can run it) returns
+    the figure, saved as PNG at ``path``."""
+
+    path: Path
+    draw: Callable[..., Figure]
+    args: tuple[Any, ...]
+
+    def run(self) -> Path:
+        save_figure(self.path, self.draw(*self.args))
+        return self.path
+
+
+def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None) -> None:
+    """Draw and save figures, on ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout,
+    text and PNG encoding, a third of a sweep's wall time on one core)."""
+    if pool is None or len(jobs) < 2:
+        for job in jobs:
+            job.run()
+        return
+    list(pool.map(FigureJob.run, jobs))
 
 
 def _slug(text: str) -> str:
@@ -107,8 +133,10 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path) -> Path:
-    """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs``."""
+def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None
+                ) -> Path:
+    """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
+    on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"))
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)))
@@ -117,47 +145,51 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
         for o in finished:
             frame = o.result.to_frame()
             atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False))
-    _write_figures(study, table, finished, folder)
+    render_figures(_figure_jobs(study, table, finished, folder), pool)
     return folder
 
 
-def _write_figures(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path) -> None:
+def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
+                 ) -> list[FigureJob]:
     from .plots import plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
 
     figures = set(study.outputs.figures)
+    jobs: list[FigureJob] = []
     if "runs" in figures:
         for o in finished:
-            save_figure(folder / "figures" / f"{o.run_id}.png", plot_closed_loop(o.result, o.benchmark_u))
+            jobs.append(FigureJob(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u)))
     by_disturbance: dict[str, list[RunOutcome]] = {}
     for o in finished:
         by_disturbance.setdefault(o.result.disturbance, []).append(o)
     if "paper" in figures:
         for dist, group in by_disturbance.items():
-            fig = plot_paper_figure([o.result for o in group], [o.benchmark_u for o in group])
-            save_figure(folder / f"fig2_{_slug(dist)}.png", fig)
+            jobs.append(FigureJob(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
+                                  ([o.result for o in group], [o.benchmark_u for o in group])))
     undisturbed = by_disturbance.get("none")
     if "benchmark" in figures and undisturbed:
         o = undisturbed[0]
-        save_figure(folder / "fig3_benchmark.png", plot_benchmark(o.benchmark_u, o.result.y_ref, o.result.dt))
+        jobs.append(FigureJob(folder / "fig3_benchmark.png", plot_benchmark,
+                              (o.benchmark_u, o.result.y_ref, o.result.dt)))
     r_key = "controller.r" if "controller.r" in table else "r"
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
         name = f"{param}_{_slug(str(dist))}"
         ok = group[group["error"] == ""]
         if "pareto" in figures and not ok.empty:
-            fig = plot_pareto(ok["tracking_rmse_kpa"].to_numpy(float), ok["fisher_gain_pct"].to_numpy(float),
-                              ok[r_key].astype(str).tolist(), ok["q_I"].to_numpy(float), f"{param}, {dist}")
-            save_figure(folder / f"pareto_{name}.png", fig)
+            jobs.append(FigureJob(folder / f"pareto_{name}.png", plot_pareto, (
+                ok["tracking_rmse_kpa"].to_numpy(float), ok["fisher_gain_pct"].to_numpy(float),
+                ok[r_key].astype(str).tolist(), ok["q_I"].to_numpy(float), f"{param}, {dist}")))
         if "heatmap" in figures and all(key in table for key in HEATMAP_KEYS):
             grid = group.pivot_table(index=HEATMAP_KEYS[0], columns=HEATMAP_KEYS[1], values="fisher_gain_pct",
                                      aggfunc="first", dropna=False, sort=False)
             rows = sorted(grid.index, key=float)
             cols = list(dict.fromkeys(group[HEATMAP_KEYS[1]]))
             grid = grid.reindex(index=rows, columns=cols)
-            fig = plot_heatmap(grid.to_numpy(float), rows, cols, HEATMAP_KEYS, f"{param}, {dist}")
-            save_figure(folder / f"heatmap_{name}.png", fig)
+            jobs.append(FigureJob(folder / f"heatmap_{name}.png", plot_heatmap,
+                                  (grid.to_numpy(float), rows, cols, HEATMAP_KEYS, f"{param}, {dist}")))
     if "best" in figures:
         by_id = {o.run_id: o for o in finished}
         for _, row in best_rows(study, table).iterrows():
             o = by_id[row["run_id"]]
             name = f"{row['param']}_{_slug(str(row['disturbance']))}"
-            save_figure(folder / f"best_{name}.png", plot_closed_loop(o.result, o.benchmark_u))
+            jobs.append(FigureJob(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+    return jobs

@@ -226,6 +226,6 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
             done[outcome.run_id] = outcome
             bar.update()
     outcomes = [done[c.run_id()] for c in study.runs]
-    write_study(study, outcomes, folder)
+    write_study(study, outcomes, folder, options.pool)
     failed = sum(bool(o.row["error"]) for o in outcomes)
     return StudyReport(folder, len(todo), n_cached, failed)
