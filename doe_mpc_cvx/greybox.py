@@ -17,11 +17,25 @@ derivative against central finite differences of the model itself.
 
 Nonlinear plants are simulated by classical Runge-Kutta 4 with ``substeps`` steps per zero-order-hold interval; the
 output sensitivities of that simulation are exact derivatives of it (the complex step goes through the integrator).
+
+Every derivative is a set of evaluation *points*: the total derivative along the state sensitivities ``xi`` (P, n)
+is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per parameter ``i``; a Jacobian is one point per
+variable; a second derivative is two central-difference shifts of every such point. By default ``f`` and ``g`` are
+called once per point on 1-D arrays. With ``GreyBoxModel.nonlinear(..., vectorized=True)`` (as
+``scipy.integrate.solve_ivp(vectorized=True)``) the user declares that ``f`` and ``g`` broadcast over a batch of
+points, one per column: ``x`` (n, B), ``u`` (m, B), ``theta`` (P, B) give (n, B) and (p, B). Then all points of a
+derivative are one call: an RK4 step with sensitivities integrates the nominal state and its P complex-step copies
+as one (n, P + 1) state (one ``f`` call per stage instead of P + 1), the output sensitivities are one ``g`` call and a
+linearisation one ``f`` and one ``g`` call. The arithmetic per point is the same, so the results agree with the
+point-by-point ones to rounding (the nominal state is carried as the real part of a complex column); the flag is
+checked at construction on a few random complex points against the point-by-point calls.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, Self, runtime_checkable
@@ -66,24 +80,71 @@ class NonlinearModel(Protocol):
 def complex_step_jacobian(fun: Callable[[np.ndarray], np.ndarray], v: np.ndarray) -> np.ndarray:
     """Exact Jacobian ``d fun / d v`` (rows: outputs, columns: ``v``) by the complex step, one call per column."""
     v = np.asarray(v, dtype=float)
-    cols = []
-    for j in range(v.size):
-        h = CS_STEP * max(abs(v[j]), 1.0)
-        vc = v.astype(complex)
-        vc[j] += 1j * h
-        cols.append(np.imag(np.asarray(fun(vc))).ravel() / h)
+    points, h = _cs_points(v)
+    cols = [np.imag(np.asarray(fun(points[:, j]))).ravel() / h[j] for j in range(v.size)]
     return np.array(cols).T.reshape(*np.shape(fun(v)), v.size)
 
 
-def _central_jacobian(fun: Callable[[np.ndarray], np.ndarray], v: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Central differences of ``fun`` (itself an exact complex-step derivative) in ``v``: second derivatives."""
-    cols = []
-    for j in range(v.size):
-        h = FD_STEP * max(abs(v[j]), abs(ref[j]), 1e-8)
-        e = np.zeros(v.size)
-        e[j] = h
-        cols.append((np.asarray(fun(v + e)) - np.asarray(fun(v - e))) / (2 * h))
-    return np.stack(cols, axis=-1)
+def _cs_points(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Complex-step points ``v + i h_j e_j`` as columns (v.size, v.size) and their steps
+    ``h_j = CS_STEP max(|v_j|, 1)``."""
+    h = CS_STEP * np.maximum(np.abs(v), 1.0)
+    return v[:, None] + 1j * np.diag(h), h
+
+
+def _fd_points(v: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference points ``v + h_j e_j``, then ``v - h_j e_j``, as columns (v.size, 2 v.size) and their
+    steps ``h_j = FD_STEP max(|v_j|, |ref_j|, 1e-8)``."""
+    h = FD_STEP * np.maximum(np.maximum(np.abs(v), np.abs(ref)), 1e-8)
+    shift = np.diag(h)
+    return v[:, None] + np.hstack([shift, -shift]), h
+
+
+def _columns(v: np.ndarray, count: int) -> np.ndarray:
+    """``v`` repeated as ``count`` columns."""
+    return np.repeat(v[:, None], count, axis=1)
+
+
+def _evaluate(fun: ArrayFn, batches: Sequence[tuple[np.ndarray, ...]], vectorized: bool) -> list[np.ndarray]:
+    """``fun`` at the points of several batches; a batch is the tuple of ``fun``'s arguments, one column per point.
+
+    Vectorized: one call on all points (the batches joined column-wise); otherwise one call per point on 1-D
+    arguments. Returns one array per batch, its points along the last axis.
+    """
+    if vectorized:
+        out = np.asarray(fun(*(np.concatenate(args, axis=1) for args in zip(*batches, strict=True))))
+        ends = list(itertools.accumulate(batch[0].shape[1] for batch in batches))
+        return [out[..., end - batch[0].shape[1] : end] for batch, end in zip(batches, ends, strict=True)]
+    return [np.stack([np.asarray(fun(*(a[:, j] for a in batch))) for j in range(batch[0].shape[1])], axis=-1)
+            for batch in batches]
+
+
+def _check_broadcasting(f: ArrayFn, g: ArrayFn, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> None:
+    """Refuse ``vectorized=True`` unless ``f`` and ``g`` on a batch of three random complex points near
+    ``(x, u, theta)`` return one column per point, equal (to rounding) to their calls point by point."""
+    rng = np.random.default_rng(0)
+
+    def points(v: np.ndarray) -> np.ndarray:
+        return v[:, None] * (1.0 + 1e-3 * rng.uniform(-1, 1, (v.size, 3))) + 1j * CS_STEP * rng.normal(size=(v.size, 3))
+
+    xs, us, ths = points(x), points(u), points(theta)
+    for name, fun, batch in (("f(x (n, 3), u (m, 3), theta (P, 3))", f, (xs, us, ths)),
+                             ("g(x (n, 3), theta (P, 3))", g, (xs, ths))):
+        expected = _evaluate(fun, [batch], vectorized=False)[0]
+        try:
+            batched = np.asarray(fun(*batch))
+            problem = "" if batched.shape == expected.shape else f"returned shape {batched.shape}"
+        except Exception as exc:  # whatever the user's code raises on 2-D arrays
+            problem = f"raised {type(exc).__name__}: {exc}"
+        if not problem and not all(np.allclose(part(batched), part(expected), rtol=1e-12, equal_nan=True,
+                                               atol=1e-12 * np.abs(part(expected)).max(initial=0.0))
+                                   for part in (np.real, np.imag)):
+            problem = "returned columns that differ from the calls on each column"
+        if problem:
+            raise ModelError(f"vectorized=True, but the functions do not broadcast over a batch of points: {name} "
+                             f"{problem} (expected shape {expected.shape}, column j equal to the call on column j). "
+                             "Write f and g with elementwise operations on the rows (x[0], theta[1], ..) or drop "
+                             "vectorized=True")
 
 
 @dataclass(frozen=True)
@@ -119,6 +180,7 @@ class GreyBoxModel:
     f: ArrayFn | None = None
     g: ArrayFn | None = None
     substeps: int = 10
+    vectorized: bool = False
     _x0: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     # --- construction ---------------------------------------------------------------------------------------
@@ -173,6 +235,7 @@ class GreyBoxModel:
         x0: Sequence[float],
         info: ModelInfo | None = None,
         substeps: int = 10,
+        vectorized: bool = False,
     ) -> GreyBoxModel:
         """A nonlinear model ``dx/dt = f(x, u, theta)``, ``y = g(x, theta)`` at the steady state for input ``u0``.
 
@@ -191,6 +254,12 @@ class GreyBoxModel:
             Names, units, output scales and default limits.
         substeps
             Runge-Kutta 4 steps per sample interval for the plant simulation.
+        vectorized
+            Declare that ``f`` and ``g`` also broadcast over a batch of points, one per column: ``x`` (n, B), ``u``
+            (m, B) and ``theta`` (P, B) give (n, B) and (p, B), column ``j`` equal to the call on column ``j`` (plain
+            elementwise numpy on the rows ``x[0]``, ``theta[1]``, .. does). Every derivative is then one call on all
+            its points instead of one call per point (see the module docstring): the same numbers to rounding, in
+            a fraction of the time. Checked here on a few random points; a :class:`ModelError` if they differ.
         """
         names, values = _theta(theta)
         u0_arr = np.atleast_1d(np.asarray(u0, dtype=float))
@@ -202,9 +271,11 @@ class GreyBoxModel:
                              f"{y.shape} (expected (p,)): return 1-D arrays")
         if not isinstance(substeps, int) or substeps < 1:
             raise ModelError(f"substeps = {substeps!r} must be an integer >= 1")
+        if vectorized:
+            _check_broadcasting(f, g, guess, u0_arr, values)
         model = cls(
             param_names=names, theta=values, u0=u0_arr, info=info or _default_info(u0_arr.size, y.size), f=f, g=g,
-            substeps=substeps,
+            substeps=substeps, vectorized=bool(vectorized),
         )
         return model._with_steady_state(guess)
 
@@ -306,18 +377,35 @@ class GreyBoxModel:
         dy0 = jac[:, n * n + n * m + p * n :] if self.operating is not None else np.zeros((len(self.theta), p))
         return da, db, dc, dy0
 
+    @functools.cached_property
+    def _theta_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The complex-step points ``theta + i h_i e_i`` (P, P) and steps ``h`` (P,) of the parameters, once."""
+        return _cs_points(self.theta)
+
     def steady_state_sensitivity(self) -> np.ndarray:
         """``dx0/dtheta = -f_x^-1 f_theta`` at the operating point (implicit function theorem), shape (P, n)."""
-        fx = complex_step_jacobian(lambda x: self.f(x, self.u0, self.theta), self._x0)
-        fth = complex_step_jacobian(lambda th: self.f(self._x0, self.u0, th), self.theta)
-        return -np.linalg.solve(fx, fth).T
+        x0, u0, th = self._x0, self.u0, self.theta
+        n, n_p = x0.size, th.size
+        (zx, hx), (zt, ht) = _cs_points(x0), self._theta_points
+        fx, fth = _evaluate(self.f, [(zx, _columns(u0, n), _columns(th, n)),
+                                     (_columns(x0, n_p), _columns(u0, n_p), zt)], self.vectorized)
+        return -np.linalg.solve(fx.imag / hx, fth.imag / ht).T
 
-    def _directional(self, fun: ArrayFn, x: np.ndarray, xi: np.ndarray, i: int, *args: np.ndarray) -> np.ndarray:
-        """``fun_x xi + fun_theta_i`` (the right-hand side of the sensitivity eq. 4) by one complex step."""
-        h = CS_STEP * max(abs(self.theta[i]), 1.0)
-        th = self.theta.astype(complex)
-        th[i] += 1j * h
-        return np.imag(np.asarray(fun(x + 1j * h * xi, *args, th))) / h
+    def _total_derivative(self, fun: ArrayFn, x: np.ndarray, xi: np.ndarray, *args: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """``fun(x, *args, theta)`` and its total parameter derivatives (P, ..) when ``dx/dtheta = xi`` (P, n).
+
+        Derivative ``i`` is one complex step ``Im fun(x + i h xi_i, .., theta + i h e_i) / h``; the value and the P
+        steps are one batch (one call when vectorized).
+        """
+        x, xi = np.asarray(x, dtype=float), np.asarray(xi, dtype=float)
+        args = tuple(np.asarray(a, dtype=float) for a in args)
+        th_points, h = self._theta_points
+        n_p = h.size
+        value, steps = _evaluate(fun, [(x[:, None], *(a[:, None] for a in args), self.theta[:, None]),
+                                       (x[:, None] + 1j * (xi.T * h), *(_columns(a, n_p) for a in args), th_points)],
+                                 self.vectorized)
+        return np.real(value[..., 0]), (steps.imag / h).T
 
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray) -> tuple[StateSpace, StateSpace]:
         """Jacobians of the model and of its sensitivity equations at ``(x, u)`` with state sensitivities ``xi``.
@@ -327,19 +415,34 @@ class GreyBoxModel:
         ``C_th,i = d/dx (g_x xi_i + g_theta_i)``. At the steady state with ``xi = dx0/dtheta`` these are the total
         parameter derivatives of the deviation model; along a trajectory they give the velocity-form predictions
         of successive linearisation.
+
+        ``A, B, C`` are complex steps in ``x`` and ``u``; the second derivatives are central differences in ``x``
+        and ``u`` of the complex-step directional derivatives ``f_x xi_i + f_theta_i``: for each parameter and
+        each shift one point, all of them (and the first-derivative points) one batch for ``f`` and one for ``g``.
         """
-        th = self.theta
-        a = complex_step_jacobian(lambda z: self.f(z, u, th), x)
-        b = complex_step_jacobian(lambda v: self.f(x, v, th), u)
-        c = complex_step_jacobian(lambda z: self.g(z, th), x)
-        da, db, dc = [], [], []
-        for i in range(th.size):
-            da.append(_central_jacobian(lambda z, i=i: self._directional(
-                lambda zz, th_: self.f(zz, u, th_), z, xi[i], i), x, self._x0))
-            db.append(_central_jacobian(lambda v, i=i: self._directional(
-                lambda zz, th_: self.f(zz, v, th_), x, xi[i], i), u, self.u0))
-            dc.append(_central_jacobian(lambda z, i=i: self._directional(self.g, z, xi[i], i), x, self._x0))
-        return StateSpace(A=a, B=b, C=c), StateSpace(A=np.array(da), B=np.array(db), C=np.array(dc))
+        x, u, th = np.asarray(x, dtype=float), np.asarray(u, dtype=float), self.theta
+        n, m, n_p = x.size, u.size, th.size
+        (zx, hx), (zu, hu), (zt, h) = _cs_points(x), _cs_points(u), self._theta_points
+        (sx, dx), (su, du) = _fd_points(x, self._x0), _fd_points(u, self.u0)
+        directions = 1j * (xi.T * h)  # (n, P): the imaginary parts of the directional steps
+        # points (state, shift, parameter) flattened to columns: shift-major, parameter-minor
+        x_shifted = (sx[:, :, None] + directions[:, None, :]).reshape(n, -1)
+        th_x, th_u = np.tile(zt, (1, 2 * n)), np.tile(zt, (1, 2 * m))
+        fa, fb, fda, fdb = _evaluate(self.f, [
+            (zx, _columns(u, n), _columns(th, n)),
+            (_columns(x, m), zu, _columns(th, m)),
+            (x_shifted, _columns(u, 2 * n * n_p), th_x),
+            (np.tile(x[:, None] + directions, (1, 2 * m)), np.repeat(su, n_p, axis=1), th_u),
+        ], self.vectorized)
+        gc, gdc = _evaluate(self.g, [(zx, _columns(th, n)), (x_shifted, th_x)], self.vectorized)
+
+        def central(values: np.ndarray, steps: np.ndarray) -> np.ndarray:
+            """(P, rows, variables) central differences of the directional derivatives at the shifted points."""
+            d = values.reshape(values.shape[0], 2, steps.size, n_p).imag / h
+            return ((d[:, 0] - d[:, 1]) / (2 * steps)[:, None]).transpose(2, 0, 1)
+
+        return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx),
+                StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx)))
 
     # --- nonlinear simulation -------------------------------------------------------------------------------
     def rk4_step(self, x: np.ndarray, u: np.ndarray, dt: float, xi: np.ndarray | None = None
@@ -347,35 +450,29 @@ class GreyBoxModel:
         """One zero-order-hold interval of ``dt`` by ``substeps`` RK4 steps; with ``xi`` (P, n) its sensitivities.
 
         The sensitivities are propagated by complex steps through the same integrator, so they are the exact
-        derivatives of the simulated state.
+        derivatives of the simulated state; vectorized, the state and its P complex-step copies are one RK4 run.
         """
-        x_next = self._rk4(x, u, dt, self.theta)
         if xi is None:
-            return x_next, None
-        xi_next = np.empty_like(xi)
-        for i in range(self.theta.size):
-            h = CS_STEP * max(abs(self.theta[i]), 1.0)
-            th = self.theta.astype(complex)
-            th[i] += 1j * h
-            xi_next[i] = np.imag(self._rk4(x + 1j * h * xi[i], u, dt, th)) / h
-        return x_next, xi_next
+            return self._rk4(x, u, dt, self.theta), None
+        return self._total_derivative(lambda z, v, th: self._rk4(z, v, dt, th), x, xi, u)
 
     def _rk4(self, x: np.ndarray, u: np.ndarray, dt: float, th: np.ndarray) -> np.ndarray:
+        """RK4 over ``dt`` from ``x`` (n,), or from a batch of points (n, B) with ``u`` (m, B), ``th`` (P, B)."""
         h = dt / self.substeps
+        half, sixth = 0.5 * h, h / 6.0
         for _ in range(self.substeps):
             k1 = np.asarray(self.f(x, u, th))
-            k2 = np.asarray(self.f(x + 0.5 * h * k1, u, th))
-            k3 = np.asarray(self.f(x + 0.5 * h * k2, u, th))
+            k2 = np.asarray(self.f(x + half * k1, u, th))
+            k3 = np.asarray(self.f(x + half * k2, u, th))
             k4 = np.asarray(self.f(x + h * k3, u, th))
-            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = x + sixth * (k1 + 2 * k2 + 2 * k3 + k4)
         return x
 
     def output(self, x: np.ndarray, xi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """``y = g(x, theta)`` and, with ``xi``, the total output sensitivities ``psi_i = g_x xi_i + g_theta_i``."""
-        y = np.asarray(self.g(x, self.theta), dtype=float)
         if xi is None:
-            return y, None
-        return y, np.array([self._directional(self.g, x, xi[i], i) for i in range(self.theta.size)])
+            return np.asarray(self.g(x, self.theta), dtype=float), None
+        return self._total_derivative(self.g, x, xi)
 
     def simulate(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Outputs ``y_1..y_N`` (N, p), total sensitivities ``psi`` (N, P, p) and states (N, n) from the steady state.

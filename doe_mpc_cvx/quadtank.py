@@ -13,7 +13,8 @@ Unknown parameters: the outlet areas ``a1..a4`` (cm^2) and the valve ratios ``ga
 paper's minimum-phase operating point P-: ``A1 = A3 = 28``, ``A2 = A4 = 32`` cm^2, ``a1 = a3 = 0.071``,
 ``a2 = a4 = 0.057`` cm^2, ``k1 = 3.33``, ``k2 = 3.35`` cm^3/(V s), ``gamma1 = 0.70``, ``gamma2 = 0.60``,
 ``g = 981`` cm/s^2, ``v1 = v2 = 3`` V (levels about 12.3, 12.8, 1.6, 1.4 cm). The model uses only the general
-API (:meth:`~doe_mpc_cvx.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand.
+API (:meth:`~doe_mpc_cvx.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand, and its equations
+broadcast over a batch of points (``vectorized=True``), so every derivative is one call of them.
 """
 
 from __future__ import annotations
@@ -32,18 +33,23 @@ NOMINAL = {"a1": 0.071, "a2": 0.057, "a3": 0.071, "a4": 0.057, "gamma1": 0.70, "
 #: (the tanks are 20 cm high).
 QUADTANK_LIMITS = Limits(u_min=0.5, u_max=6.0, du_dt_max=0.1, y_min=4.0, y_max=19.0)
 
+_LOWER, _UPPER = np.array(AREAS[:2]), np.array(AREAS[2:])
+_GAINS = np.array(PUMP_GAINS)
+
 
 def _dynamics(h: np.ndarray, v: np.ndarray, th: np.ndarray) -> np.ndarray:
-    a1, a2, a3, a4, g1, g2 = th
-    q = np.sqrt(2.0 * GRAVITY * h)  # Torricelli outflow velocity per tank, cm/s
-    big_a1, big_a2, big_a3, big_a4 = AREAS
-    k1, k2 = PUMP_GAINS
-    return np.array([
-        (-a1 * q[0] + a3 * q[2] + g1 * k1 * v[0]) / big_a1,
-        (-a2 * q[1] + a4 * q[3] + g2 * k2 * v[1]) / big_a2,
-        (-a3 * q[2] + (1.0 - g2) * k2 * v[1]) / big_a3,
-        (-a4 * q[3] + (1.0 - g1) * k1 * v[0]) / big_a4,
-    ])
+    """The level rates (cm/s) at one point (1-D arguments) or at a batch of points (one per column).
+
+    Transposed, the tanks are the last axis and a batch the first, so the constants broadcast either way; the
+    operations per point are those of the equations in the module docstring, in the same order.
+    """
+    h, v, th = h.T, v.T, th.T
+    outflow = th[..., :4] * np.sqrt(2.0 * GRAVITY * h)  # a_i sqrt(2 g h_i): Torricelli outflows, cm^3/s
+    pumped = th[..., 4:] * _GAINS * v  # gamma1 k1 v1, gamma2 k2 v2: the pumps' flows to the lower tanks
+    crossed = (1.0 - th[..., 5:3:-1]) * _GAINS[::-1] * v[..., ::-1]  # (1 - gamma2) k2 v2, (1 - gamma1) k1 v1
+    lower = (outflow[..., 2:] - outflow[..., :2] + pumped) / _LOWER
+    upper = (crossed - outflow[..., 2:]) / _UPPER
+    return np.concatenate([lower, upper], axis=-1).T
 
 
 def _levels(h: np.ndarray, th: np.ndarray) -> np.ndarray:
@@ -61,4 +67,4 @@ def quadruple_tank(
     info = ModelInfo(input_names=("v1", "v2"), output_names=("h1", "h2"), input_units=("V", "V"),
                      output_units=("cm", "cm"), output_scale=(1.0, 1.0), limits=limits)
     return GreyBoxModel.nonlinear(_dynamics, _levels, values, u0=v0, x0=(12.0, 12.0, 2.0, 1.5), info=info,
-                                  substeps=4)
+                                  substeps=4, vectorized=True)

@@ -78,6 +78,93 @@ def test_nonlinear_sensitivities_match_finite_differences_of_the_nonlinear_simul
     assert np.ptp(y, axis=0).min() > 0.5 and np.all(y > 0)
 
 
+def random_nonlinear(seed: int, vectorized: bool) -> dmc.GreyBoxModel:
+    """A random stable 3-state, 2-input, 2-output nonlinear model in 3 parameters, written to broadcast over a batch
+    of points (matrix products act on the rows, parameters multiply whole rows)."""
+    rng = np.random.default_rng(seed)
+    a0, a1 = -2.0 * np.eye(3) + 0.3 * rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    b0, c0 = rng.normal(size=(3, 2)), rng.normal(size=(2, 3))
+
+    def f(x, u, th):
+        return a0 @ x - th[0] * x**3 + th[1] * (a1 @ np.sin(x)) + (b0 @ u) * np.exp(-th[2] * x[0])
+
+    def g(x, th):
+        return c0 @ x + th[0] * x[:2] ** 2
+
+    return dmc.GreyBoxModel.nonlinear(f, g, {"k": 0.5, "s": 0.8, "e": 0.3}, u0=[0.4, -0.2], x0=[0.0, 0.0, 0.0],
+                                      vectorized=vectorized)
+
+
+def _assert_close(actual, expected, rtol):
+    """Equal to ``rtol`` relative to the largest entry of ``expected`` (entries can be exactly zero)."""
+    scale = max(np.abs(expected).max(initial=0.0), 1e-300)
+    assert np.abs(np.asarray(actual) - expected).max(initial=0.0) <= rtol * scale
+
+
+@pytest.mark.parametrize("which", ["quadtank", "random"])
+def test_batched_derivatives_equal_the_point_by_point_ones(which):
+    fast = dmc.quadruple_tank() if which == "quadtank" else random_nonlinear(3, vectorized=True)
+    slow = dataclasses.replace(fast, vectorized=False)
+    assert fast.vectorized and not slow.vectorized
+    rng = np.random.default_rng(7)
+    n, m, n_p = fast.operating_point().x0.size, fast.u0.size, len(fast.param_names)
+    u = fast.u0 * (1.0 + 0.3 * np.sin(np.arange(100)[:, None] / np.array([7.0, 11.0])))
+    for batched, looped in zip(fast.simulate(u, 1.0), slow.simulate(u, 1.0), strict=True):  # y, psi, states
+        _assert_close(batched, looped, 1e-12)
+    _assert_close(fast.steady_state_sensitivity(), slow.steady_state_sensitivity(), 1e-12)
+    x = fast.operating_point().x0 * (1.0 + 0.05 * rng.normal(size=n))
+    u_k = fast.u0 * (1.0 + 0.1 * rng.normal(size=m))
+    xi = rng.normal(size=(n_p, n))
+    (ss_b, d_b), (ss_l, d_l) = fast.linearise(x, u_k, xi), slow.linearise(x, u_k, xi)
+    for attr in ("A", "B", "C"):
+        _assert_close(getattr(ss_b, attr), getattr(ss_l, attr), 1e-12)  # complex steps: exact either way
+        # central differences of complex steps: the rounding of the batch is divided by the difference step
+        _assert_close(getattr(d_b, attr), getattr(d_l, attr), 1e-8)
+    (x_b, xi_b), (x_l, xi_l) = fast.rk4_step(x, u_k, 1.0, xi), slow.rk4_step(x, u_k, 1.0, xi)
+    _assert_close(x_b, x_l, 1e-14)
+    _assert_close(xi_b, xi_l, 1e-13)
+
+
+def test_a_vectorized_rk4_step_calls_f_once_per_stage_for_the_state_and_all_its_sensitivities():
+    for vectorized, calls_per_stage in ((True, 1), (False, 4)):  # 3 parameters: the state and 3 complex steps
+        model = random_nonlinear(3, vectorized)
+        x0, xi0 = model.operating_point().x0, model.steady_state_sensitivity()
+        calls: list[tuple[int, ...]] = []
+        counting = dataclasses.replace(model, f=lambda x, u, th, f=model.f, log=calls: log.append(np.shape(x)) or
+                                       f(x, u, th))
+        counting.rk4_step(x0, model.u0, 1.0, xi0)
+        assert len(calls) == 4 * model.substeps * calls_per_stage
+        assert set(calls) == ({(3, 4)} if vectorized else {(3,)})
+
+
+def test_batched_sensitivities_of_a_random_model_match_finite_differences_of_its_simulation():
+    model = random_nonlinear(3, vectorized=True)
+    u = model.u0 + 0.3 * np.sign(np.sin(np.arange(60)[:, None] / np.array([5.0, 8.0])))
+    y, psi, _ = model.simulate(u, 0.5)
+    assert np.ptp(y, axis=0).min() > 0.05
+    for i, name in enumerate(model.param_names):
+        h = 1e-6 * model.parameter(name)
+        plus, minus = (model.with_parameters(**{name: model.parameter(name) + s * h}).simulate(u, 0.5)[0]
+                       for s in (1, -1))
+        fd = (plus - minus) / (2 * h)
+        assert np.max(np.abs(psi[:, i] - fd)) / np.max(np.abs(fd)) < 1e-6, name
+    assert dmc.check_derivatives(model).ok(1e-6)
+
+
+@pytest.mark.parametrize("f, g, problem", [
+    (lambda x, u, th: np.array([u[0] - th[0] * x[0], 1.0]) - x, lambda x, th: x,
+     "f(x (n, 3), u (m, 3), theta (P, 3)) raised ValueError"),  # a constant row: a ragged array for a batch
+    (lambda x, u, th: u[0] - th[0] * x + 0.1 * np.mean(x), lambda x, th: x, "differ"),  # mixes the columns
+    (lambda x, u, th: u[0] - th[0] * x, lambda x, th: np.ravel(x)[:2], "g(x (n, 3), theta (P, 3)) returned shape (2,)"),
+])
+def test_vectorized_functions_that_do_not_broadcast_are_refused_with_what_to_change(f, g, problem):
+    args = ({"a": 1.0}, 1.0, [1.0, 1.0])
+    dmc.GreyBoxModel.nonlinear(f, g, *args)  # fine point by point
+    with pytest.raises(dmc.ModelError, match="the functions do not broadcast") as err:
+        dmc.GreyBoxModel.nonlinear(f, g, *args, vectorized=True)
+    assert problem in str(err.value) and "drop vectorized=True" in str(err.value)
+
+
 def test_fisher_matrix_with_a_noise_covariance_is_the_whitened_sum_of_outer_products(tank):
     u = dmc.random_steps(60, [2.0, 2.0], [4.0, 4.0], 5.0, 20.0, [0.1, 0.1], [3.0, 3.0], seed=2, dt=1.0)
     _, psi = dmc.output_sensitivities(tank, u, dt=1.0)
