@@ -131,26 +131,22 @@ def discretise_matrices(
 
     ``expm([[A, 0, B], [A_th, A, B_th], [0, 0, 0]] dt)`` holds ``Ad`` and ``Bd`` in its first block row and
     ``Ad_th`` and ``Bd_th`` in its second, exactly. Also used at every step of successive linearisation, with
-    the sensitivity model linearised along the trajectory (:meth:`GreyBoxModel.linearise`).
+    the sensitivity model linearised along the trajectory (:meth:`GreyBoxModel.linearise`). The P block
+    exponentials are one call of ``scipy.linalg.expm`` on their stack (each is computed as on its own).
     """
     if not np.isfinite(dt) or dt <= 0:
         raise SignalError(f"sample time dt = {dt!r} s must be positive")
     n, m = ss.n_states, ss.n_inputs
-    ad_th, bd_th = [], []
-    ad = bd = np.empty(0)
-    for i in range(len(params)):
-        block = np.zeros((2 * n + m, 2 * n + m))
-        block[:n, :n] = ss.A
-        block[:n, 2 * n :] = ss.B
-        block[n : 2 * n, :n] = derivs.A[i]
-        block[n : 2 * n, n : 2 * n] = ss.A
-        block[n : 2 * n, 2 * n :] = derivs.B[i]
-        e = scipy.linalg.expm(block * dt)
-        ad, bd = e[:n, :n], e[:n, 2 * n :]
-        ad_th.append(e[n : 2 * n, :n])
-        bd_th.append(e[n : 2 * n, 2 * n :])
+    block = np.zeros((len(params), 2 * n + m, 2 * n + m))
+    block[:, :n, :n] = ss.A
+    block[:, :n, 2 * n :] = ss.B
+    block[:, n : 2 * n, :n] = derivs.A
+    block[:, n : 2 * n, n : 2 * n] = ss.A
+    block[:, n : 2 * n, 2 * n :] = derivs.B
+    e = scipy.linalg.expm(block * dt)
     return DiscreteSensitivityModel(
-        params=params, dt=float(dt), Ad=ad, Bd=bd, C=ss.C, Ad_th=np.array(ad_th), Bd_th=np.array(bd_th),
+        params=params, dt=float(dt), Ad=e[-1, :n, :n], Bd=e[-1, :n, 2 * n :], C=ss.C,
+        Ad_th=np.ascontiguousarray(e[:, n : 2 * n, :n]), Bd_th=np.ascontiguousarray(e[:, n : 2 * n, 2 * n :]),
         C_th=np.asarray(derivs.C, dtype=float), psi0=np.asarray(psi0, dtype=float),
         theta=np.asarray(theta, dtype=float), u0=np.asarray(u0, dtype=float), y0=np.asarray(y0, dtype=float),
     )
@@ -312,14 +308,15 @@ def condense(aug: AugmentedModel, horizon: int) -> Predictions:
     f = np.empty((horizon * q, aug.A.shape[0]))
     markov = np.empty((horizon, q, m))
     power = np.eye(aug.A.shape[0])
+    c_power = aug.C @ power  # C A^i
     for i in range(horizon):
-        markov[i] = aug.C @ power @ aug.B
+        markov[i] = c_power @ aug.B
         power = aug.A @ power
-        f[i * q : (i + 1) * q] = aug.C @ power
-    phi = np.zeros((horizon * q, horizon * m))
-    for i in range(horizon):
-        for j in range(i + 1):
-            phi[i * q : (i + 1) * q, j * m : (j + 1) * m] = markov[i - j]
+        c_power = aug.C @ power
+        f[i * q : (i + 1) * q] = c_power
+    lag = np.arange(horizon)[:, None] - np.arange(horizon)[None, :]  # block (i, j) holds C A^(i-j) B for i >= j
+    blocks = np.where((lag >= 0)[:, :, None, None], markov[np.maximum(lag, 0)], 0.0)
+    phi = blocks.transpose(0, 2, 1, 3).reshape(horizon * q, horizon * m)
     return Predictions(
         F=f, Phi=phi, offset=np.tile(aug.c_psi, horizon), horizon=horizon, n_outputs=aug.n_outputs,
         n_params=aug.n_params,
