@@ -330,8 +330,10 @@ def _bound_map(tensor: object, constant: np.ndarray | None, n: int, n_cols: int,
 
 
 def _reaches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool)."""
-    return (a.astype(np.int64) @ b.astype(np.int64)) > 0
+    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool; sparse, since
+    the patterns are: a dense integer product took a minute at N = 400)."""
+    product = sp.csr_array(a, dtype=np.float64) @ sp.csr_array(b.reshape(b.shape[0], -1), dtype=np.float64)
+    return (product.toarray() > 0).reshape(a.shape[:1] + b.shape[1:])
 
 
 @dataclass(frozen=True)
