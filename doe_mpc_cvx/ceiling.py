@@ -27,7 +27,7 @@ of an affine function on an interval peaks at an end). So the ceiling is
 
     FI_ceil = sum_k max(M_k^2, m_k^2) / sigma^2,                                                         (C2)
 
-two linear programs per sample. They are made cheap by two exact structural facts:
+two linear programs per sample. They are made cheap by three exact structural facts:
 
 * *Window with a rigorous tail.* ``g_i`` decays geometrically (the plant is stable), so split (C1) at a window
   ``W``: the last ``W`` inputs enter the LP, and the older ones contribute at most
@@ -38,7 +38,23 @@ two linear programs per sample. They are made cheap by two exact structural fact
   the window ``(u_s .. u_{k-1})`` is the window's own chain constraints plus ``u_s`` in its reachable interval
   ``[max(u_min, u0 - r (s+1)), min(u_max, u0 + r (s+1))]``. The window LP is therefore exact, it only depends on
   the window length and that interval, and once the interval covers ``[u_min, u_max]`` every later sample has the
-  same LP: about ``W + (u_max - u_min) / r`` distinct LPs of ``W`` variables, solved by HiGHS.
+  same LP: about ``W + (u_max - u_min) / r`` distinct LPs of at most ``W`` variables.
+* *One dynamic program for all of them.* Each is a chain LP: ``max w'v`` over ``v_0 in [a, b]``,
+  ``lo <= v_t <= hi``, ``|v_t - v_{t-1}| <= r`` (``lo, hi = u_min, u_max``, ``[a, b]`` inside). The backward
+  recursion on the value functions
+
+      J_{n-1}(v) = w_{n-1} v,    J_t(v) = w_t v + max_{v' in [v - r, v + r] cap [lo, hi]} J_{t+1}(v')          (C3)
+
+  solves it exactly: its value is ``max_{[a, b]} J_0 = J_0(clip(v*_0, a, b))``, ``v*_t`` a maximiser of ``J_t``
+  on ``[lo, hi]``, and a maximiser follows forward, ``v_0 = clip(v*_0, a, b)``, ``v_{t+1} = clip(v*_{t+1}, v_t - r,
+  v_t + r)``. Every ``J_t`` is concave and piecewise linear (by induction), and for such a ``J`` the sliding max is
+  ``J(clip(v*, v - r, v + r))``: the rising pieces (left of ``v*``) move left by ``r``, the falling ones right by
+  ``r``, a flat piece of length ``2 r`` fills the gap and the result is cut back to ``[lo, hi]``. Kept as its pieces
+  in order of decreasing slope, a step is one sorted insertion and two trims (:func:`chain_dp`). The window LP of
+  length ``k`` has the weights ``g_{k-1} .. g_0``, the last ``k`` of ``g_{W-1} .. g_0``, so the stages of one
+  recursion over the full window are the value functions of every window length: two recursions of ``W`` steps
+  (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs. The tests check (C3) against HiGHS's LP solution and
+  the whole bound against brute-force vertex enumeration.
 
 If ``g`` has one sign (the nozzle coefficient ``c`` of the cathode: more current, more pressure, more information),
 the componentwise largest admissible input (a ramp at the rate limit to ``u_max``) maximises every ``psi_k`` at
@@ -47,21 +63,20 @@ square at every sample, and the best design below meets it.
 
 Lower bound (the best design found)
 -----------------------------------
-Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (one LP of
-``N`` variables, ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j) + grad'(u^{j+1} - u^j)
->= FI(u^j)``, so the information never decreases; iterations stop when it stalls. Run from several starts (the
-benchmark, designed experiments, ramps to either limit, random admissible inputs), the best result is an
-admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
+Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (a chain
+LP of ``N`` variables, solved by (C3); ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j)
++ grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls. Run from
+several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs), the best
+result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from bisect import bisect_left
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
-import scipy.sparse
 
 from .errors import SignalError
 from .excitation import limit_violation
@@ -116,6 +131,9 @@ class InformationCeiling:
         true maximum).
     window
         Number of recent inputs in the per-sample LPs; older ones enter through the tail bound.
+    n_window_lps
+        Window LPs behind the per-sample bounds (a maximum and a minimum per distinct window length and first
+        interval); two dynamic programs (C3) of ``window`` steps answer all of them.
     """
 
     param: str
@@ -126,7 +144,7 @@ class InformationCeiling:
     best_u: np.ndarray
     best: float
     window: int
-    n_lps: int
+    n_window_lps: int
 
     @property
     def per_sample(self) -> np.ndarray:
@@ -139,33 +157,84 @@ class InformationCeiling:
         return self.best / self.ceiling
 
 
-def _chain_constraints(n: int, rate: float) -> tuple[scipy.sparse.csr_array, np.ndarray]:
-    """``|v_t - v_{t-1}| <= rate`` for ``t = 1 .. n-1`` as ``A v <= b``."""
-    if n == 1:
-        return scipy.sparse.csr_array((0, 1)), np.zeros(0)
-    diff = scipy.sparse.diags_array([-np.ones(n - 1), np.ones(n - 1)], offsets=[0, 1], shape=(n - 1, n))
-    return scipy.sparse.vstack([diff, -diff]).tocsr(), np.full(2 * (n - 1), rate)
+@dataclass(frozen=True)
+class ChainValue:
+    """The recursion (C3) for one weight vector ``w``: maximisers of every stage and, for chosen stages, ``J_t``.
+
+    Stage ``t`` is the chain LP of the weights ``w_t .. w_{n-1}`` (first variable ``v_t``).
+
+    Attributes
+    ----------
+    maximisers
+        ``v*_t``, the leftmost maximiser of ``J_t`` on ``[lo, hi]``, for ``t = 0 .. n-1``.
+    knots
+        For the stages asked for: breakpoints ``x`` of ``J_t`` (from ``lo`` to ``hi``) and ``J_t(x)``; ``J_t`` is
+        linear between them.
+    """
+
+    lo: float
+    hi: float
+    rate: float
+    maximisers: np.ndarray
+    knots: dict[int, tuple[np.ndarray, np.ndarray]]
+
+    def value(self, stage: int, first: tuple[float, float]) -> float:
+        """``max w_stage' v`` with ``v_stage in first``: ``J_stage(clip(v*_stage, a, b))`` (concavity)."""
+        x, j = self.knots[stage]
+        return float(np.interp(min(max(self.maximisers[stage], first[0]), first[1]), x, j))
+
+    def argmax(self, first: tuple[float, float]) -> np.ndarray:
+        """A maximiser of the whole chain (stage 0) with ``v_0 in first``, forward from the stored ``v*_t``."""
+        v = np.empty(self.maximisers.size)
+        previous = min(max(self.maximisers[0], first[0]), first[1])
+        v[0] = previous
+        for t in range(1, v.size):
+            previous = min(max(self.maximisers[t], previous - self.rate, self.lo), previous + self.rate, self.hi)
+            v[t] = previous
+        return v
 
 
-def chain_lp(w: np.ndarray, first: tuple[float, float], limits: Limits, dt: float) -> tuple[float, np.ndarray]:
-    """``max w' v`` over ``v_0 in first``, ``u_min <= v_t <= u_max``, ``|v_t - v_{t-1}| <= du_dt_max dt``."""
-    n = w.size
-    a_ub, b_ub = _chain_constraints(n, limits.du_dt_max * dt)
-    bounds = np.tile([limits.u_min, limits.u_max], (n, 1))
-    bounds[0] = first
-    x = _lp_argmax(w, a_ub, b_ub, bounds)
-    return float(w @ x), x
+def chain_dp(w: np.ndarray, limits: Limits, dt: float = DEFAULT_DT, stages: Iterable[int] = ()) -> ChainValue:
+    """Backward recursion (C3) for ``max w'v`` over ``u_min <= v_t <= u_max``, ``|v_t - v_{t-1}| <= du_dt_max dt``.
 
-
-def _lp_argmax(w: np.ndarray, a_ub: scipy.sparse.csr_array, b_ub: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """A vertex maximising ``w' v`` s.t. ``A v <= b`` and the bounds; ``w`` is normalised for HiGHS's tolerances."""
-    scale = np.abs(w).max()
-    if scale == 0:
-        return bounds[:, 0].copy()
-    sol = scipy.optimize.linprog(-w / scale, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
-    if sol.status != 0:
-        raise SignalError(f"linear program over the admissible inputs failed: {sol.message}")
-    return np.clip(sol.x, bounds[:, 0], bounds[:, 1])
+    ``J_t`` is held as its linear pieces from ``lo`` to ``hi`` in order of decreasing slope: lengths, and slopes as
+    ``acc - key`` with ``acc`` the running sum of the weights, so adding ``w_t v`` is one addition and the keys stay
+    sorted. The sliding max inserts a flat piece (key ``acc``) of length ``2 r`` where the slope changes sign and
+    trims ``r`` from either end; ``J_t(lo)`` gains the rise of the piece trimmed on the left. ``stages`` lists the
+    stages whose value functions are kept (:meth:`ChainValue.value`).
+    """
+    weights = np.asarray(w, dtype=float).ravel().tolist()  # Python floats: the loop is scalar
+    n = len(weights)
+    lo, hi, rate = float(limits.u_min), float(limits.u_max), float(limits.du_dt_max * dt)
+    keep = set(stages)
+    keys, lens = [0.0], [hi - lo]
+    acc = weights[-1]
+    j_lo = acc * lo
+    maximisers = np.empty(n)
+    knots: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for t in range(n - 1, -1, -1):
+        if t < n - 1:
+            i = bisect_left(keys, acc)
+            keys.insert(i, acc)
+            lens.insert(i, 2.0 * rate)
+            cut = rate
+            while lens[0] <= cut:
+                cut -= lens[0]
+                j_lo += (acc - keys.pop(0)) * lens.pop(0)
+            lens[0] -= cut
+            j_lo += (acc - keys[0]) * cut
+            cut = rate
+            while len(lens) > 1 and lens[-1] <= cut:
+                cut -= lens.pop()
+                keys.pop()
+            lens[-1] -= cut
+            acc += weights[t]
+            j_lo += weights[t] * lo
+        maximisers[t] = lo + sum(lens[: bisect_left(keys, acc)])  # end of the rising pieces
+        if t in keep:
+            rise = (acc - np.array(keys)) * lens
+            knots[t] = (lo + np.concatenate([[0.0], np.cumsum(lens)]), j_lo + np.concatenate([[0.0], np.cumsum(rise)]))
+    return ChainValue(lo, hi, rate, maximisers, knots)
 
 
 def reachable(steps: int, u_start: float, limits: Limits, dt: float) -> tuple[float, float]:
@@ -185,34 +254,32 @@ def sensitivity_bounds(
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed chain LPs (module docstring).
 
-    Returns the two bounds (N,), the window used and the number of LPs solved.
+    Returns the two bounds (N,), the window used and the number of window LPs (a maximum and a minimum per
+    distinct window length and first interval), all answered by the two recursions (C3) over the window's weights.
     """
     g, u0 = affine.g, affine.u0
     n = g.size
     w_len = min(n, window or _auto_window(g))
     if w_len < 1:
         raise SignalError(f"window = {window} must be at least 1 sample")
+    w = g[:w_len][::-1]  # stage w_len - width is the LP of the last `width` inputs: weights g_{width-1} .. g_0
+    upper = chain_dp(w, limits, dt, range(w_len))
+    lower = chain_dp(-w, limits, dt, range(w_len))
     spread = max(limits.u_max - u0, u0 - limits.u_min)
     abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
-    cache: dict[tuple[int, float, float], tuple[float, float]] = {}
     psi_max = np.empty(n)
     psi_min = np.empty(n)
+    lps = set()
     for s in range(n):  # sample s + 1 depends on u_0 .. u_s
         width = min(s + 1, w_len)
         start = s - width + 1
         first = reachable(start + 1, u0, limits, dt)
-        key = (width, *first)
-        if key not in cache:
-            w = g[:width][::-1]  # v_t = u_{start + t} has weight g_{width - 1 - t}
-            hi, _ = chain_lp(w, first, limits, dt)
-            lo, _ = chain_lp(-w, first, limits, dt)
-            cache[key] = (hi, -lo)
-        hi, lo = cache[key]
+        lps.add((width, *first))
         offset = affine.psi0 - u0 * g[:width].sum()
         tail = spread * (abs_cum[s + 1] - abs_cum[width])
-        psi_max[s] = offset + hi + tail
-        psi_min[s] = offset + lo - tail
-    return psi_max, psi_min, w_len, 2 * len(cache)
+        psi_max[s] = offset + upper.value(w_len - width, first) + tail
+        psi_min[s] = offset - lower.value(w_len - width, first) - tail
+    return psi_max, psi_min, w_len, 2 * len(lps)
 
 
 def best_design(
@@ -225,9 +292,7 @@ def best_design(
 ) -> tuple[np.ndarray, float]:
     """Successive linearisation from each admissible start (module docstring); the best design and its FI."""
     n = affine.g.size
-    a_ub, b_ub = _chain_constraints(n, limits.du_dt_max * dt)
-    bounds = np.tile([limits.u_min, limits.u_max], (n, 1))
-    bounds[0] = reachable(1, affine.u0, limits, dt)
+    first = reachable(1, affine.u0, limits, dt)
     best_u, best = np.empty(0), -np.inf
     for start in starts:
         u = np.asarray(start, dtype=float).ravel()
@@ -235,7 +300,7 @@ def best_design(
             raise SignalError(f"start of {u.size} samples is not an admissible experiment of {n} samples")
         fi = float(np.sum(affine.psi(u) ** 2)) / sigma**2
         for _ in range(max_iter):
-            candidate = _lp_argmax(affine.gradient(u, sigma), a_ub, b_ub, bounds)
+            candidate = chain_dp(affine.gradient(u, sigma), limits, dt).argmax(first)
             fi_new = float(np.sum(affine.psi(candidate) ** 2)) / sigma**2
             if fi_new <= fi * (1.0 + 1e-10):
                 break
@@ -272,7 +337,7 @@ def information_ceiling(
     """
     lim = limits or Limits()
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
-    psi_max, psi_min, w_len, n_lps = sensitivity_bounds(affine, lim, window, dt)
+    psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, lim, window, dt)
     rng = np.random.default_rng(seed)
     r = lim.du_dt_max * dt
     ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max),
@@ -280,7 +345,7 @@ def information_ceiling(
     randoms = [random_admissible(rng, n_steps, affine.u0, lim, dt) for _ in range(n_random_starts)]
     best_u, best = best_design(affine, lim, [*starts, *ramps, *randoms], sigma, dt=dt)
     ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
-    return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_lps)
+    return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps)
 
 
 def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits,

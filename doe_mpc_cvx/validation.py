@@ -466,10 +466,10 @@ def summary_markdown(cfg: ValidationConfig, table: pd.DataFrame, ceilings: dict[
     for _, r in table.iterrows():
         cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in SUMMARY_MD_COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "| plant | param | ceiling | best design found | best / ceiling | window | LPs |",
+    lines += ["", "| plant | param | ceiling | best design found | best / ceiling | window | window LPs |",
               "|---|---|---|---|---|---|---|"]
     for (case, p), c in ceilings.items():
-        lines.append(f"| {case} | {p} | {c.ceiling:.5g} | {c.best:.5g} | {c.gap:.4f} | {c.window} | {c.n_lps} |")
+        lines.append(f"| {case} | {p} | {c.ceiling:.5g} | {c.best:.5g} | {c.gap:.4f} | {c.window} | {c.n_window_lps} |")
     return "\n".join(lines) + "\n"
 
 

@@ -1,4 +1,5 @@
-"""The information ceiling against brute force on short horizons and against random admissible designs."""
+"""The information ceiling against brute force on short horizons and against random admissible designs; its chain
+recursion (C3) against HiGHS's solution of the same linear programs."""
 
 from __future__ import annotations
 
@@ -6,11 +7,19 @@ import itertools
 
 import numpy as np
 import pytest
+import scipy.optimize
+import scipy.sparse
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.ceiling import SensitivityAffine, information_ceiling, random_admissible, sensitivity_bounds
+from doe_mpc_cvx.ceiling import (
+    SensitivityAffine,
+    chain_dp,
+    information_ceiling,
+    random_admissible,
+    sensitivity_bounds,
+)
 from doe_mpc_cvx.excitation import limit_violation
 
 MODEL = dmc.CathodeModel()
@@ -64,6 +73,58 @@ def test_per_sample_bounds_equal_brute_force_and_ceiling_bounds_every_design(par
     t_max, t_min, _, _ = sensitivity_bounds(affine, limits, window=3)
     assert np.all(t_max >= psi.max(axis=0) - 1e-9 * scale)
     assert np.all(t_min <= psi.min(axis=0) + 1e-9 * scale)
+    # ... and is exact on its window: the best of psi0 + sum_{i<3} g_i (u_{k-1-i} - u0) over every vertex (the later
+    # samples' windows start anywhere in their growing reachable interval), plus the tail bound
+    g = affine.g
+    windowed = affine.psi0 + np.array([np.convolve(g[:3], x - MODEL.u0)[:N_SHORT] for x in grid])
+    spread = max(limits.u_max - MODEL.u0, MODEL.u0 - limits.u_min)
+    tail = spread * np.array([np.abs(g[3 : s + 1]).sum() for s in range(N_SHORT)])
+    np.testing.assert_allclose(t_max, windowed.max(axis=0) + tail, atol=1e-9 * scale)
+    np.testing.assert_allclose(t_min, windowed.min(axis=0) - tail, atol=1e-9 * scale)
+
+
+def _highs_chain_lp(w: np.ndarray, first: tuple[float, float], limits: dmc.Limits, dt: float = 0.1) -> float:
+    """``max w'v`` over ``v_0 in first``, ``u_min <= v_t <= u_max``, ``|v_t - v_{t-1}| <= du_dt_max dt`` by HiGHS.
+
+    The feasibility tolerances are tightened from HiGHS's default 1e-7, at which it stops at vertices that are
+    suboptimal by about 1e-7 of the value on the window LPs of the ceiling.
+    """
+    n = w.size
+    diff = scipy.sparse.diags_array([-np.ones(n - 1), np.ones(n - 1)], offsets=[0, 1], shape=(n - 1, n))
+    bounds = [first] + [(limits.u_min, limits.u_max)] * (n - 1)
+    scale = np.abs(w).max()
+    sol = scipy.optimize.linprog(-w / scale, A_ub=scipy.sparse.vstack([diff, -diff]) if n > 1 else None,
+                                 b_ub=np.full(2 * (n - 1), limits.du_dt_max * dt) if n > 1 else None,
+                                 bounds=bounds, method="highs",
+                                 options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10})
+    assert sol.status == 0, sol.message
+    return float(w @ sol.x)
+
+
+def test_chain_recursion_equals_highs_on_random_chains() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        n = int(rng.integers(1, 40))
+        lo = float(rng.uniform(-100.0, 100.0))
+        limits = dmc.Limits(u_min=lo, u_max=lo + float(rng.uniform(0.5, 50.0)), du_dt_max=float(rng.uniform(0.5, 50.0)))
+        r = limits.du_dt_max * 0.1
+        if rng.random() < 0.3:  # ties: integer weights with zeros on an integer grid
+            w = rng.integers(-2, 3, n).astype(float)
+        else:
+            w = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 6)
+        a, b = np.sort(rng.uniform(limits.u_min, limits.u_max, 2))
+        first = (float(a), float(a) if rng.random() < 0.2 else float(b))
+        stage = int(rng.integers(0, n))
+        dp = chain_dp(w, limits, 0.1, stages=[0, stage])
+        tol = 1e-9 * max(np.abs(w).sum() * max(abs(limits.u_min), abs(limits.u_max)), 1e-300)
+        value = dp.value(0, first)
+        assert value == pytest.approx(_highs_chain_lp(w, first, limits), abs=tol)
+        assert dp.value(stage, first) == pytest.approx(_highs_chain_lp(w[stage:], first, limits), abs=tol)
+        v = dp.argmax(first)
+        assert first[0] <= v[0] <= first[1]
+        assert np.all((v >= limits.u_min) & (v <= limits.u_max))
+        assert np.all(np.abs(np.diff(v)) <= r * (1 + 1e-12))
+        assert w @ v == pytest.approx(value, abs=tol)
 
 
 def test_single_signed_sensitivity_makes_the_ceiling_exact_for_c() -> None:
