@@ -8,11 +8,12 @@ deviation ``u~_k = u_k - u0`` with state ``z = [x, xi_1, .., xi_P]``:
 
 so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j} u~_j`` with Markov parameters
 ``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence. This module computes the
-Markov parameters (powers of ``A_z`` by doubling, a few batched products instead of one Python step per sample)
-and the responses by direct convolution. It gives the same numbers as
-:meth:`~doe_mpc_cvx.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) about ten times
-faster, which is what the Monte Carlo identification (:mod:`doe_mpc_cvx.identify`) needs, and the affine
-structure ``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.ceiling`) is built on.
+Markov parameters (the columns ``A_z^i B_z`` by doubling, a few matrix products instead of one Python step per
+sample) and the responses of all outputs and sensitivities in one FFT convolution (:func:`causal_convolution`,
+zero-padded to the full linear convolution, so exact up to rounding). It gives the same numbers as
+:meth:`~doe_mpc_cvx.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) much faster, which
+is what the Monte Carlo identification (:mod:`doe_mpc_cvx.identify`) needs, and the affine structure
+``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.ceiling`) is built on.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 
 from .errors import SignalError
 from .sensitivity import DiscreteSensitivityModel, as_input_matrix
@@ -59,20 +61,29 @@ class ImpulseResponses:
         n = u_dev.shape[0]
         if n > self.n_samples:
             raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
-        y = np.tile(self.y0, (n, 1))
-        psi = np.tile(self.psi0, (n, 1, 1))
-        for j in range(n_in):
-            for o in range(y.shape[1]):
-                y[:, o] += np.convolve(self.h_y[:n, o, j], u_dev[:, j])[:n]
-                for i in range(psi.shape[1]):
-                    psi[:, i, o] += np.convolve(self.h_psi[:n, i, o, j], u_dev[:, j])[:n]
-        return y, psi
+        p = self.h_y.shape[1]
+        h = np.concatenate([self.h_y[:n], self.h_psi[:n].reshape(n, -1, n_in)], axis=1)
+        out = causal_convolution(h, u_dev)
+        return self.y0 + out[:, :p], self.psi0 + out[:, p:].reshape(n, *self.psi0.shape)
+
+
+def causal_convolution(h: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``out_k = sum_{i=0}^{k} h_i u_{k-i}`` (summed over inputs) for ``k = 0 .. N-1``, all channels in one FFT.
+
+    ``h`` has shape (N, q, m) (q output channels, m inputs) and ``u`` (N, m); returns (N, q). Both are zero-padded
+    to a length of at least ``2 N - 1``, so the circular convolution of the transforms is the linear one.
+    """
+    n = u.shape[0]
+    size = scipy.fft.next_fast_len(2 * n - 1, real=True)
+    spectrum = np.einsum("fqm,fm->fq", scipy.fft.rfft(h, size, axis=0), scipy.fft.rfft(u, size, axis=0))
+    return scipy.fft.irfft(spectrum, size, axis=0)[:n]
 
 
 def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponses:
     """Markov parameters ``H_i = C_z A_z^i B_z``, ``i = 0 .. n-1``, of the sensitivity model (module docstring).
 
-    Powers of ``A_z`` are built by doubling: ``A_z^(j + 2^l) = A_z^j A_z^(2^l)`` for all ``j < 2^l`` at once.
+    The columns ``A_z^i B_z`` are built by doubling, ``A_z^(j + 2^l) B_z = A_z^(2^l) (A_z^j B_z)`` for all
+    ``j < 2^l`` in one matrix product.
     """
     if n < 1:
         raise SignalError(f"number of samples n = {n} must be at least 1")
@@ -92,12 +103,12 @@ def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponse
         out = slice(p * (1 + i), p * (2 + i))
         c[out, :ns] = disc.C_th[i]
         c[out, rows] = disc.C
-    powers = np.eye(nz)[None]
+    columns = b  # [B_z, A_z B_z, A_z^2 B_z, ..]: block i holds the m columns of A_z^i B_z
     step = a
-    while powers.shape[0] < n:
-        powers = np.concatenate([powers, powers @ step])
+    while columns.shape[1] < n * m:
+        columns = np.hstack([columns, step @ columns])
         step = step @ step
-    markov = c @ powers[:n] @ b  # (n, p (1 + P), m)
+    markov = (c @ columns[:, : n * m]).reshape(-1, n, m).transpose(1, 0, 2)  # (n, p (1 + P), m)
     return ImpulseResponses(
         h_y=markov[:, :p],
         h_psi=markov[:, p:].reshape(n, n_par, p, m),

@@ -23,6 +23,15 @@ def test_convolution_form_equals_step_by_step_simulation() -> None:
     np.testing.assert_allclose(y2[:, 0], exact_cathode_pressure(PLANT, u), rtol=1e-10)
 
 
+def test_convolution_form_of_a_multi_input_multi_output_model() -> None:
+    disc = dmc.discretise(dmc.quadruple_tank(), ["a1", "gamma2"], dt=1.0)
+    u = disc.u0 + np.random.default_rng(5).uniform(-0.5, 0.5, (400, 2))
+    y, psi = disc.simulate(u)
+    y2, psi2 = impulse_responses(disc, 400).respond(u)
+    np.testing.assert_allclose(y2, y, rtol=1e-12)
+    np.testing.assert_allclose(psi2, psi, rtol=1e-10, atol=1e-10 * np.abs(psi).max())
+
+
 def test_jacobian_is_the_derivative_of_the_residuals() -> None:
     u = random_input(np.random.default_rng(4), 300)
     y = exact_cathode_pressure(PLANT, u)
