@@ -65,9 +65,13 @@ Lower bound (the best design found)
 -----------------------------------
 Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (a chain
 LP of ``N`` variables, solved by (C3); ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j)
-+ grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls. Run from
-several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs), the best
-result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
++ grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls (a step
+is only taken if it raises the information). Gradient entries below :data:`GRADIENT_ROUNDOFF` of the largest are
+set to 0: they are round-off (at a constant current ``psi`` of ``V`` decays to a cancellation of terms about 1e-16
+of its scale), and their signs would otherwise choose among nearly tied vertices, so that the path, and the best
+design found, changed with the last bits of ``g``; at 0 the recursion's tie-break (leftmost maximisers) chooses.
+Run from several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs),
+the best result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
 """
 
 from __future__ import annotations
@@ -87,6 +91,9 @@ from .sensitivity import DEFAULT_DT, discretise
 
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
+#: Gradient entries of the successive linearisation below this fraction of the largest are round-off and set to 0
+#: (module docstring); about ``N eps`` for the ``N = 1560`` terms of the convolution.
+GRADIENT_ROUNDOFF = 1e-12
 
 
 @dataclass(frozen=True)
@@ -106,13 +113,19 @@ class SensitivityAffine:
         return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]))
 
     def psi(self, u: np.ndarray) -> np.ndarray:
-        """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g))."""
+        """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g)).
+
+        Direct convolution, not FFT: where ``psi`` has decayed (e.g. ``V`` at a constant current) its entries and
+        those of the gradient stay accurate relative to their own size, and their signs choose the vertex of the
+        successive linearisation's LP; FFT round-off (about 1e-16 of the largest entry) would choose it instead.
+        """
         u = np.asarray(u, dtype=float).ravel()
         return self.psi0 + np.convolve(self.g[: u.size], u - self.u0)[: u.size]
 
-    def gradient(self, u: np.ndarray, sigma: float) -> np.ndarray:
-        """``d FI / du = 2 G' psi / sigma^2`` (``G`` the lower-triangular Toeplitz matrix of ``g``)."""
-        p = self.psi(u)
+    def gradient(self, u: np.ndarray, sigma: float, psi: np.ndarray | None = None) -> np.ndarray:
+        """``d FI / du = 2 G' psi / sigma^2`` (``G`` the lower-triangular Toeplitz matrix of ``g``); ``psi`` is
+        ``self.psi(u)`` when already known."""
+        p = self.psi(u) if psi is None else psi
         return 2.0 * np.convolve(p[::-1], self.g[: p.size])[: p.size][::-1] / sigma**2
 
 
@@ -298,13 +311,17 @@ def best_design(
         u = np.asarray(start, dtype=float).ravel()
         if u.size != n or limit_violation(u, affine.u0, limits, dt) > 1e-9:
             raise SignalError(f"start of {u.size} samples is not an admissible experiment of {n} samples")
-        fi = float(np.sum(affine.psi(u) ** 2)) / sigma**2
+        psi = affine.psi(u)
+        fi = float(np.sum(psi**2)) / sigma**2
         for _ in range(max_iter):
-            candidate = chain_dp(affine.gradient(u, sigma), limits, dt).argmax(first)
-            fi_new = float(np.sum(affine.psi(candidate) ** 2)) / sigma**2
+            grad = affine.gradient(u, sigma, psi)
+            grad[np.abs(grad) <= GRADIENT_ROUNDOFF * np.abs(grad).max()] = 0.0
+            candidate = chain_dp(grad, limits, dt).argmax(first)
+            psi_new = affine.psi(candidate)
+            fi_new = float(np.sum(psi_new**2)) / sigma**2
             if fi_new <= fi * (1.0 + 1e-10):
                 break
-            u, fi = candidate, fi_new
+            u, psi, fi = candidate, psi_new, fi_new
         if fi > best:
             best_u, best = u, fi
     return best_u, best

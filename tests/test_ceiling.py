@@ -3,6 +3,7 @@ recursion (C3) against HiGHS's solution of the same linear programs."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -15,6 +16,7 @@ from hypothesis import strategies as st
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.ceiling import (
     SensitivityAffine,
+    best_design,
     chain_dp,
     information_ceiling,
     random_admissible,
@@ -166,6 +168,20 @@ def test_ceiling_on_a_long_horizon(full_ceilings) -> None:
         assert fi <= ceil.best <= ceil.ceiling * (1 + 1e-12)
         assert fi / ceil.ceiling < 0.6  # the benchmark is far from the best admissible experiment
     assert full_ceilings["V"].gap > 0.85  # the best design found nearly meets the bound: it is not loose
+
+
+def test_best_design_does_not_depend_on_round_off() -> None:
+    # from a ramp to either limit the current is then constant, psi of V cancels to round-off, and without the
+    # gradient threshold the signs of that round-off steered the path: 51 % and 6 % apart under these perturbations
+    lim = dmc.Limits()
+    affine = SensitivityAffine.from_model(MODEL, "V", N_LONG)
+    ramps = [np.clip(MODEL.u0 + s * np.arange(1, N_LONG + 1), lim.u_min, lim.u_max) for s in (1.0, -1.0)]
+    reference = [best_design(affine, lim, [ramp], sigma=100.0)[1] for ramp in ramps]
+    for seed in (1, 2):
+        noise = 1.0 + 4e-16 * np.random.default_rng(seed).standard_normal(N_LONG)
+        perturbed = dataclasses.replace(affine, g=affine.g * noise)
+        found = [best_design(perturbed, lim, [ramp], sigma=100.0)[1] for ramp in ramps]
+        np.testing.assert_allclose(found, reference, rtol=1e-9)
 
 
 @settings(max_examples=25, deadline=None)
