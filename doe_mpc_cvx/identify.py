@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
@@ -292,44 +292,71 @@ def monte_carlo(
         A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
         study); overrides ``n_workers``.
     """
+    return monte_carlo_experiments([(plant, u)], n_realisations, sigma, seed, params, guess_spread, chunk_size,
+                                   n_workers, cache_dir, dt, executor)[0]
+
+
+def monte_carlo_experiments(
+    experiments: Sequence[tuple[LinearGreyBoxModel, np.ndarray]],
+    n_realisations: int,
+    sigma: float = 100.0,
+    seed: int = 0,
+    params: Sequence[str] = ("c", "V"),
+    guess_spread: float = 0.3,
+    chunk_size: int = 25,
+    n_workers: int | None = None,
+    cache_dir: Path | None = None,
+    dt: float = DEFAULT_DT,
+    executor: Executor | None = None,
+) -> list[MonteCarloResult]:
+    """:func:`monte_carlo` of several ``(plant, u)`` experiments, their chunks in one queue (same arguments).
+
+    The chunks of all experiments are submitted at once, so the workers stay busy from one experiment to the
+    next; each experiment's result is the same as from :func:`monte_carlo` alone.
+    """
     if n_realisations < 2:
         raise SignalError(f"n_realisations = {n_realisations}: need at least 2 to estimate a standard deviation")
     if not 0 <= guess_spread < 1:
         raise SignalError(f"guess_spread = {guess_spread}: must be in [0, 1) so that guesses stay positive")
     names = tuple(params)
-    u = np.asarray(u, dtype=float).ravel()
+    arrays = [(plant, np.asarray(u, dtype=float).ravel()) for plant, u in experiments]
     chunks = [
-        _Chunk(plant, u, names, float(sigma), int(seed), float(guess_spread), float(dt), s,
-               min(s + chunk_size, n_realisations))
-        for s in range(0, n_realisations, max(1, chunk_size))
+        [_Chunk(plant, u, names, float(sigma), int(seed), float(guess_spread), float(dt), s,
+                min(s + chunk_size, n_realisations))
+         for s in range(0, n_realisations, max(1, chunk_size))]
+        for plant, u in arrays
     ]
-    results: dict[int, np.ndarray] = {}
-    todo = []
-    for chunk in chunks:
-        cached = _cached_chunk(chunk, cache_dir)
-        if cached is None:
-            todo.append(chunk)
-        else:
-            results[chunk.start] = cached
-    def finish(chunk: _Chunk, values: np.ndarray) -> None:
-        _store_chunk(chunk, cache_dir, values)
-        results[chunk.start] = values
+    results: dict[tuple[int, int], np.ndarray] = {}
+    todo: list[tuple[int, _Chunk]] = []
+    for i, experiment_chunks in enumerate(chunks):
+        for chunk in experiment_chunks:
+            cached = _cached_chunk(chunk, cache_dir)
+            if cached is None:
+                todo.append((i, chunk))
+            else:
+                results[(i, chunk.start)] = cached
 
+    def finish(values: Iterable[np.ndarray]) -> None:
+        for (i, chunk), estimates in zip(todo, values, strict=True):
+            _store_chunk(chunk, cache_dir, estimates)
+            results[(i, chunk.start)] = estimates
+
+    tasks = [chunk for _, chunk in todo]
     workers = min(n_workers or os.cpu_count() or 1, len(todo))
     if executor is not None and todo:
-        for chunk, values in zip(todo, executor.map(_run_chunk, todo), strict=True):
-            finish(chunk, values)
+        finish(executor.map(_run_chunk, tasks))
     elif workers > 1:
         with worker_pool(workers) as pool:
-            for chunk, values in zip(todo, pool.map(_run_chunk, todo), strict=True):
-                finish(chunk, values)
+            finish(pool.map(_run_chunk, tasks))
     else:
-        for chunk in todo:
-            finish(chunk, _run_chunk(chunk))
-    estimates = np.concatenate([results[c.start] for c in chunks])
-    fim = np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt))
-    theta_true = np.array([plant.parameter(p) for p in names])
-    return MonteCarloResult(names, theta_true, estimates, fim, float(sigma))
+        finish(map(_run_chunk, tasks))
+    out = []
+    for i, (plant, u) in enumerate(arrays):
+        estimates = np.concatenate([results[(i, c.start)] for c in chunks[i]])
+        fim = np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt))
+        theta_true = np.array([plant.parameter(p) for p in names])
+        out.append(MonteCarloResult(names, theta_true, estimates, fim, float(sigma)))
+    return out
 
 
 def plot_estimates(results: dict[str, MonteCarloResult]) -> Figure:

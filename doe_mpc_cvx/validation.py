@@ -15,6 +15,9 @@ For every experiment (the polarization-curve benchmark, DOE MPC designs, classic
   the oracle design (controller built on the true plant) and an adaptive design that re-estimates ``(c, V)`` from
   the noisy data every ``update_every_s`` and rebuilds its controller (:func:`run_adaptive`).
 
+The closed loops, then the ceilings and the Monte Carlo chunks of all experiments, run on one pool of worker
+processes (``monte_carlo.workers``); every result is independent of the worker count.
+
 Experiments are undisturbed (the input disturbance of the paper study is not admissible: it is an unrate-limited
 step), so every applied current lies in the admissible polytope and the ceiling applies. The DOE closed loop runs
 on noise-free measurements; the Monte Carlo adds noise to the pressure of the resulting fixed experiment.
@@ -26,8 +29,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable
-from concurrent.futures import Executor
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Executor, Future
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -40,7 +44,7 @@ from .ceiling import InformationCeiling, information_ceiling
 from .config import BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
 from .errors import ConfigError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
-from .identify import MonteCarloResult, fit_output_error, monte_carlo, plot_estimates, realisation_rng
+from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
 from .outputs import atomic_write, save_figure
@@ -122,7 +126,11 @@ Design = Annotated[
 
 
 class MonteCarloConfig(_Strict):
-    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.identify.monte_carlo`)."""
+    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.identify.monte_carlo`).
+
+    ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
+    Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
+    """
 
     n_realisations: int = Field(200, ge=2)
     seed: int = 20230707
@@ -277,6 +285,29 @@ class Experiment:
     adaptive_history: tuple[tuple[int, float, float], ...] = ()
 
 
+@dataclass(frozen=True)
+class _ClosedLoop:
+    """A DOE closed loop of the study: ``design`` on ``plant``, its controller built on the nominal guess, on the
+    plant itself (``oracle``) or re-estimated as it runs (``adaptive``)."""
+
+    design: DoeDesign
+    plant: CathodeModel
+    mode: Literal["guess", "oracle", "adaptive"]
+
+
+class _InProcess(Executor):
+    """The executor interface run in this process, call by call (``monte_carlo.workers: 1``)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        future: Future[Any] = Future()
+        future.set_result(fn(*args, **kwargs))
+        return future
+
+    def map(self, fn: Callable[..., Any], *iterables: Iterable[Any], timeout: float | None = None,
+            chunksize: int = 1) -> Iterator[Any]:
+        return map(fn, *iterables)
+
+
 class _Study:
     """Builds, runs and scores the experiments of one :class:`ValidationConfig`."""
 
@@ -299,16 +330,8 @@ class _Study:
                       sigma=c.sigma, limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty,
                       backend=c.backend)
 
-    def _cached_u(self, key: dict[str, Any], compute: Callable[[], np.ndarray]) -> np.ndarray:
-        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        path = self.cache / "experiments" / f"{digest}.npy"
-        if path.exists():
-            return np.load(path)
-        u = compute()
-        atomic_write(path, lambda tmp: np.save(tmp, u))
-        return u
-
     def design_u(self, design: Design) -> np.ndarray:
+        """The applied current of a fixed (open-loop) design."""
         n, u0, lim = self.n, self.u0, self.limits
         if isinstance(design, PolarizationDesign):
             return self.benchmark_u
@@ -320,81 +343,95 @@ class _Study:
             return multisine(n, u0, lim, design.low, design.high, design.f_min_hz, design.f_max_hz, design.n_tones)
         if isinstance(design, ChirpDesign):
             return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz)
-        return self.doe_u(design, self.model)
+        raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
 
-    def _key(self, design: DoeDesign, plant: CathodeModel, mode: str) -> dict[str, Any]:
-        return {"design": design.model_dump(), "controller": self.cfg.controller.model_dump(), "mode": mode,
-                "model": self.cfg.model.model_dump(), "limits": self.cfg.limits.model_dump(),
-                "benchmark": self.cfg.benchmark.model_dump(), "plant": repr(plant)}
-
-    def doe_u(self, design: DoeDesign, plant: CathodeModel, oracle: bool = False) -> np.ndarray:
-        """Applied current of the DOE MPC on ``plant``; ``oracle`` builds the controller on the plant itself.
+    def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
+        """Applied current of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
 
         The pressure reference is the same for every variant: the benchmark's response on the nominal guess
-        (the profile the user asked for), so that only the controller's model differs.
+        (the profile the user asked for), so that only the controller's model differs. ``guess`` builds the
+        controller on the nominal model, ``oracle`` on the plant itself; ``adaptive`` starts from the guess and
+        re-estimates (:func:`run_adaptive`).
         """
-        guess = plant if oracle else self.model
+        if loop.mode == "adaptive":
+            mc = self.cfg.monte_carlo
+            res = run_adaptive(self.model, loop.plant, lambda m: self.controller(m, loop.design), self.reference,
+                               self.n, self.cfg.sigma, self.cfg.mismatch.update_every_s, mc.seed + 1)
+            return np.column_stack([res.result.u, _history_column(res.history, self.n)])
+        guess = loop.plant if loop.mode == "oracle" else self.model
+        ctrl = self.controller(guess, loop.design)
+        return run_closed_loop(guess, ctrl, None, self.reference, self.n, loop.plant).u
 
-        def run() -> np.ndarray:
-            ctrl = self.controller(guess, design)
-            return run_closed_loop(guess, ctrl, None, self.reference, self.n, plant).u
+    def _loop_path(self, loop: _ClosedLoop) -> Path:
+        mode = loop.mode
+        if mode == "adaptive":
+            mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
+        key = {"design": loop.design.model_dump(), "controller": self.cfg.controller.model_dump(), "mode": mode,
+               "model": self.cfg.model.model_dump(), "limits": self.cfg.limits.model_dump(),
+               "benchmark": self.cfg.benchmark.model_dump(), "plant": repr(loop.plant)}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return self.cache / "experiments" / f"{digest}.npy"
 
-        return self._cached_u(self._key(design, plant, "oracle" if oracle else "guess"), run)
+    def closed_loops(self, loops: list[_ClosedLoop], executor: Executor | None) -> list[np.ndarray]:
+        """:meth:`closed_loop` of each, from the cache or computed (on ``executor``: adaptive ones first, they are
+        the longest) and cached."""
+        paths = [self._loop_path(loop) for loop in loops]
+        todo = [i for i, path in enumerate(paths) if not path.exists()]
+        todo.sort(key=lambda i: loops[i].mode != "adaptive")
+        computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
+        for i, u in zip(todo, computed, strict=True):
+            atomic_write(paths[i], lambda tmp, u=u: np.save(tmp, u))
+        return [np.load(path) for path in paths]
 
-    def adaptive(self, design: DoeDesign, plant: CathodeModel) -> Experiment:
-        holder: dict[str, AdaptiveResult] = {}
-        mc = self.cfg.monte_carlo
-
-        def run() -> np.ndarray:
-            holder["r"] = run_adaptive(self.model, plant, lambda m: self.controller(m, design), self.reference, self.n,
-                                       self.cfg.sigma, self.cfg.mismatch.update_every_s, mc.seed + 1)
-            return np.column_stack([holder["r"].result.u, _history_column(holder["r"].history, self.n)])
-
-        key = self._key(design, plant, f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{mc.seed}")
-        stacked = self._cached_u(key, run)
-        return Experiment(f"{design.name} adaptive", _case(plant, self.model), plant, stacked[:, 0],
-                          _history_from_column(stacked[:, 1:]))
-
-    def experiments(self) -> list[Experiment]:
-        out = [Experiment(d.name, "nominal", self.model, self.design_u(d)) for d in self.cfg.designs]
+    def experiments(self, executor: Executor | None = None) -> list[Experiment]:
+        """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
+        (once per plant) and the guess, oracle and adaptive DOE designs; closed loops run on ``executor``."""
         doe = {d.name: d for d in self.cfg.designs if isinstance(d, DoeDesign)}
-        for case in self.cfg.mismatch.cases:
-            plant = self.model.with_parameters(**case.plant.model_dump(exclude_none=True))
+        plants = [self.model.with_parameters(**case.plant.model_dump(exclude_none=True))
+                  for case in self.cfg.mismatch.cases]
+        modes = ("guess", "oracle", "adaptive") if self.cfg.mismatch.adaptive else ("guess", "oracle")
+        loops = [_ClosedLoop(d, self.model, "guess") for d in doe.values()]
+        loops += [_ClosedLoop(doe[case.design], plant, mode)
+                  for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True) for mode in modes]
+        runs = iter(self.closed_loops(loops, executor))
+        out = [Experiment(d.name, "nominal", self.model, next(runs) if isinstance(d, DoeDesign) else self.design_u(d))
+               for d in self.cfg.designs]
+        for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True):
             label = _case(plant, self.model)
-            design = doe[case.design]
+            name = doe[case.design].name
             if not any(e.case == label and e.name == "polarization" for e in out):
                 out.append(Experiment("polarization", label, plant, self.benchmark_u))
-            out.append(Experiment(f"{design.name} guess", label, plant, self.doe_u(design, plant)))
-            out.append(Experiment(f"{design.name} oracle", label, plant, self.doe_u(design, plant, oracle=True)))
-            if self.cfg.mismatch.adaptive:
-                out.append(self.adaptive(design, plant))
+            for mode in modes:
+                u = next(runs)
+                if mode == "adaptive":
+                    out.append(Experiment(f"{name} adaptive", label, plant, u[:, 0], _history_from_column(u[:, 1:])))
+                else:
+                    out.append(Experiment(f"{name} {mode}", label, plant, u))
         return out
 
     # scoring
-    def ceilings(self, experiments: list[Experiment]) -> dict[tuple[str, str], InformationCeiling]:
-        out: dict[tuple[str, str], InformationCeiling] = {}
+    def score(self, experiments: list[Experiment], executor: Executor | None = None
+              ) -> tuple[dict[tuple[str, str], InformationCeiling], list[MonteCarloResult]]:
+        """The ceiling of every plant and parameter and the Monte Carlo identification of every experiment.
+
+        On ``executor`` the ceilings are queued first and the Monte Carlo chunks of all experiments behind them,
+        so both workers stay busy until the end.
+        """
+        pool = executor or _InProcess()
+        ceilings: dict[tuple[str, str], Future[InformationCeiling]] = {}
         for case in dict.fromkeys(e.case for e in experiments):
             group = [e for e in experiments if e.case == case]
             starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits) <= 1e-9]
             for p in PARAMS:
-                out[(case, p)] = information_ceiling(
-                    group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
+                ceilings[(case, p)] = pool.submit(
+                    information_ceiling, group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
                     self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed,
                 )
-        return out
-
-    def identify(self, experiments: list[Experiment]) -> list[MonteCarloResult]:
         mc = self.cfg.monte_carlo
-
-        def run(executor: Executor | None) -> list[MonteCarloResult]:
-            return [monte_carlo(e.plant, e.u, mc.n_realisations, self.cfg.sigma, mc.seed, PARAMS, mc.guess_spread,
-                                mc.chunk_size, 1, self.cache / "monte_carlo", executor=executor)
-                    for e in experiments]
-
-        if mc.workers == 1:
-            return run(None)
-        with worker_pool(mc.workers) as pool:
-            return run(pool)
+        results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
+                                          mc.seed, PARAMS, mc.guess_spread, mc.chunk_size, 1,
+                                          self.cache / "monte_carlo", executor=executor)
+        return {key: future.result() for key, future in ceilings.items()}, results
 
     def row(self, exp: Experiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             bench: MonteCarloResult) -> dict[str, object]:
@@ -482,9 +519,10 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     """
     folder = Path(options.out_root) / cfg.study
     study = _Study(cfg, folder)
-    experiments = study.experiments()
-    ceilings = study.ceilings(experiments)
-    results = study.identify(experiments)
+    workers = cfg.monte_carlo.workers
+    with nullcontext(None) if workers == 1 else worker_pool(workers) as pool:
+        experiments = study.experiments(pool)
+        ceilings, results = study.score(experiments, pool)
     bench = {e.case: r for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
     rows = [study.row(e, r, ceilings, bench[e.case]) for e, r in zip(experiments, results, strict=True)]
     table = pd.DataFrame(rows)

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import pickle
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.validation import load_validation_config, run_adaptive
+from doe_mpc_cvx.validation import _ClosedLoop, _Study, load_validation_config, run_adaptive, validation_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -119,6 +122,37 @@ def test_small_study_through_the_cli(tmp_path) -> None:
     # a rerun reuses the cached closed loops and Monte Carlo chunks and gives the same table
     assert main(["run", str(path), "--out", str(tmp_path / "results"), "--quiet"]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(folder / "summary.csv"), table)
+
+
+def test_study_on_an_executor_equals_the_study_in_this_process(tmp_path) -> None:
+    # closed loops (guess, oracle, adaptive), ceilings and Monte Carlo chunks queued on a pool of 2 (threads here; the
+    # tasks pickle for worker processes) give the same experiments, ceilings and estimates as in this process
+    cfg = validation_from_dict(yaml.safe_load(SMALL) | {
+        "monte_carlo": {"n_realisations": 4, "seed": 1, "chunk_size": 3},
+        "designs": [{"signal": "polarization"}, {"signal": "doe", "name": "doe_V", "param": "V", "q_I": 5.0e4}]})
+    runs = []
+    with ThreadPoolExecutor(2) as pool:
+        for executor in (None, pool):
+            study = _Study(cfg, tmp_path / ("serial" if executor is None else "pool"))
+            experiments = study.experiments(executor)
+            runs.append((experiments, *study.score(experiments, executor)))
+            pickle.dumps((study.closed_loop, experiments[0]))
+    (serial, serial_ceilings, serial_mc), (pooled, pooled_ceilings, pooled_mc) = runs
+    assert [(e.name, e.case) for e in pooled] == [(e.name, e.case) for e in serial]
+    assert [e.name for e in serial] == ["polarization", "doe_V", "polarization", "doe_V guess", "doe_V oracle",
+                                        "doe_V adaptive"]
+    for a, b in zip(pooled, serial, strict=True):
+        np.testing.assert_array_equal(a.u, b.u)
+        assert a.adaptive_history == b.adaptive_history
+    design, plant = cfg.designs[1], pooled[2].plant  # each closed loop is the one its name says
+    for experiment, mode in zip(pooled[3:], ("guess", "oracle", "adaptive"), strict=True):
+        u = study.closed_loop(_ClosedLoop(design, plant, mode))
+        np.testing.assert_array_equal(experiment.u, u[:, 0] if mode == "adaptive" else u)
+    assert pooled_ceilings.keys() == serial_ceilings.keys()
+    for key, ceil in serial_ceilings.items():
+        assert pooled_ceilings[key].ceiling == ceil.ceiling and pooled_ceilings[key].best == ceil.best
+    for a, b in zip(pooled_mc, serial_mc, strict=True):
+        np.testing.assert_array_equal(a.estimates, b.estimates)
 
 
 def test_cli_reports_a_bad_validation_file_in_one_line(tmp_path, capsys) -> None:
