@@ -33,50 +33,58 @@ class ImpulseResponses:
 
     Attributes
     ----------
-    h_y
-        ``dy_{k}/du_{k-1-i}`` for ``i = 0 .. n-1``, shape (n, p, m).
-    h_psi
-        ``dpsi_{k}/du_{k-1-i}``, shape (n, P, p, m): the sensitivity impulse response ``g`` of each parameter.
+    markov
+        ``[y; psi_1; ..; psi_P]`` channels by inputs by samples, shape (p (1 + P), m, n): ``markov[:, :, i]`` is
+        ``H_i``, the response of sample ``k`` to ``u~_{k-1-i}`` (time last, the layout of the FFT in
+        :meth:`respond`).
     y0, psi0, u0
         Operating point: outputs (p,), sensitivities (P, p) and inputs (m,).
     """
 
-    h_y: np.ndarray
-    h_psi: np.ndarray
+    markov: np.ndarray
     y0: np.ndarray
     psi0: np.ndarray
     u0: np.ndarray
 
     @property
     def n_samples(self) -> int:
-        return self.h_y.shape[0]
+        return self.markov.shape[2]
+
+    @property
+    def h_y(self) -> np.ndarray:
+        """``dy_{k}/du_{k-1-i}`` for ``i = 0 .. n-1``, shape (n, p, m)."""
+        return self.markov[: self.y0.size].transpose(2, 0, 1)
+
+    @property
+    def h_psi(self) -> np.ndarray:
+        """``dpsi_{k}/du_{k-1-i}``, shape (n, P, p, m): the sensitivity impulse response ``g`` of each parameter."""
+        m = self.u0.size
+        return self.markov[self.y0.size :].reshape(*self.psi0.shape, m, -1).transpose(3, 0, 1, 2)
 
     def respond(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Outputs (N, p) and sensitivities (N, P, p) for absolute inputs ``u_0 .. u_{N-1}``, ``N <= n``.
 
         Same convention as :meth:`DiscreteSensitivityModel.simulate`: sample ``k`` follows ``u_{k-1}``.
         """
-        n_in = self.h_y.shape[2]
-        u_dev = as_input_matrix(u, n_in) - self.u0
+        u_dev = as_input_matrix(u, self.u0.size) - self.u0
         n = u_dev.shape[0]
         if n > self.n_samples:
             raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
-        p = self.h_y.shape[1]
-        h = np.concatenate([self.h_y[:n], self.h_psi[:n].reshape(n, -1, n_in)], axis=1)
-        out = causal_convolution(h, u_dev)
+        out = causal_convolution(self.markov[:, :, :n], u_dev.T).T
+        p = self.y0.size
         return self.y0 + out[:, :p], self.psi0 + out[:, p:].reshape(n, *self.psi0.shape)
 
 
 def causal_convolution(h: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``out_k = sum_{i=0}^{k} h_i u_{k-i}`` (summed over inputs) for ``k = 0 .. N-1``, all channels in one FFT.
 
-    ``h`` has shape (N, q, m) (q output channels, m inputs) and ``u`` (N, m); returns (N, q). Both are zero-padded
-    to a length of at least ``2 N - 1``, so the circular convolution of the transforms is the linear one.
+    ``h`` has shape (q, m, N) (q output channels, m inputs, time last) and ``u`` (m, N); returns (q, N). Both are
+    zero-padded to a length of at least ``2 N - 1``, so the circular convolution of the transforms is the linear one.
     """
-    n = u.shape[0]
+    n = u.shape[-1]
     size = scipy.fft.next_fast_len(2 * n - 1, real=True)
-    spectrum = np.einsum("fqm,fm->fq", scipy.fft.rfft(h, size, axis=0), scipy.fft.rfft(u, size, axis=0))
-    return scipy.fft.irfft(spectrum, size, axis=0)[:n]
+    spectrum = (scipy.fft.rfft(h, size) * scipy.fft.rfft(u, size)).sum(axis=1)
+    return scipy.fft.irfft(spectrum, size)[:, :n]
 
 
 def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponses:
@@ -108,10 +116,9 @@ def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponse
     while columns.shape[1] < n * m:
         columns = np.hstack([columns, step @ columns])
         step = step @ step
-    markov = (c @ columns[:, : n * m]).reshape(-1, n, m).transpose(1, 0, 2)  # (n, p (1 + P), m)
+    markov = (c @ columns[:, : n * m]).reshape(-1, n, m).transpose(0, 2, 1)  # (p (1 + P), m, n)
     return ImpulseResponses(
-        h_y=markov[:, :p],
-        h_psi=markov[:, p:].reshape(n, n_par, p, m),
+        markov=np.ascontiguousarray(markov),
         y0=np.asarray(disc.y0, dtype=float),
         psi0=np.asarray(disc.psi0, dtype=float).reshape(n_par, p),
         u0=np.asarray(disc.u0, dtype=float),
