@@ -49,7 +49,7 @@ from .models import CathodeModel
 from .mpc import DoeMpc, Limits
 from .outputs import atomic_write, save_figure
 from .runner import RunOptions, StudyReport
-from .sensitivity import DEFAULT_DT, fisher_information
+from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
 from .workers import worker_pool
@@ -434,9 +434,10 @@ class _Study:
         return {key: future.result() for key, future in ceilings.items()}, results
 
     def row(self, exp: Experiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
-            bench: MonteCarloResult) -> dict[str, object]:
+            bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
+        """One line of ``summary.csv``; ``bench`` and ``y_bench`` are the benchmark's identification and pressure
+        on the same plant."""
         y = output_response(exp.plant, exp.u, DEFAULT_DT)
-        y_bench = output_response(exp.plant, self.benchmark_u, DEFAULT_DT)
         row: dict[str, object] = {
             "design": exp.name, "plant": exp.case, "n_steps": exp.u.size,
             "tracking_rmse_kpa": float(np.sqrt(np.mean((y - y_bench) ** 2)) / 1000.0),
@@ -523,8 +524,9 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     with nullcontext(None) if workers == 1 else worker_pool(workers) as pool:
         experiments = study.experiments(pool)
         ceilings, results = study.score(experiments, pool)
-    bench = {e.case: r for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
-    rows = [study.row(e, r, ceilings, bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+    bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
+             for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
+    rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
     table = pd.DataFrame(rows)
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False))
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)))
@@ -537,7 +539,8 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
              {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
     save_figure(folder / "estimates.png", plot_estimates(shown))
     save_figure(folder / "excitations.png", plot_excitations([e for e, _ in nominal], study.limits))
-    save_figure(folder / "ceiling.png", plot_ceiling([e for e, _ in nominal], ceilings, "nominal"))
+    save_figure(folder / "ceiling.png", plot_ceiling([e.name for e, _ in nominal], [r for _, r in nominal], ceilings,
+                                                     "nominal"))
     return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)
 
 
@@ -583,18 +586,17 @@ def plot_excitations(experiments: list[Experiment], limits: Limits) -> Figure:
     return fig
 
 
-def plot_ceiling(experiments: list[Experiment], ceilings: dict[tuple[str, str], InformationCeiling],
-                 case: str) -> Figure:
-    """Fisher information of each experiment as a fraction of the ceiling, with the best design found."""
+def plot_ceiling(names: list[str], results: list[MonteCarloResult],
+                 ceilings: dict[tuple[str, str], InformationCeiling], case: str) -> Figure:
+    """Fisher information of each experiment (the diagonal of its Fisher-information matrix) as a fraction of the
+    ceiling, with the best design found."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.6))
-    for ax, p in zip(axes, PARAMS, strict=True):
+    for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
         ceil = ceilings[(case, p)]
-        names = [e.name for e in experiments] + ["best found offline"]
-        values = [fisher_information(e.plant, e.u, p, sigma=ceil.sigma) / ceil.ceiling for e in experiments]
-        values.append(ceil.gap)
-        ax.barh(names, values, color=["tab:blue"] * len(experiments) + ["tab:green"])
+        values = [r.fim[i, i] / ceil.ceiling for r in results] + [ceil.gap]
+        ax.barh([*names, "best found offline"], values, color=["tab:blue"] * len(names) + ["tab:green"])
         ax.axvline(1.0, color="tab:red", lw=1.2, label="ceiling (no admissible design exceeds it)")
         ax.set_xlim(0, 1.05)
         ax.set_xlabel(f"Fisher information of {p} / ceiling")
