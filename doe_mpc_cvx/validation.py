@@ -524,24 +524,34 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     with nullcontext(None) if workers == 1 else worker_pool(workers) as pool:
         experiments = study.experiments(pool)
         ceilings, results = study.score(experiments, pool)
-    bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
-             for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
-    rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
-    table = pd.DataFrame(rows)
-    atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False))
-    atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)))
-    nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
-    frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT} | {f"{e.name} [{e.case}]": e.u for e in experiments})
-    atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False))
-    save_figure(folder / "identification.png", plot_identification([e.name for e, _ in nominal],
-                                                                   [r for _, r in nominal]))
-    shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
-             {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-    save_figure(folder / "estimates.png", plot_estimates(shown))
-    save_figure(folder / "excitations.png", plot_excitations([e for e, _ in nominal], study.limits))
-    save_figure(folder / "ceiling.png", plot_ceiling([e.name for e, _ in nominal], [r for _, r in nominal], ceilings,
-                                                     "nominal"))
+        nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
+        names = [e.name for e, _ in nominal]
+        shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
+                 {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
+        figures = [(pool or _InProcess()).submit(_save_plot, folder / name, plot, *args) for name, plot, args in (
+            ("excitations.png", plot_excitations, ([e for e, _ in nominal], study.limits)),
+            ("identification.png", plot_identification, (names, [r for _, r in nominal])),
+            ("estimates.png", plot_estimates, (shown,)),
+            ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
+        )]
+        bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
+                 for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
+        rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+        table = pd.DataFrame(rows)
+        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False))
+        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)))
+        frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
+                             | {f"{e.name} [{e.case}]": e.u for e in experiments})
+        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False))
+        for figure in figures:
+            figure.result()
     return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)
+
+
+def _save_plot(path: Path, plot: Callable[..., Figure], *args: Any) -> None:
+    """Draw ``plot(*args)`` and save it as ``path``: the figures are drawn on the study's pool while this process
+    writes the tables."""
+    save_figure(path, plot(*args))
 
 
 # --- figures ---------------------------------------------------------------------------------------------------
