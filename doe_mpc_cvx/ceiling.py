@@ -198,13 +198,12 @@ class ChainValue:
 
     def argmax(self, first: tuple[float, float]) -> np.ndarray:
         """A maximiser of the whole chain (stage 0) with ``v_0 in first``, forward from the stored ``v*_t``."""
-        v = np.empty(self.maximisers.size)
-        previous = min(max(self.maximisers[0], first[0]), first[1])
-        v[0] = previous
-        for t in range(1, v.size):
-            previous = min(max(self.maximisers[t], previous - self.rate, self.lo), previous + self.rate, self.hi)
-            v[t] = previous
-        return v
+        stars = self.maximisers.tolist()
+        rate, lo, hi = self.rate, self.lo, self.hi
+        v = [min(max(stars[0], first[0]), first[1])]
+        for star in stars[1:]:
+            v.append(min(max(star, v[-1] - rate, lo), v[-1] + rate, hi))
+        return np.array(v)
 
 
 def chain_dp(w: np.ndarray, limits: Limits, dt: float = DEFAULT_DT, stages: Iterable[int] = ()) -> ChainValue:
@@ -226,27 +225,30 @@ def chain_dp(w: np.ndarray, limits: Limits, dt: float = DEFAULT_DT, stages: Iter
     maximisers = np.empty(n)
     knots: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for t in range(n - 1, -1, -1):
-        if t < n - 1:
-            i = bisect_left(keys, acc)
-            keys.insert(i, acc)
-            lens.insert(i, 2.0 * rate)
-            cut = rate
-            while lens[0] <= cut:
-                cut -= lens[0]
-                j_lo += (acc - keys.pop(0)) * lens.pop(0)
-            lens[0] -= cut
-            j_lo += (acc - keys[0]) * cut
-            cut = rate
-            while len(lens) > 1 and lens[-1] <= cut:
-                cut -= lens.pop()
-                keys.pop()
-            lens[-1] -= cut
-            acc += weights[t]
-            j_lo += weights[t] * lo
-        maximisers[t] = lo + sum(lens[: bisect_left(keys, acc)])  # end of the rising pieces
+        rising = bisect_left(keys, acc)  # number of pieces of J_t with a positive slope acc - key
+        maximisers[t] = lo + sum(lens[:rising])
         if t in keep:
             rise = (acc - np.array(keys)) * lens
             knots[t] = (lo + np.concatenate([[0.0], np.cumsum(lens)]), j_lo + np.concatenate([[0.0], np.cumsum(rise)]))
+        if t == 0:
+            break
+        # J_{t-1} from J_t: the flat piece goes where J_t stops rising
+        keys.insert(rising, acc)
+        lens.insert(rising, 2.0 * rate)
+        cut = rate
+        while lens[0] <= cut:
+            cut -= lens[0]
+            j_lo += (acc - keys.pop(0)) * lens.pop(0)
+        lens[0] -= cut
+        j_lo += (acc - keys[0]) * cut
+        cut = rate
+        while len(lens) > 1 and lens[-1] <= cut:
+            cut -= lens.pop()
+            keys.pop()
+        lens[-1] -= cut
+        w_t = weights[t - 1]
+        acc += w_t
+        j_lo += w_t * lo
     return ChainValue(lo, hi, rate, maximisers, knots)
 
 
