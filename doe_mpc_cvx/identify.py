@@ -343,19 +343,21 @@ def monte_carlo_experiments(
 
     tasks = [chunk for _, chunk in todo]
     workers = min(n_workers or os.cpu_count() or 1, len(todo))
-    if executor is not None and todo:
-        finish(executor.map(_run_chunk, tasks))
+    queued = executor.map(_run_chunk, tasks) if executor is not None and todo else None
+    # the Fisher information is computed here while the executor's workers fit
+    fims = [np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt)) for plant, u in arrays]
+    if queued is not None:
+        finish(queued)
     elif workers > 1:
         with worker_pool(workers) as pool:
             finish(pool.map(_run_chunk, tasks))
     else:
         finish(map(_run_chunk, tasks))
     out = []
-    for i, (plant, u) in enumerate(arrays):
+    for i, (plant, _) in enumerate(arrays):
         estimates = np.concatenate([results[(i, c.start)] for c in chunks[i]])
-        fim = np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt))
         theta_true = np.array([plant.parameter(p) for p in names])
-        out.append(MonteCarloResult(names, theta_true, estimates, fim, float(sigma)))
+        out.append(MonteCarloResult(names, theta_true, estimates, fims[i], float(sigma)))
     return out
 
 

@@ -522,14 +522,17 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     study = _Study(cfg, folder)
     workers = cfg.monte_carlo.workers
     with nullcontext(None) if workers == 1 else worker_pool(workers) as pool:
+        submit = (pool or _InProcess()).submit
         experiments = study.experiments(pool)
+        # queued before the scoring, which it does not need
+        figures = [submit(_save_plot, folder / "excitations.png", plot_excitations,
+                          [e for e in experiments if e.case == "nominal"], study.limits)]
         ceilings, results = study.score(experiments, pool)
         nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
         names = [e.name for e, _ in nominal]
         shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
                  {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        figures = [(pool or _InProcess()).submit(_save_plot, folder / name, plot, *args) for name, plot, args in (
-            ("excitations.png", plot_excitations, ([e for e, _ in nominal], study.limits)),
+        figures += [submit(_save_plot, folder / name, plot, *args) for name, plot, args in (
             ("identification.png", plot_identification, (names, [r for _, r in nominal])),
             ("estimates.png", plot_estimates, (shown,)),
             ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
