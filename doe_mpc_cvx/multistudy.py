@@ -12,6 +12,7 @@ applied, with the plant's exact (or nonlinear) sensitivities.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -28,7 +29,7 @@ from .mpc import CRITERIA, DoeMpc
 from .outputs import FigureJob, atomic_write, render_figures
 from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport
-from .sensitivity import fisher_information, output_sensitivities
+from .sensitivity import information_matrix, output_sensitivities
 from .signals import polarization_curve, random_steps
 from .simulate import run_closed_loop
 from .workers import reuse_or_start
@@ -182,20 +183,32 @@ class _Setting:
         model = build_model(config.model)
         u_bench = benchmark_input(config, model)
         n = u_bench.shape[0]
-        y_bench, _ = output_sensitivities(model, _series(u_bench), config.params, config.dt)
+        y_bench, psi_bench = output_sensitivities(model, _series(u_bench), config.params, config.dt)
         reference = y_bench if config.reference == "benchmark" else np.tile(model.operating_point().y0, (n, 1))
         y_min, y_max = model.default_limits().outputs(reference.shape[1])  # type: ignore[attr-defined]
-        setting = cls(config, model, u_bench, y_bench, reference, model.output_scale,  # type: ignore[attr-defined]
-                      y_min, y_max, np.empty((0, 0)))
-        return dataclasses.replace(setting, bench_fim=setting.fim_of(u_bench))
+        sigma = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
+        setting = cls(config, model, u_bench, y_bench, reference, sigma, y_min, y_max, np.empty((0, 0)))
+        return dataclasses.replace(setting, bench_fim=setting.fim_from(psi_bench))
+
+    def fim_from(self, psi: np.ndarray) -> np.ndarray:
+        """Relative FIM of the study's parameters from the total output sensitivities (N, P, p) of an experiment."""
+        theta = np.array([self.model.parameter(p) for p in self.config.params])
+        return information_matrix(np.asarray(psi).reshape(psi.shape[0], len(theta), -1), self.sigma, theta)
 
     def fim_of(self, u: np.ndarray) -> np.ndarray:
         """Relative FIM of the study's parameters for an applied input (N, m)."""
-        return np.asarray(fisher_information(self.model, _series(u), list(self.config.params), sigma=self.sigma,
-                                             relative=True, dt=self.config.dt))
+        _, psi = output_sensitivities(self.model, _series(u), self.config.params, self.config.dt)
+        return self.fim_from(psi)
 
     def within_limits(self, y: np.ndarray, tol: float) -> bool:
         return bool(np.all(y >= self.y_min - tol) and np.all(y <= self.y_max + tol))
+
+
+@functools.lru_cache(maxsize=2)
+def _setting(config_json: str) -> _Setting:
+    """:meth:`_Setting.build` once per process and study (a worker runs several designs; the nonlinear benchmark
+    and its sensitivities cost about a second)."""
+    return _Setting.build(MultiStudyConfig.model_validate_json(config_json))
 
 
 def _series(u: np.ndarray) -> np.ndarray:
@@ -205,7 +218,7 @@ def _series(u: np.ndarray) -> np.ndarray:
 def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object], np.ndarray | None,
                                                                 np.ndarray | None]:
     """One design of the study (in a worker process): its summary row and its applied input and outputs."""
-    setting = _Setting.build(config)
+    setting = _setting(config.model_dump_json())
     run, c = config.runs[index], config.controller
     model, n = setting.model, setting.u_bench.shape[0]
     params = list(run.params or config.params)
@@ -224,7 +237,8 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
     except DoeMpcError as exc:
         return row | {"error": str(exc)}, None, None
     u, y = np.asarray(res.u).reshape(n, -1), np.asarray(res.y).reshape(n, -1)
-    stats = fim_stats(setting.fim_of(u))
+    # the closed loop's sensitivities already are those of the applied input, when its parameters are the study's
+    stats = fim_stats(setting.fim_from(res.psi) if params == list(config.params) else setting.fim_of(u))
     return row | stats | {
         "logdet_gain_vs_benchmark": stats["logdet"] - fim_stats(setting.bench_fim)["logdet"],
         "tracking_rmse": _fmt(res.tracking_rmse / setting.sigma),

@@ -217,14 +217,19 @@ def fisher_information(
     relative
         If true, the information of ``log theta``: ``theta_i theta_j FIM_ij``.
     """
-    y, psi = output_sensitivities(model, u, param, dt)
-    whiten = noise_whitener(sigma, y.shape[1])
-    white = np.einsum("ab,kib->kia", whiten, psi)
-    fim = np.einsum("kio,kjo->ij", white, white)
-    if relative:
-        theta = np.array([model.parameter(p) for p in _param_tuple(model, param)])
-        fim = fim * np.outer(theta, theta)
+    _, psi = output_sensitivities(model, u, param, dt)
+    theta = np.array([model.parameter(p) for p in _param_tuple(model, param)]) if relative else None
+    fim = information_matrix(psi, sigma, theta)
     return float(fim[0, 0]) if isinstance(param, str) else fim
+
+
+def information_matrix(psi: np.ndarray, sigma: float | Sequence[float] | np.ndarray = 1.0,
+                       theta: np.ndarray | None = None) -> np.ndarray:
+    """``FIM = sum_k Psi_k' Sigma^-1 Psi_k`` (eq. 5) from total output sensitivities ``psi`` (N, P, p); with
+    ``theta`` the relative information ``theta_i theta_j FIM_ij`` (of ``log theta``)."""
+    white = np.einsum("ab,kib->kia", noise_whitener(sigma, psi.shape[2]), psi)
+    fim = np.einsum("kio,kjo->ij", white, white)
+    return fim if theta is None else fim * np.outer(theta, theta)
 
 
 @dataclass(frozen=True)

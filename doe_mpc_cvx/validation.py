@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
 from contextlib import nullcontext
@@ -47,12 +48,12 @@ from .excitation import aprbs, chirp, limit_violation, multisine, prbs
 from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
-from .outputs import atomic_write, save_figure
+from .outputs import FigureJob, atomic_write
 from .runner import RunOptions, StudyReport
 from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
-from .workers import worker_pool
+from .workers import reuse_or_start
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -521,18 +522,19 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     folder = Path(options.out_root) / cfg.study
     study = _Study(cfg, folder)
     workers = cfg.monte_carlo.workers
-    with nullcontext(None) if workers == 1 else worker_pool(workers) as pool:
+    shared = options.pool if workers is None else None  # an explicit worker count gets its own pool
+    with nullcontext(None) if workers == 1 else reuse_or_start(shared, workers or os.cpu_count() or 1) as pool:
         submit = (pool or _InProcess()).submit
         experiments = study.experiments(pool)
         # queued before the scoring, which it does not need
-        figures = [submit(_save_plot, folder / "excitations.png", plot_excitations,
-                          [e for e in experiments if e.case == "nominal"], study.limits)]
+        figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
+                                    ([e for e in experiments if e.case == "nominal"], study.limits)).run)]
         ceilings, results = study.score(experiments, pool)
         nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
         names = [e.name for e, _ in nominal]
         shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
                  {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        figures += [submit(_save_plot, folder / name, plot, *args) for name, plot, args in (
+        figures += [submit(FigureJob(folder / name, plot, args).run) for name, plot, args in (
             ("identification.png", plot_identification, (names, [r for _, r in nominal])),
             ("estimates.png", plot_estimates, (shown,)),
             ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
@@ -549,12 +551,6 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         for figure in figures:
             figure.result()
     return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)
-
-
-def _save_plot(path: Path, plot: Callable[..., Figure], *args: Any) -> None:
-    """Draw ``plot(*args)`` and save it as ``path``: the figures are drawn on the study's pool while this process
-    writes the tables."""
-    save_figure(path, plot(*args))
 
 
 # --- figures ---------------------------------------------------------------------------------------------------
