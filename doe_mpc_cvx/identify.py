@@ -35,6 +35,7 @@ import numpy as np
 import pandas as pd
 import scipy.optimize
 
+from .config import CACHE_VERSION
 from .errors import SignalError
 from .models import LinearGreyBoxModel
 from .outputs import atomic_write
@@ -235,8 +236,11 @@ def _run_chunk(chunk: _Chunk) -> np.ndarray:
 
 
 def _chunk_key(chunk: _Chunk) -> str:
+    """Digest of everything a chunk's estimates depend on, with :data:`~doe_mpc_cvx.config.CACHE_VERSION` (bumped
+    when a code change alters the numbers)."""
     h = hashlib.sha256()
-    h.update(repr((chunk.plant, chunk.params, chunk.sigma, chunk.seed, chunk.guess_spread, chunk.dt)).encode())
+    h.update(repr((CACHE_VERSION, chunk.plant, chunk.params, chunk.sigma, chunk.seed, chunk.guess_spread,
+                   chunk.dt)).encode())
     h.update(np.ascontiguousarray(chunk.u, dtype=float).tobytes())
     return h.hexdigest()[:16]
 

@@ -42,7 +42,7 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, model_validator
 
 from .ceiling import InformationCeiling, information_ceiling
-from .config import BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
+from .config import CACHE_VERSION, BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
 from .errors import ConfigError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
 from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
@@ -367,7 +367,8 @@ class _Study:
         mode = loop.mode
         if mode == "adaptive":
             mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
-        key = {"design": loop.design.model_dump(), "controller": self.cfg.controller.model_dump(), "mode": mode,
+        key = {"cache_version": CACHE_VERSION, "design": loop.design.model_dump(),
+               "controller": self.cfg.controller.model_dump(), "mode": mode,
                "model": self.cfg.model.model_dump(), "limits": self.cfg.limits.model_dump(),
                "benchmark": self.cfg.benchmark.model_dump(), "plant": repr(loop.plant)}
         digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
