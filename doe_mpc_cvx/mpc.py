@@ -452,6 +452,7 @@ class DoeMpc:
         self.problem = cp.Problem(cp.Minimize(objective), constraints)
         # this step's Parameter values by id: set on the Parameters for cvxpy, handed unchecked to the fast path
         self._step_values: dict[int, np.ndarray] = {}
+        self._parameters = {param.id: param for param in self.problem.parameters()}
         if not self.problem.is_dpp():
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         self._set_output_bounds()
@@ -538,9 +539,8 @@ class DoeMpc:
         )
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
-        for param in self.problem.parameters():
-            if param.id in self._step_values:
-                param.value = self._step_values[param.id]
+        for param_id, value in self._step_values.items():
+            self._parameters[param_id].value = value
         options = CLARABEL_OPTIONS if self.solver == cp.CLARABEL else {}
         if self.time_limit_s is not None:
             options = {**options, TIME_LIMIT_OPTION[self.solver]: self.time_limit_s}

@@ -251,7 +251,7 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
     """Run every design of a ``kind: multi`` study (on ``options.jobs`` local processes) and write its outputs
     under ``options.out_root / study``."""
-    setting = _Setting.build(config)
+    setting = _setting(config.model_dump_json())  # the same one the designs use when they run in this process
     y_bench, n = setting.y_bench, setting.u_bench.shape[0]
     rows: list[dict[str, object]] = [{
         "run": "benchmark", "criterion": "-", "params": ",".join(config.params), "q_I": 0.0, "r": "-",
@@ -303,9 +303,7 @@ def _markdown(config: MultiStudyConfig, table: pd.DataFrame, info: ModelInfo) ->
 def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
                  folder: Path) -> list[FigureJob]:
     done = table[table["error"] == ""]
-    model, p = setting.model, setting.y_bench.shape[1]
-    channels = Channels(model.info, np.asarray(model.output_scale, float),  # type: ignore[attr-defined]
-                        *model.default_limits().outputs(p))  # type: ignore[attr-defined]
+    channels = Channels(setting.model.info, setting.sigma, setting.y_min, setting.y_max)  # type: ignore[attr-defined]
     t = np.arange(setting.u_bench.shape[0]) * setting.config.dt
     return [FigureJob(folder / "timeseries.png", plot_trajectories,
                       (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories)),
