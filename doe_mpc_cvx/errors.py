@@ -58,3 +58,16 @@ class IllConditionedHessianWarning(UserWarning):
             f"{r - r_min:.3g}; r: auto gives cond about 1e3-1e5) or rescale the outputs (y_scale) and weights so "
             "that the tracking and information terms are of order one"
         )
+
+
+class IllConditionedQpError(ControllerError):
+    """The QP's curvatures span more decades than double precision can solve (:data:`~doe_mpc_cvx.mpc.QP_COND_MAX`)."""
+
+    def __init__(self, condition: float, limit: float, q_I: float, r: float, rho: float, lam_max: float) -> None:
+        self.condition = condition
+        super().__init__(
+            f"the QP is numerically meaningless: its curvatures (Hessian up to {lam_max:.3g}, output slacks "
+            f"{rho:.3g} x 1e-6) span a ratio of {condition:.3g} > {limit:.0e}, where solvers return noise; lower q_I "
+            f"(now {q_I:.6g}) or r (now {r:.6g}) so that the Hessian's largest eigenvalue stays below "
+            f"{limit * rho * 1e-6:.3g}, or raise slack_penalty"
+        )

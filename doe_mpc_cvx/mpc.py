@@ -32,10 +32,17 @@ from typing import Literal
 import cvxpy as cp
 import numpy as np
 
-from .errors import ControllerError, HessianNotPositiveDefiniteError, IllConditionedHessianWarning, NotDppError
+from .errors import (
+    ControllerError,
+    HessianNotPositiveDefiniteError,
+    IllConditionedHessianWarning,
+    IllConditionedQpError,
+    NotDppError,
+)
 from .fastqp import FastQp
 from .greybox import NonlinearModel
 from .models import Limits, LinearGreyBoxModel, StateSpace
+from .safety import limit_violation
 from .sensitivity import (
     DEFAULT_DT,
     AugmentedModel,
@@ -47,8 +54,8 @@ from .sensitivity import (
     noise_whitener,
 )
 
-__all__ = ["BACKENDS", "CRITERIA", "HESSIAN_COND_WARN", "DoeMpc", "Limits", "MpcStep", "QpData", "RMinFactor",
-           "criterion_weight"]
+__all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX", "DoeMpc", "Limits", "MpcStep",
+           "QpData", "RMinFactor", "criterion_weight"]
 
 #: ``r = "auto"`` gives ``R_AUTO_FACTOR * r_min + R_AUTO_FLOOR * lambda_max(q_R Phi_R' Phi_R)``, so the Hessian's
 #: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
@@ -75,6 +82,16 @@ SOLVER_EXCEPTIONS = (cp.error.SolverError, ArithmeticError, ValueError)
 #: is computed only to about ``1e-16 cond`` relative, so above 1e10 the positive-definiteness margin that ``r``
 #: states is known to worse than 1e-6 and, a few decades on, the Cholesky factor of ``H`` fails.
 HESSIAN_COND_WARN = 1e10
+#: A controller is refused (:class:`~doe_mpc_cvx.errors.IllConditionedQpError`) when the ratio between the largest
+#: and the smallest curvature of its QP (the Hessian's eigenvalues and the slacks' ``SLACK_CURVATURE rho``) exceeds
+#: this: measured on the cathode's c design, DAQP returned plans of 15 kA under an optimal status from 1e14 on (q_I
+#: 3e11) and Clarabel reported the bounded QP unbounded; at 2e13 (q_I 1e10) every step still solved.
+QP_COND_MAX = 1e14
+Convexify = Literal["fold", "tangent"]
+#: How the concave information term becomes one convex QP per step: ``"fold"`` (the paper: folded into ``H``, which
+#: needs ``r > r_min``) or ``"tangent"`` (replaced by its tangent at the shifted previous plan, a majoriser; any
+#: ``r >= 0``).
+CONVEXIFY: tuple[str, ...] = ("fold", "tangent")
 #: cvxpy solvers whose per-solve time budget :class:`DoeMpc` can set (``time_limit_s``), and the option's name.
 TIME_LIMIT_OPTION = {"CLARABEL": "time_limit"}
 Criterion = Literal["trace", "D", "A", "E"]
@@ -127,6 +144,10 @@ class QpData:
     ``g = 2 (q_R Phi_R' (y_free - y_ref) - w_I Phi_I' (F_I x + offset_I))``. Tracking rows are in ``y_scale`` units;
     the information rows ``Phi_I, F_I, offset_I`` are the relative, noise-whitened sensitivities weighted by
     ``W^(1/2)`` per step, so that ``w_I |Phi_I dU + ..|^2 = q_I tr(W M_pred)``.
+
+    With ``tangent`` (``convexify="tangent"``) the concave ``-w_I |z(dU)|^2``, ``z = Phi_I dU + F_I x + offset_I``, is
+    replaced by its tangent at a plan ``dU_0``: ``H`` holds only the tracking term and ``r I``, and ``g`` gains
+    ``-2 w_I Phi_I' Phi_I dU_0`` (:meth:`linear_term` with ``plan``).
     """
 
     H: np.ndarray
@@ -141,12 +162,23 @@ class QpData:
     r: float
     rho: float
     W: np.ndarray
+    tangent: bool = False
 
-    def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray) -> np.ndarray:
-        """``g`` for an augmented state and a reference (deviation, scaled units) over the horizon."""
+    def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray, plan: np.ndarray | None = None) -> np.ndarray:
+        """``g`` for an augmented state and a reference (deviation, scaled units) over the horizon; with
+        :attr:`tangent`, the information term is linearised at the increments ``plan`` (default zeros)."""
         e_r = self.F_R @ state - y_ref_dev
-        psi_free = self.F_I @ state + self.offset_I
-        return 2.0 * (self.q_R * self.Phi_R.T @ e_r - self.w_I * self.Phi_I.T @ psi_free)
+        psi = self.F_I @ state + self.offset_I
+        if self.tangent and plan is not None:
+            psi = psi + self.Phi_I @ plan
+        return 2.0 * (self.q_R * self.Phi_R.T @ e_r - self.w_I * self.Phi_I.T @ psi)
+
+    def objective(self, plan: np.ndarray, state: np.ndarray, y_ref_dev: np.ndarray) -> float:
+        """The true (unconvexified) step objective (paper eq. 17) of the increments ``plan``, slack excluded:
+        ``q_R |e_R|^2 + r |dU|^2 - w_I |z|^2``; the tangent method's iterations never increase it."""
+        e_r = self.F_R @ state + self.Phi_R @ plan - y_ref_dev
+        z = self.F_I @ state + self.offset_I + self.Phi_I @ plan
+        return float(self.q_R * e_r @ e_r + self.r * plan @ plan - self.w_I * z @ z)
 
 
 def criterion_weight(criterion: str, fim: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -233,6 +265,17 @@ class DoeMpc:
         known to +-100 % before the experiment, which keeps ``M0`` invertible at the start), or a (P, P) matrix,
         e.g. the information of the nominal experiment the design replaces, which linearises the criterion
         around the experiment's expected final information rather than its first samples.
+    convexify
+        ``"fold"`` (default; the paper's eq. 21): the concave information term is folded into ``H``, which is
+        convex only for ``r > r_min`` (``r_min`` grows with ``q_I``). ``"tangent"``: the concave part
+        ``-q_I |Y_I|^2`` is replaced by its tangent at the shifted previous plan (a majoriser, since a concave
+        function lies below its tangents), so ``H = q_R Phi_R' Phi_R + r I`` holds only the tracking term, is
+        constant, and every QP is convex for any ``r >= 0``; the information enters the linear term ``g``. ``r`` is
+        then a free move penalty (``"auto"``: 0). For D, A, E the criterion's weight ``W`` is linearised at the
+        same plan as under the fold.
+    iterations
+        Tangent method only: re-linearisations per step (default 1). Each re-solves the QP with the tangent taken
+        at the previous solution; the true step objective (:meth:`QpData.objective`) never increases over them.
     """
 
     def __init__(
@@ -254,6 +297,8 @@ class DoeMpc:
         prior: float | np.ndarray = 1.0,
         backend: Literal["cvxpy", "daqp"] = "cvxpy",
         time_limit_s: float | None = None,
+        convexify: Convexify = "fold",
+        iterations: int = 1,
     ) -> None:
         if not (np.isfinite(q_R) and q_R >= 0 and np.isfinite(q_I) and q_I >= 0):
             raise ControllerError(f"weights q_R = {q_R}, q_I = {q_I} must be finite and >= 0")
@@ -268,6 +313,17 @@ class DoeMpc:
         if backend not in BACKENDS:
             raise ControllerError(f"backend = {backend!r}: use 'cvxpy' (problem.solve with solver=...) or 'daqp' "
                                   "(the fast path on the same compiled problem)")
+        if convexify not in CONVEXIFY:
+            raise ControllerError(f"convexify = {convexify!r}: use 'fold' (the paper's condition r > r_min) or "
+                                  "'tangent' (the information term linearised at the previous plan, any r >= 0)")
+        if not isinstance(iterations, int | np.integer) or isinstance(iterations, bool) or not 1 <= iterations <= 50:
+            raise ControllerError(f"iterations = {iterations!r} must be an integer from 1 to 50 (re-linearisations "
+                                  "of the information term per step)")
+        if convexify == "fold" and iterations != 1:
+            raise ControllerError("iterations > 1 needs convexify='tangent': the folded QP is solved exactly once")
+        if isinstance(slack_penalty, bool) or not (np.isfinite(slack_penalty) and slack_penalty > 0):
+            raise ControllerError(f"slack_penalty = {slack_penalty!r} must be a positive finite number (the exact L1 "
+                                  "price per kPa of output-limit violation; default 1e4)")
         if time_limit_s is not None and not (np.isfinite(time_limit_s) and time_limit_s > 0):
             raise ControllerError(f"time_limit_s = {time_limit_s!r} must be a positive number of seconds or None")
         if time_limit_s is not None and backend == "cvxpy" and solver.upper() not in TIME_LIMIT_OPTION:
@@ -285,6 +341,8 @@ class DoeMpc:
         self.backend = backend
         self.dt = float(dt)
         self.criterion = criterion
+        self.convexify: Convexify = convexify
+        self.iterations = int(iterations)
         self.nonlinear = isinstance(model, NonlinearModel) and model.is_nonlinear
         self.disc: DiscreteSensitivityModel = discretise(model, self.params, dt)
         self.n_inputs, self.n_outputs = self.disc.n_inputs, self.disc.n_outputs
@@ -301,15 +359,19 @@ class DoeMpc:
         if self.trace_weights is not None and (self.trace_weights.shape != (len(self.params),)
                                                or np.any(self.trace_weights < 0)):
             raise ControllerError(f"weights = {weights!r}: give one weight >= 0 per parameter {self.params}")
-        self.varying = criterion != "trace" or self.nonlinear
+        # W changes with the information (D, A, E); H with W under the fold, and with the linearisation (nonlinear)
+        self.weight_varies = criterion != "trace"
+        self.varying = self.nonlinear or (self.weight_varies and convexify == "fold")
         self.y_point = self.disc.y0
         self._set_predictions(self.disc)
         # initial W at the steady operating point, no information so far and a zero plan
         self.weight = self._weight(np.zeros(self.augmented.A.shape[0]), None, np.zeros(self.n_vars))
-        self.r_min, folded, lam_max = self._r_min(self.weight)
+        phi_i, _, _ = self._weighted_rows(self.weight)
+        self.r_min, folded, lam_max = self._r_min(phi_i)
         self._r_given = r
         self.r = self._choose_r(r, lam_max)
         self._set_hessian(folded, self.r)
+        self._check_conditioning(float(slack_penalty))
         if self.hessian_condition > HESSIAN_COND_WARN:
             warnings.warn(IllConditionedHessianWarning(self.hessian_condition, HESSIAN_COND_WARN, self.r,
                                                        self.r_min), stacklevel=2)
@@ -375,28 +437,56 @@ class DoeMpc:
 
         return flat(rows.Phi_Z), flat(rows.F_Z), flat(rows.off_Z)
 
-    def _r_min(self, weight: np.ndarray) -> tuple[float, np.ndarray, float]:
-        phi_i, _, _ = self._weighted_rows(weight)
+    def _r_min(self, phi_i: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """The paper's bound ``r_min`` for the weighted information rows ``phi_i``, the folded ``Phi' Q Phi`` and
+        ``lambda_max`` of the tracking term (of the folded matrix where ``q_R = 0``)."""
         tracking = self._rows.tracking
-        folded = tracking - self.q_I * phi_i.T @ phi_i
+        with np.errstate(over="ignore", invalid="ignore"):
+            folded = tracking - self.q_I * phi_i.T @ phi_i
+        if not np.all(np.isfinite(folded)):
+            raise ControllerError(f"q_I = {self.q_I:.6g} times the squared sensitivities overflows double precision: "
+                                  "lower q_I (the information weight per kPa^2 of relative sensitivity; the paper's "
+                                  "designs use 0.06 for c and 2.5e4 for V) or rescale y_scale and sigma")
         lam = np.linalg.eigvalsh(folded)
         lam_max_tracking = float(np.linalg.eigvalsh(tracking)[-1]) if self.q_R > 0 else float(abs(lam).max())
+        if lam_max_tracking == 0.0:
+            raise ControllerError("the model's output does not respond to the input within the horizon (every "
+                                  "predicted output increment is 0): check the model's parameters and time constants "
+                                  f"against dt = {self.dt:g} s and horizon = {self.horizon}")
         return max(0.0, float(-lam[0])), folded, lam_max_tracking
 
     def _choose_r(self, r: float | str | RMinFactor, lam_max: float) -> float:
         self._floor = R_AUTO_FLOOR * lam_max
+        if self.convexify == "tangent":
+            return self._tangent_r(r)
+        if isinstance(r, bool) or (not isinstance(r, str | RMinFactor) and not np.isfinite(r)):
+            raise ControllerError(f"r = {r!r} must be a finite number above r_min = {self.r_min:.6g}, 'auto', "
+                                  "'spectral' or an r_min factor")
         if isinstance(r, str):
             if r not in ("auto", "spectral"):
                 raise ControllerError(f"r = {r!r}: use 'auto', 'spectral' or a number above r_min = {self.r_min:.6g}")
             r = RMinFactor(R_AUTO_FACTOR)
         if isinstance(r, RMinFactor):
             return r.factor * self.r_min + self._floor
-        if not np.isfinite(r) or r <= self.r_min:
+        if r <= self.r_min:
             raise HessianNotPositiveDefiniteError(float(r), self.r_min)
         return float(r)
 
+    def _tangent_r(self, r: float | str | RMinFactor) -> float:
+        """``r`` of the tangent method: a free move penalty ``>= 0`` ('auto': none, only the floor)."""
+        if r == "auto":
+            return 0.0
+        if isinstance(r, str | RMinFactor | bool) or not (np.isfinite(r) and r >= 0):
+            raise ControllerError(f"r = {r!r}: with convexify='tangent' r is a plain move penalty, a finite number "
+                                  ">= 0 or 'auto' (0); r_min factors and 'spectral' belong to convexify='fold'")
+        return float(r)
+
     def _set_hessian(self, folded: np.ndarray, r: float) -> None:
-        if self._r_given == "spectral":  # R compensates each concave direction of the folded Hessian by itself
+        """``H`` of the QP: the folded ``Phi' Q Phi + r I`` (paper eq. 21), or under the tangent method the tracking
+        term plus ``r I`` and the floor (the information term is then linear, in ``g``)."""
+        if self.convexify == "tangent":
+            self.hessian = self._rows.tracking + (r + self._floor) * np.eye(self.n_vars)
+        elif self._r_given == "spectral":  # R compensates each concave direction of the folded Hessian by itself
             lam, vec = np.linalg.eigh(folded)
             margin = np.where(lam < 0, (R_AUTO_FACTOR - 1.0) * -lam, lam) + self._floor
             self.hessian = (vec * margin) @ vec.T
@@ -406,9 +496,23 @@ class DoeMpc:
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(r, self.r_min)
 
+    def _check_conditioning(self, rho: float) -> None:
+        """Refuse a QP whose data span more decades than double precision can solve meaningfully.
+
+        The solver sees the moves with Hessian ``H`` and the output slacks with curvature ``SLACK_CURVATURE rho``;
+        above :data:`QP_COND_MAX` between the largest and smallest of these the solvers' answers are noise (measured:
+        DAQP cycles or returns plans far outside the limits with an optimal status, Clarabel reports unbounded).
+        """
+        slack = SLACK_CURVATURE * rho
+        lam = self.hessian_eigenvalues
+        condition = max(lam[-1], slack) / min(lam[0], slack)
+        if condition > QP_COND_MAX:
+            raise IllConditionedQpError(condition, QP_COND_MAX, self.q_I, self.r, rho, float(lam[-1]))
+
     def _qp_data(self, rho: float) -> QpData:
         phi_i, f_i, off_i = self._weighted_rows(self.weight)
         return QpData(
+            tangent=self.convexify == "tangent",
             H=self.hessian, Phi_R=self._rows.Phi_R, F_R=self._rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
             T=np.kron(np.tril(np.ones((self.horizon, self.horizon))), np.eye(self.n_inputs)), q_R=self.q_R,
             w_I=self.q_I, r=self.r, rho=rho, W=self.weight,
@@ -509,21 +613,29 @@ class DoeMpc:
             The previous plan shifted by one step (N m), where the criterion is linearised; default zeros.
         """
         u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
-        if self.varying:
-            self._update_hessian(state, information, np.zeros(self.n_vars) if plan is None else plan)
+        plan = np.zeros(self.n_vars) if plan is None else np.asarray(plan, dtype=float)
+        if self.varying or self.weight_varies:
+            self._update_step_data(state, information, plan)
         ref = self.reference_deviation(y_ref)
-        self._step_values[self.g.id] = self.qp.linear_term(state, ref)
         self._step_values[self.u_prev.id] = u_prev
         self._step_values[self.y_free.id] = self.qp.F_R @ state
         start = time.perf_counter()
-        try:
-            status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
-        except SOLVER_EXCEPTIONS as exc:
-            status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
+        linearised_at = plan
+        for _ in range(self.iterations):  # the tangent method's re-linearisations (one solve for the fold)
+            self._step_values[self.g.id] = self.qp.linear_term(state, ref, linearised_at)
+            try:
+                status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
+            except SOLVER_EXCEPTIONS as exc:
+                status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
+            if status not in SOLVED or du is None:
+                break
+            linearised_at = du
         elapsed = time.perf_counter() - start
-        ok = status in SOLVED and du is not None and bool(np.all(np.isfinite(du)))
-        if status in SOLVED and not ok:
-            status = f"invalid_solution: status {status} but the moves are not finite"
+        ok = status in SOLVED and du is not None
+        if ok:  # the solver's word is not trusted: the plan itself is checked against the hard limits
+            violation = limit_violation(du, u_prev, self.limits, self.dt)
+            if violation is not None:
+                status, ok = f"{violation} (solver status {status})", False
         if not ok:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False, status,
                            float("nan"), elapsed, self.r, self.r_min)
@@ -555,18 +667,24 @@ class DoeMpc:
             return solution.status, None, None
         return solution.status, fast.value(self.du, solution), fast.value(self.slack, solution)
 
-    def _update_hessian(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> None:
-        """New ``W`` at ``M0``, then ``r_min``, ``r`` and ``H`` (and its factor and ``Phi_R`` in the problem)."""
-        self.weight = self._weight(state, information, plan)
-        self.r_min, folded, lam_max = self._r_min(self.weight)
-        self._floor = R_AUTO_FLOOR * lam_max
-        given = self._r_given
-        factor = given.factor if isinstance(given, RMinFactor) else R_AUTO_FACTOR
-        automatic = factor * self.r_min + self._floor
-        self.r = float(given) if isinstance(given, int | float) and given > self.r_min else automatic
-        self._set_hessian(folded, self.r)
+    def _update_step_data(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> None:
+        """New ``W`` at ``M0`` (D, A, E), then, where ``H`` varies, ``r_min``, ``r`` and ``H`` (and its factor and
+        ``Phi_R`` in the problem)."""
+        if self.weight_varies:
+            self.weight = self._weight(state, information, plan)
+        if self.varying:
+            phi_i, _, _ = self._weighted_rows(self.weight)
+            self.r_min, folded, lam_max = self._r_min(phi_i)
+            self._floor = R_AUTO_FLOOR * lam_max
+            if self.convexify == "fold":
+                given = self._r_given
+                factor = given.factor if isinstance(given, RMinFactor) else R_AUTO_FACTOR
+                automatic = factor * self.r_min + self._floor
+                self.r = float(given) if isinstance(given, int | float) and given > self.r_min else automatic
+            self._set_hessian(folded, self.r)
         self.qp = self._qp_data(self.qp.rho)
-        self._step_values[self.hessian_factor.id] = np.linalg.cholesky(self.hessian).T
+        if self.varying:
+            self._step_values[self.hessian_factor.id] = np.linalg.cholesky(self.hessian).T
         if self.nonlinear:
             self._step_values[self.output_response.id] = self.qp.Phi_R
 

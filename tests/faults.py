@@ -18,7 +18,8 @@ FAULTS = {
     "arithmetic_error": "solver_error: ZeroDivisionError",
     "solver_error": "solver_error: SolverError",
     "infeasible": "infeasible",
-    "nan": "invalid_solution",
+    "nan": "limit_violation",
+    "out_of_limits": "limit_violation",
     "timeout": "user_limit",
 }
 
@@ -27,7 +28,8 @@ FAULTS = {
 class FaultInjector:
     """Replaces ``DoeMpc._solve_cvxpy`` and ``DoeMpc._solve_fast``: at each call a seeded draw decides whether the
     real solve runs or one of :data:`FAULTS` happens instead (a raise, an infeasible or user_limit status as the
-    solver reports it, or NaN moves with an optimal status)."""
+    solver reports it, NaN moves with an optimal status, or an optimal status for moves of 15 kA, far beyond the rate
+    and amplitude limits, as a cycling active-set solver once returned)."""
 
     rate: float
     seed: int = 0
@@ -54,6 +56,8 @@ class FaultInjector:
                 return cp.INFEASIBLE, None, None
             if kind == "timeout":
                 return cp.USER_LIMIT, None, None
+            if kind == "out_of_limits":
+                return cp.OPTIMAL, np.full(ctrl.n_vars, 15_000.0), np.zeros(ctrl.horizon)
             return cp.OPTIMAL, np.full(ctrl.n_vars, np.nan), np.zeros(ctrl.horizon)
 
         return faulty
