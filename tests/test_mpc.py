@@ -7,13 +7,23 @@ from conftest import augmented_trajectory, independent_predictions, random_input
 import doe_mpc_cvx as dmc
 
 
-def solve_independently(model, param, u_hist, u_cmd_prev, y_ref, q_R, q_I, r, horizon, limits, sigma=1000.0, rho=1e4):
-    """The QP (22) assembled by hand from brute-force predictions and solved by DAQP (dual active set) directly."""
+def solve_independently(model, param, u_hist, u_cmd_prev, y_ref, q_R, q_I, r, horizon, limits, sigma=1000.0, rho=1e4,
+                        tangent_at=None):
+    """The QP (22) assembled by hand from brute-force predictions and solved by DAQP (dual active set) directly.
+
+    With ``tangent_at`` (increments), the information term is replaced by its tangent there: ``H`` keeps the tracking
+    term, ``r`` and the floor ``1e-6 lambda_max(tracking)``, and ``g`` the information's gradient at that plan."""
     y_free, psi_free, phi_y, phi_psi = independent_predictions(model, param, u_hist, horizon)
     w = q_I / (sigma / 1000.0) ** 2
     ref = y_ref / 1000.0
-    H = q_R * phi_y.T @ phi_y - w * phi_psi.T @ phi_psi + r * np.eye(horizon)
-    g = 2 * (q_R * phi_y.T @ (y_free - ref) - w * phi_psi.T @ psi_free)
+    tracking = q_R * phi_y.T @ phi_y
+    if tangent_at is None:
+        H = tracking - w * phi_psi.T @ phi_psi + r * np.eye(horizon)
+        psi_at = psi_free
+    else:
+        H = tracking + (r + 1e-6 * np.linalg.eigvalsh(tracking)[-1]) * np.eye(horizon)
+        psi_at = psi_free + phi_psi @ tangent_at
+    g = 2 * (q_R * phi_y.T @ (y_free - ref) - w * phi_psi.T @ psi_at)
     n = horizon
     slack_hessian = 2 * rho * dmc.mpc.SLACK_CURVATURE * np.eye(n)  # the small quadratic slack cost
     H_full = np.block([[2 * H, np.zeros((n, n))], [np.zeros((n, n)), slack_hessian]])
@@ -141,3 +151,95 @@ def test_other_solvers_are_selectable(model):
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(3, 50.0))
     step = ctrl.solve(states[-1], 50.0, np.full(15, ctrl.disc.y0[0]))
     assert step.ok and step.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+
+
+TANGENT_CASES = [  # param, q_I, r, u level of the history, reference offset (Pa)
+    ("V", 3e4, 0.0, 200.0, 0.0),
+    ("V", 500.0, 0.3, 345.0, 20000.0),  # current limit and pressure limit near
+    ("c", 0.1, 0.0, 60.0, -15000.0),
+    ("c", 0.05, 10.0, 5.0, -30000.0),  # near the lower current and pressure limits
+]
+
+
+@pytest.mark.parametrize("param,q_I,r,level,ref_offset", TANGENT_CASES)
+@pytest.mark.parametrize("backend", ["cvxpy", "daqp"])
+def test_tangent_step_equals_an_independent_qp_linearised_at_the_given_plan(model, param, q_I, r, level, ref_offset,
+                                                                           backend):
+    """convexify='tangent': the QP of one step is the hand-made one with the information term's tangent at the plan,
+    for r far below the paper's r_min (r = 0 included), on both backends."""
+    rng = np.random.default_rng(11)
+    horizon = 20
+    limits = dmc.Limits()
+    ctrl = dmc.DoeMpc(model, param=param, q_I=q_I, r=r, horizon=horizon, limits=limits, convexify="tangent",
+                      backend=backend)
+    assert ctrl.r == r
+    u_hist = np.clip(np.concatenate([np.linspace(50.0, level, 60), level + np.cumsum(rng.uniform(-1, 1, 20))]),
+                     0.0, 350.0)
+    states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.append(u_hist, u_hist[-1]))
+    y_ref = ctrl.disc.y0[0] + (level - 50.0) * 150.0 + ref_offset + rng.normal(0, 3000.0, horizon)
+    plan = rng.uniform(-1.0, 1.0, horizon)
+    step = ctrl.solve(states[len(u_hist)], u_hist[-1], y_ref, plan=plan)
+    assert step.ok, step.status
+    expected = solve_independently(model, param, u_hist, u_hist[-1], y_ref, 1.0, q_I, r, horizon, limits,
+                                   tangent_at=plan)
+    np.testing.assert_allclose(step.du_plan, expected, atol=1e-5)
+
+
+def test_tangent_hessian_is_the_tracking_term_and_constant(model):
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, r=0.0, convexify="tangent", horizon=30)
+    tracking = ctrl.qp.Phi_R.T @ ctrl.qp.Phi_R
+    floor = 1e-6 * np.linalg.eigvalsh(tracking)[-1]
+    np.testing.assert_allclose(ctrl.hessian, tracking + floor * np.eye(30), rtol=1e-12)
+    assert not ctrl.varying and ctrl.hessian_eigenvalues[0] > 0 and ctrl.r_min > 1000.0
+
+
+def test_tangent_iterations_never_increase_the_true_step_objective(model):
+    """Majorise-minimise: each re-linearisation solves a majoriser of the true (concave-information) step objective
+    that touches it at the previous plan, so the true objective of the successive plans is non-increasing."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2e3, r=0.1, horizon=30, convexify="tangent")
+    states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.append(np.linspace(50, 150, 101), 150.0))
+    state, y_ref = states[-1], np.full(30, ctrl.disc.y0[0] + 15000.0)
+    ref = ctrl.reference_deviation(y_ref)
+    plan, values = np.zeros(30), []
+    for _ in range(8):
+        step = ctrl.solve(state, 150.0, y_ref, plan=plan)
+        assert step.ok and step.slack_max < 1e-12
+        values.append(ctrl.qp.objective(step.du_plan, state, ref))
+        plan = step.du_plan
+    assert np.all(np.diff(values) <= 1e-9 * abs(values[0]))
+    assert values[-1] < values[0]  # the iterations do move
+    several = dmc.DoeMpc(model, param="V", q_I=2e3, r=0.1, horizon=30, convexify="tangent", iterations=8)
+    np.testing.assert_allclose(several.solve(state, 150.0, y_ref).du_plan, plan, atol=1e-9)
+
+
+def test_tangent_design_gets_more_volume_information_at_less_tracking_error_than_the_fold(model):
+    """The principal point of the tangent method: on the paper's V design it is not tied to r > r_min, and beats the
+    paper's fold (q_I 2.5e4, r auto) in information and tracking at once, within the limits."""
+    from faults import assert_within_limits
+
+    bench = dmc.fisher_information(model, dmc.polarization_curve(model), "V")
+    fold = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=2.5e4, backend="daqp"))
+    tangent = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=500.0, r=0.3, backend="daqp",
+                                                    convexify="tangent"))
+    assert tangent.solver_failures == 0
+    assert_within_limits(tangent, 50.0)
+    assert tangent.fisher > fold.fisher > 2.3 * bench
+    assert tangent.tracking_rmse_kpa < 0.5 * fold.tracking_rmse_kpa
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"convexify": "tangent", "r": "spectral"}, "plain move penalty"),
+    ({"convexify": "tangent", "r": -1.0}, "plain move penalty"),
+    ({"convexify": "fold", "iterations": 3}, "needs convexify='tangent'"),
+    ({"convexify": "tangent", "iterations": 0}, "from 1 to 50"),
+    ({"convexify": "concave"}, "use 'fold'"),
+    ({"slack_penalty": -1e4}, "slack_penalty = -10000.0 must be a positive finite number"),
+    ({"r": float("inf")}, "must be a finite number above r_min"),
+    ({"q_I": 1e308}, r"numerically meaningless.*ratio of inf"),
+    ({"q_I": 1.0, "sigma": 1e-300}, "overflows double precision: lower q_I"),
+    ({"q_I": 1e15}, r"numerically meaningless.*ratio of 9.88e\+15 > 1e\+14.*lower q_I \(now 1e\+15\)"),
+    ({"r": 1e30}, r"numerically meaningless.*lower q_I \(now 0\) or r \(now 1e\+30\)"),
+])
+def test_controller_arguments_are_refused_with_what_to_change(model, kwargs, match):
+    with pytest.raises(dmc.ControllerError, match=match):
+        dmc.DoeMpc(model, param="V", **kwargs)
