@@ -276,6 +276,12 @@ class DoeMpc:
     iterations
         Tangent method only: re-linearisations per step (default 1). Each re-solves the QP with the tangent taken
         at the previous solution; the true step objective (:meth:`QpData.objective`) never increases over them.
+    reversal_starts
+        Tangent method only (default 0): also linearise at ``2 k`` plans that run at the rate limit and reverse
+        once, at ``k`` times spread over the horizon (up then down and down then up), and keep the admissible
+        solution with the lowest true step objective, slack cost included (a multi-start convex-concave
+        procedure). The tangent at the shifted previous plan keeps the previous plan's reversal times; these let a
+        step move a reversal, at ``2 k + 1`` QP solves per step.
     """
 
     def __init__(
@@ -299,6 +305,7 @@ class DoeMpc:
         time_limit_s: float | None = None,
         convexify: Convexify = "fold",
         iterations: int = 1,
+        reversal_starts: int = 0,
     ) -> None:
         if not (np.isfinite(q_R) and q_R >= 0 and np.isfinite(q_I) and q_I >= 0):
             raise ControllerError(f"weights q_R = {q_R}, q_I = {q_I} must be finite and >= 0")
@@ -321,6 +328,13 @@ class DoeMpc:
                                   "of the information term per step)")
         if convexify == "fold" and iterations != 1:
             raise ControllerError("iterations > 1 needs convexify='tangent': the folded QP is solved exactly once")
+        if (not isinstance(reversal_starts, int | np.integer) or isinstance(reversal_starts, bool)
+                or not 0 <= reversal_starts <= horizon):
+            raise ControllerError(f"reversal_starts = {reversal_starts!r} must be an integer from 0 to the horizon "
+                                  f"({horizon})")
+        if convexify == "fold" and reversal_starts:
+            raise ControllerError("reversal_starts needs convexify='tangent': the folded QP does not depend on where "
+                                  "it is linearised")
         if isinstance(slack_penalty, bool) or not (np.isfinite(slack_penalty) and slack_penalty > 0):
             raise ControllerError(f"slack_penalty = {slack_penalty!r} must be a positive finite number (the exact L1 "
                                   "price per kPa of output-limit violation; default 1e4)")
@@ -377,7 +391,22 @@ class DoeMpc:
                                                        self.r_min), stacklevel=2)
         self.qp = self._qp_data(float(slack_penalty))
         self._build_problem()
+        self._reversal_plans = self._bang_bang_plans(int(reversal_starts))
         self._fast = FastQp(self.problem, time_limit_s=time_limit_s) if backend == "daqp" else None
+        # one warm-started DAQP model per reversal start: each start's active set stays close to its last one
+        self._fast_starts = [FastQp(self.problem, time_limit_s=time_limit_s) for _ in self._reversal_plans
+                             ] if self._fast is not None else []
+
+    def _bang_bang_plans(self, count: int) -> list[np.ndarray]:
+        """``2 count`` plans at the rate limit that reverse once, at ``count`` times spread over the horizon (up then
+        down, and down then up; every input alike): the tangent method's extra linearisation points."""
+        _, _, du_dt_max = self.limits.inputs(self.n_inputs)
+        steps = np.arange(self.horizon)[:, None]
+        plans = []
+        for switch in np.linspace(0, self.horizon, count, endpoint=False).round().astype(int):
+            up_then_down = np.where(steps < switch, 1.0, -1.0) * du_dt_max * self.dt
+            plans += [up_then_down.ravel(), -up_then_down.ravel()]
+        return plans
 
     # --- predictions and the folded Hessian -------------------------------------------------------------------
     @property
@@ -505,7 +534,8 @@ class DoeMpc:
         """
         slack = SLACK_CURVATURE * rho
         lam = self.hessian_eigenvalues
-        condition = max(lam[-1], slack) / min(lam[0], slack)
+        with np.errstate(over="ignore"):
+            condition = max(lam[-1], slack) / min(lam[0], slack)
         if condition > QP_COND_MAX:
             raise IllConditionedQpError(condition, QP_COND_MAX, self.q_I, self.r, rho, float(lam[-1]))
 
@@ -620,25 +650,27 @@ class DoeMpc:
         self._step_values[self.u_prev.id] = u_prev
         self._step_values[self.y_free.id] = self.qp.F_R @ state
         start = time.perf_counter()
-        linearised_at = plan
-        for _ in range(self.iterations):  # the tangent method's re-linearisations (one solve for the fold)
-            self._step_values[self.g.id] = self.qp.linear_term(state, ref, linearised_at)
-            try:
-                status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
-            except SOLVER_EXCEPTIONS as exc:
-                status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
+        best: tuple[float, str, np.ndarray, np.ndarray | None] | None = None
+        failure = ""
+        slots = [self._fast, *self._fast_starts] if self._fast is not None else [None] * (1 + len(self._reversal_plans))
+        for start_plan, fast in zip([plan, *self._reversal_plans], slots, strict=True):
+            status, du, slack = self._iterate(state, ref, start_plan, fast)
+            if status in SOLVED and du is not None:
+                # the solver's word is not trusted: the plan itself is checked against the hard limits
+                violation = limit_violation(du, u_prev, self.limits, self.dt)
+                if violation is not None:
+                    status = f"{violation} (solver status {status})"
             if status not in SOLVED or du is None:
-                break
-            linearised_at = du
+                failure = failure or status
+                continue
+            value = self.qp.objective(du, state, ref) + self._slack_cost(slack) if self._reversal_plans else 0.0
+            if best is None or value < best[0]:
+                best = (value, status, du, slack)
         elapsed = time.perf_counter() - start
-        ok = status in SOLVED and du is not None
-        if ok:  # the solver's word is not trusted: the plan itself is checked against the hard limits
-            violation = limit_violation(du, u_prev, self.limits, self.dt)
-            if violation is not None:
-                status, ok = f"{violation} (solver status {status})", False
-        if not ok:
-            return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False, status,
+        if best is None:
+            return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False, failure,
                            float("nan"), elapsed, self.r, self.r_min)
+        _, status, du, slack = best
         return MpcStep(
             du_plan=np.array(du),
             u_cmd=u_prev + du[: self.n_inputs],
@@ -649,6 +681,27 @@ class DoeMpc:
             r=self.r,
             r_min=self.r_min,
         )
+
+    def _iterate(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, fast: FastQp | None
+                 ) -> tuple[str, np.ndarray | None, np.ndarray | None]:
+        """Solve the step's QP (on ``fast``, or cvxpy where None); under the tangent method re-linearise
+        ``iterations`` times from ``plan``."""
+        status, du, slack = "", plan, None
+        for _ in range(self.iterations):
+            self._step_values[self.g.id] = self.qp.linear_term(state, ref, du)
+            try:
+                status, du, slack = self._solve_cvxpy() if fast is None else self._solve_fast(fast)
+            except SOLVER_EXCEPTIONS as exc:
+                status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
+            if status not in SOLVED or du is None:
+                break
+        return status, du, slack
+
+    def _slack_cost(self, slack: np.ndarray | None) -> float:
+        """The soft output limits' cost of a solution's slack (the module docstring's exact L1 penalty)."""
+        if slack is None:
+            return 0.0
+        return float(self.qp.rho * (np.sum(slack) + SLACK_CURVATURE * slack @ slack))
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
         for param_id, value in self._step_values.items():

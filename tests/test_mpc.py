@@ -227,7 +227,30 @@ def test_tangent_design_gets_more_volume_information_at_less_tracking_error_than
     assert tangent.tracking_rmse_kpa < 0.5 * fold.tracking_rmse_kpa
 
 
+@pytest.mark.parametrize("backend", ["cvxpy", "daqp"])
+def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend):
+    """Multi-start tangent: the step keeps, among the tangent solutions from the shifted plan and from the
+    rate-limit plans that reverse once, the one of lowest true objective: never worse than the single start, and
+    equal to the best of the starts solved one by one."""
+    kwargs = {"param": "V", "q_I": 200.0, "r": 0.3, "horizon": 30, "convexify": "tangent", "backend": backend}
+    multi = dmc.DoeMpc(model, reversal_starts=3, **kwargs)
+    single = dmc.DoeMpc(model, **kwargs)
+    states, _ = augmented_trajectory(single.disc, single.augmented, np.append(np.linspace(50, 150, 101), 150.0))
+    state, y_ref = states[-1], np.full(30, single.disc.y0[0] + 12000.0)
+    ref = single.reference_deviation(y_ref)
+    shifted = np.linspace(1.0, -1.0, 30)
+    chosen = multi.solve(state, 150.0, y_ref, plan=shifted)
+    k = np.arange(30)
+    starts = [shifted] + [sign * np.where(k < switch, 1.0, -1.0) for switch in (0, 10, 20) for sign in (1.0, -1.0)]
+    values = [single.qp.objective(single.solve(state, 150.0, y_ref, plan=p).du_plan, state, ref) for p in starts]
+    assert chosen.ok
+    assert single.qp.objective(chosen.du_plan, state, ref) == pytest.approx(min(values), rel=1e-7)
+    assert min(values) < values[0]  # a reversal start wins here: the option does something
+
+
 @pytest.mark.parametrize("kwargs,match", [
+    ({"reversal_starts": 2}, "reversal_starts needs convexify='tangent'"),
+    ({"convexify": "tangent", "reversal_starts": 51}, "from 0 to the horizon"),
     ({"convexify": "tangent", "r": "spectral"}, "plain move penalty"),
     ({"convexify": "tangent", "r": -1.0}, "plain move penalty"),
     ({"convexify": "fold", "iterations": 3}, "needs convexify='tangent'"),
