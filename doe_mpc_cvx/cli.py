@@ -2,7 +2,12 @@
 
 ``run CONFIG...`` validates every file, then runs each study (cached points are reused); ``validate CONFIG...``
 checks files and every point's controller without running; ``show STUDY_OR_PATH`` prints a study's summary table.
-A user's mistake prints one line ``error: ...`` and exits with status 2, never a traceback.
+
+Exit status: 0 when everything ran; 1 when some points failed or were refused (everything computed is written,
+and each distinct reason is printed once, ``error: <study>: <n> point(s): <reason>``); 2 for a user's mistake
+(a config file, ``--out``, a study folder), printed as one line ``error: ...`` before anything runs, never a
+traceback; 130 when interrupted. Warnings (a discarded cache entry, an ill-conditioned Hessian) are one line each,
+``warning: ...``.
 """
 
 from __future__ import annotations
@@ -10,9 +15,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
+from typing import TextIO
 
 import pandas as pd
 
@@ -49,15 +56,39 @@ def _run(args: argparse.Namespace) -> int:
     from .workers import worker_pool
 
     loaded = [load(path) for path in args.configs]  # validate every file before running any
+    check_output_folders(args.out, [(path, study.study) for path, (_, study) in zip(args.configs, loaded,
+                                                                                    strict=True)])
     options = RunOptions(out_root=args.out, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                          force=args.force, progress=not args.quiet)
+    reasons: list[str] = []
     with ExitStack() as stack:
         if args.executor == "local" and args.jobs > 1:  # one pool for every study: its workers start once
             options = replace(options, pool=stack.enter_context(worker_pool(args.jobs)))
         for kind, study in loaded:
             report = kind.run(study, options)
             print(report.describe(study.study))
-    return 0
+            reasons += [f"{study.study}: {count} point{'s' * (count > 1)}: {error}"
+                        for error, count in report.reasons()]
+    for line in reasons:
+        print(f"error: {line}", file=sys.stderr)
+    return 1 if reasons else 0
+
+
+def check_output_folders(out_root: Path, studies: list[tuple[Path, str]]) -> None:
+    """Before anything runs: ``--out`` usable, no study name twice, every study folder usable
+    (:func:`~doe_mpc_cvx.files.prepare_study_folder`); one-line errors."""
+    from .files import prepare_out_root, prepare_study_folder
+
+    prepare_out_root(out_root)
+    seen: dict[str, Path] = {}
+    for path, name in studies:
+        if name in seen:
+            twice = "is given twice" if seen[name] == path else f"and {seen[name]} both have study: {name!r}"
+            raise ConfigError(f"{path} {twice}: their results would overwrite each other in {out_root / name}/; "
+                              "give each study file its own study name")
+        seen[name] = path
+    for _, name in studies:
+        prepare_study_folder(out_root, name)
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -105,13 +136,26 @@ def _show(args: argparse.Namespace) -> int:
 COMMANDS = {"run": _run, "validate": _validate, "show": _show}
 
 
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      file: TextIO | None = None, line: str | None = None) -> None:
+    """Show a warning as one line ``warning: ...`` (no source location: a user has nothing to do with it)."""
+    print(f"warning: {str(message).splitlines()[0] if str(message) else category.__name__}",
+          file=file or sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; a user's mistake prints one line ``error: ...`` and returns 2, never a traceback."""
     args = _parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            return COMMANDS[args.command](args)
     except DoeMpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the file system refused a read or write (full disk, permissions, a folder in the way)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or type(exc).__name__}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted: finished points are cached; run the same command again to continue", file=sys.stderr)

@@ -47,6 +47,23 @@ class ExecutorError(DoeMpcError):
     """The executor of a study cannot run as asked (missing optional extra, unreachable Dask scheduler)."""
 
 
+class OutputPathError(DoeMpcError):
+    """A study's results cannot be written where asked: ``--out`` is a file or cannot be created, the study name
+    is not a plain folder name, or a folder inside the study folder is a symbolic link."""
+
+
+class CacheEntryError(DoeMpcError, ValueError):
+    """A cache file is malformed, truncated, too large, not a regular file or inconsistent with its configuration.
+
+    Raised while a cache entry is read; the caller discards the entry (with a :class:`CacheEntryWarning`) and
+    computes it again, so a user never sees this exception.
+    """
+
+
+class CacheEntryWarning(UserWarning):
+    """A cache entry was discarded (see :class:`CacheEntryError`) and is being computed again."""
+
+
 class IllConditionedHessianWarning(UserWarning):
     """The QP Hessian's condition number exceeds :data:`~doe_mpc_cvx.mpc.HESSIAN_COND_WARN`: moves may be inaccurate."""
 

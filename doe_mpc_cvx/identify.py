@@ -37,10 +37,11 @@ import scipy.optimize
 
 from .config import CACHE_VERSION
 from .errors import SignalError
+from .files import save_npy
 from .models import LinearGreyBoxModel
-from .outputs import atomic_write
 from .responses import impulse_responses
 from .sensitivity import DEFAULT_DT, discretise, fisher_information
+from .untrusted import load_array
 from .workers import worker_pool
 
 if TYPE_CHECKING:
@@ -245,17 +246,30 @@ def _chunk_key(chunk: _Chunk) -> str:
     return h.hexdigest()[:16]
 
 
+def _chunk_path(chunk: _Chunk, cache_dir: Path) -> Path:
+    return cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
+
+
+def _chunk_problem(estimates: np.ndarray) -> str | None:
+    """What is wrong with cached estimates (None if nothing): each row is a failed fit (all NaN) or positive."""
+    failed = np.isnan(estimates).all(axis=1)
+    fitted = estimates[~failed]
+    if not (np.isfinite(fitted).all() and (fitted > 0).all()):
+        return "holds estimates that are neither positive nor a failed fit (a row of NaN)"
+    return None
+
+
 def _cached_chunk(chunk: _Chunk, cache_dir: Path | None) -> np.ndarray | None:
+    """A chunk's cached estimates, or None (none cached, or the file was malformed and is discarded with one
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning`: :func:`~doe_mpc_cvx.untrusted.load_array`)."""
     if cache_dir is None:
         return None
-    path = cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
-    return np.load(path) if path.exists() else None
+    return load_array(_chunk_path(chunk, cache_dir), (chunk.stop - chunk.start, len(chunk.params)), _chunk_problem)
 
 
 def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> None:
     if cache_dir is not None:
-        path = cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
-        atomic_write(path, lambda tmp: np.save(tmp, values))
+        save_npy(_chunk_path(chunk, cache_dir), values, root=cache_dir)
 
 
 def monte_carlo(

@@ -23,10 +23,11 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, V
 
 from .config import one_line_error, read_yaml
 from .errors import ConfigError, DoeMpcError
+from .files import atomic_write, prepare_study_folder
 from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
-from .outputs import FigureJob, atomic_write, render_figures
+from .outputs import FigureJob, render_figures
 from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport
 from .sensitivity import information_matrix, output_sensitivities
@@ -251,6 +252,7 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
     """Run every design of a ``kind: multi`` study (on ``options.jobs`` local processes) and write its outputs
     under ``options.out_root / study``."""
+    folder = prepare_study_folder(options.out_root, config.study)
     setting = _setting(config.model_dump_json())  # the same one the designs use when they run in this process
     y_bench, n = setting.y_bench, setting.u_bench.shape[0]
     rows: list[dict[str, object]] = [{
@@ -271,13 +273,13 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     rows += [row for row, _, _ in outcomes]
     trajectories = {run.name: (u, y) for run, (_, u, y) in zip(config.runs, outcomes, strict=True) if u is not None}
     table = pd.DataFrame(rows)
-    folder = Path(options.out_root) / config.study
-    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False))
+    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False), root=folder)
     markdown = _markdown(config, table, setting.model.info)  # type: ignore[attr-defined]
-    atomic_write(folder / "summary.md", lambda path: path.write_text(markdown))
-    render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool)
-    failed = int((table["error"] != "").sum())
-    return StudyReport(folder=folder, computed=len(config.runs) - failed, cached=0, failed=failed)
+    atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
+    render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool, root=folder)
+    errors = tuple(str(e) for e in table["error"] if e)
+    return StudyReport(folder=folder, computed=len(config.runs) - len(errors), cached=0, failed=len(errors),
+                       errors=errors)
 
 
 def _fmt(values: np.ndarray) -> str:

@@ -6,11 +6,9 @@ the table and the figures can be regenerated from the cache without solving agai
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from .config import StudyConfig, value_label
+from .files import atomic_write
 from .runner import SUMMARY_COLUMNS, RunOutcome
 
 if TYPE_CHECKING:
@@ -27,25 +26,13 @@ if TYPE_CHECKING:
 HEATMAP_KEYS = ("controller.q_I", "controller.r")
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through ``write(tmp)`` to a temporary file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def save_figure(path: Path, fig: Figure) -> None:
-    """Save a figure as PNG atomically and release it."""
+def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
+    """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)
+    and release it."""
     import matplotlib.pyplot as plt
 
     try:
-        atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+        atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"), root=root)
     finally:
         plt.close(fig)
 
@@ -58,15 +45,17 @@ class FigureJob:
     path: Path
     draw: Callable[..., Figure]
     args: tuple[Any, ...]
+    root: Path | None = None  # the study folder the figure must stay inside
 
     def run(self) -> Path:
-        save_figure(self.path, self.draw(*self.args))
+        save_figure(self.path, self.draw(*self.args), self.root)
         return self.path
 
 
-def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None) -> None:
+def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None) -> None:
     """Draw and save figures, on ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout,
-    text and PNG encoding, a third of a sweep's wall time on one core)."""
+    text and PNG encoding, a third of a sweep's wall time on one core), inside the study folder ``root``."""
+    jobs = [job if root is None else replace(job, root=root) for job in jobs]
     if pool is None or len(jobs) < 2:
         for job in jobs:
             job.run()
@@ -138,14 +127,15 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
     on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
-    atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"))
-    atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)))
+    atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
+    atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
     finished = [o for o in outcomes if o.result is not None]
     if study.outputs.timeseries:
         for o in finished:
             frame = o.result.to_frame()
-            atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False))
-    render_figures(_figure_jobs(study, table, finished, folder), pool)
+            atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False),
+                         root=folder)
+    render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder)
     return folder
 
 

@@ -113,7 +113,8 @@ class RunOutcome:
 
     @property
     def run_id(self) -> str:
-        return str(self.row["run_id"])
+        """The point's name, from its configuration's digest (never from a cache file's content)."""
+        return self.config.run_id()
 
 
 def _base_row(config: RunConfig) -> dict[str, object]:
@@ -189,16 +190,28 @@ class RunOptions:
 
 @dataclass(frozen=True)
 class StudyReport:
-    """What a study run did: where its outputs are and how many points were computed, cached or failed."""
+    """What a study run did: where its outputs are and how many points were computed, cached or failed.
+
+    ``errors`` holds the error of every point that failed or was refused (one entry per point, in study order);
+    the command line lists each distinct one once with its count and exits non-zero if there is any.
+    """
 
     folder: Path
     computed: int
     cached: int
     failed: int
+    errors: tuple[str, ...] = ()
 
     def describe(self, name: str) -> str:
         return (f"{name}: {self.computed} points computed, {self.cached} from cache, {self.failed} with errors; "
                 f"results in {self.folder}/")
+
+    def reasons(self) -> list[tuple[str, int]]:
+        """Each distinct error with the number of points that have it, in order of first appearance."""
+        counts: dict[str, int] = {}
+        for error in self.errors:
+            counts[error] = counts.get(error, 0) + 1
+        return list(counts.items())
 
 
 def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyReport:
@@ -207,10 +220,11 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
 
     from .cache import PointCache
     from .executors import compute
+    from .files import prepare_study_folder
     from .outputs import write_study
 
-    folder = options.out_root / study.study
-    cache = PointCache(folder / "cache")
+    folder = prepare_study_folder(options.out_root, study.study)
+    cache = PointCache(folder / "cache", root=folder)
     done: dict[str, RunOutcome] = {}
     if not options.force:
         for config in study.runs:
@@ -227,5 +241,5 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
             bar.update()
     outcomes = [done[c.run_id()] for c in study.runs]
     write_study(study, outcomes, folder, options.pool)
-    failed = sum(bool(o.row["error"]) for o in outcomes)
-    return StudyReport(folder, len(todo), n_cached, failed)
+    errors = tuple(str(o.row["error"]) for o in outcomes if o.row["error"])
+    return StudyReport(folder, len(todo), n_cached, len(errors), errors)

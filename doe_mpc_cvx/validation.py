@@ -45,14 +45,16 @@ from .ceiling import InformationCeiling, information_ceiling
 from .config import CACHE_VERSION, BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
 from .errors import ConfigError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
+from .files import atomic_write, prepare_study_folder, save_npy
 from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
-from .outputs import FigureJob, atomic_write
+from .outputs import FigureJob
 from .runner import RunOptions, StudyReport
 from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
+from .untrusted import load_array
 from .workers import reuse_or_start
 
 if TYPE_CHECKING:
@@ -378,12 +380,19 @@ class _Study:
         """:meth:`closed_loop` of each, from the cache or computed (on ``executor``: adaptive ones first, they are
         the longest) and cached."""
         paths = [self._loop_path(loop) for loop in loops]
-        todo = [i for i, path in enumerate(paths) if not path.exists()]
+        found = [load_array(path, self._loop_shape(loop), _loop_problem) for path, loop in zip(paths, loops,
+                                                                                              strict=True)]
+        todo = [i for i, u in enumerate(found) if u is None]
         todo.sort(key=lambda i: loops[i].mode != "adaptive")
         computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
         for i, u in zip(todo, computed, strict=True):
-            atomic_write(paths[i], lambda tmp, u=u: np.save(tmp, u))
-        return [np.load(path) for path in paths]
+            save_npy(paths[i], u, root=self.folder)
+            found[i] = u
+        return [u for u in found if u is not None]
+
+    def _loop_shape(self, loop: _ClosedLoop) -> tuple[int, ...]:
+        """Shape of a cached closed loop: the applied current, with the estimate columns for ``adaptive``."""
+        return (self.n, 4) if loop.mode == "adaptive" else (self.n,)
 
     def experiments(self, executor: Executor | None = None) -> list[Experiment]:
         """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
@@ -484,6 +493,15 @@ def _history_column(history: tuple[tuple[int, float, float], ...], n: int) -> np
     return out
 
 
+def _loop_problem(u: np.ndarray) -> str | None:
+    """What is wrong with a cached closed loop (None if nothing): finite, update flags 0 or 1 (adaptive)."""
+    if not np.isfinite(u).all():
+        return "holds non-finite values"
+    if u.ndim == 2 and not np.isin(u[:, 1], (0.0, 1.0)).all():
+        return "has update flags other than 0 and 1"
+    return None
+
+
 def _history_from_column(cols: np.ndarray) -> tuple[tuple[int, float, float], ...]:
     return tuple((int(k), float(cols[k, 1]), float(cols[k, 2])) for k in np.flatnonzero(cols[:, 0] > 0))
 
@@ -520,7 +538,7 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
     ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes.
     """
-    folder = Path(options.out_root) / cfg.study
+    folder = prepare_study_folder(options.out_root, cfg.study)
     study = _Study(cfg, folder)
     workers = cfg.monte_carlo.workers
     shared = options.pool if workers is None else None  # an explicit worker count gets its own pool
@@ -529,13 +547,13 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         experiments = study.experiments(pool)
         # queued before the scoring, which it does not need
         figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
-                                    ([e for e in experiments if e.case == "nominal"], study.limits)).run)]
+                                    ([e for e in experiments if e.case == "nominal"], study.limits), folder).run)]
         ceilings, results = study.score(experiments, pool)
         nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
         names = [e.name for e, _ in nominal]
         shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
                  {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        figures += [submit(FigureJob(folder / name, plot, args).run) for name, plot, args in (
+        figures += [submit(FigureJob(folder / name, plot, args, folder).run) for name, plot, args in (
             ("identification.png", plot_identification, (names, [r for _, r in nominal])),
             ("estimates.png", plot_estimates, (shown,)),
             ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
@@ -544,11 +562,12 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
                  for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
         rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
         table = pd.DataFrame(rows)
-        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False))
-        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)))
+        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False), root=folder)
+        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)),
+                     root=folder)
         frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
                              | {f"{e.name} [{e.case}]": e.u for e in experiments})
-        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False))
+        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
         for figure in figures:
             figure.result()
     return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)

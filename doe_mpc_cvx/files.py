@@ -1,0 +1,216 @@
+"""Writing a study's files: atomically, inside its folder, with the user's umask, and no leftovers.
+
+Every file of a study is written by :func:`atomic_write`: to a hidden temporary file beside its target, then
+renamed into place, so a reader (or a rerun after a kill) sees either the old file or the new one, never half of
+one. The rules a bench operator can rely on:
+
+* **Inside the study folder.** Given ``root`` (the study folder ``<--out>/<study>/``), a write refuses a target
+  outside it and never goes through a symbolic link: a *folder* inside the study folder that is a link (say
+  ``timeseries -> /elsewhere``) is refused with an :class:`~doe_mpc_cvx.errors.OutputPathError` naming it, before
+  anything runs (:func:`prepare_study_folder`) and again at write time; a *file* that is a link is replaced by the
+  written file (a rename replaces the link itself, never its target). ``--out`` itself may be a link: it is the
+  user's own choice of where results go.
+* **Plain study names.** :func:`study_folder` refuses a study name that is empty, ``.``, ``..`` or holds a path
+  separator, whatever the schema allowed, so no name can place results outside ``--out``.
+* **Permissions.** Files are created with mode ``0o666`` filtered by the process umask, as any program's files
+  (``-rw-r--r--`` under umask 022), not the ``0o600`` of :func:`tempfile.mkstemp`.
+* **No leftovers.** Temporary files are named ``.<name>.<host>-<pid>-<random>.tmp``: hidden and ending in ``.tmp``,
+  so no glob of finished files (``*.json``, ``*.csv``) matches them. A process killed mid-write (SIGKILL, power
+  loss) leaves one behind; :func:`prepare_study_folder`, at the start of every study run, removes those of this
+  host whose process no longer runs (a concurrent run's files are left alone), and the ``.<name>.<8 chars><suffix>``
+  files of the :func:`tempfile.mkstemp` writer of earlier versions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import secrets
+import socket
+import stat
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from .errors import OutputPathError
+
+TEMP_SUFFIX = ".tmp"
+#: Host tag of temporary file names: a leftover is removed only by a run on the host that wrote it.
+HOST_TAG = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+_TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}\.tmp$")
+_MKSTEMP_NAME = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[A-Za-z0-9]+)?$")
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+
+
+def check_study_name(name: str) -> str:
+    """``name`` if it is a plain folder name (not empty, ``.`` or ``..``, no path separator or NUL), else raise
+    :class:`~doe_mpc_cvx.errors.OutputPathError`."""
+    separators = {"/", "\\", "\0", os.sep, os.altsep or "/"}
+    if name in {"", ".", ".."} or any(sep in name for sep in separators) or Path(name).name != name:
+        raise OutputPathError(f"study = {name!r}: not a plain folder name, so its results could land outside the "
+                              "results folder; use letters, digits, _ . - (not '.' or '..')")
+    return name
+
+
+def study_folder(out_root: Path | str, name: str) -> Path:
+    """``<out_root>/<name>``, the folder of a study's results (the name checked by :func:`check_study_name`)."""
+    return Path(out_root) / check_study_name(name)
+
+
+def prepare_out_root(out_root: Path | str) -> Path:
+    """Create the results root (``--out``) if needed; one-line :class:`~doe_mpc_cvx.errors.OutputPathError` if it
+    is a file or cannot be created."""
+    out_root = Path(out_root)
+    if out_root.exists() and not out_root.is_dir():
+        raise OutputPathError(f"--out {out_root}: is a file, not a folder; give the folder the results go to")
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"--out {out_root}: the folder cannot be created ({exc.strerror or exc}); give a "
+                              "folder you can write to") from None
+    return out_root
+
+
+def _refuse_link(path: Path, root: Path) -> None:
+    raise OutputPathError(f"{path} is a symbolic link (to {os.readlink(path)}); study results are only written "
+                          f"inside {root}, never through a link: remove the link (to keep results on another "
+                          "disk, give that disk's folder as --out)")
+
+
+def _real_folder(path: Path, root: Path) -> None:
+    """Create ``path`` if missing; refuse it if it is a symbolic link or not a folder."""
+    try:
+        os.mkdir(path)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise OutputPathError(f"{path}: the folder cannot be created ({exc.strerror or exc})") from None
+    mode = os.lstat(path).st_mode
+    if stat.S_ISLNK(mode):
+        _refuse_link(path, root)
+    if not stat.S_ISDIR(mode):
+        raise OutputPathError(f"{path} is not a folder; remove it so that the study can write its results")
+
+
+def ensure_folder(folder: Path, root: Path) -> Path:
+    """Create ``folder`` inside ``root`` one level at a time, never through a symbolic link (module docstring)."""
+    parts = folder.relative_to(root).parts if folder != root else ()
+    if ".." in parts:
+        raise OutputPathError(f"{folder} is outside the study folder {root}")
+    if not root.is_dir() or root.is_symlink():
+        prepare_out_root(root.parent)
+        _real_folder(root, root)
+    current = root
+    for part in parts:
+        current = current / part
+        _real_folder(current, root)
+    return folder
+
+
+def _inside(path: Path, root: Path) -> Path:
+    try:
+        path.relative_to(root)
+    except ValueError:
+        raise OutputPathError(f"{path} is outside the study folder {root}") from None
+    return ensure_folder(path.parent, root)
+
+
+def _create_temp(folder: Path, name: str) -> Path:
+    """A new empty temporary file beside ``folder / name``, created with ``0o666 & ~umask``."""
+    while True:
+        tmp = folder / f".{name}.{HOST_TAG}-{os.getpid()}-{secrets.token_hex(4)}{TEMP_SUFFIX}"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+
+
+def atomic_write(path: Path, write: Callable[[Path], None], *, root: Path | None = None) -> None:
+    """Write through ``write(tmp)`` to a temporary file beside ``path``, then rename it into place.
+
+    Parameters
+    ----------
+    path
+        The file to write (a symbolic link there is replaced, its target untouched).
+    write
+        Writes the content to the path it is given, which exists, is empty and ends in ``.tmp`` (numpy's
+        ``np.save(path)`` would append ``.npy``: use :func:`save_npy` / :func:`save_npz`).
+    root
+        The study folder: ``path`` must lie inside it and no folder on the way may be a symbolic link
+        (:class:`~doe_mpc_cvx.errors.OutputPathError`). Without it, missing parent folders are created as usual.
+    """
+    path = Path(path)
+    if root is None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        _inside(path, Path(root))
+    tmp: Path | None = None
+    try:
+        tmp = _create_temp(path.parent, path.name)
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp is not None and os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+def save_npy(path: Path, array: np.ndarray, *, root: Path | None = None) -> None:
+    """:func:`atomic_write` of one array in the ``.npy`` format (no pickled objects)."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.save(f, np.asarray(array), allow_pickle=False)
+
+    atomic_write(path, write, root=root)
+
+
+def save_npz(path: Path, arrays: Mapping[str, np.ndarray], *, root: Path | None = None) -> None:
+    """:func:`atomic_write` of named arrays in the (uncompressed) ``.npz`` format."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(f, **{name: np.asarray(value) for name, value in arrays.items()})
+
+    atomic_write(path, write, root=root)
+
+
+def _process_runs(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def is_leftover(name: str) -> bool:
+    """Whether a file name is a temporary file of an interrupted write that no running process still owns."""
+    match = _TEMP_NAME.match(name)
+    if match is not None:
+        return match["host"] == HOST_TAG and not _process_runs(int(match["pid"]))
+    legacy = _MKSTEMP_NAME.match(name)
+    return legacy is not None and Path(legacy["name"]).suffix == (legacy["suffix"] or "")
+
+
+def prepare_study_folder(out_root: Path | str, name: str) -> Path:
+    """The study folder ``<out_root>/<name>``, created and checked before a study runs (module docstring).
+
+    Refuses (:class:`~doe_mpc_cvx.errors.OutputPathError`, one line) a study name that is not a plain folder name,
+    an ``out_root`` that is a file or cannot be created, and a study folder that is, or contains, a symbolic link
+    to a folder; removes the temporary files that interrupted runs left in it (:func:`is_leftover`).
+    """
+    folder = study_folder(prepare_out_root(out_root), name)
+    if folder.is_symlink():
+        _refuse_link(folder, folder)
+    _real_folder(folder, folder)
+    for dirpath, dirnames, filenames in os.walk(folder):
+        here = Path(dirpath)
+        for sub in dirnames:
+            if (here / sub).is_symlink():
+                _refuse_link(here / sub, folder)
+        for file in filenames:
+            if is_leftover(file) and not (here / file).is_dir():
+                (here / file).unlink(missing_ok=True)
+    return folder
