@@ -23,7 +23,7 @@ from typing import TextIO
 
 import pandas as pd
 
-from .errors import ConfigError, DoeMpcError
+from .errors import CacheEntryWarning, ConfigError, DoeMpcError
 
 SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
                 "max_slack_kpa", "solver_failures", "error")
@@ -77,8 +77,10 @@ def _run(args: argparse.Namespace) -> int:
 def check_output_folders(out_root: Path, studies: list[tuple[Path, str]]) -> None:
     """Before anything runs: ``--out`` usable, no study name twice, every study folder usable
     (:func:`~doe_mpc_cvx.files.prepare_study_folder`); one-line errors."""
-    from .files import prepare_out_root, prepare_study_folder
+    from .files import check_study_name, prepare_out_root, prepare_study_folder
 
+    for _, name in studies:
+        check_study_name(name)
     prepare_out_root(out_root)
     seen: dict[str, Path] = {}
     for path, name in studies:
@@ -149,12 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning
+            warnings.simplefilter("always", CacheEntryWarning)  # every discarded entry is reported
             return COMMANDS[args.command](args)
     except DoeMpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # the file system refused a read or write (full disk, permissions, a folder in the way)
-        where = f"{exc.filename}: " if exc.filename else ""
+        path = exc.filename2 or exc.filename  # os.replace(tmp, target): the target is filename2
+        where = f"{path}: " if path else ""
         print(f"error: {where}{exc.strerror or type(exc).__name__}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

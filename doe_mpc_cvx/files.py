@@ -201,6 +201,7 @@ def prepare_study_folder(out_root: Path | str, name: str) -> Path:
     an ``out_root`` that is a file or cannot be created, and a study folder that is, or contains, a symbolic link
     to a folder; removes the temporary files that interrupted runs left in it (:func:`is_leftover`).
     """
+    check_study_name(name)
     folder = study_folder(prepare_out_root(out_root), name)
     if folder.is_symlink():
         _refuse_link(folder, folder)

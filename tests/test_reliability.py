@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from faults import FAULTS, FaultInjector, assert_within_limits
+from hostile import finished_points
 
 import doe_mpc_cvx as dmc
 import doe_mpc_cvx.simulate as simulate
@@ -129,11 +130,11 @@ def interrupt_after(config, out, jobs, n_cached, sig):
     cache = out / config.stem / "cache"
     proc = _cli(config, out, jobs)
     deadline = time.monotonic() + 600  # generous: the machine may be shared
-    while len(list(cache.glob("*.json"))) < n_cached and proc.poll() is None and time.monotonic() < deadline:
+    while len(finished_points(cache)) < n_cached and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
     os.killpg(proc.pid, sig)
     _, err = proc.communicate(timeout=60)
-    return proc.returncode, err, len(list(cache.glob("*.json")))
+    return proc.returncode, err, len(finished_points(cache))
 
 
 def assert_complete_files(folder):
@@ -151,13 +152,13 @@ def test_an_interrupted_parallel_sweep_exits_cleanly_and_resumes_to_identical_re
     config = tmp_path / "grid.yaml"
     config.write_text(GRID)
     code, err, cached = interrupt_after(config, tmp_path / "cut", 2, 1, sig)
-    if sig == signal.SIGINT:
+    if sig == signal.SIGINT:  # the writes in progress remove their temporary files
         assert code == 130
         assert err == "interrupted: finished points are cached; run the same command again to continue\n"
-    else:
+        assert not [p for p in (tmp_path / "cut").rglob(".*") if p.is_file()]
+    else:  # a write cut by SIGKILL may leave its temporary file: the rerun removes it (assert_complete_files)
         assert code == -signal.SIGKILL
     assert 1 <= cached < 8 and not (tmp_path / "cut" / "grid" / "summary.csv").exists()
-    assert not [p for p in (tmp_path / "cut").rglob(".*") if p.is_file()]
     assert _cli(config, tmp_path / "cut", 2).wait() == 0
     assert main(["run", str(config), "--out", str(tmp_path / "full"), "--jobs", "1", "--quiet"]) == 0
     resumed, full = assert_complete_files(tmp_path / "cut" / "grid"), assert_complete_files(tmp_path / "full" / "grid")

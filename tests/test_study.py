@@ -33,10 +33,12 @@ def test_paper_config_expands_to_both_parameters_and_both_scenarios():
     assert len({c.run_id() for c in study.runs}) == 4
 
 
-def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path):
+def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path, capsys):
     config = tmp_path / "small.yaml"
     config.write_text(SMALL)
-    assert main(["run", str(config), "--out", str(tmp_path / "results"), "--quiet"]) == 0
+    assert main(["run", str(config), "--out", str(tmp_path / "results"), "--quiet"]) == 1  # refused points
+    err = capsys.readouterr().err.splitlines()  # the reason once, with its count, not once per point
+    assert len(err) == 1 and err[0].startswith("error: small: 2 points: input-increment penalty r = 1 ")
     folder = tmp_path / "results" / "small"
     table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
     assert list(table.columns[: len(DESIGN_COLUMNS)]) == DESIGN_COLUMNS
@@ -51,7 +53,7 @@ def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path):
         assert (folder / "figures" / f"{run_id}.png").stat().st_size > 0
     assert (folder / "fig2_none.png").exists() and (folder / "fig3_benchmark.png").exists()
     assert "fisher_gain_pct" in (folder / "summary.md").read_text()
-    assert not list(folder.rglob(".*.csv")) and not list(folder.rglob(".*.png"))  # no temporary files left
+    assert not list(folder.rglob(".*"))  # no temporary files left
 
 
 def test_same_config_gives_the_same_numbers(tmp_path):

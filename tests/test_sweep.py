@@ -9,6 +9,7 @@ import time
 
 import pandas as pd
 import pytest
+from hostile import finished_points
 
 import doe_mpc_cvx.runner as runner
 from doe_mpc_cvx.cli import main
@@ -37,7 +38,7 @@ def grid(tmp_path_factory):
     root = tmp_path_factory.mktemp("grid")
     config = root / "grid.yaml"
     config.write_text(GRID)
-    assert main(["run", str(config), "--out", str(root / "results"), "--jobs", "2", "--quiet"]) == 0
+    assert main(["run", str(config), "--out", str(root / "results"), "--jobs", "2", "--quiet"]) == 1  # 2 refused
     return config, root / "results" / "grid"
 
 
@@ -70,8 +71,10 @@ def test_table_and_figures_are_regenerated_from_the_cache_without_solving(grid, 
 
     monkeypatch.setattr(DoeMpc, "solve", refuse)
     monkeypatch.setattr(runner, "run_closed_loop", refuse)
-    assert main(["run", str(config), "--out", str(tmp_path), "--jobs", "1", "--quiet"]) == 0
-    assert "0 points computed, 9 from cache, 2 with errors" in capsys.readouterr().out
+    assert main(["run", str(config), "--out", str(tmp_path), "--jobs", "1", "--quiet"]) == 1
+    out, err = capsys.readouterr()
+    assert "0 points computed, 9 from cache, 2 with errors" in out
+    assert err.count("\n") == 2 and err.count("error: grid: 1 point: input-increment penalty r = 1 ") == 2
     assert (copy / "summary.csv").read_bytes() == (folder / "summary.csv").read_bytes()
     assert (copy / "summary.md").read_text() == (folder / "summary.md").read_text()
     for name in ("pareto_V_none.png", "heatmap_V_none.png", "best_V_none.png"):
@@ -88,19 +91,19 @@ def test_a_sweep_killed_mid_run_resumes_with_only_the_missing_points(grid, tmp_p
                              "--jobs", "1", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 600  # generous: the machine may be shared
-        while len(list(cache.glob("*.json"))) < 3 and proc.poll() is None and time.monotonic() < deadline:
+        while len(finished_points(cache)) < 3 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait()
     assert proc.returncode == -signal.SIGKILL
-    finished = len(list(cache.glob("*.json")))
+    finished = len(finished_points(cache))
     assert 3 <= finished < 9 and not (tmp_path / "grid" / "summary.csv").exists()
 
     calls = []
     original = runner.run_experiment
     monkeypatch.setattr(runner, "run_experiment", lambda cfg: calls.append(cfg.run_id()) or original(cfg))
-    assert main(["run", str(config), "--out", str(tmp_path), "--jobs", "1", "--quiet"]) == 0
+    assert main(["run", str(config), "--out", str(tmp_path), "--jobs", "1", "--quiet"]) == 1
     assert f"{9 - finished} points computed, {finished} from cache" in capsys.readouterr().out
     assert len(calls) == 9 - finished
     resumed, uninterrupted = read(tmp_path / "grid"), read(folder)
@@ -116,7 +119,7 @@ def test_dask_cluster_gives_the_same_rows_as_local_cores(grid, tmp_path, capsys)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster:
         assert main(["run", str(small), "--out", str(tmp_path), "--quiet", "--executor", "dask",
-                     "--scheduler", cluster.scheduler_address]) == 0
+                     "--scheduler", cluster.scheduler_address]) == 1  # q_I 1e4 with r = 1 is refused
     assert "4 points computed" in capsys.readouterr().out
     table = read(tmp_path / "small").drop(columns=TIMING).set_index("run_id")
     local = read(folder).drop(columns=TIMING).set_index("run_id").loc[table.index]
