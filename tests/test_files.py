@@ -27,7 +27,7 @@ STUDY = """
 study: hostile
 n_steps: 40
 controller: {param: V, horizon: 5, backend: daqp}
-outputs: {figures: [runs]}
+outputs: {figures: []}
 sweep:
   controller.q_I: [0.0, 1.0e+4]
 """
@@ -214,7 +214,7 @@ def test_leftovers_of_interrupted_writes_are_removed_by_the_next_run_but_not_a_r
                  folder / "cache" / ".abc.json.a1b2c3d4.json"]
     kept = [folder / "cache" / f".abc.json.{HOST_TAG}-{os.getpid()}-00000000.tmp",  # a running process's write
             folder / "cache" / f".abc.json.00000000-{dead_pid}-00000000.tmp",  # another host's
-            folder / ".notes", folder / "figures" / ".keep.a1b2c3d4.txt"]  # the user's
+            folder / ".notes", folder / "timeseries" / ".keep.a1b2c3d4.txt"]  # the user's
     for path in leftovers + kept:
         path.write_text("partial")
     assert run(config, tmp_path) == 0
@@ -223,7 +223,7 @@ def test_leftovers_of_interrupted_writes_are_removed_by_the_next_run_but_not_a_r
 
 def test_outputs_follow_the_umask(tmp_path):
     config = tmp_path / "s.yaml"
-    config.write_text(STUDY.replace("q_I: [0.0, 1.0e+4]", "q_I: [0.0]"))
+    config.write_text(STUDY.replace("q_I: [0.0, 1.0e+4]", "q_I: [0.0]").replace("figures: []", "figures: [runs]"))
     previous = os.umask(0o027)
     try:
         assert run(config, tmp_path / "out") == 0
