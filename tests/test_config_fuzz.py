@@ -108,6 +108,6 @@ def test_mutated_paper_study_runs_to_results_or_a_one_line_error(tmp_path, capsy
     err = capsys.readouterr().err
     if code == 2:
         assert err.count("\n") == 1 and err.startswith("error: "), err
-    else:
-        assert code == 0, err
+    else:  # 1: some points were refused, each distinct reason listed once
+        assert code in (0, 1) and all(line.startswith("error: paper: ") for line in err.splitlines()), err
         assert (tmp_path / "out" / "paper" / "summary.csv").is_file()

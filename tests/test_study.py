@@ -60,7 +60,7 @@ def test_same_config_gives_the_same_numbers(tmp_path):
     config = tmp_path / "small.yaml"
     config.write_text(SMALL.replace("n_steps: 150", "n_steps: 60"))
     for out in ("a", "b"):
-        assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet"]) == 0
+        assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet"]) == 1  # 2 points refused
     drop = ["solve_ms_median", "solve_ms_p95"]
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv").drop(columns=drop),
                                   pd.read_csv(tmp_path / "b/small/summary.csv").drop(columns=drop))
