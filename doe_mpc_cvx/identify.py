@@ -305,7 +305,10 @@ def monte_carlo(
     chunk_size, n_workers
         Realisations per task and worker processes (default: the local core count; 1 runs in this process).
     cache_dir
-        Folder for per-chunk results (written atomically); existing chunks are reused.
+        Folder for per-chunk results (written atomically, never through a symbolic link: the folder itself and
+        those inside it must be real folders); existing chunks are reused if they are well-formed (float64 of the
+        chunk's shape, each row positive or a failed fit's NaN), others are discarded with one
+        :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
     executor
         A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
         study); overrides ``n_workers``.

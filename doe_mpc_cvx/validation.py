@@ -536,7 +536,9 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
-    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes.
+    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes; a cached
+    file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again.
     """
     folder = prepare_study_folder(options.out_root, cfg.study)
     study = _Study(cfg, folder)
