@@ -19,6 +19,9 @@ one. The rules a bench operator can rely on:
   loss) leaves one behind; :func:`prepare_study_folder`, at the start of every study run, removes those of this
   host whose process no longer runs (a concurrent run's files are left alone), and the ``.<name>.<8 chars><suffix>``
   files of the :func:`tempfile.mkstemp` writer of earlier versions.
+
+The checks are made by path, just before each write: they keep mistakes, stale links and hostile cache contents
+from sending files elsewhere, not another local user who swaps a folder for a link while the write runs.
 """
 
 from __future__ import annotations
@@ -114,6 +117,8 @@ def _inside(path: Path, root: Path) -> Path:
         path.relative_to(root)
     except ValueError:
         raise OutputPathError(f"{path} is outside the study folder {root}") from None
+    if path.name in {"", ".", ".."}:
+        raise OutputPathError(f"{path} is not a file name inside the study folder {root}")
     return ensure_folder(path.parent, root)
 
 
