@@ -11,21 +11,20 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import io
 import itertools
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 import pandas as pd
-import yaml
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
-    PositiveFloat,
-    PositiveInt,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -33,50 +32,69 @@ from pydantic import (
 )
 
 from . import __version__
-from .errors import ConfigError
+from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
+from .errors import ConfigError, SignalError
 from .mpc import RMinFactor
+from .sensitivity import DEFAULT_DT
+from .signals import MAX_SAMPLES, polarization_length
+from .studyfile import read_capped, read_yaml
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ModelConfig(_Strict):
-    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (DESIGN.md section 2 defaults)."""
+# Physical ranges of the cathode's parameters (the defaults are DESIGN.md's); plant mismatch uses the same.
+NozzleCoefficient = number(1e-12, 1e-2, "kg/(s Pa)")
+CathodeVolume = number(1e-6, 100.0, "m^3")
+Current = number(0.0, 1e4, "A")
 
-    c: PositiveFloat = 4.665e-7
-    V: PositiveFloat = 0.01
-    T: PositiveFloat = 343.15
-    stoichiometry: PositiveFloat = 2.0
-    n_cells: PositiveInt = 96
-    u0: float = Field(50.0, ge=0.0)
-    p_atm: PositiveFloat = 101325.0
+
+class ModelConfig(_Strict):
+    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (DESIGN.md section 2 defaults), each in a physical
+    range: ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to 100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20,
+    ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30 to 200 kPa."""
+
+    c: NozzleCoefficient = 4.665e-7
+    V: CathodeVolume = 0.01
+    T: number(200.0, 500.0, "K") = 343.15
+    stoichiometry: number(1.0, 20.0) = 2.0
+    n_cells: integer(1, 10_000, "cells") = 96
+    u0: Current = 50.0
+    p_atm: number(3e4, 2e5, "Pa") = 101325.0
 
 
 class PlantConfig(_Strict):
     """The true plant's parameters where they differ from the controller's guess (plant-model mismatch)."""
 
-    c: PositiveFloat | None = None
-    V: PositiveFloat | None = None
+    c: number(1e-12, 1e-2, "kg/(s Pa)", optional=True) = None
+    V: number(1e-6, 100.0, "m^3", optional=True) = None
 
 
 class BenchmarkConfig(_Strict):
-    """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (DESIGN.md section 6)."""
+    """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (DESIGN.md section 6).
 
-    high: PositiveFloat = 350.0
-    step: PositiveFloat = 50.0
-    dwell_s: float = Field(8.0, ge=0.0)
-    rate_per_s: PositiveFloat = 10.0
+    With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES`
+    samples (checked with the model, see :func:`check_experiment`)."""
+
+    high: number(0.0, 1e4, "A", low_open=True) = 350.0
+    step: number(1e-3, 1e4, "A") = 50.0
+    dwell_s: number(0.0, 1e5, "s") = 8.0
+    rate_per_s: number(1e-3, 1e6, "A/s") = 10.0
+
+
+Pressure = number(1e3, 1e7, "Pa")
 
 
 class LimitsConfig(_Strict):
-    """Bench limits in absolute units: current (A), current rate (A/s), cathode pressure (Pa)."""
+    """Bench limits in absolute units: current (A, 0 to 10 kA), current rate (A/s, 1e-3 to 1e6), cathode pressure
+    (Pa, 1 kPa to 10 MPa)."""
 
-    u_min: float = Field(0.0, ge=0.0)
-    u_max: PositiveFloat = 350.0
-    du_dt_max: PositiveFloat = 10.0
-    y_min: PositiveFloat = 101325.0
-    y_max: PositiveFloat = 160000.0
+    u_min: Current = 0.0
+    u_max: number(0.0, 1e4, "A", low_open=True) = 350.0
+    du_dt_max: number(1e-3, 1e6, "A/s") = 10.0
+    y_min: Pressure = 101325.0
+    y_max: Pressure = 160000.0
 
     @model_validator(mode="after")
     def _ordered(self) -> LimitsConfig:
@@ -88,10 +106,11 @@ class LimitsConfig(_Strict):
 
 
 class DisturbanceConfig(_Strict):
-    """Input step unknown to the controller: ``amplitude`` A from ``t`` s on."""
+    """Input step unknown to the controller: ``amplitude`` A from ``t`` s on; ``t`` must lie inside the experiment
+    and ``|amplitude|`` within the input range ``u_max - u_min`` (checked with the run, :func:`check_experiment`)."""
 
-    t: float = Field(70.0, ge=0.0)
-    amplitude: float = -50.0
+    t: number(0.0, 1e6, "s") = 70.0
+    amplitude: number(-1e4, 1e4, "A") = -50.0
 
 
 class ReferenceConfig(_Strict):
@@ -104,7 +123,7 @@ class ReferenceConfig(_Strict):
     """
 
     kind: Literal["benchmark", "steps", "csv"] = "benchmark"
-    steps: tuple[tuple[float, PositiveFloat], ...] | None = None
+    steps: tuple[tuple[number(0.0, 1e6, "s"), Pressure], ...] | None = None
     path: Path | None = None
 
     @model_validator(mode="before")
@@ -151,66 +170,131 @@ class ReferenceConfig(_Strict):
 def read_profile(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a CSV pressure profile with columns ``t_s,y_Pa`` (strictly increasing times, positive pressures).
 
-    Raises ``ValueError`` with a message saying what to change (pydantic turns it into a one-line error).
+    The file must be a regular file of at most :data:`MAX_PROFILE_BYTES`. Raises ``ValueError`` with a message
+    naming the file and what to change, never quoting its content (pydantic turns it into a one-line error).
     """
-    if not path.is_file():
-        raise ValueError(f"no such CSV file {path}; give a file with columns t_s,y_Pa (relative to the study file)")
+    expected = f"a CSV file whose first line is the header {','.join(PROFILE_COLUMNS)} (time in s, pressure in Pa)"
+    if not path.exists():
+        raise ValueError(f"no such CSV file {path}; give {expected}, relative to the study file")
     try:
-        frame = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path} is not a readable CSV file ({str(exc).splitlines()[0]})") from None
+        text = read_capped(path, MAX_PROFILE_BYTES, expected).decode("utf-8")
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not UTF-8 text; give {expected}") from None
+    try:
+        frame = pd.read_csv(io.StringIO(text))
+    except (pd.errors.ParserError, pd.errors.EmptyDataError):
+        raise ValueError(f"{path} is not a CSV table of two columns; give {expected}") from None
     if list(frame.columns) != list(PROFILE_COLUMNS):
-        raise ValueError(f"{path} has columns {list(frame.columns)}; it needs exactly {list(PROFILE_COLUMNS)}")
+        raise ValueError(f"{path} does not have exactly the columns {','.join(PROFILE_COLUMNS)}; give {expected}")
     values = frame.apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)
     if len(values) == 0 or not np.all(np.isfinite(values)):
-        raise ValueError(f"{path}: every row needs numeric t_s and y_Pa, and there must be at least one row")
+        raise ValueError(f"{path}: every row needs finite numeric t_s and y_Pa, and there must be at least one row")
     t, y = values[:, 0], values[:, 1]
-    if np.any(np.diff(t) <= 0) or np.any(y <= 0):
-        raise ValueError(f"{path}: t_s must be strictly increasing and y_Pa positive (absolute pressure)")
+    if np.any(np.diff(t) <= 0) or np.any(y <= 0) or np.any(y > 1e7):
+        raise ValueError(f"{path}: t_s must be strictly increasing and y_Pa an absolute pressure in (0, 1e7] Pa")
     return t, y
 
 
 PROFILE_COLUMNS = ("t_s", "y_Pa")
+#: Largest CSV reference profile read (bytes): about a million rows.
+MAX_PROFILE_BYTES = 32_000_000
 
 
 class RFactorConfig(_Strict):
     """``r: {r_min_factor: f}``: the input-increment penalty as ``f`` times ``r_min`` (``f > 1``)."""
 
-    r_min_factor: float = Field(gt=1.0)
+    r_min_factor: number(1.0, 1e6, low_open=True)
 
 
 class ControllerConfig(_Strict):
     """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (DESIGN.md section 5).
 
     ``r`` is ``auto`` (just above ``r_min``), a positive number (refused at run time if not above ``r_min``) or
-    ``{r_min_factor: f}`` (``f`` times ``r_min``, ``f > 1``).
+    ``{r_min_factor: f}`` (``f`` times ``r_min``, ``f > 1``). Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r``
+    1e-12 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
+    (:func:`~doe_mpc_cvx.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
+    ``slack_penalty`` 1e-3 to 1e9.
     """
 
     param: Literal["c", "V"] = "V"
-    q_R: float = Field(1.0, ge=0.0)
-    q_I: float = Field(0.0, ge=0.0)
-    r: Literal["auto"] | PositiveFloat | RFactorConfig = "auto"
-    horizon: int = Field(50, ge=1, le=2000)
-    sigma: PositiveFloat = 1000.0
-    solver: str = "CLARABEL"
-    slack_penalty: PositiveFloat = 1e4
+    q_R: number(0.0, 1e6, "per kPa^2") = 1.0
+    q_I: number(0.0, 1e9, "per kPa^2") = 0.0
+    r: Literal["auto"] | float | RFactorConfig = "auto"
+    horizon: integer(1, 2000, "samples") = 50
+    sigma: number(1.0, 1e6, "Pa") = 1000.0
+    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
+    slack_penalty: number(1e-3, 1e9, "per kPa") = 1e4
     backend: Literal["cvxpy", "daqp"] = "daqp"  # the fast path: same moves as cvxpy to 1e-6, ~100x faster
 
     @field_validator("r", mode="before")
     @classmethod
     def _r_spelling(cls, value: Any) -> Any:
-        def positive_number(x: Any, floor: float) -> bool:
-            return isinstance(x, int | float) and not isinstance(x, bool) and x > floor
+        def plain(x: Any) -> bool:
+            return isinstance(x, int | float) and not isinstance(x, bool)
 
-        factor = isinstance(value, dict) and set(value) == {"r_min_factor"} and positive_number(
-            value["r_min_factor"], 1.0)
-        if value == "auto" or positive_number(value, 0.0) or factor:
+        factor = isinstance(value, dict) and set(value) == {"r_min_factor"} and plain(value["r_min_factor"]) and (
+            1.0 < value["r_min_factor"] <= 1e6)
+        if (isinstance(value, str) and value == "auto") or factor:
             return value
-        raise ValueError("r must be auto, a positive number, or {r_min_factor: f} with f > 1")
+        if plain(value) and 1e-12 <= value <= 1e12:
+            return float(value)
+        raise ValueError("r must be auto, a finite number in [1e-12, 1e12] (kPa^2 per A^2 of increment), or "
+                         "{r_min_factor: f} with f in (1, 1e6]")
 
     def penalty(self) -> float | Literal["auto"] | RMinFactor:
         """``r`` as :class:`~doe_mpc_cvx.mpc.DoeMpc` takes it."""
         return RMinFactor(self.r.r_min_factor) if isinstance(self.r, RFactorConfig) else self.r
+
+
+def check_experiment(model: ModelConfig, benchmark: BenchmarkConfig, limits: LimitsConfig,
+                     controller: ControllerConfig, n_steps: int | None = None) -> int:
+    """Cross-field checks of an experiment; its length in samples (``n_steps`` or the benchmark's).
+
+    The operating point ``model.u0`` must lie within ``[limits.u_min, limits.u_max]`` and below ``benchmark.high``;
+    the benchmark must have at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES` samples; the controller's horizon
+    must fit the build-memory limit. Raises :class:`~doe_mpc_cvx.bounds.CrossFieldError` naming the key.
+    """
+    u0 = model.u0
+    if not limits.u_min <= u0 <= limits.u_max:
+        raise CrossFieldError("model.u0", u0, f"the operating point must lie within the input limits "
+                              f"[{limits.u_min:g}, {limits.u_max:g}] A; change model.u0 or limits.u_min/u_max")
+    if u0 >= benchmark.high:
+        raise CrossFieldError("model.u0", u0, f"the operating point must lie below the benchmark's top level "
+                           f"benchmark.high = {benchmark.high:g} A; lower model.u0 or raise benchmark.high")
+    try:
+        n_bench = polarization_length(u0, benchmark.high, benchmark.step, benchmark.dwell_s, benchmark.rate_per_s,
+                                      DEFAULT_DT)
+    except SignalError as exc:
+        raise CrossFieldError("benchmark", benchmark.model_dump(), str(exc)) from None
+    if n_bench > MAX_SAMPLES:
+        raise CrossFieldError("benchmark", benchmark.model_dump(), (
+            f"the polarization curve from u0 = {u0:g} A would have {n_bench:.4g} samples of {DEFAULT_DT:g} s, more "
+            f"than {MAX_SAMPLES:,} ({MAX_SAMPLES * DEFAULT_DT / 3600:.1f} h); shorten dwell_s or raise step or "
+            "rate_per_s"))
+    check_controller_size(controller.horizon, 1)
+    return n_steps or int(n_bench)
+
+
+def check_disturbance(disturbance: DisturbanceConfig, limits: LimitsConfig, n_steps: int) -> None:
+    """The disturbance must start inside the experiment and its amplitude be at most the input range."""
+    duration = n_steps * DEFAULT_DT
+    if disturbance.t >= duration:
+        raise CrossFieldError("disturbance.t", disturbance.t, f"must lie inside the experiment, [0, {duration:g}) s "
+                           f"({n_steps} samples of {DEFAULT_DT:g} s); move it earlier or lengthen n_steps")
+    span = limits.u_max - limits.u_min
+    if abs(disturbance.amplitude) > span:
+        raise CrossFieldError("disturbance.amplitude", disturbance.amplitude, f"must be at most the input range "
+                           f"limits.u_max - limits.u_min = {span:g} A in magnitude")
+
+
+def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) -> None:
+    """The first step of a steps reference must come inside the experiment (later ones are never reached)."""
+    duration = n_steps * DEFAULT_DT
+    if steps[0][0] >= duration:
+        raise CrossFieldError("reference.steps", steps[0][0], f"the first step time must lie inside the experiment, "
+                           f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
 
 
 #: Bump when a code change alters the numbers of a run with the same configuration: cached points are keyed by
@@ -228,7 +312,16 @@ class RunConfig(_Strict):
     reference: ReferenceConfig = ReferenceConfig()
     disturbance: DisturbanceConfig | None = None
     controller: ControllerConfig = ControllerConfig()
-    n_steps: PositiveInt | None = None
+    n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RunConfig:
+        n = check_experiment(self.model, self.benchmark, self.limits, self.controller, self.n_steps)
+        if self.disturbance is not None:
+            check_disturbance(self.disturbance, self.limits, n)
+        if self.reference.steps is not None:
+            check_reference_steps(self.reference.steps, n)
+        return self
 
     def digest(self) -> str:
         """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`."""
@@ -273,10 +366,20 @@ class OutputsConfig(_Strict):
     ``best_max_rmse_kpa``: the best run is the largest gain among runs that track within this RMSE (default: any).
     """
 
-    timeseries: bool = True
+    timeseries: bool = Field(True, strict=True)
     figures: tuple[FigureName, ...] = FIGURES
-    best_max_rmse_kpa: PositiveFloat | None = None
+    best_max_rmse_kpa: number(0.0, 1e4, "kPa", low_open=True, optional=True) = None
 
+
+def _plain_name(name: str) -> str:
+    if set(name) == {"."}:
+        raise ValueError("must be a plain folder name, not made of dots only ('.' and '..' are refused)")
+    return name
+
+
+#: A study's name, the folder ``<out>/<study>/`` of its results: letters, digits, ``_ . -``, not ``.`` or ``..``.
+StudyName = Annotated[str, Field(strict=True, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$"),
+                      AfterValidator(_plain_name)]
 
 STUDY_KEYS = {"study", "kind", "description", "runs", "sweep", "outputs", "seed"}
 
@@ -288,14 +391,14 @@ class StudyConfig(_Strict):
     disturbance and solver are deterministic), so it is recorded but changes no number.
     """
 
-    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    study: StudyName
     kind: Literal["doe"] = "doe"
     description: str = ""
     base: RunConfig
     runs: tuple[RunConfig, ...]
     sweep_keys: tuple[str, ...] = ()
     outputs: OutputsConfig = OutputsConfig()
-    seed: int = Field(0, ge=0)
+    seed: integer(0, 2**32 - 1) = 0
     source: Path | None = None
 
 
@@ -351,34 +454,17 @@ def one_line_error(path: Path, where: str, error: ValidationError, root: type[Ba
     value = first.get("input")
     shown = f" = {value!r}" if len(repr(value)) <= 60 else ""  # whole sections are too long to repeat
     message = first["msg"].removeprefix("Value error, ")
-    if first["type"] == "extra_forbidden":
+    problem = (first.get("ctx") or {}).get("error")
+    if isinstance(problem, CrossFieldError):  # a cross-field check: name the key it is about, not the section
+        key = ".".join(p for p in (key, problem.key) if p)
+        shown, message = f" = {problem.value!r}" if len(repr(problem.value)) <= 60 else "", problem.message
+    elif first["type"] == "extra_forbidden":
         parent = _submodel(root, parts[:-1])
         allowed = sorted(parent.model_fields) if parent is not None else []
         if parent is RunConfig and not where:
             allowed = sorted({*allowed, *STUDY_KEYS})
         shown, message = "", "unknown key" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
     return ConfigError(f"{path}: {key or '(top level)'}{shown}: {message}")
-
-
-def read_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a study file into a mapping; raise :class:`ConfigError` (one line) if it is missing or not YAML."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file; give the path of a study YAML file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot be read ({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"{path}: YAML syntax error{where}: {problem}") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the file must be a mapping with at least the key 'study'")
-    return raw
 
 
 def load_study(path: str | Path) -> StudyConfig:
@@ -393,15 +479,26 @@ def _validate_run(tree: dict[str, Any], path: Path, where: str) -> RunConfig:
         raise one_line_error(path, where, exc, RunConfig) from None
 
 
-def _sweep_grid(raw: Any, path: Path) -> dict[str, list[Any]]:
+def _sweep_grid(raw: Any, path: Path, n_runs: int) -> dict[str, list[Any]]:
     if raw is None:
         return {}
     if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: sweep = {raw!r}: map dotted keys to lists of values, e.g. controller.q_I: [0, 1]")
+        raise ConfigError(f"{path}: sweep = {_short(raw)}: map dotted keys to lists of values, e.g. "
+                          "controller.q_I: [0, 1]")
     for key, values in raw.items():
         if not isinstance(values, list) or not values:
-            raise ConfigError(f"{path}: sweep.{key} = {values!r}: give a non-empty list of values")
+            raise ConfigError(f"{path}: sweep.{key} = {_short(values)}: give a non-empty list of values")
+    sizes = [n_runs, *(len(values) for values in raw.values())]
+    points = int(np.prod(sizes, dtype=float))
+    if points > MAX_POINTS:
+        raise ConfigError(f"{path}: sweep: {' x '.join(map(str, sizes))} (runs x sweep values) = {points:,} points; a "
+                          f"study runs at most {MAX_POINTS:,}: coarsen the grid or split it into several study files")
     return raw
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
@@ -426,7 +523,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
         raise ConfigError(
             f"{path}: runs must be a list of mappings that override the base, e.g. - controller: {{q_I: 1}}"
         )
-    sweep = _sweep_grid(raw.get("sweep"), path)
+    sweep = _sweep_grid(raw.get("sweep"), path, len(runs_raw))
     points: list[RunConfig] = []
     for i, override in enumerate(runs_raw):
         run = _validate_run(_deep_merge(base_raw, override), path, f"runs[{i}]")
@@ -442,7 +539,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
         return StudyConfig(
             study=raw["study"],
             kind=raw.get("kind", "doe"),
-            description=str(raw.get("description", "")),
+            description=raw.get("description", ""),
             base=base,
             runs=tuple(points),
             sweep_keys=tuple(sweep),

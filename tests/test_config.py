@@ -16,10 +16,10 @@ PROFILE = "t_s,y_Pa\n0,108805\n2,115000\n4,112000\n"
 @pytest.mark.parametrize(
     "text,message",
     [
-        ("study: x\ncontroller: {horizon: ten}\n", "controller.horizon = 'ten': Input should be a valid integer"),
-        ("study: x\ncontroller: {q_I: -1}\n", "controller.q_I = -1: Input should be greater than or equal to 0"),
+        ("study: x\ncontroller: {horizon: ten}\n", "horizon = 'ten': must be an integer in [1, 2000] samples"),
+        ("study: x\ncontroller: {q_I: -1}\n", "controller.q_I = -1: must be a finite number in [0, 1e+09] per kPa^2"),
         ("study: x\ncontroler: {q_I: 1}\n", "controler: unknown key; allowed: benchmark, controller, description,"),
-        ("study: x\nmodel: {V: -0.01}\n", "model.V = -0.01: Input should be greater than 0"),
+        ("study: x\nmodel: {V: -0.01}\n", "model.V = -0.01: must be a finite number in [1e-06, 100] m^3"),
         ("study: x\nlimits: {u_min: 300, u_max: 200}\n", "u_min = 300.0 must be below u_max = 200.0"),
         ("study: x\nsweep: {controller.q_I: []}\n", "sweep.controller.q_I = []: give a non-empty list of values"),
         ("study: x\nsweep: {controller.nope: [1]}\n", "sweep.controller.nope: unknown key; allowed: backend, horizon,"),
@@ -28,7 +28,7 @@ PROFILE = "t_s,y_Pa\n0,108805\n2,115000\n4,112000\n"
         ("controller: {}\n", "missing key 'study'"),
         ("study: x\ncontroller: {r: {r_min_factor: 0.5}}\n", "controller.r = {'r_min_factor': 0.5}: r must be auto"),
         ("study: x\nreference: {path: absent.csv}\n", "reference.path = 'absent.csv': no such CSV file"),
-        ("study: x\nreference: {path: wrong.csv}\n", "has columns ['time', 'p']; it needs exactly ['t_s', 'y_Pa']"),
+        ("study: x\nreference: {path: wrong.csv}\n", "wrong.csv does not have exactly the columns t_s,y_Pa"),
         ("study: x\nreference: {steps: [[5, 110000], [2, 120000]]}\n", "must be >= 0 and strictly increasing"),
         ("study: x\nkind: sweepy\n", "kind = 'sweepy': unknown study kind; use one of doe"),
         ("study: x\noutputs: {figures: [pie]}\n", "outputs.figures.0 = 'pie': Input should be 'runs', 'paper'"),
