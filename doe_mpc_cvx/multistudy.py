@@ -19,9 +19,10 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .config import one_line_error, read_yaml
+from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
+from .config import ModelConfig, StudyName, one_line_error, read_yaml
 from .errors import ConfigError, DoeMpcError
 from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
@@ -30,7 +31,7 @@ from .outputs import FigureJob, atomic_write, render_figures
 from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport
 from .sensitivity import information_matrix, output_sensitivities
-from .signals import polarization_curve, random_steps
+from .signals import MAX_SAMPLES, polarization_curve, polarization_length, random_steps
 from .simulate import run_closed_loop
 from .workers import reuse_or_start
 
@@ -47,7 +48,7 @@ class MultiModelConfig(_Strict):
     parameter values ``a1..a4, gamma1, gamma2``)."""
 
     kind: Literal["cathode", "quadtank"] = "cathode"
-    values: dict[str, float] = {}
+    values: dict[str, number(0.0, 1e6)] = Field({}, max_length=50)
 
 
 class BenchmarkChoice(_Strict):
@@ -55,9 +56,12 @@ class BenchmarkChoice(_Strict):
     the open-loop outputs stay within their limits)."""
 
     kind: Literal["polarization_curve", "random_steps"] = "polarization_curve"
-    seed: int = 0
-    min_dwell_s: PositiveFloat = 20.0
-    max_dwell_s: PositiveFloat = 80.0
+    seed: integer(0, 2**32 - 1) = 0
+    min_dwell_s: number(1e-3, 1e5, "s") = 20.0
+    max_dwell_s: number(1e-3, 1e5, "s") = 80.0
+
+
+InputPenalty = number(1e-12, 1e12)
 
 
 class ControllerChoice(_Strict):
@@ -65,11 +69,11 @@ class ControllerChoice(_Strict):
     (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is the fast
     path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py)."""
 
-    q_R: float = Field(1.0, ge=0.0)
-    horizon: int = Field(50, ge=1, le=500)
-    r: Literal["auto", "spectral"] | PositiveFloat = "auto"
-    solver: str = "CLARABEL"
-    prior: PositiveFloat | Literal["benchmark"] = 1.0
+    q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
+    horizon: integer(1, 500, "samples") = 50
+    r: Literal["auto", "spectral"] | InputPenalty = "auto"
+    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
+    prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
     backend: Literal["auto", "cvxpy", "daqp"] = "auto"
 
 
@@ -77,28 +81,28 @@ class MultiRun(_Strict):
     """One design: its name, criterion, the parameters it optimises (default: the study's), ``q_I`` and optionally
     its own input penalty ``r``."""
 
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    name: StudyName
     criterion: Literal["trace", "D", "A", "E"] = "D"
     params: tuple[str, ...] | None = None
-    q_I: float = Field(ge=0.0)
-    weights: tuple[float, ...] | None = None
-    r: Literal["auto", "spectral"] | PositiveFloat | None = None
+    q_I: number(0.0, 1e9)
+    weights: tuple[number(0.0, 1e6, low_open=True), ...] | None = None
+    r: Literal["auto", "spectral"] | InputPenalty | None = None
 
 
 class MultiStudyConfig(_Strict):
     """A validated ``kind: multi`` study."""
 
     kind: Literal["multi"]
-    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    study: StudyName
     description: str = ""
     model: MultiModelConfig = MultiModelConfig()
-    params: tuple[str, ...]
-    dt: PositiveFloat = 0.1
-    n_steps: PositiveInt | None = None
+    params: tuple[str, ...] = Field(min_length=1, max_length=50)
+    dt: number(1e-3, 3600.0, "s") = 0.1
+    n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
     benchmark: BenchmarkChoice = BenchmarkChoice()
     reference: Literal["benchmark", "operating_point"] = "benchmark"
     controller: ControllerChoice = ControllerChoice()
-    runs: tuple[MultiRun, ...] = Field(min_length=1)
+    runs: tuple[MultiRun, ...] = Field(min_length=1, max_length=MAX_POINTS)
 
 
 def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
@@ -107,6 +111,11 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
         config = MultiStudyConfig.model_validate(raw)
     except ValidationError as exc:
         raise one_line_error(path, "", exc, MultiStudyConfig) from None
+    if config.model.kind == "cathode":  # the cathode's keywords in their physical ranges, as in a doe study
+        try:
+            ModelConfig.model_validate(raw["model"]["values"] if config.model.values else {})
+        except ValidationError as exc:
+            raise one_line_error(path, "model.values", exc, ModelConfig) from None
     try:
         model = build_model(config.model)
     except ConfigError as exc:
@@ -114,7 +123,28 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
     for name in config.params + tuple(p for run in config.runs for p in (run.params or ())):
         if name not in model.param_names:
             raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(model.param_names)}")
+    try:
+        _check_sizes(config, model)
+    except CrossFieldError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     return config
+
+
+def _check_sizes(config: MultiStudyConfig, model: LinearGreyBoxModel) -> None:
+    """The benchmark's length and the controller's build memory, before anything is built."""
+    bench = config.benchmark
+    if bench.min_dwell_s > bench.max_dwell_s:
+        raise CrossFieldError("benchmark.min_dwell_s", bench.min_dwell_s,
+                              f"must be at most benchmark.max_dwell_s = {bench.max_dwell_s:g}")
+    if bench.kind == "polarization_curve":
+        if not isinstance(model, CathodeModel):
+            raise CrossFieldError("benchmark.kind", bench.kind, "the polarization curve is the cathode's benchmark; "
+                                  "use random_steps for this model")
+        n = polarization_length(model.u0, 350.0, 50.0, 8.0, 10.0, config.dt)
+        if n > MAX_SAMPLES:
+            raise CrossFieldError("dt", config.dt, f"the polarization curve would have {n:.4g} samples of {config.dt:g}"
+                                  f" s, more than {MAX_SAMPLES:,}; raise dt")
+    check_controller_size(config.controller.horizon, model.operating_point().u0.size)
 
 
 def load_multi_config(path: str | Path) -> MultiStudyConfig:

@@ -164,13 +164,19 @@ def run_point(config: RunConfig) -> RunOutcome:
 
 
 def check_study(study: StudyConfig) -> list[str]:
-    """Build every point's controller without running it; one message per point that would be refused."""
-    problems = []
+    """Build every point's controller without running it; one message per distinct reason a point is refused,
+    naming the points it refuses (up to three, then their number)."""
+    refused: dict[str, list[str]] = {}
     for config in study.runs:
         try:
             Experiment.from_config(config).controller()
         except DoeMpcError as exc:
-            problems.append(f"{study.source}: point {config.run_id()}: {exc}")
+            refused.setdefault(str(exc), []).append(config.run_id())
+    problems = []
+    for reason, ids in refused.items():
+        named = ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "")
+        which = f"point {ids[0]}" if len(ids) == 1 else f"{len(ids)} points ({named})"
+        problems.append(f"{study.source}: {which}: {reason}")
     return problems
 
 

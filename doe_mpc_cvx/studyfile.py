@@ -52,13 +52,21 @@ def read_capped(path: Path, limit: int, what: str) -> bytes:
         raise ConfigError(f"{path}: no such file; give the path of {what}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot be opened ({exc.strerror}); give the path of {what}") from None
-    with os.fdopen(fd, "rb") as handle:
+    try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):
             kind = "a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else (
                 "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file")
             raise ConfigError(f"{path}: is {kind}, not a regular file; give the path of {what}")
-        data = handle.read(limit + 1)
+        chunks, size = [], 0
+        while size <= limit and (chunk := os.read(fd, min(1 << 20, limit + 1 - size))):
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror}); give the path of {what}") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
     if len(data) > limit:
         raise ConfigError(f"{path}: larger than {limit:,} bytes; give {what} of at most that size")
     return data

@@ -39,10 +39,23 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from .bounds import CrossFieldError, integer, number
 from .ceiling import InformationCeiling, information_ceiling
-from .config import CACHE_VERSION, BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
+from .config import (
+    CACHE_VERSION,
+    BenchmarkConfig,
+    ControllerConfig,
+    Current,
+    LimitsConfig,
+    ModelConfig,
+    PlantConfig,
+    StudyName,
+    check_experiment,
+    one_line_error,
+    read_yaml,
+)
 from .errors import ConfigError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
 from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
@@ -70,54 +83,66 @@ class PolarizationDesign(_Strict):
     """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
 
     signal: Literal["polarization"]
-    name: str = "polarization"
+    name: StudyName = "polarization"
+
+
+Seed = integer(0, 2**32 - 1)
+Hold = number(0.1, 1e5, "s")
+Frequency = number(1e-6, 5.0, "Hz")  # 5 Hz: the Nyquist frequency of the 0.1 s samples
 
 
 class DoeDesign(_Strict):
     """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
 
     signal: Literal["doe"]
-    name: str
+    name: StudyName
     param: Literal["c", "V"]
-    q_I: float = Field(ge=0.0)
+    q_I: number(0.0, 1e9, "per kPa^2")
 
 
-class PrbsDesign(_Strict):
+class _Levels(_Strict):
+    """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
+
+    low: Current = 50.0
+    high: Current = 350.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> _Levels:
+        if self.low >= self.high:
+            raise CrossFieldError("low", self.low, f"must be below high = {self.high:g} A")
+        return self
+
+
+class PrbsDesign(_Levels):
     signal: Literal["prbs"]
-    name: str = "prbs"
-    low: float = Field(100.0, ge=0.0)
-    high: PositiveFloat = 300.0
-    bit_s: PositiveFloat = 4.0
-    seed: int = 1
+    name: StudyName = "prbs"
+    low: Current = 100.0
+    high: Current = 300.0
+    bit_s: Hold = 4.0
+    seed: Seed = 1
 
 
-class AprbsDesign(_Strict):
+class AprbsDesign(_Levels):
     signal: Literal["aprbs"]
-    name: str = "aprbs"
-    low: float = Field(50.0, ge=0.0)
-    high: PositiveFloat = 350.0
-    min_hold_s: PositiveFloat = 2.0
-    max_hold_s: PositiveFloat = 10.0
-    seed: int = 2
+    name: StudyName = "aprbs"
+    min_hold_s: Hold = 2.0
+    max_hold_s: Hold = 10.0
+    seed: Seed = 2
 
 
-class MultisineDesign(_Strict):
+class MultisineDesign(_Levels):
     signal: Literal["multisine"]
-    name: str = "multisine"
-    low: float = Field(50.0, ge=0.0)
-    high: PositiveFloat = 350.0
-    f_min_hz: PositiveFloat = 0.01
-    f_max_hz: PositiveFloat = 0.1
-    n_tones: PositiveInt = 10
+    name: StudyName = "multisine"
+    f_min_hz: Frequency = 0.01
+    f_max_hz: Frequency = 0.1
+    n_tones: integer(1, 1000, "tones") = 10
 
 
-class ChirpDesign(_Strict):
+class ChirpDesign(_Levels):
     signal: Literal["chirp"]
-    name: str = "chirp"
-    low: float = Field(50.0, ge=0.0)
-    high: PositiveFloat = 350.0
-    f0_hz: PositiveFloat = 0.005
-    f1_hz: PositiveFloat = 0.2
+    name: StudyName = "chirp"
+    f0_hz: Frequency = 0.005
+    f1_hz: Frequency = 0.2
 
 
 Design = Annotated[
@@ -133,11 +158,11 @@ class MonteCarloConfig(_Strict):
     Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
     """
 
-    n_realisations: int = Field(200, ge=2)
-    seed: int = 20230707
-    guess_spread: float = Field(0.3, ge=0.0, lt=1.0)
-    chunk_size: PositiveInt = 25
-    workers: PositiveInt | None = None
+    n_realisations: integer(2, 100_000, "realisations") = 200
+    seed: Seed = 20230707
+    guess_spread: number(0.0, 0.99) = 0.3
+    chunk_size: integer(1, 100_000, "realisations") = 25
+    workers: integer(1, 1024, "processes", optional=True) = None
 
 
 class MismatchCase(_Strict):
@@ -150,36 +175,41 @@ class MismatchCase(_Strict):
 class MismatchConfig(_Strict):
     """Mismatch cases and the adaptive design's re-estimation period."""
 
-    cases: tuple[MismatchCase, ...] = ()
-    adaptive: bool = True
-    update_every_s: PositiveFloat = 10.0
+    cases: tuple[MismatchCase, ...] = Field((), max_length=100)
+    adaptive: bool = Field(True, strict=True)
+    update_every_s: number(0.1, 1e5, "s") = 10.0
 
 
 class CeilingConfig(_Strict):
     """Random admissible starts of the offline best design (:func:`doe_mpc_cvx.ceiling.information_ceiling`)."""
 
-    n_random_starts: int = Field(2, ge=0)
-    seed: int = 0
+    n_random_starts: integer(0, 1000, "starts") = 2
+    seed: Seed = 0
 
 
 class ValidationConfig(_Strict):
     """A validation study file (``kind: validation``)."""
 
     kind: Literal["validation"]
-    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    study: StudyName
     description: str = ""
     model: ModelConfig = ModelConfig()
     benchmark: BenchmarkConfig = BenchmarkConfig()
     limits: LimitsConfig = LimitsConfig()
     controller: ControllerConfig = ControllerConfig()
-    sigma: PositiveFloat = 100.0
+    sigma: number(1e-3, 1e6, "Pa") = 100.0
     monte_carlo: MonteCarloConfig = MonteCarloConfig()
-    designs: tuple[Design, ...]
+    designs: tuple[Design, ...] = Field(max_length=100)
     mismatch: MismatchConfig = MismatchConfig()
     ceiling: CeilingConfig = CeilingConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> ValidationConfig:
+        check_experiment(self.model, self.benchmark, self.limits, self.controller)
+        for i, design in enumerate(self.designs):
+            if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
+                raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
+                    f"the levels must lie within the input limits [{self.limits.u_min:g}, {self.limits.u_max:g}] A"))
         names = [d.name for d in self.designs]
         duplicate = next((n for n in names if names.count(n) > 1), None)
         if duplicate is not None:
@@ -206,11 +236,7 @@ def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationC
     try:
         return ValidationConfig.model_validate(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(p) for p in first["loc"]) or "(top level)"
-        value = first.get("input")
-        shown = "" if isinstance(value, dict | list) else f" = {value!r}"
-        raise ConfigError(f"{path}: {key}{shown}: {first['msg'].removeprefix('Value error, ')}") from None
+        raise one_line_error(path, "", exc, ValidationConfig) from None
 
 
 # --- adaptive design -------------------------------------------------------------------------------------------
