@@ -111,9 +111,10 @@ def _refusal(mark: yaml.Mark | None, problem: str) -> _Refused:
     return _Refused(problem=problem, problem_mark=mark)
 
 
-# YAML 1.2 numbers that PyYAML (YAML 1.1) reads as text: exponent without a dot, e.g. 1e5, -2E-3, 1e+300.
-_EXPONENT_FLOAT = re.compile(r"^[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+$")
-StudyLoader.add_implicit_resolver("tag:yaml.org,2002:float", _EXPONENT_FLOAT, list("-+0123456789"))
+#: YAML 1.2 numbers that PyYAML (YAML 1.1) reads as text: an exponent without a dot or without a sign, e.g. 1e5,
+#: 2.5e4, -2E-3, .5e3 (PyYAML reads only forms such as 2.5e+4 as numbers).
+EXPONENT_FLOAT = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
+StudyLoader.add_implicit_resolver("tag:yaml.org,2002:float", EXPONENT_FLOAT, list("-+.0123456789"))
 
 
 def _key_path(parent: str, key: object) -> str:
@@ -160,7 +161,8 @@ def parse_yaml(text: str, path: Path) -> Any:
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         if not isinstance(exc, yaml.scanner.ScannerError | yaml.parser.ParserError):
-            raise ConfigError(f"{path}: {where or 'YAML'}: {problem}") from None
+            hint = "" if isinstance(exc, _Refused) else "; study files hold plain mappings, lists, numbers and text"
+            raise ConfigError(f"{path}: {where or 'YAML'}: {problem}{hint}") from None
         raise ConfigError(f"{path}: YAML syntax error{' at ' + where if where else ''}: {problem}") from None
     except (ValueError, OverflowError) as exc:  # int('9' * 5000), an impossible date 2023-02-30
         reason = "an integer of more than 4300 digits" if "digits" in str(exc) else str(exc).splitlines()[0][:60]
