@@ -45,6 +45,8 @@ def _is_plain_number(value: Any) -> bool:
 
 
 def _type_problem(value: Any, wanted: str) -> str:
+    if value is None:
+        return f"must be {wanted}, not empty (null)"
     if isinstance(value, bool):
         return f"must be {wanted}, not {str(value).lower()}"
     if isinstance(value, str):

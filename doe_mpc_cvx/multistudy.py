@@ -28,6 +28,7 @@ from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
 from .outputs import FigureJob, atomic_write, render_figures
+from .quadtank import NOMINAL as QUADTANK_NOMINAL
 from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport
 from .sensitivity import information_matrix, output_sensitivities
@@ -154,6 +155,14 @@ def load_multi_config(path: str | Path) -> MultiStudyConfig:
 
 def build_model(config: MultiModelConfig) -> LinearGreyBoxModel:
     """The study's model from its configuration; a bad keyword or value is a :class:`ConfigError`."""
+    if config.kind == "quadtank":
+        for name, value in config.values.items():
+            if name not in QUADTANK_NOMINAL:
+                raise ConfigError(f"model.values.{name}: not a quadruple-tank parameter; they are "
+                                  f"{', '.join(QUADTANK_NOMINAL)}")
+            if not 0 < value < (1 if name.startswith("gamma") else 1e3):
+                raise ConfigError(f"model.values.{name} = {value!r}: must lie in (0, 1) for a valve ratio, in "
+                                  "(0, 1000) cm^2 for an outlet area")
     try:
         if config.kind == "cathode":
             return CathodeModel(**config.values)

@@ -149,8 +149,9 @@ def _short(node: yaml.Node) -> str:
 
 def parse_yaml(text: str, path: Path) -> Any:
     """Parse one YAML document with :class:`StudyLoader`; a refusal or syntax error is one :class:`ConfigError`."""
-    loader = StudyLoader(text)
+    loader = None
     try:
+        loader = StudyLoader(text)  # it checks that every character is printable
         node = loader.get_single_node()
         if node is None:
             return None
@@ -168,7 +169,8 @@ def parse_yaml(text: str, path: Path) -> Any:
         reason = "an integer of more than 4300 digits" if "digits" in str(exc) else str(exc).splitlines()[0][:60]
         raise ConfigError(f"{path}: a YAML value cannot be read ({reason}); write plain numbers and text") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:

@@ -1,0 +1,81 @@
+"""Hostile study files (tests/hostile_configs.py) through ``doe-mpc validate``, each under a deadline and with
+the worker's address space capped: every one ends in success or in ``error:`` lines with exit status 2, never a
+traceback, a hang or a blow-up, and no error quotes a file's content.
+
+``make test`` runs the first 80 generated cases (every category), ``make stress`` all 320.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hostile_configs import DEADLINE_S, SECRET, generate
+
+WORKER = Path(__file__).with_name("hostile_configs.py")
+N_FULL, N_QUICK = 320, 80
+
+
+def run_hostile(cases: list[dict[str, Any]], folder: Path) -> list[dict[str, Any]]:
+    """Run the cases in one capped worker process; one result per case, in order."""
+    cases_file, results_file = folder / "cases.json", folder / "results.jsonl"
+    cases_file.write_text(json.dumps(cases))
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(WORKER), str(cases_file), str(results_file)], env=env,
+                          capture_output=True, text=True, timeout=DEADLINE_S * len(cases) + 120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return [json.loads(line) for line in results_file.read_text().splitlines()]
+
+
+def problem(result: dict[str, Any]) -> str | None:
+    """What is wrong with one case's outcome from a user's point of view, or None."""
+    if result["escaped"]:
+        return result["escaped"]
+    out, err = result["stdout"], result["stderr"]
+    if SECRET in out + err or "root:x:" in out + err:
+        return "an error quotes a file's content"
+    if result["code"] == 0:
+        return None if err == "" and ": ok, study " in out else f"exit 0 with stderr {err!r}"
+    lines = err.splitlines()
+    if result["code"] != 2 or out or not lines or not err.endswith("\n"):
+        return f"exit {result['code']}, stdout {out!r}, stderr {err!r}"
+    if any(not line.startswith("error: ") for line in lines) or "Traceback" in err:
+        return f"not only error lines: {err!r}"
+    if len(set(lines)) != len(lines):
+        return f"an error line repeated: {err!r}"
+    if len(lines) > 1 and not all(" point" in line for line in lines):  # several lines: distinct refused points
+        return f"several lines for one file error: {err!r}"
+    return None
+
+
+def _check(n: int, tmp_path: Path) -> list[dict[str, Any]]:
+    cases = generate(N_FULL)[:n]
+    results = run_hostile(cases, tmp_path)
+    assert [r["id"] for r in results] == [c["id"] for c in cases]
+    bad = {r["id"]: (r["category"], problem(r)) for r in results if problem(r)}
+    assert not bad, json.dumps(bad, indent=1)[:6000]
+    categories = {r["category"] for r in results}
+    assert {"numbers", "nesting", "alias", "duplicate", "sweep", "file", "name"} <= categories
+    assert any(r["code"] == 0 for r in results) and any(r["code"] == 2 for r in results)
+    return results
+
+
+def test_hostile_configs_quick(tmp_path):
+    _check(N_QUICK, tmp_path)
+
+
+@pytest.mark.stress
+def test_hostile_configs_full(tmp_path):
+    results = _check(N_FULL, tmp_path)
+    summary = {
+        "cases": len(results), "ok": sum(r["code"] == 0 for r in results),
+        "refused": sum(r["code"] == 2 for r in results),
+        "slowest_s": round(max(r["seconds"] for r in results), 2),
+        "worker_peak_rss_mb": round(max(r["maxrss_kb"] for r in results) / 1024, 1),
+    }
+    print(json.dumps(summary))
