@@ -66,7 +66,7 @@ def _validate(args: argparse.Namespace) -> int:
     problems = []
     for path in args.configs:
         kind, study = load(path)
-        found = kind.check(study)
+        found = [line if line.startswith(f"{path}: ") else f"{path}: {line}" for line in kind.check(study)]
         problems += found
         if not found:
             points = getattr(study, 'runs', None) or getattr(study, 'designs', ())

@@ -30,7 +30,7 @@ from .mpc import CRITERIA, DoeMpc
 from .outputs import FigureJob, atomic_write, render_figures
 from .quadtank import NOMINAL as QUADTANK_NOMINAL
 from .quadtank import quadruple_tank
-from .runner import RunOptions, StudyReport
+from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import information_matrix, output_sensitivities
 from .signals import MAX_SAMPLES, polarization_curve, polarization_length, random_steps
 from .simulate import run_closed_loop
@@ -263,15 +263,8 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
     params = list(run.params or config.params)
     row: dict[str, object] = {"run": run.name, "criterion": run.criterion, "params": ",".join(params),
                               "q_I": run.q_I, "r": str(run.r or c.r), "error": ""}
-    index_in_study = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
-    prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
-    if c.prior == "benchmark" and index_in_study is not None:
-        prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
-    backend = "daqp" if c.backend == "auto" else c.backend
     try:
-        ctrl = DoeMpc(model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
-                      solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
-                      backend=backend)
+        ctrl = _controller(setting, index)
         res = run_closed_loop(model, ctrl, reference=setting.reference, n_steps=n)
     except DoeMpcError as exc:
         return row | {"error": str(exc)}, None, None
@@ -285,6 +278,36 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
         "solver_failures": res.solver_failures, "n_steps": res.n_steps,
         "solve_ms_median": float(np.median(res.solve_times_s) * 1e3),
     }, u, y
+
+
+def _controller(setting: _Setting, index: int) -> DoeMpc:
+    """The DOE MPC of design ``index`` (raises :class:`~doe_mpc_cvx.errors.ControllerError` if refused)."""
+    config = setting.config
+    run, c = config.runs[index], config.controller
+    params = list(run.params or config.params)
+    index_in_study = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
+    prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
+    if c.prior == "benchmark" and index_in_study is not None:
+        prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
+    backend = "daqp" if c.backend == "auto" else c.backend
+    return DoeMpc(setting.model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
+                  solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
+                  backend=backend)
+
+
+def check_multi_study(config: MultiStudyConfig) -> list[str]:
+    """Build the benchmark and every design's controller without running: one message per distinct refusal."""
+    try:
+        setting = _setting(config.model_dump_json())
+    except DoeMpcError as exc:
+        return [str(exc)]
+    refused: dict[str, list[str]] = {}
+    for index, run in enumerate(config.runs):
+        try:
+            _controller(setting, index)
+        except DoeMpcError as exc:
+            refused.setdefault(str(exc), []).append(run.name)
+    return describe_refusals(refused, "design")
 
 
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
@@ -402,4 +425,5 @@ def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
     return fig
 
 
-__all__ = ["CRITERIA", "MultiStudyConfig", "load_multi_config", "parse_multi_study", "run_multi_study"]
+__all__ = ["CRITERIA", "MultiStudyConfig", "check_multi_study", "load_multi_config", "parse_multi_study",
+           "run_multi_study"]

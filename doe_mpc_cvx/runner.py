@@ -172,12 +172,17 @@ def check_study(study: StudyConfig) -> list[str]:
             Experiment.from_config(config).controller()
         except DoeMpcError as exc:
             refused.setdefault(str(exc), []).append(config.run_id())
-    problems = []
-    for reason, ids in refused.items():
-        named = ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "")
-        which = f"point {ids[0]}" if len(ids) == 1 else f"{len(ids)} points ({named})"
-        problems.append(f"{study.source}: {which}: {reason}")
-    return problems
+    return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]
+
+
+def describe_refusals(refused: dict[str, list[str]], noun: str) -> list[str]:
+    """One line per distinct reason, naming what it refuses: ``3 points (a, b, c): reason`` (up to three names)."""
+    lines = []
+    for reason, names in refused.items():
+        named = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        which = f"{noun} {names[0]}" if len(names) == 1 else f"{len(names)} {noun}s ({named})"
+        lines.append(f"{which}: {reason}")
+    return lines
 
 
 @dataclass(frozen=True)

@@ -13,9 +13,9 @@ from typing import Any
 
 from .config import read_yaml, study_from_dict
 from .errors import ConfigError
-from .multistudy import parse_multi_study, run_multi_study
+from .multistudy import check_multi_study, parse_multi_study, run_multi_study
 from .runner import RunOptions, StudyReport, check_study, run_study
-from .validation import run_validation, validation_from_dict
+from .validation import check_validation, run_validation, validation_from_dict
 
 
 @dataclass(frozen=True)
@@ -31,14 +31,10 @@ class StudyKind:
     run: Callable[[Any, RunOptions], StudyReport]
 
 
-def _no_check(_: Any) -> list[str]:
-    return []
-
-
 STUDY_KINDS: dict[str, StudyKind] = {
     "doe": StudyKind(study_from_dict, check_study, run_study),
-    "multi": StudyKind(parse_multi_study, _no_check, run_multi_study),
-    "validation": StudyKind(validation_from_dict, _no_check, run_validation),
+    "multi": StudyKind(parse_multi_study, check_multi_study, run_multi_study),
+    "validation": StudyKind(validation_from_dict, check_validation, run_validation),
 }
 
 

@@ -56,13 +56,13 @@ from .config import (
     one_line_error,
     read_yaml,
 )
-from .errors import ConfigError
+from .errors import ConfigError, DoeMpcError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
 from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
 from .outputs import FigureJob, atomic_write
-from .runner import RunOptions, StudyReport
+from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
@@ -221,6 +221,25 @@ class ValidationConfig(_Strict):
             if case.design not in doe:
                 raise ValueError(f"mismatch case design {case.design!r} is not a doe design; these are: {sorted(doe)}")
         return self
+
+
+def check_validation(cfg: ValidationConfig) -> list[str]:
+    """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
+    message per distinct refusal."""
+    try:
+        study = _Study(cfg, Path(cfg.study))
+    except DoeMpcError as exc:
+        return [str(exc)]
+    refused: dict[str, list[str]] = {}
+    for design in cfg.designs:
+        try:
+            if isinstance(design, DoeDesign):
+                study.controller(study.model, design)
+            else:
+                study.design_u(design)
+        except DoeMpcError as exc:
+            refused.setdefault(str(exc), []).append(design.name)
+    return describe_refusals(refused, "design")
 
 
 def load_validation_config(path: Path) -> ValidationConfig:

@@ -54,7 +54,7 @@ def _mutate(tree: Any, path: tuple, action: str, junk: Any) -> Any:
     elif action == "delete":
         del parent[leaf]
     elif action == "unknown_key" and isinstance(parent, dict):
-        parent[f"{leaf}_typo"] = parent[leaf]
+        parent[f"{leaf}_typo"] = copy.deepcopy(parent[leaf])  # a shared object would be dumped as an alias
     elif action == "unknown_key":
         parent[leaf] = {"unexpected": junk}
     return tree

@@ -260,3 +260,17 @@ def test_multi_studies_have_the_same_bounds(tmp_path, capsys, source, change, me
     text = Path(f"experiments/{source}.yaml").read_text()
     assert change[0] in text
     assert message in _validate_error(_write(tmp_path, text.replace(change[0], change[1], 1)), capsys)
+
+
+def test_validate_builds_the_signals_and_controllers_of_validation_and_multi_studies(tmp_path, capsys):
+    """What ``run`` would refuse (an excitation at the Nyquist frequency, r below r_min) ``validate`` refuses."""
+    text = Path("experiments/validation.yaml").read_text().replace("f_max_hz: 0.1", "f_max_hz: 5.0")
+    assert main(["validate", str(_write(tmp_path, text, "v.yaml"))]) == 2
+    assert capsys.readouterr().err == (f"error: {tmp_path / 'v.yaml'}: design multisine: multisine needs 0 < f_min_hz "
+                                       "<= f_max_hz < 5.0 Hz and n_tones >= 1\n")
+    text = Path("experiments/cathode_joint.yaml").read_text().replace("E, q_I: 5.0e+6, r: spectral", "E, q_I: 5.0e+6, "
+                                                                      "r: 1.0e-9")
+    assert main(["validate", str(_write(tmp_path, text, "m.yaml"))]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: {tmp_path / 'm.yaml'}: design E: input-increment penalty "
+                                                   "r = 1e-09 makes the QP Hessian indefinite")
