@@ -54,8 +54,11 @@ def test_a_single_alias_is_refused_too(tmp_path, capsys):
 
 @pytest.mark.parametrize("opening", ["[", "{a: ", "- "])
 def test_deep_nesting_is_one_line_not_a_recursion_error(tmp_path, capsys, opening):
-    """Also 100,000 ``[`` (the issue's 3,000-line RecursionError): here 60,000 ``{a: `` stay under the size cap."""
-    text = opening * 60_000 if opening != "- " else "".join("  " * i + "-\n" for i in range(200))
+    """100,000 ``[`` (the issue's 3,000-line RecursionError); 60,000 ``{a: `` (within the size cap)."""
+    if opening == "- ":  # block style: one level per line
+        text = "".join("  " * i + "-\n" for i in range(200))
+    else:
+        text = opening * (100_000 if opening == "[" else 60_000)
     err = _validate_error(_write(tmp_path, text), capsys)
     assert f"nested deeper than {MAX_DEPTH} levels" in err
 
