@@ -452,7 +452,8 @@ def one_line_error(path: Path, where: str, error: ValidationError, root: type[Ba
     parts = [p for p in first["loc"] if not str(p).startswith("function-")]
     key = ".".join(str(p) for p in (where, *parts) if p != "")
     value = first.get("input")
-    shown = f" = {value!r}" if len(repr(value)) <= 60 else ""  # whole sections are too long to repeat
+    # whole sections are too long to repeat, and a missing key's input is its parent section
+    shown = f" = {value!r}" if len(repr(value)) <= 60 and first["type"] != "missing" else ""
     message = first["msg"].removeprefix("Value error, ")
     problem = (first.get("ctx") or {}).get("error")
     if isinstance(problem, CrossFieldError):  # a cross-field check: name the key it is about, not the section

@@ -22,7 +22,7 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
-from .config import ModelConfig, StudyName, one_line_error, read_yaml
+from .config import ModelConfig, StudyName, one_line_error
 from .errors import ConfigError, DoeMpcError
 from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
@@ -34,6 +34,7 @@ from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import information_matrix, output_sensitivities
 from .signals import MAX_SAMPLES, polarization_curve, polarization_length, random_steps
 from .simulate import run_closed_loop
+from .studyfile import read_yaml
 from .workers import reuse_or_start
 
 if TYPE_CHECKING:

@@ -11,10 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .config import read_yaml, study_from_dict
+from .config import study_from_dict
 from .errors import ConfigError
 from .multistudy import check_multi_study, parse_multi_study, run_multi_study
 from .runner import RunOptions, StudyReport, check_study, run_study
+from .studyfile import read_yaml
 from .validation import check_validation, run_validation, validation_from_dict
 
 
@@ -23,7 +24,9 @@ class StudyKind:
     """How one kind of study is validated (``parse``), checked without running (``check``) and run (``run``).
 
     ``parse(raw, path)`` returns a study object with a ``study`` attribute (its name, the results folder);
-    ``check(study)`` returns one message per problem it finds; ``run(study, options)`` writes the results.
+    ``check(study)`` builds what ``run`` would build without running it and returns one message per distinct
+    problem (the command line puts the file's path in front where missing); ``run(study, options)`` writes the
+    results.
     """
 
     parse: Callable[[dict[str, Any], Path], Any]

@@ -54,7 +54,6 @@ from .config import (
     StudyName,
     check_experiment,
     one_line_error,
-    read_yaml,
 )
 from .errors import ConfigError, DoeMpcError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
@@ -66,6 +65,7 @@ from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
+from .studyfile import read_yaml
 from .workers import reuse_or_start
 
 if TYPE_CHECKING:
