@@ -165,14 +165,25 @@ def run_point(config: RunConfig) -> RunOutcome:
 
 
 def check_study(study: StudyConfig) -> list[str]:
-    """Build every point's controller without running it; one message per point that would be refused."""
-    problems = []
+    """Build every point's controller without running it; one message per distinct reason a point is refused,
+    naming the points it refuses (up to three, then their number)."""
+    refused: dict[str, list[str]] = {}
     for config in study.runs:
         try:
             Experiment.from_config(config).controller()
         except DoeMpcError as exc:
-            problems.append(f"{study.source}: point {config.run_id()}: {exc}")
-    return problems
+            refused.setdefault(str(exc), []).append(config.run_id())
+    return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]
+
+
+def describe_refusals(refused: dict[str, list[str]], noun: str) -> list[str]:
+    """One line per distinct reason, naming what it refuses: ``3 points (a, b, c): reason`` (up to three names)."""
+    lines = []
+    for reason, names in refused.items():
+        named = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        which = f"{noun} {names[0]}" if len(names) == 1 else f"{len(names)} {noun}s ({named})"
+        lines.append(f"{which}: {reason}")
+    return lines
 
 
 @dataclass(frozen=True)
