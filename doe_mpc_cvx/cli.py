@@ -23,7 +23,7 @@ from typing import TextIO
 
 import pandas as pd
 
-from .errors import CacheEntryWarning, ConfigError, DoeMpcError
+from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 
 SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
                 "max_slack_kpa", "solver_failures", "error")
@@ -79,8 +79,11 @@ def check_output_folders(out_root: Path, studies: list[tuple[Path, str]]) -> Non
     (:func:`~doe_mpc_cvx.files.prepare_study_folder`); one-line errors."""
     from .files import check_study_name, prepare_out_root, prepare_study_folder
 
-    for _, name in studies:
-        check_study_name(name)
+    for path, name in studies:
+        try:
+            check_study_name(name)
+        except OutputPathError as exc:
+            raise OutputPathError(f"{path}: {exc}") from None
     prepare_out_root(out_root)
     seen: dict[str, Path] = {}
     for path, name in studies:

@@ -167,7 +167,7 @@ def test_the_cli_refuses_a_dot_study_name_in_one_line(tmp_path, capsys, name):
     config.write_text(STUDY.replace("study: hostile", f"study: '{name}'"))
     assert run(config, tmp_path / "sub" / "out") == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: ")
+    assert err.count("\n") == 1 and err.startswith(f"error: {config}: ")
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["dots.yaml"]
 
 
