@@ -211,9 +211,12 @@ class RFactorConfig(_Strict):
 class ControllerConfig(_Strict):
     """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (DESIGN.md section 5).
 
-    ``r`` is ``auto`` (just above ``r_min``), a positive number (refused at run time if not above ``r_min``) or
-    ``{r_min_factor: f}`` (``f`` times ``r_min``, ``f > 1``). Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r``
-    1e-12 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
+    ``convexify`` is ``tangent`` (default: the information term linearised at the previous plan, any ``r >= 0``)
+    or ``fold`` (the paper's: folded into the Hessian, ``r > r_min``). With ``fold``, ``r`` is ``auto`` (just above
+    ``r_min``), a number (refused at run time if not above ``r_min``) or ``{r_min_factor: f}`` (``f`` times
+    ``r_min``, ``f > 1``); with ``tangent`` it is a plain move penalty per A^2 (``auto``: 0). ``iterations`` (1-50)
+    and ``reversal_starts`` (0 to the horizon) refine the tangent step (:class:`~doe_mpc_cvx.mpc.DoeMpc`).
+    Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
     (:func:`~doe_mpc_cvx.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
     ``slack_penalty`` 1e-3 to 1e9.
     """
@@ -227,6 +230,9 @@ class ControllerConfig(_Strict):
     solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
     slack_penalty: number(1e-3, 1e9, "per kPa") = 1e4
     backend: Literal["cvxpy", "daqp"] = "daqp"  # the fast path: same moves as cvxpy to 1e-6, ~100x faster
+    convexify: Literal["fold", "tangent"] = "tangent"
+    iterations: integer(1, 50, "re-linearisations per step") = 1
+    reversal_starts: integer(0, 2000, "extra tangent starts per step") = 0
 
     @field_validator("r", mode="before")
     @classmethod
@@ -238,9 +244,9 @@ class ControllerConfig(_Strict):
             1.0 < value["r_min_factor"] <= 1e6)
         if (isinstance(value, str) and value == "auto") or factor:
             return value
-        if plain(value) and 1e-12 <= value <= 1e12:
+        if plain(value) and 0.0 <= value <= 1e12:
             return float(value)
-        raise ValueError("r must be auto, a finite number in [1e-12, 1e12] (kPa^2 per A^2 of increment), or "
+        raise ValueError("r must be auto, a finite number in [0, 1e12] (kPa^2 per A^2 of increment), or "
                          "{r_min_factor: f} with f in (1, 1e6]")
 
     def penalty(self) -> float | Literal["auto"] | RMinFactor:
@@ -324,8 +330,15 @@ class RunConfig(_Strict):
         return self
 
     def digest(self) -> str:
-        """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`."""
+        """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`.
+
+        Controller keys at the values that reproduce the controller from before they existed (the paper's fold,
+        one solve per step) are left out, so that such runs keep their run ids and caches."""
         data = self.model_dump(mode="json") | {"reference": self.reference.fingerprint()}
+        if data["controller"]["convexify"] == "fold":
+            for key, legacy in (("convexify", "fold"), ("iterations", 1), ("reversal_starts", 0)):
+                if data["controller"][key] == legacy:
+                    del data["controller"][key]
         payload = {"cache_version": CACHE_VERSION, "package": __version__, "config": data}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:8]
 

@@ -70,7 +70,8 @@ InputPenalty = number(1e-12, 1e12)
 class ControllerChoice(_Strict):
     """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
     (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is the fast
-    path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py)."""
+    path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py).
+    ``convexify``: ``tangent`` (default) or the paper's ``fold`` (see :class:`~doe_mpc_cvx.mpc.DoeMpc`)."""
 
     q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
     horizon: integer(1, 500, "samples") = 50
@@ -78,6 +79,7 @@ class ControllerChoice(_Strict):
     solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
     prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
     backend: Literal["auto", "cvxpy", "daqp"] = "auto"
+    convexify: Literal["fold", "tangent"] = "tangent"
 
 
 class MultiRun(_Strict):
@@ -294,7 +296,7 @@ def _controller(setting: _Setting, index: int) -> DoeMpc:
     backend = "daqp" if c.backend == "auto" else c.backend
     return DoeMpc(setting.model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
                   solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
-                  backend=backend)
+                  backend=backend, convexify=c.convexify)
 
 
 def check_multi_study(config: MultiStudyConfig) -> list[str]:

@@ -90,6 +90,7 @@ class Experiment:
         return DoeMpc(
             self.model, param=c.param, q_R=c.q_R, q_I=c.q_I, r=c.penalty(), horizon=c.horizon, sigma=c.sigma,
             limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty, backend=c.backend,
+            convexify=c.convexify, iterations=c.iterations, reversal_starts=c.reversal_starts,
         )
 
     def benchmark_applied(self) -> np.ndarray:

@@ -376,7 +376,8 @@ class _Study:
         c = self.cfg.controller
         return DoeMpc(model, param=design.param, q_R=c.q_R, q_I=design.q_I, r=c.penalty(), horizon=c.horizon,
                       sigma=c.sigma, limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty,
-                      backend=c.backend)
+                      backend=c.backend, convexify=c.convexify, iterations=c.iterations,
+                      reversal_starts=c.reversal_starts)
 
     def design_u(self, design: Design) -> np.ndarray:
         """The applied current of a fixed (open-loop) design."""

@@ -12,7 +12,7 @@ params: [c, V]
 dt: 0.1
 benchmark: {kind: polarization_curve}
 reference: benchmark
-controller: {q_R: 1.0, horizon: 50, r: auto, prior: benchmark}
+controller: {q_R: 1.0, horizon: 50, r: auto, prior: benchmark, convexify: fold}
 runs:
   - {name: single_c, criterion: trace, params: [c], q_I: 0.06}
   - {name: single_V, criterion: trace, params: [V], q_I: 2.5e+4}

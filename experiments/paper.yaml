@@ -11,6 +11,7 @@ benchmark: {high: 350.0, step: 50.0, dwell_s: 8.0, rate_per_s: 10.0}
 limits: {u_min: 0.0, u_max: 350.0, du_dt_max: 10.0, y_min: 101325.0, y_max: 160000.0}
 controller:
   q_R: 1.0                     # per kPa^2 of tracking error
+  convexify: fold              # the paper's method: the information term folded into the Hessian
   r: auto                      # just above r_min, the smallest penalty that keeps the QP convex
   horizon: 50
   sigma: 1000.0                # Pa: q_I is per kPa^2 of relative sensitivity

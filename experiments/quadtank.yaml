@@ -13,7 +13,7 @@ dt: 1.0
 n_steps: 600
 benchmark: {kind: random_steps, seed: 0, min_dwell_s: 20.0, max_dwell_s: 80.0}
 reference: operating_point
-controller: {q_R: 1.0, horizon: 20, r: spectral, prior: benchmark}
+controller: {q_R: 1.0, horizon: 20, r: spectral, prior: benchmark, convexify: fold}
 runs:
   - {name: D, criterion: D, q_I: 300.0}
   - {name: D_strong, criterion: D, q_I: 1000.0}

@@ -6,7 +6,7 @@ study: sweep_V
 description: >
   DOE MPC for V over the polarization-curve benchmark (1560 samples), undisturbed: q_I x r grid,
   r as multiples of r_min (auto = 1.001 r_min): the gain needs r very close to r_min.
-controller: {param: V, q_R: 1.0, horizon: 50, sigma: 1000.0, solver: CLARABEL}
+controller: {param: V, q_R: 1.0, horizon: 50, sigma: 1000.0, solver: CLARABEL, convexify: fold}
 outputs: {timeseries: true, figures: [pareto, heatmap, best], best_max_rmse_kpa: 5.0}
 sweep:
   controller.q_I: [1.0e+2, 1.0e+3, 3.0e+3, 1.0e+4, 2.0e+4, 3.0e+4, 5.0e+4, 1.0e+5]

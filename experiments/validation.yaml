@@ -13,7 +13,7 @@ description: >
 model: {}                      # CathodeModel defaults (DESIGN.md section 2)
 benchmark: {high: 350.0, step: 50.0, dwell_s: 8.0, rate_per_s: 10.0}
 limits: {u_min: 0.0, u_max: 350.0, du_dt_max: 10.0, y_min: 101325.0, y_max: 160000.0}
-controller: {q_R: 1.0, r: auto, horizon: 50, sigma: 1000.0, solver: CLARABEL}
+controller: {q_R: 1.0, r: auto, horizon: 50, sigma: 1000.0, solver: CLARABEL, convexify: fold}
 sigma: 100.0                   # Pa, pressure-measurement noise of the identification
 monte_carlo: {n_realisations: 200, seed: 20230707, guess_spread: 0.3, chunk_size: 25}
 designs:
