@@ -64,7 +64,7 @@ class BenchmarkChoice(_Strict):
     max_dwell_s: number(1e-3, 1e5, "s") = 80.0
 
 
-InputPenalty = number(1e-12, 1e12)
+InputPenalty = number(0.0, 1e12)
 
 
 class ControllerChoice(_Strict):

@@ -56,7 +56,7 @@ def test_missing_file_gives_one_line(tmp_path, capsys):
 
 def test_r_below_r_min_is_refused_by_validate_and_is_a_row_error_at_run_time(tmp_path, capsys):
     config = tmp_path / "r.yaml"
-    config.write_text("study: r\nn_steps: 20\ncontroller: {horizon: 10, q_I: 1.0e+4, r: 1.0}\n")
+    config.write_text("study: r\nn_steps: 20\ncontroller: {horizon: 10, q_I: 1.0e+4, r: 1.0, convexify: fold}\n")
     assert main(["validate", str(config)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "r must exceed r_min = " in err and str(config) in err

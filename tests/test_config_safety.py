@@ -132,8 +132,8 @@ def test_exponent_numbers_without_dot_or_sign_are_numbers_and_quoted_ones_text(t
         ("controller: {horizon: 2000}", "controller.horizon = 2000: building the controller would take about 14.4 GB"),
         ("controller: {horizon: true}", "controller.horizon = True: must be an integer in [1, 2000] samples, not true"),
         ("controller: {q_I: 1e308}", "controller.q_I = 1e+308: must be a finite number in [0, 1e+09] per kPa^2"),
-        ("controller: {r: 1e308}", "controller.r = 1e+308: r must be auto, a finite number in [1e-12, 1e12]"),
-        ("controller: {r: .inf}", "controller.r = inf: r must be auto, a finite number in [1e-12, 1e12]"),
+        ("controller: {r: 1e308}", "controller.r = 1e+308: r must be auto, a finite number in [0, 1e12]"),
+        ("controller: {r: .inf}", "controller.r = inf: r must be auto, a finite number in [0, 1e12]"),
         ("controller: {r: {r_min_factor: .nan}}", "r must be auto, a finite number"),
         ("disturbance: {amplitude: .nan}", "disturbance.amplitude = nan: must be a finite number in [-10000, 10000] A"),
         ("disturbance: {amplitude: 400}", "amplitude = 400.0: must be at most the input range limits.u_max"),
@@ -178,7 +178,7 @@ def test_a_million_point_sweep_is_refused_before_it_is_expanded(tmp_path, capsys
 
 
 def test_validate_prints_one_line_per_distinct_reason_not_per_point(tmp_path, capsys):
-    text = ("study: x\nn_steps: 30\ncontroller: {horizon: 5, q_I: 1.0e+4, r: 1.0}\n"
+    text = ("study: x\nn_steps: 30\ncontroller: {horizon: 5, q_I: 1.0e+4, r: 1.0, convexify: fold}\n"
             "sweep: {disturbance: [null, {t: 1.0, amplitude: -5}, {t: 2.0, amplitude: -5}]}\n")
     err = _validate_error(_write(tmp_path, text), capsys)
     assert ": 3 points (V_qI10000_none_" in err and "r must exceed r_min" in err

@@ -239,7 +239,7 @@ def test_run_exits_non_zero_when_points_are_refused_with_each_reason_once(tmp_pa
     config.write_text("""
 study: refused
 n_steps: 20
-controller: {param: V, horizon: 5, r: 1.0}
+controller: {param: V, horizon: 5, r: 1.0, convexify: fold}
 outputs: {figures: []}
 sweep:
   controller.q_I: [1.0e+4, 2.0e+4]

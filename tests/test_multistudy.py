@@ -11,7 +11,7 @@ study: tiny
 model: {kind: cathode}
 params: [c, V]
 n_steps: 60
-controller: {q_R: 1.0, horizon: 10, prior: benchmark}
+controller: {q_R: 1.0, horizon: 10, prior: benchmark, convexify: fold}
 runs:
   - {name: single_V, criterion: trace, params: [V], q_I: 1.0e+4}
   - {name: D, criterion: D, q_I: 1.0e+6, r: spectral}
