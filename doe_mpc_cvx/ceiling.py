@@ -61,6 +61,27 @@ the componentwise largest admissible input (a ramp at the rate limit to ``u_max`
 once, and the smallest one minimises every ``psi_k``; the bound is then attained whenever one side gives the larger
 square at every sample, and the best design below meets it.
 
+With the output limits (``output_limits=True``)
+-----------------------------------------------
+The output is affine in the input too, ``y_j(u) = y0 + sum_{i<j} h_i (u_{j-1-i} - u0)``, so the output limits
+``y_min <= y_j <= y_max`` are linear constraints of each per-sample LP. Keeping the window: in the LP of sample
+``k`` (window inputs ``u_s .. u_{k-1}``) the outputs ``y_{s+1} .. y_k`` are constrained, with the contribution of
+the pre-window inputs replaced by its interval ``[lo_j, hi_j]``, ``lo_j = sum_{i >= j - s} min(h_i a, h_i b)``
+(``a, b = u_min - u0, u_max - u0``; summed to the end of the experiment, a superset), i.e. ``y_min - hi_j <=
+y0 + window part <= y_max - lo_j``. Dropping the later outputs and enlarging the earlier ones' constraints only
+relaxes the problem, so the per-sample maxima and the ceiling (C2) stay rigorous upper bounds under the output
+limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). On a first-order plant such as the cathode the
+pre-window contribution has decayed a few samples into the window, so the constraints near sample ``k`` are
+exact. Where the limits are implied (the default cathode: every admissible current keeps the pressure between its
+steady values at 0 and 350 A) this ceiling equals the one above.
+
+The best design found then has to keep the output limits: successive linearisation as below from the same starts
+plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.offline.triangle_wave`, 1 .. 6 reversals: on the
+default cathode a triangle with 4 reversals is the best start for ``V``), keeping the designs that respect the
+output limits; a design that beats all of those but violates them is refined by the offline majorise-minimise
+iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.offline`: the tangent LP with the output limits as hard
+constraints), which makes it admissible.
+
 Lower bound (the best design found)
 -----------------------------------
 Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (a chain
@@ -81,6 +102,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.optimize
 
 from .errors import SignalError
 from .excitation import limit_violation
@@ -146,7 +168,9 @@ class InformationCeiling:
         Number of recent inputs in the per-sample LPs; older ones enter through the tail bound.
     n_window_lps
         Window LPs behind the per-sample bounds (a maximum and a minimum per distinct window length and first
-        interval); two dynamic programs (C3) of ``window`` steps answer all of them.
+        interval); two dynamic programs (C3) of ``window`` steps answer all of them (without output limits).
+    output_limits
+        Whether the output limits are constraints of the LPs (and the best design keeps them).
     """
 
     param: str
@@ -158,6 +182,7 @@ class InformationCeiling:
     best: float
     window: int
     n_window_lps: int
+    output_limits: bool = False
 
     @property
     def per_sample(self) -> np.ndarray:
@@ -297,6 +322,76 @@ def sensitivity_bounds(
     return psi_max, psi_min, w_len, 2 * len(lps)
 
 
+def limited_sensitivity_bounds(
+    affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits, window: int | None = None,
+    dt: float = DEFAULT_DT,
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope *and* the output limits (module docstring).
+
+    ``h`` is the output impulse response (``y_j = y0 + sum_i h_i (u_{j-1-i} - u0)``). One LP pair per distinct
+    (window length, first interval, whether inputs precede the window), solved by HiGHS; returns the bounds, the
+    window and the number of LPs solved.
+    """
+    g, u0 = affine.g, affine.u0
+    n = g.size
+    w_len = min(n, window or _auto_window(g))
+    if w_len < 1:
+        raise SignalError(f"window = {window} must be at least 1 sample")
+    a, b = limits.u_min - u0, limits.u_max - u0
+    low_part = np.minimum(h * a, h * b)
+    high_part = np.maximum(h * a, h * b)
+    pre_lo = np.append(np.cumsum(low_part[::-1])[::-1], 0.0)  # pre_lo[j] = sum_{i >= j} min(h_i a, h_i b)
+    pre_hi = np.append(np.cumsum(high_part[::-1])[::-1], 0.0)
+    spread = max(limits.u_max - u0, u0 - limits.u_min)
+    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
+    rate = limits.du_dt_max * dt
+    solved: dict[tuple[int, float, float, bool], tuple[float, float]] = {}
+    psi_max = np.empty(n)
+    psi_min = np.empty(n)
+    for s in range(n):
+        width = min(s + 1, w_len)
+        start = s - width + 1
+        first = reachable(start + 1, u0, limits, dt)
+        key = (width, *first, start > 0)
+        if key not in solved:
+            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], y0, u0, limits, rate, first,
+                                          (pre_lo[1 : width + 1], pre_hi[1 : width + 1]) if start > 0 else None)
+        top, bottom = solved[key]
+        offset = affine.psi0 - u0 * g[:width].sum()
+        tail = spread * (abs_cum[s + 1] - abs_cum[width])
+        psi_max[s] = offset + top + tail
+        psi_min[s] = offset + bottom - tail
+    return psi_max, psi_min, w_len, 2 * len(solved)
+
+
+def _window_lp_pair(
+    w: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits, rate: float, first: tuple[float, float],
+    pre: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'v`` over one window: chain constraints, ``v_0`` in ``first`` and the outputs of
+    the window within their limits widened by the pre-window interval ``pre`` (None: no input before)."""
+    width = w.size
+    lag = np.arange(width)[:, None] - np.arange(width)[None, :]
+    toeplitz = np.where(lag >= 0, h[np.maximum(lag, 0)], 0.0)  # row j': output y_{s+1+j'}
+    free = y0 - u0 * toeplitz.sum(axis=1)  # the window part of y without the pre-window inputs
+    lo_pre, hi_pre = (np.zeros(width), np.zeros(width)) if pre is None else pre
+    y_hi = limits.y_max - lo_pre - free
+    y_lo = limits.y_min - hi_pre - free
+    diff = np.eye(width)[1:] - np.eye(width)[:-1]
+    a_ub = np.vstack([toeplitz, -toeplitz, diff, -diff])
+    b_ub = np.concatenate([y_hi, -y_lo, np.full(width - 1, rate), np.full(width - 1, rate)])
+    bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
+        width - 1)
+    values = []
+    for sign in (-1.0, 1.0):  # maximise (minimise -w'v), then minimise
+        result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+        if result.status != 0:
+            raise SignalError(f"the output limits [{limits.y_min}, {limits.y_max}] leave no admissible input "
+                              f"(HiGHS: {result.message}); widen limits.y_min/y_max")
+        values.append(sign * result.fun)
+    return values[0], values[1]
+
+
 def best_design(
     affine: SensitivityAffine,
     limits: Limits,
@@ -340,6 +435,7 @@ def information_ceiling(
     seed: int = 0,
     window: int | None = None,
     dt: float = DEFAULT_DT,
+    output_limits: bool = False,
 ) -> InformationCeiling:
     """Ceiling (C2) and best design found for ``param`` over ``n_steps`` samples within ``limits``.
 
@@ -353,18 +449,63 @@ def information_ceiling(
         (seeded) are always tried.
     window
         Inputs per LP (default: automatic, tail below :data:`WINDOW_TAIL_TOL`); any value gives a valid bound.
+    output_limits
+        False (default): the amplitude and rate limits only (a relaxation when the output limits bind).
+        True: the output limits ``y_min, y_max`` are constraints of every window LP too (HiGHS), and the best
+        design found keeps them (triangle-wave starts and an offline refinement, module docstring).
     """
     lim = limits or Limits()
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
-    psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, lim, window, dt)
     rng = np.random.default_rng(seed)
     r = lim.du_dt_max * dt
     ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max),
              np.clip(affine.u0 - r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max)]
     randoms = [random_admissible(rng, n_steps, affine.u0, lim, dt) for _ in range(n_random_starts)]
-    best_u, best = best_design(affine, lim, [*starts, *ramps, *randoms], sigma, dt=dt)
+    if output_limits:
+        resp = impulse_responses(discretise(model, param, dt), n_steps)
+        h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
+        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, lim, window, dt)
+        best_u, best = limited_best_design(model, affine, h, y0, lim, [*starts, *ramps, *randoms], sigma, dt)
+    else:
+        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, lim, window, dt)
+        best_u, best = best_design(affine, lim, [*starts, *ramps, *randoms], sigma, dt=dt)
     ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
-    return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps)
+    return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps,
+                              output_limits)
+
+
+def output_violation(u: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits) -> float:
+    """Largest violation of the output limits by the response ``y0 + h * (u - u0)`` of an input (0 if none)."""
+    y = y0 + np.convolve(h[: u.size], np.asarray(u, dtype=float) - u0)[: u.size]
+    return float(max(0.0, (limits.y_min - y).max(), (y - limits.y_max).max()))
+
+
+def limited_best_design(
+    model: LinearGreyBoxModel, affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits,
+    starts: Sequence[np.ndarray], sigma: float = 1.0, dt: float = DEFAULT_DT, n_refine: int = 2,
+) -> tuple[np.ndarray, float]:
+    """The best design found that also keeps the output limits (module docstring).
+
+    Successive linearisation from ``starts`` and triangle waves with 1 .. 6 reversals; of its results, those
+    within the output limits are kept, and up to ``n_refine`` better ones that violate them are refined by the
+    offline majorise-minimise iteration with the output limits as constraints (:mod:`doe_mpc_cvx.offline`).
+    """
+    from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
+
+    n = affine.g.size
+    triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]
+    found = [best_design(affine, limits, [start], sigma, dt=dt) for start in [*starts, *triangles]]
+    found.sort(key=lambda pair: -pair[1])
+    admissible = [pair for pair in found if output_violation(pair[0], h, y0, affine.u0, limits) <= 1e-9]
+    best_u, best = admissible[0] if admissible else (np.empty(0), -np.inf)
+    to_refine = [u for u, fi in found if fi > best and output_violation(u, h, y0, affine.u0, limits) > 1e-9]
+    for u in to_refine[:n_refine]:
+        design = offline_optimum(model, affine.param, 0.0, 1.0, 0.0, n_steps=n, limits=limits,
+                                 reference=np.full(n, y0), dt=dt, starts={"refined": u})
+        fi = float(np.sum(affine.psi(design.u) ** 2)) / sigma**2
+        if fi > best:
+            best_u, best = np.asarray(design.u, dtype=float), fi
+    return best_u, best
 
 
 def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits,

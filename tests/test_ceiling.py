@@ -197,3 +197,55 @@ def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed,
         psi = SensitivityAffine.from_model(MODEL, p, N_LONG).psi(u)
         assert np.all(psi**2 <= ceil.per_sample * (1 + 1e-9))
         assert np.sum(psi**2) <= ceil.ceiling
+
+
+# --- the ceiling with the output limits -----------------------------------------------------------------------
+PRESSURE_CAP = dmc.Limits(y_max=113_000.0)  # binds after about 50 samples of the fastest ramp
+N_CAP = 120
+
+
+def _full_horizon_lp(param: str, sample: int, sign: float) -> float:
+    """``max sign * psi_sample`` over the whole experiment with every output limit, by HiGHS (independent of the
+    windows: the full Toeplitz matrices of the exact sensitivity model's responses)."""
+    from doe_mpc_cvx.responses import impulse_responses
+    from doe_mpc_cvx.sensitivity import discretise
+
+    resp = impulse_responses(discretise(MODEL, param), N_CAP)
+    lag = np.arange(N_CAP)[:, None] - np.arange(N_CAP)[None, :]
+    h_y = np.where(lag >= 0, resp.h_y[np.maximum(lag, 0), 0, 0], 0.0)
+    g = np.where(lag >= 0, resp.h_psi[np.maximum(lag, 0), 0, 0, 0], 0.0)
+    u0, lim = MODEL.u0, PRESSURE_CAP
+    diff = scipy.sparse.eye(N_CAP, format="csr") - scipy.sparse.eye(N_CAP, k=-1, format="csr")
+    first = np.zeros(N_CAP)
+    first[0] = u0
+    free_y = resp.y0[0] - h_y @ np.full(N_CAP, u0)
+    a_ub = scipy.sparse.vstack([scipy.sparse.csr_matrix(h_y), -scipy.sparse.csr_matrix(h_y), diff, -diff])
+    b_ub = np.concatenate([lim.y_max - free_y, free_y - lim.y_min, first + 1.0, 1.0 - first])
+    result = scipy.optimize.linprog(-sign * g[sample], A_ub=a_ub, b_ub=b_ub, bounds=(lim.u_min, lim.u_max),
+                                    method="highs")
+    assert result.status == 0
+    return sign * (resp.psi0[0, 0] + g[sample] @ (result.x - u0))
+
+
+@pytest.mark.parametrize("param", ["c", "V"])
+def test_output_limited_bounds_contain_the_full_horizon_lp(param):
+    free = information_ceiling(MODEL, param, N_CAP, PRESSURE_CAP, n_random_starts=0)
+    capped = information_ceiling(MODEL, param, N_CAP, PRESSURE_CAP, n_random_starts=0, output_limits=True)
+    short = information_ceiling(MODEL, param, N_CAP, PRESSURE_CAP, n_random_starts=0, window=12, output_limits=True)
+    for k in (5, 60, 100, N_CAP - 1):
+        top, bottom = _full_horizon_lp(param, k, 1.0), _full_horizon_lp(param, k, -1.0)
+        tol = 1e-7 * max(abs(top), abs(bottom))
+        for ceil in (capped, short):  # both windows are relaxations of the full LP
+            assert ceil.psi_max[k] >= top - tol and ceil.psi_min[k] <= bottom + tol
+        assert short.psi_max[k] >= capped.psi_max[k] - tol  # a shorter window relaxes more
+    assert capped.window == N_CAP - 1 or capped.window >= 50
+    assert capped.ceiling <= free.ceiling * (1 + 1e-9)
+    if param == "c":  # more current, more information: the cap binds and the new ceiling sees it
+        assert capped.ceiling < 0.95 * free.ceiling
+    assert capped.ceiling <= short.ceiling * (1 + 1e-9)
+    resp_y = dmc.output_response(MODEL, capped.best_u, 0.1)
+    assert resp_y.max() <= PRESSURE_CAP.y_max + 1e-9  # the best design keeps the cap ...
+    assert limit_violation(capped.best_u, MODEL.u0, PRESSURE_CAP) <= 1e-9
+    assert capped.best == pytest.approx(dmc.fisher_information(MODEL, capped.best_u, param), rel=1e-9)
+    assert capped.best <= capped.ceiling * (1 + 1e-9)  # ... and stays below the ceiling
+
