@@ -14,6 +14,7 @@ from typing import Any
 from .config import read_yaml, study_from_dict
 from .errors import ConfigError
 from .multistudy import parse_multi_study, run_multi_study
+from .pareto import parse_pareto_study, run_pareto_study
 from .runner import RunOptions, StudyReport, check_study, run_study
 from .validation import run_validation, validation_from_dict
 
@@ -39,6 +40,7 @@ STUDY_KINDS: dict[str, StudyKind] = {
     "doe": StudyKind(study_from_dict, check_study, run_study),
     "multi": StudyKind(parse_multi_study, _no_check, run_multi_study),
     "validation": StudyKind(validation_from_dict, _no_check, run_validation),
+    "pareto": StudyKind(parse_pareto_study, _no_check, run_pareto_study),
 }
 
 
