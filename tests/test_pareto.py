@@ -1,0 +1,73 @@
+"""The Pareto study: its configuration, its points, the benchmark row and the envelopes; a user's mistake is one
+line from the command line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import doe_mpc_cvx as dmc
+from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.errors import ConfigError
+from doe_mpc_cvx.pareto import (
+    ParetoPoint,
+    envelopes,
+    parse_pareto_study,
+    run_point,
+    study_points,
+    tangent_available,
+)
+
+RAW = {
+    "kind": "pareto", "study": "p", "disturbances": ["none", {"t": 70.0, "amplitude": -50.0}],
+    "fronts": {"V": {"fold_q_I": [1e3, 1e4], "tangent_q_I": [300.0], "tangent_r": [1.0, 10.0],
+                     "offline_q_I": [100.0]}},
+}
+
+
+def test_points_cover_every_method_and_disturbance():
+    config = parse_pareto_study(RAW, Path("p.yaml"))
+    points = study_points(config)
+    per_disturbance = 1 + 2 + (2 if tangent_available() else 0) + 1
+    assert len(points) == 2 * per_disturbance
+    assert {p.disturbance for p in points} == {None, (70.0, -50.0)}
+    assert len({p.key() for p in points}) == len(points)  # every point has its own cache file
+
+
+def test_benchmark_row_has_zero_gain_and_its_own_tracking_error():
+    point = ParetoPoint("benchmark", "V", (70.0, -50.0), 0.0, float("nan"), 1.0, 50, (4,), 1e-6, 10)
+    row = run_point(point)
+    model = dmc.CathodeModel()
+    bench = dmc.applied_current(dmc.polarization_curve(model), dmc.InputStep(), model.default_limits(), 0.1)
+    y = dmc.output_response(model, bench, 0.1)
+    ref = dmc.benchmark_reference(model, 0.1)
+    assert row["fisher_gain_pct"] == 0.0 and row["disturbance"] == "step -50 A at 70 s"
+    assert row["tracking_rmse_kpa"] == pytest.approx(np.sqrt(np.mean((y - ref) ** 2)) / 1e3, rel=1e-12)
+    assert row["tracking_rmse_kpa"] > 1.0  # the step moves the benchmark's pressure off its own reference
+
+
+def test_envelopes_per_method():
+    table = pd.DataFrame({"param": "V", "disturbance": "none", "method": ["fold"] * 3 + ["offline"] * 2,
+                          "tracking_rmse_kpa": [1.0, 2.0, 3.0, 1.0, 2.0], "fisher_gain_pct": [50, 40, 90, 100, 150],
+                          "error": ""})
+    env = envelopes(table)
+    assert env[env.method == "fold"].fisher_gain_pct.tolist() == [50, 90]
+    assert env[env.method == "offline"].tracking_rmse_kpa.tolist() == [1.0, 2.0]
+
+
+@pytest.mark.parametrize(("text", "expected"), [
+    ("kind: pareto\nstudy: p\nfronts: {V: {fold_q_I: [-1.0]}}\n", "fronts.V.fold_q_I.0 = -1.0"),
+    ("kind: pareto\nstudy: p\nfronts: {x: {}}\n", "fronts.x"),
+    ("kind: pareto\nstudy: p\nfronts: {V: {}}\noffline: {max_iter: 0}\n", "offline.max_iter = 0"),
+])
+def test_a_mistake_is_one_line(tmp_path, capsys, text, expected):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and expected in err and "Traceback" not in err
+    with pytest.raises(ConfigError):
+        parse_pareto_study(__import__("yaml").safe_load(text), path)
