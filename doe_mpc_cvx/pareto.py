@@ -234,16 +234,18 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
                 rows[point.key()] = json.loads(path.read_text())
     n_cached = len(rows)
     todo = [p for p in points if p.key() not in rows]
-    if todo:
-        if options.jobs > 1 and len(todo) > 1:
-            with reuse_or_start(options.pool, options.jobs) as pool:
-                computed = list(pool.map(run_point, todo))
-        else:
-            computed = [run_point(p) for p in todo]
-        for point, row in zip(todo, computed, strict=True):
-            rows[point.key()] = row
-            text = json.dumps(row)
-            atomic_write(cache / f"{point.key()}.json", lambda path, text=text: path.write_text(text))
+    def keep(point: ParetoPoint, row: dict[str, object]) -> None:  # cached as soon as it is done
+        rows[point.key()] = row
+        text = json.dumps(row)
+        atomic_write(cache / f"{point.key()}.json", lambda path: path.write_text(text))
+
+    if options.jobs > 1 and len(todo) > 1:
+        with reuse_or_start(options.pool, options.jobs) as pool:
+            for point, row in zip(todo, pool.map(run_point, todo), strict=True):
+                keep(point, row)
+    else:
+        for point in todo:
+            keep(point, run_point(point))
     table = pd.DataFrame([rows[p.key()] for p in points], columns=list(FRONT_COLUMNS))
     fronts = envelopes(table)
     atomic_write(folder / "fronts.csv", lambda path: table.to_csv(path, index=False))
@@ -288,7 +290,6 @@ def plot_fronts(table: pd.DataFrame) -> Figure:
                        alpha=0.6)
             front = pareto_envelope(points["tracking_rmse_kpa"], points["fisher_gain_pct"])
             ax.plot(front["tracking_rmse_kpa"], front["fisher_gain_pct"], color=color, label=method)
-        ax.set_xscale("symlog", linthresh=0.1)
         ax.set(title=f"{param}, {dist}", xlabel="tracking RMSE (kPa)", ylabel="FI gain vs benchmark (%)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
