@@ -54,7 +54,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import ControllerError, NotDppError, SignalError
-from .models import Limits, LinearGreyBoxModel
+from .models import CathodeModel, Limits, LinearGreyBoxModel
 from .mpc import _default_limits, _per_output
 from .sensitivity import DEFAULT_DT, DiscreteSensitivityModel, discretise, fisher_information, noise_whitener
 from .signals import polarization_curve
@@ -249,7 +249,6 @@ class MajoriserQp:
         y_dev = self.x @ (disc.C * x_scale[None, :]).T  # y - y0, eq. (7b)
         error = (y_dev - (problem.reference - disc.y0)) / problem.y_scale[None, :]
         moves = cp.vstack([self.u[:1] - u0[None, :], self.u[1:] - self.u[:-1]])
-        self.y_dev = y_dev
         constraints += [
             self.u + problem.disturbance >= u_min + u_pad, self.u + problem.disturbance <= u_max - u_pad,
             cp.abs(moves) <= step * (1.0 - LIMIT_MARGIN),
@@ -383,13 +382,13 @@ def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: 
                    benchmark: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The benchmark (cut or held to ``n_steps``) and triangle waves (:func:`triangle_wave`) as named starts.
 
-    For several inputs every input follows the same shape from its own ``u0``. ``benchmark`` defaults to the
-    polarization curve (:func:`~doe_mpc_cvx.signals.polarization_curve`) for one-input models.
+    For several inputs every input follows the same shape from its own ``u0`` and limits. ``benchmark`` defaults
+    to the polarization curve (:func:`~doe_mpc_cvx.signals.polarization_curve`) for the cathode, none otherwise.
     """
     u0 = np.atleast_1d(model.operating_point().u0).astype(float)
     starts: dict[str, np.ndarray] = {}
-    if benchmark is None and u0.size == 1:
-        benchmark = polarization_curve(model, dt=dt) if hasattr(model, "u0") else None
+    if benchmark is None and isinstance(model, CathodeModel):
+        benchmark = polarization_curve(model, dt=dt)
     if benchmark is not None:
         starts["benchmark"] = _fit_length(np.asarray(benchmark, dtype=float).reshape(-1, u0.size), n_steps)
     for k in reversals:
@@ -573,26 +572,29 @@ def interpolate_front(front: pd.DataFrame, rmse: float | Sequence[float]) -> np.
 
 
 def _state_scales(problem: OfflineProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Largest excursion of each state and sensitivity state over a ramp across the input range (floored)."""
+    """Largest excursion of each state and sensitivity state over a ramp across the input range and back
+    (floored where a state does not move), so that the QP's variables are of order one."""
     disc = problem.disc
     u_min, u_max, step = problem.input_bounds()
-    n = problem.n_steps
-    k = np.arange(1, n + 1)[:, None]
-    ramp = np.clip(disc.u0 + step * k, u_min, u_max)
-    ramp = np.where(k * step < (u_max - disc.u0) + 1e-12, ramp, u_max)
-    ramp_down = np.clip(u_max - step * k, u_min, u_max)
-    u = np.vstack([ramp, ramp_down])[:n] - disc.u0
+    k = np.arange(1, problem.n_steps + 1)[:, None]
+    up = np.clip(disc.u0 + step * k, u_min, u_max)
+    down = np.clip(u_max - step * k, u_min, u_max)
+    x_big, xi_big = _largest_states(disc, np.vstack([up, down])[: problem.n_steps] - disc.u0)
+    floor_x = max(x_big.max(), 1e-300)
+    floor_xi = max(xi_big.max(), 1e-300)
+    return (np.where(x_big > 1e-12 * floor_x, x_big, floor_x), np.where(xi_big > 1e-12 * floor_xi, xi_big, floor_xi))
+
+
+def _largest_states(disc: DiscreteSensitivityModel, u_dev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Run eqs. (7a), (7c) over input deviations (N, m); the largest ``|x|`` (n,) and ``|xi|`` (P, n) reached."""
     x = np.zeros(disc.n_states)
     xi = np.zeros((len(disc.params), disc.n_states))
-    x_big = np.zeros(disc.n_states)
-    xi_big = np.zeros_like(xi)
-    for uk in u:
+    x_big, xi_big = np.zeros_like(x), np.zeros_like(xi)
+    for uk in u_dev:
         xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ uk
         x = disc.Ad @ x + disc.Bd @ uk
         x_big = np.maximum(x_big, np.abs(x))
         xi_big = np.maximum(xi_big, np.abs(xi))
-    x_big = np.where(x_big > 1e-12 * max(x_big.max(), 1e-300), x_big, max(x_big.max(), 1.0))
-    xi_big = np.where(xi_big > 1e-12 * max(xi_big.max(), 1e-300), xi_big, max(xi_big.max(), 1.0))
     return x_big, xi_big
 
 
