@@ -12,7 +12,8 @@ For each parameter and disturbance of the study it computes one point per weight
   hard limits, the disturbance known in advance), over ``q_I x r``.
 
 Every gain is against the benchmark under the same disturbance; every Fisher information is computed from the
-current actually applied with the exact sensitivity model. It writes ``results/<study>/fronts.csv`` (one row per
+current actually applied with the exact sensitivity model. It writes ``results/<study>/fronts.csv`` (also as
+``summary.csv``, for ``doe-mpc show``; one row per
 point: ``param, method, disturbance, q_I, r, tracking_rmse_kpa, fisher_gain_pct, ...``), ``envelopes.csv`` (the
 upper envelope of each method's points, :func:`~doe_mpc_cvx.offline.pareto_envelope`), ``summary.md`` and
 ``fronts.png``. Points run on the command's worker pool and are cached one JSON file each under ``cache/`` (key:
@@ -141,6 +142,12 @@ class ParetoPoint:
         text = json.dumps({"version": PARETO_CACHE_VERSION, **asdict(self)}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
+    def label(self) -> str:
+        """A readable id: ``<param>-<method>-<disturbance>-qI<q_I>-r<r>`` (``r auto`` for the fold)."""
+        dist = "none" if self.disturbance is None else f"step{self.disturbance[1]:g}at{self.disturbance[0]:g}"
+        r = "auto" if self.method == "fold" else ("" if np.isnan(self.r) else f"{self.r:g}")
+        return f"{self.param}-{self.method}-{dist}-qI{self.q_I:g}" + (f"-r{r}" if r else "")
+
     def input_step(self) -> InputStep | None:
         return None if self.disturbance is None else InputStep(*self.disturbance)
 
@@ -247,8 +254,10 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
         for point in todo:
             keep(point, run_point(point))
     table = pd.DataFrame([rows[p.key()] for p in points], columns=list(FRONT_COLUMNS))
+    table.insert(0, "run_id", [p.label() for p in points])
     fronts = envelopes(table)
     atomic_write(folder / "fronts.csv", lambda path: table.to_csv(path, index=False))
+    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False))  # for `doe-mpc show`
     atomic_write(folder / "envelopes.csv", lambda path: fronts.to_csv(path, index=False))
     markdown = summary_markdown(config, table)
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown))
