@@ -284,7 +284,8 @@ class OfflineDesign:
     Attributes
     ----------
     u
-        Applied input ``u_cmd + d`` (N, m) (N,) for one input: what the plant sees; within every limit.
+        Applied input ``u_cmd + d``, shape (N, m), or (N,) for one input: what the plant sees; within every
+        limit.
     u_cmd
         The command (rate-limited), same shape.
     fisher
