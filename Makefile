@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: experiments test stress lint bench clean
+.PHONY: experiments reference test stress lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 experiments: $(STAMP)
 	$(PY) -m doe_mpc_cvx run experiments/*.yaml
 	@echo "tables and figures are in results/<study>/; print one with: $(PY) -m doe_mpc_cvx show <study>"
+
+# The offline optimum, the reference front of the Pareto study (several minutes; results/pareto_offline/ is committed).
+reference: $(STAMP)
+	$(PY) -m doe_mpc_cvx run experiments/reference/*.yaml
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -14,6 +14,7 @@ from typing import Any
 from .config import study_from_dict
 from .errors import ConfigError
 from .multistudy import check_multi_study, parse_multi_study, run_multi_study
+from .pareto import check_pareto_study, parse_pareto_study, run_pareto_study
 from .runner import RunOptions, StudyReport, check_study, run_study
 from .studyfile import read_yaml
 from .validation import check_validation, run_validation, validation_from_dict
@@ -38,6 +39,7 @@ STUDY_KINDS: dict[str, StudyKind] = {
     "doe": StudyKind(study_from_dict, check_study, run_study),
     "multi": StudyKind(parse_multi_study, check_multi_study, run_multi_study),
     "validation": StudyKind(validation_from_dict, check_validation, run_validation),
+    "pareto": StudyKind(parse_pareto_study, check_pareto_study, run_pareto_study),
 }
 
 

@@ -16,7 +16,7 @@ DESIGN_COLUMNS = [
 SMALL = """
 study: small
 n_steps: 150
-controller: {horizon: 15, q_R: 1.0}
+controller: {horizon: 15, q_R: 1.0, convexify: fold}
 runs:
   - controller: {param: c, q_I: 0.06}
   - controller: {param: V, q_I: 1.0e+4}
