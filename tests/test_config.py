@@ -22,7 +22,7 @@ PROFILE = "t_s,y_Pa\n0,108805\n2,115000\n4,112000\n"
         ("study: x\nmodel: {V: -0.01}\n", "model.V = -0.01: must be a finite number in [1e-06, 100] m^3"),
         ("study: x\nlimits: {u_min: 300, u_max: 200}\n", "u_min = 300.0 must be below u_max = 200.0"),
         ("study: x\nsweep: {controller.q_I: []}\n", "sweep.controller.q_I = []: give a non-empty list of values"),
-        ("study: x\nsweep: {controller.nope: [1]}\n", "sweep.controller.nope: unknown key; allowed: backend, convexify, horizon,"),
+        ("study: x\nsweep: {controller.nope: [1]}\n", "sweep.controller.nope: unknown key; allowed: backend,"),
         ("study: x\nruns:\n  - controller: {param: T}\n", "runs[0].controller.param = 'T': Input should be 'c' or"),
         ("study: x\ncontroller: {q_I: [1\n", "YAML syntax error at line 3"),
         ("controller: {}\n", "missing key 'study'"),

@@ -11,7 +11,7 @@ import pytest
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.errors import ConfigError
+from doe_mpc_cvx.errors import CacheEntryWarning, ConfigError
 from doe_mpc_cvx.pareto import (
     ParetoPoint,
     envelopes,
@@ -70,3 +70,20 @@ def test_a_mistake_is_one_line(tmp_path, capsys, text, expected):
     assert err.count("\n") == 1 and expected in err and "Traceback" not in err
     with pytest.raises(ConfigError):
         parse_pareto_study(__import__("yaml").safe_load(text), path)
+
+
+@pytest.mark.parametrize("damage", [b"\xff\xfe binary", b"[]", b'{"param": "V"}'])
+def test_a_damaged_cache_row_is_discarded_with_one_warning_and_recomputed(tmp_path, capsys, damage):
+    from doe_mpc_cvx.pareto import run_pareto_study
+    from doe_mpc_cvx.runner import RunOptions
+
+    config = parse_pareto_study({"kind": "pareto", "study": "p", "fronts": {"V": {}}}, Path("p.yaml"))
+    options = RunOptions(out_root=tmp_path, jobs=1, progress=False)
+    run_pareto_study(config, options)
+    first = pd.read_csv(tmp_path / "p" / "fronts.csv")
+    (point,) = study_points(config)
+    (tmp_path / "p" / "cache" / f"{point.key()}.json").write_bytes(damage)
+    with pytest.warns(CacheEntryWarning, match="discarded, computing it again"):
+        report = run_pareto_study(config, options)
+    assert report.computed == 1 and report.cached == 0
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "p" / "fronts.csv"), first)
