@@ -127,7 +127,7 @@ class NlpPeer:
 
 
 def controller(model: dmc.CathodeModel, horizon: int = 50, **kwargs: object) -> dmc.DoeMpc:
-    return dmc.DoeMpc(model, param="V", q_I=5e4, horizon=horizon, **kwargs)
+    return dmc.DoeMpc(model, param="V", q_I=5e4, horizon=horizon, **kwargs, convexify="fold")
 
 
 def replay(ctrl: dmc.DoeMpc, calls: list, n: int) -> np.ndarray:

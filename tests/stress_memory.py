@@ -14,7 +14,7 @@ import doe_mpc_cvx as dmc
 
 n_steps = int(sys.argv[1])
 model = dmc.CathodeModel()
-ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend="daqp")
+ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend="daqp", convexify="fold")
 reference = np.tile(dmc.benchmark_reference(model, 0.1), n_steps // 1560 + 1)[:n_steps]  # repeated benchmark
 tracemalloc.start()
 res = dmc.run_closed_loop(model, ctrl, reference=reference)

@@ -12,7 +12,7 @@ DISTURBANCE = dmc.InputStep(t=70.0, amplitude=-50.0)
 
 @pytest.fixture(scope="module")
 def reproduction(model):
-    return dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=0.0))
+    return dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=0.0, convexify="fold"))
 
 
 @pytest.mark.parametrize("param", ["c", "V"])
@@ -28,7 +28,7 @@ def test_without_information_weight_the_mpc_reproduces_the_benchmark(model, benc
 
 @pytest.fixture(scope="module")
 def disturbed(model):
-    return dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=5e4), disturbance=DISTURBANCE)
+    return dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=5e4, convexify="fold"), disturbance=DISTURBANCE)
 
 
 def test_disturbed_run_solves_every_step_within_the_limits(disturbed):
@@ -53,7 +53,7 @@ def test_disturbed_run_solves_every_step_within_the_limits(disturbed):
 def test_a_disturbance_that_forces_a_pressure_violation_is_absorbed_by_the_slack(model):
     """A +100 A step under a tight 130 kPa limit: the rate limit cannot undo it at once, the pressure overshoots."""
     limits = dmc.Limits(y_max=130000.0)
-    ctrl = dmc.DoeMpc(model, param="V", q_I=0.0, horizon=20, limits=limits)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=0.0, horizon=20, limits=limits, convexify="fold")
     res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=10.0, amplitude=100.0),
                               reference=np.full(300, 128000.0))
     assert res.solver_failures == 0

@@ -29,8 +29,8 @@ def test_criterion_weights_are_the_scaled_gradients_of_the_criteria():
 
 
 def test_joint_trace_design_with_one_weight_is_the_single_parameter_design(model):
-    single = dmc.DoeMpc(model, param="V", q_I=2e4, horizon=20)
-    joint = dmc.DoeMpc(model, param=["c", "V"], q_I=2e4, horizon=20, weights=[0.0, 1.0])
+    single = dmc.DoeMpc(model, param="V", q_I=2e4, horizon=20, convexify="fold")
+    joint = dmc.DoeMpc(model, param=["c", "V"], q_I=2e4, horizon=20, weights=[0.0, 1.0], convexify="fold")
     assert joint.r == pytest.approx(single.r, rel=1e-9)
     a = dmc.run_closed_loop(model, single, n_steps=120)
     b = dmc.run_closed_loop(model, joint, n_steps=120)
@@ -55,7 +55,7 @@ def test_d_a_e_first_move_equals_an_independent_qp_with_the_weight_at_past_plus_
                                                                                                        criterion):
     rng = np.random.default_rng(4)
     horizon, q_I, limits = 15, 3e3, dmc.Limits()
-    ctrl = dmc.DoeMpc(model, param=["c", "V"], q_I=q_I, horizon=horizon, criterion=criterion)
+    ctrl = dmc.DoeMpc(model, param=["c", "V"], q_I=q_I, horizon=horizon, criterion=criterion, convexify="fold")
     assert ctrl.problem.is_dpp() and "hessian_factor" in {p.name() for p in ctrl.problem.parameters()}
     u_hist = np.clip(np.concatenate([np.linspace(50, 180, 60), 180 + np.cumsum(rng.uniform(-1, 1, 30))]), 0, 350)
     state = two_parameter_state(ctrl.disc, u_hist)
@@ -97,11 +97,11 @@ def daqp_solve(H, g, phi_y, y_free, u_prev, limits, n, rho=1e4):
 
 def test_bad_criterion_settings_are_refused(model):
     with pytest.raises(dmc.ControllerError, match="criterion"):
-        dmc.DoeMpc(model, criterion="G")
+        dmc.DoeMpc(model, criterion="G", convexify="fold")
     with pytest.raises(dmc.ControllerError, match="prior"):
-        dmc.DoeMpc(model, criterion="D", prior=0.0)
+        dmc.DoeMpc(model, criterion="D", prior=0.0, convexify="fold")
     with pytest.raises(dmc.ControllerError, match="weights"):
-        dmc.DoeMpc(model, weights=[1.0])
+        dmc.DoeMpc(model, weights=[1.0], convexify="fold")
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def tank():
 
 
 def test_successive_linearisation_predicts_the_nonlinear_plant(tank):
-    ctrl = dmc.DoeMpc(tank, q_I=1.0, horizon=20, dt=1.0, criterion="D")
+    ctrl = dmc.DoeMpc(tank, q_I=1.0, horizon=20, dt=1.0, criterion="D", convexify="fold")
     assert ctrl.nonlinear and ctrl.problem.is_dpp() and "Phi_R" in {p.name() for p in ctrl.problem.parameters()}
     u = dmc.random_steps(80, [2.0, 2.0], [4.5, 4.5], 10.0, 30.0, [0.1, 0.1], [3.0, 3.0], seed=3, dt=1.0)
     _, psi, _ = tank.simulate(u, 1.0)
@@ -136,7 +136,7 @@ def test_successive_linearisation_predicts_the_nonlinear_plant(tank):
 
 
 def test_nonlinear_closed_loop_keeps_the_limits_and_reports_the_plant_information(tank):
-    ctrl = dmc.DoeMpc(tank, q_I=30.0, horizon=15, dt=1.0, criterion="D")
+    ctrl = dmc.DoeMpc(tank, q_I=30.0, horizon=15, dt=1.0, criterion="D", convexify="fold")
     reference = np.tile(tank.operating_point().y0, (60, 1))
     res = dmc.run_closed_loop(tank, ctrl, reference=reference)
     lim = tank.default_limits()
@@ -162,7 +162,7 @@ def test_random_linear_mimo_model_runs_with_every_criterion():
     reference = np.zeros((40, 2))
     reference[10:] = [0.5, -0.3]
     for criterion in dmc.CRITERIA:
-        ctrl = dmc.DoeMpc(model, q_I=0.5, horizon=10, dt=0.5, criterion=criterion)
+        ctrl = dmc.DoeMpc(model, q_I=0.5, horizon=10, dt=0.5, criterion=criterion, convexify="fold")
         res = dmc.run_closed_loop(model, ctrl, reference=reference)
         assert res.solver_failures == 0 and res.u.shape == (40, 2) and res.y.shape == (40, 2), criterion
         assert np.all(np.linalg.eigvalsh(res.fim) > 0), criterion

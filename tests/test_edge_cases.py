@@ -37,7 +37,7 @@ def test_edge_cases_solve_within_the_limits(case, backend):
     with warnings.catch_warnings():
         warnings.simplefilter("error", dmc.IllConditionedHessianWarning)
         warnings.filterwarnings("ignore", "Solution may be inaccurate")
-        ctrl = dmc.DoeMpc(model, **({"param": "V", "horizon": 10, "backend": backend} | ctrl_kw))
+        ctrl = dmc.DoeMpc(model, **({"param": "V", "horizon": 10, "backend": backend} | ctrl_kw), convexify="fold")
         res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=2.0), n_steps=40)
     assert res.solver_failures == 0
     assert_within_limits(res, model.u0)
@@ -48,25 +48,27 @@ def test_edge_cases_solve_within_the_limits(case, backend):
 def test_q_r_zero_from_the_steady_state_has_nothing_to_gain_and_holds_the_input(model):
     """Only information, no tracking: V's sensitivity is 0 at the steady state, so ``g = 0`` and the convex QP's
     optimum is ``dU = 0`` (the concave information term is outweighed by ``r > r_min`` in every direction)."""
-    res = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_R=0.0, q_I=2.5e4, horizon=10, backend="daqp"),
+    res = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_R=0.0, q_I=2.5e4, horizon=10, backend="daqp",
+                                                convexify="fold"),
                               n_steps=20)
     np.testing.assert_allclose(res.u_cmd, model.u0, atol=1e-9)
 
 
 def test_an_ill_conditioned_hessian_is_warned_about_with_its_condition_number(model):
-    r_min = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=30, backend="daqp").r_min
+    r_min = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=30, backend="daqp", convexify="fold").r_min
     with pytest.warns(dmc.IllConditionedHessianWarning, match=r"condition number 9.\d+e\+11 exceeds 1e\+10.*raise r"):
-        ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=30, r=r_min * (1 + 1e-12), backend="daqp")
+        ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=30, r=r_min * (1 + 1e-12), backend="daqp",
+                          convexify="fold")
     assert ctrl.hessian_condition > HESSIAN_COND_WARN
     with pytest.raises(dmc.HessianNotPositiveDefiniteError, match="r must exceed r_min"):
-        dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=30, r=r_min * (1 + 1e-16), backend="daqp")
+        dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=30, r=r_min * (1 + 1e-16), backend="daqp", convexify="fold")
 
 
 def test_refused_settings_say_what_to_change(model):
     with pytest.raises(dmc.ControllerError, match="horizon = 0 must be an integer >= 1"):
-        dmc.DoeMpc(model, horizon=0)
+        dmc.DoeMpc(model, horizon=0, convexify="fold")
     with pytest.raises(dmc.ControllerError, match="set q_R > 0"):
-        dmc.DoeMpc(model, q_R=0.0, q_I=0.0)
+        dmc.DoeMpc(model, q_R=0.0, q_I=0.0, convexify="fold")
     with pytest.raises(dmc.ModelError):
         dmc.CathodeModel(V=-1.0)
 
@@ -98,7 +100,7 @@ def _controller(model: dmc.CathodeModel, design: dict) -> dmc.DoeMpc:
     limits = dmc.Limits(u_min=0.0, u_max=model.u0 + design["u_max_above"], du_dt_max=design["du_dt_max"])
     return dmc.DoeMpc(model, param=design["param"], q_R=design["q_R"], q_I=10.0 ** design["q_I_exp"],
                       r=dmc.RMinFactor(design["r_factor"]), horizon=design["horizon"], limits=limits,
-                      backend="daqp")
+                      backend="daqp", convexify="fold")
 
 
 @PROPERTY

@@ -57,8 +57,8 @@ class Checked:
 @pytest.mark.parametrize("offset", range(len(PAPER_RUNS)))
 def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, offset):
     param, q_I, disturbance = PAPER_RUNS[offset]
-    checked = Checked(dmc.DoeMpc(model, param=param, q_I=q_I, backend="daqp"),
-                      dmc.DoeMpc(model, param=param, q_I=q_I, backend="cvxpy"), offset % STRIDE)
+    checked = Checked(dmc.DoeMpc(model, param=param, q_I=q_I, backend="daqp", convexify="fold"),
+                      dmc.DoeMpc(model, param=param, q_I=q_I, backend="cvxpy", convexify="fold"), offset % STRIDE)
     result = dmc.run_closed_loop(model, checked, disturbance=disturbance)
     assert result.n_steps == 1560 and result.solver_failures == 0
     assert len(checked.gaps) == 1560 // STRIDE
@@ -67,7 +67,7 @@ def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, offset):
 
 def test_both_backends_give_the_same_experiment(model):
     """The other direction, end to end: each backend drives its own loop (V study, 300 samples), same currents."""
-    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b), n_steps=300)
+    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b, convexify="fold"), n_steps=300)
             for b in ("cvxpy", "daqp")]
     np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-6)
     assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-8)
@@ -76,7 +76,8 @@ def test_both_backends_give_the_same_experiment(model):
 def random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max):
     """Fast and cvxpy controllers, an augmented state after a random history near ``level`` and a reference."""
     limits = dmc.Limits(y_max=y_max)
-    fast, reference = (dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=limits, backend=b)
+    fast, reference = (dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=limits, backend=b,
+                                  convexify="fold")
                        for b in ("daqp", "cvxpy"))
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
@@ -119,7 +120,7 @@ def test_fast_moves_equal_cvxpy_at_random_states_with_constraints_active(model, 
 
 @pytest.mark.parametrize("backend", ["cvxpy", "daqp"])
 def test_an_infeasible_step_is_reported_not_raised(model, backend):
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=20, backend=backend)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=20, backend=backend, convexify="fold")
     state = np.zeros(ctrl.augmented.A.shape[0])
     step = ctrl.solve(state, 1000.0, np.full(20, 110000.0))  # 1000 A cannot reach 350 A in 20 steps of 1 A
     assert not step.ok and step.status == cp.INFEASIBLE and np.isnan(step.u_cmd)
@@ -129,14 +130,14 @@ def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
     """u_max = 40 A below the 50 A start, 5-step horizon: the first steps are infeasible on both backends."""
     limits = dmc.Limits(u_max=40.0)
     runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e3, horizon=5, limits=limits,
-                                                  backend=b), n_steps=40) for b in ("cvxpy", "daqp")]
+                                                  backend=b, convexify="fold"), n_steps=40) for b in ("cvxpy", "daqp")]
     assert runs[0].solver_failures > 0
     assert runs[1].status == runs[0].status
     np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-6)
 
 
 def test_infinite_data_gives_a_failed_solve(model):
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp")
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp", convexify="fold")
     ctrl.g.value = np.full(10, np.inf)
     ctrl.u_prev.value, ctrl.y_free.value = np.array([50.0]), np.zeros(10)
     solution = ctrl._fast.solve()
@@ -198,7 +199,8 @@ def test_a_parameter_coefficient_in_an_equality_that_defines_a_variable_is_refus
 @pytest.mark.parametrize("criterion", ["D", "E"])
 def test_fast_moves_equal_cvxpy_for_a_criterion_that_changes_the_hessian(model, criterion):
     """D/E designs of (c, V): the Hessian factor is a Parameter; every STRIDE-th state of 150 is re-solved."""
-    kwargs = {"param": ["c", "V"], "criterion": criterion, "q_I": 5e6, "r": "spectral", "horizon": 20}
+    kwargs = {"param": ["c", "V"], "criterion": criterion, "q_I": 5e6, "r": "spectral", "horizon": 20,
+              "convexify": "fold"}
     checked = Checked(dmc.DoeMpc(model, backend="daqp", **kwargs), dmc.DoeMpc(model, backend="cvxpy", **kwargs), 0)
     result = dmc.run_closed_loop(model, checked, n_steps=150)
     assert result.solver_failures == 0 and len(checked.gaps) == len(range(0, 150, STRIDE))
@@ -208,7 +210,8 @@ def test_fast_moves_equal_cvxpy_for_a_criterion_that_changes_the_hessian(model, 
 def test_fast_moves_equal_cvxpy_on_the_nonlinear_quadruple_tank():
     """Successive linearisation: the output rows Phi_R and the Hessian factor change at every step."""
     plant = dmc.quadruple_tank()
-    kwargs = {"criterion": "D", "q_I": 300.0, "r": "spectral", "horizon": 10, "dt": 1.0, "prior": 1.0}
+    kwargs = {"criterion": "D", "q_I": 300.0, "r": "spectral", "horizon": 10, "dt": 1.0, "prior": 1.0,
+              "convexify": "fold"}
     checked = Checked(dmc.DoeMpc(plant, backend="daqp", **kwargs), dmc.DoeMpc(plant, backend="cvxpy", **kwargs), 1)
     reference = np.tile(plant.operating_point().y0, (60, 1))  # hold the levels at the operating point
     result = dmc.run_closed_loop(plant, checked, reference=reference, n_steps=60)
@@ -218,7 +221,7 @@ def test_fast_moves_equal_cvxpy_on_the_nonlinear_quadruple_tank():
 
 def test_unknown_backend_is_refused(model):
     with pytest.raises(dmc.ControllerError, match=r"backend = 'osqp'.*'cvxpy'.*'daqp'"):
-        dmc.DoeMpc(model, backend="osqp")
+        dmc.DoeMpc(model, backend="osqp", convexify="fold")
 
 
 @pytest.mark.parametrize("kwargs", [{"param": "V", "q_I": 2.5e4},
@@ -227,7 +230,7 @@ def test_the_dense_qp_of_the_last_solve_reproduces_its_moves(model, kwargs):
     """dense_qp() is the QP DAQP solved at the last step (whose Parameter values bypassed cvxpy), solved afresh."""
     import daqp
 
-    ctrl = dmc.DoeMpc(model, horizon=15, backend="daqp", **kwargs)
+    ctrl = dmc.DoeMpc(model, horizon=15, backend="daqp", **kwargs, convexify="fold")
     result = dmc.run_closed_loop(model, ctrl, n_steps=30)
     qp = ctrl._fast.dense_qp()
     z, _, exitflag, _ = daqp.solve(qp.H, qp.f, qp.A, qp.upper, qp.lower)

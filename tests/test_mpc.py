@@ -57,7 +57,7 @@ def test_first_move_equals_an_independent_qp_solved_by_another_solver(model, par
     rng = np.random.default_rng(seed)
     horizon = 20
     limits = dmc.Limits()
-    ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits)
+    ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits, convexify="fold")
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
     disc = ctrl.disc
@@ -73,11 +73,11 @@ def test_first_move_equals_an_independent_qp_solved_by_another_solver(model, par
 
 def test_constraints_are_active_in_the_equality_cases(model):
     """Guard: the cases above really exercise the rate and amplitude limits."""
-    ctrl = dmc.DoeMpc(model, param="V", q_I=3e4, horizon=20)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=3e4, horizon=20, convexify="fold")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(10, 200.0))
     step = ctrl.solve(states[-1], 200.0, np.full(20, ctrl.disc.y0[0] + 22500.0))
     assert np.isclose(np.abs(step.du_plan).max(), 1.0)
-    ctrl = dmc.DoeMpc(model, param="c", q_I=0.1, horizon=20)
+    ctrl = dmc.DoeMpc(model, param="c", q_I=0.1, horizon=20, convexify="fold")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(10, 349.5))
     step = ctrl.solve(states[-1], 349.5, np.full(20, 170000.0))
     assert 349.5 + np.cumsum(step.du_plan).max() == pytest.approx(350.0, abs=1e-6)
@@ -85,19 +85,19 @@ def test_constraints_are_active_in_the_equality_cases(model):
 
 def test_resolving_after_parameter_changes_equals_a_freshly_built_problem(model):
     rng = np.random.default_rng(5)
-    reused = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25)
+    reused = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, convexify="fold")
     for _ in range(5):
         u_hist = random_input(rng, 50)
         states, _ = augmented_trajectory(reused.disc, reused.augmented, np.append(u_hist, u_hist[-1]))
         y_ref = reused.disc.y0[0] + rng.uniform(0, 40000, 25)
-        fresh = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25)
+        fresh = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, convexify="fold")
         a = reused.solve(states[-1], u_hist[-1], y_ref)
         b = fresh.solve(states[-1], u_hist[-1], y_ref)
         np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-7)
 
 
 def test_problem_is_dpp_and_compiled_once(model):
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=10)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=10, convexify="fold")
     assert ctrl.problem.is_dpp()
     params = {p.name() for p in ctrl.problem.parameters()}
     assert {"g", "u_prev", "y_free", "y_lo", "y_hi", "u_min", "u_max", "du_max"} <= params
@@ -105,7 +105,7 @@ def test_problem_is_dpp_and_compiled_once(model):
 
 @pytest.mark.parametrize("param,q_I", [("V", 1e4), ("c", 0.5), ("c", 3.0)])
 def test_r_min_is_the_negated_smallest_eigenvalue_of_the_folded_hessian(model, param, q_I):
-    ctrl = dmc.DoeMpc(model, param=param, q_I=q_I, horizon=30)
+    ctrl = dmc.DoeMpc(model, param=param, q_I=q_I, horizon=30, convexify="fold")
     u_hist = np.full(5, model.u0)
     _, _, phi_y, phi_psi = independent_predictions(model, param, u_hist, 30)
     folded = phi_y.T @ phi_y - q_I * phi_psi.T @ phi_psi
@@ -115,13 +115,13 @@ def test_r_min_is_the_negated_smallest_eigenvalue_of_the_folded_hessian(model, p
 
 
 def test_r_at_or_below_r_min_is_refused_with_r_min_in_the_message(model):
-    r_min = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20).r_min
+    r_min = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, convexify="fold").r_min
     assert r_min > 0
     with pytest.raises(dmc.HessianNotPositiveDefiniteError, match=f"r_min = {r_min:.6g}"):
-        dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, r=0.999 * r_min)
+        dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, r=0.999 * r_min, convexify="fold")
     with pytest.raises(dmc.HessianNotPositiveDefiniteError):
-        dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, r=r_min)
-    ok = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, r=1.5 * r_min)
+        dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, r=r_min, convexify="fold")
+    ok = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=20, r=1.5 * r_min, convexify="fold")
     assert ok.r == pytest.approx(1.5 * r_min)
 
 
@@ -138,7 +138,7 @@ def test_r_at_or_below_r_min_is_refused_with_r_min_in_the_message(model):
 )
 def test_bad_controller_settings_are_refused(model, kwargs, match):
     with pytest.raises(dmc.ControllerError, match=match):
-        dmc.DoeMpc(model, **kwargs)
+        dmc.DoeMpc(model, **kwargs, convexify="fold")
 
 
 def test_limits_are_validated():
@@ -147,7 +147,7 @@ def test_limits_are_validated():
 
 
 def test_other_solvers_are_selectable(model):
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP")
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP", convexify="fold")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(3, 50.0))
     step = ctrl.solve(states[-1], 50.0, np.full(15, ctrl.disc.y0[0]))
     assert step.ok and step.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
@@ -218,7 +218,7 @@ def test_tangent_design_gets_more_volume_information_at_less_tracking_error_than
     from faults import assert_within_limits
 
     bench = dmc.fisher_information(model, dmc.polarization_curve(model), "V")
-    fold = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=2.5e4, backend="daqp"))
+    fold = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=2.5e4, backend="daqp", convexify="fold"))
     tangent = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=500.0, r=0.3, backend="daqp",
                                                     convexify="tangent"))
     assert tangent.solver_failures == 0
@@ -265,4 +265,4 @@ def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend)
 ])
 def test_controller_arguments_are_refused_with_what_to_change(model, kwargs, match):
     with pytest.raises(dmc.ControllerError, match=match):
-        dmc.DoeMpc(model, param="V", **kwargs)
+        dmc.DoeMpc(model, param="V", **{"convexify": "fold", **kwargs})

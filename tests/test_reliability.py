@@ -28,7 +28,7 @@ outputs: {figures: []}
 @pytest.mark.parametrize("backend", ["daqp", "cvxpy"])
 def test_injected_solver_faults_fall_back_are_counted_and_keep_the_limits(model, monkeypatch, backend):
     faults = FaultInjector(rate=0.3, seed=7).install(monkeypatch)
-    ctrl = dmc.DoeMpc(model, param="V", q_I=2.0e4, horizon=10, backend=backend)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.0e4, horizon=10, backend=backend, convexify="fold")
     res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=3.0), n_steps=60)
     assert res.n_steps == 60 and faults.calls == 60
     assert set(faults.injected) == set(FAULTS) and res.solver_failures == len(faults.injected)
@@ -46,7 +46,7 @@ def test_a_programming_error_in_the_solver_call_is_not_swallowed(model, monkeypa
         raise TypeError("a bug, not a solver failure")
 
     monkeypatch.setattr(dmc.DoeMpc, "_solve_fast", broken)
-    ctrl = dmc.DoeMpc(model, param="V", q_I=2.0e4, horizon=10, backend="daqp")
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.0e4, horizon=10, backend="daqp", convexify="fold")
     with pytest.raises(TypeError, match="a bug"):
         dmc.run_closed_loop(model, ctrl, n_steps=5)
 
@@ -67,7 +67,7 @@ def test_injected_faults_are_counted_in_the_study_summary(tmp_path, monkeypatch,
 @pytest.mark.parametrize("backend", ["daqp", "cvxpy"])
 def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend):
     """1 ns: Clarabel stops every step; DAQP at least its cold first step (warm starts may need no iteration)."""
-    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend=backend, time_limit_s=1e-9)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend=backend, time_limit_s=1e-9, convexify="fold")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", "Solution may be inaccurate")  # cvxpy's word on user_limit
         res = dmc.run_closed_loop(model, ctrl, n_steps=20)
@@ -78,16 +78,16 @@ def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend):
 
 def test_time_limit_is_refused_for_a_solver_without_one(model):
     with pytest.raises(dmc.ControllerError, match="time_limit_s needs backend 'daqp' or solver CLARABEL"):
-        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", time_limit_s=0.01)
+        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", time_limit_s=0.01, convexify="fold")
     with pytest.raises(dmc.ControllerError, match="positive number of seconds"):
-        dmc.DoeMpc(model, param="V", horizon=5, time_limit_s=0.0)
+        dmc.DoeMpc(model, param="V", horizon=5, time_limit_s=0.0, convexify="fold")
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_a_non_finite_reference_is_refused_up_front_naming_the_sample(model, bad):
     ref = np.full(50, 110000.0)
     ref[12] = bad
-    ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp")
+    ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp", convexify="fold")
     with pytest.raises(dmc.SignalError, match=r"reference is \[-?(nan|inf)\] at sample 13 \(t = 1.3 s\)"):
         dmc.run_closed_loop(model, ctrl, reference=ref)
 
@@ -102,7 +102,7 @@ def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(mod
         return np.full_like(x, bad) if len(calls) == 25 else step(self, x, u)
 
     monkeypatch.setattr(simulate._Simulator, "step", sensor_fault)
-    ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp")
+    ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp", convexify="fold")
     with pytest.raises(dmc.SignalError, match=r"measured plant state is \[(nan|inf)\] at sample 25 \(t = 2.5 s\)"):
         dmc.run_closed_loop(model, ctrl, n_steps=40)
 

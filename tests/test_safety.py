@@ -40,7 +40,7 @@ def test_every_input_of_a_mimo_plan_is_checked():
 def test_the_reported_high_weight_case_is_refused_at_construction(model):
     """q_I = 1e12 on c: DAQP cycled and then returned 15 kA plans as optimal, Clarabel said unbounded."""
     with pytest.raises(dmc.IllConditionedQpError, match=r"numerically meaningless.*lower q_I \(now 1e\+12\)"):
-        dmc.DoeMpc(model, param="c", q_I=1e12, backend="daqp")
+        dmc.DoeMpc(model, param="c", q_I=1e12, backend="daqp", convexify="fold")
 
 
 @pytest.mark.parametrize("seed", range(6))

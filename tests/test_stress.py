@@ -62,7 +62,7 @@ def test_many_injected_faults_on_a_long_run(monkeypatch, backend):
     model = dmc.CathodeModel()
     n = 3000 if backend == "daqp" else 600
     faults = FaultInjector(rate=0.05, seed=11).install(monkeypatch)
-    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend=backend)
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend=backend, convexify="fold")
     res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=30.0), n_steps=n)
     assert res.solver_failures == len(faults.injected) and res.n_steps == n
     assert_within_limits(res, model.u0)
@@ -72,7 +72,7 @@ def test_many_injected_faults_on_a_long_run(monkeypatch, backend):
 def test_horizon_1000_is_allowed_but_slow():
     model = dmc.CathodeModel()
     start = time.perf_counter()
-    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=1000, backend="daqp")
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=1000, backend="daqp", convexify="fold")
     built = time.perf_counter() - start
     res = dmc.run_closed_loop(model, ctrl, n_steps=20)
     assert_within_limits(res, model.u0)

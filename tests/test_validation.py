@@ -71,7 +71,7 @@ def test_retune_with_an_unchanged_model_reproduces_the_plain_closed_loop() -> No
     """The hook's replay of the sensitivity model is exact: swapping in an identical controller changes nothing."""
     model = dmc.CathodeModel()
     ref = dmc.output_response(model, dmc.polarization_curve(model)[:120], 0.1)
-    plain = dmc.run_closed_loop(model, dmc.DoeMpc(model, "V", q_I=5e4), reference=ref)
+    plain = dmc.run_closed_loop(model, dmc.DoeMpc(model, "V", q_I=5e4, convexify="fold"), reference=ref)
     swaps: list[int] = []
 
     def retune(k: int, u: np.ndarray, y: np.ndarray) -> dmc.DoeMpc | None:
@@ -79,9 +79,9 @@ def test_retune_with_an_unchanged_model_reproduces_the_plain_closed_loop() -> No
         if k % 7:
             return None
         swaps.append(k)
-        return dmc.DoeMpc(model, "V", q_I=5e4)
+        return dmc.DoeMpc(model, "V", q_I=5e4, convexify="fold")
 
-    tuned = dmc.run_closed_loop(model, dmc.DoeMpc(model, "V", q_I=5e4), reference=ref, retune=retune)
+    tuned = dmc.run_closed_loop(model, dmc.DoeMpc(model, "V", q_I=5e4, convexify="fold"), reference=ref, retune=retune)
     assert len(swaps) == 18
     np.testing.assert_allclose(tuned.u, plain.u, atol=1e-5)
 
@@ -90,7 +90,7 @@ def test_adaptive_design_learns_the_true_plant() -> None:
     model = dmc.CathodeModel()
     plant = model.with_parameters(V=0.013, c=5.0e-7)
     ref = dmc.output_response(model, dmc.polarization_curve(model)[:200], 0.1)
-    out = run_adaptive(model, plant, lambda m: dmc.DoeMpc(m, "V", q_I=5e4), ref, 200, sigma=10.0,
+    out = run_adaptive(model, plant, lambda m: dmc.DoeMpc(m, "V", q_I=5e4, convexify="fold"), ref, 200, sigma=10.0,
                        update_every_s=5.0, seed=3)
     assert [k for k, _, _ in out.history] == [50, 100, 150]
     _, c, v = out.history[-1]
