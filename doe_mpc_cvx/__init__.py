@@ -28,6 +28,7 @@ from .sensitivity import (
     fisher_information,
     output_sensitivities,
 )
+from .session import ExperimentSession
 from .signals import polarization_curve, random_steps, staircase
 from .simulate import (
     ClosedLoopResult,
@@ -50,6 +51,7 @@ __all__ = [
     "DoeMpc",
     "DoeMpcError",
     "ExecutorError",
+    "ExperimentSession",
     "GreyBoxModel",
     "HessianNotPositiveDefiniteError",
     "IllConditionedHessianWarning",

@@ -27,7 +27,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cvxpy as cp
 import numpy as np
@@ -46,6 +46,9 @@ from .sensitivity import (
     discretise_matrices,
     noise_whitener,
 )
+
+if TYPE_CHECKING:
+    from .session import ExperimentSession, Retune
 
 __all__ = ["BACKENDS", "CRITERIA", "HESSIAN_COND_WARN", "DoeMpc", "Limits", "MpcStep", "QpData", "RMinFactor",
            "criterion_weight"]
@@ -569,6 +572,21 @@ class DoeMpc:
         self._step_values[self.hessian_factor.id] = np.linalg.cholesky(self.hessian).T
         if self.nonlinear:
             self._step_values[self.output_response.id] = self.qp.Phi_R
+
+    def start(self, reference: np.ndarray | None = None, n_steps: int | None = None,
+              retune: Retune | None = None) -> ExperimentSession:
+        """Start an online experiment: an :class:`~doe_mpc_cvx.session.ExperimentSession` to step once per sample.
+
+        ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
+        the hard limits; ``session.information`` is the information so far; ``session.result()`` the
+        :class:`~doe_mpc_cvx.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.session` for a bench loop).
+        ``reference``: absolute outputs for samples ``1 .. n_steps`` and the horizon beyond (default, the cathode
+        only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
+        of :func:`~doe_mpc_cvx.simulate.run_closed_loop`.
+        """
+        from .session import ExperimentSession
+
+        return ExperimentSession(self, reference, n_steps=n_steps, retune=retune)
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""

@@ -95,3 +95,47 @@ def independent_predictions(model, param, u_hist, horizon, scale=1000.0):
         phi_y[:, j] = y_j - y_free
         phi_psi[:, j] = psi_j - psi_free
     return y_free, psi_free, phi_y, phi_psi
+
+
+#: The test heater: heating element (state 1) and body (state 2, the measured output) in deg C, power in W.
+HEATER = {"C_h": 500.0, "C_b": 4000.0, "T_amb": 20.0, "P0": 100.0}
+HEATER_DT = 5.0  # s
+
+
+def heater_model(k: float = 10.0, h: float = 5.0) -> dmc.GreyBoxModel:
+    """A two-state heater that is not the cathode: ``C_h dT_h/dt = P - k (T_h - T_b)``,
+    ``C_b dT_b/dt = k (T_h - T_b) - h (T_b - T_amb)``, output ``T_b`` only (``T_h`` is not measured).
+
+    Unknown parameters: the element-body conductance ``k`` and the loss to ambient ``h`` (W/K). At ``P0 = 100 W``
+    the body sits at 40 deg C; time constants of about 40 s and 900 s, sampled every 5 s.
+    """
+    c_h, c_b, t_amb, p0 = HEATER["C_h"], HEATER["C_b"], HEATER["T_amb"], HEATER["P0"]
+
+    def matrices(th):
+        k_, h_ = th
+        a = np.array([[-k_ / c_h, k_ / c_h], [k_ / c_b, -(k_ + h_) / c_b]])
+        return a, np.array([[1.0 / c_h], [0.0]]), np.array([[0.0, 1.0]])
+
+    def operating_point(th):
+        k_, h_ = th
+        t_b = t_amb + p0 / h_
+        return np.array([t_b + p0 / k_, t_b]), np.array([t_b])
+
+    info = dmc.ModelInfo(input_names=("P",), output_names=("T_b",), input_units=("W",), output_units=("degC",),
+                         output_scale=(1.0,),
+                         limits=dmc.Limits(u_min=0.0, u_max=400.0, du_dt_max=2.0, y_min=20.0, y_max=80.0))
+    return dmc.GreyBoxModel.linear(matrices, {"k": k, "h": h}, n_inputs=1, operating_point=operating_point, u0=p0,
+                                   info=info)
+
+
+@pytest.fixture(scope="session")
+def heater() -> dmc.GreyBoxModel:
+    return heater_model()
+
+
+def heater_reference(n: int) -> np.ndarray:
+    """Body temperature steps 40 -> 50 -> 45 deg C (absolute), one value per 5 s sample."""
+    ref = np.full(n, 40.0)
+    ref[n // 5 :] = 50.0
+    ref[3 * n // 5 :] = 45.0
+    return ref

@@ -104,3 +104,16 @@ def test_paper_qualitative_behaviour(paper_runs, benchmark):
     assert at_limit > 0.65 > 0.4 > np.mean(np.abs(du_bench) > 0.99)
     reversals = np.sum(np.diff(np.sign(du[np.abs(du) > 0.5])) != 0)
     assert reversals >= 6
+
+
+def test_the_paper_study_reproduces_its_committed_summary(paper_runs):
+    """run_closed_loop (a plant and an ExperimentSession) gives the numbers of results/paper/summary.csv."""
+    import pandas as pd
+
+    committed = pd.read_csv("results/paper/summary.csv")
+    for _, row in committed.iterrows():
+        run = paper_runs[(row["param"], row["disturbance"] == "none")].row
+        for column in ("fisher", "fisher_benchmark", "fisher_gain_pct", "tracking_rmse_kpa", "r", "r_min"):
+            assert run[column] == pytest.approx(row[column], rel=1e-8, abs=1e-12), column
+        assert run["max_slack_kpa"] == pytest.approx(row["max_slack_kpa"], abs=1e-9)
+        assert run["solver_failures"] == row["solver_failures"] == 0

@@ -13,7 +13,7 @@ import pytest
 from faults import FAULTS, FaultInjector, assert_within_limits
 
 import doe_mpc_cvx as dmc
-import doe_mpc_cvx.simulate as simulate
+import doe_mpc_cvx.simulator as simulator
 from doe_mpc_cvx.cli import main
 
 STUDY = """
@@ -93,14 +93,14 @@ def test_a_non_finite_reference_is_refused_up_front_naming_the_sample(model, bad
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(model, monkeypatch, bad):
-    step = simulate._Simulator.step
+    step = simulator.ModelSimulator.step
     calls = []
 
     def sensor_fault(self, x, u):
         calls.append(1)
         return np.full_like(x, bad) if len(calls) == 25 else step(self, x, u)
 
-    monkeypatch.setattr(simulate._Simulator, "step", sensor_fault)
+    monkeypatch.setattr(simulator.ModelSimulator, "step", sensor_fault)
     ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp")
     with pytest.raises(dmc.SignalError, match=r"measured plant state is \[(nan|inf)\] at sample 25 \(t = 2.5 s\)"):
         dmc.run_closed_loop(model, ctrl, n_steps=40)
