@@ -126,8 +126,8 @@ class NlpPeer:
         return dmc.MpcStep(du, u_prev + du[:1], True, "optimal", float(np.max(sol.value(self._s))), elapsed)
 
 
-def controller(model: dmc.CathodeModel, horizon: int = 50, **kwargs: object) -> dmc.DoeMpc:
-    return dmc.DoeMpc(model, param="V", q_I=5e4, horizon=horizon, **kwargs)
+def controller(model: dmc.CathodeModel, horizon: int = 50, backend: str = "cvxpy", **kwargs: object) -> dmc.DoeMpc:
+    return dmc.DoeMpc(model, param="V", q_I=5e4, horizon=horizon, backend=backend, **kwargs)
 
 
 def replay(ctrl: dmc.DoeMpc, calls: list, n: int) -> np.ndarray:

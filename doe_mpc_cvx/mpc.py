@@ -211,13 +211,15 @@ class DoeMpc:
     limits
         Bench limits; default the model's ``default_limits()``.
     solver
-        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``.
+        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``
+        only: another solver with the default backend is refused.
     backend
-        ``"cvxpy"`` (default: ``problem.solve`` with ``solver``) or ``"daqp"`` (the compiled problem's matrices
-        and Parameter maps extracted once, solved by a warm-started DAQP model; see :mod:`doe_mpc_cvx.fastqp`).
-        Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model. The fast path
-        hands each step's Parameter values to DAQP directly, skipping cvxpy's checks; the Parameters themselves
-        then keep their construction values.
+        ``"daqp"`` (default: the compiled problem's matrices and Parameter maps extracted once, solved by a
+        warm-started DAQP model, about 0.1 ms a step on the paper's controller; see :mod:`doe_mpc_cvx.fastqp`) or
+        ``"cvxpy"`` (``problem.solve`` with ``solver``, about 10 ms a step: the reference the tests compare the
+        fast path with). Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model, to
+        the same moves within 1e-6. The fast path hands each step's Parameter values to DAQP directly, skipping
+        cvxpy's checks; the Parameters themselves then keep their construction values.
     slack_penalty
         Exact L1 penalty ``rho`` per scaled output unit of output-limit violation and prediction step (plus the
         small quadratic term :data:`SLACK_CURVATURE` ``* rho * s**2``, see the module docstring).
@@ -255,7 +257,7 @@ class DoeMpc:
         criterion: Criterion = "trace",
         weights: Sequence[float] | None = None,
         prior: float | np.ndarray = 1.0,
-        backend: Literal["cvxpy", "daqp"] = "cvxpy",
+        backend: Literal["cvxpy", "daqp"] = "daqp",
         time_limit_s: float | None = None,
     ) -> None:
         if not (np.isfinite(q_R) and q_R >= 0 and np.isfinite(q_I) and q_I >= 0):
@@ -271,6 +273,9 @@ class DoeMpc:
         if backend not in BACKENDS:
             raise ControllerError(f"backend = {backend!r}: use 'cvxpy' (problem.solve with solver=...) or 'daqp' "
                                   "(the fast path on the same compiled problem)")
+        if backend == "daqp" and solver.upper() != cp.CLARABEL:
+            raise ControllerError(f"solver = {solver!r} is used by backend 'cvxpy' only (the default backend 'daqp' "
+                                  f"solves with DAQP): pass backend='cvxpy' as well to solve with {solver}")
         if time_limit_s is not None and not (np.isfinite(time_limit_s) and time_limit_s > 0):
             raise ControllerError(f"time_limit_s = {time_limit_s!r} must be a positive number of seconds or None")
         if time_limit_s is not None and backend == "cvxpy" and solver.upper() not in TIME_LIMIT_OPTION:

@@ -17,7 +17,7 @@ import numpy as np
 from .models import Limits, LinearGreyBoxModel
 from .mpc import DoeMpc
 from .result import ClosedLoopResult
-from .session import Retune
+from .session import ExperimentSession, Retune
 from .simulator import ModelSimulator, benchmark_reference, check_finite, output_response
 
 __all__ = ["ClosedLoopResult", "InputStep", "applied_current", "benchmark_reference", "describe_disturbance",
@@ -97,7 +97,7 @@ def run_closed_loop(
     plant = plant or model
     if reference is None and controller.n_outputs == 1:
         reference = benchmark_reference(model, dt)
-    session = controller.start(reference, n_steps=n_steps, retune=retune)
+    session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune)
     n = session.n_steps
     d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
     u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)

@@ -47,7 +47,7 @@ def test_first_move_equals_an_independent_qp_solved_by_another_solver(model, par
     rng = np.random.default_rng(seed)
     horizon = 20
     limits = dmc.Limits()
-    ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits)
+    ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits, backend="cvxpy")
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
     disc = ctrl.disc
@@ -75,12 +75,12 @@ def test_constraints_are_active_in_the_equality_cases(model):
 
 def test_resolving_after_parameter_changes_equals_a_freshly_built_problem(model):
     rng = np.random.default_rng(5)
-    reused = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25)
+    reused = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, backend="cvxpy")
     for _ in range(5):
         u_hist = random_input(rng, 50)
         states, _ = augmented_trajectory(reused.disc, reused.augmented, np.append(u_hist, u_hist[-1]))
         y_ref = reused.disc.y0[0] + rng.uniform(0, 40000, 25)
-        fresh = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25)
+        fresh = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, backend="cvxpy")
         a = reused.solve(states[-1], u_hist[-1], y_ref)
         b = fresh.solve(states[-1], u_hist[-1], y_ref)
         np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-7)
@@ -137,7 +137,19 @@ def test_limits_are_validated():
 
 
 def test_other_solvers_are_selectable(model):
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP")
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP", backend="cvxpy")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(3, 50.0))
     step = ctrl.solve(states[-1], 50.0, np.full(15, ctrl.disc.y0[0]))
     assert step.ok and step.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+
+
+def test_the_fast_path_is_the_default_and_another_solver_needs_the_cvxpy_backend(model):
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15)
+    assert ctrl.backend == "daqp" and ctrl._fast is not None
+    reference = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, backend="cvxpy")
+    states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.linspace(50.0, 80.0, 20))
+    y_ref = np.full(15, ctrl.disc.y0[0] + 3000.0)
+    np.testing.assert_allclose(ctrl.solve(states[-1], 80.0, y_ref).du_plan,
+                               reference.solve(states[-1], 80.0, y_ref).du_plan, atol=1e-6)
+    with pytest.raises(dmc.ControllerError, match="pass backend='cvxpy' as well"):
+        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP")

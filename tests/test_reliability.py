@@ -77,7 +77,7 @@ def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend):
 
 def test_time_limit_is_refused_for_a_solver_without_one(model):
     with pytest.raises(dmc.ControllerError, match="time_limit_s needs backend 'daqp' or solver CLARABEL"):
-        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", time_limit_s=0.01)
+        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", backend="cvxpy", time_limit_s=0.01)
     with pytest.raises(dmc.ControllerError, match="positive number of seconds"):
         dmc.DoeMpc(model, param="V", horizon=5, time_limit_s=0.0)
 
