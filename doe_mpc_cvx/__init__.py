@@ -17,7 +17,7 @@ from .errors import (
     SignalError,
 )
 from .greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
-from .models import CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
+from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
 from .mpc import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
 from .quadtank import quadruple_tank
 from .sensitivity import (
@@ -41,6 +41,7 @@ from .simulate import (
 )
 
 __all__ = [
+    "CATHODE_LIMITS",
     "CRITERIA",
     "AugmentedModel",
     "CathodeModel",

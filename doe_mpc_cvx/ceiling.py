@@ -84,7 +84,7 @@ import numpy as np
 
 from .errors import SignalError
 from .excitation import limit_violation
-from .models import LinearGreyBoxModel
+from .models import CATHODE_LIMITS, LinearGreyBoxModel
 from .mpc import Limits
 from .responses import impulse_responses
 from .sensitivity import DEFAULT_DT, discretise
@@ -354,7 +354,7 @@ def information_ceiling(
     window
         Inputs per LP (default: automatic, tail below :data:`WINDOW_TAIL_TOL`); any value gives a valid bound.
     """
-    lim = limits or Limits()
+    lim = limits or CATHODE_LIMITS
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, lim, window, dt)
     rng = np.random.default_rng(seed)

@@ -152,7 +152,11 @@ class ModelInfo:
     """What a study and the MPC need to know about a model besides its equations: names, units, scales, limits.
 
     ``output_scale`` is the output unit inside the QP (1000 Pa: the cathode's pressure in kPa); the default noise
-    standard deviation of the MPC is one such unit. ``limits`` are the bench's default limits.
+    standard deviation of the MPC is one such unit, and ``output_units`` name that unit: figures and tables show an
+    output as ``y / output_scale`` in ``output_units`` (the cathode's pressure, in Pa in the arrays, as kPa).
+    ``limits`` are the bench's default limits; ``sample_time_s`` the model's sample time, which
+    :func:`~doe_mpc_cvx.sensitivity.fisher_information`, :class:`~doe_mpc_cvx.mpc.DoeMpc` and the identification
+    use when no ``dt`` is given (without it they require ``dt``).
     """
 
     input_names: tuple[str, ...]
@@ -161,6 +165,7 @@ class ModelInfo:
     output_units: tuple[str, ...] = ()
     output_scale: tuple[float, ...] = ()
     limits: Limits | None = None
+    sample_time_s: float | None = None
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ from .errors import SignalError
 from .models import LinearGreyBoxModel
 from .outputs import atomic_write
 from .responses import impulse_responses
-from .sensitivity import DEFAULT_DT, discretise, fisher_information
+from .sensitivity import discretise, fisher_information, sample_time
 from .workers import worker_pool
 
 if TYPE_CHECKING:
@@ -95,9 +95,9 @@ def fit_output_error(
     u: np.ndarray,
     y_meas: np.ndarray,
     theta0: Sequence[float] | np.ndarray,
-    params: Sequence[str] = ("c", "V"),
-    sigma: float = 100.0,
-    dt: float = DEFAULT_DT,
+    params: Sequence[str] | None = None,
+    sigma: float = 1.0,
+    dt: float | None = None,
 ) -> Fit:
     """Output-error least-squares estimate of ``params`` from one noisy experiment (module docstring).
 
@@ -112,11 +112,14 @@ def fit_output_error(
     theta0
         Initial guess, one value per parameter; it also sets the relative scaling.
     params
-        Parameters to estimate.
+        Parameters to estimate; default all of the model's.
     sigma
         Noise standard deviation (output units); it scales the residuals and does not change the estimate.
+    dt
+        Sample time (s); default the model's own (``model.info.sample_time_s``).
     """
-    names = tuple(params)
+    names = tuple(model.param_names if params is None else params)
+    dt = sample_time(model, dt)
     u = np.asarray(u, dtype=float).ravel()
     y_meas = np.asarray(y_meas, dtype=float).ravel()
     scale = np.asarray(theta0, dtype=float)
@@ -262,14 +265,14 @@ def monte_carlo(
     plant: LinearGreyBoxModel,
     u: np.ndarray,
     n_realisations: int,
-    sigma: float = 100.0,
+    sigma: float,
     seed: int = 0,
-    params: Sequence[str] = ("c", "V"),
+    params: Sequence[str] | None = None,
     guess_spread: float = 0.3,
     chunk_size: int = 25,
     n_workers: int | None = None,
     cache_dir: Path | None = None,
-    dt: float = DEFAULT_DT,
+    dt: float | None = None,
     executor: Executor | None = None,
 ) -> MonteCarloResult:
     """Identify ``params`` from ``n_realisations`` noisy repetitions of one experiment (module docstring).
@@ -283,9 +286,14 @@ def monte_carlo(
     n_realisations
         Number ``M`` of noise realisations.
     sigma
-        Pressure-noise standard deviation (Pa).
+        Output-noise standard deviation in output units (Pa for the cathode): the call says what the bench's sensor
+        gives, there is no default.
     seed
         Root seed; realisation ``j`` uses ``SeedSequence(seed, spawn_key=(j,))``.
+    params
+        Parameters to identify; default all of the plant's.
+    dt
+        Sample time (s); default the plant's own (``model.info.sample_time_s``).
     guess_spread
         Initial guesses are ``theta_true (1 + U(-guess_spread, guess_spread))`` per parameter.
     chunk_size, n_workers
@@ -303,14 +311,14 @@ def monte_carlo(
 def monte_carlo_experiments(
     experiments: Sequence[tuple[LinearGreyBoxModel, np.ndarray]],
     n_realisations: int,
-    sigma: float = 100.0,
+    sigma: float,
     seed: int = 0,
-    params: Sequence[str] = ("c", "V"),
+    params: Sequence[str] | None = None,
     guess_spread: float = 0.3,
     chunk_size: int = 25,
     n_workers: int | None = None,
     cache_dir: Path | None = None,
-    dt: float = DEFAULT_DT,
+    dt: float | None = None,
     executor: Executor | None = None,
 ) -> list[MonteCarloResult]:
     """:func:`monte_carlo` of several ``(plant, u)`` experiments, their chunks in one queue (same arguments).
@@ -322,7 +330,10 @@ def monte_carlo_experiments(
         raise SignalError(f"n_realisations = {n_realisations}: need at least 2 to estimate a standard deviation")
     if not 0 <= guess_spread < 1:
         raise SignalError(f"guess_spread = {guess_spread}: must be in [0, 1) so that guesses stay positive")
-    names = tuple(params)
+    if not experiments:
+        return []
+    names = tuple(experiments[0][0].param_names if params is None else params)
+    dt = sample_time(experiments[0][0], dt)
     arrays = [(plant, np.asarray(u, dtype=float).ravel()) for plant, u in experiments]
     chunks = [
         [_Chunk(plant, u, names, float(sigma), int(seed), float(guess_spread), float(dt), s,

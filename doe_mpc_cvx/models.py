@@ -69,22 +69,24 @@ class Limits:
     """Bench limits in absolute units: per input ``u_min, u_max`` and ``du_dt_max`` (per second), per output
     ``y_min, y_max``; each a number (the same for every channel) or one value per channel.
 
-    The input limits and the rate limit are hard constraints on the commanded input; the output limits are soft
-    (slack with an exact L1 penalty), so that every step stays feasible after a disturbance. A model gives its
-    bench's defaults through ``default_limits()``; the field defaults are the cathode bench of the paper (eq. 23
-    in absolute units, DESIGN.md section 2).
+    The input limits and the rate limit are hard constraints on the commanded input and must be given; the output
+    limits are soft (slack with an exact L1 penalty), so that every step stays feasible after a disturbance, and
+    default to none. A model gives its bench's defaults through ``default_limits()`` (the cathode's are
+    :data:`CATHODE_LIMITS`, eq. 23 of the paper in absolute units).
     """
 
-    u_min: float | tuple[float, ...] = 0.0
-    u_max: float | tuple[float, ...] = 350.0
-    du_dt_max: float | tuple[float, ...] = 10.0
-    y_min: float | tuple[float, ...] = 101325.0
-    y_max: float | tuple[float, ...] = 160000.0
+    u_min: float | tuple[float, ...]
+    u_max: float | tuple[float, ...]
+    du_dt_max: float | tuple[float, ...]
+    y_min: float | tuple[float, ...] | None = None
+    y_max: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if not np.all(np.asarray(self.u_min) < np.asarray(self.u_max)):
             raise ControllerError(f"limits.u_min = {self.u_min} must be below limits.u_max = {self.u_max}")
-        if not np.all(np.asarray(self.y_min) < np.asarray(self.y_max)):
+        y_min = -np.inf if self.y_min is None else np.asarray(self.y_min)
+        y_max = np.inf if self.y_max is None else np.asarray(self.y_max)
+        if not np.all(y_min < y_max):
             raise ControllerError(f"limits.y_min = {self.y_min} must be below limits.y_max = {self.y_max}")
         if not np.all(np.asarray(self.du_dt_max) > 0):
             raise ControllerError(f"limits.du_dt_max = {self.du_dt_max} must be positive (units per second)")
@@ -103,8 +105,16 @@ class Limits:
                      ((self.u_min, "u_min"), (self.u_max, "u_max"), (self.du_dt_max, "du_dt_max")))
 
     def outputs(self, n_outputs: int) -> tuple[np.ndarray, np.ndarray]:
-        """``y_min, y_max`` as arrays of one value per output."""
-        return _per_channel(self.y_min, n_outputs, "y_min"), _per_channel(self.y_max, n_outputs, "y_max")
+        """``y_min, y_max`` as arrays of one value per output (``-inf``, ``inf`` where none is given)."""
+        y_min = -np.inf if self.y_min is None else self.y_min
+        y_max = np.inf if self.y_max is None else self.y_max
+        return _per_channel(y_min, n_outputs, "y_min"), _per_channel(y_max, n_outputs, "y_max")
+
+
+#: The paper's cathode bench (eq. 23 in absolute units): 0-350 A, 10 A/s, p_atm to 160 kPa.
+CATHODE_LIMITS = Limits(u_min=0.0, u_max=350.0, du_dt_max=10.0, y_min=101325.0, y_max=160000.0)
+#: The paper's sample time of the cathode (s).
+CATHODE_SAMPLE_TIME_S = 0.1
 
 
 def _per_channel(value: float | tuple[float, ...], size: int, name: str) -> np.ndarray:
@@ -223,7 +233,7 @@ class CathodeModel:
             return d_a, np.zeros((2, 1, 1)), d_c, d_y0
 
         info = ModelInfo(input_names=("I",), output_names=("p_ca",), input_units=("A",), output_units=("kPa",),
-                         output_scale=(1000.0,), limits=Limits())
+                         output_scale=(1000.0,), limits=CATHODE_LIMITS, sample_time_s=CATHODE_SAMPLE_TIME_S)
         return GreyBoxModel.linear(matrices, {"c": self.c, "V": self.V}, n_inputs=1,
                                    operating_point=operating_point, u0=self.u0, derivatives=derivatives, info=info)
 

@@ -44,7 +44,6 @@ from .greybox import NonlinearModel
 from .models import Limits, LinearGreyBoxModel, StateSpace
 from .safety import limit_violation
 from .sensitivity import (
-    DEFAULT_DT,
     AugmentedModel,
     DiscreteSensitivityModel,
     Predictions,
@@ -52,6 +51,7 @@ from .sensitivity import (
     discretise,
     discretise_matrices,
     noise_whitener,
+    sample_time,
 )
 
 if TYPE_CHECKING:
@@ -64,6 +64,9 @@ __all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MA
 #: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
 R_AUTO_FACTOR = 1.001
 R_AUTO_FLOOR = 1e-6
+#: Distance (QP units, ``y_scale``) of the output bounds of a channel without output limits from its operating point:
+#: far beyond any signal, finite for the solvers.
+NO_OUTPUT_LIMIT = 1e6
 #: Curvature of the slack cost relative to its exact L1 penalty ``rho`` (see the module docstring).
 SLACK_CURVATURE = 1e-6
 #: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
@@ -257,6 +260,9 @@ class DoeMpc:
         small quadratic term :data:`SLACK_CURVATURE` ``* rho * s**2``, see the module docstring).
     y_scale
         Output units per QP unit, per output; default the model's ``output_scale`` (1000 Pa: kPa).
+    dt
+        Sample time (s); default the model's own (``model.info.sample_time_s``: 0.1 s for the cathode, 1 s for
+        the quadruple tank); a model without one needs it.
     criterion
         ``"trace"`` (the paper's for one parameter), ``"D"``, ``"A"`` or ``"E"``.
     weights
@@ -296,7 +302,7 @@ class DoeMpc:
         solver: str = "CLARABEL",
         slack_penalty: float = 1e4,
         y_scale: float | Sequence[float] | None = None,
-        dt: float = DEFAULT_DT,
+        dt: float | None = None,
         criterion: Criterion = "trace",
         weights: Sequence[float] | None = None,
         prior: float | np.ndarray = 1.0,
@@ -347,7 +353,7 @@ class DoeMpc:
         self.horizon = int(horizon)
         self.solver = solver.upper()
         self.backend = backend
-        self.dt = float(dt)
+        self.dt = sample_time(model, dt)
         self.criterion = criterion
         self.convexify: Convexify = convexify
         self.iterations = int(iterations)
@@ -570,9 +576,11 @@ class DoeMpc:
         self._set_output_bounds()
 
     def _set_output_bounds(self) -> None:
-        y_min, y_max = self.limits.outputs(self.n_outputs)
-        self.y_lo.value = np.tile((y_min - self.y_point) / self.y_scale, self.horizon)
-        self.y_hi.value = np.tile((y_max - self.y_point) / self.y_scale, self.horizon)
+        y_min, y_max = self.limits.outputs(self.n_outputs)  # no output limit: NO_OUTPUT_LIMIT QP units away
+        lo = np.clip((y_min - self.y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None)
+        hi = np.clip((y_max - self.y_point) / self.y_scale, None, NO_OUTPUT_LIMIT)
+        self.y_lo.value = np.tile(lo, self.horizon)
+        self.y_hi.value = np.tile(hi, self.horizon)
 
     # --- per step ---------------------------------------------------------------------------------------------
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray, psi: np.ndarray) -> None:

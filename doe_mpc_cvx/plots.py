@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from .models import LinearGreyBoxModel
-from .sensitivity import discretise
+from .sensitivity import discretise, output_sensitivities
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -23,58 +23,88 @@ if TYPE_CHECKING:
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
 
 
+def relative_sensitivity(model: LinearGreyBoxModel, u: np.ndarray, param: str, dt: float) -> np.ndarray:
+    """``theta dy/dtheta`` along an input sequence, per output (N, p), in the outputs' display units
+    (``y / output_scale``, the quantity the QP weighs)."""
+    _, psi = output_sensitivities(model, u, param, dt)
+    scale = np.asarray(getattr(model, "output_scale", np.ones(psi.shape[2])), dtype=float)
+    return psi[:, 0, :] * model.parameter(param) / scale
+
+
 def relative_sensitivity_kpa(model: LinearGreyBoxModel, u: np.ndarray, param: str, dt: float) -> np.ndarray:
-    """``theta dy/dtheta`` in kPa along an input sequence (the quantity the QP weighs)."""
+    """``theta dy/dtheta`` in kPa along an input sequence of a one-output model in Pa (the cathode)."""
     disc = discretise(model, param, dt)
     _, psi = disc.simulate(u)
     return psi[:, 0, 0] * disc.theta[0] / 1000.0
 
 
-def _draw_column(axes: Sequence[Axes], result: ClosedLoopResult, benchmark_psi_kpa: np.ndarray | None,
-                 benchmark_u: np.ndarray | None) -> None:
+def _draw_column(axes: Sequence[Axes], result: ClosedLoopResult, benchmark_u: np.ndarray | None) -> None:
+    """Rows: each output with its reference and limits, each input, each parameter's relative sensitivity."""
+    ch = result.channels
+    n, m, p, n_p = result.n_steps, result.n_inputs, result.n_outputs, len(result.params)
     t = result.t + result.dt  # y[k] and psi[k] are sampled at (k+1) dt
-    ax_y, ax_u, ax_psi = axes
-    ax_y.plot(t, result.y_ref / 1000, color="tab:red", lw=1.0, label="reference")
-    ax_y.plot(t, result.y / 1000, color="tab:blue", lw=1.0, label="DOE MPC")
-    for bound in (result.limits.y_min, result.limits.y_max):
-        ax_y.axhline(bound / 1000, color="0.6", lw=0.8, ls=":")
-    ax_y.set_ylabel("p_ca (kPa)")
-    if benchmark_u is not None:
-        ax_u.plot(result.t, benchmark_u, color="tab:red", lw=1.0, label="polarization curve")
-    ax_u.step(result.t, result.u, where="post", color="tab:blue", lw=0.8, label="DOE MPC")
-    ax_u.set_ylabel("I (A)")
-    psi_kpa = result.psi * result.theta / 1000
-    if benchmark_psi_kpa is not None:
-        ax_psi.plot(t, benchmark_psi_kpa, color="tab:red", lw=1.0, label="polarization curve")
-    ax_psi.plot(t, psi_kpa, color="tab:blue", lw=0.8, label="DOE MPC")
-    ax_psi.set_ylabel(f"{result.param}·dp/d{result.param} (kPa)")
-    ax_psi.set_xlabel("t (s)")
+    y, y_ref = result.y.reshape(n, p) / ch.output_scale, result.y_ref.reshape(n, p) / ch.output_scale
+    u = result.u.reshape(n, m)
+    psi = result.psi.reshape(n, n_p, p) * np.asarray(result.theta)[None, :, None] / ch.output_scale
+    ax_y, ax_u, ax_psi = axes[:p], axes[p : p + m], axes[p + m :]
+    limits = result.limits.outputs(p) if result.limits is not None else (np.full(p, np.nan), np.full(p, np.nan))
+    for j, ax in enumerate(ax_y):
+        ax.plot(t, y_ref[:, j], color="tab:red", lw=1.0, label="reference")
+        ax.plot(t, y[:, j], color="tab:blue", lw=1.0, label="DOE MPC")
+        for bound in (limits[0][j], limits[1][j]):
+            if np.isfinite(bound):
+                ax.axhline(bound / ch.output_scale[j], color="0.6", lw=0.8, ls=":")
+        ax.set_ylabel(ch.output_label(j))
+    bench = None if benchmark_u is None else np.asarray(benchmark_u, dtype=float).reshape(n, m)
+    for j, ax in enumerate(ax_u):
+        if bench is not None:
+            ax.plot(result.t, bench[:, j], color="tab:red", lw=1.0, label="benchmark")
+        ax.step(result.t, u[:, j], where="post", color="tab:blue", lw=0.8, label="DOE MPC")
+        ax.set_ylabel(ch.input_label(j))
+    for i, ax in enumerate(ax_psi):
+        param = result.params[i]
+        if bench is not None:
+            bench_psi = relative_sensitivity(result.plant, bench if m > 1 else bench[:, 0], param, result.dt)
+            for j in range(p):
+                ax.plot(t, bench_psi[:, j], color="tab:red", lw=1.0, label="benchmark" if j == 0 else None)
+        for j in range(p):
+            ax.plot(t, psi[:, i, j], lw=0.8, color="tab:blue" if p == 1 else None,
+                    label="DOE MPC" if p == 1 else ch.output_names[j])
+        unit = ch.output_units[0] if len(set(ch.output_units)) == 1 and ch.output_units[0] else ""
+        output = ch.output_names[0] if p == 1 else "y"
+        ax.set_ylabel(f"{param}·d{output}/d{param}" + (f" ({unit})" if unit else ""))
+    axes[-1].set_xlabel("t (s)")
     for ax in axes:
         if result.disturbance_t is not None:
             ax.axvline(result.disturbance_t, color="k", ls="--", lw=0.9)
         ax.grid(alpha=0.3)
-    ax_y.set_title(f"{PARAM_LABEL.get(result.param, result.param)}: RMSE {result.tracking_rmse_kpa:.2f} kPa")
-    ax_y.legend(loc="upper right", fontsize=7)
-    ax_u.legend(loc="upper right", fontsize=7)
+    values = [f"{value:.2f} {unit}".rstrip() for value, unit in
+              zip(result.tracking_rmse_display, ch.output_units, strict=True)]
+    rmse = values[0] if p == 1 else ", ".join(f"{name} {v}" for name, v in zip(ch.output_names, values, strict=True))
+    title = PARAM_LABEL.get(result.param, f"design for {result.param}")
+    ax_y[0].set_title(f"{title}: RMSE {rmse}")
+    for ax in (*ax_y[:1], *ax_u[:1], *(ax_psi[:1] if p > 1 else ())):
+        ax.legend(loc="upper right", fontsize=7)
 
 
 def plot_closed_loop(result: ClosedLoopResult, benchmark_u: np.ndarray | None = None) -> Figure:
-    """One experiment in the paper's Fig. 2 layout: pressure and reference, current, sensitivity."""
+    """One experiment in the paper's Fig. 2 layout: outputs and references, inputs, relative sensitivities."""
     return plot_paper_figure([result], [benchmark_u])
 
 
 def plot_paper_figure(results: Sequence[ClosedLoopResult], benchmarks_u: Sequence[np.ndarray | None]) -> Figure:
-    """Columns of Fig. 2 (one per result): pressure with reference, current, output sensitivity.
+    """Columns of Fig. 2 (one per result): each output with its reference, each input, each parameter's relative
+    output sensitivity, labelled with the ModelInfo names and units (the cathode: p_ca in kPa, I in A).
 
-    ``benchmarks_u`` are the benchmark currents applied under the same disturbance; their sensitivities (with
-    each result's plant) are drawn for comparison.
+    ``benchmarks_u`` are the benchmark inputs applied under the same disturbance; their inputs and sensitivities
+    (with each result's plant) are drawn for comparison. Results in one figure must have the same channels.
     """
-    fig, axes = plt.subplots(3, len(results), figsize=(5.5 * len(results), 7.5), sharex=True, squeeze=False)
+    first = results[0]
+    rows = first.n_outputs + first.n_inputs + len(first.params)
+    fig, axes = plt.subplots(rows, len(results), figsize=(5.5 * len(results), 2.5 * rows), sharex=True,
+                             squeeze=False)
     for col, (result, bench_u) in enumerate(zip(results, benchmarks_u, strict=True)):
-        bench_psi = None
-        if bench_u is not None:
-            bench_psi = relative_sensitivity_kpa(result.plant, bench_u, result.param, result.dt)
-        _draw_column(axes[:, col], result, bench_psi, bench_u)
+        _draw_column(axes[:, col], result, bench_u)
     fig.tight_layout()
     return fig
 

@@ -65,6 +65,7 @@ def quadruple_tank(
     """
     values = {**NOMINAL, **(theta or {})}
     info = ModelInfo(input_names=("v1", "v2"), output_names=("h1", "h2"), input_units=("V", "V"),
-                     output_units=("cm", "cm"), output_scale=(1.0, 1.0), limits=limits)
+                     output_units=("cm", "cm"), output_scale=(1.0, 1.0), limits=limits,
+                     sample_time_s=1.0)
     return GreyBoxModel.nonlinear(_dynamics, _levels, values, u0=v0, x0=(12.0, 12.0, 2.0, 1.5), info=info,
                                   substeps=4, vectorized=True)

@@ -21,7 +21,22 @@ import scipy.linalg
 from .errors import SignalError
 from .models import LinearGreyBoxModel, StateSpace
 
-DEFAULT_DT = 0.1  # s, the paper's sample time
+DEFAULT_DT = 0.1  # s, the paper's sample time (the cathode's ``ModelInfo.sample_time_s``)
+
+
+def sample_time(model: object, dt: float | None) -> float:
+    """``dt`` if given, else the model's own sample time (``model.info.sample_time_s``); never a silent default.
+
+    Raises :class:`SignalError` when neither is there, or when the sample time is not a positive number of seconds.
+    """
+    if dt is None:
+        dt = getattr(getattr(model, "info", None), "sample_time_s", None)
+        if dt is None:
+            raise SignalError(f"{type(model).__name__} has no sample time: pass dt= (seconds), or give the model "
+                              "ModelInfo(sample_time_s=...)")
+    if isinstance(dt, bool) or not np.isfinite(dt) or dt <= 0:
+        raise SignalError(f"sample time dt = {dt!r} s must be a positive number of seconds")
+    return float(dt)
 
 
 @dataclass(frozen=True)
@@ -108,9 +123,13 @@ def as_input_matrix(u: np.ndarray | Sequence[float], n_inputs: int) -> np.ndarra
 
 
 def discretise(
-    model: LinearGreyBoxModel, params: str | Sequence[str] | None = None, dt: float = DEFAULT_DT
+    model: LinearGreyBoxModel, params: str | Sequence[str] | None = None, dt: float | None = None
 ) -> DiscreteSensitivityModel:
-    """Zero-order-hold discretisation of the model and its sensitivity model at the operating point (eq. 6)."""
+    """Zero-order-hold discretisation of the model and its sensitivity model at the operating point (eq. 6).
+
+    ``dt`` (s): default the model's own sample time (:func:`sample_time`).
+    """
+    dt = sample_time(model, dt)
     names = _param_tuple(model, params)
     derivs = [model.state_space_derivative(name) for name in names]
     stacked = StateSpace(A=np.array([d.A for d in derivs]), B=np.array([d.B for d in derivs]),
@@ -154,14 +173,17 @@ def discretise_matrices(
 
 def output_sensitivities(
     model: LinearGreyBoxModel, u: np.ndarray | Sequence[float], params: str | Sequence[str] | None = None,
-    dt: float = DEFAULT_DT,
+    dt: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Outputs (N, p) and total output sensitivities (N, P, p) of an experiment from the steady operating point.
+
+    ``dt`` (s): default the model's own sample time (:func:`sample_time`).
 
     Linear models: the exact ZOH sensitivity model (eqs. 6-7). Nonlinear models: the nonlinear equations, with
     the sensitivities propagated through the integrator (:meth:`GreyBoxModel.simulate`).
     """
     names = _param_tuple(model, params)
+    dt = sample_time(model, dt)
     if getattr(model, "is_nonlinear", False):
         u_arr = as_input_matrix(u, model.operating_point().u0.size)
         y, psi, _ = model.simulate(u_arr, dt)
@@ -196,7 +218,7 @@ def fisher_information(
     param: str | Sequence[str],
     sigma: float | Sequence[float] | np.ndarray = 1.0,
     relative: bool = False,
-    dt: float = DEFAULT_DT,
+    dt: float | None = None,
 ) -> float | np.ndarray:
     """Sampled Fisher information of an experiment started at the steady operating point (eq. 5).
 
@@ -216,6 +238,9 @@ def fisher_information(
         units (Pa for the cathode).
     relative
         If true, the information of ``log theta``: ``theta_i theta_j FIM_ij``.
+    dt
+        Sample time (s); default the model's own (``model.info.sample_time_s``: 0.1 s for the cathode). A model
+        without one needs ``dt``: the information depends on it.
     """
     _, psi = output_sensitivities(model, u, param, dt)
     theta = np.array([model.parameter(p) for p in _param_tuple(model, param)]) if relative else None

@@ -54,7 +54,9 @@ def _psi_all(model: dmc.CathodeModel, param: str, u: np.ndarray) -> np.ndarray:
     return base + (u - model.u0) @ g.T
 
 
-@pytest.mark.parametrize("limits", [dmc.Limits(), dmc.Limits(u_min=48.0, u_max=52.0)], ids=["rate", "rate+amp"])
+@pytest.mark.parametrize("limits",
+                         [dmc.CATHODE_LIMITS, dataclasses.replace(dmc.CATHODE_LIMITS, u_min=48.0, u_max=52.0)],
+                         ids=["rate", "rate+amp"])
 @pytest.mark.parametrize("param", ["c", "V"])
 def test_per_sample_bounds_equal_brute_force_and_ceiling_bounds_every_design(param, limits) -> None:
     grid = _grid_inputs(limits, N_SHORT)
@@ -139,7 +141,7 @@ def test_single_signed_sensitivity_makes_the_ceiling_exact_for_c() -> None:
 
 def test_affine_form_and_gradient() -> None:
     rng = np.random.default_rng(2)
-    u = random_admissible(rng, 120, MODEL.u0, dmc.Limits())
+    u = random_admissible(rng, 120, MODEL.u0, dmc.CATHODE_LIMITS)
     for param in ("c", "V"):
         affine = SensitivityAffine.from_model(MODEL, param, 120)
         ref = _psi_all(MODEL, param, u[None])[0]
@@ -173,7 +175,7 @@ def test_ceiling_on_a_long_horizon(full_ceilings) -> None:
 def test_best_design_does_not_depend_on_round_off() -> None:
     # from a ramp to either limit the current is then constant, psi of V cancels to round-off, and without the
     # gradient threshold the signs of that round-off steered the path: 51 % and 6 % apart under these perturbations
-    lim = dmc.Limits()
+    lim = dmc.CATHODE_LIMITS
     affine = SensitivityAffine.from_model(MODEL, "V", N_LONG)
     ramps = [np.clip(MODEL.u0 + s * np.arange(1, N_LONG + 1), lim.u_min, lim.u_max) for s in (1.0, -1.0)]
     reference = [best_design(affine, lim, [ramp], sigma=100.0)[1] for ramp in ramps]
@@ -188,8 +190,8 @@ def test_best_design_does_not_depend_on_round_off() -> None:
 @given(seed=st.integers(0, 2**32 - 1), scale=st.floats(0.05, 1.0))
 def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed, scale) -> None:
     rng = np.random.default_rng(seed)
-    lim = dmc.Limits()
-    u = random_admissible(rng, N_LONG, MODEL.u0, dmc.Limits(du_dt_max=10.0 * scale))
+    lim = dmc.CATHODE_LIMITS
+    u = random_admissible(rng, N_LONG, MODEL.u0, dataclasses.replace(dmc.CATHODE_LIMITS, du_dt_max=10.0 * scale))
     if rng.random() < 0.5:  # bang-bang rate moves reach vertices of the polytope
         u = np.clip(MODEL.u0 + np.cumsum(rng.choice([-1.0, 1.0], N_LONG)), 0.0, 350.0)
     assert limit_violation(u, MODEL.u0, lim) <= 1e-12

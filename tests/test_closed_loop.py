@@ -1,5 +1,7 @@
 """Closed-loop properties on the full paper experiment (1560 samples): reproduction, limits, the paper's results."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -52,7 +54,7 @@ def test_disturbed_run_solves_every_step_within_the_limits(disturbed):
 
 def test_a_disturbance_that_forces_a_pressure_violation_is_absorbed_by_the_slack(model):
     """A +100 A step under a tight 130 kPa limit: the rate limit cannot undo it at once, the pressure overshoots."""
-    limits = dmc.Limits(y_max=130000.0)
+    limits = dataclasses.replace(dmc.CATHODE_LIMITS, y_max=130000.0)
     ctrl = dmc.DoeMpc(model, param="V", q_I=0.0, horizon=20, limits=limits)
     res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=10.0, amplitude=100.0),
                               reference=np.full(300, 128000.0))

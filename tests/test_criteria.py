@@ -54,7 +54,7 @@ def two_parameter_state(disc, u_hist):
 def test_d_a_e_first_move_equals_an_independent_qp_with_the_weight_at_past_plus_predicted_information(model,
                                                                                                        criterion):
     rng = np.random.default_rng(4)
-    horizon, q_I, limits = 15, 3e3, dmc.Limits()
+    horizon, q_I, limits = 15, 3e3, dmc.CATHODE_LIMITS
     ctrl = dmc.DoeMpc(model, param=["c", "V"], q_I=q_I, horizon=horizon, criterion=criterion)
     assert ctrl.problem.is_dpp() and "hessian_factor" in {p.name() for p in ctrl.problem.parameters()}
     u_hist = np.clip(np.concatenate([np.linspace(50, 180, 60), 180 + np.cumsum(rng.uniform(-1, 1, 30))]), 0, 350)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,7 +13,7 @@ from hypothesis.extra.numpy import arrays
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx import excitation as ex
 
-LIMITS = dmc.Limits()
+LIMITS = dmc.CATHODE_LIMITS
 N = 1560
 
 
@@ -37,7 +39,7 @@ def test_every_signal_is_admissible_and_has_the_experiment_length(seed: int) -> 
 @given(raw=arrays(float, st.integers(1, 200), elements=st.floats(-1e4, 1e4)),
        start=st.floats(0.0, 350.0), rate=st.floats(0.1, 100.0))
 def test_rate_limiter_output_is_admissible_and_identity_on_admissible_input(raw, start, rate) -> None:
-    lim = dmc.Limits(du_dt_max=rate)
+    lim = dataclasses.replace(dmc.CATHODE_LIMITS, du_dt_max=rate)
     u = ex.rate_limit(raw, start, lim)
     assert ex.limit_violation(u, start, lim) <= 1e-9 * max(1.0, rate)
     np.testing.assert_array_equal(ex.rate_limit(u, start, lim), u)
@@ -50,7 +52,7 @@ def test_limit_violation_measures_amplitude_and_rate() -> None:
 
 
 def test_prbs_is_binary_when_the_rate_allows_it_and_maximum_length() -> None:
-    fast = dmc.Limits(du_dt_max=1e6)
+    fast = dataclasses.replace(dmc.CATHODE_LIMITS, du_dt_max=1e6)
     u = ex.prbs(31 * 4, 100.0, fast, 100.0, 300.0, 0.4, seed=7)
     assert set(np.unique(u)) == {100.0, 300.0}
     bits = (u[::4] > 200).astype(int)  # 31 bits of a register of order 5: one full m-sequence period

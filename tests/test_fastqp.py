@@ -10,6 +10,8 @@ together the four runs check every sample index.
 
 from __future__ import annotations
 
+import dataclasses
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -75,7 +77,7 @@ def test_both_backends_give_the_same_experiment(model):
 
 def random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max):
     """Fast and cvxpy controllers, an augmented state after a random history near ``level`` and a reference."""
-    limits = dmc.Limits(y_max=y_max)
+    limits = dataclasses.replace(dmc.CATHODE_LIMITS, y_max=y_max)
     fast, reference = (dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=limits, backend=b)
                        for b in ("daqp", "cvxpy"))
     ramp = np.linspace(50.0, level, 60)
@@ -127,7 +129,7 @@ def test_an_infeasible_step_is_reported_not_raised(model, backend):
 
 def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
     """u_max = 40 A below the 50 A start, 5-step horizon: the first steps are infeasible on both backends."""
-    limits = dmc.Limits(u_max=40.0)
+    limits = dataclasses.replace(dmc.CATHODE_LIMITS, u_max=40.0)
     runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e3, horizon=5, limits=limits,
                                                   backend=b), n_steps=40) for b in ("cvxpy", "daqp")]
     assert runs[0].solver_failures > 0

@@ -73,15 +73,15 @@ def test_monte_carlo_spread_matches_the_cramer_rao_bound() -> None:
 
 def test_monte_carlo_is_independent_of_chunking_workers_and_resumes_from_cache(tmp_path) -> None:
     u = dmc.polarization_curve(PLANT)[:200]
-    a = monte_carlo(PLANT, u, 12, seed=3, chunk_size=5, n_workers=1, cache_dir=tmp_path)
-    b = monte_carlo(PLANT, u, 12, seed=3, chunk_size=12, n_workers=2)
+    a = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=5, n_workers=1, cache_dir=tmp_path)
+    b = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=12, n_workers=2)
     np.testing.assert_array_equal(a.estimates, b.estimates)
     chunks = sorted(tmp_path.rglob("chunk_*.npy"))
     assert len(chunks) == 3
     chunks[1].unlink()
     poisoned = np.load(chunks[0]) * 0 + 1.0  # a cached chunk is reused as is, not recomputed
     np.save(chunks[0], poisoned)
-    c = monte_carlo(PLANT, u, 12, seed=3, chunk_size=5, n_workers=1, cache_dir=tmp_path)
+    c = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=5, n_workers=1, cache_dir=tmp_path)
     np.testing.assert_array_equal(c.estimates[:5], poisoned)
     np.testing.assert_array_equal(c.estimates[5:], a.estimates[5:])
     assert len(list(tmp_path.rglob("chunk_*.npy"))) == 3

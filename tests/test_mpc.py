@@ -56,7 +56,7 @@ CASES = [  # param, q_I, q_R, u level of the history, reference offset (Pa)
 def test_first_move_equals_an_independent_qp_solved_by_another_solver(model, param, q_I, q_R, level, ref_offset, seed):
     rng = np.random.default_rng(seed)
     horizon = 20
-    limits = dmc.Limits()
+    limits = dmc.CATHODE_LIMITS
     ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits, backend="cvxpy")
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
@@ -143,7 +143,7 @@ def test_bad_controller_settings_are_refused(model, kwargs, match):
 
 def test_limits_are_validated():
     with pytest.raises(dmc.ControllerError, match="u_min"):
-        dmc.Limits(u_min=10.0, u_max=5.0)
+        dmc.Limits(u_min=10.0, u_max=5.0, du_dt_max=1.0)
 
 
 def test_other_solvers_are_selectable(model):
@@ -169,7 +169,7 @@ def test_tangent_step_equals_an_independent_qp_linearised_at_the_given_plan(mode
     for r far below the paper's r_min (r = 0 included), on both backends."""
     rng = np.random.default_rng(11)
     horizon = 20
-    limits = dmc.Limits()
+    limits = dmc.CATHODE_LIMITS
     ctrl = dmc.DoeMpc(model, param=param, q_I=q_I, r=r, horizon=horizon, limits=limits, convexify="tangent",
                       backend=backend)
     assert ctrl.r == r

@@ -1,0 +1,130 @@
+"""Every model first-class: a heater (dt 5 s, two parameters, unmeasured element temperature) and the quadruple
+tank through the sample time, the Fisher information, the result's names, units, frames and figures."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.linalg
+from conftest import HEATER_DT, heater_model, heater_reference
+
+import doe_mpc_cvx as dmc
+from doe_mpc_cvx.identify import monte_carlo
+
+
+def exact_outputs(model, u, dt):
+    """Absolute outputs by ``expm([[A, B], [0, 0]] dt)`` from the model's own steady state (not eq. 6)."""
+    ss, op = model.state_space(), model.operating_point()
+    n, m = ss.B.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = ss.A, ss.B
+    e = scipy.linalg.expm(block * dt)
+    x, out = np.zeros(n), []
+    for uk in u:
+        x = e[:n, :n] @ x + e[:n, n:] @ (np.atleast_1d(uk) - op.u0)
+        out.append(op.y0 + ss.C @ x)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def heater_run(heater):
+    ctrl = dmc.DoeMpc(heater, q_I=1.0, horizon=20, dt=HEATER_DT)
+    return dmc.run_closed_loop(heater, ctrl, reference=heater_reference(100))
+
+
+def test_fisher_information_uses_the_given_or_the_models_sample_time_and_never_a_default(heater):
+    u = np.clip(100.0 + np.cumsum(np.random.default_rng(3).uniform(-10, 10, 80)), 0.0, 400.0)
+    with pytest.raises(dmc.SignalError, match="no sample time: pass dt="):
+        dmc.fisher_information(heater, u, ["k", "h"])
+    fim = dmc.fisher_information(heater, u, ["k", "h"], dt=HEATER_DT)
+    # central differences of an independent exact simulation of the absolute outputs
+    psi = []
+    for name in ("k", "h"):
+        step = 1e-5 * heater.parameter(name)
+        plus = exact_outputs(heater.with_parameters(**{name: heater.parameter(name) + step}), u, HEATER_DT)
+        minus = exact_outputs(heater.with_parameters(**{name: heater.parameter(name) - step}), u, HEATER_DT)
+        psi.append((plus - minus)[:, 0] / (2 * step))
+    psi = np.array(psi)
+    np.testing.assert_allclose(fim, psi @ psi.T, rtol=1e-6)
+    timed = dataclasses.replace(heater, info=dataclasses.replace(heater.info, sample_time_s=HEATER_DT))
+    np.testing.assert_array_equal(dmc.fisher_information(timed, u, ["k", "h"]), fim)
+    assert dmc.fisher_information(dmc.CathodeModel(), np.full(10, 60.0), "V") == pytest.approx(
+        dmc.fisher_information(dmc.CathodeModel(), np.full(10, 60.0), "V", dt=0.1), rel=1e-15)
+
+
+def test_a_controller_needs_a_sample_time(heater):
+    with pytest.raises(dmc.SignalError, match="pass dt="):
+        dmc.DoeMpc(heater, q_I=1.0, horizon=5)
+    assert dmc.DoeMpc(dmc.CathodeModel(), param="V", horizon=5).dt == 0.1
+    assert dmc.DoeMpc(dmc.quadruple_tank(), param="a1", horizon=5).dt == 1.0
+
+
+def test_the_result_holds_every_parameter_and_no_nan_convenience(heater_run):
+    res = heater_run
+    assert res.theta == (10.0, 5.0) and res.params == ("k", "h")
+    assert res.fisher is None
+    assert res.fim.shape == (2, 2) and np.all(np.isfinite(res.fim))
+    single = dmc.run_closed_loop(heater_model(), dmc.DoeMpc(heater_model(), param="h", q_I=1.0, horizon=10,
+                                                            dt=HEATER_DT), reference=heater_reference(20))
+    assert single.theta == (5.0,) and single.fisher == pytest.approx(single.fim[0, 0])
+
+
+def test_rmse_frames_and_figures_use_the_models_names_and_units(heater_run):
+    res = heater_run
+    with pytest.raises(dmc.SignalError, match="not kPa: use tracking_rmse"):
+        _ = res.tracking_rmse_kpa
+    np.testing.assert_allclose(res.tracking_rmse_display, res.tracking_rmse)  # output_scale 1: deg C as they are
+    frame = res.to_frame()
+    assert {"u", "u_cmd", "y", "y_ref", "psi_k_T_b", "psi_h_T_b", "slack_degc"} <= set(frame)
+    np.testing.assert_array_equal(frame["y"], res.y)
+    fig = res.plot()
+    axes = fig.axes
+    assert [ax.get_ylabel() for ax in axes] == ["T_b (degC)", "P (W)", "k·dT_b/dk (degC)", "h·dT_b/dh (degC)"]
+    np.testing.assert_allclose(axes[0].lines[1].get_ydata(), res.y)  # 40 deg C drawn as 40, not 0.04
+    np.testing.assert_allclose(axes[2].lines[0].get_ydata(), res.psi[:, 0, 0] * 10.0)
+    assert axes[0].get_title() == f"design for k,h: RMSE {res.tracking_rmse[0]:.2f} degC"
+
+
+def test_the_cathode_keeps_kpa_through_its_own_model_info(model):
+    res = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, horizon=10), n_steps=60)
+    assert res.tracking_rmse_kpa == pytest.approx(float(np.sqrt(np.mean((res.y - res.y_ref) ** 2))) / 1000.0)
+    axes = res.plot().axes
+    assert [ax.get_ylabel() for ax in axes] == ["p_ca (kPa)", "I (A)", "V·dp_ca/dV (kPa)"]
+    np.testing.assert_allclose(axes[0].lines[1].get_ydata(), res.y / 1000.0)
+    assert axes[0].get_title().startswith("volume V: RMSE ") and axes[0].get_title().endswith(" kPa")
+    assert {"u", "u_cmd", "y", "y_ref", "psi_V", "slack_kpa"} <= set(res.to_frame())
+
+
+def test_several_inputs_outputs_and_parameters_plot_and_name_their_columns():
+    tank = dmc.quadruple_tank()
+    ctrl = dmc.DoeMpc(tank, param=("a1", "gamma1"), q_I=1.0, horizon=10)
+    res = dmc.run_closed_loop(tank, ctrl, reference=np.tile([13.0, 12.0], (25, 1)))
+    frame = res.to_frame()
+    assert {"u_v1", "u_cmd_v2", "y_h1", "y_ref_h2", "psi_a1_h1", "psi_gamma1_h2", "slack_cm"} <= set(frame)
+    np.testing.assert_array_equal(frame["u_v2"], res.u[:, 1])
+    labels = [ax.get_ylabel() for ax in res.plot().axes]
+    assert labels == ["h1 (cm)", "h2 (cm)", "v1 (V)", "v2 (V)", "a1·dy/da1 (cm)", "gamma1·dy/dgamma1 (cm)"]
+    assert res.theta == (tank.parameter("a1"), tank.parameter("gamma1"))
+
+
+def test_limits_have_no_cathode_defaults():
+    with pytest.raises(TypeError):
+        dmc.Limits()  # the input limits are the bench's: they must be given
+    inputs_only = dmc.Limits(u_min=0.0, u_max=400.0, du_dt_max=2.0)
+    lo, hi = inputs_only.outputs(1)
+    assert lo[0] == -np.inf and hi[0] == np.inf
+    assert dmc.CathodeModel().default_limits() == dmc.CATHODE_LIMITS
+    heater = heater_model()
+    ctrl = dmc.DoeMpc(heater, q_I=1.0, horizon=10, dt=HEATER_DT, limits=inputs_only)
+    res = dmc.run_closed_loop(heater, ctrl, reference=heater_reference(30))
+    assert res.solver_failures == 0 and np.nanmax(res.slack_kpa) == 0.0
+
+
+def test_monte_carlo_takes_parameters_and_noise_from_the_model_and_the_call(heater_run, heater):
+    res = monte_carlo(heater, heater_run.u, 4, sigma=0.2, seed=1, n_workers=1, dt=HEATER_DT)
+    assert res.params == ("k", "h") and res.sigma == 0.2
+    np.testing.assert_allclose(res.fim, dmc.fisher_information(heater, heater_run.u, ["k", "h"], sigma=0.2,
+                                                               dt=HEATER_DT), rtol=1e-12)
+    assert res.n_failed == 0 and np.all(np.abs(res.estimates / res.theta_true - 1.0) < 0.2)
+    with pytest.raises(TypeError):
+        monte_carlo(heater, heater_run.u, 4)  # the noise is the bench's: no default
