@@ -16,6 +16,7 @@ from .errors import (
     NotDppError,
     SignalError,
 )
+from .estimator import KalmanFilter
 from .greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
 from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
 from .mpc import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
@@ -59,6 +60,7 @@ __all__ = [
     "IllConditionedHessianWarning",
     "IllConditionedQpError",
     "InputStep",
+    "KalmanFilter",
     "Limits",
     "LinearGreyBoxModel",
     "ModelError",

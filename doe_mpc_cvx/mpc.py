@@ -55,7 +55,8 @@ from .sensitivity import (
 )
 
 if TYPE_CHECKING:
-    from .session import ExperimentSession, Retune
+    from .estimator import KalmanFilter
+    from .session import ExperimentSession, Observer, Retune
 
 __all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX", "DoeMpc", "Limits", "MpcStep",
            "QpData", "RMinFactor", "criterion_weight"]
@@ -705,7 +706,8 @@ class DoeMpc:
             self._step_values[self.output_response.id] = self.qp.Phi_R
 
     def start(self, reference: np.ndarray | None = None, n_steps: int | None = None,
-              retune: Retune | None = None) -> ExperimentSession:
+              retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
+              measurement_noise: float | np.ndarray | None = None) -> ExperimentSession:
         """Start an online experiment: an :class:`~doe_mpc_cvx.session.ExperimentSession` to step once per sample.
 
         ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
@@ -713,11 +715,14 @@ class DoeMpc:
         :class:`~doe_mpc_cvx.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.session` for a bench loop).
         ``reference``: absolute outputs for samples ``1 .. n_steps`` and the horizon beyond (default, the cathode
         only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
-        of :func:`~doe_mpc_cvx.simulate.run_closed_loop`.
+        of :func:`~doe_mpc_cvx.simulate.run_closed_loop`; ``observer`` and ``measurement_noise``: how the state
+        is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
+        determine the state; see :class:`~doe_mpc_cvx.session.ExperimentSession`).
         """
         from .session import ExperimentSession
 
-        return ExperimentSession(self, reference, n_steps=n_steps, retune=retune)
+        return ExperimentSession(self, reference, n_steps=n_steps, retune=retune, observer=observer,
+                                 measurement_noise=measurement_noise)
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""

@@ -26,11 +26,12 @@ it; without it, a model with as many outputs as states whose output matrix is in
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from .errors import ControllerError, SignalError
+from .estimator import KalmanFilter, noise_covariance
 from .result import ClosedLoopResult
 from .sensitivity import output_sensitivities
 from .simulator import ModelSimulator, benchmark_reference, check_finite
@@ -41,6 +42,9 @@ if TYPE_CHECKING:
 
 #: ``retune(k, u_applied[:k], y[:k])`` before step ``k``: a new controller (same parameters and horizon) or None.
 Retune = Callable[[int, np.ndarray, np.ndarray], "DoeMpc | None"]
+#: How a session gets the state when the bench does not measure it (see :class:`ExperimentSession`).
+Observer = Literal["auto", "kalman", "output"]
+OBSERVERS: tuple[str, ...] = ("auto", "kalman", "output")
 
 
 class ExperimentSession:
@@ -63,11 +67,25 @@ class ExperimentSession:
         Optional hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``; if it returns a controller (same
         parameters and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over (see
         :meth:`replace_controller`).
+    observer
+        The state when :meth:`step` gets no ``x_measured``: ``"output"`` recovers it from the outputs (a model
+        with as many outputs as states and an invertible output matrix), ``"kalman"`` estimates it with a
+        :class:`~doe_mpc_cvx.estimator.KalmanFilter` on the controller's model with an integrated output
+        disturbance (offset-free; also the better choice for noisy outputs), ``"auto"`` (default) the first when
+        possible, else the second; or a :class:`~doe_mpc_cvx.estimator.KalmanFilter` of your own covariances.
+    measurement_noise
+        Output-noise covariance of the default filter (a standard deviation, one per output, or a covariance,
+        in output units); default the controller's ``sigma``.
     """
 
     def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
-                 retune: Retune | None = None) -> None:
+                 retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
+                 measurement_noise: float | np.ndarray | None = None) -> None:
+        if not isinstance(observer, KalmanFilter) and observer not in OBSERVERS:
+            raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter")
         self._controller = controller
+        self._observer = observer
+        self._measurement_noise = measurement_noise
         dt, p = controller.dt, controller.n_outputs
         if reference is None:
             if p != 1:
@@ -165,9 +183,11 @@ class ExperimentSession:
         if self.k >= self.n_steps:
             raise SignalError(f"the session has given its n_steps = {self.n_steps} commands: call finish(y) and "
                               "result(), or start it with a larger n_steps")
-        y, x = self._measurement(y_measured, x_measured)
-        if self.k > 0:
-            self._book(self._applied(u_applied), y)
+        y_meas, x_meas = self._measurement(y_measured, x_measured)
+        applied = self._applied(u_applied) if self.k > 0 else None
+        x, y = self._estimate(y_meas, x_meas, applied)
+        if applied is not None:
+            self._book(applied, y_meas)
             self._x_prev, self._x = self._x, x
         else:  # the experiment starts at rest at the first measured state (dx_0 = 0)
             self._x_prev = self._x = x
@@ -276,7 +296,7 @@ class ExperimentSession:
 
     # --- helpers ------------------------------------------------------------------------------------------------
     def _measurement(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     ) -> tuple[np.ndarray, np.ndarray | None]:
         ctrl, sample = self._controller, self.k
         y = np.atleast_1d(np.asarray(y_measured, dtype=float))
         if y.shape != (ctrl.n_outputs,):
@@ -284,20 +304,39 @@ class ExperimentSession:
                               f"({ctrl.n_outputs})")
         check_finite("measured output", y[None], ctrl.dt, sample)
         if x_measured is None:
-            return y, self._state_from_output(y)
+            return y, None
         x = np.atleast_1d(np.asarray(x_measured, dtype=float))
         if x.shape != self._x.shape:
             raise SignalError(f"x_measured has shape {np.shape(x_measured)}; the model has {self._x.size} states")
         check_finite("measured state", x[None], ctrl.dt, sample)
         return y, x
 
-    def _state_from_output(self, y: np.ndarray) -> np.ndarray:
+    def _estimate(self, y: np.ndarray, x_measured: np.ndarray | None, applied: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The state and output the MPC starts from: measured, recovered from the outputs, or filtered."""
+        if x_measured is not None:
+            return x_measured, y
         ctrl = self._controller
+        if ctrl.nonlinear:
+            raise ControllerError("output feedback is for linear models here: pass x_measured to step() for a "
+                                  "nonlinear model")
         c = ctrl.disc.C
-        if ctrl.nonlinear or c.shape[0] != c.shape[1] or np.linalg.cond(c) > 1e12:
-            raise ControllerError("this model's state cannot be recovered from its outputs: pass x_measured to "
-                                  "step(), or use a model whose outputs determine its state")
-        return self._sim.x0 + np.linalg.solve(c, y - ctrl.disc.y0)
+        invertible = c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
+        if self._observer == "output" or (self._observer == "auto" and invertible):
+            if not invertible:
+                raise ControllerError("this model's state cannot be recovered from its outputs: pass x_measured "
+                                      "to step(), or start the session with observer='kalman'")
+            return self._sim.x0 + np.linalg.solve(c, y - ctrl.disc.y0), y
+        if not isinstance(self._observer, KalmanFilter):
+            noise = ctrl.sigma if self._measurement_noise is None else self._measurement_noise
+            self._observer = KalmanFilter.for_model(ctrl.disc, self._sim.x0,
+                                                    noise_covariance(noise, ctrl.n_outputs, "measurement_noise"))
+        return self._observer.update(applied, y)
+
+    @property
+    def observer(self) -> KalmanFilter | str:
+        """The state observer: the session's Kalman filter once it runs, else the option given."""
+        return self._observer
 
     def _applied(self, u_applied: float | np.ndarray | None) -> np.ndarray:
         if u_applied is None:

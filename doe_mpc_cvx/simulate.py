@@ -10,14 +10,16 @@ are re-exported here from :mod:`~doe_mpc_cvx.result` and :mod:`~doe_mpc_cvx.simu
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from .estimator import noise_covariance
 from .models import Limits, LinearGreyBoxModel
 from .mpc import DoeMpc
 from .result import ClosedLoopResult
-from .session import ExperimentSession, Retune
+from .session import ExperimentSession, Observer, Retune
 from .simulator import ModelSimulator, benchmark_reference, check_finite, output_response
 
 __all__ = ["ClosedLoopResult", "InputStep", "applied_current", "benchmark_reference", "describe_disturbance",
@@ -62,14 +64,18 @@ def run_closed_loop(
     n_steps: int | None = None,
     plant: LinearGreyBoxModel | None = None,
     retune: Retune | None = None,
+    noise: float | np.ndarray | None = None,
+    seed: int = 0,
+    observer: Observer = "auto",
 ) -> ClosedLoopResult:
     """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
 
     A plain loop of a plant and an :class:`~doe_mpc_cvx.session.ExperimentSession`, the same object a bench
-    runs: the plant applies ``clip(u_cmd + d, u_min, u_max)``, the session gets the measured state and output
-    and the applied input. Linear plants are simulated exactly (ZOH), nonlinear ones by their equations (RK4
-    within the ZOH interval); a nonlinear controller model is re-linearised at every step (successive
-    linearisation, :meth:`DoeMpc.linearise`). The reported information is the plant's, along the applied input.
+    runs: the plant applies ``clip(u_cmd + d, u_min, u_max)``, the session gets the measured output (and, without
+    ``noise``, the exact state) and the applied input. Linear plants are simulated exactly (ZOH), nonlinear ones
+    by their equations (RK4 within the ZOH interval); a nonlinear controller model is re-linearised at every step
+    (successive linearisation, :meth:`DoeMpc.linearise`). The reported information is the plant's, along the
+    applied input, and ``y`` is the plant's noise-free output.
 
     Parameters
     ----------
@@ -92,25 +98,59 @@ def run_closed_loop(
         (same parameters and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over and its
         sensitivity-model copy and the information so far are replayed over the inputs applied so far (adaptive
         design).
+    noise
+        Measurement noise on what the controller sees: a standard deviation (every output), one per output or a
+        covariance, in output units (Pa for the cathode), drawn from ``seed``. With noise the controller gets the
+        outputs only and ``observer`` gives its state (a Kalman filter's noise covariance is this one); without
+        (None, the default) it measures the plant's state exactly.
+    seed
+        Seed of the measurement noise.
+    observer
+        ``"auto"``, ``"kalman"`` or ``"output"``: the session's observer when the state is not measured.
     """
     dt = controller.dt
     plant = plant or model
     if reference is None and controller.n_outputs == 1:
         reference = benchmark_reference(model, dt)
-    session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune)
+    p = controller.n_outputs
+    covariance = None if noise is None else noise_covariance(noise, p)
+    session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune, observer=observer,
+                                measurement_noise=covariance)
     n = session.n_steps
     d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
     u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)
     plant_sim = ModelSimulator(plant, controller.params, dt)
+    sensor = None if covariance is None else _Sensor(covariance, seed)
     x = plant_sim.x.copy()
     y = plant_sim.output(x)
     u_applied = None
+    y_true = np.empty((n, p))
     for k in range(n):
-        u_cmd = np.atleast_1d(session.step(y, x_measured=x, u_applied=u_applied))
-        u_applied = np.clip(u_cmd + d[k], u_min, u_max)
+        if sensor is None:
+            u_cmd = session.step(y, x_measured=x, u_applied=u_applied)
+        else:
+            u_cmd = session.step(sensor.read(y), u_applied=u_applied)
+        u_applied = np.clip(np.atleast_1d(u_cmd) + d[k], u_min, u_max)
         x = plant_sim.step(x, u_applied)
         y = plant_sim.output(x)
         check_finite("measured plant state", x[None], dt, k + 1)
         check_finite("measured plant output", y[None], dt, k + 1)
-    session.finish(y, x_measured=x, u_applied=u_applied)
-    return session.result(plant, describe_disturbance(disturbance), None if disturbance is None else disturbance.t)
+        y_true[k] = y
+    if sensor is None:
+        session.finish(y, x_measured=x, u_applied=u_applied)
+    else:
+        session.finish(sensor.read(y), u_applied=u_applied)
+    result = session.result(plant, describe_disturbance(disturbance), None if disturbance is None else disturbance.t)
+    return result if sensor is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)
+
+
+class _Sensor:
+    """Measurement noise ``N(0, covariance)`` added to the plant's output, one draw per sample from ``seed``."""
+
+    def __init__(self, covariance: np.ndarray, seed: int) -> None:
+        lam, vec = np.linalg.eigh(covariance)
+        self._root = vec * np.sqrt(np.clip(lam, 0.0, None))
+        self._rng = np.random.default_rng(seed)
+
+    def read(self, y: np.ndarray) -> np.ndarray:
+        return y + self._root @ self._rng.standard_normal(y.size)

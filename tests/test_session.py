@@ -106,9 +106,45 @@ def test_the_cathode_state_is_recovered_from_the_pressure_alone(model):
 
 
 def test_a_model_whose_state_is_not_its_output_needs_the_state_or_a_filter(heater):
-    session = heater_controller(heater).start(heater_reference(N))
+    session = heater_controller(heater).start(heater_reference(N), observer="output")
     with pytest.raises(dmc.ControllerError, match="pass x_measured"):
         session.step(40.0)
+    session = heater_controller(heater).start(heater_reference(N))  # "auto": a Kalman filter
+    assert isinstance(session.step(40.0), float) and isinstance(session.observer, dmc.KalmanFilter)
+    with pytest.raises(dmc.ControllerError, match="observer = 'luenberger'"):
+        heater_controller(heater).start(heater_reference(N), observer="luenberger")
+
+
+def test_the_filter_run_tends_to_the_measured_state_run_as_the_noise_vanishes(heater):
+    ref = heater_reference(N)
+    measured = dmc.run_closed_loop(heater, heater_controller(heater, q_I=0.0), reference=ref)
+    gaps = []
+    for sigma in (1e-1, 1e-3, 1e-5):
+        filtered = dmc.run_closed_loop(heater, heater_controller(heater, q_I=0.0), reference=ref, noise=sigma,
+                                       seed=4)
+        gaps.append(np.max(np.abs(filtered.u - measured.u)))
+    # the commands differ by O(noise): 100x less noise, about 100x closer (measured 20, 3.2, 0.032 W)
+    assert gaps[0] > 1.0 and gaps[1] < gaps[0] / 3 and gaps[2] < gaps[1] / 30 and gaps[2] < 0.1
+    exact = dmc.run_closed_loop(heater, heater_controller(heater, q_I=0.0), reference=ref, noise=0.0)
+    np.testing.assert_allclose(exact.u, measured.u, rtol=0, atol=1e-8)
+
+
+def test_noisy_runs_report_the_plants_true_output_and_information(heater):
+    plant = heater_model(h=5.5)
+    ref = np.full(150, 40.0)
+    ref[10:] = 46.0
+
+    def run(**kwargs):
+        return dmc.run_closed_loop(heater, heater_controller(heater, q_I=0.0), reference=ref, plant=plant, **kwargs)
+
+    res = run(noise=0.3, seed=1)
+    np.testing.assert_allclose(res.y, dmc.output_response(plant, res.u, HEATER_DT), rtol=1e-12)
+    np.testing.assert_allclose(res.fim, dmc.fisher_information(plant, res.u, ["k", "h"], dt=HEATER_DT), rtol=1e-9)
+    # offset-free despite the 10 % mismatch in the loss h: the integrated disturbance takes up the model error
+    assert abs(np.mean(res.y[-20:] - 46.0)) < 0.15
+    assert abs(np.mean(run().y[-20:] - 46.0)) < 1e-3  # the measured-state loop, for comparison
+    np.testing.assert_array_equal(run(noise=0.3, seed=1).u, res.u)  # seeded
+    assert np.max(np.abs(run(noise=0.3, seed=2).u - res.u)) > 1.0
 
 
 def test_replacing_the_controller_by_an_identical_one_changes_nothing(heater):
