@@ -8,6 +8,7 @@ the reference, the plant's exact output sensitivities along the applied input an
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -172,6 +173,28 @@ class ClosedLoopResult:
         columns |= {f"slack_{ch.slack_unit}": self.slack_kpa, "solve_ms": self.solve_times_s * 1e3,
                     "status": list(self.status)}
         return pd.DataFrame(columns)
+
+    def schedule(self, path: str | Path | None = None) -> pd.DataFrame:
+        """The designed input as a time table for a bench that only plays schedules.
+
+        One row per sample: ``t_s`` (s from the start) and the commanded input per input, named ``<input>_<unit>``
+        from the ModelInfo (``I_A`` for the cathode), each value held from ``t_s`` until the next row's time; a
+        last row at the experiment's end holds the final command. With ``path`` the table is also written there as
+        CSV (atomically: a reader never sees half a file).
+        """
+        ch = self.channels
+        u = np.asarray(self.u_cmd).reshape(self.n_steps, -1)
+        t = np.append(self.t, self.n_steps * self.dt)
+        columns: dict[str, np.ndarray] = {"t_s": t}
+        for j, name in enumerate(ch.input_names):
+            unit = ch.input_units[j]
+            columns[f"{name}_{unit}" if unit else name] = np.append(u[:, j], u[-1, j])
+        frame = pd.DataFrame(columns)
+        if path is not None:
+            from .outputs import atomic_write
+
+            atomic_write(Path(path), lambda tmp: frame.to_csv(tmp, index=False, float_format="%.10g"))
+        return frame
 
     def plot(self, benchmark_u: np.ndarray | None = None) -> Figure:
         """The paper's Fig. 2 layout: pressure with reference, current, sensitivity; returns the figure.
