@@ -40,6 +40,7 @@ from .simulate import (
     output_response,
     run_closed_loop,
 )
+from .tuning import InformationWeight, information_weight_for_rmse
 
 __all__ = [
     "CATHODE_LIMITS",
@@ -59,6 +60,7 @@ __all__ = [
     "HessianNotPositiveDefiniteError",
     "IllConditionedHessianWarning",
     "IllConditionedQpError",
+    "InformationWeight",
     "InputStep",
     "KalmanFilter",
     "Limits",
@@ -80,6 +82,7 @@ __all__ = [
     "criterion_weight",
     "discretise",
     "fisher_information",
+    "information_weight_for_rmse",
     "output_response",
     "output_sensitivities",
     "polarization_curve",
