@@ -68,6 +68,8 @@ R_AUTO_FLOOR = 1e-6
 #: Distance (QP units, ``y_scale``) of the output bounds of a channel without output limits from its operating point:
 #: far beyond any signal, finite for the solvers.
 NO_OUTPUT_LIMIT = 1e6
+#: Fast-path statuses after which the step is re-solved by the cvxpy backend (:meth:`DoeMpc._solve_backend`).
+FAST_PATH_RETRY = ("solver_error: cycling",)
 #: Curvature of the slack cost relative to its exact L1 penalty ``rho`` (see the module docstring).
 SLACK_CURVATURE = 1e-6
 #: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
@@ -345,6 +347,7 @@ class DoeMpc:
             raise ControllerError(f"time_limit_s needs backend 'daqp' or solver {', '.join(TIME_LIMIT_OPTION)}; "
                                   f"solver {solver!r} has no time budget here: drop time_limit_s or change solver")
         self.time_limit_s = time_limit_s
+        self.fast_path_retries = 0
         self.model = model
         self.param = param
         self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
@@ -641,7 +644,7 @@ class DoeMpc:
         for _ in range(self.iterations):  # the tangent method's re-linearisations (one solve for the fold)
             self._step_values[self.g.id] = self.qp.linear_term(state, ref, linearised_at)
             try:
-                status, du, slack = self._solve_cvxpy() if self._fast is None else self._solve_fast(self._fast)
+                status, du, slack = self._solve_backend()
             except SOLVER_EXCEPTIONS as exc:
                 status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
             if status not in SOLVED or du is None:
@@ -666,6 +669,18 @@ class DoeMpc:
             r=self.r,
             r_min=self.r_min,
         )
+
+    def _solve_backend(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
+        """One solve on the chosen backend; a fast-path step whose DAQP working set cycled (seen at a degenerate
+        cold start, e.g. the first step of a q_I = 0 controller with every rate limit active) is re-solved by the
+        cvxpy backend, counted in :attr:`fast_path_retries`."""
+        if self._fast is None:
+            return self._solve_cvxpy()
+        status, du, slack = self._solve_fast(self._fast)
+        if status in FAST_PATH_RETRY:
+            self.fast_path_retries += 1
+            return self._solve_cvxpy()
+        return status, du, slack
 
     def _solve_cvxpy(self) -> tuple[str, np.ndarray | None, np.ndarray | None]:
         for param_id, value in self._step_values.items():

@@ -253,3 +253,16 @@ def test_the_fast_path_is_the_default_and_another_solver_needs_the_cvxpy_backend
                                reference.solve(states[-1], 80.0, y_ref).du_plan, atol=1e-6)
     with pytest.raises(dmc.ControllerError, match="pass backend='cvxpy' as well"):
         dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP")
+
+
+def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(model):
+    """The first step of the q_I = 0 V controller (every rate limit active from rest) makes DAQP cycle: the step
+    is re-solved by the cvxpy backend instead of failing, and counted."""
+    fast = dmc.DoeMpc(model, param="V", q_I=0.0)
+    reference = dmc.DoeMpc(model, param="V", q_I=0.0, backend="cvxpy")
+    y_ref = dmc.benchmark_reference(model, 0.1)[:50]
+    state = np.zeros(fast.augmented.A.shape[0])
+    a, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
+    assert a.ok and a.status in dmc.mpc.SOLVED
+    np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
+    assert fast.fast_path_retries == 1
