@@ -19,19 +19,23 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .config import one_line_error, read_yaml
+from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
+from .config import ModelConfig, StudyName, one_line_error
 from .errors import ConfigError, DoeMpcError
+from .files import atomic_write, prepare_study_folder
 from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
-from .outputs import FigureJob, atomic_write, render_figures
+from .outputs import FigureJob, render_figures
+from .quadtank import NOMINAL as QUADTANK_NOMINAL
 from .quadtank import quadruple_tank
-from .runner import RunOptions, StudyReport
+from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import information_matrix, output_sensitivities
-from .signals import polarization_curve, random_steps
+from .signals import MAX_SAMPLES, polarization_curve, polarization_length, random_steps
 from .simulate import run_closed_loop
+from .studyfile import read_yaml
 from .workers import reuse_or_start
 
 if TYPE_CHECKING:
@@ -47,7 +51,7 @@ class MultiModelConfig(_Strict):
     parameter values ``a1..a4, gamma1, gamma2``)."""
 
     kind: Literal["cathode", "quadtank"] = "cathode"
-    values: dict[str, float] = {}
+    values: dict[str, number(0.0, 1e6)] = Field({}, max_length=50)
 
 
 class BenchmarkChoice(_Strict):
@@ -55,9 +59,12 @@ class BenchmarkChoice(_Strict):
     the open-loop outputs stay within their limits)."""
 
     kind: Literal["polarization_curve", "random_steps"] = "polarization_curve"
-    seed: int = 0
-    min_dwell_s: PositiveFloat = 20.0
-    max_dwell_s: PositiveFloat = 80.0
+    seed: integer(0, 2**32 - 1) = 0
+    min_dwell_s: number(1e-3, 1e5, "s") = 20.0
+    max_dwell_s: number(1e-3, 1e5, "s") = 80.0
+
+
+InputPenalty = number(1e-12, 1e12)
 
 
 class ControllerChoice(_Strict):
@@ -65,11 +72,11 @@ class ControllerChoice(_Strict):
     (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is the fast
     path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py)."""
 
-    q_R: float = Field(1.0, ge=0.0)
-    horizon: int = Field(50, ge=1, le=500)
-    r: Literal["auto", "spectral"] | PositiveFloat = "auto"
-    solver: str = "CLARABEL"
-    prior: PositiveFloat | Literal["benchmark"] = 1.0
+    q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
+    horizon: integer(1, 500, "samples") = 50
+    r: Literal["auto", "spectral"] | InputPenalty = "auto"
+    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
+    prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
     backend: Literal["auto", "cvxpy", "daqp"] = "auto"
 
 
@@ -77,28 +84,28 @@ class MultiRun(_Strict):
     """One design: its name, criterion, the parameters it optimises (default: the study's), ``q_I`` and optionally
     its own input penalty ``r``."""
 
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    name: StudyName
     criterion: Literal["trace", "D", "A", "E"] = "D"
     params: tuple[str, ...] | None = None
-    q_I: float = Field(ge=0.0)
-    weights: tuple[float, ...] | None = None
-    r: Literal["auto", "spectral"] | PositiveFloat | None = None
+    q_I: number(0.0, 1e9)
+    weights: tuple[number(0.0, 1e6, low_open=True), ...] | None = None
+    r: Literal["auto", "spectral"] | InputPenalty | None = None
 
 
 class MultiStudyConfig(_Strict):
     """A validated ``kind: multi`` study."""
 
     kind: Literal["multi"]
-    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    study: StudyName
     description: str = ""
     model: MultiModelConfig = MultiModelConfig()
-    params: tuple[str, ...]
-    dt: PositiveFloat = 0.1
-    n_steps: PositiveInt | None = None
+    params: tuple[str, ...] = Field(min_length=1, max_length=50)
+    dt: number(1e-3, 3600.0, "s") = 0.1
+    n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
     benchmark: BenchmarkChoice = BenchmarkChoice()
     reference: Literal["benchmark", "operating_point"] = "benchmark"
     controller: ControllerChoice = ControllerChoice()
-    runs: tuple[MultiRun, ...] = Field(min_length=1)
+    runs: tuple[MultiRun, ...] = Field(min_length=1, max_length=MAX_POINTS)
 
 
 def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
@@ -107,6 +114,11 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
         config = MultiStudyConfig.model_validate(raw)
     except ValidationError as exc:
         raise one_line_error(path, "", exc, MultiStudyConfig) from None
+    if config.model.kind == "cathode":  # the cathode's keywords in their physical ranges, as in a doe study
+        try:
+            ModelConfig.model_validate(raw["model"]["values"] if config.model.values else {})
+        except ValidationError as exc:
+            raise one_line_error(path, "model.values", exc, ModelConfig) from None
     try:
         model = build_model(config.model)
     except ConfigError as exc:
@@ -114,7 +126,28 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
     for name in config.params + tuple(p for run in config.runs for p in (run.params or ())):
         if name not in model.param_names:
             raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(model.param_names)}")
+    try:
+        _check_sizes(config, model)
+    except CrossFieldError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     return config
+
+
+def _check_sizes(config: MultiStudyConfig, model: LinearGreyBoxModel) -> None:
+    """The benchmark's length and the controller's build memory, before anything is built."""
+    bench = config.benchmark
+    if bench.min_dwell_s > bench.max_dwell_s:
+        raise CrossFieldError("benchmark.min_dwell_s", bench.min_dwell_s,
+                              f"must be at most benchmark.max_dwell_s = {bench.max_dwell_s:g}")
+    if bench.kind == "polarization_curve":
+        if not isinstance(model, CathodeModel):
+            raise CrossFieldError("benchmark.kind", bench.kind, "the polarization curve is the cathode's benchmark; "
+                                  "use random_steps for this model")
+        n = polarization_length(model.u0, 350.0, 50.0, 8.0, 10.0, config.dt)
+        if n > MAX_SAMPLES:
+            raise CrossFieldError("dt", config.dt, f"the polarization curve would have {n:.4g} samples of {config.dt:g}"
+                                  f" s, more than {MAX_SAMPLES:,}; raise dt")
+    check_controller_size(config.controller.horizon, model.operating_point().u0.size)
 
 
 def load_multi_config(path: str | Path) -> MultiStudyConfig:
@@ -124,6 +157,14 @@ def load_multi_config(path: str | Path) -> MultiStudyConfig:
 
 def build_model(config: MultiModelConfig) -> LinearGreyBoxModel:
     """The study's model from its configuration; a bad keyword or value is a :class:`ConfigError`."""
+    if config.kind == "quadtank":
+        for name, value in config.values.items():
+            if name not in QUADTANK_NOMINAL:
+                raise ConfigError(f"model.values.{name}: not a quadruple-tank parameter; they are "
+                                  f"{', '.join(QUADTANK_NOMINAL)}")
+            if not 0 < value < (1 if name.startswith("gamma") else 1e3):
+                raise ConfigError(f"model.values.{name} = {value!r}: must lie in (0, 1) for a valve ratio, in "
+                                  "(0, 1000) cm^2 for an outlet area")
     try:
         if config.kind == "cathode":
             return CathodeModel(**config.values)
@@ -224,15 +265,8 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
     params = list(run.params or config.params)
     row: dict[str, object] = {"run": run.name, "criterion": run.criterion, "params": ",".join(params),
                               "q_I": run.q_I, "r": str(run.r or c.r), "error": ""}
-    index_in_study = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
-    prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
-    if c.prior == "benchmark" and index_in_study is not None:
-        prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
-    backend = "daqp" if c.backend == "auto" else c.backend
     try:
-        ctrl = DoeMpc(model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
-                      solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
-                      backend=backend)
+        ctrl = _controller(setting, index)
         res = run_closed_loop(model, ctrl, reference=setting.reference, n_steps=n)
     except DoeMpcError as exc:
         return row | {"error": str(exc)}, None, None
@@ -248,9 +282,40 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
     }, u, y
 
 
+def _controller(setting: _Setting, index: int) -> DoeMpc:
+    """The DOE MPC of design ``index`` (raises :class:`~doe_mpc_cvx.errors.ControllerError` if refused)."""
+    config = setting.config
+    run, c = config.runs[index], config.controller
+    params = list(run.params or config.params)
+    index_in_study = [config.params.index(p) for p in params] if set(params) <= set(config.params) else None
+    prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
+    if c.prior == "benchmark" and index_in_study is not None:
+        prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
+    backend = "daqp" if c.backend == "auto" else c.backend
+    return DoeMpc(setting.model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
+                  solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
+                  backend=backend)
+
+
+def check_multi_study(config: MultiStudyConfig) -> list[str]:
+    """Build the benchmark and every design's controller without running: one message per distinct refusal."""
+    try:
+        setting = _setting(config.model_dump_json())
+    except DoeMpcError as exc:
+        return [str(exc)]
+    refused: dict[str, list[str]] = {}
+    for index, run in enumerate(config.runs):
+        try:
+            _controller(setting, index)
+        except DoeMpcError as exc:
+            refused.setdefault(str(exc), []).append(run.name)
+    return describe_refusals(refused, "design")
+
+
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
     """Run every design of a ``kind: multi`` study (on ``options.jobs`` local processes) and write its outputs
     under ``options.out_root / study``."""
+    folder = prepare_study_folder(options.out_root, config.study)
     setting = _setting(config.model_dump_json())  # the same one the designs use when they run in this process
     y_bench, n = setting.y_bench, setting.u_bench.shape[0]
     rows: list[dict[str, object]] = [{
@@ -271,13 +336,13 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     rows += [row for row, _, _ in outcomes]
     trajectories = {run.name: (u, y) for run, (_, u, y) in zip(config.runs, outcomes, strict=True) if u is not None}
     table = pd.DataFrame(rows)
-    folder = Path(options.out_root) / config.study
-    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False))
+    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False), root=folder)
     markdown = _markdown(config, table, setting.model.info)  # type: ignore[attr-defined]
-    atomic_write(folder / "summary.md", lambda path: path.write_text(markdown))
-    render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool)
-    failed = int((table["error"] != "").sum())
-    return StudyReport(folder=folder, computed=len(config.runs) - failed, cached=0, failed=failed)
+    atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
+    render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool, root=folder)
+    errors = tuple(str(e) for e in table["error"] if e)
+    return StudyReport(folder=folder, computed=len(config.runs) - len(errors), cached=0, failed=len(errors),
+                       errors=errors)
 
 
 def _fmt(values: np.ndarray) -> str:
@@ -363,4 +428,5 @@ def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
     return fig
 
 
-__all__ = ["CRITERIA", "MultiStudyConfig", "load_multi_config", "parse_multi_study", "run_multi_study"]
+__all__ = ["CRITERIA", "MultiStudyConfig", "check_multi_study", "load_multi_config", "parse_multi_study",
+           "run_multi_study"]

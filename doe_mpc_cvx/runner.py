@@ -113,7 +113,8 @@ class RunOutcome:
 
     @property
     def run_id(self) -> str:
-        return str(self.row["run_id"])
+        """The point's name, from its configuration's digest (never from a cache file's content)."""
+        return self.config.run_id()
 
 
 def _base_row(config: RunConfig) -> dict[str, object]:
@@ -164,14 +165,25 @@ def run_point(config: RunConfig) -> RunOutcome:
 
 
 def check_study(study: StudyConfig) -> list[str]:
-    """Build every point's controller without running it; one message per point that would be refused."""
-    problems = []
+    """Build every point's controller without running it; one message per distinct reason a point is refused,
+    naming the points it refuses (up to three, then their number)."""
+    refused: dict[str, list[str]] = {}
     for config in study.runs:
         try:
             Experiment.from_config(config).controller()
         except DoeMpcError as exc:
-            problems.append(f"{study.source}: point {config.run_id()}: {exc}")
-    return problems
+            refused.setdefault(str(exc), []).append(config.run_id())
+    return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]
+
+
+def describe_refusals(refused: dict[str, list[str]], noun: str) -> list[str]:
+    """One line per distinct reason, naming what it refuses: ``3 points (a, b, c): reason`` (up to three names)."""
+    lines = []
+    for reason, names in refused.items():
+        named = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        which = f"{noun} {names[0]}" if len(names) == 1 else f"{len(names)} {noun}s ({named})"
+        lines.append(f"{which}: {reason}")
+    return lines
 
 
 @dataclass(frozen=True)
@@ -189,16 +201,28 @@ class RunOptions:
 
 @dataclass(frozen=True)
 class StudyReport:
-    """What a study run did: where its outputs are and how many points were computed, cached or failed."""
+    """What a study run did: where its outputs are and how many points were computed, cached or failed.
+
+    ``errors`` holds the error of every point that failed or was refused (one entry per point, in study order);
+    the command line lists each distinct one once with its count and exits non-zero if there is any.
+    """
 
     folder: Path
     computed: int
     cached: int
     failed: int
+    errors: tuple[str, ...] = ()
 
     def describe(self, name: str) -> str:
         return (f"{name}: {self.computed} points computed, {self.cached} from cache, {self.failed} with errors; "
                 f"results in {self.folder}/")
+
+    def reasons(self) -> list[tuple[str, int]]:
+        """Each distinct error with the number of points that have it, in order of first appearance."""
+        counts: dict[str, int] = {}
+        for error in self.errors:
+            counts[error] = counts.get(error, 0) + 1
+        return list(counts.items())
 
 
 def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyReport:
@@ -207,10 +231,11 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
 
     from .cache import PointCache
     from .executors import compute
+    from .files import prepare_study_folder
     from .outputs import write_study
 
-    folder = options.out_root / study.study
-    cache = PointCache(folder / "cache")
+    folder = prepare_study_folder(options.out_root, study.study)
+    cache = PointCache(folder / "cache", root=folder)
     done: dict[str, RunOutcome] = {}
     if not options.force:
         for config in study.runs:
@@ -227,5 +252,5 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
             bar.update()
     outcomes = [done[c.run_id()] for c in study.runs]
     write_study(study, outcomes, folder, options.pool)
-    failed = sum(bool(o.row["error"]) for o in outcomes)
-    return StudyReport(folder, len(todo), n_cached, failed)
+    errors = tuple(str(o.row["error"]) for o in outcomes if o.row["error"])
+    return StudyReport(folder, len(todo), n_cached, len(errors), errors)

@@ -39,20 +39,35 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from .bounds import CrossFieldError, integer, number
 from .ceiling import InformationCeiling, information_ceiling
-from .config import CACHE_VERSION, BenchmarkConfig, ControllerConfig, LimitsConfig, ModelConfig, PlantConfig, read_yaml
-from .errors import ConfigError
+from .config import (
+    CACHE_VERSION,
+    BenchmarkConfig,
+    ControllerConfig,
+    Current,
+    LimitsConfig,
+    ModelConfig,
+    PlantConfig,
+    StudyName,
+    check_experiment,
+    one_line_error,
+)
+from .errors import ConfigError, DoeMpcError
 from .excitation import aprbs, chirp, limit_violation, multisine, prbs
+from .files import atomic_write, prepare_study_folder, save_npy
 from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiments, plot_estimates, realisation_rng
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
-from .outputs import FigureJob, atomic_write
-from .runner import RunOptions, StudyReport
+from .outputs import FigureJob
+from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
 from .simulate import ClosedLoopResult, output_response, run_closed_loop
+from .studyfile import read_yaml
+from .untrusted import load_array
 from .workers import reuse_or_start
 
 if TYPE_CHECKING:
@@ -70,54 +85,66 @@ class PolarizationDesign(_Strict):
     """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
 
     signal: Literal["polarization"]
-    name: str = "polarization"
+    name: StudyName = "polarization"
+
+
+Seed = integer(0, 2**32 - 1)
+Hold = number(0.1, 1e5, "s")
+Frequency = number(1e-6, 5.0, "Hz")  # 5 Hz: the Nyquist frequency of the 0.1 s samples
 
 
 class DoeDesign(_Strict):
     """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
 
     signal: Literal["doe"]
-    name: str
+    name: StudyName
     param: Literal["c", "V"]
-    q_I: float = Field(ge=0.0)
+    q_I: number(0.0, 1e9, "per kPa^2")
 
 
-class PrbsDesign(_Strict):
+class _Levels(_Strict):
+    """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
+
+    low: Current = 50.0
+    high: Current = 350.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> _Levels:
+        if self.low >= self.high:
+            raise CrossFieldError("low", self.low, f"must be below high = {self.high:g} A")
+        return self
+
+
+class PrbsDesign(_Levels):
     signal: Literal["prbs"]
-    name: str = "prbs"
-    low: float = Field(100.0, ge=0.0)
-    high: PositiveFloat = 300.0
-    bit_s: PositiveFloat = 4.0
-    seed: int = 1
+    name: StudyName = "prbs"
+    low: Current = 100.0
+    high: Current = 300.0
+    bit_s: Hold = 4.0
+    seed: Seed = 1
 
 
-class AprbsDesign(_Strict):
+class AprbsDesign(_Levels):
     signal: Literal["aprbs"]
-    name: str = "aprbs"
-    low: float = Field(50.0, ge=0.0)
-    high: PositiveFloat = 350.0
-    min_hold_s: PositiveFloat = 2.0
-    max_hold_s: PositiveFloat = 10.0
-    seed: int = 2
+    name: StudyName = "aprbs"
+    min_hold_s: Hold = 2.0
+    max_hold_s: Hold = 10.0
+    seed: Seed = 2
 
 
-class MultisineDesign(_Strict):
+class MultisineDesign(_Levels):
     signal: Literal["multisine"]
-    name: str = "multisine"
-    low: float = Field(50.0, ge=0.0)
-    high: PositiveFloat = 350.0
-    f_min_hz: PositiveFloat = 0.01
-    f_max_hz: PositiveFloat = 0.1
-    n_tones: PositiveInt = 10
+    name: StudyName = "multisine"
+    f_min_hz: Frequency = 0.01
+    f_max_hz: Frequency = 0.1
+    n_tones: integer(1, 1000, "tones") = 10
 
 
-class ChirpDesign(_Strict):
+class ChirpDesign(_Levels):
     signal: Literal["chirp"]
-    name: str = "chirp"
-    low: float = Field(50.0, ge=0.0)
-    high: PositiveFloat = 350.0
-    f0_hz: PositiveFloat = 0.005
-    f1_hz: PositiveFloat = 0.2
+    name: StudyName = "chirp"
+    f0_hz: Frequency = 0.005
+    f1_hz: Frequency = 0.2
 
 
 Design = Annotated[
@@ -133,11 +160,11 @@ class MonteCarloConfig(_Strict):
     Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
     """
 
-    n_realisations: int = Field(200, ge=2)
-    seed: int = 20230707
-    guess_spread: float = Field(0.3, ge=0.0, lt=1.0)
-    chunk_size: PositiveInt = 25
-    workers: PositiveInt | None = None
+    n_realisations: integer(2, 100_000, "realisations") = 200
+    seed: Seed = 20230707
+    guess_spread: number(0.0, 0.99) = 0.3
+    chunk_size: integer(1, 100_000, "realisations") = 25
+    workers: integer(1, 1024, "processes", optional=True) = None
 
 
 class MismatchCase(_Strict):
@@ -150,36 +177,41 @@ class MismatchCase(_Strict):
 class MismatchConfig(_Strict):
     """Mismatch cases and the adaptive design's re-estimation period."""
 
-    cases: tuple[MismatchCase, ...] = ()
-    adaptive: bool = True
-    update_every_s: PositiveFloat = 10.0
+    cases: tuple[MismatchCase, ...] = Field((), max_length=100)
+    adaptive: bool = Field(True, strict=True)
+    update_every_s: number(0.1, 1e5, "s") = 10.0
 
 
 class CeilingConfig(_Strict):
     """Random admissible starts of the offline best design (:func:`doe_mpc_cvx.ceiling.information_ceiling`)."""
 
-    n_random_starts: int = Field(2, ge=0)
-    seed: int = 0
+    n_random_starts: integer(0, 1000, "starts") = 2
+    seed: Seed = 0
 
 
 class ValidationConfig(_Strict):
     """A validation study file (``kind: validation``)."""
 
     kind: Literal["validation"]
-    study: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    study: StudyName
     description: str = ""
     model: ModelConfig = ModelConfig()
     benchmark: BenchmarkConfig = BenchmarkConfig()
     limits: LimitsConfig = LimitsConfig()
     controller: ControllerConfig = ControllerConfig()
-    sigma: PositiveFloat = 100.0
+    sigma: number(1e-3, 1e6, "Pa") = 100.0
     monte_carlo: MonteCarloConfig = MonteCarloConfig()
-    designs: tuple[Design, ...]
+    designs: tuple[Design, ...] = Field(max_length=100)
     mismatch: MismatchConfig = MismatchConfig()
     ceiling: CeilingConfig = CeilingConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> ValidationConfig:
+        check_experiment(self.model, self.benchmark, self.limits, self.controller)
+        for i, design in enumerate(self.designs):
+            if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
+                raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
+                    f"the levels must lie within the input limits [{self.limits.u_min:g}, {self.limits.u_max:g}] A"))
         names = [d.name for d in self.designs]
         duplicate = next((n for n in names if names.count(n) > 1), None)
         if duplicate is not None:
@@ -191,6 +223,25 @@ class ValidationConfig(_Strict):
             if case.design not in doe:
                 raise ValueError(f"mismatch case design {case.design!r} is not a doe design; these are: {sorted(doe)}")
         return self
+
+
+def check_validation(cfg: ValidationConfig) -> list[str]:
+    """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
+    message per distinct refusal."""
+    try:
+        study = _Study(cfg, Path(cfg.study))
+    except DoeMpcError as exc:
+        return [str(exc)]
+    refused: dict[str, list[str]] = {}
+    for design in cfg.designs:
+        try:
+            if isinstance(design, DoeDesign):
+                study.controller(study.model, design)
+            else:
+                study.design_u(design)
+        except DoeMpcError as exc:
+            refused.setdefault(str(exc), []).append(design.name)
+    return describe_refusals(refused, "design")
 
 
 def load_validation_config(path: Path) -> ValidationConfig:
@@ -206,11 +257,7 @@ def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationC
     try:
         return ValidationConfig.model_validate(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(p) for p in first["loc"]) or "(top level)"
-        value = first.get("input")
-        shown = "" if isinstance(value, dict | list) else f" = {value!r}"
-        raise ConfigError(f"{path}: {key}{shown}: {first['msg'].removeprefix('Value error, ')}") from None
+        raise one_line_error(path, "", exc, ValidationConfig) from None
 
 
 # --- adaptive design -------------------------------------------------------------------------------------------
@@ -378,12 +425,19 @@ class _Study:
         """:meth:`closed_loop` of each, from the cache or computed (on ``executor``: adaptive ones first, they are
         the longest) and cached."""
         paths = [self._loop_path(loop) for loop in loops]
-        todo = [i for i, path in enumerate(paths) if not path.exists()]
+        found = [load_array(path, self._loop_shape(loop), _loop_problem) for path, loop in zip(paths, loops,
+                                                                                              strict=True)]
+        todo = [i for i, u in enumerate(found) if u is None]
         todo.sort(key=lambda i: loops[i].mode != "adaptive")
         computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
         for i, u in zip(todo, computed, strict=True):
-            atomic_write(paths[i], lambda tmp, u=u: np.save(tmp, u))
-        return [np.load(path) for path in paths]
+            save_npy(paths[i], u, root=self.folder)
+            found[i] = u
+        return [u for u in found if u is not None]
+
+    def _loop_shape(self, loop: _ClosedLoop) -> tuple[int, ...]:
+        """Shape of a cached closed loop: the applied current, with the estimate columns for ``adaptive``."""
+        return (self.n, 4) if loop.mode == "adaptive" else (self.n,)
 
     def experiments(self, executor: Executor | None = None) -> list[Experiment]:
         """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
@@ -484,6 +538,15 @@ def _history_column(history: tuple[tuple[int, float, float], ...], n: int) -> np
     return out
 
 
+def _loop_problem(u: np.ndarray) -> str | None:
+    """What is wrong with a cached closed loop (None if nothing): finite, update flags 0 or 1 (adaptive)."""
+    if not np.isfinite(u).all():
+        return "holds non-finite values"
+    if u.ndim == 2 and not np.isin(u[:, 1], (0.0, 1.0)).all():
+        return "has update flags other than 0 and 1"
+    return None
+
+
 def _history_from_column(cols: np.ndarray) -> tuple[tuple[int, float, float], ...]:
     return tuple((int(k), float(cols[k, 1]), float(cols[k, 2])) for k in np.flatnonzero(cols[:, 0] > 0))
 
@@ -518,9 +581,11 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
-    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes.
+    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes; a cached
+    file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again.
     """
-    folder = Path(options.out_root) / cfg.study
+    folder = prepare_study_folder(options.out_root, cfg.study)
     study = _Study(cfg, folder)
     workers = cfg.monte_carlo.workers
     shared = options.pool if workers is None else None  # an explicit worker count gets its own pool
@@ -529,13 +594,13 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         experiments = study.experiments(pool)
         # queued before the scoring, which it does not need
         figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
-                                    ([e for e in experiments if e.case == "nominal"], study.limits)).run)]
+                                    ([e for e in experiments if e.case == "nominal"], study.limits), folder).run)]
         ceilings, results = study.score(experiments, pool)
         nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
         names = [e.name for e, _ in nominal]
         shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
                  {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        figures += [submit(FigureJob(folder / name, plot, args).run) for name, plot, args in (
+        figures += [submit(FigureJob(folder / name, plot, args, folder).run) for name, plot, args in (
             ("identification.png", plot_identification, (names, [r for _, r in nominal])),
             ("estimates.png", plot_estimates, (shown,)),
             ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
@@ -544,11 +609,12 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
                  for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
         rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
         table = pd.DataFrame(rows)
-        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False))
-        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)))
+        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False), root=folder)
+        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)),
+                     root=folder)
         frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
                              | {f"{e.name} [{e.case}]": e.u for e in experiments})
-        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False))
+        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
         for figure in figures:
             figure.result()
     return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)
