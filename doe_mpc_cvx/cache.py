@@ -83,10 +83,11 @@ def _check_scalars(scalars: Any, config: RunConfig, n_steps: int) -> dict[str, A
         raise CacheEntryError(f"result does not have exactly the fields {', '.join((*SCALARS, 'status'))}")
     if scalars["param"] != config.controller.param or not isinstance(scalars["disturbance"], str):
         raise CacheEntryError("result.param or result.disturbance is not this point's")
-    for key in ("dt", "fisher", "theta"):
-        if not _number(scalars[key]) or math.isnan(scalars[key]):
+    theta = scalars["theta"] if isinstance(scalars["theta"], list) else [scalars["theta"]]  # one per parameter
+    for key, value in (("dt", scalars["dt"]), ("fisher", scalars["fisher"]), *(("theta", v) for v in theta)):
+        if not _number(value) or math.isnan(value):
             raise CacheEntryError(f"result.{key} is not a finite number")
-    if scalars["dt"] <= 0 or scalars["theta"] <= 0 or scalars["fisher"] < 0:
+    if scalars["dt"] <= 0 or not theta or min(theta) <= 0 or scalars["fisher"] < 0:
         raise CacheEntryError("result.dt, result.theta or result.fisher is out of range")
     t = scalars["disturbance_t"]
     if t is not None and not (_number(t) and not math.isnan(t)):
