@@ -16,8 +16,9 @@ from .errors import (
     NotDppError,
     SignalError,
 )
+from .estimator import KalmanFilter
 from .greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
-from .models import CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
+from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
 from .mpc import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
 from .quadtank import quadruple_tank
 from .sensitivity import (
@@ -29,6 +30,7 @@ from .sensitivity import (
     fisher_information,
     output_sensitivities,
 )
+from .session import ExperimentSession
 from .signals import polarization_curve, random_steps, staircase
 from .simulate import (
     ClosedLoopResult,
@@ -38,8 +40,10 @@ from .simulate import (
     output_response,
     run_closed_loop,
 )
+from .tuning import InformationWeight, information_weight_for_rmse
 
 __all__ = [
+    "CATHODE_LIMITS",
     "CRITERIA",
     "AugmentedModel",
     "CathodeModel",
@@ -51,11 +55,14 @@ __all__ = [
     "DoeMpc",
     "DoeMpcError",
     "ExecutorError",
+    "ExperimentSession",
     "GreyBoxModel",
     "HessianNotPositiveDefiniteError",
     "IllConditionedHessianWarning",
     "IllConditionedQpError",
+    "InformationWeight",
     "InputStep",
+    "KalmanFilter",
     "Limits",
     "LinearGreyBoxModel",
     "ModelError",
@@ -75,6 +82,7 @@ __all__ = [
     "criterion_weight",
     "discretise",
     "fisher_information",
+    "information_weight_for_rmse",
     "output_response",
     "output_sensitivities",
     "polarization_curve",

@@ -106,7 +106,7 @@ import scipy.optimize
 
 from .errors import SignalError
 from .excitation import limit_violation
-from .models import LinearGreyBoxModel
+from .models import CATHODE_LIMITS, LinearGreyBoxModel
 from .mpc import Limits
 from .responses import impulse_responses
 from .sensitivity import DEFAULT_DT, discretise
@@ -454,7 +454,7 @@ def information_ceiling(
         True: the output limits ``y_min, y_max`` are constraints of every window LP too (HiGHS), and the best
         design found keeps them (triangle-wave starts and an offline refinement, module docstring).
     """
-    lim = limits or Limits()
+    lim = limits or CATHODE_LIMITS
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     rng = np.random.default_rng(seed)
     r = lim.du_dt_max * dt

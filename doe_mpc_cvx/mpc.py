@@ -1,18 +1,24 @@
 """The optimal-design-of-experiments MPC: one convex QP per step (paper eqs. 17-23, extended to MIMO and P > 1).
 
-The objective (21) ``(Y_ref - Y)' Q (Y_ref - Y) + dU' R dU`` with negative weights on the sensitivity rows of
-``Q`` is folded into the single quadratic ``dU' H dU + g' dU`` with ``H = Phi' Q Phi + r I``. DCP has no concave
-quadratic, so ``H`` enters cvxpy through its Cholesky factor (``sum_squares(L' dU)``); everything that changes per
-step (``g``, the previous command, the free output response, the bounds, and, when ``H`` changes, ``L'`` and the
-output response ``Phi_R``) is a :class:`cvxpy.Parameter`. The problem is compiled once and is DPP; a step only sets
-values.
+The step objective (17) ``q_R |Y_ref - Y_R|^2 + r |dU|^2 - q_I |Y_I|^2`` has a concave information term. Two
+ways make it one convex QP ``dU' H dU + g' dU`` (``convexify``, docs/method.md):
+
+* ``"tangent"`` (default): the concave term is replaced by its tangent at the shifted previous plan (a majoriser);
+  ``H = q_R Phi_R' Phi_R + r I`` is constant and positive definite for any ``r >= 0``, the information is in ``g``.
+* ``"fold"`` (the paper's eq. 21): negative weights on the sensitivity rows of ``Q`` fold it into
+  ``H = Phi' Q Phi + r I``, positive definite only for ``r > r_min``.
+
+DCP has no concave quadratic, so ``H`` enters cvxpy through its Cholesky factor (``sum_squares(L' dU)``);
+everything that changes per step (``g``, the previous command, the free output response, the bounds, and, when
+``H`` changes, ``L'`` and the output response ``Phi_R``) is a :class:`cvxpy.Parameter`. The problem is compiled
+once and is DPP; a step only sets values. Every plan is checked against the hard limits by
+:func:`~doe_mpc_cvx.safety.limit_violation`, whatever the solver says.
 
 Several parameters: the information term is ``q_I tr(W M_pred(dU))`` with ``M_pred`` the predicted
 Fisher-information matrix of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``)
-and ``W`` the weight of the optimality criterion, the gradient of the criterion at
-``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex QP):
+and ``W`` the weight of the optimality criterion (:func:`criterion_weight`), its gradient at
+``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex QP).
 
-========  ===================================  ======================================
 The soft output limits cost ``rho * sum(s) + SLACK_CURVATURE * rho * sum_squares(s)`` for the slack ``s`` (scaled
 units). The L1 term is the exact penalty: no step that can keep the limits uses slack, and such steps are unchanged
 by the small quadratic term (its gradient vanishes at ``s = 0``). A step that needs slack pays the marginal price
@@ -27,7 +33,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cvxpy as cp
 import numpy as np
@@ -44,7 +50,6 @@ from .greybox import NonlinearModel
 from .models import Limits, LinearGreyBoxModel, StateSpace
 from .safety import limit_violation
 from .sensitivity import (
-    DEFAULT_DT,
     AugmentedModel,
     DiscreteSensitivityModel,
     Predictions,
@@ -52,7 +57,12 @@ from .sensitivity import (
     discretise,
     discretise_matrices,
     noise_whitener,
+    sample_time,
 )
+
+if TYPE_CHECKING:
+    from .estimator import KalmanFilter
+    from .session import ExperimentSession, Observer, Retune
 
 __all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX", "DoeMpc", "Limits", "MpcStep",
            "QpData", "RMinFactor", "criterion_weight"]
@@ -61,6 +71,11 @@ __all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MA
 #: smallest eigenvalue is at least 0.1 % of ``r_min`` plus 1e-6 of the tracking term's largest one.
 R_AUTO_FACTOR = 1.001
 R_AUTO_FLOOR = 1e-6
+#: Distance (QP units, ``y_scale``) of the output bounds of a channel without output limits from its operating point:
+#: far beyond any signal, finite for the solvers.
+NO_OUTPUT_LIMIT = 1e6
+#: Fast-path statuses after which the step is re-solved by the cvxpy backend (:meth:`DoeMpc._solve_backend`).
+FAST_PATH_RETRY = ("solver_error: cycling",)
 #: Curvature of the slack cost relative to its exact L1 penalty ``rho`` (see the module docstring).
 SLACK_CURVATURE = 1e-6
 #: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
@@ -182,7 +197,8 @@ class QpData:
 
 
 def criterion_weight(criterion: str, fim: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """The weight ``W`` of the linearised criterion at the (relative) information ``fim`` (module table)."""
+    """The weight ``W`` of the linearised criterion at the (relative) information ``fim``: ``diag(weights)``
+    (trace), ``M^-1`` (D), ``M^-2 / tr(M^-1)`` (A), ``v v' / lambda_min`` (E)."""
     if criterion == "trace":
         return np.diag(np.ones(fim.shape[0]) if weights is None else weights)
     lam, vec = np.linalg.eigh(fim)
@@ -211,7 +227,9 @@ class _Rows:
 class DoeMpc:
     """DOE MPC for one or several parameters of a (MIMO, possibly nonlinear) grey-box model (eqs. 17-22).
 
-    The paper's single-parameter SISO controller is ``DoeMpc(model, param="V", q_R, q_I, r="auto")``.
+    The paper's single-parameter SISO controller is ``DoeMpc(model, param="V", q_R, q_I, r="auto",
+    convexify="fold")``; the default ``convexify="tangent"`` reaches more information at the same tracking
+    (docs/method.md).
 
     Parameters
     ----------
@@ -222,9 +240,13 @@ class DoeMpc:
     q_R
         Weight of the squared tracking error, per (y_scale unit)^2 (kPa^2 for the cathode).
     q_I
-        Weight of the information term ``tr(W M_pred)`` (eq. 17; see the module table for ``W``).
+        Weight of the information term ``tr(W M_pred)`` (eq. 17; :func:`criterion_weight` gives ``W``). Its scale
+        depends on the method: on the cathode's V the tangent method reaches +104 % at q_I = 30 and +158 % at
+        1e3, the fold +98 % at 1e4 (see the README's rule of thumb).
     r
-        Input-increment penalty ``R = r I``: ``"auto"`` (just above ``r_min``, see :data:`R_AUTO_FACTOR`), a
+        Under ``convexify="tangent"``: a plain move penalty per (input unit)^2, any number ``>= 0``
+        (``"auto"``: 0). Under ``convexify="fold"``: ``R = r I`` with ``"auto"`` (just above ``r_min``, see
+        :data:`R_AUTO_FACTOR`), a
         multiple of ``r_min`` (:class:`RMinFactor`) or a number that must exceed
         ``r_min = max(0, -lambda_min(Phi' Q Phi))``. ``"spectral"``: the smallest ``R >= 0`` with the same margin
         in every direction, ``R = sum over the concave eigendirections v_i of Phi' Q Phi of
@@ -240,18 +262,23 @@ class DoeMpc:
     limits
         Bench limits; default the model's ``default_limits()``.
     solver
-        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``.
+        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``
+        only: another solver with the default backend is refused.
     backend
-        ``"cvxpy"`` (default: ``problem.solve`` with ``solver``) or ``"daqp"`` (the compiled problem's matrices
-        and Parameter maps extracted once, solved by a warm-started DAQP model; see :mod:`doe_mpc_cvx.fastqp`).
-        Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model. The fast path
-        hands each step's Parameter values to DAQP directly, skipping cvxpy's checks; the Parameters themselves
-        then keep their construction values.
+        ``"daqp"`` (default: the compiled problem's matrices and Parameter maps extracted once, solved by a
+        warm-started DAQP model, about 0.1 ms a step on the paper's controller; see :mod:`doe_mpc_cvx.fastqp`) or
+        ``"cvxpy"`` (``problem.solve`` with ``solver``, about 10 ms a step: the reference the tests compare the
+        fast path with). Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model, to
+        the same moves within 1e-6. The fast path hands each step's Parameter values to DAQP directly, skipping
+        cvxpy's checks; the Parameters themselves then keep their construction values.
     slack_penalty
         Exact L1 penalty ``rho`` per scaled output unit of output-limit violation and prediction step (plus the
         small quadratic term :data:`SLACK_CURVATURE` ``* rho * s**2``, see the module docstring).
     y_scale
         Output units per QP unit, per output; default the model's ``output_scale`` (1000 Pa: kPa).
+    dt
+        Sample time (s); default the model's own (``model.info.sample_time_s``: 0.1 s for the cathode, 1 s for
+        the quadruple tank); a model without one needs it.
     criterion
         ``"trace"`` (the paper's for one parameter), ``"D"``, ``"A"`` or ``"E"``.
     weights
@@ -266,8 +293,8 @@ class DoeMpc:
         e.g. the information of the nominal experiment the design replaces, which linearises the criterion
         around the experiment's expected final information rather than its first samples.
     convexify
-        ``"fold"`` (default; the paper's eq. 21): the concave information term is folded into ``H``, which is
-        convex only for ``r > r_min`` (``r_min`` grows with ``q_I``). ``"tangent"``: the concave part
+        ``"tangent"`` (default) or ``"fold"`` (the paper's eq. 21: the concave information term is folded into
+        ``H``, which is convex only for ``r > r_min``; ``r_min`` grows with ``q_I``). ``"tangent"``: the concave part
         ``-q_I |Y_I|^2`` is replaced by its tangent at the shifted previous plan (a majoriser, since a concave
         function lies below its tangents), so ``H = q_R Phi_R' Phi_R + r I`` holds only the tracking term, is
         constant, and every QP is convex for any ``r >= 0``; the information enters the linear term ``g``. ``r`` is
@@ -297,13 +324,13 @@ class DoeMpc:
         solver: str = "CLARABEL",
         slack_penalty: float = 1e4,
         y_scale: float | Sequence[float] | None = None,
-        dt: float = DEFAULT_DT,
+        dt: float | None = None,
         criterion: Criterion = "trace",
         weights: Sequence[float] | None = None,
         prior: float | np.ndarray = 1.0,
-        backend: Literal["cvxpy", "daqp"] = "cvxpy",
+        backend: Literal["cvxpy", "daqp"] = "daqp",
         time_limit_s: float | None = None,
-        convexify: Convexify = "fold",
+        convexify: Convexify = "tangent",
         iterations: int = 1,
         reversal_starts: int = 0,
     ) -> None:
@@ -338,12 +365,16 @@ class DoeMpc:
         if isinstance(slack_penalty, bool) or not (np.isfinite(slack_penalty) and slack_penalty > 0):
             raise ControllerError(f"slack_penalty = {slack_penalty!r} must be a positive finite number (the exact L1 "
                                   "price per kPa of output-limit violation; default 1e4)")
+        if backend == "daqp" and solver.upper() != cp.CLARABEL:
+            raise ControllerError(f"solver = {solver!r} is used by backend 'cvxpy' only (the default backend 'daqp' "
+                                  f"solves with DAQP): pass backend='cvxpy' as well to solve with {solver}")
         if time_limit_s is not None and not (np.isfinite(time_limit_s) and time_limit_s > 0):
             raise ControllerError(f"time_limit_s = {time_limit_s!r} must be a positive number of seconds or None")
         if time_limit_s is not None and backend == "cvxpy" and solver.upper() not in TIME_LIMIT_OPTION:
             raise ControllerError(f"time_limit_s needs backend 'daqp' or solver {', '.join(TIME_LIMIT_OPTION)}; "
                                   f"solver {solver!r} has no time budget here: drop time_limit_s or change solver")
         self.time_limit_s = time_limit_s
+        self.fast_path_retries = 0
         self.model = model
         self.param = param
         self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
@@ -353,7 +384,7 @@ class DoeMpc:
         self.horizon = int(horizon)
         self.solver = solver.upper()
         self.backend = backend
-        self.dt = float(dt)
+        self.dt = sample_time(model, dt)
         self.criterion = criterion
         self.convexify: Convexify = convexify
         self.iterations = int(iterations)
@@ -592,9 +623,11 @@ class DoeMpc:
         self._set_output_bounds()
 
     def _set_output_bounds(self) -> None:
-        y_min, y_max = self.limits.outputs(self.n_outputs)
-        self.y_lo.value = np.tile((y_min - self.y_point) / self.y_scale, self.horizon)
-        self.y_hi.value = np.tile((y_max - self.y_point) / self.y_scale, self.horizon)
+        y_min, y_max = self.limits.outputs(self.n_outputs)  # no output limit: NO_OUTPUT_LIMIT QP units away
+        lo = np.clip((y_min - self.y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None)
+        hi = np.clip((y_max - self.y_point) / self.y_scale, None, NO_OUTPUT_LIMIT)
+        self.y_lo.value = np.tile(lo, self.horizon)
+        self.y_hi.value = np.tile(hi, self.horizon)
 
     # --- per step ---------------------------------------------------------------------------------------------
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray, psi: np.ndarray) -> None:
@@ -682,6 +715,18 @@ class DoeMpc:
             r_min=self.r_min,
         )
 
+    def _solve_backend(self, fast: FastQp | None) -> tuple[str, np.ndarray | None, np.ndarray | None]:
+        """One solve on the chosen backend; a fast-path step whose DAQP working set cycled (seen at a degenerate
+        cold start, e.g. the first step of a q_I = 0 controller with every rate limit active) is re-solved by the
+        cvxpy backend, counted in :attr:`fast_path_retries`."""
+        if fast is None:
+            return self._solve_cvxpy()
+        status, du, slack = self._solve_fast(fast)
+        if status in FAST_PATH_RETRY:
+            self.fast_path_retries += 1
+            return self._solve_cvxpy()
+        return status, du, slack
+
     def _iterate(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, fast: FastQp | None
                  ) -> tuple[str, np.ndarray | None, np.ndarray | None]:
         """Solve the step's QP (on ``fast``, or cvxpy where None); under the tangent method re-linearise
@@ -690,7 +735,7 @@ class DoeMpc:
         for _ in range(self.iterations):
             self._step_values[self.g.id] = self.qp.linear_term(state, ref, du)
             try:
-                status, du, slack = self._solve_cvxpy() if fast is None else self._solve_fast(fast)
+                status, du, slack = self._solve_backend(fast)
             except SOLVER_EXCEPTIONS as exc:
                 status, du, slack = f"solver_error: {type(exc).__name__}: {exc}".splitlines()[0], None, None
             if status not in SOLVED or du is None:
@@ -740,6 +785,25 @@ class DoeMpc:
             self._step_values[self.hessian_factor.id] = np.linalg.cholesky(self.hessian).T
         if self.nonlinear:
             self._step_values[self.output_response.id] = self.qp.Phi_R
+
+    def start(self, reference: np.ndarray | None = None, n_steps: int | None = None,
+              retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
+              measurement_noise: float | np.ndarray | None = None) -> ExperimentSession:
+        """Start an online experiment: an :class:`~doe_mpc_cvx.session.ExperimentSession` to step once per sample.
+
+        ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
+        the hard limits; ``session.information`` is the information so far; ``session.result()`` the
+        :class:`~doe_mpc_cvx.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.session` for a bench loop).
+        ``reference``: absolute outputs for samples ``1 .. n_steps`` and the horizon beyond (default, the cathode
+        only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
+        of :func:`~doe_mpc_cvx.simulate.run_closed_loop`; ``observer`` and ``measurement_noise``: how the state
+        is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
+        determine the state; see :class:`~doe_mpc_cvx.session.ExperimentSession`).
+        """
+        from .session import ExperimentSession
+
+        return ExperimentSession(self, reference, n_steps=n_steps, retune=retune, observer=observer,
+                                 measurement_noise=measurement_noise)
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""

@@ -1,5 +1,7 @@
 """Closed-loop properties on the full paper experiment (1560 samples): reproduction, limits, the paper's results."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -52,7 +54,7 @@ def test_disturbed_run_solves_every_step_within_the_limits(disturbed):
 
 def test_a_disturbance_that_forces_a_pressure_violation_is_absorbed_by_the_slack(model):
     """A +100 A step under a tight 130 kPa limit: the rate limit cannot undo it at once, the pressure overshoots."""
-    limits = dmc.Limits(y_max=130000.0)
+    limits = dataclasses.replace(dmc.CATHODE_LIMITS, y_max=130000.0)
     ctrl = dmc.DoeMpc(model, param="V", q_I=0.0, horizon=20, limits=limits, convexify="fold")
     res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=10.0, amplitude=100.0),
                               reference=np.full(300, 128000.0))
@@ -104,3 +106,16 @@ def test_paper_qualitative_behaviour(paper_runs, benchmark):
     assert at_limit > 0.65 > 0.4 > np.mean(np.abs(du_bench) > 0.99)
     reversals = np.sum(np.diff(np.sign(du[np.abs(du) > 0.5])) != 0)
     assert reversals >= 6
+
+
+def test_the_paper_study_reproduces_its_committed_summary(paper_runs):
+    """run_closed_loop (a plant and an ExperimentSession) gives the numbers of results/paper/summary.csv."""
+    import pandas as pd
+
+    committed = pd.read_csv("results/paper/summary.csv")
+    for _, row in committed.iterrows():
+        run = paper_runs[(row["param"], row["disturbance"] == "none")].row
+        for column in ("fisher", "fisher_benchmark", "fisher_gain_pct", "tracking_rmse_kpa", "r", "r_min"):
+            assert run[column] == pytest.approx(row[column], rel=1e-8, abs=1e-12), column
+        assert run["max_slack_kpa"] == pytest.approx(row["max_slack_kpa"], abs=1e-9)
+        assert run["solver_failures"] == row["solver_failures"] == 0

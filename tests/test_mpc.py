@@ -56,8 +56,9 @@ CASES = [  # param, q_I, q_R, u level of the history, reference offset (Pa)
 def test_first_move_equals_an_independent_qp_solved_by_another_solver(model, param, q_I, q_R, level, ref_offset, seed):
     rng = np.random.default_rng(seed)
     horizon = 20
-    limits = dmc.Limits()
-    ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits, convexify="fold")
+    limits = dmc.CATHODE_LIMITS
+    ctrl = dmc.DoeMpc(model, param=param, q_R=q_R, q_I=q_I, horizon=horizon, limits=limits, backend="cvxpy",
+                      convexify="fold")
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
     disc = ctrl.disc
@@ -85,12 +86,12 @@ def test_constraints_are_active_in_the_equality_cases(model):
 
 def test_resolving_after_parameter_changes_equals_a_freshly_built_problem(model):
     rng = np.random.default_rng(5)
-    reused = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, convexify="fold")
+    reused = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, backend="cvxpy", convexify="fold")
     for _ in range(5):
         u_hist = random_input(rng, 50)
         states, _ = augmented_trajectory(reused.disc, reused.augmented, np.append(u_hist, u_hist[-1]))
         y_ref = reused.disc.y0[0] + rng.uniform(0, 40000, 25)
-        fresh = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, convexify="fold")
+        fresh = dmc.DoeMpc(model, param="V", q_I=1e4, horizon=25, backend="cvxpy", convexify="fold")
         a = reused.solve(states[-1], u_hist[-1], y_ref)
         b = fresh.solve(states[-1], u_hist[-1], y_ref)
         np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-7)
@@ -143,11 +144,11 @@ def test_bad_controller_settings_are_refused(model, kwargs, match):
 
 def test_limits_are_validated():
     with pytest.raises(dmc.ControllerError, match="u_min"):
-        dmc.Limits(u_min=10.0, u_max=5.0)
+        dmc.Limits(u_min=10.0, u_max=5.0, du_dt_max=1.0)
 
 
 def test_other_solvers_are_selectable(model):
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP", convexify="fold")
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP", backend="cvxpy", convexify="fold")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(3, 50.0))
     step = ctrl.solve(states[-1], 50.0, np.full(15, ctrl.disc.y0[0]))
     assert step.ok and step.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
@@ -169,7 +170,7 @@ def test_tangent_step_equals_an_independent_qp_linearised_at_the_given_plan(mode
     for r far below the paper's r_min (r = 0 included), on both backends."""
     rng = np.random.default_rng(11)
     horizon = 20
-    limits = dmc.Limits()
+    limits = dmc.CATHODE_LIMITS
     ctrl = dmc.DoeMpc(model, param=param, q_I=q_I, r=r, horizon=horizon, limits=limits, convexify="tangent",
                       backend=backend)
     assert ctrl.r == r
@@ -266,3 +267,26 @@ def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend)
 def test_controller_arguments_are_refused_with_what_to_change(model, kwargs, match):
     with pytest.raises(dmc.ControllerError, match=match):
         dmc.DoeMpc(model, param="V", **{"convexify": "fold", **kwargs})
+def test_the_fast_path_is_the_default_and_another_solver_needs_the_cvxpy_backend(model):
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, convexify="fold")
+    assert ctrl.backend == "daqp" and ctrl._fast is not None
+    reference = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, backend="cvxpy", convexify="fold")
+    states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.linspace(50.0, 80.0, 20))
+    y_ref = np.full(15, ctrl.disc.y0[0] + 3000.0)
+    np.testing.assert_allclose(ctrl.solve(states[-1], 80.0, y_ref).du_plan,
+                               reference.solve(states[-1], 80.0, y_ref).du_plan, atol=1e-6)
+    with pytest.raises(dmc.ControllerError, match="pass backend='cvxpy' as well"):
+        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", convexify="fold")
+
+
+def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(model):
+    """The first step of the q_I = 0 V controller (every rate limit active from rest) makes DAQP cycle: the step
+    is re-solved by the cvxpy backend instead of failing, and counted."""
+    fast = dmc.DoeMpc(model, param="V", q_I=0.0, convexify="fold")
+    reference = dmc.DoeMpc(model, param="V", q_I=0.0, backend="cvxpy", convexify="fold")
+    y_ref = dmc.benchmark_reference(model, 0.1)[:50]
+    state = np.zeros(fast.augmented.A.shape[0])
+    a, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
+    assert a.ok and a.status in dmc.mpc.SOLVED
+    np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
+    assert fast.fast_path_retries == 1

@@ -14,7 +14,7 @@ from faults import FAULTS, FaultInjector, assert_within_limits
 from hostile import finished_points
 
 import doe_mpc_cvx as dmc
-import doe_mpc_cvx.simulate as simulate
+import doe_mpc_cvx.simulator as simulator
 from doe_mpc_cvx.cli import main
 
 STUDY = """
@@ -78,7 +78,7 @@ def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend):
 
 def test_time_limit_is_refused_for_a_solver_without_one(model):
     with pytest.raises(dmc.ControllerError, match="time_limit_s needs backend 'daqp' or solver CLARABEL"):
-        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", time_limit_s=0.01, convexify="fold")
+        dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", backend="cvxpy", time_limit_s=0.01, convexify="fold")
     with pytest.raises(dmc.ControllerError, match="positive number of seconds"):
         dmc.DoeMpc(model, param="V", horizon=5, time_limit_s=0.0, convexify="fold")
 
@@ -94,14 +94,14 @@ def test_a_non_finite_reference_is_refused_up_front_naming_the_sample(model, bad
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(model, monkeypatch, bad):
-    step = simulate._Simulator.step
+    step = simulator.ModelSimulator.step
     calls = []
 
     def sensor_fault(self, x, u):
         calls.append(1)
         return np.full_like(x, bad) if len(calls) == 25 else step(self, x, u)
 
-    monkeypatch.setattr(simulate._Simulator, "step", sensor_fault)
+    monkeypatch.setattr(simulator.ModelSimulator, "step", sensor_fault)
     ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp", convexify="fold")
     with pytest.raises(dmc.SignalError, match=r"measured plant state is \[(nan|inf)\] at sample 25 \(t = 2.5 s\)"):
         dmc.run_closed_loop(model, ctrl, n_steps=40)
