@@ -56,7 +56,7 @@ import pandas as pd
 from .errors import ControllerError, NotDppError, SignalError
 from .models import CathodeModel, Limits, LinearGreyBoxModel
 from .mpc import _default_limits, _per_output
-from .sensitivity import DEFAULT_DT, DiscreteSensitivityModel, discretise, fisher_information, noise_whitener
+from .sensitivity import DiscreteSensitivityModel, discretise, fisher_information, noise_whitener, sample_time
 from .signals import polarization_curve
 from .simulate import InputStep, benchmark_reference
 
@@ -108,7 +108,7 @@ class OfflineProblem:
         disturbance: InputStep | np.ndarray | None = None, weights: Sequence[float] | None = None,
     ) -> OfflineProblem:
         """Resolve the defaults of :func:`offline_optimum` (see there) and check shapes."""
-        step = DEFAULT_DT if dt is None else float(dt)
+        step = sample_time(model, dt)
         disc = discretise(model, param, step)
         m, p, n_par = disc.n_inputs, disc.n_outputs, len(disc.params)
         if reference is None:
@@ -356,7 +356,7 @@ def majorise_minimise(
     return u_cmd, z_pred, history
 
 
-def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: float = DEFAULT_DT) -> np.ndarray:
+def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: float) -> np.ndarray:
     """A triangle at the rate limit from ``u0``: up to ``hi``, down to ``u_min``, ... with ``reversals`` turns.
 
     ``hi`` is chosen so that the ``reversals + 1`` legs fill the experiment (``(hi - u0) + reversals (hi - u_min)
@@ -378,14 +378,16 @@ def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: f
     return out
 
 
-def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: float = DEFAULT_DT,
+def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: float | None = None,
                    reversals: Sequence[int] = TRIANGLE_REVERSALS,
                    benchmark: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The benchmark (cut or held to ``n_steps``) and triangle waves (:func:`triangle_wave`) as named starts.
+    """The benchmark (cut or held to ``n_steps``) and triangle waves (:func:`triangle_wave`) as named starts;
+    ``dt`` defaults to the model's sample time.
 
     For several inputs every input follows the same shape from its own ``u0`` and limits. ``benchmark`` defaults
     to the polarization curve (:func:`~doe_mpc_cvx.signals.polarization_curve`) for the cathode, none otherwise.
     """
+    dt = sample_time(model, dt)
     u0 = np.atleast_1d(model.operating_point().u0).astype(float)
     starts: dict[str, np.ndarray] = {}
     if benchmark is None and isinstance(model, CathodeModel):

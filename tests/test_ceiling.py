@@ -202,7 +202,7 @@ def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed,
 
 
 # --- the ceiling with the output limits -----------------------------------------------------------------------
-PRESSURE_CAP = dmc.Limits(y_max=113_000.0)  # binds after about 50 samples of the fastest ramp
+PRESSURE_CAP = dataclasses.replace(dmc.CATHODE_LIMITS, y_max=113_000.0)  # binds after ~50 samples of the fastest ramp
 N_CAP = 120
 
 

@@ -4,6 +4,8 @@ sensitivity, and the limits."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -28,12 +30,12 @@ from doe_mpc_cvx.sensitivity import discretise
 MODEL = dmc.CathodeModel()
 N = 200
 #: A pressure ceiling the designs below would exceed, so the output limits are active constraints.
-TIGHT = dmc.Limits(y_max=118_000.0)
+TIGHT = replace(dmc.CATHODE_LIMITS, y_max=118_000.0)
 
 
 @pytest.fixture(scope="module")
 def v_design() -> dmc.offline.OfflineDesign:
-    starts = {"benchmark": dmc.polarization_curve(MODEL)[:N], "triangle": triangle_wave(N, MODEL.u0, TIGHT, 2)}
+    starts = {"benchmark": dmc.polarization_curve(MODEL)[:N], "triangle": triangle_wave(N, MODEL.u0, TIGHT, 2, 0.1)}
     return offline_optimum(MODEL, "V", 1.0, 1e3, 0.1, n_steps=N, limits=TIGHT, starts=starts,
                            disturbance=dmc.InputStep(t=10.0, amplitude=-50.0), max_iter=25)
 
@@ -66,7 +68,7 @@ def test_pure_tracking_reproduces_the_benchmark():
     n = 300
     bench = dmc.polarization_curve(MODEL)[:n]
     design = offline_optimum(MODEL, "V", 1.0, 0.0, 1e-9, n_steps=n, starts={"triangle": triangle_wave(n, 50.0,
-                             MODEL.default_limits(), 1)})
+                             MODEL.default_limits(), 1, 0.1)})
     gain = design.fisher / dmc.fisher_information(MODEL, bench, "V") - 1.0
     assert design.tracking_rmse_scaled < 1e-4  # kPa
     assert abs(gain) < 1e-4
@@ -102,7 +104,7 @@ def _dense_mm(start: np.ndarray, q_R: float, q_I: float, r: float, n: int, itera
 
 def test_same_fixed_point_as_a_dense_formulation():
     n, q_R, q_I, r = 80, 1.0, 300.0, 1.0
-    start = triangle_wave(n, MODEL.u0, MODEL.default_limits(), 1)
+    start = triangle_wave(n, MODEL.u0, MODEL.default_limits(), 1, 0.1)
     problem = OfflineProblem.build(MODEL, "V", n_steps=n)
     u_sparse, _, history = majorise_minimise(MajoriserQp(problem), start, q_R, q_I, r, tol=1e-12, max_iter=15)
     u_dense = _dense_mm(start, q_R, q_I, r, n, len(history))
@@ -135,7 +137,7 @@ def _two_by_two() -> dmc.GreyBoxModel:
     limits = dmc.Limits(u_min=(0.0, 0.0), u_max=(2.0, 3.0), du_dt_max=(1.0, 2.0), y_min=(-50.0, -0.8),
                         y_max=(50.0, 50.0))
     info = dmc.ModelInfo(input_names=("q1", "q2"), output_names=("h1", "h2"), output_scale=(1.0, 1.0),
-                         limits=limits)
+                         limits=limits, sample_time_s=0.1)
     return dmc.GreyBoxModel.linear(matrices, {"gain": 2.0, "tau": 1.5}, n_inputs=2, u0=(1.0, 1.0), info=info)
 
 
@@ -156,7 +158,7 @@ def test_user_model_with_two_inputs_and_outputs():
 def test_front_and_envelope():
     n = 120
     front = offline_front(MODEL, "V", 1.0, [0.0, 300.0], [1.0], n_steps=n, max_iter=10,
-                          starts={"triangle": triangle_wave(n, MODEL.u0, MODEL.default_limits(), 1)})
+                          starts={"triangle": triangle_wave(n, MODEL.u0, MODEL.default_limits(), 1, 0.1)})
     assert list(front.columns[:6]) == ["param", "q_I", "r", "tracking_rmse_kpa", "fisher", "fisher_benchmark"]
     assert front.fisher_gain_pct.iloc[1] > front.fisher_gain_pct.iloc[0]
     assert front.tracking_rmse_kpa.iloc[1] > front.tracking_rmse_kpa.iloc[0]
@@ -168,4 +170,5 @@ def test_front_and_envelope():
 
 def test_refuses_impossible_limits():
     with pytest.raises(ControllerError, match="limits"):
-        offline_optimum(MODEL, "V", 1.0, 1.0, 0.0, n_steps=50, limits=dmc.Limits(y_max=102_000.0))
+        offline_optimum(MODEL, "V", 1.0, 1.0, 0.0, n_steps=50,
+                        limits=replace(dmc.CATHODE_LIMITS, y_max=102_000.0))
