@@ -18,7 +18,7 @@ from doe_mpc_cvx.mpc import DoeMpc
 GRID = """
 study: grid
 n_steps: 100
-controller: {param: V, horizon: 15}
+controller: {param: V, horizon: 15, convexify: fold}
 outputs: {figures: [pareto, heatmap, best]}
 sweep:
   controller.q_I: [0.0, 1.0e+4, 3.0e+4]
