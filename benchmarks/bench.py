@@ -30,7 +30,9 @@ import doe_mpc_cvx as dmc
 
 OUT = Path("results/bench")
 STEPS = {"cvxpy + Clarabel, compiled once": 300, "cvxpy + OSQP, compiled once": 300, "cvxpy rebuilt every step": 40,
-         "fast path (backend='daqp')": 1560, "raw DAQP on the extracted QP": 1560}
+         "fast path (backend='daqp')": 1560, "raw DAQP on the extracted QP": 1560,
+         "tangent method, fast path, iterations=1 (its own closed loop)": 1560,
+         "tangent method, fast path, reversal_starts=3 (its own closed loop)": 300}
 #: The NLP peer (about 10-50 ms per step, depending on the load) runs over the first NLP_STEPS samples of the
 #: V experiment.
 NLP_STEPS = 500
@@ -143,6 +145,14 @@ def rebuilt(model: dmc.CathodeModel, calls: list, n: int) -> np.ndarray:
         times.append(time.perf_counter() - start)
         assert step.ok
     return np.array(times)
+
+
+def tangent_steps(model: dmc.CathodeModel, n: int, reversal_starts: int) -> np.ndarray:
+    """Per-step solve times of the tangent V design (q_I 500, r 0.3: +145 % at 2.0 kPa) over its own closed loop
+    (its plans differ from the fold's, so the fold's recorded QPs do not apply)."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=200.0 if reversal_starts else 500.0, r=0.3, backend="daqp",
+                      convexify="tangent", reversal_starts=reversal_starts)
+    return dmc.run_closed_loop(model, ctrl, n_steps=n).solve_times_s
 
 
 def raw_daqp(model: dmc.CathodeModel, calls: list, n: int) -> np.ndarray:
@@ -277,6 +287,8 @@ def main() -> None:
         "cvxpy rebuilt every step": lambda n: rebuilt(model, calls, n),
         "fast path (backend='daqp')": lambda n: replay(controller(model, backend="daqp"), calls, n),
         "raw DAQP on the extracted QP": lambda n: raw_daqp(model, calls, n),
+        "tangent method, fast path, iterations=1 (its own closed loop)": lambda n: tangent_steps(model, n, 0),
+        "tangent method, fast path, reversal_starts=3 (its own closed loop)": lambda n: tangent_steps(model, n, 3),
     }
     rows = []
     for name, run in variants.items():

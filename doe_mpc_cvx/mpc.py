@@ -48,7 +48,7 @@ from .errors import (
 from .fastqp import FastQp
 from .greybox import NonlinearModel
 from .models import Limits, LinearGreyBoxModel, StateSpace
-from .safety import limit_violation
+from .safety import LimitGuard
 from .sensitivity import (
     AugmentedModel,
     DiscreteSensitivityModel,
@@ -423,6 +423,7 @@ class DoeMpc:
         self.qp = self._qp_data(float(slack_penalty))
         self._build_problem()
         self._reversal_plans = self._bang_bang_plans(int(reversal_starts))
+        self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
         self._fast = FastQp(self.problem, time_limit_s=time_limit_s) if backend == "daqp" else None
         # one warm-started DAQP model per reversal start: each start's active set stays close to its last one
         self._fast_starts = [FastQp(self.problem, time_limit_s=time_limit_s) for _ in self._reversal_plans
@@ -690,7 +691,7 @@ class DoeMpc:
             status, du, slack = self._iterate(state, ref, start_plan, fast)
             if status in SOLVED and du is not None:
                 # the solver's word is not trusted: the plan itself is checked against the hard limits
-                violation = limit_violation(du, u_prev, self.limits, self.dt)
+                violation = self._guard.check(du, u_prev)
                 if violation is not None:
                     status = f"{violation} (solver status {status})"
             if status not in SOLVED or du is None:
