@@ -1,7 +1,7 @@
 """doe_mpc_cvx: an optimal-design-of-experiments MPC as one convex QP per step, built on cvxpy.
 
 Implements Du, Kofler, Ritzberger, Jakubek, Hametner, *Optimal Design of Experiments Model Predictive Controller*
-(IFAC 2023), with the errata and defaults of DESIGN.md.
+(IFAC 2023); the method and the errata of its printed equations are in docs/method.md.
 """
 
 from .errors import (

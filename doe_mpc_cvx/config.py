@@ -44,14 +44,14 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-# Physical ranges of the cathode's parameters (the defaults are DESIGN.md's); plant mismatch uses the same.
+# Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
 NozzleCoefficient = number(1e-12, 1e-2, "kg/(s Pa)")
 CathodeVolume = number(1e-6, 100.0, "m^3")
 Current = number(0.0, 1e4, "A")
 
 
 class ModelConfig(_Strict):
-    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (DESIGN.md section 2 defaults), each in a physical
+    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in a physical
     range: ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to 100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20,
     ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30 to 200 kPa."""
 
@@ -72,7 +72,7 @@ class PlantConfig(_Strict):
 
 
 class BenchmarkConfig(_Strict):
-    """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (DESIGN.md section 6).
+    """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (the paper's Fig. 3).
 
     With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES`
     samples (checked with the model, see :func:`check_experiment`)."""
@@ -209,7 +209,7 @@ class RFactorConfig(_Strict):
 
 
 class ControllerConfig(_Strict):
-    """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (DESIGN.md section 5).
+    """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (docs/method.md).
 
     ``convexify`` is ``tangent`` (default: the information term linearised at the previous plan, any ``r >= 0``)
     or ``fold`` (the paper's: folded into the Hessian, ``r > r_min``). With ``fold``, ``r`` is ``auto`` (just above

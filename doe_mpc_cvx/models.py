@@ -156,7 +156,7 @@ class CathodeModel:
 
     ``dm/dt = k I - c (p_ca - p_atm)`` with ``p_ca = R T m / (V M_air)`` and
     ``k = lam M_O2 n / (4 F w_O2) - M_O2 n / (4 F) + M_H2O n / (2 F)`` (eq. 2). The unknown parameters are the
-    nozzle coefficient ``c`` (kg/(s Pa)) and the cathode volume ``V`` (m^3). Defaults are DESIGN.md's: ``c`` is
+    nozzle coefficient ``c`` (kg/(s Pa)) and the cathode volume ``V`` (m^3). Defaults: ``c`` is
     chosen so that ``p_ca = 108.805 kPa`` at ``u0 = 50 A``.
     """
 
@@ -209,7 +209,7 @@ class CathodeModel:
     @cached_property
     def greybox(self) -> GreyBoxModel:
         """The cathode as a :class:`~doe_mpc_cvx.greybox.GreyBoxModel` in ``theta = (c, V)``, with the analytic
-        derivatives of DESIGN.md section 2 (``check_derivatives`` verifies them against finite differences)."""
+        partial derivatives of the model (``check_derivatives`` verifies them against finite differences)."""
         from .greybox import GreyBoxModel, ModelInfo
 
         k, rt_m = self.k, GAS_CONSTANT * self.T / MOLAR_MASS_AIR

@@ -73,7 +73,7 @@ def sweep_columns(study: StudyConfig) -> list[str]:
 
 
 def summary_frame(study: StudyConfig, outcomes: Sequence[RunOutcome]) -> pd.DataFrame:
-    """One row per point: DESIGN.md section 7 columns, ``hessian_min_eig``, the sweep keys, then ``error``."""
+    """One row per point: the README's summary columns, ``hessian_min_eig``, the sweep keys, then ``error``."""
     extra = sweep_columns(study)
     rows = [o.row | {key: value_label(o.config.value_at(key)) for key in extra} for o in outcomes]
     return pd.DataFrame(rows, columns=[*SUMMARY_COLUMNS[:-1], *extra, "error"])

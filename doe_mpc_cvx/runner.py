@@ -1,7 +1,7 @@
 """Run a DOE study: build each experiment from its resolved configuration, run it, compare it with the benchmark.
 
 Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
-(applied open loop to the benchmark's current, DESIGN.md section 6); the Fisher information of both is computed
+(applied open loop to the benchmark's current); the Fisher information of both is computed
 from the current actually applied, with the plant's exact sensitivity model. :func:`run_study` takes finished
 points from the study's cache (:mod:`~doe_mpc_cvx.cache`), computes the others on an executor
 (:mod:`~doe_mpc_cvx.executors`) and writes the outputs (:mod:`~doe_mpc_cvx.outputs`).

@@ -2,7 +2,7 @@
 
 * :func:`discretise` applies the zero-order hold to model and sensitivity model at once through the block
   exponential of eq. (6) (never Euler: the cathode's time constant is close to ``dt``).
-* :class:`DiscreteSensitivityModel` propagates eqs. (7a)-(7d) (with the errata of DESIGN.md section 3:
+* :class:`DiscreteSensitivityModel` propagates eqs. (7a)-(7d) (with the errata listed in docs/method.md:
   ``xi' = A_th x + A xi + b_th u`` and ``psi = c_m,th x + c_m xi``).
 * :func:`fisher_information` is the sampled Fisher information of eq. (5), or the Fisher-information matrix
   (sum of outer products) for several parameters.

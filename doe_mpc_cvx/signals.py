@@ -100,7 +100,7 @@ def polarization_curve(
     rate_per_s: float = 10.0,
     dt: float = DEFAULT_DT,
 ) -> np.ndarray:
-    """Polarization-curve staircase over the operating range (DESIGN.md section 6, the paper's Fig. 3).
+    """Polarization-curve staircase over the operating range (the paper's Fig. 3).
 
     From the operating point ``u0`` up to ``high`` in ``step`` levels and back down to ``u0``, each level held
     ``dwell_s`` after a ramp at ``rate_per_s``. Defaults: 50 A to 350 A in 50 A levels and back, 8 s dwell,

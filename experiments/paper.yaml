@@ -6,7 +6,7 @@ study: paper
 description: >
   Paper study: DOE MPC for c and for V over the polarization-curve benchmark (1560 samples, 156 s),
   undisturbed and with a -50 A input step at 70 s unknown to the controller.
-model: {}                      # CathodeModel defaults (DESIGN.md section 2)
+model: {}                      # CathodeModel defaults
 benchmark: {high: 350.0, step: 50.0, dwell_s: 8.0, rate_per_s: 10.0}
 limits: {u_min: 0.0, u_max: 350.0, du_dt_max: 10.0, y_min: 101325.0, y_max: 160000.0}
 controller:

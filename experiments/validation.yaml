@@ -10,7 +10,7 @@ study: validation
 description: >
   Identification from noisy experiments (sigma = 100 Pa), classic excitations under the same limits,
   the information ceiling, plant-model mismatch and adaptive design.
-model: {}                      # CathodeModel defaults (DESIGN.md section 2)
+model: {}                      # CathodeModel defaults
 benchmark: {high: 350.0, step: 50.0, dwell_s: 8.0, rate_per_s: 10.0}
 limits: {u_min: 0.0, u_max: 350.0, du_dt_max: 10.0, y_min: 101325.0, y_max: 160000.0}
 controller: {q_R: 1.0, r: auto, horizon: 50, sigma: 1000.0, solver: CLARABEL, convexify: fold}

@@ -87,7 +87,7 @@ def test_paper_disturbed_scenarios_are_reported_against_the_disturbed_benchmark(
         bench_disturbed = np.clip(benchmark + DISTURBANCE.values(benchmark.size, 0.1), 0.0, 350.0)
         assert row["fisher_benchmark"] == pytest.approx(dmc.fisher_information(model, bench_disturbed, param))
         assert row["fisher_gain_pct"] > 0.0 and row["solver_failures"] == 0
-    # DESIGN.md section 6: the step alone raises the benchmark's FI for V by ~45 % and lowers it for c by ~20 %
+    # the step alone raises the benchmark's FI for V by ~45 % and lowers it for c by ~20 %
     fi_v = paper_runs[("V", False)].row["fisher_benchmark"] / paper_runs[("V", True)].row["fisher_benchmark"]
     fi_c = paper_runs[("c", False)].row["fisher_benchmark"] / paper_runs[("c", True)].row["fisher_benchmark"]
     assert 1.35 < fi_v < 1.55 and 0.7 < fi_c < 0.9

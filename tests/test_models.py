@@ -6,7 +6,7 @@ import doe_mpc_cvx as dmc
 
 def test_defaults_match_design_operating_point(model):
     op = model.operating_point()
-    assert op.y0[0] == pytest.approx(108805.0, abs=1.0)  # DESIGN.md: y0 = 108.805 kPa at u0 = 50 A
+    assert op.y0[0] == pytest.approx(108805.0, abs=1.0)  # the documented default: y0 = 108.805 kPa at u0 = 50 A
     assert model.time_constant_s == pytest.approx(0.22, abs=0.005)
     assert op.x0[0] * model.g == pytest.approx(op.y0[0])
 

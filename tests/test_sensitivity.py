@@ -48,7 +48,7 @@ def test_fisher_matrix_is_symmetric_psd_and_holds_the_scalars(model, benchmark):
 
 
 def test_constant_input_carries_only_the_operating_point_information(model):
-    # at the operating point psi_k = psi_0 for c and 0 for V (steady state, DESIGN.md section 2)
+    # at the operating point psi_k = psi_0 for c and 0 for V (steady state)
     u = np.full(100, model.u0)
     psi0 = model.operating_point_sensitivity("c")[0]
     assert dmc.fisher_information(model, u, "c") == pytest.approx(100 * psi0**2)
