@@ -129,3 +129,30 @@ def test_monte_carlo_takes_parameters_and_noise_from_the_model_and_the_call(heat
     assert res.n_failed == 0 and np.all(np.abs(res.estimates / res.theta_true - 1.0) < 0.2)
     with pytest.raises(TypeError):
         monte_carlo(heater, heater_run.u, 4)  # the noise is the bench's: no default
+
+
+@pytest.mark.parametrize("factory", ["heater", "quadruple_tank"])
+def test_the_default_tangent_design_works_for_user_models_within_their_limits(heater, factory):
+    """The default convexification on a model that is not the cathode: the heater (dt 5 s, two parameters,
+    unmeasured state) and the nonlinear quadruple tank (re-linearised every step, so its Hessian varies). Every
+    command keeps the model's own limits, and the design gains information over holding the reference (q_I = 0)."""
+    if factory == "heater":
+        model, reference = heater, heater_reference(60)
+        kwargs = {"horizon": 20, "q_I": 1.0, "r": 0.0, "dt": HEATER_DT}
+    else:
+        model = dmc.quadruple_tank()
+        reference = np.tile(model.operating_point().y0, (60, 1))
+        kwargs = {"horizon": 10, "q_I": 1e3, "r": 0.1}
+    lim = model.default_limits()
+    u_min, u_max, du_dt_max = lim.inputs(np.size(model.operating_point().u0))
+    fims = []
+    for q_I in (0.0, kwargs["q_I"]):
+        ctrl = dmc.DoeMpc(model, **{**kwargs, "q_I": q_I})
+        assert ctrl.convexify == "tangent"
+        res = dmc.run_closed_loop(model, ctrl, reference=reference)
+        u = np.asarray(res.u_cmd).reshape(res.n_steps, -1)
+        rate = np.abs(np.diff(np.vstack([np.atleast_1d(model.operating_point().u0), u]), axis=0))
+        assert res.solver_failures == 0
+        assert np.all(rate <= du_dt_max * res.dt + 1e-6) and np.all(u >= u_min - 1e-6) and np.all(u <= u_max + 1e-6)
+        fims.append(np.linalg.slogdet(res.fim)[1])
+    assert fims[1] > fims[0]
