@@ -58,7 +58,7 @@ def _type_problem(value: Any, wanted: str) -> str:
     return f"must be {wanted}, not {type(value).__name__}"
 
 
-def _checked_number(value: Any, low: float, high: float, unit: str, low_open: bool, optional: bool) -> Any:
+def checked_number(value: Any, low: float, high: float, unit: str, low_open: bool, optional: bool) -> Any:
     if value is None and optional:
         return None
     allowed = f"a finite number in {_interval(low, high, low_open)}{' ' + unit if unit else ''}"
@@ -90,7 +90,7 @@ def number(low: float, high: float, unit: str = "", *, low_open: bool = False, o
     Use as an annotation: ``V: number(1e-6, 100.0, "m^3") = 0.01``.
     """
     kind = float | None if optional else float
-    return Annotated[kind, BeforeValidator(lambda v: _checked_number(v, low, high, unit, low_open, optional))]
+    return Annotated[kind, BeforeValidator(lambda v: checked_number(v, low, high, unit, low_open, optional))]
 
 
 def integer(low: int, high: int, unit: str = "", *, optional: bool = False) -> Any:

@@ -32,8 +32,10 @@ ARRAYS = ("u_cmd", "u", "y", "y_ref", "psi", "slack_kpa", "solve_times_s")
 SCALARS = ("param", "dt", "fisher", "disturbance", "disturbance_t", "theta")
 #: Arrays that may hold NaN: the slack of a step whose solve failed is unknown.
 MAY_BE_NAN = ("slack_kpa",)
-#: Summary columns that are text; ``r`` is a number, or the label asked for when the point was refused.
+#: Summary columns that are text.
 TEXT_COLUMNS = ("run_id", "param", "disturbance", "error")
+#: Summary columns that are a number, or the label asked for (``auto``, ``max_rmse=5``) when the point was refused.
+LABEL_COLUMNS = ("q_I", "r")
 #: Summary columns that must be finite numbers in the row of a point that ran.
 FINITE_WHEN_RUN = ("q_R", "q_I", "r", "fisher", "fisher_benchmark", "fisher_gain_pct", "tracking_rmse_kpa",
                    "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures")
@@ -57,10 +59,12 @@ def check_row(row: Any, config: RunConfig, n_steps: int | None) -> dict[str, obj
         value = row[key]
         if key in TEXT_COLUMNS and not isinstance(value, str):
             raise CacheEntryError(f"row.{key} is a {type(value).__name__}, not text")
-        if key not in TEXT_COLUMNS and not (_number(value) or (key == "r" and isinstance(value, str))):
+        if key not in TEXT_COLUMNS and not (_number(value) or (key in LABEL_COLUMNS and isinstance(value, str))):
             raise CacheEntryError(f"row.{key} is not a number")
     c = config.controller
-    expected = {"run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": c.q_I}
+    expected = {"run_id": config.run_id(), "param": c.param, "q_R": c.q_R}
+    if isinstance(c.q_I, float):  # a weight chosen by runs ({max_rmse: e}) is whatever the runs found
+        expected["q_I"] = c.q_I
     for key, value in expected.items():
         if row[key] != value:
             raise CacheEntryError(f"row.{key} is not this point's ({value!r})")

@@ -32,7 +32,7 @@ from pydantic import (
 )
 
 from . import __version__
-from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
+from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, checked_number, integer, number
 from .errors import ConfigError, SignalError
 from .mpc import RMinFactor
 from .sensitivity import DEFAULT_DT
@@ -208,6 +208,18 @@ class RFactorConfig(_Strict):
     r_min_factor: number(1.0, 1e6, low_open=True)
 
 
+class RmseTarget(_Strict):
+    """``q_I: {max_rmse: e}``: the information weight that spends a tracking RMSE of ``e`` kPa.
+
+    The weight is found by short closed-loop runs of the point's own experiment
+    (:func:`~doe_mpc_cvx.tuning.information_weight_for_rmse`) until the RMSE lies in ``[(1 - tolerance) e, e]``;
+    the summary's ``q_I`` column then holds the weight chosen.
+    """
+
+    max_rmse: number(1e-6, 1e3, "kPa")
+    tolerance: number(0.01, 0.5, "(relative band below max_rmse)") = 0.1
+
+
 class ControllerConfig(_Strict):
     """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (docs/method.md).
 
@@ -216,6 +228,7 @@ class ControllerConfig(_Strict):
     ``r_min``), a number (refused at run time if not above ``r_min``) or ``{r_min_factor: f}`` (``f`` times
     ``r_min``, ``f > 1``); with ``tangent`` it is a plain move penalty per A^2 (``auto``: 0). ``iterations`` (1-50)
     and ``reversal_starts`` (0 to the horizon) refine the tangent step (:class:`~doe_mpc_cvx.mpc.DoeMpc`).
+    ``q_I`` is a number or ``{max_rmse: e, tolerance: 0.1}`` (:class:`RmseTarget`: chosen per point by short runs).
     Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
     (:func:`~doe_mpc_cvx.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
     ``slack_penalty`` 1e-3 to 1e9.
@@ -223,7 +236,7 @@ class ControllerConfig(_Strict):
 
     param: Literal["c", "V"] = "V"
     q_R: number(0.0, 1e6, "per kPa^2") = 1.0
-    q_I: number(0.0, 1e9, "per kPa^2") = 0.0
+    q_I: float | RmseTarget = 0.0
     r: Literal["auto"] | float | RFactorConfig = "auto"
     horizon: integer(1, 2000, "samples") = 50
     sigma: number(1.0, 1e6, "Pa") = 1000.0
@@ -248,6 +261,22 @@ class ControllerConfig(_Strict):
             return float(value)
         raise ValueError("r must be auto, a finite number in [0, 1e12] (kPa^2 per A^2 of increment), or "
                          "{r_min_factor: f} with f in (1, 1e6]")
+
+    @field_validator("q_I", mode="before")
+    @classmethod
+    def _information_weight_spelling(cls, value: Any) -> Any:
+        if isinstance(value, dict):
+            try:
+                return RmseTarget.model_validate(value)
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                where = ".".join(str(part) for part in first["loc"])
+                raise ValueError(f"q_I.{where}: {first['msg'].removeprefix('Value error, ')} (a mapping q_I is "
+                                 "{max_rmse: e, tolerance: 0.1}, e the tracking RMSE in kPa)") from None
+        try:
+            return checked_number(value, 0.0, 1e9, "per kPa^2", low_open=False, optional=False)
+        except ValueError as exc:
+            raise ValueError(f"{exc}, or {{max_rmse: e}} with e the tracking RMSE in kPa the design may use") from None
 
     def penalty(self) -> float | Literal["auto"] | RMinFactor:
         """``r`` as :class:`~doe_mpc_cvx.mpc.DoeMpc` takes it."""
@@ -346,7 +375,8 @@ class RunConfig(_Strict):
         """Readable, unique name: parameter, q_I, disturbance and the digest, e.g. ``V_qI5e+04_none_1a2b3c4d``."""
         ctrl = self.controller
         dist = "none" if self.disturbance is None else "step"
-        return f"{ctrl.param}_qI{ctrl.q_I:g}_{dist}_{self.digest()}"
+        weight = f"rmse{ctrl.q_I.max_rmse:g}" if isinstance(ctrl.q_I, RmseTarget) else f"{ctrl.q_I:g}"
+        return f"{ctrl.param}_qI{weight}_{dist}_{self.digest()}"
 
     def value_at(self, dotted: str) -> Any:
         """The resolved value at a dotted key (``controller.q_I``), JSON-like (mappings, lists, None)."""

@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from .config import RunConfig, StudyConfig, read_profile, value_label
+from .config import RmseTarget, RunConfig, StudyConfig, read_profile, value_label
 from .errors import DoeMpcError
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
@@ -31,6 +31,7 @@ from .simulate import (
     output_response,
     run_closed_loop,
 )
+from .tuning import information_weight_for_rmse
 
 SUMMARY_COLUMNS = (
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
@@ -84,14 +85,30 @@ class Experiment:
         reference = reference_for(config, model, benchmark_u)
         return cls(config, model, plant, limits, benchmark_u, reference, _disturbance(config))
 
-    def controller(self) -> DoeMpc:
-        """The compiled DOE MPC of this experiment (raises :class:`~doe_mpc_cvx.errors.ControllerError`)."""
+    def controller_settings(self) -> dict[str, object]:
+        """The :class:`~doe_mpc_cvx.mpc.DoeMpc` keywords of this experiment, all but ``q_I``."""
         c = self.config.controller
-        return DoeMpc(
-            self.model, param=c.param, q_R=c.q_R, q_I=c.q_I, r=c.penalty(), horizon=c.horizon, sigma=c.sigma,
-            limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty, backend=c.backend,
-            convexify=c.convexify, iterations=c.iterations, reversal_starts=c.reversal_starts,
-        )
+        return dict(param=c.param, q_R=c.q_R, r=c.penalty(), horizon=c.horizon, sigma=c.sigma, limits=self.limits,
+                    solver=c.solver, slack_penalty=c.slack_penalty, backend=c.backend, convexify=c.convexify,
+                    iterations=c.iterations, reversal_starts=c.reversal_starts)
+
+    def information_weight(self) -> float:
+        """``controller.q_I``; for ``{max_rmse: e}`` the weight whose run of this experiment tracks with an RMSE in
+        ``[(1 - tolerance) e, e]`` kPa, found by short closed-loop runs
+        (:func:`~doe_mpc_cvx.tuning.information_weight_for_rmse`)."""
+        q_i = self.config.controller.q_I
+        if not isinstance(q_i, RmseTarget):
+            return q_i
+        return information_weight_for_rmse(
+            self.model, q_i.max_rmse, reference=self.reference, n_steps=self.benchmark_u.size,
+            tolerance=q_i.tolerance, plant=self.plant, controller=self.controller_settings(),
+            disturbance=self.disturbance).q_I
+
+    def controller(self, q_I: float | None = None) -> DoeMpc:
+        """The compiled DOE MPC of this experiment at ``q_I`` (default :meth:`information_weight`); raises
+        :class:`~doe_mpc_cvx.errors.ControllerError`."""
+        q_i = self.information_weight() if q_I is None else q_I
+        return DoeMpc(self.model, q_I=q_i, **self.controller_settings())  # type: ignore[arg-type]
 
     def benchmark_applied(self) -> np.ndarray:
         """The benchmark's current under this experiment's disturbance, open loop."""
@@ -122,7 +139,8 @@ def _base_row(config: RunConfig) -> dict[str, object]:
     c = config.controller
     row: dict[str, object] = {key: float("nan") for key in SUMMARY_COLUMNS}
     return row | {
-        "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": c.q_I,
+        "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": value_label(config.value_at("controller.q_I"))
+        if isinstance(c.q_I, RmseTarget) else c.q_I,
         "r": value_label(config.value_at("controller.r")), "error": "",
         "disturbance": describe_disturbance(_disturbance(config)),
     }
@@ -134,7 +152,8 @@ def run_experiment(config: RunConfig) -> RunOutcome:
     try:
         exp = Experiment.from_config(config)
         ctrl = exp.controller()
-        row |= {"r": ctrl.r, "r_min": ctrl.r_min, "hessian_min_eig": float(ctrl.hessian_eigenvalues[0])}
+        row |= {"q_I": ctrl.q_I, "r": ctrl.r, "r_min": ctrl.r_min,
+                "hessian_min_eig": float(ctrl.hessian_eigenvalues[0])}
         result = run_closed_loop(exp.model, ctrl, exp.disturbance, exp.reference, exp.benchmark_u.size, exp.plant)
     except DoeMpcError as exc:
         row["error"] = str(exc)
@@ -170,8 +189,9 @@ def check_study(study: StudyConfig) -> list[str]:
     naming the points it refuses (up to three, then their number)."""
     refused: dict[str, list[str]] = {}
     for config in study.runs:
-        try:
-            Experiment.from_config(config).controller()
+        try:  # a weight chosen by runs ({max_rmse: e}) is checked at q_I = 0: its other settings, without running
+            exp = Experiment.from_config(config)
+            exp.controller(q_I=None if isinstance(config.controller.q_I, float) else 0.0)
         except DoeMpcError as exc:
             refused.setdefault(str(exc), []).append(config.run_id())
     return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]

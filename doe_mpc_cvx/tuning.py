@@ -28,7 +28,7 @@ from .errors import ControllerError
 from .models import LinearGreyBoxModel
 from .mpc import DoeMpc
 from .result import ClosedLoopResult
-from .simulate import run_closed_loop
+from .simulate import InputStep, run_closed_loop
 
 #: Version of the cached answers (bumped when the search changes).
 TUNING_CACHE_VERSION = 1
@@ -62,6 +62,7 @@ def information_weight_for_rmse(
     cache_dir: Path | None = None,
     max_runs: int = 25,
     controller: Mapping[str, object] | None = None,
+    disturbance: InputStep | None = None,
 ) -> InformationWeight:
     """The ``q_I`` whose closed loop tracks with an RMSE within ``[(1 - tolerance) max_rmse, max_rmse]``.
 
@@ -85,6 +86,8 @@ def information_weight_for_rmse(
         Budget of closed-loop runs.
     controller
         Further :class:`~doe_mpc_cvx.mpc.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``, ``dt``, ...).
+    disturbance
+        The input disturbance of the short runs (as in :func:`~doe_mpc_cvx.simulate.run_closed_loop`).
     """
     if not (np.isfinite(max_rmse) and max_rmse > 0):
         raise ControllerError(f"max_rmse = {max_rmse!r} must be a positive tracking RMSE in output units")
@@ -95,7 +98,8 @@ def information_weight_for_rmse(
         raise ControllerError("controller must not give q_I: it is what information_weight_for_rmse chooses")
     path = None
     if cache_dir is not None:
-        path = Path(cache_dir) / f"{_digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs)}.json"
+        digest = _digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs, disturbance)
+        path = Path(cache_dir) / f"{digest}.json"
         if path.exists():
             record = json.loads(path.read_text())
             record["runs"] = tuple(tuple(run) for run in record["runs"])
@@ -105,7 +109,7 @@ def information_weight_for_rmse(
 
     def rmse_at(q_i: float) -> tuple[float, ClosedLoopResult]:
         ctrl = DoeMpc(model, q_I=q_i, **kwargs)  # type: ignore[arg-type]
-        res = run_closed_loop(model, ctrl, reference=reference, n_steps=n_steps, plant=plant)
+        res = run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
         value = float(np.max(res.tracking_rmse_display))
         runs.append((q_i, value))
         return value, res
@@ -164,10 +168,11 @@ def _rule_of_thumb(model: LinearGreyBoxModel, max_rmse: float, base: ClosedLoopR
 
 
 def _digest(model: LinearGreyBoxModel, max_rmse: float, reference: np.ndarray | None, n_steps: int | None,
-            tolerance: float, plant: LinearGreyBoxModel | None, kwargs: Mapping[str, object]) -> str:
+            tolerance: float, plant: LinearGreyBoxModel | None, kwargs: Mapping[str, object],
+            disturbance: InputStep | None) -> str:
     """Digest of the numbers the answer depends on (the models by their matrices, operating point and info)."""
     h = hashlib.sha256()
-    h.update(repr((TUNING_CACHE_VERSION, float(max_rmse), n_steps, float(tolerance),
+    h.update(repr((TUNING_CACHE_VERSION, float(max_rmse), n_steps, float(tolerance), disturbance,
                    sorted((k, repr(v)) for k, v in kwargs.items()))).encode())
     for m in (model, plant or model):
         ss, op = m.state_space(), m.operating_point()

@@ -208,6 +208,9 @@ class ValidationConfig(_Strict):
     @model_validator(mode="after")
     def _consistent(self) -> ValidationConfig:
         check_experiment(self.model, self.benchmark, self.limits, self.controller)
+        if self.controller.q_I != 0.0:
+            raise CrossFieldError("controller.q_I", self.controller.q_I, "a validation study weighs each DOE design "
+                                  "itself: give q_I under designs (kind: doe_mpc) and remove controller.q_I")
         for i, design in enumerate(self.designs):
             if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
                 raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
