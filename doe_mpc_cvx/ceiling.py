@@ -106,10 +106,10 @@ import scipy.optimize
 
 from .errors import SignalError
 from .excitation import limit_violation
-from .models import CATHODE_LIMITS, LinearGreyBoxModel
+from .models import LinearGreyBoxModel
 from .mpc import Limits
 from .responses import impulse_responses
-from .sensitivity import DEFAULT_DT, discretise
+from .sensitivity import discretise, sample_time
 
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
@@ -120,19 +120,24 @@ GRADIENT_ROUNDOFF = 1e-12
 
 @dataclass(frozen=True)
 class SensitivityAffine:
-    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), over ``len(g)`` samples."""
+    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), over ``len(g)`` samples of
+    ``dt`` seconds."""
 
     param: str
     g: np.ndarray
     psi0: float
     u0: float
+    dt: float
 
     @classmethod
-    def from_model(cls, model: LinearGreyBoxModel, param: str, n: int, dt: float = DEFAULT_DT) -> SensitivityAffine:
+    def from_model(cls, model: LinearGreyBoxModel, param: str, n: int, dt: float | None = None
+                   ) -> SensitivityAffine:
+        """The affine map of ``model`` over ``n`` samples of ``dt`` (default the model's own sample time)."""
+        dt = sample_time(model, dt)
         resp = impulse_responses(discretise(model, param, dt), n)
         if resp.h_psi.shape[2:] != (1, 1):
             raise SignalError("the information ceiling handles one input and one output")
-        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]))
+        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]), dt)
 
     def psi(self, u: np.ndarray) -> np.ndarray:
         """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g)).
@@ -231,7 +236,7 @@ class ChainValue:
         return np.array(v)
 
 
-def chain_dp(w: np.ndarray, limits: Limits, dt: float = DEFAULT_DT, stages: Iterable[int] = ()) -> ChainValue:
+def chain_dp(w: np.ndarray, limits: Limits, dt: float, stages: Iterable[int] = ()) -> ChainValue:
     """Backward recursion (C3) for ``max w'v`` over ``u_min <= v_t <= u_max``, ``|v_t - v_{t-1}| <= du_dt_max dt``.
 
     ``J_t`` is held as its linear pieces from ``lo`` to ``hi`` in order of decreasing slope: lengths, and slopes as
@@ -290,14 +295,14 @@ def _auto_window(g: np.ndarray) -> int:
 
 
 def sensitivity_bounds(
-    affine: SensitivityAffine, limits: Limits, window: int | None = None, dt: float = DEFAULT_DT
+    affine: SensitivityAffine, limits: Limits, window: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed chain LPs (module docstring).
 
     Returns the two bounds (N,), the window used and the number of window LPs (a maximum and a minimum per
     distinct window length and first interval), all answered by the two recursions (C3) over the window's weights.
     """
-    g, u0 = affine.g, affine.u0
+    g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
     w_len = min(n, window or _auto_window(g))
     if w_len < 1:
@@ -324,7 +329,6 @@ def sensitivity_bounds(
 
 def limited_sensitivity_bounds(
     affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits, window: int | None = None,
-    dt: float = DEFAULT_DT,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-sample ``(psi_max, psi_min)`` bounds over the polytope *and* the output limits (module docstring).
 
@@ -332,7 +336,7 @@ def limited_sensitivity_bounds(
     (window length, first interval, whether inputs precede the window), solved by HiGHS; returns the bounds, the
     window and the number of LPs solved.
     """
-    g, u0 = affine.g, affine.u0
+    g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
     w_len = min(n, window or _auto_window(g))
     if w_len < 1:
@@ -398,10 +402,9 @@ def best_design(
     starts: Sequence[np.ndarray],
     sigma: float = 1.0,
     max_iter: int = 100,
-    dt: float = DEFAULT_DT,
 ) -> tuple[np.ndarray, float]:
     """Successive linearisation from each admissible start (module docstring); the best design and its FI."""
-    n = affine.g.size
+    n, dt = affine.g.size, affine.dt
     first = reachable(1, affine.u0, limits, dt)
     best_u, best = np.empty(0), -np.inf
     for start in starts:
@@ -428,13 +431,13 @@ def information_ceiling(
     model: LinearGreyBoxModel,
     param: str,
     n_steps: int,
-    limits: Limits | None = None,
+    limits: Limits,
     sigma: float = 1.0,
     starts: Sequence[np.ndarray] = (),
     n_random_starts: int = 2,
     seed: int = 0,
     window: int | None = None,
-    dt: float = DEFAULT_DT,
+    dt: float | None = None,
     output_limits: bool = False,
 ) -> InformationCeiling:
     """Ceiling (C2) and best design found for ``param`` over ``n_steps`` samples within ``limits``.
@@ -449,26 +452,28 @@ def information_ceiling(
         (seeded) are always tried.
     window
         Inputs per LP (default: automatic, tail below :data:`WINDOW_TAIL_TOL`); any value gives a valid bound.
+    dt
+        Sample time, s (default the model's own, ``model.info.sample_time_s``).
     output_limits
         False (default): the amplitude and rate limits only (a relaxation when the output limits bind).
         True: the output limits ``y_min, y_max`` are constraints of every window LP too (HiGHS), and the best
         design found keeps them (triangle-wave starts and an offline refinement, module docstring).
     """
-    lim = limits or CATHODE_LIMITS
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
+    dt = affine.dt
     rng = np.random.default_rng(seed)
-    r = lim.du_dt_max * dt
-    ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max),
-             np.clip(affine.u0 - r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max)]
-    randoms = [random_admissible(rng, n_steps, affine.u0, lim, dt) for _ in range(n_random_starts)]
+    r = limits.du_dt_max * dt
+    ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max),
+             np.clip(affine.u0 - r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max)]
+    randoms = [random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts)]
     if output_limits:
         resp = impulse_responses(discretise(model, param, dt), n_steps)
         h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
-        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, lim, window, dt)
-        best_u, best = limited_best_design(model, affine, h, y0, lim, [*starts, *ramps, *randoms], sigma, dt)
+        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, limits, window)
+        best_u, best = limited_best_design(model, affine, h, y0, limits, [*starts, *ramps, *randoms], sigma)
     else:
-        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, lim, window, dt)
-        best_u, best = best_design(affine, lim, [*starts, *ramps, *randoms], sigma, dt=dt)
+        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window)
+        best_u, best = best_design(affine, limits, [*starts, *ramps, *randoms], sigma)
     ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
     return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps,
                               output_limits)
@@ -482,7 +487,7 @@ def output_violation(u: np.ndarray, h: np.ndarray, y0: float, u0: float, limits:
 
 def limited_best_design(
     model: LinearGreyBoxModel, affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits,
-    starts: Sequence[np.ndarray], sigma: float = 1.0, dt: float = DEFAULT_DT, n_refine: int = 2,
+    starts: Sequence[np.ndarray], sigma: float = 1.0, n_refine: int = 2,
 ) -> tuple[np.ndarray, float]:
     """The best design found that also keeps the output limits (module docstring).
 
@@ -492,9 +497,9 @@ def limited_best_design(
     """
     from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
 
-    n = affine.g.size
+    n, dt = affine.g.size, affine.dt
     triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]
-    found = [best_design(affine, limits, [start], sigma, dt=dt) for start in [*starts, *triangles]]
+    found = [best_design(affine, limits, [start], sigma) for start in [*starts, *triangles]]
     found.sort(key=lambda pair: -pair[1])
     admissible = [pair for pair in found if output_violation(pair[0], h, y0, affine.u0, limits) <= 1e-9]
     best_u, best = admissible[0] if admissible else (np.empty(0), -np.inf)
@@ -508,8 +513,7 @@ def limited_best_design(
     return best_u, best
 
 
-def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits,
-                      dt: float = DEFAULT_DT) -> np.ndarray:
+def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits, dt: float) -> np.ndarray:
     """A random admissible input: increments uniform in ``[-r, r]``, clipped to the current limits.
 
     Clipping ``u_{k-1} + du`` to ``[u_min, u_max]`` moves it towards ``u_{k-1}``, which lies inside, so the rate

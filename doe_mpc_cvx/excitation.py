@@ -24,10 +24,9 @@ import scipy.signal
 
 from .errors import SignalError
 from .mpc import Limits
-from .sensitivity import DEFAULT_DT
 
 
-def rate_limit(raw: np.ndarray, u_start: float, limits: Limits, dt: float = DEFAULT_DT) -> np.ndarray:
+def rate_limit(raw: np.ndarray, u_start: float, limits: Limits, dt: float) -> np.ndarray:
     """The slew-rate limiter of the module docstring: an admissible signal that follows ``raw``."""
     raw = np.asarray(raw, dtype=float).ravel()
     if not np.all(np.isfinite(raw)):
@@ -44,7 +43,7 @@ def rate_limit(raw: np.ndarray, u_start: float, limits: Limits, dt: float = DEFA
     return out
 
 
-def limit_violation(u: np.ndarray, u_start: float, limits: Limits, dt: float = DEFAULT_DT) -> float:
+def limit_violation(u: np.ndarray, u_start: float, limits: Limits, dt: float) -> float:
     """Largest violation (A) of the amplitude or rate limits by ``u`` (from ``u_start``); 0 if admissible."""
     u = np.asarray(u, dtype=float).ravel()
     du = np.abs(np.diff(np.concatenate([[u_start], u])))
@@ -64,7 +63,7 @@ def _check_length(n: int) -> None:
 
 
 def prbs(n: int, u_start: float, limits: Limits, low: float, high: float, bit_s: float, seed: int,
-         dt: float = DEFAULT_DT) -> np.ndarray:
+         dt: float) -> np.ndarray:
     """Maximum-length pseudo-random binary sequence between ``low`` and ``high``, one bit per ``bit_s``.
 
     The register length is the smallest giving a period of at least the number of bits; the seed sets its
@@ -83,7 +82,7 @@ def prbs(n: int, u_start: float, limits: Limits, low: float, high: float, bit_s:
 
 
 def aprbs(n: int, u_start: float, limits: Limits, low: float, high: float, min_hold_s: float, max_hold_s: float,
-          seed: int, dt: float = DEFAULT_DT) -> np.ndarray:
+          seed: int, dt: float) -> np.ndarray:
     """Amplitude-modulated PRBS: levels uniform in ``[low, high]``, each held ``U[min_hold_s, max_hold_s]``."""
     _check_length(n)
     _check_levels(low, high, limits)
@@ -106,7 +105,7 @@ def schroeder_phases(n_tones: int) -> np.ndarray:
 
 
 def multisine(n: int, u_start: float, limits: Limits, low: float, high: float, f_min_hz: float, f_max_hz: float,
-              n_tones: int, dt: float = DEFAULT_DT) -> np.ndarray:
+              n_tones: int, dt: float) -> np.ndarray:
     """Multisine with ``n_tones`` equal amplitudes, frequencies evenly spaced in ``[f_min_hz, f_max_hz]``.
 
     ``sum_k cos(2 pi f_k t + phi_k)`` with Schroeder phases, scaled to span ``[low, high]``. Its amplitude is then
@@ -126,7 +125,7 @@ def multisine(n: int, u_start: float, limits: Limits, low: float, high: float, f
 
 
 def chirp(n: int, u_start: float, limits: Limits, low: float, high: float, f0_hz: float, f1_hz: float,
-          dt: float = DEFAULT_DT) -> np.ndarray:
+          dt: float) -> np.ndarray:
     """Linear chirp between ``low`` and ``high`` from ``f0_hz`` to ``f1_hz``; the rate limit bends it into a
     triangle wave where ``pi (high - low) f`` exceeds ``du_dt_max``."""
     _check_length(n)

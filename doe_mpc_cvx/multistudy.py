@@ -190,7 +190,7 @@ def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel) -> np.n
     n = config.n_steps or 600
     for shrink in 0.5 ** np.arange(8):  # largest amplitude whose open-loop response stays within the limits
         low, high = op.u0 - shrink * (op.u0 - u_min), op.u0 + shrink * (u_max - op.u0)
-        u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt)
+        u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt=dt)
         y, _ = output_sensitivities(model, u, model.param_names[:1], dt)
         if np.all(y >= y_min) and np.all(y <= y_max):
             return u

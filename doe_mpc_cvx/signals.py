@@ -12,7 +12,7 @@ import numpy as np
 
 from .errors import SignalError
 from .models import CathodeModel
-from .sensitivity import DEFAULT_DT
+from .sensitivity import sample_time
 
 #: Longest signal built (samples): 27.8 hours at the default 0.1 s sample time.
 MAX_SAMPLES = 1_000_000
@@ -25,7 +25,7 @@ def _ramp_samples(start: float, levels: np.ndarray, max_step: float) -> np.ndarr
 
 
 def staircase_length(start: float, levels: Sequence[float], dwell_s: float, rate_per_s: float,
-                     dt: float = DEFAULT_DT) -> float:
+                     dt: float) -> float:
     """Number of samples :func:`staircase` gives, computed without building the signal (a float: it may be huge)."""
     with np.errstate(over="ignore"):
         ramps = _ramp_samples(float(start), np.asarray(levels, dtype=float), rate_per_s * dt)
@@ -37,7 +37,7 @@ def staircase(
     levels: Sequence[float],
     dwell_s: float,
     rate_per_s: float,
-    dt: float = DEFAULT_DT,
+    dt: float,
 ) -> np.ndarray:
     """Ramp from ``start`` to each level in turn at ``rate_per_s``, then hold it for ``dwell_s``.
 
@@ -87,7 +87,7 @@ def polarization_levels(low: float, high: float, step: float) -> list[float]:
 
 
 def polarization_length(low: float, high: float, step: float, dwell_s: float, rate_per_s: float,
-                        dt: float = DEFAULT_DT) -> float:
+                        dt: float) -> float:
     """Number of samples of :func:`polarization_curve` from ``low`` (its ``u0``), computed without building it."""
     return staircase_length(low, polarization_levels(low, high, step), dwell_s, rate_per_s, dt)
 
@@ -98,7 +98,7 @@ def polarization_curve(
     step: float = 50.0,
     dwell_s: float = 8.0,
     rate_per_s: float = 10.0,
-    dt: float = DEFAULT_DT,
+    dt: float | None = None,
 ) -> np.ndarray:
     """Polarization-curve staircase over the operating range (the paper's Fig. 3).
 
@@ -108,8 +108,9 @@ def polarization_curve(
     ``high, u0``. Raises :class:`~doe_mpc_cvx.errors.SignalError` if ``u0 >= high`` or the curve would be longer
     than :data:`MAX_SAMPLES`.
     """
-    low = (model or CathodeModel()).u0
-    return staircase(low, polarization_levels(low, high, step), dwell_s, rate_per_s, dt)
+    model = model or CathodeModel()
+    low = model.u0
+    return staircase(low, polarization_levels(low, high, step), dwell_s, rate_per_s, sample_time(model, dt))
 
 
 def random_steps(
@@ -121,7 +122,8 @@ def random_steps(
     rate_per_s: Sequence[float],
     start: Sequence[float],
     seed: int = 0,
-    dt: float = DEFAULT_DT,
+    *,
+    dt: float,
 ) -> np.ndarray:
     """Amplitude-modulated random steps (APRBS), a classic identification excitation, one column per input.
 

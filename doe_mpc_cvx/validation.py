@@ -388,13 +388,15 @@ class _Study:
         if isinstance(design, PolarizationDesign):
             return self.benchmark_u
         if isinstance(design, PrbsDesign):
-            return prbs(n, u0, lim, design.low, design.high, design.bit_s, design.seed)
+            return prbs(n, u0, lim, design.low, design.high, design.bit_s, design.seed, DEFAULT_DT)
         if isinstance(design, AprbsDesign):
-            return aprbs(n, u0, lim, design.low, design.high, design.min_hold_s, design.max_hold_s, design.seed)
+            return aprbs(n, u0, lim, design.low, design.high, design.min_hold_s, design.max_hold_s, design.seed,
+                         DEFAULT_DT)
         if isinstance(design, MultisineDesign):
-            return multisine(n, u0, lim, design.low, design.high, design.f_min_hz, design.f_max_hz, design.n_tones)
+            return multisine(n, u0, lim, design.low, design.high, design.f_min_hz, design.f_max_hz, design.n_tones,
+                             DEFAULT_DT)
         if isinstance(design, ChirpDesign):
-            return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz)
+            return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz, DEFAULT_DT)
         raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
 
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
@@ -481,11 +483,11 @@ class _Study:
         ceilings: dict[tuple[str, str], Future[InformationCeiling]] = {}
         for case in dict.fromkeys(e.case for e in experiments):
             group = [e for e in experiments if e.case == case]
-            starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits) <= 1e-9]
+            starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits, DEFAULT_DT) <= 1e-9]
             for p in PARAMS:
                 ceilings[(case, p)] = pool.submit(
                     information_ceiling, group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
-                    self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed,
+                    self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=DEFAULT_DT,
                 )
         mc = self.cfg.monte_carlo
         results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
@@ -501,7 +503,7 @@ class _Study:
         row: dict[str, object] = {
             "design": exp.name, "plant": exp.case, "n_steps": exp.u.size,
             "tracking_rmse_kpa": float(np.sqrt(np.mean((y - y_bench) ** 2)) / 1000.0),
-            "limit_violation_a": limit_violation(exp.u, self.u0, self.limits),
+            "limit_violation_a": limit_violation(exp.u, self.u0, self.limits, DEFAULT_DT),
             "u_min_a": float(exp.u.min()), "u_max_a": float(exp.u.max()),
             "y_min_kpa": float(y.min() / 1000), "y_max_kpa": float(y.max() / 1000),
             "log_det_fim": float(np.linalg.slogdet(mc.fim)[1]),

@@ -25,6 +25,7 @@ from doe_mpc_cvx.ceiling import (
 from doe_mpc_cvx.excitation import limit_violation
 
 MODEL = dmc.CathodeModel()
+DT = 0.1  # s, the cathode's sample time
 N_SHORT = 8
 
 
@@ -72,7 +73,7 @@ def test_per_sample_bounds_equal_brute_force_and_ceiling_bounds_every_design(par
     true_max = fi.max()
     assert ceil.best <= true_max * (1 + 1e-9)
     assert true_max <= ceil.ceiling * (1 + 1e-9)
-    assert limit_violation(ceil.best_u, MODEL.u0, limits) <= 1e-9
+    assert limit_violation(ceil.best_u, MODEL.u0, limits, DT) <= 1e-9
     # a truncated window keeps the bound valid through its tail term
     t_max, t_min, _, _ = sensitivity_bounds(affine, limits, window=3)
     assert np.all(t_max >= psi.max(axis=0) - 1e-9 * scale)
@@ -119,7 +120,7 @@ def test_chain_recursion_equals_highs_on_random_chains() -> None:
         a, b = np.sort(rng.uniform(limits.u_min, limits.u_max, 2))
         first = (float(a), float(a) if rng.random() < 0.2 else float(b))
         stage = int(rng.integers(0, n))
-        dp = chain_dp(w, limits, 0.1, stages=[0, stage])
+        dp = chain_dp(w, limits, DT, stages=[0, stage])
         tol = 1e-9 * max(np.abs(w).sum() * max(abs(limits.u_min), abs(limits.u_max)), 1e-300)
         value = dp.value(0, first)
         assert value == pytest.approx(_highs_chain_lp(w, first, limits), abs=tol)
@@ -134,14 +135,14 @@ def test_chain_recursion_equals_highs_on_random_chains() -> None:
 def test_single_signed_sensitivity_makes_the_ceiling_exact_for_c() -> None:
     affine = SensitivityAffine.from_model(MODEL, "c", 300)
     assert np.all(affine.g < 0)  # more current, more pressure, more |dp/dc|
-    ceil = information_ceiling(MODEL, "c", 300)
+    ceil = information_ceiling(MODEL, "c", 300, dmc.CATHODE_LIMITS)
     assert ceil.gap == pytest.approx(1.0, rel=1e-9)
     np.testing.assert_allclose(ceil.best_u, np.minimum(MODEL.u0 + np.arange(1, 301), 350.0))
 
 
 def test_affine_form_and_gradient() -> None:
     rng = np.random.default_rng(2)
-    u = random_admissible(rng, 120, MODEL.u0, dmc.CATHODE_LIMITS)
+    u = random_admissible(rng, 120, MODEL.u0, dmc.CATHODE_LIMITS, DT)
     for param in ("c", "V"):
         affine = SensitivityAffine.from_model(MODEL, param, 120)
         ref = _psi_all(MODEL, param, u[None])[0]
@@ -160,7 +161,8 @@ N_LONG = 700  # beyond the 300 samples the rate needs to cross the current range
 @pytest.fixture(scope="module")
 def full_ceilings() -> dict[str, dmc.ceiling.InformationCeiling]:
     bench = dmc.polarization_curve(MODEL)[:N_LONG]
-    return {p: information_ceiling(MODEL, p, N_LONG, starts=[bench], n_random_starts=0) for p in ("c", "V")}
+    return {p: information_ceiling(MODEL, p, N_LONG, dmc.CATHODE_LIMITS, starts=[bench],
+                                  n_random_starts=0) for p in ("c", "V")}
 
 
 def test_ceiling_on_a_long_horizon(full_ceilings) -> None:
@@ -191,10 +193,10 @@ def test_best_design_does_not_depend_on_round_off() -> None:
 def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed, scale) -> None:
     rng = np.random.default_rng(seed)
     lim = dmc.CATHODE_LIMITS
-    u = random_admissible(rng, N_LONG, MODEL.u0, dataclasses.replace(dmc.CATHODE_LIMITS, du_dt_max=10.0 * scale))
+    u = random_admissible(rng, N_LONG, MODEL.u0, dataclasses.replace(dmc.CATHODE_LIMITS, du_dt_max=10.0 * scale), DT)
     if rng.random() < 0.5:  # bang-bang rate moves reach vertices of the polytope
         u = np.clip(MODEL.u0 + np.cumsum(rng.choice([-1.0, 1.0], N_LONG)), 0.0, 350.0)
-    assert limit_violation(u, MODEL.u0, lim) <= 1e-12
+    assert limit_violation(u, MODEL.u0, lim, DT) <= 1e-12
     for p, ceil in full_ceilings.items():
         psi = SensitivityAffine.from_model(MODEL, p, N_LONG).psi(u)
         assert np.all(psi**2 <= ceil.per_sample * (1 + 1e-9))
@@ -247,7 +249,7 @@ def test_output_limited_bounds_contain_the_full_horizon_lp(param):
     assert capped.ceiling <= short.ceiling * (1 + 1e-9)
     resp_y = dmc.output_response(MODEL, capped.best_u, 0.1)
     assert resp_y.max() <= PRESSURE_CAP.y_max + 1e-9  # the best design keeps the cap ...
-    assert limit_violation(capped.best_u, MODEL.u0, PRESSURE_CAP) <= 1e-9
+    assert limit_violation(capped.best_u, MODEL.u0, PRESSURE_CAP, DT) <= 1e-9
     assert capped.best == pytest.approx(dmc.fisher_information(MODEL, capped.best_u, param), rel=1e-9)
     assert capped.best <= capped.ceiling * (1 + 1e-9)  # ... and stays below the ceiling
 

@@ -159,7 +159,7 @@ def test_every_number_is_finite_strict_and_in_its_physical_range(tmp_path, capsy
 
 def test_an_overlong_benchmark_names_its_length_and_the_cap(tmp_path, capsys):
     err = _validate_error(_write(tmp_path, "study: x\nbenchmark: {step: 0.001, dwell_s: 100}\n"), capsys)
-    n = polarization_length(50.0, 350.0, 0.001, 100.0, 10.0)
+    n = polarization_length(50.0, 350.0, 0.001, 100.0, 10.0, 0.1)
     assert f"benchmark: the polarization curve from u0 = 50 A would have {n:.4g} samples of 0.1 s, more than " \
            f"{MAX_SAMPLES:,} (27.8 h); shorten dwell_s or raise step or rate_per_s" in err
 
@@ -219,8 +219,9 @@ def test_the_benchmark_length_is_known_before_it_is_built(seed):
     u0, high = rng.uniform(0, 200), rng.uniform(210, 400)
     step, dwell, rate = rng.uniform(3, 120), rng.uniform(0, 12), rng.uniform(0.5, 40)
     model = dmc.CathodeModel(u0=u0)
-    assert polarization_length(u0, high, step, dwell, rate) == polarization_curve(model, high, step, dwell, rate).size
-    assert staircase(u0, [high], 0.0, rate).size == int(np.ceil((high - u0) / (rate * 0.1) - 1e-9))
+    curve = polarization_curve(model, high, step, dwell, rate)
+    assert polarization_length(u0, high, step, dwell, rate, 0.1) == curve.size
+    assert staircase(u0, [high], 0.0, rate, 0.1).size == int(np.ceil((high - u0) / (rate * 0.1) - 1e-9))
 
 
 def test_the_shipped_studies_validate_with_their_committed_run_ids():
