@@ -62,7 +62,7 @@ from .sensitivity import (
 
 if TYPE_CHECKING:
     from .estimator import KalmanFilter
-    from .session import ExperimentSession, Observer, Retune
+    from .session import ExperimentSession, Observer, PlanFrom, Retune
 
 __all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX", "DoeMpc", "Limits", "MpcStep",
            "QpData", "RMinFactor", "criterion_weight"]
@@ -789,7 +789,8 @@ class DoeMpc:
 
     def start(self, reference: np.ndarray | None = None, n_steps: int | None = None,
               retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
-              measurement_noise: float | np.ndarray | None = None) -> ExperimentSession:
+              measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied"
+              ) -> ExperimentSession:
         """Start an online experiment: an :class:`~doe_mpc_cvx.session.ExperimentSession` to step once per sample.
 
         ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
@@ -799,12 +800,13 @@ class DoeMpc:
         only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
         of :func:`~doe_mpc_cvx.simulate.run_closed_loop`; ``observer`` and ``measurement_noise``: how the state
         is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
-        determine the state; see :class:`~doe_mpc_cvx.session.ExperimentSession`).
+        determine the state) and ``plan_from`` (commands rate-limited from the input the bench held, default):
+        see :class:`~doe_mpc_cvx.session.ExperimentSession`.
         """
         from .session import ExperimentSession
 
         return ExperimentSession(self, reference, n_steps=n_steps, retune=retune, observer=observer,
-                                 measurement_noise=measurement_noise)
+                                 measurement_noise=measurement_noise, plan_from=plan_from)
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""

@@ -45,6 +45,8 @@ Retune = Callable[[int, np.ndarray, np.ndarray], "DoeMpc | None"]
 #: How a session gets the state when the bench does not measure it (see :class:`ExperimentSession`).
 Observer = Literal["auto", "kalman", "output"]
 OBSERVERS: tuple[str, ...] = ("auto", "kalman", "output")
+#: Which input the next command is planned (and rate-limited) from (see :class:`ExperimentSession`).
+PlanFrom = Literal["applied", "command"]
 
 
 class ExperimentSession:
@@ -76,13 +78,22 @@ class ExperimentSession:
     measurement_noise
         Output-noise covariance of the default filter (a standard deviation, one per output, or a covariance,
         in output units); default the controller's ``sigma``.
+    plan_from
+        ``"applied"`` (default): each command is planned, and rate-limited, from the input the bench reports it
+        held (``u_applied``), so that after an override, a saturation or a missed deadline the actuator never
+        moves faster than the rate limit. ``"command"``: from the session's previous command, for a difference
+        that acts after the actuator, such as the unknown input disturbance of
+        :func:`~doe_mpc_cvx.simulate.run_closed_loop`.
     """
 
     def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
                  retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
-                 measurement_noise: float | np.ndarray | None = None) -> None:
+                 measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied") -> None:
         if not isinstance(observer, KalmanFilter) and observer not in OBSERVERS:
             raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter")
+        if plan_from not in ("applied", "command"):
+            raise ControllerError(f"plan_from = {plan_from!r}: use 'applied' or 'command'")
+        self._plan_from = plan_from
         self._controller = controller
         self._observer = observer
         self._measurement_noise = measurement_noise
@@ -208,14 +219,15 @@ class ExperimentSession:
             state = ctrl.augmented.state(x - self._x_prev, self._xi - self._xi_prev, y - sens.y0,
                                          psi_now - sens.psi0)
         shifted = np.append(self._plan[m:], np.zeros(m))
-        result = ctrl.solve(state, self._u_cmd_prev, self._ref[k : k + ctrl.horizon],
+        u_prev = applied if applied is not None and self._plan_from == "applied" else self._u_cmd_prev
+        result = ctrl.solve(state, u_prev, self._ref[k : k + ctrl.horizon],
                             information=self._relative_information, plan=shifted)
-        self._plan = result.du_plan if result.ok else ctrl.fallback(self._plan, self._u_cmd_prev)
+        self._plan = result.du_plan if result.ok else ctrl.fallback(self._plan, u_prev)
         self._status.append(result.status)
         self._slack.append(result.slack_max if result.ok else np.nan)
         self._times.append(result.solve_time_s)
         self._r.append(ctrl.r)
-        u_cmd = self._u_cmd_prev + self._plan[:m]
+        u_cmd = u_prev + self._plan[:m]
         self._u_cmd.append(u_cmd)
         self._u_cmd_prev = u_cmd
         return self._as_command(u_cmd)

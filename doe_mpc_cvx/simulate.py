@@ -115,7 +115,7 @@ def run_closed_loop(
     p = controller.n_outputs
     covariance = None if noise is None else noise_covariance(noise, p)
     session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune, observer=observer,
-                                measurement_noise=covariance)
+                                measurement_noise=covariance, plan_from="command")
     n = session.n_steps
     d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
     u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)

@@ -3,8 +3,9 @@
 The plant (the exact cathode, optionally with pressure noise) runs in its own process and keeps real time: at every
 sample instant ``t_k = t_0 + k dt`` it sends the measured pressure and the current it actually held over the last
 interval over a pipe, and holds the command that arrives within ``deadline_s`` of the sample; a command that comes
-later is a deadline miss, and the plant keeps the previous current for that interval (and says so in its next
-message, which the session books as the applied input). The controller process waits for each sample, calls
+later is a deadline miss: the plant keeps the previous current for that interval and discards the late command
+(taking it one interval late could step twice the rate limit), and says so in its next message, which the session
+books as the applied input and plans the next command from. The controller process waits for each sample, calls
 ``session.step(y, u_applied=...)`` and sends the command. The report: deadline misses, per-step time, the Fisher
 information gained over the benchmark's first samples, and whether the limits held::
 
@@ -49,13 +50,9 @@ def plant_process(conn: Connection, n_steps: int, dt: float, deadline_s: float, 
             if k_cmd != k:
                 raise RuntimeError(f"command for sample {k_cmd} arrived at sample {k}")
             u_held = u_cmd
-        else:  # the command is late: hold the previous one over this interval, then take the late one
+        else:  # the command is late: hold the previous one and discard the late one (module docstring)
             misses += 1
-            _, u_late = conn.recv()
-            applied.append(u_held)
-            x = disc.Ad @ x + disc.Bd @ (np.atleast_1d(u_held) - disc.u0)
-            u_held = u_late
-            continue
+            conn.recv()
         applied.append(u_held)
         x = disc.Ad @ x + disc.Bd @ (np.atleast_1d(u_held) - disc.u0)
     conn.send((misses, applied))

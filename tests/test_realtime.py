@@ -26,6 +26,9 @@ def test_a_few_seconds_against_a_real_time_plant_process(tmp_path):
     lim = res.limits
     u = np.concatenate([[50.0], res.u_cmd])
     assert np.all(np.abs(np.diff(u)) <= lim.du_dt_max * res.dt + 1e-9) and u.min() >= 0.0 and u.max() <= 350.0
+    # so does what the plant held: a late command is discarded, never applied an interval late
+    held = np.concatenate([[50.0], report.plant_applied])
+    assert np.all(np.abs(np.diff(held)) <= lim.du_dt_max * res.dt + 1e-9)
     assert np.isfinite(report.fisher_gain_pct) and "deadline misses" in report.summary()
     schedule = res.schedule(tmp_path / "schedule.csv")
     loaded = pd.read_csv(tmp_path / "schedule.csv")
@@ -33,6 +36,13 @@ def test_a_few_seconds_against_a_real_time_plant_process(tmp_path):
     np.testing.assert_allclose(loaded["t_s"], np.arange(31) * 0.1, atol=1e-12)
     np.testing.assert_allclose(loaded["I_A"][:30], res.u_cmd, rtol=1e-9)
     np.testing.assert_array_equal(schedule["I_A"][:30], res.u_cmd)
+
+
+def test_every_command_late_holds_the_operating_point():
+    report = run_realtime(seconds=1.0, param="V", deadline_s=0.0, seed=1)
+    assert report.deadline_misses >= 9
+    np.testing.assert_array_equal(report.result.u, report.plant_applied)
+    assert np.sum(report.plant_applied != 50.0) <= 10 - report.deadline_misses
 
 
 def test_a_schedule_names_every_input_with_its_unit():

@@ -84,7 +84,10 @@ def test_the_session_returns_floats_within_the_hard_limits_and_counts_the_inform
 def test_the_input_the_bench_applied_drives_the_sensitivities_and_the_record(heater):
     session = heater_controller(heater, q_I=10.0).start(heater_reference(N))
     res = bench_loop(session, ExactHeater(heater), N, clip_at=180.0)
-    assert res.u.max() == pytest.approx(180.0) and res.u_cmd.max() > 200.0  # the bench did clip some commands
+    assert res.u.max() == pytest.approx(180.0) and res.u_cmd.max() > 180.0  # the bench did clip some commands
+    # every command is planned from what the bench held, so the actuator never moves faster than the rate limit
+    rate = res.limits.du_dt_max * res.dt
+    assert np.all(np.abs(res.u_cmd[1:] - res.u[:-1]) <= rate + 1e-9)
     fim = dmc.fisher_information(heater, res.u, ["k", "h"], dt=HEATER_DT)
     np.testing.assert_allclose(session.information, fim, rtol=1e-9)
     np.testing.assert_allclose(res.fim, fim, rtol=1e-9)
