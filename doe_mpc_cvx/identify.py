@@ -39,6 +39,7 @@ from .config import CACHE_VERSION
 from .errors import SignalError
 from .files import save_npy
 from .models import LinearGreyBoxModel
+from .plots import new_figure
 from .responses import impulse_responses
 from .sensitivity import discretise, fisher_information, sample_time
 from .untrusted import load_array
@@ -396,12 +397,7 @@ def monte_carlo_experiments(
 def plot_estimates(results: dict[str, MonteCarloResult]) -> Figure:
     """Relative estimation errors of the first two parameters, one panel per experiment, with the 95 % ellipse
     of the Cramer-Rao bound ``(d' FIM d <= chi2_2(0.95))`` in the same relative units."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False, sharex=True,
+    fig, axes = new_figure(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False, sharex=True,
                              sharey=True)
     angle = np.linspace(0.0, 2.0 * np.pi, 200)
     chi2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom

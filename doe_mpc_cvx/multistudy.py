@@ -29,6 +29,7 @@ from .greybox import ModelInfo
 from .models import CathodeModel, LinearGreyBoxModel
 from .mpc import CRITERIA, DoeMpc
 from .outputs import FigureJob, render_figures
+from .plots import new_figure
 from .quadtank import NOMINAL as QUADTANK_NOMINAL
 from .quadtank import quadruple_tank
 from .runner import RunOptions, StudyReport, describe_refusals
@@ -391,11 +392,9 @@ class Channels:
 def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, y_bench: np.ndarray,
                       u_bench: np.ndarray, trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Figure:
     """Outputs (with reference, benchmark and limits) and inputs of every design, one axis per channel."""
-    import matplotlib.pyplot as plt
-
     info, scale = channels.info, channels.scale
     p, m = y_bench.shape[1], u_bench.shape[1]
-    fig, axes = plt.subplots(p + m, 1, figsize=(10, 2.2 * (p + m)), sharex=True)
+    fig, axes = new_figure(p + m, 1, figsize=(10, 2.2 * (p + m)), sharex=True)
     for j in range(p):
         ax = axes[j]
         ax.plot(t, reference[:, j] / scale[j], color="k", lw=0.8, ls="--", label="reference")
@@ -419,9 +418,7 @@ def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, 
 
 def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
     """The D-criterion of every design (the benchmark first, in grey)."""
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, ax = new_figure(figsize=(7, 3.2))
     ax.bar(runs, logdet, color=["0.5", *["tab:blue"] * (len(runs) - 1)])
     ax.set_ylabel("log det FIM (relative)")
     ax.set_ylim(float(logdet.min()) - 1.0, float(logdet.max()) + 0.5)

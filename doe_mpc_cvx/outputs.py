@@ -27,14 +27,8 @@ HEATMAP_KEYS = ("controller.q_I", "controller.r")
 
 
 def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
-    """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)
-    and release it."""
-    import matplotlib.pyplot as plt
-
-    try:
-        atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"), root=root)
-    finally:
-        plt.close(fig)
+    """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)."""
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"), root=root)
 
 
 @dataclass(frozen=True)

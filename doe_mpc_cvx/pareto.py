@@ -41,6 +41,7 @@ from .models import CathodeModel
 from .mpc import DoeMpc
 from .offline import default_starts, offline_optimum, pareto_envelope
 from .outputs import FigureJob, render_figures
+from .plots import new_figure
 from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import DEFAULT_DT, fisher_information
 from .signals import polarization_curve
@@ -329,10 +330,8 @@ def summary_markdown(config: ParetoConfig, table: pd.DataFrame) -> str:
 
 def plot_fronts(table: pd.DataFrame) -> Figure:
     """Gain against tracking RMSE: one panel per parameter and disturbance, every method's points and envelope."""
-    import matplotlib.pyplot as plt
-
     panels = list(table.groupby(["param", "disturbance"], sort=False))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
+    fig, axes = new_figure(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
     styles = {"benchmark": ("k", "s"), "fold": ("tab:blue", "o"), "tangent": ("tab:orange", "^"),
               "tangent_multistart": ("tab:red", "v"), "offline": ("tab:green", "D")}
     for ax, ((param, dist), group) in zip(axes[0], panels, strict=True):

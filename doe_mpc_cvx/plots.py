@@ -1,26 +1,32 @@
-"""Figures: the closed loop in the paper's Fig. 2 layout, the benchmark of its Fig. 3, and sweep summaries."""
+"""Figures: the closed loop in the paper's Fig. 2 layout, the benchmark of its Fig. 3, and sweep summaries.
+
+Every figure is a :class:`matplotlib.figure.Figure` made without pyplot (:func:`new_figure`): no backend is chosen
+or changed, so the package draws the same in a notebook, a script or a worker process, and a figure is freed when
+it is no longer referenced."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 from .models import LinearGreyBoxModel
 from .sensitivity import discretise, output_sensitivities
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
     from .simulate import ClosedLoopResult
 
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
+
+
+def new_figure(*grid: int, figsize: tuple[float, float], **subplots: object) -> tuple[Figure, Any]:
+    """A figure of ``figsize`` inches with its axes (``Figure.subplots(*grid, **subplots)``), without pyplot."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid, **subplots)  # type: ignore[arg-type]
 
 
 def relative_sensitivity(model: LinearGreyBoxModel, u: np.ndarray, param: str, dt: float) -> np.ndarray:
@@ -101,7 +107,7 @@ def plot_paper_figure(results: Sequence[ClosedLoopResult], benchmarks_u: Sequenc
     """
     first = results[0]
     rows = first.n_outputs + first.n_inputs + len(first.params)
-    fig, axes = plt.subplots(rows, len(results), figsize=(5.5 * len(results), 2.5 * rows), sharex=True,
+    fig, axes = new_figure(rows, len(results), figsize=(5.5 * len(results), 2.5 * rows), sharex=True,
                              squeeze=False)
     for col, (result, bench_u) in enumerate(zip(results, benchmarks_u, strict=True)):
         _draw_column(axes[:, col], result, bench_u)
@@ -112,7 +118,7 @@ def plot_paper_figure(results: Sequence[ClosedLoopResult], benchmarks_u: Sequenc
 def plot_benchmark(u: np.ndarray, y: np.ndarray, dt: float) -> Figure:
     """The polarization-curve benchmark (the paper's Fig. 3): current and its pressure response."""
     t = np.arange(u.size) * dt
-    fig, (ax_u, ax_y) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True)
+    fig, (ax_u, ax_y) = new_figure(2, 1, figsize=(7, 4.5), sharex=True)
     ax_u.step(t, u, where="post", color="tab:blue")
     ax_u.set_ylabel("I (A)")
     ax_u.set_title(f"Polarization-curve benchmark: {u.size} samples, {u.size * dt:g} s")
@@ -141,7 +147,7 @@ def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I
 
     The Pareto front (the best gain for a given tracking error) is drawn as a line through its points.
     """
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    fig, ax = new_figure(figsize=(6.5, 4.5))
     markers = "osD^v<>Xp*"
     for i, label in enumerate(dict.fromkeys(r_labels)):
         mask = np.array([r == label for r in r_labels])
@@ -162,7 +168,7 @@ def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I
 def plot_heatmap(gain: np.ndarray, row_labels: Sequence[str], col_labels: Sequence[str], axis_names: Sequence[str],
                  title: str) -> Figure:
     """Fisher-information gain (%) over a grid (rows: ``q_I``, columns: ``r``); failed points are blank."""
-    fig, ax = plt.subplots(figsize=(1.6 * len(col_labels) + 2.5, 0.6 * len(row_labels) + 2.0))
+    fig, ax = new_figure(figsize=(1.6 * len(col_labels) + 2.5, 0.6 * len(row_labels) + 2.0))
     image = ax.imshow(np.ma.masked_invalid(gain), cmap="viridis", aspect="auto")
     for (i, j), value in np.ndenumerate(gain):
         ax.text(j, i, "error" if np.isnan(value) else f"{value:+.1f} %", ha="center", va="center", fontsize=8,

@@ -62,6 +62,7 @@ from .identify import MonteCarloResult, fit_output_error, monte_carlo_experiment
 from .models import CathodeModel
 from .mpc import DoeMpc, Limits
 from .outputs import FigureJob
+from .plots import new_figure, relative_sensitivity_kpa
 from .runner import RunOptions, StudyReport, describe_refusals
 from .sensitivity import DEFAULT_DT
 from .signals import polarization_curve
@@ -629,9 +630,7 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
 # --- figures ---------------------------------------------------------------------------------------------------
 def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Figure:
     """Empirical standard deviation (bars) and Cramer-Rao bound (markers) of each parameter, in % of its value."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.8))
+    fig, axes = new_figure(1, len(PARAMS), figsize=(11, 3.8))
     x = np.arange(len(names))
     for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
         std = [100 * r.std[i] / r.theta_true[i] for r in results]
@@ -648,11 +647,7 @@ def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Fi
 
 def plot_excitations(experiments: list[Experiment], limits: Limits) -> Figure:
     """Current of every experiment and its relative V sensitivity ``V dp/dV`` (kPa)."""
-    import matplotlib.pyplot as plt
-
-    from .plots import relative_sensitivity_kpa
-
-    fig, axes = plt.subplots(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
+    fig, axes = new_figure(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
     for ax, e in zip(axes[:, 0], experiments, strict=True):
         t = np.arange(e.u.size) * DEFAULT_DT
         ax.step(t, e.u, where="post", color="tab:blue", lw=0.8)
@@ -672,9 +667,7 @@ def plot_ceiling(names: list[str], results: list[MonteCarloResult],
                  ceilings: dict[tuple[str, str], InformationCeiling], case: str) -> Figure:
     """Fisher information of each experiment (the diagonal of its Fisher-information matrix) as a fraction of the
     ceiling, with the best design found."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.6))
+    fig, axes = new_figure(1, len(PARAMS), figsize=(11, 3.6))
     for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
         ceil = ceilings[(case, p)]
         values = [r.fim[i, i] / ceil.ceiling for r in results] + [ceil.gap]
