@@ -424,15 +424,11 @@ def _plain_name(name: str) -> str:
 StudyName = Annotated[str, Field(strict=True, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$"),
                       AfterValidator(_plain_name)]
 
-STUDY_KEYS = {"study", "kind", "description", "runs", "sweep", "outputs", "seed"}
+STUDY_KEYS = {"study", "kind", "description", "runs", "sweep", "outputs"}
 
 
 class StudyConfig(_Strict):
-    """A validated study: its name, the base run and every expanded experiment (runs x sweep grid) in ``runs``.
-
-    ``seed`` is the study's random seed; no step of a DOE study draws random numbers today (model, plant,
-    disturbance and solver are deterministic), so it is recorded but changes no number.
-    """
+    """A validated study: its name, the base run and every expanded experiment (runs x sweep grid) in ``runs``."""
 
     study: StudyName
     kind: Literal["doe"] = "doe"
@@ -441,7 +437,6 @@ class StudyConfig(_Strict):
     runs: tuple[RunConfig, ...]
     sweep_keys: tuple[str, ...] = ()
     outputs: OutputsConfig = OutputsConfig()
-    seed: integer(0, 2**32 - 1) = 0
     source: Path | None = None
 
 
@@ -588,7 +583,6 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
             runs=tuple(points),
             sweep_keys=tuple(sweep),
             outputs=raw.get("outputs") or {},
-            seed=raw.get("seed", 0),
             source=path,
         )
     except ValidationError as exc:

@@ -83,7 +83,6 @@ class FastSolution:
 
     status: str
     ok: bool
-    iterations: int
     solve_time_s: float
     z: np.ndarray
     param_vector: np.ndarray
@@ -223,15 +222,15 @@ class FastQp:
         if failed is None and red.varying is not None:
             failed = self._update_matrices(H, f, A, lower, upper)
         if failed is not None:
-            return FastSolution(failed, False, 0, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
+            return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
         if red.varying is None:
             self._model.update(f=f, bupper=upper, blower=lower)
-        z, _, exitflag, info = self._model.solve()
+        z, _, exitflag, _ = self._model.solve()
         elapsed = time.perf_counter() - start
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
         ok = status == cp.OPTIMAL and bool(np.all(np.isfinite(z)))
-        return FastSolution(status, ok, int(info["iterations"]), elapsed, z, vec)
+        return FastSolution(status, ok, elapsed, z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
                          upper: np.ndarray) -> str | None:

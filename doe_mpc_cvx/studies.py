@@ -1,7 +1,7 @@
 """Study kinds, chosen by a study file's top-level ``kind:`` key (default ``doe``).
 
 Each kind says how to validate a parsed file, how to check it without running, and how to run it. Adding a kind
-(for instance a validation study) is one :func:`register` call; the command line dispatches through this table.
+is one entry of :data:`STUDY_KINDS`; the command line dispatches through this table.
 """
 
 from __future__ import annotations
@@ -41,11 +41,6 @@ STUDY_KINDS: dict[str, StudyKind] = {
     "validation": StudyKind(validation_from_dict, check_validation, run_validation),
     "pareto": StudyKind(parse_pareto_study, check_pareto_study, run_pareto_study),
 }
-
-
-def register(name: str, kind: StudyKind) -> None:
-    """Make ``kind: <name>`` study files loadable."""
-    STUDY_KINDS[name] = kind
 
 
 def load(path: str | Path) -> tuple[StudyKind, Any]:

@@ -105,7 +105,7 @@ def test_oversized_and_non_utf8_files_are_refused(tmp_path, capsys):
 def test_python_tags_and_unreadable_values_are_one_line(tmp_path, capsys):
     tag = _write(tmp_path, "study: !!python/object/apply:os.system [echo hi]\n", "tag.yaml")
     assert "could not determine a constructor" in _validate_error(tag, capsys)
-    digits = _write(tmp_path, f"study: x\nseed: {'9' * 5000}\n", "digits.yaml")
+    digits = _write(tmp_path, f"study: x\nn_steps: {'9' * 5000}\n", "digits.yaml")
     assert "an integer of more than 4300 digits" in _validate_error(digits, capsys)
 
 
@@ -148,7 +148,7 @@ def test_exponent_numbers_without_dot_or_sign_are_numbers_and_quoted_ones_text(t
         ("limits: {du_dt_max: 1e-300}", "limits.du_dt_max = 1e-300: must be a finite number in [0.001, 1e+06] A/s"),
         ("reference: {steps: [[200.0, 110000]]}", "reference.steps = 200.0: the first step time must lie inside"),
         ("outputs: {timeseries: 1}", "outputs.timeseries = 1: Input should be a valid boolean"),
-        ("seed: -1", "seed = -1: must be an integer in [0, 4294967295]"),
+        ("n_steps: -1", "n_steps = -1: must be an integer in [1, 1000000] samples"),
         ("description: 5", "description = 5: Input should be a valid string"),
     ],
 )
