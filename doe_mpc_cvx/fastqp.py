@@ -62,6 +62,10 @@ ZERO_TOL = 1e-12
 DAQP_INF = 1e30
 
 
+#: The cvxpy releases whose compiled problem layout :class:`FastQp` reads and is tested against (the range pinned in
+#: pyproject.toml).
+TESTED_CVXPY = ">=1.9,<1.10"
+
 @dataclass(frozen=True)
 class DenseQp:
     """The reduced QP in DAQP's form ``min 1/2 z' H z + f' z`` s.t. ``lower <= [z; A z] <= upper``.
@@ -276,6 +280,16 @@ class _Program:
 
     @classmethod
     def from_cvxpy(cls, prog: object, n: int) -> _Program:
+        """The program's maps, read from cvxpy's compiled (private) layout, which only :data:`TESTED_CVXPY` has."""
+        try:
+            return cls._read(prog, n)
+        except AttributeError as exc:
+            raise ControllerError(f"the fast backend cannot read cvxpy {cp.__version__}'s compiled problem ({exc}); "
+                                  f"it is tested with cvxpy {TESTED_CVXPY}: install that or use backend='cvxpy'"
+                                  ) from None
+
+    @classmethod
+    def _read(cls, prog: object, n: int) -> _Program:
         n_con = prog.constr_size
         a_tensor = sp.csc_array(prog.A)
         p_tensor = sp.csc_array(prog.P)

@@ -240,3 +240,16 @@ def test_the_dense_qp_of_the_last_solve_reproduces_its_moves(model, kwargs):
     solution = ctrl._fast.solve(ctrl._step_values)
     np.testing.assert_allclose(np.asarray(z), solution.z, atol=1e-9)
     assert result.solver_failures == 0
+
+
+def test_the_cvxpy_range_read_by_the_fast_path_is_pinned_and_checked():
+    """pyproject pins cvxpy to the range FastQp is tested against; a layout it cannot read is a clear refusal."""
+    import tomllib
+    from pathlib import Path
+
+    from doe_mpc_cvx.fastqp import TESTED_CVXPY, _Program
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    assert f"cvxpy{TESTED_CVXPY}" in [d.replace(" ", "") for d in project["dependencies"]]
+    with pytest.raises(dmc.ControllerError, match=r"cannot read cvxpy .* tested with cvxpy >=1\.9,<1\.10"):
+        _Program.from_cvxpy(object(), 3)
