@@ -1,0 +1,95 @@
+"""Every code block of README.md and docs/*.md runs as printed.
+
+* A fenced ```python block is a complete program: it runs in a fresh interpreter (``sys.executable``) with a
+  temporary folder as working directory, single-threaded BLAS and the Agg backend of matplotlib, under a timeout,
+  and must exit 0.
+* A fenced ```yaml block that is a whole study file, i.e. a mapping with a top-level ``study:`` key (every study
+  kind needs one; a fragment such as a single section or the keys of one run has none), is written to the temporary
+  folder and checked with ``python -m doe_mpc_cvx validate <file>``, which must exit 0 (it builds every point's
+  controller). Other yaml blocks are fragments and are not run.
+* Shell blocks (```sh) and unlabelled blocks are not run.
+
+One test per block, its id ``<file>:<line of the opening fence>``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+FENCE = re.compile(r"^```(\w*)\s*$")
+TIMEOUT_S = 120  # generous for a loaded 2-core machine; each block takes a few seconds when quiet
+#: At least this many blocks of each language are collected, so that the test cannot pass by collecting nothing
+#: (a renamed file, a changed fence). Raise it when blocks are added.
+MIN_BLOCKS = {"python": 7, "yaml": 1}
+
+
+def code_blocks(path: Path) -> list[tuple[str, int, str]]:
+    """``(language, line of the opening fence, code)`` of every fenced block of a Markdown file."""
+    blocks, language, start, lines = [], None, 0, []
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        match = FENCE.match(line)
+        if language is None and match is not None:
+            language, start, lines = match.group(1), number, []
+        elif language is not None and line.strip() == "```":
+            blocks.append((language, start, "\n".join(lines) + "\n"))
+            language = None
+        elif language is not None:
+            lines.append(line)
+    assert language is None, f"{path.name}: the block opened at line {start} is never closed"
+    return blocks
+
+
+def is_study_file(code: str) -> bool:
+    """A yaml block is a whole study file when it parses to a mapping with a top-level ``study`` key."""
+    try:
+        data = yaml.safe_load(code)
+    except yaml.YAMLError:
+        return False
+    return isinstance(data, dict) and "study" in data
+
+
+def collect() -> list[pytest.param]:
+    params = []
+    for path in DOCS:
+        for language, line, code in code_blocks(path):
+            if language == "python" or (language == "yaml" and is_study_file(code)):
+                params.append(pytest.param(language, code, id=f"{path.relative_to(ROOT)}:{line}"))
+    return params
+
+
+BLOCKS = collect()
+
+
+def test_blocks_are_collected() -> None:
+    for language, minimum in MIN_BLOCKS.items():
+        found = [p for p in BLOCKS if p.values[0] == language]
+        assert len(found) >= minimum, f"only {len(found)} {language} blocks found in {[p.name for p in DOCS]}"
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = os.environ | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                        "MPLBACKEND": "Agg"}
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=TIMEOUT_S, check=False)
+
+
+@pytest.mark.parametrize(("language", "code"), BLOCKS)
+def test_block_runs_as_printed(language: str, code: str, tmp_path: Path) -> None:
+    if language == "python":
+        script = tmp_path / "block.py"
+        script.write_text(code, encoding="utf-8")
+        done = _run([str(script)], tmp_path)
+    else:
+        study = tmp_path / "study.yaml"
+        study.write_text(code, encoding="utf-8")
+        done = _run(["-m", "doe_mpc_cvx", "validate", str(study)], tmp_path)
+    assert done.returncode == 0, f"exit {done.returncode}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
