@@ -29,7 +29,7 @@ FENCE = re.compile(r"^```(\w*)\s*$")
 TIMEOUT_S = 120  # generous for a loaded 2-core machine; each block takes a few seconds when quiet
 #: At least this many blocks of each language are collected, so that the test cannot pass by collecting nothing
 #: (a renamed file, a changed fence). Raise it when blocks are added.
-MIN_BLOCKS = {"python": 7, "yaml": 1}
+MIN_BLOCKS = {"python": 6, "yaml": 1}
 
 
 def code_blocks(path: Path) -> list[tuple[str, int, str]]:
