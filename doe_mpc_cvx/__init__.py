@@ -4,6 +4,18 @@ Implements Du, Kofler, Ritzberger, Jakubek, Hametner, *Optimal Design of Experim
 (IFAC 2023); the method and the errata of its printed equations are in docs/method.md.
 """
 
+from .control.closed_loop import (
+    ClosedLoopResult,
+    InputStep,
+    applied_current,
+    benchmark_reference,
+    output_response,
+    run_closed_loop,
+)
+from .control.controller import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
+from .control.estimator import KalmanFilter
+from .control.session import ExperimentSession
+from .control.tuning import InformationWeight, information_weight_for_rmse
 from .errors import (
     ConfigError,
     ControllerError,
@@ -16,12 +28,7 @@ from .errors import (
     NotDppError,
     SignalError,
 )
-from .estimator import KalmanFilter
-from .greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
-from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
-from .mpc import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
-from .quadtank import quadruple_tank
-from .sensitivity import (
+from .maths.sensitivity import (
     AugmentedModel,
     DiscreteSensitivityModel,
     Predictions,
@@ -30,17 +37,10 @@ from .sensitivity import (
     fisher_information,
     output_sensitivities,
 )
-from .session import ExperimentSession
-from .signals import polarization_curve, random_steps, staircase
-from .simulate import (
-    ClosedLoopResult,
-    InputStep,
-    applied_current,
-    benchmark_reference,
-    output_response,
-    run_closed_loop,
-)
-from .tuning import InformationWeight, information_weight_for_rmse
+from .maths.signals import polarization_curve, random_steps, staircase
+from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
+from .models.greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
+from .models.quadtank import quadruple_tank
 
 __all__ = [
     "CATHODE_LIMITS",

@@ -51,8 +51,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .runner import RunOptions
-    from .studies import load
+    from .studies.registry import load
+    from .studies.runner import RunOptions
     from .workers import worker_pool
 
     loaded = [load(path) for path in args.configs]  # validate every file before running any
@@ -97,7 +97,7 @@ def check_output_folders(out_root: Path, studies: list[tuple[Path, str]]) -> Non
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from .studies import load
+    from .studies.registry import load
 
     problems = []
     for path in args.configs:
@@ -116,7 +116,7 @@ def summary_path(target: str, out_root: Path) -> Path:
     """``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file."""
     path = Path(target)
     if path.suffix in (".yaml", ".yml"):
-        from .studies import load
+        from .studies.registry import load
 
         return out_root / load(path)[1].study / "summary.csv"
     if path.suffix == ".csv":
@@ -128,7 +128,7 @@ def _show(args: argparse.Namespace) -> int:
     path = summary_path(args.target, args.out)
     if not path.is_file():
         raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
-    from .runner import SUMMARY_COLUMNS
+    from .studies.runner import SUMMARY_COLUMNS
 
     table = pd.read_csv(path)
     first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys

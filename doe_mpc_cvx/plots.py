@@ -11,14 +11,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .maths.sensitivity import discretise, output_sensitivities
 from .models import LinearGreyBoxModel
-from .sensitivity import discretise, output_sensitivities
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from .simulate import ClosedLoopResult
+    from .control.closed_loop import ClosedLoopResult
 
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
 

@@ -1,4 +1,5 @@
-"""Fault injection for the solver call of :class:`~doe_mpc_cvx.mpc.DoeMpc` (both backends), shared by the tests."""
+"""Fault injection for the solver call of :class:`~doe_mpc_cvx.control.controller.DoeMpc` (both backends), shared
+by the tests."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from doe_mpc_cvx.mpc import DoeMpc
-from doe_mpc_cvx.simulate import ClosedLoopResult
+from doe_mpc_cvx.control.closed_loop import ClosedLoopResult
+from doe_mpc_cvx.control.controller import DoeMpc
 
 #: The faults, and the status prefix each one leaves in the step.
 FAULTS = {

@@ -81,7 +81,7 @@ class _Dumper(yaml.SafeDumper):
 
 
 def _install_resolver() -> None:
-    from doe_mpc_cvx.studyfile import EXPONENT_FLOAT
+    from doe_mpc_cvx.studies.studyfile import EXPONENT_FLOAT
 
     _Dumper.add_implicit_resolver("tag:yaml.org,2002:float", EXPONENT_FLOAT, list("-+.0123456789"))
 
@@ -344,7 +344,7 @@ def worker(cases_file: Path, results_file: Path) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE_BYTES, ADDRESS_SPACE_BYTES))
     signal.signal(signal.SIGALRM, _on_alarm)
     import doe_mpc_cvx.cli
-    import doe_mpc_cvx.studies  # noqa: F401
+    import doe_mpc_cvx.studies.registry  # noqa: F401
 
     cases = json.loads(cases_file.read_text())
     with results_file.open("w") as handle:

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.ceiling import (
+from doe_mpc_cvx.analysis.ceiling import (
     SensitivityAffine,
     best_design,
     chain_dp,
@@ -22,7 +22,7 @@ from doe_mpc_cvx.ceiling import (
     random_admissible,
     sensitivity_bounds,
 )
-from doe_mpc_cvx.excitation import limit_violation
+from doe_mpc_cvx.maths.excitation import limit_violation
 
 MODEL = dmc.CathodeModel()
 N_SHORT = 8
@@ -209,8 +209,8 @@ N_CAP = 120
 def _full_horizon_lp(param: str, sample: int, sign: float) -> float:
     """``max sign * psi_sample`` over the whole experiment with every output limit, by HiGHS (independent of the
     windows: the full Toeplitz matrices of the exact sensitivity model's responses)."""
-    from doe_mpc_cvx.responses import impulse_responses
-    from doe_mpc_cvx.sensitivity import discretise
+    from doe_mpc_cvx.maths.responses import impulse_responses
+    from doe_mpc_cvx.maths.sensitivity import discretise
 
     resp = impulse_responses(discretise(MODEL, param), N_CAP)
     lag = np.arange(N_CAP)[:, None] - np.arange(N_CAP)[None, :]

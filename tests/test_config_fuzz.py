@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.errors import DoeMpcError
-from doe_mpc_cvx.studies import load
+from doe_mpc_cvx.studies.registry import load
 
 SHIPPED = sorted(Path("experiments").glob("*.yaml"))
 JUNK = st.one_of(

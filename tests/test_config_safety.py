@@ -16,9 +16,9 @@ import yaml
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.config import load_study
-from doe_mpc_cvx.signals import MAX_SAMPLES, polarization_curve, polarization_length, staircase
-from doe_mpc_cvx.studyfile import MAX_DEPTH, MAX_NODES, MAX_STUDY_BYTES
+from doe_mpc_cvx.maths.signals import MAX_SAMPLES, polarization_curve, polarization_length, staircase
+from doe_mpc_cvx.studies.config import load_study
+from doe_mpc_cvx.studies.studyfile import MAX_DEPTH, MAX_NODES, MAX_STUDY_BYTES
 
 #: The classic "billion laughs": nine levels of nine aliases, 9^9 = 387 million strings once expanded.
 ALIAS_BOMB = "a: &a [lol,lol,lol,lol,lol,lol,lol,lol,lol]\n" + "".join(

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.mpc import HESSIAN_COND_WARN
+from doe_mpc_cvx.control.controller import HESSIAN_COND_WARN
 
 NOMINAL_C = dmc.CathodeModel().c
 #: name -> (model keywords, controller keywords): each must solve every step within the limits, finitely.

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx import excitation as ex
+from doe_mpc_cvx.maths import excitation as ex
 
 LIMITS = dmc.CATHODE_LIMITS
 N = 1560

@@ -1,8 +1,9 @@
 """The fast backend (``FastQp`` on the compiled cvxpy problem) against the cvxpy backend at the same states.
 
 Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by Clarabel at
-:data:`doe_mpc_cvx.mpc.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper experiment is
-driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the same study.
+:data:`doe_mpc_cvx.control.controller.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper
+experiment is driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the
+same study.
 A cvxpy solve costs 8-30 ms here: re-solving all 4 x 1560 states took 110 s on this (shared) 2-core machine, so
 each run re-solves every STRIDE-th state (about 40 s for the four), with a different offset per run, so that
 together the four runs check every sample index.
@@ -18,8 +19,8 @@ import pytest
 from conftest import augmented_trajectory
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.fastqp import FastQp
-from doe_mpc_cvx.mpc import CLARABEL_OPTIONS
+from doe_mpc_cvx.control.controller import CLARABEL_OPTIONS
+from doe_mpc_cvx.control.fastqp import FastQp
 
 STRIDE = 4
 PAPER_RUNS = [("c", 0.06, None), ("c", 0.06, dmc.InputStep(70.0, -50.0)), ("V", 2.5e4, None),

@@ -13,15 +13,15 @@ import pandas as pd
 import pytest
 from hostile import cache_damages
 
-from doe_mpc_cvx import identify
+from doe_mpc_cvx.analysis import identify
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.config import load_study
 from doe_mpc_cvx.errors import CacheEntryWarning, OutputPathError
 from doe_mpc_cvx.files import HOST_TAG, atomic_write, save_npy
+from doe_mpc_cvx.maths.signals import polarization_curve
 from doe_mpc_cvx.models import CathodeModel
-from doe_mpc_cvx.runner import RunOptions, run_study
-from doe_mpc_cvx.signals import polarization_curve
-from doe_mpc_cvx.validation import _Study, validation_from_dict
+from doe_mpc_cvx.studies.config import load_study
+from doe_mpc_cvx.studies.runner import RunOptions, run_study
+from doe_mpc_cvx.studies.validation import _Study, validation_from_dict
 
 STUDY = """
 study: hostile

@@ -7,8 +7,8 @@ import pytest
 from conftest import exact_cathode_pressure, random_input
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.identify import _OutputError, fit_output_error, monte_carlo
-from doe_mpc_cvx.responses import impulse_responses
+from doe_mpc_cvx.analysis.identify import _OutputError, fit_output_error, monte_carlo
+from doe_mpc_cvx.maths.responses import impulse_responses
 
 PLANT = dmc.CathodeModel(c=5.1e-7, V=0.012, T=350.0)
 

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.ceiling import information_ceiling
-from doe_mpc_cvx.errors import ControllerError
-from doe_mpc_cvx.offline import (
+from doe_mpc_cvx.analysis.ceiling import information_ceiling
+from doe_mpc_cvx.analysis.offline import (
     MajoriserQp,
     OfflineProblem,
     default_starts,
@@ -24,8 +23,9 @@ from doe_mpc_cvx.offline import (
     pareto_envelope,
     triangle_wave,
 )
-from doe_mpc_cvx.responses import impulse_responses
-from doe_mpc_cvx.sensitivity import discretise
+from doe_mpc_cvx.errors import ControllerError
+from doe_mpc_cvx.maths.responses import impulse_responses
+from doe_mpc_cvx.maths.sensitivity import discretise
 
 MODEL = dmc.CathodeModel()
 N = 200

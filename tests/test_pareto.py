@@ -12,7 +12,7 @@ import pytest
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.errors import CacheEntryWarning, ConfigError
-from doe_mpc_cvx.pareto import (
+from doe_mpc_cvx.studies.pareto import (
     ParetoPoint,
     envelopes,
     parse_pareto_study,
@@ -74,8 +74,8 @@ def test_a_mistake_is_one_line(tmp_path, capsys, text, expected):
 
 @pytest.mark.parametrize("damage", [b"\xff\xfe binary", b"[]", b'{"param": "V"}'])
 def test_a_damaged_cache_row_is_discarded_with_one_warning_and_recomputed(tmp_path, capsys, damage):
-    from doe_mpc_cvx.pareto import run_pareto_study
-    from doe_mpc_cvx.runner import RunOptions
+    from doe_mpc_cvx.studies.pareto import run_pareto_study
+    from doe_mpc_cvx.studies.runner import RunOptions
 
     config = parse_pareto_study({"kind": "pareto", "study": "p", "fronts": {"V": {}}}, Path("p.yaml"))
     options = RunOptions(out_root=tmp_path, jobs=1, progress=False)

@@ -14,7 +14,7 @@ from faults import FAULTS, FaultInjector, assert_within_limits
 from hostile import finished_points
 
 import doe_mpc_cvx as dmc
-import doe_mpc_cvx.simulator as simulator
+import doe_mpc_cvx.control.simulator as simulator
 from doe_mpc_cvx.cli import main
 
 STUDY = """

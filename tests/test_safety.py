@@ -6,7 +6,7 @@ import pytest
 from faults import assert_within_limits
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.safety import LIMIT_RTOL, limit_violation
+from doe_mpc_cvx.control.safety import LIMIT_RTOL, limit_violation
 
 LIMITS = dmc.Limits(u_min=0.0, u_max=350.0, du_dt_max=10.0)
 

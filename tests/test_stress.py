@@ -17,7 +17,7 @@ import pytest
 from faults import FaultInjector, assert_within_limits
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.outputs import atomic_write
+from doe_mpc_cvx.studies.outputs import atomic_write
 
 pytestmark = pytest.mark.stress
 OUT = Path(__file__).resolve().parents[1] / "results" / "stress"

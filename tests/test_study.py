@@ -6,7 +6,7 @@ import sys
 import pandas as pd
 
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.config import load_study
+from doe_mpc_cvx.studies.config import load_study
 
 DESIGN_COLUMNS = [
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",

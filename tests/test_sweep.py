@@ -11,9 +11,9 @@ import pandas as pd
 import pytest
 from hostile import finished_points
 
-import doe_mpc_cvx.runner as runner
+import doe_mpc_cvx.studies.runner as runner
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.mpc import DoeMpc
+from doe_mpc_cvx.control.controller import DoeMpc
 
 GRID = """
 study: grid

@@ -5,7 +5,7 @@ import pytest
 from conftest import HEATER_DT, heater_reference
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.tuning import information_weight_for_rmse
+from doe_mpc_cvx.control.tuning import information_weight_for_rmse
 
 SETTINGS = {"horizon": 20, "dt": HEATER_DT}
 

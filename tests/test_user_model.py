@@ -9,7 +9,7 @@ import scipy.linalg
 from conftest import HEATER_DT, heater_model, heater_reference
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.identify import monte_carlo
+from doe_mpc_cvx.analysis.identify import monte_carlo
 
 
 def exact_outputs(model, u, dt):

@@ -1,0 +1,1 @@
+"""Layer 5, analysis: identification (Monte Carlo), the information ceiling, the offline optimum."""

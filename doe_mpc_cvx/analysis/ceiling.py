@@ -1,0 +1,524 @@
+"""The information ceiling: how much Fisher information any admissible experiment of a given length can carry.
+
+Setting
+-------
+An experiment is an absolute current ``u = (u_0 .. u_{N-1})`` from the steady operating point ``u0`` in the
+admissible polytope (the bench limits of eq. 23)
+
+    P = { u : u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= r  (k = 0 .. N-1, u_{-1} = u0) },   r = du_dt_max dt.
+
+The pressure limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (on the
+default cathode they are implied anyway, since the steady pressure at 350 A is 153.7 kPa < 160 kPa and the first-
+order response does not overshoot).
+
+For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.responses`):
+
+    psi_k(u) = psi0 + sum_{i=0}^{k-1} g_i (u_{k-1-i} - u0),         k = 1 .. N,                      (C1)
+
+with ``g_i`` the sensitivity impulse response. The Fisher information ``FI(u) = sum_k psi_k(u)^2 / sigma^2``
+(eq. 5) is a convex quadratic, so its maximum over ``P`` is attained at a vertex; maximising a convex function over
+a polytope is NP-hard in general, hence an upper bound and an achievable design.
+
+Upper bound (the ceiling)
+-------------------------
+Maximising each term separately can only help: ``max_P FI <= sum_k max_P psi_k^2 / sigma^2``, and since ``psi_k``
+is affine, ``max_P psi_k^2 = max(M_k^2, m_k^2)`` with ``M_k = max_P psi_k`` and ``m_k = min_P psi_k`` (the square
+of an affine function on an interval peaks at an end). So the ceiling is
+
+    FI_ceil = sum_k max(M_k^2, m_k^2) / sigma^2,                                                         (C2)
+
+two linear programs per sample. They are made cheap by three exact structural facts:
+
+* *Window with a rigorous tail.* ``g_i`` decays geometrically (the plant is stable), so split (C1) at a window
+  ``W``: the last ``W`` inputs enter the LP, and the older ones contribute at most
+  ``tau_k = sum_{i=W}^{k-1} |g_i| max(u_max - u0, u0 - u_min)`` in magnitude. ``M_k`` is bounded by the window LP's
+  maximum plus ``tau_k`` (``m_k`` by its minimum minus ``tau_k``), so (C2) stays a valid upper bound for any ``W``;
+  ``W`` is chosen so that ``tau`` is below ``1e-9`` of the total (the bound is then tight to that accuracy).
+* *Projection of a chain.* The constraints of ``P`` only couple consecutive samples, so the projection of ``P`` on
+  the window ``(u_s .. u_{k-1})`` is the window's own chain constraints plus ``u_s`` in its reachable interval
+  ``[max(u_min, u0 - r (s+1)), min(u_max, u0 + r (s+1))]``. The window LP is therefore exact, it only depends on
+  the window length and that interval, and once the interval covers ``[u_min, u_max]`` every later sample has the
+  same LP: about ``W + (u_max - u_min) / r`` distinct LPs of at most ``W`` variables.
+* *One dynamic program for all of them.* Each is a chain LP: ``max w'v`` over ``v_0 in [a, b]``,
+  ``lo <= v_t <= hi``, ``|v_t - v_{t-1}| <= r`` (``lo, hi = u_min, u_max``, ``[a, b]`` inside). The backward
+  recursion on the value functions
+
+      J_{n-1}(v) = w_{n-1} v,    J_t(v) = w_t v + max_{v' in [v - r, v + r] cap [lo, hi]} J_{t+1}(v')          (C3)
+
+  solves it exactly: its value is ``max_{[a, b]} J_0 = J_0(clip(v*_0, a, b))``, ``v*_t`` a maximiser of ``J_t``
+  on ``[lo, hi]``, and a maximiser follows forward, ``v_0 = clip(v*_0, a, b)``, ``v_{t+1} = clip(v*_{t+1}, v_t - r,
+  v_t + r)``. Every ``J_t`` is concave and piecewise linear (by induction), and for such a ``J`` the sliding max is
+  ``J(clip(v*, v - r, v + r))``: the rising pieces (left of ``v*``) move left by ``r``, the falling ones right by
+  ``r``, a flat piece of length ``2 r`` fills the gap and the result is cut back to ``[lo, hi]``. Kept as its pieces
+  in order of decreasing slope, a step is one sorted insertion and two trims (:func:`chain_dp`). The window LP of
+  length ``k`` has the weights ``g_{k-1} .. g_0``, the last ``k`` of ``g_{W-1} .. g_0``, so the stages of one
+  recursion over the full window are the value functions of every window length: two recursions of ``W`` steps
+  (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs. The tests check (C3) against HiGHS's LP solution and
+  the whole bound against brute-force vertex enumeration.
+
+If ``g`` has one sign (the nozzle coefficient ``c`` of the cathode: more current, more pressure, more information),
+the componentwise largest admissible input (a ramp at the rate limit to ``u_max``) maximises every ``psi_k`` at
+once, and the smallest one minimises every ``psi_k``; the bound is then attained whenever one side gives the larger
+square at every sample, and the best design below meets it.
+
+With the output limits (``output_limits=True``)
+-----------------------------------------------
+The output is affine in the input too, ``y_j(u) = y0 + sum_{i<j} h_i (u_{j-1-i} - u0)``, so the output limits
+``y_min <= y_j <= y_max`` are linear constraints of each per-sample LP. Keeping the window: in the LP of sample
+``k`` (window inputs ``u_s .. u_{k-1}``) the outputs ``y_{s+1} .. y_k`` are constrained, with the contribution of
+the pre-window inputs replaced by its interval ``[lo_j, hi_j]``, ``lo_j = sum_{i >= j - s} min(h_i a, h_i b)``
+(``a, b = u_min - u0, u_max - u0``; summed to the end of the experiment, a superset), i.e. ``y_min - hi_j <=
+y0 + window part <= y_max - lo_j``. Dropping the later outputs and enlarging the earlier ones' constraints only
+relaxes the problem, so the per-sample maxima and the ceiling (C2) stay rigorous upper bounds under the output
+limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). On a first-order plant such as the cathode the
+pre-window contribution has decayed a few samples into the window, so the constraints near sample ``k`` are
+exact. Where the limits are implied (the default cathode: every admissible current keeps the pressure between its
+steady values at 0 and 350 A) this ceiling equals the one above.
+
+The best design found then has to keep the output limits: successive linearisation as below from the same starts
+plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.offline.triangle_wave`, 1 .. 6 reversals: on the
+default cathode a triangle with 4 reversals is the best start for ``V``), keeping the designs that respect the
+output limits; a design that beats all of those but violates them is refined by the offline majorise-minimise
+iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.offline`: the tangent LP with the output limits as hard
+constraints), which makes it admissible.
+
+Lower bound (the best design found)
+-----------------------------------
+Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (a chain
+LP of ``N`` variables, solved by (C3); ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j)
++ grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls (a step
+is only taken if it raises the information). Gradient entries below :data:`GRADIENT_ROUNDOFF` of the largest are
+set to 0: they are round-off (at a constant current ``psi`` of ``V`` decays to a cancellation of terms about 1e-16
+of its scale), and their signs would otherwise choose among nearly tied vertices, so that the path, and the best
+design found, changed with the last bits of ``g``; at 0 the recursion's tie-break (leftmost maximisers) chooses.
+Run from several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs),
+the best result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+
+from ..control.controller import Limits
+from ..errors import SignalError
+from ..maths.excitation import limit_violation
+from ..maths.responses import impulse_responses
+from ..maths.sensitivity import DEFAULT_DT, discretise
+from ..models import CATHODE_LIMITS, LinearGreyBoxModel
+
+#: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
+WINDOW_TAIL_TOL = 1e-9
+#: Gradient entries of the successive linearisation below this fraction of the largest are round-off and set to 0
+#: (module docstring); about ``N eps`` for the ``N = 1560`` terms of the convolution.
+GRADIENT_ROUNDOFF = 1e-12
+
+
+@dataclass(frozen=True)
+class SensitivityAffine:
+    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), over ``len(g)`` samples."""
+
+    param: str
+    g: np.ndarray
+    psi0: float
+    u0: float
+
+    @classmethod
+    def from_model(cls, model: LinearGreyBoxModel, param: str, n: int, dt: float = DEFAULT_DT) -> SensitivityAffine:
+        resp = impulse_responses(discretise(model, param, dt), n)
+        if resp.h_psi.shape[2:] != (1, 1):
+            raise SignalError("the information ceiling handles one input and one output")
+        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]))
+
+    def psi(self, u: np.ndarray) -> np.ndarray:
+        """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g)).
+
+        Direct convolution, not FFT: where ``psi`` has decayed (e.g. ``V`` at a constant current) its entries and
+        those of the gradient stay accurate relative to their own size, and their signs choose the vertex of the
+        successive linearisation's LP; FFT round-off (about 1e-16 of the largest entry) would choose it instead.
+        """
+        u = np.asarray(u, dtype=float).ravel()
+        return self.psi0 + np.convolve(self.g[: u.size], u - self.u0)[: u.size]
+
+    def gradient(self, u: np.ndarray, sigma: float, psi: np.ndarray | None = None) -> np.ndarray:
+        """``d FI / du = 2 G' psi / sigma^2`` (``G`` the lower-triangular Toeplitz matrix of ``g``); ``psi`` is
+        ``self.psi(u)`` when already known."""
+        p = self.psi(u) if psi is None else psi
+        return 2.0 * np.convolve(p[::-1], self.g[: p.size])[: p.size][::-1] / sigma**2
+
+
+@dataclass(frozen=True)
+class InformationCeiling:
+    """Ceiling (C2) and best design found for one parameter over ``n_steps`` samples (module docstring).
+
+    Attributes
+    ----------
+    psi_max, psi_min
+        Upper bound on ``max_P psi_k`` and lower bound on ``min_P psi_k`` per sample (tail included).
+    ceiling
+        ``sum_k max(psi_max^2, psi_min^2) / sigma^2``: no admissible experiment has more information.
+    best_u, best
+        The best admissible design found by successive linearisation and its information (a lower bound on the
+        true maximum).
+    window
+        Number of recent inputs in the per-sample LPs; older ones enter through the tail bound.
+    n_window_lps
+        Window LPs behind the per-sample bounds (a maximum and a minimum per distinct window length and first
+        interval); two dynamic programs (C3) of ``window`` steps answer all of them (without output limits).
+    output_limits
+        Whether the output limits are constraints of the LPs (and the best design keeps them).
+    """
+
+    param: str
+    sigma: float
+    psi_max: np.ndarray
+    psi_min: np.ndarray
+    ceiling: float
+    best_u: np.ndarray
+    best: float
+    window: int
+    n_window_lps: int
+    output_limits: bool = False
+
+    @property
+    def per_sample(self) -> np.ndarray:
+        """Per-sample bound ``max(psi_max^2, psi_min^2) / sigma^2`` on each term of the information."""
+        return np.maximum(self.psi_max**2, self.psi_min**2) / self.sigma**2
+
+    @property
+    def gap(self) -> float:
+        """``best / ceiling``: 1 means the ceiling is attained (the bound is exact)."""
+        return self.best / self.ceiling
+
+
+@dataclass(frozen=True)
+class ChainValue:
+    """The recursion (C3) for one weight vector ``w``: maximisers of every stage and, for chosen stages, ``J_t``.
+
+    Stage ``t`` is the chain LP of the weights ``w_t .. w_{n-1}`` (first variable ``v_t``).
+
+    Attributes
+    ----------
+    maximisers
+        ``v*_t``, the leftmost maximiser of ``J_t`` on ``[lo, hi]``, for ``t = 0 .. n-1``.
+    knots
+        For the stages asked for: breakpoints ``x`` of ``J_t`` (from ``lo`` to ``hi``) and ``J_t(x)``; ``J_t`` is
+        linear between them.
+    """
+
+    lo: float
+    hi: float
+    rate: float
+    maximisers: np.ndarray
+    knots: dict[int, tuple[np.ndarray, np.ndarray]]
+
+    def value(self, stage: int, first: tuple[float, float]) -> float:
+        """``max w_stage' v`` with ``v_stage in first``: ``J_stage(clip(v*_stage, a, b))`` (concavity)."""
+        x, j = self.knots[stage]
+        return float(np.interp(min(max(self.maximisers[stage], first[0]), first[1]), x, j))
+
+    def argmax(self, first: tuple[float, float]) -> np.ndarray:
+        """A maximiser of the whole chain (stage 0) with ``v_0 in first``, forward from the stored ``v*_t``."""
+        stars = self.maximisers.tolist()
+        rate, lo, hi = self.rate, self.lo, self.hi
+        v = [min(max(stars[0], first[0]), first[1])]
+        for star in stars[1:]:
+            v.append(min(max(star, v[-1] - rate, lo), v[-1] + rate, hi))
+        return np.array(v)
+
+
+def chain_dp(w: np.ndarray, limits: Limits, dt: float = DEFAULT_DT, stages: Iterable[int] = ()) -> ChainValue:
+    """Backward recursion (C3) for ``max w'v`` over ``u_min <= v_t <= u_max``, ``|v_t - v_{t-1}| <= du_dt_max dt``.
+
+    ``J_t`` is held as its linear pieces from ``lo`` to ``hi`` in order of decreasing slope: lengths, and slopes as
+    ``acc - key`` with ``acc`` the running sum of the weights, so adding ``w_t v`` is one addition and the keys stay
+    sorted. The sliding max inserts a flat piece (key ``acc``) of length ``2 r`` where the slope changes sign and
+    trims ``r`` from either end; ``J_t(lo)`` gains the rise of the piece trimmed on the left. ``stages`` lists the
+    stages whose value functions are kept (:meth:`ChainValue.value`).
+    """
+    weights = np.asarray(w, dtype=float).ravel().tolist()  # Python floats: the loop is scalar
+    n = len(weights)
+    lo, hi, rate = float(limits.u_min), float(limits.u_max), float(limits.du_dt_max * dt)
+    keep = set(stages)
+    keys, lens = [0.0], [hi - lo]
+    acc = weights[-1]
+    j_lo = acc * lo
+    maximisers = np.empty(n)
+    knots: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for t in range(n - 1, -1, -1):
+        rising = bisect_left(keys, acc)  # number of pieces of J_t with a positive slope acc - key
+        maximisers[t] = lo + sum(lens[:rising])
+        if t in keep:
+            rise = (acc - np.array(keys)) * lens
+            knots[t] = (lo + np.concatenate([[0.0], np.cumsum(lens)]), j_lo + np.concatenate([[0.0], np.cumsum(rise)]))
+        if t == 0:
+            break
+        # J_{t-1} from J_t: the flat piece goes where J_t stops rising
+        keys.insert(rising, acc)
+        lens.insert(rising, 2.0 * rate)
+        cut = rate
+        while lens[0] <= cut:
+            cut -= lens[0]
+            j_lo += (acc - keys.pop(0)) * lens.pop(0)
+        lens[0] -= cut
+        j_lo += (acc - keys[0]) * cut
+        cut = rate
+        while len(lens) > 1 and lens[-1] <= cut:
+            cut -= lens.pop()
+            keys.pop()
+        lens[-1] -= cut
+        w_t = weights[t - 1]
+        acc += w_t
+        j_lo += w_t * lo
+    return ChainValue(lo, hi, rate, maximisers, knots)
+
+
+def reachable(steps: int, u_start: float, limits: Limits, dt: float) -> tuple[float, float]:
+    """Interval of currents reachable ``steps`` samples after ``u_start`` within the limits."""
+    span = limits.du_dt_max * dt * steps
+    return max(limits.u_min, u_start - span), min(limits.u_max, u_start + span)
+
+
+def _auto_window(g: np.ndarray) -> int:
+    tail = np.cumsum(np.abs(g)[::-1])[::-1]  # tail[i] = sum_{j >= i} |g_j|
+    small = np.flatnonzero(tail <= WINDOW_TAIL_TOL * tail[0])
+    return int(small[0]) if small.size else g.size
+
+
+def sensitivity_bounds(
+    affine: SensitivityAffine, limits: Limits, window: int | None = None, dt: float = DEFAULT_DT
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed chain LPs (module docstring).
+
+    Returns the two bounds (N,), the window used and the number of window LPs (a maximum and a minimum per
+    distinct window length and first interval), all answered by the two recursions (C3) over the window's weights.
+    """
+    g, u0 = affine.g, affine.u0
+    n = g.size
+    w_len = min(n, window or _auto_window(g))
+    if w_len < 1:
+        raise SignalError(f"window = {window} must be at least 1 sample")
+    w = g[:w_len][::-1]  # stage w_len - width is the LP of the last `width` inputs: weights g_{width-1} .. g_0
+    upper = chain_dp(w, limits, dt, range(w_len))
+    lower = chain_dp(-w, limits, dt, range(w_len))
+    spread = max(limits.u_max - u0, u0 - limits.u_min)
+    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
+    psi_max = np.empty(n)
+    psi_min = np.empty(n)
+    lps = set()
+    for s in range(n):  # sample s + 1 depends on u_0 .. u_s
+        width = min(s + 1, w_len)
+        start = s - width + 1
+        first = reachable(start + 1, u0, limits, dt)
+        lps.add((width, *first))
+        offset = affine.psi0 - u0 * g[:width].sum()
+        tail = spread * (abs_cum[s + 1] - abs_cum[width])
+        psi_max[s] = offset + upper.value(w_len - width, first) + tail
+        psi_min[s] = offset - lower.value(w_len - width, first) - tail
+    return psi_max, psi_min, w_len, 2 * len(lps)
+
+
+def limited_sensitivity_bounds(
+    affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits, window: int | None = None,
+    dt: float = DEFAULT_DT,
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope *and* the output limits (module docstring).
+
+    ``h`` is the output impulse response (``y_j = y0 + sum_i h_i (u_{j-1-i} - u0)``). One LP pair per distinct
+    (window length, first interval, whether inputs precede the window), solved by HiGHS; returns the bounds, the
+    window and the number of LPs solved.
+    """
+    g, u0 = affine.g, affine.u0
+    n = g.size
+    w_len = min(n, window or _auto_window(g))
+    if w_len < 1:
+        raise SignalError(f"window = {window} must be at least 1 sample")
+    a, b = limits.u_min - u0, limits.u_max - u0
+    low_part = np.minimum(h * a, h * b)
+    high_part = np.maximum(h * a, h * b)
+    pre_lo = np.append(np.cumsum(low_part[::-1])[::-1], 0.0)  # pre_lo[j] = sum_{i >= j} min(h_i a, h_i b)
+    pre_hi = np.append(np.cumsum(high_part[::-1])[::-1], 0.0)
+    spread = max(limits.u_max - u0, u0 - limits.u_min)
+    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
+    rate = limits.du_dt_max * dt
+    solved: dict[tuple[int, float, float, bool], tuple[float, float]] = {}
+    psi_max = np.empty(n)
+    psi_min = np.empty(n)
+    for s in range(n):
+        width = min(s + 1, w_len)
+        start = s - width + 1
+        first = reachable(start + 1, u0, limits, dt)
+        key = (width, *first, start > 0)
+        if key not in solved:
+            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], y0, u0, limits, rate, first,
+                                          (pre_lo[1 : width + 1], pre_hi[1 : width + 1]) if start > 0 else None)
+        top, bottom = solved[key]
+        offset = affine.psi0 - u0 * g[:width].sum()
+        tail = spread * (abs_cum[s + 1] - abs_cum[width])
+        psi_max[s] = offset + top + tail
+        psi_min[s] = offset + bottom - tail
+    return psi_max, psi_min, w_len, 2 * len(solved)
+
+
+def _window_lp_pair(
+    w: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits, rate: float, first: tuple[float, float],
+    pre: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'v`` over one window: chain constraints, ``v_0`` in ``first`` and the outputs of
+    the window within their limits widened by the pre-window interval ``pre`` (None: no input before)."""
+    width = w.size
+    lag = np.arange(width)[:, None] - np.arange(width)[None, :]
+    toeplitz = np.where(lag >= 0, h[np.maximum(lag, 0)], 0.0)  # row j': output y_{s+1+j'}
+    free = y0 - u0 * toeplitz.sum(axis=1)  # the window part of y without the pre-window inputs
+    lo_pre, hi_pre = (np.zeros(width), np.zeros(width)) if pre is None else pre
+    y_hi = limits.y_max - lo_pre - free
+    y_lo = limits.y_min - hi_pre - free
+    diff = np.eye(width)[1:] - np.eye(width)[:-1]
+    a_ub = np.vstack([toeplitz, -toeplitz, diff, -diff])
+    b_ub = np.concatenate([y_hi, -y_lo, np.full(width - 1, rate), np.full(width - 1, rate)])
+    bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
+        width - 1)
+    values = []
+    for sign in (-1.0, 1.0):  # maximise (minimise -w'v), then minimise
+        result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+        if result.status != 0:
+            raise SignalError(f"the output limits [{limits.y_min}, {limits.y_max}] leave no admissible input "
+                              f"(HiGHS: {result.message}); widen limits.y_min/y_max")
+        values.append(sign * result.fun)
+    return values[0], values[1]
+
+
+def best_design(
+    affine: SensitivityAffine,
+    limits: Limits,
+    starts: Sequence[np.ndarray],
+    sigma: float = 1.0,
+    max_iter: int = 100,
+    dt: float = DEFAULT_DT,
+) -> tuple[np.ndarray, float]:
+    """Successive linearisation from each admissible start (module docstring); the best design and its FI."""
+    n = affine.g.size
+    first = reachable(1, affine.u0, limits, dt)
+    best_u, best = np.empty(0), -np.inf
+    for start in starts:
+        u = np.asarray(start, dtype=float).ravel()
+        if u.size != n or limit_violation(u, affine.u0, limits, dt) > 1e-9:
+            raise SignalError(f"start of {u.size} samples is not an admissible experiment of {n} samples")
+        psi = affine.psi(u)
+        fi = float(np.sum(psi**2)) / sigma**2
+        for _ in range(max_iter):
+            grad = affine.gradient(u, sigma, psi)
+            grad[np.abs(grad) <= GRADIENT_ROUNDOFF * np.abs(grad).max()] = 0.0
+            candidate = chain_dp(grad, limits, dt).argmax(first)
+            psi_new = affine.psi(candidate)
+            fi_new = float(np.sum(psi_new**2)) / sigma**2
+            if fi_new <= fi * (1.0 + 1e-10):
+                break
+            u, psi, fi = candidate, psi_new, fi_new
+        if fi > best:
+            best_u, best = u, fi
+    return best_u, best
+
+
+def information_ceiling(
+    model: LinearGreyBoxModel,
+    param: str,
+    n_steps: int,
+    limits: Limits | None = None,
+    sigma: float = 1.0,
+    starts: Sequence[np.ndarray] = (),
+    n_random_starts: int = 2,
+    seed: int = 0,
+    window: int | None = None,
+    dt: float = DEFAULT_DT,
+    output_limits: bool = False,
+) -> InformationCeiling:
+    """Ceiling (C2) and best design found for ``param`` over ``n_steps`` samples within ``limits``.
+
+    Parameters
+    ----------
+    model
+        The plant at the parameter values where the information is evaluated.
+    starts
+        Extra admissible starting designs for the successive linearisation (for instance the benchmark and the
+        DOE MPC's experiment); ramps to either current limit and ``n_random_starts`` random admissible inputs
+        (seeded) are always tried.
+    window
+        Inputs per LP (default: automatic, tail below :data:`WINDOW_TAIL_TOL`); any value gives a valid bound.
+    output_limits
+        False (default): the amplitude and rate limits only (a relaxation when the output limits bind).
+        True: the output limits ``y_min, y_max`` are constraints of every window LP too (HiGHS), and the best
+        design found keeps them (triangle-wave starts and an offline refinement, module docstring).
+    """
+    lim = limits or CATHODE_LIMITS
+    affine = SensitivityAffine.from_model(model, param, n_steps, dt)
+    rng = np.random.default_rng(seed)
+    r = lim.du_dt_max * dt
+    ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max),
+             np.clip(affine.u0 - r * np.arange(1, n_steps + 1), lim.u_min, lim.u_max)]
+    randoms = [random_admissible(rng, n_steps, affine.u0, lim, dt) for _ in range(n_random_starts)]
+    if output_limits:
+        resp = impulse_responses(discretise(model, param, dt), n_steps)
+        h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
+        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, lim, window, dt)
+        best_u, best = limited_best_design(model, affine, h, y0, lim, [*starts, *ramps, *randoms], sigma, dt)
+    else:
+        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, lim, window, dt)
+        best_u, best = best_design(affine, lim, [*starts, *ramps, *randoms], sigma, dt=dt)
+    ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
+    return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps,
+                              output_limits)
+
+
+def output_violation(u: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits) -> float:
+    """Largest violation of the output limits by the response ``y0 + h * (u - u0)`` of an input (0 if none)."""
+    y = y0 + np.convolve(h[: u.size], np.asarray(u, dtype=float) - u0)[: u.size]
+    return float(max(0.0, (limits.y_min - y).max(), (y - limits.y_max).max()))
+
+
+def limited_best_design(
+    model: LinearGreyBoxModel, affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits,
+    starts: Sequence[np.ndarray], sigma: float = 1.0, dt: float = DEFAULT_DT, n_refine: int = 2,
+) -> tuple[np.ndarray, float]:
+    """The best design found that also keeps the output limits (module docstring).
+
+    Successive linearisation from ``starts`` and triangle waves with 1 .. 6 reversals; of its results, those
+    within the output limits are kept, and up to ``n_refine`` better ones that violate them are refined by the
+    offline majorise-minimise iteration with the output limits as constraints (:mod:`doe_mpc_cvx.offline`).
+    """
+    from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
+
+    n = affine.g.size
+    triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]
+    found = [best_design(affine, limits, [start], sigma, dt=dt) for start in [*starts, *triangles]]
+    found.sort(key=lambda pair: -pair[1])
+    admissible = [pair for pair in found if output_violation(pair[0], h, y0, affine.u0, limits) <= 1e-9]
+    best_u, best = admissible[0] if admissible else (np.empty(0), -np.inf)
+    to_refine = [u for u, fi in found if fi > best and output_violation(u, h, y0, affine.u0, limits) > 1e-9]
+    for u in to_refine[:n_refine]:
+        design = offline_optimum(model, affine.param, 0.0, 1.0, 0.0, n_steps=n, limits=limits,
+                                 reference=np.full(n, y0), dt=dt, starts={"refined": u})
+        fi = float(np.sum(affine.psi(design.u) ** 2)) / sigma**2
+        if fi > best:
+            best_u, best = np.asarray(design.u, dtype=float), fi
+    return best_u, best
+
+
+def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits,
+                      dt: float = DEFAULT_DT) -> np.ndarray:
+    """A random admissible input: increments uniform in ``[-r, r]``, clipped to the current limits.
+
+    Clipping ``u_{k-1} + du`` to ``[u_min, u_max]`` moves it towards ``u_{k-1}``, which lies inside, so the rate
+    limit still holds.
+    """
+    r = limits.du_dt_max * dt
+    out = np.empty(n)
+    previous = u_start
+    for k, du in enumerate(rng.uniform(-r, r, n)):
+        previous = min(max(previous + du, limits.u_min), limits.u_max)
+        out[k] = previous
+    return out

@@ -1,0 +1,421 @@
+"""Output-error identification from noisy experiments and its Monte Carlo check against the Cramer-Rao bound.
+
+An experiment is an applied current ``u_0 .. u_{N-1}`` started at the plant's steady operating point; the bench
+measures ``y_meas,k = y_k(theta_true) + e_k`` with white Gaussian noise ``e_k ~ N(0, sigma^2)``. The output-error
+estimate is the nonlinear least-squares solution
+
+    theta_hat = argmin_theta  sum_k (y_k(theta) - y_meas,k)^2 / sigma^2,
+
+computed by :func:`scipy.optimize.least_squares` with the exact Jacobian ``dr_k/dtheta = psi_k / sigma`` (the
+total output sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that both parameters
+are of order one. For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance
+is ``FIM^-1`` with ``FIM = sum_k psi_k psi_k' / sigma^2`` (eq. 5): the empirical standard deviation over noise
+realisations should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))``, and a design that raises the Fisher
+information of a parameter should shrink its empirical spread by ``sqrt`` of the information ratio.
+
+:func:`monte_carlo` repeats the fit for ``M`` noise realisations. Realisation ``j`` draws its noise and its
+perturbed initial guess from ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is
+split; chunks of realisations run in parallel on local cores and each finished chunk is cached atomically, so an
+interrupted study resumes where it stopped. The workers are spawned with single-threaded BLAS
+(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the
+same cores made them an order of magnitude slower.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+import scipy.optimize
+
+from ..errors import SignalError
+from ..files import save_npy
+from ..maths.responses import impulse_responses
+from ..maths.sensitivity import discretise, fisher_information, sample_time
+from ..models import LinearGreyBoxModel
+from ..studies.config import CACHE_VERSION
+from ..untrusted import load_array
+from ..workers import worker_pool
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+#: Relative box ``theta / theta_ref`` the estimate is confined to (physical parameters stay positive).
+RELATIVE_BOUNDS = (0.05, 20.0)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """One output-error estimate: parameters, final cost ``sum r_k^2 / 2`` and the solver's report."""
+
+    params: tuple[str, ...]
+    theta: np.ndarray
+    cost: float
+    nfev: int
+    success: bool
+    message: str
+
+
+class _OutputError:
+    """Residuals and exact Jacobian of the output-error problem in relative coordinates ``z = theta / scale``."""
+
+    def __init__(self, model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, y_meas: np.ndarray,
+                 sigma: float, dt: float, scale: np.ndarray) -> None:
+        self.model, self.params, self.u, self.y_meas = model, params, u, y_meas
+        self.sigma, self.dt, self.scale = sigma, dt, scale
+        self._z: np.ndarray | None = None
+        self._y = self._psi = np.empty(0)
+
+    def _simulate(self, z: np.ndarray) -> None:
+        if self._z is not None and np.array_equal(z, self._z):
+            return
+        theta = z * self.scale
+        model = self.model.with_parameters(**dict(zip(self.params, theta.tolist(), strict=True)))
+        disc = discretise(model, self.params, self.dt)
+        self._y, self._psi = impulse_responses(disc, self.u.size).respond(self.u)
+        self._z = z.copy()
+
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        self._simulate(z)
+        return (self._y[:, 0] - self.y_meas) / self.sigma
+
+    def jacobian(self, z: np.ndarray) -> np.ndarray:
+        self._simulate(z)
+        return self._psi[:, :, 0] * self.scale / self.sigma
+
+
+def fit_output_error(
+    model: LinearGreyBoxModel,
+    u: np.ndarray,
+    y_meas: np.ndarray,
+    theta0: Sequence[float] | np.ndarray,
+    params: Sequence[str] | None = None,
+    sigma: float = 1.0,
+    dt: float | None = None,
+) -> Fit:
+    """Output-error least-squares estimate of ``params`` from one noisy experiment (module docstring).
+
+    Parameters
+    ----------
+    model
+        Model structure; its other fields (temperature, operating current, ...) are taken as known.
+    u
+        Applied input ``u_0 .. u_{N-1}`` (absolute), the experiment starting at the steady operating point.
+    y_meas
+        Measured outputs ``y_1 .. y_N`` (absolute), shape (N,).
+    theta0
+        Initial guess, one value per parameter; it also sets the relative scaling.
+    params
+        Parameters to estimate; default all of the model's.
+    sigma
+        Noise standard deviation (output units); it scales the residuals and does not change the estimate.
+    dt
+        Sample time (s); default the model's own (``model.info.sample_time_s``).
+    """
+    names = tuple(model.param_names if params is None else params)
+    dt = sample_time(model, dt)
+    u = np.asarray(u, dtype=float).ravel()
+    y_meas = np.asarray(y_meas, dtype=float).ravel()
+    scale = np.asarray(theta0, dtype=float)
+    if u.size != y_meas.size or u.size == 0:
+        raise SignalError(f"u has {u.size} samples and y_meas {y_meas.size}; give one measurement per input")
+    if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise SignalError(f"theta0 = {scale.tolist()} must hold one positive value per parameter {list(names)}")
+    problem = _OutputError(model, names, u, y_meas, sigma, dt, scale)
+    sol = scipy.optimize.least_squares(
+        problem.residuals, np.ones(len(names)), jac=problem.jacobian, bounds=RELATIVE_BOUNDS, method="trf",
+        x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+    )
+    return Fit(names, sol.x * scale, float(sol.cost), int(sol.nfev), bool(sol.success), str(sol.message))
+
+
+@dataclass(frozen=True)
+class MonteCarloResult:
+    """Estimates of ``M`` noise realisations of one experiment next to the Cramer-Rao bound.
+
+    Attributes
+    ----------
+    estimates
+        (M, P) estimates; rows of failed fits are NaN.
+    theta_true
+        The plant's parameters (P,).
+    fim
+        Fisher-information matrix at ``theta_true`` for this experiment and ``sigma`` (eq. 5), (P, P).
+    """
+
+    params: tuple[str, ...]
+    theta_true: np.ndarray
+    estimates: np.ndarray
+    fim: np.ndarray
+    sigma: float
+
+    @property
+    def n_realisations(self) -> int:
+        return self.estimates.shape[0]
+
+    @property
+    def n_failed(self) -> int:
+        return int(np.sum(~np.all(np.isfinite(self.estimates), axis=1)))
+
+    @property
+    def crb(self) -> np.ndarray:
+        """Cramer-Rao bound ``sqrt(diag(FIM^-1))`` of each parameter (absolute units)."""
+        return np.sqrt(np.diag(np.linalg.inv(self.fim)))
+
+    @property
+    def std(self) -> np.ndarray:
+        """Empirical standard deviation of the estimates (``ddof = 1``)."""
+        return np.nanstd(self.estimates, axis=0, ddof=1)
+
+    @property
+    def bias(self) -> np.ndarray:
+        """Mean estimate minus the true value."""
+        return np.nanmean(self.estimates, axis=0) - self.theta_true
+
+    @property
+    def std_over_crb(self) -> np.ndarray:
+        return self.std / self.crb
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per parameter: true value, CRB, empirical std and bias (absolute and relative), ratio."""
+        return pd.DataFrame(
+            {
+                "param": list(self.params),
+                "theta_true": self.theta_true,
+                "crb": self.crb,
+                "std": self.std,
+                "bias": self.bias,
+                "crb_rel_pct": 100 * self.crb / self.theta_true,
+                "std_rel_pct": 100 * self.std / self.theta_true,
+                "bias_rel_pct": 100 * self.bias / self.theta_true,
+                "std_over_crb": self.std_over_crb,
+                "n_realisations": self.n_realisations,
+                "n_failed": self.n_failed,
+            }
+        )
+
+    def plot(self, label: str = "") -> Figure:
+        """Scatter of the relative estimation errors with the CRB's 95 % ellipse."""
+        return plot_estimates({label or "experiment": self})
+
+
+def realisation_rng(seed: int, index: int) -> np.random.Generator:
+    """The random generator of realisation ``index``: independent of chunking and worker count."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    plant: LinearGreyBoxModel
+    u: np.ndarray
+    params: tuple[str, ...]
+    sigma: float
+    seed: int
+    guess_spread: float
+    dt: float
+    start: int
+    stop: int
+
+
+def _run_chunk(chunk: _Chunk) -> np.ndarray:
+    """Fit realisations ``start .. stop-1``: noise ``N(0, sigma^2)``, guess ``theta_true (1 + U(-s, s))``."""
+    theta_true = np.array([chunk.plant.parameter(p) for p in chunk.params])
+    y_true, _ = impulse_responses(discretise(chunk.plant, chunk.params, chunk.dt), chunk.u.size).respond(chunk.u)
+    out = np.full((chunk.stop - chunk.start, len(chunk.params)), np.nan)
+    for row, j in enumerate(range(chunk.start, chunk.stop)):
+        rng = realisation_rng(chunk.seed, j)
+        y_meas = y_true[:, 0] + chunk.sigma * rng.standard_normal(chunk.u.size)
+        theta0 = theta_true * (1.0 + rng.uniform(-chunk.guess_spread, chunk.guess_spread, len(chunk.params)))
+        fit = fit_output_error(chunk.plant, chunk.u, y_meas, theta0, chunk.params, chunk.sigma, chunk.dt)
+        if fit.success:
+            out[row] = fit.theta
+    return out
+
+
+def _chunk_key(chunk: _Chunk) -> str:
+    """Digest of everything a chunk's estimates depend on, with :data:`~doe_mpc_cvx.config.CACHE_VERSION` (bumped
+    when a code change alters the numbers)."""
+    h = hashlib.sha256()
+    h.update(repr((CACHE_VERSION, chunk.plant, chunk.params, chunk.sigma, chunk.seed, chunk.guess_spread,
+                   chunk.dt)).encode())
+    h.update(np.ascontiguousarray(chunk.u, dtype=float).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _chunk_path(chunk: _Chunk, cache_dir: Path) -> Path:
+    return cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
+
+
+def _chunk_problem(estimates: np.ndarray) -> str | None:
+    """What is wrong with cached estimates (None if nothing): each row is a failed fit (all NaN) or positive."""
+    failed = np.isnan(estimates).all(axis=1)
+    fitted = estimates[~failed]
+    if not (np.isfinite(fitted).all() and (fitted > 0).all()):
+        return "holds estimates that are neither positive nor a failed fit (a row of NaN)"
+    return None
+
+
+def _cached_chunk(chunk: _Chunk, cache_dir: Path | None) -> np.ndarray | None:
+    """A chunk's cached estimates, or None (none cached, or the file was malformed and is discarded with one
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning`: :func:`~doe_mpc_cvx.untrusted.load_array`)."""
+    if cache_dir is None:
+        return None
+    return load_array(_chunk_path(chunk, cache_dir), (chunk.stop - chunk.start, len(chunk.params)), _chunk_problem)
+
+
+def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> None:
+    if cache_dir is not None:
+        save_npy(_chunk_path(chunk, cache_dir), values, root=cache_dir)
+
+
+def monte_carlo(
+    plant: LinearGreyBoxModel,
+    u: np.ndarray,
+    n_realisations: int,
+    sigma: float,
+    seed: int = 0,
+    params: Sequence[str] | None = None,
+    guess_spread: float = 0.3,
+    chunk_size: int = 25,
+    n_workers: int | None = None,
+    cache_dir: Path | None = None,
+    dt: float | None = None,
+    executor: Executor | None = None,
+) -> MonteCarloResult:
+    """Identify ``params`` from ``n_realisations`` noisy repetitions of one experiment (module docstring).
+
+    Parameters
+    ----------
+    plant
+        The true plant; its parameters are the truth and the point where the Fisher information is evaluated.
+    u
+        Applied current of the experiment (absolute), from the steady operating point.
+    n_realisations
+        Number ``M`` of noise realisations.
+    sigma
+        Output-noise standard deviation in output units (Pa for the cathode): the call says what the bench's sensor
+        gives, there is no default.
+    seed
+        Root seed; realisation ``j`` uses ``SeedSequence(seed, spawn_key=(j,))``.
+    params
+        Parameters to identify; default all of the plant's.
+    dt
+        Sample time (s); default the plant's own (``model.info.sample_time_s``).
+    guess_spread
+        Initial guesses are ``theta_true (1 + U(-guess_spread, guess_spread))`` per parameter.
+    chunk_size, n_workers
+        Realisations per task and worker processes (default: the local core count; 1 runs in this process).
+    cache_dir
+        Folder for per-chunk results (written atomically, never through a symbolic link: the folder itself and
+        those inside it must be real folders); existing chunks are reused if they are well-formed (float64 of the
+        chunk's shape, each row positive or a failed fit's NaN), others are discarded with one
+        :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
+    executor
+        A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
+        study); overrides ``n_workers``.
+    """
+    return monte_carlo_experiments([(plant, u)], n_realisations, sigma, seed, params, guess_spread, chunk_size,
+                                   n_workers, cache_dir, dt, executor)[0]
+
+
+def monte_carlo_experiments(
+    experiments: Sequence[tuple[LinearGreyBoxModel, np.ndarray]],
+    n_realisations: int,
+    sigma: float,
+    seed: int = 0,
+    params: Sequence[str] | None = None,
+    guess_spread: float = 0.3,
+    chunk_size: int = 25,
+    n_workers: int | None = None,
+    cache_dir: Path | None = None,
+    dt: float | None = None,
+    executor: Executor | None = None,
+) -> list[MonteCarloResult]:
+    """:func:`monte_carlo` of several ``(plant, u)`` experiments, their chunks in one queue (same arguments).
+
+    The chunks of all experiments are submitted at once, so the workers stay busy from one experiment to the
+    next; each experiment's result is the same as from :func:`monte_carlo` alone.
+    """
+    if n_realisations < 2:
+        raise SignalError(f"n_realisations = {n_realisations}: need at least 2 to estimate a standard deviation")
+    if not 0 <= guess_spread < 1:
+        raise SignalError(f"guess_spread = {guess_spread}: must be in [0, 1) so that guesses stay positive")
+    if not experiments:
+        return []
+    names = tuple(experiments[0][0].param_names if params is None else params)
+    dt = sample_time(experiments[0][0], dt)
+    arrays = [(plant, np.asarray(u, dtype=float).ravel()) for plant, u in experiments]
+    chunks = [
+        [_Chunk(plant, u, names, float(sigma), int(seed), float(guess_spread), float(dt), s,
+                min(s + chunk_size, n_realisations))
+         for s in range(0, n_realisations, max(1, chunk_size))]
+        for plant, u in arrays
+    ]
+    results: dict[tuple[int, int], np.ndarray] = {}
+    todo: list[tuple[int, _Chunk]] = []
+    for i, experiment_chunks in enumerate(chunks):
+        for chunk in experiment_chunks:
+            cached = _cached_chunk(chunk, cache_dir)
+            if cached is None:
+                todo.append((i, chunk))
+            else:
+                results[(i, chunk.start)] = cached
+
+    def finish(values: Iterable[np.ndarray]) -> None:
+        for (i, chunk), estimates in zip(todo, values, strict=True):
+            _store_chunk(chunk, cache_dir, estimates)
+            results[(i, chunk.start)] = estimates
+
+    tasks = [chunk for _, chunk in todo]
+    workers = min(n_workers or os.cpu_count() or 1, len(todo))
+    queued = executor.map(_run_chunk, tasks) if executor is not None and todo else None
+    # the Fisher information is computed here while the executor's workers fit
+    fims = [np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt)) for plant, u in arrays]
+    if queued is not None:
+        finish(queued)
+    elif workers > 1:
+        with worker_pool(workers) as pool:
+            finish(pool.map(_run_chunk, tasks))
+    else:
+        finish(map(_run_chunk, tasks))
+    out = []
+    for i, (plant, _) in enumerate(arrays):
+        estimates = np.concatenate([results[(i, c.start)] for c in chunks[i]])
+        theta_true = np.array([plant.parameter(p) for p in names])
+        out.append(MonteCarloResult(names, theta_true, estimates, fims[i], float(sigma)))
+    return out
+
+
+def plot_estimates(results: dict[str, MonteCarloResult]) -> Figure:
+    """Relative estimation errors of the first two parameters, one panel per experiment, with the 95 % ellipse
+    of the Cramer-Rao bound ``(d' FIM d <= chi2_2(0.95))`` in the same relative units."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False, sharex=True,
+                             sharey=True)
+    angle = np.linspace(0.0, 2.0 * np.pi, 200)
+    chi2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
+    for ax, (label, res) in zip(axes[0], results.items(), strict=True):
+        rel = 100.0 * (res.estimates[:, :2] / res.theta_true[:2] - 1.0)
+        cov_rel = np.linalg.inv(res.fim)[:2, :2] / np.outer(res.theta_true[:2], res.theta_true[:2]) * 1e4
+        ellipse = np.linalg.cholesky(cov_rel) @ np.vstack([np.cos(angle), np.sin(angle)]) * np.sqrt(chi2_95)
+        ax.scatter(rel[:, 0], rel[:, 1], s=6, alpha=0.5, color="tab:blue", label="estimates")
+        ax.plot(ellipse[0], ellipse[1], color="tab:red", lw=1.2, label="CRB 95 %")
+        ratio = ", ".join(f"{p} {r:.2f}" for p, r in zip(res.params, res.std_over_crb, strict=True))
+        ax.set_title(f"{label}\nstd/CRB: {ratio}", fontsize=9)
+        ax.set_xlabel(f"{res.params[0]} error (%)")
+        ax.set_ylabel(f"{res.params[1]} error (%)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig

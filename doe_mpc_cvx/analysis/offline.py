@@ -1,0 +1,617 @@
+"""The offline optimum: the best experiment over the whole horizon, by a sequence of convex QPs (majorise-minimise).
+
+Problem
+-------
+Over the whole experiment of ``N`` samples (1560 for the benchmark), in the units and weights of
+:class:`~doe_mpc_cvx.mpc.DoeMpc` (tracking rows in ``y_scale`` units, information rows the relative,
+noise-whitened sensitivities ``theta_i S^-1 psi_i`` with ``S S' = Sigma``, by default one ``y_scale`` unit):
+
+    J(u) = q_R sum_k |(y_k - ref_k) / y_scale|^2 + r sum_k |u_k - u_{k-1}|^2
+           - q_I sum_k sum_i w_i |theta_i S^-1 psi_ik|^2,                                              (O1)
+
+with ``u_{-1} = u0`` the steady operating point, ``w_i`` the per-parameter weights of the trace criterion (ones by
+default) and the information term ``q_I tr(W M)`` of eq. (17) summed over the whole experiment. The bench limits
+(eq. 23) are hard constraints: ``u_min <= u_k + d_k <= u_max`` for the applied current, ``|u_k - u_{k-1}| <=
+du_dt_max dt`` for the command, and, unlike the online design's soft limits, ``y_min <= y_k <= y_max`` for every
+output. ``d`` is a disturbance the offline optimiser knows in advance (an oracle): the result is a reference for
+what a design that knew it could reach, not something an online controller can achieve.
+
+Method
+------
+For a linear model, outputs and sensitivities are affine in the input (the ZOH dynamics of eqs. 7a-7d), so the
+tracking and move terms of (O1) are convex and the information term is concave. Its tangent at the current iterate
+``u^j`` (with ``z = theta S^-1 psi`` stacked over samples and parameters)
+
+    -q_I |z(u)|^2 <= -q_I |z(u^j)|^2 - 2 q_I z(u^j)' (z(u) - z(u^j))                                   (O2)
+
+is a majoriser of ``J``: replacing the concave term by it gives a convex QP whose minimiser ``u^{j+1}`` satisfies
+``J(u^{j+1}) <= J(u^j)`` (majorise-minimise, the convex-concave procedure). The iteration stops when ``J`` improves
+by less than ``tol`` relative, and is run from several starts (the benchmark, triangle waves at the rate limit with
+1 .. k reversals, and whatever the caller adds: an online design, the ceiling's best input); the best fixed point
+is kept. A start need not be admissible (the first QP's solution is); ``J`` is only recorded from it on.
+
+Sparse formulation: the states ``x`` and sensitivity states ``xi_i`` of every sample are variables, the exact ZOH
+dynamics are equality constraints (eqs. 7a, 7c) and the outputs and sensitivities linear maps of them (7b, 7d), so
+the QP has ``N (m + n (1 + P))`` variables and a banded structure instead of the dense ``N x N`` Hessian of the
+condensed form. States are scaled by their excursion over a ramp across the input range, so every variable is of
+order one. The tangent's coefficients ``-2 q_I w z(u^j)`` and the weights ``q_R`` and ``r`` are cvxpy Parameters:
+the problem is DPP (checked) and compiled once for every iteration, start and weight of a front. The limits are
+tightened by :data:`LIMIT_MARGIN` of their range so that the interior-point solution, after an exact projection
+of the input on the amplitude and rate limits, satisfies every limit exactly.
+
+The reported Fisher information is recomputed from the applied input with the exact sensitivity model
+(:func:`~doe_mpc_cvx.sensitivity.fisher_information`), never taken from the QP.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import pandas as pd
+
+from ..control.closed_loop import InputStep, benchmark_reference
+from ..control.controller import _default_limits, _per_output
+from ..errors import ControllerError, NotDppError, SignalError
+from ..maths.sensitivity import DiscreteSensitivityModel, discretise, fisher_information, noise_whitener, sample_time
+from ..maths.signals import polarization_curve
+from ..models import CathodeModel, Limits, LinearGreyBoxModel
+
+__all__ = [
+    "LIMIT_MARGIN",
+    "MajoriserQp",
+    "OfflineDesign",
+    "OfflineProblem",
+    "default_starts",
+    "interpolate_front",
+    "offline_front",
+    "offline_optimum",
+    "pareto_envelope",
+    "triangle_wave",
+]
+
+#: Every limit of the QP is tightened by this fraction of its range (rate: of the largest step), so that the
+#: solver's feasibility tolerance (about 1e-8 relative) never makes the returned input violate a limit.
+LIMIT_MARGIN = 1e-7
+#: Clarabel's settings for the offline QPs: tight enough that the majorise-minimise iteration is monotone to
+#: round-off (a loose solve can move ``J`` up by its own tolerance).
+OFFLINE_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200}
+#: Default reversals of the triangle-wave starts.
+TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
+
+
+@dataclass(frozen=True)
+class OfflineProblem:
+    """The data of (O1): model, reference, limits, disturbance and scales, resolved for ``n_steps`` samples.
+
+    Build it with :meth:`build`; :class:`MajoriserQp` compiles its QP and :meth:`evaluate` gives the exact terms of
+    (O1) for an input.
+    """
+
+    disc: DiscreteSensitivityModel
+    reference: np.ndarray  # (N, p) absolute reference of y_1 .. y_N
+    limits: Limits
+    disturbance: np.ndarray  # (N, m) known input disturbance d
+    y_scale: np.ndarray  # (p,)
+    whitener: np.ndarray  # (p, p) S^-1
+    weights: np.ndarray  # (P,) trace-criterion weights
+    dt: float
+
+    @classmethod
+    def build(
+        cls, model: LinearGreyBoxModel, param: str | Sequence[str], *, reference: np.ndarray | None = None,
+        n_steps: int | None = None, limits: Limits | None = None, sigma: float | Sequence[float] | None = None,
+        y_scale: float | Sequence[float] | None = None, dt: float | None = None,
+        disturbance: InputStep | np.ndarray | None = None, weights: Sequence[float] | None = None,
+    ) -> OfflineProblem:
+        """Resolve the defaults of :func:`offline_optimum` (see there) and check shapes."""
+        step = sample_time(model, dt)
+        disc = discretise(model, param, step)
+        m, p, n_par = disc.n_inputs, disc.n_outputs, len(disc.params)
+        if reference is None:
+            if p != 1:
+                raise SignalError(f"the model has {p} outputs: give a reference of shape (N, {p})")
+            reference = benchmark_reference(model, step)
+        ref = np.asarray(reference, dtype=float)
+        ref = ref.reshape(-1, 1) if ref.ndim == 1 and p == 1 else ref
+        if ref.ndim != 2 or ref.shape[1] != p or not np.all(np.isfinite(ref)):
+            raise SignalError(f"reference has shape {np.shape(reference)}; expected finite (N,) or (N, {p})")
+        n = ref.shape[0] if n_steps is None else int(n_steps)
+        if n < 2:
+            raise SignalError(f"n_steps = {n_steps} must be at least 2 samples")
+        if ref.shape[0] < n:  # hold the last value
+            ref = np.vstack([ref, np.repeat(ref[-1:], n - ref.shape[0], axis=0)])
+        lim = limits or _default_limits(model, m, p)
+        scale = _per_output(getattr(model, "output_scale", 1.0) if y_scale is None else y_scale, p, "y_scale")
+        whitener = noise_whitener(scale if sigma is None else sigma, p)
+        w = np.ones(n_par) if weights is None else np.asarray(weights, dtype=float)
+        if w.shape != (n_par,) or np.any(w < 0) or not np.all(np.isfinite(w)):
+            raise ControllerError(f"weights = {weights!r}: give one finite weight >= 0 per parameter {disc.params}")
+        if disturbance is None:
+            d = np.zeros((n, m))
+        elif isinstance(disturbance, InputStep):
+            d = np.repeat(disturbance.values(n, step)[:, None], m, axis=1)
+        else:
+            d = np.asarray(disturbance, dtype=float).reshape(n, m)
+        return cls(disc, ref[:n], lim, d, scale, whitener, w, step)
+
+    @property
+    def n_steps(self) -> int:
+        return self.reference.shape[0]
+
+    @property
+    def u0(self) -> np.ndarray:
+        return self.disc.u0
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``u_min, u_max`` (per input) and the largest step ``du_dt_max dt`` of the command."""
+        u_min, u_max, rate = self.limits.inputs(self.disc.n_inputs)
+        return u_min, u_max, rate * self.dt
+
+    def respond(self, u_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact outputs (N, p) and relative whitened sensitivities ``z`` (N, P, p) of an applied input."""
+        y, psi = self.disc.simulate(np.asarray(u_applied, dtype=float).reshape(self.n_steps, -1))
+        return y, self.relative(psi)
+
+    def relative(self, psi: np.ndarray) -> np.ndarray:
+        """``theta_i S^-1 psi_i`` for total sensitivities (N, P, p)."""
+        return np.einsum("ab,kib->kia", self.whitener, psi) * self.disc.theta[None, :, None]
+
+    def evaluate(self, u_cmd: np.ndarray) -> tuple[float, float, float]:
+        """The three terms of (O1) for a command: tracking, moves and information ``sum w |z|^2``, unweighted."""
+        u_cmd = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1)
+        y, z = self.respond(u_cmd + self.disturbance)
+        tracking = float(np.sum(((y - self.reference) / self.y_scale) ** 2))
+        moves = float(np.sum(np.diff(np.vstack([self.u0, u_cmd]), axis=0) ** 2))
+        info = float(np.einsum("i,kio,kio->", self.weights, z, z))
+        return tracking, moves, info
+
+    def objective(self, u_cmd: np.ndarray, q_R: float, q_I: float, r: float) -> float:
+        """``J(u)`` of (O1), exact."""
+        tracking, moves, info = self.evaluate(u_cmd)
+        return q_R * tracking + r * moves - q_I * info
+
+    def project(self, u_cmd: np.ndarray) -> np.ndarray:
+        """The command clipped, sample by sample, to the rate limit and to the amplitude limits of ``u + d``.
+
+        A no-op for an admissible command; for the QP's solution it removes the solver's round-off.
+        """
+        u_min, u_max, step = self.input_bounds()
+        out = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1).copy()
+        previous = self.u0.astype(float)
+        for k in range(self.n_steps):
+            out[k] = np.minimum(np.maximum(out[k], previous - step), previous + step)
+            out[k] = np.minimum(np.maximum(out[k], u_min - self.disturbance[k]), u_max - self.disturbance[k])
+            previous = out[k]
+        return out
+
+    def violation(self, u_cmd: np.ndarray) -> dict[str, float]:
+        """Largest violation of each limit by a command (0 where it holds): ``amplitude``, ``rate`` (input units)
+        and ``output`` (output units, exact response)."""
+        u_min, u_max, step = self.input_bounds()
+        u_cmd = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1)
+        applied = u_cmd + self.disturbance
+        moves = np.abs(np.diff(np.vstack([self.u0, u_cmd]), axis=0))
+        y, _ = self.respond(applied)
+        y_min, y_max = self.limits.outputs(self.disc.n_outputs)
+        return {
+            "amplitude": float(max(0.0, (u_min - applied).max(), (applied - u_max).max())),
+            "rate": float(max(0.0, (moves - step).max())),
+            "output": float(max(0.0, (y_min - y).max(), (y - y_max).max())),
+        }
+
+
+class MajoriserQp:
+    """The convex QP of one majorise-minimise step of (O1), sparse in states, compiled once (module docstring).
+
+    ``minimise q_R |(y - ref) / y_scale|^2 + r |Delta u|^2 + c' z`` subject to the ZOH dynamics and the hard
+    limits, with ``c = -2 q_I w z(u^j)`` the tangent (O2) at the current iterate.
+    """
+
+    def __init__(self, problem: OfflineProblem) -> None:
+        self.problem = problem
+        disc, n = problem.disc, problem.n_steps
+        ns, m, p, n_par = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
+        x_scale, xi_scale = _state_scales(problem)
+        u0 = disc.u0
+        u_min, u_max, step = problem.input_bounds()
+        y_min, y_max = problem.limits.outputs(p)
+        u_pad = LIMIT_MARGIN * (u_max - u_min)
+        y_pad = LIMIT_MARGIN * (y_max - y_min)
+        self.u = cp.Variable((n, m), name="u_cmd")
+        self.x = cp.Variable((n, ns), name="x")  # scaled states x_1 .. x_N
+        self.xi = [cp.Variable((n, ns), name=f"xi_{name}") for name in disc.params]
+        self.q_R = cp.Parameter(nonneg=True, name="q_R", value=1.0)
+        self.r = cp.Parameter(nonneg=True, name="r", value=0.0)
+        self.tangent = [cp.Parameter((n, p), name=f"tangent_{name}", value=np.zeros((n, p))) for name in disc.params]
+        u_dev = self.u + (problem.disturbance - u0)  # applied deviation
+        a_hat = disc.Ad * x_scale[None, :] / x_scale[:, None]
+        b_hat = disc.Bd / x_scale[:, None]
+        constraints = [self.x[0] == u_dev[0] @ b_hat.T,
+                       self.x[1:] == self.x[:-1] @ a_hat.T + u_dev[1:] @ b_hat.T]
+        z_rows = []
+        for i in range(n_par):
+            s = xi_scale[i]
+            a_th = disc.Ad_th[i] * x_scale[None, :] / s[:, None]
+            a_xi = disc.Ad * s[None, :] / s[:, None]
+            b_th = disc.Bd_th[i] / s[:, None]
+            xi = self.xi[i]
+            constraints += [xi[0] == u_dev[0] @ b_th.T,
+                            xi[1:] == self.x[:-1] @ a_th.T + xi[:-1] @ a_xi.T + u_dev[1:] @ b_th.T]
+            gain = problem.whitener * disc.theta[i]
+            z_x = gain @ disc.C_th[i] * x_scale[None, :]
+            z_xi = gain @ disc.C * s[None, :]
+            z_rows.append(gain @ disc.psi0[i] + self.x @ z_x.T + xi @ z_xi.T)  # z_i (N, p), eq. (7d)
+        self.z = z_rows
+        y_dev = self.x @ (disc.C * x_scale[None, :]).T  # y - y0, eq. (7b)
+        error = (y_dev - (problem.reference - disc.y0)) / problem.y_scale[None, :]
+        moves = cp.vstack([self.u[:1] - u0[None, :], self.u[1:] - self.u[:-1]])
+        constraints += [
+            self.u + problem.disturbance >= u_min + u_pad, self.u + problem.disturbance <= u_max - u_pad,
+            cp.abs(moves) <= step * (1.0 - LIMIT_MARGIN),
+            y_dev >= y_min - disc.y0 + y_pad, y_dev <= y_max - disc.y0 - y_pad,
+        ]
+        linear = sum(cp.sum(cp.multiply(c, z)) for c, z in zip(self.tangent, z_rows, strict=True))
+        objective = self.q_R * cp.sum_squares(error) + self.r * cp.sum_squares(moves) + linear
+        self.qp = cp.Problem(cp.Minimize(objective), constraints)
+        if not self.qp.is_dpp():
+            raise NotDppError("the offline QP is not DPP: it would be recompiled at every iteration")
+
+    def solve(self, q_R: float, r: float, tangent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Minimise the QP for the tangent coefficients ``tangent`` (N, P, p); the command (N, m) and the QP's
+        own prediction of ``z`` (N, P, p)."""
+        self.q_R.value = float(q_R)
+        self.r.value = float(r)
+        for i, par in enumerate(self.tangent):
+            par.value = tangent[:, i]
+        with warnings.catch_warnings():  # "solution may be inaccurate": J is recomputed exactly and must decrease
+            warnings.simplefilter("ignore", UserWarning)
+            self.qp.solve(solver=cp.CLARABEL, **OFFLINE_CLARABEL)
+        if self.qp.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.u.value is None:
+            raise ControllerError(f"the offline QP ended with status {self.qp.status}: the limits may leave no "
+                                  "admissible input (check limits.y_min/y_max against the operating point)")
+        z = np.stack([np.asarray(zi.value) for zi in self.z], axis=1)
+        return np.asarray(self.u.value), z
+
+
+@dataclass(frozen=True)
+class OfflineDesign:
+    """The offline optimum of (O1) found by majorise-minimise from the best of several starts.
+
+    Attributes
+    ----------
+    u
+        Applied input ``u_cmd + d``, shape (N, m), or (N,) for one input: what the plant sees; within every
+        limit.
+    u_cmd
+        The command (rate-limited), same shape.
+    fisher
+        Exact Fisher information of ``u`` (:func:`~doe_mpc_cvx.sensitivity.fisher_information`, sigma = 1 output
+        unit, as ``ClosedLoopResult.fisher``); several parameters: ``sum_i w_i theta_i^2 FIM_ii``, the relative
+        trace criterion at that sigma.
+    fim
+        The exact (absolute) Fisher-information matrix (P, P) of ``u`` at sigma = 1 output unit.
+    predicted_fim
+        The relative, whitened information ``sum_k z_k z_k'`` predicted by the last QP (a consistency check with
+        ``fisher_information(..., sigma, relative=True)``).
+    y
+        Exact outputs (N, p) of ``u``.
+    tracking_rmse
+        Root-mean-square tracking error per output, in output units (Pa for the cathode).
+    tracking_rmse_scaled
+        The same over all outputs in ``y_scale`` units (kPa for the cathode).
+    objective
+        ``J`` of (O1) after each majorise-minimise iteration of the best start (non-increasing).
+    start
+        Name of the start that gave the best fixed point.
+    iterations
+        QPs solved from that start.
+    starts
+        Final ``J`` of every start tried.
+    """
+
+    param: tuple[str, ...]
+    u: np.ndarray
+    u_cmd: np.ndarray
+    fisher: float
+    fim: np.ndarray
+    predicted_fim: np.ndarray
+    y: np.ndarray
+    tracking_rmse: np.ndarray
+    tracking_rmse_scaled: float
+    objective: tuple[float, ...]
+    start: str
+    iterations: int
+    starts: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def final_objective(self) -> float:
+        return self.objective[-1]
+
+
+def majorise_minimise(
+    qp: MajoriserQp, start_cmd: np.ndarray, q_R: float, q_I: float, r: float, tol: float = 1e-7,
+    max_iter: int = 200,
+) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Iterate (O2) from a command ``start_cmd`` (N, m) until ``J`` improves by less than ``tol`` relative.
+
+    Returns the last command, the QP's predicted ``z`` for it and ``J`` after each iteration. With ``q_I = 0``
+    the first QP is already the optimum.
+    """
+    problem = qp.problem
+    u_cmd = np.asarray(start_cmd, dtype=float).reshape(problem.n_steps, -1)
+    _, z = problem.respond(u_cmd + problem.disturbance)
+    history: list[float] = []
+    for _ in range(max_iter):
+        tangent = -2.0 * q_I * problem.weights[None, :, None] * z
+        u_cmd, z_pred = qp.solve(q_R, r, tangent)
+        u_cmd = problem.project(u_cmd)
+        _, z = problem.respond(u_cmd + problem.disturbance)
+        history.append(problem.objective(u_cmd, q_R, q_I, r))
+        if q_I == 0 or (len(history) > 1 and history[-2] - history[-1] <= tol * max(abs(history[-1]), 1e-300)):
+            break
+    return u_cmd, z_pred, history
+
+
+def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: float) -> np.ndarray:
+    """A triangle at the rate limit from ``u0``: up to ``hi``, down to ``u_min``, ... with ``reversals`` turns.
+
+    ``hi`` is chosen so that the ``reversals + 1`` legs fill the experiment (``(hi - u0) + reversals (hi - u_min)
+    = n_steps r``), at most ``u_max``; after the last leg the input holds.
+    """
+    u_min, u_max = float(np.min(limits.u_min)), float(np.max(limits.u_max))
+    step = float(np.min(limits.du_dt_max)) * dt
+    hi = min(u_max, (n_steps * step + u0 + reversals * u_min) / (reversals + 1))
+    hi = max(hi, u0)
+    targets = [hi if j % 2 == 0 else u_min for j in range(reversals + 1)]
+    out = np.empty(n_steps)
+    level, leg = float(u0), 0
+    for k in range(n_steps):
+        if leg < len(targets) and abs(targets[leg] - level) <= 1e-12:
+            leg += 1
+        if leg < len(targets):
+            level += float(np.clip(targets[leg] - level, -step, step))
+        out[k] = level
+    return out
+
+
+def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: float | None = None,
+                   reversals: Sequence[int] = TRIANGLE_REVERSALS,
+                   benchmark: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The benchmark (cut or held to ``n_steps``) and triangle waves (:func:`triangle_wave`) as named starts;
+    ``dt`` defaults to the model's sample time.
+
+    For several inputs every input follows the same shape from its own ``u0`` and limits. ``benchmark`` defaults
+    to the polarization curve (:func:`~doe_mpc_cvx.signals.polarization_curve`) for the cathode, none otherwise.
+    """
+    dt = sample_time(model, dt)
+    u0 = np.atleast_1d(model.operating_point().u0).astype(float)
+    starts: dict[str, np.ndarray] = {}
+    if benchmark is None and isinstance(model, CathodeModel):
+        benchmark = polarization_curve(model, dt=dt)
+    if benchmark is not None:
+        starts["benchmark"] = _fit_length(np.asarray(benchmark, dtype=float).reshape(-1, u0.size), n_steps)
+    for k in reversals:
+        wave = [triangle_wave(n_steps, float(u), _input_limits(limits, j), k, dt) for j, u in enumerate(u0)]
+        starts[f"triangle_{k}"] = np.stack(wave, axis=1)
+    return starts
+
+
+def offline_optimum(
+    model: LinearGreyBoxModel,
+    param: str | Sequence[str],
+    q_R: float,
+    q_I: float,
+    r: float,
+    *,
+    reference: np.ndarray | None = None,
+    n_steps: int | None = None,
+    limits: Limits | None = None,
+    sigma: float | Sequence[float] | None = None,
+    y_scale: float | Sequence[float] | None = None,
+    dt: float | None = None,
+    disturbance: InputStep | np.ndarray | None = None,
+    starts: Mapping[str, np.ndarray] | None = None,
+    weights: Sequence[float] | None = None,
+    tol: float = 1e-7,
+    max_iter: int = 200,
+    qp: MajoriserQp | None = None,
+) -> OfflineDesign:
+    """The best experiment over the whole horizon for (O1), by majorise-minimise from several starts.
+
+    Parameters
+    ----------
+    model
+        A linear grey-box model at the parameter values where the information is evaluated (its own names and
+        units; nonlinear models are refused: their outputs are not affine in the input).
+    param
+        Parameter name(s) whose (relative) information enters the trace criterion ``sum_i w_i |z_i|^2``.
+    q_R, q_I, r
+        The weights of :class:`~doe_mpc_cvx.mpc.DoeMpc`: tracking per (y_scale unit)^2, information, and the move
+        penalty per (input unit)^2 in absolute units (any ``r >= 0``; no convexity condition).
+    reference
+        Absolute output reference of samples ``1 .. N``, (N,) or (N, p); default (one output): the benchmark's
+        pressure response.
+    n_steps
+        Experiment length (default the reference's; a shorter reference holds its last value).
+    limits, sigma, y_scale, dt
+        As in :class:`DoeMpc`: default the model's limits, one ``y_scale`` unit of noise, the model's
+        ``output_scale``, 0.1 s.
+    disturbance
+        An :class:`~doe_mpc_cvx.simulate.InputStep` (or an (N, m) array) added to the command, known in advance;
+        the applied input ``u_cmd + d`` must stay within the amplitude limits.
+    starts
+        Named start commands (N,) or (N, m) (an online design's input, the ceiling's best input, ...); default
+        :func:`default_starts` (the benchmark and triangle waves). Starts need not be admissible.
+    weights
+        Per-parameter weights of the trace criterion (default ones). The D-criterion is not offered here: its
+        linearisation is not a majoriser, so the iteration would lose its monotonicity.
+    tol, max_iter
+        Stop when ``J`` improves by less than ``tol`` relative, or after ``max_iter`` QPs per start.
+    qp
+        A compiled :class:`MajoriserQp` of the same problem, to reuse over a grid of weights.
+
+    Returns
+    -------
+    OfflineDesign
+        The best fixed point over the starts, with exact information and tracking.
+    """
+    if getattr(model, "is_nonlinear", False):
+        raise ControllerError("offline_optimum needs a linear model: a nonlinear model's outputs are not affine "
+                              "in the input; linearise it at its operating point first")
+    for name, value in (("q_R", q_R), ("q_I", q_I), ("r", r)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ControllerError(f"{name} = {value!r} must be a finite number >= 0")
+    if q_R == 0 and q_I == 0 and r == 0:
+        raise ControllerError("q_R, q_I and r are all 0: the offline problem has no objective")
+    if qp is None:
+        problem = OfflineProblem.build(model, param, reference=reference, n_steps=n_steps, limits=limits,
+                                       sigma=sigma, y_scale=y_scale, dt=dt, disturbance=disturbance, weights=weights)
+        qp = MajoriserQp(problem)
+    problem = qp.problem
+    named = dict(starts) if starts is not None else default_starts(model, problem.n_steps, problem.limits,
+                                                                    problem.dt)
+    if not named:
+        raise SignalError("starts is empty: give at least one named start input")
+    best: tuple[float, str, np.ndarray, np.ndarray, list[float]] | None = None
+    finals: dict[str, float] = {}
+    for name, start in named.items():
+        cmd0 = _fit_length(np.asarray(start, dtype=float).reshape(-1, problem.disc.n_inputs), problem.n_steps)
+        u_cmd, z_pred, history = majorise_minimise(qp, cmd0, q_R, q_I, r, tol, max_iter)
+        finals[name] = history[-1]
+        if best is None or history[-1] < best[0]:
+            best = (history[-1], name, u_cmd, z_pred, history)
+    assert best is not None
+    _, name, u_cmd, z_pred, history = best
+    return _design(model, problem, u_cmd, z_pred, history, name, finals)
+
+
+def _design(model: LinearGreyBoxModel, problem: OfflineProblem, u_cmd: np.ndarray, z_pred: np.ndarray,
+            history: list[float], start: str, finals: dict[str, float]) -> OfflineDesign:
+    params = problem.disc.params
+    applied = u_cmd + problem.disturbance
+    u_out = applied[:, 0] if applied.shape[1] == 1 else applied
+    fim = np.atleast_2d(fisher_information(model, u_out, list(params), 1.0, dt=problem.dt))
+    theta = problem.disc.theta
+    fisher = float(fim[0, 0]) if len(params) == 1 else float(np.sum(problem.weights * theta**2 * np.diag(fim)))
+    y, _ = problem.respond(applied)
+    err = y - problem.reference
+    return OfflineDesign(
+        param=params, u=u_out, u_cmd=u_cmd[:, 0] if u_cmd.shape[1] == 1 else u_cmd, fisher=fisher, fim=fim,
+        predicted_fim=np.einsum("kio,kjo->ij", z_pred, z_pred), y=y,
+        tracking_rmse=np.sqrt(np.mean(err**2, axis=0)),
+        tracking_rmse_scaled=float(np.sqrt(np.mean((err / problem.y_scale) ** 2))),
+        objective=tuple(history), start=start, iterations=len(history), starts=finals,
+    )
+
+
+def offline_front(
+    model: LinearGreyBoxModel,
+    param: str,
+    q_R: float,
+    q_I: Sequence[float],
+    r: Sequence[float],
+    *,
+    benchmark: np.ndarray | None = None,
+    continuation: bool = True,
+    **options: object,
+) -> pd.DataFrame:
+    """Offline optima over the grid ``q_I x r`` (one compiled QP for all), one row per point.
+
+    Columns ``param, q_I, r, tracking_rmse_kpa`` (RMSE in ``y_scale`` units), ``fisher``, ``fisher_benchmark``,
+    ``fisher_gain_pct`` (against ``benchmark``, default the polarization curve, under the same disturbance,
+    clipped to the amplitude limits), ``start`` and ``iterations``. With ``continuation`` the best input of the
+    previous point (grid order: ``q_I`` outer, ``r`` inner) is an extra start of the next. ``options`` are the
+    keywords of :func:`offline_optimum` (reference, n_steps, limits, sigma, y_scale, dt, disturbance, starts,
+    tol, max_iter).
+    """
+    build_keys = ("reference", "n_steps", "limits", "sigma", "y_scale", "dt", "disturbance")
+    problem = OfflineProblem.build(model, param, **{k: options.pop(k) for k in build_keys if k in options})
+    qp = MajoriserQp(problem)
+    bench = _fit_length(np.asarray(polarization_curve(model, dt=problem.dt) if benchmark is None else benchmark,
+                                   dtype=float).reshape(-1, 1), problem.n_steps)
+    u_min, u_max, _ = problem.input_bounds()
+    bench_applied = np.clip(bench + problem.disturbance, u_min, u_max)[:, 0]
+    fisher_bench = float(fisher_information(model, bench_applied, param, 1.0, dt=problem.dt))
+    base = dict(options.pop("starts", None) or default_starts(model, problem.n_steps, problem.limits, problem.dt))
+    rows = []
+    previous: np.ndarray | None = None
+    for q_i in q_I:
+        for r_j in r:
+            starts = base if previous is None or not continuation else {**base, "previous": previous}
+            design = offline_optimum(model, param, q_R, float(q_i), float(r_j), starts=starts, qp=qp,
+                                     **options)  # type: ignore[arg-type]
+            previous = design.u_cmd
+            rows.append({"param": param, "q_I": float(q_i), "r": float(r_j),
+                         "tracking_rmse_kpa": design.tracking_rmse_scaled, "fisher": design.fisher,
+                         "fisher_benchmark": fisher_bench,
+                         "fisher_gain_pct": 100.0 * (design.fisher / fisher_bench - 1.0),
+                         "start": design.start, "iterations": design.iterations})
+    return pd.DataFrame(rows)
+
+
+def pareto_envelope(rmse: Sequence[float], gain: Sequence[float]) -> pd.DataFrame:
+    """The upper envelope of (tracking RMSE, gain) points: those no other point beats on both (lower or equal RMSE
+    and higher gain), sorted by RMSE; columns ``tracking_rmse_kpa`` and ``fisher_gain_pct``."""
+    points = pd.DataFrame({"tracking_rmse_kpa": np.asarray(rmse, float), "fisher_gain_pct": np.asarray(gain, float)})
+    points = points.dropna().sort_values(["tracking_rmse_kpa", "fisher_gain_pct"], ascending=[True, False])
+    keep, best = [], -np.inf
+    for index, gain_k in zip(points.index, points["fisher_gain_pct"], strict=True):
+        if gain_k > best:
+            keep.append(index)
+            best = gain_k
+    return points.loc[keep].reset_index(drop=True)
+
+
+def interpolate_front(front: pd.DataFrame, rmse: float | Sequence[float]) -> np.ndarray:
+    """The envelope's gain at the given RMSE(s), linear between its points; NaN outside its RMSE range."""
+    x = front["tracking_rmse_kpa"].to_numpy()
+    y = front["fisher_gain_pct"].to_numpy()
+    at = np.atleast_1d(np.asarray(rmse, dtype=float))
+    return np.where((at >= x[0]) & (at <= x[-1]), np.interp(at, x, y), np.nan)
+
+
+def _state_scales(problem: OfflineProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Largest excursion of each state and sensitivity state over a ramp across the input range and back
+    (floored where a state does not move), so that the QP's variables are of order one."""
+    disc = problem.disc
+    u_min, u_max, step = problem.input_bounds()
+    k = np.arange(1, problem.n_steps + 1)[:, None]
+    up = np.clip(disc.u0 + step * k, u_min, u_max)
+    down = np.clip(u_max - step * k, u_min, u_max)
+    x_big, xi_big = _largest_states(disc, np.vstack([up, down])[: problem.n_steps] - disc.u0)
+    floor_x = max(x_big.max(), 1e-300)
+    floor_xi = max(xi_big.max(), 1e-300)
+    return (np.where(x_big > 1e-12 * floor_x, x_big, floor_x), np.where(xi_big > 1e-12 * floor_xi, xi_big, floor_xi))
+
+
+def _largest_states(disc: DiscreteSensitivityModel, u_dev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Run eqs. (7a), (7c) over input deviations (N, m); the largest ``|x|`` (n,) and ``|xi|`` (P, n) reached."""
+    x = np.zeros(disc.n_states)
+    xi = np.zeros((len(disc.params), disc.n_states))
+    x_big, xi_big = np.zeros_like(x), np.zeros_like(xi)
+    for uk in u_dev:
+        xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ uk
+        x = disc.Ad @ x + disc.Bd @ uk
+        x_big = np.maximum(x_big, np.abs(x))
+        xi_big = np.maximum(xi_big, np.abs(xi))
+    return x_big, xi_big
+
+
+def _fit_length(u: np.ndarray, n: int) -> np.ndarray:
+    """Cut an (N', m) input to ``n`` samples or hold its last value."""
+    if u.shape[0] >= n:
+        return u[:n]
+    return np.vstack([u, np.repeat(u[-1:], n - u.shape[0], axis=0)])
+
+
+def _input_limits(limits: Limits, j: int) -> Limits:
+    u_min = np.atleast_1d(limits.u_min)
+    u_max = np.atleast_1d(limits.u_max)
+    rate = np.atleast_1d(limits.du_dt_max)
+    pick = lambda arr: float(arr[j] if arr.size > 1 else arr[0])  # noqa: E731
+    return Limits(u_min=pick(u_min), u_max=pick(u_max), du_dt_max=pick(rate),
+                  y_min=limits.y_min, y_max=limits.y_max)

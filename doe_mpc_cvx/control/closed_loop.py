@@ -1,0 +1,156 @@
+"""Closed loop of DOE MPC and a simulated plant, and the disturbances of the paper (section 3).
+
+The plant is the exact zero-order-hold model with the "true" parameters (by default the controller's guess).
+The controller is an :class:`~doe_mpc_cvx.session.ExperimentSession`, as on a bench: it gets the plant's state
+and output; the sensitivity part of its augmented state (eq. 18) comes from a copy of its own model driven by the
+input actually applied. The stack current is ``clip(u_cmd + d, u_min, u_max)`` with ``d`` an input disturbance
+the controller does not know. :class:`ClosedLoopResult`, :func:`output_response` and :func:`benchmark_reference`
+are re-exported here from :mod:`~doe_mpc_cvx.result` and :mod:`~doe_mpc_cvx.simulator`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..models import Limits, LinearGreyBoxModel
+from .controller import DoeMpc
+from .estimator import noise_covariance
+from .result import ClosedLoopResult
+from .session import ExperimentSession, Observer, Retune
+from .simulator import ModelSimulator, benchmark_reference, check_finite, output_response
+
+__all__ = ["ClosedLoopResult", "InputStep", "applied_current", "benchmark_reference", "describe_disturbance",
+           "output_response", "run_closed_loop"]
+
+
+@dataclass(frozen=True)
+class InputStep:
+    """An input step of ``amplitude`` (A) from time ``t`` (s) on, unknown to the controller (paper section 3)."""
+
+    t: float = 70.0
+    amplitude: float = -50.0
+
+    def values(self, n_steps: int, dt: float) -> np.ndarray:
+        """The disturbance at samples ``0 .. n_steps-1``; it acts from the first sample with ``k dt >= t``."""
+        first = int(np.ceil(self.t / dt - 1e-9))
+        d = np.zeros(n_steps)
+        d[max(first, 0) :] = self.amplitude
+        return d
+
+    def describe(self) -> str:
+        return f"step {self.amplitude:g} A at {self.t:g} s"
+
+
+def describe_disturbance(disturbance: InputStep | None) -> str:
+    """``none`` or the disturbance's short description, as in ``summary.csv``."""
+    return "none" if disturbance is None else disturbance.describe()
+
+
+def applied_current(u_cmd: np.ndarray, disturbance: InputStep | None, limits: Limits, dt: float) -> np.ndarray:
+    """Stack current ``clip(u_cmd + d, u_min, u_max)`` for a command sequence (open loop, e.g. the benchmark)."""
+    u_cmd = np.asarray(u_cmd, dtype=float)
+    d = np.zeros_like(u_cmd) if disturbance is None else disturbance.values(u_cmd.size, dt)
+    return np.clip(u_cmd + d, limits.u_min, limits.u_max)
+
+
+def run_closed_loop(
+    model: LinearGreyBoxModel,
+    controller: DoeMpc,
+    disturbance: InputStep | None = None,
+    reference: np.ndarray | None = None,
+    n_steps: int | None = None,
+    plant: LinearGreyBoxModel | None = None,
+    retune: Retune | None = None,
+    noise: float | np.ndarray | None = None,
+    seed: int = 0,
+    observer: Observer = "auto",
+) -> ClosedLoopResult:
+    """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
+
+    A plain loop of a plant and an :class:`~doe_mpc_cvx.session.ExperimentSession`, the same object a bench
+    runs: the plant applies ``clip(u_cmd + d, u_min, u_max)``, the session gets the measured output (and, without
+    ``noise``, the exact state) and the applied input. Linear plants are simulated exactly (ZOH), nonlinear ones
+    by their equations (RK4 within the ZOH interval); a nonlinear controller model is re-linearised at every step
+    (successive linearisation, :meth:`DoeMpc.linearise`). The reported information is the plant's, along the
+    applied input, and ``y`` is the plant's noise-free output.
+
+    Parameters
+    ----------
+    model
+        The controller's model (its parameter guess); for the cathode also gives the default reference. The
+        session's sensitivity-model copy is ``controller.model``.
+    controller
+        A compiled :class:`DoeMpc`.
+    disturbance
+        Input disturbance unknown to the controller (added to every input), or None.
+    reference
+        Absolute output reference for samples ``1 .. n_steps`` and the horizon's preview beyond (held at its last
+        value where it ends), shape (N,) or (N, p); default (the cathode only): the benchmark's response.
+    n_steps
+        Experiment length; default: the reference's length (1560 samples for the benchmark).
+    plant
+        The true plant; default ``model`` (no mismatch).
+    retune
+        Optional hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``; if it returns a controller
+        (same parameters and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over and its
+        sensitivity-model copy and the information so far are replayed over the inputs applied so far (adaptive
+        design).
+    noise
+        Measurement noise on what the controller sees: a standard deviation (every output), one per output or a
+        covariance, in output units (Pa for the cathode), drawn from ``seed``. With noise the controller gets the
+        outputs only and ``observer`` gives its state (a Kalman filter's noise covariance is this one); without
+        (None, the default) it measures the plant's state exactly.
+    seed
+        Seed of the measurement noise.
+    observer
+        ``"auto"``, ``"kalman"`` or ``"output"``: the session's observer when the state is not measured.
+    """
+    dt = controller.dt
+    plant = plant or model
+    if reference is None and controller.n_outputs == 1:
+        reference = benchmark_reference(model, dt)
+    p = controller.n_outputs
+    covariance = None if noise is None else noise_covariance(noise, p)
+    session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune, observer=observer,
+                                measurement_noise=covariance)
+    n = session.n_steps
+    d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
+    u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)
+    plant_sim = ModelSimulator(plant, controller.params, dt)
+    sensor = None if covariance is None else _Sensor(covariance, seed)
+    x = plant_sim.x.copy()
+    y = plant_sim.output(x)
+    u_applied = None
+    y_true = np.empty((n, p))
+    for k in range(n):
+        if sensor is None:
+            u_cmd = session.step(y, x_measured=x, u_applied=u_applied)
+        else:
+            u_cmd = session.step(sensor.read(y), u_applied=u_applied)
+        u_applied = np.clip(np.atleast_1d(u_cmd) + d[k], u_min, u_max)
+        x = plant_sim.step(x, u_applied)
+        y = plant_sim.output(x)
+        check_finite("measured plant state", x[None], dt, k + 1)
+        check_finite("measured plant output", y[None], dt, k + 1)
+        y_true[k] = y
+    if sensor is None:
+        session.finish(y, x_measured=x, u_applied=u_applied)
+    else:
+        session.finish(sensor.read(y), u_applied=u_applied)
+    result = session.result(plant, describe_disturbance(disturbance), None if disturbance is None else disturbance.t)
+    return result if sensor is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)
+
+
+class _Sensor:
+    """Measurement noise ``N(0, covariance)`` added to the plant's output, one draw per sample from ``seed``."""
+
+    def __init__(self, covariance: np.ndarray, seed: int) -> None:
+        lam, vec = np.linalg.eigh(covariance)
+        self._root = vec * np.sqrt(np.clip(lam, 0.0, None))
+        self._rng = np.random.default_rng(seed)
+
+    def read(self, y: np.ndarray) -> np.ndarray:
+        return y + self._root @ self._rng.standard_normal(y.size)

@@ -1,0 +1,633 @@
+"""A compiled cvxpy QP solved fast by a warm-started dense active-set solver (DAQP).
+
+cvxpy stays the one statement of the problem. :class:`FastQp` reads, once, the parametrized program cvxpy compiles
+for a DPP quadratic program (``problem.get_problem_data(...)["param_prob"]``)::
+
+    min 1/2 x' P x + q(p)' x   s.t.   A_eq x + b_eq(p) = 0,   A_in x + b_in(p) >= 0,   lb(p) <= x <= ub(p)
+
+where ``p`` stacks every :class:`cvxpy.Parameter` value (and a trailing 1) and ``q``, ``b_eq``, ``b_in``, ``lb``,
+``ub`` are affine in ``p`` (exact sparse maps from cvxpy's tensors). ``P`` is constant in a DPP QP; ``A_eq`` and
+``A_in`` are constant when Parameters enter only the linear term and the right-hand sides (the paper's
+controller), and affine in ``p`` when a Parameter multiplies a variable (a Hessian factor in ``sum_squares(L @ x)``,
+which cvxpy states as ``t = L x``; a Parameter output response in a constraint row). It then reduces the program
+exactly, once:
+
+1. the equality constraints are eliminated by a variable partition (cvxpy's auxiliary, unbounded variables are
+   preferred as the eliminated ones, so the remaining variables keep their simple bounds; the eliminated block must
+   have constant coefficients, so ``x_B = -A_B^-1 (A_N(p) x_N + b_eq(p))`` stays affine in ``p``);
+2. auxiliary variables that cvxpy introduced and that carry no cost (epigraph variables of ``abs``, ``max``, ...)
+   are removed by Fourier-Motzkin elimination when that does not add rows (``|x| <= t, t <= c`` becomes
+   ``-c <= x <= c``);
+3. a row on a single variable becomes that variable's simple bound where it has none on that side (DAQP treats
+   bounds far more cheaply than rows), and the remaining rows are scaled to unit norm.
+
+Steps 2 and 3 are decided on rows that no Parameter changes; the rows a Parameter changes are kept as rows.
+
+The reduced QP (a handful of dense matrices) is set up once in a persistent :class:`daqp.Model`; a solve maps the
+Parameter values to the linear term and the bounds (two matrix-vector products), updates the model and solves it
+from the previous working set. The cost per solve is then the active-set iterations themselves. When a Parameter
+multiplies a variable, a solve also recomputes the entries of the reduced ``H`` and the rows of ``A`` that change
+(:class:`_Varying`, products of the size of those entries only) and DAQP refactors ``H``; measured on the (c, V)
+D-optimal cathode design (N = 50, 100 reduced variables), 1.2 ms per step against 9 ms through cvxpy + Clarabel.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import cvxpy as cp
+import daqp
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import ControllerError
+
+#: DAQP exit flags and the cvxpy status each one stands for (DAQP documentation, "exitflag").
+DAQP_STATUS = {
+    1: cp.OPTIMAL,
+    2: cp.OPTIMAL,  # soft optimal: only with soft constraints, which are not used here
+    -1: cp.INFEASIBLE,
+    -2: "solver_error: cycling",
+    -3: cp.UNBOUNDED,
+    -4: cp.USER_LIMIT,
+    -5: "solver_error: nonconvex",
+    -6: cp.INFEASIBLE,
+    -7: cp.USER_LIMIT,  # time limit reached
+}
+#: Relative tolerance below which a coefficient counts as zero during the reduction.
+ZERO_TOL = 1e-12
+#: DAQP treats bounds at or beyond this magnitude as absent.
+DAQP_INF = 1e30
+
+
+@dataclass(frozen=True)
+class DenseQp:
+    """The reduced QP in DAQP's form ``min 1/2 z' H z + f' z`` s.t. ``lower <= [z; A z] <= upper``.
+
+    The first ``H.shape[0]`` entries of ``lower`` and ``upper`` are simple bounds on ``z``, the rest refer to the
+    rows of ``A``. Values are those of the Parameters when it was made (:meth:`FastQp.dense_qp`).
+    """
+
+    H: np.ndarray
+    f: np.ndarray
+    A: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+
+
+@dataclass(frozen=True)
+class FastSolution:
+    """The outcome of one :meth:`FastQp.solve`: cvxpy-style status, and the reduced primal solution ``z``."""
+
+    status: str
+    ok: bool
+    iterations: int
+    solve_time_s: float
+    z: np.ndarray
+    param_vector: np.ndarray
+
+
+class FastQp:
+    """A DPP cvxpy QP compiled once and solved by a persistent, warm-started DAQP model.
+
+    Parameters
+    ----------
+    problem
+        A DPP cvxpy problem that cvxpy canonicalises to a QP (quadratic objective, affine constraints). Every
+        Parameter must have a value at construction (any value; it fixes nothing). A Parameter may multiply a
+        variable (module docstring), but not in an equality that would define one of the problem's own variables.
+    primal_tol
+        DAQP's primal feasibility tolerance.
+    iter_limit
+        DAQP's iteration limit; a solve that reaches it reports ``user_limit`` and ``ok=False``.
+    time_limit_s
+        DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
+
+    Raises
+    ------
+    ControllerError
+        If the problem is not DPP, is not a QP, or a Parameter-dependent equality defines a problem variable (then
+        use cvxpy itself).
+    """
+
+    def __init__(
+        self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
+    ) -> None:
+        if not problem.is_dpp():
+            raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
+        unset = [p for p in problem.parameters() if p.value is None]
+        for param in unset:  # any value does: only the affine maps are read, not the data at these values
+            param.value = np.zeros(param.shape)
+        try:
+            data, _, _ = problem.get_problem_data(solver=cp.DAQP)
+        except cp.error.SolverError as exc:
+            raise ControllerError(f"the fast backend needs a QP; cvxpy says: {exc}; use backend='cvxpy'") from None
+        finally:
+            for param in unset:
+                param.value = None
+        prog = data[cp.settings.PARAM_PROB]
+        self.problem = problem
+        self._parameters = list(prog.parameters)
+        self._param_cols = [(p, prog.param_id_to_col[p.id], p.size) for p in self._parameters]
+        self._n_params = prog.total_param_size + 1
+        user_ids = {v.id for v in problem.variables()}
+        self._var_cols = {vid: (col, prog.id_to_var[vid].size) for vid, col in prog.var_id_to_col.items()}
+        n = prog.x.size
+        user = np.zeros(n, dtype=bool)
+        for vid, (col, size) in self._var_cols.items():
+            user[col : col + size] = vid in user_ids
+        reduced = _Reduction.from_program(_Program.from_cvxpy(prog, n), user)
+        self._reduction = reduced
+        # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
+        # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
+        self._recovery = {
+            vid: (sp.csr_array(reduced.x_from_z[col : col + size]), sp.csr_array(reduced.x_from_p[col : col + size]))
+            for vid, (col, size) in self._var_cols.items() if vid in user_ids
+        }
+        self._n_z = reduced.H.shape[0]
+        # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
+        self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
+        self._split = (self._n_z, 2 * self._n_z + reduced.A.shape[0])
+        self._model = daqp.Model()
+        self._model.settings = {**self._model.settings, "primal_tol": primal_tol, "iter_limit": iter_limit,
+                                "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
+        self._upper = np.full(self._n_z + reduced.A.shape[0], DAQP_INF)
+        self._A = reduced.A.copy()  # the rows that Parameters change are rewritten here at every solve
+        self._last_vector: np.ndarray | None = None
+        self._set_up = False
+        if reduced.varying is None:  # else DAQP is set up at the first solve, with that solve's H and A
+            qp = self.dense_qp(np.eye(self._n_params)[-1])
+            exitflag, _ = self._model.setup(qp.H, qp.f, qp.A, qp.upper, qp.lower)
+            if exitflag < 0:
+                raise ControllerError(f"DAQP could not set up the reduced QP (exit flag {exitflag}); "
+                                      "use backend='cvxpy'")
+            self._set_up = True
+
+    # --- per solve ------------------------------------------------------------------------------------------
+    def param_vector(self, values: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+        """The Parameter values stacked as cvxpy does (column-major), with a trailing 1.
+
+        ``values`` maps some Parameters' ids to values used for this call instead of their ``.value``; they are
+        taken as they are (shape and sign are the caller's to guarantee), which saves cvxpy's per-assignment
+        checks (about 25 us per Parameter, a third of a paper step).
+        """
+        vec = np.empty(self._n_params)
+        vec[-1] = 1.0
+        given = values or {}
+        for param, col, size in self._param_cols:
+            value = given.get(param.id)
+            if value is None:
+                value = param.value
+            if value is None:
+                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
+            vec[col : col + size] = np.ravel(value, order="F")
+        return vec
+
+    def dense_qp(self, param_vector: np.ndarray | None = None) -> DenseQp:
+        """The reduced QP at a parameter vector (default: the last solve's, else the current Parameter values),
+        for raw-solver comparisons."""
+        if param_vector is None:
+            param_vector = self.param_vector() if self._last_vector is None else self._last_vector
+        H, f, A, lower, upper = self._data(param_vector)
+        return DenseQp(H=H, f=f, A=A, upper=upper, lower=lower)
+
+    def _data(self, param_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` at a parameter vector (``H`` and ``A`` are the
+        reduction's own arrays unless a Parameter multiplies a variable)."""
+        out = self._data_map @ param_vector
+        n_z, n_lower = self._split
+        upper = self._upper.copy()
+        upper[:n_z] = out[n_lower:]
+        f, lower = out[:n_z], out[n_z:n_lower]
+        varying = self._reduction.varying
+        if varying is None:
+            return self._reduction.H, f, self._reduction.A, lower, upper
+        H = varying.apply(param_vector, f, self._A, lower)
+        return H, f, self._A, lower, upper
+
+    def solve(self, values: Mapping[int, np.ndarray] | None = None) -> FastSolution:
+        """Solve at the current Parameter values (or ``values``, see :meth:`param_vector`) from the previous
+        working set; never raises on solver failure."""
+        start = time.perf_counter()
+        vec = self._last_vector = self.param_vector(values)
+        red = self._reduction
+        H, f, A, lower, upper = self._data(vec)
+        failed = None
+        if not (np.all(np.isfinite(f)) and not np.isnan(lower).any() and not np.isnan(upper).any()
+                and (red.varying is None or (np.all(np.isfinite(H)) and np.all(np.isfinite(A))))):
+            failed = "invalid_data: a Parameter value makes the QP data infinite or NaN"
+        elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
+            failed = cp.INFEASIBLE
+        if failed is None and red.varying is not None:
+            failed = self._update_matrices(H, f, A, lower, upper)
+        if failed is not None:
+            return FastSolution(failed, False, 0, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
+        if red.varying is None:
+            self._model.update(f=f, bupper=upper, blower=lower)
+        z, _, exitflag, info = self._model.solve()
+        elapsed = time.perf_counter() - start
+        status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
+        z = np.asarray(z, dtype=float)
+        ok = status == cp.OPTIMAL and bool(np.all(np.isfinite(z)))
+        return FastSolution(status, ok, int(info["iterations"]), elapsed, z, vec)
+
+    def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
+                         upper: np.ndarray) -> str | None:
+        """Hand a QP whose ``H`` or ``A`` changed to DAQP (set up at the first solve); a failure's status or None."""
+        if not self._set_up:
+            exitflag, _ = self._model.setup(H, f, A, upper, lower)
+            if exitflag < 0:
+                return f"solver_error: DAQP could not set up the QP (exit flag {exitflag})"
+            self._set_up = True
+            return None
+        exitflag = self._model.update(H=H, f=f, A=A if self._reduction.varying.row_pos.size else None,
+                                      bupper=upper, blower=lower)
+        if exitflag < 0:
+            return f"solver_error: DAQP could not take the new QP (exit flag {exitflag})"
+        return None
+
+    def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
+        """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
+        if variable.id not in self._recovery:
+            raise ControllerError(f"variable {variable.name()!r} is not a variable of this problem")
+        from_z, from_p = self._recovery[variable.id]
+        flat = from_z @ solution.z + from_p @ solution.param_vector
+        return np.reshape(flat, variable.shape, order="F")
+
+
+@dataclass(frozen=True)
+class _Program:
+    """cvxpy's parametrized QP: ``min 1/2 x' P x + q(p)' x`` s.t. ``A(p) x + b(p)`` in the zero cone (first
+    ``n_eq`` rows) or the nonnegative cone, ``lb(p) <= x <= ub(p)``. Each ``*_map`` times the parameter vector
+    ``p`` is that data at ``p``; ``A`` is the constant part of ``A(p)`` and ``varies`` marks its entries that a
+    Parameter multiplies (``tensor`` gives ``vec(A(p))``, column-major, from ``p``).
+    """
+
+    P: np.ndarray
+    q_map: np.ndarray
+    A: np.ndarray
+    varies: np.ndarray
+    tensor: sp.csr_array
+    b_map: np.ndarray
+    lb_map: np.ndarray
+    ub_map: np.ndarray
+    n_eq: int
+
+    @classmethod
+    def from_cvxpy(cls, prog: object, n: int) -> _Program:
+        n_con = prog.constr_size
+        a_tensor = sp.csc_array(prog.A)
+        p_tensor = sp.csc_array(prog.P)
+        if p_tensor[:, :-1].nnz:
+            names = ", ".join(p.name() for p in prog.parameters)
+            raise ControllerError(f"the fast backend needs a constant quadratic term, but one of ({names}) enters "
+                                  "it; use backend='cvxpy'")
+        matrix = sp.csr_array(a_tensor[: n * n_con])
+        varies = np.zeros(n * n_con, dtype=bool)
+        varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
+        n_cols = prog.total_param_size + 1
+        return cls(
+            P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
+            q_map=sp.csr_array(prog.q).toarray()[:n],
+            A=matrix[:, [-1]].toarray().reshape((n_con, n), order="F"),
+            varies=varies.reshape((n_con, n), order="F"),
+            tensor=matrix,
+            b_map=a_tensor[n * n_con :, :].toarray(),
+            lb_map=_bound_map(prog.lb_tensor, prog.lower_bounds, n, n_cols, -np.inf),
+            ub_map=_bound_map(prog.ub_tensor, prog.upper_bounds, n, n_cols, np.inf),
+            n_eq=prog.cone_dims.zero,
+        )
+
+    def block(self, rows: np.ndarray, cols: np.ndarray) -> _MatrixMap:
+        """The map from ``p`` to the dense block ``A(p)[rows][:, cols]``."""
+        n_con = self.A.shape[0]
+        index = (rows[:, None] + n_con * cols[None, :]).ravel()
+        return _MatrixMap(sp.csr_array(self.tensor[index]), (rows.size, cols.size))
+
+
+@dataclass(frozen=True)
+class _MatrixMap:
+    """A dense matrix affine in the parameter vector: ``reshape(tensor @ p, shape)`` (row-major)."""
+
+    tensor: sp.csr_array
+    shape: tuple[int, int]
+
+    def at(self, param_vector: np.ndarray) -> np.ndarray:
+        return (self.tensor @ param_vector).reshape(self.shape)
+
+
+def _bound_map(tensor: object, constant: np.ndarray | None, n: int, n_cols: int, default: float) -> np.ndarray:
+    """Affine map from the parameter vector to variable bounds (a constant bound sits in the last column)."""
+    if tensor is not None:
+        out = sp.csr_array(tensor).toarray()
+    else:
+        out = np.zeros((n, n_cols))
+        out[:, -1] = default if constant is None else constant
+    out[:, -1] = np.clip(out[:, -1], -DAQP_INF, DAQP_INF)
+    return out
+
+
+def _reaches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool; sparse, since
+    the patterns are: a dense integer product took a minute at N = 400)."""
+    product = sp.csr_array(a, dtype=np.float64) @ sp.csr_array(b.reshape(b.shape[0], -1), dtype=np.float64)
+    return (product.toarray() > 0).reshape(a.shape[:1] + b.shape[1:])
+
+
+@dataclass(frozen=True)
+class _Reduction:
+    """The reduced QP in ``z`` with ``x = x_from_z z + x_from_p p`` and every data vector affine in ``p``.
+
+    ``lb_map p <= z <= ub_map p`` (simple bounds) and ``A z >= row_map p`` (rows); ``conditions p >= 0`` are rows
+    left without variables, which the Parameters alone must satisfy. When a Parameter multiplies a variable,
+    ``varying`` recomputes, at every solve, the entries of ``H``, ``f`` and the rows of ``A`` it changes (their
+    values here are those of the constant part only).
+    """
+
+    H: np.ndarray
+    f_map: np.ndarray
+    A: np.ndarray
+    row_map: np.ndarray
+    lb_map: np.ndarray
+    ub_map: np.ndarray
+    x_from_z: np.ndarray
+    x_from_p: np.ndarray
+    conditions: np.ndarray
+    condition_tol: float
+    varying: _Varying | None
+
+    @classmethod
+    def from_program(cls, prog: _Program, user: np.ndarray) -> _Reduction:
+        P, q_map, A, b_map, lb_map, ub_map, n_eq = (prog.P, prog.q_map, prog.A, prog.b_map, prog.lb_map,
+                                                    prog.ub_map, prog.n_eq)
+        n = P.shape[0]
+        has_lb = (np.abs(lb_map[:, -1]) < DAQP_INF) | (lb_map[:, :-1] != 0).any(axis=1)
+        has_ub = (np.abs(ub_map[:, -1]) < DAQP_INF) | (ub_map[:, :-1] != 0).any(axis=1)
+        bounded = has_lb | has_ub
+        # 1. equalities A_eq x + b_eq(p) = 0: x_B = -A_B^-1 (A_N(p) x_N + b_eq(p)), unbounded auxiliaries first;
+        #    the basis block A_B must be constant (a Parameter may multiply the other columns: x_B is then
+        #    affine in p, recomputed at every solve)
+        eq_varies = prog.varies[:n_eq]
+        order = [j for j in np.lexsort((user, bounded)) if not eq_varies[:, j].any()]
+        basis = _pick_basis(A[:n_eq], order)
+        free = np.setdiff1d(np.arange(n), basis)
+        x_from_z = np.zeros((n, free.size))
+        x_from_z[free, np.arange(free.size)] = 1.0
+        x_from_p = np.zeros((n, b_map.shape[1]))
+        x_varies = np.zeros((n, free.size), dtype=bool)
+        a_b_inv = np.linalg.inv(A[:n_eq][:, basis]) if basis.size else np.zeros((0, 0))
+        if basis.size:
+            x_from_z[basis] = -a_b_inv @ A[:n_eq][:, free]
+            x_from_p[basis] = -a_b_inv @ b_map[:n_eq]
+            x_varies[basis] = _reaches(np.abs(a_b_inv) > 0, eq_varies[:, free])
+        if x_varies[user].any():
+            raise ControllerError("the fast backend eliminates equality constraints, but one that defines a "
+                                  "problem variable has a Parameter-dependent coefficient; use backend='cvxpy'")
+        x_rows_vary = x_varies.any(axis=1)
+        # rows G z + h(p) >= 0: inequalities, then bounds of eliminated variables; rows a Parameter changes
+        # beyond the affine right-hand side are recomputed at every solve
+        lb_rows, ub_rows = basis[has_lb[basis]], basis[has_ub[basis]]
+        A_in, in_varies = A[n_eq:], prog.varies[n_eq:]
+        A_in_sparse = sp.csr_array(A_in)  # cvxpy's rows are sparse: the products below are the bulk of the work
+        G = np.vstack([A_in_sparse @ x_from_z, x_from_z[lb_rows], -x_from_z[ub_rows]])
+        h = np.vstack([b_map[n_eq:] + A_in_sparse @ x_from_p, x_from_p[lb_rows] - lb_map[lb_rows],
+                       ub_map[ub_rows] - x_from_p[ub_rows]])
+        x_used = (x_from_z != 0).any(axis=1) | x_varies.any(axis=1) | (x_from_p != 0).any(axis=1)
+        row_varies = np.concatenate([_reaches(in_varies, x_used) | _reaches((A_in != 0) | in_varies, x_rows_vary),
+                                     x_rows_vary[lb_rows], x_rows_vary[ub_rows]])
+        x_pattern = (x_from_z != 0) | x_varies
+        g_pattern = np.vstack([_reaches((A_in != 0) | in_varies, x_pattern), x_pattern[lb_rows], x_pattern[ub_rows]])
+        H = x_from_z.T @ P @ x_from_z
+        w_map = q_map + P @ x_from_p  # the linear term is x_from_z(p)' w_map p
+        f_map = x_from_z.T @ w_map
+        z_lb, z_ub = lb_map[free], ub_map[free]
+        # 2. Fourier-Motzkin on cost-free auxiliaries that no user variable depends on, on constant rows only
+        scale_h = np.abs(H).max(initial=1.0)
+        cost_varies = np.zeros(free.size, dtype=bool)
+        if x_varies.any():  # H or f may become nonzero on these columns at some p
+            reach = _reaches(np.abs(P) > 0, x_pattern.any(axis=1)) | (w_map != 0).any(axis=1)
+            cost_varies = _reaches(x_pattern.T, reach)
+        candidates = np.flatnonzero(~user[free] & ~x_from_z[user].any(axis=0) & ~x_varies.any(axis=0)
+                                    & ~(np.abs(H) > ZERO_TOL * scale_h).any(axis=1) & ~f_map.any(axis=1)
+                                    & ~cost_varies & ~g_pattern[row_varies].any(axis=0))
+        source = np.where(row_varies, np.arange(G.shape[0]) + 1.0, 0.0)  # carried through as a last column of h
+        untagged = np.zeros((free.size, 1))
+        G, h_tagged, removed = _eliminate_auxiliaries(G, np.column_stack([h, source]), candidates,
+                                                      np.hstack([z_lb, untagged]), np.hstack([z_ub, untagged]),
+                                                      has_lb[free], has_ub[free])
+        h, source = h_tagged[:, :-1], h_tagged[:, -1].round().astype(int) - 1
+        keep = ~removed
+        has_lb[free[removed]] = has_ub[free[removed]] = False
+        # 3. rows without variables are conditions on p alone; a constant row on one variable becomes its simple
+        #    bound where it has none on that side; the other rows are scaled to unit norm
+        G, z_lb, z_ub, z_has_lb, z_has_ub = G[:, keep], z_lb[keep], z_ub[keep], has_lb[free][keep], has_ub[free][keep]
+        vary = source >= 0
+        nonzero = np.abs(G) > ZERO_TOL * np.abs(G).max(initial=1.0)
+        counts = np.where(vary, -1, nonzero.sum(axis=1))
+        conditions = h[counts == 0]
+        as_bound = np.zeros(G.shape[0], dtype=bool)
+        for i in np.flatnonzero(counts == 1):
+            j = int(np.flatnonzero(nonzero[i])[0])
+            coef = G[i, j]
+            bound, exists = (z_lb, z_has_lb) if coef > 0 else (z_ub, z_has_ub)
+            if not exists[j]:
+                bound[j] = -h[i] / coef  # coef z_j + h(p) >= 0
+                exists[j] = as_bound[i] = True
+        rows = ((counts > 0) & ~as_bound) | vary
+        G, h, source = G[rows], h[rows], source[rows]
+        norms = np.linalg.norm(G, axis=1)
+        norms[(source >= 0) | (norms == 0)] = 1.0  # recomputed rows are scaled at every solve
+        varying = None
+        if x_varies.any() or row_varies.any():
+            varying = _Varying.build(prog, a_b_inv, basis, free[keep], x_from_z[:, keep], x_varies[:, keep],
+                                     x_from_p, w_map, lb_rows, ub_rows, source)
+        return cls(
+            H=H[np.ix_(keep, keep)],
+            f_map=f_map[keep],
+            A=G / norms[:, None],
+            row_map=-h / norms[:, None],
+            lb_map=z_lb,
+            ub_map=z_ub,
+            x_from_z=x_from_z[:, keep],
+            x_from_p=x_from_p,
+            conditions=conditions,
+            condition_tol=1e-9 * max(1.0, float(np.abs(conditions).max(initial=0.0))),
+            varying=varying,
+        )
+
+
+@dataclass(frozen=True)
+class _Varying:
+    """What Parameters that multiply variables change in the reduced QP, recomputed at every solve.
+
+    Only the entries ``E = X[V][:, C]`` of ``X = x_from_z`` depend on ``p`` (rows ``V`` of eliminated variables
+    whose equalities have Parameter coefficients; ``E = -A_B^-1[V] A_eq(p)[:, C]``). With ``X = X_c + E``
+    (embedded) and ``w = q(p) + P x_from_p p``: ``H = X_c' P X_c + K E + (K E)' + E' P_VV E`` with
+    ``K = X_c' P[:, V]``, and ``f = X_c' w + E' w_V``. The rows of ``A`` that Parameters change are
+    ``S(p) X(p) z + S(p) x_from_p p + c(p) >= 0`` (``S`` the inequality rows ``A_in(p)`` or ``+-e_k`` for the bounds
+    of an eliminated variable), recomputed and scaled to unit norm.
+    """
+
+    e_map: _MatrixMap
+    e_rows: np.ndarray
+    V: np.ndarray
+    C: np.ndarray
+    H_fixed: np.ndarray
+    K: np.ndarray
+    P_VV: np.ndarray
+    f_fixed_map: np.ndarray
+    w_V_map: np.ndarray
+    x_c_t: sp.csr_array
+    x_from_p: np.ndarray
+    row_pos: np.ndarray
+    S: np.ndarray
+    s_map: _MatrixMap | None
+    s_rows: np.ndarray
+    c_map: np.ndarray
+
+    @classmethod
+    def build(cls, prog: _Program, a_b_inv: np.ndarray, basis: np.ndarray, free: np.ndarray, x_from_z: np.ndarray,
+              x_varies: np.ndarray, x_from_p: np.ndarray, w_map: np.ndarray, lb_rows: np.ndarray,
+              ub_rows: np.ndarray, source: np.ndarray) -> _Varying:
+        n_eq, n_in = prog.n_eq, prog.A.shape[0] - prog.n_eq
+        V = np.flatnonzero(x_varies.any(axis=1))
+        C = np.flatnonzero(x_varies.any(axis=0))
+        position = {int(k): i for i, k in enumerate(basis)}
+        x_c = x_from_z.copy()
+        x_c[np.ix_(V, C)] = 0.0
+        P = prog.P
+        recomputed = np.flatnonzero(source >= 0)
+        n, src = P.shape[0], source[recomputed]
+        S = np.zeros((src.size, n))
+        c_map = np.zeros((src.size, w_map.shape[1]))
+        is_in = src < n_in
+        in_rows = src[is_in]
+        S[is_in] = prog.A[n_eq + in_rows]
+        c_map[is_in] = prog.b_map[n_eq + in_rows]
+        for i in np.flatnonzero(~is_in):
+            j = src[i] - n_in
+            k, sign = (lb_rows[j], 1.0) if j < lb_rows.size else (ub_rows[j - lb_rows.size], -1.0)
+            S[i, k] = sign
+            c_map[i] = -prog.lb_map[k] if sign > 0 else prog.ub_map[k]
+        return cls(
+            e_map=prog.block(np.arange(n_eq), free[C]),
+            e_rows=-a_b_inv[[position[int(k)] for k in V]],
+            V=V, C=C,
+            H_fixed=x_c.T @ P @ x_c,
+            K=x_c.T @ P[:, V],
+            P_VV=P[np.ix_(V, V)],
+            f_fixed_map=x_c.T @ w_map,
+            w_V_map=w_map[V],
+            x_c_t=sp.csr_array(x_c.T),
+            x_from_p=x_from_p,
+            row_pos=recomputed,
+            S=S,
+            s_map=prog.block(n_eq + in_rows, np.arange(n)) if in_rows.size else None,
+            s_rows=np.flatnonzero(is_in),
+            c_map=c_map,
+        )
+
+    def apply(self, param_vector: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        """The Hessian at ``p``; ``f``, the recomputed rows of ``A`` and their lower bounds are updated in place."""
+        E = self.e_rows @ self.e_map.at(param_vector)  # (|V|, |C|)
+        H = self.H_fixed.copy()
+        C = self.C
+        if self.K.any():
+            KE = self.K @ E
+            H[:, C] += KE
+            H[C, :] += KE.T
+        H[np.ix_(C, C)] += E.T @ self.P_VV @ E
+        f[:] = self.f_fixed_map @ param_vector
+        f[C] += E.T @ (self.w_V_map @ param_vector)
+        if self.row_pos.size:
+            S = self.S
+            if self.s_map is not None:
+                S = S.copy()
+                S[self.s_rows] = self.s_map.at(param_vector)
+            G = (self.x_c_t @ S.T).T
+            G[:, C] += S[:, self.V] @ E
+            h = S @ (self.x_from_p @ param_vector) + self.c_map @ param_vector
+            norms = np.linalg.norm(G, axis=1)
+            A[self.row_pos] = G / norms[:, None]
+            lower[A.shape[1] + self.row_pos] = -h / norms
+        return H
+
+
+def _eliminate_auxiliaries(
+    G: np.ndarray, h: np.ndarray, candidates: np.ndarray, lb: np.ndarray, ub: np.ndarray, has_lb: np.ndarray,
+    has_ub: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fourier-Motzkin elimination of the ``candidates`` among ``z`` from ``G z + h(p) >= 0``, in bulk.
+
+    A candidate is eliminated only when that does not add rows (``n_pos * n_neg <= n_pos + n_neg`` of the rows
+    on it, its simple bounds included). Candidates whose rows involve no other candidate are eliminated together
+    in one pass, each from its own rows only; a candidate that shares a row with another one is eliminated alone.
+    Returns the new rows and the mask of the eliminated variables (their columns of ``G`` are zero).
+    """
+    removed = np.zeros(G.shape[1], dtype=bool)
+    remaining = np.asarray(candidates, dtype=int)
+    while remaining.size:
+        tol = ZERO_TOL * np.abs(G).max(initial=1.0)
+        touches = np.abs(G[:, remaining]) > tol
+        isolated = ~touches[touches.sum(axis=1) > 1].any(axis=0)
+        batch = remaining[isolated] if isolated.any() else remaining[:1]
+        drop = np.zeros(G.shape[0], dtype=bool)
+        new_G, new_h = [], []
+        for j in batch:
+            rows = np.flatnonzero(np.abs(G[:, j]) > tol)
+            bound_rows, bound_h = _bounds_as_rows(j, G.shape[1], lb[j], ub[j], has_lb[j], has_ub[j])
+            G_j, h_j = np.vstack([G[rows], bound_rows]), np.vstack([h[rows], bound_h])
+            col = G_j[:, j]
+            pos, neg = np.flatnonzero(col > 0), np.flatnonzero(col < 0)
+            if pos.size * neg.size > pos.size + neg.size:
+                continue
+            r, s = (idx.ravel() for idx in np.meshgrid(pos, neg, indexing="ij"))
+            new_G.append(-col[s, None] * G_j[r] + col[r, None] * G_j[s])
+            new_h.append(-col[s, None] * h_j[r] + col[r, None] * h_j[s])
+            drop[rows] = removed[j] = True
+        G = np.vstack([G[~drop], *new_G])
+        h = np.vstack([h[~drop], *new_h])
+        G[:, removed] = 0.0
+        remaining = np.setdiff1d(remaining, batch)
+    return G, h, removed
+
+
+def _bounds_as_rows(
+    j: int, n_z: int, lb: np.ndarray, ub: np.ndarray, has_lb: bool, has_ub: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The simple bounds ``lb(p) <= z_j <= ub(p)`` that exist, as rows ``g z + h(p) >= 0``."""
+    rows, rhs = [], []
+    for sign, bound, exists in ((1.0, lb, has_lb), (-1.0, ub, has_ub)):
+        if exists:
+            e = np.zeros(n_z)
+            e[j] = sign
+            rows.append(e)
+            rhs.append(-sign * bound)
+    width = lb.size
+    return np.array(rows).reshape(-1, n_z), np.array(rhs).reshape(-1, width)
+
+
+def _pick_basis(A_eq: np.ndarray, order: Iterable[int]) -> np.ndarray:
+    """Columns of ``A_eq`` forming an invertible square block, taken greedily in ``order`` (Gram-Schmidt)."""
+    n_eq = A_eq.shape[0]
+    if n_eq == 0:
+        return np.empty(0, dtype=int)
+    tol = 1e-9 * max(float(np.abs(A_eq).max()), 1.0)
+    q = np.empty((n_eq, 0))
+    chosen: list[int] = []
+    for j in order:
+        a = A_eq[:, j]
+        r = a - q @ (q.T @ a)
+        r = r - q @ (q.T @ r)
+        norm = float(np.linalg.norm(r))
+        if norm > tol * max(float(np.linalg.norm(a)), 1.0):
+            q = np.column_stack([q, r / norm])
+            chosen.append(int(j))
+            if len(chosen) == n_eq:
+                return np.array(chosen)
+    raise ControllerError(
+        f"the fast backend eliminates equality constraints, but they have rank {len(chosen)} < {n_eq} "
+        "(redundant equalities); restate them without redundancy or use backend='cvxpy'"
+    )

@@ -1,0 +1,98 @@
+"""The hard-limit guard: every planned move is checked against the bench limits by code that does not trust the solver.
+
+A solver's status says what the solver believes, not what it returned: an active-set solver that cycled on a badly
+scaled QP, or an interior-point method stopped at its floating-point floor, can report ``optimal`` for moves far
+outside the rate and amplitude limits. :func:`limit_violation` recomputes, from the moves alone, the commanded inputs
+``u_prev + cumsum(dU)`` over the whole plan (paper eq. 22, first two rows) and compares them with the limits, with a
+tolerance of :data:`LIMIT_RTOL` of each limit's range. A step whose plan fails the check is a counted failure (status
+``limit_violation``) and the controller applies its fallback move, which is clipped to the limits by construction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..models import Limits
+
+__all__ = ["LIMIT_RTOL", "LIMIT_VIOLATION", "LimitGuard", "limit_violation"]
+
+#: Tolerance of the check, relative to the range of each limit (``u_max - u_min`` for the amplitude, the largest
+#: move ``du_dt_max dt`` for the rate): far above a converged solver's round-off (about 1e-12 of the range), far
+#: below anything a bench could notice.
+LIMIT_RTOL = 1e-9
+#: Status prefix of a step whose solver returned a plan outside the hard limits (or a non-finite one).
+LIMIT_VIOLATION = "limit_violation"
+
+
+def limit_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt: float) -> str | None:
+    """Why the planned increments ``du_plan`` (flat, step-major) break the hard input limits, or None if they keep them.
+
+    Parameters
+    ----------
+    du_plan
+        The planned input increments of the horizon, ``N m`` values, step-major.
+    u_prev
+        The previous commanded input (``m`` values, absolute), to which the first increment is added.
+    limits
+        The bench limits; only the input amplitude and rate limits are hard (the output limits are soft).
+    dt
+        Sample time in seconds (the rate limit is per second).
+
+    Returns
+    -------
+    str or None
+        A one-line description of the worst violation (``limit_violation: ...``), or None.
+    """
+    u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
+    return LimitGuard(limits, u_prev.size, dt).check(du_plan, u_prev)
+
+
+class LimitGuard:
+    """:func:`limit_violation` with the limits of one controller converted once (a controller checks every step)."""
+
+    def __init__(self, limits: Limits, n_inputs: int, dt: float) -> None:
+        self.u_min, self.u_max, du_dt_max = limits.inputs(n_inputs)
+        self.du_max = du_dt_max * dt
+        self.n_inputs = n_inputs
+        spans = np.concatenate([self.du_max, self.u_max - self.u_min])
+        # with finite limits the tolerant bounds are fixed: a plan within them passes with five array operations
+        self._fixed = bool(np.isfinite(spans).all())
+        if self._fixed:
+            self._rate_hi = self.du_max * (1.0 + LIMIT_RTOL)
+            self._u_lo = self.u_min - LIMIT_RTOL * (self.u_max - self.u_min)
+            self._u_hi = self.u_max + LIMIT_RTOL * (self.u_max - self.u_min)
+
+    def check(self, du_plan: np.ndarray, u_prev: np.ndarray) -> str | None:
+        """The worst violation of the plan ``du_plan`` from the previous command ``u_prev``, or None."""
+        moves = np.asarray(du_plan, dtype=float).reshape(-1, self.n_inputs)
+        if self._fixed:
+            commanded = u_prev + np.cumsum(moves, axis=0)  # NaN and inf propagate into every comparison below
+            if ((np.abs(moves).max(axis=0) <= self._rate_hi).all() and (commanded.min(axis=0) >= self._u_lo).all()
+                    and (commanded.max(axis=0) <= self._u_hi).all()):
+                return None
+        if not (np.isfinite(moves).all() and np.isfinite(u_prev).all()):
+            return f"{LIMIT_VIOLATION}: the planned moves are not finite"
+        commanded = u_prev + np.cumsum(moves, axis=0)
+        rate_excess = np.abs(moves) - self.du_max - LIMIT_RTOL * _range(self.du_max, moves)
+        amplitude_excess = (np.maximum(self.u_min - commanded, commanded - self.u_max)
+                            - LIMIT_RTOL * _range(self.u_max - self.u_min, commanded))
+        for excess, what in ((rate_excess, "rate"), (amplitude_excess, "amplitude")):
+            if excess.max() > 0:
+                return self._describe(excess, what, moves, commanded)
+        return None
+
+    def _describe(self, excess: np.ndarray, what: str, moves: np.ndarray, commanded: np.ndarray) -> str:
+        step, channel = np.unravel_index(int(np.argmax(excess)), excess.shape)
+        value = moves[step, channel] if what == "rate" else commanded[step, channel]
+        bound = (f"|move| <= {self.du_max[channel]:.6g}" if what == "rate"
+                 else f"{self.u_min[channel]:.6g} <= u <= {self.u_max[channel]:.6g}")
+        return (f"{LIMIT_VIOLATION}: the solver's plan breaks the {what} limit of input {channel + 1} at plan step "
+                f"{step} ({'move' if what == 'rate' else 'command'} {value:.6g}, allowed {bound})")
+
+
+def _range(span: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The range a relative tolerance refers to: the limit's span where finite, else the values' own magnitude."""
+    if np.isfinite(span).all():
+        return span
+    fallback = np.maximum(1.0, np.abs(values).max(axis=0))
+    return np.where(np.isfinite(span), span, fallback)

@@ -1,0 +1,369 @@
+"""The online experiment: one DOE MPC step per sample, for a real test bench and for the simulation alike.
+
+An :class:`ExperimentSession` (from :meth:`DoeMpc.start <doe_mpc_cvx.mpc.DoeMpc.start>`) holds everything the
+experiment needs between two samples: the last measured state, the controller's own sensitivity-model copy driven
+by the input actually applied (eqs. 7a, 7c), the information collected so far (eq. 5), the previous plan shifted
+by one step (where the criterion is linearised) and its fallback move. A bench loop is::
+
+    session = ctrl.start(reference, n_steps=1560)
+    y = bench.read()                        # the output at t = 0 (the steady operating point)
+    for k in range(1560):
+        u = session.step(y)                 # command for [k dt, (k+1) dt), within the hard input limits
+        bench.apply(u)
+        wait_for_next_sample()
+        y = bench.read()
+    session.finish(y)                       # the output after the last command
+    res = session.result()                  # the ClosedLoopResult a simulation returns
+
+``step(y_measured, x_measured=None, u_applied=None)`` first books the interval that just ended: ``u_applied`` is
+the input the bench actually held over it (default: the command this session gave, which is within the limits);
+when the bench changed it (an interlock, a manual override, a saturation) pass what it really applied, so that the
+sensitivities and the information follow the real experiment. The state is ``x_measured`` when the bench measures
+it; without it, a model with as many outputs as states whose output matrix is invertible recovers it from
+``y_measured`` (the cathode: pressure gives mass).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from ..errors import ControllerError, SignalError
+from ..maths.sensitivity import output_sensitivities
+from .estimator import KalmanFilter, noise_covariance
+from .result import ClosedLoopResult
+from .simulator import ModelSimulator, benchmark_reference, check_finite
+
+if TYPE_CHECKING:
+    from ..models import LinearGreyBoxModel
+    from .controller import DoeMpc
+
+#: ``retune(k, u_applied[:k], y[:k])`` before step ``k``: a new controller (same parameters and horizon) or None.
+Retune = Callable[[int, np.ndarray, np.ndarray], "DoeMpc | None"]
+#: How a session gets the state when the bench does not measure it (see :class:`ExperimentSession`).
+Observer = Literal["auto", "kalman", "output"]
+OBSERVERS: tuple[str, ...] = ("auto", "kalman", "output")
+
+
+class ExperimentSession:
+    """A running DOE-MPC experiment: call :meth:`step` once per sample, :meth:`finish` after the last one.
+
+    Build it with :meth:`DoeMpc.start <doe_mpc_cvx.mpc.DoeMpc.start>`. Sample ``k`` is at ``t = k dt``; the
+    command returned by the ``k``-th call of :meth:`step` is held over ``[k dt, (k+1) dt)``.
+
+    Parameters
+    ----------
+    controller
+        A compiled :class:`~doe_mpc_cvx.mpc.DoeMpc`; the session drives its own sensitivity-model copy of
+        ``controller.model``.
+    reference
+        Absolute output reference for samples ``1 .. n_steps`` and the horizon's preview beyond (held at its last
+        value where it ends), shape (N,) or (N, p); default (the cathode only): its benchmark's response.
+    n_steps
+        Number of commands the experiment gives; default the reference's length.
+    retune
+        Optional hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``; if it returns a controller (same
+        parameters and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over (see
+        :meth:`replace_controller`).
+    observer
+        The state when :meth:`step` gets no ``x_measured``: ``"output"`` recovers it from the outputs (a model
+        with as many outputs as states and an invertible output matrix), ``"kalman"`` estimates it with a
+        :class:`~doe_mpc_cvx.estimator.KalmanFilter` on the controller's model with an integrated output
+        disturbance (offset-free; also the better choice for noisy outputs), ``"auto"`` (default) the first when
+        possible, else the second; or a :class:`~doe_mpc_cvx.estimator.KalmanFilter` of your own covariances.
+    measurement_noise
+        Output-noise covariance of the default filter (a standard deviation, one per output, or a covariance,
+        in output units); default the controller's ``sigma``.
+    """
+
+    def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
+                 retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
+                 measurement_noise: float | np.ndarray | None = None) -> None:
+        if not isinstance(observer, KalmanFilter) and observer not in OBSERVERS:
+            raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter")
+        self._controller = controller
+        self._observer = observer
+        self._measurement_noise = measurement_noise
+        dt, p = controller.dt, controller.n_outputs
+        if reference is None:
+            if p != 1:
+                raise SignalError(f"the model has {p} outputs: give a reference of shape (N, {p})")
+            reference = benchmark_reference(controller.model, dt)
+        reference = np.asarray(reference, dtype=float).reshape(-1, p)
+        if reference.size == 0:
+            raise SignalError("reference is empty; give one finite output value per sample")
+        check_finite("reference", reference, dt)
+        n = int(n_steps or reference.shape[0])
+        if n < 1:
+            raise SignalError(f"n_steps = {n_steps} must be at least 1")
+        self.n_steps = n
+        pad = max(0, n + controller.horizon - reference.shape[0])
+        self._ref = np.concatenate([reference, np.repeat(reference[-1:], pad, axis=0)])
+        self._retune = retune
+        self._sim = ModelSimulator(controller.model, controller.params, dt)
+        self._x = self._x_prev = self._sim.x.copy()
+        self._xi = self._xi_prev = self._sim.xi.copy()
+        model = controller.model
+        u0 = model.operating_point().u0 if controller.nonlinear else controller.disc.u0
+        self._u_cmd_prev = np.array(u0, dtype=float)
+        self._u_applied_prev = self._u_cmd_prev.copy()
+        self._plan = np.zeros(controller.n_vars)
+        n_p = len(controller.params)
+        self._relative_information = np.zeros((n_p, n_p))
+        self._information = np.zeros((n_p, n_p))
+        self._u_cmd: list[np.ndarray] = []
+        self._u_applied: list[np.ndarray] = []
+        self._y: list[np.ndarray] = []
+        self._slack: list[float] = []
+        self._times: list[float] = []
+        self._r: list[float] = []
+        self._status: list[str] = []
+        self._finished = False
+
+    # --- what the experiment has so far -------------------------------------------------------------------------
+    @property
+    def controller(self) -> DoeMpc:
+        """The controller in charge (the latest one after a retune)."""
+        return self._controller
+
+    @property
+    def k(self) -> int:
+        """Number of commands given so far (the index of the next one)."""
+        return len(self._u_cmd)
+
+    @property
+    def information(self) -> np.ndarray:
+        """Fisher-information matrix (P, P) of the samples measured so far (eq. 5), from the controller's model
+        driven by the applied input, with ``sigma = 1`` output unit (the convention of
+        :attr:`ClosedLoopResult.fim <doe_mpc_cvx.result.ClosedLoopResult.fim>`)."""
+        return self._information.copy()
+
+    @property
+    def relative_information(self) -> np.ndarray:
+        """The information the controller's criterion uses: relative (``log theta``) and whitened by its
+        ``sigma`` (the sum of :meth:`DoeMpc.information_increment <doe_mpc_cvx.mpc.DoeMpc.information_increment>`)."""
+        return self._relative_information.copy()
+
+    @property
+    def plan(self) -> np.ndarray:
+        """The latest plan of input increments (N m, step-major) the last command was taken from."""
+        return self._plan.copy()
+
+    @property
+    def fallback_command(self) -> float | np.ndarray:
+        """The command a failed solve would give now: the shifted plan's next move, within the hard limits."""
+        move = self._controller.fallback(self._plan, self._u_cmd_prev)[: self._controller.n_inputs]
+        return self._as_command(self._u_cmd_prev + move)
+
+    # --- one sample ---------------------------------------------------------------------------------------------
+    def step(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None = None,
+             u_applied: float | np.ndarray | None = None) -> float | np.ndarray:
+        """Book the interval that just ended and return the command for the next one.
+
+        Parameters
+        ----------
+        y_measured
+            The output measured now (absolute, one value per output): at the first call the steady operating
+            point's, afterwards the output after the previous command.
+        x_measured
+            The measured state (absolute), if the bench measures it; see the module docstring otherwise.
+        u_applied
+            The input actually held over the interval that just ended, when it differs from the last command;
+            ignored at the first call (the experiment starts at the operating point's input).
+
+        Returns
+        -------
+        The absolute command (a float for one input, an array for several) within the hard amplitude and rate
+        limits; after a failed solve the fallback move (the step's status says why).
+        """
+        if self._finished:
+            raise SignalError("the session is finished; start a new one with ctrl.start(...)")
+        if self.k >= self.n_steps:
+            raise SignalError(f"the session has given its n_steps = {self.n_steps} commands: call finish(y) and "
+                              "result(), or start it with a larger n_steps")
+        y_meas, x_meas = self._measurement(y_measured, x_measured)
+        applied = self._applied(u_applied) if self.k > 0 else None
+        x, y = self._estimate(y_meas, x_meas, applied)
+        if applied is not None:
+            self._book(applied, y_meas)
+            self._x_prev, self._x = self._x, x
+        else:  # the experiment starts at rest at the first measured state (dx_0 = 0)
+            self._x_prev = self._x = x
+        k = self.k
+        if self._retune is not None:
+            new = self._retune(k, _series(self._u_applied, self._controller.n_inputs),
+                               _series(self._y, self._controller.n_outputs))
+            if new is not None:
+                self.replace_controller(new)
+        ctrl, m = self._controller, self._controller.n_inputs
+        psi_now = self._sim.psi(self._xi)
+        if ctrl.nonlinear:
+            ctrl.linearise(x, self._u_applied_prev, self._xi, psi_now)
+            state = ctrl.augmented.state(x - self._x_prev, self._xi - self._xi_prev, np.zeros(ctrl.n_outputs),
+                                         np.zeros(psi_now.shape))
+        else:
+            sens = ctrl.disc
+            state = ctrl.augmented.state(x - self._x_prev, self._xi - self._xi_prev, y - sens.y0,
+                                         psi_now - sens.psi0)
+        shifted = np.append(self._plan[m:], np.zeros(m))
+        result = ctrl.solve(state, self._u_cmd_prev, self._ref[k : k + ctrl.horizon],
+                            information=self._relative_information, plan=shifted)
+        self._plan = result.du_plan if result.ok else ctrl.fallback(self._plan, self._u_cmd_prev)
+        self._status.append(result.status)
+        self._slack.append(result.slack_max if result.ok else np.nan)
+        self._times.append(result.solve_time_s)
+        self._r.append(ctrl.r)
+        u_cmd = self._u_cmd_prev + self._plan[:m]
+        self._u_cmd.append(u_cmd)
+        self._u_cmd_prev = u_cmd
+        return self._as_command(u_cmd)
+
+    def finish(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None = None,
+               u_applied: float | np.ndarray | None = None) -> None:
+        """Book the last interval (its measured output and applied input, as in :meth:`step`) without a command."""
+        if self._finished or self.k == 0:
+            raise SignalError("finish() books the interval after the last command: call step() first, once")
+        y, _ = self._measurement(y_measured, x_measured)
+        self._book(self._applied(u_applied), y)
+        self._finished = True
+
+    def replace_controller(self, controller: DoeMpc) -> None:
+        """Hand the experiment to another controller (same parameters and horizon, e.g. rebuilt on re-estimated
+        parameters): its sensitivity-model copy and the information so far are replayed over the inputs applied so
+        far (adaptive design)."""
+        old = self._controller
+        if controller.params != old.params or controller.horizon != old.horizon:
+            raise SignalError("retune must return a controller for the same parameters and horizon")
+        self._controller = controller
+        sim = ModelSimulator(controller.model, controller.params, controller.dt)
+        xi = xi_prev = sim.xi.copy()
+        n_p = len(controller.params)
+        relative, absolute = np.zeros((n_p, n_p)), np.zeros((n_p, n_p))
+        for u_k in self._u_applied:
+            xi_prev, xi = xi, sim.step_sensitivity(u_k)
+            psi = sim.psi(xi)
+            relative = relative + controller.information_increment(psi)
+            absolute = absolute + psi @ psi.T
+        self._sim, self._xi, self._xi_prev = sim, xi, xi_prev
+        self._relative_information, self._information = relative, absolute
+
+    # --- the record ---------------------------------------------------------------------------------------------
+    def result(self, plant: LinearGreyBoxModel | None = None, disturbance: str = "none",
+               disturbance_t: float | None = None) -> ClosedLoopResult:
+        """The experiment so far as a :class:`~doe_mpc_cvx.result.ClosedLoopResult` (its measured intervals).
+
+        Parameters
+        ----------
+        plant
+            The model whose exact sensitivities along the applied input give the reported information; default the
+            controller's model (on a bench the true plant is unknown: the current guess).
+        disturbance, disturbance_t
+            Description and time of a disturbance, for the record (a simulation's :class:`InputStep`).
+        """
+        n = len(self._u_applied)
+        if n == 0:
+            raise SignalError("no interval has been measured yet: call step() and then step() or finish() with the "
+                              "output after the command")
+        ctrl = self._controller
+        plant = plant or ctrl.model
+        m, p, params = ctrl.n_inputs, ctrl.n_outputs, ctrl.params
+        u_cmd, u_app, y = np.array(self._u_cmd[:n]), np.array(self._u_applied), np.array(self._y)
+        _, psi = output_sensitivities(plant, u_app if m > 1 else u_app[:, 0], params, ctrl.dt)
+        fim = np.einsum("kio,kjo->ij", psi, psi)
+        single = m == 1 and p == 1 and len(params) == 1
+        return ClosedLoopResult(
+            param=ctrl.param if isinstance(ctrl.param, str) else ",".join(params),
+            dt=ctrl.dt,
+            u_cmd=u_cmd[:, 0] if m == 1 else u_cmd,
+            u=u_app[:, 0] if m == 1 else u_app,
+            y=y[:, 0] if p == 1 else y,
+            y_ref=self._ref[:n, 0] if p == 1 else self._ref[:n],
+            psi=psi[:, 0, 0] if single else psi,
+            slack_kpa=np.array(self._slack[:n]),
+            solve_times_s=np.array(self._times[:n]),
+            status=tuple(self._status[:n]),
+            fisher=float(fim[0, 0]) if len(params) == 1 else None,
+            disturbance=disturbance,
+            disturbance_t=disturbance_t,
+            theta=tuple(float(plant.parameter(name)) for name in params),
+            plant=plant,
+            limits=ctrl.limits,
+            fim=fim,
+            r=np.array(self._r[:n]),
+        )
+
+    # --- helpers ------------------------------------------------------------------------------------------------
+    def _measurement(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray | None]:
+        ctrl, sample = self._controller, self.k
+        y = np.atleast_1d(np.asarray(y_measured, dtype=float))
+        if y.shape != (ctrl.n_outputs,):
+            raise SignalError(f"y_measured has shape {np.shape(y_measured)}; give one value per output "
+                              f"({ctrl.n_outputs})")
+        check_finite("measured output", y[None], ctrl.dt, sample)
+        if x_measured is None:
+            return y, None
+        x = np.atleast_1d(np.asarray(x_measured, dtype=float))
+        if x.shape != self._x.shape:
+            raise SignalError(f"x_measured has shape {np.shape(x_measured)}; the model has {self._x.size} states")
+        check_finite("measured state", x[None], ctrl.dt, sample)
+        return y, x
+
+    def _estimate(self, y: np.ndarray, x_measured: np.ndarray | None, applied: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The state and output the MPC starts from: measured, recovered from the outputs, or filtered."""
+        if x_measured is not None:
+            return x_measured, y
+        ctrl = self._controller
+        if ctrl.nonlinear:
+            raise ControllerError("output feedback is for linear models here: pass x_measured to step() for a "
+                                  "nonlinear model")
+        c = ctrl.disc.C
+        invertible = c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
+        if self._observer == "output" or (self._observer == "auto" and invertible):
+            if not invertible:
+                raise ControllerError("this model's state cannot be recovered from its outputs: pass x_measured "
+                                      "to step(), or start the session with observer='kalman'")
+            return self._sim.x0 + np.linalg.solve(c, y - ctrl.disc.y0), y
+        if not isinstance(self._observer, KalmanFilter):
+            noise = ctrl.sigma if self._measurement_noise is None else self._measurement_noise
+            self._observer = KalmanFilter.for_model(ctrl.disc, self._sim.x0,
+                                                    noise_covariance(noise, ctrl.n_outputs, "measurement_noise"))
+        return self._observer.update(applied, y)
+
+    @property
+    def observer(self) -> KalmanFilter | str:
+        """The state observer: the session's Kalman filter once it runs, else the option given."""
+        return self._observer
+
+    def _applied(self, u_applied: float | np.ndarray | None) -> np.ndarray:
+        if u_applied is None:
+            return self._u_cmd_prev.copy()
+        ctrl = self._controller
+        u = np.atleast_1d(np.asarray(u_applied, dtype=float))
+        if u.shape != (ctrl.n_inputs,):
+            raise SignalError(f"u_applied has shape {np.shape(u_applied)}; give one value per input ({ctrl.n_inputs})")
+        check_finite("applied input", u[None], ctrl.dt, self.k - 1)
+        return u
+
+    def _book(self, u_applied: np.ndarray, y: np.ndarray) -> None:
+        """The interval that just ended: applied input, output after it, and the sensitivity copy (eqs. 7a, 7c)."""
+        self._u_applied.append(u_applied)
+        self._y.append(y)
+        self._xi_prev = self._xi
+        self._xi = self._sim.step_sensitivity(u_applied)
+        psi = self._sim.psi(self._xi)
+        self._relative_information = self._relative_information + self._controller.information_increment(psi)
+        self._information = self._information + psi @ psi.T
+        self._u_applied_prev = u_applied
+
+    def _as_command(self, u: np.ndarray) -> float | np.ndarray:
+        return float(u[0]) if u.size == 1 else u.copy()
+
+
+def _series(samples: list[np.ndarray], width: int) -> np.ndarray:
+    """Samples as (k, width); one-dimensional for one channel, as in :class:`ClosedLoopResult`."""
+    arr = np.array(samples, dtype=float).reshape(len(samples), width)
+    return arr[:, 0] if width == 1 else arr

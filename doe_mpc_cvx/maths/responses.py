@@ -1,0 +1,125 @@
+"""Convolution form of the output and sensitivity model: ``y = y0 + h * u~`` and ``psi = psi0 + g * u~``.
+
+For fixed parameters the sensitivity model of eqs. (7a)-(7d) is a linear time-invariant system in the input
+deviation ``u~_k = u_k - u0`` with state ``z = [x, xi_1, .., xi_P]``:
+
+    z+ = A_z z + B_z u~,   A_z = [[Ad, 0], [Ad_th_i, Ad]],   B_z = [Bd; Bd_th_i]            (eqs. 7a, 7c)
+    [y~; psi_i - psi0_i] = C_z z,   C_z = [[C, 0], [C_th_i, C]]                              (eqs. 7b, 7d)
+
+so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j} u~_j`` with Markov parameters
+``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence. This module computes the
+Markov parameters (the columns ``A_z^i B_z`` by doubling, a few matrix products instead of one Python step per
+sample) and the responses of all outputs and sensitivities in one FFT convolution (:func:`causal_convolution`,
+zero-padded to the full linear convolution, so exact up to rounding). It gives the same numbers as
+:meth:`~doe_mpc_cvx.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) much faster, which
+is what the Monte Carlo identification (:mod:`doe_mpc_cvx.identify`) needs, and the affine structure
+``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.ceiling`) is built on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft
+
+from ..errors import SignalError
+from .sensitivity import DiscreteSensitivityModel, as_input_matrix
+
+
+@dataclass(frozen=True)
+class ImpulseResponses:
+    """Markov parameters of outputs and sensitivities over ``n`` samples.
+
+    Attributes
+    ----------
+    markov
+        ``[y; psi_1; ..; psi_P]`` channels by inputs by samples, shape (p (1 + P), m, n): ``markov[:, :, i]`` is
+        ``H_i``, the response of sample ``k`` to ``u~_{k-1-i}`` (time last, the layout of the FFT in
+        :meth:`respond`).
+    y0, psi0, u0
+        Operating point: outputs (p,), sensitivities (P, p) and inputs (m,).
+    """
+
+    markov: np.ndarray
+    y0: np.ndarray
+    psi0: np.ndarray
+    u0: np.ndarray
+
+    @property
+    def n_samples(self) -> int:
+        return self.markov.shape[2]
+
+    @property
+    def h_y(self) -> np.ndarray:
+        """``dy_{k}/du_{k-1-i}`` for ``i = 0 .. n-1``, shape (n, p, m)."""
+        return self.markov[: self.y0.size].transpose(2, 0, 1)
+
+    @property
+    def h_psi(self) -> np.ndarray:
+        """``dpsi_{k}/du_{k-1-i}``, shape (n, P, p, m): the sensitivity impulse response ``g`` of each parameter."""
+        m = self.u0.size
+        return self.markov[self.y0.size :].reshape(*self.psi0.shape, m, -1).transpose(3, 0, 1, 2)
+
+    def respond(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs (N, p) and sensitivities (N, P, p) for absolute inputs ``u_0 .. u_{N-1}``, ``N <= n``.
+
+        Same convention as :meth:`DiscreteSensitivityModel.simulate`: sample ``k`` follows ``u_{k-1}``.
+        """
+        u_dev = as_input_matrix(u, self.u0.size) - self.u0
+        n = u_dev.shape[0]
+        if n > self.n_samples:
+            raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
+        out = causal_convolution(self.markov[:, :, :n], u_dev.T).T
+        p = self.y0.size
+        return self.y0 + out[:, :p], self.psi0 + out[:, p:].reshape(n, *self.psi0.shape)
+
+
+def causal_convolution(h: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``out_k = sum_{i=0}^{k} h_i u_{k-i}`` (summed over inputs) for ``k = 0 .. N-1``, all channels in one FFT.
+
+    ``h`` has shape (q, m, N) (q output channels, m inputs, time last) and ``u`` (m, N); returns (q, N). Both are
+    zero-padded to a length of at least ``2 N - 1``, so the circular convolution of the transforms is the linear one.
+    """
+    n = u.shape[-1]
+    size = scipy.fft.next_fast_len(2 * n - 1, real=True)
+    spectrum = (scipy.fft.rfft(h, size) * scipy.fft.rfft(u, size)).sum(axis=1)
+    return scipy.fft.irfft(spectrum, size)[:, :n]
+
+
+def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponses:
+    """Markov parameters ``H_i = C_z A_z^i B_z``, ``i = 0 .. n-1``, of the sensitivity model (module docstring).
+
+    The columns ``A_z^i B_z`` are built by doubling, ``A_z^(j + 2^l) B_z = A_z^(2^l) (A_z^j B_z)`` for all
+    ``j < 2^l`` in one matrix product.
+    """
+    if n < 1:
+        raise SignalError(f"number of samples n = {n} must be at least 1")
+    ns, m, p, n_par = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
+    nz = ns * (1 + n_par)
+    a = np.zeros((nz, nz))
+    b = np.zeros((nz, m))
+    c = np.zeros((p * (1 + n_par), nz))
+    a[:ns, :ns] = disc.Ad
+    b[:ns] = disc.Bd
+    c[:p, :ns] = disc.C
+    for i in range(n_par):
+        rows = slice(ns * (1 + i), ns * (2 + i))
+        a[rows, :ns] = disc.Ad_th[i]
+        a[rows, rows] = disc.Ad
+        b[rows] = disc.Bd_th[i]
+        out = slice(p * (1 + i), p * (2 + i))
+        c[out, :ns] = disc.C_th[i]
+        c[out, rows] = disc.C
+    columns = b  # [B_z, A_z B_z, A_z^2 B_z, ..]: block i holds the m columns of A_z^i B_z
+    step = a
+    while columns.shape[1] < n * m:
+        columns = np.hstack([columns, step @ columns])
+        step = step @ step
+    markov = (c @ columns[:, : n * m]).reshape(-1, n, m).transpose(0, 2, 1)  # (p (1 + P), m, n)
+    return ImpulseResponses(
+        markov=np.ascontiguousarray(markov),
+        y0=np.asarray(disc.y0, dtype=float),
+        psi0=np.asarray(disc.psi0, dtype=float).reshape(n_par, p),
+        u0=np.asarray(disc.u0, dtype=float),
+    )

@@ -1,0 +1,591 @@
+"""General grey-box models from user functions, with derivatives computed by the complex step (paper eqs. 3-4).
+
+A user describes the continuous-time model as plain numpy functions of the parameters ``theta``:
+
+* :meth:`GreyBoxModel.linear`: matrices ``A(theta), B(theta), C(theta)`` of the deviation model (eq. 3), and
+  optionally the operating point ``(x0(theta), y0(theta))`` and the derivatives;
+* :meth:`GreyBoxModel.nonlinear`: ``dx/dt = f(x, u, theta)``, ``y = g(x, theta)`` and an input operating point
+  ``u0``; the steady state ``x0`` is solved (Newton, from a guess) and the model is linearised there.
+
+Missing derivatives are computed by the **complex step** ``dF/dv = Im F(v + i h) / h``: it has no subtractive
+cancellation, so for real-analytic numpy code (``+ - * / **, sqrt, exp, log, sin..``; not ``abs``, ``maximum`` or
+comparisons on the variable) it is exact to machine precision with ``h = 1e-30``, needs no extra dependency and no
+change to the user's code. Automatic differentiation (jax, casadi) would force the user to write in its namespace.
+Second derivatives (only nonlinear models need them: the parameter derivative of the Jacobian) are central
+differences of exact complex-step first derivatives, about 1e-10 relative. :func:`check_derivatives` reports every
+derivative against central finite differences of the model itself.
+
+Nonlinear plants are simulated by classical Runge-Kutta 4 with ``substeps`` steps per zero-order-hold interval; the
+output sensitivities of that simulation are exact derivatives of it (the complex step goes through the integrator).
+
+Every derivative is a set of evaluation *points*: the total derivative along the state sensitivities ``xi`` (P, n)
+is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per parameter ``i``; a Jacobian is one point per
+variable; a second derivative is two central-difference shifts of every such point. By default ``f`` and ``g`` are
+called once per point on 1-D arrays. With ``GreyBoxModel.nonlinear(..., vectorized=True)`` (as
+``scipy.integrate.solve_ivp(vectorized=True)``) the user declares that ``f`` and ``g`` broadcast over a batch of
+points, one per column: ``x`` (n, B), ``u`` (m, B), ``theta`` (P, B) give (n, B) and (p, B). Then all points of a
+derivative are one call: an RK4 step with sensitivities integrates the nominal state and its P complex-step copies
+as one (n, P + 1) state (one ``f`` call per stage instead of P + 1), the output sensitivities are one ``g`` call and a
+linearisation one ``f`` and one ``g`` call. The arithmetic per point is the same, so the results agree with the
+point-by-point ones to rounding (the nominal state is carried as the real part of a complex column); the flag is
+checked at construction on a few random complex points against the point-by-point calls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol, Self, runtime_checkable
+
+import numpy as np
+import scipy.optimize
+
+from ..errors import ModelError
+from .base import Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
+
+#: Complex-step size relative to ``max(|v|, 1)``: far below rounding, so the derivative is exact.
+CS_STEP = 1e-30
+#: Central-difference step relative to ``max(|v|, |v_ref|, 1e-8)``, about ``eps**(1/3)``.
+FD_STEP = 6e-6
+
+ArrayFn = Callable[..., np.ndarray]
+Matrices = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+MatrixDerivatives = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+
+
+@runtime_checkable
+class NonlinearModel(Protocol):
+    """A model the closed loop simulates by its nonlinear equations and the MPC re-linearises at every step
+    (when ``is_nonlinear`` is true)."""
+
+    @property
+    def is_nonlinear(self) -> bool: ...
+
+    @property
+    def param_names(self) -> tuple[str, ...]: ...
+
+    def steady_state_sensitivity(self) -> np.ndarray: ...
+
+    def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray) -> tuple[StateSpace, StateSpace]: ...
+
+    def rk4_step(self, x: np.ndarray, u: np.ndarray, dt: float, xi: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]: ...
+
+    def output(self, x: np.ndarray, xi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]: ...
+
+
+def complex_step_jacobian(fun: Callable[[np.ndarray], np.ndarray], v: np.ndarray) -> np.ndarray:
+    """Exact Jacobian ``d fun / d v`` (rows: outputs, columns: ``v``) by the complex step, one call per column."""
+    v = np.asarray(v, dtype=float)
+    points, h = _cs_points(v)
+    cols = [np.imag(np.asarray(fun(points[:, j]))).ravel() / h[j] for j in range(v.size)]
+    return np.array(cols).T.reshape(*np.shape(fun(v)), v.size)
+
+
+def _cs_points(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Complex-step points ``v + i h_j e_j`` as columns (v.size, v.size) and their steps
+    ``h_j = CS_STEP max(|v_j|, 1)``."""
+    h = CS_STEP * np.maximum(np.abs(v), 1.0)
+    return v[:, None] + 1j * np.diag(h), h
+
+
+def _fd_points(v: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference points ``v + h_j e_j``, then ``v - h_j e_j``, as columns (v.size, 2 v.size) and their
+    steps ``h_j = FD_STEP max(|v_j|, |ref_j|, 1e-8)``."""
+    h = FD_STEP * np.maximum(np.maximum(np.abs(v), np.abs(ref)), 1e-8)
+    shift = np.diag(h)
+    return v[:, None] + np.hstack([shift, -shift]), h
+
+
+def _columns(v: np.ndarray, count: int) -> np.ndarray:
+    """``v`` repeated as ``count`` columns."""
+    return np.repeat(v[:, None], count, axis=1)
+
+
+def _evaluate(fun: ArrayFn, batches: Sequence[tuple[np.ndarray, ...]], vectorized: bool) -> list[np.ndarray]:
+    """``fun`` at the points of several batches; a batch is the tuple of ``fun``'s arguments, one column per point.
+
+    Vectorized: one call on all points (the batches joined column-wise); otherwise one call per point on 1-D
+    arguments. Returns one array per batch, its points along the last axis.
+    """
+    if vectorized:
+        out = np.asarray(fun(*(np.concatenate(args, axis=1) for args in zip(*batches, strict=True))))
+        ends = list(itertools.accumulate(batch[0].shape[1] for batch in batches))
+        return [out[..., end - batch[0].shape[1] : end] for batch, end in zip(batches, ends, strict=True)]
+    return [np.stack([np.asarray(fun(*(a[:, j] for a in batch))) for j in range(batch[0].shape[1])], axis=-1)
+            for batch in batches]
+
+
+def _check_broadcasting(f: ArrayFn, g: ArrayFn, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> None:
+    """Refuse ``vectorized=True`` unless ``f`` and ``g`` on a batch of three random complex points near
+    ``(x, u, theta)`` return one column per point, equal (to rounding) to their calls point by point."""
+    rng = np.random.default_rng(0)
+
+    def points(v: np.ndarray) -> np.ndarray:
+        return v[:, None] * (1.0 + 1e-3 * rng.uniform(-1, 1, (v.size, 3))) + 1j * CS_STEP * rng.normal(size=(v.size, 3))
+
+    xs, us, ths = points(x), points(u), points(theta)
+    for name, fun, batch in (("f(x (n, 3), u (m, 3), theta (P, 3))", f, (xs, us, ths)),
+                             ("g(x (n, 3), theta (P, 3))", g, (xs, ths))):
+        expected = _evaluate(fun, [batch], vectorized=False)[0]
+        try:
+            batched = np.asarray(fun(*batch))
+            problem = "" if batched.shape == expected.shape else f"returned shape {batched.shape}"
+        except Exception as exc:  # whatever the user's code raises on 2-D arrays
+            problem = f"raised {type(exc).__name__}: {exc}"
+        if not problem and not all(np.allclose(part(batched), part(expected), rtol=1e-12, equal_nan=True,
+                                               atol=1e-12 * np.abs(part(expected)).max(initial=0.0))
+                                   for part in (np.real, np.imag)):
+            problem = "returned columns that differ from the calls on each column"
+        if problem:
+            raise ModelError(f"vectorized=True, but the functions do not broadcast over a batch of points: {name} "
+                             f"{problem} (expected shape {expected.shape}, column j equal to the call on column j). "
+                             "Write f and g with elementwise operations on the rows (x[0], theta[1], ..) or drop "
+                             "vectorized=True")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a study and the MPC need to know about a model besides its equations: names, units, scales, limits.
+
+    ``output_scale`` is the output unit inside the QP (1000 Pa: the cathode's pressure in kPa); the default noise
+    standard deviation of the MPC is one such unit, and ``output_units`` name that unit: figures and tables show an
+    output as ``y / output_scale`` in ``output_units`` (the cathode's pressure, in Pa in the arrays, as kPa).
+    ``limits`` are the bench's default limits; ``sample_time_s`` the model's sample time, which
+    :func:`~doe_mpc_cvx.sensitivity.fisher_information`, :class:`~doe_mpc_cvx.mpc.DoeMpc` and the identification
+    use when no ``dt`` is given (without it they require ``dt``).
+    """
+
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    input_units: tuple[str, ...] = ()
+    output_units: tuple[str, ...] = ()
+    output_scale: tuple[float, ...] = ()
+    limits: Limits | None = None
+    sample_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class GreyBoxModel:
+    """A grey-box model given by user functions; satisfies :class:`~doe_mpc_cvx.models.LinearGreyBoxModel`.
+
+    Build it with :meth:`linear` or :meth:`nonlinear`; do not call the constructor directly.
+    """
+
+    param_names: tuple[str, ...]
+    theta: np.ndarray
+    u0: np.ndarray
+    info: ModelInfo
+    matrices: Matrices | None = None
+    operating: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    derivatives: MatrixDerivatives | None = None
+    f: ArrayFn | None = None
+    g: ArrayFn | None = None
+    substeps: int = 10
+    vectorized: bool = False
+    _x0: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+
+    # --- construction ---------------------------------------------------------------------------------------
+    @classmethod
+    def linear(
+        cls,
+        matrices: Matrices,
+        theta: dict[str, float],
+        n_inputs: int,
+        operating_point: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+        u0: Sequence[float] | float = 0.0,
+        derivatives: MatrixDerivatives | None = None,
+        info: ModelInfo | None = None,
+    ) -> GreyBoxModel:
+        """A linear deviation model ``dx~/dt = A x~ + B u~, y~ = C x~`` around ``(x0, u0, y0)`` (eq. 3).
+
+        Parameters
+        ----------
+        matrices
+            ``theta -> (A, B, C)`` with shapes (n, n), (n, m), (p, n); must accept a complex ``theta``.
+        theta
+            Nominal parameter values by name, e.g. ``{"c": 4.665e-7, "V": 0.01}``.
+        n_inputs
+            Number of inputs m (to size the default operating point).
+        operating_point
+            ``theta -> (x0, y0)`` in absolute units; default zeros (a pure deviation model).
+        u0
+            Input at the operating point.
+        derivatives
+            Optional ``theta -> (dA, dB, dC, dy0)`` stacked per parameter, shapes (P, n, n), (P, n, m),
+            (P, p, n), (P, p); computed by the complex step when omitted.
+        info
+            Names, units, output scales and default limits.
+        """
+        names, values = _theta(theta)
+        a, b, c = (np.asarray(m, dtype=float) for m in matrices(values))
+        _check_shapes(a, b, c, n_inputs)
+        model = cls(
+            param_names=names, theta=values, u0=_vector(u0, n_inputs, "u0"),
+            info=info or _default_info(b.shape[1], c.shape[0]), matrices=matrices, operating=operating_point,
+            derivatives=derivatives,
+        )
+        return model
+
+    @classmethod
+    def nonlinear(
+        cls,
+        f: ArrayFn,
+        g: ArrayFn,
+        theta: dict[str, float],
+        u0: Sequence[float] | float,
+        x0: Sequence[float],
+        info: ModelInfo | None = None,
+        substeps: int = 10,
+        vectorized: bool = False,
+    ) -> GreyBoxModel:
+        """A nonlinear model ``dx/dt = f(x, u, theta)``, ``y = g(x, theta)`` at the steady state for input ``u0``.
+
+        Parameters
+        ----------
+        f, g
+            Plain numpy functions of 1-D arrays ``x`` (n), ``u`` (m), ``theta`` (P); they must accept complex
+            arrays (see the module docstring).
+        theta
+            Nominal parameter values by name.
+        u0
+            Input at the operating point.
+        x0
+            Steady state at ``u0`` or a guess of it: Newton refines it (``f(x0, u0, theta) = 0``).
+        info
+            Names, units, output scales and default limits.
+        substeps
+            Runge-Kutta 4 steps per sample interval for the plant simulation.
+        vectorized
+            Declare that ``f`` and ``g`` also broadcast over a batch of points, one per column: ``x`` (n, B), ``u``
+            (m, B) and ``theta`` (P, B) give (n, B) and (p, B), column ``j`` equal to the call on column ``j`` (plain
+            elementwise numpy on the rows ``x[0]``, ``theta[1]``, .. does). Every derivative is then one call on all
+            its points instead of one call per point (see the module docstring): the same numbers to rounding, in
+            a fraction of the time. Checked here on a few random points; a :class:`ModelError` if they differ.
+        """
+        names, values = _theta(theta)
+        u0_arr = np.atleast_1d(np.asarray(u0, dtype=float))
+        guess = np.atleast_1d(np.asarray(x0, dtype=float))
+        fx = np.asarray(f(guess, u0_arr, values))
+        y = np.asarray(g(guess, values))
+        if fx.shape != guess.shape or y.ndim != 1:
+            raise ModelError(f"f(x0, u0, theta) has shape {fx.shape} (expected {guess.shape}) and g(x0, theta) "
+                             f"{y.shape} (expected (p,)): return 1-D arrays")
+        if not isinstance(substeps, int) or substeps < 1:
+            raise ModelError(f"substeps = {substeps!r} must be an integer >= 1")
+        if vectorized:
+            _check_broadcasting(f, g, guess, u0_arr, values)
+        model = cls(
+            param_names=names, theta=values, u0=u0_arr, info=info or _default_info(u0_arr.size, y.size), f=f, g=g,
+            substeps=substeps, vectorized=bool(vectorized),
+        )
+        return model._with_steady_state(guess)
+
+    def _with_steady_state(self, guess: np.ndarray) -> GreyBoxModel:
+        u0, th = self.u0, self.theta
+
+        def residual(x: np.ndarray) -> np.ndarray:
+            return np.asarray(self.f(x, u0, th))
+
+        sol = scipy.optimize.root(residual, guess, jac=lambda x: complex_step_jacobian(residual, x), tol=1e-14)
+        scale = max(np.abs(residual(guess)).max(), 1e-300)
+        if not np.all(np.isfinite(sol.x)) or np.abs(residual(sol.x)).max() > 1e-9 * max(scale, 1.0):
+            raise ModelError(f"no steady state found near x0 = {guess.tolist()} for u0 = {u0.tolist()}: "
+                             "give a better x0 guess or an input with a steady state")
+        return dataclasses.replace(self, _x0=sol.x)
+
+    # --- LinearGreyBoxModel ------------------------------------------------------------------------------------
+    @property
+    def is_nonlinear(self) -> bool:
+        return self.f is not None
+
+    def parameter(self, name: str) -> float:
+        return float(self.theta[self._index(name)])
+
+    def state_space(self) -> StateSpace:
+        """The deviation model at the operating point: the user's matrices or the Jacobians of ``f`` and ``g``."""
+        if not self.is_nonlinear:
+            a, b, c = (np.asarray(m, dtype=float) for m in self.matrices(self.theta))
+            return StateSpace(A=a, B=b, C=c)
+        ss, _ = self.linearise(self._x0, self.u0, np.zeros((len(self.param_names), self._x0.size)))
+        return ss
+
+    def state_space_derivative(self, name: str) -> StateSpace:
+        """``dA/dtheta, dB/dtheta, dC/dtheta`` at fixed ``u0`` (for nonlinear models including the shift of x0)."""
+        i = self._index(name)
+        if not self.is_nonlinear:
+            da, db, dc, _ = self._linear_derivatives()
+            return StateSpace(A=da[i], B=db[i], C=dc[i])
+        _, d = self.linearise(self._x0, self.u0, self.steady_state_sensitivity())
+        return StateSpace(A=d.A[i], B=d.B[i], C=d.C[i])
+
+    def operating_point(self) -> OperatingPoint:
+        if self.is_nonlinear:
+            return OperatingPoint(x0=self._x0.copy(), u0=self.u0.copy(), y0=np.asarray(self.g(self._x0, self.theta),
+                                                                                         dtype=float))
+        n, p = self.state_space().n_states, self.state_space().n_outputs
+        x0, y0 = self.operating(self.theta) if self.operating else (np.zeros(n), np.zeros(p))
+        return OperatingPoint(x0=np.asarray(x0, dtype=float), u0=self.u0.copy(), y0=np.asarray(y0, dtype=float))
+
+    def operating_point_sensitivity(self, name: str) -> np.ndarray:
+        """``psi_0 = dy0/dtheta`` at fixed ``u0``."""
+        i = self._index(name)
+        if self.is_nonlinear:
+            xi0 = self.steady_state_sensitivity()
+            _, psi = self.output(self._x0, xi0)
+            return psi[i]
+        return self._linear_derivatives()[3][i]
+
+    def with_parameters(self, **values: float) -> Self:
+        """A copy with some parameters replaced (for nonlinear models the steady state is solved again)."""
+        unknown = sorted(set(values) - set(self.param_names))
+        if unknown:
+            raise ModelError(f"unknown parameter {unknown[0]!r}; the model's parameters are {list(self.param_names)}")
+        theta = np.array([float(values.get(n, v)) for n, v in zip(self.param_names, self.theta, strict=True)])
+        copy = dataclasses.replace(self, theta=theta)
+        return copy._with_steady_state(self._x0) if self.is_nonlinear else copy
+
+    # --- metadata ------------------------------------------------------------------------------------------
+    @property
+    def output_scale(self) -> np.ndarray:
+        return _output_scale(self.info, self.n_outputs)
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.info.output_names)
+
+    def default_limits(self) -> Limits:
+        """The bench's limits from :attr:`info`, or unbounded ones."""
+        return self.info.limits or Limits.unbounded(self.u0.size, self.n_outputs)
+
+    # --- derivatives ----------------------------------------------------------------------------------------
+    def _linear_derivatives(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if self.derivatives is not None:
+            return tuple(np.asarray(d, dtype=float) for d in self.derivatives(self.theta))  # type: ignore[return-value]
+
+        def stacked(th: np.ndarray) -> np.ndarray:
+            a, b, c = (np.asarray(m) for m in self.matrices(th))
+            parts = [a.ravel(), b.ravel(), c.ravel()]
+            if self.operating is not None:
+                parts.append(np.asarray(self.operating(th)[1]).ravel())
+            return np.concatenate(parts)
+
+        ss = self.state_space()
+        n, m, p = ss.n_states, ss.n_inputs, ss.n_outputs
+        jac = complex_step_jacobian(stacked, self.theta).T  # (P, entries)
+        da = jac[:, : n * n].reshape(-1, n, n)
+        db = jac[:, n * n : n * n + n * m].reshape(-1, n, m)
+        dc = jac[:, n * n + n * m : n * n + n * m + p * n].reshape(-1, p, n)
+        dy0 = jac[:, n * n + n * m + p * n :] if self.operating is not None else np.zeros((len(self.theta), p))
+        return da, db, dc, dy0
+
+    @functools.cached_property
+    def _theta_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The complex-step points ``theta + i h_i e_i`` (P, P) and steps ``h`` (P,) of the parameters, once."""
+        return _cs_points(self.theta)
+
+    def steady_state_sensitivity(self) -> np.ndarray:
+        """``dx0/dtheta = -f_x^-1 f_theta`` at the operating point (implicit function theorem), shape (P, n)."""
+        x0, u0, th = self._x0, self.u0, self.theta
+        n, n_p = x0.size, th.size
+        (zx, hx), (zt, ht) = _cs_points(x0), self._theta_points
+        fx, fth = _evaluate(self.f, [(zx, _columns(u0, n), _columns(th, n)),
+                                     (_columns(x0, n_p), _columns(u0, n_p), zt)], self.vectorized)
+        return -np.linalg.solve(fx.imag / hx, fth.imag / ht).T
+
+    def _total_derivative(self, fun: ArrayFn, x: np.ndarray, xi: np.ndarray, *args: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """``fun(x, *args, theta)`` and its total parameter derivatives (P, ..) when ``dx/dtheta = xi`` (P, n).
+
+        Derivative ``i`` is one complex step ``Im fun(x + i h xi_i, .., theta + i h e_i) / h``; the value and the P
+        steps are one batch (one call when vectorized).
+        """
+        x, xi = np.asarray(x, dtype=float), np.asarray(xi, dtype=float)
+        args = tuple(np.asarray(a, dtype=float) for a in args)
+        th_points, h = self._theta_points
+        n_p = h.size
+        value, steps = _evaluate(fun, [(x[:, None], *(a[:, None] for a in args), self.theta[:, None]),
+                                       (x[:, None] + 1j * (xi.T * h), *(_columns(a, n_p) for a in args), th_points)],
+                                 self.vectorized)
+        return np.real(value[..., 0]), (steps.imag / h).T
+
+    def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray) -> tuple[StateSpace, StateSpace]:
+        """Jacobians of the model and of its sensitivity equations at ``(x, u)`` with state sensitivities ``xi``.
+
+        Returns ``(A, B, C)`` and the stacked per-parameter ``(A_th, B_th, C_th)`` of the sensitivity model (eq. 4)
+        linearised there: ``A_th,i = d/dx (f_x xi_i + f_theta_i)``, ``B_th,i = d/du (..)``,
+        ``C_th,i = d/dx (g_x xi_i + g_theta_i)``. At the steady state with ``xi = dx0/dtheta`` these are the total
+        parameter derivatives of the deviation model; along a trajectory they give the velocity-form predictions
+        of successive linearisation.
+
+        ``A, B, C`` are complex steps in ``x`` and ``u``; the second derivatives are central differences in ``x``
+        and ``u`` of the complex-step directional derivatives ``f_x xi_i + f_theta_i``: for each parameter and
+        each shift one point, all of them (and the first-derivative points) one batch for ``f`` and one for ``g``.
+        """
+        x, u, th = np.asarray(x, dtype=float), np.asarray(u, dtype=float), self.theta
+        n, m, n_p = x.size, u.size, th.size
+        (zx, hx), (zu, hu), (zt, h) = _cs_points(x), _cs_points(u), self._theta_points
+        (sx, dx), (su, du) = _fd_points(x, self._x0), _fd_points(u, self.u0)
+        directions = 1j * (xi.T * h)  # (n, P): the imaginary parts of the directional steps
+        # points (state, shift, parameter) flattened to columns: shift-major, parameter-minor
+        x_shifted = (sx[:, :, None] + directions[:, None, :]).reshape(n, -1)
+        th_x, th_u = np.tile(zt, (1, 2 * n)), np.tile(zt, (1, 2 * m))
+        fa, fb, fda, fdb = _evaluate(self.f, [
+            (zx, _columns(u, n), _columns(th, n)),
+            (_columns(x, m), zu, _columns(th, m)),
+            (x_shifted, _columns(u, 2 * n * n_p), th_x),
+            (np.tile(x[:, None] + directions, (1, 2 * m)), np.repeat(su, n_p, axis=1), th_u),
+        ], self.vectorized)
+        gc, gdc = _evaluate(self.g, [(zx, _columns(th, n)), (x_shifted, th_x)], self.vectorized)
+
+        def central(values: np.ndarray, steps: np.ndarray) -> np.ndarray:
+            """(P, rows, variables) central differences of the directional derivatives at the shifted points."""
+            d = values.reshape(values.shape[0], 2, steps.size, n_p).imag / h
+            return ((d[:, 0] - d[:, 1]) / (2 * steps)[:, None]).transpose(2, 0, 1)
+
+        return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx),
+                StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx)))
+
+    # --- nonlinear simulation -------------------------------------------------------------------------------
+    def rk4_step(self, x: np.ndarray, u: np.ndarray, dt: float, xi: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One zero-order-hold interval of ``dt`` by ``substeps`` RK4 steps; with ``xi`` (P, n) its sensitivities.
+
+        The sensitivities are propagated by complex steps through the same integrator, so they are the exact
+        derivatives of the simulated state; vectorized, the state and its P complex-step copies are one RK4 run.
+        """
+        if xi is None:
+            return self._rk4(x, u, dt, self.theta), None
+        return self._total_derivative(lambda z, v, th: self._rk4(z, v, dt, th), x, xi, u)
+
+    def _rk4(self, x: np.ndarray, u: np.ndarray, dt: float, th: np.ndarray) -> np.ndarray:
+        """RK4 over ``dt`` from ``x`` (n,), or from a batch of points (n, B) with ``u`` (m, B), ``th`` (P, B)."""
+        h = dt / self.substeps
+        half, sixth = 0.5 * h, h / 6.0
+        for _ in range(self.substeps):
+            k1 = np.asarray(self.f(x, u, th))
+            k2 = np.asarray(self.f(x + half * k1, u, th))
+            k3 = np.asarray(self.f(x + half * k2, u, th))
+            k4 = np.asarray(self.f(x + h * k3, u, th))
+            x = x + sixth * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    def output(self, x: np.ndarray, xi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``y = g(x, theta)`` and, with ``xi``, the total output sensitivities ``psi_i = g_x xi_i + g_theta_i``."""
+        if xi is None:
+            return np.asarray(self.g(x, self.theta), dtype=float), None
+        return self._total_derivative(self.g, x, xi)
+
+    def simulate(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Outputs ``y_1..y_N`` (N, p), total sensitivities ``psi`` (N, P, p) and states (N, n) from the steady state.
+
+        The experiment starts at the steady state of ``u0`` for the model's ``theta``, so ``xi_0 = dx0/dtheta``.
+        """
+        x = self._x0.copy()
+        xi = self.steady_state_sensitivity()
+        ys, psis, xs = [], [], []
+        for uk in u:
+            x, xi = self.rk4_step(x, np.atleast_1d(uk), dt, xi)
+            y, psi = self.output(x, xi)
+            ys.append(y)
+            psis.append(psi)
+            xs.append(x)
+        return np.array(ys), np.array(psis), np.array(xs)
+
+    def _index(self, name: str) -> int:
+        if name not in self.param_names:
+            raise ModelError(f"unknown parameter {name!r}; the model's parameters are {list(self.param_names)}")
+        return self.param_names.index(name)
+
+
+@dataclass(frozen=True)
+class DerivativeCheck:
+    """Largest relative error of each parameter derivative against central finite differences of the model.
+
+    ``errors[name]`` maps ``A, B, C, y0`` to the largest relative error (see :func:`check_derivatives`).
+    """
+
+    errors: dict[str, dict[str, float]]
+
+    @property
+    def max_error(self) -> float:
+        return max(e for per in self.errors.values() for e in per.values())
+
+    def ok(self, tol: float = 1e-6) -> bool:
+        return self.max_error <= tol
+
+    def __str__(self) -> str:
+        rows = [f"{name}: " + ", ".join(f"{k} {v:.1e}" for k, v in per.items()) for name, per in self.errors.items()]
+        return "derivative check (relative error against central differences)\n  " + "\n  ".join(rows)
+
+
+def check_derivatives(model: LinearGreyBoxModel, rel_step: float = 1e-5) -> DerivativeCheck:
+    """Compare ``state_space_derivative`` and ``operating_point_sensitivity`` with central finite differences.
+
+    The step is ``rel_step * |theta_i|`` (``rel_step`` if the parameter is 0). Errors are relative to
+    ``max(max|fd|, max|X| / |theta_i|)`` for each differentiated quantity ``X`` (so an exactly zero derivative is
+    judged against the size the quantity has); for smooth models the differences' own error is about
+    ``rel_step**2``, so errors near 1e-9 mean the derivatives are right.
+    """
+    errors: dict[str, dict[str, float]] = {}
+    for name in model.param_names:
+        value = model.parameter(name)
+        h = rel_step * (abs(value) if value != 0 else 1.0)
+        per_unit = abs(value) if value != 0 else 1.0
+        plus, minus = model.with_parameters(**{name: value + h}), model.with_parameters(**{name: value - h})
+        ss, ss_p, ss_m = model.state_space(), plus.state_space(), minus.state_space()
+        d = model.state_space_derivative(name)
+        per = {}
+        for attr in ("A", "B", "C"):
+            fd = (getattr(ss_p, attr) - getattr(ss_m, attr)) / (2 * h)
+            per[attr] = _rel_error(getattr(d, attr), fd, np.abs(getattr(ss, attr)).max() / per_unit)
+        fd_y0 = (plus.operating_point().y0 - minus.operating_point().y0) / (2 * h)
+        per["y0"] = _rel_error(model.operating_point_sensitivity(name), fd_y0,
+                               np.abs(model.operating_point().y0).max() / per_unit)
+        errors[name] = per
+    return DerivativeCheck(errors)
+
+
+def _rel_error(value: np.ndarray, reference: np.ndarray, size: float) -> float:
+    scale = max(float(np.abs(reference).max(initial=0.0)), size, 1e-300)
+    return float(np.abs(np.asarray(value) - reference).max(initial=0.0) / scale)
+
+
+def _theta(theta: dict[str, float]) -> tuple[tuple[str, ...], np.ndarray]:
+    if not isinstance(theta, dict) or not theta:
+        raise ModelError("theta must be a non-empty mapping of parameter names to nominal values, e.g. {'a': 1.0}")
+    values = np.array([float(v) for v in theta.values()])
+    if not np.all(np.isfinite(values)):
+        raise ModelError(f"theta = {theta!r}: every nominal value must be finite")
+    return tuple(theta), values
+
+
+def _vector(value: Sequence[float] | float, size: int, what: str) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.size == 1:
+        arr = np.full(size, arr[0])
+    if arr.shape != (size,):
+        raise ModelError(f"{what} has shape {arr.shape}; expected ({size},)")
+    return arr
+
+
+def _check_shapes(a: np.ndarray, b: np.ndarray, c: np.ndarray, m: int) -> None:
+    n = a.shape[0] if a.ndim == 2 else -1
+    if a.shape != (n, n) or b.shape != (n, m) or c.ndim != 2 or c.shape[1] != n:
+        raise ModelError(f"matrices(theta) returned A {a.shape}, B {b.shape}, C {c.shape}: expected (n, n), "
+                         f"(n, {m}), (p, n)")
+
+
+def _default_info(m: int, p: int) -> ModelInfo:
+    return ModelInfo(input_names=tuple(f"u{j + 1}" for j in range(m)),
+                     output_names=tuple(f"y{j + 1}" for j in range(p)))
+
+
+def _output_scale(info: ModelInfo, p: int) -> np.ndarray:
+    scale = np.asarray(info.output_scale or (1.0,) * p, dtype=float)
+    if scale.shape != (p,) or not np.all(scale > 0):
+        raise ModelError(f"output_scale = {info.output_scale!r} must give one positive unit per output ({p})")
+    return scale

@@ -1,0 +1,71 @@
+"""The quadruple-tank process (Johansson, IEEE TCST 8(3), 2000) as a nonlinear grey-box model.
+
+Two pumps (voltages ``v1, v2`` in V) fill four tanks; valve ratio ``gamma1`` of pump 1 goes to tank 1 and the rest
+to tank 4, ``gamma2`` of pump 2 to tank 2 and the rest to tank 3; the upper tanks 3 and 4 drain into the lower tanks
+1 and 2 (Torricelli outflows). The lower levels ``h1, h2`` (cm) are measured::
+
+    dh1/dt = -a1/A1 sqrt(2 g h1) + a3/A1 sqrt(2 g h3) + gamma1 k1 v1 / A1
+    dh2/dt = -a2/A2 sqrt(2 g h2) + a4/A2 sqrt(2 g h4) + gamma2 k2 v2 / A2
+    dh3/dt = -a3/A3 sqrt(2 g h3) + (1 - gamma2) k2 v2 / A3
+    dh4/dt = -a4/A4 sqrt(2 g h4) + (1 - gamma1) k1 v1 / A4
+
+Unknown parameters: the outlet areas ``a1..a4`` (cm^2) and the valve ratios ``gamma1, gamma2``. Defaults are the
+paper's minimum-phase operating point P-: ``A1 = A3 = 28``, ``A2 = A4 = 32`` cm^2, ``a1 = a3 = 0.071``,
+``a2 = a4 = 0.057`` cm^2, ``k1 = 3.33``, ``k2 = 3.35`` cm^3/(V s), ``gamma1 = 0.70``, ``gamma2 = 0.60``,
+``g = 981`` cm/s^2, ``v1 = v2 = 3`` V (levels about 12.3, 12.8, 1.6, 1.4 cm). The model uses only the general
+API (:meth:`~doe_mpc_cvx.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand, and its equations
+broadcast over a batch of points (``vectorized=True``), so every derivative is one call of them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Limits
+from .greybox import GreyBoxModel, ModelInfo
+
+GRAVITY = 981.0  # cm/s^2
+AREAS = (28.0, 32.0, 28.0, 32.0)  # tank cross sections A1..A4, cm^2
+PUMP_GAINS = (3.33, 3.35)  # k1, k2, cm^3/(V s)
+NOMINAL = {"a1": 0.071, "a2": 0.057, "a3": 0.071, "a4": 0.057, "gamma1": 0.70, "gamma2": 0.60}
+
+#: Bench limits: pump voltages 0.5-6 V (the upper tanks never run dry), 0.1 V/s slew rate, lower levels 4-19 cm
+#: (the tanks are 20 cm high).
+QUADTANK_LIMITS = Limits(u_min=0.5, u_max=6.0, du_dt_max=0.1, y_min=4.0, y_max=19.0)
+
+_LOWER, _UPPER = np.array(AREAS[:2]), np.array(AREAS[2:])
+_GAINS = np.array(PUMP_GAINS)
+
+
+def _dynamics(h: np.ndarray, v: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """The level rates (cm/s) at one point (1-D arguments) or at a batch of points (one per column).
+
+    Transposed, the tanks are the last axis and a batch the first, so the constants broadcast either way; the
+    operations per point are those of the equations in the module docstring, in the same order.
+    """
+    h, v, th = h.T, v.T, th.T
+    outflow = th[..., :4] * np.sqrt(2.0 * GRAVITY * h)  # a_i sqrt(2 g h_i): Torricelli outflows, cm^3/s
+    pumped = th[..., 4:] * _GAINS * v  # gamma1 k1 v1, gamma2 k2 v2: the pumps' flows to the lower tanks
+    crossed = (1.0 - th[..., 5:3:-1]) * _GAINS[::-1] * v[..., ::-1]  # (1 - gamma2) k2 v2, (1 - gamma1) k1 v1
+    lower = (outflow[..., 2:] - outflow[..., :2] + pumped) / _LOWER
+    upper = (crossed - outflow[..., 2:]) / _UPPER
+    return np.concatenate([lower, upper], axis=-1).T
+
+
+def _levels(h: np.ndarray, th: np.ndarray) -> np.ndarray:
+    return h[:2]
+
+
+def quadruple_tank(
+    theta: dict[str, float] | None = None, v0: tuple[float, float] = (3.0, 3.0), limits: Limits = QUADTANK_LIMITS,
+) -> GreyBoxModel:
+    """The quadruple-tank process at the steady state of pump voltages ``v0``, parameters ``theta`` (by name).
+
+    Outputs ``h1, h2`` in cm (QP unit 1 cm); inputs ``v1, v2`` in V; sample time for studies 1 s.
+    """
+    values = {**NOMINAL, **(theta or {})}
+    info = ModelInfo(input_names=("v1", "v2"), output_names=("h1", "h2"), input_units=("V", "V"),
+                     output_units=("cm", "cm"), output_scale=(1.0, 1.0), limits=limits,
+                     sample_time_s=1.0)
+    return GreyBoxModel.nonlinear(_dynamics, _levels, values, u0=v0, x0=(12.0, 12.0, 2.0, 1.5), info=info,
+                                  substeps=4, vectorized=True)

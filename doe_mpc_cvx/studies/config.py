@@ -1,0 +1,565 @@
+"""YAML study configuration: schema, validation and expansion into runs.
+
+A study file holds one base run (model, plant mismatch, benchmark, limits, reference, disturbance, controller),
+a list of ``runs`` that each override part of it, and a ``sweep`` grid over dotted keys
+(``controller.q_I: [..]``, ``disturbance: [null, {t: 70, amplitude: -50}]``). Every combination of a run and a grid
+point is one experiment. Unknown keys are refused; every mistake is reported as one line naming the file, the
+key path, the value and what is allowed (:class:`~doe_mpc_cvx.errors.ConfigError`).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import itertools
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal, get_args
+
+import numpy as np
+import pandas as pd
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from .. import __version__
+from ..control.controller import RMinFactor
+from ..errors import ConfigError, SignalError
+from ..maths.sensitivity import DEFAULT_DT
+from ..maths.signals import MAX_SAMPLES, polarization_length
+from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
+from .studyfile import read_capped, read_yaml
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
+NozzleCoefficient = number(1e-12, 1e-2, "kg/(s Pa)")
+CathodeVolume = number(1e-6, 100.0, "m^3")
+Current = number(0.0, 1e4, "A")
+
+
+class ModelConfig(_Strict):
+    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in a physical
+    range: ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to 100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20,
+    ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30 to 200 kPa."""
+
+    c: NozzleCoefficient = 4.665e-7
+    V: CathodeVolume = 0.01
+    T: number(200.0, 500.0, "K") = 343.15
+    stoichiometry: number(1.0, 20.0) = 2.0
+    n_cells: integer(1, 10_000, "cells") = 96
+    u0: Current = 50.0
+    p_atm: number(3e4, 2e5, "Pa") = 101325.0
+
+
+class PlantConfig(_Strict):
+    """The true plant's parameters where they differ from the controller's guess (plant-model mismatch)."""
+
+    c: number(1e-12, 1e-2, "kg/(s Pa)", optional=True) = None
+    V: number(1e-6, 100.0, "m^3", optional=True) = None
+
+
+class BenchmarkConfig(_Strict):
+    """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (the paper's Fig. 3).
+
+    With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES`
+    samples (checked with the model, see :func:`check_experiment`)."""
+
+    high: number(0.0, 1e4, "A", low_open=True) = 350.0
+    step: number(1e-3, 1e4, "A") = 50.0
+    dwell_s: number(0.0, 1e5, "s") = 8.0
+    rate_per_s: number(1e-3, 1e6, "A/s") = 10.0
+
+
+Pressure = number(1e3, 1e7, "Pa")
+
+
+class LimitsConfig(_Strict):
+    """Bench limits in absolute units: current (A, 0 to 10 kA), current rate (A/s, 1e-3 to 1e6), cathode pressure
+    (Pa, 1 kPa to 10 MPa)."""
+
+    u_min: Current = 0.0
+    u_max: number(0.0, 1e4, "A", low_open=True) = 350.0
+    du_dt_max: number(1e-3, 1e6, "A/s") = 10.0
+    y_min: Pressure = 101325.0
+    y_max: Pressure = 160000.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> LimitsConfig:
+        if self.u_min >= self.u_max:
+            raise ValueError(f"u_min = {self.u_min} must be below u_max = {self.u_max}")
+        if self.y_min >= self.y_max:
+            raise ValueError(f"y_min = {self.y_min} must be below y_max = {self.y_max}")
+        return self
+
+
+class DisturbanceConfig(_Strict):
+    """Input step unknown to the controller: ``amplitude`` A from ``t`` s on; ``t`` must lie inside the experiment
+    and ``|amplitude|`` within the input range ``u_max - u_min`` (checked with the run, :func:`check_experiment`)."""
+
+    t: number(0.0, 1e6, "s") = 70.0
+    amplitude: number(-1e4, 1e4, "A") = -50.0
+
+
+class ReferenceConfig(_Strict):
+    """Pressure reference: the benchmark's own pressure response (default), steps, or a CSV profile.
+
+    ``kind`` may be left out: it is ``steps`` when ``steps`` is given, ``csv`` when ``path`` is given and
+    ``benchmark`` otherwise. ``steps`` are ``[t_s, pressure_Pa]`` pairs, each pressure held from its time on (the
+    operating-point pressure before the first); a CSV profile has the columns ``t_s,y_Pa`` and is interpolated
+    linearly, held at its ends. A relative ``path`` is resolved against the study file's folder.
+    """
+
+    kind: Literal["benchmark", "steps", "csv"] = "benchmark"
+    steps: tuple[tuple[number(0.0, 1e6, "s"), Pressure], ...] | None = None
+    path: Path | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _infer_kind(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "kind" not in data:
+            kind = "steps" if "steps" in data else "csv" if "path" in data else "benchmark"
+            data = {**data, "kind": kind}
+        return data
+
+    @field_validator("path")
+    @classmethod
+    def _resolve(cls, path: Path | None, info: ValidationInfo) -> Path | None:
+        if path is None:
+            return None
+        base = Path((info.context or {}).get("base_dir", "."))
+        path = (base / path.expanduser()).resolve()
+        read_profile(path)
+        return path
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ReferenceConfig:
+        given = {"steps": self.steps is not None, "csv": self.path is not None}
+        if self.kind == "benchmark" and any(given.values()):
+            raise ValueError("kind benchmark takes neither steps nor path")
+        if self.kind == "steps":
+            if not self.steps or given["csv"]:
+                raise ValueError("kind steps needs a non-empty list of [t_s, pressure_Pa] pairs and no path")
+            times = [t for t, _ in self.steps]
+            if any(b <= a for a, b in itertools.pairwise(times)) or times[0] < 0:
+                raise ValueError(f"step times {times} must be >= 0 and strictly increasing")
+        if self.kind == "csv" and (not given["csv"] or given["steps"]):
+            raise ValueError("kind csv needs a path to a CSV file with columns t_s,y_Pa and no steps")
+        return self
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The reference as hashed into a run's digest: a CSV profile by its content, not its location."""
+        data = self.model_dump(mode="json")
+        if self.path is not None:
+            data["path"] = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        return data
+
+
+def read_profile(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a CSV pressure profile with columns ``t_s,y_Pa`` (strictly increasing times, positive pressures).
+
+    The file must be a regular file of at most :data:`MAX_PROFILE_BYTES`. Raises ``ValueError`` with a message
+    naming the file and what to change, never quoting its content (pydantic turns it into a one-line error).
+    """
+    expected = f"a CSV file whose first line is the header {','.join(PROFILE_COLUMNS)} (time in s, pressure in Pa)"
+    if not path.exists():
+        raise ValueError(f"no such CSV file {path}; give {expected}, relative to the study file")
+    try:
+        text = read_capped(path, MAX_PROFILE_BYTES, expected).decode("utf-8")
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not UTF-8 text; give {expected}") from None
+    try:
+        frame = pd.read_csv(io.StringIO(text))
+    except (pd.errors.ParserError, pd.errors.EmptyDataError):
+        raise ValueError(f"{path} is not a CSV table of two columns; give {expected}") from None
+    if list(frame.columns) != list(PROFILE_COLUMNS):
+        raise ValueError(f"{path} does not have exactly the columns {','.join(PROFILE_COLUMNS)}; give {expected}")
+    values = frame.apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)
+    if len(values) == 0 or not np.all(np.isfinite(values)):
+        raise ValueError(f"{path}: every row needs finite numeric t_s and y_Pa, and there must be at least one row")
+    t, y = values[:, 0], values[:, 1]
+    if np.any(np.diff(t) <= 0) or np.any(y <= 0) or np.any(y > 1e7):
+        raise ValueError(f"{path}: t_s must be strictly increasing and y_Pa an absolute pressure in (0, 1e7] Pa")
+    return t, y
+
+
+PROFILE_COLUMNS = ("t_s", "y_Pa")
+#: Largest CSV reference profile read (bytes): about a million rows.
+MAX_PROFILE_BYTES = 32_000_000
+
+
+class RFactorConfig(_Strict):
+    """``r: {r_min_factor: f}``: the input-increment penalty as ``f`` times ``r_min`` (``f > 1``)."""
+
+    r_min_factor: number(1.0, 1e6, low_open=True)
+
+
+class ControllerConfig(_Strict):
+    """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (docs/method.md).
+
+    ``convexify`` is ``tangent`` (default: the information term linearised at the previous plan, any ``r >= 0``)
+    or ``fold`` (the paper's: folded into the Hessian, ``r > r_min``). With ``fold``, ``r`` is ``auto`` (just above
+    ``r_min``), a number (refused at run time if not above ``r_min``) or ``{r_min_factor: f}`` (``f`` times
+    ``r_min``, ``f > 1``); with ``tangent`` it is a plain move penalty per A^2 (``auto``: 0). ``iterations`` (1-50)
+    and ``reversal_starts`` (0 to the horizon) refine the tangent step (:class:`~doe_mpc_cvx.mpc.DoeMpc`).
+    Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
+    (:func:`~doe_mpc_cvx.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
+    ``slack_penalty`` 1e-3 to 1e9.
+    """
+
+    param: Literal["c", "V"] = "V"
+    q_R: number(0.0, 1e6, "per kPa^2") = 1.0
+    q_I: number(0.0, 1e9, "per kPa^2") = 0.0
+    r: Literal["auto"] | float | RFactorConfig = "auto"
+    horizon: integer(1, 2000, "samples") = 50
+    sigma: number(1.0, 1e6, "Pa") = 1000.0
+    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
+    slack_penalty: number(1e-3, 1e9, "per kPa") = 1e4
+    backend: Literal["cvxpy", "daqp"] = "daqp"  # the fast path: same moves as cvxpy to 1e-6, ~100x faster
+    convexify: Literal["fold", "tangent"] = "tangent"
+    iterations: integer(1, 50, "re-linearisations per step") = 1
+    reversal_starts: integer(0, 2000, "extra tangent starts per step") = 0
+
+    @field_validator("r", mode="before")
+    @classmethod
+    def _r_spelling(cls, value: Any) -> Any:
+        def plain(x: Any) -> bool:
+            return isinstance(x, int | float) and not isinstance(x, bool)
+
+        factor = isinstance(value, dict) and set(value) == {"r_min_factor"} and plain(value["r_min_factor"]) and (
+            1.0 < value["r_min_factor"] <= 1e6)
+        if (isinstance(value, str) and value == "auto") or factor:
+            return value
+        if plain(value) and 0.0 <= value <= 1e12:
+            return float(value)
+        raise ValueError("r must be auto, a finite number in [0, 1e12] (kPa^2 per A^2 of increment), or "
+                         "{r_min_factor: f} with f in (1, 1e6]")
+
+    def penalty(self) -> float | Literal["auto"] | RMinFactor:
+        """``r`` as :class:`~doe_mpc_cvx.mpc.DoeMpc` takes it."""
+        return RMinFactor(self.r.r_min_factor) if isinstance(self.r, RFactorConfig) else self.r
+
+
+def check_experiment(model: ModelConfig, benchmark: BenchmarkConfig, limits: LimitsConfig,
+                     controller: ControllerConfig, n_steps: int | None = None) -> int:
+    """Cross-field checks of an experiment; its length in samples (``n_steps`` or the benchmark's).
+
+    The operating point ``model.u0`` must lie within ``[limits.u_min, limits.u_max]`` and below ``benchmark.high``;
+    the benchmark must have at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES` samples; the controller's horizon
+    must fit the build-memory limit. Raises :class:`~doe_mpc_cvx.bounds.CrossFieldError` naming the key.
+    """
+    u0 = model.u0
+    if not limits.u_min <= u0 <= limits.u_max:
+        raise CrossFieldError("model.u0", u0, f"the operating point must lie within the input limits "
+                              f"[{limits.u_min:g}, {limits.u_max:g}] A; change model.u0 or limits.u_min/u_max")
+    if u0 >= benchmark.high:
+        raise CrossFieldError("model.u0", u0, f"the operating point must lie below the benchmark's top level "
+                           f"benchmark.high = {benchmark.high:g} A; lower model.u0 or raise benchmark.high")
+    try:
+        n_bench = polarization_length(u0, benchmark.high, benchmark.step, benchmark.dwell_s, benchmark.rate_per_s,
+                                      DEFAULT_DT)
+    except SignalError as exc:
+        raise CrossFieldError("benchmark", benchmark.model_dump(), str(exc)) from None
+    if n_bench > MAX_SAMPLES:
+        raise CrossFieldError("benchmark", benchmark.model_dump(), (
+            f"the polarization curve from u0 = {u0:g} A would have {n_bench:.4g} samples of {DEFAULT_DT:g} s, more "
+            f"than {MAX_SAMPLES:,} ({MAX_SAMPLES * DEFAULT_DT / 3600:.1f} h); shorten dwell_s or raise step or "
+            "rate_per_s"))
+    check_controller_size(controller.horizon, 1)
+    return n_steps or int(n_bench)
+
+
+def check_disturbance(disturbance: DisturbanceConfig, limits: LimitsConfig, n_steps: int) -> None:
+    """The disturbance must start inside the experiment and its amplitude be at most the input range."""
+    duration = n_steps * DEFAULT_DT
+    if disturbance.t >= duration:
+        raise CrossFieldError("disturbance.t", disturbance.t, f"must lie inside the experiment, [0, {duration:g}) s "
+                           f"({n_steps} samples of {DEFAULT_DT:g} s); move it earlier or lengthen n_steps")
+    span = limits.u_max - limits.u_min
+    if abs(disturbance.amplitude) > span:
+        raise CrossFieldError("disturbance.amplitude", disturbance.amplitude, f"must be at most the input range "
+                           f"limits.u_max - limits.u_min = {span:g} A in magnitude")
+
+
+def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) -> None:
+    """The first step of a steps reference must come inside the experiment (later ones are never reached)."""
+    duration = n_steps * DEFAULT_DT
+    if steps[0][0] >= duration:
+        raise CrossFieldError("reference.steps", steps[0][0], f"the first step time must lie inside the experiment, "
+                           f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
+
+
+#: Bump when a code change alters the numbers of a run with the same configuration: cached points are keyed by
+#: ``(CACHE_VERSION, package version, resolved configuration)`` and are recomputed after a bump.
+CACHE_VERSION = 3  # 3: FFT responses and the exact chain-LP ceiling (validation numbers moved by <= 4e-6)
+
+
+class RunConfig(_Strict):
+    """Everything one experiment needs; a study's base and each of its runs resolve to one of these."""
+
+    model: ModelConfig = ModelConfig()
+    plant: PlantConfig = PlantConfig()
+    benchmark: BenchmarkConfig = BenchmarkConfig()
+    limits: LimitsConfig = LimitsConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    disturbance: DisturbanceConfig | None = None
+    controller: ControllerConfig = ControllerConfig()
+    n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RunConfig:
+        n = check_experiment(self.model, self.benchmark, self.limits, self.controller, self.n_steps)
+        if self.disturbance is not None:
+            check_disturbance(self.disturbance, self.limits, n)
+        if self.reference.steps is not None:
+            check_reference_steps(self.reference.steps, n)
+        return self
+
+    def digest(self) -> str:
+        """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`.
+
+        Controller keys at the values that reproduce the controller from before they existed (the paper's fold,
+        one solve per step) are left out, so that such runs keep their run ids and caches."""
+        data = self.model_dump(mode="json") | {"reference": self.reference.fingerprint()}
+        if data["controller"]["convexify"] == "fold":
+            for key, legacy in (("convexify", "fold"), ("iterations", 1), ("reversal_starts", 0)):
+                if data["controller"][key] == legacy:
+                    del data["controller"][key]
+        payload = {"cache_version": CACHE_VERSION, "package": __version__, "config": data}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:8]
+
+    def run_id(self) -> str:
+        """Readable, unique name: parameter, q_I, disturbance and the digest, e.g. ``V_qI5e+04_none_1a2b3c4d``."""
+        ctrl = self.controller
+        dist = "none" if self.disturbance is None else "step"
+        return f"{ctrl.param}_qI{ctrl.q_I:g}_{dist}_{self.digest()}"
+
+    def value_at(self, dotted: str) -> Any:
+        """The resolved value at a dotted key (``controller.q_I``), JSON-like (mappings, lists, None)."""
+        node: Any = self.model_dump(mode="json")
+        for part in dotted.split("."):
+            node = node[part]
+        return node
+
+
+def value_label(value: Any) -> str:
+    """A short label of a configuration value for tables and figures: ``none``, ``r_min_factor=1.5``, ``auto``."""
+    if value is None:
+        return "none"
+    if isinstance(value, dict):
+        return ",".join(f"{k}={value_label(v)}" for k, v in value.items())
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+FigureName = Literal["runs", "paper", "benchmark", "pareto", "heatmap", "best"]
+FIGURES: tuple[FigureName, ...] = get_args(FigureName)
+
+
+class OutputsConfig(_Strict):
+    """What a study writes besides ``summary.csv`` and ``summary.md``.
+
+    ``figures``: ``runs`` (each run in the Fig. 2 layout), ``paper`` (``fig2_<disturbance>.png``), ``benchmark``
+    (``fig3_benchmark.png``), ``pareto``, ``heatmap`` and ``best`` (per parameter and disturbance).
+    ``best_max_rmse_kpa``: the best run is the largest gain among runs that track within this RMSE (default: any).
+    """
+
+    timeseries: bool = Field(True, strict=True)
+    figures: tuple[FigureName, ...] = FIGURES
+    best_max_rmse_kpa: number(0.0, 1e4, "kPa", low_open=True, optional=True) = None
+
+
+def _plain_name(name: str) -> str:
+    if set(name) == {"."}:
+        raise ValueError("must be a plain folder name, not made of dots only ('.' and '..' are refused)")
+    return name
+
+
+#: A study's name, the folder ``<out>/<study>/`` of its results: letters, digits, ``_ . -``, not ``.`` or ``..``.
+StudyName = Annotated[str, Field(strict=True, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$"),
+                      AfterValidator(_plain_name)]
+
+STUDY_KEYS = {"study", "kind", "description", "runs", "sweep", "outputs", "seed"}
+
+
+class StudyConfig(_Strict):
+    """A validated study: its name, the base run and every expanded experiment (runs x sweep grid) in ``runs``.
+
+    ``seed`` is the study's random seed; no step of a DOE study draws random numbers today (model, plant,
+    disturbance and solver are deterministic), so it is recorded but changes no number.
+    """
+
+    study: StudyName
+    kind: Literal["doe"] = "doe"
+    description: str = ""
+    base: RunConfig
+    runs: tuple[RunConfig, ...]
+    sweep_keys: tuple[str, ...] = ()
+    outputs: OutputsConfig = OutputsConfig()
+    seed: integer(0, 2**32 - 1) = 0
+    source: Path | None = None
+
+
+def _deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
+    out = copy.deepcopy(tree)
+    node = out
+    *parents, leaf = dotted.split(".")
+    for part in parents:
+        child = node.get(part)
+        if child is None:
+            child = {}
+        if not isinstance(child, dict):
+            raise KeyError(dotted)
+        node[part] = child
+        node = child
+    node[leaf] = value
+    return out
+
+
+def _submodel(model: type[BaseModel], loc: Sequence[Any]) -> type[BaseModel] | None:
+    """The schema class at a location inside ``model`` (through optional and union fields), or None."""
+    for part in loc:
+        field = model.model_fields.get(str(part))
+        if field is None:
+            return None
+        pending, found = [field.annotation], None
+        while pending and found is None:
+            kind = pending.pop()
+            if isinstance(kind, type) and issubclass(kind, BaseModel):
+                found = kind
+            pending.extend(get_args(kind))
+        if found is None:
+            return None
+        model = found
+    return model
+
+
+def one_line_error(path: Path, where: str, error: ValidationError, root: type[BaseModel]) -> ConfigError:
+    """One line naming the file, the key path, the value and what is allowed, for a pydantic error."""
+    first = error.errors()[0]
+    parts = [p for p in first["loc"] if not str(p).startswith("function-")]
+    key = ".".join(str(p) for p in (where, *parts) if p != "")
+    value = first.get("input")
+    # whole sections are too long to repeat, and a missing key's input is its parent section
+    shown = f" = {value!r}" if len(repr(value)) <= 60 and first["type"] != "missing" else ""
+    message = first["msg"].removeprefix("Value error, ")
+    problem = (first.get("ctx") or {}).get("error")
+    if isinstance(problem, CrossFieldError):  # a cross-field check: name the key it is about, not the section
+        key = ".".join(p for p in (key, problem.key) if p)
+        shown, message = f" = {problem.value!r}" if len(repr(problem.value)) <= 60 else "", problem.message
+    elif first["type"] == "extra_forbidden":
+        parent = _submodel(root, parts[:-1])
+        allowed = sorted(parent.model_fields) if parent is not None else []
+        if parent is RunConfig and not where:
+            allowed = sorted({*allowed, *STUDY_KEYS})
+        shown, message = "", "unknown key" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
+    return ConfigError(f"{path}: {key or '(top level)'}{shown}: {message}")
+
+
+def load_study(path: str | Path) -> StudyConfig:
+    """Read and validate a DOE study file; raise :class:`ConfigError` with one line naming what to change."""
+    return study_from_dict(read_yaml(path), path)
+
+
+def _validate_run(tree: dict[str, Any], path: Path, where: str) -> RunConfig:
+    try:
+        return RunConfig.model_validate(tree, context={"base_dir": path.parent})
+    except ValidationError as exc:
+        raise one_line_error(path, where, exc, RunConfig) from None
+
+
+def _sweep_grid(raw: Any, path: Path, n_runs: int) -> dict[str, list[Any]]:
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: sweep = {_short(raw)}: map dotted keys to lists of values, e.g. "
+                          "controller.q_I: [0, 1]")
+    for key, values in raw.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{path}: sweep.{key} = {_short(values)}: give a non-empty list of values")
+    sizes = [n_runs, *(len(values) for values in raw.values())]
+    points = int(np.prod(sizes, dtype=float))
+    if points > MAX_POINTS:
+        raise ConfigError(f"{path}: sweep: {' x '.join(map(str, sizes))} (runs x sweep values) = {points:,} points; a "
+                          f"study runs at most {MAX_POINTS:,}: coarsen the grid or split it into several study files")
+    return raw
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
+    """Validate a parsed study mapping and expand its runs and sweep (see module docstring).
+
+    Parameters
+    ----------
+    raw
+        The parsed YAML mapping.
+    path
+        The study file: named in every error, and relative CSV reference paths are resolved against its folder.
+    """
+    path = Path(path)
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: the file must be a mapping with at least the key 'study'")
+    if "study" not in raw:
+        raise ConfigError(f"{path}: missing key 'study' (the study's name, used for results/<study>/)")
+    base_raw = {k: v for k, v in raw.items() if k not in STUDY_KEYS}
+    base = _validate_run(base_raw, path, "")
+    runs_raw = raw.get("runs") or [{}]
+    if not isinstance(runs_raw, list) or not all(isinstance(r, dict) for r in runs_raw):
+        raise ConfigError(
+            f"{path}: runs must be a list of mappings that override the base, e.g. - controller: {{q_I: 1}}"
+        )
+    sweep = _sweep_grid(raw.get("sweep"), path, len(runs_raw))
+    points: list[RunConfig] = []
+    for i, override in enumerate(runs_raw):
+        run = _validate_run(_deep_merge(base_raw, override), path, f"runs[{i}]")
+        for combo in itertools.product(*sweep.values()):
+            tree = run.model_dump(mode="python")
+            for key, value in zip(sweep, combo, strict=True):
+                try:
+                    tree = _set_dotted(tree, key, value)
+                except KeyError:
+                    raise ConfigError(f"{path}: sweep.{key}: not a key of the run configuration") from None
+            points.append(_validate_run(tree, path, "sweep"))
+    try:
+        return StudyConfig(
+            study=raw["study"],
+            kind=raw.get("kind", "doe"),
+            description=raw.get("description", ""),
+            base=base,
+            runs=tuple(points),
+            sweep_keys=tuple(sweep),
+            outputs=raw.get("outputs") or {},
+            seed=raw.get("seed", 0),
+            source=path,
+        )
+    except ValidationError as exc:
+        raise one_line_error(path, "", exc, StudyConfig) from None

@@ -1,0 +1,185 @@
+"""Study outputs, all written atomically: ``summary.csv``, ``summary.md``, time series and figures.
+
+Everything here is computed from finished points (:class:`~doe_mpc_cvx.runner.RunOutcome`, fresh or cached), so
+the table and the figures can be regenerated from the cache without solving again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from ..files import atomic_write
+from .config import StudyConfig, value_label
+from .runner import SUMMARY_COLUMNS, RunOutcome
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+#: The sweep keys a heat map is drawn over (rows, columns).
+HEATMAP_KEYS = ("controller.q_I", "controller.r")
+
+
+def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
+    """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)
+    and release it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"), root=root)
+    finally:
+        plt.close(fig)
+
+
+@dataclass(frozen=True)
+class FigureJob:
+    """A figure to draw and save: ``draw(*args)`` (a module-level function, so that a worker can run it) returns
+    the figure, saved as PNG at ``path``."""
+
+    path: Path
+    draw: Callable[..., Figure]
+    args: tuple[Any, ...]
+    root: Path | None = None  # the study folder the figure must stay inside
+
+    def run(self) -> Path:
+        save_figure(self.path, self.draw(*self.args), self.root)
+        return self.path
+
+
+def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None) -> None:
+    """Draw and save figures, on ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout,
+    text and PNG encoding, a third of a sweep's wall time on one core), inside the study folder ``root``."""
+    jobs = [job if root is None else replace(job, root=root) for job in jobs]
+    if pool is None or len(jobs) < 2:
+        for job in jobs:
+            job.run()
+        return
+    list(pool.map(FigureJob.run, jobs))
+
+
+def _slug(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-." else "_" for ch in text).strip("_")
+
+
+def sweep_columns(study: StudyConfig) -> list[str]:
+    """The study's sweep keys that are not already summary columns (``disturbance`` is one)."""
+    return [key for key in study.sweep_keys if key not in SUMMARY_COLUMNS]
+
+
+def summary_frame(study: StudyConfig, outcomes: Sequence[RunOutcome]) -> pd.DataFrame:
+    """One row per point: the README's summary columns, ``hessian_min_eig``, the sweep keys, then ``error``."""
+    extra = sweep_columns(study)
+    rows = [o.row | {key: value_label(o.config.value_at(key)) for key in extra} for o in outcomes]
+    return pd.DataFrame(rows, columns=[*SUMMARY_COLUMNS[:-1], *extra, "error"])
+
+
+def _cell(value: object) -> str:
+    if isinstance(value, float | np.floating):
+        return "" if pd.isna(value) else f"{value:.4g}"
+    return str(value).replace("|", "\\|")
+
+
+def markdown_table(table: pd.DataFrame) -> list[str]:
+    """A pandas table as Markdown lines (numbers with four significant digits)."""
+    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
+    lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return lines
+
+
+def best_rows(study: StudyConfig, table: pd.DataFrame) -> pd.DataFrame:
+    """Per parameter and disturbance, the finished run with the largest gain within ``best_max_rmse_kpa``."""
+    ok = table[table["error"] == ""]
+    limit = study.outputs.best_max_rmse_kpa
+    if limit is not None:
+        ok = ok[ok["tracking_rmse_kpa"] <= limit]
+    if ok.empty:
+        return ok
+    index = ok.groupby(["param", "disturbance"], sort=False)["fisher_gain_pct"].idxmax()
+    return ok.loc[index]
+
+
+def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
+    """The table of Fisher-information gains against the benchmark, and the best run per parameter."""
+    cols = ["run_id", "param", "disturbance", *sweep_columns(study), "q_I", "r", "fisher_gain_pct",
+            "tracking_rmse_kpa", "max_slack_kpa", "solve_ms_median", "solve_ms_p95", "solver_failures", "error"]
+    cols = list(dict.fromkeys(cols))
+    lines = [f"# Study `{study.study}`", "", study.description.strip(), "",
+             "Fisher-information gain of each DOE-MPC experiment over the polarization-curve benchmark of the same "
+             "length under the same disturbance.", "", *markdown_table(table[cols])]
+    best = best_rows(study, table)
+    if len(table) > len(best) > 0:
+        limit = study.outputs.best_max_rmse_kpa
+        within = "" if limit is None else f" with tracking RMSE <= {limit:g} kPa"
+        lines += ["", f"## Best run per parameter and disturbance (largest gain{within})", "",
+                  *markdown_table(best[["param", "disturbance", "q_I", "r", "fisher_gain_pct", "tracking_rmse_kpa",
+                                        "run_id"]])]
+    return "\n".join(lines) + "\n"
+
+
+def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None
+                ) -> Path:
+    """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
+    on ``pool``'s workers when given)."""
+    table = summary_frame(study, outcomes)
+    atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
+    atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
+    finished = [o for o in outcomes if o.result is not None]
+    if study.outputs.timeseries:
+        for o in finished:
+            frame = o.result.to_frame()
+            atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False),
+                         root=folder)
+    render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder)
+    return folder
+
+
+def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
+                 ) -> list[FigureJob]:
+    from ..plots import plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
+
+    figures = set(study.outputs.figures)
+    jobs: list[FigureJob] = []
+    if "runs" in figures:
+        for o in finished:
+            jobs.append(FigureJob(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+    by_disturbance: dict[str, list[RunOutcome]] = {}
+    for o in finished:
+        by_disturbance.setdefault(o.result.disturbance, []).append(o)
+    if "paper" in figures:
+        for dist, group in by_disturbance.items():
+            jobs.append(FigureJob(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
+                                  ([o.result for o in group], [o.benchmark_u for o in group])))
+    undisturbed = by_disturbance.get("none")
+    if "benchmark" in figures and undisturbed:
+        o = undisturbed[0]
+        jobs.append(FigureJob(folder / "fig3_benchmark.png", plot_benchmark,
+                              (o.benchmark_u, o.result.y_ref, o.result.dt)))
+    r_key = "controller.r" if "controller.r" in table else "r"
+    for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
+        name = f"{param}_{_slug(str(dist))}"
+        ok = group[group["error"] == ""]
+        if "pareto" in figures and not ok.empty:
+            jobs.append(FigureJob(folder / f"pareto_{name}.png", plot_pareto, (
+                ok["tracking_rmse_kpa"].to_numpy(float), ok["fisher_gain_pct"].to_numpy(float),
+                ok[r_key].astype(str).tolist(), ok["q_I"].to_numpy(float), f"{param}, {dist}")))
+        if "heatmap" in figures and all(key in table for key in HEATMAP_KEYS):
+            grid = group.pivot_table(index=HEATMAP_KEYS[0], columns=HEATMAP_KEYS[1], values="fisher_gain_pct",
+                                     aggfunc="first", dropna=False, sort=False)
+            rows = sorted(grid.index, key=float)
+            cols = list(dict.fromkeys(group[HEATMAP_KEYS[1]]))
+            grid = grid.reindex(index=rows, columns=cols)
+            jobs.append(FigureJob(folder / f"heatmap_{name}.png", plot_heatmap,
+                                  (grid.to_numpy(float), rows, cols, HEATMAP_KEYS, f"{param}, {dist}")))
+    if "best" in figures:
+        by_id = {o.run_id: o for o in finished}
+        for _, row in best_rows(study, table).iterrows():
+            o = by_id[row["run_id"]]
+            name = f"{row['param']}_{_slug(str(row['disturbance']))}"
+            jobs.append(FigureJob(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+    return jobs

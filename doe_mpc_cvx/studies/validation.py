@@ -1,0 +1,690 @@
+"""The validation study: do designed experiments really identify better, against classic signals and the ceiling?
+
+For every experiment (the polarization-curve benchmark, DOE MPC designs, classic excitations of
+:mod:`doe_mpc_cvx.excitation`) of the benchmark's length and within the same limits, the study reports
+
+* the Fisher information of each parameter (eq. 5) with the pressure-noise ``sigma`` and the D-criterion
+  ``log det FIM``, the gain over the benchmark on the same plant, and *achieved / ceiling*: the information as a
+  fraction of the information ceiling of :mod:`doe_mpc_cvx.ceiling` (no admissible experiment can exceed 1);
+* the identification check of :mod:`doe_mpc_cvx.identify`: ``M`` noisy repetitions identified by output-error
+  least squares, empirical standard deviation and bias next to the Cramer-Rao bound, and the ratio of each
+  design's empirical spread to the benchmark's next to the factor its information predicts;
+* tracking (RMSE of the plant's pressure against the benchmark's pressure response on the same plant, kPa) and
+  the limits (largest amplitude or rate violation, pressure range);
+* plant-model mismatch: a DOE design built on the nominal guess run on a plant whose parameters differ, next to
+  the oracle design (controller built on the true plant) and an adaptive design that re-estimates ``(c, V)`` from
+  the noisy data every ``update_every_s`` and rebuilds its controller (:func:`run_adaptive`).
+
+The closed loops, then the ceilings and the Monte Carlo chunks of all experiments, run on one pool of worker
+processes (``monte_carlo.workers``); every result is independent of the worker count.
+
+Experiments are undisturbed (the input disturbance of the paper study is not admissible: it is an unrate-limited
+step), so every applied current lies in the admissible polytope and the ceiling applies. The DOE closed loop runs
+on noise-free measurements; the Monte Carlo adds noise to the pressure of the resulting fixed experiment.
+
+Entry points: :func:`validation_from_dict` and :func:`run_validation`, registered as the ``validation`` study kind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Executor, Future
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ..analysis.ceiling import InformationCeiling, information_ceiling
+from ..analysis.identify import (
+    MonteCarloResult,
+    fit_output_error,
+    monte_carlo_experiments,
+    plot_estimates,
+    realisation_rng,
+)
+from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
+from ..control.controller import DoeMpc, Limits
+from ..errors import ConfigError, DoeMpcError
+from ..files import atomic_write, prepare_study_folder, save_npy
+from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
+from ..maths.sensitivity import DEFAULT_DT
+from ..maths.signals import polarization_curve
+from ..models import CathodeModel
+from ..untrusted import load_array
+from ..workers import reuse_or_start
+from .bounds import CrossFieldError, integer, number
+from .config import (
+    CACHE_VERSION,
+    BenchmarkConfig,
+    ControllerConfig,
+    Current,
+    LimitsConfig,
+    ModelConfig,
+    PlantConfig,
+    StudyName,
+    check_experiment,
+    one_line_error,
+)
+from .outputs import FigureJob
+from .runner import RunOptions, StudyReport, describe_refusals
+from .studyfile import read_yaml
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+PARAMS = ("c", "V")
+
+
+# --- schema ----------------------------------------------------------------------------------------------------
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PolarizationDesign(_Strict):
+    """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
+
+    signal: Literal["polarization"]
+    name: StudyName = "polarization"
+
+
+Seed = integer(0, 2**32 - 1)
+Hold = number(0.1, 1e5, "s")
+Frequency = number(1e-6, 5.0, "Hz")  # 5 Hz: the Nyquist frequency of the 0.1 s samples
+
+
+class DoeDesign(_Strict):
+    """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
+
+    signal: Literal["doe"]
+    name: StudyName
+    param: Literal["c", "V"]
+    q_I: number(0.0, 1e9, "per kPa^2")
+
+
+class _Levels(_Strict):
+    """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
+
+    low: Current = 50.0
+    high: Current = 350.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> _Levels:
+        if self.low >= self.high:
+            raise CrossFieldError("low", self.low, f"must be below high = {self.high:g} A")
+        return self
+
+
+class PrbsDesign(_Levels):
+    signal: Literal["prbs"]
+    name: StudyName = "prbs"
+    low: Current = 100.0
+    high: Current = 300.0
+    bit_s: Hold = 4.0
+    seed: Seed = 1
+
+
+class AprbsDesign(_Levels):
+    signal: Literal["aprbs"]
+    name: StudyName = "aprbs"
+    min_hold_s: Hold = 2.0
+    max_hold_s: Hold = 10.0
+    seed: Seed = 2
+
+
+class MultisineDesign(_Levels):
+    signal: Literal["multisine"]
+    name: StudyName = "multisine"
+    f_min_hz: Frequency = 0.01
+    f_max_hz: Frequency = 0.1
+    n_tones: integer(1, 1000, "tones") = 10
+
+
+class ChirpDesign(_Levels):
+    signal: Literal["chirp"]
+    name: StudyName = "chirp"
+    f0_hz: Frequency = 0.005
+    f1_hz: Frequency = 0.2
+
+
+Design = Annotated[
+    PolarizationDesign | DoeDesign | PrbsDesign | AprbsDesign | MultisineDesign | ChirpDesign,
+    Field(discriminator="signal"),
+]
+
+
+class MonteCarloConfig(_Strict):
+    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.identify.monte_carlo`).
+
+    ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
+    Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
+    """
+
+    n_realisations: integer(2, 100_000, "realisations") = 200
+    seed: Seed = 20230707
+    guess_spread: number(0.0, 0.99) = 0.3
+    chunk_size: integer(1, 100_000, "realisations") = 25
+    workers: integer(1, 1024, "processes", optional=True) = None
+
+
+class MismatchCase(_Strict):
+    """A DOE design of ``designs`` (by name) run on a plant whose parameters differ from the guess."""
+
+    design: str
+    plant: PlantConfig
+
+
+class MismatchConfig(_Strict):
+    """Mismatch cases and the adaptive design's re-estimation period."""
+
+    cases: tuple[MismatchCase, ...] = Field((), max_length=100)
+    adaptive: bool = Field(True, strict=True)
+    update_every_s: number(0.1, 1e5, "s") = 10.0
+
+
+class CeilingConfig(_Strict):
+    """Random admissible starts of the offline best design (:func:`doe_mpc_cvx.ceiling.information_ceiling`)."""
+
+    n_random_starts: integer(0, 1000, "starts") = 2
+    seed: Seed = 0
+
+
+class ValidationConfig(_Strict):
+    """A validation study file (``kind: validation``)."""
+
+    kind: Literal["validation"]
+    study: StudyName
+    description: str = ""
+    model: ModelConfig = ModelConfig()
+    benchmark: BenchmarkConfig = BenchmarkConfig()
+    limits: LimitsConfig = LimitsConfig()
+    controller: ControllerConfig = ControllerConfig()
+    sigma: number(1e-3, 1e6, "Pa") = 100.0
+    monte_carlo: MonteCarloConfig = MonteCarloConfig()
+    designs: tuple[Design, ...] = Field(max_length=100)
+    mismatch: MismatchConfig = MismatchConfig()
+    ceiling: CeilingConfig = CeilingConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ValidationConfig:
+        check_experiment(self.model, self.benchmark, self.limits, self.controller)
+        for i, design in enumerate(self.designs):
+            if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
+                raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
+                    f"the levels must lie within the input limits [{self.limits.u_min:g}, {self.limits.u_max:g}] A"))
+        names = [d.name for d in self.designs]
+        duplicate = next((n for n in names if names.count(n) > 1), None)
+        if duplicate is not None:
+            raise ValueError(f"design name {duplicate!r} is used twice; names must be unique")
+        if not any(isinstance(d, PolarizationDesign) for d in self.designs):
+            raise ValueError("designs must include the benchmark ({signal: polarization}) to compare with")
+        doe = {d.name for d in self.designs if isinstance(d, DoeDesign)}
+        for case in self.mismatch.cases:
+            if case.design not in doe:
+                raise ValueError(f"mismatch case design {case.design!r} is not a doe design; these are: {sorted(doe)}")
+        return self
+
+
+def check_validation(cfg: ValidationConfig) -> list[str]:
+    """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
+    message per distinct refusal."""
+    try:
+        study = _Study(cfg, Path(cfg.study))
+    except DoeMpcError as exc:
+        return [str(exc)]
+    refused: dict[str, list[str]] = {}
+    for design in cfg.designs:
+        try:
+            if isinstance(design, DoeDesign):
+                study.controller(study.model, design)
+            else:
+                study.design_u(design)
+        except DoeMpcError as exc:
+            refused.setdefault(str(exc), []).append(design.name)
+    return describe_refusals(refused, "design")
+
+
+def load_validation_config(path: Path) -> ValidationConfig:
+    """Read and validate a validation study file; raise :class:`ConfigError` with one line naming what to change."""
+    return validation_from_dict(read_yaml(path), path)
+
+
+def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationConfig:
+    """Validate a parsed ``kind: validation`` mapping; raise :class:`ConfigError` with one line."""
+    path = Path(path)
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
+    try:
+        return ValidationConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise one_line_error(path, "", exc, ValidationConfig) from None
+
+
+# --- adaptive design -------------------------------------------------------------------------------------------
+@dataclass
+class AdaptiveRetuner:
+    """``retune`` hook of :func:`~doe_mpc_cvx.simulate.run_closed_loop` for the adaptive design.
+
+    Every ``every`` samples it fits ``(c, V)`` to the noisy pressure so far (output-error least squares from the
+    current guess) and returns a controller rebuilt on the new estimate. It is stateful: ``model`` is the current
+    guess and ``history`` the estimates ``(k, c, V)``.
+    """
+
+    model: CathodeModel
+    make_controller: Callable[[CathodeModel], DoeMpc]
+    noise: np.ndarray
+    every: int
+    sigma: float
+    history: list[tuple[int, float, float]] = field(default_factory=list)
+
+    def __call__(self, k: int, u: np.ndarray, y: np.ndarray) -> DoeMpc | None:
+        if k == 0 or k % self.every:
+            return None
+        theta0 = [self.model.parameter(p) for p in PARAMS]
+        fit = fit_output_error(self.model, u, y + self.noise[:k], theta0, PARAMS, self.sigma)
+        if not fit.success:
+            return None
+        self.model = self.model.with_parameters(**dict(zip(PARAMS, fit.theta.tolist(), strict=True)))
+        self.history.append((k, *fit.theta.tolist()))
+        return self.make_controller(self.model)
+
+
+@dataclass(frozen=True)
+class AdaptiveResult:
+    """An adaptive closed loop and the parameter estimates ``(k, c, V)`` it switched to."""
+
+    result: ClosedLoopResult
+    history: tuple[tuple[int, float, float], ...]
+
+
+def run_adaptive(
+    model: CathodeModel,
+    plant: CathodeModel,
+    make_controller: Callable[[CathodeModel], DoeMpc],
+    reference: np.ndarray,
+    n_steps: int,
+    sigma: float,
+    update_every_s: float,
+    seed: int,
+) -> AdaptiveResult:
+    """DOE MPC that re-estimates ``(c, V)`` from noisy pressure every ``update_every_s`` and rebuilds itself.
+
+    The controller starts from ``model`` (the guess) and runs on ``plant``; its measurements for control are
+    noise-free as in :func:`run_closed_loop`, while the estimator sees the pressure plus ``N(0, sigma^2)`` noise
+    drawn from ``seed``.
+    """
+    ctrl = make_controller(model)
+    noise = sigma * realisation_rng(seed, 0).standard_normal(n_steps)
+    every = max(1, round(update_every_s / ctrl.dt))
+    retuner = AdaptiveRetuner(model, make_controller, noise, every, sigma)
+    result = run_closed_loop(model, ctrl, None, reference, n_steps, plant, retune=retuner)
+    return AdaptiveResult(result, tuple(retuner.history))
+
+
+# --- the study -------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment of the study: its applied current on a plant, and how it was made."""
+
+    name: str
+    case: str
+    plant: CathodeModel
+    u: np.ndarray
+    adaptive_history: tuple[tuple[int, float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class _ClosedLoop:
+    """A DOE closed loop of the study: ``design`` on ``plant``, its controller built on the nominal guess, on the
+    plant itself (``oracle``) or re-estimated as it runs (``adaptive``)."""
+
+    design: DoeDesign
+    plant: CathodeModel
+    mode: Literal["guess", "oracle", "adaptive"]
+
+
+class _InProcess(Executor):
+    """The executor interface run in this process, call by call (``monte_carlo.workers: 1``)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        future: Future[Any] = Future()
+        future.set_result(fn(*args, **kwargs))
+        return future
+
+    def map(self, fn: Callable[..., Any], *iterables: Iterable[Any], timeout: float | None = None,
+            chunksize: int = 1) -> Iterator[Any]:
+        return map(fn, *iterables)
+
+
+class _Study:
+    """Builds, runs and scores the experiments of one :class:`ValidationConfig`."""
+
+    def __init__(self, cfg: ValidationConfig, folder: Path) -> None:
+        self.cfg = cfg
+        self.folder = folder
+        self.cache = folder / "cache"
+        self.model = CathodeModel(**cfg.model.model_dump())
+        self.limits = Limits(**cfg.limits.model_dump())
+        b = cfg.benchmark
+        self.benchmark_u = polarization_curve(self.model, b.high, b.step, b.dwell_s, b.rate_per_s, DEFAULT_DT)
+        self.n = self.benchmark_u.size
+        self.u0 = self.model.u0
+        self.reference = output_response(self.model, self.benchmark_u, DEFAULT_DT)
+
+    # experiments
+    def controller(self, model: CathodeModel, design: DoeDesign) -> DoeMpc:
+        c = self.cfg.controller
+        return DoeMpc(model, param=design.param, q_R=c.q_R, q_I=design.q_I, r=c.penalty(), horizon=c.horizon,
+                      sigma=c.sigma, limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty,
+                      backend=c.backend, convexify=c.convexify, iterations=c.iterations,
+                      reversal_starts=c.reversal_starts)
+
+    def design_u(self, design: Design) -> np.ndarray:
+        """The applied current of a fixed (open-loop) design."""
+        n, u0, lim = self.n, self.u0, self.limits
+        if isinstance(design, PolarizationDesign):
+            return self.benchmark_u
+        if isinstance(design, PrbsDesign):
+            return prbs(n, u0, lim, design.low, design.high, design.bit_s, design.seed)
+        if isinstance(design, AprbsDesign):
+            return aprbs(n, u0, lim, design.low, design.high, design.min_hold_s, design.max_hold_s, design.seed)
+        if isinstance(design, MultisineDesign):
+            return multisine(n, u0, lim, design.low, design.high, design.f_min_hz, design.f_max_hz, design.n_tones)
+        if isinstance(design, ChirpDesign):
+            return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz)
+        raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
+
+    def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
+        """Applied current of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
+
+        The pressure reference is the same for every variant: the benchmark's response on the nominal guess
+        (the profile the user asked for), so that only the controller's model differs. ``guess`` builds the
+        controller on the nominal model, ``oracle`` on the plant itself; ``adaptive`` starts from the guess and
+        re-estimates (:func:`run_adaptive`).
+        """
+        if loop.mode == "adaptive":
+            mc = self.cfg.monte_carlo
+            res = run_adaptive(self.model, loop.plant, lambda m: self.controller(m, loop.design), self.reference,
+                               self.n, self.cfg.sigma, self.cfg.mismatch.update_every_s, mc.seed + 1)
+            return np.column_stack([res.result.u, _history_column(res.history, self.n)])
+        guess = loop.plant if loop.mode == "oracle" else self.model
+        ctrl = self.controller(guess, loop.design)
+        return run_closed_loop(guess, ctrl, None, self.reference, self.n, loop.plant).u
+
+    def _loop_path(self, loop: _ClosedLoop) -> Path:
+        mode = loop.mode
+        if mode == "adaptive":
+            mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
+        key = {"cache_version": CACHE_VERSION, "design": loop.design.model_dump(),
+               "controller": self.cfg.controller.model_dump(), "mode": mode,
+               "model": self.cfg.model.model_dump(), "limits": self.cfg.limits.model_dump(),
+               "benchmark": self.cfg.benchmark.model_dump(), "plant": repr(loop.plant)}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return self.cache / "experiments" / f"{digest}.npy"
+
+    def closed_loops(self, loops: list[_ClosedLoop], executor: Executor | None) -> list[np.ndarray]:
+        """:meth:`closed_loop` of each, from the cache or computed (on ``executor``: adaptive ones first, they are
+        the longest) and cached."""
+        paths = [self._loop_path(loop) for loop in loops]
+        found = [load_array(path, self._loop_shape(loop), _loop_problem) for path, loop in zip(paths, loops,
+                                                                                              strict=True)]
+        todo = [i for i, u in enumerate(found) if u is None]
+        todo.sort(key=lambda i: loops[i].mode != "adaptive")
+        computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
+        for i, u in zip(todo, computed, strict=True):
+            save_npy(paths[i], u, root=self.folder)
+            found[i] = u
+        return [u for u in found if u is not None]
+
+    def _loop_shape(self, loop: _ClosedLoop) -> tuple[int, ...]:
+        """Shape of a cached closed loop: the applied current, with the estimate columns for ``adaptive``."""
+        return (self.n, 4) if loop.mode == "adaptive" else (self.n,)
+
+    def experiments(self, executor: Executor | None = None) -> list[Experiment]:
+        """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
+        (once per plant) and the guess, oracle and adaptive DOE designs; closed loops run on ``executor``."""
+        doe = {d.name: d for d in self.cfg.designs if isinstance(d, DoeDesign)}
+        plants = [self.model.with_parameters(**case.plant.model_dump(exclude_none=True))
+                  for case in self.cfg.mismatch.cases]
+        modes = ("guess", "oracle", "adaptive") if self.cfg.mismatch.adaptive else ("guess", "oracle")
+        loops = [_ClosedLoop(d, self.model, "guess") for d in doe.values()]
+        loops += [_ClosedLoop(doe[case.design], plant, mode)
+                  for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True) for mode in modes]
+        runs = iter(self.closed_loops(loops, executor))
+        out = [Experiment(d.name, "nominal", self.model, next(runs) if isinstance(d, DoeDesign) else self.design_u(d))
+               for d in self.cfg.designs]
+        for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True):
+            label = _case(plant, self.model)
+            name = doe[case.design].name
+            if not any(e.case == label and e.name == "polarization" for e in out):
+                out.append(Experiment("polarization", label, plant, self.benchmark_u))
+            for mode in modes:
+                u = next(runs)
+                if mode == "adaptive":
+                    out.append(Experiment(f"{name} adaptive", label, plant, u[:, 0], _history_from_column(u[:, 1:])))
+                else:
+                    out.append(Experiment(f"{name} {mode}", label, plant, u))
+        return out
+
+    # scoring
+    def score(self, experiments: list[Experiment], executor: Executor | None = None
+              ) -> tuple[dict[tuple[str, str], InformationCeiling], list[MonteCarloResult]]:
+        """The ceiling of every plant and parameter and the Monte Carlo identification of every experiment.
+
+        On ``executor`` the ceilings are queued first and the Monte Carlo chunks of all experiments behind them,
+        so both workers stay busy until the end.
+        """
+        pool = executor or _InProcess()
+        ceilings: dict[tuple[str, str], Future[InformationCeiling]] = {}
+        for case in dict.fromkeys(e.case for e in experiments):
+            group = [e for e in experiments if e.case == case]
+            starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits) <= 1e-9]
+            for p in PARAMS:
+                ceilings[(case, p)] = pool.submit(
+                    information_ceiling, group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
+                    self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed,
+                )
+        mc = self.cfg.monte_carlo
+        results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
+                                          mc.seed, PARAMS, mc.guess_spread, mc.chunk_size, 1,
+                                          self.cache / "monte_carlo", executor=executor)
+        return {key: future.result() for key, future in ceilings.items()}, results
+
+    def row(self, exp: Experiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
+            bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
+        """One line of ``summary.csv``; ``bench`` and ``y_bench`` are the benchmark's identification and pressure
+        on the same plant."""
+        y = output_response(exp.plant, exp.u, DEFAULT_DT)
+        row: dict[str, object] = {
+            "design": exp.name, "plant": exp.case, "n_steps": exp.u.size,
+            "tracking_rmse_kpa": float(np.sqrt(np.mean((y - y_bench) ** 2)) / 1000.0),
+            "limit_violation_a": limit_violation(exp.u, self.u0, self.limits),
+            "u_min_a": float(exp.u.min()), "u_max_a": float(exp.u.max()),
+            "y_min_kpa": float(y.min() / 1000), "y_max_kpa": float(y.max() / 1000),
+            "log_det_fim": float(np.linalg.slogdet(mc.fim)[1]),
+        }
+        for i, p in enumerate(PARAMS):
+            ceil = ceilings[(exp.case, p)]
+            fi = float(mc.fim[i, i])
+            row |= {
+                f"fisher_{p}": fi,
+                f"fisher_gain_{p}_pct": 100.0 * (fi / bench.fim[i, i] - 1.0),
+                f"ceiling_{p}": ceil.ceiling,
+                f"achieved_over_ceiling_{p}": fi / ceil.ceiling,
+                f"crb_{p}_rel_pct": 100.0 * mc.crb[i] / mc.theta_true[i],
+                f"std_{p}_rel_pct": 100.0 * mc.std[i] / mc.theta_true[i],
+                f"bias_{p}_rel_pct": 100.0 * mc.bias[i] / mc.theta_true[i],
+                f"std_over_crb_{p}": float(mc.std_over_crb[i]),
+                f"std_{p}_vs_polarization": float(mc.std[i] / bench.std[i]),
+                f"crb_{p}_vs_polarization": float(mc.crb[i] / bench.crb[i]),
+                f"fi_{p}_predicted_factor": float(np.sqrt(bench.fim[i, i] / fi)),
+            }
+        row |= {"n_realisations": mc.n_realisations, "fits_failed": mc.n_failed}
+        if exp.adaptive_history:
+            k, c, v = exp.adaptive_history[-1]
+            row["adaptive_final_estimate"] = f"c={c:.4g}, V={v:.4g} at {k * DEFAULT_DT:g} s"
+        return row
+
+
+def _case(plant: CathodeModel, guess: CathodeModel) -> str:
+    diffs = [f"{p}={plant.parameter(p):.4g}" for p in PARAMS if plant.parameter(p) != guess.parameter(p)]
+    return "nominal" if not diffs else " ".join(diffs)
+
+
+def _history_column(history: tuple[tuple[int, float, float], ...], n: int) -> np.ndarray:
+    """Adaptive estimates as columns beside the current: rows ``k`` of an update hold ``(1, c, V)``."""
+    out = np.zeros((n, 3))
+    for k, c, v in history:
+        out[k] = (1.0, c, v)
+    return out
+
+
+def _loop_problem(u: np.ndarray) -> str | None:
+    """What is wrong with a cached closed loop (None if nothing): finite, update flags 0 or 1 (adaptive)."""
+    if not np.isfinite(u).all():
+        return "holds non-finite values"
+    if u.ndim == 2 and not np.isin(u[:, 1], (0.0, 1.0)).all():
+        return "has update flags other than 0 and 1"
+    return None
+
+
+def _history_from_column(cols: np.ndarray) -> tuple[tuple[int, float, float], ...]:
+    return tuple((int(k), float(cols[k, 1]), float(cols[k, 2])) for k in np.flatnonzero(cols[:, 0] > 0))
+
+
+SUMMARY_MD_COLUMNS = (
+    "design", "plant", "fisher_gain_c_pct", "achieved_over_ceiling_c", "fisher_gain_V_pct", "achieved_over_ceiling_V",
+    "std_c_rel_pct", "crb_c_rel_pct", "std_over_crb_c", "std_V_rel_pct", "crb_V_rel_pct", "std_over_crb_V",
+    "std_V_vs_polarization", "fi_V_predicted_factor", "tracking_rmse_kpa", "limit_violation_a",
+)
+
+
+def summary_markdown(cfg: ValidationConfig, table: pd.DataFrame, ceilings: dict[tuple[str, str], InformationCeiling],
+                     ) -> str:
+    """``summary.md``: the main columns of ``summary.csv`` and the ceilings with their best designs."""
+    lines = [f"# {cfg.study}", "", cfg.description.strip(), "",
+             f"sigma = {cfg.sigma:g} Pa, {cfg.monte_carlo.n_realisations} noise realisations per experiment; "
+             "std/CRB in % of the true value; achieved/ceiling is the Fisher information over the information "
+             "ceiling of the same plant and length.", "",
+             "| " + " | ".join(SUMMARY_MD_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_MD_COLUMNS)]
+    for _, r in table.iterrows():
+        cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in SUMMARY_MD_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| plant | param | ceiling | best design found | best / ceiling | window | window LPs |",
+              "|---|---|---|---|---|---|---|"]
+    for (case, p), c in ceilings.items():
+        lines.append(f"| {case} | {p} | {c.ceiling:.5g} | {c.best:.5g} | {c.gap:.4f} | {c.window} | {c.n_window_lps} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
+    """Run a validated ``kind: validation`` study and write ``options.out_root/<study>/``.
+
+    Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
+    currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
+    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes; a cached
+    file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again.
+    """
+    folder = prepare_study_folder(options.out_root, cfg.study)
+    study = _Study(cfg, folder)
+    workers = cfg.monte_carlo.workers
+    shared = options.pool if workers is None else None  # an explicit worker count gets its own pool
+    with nullcontext(None) if workers == 1 else reuse_or_start(shared, workers or os.cpu_count() or 1) as pool:
+        submit = (pool or _InProcess()).submit
+        experiments = study.experiments(pool)
+        # queued before the scoring, which it does not need
+        figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
+                                    ([e for e in experiments if e.case == "nominal"], study.limits), folder).run)]
+        ceilings, results = study.score(experiments, pool)
+        nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
+        names = [e.name for e, _ in nominal]
+        shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
+                 {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
+        figures += [submit(FigureJob(folder / name, plot, args, folder).run) for name, plot, args in (
+            ("identification.png", plot_identification, (names, [r for _, r in nominal])),
+            ("estimates.png", plot_estimates, (shown,)),
+            ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
+        )]
+        bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
+                 for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
+        rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+        table = pd.DataFrame(rows)
+        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False), root=folder)
+        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)),
+                     root=folder)
+        frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
+                             | {f"{e.name} [{e.case}]": e.u for e in experiments})
+        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
+        for figure in figures:
+            figure.result()
+    return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)
+
+
+# --- figures ---------------------------------------------------------------------------------------------------
+def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Figure:
+    """Empirical standard deviation (bars) and Cramer-Rao bound (markers) of each parameter, in % of its value."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.8))
+    x = np.arange(len(names))
+    for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
+        std = [100 * r.std[i] / r.theta_true[i] for r in results]
+        crb = [100 * r.crb[i] / r.theta_true[i] for r in results]
+        ax.bar(x, std, color="tab:blue", alpha=0.7, label="empirical std (M noise realisations)")
+        ax.plot(x, crb, "o", color="tab:red", label="Cramer-Rao bound")
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(f"std of {p} estimate (% of {p})")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_excitations(experiments: list[Experiment], limits: Limits) -> Figure:
+    """Current of every experiment and its relative V sensitivity ``V dp/dV`` (kPa)."""
+    import matplotlib.pyplot as plt
+
+    from ..plots import relative_sensitivity_kpa
+
+    fig, axes = plt.subplots(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
+    for ax, e in zip(axes[:, 0], experiments, strict=True):
+        t = np.arange(e.u.size) * DEFAULT_DT
+        ax.step(t, e.u, where="post", color="tab:blue", lw=0.8)
+        ax.set_ylim(limits.u_min - 10, limits.u_max + 10)
+        ax.set_ylabel("I (A)")
+        twin = ax.twinx()
+        twin.plot(t + DEFAULT_DT, relative_sensitivity_kpa(e.plant, e.u, "V", DEFAULT_DT), color="tab:orange",
+                  lw=0.6)
+        twin.set_ylabel("V dp/dV (kPa)", fontsize=7, color="tab:orange")
+        ax.set_title(e.name, fontsize=8, loc="left")
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    return fig
+
+
+def plot_ceiling(names: list[str], results: list[MonteCarloResult],
+                 ceilings: dict[tuple[str, str], InformationCeiling], case: str) -> Figure:
+    """Fisher information of each experiment (the diagonal of its Fisher-information matrix) as a fraction of the
+    ceiling, with the best design found."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(PARAMS), figsize=(11, 3.6))
+    for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
+        ceil = ceilings[(case, p)]
+        values = [r.fim[i, i] / ceil.ceiling for r in results] + [ceil.gap]
+        ax.barh([*names, "best found offline"], values, color=["tab:blue"] * len(names) + ["tab:green"])
+        ax.axvline(1.0, color="tab:red", lw=1.2, label="ceiling (no admissible design exceeds it)")
+        ax.set_xlim(0, 1.05)
+        ax.set_xlabel(f"Fisher information of {p} / ceiling")
+        ax.tick_params(axis="y", labelsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
