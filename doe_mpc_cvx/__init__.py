@@ -41,6 +41,7 @@ from .maths.signals import polarization_curve, random_steps, staircase
 from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
 from .models.greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
 from .models.quadtank import quadruple_tank
+from .version import __version__ as __version__
 
 __all__ = [
     "CATHODE_LIMITS",
@@ -91,4 +92,3 @@ __all__ = [
     "run_closed_loop",
     "staircase",
 ]
-__version__ = "0.1.0"

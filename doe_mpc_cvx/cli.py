@@ -128,7 +128,7 @@ def _show(args: argparse.Namespace) -> int:
     path = summary_path(args.target, args.out)
     if not path.is_file():
         raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
-    from .studies.runner import SUMMARY_COLUMNS
+    from .studies.experiment import SUMMARY_COLUMNS
 
     table = pd.read_csv(path)
     first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys

@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from .control.closed_loop import ClosedLoopResult
+    from .control.result import ClosedLoopResult
 
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
 

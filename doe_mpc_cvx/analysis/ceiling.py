@@ -104,12 +104,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
-from ..control.controller import Limits
 from ..errors import SignalError
 from ..maths.excitation import limit_violation
 from ..maths.responses import impulse_responses
 from ..maths.sensitivity import DEFAULT_DT, discretise
-from ..models import CATHODE_LIMITS, LinearGreyBoxModel
+from ..models import CATHODE_LIMITS, Limits, LinearGreyBoxModel
+from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
 
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
@@ -490,8 +490,6 @@ def limited_best_design(
     within the output limits are kept, and up to ``n_refine`` better ones that violate them are refined by the
     offline majorise-minimise iteration with the output limits as constraints (:mod:`doe_mpc_cvx.offline`).
     """
-    from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
-
     n = affine.g.size
     triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]
     found = [best_design(affine, limits, [start], sigma, dt=dt) for start in [*starts, *triangles]]

@@ -40,8 +40,8 @@ from ..files import save_npy
 from ..maths.responses import impulse_responses
 from ..maths.sensitivity import discretise, fisher_information, sample_time
 from ..models import LinearGreyBoxModel
-from ..studies.config import CACHE_VERSION
 from ..untrusted import load_array
+from ..version import CACHE_VERSION
 from ..workers import worker_pool
 
 if TYPE_CHECKING:

@@ -59,10 +59,10 @@ from ..models import Limits, LinearGreyBoxModel, StateSpace
 from ..models.greybox import NonlinearModel
 from .fastqp import FastQp
 from .safety import LimitGuard
+from .session import ExperimentSession, Observer, Retune
 
 if TYPE_CHECKING:
     from .estimator import KalmanFilter
-    from .session import ExperimentSession, Observer, Retune
 
 __all__ = ["BACKENDS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX", "DoeMpc", "Limits", "MpcStep",
            "QpData", "RMinFactor", "criterion_weight"]
@@ -801,8 +801,6 @@ class DoeMpc:
         is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
         determine the state; see :class:`~doe_mpc_cvx.session.ExperimentSession`).
         """
-        from .session import ExperimentSession
-
         return ExperimentSession(self, reference, n_steps=n_steps, retune=retune, observer=observer,
                                  measurement_noise=measurement_noise)
 

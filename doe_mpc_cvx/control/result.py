@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import SignalError
+from ..files import atomic_write
 from ..models import Limits, LinearGreyBoxModel
 
 if TYPE_CHECKING:
@@ -191,8 +192,6 @@ class ClosedLoopResult:
             columns[f"{name}_{unit}" if unit else name] = np.append(u[:, j], u[-1, j])
         frame = pd.DataFrame(columns)
         if path is not None:
-            from ..studies.outputs import atomic_write
-
             atomic_write(Path(path), lambda tmp: frame.to_csv(tmp, index=False, float_format="%.10g"))
         return frame
 
@@ -201,7 +200,7 @@ class ClosedLoopResult:
 
         ``benchmark_u`` (the benchmark's applied current) adds the benchmark's current and sensitivity.
         """
-        from ..plots import plot_closed_loop
+        from ..plots import plot_closed_loop  # lazy: matplotlib only when a figure is drawn
 
         return plot_closed_loop(self, benchmark_u=benchmark_u)
 

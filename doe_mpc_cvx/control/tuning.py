@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ControllerError
+from ..files import atomic_write
 from ..models import LinearGreyBoxModel
 from .closed_loop import run_closed_loop
 from .controller import DoeMpc
@@ -143,8 +144,6 @@ def information_weight_for_rmse(
     answer = InformationWeight(q_I=chosen[0], rmse=chosen[1], max_rmse=float(max_rmse), start=float(start),
                                runs=tuple(runs), within_tolerance=within)
     if path is not None:
-        from ..studies.outputs import atomic_write
-
         record = asdict(answer)
         record.pop("from_cache")
         atomic_write(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))

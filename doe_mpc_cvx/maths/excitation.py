@@ -22,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.signal
 
-from ..control.controller import Limits
 from ..errors import SignalError
+from ..models import Limits
 from .sensitivity import DEFAULT_DT
 
 

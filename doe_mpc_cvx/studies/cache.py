@@ -26,7 +26,7 @@ from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, save_npz
 from ..untrusted import discard, parse_json, parse_npz, read_capped
 from .config import CACHE_VERSION, RunConfig
-from .runner import SUMMARY_COLUMNS, Experiment, RunOutcome
+from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome
 
 ARRAYS = ("u_cmd", "u", "y", "y_ref", "psi", "slack_kpa", "solve_times_s")
 SCALARS = ("param", "dt", "fisher", "disturbance", "disturbance_t", "theta")

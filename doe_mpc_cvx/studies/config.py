@@ -31,11 +31,11 @@ from pydantic import (
     model_validator,
 )
 
-from .. import __version__
 from ..control.controller import RMinFactor
 from ..errors import ConfigError, SignalError
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import MAX_SAMPLES, polarization_length
+from ..version import CACHE_VERSION, __version__
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
 from .studyfile import read_capped, read_yaml
 
@@ -301,11 +301,6 @@ def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) 
     if steps[0][0] >= duration:
         raise CrossFieldError("reference.steps", steps[0][0], f"the first step time must lie inside the experiment, "
                            f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
-
-
-#: Bump when a code change alters the numbers of a run with the same configuration: cached points are keyed by
-#: ``(CACHE_VERSION, package version, resolved configuration)`` and are recomputed after a bump.
-CACHE_VERSION = 3  # 3: FFT responses and the exact chain-LP ceiling (validation numbers moved by <= 4e-6)
 
 
 class RunConfig(_Strict):

@@ -12,7 +12,7 @@ from concurrent.futures import Executor, as_completed
 from ..errors import ExecutorError
 from ..workers import reuse_or_start
 from .config import RunConfig
-from .runner import RunOutcome, run_point
+from .experiment import RunOutcome, run_point
 
 EXECUTORS = ("local", "dask")
 

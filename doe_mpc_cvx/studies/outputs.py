@@ -17,7 +17,7 @@ import pandas as pd
 
 from ..files import atomic_write
 from .config import StudyConfig, value_label
-from .runner import SUMMARY_COLUMNS, RunOutcome
+from .experiment import SUMMARY_COLUMNS, RunOutcome
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -141,7 +141,13 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
 
 def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
                  ) -> list[FigureJob]:
-    from ..plots import plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
+    from ..plots import (  # lazy: matplotlib only when figures are drawn
+        plot_benchmark,
+        plot_closed_loop,
+        plot_heatmap,
+        plot_paper_figure,
+        plot_pareto,
+    )
 
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []

@@ -50,13 +50,13 @@ from ..analysis.identify import (
     realisation_rng,
 )
 from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
-from ..control.controller import DoeMpc, Limits
+from ..control.controller import DoeMpc
 from ..errors import ConfigError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npy
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
-from ..models import CathodeModel
+from ..models import CathodeModel, Limits
 from ..untrusted import load_array
 from ..workers import reuse_or_start
 from .bounds import CrossFieldError, integer, number
@@ -651,7 +651,7 @@ def plot_excitations(experiments: list[Experiment], limits: Limits) -> Figure:
     """Current of every experiment and its relative V sensitivity ``V dp/dV`` (kPa)."""
     import matplotlib.pyplot as plt
 
-    from ..plots import relative_sensitivity_kpa
+    from ..plots import relative_sensitivity_kpa  # lazy: matplotlib only when a figure is drawn
 
     fig, axes = plt.subplots(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
     for ax, e in zip(axes[:, 0], experiments, strict=True):
