@@ -24,6 +24,11 @@ from typing import TextIO
 import pandas as pd
 
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
+from .files import check_study_name, prepare_out_root, prepare_study_folder
+from .studies.experiment import SUMMARY_COLUMNS
+from .studies.registry import load
+from .studies.runner import RunOptions
+from .workers import worker_pool
 
 SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
                 "max_slack_kpa", "solver_failures", "error")
@@ -51,10 +56,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .studies.registry import load
-    from .studies.runner import RunOptions
-    from .workers import worker_pool
-
     loaded = [load(path) for path in args.configs]  # validate every file before running any
     check_output_folders(args.out, [(path, study.study) for path, (_, study) in zip(args.configs, loaded,
                                                                                     strict=True)])
@@ -77,8 +78,6 @@ def _run(args: argparse.Namespace) -> int:
 def check_output_folders(out_root: Path, studies: list[tuple[Path, str]]) -> None:
     """Before anything runs: ``--out`` usable, no study name twice, every study folder usable
     (:func:`~doe_mpc_cvx.files.prepare_study_folder`); one-line errors."""
-    from .files import check_study_name, prepare_out_root, prepare_study_folder
-
     for path, name in studies:
         try:
             check_study_name(name)
@@ -97,8 +96,6 @@ def check_output_folders(out_root: Path, studies: list[tuple[Path, str]]) -> Non
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from .studies.registry import load
-
     problems = []
     for path in args.configs:
         kind, study = load(path)
@@ -116,8 +113,6 @@ def summary_path(target: str, out_root: Path) -> Path:
     """``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file."""
     path = Path(target)
     if path.suffix in (".yaml", ".yml"):
-        from .studies.registry import load
-
         return out_root / load(path)[1].study / "summary.csv"
     if path.suffix == ".csv":
         return path
@@ -128,8 +123,6 @@ def _show(args: argparse.Namespace) -> int:
     path = summary_path(args.target, args.out)
     if not path.is_file():
         raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
-    from .studies.experiment import SUMMARY_COLUMNS
-
     table = pd.read_csv(path)
     first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys
     shown = [*dict.fromkeys(["run_id", *first, *(c for c in SHOW_COLUMNS if c in table)])]
