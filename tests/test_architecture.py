@@ -1,4 +1,4 @@
-"""The package's layers (docs: issue 14): a module imports only its own layer or lower ones, with no import cycle.
+"""The package's layers (issue 14): a module imports only its own layer or lower ones, with no import cycle.
 
 Every module of the package is parsed with ``ast``; its imports of package modules are sorted into three kinds:
 ``runtime`` (module level, outside ``if TYPE_CHECKING:``), ``typing`` (inside ``if TYPE_CHECKING:``, never run)
@@ -183,15 +183,18 @@ def test_the_parser_sees_the_kinds_of_import():
 
 
 def test_no_import_cycle_among_runtime_imports():
-    assert find_cycle(runtime_graph(IMPORTS)) is None, find_cycle(runtime_graph(IMPORTS))
+    cycle = find_cycle(runtime_graph(IMPORTS))
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or ())
 
 
 def test_no_module_imports_a_higher_layer():
-    assert upward(IMPORTS) == []
+    bad = upward(IMPORTS)
+    assert not bad, "imports of a higher layer:\n" + "\n".join(bad)
 
 
 def test_every_function_level_import_of_the_package_says_why_it_is_lazy():
-    assert unmarked_lazy(IMPORTS) == []
+    bad = unmarked_lazy(IMPORTS)
+    assert not bad, "function-level imports without '# lazy: <reason>':\n" + "\n".join(bad)
 
 
 @pytest.mark.parametrize("name", doe_mpc_cvx.__all__)
