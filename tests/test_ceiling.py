@@ -158,7 +158,7 @@ N_LONG = 700  # beyond the 300 samples the rate needs to cross the current range
 
 
 @pytest.fixture(scope="module")
-def full_ceilings() -> dict[str, dmc.ceiling.InformationCeiling]:
+def full_ceilings() -> dict[str, dmc.analysis.ceiling.InformationCeiling]:
     bench = dmc.polarization_curve(MODEL)[:N_LONG]
     return {p: information_ceiling(MODEL, p, N_LONG, starts=[bench], n_random_starts=0) for p in ("c", "V")}
 

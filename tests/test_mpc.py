@@ -25,7 +25,7 @@ def solve_independently(model, param, u_hist, u_cmd_prev, y_ref, q_R, q_I, r, ho
         psi_at = psi_free + phi_psi @ tangent_at
     g = 2 * (q_R * phi_y.T @ (y_free - ref) - w * phi_psi.T @ psi_at)
     n = horizon
-    slack_hessian = 2 * rho * dmc.mpc.SLACK_CURVATURE * np.eye(n)  # the small quadratic slack cost
+    slack_hessian = 2 * rho * dmc.control.controller.SLACK_CURVATURE * np.eye(n)  # the small quadratic slack cost
     H_full = np.block([[2 * H, np.zeros((n, n))], [np.zeros((n, n)), slack_hessian]])
     f = np.concatenate([g, rho * np.ones(n)])
     zero, tri = np.zeros((n, n)), np.tril(np.ones((n, n)))
@@ -287,6 +287,6 @@ def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(mo
     y_ref = dmc.benchmark_reference(model, 0.1)[:50]
     state = np.zeros(fast.augmented.A.shape[0])
     a, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
-    assert a.ok and a.status in dmc.mpc.SOLVED
+    assert a.ok and a.status in dmc.control.controller.SOLVED
     np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
     assert fast.fast_path_retries == 1

@@ -34,7 +34,7 @@ TIGHT = replace(dmc.CATHODE_LIMITS, y_max=118_000.0)
 
 
 @pytest.fixture(scope="module")
-def v_design() -> dmc.offline.OfflineDesign:
+def v_design() -> dmc.analysis.offline.OfflineDesign:
     starts = {"benchmark": dmc.polarization_curve(MODEL)[:N], "triangle": triangle_wave(N, MODEL.u0, TIGHT, 2, 0.1)}
     return offline_optimum(MODEL, "V", 1.0, 1e3, 0.1, n_steps=N, limits=TIGHT, starts=starts,
                            disturbance=dmc.InputStep(t=10.0, amplitude=-50.0), max_iter=25)
