@@ -65,7 +65,8 @@ class CacheEntryWarning(UserWarning):
 
 
 class IllConditionedHessianWarning(UserWarning):
-    """The QP Hessian's condition number exceeds :data:`~doe_mpc_cvx.mpc.HESSIAN_COND_WARN`: moves may be inaccurate."""
+    """The QP Hessian's condition number exceeds :data:`~doe_mpc_cvx.control.controller.HESSIAN_COND_WARN`: moves may be
+    inaccurate."""
 
     def __init__(self, cond: float, threshold: float, r: float, r_min: float) -> None:
         self.cond = cond
@@ -78,7 +79,8 @@ class IllConditionedHessianWarning(UserWarning):
 
 
 class IllConditionedQpError(ControllerError):
-    """The QP's curvatures span more decades than double precision can solve (:data:`~doe_mpc_cvx.mpc.QP_COND_MAX`)."""
+    """The QP's curvatures span more decades than double precision can solve
+    (:data:`~doe_mpc_cvx.control.controller.QP_COND_MAX`)."""
 
     def __init__(self, condition: float, limit: float, q_I: float, r: float, rho: float, lam_max: float) -> None:
         self.condition = condition

@@ -11,7 +11,7 @@ The pressure limits are left out: ``P`` is then a relaxation, so the ceiling sta
 default cathode they are implied anyway, since the steady pressure at 350 A is 153.7 kPa < 160 kPa and the first-
 order response does not overshoot).
 
-For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.responses`):
+For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.maths.responses`):
 
     psi_k(u) = psi0 + sum_{i=0}^{k-1} g_i (u_{k-1-i} - u0),         k = 1 .. N,                      (C1)
 
@@ -76,10 +76,10 @@ exact. Where the limits are implied (the default cathode: every admissible curre
 steady values at 0 and 350 A) this ceiling equals the one above.
 
 The best design found then has to keep the output limits: successive linearisation as below from the same starts
-plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.offline.triangle_wave`, 1 .. 6 reversals: on the
+plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`, 1 .. 6 reversals: on the
 default cathode a triangle with 4 reversals is the best start for ``V``), keeping the designs that respect the
 output limits; a design that beats all of those but violates them is refined by the offline majorise-minimise
-iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.offline`: the tangent LP with the output limits as hard
+iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent LP with the output limits as hard
 constraints), which makes it admissible.
 
 Lower bound (the best design found)
@@ -488,7 +488,7 @@ def limited_best_design(
 
     Successive linearisation from ``starts`` and triangle waves with 1 .. 6 reversals; of its results, those
     within the output limits are kept, and up to ``n_refine`` better ones that violate them are refined by the
-    offline majorise-minimise iteration with the output limits as constraints (:mod:`doe_mpc_cvx.offline`).
+    offline majorise-minimise iteration with the output limits as constraints (:mod:`doe_mpc_cvx.analysis.offline`).
     """
     n = affine.g.size
     triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]

@@ -240,7 +240,7 @@ def _run_chunk(chunk: _Chunk) -> np.ndarray:
 
 
 def _chunk_key(chunk: _Chunk) -> str:
-    """Digest of everything a chunk's estimates depend on, with :data:`~doe_mpc_cvx.config.CACHE_VERSION` (bumped
+    """Digest of everything a chunk's estimates depend on, with :data:`~doe_mpc_cvx.version.CACHE_VERSION` (bumped
     when a code change alters the numbers)."""
     h = hashlib.sha256()
     h.update(repr((CACHE_VERSION, chunk.plant, chunk.params, chunk.sigma, chunk.seed, chunk.guess_spread,

@@ -3,7 +3,7 @@
 Problem
 -------
 Over the whole experiment of ``N`` samples (1560 for the benchmark), in the units and weights of
-:class:`~doe_mpc_cvx.mpc.DoeMpc` (tracking rows in ``y_scale`` units, information rows the relative,
+:class:`~doe_mpc_cvx.control.controller.DoeMpc` (tracking rows in ``y_scale`` units, information rows the relative,
 noise-whitened sensitivities ``theta_i S^-1 psi_i`` with ``S S' = Sigma``, by default one ``y_scale`` unit):
 
     J(u) = q_R sum_k |(y_k - ref_k) / y_scale|^2 + r sum_k |u_k - u_{k-1}|^2
@@ -40,7 +40,7 @@ tightened by :data:`LIMIT_MARGIN` of their range so that the interior-point solu
 of the input on the amplitude and rate limits, satisfies every limit exactly.
 
 The reported Fisher information is recomputed from the applied input with the exact sensitivity model
-(:func:`~doe_mpc_cvx.sensitivity.fisher_information`), never taken from the QP.
+(:func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`), never taken from the QP.
 """
 
 from __future__ import annotations
@@ -289,7 +289,7 @@ class OfflineDesign:
     u_cmd
         The command (rate-limited), same shape.
     fisher
-        Exact Fisher information of ``u`` (:func:`~doe_mpc_cvx.sensitivity.fisher_information`, sigma = 1 output
+        Exact Fisher information of ``u`` (:func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`, sigma = 1 output
         unit, as ``ClosedLoopResult.fisher``); several parameters: ``sum_i w_i theta_i^2 FIM_ii``, the relative
         trace criterion at that sigma.
     fim
@@ -385,7 +385,7 @@ def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: 
     ``dt`` defaults to the model's sample time.
 
     For several inputs every input follows the same shape from its own ``u0`` and limits. ``benchmark`` defaults
-    to the polarization curve (:func:`~doe_mpc_cvx.signals.polarization_curve`) for the cathode, none otherwise.
+    to the polarization curve (:func:`~doe_mpc_cvx.maths.signals.polarization_curve`) for the cathode, none otherwise.
     """
     dt = sample_time(model, dt)
     u0 = np.atleast_1d(model.operating_point().u0).astype(float)
@@ -430,8 +430,8 @@ def offline_optimum(
     param
         Parameter name(s) whose (relative) information enters the trace criterion ``sum_i w_i |z_i|^2``.
     q_R, q_I, r
-        The weights of :class:`~doe_mpc_cvx.mpc.DoeMpc`: tracking per (y_scale unit)^2, information, and the move
-        penalty per (input unit)^2 in absolute units (any ``r >= 0``; no convexity condition).
+        The weights of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: tracking per (y_scale unit)^2, information, and
+        the move penalty per (input unit)^2 in absolute units (any ``r >= 0``; no convexity condition).
     reference
         Absolute output reference of samples ``1 .. N``, (N,) or (N, p); default (one output): the benchmark's
         pressure response.
@@ -441,8 +441,8 @@ def offline_optimum(
         As in :class:`DoeMpc`: default the model's limits, one ``y_scale`` unit of noise, the model's
         ``output_scale``, 0.1 s.
     disturbance
-        An :class:`~doe_mpc_cvx.simulate.InputStep` (or an (N, m) array) added to the command, known in advance;
-        the applied input ``u_cmd + d`` must stay within the amplitude limits.
+        An :class:`~doe_mpc_cvx.control.closed_loop.InputStep` (or an (N, m) array) added to the command, known in
+        advance; the applied input ``u_cmd + d`` must stay within the amplitude limits.
     starts
         Named start commands (N,) or (N, m) (an online design's input, the ceiling's best input, ...); default
         :func:`default_starts` (the benchmark and triangle waves). Starts need not be admissible.

@@ -1,11 +1,11 @@
 """Closed loop of DOE MPC and a simulated plant, and the disturbances of the paper (section 3).
 
 The plant is the exact zero-order-hold model with the "true" parameters (by default the controller's guess).
-The controller is an :class:`~doe_mpc_cvx.session.ExperimentSession`, as on a bench: it gets the plant's state
+The controller is an :class:`~doe_mpc_cvx.control.session.ExperimentSession`, as on a bench: it gets the plant's state
 and output; the sensitivity part of its augmented state (eq. 18) comes from a copy of its own model driven by the
 input actually applied. The stack current is ``clip(u_cmd + d, u_min, u_max)`` with ``d`` an input disturbance
 the controller does not know. :class:`ClosedLoopResult`, :func:`output_response` and :func:`benchmark_reference`
-are re-exported here from :mod:`~doe_mpc_cvx.result` and :mod:`~doe_mpc_cvx.simulator`.
+are re-exported here from :mod:`~doe_mpc_cvx.control.result` and :mod:`~doe_mpc_cvx.control.simulator`.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def run_closed_loop(
 ) -> ClosedLoopResult:
     """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
 
-    A plain loop of a plant and an :class:`~doe_mpc_cvx.session.ExperimentSession`, the same object a bench
+    A plain loop of a plant and an :class:`~doe_mpc_cvx.control.session.ExperimentSession`, the same object a bench
     runs: the plant applies ``clip(u_cmd + d, u_min, u_max)``, the session gets the measured output (and, without
     ``noise``, the exact state) and the applied input. Linear plants are simulated exactly (ZOH), nonlinear ones
     by their equations (RK4 within the ZOH interval); a nonlinear controller model is re-linearised at every step

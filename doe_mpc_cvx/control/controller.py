@@ -12,7 +12,7 @@ DCP has no concave quadratic, so ``H`` enters cvxpy through its Cholesky factor 
 everything that changes per step (``g``, the previous command, the free output response, the bounds, and, when
 ``H`` changes, ``L'`` and the output response ``Phi_R``) is a :class:`cvxpy.Parameter`. The problem is compiled
 once and is DPP; a step only sets values. Every plan is checked against the hard limits by
-:func:`~doe_mpc_cvx.safety.limit_violation`, whatever the solver says.
+:func:`~doe_mpc_cvx.control.safety.limit_violation`, whatever the solver says.
 
 Several parameters: the information term is ``q_I tr(W M_pred(dU))`` with ``M_pred`` the predicted
 Fisher-information matrix of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``)
@@ -112,7 +112,7 @@ TIME_LIMIT_OPTION = {"CLARABEL": "time_limit"}
 Criterion = Literal["trace", "D", "A", "E"]
 CRITERIA: tuple[str, ...] = ("trace", "D", "A", "E")
 #: Solve paths of :class:`DoeMpc`: ``"cvxpy"`` calls ``problem.solve(solver=...)``; ``"daqp"`` solves the same
-#: compiled problem through :class:`~doe_mpc_cvx.fastqp.FastQp` (about 100x faster on the paper's controller, 7x
+#: compiled problem through :class:`~doe_mpc_cvx.control.fastqp.FastQp` (about 100x faster on the paper's controller, 7x
 #: on the D-, A-, E-criteria and nonlinear models whose Hessian factor and output response are Parameters; equal
 #: moves to 1e-6).
 BACKENDS = ("cvxpy", "daqp")
@@ -266,8 +266,8 @@ class DoeMpc:
         only: another solver with the default backend is refused.
     backend
         ``"daqp"`` (default: the compiled problem's matrices and Parameter maps extracted once, solved by a
-        warm-started DAQP model, about 0.1 ms a step on the paper's controller; see :mod:`doe_mpc_cvx.fastqp`) or
-        ``"cvxpy"`` (``problem.solve`` with ``solver``, about 10 ms a step: the reference the tests compare the
+        warm-started DAQP model, about 0.1 ms a step on the paper's controller; see :mod:`doe_mpc_cvx.control.fastqp`)
+        or ``"cvxpy"`` (``problem.solve`` with ``solver``, about 10 ms a step: the reference the tests compare the
         fast path with). Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model, to
         the same moves within 1e-6. The fast path hands each step's Parameter values to DAQP directly, skipping
         cvxpy's checks; the Parameters themselves then keep their construction values.
@@ -790,16 +790,17 @@ class DoeMpc:
     def start(self, reference: np.ndarray | None = None, n_steps: int | None = None,
               retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
               measurement_noise: float | np.ndarray | None = None) -> ExperimentSession:
-        """Start an online experiment: an :class:`~doe_mpc_cvx.session.ExperimentSession` to step once per sample.
+        """Start an online experiment: an :class:`~doe_mpc_cvx.control.session.ExperimentSession` to step once per
+        sample.
 
         ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
         the hard limits; ``session.information`` is the information so far; ``session.result()`` the
-        :class:`~doe_mpc_cvx.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.session` for a bench loop).
+        :class:`~doe_mpc_cvx.control.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.control.session` for a bench loop).
         ``reference``: absolute outputs for samples ``1 .. n_steps`` and the horizon beyond (default, the cathode
         only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
-        of :func:`~doe_mpc_cvx.simulate.run_closed_loop`; ``observer`` and ``measurement_noise``: how the state
-        is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
-        determine the state; see :class:`~doe_mpc_cvx.session.ExperimentSession`).
+        of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`; ``observer`` and ``measurement_noise``: how the
+        state is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
+        determine the state; see :class:`~doe_mpc_cvx.control.session.ExperimentSession`).
         """
         return ExperimentSession(self, reference, n_steps=n_steps, retune=retune, observer=observer,
                                  measurement_noise=measurement_noise)

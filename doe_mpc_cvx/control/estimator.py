@@ -1,8 +1,8 @@
 """Output feedback: a Kalman filter on the controller's model with an integrated output disturbance.
 
 When the bench measures only the outputs of a model whose state is not its output (or the outputs are noisy), an
-:class:`~doe_mpc_cvx.session.ExperimentSession` estimates the state with :class:`KalmanFilter`. The filter runs on
-the controller's discrete deviation model (eq. 7a-7b) augmented by an output disturbance ``d`` that is a random
+:class:`~doe_mpc_cvx.control.session.ExperimentSession` estimates the state with :class:`KalmanFilter`. The filter runs
+on the controller's discrete deviation model (eq. 7a-7b) augmented by an output disturbance ``d`` that is a random
 walk::
 
     x+ = Ad x + Bd (u - u0),   d+ = d,   y = y0 + C x + d + v,   v ~ N(0, R)

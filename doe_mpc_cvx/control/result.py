@@ -1,8 +1,9 @@
 """The record of one closed-loop experiment, simulated or run on a bench (paper section 3, Fig. 2).
 
-:class:`ClosedLoopResult` is what :func:`~doe_mpc_cvx.simulate.run_closed_loop` and
-:meth:`~doe_mpc_cvx.session.ExperimentSession.result` return: the commanded and applied inputs, the measured outputs,
-the reference, the plant's exact output sensitivities along the applied input and the solver's record of each step.
+:class:`ClosedLoopResult` is what :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` and
+:meth:`~doe_mpc_cvx.control.session.ExperimentSession.result` return: the commanded and applied inputs, the measured
+outputs, the reference, the plant's exact output sensitivities along the applied input and the solver's record of
+each step.
 """
 
 from __future__ import annotations

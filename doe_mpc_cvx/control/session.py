@@ -1,7 +1,7 @@
 """The online experiment: one DOE MPC step per sample, for a real test bench and for the simulation alike.
 
-An :class:`ExperimentSession` (from :meth:`DoeMpc.start <doe_mpc_cvx.mpc.DoeMpc.start>`) holds everything the
-experiment needs between two samples: the last measured state, the controller's own sensitivity-model copy driven
+An :class:`ExperimentSession` (from :meth:`DoeMpc.start <doe_mpc_cvx.control.controller.DoeMpc.start>`) holds everything
+the experiment needs between two samples: the last measured state, the controller's own sensitivity-model copy driven
 by the input actually applied (eqs. 7a, 7c), the information collected so far (eq. 5), the previous plan shifted
 by one step (where the criterion is linearised) and its fallback move. A bench loop is::
 
@@ -50,13 +50,13 @@ OBSERVERS: tuple[str, ...] = ("auto", "kalman", "output")
 class ExperimentSession:
     """A running DOE-MPC experiment: call :meth:`step` once per sample, :meth:`finish` after the last one.
 
-    Build it with :meth:`DoeMpc.start <doe_mpc_cvx.mpc.DoeMpc.start>`. Sample ``k`` is at ``t = k dt``; the
-    command returned by the ``k``-th call of :meth:`step` is held over ``[k dt, (k+1) dt)``.
+    Build it with :meth:`DoeMpc.start <doe_mpc_cvx.control.controller.DoeMpc.start>`. Sample ``k`` is at ``t = k dt``;
+    the command returned by the ``k``-th call of :meth:`step` is held over ``[k dt, (k+1) dt)``.
 
     Parameters
     ----------
     controller
-        A compiled :class:`~doe_mpc_cvx.mpc.DoeMpc`; the session drives its own sensitivity-model copy of
+        A compiled :class:`~doe_mpc_cvx.control.controller.DoeMpc`; the session drives its own sensitivity-model copy of
         ``controller.model``.
     reference
         Absolute output reference for samples ``1 .. n_steps`` and the horizon's preview beyond (held at its last
@@ -70,9 +70,9 @@ class ExperimentSession:
     observer
         The state when :meth:`step` gets no ``x_measured``: ``"output"`` recovers it from the outputs (a model
         with as many outputs as states and an invertible output matrix), ``"kalman"`` estimates it with a
-        :class:`~doe_mpc_cvx.estimator.KalmanFilter` on the controller's model with an integrated output
+        :class:`~doe_mpc_cvx.control.estimator.KalmanFilter` on the controller's model with an integrated output
         disturbance (offset-free; also the better choice for noisy outputs), ``"auto"`` (default) the first when
-        possible, else the second; or a :class:`~doe_mpc_cvx.estimator.KalmanFilter` of your own covariances.
+        possible, else the second; or a :class:`~doe_mpc_cvx.control.estimator.KalmanFilter` of your own covariances.
     measurement_noise
         Output-noise covariance of the default filter (a standard deviation, one per output, or a covariance,
         in output units); default the controller's ``sigma``.
@@ -137,13 +137,14 @@ class ExperimentSession:
     def information(self) -> np.ndarray:
         """Fisher-information matrix (P, P) of the samples measured so far (eq. 5), from the controller's model
         driven by the applied input, with ``sigma = 1`` output unit (the convention of
-        :attr:`ClosedLoopResult.fim <doe_mpc_cvx.result.ClosedLoopResult.fim>`)."""
+        :attr:`ClosedLoopResult.fim <doe_mpc_cvx.control.result.ClosedLoopResult.fim>`)."""
         return self._information.copy()
 
     @property
     def relative_information(self) -> np.ndarray:
         """The information the controller's criterion uses: relative (``log theta``) and whitened by its
-        ``sigma`` (the sum of :meth:`DoeMpc.information_increment <doe_mpc_cvx.mpc.DoeMpc.information_increment>`)."""
+        ``sigma`` (the sum of :meth:`DoeMpc.information_increment
+        <doe_mpc_cvx.control.controller.DoeMpc.information_increment>`)."""
         return self._relative_information.copy()
 
     @property
@@ -252,7 +253,7 @@ class ExperimentSession:
     # --- the record ---------------------------------------------------------------------------------------------
     def result(self, plant: LinearGreyBoxModel | None = None, disturbance: str = "none",
                disturbance_t: float | None = None) -> ClosedLoopResult:
-        """The experiment so far as a :class:`~doe_mpc_cvx.result.ClosedLoopResult` (its measured intervals).
+        """The experiment so far as a :class:`~doe_mpc_cvx.control.result.ClosedLoopResult` (its measured intervals).
 
         Parameters
         ----------

@@ -2,7 +2,7 @@
 
 :class:`ModelSimulator` is used twice in an experiment: as the plant of a simulation (exact ZOH for a linear model,
 RK4 within the ZOH interval for a nonlinear one) and as the controller's own sensitivity-model copy, driven by the
-input actually applied, that an :class:`~doe_mpc_cvx.session.ExperimentSession` keeps between samples.
+input actually applied, that an :class:`~doe_mpc_cvx.control.session.ExperimentSession` keeps between samples.
 """
 
 from __future__ import annotations

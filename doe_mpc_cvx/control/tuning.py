@@ -74,7 +74,7 @@ def information_weight_for_rmse(
         The tracking RMSE the experiment may use, in the outputs' display units (ModelInfo ``output_units``;
         kPa for the cathode); with several outputs the largest per-output RMSE counts.
     reference, n_steps
-        The experiment of the short runs (as in :func:`~doe_mpc_cvx.simulate.run_closed_loop`); a few hundred
+        The experiment of the short runs (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`); a few hundred
         samples of the real reference are usually enough.
     tolerance
         Relative width of the accepted band below ``max_rmse`` (0.1: within 10 %).
@@ -85,7 +85,8 @@ def information_weight_for_rmse(
     max_runs
         Budget of closed-loop runs.
     controller
-        Further :class:`~doe_mpc_cvx.mpc.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``, ``dt``, ...).
+        Further :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``,
+        ``dt``, ...).
     """
     if not (np.isfinite(max_rmse) and max_rmse > 0):
         raise ControllerError(f"max_rmse = {max_rmse!r} must be a positive tracking RMSE in output units")

@@ -12,7 +12,7 @@ lies between ``u_{k-1}`` and the clipped ``r_k``, both in the interval, so by in
 interval) every sample does. The limiter is the identity on admissible signals, and among all admissible signals
 it follows ``r`` as fast as the rate allows, which is what a bench does with a signal too fast for it.
 
-Signals: the polarization staircase (:func:`doe_mpc_cvx.signals.polarization_curve`, the benchmark), PRBS (a
+Signals: the polarization staircase (:func:`doe_mpc_cvx.maths.signals.polarization_curve`, the benchmark), PRBS (a
 maximum-length binary sequence between two levels), APRBS (random levels held for random times), a multisine with
 Schroeder phases (low crest factor) and a linear chirp. Random signals take a ``seed``.
 """

@@ -11,9 +11,9 @@ so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j}
 Markov parameters (the columns ``A_z^i B_z`` by doubling, a few matrix products instead of one Python step per
 sample) and the responses of all outputs and sensitivities in one FFT convolution (:func:`causal_convolution`,
 zero-padded to the full linear convolution, so exact up to rounding). It gives the same numbers as
-:meth:`~doe_mpc_cvx.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) much faster, which
-is what the Monte Carlo identification (:mod:`doe_mpc_cvx.identify`) needs, and the affine structure
-``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.ceiling`) is built on.
+:meth:`~doe_mpc_cvx.maths.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) much faster, which
+is what the Monte Carlo identification (:mod:`doe_mpc_cvx.analysis.identify`) needs, and the affine structure
+``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.analysis.ceiling`) is built on.
 """
 
 from __future__ import annotations

@@ -87,7 +87,7 @@ class CathodeModel:
 
     @cached_property
     def greybox(self) -> GreyBoxModel:
-        """The cathode as a :class:`~doe_mpc_cvx.greybox.GreyBoxModel` in ``theta = (c, V)``, with the analytic
+        """The cathode as a :class:`~doe_mpc_cvx.models.greybox.GreyBoxModel` in ``theta = (c, V)``, with the analytic
         partial derivatives of the model (``check_derivatives`` verifies them against finite differences)."""
         k, rt_m = self.k, GAS_CONSTANT * self.T / MOLAR_MASS_AIR
 

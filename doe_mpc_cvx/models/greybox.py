@@ -155,8 +155,8 @@ class ModelInfo:
     standard deviation of the MPC is one such unit, and ``output_units`` name that unit: figures and tables show an
     output as ``y / output_scale`` in ``output_units`` (the cathode's pressure, in Pa in the arrays, as kPa).
     ``limits`` are the bench's default limits; ``sample_time_s`` the model's sample time, which
-    :func:`~doe_mpc_cvx.sensitivity.fisher_information`, :class:`~doe_mpc_cvx.mpc.DoeMpc` and the identification
-    use when no ``dt`` is given (without it they require ``dt``).
+    :func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`, :class:`~doe_mpc_cvx.control.controller.DoeMpc` and the
+    identification use when no ``dt`` is given (without it they require ``dt``).
     """
 
     input_names: tuple[str, ...]

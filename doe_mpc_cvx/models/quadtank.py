@@ -13,7 +13,7 @@ Unknown parameters: the outlet areas ``a1..a4`` (cm^2) and the valve ratios ``ga
 paper's minimum-phase operating point P-: ``A1 = A3 = 28``, ``A2 = A4 = 32`` cm^2, ``a1 = a3 = 0.071``,
 ``a2 = a4 = 0.057`` cm^2, ``k1 = 3.33``, ``k2 = 3.35`` cm^3/(V s), ``gamma1 = 0.70``, ``gamma2 = 0.60``,
 ``g = 981`` cm/s^2, ``v1 = v2 = 3`` V (levels about 12.3, 12.8, 1.6, 1.4 cm). The model uses only the general
-API (:meth:`~doe_mpc_cvx.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand, and its equations
+API (:meth:`~doe_mpc_cvx.models.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand, and its equations
 broadcast over a batch of points (``vectorized=True``), so every derivative is one call of them.
 """
 

@@ -100,7 +100,8 @@ def integer(low: int, high: int, unit: str = "", *, optional: bool = False) -> A
 
 
 def controller_memory_bytes(horizon: int, n_inputs: int) -> int:
-    """Estimated peak memory of building a :class:`~doe_mpc_cvx.mpc.DoeMpc` (see :data:`BYTES_PER_VARIABLE_SQUARED`)."""
+    """Estimated peak memory of building a :class:`~doe_mpc_cvx.control.controller.DoeMpc` (see
+    :data:`BYTES_PER_VARIABLE_SQUARED`)."""
     return BYTES_PER_VARIABLE_SQUARED * (horizon * n_inputs) ** 2
 
 

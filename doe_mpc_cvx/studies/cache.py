@@ -1,7 +1,7 @@
 """Cache of finished study points: ``<digest>.json`` (summary row, scalars) and ``<digest>.npz`` (trajectories).
 
-A point is keyed by :meth:`~doe_mpc_cvx.config.RunConfig.digest`, the hash of its resolved configuration, the
-package version and :data:`~doe_mpc_cvx.config.CACHE_VERSION`. Both files are written atomically, the arrays
+A point is keyed by :meth:`~doe_mpc_cvx.studies.config.RunConfig.digest`, the hash of its resolved configuration, the
+package version and :data:`~doe_mpc_cvx.version.CACHE_VERSION`. Both files are written atomically, the arrays
 first, so a point counts as finished exactly when its JSON file exists; an interrupted run leaves no partial point.
 
 Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`): an entry is used only if it is a regular file of

@@ -74,7 +74,7 @@ class PlantConfig(_Strict):
 class BenchmarkConfig(_Strict):
     """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (the paper's Fig. 3).
 
-    With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES`
+    With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.maths.signals.MAX_SAMPLES`
     samples (checked with the model, see :func:`check_experiment`)."""
 
     high: number(0.0, 1e4, "A", low_open=True) = 350.0
@@ -209,15 +209,16 @@ class RFactorConfig(_Strict):
 
 
 class ControllerConfig(_Strict):
-    """:class:`~doe_mpc_cvx.mpc.DoeMpc` settings; weights in kPa units (docs/method.md).
+    """:class:`~doe_mpc_cvx.control.controller.DoeMpc` settings; weights in kPa units (docs/method.md).
 
     ``convexify`` is ``tangent`` (default: the information term linearised at the previous plan, any ``r >= 0``)
     or ``fold`` (the paper's: folded into the Hessian, ``r > r_min``). With ``fold``, ``r`` is ``auto`` (just above
     ``r_min``), a number (refused at run time if not above ``r_min``) or ``{r_min_factor: f}`` (``f`` times
     ``r_min``, ``f > 1``); with ``tangent`` it is a plain move penalty per A^2 (``auto``: 0). ``iterations`` (1-50)
-    and ``reversal_starts`` (0 to the horizon) refine the tangent step (:class:`~doe_mpc_cvx.mpc.DoeMpc`).
+    and ``reversal_starts`` (0 to the horizon) refine the tangent step
+    (:class:`~doe_mpc_cvx.control.controller.DoeMpc`).
     Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
-    (:func:`~doe_mpc_cvx.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
+    (:func:`~doe_mpc_cvx.studies.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
     ``slack_penalty`` 1e-3 to 1e9.
     """
 
@@ -250,7 +251,7 @@ class ControllerConfig(_Strict):
                          "{r_min_factor: f} with f in (1, 1e6]")
 
     def penalty(self) -> float | Literal["auto"] | RMinFactor:
-        """``r`` as :class:`~doe_mpc_cvx.mpc.DoeMpc` takes it."""
+        """``r`` as :class:`~doe_mpc_cvx.control.controller.DoeMpc` takes it."""
         return RMinFactor(self.r.r_min_factor) if isinstance(self.r, RFactorConfig) else self.r
 
 
@@ -259,8 +260,8 @@ def check_experiment(model: ModelConfig, benchmark: BenchmarkConfig, limits: Lim
     """Cross-field checks of an experiment; its length in samples (``n_steps`` or the benchmark's).
 
     The operating point ``model.u0`` must lie within ``[limits.u_min, limits.u_max]`` and below ``benchmark.high``;
-    the benchmark must have at most :data:`~doe_mpc_cvx.signals.MAX_SAMPLES` samples; the controller's horizon
-    must fit the build-memory limit. Raises :class:`~doe_mpc_cvx.bounds.CrossFieldError` naming the key.
+    the benchmark must have at most :data:`~doe_mpc_cvx.maths.signals.MAX_SAMPLES` samples; the controller's horizon
+    must fit the build-memory limit. Raises :class:`~doe_mpc_cvx.studies.bounds.CrossFieldError` naming the key.
     """
     u0 = model.u0
     if not limits.u_min <= u0 <= limits.u_max:

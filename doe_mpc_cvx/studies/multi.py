@@ -69,9 +69,10 @@ InputPenalty = number(0.0, 1e12)
 
 class ControllerChoice(_Strict):
     """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
-    (see :class:`~doe_mpc_cvx.mpc.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is the fast
-    path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py).
-    ``convexify``: ``tangent`` (default) or the paper's ``fold`` (see :class:`~doe_mpc_cvx.mpc.DoeMpc`)."""
+    (see :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is
+    the fast path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py).
+    ``convexify``: ``tangent`` (default) or the paper's ``fold`` (see
+    :class:`~doe_mpc_cvx.control.controller.DoeMpc`)."""
 
     q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
     horizon: integer(1, 500, "samples") = 50

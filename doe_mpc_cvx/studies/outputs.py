@@ -1,7 +1,7 @@
 """Study outputs, all written atomically: ``summary.csv``, ``summary.md``, time series and figures.
 
-Everything here is computed from finished points (:class:`~doe_mpc_cvx.runner.RunOutcome`, fresh or cached), so
-the table and the figures can be regenerated from the cache without solving again.
+Everything here is computed from finished points (:class:`~doe_mpc_cvx.studies.experiment.RunOutcome`, fresh or cached),
+so the table and the figures can be regenerated from the cache without solving again.
 """
 
 from __future__ import annotations

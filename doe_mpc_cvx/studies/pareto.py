@@ -4,19 +4,19 @@ For each parameter and disturbance of the study it computes one point per weight
 
 * ``benchmark``: the polarization curve itself (gain 0 by definition; its tracking error is that of its own
   pressure response, 0 undisturbed);
-* ``fold``: :class:`~doe_mpc_cvx.mpc.DoeMpc` with the paper's convexity condition (``convexify="fold"``,
+* ``fold``: :class:`~doe_mpc_cvx.control.controller.DoeMpc` with the paper's convexity condition (``convexify="fold"``,
   ``r = "auto"``), over ``q_I``;
 * ``tangent``: ``DoeMpc(convexify="tangent")`` over ``q_I x r`` with ``r`` absolute (any ``r >= 0``);
 * ``tangent_multistart``: the same with ``reversal_starts`` extra linearisation points per step (rate-limit
   plans that reverse once), keeping the best local solution, over ``q_I x r``;
-* ``offline``: the offline optimum over the whole experiment (:func:`~doe_mpc_cvx.offline.offline_optimum`,
+* ``offline``: the offline optimum over the whole experiment (:func:`~doe_mpc_cvx.analysis.offline.offline_optimum`,
   hard limits, the disturbance known in advance), over ``q_I x r``.
 
 Every gain is against the benchmark under the same disturbance; every Fisher information is computed from the
 current actually applied with the exact sensitivity model. It writes ``results/<study>/fronts.csv`` (also as
 ``summary.csv``, for ``doe-mpc show``; one row per
 point: ``param, method, disturbance, q_I, r, tracking_rmse_kpa, fisher_gain_pct, ...``), ``envelopes.csv`` (the
-upper envelope of each method's points, :func:`~doe_mpc_cvx.offline.pareto_envelope`), ``summary.md`` and
+upper envelope of each method's points, :func:`~doe_mpc_cvx.analysis.offline.pareto_envelope`), ``summary.md`` and
 ``fronts.png``. Points run on the command's worker pool and are cached one JSON file each under ``cache/`` (key:
 the point and the study's shared settings), so a rerun only computes new points.
 """

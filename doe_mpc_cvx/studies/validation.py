@@ -1,12 +1,12 @@
 """The validation study: do designed experiments really identify better, against classic signals and the ceiling?
 
 For every experiment (the polarization-curve benchmark, DOE MPC designs, classic excitations of
-:mod:`doe_mpc_cvx.excitation`) of the benchmark's length and within the same limits, the study reports
+:mod:`doe_mpc_cvx.maths.excitation`) of the benchmark's length and within the same limits, the study reports
 
 * the Fisher information of each parameter (eq. 5) with the pressure-noise ``sigma`` and the D-criterion
   ``log det FIM``, the gain over the benchmark on the same plant, and *achieved / ceiling*: the information as a
-  fraction of the information ceiling of :mod:`doe_mpc_cvx.ceiling` (no admissible experiment can exceed 1);
-* the identification check of :mod:`doe_mpc_cvx.identify`: ``M`` noisy repetitions identified by output-error
+  fraction of the information ceiling of :mod:`doe_mpc_cvx.analysis.ceiling` (no admissible experiment can exceed 1);
+* the identification check of :mod:`doe_mpc_cvx.analysis.identify`: ``M`` noisy repetitions identified by output-error
   least squares, empirical standard deviation and bias next to the Cramer-Rao bound, and the ratio of each
   design's empirical spread to the benchmark's next to the factor its information predicts;
 * tracking (RMSE of the plant's pressure against the benchmark's pressure response on the same plant, kPa) and
@@ -160,7 +160,7 @@ Design = Annotated[
 
 
 class MonteCarloConfig(_Strict):
-    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.identify.monte_carlo`).
+    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.analysis.identify.monte_carlo`).
 
     ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
     Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
@@ -189,7 +189,8 @@ class MismatchConfig(_Strict):
 
 
 class CeilingConfig(_Strict):
-    """Random admissible starts of the offline best design (:func:`doe_mpc_cvx.ceiling.information_ceiling`)."""
+    """Random admissible starts of the offline best design
+    (:func:`doe_mpc_cvx.analysis.ceiling.information_ceiling`)."""
 
     n_random_starts: integer(0, 1000, "starts") = 2
     seed: Seed = 0
@@ -269,7 +270,7 @@ def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationC
 # --- adaptive design -------------------------------------------------------------------------------------------
 @dataclass
 class AdaptiveRetuner:
-    """``retune`` hook of :func:`~doe_mpc_cvx.simulate.run_closed_loop` for the adaptive design.
+    """``retune`` hook of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` for the adaptive design.
 
     Every ``every`` samples it fits ``(c, V)`` to the noisy pressure so far (output-error least squares from the
     current guess) and returns a controller rebuilt on the new estimate. It is stateful: ``model`` is the current
