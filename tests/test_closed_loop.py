@@ -7,7 +7,7 @@ import pytest
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.studies.config import load_study
-from doe_mpc_cvx.studies.experiment import run_experiment
+from doe_mpc_cvx.studies.runner import run_experiment
 
 DISTURBANCE = dmc.InputStep(t=70.0, amplitude=-50.0)
 

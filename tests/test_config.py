@@ -8,7 +8,8 @@ import pytest
 
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.studies.config import load_study
-from doe_mpc_cvx.studies.experiment import Experiment, run_experiment
+from doe_mpc_cvx.studies.experiment import Experiment
+from doe_mpc_cvx.studies.runner import run_experiment
 
 PROFILE = "t_s,y_Pa\n0,108805\n2,115000\n4,112000\n"
 

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from hostile import finished_points
 
-import doe_mpc_cvx.studies.experiment as experiment
+import doe_mpc_cvx.studies.runner as runner
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.control.controller import DoeMpc
 
@@ -70,7 +70,7 @@ def test_table_and_figures_are_regenerated_from_the_cache_without_solving(grid, 
         raise AssertionError("solved again although every point is cached")
 
     monkeypatch.setattr(DoeMpc, "solve", refuse)
-    monkeypatch.setattr(experiment, "run_closed_loop", refuse)
+    monkeypatch.setattr(runner, "run_closed_loop", refuse)
     assert main(["run", str(config), "--out", str(tmp_path), "--jobs", "1", "--quiet"]) == 1
     out, err = capsys.readouterr()
     assert "0 points computed, 9 from cache, 2 with errors" in out
@@ -101,8 +101,8 @@ def test_a_sweep_killed_mid_run_resumes_with_only_the_missing_points(grid, tmp_p
     assert 3 <= finished < 9 and not (tmp_path / "grid" / "summary.csv").exists()
 
     calls = []
-    original = experiment.run_experiment
-    monkeypatch.setattr(experiment, "run_experiment", lambda cfg: calls.append(cfg.run_id()) or original(cfg))
+    original = runner.run_experiment
+    monkeypatch.setattr(runner, "run_experiment", lambda cfg: calls.append(cfg.run_id()) or original(cfg))
     assert main(["run", str(config), "--out", str(tmp_path), "--jobs", "1", "--quiet"]) == 1
     assert f"{9 - finished} points computed, {finished} from cache" in capsys.readouterr().out
     assert len(calls) == 9 - finished

@@ -6,23 +6,30 @@ independent and carry their whole configuration, so a worker needs only the inst
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, as_completed
 
 from ..errors import ExecutorError
 from ..workers import reuse_or_start
 from .config import RunConfig
-from .experiment import RunOutcome, run_point
+from .experiment import RunOutcome
 
 EXECUTORS = ("local", "dask")
 
 
-def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: str | None,
+#: What runs one point (:func:`~doe_mpc_cvx.studies.runner.run_point`: a module-level function, so that worker
+#: processes and Dask can pickle it by name).
+PointRunner = Callable[[RunConfig], RunOutcome]
+
+
+def compute(run_point: PointRunner, configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: str | None,
             pool: Executor | None = None) -> Iterator[RunOutcome]:
     """Run every point and yield its outcome as soon as it is done.
 
     Parameters
     ----------
+    run_point
+        Runs one point and turns an unexpected exception into a non-final outcome.
     configs
         The points to compute.
     executor
@@ -41,15 +48,16 @@ def compute(configs: Sequence[RunConfig], executor: str, jobs: int, scheduler: s
     if not configs:
         return
     if executor == "dask":
-        yield from _dask(configs, scheduler)
+        yield from _dask(run_point, configs, scheduler)
     elif jobs == 1 or len(configs) == 1:
         for config in configs:
             yield run_point(config)
     else:
-        yield from _process_pool(configs, jobs, pool)
+        yield from _process_pool(run_point, configs, jobs, pool)
 
 
-def _process_pool(configs: Sequence[RunConfig], jobs: int, pool: Executor | None) -> Iterator[RunOutcome]:
+def _process_pool(run_point: PointRunner, configs: Sequence[RunConfig], jobs: int, pool: Executor | None
+                  ) -> Iterator[RunOutcome]:
     """Run points on worker processes (:func:`~doe_mpc_cvx.workers.worker_pool`: a caller that stops early,
     by Ctrl-C or an error, terminates them instead of waiting for the points still running)."""
     with reuse_or_start(pool, min(jobs, len(configs))) as workers:
@@ -58,7 +66,7 @@ def _process_pool(configs: Sequence[RunConfig], jobs: int, pool: Executor | None
             yield future.result()
 
 
-def _dask(configs: Sequence[RunConfig], scheduler: str | None) -> Iterator[RunOutcome]:
+def _dask(run_point: PointRunner, configs: Sequence[RunConfig], scheduler: str | None) -> Iterator[RunOutcome]:
     if not scheduler:
         raise ExecutorError("--executor dask needs --scheduler ADDRESS, e.g. tcp://127.0.0.1:8786")
     try:

@@ -3,7 +3,7 @@
 Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
 (applied open loop to the benchmark's current); the Fisher information of both is computed from the current actually
 applied, with the plant's exact sensitivity model. The types here are shared by the runner
-(:mod:`~doe_mpc_cvx.studies.runner`), the cache, the executors and the outputs.
+(:mod:`~doe_mpc_cvx.studies.runner`, which runs a point), the cache, the executors and the outputs.
 """
 
 from __future__ import annotations
@@ -16,16 +16,13 @@ from ..control.closed_loop import (
     ClosedLoopResult,
     InputStep,
     applied_current,
-    describe_disturbance,
     output_response,
-    run_closed_loop,
 )
 from ..control.controller import DoeMpc
-from ..errors import DoeMpcError
-from ..maths.sensitivity import DEFAULT_DT, fisher_information
+from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
-from .config import RunConfig, read_profile, value_label
+from .config import RunConfig, read_profile
 
 SUMMARY_COLUMNS = (
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
@@ -111,50 +108,3 @@ class RunOutcome:
     def run_id(self) -> str:
         """The point's name, from its configuration's digest (never from a cache file's content)."""
         return self.config.run_id()
-
-
-def _base_row(config: RunConfig) -> dict[str, object]:
-    c = config.controller
-    row: dict[str, object] = {key: float("nan") for key in SUMMARY_COLUMNS}
-    return row | {
-        "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": c.q_I,
-        "r": value_label(config.value_at("controller.r")), "error": "",
-        "disturbance": describe_disturbance(_disturbance(config)),
-    }
-
-
-def run_experiment(config: RunConfig) -> RunOutcome:
-    """Run one point; a refused configuration (for instance r below r_min) becomes a row with its error."""
-    row = _base_row(config)
-    try:
-        exp = Experiment.from_config(config)
-        ctrl = exp.controller()
-        row |= {"r": ctrl.r, "r_min": ctrl.r_min, "hessian_min_eig": float(ctrl.hessian_eigenvalues[0])}
-        result = run_closed_loop(exp.model, ctrl, exp.disturbance, exp.reference, exp.benchmark_u.size, exp.plant)
-    except DoeMpcError as exc:
-        row["error"] = str(exc)
-        return RunOutcome(config, row, None, None)
-    bench_u = exp.benchmark_applied()
-    fisher_bench = fisher_information(exp.plant, bench_u, config.controller.param)
-    solve_ms = result.solve_times_s * 1e3
-    row |= {
-        "fisher": result.fisher,
-        "fisher_benchmark": float(fisher_bench),
-        "fisher_gain_pct": float(100.0 * (result.fisher / fisher_bench - 1.0)),
-        "tracking_rmse_kpa": result.tracking_rmse_kpa,
-        "max_slack_kpa": result.max_slack_kpa,
-        "n_steps": result.n_steps,
-        "solve_ms_median": float(np.median(solve_ms)),
-        "solve_ms_p95": float(np.percentile(solve_ms, 95)),
-        "solver_failures": result.solver_failures,
-    }
-    return RunOutcome(config, row, result, bench_u)
-
-
-def run_point(config: RunConfig) -> RunOutcome:
-    """:func:`run_experiment` for an executor: an unexpected exception becomes a non-final row, never a crash."""
-    try:
-        return run_experiment(config)
-    except Exception as exc:
-        row = _base_row(config) | {"error": f"internal error: {type(exc).__name__}: {exc}".splitlines()[0]}
-        return RunOutcome(config, row, None, None, final=False)

@@ -1,6 +1,11 @@
-"""Run a DOE study: :func:`run_study` takes finished points (:mod:`~doe_mpc_cvx.studies.experiment`) from the
-study's cache (:mod:`~doe_mpc_cvx.studies.cache`), computes the others on an executor
+"""Run a DOE study: build each experiment from its resolved configuration, run it, compare it with the benchmark.
+
+Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
+(applied open loop to the benchmark's current); the Fisher information of both is computed
+from the current actually applied, with the plant's exact sensitivity model. :func:`run_study` takes finished
+points from the study's cache (:mod:`~doe_mpc_cvx.studies.cache`), computes the others on an executor
 (:mod:`~doe_mpc_cvx.studies.executors`) and writes the outputs (:mod:`~doe_mpc_cvx.studies.outputs`).
+The types the four share are in :mod:`~doe_mpc_cvx.studies.experiment`.
 """
 
 from __future__ import annotations
@@ -11,13 +16,64 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
+
+from ..control.closed_loop import describe_disturbance, run_closed_loop
 from ..errors import DoeMpcError
 from ..files import prepare_study_folder
+from ..maths.sensitivity import fisher_information
 from .cache import PointCache
-from .config import StudyConfig
+from .config import RunConfig, StudyConfig, value_label
 from .executors import compute
-from .experiment import Experiment, RunOutcome
+from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome, _disturbance
 from .outputs import write_study
+
+
+def _base_row(config: RunConfig) -> dict[str, object]:
+    c = config.controller
+    row: dict[str, object] = {key: float("nan") for key in SUMMARY_COLUMNS}
+    return row | {
+        "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": c.q_I,
+        "r": value_label(config.value_at("controller.r")), "error": "",
+        "disturbance": describe_disturbance(_disturbance(config)),
+    }
+
+
+def run_experiment(config: RunConfig) -> RunOutcome:
+    """Run one point; a refused configuration (for instance r below r_min) becomes a row with its error."""
+    row = _base_row(config)
+    try:
+        exp = Experiment.from_config(config)
+        ctrl = exp.controller()
+        row |= {"r": ctrl.r, "r_min": ctrl.r_min, "hessian_min_eig": float(ctrl.hessian_eigenvalues[0])}
+        result = run_closed_loop(exp.model, ctrl, exp.disturbance, exp.reference, exp.benchmark_u.size, exp.plant)
+    except DoeMpcError as exc:
+        row["error"] = str(exc)
+        return RunOutcome(config, row, None, None)
+    bench_u = exp.benchmark_applied()
+    fisher_bench = fisher_information(exp.plant, bench_u, config.controller.param)
+    solve_ms = result.solve_times_s * 1e3
+    row |= {
+        "fisher": result.fisher,
+        "fisher_benchmark": float(fisher_bench),
+        "fisher_gain_pct": float(100.0 * (result.fisher / fisher_bench - 1.0)),
+        "tracking_rmse_kpa": result.tracking_rmse_kpa,
+        "max_slack_kpa": result.max_slack_kpa,
+        "n_steps": result.n_steps,
+        "solve_ms_median": float(np.median(solve_ms)),
+        "solve_ms_p95": float(np.percentile(solve_ms, 95)),
+        "solver_failures": result.solver_failures,
+    }
+    return RunOutcome(config, row, result, bench_u)
+
+
+def run_point(config: RunConfig) -> RunOutcome:
+    """:func:`run_experiment` for an executor: an unexpected exception becomes a non-final row, never a crash."""
+    try:
+        return run_experiment(config)
+    except Exception as exc:
+        row = _base_row(config) | {"error": f"internal error: {type(exc).__name__}: {exc}".splitlines()[0]}
+        return RunOutcome(config, row, None, None, final=False)
 
 
 def check_study(study: StudyConfig) -> list[str]:
@@ -97,7 +153,7 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
     n_cached = len(done)
     todo = list({c.run_id(): c for c in study.runs if c.run_id() not in done}.values())
     with tqdm(total=len(todo), desc=study.study, disable=not options.progress or not todo) as bar:
-        for outcome in compute(todo, options.executor, options.jobs, options.scheduler, options.pool):
+        for outcome in compute(run_point, todo, options.executor, options.jobs, options.scheduler, options.pool):
             if outcome.final:
                 cache.store(outcome)
             done[outcome.run_id] = outcome
