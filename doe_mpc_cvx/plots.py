@@ -12,13 +12,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from .maths.sensitivity import discretise, output_sensitivities
 from .models import LinearGreyBoxModel
-from .sensitivity import discretise, output_sensitivities
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from .simulate import ClosedLoopResult
+    from .control.result import ClosedLoopResult
 
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
 

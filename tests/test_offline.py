@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.ceiling import information_ceiling
-from doe_mpc_cvx.errors import ControllerError
-from doe_mpc_cvx.offline import (
+from doe_mpc_cvx.analysis.ceiling import information_ceiling
+from doe_mpc_cvx.analysis.offline import (
     MajoriserQp,
     OfflineProblem,
     default_starts,
@@ -24,8 +23,9 @@ from doe_mpc_cvx.offline import (
     pareto_envelope,
     triangle_wave,
 )
-from doe_mpc_cvx.responses import impulse_responses
-from doe_mpc_cvx.sensitivity import discretise
+from doe_mpc_cvx.errors import ControllerError
+from doe_mpc_cvx.maths.responses import impulse_responses
+from doe_mpc_cvx.maths.sensitivity import discretise
 
 MODEL = dmc.CathodeModel()
 N = 200
@@ -34,7 +34,7 @@ TIGHT = replace(dmc.CATHODE_LIMITS, y_max=118_000.0)
 
 
 @pytest.fixture(scope="module")
-def v_design() -> dmc.offline.OfflineDesign:
+def v_design() -> dmc.analysis.offline.OfflineDesign:
     starts = {"benchmark": dmc.polarization_curve(MODEL)[:N], "triangle": triangle_wave(N, MODEL.u0, TIGHT, 2, 0.1)}
     return offline_optimum(MODEL, "V", 1.0, 1e3, 0.1, n_steps=N, limits=TIGHT, starts=starts,
                            disturbance=dmc.InputStep(t=10.0, amplitude=-50.0), max_iter=25)

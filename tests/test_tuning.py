@@ -6,7 +6,7 @@ import pytest
 from conftest import HEATER_DT, heater_reference
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.tuning import information_weight_for_rmse
+from doe_mpc_cvx.control.tuning import information_weight_for_rmse
 
 SETTINGS = {"horizon": 20, "dt": HEATER_DT}
 
@@ -46,8 +46,9 @@ reference: {steps: [[0.0, 110000], [15.0, 125000]]}
 def test_a_study_file_may_give_q_i_as_a_tracking_tolerance(tmp_path):
     """``q_I: {max_rmse: 4}``: the summary reports the q_I chosen, whose run tracks within 10 % below 4 kPa, and
     an independent closed loop at that q_I reproduces the row; the rerun takes the point from the cache."""
-    from doe_mpc_cvx.config import load_study
-    from doe_mpc_cvx.runner import Experiment, RunOptions, run_study
+    from doe_mpc_cvx.studies.config import load_study
+    from doe_mpc_cvx.studies.experiment import Experiment
+    from doe_mpc_cvx.studies.runner import RunOptions, run_study
 
     (tmp_path / "tolerance.yaml").write_text(TOLERANCE_STUDY)
     study = load_study(tmp_path / "tolerance.yaml")
@@ -73,7 +74,7 @@ def test_a_study_file_may_give_q_i_as_a_tracking_tolerance(tmp_path):
     ("'5'", "per kPa^2, not text: write the number without quotes, or {max_rmse: e}"),
 ])
 def test_a_wrong_tracking_tolerance_is_one_line_naming_the_key(tmp_path, q_i, expected):
-    from doe_mpc_cvx.config import load_study
+    from doe_mpc_cvx.studies.config import load_study
 
     (tmp_path / "tolerance.yaml").write_text(TOLERANCE_STUDY.replace("{max_rmse: 4.0}", q_i))
     with pytest.raises(dmc.ConfigError) as info:

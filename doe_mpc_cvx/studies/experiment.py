@@ -1,0 +1,127 @@
+"""One point of a study: its experiment built from the resolved configuration, run and compared with the benchmark.
+
+Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
+(applied open loop to the benchmark's current); the Fisher information of both is computed from the current actually
+applied, with the plant's exact sensitivity model. The types here are shared by the runner
+(:mod:`~doe_mpc_cvx.studies.runner`, which runs a point), the cache, the executors and the outputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..control.closed_loop import (
+    ClosedLoopResult,
+    InputStep,
+    applied_current,
+    output_response,
+)
+from ..control.controller import DoeMpc
+from ..control.tuning import information_weight_for_rmse
+from ..maths.sensitivity import DEFAULT_DT
+from ..maths.signals import polarization_curve
+from ..models import CathodeModel, Limits
+from .config import RmseTarget, RunConfig, read_profile
+
+SUMMARY_COLUMNS = (
+    "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
+    "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures",
+    "hessian_min_eig", "error",
+)
+
+
+def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarray) -> np.ndarray:
+    """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (``t = (k+1) dt``)."""
+    ref = config.reference
+    if ref.kind == "benchmark":
+        return output_response(model, benchmark_u, DEFAULT_DT)
+    t = (np.arange(benchmark_u.size + config.controller.horizon) + 1) * DEFAULT_DT
+    if ref.kind == "steps":
+        times, values = np.array(ref.steps, dtype=float).T
+        index = np.searchsorted(times, t + 1e-9, side="right") - 1
+        return np.where(index >= 0, values[np.maximum(index, 0)], model.operating_point().y0[0])
+    times, values = read_profile(ref.path)
+    return np.interp(t, times, values)
+
+
+def _disturbance(config: RunConfig) -> InputStep | None:
+    dist = config.disturbance
+    return None if dist is None else InputStep(t=dist.t, amplitude=dist.amplitude)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One resolved experiment, ready to run: models, controller settings, benchmark and reference."""
+
+    config: RunConfig
+    model: CathodeModel
+    plant: CathodeModel
+    limits: Limits
+    benchmark_u: np.ndarray
+    reference: np.ndarray
+    disturbance: InputStep | None
+
+    @classmethod
+    def from_config(cls, config: RunConfig) -> Experiment:
+        """Build the models, limits, benchmark (padded or cut to ``n_steps``), reference and disturbance."""
+        model = CathodeModel(**config.model.model_dump())
+        plant = model.with_parameters(**config.plant.model_dump(exclude_none=True))
+        limits = Limits(**config.limits.model_dump())
+        bench = config.benchmark
+        benchmark_u = polarization_curve(model, bench.high, bench.step, bench.dwell_s, bench.rate_per_s, DEFAULT_DT)
+        n_steps = config.n_steps or benchmark_u.size
+        benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
+        benchmark_u = benchmark_u[:n_steps]
+        reference = reference_for(config, model, benchmark_u)
+        return cls(config, model, plant, limits, benchmark_u, reference, _disturbance(config))
+
+    def controller_settings(self) -> dict[str, object]:
+        """The :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords of this experiment, all but ``q_I``."""
+        c = self.config.controller
+        return dict(param=c.param, q_R=c.q_R, r=c.penalty(), horizon=c.horizon, sigma=c.sigma, limits=self.limits,
+                    solver=c.solver, slack_penalty=c.slack_penalty, backend=c.backend, convexify=c.convexify,
+                    iterations=c.iterations, reversal_starts=c.reversal_starts)
+
+    def information_weight(self) -> float:
+        """``controller.q_I``; for ``{max_rmse: e}`` the weight whose run of this experiment tracks with an RMSE in
+        ``[(1 - tolerance) e, e]`` kPa, found by short closed-loop runs
+        (:func:`~doe_mpc_cvx.control.tuning.information_weight_for_rmse`)."""
+        q_i = self.config.controller.q_I
+        if not isinstance(q_i, RmseTarget):
+            return q_i
+        return information_weight_for_rmse(
+            self.model, q_i.max_rmse, reference=self.reference, n_steps=self.benchmark_u.size,
+            tolerance=q_i.tolerance, plant=self.plant, controller=self.controller_settings(),
+            disturbance=self.disturbance).q_I
+
+    def controller(self, q_I: float | None = None) -> DoeMpc:
+        """The compiled DOE MPC of this experiment at ``q_I`` (default :meth:`information_weight`); raises
+        :class:`~doe_mpc_cvx.errors.ControllerError`."""
+        q_i = self.information_weight() if q_I is None else q_I
+        return DoeMpc(self.model, q_I=q_i, **self.controller_settings())  # type: ignore[arg-type]
+
+    def benchmark_applied(self) -> np.ndarray:
+        """The benchmark's current under this experiment's disturbance, open loop."""
+        return applied_current(self.benchmark_u, self.disturbance, self.limits, DEFAULT_DT)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """A finished point of a study: its configuration, summary row and, unless it failed, the closed loop.
+
+    ``final`` is False for an unexpected failure (a bug or a crash of a dependency rather than a refused
+    configuration): such a row is reported but not cached, so the next run tries the point again.
+    """
+
+    config: RunConfig
+    row: dict[str, object]
+    result: ClosedLoopResult | None
+    benchmark_u: np.ndarray | None
+    final: bool = True
+
+    @property
+    def run_id(self) -> str:
+        """The point's name, from its configuration's digest (never from a cache file's content)."""
+        return self.config.run_id()

@@ -1,0 +1,167 @@
+"""Run a DOE study: build each experiment from its resolved configuration, run it, compare it with the benchmark.
+
+Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
+(applied open loop to the benchmark's current); the Fisher information of both is computed
+from the current actually applied, with the plant's exact sensitivity model. :func:`run_study` takes finished
+points from the study's cache (:mod:`~doe_mpc_cvx.studies.cache`), computes the others on an executor
+(:mod:`~doe_mpc_cvx.studies.executors`) and writes the outputs (:mod:`~doe_mpc_cvx.studies.outputs`).
+The types the four share are in :mod:`~doe_mpc_cvx.studies.experiment`.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..control.closed_loop import describe_disturbance, run_closed_loop
+from ..errors import DoeMpcError
+from ..files import prepare_study_folder
+from ..maths.sensitivity import fisher_information
+from .cache import PointCache
+from .config import RmseTarget, RunConfig, StudyConfig, value_label
+from .executors import compute
+from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome, _disturbance
+from .outputs import write_study
+
+
+def _base_row(config: RunConfig) -> dict[str, object]:
+    c = config.controller
+    row: dict[str, object] = {key: float("nan") for key in SUMMARY_COLUMNS}
+    return row | {
+        "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": value_label(config.value_at("controller.q_I"))
+        if isinstance(c.q_I, RmseTarget) else c.q_I,
+        "r": value_label(config.value_at("controller.r")), "error": "",
+        "disturbance": describe_disturbance(_disturbance(config)),
+    }
+
+
+def run_experiment(config: RunConfig) -> RunOutcome:
+    """Run one point; a refused configuration (for instance r below r_min) becomes a row with its error."""
+    row = _base_row(config)
+    try:
+        exp = Experiment.from_config(config)
+        ctrl = exp.controller()
+        row |= {"q_I": ctrl.q_I, "r": ctrl.r, "r_min": ctrl.r_min,
+                "hessian_min_eig": float(ctrl.hessian_eigenvalues[0])}
+        result = run_closed_loop(exp.model, ctrl, exp.disturbance, exp.reference, exp.benchmark_u.size, exp.plant)
+    except DoeMpcError as exc:
+        row["error"] = str(exc)
+        return RunOutcome(config, row, None, None)
+    bench_u = exp.benchmark_applied()
+    fisher_bench = fisher_information(exp.plant, bench_u, config.controller.param)
+    solve_ms = result.solve_times_s * 1e3
+    row |= {
+        "fisher": result.fisher,
+        "fisher_benchmark": float(fisher_bench),
+        "fisher_gain_pct": float(100.0 * (result.fisher / fisher_bench - 1.0)),
+        "tracking_rmse_kpa": result.tracking_rmse_kpa,
+        "max_slack_kpa": result.max_slack_kpa,
+        "n_steps": result.n_steps,
+        "solve_ms_median": float(np.median(solve_ms)),
+        "solve_ms_p95": float(np.percentile(solve_ms, 95)),
+        "solver_failures": result.solver_failures,
+    }
+    return RunOutcome(config, row, result, bench_u)
+
+
+def run_point(config: RunConfig) -> RunOutcome:
+    """:func:`run_experiment` for an executor: an unexpected exception becomes a non-final row, never a crash."""
+    try:
+        return run_experiment(config)
+    except Exception as exc:
+        row = _base_row(config) | {"error": f"internal error: {type(exc).__name__}: {exc}".splitlines()[0]}
+        return RunOutcome(config, row, None, None, final=False)
+
+
+def check_study(study: StudyConfig) -> list[str]:
+    """Build every point's controller without running it; one message per distinct reason a point is refused,
+    naming the points it refuses (up to three, then their number)."""
+    refused: dict[str, list[str]] = {}
+    for config in study.runs:
+        try:  # a weight chosen by runs ({max_rmse: e}) is checked at q_I = 0: its other settings, without running
+            exp = Experiment.from_config(config)
+            exp.controller(q_I=None if isinstance(config.controller.q_I, float) else 0.0)
+        except DoeMpcError as exc:
+            refused.setdefault(str(exc), []).append(config.run_id())
+    return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]
+
+
+def describe_refusals(refused: dict[str, list[str]], noun: str) -> list[str]:
+    """One line per distinct reason, naming what it refuses: ``3 points (a, b, c): reason`` (up to three names)."""
+    lines = []
+    for reason, names in refused.items():
+        named = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        which = f"{noun} {names[0]}" if len(names) == 1 else f"{len(names)} {noun}s ({named})"
+        lines.append(f"{which}: {reason}")
+    return lines
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run studies: results root, executor and its parallelism, cache use, progress bar."""
+
+    out_root: Path = Path("results")
+    jobs: int = os.cpu_count() or 1
+    executor: Literal["local", "dask"] = "local"
+    scheduler: str | None = None
+    force: bool = False
+    progress: bool = True
+    pool: Executor | None = None  # local workers shared by a command's studies (None: each starts its own)
+
+
+@dataclass(frozen=True)
+class StudyReport:
+    """What a study run did: where its outputs are and how many points were computed, cached or failed.
+
+    ``errors`` holds the error of every point that failed or was refused (one entry per point, in study order);
+    the command line lists each distinct one once with its count and exits non-zero if there is any.
+    """
+
+    folder: Path
+    computed: int
+    cached: int
+    failed: int
+    errors: tuple[str, ...] = ()
+
+    def describe(self, name: str) -> str:
+        return (f"{name}: {self.computed} points computed, {self.cached} from cache, {self.failed} with errors; "
+                f"results in {self.folder}/")
+
+    def reasons(self) -> list[tuple[str, int]]:
+        """Each distinct error with the number of points that have it, in order of first appearance."""
+        counts: dict[str, int] = {}
+        for error in self.errors:
+            counts[error] = counts.get(error, 0) + 1
+        return list(counts.items())
+
+
+def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyReport:
+    """Run every point of a study not in its cache, then write its outputs under ``options.out_root / study``."""
+    from tqdm import tqdm
+
+
+    folder = prepare_study_folder(options.out_root, study.study)
+    cache = PointCache(folder / "cache", root=folder)
+    done: dict[str, RunOutcome] = {}
+    if not options.force:
+        for config in study.runs:
+            cached = cache.load(config)
+            if cached is not None:
+                done[config.run_id()] = cached
+    n_cached = len(done)
+    todo = list({c.run_id(): c for c in study.runs if c.run_id() not in done}.values())
+    with tqdm(total=len(todo), desc=study.study, disable=not options.progress or not todo) as bar:
+        for outcome in compute(run_point, todo, options.executor, options.jobs, options.scheduler, options.pool):
+            if outcome.final:
+                cache.store(outcome)
+            done[outcome.run_id] = outcome
+            bar.update()
+    outcomes = [done[c.run_id()] for c in study.runs]
+    write_study(study, outcomes, folder, options.pool)
+    errors = tuple(str(o.row["error"]) for o in outcomes if o.row["error"])
+    return StudyReport(folder, len(todo), n_cached, len(errors), errors)
