@@ -9,9 +9,8 @@ settings' digest. (The RMSE need not grow monotonically with ``q_I``: the bisect
 Rule of thumb (the start): the information term ``q_I tr(M_pred)`` and the tracking term ``q_R |e|^2`` of a sample
 are of the same size when ``q_I = q_R e^2 / s^2``, with ``e`` the tolerated error in QP units (``y_scale``: kPa for
 the cathode) and ``s^2`` the mean relative, noise-whitened squared sensitivity ``sum_i (theta_i dy/dtheta_i /
-sigma)^2`` along the ``q_I = 0`` run. It is a start, not an answer: the design's own excitation raises ``s`` by far
-(measured on the paper's V design, 400 samples, 5 kPa: start 670, answer 1.6e4 after 12 runs; on the test heater,
-6 deg C: start 0.08, answer 2.5 after 5 runs).
+sigma)^2`` along the ``q_I = 0`` run. It is a start, not an answer: the design's own excitation raises ``s``, so
+the answer usually lies one or two decades above it (docs/method.md gives measured cases).
 """
 
 from __future__ import annotations
