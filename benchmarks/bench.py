@@ -161,7 +161,7 @@ def raw_daqp(model: dmc.CathodeModel, calls: list, n: int) -> np.ndarray:
     qps = []
     for call in calls[:n]:
         ctrl.solve(*call)
-        qps.append(ctrl._fast.dense_qp())
+        qps.append(ctrl.dense_qp())
     solver = daqp.Model()
     solver.settings = {**solver.settings, "primal_tol": 1e-9}
     first = qps[0]

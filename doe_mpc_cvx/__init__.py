@@ -25,6 +25,7 @@ from .control.closed_loop import (
 from .control.controller import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
 from .control.estimator import KalmanFilter
 from .control.session import ExperimentSession
+from .control.status import StepStatus
 from .control.tuning import InformationWeight, information_weight_for_rmse
 from .errors import (
     ConfigError,
@@ -91,6 +92,7 @@ __all__ = [
     "RMinFactor",
     "SignalError",
     "StateSpace",
+    "StepStatus",
     "applied_current",
     "aprbs",
     "benchmark_reference",

@@ -10,8 +10,9 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
+from doe_mpc_cvx.control.backends import CvxpyBackend, DaqpBackend
 from doe_mpc_cvx.control.closed_loop import ClosedLoopResult
-from doe_mpc_cvx.control.controller import DoeMpc
+from doe_mpc_cvx.control.status import StepStatus
 
 #: The faults, and the status prefix each one leaves in the step.
 FAULTS = {
@@ -27,7 +28,7 @@ FAULTS = {
 
 @dataclass
 class FaultInjector:
-    """Replaces ``DoeMpc._solve_cvxpy`` and ``DoeMpc._solve_fast``: at each call a seeded draw decides whether the
+    """Replaces ``CvxpyBackend.solve`` and ``DaqpBackend.solve``: at each call a seeded draw decides whether the
     real solve runs or one of :data:`FAULTS` happens instead (a raise, an infeasible or user_limit status as the
     solver reports it, NaN moves with an optimal status, or an optimal status for moves of 15 kA, far beyond the rate
     and amplitude limits, as a cycling active-set solver once returned)."""
@@ -41,12 +42,14 @@ class FaultInjector:
         self._rng = np.random.default_rng(self.seed)
 
     def wrap(self, solve: Callable[..., tuple]) -> Callable[..., tuple]:
-        def faulty(ctrl: DoeMpc, *args: object) -> tuple:
+        def faulty(backend: CvxpyBackend | DaqpBackend, values: dict) -> tuple:
             self.calls += 1
             if self._rng.random() >= self.rate:
-                return solve(ctrl, *args)
+                return solve(backend, values)
             kind = str(self._rng.choice(list(FAULTS)))
             self.injected.append(kind)
+            backend.write(values)  # the Parameters hold the step's values, as after a real solve
+            n_du, n_slack = backend.compiled.du.size, backend.compiled.slack.size
             if kind == "value_error":
                 raise ValueError("injected: binding rejected the data")
             if kind == "arithmetic_error":
@@ -54,18 +57,18 @@ class FaultInjector:
             if kind == "solver_error":
                 raise cp.error.SolverError("injected: the solver crashed")
             if kind == "infeasible":
-                return cp.INFEASIBLE, None, None
+                return StepStatus("infeasible"), None, None
             if kind == "timeout":
-                return cp.USER_LIMIT, None, None
+                return StepStatus("user_limit"), None, None
             if kind == "out_of_limits":
-                return cp.OPTIMAL, np.full(ctrl.n_vars, 15_000.0), np.zeros(ctrl.horizon)
-            return cp.OPTIMAL, np.full(ctrl.n_vars, np.nan), np.zeros(ctrl.horizon)
+                return StepStatus("optimal"), np.full(n_du, 15_000.0), np.zeros(n_slack)
+            return StepStatus("optimal"), np.full(n_du, np.nan), np.zeros(n_slack)
 
         return faulty
 
     def install(self, monkeypatch: pytest.MonkeyPatch) -> FaultInjector:
-        monkeypatch.setattr(DoeMpc, "_solve_cvxpy", self.wrap(DoeMpc._solve_cvxpy))
-        monkeypatch.setattr(DoeMpc, "_solve_fast", self.wrap(DoeMpc._solve_fast))
+        monkeypatch.setattr(CvxpyBackend, "solve", self.wrap(CvxpyBackend.solve))
+        monkeypatch.setattr(DaqpBackend, "solve", self.wrap(DaqpBackend.solve))
         return self
 
 

@@ -1,7 +1,7 @@
 """The fast backend (``FastQp`` on the compiled cvxpy problem) against the cvxpy backend at the same states.
 
 Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by Clarabel at
-:data:`doe_mpc_cvx.control.controller.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper
+:data:`doe_mpc_cvx.control.backends.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper
 experiment is driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the
 same study.
 A cvxpy solve costs 8-30 ms here: re-solving all 4 x 1560 states took 110 s on this (shared) 2-core machine, so
@@ -19,7 +19,7 @@ import pytest
 from conftest import augmented_trajectory
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.control.controller import CLARABEL_OPTIONS
+from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS
 from doe_mpc_cvx.control.fastqp import FastQp
 
 STRIDE = 4
@@ -126,7 +126,7 @@ def test_an_infeasible_step_is_reported_not_raised(model, backend):
     ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=20, backend=backend, convexify="fold")
     state = np.zeros(ctrl.augmented.A.shape[0])
     step = ctrl.solve(state, 1000.0, np.full(20, 110000.0))  # 1000 A cannot reach 350 A in 20 steps of 1 A
-    assert not step.ok and step.status == cp.INFEASIBLE and np.isnan(step.u_cmd)
+    assert not step.ok and step.status.kind == "infeasible" and np.isnan(step.u_cmd)
 
 
 def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
@@ -141,9 +141,10 @@ def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
 
 def test_infinite_data_gives_a_failed_solve(model):
     ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp", convexify="fold")
-    ctrl.g.value = np.full(10, np.inf)
-    ctrl.u_prev.value, ctrl.y_free.value = np.array([50.0]), np.zeros(10)
-    solution = ctrl._fast.solve()
+    parameters = ctrl.problem.param_dict
+    parameters["g"].value = np.full(10, np.inf)
+    parameters["u_prev"].value, parameters["y_free"].value = np.array([50.0]), np.zeros(10)
+    solution = ctrl.fast_qp.solve()
     assert not solution.ok and solution.status.startswith("invalid_data")
 
 
@@ -235,10 +236,10 @@ def test_the_dense_qp_of_the_last_solve_reproduces_its_moves(model, kwargs):
 
     ctrl = dmc.DoeMpc(model, horizon=15, backend="daqp", **kwargs, convexify="fold")
     result = dmc.run_closed_loop(model, ctrl, n_steps=30)
-    qp = ctrl._fast.dense_qp()
+    qp = ctrl.dense_qp()
     z, _, exitflag, _ = daqp.solve(qp.H, qp.f, qp.A, qp.upper, qp.lower)
     assert exitflag == 1
-    solution = ctrl._fast.solve(ctrl._step_values)
+    solution = ctrl.fast_qp.solve()  # at the Parameters' values, which are the last step's
     np.testing.assert_allclose(np.asarray(z), solution.z, atol=1e-9)
     assert result.solver_failures == 0
 

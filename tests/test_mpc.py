@@ -1,4 +1,3 @@
-import cvxpy as cp
 import daqp
 import numpy as np
 import pytest
@@ -25,7 +24,7 @@ def solve_independently(model, param, u_hist, u_cmd_prev, y_ref, q_R, q_I, r, ho
         psi_at = psi_free + phi_psi @ tangent_at
     g = 2 * (q_R * phi_y.T @ (y_free - ref) - w * phi_psi.T @ psi_at)
     n = horizon
-    slack_hessian = 2 * rho * dmc.control.controller.SLACK_CURVATURE * np.eye(n)  # the small quadratic slack cost
+    slack_hessian = 2 * rho * dmc.control.qp.SLACK_CURVATURE * np.eye(n)  # the small quadratic slack cost
     H_full = np.block([[2 * H, np.zeros((n, n))], [np.zeros((n, n)), slack_hessian]])
     f = np.concatenate([g, rho * np.ones(n)])
     zero, tri = np.zeros((n, n)), np.tril(np.ones((n, n)))
@@ -151,7 +150,7 @@ def test_other_solvers_are_selectable(model):
     ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, solver="OSQP", backend="cvxpy", convexify="fold")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.full(3, 50.0))
     step = ctrl.solve(states[-1], 50.0, np.full(15, ctrl.disc.y0[0]))
-    assert step.ok and step.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+    assert step.ok and step.status.kind in ("optimal", "optimal_inaccurate")
 
 
 TANGENT_CASES = [  # param, q_I, r, u level of the history, reference offset (Pa)
@@ -191,7 +190,7 @@ def test_tangent_hessian_is_the_tracking_term_and_constant(model):
     tracking = ctrl.qp.Phi_R.T @ ctrl.qp.Phi_R
     floor = 1e-6 * np.linalg.eigvalsh(tracking)[-1]
     np.testing.assert_allclose(ctrl.hessian, tracking + floor * np.eye(30), rtol=1e-12)
-    assert not ctrl.varying and ctrl.hessian_eigenvalues[0] > 0 and ctrl.r_min > 1000.0
+    assert not ctrl.hessian_varies and ctrl.hessian_eigenvalues[0] > 0 and ctrl.r_min > 1000.0
 
 
 def test_tangent_iterations_never_increase_the_true_step_objective(model):
@@ -269,7 +268,7 @@ def test_controller_arguments_are_refused_with_what_to_change(model, kwargs, mat
         dmc.DoeMpc(model, param="V", **{"convexify": "fold", **kwargs})
 def test_the_fast_path_is_the_default_and_another_solver_needs_the_cvxpy_backend(model):
     ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, convexify="fold")
-    assert ctrl.backend == "daqp" and ctrl._fast is not None
+    assert ctrl.backend == "daqp" and ctrl.fast_qp is not None
     reference = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=15, backend="cvxpy", convexify="fold")
     states, _ = augmented_trajectory(ctrl.disc, ctrl.augmented, np.linspace(50.0, 80.0, 20))
     y_ref = np.full(15, ctrl.disc.y0[0] + 3000.0)
@@ -287,6 +286,6 @@ def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(mo
     y_ref = dmc.benchmark_reference(model, 0.1)[:50]
     state = np.zeros(fast.augmented.A.shape[0])
     a, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
-    assert a.ok and a.status in dmc.control.controller.SOLVED
+    assert a.ok and a.status.ok
     np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
     assert fast.fast_path_retries == 1

@@ -16,6 +16,8 @@ from hostile import finished_points
 import doe_mpc_cvx as dmc
 import doe_mpc_cvx.control.simulator as simulator
 from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.control.backends import DaqpBackend
+from doe_mpc_cvx.control.status import StepStatus
 
 STUDY = """
 study: faults
@@ -32,20 +34,20 @@ def test_injected_solver_faults_fall_back_are_counted_and_keep_the_limits(model,
     res = dmc.run_closed_loop(model, ctrl, disturbance=dmc.InputStep(t=3.0), n_steps=60)
     assert res.n_steps == 60 and faults.calls == 60
     assert set(faults.injected) == set(FAULTS) and res.solver_failures == len(faults.injected)
-    failed = [s for s in res.status if not s.startswith("optimal")]
-    assert [s.split(":")[0] if ":" in s else s for s in failed] == [FAULTS[f].split(":")[0] for f in faults.injected]
+    failed = [s for s in res.status if not StepStatus.parse(s).ok]
+    assert [StepStatus.parse(s).kind for s in failed] == [StepStatus.parse(FAULTS[f]).kind for f in faults.injected]
     assert all(s.startswith(FAULTS[f]) for s, f in zip(failed, faults.injected, strict=True))
     assert any("injected: division by zero" in s for s in failed)  # the exception's text is in the status
     assert_within_limits(res, 50.0)
-    assert np.isfinite(res.fisher) and np.all(np.isnan(res.slack_kpa[[not s.startswith("optimal")
+    assert np.isfinite(res.fisher) and np.all(np.isnan(res.slack_kpa[[not StepStatus.parse(s).ok
                                                                        for s in res.status]]))
 
 
 def test_a_programming_error_in_the_solver_call_is_not_swallowed(model, monkeypatch):
-    def broken(self, fast):
+    def broken(self, values):
         raise TypeError("a bug, not a solver failure")
 
-    monkeypatch.setattr(dmc.DoeMpc, "_solve_fast", broken)
+    monkeypatch.setattr(DaqpBackend, "solve", broken)
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.0e4, horizon=10, backend="daqp", convexify="fold")
     with pytest.raises(TypeError, match="a bug"):
         dmc.run_closed_loop(model, ctrl, n_steps=5)
@@ -61,7 +63,7 @@ def test_injected_faults_are_counted_in_the_study_summary(tmp_path, monkeypatch,
     assert table["solver_failures"].tolist() == [len(faults.injected)] and len(faults.injected) > 10
     assert table["error"].isna().all() and table["n_steps"].tolist() == [120]
     series = pd.read_csv(next((tmp_path / "faults" / "timeseries").glob("*.csv")))
-    assert (~series["status"].str.startswith("optimal")).sum() == len(faults.injected)
+    assert sum(not StepStatus.parse(s).ok for s in series["status"]) == len(faults.injected)
 
 
 @pytest.mark.parametrize("backend", ["daqp", "cvxpy"])
@@ -71,7 +73,7 @@ def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend):
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", "Solution may be inaccurate")  # cvxpy's word on user_limit
         res = dmc.run_closed_loop(model, ctrl, n_steps=20)
-    failed = {s for s in res.status if not s.startswith("optimal")}
+    failed = {s for s in res.status if not StepStatus.parse(s).ok}
     assert res.solver_failures >= 1 and failed == {"user_limit"}
     assert_within_limits(res, 50.0)
 

@@ -63,4 +63,4 @@ def test_nothing_is_commanded_outside_the_limits_for_random_weights(model, seed)
             continue
         res = dmc.run_closed_loop(model, ctrl, disturbance=disturbance, n_steps=60)
         assert_within_limits(res, 50.0)
-        assert res.solver_failures == sum(not s.startswith("optimal") for s in res.status)
+        assert res.solver_failures == sum(not dmc.StepStatus.parse(s).ok for s in res.status)

@@ -27,8 +27,8 @@ The reduced QP (a handful of dense matrices) is set up once in a persistent :cla
 Parameter values to the linear term and the bounds (two matrix-vector products), updates the model and solves it
 from the previous working set. The cost per solve is then the active-set iterations themselves. When a Parameter
 multiplies a variable, a solve also recomputes the entries of the reduced ``H`` and the rows of ``A`` that change
-(:class:`_Varying`, products of the size of those entries only) and DAQP refactors ``H``; measured on the (c, V)
-D-optimal cathode design (N = 50, 100 reduced variables), 1.2 ms per step against 9 ms through cvxpy + Clarabel.
+(:class:`_Varying`, products of the size of those entries only) and DAQP refactors ``H`` (docs/performance.md
+gives the step times against cvxpy + Clarabel).
 """
 
 from __future__ import annotations
@@ -174,7 +174,7 @@ class FastQp:
 
         ``values`` maps some Parameters' ids to values used for this call instead of their ``.value``; they are
         taken as they are (shape and sign are the caller's to guarantee), which saves cvxpy's per-assignment
-        checks (about 25 us per Parameter, a third of a paper step).
+        checks (docs/performance.md gives their cost).
         """
         vec = np.empty(self._n_params)
         vec[-1] = 1.0

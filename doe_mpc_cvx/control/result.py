@@ -18,6 +18,7 @@ import pandas as pd
 from ..errors import SignalError
 from ..files import atomic_write
 from ..models import Limits, LinearGreyBoxModel
+from .status import StepStatus
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -134,7 +135,8 @@ class ClosedLoopResult:
 
     @property
     def solver_failures(self) -> int:
-        return int(sum(not s.startswith("optimal") for s in self.status))
+        """Steps whose solve failed (their :class:`~doe_mpc_cvx.control.status.StepStatus` kind is not a solved one)."""
+        return int(sum(not StepStatus.parse(s).ok for s in self.status))
 
     @property
     def tracking_rmse_kpa(self) -> float:

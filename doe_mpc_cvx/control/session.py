@@ -224,7 +224,7 @@ class ExperimentSession:
         result = ctrl.solve(state, u_prev, self._ref[k : k + ctrl.horizon],
                             information=self._relative_information, plan=shifted)
         self._plan = result.du_plan if result.ok else ctrl.fallback(self._plan, u_prev)
-        self._status.append(result.status)
+        self._status.append(str(result.status))
         self._slack.append(result.slack_max if result.ok else np.nan)
         self._times.append(result.solve_time_s)
         self._r.append(ctrl.r)

@@ -1,0 +1,104 @@
+"""The two ways a controller solves its compiled QP: cvxpy's ``problem.solve`` and the DAQP fast path.
+
+Both implement :class:`Backend`: ``solve(values)`` writes the step's Parameter values (by name, see
+:class:`~doe_mpc_cvx.control.qp.CompiledQp`) into the problem's :class:`cvxpy.Parameter` objects and returns
+``(status, du, slack)``. The cvxpy backend assigns them through ``Parameter.value`` (checked by cvxpy) and calls
+``problem.solve``; the fast backend stores them unchecked (they are the controller's own arrays, of the right shape
+and sign) and solves the same compiled problem with :class:`~doe_mpc_cvx.control.fastqp.FastQp`. Either way the
+Parameters hold the values of the last solve.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from typing import Protocol
+
+import cvxpy as cp
+import numpy as np
+
+from .fastqp import DenseQp, FastQp
+from .qp import CompiledQp
+from .status import StepStatus
+
+__all__ = ["BACKENDS", "CLARABEL_OPTIONS", "TIME_LIMIT_OPTION", "Backend", "BackendSolution", "CvxpyBackend",
+           "DaqpBackend"]
+
+#: Solve paths of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: ``"cvxpy"`` (:class:`CvxpyBackend`) and
+#: ``"daqp"`` (:class:`DaqpBackend`); docs/performance.md compares their step times.
+BACKENDS = ("cvxpy", "daqp")
+#: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
+#: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
+#: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A (docs/performance.md gives
+#: the cost in solve time). On the V study (larger objective) a few steps then stop at the floating-point floor and
+#: are reported ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a ``tol_feas`` below 1e-10 makes
+#: Clarabel fail.
+CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
+#: cvxpy solvers whose per-solve time budget a controller can set (``time_limit_s``), and the option's name.
+TIME_LIMIT_OPTION = {"CLARABEL": "time_limit"}
+
+#: ``(status, du, slack)`` of one solve; ``du`` and ``slack`` are None when the solver returned no solution.
+BackendSolution = tuple[StepStatus, np.ndarray | None, np.ndarray | None]
+
+
+class Backend(Protocol):
+    """A solver of one compiled controller QP."""
+
+    compiled: CompiledQp
+
+    def write(self, values: Mapping[str, np.ndarray]) -> None:
+        """Store the step's Parameter values (by Parameter name) in the problem's Parameters."""
+
+    def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
+        """:meth:`write` the values, then solve the QP at the Parameters' values."""
+
+
+class CvxpyBackend:
+    """``problem.solve(solver=...)``, warm-started, with :data:`CLARABEL_OPTIONS` for Clarabel."""
+
+    def __init__(self, compiled: CompiledQp, solver: str, time_limit_s: float | None = None) -> None:
+        self.compiled = compiled
+        self.solver = solver
+        options = CLARABEL_OPTIONS if solver == cp.CLARABEL else {}
+        if time_limit_s is not None:
+            options = {**options, TIME_LIMIT_OPTION[solver]: time_limit_s}
+        self._options = options
+
+    def write(self, values: Mapping[str, np.ndarray]) -> None:
+        parameters = self.compiled.parameters
+        for name, value in values.items():
+            parameters[name].value = value
+
+    def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
+        self.write(values)
+        problem = self.compiled.problem
+        with warnings.catch_warnings():  # "solution may be inaccurate": the status says so, step by step
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=self.solver, warm_start=True, **self._options)
+        return StepStatus.parse(str(problem.status)), self.compiled.du.value, self.compiled.slack.value
+
+
+class DaqpBackend:
+    """The compiled problem's matrices and Parameter maps extracted once (:class:`~doe_mpc_cvx.control.fastqp.FastQp`)
+    and solved by a warm-started DAQP model; the Parameter values bypass cvxpy's checks."""
+
+    def __init__(self, compiled: CompiledQp, time_limit_s: float | None = None) -> None:
+        self.compiled = compiled
+        self.fast = FastQp(compiled.problem, time_limit_s=time_limit_s)
+
+    def write(self, values: Mapping[str, np.ndarray]) -> None:
+        parameters = self.compiled.parameters
+        for name, value in values.items():
+            parameters[name].save_value(value)  # cvxpy's own unchecked store; ``.value = `` would check shape and sign
+
+    def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
+        self.write(values)
+        solution = self.fast.solve()
+        status = StepStatus.parse(solution.status)
+        if not solution.ok:
+            return status, None, None
+        return status, self.fast.value(self.compiled.du, solution), self.fast.value(self.compiled.slack, solution)
+
+    def dense_qp(self) -> DenseQp:
+        """The reduced QP DAQP solved last (:meth:`FastQp.dense_qp`)."""
+        return self.fast.dense_qp()

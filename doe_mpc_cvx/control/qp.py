@@ -1,0 +1,192 @@
+"""The condensed QP of one DOE MPC step: its rows, its data (:class:`QpData`) and its cvxpy statement, in one place.
+
+The step objective (paper eq. 17) is ``q_R |Y_ref - Y_R|^2 + r |dU|^2 - q_I |Y_I|^2`` plus the soft output limits'
+cost ``rho (sum(s) + SLACK_CURVATURE sum_squares(s))``. :class:`QpData` states it numerically (the linear term, the
+true objective, the slack cost); :func:`compile_problem` states the same QP once in cvxpy, with everything that
+changes per step a :class:`cvxpy.Parameter`. A new cost term is added to both here.
+
+The slack's L1 term is the exact penalty: no step that can keep the limits uses slack, and such steps are unchanged
+by the small quadratic term (its gradient vanishes at ``s = 0``). A step that needs slack pays the marginal price
+``rho (1 + 2e-6 s)`` instead of ``rho``, i.e. under 0.02 % more for ``s < 100`` kPa. The quadratic term makes the
+Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no proximal iterations
+(docs/performance.md gives the measured effect).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from ..maths.sensitivity import Predictions
+
+__all__ = ["NO_OUTPUT_LIMIT", "SLACK_CURVATURE", "CompiledQp", "PredictionRows", "QpData", "compile_problem"]
+
+#: Curvature of the slack cost relative to its exact L1 penalty ``rho`` (see the module docstring).
+SLACK_CURVATURE = 1e-6
+#: Distance (QP units, ``y_scale``) of the output bounds of a channel without output limits from its operating point:
+#: far beyond any signal, finite for the solvers.
+NO_OUTPUT_LIMIT = 1e6
+
+
+@dataclass(frozen=True)
+class PredictionRows:
+    """Tracking and (unweighted) information rows of the condensed predictions, in QP units."""
+
+    Phi_R: np.ndarray
+    F_R: np.ndarray
+    Phi_Z: np.ndarray  # (N, P, p, nu): relative, whitened sensitivities per step, parameter and output
+    F_Z: np.ndarray  # (N, P, p, nx)
+    off_Z: np.ndarray  # (N, P, p)
+    tracking: np.ndarray  # q_R Phi_R' Phi_R
+
+    @classmethod
+    def from_predictions(cls, pred: Predictions, n_params: int, n_outputs: int, horizon: int, y_scale: np.ndarray,
+                         whiten: np.ndarray, theta: np.ndarray, q_R: float) -> PredictionRows:
+        """The rows of condensed predictions: outputs scaled by ``y_scale``, sensitivities relative (``theta``) and
+        noise-whitened (``whiten``, per output)."""
+        p, n_p, n = n_outputs, n_params, horizon
+        scale = np.tile(1.0 / y_scale, n)[:, None]
+        phi_r, f_r = pred.Phi[pred.rows(0)] * scale, pred.F[pred.rows(0)] * scale
+        info = np.concatenate([pred.rows(1 + i).reshape(n, p) for i in range(n_p)], axis=1).ravel()
+
+        def rows(mat: np.ndarray) -> np.ndarray:  # shaped (N, P, p, ..)
+            blocks = mat[info].reshape(n, n_p, p, *mat.shape[1:])
+            th = theta.reshape(1, n_p, 1, *([1] * (mat.ndim - 1)))
+            return np.einsum("ab,kib...->kia...", whiten, blocks) * th
+
+        return cls(Phi_R=phi_r, F_R=f_r, Phi_Z=rows(pred.Phi), F_Z=rows(pred.F), off_Z=rows(pred.offset),
+                   tracking=q_R * phi_r.T @ phi_r)
+
+    def predicted_information(self, state: np.ndarray, plan: np.ndarray) -> np.ndarray:
+        """Relative FIM ``M_pred`` of the horizon for the augmented ``state`` and increments ``plan``."""
+        z = self.F_Z @ state + self.Phi_Z @ plan + self.off_Z
+        return np.einsum("kio,kjo->ij", z, z)
+
+    def weighted(self, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The information rows ``Phi_I, F_I, offset_I`` weighted by ``W^(1/2)`` per step, flat, so that
+        ``|Phi_I dU + F_I x + offset_I|^2 = tr(W M_pred)``."""
+        lam, vec = np.linalg.eigh(weight)
+        root = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
+
+        def flat(blocks: np.ndarray) -> np.ndarray:
+            weighted = np.einsum("ij,kjo...->kio...", root, blocks)
+            return weighted.reshape(-1, *blocks.shape[3:])
+
+        return flat(self.Phi_Z), flat(self.F_Z), flat(self.off_Z)
+
+
+@dataclass(frozen=True)
+class QpData:
+    """The folded QP of one step in its own units, for inspection and independent re-solves.
+
+    ``min dU' H dU + g' dU + rho (1's + SLACK_CURVATURE s's)`` s.t. ``|dU| <= du_max``,
+    ``u_min <= u_prev + T dU <= u_max``, ``y_lo - s <= y_free + Phi_R dU <= y_hi + s``, ``s >= 0``, with
+    ``g = 2 (q_R Phi_R' (y_free - y_ref) - w_I Phi_I' (F_I x + offset_I))``. Tracking rows are in ``y_scale`` units;
+    the information rows ``Phi_I, F_I, offset_I`` are the relative, noise-whitened sensitivities weighted by
+    ``W^(1/2)`` per step, so that ``w_I |Phi_I dU + ..|^2 = q_I tr(W M_pred)``.
+
+    With ``tangent`` (``convexify="tangent"``) the concave ``-w_I |z(dU)|^2``, ``z = Phi_I dU + F_I x + offset_I``, is
+    replaced by its tangent at a plan ``dU_0``: ``H`` holds only the tracking term and ``r I``, and ``g`` gains
+    ``-2 w_I Phi_I' Phi_I dU_0`` (:meth:`linear_term` with ``plan``).
+    """
+
+    H: np.ndarray
+    Phi_R: np.ndarray
+    F_R: np.ndarray
+    Phi_I: np.ndarray
+    F_I: np.ndarray
+    offset_I: np.ndarray
+    T: np.ndarray
+    q_R: float
+    w_I: float
+    r: float
+    rho: float
+    W: np.ndarray
+    tangent: bool = False
+
+    @classmethod
+    def build(cls, rows: PredictionRows, weighted: tuple[np.ndarray, np.ndarray, np.ndarray], hessian: np.ndarray,
+              weight: np.ndarray, n_inputs: int, horizon: int, q_R: float, q_I: float, r: float, rho: float,
+              tangent: bool) -> QpData:
+        """The step's QP from the prediction rows and their weighted information rows (:meth:`PredictionRows.weighted`
+        at ``weight``)."""
+        phi_i, f_i, off_i = weighted
+        return cls(tangent=tangent, H=hessian, Phi_R=rows.Phi_R, F_R=rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
+                   T=np.kron(np.tril(np.ones((horizon, horizon))), np.eye(n_inputs)), q_R=q_R, w_I=q_I, r=r,
+                   rho=rho, W=weight)
+
+    def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray, plan: np.ndarray | None = None) -> np.ndarray:
+        """``g`` for an augmented state and a reference (deviation, scaled units) over the horizon; with
+        :attr:`tangent`, the information term is linearised at the increments ``plan`` (default zeros)."""
+        e_r = self.F_R @ state - y_ref_dev
+        psi = self.F_I @ state + self.offset_I
+        if self.tangent and plan is not None:
+            psi = psi + self.Phi_I @ plan
+        return 2.0 * (self.q_R * self.Phi_R.T @ e_r - self.w_I * self.Phi_I.T @ psi)
+
+    def objective(self, plan: np.ndarray, state: np.ndarray, y_ref_dev: np.ndarray) -> float:
+        """The true (unconvexified) step objective (paper eq. 17) of the increments ``plan``, slack excluded:
+        ``q_R |e_R|^2 + r |dU|^2 - w_I |z|^2``; the tangent method's iterations never increase it."""
+        e_r = self.F_R @ state + self.Phi_R @ plan - y_ref_dev
+        z = self.F_I @ state + self.offset_I + self.Phi_I @ plan
+        return float(self.q_R * e_r @ e_r + self.r * plan @ plan - self.w_I * z @ z)
+
+    def slack_cost(self, slack: np.ndarray | None) -> float:
+        """The soft output limits' cost of a solution's slack (the module docstring's exact L1 penalty)."""
+        if slack is None:
+            return 0.0
+        return float(self.rho * (np.sum(slack) + SLACK_CURVATURE * slack @ slack))
+
+
+@dataclass(frozen=True)
+class CompiledQp:
+    """The step's QP stated once in cvxpy: the problem, its two variables and its Parameters by name (``g``,
+    ``u_prev``, ``y_free``, ``u_min``, ``u_max``, ``du_max``, ``y_lo``, ``y_hi`` and, where they change, the Hessian
+    factor ``hessian_factor`` and the output response ``Phi_R``)."""
+
+    problem: cp.Problem
+    du: cp.Variable
+    slack: cp.Variable
+    parameters: dict[str, cp.Parameter]
+
+
+def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_min: np.ndarray, u_max: np.ndarray,
+                    du_max: np.ndarray, hessian_varies: bool, response_varies: bool) -> CompiledQp:
+    """The DPP cvxpy problem of :class:`QpData`. DCP has no concave quadratic, so ``H`` enters through its Cholesky
+    factor (``sum_squares(L' dU)``), a Parameter where ``hessian_varies``; ``Phi_R`` is a Parameter where
+    ``response_varies`` (a nonlinear model, re-linearised every step)."""
+    n, m, p = horizon, n_inputs, n_outputs
+    nu = n * m
+    repeat = np.kron(np.ones((n, 1)), np.eye(m))  # one value per input -> every step
+    du = cp.Variable(nu, name="du")
+    slack = cp.Variable(n * p, nonneg=True, name="slack")
+    par = {
+        "g": cp.Parameter(nu, name="g"),
+        "u_prev": cp.Parameter(m, name="u_prev"),
+        "y_free": cp.Parameter(n * p, name="y_free"),
+        "u_min": cp.Parameter(m, value=u_min, name="u_min"),
+        "u_max": cp.Parameter(m, value=u_max, name="u_max"),
+        "du_max": cp.Parameter(m, nonneg=True, value=du_max, name="du_max"),
+        "y_lo": cp.Parameter(n * p, name="y_lo"),
+        "y_hi": cp.Parameter(n * p, name="y_hi"),
+    }
+    factor: np.ndarray | cp.Parameter = np.linalg.cholesky(qp.H).T
+    if hessian_varies:
+        factor = par["hessian_factor"] = cp.Parameter((nu, nu), name="hessian_factor", value=factor)
+    phi_r: np.ndarray | cp.Parameter = qp.Phi_R
+    if response_varies:
+        phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
+    slack_cost = qp.rho * (cp.sum(slack) + SLACK_CURVATURE * cp.sum_squares(slack))
+    objective = cp.sum_squares(factor @ du) + par["g"] @ du + slack_cost
+    u_cmd = repeat @ par["u_prev"] + qp.T @ du
+    y_pred = par["y_free"] + phi_r @ du
+    constraints = [
+        cp.abs(du) <= repeat @ par["du_max"],
+        u_cmd >= repeat @ par["u_min"],
+        u_cmd <= repeat @ par["u_max"],
+        y_pred >= par["y_lo"] - slack,
+        y_pred <= par["y_hi"] + slack,
+    ]
+    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par)
