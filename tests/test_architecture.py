@@ -40,6 +40,17 @@ LAYERS: dict[str, int] = {
     "cli": 7, "__main__": 7, "__init__": 7,
 }
 
+#: The DOE MPC controller's pieces (issue 14 item 2), each readable alone: the ``control`` modules each one may import
+#: (at runtime or lazily). ``control.controller`` puts them together; none of them imports it or the session.
+CONTROL_PIECES: dict[str, set[str]] = {
+    "status": set(),  # the typed step status
+    "criteria": set(),  # the optimality criteria (one place to add one)
+    "penalty": set(),  # r_min, the choice of r and the Hessian it makes
+    "qp": set(),  # the condensed QP and its cvxpy statement (one place to add a cost term)
+    "backends": {"fastqp", "qp", "status"},  # cvxpy's problem.solve and the DAQP fast path
+    "settings": {"backends", "criteria", "penalty"},  # the model-independent options, checked
+}
+
 
 @dataclass(frozen=True)
 class Import:
@@ -212,3 +223,15 @@ def test_the_checks_catch_a_violation():
     assert find_cycle(runtime_graph(fake)) is not None
     assert len(upward(fake)) == 1 and "models.base" in upward(fake)[0]
     assert unmarked_lazy(fake) == ["doe_mpc_cvx.maths.signals:9: from ..errors import E"]
+
+
+def test_the_controller_pieces_import_only_the_pieces_they_build_on():
+    bad = []
+    for imp in IMPORTS:
+        source, target = imp.source.split("."), imp.target.split(".")
+        if imp.kind == "typing" or source[:2] != [PACKAGE, "control"] or source[-1] not in CONTROL_PIECES:
+            continue
+        if target[:2] == [PACKAGE, "control"] and len(target) > 2 and target[2] not in CONTROL_PIECES[source[-1]]:
+            bad.append(f"{imp.source}:{imp.line}: {imp.text.strip()}")
+    assert not bad, "a controller piece imports a control module it should not:\n" + "\n".join(bad)
+    assert set(CONTROL_PIECES) <= {module.split(".")[-1] for module in all_modules()}
