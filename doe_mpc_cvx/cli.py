@@ -25,13 +25,9 @@ import pandas as pd
 
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 from .files import check_study_name, prepare_out_root, prepare_study_folder
-from .studies.experiment import SUMMARY_COLUMNS
-from .studies.registry import load
+from .studies.registry import StudyKind, load, show_table
 from .studies.runner import RunOptions
 from .workers import worker_pool
-
-SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
-                "max_slack_kpa", "solver_failures", "error")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -109,25 +105,24 @@ def _validate(args: argparse.Namespace) -> int:
     return 2 if problems else 0
 
 
-def summary_path(target: str, out_root: Path) -> Path:
-    """``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file."""
+def summary_path(target: str, out_root: Path) -> tuple[Path, StudyKind | None]:
+    """``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file, with its
+    kind when the YAML file says it."""
     path = Path(target)
     if path.suffix in (".yaml", ".yml"):
-        return out_root / load(path)[1].study / "summary.csv"
+        kind, study = load(path)
+        return out_root / study.study / "summary.csv", kind
     if path.suffix == ".csv":
-        return path
-    return (path if path.is_dir() else out_root / target) / "summary.csv"
+        return path, None
+    return (path if path.is_dir() else out_root / target) / "summary.csv", None
 
 
 def _show(args: argparse.Namespace) -> int:
-    path = summary_path(args.target, args.out)
+    path, kind = summary_path(args.target, args.out)
     if not path.is_file():
         raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
-    table = pd.read_csv(path)
-    first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys
-    shown = [*dict.fromkeys(["run_id", *first, *(c for c in SHOW_COLUMNS if c in table)])]
-    with pd.option_context("display.width", 200, "display.max_columns", None, "display.max_colwidth", 60):
-        print(table[shown].to_string(index=False, na_rep="", float_format=lambda v: f"{v:.4g}"))
+    table = pd.read_csv(path, keep_default_na=False, na_values=[""])
+    print(show_table(table, path, kind))
     return 0
 
 

@@ -143,7 +143,8 @@ def pareto_front(rmse: np.ndarray, gain: np.ndarray) -> np.ndarray:
 
 
 def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I: np.ndarray, title: str) -> Figure:
-    """Fisher-information gain against tracking RMSE, one marker per ``r``, each point labelled by ``q_I``.
+    """Fisher-information gain against tracking RMSE, one marker per legend label (``r = 1.5``, naming the swept
+    keys: ``r = auto, horizon = 20``), each point labelled by ``q_I``.
 
     The Pareto front (the best gain for a given tracking error) is drawn as a line through its points.
     """
@@ -151,7 +152,7 @@ def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I
     markers = "osD^v<>Xp*"
     for i, label in enumerate(dict.fromkeys(r_labels)):
         mask = np.array([r == label for r in r_labels])
-        ax.scatter(rmse[mask], gain[mask], marker=markers[i % len(markers)], s=40, label=f"r = {label}", zorder=3)
+        ax.scatter(rmse[mask], gain[mask], marker=markers[i % len(markers)], s=40, label=label, zorder=3)
     front = pareto_front(rmse, gain)
     ax.plot(rmse[front], gain[front], color="0.3", lw=1.0, ls="--", label="Pareto front", zorder=2)
     for x, y, q in zip(rmse, gain, q_I, strict=True):

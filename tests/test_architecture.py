@@ -23,7 +23,7 @@ ROOT = Path(doe_mpc_cvx.__file__).parent
 #: Layer of each module, bottom to top; a subpackage's modules (and its ``__init__``) share its layer.
 LAYERS: dict[str, int] = {
     # 0: foundation
-    "errors": 0, "files": 0, "untrusted": 0, "workers": 0, "version": 0,
+    "errors": 0, "files": 0, "keys": 0, "untrusted": 0, "workers": 0, "version": 0,
     # 1: the models
     "models": 1,
     # 2: the maths

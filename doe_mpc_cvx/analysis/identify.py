@@ -23,9 +23,8 @@ same cores made them an order of magnitude slower.
 
 from __future__ import annotations
 
-import hashlib
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,11 +36,11 @@ import scipy.optimize
 
 from ..errors import SignalError
 from ..files import save_npy
+from ..keys import array_digest, digest, model_fingerprint
 from ..maths.responses import impulse_responses
 from ..maths.sensitivity import discretise, fisher_information, sample_time
 from ..models import LinearGreyBoxModel
 from ..untrusted import load_array
-from ..version import CACHE_VERSION
 from ..workers import worker_pool
 
 if TYPE_CHECKING:
@@ -155,6 +154,7 @@ class MonteCarloResult:
     estimates: np.ndarray
     fim: np.ndarray
     sigma: float
+    from_cache: bool = False  # every chunk of the estimates was read from the cache, none fitted
 
     @property
     def n_realisations(self) -> int:
@@ -240,13 +240,11 @@ def _run_chunk(chunk: _Chunk) -> np.ndarray:
 
 
 def _chunk_key(chunk: _Chunk) -> str:
-    """Digest of everything a chunk's estimates depend on, with :data:`~doe_mpc_cvx.version.CACHE_VERSION` (bumped
-    when a code change alters the numbers)."""
-    h = hashlib.sha256()
-    h.update(repr((CACHE_VERSION, chunk.plant, chunk.params, chunk.sigma, chunk.seed, chunk.guess_spread,
-                   chunk.dt)).encode())
-    h.update(np.ascontiguousarray(chunk.u, dtype=float).tobytes())
-    return h.hexdigest()[:16]
+    """Digest of everything a chunk's estimates depend on (:func:`~doe_mpc_cvx.keys.digest`: with the package and
+    cache versions; the plant by its numbers, the same in every process)."""
+    return digest({"plant": model_fingerprint(chunk.plant), "params": list(chunk.params), "sigma": chunk.sigma,
+                   "seed": chunk.seed, "guess_spread": chunk.guess_spread, "dt": chunk.dt,
+                   "u": array_digest(chunk.u)})
 
 
 def _chunk_path(chunk: _Chunk, cache_dir: Path) -> Path:
@@ -337,11 +335,14 @@ def monte_carlo_experiments(
     cache_dir: Path | None = None,
     dt: float | None = None,
     executor: Executor | None = None,
+    on_chunk: Callable[[], object] | None = None,
 ) -> list[MonteCarloResult]:
     """:func:`monte_carlo` of several ``(plant, u)`` experiments, their chunks in one queue (same arguments).
 
     The chunks of all experiments are submitted at once, so the workers stay busy from one experiment to the
-    next; each experiment's result is the same as from :func:`monte_carlo` alone.
+    next; each experiment's result is the same as from :func:`monte_carlo` alone. ``on_chunk`` is called once per
+    chunk, read from the cache or fitted (a progress bar); a result's ``from_cache`` says that none of its chunks
+    was fitted.
     """
     if n_realisations < 2:
         raise SignalError(f"n_realisations = {n_realisations}: need at least 2 to estimate a standard deviation")
@@ -367,13 +368,18 @@ def monte_carlo_experiments(
                 todo.append((i, chunk))
             else:
                 results[(i, chunk.start)] = cached
+                if on_chunk is not None:
+                    on_chunk()
 
     def finish(values: Iterable[np.ndarray]) -> None:
         for (i, chunk), estimates in zip(todo, values, strict=True):
             _store_chunk(chunk, cache_dir, estimates)
             results[(i, chunk.start)] = estimates
+            if on_chunk is not None:
+                on_chunk()
 
     tasks = [chunk for _, chunk in todo]
+    fitted = {i for i, _ in todo}
     workers = min(n_workers or os.cpu_count() or 1, len(todo))
     queued = executor.map(_run_chunk, tasks) if executor is not None and todo else None
     # the Fisher information is computed here while the executor's workers fit
@@ -389,7 +395,8 @@ def monte_carlo_experiments(
     for i, (plant, _) in enumerate(arrays):
         estimates = np.concatenate([results[(i, c.start)] for c in chunks[i]])
         theta_true = np.array([plant.parameter(p) for p in names])
-        out.append(MonteCarloResult(names, theta_true, estimates, fims[i], float(sigma)))
+        out.append(MonteCarloResult(names, theta_true, estimates, fims[i], float(sigma),
+                                    from_cache=i not in fitted))
     return out
 
 

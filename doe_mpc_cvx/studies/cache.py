@@ -25,7 +25,8 @@ from ..control.closed_loop import ClosedLoopResult
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, save_npz
 from ..untrusted import discard, parse_json, parse_npz, read_capped
-from .config import CACHE_VERSION, RunConfig
+from ..version import CACHE_VERSION
+from .config import RunConfig
 from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome
 
 ARRAYS = ("u_cmd", "u", "y", "y_ref", "psi", "slack_kpa", "solve_times_s")

@@ -13,7 +13,6 @@ import copy
 import hashlib
 import io
 import itertools
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
@@ -23,8 +22,8 @@ import pandas as pd
 from pydantic import (
     AfterValidator,
     BaseModel,
-    ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -33,16 +32,12 @@ from pydantic import (
 
 from ..control.controller import RMinFactor
 from ..errors import ConfigError, SignalError
+from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import MAX_SAMPLES, polarization_length
-from ..version import CACHE_VERSION, __version__
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, checked_number, integer, number
+from .schema import _Strict
 from .studyfile import read_capped, read_yaml
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
 
 # Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
 NozzleCoefficient = number(1e-12, 1e-2, "kg/(s Pa)")
@@ -344,6 +339,7 @@ class RunConfig(_Strict):
     disturbance: DisturbanceConfig | None = None
     controller: ControllerConfig = ControllerConfig()
     n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
+    _named: tuple[str, ...] = PrivateAttr(())  # swept keys the run id names (:meth:`named`), not in the digest
 
     @model_validator(mode="after")
     def _consistent(self) -> RunConfig:
@@ -364,15 +360,23 @@ class RunConfig(_Strict):
             for key, legacy in (("convexify", "fold"), ("iterations", 1), ("reversal_starts", 0)):
                 if data["controller"][key] == legacy:
                     del data["controller"][key]
-        payload = {"cache_version": CACHE_VERSION, "package": __version__, "config": data}
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:8]
+        return digest(data, 8)  # the one key scheme (doe_mpc_cvx.keys): the run ids of committed results
+
+    def named(self, keys: Sequence[str]) -> RunConfig:
+        """This point, its run id naming the swept ``keys`` as well (those :func:`id_keys` picks)."""
+        copy = self.model_copy()
+        copy._named = tuple(keys)
+        return copy
 
     def run_id(self) -> str:
-        """Readable, unique name: parameter, q_I, disturbance and the digest, e.g. ``V_qI5e+04_none_1a2b3c4d``."""
+        """Readable, unique name: parameter, q_I, disturbance, the swept keys the id does not name otherwise
+        (:func:`id_keys`, e.g. ``h20`` for ``controller.horizon``) and the digest, e.g. ``V_qI5e+04_none_1a2b3c4d``,
+        ``V_qI500_none_h20_1a2b3c4d``."""
         ctrl = self.controller
         dist = "none" if self.disturbance is None else "step"
         weight = f"rmse{ctrl.q_I.max_rmse:g}" if isinstance(ctrl.q_I, RmseTarget) else f"{ctrl.q_I:g}"
-        return f"{ctrl.param}_qI{weight}_{dist}_{self.digest()}"
+        swept = "".join(f"{key_label(key)}{_id_slug(value_label(self.value_at(key)))}_" for key in self._named)
+        return f"{ctrl.param}_qI{weight}_{dist}_{swept}{self.digest()}"
 
     def value_at(self, dotted: str) -> Any:
         """The resolved value at a dotted key (``controller.q_I``), JSON-like (mappings, lists, None)."""
@@ -380,6 +384,30 @@ class RunConfig(_Strict):
         for part in dotted.split("."):
             node = node[part]
         return node
+
+
+#: Swept keys a run id already names (parameter, q_I, disturbance) or, for the committed studies' run ids to stay
+#: the same, does not name: ``controller.r`` (the sweeps of experiments/ name it in the summary's ``r`` column,
+#: their figures' legends and titles).
+UNNAMED_SWEEP_KEYS = ("controller.param", "controller.q_I", "disturbance", "controller.r")
+#: Short names of swept keys in run ids; any other key is named by its last part without underscores.
+KEY_LABELS = {"controller.horizon": "h", "controller.q_R": "qR", "controller.sigma": "sigma",
+              "controller.slack_penalty": "slack", "controller.convexify": "", "controller.backend": "",
+              "controller.iterations": "it", "controller.reversal_starts": "starts", "n_steps": "n"}
+
+
+def id_keys(sweep_keys: Sequence[str]) -> tuple[str, ...]:
+    """The swept keys a run id names besides parameter, q_I and disturbance (all but :data:`UNNAMED_SWEEP_KEYS`)."""
+    return tuple(key for key in sweep_keys if key not in UNNAMED_SWEEP_KEYS)
+
+
+def key_label(key: str) -> str:
+    """A swept key's short name in run ids: ``h`` for ``controller.horizon``, ``qR`` for ``controller.q_R``."""
+    return KEY_LABELS.get(key, key.rsplit(".", 1)[-1].replace("_", ""))
+
+
+def _id_slug(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "+-." else "-" for ch in text)
 
 
 def value_label(value: Any) -> str:
@@ -569,7 +597,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
                     tree = _set_dotted(tree, key, value)
                 except KeyError:
                     raise ConfigError(f"{path}: sweep.{key}: not a key of the run configuration") from None
-            points.append(_validate_run(tree, path, "sweep"))
+            points.append(_validate_run(tree, path, "sweep").named(id_keys(tuple(sweep))))
     try:
         return StudyConfig(
             study=raw["study"],

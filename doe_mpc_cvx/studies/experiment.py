@@ -24,6 +24,7 @@ from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
 from .config import RmseTarget, RunConfig, read_profile
+from .mpc import controller_kwargs
 
 SUMMARY_COLUMNS = (
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
@@ -79,10 +80,7 @@ class Experiment:
 
     def controller_settings(self) -> dict[str, object]:
         """The :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords of this experiment, all but ``q_I``."""
-        c = self.config.controller
-        return dict(param=c.param, q_R=c.q_R, r=c.penalty(), horizon=c.horizon, sigma=c.sigma, limits=self.limits,
-                    solver=c.solver, slack_penalty=c.slack_penalty, backend=c.backend, convexify=c.convexify,
-                    iterations=c.iterations, reversal_starts=c.reversal_starts)
+        return controller_kwargs(self.config.controller, self.limits)
 
     def information_weight(self) -> float:
         """``controller.q_I``; for ``{max_rmse: e}`` the weight whose run of this experiment tracks with an RMSE in

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from ..control.closed_loop import run_closed_loop
 from ..control.controller import CRITERIA, DoeMpc
@@ -32,19 +32,17 @@ from ..models.greybox import ModelInfo
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from ..models.quadtank import quadruple_tank
 from ..plots import new_figure
-from ..workers import reuse_or_start
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
 from .config import ModelConfig, StudyName, one_line_error
-from .outputs import FigureJob, render_figures
+from .executors import run_points
+from .mpc import build_controller
+from .outputs import FigureJob, markdown_table, render_figures
 from .runner import RunOptions, StudyReport, describe_refusals
+from .schema import _Strict
 from .studyfile import read_yaml
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class MultiModelConfig(_Strict):
@@ -70,8 +68,9 @@ InputPenalty = number(0.0, 1e12)
 
 class ControllerChoice(_Strict):
     """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
-    (see :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``. ``backend: auto`` (default) is
-    the fast path ``daqp``, whose moves equal ``cvxpy``'s to 1e-6 for every criterion and model (tests/test_fastqp.py).
+    (see :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``. ``backend``: ``daqp``
+    (default, every kind's: :data:`~doe_mpc_cvx.studies.mpc.DEFAULT_BACKEND`), whose moves equal ``cvxpy``'s to
+    1e-6 for every criterion and model (tests/test_fastqp.py), or ``cvxpy``; ``auto`` is accepted and means ``daqp``.
     ``convexify``: ``tangent`` (default) or the paper's ``fold`` (see
     :class:`~doe_mpc_cvx.control.controller.DoeMpc`)."""
 
@@ -80,7 +79,7 @@ class ControllerChoice(_Strict):
     r: Literal["auto", "spectral"] | InputPenalty = "auto"
     solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
     prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
-    backend: Literal["auto", "cvxpy", "daqp"] = "auto"
+    backend: Literal["auto", "cvxpy", "daqp"] = "daqp"
     convexify: Literal["fold", "tangent"] = "tangent"
 
 
@@ -286,6 +285,13 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
     }, u, y
 
 
+def _design_task(task: tuple[MultiStudyConfig, int]) -> tuple[int, dict[str, object], np.ndarray | None,
+                                                            np.ndarray | None]:
+    """:func:`_run_design` as an executor's point: ``(index, row, u, y)``, so that outcomes in any order find
+    their design."""
+    return (task[1], *_run_design(*task))
+
+
 def _controller(setting: _Setting, index: int) -> DoeMpc:
     """The DOE MPC of design ``index`` (raises :class:`~doe_mpc_cvx.errors.ControllerError` if refused)."""
     config = setting.config
@@ -295,10 +301,8 @@ def _controller(setting: _Setting, index: int) -> DoeMpc:
     prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
     if c.prior == "benchmark" and index_in_study is not None:
         prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
-    backend = "daqp" if c.backend == "auto" else c.backend
-    return DoeMpc(setting.model, param=params, q_R=c.q_R, q_I=run.q_I, r=run.r or c.r, horizon=c.horizon,
-                  solver=c.solver, dt=config.dt, criterion=run.criterion, weights=run.weights, prior=prior,
-                  backend=backend, convexify=c.convexify)
+    return build_controller(setting.model, c, param=params, q_I=run.q_I, r=run.r or c.r, dt=config.dt,
+                            criterion=run.criterion, weights=run.weights, prior=prior)
 
 
 def check_multi_study(config: MultiStudyConfig) -> list[str]:
@@ -330,13 +334,11 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
         "outputs_within_limits": setting.within_limits(y_bench, 1e-9),
         "solver_failures": 0, "n_steps": n, "solve_ms_median": np.nan, "error": "",
     }]
-    designs = range(len(config.runs))
-    jobs = min(options.jobs, len(config.runs))
-    if jobs > 1:
-        with reuse_or_start(options.pool, jobs) as pool:  # single-threaded BLAS: small matrices, a core per design
-            outcomes = list(pool.map(_run_design, [config] * len(config.runs), designs))
-    else:
-        outcomes = [_run_design(config, i) for i in designs]
+    found: dict[int, tuple[dict[str, object], np.ndarray | None, np.ndarray | None]] = {}
+    tasks = [(config, i) for i in range(len(config.runs))]
+    for index, *outcome in run_points(_design_task, tasks, options, config.study):  # a core per design
+        found[index] = tuple(outcome)  # type: ignore[assignment]
+    outcomes = [found[i] for i in range(len(config.runs))]
     rows += [row for row, _, _ in outcomes]
     trajectories = {run.name: (u, y) for run, (_, u, y) in zip(config.runs, outcomes, strict=True) if u is not None}
     table = pd.DataFrame(rows)
@@ -345,8 +347,8 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
     render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool, root=folder)
     errors = tuple(str(e) for e in table["error"] if e)
-    return StudyReport(folder=folder, computed=len(config.runs) - len(errors), cached=0, failed=len(errors),
-                       errors=errors)
+    # nothing is cached: every design is computed on every run (a design that failed too)
+    return StudyReport(folder=folder, computed=len(config.runs), cached=0, failed=len(errors), errors=errors)
 
 
 def _fmt(values: np.ndarray) -> str:
@@ -360,10 +362,7 @@ def _markdown(config: MultiStudyConfig, table: pd.DataFrame, info: ModelInfo) ->
              f"Relative FIM of ({', '.join(config.params)}), noise one output-scale unit per output, "
              f"{int(table['n_steps'].iloc[0])} samples of {config.dt:g} s; tracking RMSE per output in "
              f"{', '.join(info.output_units) or 'output-scale units'}.",
-             "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for _, r in table.iterrows():
-        cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
-        lines.append("| " + " | ".join(cells) + " |")
+             "", *markdown_table(table[cols])]
     errors = table[table["error"] != ""]
     lines += ["", *(f"- {r['run']}: {r['error']}" for _, r in errors.iterrows())]
     return "\n".join(lines) + "\n"

@@ -73,6 +73,27 @@ def summary_frame(study: StudyConfig, outcomes: Sequence[RunOutcome]) -> pd.Data
     return pd.DataFrame(rows, columns=[*SUMMARY_COLUMNS[:-1], *extra, "error"])
 
 
+def short_label(value: object) -> str:
+    """A table value as a short label: numbers ``:g`` (``463.5``, not ``463.5268379094854``), text as it is."""
+    if isinstance(value, bool | np.bool_):
+        return str(value)
+    if isinstance(value, int | float | np.integer | np.floating):
+        return "" if pd.isna(value) else f"{value:.4g}"
+    return str(value)
+
+
+def short_key(key: str) -> str:
+    """A dotted key's last part, for legends: ``controller.horizon`` is ``horizon``."""
+    return key.rsplit(".", 1)[-1]
+
+
+def legend_columns(study: StudyConfig) -> list[str]:
+    """The columns a Pareto figure's markers are told apart by: every swept key but ``q_I`` (each point is
+    annotated with it) and the parameter and disturbance (one figure each); ``r`` when no other is swept."""
+    keys = [key for key in study.sweep_keys if key not in ("controller.q_I", "controller.param", "disturbance")]
+    return keys or ["r"]
+
+
 def _cell(value: object) -> str:
     if isinstance(value, float | np.floating):
         return "" if pd.isna(value) else f"{value:.4g}"
@@ -160,14 +181,17 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         o = undisturbed[0]
         jobs.append(FigureJob(folder / "fig3_benchmark.png", plot_benchmark,
                               (o.benchmark_u, o.result.y_ref, o.result.dt)))
-    r_key = "controller.r" if "controller.r" in table else "r"
+    legend_keys = legend_columns(study)
+    swept = f" (swept: {', '.join(study.sweep_keys)})" if study.sweep_keys else ""
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
         name = f"{param}_{_slug(str(dist))}"
         ok = group[group["error"] == ""]
         if "pareto" in figures and not ok.empty:
+            labels = [", ".join(f"{short_key(key)} = {short_label(row[key])}" for key in legend_keys)
+                      for _, row in ok.iterrows()]
             jobs.append(FigureJob(folder / f"pareto_{name}.png", plot_pareto, (
                 ok["tracking_rmse_kpa"].to_numpy(float), ok["fisher_gain_pct"].to_numpy(float),
-                ok[r_key].astype(str).tolist(), ok["q_I"].to_numpy(float), f"{param}, {dist}")))
+                labels, ok["q_I"].to_numpy(float), f"{param}, {dist}{swept}")))
         if "heatmap" in figures and all(key in table for key in HEATMAP_KEYS):
             grid = group.pivot_table(index=HEATMAP_KEYS[0], columns=HEATMAP_KEYS[1], values="fisher_gain_pct",
                                      aggfunc="first", dropna=False, sort=False)
@@ -175,7 +199,7 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
             cols = list(dict.fromkeys(group[HEATMAP_KEYS[1]]))
             grid = grid.reindex(index=rows, columns=cols)
             jobs.append(FigureJob(folder / f"heatmap_{name}.png", plot_heatmap,
-                                  (grid.to_numpy(float), rows, cols, HEATMAP_KEYS, f"{param}, {dist}")))
+                                  (grid.to_numpy(float), rows, cols, HEATMAP_KEYS, f"{param}, {dist}{swept}")))
     if "best" in figures:
         by_id = {o.run_id: o for o in finished}
         for _, row in best_rows(study, table).iterrows():

@@ -23,7 +23,6 @@ the point and the study's shared settings), so a rerun only computes new points.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -31,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import ValidationError
 
 from ..analysis.offline import default_starts, offline_optimum, pareto_envelope
 from ..control.closed_loop import (
@@ -45,16 +44,19 @@ from ..control.closed_loop import (
 from ..control.controller import DoeMpc
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder
+from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel
 from ..plots import new_figure
 from ..untrusted import discard, parse_json, read_capped
-from ..workers import reuse_or_start
 from .bounds import integer, number
 from .config import StudyName, one_line_error
-from .outputs import FigureJob, render_figures
+from .executors import run_points
+from .mpc import build_controller
+from .outputs import FigureJob, markdown_table, render_figures
 from .runner import RunOptions, StudyReport, describe_refusals
+from .schema import _Strict
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -66,10 +68,6 @@ FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kp
 METHODS = ("benchmark", "fold", "tangent", "tangent_multistart", "offline")
 Weight = number(0.0, 1e9)
 Penalty = number(0.0, 1e12, "per A^2")
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class StepDisturbance(_Strict):
@@ -144,8 +142,7 @@ class ParetoPoint:
     max_iter: int
 
     def key(self) -> str:
-        text = json.dumps({"version": PARETO_CACHE_VERSION, **asdict(self)}, sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:20]
+        return digest({"version": PARETO_CACHE_VERSION, **asdict(self)}, 20)  # the one key scheme
 
     def label(self) -> str:
         """A readable id: ``<param>-<method>-<disturbance>-qI<q_I>-r<r>`` (``r auto`` for the fold)."""
@@ -178,11 +175,10 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
 
 def _controller(point: ParetoPoint, model: CathodeModel) -> DoeMpc:
     """The online design of a ``fold``, ``tangent`` or ``tangent_multistart`` point."""
-    options: dict[str, Any] = {"r": "auto", "convexify": "fold"} if point.method == "fold" else {
+    options: dict[str, Any] = {"r": "auto", "convexify": "fold", "reversal_starts": 0} if point.method == "fold" else {
         "r": point.r, "convexify": "tangent",
         "reversal_starts": point.reversal_starts if point.method == "tangent_multistart" else 0}
-    return DoeMpc(model, param=point.param, q_R=point.q_R, q_I=point.q_I, horizon=point.horizon,
-                  limits=model.default_limits(), backend="daqp", **options)
+    return build_controller(model, point, model.default_limits(), q_I=point.q_I, **options)
 
 
 def check_pareto_study(config: ParetoConfig) -> list[str]:
@@ -236,6 +232,11 @@ def run_point(point: ParetoPoint) -> dict[str, object]:
     return row
 
 
+def point_task(point: ParetoPoint) -> tuple[ParetoPoint, dict[str, object]]:
+    """:func:`run_point` as an executor's point: the point with its row, so that rows in any order find it."""
+    return point, run_point(point)
+
+
 def _rmse_kpa(y: np.ndarray, reference: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.ravel(y) - reference[: np.size(y)]) ** 2)) / 1000.0)
 
@@ -269,13 +270,8 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
         text = json.dumps(row)
         atomic_write(cache / f"{point.key()}.json", lambda path: path.write_text(text), root=folder)
 
-    if options.jobs > 1 and len(todo) > 1:
-        with reuse_or_start(options.pool, options.jobs) as pool:
-            for point, row in zip(todo, pool.map(run_point, todo), strict=True):
-                keep(point, row)
-    else:
-        for point in todo:
-            keep(point, run_point(point))
+    for point, row in run_points(point_task, todo, options, config.study):
+        keep(point, row)
     table = pd.DataFrame([rows[p.key()] for p in points], columns=list(FRONT_COLUMNS))
     table.insert(0, "run_id", [p.label() for p in points])
     fronts = envelopes(table)
@@ -285,8 +281,8 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
     markdown = summary_markdown(config, table)
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
     render_figures([FigureJob(folder / "fronts.png", plot_fronts, (table,))], options.pool)
-    failed = int((table["error"].fillna("") != "").sum())
-    return StudyReport(folder=folder, computed=len(todo), cached=n_cached, failed=failed)
+    errors = tuple(str(e) for e in table["error"].fillna("") if e)
+    return StudyReport(folder=folder, computed=len(todo), cached=n_cached, failed=len(errors), errors=errors)
 
 
 def load_cached_row(path: Path, point: ParetoPoint) -> dict[str, object] | None:
@@ -319,12 +315,8 @@ def summary_markdown(config: ParetoConfig, table: pd.DataFrame) -> str:
              "Gain: Fisher information against the benchmark under the same disturbance; RMSE in kPa.", ""]
     shown = ["method", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct", "start", "error"]
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
-        lines += [f"## {param}, disturbance {dist}", "", "| " + " | ".join(shown) + " |",
-                  "|" + "---|" * len(shown)]
-        for _, row in group.iterrows():
-            cells = [f"{row[c]:.4g}" if isinstance(row[c], float) else str(row[c]) for c in shown]
-            lines.append("| " + " | ".join("" if c == "nan" else c for c in cells) + " |")
-        lines.append("")
+        lines += [f"## {param}, disturbance {dist}", "", *markdown_table(group[shown].fillna({"start": "",
+                                                                                            "error": ""})), ""]
     return "\n".join(lines)
 
 

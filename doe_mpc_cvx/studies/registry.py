@@ -11,8 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
+
 from ..errors import ConfigError
 from .config import study_from_dict
+from .experiment import SUMMARY_COLUMNS
 from .multi import check_multi_study, parse_multi_study, run_multi_study
 from .pareto import check_pareto_study, parse_pareto_study, run_pareto_study
 from .runner import RunOptions, StudyReport, check_study, run_study
@@ -20,27 +23,72 @@ from .studyfile import read_yaml
 from .validation import check_validation, run_validation, validation_from_dict
 
 
+def _doe_columns(table: pd.DataFrame) -> list[str]:
+    first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys
+    return [*dict.fromkeys(["run_id", *first, *(c for c in DOE_SHOW_COLUMNS if c in table)])]
+
+
+def _fixed(columns: tuple[str, ...]) -> Callable[[pd.DataFrame], list[str]]:
+    def chosen(table: pd.DataFrame) -> list[str]:
+        return [c for c in columns if c in table]
+    return chosen
+
+
+DOE_SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
+                    "max_slack_kpa", "solver_failures", "error")
+MULTI_SHOW_COLUMNS = ("run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "lambda_min",
+                      "tracking_rmse", "outputs_within_limits", "solver_failures", "error")
+VALIDATION_SHOW_COLUMNS = ("design", "plant", "fisher_gain_c_pct", "achieved_over_ceiling_c", "fisher_gain_V_pct",
+                           "achieved_over_ceiling_V", "std_over_crb_c", "std_over_crb_V", "std_V_vs_polarization",
+                           "tracking_rmse_kpa", "limit_violation_a")
+PARETO_SHOW_COLUMNS = ("run_id", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct",
+                       "max_slack_kpa", "solver_failures", "start", "error")
+
+
 @dataclass(frozen=True)
 class StudyKind:
-    """How one kind of study is validated (``parse``), checked without running (``check``) and run (``run``).
+    """How one kind of study is validated (``parse``), checked without running (``check``), run (``run``) and
+    shown (``show_columns``).
 
     ``parse(raw, path)`` returns a study object with a ``study`` attribute (its name, the results folder);
     ``check(study)`` builds what ``run`` would build without running it and returns one message per distinct
     problem (the command line puts the file's path in front where missing); ``run(study, options)`` writes the
-    results.
+    results, among them ``summary.csv``; ``show_columns(table)`` chooses the columns of that table that
+    ``doe-mpc show`` prints, and ``marker`` is a column only this kind's summary has (how ``show`` tells a
+    results folder's kind).
     """
 
     parse: Callable[[dict[str, Any], Path], Any]
     check: Callable[[Any], list[str]]
     run: Callable[[Any, RunOptions], StudyReport]
+    show_columns: Callable[[pd.DataFrame], list[str]]
+    marker: str
 
 
 STUDY_KINDS: dict[str, StudyKind] = {
-    "doe": StudyKind(study_from_dict, check_study, run_study),
-    "multi": StudyKind(parse_multi_study, check_multi_study, run_multi_study),
-    "validation": StudyKind(validation_from_dict, check_validation, run_validation),
-    "pareto": StudyKind(parse_pareto_study, check_pareto_study, run_pareto_study),
+    "doe": StudyKind(study_from_dict, check_study, run_study, _doe_columns, "hessian_min_eig"),
+    "multi": StudyKind(parse_multi_study, check_multi_study, run_multi_study, _fixed(MULTI_SHOW_COLUMNS),
+                       "criterion"),
+    "validation": StudyKind(validation_from_dict, check_validation, run_validation,
+                            _fixed(VALIDATION_SHOW_COLUMNS), "achieved_over_ceiling_c"),
+    "pareto": StudyKind(parse_pareto_study, check_pareto_study, run_pareto_study, _fixed(PARETO_SHOW_COLUMNS),
+                        "method"),
 }
+
+
+def kind_of_table(table: pd.DataFrame, path: Path | str) -> StudyKind:
+    """The kind whose summary ``table`` is (by its :attr:`StudyKind.marker` column)."""
+    for kind in STUDY_KINDS.values():
+        if kind.marker in table:
+            return kind
+    raise ConfigError(f"{path}: not the summary table of a study kind ({', '.join(STUDY_KINDS)})")
+
+
+def show_table(table: pd.DataFrame, path: Path | str, kind: StudyKind | None = None) -> str:
+    """The columns of a summary table that ``doe-mpc show`` prints, as text (numbers to four digits)."""
+    kind = kind or kind_of_table(table, path)
+    with pd.option_context("display.width", 200, "display.max_columns", None, "display.max_colwidth", 60):
+        return table[kind.show_columns(table)].to_string(index=False, na_rep="", float_format=lambda v: f"{v:.4g}")
 
 
 def load(path: str | Path) -> tuple[StudyKind, Any]:

@@ -24,7 +24,7 @@ from ..files import prepare_study_folder
 from ..maths.sensitivity import fisher_information
 from .cache import PointCache
 from .config import RmseTarget, RunConfig, StudyConfig, value_label
-from .executors import compute
+from .executors import run_points
 from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome, _disturbance
 from .outputs import write_study
 
@@ -142,9 +142,6 @@ class StudyReport:
 
 def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyReport:
     """Run every point of a study not in its cache, then write its outputs under ``options.out_root / study``."""
-    from tqdm import tqdm
-
-
     folder = prepare_study_folder(options.out_root, study.study)
     cache = PointCache(folder / "cache", root=folder)
     done: dict[str, RunOutcome] = {}
@@ -155,12 +152,10 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
                 done[config.run_id()] = cached
     n_cached = len(done)
     todo = list({c.run_id(): c for c in study.runs if c.run_id() not in done}.values())
-    with tqdm(total=len(todo), desc=study.study, disable=not options.progress or not todo) as bar:
-        for outcome in compute(run_point, todo, options.executor, options.jobs, options.scheduler, options.pool):
-            if outcome.final:
-                cache.store(outcome)
-            done[outcome.run_id] = outcome
-            bar.update()
+    for outcome in run_points(run_point, todo, options, study.study):
+        if outcome.final:
+            cache.store(outcome)
+        done[outcome.run_id] = outcome
     outcomes = [done[c.run_id()] for c in study.runs]
     write_study(study, outcomes, folder, options.pool)
     errors = tuple(str(o.row["error"]) for o in outcomes if o.row["error"])

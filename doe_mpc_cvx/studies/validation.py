@@ -27,19 +27,17 @@ Entry points: :func:`validation_from_dict` and :func:`run_validation`, registere
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
+import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
-from contextlib import nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from ..analysis.ceiling import InformationCeiling, information_ceiling
 from ..analysis.identify import (
@@ -53,16 +51,15 @@ from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_
 from ..control.controller import DoeMpc
 from ..errors import ConfigError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npy
+from ..keys import digest, model_fingerprint
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
 from ..plots import new_figure, relative_sensitivity_kpa
 from ..untrusted import load_array
-from ..workers import reuse_or_start
 from .bounds import CrossFieldError, integer, number
 from .config import (
-    CACHE_VERSION,
     BenchmarkConfig,
     ControllerConfig,
     Current,
@@ -73,8 +70,11 @@ from .config import (
     check_experiment,
     one_line_error,
 )
-from .outputs import FigureJob
+from .executors import open_executor, progress_bar
+from .mpc import build_controller
+from .outputs import FigureJob, markdown_table
 from .runner import RunOptions, StudyReport, describe_refusals
+from .schema import _Strict
 from .studyfile import read_yaml
 
 if TYPE_CHECKING:
@@ -84,10 +84,6 @@ PARAMS = ("c", "V")
 
 
 # --- schema ----------------------------------------------------------------------------------------------------
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
 class PolarizationDesign(_Strict):
     """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
 
@@ -334,14 +330,16 @@ def run_adaptive(
 
 # --- the study -------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Experiment:
-    """One experiment of the study: its applied current on a plant, and how it was made."""
+class ValidationExperiment:
+    """One experiment of the study: its applied current on a plant, and how it was made (not the doe kind's
+    :class:`~doe_mpc_cvx.studies.experiment.Experiment`, a point to run)."""
 
     name: str
     case: str
     plant: CathodeModel
     u: np.ndarray
     adaptive_history: tuple[tuple[int, float, float], ...] = ()
+    loop_cached: bool = True  # its closed loop (if it has one) was read from the cache
 
 
 @dataclass(frozen=True)
@@ -384,11 +382,7 @@ class _Study:
 
     # experiments
     def controller(self, model: CathodeModel, design: DoeDesign) -> DoeMpc:
-        c = self.cfg.controller
-        return DoeMpc(model, param=design.param, q_R=c.q_R, q_I=design.q_I, r=c.penalty(), horizon=c.horizon,
-                      sigma=c.sigma, limits=self.limits, solver=c.solver, slack_penalty=c.slack_penalty,
-                      backend=c.backend, convexify=c.convexify, iterations=c.iterations,
-                      reversal_starts=c.reversal_starts)
+        return build_controller(model, self.cfg.controller, self.limits, param=design.param, q_I=design.q_I)
 
     def design_u(self, design: Design) -> np.ndarray:
         """The applied current of a fixed (open-loop) design."""
@@ -428,32 +422,37 @@ class _Study:
         mode = loop.mode
         if mode == "adaptive":
             mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
-        key = {"cache_version": CACHE_VERSION, "design": loop.design.model_dump(),
-               "controller": self.cfg.controller.model_dump(), "mode": mode,
-               "model": self.cfg.model.model_dump(), "limits": self.cfg.limits.model_dump(),
-               "benchmark": self.cfg.benchmark.model_dump(), "plant": repr(loop.plant)}
-        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        return self.cache / "experiments" / f"{digest}.npy"
+        key = {"design": loop.design.model_dump(mode="json"), "controller": self.cfg.controller.model_dump(mode="json"),
+               "mode": mode, "model": self.cfg.model.model_dump(mode="json"),
+               "limits": self.cfg.limits.model_dump(mode="json"),
+               "benchmark": self.cfg.benchmark.model_dump(mode="json"), "plant": model_fingerprint(loop.plant)}
+        return self.cache / "experiments" / f"{digest(key)}.npy"
 
-    def closed_loops(self, loops: list[_ClosedLoop], executor: Executor | None) -> list[np.ndarray]:
+    def closed_loops(self, loops: list[_ClosedLoop], executor: Executor | None, bar: Any = None
+                     ) -> tuple[list[np.ndarray], list[bool]]:
         """:meth:`closed_loop` of each, from the cache or computed (on ``executor``: adaptive ones first, they are
-        the longest) and cached."""
+        the longest) and cached; with, for each, whether it came from the cache. ``bar`` (a ``tqdm`` progress bar)
+        gets one tick per loop."""
+        bar = bar if bar is not None else _no_bar()
         paths = [self._loop_path(loop) for loop in loops]
         found = [load_array(path, self._loop_shape(loop), _loop_problem) for path, loop in zip(paths, loops,
                                                                                               strict=True)]
         todo = [i for i, u in enumerate(found) if u is None]
         todo.sort(key=lambda i: loops[i].mode != "adaptive")
+        _grow(bar, len(loops))
+        bar.update(len(loops) - len(todo))
         computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
         for i, u in zip(todo, computed, strict=True):
             save_npy(paths[i], u, root=self.folder)
             found[i] = u
-        return [u for u in found if u is not None]
+            bar.update()
+        return [u for u in found if u is not None], [i not in todo for i in range(len(loops))]
 
     def _loop_shape(self, loop: _ClosedLoop) -> tuple[int, ...]:
         """Shape of a cached closed loop: the applied current, with the estimate columns for ``adaptive``."""
         return (self.n, 4) if loop.mode == "adaptive" else (self.n,)
 
-    def experiments(self, executor: Executor | None = None) -> list[Experiment]:
+    def experiments(self, executor: Executor | None = None, bar: Any = None) -> list[ValidationExperiment]:
         """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
         (once per plant) and the guess, oracle and adaptive DOE designs; closed loops run on ``executor``."""
         doe = {d.name: d for d in self.cfg.designs if isinstance(d, DoeDesign)}
@@ -463,25 +462,28 @@ class _Study:
         loops = [_ClosedLoop(d, self.model, "guess") for d in doe.values()]
         loops += [_ClosedLoop(doe[case.design], plant, mode)
                   for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True) for mode in modes]
-        runs = iter(self.closed_loops(loops, executor))
-        out = [Experiment(d.name, "nominal", self.model, next(runs) if isinstance(d, DoeDesign) else self.design_u(d))
+        arrays, cached = self.closed_loops(loops, executor, bar)
+        runs, hits = iter(arrays), iter(cached)
+        out = [ValidationExperiment(d.name, "nominal", self.model, next(runs), loop_cached=next(hits))
+               if isinstance(d, DoeDesign) else ValidationExperiment(d.name, "nominal", self.model, self.design_u(d))
                for d in self.cfg.designs]
         for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True):
             label = _case(plant, self.model)
             name = doe[case.design].name
             if not any(e.case == label and e.name == "polarization" for e in out):
-                out.append(Experiment("polarization", label, plant, self.benchmark_u))
+                out.append(ValidationExperiment("polarization", label, plant, self.benchmark_u))
             for mode in modes:
-                u = next(runs)
+                u, hit = next(runs), next(hits)
                 if mode == "adaptive":
-                    out.append(Experiment(f"{name} adaptive", label, plant, u[:, 0], _history_from_column(u[:, 1:])))
+                    out.append(ValidationExperiment(f"{name} adaptive", label, plant, u[:, 0],
+                                                    _history_from_column(u[:, 1:]), loop_cached=hit))
                 else:
-                    out.append(Experiment(f"{name} {mode}", label, plant, u))
+                    out.append(ValidationExperiment(f"{name} {mode}", label, plant, u, loop_cached=hit))
         return out
 
     # scoring
-    def score(self, experiments: list[Experiment], executor: Executor | None = None
-              ) -> tuple[dict[tuple[str, str], InformationCeiling], list[MonteCarloResult]]:
+    def score(self, experiments: list[ValidationExperiment], executor: Executor | None = None,
+              bar: Any = None) -> tuple[dict[tuple[str, str], InformationCeiling], list[MonteCarloResult]]:
         """The ceiling of every plant and parameter and the Monte Carlo identification of every experiment.
 
         On ``executor`` the ceilings are queued first and the Monte Carlo chunks of all experiments behind them,
@@ -498,12 +500,14 @@ class _Study:
                     self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=DEFAULT_DT,
                 )
         mc = self.cfg.monte_carlo
+        bar = bar if bar is not None else _no_bar()
+        _grow(bar, len(experiments) * -(-mc.n_realisations // mc.chunk_size))
         results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
                                           mc.seed, PARAMS, mc.guess_spread, mc.chunk_size, 1,
-                                          self.cache / "monte_carlo", executor=executor)
+                                          self.cache / "monte_carlo", executor=executor, on_chunk=bar.update)
         return {key: future.result() for key, future in ceilings.items()}, results
 
-    def row(self, exp: Experiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
+    def row(self, exp: ValidationExperiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
         """One line of ``summary.csv``; ``bench`` and ``y_bench`` are the benchmark's identification and pressure
         on the same plant."""
@@ -537,6 +541,18 @@ class _Study:
             k, c, v = exp.adaptive_history[-1]
             row["adaptive_final_estimate"] = f"c={c:.4g}, V={v:.4g} at {k * DEFAULT_DT:g} s"
         return row
+
+
+def _no_bar() -> Any:
+    from tqdm import tqdm  # lazy: not imported by a library user who never runs a study
+
+    return tqdm(disable=True)
+
+
+def _grow(bar: Any, ticks: int) -> None:
+    """Add ``ticks`` to a progress bar's total (the study learns its task counts as it goes)."""
+    bar.total = (bar.total or 0) + ticks
+    bar.refresh()
 
 
 def _case(plant: CathodeModel, guess: CathodeModel) -> str:
@@ -579,10 +595,7 @@ def summary_markdown(cfg: ValidationConfig, table: pd.DataFrame, ceilings: dict[
              f"sigma = {cfg.sigma:g} Pa, {cfg.monte_carlo.n_realisations} noise realisations per experiment; "
              "std/CRB in % of the true value; achieved/ceiling is the Fisher information over the information "
              "ceiling of the same plant and length.", "",
-             "| " + " | ".join(SUMMARY_MD_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_MD_COLUMNS)]
-    for _, r in table.iterrows():
-        cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in SUMMARY_MD_COLUMNS]
-        lines.append("| " + " | ".join(cells) + " |")
+             *markdown_table(table[list(SUMMARY_MD_COLUMNS)])]
     lines += ["", "| plant | param | ceiling | best design found | best / ceiling | window | window LPs |",
               "|---|---|---|---|---|---|---|"]
     for (case, p), c in ceilings.items():
@@ -600,16 +613,22 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again.
     """
     folder = prepare_study_folder(options.out_root, cfg.study)
+    if options.force and (folder / "cache").is_dir():  # --force: recompute everything, as for the other kinds
+        shutil.rmtree(folder / "cache")
     study = _Study(cfg, folder)
     workers = cfg.monte_carlo.workers
-    shared = options.pool if workers is None else None  # an explicit worker count gets its own pool
-    with nullcontext(None) if workers == 1 else reuse_or_start(shared, workers or os.cpu_count() or 1) as pool:
-        submit = (pool or _InProcess()).submit
-        experiments = study.experiments(pool)
+    local = options.executor == "local"
+    if local and workers is not None:  # an explicit worker count gets its own pool
+        options = replace(options, pool=None)
+    jobs = (workers or os.cpu_count() or 1) if local else options.jobs
+    with open_executor(options, jobs) as pool, progress_bar(options, None, cfg.study) as bar:
+        # figures are drawn where the study's files are: on the local workers, or here under Dask
+        submit = (pool if local and pool is not None else _InProcess()).submit
+        experiments = study.experiments(pool, bar)
         # queued before the scoring, which it does not need
         figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
                                     ([e for e in experiments if e.case == "nominal"], study.limits), folder).run)]
-        ceilings, results = study.score(experiments, pool)
+        ceilings, results = study.score(experiments, pool, bar)
         nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
         names = [e.name for e, _ in nominal]
         shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
@@ -631,7 +650,10 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
         for figure in figures:
             figure.result()
-    return StudyReport(folder=folder, computed=len(rows), cached=0, failed=0)
+    # a point (a row) is cached when its closed loop and every Monte Carlo chunk were read from the cache (the
+    # ceilings, a few seconds, are recomputed on every run)
+    cached = sum(e.loop_cached and r.from_cache for e, r in zip(experiments, results, strict=True))
+    return StudyReport(folder=folder, computed=len(rows) - cached, cached=cached, failed=0)
 
 
 # --- figures ---------------------------------------------------------------------------------------------------
@@ -652,7 +674,7 @@ def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Fi
     return fig
 
 
-def plot_excitations(experiments: list[Experiment], limits: Limits) -> Figure:
+def plot_excitations(experiments: list[ValidationExperiment], limits: Limits) -> Figure:
     """Current of every experiment and its relative V sensitivity ``V dp/dV`` (kPa)."""
     fig, axes = new_figure(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
     for ax, e in zip(axes[:, 0], experiments, strict=True):

@@ -1,0 +1,199 @@
+"""One study framework for every kind (issue 14): show, progress bars, Dask, honest cache counts, swept keys in
+run ids, one cache-key scheme stable across processes, one controller-from-config, one schema base."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.keys import digest, model_fingerprint
+from doe_mpc_cvx.models import CathodeModel
+from doe_mpc_cvx.studies import config, multi, pareto, schema, validation
+from doe_mpc_cvx.studies.config import study_from_dict
+from doe_mpc_cvx.studies.mpc import DEFAULT_BACKEND, controller_kwargs
+from doe_mpc_cvx.studies.registry import STUDY_KINDS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+DOE = """
+study: tiny_doe
+n_steps: 40
+controller: {param: V, q_I: 1.0e+4, horizon: 10}
+outputs: {figures: [], timeseries: false}
+"""
+MULTI = """
+kind: multi
+study: tiny_multi
+model: {kind: cathode}
+params: [c, V]
+n_steps: 40
+controller: {q_R: 1.0, horizon: 10, convexify: fold}
+runs:
+  - {name: single_V, criterion: trace, params: [V], q_I: 1.0e+4}
+  - {name: D, criterion: D, q_I: 1.0e+6, r: spectral}
+"""
+VALIDATION = """
+kind: validation
+study: tiny_validation
+benchmark: {high: 70.0, step: 10.0, dwell_s: 1.0, rate_per_s: 10.0}
+controller: {horizon: 10}
+sigma: 100.0
+monte_carlo: {n_realisations: 4, seed: 1, chunk_size: 2, workers: 1}
+designs:
+  - {signal: polarization}
+  - {signal: doe, name: doe_V, param: V, q_I: 5.0e+4}
+  - {signal: aprbs, low: 40.0, high: 80.0, min_hold_s: 0.5, max_hold_s: 2.0}
+mismatch:
+  cases: [{design: doe_V, plant: {V: 0.013}}]
+  adaptive: false
+ceiling: {n_random_starts: 0}
+"""
+PARETO = """
+kind: pareto
+study: tiny_pareto
+horizon: 10
+fronts: {V: {fold_q_I: [1000.0]}}
+"""
+KINDS = {"doe": DOE, "multi": MULTI, "validation": VALIDATION, "pareto": PARETO}
+TIMING = ("solve_ms_median", "solve_ms_p95")
+
+
+def _write(tmp_path: Path, kind: str) -> Path:
+    path = tmp_path / f"{kind}.yaml"
+    path.write_text(KINDS[kind])
+    return path
+
+
+def test_one_schema_base_for_every_kind():
+    for module in (config, multi, validation, pareto):
+        assert module._Strict is schema.Strict
+    assert validation.ValidationExperiment is not __import__("doe_mpc_cvx.studies.experiment").studies.experiment.\
+        Experiment
+
+
+def test_one_backend_default_for_every_kind():
+    assert DEFAULT_BACKEND == "daqp"
+    assert config.ControllerConfig().backend == multi.ControllerChoice().backend == "daqp"
+    assert controller_kwargs(multi.ControllerChoice(backend="auto"))["backend"] == "daqp"
+    point = pareto.study_points(pareto.parse_pareto_study({"kind": "pareto", "study": "p",
+                                                           "fronts": {"V": {"fold_q_I": [1e3]}}}, Path("p")))[1]
+    assert pareto._controller(point, CathodeModel()).backend == "daqp"
+
+
+@pytest.mark.parametrize("study", ["paper", "sweep_V", "cathode_joint", "quadtank", "validation", "pareto"])
+def test_show_works_on_every_kind_of_committed_results(study, capsys):
+    assert main(["show", study, "--out", str(ROOT / "results")]) == 0
+    out = capsys.readouterr().out
+    first = {"paper": "run_id", "sweep_V": "run_id", "cathode_joint": "run", "quadtank": "run",
+             "validation": "design", "pareto": "run_id"}[study]
+    assert out.split()[0] == first
+    rows = pd.read_csv(ROOT / "results" / study / "summary.csv")
+    assert len(out.strip().splitlines()) == len(rows) + 1
+
+
+def test_show_through_the_study_file(capsys):
+    assert main(["show", str(ROOT / "experiments" / "validation.yaml"), "--out", str(ROOT / "results")]) == 0
+    assert "achieved_over_ceiling_V" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_every_kind_shows_progress_and_honest_counts(kind, tmp_path, capsys):
+    path = _write(tmp_path, kind)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--jobs", "1"]) == 0
+    captured = capsys.readouterr()
+    name = f"tiny_{kind}"
+    assert f"{name}:" in captured.err and "100%" in captured.err, captured.err  # tqdm's bar, on stderr
+    n = len(pd.read_csv(out / name / "summary.csv"))
+    expected_points = n - 1 if kind == "multi" else n  # multi: the benchmark row is not a point
+    assert f"{name}: {expected_points} points computed, 0 from cache" in captured.out
+    assert main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""  # --quiet: no bar
+    if kind == "multi":  # a multi study has no cache: it computes again, and says so
+        assert f"{name}: {expected_points} points computed, 0 from cache" in captured.out
+    else:
+        assert f"{name}: 0 points computed, {expected_points} from cache" in captured.out
+    show = main(["show", name, "--out", str(out)])
+    assert show == 0 and capsys.readouterr().out.strip()
+
+
+def _run_in_subprocess(path: Path, out: Path) -> str:
+    env = os.environ | {"PYTHONHASHSEED": "random"}
+    result = subprocess.run([sys.executable, "-m", "doe_mpc_cvx", "run", str(path), "--out", str(out), "--quiet",
+                             "--jobs", "1"], capture_output=True, text=True, env=env, check=True, timeout=600)
+    return result.stdout
+
+
+def test_validation_cache_hits_in_a_new_process(tmp_path):
+    path = _write(tmp_path, "validation")
+    out = tmp_path / "out"
+    first = _run_in_subprocess(path, out)
+    n = len(pd.read_csv(out / "tiny_validation" / "summary.csv"))
+    assert f"{n} points computed, 0 from cache" in first
+    table = pd.read_csv(out / "tiny_validation" / "summary.csv")
+    second = _run_in_subprocess(path, out)
+    assert f"0 points computed, {n} from cache" in second, second
+    pd.testing.assert_frame_equal(pd.read_csv(out / "tiny_validation" / "summary.csv"), table)
+
+
+def test_a_model_fingerprint_holds_numbers_not_addresses():
+    model = CathodeModel().with_parameters(V=0.013)
+    assert "0x" not in json.dumps(model_fingerprint(model))
+    assert digest(model_fingerprint(model)) == digest(model_fingerprint(CathodeModel(V=0.013)))
+    assert digest(model_fingerprint(model)) != digest(model_fingerprint(CathodeModel()))
+
+
+def test_a_swept_horizon_is_in_the_run_id_and_shipped_run_ids_stay():
+    study = study_from_dict({"study": "h", "controller": {"q_I": 500.0}, "sweep": {"controller.horizon": [20, 30]}})
+    ids = [c.run_id() for c in study.runs]
+    assert [i.rsplit("_", 1)[0] for i in ids] == ["V_qI500_none_h20", "V_qI500_none_h30"]
+    assert ids[0].rsplit("_", 1)[1] == study.runs[0].digest()
+    for name in ("paper", "sweep_V", "sweep_c"):  # the committed studies keep their run ids
+        _, shipped = STUDY_KINDS["doe"], study_from_dict(
+            __import__("yaml").safe_load((ROOT / "experiments" / f"{name}.yaml").read_text()),
+            ROOT / "experiments" / f"{name}.yaml")
+        committed = pd.read_csv(ROOT / "results" / name / "summary.csv")["run_id"].tolist()
+        assert [c.run_id() for c in shipped.runs] == committed
+
+
+def test_pareto_legend_labels_are_short():
+    from doe_mpc_cvx.studies.outputs import short_label
+
+    assert short_label(463.5268379094854) == "463.5" and short_label("auto") == "auto"
+
+
+def test_dask_runs_a_pareto_and_a_multi_study_like_local_cores(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    paths = [_write(tmp_path, "pareto"), _write(tmp_path, "multi")]
+    assert main(["run", *map(str, paths), "--out", str(tmp_path / "local"), "--quiet", "--jobs", "1"]) == 0
+    capsys.readouterr()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        assert main(["run", *map(str, paths), "--out", str(tmp_path / "dask"), "--quiet", "--executor", "dask",
+                     "--scheduler", cluster.scheduler_address]) == 0
+    assert "tiny_pareto: 2 points computed" in capsys.readouterr().out
+    for name, drop in (("tiny_pareto", ()), ("tiny_multi", ("solve_ms_median",))):
+        local = pd.read_csv(tmp_path / "local" / name / "summary.csv").drop(columns=list(drop))
+        dask = pd.read_csv(tmp_path / "dask" / name / "summary.csv").drop(columns=list(drop))
+        pd.testing.assert_frame_equal(dask, local)
+
+
+def test_dask_runs_a_validation_study_like_local_cores(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    path = _write(tmp_path, "validation")
+    assert main(["run", str(path), "--out", str(tmp_path / "local"), "--quiet"]) == 0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        assert main(["run", str(path), "--out", str(tmp_path / "dask"), "--quiet", "--executor", "dask",
+                     "--scheduler", cluster.scheduler_address]) == 0
+    local = pd.read_csv(tmp_path / "local" / "tiny_validation" / "summary.csv")
+    dask = pd.read_csv(tmp_path / "dask" / "tiny_validation" / "summary.csv")
+    pd.testing.assert_frame_equal(dask, local)
+    assert np.isfinite(dask["fisher_V"]).all()
