@@ -24,6 +24,7 @@ import scipy.signal
 
 from ..errors import SignalError
 from ..models import Limits
+from .signals import aprbs_column
 
 
 def rate_limit(raw: np.ndarray, u_start: float, limits: Limits, dt: float) -> np.ndarray:
@@ -88,14 +89,8 @@ def aprbs(n: int, u_start: float, limits: Limits, low: float, high: float, min_h
     _check_levels(low, high, limits)
     if not 0 < min_hold_s <= max_hold_s:
         raise SignalError(f"hold times must satisfy 0 < min_hold_s <= max_hold_s (got {min_hold_s}, {max_hold_s})")
-    rng = np.random.default_rng(seed)
-    pieces: list[np.ndarray] = []
-    total = 0
-    while total < n:
-        hold = max(1, round(rng.uniform(min_hold_s, max_hold_s) / dt))
-        pieces.append(np.full(hold, rng.uniform(low, high)))
-        total += hold
-    return rate_limit(np.concatenate(pieces)[:n], u_start, limits, dt)
+    steps = aprbs_column(np.random.default_rng(seed), n, low, high, min_hold_s, max_hold_s, dt)  # the one APRBS
+    return rate_limit(steps, u_start, limits, dt)
 
 
 def schroeder_phases(n_tones: int) -> np.ndarray:
