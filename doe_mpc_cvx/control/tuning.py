@@ -15,7 +15,6 @@ the answer usually lies one or two decades above it (docs/method.md gives measur
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -25,6 +24,7 @@ import numpy as np
 
 from ..errors import ControllerError
 from ..files import atomic_write
+from ..keys import array_digest, digest, model_fingerprint
 from ..models import LinearGreyBoxModel
 from .closed_loop import InputStep, run_closed_loop
 from .controller import DoeMpc
@@ -169,16 +169,10 @@ def _rule_of_thumb(model: LinearGreyBoxModel, max_rmse: float, base: ClosedLoopR
 def _digest(model: LinearGreyBoxModel, max_rmse: float, reference: np.ndarray | None, n_steps: int | None,
             tolerance: float, plant: LinearGreyBoxModel | None, kwargs: Mapping[str, object],
             disturbance: InputStep | None) -> str:
-    """Digest of the numbers the answer depends on (the models by their matrices, operating point and info)."""
-    h = hashlib.sha256()
-    h.update(repr((TUNING_CACHE_VERSION, float(max_rmse), n_steps, float(tolerance), disturbance,
-                   sorted((k, repr(v)) for k, v in kwargs.items()))).encode())
-    for m in (model, plant or model):
-        ss, op = m.state_space(), m.operating_point()
-        h.update(repr((type(m).__name__, tuple(m.param_names), [m.parameter(p) for p in m.param_names],
-                       repr(getattr(m, "info", None)))).encode())
-        for arr in (ss.A, ss.B, ss.C, op.x0, op.u0, op.y0):
-            h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
-    if reference is not None:
-        h.update(np.ascontiguousarray(reference, dtype=float).tobytes())
-    return h.hexdigest()[:16]
+    """The answer's cache key (:mod:`doe_mpc_cvx.keys`): the search's settings and the models by their numbers."""
+    return digest({
+        "tuning_version": TUNING_CACHE_VERSION, "max_rmse": float(max_rmse), "n_steps": n_steps,
+        "tolerance": float(tolerance), "disturbance": disturbance, "controller": dict(kwargs),
+        "model": model_fingerprint(model), "plant": model_fingerprint(plant or model),
+        "reference": None if reference is None else array_digest(reference),
+    })
