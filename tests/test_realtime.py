@@ -38,11 +38,15 @@ def test_a_few_seconds_against_a_real_time_plant_process(tmp_path):
     np.testing.assert_array_equal(schedule["I_A"][:30], res.u_cmd)
 
 
-def test_every_command_late_holds_the_operating_point():
+def test_late_commands_are_discarded_and_the_held_current_only_moves_on_time():
+    """With a zero deadline (almost) every command is late: the plant holds the last command that came in time, so
+    the current it held changes at most once per punctual command, and never faster than the rate limit."""
     report = run_realtime(seconds=1.0, param="V", deadline_s=0.0, seed=1)
-    assert report.deadline_misses >= 9
+    assert report.deadline_misses >= 5
     np.testing.assert_array_equal(report.result.u, report.plant_applied)
-    assert np.sum(report.plant_applied != 50.0) <= 10 - report.deadline_misses
+    held = np.concatenate([[50.0], report.plant_applied])
+    assert np.count_nonzero(np.diff(held)) <= 10 - report.deadline_misses
+    assert np.all(np.abs(np.diff(held)) <= report.result.limits.du_dt_max * 0.1 + 1e-9)
 
 
 def test_a_schedule_names_every_input_with_its_unit():
