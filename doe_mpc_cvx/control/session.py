@@ -83,7 +83,7 @@ class ExperimentSession:
         held (``u_applied``), so that after an override, a saturation or a missed deadline the actuator never
         moves faster than the rate limit. ``"command"``: from the session's previous command, for a difference
         that acts after the actuator, such as the unknown input disturbance of
-        :func:`~doe_mpc_cvx.simulate.run_closed_loop`.
+        :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`.
     """
 
     def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
