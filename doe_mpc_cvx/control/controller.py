@@ -541,8 +541,7 @@ class DoeMpc:
                 # the solver's word is not trusted: the plan itself is checked against the hard limits
                 violation = self._guard.check(du, u_prev)
                 if violation is not None:
-                    found = StepStatus.parse(violation)
-                    status = StepStatus(found.kind, f"{found.detail} (solver status {status})")
+                    status = StepStatus("limit_violation", f"{violation} (solver status {status})")
             if not status.ok or du is None:
                 failure = failure or status
                 continue

@@ -44,7 +44,8 @@ def limit_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt:
         A one-line description of the worst violation (``limit_violation: ...``), or None.
     """
     u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
-    return LimitGuard(limits, u_prev.size, dt).check(du_plan, u_prev)
+    reason = LimitGuard(limits, u_prev.size, dt).check(du_plan, u_prev)
+    return None if reason is None else f"{LIMIT_VIOLATION}: {reason}"
 
 
 class LimitGuard:
@@ -63,7 +64,8 @@ class LimitGuard:
             self._u_hi = self.u_max + LIMIT_RTOL * (self.u_max - self.u_min)
 
     def check(self, du_plan: np.ndarray, u_prev: np.ndarray) -> str | None:
-        """The worst violation of the plan ``du_plan`` from the previous command ``u_prev``, or None."""
+        """Why the plan ``du_plan`` from the previous command ``u_prev`` breaks the limits (its worst violation, in
+        words), or None."""
         moves = np.asarray(du_plan, dtype=float).reshape(-1, self.n_inputs)
         if self._fixed:
             commanded = u_prev + np.cumsum(moves, axis=0)  # NaN and inf propagate into every comparison below
@@ -71,7 +73,7 @@ class LimitGuard:
                     and (commanded.max(axis=0) <= self._u_hi).all()):
                 return None
         if not (np.isfinite(moves).all() and np.isfinite(u_prev).all()):
-            return f"{LIMIT_VIOLATION}: the planned moves are not finite"
+            return "the planned moves are not finite"
         commanded = u_prev + np.cumsum(moves, axis=0)
         rate_excess = np.abs(moves) - self.du_max - LIMIT_RTOL * _range(self.du_max, moves)
         amplitude_excess = (np.maximum(self.u_min - commanded, commanded - self.u_max)
@@ -86,7 +88,7 @@ class LimitGuard:
         value = moves[step, channel] if what == "rate" else commanded[step, channel]
         bound = (f"|move| <= {self.du_max[channel]:.6g}" if what == "rate"
                  else f"{self.u_min[channel]:.6g} <= u <= {self.u_max[channel]:.6g}")
-        return (f"{LIMIT_VIOLATION}: the solver's plan breaks the {what} limit of input {channel + 1} at plan step "
+        return (f"the solver's plan breaks the {what} limit of input {channel + 1} at plan step "
                 f"{step} ({'move' if what == 'rate' else 'command'} {value:.6g}, allowed {bound})")
 
 
