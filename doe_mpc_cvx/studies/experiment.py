@@ -8,6 +8,7 @@ applied, with the plant's exact sensitivity model. The types here are shared by 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,10 +21,19 @@ from ..control.closed_loop import (
 )
 from ..control.controller import DoeMpc
 from ..control.tuning import information_weight_for_rmse
-from ..maths.sensitivity import DEFAULT_DT
+from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
-from .config import RmseTarget, RunConfig, read_profile
+from .config import (
+    BenchmarkConfig,
+    DisturbanceConfig,
+    LimitsConfig,
+    ModelConfig,
+    PlantConfig,
+    RmseTarget,
+    RunConfig,
+    read_profile,
+)
 from .mpc import controller_kwargs
 
 SUMMARY_COLUMNS = (
@@ -37,7 +47,7 @@ def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarra
     """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (``t = (k+1) dt``)."""
     ref = config.reference
     if ref.kind == "benchmark":
-        return output_response(model, benchmark_u, DEFAULT_DT)
+        return _benchmark_pieces(config.model, config.benchmark, config.n_steps)[1]
     t = (np.arange(benchmark_u.size + config.controller.horizon) + 1) * DEFAULT_DT
     if ref.kind == "steps":
         times, values = np.array(ref.steps, dtype=float).T
@@ -45,6 +55,38 @@ def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarra
         return np.where(index >= 0, values[np.maximum(index, 0)], model.operating_point().y0[0])
     times, values = read_profile(ref.path)
     return np.interp(t, times, values)
+
+
+def _read_only(values: np.ndarray) -> np.ndarray:
+    values.setflags(write=False)
+    return values
+
+
+@functools.lru_cache(maxsize=16)
+def _benchmark_pieces(model_config: ModelConfig, bench: BenchmarkConfig, n_steps: int | None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The benchmark's current (padded with its last value or cut to ``n_steps``) and the model's pressure response
+    to it, read-only. Memoised per process: the points of a study share them, and each is a simulation of the whole
+    experiment."""
+    model = CathodeModel(**model_config.model_dump())
+    benchmark_u = polarization_curve(model, bench.high, bench.step, bench.dwell_s, bench.rate_per_s, DEFAULT_DT)
+    n_steps = n_steps or benchmark_u.size
+    benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
+    benchmark_u = benchmark_u[:n_steps]
+    return _read_only(benchmark_u), _read_only(output_response(model, benchmark_u, DEFAULT_DT))
+
+
+@functools.lru_cache(maxsize=64)
+def _benchmark_fisher(model_config: ModelConfig, plant_config: PlantConfig, bench: BenchmarkConfig,
+                      n_steps: int | None, disturbance: DisturbanceConfig | None, limits: LimitsConfig, param: str
+                      ) -> tuple[np.ndarray, float]:
+    """The benchmark's current under the disturbance, open loop, and the plant's Fisher information of ``param``
+    for it (memoised per process like :func:`_benchmark_pieces`)."""
+    benchmark_u = _benchmark_pieces(model_config, bench, n_steps)[0]
+    step = None if disturbance is None else InputStep(t=disturbance.t, amplitude=disturbance.amplitude)
+    applied = applied_current(benchmark_u, step, Limits(**limits.model_dump()), DEFAULT_DT)
+    plant = CathodeModel(**model_config.model_dump()).with_parameters(**plant_config.model_dump(exclude_none=True))
+    return _read_only(applied), float(fisher_information(plant, applied, param))
 
 
 def _disturbance(config: RunConfig) -> InputStep | None:
@@ -70,11 +112,7 @@ class Experiment:
         model = CathodeModel(**config.model.model_dump())
         plant = model.with_parameters(**config.plant.model_dump(exclude_none=True))
         limits = Limits(**config.limits.model_dump())
-        bench = config.benchmark
-        benchmark_u = polarization_curve(model, bench.high, bench.step, bench.dwell_s, bench.rate_per_s, DEFAULT_DT)
-        n_steps = config.n_steps or benchmark_u.size
-        benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
-        benchmark_u = benchmark_u[:n_steps]
+        benchmark_u = _benchmark_pieces(config.model, config.benchmark, config.n_steps)[0]
         reference = reference_for(config, model, benchmark_u)
         return cls(config, model, plant, limits, benchmark_u, reference, _disturbance(config))
 
@@ -101,8 +139,17 @@ class Experiment:
         return DoeMpc(self.model, q_I=q_i, **self.controller_settings())  # type: ignore[arg-type]
 
     def benchmark_applied(self) -> np.ndarray:
-        """The benchmark's current under this experiment's disturbance, open loop."""
-        return applied_current(self.benchmark_u, self.disturbance, self.limits, DEFAULT_DT)
+        """The benchmark's current under this experiment's disturbance, open loop (read-only)."""
+        return self._benchmark_fisher()[0]
+
+    def benchmark_fisher(self) -> float:
+        """The plant's Fisher information of the controller's parameter for :meth:`benchmark_applied` (eq. 5)."""
+        return self._benchmark_fisher()[1]
+
+    def _benchmark_fisher(self) -> tuple[np.ndarray, float]:
+        c = self.config
+        return _benchmark_fisher(c.model, c.plant, c.benchmark, c.n_steps, c.disturbance, c.limits,
+                                 c.controller.param)
 
 
 @dataclass(frozen=True)

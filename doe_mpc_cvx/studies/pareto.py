@@ -23,6 +23,7 @@ the point and the study's shared settings), so a rerun only computes new points.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -194,15 +195,29 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
     return describe_refusals(refused, "point")
 
 
+@functools.lru_cache(maxsize=8)
+def _benchmark(param: str, disturbance: tuple[float, float] | None
+               ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """The benchmark's current, as applied under the disturbance, its Fisher information of ``param`` and the
+    reference (the benchmark's pressure response), read-only. Memoised per process: every point of a front shares
+    them, and each is a simulation of the whole experiment."""
+    model = CathodeModel()
+    bench = polarization_curve(model, dt=DEFAULT_DT)
+    step = None if disturbance is None else InputStep(*disturbance)
+    bench_applied = applied_current(bench, step, model.default_limits(), DEFAULT_DT)
+    fisher_bench = float(fisher_information(model, bench_applied, param))
+    reference = benchmark_reference(model, DEFAULT_DT)
+    for values in (bench, bench_applied, reference):
+        values.setflags(write=False)
+    return bench, bench_applied, fisher_bench, reference
+
+
 def run_point(point: ParetoPoint) -> dict[str, object]:
     """Compute one point's row (a refused controller becomes a row with its error)."""
     model = CathodeModel()
     limits = model.default_limits()
     disturbance = point.input_step()
-    bench = polarization_curve(model, dt=DEFAULT_DT)
-    bench_applied = applied_current(bench, disturbance, limits, DEFAULT_DT)
-    fisher_bench = float(fisher_information(model, bench_applied, point.param))
-    reference = benchmark_reference(model, DEFAULT_DT)
+    bench, bench_applied, fisher_bench, reference = _benchmark(point.param, point.disturbance)
     row: dict[str, object] = {key: float("nan") for key in FRONT_COLUMNS} | {
         "param": point.param, "method": point.method, "disturbance": describe_disturbance(disturbance),
         "q_I": point.q_I, "r": point.r, "fisher_benchmark": fisher_bench, "start": "", "error": "",

@@ -21,7 +21,6 @@ import numpy as np
 from ..control.closed_loop import describe_disturbance, run_closed_loop
 from ..errors import DoeMpcError
 from ..files import prepare_study_folder
-from ..maths.sensitivity import fisher_information
 from .cache import PointCache
 from .config import RmseTarget, RunConfig, StudyConfig, value_label
 from .executors import run_points
@@ -53,7 +52,7 @@ def run_experiment(config: RunConfig) -> RunOutcome:
         row["error"] = str(exc)
         return RunOutcome(config, row, None, None)
     bench_u = exp.benchmark_applied()
-    fisher_bench = fisher_information(exp.plant, bench_u, config.controller.param)
+    fisher_bench = exp.benchmark_fisher()
     solve_ms = result.solve_times_s * 1e3
     row |= {
         "fisher": result.fisher,
