@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: experiments reference test stress lint bench clean
+.PHONY: experiments reference test stress lint bench bench-pipeline clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,11 @@ stress: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
 	$(PY) benchmarks/bench.py
+	$(PY) benchmarks/pipeline.py
+
+# Wall times of the main job alone (start-up, validate, a cold run of experiments/*.yaml and its rerun from cache).
+bench-pipeline: $(STAMP)
+	$(PY) benchmarks/pipeline.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
