@@ -2,31 +2,17 @@
 
 Implements Du, Kofler, Ritzberger, Jakubek, Hametner, *Optimal Design of Experiments Model Predictive Controller*
 (IFAC 2023); the method and the errata of its printed equations are in docs/method.md.
+
+Every public name is importable from here (``from doe_mpc_cvx import DoeMpc``); its module is imported on first use
+(PEP 562 ``__getattr__``), so ``import doe_mpc_cvx`` loads neither cvxpy nor scipy's optimisers until a name that
+needs them is used.
 """
 
-from .analysis.ceiling import InformationCeiling, information_ceiling
-from .analysis.identify import Fit, MonteCarloResult, fit_output_error, monte_carlo
-from .analysis.offline import (
-    OfflineDesign,
-    interpolate_front,
-    offline_front,
-    offline_optimum,
-    pareto_envelope,
-    triangle_wave,
-)
-from .control.closed_loop import (
-    ClosedLoopResult,
-    InputStep,
-    applied_current,
-    benchmark_reference,
-    output_response,
-    run_closed_loop,
-)
-from .control.controller import CRITERIA, DoeMpc, MpcStep, QpData, RMinFactor, criterion_weight
-from .control.estimator import KalmanFilter
-from .control.session import ExperimentSession
-from .control.status import StepStatus
-from .control.tuning import InformationWeight, information_weight_for_rmse
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 from .errors import (
     ConfigError,
     ControllerError,
@@ -39,21 +25,45 @@ from .errors import (
     NotDppError,
     SignalError,
 )
-from .maths.excitation import aprbs, chirp, limit_violation, multisine, prbs, rate_limit
-from .maths.sensitivity import (
-    AugmentedModel,
-    DiscreteSensitivityModel,
-    Predictions,
-    condense,
-    discretise,
-    fisher_information,
-    output_sensitivities,
-)
-from .maths.signals import polarization_curve, random_steps, staircase
-from .models import CATHODE_LIMITS, CathodeModel, Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
-from .models.greybox import DerivativeCheck, GreyBoxModel, ModelInfo, check_derivatives
-from .models.quadtank import quadruple_tank
 from .version import __version__ as __version__
+
+#: The module of each public name that is imported on first use.
+_LAZY: dict[str, tuple[str, ...]] = {
+    ".analysis.ceiling": ("InformationCeiling", "information_ceiling"),
+    ".analysis.identify": ("Fit", "MonteCarloResult", "fit_output_error", "monte_carlo"),
+    ".analysis.offline": ("OfflineDesign", "interpolate_front", "offline_front", "offline_optimum", "pareto_envelope",
+                          "triangle_wave"),
+    ".control.closed_loop": ("ClosedLoopResult", "InputStep", "applied_current", "benchmark_reference",
+                             "output_response", "run_closed_loop"),
+    ".control.controller": ("CRITERIA", "DoeMpc", "MpcStep", "QpData", "RMinFactor", "criterion_weight"),
+    ".control.estimator": ("KalmanFilter",),
+    ".control.session": ("ExperimentSession",),
+    ".control.status": ("StepStatus",),
+    ".control.tuning": ("InformationWeight", "information_weight_for_rmse"),
+    ".maths.excitation": ("aprbs", "chirp", "limit_violation", "multisine", "prbs", "rate_limit"),
+    ".maths.sensitivity": ("AugmentedModel", "DiscreteSensitivityModel", "Predictions", "condense", "discretise",
+                           "fisher_information", "output_sensitivities"),
+    ".maths.signals": ("polarization_curve", "random_steps", "staircase"),
+    ".models": ("CATHODE_LIMITS", "CathodeModel", "Limits", "LinearGreyBoxModel", "OperatingPoint", "StateSpace"),
+    ".models.greybox": ("DerivativeCheck", "GreyBoxModel", "ModelInfo", "check_derivatives"),
+    ".models.quadtank": ("quadruple_tank",),
+}
+_MODULE_OF = {name: module for module, names in _LAZY.items() for name in names}
+
+
+def __getattr__(name: str) -> Any:
+    """A public name's value, its module imported on first use (then kept as a module attribute)."""
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_MODULE_OF})
+
 
 __all__ = [
     "CATHODE_LIMITS",

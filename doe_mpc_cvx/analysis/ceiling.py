@@ -102,7 +102,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
 
 from ..errors import SignalError
 from ..maths.excitation import limit_violation
@@ -386,6 +385,8 @@ def _window_lp_pair(
     b_ub = np.concatenate([y_hi, -y_lo, np.full(width - 1, rate), np.full(width - 1, rate)])
     bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
         width - 1)
+    import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a ceiling is computed
+
     values = []
     for sign in (-1.0, 1.0):  # maximise (minimise -w'v), then minimise
         result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")

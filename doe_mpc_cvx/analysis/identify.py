@@ -32,7 +32,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-import scipy.optimize
 
 from ..errors import SignalError
 from ..files import save_npy
@@ -128,6 +127,8 @@ def fit_output_error(
     if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise SignalError(f"theta0 = {scale.tolist()} must hold one positive value per parameter {list(names)}")
     problem = _OutputError(model, names, u, y_meas, sigma, dt, scale)
+    import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
+
     sol = scipy.optimize.least_squares(
         problem.residuals, np.ones(len(names)), jac=problem.jacobian, bounds=RELATIVE_BOUNDS, method="trf",
         x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,

@@ -20,7 +20,6 @@ Schroeder phases (low crest factor) and a linear chirp. Random signals take a ``
 from __future__ import annotations
 
 import numpy as np
-import scipy.signal
 
 from ..errors import SignalError
 from ..models import Limits
@@ -77,6 +76,8 @@ def prbs(n: int, u_start: float, limits: Limits, low: float, high: float, bit_s:
     order = max(2, int(np.ceil(np.log2(n_bits + 1))))
     state = np.random.default_rng(seed).integers(0, 2, order)
     state[0] = 1  # never the all-zero state
+    import scipy.signal  # lazy: scipy.signal (with scipy.stats) costs a second of import; only PRBS and chirp use it
+
     bits = scipy.signal.max_len_seq(order, state=state, length=n_bits)[0]
     raw = np.repeat(np.where(bits > 0, high, low), hold)[:n]
     return rate_limit(raw, u_start, limits, dt)
@@ -128,5 +129,7 @@ def chirp(n: int, u_start: float, limits: Limits, low: float, high: float, f0_hz
     if not (0 < f0_hz < 0.5 / dt and 0 < f1_hz < 0.5 / dt):
         raise SignalError(f"chirp needs positive frequencies below the Nyquist frequency {0.5 / dt} Hz")
     t = np.arange(n) * dt
+    import scipy.signal  # lazy: scipy.signal (with scipy.stats) costs a second of import; only PRBS and chirp use it
+
     wave = scipy.signal.chirp(t, f0=f0_hz, t1=max(t[-1], dt), f1=f1_hz, method="linear", phi=-90)
     return rate_limit(0.5 * (low + high) + 0.5 * (high - low) * wave, u_start, limits, dt)

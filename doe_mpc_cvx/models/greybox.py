@@ -41,7 +41,6 @@ from dataclasses import dataclass, field
 from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
-import scipy.optimize
 
 from ..errors import ModelError
 from .base import Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
@@ -289,6 +288,8 @@ class GreyBoxModel:
 
         def residual(x: np.ndarray) -> np.ndarray:
             return np.asarray(self.f(x, u0, th))
+
+        import scipy.optimize  # lazy: a second of import (with scipy.stats), only for a nonlinear model's steady state
 
         sol = scipy.optimize.root(residual, guess, jac=lambda x: complex_step_jacobian(residual, x), tol=1e-14)
         scale = max(np.abs(residual(guess)).max(), 1e-300)

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
-import pandas as pd
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -30,7 +29,7 @@ from pydantic import (
     model_validator,
 )
 
-from ..control.controller import RMinFactor
+from ..control.penalty import RMinFactor
 from ..errors import ConfigError, SignalError
 from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
@@ -177,6 +176,8 @@ def read_profile(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(str(exc)) from None
     except UnicodeDecodeError:
         raise ValueError(f"{path} is not UTF-8 text; give {expected}") from None
+    import pandas as pd  # lazy: half a second of import, only for a reference profile file
+
     try:
         frame = pd.read_csv(io.StringIO(text))
     except (pd.errors.ParserError, pd.errors.EmptyDataError):
