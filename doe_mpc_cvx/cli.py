@@ -21,13 +21,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TextIO
 
-import pandas as pd
-
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 from .files import check_study_name, prepare_out_root, prepare_study_folder
 from .studies.registry import StudyKind, load, show_table
-from .studies.runner import RunOptions
-from .workers import worker_pool
+from .workers import pool_on_demand
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -53,14 +50,15 @@ def _parser() -> argparse.ArgumentParser:
 
 def _run(args: argparse.Namespace) -> int:
     loaded = [load(path) for path in args.configs]  # validate every file before running any
+    from .studies.runner import RunOptions  # lazy: the runner loads the controller, after the files passed
     check_output_folders(args.out, [(path, study.study) for path, (_, study) in zip(args.configs, loaded,
                                                                                     strict=True)])
     options = RunOptions(out_root=args.out, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                          force=args.force, progress=not args.quiet)
     reasons: list[str] = []
     with ExitStack() as stack:
-        if args.executor == "local" and args.jobs > 1:  # one pool for every study: its workers start once
-            options = replace(options, pool=stack.enter_context(worker_pool(args.jobs)))
+        if args.executor == "local" and args.jobs > 1:  # one pool for every study, started at its first task
+            options = replace(options, pool=stack.enter_context(pool_on_demand(args.jobs)))
         for kind, study in loaded:
             report = kind.run(study, options)
             print(report.describe(study.study))
@@ -121,6 +119,8 @@ def _show(args: argparse.Namespace) -> int:
     path, kind = summary_path(args.target, args.out)
     if not path.is_file():
         raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
+    import pandas as pd  # lazy: half a second of import, only for `show`
+
     table = pd.read_csv(path, keep_default_na=False, na_values=[""])
     print(show_table(table, path, kind))
     return 0

@@ -66,3 +66,32 @@ def model_fingerprint(model: Any) -> dict[str, Any]:
         "derivatives": {name: plain(model.state_space_derivative(name)) for name in names},
         "info": None if info is None else plain(info),
     }
+
+
+def _content(value: Any) -> Any:
+    """``value`` as :func:`plain` data for :func:`data_digest`: arrays by their bytes' SHA-256, plant models by
+    :func:`model_fingerprint`, tables by their columns, dataclasses by their fields (under their type's name)."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "biuf":
+            return {"array": array_digest(value), "shape": list(value.shape)}
+        return plain(value.tolist())
+    if callable(getattr(value, "state_space", None)) and hasattr(value, "param_names"):
+        return model_fingerprint(value)
+    if hasattr(value, "columns") and callable(getattr(value, "to_dict", None)):  # a pandas table
+        return {"table": [str(c) for c in value.columns],
+                "values": {str(k): _content(np.asarray(v)) for k, v in value.to_dict(orient="list").items()}}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {"type": type(value).__qualname__,
+                **{f.name: _content(getattr(value, f.name)) for f in dataclasses.fields(value)}}
+    if isinstance(value, dict):
+        return {str(k): _content(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_content(v) for v in value]
+    return plain(value)
+
+
+def data_digest(value: Any) -> str:
+    """The key of computed data (what a figure is drawn from): :func:`digest` of its content, with arrays entering
+    by their bytes and models by their numbers (:func:`model_fingerprint`), so equal data give equal keys in every
+    process."""
+    return digest(_content(value))

@@ -10,13 +10,13 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from .maths.sensitivity import discretise, output_sensitivities
 from .models import LinearGreyBoxModel
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
     from .control.result import ClosedLoopResult
 
@@ -25,6 +25,8 @@ PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
 
 def new_figure(*grid: int, figsize: tuple[float, float], **subplots: object) -> tuple[Figure, Any]:
     """A figure of ``figsize`` inches with its axes (``Figure.subplots(*grid, **subplots)``), without pyplot."""
+    from matplotlib.figure import Figure  # lazy: matplotlib only when a figure is drawn, not for a cached one
+
     fig = Figure(figsize=figsize)
     return fig, fig.subplots(*grid, **subplots)  # type: ignore[arg-type]
 

@@ -11,9 +11,10 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
-from collections.abc import Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from contextlib import ExitStack, contextmanager
+from typing import Any
 
 #: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
 SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -69,3 +70,25 @@ def reuse_or_start(pool: Executor | None, n_workers: int) -> Iterator[Executor]:
         return
     with worker_pool(n_workers) as new:
         yield new
+
+
+class _OnDemand(Executor):
+    """An executor whose :func:`worker_pool` starts at the first task (see :func:`pool_on_demand`)."""
+
+    def __init__(self, start: Callable[[], Executor]) -> None:
+        self._start = start
+        self._pool: Executor | None = None
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        if self._pool is None:
+            self._pool = self._start()
+        return self._pool.submit(fn, *args, **kwargs)
+
+
+@contextmanager
+def pool_on_demand(n_workers: int | None = None) -> Iterator[Executor]:
+    """A :func:`worker_pool` shared by a command's studies that starts only when a task is submitted: a rerun
+    whose points are all cached starts no worker (each one imports the package). Stopped as
+    :func:`worker_pool` stops: awaited, or terminated if the body raises."""
+    with ExitStack() as stack:
+        yield _OnDemand(lambda: stack.enter_context(worker_pool(n_workers)))

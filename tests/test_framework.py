@@ -14,7 +14,16 @@ import pytest
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.keys import digest, model_fingerprint
 from doe_mpc_cvx.models import CathodeModel
-from doe_mpc_cvx.studies import config, multi, pareto, schema, validation
+from doe_mpc_cvx.studies import (
+    config,
+    multi,
+    multi_config,
+    pareto,
+    pareto_config,
+    schema,
+    validation,
+    validation_config,
+)
 from doe_mpc_cvx.studies.config import study_from_dict
 from doe_mpc_cvx.studies.mpc import DEFAULT_BACKEND, controller_kwargs
 from doe_mpc_cvx.studies.registry import STUDY_KINDS
@@ -71,7 +80,7 @@ def _write(tmp_path: Path, kind: str) -> Path:
 
 
 def test_one_schema_base_for_every_kind():
-    for module in (config, multi, validation, pareto):
+    for module in (config, multi_config, validation_config, pareto_config):  # each kind's schema module
         assert module._Strict is schema.Strict
     assert validation.ValidationExperiment is not __import__("doe_mpc_cvx.studies.experiment").studies.experiment.\
         Experiment
@@ -116,10 +125,7 @@ def test_every_kind_shows_progress_and_honest_counts(kind, tmp_path, capsys):
     assert main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 0
     captured = capsys.readouterr()
     assert captured.err == ""  # --quiet: no bar
-    if kind == "multi":  # a multi study has no cache: it computes again, and says so
-        assert f"{name}: {expected_points} points computed, 0 from cache" in captured.out
-    else:
-        assert f"{name}: 0 points computed, {expected_points} from cache" in captured.out
+    assert f"{name}: 0 points computed, {expected_points} from cache" in captured.out  # every kind has a cache
     show = main(["show", name, "--out", str(out)])
     assert show == 0 and capsys.readouterr().out.strip()
 

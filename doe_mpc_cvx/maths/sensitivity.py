@@ -16,7 +16,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from ..errors import SignalError
 from ..models import LinearGreyBoxModel, StateSpace
@@ -162,6 +161,8 @@ def discretise_matrices(
     block[:, n : 2 * n, :n] = derivs.A
     block[:, n : 2 * n, n : 2 * n] = ss.A
     block[:, n : 2 * n, 2 * n :] = derivs.B
+    import scipy.linalg  # lazy: scipy.linalg is not needed to read and check a study file
+
     e = scipy.linalg.expm(block * dt)
     return DiscreteSensitivityModel(
         params=params, dt=float(dt), Ad=e[-1, :n, :n], Bd=e[-1, :n, 2 * n :], C=ss.C,

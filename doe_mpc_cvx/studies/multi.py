@@ -13,167 +13,33 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from pydantic import Field, ValidationError
 
 from ..control.closed_loop import run_closed_loop
 from ..control.controller import CRITERIA, DoeMpc
-from ..errors import ConfigError, DoeMpcError
-from ..files import atomic_write, prepare_study_folder
+from ..errors import CacheEntryError, ConfigError, DoeMpcError
+from ..files import atomic_write, prepare_study_folder, save_npz
+from ..keys import digest, plain
 from ..maths.sensitivity import information_matrix, output_sensitivities
-from ..maths.signals import MAX_SAMPLES, polarization_curve, polarization_length, random_steps
-from ..models import CathodeModel, LinearGreyBoxModel
+from ..maths.signals import MAX_SAMPLES, polarization_curve, random_steps
+from ..models import LinearGreyBoxModel
 from ..models.greybox import ModelInfo
-from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
-from ..models.quadtank import quadruple_tank
 from ..plots import new_figure
-from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
-from .config import ModelConfig, StudyName, one_line_error
+from ..untrusted import discard, parse_json, parse_npz, read_capped
 from .executors import run_points
 from .mpc import build_controller
-from .outputs import FigureJob, markdown_table, render_figures
+from .multi_config import ControllerChoice, MultiStudyConfig, build_model, load_multi_config, parse_multi_study
+from .outputs import FigureJob, figure_current, markdown_table, render_figures
 from .runner import RunOptions, StudyReport, describe_refusals
-from .schema import _Strict
-from .studyfile import read_yaml
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-
-class MultiModelConfig(_Strict):
-    """``kind`` and the model's keywords (cathode: ``c, V, T, stoichiometry, n_cells, u0, p_atm``; quadtank:
-    parameter values ``a1..a4, gamma1, gamma2``)."""
-
-    kind: Literal["cathode", "quadtank"] = "cathode"
-    values: dict[str, number(0.0, 1e6)] = Field({}, max_length=50)
-
-
-class BenchmarkChoice(_Strict):
-    """``polarization_curve`` (cathode) or ``random_steps`` (APRBS within the input limits, amplitude halved until
-    the open-loop outputs stay within their limits)."""
-
-    kind: Literal["polarization_curve", "random_steps"] = "polarization_curve"
-    seed: integer(0, 2**32 - 1) = 0
-    min_dwell_s: number(1e-3, 1e5, "s") = 20.0
-    max_dwell_s: number(1e-3, 1e5, "s") = 80.0
-
-
-InputPenalty = number(0.0, 1e12)
-
-
-class ControllerChoice(_Strict):
-    """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
-    (see :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``. ``backend``: ``daqp``
-    (default, every kind's: :data:`~doe_mpc_cvx.studies.mpc.DEFAULT_BACKEND`), whose moves equal ``cvxpy``'s to
-    1e-6 for every criterion and model (tests/test_fastqp.py), or ``cvxpy``; ``auto`` is accepted and means ``daqp``.
-    ``convexify``: ``tangent`` (default) or the paper's ``fold`` (see
-    :class:`~doe_mpc_cvx.control.controller.DoeMpc`)."""
-
-    q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
-    horizon: integer(1, 500, "samples") = 50
-    r: Literal["auto", "spectral"] | InputPenalty = "auto"
-    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
-    prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
-    backend: Literal["auto", "cvxpy", "daqp"] = "daqp"
-    convexify: Literal["fold", "tangent"] = "tangent"
-
-
-class MultiRun(_Strict):
-    """One design: its name, criterion, the parameters it optimises (default: the study's), ``q_I`` and optionally
-    its own input penalty ``r``."""
-
-    name: StudyName
-    criterion: Literal["trace", "D", "A", "E"] = "D"
-    params: tuple[str, ...] | None = None
-    q_I: number(0.0, 1e9)
-    weights: tuple[number(0.0, 1e6, low_open=True), ...] | None = None
-    r: Literal["auto", "spectral"] | InputPenalty | None = None
-
-
-class MultiStudyConfig(_Strict):
-    """A validated ``kind: multi`` study."""
-
-    kind: Literal["multi"]
-    study: StudyName
-    description: str = ""
-    model: MultiModelConfig = MultiModelConfig()
-    params: tuple[str, ...] = Field(min_length=1, max_length=50)
-    dt: number(1e-3, 3600.0, "s") = 0.1
-    n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
-    benchmark: BenchmarkChoice = BenchmarkChoice()
-    reference: Literal["benchmark", "operating_point"] = "benchmark"
-    controller: ControllerChoice = ControllerChoice()
-    runs: tuple[MultiRun, ...] = Field(min_length=1, max_length=MAX_POINTS)
-
-
-def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
-    """Validate a parsed ``kind: multi`` study; raise :class:`ConfigError` with one line naming what to change."""
-    try:
-        config = MultiStudyConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, MultiStudyConfig) from None
-    if config.model.kind == "cathode":  # the cathode's keywords in their physical ranges, as in a doe study
-        try:
-            ModelConfig.model_validate(raw["model"]["values"] if config.model.values else {})
-        except ValidationError as exc:
-            raise one_line_error(path, "model.values", exc, ModelConfig) from None
-    try:
-        model = build_model(config.model)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    for name in config.params + tuple(p for run in config.runs for p in (run.params or ())):
-        if name not in model.param_names:
-            raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(model.param_names)}")
-    try:
-        _check_sizes(config, model)
-    except CrossFieldError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    return config
-
-
-def _check_sizes(config: MultiStudyConfig, model: LinearGreyBoxModel) -> None:
-    """The benchmark's length and the controller's build memory, before anything is built."""
-    bench = config.benchmark
-    if bench.min_dwell_s > bench.max_dwell_s:
-        raise CrossFieldError("benchmark.min_dwell_s", bench.min_dwell_s,
-                              f"must be at most benchmark.max_dwell_s = {bench.max_dwell_s:g}")
-    if bench.kind == "polarization_curve":
-        if not isinstance(model, CathodeModel):
-            raise CrossFieldError("benchmark.kind", bench.kind, "the polarization curve is the cathode's benchmark; "
-                                  "use random_steps for this model")
-        n = polarization_length(model.u0, 350.0, 50.0, 8.0, 10.0, config.dt)
-        if n > MAX_SAMPLES:
-            raise CrossFieldError("dt", config.dt, f"the polarization curve would have {n:.4g} samples of {config.dt:g}"
-                                  f" s, more than {MAX_SAMPLES:,}; raise dt")
-    check_controller_size(config.controller.horizon, model.operating_point().u0.size)
-
-
-def load_multi_config(path: str | Path) -> MultiStudyConfig:
-    """Read and validate a ``kind: multi`` study file."""
-    return parse_multi_study(read_yaml(path), Path(path))
-
-
-def build_model(config: MultiModelConfig) -> LinearGreyBoxModel:
-    """The study's model from its configuration; a bad keyword or value is a :class:`ConfigError`."""
-    if config.kind == "quadtank":
-        for name, value in config.values.items():
-            if name not in QUADTANK_NOMINAL:
-                raise ConfigError(f"model.values.{name}: not a quadruple-tank parameter; they are "
-                                  f"{', '.join(QUADTANK_NOMINAL)}")
-            if not 0 < value < (1 if name.startswith("gamma") else 1e3):
-                raise ConfigError(f"model.values.{name} = {value!r}: must lie in (0, 1) for a valve ratio, in "
-                                  "(0, 1000) cm^2 for an outlet area")
-    try:
-        if config.kind == "cathode":
-            return CathodeModel(**config.values)
-        return quadruple_tank(config.values)
-    except (TypeError, DoeMpcError) as exc:
-        raise ConfigError(f"model.values = {config.values!r}: {exc}") from None
 
 
 def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel) -> np.ndarray:
@@ -320,10 +186,8 @@ def check_multi_study(config: MultiStudyConfig) -> list[str]:
     return describe_refusals(refused, "design")
 
 
-def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
-    """Run every design of a ``kind: multi`` study (on ``options.jobs`` local processes) and write its outputs
-    under ``options.out_root / study``."""
-    folder = prepare_study_folder(options.out_root, config.study)
+def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
+    """The benchmark row and every design's row and trajectories (on ``options``' executor)."""
     setting = _setting(config.model_dump_json())  # the same one the designs use when they run in this process
     y_bench, n = setting.y_bench, setting.u_bench.shape[0]
     rows: list[dict[str, object]] = [{
@@ -341,31 +205,126 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     outcomes = [found[i] for i in range(len(config.runs))]
     rows += [row for row, _, _ in outcomes]
     trajectories = {run.name: (u, y) for run, (_, u, y) in zip(config.runs, outcomes, strict=True) if u is not None}
-    table = pd.DataFrame(rows)
+    units = list(setting.model.info.output_units)  # type: ignore[attr-defined]
+    return _Computed(rows, trajectories, units)
+
+
+@dataclass(frozen=True)
+class _Computed:
+    """What a ``kind: multi`` study computes: its summary rows (the benchmark first), the applied inputs and
+    outputs of every design that ran, and the output units (for ``summary.md``); cached as a whole."""
+
+    rows: list[dict[str, object]]
+    trajectories: dict[str, tuple[np.ndarray, np.ndarray]]
+    output_units: list[str]
+
+
+def _cache_paths(folder: Path, key: str) -> tuple[Path, Path]:
+    return folder / "cache" / f"{key}.json", folder / "cache" / f"{key}.npz"
+
+
+def _store(computed: _Computed, folder: Path, key: str) -> None:
+    """Write a study's result: the trajectories, then the JSON record (a study counts as cached exactly when its
+    record exists)."""
+    meta, arrays = _cache_paths(folder, key)
+    shapes = {name: [list(u.shape), list(y.shape)] for name, (u, y) in computed.trajectories.items()}
+    save_npz(arrays, {f"{kind}_{i}": values for i, (u, y) in enumerate(computed.trajectories.values())
+                      for kind, values in (("u", u), ("y", y))}, root=folder)
+    record = {"rows": plain(computed.rows), "trajectories": shapes, "output_units": computed.output_units}
+    atomic_write(meta, lambda p: p.write_text(json.dumps(record)), root=folder)
+
+
+def _cached(config: MultiStudyConfig, folder: Path, key: str) -> _Computed | None:
+    """The cached result of a study, or None if there is none or it was discarded (not a record of this study's
+    runs in order with text, number and flag values, trajectories missing or of another shape or not finite: one
+    warning line, and the study is computed again)."""
+    meta, arrays = _cache_paths(folder, key)
+    names = ["benchmark", *(run.name for run in config.runs)]
+    try:
+        data = read_capped(meta, 2**20 + 2**12 * len(names))
+        if data is None:
+            return None
+        record = parse_json(data)
+        if not isinstance(record, dict) or set(record) != {"rows", "trajectories", "output_units"}:
+            raise CacheEntryError("is not a record with exactly the keys rows, trajectories and output_units")
+        rows, shapes, units = record["rows"], record["trajectories"], record["output_units"]
+        if not isinstance(rows, list) or [r.get("run") if isinstance(r, dict) else None for r in rows] != names:
+            raise CacheEntryError(f"does not hold one row per run in order ({', '.join(names)})")
+        if not all(isinstance(v, str | int | float | bool) for r in rows for v in r.values()):
+            raise CacheEntryError("has a row value that is not text, a number or a flag")
+        if not isinstance(units, list) or not all(isinstance(u, str) for u in units):
+            raise CacheEntryError("output_units is not a list of text")
+        expected = {r["run"] for r in rows[1:] if r.get("error") == ""}
+        if not isinstance(shapes, dict) or set(shapes) != expected or not all(
+                isinstance(s, list) and len(s) == 2 and all(isinstance(d, list) and len(d) == 2 and all(
+                    isinstance(k, int) and 0 < k <= MAX_SAMPLES for k in d) for d in s) for s in shapes.values()):
+            raise CacheEntryError("trajectories are not the (n, m) and (n, p) shapes of the runs without error")
+        wanted = {f"{kind}_{i}": tuple(shape) for i, pair in enumerate(shapes.values())
+                  for kind, shape in zip(("u", "y"), pair, strict=True)}
+        npz = read_capped(arrays, 2**16 + 8 * sum(int(np.prod(s)) for s in wanted.values()) + 2**10 * len(wanted))
+        if npz is None:
+            raise CacheEntryError(f"has no trajectories ({arrays.name} is missing)")
+        loaded = parse_npz(npz, wanted)
+        if not all(np.isfinite(a).all() for a in loaded.values()):
+            raise CacheEntryError("has trajectories with non-finite values")
+    except CacheEntryError as exc:
+        discard(meta, str(exc))
+        arrays.unlink(missing_ok=True)
+        return None
+    trajectories = {name: (loaded[f"u_{i}"], loaded[f"y_{i}"]) for i, name in enumerate(shapes)}
+    return _Computed(rows, trajectories, units)
+
+
+def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
+    """Run every design of a ``kind: multi`` study (on ``options.jobs`` local processes) and write its outputs
+    under ``options.out_root / study``.
+
+    The study's result is cached as a whole under ``cache/``, keyed by :func:`~doe_mpc_cvx.keys.digest` of its
+    whole configuration: a rerun with the same file reads it (unless ``options.force``), any change computes
+    every design again. Its figures are keyed by the same digest and drawn only when missing or changed.
+    """
+    folder = prepare_study_folder(options.out_root, config.study)
+    key = digest(config.model_dump(mode="json"))
+    computed = None if options.force else _cached(config, folder, key)
+    from_cache = computed is not None
+    if computed is None:
+        computed = _compute(config, options)
+        _store(computed, folder, key)
+    table = pd.DataFrame(computed.rows)
     atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False), root=folder)
-    markdown = _markdown(config, table, setting.model.info)  # type: ignore[attr-defined]
+    markdown = _markdown(config, table, computed.output_units)
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
-    render_figures(_figure_jobs(setting, trajectories, table, folder), options.pool, root=folder)
+    figure_keys = {name: digest({"study": key, "figure": name}) for name in FIGURES}
+    if options.force or not all(figure_current(folder / name, k, folder) for name, k in figure_keys.items()):
+        setting = _setting(config.model_dump_json())
+        jobs = _figure_jobs(setting, computed.trajectories, table, folder)
+        render_figures([replace(job, key=figure_keys[job.path.name]) for job in jobs], options.pool, root=folder,
+                       force=options.force)
     errors = tuple(str(e) for e in table["error"] if e)
-    # nothing is cached: every design is computed on every run (a design that failed too)
-    return StudyReport(folder=folder, computed=len(config.runs), cached=0, failed=len(errors), errors=errors)
+    n_runs = len(config.runs)
+    return StudyReport(folder=folder, computed=0 if from_cache else n_runs, cached=n_runs if from_cache else 0,
+                       failed=len(errors), errors=errors)
 
 
 def _fmt(values: np.ndarray) -> str:
     return " ".join(f"{v:.4g}" for v in np.atleast_1d(values))
 
 
-def _markdown(config: MultiStudyConfig, table: pd.DataFrame, info: ModelInfo) -> str:
+def _markdown(config: MultiStudyConfig, table: pd.DataFrame, output_units: list[str]) -> str:
     cols = ["run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "trace", "lambda_min",
             "tracking_rmse", "outputs_within_limits", "solver_failures"]
     lines = [f"# {config.study}", "", config.description.strip(), "",
              f"Relative FIM of ({', '.join(config.params)}), noise one output-scale unit per output, "
              f"{int(table['n_steps'].iloc[0])} samples of {config.dt:g} s; tracking RMSE per output in "
-             f"{', '.join(info.output_units) or 'output-scale units'}.",
+             f"{', '.join(output_units) or 'output-scale units'}.",
              "", *markdown_table(table[cols])]
     errors = table[table["error"] != ""]
     lines += ["", *(f"- {r['run']}: {r['error']}" for _, r in errors.iterrows())]
     return "\n".join(lines) + "\n"
+
+
+#: The figures of a ``kind: multi`` study.
+FIGURES = ("timeseries.png", "logdet.png")
 
 
 def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
@@ -373,9 +332,9 @@ def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np
     done = table[table["error"] == ""]
     channels = Channels(setting.model.info, setting.sigma, setting.y_min, setting.y_max)  # type: ignore[attr-defined]
     t = np.arange(setting.u_bench.shape[0]) * setting.config.dt
-    return [FigureJob(folder / "timeseries.png", plot_trajectories,
+    return [FigureJob(folder / FIGURES[0], plot_trajectories,
                       (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories)),
-            FigureJob(folder / "logdet.png", plot_logdet, (setting.config.study, done["run"].tolist(),
+            FigureJob(folder / FIGURES[1], plot_logdet, (setting.config.study, done["run"].tolist(),
                                                             done["logdet"].to_numpy(float)))]
 
 
@@ -427,5 +386,5 @@ def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
     return fig
 
 
-__all__ = ["CRITERIA", "MultiStudyConfig", "check_multi_study", "load_multi_config", "parse_multi_study",
-           "run_multi_study"]
+__all__ = ["CRITERIA", "ControllerChoice", "MultiStudyConfig", "check_multi_study", "load_multi_config",
+           "parse_multi_study", "run_multi_study"]

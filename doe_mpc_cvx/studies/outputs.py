@@ -15,7 +15,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from ..errors import CacheEntryError
 from ..files import atomic_write
+from ..keys import data_digest
+from ..untrusted import read_capped
 from .config import StudyConfig, value_label
 from .experiment import SUMMARY_COLUMNS, RunOutcome
 
@@ -34,22 +37,64 @@ def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
 @dataclass(frozen=True)
 class FigureJob:
     """A figure to draw and save: ``draw(*args)`` (a module-level function, so that a worker can run it) returns
-    the figure, saved as PNG at ``path``."""
+    the figure, saved as PNG at ``path``.
+
+    Its key is :func:`~doe_mpc_cvx.keys.data_digest` of ``draw``'s name and ``args`` (or ``key``, given when the
+    figure is a function of a configuration whose digest is at hand). :meth:`run` stores the key under the study's
+    ``cache/figures/`` after the PNG; a figure is :meth:`current` when its PNG and that stored key exist and the key
+    is the same, and :func:`render_figures` draws only the figures that are not.
+    """
 
     path: Path
     draw: Callable[..., Figure]
     args: tuple[Any, ...]
-    root: Path | None = None  # the study folder the figure must stay inside
+    root: Path | None = None  # the study folder the figure must stay inside (and whose cache holds its key)
+    key: str | None = None
+
+    def digest(self) -> str:
+        return self.key or data_digest({"draw": f"{self.draw.__module__}.{self.draw.__qualname__}",
+                                        "args": self.args})
+
+    def current(self) -> bool:
+        """Whether the PNG exists and was drawn from the same inputs (:func:`figure_current`)."""
+        return self.root is not None and figure_current(self.path, self.digest(), self.root)
 
     def run(self) -> Path:
         save_figure(self.path, self.draw(*self.args), self.root)
+        if self.root is not None:
+            key = self.digest()
+            atomic_write(_key_path(self.path, self.root), lambda p: p.write_text(key), root=self.root)
         return self.path
 
 
-def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None) -> None:
-    """Draw and save figures, on ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout,
-    text and PNG encoding, a third of a sweep's wall time on one core), inside the study folder ``root``."""
+def _key_path(path: Path, root: Path) -> Path:
+    return root / "cache" / "figures" / f"{path.relative_to(root)}.key"
+
+
+def figure_current(path: Path, key: str, root: Path) -> bool:
+    """Whether the figure ``path`` of the study folder ``root`` exists and its stored key is ``key``."""
+    if not path.is_file():
+        return False
+    try:
+        stored = read_capped(_key_path(path, root), 1024)
+    except CacheEntryError:  # not a regular file: drawn again, and the key rewritten
+        return False
+    return stored == key.encode()
+
+
+def stale_figures(jobs: Sequence[FigureJob], force: bool = False, root: Path | None = None) -> list[FigureJob]:
+    """The jobs (placed inside the study folder ``root`` when given) whose figure must be drawn: all with
+    ``force``, else those not :meth:`~FigureJob.current`."""
     jobs = [job if root is None else replace(job, root=root) for job in jobs]
+    return jobs if force else [job for job in jobs if not job.current()]
+
+
+def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None,
+                   force: bool = False) -> None:
+    """Draw and save the figures whose inputs changed or whose PNG is missing (every one with ``force``), on
+    ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout, text and PNG encoding, a third
+    of a sweep's wall time on one core), inside the study folder ``root``."""
+    jobs = stale_figures(jobs, force, root)
     if pool is None or len(jobs) < 2:
         for job in jobs:
             job.run()
@@ -137,8 +182,8 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None
-                ) -> Path:
+def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None,
+                force: bool = False) -> Path:
     """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
     on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
@@ -150,7 +195,7 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
             frame = o.result.to_frame()
             atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False),
                          root=folder)
-    render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder)
+    render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder, force=force)
     return folder
 
 

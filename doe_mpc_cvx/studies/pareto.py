@@ -26,11 +26,10 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
-from pydantic import ValidationError
 
 from ..analysis.offline import default_starts, offline_optimum, pareto_envelope
 from ..control.closed_loop import (
@@ -50,80 +49,15 @@ from ..maths.signals import polarization_curve
 from ..models import CathodeModel
 from ..plots import new_figure
 from ..untrusted import discard, parse_json, read_capped
-from .bounds import integer, number
-from .config import StudyName, one_line_error
 from .executors import run_points
 from .mpc import build_controller
 from .outputs import FigureJob, markdown_table, render_figures
+from .pareto_config import FRONT_COLUMNS, PARETO_CACHE_VERSION, ParetoConfig
+from .pareto_config import parse_pareto_study as parse_pareto_study  # the kind's parser, also from here
 from .runner import RunOptions, StudyReport, describe_refusals
-from .schema import _Strict
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-#: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``).
-PARETO_CACHE_VERSION = 1
-FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct", "fisher",
-                 "fisher_benchmark", "max_slack_kpa", "solver_failures", "start", "iterations", "error")
-METHODS = ("benchmark", "fold", "tangent", "tangent_multistart", "offline")
-Weight = number(0.0, 1e9)
-Penalty = number(0.0, 1e12, "per A^2")
-
-
-class StepDisturbance(_Strict):
-    """An input step of ``amplitude`` (A) from ``t`` (s) on."""
-
-    t: number(0.0, 1e5, "s") = 70.0
-    amplitude: number(-350.0, 350.0, "A") = -50.0
-
-
-class FrontGrid(_Strict):
-    """The weights of one parameter's fronts: ``q_I`` of the fold; ``q_I x r`` (r absolute) of the tangent methods
-    and the offline optimum."""
-
-    fold_q_I: tuple[Weight, ...] = ()
-    tangent_q_I: tuple[Weight, ...] = ()
-    tangent_r: tuple[Penalty, ...] = ()
-    multistart_q_I: tuple[Weight, ...] = ()
-    multistart_r: tuple[Penalty, ...] = ()
-    offline_q_I: tuple[Weight, ...] = ()
-    offline_r: tuple[Penalty, ...] = (0.0,)
-
-
-class OfflineChoice(_Strict):
-    """Settings of the offline optimum: triangle-wave starts (reversals), tolerance and iteration cap per start."""
-
-    reversals: tuple[integer(1, 100, "reversals"), ...] = (3, 4)
-    tol: number(1e-12, 1.0, low_open=True) = 1e-6
-    max_iter: integer(1, 1000, "iterations") = 60
-
-
-class ParetoConfig(_Strict):
-    """A validated ``kind: pareto`` study on the default cathode and its limits."""
-
-    kind: Literal["pareto"]
-    study: StudyName
-    description: str = ""
-    q_R: number(0.0, 1e6, "per kPa^2", low_open=True) = 1.0
-    horizon: integer(1, 500, "samples") = 50
-    reversal_starts: integer(1, 50, "starts") = 5
-    disturbances: tuple[Literal["none"] | StepDisturbance, ...] = ("none",)
-    fronts: dict[Literal["c", "V"], FrontGrid]
-    offline: OfflineChoice = OfflineChoice()
-
-    @property
-    def runs(self) -> list[ParetoPoint]:
-        """Every point of the study (:func:`study_points`)."""
-        return study_points(self)
-
-
-def parse_pareto_study(raw: dict[str, Any], path: Path) -> ParetoConfig:
-    """Validate a parsed ``kind: pareto`` study; raise :class:`ConfigError` with one line naming what to change."""
-    try:
-        return ParetoConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, ParetoConfig) from None
-
 
 @dataclass(frozen=True)
 class ParetoPoint:
@@ -280,7 +214,8 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
     atomic_write(folder / "envelopes.csv", lambda path: fronts.to_csv(path, index=False), root=folder)
     markdown = summary_markdown(config, table)
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
-    render_figures([FigureJob(folder / "fronts.png", plot_fronts, (table,))], options.pool)
+    render_figures([FigureJob(folder / "fronts.png", plot_fronts, (table,))], options.pool, root=folder,
+                   force=options.force)
     errors = tuple(str(e) for e in table["error"].fillna("") if e)
     return StudyReport(folder=folder, computed=len(todo), cached=n_cached, failed=len(errors), errors=errors)
 

@@ -2,28 +2,36 @@
 
 Each kind says how to validate a parsed file, how to check it without running, and how to run it. Adding a kind
 is one entry of :data:`STUDY_KINDS`; the command line dispatches through this table.
+
+Only the kinds' schemas are imported here (no controller, solver, table or plotting module): the module that checks
+and runs a kind is imported when a study of that kind is checked or run, so that ``doe-mpc validate`` refuses a
+mistaken file before it loads cvxpy.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
 from .config import study_from_dict
-from .experiment import SUMMARY_COLUMNS
-from .multi import check_multi_study, parse_multi_study, run_multi_study
-from .pareto import check_pareto_study, parse_pareto_study, run_pareto_study
-from .runner import RunOptions, StudyReport, check_study, run_study
+from .multi_config import parse_multi_study
+from .pareto_config import parse_pareto_study
 from .studyfile import read_yaml
-from .validation import check_validation, run_validation, validation_from_dict
+from .validation_config import validation_from_dict
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from .runner import RunOptions, StudyReport
 
 
 def _doe_columns(table: pd.DataFrame) -> list[str]:
+    from .experiment import SUMMARY_COLUMNS  # lazy: the point module builds controllers; only `show` needs it
+
     first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys
     return [*dict.fromkeys(["run_id", *first, *(c for c in DOE_SHOW_COLUMNS if c in table)])]
 
@@ -55,24 +63,34 @@ class StudyKind:
     problem (the command line puts the file's path in front where missing); ``run(study, options)`` writes the
     results, among them ``summary.csv``; ``show_columns(table)`` chooses the columns of that table that
     ``doe-mpc show`` prints, and ``marker`` is a column only this kind's summary has (how ``show`` tells a
-    results folder's kind).
+    results folder's kind). ``check`` and ``run`` are the functions ``checker`` and ``runner`` of ``module``
+    (imported on first use).
     """
 
     parse: Callable[[dict[str, Any], Path], Any]
-    check: Callable[[Any], list[str]]
-    run: Callable[[Any, RunOptions], StudyReport]
+    module: str
+    checker: str
+    runner: str
     show_columns: Callable[[pd.DataFrame], list[str]]
     marker: str
 
+    def check(self, study: Any) -> list[str]:
+        return getattr(importlib.import_module(self.module), self.checker)(study)
 
+    def run(self, study: Any, options: RunOptions) -> StudyReport:
+        return getattr(importlib.import_module(self.module), self.runner)(study, options)
+
+
+_STUDIES = "doe_mpc_cvx.studies"
 STUDY_KINDS: dict[str, StudyKind] = {
-    "doe": StudyKind(study_from_dict, check_study, run_study, _doe_columns, "hessian_min_eig"),
-    "multi": StudyKind(parse_multi_study, check_multi_study, run_multi_study, _fixed(MULTI_SHOW_COLUMNS),
-                       "criterion"),
-    "validation": StudyKind(validation_from_dict, check_validation, run_validation,
+    "doe": StudyKind(study_from_dict, f"{_STUDIES}.runner", "check_study", "run_study", _doe_columns,
+                     "hessian_min_eig"),
+    "multi": StudyKind(parse_multi_study, f"{_STUDIES}.multi", "check_multi_study", "run_multi_study",
+                       _fixed(MULTI_SHOW_COLUMNS), "criterion"),
+    "validation": StudyKind(validation_from_dict, f"{_STUDIES}.validation", "check_validation", "run_validation",
                             _fixed(VALIDATION_SHOW_COLUMNS), "achieved_over_ceiling_c"),
-    "pareto": StudyKind(parse_pareto_study, check_pareto_study, run_pareto_study, _fixed(PARETO_SHOW_COLUMNS),
-                        "method"),
+    "pareto": StudyKind(parse_pareto_study, f"{_STUDIES}.pareto", "check_pareto_study", "run_pareto_study",
+                        _fixed(PARETO_SHOW_COLUMNS), "method"),
 }
 
 
@@ -86,6 +104,8 @@ def kind_of_table(table: pd.DataFrame, path: Path | str) -> StudyKind:
 
 def show_table(table: pd.DataFrame, path: Path | str, kind: StudyKind | None = None) -> str:
     """The columns of a summary table that ``doe-mpc show`` prints, as text (numbers to four digits)."""
+    import pandas as pd  # lazy: half a second of import, only for `show`
+
     kind = kind or kind_of_table(table, path)
     with pd.option_context("display.width", 200, "display.max_columns", None, "display.max_colwidth", 60):
         return table[kind.show_columns(table)].to_string(index=False, na_rep="", float_format=lambda v: f"{v:.4g}")

@@ -157,6 +157,6 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
             cache.store(outcome)
         done[outcome.run_id] = outcome
     outcomes = [done[c.run_id()] for c in study.runs]
-    write_study(study, outcomes, folder, options.pool)
+    write_study(study, outcomes, folder, options.pool, options.force)
     errors = tuple(str(o.row["error"]) for o in outcomes if o.row["error"])
     return StudyReport(folder, len(todo), n_cached, len(errors), errors)

@@ -33,11 +33,10 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import Field, ValidationError, model_validator
 
 from ..analysis.ceiling import InformationCeiling, information_ceiling
 from ..analysis.identify import (
@@ -49,33 +48,33 @@ from ..analysis.identify import (
 )
 from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
 from ..control.controller import DoeMpc
-from ..errors import ConfigError, DoeMpcError
-from ..files import atomic_write, prepare_study_folder, save_npy
-from ..keys import digest, model_fingerprint
+from ..errors import CacheEntryError, DoeMpcError
+from ..files import atomic_write, prepare_study_folder, save_npy, save_npz
+from ..keys import array_digest, digest, model_fingerprint
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
 from ..plots import new_figure, relative_sensitivity_kpa
-from ..untrusted import load_array
-from .bounds import CrossFieldError, integer, number
-from .config import (
-    BenchmarkConfig,
-    ControllerConfig,
-    Current,
-    LimitsConfig,
-    ModelConfig,
-    PlantConfig,
-    StudyName,
-    check_experiment,
-    one_line_error,
-)
+from ..untrusted import discard, load_array, parse_npz, read_capped
 from .executors import open_executor, progress_bar
 from .mpc import build_controller
-from .outputs import FigureJob, markdown_table
+from .outputs import FigureJob, markdown_table, stale_figures
 from .runner import RunOptions, StudyReport, describe_refusals
-from .schema import _Strict
-from .studyfile import read_yaml
+from .validation_config import (
+    AprbsDesign,
+    ChirpDesign,
+    Design,
+    DoeDesign,
+    MultisineDesign,
+    PolarizationDesign,
+    PrbsDesign,
+    ValidationConfig,
+)
+from .validation_config import (  # the kind's parsers, also from here
+    load_validation_config as load_validation_config,
+)
+from .validation_config import validation_from_dict as validation_from_dict
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -84,154 +83,6 @@ PARAMS = ("c", "V")
 
 
 # --- schema ----------------------------------------------------------------------------------------------------
-class PolarizationDesign(_Strict):
-    """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
-
-    signal: Literal["polarization"]
-    name: StudyName = "polarization"
-
-
-Seed = integer(0, 2**32 - 1)
-Hold = number(0.1, 1e5, "s")
-Frequency = number(1e-6, 5.0, "Hz")  # 5 Hz: the Nyquist frequency of the 0.1 s samples
-
-
-class DoeDesign(_Strict):
-    """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
-
-    signal: Literal["doe"]
-    name: StudyName
-    param: Literal["c", "V"]
-    q_I: number(0.0, 1e9, "per kPa^2")
-
-
-class _Levels(_Strict):
-    """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
-
-    low: Current = 50.0
-    high: Current = 350.0
-
-    @model_validator(mode="after")
-    def _ordered(self) -> _Levels:
-        if self.low >= self.high:
-            raise CrossFieldError("low", self.low, f"must be below high = {self.high:g} A")
-        return self
-
-
-class PrbsDesign(_Levels):
-    signal: Literal["prbs"]
-    name: StudyName = "prbs"
-    low: Current = 100.0
-    high: Current = 300.0
-    bit_s: Hold = 4.0
-    seed: Seed = 1
-
-
-class AprbsDesign(_Levels):
-    signal: Literal["aprbs"]
-    name: StudyName = "aprbs"
-    min_hold_s: Hold = 2.0
-    max_hold_s: Hold = 10.0
-    seed: Seed = 2
-
-
-class MultisineDesign(_Levels):
-    signal: Literal["multisine"]
-    name: StudyName = "multisine"
-    f_min_hz: Frequency = 0.01
-    f_max_hz: Frequency = 0.1
-    n_tones: integer(1, 1000, "tones") = 10
-
-
-class ChirpDesign(_Levels):
-    signal: Literal["chirp"]
-    name: StudyName = "chirp"
-    f0_hz: Frequency = 0.005
-    f1_hz: Frequency = 0.2
-
-
-Design = Annotated[
-    PolarizationDesign | DoeDesign | PrbsDesign | AprbsDesign | MultisineDesign | ChirpDesign,
-    Field(discriminator="signal"),
-]
-
-
-class MonteCarloConfig(_Strict):
-    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.analysis.identify.monte_carlo`).
-
-    ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
-    Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
-    """
-
-    n_realisations: integer(2, 100_000, "realisations") = 200
-    seed: Seed = 20230707
-    guess_spread: number(0.0, 0.99) = 0.3
-    chunk_size: integer(1, 100_000, "realisations") = 25
-    workers: integer(1, 1024, "processes", optional=True) = None
-
-
-class MismatchCase(_Strict):
-    """A DOE design of ``designs`` (by name) run on a plant whose parameters differ from the guess."""
-
-    design: str
-    plant: PlantConfig
-
-
-class MismatchConfig(_Strict):
-    """Mismatch cases and the adaptive design's re-estimation period."""
-
-    cases: tuple[MismatchCase, ...] = Field((), max_length=100)
-    adaptive: bool = Field(True, strict=True)
-    update_every_s: number(0.1, 1e5, "s") = 10.0
-
-
-class CeilingConfig(_Strict):
-    """Random admissible starts of the offline best design
-    (:func:`doe_mpc_cvx.analysis.ceiling.information_ceiling`)."""
-
-    n_random_starts: integer(0, 1000, "starts") = 2
-    seed: Seed = 0
-
-
-class ValidationConfig(_Strict):
-    """A validation study file (``kind: validation``)."""
-
-    kind: Literal["validation"]
-    study: StudyName
-    description: str = ""
-    model: ModelConfig = ModelConfig()
-    benchmark: BenchmarkConfig = BenchmarkConfig()
-    limits: LimitsConfig = LimitsConfig()
-    controller: ControllerConfig = ControllerConfig()
-    sigma: number(1e-3, 1e6, "Pa") = 100.0
-    monte_carlo: MonteCarloConfig = MonteCarloConfig()
-    designs: tuple[Design, ...] = Field(max_length=100)
-    mismatch: MismatchConfig = MismatchConfig()
-    ceiling: CeilingConfig = CeilingConfig()
-
-    @model_validator(mode="after")
-    def _consistent(self) -> ValidationConfig:
-        check_experiment(self.model, self.benchmark, self.limits, self.controller)
-        if self.controller.q_I != 0.0:
-            raise CrossFieldError("controller.q_I", self.controller.q_I, "a validation study weighs each DOE design "
-                                  "itself: give q_I under designs (kind: doe_mpc) and remove controller.q_I")
-        for i, design in enumerate(self.designs):
-            if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
-                raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
-                    f"the levels must lie within the input limits [{self.limits.u_min:g}, {self.limits.u_max:g}] A"))
-        names = [d.name for d in self.designs]
-        duplicate = next((n for n in names if names.count(n) > 1), None)
-        if duplicate is not None:
-            raise ValueError(f"design name {duplicate!r} is used twice; names must be unique")
-        if not any(isinstance(d, PolarizationDesign) for d in self.designs):
-            raise ValueError("designs must include the benchmark ({signal: polarization}) to compare with")
-        doe = {d.name for d in self.designs if isinstance(d, DoeDesign)}
-        for case in self.mismatch.cases:
-            if case.design not in doe:
-                raise ValueError(f"mismatch case design {case.design!r} is not a doe design; these are: {sorted(doe)}")
-        return self
-
-
 def check_validation(cfg: ValidationConfig) -> list[str]:
     """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
     message per distinct refusal."""
@@ -249,22 +100,6 @@ def check_validation(cfg: ValidationConfig) -> list[str]:
         except DoeMpcError as exc:
             refused.setdefault(str(exc), []).append(design.name)
     return describe_refusals(refused, "design")
-
-
-def load_validation_config(path: Path) -> ValidationConfig:
-    """Read and validate a validation study file; raise :class:`ConfigError` with one line naming what to change."""
-    return validation_from_dict(read_yaml(path), path)
-
-
-def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationConfig:
-    """Validate a parsed ``kind: validation`` mapping; raise :class:`ConfigError` with one line."""
-    path = Path(path)
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
-    try:
-        return ValidationConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, ValidationConfig) from None
 
 
 # --- adaptive design -------------------------------------------------------------------------------------------
@@ -490,12 +325,15 @@ class _Study:
         so both workers stay busy until the end.
         """
         pool = executor or _InProcess()
-        ceilings: dict[tuple[str, str], Future[InformationCeiling]] = {}
+        ceilings: dict[tuple[str, str], InformationCeiling | Future[InformationCeiling]] = {}
+        paths: dict[tuple[str, str], Path] = {}
         for case in dict.fromkeys(e.case for e in experiments):
             group = [e for e in experiments if e.case == case]
             starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits, DEFAULT_DT) <= 1e-9]
             for p in PARAMS:
-                ceilings[(case, p)] = pool.submit(
+                paths[(case, p)] = self._ceiling_path(group[0].plant, p, starts)
+                cached = self._cached_ceiling(paths[(case, p)], p)
+                ceilings[(case, p)] = cached or pool.submit(
                     information_ceiling, group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
                     self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=DEFAULT_DT,
                 )
@@ -505,7 +343,46 @@ class _Study:
         results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
                                           mc.seed, PARAMS, mc.guess_spread, mc.chunk_size, 1,
                                           self.cache / "monte_carlo", executor=executor, on_chunk=bar.update)
-        return {key: future.result() for key, future in ceilings.items()}, results
+        return {key: self._store_ceiling(paths[key], found) for key, found in ceilings.items()}, results
+
+    def _ceiling_path(self, plant: CathodeModel, param: str, starts: list[np.ndarray]) -> Path:
+        """Cache file of a ceiling: keyed by the plant's numbers, the parameter, the length, limits, noise, the
+        starting designs and the random starts."""
+        key = {"plant": model_fingerprint(plant), "param": param, "n": self.n,
+               "limits": self.cfg.limits.model_dump(mode="json"), "sigma": self.cfg.sigma,
+               "starts": [array_digest(u) for u in starts], "ceiling": self.cfg.ceiling.model_dump(mode="json")}
+        return self.cache / "ceilings" / f"{digest(key)}.npz"
+
+    def _cached_ceiling(self, path: Path, param: str) -> InformationCeiling | None:
+        """A cached ceiling, or None if there is none or it was discarded (malformed, of the wrong shape, not
+        finite, a ceiling below its best design: one warning line)."""
+        shapes = {"psi_max": (self.n,), "psi_min": (self.n,), "best_u": (self.n,), "scalars": (4,)}
+        try:
+            data = read_capped(path, 2**16 + 8 * (3 * self.n + 4))
+            if data is None:
+                return None
+            arrays = parse_npz(data, shapes)
+            if not all(np.isfinite(a).all() for a in arrays.values()):
+                raise CacheEntryError("holds non-finite values")
+            ceiling, best, window, n_lps = arrays["scalars"].tolist()
+            if not 0 <= best <= ceiling * (1 + 1e-9) or window < 1 or n_lps < 0:
+                raise CacheEntryError("has a best design above its ceiling or a window below 1")
+        except CacheEntryError as exc:
+            discard(path, str(exc))
+            return None
+        return InformationCeiling(param, float(self.cfg.sigma), arrays["psi_max"], arrays["psi_min"], ceiling,
+                                  arrays["best_u"], best, int(window), int(n_lps))
+
+    def _store_ceiling(self, path: Path, found: InformationCeiling | Future[InformationCeiling]
+                       ) -> InformationCeiling:
+        """``found`` (a computed ceiling is written to the cache first)."""
+        if isinstance(found, InformationCeiling):
+            return found
+        ceiling = found.result()
+        scalars = np.array([ceiling.ceiling, ceiling.best, ceiling.window, ceiling.n_window_lps], dtype=float)
+        save_npz(path, {"psi_max": ceiling.psi_max, "psi_min": ceiling.psi_min, "best_u": ceiling.best_u,
+                        "scalars": scalars}, root=self.folder)
+        return ceiling
 
     def row(self, exp: ValidationExperiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
@@ -625,19 +502,21 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         # figures are drawn where the study's files are: on the local workers, or here under Dask
         submit = (pool if local and pool is not None else _InProcess()).submit
         experiments = study.experiments(pool, bar)
-        # queued before the scoring, which it does not need
-        figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
-                                    ([e for e in experiments if e.case == "nominal"], study.limits), folder).run)]
+        # queued before the scoring, which it does not need (a figure drawn from the same inputs is kept)
+        figures = [submit(job.run) for job in stale_figures([FigureJob(
+            folder / "excitations.png", plot_excitations,
+            ([e for e in experiments if e.case == "nominal"], study.limits))], options.force, folder)]
         ceilings, results = study.score(experiments, pool, bar)
         nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
         names = [e.name for e, _ in nominal]
         shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
                  {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        figures += [submit(FigureJob(folder / name, plot, args, folder).run) for name, plot, args in (
+        scored = [FigureJob(folder / name, plot, args) for name, plot, args in (
             ("identification.png", plot_identification, (names, [r for _, r in nominal])),
             ("estimates.png", plot_estimates, (shown,)),
             ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
         )]
+        figures += [submit(job.run) for job in stale_figures(scored, options.force, folder)]
         bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
                  for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
         rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
@@ -650,8 +529,7 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
         for figure in figures:
             figure.result()
-    # a point (a row) is cached when its closed loop and every Monte Carlo chunk were read from the cache (the
-    # ceilings, a few seconds, are recomputed on every run)
+    # a point (a row) is cached when its closed loop and every Monte Carlo chunk were read from the cache
     cached = sum(e.loop_cached and r.from_cache for e, r in zip(experiments, results, strict=True))
     return StudyReport(folder=folder, computed=len(rows) - cached, cached=cached, failed=0)
 
