@@ -209,23 +209,31 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         plot_pareto,
     )
 
+    def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
+                  ) -> FigureJob:
+        """A figure of finished points, keyed by their configurations (a point's closed loop is a function of its
+        configuration; its cached copy lacks what no figure shows, such as the FIM matrix)."""
+        key = data_digest({"draw": draw.__qualname__, "points": [o.config.digest() for o in points]})
+        return FigureJob(path, draw, args, key=key)
+
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []
     if "runs" in figures:
         for o in finished:
-            jobs.append(FigureJob(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+            jobs.append(of_points(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u),
+                                  [o]))
     by_disturbance: dict[str, list[RunOutcome]] = {}
     for o in finished:
         by_disturbance.setdefault(o.result.disturbance, []).append(o)
     if "paper" in figures:
         for dist, group in by_disturbance.items():
-            jobs.append(FigureJob(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
-                                  ([o.result for o in group], [o.benchmark_u for o in group])))
+            jobs.append(of_points(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
+                                  ([o.result for o in group], [o.benchmark_u for o in group]), group))
     undisturbed = by_disturbance.get("none")
     if "benchmark" in figures and undisturbed:
         o = undisturbed[0]
-        jobs.append(FigureJob(folder / "fig3_benchmark.png", plot_benchmark,
-                              (o.benchmark_u, o.result.y_ref, o.result.dt)))
+        jobs.append(of_points(folder / "fig3_benchmark.png", plot_benchmark,
+                              (o.benchmark_u, o.result.y_ref, o.result.dt), [o]))
     legend_keys = legend_columns(study)
     swept = f" (swept: {', '.join(study.sweep_keys)})" if study.sweep_keys else ""
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
@@ -250,5 +258,5 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         for _, row in best_rows(study, table).iterrows():
             o = by_id[row["run_id"]]
             name = f"{row['param']}_{_slug(str(row['disturbance']))}"
-            jobs.append(FigureJob(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+            jobs.append(of_points(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u), [o]))
     return jobs

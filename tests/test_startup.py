@@ -1,0 +1,220 @@
+"""Start-up and the rerun from cache: what is imported before a file passed, and what a warm rerun redoes.
+
+Properties, never timings (the timings are in docs/performance.md): ``import doe_mpc_cvx`` and ``doe-mpc
+validate`` of a file with a schema error load no solver, table or plotting library; a rerun of finished studies
+computes no point and draws no figure; a removed figure is drawn again, and only it; a changed configuration
+value computes again and redraws what depends on it; ``--force`` recomputes and redraws everything; the cached
+multi study and ceilings give the same tables as their computation.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from doe_mpc_cvx import workers
+from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.studies import validation
+
+HEAVY = ("cvxpy", "scipy.signal", "scipy.optimize", "matplotlib", "pandas", "daqp")
+
+DOE = """
+study: warm_doe
+n_steps: 40
+controller: {param: V, q_I: 1.0e+4, horizon: 10}
+sweep: {controller.q_R: [1.0, 2.0]}
+outputs: {figures: [runs, pareto], timeseries: false}
+"""
+MULTI = """
+kind: multi
+study: warm_multi
+model: {kind: cathode}
+params: [c, V]
+n_steps: 40
+controller: {q_R: 1.0, horizon: 10, convexify: fold}
+runs:
+  - {name: single_V, criterion: trace, params: [V], q_I: 1.0e+4}
+  - {name: D, criterion: D, q_I: 1.0e+6, r: spectral}
+"""
+VALIDATION = """
+kind: validation
+study: warm_validation
+benchmark: {high: 70.0, step: 10.0, dwell_s: 1.0, rate_per_s: 10.0}
+controller: {horizon: 10}
+sigma: 100.0
+monte_carlo: {n_realisations: 4, seed: 1, chunk_size: 2, workers: 1}
+designs:
+  - {signal: polarization}
+  - {signal: doe, name: doe_V, param: V, q_I: 5.0e+4}
+mismatch: {adaptive: false}
+ceiling: {n_random_starts: 0}
+"""
+
+
+def _loaded_after(code: str) -> tuple[list[str], subprocess.CompletedProcess[str]]:
+    """Run ``code`` in a fresh interpreter; the heavy modules it left in ``sys.modules``."""
+    probe = f"{code}\nimport sys\nprint('LOADED', [m for m in {HEAVY!r} if m in sys.modules])"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    line = next(x for x in done.stdout.splitlines() if x.startswith("LOADED"))
+    return eval(line.removeprefix("LOADED ")), done
+
+
+def test_importing_the_package_loads_no_solver_table_or_plotting_library():
+    loaded, _ = _loaded_after("import doe_mpc_cvx")
+    assert loaded == []
+    loaded, _ = _loaded_after("from doe_mpc_cvx import CathodeModel, prbs")
+    assert "cvxpy" not in loaded and "matplotlib" not in loaded
+
+
+@pytest.mark.parametrize("text, message", [
+    ("study: bad\ncontroller: {horizon: -3}\n", "controller.horizon = -3"),
+    ("kind: multi\nstudy: bad\nparams: [c]\nruns: []\n", "runs"),
+    ("kind: validation\nstudy: bad\ndesigns: [{signal: chirp, low: 1.0e+9}]\n", "designs"),
+    ("kind: pareto\nstudy: bad\nfronts: {W: {}}\n", "fronts"),
+])
+def test_validate_of_a_schema_error_loads_no_controller(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    loaded, done = _loaded_after(f"from doe_mpc_cvx.cli import main\nprint('EXIT', main(['validate', {str(path)!r}]))")
+    assert "EXIT 2" in done.stdout
+    assert len(done.stderr.strip().splitlines()) == 1 and message in done.stderr, done.stderr
+    assert loaded == [], f"imported before the schema passed: {loaded}"
+
+
+def test_help_loads_no_controller():
+    loaded, done = _loaded_after("from doe_mpc_cvx.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n"
+                                 "    pass")
+    assert "validate" in done.stdout and loaded == []
+
+
+def _stamps(folder: Path) -> dict[str, tuple[int, int]]:
+    """Every figure of a study folder with its inode and modification time (a redrawn figure is a new file)."""
+    return {str(p.relative_to(folder)): (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.rglob("*.png")}
+
+
+def _run(path: Path, out: Path, *extra: str) -> None:
+    assert main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet", *extra]) == 0
+
+
+def test_a_warm_rerun_computes_nothing_and_draws_no_figure_a_removed_one_is_drawn_again(tmp_path, capsys):
+    out = tmp_path / "out"
+    for text in (DOE, MULTI):
+        path = tmp_path / "study.yaml"
+        path.write_text(text)
+        name = text.split("study: ")[1].split()[0]
+        folder = out / name
+        _run(path, out)
+        first = _stamps(folder)
+        table = pd.read_csv(folder / "summary.csv")
+        assert len(first) >= 2
+        capsys.readouterr()
+        _run(path, out)
+        assert f"{name}: 0 points computed" in capsys.readouterr().out
+        assert _stamps(folder) == first  # not one figure drawn again
+        pd.testing.assert_frame_equal(pd.read_csv(folder / "summary.csv"), table, check_exact=True)
+        removed = sorted(first)[0]
+        (folder / removed).unlink()
+        _run(path, out)
+        again = _stamps(folder)
+        assert set(again) == set(first) and again[removed] != first[removed]
+        assert {k: v for k, v in again.items() if k != removed} == {k: v for k, v in first.items() if k != removed}
+        _run(path, out, "--force")
+        assert all(_stamps(folder)[k] != again[k] for k in again)  # --force draws every figure again
+
+
+def test_a_changed_value_computes_again_and_redraws_what_depends_on_it(tmp_path, capsys):
+    out = tmp_path / "out"
+    path = tmp_path / "study.yaml"
+    path.write_text(DOE)
+    _run(path, out)
+    first = _stamps(out / "warm_doe")
+    capsys.readouterr()
+    path.write_text(DOE.replace("q_R: [1.0, 2.0]", "q_R: [1.0, 3.0]"))
+    _run(path, out)
+    assert "warm_doe: 1 points computed, 1 from cache" in capsys.readouterr().out
+    second = _stamps(out / "warm_doe")
+    assert len(set(second) - set(first)) == 1  # the new point's figure
+    assert all(second[k] != first[k] for k in second if k.startswith("pareto_"))  # the front has a new point
+    unchanged = set(second) & set(first) - {k for k in second if k.startswith("pareto_")}
+    assert unchanged and all(second[k] == first[k] for k in unchanged)  # the cached point's figure is kept
+
+    path.write_text(MULTI)
+    _run(path, out)
+    fresh = pd.read_csv(out / "warm_multi" / "summary.csv")
+    logdet = _stamps(out / "warm_multi")
+    capsys.readouterr()
+    path.write_text(MULTI.replace("q_I: 1.0e+6", "q_I: 2.0e+6"))
+    _run(path, out)
+    assert "warm_multi: 2 points computed, 0 from cache" in capsys.readouterr().out
+    changed = pd.read_csv(out / "warm_multi" / "summary.csv")
+    assert changed.loc[changed["run"] == "D", "q_I"].item() == 2.0e6
+    assert all(_stamps(out / "warm_multi")[k] != logdet[k] for k in logdet)
+    path.write_text(MULTI)  # back to the first file: read from the cache, the same table as when computed
+    _run(path, out)
+    assert "warm_multi: 0 points computed, 2 from cache" in capsys.readouterr().out
+    pd.testing.assert_frame_equal(pd.read_csv(out / "warm_multi" / "summary.csv"), fresh, check_exact=True)
+
+
+def test_a_corrupted_multi_entry_is_discarded_and_computed_again(tmp_path, capsys):
+    out = tmp_path / "out"
+    path = tmp_path / "study.yaml"
+    path.write_text(MULTI)
+    _run(path, out)
+    fresh = pd.read_csv(out / "warm_multi" / "summary.csv")
+    (entry,) = (out / "warm_multi" / "cache").glob("*.json")
+    record = json.loads(entry.read_text())
+    record["rows"][1]["run"] = "someone_else"
+    entry.write_text(json.dumps(record))
+    capsys.readouterr()
+    _run(path, out)
+    captured = capsys.readouterr()
+    assert "warning: cache entry" in captured.err and "one row per run" in captured.err
+    assert "warm_multi: 2 points computed" in captured.out
+    again = pd.read_csv(out / "warm_multi" / "summary.csv")
+    pd.testing.assert_frame_equal(again.drop(columns="solve_ms_median"), fresh.drop(columns="solve_ms_median"),
+                                  check_exact=True)  # computed again: the same numbers but the timing
+
+
+def test_validation_ceilings_are_read_from_the_cache(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    path = tmp_path / "study.yaml"
+    path.write_text(VALIDATION)
+    _run(path, out)
+    fresh = pd.read_csv(out / "warm_validation" / "summary.csv")
+    assert len(list((out / "warm_validation" / "cache" / "ceilings").glob("*.npz"))) == 2  # c and V
+    def refuse(*args, **kwargs):
+        raise AssertionError("a cached ceiling was computed again")
+
+    monkeypatch.setattr(validation, "information_ceiling", refuse)
+    _run(path, out)
+    pd.testing.assert_frame_equal(pd.read_csv(out / "warm_validation" / "summary.csv"), fresh, check_exact=True)
+    path.write_text(VALIDATION.replace("sigma: 100.0", "sigma: 50.0"))  # another noise: other ceilings
+    with pytest.raises(AssertionError, match="computed again"):
+        main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet"])
+
+
+def test_the_shared_pool_starts_at_its_first_task_and_only_once(monkeypatch):
+    from concurrent.futures import ThreadPoolExecutor
+    from contextlib import contextmanager
+
+    started: list[int] = []
+
+    @contextmanager
+    def fake_pool(n_workers=None):
+        started.append(n_workers)
+        with ThreadPoolExecutor(n_workers) as pool:
+            yield pool
+
+    monkeypatch.setattr(workers, "worker_pool", fake_pool)
+    with workers.pool_on_demand(2):
+        pass
+    assert started == []  # nothing submitted: no worker started
+    with workers.pool_on_demand(2) as pool:
+        assert list(pool.map(abs, [-1, -2, -3])) == [1, 2, 3]
+        assert pool.submit(abs, -4).result() == 4
+    assert started == [2]
