@@ -191,8 +191,17 @@ def test_validation_ceilings_are_read_from_the_cache(tmp_path, monkeypatch):
         raise AssertionError("a cached ceiling was computed again")
 
     monkeypatch.setattr(validation, "information_ceiling", refuse)
+    first = _stamps(out / "warm_validation")
+    _run(path, out)  # the whole summary from the cache
+    pd.testing.assert_frame_equal(pd.read_csv(out / "warm_validation" / "summary.csv"), fresh, check_exact=True)
+    assert _stamps(out / "warm_validation") == first
+    (out / "warm_validation" / "ceiling.png").unlink()  # scored again, from the cached loops, chunks and ceilings
     _run(path, out)
     pd.testing.assert_frame_equal(pd.read_csv(out / "warm_validation" / "summary.csv"), fresh, check_exact=True)
+    again = _stamps(out / "warm_validation")
+    assert again["ceiling.png"] != first["ceiling.png"]
+    assert {k: v for k, v in again.items() if k != "ceiling.png"} == {
+        k: v for k, v in first.items() if k != "ceiling.png"}
     path.write_text(VALIDATION.replace("sigma: 100.0", "sigma: 50.0"))  # another noise: other ceilings
     with pytest.raises(AssertionError, match="computed again"):
         main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet"])

@@ -9,6 +9,7 @@ applied, with the plant's exact sensitivity model. The types here are shared by 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -54,15 +55,20 @@ def _disturbance(config: RunConfig) -> InputStep | None:
 
 @dataclass(frozen=True)
 class Experiment:
-    """One resolved experiment, ready to run: models, controller settings, benchmark and reference."""
+    """One resolved experiment, ready to run: models, controller settings, benchmark and reference (simulated
+    when first used: a point read from the cache needs only the benchmark's length)."""
 
     config: RunConfig
     model: CathodeModel
     plant: CathodeModel
     limits: Limits
     benchmark_u: np.ndarray
-    reference: np.ndarray
     disturbance: InputStep | None
+
+    @cached_property
+    def reference(self) -> np.ndarray:
+        """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (:func:`reference_for`)."""
+        return reference_for(self.config, self.model, self.benchmark_u)
 
     @classmethod
     def from_config(cls, config: RunConfig) -> Experiment:
@@ -74,9 +80,7 @@ class Experiment:
         benchmark_u = polarization_curve(model, bench.high, bench.step, bench.dwell_s, bench.rate_per_s, DEFAULT_DT)
         n_steps = config.n_steps or benchmark_u.size
         benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
-        benchmark_u = benchmark_u[:n_steps]
-        reference = reference_for(config, model, benchmark_u)
-        return cls(config, model, plant, limits, benchmark_u, reference, _disturbance(config))
+        return cls(config, model, plant, limits, benchmark_u[:n_steps], _disturbance(config))
 
     def controller_settings(self) -> dict[str, object]:
         """The :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords of this experiment, all but ``q_I``."""

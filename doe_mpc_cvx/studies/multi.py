@@ -35,7 +35,7 @@ from ..untrusted import discard, parse_json, parse_npz, read_capped
 from .executors import run_points
 from .mpc import build_controller
 from .multi_config import ControllerChoice, MultiStudyConfig, build_model, load_multi_config, parse_multi_study
-from .outputs import FigureJob, figure_current, markdown_table, render_figures
+from .outputs import FigureJob, markdown_table, render_figures, up_to_date
 from .runner import RunOptions, StudyReport, describe_refusals
 
 if TYPE_CHECKING:
@@ -295,7 +295,7 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     markdown = _markdown(config, table, computed.output_units)
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
     figure_keys = {name: digest({"study": key, "figure": name}) for name in FIGURES}
-    if options.force or not all(figure_current(folder / name, k, folder) for name, k in figure_keys.items()):
+    if options.force or not all(up_to_date(folder / name, k, folder) for name, k in figure_keys.items()):
         setting = _setting(config.model_dump_json())
         jobs = _figure_jobs(setting, computed.trajectories, table, folder)
         render_figures([replace(job, key=figure_keys[job.path.name]) for job in jobs], options.pool, root=folder,

@@ -40,9 +40,9 @@ class FigureJob:
     the figure, saved as PNG at ``path``.
 
     Its key is :func:`~doe_mpc_cvx.keys.data_digest` of ``draw``'s name and ``args`` (or ``key``, given when the
-    figure is a function of a configuration whose digest is at hand). :meth:`run` stores the key under the study's
-    ``cache/figures/`` after the PNG; a figure is :meth:`current` when its PNG and that stored key exist and the key
-    is the same, and :func:`render_figures` draws only the figures that are not.
+    figure is a function of a configuration whose digest is at hand). :meth:`run` stores the key after the PNG
+    (:func:`store_key`); a figure is :meth:`current` when it is :func:`up_to_date`, and :func:`render_figures` draws
+    only the figures that are not.
     """
 
     path: Path
@@ -56,28 +56,34 @@ class FigureJob:
                                         "args": self.args})
 
     def current(self) -> bool:
-        """Whether the PNG exists and was drawn from the same inputs (:func:`figure_current`)."""
-        return self.root is not None and figure_current(self.path, self.digest(), self.root)
+        """Whether the PNG exists and was drawn from the same inputs (:func:`up_to_date`)."""
+        return self.root is not None and up_to_date(self.path, self.digest(), self.root)
 
     def run(self) -> Path:
         save_figure(self.path, self.draw(*self.args), self.root)
         if self.root is not None:
-            key = self.digest()
-            atomic_write(_key_path(self.path, self.root), lambda p: p.write_text(key), root=self.root)
+            store_key(self.path, self.digest(), self.root)
         return self.path
 
 
 def _key_path(path: Path, root: Path) -> Path:
-    return root / "cache" / "figures" / f"{path.relative_to(root)}.key"
+    return root / "cache" / "outputs" / f"{path.relative_to(root)}.key"
 
 
-def figure_current(path: Path, key: str, root: Path) -> bool:
-    """Whether the figure ``path`` of the study folder ``root`` exists and its stored key is ``key``."""
+def store_key(path: Path, key: str, root: Path) -> None:
+    """Remember that the file ``path`` of the study folder ``root`` was just written from inputs of key ``key``
+    (in ``cache/outputs/<path>.key``, written after the file)."""
+    atomic_write(_key_path(path, root), lambda p: p.write_text(key), root=root)
+
+
+def up_to_date(path: Path, key: str, root: Path) -> bool:
+    """Whether the output file ``path`` of the study folder ``root`` exists and was written from inputs of key
+    ``key`` (:func:`store_key`): it need not be written again."""
     if not path.is_file():
         return False
     try:
         stored = read_capped(_key_path(path, root), 1024)
-    except CacheEntryError:  # not a regular file: drawn again, and the key rewritten
+    except CacheEntryError:  # not a regular file: written again, and the key rewritten
         return False
     return stored == key.encode()
 
@@ -190,11 +196,13 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
     finished = [o for o in outcomes if o.result is not None]
-    if study.outputs.timeseries:
+    if study.outputs.timeseries:  # each written again only when its content changed (a CSV costs 60 ms)
         for o in finished:
             frame = o.result.to_frame()
-            atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False),
-                         root=folder)
+            path, key = folder / "timeseries" / f"{o.run_id}.csv", data_digest(frame)
+            if force or not up_to_date(path, key, folder):
+                atomic_write(path, lambda p, f=frame: f.to_csv(p, index=False), root=folder)
+                store_key(path, key, folder)
     render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder, force=force)
     return folder
 

@@ -27,6 +27,8 @@ Entry points: :func:`validation_from_dict` and :func:`run_validation`, registere
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import shutil
 from collections.abc import Callable, Iterable, Iterator
@@ -50,16 +52,16 @@ from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_
 from ..control.controller import DoeMpc
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npy, save_npz
-from ..keys import array_digest, digest, model_fingerprint
+from ..keys import array_digest, data_digest, digest, model_fingerprint
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
 from ..plots import new_figure, relative_sensitivity_kpa
-from ..untrusted import discard, load_array, parse_npz, read_capped
+from ..untrusted import discard, load_array, parse_json, parse_npz, read_capped
 from .executors import open_executor, progress_bar
 from .mpc import build_controller
-from .outputs import FigureJob, markdown_table, stale_figures
+from .outputs import FigureJob, markdown_table, stale_figures, store_key, up_to_date
 from .runner import RunOptions, StudyReport, describe_refusals
 from .validation_config import (
     AprbsDesign,
@@ -502,36 +504,100 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         # figures are drawn where the study's files are: on the local workers, or here under Dask
         submit = (pool if local and pool is not None else _InProcess()).submit
         experiments = study.experiments(pool, bar)
-        # queued before the scoring, which it does not need (a figure drawn from the same inputs is kept)
+        # the figures and the summary are functions of the configuration: keyed by its digest
+        study_key = digest(cfg.model_dump(mode="json"))
+        figure_keys = {name: digest({"study": study_key, "figure": name})
+                       for name in ("excitations.png", *SCORED_FIGURES)}
+        # queued before the scoring, which it does not need (a figure of the same configuration is kept)
         figures = [submit(job.run) for job in stale_figures([FigureJob(
-            folder / "excitations.png", plot_excitations,
-            ([e for e in experiments if e.case == "nominal"], study.limits))], options.force, folder)]
-        ceilings, results = study.score(experiments, pool, bar)
-        nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
-        names = [e.name for e, _ in nominal]
-        shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
-                 {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        scored = [FigureJob(folder / name, plot, args) for name, plot, args in (
-            ("identification.png", plot_identification, (names, [r for _, r in nominal])),
-            ("estimates.png", plot_estimates, (shown,)),
-            ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
-        )]
-        figures += [submit(job.run) for job in stale_figures(scored, options.force, folder)]
-        bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
-                 for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
-        rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
-        table = pd.DataFrame(rows)
-        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False), root=folder)
-        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)),
-                     root=folder)
+            folder / "excitations.png", plot_excitations, ([e for e in experiments if e.case == "nominal"],
+                                                           study.limits), key=figure_keys["excitations.png"])],
+            options.force, folder)]
+        summary = None if options.force else _cached_summary(folder, study_key)
+        if summary is None or not all(e.loop_cached for e in experiments) or not all(
+                up_to_date(folder / name, key, folder) for name, key in figure_keys.items()):
+            summary, n_cached = _score(study, experiments, pool, bar, submit, figure_keys, figures)
+            _store_summary(folder, study_key, summary)
+        else:  # every experiment, its identification and the ceilings are as when the summary was written
+            n_cached = summary.n_rows
+        atomic_write(folder / "summary.csv", lambda p: p.write_text(summary.csv), root=folder)
+        atomic_write(folder / "summary.md", lambda p: p.write_text(summary.markdown), root=folder)
         frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
                              | {f"{e.name} [{e.case}]": e.u for e in experiments})
-        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
+        path, key = folder / "experiments.csv", data_digest(frame)
+        if options.force or not up_to_date(path, key, folder):
+            atomic_write(path, lambda p: frame.to_csv(p, index=False), root=folder)
+            store_key(path, key, folder)
         for figure in figures:
             figure.result()
-    # a point (a row) is cached when its closed loop and every Monte Carlo chunk were read from the cache
+    return StudyReport(folder=folder, computed=summary.n_rows - n_cached, cached=n_cached, failed=0)
+
+
+#: The figures drawn from the identification and the ceilings.
+SCORED_FIGURES = ("identification.png", "estimates.png", "ceiling.png")
+
+
+@dataclass(frozen=True)
+class _Summary:
+    """The text of ``summary.csv`` and ``summary.md`` and the number of rows (cached under ``cache/summary/``)."""
+
+    csv: str
+    markdown: str
+    n_rows: int
+
+
+def _score(study: _Study, experiments: list[ValidationExperiment], pool: Executor | None, bar: Any,
+           submit: Callable[..., Future[Any]], figure_keys: dict[str, str], figures: list[Future[Any]]
+           ) -> tuple[_Summary, int]:
+    """Score the experiments (ceilings, Monte Carlo), queue the scored figures and make the summary; with the
+    number of rows whose closed loop and every Monte Carlo chunk were read from the cache."""
+    cfg, folder = study.cfg, study.folder
+    ceilings, results = study.score(experiments, pool, bar)
+    nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
+    names = [e.name for e, _ in nominal]
+    shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
+             {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
+    scored = [FigureJob(folder / name, plot, args, key=figure_keys[name]) for name, plot, args in (
+        ("identification.png", plot_identification, (names, [r for _, r in nominal])),
+        ("estimates.png", plot_estimates, (shown,)),
+        ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
+    )]
+    figures += [submit(job.run) for job in stale_figures(scored, False, folder)]
+    bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
+             for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
+    rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+    table = pd.DataFrame(rows)
     cached = sum(e.loop_cached and r.from_cache for e, r in zip(experiments, results, strict=True))
-    return StudyReport(folder=folder, computed=len(rows) - cached, cached=cached, failed=0)
+    return _Summary(table.to_csv(index=False), summary_markdown(cfg, table, ceilings), len(rows)), cached
+
+
+def _summary_path(folder: Path, key: str) -> Path:
+    return folder / "cache" / "summary" / f"{key}.json"
+
+
+def _store_summary(folder: Path, key: str, summary: _Summary) -> None:
+    text = json.dumps(dataclasses.asdict(summary))
+    atomic_write(_summary_path(folder, key), lambda p: p.write_text(text), root=folder)
+
+
+def _cached_summary(folder: Path, key: str) -> _Summary | None:
+    """The cached summary of the study with configuration key ``key``, or None if there is none or it was
+    discarded (not exactly the texts of a validation summary and its row count: one warning line)."""
+    path = _summary_path(folder, key)
+    try:
+        data = read_capped(path, 2**24)
+        if data is None:
+            return None
+        record = parse_json(data)
+        if not isinstance(record, dict) or set(record) != {"csv", "markdown", "n_rows"} or not all(
+                isinstance(record[k], str) for k in ("csv", "markdown")) or not isinstance(record["n_rows"], int):
+            raise CacheEntryError("is not a record of the texts csv and markdown and the number n_rows")
+        if not record["csv"].startswith("design,plant,") or record["csv"].count("\n") != record["n_rows"] + 1:
+            raise CacheEntryError("csv is not a validation summary of n_rows rows")
+    except CacheEntryError as exc:
+        discard(path, str(exc))
+        return None
+    return _Summary(**record)
 
 
 # --- figures ---------------------------------------------------------------------------------------------------
