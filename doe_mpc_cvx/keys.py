@@ -77,9 +77,9 @@ def _content(value: Any) -> Any:
         return plain(value.tolist())
     if callable(getattr(value, "state_space", None)) and hasattr(value, "param_names"):
         return model_fingerprint(value)
-    if hasattr(value, "columns") and callable(getattr(value, "to_dict", None)):  # a pandas table
+    if hasattr(value, "columns") and callable(getattr(value, "to_numpy", None)):  # a pandas table, column by column
         return {"table": [str(c) for c in value.columns],
-                "values": {str(k): _content(np.asarray(v)) for k, v in value.to_dict(orient="list").items()}}
+                "values": [_content(value[c].to_numpy()) for c in value.columns]}
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {"type": type(value).__qualname__,
                 **{f.name: _content(getattr(value, f.name)) for f in dataclasses.fields(value)}}
