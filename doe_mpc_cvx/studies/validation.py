@@ -487,9 +487,11 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
-    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes; a cached
+    ``ceiling.png``. Closed loops, Monte Carlo chunks and ceilings are cached under ``cache/``, so a rerun resumes,
+    and the summary under the configuration's digest, so a rerun with nothing missing scores nothing; a cached
     file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
-    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again.
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again. A figure is drawn only when missing or of
+    another configuration (:func:`~doe_mpc_cvx.studies.outputs.up_to_date`).
     """
     folder = prepare_study_folder(options.out_root, cfg.study)
     if options.force and (folder / "cache").is_dir():  # --force: recompute everything, as for the other kinds
