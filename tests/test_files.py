@@ -230,7 +230,7 @@ def test_outputs_follow_the_umask(tmp_path):
     finally:
         os.umask(previous)
     files = [p for p in (tmp_path / "out").rglob("*") if p.is_file()]
-    assert {p.suffix for p in files} == {".csv", ".md", ".json", ".npz", ".png"}
+    assert {p.suffix for p in files} == {".csv", ".md", ".json", ".npz", ".png", ".key"}  # .key: cache/outputs/
     assert {oct(p.stat().st_mode & 0o777) for p in files} == {oct(0o640)}
 
 
