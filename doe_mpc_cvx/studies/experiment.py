@@ -8,8 +8,8 @@ applied, with the plant's exact sensitivity model. The types here are shared by 
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -47,7 +47,7 @@ def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarra
     """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (``t = (k+1) dt``)."""
     ref = config.reference
     if ref.kind == "benchmark":
-        return _benchmark_pieces(config.model, config.benchmark, config.n_steps)[1]
+        return _benchmark_response(config.model, config.benchmark, config.n_steps)
     t = (np.arange(benchmark_u.size + config.controller.horizon) + 1) * DEFAULT_DT
     if ref.kind == "steps":
         times, values = np.array(ref.steps, dtype=float).T
@@ -62,27 +62,32 @@ def _read_only(values: np.ndarray) -> np.ndarray:
     return values
 
 
-@functools.lru_cache(maxsize=16)
-def _benchmark_pieces(model_config: ModelConfig, bench: BenchmarkConfig, n_steps: int | None
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """The benchmark's current (padded with its last value or cut to ``n_steps``) and the model's pressure response
-    to it, read-only. Memoised per process: the points of a study share them, and each is a simulation of the whole
-    experiment."""
+@lru_cache(maxsize=16)
+def _benchmark_current(model_config: ModelConfig, bench: BenchmarkConfig, n_steps: int | None) -> np.ndarray:
+    """The benchmark's current, padded with its last value or cut to ``n_steps``, read-only. Memoised per process
+    (like :func:`_benchmark_response` and :func:`_benchmark_fisher`): the points of a study share it."""
     model = CathodeModel(**model_config.model_dump())
     benchmark_u = polarization_curve(model, bench.high, bench.step, bench.dwell_s, bench.rate_per_s, DEFAULT_DT)
     n_steps = n_steps or benchmark_u.size
     benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
-    benchmark_u = benchmark_u[:n_steps]
-    return _read_only(benchmark_u), _read_only(output_response(model, benchmark_u, DEFAULT_DT))
+    return _read_only(benchmark_u[:n_steps])
 
 
-@functools.lru_cache(maxsize=64)
+@lru_cache(maxsize=16)
+def _benchmark_response(model_config: ModelConfig, bench: BenchmarkConfig, n_steps: int | None) -> np.ndarray:
+    """The model's pressure response to :func:`_benchmark_current`, read-only: a simulation of the whole
+    experiment, once per process."""
+    model = CathodeModel(**model_config.model_dump())
+    return _read_only(output_response(model, _benchmark_current(model_config, bench, n_steps), DEFAULT_DT))
+
+
+@lru_cache(maxsize=64)
 def _benchmark_fisher(model_config: ModelConfig, plant_config: PlantConfig, bench: BenchmarkConfig,
                       n_steps: int | None, disturbance: DisturbanceConfig | None, limits: LimitsConfig, param: str
                       ) -> tuple[np.ndarray, float]:
     """The benchmark's current under the disturbance, open loop, and the plant's Fisher information of ``param``
-    for it (memoised per process like :func:`_benchmark_pieces`)."""
-    benchmark_u = _benchmark_pieces(model_config, bench, n_steps)[0]
+    for it (memoised per process)."""
+    benchmark_u = _benchmark_current(model_config, bench, n_steps)
     step = None if disturbance is None else InputStep(t=disturbance.t, amplitude=disturbance.amplitude)
     applied = applied_current(benchmark_u, step, Limits(**limits.model_dump()), DEFAULT_DT)
     plant = CathodeModel(**model_config.model_dump()).with_parameters(**plant_config.model_dump(exclude_none=True))
@@ -96,15 +101,20 @@ def _disturbance(config: RunConfig) -> InputStep | None:
 
 @dataclass(frozen=True)
 class Experiment:
-    """One resolved experiment, ready to run: models, controller settings, benchmark and reference."""
+    """One resolved experiment, ready to run: models, controller settings, benchmark and reference (simulated
+    when first used: a point read from the cache needs only the benchmark's length)."""
 
     config: RunConfig
     model: CathodeModel
     plant: CathodeModel
     limits: Limits
     benchmark_u: np.ndarray
-    reference: np.ndarray
     disturbance: InputStep | None
+
+    @cached_property
+    def reference(self) -> np.ndarray:
+        """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (:func:`reference_for`)."""
+        return reference_for(self.config, self.model, self.benchmark_u)
 
     @classmethod
     def from_config(cls, config: RunConfig) -> Experiment:
@@ -112,9 +122,8 @@ class Experiment:
         model = CathodeModel(**config.model.model_dump())
         plant = model.with_parameters(**config.plant.model_dump(exclude_none=True))
         limits = Limits(**config.limits.model_dump())
-        benchmark_u = _benchmark_pieces(config.model, config.benchmark, config.n_steps)[0]
-        reference = reference_for(config, model, benchmark_u)
-        return cls(config, model, plant, limits, benchmark_u, reference, _disturbance(config))
+        benchmark_u = _benchmark_current(config.model, config.benchmark, config.n_steps)
+        return cls(config, model, plant, limits, benchmark_u, _disturbance(config))
 
     def controller_settings(self) -> dict[str, object]:
         """The :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords of this experiment, all but ``q_I``."""

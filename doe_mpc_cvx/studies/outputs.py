@@ -15,7 +15,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from ..errors import CacheEntryError
 from ..files import atomic_write
+from ..keys import data_digest
+from ..untrusted import read_capped
 from .config import StudyConfig, value_label
 from .experiment import SUMMARY_COLUMNS, RunOutcome
 
@@ -34,22 +37,70 @@ def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
 @dataclass(frozen=True)
 class FigureJob:
     """A figure to draw and save: ``draw(*args)`` (a module-level function, so that a worker can run it) returns
-    the figure, saved as PNG at ``path``."""
+    the figure, saved as PNG at ``path``.
+
+    Its key is :func:`~doe_mpc_cvx.keys.data_digest` of ``draw``'s name and ``args`` (or ``key``, given when the
+    figure is a function of a configuration whose digest is at hand). :meth:`run` stores the key after the PNG
+    (:func:`store_key`); a figure is :meth:`current` when it is :func:`up_to_date`, and :func:`render_figures` draws
+    only the figures that are not.
+    """
 
     path: Path
     draw: Callable[..., Figure]
     args: tuple[Any, ...]
-    root: Path | None = None  # the study folder the figure must stay inside
+    root: Path | None = None  # the study folder the figure must stay inside (and whose cache holds its key)
+    key: str | None = None
+
+    def digest(self) -> str:
+        return self.key or data_digest({"draw": f"{self.draw.__module__}.{self.draw.__qualname__}",
+                                        "args": self.args})
+
+    def current(self) -> bool:
+        """Whether the PNG exists and was drawn from the same inputs (:func:`up_to_date`)."""
+        return self.root is not None and up_to_date(self.path, self.digest(), self.root)
 
     def run(self) -> Path:
         save_figure(self.path, self.draw(*self.args), self.root)
+        if self.root is not None:
+            store_key(self.path, self.digest(), self.root)
         return self.path
 
 
-def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None) -> None:
-    """Draw and save figures, on ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout,
-    text and PNG encoding, a third of a sweep's wall time on one core), inside the study folder ``root``."""
+def _key_path(path: Path, root: Path) -> Path:
+    return root / "cache" / "outputs" / f"{path.relative_to(root)}.key"
+
+
+def store_key(path: Path, key: str, root: Path) -> None:
+    """Remember that the file ``path`` of the study folder ``root`` was just written from inputs of key ``key``
+    (in ``cache/outputs/<path>.key``, written after the file)."""
+    atomic_write(_key_path(path, root), lambda p: p.write_text(key), root=root)
+
+
+def up_to_date(path: Path, key: str, root: Path) -> bool:
+    """Whether the output file ``path`` of the study folder ``root`` exists and was written from inputs of key
+    ``key`` (:func:`store_key`): it need not be written again."""
+    if not path.is_file():
+        return False
+    try:
+        stored = read_capped(_key_path(path, root), 1024)
+    except CacheEntryError:  # not a regular file: written again, and the key rewritten
+        return False
+    return stored == key.encode()
+
+
+def stale_figures(jobs: Sequence[FigureJob], force: bool = False, root: Path | None = None) -> list[FigureJob]:
+    """The jobs (placed inside the study folder ``root`` when given) whose figure must be drawn: all with
+    ``force``, else those not :meth:`~FigureJob.current`."""
     jobs = [job if root is None else replace(job, root=root) for job in jobs]
+    return jobs if force else [job for job in jobs if not job.current()]
+
+
+def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None,
+                   force: bool = False) -> None:
+    """Draw and save the figures whose inputs changed or whose PNG is missing (every one with ``force``), on
+    ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout, text and PNG encoding, a third
+    of a sweep's wall time on one core), inside the study folder ``root``."""
+    jobs = stale_figures(jobs, force, root)
     if pool is None or len(jobs) < 2:
         for job in jobs:
             job.run()
@@ -137,20 +188,22 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None
-                ) -> Path:
+def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None,
+                force: bool = False) -> Path:
     """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
     on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
     finished = [o for o in outcomes if o.result is not None]
-    if study.outputs.timeseries:
+    if study.outputs.timeseries:  # each written again only when its content changed (a CSV costs 60 ms)
         for o in finished:
             frame = o.result.to_frame()
-            atomic_write(folder / "timeseries" / f"{o.run_id}.csv", lambda p, f=frame: f.to_csv(p, index=False),
-                         root=folder)
-    render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder)
+            path, key = folder / "timeseries" / f"{o.run_id}.csv", data_digest(frame)
+            if force or not up_to_date(path, key, folder):
+                atomic_write(path, lambda p, f=frame: f.to_csv(p, index=False), root=folder)
+                store_key(path, key, folder)
+    render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder, force=force)
     return folder
 
 
@@ -164,23 +217,31 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         plot_pareto,
     )
 
+    def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
+                  ) -> FigureJob:
+        """A figure of finished points, keyed by their configurations (a point's closed loop is a function of its
+        configuration; its cached copy lacks what no figure shows, such as the FIM matrix)."""
+        key = data_digest({"draw": draw.__qualname__, "points": [o.config.digest() for o in points]})
+        return FigureJob(path, draw, args, key=key)
+
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []
     if "runs" in figures:
         for o in finished:
-            jobs.append(FigureJob(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+            jobs.append(of_points(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u),
+                                  [o]))
     by_disturbance: dict[str, list[RunOutcome]] = {}
     for o in finished:
         by_disturbance.setdefault(o.result.disturbance, []).append(o)
     if "paper" in figures:
         for dist, group in by_disturbance.items():
-            jobs.append(FigureJob(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
-                                  ([o.result for o in group], [o.benchmark_u for o in group])))
+            jobs.append(of_points(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
+                                  ([o.result for o in group], [o.benchmark_u for o in group]), group))
     undisturbed = by_disturbance.get("none")
     if "benchmark" in figures and undisturbed:
         o = undisturbed[0]
-        jobs.append(FigureJob(folder / "fig3_benchmark.png", plot_benchmark,
-                              (o.benchmark_u, o.result.y_ref, o.result.dt)))
+        jobs.append(of_points(folder / "fig3_benchmark.png", plot_benchmark,
+                              (o.benchmark_u, o.result.y_ref, o.result.dt), [o]))
     legend_keys = legend_columns(study)
     swept = f" (swept: {', '.join(study.sweep_keys)})" if study.sweep_keys else ""
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
@@ -205,5 +266,5 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         for _, row in best_rows(study, table).iterrows():
             o = by_id[row["run_id"]]
             name = f"{row['param']}_{_slug(str(row['disturbance']))}"
-            jobs.append(FigureJob(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u)))
+            jobs.append(of_points(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u), [o]))
     return jobs

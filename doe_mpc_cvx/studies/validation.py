@@ -27,17 +27,18 @@ Entry points: :func:`validation_from_dict` and :func:`run_validation`, registere
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pandas as pd
-from pydantic import Field, ValidationError, model_validator
 
 from ..analysis.ceiling import InformationCeiling, information_ceiling
 from ..analysis.identify import (
@@ -49,33 +50,33 @@ from ..analysis.identify import (
 )
 from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
 from ..control.controller import DoeMpc
-from ..errors import ConfigError, DoeMpcError
-from ..files import atomic_write, prepare_study_folder, save_npy
-from ..keys import digest, model_fingerprint
+from ..errors import CacheEntryError, DoeMpcError
+from ..files import atomic_write, prepare_study_folder, save_npy, save_npz
+from ..keys import array_digest, data_digest, digest, model_fingerprint
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
 from ..plots import new_figure, relative_sensitivity_kpa
-from ..untrusted import load_array
-from .bounds import CrossFieldError, integer, number
-from .config import (
-    BenchmarkConfig,
-    ControllerConfig,
-    Current,
-    LimitsConfig,
-    ModelConfig,
-    PlantConfig,
-    StudyName,
-    check_experiment,
-    one_line_error,
-)
+from ..untrusted import discard, load_array, parse_json, parse_npz, read_capped
 from .executors import open_executor, progress_bar
 from .mpc import build_controller
-from .outputs import FigureJob, markdown_table
+from .outputs import FigureJob, markdown_table, stale_figures, store_key, up_to_date
 from .runner import RunOptions, StudyReport, describe_refusals
-from .schema import _Strict
-from .studyfile import read_yaml
+from .validation_config import (
+    AprbsDesign,
+    ChirpDesign,
+    Design,
+    DoeDesign,
+    MultisineDesign,
+    PolarizationDesign,
+    PrbsDesign,
+    ValidationConfig,
+)
+from .validation_config import (  # the kind's parsers, also from here
+    load_validation_config as load_validation_config,
+)
+from .validation_config import validation_from_dict as validation_from_dict
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -84,154 +85,6 @@ PARAMS = ("c", "V")
 
 
 # --- schema ----------------------------------------------------------------------------------------------------
-class PolarizationDesign(_Strict):
-    """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
-
-    signal: Literal["polarization"]
-    name: StudyName = "polarization"
-
-
-Seed = integer(0, 2**32 - 1)
-Hold = number(0.1, 1e5, "s")
-Frequency = number(1e-6, 5.0, "Hz")  # 5 Hz: the Nyquist frequency of the 0.1 s samples
-
-
-class DoeDesign(_Strict):
-    """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
-
-    signal: Literal["doe"]
-    name: StudyName
-    param: Literal["c", "V"]
-    q_I: number(0.0, 1e9, "per kPa^2")
-
-
-class _Levels(_Strict):
-    """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
-
-    low: Current = 50.0
-    high: Current = 350.0
-
-    @model_validator(mode="after")
-    def _ordered(self) -> _Levels:
-        if self.low >= self.high:
-            raise CrossFieldError("low", self.low, f"must be below high = {self.high:g} A")
-        return self
-
-
-class PrbsDesign(_Levels):
-    signal: Literal["prbs"]
-    name: StudyName = "prbs"
-    low: Current = 100.0
-    high: Current = 300.0
-    bit_s: Hold = 4.0
-    seed: Seed = 1
-
-
-class AprbsDesign(_Levels):
-    signal: Literal["aprbs"]
-    name: StudyName = "aprbs"
-    min_hold_s: Hold = 2.0
-    max_hold_s: Hold = 10.0
-    seed: Seed = 2
-
-
-class MultisineDesign(_Levels):
-    signal: Literal["multisine"]
-    name: StudyName = "multisine"
-    f_min_hz: Frequency = 0.01
-    f_max_hz: Frequency = 0.1
-    n_tones: integer(1, 1000, "tones") = 10
-
-
-class ChirpDesign(_Levels):
-    signal: Literal["chirp"]
-    name: StudyName = "chirp"
-    f0_hz: Frequency = 0.005
-    f1_hz: Frequency = 0.2
-
-
-Design = Annotated[
-    PolarizationDesign | DoeDesign | PrbsDesign | AprbsDesign | MultisineDesign | ChirpDesign,
-    Field(discriminator="signal"),
-]
-
-
-class MonteCarloConfig(_Strict):
-    """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.analysis.identify.monte_carlo`).
-
-    ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
-    Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
-    """
-
-    n_realisations: integer(2, 100_000, "realisations") = 200
-    seed: Seed = 20230707
-    guess_spread: number(0.0, 0.99) = 0.3
-    chunk_size: integer(1, 100_000, "realisations") = 25
-    workers: integer(1, 1024, "processes", optional=True) = None
-
-
-class MismatchCase(_Strict):
-    """A DOE design of ``designs`` (by name) run on a plant whose parameters differ from the guess."""
-
-    design: str
-    plant: PlantConfig
-
-
-class MismatchConfig(_Strict):
-    """Mismatch cases and the adaptive design's re-estimation period."""
-
-    cases: tuple[MismatchCase, ...] = Field((), max_length=100)
-    adaptive: bool = Field(True, strict=True)
-    update_every_s: number(0.1, 1e5, "s") = 10.0
-
-
-class CeilingConfig(_Strict):
-    """Random admissible starts of the offline best design
-    (:func:`doe_mpc_cvx.analysis.ceiling.information_ceiling`)."""
-
-    n_random_starts: integer(0, 1000, "starts") = 2
-    seed: Seed = 0
-
-
-class ValidationConfig(_Strict):
-    """A validation study file (``kind: validation``)."""
-
-    kind: Literal["validation"]
-    study: StudyName
-    description: str = ""
-    model: ModelConfig = ModelConfig()
-    benchmark: BenchmarkConfig = BenchmarkConfig()
-    limits: LimitsConfig = LimitsConfig()
-    controller: ControllerConfig = ControllerConfig()
-    sigma: number(1e-3, 1e6, "Pa") = 100.0
-    monte_carlo: MonteCarloConfig = MonteCarloConfig()
-    designs: tuple[Design, ...] = Field(max_length=100)
-    mismatch: MismatchConfig = MismatchConfig()
-    ceiling: CeilingConfig = CeilingConfig()
-
-    @model_validator(mode="after")
-    def _consistent(self) -> ValidationConfig:
-        check_experiment(self.model, self.benchmark, self.limits, self.controller)
-        if self.controller.q_I != 0.0:
-            raise CrossFieldError("controller.q_I", self.controller.q_I, "a validation study weighs each DOE design "
-                                  "itself: give q_I under designs (kind: doe_mpc) and remove controller.q_I")
-        for i, design in enumerate(self.designs):
-            if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
-                raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
-                    f"the levels must lie within the input limits [{self.limits.u_min:g}, {self.limits.u_max:g}] A"))
-        names = [d.name for d in self.designs]
-        duplicate = next((n for n in names if names.count(n) > 1), None)
-        if duplicate is not None:
-            raise ValueError(f"design name {duplicate!r} is used twice; names must be unique")
-        if not any(isinstance(d, PolarizationDesign) for d in self.designs):
-            raise ValueError("designs must include the benchmark ({signal: polarization}) to compare with")
-        doe = {d.name for d in self.designs if isinstance(d, DoeDesign)}
-        for case in self.mismatch.cases:
-            if case.design not in doe:
-                raise ValueError(f"mismatch case design {case.design!r} is not a doe design; these are: {sorted(doe)}")
-        return self
-
-
 def check_validation(cfg: ValidationConfig) -> list[str]:
     """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
     message per distinct refusal."""
@@ -249,22 +102,6 @@ def check_validation(cfg: ValidationConfig) -> list[str]:
         except DoeMpcError as exc:
             refused.setdefault(str(exc), []).append(design.name)
     return describe_refusals(refused, "design")
-
-
-def load_validation_config(path: Path) -> ValidationConfig:
-    """Read and validate a validation study file; raise :class:`ConfigError` with one line naming what to change."""
-    return validation_from_dict(read_yaml(path), path)
-
-
-def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationConfig:
-    """Validate a parsed ``kind: validation`` mapping; raise :class:`ConfigError` with one line."""
-    path = Path(path)
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
-    try:
-        return ValidationConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, ValidationConfig) from None
 
 
 # --- adaptive design -------------------------------------------------------------------------------------------
@@ -490,12 +327,15 @@ class _Study:
         so both workers stay busy until the end.
         """
         pool = executor or _InProcess()
-        ceilings: dict[tuple[str, str], Future[InformationCeiling]] = {}
+        ceilings: dict[tuple[str, str], InformationCeiling | Future[InformationCeiling]] = {}
+        paths: dict[tuple[str, str], Path] = {}
         for case in dict.fromkeys(e.case for e in experiments):
             group = [e for e in experiments if e.case == case]
             starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits, DEFAULT_DT) <= 1e-9]
             for p in PARAMS:
-                ceilings[(case, p)] = pool.submit(
+                paths[(case, p)] = self._ceiling_path(group[0].plant, p, starts)
+                cached = self._cached_ceiling(paths[(case, p)], p)
+                ceilings[(case, p)] = cached or pool.submit(
                     information_ceiling, group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
                     self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=DEFAULT_DT,
                 )
@@ -505,7 +345,46 @@ class _Study:
         results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
                                           mc.seed, PARAMS, mc.guess_spread, mc.chunk_size, 1,
                                           self.cache / "monte_carlo", executor=executor, on_chunk=bar.update)
-        return {key: future.result() for key, future in ceilings.items()}, results
+        return {key: self._store_ceiling(paths[key], found) for key, found in ceilings.items()}, results
+
+    def _ceiling_path(self, plant: CathodeModel, param: str, starts: list[np.ndarray]) -> Path:
+        """Cache file of a ceiling: keyed by the plant's numbers, the parameter, the length, limits, noise, the
+        starting designs and the random starts."""
+        key = {"plant": model_fingerprint(plant), "param": param, "n": self.n,
+               "limits": self.cfg.limits.model_dump(mode="json"), "sigma": self.cfg.sigma,
+               "starts": [array_digest(u) for u in starts], "ceiling": self.cfg.ceiling.model_dump(mode="json")}
+        return self.cache / "ceilings" / f"{digest(key)}.npz"
+
+    def _cached_ceiling(self, path: Path, param: str) -> InformationCeiling | None:
+        """A cached ceiling, or None if there is none or it was discarded (malformed, of the wrong shape, not
+        finite, a ceiling below its best design: one warning line)."""
+        shapes = {"psi_max": (self.n,), "psi_min": (self.n,), "best_u": (self.n,), "scalars": (4,)}
+        try:
+            data = read_capped(path, 2**16 + 8 * (3 * self.n + 4))
+            if data is None:
+                return None
+            arrays = parse_npz(data, shapes)
+            if not all(np.isfinite(a).all() for a in arrays.values()):
+                raise CacheEntryError("holds non-finite values")
+            ceiling, best, window, n_lps = arrays["scalars"].tolist()
+            if not 0 <= best <= ceiling * (1 + 1e-9) or window < 1 or n_lps < 0:
+                raise CacheEntryError("has a best design above its ceiling or a window below 1")
+        except CacheEntryError as exc:
+            discard(path, str(exc))
+            return None
+        return InformationCeiling(param, float(self.cfg.sigma), arrays["psi_max"], arrays["psi_min"], ceiling,
+                                  arrays["best_u"], best, int(window), int(n_lps))
+
+    def _store_ceiling(self, path: Path, found: InformationCeiling | Future[InformationCeiling]
+                       ) -> InformationCeiling:
+        """``found`` (a computed ceiling is written to the cache first)."""
+        if isinstance(found, InformationCeiling):
+            return found
+        ceiling = found.result()
+        scalars = np.array([ceiling.ceiling, ceiling.best, ceiling.window, ceiling.n_window_lps], dtype=float)
+        save_npz(path, {"psi_max": ceiling.psi_max, "psi_min": ceiling.psi_min, "best_u": ceiling.best_u,
+                        "scalars": scalars}, root=self.folder)
+        return ceiling
 
     def row(self, exp: ValidationExperiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
@@ -608,9 +487,11 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
-    ``ceiling.png``. Closed loops and Monte Carlo chunks are cached under ``cache/``, so a rerun resumes; a cached
+    ``ceiling.png``. Closed loops, Monte Carlo chunks and ceilings are cached under ``cache/``, so a rerun resumes,
+    and the summary under the configuration's digest, so a rerun with nothing missing scores nothing; a cached
     file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
-    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again.
+    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again. A figure is drawn only when missing or of
+    another configuration (:func:`~doe_mpc_cvx.studies.outputs.up_to_date`).
     """
     folder = prepare_study_folder(options.out_root, cfg.study)
     if options.force and (folder / "cache").is_dir():  # --force: recompute everything, as for the other kinds
@@ -625,35 +506,100 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         # figures are drawn where the study's files are: on the local workers, or here under Dask
         submit = (pool if local and pool is not None else _InProcess()).submit
         experiments = study.experiments(pool, bar)
-        # queued before the scoring, which it does not need
-        figures = [submit(FigureJob(folder / "excitations.png", plot_excitations,
-                                    ([e for e in experiments if e.case == "nominal"], study.limits), folder).run)]
-        ceilings, results = study.score(experiments, pool, bar)
-        nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
-        names = [e.name for e, _ in nominal]
-        shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
-                 {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
-        figures += [submit(FigureJob(folder / name, plot, args, folder).run) for name, plot, args in (
-            ("identification.png", plot_identification, (names, [r for _, r in nominal])),
-            ("estimates.png", plot_estimates, (shown,)),
-            ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
-        )]
-        bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
-                 for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
-        rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
-        table = pd.DataFrame(rows)
-        atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False), root=folder)
-        atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(cfg, table, ceilings)),
-                     root=folder)
+        # the figures and the summary are functions of the configuration: keyed by its digest
+        study_key = digest(cfg.model_dump(mode="json"))
+        figure_keys = {name: digest({"study": study_key, "figure": name})
+                       for name in ("excitations.png", *SCORED_FIGURES)}
+        # queued before the scoring, which it does not need (a figure of the same configuration is kept)
+        figures = [submit(job.run) for job in stale_figures([FigureJob(
+            folder / "excitations.png", plot_excitations, ([e for e in experiments if e.case == "nominal"],
+                                                           study.limits), key=figure_keys["excitations.png"])],
+            options.force, folder)]
+        summary = None if options.force else _cached_summary(folder, study_key)
+        if summary is None or not all(e.loop_cached for e in experiments) or not all(
+                up_to_date(folder / name, key, folder) for name, key in figure_keys.items()):
+            summary, n_cached = _score(study, experiments, pool, bar, submit, figure_keys, figures)
+            _store_summary(folder, study_key, summary)
+        else:  # every experiment, its identification and the ceilings are as when the summary was written
+            n_cached = summary.n_rows
+        atomic_write(folder / "summary.csv", lambda p: p.write_text(summary.csv), root=folder)
+        atomic_write(folder / "summary.md", lambda p: p.write_text(summary.markdown), root=folder)
         frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
                              | {f"{e.name} [{e.case}]": e.u for e in experiments})
-        atomic_write(folder / "experiments.csv", lambda p: frame.to_csv(p, index=False), root=folder)
+        path, key = folder / "experiments.csv", data_digest(frame)
+        if options.force or not up_to_date(path, key, folder):
+            atomic_write(path, lambda p: frame.to_csv(p, index=False), root=folder)
+            store_key(path, key, folder)
         for figure in figures:
             figure.result()
-    # a point (a row) is cached when its closed loop and every Monte Carlo chunk were read from the cache (the
-    # ceilings, a few seconds, are recomputed on every run)
+    return StudyReport(folder=folder, computed=summary.n_rows - n_cached, cached=n_cached, failed=0)
+
+
+#: The figures drawn from the identification and the ceilings.
+SCORED_FIGURES = ("identification.png", "estimates.png", "ceiling.png")
+
+
+@dataclass(frozen=True)
+class _Summary:
+    """The text of ``summary.csv`` and ``summary.md`` and the number of rows (cached under ``cache/summary/``)."""
+
+    csv: str
+    markdown: str
+    n_rows: int
+
+
+def _score(study: _Study, experiments: list[ValidationExperiment], pool: Executor | None, bar: Any,
+           submit: Callable[..., Future[Any]], figure_keys: dict[str, str], figures: list[Future[Any]]
+           ) -> tuple[_Summary, int]:
+    """Score the experiments (ceilings, Monte Carlo), queue the scored figures and make the summary; with the
+    number of rows whose closed loop and every Monte Carlo chunk were read from the cache."""
+    cfg, folder = study.cfg, study.folder
+    ceilings, results = study.score(experiments, pool, bar)
+    nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
+    names = [e.name for e, _ in nominal]
+    shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
+             {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
+    scored = [FigureJob(folder / name, plot, args, key=figure_keys[name]) for name, plot, args in (
+        ("identification.png", plot_identification, (names, [r for _, r in nominal])),
+        ("estimates.png", plot_estimates, (shown,)),
+        ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
+    )]
+    figures += [submit(job.run) for job in stale_figures(scored, False, folder)]
+    bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
+             for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
+    rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+    table = pd.DataFrame(rows)
     cached = sum(e.loop_cached and r.from_cache for e, r in zip(experiments, results, strict=True))
-    return StudyReport(folder=folder, computed=len(rows) - cached, cached=cached, failed=0)
+    return _Summary(table.to_csv(index=False), summary_markdown(cfg, table, ceilings), len(rows)), cached
+
+
+def _summary_path(folder: Path, key: str) -> Path:
+    return folder / "cache" / "summary" / f"{key}.json"
+
+
+def _store_summary(folder: Path, key: str, summary: _Summary) -> None:
+    text = json.dumps(dataclasses.asdict(summary))
+    atomic_write(_summary_path(folder, key), lambda p: p.write_text(text), root=folder)
+
+
+def _cached_summary(folder: Path, key: str) -> _Summary | None:
+    """The cached summary of the study with configuration key ``key``, or None if there is none or it was
+    discarded (not exactly the texts of a validation summary and its row count: one warning line)."""
+    path = _summary_path(folder, key)
+    try:
+        data = read_capped(path, 2**24)
+        if data is None:
+            return None
+        record = parse_json(data)
+        if not isinstance(record, dict) or set(record) != {"csv", "markdown", "n_rows"} or not all(
+                isinstance(record[k], str) for k in ("csv", "markdown")) or not isinstance(record["n_rows"], int):
+            raise CacheEntryError("is not a record of the texts csv and markdown and the number n_rows")
+        if not record["csv"].startswith("design,plant,") or record["csv"].count("\n") != record["n_rows"] + 1:
+            raise CacheEntryError("csv is not a validation summary of n_rows rows")
+    except CacheEntryError as exc:
+        discard(path, str(exc))
+        return None
+    return _Summary(**record)
 
 
 # --- figures ---------------------------------------------------------------------------------------------------
