@@ -24,7 +24,7 @@ from typing import TextIO
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 from .files import check_study_name, prepare_out_root, prepare_study_folder
 from .studies.registry import StudyKind, load, show_table
-from .workers import pool_on_demand
+from .workers import pool_on_demand, remembered_interrupts
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; a user's mistake prints one line ``error: ...`` and returns 2, never a traceback."""
     args = _parser().parse_args(argv)
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), remembered_interrupts():
             warnings.showwarning = _one_line_warning
             warnings.simplefilter("always", CacheEntryWarning)  # every discarded entry is reported
             return COMMANDS[args.command](args)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import sys
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from contextlib import ExitStack, contextmanager
@@ -18,6 +20,50 @@ from typing import Any
 
 #: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
 SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+_INTERRUPTED = threading.Event()
+
+
+def _remember_interrupt(signum: int, frame: object) -> None:
+    _INTERRUPTED.set()
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def remembered_interrupts() -> Iterator[None]:
+    """While the body runs, Ctrl-C raises ``KeyboardInterrupt`` as usual and is also remembered.
+
+    Python drops an exception raised inside a finalizer (``__del__``, a weakref callback): a Ctrl-C that lands
+    while the parent collects such an object (a closed zip file of a cache entry, say) is lost, and the command
+    would run to its end and exit 0. Remembered, it is raised again at the next point (:func:`raise_if_interrupted`)
+    and, at the latest, when the body ends. Only in the main thread and where Ctrl-C has Python's default handler
+    (a command started with SIGINT ignored, e.g. in the background of a script, keeps ignoring it).
+    """
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    _INTERRUPTED.clear()
+    previous, unraisable = signal.signal(signal.SIGINT, _remember_interrupt), sys.unraisablehook
+
+    def quiet(report: Any) -> None:  # a dropped Ctrl-C is remembered, not printed as a traceback
+        if not isinstance(report.exc_value, KeyboardInterrupt):
+            unraisable(report)
+
+    sys.unraisablehook = quiet
+    try:
+        yield
+        raise_if_interrupted()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = unraisable
+
+
+def raise_if_interrupted() -> None:
+    """Raise ``KeyboardInterrupt`` if a Ctrl-C was remembered (:func:`remembered_interrupts`) and dropped."""
+    if _INTERRUPTED.is_set():
+        raise KeyboardInterrupt
 
 
 def ignore_interrupt() -> None:

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from ..errors import ExecutorError
-from ..workers import reuse_or_start
+from ..workers import raise_if_interrupted, reuse_or_start
 
 if TYPE_CHECKING:
     from .runner import RunOptions
@@ -77,6 +77,7 @@ def run_points(run_point: Callable[[P], R], points: Sequence[P], options: RunOpt
 
     with tqdm(total=len(points), desc=desc, disable=not options.progress or not points) as bar:
         for outcome in compute(run_point, points, options.executor, options.jobs, options.scheduler, options.pool):
+            raise_if_interrupted()
             yield outcome
             bar.update()
 

@@ -1,0 +1,50 @@
+"""Ctrl-C is never lost: an interrupt that Python drops (raised inside a finalizer) still ends the command with 130.
+
+Python raises the ``KeyboardInterrupt`` of a Ctrl-C at the next bytecode of the main thread; when that bytecode is a
+finalizer's (``__del__``, run whenever an object is collected), the exception is printed as "Exception ignored" and
+dropped, and the command would run on to exit 0. The command line remembers the interrupt
+(:func:`doe_mpc_cvx.workers.remembered_interrupts`).
+"""
+
+import subprocess
+import sys
+import textwrap
+
+DROPPED_INTERRUPT = """
+import os, signal, sys
+from doe_mpc_cvx import cli
+
+class DropsInterrupt:  # its finalizer receives the Ctrl-C: Python drops the KeyboardInterrupt raised there
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+
+load = cli.load
+def load_after_a_dropped_interrupt(path):
+    DropsInterrupt()
+    print("ran on after the interrupt", flush=True)
+    return load(path)
+
+cli.load = load_after_a_dropped_interrupt
+sys.exit(cli.main(["validate", sys.argv[1]]))
+"""
+
+
+def _run(script, *args):
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(script), *map(str, args)], capture_output=True,
+                          text=True, timeout=300, check=False)
+
+
+def test_an_interrupt_dropped_in_a_finalizer_still_exits_130_with_one_line(tmp_path):
+    study = tmp_path / "ok.yaml"
+    study.write_text("study: ok\nn_steps: 20\ncontroller: {param: V, q_I: 1.0e+3, horizon: 10}\n")
+    done = _run(DROPPED_INTERRUPT, study)
+    assert "ran on after the interrupt" in done.stdout  # the interrupt was dropped where it landed ...
+    assert done.returncode == 130  # ... and remembered: the command reports it
+    assert done.stderr == "interrupted: finished points are cached; run the same command again to continue\n"
+
+
+def test_without_an_interrupt_the_command_is_unchanged(tmp_path):
+    study = tmp_path / "ok.yaml"
+    study.write_text("study: ok\nn_steps: 20\ncontroller: {param: V, q_I: 1.0e+3, horizon: 10}\n")
+    done = _run("import sys; from doe_mpc_cvx import cli; sys.exit(cli.main(['validate', sys.argv[1]]))", study)
+    assert done.returncode == 0 and "ok, study 'ok'" in done.stdout and done.stderr == ""
