@@ -24,6 +24,9 @@ from doe_mpc_cvx.analysis.ceiling import (
 )
 from doe_mpc_cvx.maths.excitation import limit_violation
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("ceiling")
+
 MODEL = dmc.CathodeModel()
 DT = 0.1  # s, the cathode's sample time
 N_SHORT = 8

@@ -9,6 +9,9 @@ import doe_mpc_cvx as dmc
 from doe_mpc_cvx.studies.config import load_study
 from doe_mpc_cvx.studies.runner import run_experiment
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("closed_loop")
+
 DISTURBANCE = dmc.InputStep(t=70.0, amplitude=-50.0)
 
 

@@ -8,6 +8,9 @@ from conftest import independent_predictions
 
 import doe_mpc_cvx as dmc
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("criteria")
+
 
 def test_criterion_weights_are_the_scaled_gradients_of_the_criteria():
     rng = np.random.default_rng(0)

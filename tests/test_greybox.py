@@ -10,6 +10,9 @@ from conftest import exact_lti_outputs
 
 import doe_mpc_cvx as dmc
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("greybox")
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 

@@ -27,6 +27,9 @@ from doe_mpc_cvx.errors import ControllerError
 from doe_mpc_cvx.maths.responses import impulse_responses
 from doe_mpc_cvx.maths.sensitivity import discretise
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("offline")
+
 MODEL = dmc.CathodeModel()
 N = 200
 #: A pressure ceiling the designs below would exceed, so the output limits are active constraints.

@@ -109,11 +109,12 @@ def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(mod
         dmc.run_closed_loop(model, ctrl, n_steps=40)
 
 
-GRID = """
+N_STEPS = 150
+GRID = f"""
 study: grid
-n_steps: 150
-controller: {param: V, horizon: 30, backend: cvxpy}
-outputs: {figures: []}
+n_steps: {N_STEPS}
+controller: {{param: V, horizon: 30, backend: cvxpy}}
+outputs: {{figures: []}}
 sweep:
   controller.q_I: [0.0, 5.0e+3, 1.0e+4, 1.5e+4, 2.0e+4, 2.5e+4, 3.0e+4, 3.5e+4]
 """
@@ -127,14 +128,28 @@ def _cli(config, out, jobs):
 
 
 def interrupt_after(config, out, jobs, n_cached, sig):
-    """Run the CLI, send ``sig`` to its process group (as a terminal's Ctrl-C does) once ``n_cached`` points are
-    cached; return the exit code, stderr and the number of points cached."""
+    """Run the CLI and send ``sig`` to its process group (as a terminal's Ctrl-C does) once ``n_cached`` points are
+    cached; return the exit code, stderr and the number of points cached.
+
+    The run advances in short slices between SIGCONT and SIGSTOP of its group, and the cache is counted while the
+    group is stopped: the signal reaches a run that is still in progress, however loaded the machine is (counting
+    a running process left a window in which its last points and its summary could be written before the signal).
+    """
     cache = out / config.stem / "cache"
     proc = _cli(config, out, jobs)
     deadline = time.monotonic() + 600  # generous: the machine may be shared
-    while len(finished_points(cache)) < n_cached and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
-    os.killpg(proc.pid, sig)
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+            os.killpg(proc.pid, signal.SIGSTOP)
+            if len(finished_points(cache)) >= n_cached:
+                break
+            os.killpg(proc.pid, signal.SIGCONT)
+        assert proc.poll() is None, "the run ended before the signal could be sent"
+        os.killpg(proc.pid, sig)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGCONT)
     _, err = proc.communicate(timeout=60)
     return proc.returncode, err, len(finished_points(cache))
 
@@ -145,7 +160,7 @@ def assert_complete_files(folder):
     table = pd.read_csv(folder / "summary.csv")
     for path in (folder / "timeseries").glob("*.csv"):
         series = pd.read_csv(path)
-        assert len(series) == 150 and series.notna()[["t_s", "u", "y", "status"]].all().all()
+        assert len(series) == N_STEPS and series.notna()[["t_s", "u", "y", "status"]].all().all()
     return table.assign(error=table["error"].astype(object).fillna(""))
 
 
@@ -161,7 +176,7 @@ def test_an_interrupted_parallel_sweep_exits_cleanly_and_resumes_to_identical_re
     else:  # a write cut by SIGKILL may leave its temporary file: the rerun removes it (assert_complete_files)
         assert code == -signal.SIGKILL
     assert 1 <= cached < 8 and not (tmp_path / "cut" / "grid" / "summary.csv").exists()
-    assert _cli(config, tmp_path / "cut", 2).wait() == 0
+    assert main(["run", str(config), "--out", str(tmp_path / "cut"), "--jobs", "1", "--quiet"]) == 0  # resumes
     assert main(["run", str(config), "--out", str(tmp_path / "full"), "--jobs", "1", "--quiet"]) == 0
     resumed, full = assert_complete_files(tmp_path / "cut" / "grid"), assert_complete_files(tmp_path / "full" / "grid")
     pd.testing.assert_frame_equal(resumed.drop(columns=TIMING), full.drop(columns=TIMING))

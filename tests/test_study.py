@@ -36,7 +36,7 @@ def test_paper_config_expands_to_both_parameters_and_both_scenarios():
 def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path, capsys):
     config = tmp_path / "small.yaml"
     config.write_text(SMALL)
-    assert main(["run", str(config), "--out", str(tmp_path / "results"), "--quiet"]) == 1  # refused points
+    assert main(["run", str(config), "--out", str(tmp_path / "results"), "--quiet", "--jobs", "1"]) == 1  # refused
     err = capsys.readouterr().err.splitlines()  # the reason once, with its count, not once per point
     assert len(err) == 1 and err[0].startswith("error: small: 2 points: input-increment penalty r = 1 ")
     folder = tmp_path / "results" / "small"
@@ -58,9 +58,9 @@ def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path, cap
 
 def test_same_config_gives_the_same_numbers(tmp_path):
     config = tmp_path / "small.yaml"
-    config.write_text(SMALL.replace("n_steps: 150", "n_steps: 60"))
+    config.write_text(SMALL.replace("n_steps: 150", "n_steps: 60") + "outputs: {figures: [], timeseries: false}\n")
     for out in ("a", "b"):
-        assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet"]) == 1  # 2 points refused
+        assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet", "--jobs", "1"]) == 1  # 2 refused
     drop = ["solve_ms_median", "solve_ms_p95"]
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv").drop(columns=drop),
                                   pd.read_csv(tmp_path / "b/small/summary.csv").drop(columns=drop))

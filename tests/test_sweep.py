@@ -15,6 +15,9 @@ import doe_mpc_cvx.studies.runner as runner
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.control.controller import DoeMpc
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("sweep")
+
 GRID = """
 study: grid
 n_steps: 100

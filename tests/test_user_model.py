@@ -11,6 +11,9 @@ from conftest import HEATER_DT, heater_model, heater_reference
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.analysis.identify import monte_carlo
 
+# its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("user_model")
+
 
 def exact_outputs(model, u, dt):
     """Absolute outputs by ``expm([[A, B], [0, 0]] dt)`` from the model's own steady state (not eq. 6)."""

@@ -27,6 +27,7 @@ SMALL = """
 kind: validation
 study: small
 benchmark: {high: 70.0, step: 10.0, dwell_s: 1.0, rate_per_s: 10.0}
+controller: {horizon: 10}
 sigma: 100.0
 monte_carlo: {n_realisations: 6, seed: 1, chunk_size: 3, workers: 1}
 designs:
@@ -107,7 +108,7 @@ def test_adaptive_design_learns_the_true_plant() -> None:
 def test_small_study_through_the_cli(tmp_path) -> None:
     path = tmp_path / "small.yaml"
     path.write_text(SMALL)
-    assert main(["run", str(path), "--out", str(tmp_path / "results"), "--quiet"]) == 0
+    assert main(["run", str(path), "--out", str(tmp_path / "results"), "--quiet", "--jobs", "1"]) == 0
     folder = tmp_path / "results" / "small"
     table = pd.read_csv(folder / "summary.csv")
     assert list(table["design"]) == ["polarization", "doe_V", "prbs", "aprbs", "multisine", "chirp",
@@ -126,7 +127,7 @@ def test_small_study_through_the_cli(tmp_path) -> None:
         assert (folder / name).stat().st_size > 0, name
     assert "achieved_over_ceiling_V" in (folder / "summary.md").read_text()
     # a rerun reuses the cached closed loops and Monte Carlo chunks and gives the same table
-    assert main(["run", str(path), "--out", str(tmp_path / "results"), "--quiet"]) == 0
+    assert main(["run", str(path), "--out", str(tmp_path / "results"), "--quiet", "--jobs", "1"]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(folder / "summary.csv"), table)
 
 
