@@ -118,6 +118,7 @@ outputs: {{figures: []}}
 sweep:
   controller.q_I: [0.0, 5.0e+3, 1.0e+4, 1.5e+4, 2.0e+4, 2.5e+4, 3.0e+4, 3.5e+4]
 """
+N_POINTS = 8
 TIMING = ["solve_ms_median", "solve_ms_p95"]
 
 
@@ -142,7 +143,9 @@ def interrupt_after(config, out, jobs, n_cached, sig):
         while proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
             os.killpg(proc.pid, signal.SIGSTOP)
-            if len(finished_points(cache)) >= n_cached:
+            cached = len(finished_points(cache))
+            assert cached < N_POINTS, "every point was cached within one slice: no run in progress to interrupt"
+            if cached >= n_cached:
                 break
             os.killpg(proc.pid, signal.SIGCONT)
         assert proc.poll() is None, "the run ended before the signal could be sent"
@@ -175,7 +178,7 @@ def test_an_interrupted_parallel_sweep_exits_cleanly_and_resumes_to_identical_re
         assert not [p for p in (tmp_path / "cut").rglob(".*") if p.is_file()]
     else:  # a write cut by SIGKILL may leave its temporary file: the rerun removes it (assert_complete_files)
         assert code == -signal.SIGKILL
-    assert 1 <= cached < 8 and not (tmp_path / "cut" / "grid" / "summary.csv").exists()
+    assert 1 <= cached < N_POINTS and not (tmp_path / "cut" / "grid" / "summary.csv").exists()
     assert main(["run", str(config), "--out", str(tmp_path / "cut"), "--jobs", "1", "--quiet"]) == 0  # resumes
     assert main(["run", str(config), "--out", str(tmp_path / "full"), "--jobs", "1", "--quiet"]) == 0
     resumed, full = assert_complete_files(tmp_path / "cut" / "grid"), assert_complete_files(tmp_path / "full" / "grid")

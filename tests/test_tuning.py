@@ -37,9 +37,9 @@ def test_a_tolerance_below_the_pure_tracking_error_is_refused(heater):
 
 TOLERANCE_STUDY = """
 study: tolerance
-n_steps: 150
+n_steps: 300
 controller: {param: V, q_I: {max_rmse: 4.0}}
-reference: {steps: [[0.0, 110000], [7.5, 125000]]}
+reference: {steps: [[0.0, 110000], [15.0, 125000]]}
 """
 
 
