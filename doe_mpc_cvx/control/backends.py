@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
+from functools import lru_cache
 from typing import Protocol
 
 import cvxpy as cp
@@ -94,7 +95,7 @@ class DaqpBackend:
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         self.write(values)
         solution = self.fast.solve()
-        status = StepStatus.parse(solution.status)
+        status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None
         return status, self.fast.value(self.compiled.du, solution), self.fast.value(self.compiled.slack, solution)
@@ -102,3 +103,9 @@ class DaqpBackend:
     def dense_qp(self) -> DenseQp:
         """The reduced QP DAQP solved last (:meth:`FastQp.dense_qp`)."""
         return self.fast.dense_qp()
+
+
+@lru_cache(maxsize=64)
+def _parsed(text: str) -> StepStatus:
+    """:meth:`StepStatus.parse` of a fast-path status (a few distinct texts, each parsed once)."""
+    return StepStatus.parse(text)

@@ -558,7 +558,7 @@ class DoeMpc:
             u_cmd=u_prev + du[: self.n_inputs],
             ok=True,
             status=status,
-            slack_max=float(np.max(slack)) if slack is not None else 0.0,
+            slack_max=float(slack.max()) if slack is not None else 0.0,
             solve_time_s=elapsed,
             r=self._r,
             r_min=self._r_min,
@@ -585,7 +585,7 @@ class DoeMpc:
         first step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted
         in :attr:`fast_path_retries`."""
         status, du, slack = backend.solve(self._step_values)
-        if status == FAST_PATH_RETRY and backend is not self._cvxpy:
+        if status.kind == FAST_PATH_RETRY.kind and status == FAST_PATH_RETRY and backend is not self._cvxpy:
             self._fast_path_retries += 1
             return self._cvxpy.solve(self._step_values)
         return status, du, slack

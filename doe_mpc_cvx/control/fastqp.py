@@ -33,6 +33,7 @@ gives the step times against cvxpy + Clarabel).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -133,8 +134,13 @@ class FastQp:
         prog = data[cp.settings.PARAM_PROB]
         self.problem = problem
         self._parameters = list(prog.parameters)
-        self._param_cols = [(p, prog.param_id_to_col[p.id], p.size) for p in self._parameters]
+        # (id, Parameter, its slice of the vector, whether it is a matrix: column-major raveling is needed)
+        self._param_slots = [(p.id, p, slice(prog.param_id_to_col[p.id], prog.param_id_to_col[p.id] + p.size),
+                              len(p.shape) > 1) for p in self._parameters]
         self._n_params = prog.total_param_size + 1
+        self._vector = np.zeros(self._n_params)  # the values last read, and the trailing 1
+        self._vector[-1] = 1.0
+        self._seen: list[object] = [None] * len(self._param_slots)  # the value objects they were read from
         user_ids = {v.id for v in problem.variables()}
         self._var_cols = {vid: (col, prog.id_to_var[vid].size) for vid, col in prog.var_id_to_col.items()}
         n = prog.x.size
@@ -146,7 +152,7 @@ class FastQp:
         # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
         # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
         self._recovery = {
-            vid: (sp.csr_array(reduced.x_from_z[col : col + size]), sp.csr_array(reduced.x_from_p[col : col + size]))
+            vid: _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
             for vid, (col, size) in self._var_cols.items() if vid in user_ids
         }
         self._n_z = reduced.H.shape[0]
@@ -174,31 +180,38 @@ class FastQp:
 
         ``values`` maps some Parameters' ids to values used for this call instead of their ``.value``; they are
         taken as they are (shape and sign are the caller's to guarantee), which saves cvxpy's per-assignment
-        checks (docs/performance.md gives their cost).
+        checks (docs/performance.md gives their cost). The other Parameters' values are copied when their value
+        object changes (``.value = ...`` or ``save_value``); a value array changed in place is not seen.
         """
-        vec = np.empty(self._n_params)
-        vec[-1] = 1.0
+        vec, seen = self._vector, self._seen
         given = values or {}
-        for param, col, size in self._param_cols:
-            value = given.get(param.id)
+        for i, (pid, param, cols, matrix) in enumerate(self._param_slots):
+            value = given.get(pid)
             if value is None:
                 value = param.value
-            if value is None:
-                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
-            vec[col : col + size] = np.ravel(value, order="F")
-        return vec
+                if value is None:
+                    raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
+                if value is seen[i]:  # the value object read last time: already in the vector
+                    continue
+                seen[i] = value
+            else:
+                seen[i] = None  # a given value is always copied (its array may be the caller's, reused)
+            vec[cols] = np.ravel(value, order="F") if matrix else value
+        return vec.copy()
 
     def dense_qp(self, param_vector: np.ndarray | None = None) -> DenseQp:
         """The reduced QP at a parameter vector (default: the last solve's, else the current Parameter values),
         for raw-solver comparisons."""
         if param_vector is None:
             param_vector = self.param_vector() if self._last_vector is None else self._last_vector
-        H, f, A, lower, upper = self._data(param_vector)
+        _, H, f, A, lower, upper = self._data(param_vector)
         return DenseQp(H=H, f=f, A=A, upper=upper, lower=lower)
 
-    def _data(self, param_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` at a parameter vector (``H`` and ``A`` are the
-        reduction's own arrays unless a Parameter multiplies a variable)."""
+    def _data(self, param_vector: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The mapped data and DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` at a parameter vector (``H``
+        and ``A`` are the reduction's own arrays unless a Parameter multiplies a variable; ``f`` and ``blower`` are
+        views of the mapped data, whose other entries are the bounds of ``bupper`` that are not constant)."""
         out = self._data_map @ param_vector
         n_z, n_lower = self._split
         upper = self._upper.copy()
@@ -206,9 +219,9 @@ class FastQp:
         f, lower = out[:n_z], out[n_z:n_lower]
         varying = self._reduction.varying
         if varying is None:
-            return self._reduction.H, f, self._reduction.A, lower, upper
+            return out, self._reduction.H, f, self._reduction.A, lower, upper
         H = varying.apply(param_vector, f, self._A, lower)
-        return H, f, self._A, lower, upper
+        return out, H, f, self._A, lower, upper
 
     def solve(self, values: Mapping[int, np.ndarray] | None = None) -> FastSolution:
         """Solve at the current Parameter values (or ``values``, see :meth:`param_vector`) from the previous
@@ -216,10 +229,9 @@ class FastQp:
         start = time.perf_counter()
         vec = self._last_vector = self.param_vector(values)
         red = self._reduction
-        H, f, A, lower, upper = self._data(vec)
+        mapped, H, f, A, lower, upper = self._data(vec)
         failed = None
-        if not (np.all(np.isfinite(f)) and not np.isnan(lower).any() and not np.isnan(upper).any()
-                and (red.varying is None or (np.all(np.isfinite(H)) and np.all(np.isfinite(A))))):
+        if not _valid_data(H, mapped, A, lower, upper, red.varying is not None):
             failed = "invalid_data: a Parameter value makes the QP data infinite or NaN"
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
@@ -233,7 +245,7 @@ class FastQp:
         elapsed = time.perf_counter() - start
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        ok = status == cp.OPTIMAL and bool(np.all(np.isfinite(z)))
+        ok = status == cp.OPTIMAL and _all_finite(z)
         return FastSolution(status, ok, elapsed, z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
@@ -255,9 +267,50 @@ class FastQp:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
         if variable.id not in self._recovery:
             raise ControllerError(f"variable {variable.name()!r} is not a variable of this problem")
-        from_z, from_p = self._recovery[variable.id]
-        flat = from_z @ solution.z + from_p @ solution.param_vector
-        return np.reshape(flat, variable.shape, order="F")
+        flat = self._recovery[variable.id].at(solution.z, solution.param_vector)
+        return flat if flat.shape == variable.shape else flat.reshape(variable.shape, order="F")
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """No inf or NaN in ``values``: one sum where it is finite (the usual case), else the elementwise test."""
+    return math.isfinite(values.sum()) or bool(np.isfinite(values).all())
+
+
+def _valid_data(H: np.ndarray, mapped: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                matrices: bool) -> bool:
+    """The QP data DAQP may take: ``f`` finite, no NaN bound (an infinite bound is no bound) and, where
+    ``matrices`` (a Parameter changes them), ``H`` and ``A`` finite. ``mapped`` is the array ``f`` and ``lower``
+    are views of (:meth:`FastQp._data`), with the bounds of ``upper`` that are not constant: where its sum is
+    finite, so is all of the data."""
+    if matrices and not (_all_finite(H) and _all_finite(A)):
+        return False
+    if math.isfinite(mapped.sum()):  # the usual case, in one test
+        return True
+    n_z = upper.size - A.shape[0]
+    f = mapped[:n_z]
+    return bool(np.isfinite(f).all() and not np.isnan(lower).any() and not np.isnan(upper).any())
+
+
+@dataclass(frozen=True)
+class _Recovery:
+    """The map ``x_from_z z + x_from_p p`` of one user variable: sparse products, or an index into ``z`` where the
+    variable is a part of ``z`` (the usual case; ``+ 0.0`` gives the sparse product's signed zeros)."""
+
+    from_z: sp.csr_array
+    from_p: sp.csr_array
+    index: np.ndarray | None
+
+    @classmethod
+    def of(cls, from_z: np.ndarray, from_p: np.ndarray) -> _Recovery:
+        selects = (not from_p.any() and np.all(np.count_nonzero(from_z, axis=1) == 1)
+                   and np.all(from_z[from_z != 0] == 1.0))
+        index = np.argmax(from_z != 0, axis=1) if selects else None
+        return cls(sp.csr_array(from_z), sp.csr_array(from_p), index)
+
+    def at(self, z: np.ndarray, param_vector: np.ndarray) -> np.ndarray:
+        if self.index is not None:
+            return z[self.index] + 0.0
+        return self.from_z @ z + self.from_p @ param_vector
 
 
 @dataclass(frozen=True)

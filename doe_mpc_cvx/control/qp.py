@@ -15,6 +15,7 @@ Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import cvxpy as cp
 import numpy as np
@@ -114,7 +115,7 @@ class QpData:
         at ``weight``)."""
         phi_i, f_i, off_i = weighted
         return cls(tangent=tangent, H=hessian, Phi_R=rows.Phi_R, F_R=rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
-                   T=np.kron(np.tril(np.ones((horizon, horizon))), np.eye(n_inputs)), q_R=q_R, w_I=q_I, r=r,
+                   T=_cumulation(horizon, n_inputs), q_R=q_R, w_I=q_I, r=r,
                    rho=rho, W=weight)
 
     def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray, plan: np.ndarray | None = None) -> np.ndarray:
@@ -124,7 +125,13 @@ class QpData:
         psi = self.F_I @ state + self.offset_I
         if self.tangent and plan is not None:
             psi = psi + self.Phi_I @ plan
-        return 2.0 * (self.q_R * self.Phi_R.T @ e_r - self.w_I * self.Phi_I.T @ psi)
+        tracking_t, information_t = self._gradient_rows
+        return 2.0 * (tracking_t @ e_r - information_t @ psi)
+
+    @cached_property
+    def _gradient_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``q_R Phi_R'`` and ``w_I Phi_I'`` of :meth:`linear_term`, formed once per QP (the same products)."""
+        return self.q_R * self.Phi_R.T, self.w_I * self.Phi_I.T
 
     def objective(self, plan: np.ndarray, state: np.ndarray, y_ref_dev: np.ndarray) -> float:
         """The true (unconvexified) step objective (paper eq. 17) of the increments ``plan``, slack excluded:
@@ -138,6 +145,14 @@ class QpData:
         if slack is None:
             return 0.0
         return float(self.rho * (np.sum(slack) + SLACK_CURVATURE * slack @ slack))
+
+
+@lru_cache(maxsize=8)
+def _cumulation(horizon: int, n_inputs: int) -> np.ndarray:
+    """``T`` of :class:`QpData`: the commands ``u_prev + T dU`` over the horizon (read-only, shared)."""
+    cumulation = np.kron(np.tril(np.ones((horizon, horizon))), np.eye(n_inputs))
+    cumulation.flags.writeable = False
+    return cumulation
 
 
 @dataclass(frozen=True)

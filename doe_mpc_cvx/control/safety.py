@@ -58,19 +58,19 @@ class LimitGuard:
         spans = np.concatenate([self.du_max, self.u_max - self.u_min])
         # with finite limits the tolerant bounds are fixed: a plan within them passes with five array operations
         self._fixed = bool(np.isfinite(spans).all())
-        if self._fixed:
-            self._rate_hi = self.du_max * (1.0 + LIMIT_RTOL)
-            self._u_lo = self.u_min - LIMIT_RTOL * (self.u_max - self.u_min)
-            self._u_hi = self.u_max + LIMIT_RTOL * (self.u_max - self.u_min)
+        if self._fixed:  # per input: bounds of [moves, commands] (|move| <= a  <=>  -a <= move <= a)
+            rate_hi = self.du_max * (1.0 + LIMIT_RTOL)
+            self._upper = np.concatenate([rate_hi, self.u_max + LIMIT_RTOL * (self.u_max - self.u_min)])
+            self._lower = np.concatenate([-rate_hi, self.u_min - LIMIT_RTOL * (self.u_max - self.u_min)])
 
     def check(self, du_plan: np.ndarray, u_prev: np.ndarray) -> str | None:
         """Why the plan ``du_plan`` from the previous command ``u_prev`` breaks the limits (its worst violation, in
         words), or None."""
         moves = np.asarray(du_plan, dtype=float).reshape(-1, self.n_inputs)
         if self._fixed:
-            commanded = u_prev + np.cumsum(moves, axis=0)  # NaN and inf propagate into every comparison below
-            if ((np.abs(moves).max(axis=0) <= self._rate_hi).all() and (commanded.min(axis=0) >= self._u_lo).all()
-                    and (commanded.max(axis=0) <= self._u_hi).all()):
+            # moves and commands side by side, their largest excess over the bounds (NaN propagates: no pass)
+            planned = np.concatenate([moves, np.add.accumulate(moves, axis=0) + u_prev], axis=1)
+            if np.maximum(planned - self._upper, self._lower - planned).max() <= 0.0:
                 return None
         if not (np.isfinite(moves).all() and np.isfinite(u_prev).all()):
             return "the planned moves are not finite"
