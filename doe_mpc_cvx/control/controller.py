@@ -247,16 +247,31 @@ class DoeMpc:
             backend=backend, time_limit_s=time_limit_s, convexify=convexify, iterations=iterations,
             reversal_starts=reversal_starts)
         self._criterion: InformationCriterion = lookup(criterion)
-        self.model = model
         self.param = param
         self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
             (param,) if isinstance(param, str) else tuple(param))
+        self._dt_given = dt
         self.dt = sample_time(model, dt)
         self.nonlinear = isinstance(model, NonlinearModel) and model.is_nonlinear
-        self._disc: DiscreteSensitivityModel = discretise(model, self.params, dt)
-        self.n_inputs, self.n_outputs = self._disc.n_inputs, self._disc.n_outputs
-        self.limits = limits or _default_limits(model, self.n_inputs, self.n_outputs)
-        self._set_noise_and_weights(sigma, y_scale, weights, prior)
+        disc = discretise(model, self.params, dt)
+        self._set_model(model, disc, limits or _default_limits(model, disc.n_inputs, disc.n_outputs),
+                        (sigma, y_scale, weights, prior))
+        self._compile()
+        self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
+        self._reversal_plans = self._bang_bang_plans(s.reversal_starts)
+
+    def _set_model(self, model: LinearGreyBoxModel, disc: DiscreteSensitivityModel, limits: Limits,
+                   noise: tuple | None) -> None:
+        """Everything that depends on the model's parameter values: its discrete sensitivity model ``disc`` and its
+        predictions, the initial ``W``, ``r_min``, ``r`` and ``H`` (checked), and the step's QP data. ``noise`` is
+        ``(sigma, y_scale, weights, prior)`` (None: keep the current ones)."""
+        s = self.settings
+        self.model = model
+        self._disc: DiscreteSensitivityModel = disc
+        self.n_inputs, self.n_outputs = disc.n_inputs, disc.n_outputs
+        self.limits = limits
+        if noise is not None:
+            self._set_noise_and_weights(*noise)
         # H changes with W under the fold, and with the linearisation (nonlinear)
         self._hessian_varies = self.nonlinear or (self._criterion.varies and s.convexify == "fold")
         self._fast_path_retries = 0
@@ -272,11 +287,45 @@ class DoeMpc:
         self._check_conditioning(s.slack_penalty)
         if self.hessian_condition > HESSIAN_COND_WARN:
             warnings.warn(IllConditionedHessianWarning(self.hessian_condition, HESSIAN_COND_WARN, self._r,
-                                                       self._r_min), stacklevel=2)
+                                                       self._r_min), stacklevel=3)
         self._qp = self._qp_data(weighted)
-        self._compile()
-        self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
-        self._reversal_plans = self._bang_bang_plans(s.reversal_starts)
+
+    def retarget(self, model: LinearGreyBoxModel) -> DoeMpc:
+        """This controller on new parameter values of its model, in place and without a new cvxpy compilation;
+        returns the controller.
+
+        ``model`` must have the structure of :attr:`model` (same class, parameter names, inputs, outputs, states and
+        sample time; e.g. ``ctrl.model.with_parameters(V=...)``, the adaptive design's re-estimate). Everything that
+        depends on the values is recomputed exactly as a new ``DoeMpc(model, ...)`` with the same arguments would
+        (sensitivities, predictions, ``W``, ``r_min``, ``r`` by :mod:`~doe_mpc_cvx.control.penalty` and ``H``, with
+        the same checks and errors); the compiled problem keeps its statement and takes the new values of its
+        Parameters, and the fast path reduces its QP again from cvxpy's compiled program with a new DAQP model, so
+        the steps are those of the new controller. The limits, noise, weights and prior are kept.
+
+        Raises
+        ------
+        ControllerError
+            If ``model`` differs in structure (build a new ``DoeMpc`` then).
+        """
+        if (type(model) is not type(self.model) or tuple(model.param_names) != tuple(self.model.param_names)
+                or sample_time(model, self._dt_given) != self.dt
+                or (isinstance(model, NonlinearModel) and model.is_nonlinear) != self.nonlinear):
+            raise ControllerError("retarget() takes the controller's model with new parameter values (same class, "
+                                  "parameters and sample time); build a new DoeMpc for another model")
+        disc, old = discretise(model, self.params, self._dt_given), self._disc
+        if (disc.n_states, disc.n_inputs, disc.n_outputs) != (old.n_states, old.n_inputs, old.n_outputs):
+            raise ControllerError("retarget() needs a model with the same states, inputs and outputs; build a new "
+                                  "DoeMpc for another model")
+        self._set_model(model, disc, self.limits, None)
+        parameters = self._compiled.parameters
+        parameters["hessian_factor"].value = np.linalg.cholesky(self._hessian).T
+        parameters["Phi_R"].value = self._qp.Phi_R
+        self._step_values = {}
+        self._set_output_bounds()
+        for backend in {id(b): b for b in self._backends}.values():
+            if isinstance(backend, DaqpBackend):
+                backend.fast.retarget()
+        return self
 
     def _set_noise_and_weights(self, sigma: float | Sequence[float] | np.ndarray | None,
                                y_scale: float | Sequence[float] | None, weights: Sequence[float] | None,

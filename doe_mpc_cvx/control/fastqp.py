@@ -118,6 +118,7 @@ class FastQp:
 
     def __init__(
         self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
+        frozen: Iterable[cp.Parameter] = (),
     ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
@@ -131,38 +132,68 @@ class FastQp:
         finally:
             for param in unset:
                 param.value = None
-        prog = data[cp.settings.PARAM_PROB]
         self.problem = problem
-        self._parameters = list(prog.parameters)
+        self._prog = prog = data[cp.settings.PARAM_PROB]
+        self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit,
+                          "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
+        frozen_ids = {p.id for p in frozen}
+        self._frozen = [p for p in prog.parameters if p.id in frozen_ids]
+        # the parameter vector of a solve leaves the frozen Parameters out: columns of cvxpy's, renumbered
+        cols, kept = [], np.ones(prog.total_param_size + 1, dtype=bool)
+        for param in prog.parameters:
+            col = prog.param_id_to_col[param.id]
+            kept[col : col + param.size] = param.id not in frozen_ids
+            cols.append(col)
+        self._kept_cols = np.flatnonzero(kept)
+        renumber = np.cumsum(kept) - 1
+        self._parameters = [p for p in prog.parameters if p.id not in frozen_ids]
         # (id, Parameter, its slice of the vector, whether it is a matrix: column-major raveling is needed)
-        self._param_slots = [(p.id, p, slice(prog.param_id_to_col[p.id], prog.param_id_to_col[p.id] + p.size),
-                              len(p.shape) > 1) for p in self._parameters]
-        self._n_params = prog.total_param_size + 1
+        self._param_slots = [(p.id, p, slice(renumber[c], renumber[c] + p.size), len(p.shape) > 1)
+                             for p, c in zip(prog.parameters, cols, strict=True) if p.id not in frozen_ids]
+        self._n_params = self._kept_cols.size
         self._vector = np.zeros(self._n_params)  # the values last read, and the trailing 1
         self._vector[-1] = 1.0
         self._seen: list[object] = [None] * len(self._param_slots)  # the value objects they were read from
-        user_ids = {v.id for v in problem.variables()}
+        self._user_ids = {v.id for v in problem.variables()}
         self._var_cols = {vid: (col, prog.id_to_var[vid].size) for vid, col in prog.var_id_to_col.items()}
+        self._reduce()
+
+    def retarget(self) -> None:
+        """Reduce the program again at the frozen Parameters' new values (if any), with a new DAQP model: as a new
+        :class:`FastQp` of the problem would be, without cvxpy's compilation."""
+        if self._frozen:
+            self._reduce()
+        else:  # the reduction holds no Parameter value: only the working set starts afresh
+            self._new_model()
+
+    def _reduce(self) -> None:
+        """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it."""
+        prog = self._prog
         n = prog.x.size
         user = np.zeros(n, dtype=bool)
         for vid, (col, size) in self._var_cols.items():
-            user[col : col + size] = vid in user_ids
-        reduced = _Reduction.from_program(_Program.from_cvxpy(prog, n), user)
+            user[col : col + size] = vid in self._user_ids
+        program = _Program.from_cvxpy(prog, n, self._kept_cols, self._frozen_vector())
+        reduced = _Reduction.from_program(program, user)
         self._reduction = reduced
         # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
         # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
         self._recovery = {
             vid: _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
-            for vid, (col, size) in self._var_cols.items() if vid in user_ids
+            for vid, (col, size) in self._var_cols.items() if vid in self._user_ids
         }
         self._n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
         self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
         self._split = (self._n_z, 2 * self._n_z + reduced.A.shape[0])
-        self._model = daqp.Model()
-        self._model.settings = {**self._model.settings, "primal_tol": primal_tol, "iter_limit": iter_limit,
-                                "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
         self._upper = np.full(self._n_z + reduced.A.shape[0], DAQP_INF)
+        self._new_model()
+
+    def _new_model(self) -> None:
+        """A new DAQP model (empty working set) on the reduced QP."""
+        reduced = self._reduction
+        self._model = daqp.Model()
+        self._model.settings = {**self._model.settings, **self._settings}
         self._A = reduced.A.copy()  # the rows that Parameters change are rewritten here at every solve
         self._last_vector: np.ndarray | None = None
         self._set_up = False
@@ -173,6 +204,18 @@ class FastQp:
                 raise ControllerError(f"DAQP could not set up the reduced QP (exit flag {exitflag}); "
                                       "use backend='cvxpy'")
             self._set_up = True
+
+    def _frozen_vector(self) -> np.ndarray:
+        """cvxpy's parameter vector with the frozen Parameters' values, zeros elsewhere and the trailing 1."""
+        prog = self._prog
+        vec = np.zeros(prog.total_param_size + 1)
+        vec[-1] = 1.0
+        for param in self._frozen:
+            if param.value is None:
+                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
+            col = prog.param_id_to_col[param.id]
+            vec[col : col + param.size] = np.ravel(param.value, order="F")
+        return vec
 
     # --- per solve ------------------------------------------------------------------------------------------
     def param_vector(self, values: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
@@ -332,20 +375,34 @@ class _Program:
     n_eq: int
 
     @classmethod
-    def from_cvxpy(cls, prog: object, n: int) -> _Program:
-        """The program's maps, read from cvxpy's compiled (private) layout, which only :data:`TESTED_CVXPY` has."""
+    def from_cvxpy(cls, prog: object, n: int, kept: np.ndarray, frozen: np.ndarray) -> _Program:
+        """The program's maps, read from cvxpy's compiled (private) layout, which only :data:`TESTED_CVXPY` has.
+
+        ``kept`` are the columns of cvxpy's parameter vector that stay (the trailing 1 last); the others are frozen:
+        their values in ``frozen`` (cvxpy's parameter vector, zeros elsewhere) are folded into the constant part.
+        """
         try:
-            return cls._read(prog, n)
+            return cls._read(prog, n, kept, frozen)
         except AttributeError as exc:
             raise ControllerError(f"the fast backend cannot read cvxpy {cp.__version__}'s compiled problem ({exc}); "
                                   f"it is tested with cvxpy {TESTED_CVXPY}: install that or use backend='cvxpy'"
                                   ) from None
 
     @classmethod
-    def _read(cls, prog: object, n: int) -> _Program:
+    def _read(cls, prog: object, n: int, kept: np.ndarray, frozen: np.ndarray) -> _Program:
         n_con = prog.constr_size
-        a_tensor = sp.csc_array(prog.A)
-        p_tensor = sp.csc_array(prog.P)
+
+        folded = np.setdiff1d(np.arange(frozen.size), kept[:-1])  # the frozen columns and the trailing 1
+
+        def fold(tensor: object) -> sp.csc_array:  # the kept columns; the frozen ones' products in the last one
+            full = sp.csc_array(tensor)
+            if folded.size == 1:
+                return full
+            constant = full[:, folded] @ frozen[folded]
+            return sp.hstack([full[:, kept[:-1]], sp.csc_array(constant[:, None])], format="csc")
+
+        a_tensor = fold(prog.A)
+        p_tensor = fold(prog.P)
         if p_tensor[:, :-1].nnz:
             names = ", ".join(p.name() for p in prog.parameters)
             raise ControllerError(f"the fast backend needs a constant quadratic term, but one of ({names}) enters "
@@ -353,16 +410,18 @@ class _Program:
         matrix = sp.csr_array(a_tensor[: n * n_con])
         varies = np.zeros(n * n_con, dtype=bool)
         varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
-        n_cols = prog.total_param_size + 1
+        n_cols = kept.size
         return cls(
             P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
-            q_map=sp.csr_array(prog.q).toarray()[:n],
+            q_map=fold(prog.q).toarray()[:n],
             A=matrix[:, [-1]].toarray().reshape((n_con, n), order="F"),
             varies=varies.reshape((n_con, n), order="F"),
             tensor=matrix,
             b_map=a_tensor[n * n_con :, :].toarray(),
-            lb_map=_bound_map(prog.lb_tensor, prog.lower_bounds, n, n_cols, -np.inf),
-            ub_map=_bound_map(prog.ub_tensor, prog.upper_bounds, n, n_cols, np.inf),
+            lb_map=_bound_map(None if prog.lb_tensor is None else fold(prog.lb_tensor), prog.lower_bounds, n, n_cols,
+                              -np.inf),
+            ub_map=_bound_map(None if prog.ub_tensor is None else fold(prog.ub_tensor), prog.upper_bounds, n, n_cols,
+                              np.inf),
             n_eq=prog.cone_dims.zero,
         )
 

@@ -158,20 +158,29 @@ def _cumulation(horizon: int, n_inputs: int) -> np.ndarray:
 @dataclass(frozen=True)
 class CompiledQp:
     """The step's QP stated once in cvxpy: the problem, its two variables and its Parameters by name (``g``,
-    ``u_prev``, ``y_free``, ``u_min``, ``u_max``, ``du_max``, ``y_lo``, ``y_hi`` and, where they change, the Hessian
-    factor ``hessian_factor`` and the output response ``Phi_R``)."""
+    ``u_prev``, ``y_free``, ``u_min``, ``u_max``, ``du_max``, ``y_lo``, ``y_hi``, the Hessian factor
+    ``hessian_factor`` and the output response ``Phi_R``).
+
+    ``model_constant`` names the Parameters that depend on the model but not on the step (the Hessian factor and
+    the output response where they do not change per step): the fast path folds them into its constant data
+    (:class:`~doe_mpc_cvx.control.fastqp.FastQp` ``frozen``), and new values of them (a controller re-targeted to
+    new parameter values) need only its :meth:`~doe_mpc_cvx.control.fastqp.FastQp.retarget`, not a new cvxpy
+    compilation.
+    """
 
     problem: cp.Problem
     du: cp.Variable
     slack: cp.Variable
     parameters: dict[str, cp.Parameter]
+    model_constant: tuple[str, ...]
 
 
 def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_min: np.ndarray, u_max: np.ndarray,
                     du_max: np.ndarray, hessian_varies: bool, response_varies: bool) -> CompiledQp:
     """The DPP cvxpy problem of :class:`QpData`. DCP has no concave quadratic, so ``H`` enters through its Cholesky
-    factor (``sum_squares(L' dU)``), a Parameter where ``hessian_varies``; ``Phi_R`` is a Parameter where
-    ``response_varies`` (a nonlinear model, re-linearised every step)."""
+    factor (``sum_squares(L' dU)``). The factor and ``Phi_R`` are Parameters: they change per step where
+    ``hessian_varies`` and ``response_varies`` (a nonlinear model, re-linearised every step), else only with the
+    model (:attr:`CompiledQp.model_constant`)."""
     n, m, p = horizon, n_inputs, n_outputs
     nu = n * m
     repeat = np.kron(np.ones((n, 1)), np.eye(m))  # one value per input -> every step
@@ -187,12 +196,8 @@ def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_m
         "y_lo": cp.Parameter(n * p, name="y_lo"),
         "y_hi": cp.Parameter(n * p, name="y_hi"),
     }
-    factor: np.ndarray | cp.Parameter = np.linalg.cholesky(qp.H).T
-    if hessian_varies:
-        factor = par["hessian_factor"] = cp.Parameter((nu, nu), name="hessian_factor", value=factor)
-    phi_r: np.ndarray | cp.Parameter = qp.Phi_R
-    if response_varies:
-        phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
+    factor = par["hessian_factor"] = cp.Parameter((nu, nu), name="hessian_factor", value=np.linalg.cholesky(qp.H).T)
+    phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
     slack_cost = qp.rho * (cp.sum(slack) + SLACK_CURVATURE * cp.sum_squares(slack))
     objective = cp.sum_squares(factor @ du) + par["g"] @ du + slack_cost
     u_cmd = repeat @ par["u_prev"] + qp.T @ du
@@ -204,4 +209,6 @@ def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_m
         y_pred >= par["y_lo"] - slack,
         y_pred <= par["y_hi"] + slack,
     ]
-    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par)
+    model_constant = tuple(name for name, varies in (("hessian_factor", hessian_varies), ("Phi_R", response_varies))
+                           if not varies)
+    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par, model_constant)

@@ -13,7 +13,7 @@ For every experiment (the polarization-curve benchmark, DOE MPC designs, classic
   the limits (largest amplitude or rate violation, pressure range);
 * plant-model mismatch: a DOE design built on the nominal guess run on a plant whose parameters differ, next to
   the oracle design (controller built on the true plant) and an adaptive design that re-estimates ``(c, V)`` from
-  the noisy data every ``update_every_s`` and rebuilds its controller (:func:`run_adaptive`).
+  the noisy data every ``update_every_s`` and re-targets its controller (:func:`run_adaptive`).
 
 The closed loops, then the ceilings and the Monte Carlo chunks of all experiments, run on one pool of worker
 processes (``monte_carlo.workers``); every result is independent of the worker count.
@@ -273,12 +273,13 @@ class AdaptiveRetuner:
     """``retune`` hook of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` for the adaptive design.
 
     Every ``every`` samples it fits ``(c, V)`` to the noisy pressure so far (output-error least squares from the
-    current guess) and returns a controller rebuilt on the new estimate. It is stateful: ``model`` is the current
-    guess and ``history`` the estimates ``(k, c, V)``.
+    current guess) and returns the controller re-targeted to the new estimate (:meth:`DoeMpc.retarget`: the steps
+    of a controller built on it, without a new compilation). It is stateful: ``model`` is the current guess and
+    ``history`` the estimates ``(k, c, V)``.
     """
 
     model: CathodeModel
-    make_controller: Callable[[CathodeModel], DoeMpc]
+    controller: DoeMpc
     noise: np.ndarray
     every: int
     sigma: float
@@ -293,7 +294,7 @@ class AdaptiveRetuner:
             return None
         self.model = self.model.with_parameters(**dict(zip(PARAMS, fit.theta.tolist(), strict=True)))
         self.history.append((k, *fit.theta.tolist()))
-        return self.make_controller(self.model)
+        return self.controller.retarget(self.model)
 
 
 @dataclass(frozen=True)
@@ -314,7 +315,7 @@ def run_adaptive(
     update_every_s: float,
     seed: int,
 ) -> AdaptiveResult:
-    """DOE MPC that re-estimates ``(c, V)`` from noisy pressure every ``update_every_s`` and rebuilds itself.
+    """DOE MPC that re-estimates ``(c, V)`` from noisy pressure every ``update_every_s`` and re-targets itself.
 
     The controller starts from ``model`` (the guess) and runs on ``plant``; its measurements for control are
     noise-free as in :func:`run_closed_loop`, while the estimator sees the pressure plus ``N(0, sigma^2)`` noise
@@ -323,7 +324,7 @@ def run_adaptive(
     ctrl = make_controller(model)
     noise = sigma * realisation_rng(seed, 0).standard_normal(n_steps)
     every = max(1, round(update_every_s / ctrl.dt))
-    retuner = AdaptiveRetuner(model, make_controller, noise, every, sigma)
+    retuner = AdaptiveRetuner(model, ctrl, noise, every, sigma)
     result = run_closed_loop(model, ctrl, None, reference, n_steps, plant, retune=retuner)
     return AdaptiveResult(result, tuple(retuner.history))
 
