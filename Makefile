@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: experiments reference test stress lint bench clean
+.PHONY: experiments reference test stress lint bench bench-controller clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,11 @@ stress: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
 	$(PY) benchmarks/bench.py
+
+# The controller rows of the benchmark only (results/bench/controller.csv), without the slow cvxpy and IPOPT rows.
+bench-controller: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[bench]'
+	$(PY) benchmarks/bench.py --controller
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -7,6 +7,10 @@ path over the paper's V experiment (q_I = 5e4, undisturbed, 1560 samples). Slow 
 per-step time of the NLP peer (CasADi + IPOPT, the DOE objective without convexification) with ours over the
 first ``NLP_STEPS`` samples. The scaling with the horizon compares the condensed QP (both backends) with the sparse
 formulation (states as variables, IPOPT); peak memory is measured as resident-set growth in a fresh process.
+
+``python benchmarks/bench.py --controller`` (``make bench-controller``) runs only the controller rows
+(``results/bench/controller.csv``): the paper step against raw DAQP, the D-, A-, E-optimal and nonlinear steps, and
+a re-target (:meth:`DoeMpc.retarget`) against a rebuild; without casadi's slow rows.
 """
 
 from __future__ import annotations
@@ -275,12 +279,102 @@ def plot(latency: pd.DataFrame, scale: pd.DataFrame) -> plt.Figure:
     return fig
 
 
+#: The controller rows (``--controller``): per-step solve times of the fast path on the cathode at N = 50 over
+#: ``CONTROLLER_STEPS`` samples of each design's own closed loop (the nonlinear quadruple tank at its studies'
+#: N = 20), and the adaptive design's re-target against a rebuild.
+CONTROLLER_DESIGNS = {
+    "D-optimal (c, V), fold, r spectral (cathode_joint)": {"q_I": 5e6, "r": "spectral", "criterion": "D",
+                                                          "convexify": "fold"},
+    "A-optimal (c, V), fold, r spectral (cathode_joint)": {"q_I": 5e6, "r": "spectral", "criterion": "A",
+                                                          "convexify": "fold"},
+    "E-optimal (c, V), fold, r spectral (cathode_joint)": {"q_I": 5e6, "r": "spectral", "criterion": "E",
+                                                          "convexify": "fold"},
+    "D-optimal (c, V), tangent": {"q_I": 30.0, "criterion": "D"},
+}
+CONTROLLER_STEPS = 300
+#: Re-targets (and rebuilds) timed for the adaptive design's controller (the validation study's V design).
+RETARGETS = 16
+
+
+def paper_ratio(model: dmc.CathodeModel, calls: list, rounds: int = 5) -> dict[str, float]:
+    """The paper step on the fast path against raw DAQP on the same QPs: each step's time is the smallest over
+    ``rounds`` alternating replays (a loaded machine slows single steps, not the minimum)."""
+    fast, raw = [], []
+    for _ in range(rounds):
+        fast.append(replay(controller(model, backend="daqp"), calls, len(calls)))
+        raw.append(raw_daqp(model, calls, len(calls)))
+    fast_ms, raw_ms = np.median(np.min(fast, axis=0)) * 1e3, np.median(np.min(raw, axis=0)) * 1e3
+    return {"fast_ms": fast_ms, "raw_daqp_ms": raw_ms, "ratio": fast_ms / raw_ms}
+
+
+def design_steps(model: dmc.LinearGreyBoxModel, n: int, reference: np.ndarray | None = None, horizon: int = 50,
+                 **kwargs: object) -> np.ndarray:
+    ctrl = dmc.DoeMpc(model, horizon=horizon, sigma=1000.0 if reference is None else None, **kwargs)
+    return dmc.run_closed_loop(model, ctrl, reference=reference, n_steps=n).solve_times_s
+
+
+def retarget_times(model: dmc.CathodeModel) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds per re-target and per rebuild of the validation study's V controller, to the same new values."""
+    kwargs = {"param": "V", "q_I": 2.5e4, "horizon": 50, "sigma": 1000.0, "convexify": "fold"}
+    ctrl = dmc.DoeMpc(model, **kwargs)
+    values = np.linspace(0.008, 0.012, RETARGETS)
+    retarget, rebuild = [], []
+    for v in values:
+        guess = model.with_parameters(V=float(v))
+        start = time.perf_counter()
+        ctrl.retarget(guess)
+        retarget.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        dmc.DoeMpc(guess, **kwargs)
+        rebuild.append(time.perf_counter() - start)
+    return np.array(retarget), np.array(rebuild)
+
+
+def controller_rows(model: dmc.CathodeModel, calls: list) -> pd.DataFrame:
+    """The controller's own figures (``--controller``): the paper step against raw DAQP, the several-parameter
+    and nonlinear steps, and re-target against rebuild."""
+    ratio = paper_ratio(model, calls)
+    rows = [{"variant": "paper step, fast path (min of 5 replays per step)", "steps": len(calls),
+             "median_ms": ratio["fast_ms"], "vs_raw_daqp": ratio["ratio"]},
+            {"variant": "paper step, raw DAQP on the extracted QP (min of 5 replays per step)", "steps": len(calls),
+             "median_ms": ratio["raw_daqp_ms"], "vs_raw_daqp": 1.0}]
+    for name, kwargs in CONTROLLER_DESIGNS.items():
+        t = design_steps(model, CONTROLLER_STEPS, **kwargs) * 1e3
+        rows.append({"variant": name, "steps": t.size, "median_ms": np.median(t), "p95_ms": np.percentile(t, 95)})
+    tank = dmc.quadruple_tank()
+    reference = np.tile(tank.operating_point().y0 + np.array([1.0, -0.5]), (CONTROLLER_STEPS, 1))
+    t = design_steps(tank, CONTROLLER_STEPS, reference, horizon=20, q_I=300.0, r="spectral", criterion="D",
+                     convexify="fold") * 1e3
+    rows.append({"variant": "D-optimal quadruple tank (nonlinear), fold, N = 20 (quadtank)", "steps": t.size,
+                 "median_ms": np.median(t), "p95_ms": np.percentile(t, 95)})
+    retarget, rebuild = retarget_times(model)
+    rows += [{"variant": "adaptive design: ctrl.retarget(model)", "steps": retarget.size,
+              "median_ms": np.median(retarget) * 1e3},
+             {"variant": "adaptive design: DoeMpc(model, ...) rebuilt", "steps": rebuild.size,
+              "median_ms": np.median(rebuild) * 1e3}]
+    return pd.DataFrame(rows)
+
+
+def recorded_calls(model: dmc.CathodeModel) -> list:
+    """The (state, previous command, reference) of every step of the paper's V experiment on the fast path."""
+    rec = Recorder(controller(model, backend="daqp"))
+    dmc.run_closed_loop(model, rec)
+    return rec.calls
+
+
+def main_controller() -> None:
+    """``--controller``: the controller rows only (a minute or two), written to ``results/bench/controller.csv``."""
+    OUT.mkdir(parents=True, exist_ok=True)
+    model = dmc.CathodeModel()
+    table = controller_rows(model, recorded_calls(model))
+    table.to_csv(OUT / "controller.csv", index=False, float_format="%.6g")
+    print(table.to_markdown(index=False, floatfmt=".4g"))
+
+
 def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     model = dmc.CathodeModel()
-    rec = Recorder(controller(model, backend="daqp"))
-    dmc.run_closed_loop(model, rec)
-    calls = rec.calls
+    calls = recorded_calls(model)
     variants = {
         "cvxpy + Clarabel, compiled once": lambda n: replay(controller(model), calls, n),
         "cvxpy + OSQP, compiled once": lambda n: replay(controller(model, solver="OSQP"), calls, n),
@@ -304,13 +398,18 @@ def main() -> None:
     nlp = nlp_comparison(model, NLP_STEPS)
     nlp.to_csv(OUT / "nlp.csv", index=False, float_format="%.6g")
     plot(latency, scale).savefig(OUT / "latency.png", dpi=120)
+    controller_table = controller_rows(model, calls)
+    controller_table.to_csv(OUT / "controller.csv", index=False, float_format="%.6g")
     print(latency.to_markdown(index=False, floatfmt=".4g"))
     print(scale.to_markdown(index=False, floatfmt=".4g"))
     print(nlp.to_markdown(index=False, floatfmt=".4g"))
+    print(controller_table.to_markdown(index=False, floatfmt=".4g"))
 
 
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--peak-rss"]:
         _print_peak_rss(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    elif sys.argv[1:2] == ["--controller"]:
+        main_controller()
     else:
         main()
