@@ -254,4 +254,4 @@ def test_the_cvxpy_range_read_by_the_fast_path_is_pinned_and_checked():
     project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
     assert f"cvxpy{TESTED_CVXPY}" in [d.replace(" ", "") for d in project["dependencies"]]
     with pytest.raises(dmc.ControllerError, match=r"cannot read cvxpy .* tested with cvxpy >=1\.9,<1\.10"):
-        _Program.from_cvxpy(object(), 3)
+        _Program.from_cvxpy(object(), 3, np.arange(1), np.ones(1))

@@ -61,6 +61,8 @@ DAQP_STATUS = {
 ZERO_TOL = 1e-12
 #: DAQP treats bounds at or beyond this magnitude as absent.
 DAQP_INF = 1e30
+#: DAQP's constraint flags (``sense``): active in the working set, and active at its lower bound.
+DAQP_ACTIVE, DAQP_LOWER = 1, 2
 
 
 #: The cvxpy releases whose compiled problem layout :class:`FastQp` reads and is tested against (the range pinned in
@@ -196,6 +198,8 @@ class FastQp:
         self._model.settings = {**self._model.settings, **self._settings}
         self._A = reduced.A.copy()  # the rows that Parameters change are rewritten here at every solve
         self._last_vector: np.ndarray | None = None
+        # the working sets (-1 lower, +1 upper bound active, 0 inactive) of the last three solves, where H varies
+        self._working_sets: tuple[np.ndarray | None, ...] = (None, None, None)
         self._set_up = False
         if reduced.varying is None:  # else DAQP is set up at the first solve, with that solve's H and A
             qp = self.dense_qp(np.eye(self._n_params)[-1])
@@ -284,8 +288,10 @@ class FastQp:
             return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
         if red.varying is None:
             self._model.update(f=f, bupper=upper, blower=lower)
-        z, _, exitflag, _ = self._model.solve()
+        z, _, exitflag, info = self._model.solve()
         elapsed = time.perf_counter() - start
+        if red.varying is not None:
+            self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
         ok = status == cp.OPTIMAL and _all_finite(z)
@@ -301,10 +307,25 @@ class FastQp:
             self._set_up = True
             return None
         exitflag = self._model.update(H=H, f=f, A=A if self._reduction.varying.row_pos.size else None,
-                                      bupper=upper, blower=lower)
+                                      bupper=upper, blower=lower, sense=self._predicted_working_set())
         if exitflag < 0:
             return f"solver_error: DAQP could not take the new QP (exit flag {exitflag})"
         return None
+
+    def _predicted_working_set(self) -> np.ndarray | None:
+        """DAQP's start for a QP whose ``H`` changed: None (DAQP keeps the last working set) or, where the last
+        three solves alternated between two working sets (A, B, A), the other one (B), as DAQP ``sense`` flags
+        (active, at the lower bound).
+
+        A D-optimal cathode plan runs at the rate limit, up at one step and down at the next: started from the last
+        working set, DAQP removes and adds every rate bound (about 200 iterations at N = 50); from the other one it
+        only confirms it. The optimum is the same (the QP is strictly convex); docs/performance.md gives the
+        iterations and the effect on the studies' numbers.
+        """
+        oldest, before, last = self._working_sets
+        if oldest is None or not np.array_equal(oldest, last) or np.array_equal(before, last):
+            return None
+        return ((before != 0) * DAQP_ACTIVE | (before < 0) * DAQP_LOWER).astype(np.intc)
 
     def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
