@@ -110,6 +110,10 @@ class FastQp:
         DAQP's iteration limit; a solve that reaches it reports ``user_limit`` and ``ok=False``.
     time_limit_s
         DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
+    frozen
+        Parameters whose values change only between experiments, not between solves (a controller's model-dependent
+        Hessian factor and output response): their values are folded into the constant data of the reduction, as
+        if they were constants, and new values take effect at :meth:`retarget`.
 
     Raises
     ------
@@ -148,7 +152,6 @@ class FastQp:
             cols.append(col)
         self._kept_cols = np.flatnonzero(kept)
         renumber = np.cumsum(kept) - 1
-        self._parameters = [p for p in prog.parameters if p.id not in frozen_ids]
         # (id, Parameter, its slice of the vector, whether it is a matrix: column-major raveling is needed)
         self._param_slots = [(p.id, p, slice(renumber[c], renumber[c] + p.size), len(p.shape) > 1)
                              for p, c in zip(prog.parameters, cols, strict=True) if p.id not in frozen_ids]
