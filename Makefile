@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: experiments reference test stress lint bench bench-pipeline clean
+.PHONY: experiments reference test stress lint bench bench-pipeline bench-controller clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,11 @@ bench: $(STAMP)
 # Wall times of the main job alone (start-up, validate, a cold run of experiments/*.yaml and its rerun from cache).
 bench-pipeline: $(STAMP)
 	$(PY) benchmarks/pipeline.py
+
+# The controller rows of the benchmark only (results/bench/controller.csv), without the slow cvxpy and IPOPT rows.
+bench-controller: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[bench]'
+	$(PY) benchmarks/bench.py --controller
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
+from functools import lru_cache
 from typing import Protocol
 
 import cvxpy as cp
@@ -84,7 +85,8 @@ class DaqpBackend:
 
     def __init__(self, compiled: CompiledQp, time_limit_s: float | None = None) -> None:
         self.compiled = compiled
-        self.fast = FastQp(compiled.problem, time_limit_s=time_limit_s)
+        self.fast = FastQp(compiled.problem, time_limit_s=time_limit_s,
+                           frozen=[compiled.parameters[name] for name in compiled.model_constant])
 
     def write(self, values: Mapping[str, np.ndarray]) -> None:
         parameters = self.compiled.parameters
@@ -94,7 +96,7 @@ class DaqpBackend:
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         self.write(values)
         solution = self.fast.solve()
-        status = StepStatus.parse(solution.status)
+        status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None
         return status, self.fast.value(self.compiled.du, solution), self.fast.value(self.compiled.slack, solution)
@@ -102,3 +104,9 @@ class DaqpBackend:
     def dense_qp(self) -> DenseQp:
         """The reduced QP DAQP solved last (:meth:`FastQp.dense_qp`)."""
         return self.fast.dense_qp()
+
+
+@lru_cache(maxsize=64)
+def _parsed(text: str) -> StepStatus:
+    """:meth:`StepStatus.parse` of a fast-path status (a few distinct texts, each parsed once)."""
+    return StepStatus.parse(text)

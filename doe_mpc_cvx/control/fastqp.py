@@ -33,6 +33,7 @@ gives the step times against cvxpy + Clarabel).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -60,6 +61,8 @@ DAQP_STATUS = {
 ZERO_TOL = 1e-12
 #: DAQP treats bounds at or beyond this magnitude as absent.
 DAQP_INF = 1e30
+#: DAQP's constraint flags (``sense``): active in the working set, and active at its lower bound.
+DAQP_ACTIVE, DAQP_LOWER = 1, 2
 
 
 #: The cvxpy releases whose compiled problem layout :class:`FastQp` reads and is tested against (the range pinned in
@@ -107,6 +110,10 @@ class FastQp:
         DAQP's iteration limit; a solve that reaches it reports ``user_limit`` and ``ok=False``.
     time_limit_s
         DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
+    frozen
+        Parameters whose values change only between experiments, not between solves (a controller's model-dependent
+        Hessian factor and output response): their values are folded into the constant data of the reduction, as
+        if they were constants, and new values take effect at :meth:`retarget`.
 
     Raises
     ------
@@ -117,6 +124,7 @@ class FastQp:
 
     def __init__(
         self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
+        frozen: Iterable[cp.Parameter] = (),
     ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
@@ -130,35 +138,71 @@ class FastQp:
         finally:
             for param in unset:
                 param.value = None
-        prog = data[cp.settings.PARAM_PROB]
         self.problem = problem
-        self._parameters = list(prog.parameters)
-        self._param_cols = [(p, prog.param_id_to_col[p.id], p.size) for p in self._parameters]
-        self._n_params = prog.total_param_size + 1
-        user_ids = {v.id for v in problem.variables()}
+        self._prog = prog = data[cp.settings.PARAM_PROB]
+        self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit,
+                          "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
+        frozen_ids = {p.id for p in frozen}
+        self._frozen = [p for p in prog.parameters if p.id in frozen_ids]
+        # the parameter vector of a solve leaves the frozen Parameters out: columns of cvxpy's, renumbered
+        cols, kept = [], np.ones(prog.total_param_size + 1, dtype=bool)
+        for param in prog.parameters:
+            col = prog.param_id_to_col[param.id]
+            kept[col : col + param.size] = param.id not in frozen_ids
+            cols.append(col)
+        self._kept_cols = np.flatnonzero(kept)
+        renumber = np.cumsum(kept) - 1
+        # (id, Parameter, its slice of the vector, whether it is a matrix: column-major raveling is needed)
+        self._param_slots = [(p.id, p, slice(renumber[c], renumber[c] + p.size), len(p.shape) > 1)
+                             for p, c in zip(prog.parameters, cols, strict=True) if p.id not in frozen_ids]
+        self._n_params = self._kept_cols.size
+        self._vector = np.zeros(self._n_params)  # the values last read, and the trailing 1
+        self._vector[-1] = 1.0
+        self._seen: list[object] = [None] * len(self._param_slots)  # the value objects they were read from
+        self._user_ids = {v.id for v in problem.variables()}
         self._var_cols = {vid: (col, prog.id_to_var[vid].size) for vid, col in prog.var_id_to_col.items()}
+        self._reduce()
+
+    def retarget(self) -> None:
+        """Reduce the program again at the frozen Parameters' new values (if any), with a new DAQP model: as a new
+        :class:`FastQp` of the problem would be, without cvxpy's compilation."""
+        if self._frozen:
+            self._reduce()
+        else:  # the reduction holds no Parameter value: only the working set starts afresh
+            self._new_model()
+
+    def _reduce(self) -> None:
+        """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it."""
+        prog = self._prog
         n = prog.x.size
         user = np.zeros(n, dtype=bool)
         for vid, (col, size) in self._var_cols.items():
-            user[col : col + size] = vid in user_ids
-        reduced = _Reduction.from_program(_Program.from_cvxpy(prog, n), user)
+            user[col : col + size] = vid in self._user_ids
+        program = _Program.from_cvxpy(prog, n, self._kept_cols, self._frozen_vector())
+        reduced = _Reduction.from_program(program, user)
         self._reduction = reduced
         # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
         # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
         self._recovery = {
-            vid: (sp.csr_array(reduced.x_from_z[col : col + size]), sp.csr_array(reduced.x_from_p[col : col + size]))
-            for vid, (col, size) in self._var_cols.items() if vid in user_ids
+            vid: _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
+            for vid, (col, size) in self._var_cols.items() if vid in self._user_ids
         }
         self._n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
         self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
         self._split = (self._n_z, 2 * self._n_z + reduced.A.shape[0])
-        self._model = daqp.Model()
-        self._model.settings = {**self._model.settings, "primal_tol": primal_tol, "iter_limit": iter_limit,
-                                "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
         self._upper = np.full(self._n_z + reduced.A.shape[0], DAQP_INF)
+        self._new_model()
+
+    def _new_model(self) -> None:
+        """A new DAQP model (empty working set) on the reduced QP."""
+        reduced = self._reduction
+        self._model = daqp.Model()
+        self._model.settings = {**self._model.settings, **self._settings}
         self._A = reduced.A.copy()  # the rows that Parameters change are rewritten here at every solve
         self._last_vector: np.ndarray | None = None
+        # the working sets (-1 lower, +1 upper bound active, 0 inactive) of the last three solves, where H varies
+        self._working_sets: tuple[np.ndarray | None, ...] = (None, None, None)
         self._set_up = False
         if reduced.varying is None:  # else DAQP is set up at the first solve, with that solve's H and A
             qp = self.dense_qp(np.eye(self._n_params)[-1])
@@ -168,37 +212,56 @@ class FastQp:
                                       "use backend='cvxpy'")
             self._set_up = True
 
+    def _frozen_vector(self) -> np.ndarray:
+        """cvxpy's parameter vector with the frozen Parameters' values, zeros elsewhere and the trailing 1."""
+        prog = self._prog
+        vec = np.zeros(prog.total_param_size + 1)
+        vec[-1] = 1.0
+        for param in self._frozen:
+            if param.value is None:
+                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
+            col = prog.param_id_to_col[param.id]
+            vec[col : col + param.size] = np.ravel(param.value, order="F")
+        return vec
+
     # --- per solve ------------------------------------------------------------------------------------------
     def param_vector(self, values: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
         """The Parameter values stacked as cvxpy does (column-major), with a trailing 1.
 
         ``values`` maps some Parameters' ids to values used for this call instead of their ``.value``; they are
         taken as they are (shape and sign are the caller's to guarantee), which saves cvxpy's per-assignment
-        checks (docs/performance.md gives their cost).
+        checks (docs/performance.md gives their cost). The other Parameters' values are copied when their value
+        object changes (``.value = ...`` or ``save_value``); a value array changed in place is not seen.
         """
-        vec = np.empty(self._n_params)
-        vec[-1] = 1.0
+        vec, seen = self._vector, self._seen
         given = values or {}
-        for param, col, size in self._param_cols:
-            value = given.get(param.id)
+        for i, (pid, param, cols, matrix) in enumerate(self._param_slots):
+            value = given.get(pid)
             if value is None:
                 value = param.value
-            if value is None:
-                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
-            vec[col : col + size] = np.ravel(value, order="F")
-        return vec
+                if value is None:
+                    raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
+                if value is seen[i]:  # the value object read last time: already in the vector
+                    continue
+                seen[i] = value
+            else:
+                seen[i] = None  # a given value is always copied (its array may be the caller's, reused)
+            vec[cols] = np.ravel(value, order="F") if matrix else value
+        return vec.copy()
 
     def dense_qp(self, param_vector: np.ndarray | None = None) -> DenseQp:
         """The reduced QP at a parameter vector (default: the last solve's, else the current Parameter values),
         for raw-solver comparisons."""
         if param_vector is None:
             param_vector = self.param_vector() if self._last_vector is None else self._last_vector
-        H, f, A, lower, upper = self._data(param_vector)
+        _, H, f, A, lower, upper = self._data(param_vector)
         return DenseQp(H=H, f=f, A=A, upper=upper, lower=lower)
 
-    def _data(self, param_vector: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` at a parameter vector (``H`` and ``A`` are the
-        reduction's own arrays unless a Parameter multiplies a variable)."""
+    def _data(self, param_vector: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The mapped data and DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` at a parameter vector (``H``
+        and ``A`` are the reduction's own arrays unless a Parameter multiplies a variable; ``f`` and ``blower`` are
+        views of the mapped data, whose other entries are the bounds of ``bupper`` that are not constant)."""
         out = self._data_map @ param_vector
         n_z, n_lower = self._split
         upper = self._upper.copy()
@@ -206,9 +269,9 @@ class FastQp:
         f, lower = out[:n_z], out[n_z:n_lower]
         varying = self._reduction.varying
         if varying is None:
-            return self._reduction.H, f, self._reduction.A, lower, upper
+            return out, self._reduction.H, f, self._reduction.A, lower, upper
         H = varying.apply(param_vector, f, self._A, lower)
-        return H, f, self._A, lower, upper
+        return out, H, f, self._A, lower, upper
 
     def solve(self, values: Mapping[int, np.ndarray] | None = None) -> FastSolution:
         """Solve at the current Parameter values (or ``values``, see :meth:`param_vector`) from the previous
@@ -216,10 +279,9 @@ class FastQp:
         start = time.perf_counter()
         vec = self._last_vector = self.param_vector(values)
         red = self._reduction
-        H, f, A, lower, upper = self._data(vec)
+        mapped, H, f, A, lower, upper = self._data(vec)
         failed = None
-        if not (np.all(np.isfinite(f)) and not np.isnan(lower).any() and not np.isnan(upper).any()
-                and (red.varying is None or (np.all(np.isfinite(H)) and np.all(np.isfinite(A))))):
+        if not _valid_data(H, mapped, A, lower, upper, red.varying is not None):
             failed = "invalid_data: a Parameter value makes the QP data infinite or NaN"
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
@@ -229,11 +291,13 @@ class FastQp:
             return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
         if red.varying is None:
             self._model.update(f=f, bupper=upper, blower=lower)
-        z, _, exitflag, _ = self._model.solve()
+        z, _, exitflag, info = self._model.solve()
         elapsed = time.perf_counter() - start
+        if red.varying is not None:
+            self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        ok = status == cp.OPTIMAL and bool(np.all(np.isfinite(z)))
+        ok = status == cp.OPTIMAL and _all_finite(z)
         return FastSolution(status, ok, elapsed, z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
@@ -246,18 +310,74 @@ class FastQp:
             self._set_up = True
             return None
         exitflag = self._model.update(H=H, f=f, A=A if self._reduction.varying.row_pos.size else None,
-                                      bupper=upper, blower=lower)
+                                      bupper=upper, blower=lower, sense=self._predicted_working_set())
         if exitflag < 0:
             return f"solver_error: DAQP could not take the new QP (exit flag {exitflag})"
         return None
+
+    def _predicted_working_set(self) -> np.ndarray | None:
+        """DAQP's start for a QP whose ``H`` changed: None (DAQP keeps the last working set) or, where the last
+        three solves alternated between two working sets (A, B, A), the other one (B), as DAQP ``sense`` flags
+        (active, at the lower bound).
+
+        A D-optimal cathode plan runs at the rate limit, up at one step and down at the next: started from the last
+        working set, DAQP removes and adds every rate bound (about 200 iterations at N = 50); from the other one it
+        only confirms it. The optimum is the same (the QP is strictly convex); docs/performance.md gives the
+        iterations and the effect on the studies' numbers.
+        """
+        oldest, before, last = self._working_sets
+        if oldest is None or not np.array_equal(oldest, last) or np.array_equal(before, last):
+            return None
+        return ((before != 0) * DAQP_ACTIVE | (before < 0) * DAQP_LOWER).astype(np.intc)
 
     def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
         if variable.id not in self._recovery:
             raise ControllerError(f"variable {variable.name()!r} is not a variable of this problem")
-        from_z, from_p = self._recovery[variable.id]
-        flat = from_z @ solution.z + from_p @ solution.param_vector
-        return np.reshape(flat, variable.shape, order="F")
+        flat = self._recovery[variable.id].at(solution.z, solution.param_vector)
+        return flat if flat.shape == variable.shape else flat.reshape(variable.shape, order="F")
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """No inf or NaN in ``values``: one sum where it is finite (the usual case), else the elementwise test."""
+    return math.isfinite(values.sum()) or bool(np.isfinite(values).all())
+
+
+def _valid_data(H: np.ndarray, mapped: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                matrices: bool) -> bool:
+    """The QP data DAQP may take: ``f`` finite, no NaN bound (an infinite bound is no bound) and, where
+    ``matrices`` (a Parameter changes them), ``H`` and ``A`` finite. ``mapped`` is the array ``f`` and ``lower``
+    are views of (:meth:`FastQp._data`), with the bounds of ``upper`` that are not constant: where its sum is
+    finite, so is all of the data."""
+    if matrices and not (_all_finite(H) and _all_finite(A)):
+        return False
+    if math.isfinite(mapped.sum()):  # the usual case, in one test
+        return True
+    n_z = upper.size - A.shape[0]
+    f = mapped[:n_z]
+    return bool(np.isfinite(f).all() and not np.isnan(lower).any() and not np.isnan(upper).any())
+
+
+@dataclass(frozen=True)
+class _Recovery:
+    """The map ``x_from_z z + x_from_p p`` of one user variable: sparse products, or an index into ``z`` where the
+    variable is a part of ``z`` (the usual case; ``+ 0.0`` gives the sparse product's signed zeros)."""
+
+    from_z: sp.csr_array
+    from_p: sp.csr_array
+    index: np.ndarray | None
+
+    @classmethod
+    def of(cls, from_z: np.ndarray, from_p: np.ndarray) -> _Recovery:
+        selects = (not from_p.any() and np.all(np.count_nonzero(from_z, axis=1) == 1)
+                   and np.all(from_z[from_z != 0] == 1.0))
+        index = np.argmax(from_z != 0, axis=1) if selects else None
+        return cls(sp.csr_array(from_z), sp.csr_array(from_p), index)
+
+    def at(self, z: np.ndarray, param_vector: np.ndarray) -> np.ndarray:
+        if self.index is not None:
+            return z[self.index] + 0.0
+        return self.from_z @ z + self.from_p @ param_vector
 
 
 @dataclass(frozen=True)
@@ -279,20 +399,34 @@ class _Program:
     n_eq: int
 
     @classmethod
-    def from_cvxpy(cls, prog: object, n: int) -> _Program:
-        """The program's maps, read from cvxpy's compiled (private) layout, which only :data:`TESTED_CVXPY` has."""
+    def from_cvxpy(cls, prog: object, n: int, kept: np.ndarray, frozen: np.ndarray) -> _Program:
+        """The program's maps, read from cvxpy's compiled (private) layout, which only :data:`TESTED_CVXPY` has.
+
+        ``kept`` are the columns of cvxpy's parameter vector that stay (the trailing 1 last); the others are frozen:
+        their values in ``frozen`` (cvxpy's parameter vector, zeros elsewhere) are folded into the constant part.
+        """
         try:
-            return cls._read(prog, n)
+            return cls._read(prog, n, kept, frozen)
         except AttributeError as exc:
             raise ControllerError(f"the fast backend cannot read cvxpy {cp.__version__}'s compiled problem ({exc}); "
                                   f"it is tested with cvxpy {TESTED_CVXPY}: install that or use backend='cvxpy'"
                                   ) from None
 
     @classmethod
-    def _read(cls, prog: object, n: int) -> _Program:
+    def _read(cls, prog: object, n: int, kept: np.ndarray, frozen: np.ndarray) -> _Program:
         n_con = prog.constr_size
-        a_tensor = sp.csc_array(prog.A)
-        p_tensor = sp.csc_array(prog.P)
+
+        folded = np.setdiff1d(np.arange(frozen.size), kept[:-1])  # the frozen columns and the trailing 1
+
+        def fold(tensor: object) -> sp.csc_array:  # the kept columns; the frozen ones' products in the last one
+            full = sp.csc_array(tensor)
+            if folded.size == 1:
+                return full
+            constant = full[:, folded] @ frozen[folded]
+            return sp.hstack([full[:, kept[:-1]], sp.csc_array(constant[:, None])], format="csc")
+
+        a_tensor = fold(prog.A)
+        p_tensor = fold(prog.P)
         if p_tensor[:, :-1].nnz:
             names = ", ".join(p.name() for p in prog.parameters)
             raise ControllerError(f"the fast backend needs a constant quadratic term, but one of ({names}) enters "
@@ -300,16 +434,18 @@ class _Program:
         matrix = sp.csr_array(a_tensor[: n * n_con])
         varies = np.zeros(n * n_con, dtype=bool)
         varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
-        n_cols = prog.total_param_size + 1
+        n_cols = kept.size
         return cls(
             P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
-            q_map=sp.csr_array(prog.q).toarray()[:n],
+            q_map=fold(prog.q).toarray()[:n],
             A=matrix[:, [-1]].toarray().reshape((n_con, n), order="F"),
             varies=varies.reshape((n_con, n), order="F"),
             tensor=matrix,
             b_map=a_tensor[n * n_con :, :].toarray(),
-            lb_map=_bound_map(prog.lb_tensor, prog.lower_bounds, n, n_cols, -np.inf),
-            ub_map=_bound_map(prog.ub_tensor, prog.upper_bounds, n, n_cols, np.inf),
+            lb_map=_bound_map(None if prog.lb_tensor is None else fold(prog.lb_tensor), prog.lower_bounds, n, n_cols,
+                              -np.inf),
+            ub_map=_bound_map(None if prog.ub_tensor is None else fold(prog.ub_tensor), prog.upper_bounds, n, n_cols,
+                              np.inf),
             n_eq=prog.cone_dims.zero,
         )
 

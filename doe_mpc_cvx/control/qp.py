@@ -15,6 +15,7 @@ Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import cvxpy as cp
 import numpy as np
@@ -114,7 +115,7 @@ class QpData:
         at ``weight``)."""
         phi_i, f_i, off_i = weighted
         return cls(tangent=tangent, H=hessian, Phi_R=rows.Phi_R, F_R=rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
-                   T=np.kron(np.tril(np.ones((horizon, horizon))), np.eye(n_inputs)), q_R=q_R, w_I=q_I, r=r,
+                   T=_cumulation(horizon, n_inputs), q_R=q_R, w_I=q_I, r=r,
                    rho=rho, W=weight)
 
     def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray, plan: np.ndarray | None = None) -> np.ndarray:
@@ -124,7 +125,13 @@ class QpData:
         psi = self.F_I @ state + self.offset_I
         if self.tangent and plan is not None:
             psi = psi + self.Phi_I @ plan
-        return 2.0 * (self.q_R * self.Phi_R.T @ e_r - self.w_I * self.Phi_I.T @ psi)
+        tracking_t, information_t = self._gradient_rows
+        return 2.0 * (tracking_t @ e_r - information_t @ psi)
+
+    @cached_property
+    def _gradient_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``q_R Phi_R'`` and ``w_I Phi_I'`` of :meth:`linear_term`, formed once per QP (the same products)."""
+        return self.q_R * self.Phi_R.T, self.w_I * self.Phi_I.T
 
     def objective(self, plan: np.ndarray, state: np.ndarray, y_ref_dev: np.ndarray) -> float:
         """The true (unconvexified) step objective (paper eq. 17) of the increments ``plan``, slack excluded:
@@ -140,23 +147,40 @@ class QpData:
         return float(self.rho * (np.sum(slack) + SLACK_CURVATURE * slack @ slack))
 
 
+@lru_cache(maxsize=8)
+def _cumulation(horizon: int, n_inputs: int) -> np.ndarray:
+    """``T`` of :class:`QpData`: the commands ``u_prev + T dU`` over the horizon (read-only, shared)."""
+    cumulation = np.kron(np.tril(np.ones((horizon, horizon))), np.eye(n_inputs))
+    cumulation.flags.writeable = False
+    return cumulation
+
+
 @dataclass(frozen=True)
 class CompiledQp:
     """The step's QP stated once in cvxpy: the problem, its two variables and its Parameters by name (``g``,
-    ``u_prev``, ``y_free``, ``u_min``, ``u_max``, ``du_max``, ``y_lo``, ``y_hi`` and, where they change, the Hessian
-    factor ``hessian_factor`` and the output response ``Phi_R``)."""
+    ``u_prev``, ``y_free``, ``u_min``, ``u_max``, ``du_max``, ``y_lo``, ``y_hi``, the Hessian factor
+    ``hessian_factor`` and the output response ``Phi_R``).
+
+    ``model_constant`` names the Parameters that depend on the model but not on the step (the Hessian factor and
+    the output response where they do not change per step): the fast path folds them into its constant data
+    (:class:`~doe_mpc_cvx.control.fastqp.FastQp` ``frozen``), and new values of them (a controller re-targeted to
+    new parameter values) need only its :meth:`~doe_mpc_cvx.control.fastqp.FastQp.retarget`, not a new cvxpy
+    compilation.
+    """
 
     problem: cp.Problem
     du: cp.Variable
     slack: cp.Variable
     parameters: dict[str, cp.Parameter]
+    model_constant: tuple[str, ...]
 
 
 def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_min: np.ndarray, u_max: np.ndarray,
                     du_max: np.ndarray, hessian_varies: bool, response_varies: bool) -> CompiledQp:
     """The DPP cvxpy problem of :class:`QpData`. DCP has no concave quadratic, so ``H`` enters through its Cholesky
-    factor (``sum_squares(L' dU)``), a Parameter where ``hessian_varies``; ``Phi_R`` is a Parameter where
-    ``response_varies`` (a nonlinear model, re-linearised every step)."""
+    factor (``sum_squares(L' dU)``). The factor and ``Phi_R`` are Parameters: they change per step where
+    ``hessian_varies`` and ``response_varies`` (a nonlinear model, re-linearised every step), else only with the
+    model (:attr:`CompiledQp.model_constant`)."""
     n, m, p = horizon, n_inputs, n_outputs
     nu = n * m
     repeat = np.kron(np.ones((n, 1)), np.eye(m))  # one value per input -> every step
@@ -172,12 +196,8 @@ def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_m
         "y_lo": cp.Parameter(n * p, name="y_lo"),
         "y_hi": cp.Parameter(n * p, name="y_hi"),
     }
-    factor: np.ndarray | cp.Parameter = np.linalg.cholesky(qp.H).T
-    if hessian_varies:
-        factor = par["hessian_factor"] = cp.Parameter((nu, nu), name="hessian_factor", value=factor)
-    phi_r: np.ndarray | cp.Parameter = qp.Phi_R
-    if response_varies:
-        phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
+    factor = par["hessian_factor"] = cp.Parameter((nu, nu), name="hessian_factor", value=np.linalg.cholesky(qp.H).T)
+    phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
     slack_cost = qp.rho * (cp.sum(slack) + SLACK_CURVATURE * cp.sum_squares(slack))
     objective = cp.sum_squares(factor @ du) + par["g"] @ du + slack_cost
     u_cmd = repeat @ par["u_prev"] + qp.T @ du
@@ -189,4 +209,6 @@ def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_m
         y_pred >= par["y_lo"] - slack,
         y_pred <= par["y_hi"] + slack,
     ]
-    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par)
+    model_constant = tuple(name for name, varies in (("hessian_factor", hessian_varies), ("Phi_R", response_varies))
+                           if not varies)
+    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par, model_constant)
