@@ -4,7 +4,8 @@ Writes ``results/bench/pipeline.csv`` (one row per measurement: what, seconds, t
 number of cores when it ran) and prints it. Every command runs as its own process, the way ``make experiments``
 runs it, with one BLAS thread (the Makefile's setting). The cold run writes into a fresh scratch folder with
 ``--force``, so it recomputes every point of every study and draws every figure; the rerun repeats the command on
-the same folder, where everything is cached. ``--studies-alone`` also times each study file in a command of its own.
+the same folder, where everything is cached. The cold run's rows ``of which <study>`` split it at the line each
+study prints when it is done. ``--studies-alone`` also times each study file in a command of its own.
 
     python benchmarks/pipeline.py [--repeats 5] [--studies-alone]
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -39,8 +41,25 @@ def timed(command: list[str], expect_ok: bool = True) -> float:
     return elapsed
 
 
+def timed_studies(command: list[str]) -> tuple[float, list[tuple[str, float]]]:
+    """Wall time (s) of one ``doe-mpc run`` and each study's split: the time from the previous study's report line
+    (``<study>: N points computed, ...``; the first split includes the start-up) to its own."""
+    start = last = time.perf_counter()
+    splits = []
+    with subprocess.Popen(command, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as proc:
+        for line in proc.stdout or ():
+            if " points computed, " in line:
+                now = time.perf_counter()
+                splits.append((line.split(":", 1)[0], now - last))
+                last = now
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(command)} exited {proc.returncode}")
+    return time.perf_counter() - start, splits
+
+
 def row(what: str, seconds: float, command: list[str]) -> dict[str, object]:
-    return {"measurement": what, "seconds": round(seconds, 3), "command": " ".join(command),
+    shown = " ".join(command).replace(sys.executable, "python").replace(tempfile.gettempdir(), "<tmp>")
+    return {"measurement": what, "seconds": round(seconds, 3), "command": re.sub(r"<tmp>/[^/ ]+", "<scratch>", shown),
             "load_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
 
 
@@ -66,7 +85,9 @@ def main() -> None:
         rows.append(row("doe-mpc validate experiments/*.yaml", timed(validate), validate))
         out = Path(scratch) / "results"
         run = [*cli, "run", *map(str, STUDIES), "--quiet", "--out", str(out)]
-        rows.append(row("doe-mpc run experiments/*.yaml --force (cold)", timed([*run, "--force"]), [*run, "--force"]))
+        total, splits = timed_studies([*run, "--force"])
+        rows.append(row("doe-mpc run experiments/*.yaml --force (cold)", total, [*run, "--force"]))
+        rows += [row(f"  of which {study}", seconds, [*run, "--force"]) for study, seconds in splits]
         rows.append(row("doe-mpc run experiments/*.yaml (rerun from cache)", timed(run), run))
         if args.studies_alone:
             for study in STUDIES:
