@@ -46,14 +46,17 @@ def timed_studies(command: list[str]) -> tuple[float, list[tuple[str, float]]]:
     (``<study>: N points computed, ...``; the first split includes the start-up) to its own."""
     start = last = time.perf_counter()
     splits = []
-    with subprocess.Popen(command, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as proc:
+    with tempfile.TemporaryFile("w+") as errors, subprocess.Popen(command, env=ENV, stdout=subprocess.PIPE,
+                                                                  stderr=errors, text=True) as proc:
         for line in proc.stdout or ():
             if " points computed, " in line:
                 now = time.perf_counter()
                 splits.append((line.split(":", 1)[0], now - last))
                 last = now
-    if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(command)} exited {proc.returncode}")
+        proc.wait()
+        if proc.returncode != 0:
+            errors.seek(0)
+            raise SystemExit(f"{' '.join(command)} exited {proc.returncode}:\n{errors.read()[-2000:]}")
     return time.perf_counter() - start, splits
 
 
@@ -68,9 +71,16 @@ def median_of(what: str, command: list[str], repeats: int, expect_ok: bool = Tru
                command)
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} runs: give at least 1")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5, help="runs of each start-up measurement (median)")
+    parser.add_argument("--repeats", type=_positive, default=5, help="runs of each start-up measurement (median)")
     parser.add_argument("--studies-alone", action="store_true", help="also time each study in its own command")
     args = parser.parse_args()
     cli = [sys.executable, "-m", "doe_mpc_cvx"]

@@ -110,11 +110,12 @@ def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
 @contextmanager
 def reuse_or_start(pool: Executor | None, n_workers: int) -> Iterator[Executor]:
     """``pool`` (one pool shared by the studies of a command: workers start once, about 3 s of imports each
-    time) or, without one, a new :func:`worker_pool` of ``n_workers`` for the duration of the block."""
+    time) or, without one, a new :func:`pool_on_demand` of ``n_workers`` for the duration of the block (its
+    workers start at the first task)."""
     if pool is not None:
         yield pool
         return
-    with worker_pool(n_workers) as new:
+    with pool_on_demand(n_workers) as new:
         yield new
 
 

@@ -129,6 +129,19 @@ def test_an_infeasible_step_is_reported_not_raised(model, backend):
     assert not step.ok and step.status.kind == "infeasible" and np.isnan(step.u_cmd)
 
 
+def test_a_reused_command_buffer_is_read_at_every_step(model):
+    """A bench loop that keeps its command in one array (``u[:] = step.u_cmd``) gets the steps of fresh arrays:
+    the fast path copies the step's values at every solve, also an array changed in place."""
+    reused, fresh = (dmc.DoeMpc(model, param="V", q_I=1e3, horizon=20, backend="daqp", convexify="fold")
+                     for _ in range(2))
+    state, ref = np.zeros(reused.augmented.A.shape[0]), np.full(20, 120000.0)
+    buffer = np.array([200.0])
+    for u_prev in (200.0, 300.0, 350.0):
+        buffer[:] = u_prev
+        step, expected = reused.solve(state, buffer, ref), fresh.solve(state, np.array([u_prev]), ref)
+        assert step.ok and expected.ok and step.u_cmd == expected.u_cmd
+
+
 def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
     """u_max = 40 A below the 50 A start, 5-step horizon: the first steps are infeasible on both backends."""
     limits = dataclasses.replace(dmc.CATHODE_LIMITS, u_max=40.0)

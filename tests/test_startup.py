@@ -227,3 +227,22 @@ def test_the_shared_pool_starts_at_its_first_task_and_only_once(monkeypatch):
         assert list(pool.map(abs, [-1, -2, -3])) == [1, 2, 3]
         assert pool.submit(abs, -4).result() == 4
     assert started == [2]
+
+
+def test_an_output_write_cut_short_leaves_no_key_that_vouches_for_it(tmp_path):
+    """A figure of inputs A is on disk with A's key; the write of B's figure fails midway (Ctrl-C, a full disk):
+    the file is then not up to date for A any more, so a later run of A draws it again."""
+    from doe_mpc_cvx.studies.outputs import up_to_date, write_keyed
+
+    path = tmp_path / "figure.png"
+    write_keyed(path, "A", tmp_path, lambda p: p.write_bytes(b"drawn from A"))
+    assert up_to_date(path, "A", tmp_path)
+
+    def cut_short(tmp):
+        tmp.write_bytes(b"half of B")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_keyed(path, "B", tmp_path, cut_short)
+    assert path.read_bytes() == b"drawn from A"  # the atomic write left the old file ...
+    assert not up_to_date(path, "A", tmp_path) and not up_to_date(path, "B", tmp_path)  # ... but no key for it

@@ -95,7 +95,8 @@ class DaqpBackend:
 
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         self.write(values)
-        solution = self.fast.solve()
+        parameters = self.compiled.parameters  # the step's values given by id: always copied, even a reused array
+        solution = self.fast.solve({parameters[name].id: value for name, value in values.items()})
         status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None

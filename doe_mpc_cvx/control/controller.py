@@ -322,7 +322,7 @@ class DoeMpc:
         parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
-        for backend in {id(b): b for b in self._backends}.values():
+        for backend in self._backends:
             if isinstance(backend, DaqpBackend):
                 backend.fast.retarget()
         return self
@@ -634,7 +634,7 @@ class DoeMpc:
         first step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted
         in :attr:`fast_path_retries`."""
         status, du, slack = backend.solve(self._step_values)
-        if status.kind == FAST_PATH_RETRY.kind and status == FAST_PATH_RETRY and backend is not self._cvxpy:
+        if status == FAST_PATH_RETRY and backend is not self._cvxpy:
             self._fast_path_retries += 1
             return self._cvxpy.solve(self._step_values)
         return status, du, slack

@@ -88,15 +88,14 @@ def _benchmark_fisher(model_config: ModelConfig, plant_config: PlantConfig, benc
     """The benchmark's current under the disturbance, open loop, and the plant's Fisher information of ``param``
     for it (memoised per process)."""
     benchmark_u = _benchmark_current(model_config, bench, n_steps)
-    step = None if disturbance is None else InputStep(t=disturbance.t, amplitude=disturbance.amplitude)
-    applied = applied_current(benchmark_u, step, Limits(**limits.model_dump()), DEFAULT_DT)
+    applied = applied_current(benchmark_u, input_step(disturbance), Limits(**limits.model_dump()), DEFAULT_DT)
     plant = CathodeModel(**model_config.model_dump()).with_parameters(**plant_config.model_dump(exclude_none=True))
     return _read_only(applied), float(fisher_information(plant, applied, param))
 
 
-def _disturbance(config: RunConfig) -> InputStep | None:
-    dist = config.disturbance
-    return None if dist is None else InputStep(t=dist.t, amplitude=dist.amplitude)
+def input_step(disturbance: DisturbanceConfig | None) -> InputStep | None:
+    """The input step of a run's ``disturbance`` section (None: undisturbed)."""
+    return None if disturbance is None else InputStep(t=disturbance.t, amplitude=disturbance.amplitude)
 
 
 @dataclass(frozen=True)
@@ -123,7 +122,7 @@ class Experiment:
         plant = model.with_parameters(**config.plant.model_dump(exclude_none=True))
         limits = Limits(**config.limits.model_dump())
         benchmark_u = _benchmark_current(config.model, config.benchmark, config.n_steps)
-        return cls(config, model, plant, limits, benchmark_u, _disturbance(config))
+        return cls(config, model, plant, limits, benchmark_u, input_step(config.disturbance))
 
     def controller_settings(self) -> dict[str, object]:
         """The :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords of this experiment, all but ``q_I``."""

@@ -41,7 +41,7 @@ class FigureJob:
 
     Its key is :func:`~doe_mpc_cvx.keys.data_digest` of ``draw``'s name and ``args`` (or ``key``, given when the
     figure is a function of a configuration whose digest is at hand). :meth:`run` stores the key after the PNG
-    (:func:`store_key`); a figure is :meth:`current` when it is :func:`up_to_date`, and :func:`render_figures` draws
+    (:func:`write_keyed`); a figure is :meth:`current` when it is :func:`up_to_date`, and :func:`render_figures` draws
     only the figures that are not.
     """
 
@@ -60,9 +60,11 @@ class FigureJob:
         return self.root is not None and up_to_date(self.path, self.digest(), self.root)
 
     def run(self) -> Path:
-        save_figure(self.path, self.draw(*self.args), self.root)
-        if self.root is not None:
-            store_key(self.path, self.digest(), self.root)
+        figure = self.draw(*self.args)
+        if self.root is None:
+            save_figure(self.path, figure)
+        else:
+            write_keyed(self.path, self.digest(), self.root, lambda p: figure.savefig(p, dpi=110, format="png"))
         return self.path
 
 
@@ -74,6 +76,15 @@ def store_key(path: Path, key: str, root: Path) -> None:
     """Remember that the file ``path`` of the study folder ``root`` was just written from inputs of key ``key``
     (in ``cache/outputs/<path>.key``, written after the file)."""
     atomic_write(_key_path(path, root), lambda p: p.write_text(key), root=root)
+
+
+def write_keyed(path: Path, key: str, root: Path, write: Callable[[Path], None]) -> None:
+    """Write the output file ``path`` of the study folder ``root`` atomically (``write(tmp)``, see
+    :func:`~doe_mpc_cvx.files.atomic_write`) with its key (:func:`store_key`). The old key is removed first, so
+    a write cut short (Ctrl-C, a full disk) never leaves a key that vouches for another content."""
+    _key_path(path, root).unlink(missing_ok=True)
+    atomic_write(path, write, root=root)
+    store_key(path, key, root)
 
 
 def up_to_date(path: Path, key: str, root: Path) -> bool:
@@ -201,8 +212,7 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
             frame = o.result.to_frame()
             path, key = folder / "timeseries" / f"{o.run_id}.csv", data_digest(frame)
             if force or not up_to_date(path, key, folder):
-                atomic_write(path, lambda p, f=frame: f.to_csv(p, index=False), root=folder)
-                store_key(path, key, folder)
+                write_keyed(path, key, folder, lambda p, f=frame: f.to_csv(p, index=False))
     render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder, force=force)
     return folder
 

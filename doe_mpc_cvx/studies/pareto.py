@@ -129,21 +129,28 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
     return describe_refusals(refused, "point")
 
 
+@functools.lru_cache(maxsize=1)
+def _benchmark_curve() -> tuple[np.ndarray, np.ndarray]:
+    """The polarization-curve benchmark's current and its pressure response (the reference), read-only; once per
+    process: a simulation of the whole experiment that every point shares."""
+    model = CathodeModel()
+    bench, reference = polarization_curve(model, dt=DEFAULT_DT), benchmark_reference(model, DEFAULT_DT)
+    for values in (bench, reference):
+        values.setflags(write=False)
+    return bench, reference
+
+
 @functools.lru_cache(maxsize=8)
 def _benchmark(param: str, disturbance: tuple[float, float] | None
                ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """The benchmark's current, as applied under the disturbance, its Fisher information of ``param`` and the
-    reference (the benchmark's pressure response), read-only. Memoised per process: every point of a front shares
-    them, and each is a simulation of the whole experiment."""
+    reference, read-only; once per process and (parameter, disturbance)."""
     model = CathodeModel()
-    bench = polarization_curve(model, dt=DEFAULT_DT)
+    bench, reference = _benchmark_curve()
     step = None if disturbance is None else InputStep(*disturbance)
     bench_applied = applied_current(bench, step, model.default_limits(), DEFAULT_DT)
-    fisher_bench = float(fisher_information(model, bench_applied, param))
-    reference = benchmark_reference(model, DEFAULT_DT)
-    for values in (bench, bench_applied, reference):
-        values.setflags(write=False)
-    return bench, bench_applied, fisher_bench, reference
+    bench_applied.setflags(write=False)
+    return bench, bench_applied, float(fisher_information(model, bench_applied, param)), reference
 
 
 def run_point(point: ParetoPoint) -> dict[str, object]:

@@ -23,7 +23,6 @@ if TYPE_CHECKING:
 PARETO_CACHE_VERSION = 1
 FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct", "fisher",
                  "fisher_benchmark", "max_slack_kpa", "solver_failures", "start", "iterations", "error")
-METHODS = ("benchmark", "fold", "tangent", "tangent_multistart", "offline")
 Weight = number(0.0, 1e9)
 Penalty = number(0.0, 1e12, "per A^2")
 

@@ -24,7 +24,7 @@ from ..files import prepare_study_folder
 from .cache import PointCache
 from .config import RmseTarget, RunConfig, StudyConfig, value_label
 from .executors import run_points
-from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome, _disturbance
+from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome, input_step
 from .outputs import write_study
 
 
@@ -35,7 +35,7 @@ def _base_row(config: RunConfig) -> dict[str, object]:
         "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": value_label(config.value_at("controller.q_I"))
         if isinstance(c.q_I, RmseTarget) else c.q_I,
         "r": value_label(config.value_at("controller.r")), "error": "",
-        "disturbance": describe_disturbance(_disturbance(config)),
+        "disturbance": describe_disturbance(input_step(config.disturbance)),
     }
 
 

@@ -61,7 +61,7 @@ from ..plots import new_figure, relative_sensitivity_kpa
 from ..untrusted import discard, load_array, parse_json, parse_npz, read_capped
 from .executors import open_executor, progress_bar
 from .mpc import build_controller
-from .outputs import FigureJob, markdown_table, stale_figures, store_key, up_to_date
+from .outputs import FigureJob, markdown_table, stale_figures, up_to_date, write_keyed
 from .runner import RunOptions, StudyReport, describe_refusals
 from .validation_config import (
     AprbsDesign,
@@ -518,7 +518,7 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
             options.force, folder)]
         summary = None if options.force else _cached_summary(folder, study_key)
         if summary is None or not all(e.loop_cached for e in experiments) or not all(
-                up_to_date(folder / name, key, folder) for name, key in figure_keys.items()):
+                up_to_date(folder / name, figure_keys[name], folder) for name in SCORED_FIGURES):
             summary, n_cached = _score(study, experiments, pool, bar, submit, figure_keys, figures)
             _store_summary(folder, study_key, summary)
         else:  # every experiment, its identification and the ceilings are as when the summary was written
@@ -529,8 +529,7 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
                              | {f"{e.name} [{e.case}]": e.u for e in experiments})
         path, key = folder / "experiments.csv", data_digest(frame)
         if options.force or not up_to_date(path, key, folder):
-            atomic_write(path, lambda p: frame.to_csv(p, index=False), root=folder)
-            store_key(path, key, folder)
+            write_keyed(path, key, folder, lambda p: frame.to_csv(p, index=False))
         for figure in figures:
             figure.result()
     return StudyReport(folder=folder, computed=summary.n_rows - n_cached, cached=n_cached, failed=0)
