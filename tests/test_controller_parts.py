@@ -109,3 +109,19 @@ def test_the_fast_path_qp_is_refused_on_the_cvxpy_backend(model):
     assert ctrl.fast_qp is None
     with pytest.raises(dmc.ControllerError, match="backend='daqp'"):
         ctrl.dense_qp()
+
+
+def test_a_step_hessian_is_factored_checked_and_its_eigenvalues_are_of_the_current_step(model):
+    """Where ``H`` varies (D fold), each step's Cholesky factor is the problem's Parameter and the eigenvalues read
+    afterwards are those of the last step's ``H`` (computed on demand, never the construction's); an ``H`` that is
+    not positive definite is refused with the typed error."""
+    ctrl = dmc.DoeMpc(model, horizon=15, sigma=1000.0, criterion="D", q_I=5e6, r="spectral", convexify="fold")
+    first = ctrl.hessian_eigenvalues.copy()
+    dmc.run_closed_loop(model, ctrl, n_steps=20)
+    np.testing.assert_array_equal(ctrl.hessian_eigenvalues, np.linalg.eigvalsh(ctrl.hessian))
+    assert not np.array_equal(ctrl.hessian_eigenvalues, first)  # the information moved W, hence H
+    factor = ctrl.problem.param_dict["hessian_factor"].value
+    np.testing.assert_allclose(factor.T @ factor, ctrl.hessian, rtol=1e-12, atol=1e-12 * abs(ctrl.hessian).max())
+    ctrl._hessian = -np.eye(ctrl.n_vars)  # what a wrong r would give
+    with pytest.raises(dmc.HessianNotPositiveDefiniteError):
+        ctrl._step_hessian_factor()

@@ -284,6 +284,8 @@ class DoeMpc:
         self._floor = R_AUTO_FLOOR * lam_max
         self._r = choose_r(s.r, s.convexify, self._r_min, self._floor)
         self._set_hessian(folded)
+        if self.hessian_eigenvalues[0] <= 0:
+            raise HessianNotPositiveDefiniteError(self._r, self._r_min)
         self._check_conditioning(s.slack_penalty)
         if self.hessian_condition > HESSIAN_COND_WARN:
             warnings.warn(IllConditionedHessianWarning(self.hessian_condition, HESSIAN_COND_WARN, self._r,
@@ -318,7 +320,7 @@ class DoeMpc:
                                   "DoeMpc for another model")
         self._set_model(model, disc, self.limits, None)
         parameters = self._compiled.parameters
-        parameters["hessian_factor"].value = np.linalg.cholesky(self._hessian).T
+        parameters["hessian_factor"].value = self._step_hessian_factor()
         parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
@@ -404,6 +406,8 @@ class DoeMpc:
     @property
     def hessian_eigenvalues(self) -> np.ndarray:
         """The eigenvalues of :attr:`hessian`, ascending."""
+        if self._hessian_eigenvalues is None:
+            self._hessian_eigenvalues = np.linalg.eigvalsh(self._hessian)
         return self._hessian_eigenvalues
 
     @property
@@ -494,14 +498,22 @@ class DoeMpc:
         return self._criterion.weight(fim, self._trace_weights)
 
     def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float]:
-        return r_min(self._rows.tracking, info_rows, self.q_I, self.q_R, self.dt, self.horizon)
+        rows = self._rows
+        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon)
 
     def _set_hessian(self, folded: np.ndarray) -> None:
+        """``H`` at the folded matrix and ``r``; its eigenvalues are computed when first asked for."""
         self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify,
                                           spectral=self.settings.r == "spectral")
-        self._hessian_eigenvalues = np.linalg.eigvalsh(self._hessian)
-        if self._hessian_eigenvalues[0] <= 0:
-            raise HessianNotPositiveDefiniteError(self._r, self._r_min)
+        self._hessian_eigenvalues: np.ndarray | None = None
+
+    def _step_hessian_factor(self) -> np.ndarray:
+        """The Cholesky factor ``L'`` of a step's ``H`` (the problem's Parameter), which is also the check that it is
+        positive definite."""
+        try:
+            return np.linalg.cholesky(self._hessian).T
+        except np.linalg.LinAlgError:
+            raise HessianNotPositiveDefiniteError(self._r, self._r_min) from None
 
     def _check_conditioning(self, rho: float) -> None:
         """Refuse a QP whose data span more decades than double precision can solve meaningfully.
@@ -650,7 +662,7 @@ class DoeMpc:
             self._floor = R_AUTO_FLOOR * lam_max
             self._r = choose_r(self.settings.r, self.convexify, self._r_min, self._floor, strict=False)
             self._set_hessian(folded)
-            self._step_values["hessian_factor"] = np.linalg.cholesky(self._hessian).T
+            self._step_values["hessian_factor"] = self._step_hessian_factor()
         self._qp = self._qp_data(weighted)
         if self.nonlinear:
             self._step_values["Phi_R"] = self._qp.Phi_R

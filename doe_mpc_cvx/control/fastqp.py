@@ -623,11 +623,12 @@ class _Varying:
     e_rows: np.ndarray
     V: np.ndarray
     C: np.ndarray
+    CC: tuple[slice, slice] | tuple[np.ndarray, np.ndarray]  # the block H[C][:, C], by slices where C is a range
     H_fixed: np.ndarray
     K: np.ndarray
     P_VV: np.ndarray
-    f_fixed_map: np.ndarray
-    w_V_map: np.ndarray
+    f_fixed_map: sp.csr_array
+    w_V_map: sp.csr_array | None  # None where no linear cost reaches the eliminated variables (w_V = 0)
     x_c_t: sp.csr_array
     x_from_p: np.ndarray
     row_pos: np.ndarray
@@ -660,15 +661,18 @@ class _Varying:
             k, sign = (lb_rows[j], 1.0) if j < lb_rows.size else (ub_rows[j - lb_rows.size], -1.0)
             S[i, k] = sign
             c_map[i] = -prog.lb_map[k] if sign > 0 else prog.ub_map[k]
+        is_range = C.size > 0 and np.array_equal(C, np.arange(C[0], C[0] + C.size))
+        block = slice(int(C[0]), int(C[0]) + C.size) if is_range else C
         return cls(
             e_map=prog.block(np.arange(n_eq), free[C]),
             e_rows=-a_b_inv[[position[int(k)] for k in V]],
             V=V, C=C,
+            CC=(block, block) if is_range else np.ix_(C, C),
             H_fixed=x_c.T @ P @ x_c,
             K=x_c.T @ P[:, V],
             P_VV=P[np.ix_(V, V)],
-            f_fixed_map=x_c.T @ w_map,
-            w_V_map=w_map[V],
+            f_fixed_map=sp.csr_array(x_c.T @ w_map),
+            w_V_map=sp.csr_array(w_map[V]) if w_map[V].any() else None,
             x_c_t=sp.csr_array(x_c.T),
             x_from_p=x_from_p,
             row_pos=recomputed,
@@ -687,9 +691,10 @@ class _Varying:
             KE = self.K @ E
             H[:, C] += KE
             H[C, :] += KE.T
-        H[np.ix_(C, C)] += E.T @ self.P_VV @ E
+        H[self.CC] += E.T @ self.P_VV @ E
         f[:] = self.f_fixed_map @ param_vector
-        f[C] += E.T @ (self.w_V_map @ param_vector)
+        if self.w_V_map is not None:
+            f[C] += E.T @ (self.w_V_map @ param_vector)
         if self.row_pos.size:
             S = self.S
             if self.s_map is not None:

@@ -45,11 +45,11 @@ class RMinFactor:
 PenaltyChoice = float | Literal["auto", "spectral"] | RMinFactor
 
 
-def r_min(tracking: np.ndarray, info_rows: np.ndarray, q_I: float, q_R: float, dt: float, horizon: int
-          ) -> tuple[float, np.ndarray, float]:
+def r_min(tracking: np.ndarray, tracking_lambda_max: float, info_rows: np.ndarray, q_I: float, q_R: float, dt: float,
+          horizon: int) -> tuple[float, np.ndarray, float]:
     """The paper's bound ``r_min`` for the weighted information rows ``info_rows`` (the folded ``Phi' Q Phi`` is
-    ``tracking - q_I info_rows' info_rows``), that folded matrix and ``lambda_max`` of the tracking term (of the
-    folded matrix where ``q_R = 0``), the scale of the floor."""
+    ``tracking - q_I info_rows' info_rows``), that folded matrix and ``lambda_max`` of the tracking term (given:
+    ``tracking_lambda_max``; of the folded matrix where ``q_R = 0``), the scale of the floor."""
     with np.errstate(over="ignore", invalid="ignore"):
         folded = tracking - q_I * info_rows.T @ info_rows
     if not np.all(np.isfinite(folded)):
@@ -57,7 +57,7 @@ def r_min(tracking: np.ndarray, info_rows: np.ndarray, q_I: float, q_R: float, d
                               "lower q_I (the information weight per kPa^2 of relative sensitivity; the paper's "
                               "designs use 0.06 for c and 2.5e4 for V) or rescale y_scale and sigma")
     lam = np.linalg.eigvalsh(folded)
-    lam_max_tracking = float(np.linalg.eigvalsh(tracking)[-1]) if q_R > 0 else float(abs(lam).max())
+    lam_max_tracking = tracking_lambda_max if q_R > 0 else float(abs(lam).max())
     if lam_max_tracking == 0.0:
         raise ControllerError("the model's output does not respond to the input within the horizon (every "
                               "predicted output increment is 0): check the model's parameters and time constants "

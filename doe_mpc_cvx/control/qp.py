@@ -60,6 +60,12 @@ class PredictionRows:
         return cls(Phi_R=phi_r, F_R=f_r, Phi_Z=rows(pred.Phi), F_Z=rows(pred.F), off_Z=rows(pred.offset),
                    tracking=q_R * phi_r.T @ phi_r)
 
+    @cached_property
+    def tracking_lambda_max(self) -> float:
+        """The largest eigenvalue of :attr:`tracking` (the scale of ``r``'s floor), computed once per set of rows
+        (a linear model's rows are those of the whole experiment)."""
+        return float(np.linalg.eigvalsh(self.tracking)[-1])
+
     def predicted_information(self, state: np.ndarray, plan: np.ndarray) -> np.ndarray:
         """Relative FIM ``M_pred`` of the horizon for the augmented ``state`` and increments ``plan``."""
         z = self.F_Z @ state + self.Phi_Z @ plan + self.off_Z
