@@ -2,9 +2,10 @@
 
 Properties, never timings (the timings are in docs/performance.md): ``import doe_mpc_cvx`` and ``doe-mpc
 validate`` of a file with a schema error load no solver, table or plotting library; a rerun of finished studies
-computes no point and draws no figure; a removed figure is drawn again, and only it; a changed configuration
-value computes again and redraws what depends on it; ``--force`` recomputes and redraws everything; the cached
-multi study and ceilings give the same tables as their computation.
+computes no point, draws no figure and loads no solver, root finder, signal or plotting library; a removed figure
+is drawn again, and only it; a changed configuration value computes again and redraws what depends on it;
+``--force`` recomputes and redraws everything; the cached multi study and ceilings give the same tables as their
+computation.
 """
 
 from __future__ import annotations
@@ -55,6 +56,32 @@ mismatch: {adaptive: false}
 ceiling: {n_random_starts: 0}
 """
 
+QUADTANK = """
+kind: multi
+study: warm_quadtank
+model: {kind: quadtank}
+params: [a1, gamma1]
+dt: 1.0
+n_steps: 30
+benchmark: {kind: random_steps, seed: 0, min_dwell_s: 5.0, max_dwell_s: 10.0}
+reference: operating_point
+controller: {q_R: 1.0, horizon: 5, r: spectral, prior: benchmark, convexify: fold}
+runs:
+  - {name: D, criterion: D, q_I: 300.0}
+"""
+PARETO = """
+kind: pareto
+study: warm_pareto
+horizon: 10
+fronts: {V: {fold_q_I: [1.0e+3]}}
+"""
+#: The validation study with open-loop designs whose signals need scipy.signal (PRBS, chirp) and an adaptive one.
+EXCITATIONS = VALIDATION.replace("study: warm_validation", "study: warm_excitations").replace(
+    "  - {signal: polarization}\n", "  - {signal: polarization}\n"
+    "  - {signal: prbs, low: 50.0, high: 70.0, bit_s: 0.5}\n"
+    "  - {signal: chirp, low: 50.0, high: 70.0, f0_hz: 0.05, f1_hz: 1.0}\n").replace(
+    "mismatch: {adaptive: false}", "mismatch: {cases: [{design: doe_V, plant: {V: 0.013}}], update_every_s: 2.0}")
+
 
 def _loaded_after(code: str) -> tuple[list[str], subprocess.CompletedProcess[str]]:
     """Run ``code`` in a fresh interpreter; the heavy modules it left in ``sys.modules``."""
@@ -90,6 +117,22 @@ def test_help_loads_no_controller():
     loaded, done = _loaded_after("from doe_mpc_cvx.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n"
                                  "    pass")
     assert "validate" in done.stdout and loaded == []
+
+
+def test_a_rerun_from_the_cache_loads_no_solver_root_finder_signal_or_plotting_library(tmp_path):
+    """Every kind (the quadruple tank's nonlinear model too): the second run, in a fresh interpreter, reads every
+    point, table input and figure key from the cache; it needs pandas to write the tables, and nothing heavier."""
+    out = tmp_path / "out"
+    paths = []
+    for i, text in enumerate((DOE, MULTI, QUADTANK, EXCITATIONS, PARETO)):
+        paths.append(str(tmp_path / f"study{i}.yaml"))
+        Path(paths[-1]).write_text(text)
+    args = ["run", *paths, "--out", str(out), "--jobs", "1", "--quiet"]
+    assert main(args) == 0
+    loaded, done = _loaded_after(f"from doe_mpc_cvx.cli import main\nprint('EXIT', main({args!r}))")
+    assert "EXIT 0" in done.stdout, done.stderr
+    assert done.stdout.count(": 0 points computed") == len(paths), done.stdout
+    assert loaded == ["pandas"], f"a rerun from the cache imported {loaded}"
 
 
 def _stamps(folder: Path) -> dict[str, tuple[int, int]]:

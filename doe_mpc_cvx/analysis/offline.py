@@ -49,12 +49,10 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import cvxpy as cp
 import numpy as np
 import pandas as pd
 
 from ..control.closed_loop import InputStep, benchmark_reference
-from ..control.controller import _default_limits, _per_output
 from ..errors import ControllerError, NotDppError, SignalError
 from ..maths.sensitivity import DiscreteSensitivityModel, discretise, fisher_information, noise_whitener, sample_time
 from ..maths.signals import polarization_curve
@@ -124,6 +122,11 @@ class OfflineProblem:
             raise SignalError(f"n_steps = {n_steps} must be at least 2 samples")
         if ref.shape[0] < n:  # hold the last value
             ref = np.vstack([ref, np.repeat(ref[-1:], n - ref.shape[0], axis=0)])
+        from ..control.controller import (  # lazy: the controller module loads cvxpy; only when a design is solved
+            _default_limits,
+            _per_output,
+        )
+
         lim = limits or _default_limits(model, m, p)
         scale = _per_output(getattr(model, "output_scale", 1.0) if y_scale is None else y_scale, p, "y_scale")
         whitener = noise_whitener(scale if sigma is None else sigma, p)
@@ -212,6 +215,8 @@ class MajoriserQp:
     """
 
     def __init__(self, problem: OfflineProblem) -> None:
+        import cvxpy as cp  # lazy: a second of import; reading a cached front or envelope needs no QP
+
         self.problem = problem
         disc, n = problem.disc, problem.n_steps
         ns, m, p, n_par = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
@@ -263,6 +268,8 @@ class MajoriserQp:
     def solve(self, q_R: float, r: float, tangent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Minimise the QP for the tangent coefficients ``tangent`` (N, P, p); the command (N, m) and the QP's
         own prediction of ``z`` (N, P, p)."""
+        import cvxpy as cp  # lazy: see __init__
+
         self.q_R.value = float(q_R)
         self.r.value = float(r)
         for i, par in enumerate(self.tangent):

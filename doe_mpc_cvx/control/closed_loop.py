@@ -12,15 +12,18 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..models import Limits, LinearGreyBoxModel
-from .controller import DoeMpc
 from .estimator import noise_covariance
 from .result import ClosedLoopResult
 from .session import ExperimentSession, Observer, Retune
 from .simulator import ModelSimulator, benchmark_reference, check_finite, output_response
+
+if TYPE_CHECKING:
+    from .controller import DoeMpc
 
 __all__ = ["ClosedLoopResult", "InputStep", "applied_current", "benchmark_reference", "describe_disturbance",
            "output_response", "run_closed_loop"]

@@ -8,6 +8,7 @@ each step.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -136,7 +137,7 @@ class ClosedLoopResult:
     @property
     def solver_failures(self) -> int:
         """Steps whose solve failed (their :class:`~doe_mpc_cvx.control.status.StepStatus` kind is not a solved one)."""
-        return int(sum(not StepStatus.parse(s).ok for s in self.status))
+        return sum(n for text, n in Counter(self.status).items() if not StepStatus.parse(text).ok)
 
     @property
     def tracking_rmse_kpa(self) -> float:

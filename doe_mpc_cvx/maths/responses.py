@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.fft
 
 from ..errors import SignalError
 from .sensitivity import DiscreteSensitivityModel, as_input_matrix
@@ -82,6 +81,8 @@ def causal_convolution(h: np.ndarray, u: np.ndarray) -> np.ndarray:
     zero-padded to a length of at least ``2 N - 1``, so the circular convolution of the transforms is the linear one.
     """
     n = u.shape[-1]
+    import scipy.fft  # lazy: with scipy.special, a second of import; a study read from its cache convolves nothing
+
     size = scipy.fft.next_fast_len(2 * n - 1, real=True)
     spectrum = (scipy.fft.rfft(h, size) * scipy.fft.rfft(u, size)).sum(axis=1)
     return scipy.fft.irfft(spectrum, size)[:, :n]

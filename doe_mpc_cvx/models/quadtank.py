@@ -15,12 +15,18 @@ paper's minimum-phase operating point P-: ``A1 = A3 = 28``, ``A2 = A4 = 32`` cm^
 ``g = 981`` cm/s^2, ``v1 = v2 = 3`` V (levels about 12.3, 12.8, 1.6, 1.4 cm). The model uses only the general
 API (:meth:`~doe_mpc_cvx.models.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand, and its equations
 broadcast over a batch of points (``vectorized=True``), so every derivative is one call of them.
+
+At rest the equations solve upward from the upper tanks (:func:`steady_levels`): every parameter set with positive
+areas and valve ratios in (0, 1) has one steady state, with positive levels. Newton refines it from the fixed guess
+``(12, 12, 2, 1.5)`` cm, which gives the nominal model's numbers; where that guess is too far off (outlet areas far
+from the nominal ones), from :func:`steady_levels` itself, so the model is built for every such parameter set.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ..errors import ModelError
 from .base import Limits
 from .greybox import GreyBoxModel, ModelInfo
 
@@ -28,6 +34,12 @@ GRAVITY = 981.0  # cm/s^2
 AREAS = (28.0, 32.0, 28.0, 32.0)  # tank cross sections A1..A4, cm^2
 PUMP_GAINS = (3.33, 3.35)  # k1, k2, cm^3/(V s)
 NOMINAL = {"a1": 0.071, "a2": 0.057, "a3": 0.071, "a4": 0.057, "gamma1": 0.70, "gamma2": 0.60}
+#: The pump voltages.
+N_INPUTS = 2
+#: The pump voltages (V) of the operating point P-.
+V0 = (3.0, 3.0)
+#: Newton's first guess of the steady state (cm).
+GUESS = (12.0, 12.0, 2.0, 1.5)
 
 #: Bench limits: pump voltages 0.5-6 V (the upper tanks never run dry), 0.1 V/s slew rate, lower levels 4-19 cm
 #: (the tanks are 20 cm high).
@@ -56,8 +68,21 @@ def _levels(h: np.ndarray, th: np.ndarray) -> np.ndarray:
     return h[:2]
 
 
+def steady_levels(theta: dict[str, float], v0: tuple[float, float]) -> np.ndarray:
+    """The four levels (cm) at which pump voltages ``v0`` hold the tanks still: each outflow ``a_i sqrt(2 g h_i)``
+    equals the tank's inflow, the upper tanks' first (``(1 - gamma2) k2 v2``, ``(1 - gamma1) k1 v1``), then the lower
+    tanks' (their pump's share plus the upper tank's outflow)."""
+    a = np.array([theta[f"a{i}"] for i in range(1, 5)])
+    gamma = np.array([theta["gamma1"], theta["gamma2"]])
+    pumped = gamma * _GAINS * np.asarray(v0, dtype=float)
+    upper_in = ((1.0 - gamma) * _GAINS * np.asarray(v0, dtype=float))[::-1]  # tank 3 from pump 2, tank 4 from pump 1
+    lower_in = pumped + upper_in
+    inflow = np.concatenate([lower_in, upper_in])
+    return (inflow / a) ** 2 / (2.0 * GRAVITY)
+
+
 def quadruple_tank(
-    theta: dict[str, float] | None = None, v0: tuple[float, float] = (3.0, 3.0), limits: Limits = QUADTANK_LIMITS,
+    theta: dict[str, float] | None = None, v0: tuple[float, float] = V0, limits: Limits = QUADTANK_LIMITS,
 ) -> GreyBoxModel:
     """The quadruple-tank process at the steady state of pump voltages ``v0``, parameters ``theta`` (by name).
 
@@ -67,5 +92,13 @@ def quadruple_tank(
     info = ModelInfo(input_names=("v1", "v2"), output_names=("h1", "h2"), input_units=("V", "V"),
                      output_units=("cm", "cm"), output_scale=(1.0, 1.0), limits=limits,
                      sample_time_s=1.0)
-    return GreyBoxModel.nonlinear(_dynamics, _levels, values, u0=v0, x0=(12.0, 12.0, 2.0, 1.5), info=info,
-                                  substeps=4, vectorized=True)
+
+    def build(guess: tuple[float, ...] | np.ndarray) -> GreyBoxModel:
+        return GreyBoxModel.nonlinear(_dynamics, _levels, values, u0=v0, x0=guess, info=info, substeps=4,
+                                      vectorized=True)
+
+    try:
+        with np.errstate(invalid="ignore"):  # a Newton step past an empty tank takes a square root of h < 0
+            return build(GUESS)
+    except ModelError:  # Newton missed the steady state from the fixed guess: start at it (module docstring)
+        return build(steady_levels(values, v0))

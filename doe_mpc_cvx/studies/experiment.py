@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,8 +20,6 @@ from ..control.closed_loop import (
     applied_current,
     output_response,
 )
-from ..control.controller import DoeMpc
-from ..control.tuning import information_weight_for_rmse
 from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits
@@ -35,6 +34,9 @@ from .config import (
     read_profile,
 )
 from .mpc import controller_kwargs
+
+if TYPE_CHECKING:
+    from ..control.controller import DoeMpc
 
 SUMMARY_COLUMNS = (
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
@@ -135,6 +137,8 @@ class Experiment:
         q_i = self.config.controller.q_I
         if not isinstance(q_i, RmseTarget):
             return q_i
+        from ..control.tuning import information_weight_for_rmse  # lazy: builds controllers (cvxpy); only when run
+
         return information_weight_for_rmse(
             self.model, q_i.max_rmse, reference=self.reference, n_steps=self.benchmark_u.size,
             tolerance=q_i.tolerance, plant=self.plant, controller=self.controller_settings(),
@@ -143,6 +147,8 @@ class Experiment:
     def controller(self, q_I: float | None = None) -> DoeMpc:
         """The compiled DOE MPC of this experiment at ``q_I`` (default :meth:`information_weight`); raises
         :class:`~doe_mpc_cvx.errors.ControllerError`."""
+        from ..control.controller import DoeMpc  # lazy: cvxpy, only when a point is computed (not read from a cache)
+
         q_i = self.information_weight() if q_I is None else q_I
         return DoeMpc(self.model, q_I=q_i, **self.controller_settings())  # type: ignore[arg-type]
 

@@ -8,10 +8,12 @@ equal ``cvxpy``'s to 1e-6, tests/test_fastqp.py); ``auto``, which the multi kind
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..control.controller import DoeMpc
 from ..models import Limits
+
+if TYPE_CHECKING:
+    from ..control.controller import DoeMpc
 
 #: The backend of every study kind when its file names none.
 DEFAULT_BACKEND = "daqp"
@@ -40,4 +42,6 @@ def controller_kwargs(section: Any, limits: Limits | None = None, **overrides: A
 def build_controller(model: Any, section: Any, limits: Limits | None = None, **overrides: Any) -> DoeMpc:
     """The :class:`DoeMpc` of ``model`` with :func:`controller_kwargs`; raises
     :class:`~doe_mpc_cvx.errors.ControllerError` if refused."""
+    from ..control.controller import DoeMpc  # lazy: cvxpy, only when a point is computed (not read from a cache)
+
     return DoeMpc(model, **controller_kwargs(section, limits, **overrides))

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..control.closed_loop import run_closed_loop
-from ..control.controller import CRITERIA, DoeMpc
+from ..control.criteria import CRITERIA
 from ..errors import CacheEntryError, ConfigError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npz
 from ..keys import digest, plain
@@ -40,6 +40,8 @@ from .runner import RunOptions, StudyReport, describe_refusals
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from ..control.controller import DoeMpc
 
 
 def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel) -> np.ndarray:

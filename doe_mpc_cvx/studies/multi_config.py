@@ -9,13 +9,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import Field, ValidationError
 
 from ..errors import ConfigError, DoeMpcError
 from ..maths.signals import MAX_SAMPLES, polarization_length
 from ..models import CathodeModel, LinearGreyBoxModel
+from ..models.quadtank import N_INPUTS as QUADTANK_INPUTS
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
-from ..models.quadtank import quadruple_tank
+from ..models.quadtank import V0 as QUADTANK_V0
+from ..models.quadtank import quadruple_tank, steady_levels
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
 from .config import ModelConfig, StudyName, one_line_error
 from .schema import _Strict
@@ -100,34 +103,50 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
         except ValidationError as exc:
             raise one_line_error(path, "model.values", exc, ModelConfig) from None
     try:
-        model = build_model(config.model)
+        param_names, n_inputs, cathode = _model_outline(config.model)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     for name in config.params + tuple(p for run in config.runs for p in (run.params or ())):
-        if name not in model.param_names:
-            raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(model.param_names)}")
+        if name not in param_names:
+            raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(param_names)}")
     try:
-        _check_sizes(config, model)
+        _check_sizes(config, n_inputs, cathode)
     except CrossFieldError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     return config
 
 
-def _check_sizes(config: MultiStudyConfig, model: LinearGreyBoxModel) -> None:
+def _model_outline(config: MultiModelConfig) -> tuple[tuple[str, ...], int, CathodeModel | None]:
+    """What the schema checks of the study's model: its parameter names, its number of inputs and, for the cathode,
+    the model. The quadruple tank is not built (its steady state needs scipy's root finder): its values are
+    checked and its steady state, which exists for every value in range (:mod:`~doe_mpc_cvx.models.quadtank`), is
+    checked to be finite."""
+    if config.kind == "cathode":
+        model = build_model(config)
+        return model.param_names, model.operating_point().u0.size, model  # type: ignore[return-value]
+    _check_quadtank_values(config.values)
+    with np.errstate(over="ignore"):
+        levels = steady_levels({**QUADTANK_NOMINAL, **config.values}, QUADTANK_V0)
+    if not np.all(np.isfinite(levels)):
+        raise ConfigError(f"model.values = {config.values!r}: the steady levels overflow; give larger outlet areas")
+    return tuple(QUADTANK_NOMINAL), QUADTANK_INPUTS, None
+
+
+def _check_sizes(config: MultiStudyConfig, n_inputs: int, cathode: CathodeModel | None) -> None:
     """The benchmark's length and the controller's build memory, before anything is built."""
     bench = config.benchmark
     if bench.min_dwell_s > bench.max_dwell_s:
         raise CrossFieldError("benchmark.min_dwell_s", bench.min_dwell_s,
                               f"must be at most benchmark.max_dwell_s = {bench.max_dwell_s:g}")
     if bench.kind == "polarization_curve":
-        if not isinstance(model, CathodeModel):
+        if cathode is None:
             raise CrossFieldError("benchmark.kind", bench.kind, "the polarization curve is the cathode's benchmark; "
                                   "use random_steps for this model")
-        n = polarization_length(model.u0, 350.0, 50.0, 8.0, 10.0, config.dt)
+        n = polarization_length(cathode.u0, 350.0, 50.0, 8.0, 10.0, config.dt)
         if n > MAX_SAMPLES:
             raise CrossFieldError("dt", config.dt, f"the polarization curve would have {n:.4g} samples of {config.dt:g}"
                                   f" s, more than {MAX_SAMPLES:,}; raise dt")
-    check_controller_size(config.controller.horizon, model.operating_point().u0.size)
+    check_controller_size(config.controller.horizon, n_inputs)
 
 
 def load_multi_config(path: str | Path) -> MultiStudyConfig:
@@ -135,16 +154,20 @@ def load_multi_config(path: str | Path) -> MultiStudyConfig:
     return parse_multi_study(read_yaml(path), Path(path))
 
 
+def _check_quadtank_values(values: dict[str, float]) -> None:
+    for name, value in values.items():
+        if name not in QUADTANK_NOMINAL:
+            raise ConfigError(f"model.values.{name}: not a quadruple-tank parameter; they are "
+                              f"{', '.join(QUADTANK_NOMINAL)}")
+        if not 0 < value < (1 if name.startswith("gamma") else 1e3):
+            raise ConfigError(f"model.values.{name} = {value!r}: must lie in (0, 1) for a valve ratio, in "
+                              "(0, 1000) cm^2 for an outlet area")
+
+
 def build_model(config: MultiModelConfig) -> LinearGreyBoxModel:
     """The study's model from its configuration; a bad keyword or value is a :class:`ConfigError`."""
     if config.kind == "quadtank":
-        for name, value in config.values.items():
-            if name not in QUADTANK_NOMINAL:
-                raise ConfigError(f"model.values.{name}: not a quadruple-tank parameter; they are "
-                                  f"{', '.join(QUADTANK_NOMINAL)}")
-            if not 0 < value < (1 if name.startswith("gamma") else 1e3):
-                raise ConfigError(f"model.values.{name} = {value!r}: must lie in (0, 1) for a valve ratio, in "
-                                  "(0, 1000) cm^2 for an outlet area")
+        _check_quadtank_values(config.values)
     try:
         if config.kind == "cathode":
             return CathodeModel(**config.values)

@@ -199,6 +199,13 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def point_key(output: str, points: Sequence[RunOutcome]) -> str:
+    """The key of an output drawn from finished points (a figure, a time series): their configurations' digests. A
+    point's closed loop is a function of its configuration, so the output need not be computed to know whether it is
+    up to date (its cached copy lacks only what no output shows, such as the FIM matrix)."""
+    return data_digest({"draw": output, "points": [o.config.digest() for o in points]})
+
+
 def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None,
                 force: bool = False) -> Path:
     """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
@@ -207,11 +214,11 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
     finished = [o for o in outcomes if o.result is not None]
-    if study.outputs.timeseries:  # each written again only when its content changed (a CSV costs 60 ms)
+    if study.outputs.timeseries:  # each written again only when its point changed (a CSV costs 60 ms)
         for o in finished:
-            frame = o.result.to_frame()
-            path, key = folder / "timeseries" / f"{o.run_id}.csv", data_digest(frame)
+            path, key = folder / "timeseries" / f"{o.run_id}.csv", point_key("timeseries", [o])
             if force or not up_to_date(path, key, folder):
+                frame = o.result.to_frame()
                 write_keyed(path, key, folder, lambda p, f=frame: f.to_csv(p, index=False))
     render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder, force=force)
     return folder
@@ -229,10 +236,7 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
 
     def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
                   ) -> FigureJob:
-        """A figure of finished points, keyed by their configurations (a point's closed loop is a function of its
-        configuration; its cached copy lacks what no figure shows, such as the FIM matrix)."""
-        key = data_digest({"draw": draw.__qualname__, "points": [o.config.digest() for o in points]})
-        return FigureJob(path, draw, args, key=key)
+        return FigureJob(path, draw, args, key=point_key(draw.__qualname__, points))
 
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []

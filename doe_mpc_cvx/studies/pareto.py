@@ -41,7 +41,6 @@ from ..control.closed_loop import (
     output_response,
     run_closed_loop,
 )
-from ..control.controller import DoeMpc
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder
 from ..keys import digest
@@ -59,6 +58,8 @@ from .runner import RunOptions, StudyReport, describe_refusals
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from ..control.controller import DoeMpc
 
 @dataclass(frozen=True)
 class ParetoPoint:

@@ -34,6 +34,7 @@ import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -49,7 +50,6 @@ from ..analysis.identify import (
     realisation_rng,
 )
 from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
-from ..control.controller import DoeMpc
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npy, save_npz
 from ..keys import array_digest, data_digest, digest, model_fingerprint
@@ -80,6 +80,8 @@ from .validation_config import validation_from_dict as validation_from_dict
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from ..control.controller import DoeMpc
 
 PARAMS = ("c", "V")
 
@@ -216,7 +218,12 @@ class _Study:
         self.benchmark_u = polarization_curve(self.model, b.high, b.step, b.dwell_s, b.rate_per_s, DEFAULT_DT)
         self.n = self.benchmark_u.size
         self.u0 = self.model.u0
-        self.reference = output_response(self.model, self.benchmark_u, DEFAULT_DT)
+
+    @cached_property
+    def reference(self) -> np.ndarray:
+        """The benchmark's pressure response on the nominal model, the DOE loops' reference (simulated when a loop
+        is computed: a rerun from the cache needs none)."""
+        return output_response(self.model, self.benchmark_u, DEFAULT_DT)
 
     # experiments
     def controller(self, model: CathodeModel, design: DoeDesign) -> DoeMpc:
@@ -238,6 +245,21 @@ class _Study:
         if isinstance(design, ChirpDesign):
             return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz, DEFAULT_DT)
         raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
+
+    def open_loop(self, design: Design) -> np.ndarray:
+        """:meth:`design_u`, cached under ``cache/inputs/`` (a rerun reads it: generating a PRBS or a chirp imports
+        scipy.signal)."""
+        if isinstance(design, PolarizationDesign):
+            return self.benchmark_u
+        cfg = self.cfg
+        key = {"design": design.model_dump(mode="json"), "model": cfg.model.model_dump(mode="json"),
+               "limits": cfg.limits.model_dump(mode="json"), "benchmark": cfg.benchmark.model_dump(mode="json")}
+        path = self.cache / "inputs" / f"{digest(key)}.npy"
+        u = load_array(path, (self.n,), _loop_problem)
+        if u is None:
+            u = self.design_u(design)
+            save_npy(path, u, root=self.folder)
+        return u
 
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
         """Applied current of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
@@ -277,6 +299,8 @@ class _Study:
                                                                                               strict=True)]
         todo = [i for i, u in enumerate(found) if u is None]
         todo.sort(key=lambda i: loops[i].mode != "adaptive")
+        if todo:  # simulated here once, not in every worker's copy of the study
+            _ = self.reference
         _grow(bar, len(loops))
         bar.update(len(loops) - len(todo))
         computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
@@ -303,7 +327,7 @@ class _Study:
         arrays, cached = self.closed_loops(loops, executor, bar)
         runs, hits = iter(arrays), iter(cached)
         out = [ValidationExperiment(d.name, "nominal", self.model, next(runs), loop_cached=next(hits))
-               if isinstance(d, DoeDesign) else ValidationExperiment(d.name, "nominal", self.model, self.design_u(d))
+               if isinstance(d, DoeDesign) else ValidationExperiment(d.name, "nominal", self.model, self.open_loop(d))
                for d in self.cfg.designs]
         for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True):
             label = _case(plant, self.model)
@@ -488,9 +512,9 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
     currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
-    ``ceiling.png``. Closed loops, Monte Carlo chunks and ceilings are cached under ``cache/``, so a rerun resumes,
-    and the summary under the configuration's digest, so a rerun with nothing missing scores nothing; a cached
-    file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
+    ``ceiling.png``. Closed loops, open-loop inputs, Monte Carlo chunks and ceilings are cached under ``cache/``, so
+    a rerun resumes, and the summary under the configuration's digest, so a rerun with nothing missing scores
+    nothing; a cached file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
     :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again. A figure is drawn only when missing or of
     another configuration (:func:`~doe_mpc_cvx.studies.outputs.up_to_date`).
     """
