@@ -29,9 +29,20 @@ if TYPE_CHECKING:
 HEATMAP_KEYS = ("controller.q_I", "controller.r")
 
 
+def write_png(fig: Figure, path: Path) -> None:
+    """``fig`` as a PNG file at 110 dpi, drawn once.
+
+    The figures of the package are laid out when they are made (``Figure.tight_layout``), which leaves a placeholder
+    layout engine on the figure; ``savefig`` would then draw the whole figure once more before saving it, to lay it
+    out again, with no effect on the pixels. The placeholder is removed first.
+    """
+    fig.set_layout_engine(None)
+    fig.savefig(path, dpi=110, format="png")
+
+
 def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
     """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)."""
-    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"), root=root)
+    atomic_write(path, lambda p: write_png(fig, p), root=root)
 
 
 @dataclass(frozen=True)
@@ -64,7 +75,7 @@ class FigureJob:
         if self.root is None:
             save_figure(self.path, figure)
         else:
-            write_keyed(self.path, self.digest(), self.root, lambda p: figure.savefig(p, dpi=110, format="png"))
+            write_keyed(self.path, self.digest(), self.root, lambda p: write_png(figure, p))
         return self.path
 
 
