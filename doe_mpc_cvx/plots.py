@@ -21,13 +21,19 @@ if TYPE_CHECKING:
     from .control.result import ClosedLoopResult
 
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
+#: Resolution of the figures, as drawn and as saved.
+DPI = 110
 
 
 def new_figure(*grid: int, figsize: tuple[float, float], **subplots: object) -> tuple[Figure, Any]:
-    """A figure of ``figsize`` inches with its axes (``Figure.subplots(*grid, **subplots)``), without pyplot."""
+    """A figure of ``figsize`` inches with its axes (``Figure.subplots(*grid, **subplots)``), without pyplot.
+
+    It is made at the resolution it is saved at (:data:`DPI`), so that its layout (``tight_layout``) measures its
+    text at that resolution and saving it reuses those measurements instead of redoing them.
+    """
     from matplotlib.figure import Figure  # lazy: matplotlib only when a figure is drawn, not for a cached one
 
-    fig = Figure(figsize=figsize)
+    fig = Figure(figsize=figsize, dpi=DPI)
     return fig, fig.subplots(*grid, **subplots)  # type: ignore[arg-type]
 
 

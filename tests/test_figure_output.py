@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from doe_mpc_cvx.plots import plot_heatmap, plot_pareto
+from doe_mpc_cvx.plots import DPI, plot_heatmap, plot_pareto
 from doe_mpc_cvx.studies.outputs import write_png
 
 
@@ -26,7 +26,7 @@ def test_a_saved_figure_is_drawn_once_with_the_pixels_savefig_gives(tmp_path, mo
 
     for i, make in enumerate(_figures()):
         reference = tmp_path / f"reference_{i}.png"
-        make().savefig(reference, dpi=110, format="png")  # savefig alone: a layout draw, then the drawing
+        make().savefig(reference, dpi=DPI, format="png")  # savefig alone: a layout draw, then the drawing
         monkeypatch.setattr(Figure, "draw", counted)
         draws.clear()
         fig = make()

@@ -18,6 +18,7 @@ import pandas as pd
 from ..errors import CacheEntryError
 from ..files import atomic_write
 from ..keys import data_digest
+from ..plots import DPI, plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
 from ..untrusted import read_capped
 from .config import StudyConfig, value_label
 from .experiment import SUMMARY_COLUMNS, RunOutcome
@@ -30,14 +31,14 @@ HEATMAP_KEYS = ("controller.q_I", "controller.r")
 
 
 def write_png(fig: Figure, path: Path) -> None:
-    """``fig`` as a PNG file at 110 dpi, drawn once.
+    """``fig`` as a PNG file at :data:`~doe_mpc_cvx.plots.DPI`, drawn once.
 
     The figures of the package are laid out when they are made (``Figure.tight_layout``), which leaves a placeholder
     layout engine on the figure; ``savefig`` would then draw the whole figure once more before saving it, to lay it
     out again, with no effect on the pixels. The placeholder is removed first.
     """
     fig.set_layout_engine(None)
-    fig.savefig(path, dpi=110, format="png")
+    fig.savefig(path, dpi=DPI, format="png")
 
 
 def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
@@ -237,14 +238,6 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
 
 def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
                  ) -> list[FigureJob]:
-    from ..plots import (  # lazy: matplotlib only when figures are drawn
-        plot_benchmark,
-        plot_closed_loop,
-        plot_heatmap,
-        plot_paper_figure,
-        plot_pareto,
-    )
-
     def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
                   ) -> FigureJob:
         return FigureJob(path, draw, args, key=point_key(draw.__qualname__, points))
