@@ -34,7 +34,7 @@ GRAVITY = 981.0  # cm/s^2
 AREAS = (28.0, 32.0, 28.0, 32.0)  # tank cross sections A1..A4, cm^2
 PUMP_GAINS = (3.33, 3.35)  # k1, k2, cm^3/(V s)
 NOMINAL = {"a1": 0.071, "a2": 0.057, "a3": 0.071, "a4": 0.057, "gamma1": 0.70, "gamma2": 0.60}
-#: The pump voltages.
+#: The inputs: the two pump voltages.
 N_INPUTS = 2
 #: The pump voltages (V) of the operating point P-.
 V0 = (3.0, 3.0)
