@@ -18,6 +18,7 @@ import pandas as pd
 from ..errors import CacheEntryError
 from ..files import atomic_write
 from ..keys import data_digest
+from ..plots import DPI, plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
 from ..untrusted import read_capped
 from .config import StudyConfig, value_label
 from .experiment import SUMMARY_COLUMNS, RunOutcome
@@ -29,9 +30,20 @@ if TYPE_CHECKING:
 HEATMAP_KEYS = ("controller.q_I", "controller.r")
 
 
+def write_png(fig: Figure, path: Path) -> None:
+    """``fig`` as a PNG file at :data:`~doe_mpc_cvx.plots.DPI`, drawn once.
+
+    The figures of the package are laid out when they are made (``Figure.tight_layout``), which leaves a placeholder
+    layout engine on the figure; ``savefig`` would then draw the whole figure once more before saving it, to lay it
+    out again, with no effect on the pixels. The placeholder is removed first.
+    """
+    fig.set_layout_engine(None)
+    fig.savefig(path, dpi=DPI, format="png")
+
+
 def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
     """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)."""
-    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"), root=root)
+    atomic_write(path, lambda p: write_png(fig, p), root=root)
 
 
 @dataclass(frozen=True)
@@ -64,7 +76,7 @@ class FigureJob:
         if self.root is None:
             save_figure(self.path, figure)
         else:
-            write_keyed(self.path, self.digest(), self.root, lambda p: figure.savefig(p, dpi=110, format="png"))
+            write_keyed(self.path, self.digest(), self.root, lambda p: write_png(figure, p))
         return self.path
 
 
@@ -199,6 +211,13 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def point_key(output: str, points: Sequence[RunOutcome]) -> str:
+    """The key of an output drawn from finished points (a figure, a time series): their configurations' digests. A
+    point's closed loop is a function of its configuration, so the output need not be computed to know whether it is
+    up to date (its cached copy lacks only what no output shows, such as the FIM matrix)."""
+    return data_digest({"draw": output, "points": [o.config.digest() for o in points]})
+
+
 def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None,
                 force: bool = False) -> Path:
     """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
@@ -207,11 +226,11 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
     atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
     finished = [o for o in outcomes if o.result is not None]
-    if study.outputs.timeseries:  # each written again only when its content changed (a CSV costs 60 ms)
+    if study.outputs.timeseries:  # each written again only when its point changed (a CSV costs 60 ms)
         for o in finished:
-            frame = o.result.to_frame()
-            path, key = folder / "timeseries" / f"{o.run_id}.csv", data_digest(frame)
+            path, key = folder / "timeseries" / f"{o.run_id}.csv", point_key("timeseries", [o])
             if force or not up_to_date(path, key, folder):
+                frame = o.result.to_frame()
                 write_keyed(path, key, folder, lambda p, f=frame: f.to_csv(p, index=False))
     render_figures(_figure_jobs(study, table, finished, folder), pool, root=folder, force=force)
     return folder
@@ -219,20 +238,9 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
 
 def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
                  ) -> list[FigureJob]:
-    from ..plots import (  # lazy: matplotlib only when figures are drawn
-        plot_benchmark,
-        plot_closed_loop,
-        plot_heatmap,
-        plot_paper_figure,
-        plot_pareto,
-    )
-
     def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
                   ) -> FigureJob:
-        """A figure of finished points, keyed by their configurations (a point's closed loop is a function of its
-        configuration; its cached copy lacks what no figure shows, such as the FIM matrix)."""
-        key = data_digest({"draw": draw.__qualname__, "points": [o.config.digest() for o in points]})
-        return FigureJob(path, draw, args, key=key)
+        return FigureJob(path, draw, args, key=point_key(draw.__qualname__, points))
 
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []
