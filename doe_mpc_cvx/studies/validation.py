@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
@@ -502,7 +501,7 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
     local = options.executor == "local"
     if local and workers is not None:  # an explicit worker count gets its own pool
         options = replace(options, pool=None)
-    jobs = (workers or os.cpu_count() or 1) if local else options.jobs
+    jobs = (workers or options.jobs) if local else options.jobs  # monte_carlo.workers, else --jobs
     with open_executor(options, jobs) as pool, progress_bar(options, None, cfg.study) as bar:
         # figures are drawn where the study's files are: on the local workers, or here under Dask
         submit = (pool if local and pool is not None else _InProcess()).submit

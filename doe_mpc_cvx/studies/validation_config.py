@@ -104,7 +104,7 @@ class MonteCarloConfig(_Strict):
     """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.analysis.identify.monte_carlo`).
 
     ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
-    Monte Carlo chunks (default: the local core count; 1 runs everything in this process).
+    Monte Carlo chunks (default: the run's ``--jobs``; 1 runs everything in this process).
     """
 
     n_realisations: integer(2, 100_000, "realisations") = 200
