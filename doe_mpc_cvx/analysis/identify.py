@@ -36,7 +36,7 @@ import pandas as pd
 from ..errors import SignalError
 from ..files import save_npy
 from ..keys import array_digest, digest, model_fingerprint
-from ..maths.responses import impulse_responses
+from ..maths.responses import impulse_responses, input_transform
 from ..maths.sensitivity import discretise, fisher_information, sample_time
 from ..models import LinearGreyBoxModel
 from ..untrusted import load_array
@@ -62,12 +62,18 @@ class Fit:
 
 
 class _OutputError:
-    """Residuals and exact Jacobian of the output-error problem in relative coordinates ``z = theta / scale``."""
+    """Residuals and exact Jacobian of the output-error problem in relative coordinates ``z = theta / scale``.
+
+    The input's transform (:func:`~doe_mpc_cvx.maths.responses.input_transform`) is taken once for all the
+    evaluations of a fit, and again only for parameters that move the operating input ``u0``.
+    """
 
     def __init__(self, model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, y_meas: np.ndarray,
                  sigma: float, dt: float, scale: np.ndarray) -> None:
-        self.model, self.params, self.u, self.y_meas = model, params, u, y_meas
+        self.model, self.params, self.y_meas = model, params, y_meas
         self.sigma, self.dt, self.scale = sigma, dt, scale
+        self.u = u
+        self.transform = input_transform(u, model.operating_point().u0)
         self._z: np.ndarray | None = None
         self._y = self._psi = np.empty(0)
 
@@ -77,7 +83,9 @@ class _OutputError:
         theta = z * self.scale
         model = self.model.with_parameters(**dict(zip(self.params, theta.tolist(), strict=True)))
         disc = discretise(model, self.params, self.dt)
-        self._y, self._psi = impulse_responses(disc, self.u.size).respond(self.u)
+        if not np.array_equal(disc.u0, self.transform.u0):
+            self.transform = input_transform(self.u, disc.u0)
+        self._y, self._psi = impulse_responses(disc, self.u.size).respond(self.transform)
         self._z = z.copy()
 
     def residuals(self, z: np.ndarray) -> np.ndarray:

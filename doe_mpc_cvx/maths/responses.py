@@ -61,29 +61,75 @@ class ImpulseResponses:
         m = self.u0.size
         return self.markov[self.y0.size :].reshape(*self.psi0.shape, m, -1).transpose(3, 0, 1, 2)
 
-    def respond(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def respond(self, u: np.ndarray | InputTransform) -> tuple[np.ndarray, np.ndarray]:
         """Outputs (N, p) and sensitivities (N, P, p) for absolute inputs ``u_0 .. u_{N-1}``, ``N <= n``.
 
-        Same convention as :meth:`DiscreteSensitivityModel.simulate`: sample ``k`` follows ``u_{k-1}``.
+        Same convention as :meth:`DiscreteSensitivityModel.simulate`: sample ``k`` follows ``u_{k-1}``. ``u`` may
+        be given as its :func:`input_transform` (the same numbers, for many responses to one input); it must be
+        taken about this model's operating input ``u0``.
         """
-        u_dev = as_input_matrix(u, self.u0.size) - self.u0
-        n = u_dev.shape[0]
+        if not isinstance(u, InputTransform):
+            u = input_transform(u, self.u0)
+        elif not np.array_equal(u.u0, self.u0):
+            raise SignalError(f"the input transform is about u0 = {u.u0.tolist()}, the model's u0 is "
+                              f"{self.u0.tolist()}")
+        n = u.n_samples
         if n > self.n_samples:
             raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
-        out = causal_convolution(self.markov[:, :, :n], u_dev.T).T
+        out = causal_convolution(self.markov[:, :, :n], u).T
         p = self.y0.size
         return self.y0 + out[:, :p], self.psi0 + out[:, p:].reshape(n, *self.psi0.shape)
 
 
-def causal_convolution(h: np.ndarray, u: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class InputTransform:
+    """The zero-padded real FFT of an input deviation ``u~ = u - u0``, the part of :func:`causal_convolution`
+    that depends on the input alone: computed once for an input that many responses share (the fits of an
+    identification), it gives the same numbers as the input itself.
+
+    Attributes
+    ----------
+    u0
+        Operating input the deviation is taken about (m,).
+    n_samples
+        Length ``N`` of the input.
+    spectrum
+        ``rfft(u~, size)`` per input, shape (m, size // 2 + 1), with ``size >= 2 N - 1`` (:func:`fft_size`).
+    """
+
+    u0: np.ndarray
+    n_samples: int
+    spectrum: np.ndarray
+
+
+def fft_size(n: int) -> int:
+    """Transform length of a causal convolution of ``n`` samples: at least ``2 n - 1`` (linear, not circular)."""
+    return scipy.fft.next_fast_len(2 * n - 1, real=True)
+
+
+def input_transform(u: np.ndarray, u0: np.ndarray) -> InputTransform:
+    """:class:`InputTransform` of absolute inputs ``u`` (N,) or (N, m) about the operating input ``u0`` (m,)."""
+    u0 = np.asarray(u0, dtype=float)
+    u_dev = (as_input_matrix(u, u0.size) - u0).T
+    n = u_dev.shape[1]
+    return InputTransform(u0, n, scipy.fft.rfft(u_dev, fft_size(n)))
+
+
+def causal_convolution(h: np.ndarray, u: np.ndarray | InputTransform) -> np.ndarray:
     """``out_k = sum_{i=0}^{k} h_i u_{k-i}`` (summed over inputs) for ``k = 0 .. N-1``, all channels in one FFT.
 
-    ``h`` has shape (q, m, N) (q output channels, m inputs, time last) and ``u`` (m, N); returns (q, N). Both are
-    zero-padded to a length of at least ``2 N - 1``, so the circular convolution of the transforms is the linear one.
+    ``h`` has shape (q, m, N) (q output channels, m inputs, time last) and ``u`` (m, N), or its transform
+    (:class:`InputTransform`, ``u`` being the deviation ``u~``); returns (q, N). Both are zero-padded to
+    :func:`fft_size`, so the circular convolution of the transforms is the linear one.
     """
-    n = u.shape[-1]
-    size = scipy.fft.next_fast_len(2 * n - 1, real=True)
-    spectrum = (scipy.fft.rfft(h, size) * scipy.fft.rfft(u, size)).sum(axis=1)
+    if isinstance(u, InputTransform):
+        n, u_spectrum = u.n_samples, u.spectrum
+        size = fft_size(n)
+    else:
+        n = u.shape[-1]
+        size = fft_size(n)
+        u_spectrum = scipy.fft.rfft(u, size)
+    spectrum = (scipy.fft.rfft(h, size) * u_spectrum).sum(axis=1)
     return scipy.fft.irfft(spectrum, size)[:, :n]
 
 
@@ -111,10 +157,13 @@ def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponse
         out = slice(p * (1 + i), p * (2 + i))
         c[out, :ns] = disc.C_th[i]
         c[out, rows] = disc.C
-    columns = b  # [B_z, A_z B_z, A_z^2 B_z, ..]: block i holds the m columns of A_z^i B_z
-    step = a
-    while columns.shape[1] < n * m:
-        columns = np.hstack([columns, step @ columns])
+    # [B_z, A_z B_z, A_z^2 B_z, ..]: block i holds the m columns of A_z^i B_z; filled in place, doubling `done`
+    columns = np.empty((nz, m << max(0, n - 1).bit_length()))
+    columns[:, :m] = b
+    done, step = m, a
+    while done < n * m:
+        np.matmul(step, columns[:, :done], out=columns[:, done : 2 * done])
+        done *= 2
         step = step @ step
     markov = (c @ columns[:, : n * m]).reshape(-1, n, m).transpose(0, 2, 1)  # (p (1 + P), m, n)
     return ImpulseResponses(

@@ -161,7 +161,12 @@ class CathodeModel:
         unknown = sorted(set(values) - known)
         if unknown:
             raise ModelError(f"CathodeModel has no field {unknown[0]!r}; fields are {sorted(known)}")
-        return dataclasses.replace(self, **values)
+        copy = dataclasses.replace(self, **values)
+        if "greybox" in self.__dict__ and set(values) <= set(self.param_names):
+            # only c and V change: the grey-box model re-parametrised (the same functions of theta, the same
+            # numbers) instead of built again, as an identification does at every evaluation
+            copy.__dict__["greybox"] = self.greybox.with_parameters(c=copy.c, V=copy.V)
+        return copy
 
     def _check_param(self, name: str) -> None:
         if name not in self.param_names:

@@ -318,7 +318,7 @@ class GreyBoxModel:
         """``dA/dtheta, dB/dtheta, dC/dtheta`` at fixed ``u0`` (for nonlinear models including the shift of x0)."""
         i = self._index(name)
         if not self.is_nonlinear:
-            da, db, dc, _ = self._linear_derivatives()
+            da, db, dc, _ = self._linear_derivatives
             return StateSpace(A=da[i], B=db[i], C=dc[i])
         _, d = self.linearise(self._x0, self.u0, self.steady_state_sensitivity())
         return StateSpace(A=d.A[i], B=d.B[i], C=d.C[i])
@@ -327,8 +327,11 @@ class GreyBoxModel:
         if self.is_nonlinear:
             return OperatingPoint(x0=self._x0.copy(), u0=self.u0.copy(), y0=np.asarray(self.g(self._x0, self.theta),
                                                                                          dtype=float))
-        n, p = self.state_space().n_states, self.state_space().n_outputs
-        x0, y0 = self.operating(self.theta) if self.operating else (np.zeros(n), np.zeros(p))
+        if self.operating:
+            x0, y0 = self.operating(self.theta)
+        else:
+            ss = self.state_space()
+            x0, y0 = np.zeros(ss.n_states), np.zeros(ss.n_outputs)
         return OperatingPoint(x0=np.asarray(x0, dtype=float), u0=self.u0.copy(), y0=np.asarray(y0, dtype=float))
 
     def operating_point_sensitivity(self, name: str) -> np.ndarray:
@@ -338,7 +341,7 @@ class GreyBoxModel:
             xi0 = self.steady_state_sensitivity()
             _, psi = self.output(self._x0, xi0)
             return psi[i]
-        return self._linear_derivatives()[3][i]
+        return self._linear_derivatives[3][i]
 
     def with_parameters(self, **values: float) -> Self:
         """A copy with some parameters replaced (for nonlinear models the steady state is solved again)."""
@@ -363,9 +366,18 @@ class GreyBoxModel:
         return self.info.limits or Limits.unbounded(self.u0.size, self.n_outputs)
 
     # --- derivatives ----------------------------------------------------------------------------------------
+    @functools.cached_property
     def _linear_derivatives(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``dA, dB, dC, dy0`` stacked per parameter, computed once per model (read-only: every
+        :meth:`state_space_derivative` and :meth:`operating_point_sensitivity` returns views of them)."""
+        stack = self._derivative_stack()
+        for d in stack:
+            d.setflags(write=False)
+        return stack
+
+    def _derivative_stack(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if self.derivatives is not None:
-            return tuple(np.asarray(d, dtype=float) for d in self.derivatives(self.theta))  # type: ignore[return-value]
+            return tuple(np.array(d, dtype=float) for d in self.derivatives(self.theta))  # type: ignore[return-value]
 
         def stacked(th: np.ndarray) -> np.ndarray:
             a, b, c = (np.asarray(m) for m in self.matrices(th))

@@ -387,10 +387,9 @@ class _Study:
         return ceiling
 
     def row(self, exp: ValidationExperiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
-            bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
-        """One line of ``summary.csv``; ``bench`` and ``y_bench`` are the benchmark's identification and pressure
-        on the same plant."""
-        y = output_response(exp.plant, exp.u, DEFAULT_DT)
+            y: np.ndarray, bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
+        """One line of ``summary.csv``; ``y`` is the experiment's pressure, ``bench`` and ``y_bench`` are the
+        benchmark's identification and pressure on the same plant."""
         row: dict[str, object] = {
             "design": exp.name, "plant": exp.case, "n_steps": exp.u.size,
             "tracking_rmse_kpa": float(np.sqrt(np.mean((y - y_bench) ** 2)) / 1000.0),
@@ -564,9 +563,11 @@ def _score(study: _Study, experiments: list[ValidationExperiment], pool: Executo
         ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
     )]
     figures += [submit(job.run) for job in stale_figures(scored, False, folder)]
-    bench = {e.case: (r, output_response(e.plant, e.u, DEFAULT_DT))
-             for e, r in zip(experiments, results, strict=True) if e.name == "polarization"}
-    rows = [study.row(e, r, ceilings, *bench[e.case]) for e, r in zip(experiments, results, strict=True)]
+    pressures = [output_response(e.plant, e.u, DEFAULT_DT) for e in experiments]
+    bench = {e.case: (r, y) for e, r, y in zip(experiments, results, pressures, strict=True)
+             if e.name == "polarization"}
+    rows = [study.row(e, r, ceilings, y, *bench[e.case])
+            for e, r, y in zip(experiments, results, pressures, strict=True)]
     table = pd.DataFrame(rows)
     cached = sum(e.loop_cached and r.from_cache for e, r in zip(experiments, results, strict=True))
     return _Summary(table.to_csv(index=False), summary_markdown(cfg, table, ceilings), len(rows)), cached
