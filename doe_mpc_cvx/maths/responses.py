@@ -122,13 +122,10 @@ def causal_convolution(h: np.ndarray, u: np.ndarray | InputTransform) -> np.ndar
     (:class:`InputTransform`, ``u`` being the deviation ``u~``); returns (q, N). Both are zero-padded to
     :func:`fft_size`, so the circular convolution of the transforms is the linear one.
     """
-    if isinstance(u, InputTransform):
-        n, u_spectrum = u.n_samples, u.spectrum
-        size = fft_size(n)
-    else:
-        n = u.shape[-1]
-        size = fft_size(n)
-        u_spectrum = scipy.fft.rfft(u, size)
+    given = isinstance(u, InputTransform)
+    n = u.n_samples if given else u.shape[-1]
+    size = fft_size(n)
+    u_spectrum = u.spectrum if given else scipy.fft.rfft(u, size)
     spectrum = (scipy.fft.rfft(h, size) * u_spectrum).sum(axis=1)
     return scipy.fft.irfft(spectrum, size)[:, :n]
 
