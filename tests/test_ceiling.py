@@ -191,7 +191,7 @@ def test_best_design_does_not_depend_on_round_off() -> None:
         np.testing.assert_allclose(found, reference, rtol=1e-9)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**32 - 1), scale=st.floats(0.05, 1.0))
 def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed, scale) -> None:
     rng = np.random.default_rng(seed)

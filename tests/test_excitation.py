@@ -28,7 +28,7 @@ def _signals(seed: int) -> dict[str, np.ndarray]:
     }
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_every_signal_is_admissible_and_has_the_experiment_length(seed: int) -> None:
     for name, u in _signals(seed).items():
@@ -36,7 +36,7 @@ def test_every_signal_is_admissible_and_has_the_experiment_length(seed: int) -> 
         assert ex.limit_violation(u, 50.0, LIMITS, DT) <= 1e-12, name
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=50, deadline=None, derandomize=True)
 @given(raw=arrays(float, st.integers(1, 200), elements=st.floats(-1e4, 1e4)),
        start=st.floats(0.0, 350.0), rate=st.floats(0.1, 100.0))
 def test_rate_limiter_output_is_admissible_and_identity_on_admissible_input(raw, start, rate) -> None:

@@ -110,10 +110,12 @@ def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(mod
 
 
 N_STEPS = 150
+# The default backend: the interrupt's landing point does not depend on the solver (the run advances in short
+# stopped-and-continued slices, see interrupt_after), and the cvxpy backend's 8 x 150 Clarabel solves cost a minute.
 GRID = f"""
 study: grid
 n_steps: {N_STEPS}
-controller: {{param: V, horizon: 30, backend: cvxpy}}
+controller: {{param: V, horizon: 30}}
 outputs: {{figures: []}}
 sweep:
   controller.q_I: [0.0, 5.0e+3, 1.0e+4, 1.5e+4, 2.0e+4, 2.5e+4, 3.0e+4, 3.5e+4]
