@@ -1,8 +1,11 @@
 """One study framework for every kind (issue 14): show, progress bars, Dask, honest cache counts, swept keys in
 run ids, one cache-key scheme stable across processes, one controller-from-config, one schema base."""
 
+import contextlib
+import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -27,6 +30,9 @@ from doe_mpc_cvx.studies import (
 from doe_mpc_cvx.studies.config import study_from_dict
 from doe_mpc_cvx.studies.mpc import DEFAULT_BACKEND, controller_kwargs
 from doe_mpc_cvx.studies.registry import STUDY_KINDS
+
+# its module fixture is built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("framework")
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -111,17 +117,37 @@ def test_show_through_the_study_file(capsys):
     assert "achieved_over_ceiling_V" in capsys.readouterr().out
 
 
+@pytest.fixture(scope="module")
+def first_runs(tmp_path_factory):
+    """Each kind's tiny study run once in this process (``--jobs 1``, with its progress bar): kind -> (study file,
+    output root, stdout, stderr). The tests rerun, show or compare against copies of these results."""
+    runs = {}
+    for kind in KINDS:
+        root = tmp_path_factory.mktemp(f"first_{kind}")
+        path = _write(root, kind)
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            assert main(["run", str(path), "--out", str(root / "out"), "--jobs", "1"]) == 0
+        runs[kind] = (path, root / "out", out.getvalue(), err.getvalue())
+    return runs
+
+
+def _copy_of_first_run(first_runs, kind: str, tmp_path: Path) -> tuple[Path, Path]:
+    """The study file and a copy of the output root of its first run (the rerun may write into it)."""
+    path, out, _, _ = first_runs[kind]
+    shutil.copytree(out, tmp_path / "out", symlinks=True)
+    return path, tmp_path / "out"
+
+
 @pytest.mark.parametrize("kind", list(KINDS))
-def test_every_kind_shows_progress_and_honest_counts(kind, tmp_path, capsys):
-    path = _write(tmp_path, kind)
-    out = tmp_path / "out"
-    assert main(["run", str(path), "--out", str(out), "--jobs", "1"]) == 0
-    captured = capsys.readouterr()
+def test_every_kind_shows_progress_and_honest_counts(kind, first_runs, tmp_path, capsys):
+    _, _, first_out, first_err = first_runs[kind]
+    path, out = _copy_of_first_run(first_runs, kind, tmp_path)
     name = f"tiny_{kind}"
-    assert f"{name}:" in captured.err and "100%" in captured.err, captured.err  # tqdm's bar, on stderr
+    assert f"{name}:" in first_err and "100%" in first_err, first_err  # tqdm's bar, on stderr
     n = len(pd.read_csv(out / name / "summary.csv"))
     expected_points = n - 1 if kind == "multi" else n  # multi: the benchmark row is not a point
-    assert f"{name}: {expected_points} points computed, 0 from cache" in captured.out
+    assert f"{name}: {expected_points} points computed, 0 from cache" in first_out
     assert main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 0
     captured = capsys.readouterr()
     assert captured.err == ""  # --quiet: no bar
@@ -137,13 +163,12 @@ def _run_in_subprocess(path: Path, out: Path) -> str:
     return result.stdout
 
 
-def test_validation_cache_hits_in_a_new_process(tmp_path):
-    path = _write(tmp_path, "validation")
-    out = tmp_path / "out"
-    first = _run_in_subprocess(path, out)
-    n = len(pd.read_csv(out / "tiny_validation" / "summary.csv"))
-    assert f"{n} points computed, 0 from cache" in first
+def test_validation_cache_hits_in_a_new_process(first_runs, tmp_path):
+    """The cache the first run wrote (in this process) is hit by a new process with another hash seed."""
+    path, out = _copy_of_first_run(first_runs, "validation", tmp_path)
     table = pd.read_csv(out / "tiny_validation" / "summary.csv")
+    n = len(table)
+    assert f"{n} points computed, 0 from cache" in first_runs["validation"][2]
     second = _run_in_subprocess(path, out)
     assert f"0 points computed, {n} from cache" in second, second
     pd.testing.assert_frame_equal(pd.read_csv(out / "tiny_validation" / "summary.csv"), table)
@@ -175,31 +200,29 @@ def test_pareto_legend_labels_are_short():
     assert short_label(463.5268379094854) == "463.5" and short_label("auto") == "auto"
 
 
-def test_dask_runs_a_pareto_and_a_multi_study_like_local_cores(tmp_path, capsys):
+def test_dask_runs_a_pareto_and_a_multi_study_like_local_cores(first_runs, tmp_path, capsys):
     distributed = pytest.importorskip("distributed")
-    paths = [_write(tmp_path, "pareto"), _write(tmp_path, "multi")]
-    assert main(["run", *map(str, paths), "--out", str(tmp_path / "local"), "--quiet", "--jobs", "1"]) == 0
-    capsys.readouterr()
+    paths = [first_runs[kind][0] for kind in ("pareto", "multi")]
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster:
         assert main(["run", *map(str, paths), "--out", str(tmp_path / "dask"), "--quiet", "--executor", "dask",
                      "--scheduler", cluster.scheduler_address]) == 0
     assert "tiny_pareto: 2 points computed" in capsys.readouterr().out
-    for name, drop in (("tiny_pareto", ()), ("tiny_multi", ("solve_ms_median",))):
-        local = pd.read_csv(tmp_path / "local" / name / "summary.csv").drop(columns=list(drop))
+    for kind, drop in (("pareto", ()), ("multi", ("solve_ms_median",))):
+        name = f"tiny_{kind}"
+        local = pd.read_csv(first_runs[kind][1] / name / "summary.csv").drop(columns=list(drop))
         dask = pd.read_csv(tmp_path / "dask" / name / "summary.csv").drop(columns=list(drop))
         pd.testing.assert_frame_equal(dask, local)
 
 
-def test_dask_runs_a_validation_study_like_local_cores(tmp_path, capsys):
+def test_dask_runs_a_validation_study_like_local_cores(first_runs, tmp_path):
     distributed = pytest.importorskip("distributed")
-    path = _write(tmp_path, "validation")
-    assert main(["run", str(path), "--out", str(tmp_path / "local"), "--quiet"]) == 0
+    path, local_out, _, _ = first_runs["validation"]
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster:
         assert main(["run", str(path), "--out", str(tmp_path / "dask"), "--quiet", "--executor", "dask",
                      "--scheduler", cluster.scheduler_address]) == 0
-    local = pd.read_csv(tmp_path / "local" / "tiny_validation" / "summary.csv")
+    local = pd.read_csv(local_out / "tiny_validation" / "summary.csv")
     dask = pd.read_csv(tmp_path / "dask" / "tiny_validation" / "summary.csv")
     pd.testing.assert_frame_equal(dask, local)
     assert np.isfinite(dask["fisher_V"]).all()
