@@ -4,7 +4,6 @@ recursion (C3) against HiGHS's solution of the same linear programs."""
 from __future__ import annotations
 
 import dataclasses
-import itertools
 
 import numpy as np
 import pytest
@@ -40,7 +39,8 @@ def _grid_inputs(limits: dmc.Limits, n: int) -> np.ndarray:
     of a convex function over this grid is its exact maximum over the polytope.
     """
     r = limits.du_dt_max * 0.1
-    steps = np.array(list(itertools.product([-r, -r / 2, 0.0, r / 2, r], repeat=n)))
+    levels = np.array([-r, -r / 2, 0.0, r / 2, r])
+    steps = np.stack(np.meshgrid(*[levels] * n, indexing="ij"), axis=-1).reshape(-1, n)  # every sequence of n levels
     u = MODEL.u0 + np.cumsum(steps, axis=1)
     keep = np.all((u >= limits.u_min - 1e-12) & (u <= limits.u_max + 1e-12), axis=1)
     return u[keep]
@@ -84,7 +84,8 @@ def test_per_sample_bounds_equal_brute_force_and_ceiling_bounds_every_design(par
     # ... and is exact on its window: the best of psi0 + sum_{i<3} g_i (u_{k-1-i} - u0) over every vertex (the later
     # samples' windows start anywhere in their growing reachable interval), plus the tail bound
     g = affine.g
-    windowed = affine.psi0 + np.array([np.convolve(g[:3], x - MODEL.u0)[:N_SHORT] for x in grid])
+    dx = grid - MODEL.u0  # np.convolve(g[:3], x - u0)[:N_SHORT] of every row x, as three shifted sums
+    windowed = affine.psi0 + sum(g[i] * np.pad(dx, ((0, 0), (i, 0)))[:, :N_SHORT] for i in range(3))
     spread = max(limits.u_max - MODEL.u0, MODEL.u0 - limits.u_min)
     tail = spread * np.array([np.abs(g[3 : s + 1]).sum() for s in range(N_SHORT)])
     np.testing.assert_allclose(t_max, windowed.max(axis=0) + tail, atol=1e-9 * scale)
