@@ -76,17 +76,21 @@ def test_both_backends_give_the_same_experiment(model):
     assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-8)
 
 
-def random_case(model, rng, param, q_I, horizon, level, ref_offset, y_max):
-    """Fast and cvxpy controllers, an augmented state after a random history near ``level`` and a reference."""
+def twin_controllers(model, param, q_I, horizon, y_max):
+    """Fast and cvxpy controllers of the same settings, under the cathode limits with the pressure limit ``y_max``."""
     limits = dataclasses.replace(dmc.CATHODE_LIMITS, y_max=y_max)
-    fast, reference = (dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=limits, backend=b,
-                                  convexify="fold")
-                       for b in ("daqp", "cvxpy"))
+    return tuple(dmc.DoeMpc(model, param=param, q_I=q_I, horizon=horizon, limits=limits, backend=b, convexify="fold")
+                 for b in ("daqp", "cvxpy"))
+
+
+def random_state(fast, rng, level, ref_offset):
+    """An augmented state after a random history near ``level``, its last input and a reference."""
+    horizon = fast.horizon
     ramp = np.linspace(50.0, level, 60)
     u_hist = np.clip(np.concatenate([ramp, level + np.cumsum(rng.uniform(-1, 1, 20))]), 0.0, 350.0)
     states, _ = augmented_trajectory(fast.disc, fast.augmented, np.append(u_hist, u_hist[-1]))
     y_ref = fast.disc.y0[0] + (level - 50.0) * 150.0 + ref_offset + rng.normal(0, 3000.0, horizon)
-    return fast, reference, states[len(u_hist)], u_hist[-1], y_ref
+    return states[len(u_hist)], u_hist[-1], y_ref
 
 
 CASES = [  # param, q_I, u level of the history, reference offset (Pa), y_max (Pa): rate, amplitude, slack active
@@ -105,9 +109,9 @@ def test_fast_moves_equal_cvxpy_at_random_states_with_constraints_active(model, 
     rng = np.random.default_rng(horizon)
     active = {"rate": 0, "amplitude": 0, "slack": 0}
     for param, q_I, level, ref_offset, y_max in CASES:
-        for _ in range(3):
-            fast, reference, state, u_prev, y_ref = random_case(model, rng, param, q_I, horizon, level, ref_offset,
-                                                                y_max)
+        fast, reference = twin_controllers(model, param, q_I, horizon, y_max)
+        for _ in range(3):  # three states, one after the other on the same pair of controllers (warm-started)
+            state, u_prev, y_ref = random_state(fast, rng, level, ref_offset)
             step, expected = fast.solve(state, u_prev, y_ref), reference.solve(state, u_prev, y_ref)
             assert step.ok and expected.ok, (step.status, expected.status)
             assert abs(step.du_plan[0] - expected.du_plan[0]) <= 1e-6
