@@ -15,6 +15,7 @@ a re-target (:meth:`DoeMpc.retarget`) against a rebuild; without casadi's slow r
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 import time
@@ -282,9 +283,9 @@ def plot(latency: pd.DataFrame, scale: pd.DataFrame) -> plt.Figure:
 #: The controller rows (``--controller``): per-step solve times of the fast path on the cathode at N = 50 over
 #: ``CONTROLLER_STEPS`` samples of each design's own closed loop (the nonlinear quadruple tank at its studies'
 #: N = 20), and the adaptive design's re-target against a rebuild.
+FOLD_D = "D-optimal (c, V), fold, r spectral (cathode_joint)"
 CONTROLLER_DESIGNS = {
-    "D-optimal (c, V), fold, r spectral (cathode_joint)": {"q_I": 5e6, "r": "spectral", "criterion": "D",
-                                                          "convexify": "fold"},
+    FOLD_D: {"q_I": 5e6, "r": "spectral", "criterion": "D", "convexify": "fold"},
     "A-optimal (c, V), fold, r spectral (cathode_joint)": {"q_I": 5e6, "r": "spectral", "criterion": "A",
                                                           "convexify": "fold"},
     "E-optimal (c, V), fold, r spectral (cathode_joint)": {"q_I": 5e6, "r": "spectral", "criterion": "E",
@@ -330,6 +331,50 @@ def retarget_times(model: dmc.CathodeModel) -> tuple[np.ndarray, np.ndarray]:
     return np.array(retarget), np.array(rebuild)
 
 
+#: The parts of a fold D-optimal step timed by :func:`fold_step_parts` (module, function, what it is).
+FOLD_STEP_PARTS = (
+    ("fastqp", "FastQp._update_matrices", "DAQP update with the new H (factorisation, products with the rows)"),
+    ("penalty", "penalised_hessian", "H from the folded matrix (r spectral: its eigendecomposition)"),
+    ("penalty", "r_min", "r_min (eigenvalues of the folded matrix)"),
+    ("qp", "PredictionRows.weighted", "information rows weighted by W^(1/2)"),
+    ("fastqp", "_Varying.apply", "reduced H and f from the Hessian factor"),
+)
+
+
+def fold_step_parts(model: dmc.CathodeModel) -> list[dict]:
+    """Median time of each part of the D-optimal (c, V) fold step (cathode_joint's settings), timed at its real
+    calls over a 300-step closed loop (the functions wrapped by a timer for the run)."""
+    controller = importlib.import_module("doe_mpc_cvx.control.controller")
+    timed: dict[str, list[float]] = {}
+    originals = []
+    for module_name, qualname, _ in FOLD_STEP_PARTS:
+        module = importlib.import_module(f"doe_mpc_cvx.control.{module_name}")
+        owner_name, _, name = qualname.rpartition(".")
+        owner = getattr(module, owner_name) if owner_name else module
+        original = getattr(owner, name)
+        times = timed.setdefault(qualname, [])
+
+        def timer(*args: object, _f: object = original, _t: list = times, **kwargs: object) -> object:
+            start = time.perf_counter()
+            try:
+                return _f(*args, **kwargs)
+            finally:
+                _t.append(time.perf_counter() - start)
+
+        originals.append((owner, name, original))
+        setattr(owner, name, timer)
+        if module_name == "penalty":  # the controller calls them by the names it imported
+            originals.append((controller, name, getattr(controller, name)))
+            setattr(controller, name, timer)
+    try:
+        design_steps(model, CONTROLLER_STEPS, **CONTROLLER_DESIGNS[FOLD_D])
+    finally:
+        for owner, name, original in originals:
+            setattr(owner, name, original)
+    return [{"variant": f"D fold step, part: {what} ({qualname})", "steps": len(timed[qualname]),
+             "median_ms": np.median(timed[qualname]) * 1e3} for _, qualname, what in FOLD_STEP_PARTS]
+
+
 def controller_rows(model: dmc.CathodeModel, calls: list) -> pd.DataFrame:
     """The controller's own figures (``--controller``): the paper step against raw DAQP, the several-parameter
     and nonlinear steps, and re-target against rebuild."""
@@ -341,6 +386,7 @@ def controller_rows(model: dmc.CathodeModel, calls: list) -> pd.DataFrame:
     for name, kwargs in CONTROLLER_DESIGNS.items():
         t = design_steps(model, CONTROLLER_STEPS, **kwargs) * 1e3
         rows.append({"variant": name, "steps": t.size, "median_ms": np.median(t), "p95_ms": np.percentile(t, 95)})
+    rows += fold_step_parts(model)
     tank = dmc.quadruple_tank()
     reference = np.tile(tank.operating_point().y0 + np.array([1.0, -0.5]), (CONTROLLER_STEPS, 1))
     t = design_steps(tank, CONTROLLER_STEPS, reference, horizon=20, q_I=300.0, r="spectral", criterion="D",
