@@ -260,6 +260,7 @@ def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend)
     ({"r": float("inf")}, "must be a finite number above r_min"),
     ({"q_I": 1e308}, r"numerically meaningless.*ratio of inf"),
     ({"q_I": 1.0, "sigma": 1e-300}, "overflows double precision: lower q_I"),
+    ({"q_I": 0.06, "y_scale": 1e-160}, "overflows double precision"),  # the tracking term itself is not finite
     ({"q_I": 1e15}, r"numerically meaningless.*ratio of 9.88e\+15 > 1e\+14.*lower q_I \(now 1e\+15\)"),
     ({"r": 1e30}, r"numerically meaningless.*lower q_I \(now 0\) or r \(now 1e\+30\)"),
 ])

@@ -51,7 +51,9 @@ def _study(values: dict[str, float], params: list[str]) -> dict[str, object]:
 
 
 @pytest.mark.parametrize(("values", "params", "message"), [
-    ({"a1": 1e-300}, ["a1"], "the steady levels overflow"),
+    ({"a1": 1e-300}, ["a1"], "above the tanks' 20 cm: give larger outlet areas"),  # the levels overflow to inf
+    ({"a1": 1e-152}, ["a1"], "above the tanks' 20 cm: give larger outlet areas"),  # finite, and meaningless
+    ({"a1": 0.03}, ["a1"], "the steady levels would be 68.69, 12.78, 1.634, 1.409 cm"),  # a tank would spill over
     ({"a5": 0.1}, ["a1"], "model.values.a5: not a quadruple-tank parameter"),
     ({"gamma1": 1.5}, ["a1"], "must lie in (0, 1) for a valve ratio"),
     ({}, ["c"], "parameter 'c' is not one of the model's ['a1', 'a2', 'a3', 'a4', 'gamma1', 'gamma2']"),

@@ -63,7 +63,10 @@ class PredictionRows:
     @cached_property
     def tracking_lambda_max(self) -> float:
         """The largest eigenvalue of :attr:`tracking` (the scale of ``r``'s floor), computed once per set of rows
-        (a linear model's rows are those of the whole experiment)."""
+        (a linear model's rows are those of the whole experiment); NaN where the term is not finite, which
+        :func:`~doe_mpc_cvx.control.penalty.r_min` then refuses with its overflow error."""
+        if not np.all(np.isfinite(self.tracking)):
+            return float("nan")
         return float(np.linalg.eigvalsh(self.tracking)[-1])
 
     def predicted_information(self, state: np.ndarray, plan: np.ndarray) -> np.ndarray:

@@ -40,6 +40,8 @@ N_INPUTS = 2
 V0 = (3.0, 3.0)
 #: Newton's first guess of the steady state (cm).
 GUESS = (12.0, 12.0, 2.0, 1.5)
+#: Height of the four tanks (cm): no steady level of the real process is above it.
+TANK_HEIGHT_CM = 20.0
 
 #: Bench limits: pump voltages 0.5-6 V (the upper tanks never run dry), 0.1 V/s slew rate, lower levels 4-19 cm
 #: (the tanks are 20 cm high).

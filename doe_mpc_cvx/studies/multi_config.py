@@ -17,8 +17,8 @@ from ..maths.signals import MAX_SAMPLES, polarization_length
 from ..models import CathodeModel, LinearGreyBoxModel
 from ..models.quadtank import N_INPUTS as QUADTANK_INPUTS
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
+from ..models.quadtank import TANK_HEIGHT_CM, quadruple_tank, steady_levels
 from ..models.quadtank import V0 as QUADTANK_V0
-from ..models.quadtank import quadruple_tank, steady_levels
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
 from .config import ModelConfig, StudyName, one_line_error
 from .schema import _Strict
@@ -120,15 +120,18 @@ def _model_outline(config: MultiModelConfig) -> tuple[tuple[str, ...], int, Cath
     """What the schema checks of the study's model: its parameter names, its number of inputs and, for the cathode,
     the model. The quadruple tank is not built (its steady state needs scipy's root finder): its values are
     checked and its steady state, which exists for every value in range (:mod:`~doe_mpc_cvx.models.quadtank`), is
-    checked to be finite."""
+    checked to lie within the tanks."""
     if config.kind == "cathode":
         model = build_model(config)
         return model.param_names, model.operating_point().u0.size, model  # type: ignore[return-value]
     _check_quadtank_values(config.values)
     with np.errstate(over="ignore"):
         levels = steady_levels({**QUADTANK_NOMINAL, **config.values}, QUADTANK_V0)
-    if not np.all(np.isfinite(levels)):
-        raise ConfigError(f"model.values = {config.values!r}: the steady levels overflow; give larger outlet areas")
+    if not np.all(levels <= TANK_HEIGHT_CM):  # also refuses an overflow to inf or NaN
+        shown = ", ".join(f"{level:.4g}" for level in levels)
+        raise ConfigError(f"model.values = {config.values!r}: at the pumps' {QUADTANK_V0[0]:g} V the steady levels "
+                          f"would be {shown} cm, above the tanks' {TANK_HEIGHT_CM:g} cm: give larger outlet areas "
+                          "a1..a4")
     return tuple(QUADTANK_NOMINAL), QUADTANK_INPUTS, None
 
 
