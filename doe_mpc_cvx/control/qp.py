@@ -57,8 +57,10 @@ class PredictionRows:
             th = theta.reshape(1, n_p, 1, *([1] * (mat.ndim - 1)))
             return np.einsum("ab,kib...->kia...", whiten, blocks) * th
 
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused, in words, by r_min
+            tracking = q_R * phi_r.T @ phi_r
         return cls(Phi_R=phi_r, F_R=f_r, Phi_Z=rows(pred.Phi), F_Z=rows(pred.F), off_Z=rows(pred.offset),
-                   tracking=q_R * phi_r.T @ phi_r)
+                   tracking=tracking)
 
     @cached_property
     def tracking_lambda_max(self) -> float:
