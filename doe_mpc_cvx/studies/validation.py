@@ -250,10 +250,7 @@ class _Study:
         scipy.signal)."""
         if isinstance(design, PolarizationDesign):
             return self.benchmark_u
-        cfg = self.cfg
-        key = {"design": design.model_dump(mode="json"), "model": cfg.model.model_dump(mode="json"),
-               "limits": cfg.limits.model_dump(mode="json"), "benchmark": cfg.benchmark.model_dump(mode="json")}
-        path = self.cache / "inputs" / f"{digest(key)}.npy"
+        path = self.cache / "inputs" / f"{digest(self._design_key(design))}.npy"
         u = load_array(path, (self.n,), _loop_problem)
         if u is None:
             u = self.design_u(design)
@@ -281,11 +278,16 @@ class _Study:
         mode = loop.mode
         if mode == "adaptive":
             mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
-        key = {"design": loop.design.model_dump(mode="json"), "controller": self.cfg.controller.model_dump(mode="json"),
-               "mode": mode, "model": self.cfg.model.model_dump(mode="json"),
-               "limits": self.cfg.limits.model_dump(mode="json"),
-               "benchmark": self.cfg.benchmark.model_dump(mode="json"), "plant": model_fingerprint(loop.plant)}
+        key = {**self._design_key(loop.design), "controller": self.cfg.controller.model_dump(mode="json"),
+               "mode": mode, "plant": model_fingerprint(loop.plant)}
         return self.cache / "experiments" / f"{digest(key)}.npy"
+
+    def _design_key(self, design: Design) -> dict[str, Any]:
+        """What an experiment's input depends on: the design, the model, the limits and the benchmark (the keys of
+        the cached inputs and, with the controller, mode and plant, of the closed loops)."""
+        cfg = self.cfg
+        return {"design": design.model_dump(mode="json"), "model": cfg.model.model_dump(mode="json"),
+                "limits": cfg.limits.model_dump(mode="json"), "benchmark": cfg.benchmark.model_dump(mode="json")}
 
     def closed_loops(self, loops: list[_ClosedLoop], executor: Executor | None, bar: Any = None
                      ) -> tuple[list[np.ndarray], list[bool]]:
