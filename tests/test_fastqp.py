@@ -19,6 +19,7 @@ import pytest
 from conftest import augmented_trajectory
 
 import doe_mpc_cvx as dmc
+from doe_mpc_cvx.control import fastqp
 from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS
 from doe_mpc_cvx.control.fastqp import FastQp
 
@@ -272,3 +273,49 @@ def test_the_cvxpy_range_read_by_the_fast_path_is_pinned_and_checked():
     assert f"cvxpy{TESTED_CVXPY}" in [d.replace(" ", "") for d in project["dependencies"]]
     with pytest.raises(dmc.ControllerError, match=r"cannot read cvxpy .* tested with cvxpy >=1\.9,<1\.10"):
         _Program.from_cvxpy(object(), 3, np.arange(1), np.ones(1))
+
+
+def _dense_arrays(qp):
+    return [qp.H, qp.f, qp.A, qp.lower, qp.upper]
+
+
+@pytest.mark.parametrize("kwargs", [{"param": "V", "q_I": 1e4, "convexify": "fold"},
+                                    {"param": ["c", "V"], "criterion": "D", "q_I": 5e6, "r": "spectral",
+                                     "horizon": 20, "convexify": "fold"}])
+def test_a_problem_of_a_compiled_layout_gives_the_reduced_qp_of_its_own_compilation_to_the_bit(model, kwargs):
+    """A second controller of the same structure (another q_I: other frozen values) takes the first one's compiled
+    program, mapped by name: its reduced QP and its solution equal those of a FastQp that cvxpy compiles for its
+    own problem."""
+    dmc.DoeMpc(model, **kwargs)  # compiles the layout
+    ctrl = dmc.DoeMpc(model, **{**kwargs, "q_I": kwargs["q_I"] * 3})
+    compiled = ctrl._compiled
+    stored = fastqp._CompiledLayout._stored[compiled.layout].prog
+    assert ctrl._backends[0].fast._prog is stored
+    result = dmc.run_closed_loop(model, ctrl, n_steps=40)  # the Parameters then hold the last step's values
+    assert result.solver_failures == 0
+    frozen = [compiled.parameters[name] for name in compiled.model_constant]
+    mapped = FastQp(compiled.problem, frozen=frozen, layout=compiled.layout)
+    own = FastQp(compiled.problem, frozen=frozen)
+    assert mapped._prog is stored and own._prog is not stored
+    for got, expected in zip(_dense_arrays(mapped.dense_qp()), _dense_arrays(own.dense_qp()), strict=True):
+        assert got.tobytes() == expected.tobytes()
+    one, other = mapped.solve(), own.solve()
+    assert one.ok and one.z.tobytes() == other.z.tobytes()
+    assert mapped.value(compiled.du, one).tobytes() == own.value(compiled.du, other).tobytes()
+
+
+def test_a_layout_key_whose_problem_does_not_match_is_compiled_afresh_and_the_store_is_bounded():
+    """Under one key, a problem whose Parameters differ (names, shapes) is compiled by cvxpy, not mapped by name;
+    the store keeps at most LAYOUT_CACHE_SIZE layouts."""
+    x = cp.Variable(3, name="x")
+    a = cp.Parameter(3, name="a", value=np.ones(3))
+    first = cp.Problem(cp.Minimize(cp.sum_squares(x) + a @ x), [x >= -1])
+    b = cp.Parameter(3, name="b", value=-np.ones(3))
+    second = cp.Problem(cp.Minimize(cp.sum_squares(x) - b @ x), [x <= 2])
+    one = FastQp(first, layout=("test-layout",))
+    other = FastQp(second, layout=("test-layout",))
+    assert other._prog is not one._prog
+    np.testing.assert_allclose(other.value(x, other.solve()), 0.5 * b.value, atol=1e-9)
+    for i in range(fastqp.LAYOUT_CACHE_SIZE + 2):
+        FastQp(first, layout=("test-layout", i))
+    assert len(fastqp._CompiledLayout._stored) == fastqp.LAYOUT_CACHE_SIZE

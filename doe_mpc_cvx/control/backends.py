@@ -86,7 +86,8 @@ class DaqpBackend:
     def __init__(self, compiled: CompiledQp, time_limit_s: float | None = None) -> None:
         self.compiled = compiled
         self.fast = FastQp(compiled.problem, time_limit_s=time_limit_s,
-                           frozen=[compiled.parameters[name] for name in compiled.model_constant])
+                           frozen=[compiled.parameters[name] for name in compiled.model_constant],
+                           layout=compiled.layout)
 
     def write(self, values: Mapping[str, np.ndarray]) -> None:
         parameters = self.compiled.parameters

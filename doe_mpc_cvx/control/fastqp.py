@@ -35,8 +35,10 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable, Mapping
+from collections import OrderedDict
+from collections.abc import Hashable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import ClassVar
 
 import cvxpy as cp
 import daqp
@@ -114,6 +116,10 @@ class FastQp:
         Parameters whose values change only between experiments, not between solves (a controller's model-dependent
         Hessian factor and output response): their values are folded into the constant data of the reduction, as
         if they were constants, and new values take effect at :meth:`retarget`.
+    layout
+        A key naming the problem's structure (its expressions and constants; Parameter values aside), given by the
+        code that builds such problems: a problem of a key seen before is not compiled by cvxpy again
+        (:class:`_CompiledLayout`).
 
     Raises
     ------
@@ -124,43 +130,33 @@ class FastQp:
 
     def __init__(
         self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
-        frozen: Iterable[cp.Parameter] = (),
+        frozen: Iterable[cp.Parameter] = (), layout: Hashable | None = None,
     ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
-        unset = [p for p in problem.parameters() if p.value is None]
-        for param in unset:  # any value does: only the affine maps are read, not the data at these values
-            param.value = np.zeros(param.shape)
-        try:
-            data, _, _ = problem.get_problem_data(solver=cp.DAQP)
-        except cp.error.SolverError as exc:
-            raise ControllerError(f"the fast backend needs a QP; cvxpy says: {exc}; use backend='cvxpy'") from None
-        finally:
-            for param in unset:
-                param.value = None
         self.problem = problem
-        self._prog = prog = data[cp.settings.PARAM_PROB]
+        compiled = _CompiledLayout.of(problem, layout)
+        self._prog = prog = compiled.prog
+        # this problem's Parameters in the order of cvxpy's parameter vector, with their first columns
+        params = compiled.parameters_of(problem)
         self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit,
                           "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
         frozen_ids = {p.id for p in frozen}
-        self._frozen = [p for p in prog.parameters if p.id in frozen_ids]
+        self._frozen = [(p, col) for p, col in params if p.id in frozen_ids]
         # the parameter vector of a solve leaves the frozen Parameters out: columns of cvxpy's, renumbered
-        cols, kept = [], np.ones(prog.total_param_size + 1, dtype=bool)
-        for param in prog.parameters:
-            col = prog.param_id_to_col[param.id]
+        kept = np.ones(prog.total_param_size + 1, dtype=bool)
+        for param, col in params:
             kept[col : col + param.size] = param.id not in frozen_ids
-            cols.append(col)
         self._kept_cols = np.flatnonzero(kept)
         renumber = np.cumsum(kept) - 1
         # (id, Parameter, its slice of the vector, whether it is a matrix: column-major raveling is needed)
         self._param_slots = [(p.id, p, slice(renumber[c], renumber[c] + p.size), len(p.shape) > 1)
-                             for p, c in zip(prog.parameters, cols, strict=True) if p.id not in frozen_ids]
+                             for p, c in params if p.id not in frozen_ids]
         self._n_params = self._kept_cols.size
         self._vector = np.zeros(self._n_params)  # the values last read, and the trailing 1
         self._vector[-1] = 1.0
         self._seen: list[object] = [None] * len(self._param_slots)  # the value objects they were read from
-        self._user_ids = {v.id for v in problem.variables()}
-        self._var_cols = {vid: (col, prog.id_to_var[vid].size) for vid, col in prog.var_id_to_col.items()}
+        self._var_cols = compiled.user_columns_of(problem)
         self._reduce()
 
     def retarget(self) -> None:
@@ -176,8 +172,8 @@ class FastQp:
         prog = self._prog
         n = prog.x.size
         user = np.zeros(n, dtype=bool)
-        for vid, (col, size) in self._var_cols.items():
-            user[col : col + size] = vid in self._user_ids
+        for col, size in self._var_cols.values():
+            user[col : col + size] = True
         program = _Program.from_cvxpy(prog, n, self._kept_cols, self._frozen_vector())
         reduced = _Reduction.from_program(program, user)
         self._reduction = reduced
@@ -185,7 +181,7 @@ class FastQp:
         # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
         self._recovery = {
             vid: _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
-            for vid, (col, size) in self._var_cols.items() if vid in self._user_ids
+            for vid, (col, size) in self._var_cols.items()
         }
         self._n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
@@ -217,10 +213,9 @@ class FastQp:
         prog = self._prog
         vec = np.zeros(prog.total_param_size + 1)
         vec[-1] = 1.0
-        for param in self._frozen:
+        for param, col in self._frozen:
             if param.value is None:
                 raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
-            col = prog.param_id_to_col[param.id]
             vec[col : col + param.size] = np.ravel(param.value, order="F")
         return vec
 
@@ -336,6 +331,93 @@ class FastQp:
             raise ControllerError(f"variable {variable.name()!r} is not a variable of this problem")
         flat = self._recovery[variable.id].at(solution.z, solution.param_vector)
         return flat if flat.shape == variable.shape else flat.reshape(variable.shape, order="F")
+
+
+#: How many compiled layouts :class:`_CompiledLayout` keeps for reuse (the most recently used ones).
+LAYOUT_CACHE_SIZE = 8
+
+
+@dataclass(frozen=True)
+class _CompiledLayout:
+    """cvxpy's parametrized program of a problem (``get_problem_data(...)["param_prob"]``), and what maps another
+    problem of the same structure onto it.
+
+    cvxpy's compiled tensors depend on the problem's expressions and constants, not on the Parameters' values or on
+    the objects' ids: problems that the same code builds from the same constants share one compilation. Their
+    builder names that structure by a ``layout`` key (:func:`~doe_mpc_cvx.control.qp.compile_problem` does); a
+    problem of a known key whose Parameters and variables (names, shapes) match the stored ones is mapped onto the
+    stored program by name, without cvxpy's compilation, and gives the same reduced QP to the bit.
+    """
+
+    prog: object
+    signature: tuple
+    _stored: ClassVar[OrderedDict[Hashable, _CompiledLayout]] = OrderedDict()
+
+    @classmethod
+    def of(cls, problem: cp.Problem, layout: Hashable | None) -> _CompiledLayout:
+        """The compiled program of ``problem``: stored under ``layout`` when the signatures match, else compiled
+        (and stored under ``layout``, if given)."""
+        stored = cls._stored.get(layout) if layout is not None else None
+        if stored is not None and stored.signature == _signature(problem):
+            cls._stored.move_to_end(layout)
+            return stored
+        compiled = cls(_compile(problem), _signature(problem))
+        if layout is not None:
+            cls._stored[layout] = compiled
+            while len(cls._stored) > LAYOUT_CACHE_SIZE:
+                cls._stored.popitem(last=False)
+        return compiled
+
+    def parameters_of(self, problem: cp.Problem) -> list[tuple[cp.Parameter, int]]:
+        """``problem``'s Parameters in the order of the program's parameter vector, each with its first column."""
+        prog = self.prog
+        return [(mine, prog.param_id_to_col[param.id])
+                for param, mine in zip(prog.parameters, _matching(problem.parameters(), prog.parameters), strict=True)]
+
+    def user_columns_of(self, problem: cp.Problem) -> dict[int, tuple[int, int]]:
+        """The columns ``(first, size)`` of ``problem``'s own variables in the program's ``x``, by variable id."""
+        prog = self.prog
+        program_vars = [prog.id_to_var[vid] for vid in prog.var_id_to_col]
+        return {mine.id: (prog.var_id_to_col[var.id], var.size)
+                for var, mine in zip(program_vars, _matching(problem.variables(), program_vars), strict=True)
+                if mine is not None}
+
+
+def _matching(leaves: list, program_leaves: list) -> list:
+    """For each of a program's Parameters or variables, the one of ``leaves`` (a problem's) it stands for: itself
+    where the program was compiled from that problem, else the one of the same name (None if there is none)."""
+    by_id = {leaf.id: leaf for leaf in leaves}
+    if any(leaf.id in by_id for leaf in program_leaves):
+        return [by_id.get(leaf.id) for leaf in program_leaves]
+    by_name = {leaf.name(): leaf for leaf in leaves}
+    return [by_name.get(leaf.name()) for leaf in program_leaves]
+
+
+def _signature(problem: cp.Problem) -> tuple:
+    """The names and shapes of a problem's Parameters and variables (sorted; None where names repeat: such a
+    problem cannot be mapped by name)."""
+    parts = []
+    for leaves in (problem.parameters(), problem.variables()):
+        named = sorted((leaf.name(), leaf.shape) for leaf in leaves)
+        if len({name for name, _ in named}) < len(named):
+            return (None, id(problem))
+        parts.append(tuple(named))
+    return tuple(parts)
+
+
+def _compile(problem: cp.Problem) -> object:
+    """cvxpy's parametrized program of a DPP QP (:class:`ControllerError` if it is not a QP)."""
+    unset = [p for p in problem.parameters() if p.value is None]
+    for param in unset:  # any value does: only the affine maps are read, not the data at these values
+        param.value = np.zeros(param.shape)
+    try:
+        data, _, _ = problem.get_problem_data(solver=cp.DAQP)
+    except cp.error.SolverError as exc:
+        raise ControllerError(f"the fast backend needs a QP; cvxpy says: {exc}; use backend='cvxpy'") from None
+    finally:
+        for param in unset:
+            param.value = None
+    return data[cp.settings.PARAM_PROB]
 
 
 def _all_finite(values: np.ndarray) -> bool:

@@ -176,7 +176,9 @@ class CompiledQp:
     the output response where they do not change per step): the fast path folds them into its constant data
     (:class:`~doe_mpc_cvx.control.fastqp.FastQp` ``frozen``), and new values of them (a controller re-targeted to
     new parameter values) need only its :meth:`~doe_mpc_cvx.control.fastqp.FastQp.retarget`, not a new cvxpy
-    compilation.
+    compilation. ``layout`` names the problem's structure (what its expressions and constants depend on: the
+    horizon, the numbers of inputs and outputs, the slack cost): problems of one layout differ only in Parameter
+    values, so the fast path compiles each layout once (:class:`~doe_mpc_cvx.control.fastqp.FastQp` ``layout``).
     """
 
     problem: cp.Problem
@@ -184,6 +186,7 @@ class CompiledQp:
     slack: cp.Variable
     parameters: dict[str, cp.Parameter]
     model_constant: tuple[str, ...]
+    layout: tuple
 
 
 def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_min: np.ndarray, u_max: np.ndarray,
@@ -222,4 +225,5 @@ def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_m
     ]
     model_constant = tuple(name for name, varies in (("hessian_factor", hessian_varies), ("Phi_R", response_varies))
                            if not varies)
-    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par, model_constant)
+    layout = ("compile_problem", n, m, p, float(qp.rho), SLACK_CURVATURE)
+    return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par, model_constant, layout)

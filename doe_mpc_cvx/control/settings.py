@@ -8,6 +8,7 @@ against ``r_min``) are checked where the controller is built.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 from typing import Literal
 
 import cvxpy as cp
@@ -25,6 +26,12 @@ Convexify = Literal["fold", "tangent"]
 #: needs ``r > r_min``) or ``"tangent"`` (replaced by its tangent at the shifted previous plan, a majoriser; any
 #: ``r >= 0``).
 CONVEXIFY: tuple[str, ...] = ("fold", "tangent")
+
+
+@cache
+def installed_solvers() -> tuple[str, ...]:
+    """cvxpy's installed solvers, found once per process (cvxpy looks for each solver's package at every call)."""
+    return tuple(cp.installed_solvers())
 
 
 @dataclass(frozen=True)
@@ -56,8 +63,8 @@ class ControllerSettings:
             raise ControllerError("q_R and q_I are both 0: the QP has no objective; set q_R > 0")
         if not isinstance(horizon, int | np.integer) or horizon < 1:
             raise ControllerError(f"horizon = {horizon!r} must be an integer >= 1")
-        if solver.upper() not in cp.installed_solvers():
-            raise ControllerError(f"solver {solver!r} is not installed; installed: {', '.join(cp.installed_solvers())}")
+        if solver.upper() not in installed_solvers():
+            raise ControllerError(f"solver {solver!r} is not installed; installed: {', '.join(installed_solvers())}")
         lookup(criterion)
         if backend not in BACKENDS:
             raise ControllerError(f"backend = {backend!r}: use 'cvxpy' (problem.solve with solver=...) or 'daqp' "
