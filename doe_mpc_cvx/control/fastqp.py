@@ -46,6 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ControllerError
+from ..maths.finite import all_finite
 
 #: DAQP exit flags and the cvxpy status each one stands for (DAQP documentation, "exitflag").
 DAQP_STATUS = {
@@ -292,7 +293,7 @@ class FastQp:
             self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        ok = status == cp.OPTIMAL and _all_finite(z)
+        ok = status == cp.OPTIMAL and all_finite(z)
         return FastSolution(status, ok, elapsed, z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
@@ -420,18 +421,13 @@ def _compile(problem: cp.Problem) -> object:
     return data[cp.settings.PARAM_PROB]
 
 
-def _all_finite(values: np.ndarray) -> bool:
-    """No inf or NaN in ``values``: one sum where it is finite (the usual case), else the elementwise test."""
-    return math.isfinite(values.sum()) or bool(np.isfinite(values).all())
-
-
 def _valid_data(H: np.ndarray, mapped: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                 matrices: bool) -> bool:
     """The QP data DAQP may take: ``f`` finite, no NaN bound (an infinite bound is no bound) and, where
     ``matrices`` (a Parameter changes them), ``H`` and ``A`` finite. ``mapped`` is the array ``f`` and ``lower``
     are views of (:meth:`FastQp._data`), with the bounds of ``upper`` that are not constant: where its sum is
     finite, so is all of the data."""
-    if matrices and not (_all_finite(H) and _all_finite(A)):
+    if matrices and not (all_finite(H) and all_finite(A)):
         return False
     if math.isfinite(mapped.sum()):  # the usual case, in one test
         return True

@@ -116,6 +116,7 @@ class ExperimentSession:
         self._sim = ModelSimulator(controller.model, controller.params, dt)
         self._x = self._x_prev = self._sim.x.copy()
         self._xi = self._xi_prev = self._sim.xi.copy()
+        self._psi = self._sim.psi(self._xi)  # the model copy's output sensitivities now (eq. 7d)
         model = controller.model
         u0 = model.operating_point().u0 if controller.nonlinear else controller.disc.u0
         self._u_cmd_prev = np.array(u0, dtype=float)
@@ -210,7 +211,7 @@ class ExperimentSession:
             if new is not None:
                 self.replace_controller(new)
         ctrl, m = self._controller, self._controller.n_inputs
-        psi_now = self._sim.psi(self._xi)
+        psi_now = self._psi
         if ctrl.nonlinear:
             ctrl.linearise(x, self._u_applied_prev, self._xi, psi_now)
             state = ctrl.augmented.state(x - self._x_prev, self._xi - self._xi_prev, np.zeros(ctrl.n_outputs),
@@ -260,6 +261,7 @@ class ExperimentSession:
             relative = relative + controller.information_increment(psi)
             absolute = absolute + psi @ psi.T
         self._sim, self._xi, self._xi_prev = sim, xi, xi_prev
+        self._psi = sim.psi(xi)
         self._relative_information, self._information = relative, absolute
 
     # --- the record ---------------------------------------------------------------------------------------------
@@ -367,7 +369,7 @@ class ExperimentSession:
         self._y.append(y)
         self._xi_prev = self._xi
         self._xi = self._sim.step_sensitivity(u_applied)
-        psi = self._sim.psi(self._xi)
+        psi = self._psi = self._sim.psi(self._xi)
         self._relative_information = self._relative_information + self._controller.information_increment(psi)
         self._information = self._information + psi @ psi.T
         self._u_applied_prev = u_applied

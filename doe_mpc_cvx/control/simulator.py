@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import SignalError
+from ..maths.finite import all_finite
 from ..maths.sensitivity import discretise
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, LinearGreyBoxModel
@@ -85,9 +86,9 @@ def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int =
 
     ``rows`` has one row per sample, from sample ``first_sample`` on (sample ``k`` is at ``t = k dt``).
     """
-    finite = np.isfinite(rows).all(axis=1)
-    if finite.all():
+    if all_finite(rows):
         return
+    finite = np.isfinite(rows).all(axis=1)
     row = int(np.flatnonzero(~finite)[0])
     sample = first_sample + row
     raise SignalError(f"{quantity} is {rows[row].tolist()} at sample {sample} (t = {sample * dt:g} s): not finite; "
