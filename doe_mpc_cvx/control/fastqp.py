@@ -34,6 +34,7 @@ gives the step times against cvxpy + Clarabel).
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Hashable, Iterable, Mapping
@@ -353,20 +354,25 @@ class _CompiledLayout:
     prog: object
     signature: tuple
     _stored: ClassVar[OrderedDict[Hashable, _CompiledLayout]] = OrderedDict()
+    _lock: ClassVar[threading.Lock] = threading.Lock()
 
     @classmethod
     def of(cls, problem: cp.Problem, layout: Hashable | None) -> _CompiledLayout:
         """The compiled program of ``problem``: stored under ``layout`` when the signatures match, else compiled
         (and stored under ``layout``, if given)."""
-        stored = cls._stored.get(layout) if layout is not None else None
-        if stored is not None and stored.signature == _signature(problem):
-            cls._stored.move_to_end(layout)
-            return stored
-        compiled = cls(_compile(problem), _signature(problem))
+        signature = _signature(problem)
         if layout is not None:
-            cls._stored[layout] = compiled
-            while len(cls._stored) > LAYOUT_CACHE_SIZE:
-                cls._stored.popitem(last=False)
+            with cls._lock:  # controllers may be built in several threads (a bench's)
+                stored = cls._stored.get(layout)
+                if stored is not None and stored.signature == signature:
+                    cls._stored.move_to_end(layout)
+                    return stored
+        compiled = cls(_compile(problem), signature)
+        if layout is not None:
+            with cls._lock:
+                cls._stored[layout] = compiled
+                while len(cls._stored) > LAYOUT_CACHE_SIZE:
+                    cls._stored.popitem(last=False)
         return compiled
 
     def parameters_of(self, problem: cp.Problem) -> list[tuple[cp.Parameter, int]]:
