@@ -319,3 +319,24 @@ def test_a_layout_key_whose_problem_does_not_match_is_compiled_afresh_and_the_st
     for i in range(fastqp.LAYOUT_CACHE_SIZE + 2):
         FastQp(first, layout=("test-layout", i))
     assert len(fastqp._CompiledLayout._stored) == fastqp.LAYOUT_CACHE_SIZE
+
+
+def test_a_problem_that_shares_some_leaves_with_a_stored_layout_maps_the_others_by_name():
+    """A problem keeping the stored problem's variable x and Parameter a, with a new Parameter b and a new variable
+    y of the stored names, solves as its own compilation; a problem whose names repeat is not stored."""
+    x, y = cp.Variable(2, name="x"), cp.Variable(2, name="y")
+    a, b = cp.Parameter(2, name="a", value=np.array([1.0, 2.0])), cp.Parameter(2, name="b", value=np.ones(2))
+    FastQp(cp.Problem(cp.Minimize(cp.sum_squares(x) + cp.sum_squares(y) + a @ x + b @ y), [x >= -9, y >= -9]),
+           layout=("partial",))
+    y_new, b_new = cp.Variable(2, name="y"), cp.Parameter(2, name="b", value=np.array([30.0, 40.0]))
+    second = cp.Problem(cp.Minimize(cp.sum_squares(x) + cp.sum_squares(y_new) + a @ x + b_new @ y_new),
+                        [x >= -9, y_new >= -9])
+    fast = FastQp(second, layout=("partial",))
+    assert fast._prog is fastqp._CompiledLayout._stored[("partial",)].prog
+    solution = fast.solve()
+    np.testing.assert_allclose(fast.value(x, solution), -a.value / 2, atol=1e-9)
+    np.testing.assert_allclose(fast.value(y_new, solution), np.maximum(-b_new.value / 2, -9.0), atol=1e-9)
+    twins = cp.Problem(cp.Minimize(cp.sum_squares(x) + cp.Parameter(2, name="b", value=np.ones(2)) @ x
+                                   + cp.Parameter(2, name="b", value=np.ones(2)) @ x))
+    FastQp(twins, layout=("repeated names",))
+    assert ("repeated names",) not in fastqp._CompiledLayout._stored

@@ -47,7 +47,6 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ControllerError
-from ..maths.finite import all_finite
 
 #: DAQP exit flags and the cvxpy status each one stands for (DAQP documentation, "exitflag").
 DAQP_STATUS = {
@@ -294,7 +293,7 @@ class FastQp:
             self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        ok = status == cp.OPTIMAL and all_finite(z)
+        ok = status == cp.OPTIMAL and _all_finite(z)
         return FastSolution(status, ok, elapsed, z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
@@ -352,7 +351,7 @@ class _CompiledLayout:
     """
 
     prog: object
-    signature: tuple
+    signature: tuple | None
     _stored: ClassVar[OrderedDict[Hashable, _CompiledLayout]] = OrderedDict()
     _lock: ClassVar[threading.Lock] = threading.Lock()
 
@@ -361,6 +360,8 @@ class _CompiledLayout:
         """The compiled program of ``problem``: stored under ``layout`` when the signatures match, else compiled
         (and stored under ``layout``, if given)."""
         signature = _signature(problem)
+        if signature is None:
+            layout = None
         if layout is not None:
             with cls._lock:  # controllers may be built in several threads (a bench's)
                 stored = cls._stored.get(layout)
@@ -392,22 +393,21 @@ class _CompiledLayout:
 
 def _matching(leaves: list, program_leaves: list) -> list:
     """For each of a program's Parameters or variables, the one of ``leaves`` (a problem's) it stands for: itself
-    where the program was compiled from that problem, else the one of the same name (None if there is none)."""
+    where the problem has it (the program was compiled from that problem), else the one of the same name (None if
+    there is none)."""
     by_id = {leaf.id: leaf for leaf in leaves}
-    if any(leaf.id in by_id for leaf in program_leaves):
-        return [by_id.get(leaf.id) for leaf in program_leaves]
     by_name = {leaf.name(): leaf for leaf in leaves}
-    return [by_name.get(leaf.name()) for leaf in program_leaves]
+    return [by_id[leaf.id] if leaf.id in by_id else by_name.get(leaf.name()) for leaf in program_leaves]
 
 
-def _signature(problem: cp.Problem) -> tuple:
-    """The names and shapes of a problem's Parameters and variables (sorted; None where names repeat: such a
-    problem cannot be mapped by name)."""
+def _signature(problem: cp.Problem) -> tuple | None:
+    """The names and shapes of a problem's Parameters and variables (sorted), or None where names repeat: such a
+    problem cannot be mapped by name (its compilation is not stored)."""
     parts = []
     for leaves in (problem.parameters(), problem.variables()):
         named = sorted((leaf.name(), leaf.shape) for leaf in leaves)
         if len({name for name, _ in named}) < len(named):
-            return (None, id(problem))
+            return None
         parts.append(tuple(named))
     return tuple(parts)
 
@@ -427,13 +427,18 @@ def _compile(problem: cp.Problem) -> object:
     return data[cp.settings.PARAM_PROB]
 
 
+def _all_finite(values: np.ndarray) -> bool:
+    """No inf or NaN in ``values``: one sum where it is finite (the usual case), else the elementwise test."""
+    return math.isfinite(values.sum()) or bool(np.isfinite(values).all())
+
+
 def _valid_data(H: np.ndarray, mapped: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                 matrices: bool) -> bool:
     """The QP data DAQP may take: ``f`` finite, no NaN bound (an infinite bound is no bound) and, where
     ``matrices`` (a Parameter changes them), ``H`` and ``A`` finite. ``mapped`` is the array ``f`` and ``lower``
     are views of (:meth:`FastQp._data`), with the bounds of ``upper`` that are not constant: where its sum is
     finite, so is all of the data."""
-    if matrices and not (all_finite(H) and all_finite(A)):
+    if matrices and not (_all_finite(H) and _all_finite(A)):
         return False
     if math.isfinite(mapped.sum()):  # the usual case, in one test
         return True

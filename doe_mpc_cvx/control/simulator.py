@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import SignalError
-from ..maths.finite import all_finite
 from ..maths.sensitivity import discretise
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, LinearGreyBoxModel
@@ -86,7 +85,7 @@ def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int =
 
     ``rows`` has one row per sample, from sample ``first_sample`` on (sample ``k`` is at ``t = k dt``).
     """
-    if all_finite(rows):
+    if np.isfinite(rows).all():  # the usual case, in one test
         return
     finite = np.isfinite(rows).all(axis=1)
     row = int(np.flatnonzero(~finite)[0])
