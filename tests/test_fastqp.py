@@ -20,7 +20,7 @@ from conftest import augmented_trajectory
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.control import fastqp
-from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS
+from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS, DaqpBackend
 from doe_mpc_cvx.control.fastqp import FastQp
 
 STRIDE = 4
@@ -340,3 +340,26 @@ def test_a_problem_that_shares_some_leaves_with_a_stored_layout_maps_the_others_
                                    + cp.Parameter(2, name="b", value=np.ones(2)) @ x))
     FastQp(twins, layout=("repeated names",))
     assert ("repeated names",) not in fastqp._CompiledLayout._stored
+
+
+def test_a_multi_start_controller_shares_one_reduction_and_steps_as_with_a_fresh_fast_path_per_start(model):
+    """reversal_starts = 2: the five starts share the reduced QP (twins), each with its own DAQP model; the closed
+    loop, before and after a re-target, equals that of a controller whose starts each reduce their own QP."""
+    kwargs = {"param": "V", "q_I": 200.0, "r": 0.3, "convexify": "tangent", "reversal_starts": 2}
+    shared, own = dmc.DoeMpc(model, **kwargs), dmc.DoeMpc(model, **kwargs)
+    fasts = [backend.fast for backend in shared._backends]
+    assert len(fasts) == 5 and all(f._reduction is fasts[0]._reduction for f in fasts)
+    assert len({id(f._model) for f in fasts}) == 5
+
+    def fresh_starts():
+        own._backends = [DaqpBackend(own._compiled) for _ in own._backends]
+
+    fresh_starts()
+    for volume in (None, 0.011):
+        if volume is not None:
+            shared.retarget(model.with_parameters(V=volume))
+            own.retarget(model.with_parameters(V=volume))
+            fresh_starts()
+        runs = [dmc.run_closed_loop(model, ctrl, n_steps=60) for ctrl in (shared, own)]
+        assert runs[0].u_cmd.tobytes() == runs[1].u_cmd.tobytes()
+    assert all(b.fast._reduction is shared._backends[0].fast._reduction for b in shared._backends)

@@ -10,6 +10,7 @@ Parameters hold the values of the last solve.
 
 from __future__ import annotations
 
+import copy
 import warnings
 from collections.abc import Mapping
 from functools import lru_cache
@@ -88,6 +89,12 @@ class DaqpBackend:
         self.fast = FastQp(compiled.problem, time_limit_s=time_limit_s,
                            frozen=[compiled.parameters[name] for name in compiled.model_constant],
                            layout=compiled.layout)
+
+    def twin(self) -> DaqpBackend:
+        """Another backend of the same compiled problem with its own DAQP model (:meth:`FastQp.twin`)."""
+        other = copy.copy(self)
+        other.fast = self.fast.twin()
+        return other
 
     def write(self, values: Mapping[str, np.ndarray]) -> None:
         parameters = self.compiled.parameters

@@ -324,9 +324,10 @@ class DoeMpc:
         parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
-        for backend in self._backends:
-            if isinstance(backend, DaqpBackend):
-                backend.fast.retarget()
+        first = self._backends[0]
+        if isinstance(first, DaqpBackend):
+            first.fast.retarget()
+            self._backends = [first, *(first.twin() for _ in self._backends[1:])]
         return self
 
     def _set_noise_and_weights(self, sigma: float | Sequence[float] | np.ndarray | None,
@@ -361,9 +362,11 @@ class DoeMpc:
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         n_starts = 1 + s.reversal_starts * 2
-        self._backends: list[Backend] = (
-            [DaqpBackend(self._compiled, s.time_limit_s) for _ in range(n_starts)] if s.backend == "daqp"
-            else [self._cvxpy] * n_starts)
+        if s.backend == "daqp":
+            first = DaqpBackend(self._compiled, s.time_limit_s)
+            self._backends: list[Backend] = [first, *(first.twin() for _ in range(n_starts - 1))]
+        else:
+            self._backends = [self._cvxpy] * n_starts
 
     def _bang_bang_plans(self, count: int) -> list[np.ndarray]:
         """``2 count`` plans at the rate limit that reverse once, at ``count`` times spread over the horizon (up then

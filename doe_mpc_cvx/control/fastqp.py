@@ -33,6 +33,7 @@ gives the step times against cvxpy + Clarabel).
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import time
@@ -167,6 +168,16 @@ class FastQp:
             self._reduce()
         else:  # the reduction holds no Parameter value: only the working set starts afresh
             self._new_model()
+
+    def twin(self) -> FastQp:
+        """A FastQp of the same problem and reduced QP with its own DAQP model, working set and Parameter values:
+        what a new FastQp of the problem would be, without reducing the QP again (a multi-start controller's
+        starts, each warm-started from its own last working set)."""
+        other = copy.copy(self)
+        other._vector = self._vector.copy()
+        other._seen = [None] * len(self._seen)  # every value is read afresh at its first solve
+        other._new_model()
+        return other
 
     def _reduce(self) -> None:
         """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it."""
