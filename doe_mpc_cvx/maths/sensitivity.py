@@ -275,27 +275,32 @@ class AugmentedModel:
 
     @classmethod
     def from_discrete(cls, disc: DiscreteSensitivityModel) -> AugmentedModel:
+        """The matrices of eq. (18) from the discrete sensitivity model: ``dx`` and ``dxi_i`` by eqs. (7a, 7c), ``y~``
+        and ``psi~_i`` integrate ``C dx`` and ``c_m,th,i dx + C dxi_i`` (eqs. 7b, 7d); the per-parameter products are
+        stacked matrix products (each slice the product on its own)."""
         n, m, p, n_p = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
         nx = n + n_p * n + p + n_p * p
         a = np.zeros((nx, nx))
         b = np.zeros((nx, m))
         ix = slice(0, n)
+        ixi = slice(n, n + n_p * n)  # every dxi_i, parameter-major
         iy = slice(n + n_p * n, n + n_p * n + p)
+        ipsi = slice(n + n_p * n + p, nx)  # every psi~_i, parameter-major
+        c_ad, c_bd = disc.C @ disc.Ad, disc.C @ disc.Bd
         a[ix, ix] = disc.Ad
         b[ix] = disc.Bd
-        a[iy, ix] = disc.C @ disc.Ad
-        a[iy, iy] = np.eye(p)
-        b[iy] = disc.C @ disc.Bd
+        a[iy, ix] = c_ad
+        b[iy] = c_bd
+        a[ixi, ix] = disc.Ad_th.reshape(n_p * n, n)
+        b[ixi] = disc.Bd_th.reshape(n_p * n, m)
+        a[ipsi, ix] = (disc.C_th @ disc.Ad + disc.C @ disc.Ad_th).reshape(n_p * p, n)
+        b[ipsi] = (disc.C_th @ disc.Bd + disc.C @ disc.Bd_th).reshape(n_p * p, m)
         for i in range(n_p):
-            ixi = slice(n + i * n, n + (i + 1) * n)
-            ipsi = slice(n + n_p * n + p + i * p, n + n_p * n + p + (i + 1) * p)
-            a[ixi, ix] = disc.Ad_th[i]
-            a[ixi, ixi] = disc.Ad
-            b[ixi] = disc.Bd_th[i]
-            a[ipsi, ix] = disc.C_th[i] @ disc.Ad + disc.C @ disc.Ad_th[i]
-            a[ipsi, ixi] = disc.C @ disc.Ad
-            a[ipsi, ipsi] = np.eye(p)
-            b[ipsi] = disc.C_th[i] @ disc.Bd + disc.C @ disc.Bd_th[i]
+            rows_xi, rows_psi = slice(n + i * n, n + (i + 1) * n), slice(ipsi.start + i * p, ipsi.start + (i + 1) * p)
+            a[rows_xi, rows_xi] = disc.Ad
+            a[rows_psi, rows_xi] = c_ad
+        outputs = np.arange(n + n_p * n, nx)
+        a[outputs, outputs] = 1.0  # y~ and every psi~_i carry their current value (the identity blocks)
         c = np.zeros((p + n_p * p, nx))
         c[:, n + n_p * n :] = np.eye(p + n_p * p)
         c_psi = np.concatenate([np.zeros(p), disc.psi0.reshape(-1)])
@@ -345,9 +350,10 @@ def condense(aug: AugmentedModel, horizon: int) -> Predictions:
         power = aug.A @ power
         c_power = aug.C @ power
         f[i * q : (i + 1) * q] = c_power
-    lag = np.arange(horizon)[:, None] - np.arange(horizon)[None, :]  # block (i, j) holds C A^(i-j) B for i >= j
-    blocks = np.where((lag >= 0)[:, :, None, None], markov[np.maximum(lag, 0)], 0.0)
-    phi = blocks.transpose(0, 2, 1, 3).reshape(horizon * q, horizon * m)
+    phi = np.zeros((horizon, q, horizon, m))  # block (i, j) holds C A^(i-j) B for i >= j
+    for i in range(horizon):
+        phi[i, :, : i + 1] = markov[i::-1].transpose(1, 0, 2)
+    phi = phi.reshape(horizon * q, horizon * m)
     return Predictions(
         F=f, Phi=phi, offset=np.tile(aug.c_psi, horizon), horizon=horizon, n_outputs=aug.n_outputs,
         n_params=aug.n_params,
