@@ -24,6 +24,8 @@ from the nominal ones), from :func:`steady_levels` itself, so the model is built
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..errors import ModelError
@@ -47,23 +49,31 @@ TANK_HEIGHT_CM = 20.0
 #: (the tanks are 20 cm high).
 QUADTANK_LIMITS = Limits(u_min=0.5, u_max=6.0, du_dt_max=0.1, y_min=4.0, y_max=19.0)
 
-_LOWER, _UPPER = np.array(AREAS[:2]), np.array(AREAS[2:])
 _GAINS = np.array(PUMP_GAINS)
+
+
+@functools.cache
+def _constants(dtype: np.dtype, ndim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pump gains ``(k1, k2)``, the crossed gains ``(k2, k1)`` and the areas ``A1..A4`` in ``dtype``, shaped to
+    broadcast along the rows of one point (``ndim`` 1) or of a batch (``ndim`` 2): numpy would cast them to the
+    arguments' type at every call, to the same values."""
+    shape = (-1,) + (1,) * (ndim - 1)
+    return tuple(np.array(c, dtype=dtype).reshape(shape) for c in (PUMP_GAINS, PUMP_GAINS[::-1], AREAS))
 
 
 def _dynamics(h: np.ndarray, v: np.ndarray, th: np.ndarray) -> np.ndarray:
     """The level rates (cm/s) at one point (1-D arguments) or at a batch of points (one per column).
 
-    Transposed, the tanks are the last axis and a batch the first, so the constants broadcast either way; the
-    operations per point are those of the equations in the module docstring, in the same order.
+    The rows are the tanks, pumps and parameters; the operations per point are those of the equations in the module
+    docstring, in the same order (the lower tanks' two terms, then the pumps' share; each sum divided by its area).
     """
-    h, v, th = h.T, v.T, th.T
-    outflow = th[..., :4] * np.sqrt(2.0 * GRAVITY * h)  # a_i sqrt(2 g h_i): Torricelli outflows, cm^3/s
-    pumped = th[..., 4:] * _GAINS * v  # gamma1 k1 v1, gamma2 k2 v2: the pumps' flows to the lower tanks
-    crossed = (1.0 - th[..., 5:3:-1]) * _GAINS[::-1] * v[..., ::-1]  # (1 - gamma2) k2 v2, (1 - gamma1) k1 v1
-    lower = (outflow[..., 2:] - outflow[..., :2] + pumped) / _LOWER
-    upper = (crossed - outflow[..., 2:]) / _UPPER
-    return np.concatenate([lower, upper], axis=-1).T
+    gains, crossed_gains, _ = _constants(np.result_type(th, _GAINS), h.ndim)
+    v = np.asarray(v, dtype=np.result_type(gains, v))
+    outflow = th[:4] * np.sqrt(2.0 * GRAVITY * h)  # a_i sqrt(2 g h_i): Torricelli outflows, cm^3/s
+    pumped = th[4:] * gains * v  # gamma1 k1 v1, gamma2 k2 v2: the pumps' flows to the lower tanks
+    crossed = (1.0 - th[5:3:-1]) * crossed_gains * v[::-1]  # (1 - gamma2) k2 v2, (1 - gamma1) k1 v1
+    rates = np.concatenate([outflow[2:] - outflow[:2] + pumped, crossed - outflow[2:]])
+    return rates / _constants(np.result_type(rates, _GAINS), h.ndim)[2]
 
 
 def _levels(h: np.ndarray, th: np.ndarray) -> np.ndarray:
