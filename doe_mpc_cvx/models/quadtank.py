@@ -58,7 +58,10 @@ def _constants(dtype: np.dtype, ndim: int) -> tuple[np.ndarray, np.ndarray, np.n
     broadcast along the rows of one point (``ndim`` 1) or of a batch (``ndim`` 2): numpy would cast them to the
     arguments' type at every call, to the same values."""
     shape = (-1,) + (1,) * (ndim - 1)
-    return tuple(np.array(c, dtype=dtype).reshape(shape) for c in (PUMP_GAINS, PUMP_GAINS[::-1], AREAS))
+    constants = tuple(np.array(c, dtype=dtype).reshape(shape) for c in (PUMP_GAINS, PUMP_GAINS[::-1], AREAS))
+    for c in constants:
+        c.setflags(write=False)  # shared by every call
+    return constants
 
 
 def _dynamics(h: np.ndarray, v: np.ndarray, th: np.ndarray) -> np.ndarray:
