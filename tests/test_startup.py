@@ -6,11 +6,15 @@ computes no point, draws no figure and loads no solver, root finder, signal or p
 is drawn again, and only it; a changed configuration value computes again and redraws what depends on it;
 ``--force`` recomputes and redraws everything; the cached multi study and ceilings give the same tables as their
 computation.
+
+Each study of this file is computed once, by the module fixture ``computed`` (so the file runs on one xdist worker);
+a test works on its own copy of that output folder, whose tables and figures are the ones the computation wrote.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +25,9 @@ import pytest
 from doe_mpc_cvx import workers
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.studies import validation
+
+# its module fixture is built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("startup")
 
 HEAVY = ("cvxpy", "scipy.signal", "scipy.optimize", "matplotlib", "pandas", "daqp")
 
@@ -119,16 +126,36 @@ def test_help_loads_no_controller():
     assert "validate" in done.stdout and loaded == []
 
 
-def test_a_rerun_from_the_cache_loads_no_solver_root_finder_signal_or_plotting_library(tmp_path):
+#: Every study of this file, by its file name in the folder of the fixture ``computed``.
+STUDIES = {"doe.yaml": DOE, "multi.yaml": MULTI, "quadtank.yaml": QUADTANK, "excitations.yaml": EXCITATIONS,
+           "pareto.yaml": PARETO, "validation.yaml": VALIDATION}
+
+
+@pytest.fixture(scope="module")
+def computed(tmp_path_factory) -> Path:
+    """A folder with every study file of :data:`STUDIES` and ``out/``, where one in-process run computed them all."""
+    folder = tmp_path_factory.mktemp("computed")
+    for name, text in STUDIES.items():
+        (folder / name).write_text(text)
+    args = ["run", *(str(folder / name) for name in STUDIES), "--out", str(folder / "out"), "--jobs", "1", "--quiet"]
+    assert main(args) == 0
+    return folder
+
+
+def _copy(computed: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """This test's copy of the computed folder (modification times kept, so figures are new files only when drawn
+    again): the output folder and the path of a study file to write."""
+    shutil.copytree(computed, tmp_path, dirs_exist_ok=True)
+    return tmp_path / "out", tmp_path / "study.yaml"
+
+
+def test_a_rerun_from_the_cache_loads_no_solver_root_finder_signal_or_plotting_library(computed, tmp_path):
     """Every kind (the quadruple tank's nonlinear model too): the second run, in a fresh interpreter, reads every
     point, table input and figure key from the cache; it needs pandas to write the tables, and nothing heavier."""
-    out = tmp_path / "out"
-    paths = []
-    for i, text in enumerate((DOE, MULTI, QUADTANK, EXCITATIONS, PARETO)):
-        paths.append(str(tmp_path / f"study{i}.yaml"))
-        Path(paths[-1]).write_text(text)
+    out, _ = _copy(computed, tmp_path)
+    paths = [str(tmp_path / name) for name in ("doe.yaml", "multi.yaml", "quadtank.yaml", "excitations.yaml",
+                                               "pareto.yaml")]
     args = ["run", *paths, "--out", str(out), "--jobs", "1", "--quiet"]
-    assert main(args) == 0
     loaded, done = _loaded_after(f"from doe_mpc_cvx.cli import main\nprint('EXIT', main({args!r}))")
     assert "EXIT 0" in done.stdout, done.stderr
     assert done.stdout.count(": 0 points computed") == len(paths), done.stdout
@@ -144,15 +171,13 @@ def _run(path: Path, out: Path, *extra: str) -> None:
     assert main(["run", str(path), "--out", str(out), "--jobs", "1", "--quiet", *extra]) == 0
 
 
-def test_a_warm_rerun_computes_nothing_and_draws_no_figure_a_removed_one_is_drawn_again(tmp_path, capsys):
-    out = tmp_path / "out"
+def test_a_warm_rerun_computes_nothing_and_draws_no_figure_a_removed_one_is_drawn_again(computed, tmp_path, capsys):
+    out, path = _copy(computed, tmp_path)
     for text in (DOE, MULTI):
-        path = tmp_path / "study.yaml"
         path.write_text(text)
         name = text.split("study: ")[1].split()[0]
         folder = out / name
-        _run(path, out)
-        first = _stamps(folder)
+        first = _stamps(folder)  # as the computation drew them
         table = pd.read_csv(folder / "summary.csv")
         assert len(first) >= 2
         capsys.readouterr()
@@ -170,11 +195,8 @@ def test_a_warm_rerun_computes_nothing_and_draws_no_figure_a_removed_one_is_draw
         assert all(_stamps(folder)[k] != again[k] for k in again)  # --force draws every figure again
 
 
-def test_a_changed_value_computes_again_and_redraws_what_depends_on_it(tmp_path, capsys):
-    out = tmp_path / "out"
-    path = tmp_path / "study.yaml"
-    path.write_text(DOE)
-    _run(path, out)
+def test_a_changed_value_computes_again_and_redraws_what_depends_on_it(computed, tmp_path, capsys):
+    out, path = _copy(computed, tmp_path)
     first = _stamps(out / "warm_doe")
     capsys.readouterr()
     path.write_text(DOE.replace("q_R: [1.0, 2.0]", "q_R: [1.0, 3.0]"))
@@ -186,9 +208,7 @@ def test_a_changed_value_computes_again_and_redraws_what_depends_on_it(tmp_path,
     unchanged = set(second) & set(first) - {k for k in second if k.startswith("pareto_")}
     assert unchanged and all(second[k] == first[k] for k in unchanged)  # the cached point's figure is kept
 
-    path.write_text(MULTI)
-    _run(path, out)
-    fresh = pd.read_csv(out / "warm_multi" / "summary.csv")
+    fresh = pd.read_csv(out / "warm_multi" / "summary.csv")  # as computed
     logdet = _stamps(out / "warm_multi")
     capsys.readouterr()
     path.write_text(MULTI.replace("q_I: 1.0e+6", "q_I: 2.0e+6"))
@@ -203,11 +223,9 @@ def test_a_changed_value_computes_again_and_redraws_what_depends_on_it(tmp_path,
     pd.testing.assert_frame_equal(pd.read_csv(out / "warm_multi" / "summary.csv"), fresh, check_exact=True)
 
 
-def test_a_corrupted_multi_entry_is_discarded_and_computed_again(tmp_path, capsys):
-    out = tmp_path / "out"
-    path = tmp_path / "study.yaml"
+def test_a_corrupted_multi_entry_is_discarded_and_computed_again(computed, tmp_path, capsys):
+    out, path = _copy(computed, tmp_path)
     path.write_text(MULTI)
-    _run(path, out)
     fresh = pd.read_csv(out / "warm_multi" / "summary.csv")
     (entry,) = (out / "warm_multi" / "cache").glob("*.json")
     record = json.loads(entry.read_text())
@@ -223,11 +241,9 @@ def test_a_corrupted_multi_entry_is_discarded_and_computed_again(tmp_path, capsy
                                   check_exact=True)  # computed again: the same numbers but the timing
 
 
-def test_validation_ceilings_are_read_from_the_cache(tmp_path, monkeypatch):
-    out = tmp_path / "out"
-    path = tmp_path / "study.yaml"
+def test_validation_ceilings_are_read_from_the_cache(computed, tmp_path, monkeypatch):
+    out, path = _copy(computed, tmp_path)
     path.write_text(VALIDATION)
-    _run(path, out)
     fresh = pd.read_csv(out / "warm_validation" / "summary.csv")
     assert len(list((out / "warm_validation" / "cache" / "ceilings").glob("*.npz"))) == 2  # c and V
     def refuse(*args, **kwargs):
