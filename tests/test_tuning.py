@@ -40,6 +40,7 @@ study: tolerance
 n_steps: 300
 controller: {param: V, q_I: {max_rmse: 4.0}}
 reference: {steps: [[0.0, 110000], [15.0, 125000]]}
+outputs: {figures: [], timeseries: false}
 """
 
 
