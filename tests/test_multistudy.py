@@ -21,7 +21,7 @@ runs:
 def test_multi_study_writes_the_fim_table_against_the_benchmark(tmp_path):
     config = tmp_path / "tiny.yaml"
     config.write_text(SMALL)
-    assert main(["run", str(config), "--out", str(tmp_path), "--quiet"]) == 0
+    assert main(["run", str(config), "--out", str(tmp_path), "--quiet", "--jobs", "1"]) == 0
     folder = tmp_path / "tiny"
     table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
     assert list(table["run"]) == ["benchmark", "single_V", "D"]
