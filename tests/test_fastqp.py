@@ -69,8 +69,9 @@ def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, offset):
 
 
 def test_both_backends_give_the_same_experiment(model):
-    """The other direction, end to end: each backend drives its own loop (V study, 300 samples), same currents."""
-    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b, convexify="fold"), n_steps=300)
+    """The other direction, end to end: each backend drives its own loop (V study, 150 samples: the benchmark ramps,
+    holds and ramps again), same currents."""
+    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e4, backend=b, convexify="fold"), n_steps=150)
             for b in ("cvxpy", "daqp")]
     np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-6)
     assert runs[1].fisher == pytest.approx(runs[0].fisher, rel=1e-8)
