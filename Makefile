@@ -28,7 +28,7 @@ reference: $(STAMP)
 # Two workers (pytest-xdist), one per core. --dist loadgroup: tests go to whichever worker is free, except those of
 # a file marked xdist_group (its expensive module fixtures are then built once, on one worker).
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 stress: $(STAMP)
 	$(PY) -m pytest -q -m stress

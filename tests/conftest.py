@@ -139,34 +139,3 @@ def heater_reference(n: int) -> np.ndarray:
     ref[n // 5 :] = 50.0
     ref[3 * n // 5 :] = 45.0
     return ref
-
-
-#: Scheduling only, for ``make test`` (two xdist workers, ``--dist loadgroup --no-loadscope-reorder``): these tests
-#: and xdist groups, by node-id prefix, are the longest (``--durations=0``); they are handed out first, longest
-#: first, so that the short tests fill the end and the two workers finish together. Every other test keeps its
-#: collection order, after them.
-LONGEST_FIRST = (
-    "tests/test_fastqp.py::test_fast_moves_equal_cvxpy_over_the_paper_experiment",
-    "tests/test_startup.py",
-    "tests/test_framework.py",
-    "tests/test_sweep.py",
-    "tests/test_ceiling.py",
-    "tests/test_tuning.py::test_a_study_file_may_give_q_i_as_a_tracking_tolerance",
-    "tests/test_study.py::test_cli_writes_every_output_and_a_refused_point_becomes_a_row",
-    "tests/test_config_hostile.py::test_hostile_configs_quick",
-    "tests/test_greybox.py",
-    "tests/test_reliability.py::test_an_interrupted_parallel_sweep_exits_cleanly",
-    "tests/test_config_fuzz.py::test_mutated_study_files_load_or_give_one_line_errors",
-    "tests/test_docs.py",
-    "tests/test_closed_loop.py",
-)
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Put the tests of :data:`LONGEST_FIRST` first, in its order (a stable sort: the rest keep theirs)."""
-
-    def rank(item: pytest.Item) -> int:
-        return next((i for i, prefix in enumerate(LONGEST_FIRST) if item.nodeid.startswith(prefix)),
-                    len(LONGEST_FIRST))
-
-    items.sort(key=rank)
