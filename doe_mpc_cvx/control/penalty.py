@@ -54,8 +54,8 @@ def r_min(tracking: np.ndarray, tracking_lambda_max: float, info_rows: np.ndarra
         folded = tracking - q_I * info_rows.T @ info_rows
     if not np.all(np.isfinite(folded)):
         raise ControllerError(f"q_I = {q_I:.6g} times the squared sensitivities overflows double precision: "
-                              "lower q_I (the information weight per kPa^2 of relative sensitivity; the paper's "
-                              "designs use 0.06 for c and 2.5e4 for V) or rescale y_scale and sigma")
+                              "lower q_I (the information weight per squared y_scale unit of relative output "
+                              "sensitivity) or rescale y_scale and sigma (both in the model's output units)")
     lam = np.linalg.eigvalsh(folded)
     lam_max_tracking = tracking_lambda_max if q_R > 0 else float(abs(lam).max())
     if lam_max_tracking == 0.0:

@@ -86,7 +86,7 @@ class ControllerSettings:
                                   "it is linearised")
         if isinstance(slack_penalty, bool) or not (np.isfinite(slack_penalty) and slack_penalty > 0):
             raise ControllerError(f"slack_penalty = {slack_penalty!r} must be a positive finite number (the exact L1 "
-                                  "price per kPa of output-limit violation; default 1e4)")
+                                  "price per y_scale unit of output-limit violation, kPa for the cathode; default 1e4)")
         if backend == "daqp" and solver.upper() != cp.CLARABEL:
             raise ControllerError(f"solver = {solver!r} is used by backend 'cvxpy' only (the default backend 'daqp' "
                                   f"solves with DAQP): pass backend='cvxpy' as well to solve with {solver}")
