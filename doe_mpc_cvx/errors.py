@@ -82,11 +82,21 @@ class IllConditionedQpError(ControllerError):
     """The QP's curvatures span more decades than double precision can solve
     (:data:`~doe_mpc_cvx.control.controller.QP_COND_MAX`)."""
 
-    def __init__(self, condition: float, limit: float, q_I: float, r: float, rho: float, lam_max: float) -> None:
+    def __init__(self, condition: float, limit: float, q_I: float, r: float, rho: float, lam_max: float,
+                 lam_min: float) -> None:
         self.condition = condition
+        slack = rho * 1e-6
+        if lam_min >= slack:  # the Hessian is large next to the slacks' curvature
+            advice = (f"lower q_I (now {q_I:.6g}) or r (now {r:.6g}) so that the Hessian's largest eigenvalue stays "
+                      f"below {limit * slack:.3g}, or raise slack_penalty")
+        elif lam_max <= slack:  # the Hessian is tiny next to the slacks' curvature
+            advice = (f"raise q_R or r (now {r:.6g}) so that the Hessian's smallest eigenvalue exceeds "
+                      f"{slack / limit:.3g}, lower slack_penalty, or check y_scale (output units per QP unit) and dt")
+        else:  # the Hessian alone spans the ratio
+            advice = (f"raise r (now {r:.6g}) so that the Hessian's smallest eigenvalue exceeds {lam_max / limit:.3g}, "
+                      f"or lower q_I (now {q_I:.6g})")
         super().__init__(
-            f"the QP is numerically meaningless: its curvatures (Hessian up to {lam_max:.3g}, output slacks "
-            f"{rho:.3g} x 1e-6) span a ratio of {condition:.3g} > {limit:.0e}, where solvers return noise; lower q_I "
-            f"(now {q_I:.6g}) or r (now {r:.6g}) so that the Hessian's largest eigenvalue stays below "
-            f"{limit * rho * 1e-6:.3g}, or raise slack_penalty"
+            f"the QP is numerically meaningless: its curvatures (Hessian {lam_min:.3g} to {lam_max:.3g}, output "
+            f"slacks {rho:.3g} x 1e-6) span a ratio of {condition:.3g} > {limit:.0e}, where solvers return noise; "
+            + advice
         )

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .maths.sensitivity import discretise, output_sensitivities
-from .models import LinearGreyBoxModel
+from .models import CathodeModel, LinearGreyBoxModel
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
     from .control.result import ClosedLoopResult
 
+#: The cathode's parameters in words, for its figures' titles.
 PARAM_LABEL = {"c": "nozzle coefficient c", "V": "volume V"}
 #: Resolution of the figures, as drawn and as saved.
 DPI = 110
@@ -95,7 +96,8 @@ def _draw_column(axes: Sequence[Axes], result: ClosedLoopResult, benchmark_u: np
     values = [f"{value:.2f} {unit}".rstrip() for value, unit in
               zip(result.tracking_rmse_display, ch.output_units, strict=True)]
     rmse = values[0] if p == 1 else ", ".join(f"{name} {v}" for name, v in zip(ch.output_names, values, strict=True))
-    title = PARAM_LABEL.get(result.param, f"design for {result.param}")
+    cathode = isinstance(result.plant, CathodeModel)
+    title = PARAM_LABEL[result.param] if cathode and result.param in PARAM_LABEL else f"design for {result.param}"
     ax_y[0].set_title(f"{title}: RMSE {rmse}")
     for ax in (*ax_y[:1], *ax_u[:1], *(ax_psi[:1] if p > 1 else ())):
         ax.legend(loc="upper right", fontsize=7)

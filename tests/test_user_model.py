@@ -159,3 +159,110 @@ def test_the_default_tangent_design_works_for_user_models_within_their_limits(he
         assert np.all(rate <= du_dt_max * res.dt + 1e-6) and np.all(u >= u_min - 1e-6) and np.all(u <= u_max + 1e-6)
         fims.append(np.linalg.slogdet(res.fim)[1])
     assert fims[1] > fims[0]
+
+
+def test_a_reference_of_another_shape_than_the_outputs_is_refused_not_reshaped(heater):
+    ctrl = dmc.DoeMpc(heater, q_I=1.0, horizon=5, dt=HEATER_DT, convexify="fold")
+    ref = heater_reference(30)
+    with pytest.raises(dmc.SignalError, match=r"reference has shape \(30, 2\); give \(N,\) or \(N, 1\)"):
+        ctrl.start(np.column_stack([ref, ref]))
+    column = dmc.run_closed_loop(heater, ctrl, reference=ref[:, None], n_steps=10)
+    flat = dmc.run_closed_loop(heater, ctrl, reference=ref, n_steps=10)
+    np.testing.assert_array_equal(column.u_cmd, flat.u_cmd)
+    for n_steps in (0, -3, 2.5, True):
+        with pytest.raises(dmc.SignalError, match=r"n_steps = .* must be an integer of at least 1"):
+            ctrl.start(ref, n_steps=n_steps)
+    tank = dmc.quadruple_tank()
+    two = dmc.DoeMpc(tank, param="a1", q_I=1.0, horizon=5, convexify="fold")
+    with pytest.raises(dmc.SignalError, match=r"reference has shape \(40,\); give \(N, 2\), one column per output"):
+        two.start(np.full(40, 13.0))  # a flat array is not taken apart into the two levels
+
+
+@pytest.mark.parametrize(("fields", "message"), [
+    ({"output_names": ("y1", "y2")}, r"output_names = \('y1', 'y2'\) has 2 entries; the model has 1 output: give "
+                                     r"one per output$"),
+    ({"input_units": ("W", "W")}, r"input_units .* has 2 entries; the model has 1 input: give one per input or none"),
+    ({"output_scale": (1.0, 2.0)}, r"output_scale .* has 2 entries; the model has 1 output"),
+    ({"sample_time_s": -5.0}, r"sample_time_s = -5.0 must be a positive number of seconds"),
+])
+def test_model_info_that_does_not_fit_the_model_is_refused_when_the_model_is_built(fields, message):
+    info = dataclasses.replace(heater_model().info, **fields)
+    with pytest.raises(dmc.ModelError, match=message):
+        dmc.GreyBoxModel.linear(lambda th: (np.array([[-th[0]]]), np.array([[1.0]]), np.array([[1.0]])), {"k": 1.0},
+                                n_inputs=1, info=info)
+
+
+def test_repeated_channel_names_are_refused_they_would_merge_table_columns():
+    info = dmc.ModelInfo(input_names=("a", "a"), output_names=("y1", "y2"))
+    with pytest.raises(dmc.ModelError, match=r"input_names = \('a', 'a'\) repeats a name"):
+        dmc.GreyBoxModel.linear(lambda th: (-th[0] * np.eye(2), np.eye(2), np.eye(2)), {"k": 1.0}, n_inputs=2,
+                                info=info)
+
+
+def test_noise_on_a_nonlinear_model_is_refused_before_any_step():
+    tank = dmc.quadruple_tank()
+    ctrl = dmc.DoeMpc(tank, param="a1", q_I=1.0, horizon=5, convexify="fold")
+    with pytest.raises(dmc.ControllerError, match=r"noise= .* output feedback is for linear models"):
+        dmc.run_closed_loop(tank, ctrl, reference=np.tile([13.0, 12.0], (5, 1)), noise=0.1)
+
+
+def test_output_response_is_every_output_of_the_model_as_simulated(model):
+    tank = dmc.quadruple_tank()
+    u = np.tile(tank.operating_point().u0 + [0.3, -0.2], (40, 1))
+    y, _ = dmc.output_sensitivities(tank, u, dt=1.0)  # the nonlinear simulation, not a linearisation
+    np.testing.assert_array_equal(dmc.output_response(tank, u, 1.0), y)
+    current = dmc.polarization_curve(model)[:200]
+    np.testing.assert_array_equal(dmc.output_response(model, current, 0.1),
+                                  dmc.output_sensitivities(model, current, "c", 0.1)[0][:, 0])
+
+
+def test_an_input_step_on_several_inputs_is_clipped_per_input():
+    limits = dmc.Limits(u_min=(0.0, 1.0), u_max=(10.0, 2.0), du_dt_max=(1.0, 1.0))
+    u_cmd = np.column_stack([np.full(6, 9.5), np.full(6, 1.5)])
+    applied = dmc.applied_current(u_cmd, dmc.InputStep(t=0.2, amplitude=1.0), limits, 0.1)
+    np.testing.assert_array_equal(applied, [[9.5, 1.5], [9.5, 1.5], [10.0, 2.0], [10.0, 2.0], [10.0, 2.0],
+                                            [10.0, 2.0]])
+    one = dmc.applied_current(np.full(4, 349.0), dmc.InputStep(t=0.1, amplitude=5.0), dmc.CATHODE_LIMITS, 0.1)
+    np.testing.assert_array_equal(one, [349.0, 350.0, 350.0, 350.0])
+
+
+def test_a_disturbance_is_described_in_the_inputs_unit(heater, model):
+    ctrl = dmc.DoeMpc(heater, param="h", q_I=1.0, horizon=5, dt=HEATER_DT, convexify="fold")
+    res = dmc.run_closed_loop(heater, ctrl, reference=heater_reference(10), disturbance=dmc.InputStep(20.0, 3.0))
+    assert res.disturbance == "step 3 W at 20 s"
+    cathode = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", horizon=5, convexify="fold"), n_steps=5,
+                                  disturbance=dmc.InputStep(0.2, -50.0))
+    assert cathode.disturbance == "step -50 A at 0.2 s"
+    assert dmc.InputStep(1.0, 2.0).describe() == "step 2 at 1 s"  # no unit given, none invented
+
+
+def test_a_user_parameter_named_like_the_cathodes_keeps_its_own_title():
+    info = dataclasses.replace(heater_model().info, limits=dmc.Limits(0.0, 400.0, 2.0))
+    plant = dataclasses.replace(heater_model(), param_names=("c", "V"), info=info)
+    res = dmc.run_closed_loop(plant, dmc.DoeMpc(plant, param="c", q_I=1.0, horizon=5, dt=HEATER_DT, convexify="fold"),
+                              reference=heater_reference(10))
+    assert res.plot().axes[0].get_title().startswith("design for c: RMSE ")
+
+
+def test_the_slack_is_recorded_in_the_outputs_display_units_whatever_y_scale():
+    """The same QP stated in y_scale 1 and 10 (q_R x 100, slack_penalty x 10): the same slack in deg C."""
+    info = dataclasses.replace(heater_model().info, limits=dmc.Limits(0.0, 400.0, 2.0, y_max=35.0))
+    plant = dataclasses.replace(heater_model(), info=info)  # starts at 40 deg C: 5 deg C above its y_max
+    slacks = []
+    for y_scale in (1.0, 10.0):
+        factor = y_scale / 1.0
+        ctrl = dmc.DoeMpc(plant, param="h", q_I=0.0, horizon=10, dt=HEATER_DT, convexify="fold", y_scale=y_scale,
+                          q_R=factor**2, slack_penalty=1e4 * factor)
+        res = dmc.run_closed_loop(plant, ctrl, reference=np.full(8, 40.0))
+        slacks.append(res.slack_kpa)
+        assert res.to_frame().columns.tolist().count("slack_degc") == 1
+    assert slacks[0][0] > 4.0  # the first plans cannot get below 35 deg C within the horizon
+    np.testing.assert_allclose(slacks[1], slacks[0], rtol=1e-6, atol=1e-8)
+
+
+def test_a_model_without_limits_gets_no_output_limits_to_draw(heater):
+    plant = dataclasses.replace(heater, info=dataclasses.replace(heater.info, limits=None))
+    assert plant.default_limits().outputs(1) == (np.array([-np.inf]), np.array([np.inf]))
+    res = dmc.run_closed_loop(plant, dmc.DoeMpc(plant, param="h", q_I=1.0, horizon=5, dt=HEATER_DT,
+                                                convexify="fold"), reference=heater_reference(10))
+    assert len(res.plot().axes[0].lines) == 2  # the reference and the output, no +-1e4 placeholder lines

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..errors import ControllerError
 from ..models import Limits, LinearGreyBoxModel
 from .estimator import noise_covariance
 from .result import ClosedLoopResult
@@ -31,7 +32,8 @@ __all__ = ["ClosedLoopResult", "InputStep", "applied_current", "benchmark_refere
 
 @dataclass(frozen=True)
 class InputStep:
-    """An input step of ``amplitude`` (A) from time ``t`` (s) on, unknown to the controller (paper section 3)."""
+    """An input step of ``amplitude`` (in the input's unit: A for the cathode) from time ``t`` (s) on, added to every
+    input and unknown to the controller (paper section 3)."""
 
     t: float = 70.0
     amplitude: float = -50.0
@@ -43,20 +45,33 @@ class InputStep:
         d[max(first, 0) :] = self.amplitude
         return d
 
-    def describe(self) -> str:
-        return f"step {self.amplitude:g} A at {self.t:g} s"
+    def describe(self, unit: str = "") -> str:
+        """``step -50 A at 70 s``: the amplitude in the inputs' ``unit`` (none where empty)."""
+        amplitude = f"{self.amplitude:g} {unit}".rstrip()
+        return f"step {amplitude} at {self.t:g} s"
 
 
-def describe_disturbance(disturbance: InputStep | None) -> str:
-    """``none`` or the disturbance's short description, as in ``summary.csv``."""
-    return "none" if disturbance is None else disturbance.describe()
+def describe_disturbance(disturbance: InputStep | None, unit: str = "") -> str:
+    """``none`` or the disturbance's short description in the inputs' ``unit``, as in ``summary.csv``."""
+    return "none" if disturbance is None else disturbance.describe(unit)
+
+
+def _common_unit(model: LinearGreyBoxModel) -> str:
+    """The unit of a model's inputs where they share one (the disturbance is added to every input), else none."""
+    units = set(getattr(getattr(model, "info", None), "input_units", ()) or ())
+    return units.pop() if len(units) == 1 else ""
 
 
 def applied_current(u_cmd: np.ndarray, disturbance: InputStep | None, limits: Limits, dt: float) -> np.ndarray:
-    """Stack current ``clip(u_cmd + d, u_min, u_max)`` for a command sequence (open loop, e.g. the benchmark)."""
+    """The input a plant applies, ``clip(u_cmd + d, u_min, u_max)``, for a command sequence (open loop, e.g. the
+    benchmark): shape (N,) for one input (the cathode's stack current) or (N, m), the step added to every input."""
     u_cmd = np.asarray(u_cmd, dtype=float)
-    d = np.zeros_like(u_cmd) if disturbance is None else disturbance.values(u_cmd.size, dt)
-    return np.clip(u_cmd + d, limits.u_min, limits.u_max)
+    n_inputs = 1 if u_cmd.ndim == 1 else u_cmd.shape[1]
+    d = np.zeros(u_cmd.shape[0]) if disturbance is None else disturbance.values(u_cmd.shape[0], dt)
+    u_min, u_max, _ = limits.inputs(n_inputs)
+    if u_cmd.ndim == 1:
+        return np.clip(u_cmd + d, u_min[0], u_max[0])
+    return np.clip(u_cmd + d[:, None], u_min, u_max)
 
 
 def run_closed_loop(
@@ -116,6 +131,9 @@ def run_closed_loop(
     if reference is None and controller.n_outputs == 1:
         reference = benchmark_reference(model, dt)
     p = controller.n_outputs
+    if noise is not None and controller.nonlinear:
+        raise ControllerError("noise= gives the controller the noisy outputs only, and output feedback is for linear "
+                              "models here: run a nonlinear model without noise= (its state is measured exactly)")
     covariance = None if noise is None else noise_covariance(noise, p)
     session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune, observer=observer,
                                 measurement_noise=covariance, plan_from="command")
@@ -143,7 +161,8 @@ def run_closed_loop(
         session.finish(y, x_measured=x, u_applied=u_applied)
     else:
         session.finish(sensor.read(y), u_applied=u_applied)
-    result = session.result(plant, describe_disturbance(disturbance), None if disturbance is None else disturbance.t)
+    result = session.result(plant, describe_disturbance(disturbance, _common_unit(plant)),
+                            None if disturbance is None else disturbance.t)
     return result if sensor is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)
 
 

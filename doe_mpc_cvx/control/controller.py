@@ -101,8 +101,9 @@ class MpcStep:
     """The outcome of one QP solve: the planned increments (flat, step-major), the command and the solver's word.
 
     ``status`` is typed (``status.kind``, ``status.detail``; ``str(status)`` is the text a result records); ``ok``
-    is ``status.ok``. ``r`` and ``r_min`` are the input penalty and its lower bound of this step (they change with
-    ``W``).
+    is ``status.ok``. ``slack_max`` is the plan's largest output-limit slack in the outputs' display units
+    (``y / output_scale``: kPa for the cathode). ``r`` and ``r_min`` are the input penalty and its lower bound of
+    this step (they change with ``W``).
     """
 
     du_plan: np.ndarray
@@ -337,6 +338,9 @@ class DoeMpc:
         p = self.n_outputs
         self.y_scale = _per_output(y_scale if y_scale is not None else getattr(self.model, "output_scale", 1.0), p,
                                    "y_scale")
+        #: QP units (``y_scale``) to display units (the model's ``output_scale``) of the output slack, per output
+        self._slack_to_display = self.y_scale / _per_output(getattr(self.model, "output_scale", 1.0), p,
+                                                            "output_scale")
         self.sigma = self.y_scale if sigma is None else sigma
         if np.ndim(self.sigma) == 0 and not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ControllerError(f"sigma = {self.sigma!r} must be a positive noise standard deviation")
@@ -530,7 +534,7 @@ class DoeMpc:
         with np.errstate(over="ignore"):
             condition = max(lam[-1], slack) / min(lam[0], slack)
         if condition > QP_COND_MAX:
-            raise IllConditionedQpError(condition, QP_COND_MAX, self.q_I, self._r, rho, float(lam[-1]))
+            raise IllConditionedQpError(condition, QP_COND_MAX, self.q_I, self._r, rho, float(lam[-1]), float(lam[0]))
 
     def _qp_data(self, weighted: tuple[np.ndarray, np.ndarray, np.ndarray]) -> QpData:
         return QpData.build(self._rows, weighted, self._hessian, self._weight, self.n_inputs, self.horizon, self.q_R,
@@ -622,7 +626,8 @@ class DoeMpc:
             u_cmd=u_prev + du[: self.n_inputs],
             ok=True,
             status=status,
-            slack_max=float(slack.max()) if slack is not None else 0.0,
+            slack_max=float((slack.reshape(-1, self.n_outputs) * self._slack_to_display).max())
+            if slack is not None else 0.0,
             solve_time_s=elapsed,
             r=self._r,
             r_min=self._r_min,

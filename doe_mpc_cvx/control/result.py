@@ -59,9 +59,10 @@ class Channels:
 
     @property
     def slack_unit(self) -> str:
-        """The unit of the QP's output slack: the outputs' display unit when they share one."""
+        """The unit in the slack column's name: the outputs' display unit when they share one (lower case:
+        ``kpa`` for the cathode), else ``display`` (each output's slack in its own display unit)."""
         units = set(self.output_units)
-        return units.pop().lower() if len(units) == 1 and "" not in units else "scaled"
+        return units.pop().lower() if len(units) == 1 and "" not in units else "display"
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,8 @@ class ClosedLoopResult:
     ``fim`` (and ``fisher``, its single entry for one parameter; None for several) is computed from the input
     actually applied (``u``), with the plant's exact sensitivity model and ``sigma = 1`` output unit, never from
     the controller's predictions. ``theta`` holds the plant's value of every designed parameter (``param`` names
-    them, comma-separated). ``slack_kpa`` is the output slack in QP units (``y_scale``: kPa for the cathode).
+    them, comma-separated). ``slack_kpa`` is each step's largest output slack in the outputs' display units
+    (``y / output_scale`` in ``output_units``: kPa for the cathode; the name is the cathode's).
     Names and units of the channels come from the plant's ``ModelInfo`` (:attr:`channels`).
     """
 
@@ -153,7 +155,7 @@ class ClosedLoopResult:
 
     @property
     def max_slack_kpa(self) -> float:
-        """Largest output slack of the experiment in QP units (kPa for the cathode)."""
+        """Largest output slack of the experiment in the outputs' display units (kPa for the cathode)."""
         return float(np.nanmax(self.slack_kpa)) if self.slack_kpa.size else 0.0
 
     def to_frame(self) -> pd.DataFrame:

@@ -102,13 +102,15 @@ class ExperimentSession:
             if p != 1:
                 raise SignalError(f"the model has {p} outputs: give a reference of shape (N, {p})")
             reference = benchmark_reference(controller.model, dt)
-        reference = np.asarray(reference, dtype=float).reshape(-1, p)
-        if reference.size == 0:
-            raise SignalError("reference is empty; give one finite output value per sample")
+        reference = _reference_rows(reference, p)
         check_finite("reference", reference, dt)
-        n = int(n_steps or reference.shape[0])
-        if n < 1:
-            raise SignalError(f"n_steps = {n_steps} must be at least 1")
+        if n_steps is None:
+            n = reference.shape[0]
+        elif isinstance(n_steps, int | np.integer) and not isinstance(n_steps, bool) and n_steps >= 1:
+            n = int(n_steps)
+        else:
+            raise SignalError(f"n_steps = {n_steps!r} must be an integer of at least 1 (or None: the reference's "
+                              "length)")
         self.n_steps = n
         pad = max(0, n + controller.horizon - reference.shape[0])
         self._ref = np.concatenate([reference, np.repeat(reference[-1:], pad, axis=0)])
@@ -376,6 +378,20 @@ class ExperimentSession:
 
     def _as_command(self, u: np.ndarray) -> float | np.ndarray:
         return float(u[0]) if u.size == 1 else u.copy()
+
+
+def _reference_rows(reference: np.ndarray, n_outputs: int) -> np.ndarray:
+    """The absolute reference as (N, p) rows: shape (N,) or (N, 1) for one output, (N, p) for p outputs; any other
+    shape raises :class:`SignalError` (a flat array is not taken apart into the outputs)."""
+    arr = np.asarray(reference, dtype=float)
+    if arr.ndim == 1 and n_outputs == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[1] != n_outputs:
+        expected = "(N,) or (N, 1)" if n_outputs == 1 else f"(N, {n_outputs}), one column per output"
+        raise SignalError(f"reference has shape {arr.shape}; give {expected}")
+    if arr.shape[0] == 0:
+        raise SignalError("reference is empty; give one finite output value per sample")
+    return arr
 
 
 def _series(samples: list[np.ndarray], width: int) -> np.ndarray:

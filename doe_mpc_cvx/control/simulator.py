@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import SignalError
-from ..maths.sensitivity import discretise
+from ..maths.sensitivity import discretise, output_sensitivities
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, LinearGreyBoxModel
 
@@ -95,9 +95,14 @@ def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int =
 
 
 def output_response(model: LinearGreyBoxModel, u: np.ndarray, dt: float) -> np.ndarray:
-    """Exact output ``y_1 .. y_N`` of the model for absolute inputs ``u_0 .. u_{N-1}`` from its operating point."""
-    y, _ = discretise(model, model.param_names[0], dt).simulate(u)
-    return y[:, 0]
+    """Output ``y_1 .. y_N`` of the model for absolute inputs ``u_0 .. u_{N-1}`` (shape (N,) or (N, m)) from its
+    operating point: exact (ZOH) for a linear model, the RK4 simulation of a nonlinear one; shape (N,) for one
+    output, else (N, p)."""
+    if getattr(model, "is_nonlinear", False):
+        y, _ = output_sensitivities(model, u, model.param_names[:1], dt)
+    else:
+        y, _ = discretise(model, model.param_names[0], dt).simulate(u)
+    return y[:, 0] if y.shape[1] == 1 else y
 
 
 def benchmark_reference(model: LinearGreyBoxModel, dt: float) -> np.ndarray:

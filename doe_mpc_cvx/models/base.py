@@ -80,11 +80,11 @@ class Limits:
 
     @classmethod
     def unbounded(cls, n_inputs: int, n_outputs: int) -> Limits:
-        """Wide limits (1e4 model units) for models that give none; give real ones (interior-point solvers lose
-        accuracy with bounds far beyond the signals' scale)."""
+        """Wide input limits (1e4 model units) and no output limits, for models that give none; give real ones
+        (interior-point solvers lose accuracy with bounds far beyond the signals' scale). ``n_outputs`` is kept for
+        the callers' symmetry: without output limits it sizes nothing."""
         big = 1e4
-        return cls(u_min=(-big,) * n_inputs, u_max=(big,) * n_inputs, du_dt_max=(big,) * n_inputs,
-                   y_min=(-big,) * n_outputs, y_max=(big,) * n_outputs)
+        return cls(u_min=(-big,) * n_inputs, u_max=(big,) * n_inputs, du_dt_max=(big,) * n_inputs)
 
     def inputs(self, n_inputs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``u_min, u_max, du_dt_max`` as arrays of one value per input."""

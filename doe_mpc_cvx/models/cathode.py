@@ -27,6 +27,8 @@ MASS_FRACTION_O2 = 0.2314  # oxygen mass fraction of dry air
 CATHODE_LIMITS = Limits(u_min=0.0, u_max=350.0, du_dt_max=10.0, y_min=101325.0, y_max=160000.0)
 #: The paper's sample time of the cathode (s).
 CATHODE_SAMPLE_TIME_S = 0.1
+#: The cathode's input, the stack current, is in amperes (also the unit of a disturbance step's amplitude).
+CATHODE_CURRENT_UNIT = "A"
 
 
 @dataclass(frozen=True)
@@ -109,8 +111,9 @@ class CathodeModel:
             d_y0 = np.array([[-k * self.u0 / c**2], [0.0]])
             return d_a, np.zeros((2, 1, 1)), d_c, d_y0
 
-        info = ModelInfo(input_names=("I",), output_names=("p_ca",), input_units=("A",), output_units=("kPa",),
-                         output_scale=(1000.0,), limits=CATHODE_LIMITS, sample_time_s=CATHODE_SAMPLE_TIME_S)
+        info = ModelInfo(input_names=("I",), output_names=("p_ca",), input_units=(CATHODE_CURRENT_UNIT,),
+                         output_units=("kPa",), output_scale=(1000.0,), limits=CATHODE_LIMITS,
+                         sample_time_s=CATHODE_SAMPLE_TIME_S)
         return GreyBoxModel.linear(matrices, {"c": self.c, "V": self.V}, n_inputs=1,
                                    operating_point=operating_point, u0=self.u0, derivatives=derivatives, info=info)
 

@@ -224,7 +224,7 @@ class GreyBoxModel:
         _check_shapes(a, b, c, n_inputs)
         model = cls(
             param_names=names, theta=values, u0=_vector(u0, n_inputs, "u0"),
-            info=info or _default_info(b.shape[1], c.shape[0]), matrices=matrices, operating=operating_point,
+            info=_checked_info(info, b.shape[1], c.shape[0]), matrices=matrices, operating=operating_point,
             derivatives=derivatives,
         )
         return model
@@ -278,7 +278,7 @@ class GreyBoxModel:
         if vectorized:
             _check_broadcasting(f, g, guess, u0_arr, values)
         model = cls(
-            param_names=names, theta=values, u0=u0_arr, info=info or _default_info(u0_arr.size, y.size), f=f, g=g,
+            param_names=names, theta=values, u0=u0_arr, info=_checked_info(info, u0_arr.size, y.size), f=f, g=g,
             substeps=substeps, vectorized=bool(vectorized),
         )
         return model._with_steady_state(guess)
@@ -592,9 +592,31 @@ def _check_shapes(a: np.ndarray, b: np.ndarray, c: np.ndarray, m: int) -> None:
                          f"(n, {m}), (p, n)")
 
 
-def _default_info(m: int, p: int) -> ModelInfo:
-    return ModelInfo(input_names=tuple(f"u{j + 1}" for j in range(m)),
-                     output_names=tuple(f"y{j + 1}" for j in range(p)))
+def _checked_info(info: ModelInfo | None, m: int, p: int) -> ModelInfo:
+    """``info`` checked against the model's ``m`` inputs and ``p`` outputs (one unique name per channel, units and
+    output scales per channel or none, a positive sample time or none); default names ``u1..``, ``y1..``."""
+    if info is None:
+        return ModelInfo(input_names=tuple(f"u{j + 1}" for j in range(m)),
+                         output_names=tuple(f"y{j + 1}" for j in range(p)))
+    for field_name, values, n, what in (("input_names", info.input_names, m, "input"),
+                                        ("output_names", info.output_names, p, "output"),
+                                        ("input_units", info.input_units, m, "input"),
+                                        ("output_units", info.output_units, p, "output"),
+                                        ("output_scale", info.output_scale, p, "output")):
+        optional = not field_name.endswith("names")
+        if len(values) != n and not (optional and len(values) == 0):
+            entries = f"{len(values)} {'entry' if len(values) == 1 else 'entries'}"
+            raise ModelError(f"ModelInfo.{field_name} = {tuple(values)!r} has {entries}; the model has {n} {what}"
+                             f"{'s' if n != 1 else ''}: give one per {what}" + (" or none" if optional else ""))
+    for field_name, names in (("input_names", info.input_names), ("output_names", info.output_names)):
+        if len(set(names)) != len(names):
+            raise ModelError(f"ModelInfo.{field_name} = {tuple(names)!r} repeats a name: the names label the "
+                             "columns of tables and figures, give each channel its own")
+    _output_scale(info, p)
+    dt = info.sample_time_s
+    if dt is not None and (isinstance(dt, bool) or not (np.isfinite(dt) and dt > 0)):
+        raise ModelError(f"ModelInfo.sample_time_s = {dt!r} must be a positive number of seconds or None")
+    return info
 
 
 def _output_scale(info: ModelInfo, p: int) -> np.ndarray:

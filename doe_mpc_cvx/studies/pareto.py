@@ -47,6 +47,7 @@ from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel
+from ..models.cathode import CATHODE_CURRENT_UNIT
 from ..plots import new_figure
 from ..untrusted import discard, parse_json, read_capped
 from .executors import run_points
@@ -161,8 +162,9 @@ def run_point(point: ParetoPoint) -> dict[str, object]:
     disturbance = point.input_step()
     bench, bench_applied, fisher_bench, reference = _benchmark(point.param, point.disturbance)
     row: dict[str, object] = {key: float("nan") for key in FRONT_COLUMNS} | {
-        "param": point.param, "method": point.method, "disturbance": describe_disturbance(disturbance),
-        "q_I": point.q_I, "r": point.r, "fisher_benchmark": fisher_bench, "start": "", "error": "",
+        "param": point.param, "method": point.method,
+        "disturbance": describe_disturbance(disturbance, CATHODE_CURRENT_UNIT), "q_I": point.q_I, "r": point.r,
+        "fisher_benchmark": fisher_bench, "start": "", "error": "",
     }
     try:
         if point.method == "benchmark":

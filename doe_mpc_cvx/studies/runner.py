@@ -21,6 +21,7 @@ import numpy as np
 from ..control.closed_loop import describe_disturbance, run_closed_loop
 from ..errors import DoeMpcError
 from ..files import prepare_study_folder
+from ..models.cathode import CATHODE_CURRENT_UNIT
 from .cache import PointCache
 from .config import RmseTarget, RunConfig, StudyConfig, value_label
 from .executors import run_points
@@ -35,7 +36,7 @@ def _base_row(config: RunConfig) -> dict[str, object]:
         "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": value_label(config.value_at("controller.q_I"))
         if isinstance(c.q_I, RmseTarget) else c.q_I,
         "r": value_label(config.value_at("controller.r")), "error": "",
-        "disturbance": describe_disturbance(input_step(config.disturbance)),
+        "disturbance": describe_disturbance(input_step(config.disturbance), CATHODE_CURRENT_UNIT),
     }
 
 
