@@ -208,7 +208,7 @@ def test_noise_on_a_nonlinear_model_is_refused_before_any_step():
 
 def test_output_response_is_every_output_of_the_model_as_simulated(model):
     tank = dmc.quadruple_tank()
-    u = np.tile(tank.operating_point().u0 + [0.3, -0.2], (40, 1))
+    u = np.tile(tank.operating_point().u0 + np.array([0.3, -0.2]), (40, 1))
     y, _ = dmc.output_sensitivities(tank, u, dt=1.0)  # the nonlinear simulation, not a linearisation
     np.testing.assert_array_equal(dmc.output_response(tank, u, 1.0), y)
     current = dmc.polarization_curve(model)[:200]
