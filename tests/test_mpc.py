@@ -263,6 +263,8 @@ def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend)
     ({"q_I": 0.06, "y_scale": 1e-160}, "overflows double precision"),  # the tracking term itself is not finite
     ({"q_I": 1e15}, r"numerically meaningless.*ratio of 9.88e\+15 > 1e\+14.*lower q_I \(now 1e\+15\)"),
     ({"r": 1e30}, r"numerically meaningless.*lower q_I \(now 0\) or r \(now 1e\+30\)"),
+    ({"time_limit_s": "0.1"}, r"time_limit_s = '0.1' must be a positive number of seconds"),
+    ({"time_limit_s": True}, r"time_limit_s = True must be a positive number of seconds"),
     # a Hessian far below the slacks' curvature: more q_R or r, not less q_I
     ({"q_R": 1e-20, "q_I": 0.0}, r"numerically meaningless.*Hessian 3.07e-24 to 2.15e-19.*raise q_R or r .*lower "
                                  r"slack_penalty"),

@@ -212,3 +212,137 @@ def test_a_mimo_session_returns_arrays(model):
     assert isinstance(u, np.ndarray) and u.shape == (2,)
     lim = ctrl.limits
     assert np.all(np.abs(u - tank.operating_point().u0) <= lim.du_dt_max * 1.0 + 1e-9)
+
+
+def record(result):
+    """A result's arrays and statuses, for bitwise comparison of two experiments."""
+    return (result.u_cmd.tobytes(), result.u.tobytes(), result.y.tobytes(), result.fim.tobytes(), result.status)
+
+
+def test_an_applied_input_outside_the_amplitude_limits_is_refused_and_books_nothing(heater):
+    session = heater_controller(heater).start(heater_reference(10))
+    x0 = heater.operating_point().x0
+    session.step(40.0, x_measured=x0)
+    for bad in (400.5, -1.0, 1e30):  # u_max 400, u_min 0: no command could keep both amplitude and rate limits
+        with pytest.raises(dmc.SignalError, match=r"u_applied at sample 0 = \[.*\] is outside the input limits: "
+                                                  r"input 1 must be within \[0, 400\]"):
+            session.step(40.0, x_measured=x0, u_applied=bad)
+        assert session.k == 1 and session.information.sum() == 0.0  # no interval was booked
+    assert abs(session.step(40.0, x_measured=x0, u_applied=400.0) - 400.0) <= 2.0 * HEATER_DT + 1e-9
+
+
+def test_an_operating_input_outside_the_limits_is_refused_when_the_session_starts(heater):
+    ctrl = heater_controller(heater, limits=dmc.Limits(u_min=150.0, u_max=400.0, du_dt_max=2.0))  # u0 = 100 W
+    with pytest.raises(dmc.SignalError, match=r"operating input u0 = \[100.0\] is outside the input limits"):
+        ctrl.start(heater_reference(10))
+
+
+@pytest.mark.parametrize("fault", [KeyboardInterrupt, RuntimeError])
+def test_a_step_interrupted_anywhere_books_nothing_and_can_be_called_again(heater, monkeypatch, fault):
+    """An interrupt in the solve or an error in the retune hook at step 30: the retried step continues the
+    experiment exactly as if nothing had happened."""
+    ref = heater_reference(60)
+    plain = bench_loop(heater_controller(heater).start(ref, retune=lambda k, u, y: None), ExactHeater(heater), 60)
+    calls = []
+
+    def retune(k, u, y):
+        calls.append(k)
+        if fault is RuntimeError and calls.count(30) == 1 and k == 30:
+            raise RuntimeError("the hook failed once")
+        return None
+
+    original = dmc.DoeMpc.solve
+
+    def solve(self, *args, **kwargs):
+        if fault is KeyboardInterrupt and len(calls) == 31 and not getattr(solve, "fired", False):
+            solve.fired = True
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(dmc.DoeMpc, "solve", solve)
+    session, plant, applied = heater_controller(heater).start(ref, retune=retune), ExactHeater(heater), None
+    while session.k < 60:
+        try:
+            u = session.step(plant.y, x_measured=plant.x, u_applied=applied)
+        except fault:
+            assert session.k == 30 and len(session.result().u) == 29  # nothing of step 30 was kept
+            continue
+        applied = u
+        plant.apply(u)
+    session.finish(plant.y, x_measured=plant.x, u_applied=applied)
+    assert record(session.result()) == record(plain)
+
+
+def test_a_retune_must_return_a_controller_of_the_same_experiment(heater):
+    ref = heater_reference(20)
+    for returned, what in ((dmc.DoeMpc(heater, q_I=1.0, horizon=20, dt=2.0 * HEATER_DT, convexify="fold"), "dt"),
+                           (heater_controller(heater, limits=dmc.Limits(0.0, 300.0, 2.0)), "limits"),
+                           (heater_controller(heater, param="k"), "parameters"),
+                           ("a controller", None)):
+        session = heater_controller(heater).start(ref, retune=lambda k, u, y, new=returned: new if k == 3 else None)
+        x0 = heater.operating_point().x0
+        for _ in range(3):
+            session.step(40.0, x_measured=x0)
+        message = f"same {what}" if what else "retune returned 'a controller': give a DoeMpc"
+        with pytest.raises(dmc.SignalError, match=message):
+            session.step(40.0, x_measured=x0)
+        assert session.k == 3 and session.controller.dt == HEATER_DT and session.controller.params == ("k", "h")
+    with pytest.raises(dmc.ControllerError, match="retune = 5 must be a function"):
+        heater_controller(heater).start(ref, retune=5)
+
+
+def test_the_retune_hook_sees_the_applied_inputs_and_outputs_so_far_read_only(heater):
+    seen = {}
+
+    def retune(k, u, y):
+        if k == 25:
+            seen["u"], seen["y"] = u.copy(), y.copy()
+            with pytest.raises(ValueError, match="read-only"):
+                u[0] = 0.0
+        return None
+
+    res = dmc.run_closed_loop(heater, heater_controller(heater), reference=heater_reference(40), retune=retune)
+    np.testing.assert_array_equal(seen["u"], res.u[:25])
+    np.testing.assert_array_equal(seen["y"], res.y[:25])
+
+
+@pytest.mark.parametrize("value", ["40.0", True, 40.0 + 1j, {}, [40.0, "x"]])
+def test_a_measurement_that_is_not_real_numbers_is_refused(heater, value):
+    session = heater_controller(heater).start(heater_reference(5))
+    with pytest.raises(dmc.SignalError, match=r"y_measured = .* is not real numbers"):
+        session.step(value, x_measured=heater.operating_point().x0)
+    assert session.k == 0
+
+
+def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model, monkeypatch):
+    from doe_mpc_cvx.control.fastqp import FastQp, FastSolution
+
+    original, count = FastQp.solve, []
+
+    def solve(self, values=None):
+        solution = original(self, values)
+        count.append(1)
+        if len(count) == 5:  # DAQP's exit flag 1 (optimal) with a NaN solution
+            return FastSolution(solution.status, False, solution.solve_time_s, solution.z * np.nan,
+                                solution.param_vector)
+        return solution
+
+    monkeypatch.setattr(FastQp, "solve", solve)
+    res = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold"), n_steps=10)
+    assert res.status[4] == "solver_error: the solver reported optimal without a finite solution"
+    assert res.solver_failures == 1 and np.isnan(res.slack_kpa[4])
+
+
+def test_one_absurd_measurement_costs_one_step_not_the_experiment(model):
+    """A sensor's error code (the largest float32) once: that step fails within the limits, every later step is
+    solved again (the failed solve's DAQP model is replaced)."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
+    disc = ctrl.disc
+    session, x = ctrl.start(dmc.benchmark_reference(model, 0.1), n_steps=120), np.zeros(1)
+    for k in range(120):
+        y = float(np.finfo(np.float32).max) if k == 50 else float(disc.y0[0] + disc.C[0] @ x)
+        x = disc.Ad @ x + disc.Bd @ (np.atleast_1d(session.step(y)) - disc.u0)
+    session.finish(float(disc.y0[0] + disc.C[0] @ x))
+    status = session.result().status
+    assert not dmc.StepStatus.parse(status[50]).ok
+    assert all(dmc.StepStatus.parse(s).ok for k, s in enumerate(status) if k != 50)

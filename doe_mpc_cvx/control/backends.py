@@ -54,6 +54,9 @@ class Backend(Protocol):
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         """:meth:`write` the values, then solve the QP at the Parameters' values."""
 
+    def restart(self) -> None:
+        """Forget the solver's state after a failed solve (the next solve starts cold)."""
+
 
 class CvxpyBackend:
     """``problem.solve(solver=...)``, warm-started, with :data:`CLARABEL_OPTIONS` for Clarabel."""
@@ -78,6 +81,9 @@ class CvxpyBackend:
             warnings.simplefilter("ignore", UserWarning)
             problem.solve(solver=self.solver, warm_start=True, **self._options)
         return StepStatus.parse(str(problem.status)), self.compiled.du.value, self.compiled.slack.value
+
+    def restart(self) -> None:
+        """cvxpy re-creates the solver's data from the problem at every solve: nothing to forget."""
 
 
 class DaqpBackend:
@@ -109,6 +115,10 @@ class DaqpBackend:
         if not solution.ok:
             return status, None, None
         return status, self.fast.value(self.compiled.du, solution), self.fast.value(self.compiled.slack, solution)
+
+    def restart(self) -> None:
+        """A new DAQP model (:meth:`FastQp.restart`): a failed solve may have left any working set in the old one."""
+        self.fast.restart()
 
     def dense_qp(self) -> DenseQp:
         """The reduced QP DAQP solved last (:meth:`FastQp.dense_qp`)."""

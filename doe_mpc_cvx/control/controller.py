@@ -605,6 +605,8 @@ class DoeMpc:
         failure: StepStatus | None = None
         for start_plan, backend in zip([plan, *self._reversal_plans], self._backends, strict=True):
             status, du, slack = self._iterate(state, ref, start_plan, backend)
+            if status.ok and du is None:  # an optimal status without a finite solution is a failure
+                status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
             if status.ok and du is not None:
                 # the solver's word is not trusted: the plan itself is checked against the hard limits
                 violation = self._guard.check(du, u_prev)
@@ -612,6 +614,7 @@ class DoeMpc:
                     status = StepStatus("limit_violation", f"{violation} (solver status {status})")
             if not status.ok or du is None:
                 failure = failure or status
+                backend.restart()  # whatever the failed solve left in the solver, the next one starts afresh
                 continue
             value = self._qp.objective(du, state, ref) + self._qp.slack_cost(slack) if self._reversal_plans else 0.0
             if best is None or value < best[0]:

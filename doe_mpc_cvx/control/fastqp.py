@@ -169,6 +169,11 @@ class FastQp:
         else:  # the reduction holds no Parameter value: only the working set starts afresh
             self._new_model()
 
+    def restart(self) -> None:
+        """A new DAQP model with an empty working set, as after a build: the next solve starts cold (after a failed
+        solve, whose model may hold a working set or factorisation from absurd data)."""
+        self._new_model()
+
     def twin(self) -> FastQp:
         """A FastQp of the same problem and reduced QP with its own DAQP model, working set and Parameter values:
         what a new FastQp of the problem would be, without reducing the QP again (a multi-start controller's

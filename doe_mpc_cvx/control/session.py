@@ -25,6 +25,7 @@ it; without it, a model with as many outputs as states whose output matrix is in
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
@@ -34,6 +35,7 @@ from ..errors import ControllerError, SignalError
 from ..maths.sensitivity import output_sensitivities
 from .estimator import KalmanFilter, noise_covariance
 from .result import ClosedLoopResult
+from .safety import LIMIT_RTOL
 from .simulator import ModelSimulator, benchmark_reference, check_finite
 
 if TYPE_CHECKING:
@@ -112,8 +114,11 @@ class ExperimentSession:
             raise SignalError(f"n_steps = {n_steps!r} must be an integer of at least 1 (or None: the reference's "
                               "length)")
         self.n_steps = n
-        pad = max(0, n + controller.horizon - reference.shape[0])
-        self._ref = np.concatenate([reference, np.repeat(reference[-1:], pad, axis=0)])
+        # the reference and its last value held for one horizon; later rows are the last one (_reference_rows)
+        self._ref = np.concatenate([reference, np.repeat(reference[-1:], controller.horizon, axis=0)])
+        if retune is not None and not callable(retune):
+            raise ControllerError(f"retune = {retune!r} must be a function retune(k, u_applied, y) returning a "
+                                  "controller or None")
         self._retune = retune
         self._sim = ModelSimulator(controller.model, controller.params, dt)
         self._x = self._x_prev = self._sim.x.copy()
@@ -122,6 +127,10 @@ class ExperimentSession:
         model = controller.model
         u0 = model.operating_point().u0 if controller.nonlinear else controller.disc.u0
         self._u_cmd_prev = np.array(u0, dtype=float)
+        self._input_range = _input_range(controller)
+        _check_within_limits("the model's operating input u0", self._u_cmd_prev, self._input_range,
+                             "the experiment starts there: give limits that contain it, or a model whose operating "
+                             "point is within them")
         self._u_applied_prev = self._u_cmd_prev.copy()
         self._plan = np.zeros(controller.n_vars)
         n_p = len(controller.params)
@@ -134,6 +143,7 @@ class ExperimentSession:
         self._times: list[float] = []
         self._r: list[float] = []
         self._status: list[str] = []
+        self._history = _History(n, controller.n_inputs, controller.n_outputs) if retune is not None else None
         self._finished = False
 
     # --- what the experiment has so far -------------------------------------------------------------------------
@@ -200,6 +210,16 @@ class ExperimentSession:
                               "result(), or start it with a larger n_steps")
         y_meas, x_meas = self._measurement(y_measured, x_measured)
         applied = self._applied(u_applied) if self.k > 0 else None
+        saved = self._checkpoint()
+        try:
+            return self._advance(y_meas, x_meas, applied)
+        except BaseException:  # an error or an interrupt mid-step books nothing: the step can be called again
+            self._rollback(saved)
+            raise
+
+    def _advance(self, y_meas: np.ndarray, x_meas: np.ndarray | None, applied: np.ndarray | None
+                 ) -> float | np.ndarray:
+        """:meth:`step` after its arguments were checked: book the interval, retune, solve, record the command."""
         x, y = self._estimate(y_meas, x_meas, applied)
         if applied is not None:
             self._book(applied, y_meas)
@@ -208,8 +228,7 @@ class ExperimentSession:
             self._x_prev = self._x = x
         k = self.k
         if self._retune is not None:
-            new = self._retune(k, _series(self._u_applied, self._controller.n_inputs),
-                               _series(self._y, self._controller.n_outputs))
+            new = self._retune(k, self._history.inputs(k), self._history.outputs(k))
             if new is not None:
                 self.replace_controller(new)
         ctrl, m = self._controller, self._controller.n_inputs
@@ -224,7 +243,7 @@ class ExperimentSession:
                                          psi_now - sens.psi0)
         shifted = np.append(self._plan[m:], np.zeros(m))
         u_prev = applied if applied is not None and self._plan_from == "applied" else self._u_cmd_prev
-        result = ctrl.solve(state, u_prev, self._ref[k : k + ctrl.horizon],
+        result = ctrl.solve(state, u_prev, self._reference_rows(k, k + ctrl.horizon),
                             information=self._relative_information, plan=shifted)
         self._plan = result.du_plan if result.ok else ctrl.fallback(self._plan, u_prev)
         self._status.append(str(result.status))
@@ -249,10 +268,7 @@ class ExperimentSession:
         """Hand the experiment to another controller (same parameters and horizon, e.g. rebuilt on re-estimated
         parameters): its sensitivity-model copy and the information so far are replayed over the inputs applied so
         far (adaptive design)."""
-        old = self._controller
-        if controller.params != old.params or controller.horizon != old.horizon:
-            raise SignalError("retune must return a controller for the same parameters and horizon")
-        self._controller = controller
+        _check_replacement(self._controller, controller)
         sim = ModelSimulator(controller.model, controller.params, controller.dt)
         xi = xi_prev = sim.xi.copy()
         n_p = len(controller.params)
@@ -262,6 +278,8 @@ class ExperimentSession:
             psi = sim.psi(xi)
             relative = relative + controller.information_increment(psi)
             absolute = absolute + psi @ psi.T
+        self._controller = controller
+        self._input_range = _input_range(controller)
         self._sim, self._xi, self._xi_prev = sim, xi, xi_prev
         self._psi = sim.psi(xi)
         self._relative_information, self._information = relative, absolute
@@ -296,7 +314,7 @@ class ExperimentSession:
             u_cmd=u_cmd[:, 0] if m == 1 else u_cmd,
             u=u_app[:, 0] if m == 1 else u_app,
             y=y[:, 0] if p == 1 else y,
-            y_ref=self._ref[:n, 0] if p == 1 else self._ref[:n],
+            y_ref=self._reference_rows(0, n)[:, 0] if p == 1 else self._reference_rows(0, n),
             psi=psi[:, 0, 0] if single else psi,
             slack_kpa=np.array(self._slack[:n]),
             solve_times_s=np.array(self._times[:n]),
@@ -312,17 +330,40 @@ class ExperimentSession:
         )
 
     # --- helpers ------------------------------------------------------------------------------------------------
+    def _reference_rows(self, start: int, stop: int) -> np.ndarray:
+        """Reference rows ``start .. stop-1``, the last row held beyond the given reference."""
+        if stop <= self._ref.shape[0]:
+            return self._ref[start:stop]
+        return self._ref[np.minimum(np.arange(start, stop), self._ref.shape[0] - 1)]
+
+    def _checkpoint(self) -> dict[str, object]:
+        """What a step changes: every attribute (arrays are replaced, never written in place), the record lists'
+        lengths (they are only appended to) and copies of the two objects a step updates (the sensitivity-model
+        copy and a Kalman filter); :meth:`_rollback` puts them back."""
+        saved = {name: len(value) if isinstance(value, list) else value for name, value in vars(self).items()}
+        saved["_sim"] = copy.copy(self._sim)
+        saved["_observer"] = copy.copy(self._observer)
+        return saved
+
+    def _rollback(self, saved: dict[str, object]) -> None:
+        for name, value in saved.items():
+            current = getattr(self, name)
+            if isinstance(current, list):
+                del current[value:]  # type: ignore[misc]
+            else:
+                setattr(self, name, value)
+
     def _measurement(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None
                      ) -> tuple[np.ndarray, np.ndarray | None]:
         ctrl, sample = self._controller, self.k
-        y = np.atleast_1d(np.asarray(y_measured, dtype=float))
+        y = _real_values(y_measured, "y_measured")
         if y.shape != (ctrl.n_outputs,):
             raise SignalError(f"y_measured has shape {np.shape(y_measured)}; give one value per output "
                               f"({ctrl.n_outputs})")
         check_finite("measured output", y[None], ctrl.dt, sample)
         if x_measured is None:
             return y, None
-        x = np.atleast_1d(np.asarray(x_measured, dtype=float))
+        x = _real_values(x_measured, "x_measured")
         if x.shape != self._x.shape:
             raise SignalError(f"x_measured has shape {np.shape(x_measured)}; the model has {self._x.size} states")
         check_finite("measured state", x[None], ctrl.dt, sample)
@@ -359,14 +400,19 @@ class ExperimentSession:
         if u_applied is None:
             return self._u_cmd_prev.copy()
         ctrl = self._controller
-        u = np.atleast_1d(np.asarray(u_applied, dtype=float))
+        u = _real_values(u_applied, "u_applied")
         if u.shape != (ctrl.n_inputs,):
             raise SignalError(f"u_applied has shape {np.shape(u_applied)}; give one value per input ({ctrl.n_inputs})")
         check_finite("applied input", u[None], ctrl.dt, self.k - 1)
+        _check_within_limits(f"u_applied at sample {self.k - 1}", u, self._input_range,
+                             "no next command could then keep both the amplitude and the rate limit: bring the "
+                             "bench back within its limits (or widen them) and call step() again")
         return u
 
     def _book(self, u_applied: np.ndarray, y: np.ndarray) -> None:
         """The interval that just ended: applied input, output after it, and the sensitivity copy (eqs. 7a, 7c)."""
+        if self._history is not None:
+            self._history.book(len(self._u_applied), u_applied, y)
         self._u_applied.append(u_applied)
         self._y.append(y)
         self._xi_prev = self._xi
@@ -394,7 +440,71 @@ def _reference_rows(reference: np.ndarray, n_outputs: int) -> np.ndarray:
     return arr
 
 
-def _series(samples: list[np.ndarray], width: int) -> np.ndarray:
-    """Samples as (k, width); one-dimensional for one channel, as in :class:`ClosedLoopResult`."""
-    arr = np.array(samples, dtype=float).reshape(len(samples), width)
-    return arr[:, 0] if width == 1 else arr
+class _History:
+    """The applied inputs and measured outputs so far, in arrays sized for the whole experiment, for the retune
+    hook: it gets read-only views of the first ``k`` rows at every step (no copy of a growing history)."""
+
+    def __init__(self, n_steps: int, n_inputs: int, n_outputs: int) -> None:
+        self._u = np.empty((n_steps, n_inputs))
+        self._y = np.empty((n_steps, n_outputs))
+
+    def book(self, k: int, u_applied: np.ndarray, y: np.ndarray) -> None:
+        self._u[k], self._y[k] = u_applied, y
+
+    def inputs(self, k: int) -> np.ndarray:
+        return _view(self._u[:k])
+
+    def outputs(self, k: int) -> np.ndarray:
+        return _view(self._y[:k])
+
+
+def _view(rows: np.ndarray) -> np.ndarray:
+    """Rows as (k, width), one-dimensional for one channel as in :class:`ClosedLoopResult`; read-only."""
+    view = rows[:, 0] if rows.shape[1] == 1 else rows[:]
+    view.flags.writeable = False
+    return view
+
+
+def _real_values(value: object, what: str) -> np.ndarray:
+    """``value`` (a number or one per channel) as a 1-D float array; text, booleans, complex numbers and other
+    objects are refused with :class:`SignalError`."""
+    arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
+    if arr.dtype.kind not in "iuf":
+        raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
+    return np.atleast_1d(arr.astype(float))
+
+
+def _input_range(controller: DoeMpc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The controller's amplitude limits per input and the limit guard's tolerance on them
+    (:data:`~doe_mpc_cvx.control.safety.LIMIT_RTOL` of the range)."""
+    u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)
+    return u_min, u_max, LIMIT_RTOL * np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
+
+
+def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, np.ndarray, np.ndarray],
+                         consequence: str) -> None:
+    """Raise :class:`SignalError` where an input lies outside the amplitude ``limits`` (:func:`_input_range`)."""
+    u_min, u_max, tolerance = limits
+    outside = (u < u_min - tolerance) | (u > u_max + tolerance)
+    if outside.any():
+        j = int(np.flatnonzero(outside)[0])
+        raise SignalError(f"{what} = {u.tolist()} is outside the input limits: input {j + 1} must be within "
+                          f"[{u_min[j]:.6g}, {u_max[j]:.6g}]; {consequence}")
+
+
+def _check_replacement(old: DoeMpc, new: object) -> None:
+    """A retune's controller must run the same experiment: parameters, horizon, sample time, channels, limits."""
+    from .controller import DoeMpc  # lazy: controller imports this module
+
+    if not isinstance(new, DoeMpc):
+        raise SignalError(f"retune returned {new!r}: give a DoeMpc (or None to keep the current controller)")
+    same = {"parameters": new.params == old.params, "horizon": new.horizon == old.horizon, "dt": new.dt == old.dt,
+            "inputs": new.n_inputs == old.n_inputs, "outputs": new.n_outputs == old.n_outputs}
+    if all(same.values()):
+        limits = [(c.limits.inputs(c.n_inputs), c.limits.outputs(c.n_outputs)) for c in (old, new)]
+        same["limits"] = all(np.array_equal(a, b) for a, b in zip((*limits[0][0], *limits[0][1]),
+                                                               (*limits[1][0], *limits[1][1]), strict=True))
+    differ = [name for name, ok in same.items() if not ok]
+    if differ:
+        raise SignalError(f"retune must return a controller of the same {', '.join(differ)} as the session's "
+                          f"(parameters {old.params}, horizon {old.horizon}, dt {old.dt:g} s, the same limits)")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from numbers import Real
 from typing import Literal
 
 import cvxpy as cp
@@ -90,7 +91,8 @@ class ControllerSettings:
         if backend == "daqp" and solver.upper() != cp.CLARABEL:
             raise ControllerError(f"solver = {solver!r} is used by backend 'cvxpy' only (the default backend 'daqp' "
                                   f"solves with DAQP): pass backend='cvxpy' as well to solve with {solver}")
-        if time_limit_s is not None and not (np.isfinite(time_limit_s) and time_limit_s > 0):
+        if time_limit_s is not None and (isinstance(time_limit_s, bool | str) or not isinstance(time_limit_s, Real)
+                                         or not (np.isfinite(time_limit_s) and time_limit_s > 0)):
             raise ControllerError(f"time_limit_s = {time_limit_s!r} must be a positive number of seconds or None")
         if time_limit_s is not None and backend == "cvxpy" and solver.upper() not in TIME_LIMIT_OPTION:
             raise ControllerError(f"time_limit_s needs backend 'daqp' or solver {', '.join(TIME_LIMIT_OPTION)}; "
