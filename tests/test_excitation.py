@@ -83,5 +83,5 @@ def test_generators_refuse_bad_settings() -> None:
         ex.prbs(10, 50.0, LIMITS, 300.0, 100.0, 1.0, 0, DT)
     with pytest.raises(dmc.SignalError, match="Nyquist"):
         ex.chirp(10, 50.0, LIMITS, 0.0, 350.0, 0.1, 6.0, DT)
-    with pytest.raises(dmc.SignalError, match="outside the current limits"):
+    with pytest.raises(dmc.SignalError, match="outside the input limits"):
         ex.rate_limit(np.ones(3), 400.0, LIMITS, DT)

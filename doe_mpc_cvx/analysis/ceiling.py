@@ -104,7 +104,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SignalError
-from ..maths.excitation import limit_violation
+from ..maths.excitation import limit_violation, scalar_limits
 from ..maths.responses import impulse_responses
 from ..maths.sensitivity import discretise, sample_time
 from ..models import Limits, LinearGreyBoxModel
@@ -246,7 +246,8 @@ def chain_dp(w: np.ndarray, limits: Limits, dt: float, stages: Iterable[int] = (
     """
     weights = np.asarray(w, dtype=float).ravel().tolist()  # Python floats: the loop is scalar
     n = len(weights)
-    lo, hi, rate = float(limits.u_min), float(limits.u_max), float(limits.du_dt_max * dt)
+    limits = scalar_limits(limits)
+    lo, hi, rate = limits.u_min, limits.u_max, float(limits.du_dt_max * dt)
     keep = set(stages)
     keys, lens = [0.0], [hi - lo]
     acc = weights[-1]
@@ -282,7 +283,7 @@ def chain_dp(w: np.ndarray, limits: Limits, dt: float, stages: Iterable[int] = (
 
 
 def reachable(steps: int, u_start: float, limits: Limits, dt: float) -> tuple[float, float]:
-    """Interval of currents reachable ``steps`` samples after ``u_start`` within the limits."""
+    """Interval of inputs reachable ``steps`` samples after ``u_start`` within the (scalar) limits."""
     span = limits.du_dt_max * dt * steps
     return max(limits.u_min, u_start - span), min(limits.u_max, u_start + span)
 
@@ -383,6 +384,8 @@ def _window_lp_pair(
     diff = np.eye(width)[1:] - np.eye(width)[:-1]
     a_ub = np.vstack([toeplitz, -toeplitz, diff, -diff])
     b_ub = np.concatenate([y_hi, -y_lo, np.full(width - 1, rate), np.full(width - 1, rate)])
+    bounded = np.isfinite(b_ub)  # an infinite output limit (none given) is no constraint
+    a_ub, b_ub = a_ub[bounded], b_ub[bounded]
     bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
         width - 1)
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a ceiling is computed
@@ -447,6 +450,8 @@ def information_ceiling(
     ----------
     model
         The plant at the parameter values where the information is evaluated.
+    limits
+        The bench limits of the one input and output, numbers or per-channel tuples of one value.
     starts
         Extra admissible starting designs for the successive linearisation (for instance the benchmark and the
         DOE MPC's experiment); ramps to either current limit and ``n_random_starts`` random admissible inputs
@@ -458,15 +463,19 @@ def information_ceiling(
     output_limits
         False (default): the amplitude and rate limits only (a relaxation when the output limits bind).
         True: the output limits ``y_min, y_max`` are constraints of every window LP too (HiGHS), and the best
-        design found keeps them (triangle-wave starts and an offline refinement, module docstring).
+        design found keeps them (triangle-wave starts and an offline refinement, module docstring). A limit not
+        given (None) is no constraint; with neither given the LPs are the chain LPs of ``output_limits=False``,
+        which (C3) solves exactly, and the result is that ceiling (its ``output_limits`` False).
     """
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     dt = affine.dt
+    limits = scalar_limits(limits)
     rng = np.random.default_rng(seed)
     r = limits.du_dt_max * dt
     ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max),
              np.clip(affine.u0 - r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max)]
     randoms = [random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts)]
+    output_limits = output_limits and bool(np.isfinite([limits.y_min, limits.y_max]).any())
     if output_limits:
         resp = impulse_responses(discretise(model, param, dt), n_steps)
         h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
@@ -513,11 +522,12 @@ def limited_best_design(
 
 
 def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: Limits, dt: float) -> np.ndarray:
-    """A random admissible input: increments uniform in ``[-r, r]``, clipped to the current limits.
+    """A random admissible input: increments uniform in ``[-r, r]``, clipped to the input limits.
 
     Clipping ``u_{k-1} + du`` to ``[u_min, u_max]`` moves it towards ``u_{k-1}``, which lies inside, so the rate
     limit still holds.
     """
+    limits = scalar_limits(limits)
     r = limits.du_dt_max * dt
     out = np.empty(n)
     previous = u_start

@@ -1,6 +1,6 @@
 """Classic excitation signals that respect the bench limits, to compare designed experiments with.
 
-Every generator returns an absolute current sequence of ``n`` samples that starts from the operating point
+Every generator returns an absolute input sequence of ``n`` samples that starts from the operating point
 ``u_start`` and is *admissible*: ``u_min <= u_k <= u_max`` and ``|u_k - u_{k-1}| <= du_dt_max dt`` with
 ``u_{-1} = u_start`` (the limits of eq. 23). A generator designs a raw signal and passes it through
 :func:`rate_limit`, the bench's slew-rate limiter, which makes any raw signal admissible:
@@ -25,14 +25,33 @@ from ..errors import SignalError
 from ..models import Limits
 from .signals import aprbs_column
 
+_LIMIT_FIELDS = ("u_min", "u_max", "du_dt_max", "y_min", "y_max")
+
+
+def scalar_limits(limits: Limits) -> Limits:
+    """The limits of a one-input, one-output bench as plain numbers: a per-channel tuple of one value (as
+    :class:`~doe_mpc_cvx.models.Limits` allows) becomes its value, a missing output limit ``-inf`` or ``inf``.
+
+    Raises :class:`~doe_mpc_cvx.errors.SignalError` for limits of several channels: the excitation signals and the
+    information ceiling are single-input.
+    """
+    several = [name for name in _LIMIT_FIELDS if np.size(getattr(limits, name)) != 1]
+    if several:
+        raise SignalError(f"limits.{several[0]} = {getattr(limits, several[0])} holds several channels: the "
+                          "excitation signals and the information ceiling take the limits of one input and output")
+    (u_min,), (u_max,), (rate,) = limits.inputs(1)
+    (y_min,), (y_max,) = limits.outputs(1)
+    return Limits(float(u_min), float(u_max), float(rate), float(y_min), float(y_max))
+
 
 def rate_limit(raw: np.ndarray, u_start: float, limits: Limits, dt: float) -> np.ndarray:
     """The slew-rate limiter of the module docstring: an admissible signal that follows ``raw``."""
     raw = np.asarray(raw, dtype=float).ravel()
     if not np.all(np.isfinite(raw)):
         raise SignalError("raw excitation signal is not finite")
+    limits = scalar_limits(limits)
     if not limits.u_min <= u_start <= limits.u_max:
-        raise SignalError(f"u_start = {u_start} A is outside the current limits [{limits.u_min}, {limits.u_max}]")
+        raise SignalError(f"u_start = {u_start} is outside the input limits [{limits.u_min}, {limits.u_max}]")
     du_max = limits.du_dt_max * dt
     target = np.clip(raw, limits.u_min, limits.u_max)
     out = np.empty_like(target)
@@ -44,16 +63,20 @@ def rate_limit(raw: np.ndarray, u_start: float, limits: Limits, dt: float) -> np
 
 
 def limit_violation(u: np.ndarray, u_start: float, limits: Limits, dt: float) -> float:
-    """Largest violation (A) of the amplitude or rate limits by ``u`` (from ``u_start``); 0 if admissible."""
+    """Largest violation (input units) of the amplitude or rate limits by ``u`` (from ``u_start``); 0 if
+    admissible."""
     u = np.asarray(u, dtype=float).ravel()
+    limits = scalar_limits(limits)
     du = np.abs(np.diff(np.concatenate([[u_start], u])))
     return float(max(0.0, (du - limits.du_dt_max * dt).max(), (limits.u_min - u).max(), (u - limits.u_max).max()))
 
 
 def _check_levels(low: float, high: float, limits: Limits) -> None:
+    limits = scalar_limits(limits)
     if not limits.u_min <= low < high <= limits.u_max:
         raise SignalError(
-            f"levels low = {low}, high = {high} must satisfy {limits.u_min} <= low < high <= {limits.u_max} A"
+            f"levels low = {low}, high = {high} must satisfy {limits.u_min} <= low < high <= {limits.u_max} "
+            "(the input limits)"
         )
 
 
@@ -116,7 +139,7 @@ def multisine(n: int, u_start: float, limits: Limits, low: float, high: float, f
     freqs = np.linspace(f_min_hz, f_max_hz, n_tones)
     wave = np.cos(2 * np.pi * freqs[:, None] * t[None, :] + schroeder_phases(n_tones)[:, None]).sum(axis=0)
     wave = (wave - wave.min()) / np.ptp(wave) - 0.5  # span [-0.5, 0.5]
-    amplitude = min(high - low, limits.du_dt_max * dt / np.abs(np.diff(wave)).max())
+    amplitude = min(high - low, scalar_limits(limits).du_dt_max * dt / np.abs(np.diff(wave)).max())
     return rate_limit(0.5 * (low + high) + amplitude * wave, u_start, limits, dt)
 
 
