@@ -13,8 +13,9 @@ with ``u_{-1} = u0`` the steady operating point, ``w_i`` the per-parameter weigh
 default) and the information term ``q_I tr(W M)`` of eq. (17) summed over the whole experiment. The bench limits
 (eq. 23) are hard constraints: ``u_min <= u_k + d_k <= u_max`` for the applied current, ``|u_k - u_{k-1}| <=
 du_dt_max dt`` for the command, and, unlike the online design's soft limits, ``y_min <= y_k <= y_max`` for every
-output. ``d`` is a disturbance the offline optimiser knows in advance (an oracle): the result is a reference for
-what a design that knew it could reach, not something an online controller can achieve.
+output limit given (a limit left out, None, is no constraint). ``d`` is a disturbance the offline optimiser knows
+in advance (an oracle): the result is a reference for what a design that knew it could reach, not something an
+online controller can achieve.
 
 Method
 ------
@@ -36,8 +37,9 @@ the QP has ``N (m + n (1 + P))`` variables and a banded structure instead of the
 condensed form. States are scaled by their excursion over a ramp across the input range, so every variable is of
 order one. The tangent's coefficients ``-2 q_I w z(u^j)`` and the weights ``q_R`` and ``r`` are cvxpy Parameters:
 the problem is DPP (checked) and compiled once for every iteration, start and weight of a front. The limits are
-tightened by :data:`LIMIT_MARGIN` of their range so that the interior-point solution, after an exact projection
-of the input on the amplitude and rate limits, satisfies every limit exactly.
+tightened by :data:`LIMIT_MARGIN` of their range (a one-sided output limit: of one ``y_scale`` unit) so that the
+interior-point solution, after an exact projection of the input on the amplitude and rate limits, satisfies every
+limit exactly.
 
 The reported Fisher information is recomputed from the applied input with the exact sensitivity model
 (:func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`), never taken from the QP.
@@ -48,15 +50,20 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from ..control.closed_loop import InputStep, benchmark_reference
+from ..control.result import Channels
 from ..errors import ControllerError, NotDppError, SignalError
 from ..maths.sensitivity import DiscreteSensitivityModel, discretise, fisher_information, noise_whitener, sample_time
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits, LinearGreyBoxModel
+
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 __all__ = [
     "LIMIT_MARGIN",
@@ -225,7 +232,8 @@ class MajoriserQp:
         u_min, u_max, step = problem.input_bounds()
         y_min, y_max = problem.limits.outputs(p)
         u_pad = LIMIT_MARGIN * (u_max - u_min)
-        y_pad = LIMIT_MARGIN * (y_max - y_min)
+        y_span = y_max - y_min  # inf where an output has a limit on one side only, or none
+        y_pad = LIMIT_MARGIN * np.where(np.isfinite(y_span), y_span, problem.y_scale)
         self.u = cp.Variable((n, m), name="u_cmd")
         self.x = cp.Variable((n, ns), name="x")  # scaled states x_1 .. x_N
         self.xi = [cp.Variable((n, ns), name=f"xi_{name}") for name in disc.params]
@@ -257,7 +265,7 @@ class MajoriserQp:
         constraints += [
             self.u + problem.disturbance >= u_min + u_pad, self.u + problem.disturbance <= u_max - u_pad,
             cp.abs(moves) <= step * (1.0 - LIMIT_MARGIN),
-            y_dev >= y_min - disc.y0 + y_pad, y_dev <= y_max - disc.y0 - y_pad,
+            *_output_limits(y_dev, y_min - disc.y0 + y_pad, y_max - disc.y0 - y_pad),
         ]
         linear = sum(cp.sum(cp.multiply(c, z)) for c, z in zip(self.tangent, z_rows, strict=True))
         objective = self.q_R * cp.sum_squares(error) + self.r * cp.sum_squares(moves) + linear
@@ -528,21 +536,33 @@ def offline_front(
 ) -> pd.DataFrame:
     """Offline optima over the grid ``q_I x r`` (one compiled QP for all), one row per point.
 
-    Columns ``param, q_I, r, tracking_rmse_kpa`` (RMSE in ``y_scale`` units), ``fisher``, ``fisher_benchmark``,
-    ``fisher_gain_pct`` (against ``benchmark``, default the polarization curve, under the same disturbance,
-    clipped to the amplitude limits), ``start`` and ``iterations``. With ``continuation`` the best input of the
-    previous point (grid order: ``q_I`` outer, ``r`` inner) is an extra start of the next. ``options`` are the
-    keywords of :func:`offline_optimum` (reference, n_steps, limits, sigma, y_scale, dt, disturbance, starts,
-    tol, max_iter).
+    Columns ``param, q_I, r``, ``tracking_rmse_<unit>`` (the RMSE over all outputs in the display units of the
+    model's ``ModelInfo``, ``y / output_scale``, named after their unit when the outputs share one, as the slack
+    column of :meth:`~doe_mpc_cvx.control.result.ClosedLoopResult.to_frame`: ``tracking_rmse_kpa`` for the
+    cathode, else ``tracking_rmse_scaled``), ``fisher``, ``fisher_benchmark``, ``fisher_gain_pct`` (against
+    ``benchmark``, under the same disturbance, clipped to the amplitude limits), ``start`` and ``iterations``.
+    ``benchmark`` defaults to the polarization curve for the cathode; any other model needs one, and it must carry
+    information about ``param``. With ``continuation`` the best input of the previous point (grid order: ``q_I``
+    outer, ``r`` inner) is an extra start of the next. ``options`` are the keywords of :func:`offline_optimum`
+    (reference, n_steps, limits, sigma, y_scale, dt, disturbance, starts, tol, max_iter).
     """
+    if benchmark is None and not isinstance(model, CathodeModel):
+        raise SignalError(f"offline_front compares with a benchmark experiment: give benchmark= (an input sequence "
+                          f"for this {type(model).__name__}; only the cathode has a default, its polarization curve)")
     build_keys = ("reference", "n_steps", "limits", "sigma", "y_scale", "dt", "disturbance")
     problem = OfflineProblem.build(model, param, **{k: options.pop(k) for k in build_keys if k in options})
     qp = MajoriserQp(problem)
+    m = problem.disc.n_inputs
     bench = _fit_length(np.asarray(polarization_curve(model, dt=problem.dt) if benchmark is None else benchmark,
-                                   dtype=float).reshape(-1, 1), problem.n_steps)
+                                   dtype=float).reshape(-1, m), problem.n_steps)
     u_min, u_max, _ = problem.input_bounds()
-    bench_applied = np.clip(bench + problem.disturbance, u_min, u_max)[:, 0]
-    fisher_bench = float(fisher_information(model, bench_applied, param, 1.0, dt=problem.dt))
+    bench_applied = np.clip(bench + problem.disturbance, u_min, u_max)
+    fisher_bench = float(fisher_information(model, bench_applied[:, 0] if m == 1 else bench_applied, param, 1.0,
+                                            dt=problem.dt))
+    if not fisher_bench > 0:
+        raise SignalError(f"the benchmark gives no information about {param} (Fisher information {fisher_bench:g}), "
+                          "so no gain can be relative to it: give a benchmark= that excites the parameter")
+    channels = Channels.of(model, m, problem.disc.n_outputs, problem.disc.params)
     base = dict(options.pop("starts", None) or default_starts(model, problem.n_steps, problem.limits, problem.dt))
     rows = []
     previous: np.ndarray | None = None
@@ -552,19 +572,22 @@ def offline_front(
             design = offline_optimum(model, param, q_R, float(q_i), float(r_j), starts=starts, qp=qp,
                                      **options)  # type: ignore[arg-type]
             previous = design.u_cmd
+            rmse = np.sqrt(np.mean(((design.y - problem.reference) / channels.output_scale) ** 2))
             rows.append({"param": param, "q_I": float(q_i), "r": float(r_j),
-                         "tracking_rmse_kpa": design.tracking_rmse_scaled, "fisher": design.fisher,
+                         f"tracking_rmse_{channels.display_unit}": float(rmse), "fisher": design.fisher,
                          "fisher_benchmark": fisher_bench,
                          "fisher_gain_pct": 100.0 * (design.fisher / fisher_bench - 1.0),
                          "start": design.start, "iterations": design.iterations})
     return pd.DataFrame(rows)
 
 
-def pareto_envelope(rmse: Sequence[float], gain: Sequence[float]) -> pd.DataFrame:
+def pareto_envelope(rmse: Sequence[float], gain: Sequence[float], column: str = "tracking_rmse_kpa"
+                    ) -> pd.DataFrame:
     """The upper envelope of (tracking RMSE, gain) points: those no other point beats on both (lower or equal RMSE
-    and higher gain), sorted by RMSE; columns ``tracking_rmse_kpa`` and ``fisher_gain_pct``."""
-    points = pd.DataFrame({"tracking_rmse_kpa": np.asarray(rmse, float), "fisher_gain_pct": np.asarray(gain, float)})
-    points = points.dropna().sort_values(["tracking_rmse_kpa", "fisher_gain_pct"], ascending=[True, False])
+    and higher gain), sorted by RMSE; columns ``column`` (the RMSE's, named after its unit as in
+    :func:`offline_front`) and ``fisher_gain_pct``."""
+    points = pd.DataFrame({column: np.asarray(rmse, float), "fisher_gain_pct": np.asarray(gain, float)})
+    points = points.dropna().sort_values([column, "fisher_gain_pct"], ascending=[True, False])
     keep, best = [], -np.inf
     for index, gain_k in zip(points.index, points["fisher_gain_pct"], strict=True):
         if gain_k > best:
@@ -573,9 +596,11 @@ def pareto_envelope(rmse: Sequence[float], gain: Sequence[float]) -> pd.DataFram
     return points.loc[keep].reset_index(drop=True)
 
 
-def interpolate_front(front: pd.DataFrame, rmse: float | Sequence[float]) -> np.ndarray:
-    """The envelope's gain at the given RMSE(s), linear between its points; NaN outside its RMSE range."""
-    x = front["tracking_rmse_kpa"].to_numpy()
+def interpolate_front(front: pd.DataFrame, rmse: float | Sequence[float], column: str = "tracking_rmse_kpa"
+                      ) -> np.ndarray:
+    """The envelope's gain at the given RMSE(s) (its column ``column``), linear between its points; NaN outside
+    its RMSE range."""
+    x = front[column].to_numpy()
     y = front["fisher_gain_pct"].to_numpy()
     at = np.atleast_1d(np.asarray(rmse, dtype=float))
     return np.where((at >= x[0]) & (at <= x[-1]), np.interp(at, x, y), np.nan)
@@ -606,6 +631,19 @@ def _largest_states(disc: DiscreteSensitivityModel, u_dev: np.ndarray) -> tuple[
         x_big = np.maximum(x_big, np.abs(x))
         xi_big = np.maximum(xi_big, np.abs(xi))
     return x_big, xi_big
+
+
+def _output_limits(y_dev: cp.Expression, lower: np.ndarray, upper: np.ndarray) -> list[cp.Constraint]:
+    """``lower <= y_dev <= upper`` (per output) on the outputs whose bound is finite: all of them, a selection of
+    them, or none on a side where no output has a limit."""
+    constraints = []
+    for bound, below in ((lower, False), (upper, True)):
+        finite = np.isfinite(bound)
+        if not finite.any():
+            continue
+        rows, values = (y_dev, bound) if finite.all() else (y_dev[:, np.flatnonzero(finite)], bound[finite])
+        constraints.append(rows <= values if below else rows >= values)
+    return constraints
 
 
 def _fit_length(u: np.ndarray, n: int) -> np.ndarray:

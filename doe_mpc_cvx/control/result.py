@@ -58,8 +58,9 @@ class Channels:
         return f"{self.input_names[j]} ({unit})" if unit else self.input_names[j]
 
     @property
-    def slack_unit(self) -> str:
-        """The unit of the QP's output slack: the outputs' display unit when they share one."""
+    def display_unit(self) -> str:
+        """The outputs' display unit when they share one, lower case for column names (``kpa``), else ``scaled``:
+        the unit of the QP's output slack and of the offline front's RMSE."""
         units = set(self.output_units)
         return units.pop().lower() if len(units) == 1 and "" not in units else "scaled"
 
@@ -175,7 +176,7 @@ class ClosedLoopResult:
         else:
             for i, param in enumerate(self.params):
                 columns |= _named(f"psi_{param}", self.psi[:, i], ch.output_names, always=True)
-        columns |= {f"slack_{ch.slack_unit}": self.slack_kpa, "solve_ms": self.solve_times_s * 1e3,
+        columns |= {f"slack_{ch.display_unit}": self.slack_kpa, "solve_ms": self.solve_times_s * 1e3,
                     "status": list(self.status)}
         return pd.DataFrame(columns)
 
