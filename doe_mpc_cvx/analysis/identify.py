@@ -8,10 +8,14 @@ estimate is the nonlinear least-squares solution
 
 computed by :func:`scipy.optimize.least_squares` with the exact Jacobian ``dr_k/dtheta = psi_k / sigma`` (the
 total output sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that both parameters
-are of order one. For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance
-is ``FIM^-1`` with ``FIM = sum_k psi_k psi_k' / sigma^2`` (eq. 5): the empirical standard deviation over noise
-realisations should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))``, and a design that raises the Fisher
-information of a parameter should shrink its empirical spread by ``sqrt`` of the information ratio.
+are of order one. A linear model's outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d, by
+:func:`~doe_mpc_cvx.maths.responses.impulse_responses`); a nonlinear model's are those of its nonlinear equations,
+the sensitivities propagated through the integrator (:func:`~doe_mpc_cvx.maths.sensitivity.output_sensitivities`),
+never its linearisation. Identification handles one input and one output: a model with several is refused.
+For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance is ``FIM^-1`` with
+``FIM = sum_k psi_k psi_k' / sigma^2`` (eq. 5): the empirical standard deviation over noise realisations should
+match the Cramer-Rao bound ``sqrt(diag(FIM^-1))``, and a design that raises the Fisher information of a parameter
+should shrink its empirical spread by ``sqrt`` of the information ratio.
 
 :func:`monte_carlo` repeats the fit for ``M`` noise realisations. Realisation ``j`` draws its noise and its
 perturbed initial guess from ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is
@@ -37,7 +41,7 @@ from ..errors import SignalError
 from ..files import save_npy
 from ..keys import array_digest, digest, model_fingerprint
 from ..maths.responses import impulse_responses, input_transform
-from ..maths.sensitivity import discretise, fisher_information, sample_time
+from ..maths.sensitivity import discretise, fisher_information, output_sensitivities, sample_time
 from ..models import LinearGreyBoxModel
 from ..untrusted import load_array
 from ..workers import worker_pool
@@ -64,8 +68,9 @@ class Fit:
 class _OutputError:
     """Residuals and exact Jacobian of the output-error problem in relative coordinates ``z = theta / scale``.
 
-    The input's transform (:func:`~doe_mpc_cvx.maths.responses.input_transform`) is taken once for all the
-    evaluations of a fit, and again only for parameters that move the operating input ``u0``.
+    For a linear model the input's transform (:func:`~doe_mpc_cvx.maths.responses.input_transform`) is taken once
+    for all the evaluations of a fit, and again only for parameters that move the operating input ``u0``; a
+    nonlinear model is simulated with its sensitivities at every new ``z``.
     """
 
     def __init__(self, model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, y_meas: np.ndarray,
@@ -82,10 +87,13 @@ class _OutputError:
             return
         theta = z * self.scale
         model = self.model.with_parameters(**dict(zip(self.params, theta.tolist(), strict=True)))
-        disc = discretise(model, self.params, self.dt)
-        if not np.array_equal(disc.u0, self.transform.u0):
-            self.transform = input_transform(self.u, disc.u0)
-        self._y, self._psi = impulse_responses(disc, self.u.size).respond(self.transform)
+        if getattr(model, "is_nonlinear", False):
+            self._y, self._psi = output_sensitivities(model, self.u, self.params, self.dt)
+        else:
+            disc = discretise(model, self.params, self.dt)
+            if not np.array_equal(disc.u0, self.transform.u0):
+                self.transform = input_transform(self.u, disc.u0)
+            self._y, self._psi = impulse_responses(disc, self.u.size).respond(self.transform)
         self._z = z.copy()
 
     def residuals(self, z: np.ndarray) -> np.ndarray:
@@ -95,6 +103,23 @@ class _OutputError:
     def jacobian(self, z: np.ndarray) -> np.ndarray:
         self._simulate(z)
         return self._psi[:, :, 0] * self.scale / self.sigma
+
+
+def _check_single_channel(model: LinearGreyBoxModel) -> None:
+    """Refuse a model of several inputs or outputs (:class:`~doe_mpc_cvx.errors.SignalError`)."""
+    op = model.operating_point()
+    n_inputs, n_outputs = np.size(op.u0), np.size(op.y0)
+    if (n_inputs, n_outputs) != (1, 1):
+        raise SignalError(f"identification handles one input and one output here; this {type(model).__name__} has "
+                          f"{n_inputs} inputs and {n_outputs} outputs")
+
+
+def _noise_free_output(model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, dt: float) -> np.ndarray:
+    """Noise-free outputs ``y_1 .. y_N`` (N, p) of an experiment from the steady operating point: the exact ZOH
+    response of a linear model, the nonlinear equations of a nonlinear one."""
+    if getattr(model, "is_nonlinear", False):
+        return output_sensitivities(model, u, params, dt)[0]
+    return impulse_responses(discretise(model, params, dt), u.size).respond(u)[0]
 
 
 def fit_output_error(
@@ -111,7 +136,8 @@ def fit_output_error(
     Parameters
     ----------
     model
-        Model structure; its other fields (temperature, operating current, ...) are taken as known.
+        Model structure, linear or nonlinear, of one input and one output (others are refused); its other fields
+        (temperature, operating current, ...) are taken as known.
     u
         Applied input ``u_0 .. u_{N-1}`` (absolute), the experiment starting at the steady operating point.
     y_meas
@@ -127,6 +153,7 @@ def fit_output_error(
     """
     names = tuple(model.param_names if params is None else params)
     dt = sample_time(model, dt)
+    _check_single_channel(model)
     u = np.asarray(u, dtype=float).ravel()
     y_meas = np.asarray(y_meas, dtype=float).ravel()
     scale = np.asarray(theta0, dtype=float)
@@ -211,7 +238,8 @@ class MonteCarloResult:
         )
 
     def plot(self, label: str = "") -> Figure:
-        """Scatter of the relative estimation errors with the CRB's 95 % ellipse."""
+        """Scatter of the relative estimation errors with the CRB's 95 % ellipse (one parameter: their histogram
+        with the CRB's 95 % interval)."""
         return plot_estimates({label or "experiment": self})
 
 
@@ -236,7 +264,7 @@ class _Chunk:
 def _run_chunk(chunk: _Chunk) -> np.ndarray:
     """Fit realisations ``start .. stop-1``: noise ``N(0, sigma^2)``, guess ``theta_true (1 + U(-s, s))``."""
     theta_true = np.array([chunk.plant.parameter(p) for p in chunk.params])
-    y_true, _ = impulse_responses(discretise(chunk.plant, chunk.params, chunk.dt), chunk.u.size).respond(chunk.u)
+    y_true = _noise_free_output(chunk.plant, chunk.params, chunk.u, chunk.dt)
     out = np.full((chunk.stop - chunk.start, len(chunk.params)), np.nan)
     for row, j in enumerate(range(chunk.start, chunk.stop)):
         rng = realisation_rng(chunk.seed, j)
@@ -301,7 +329,8 @@ def monte_carlo(
     Parameters
     ----------
     plant
-        The true plant; its parameters are the truth and the point where the Fisher information is evaluated.
+        The true plant, linear or nonlinear, of one input and one output (others are refused); its parameters are
+        the truth and the point where the Fisher information is evaluated.
     u
         Applied current of the experiment (absolute), from the steady operating point.
     n_realisations
@@ -361,6 +390,8 @@ def monte_carlo_experiments(
         return []
     names = tuple(experiments[0][0].param_names if params is None else params)
     dt = sample_time(experiments[0][0], dt)
+    for plant, _ in experiments:
+        _check_single_channel(plant)
     arrays = [(plant, np.asarray(u, dtype=float).ravel()) for plant, u in experiments]
     chunks = [
         [_Chunk(plant, u, names, float(sigma), int(seed), float(guess_spread), float(dt), s,
@@ -411,23 +442,31 @@ def monte_carlo_experiments(
 
 def plot_estimates(results: dict[str, MonteCarloResult]) -> Figure:
     """Relative estimation errors of the first two parameters, one panel per experiment, with the 95 % ellipse
-    of the Cramer-Rao bound ``(d' FIM d <= chi2_2(0.95))`` in the same relative units."""
+    of the Cramer-Rao bound ``(d' FIM d <= chi2_2(0.95))`` in the same relative units; for one parameter a
+    histogram of its errors with the bound's 95 % interval ``+-1.96 CRB``."""
     from ..plots import new_figure  # lazy: matplotlib only when a figure is drawn
 
     fig, axes = new_figure(1, len(results), figsize=(3.6 * len(results), 3.6), squeeze=False, sharex=True,
                              sharey=True)
     angle = np.linspace(0.0, 2.0 * np.pi, 200)
     chi2_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
+    z_95 = 1.959963984540054  # two-sided 95 % quantile of the standard normal
     for ax, (label, res) in zip(axes[0], results.items(), strict=True):
         rel = 100.0 * (res.estimates[:, :2] / res.theta_true[:2] - 1.0)
-        cov_rel = np.linalg.inv(res.fim)[:2, :2] / np.outer(res.theta_true[:2], res.theta_true[:2]) * 1e4
-        ellipse = np.linalg.cholesky(cov_rel) @ np.vstack([np.cos(angle), np.sin(angle)]) * np.sqrt(chi2_95)
-        ax.scatter(rel[:, 0], rel[:, 1], s=6, alpha=0.5, color="tab:blue", label="estimates")
-        ax.plot(ellipse[0], ellipse[1], color="tab:red", lw=1.2, label="CRB 95 %")
+        if len(res.params) == 1:
+            band = z_95 * 100.0 * res.crb[0] / res.theta_true[0]
+            ax.hist(rel[np.isfinite(rel[:, 0]), 0], bins="auto", color="tab:blue", alpha=0.6, label="estimates")
+            ax.axvspan(-band, band, color="tab:red", alpha=0.15, label="CRB 95 %")
+            ax.set_ylabel("realisations")
+        else:
+            cov_rel = np.linalg.inv(res.fim)[:2, :2] / np.outer(res.theta_true[:2], res.theta_true[:2]) * 1e4
+            ellipse = np.linalg.cholesky(cov_rel) @ np.vstack([np.cos(angle), np.sin(angle)]) * np.sqrt(chi2_95)
+            ax.scatter(rel[:, 0], rel[:, 1], s=6, alpha=0.5, color="tab:blue", label="estimates")
+            ax.plot(ellipse[0], ellipse[1], color="tab:red", lw=1.2, label="CRB 95 %")
+            ax.set_ylabel(f"{res.params[1]} error (%)")
         ratio = ", ".join(f"{p} {r:.2f}" for p, r in zip(res.params, res.std_over_crb, strict=True))
         ax.set_title(f"{label}\nstd/CRB: {ratio}", fontsize=9)
         ax.set_xlabel(f"{res.params[0]} error (%)")
-        ax.set_ylabel(f"{res.params[1]} error (%)")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
