@@ -494,9 +494,8 @@ def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, np.
 
 def _check_replacement(old: DoeMpc, new: object) -> None:
     """A retune's controller must run the same experiment: parameters, horizon, sample time, channels, limits."""
-    from .controller import DoeMpc  # lazy: controller imports this module
-
-    if not isinstance(new, DoeMpc):
+    if not all(hasattr(new, name) for name in ("params", "horizon", "dt", "n_inputs", "n_outputs", "limits",
+                                                "solve", "fallback")):
         raise SignalError(f"retune returned {new!r}: give a DoeMpc (or None to keep the current controller)")
     same = {"parameters": new.params == old.params, "horizon": new.horizon == old.horizon, "dt": new.dt == old.dt,
             "inputs": new.n_inputs == old.n_inputs, "outputs": new.n_outputs == old.n_outputs}
