@@ -64,3 +64,17 @@ def test_nothing_is_commanded_outside_the_limits_for_random_weights(model, seed)
         res = dmc.run_closed_loop(model, ctrl, disturbance=disturbance, n_steps=60)
         assert_within_limits(res, 50.0)
         assert res.solver_failures == sum(not dmc.StepStatus.parse(s).ok for s in res.status)
+
+
+def test_commands_keep_the_limits_exactly_not_only_to_round_off():
+    """The quadruple tank's D design plans pump voltages at u_min = 0.5 V to the solver's round-off (one plan gave
+    0.49999999999999845 V): the commands themselves never leave [u_min, u_max], nor move more than the rate."""
+    tank = dmc.quadruple_tank()
+    ref = np.tile(tank.operating_point().y0 + np.array([1.0, -0.5]), (150, 1))
+    ctrl = dmc.DoeMpc(tank, horizon=20, q_I=300.0, r="spectral", criterion="D", convexify="fold")
+    res = dmc.run_closed_loop(tank, ctrl, reference=ref, n_steps=150)
+    u_min, u_max, du_dt_max = tank.default_limits().inputs(2)
+    assert np.any(res.u_cmd == u_min)  # the design works at the lower limit, so the test is not trivial
+    assert np.all(res.u_cmd >= u_min) and np.all(res.u_cmd <= u_max)
+    moves = np.diff(np.vstack([tank.operating_point().u0, res.u_cmd]), axis=0)
+    assert np.all(np.abs(moves) <= du_dt_max * ctrl.dt * (1.0 + 1e-12))

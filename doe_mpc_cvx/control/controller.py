@@ -338,9 +338,9 @@ class DoeMpc:
         p = self.n_outputs
         self.y_scale = _per_output(y_scale if y_scale is not None else getattr(self.model, "output_scale", 1.0), p,
                                    "y_scale")
-        #: QP units (``y_scale``) to display units (the model's ``output_scale``) of the output slack, per output
-        self._slack_to_display = self.y_scale / _per_output(getattr(self.model, "output_scale", 1.0), p,
-                                                            "output_scale")
+        # QP units (y_scale) to display units (the model's output_scale) of the output slack, per output; None: 1
+        factor = self.y_scale / _per_output(getattr(self.model, "output_scale", 1.0), p, "output_scale")
+        self._slack_to_display = None if np.all(factor == 1.0) else factor
         self.sigma = self.y_scale if sigma is None else sigma
         if np.ndim(self.sigma) == 0 and not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ControllerError(f"sigma = {self.sigma!r} must be a positive noise standard deviation")
@@ -629,8 +629,7 @@ class DoeMpc:
             u_cmd=u_prev + du[: self.n_inputs],
             ok=True,
             status=status,
-            slack_max=float((slack.reshape(-1, self.n_outputs) * self._slack_to_display).max())
-            if slack is not None else 0.0,
+            slack_max=_largest_slack(slack, self.n_outputs, self._slack_to_display),
             solve_time_s=elapsed,
             r=self._r,
             r_min=self._r_min,
@@ -708,6 +707,13 @@ class DoeMpc:
         u_prev = np.atleast_1d(u_prev)
         plan[:m] = np.clip(u_prev + first, u_min, u_max) - u_prev
         return plan
+
+
+def _largest_slack(slack: np.ndarray | None, p: int, to_display: np.ndarray | None) -> float:
+    """A plan's largest output slack (QP units, step-major over the ``p`` outputs) in display units."""
+    if slack is None:
+        return 0.0
+    return float(slack.max() if to_display is None else (slack.reshape(-1, p) * to_display).max())
 
 
 def _default_limits(model: LinearGreyBoxModel, m: int, p: int) -> Limits:

@@ -25,7 +25,6 @@ it; without it, a model with as many outputs as states whose output matrix is in
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
@@ -250,7 +249,10 @@ class ExperimentSession:
         self._slack.append(result.slack_max if result.ok else np.nan)
         self._times.append(result.solve_time_s)
         self._r.append(ctrl.r)
-        u_cmd = u_prev + self._plan[:m]
+        u_min, u_max, du_max, _, _ = self._input_range
+        # the plan keeps the limits to the solver's round-off (the limit guard's tolerance); the command keeps them
+        # exactly, so that a bench's own strict interlock never sees u_max + 1e-15
+        u_cmd = np.clip(u_prev + np.clip(self._plan[:m], -du_max, du_max), u_min, u_max)
         self._u_cmd.append(u_cmd)
         self._u_cmd_prev = u_cmd
         return self._as_command(u_cmd)
@@ -336,22 +338,27 @@ class ExperimentSession:
             return self._ref[start:stop]
         return self._ref[np.minimum(np.arange(start, stop), self._ref.shape[0] - 1)]
 
-    def _checkpoint(self) -> dict[str, object]:
-        """What a step changes: every attribute (arrays are replaced, never written in place), the record lists'
-        lengths (they are only appended to) and copies of the two objects a step updates (the sensitivity-model
-        copy and a Kalman filter); :meth:`_rollback` puts them back."""
-        saved = {name: len(value) if isinstance(value, list) else value for name, value in vars(self).items()}
-        saved["_sim"] = copy.copy(self._sim)
-        saved["_observer"] = copy.copy(self._observer)
-        return saved
+    #: What a step replaces (arrays are replaced, never written in place) and the record lists it appends to.
+    _STEP_STATE = ("_x", "_x_prev", "_xi", "_xi_prev", "_psi", "_relative_information", "_information",
+                   "_u_applied_prev", "_plan", "_u_cmd_prev", "_controller", "_input_range", "_sim", "_observer")
+    _RECORD = ("_u_applied", "_y", "_status", "_slack", "_times", "_r", "_u_cmd")
 
-    def _rollback(self, saved: dict[str, object]) -> None:
-        for name, value in saved.items():
-            current = getattr(self, name)
-            if isinstance(current, list):
-                del current[value:]  # type: ignore[misc]
-            else:
-                setattr(self, name, value)
+    def _checkpoint(self) -> tuple:
+        """What a step changes: :data:`_STEP_STATE`, the record lists' lengths and the attributes of the two objects
+        a step updates (the sensitivity-model copy, a Kalman filter); :meth:`_rollback` puts them back."""
+        return (tuple(getattr(self, name) for name in self._STEP_STATE),
+                tuple(len(getattr(self, name)) for name in self._RECORD),
+                dict(vars(self._sim)), dict(vars(self._observer)) if isinstance(self._observer, KalmanFilter) else None)
+
+    def _rollback(self, saved: tuple) -> None:
+        state, lengths, sim, observer = saved
+        for name, value in zip(self._STEP_STATE, state, strict=True):
+            setattr(self, name, value)
+        for name, length in zip(self._RECORD, lengths, strict=True):
+            del getattr(self, name)[length:]
+        vars(self._sim).update(sim)
+        if observer is not None:
+            vars(self._observer).update(observer)
 
     def _measurement(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None
                      ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -471,21 +478,23 @@ def _real_values(value: object, what: str) -> np.ndarray:
     arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
     if arr.dtype.kind not in "iuf":
         raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
-    return np.atleast_1d(arr.astype(float))
+    return np.atleast_1d(arr.astype(float, copy=False))
 
 
-def _input_range(controller: DoeMpc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The controller's amplitude limits per input and the limit guard's tolerance on them
-    (:data:`~doe_mpc_cvx.control.safety.LIMIT_RTOL` of the range)."""
-    u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)
-    return u_min, u_max, LIMIT_RTOL * np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
+def _input_range(controller: DoeMpc) -> tuple[np.ndarray, ...]:
+    """The controller's amplitude limits per input, the largest move per sample, and the amplitude limits widened
+    by the limit guard's tolerance (:data:`~doe_mpc_cvx.control.safety.LIMIT_RTOL` of the range)."""
+    u_min, u_max, du_dt_max = controller.limits.inputs(controller.n_inputs)
+    tolerance = LIMIT_RTOL * np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
+    return u_min, u_max, du_dt_max * controller.dt, u_min - tolerance, u_max + tolerance
 
 
-def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, np.ndarray, np.ndarray],
-                         consequence: str) -> None:
+def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, ...], consequence: str) -> None:
     """Raise :class:`SignalError` where an input lies outside the amplitude ``limits`` (:func:`_input_range`)."""
-    u_min, u_max, tolerance = limits
-    outside = (u < u_min - tolerance) | (u > u_max + tolerance)
+    u_min, u_max, _, low, high = limits
+    if ((u >= low) & (u <= high)).all():
+        return
+    outside = ~((u >= low) & (u <= high))
     if outside.any():
         j = int(np.flatnonzero(outside)[0])
         raise SignalError(f"{what} = {u.tolist()} is outside the input limits: input {j + 1} must be within "
