@@ -83,10 +83,14 @@ class IllConditionedQpError(ControllerError):
     (:data:`~doe_mpc_cvx.control.controller.QP_COND_MAX`)."""
 
     def __init__(self, condition: float, limit: float, q_I: float, r: float, rho: float, lam_max: float,
-                 lam_min: float) -> None:
+                 lam_min: float, info: float = 0.0) -> None:
         self.condition = condition
         slack = rho * 1e-6
-        if lam_min >= slack:  # the Hessian is large next to the slacks' curvature
+        if info > max(lam_max, slack):  # the tangent's information term (a linear term of this curvature)
+            advice = (f"lower q_I (now {q_I:.6g}): under convexify='tangent' the information term enters the QP's "
+                      f"linear term with the curvature q_I |Phi_I|^2 = {info:.3g}, which must stay below "
+                      f"{limit * min(lam_min, slack):.3g}")
+        elif lam_min >= slack:  # the Hessian is large next to the slacks' curvature
             advice = (f"lower q_I (now {q_I:.6g}) or r (now {r:.6g}) so that the Hessian's largest eigenvalue stays "
                       f"below {limit * slack:.3g}, or raise slack_penalty")
         elif lam_max <= slack:  # the Hessian is tiny next to the slacks' curvature

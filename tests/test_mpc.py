@@ -265,6 +265,9 @@ def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend)
     ({"r": 1e30}, r"numerically meaningless.*lower q_I \(now 0\) or r \(now 1e\+30\)"),
     ({"time_limit_s": "0.1"}, r"time_limit_s = '0.1' must be a positive number of seconds"),
     ({"time_limit_s": True}, r"time_limit_s = True must be a positive number of seconds"),
+    # the tangent's information term (linear, curvature q_I |Phi_I|^2 = 9.9e14 here) beyond what the solvers resolve
+    ({"convexify": "tangent", "q_I": 1e16, "r": 0.3}, r"lower q_I \(now 1e\+16\): under convexify='tangent' the "
+                                                      r"information term enters the QP's linear term"),
     # a Hessian far below the slacks' curvature: more q_R or r, not less q_I
     ({"q_R": 1e-20, "q_I": 0.0}, r"numerically meaningless.*Hessian 3.07e-24 to 2.15e-19.*raise q_R or r .*lower "
                                  r"slack_penalty"),

@@ -454,7 +454,7 @@ def offline_optimum(
         Experiment length (default the reference's; a shorter reference holds its last value).
     limits, sigma, y_scale, dt
         As in :class:`DoeMpc`: default the model's limits, one ``y_scale`` unit of noise, the model's
-        ``output_scale``, 0.1 s.
+        ``output_scale``, the model's sample time (``ModelInfo.sample_time_s``; 0.1 s for the cathode).
     disturbance
         An :class:`~doe_mpc_cvx.control.closed_loop.InputStep` (or an (N, m) array) added to the command, known in
         advance; the applied input ``u_cmd + d`` must stay within the amplitude limits.

@@ -287,7 +287,7 @@ class DoeMpc:
         self._set_hessian(folded)
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(self._r, self._r_min)
-        self._check_conditioning(s.slack_penalty)
+        self._check_conditioning(s.slack_penalty, weighted[0])
         if self.hessian_condition > HESSIAN_COND_WARN:
             warnings.warn(IllConditionedHessianWarning(self.hessian_condition, HESSIAN_COND_WARN, self._r,
                                                        self._r_min), stacklevel=3)
@@ -522,19 +522,23 @@ class DoeMpc:
         except np.linalg.LinAlgError:
             raise HessianNotPositiveDefiniteError(self._r, self._r_min) from None
 
-    def _check_conditioning(self, rho: float) -> None:
+    def _check_conditioning(self, rho: float, info_rows: np.ndarray) -> None:
         """Refuse a QP whose data span more decades than double precision can solve meaningfully.
 
         The solver sees the moves with Hessian ``H`` and the output slacks with curvature ``SLACK_CURVATURE rho``;
-        above :data:`QP_COND_MAX` between the largest and smallest of these the solvers' answers are noise (measured:
-        DAQP cycles or returns plans far outside the limits with an optimal status, Clarabel reports unbounded).
+        under the tangent method the information term enters the linear term with the curvature ``q_I |Phi_I|^2``
+        (``info_rows``: the weighted ``Phi_I``) it would have in ``H``. Above :data:`QP_COND_MAX` between the largest
+        and smallest of these the solvers' answers are noise (measured: DAQP cycles, reports the QP infeasible or
+        returns plans far outside the limits with an optimal status; Clarabel reports it unbounded).
         """
         slack = SLACK_CURVATURE * rho
         lam = self.hessian_eigenvalues
-        with np.errstate(over="ignore"):
-            condition = max(lam[-1], slack) / min(lam[0], slack)
-        if condition > QP_COND_MAX:
-            raise IllConditionedQpError(condition, QP_COND_MAX, self.q_I, self._r, rho, float(lam[-1]), float(lam[0]))
+        with np.errstate(over="ignore", invalid="ignore"):
+            info = self.q_I * float(np.linalg.norm(info_rows, 2)) ** 2 if self.convexify == "tangent" else 0.0
+            condition = max(lam[-1], slack, info) / min(lam[0], slack)
+        if not condition <= QP_COND_MAX:
+            raise IllConditionedQpError(condition, QP_COND_MAX, self.q_I, self._r, rho, float(lam[-1]), float(lam[0]),
+                                        info)
 
     def _qp_data(self, weighted: tuple[np.ndarray, np.ndarray, np.ndarray]) -> QpData:
         return QpData.build(self._rows, weighted, self._hessian, self._weight, self.n_inputs, self.horizon, self.q_R,

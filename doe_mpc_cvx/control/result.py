@@ -150,7 +150,8 @@ class ClosedLoopResult:
         """
         channels = self.channels
         if set(channels.output_units) != {"kPa"}:
-            raise SignalError(f"the outputs are in {', '.join(channels.output_units) or 'no unit'}, not kPa: use "
+            units = ", ".join(unit or "no unit" for unit in channels.output_units)
+            raise SignalError(f"the outputs are in {units}, not kPa: use "
                               "tracking_rmse (output units) or tracking_rmse_display (ModelInfo's units)")
         return float(np.sqrt(np.mean(((self.y - self.y_ref) / channels.output_scale[0]) ** 2)))
 
