@@ -266,3 +266,9 @@ def test_a_model_without_limits_gets_no_output_limits_to_draw(heater):
     res = dmc.run_closed_loop(plant, dmc.DoeMpc(plant, param="h", q_I=1.0, horizon=5, dt=HEATER_DT,
                                                 convexify="fold"), reference=heater_reference(10))
     assert len(res.plot().axes[0].lines) == 2  # the reference and the output, no +-1e4 placeholder lines
+
+
+def test_the_cathodes_benchmark_is_refused_for_another_model(heater):
+    with pytest.raises(dmc.SignalError, match=r"polarization curve is the cathode's benchmark .* GreyBoxModel needs "
+                                              r"its own excitation"):
+        dmc.polarization_curve(heater)

@@ -109,6 +109,10 @@ def polarization_curve(
     than :data:`MAX_SAMPLES`.
     """
     model = model or CathodeModel()
+    if not isinstance(model, CathodeModel):
+        raise SignalError(f"the polarization curve is the cathode's benchmark (a current staircase from its u0); a "
+                          f"{type(model).__name__} needs its own excitation: dmc.staircase, prbs, aprbs, multisine, "
+                          "chirp or random_steps")
     low = model.u0
     return staircase(low, polarization_levels(low, high, step), dwell_s, rate_per_s, sample_time(model, dt))
 
