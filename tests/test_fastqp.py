@@ -148,14 +148,17 @@ def test_a_reused_command_buffer_is_read_at_every_step(model):
         assert step.ok and expected.ok and step.u_cmd == expected.u_cmd
 
 
-def test_fast_failures_are_counted_by_the_closed_loop_like_cvxpy_ones(model):
-    """u_max = 40 A below the 50 A start, 5-step horizon: the first steps are infeasible on both backends."""
+def test_fast_failures_are_reported_like_cvxpy_ones(model):
+    """A previous command of 50 A against u_max = 40 A with a 1 A rate limit leaves no plan: both backends report
+    the QP infeasible, with the same status (a session refuses to start there: test_session)."""
     limits = dataclasses.replace(dmc.CATHODE_LIMITS, u_max=40.0)
-    runs = [dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=1e3, horizon=5, limits=limits,
-                                                  backend=b, convexify="fold"), n_steps=40) for b in ("cvxpy", "daqp")]
-    assert runs[0].solver_failures > 0
-    assert runs[1].status == runs[0].status
-    np.testing.assert_allclose(runs[1].u_cmd, runs[0].u_cmd, atol=1e-6)
+    ctrls = [dmc.DoeMpc(model, param="V", q_I=1e3, horizon=5, limits=limits, backend=b, convexify="fold")
+             for b in ("cvxpy", "daqp")]
+    states, _ = augmented_trajectory(ctrls[0].disc, ctrls[0].augmented, np.full(3, 50.0))
+    steps = [ctrl.solve(states[-1], 50.0, np.full(5, ctrls[0].disc.y0[0])) for ctrl in ctrls]
+    assert [step.ok for step in steps] == [False, False]
+    assert steps[1].status == steps[0].status and steps[0].status.kind == "infeasible"
+    assert all(np.all(np.isnan(step.du_plan)) for step in steps)
 
 
 def test_infinite_data_gives_a_failed_solve(model):
