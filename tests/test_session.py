@@ -346,3 +346,21 @@ def test_one_absurd_measurement_costs_one_step_not_the_experiment(model):
     status = session.result().status
     assert not dmc.StepStatus.parse(status[50]).ok
     assert all(dmc.StepStatus.parse(s).ok for k, s in enumerate(status) if k != 50)
+
+
+def test_a_bench_that_reuses_its_buffers_for_every_reading_gets_the_same_record(heater):
+    """The session keeps copies of what it is given: one array refilled at every sample is not aliased."""
+    ref = heater_reference(30)
+    fresh = bench_loop(heater_controller(heater).start(ref), ExactHeater(heater), 30)
+    session, plant = heater_controller(heater).start(ref), ExactHeater(heater)
+    y_buf, x_buf, u_buf = np.empty(1), np.empty(2), np.empty(1)
+    applied = None
+    for _ in range(30):
+        y_buf[:], x_buf[:] = plant.y, plant.x
+        u = session.step(y_buf, x_measured=x_buf, u_applied=applied)
+        u_buf[:] = u
+        applied = u_buf
+        plant.apply(u)
+    y_buf[:], x_buf[:] = plant.y, plant.x
+    session.finish(y_buf, x_measured=x_buf, u_applied=applied)
+    assert record(session.result()) == record(fresh)

@@ -473,12 +473,12 @@ def _view(rows: np.ndarray) -> np.ndarray:
 
 
 def _real_values(value: object, what: str) -> np.ndarray:
-    """``value`` (a number or one per channel) as a 1-D float array; text, booleans, complex numbers and other
-    objects are refused with :class:`SignalError`."""
+    """``value`` (a number or one per channel) as a new 1-D float array (the session keeps it); text, booleans,
+    complex numbers and other objects are refused with :class:`SignalError`."""
     arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
     if arr.dtype.kind not in "iuf":
         raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
-    return np.atleast_1d(arr.astype(float, copy=False))
+    return np.atleast_1d(arr.astype(float))  # a copy: a bench may reuse its buffer for the next reading
 
 
 def _input_range(controller: DoeMpc) -> tuple[np.ndarray, ...]:
