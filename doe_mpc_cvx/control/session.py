@@ -136,13 +136,11 @@ class ExperimentSession:
         self._relative_information = np.zeros((n_p, n_p))
         self._information = np.zeros((n_p, n_p))
         self._u_cmd: list[np.ndarray] = []
-        self._u_applied: list[np.ndarray] = []
-        self._y: list[np.ndarray] = []
+        self._measured = _History(controller.n_inputs, controller.n_outputs)  # applied inputs, measured outputs
         self._slack: list[float] = []
         self._times: list[float] = []
         self._r: list[float] = []
         self._status: list[str] = []
-        self._history = _History(n, controller.n_inputs, controller.n_outputs) if retune is not None else None
         self._finished = False
 
     # --- what the experiment has so far -------------------------------------------------------------------------
@@ -227,7 +225,7 @@ class ExperimentSession:
             self._x_prev = self._x = x
         k = self.k
         if self._retune is not None:
-            new = self._retune(k, self._history.inputs(k), self._history.outputs(k))
+            new = self._retune(k, self._measured.inputs, self._measured.outputs)
             if new is not None:
                 self.replace_controller(new)
         ctrl, m = self._controller, self._controller.n_inputs
@@ -275,7 +273,7 @@ class ExperimentSession:
         xi = xi_prev = sim.xi.copy()
         n_p = len(controller.params)
         relative, absolute = np.zeros((n_p, n_p)), np.zeros((n_p, n_p))
-        for u_k in self._u_applied:
+        for u_k in self._measured.input_rows:
             xi_prev, xi = xi, sim.step_sensitivity(u_k)
             psi = sim.psi(xi)
             relative = relative + controller.information_increment(psi)
@@ -299,14 +297,14 @@ class ExperimentSession:
         disturbance, disturbance_t
             Description and time of a disturbance, for the record (a simulation's :class:`InputStep`).
         """
-        n = len(self._u_applied)
+        n = self._measured.n
         if n == 0:
             raise SignalError("no interval has been measured yet: call step() and then step() or finish() with the "
                               "output after the command")
         ctrl = self._controller
         plant = plant or ctrl.model
         m, p, params = ctrl.n_inputs, ctrl.n_outputs, ctrl.params
-        u_cmd, u_app, y = np.array(self._u_cmd[:n]), np.array(self._u_applied), np.array(self._y)
+        u_cmd, u_app, y = np.array(self._u_cmd[:n]), self._measured.input_rows.copy(), self._measured.output_rows.copy()
         _, psi = output_sensitivities(plant, u_app if m > 1 else u_app[:, 0], params, ctrl.dt)
         fim = np.einsum("kio,kjo->ij", psi, psi)
         single = m == 1 and p == 1 and len(params) == 1
@@ -341,21 +339,23 @@ class ExperimentSession:
     #: What a step replaces (arrays are replaced, never written in place) and the record lists it appends to.
     _STEP_STATE = ("_x", "_x_prev", "_xi", "_xi_prev", "_psi", "_relative_information", "_information",
                    "_u_applied_prev", "_plan", "_u_cmd_prev", "_controller", "_input_range", "_sim", "_observer")
-    _RECORD = ("_u_applied", "_y", "_status", "_slack", "_times", "_r", "_u_cmd")
+    _RECORD = ("_status", "_slack", "_times", "_r", "_u_cmd")
 
     def _checkpoint(self) -> tuple:
-        """What a step changes: :data:`_STEP_STATE`, the record lists' lengths and the attributes of the two objects
-        a step updates (the sensitivity-model copy, a Kalman filter); :meth:`_rollback` puts them back."""
+        """What a step changes: :data:`_STEP_STATE`, the record lists' lengths and the number of measured
+        intervals, and the attributes of the two objects a step updates (the sensitivity-model copy, a Kalman
+        filter); :meth:`_rollback` puts them back."""
         return (tuple(getattr(self, name) for name in self._STEP_STATE),
-                tuple(len(getattr(self, name)) for name in self._RECORD),
+                tuple(len(getattr(self, name)) for name in self._RECORD), self._measured.n,
                 dict(vars(self._sim)), dict(vars(self._observer)) if isinstance(self._observer, KalmanFilter) else None)
 
     def _rollback(self, saved: tuple) -> None:
-        state, lengths, sim, observer = saved
+        state, lengths, measured, sim, observer = saved
         for name, value in zip(self._STEP_STATE, state, strict=True):
             setattr(self, name, value)
         for name, length in zip(self._RECORD, lengths, strict=True):
             del getattr(self, name)[length:]
+        self._measured.n = measured
         vars(self._sim).update(sim)
         if observer is not None:
             vars(self._observer).update(observer)
@@ -418,10 +418,7 @@ class ExperimentSession:
 
     def _book(self, u_applied: np.ndarray, y: np.ndarray) -> None:
         """The interval that just ended: applied input, output after it, and the sensitivity copy (eqs. 7a, 7c)."""
-        if self._history is not None:
-            self._history.book(len(self._u_applied), u_applied, y)
-        self._u_applied.append(u_applied)
-        self._y.append(y)
+        self._measured.append(u_applied, y)
         self._xi_prev = self._xi
         self._xi = self._sim.step_sensitivity(u_applied)
         psi = self._psi = self._sim.psi(self._xi)
@@ -448,21 +445,41 @@ def _reference_rows(reference: np.ndarray, n_outputs: int) -> np.ndarray:
 
 
 class _History:
-    """The applied inputs and measured outputs so far, in arrays sized for the whole experiment, for the retune
-    hook: it gets read-only views of the first ``k`` rows at every step (no copy of a growing history)."""
+    """The applied inputs and measured outputs of the intervals booked so far: the first :attr:`n` rows of arrays
+    that double when full (appending is amortised constant time, and nothing is allocated for samples not yet
+    measured). Rows below :attr:`n` are never written again, so a view handed out stays valid."""
 
-    def __init__(self, n_steps: int, n_inputs: int, n_outputs: int) -> None:
-        self._u = np.empty((n_steps, n_inputs))
-        self._y = np.empty((n_steps, n_outputs))
+    def __init__(self, n_inputs: int, n_outputs: int) -> None:
+        self.n = 0
+        self._u = np.empty((64, n_inputs))
+        self._y = np.empty((64, n_outputs))
 
-    def book(self, k: int, u_applied: np.ndarray, y: np.ndarray) -> None:
-        self._u[k], self._y[k] = u_applied, y
+    def append(self, u_applied: np.ndarray, y: np.ndarray) -> None:
+        if self.n == self._u.shape[0]:
+            self._u = np.concatenate([self._u, np.empty_like(self._u)])
+            self._y = np.concatenate([self._y, np.empty_like(self._y)])
+        self._u[self.n], self._y[self.n] = u_applied, y
+        self.n += 1
 
-    def inputs(self, k: int) -> np.ndarray:
-        return _view(self._u[:k])
+    @property
+    def input_rows(self) -> np.ndarray:
+        """(n, m): one applied input per booked interval."""
+        return self._u[: self.n]
 
-    def outputs(self, k: int) -> np.ndarray:
-        return _view(self._y[:k])
+    @property
+    def output_rows(self) -> np.ndarray:
+        """(n, p): the output measured after each booked interval."""
+        return self._y[: self.n]
+
+    @property
+    def inputs(self) -> np.ndarray:
+        """The applied inputs as the retune hook gets them (see :func:`_view`)."""
+        return _view(self.input_rows)
+
+    @property
+    def outputs(self) -> np.ndarray:
+        """The measured outputs as the retune hook gets them (see :func:`_view`)."""
+        return _view(self.output_rows)
 
 
 def _view(rows: np.ndarray) -> np.ndarray:
@@ -492,11 +509,9 @@ def _input_range(controller: DoeMpc) -> tuple[np.ndarray, ...]:
 def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, ...], consequence: str) -> None:
     """Raise :class:`SignalError` where an input lies outside the amplitude ``limits`` (:func:`_input_range`)."""
     u_min, u_max, _, low, high = limits
-    if ((u >= low) & (u <= high)).all():
-        return
-    outside = ~((u >= low) & (u <= high))
-    if outside.any():
-        j = int(np.flatnonzero(outside)[0])
+    inside = (u >= low) & (u <= high)
+    if not inside.all():
+        j = int(np.flatnonzero(~inside)[0])
         raise SignalError(f"{what} = {u.tolist()} is outside the input limits: input {j + 1} must be within "
                           f"[{u_min[j]:.6g}, {u_max[j]:.6g}]; {consequence}")
 
