@@ -333,7 +333,9 @@ def retarget_times(model: dmc.CathodeModel) -> tuple[np.ndarray, np.ndarray]:
 
 #: The parts of a fold D-optimal step timed by :func:`fold_step_parts` (module, function, what it is).
 FOLD_STEP_PARTS = (
-    ("fastqp", "FastQp._update_matrices", "DAQP update with the new H (factorisation, products with the rows)"),
+    ("fastqp", "confirmed_optimum", "KKT check of the guessed working set (every step after the first)"),
+    ("fastqp", "FastQp._update_matrices",
+     "DAQP update with the new H, where the check failed (factorisation, products with the rows)"),
     ("penalty", "penalised_hessian", "H from the folded matrix (r spectral: its eigendecomposition)"),
     ("penalty", "r_min", "r_min (eigenvalues of the folded matrix)"),
     ("qp", "PredictionRows.weighted", "information rows weighted by W^(1/2)"),

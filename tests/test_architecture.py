@@ -44,6 +44,7 @@ LAYERS: dict[str, int] = {
 #: (at runtime or lazily). ``control.controller`` puts them together; none of them imports it or the session.
 CONTROL_PIECES: dict[str, set[str]] = {
     "status": set(),  # the typed step status
+    "working_set": set(),  # the KKT check of a guessed working set (the fast path's shortcut where H changes)
     "criteria": set(),  # the optimality criteria (one place to add one)
     "penalty": set(),  # r_min, the choice of r and the Hessian it makes
     "qp": set(),  # the condensed QP and its cvxpy statement (one place to add a cost term)

@@ -27,8 +27,10 @@ The reduced QP (a handful of dense matrices) is set up once in a persistent :cla
 Parameter values to the linear term and the bounds (two matrix-vector products), updates the model and solves it
 from the previous working set. The cost per solve is then the active-set iterations themselves. When a Parameter
 multiplies a variable, a solve also recomputes the entries of the reduced ``H`` and the rows of ``A`` that change
-(:class:`_Varying`, products of the size of those entries only) and DAQP refactors ``H`` (docs/performance.md
-gives the step times against cvxpy + Clarabel).
+(:class:`_Varying`, products of the size of those entries only). It then first checks the working set the last
+solves predict by its KKT conditions (:func:`~.working_set.confirmed_optimum`: one small dense solve on the free
+variables); only if they fail does DAQP refactor ``H`` and solve, from that working set (docs/performance.md gives
+the step times against cvxpy + Clarabel).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ControllerError
+from .working_set import confirmed_optimum
 
 #: DAQP exit flags and the cvxpy status each one stands for (DAQP documentation, "exitflag").
 DAQP_STATUS = {
@@ -298,7 +301,12 @@ class FastQp:
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
         if failed is None and red.varying is not None:
-            failed = self._update_matrices(H, f, A, lower, upper)
+            guess = self._guessed_working_set()
+            z = None if guess is None else confirmed_optimum(H, f, A, lower, upper, guess, self._settings["primal_tol"])
+            if z is not None:
+                self._working_sets = (*self._working_sets[1:], guess)
+                return FastSolution(cp.OPTIMAL, True, time.perf_counter() - start, z, vec)
+            failed = self._update_matrices(H, f, A, lower, upper, guess)
         if failed is not None:
             return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
         if red.varying is None:
@@ -313,34 +321,38 @@ class FastQp:
         return FastSolution(status, ok, elapsed, z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
-                         upper: np.ndarray) -> str | None:
-        """Hand a QP whose ``H`` or ``A`` changed to DAQP (set up at the first solve); a failure's status or None."""
+                         upper: np.ndarray, guess: np.ndarray | None) -> str | None:
+        """Hand a QP whose ``H`` or ``A`` changed to DAQP (set up at the first solve), started from the working set
+        ``guess`` (DAQP's model may hold an older QP's, where the last solves were confirmed without it); a
+        failure's status or None."""
         if not self._set_up:
             exitflag, _ = self._model.setup(H, f, A, upper, lower)
             if exitflag < 0:
                 return f"solver_error: DAQP could not set up the QP (exit flag {exitflag})"
             self._set_up = True
             return None
+        sense = None if guess is None else ((guess != 0) * DAQP_ACTIVE | (guess < 0) * DAQP_LOWER).astype(np.intc)
         exitflag = self._model.update(H=H, f=f, A=A if self._reduction.varying.row_pos.size else None,
-                                      bupper=upper, blower=lower, sense=self._predicted_working_set())
+                                      bupper=upper, blower=lower, sense=sense)
         if exitflag < 0:
             return f"solver_error: DAQP could not take the new QP (exit flag {exitflag})"
         return None
 
-    def _predicted_working_set(self) -> np.ndarray | None:
-        """DAQP's start for a QP whose ``H`` changed: None (DAQP keeps the last working set) or, where the last
-        three solves alternated between two working sets (A, B, A), the other one (B), as DAQP ``sense`` flags
-        (active, at the lower bound).
+    def _guessed_working_set(self) -> np.ndarray | None:
+        """The working set a QP whose ``H`` changed most likely ends at (signs: -1 lower bound active, +1 upper,
+        0 inactive): the last solve's or, where the last three solves alternated between two working sets (A, B,
+        A), the other one (B); None before the first solve.
 
-        A D-optimal cathode plan runs at the rate limit, up at one step and down at the next: started from the last
-        working set, DAQP removes and adds every rate bound (about 200 iterations at N = 50); from the other one it
-        only confirms it. The optimum is the same (the QP is strictly convex); docs/performance.md gives the
-        iterations and the effect on the studies' numbers.
+        The guess is first checked by the KKT conditions (:func:`~.working_set.confirmed_optimum`), and if they
+        fail DAQP starts from it. A D-optimal cathode plan runs at the rate limit, up at one step and down at the
+        next: started from the last working set, DAQP removes and adds every rate bound (about 200 iterations at
+        N = 50); from the other one it only confirms it. The optimum is the same (the QP is strictly convex);
+        docs/performance.md gives the iterations and the effect on the studies' numbers.
         """
         oldest, before, last = self._working_sets
         if oldest is None or not np.array_equal(oldest, last) or np.array_equal(before, last):
-            return None
-        return ((before != 0) * DAQP_ACTIVE | (before < 0) * DAQP_LOWER).astype(np.intc)
+            return last
+        return before
 
     def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
