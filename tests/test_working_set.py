@@ -66,6 +66,16 @@ def test_the_optimal_working_set_is_confirmed_with_the_optimum_and_every_one_con
                 assert confirmed_optimum(*qp, guess, 1e-9) is None, (i, side)
 
 
+@pytest.mark.parametrize("where", ["f", "H", "bound"])
+def test_a_nan_in_the_data_is_never_confirmed(where):
+    """NaN compares false both ways: every check is written so that it fails, not passes, on NaN."""
+    H, f, A, lower, upper = random_qp(1)
+    working_set = optimal_working_set(H, f, A, lower, upper)
+    free = np.flatnonzero(working_set[:N] == 0)[0]
+    {"f": f, "H": H[free], "bound": upper}[where][free] = np.nan
+    assert confirmed_optimum(H, f, A, lower, upper, working_set, 1e-9) is None
+
+
 def test_more_active_rows_than_free_variables_or_dependent_rows_are_refused():
     H, f, A, lower, upper = random_qp(0)
     everything = np.ones(N + ROWS, dtype=np.intc)

@@ -60,12 +60,12 @@ def confirmed_optimum(H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.nda
         z[free] = solution[:n_free]
         mu_rows = solution[n_free:]
         if n_rows:
-            if (working_set[n + rows] * mu_rows).min() < 0.0:
+            if not (working_set[n + rows] * mu_rows).min() >= 0.0:  # written so that NaN fails too
                 return None
             gradient = f + A_rows.T @ mu_rows
-    if (on_bounds * (H @ z + gradient)).max() > 0.0:  # a bound's multiplier mu_B = -(H z + f + A_R' mu_R)_B
+    if not (on_bounds * (H @ z + gradient)).max() <= 0.0:  # a bound's multiplier mu_B = -(H z + f + A_R' mu_R)_B
         return None
     values = np.concatenate((z, A @ z))
-    if (values - lower).min() < -primal_tol or (upper - values).min() < -primal_tol:
+    if not ((values - lower).min() >= -primal_tol and (upper - values).min() >= -primal_tol):
         return None
     return z
