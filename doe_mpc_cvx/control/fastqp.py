@@ -747,12 +747,12 @@ class _Varying:
     f_fixed_map: sp.csr_array
     w_V_map: sp.csr_array | None  # None where no linear cost reaches the eliminated variables (w_V = 0)
     x_c_t: sp.csr_array
-    x_from_p: np.ndarray
+    x_from_p: sp.csr_array  # sparse, like the other maps of p: p is long (every Parameter entry) and they are mostly 0
     row_pos: np.ndarray
     S: np.ndarray
     s_map: _MatrixMap | None
     s_rows: np.ndarray
-    c_map: np.ndarray
+    c_map: sp.csr_array
 
     @classmethod
     def build(cls, prog: _Program, a_b_inv: np.ndarray, basis: np.ndarray, free: np.ndarray, x_from_z: np.ndarray,
@@ -791,12 +791,12 @@ class _Varying:
             f_fixed_map=sp.csr_array(x_c.T @ w_map),
             w_V_map=sp.csr_array(w_map[V]) if w_map[V].any() else None,
             x_c_t=sp.csr_array(x_c.T),
-            x_from_p=x_from_p,
+            x_from_p=sp.csr_array(x_from_p),
             row_pos=recomputed,
             S=S,
             s_map=prog.block(n_eq + in_rows, np.arange(n)) if in_rows.size else None,
             s_rows=np.flatnonzero(is_in),
-            c_map=c_map,
+            c_map=sp.csr_array(c_map),
         )
 
     def apply(self, param_vector: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray) -> np.ndarray:
