@@ -544,12 +544,17 @@ class DoeMpc:
         return QpData.build(self._rows, weighted, self._hessian, self._weight, self.n_inputs, self.horizon, self.q_R,
                             self.q_I, self._r, self.slack_penalty, tangent=self.convexify == "tangent")
 
-    def _set_output_bounds(self) -> None:
+    def _output_bounds(self) -> dict[str, np.ndarray]:
+        """The soft output limits over the horizon in QP units about the current output point (Parameters ``y_lo``
+        and ``y_hi``)."""
         y_min, y_max = self.limits.outputs(self.n_outputs)  # no output limit: NO_OUTPUT_LIMIT QP units away
         lo = np.clip((y_min - self._y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None)
         hi = np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT)
-        self._compiled.parameters["y_lo"].value = np.tile(lo, self.horizon)
-        self._compiled.parameters["y_hi"].value = np.tile(hi, self.horizon)
+        return {"y_lo": np.tile(lo, self.horizon), "y_hi": np.tile(hi, self.horizon)}
+
+    def _set_output_bounds(self) -> None:
+        for name, value in self._output_bounds().items():
+            self._compiled.parameters[name].value = value
 
     # --- per step ---------------------------------------------------------------------------------------------
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray, psi: np.ndarray) -> None:
@@ -570,7 +575,7 @@ class DoeMpc:
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
                                                   u0=np.atleast_1d(u), y0=y))
-        self._set_output_bounds()
+        self._step_values.update(self._output_bounds())  # the step's values, like the others (no cvxpy checks)
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
