@@ -5,10 +5,10 @@ The QP is DAQP's::
     min 1/2 z' H z + f' z   s.t.   lower <= [z; A z] <= upper
 
 with ``H`` positive definite. A working set ``w`` (one entry per bound, then per row: ``+1`` the upper bound is
-active, ``-1`` the lower one, ``0`` inactive) fixes the active bounds and rows as equalities. The equality-constrained
-QP on it is solved by eliminating the variables at their bounds and the Schur complement of the active rows::
+active, ``-1`` the lower one, ``0`` inactive) fixes the active bounds and rows as equalities. The variables at their
+bounds are fixed there, and the equality-constrained QP in the others is one KKT solve::
 
-    H_FF z_F = -f_F - H_FB z_B - A_RF' mu_R,      A_RF z_F = b_R - A_RB z_B,
+    H_FF z_F + A_RF' mu_R = -f_F - H_FB z_B,      A_RF z_F = b_R - A_RB z_B,
 
 (``F`` the free variables, ``B`` those at a bound, ``R`` the active rows), and the multipliers of the bounds are
 ``mu_B = -(H z + f + A_R' mu_R)_B``. If ``z`` satisfies every bound and row within the primal tolerance and each
