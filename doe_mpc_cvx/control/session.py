@@ -103,7 +103,7 @@ class ExperimentSession:
             if p != 1:
                 raise SignalError(f"the model has {p} outputs: give a reference of shape (N, {p})")
             reference = benchmark_reference(controller.model, dt)
-        reference = _reference_rows(reference, p)
+        reference = _reference_matrix(reference, p)
         check_finite("reference", reference, dt)
         if n_steps is None:
             n = reference.shape[0]
@@ -430,7 +430,7 @@ class ExperimentSession:
         return float(u[0]) if u.size == 1 else u.copy()
 
 
-def _reference_rows(reference: np.ndarray, n_outputs: int) -> np.ndarray:
+def _reference_matrix(reference: np.ndarray, n_outputs: int) -> np.ndarray:
     """The absolute reference as (N, p) rows: shape (N,) or (N, 1) for one output, (N, p) for p outputs; any other
     shape raises :class:`SignalError` (a flat array is not taken apart into the outputs)."""
     arr = np.asarray(reference, dtype=float)
