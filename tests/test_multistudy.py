@@ -4,6 +4,8 @@ import pandas as pd
 import pytest
 
 from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.studies import multi
+from doe_mpc_cvx.studies.executors import run_points
 
 SMALL = """
 kind: multi
@@ -18,13 +20,21 @@ runs:
 """
 
 
-def test_multi_study_writes_the_fim_table_against_the_benchmark(tmp_path):
+def test_multi_study_writes_the_fim_table_against_the_benchmark(tmp_path, monkeypatch):
+    queued = []
+
+    def recording(run_point, tasks, *args):  # the designs in the order they are queued
+        queued.extend(index for _, index in tasks)
+        return run_points(run_point, tasks, *args)
+
+    monkeypatch.setattr(multi, "run_points", recording)
     config = tmp_path / "tiny.yaml"
     config.write_text(SMALL)
     assert main(["run", str(config), "--out", str(tmp_path), "--quiet", "--jobs", "1"]) == 0
+    assert queued == [1, 0]  # the D design, several times dearer, queued before the trace design
     folder = tmp_path / "tiny"
     table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
-    assert list(table["run"]) == ["benchmark", "single_V", "D"]
+    assert list(table["run"]) == ["benchmark", "single_V", "D"]  # the file's order
     assert {"logdet", "trace", "lambda_min", "logdet_gain_vs_benchmark", "tracking_rmse"} <= set(table.columns)
     assert (table["n_steps"].astype(int) == 60).all() and (table["error"] == "").all()
     assert table.loc[0, "logdet_gain_vs_benchmark"] == 0.0

@@ -201,7 +201,10 @@ def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
         "solver_failures": 0, "n_steps": n, "solve_ms_median": np.nan, "error": "",
     }]
     found: dict[int, tuple[dict[str, object], np.ndarray | None, np.ndarray | None]] = {}
-    tasks = [(config, i) for i in range(len(config.runs))]
+    # D, A and E designs re-weight their criterion at every step and cost several times a trace design: queued
+    # first, they are not the last ones left running on one core while the others idle
+    order = sorted(range(len(config.runs)), key=lambda i: config.runs[i].criterion == "trace")
+    tasks = [(config, i) for i in order]
     for index, *outcome in run_points(_design_task, tasks, options, config.study):  # a core per design
         found[index] = tuple(outcome)  # type: ignore[assignment]
     outcomes = [found[i] for i in range(len(config.runs))]
