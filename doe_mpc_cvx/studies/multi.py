@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..control.closed_loop import run_closed_loop
-from ..control.criteria import CRITERIA
+from ..control.criteria import CRITERIA, lookup
 from ..errors import CacheEntryError, ConfigError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npz
 from ..keys import digest, plain
@@ -201,9 +201,9 @@ def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
         "solver_failures": 0, "n_steps": n, "solve_ms_median": np.nan, "error": "",
     }]
     found: dict[int, tuple[dict[str, object], np.ndarray | None, np.ndarray | None]] = {}
-    # D, A and E designs re-weight their criterion at every step and cost several times a trace design: queued
-    # first, they are not the last ones left running on one core while the others idle
-    order = sorted(range(len(config.runs)), key=lambda i: config.runs[i].criterion == "trace")
+    # designs whose criterion weight varies (D, A, E) re-weight it at every step and cost several times the others:
+    # queued first, they are not the last ones left running on one core while the others idle
+    order = sorted(range(len(config.runs)), key=lambda i: not lookup(config.runs[i].criterion).varies)
     tasks = [(config, i) for i in order]
     for index, *outcome in run_points(_design_task, tasks, options, config.study):  # a core per design
         found[index] = tuple(outcome)  # type: ignore[assignment]
