@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: experiments reference test stress lint bench bench-pipeline bench-controller clean
+.PHONY: experiments reference test stress lint bench bench-pipeline bench-controller bench-libraries clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,10 +38,15 @@ bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
 	$(PY) benchmarks/bench.py
 	$(PY) benchmarks/pipeline.py
+	$(PY) benchmarks/libraries.py
 
 # Wall times of the main job alone (start-up, validate, a cold run of experiments/*.yaml and its rerun from cache).
 bench-pipeline: $(STAMP)
 	$(PY) benchmarks/pipeline.py
+
+# A cold run of every study in one process, timed inside DAQP, the FFTs, expm and LAPACK (results/bench/libraries.csv).
+bench-libraries: $(STAMP)
+	$(PY) benchmarks/libraries.py
 
 # The controller rows of the benchmark only (results/bench/controller.csv), without the slow cvxpy and IPOPT rows.
 bench-controller: $(STAMP)
