@@ -129,6 +129,8 @@ def main() -> None:
     table = pd.DataFrame(rows).fillna(0)
     total = table.drop(columns="study").sum()
     table = pd.concat([table, pd.DataFrame([{"study": "total", **total}])], ignore_index=True)
+    counts = [column for column in table.columns if column.endswith(" calls")]
+    table[counts] = table[counts].astype(int)  # written exactly, not to the seconds' 4 digits
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / "libraries.csv"
     partial = path.with_name(path.name + ".partial")
