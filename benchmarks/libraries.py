@@ -43,7 +43,8 @@ KERNELS = ("daqp.", "fft.", "expm", "lapack.")
 class Clock:
     """Calls and seconds per wrapped function, and the seconds of kernel calls made outside any other kernel call."""
 
-    def __init__(self) -> None:
+    def __init__(self, now: Callable[[], float] = time.perf_counter) -> None:
+        self._now = now
         self.calls: collections.Counter[str] = collections.Counter()
         self.seconds: collections.Counter[str] = collections.Counter()
         self.kernel_seconds = 0.0
@@ -55,11 +56,11 @@ class Clock:
         def timed(*args: Any, **kwargs: Any) -> Any:
             outermost_kernel = kernel and self._kernel_depth == 0
             self._kernel_depth += kernel
-            start = time.perf_counter()
+            start = self._now()
             try:
                 return function(*args, **kwargs)
             finally:
-                elapsed = time.perf_counter() - start
+                elapsed = self._now() - start
                 self._kernel_depth -= kernel
                 self.calls[name] += 1
                 self.seconds[name] += elapsed

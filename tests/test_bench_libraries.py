@@ -4,7 +4,6 @@ libraries as they were."""
 from __future__ import annotations
 
 import importlib.util
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,22 +15,33 @@ libraries = importlib.util.module_from_spec(SPEC)
 SPEC.loader.exec_module(libraries)
 
 
-def sleeper(seconds: float):
-    def run() -> None:
-        time.sleep(seconds)
-    return run
+class FakeClock:
+    """A ``perf_counter`` that moves only when a fake kernel says it took time (no sleeping, no real clock)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def taking(self, seconds: float, then=lambda: None):
+        def run() -> None:
+            then()
+            self.now += seconds
+        return run
 
 
 def test_a_kernel_inside_another_kernel_counts_once_and_inside_a_fit_counts_as_kernel_time():
-    clock = libraries.Clock()
-    inner = clock.wrap("fft.rfft", sleeper(0.02))
-    outer_kernel = clock.wrap("expm", lambda: (inner(), time.sleep(0.01)))
-    fit = clock.wrap("fits (least_squares)", lambda: (inner(), outer_kernel()))
+    fake = FakeClock()
+    clock = libraries.Clock(now=fake.perf_counter)
+    inner = clock.wrap("fft.rfft", fake.taking(2.0))
+    outer_kernel = clock.wrap("expm", fake.taking(1.0, then=inner))
+    fit = clock.wrap("fits (least_squares)", fake.taking(4.0, then=lambda: (inner(), outer_kernel())))
     fit()
     assert clock.calls == {"fft.rfft": 2, "expm": 1, "fits (least_squares)": 1}
-    # the fit's own FFT (0.02 s) and its expm (0.03 s, of which its FFT): 0.05 s of kernels, not 0.07
-    assert 0.05 <= clock.kernel_seconds < clock.seconds["fft.rfft"] + clock.seconds["expm"]
-    assert clock.kernel_seconds <= clock.seconds["fits (least_squares)"]
+    # the fit's own FFT (2 s) and its expm (3 s, 2 of them in the expm's FFT): 5 s of kernels, not 7
+    assert clock.seconds == {"fft.rfft": 4.0, "expm": 3.0, "fits (least_squares)": 9.0}
+    assert clock.kernel_seconds == 5.0
 
 
 def test_wrapped_counts_the_calls_and_restores_every_function():
