@@ -35,6 +35,9 @@ from typing import Any
 
 import pandas as pd
 
+from doe_mpc_cvx.files import atomic_write
+from doe_mpc_cvx.workers import SINGLE_THREAD_ENV
+
 OUT = Path("results/bench")
 #: Groups whose time counts as kernel time, by the prefix of a wrapper's name.
 KERNELS = ("daqp.", "fft.", "expm", "lapack.")
@@ -122,9 +125,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--studies", nargs="+", type=Path, default=sorted(Path("experiments").glob("*.yaml")))
     args = parser.parse_args()
-    for key in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        if os.environ.get(key) != "1":
-            raise SystemExit(f"run with {key}=1 (the setting of make experiments' workers): make bench-libraries")
+    for key, value in SINGLE_THREAD_ENV.items():
+        if os.environ.get(key) != value:
+            raise SystemExit(f"run with {key}={value} (the setting of make experiments' workers): make "
+                             "bench-libraries")
     with tempfile.TemporaryDirectory() as scratch:
         rows = [measure(study, Path(scratch)) for study in args.studies]
     table = pd.DataFrame(rows).fillna(0)
@@ -132,11 +136,8 @@ def main() -> None:
     table = pd.concat([table, pd.DataFrame([{"study": "total", **total}])], ignore_index=True)
     counts = [column for column in table.columns if column.endswith(" calls")]
     table[counts] = table[counts].astype(int)  # written exactly, not to the seconds' 4 digits
-    OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / "libraries.csv"
-    partial = path.with_name(path.name + ".partial")
-    table.to_csv(partial, index=False, float_format="%.4g")
-    os.replace(partial, path)
+    atomic_write(path, lambda tmp: table.to_csv(tmp, index=False, float_format="%.4g"))
     shown = ["study", "wall_s", "cpu_s", "kernels_s"] + [c for c in table.columns if c.endswith(" s")]
     print(table[shown].to_string(index=False, float_format=lambda v: f"{v:.1f}"))
     print(f"kernels alone on {os.cpu_count()} cores: at least {total['kernels_s'] / (os.cpu_count() or 1):.1f} s "
