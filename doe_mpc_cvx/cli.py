@@ -2,6 +2,9 @@
 
 ``run CONFIG...`` validates every file, then runs each study (cached points are reused); ``validate CONFIG...``
 checks files and every point's controller without running; ``show STUDY_OR_PATH`` prints a study's summary table.
+``--models PATH.py`` (each command, repeatable: a Python file or an importable module) loads the code that registers
+the model kinds a study file names (:func:`~doe_mpc_cvx.models.registry.load_models`); the person running the
+command names it, a study file never names code to import.
 
 Exit status: 0 when everything ran; 1 when some points failed or were refused (everything computed is written,
 and each distinct reason is printed once, ``error: <study>: <n> point(s): <reason>``); 2 for a user's mistake
@@ -23,8 +26,14 @@ from typing import TextIO
 
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 from .files import check_study_name, prepare_out_root, prepare_study_folder
+from .models.registry import load_models
 from .studies.registry import StudyKind, load, show_table
 from .workers import pool_on_demand, remembered_interrupts
+
+
+def _models_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--models", action="append", default=[], metavar="PATH.py",
+                        help="a Python file or importable module registering model kinds (repeatable)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -40,11 +49,14 @@ def _parser() -> argparse.ArgumentParser:
                      help="local cores (default) or a Dask distributed cluster")
     run.add_argument("--scheduler", help="Dask scheduler address for --executor dask, e.g. tcp://host:8786")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _models_option(run)
     validate = sub.add_parser("validate", help="check study files and every point's controller without running")
     validate.add_argument("configs", nargs="+", type=Path, help="study YAML files")
+    _models_option(validate)
     show = sub.add_parser("show", help="print a study's summary table")
     show.add_argument("target", help="a study name, its results folder, its summary.csv or its YAML file")
     show.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
+    _models_option(show)
     return parser
 
 
@@ -143,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings(), remembered_interrupts():
             warnings.showwarning = _one_line_warning
             warnings.simplefilter("always", CacheEntryWarning)  # every discarded entry is reported
+            for spec in args.models:  # before any study file is read: they name the kinds these register
+                load_models(spec)
             return COMMANDS[args.command](args)
     except DoeMpcError as exc:
         print(f"error: {exc}", file=sys.stderr)

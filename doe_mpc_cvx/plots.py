@@ -88,7 +88,7 @@ def _draw_column(axes: Sequence[Axes], result: ClosedLoopResult, benchmark_u: np
         unit = ch.output_units[0] if len(set(ch.output_units)) == 1 and ch.output_units[0] else ""
         output = ch.output_names[0] if p == 1 else "y"
         ax.set_ylabel(f"{param}·d{output}/d{param}" + (f" ({unit})" if unit else ""))
-    axes[-1].set_xlabel("t (s)")
+    axes[-1].set_xlabel(f"t ({ch.time_unit})")
     for ax in axes:
         if result.disturbance_t is not None:
             ax.axvline(result.disturbance_t, color="k", ls="--", lw=0.9)

@@ -67,8 +67,43 @@ def raise_if_interrupted() -> None:
 
 
 def ignore_interrupt() -> None:
-    """Worker initializer: Ctrl-C is for the parent, which stops the pool."""
+    """Ctrl-C is for the parent, which stops the pool."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: What every worker process runs before its first task: ``(function, args)`` pairs in order (the model files of
+#: ``--models``, :func:`~doe_mpc_cvx.models.registry.load_models`); module-level functions, pickled by name.
+_SETUP: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
+
+
+def add_worker_setup(fn: Callable[..., Any], *args: Any) -> None:
+    """Have every worker process started from now on (local pools and, per task, Dask workers) call
+    ``fn(*args)`` before its first task; ``fn`` must be idempotent (a Dask worker may call it once per task)."""
+    if (fn, args) not in _SETUP:
+        _SETUP.append((fn, args))
+
+
+def worker_setup() -> tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...]:
+    """The setups a worker runs (:func:`add_worker_setup`), for an executor that carries them to its tasks."""
+    return tuple(_SETUP)
+
+
+def prepare_worker(setup: tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...] = ()) -> None:
+    """Worker initializer: Ctrl-C ignored (:func:`ignore_interrupt`), then the setups (:func:`add_worker_setup`)
+    of the parent, recorded here so that this process passes them on to pools it starts itself."""
+    ignore_interrupt()
+    for fn, args in setup:
+        add_worker_setup(fn, *args)
+        fn(*args)
+
+
+def run_prepared(setup: tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...], fn: Callable[..., Any],
+                 *args: Any, **kwargs: Any) -> Any:
+    """``fn(*args, **kwargs)`` after the setups (a Dask task: its worker was not started by this package)."""
+    for setup_fn, setup_args in setup:
+        add_worker_setup(setup_fn, *setup_args)
+        setup_fn(*setup_args)
+    return fn(*args, **kwargs)
 
 
 def terminate(pool: ProcessPoolExecutor) -> None:
@@ -84,14 +119,15 @@ def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
     """A pool of ``n_workers`` (default: the local core count) spawned with :data:`SINGLE_THREAD_ENV`.
 
     The variables are set only while the pool starts its workers and restored afterwards. The workers ignore
-    SIGINT; if the body raises (including ``KeyboardInterrupt``) they are terminated instead of awaited.
+    SIGINT and run the setups (:func:`add_worker_setup`: the ``--models`` files) before their first task; if the
+    body raises (including ``KeyboardInterrupt``) they are terminated instead of awaited.
     """
     workers = n_workers or os.cpu_count() or 1
     saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
     os.environ.update(SINGLE_THREAD_ENV)
     try:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=ignore_interrupt)
+                                   initializer=prepare_worker, initargs=(worker_setup(),))
         list(pool.map(int, range(workers)))  # start every worker now, under the single-thread environment
     finally:
         for key, value in saved.items():

@@ -253,7 +253,7 @@ def test_validation_studies_have_the_same_bounds(tmp_path, capsys, change, messa
     [
         ("quadtank", ("horizon: 20", "horizon: 300"), "controller.horizon = 300: building the controller would take "
                                                       "about 1.3 GB (about 3.6 kB x (horizon x 2 inputs)^2)"),
-        ("quadtank", ("dt: 1.0", "dt: .inf"), "dt = inf: must be a finite number in [0.001, 3600] s"),
+        ("quadtank", ("dt: 1.0", "dt: .inf"), "dt = inf: must be a finite number in [1e-06, 1e+06]"),
         ("cathode_joint", ("model: {kind: cathode}", "model: {kind: cathode, values: {n_cells: 96.5}}"),
          "model.values.n_cells = 96.5: must be an integer in [1, 10000] cells"),
         ("cathode_joint", ("q_I: 0.06}", "q_I: '0.06'}"), "runs.0.q_I = '0.06': must be a finite number"),

@@ -115,7 +115,7 @@ def test_damaged_monte_carlo_chunks_are_discarded_and_refitted_identically(tmp_p
     first = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache_dir=tmp_path)
     chunks = sorted(tmp_path.rglob("chunk_*.npy"))
     chunks[0].write_bytes(chunks[0].read_bytes()[:40])  # truncated inside the header
-    save_npy(chunks[1], np.full((2, 2), -1.0))  # well-formed but negative estimates
+    save_npy(chunks[1], np.full((2, 4), -1.0))  # well-formed but negative estimates (and standard errors)
     again = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache_dir=tmp_path)
     messages = [str(w.message) for w in recwarn.list if w.category is CacheEntryWarning]
     assert len(messages) == 2 and "not a valid .npy" in messages[0] and "neither positive nor a failed" in messages[1]

@@ -36,7 +36,7 @@ def test_jacobian_is_the_derivative_of_the_residuals() -> None:
     u = random_input(np.random.default_rng(4), 300)
     y = exact_cathode_pressure(PLANT, u)
     scale = np.array([PLANT.c, PLANT.V]) * 1.1
-    problem = _OutputError(PLANT, ("c", "V"), u, y, 100.0, 0.1, scale)
+    problem = _OutputError(PLANT, ("c", "V"), u[:, None], y[:, None], 100.0, 0.1, scale)
     z = np.array([0.97, 1.04])
     jac = problem.jacobian(z)
     for i in range(2):
@@ -82,6 +82,7 @@ def test_monte_carlo_is_independent_of_chunking_workers_and_resumes_from_cache(t
     poisoned = np.load(chunks[0]) * 0 + 1.0  # a cached chunk is reused as is, not recomputed
     np.save(chunks[0], poisoned)
     c = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=5, n_workers=1, cache_dir=tmp_path)
-    np.testing.assert_array_equal(c.estimates[:5], poisoned)
+    np.testing.assert_array_equal(np.hstack([c.estimates[:5], c.std_errors[:5]]), poisoned)
     np.testing.assert_array_equal(c.estimates[5:], a.estimates[5:])
+    np.testing.assert_array_equal(c.std_errors[5:], a.std_errors[5:])
     assert len(list(tmp_path.rglob("chunk_*.npy"))) == 3

@@ -106,7 +106,7 @@ def test_parameters_that_move_the_operating_input_get_their_own_transform() -> N
     model = MovingInput(MODEL)
     y_meas = np.full(300, 1.1e5)
     scale = np.array([MODEL.c, MODEL.V])
-    problem = _OutputError(model, PARAMS, u, y_meas, 100.0, 0.1, scale)
+    problem = _OutputError(model, PARAMS, u[:, None], y_meas[:, None], 100.0, 0.1, scale)
     for z in ([1.0, 1.0], [0.9, 1.1], [1.2, 0.95]):
         moved = model.with_parameters(**dict(zip(PARAMS, (np.array(z) * scale).tolist(), strict=True)))
         y, _ = impulse_responses(dmc.discretise(moved, PARAMS, 0.1), 300).respond(u)

@@ -45,7 +45,7 @@ def test_multi_study_writes_the_fim_table_against_the_benchmark(tmp_path, monkey
 @pytest.mark.parametrize(
     "change,message",
     [
-        (("params: [c, V]", "params: [c, T]"), "parameter 'T' is not one of the model's"),
+        (("params: [c, V]", "params: [c, T]"), "params: 'T' is not a parameter of model 'cathode'"),
         (("n_steps: 60", "n_step: 60"), "n_step"),
         (("criterion: D", "criterion: G"), "runs.1.criterion"),
     ],

@@ -56,7 +56,7 @@ def _study(values: dict[str, float], params: list[str]) -> dict[str, object]:
     ({"a1": 0.03}, ["a1"], "the steady levels would be 68.69, 12.78, 1.634, 1.409 cm"),  # a tank would spill over
     ({"a5": 0.1}, ["a1"], "model.values.a5: not a quadruple-tank parameter"),
     ({"gamma1": 1.5}, ["a1"], "must lie in (0, 1) for a valve ratio"),
-    ({}, ["c"], "parameter 'c' is not one of the model's ['a1', 'a2', 'a3', 'a4', 'gamma1', 'gamma2']"),
+    ({}, ["c"], "params: 'c' is not a parameter of model 'quadtank'; its parameters are a1, a2, a3, a4, gamma1"),
 ])
 def test_a_quadtank_study_file_is_checked_without_building_its_model(values, params, message):
     with pytest.raises(ConfigError) as info:

@@ -199,11 +199,14 @@ def test_repeated_channel_names_are_refused_they_would_merge_table_columns():
                                 info=info)
 
 
-def test_noise_on_a_nonlinear_model_is_refused_before_any_step():
+def test_noise_on_a_nonlinear_model_runs_on_the_extended_kalman_filter():
     tank = dmc.quadruple_tank()
     ctrl = dmc.DoeMpc(tank, param="a1", q_I=1.0, horizon=5, convexify="fold")
-    with pytest.raises(dmc.ControllerError, match=r"noise= .* output feedback is for linear models"):
-        dmc.run_closed_loop(tank, ctrl, reference=np.tile([13.0, 12.0], (5, 1)), noise=0.1)
+    reference = np.tile(tank.operating_point().y0, (30, 1))
+    exact = dmc.run_closed_loop(tank, ctrl, reference=reference)
+    noisy = dmc.run_closed_loop(tank, ctrl, reference=reference, noise=0.01, seed=2)
+    assert noisy.solver_failures == 0
+    assert np.abs(noisy.y - exact.y).max() < 0.2  # cm: the filter's estimates keep the run close to the exact one
 
 
 def test_output_response_is_every_output_of_the_model_as_simulated(model):

@@ -105,16 +105,6 @@ def two_by_two() -> dmc.GreyBoxModel:
                                    {"a": 0.5, "b": 0.8}, n_inputs=2, info=info)
 
 
-def test_identification_refuses_a_model_of_several_inputs_and_outputs_with_the_reason() -> None:
-    model = two_by_two()
-    u, y = np.tile([0.3, -0.2], (20, 1)), np.zeros((20, 2))
-    for call in (lambda: dmc.fit_output_error(model, u, y, [0.5, 0.8]),
-                 lambda: dmc.monte_carlo(model, u, 2, 0.1, n_workers=1)):
-        with pytest.raises(dmc.SignalError, match="identification handles one input and one output here; this "
-                                                  "GreyBoxModel has 2 inputs and 2 outputs"):
-            call()
-
-
 def draining_tank() -> dmc.GreyBoxModel:
     """``A dh/dt = q - a sqrt(2 g h)``: a nonlinear tank (cm, cm^3/s) whose linearisation is not the model."""
     info = dmc.ModelInfo(("q",), ("h",), ("cm3/s",), ("cm",), limits=dmc.Limits(5.0, 40.0, 1.0), sample_time_s=1.0)

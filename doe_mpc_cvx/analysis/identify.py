@@ -1,25 +1,36 @@
-"""Output-error identification from noisy experiments and its Monte Carlo check against the Cramer-Rao bound.
+"""Output-error identification from noisy experiments, its covariance, and its Monte Carlo check against the
+Cramer-Rao bound.
 
-An experiment is an applied current ``u_0 .. u_{N-1}`` started at the plant's steady operating point; the bench
-measures ``y_meas,k = y_k(theta_true) + e_k`` with white Gaussian noise ``e_k ~ N(0, sigma^2)``. The output-error
+An experiment is an applied input ``u_0 .. u_{N-1}`` (N,) or (N, m) started at the model's own start state (a
+linear deviation model's operating point, a nonlinear model's given or steady start); the bench measures its ``p``
+outputs ``y_meas,k = y_k(theta_true) + e_k`` with white Gaussian noise ``e_k ~ N(0, Sigma)``, where ``sigma`` gives
+``Sigma`` as one standard deviation for every output, one per output, or the (p, p) covariance. The output-error
 estimate is the nonlinear least-squares solution
 
-    theta_hat = argmin_theta  sum_k (y_k(theta) - y_meas,k)^2 / sigma^2,
+    theta_hat = argmin_theta  sum_k |S^-1 (y_k(theta) - y_meas,k)|^2,    S S' = Sigma,
 
-computed by :func:`scipy.optimize.least_squares` with the exact Jacobian ``dr_k/dtheta = psi_k / sigma`` (the
-total output sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that both parameters
-are of order one. A linear model's outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d, by
-:func:`~doe_mpc_cvx.maths.responses.impulse_responses`); a nonlinear model's are those of its nonlinear equations,
-the sensitivities propagated through the integrator (:func:`~doe_mpc_cvx.maths.sensitivity.output_sensitivities`),
-never its linearisation. Identification handles one input and one output: a model with several is refused.
-For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance is ``FIM^-1`` with
-``FIM = sum_k psi_k psi_k' / sigma^2`` (eq. 5): the empirical standard deviation over noise realisations should
-match the Cramer-Rao bound ``sqrt(diag(FIM^-1))``, and a design that raises the Fisher information of a parameter
-should shrink its empirical spread by ``sqrt`` of the information ratio.
+all outputs stacked (:func:`~doe_mpc_cvx.maths.sensitivity.noise_whitener`), computed by
+:func:`scipy.optimize.least_squares` with the exact Jacobian ``dr_k/dtheta = S^-1 Psi_k`` (the total output
+sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that every parameter is of order
+one. A linear model's outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d, by
+:func:`~doe_mpc_cvx.maths.responses.impulse_responses`, any number of inputs and outputs); a nonlinear model's are
+those of its nonlinear equations, the sensitivities propagated through the integrator
+(:func:`~doe_mpc_cvx.maths.sensitivity.output_sensitivities`), never its linearisation.
 
-:func:`monte_carlo` repeats the fit for ``M`` noise realisations. Realisation ``j`` draws its noise and its
-perturbed initial guess from ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is
-split; chunks of realisations run in parallel on local cores and each finished chunk is cached atomically, so an
+For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance is
+``s^2 (J' J)^-1`` with ``J`` the Jacobian of the whitened residuals at the estimate: ``J' J`` is the Fisher
+information ``FIM = sum_k Psi_k' Sigma^-1 Psi_k`` (eq. 5) there, and ``s^2 = 1`` when ``sigma`` is the true noise
+level. With ``sigma=None`` the noise level is unknown: the residuals are left in output units and
+``s^2 = RSS / (N p - P)`` estimates a common variance. Each :class:`Fit` reports this covariance and its standard
+errors, so one experiment on the bench gives its uncertainty; a direction of the parameters that the data do not
+see (``J' J`` singular) gets an infinite standard error instead of an exception.
+
+:func:`monte_carlo` repeats the fit for ``M`` noise realisations: the empirical standard deviation of the
+estimates should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))`` at the truth and the mean reported standard
+error, and a design that raises the Fisher information of a parameter should shrink its empirical spread by
+``sqrt`` of the information ratio. Realisation ``j`` draws its noise and its perturbed initial guess from
+``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is split; chunks of realisations
+run in parallel on local cores and each finished chunk (estimates and standard errors) is cached atomically, so an
 interrupted study resumes where it stopped. The workers are spawned with single-threaded BLAS
 (:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the
 same cores made them an order of magnitude slower.
@@ -41,7 +52,14 @@ from ..errors import SignalError
 from ..files import save_npy
 from ..keys import array_digest, digest, model_fingerprint
 from ..maths.responses import impulse_responses, input_transform
-from ..maths.sensitivity import discretise, fisher_information, output_sensitivities, sample_time
+from ..maths.sensitivity import (
+    as_input_matrix,
+    discretise,
+    fisher_information,
+    noise_whitener,
+    output_sensitivities,
+    sample_time,
+)
 from ..models import LinearGreyBoxModel
 from ..untrusted import load_array
 from ..workers import worker_pool
@@ -51,11 +69,33 @@ if TYPE_CHECKING:
 
 #: Relative box ``theta / theta_ref`` the estimate is confined to (physical parameters stay positive).
 RELATIVE_BOUNDS = (0.05, 20.0)
+#: Version of what a cached Monte Carlo chunk holds (2: estimates and their standard errors side by side).
+MONTE_CARLO_CACHE_VERSION = 2
+
+#: A noise level: one standard deviation for every output, one per output, or the (p, p) covariance.
+Noise = float | Sequence[float] | np.ndarray
 
 
 @dataclass(frozen=True)
 class Fit:
-    """One output-error estimate: parameters, final cost ``sum r_k^2 / 2`` and the solver's report."""
+    """One output-error estimate with its first-order covariance and the solver's report.
+
+    Attributes
+    ----------
+    theta
+        The estimate (P,), in the order of ``params``.
+    cost
+        Final cost ``sum r_k^2 / 2`` of the whitened residuals (in output units with ``sigma=None``).
+    covariance
+        ``s^2 (J' J)^-1`` (P, P) in parameter units (module docstring); the rows and columns of parameters along a
+        direction the data do not see (``J' J`` singular) are inf.
+    std_errors
+        ``sqrt(diag(covariance))`` (P,): inf for a parameter the data do not determine.
+    residual_std
+        ``sqrt(2 cost / (N p - P))``: the noise standard deviation estimated from the residuals, in output units
+        with ``sigma=None``, else relative to ``sigma`` (about 1 when ``sigma`` is the true noise level); NaN
+        without more measurements than parameters.
+    """
 
     params: tuple[str, ...]
     theta: np.ndarray
@@ -63,20 +103,33 @@ class Fit:
     nfev: int
     success: bool
     message: str
+    covariance: np.ndarray
+    std_errors: np.ndarray
+    residual_std: float
+
+    def to_frame(self) -> pd.DataFrame:
+        """One row per parameter: estimate, standard error, and the standard error in % of the estimate."""
+        return pd.DataFrame({"param": list(self.params), "estimate": self.theta, "std_error": self.std_errors,
+                             "std_error_rel_pct": 100 * self.std_errors / np.abs(self.theta)})
 
 
 class _OutputError:
     """Residuals and exact Jacobian of the output-error problem in relative coordinates ``z = theta / scale``.
 
-    For a linear model the input's transform (:func:`~doe_mpc_cvx.maths.responses.input_transform`) is taken once
-    for all the evaluations of a fit, and again only for parameters that move the operating input ``u0``; a
-    nonlinear model is simulated with its sensitivities at every new ``z``.
+    The residuals of all outputs are stacked output by output, ``(p N,)``, and whitened: divided by the standard
+    deviations as given (the same numbers as the one-output division ``r / sigma``), or multiplied by ``S^-1`` of a
+    covariance (:func:`~doe_mpc_cvx.maths.sensitivity.noise_whitener`). For a linear model the input's transform
+    (:func:`~doe_mpc_cvx.maths.responses.input_transform`) is taken once for all the evaluations of a fit, and
+    again only for parameters that move the operating input ``u0``; a nonlinear model is simulated with its
+    sensitivities at every new ``z``.
     """
 
     def __init__(self, model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, y_meas: np.ndarray,
-                 sigma: float, dt: float, scale: np.ndarray) -> None:
+                 sigma: Noise, dt: float, scale: np.ndarray) -> None:
         self.model, self.params, self.y_meas = model, params, y_meas
-        self.sigma, self.dt, self.scale = sigma, dt, scale
+        self.dt, self.scale = dt, scale
+        self.whitener = noise_whitener(sigma, y_meas.shape[1])
+        self.std = None if np.ndim(sigma) == 2 else np.asarray(sigma, dtype=float)
         self.u = u
         self.transform = input_transform(u, model.operating_point().u0)
         self._z: np.ndarray | None = None
@@ -93,33 +146,43 @@ class _OutputError:
             disc = discretise(model, self.params, self.dt)
             if not np.array_equal(disc.u0, self.transform.u0):
                 self.transform = input_transform(self.u, disc.u0)
-            self._y, self._psi = impulse_responses(disc, self.u.size).respond(self.transform)
+            self._y, self._psi = impulse_responses(disc, self.u.shape[0]).respond(self.transform)
         self._z = z.copy()
+
+    def _white(self, values: np.ndarray) -> np.ndarray:
+        """``values`` (..., p) in units of the noise."""
+        return values / self.std if self.std is not None else values @ self.whitener.T
 
     def residuals(self, z: np.ndarray) -> np.ndarray:
         self._simulate(z)
-        return (self._y[:, 0] - self.y_meas) / self.sigma
+        return self._white(self._y - self.y_meas).T.ravel()
 
     def jacobian(self, z: np.ndarray) -> np.ndarray:
         self._simulate(z)
-        return self._psi[:, :, 0] * self.scale / self.sigma
+        white = self._white(self._psi * self.scale[:, None])  # (N, P, p)
+        # output-major like the residuals; for one output a view in the memory order of the responses, which the
+        # solver's arithmetic follows (so one-output estimates are those of the plain ``psi[:, :, 0] / sigma``)
+        return white.transpose(2, 0, 1).reshape(-1, self.scale.size)
 
 
-def _check_single_channel(model: LinearGreyBoxModel) -> None:
-    """Refuse a model of several inputs or outputs (:class:`~doe_mpc_cvx.errors.SignalError`)."""
-    op = model.operating_point()
-    n_inputs, n_outputs = np.size(op.u0), np.size(op.y0)
-    if (n_inputs, n_outputs) != (1, 1):
-        raise SignalError(f"identification handles one input and one output here; this {type(model).__name__} has "
-                          f"{n_inputs} inputs and {n_outputs} outputs")
+def _covariance(jac: np.ndarray, scale: np.ndarray, variance: float) -> np.ndarray:
+    """``variance (J' J)^-1`` in parameter units from the Jacobian ``jac`` (N p, P) in relative coordinates
+    ``z = theta / scale``: the pseudo-inverse over the directions the data see, inf rows and columns for the
+    parameters with a share in a direction they do not (an eigenvalue of ``J' J`` at rounding level)."""
+    eigenvalues, vectors = np.linalg.eigh(jac.T @ jac)
+    seen = eigenvalues > eigenvalues.max(initial=0.0) * eigenvalues.size * np.finfo(float).eps
+    cov = (vectors[:, seen] / eigenvalues[seen]) @ vectors[:, seen].T * (np.outer(scale, scale) * variance)
+    blind = np.any(np.abs(vectors[:, ~seen]) > np.sqrt(np.finfo(float).eps), axis=1)
+    cov[blind, :] = cov[:, blind] = np.inf
+    return cov
 
 
 def _noise_free_output(model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, dt: float) -> np.ndarray:
-    """Noise-free outputs ``y_1 .. y_N`` (N, p) of an experiment from the steady operating point: the exact ZOH
-    response of a linear model, the nonlinear equations of a nonlinear one."""
+    """Noise-free outputs ``y_1 .. y_N`` (N, p) of an experiment from the model's start: the exact ZOH response of
+    a linear model, the nonlinear equations of a nonlinear one."""
     if getattr(model, "is_nonlinear", False):
         return output_sensitivities(model, u, params, dt)[0]
-    return impulse_responses(discretise(model, params, dt), u.size).respond(u)[0]
+    return impulse_responses(discretise(model, params, dt), u.shape[0]).respond(u)[0]
 
 
 def fit_output_error(
@@ -128,68 +191,89 @@ def fit_output_error(
     y_meas: np.ndarray,
     theta0: Sequence[float] | np.ndarray,
     params: Sequence[str] | None = None,
-    sigma: float = 1.0,
+    sigma: Noise | None = 1.0,
     dt: float | None = None,
 ) -> Fit:
-    """Output-error least-squares estimate of ``params`` from one noisy experiment (module docstring).
+    """Output-error least-squares estimate of ``params`` from one noisy experiment, with its covariance (module
+    docstring).
 
     Parameters
     ----------
     model
-        Model structure, linear or nonlinear, of one input and one output (others are refused); its other fields
-        (temperature, operating current, ...) are taken as known.
+        Model structure, linear or nonlinear, of any number of inputs and outputs; its other fields (temperature,
+        operating current, start state, ...) are taken as known.
     u
-        Applied input ``u_0 .. u_{N-1}`` (absolute), the experiment starting at the steady operating point.
+        Applied input ``u_0 .. u_{N-1}`` (absolute), shape (N,) for one input or (N, m), the experiment starting
+        at the model's start state.
     y_meas
-        Measured outputs ``y_1 .. y_N`` (absolute), shape (N,).
+        Measured outputs ``y_1 .. y_N`` (absolute), shape (N,) for one output or (N, p).
     theta0
         Initial guess, one value per parameter; it also sets the relative scaling.
     params
         Parameters to estimate; default all of the model's.
     sigma
-        Noise standard deviation (output units); it scales the residuals and does not change the estimate.
+        Output noise in output units: one standard deviation for every output, one per output, or the (p, p)
+        covariance. It weighs the outputs against each other (a scalar does not change the estimate) and, as the
+        true noise level, sets the covariance ``(J' J)^-1``. None: the noise level is unknown, the estimate is that
+        of ``sigma=1`` and the covariance is scaled by the residual variance ``RSS / (N p - P)``.
     dt
         Sample time (s); default the model's own (``model.info.sample_time_s``).
     """
     names = tuple(model.param_names if params is None else params)
     dt = sample_time(model, dt)
-    _check_single_channel(model)
-    u = np.asarray(u, dtype=float).ravel()
-    y_meas = np.asarray(y_meas, dtype=float).ravel()
+    op = model.operating_point()
+    u = as_input_matrix(u, op.u0.size)
+    y = np.asarray(y_meas, dtype=float)
+    y = y[:, None] if y.ndim == 1 and op.y0.size == 1 else y
+    if y.shape != (u.shape[0], op.y0.size):
+        raise SignalError(f"u has {u.shape[0]} samples and y_meas shape {np.shape(y_meas)}; give one measurement "
+                          f"per input, of shape ({u.shape[0]}, {op.y0.size})")
     scale = np.asarray(theta0, dtype=float)
-    if u.size != y_meas.size or u.size == 0:
-        raise SignalError(f"u has {u.size} samples and y_meas {y_meas.size}; give one measurement per input")
     if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise SignalError(f"theta0 = {scale.tolist()} must hold one positive value per parameter {list(names)}")
-    problem = _OutputError(model, names, u, y_meas, sigma, dt, scale)
+    dof = y.size - len(names)
+    if sigma is None and dof <= 0:
+        raise SignalError(f"{y.size} measurements for {len(names)} parameters: estimating the noise level "
+                          "(sigma=None) needs more measurements than parameters")
+    problem = _OutputError(model, names, u, y, 1.0 if sigma is None else sigma, dt, scale)
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
 
     sol = scipy.optimize.least_squares(
         problem.residuals, np.ones(len(names)), jac=problem.jacobian, bounds=RELATIVE_BOUNDS, method="trf",
         x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
     )
-    return Fit(names, sol.x * scale, float(sol.cost), int(sol.nfev), bool(sol.success), str(sol.message))
+    residual_std = float(np.sqrt(2.0 * sol.cost / dof)) if dof > 0 else np.nan
+    cov = _covariance(sol.jac, scale, residual_std**2 if sigma is None else 1.0)  # sol.jac is taken at sol.x
+    return Fit(names, sol.x * scale, float(sol.cost), int(sol.nfev), bool(sol.success), str(sol.message), cov,
+               np.sqrt(np.diag(cov)), residual_std)
 
 
 @dataclass(frozen=True)
 class MonteCarloResult:
-    """Estimates of ``M`` noise realisations of one experiment next to the Cramer-Rao bound.
+    """Estimates of ``M`` noise realisations of one experiment and their reported standard errors next to the
+    Cramer-Rao bound.
 
     Attributes
     ----------
     estimates
         (M, P) estimates; rows of failed fits are NaN.
+    std_errors
+        (M, P) standard errors each fit reported (:attr:`Fit.std_errors`, ``sigma`` taken as known); NaN rows for
+        failed fits.
     theta_true
         The plant's parameters (P,).
     fim
         Fisher-information matrix at ``theta_true`` for this experiment and ``sigma`` (eq. 5), (P, P).
+    sigma
+        The output noise the realisations were drawn with (a standard deviation, one per output, or a covariance).
     """
 
     params: tuple[str, ...]
     theta_true: np.ndarray
     estimates: np.ndarray
+    std_errors: np.ndarray
     fim: np.ndarray
-    sigma: float
+    sigma: float | np.ndarray
     from_cache: bool = False  # every chunk of the estimates was read from the cache, none fitted
 
     @property
@@ -211,6 +295,11 @@ class MonteCarloResult:
         return np.nanstd(self.estimates, axis=0, ddof=1)
 
     @property
+    def std_error_mean(self) -> np.ndarray:
+        """Mean standard error the fits reported: close to :attr:`std` when the first-order covariance holds."""
+        return np.nanmean(self.std_errors, axis=0)
+
+    @property
     def bias(self) -> np.ndarray:
         """Mean estimate minus the true value."""
         return np.nanmean(self.estimates, axis=0) - self.theta_true
@@ -220,13 +309,15 @@ class MonteCarloResult:
         return self.std / self.crb
 
     def to_frame(self) -> pd.DataFrame:
-        """One row per parameter: true value, CRB, empirical std and bias (absolute and relative), ratio."""
+        """One row per parameter: true value, CRB, empirical std, mean reported standard error and bias (absolute
+        and relative), ratio."""
         return pd.DataFrame(
             {
                 "param": list(self.params),
                 "theta_true": self.theta_true,
                 "crb": self.crb,
                 "std": self.std,
+                "std_error_mean": self.std_error_mean,
                 "bias": self.bias,
                 "crb_rel_pct": 100 * self.crb / self.theta_true,
                 "std_rel_pct": 100 * self.std / self.theta_true,
@@ -253,7 +344,7 @@ class _Chunk:
     plant: LinearGreyBoxModel
     u: np.ndarray
     params: tuple[str, ...]
-    sigma: float
+    sigma: float | np.ndarray
     seed: int
     guess_spread: float
     dt: float
@@ -261,48 +352,59 @@ class _Chunk:
     stop: int
 
 
+def _noise(rng: np.random.Generator, sigma: float | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Output noise (N, p) of standard deviation ``sigma`` (one, or one per output) or covariance ``sigma``."""
+    z = rng.standard_normal(shape)
+    return z @ np.linalg.cholesky(sigma).T if np.ndim(sigma) == 2 else sigma * z
+
+
 def _run_chunk(chunk: _Chunk) -> np.ndarray:
-    """Fit realisations ``start .. stop-1``: noise ``N(0, sigma^2)``, guess ``theta_true (1 + U(-s, s))``."""
+    """Fit realisations ``start .. stop-1``: noise ``N(0, Sigma)``, guess ``theta_true (1 + U(-s, s))``; one row
+    per realisation, its estimates then its standard errors (P + P)."""
     theta_true = np.array([chunk.plant.parameter(p) for p in chunk.params])
     y_true = _noise_free_output(chunk.plant, chunk.params, chunk.u, chunk.dt)
-    out = np.full((chunk.stop - chunk.start, len(chunk.params)), np.nan)
+    out = np.full((chunk.stop - chunk.start, 2 * len(chunk.params)), np.nan)
     for row, j in enumerate(range(chunk.start, chunk.stop)):
         rng = realisation_rng(chunk.seed, j)
-        y_meas = y_true[:, 0] + chunk.sigma * rng.standard_normal(chunk.u.size)
+        y_meas = y_true + _noise(rng, chunk.sigma, y_true.shape)
         theta0 = theta_true * (1.0 + rng.uniform(-chunk.guess_spread, chunk.guess_spread, len(chunk.params)))
         fit = fit_output_error(chunk.plant, chunk.u, y_meas, theta0, chunk.params, chunk.sigma, chunk.dt)
         if fit.success:
-            out[row] = fit.theta
+            out[row] = np.concatenate([fit.theta, fit.std_errors])
     return out
 
 
 def _chunk_key(chunk: _Chunk) -> str:
     """Digest of everything a chunk's estimates depend on (:func:`~doe_mpc_cvx.keys.digest`: with the package and
-    cache versions; the plant by its numbers, the same in every process)."""
-    return digest({"plant": model_fingerprint(chunk.plant), "params": list(chunk.params), "sigma": chunk.sigma,
-                   "seed": chunk.seed, "guess_spread": chunk.guess_spread, "dt": chunk.dt,
-                   "u": array_digest(chunk.u)})
+    cache versions and :data:`MONTE_CARLO_CACHE_VERSION`; the plant by its numbers, the same in every process)."""
+    return digest({"version": MONTE_CARLO_CACHE_VERSION, "plant": model_fingerprint(chunk.plant),
+                   "params": list(chunk.params), "sigma": chunk.sigma, "seed": chunk.seed,
+                   "guess_spread": chunk.guess_spread, "dt": chunk.dt, "u": array_digest(chunk.u)})
 
 
 def _chunk_path(chunk: _Chunk, cache_dir: Path) -> Path:
     return cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
 
 
-def _chunk_problem(estimates: np.ndarray) -> str | None:
-    """What is wrong with cached estimates (None if nothing): each row is a failed fit (all NaN) or positive."""
-    failed = np.isnan(estimates).all(axis=1)
-    fitted = estimates[~failed]
-    if not (np.isfinite(fitted).all() and (fitted > 0).all()):
-        return "holds estimates that are neither positive nor a failed fit (a row of NaN)"
+def _chunk_problem(values: np.ndarray) -> str | None:
+    """What is wrong with a cached chunk (None if nothing): each row is a failed fit (all NaN) or positive finite
+    estimates with positive (possibly inf) standard errors."""
+    fitted = values[~np.isnan(values).all(axis=1)]
+    estimates, errors = np.split(fitted, 2, axis=1)
+    if not (np.isfinite(estimates).all() and (estimates > 0).all() and (errors > 0).all()):
+        return ("holds estimates that are neither positive nor a failed fit (a row of NaN), or standard errors "
+                "that are not positive")
     return None
 
 
 def _cached_chunk(chunk: _Chunk, cache_dir: Path | None) -> np.ndarray | None:
-    """A chunk's cached estimates, or None (none cached, or the file was malformed and is discarded with one
-    :class:`~doe_mpc_cvx.errors.CacheEntryWarning`: :func:`~doe_mpc_cvx.untrusted.load_array`)."""
+    """A chunk's cached estimates and standard errors (rows of P + P), or None (none cached, or the file was
+    malformed and is discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`:
+    :func:`~doe_mpc_cvx.untrusted.load_array`)."""
     if cache_dir is None:
         return None
-    return load_array(_chunk_path(chunk, cache_dir), (chunk.stop - chunk.start, len(chunk.params)), _chunk_problem)
+    return load_array(_chunk_path(chunk, cache_dir), (chunk.stop - chunk.start, 2 * len(chunk.params)),
+                      _chunk_problem)
 
 
 def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> None:
@@ -314,7 +416,7 @@ def monte_carlo(
     plant: LinearGreyBoxModel,
     u: np.ndarray,
     n_realisations: int,
-    sigma: float,
+    sigma: Noise,
     seed: int = 0,
     params: Sequence[str] | None = None,
     guess_spread: float = 0.3,
@@ -329,15 +431,16 @@ def monte_carlo(
     Parameters
     ----------
     plant
-        The true plant, linear or nonlinear, of one input and one output (others are refused); its parameters are
-        the truth and the point where the Fisher information is evaluated.
+        The true plant, linear or nonlinear, of any number of inputs and outputs; its parameters are the truth and
+        the point where the Fisher information is evaluated.
     u
-        Applied current of the experiment (absolute), from the steady operating point.
+        Applied input of the experiment (absolute), (N,) or (N, m), from the plant's start state.
     n_realisations
         Number ``M`` of noise realisations.
     sigma
-        Output-noise standard deviation in output units (Pa for the cathode): the call says what the bench's sensor
-        gives, there is no default.
+        Output noise in output units (Pa for the cathode): one standard deviation for every output, one per output,
+        or the (p, p) covariance. The call says what the bench's sensors give, there is no default; the fits take
+        it as known (their standard errors are those of :func:`fit_output_error` with this ``sigma``).
     seed
         Root seed; realisation ``j`` uses ``SeedSequence(seed, spawn_key=(j,))``.
     params
@@ -351,8 +454,8 @@ def monte_carlo(
     cache_dir
         Folder for per-chunk results (written atomically, never through a symbolic link: the folder itself and
         those inside it must be real folders); existing chunks are reused if they are well-formed (float64 of the
-        chunk's shape, each row positive or a failed fit's NaN), others are discarded with one
-        :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
+        chunk's shape, each row positive estimates and standard errors or a failed fit's NaN), others are discarded
+        with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
     executor
         A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
         study); overrides ``n_workers``.
@@ -364,7 +467,7 @@ def monte_carlo(
 def monte_carlo_experiments(
     experiments: Sequence[tuple[LinearGreyBoxModel, np.ndarray]],
     n_realisations: int,
-    sigma: float,
+    sigma: Noise,
     seed: int = 0,
     params: Sequence[str] | None = None,
     guess_spread: float = 0.3,
@@ -390,11 +493,12 @@ def monte_carlo_experiments(
         return []
     names = tuple(experiments[0][0].param_names if params is None else params)
     dt = sample_time(experiments[0][0], dt)
-    for plant, _ in experiments:
-        _check_single_channel(plant)
-    arrays = [(plant, np.asarray(u, dtype=float).ravel()) for plant, u in experiments]
+    sigma = float(sigma) if np.ndim(sigma) == 0 else np.asarray(sigma, dtype=float)
+    arrays = [(plant, as_input_matrix(u, plant.operating_point().u0.size)) for plant, u in experiments]
+    for plant, _ in arrays:
+        noise_whitener(sigma, plant.operating_point().y0.size)  # refuses a noise level that is not one
     chunks = [
-        [_Chunk(plant, u, names, float(sigma), int(seed), float(guess_spread), float(dt), s,
+        [_Chunk(plant, u, names, sigma, int(seed), float(guess_spread), float(dt), s,
                 min(s + chunk_size, n_realisations))
          for s in range(0, n_realisations, max(1, chunk_size))]
         for plant, u in arrays
@@ -412,9 +516,9 @@ def monte_carlo_experiments(
                     on_chunk()
 
     def finish(values: Iterable[np.ndarray]) -> None:
-        for (i, chunk), estimates in zip(todo, values, strict=True):
-            _store_chunk(chunk, cache_dir, estimates)
-            results[(i, chunk.start)] = estimates
+        for (i, chunk), fitted_chunk in zip(todo, values, strict=True):
+            _store_chunk(chunk, cache_dir, fitted_chunk)
+            results[(i, chunk.start)] = fitted_chunk
             if on_chunk is not None:
                 on_chunk()
 
@@ -433,9 +537,9 @@ def monte_carlo_experiments(
         finish(map(_run_chunk, tasks))
     out = []
     for i, (plant, _) in enumerate(arrays):
-        estimates = np.concatenate([results[(i, c.start)] for c in chunks[i]])
+        estimates, std_errors = np.split(np.concatenate([results[(i, c.start)] for c in chunks[i]]), 2, axis=1)
         theta_true = np.array([plant.parameter(p) for p in names])
-        out.append(MonteCarloResult(names, theta_true, estimates, fims[i], float(sigma),
+        out.append(MonteCarloResult(names, theta_true, estimates, std_errors, fims[i], sigma,
                                     from_cache=i not in fitted))
     return out
 

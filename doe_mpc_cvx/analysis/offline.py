@@ -257,9 +257,12 @@ class MajoriserQp:
             gain = problem.whitener * disc.theta[i]
             z_x = gain @ disc.C_th[i] * x_scale[None, :]
             z_xi = gain @ disc.C * s[None, :]
-            z_rows.append(gain @ disc.psi0[i] + self.x @ z_x.T + xi @ z_xi.T)  # z_i (N, p), eq. (7d)
+            z_i = gain @ disc.psi0[i] + self.x @ z_x.T + xi @ z_xi.T  # z_i (N, p), eq. (7d)
+            z_rows.append(z_i + u_dev @ (gain @ disc.D_th[i]).T if np.any(disc.D_th[i]) else z_i)  # feedthrough
         self.z = z_rows
         y_dev = self.x @ (disc.C * x_scale[None, :]).T  # y - y0, eq. (7b)
+        if np.any(disc.D):
+            y_dev = y_dev + u_dev @ disc.D.T  # the sample sees the input held before it
         error = (y_dev - (problem.reference - disc.y0)) / problem.y_scale[None, :]
         moves = cp.vstack([self.u[:1] - u0[None, :], self.u[1:] - self.u[:-1]])
         constraints += [

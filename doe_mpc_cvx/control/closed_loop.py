@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import ControllerError
 from ..models import Limits, LinearGreyBoxModel
 from .estimator import noise_covariance
 from .result import ClosedLoopResult
@@ -131,9 +130,6 @@ def run_closed_loop(
     if reference is None and controller.n_outputs == 1:
         reference = benchmark_reference(model, dt)
     p = controller.n_outputs
-    if noise is not None and controller.nonlinear:
-        raise ControllerError("noise= gives the controller the noisy outputs only, and output feedback is for linear "
-                              "models here: run a nonlinear model without noise= (its state is measured exactly)")
     covariance = None if noise is None else noise_covariance(noise, p)
     session = ExperimentSession(controller, reference, n_steps=n_steps, retune=retune, observer=observer,
                                 measurement_noise=covariance, plan_from="command")
@@ -143,7 +139,7 @@ def run_closed_loop(
     plant_sim = ModelSimulator(plant, controller.params, dt)
     sensor = None if covariance is None else _Sensor(covariance, seed)
     x = plant_sim.x.copy()
-    y = plant_sim.output(x)
+    y = plant_sim.output(x, plant_sim.u)
     u_applied = None
     y_true = np.empty((n, p))
     for k in range(n):
@@ -153,7 +149,7 @@ def run_closed_loop(
             u_cmd = session.step(sensor.read(y), u_applied=u_applied)
         u_applied = np.clip(np.atleast_1d(u_cmd) + d[k], u_min, u_max)
         x = plant_sim.step(x, u_applied)
-        y = plant_sim.output(x)
+        y = plant_sim.output(x, u_applied)
         check_finite("measured plant state", x[None], dt, k + 1)
         check_finite("measured plant output", y[None], dt, k + 1)
         y_true[k] = y

@@ -257,6 +257,7 @@ class DoeMpc:
         disc = discretise(model, self.params, dt)
         self._set_model(model, disc, limits or _default_limits(model, disc.n_inputs, disc.n_outputs),
                         (sigma, y_scale, weights, prior))
+        self._check_sensitive()
         self._compile()
         self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
         self._reversal_plans = self._bang_bang_plans(s.reversal_starts)
@@ -371,6 +372,16 @@ class DoeMpc:
             self._backends: list[Backend] = [first, *(first.twin() for _ in range(n_starts - 1))]
         else:
             self._backends = [self._cvxpy] * n_starts
+
+    def _check_sensitive(self) -> None:
+        """Refuse a designed parameter that no output depends on at the start, and that no input over the horizon
+        can make one depend on: its information stays zero whatever the design."""
+        pred = self._predictions
+        for i, name in enumerate(self.params):
+            if not np.any(pred.Phi[pred.rows(1 + i)]) and not np.any(self._disc.psi0[i]):
+                raise ControllerError(f"the outputs do not depend on parameter {name!r} (its sensitivities are zero "
+                                      f"at the start and over the horizon of {self.horizon} samples): design for "
+                                      "another parameter, or check the model's equations and units")
 
     def _bang_bang_plans(self, count: int) -> list[np.ndarray]:
         """``2 count`` plans at the rate limit that reverse once, at ``count`` times spread over the horizon (up then
@@ -569,9 +580,10 @@ class DoeMpc:
         index = [self.model.param_names.index(name) for name in self.params]
         full_xi = np.zeros((len(self.model.param_names), np.size(x)))
         full_xi[index] = xi
-        ss, d = self.model.linearise(np.asarray(x, float), np.atleast_1d(np.asarray(u, float)), full_xi)
-        sub = StateSpace(A=d.A[index], B=d.B[index], C=d.C[index])
-        y, _ = self.model.output(np.asarray(x, float))
+        u = np.atleast_1d(np.asarray(u, float))
+        ss, d = self.model.linearise(np.asarray(x, float), u, full_xi)
+        sub = StateSpace(A=d.A[index], B=d.B[index], C=d.C[index], D=None if d.D is None else d.D[index])
+        y, _ = self.model.output(np.asarray(x, float), u=u)
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
                                                   u0=np.atleast_1d(u), y0=y))

@@ -39,6 +39,7 @@ class Channels:
     output_units: tuple[str, ...]
     output_scale: np.ndarray
     params: tuple[str, ...]
+    time_unit: str = "s"
 
     @classmethod
     def of(cls, model: LinearGreyBoxModel, n_inputs: int, n_outputs: int, params: tuple[str, ...]) -> Channels:
@@ -47,7 +48,8 @@ class Channels:
         outputs = tuple(getattr(info, "output_names", ()) or (f"y{j + 1}" for j in range(n_outputs)))
         scale = np.asarray(getattr(info, "output_scale", ()) or (1.0,) * n_outputs, dtype=float)
         return cls(inputs, outputs, tuple(getattr(info, "input_units", ()) or ("",) * n_inputs),
-                   tuple(getattr(info, "output_units", ()) or ("",) * n_outputs), scale, params)
+                   tuple(getattr(info, "output_units", ()) or ("",) * n_outputs), scale, params,
+                   getattr(info, "time_unit", "s"))
 
     def output_label(self, j: int) -> str:
         unit = self.output_units[j]
@@ -168,10 +170,10 @@ class ClosedLoopResult:
         outputs' display unit: ``slack_kpa`` for the cathode).
         """
         ch = self.channels
-        columns: dict[str, object] = {"t_s": self.t}
+        columns: dict[str, object] = {f"t_{ch.time_unit}": self.t}
         for name, values in (("u_cmd", self.u_cmd), ("u", self.u)):
             columns |= _named(name, values, ch.input_names)
-        columns["t_next_s"] = self.t + self.dt
+        columns[f"t_next_{ch.time_unit}"] = self.t + self.dt
         for name, values in (("y", self.y), ("y_ref", self.y_ref)):
             columns |= _named(name, values, ch.output_names)
         if np.ndim(self.psi) == 1:
@@ -186,7 +188,8 @@ class ClosedLoopResult:
     def schedule(self, path: str | Path | None = None) -> pd.DataFrame:
         """The designed input as a time table for a bench that only plays schedules.
 
-        One row per sample: ``t_s`` (s from the start) and the commanded input per input, named ``<input>_<unit>``
+        One row per sample: ``t_s`` (s from the start; ``t_h`` etc. in the model's time unit) and the commanded input
+        per input, named ``<input>_<unit>``
         from the ModelInfo (``I_A`` for the cathode), each value held from ``t_s`` until the next row's time; a
         last row at the experiment's end holds the final command. With ``path`` the table is also written there as
         CSV (atomically: a reader never sees half a file).
@@ -194,7 +197,7 @@ class ClosedLoopResult:
         ch = self.channels
         u = np.asarray(self.u_cmd).reshape(self.n_steps, -1)
         t = np.append(self.t, self.n_steps * self.dt)
-        columns: dict[str, np.ndarray] = {"t_s": t}
+        columns: dict[str, np.ndarray] = {f"t_{ch.time_unit}": t}
         for j, name in enumerate(ch.input_names):
             unit = ch.input_units[j]
             columns[f"{name}_{unit}" if unit else name] = np.append(u[:, j], u[-1, j])

@@ -19,8 +19,10 @@ by one step (where the criterion is linearised) and its fallback move. A bench l
 the input the bench actually held over it (default: the command this session gave, which is within the limits);
 when the bench changed it (an interlock, a manual override, a saturation) pass what it really applied, so that the
 sensitivities and the information follow the real experiment. The state is ``x_measured`` when the bench measures
-it; without it, a model with as many outputs as states whose output matrix is invertible recovers it from
-``y_measured`` (the cathode: pressure gives mass).
+it; without it, a linear model with as many outputs as states whose output matrix is invertible recovers it from
+``y_measured`` (the cathode: pressure gives mass), and every other model is estimated from its outputs by a Kalman
+filter (extended, on the model's own functions, for a nonlinear model) whose innovation test rejects absurd
+readings (:mod:`~doe_mpc_cvx.control.estimator`).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 
 from ..errors import ControllerError, SignalError
 from ..maths.sensitivity import output_sensitivities
-from .estimator import KalmanFilter, noise_covariance
+from .estimator import ExtendedKalmanFilter, KalmanFilter, OutputDisturbanceFilter, filter_for, noise_covariance
 from .result import ClosedLoopResult
 from .safety import LIMIT_RTOL
 from .simulator import ModelSimulator, benchmark_reference, check_finite
@@ -90,8 +92,9 @@ class ExperimentSession:
     def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
                  retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
                  measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied") -> None:
-        if not isinstance(observer, KalmanFilter) and observer not in OBSERVERS:
-            raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter")
+        if not isinstance(observer, OutputDisturbanceFilter) and observer not in OBSERVERS:
+            raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter "
+                                  "(ExtendedKalmanFilter for a nonlinear model)")
         if plan_from not in ("applied", "command"):
             raise ControllerError(f"plan_from = {plan_from!r}: use 'applied' or 'command'")
         self._plan_from = plan_from
@@ -221,8 +224,10 @@ class ExperimentSession:
         if applied is not None:
             self._book(applied, y_meas)
             self._x_prev, self._x = self._x, x
-        else:  # the experiment starts at rest at the first measured state (dx_0 = 0)
-            self._x_prev = self._x = x
+        else:  # the experiment starts at the first measured state, at rest unless the model's start is given
+            drift, drift_xi = self._sim.start_increment()
+            self._x, self._x_prev = x, x - drift
+            self._xi_prev = self._xi - drift_xi
         k = self.k
         if self._retune is not None:
             new = self._retune(k, self._measured.inputs, self._measured.outputs)
@@ -347,7 +352,8 @@ class ExperimentSession:
         filter); :meth:`_rollback` puts them back."""
         return (tuple(getattr(self, name) for name in self._STEP_STATE),
                 tuple(len(getattr(self, name)) for name in self._RECORD), self._measured.n,
-                dict(vars(self._sim)), dict(vars(self._observer)) if isinstance(self._observer, KalmanFilter) else None)
+                dict(vars(self._sim)),
+                dict(vars(self._observer)) if isinstance(self._observer, OutputDisturbanceFilter) else None)
 
     def _rollback(self, saved: tuple) -> None:
         state, lengths, measured, sim, observer = saved
@@ -382,24 +388,23 @@ class ExperimentSession:
         if x_measured is not None:
             return x_measured, y
         ctrl = self._controller
-        if ctrl.nonlinear:
-            raise ControllerError("output feedback is for linear models here: pass x_measured to step() for a "
-                                  "nonlinear model")
         c = ctrl.disc.C
-        invertible = c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
+        invertible = not ctrl.nonlinear and c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
         if self._observer == "output" or (self._observer == "auto" and invertible):
             if not invertible:
-                raise ControllerError("this model's state cannot be recovered from its outputs: pass x_measured "
-                                      "to step(), or start the session with observer='kalman'")
-            return self._sim.x0 + np.linalg.solve(c, y - ctrl.disc.y0), y
-        if not isinstance(self._observer, KalmanFilter):
+                raise ControllerError("this model's state cannot be recovered from its outputs (a nonlinear model, "
+                                      "or fewer outputs than states): pass x_measured to step(), or start the "
+                                      "session with observer='kalman'")
+            disc = ctrl.disc
+            u_held = disc.u0 if applied is None else applied
+            return self._sim.x0 + np.linalg.solve(c, y - disc.y0 - disc.D @ (u_held - disc.u0)), y
+        if not isinstance(self._observer, OutputDisturbanceFilter):
             noise = ctrl.sigma if self._measurement_noise is None else self._measurement_noise
-            self._observer = KalmanFilter.for_model(ctrl.disc, self._sim.x0,
-                                                    noise_covariance(noise, ctrl.n_outputs, "measurement_noise"))
+            self._observer = filter_for(ctrl, noise_covariance(noise, ctrl.n_outputs, "measurement_noise"))
         return self._observer.update(applied, y)
 
     @property
-    def observer(self) -> KalmanFilter | str:
+    def observer(self) -> KalmanFilter | ExtendedKalmanFilter | str:
         """The state observer: the session's Kalman filter once it runs, else the option given."""
         return self._observer
 

@@ -4,10 +4,10 @@ For fixed parameters the sensitivity model of eqs. (7a)-(7d) is a linear time-in
 deviation ``u~_k = u_k - u0`` with state ``z = [x, xi_1, .., xi_P]``:
 
     z+ = A_z z + B_z u~,   A_z = [[Ad, 0], [Ad_th_i, Ad]],   B_z = [Bd; Bd_th_i]            (eqs. 7a, 7c)
-    [y~; psi_i - psi0_i] = C_z z,   C_z = [[C, 0], [C_th_i, C]]                              (eqs. 7b, 7d)
+    [y~; psi_i - psi0_i] = C_z z + D_z u~,   C_z = [[C, 0], [C_th_i, C]],   D_z = [D; D_th_i]      (eqs. 7b, 7d)
 
 so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j} u~_j`` with Markov parameters
-``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence. This module computes the
+``H_0 = C_z B_z + D_z`` and ``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence. This module computes the
 Markov parameters (the columns ``A_z^i B_z`` by doubling, a few matrix products instead of one Python step per
 sample) and the responses of all outputs and sensitivities in one FFT convolution (:func:`causal_convolution`,
 zero-padded to the full linear convolution, so exact up to rounding). It gives the same numbers as
@@ -168,6 +168,7 @@ def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponse
         done *= 2
         step = step @ step
     markov = (c @ columns[:, : n * m]).reshape(-1, n, m).transpose(0, 2, 1)  # (p (1 + P), m, n)
+    markov[:, :, 0] += np.concatenate([disc.D[None], disc.D_th]).reshape(-1, m)  # the feedthrough of u_(k-1)
     return ImpulseResponses(
         markov=np.ascontiguousarray(markov),
         y0=np.asarray(disc.y0, dtype=float),

@@ -44,10 +44,11 @@ class DiscreteSensitivityModel:
 
     Attributes
     ----------
-    Ad, Bd, C
-        Discrete deviation model ``x+ = Ad x + Bd u``, ``y = C x`` (eq. 7a-b).
-    Ad_th, Bd_th, C_th
-        Per-parameter stacks, shapes (P, n, n), (P, n, m), (P, p, n) (eq. 7c-d).
+    Ad, Bd, C, D
+        Discrete deviation model ``x+ = Ad x + Bd u``, ``y = C x + D u`` (eq. 7a-b), the sample seeing the input
+        held before it (``D`` zero without a feedthrough).
+    Ad_th, Bd_th, C_th, D_th
+        Per-parameter stacks, shapes (P, n, n), (P, n, m), (P, p, n), (P, p, m) (eq. 7c-d).
     psi0
         Operating-point output sensitivities ``dy0/dtheta``, shape (P, p).
     theta
@@ -66,6 +67,8 @@ class DiscreteSensitivityModel:
     theta: np.ndarray
     u0: np.ndarray
     y0: np.ndarray
+    D: np.ndarray
+    D_th: np.ndarray
 
     @property
     def n_states(self) -> int:
@@ -103,8 +106,8 @@ class DiscreteSensitivityModel:
         for k in range(n_samples):
             xi = self.Ad_th @ x + xi @ self.Ad.T + self.Bd_th @ u_dev[k]  # eq. (7c), uses x_k
             x = self.Ad @ x + self.Bd @ u_dev[k]  # eq. (7a)
-            y[k] = self.y0 + self.C @ x  # eq. (7b)
-            psi[k] = self.psi0 + self.C_th @ x + xi @ self.C.T  # eq. (7d), errata: c_m,th x + c_m xi
+            y[k] = self.y0 + self.C @ x + self.D @ u_dev[k]  # eq. (7b) with the feedthrough of u_k
+            psi[k] = self.psi0 + self.C_th @ x + xi @ self.C.T + self.D_th @ u_dev[k]  # eq. (7d), errata
         return y, psi
 
 
@@ -132,7 +135,7 @@ def discretise(
     names = _param_tuple(model, params)
     derivs = [model.state_space_derivative(name) for name in names]
     stacked = StateSpace(A=np.array([d.A for d in derivs]), B=np.array([d.B for d in derivs]),
-                         C=np.array([d.C for d in derivs]))
+                         C=np.array([d.C for d in derivs]), D=np.array([d.feedthrough() for d in derivs]))
     op = model.operating_point()
     return discretise_matrices(
         model.state_space(), stacked, names, dt,
@@ -164,11 +167,14 @@ def discretise_matrices(
     import scipy.linalg  # lazy: scipy.linalg is not needed to read and check a study file
 
     e = scipy.linalg.expm(block * dt)
+    p = ss.n_outputs
     return DiscreteSensitivityModel(
         params=params, dt=float(dt), Ad=e[-1, :n, :n], Bd=e[-1, :n, 2 * n :], C=ss.C,
         Ad_th=np.ascontiguousarray(e[:, n : 2 * n, :n]), Bd_th=np.ascontiguousarray(e[:, n : 2 * n, 2 * n :]),
         C_th=np.asarray(derivs.C, dtype=float), psi0=np.asarray(psi0, dtype=float),
         theta=np.asarray(theta, dtype=float), u0=np.asarray(u0, dtype=float), y0=np.asarray(y0, dtype=float),
+        D=np.asarray(ss.feedthrough(), dtype=float).reshape(p, m),
+        D_th=np.asarray(derivs.feedthrough(), dtype=float).reshape(len(params), p, m),
     )
 
 
@@ -286,7 +292,7 @@ class AugmentedModel:
         ixi = slice(n, n + n_p * n)  # every dxi_i, parameter-major
         iy = slice(n + n_p * n, n + n_p * n + p)
         ipsi = slice(n + n_p * n + p, nx)  # every psi~_i, parameter-major
-        c_ad, c_bd = disc.C @ disc.Ad, disc.C @ disc.Bd
+        c_ad, c_bd = disc.C @ disc.Ad, disc.C @ disc.Bd + disc.D  # dy_(k+1) = C dx_(k+1) + D du_k
         a[ix, ix] = disc.Ad
         b[ix] = disc.Bd
         a[iy, ix] = c_ad
@@ -294,7 +300,7 @@ class AugmentedModel:
         a[ixi, ix] = disc.Ad_th.reshape(n_p * n, n)
         b[ixi] = disc.Bd_th.reshape(n_p * n, m)
         a[ipsi, ix] = (disc.C_th @ disc.Ad + disc.C @ disc.Ad_th).reshape(n_p * p, n)
-        b[ipsi] = (disc.C_th @ disc.Bd + disc.C @ disc.Bd_th).reshape(n_p * p, m)
+        b[ipsi] = (disc.C_th @ disc.Bd + disc.C @ disc.Bd_th + disc.D_th).reshape(n_p * p, m)
         for i in range(n_p):
             rows_xi, rows_psi = slice(n + i * n, n + (i + 1) * n), slice(ipsi.start + i * p, ipsi.start + (i + 1) * p)
             a[rows_xi, rows_xi] = disc.Ad

@@ -20,14 +20,23 @@ from ..errors import ControllerError
 
 @dataclass(frozen=True)
 class StateSpace:
-    """Continuous-time deviation model ``dx/dt = A x + B u``, ``y = C x`` (paper eq. 3), or its derivative.
+    """Continuous-time deviation model ``dx/dt = A x + B u``, ``y = C x + D u`` (paper eq. 3), or its derivative.
 
-    Shapes: ``A`` (n, n), ``B`` (n, m), ``C`` (p, n).
+    Shapes: ``A`` (n, n), ``B`` (n, m), ``C`` (p, n), ``D`` (p, m) or None (no feedthrough: zero). A stack of
+    derivatives has a leading parameter axis on each. The output sample at ``t_k`` sees the input held just before
+    ``t_k`` (``y_k = C x_k + D u_(k-1)``, docs/method.md), so a bench never has an algebraic loop.
     """
 
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    D: np.ndarray | None = None
+
+    def feedthrough(self) -> np.ndarray:
+        """``D``, zeros of the right shape where there is none."""
+        if self.D is not None:
+            return self.D
+        return np.zeros((*self.C.shape[:-1], self.B.shape[-1]))
 
     @property
     def n_states(self) -> int:
@@ -44,7 +53,9 @@ class StateSpace:
 
 @dataclass(frozen=True)
 class OperatingPoint:
-    """Steady operating point ``(x0, u0, y0)`` around which the deviation model holds (``dx0/dt = 0``)."""
+    """The point ``(x0, u0, y0)`` an experiment starts from: the steady operating point around which the deviation
+    model holds (``dx0/dt = 0``), or for a model built with ``steady_state=False`` the given start state with the
+    input held before the start (``y0 = g(x0, u0, theta)``)."""
 
     x0: np.ndarray
     u0: np.ndarray

@@ -47,6 +47,8 @@ from .base import Limits, LinearGreyBoxModel, OperatingPoint, StateSpace
 
 #: Complex-step size relative to ``max(|v|, 1)``: far below rounding, so the derivative is exact.
 CS_STEP = 1e-30
+#: The units of a model's time (``ModelInfo.time_unit``).
+TIME_UNITS = ("s", "min", "h")
 #: Central-difference step relative to ``max(|v|, |v_ref|, 1e-8)``, about ``eps**(1/3)``.
 FD_STEP = 6e-6
 
@@ -118,7 +120,8 @@ def _evaluate(fun: ArrayFn, batches: Sequence[tuple[np.ndarray, ...]], vectorize
             for batch in batches]
 
 
-def _check_broadcasting(f: ArrayFn, g: ArrayFn, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> None:
+def _check_broadcasting(f: ArrayFn, g: ArrayFn, x: np.ndarray, u: np.ndarray, theta: np.ndarray,
+                        feedthrough: bool) -> None:
     """Refuse ``vectorized=True`` unless ``f`` and ``g`` on a batch of three random complex points near
     ``(x, u, theta)`` return one column per point, equal (to rounding) to their calls point by point."""
     rng = np.random.default_rng(0)
@@ -128,7 +131,8 @@ def _check_broadcasting(f: ArrayFn, g: ArrayFn, x: np.ndarray, u: np.ndarray, th
 
     xs, us, ths = points(x), points(u), points(theta)
     for name, fun, batch in (("f(x (n, 3), u (m, 3), theta (P, 3))", f, (xs, us, ths)),
-                             ("g(x (n, 3), theta (P, 3))", g, (xs, ths))):
+                             ("g(x (n, 3), u (m, 3), theta (P, 3))" if feedthrough else "g(x (n, 3), theta (P, 3))",
+                              g, (xs, us, ths))):
         expected = _evaluate(fun, [batch], vectorized=False)[0]
         try:
             batched = np.asarray(fun(*batch))
@@ -155,7 +159,9 @@ class ModelInfo:
     output as ``y / output_scale`` in ``output_units`` (the cathode's pressure, in Pa in the arrays, as kPa).
     ``limits`` are the bench's default limits; ``sample_time_s`` the model's sample time, which
     :func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`, :class:`~doe_mpc_cvx.control.controller.DoeMpc` and the
-    identification use when no ``dt`` is given (without it they require ``dt``).
+    identification use when no ``dt`` is given (without it they require ``dt``). ``time_unit`` (``"s"``, ``"min"``
+    or ``"h"``) is the unit of the model's time: of ``dt`` and ``sample_time_s``, of the derivatives ``f`` returns,
+    of the rate limits ``du_dt_max`` and of the time columns and axes of tables and figures.
     """
 
     input_names: tuple[str, ...]
@@ -165,6 +171,7 @@ class ModelInfo:
     output_scale: tuple[float, ...] = ()
     limits: Limits | None = None
     sample_time_s: float | None = None
+    time_unit: str = "s"
 
 
 @dataclass(frozen=True)
@@ -185,6 +192,8 @@ class GreyBoxModel:
     g: ArrayFn | None = None
     substeps: int = 10
     vectorized: bool = False
+    feedthrough: bool = False
+    steady_state: bool = True
     _x0: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     # --- construction ---------------------------------------------------------------------------------------
@@ -204,7 +213,9 @@ class GreyBoxModel:
         Parameters
         ----------
         matrices
-            ``theta -> (A, B, C)`` with shapes (n, n), (n, m), (p, n); must accept a complex ``theta``.
+            ``theta -> (A, B, C)`` with shapes (n, n), (n, m), (p, n), or ``(A, B, C, D)`` with a feedthrough
+            ``D`` (p, m) (``y_k = C x_k + D u_(k-1)``: the sample sees the input held before it); must accept a
+            complex ``theta``.
         theta
             Nominal parameter values by name, e.g. ``{"c": 4.665e-7, "V": 0.01}``.
         n_inputs
@@ -215,18 +226,29 @@ class GreyBoxModel:
             Input at the operating point.
         derivatives
             Optional ``theta -> (dA, dB, dC, dy0)`` stacked per parameter, shapes (P, n, n), (P, n, m),
-            (P, p, n), (P, p); computed by the complex step when omitted.
+            (P, p, n), (P, p) (with a ``D``: ``(dA, dB, dC, dD, dy0)``, dD (P, p, m)); computed by the complex step
+            when omitted, and checked against it here when given (a :class:`ModelError` names the first wrong one).
         info
             Names, units, output scales and default limits.
         """
         names, values = _theta(theta)
-        a, b, c = (np.asarray(m, dtype=float) for m in matrices(values))
+        given = tuple(np.asarray(m, dtype=float) for m in _call("matrices(theta)", matrices, values))
+        if len(given) not in (3, 4):
+            raise ModelError(f"matrices(theta) returned {len(given)} arrays: return (A, B, C) or (A, B, C, D)")
+        a, b, c = given[:3]
         _check_shapes(a, b, c, n_inputs)
+        if len(given) == 4 and given[3].shape != (c.shape[0], n_inputs):
+            raise ModelError(f"matrices(theta) returned D {given[3].shape}: expected ({c.shape[0]}, {n_inputs})")
+        for what, arr in zip("ABCD", given, strict=False):
+            _check_finite(f"matrices(theta)'s {what}", arr)
         model = cls(
             param_names=names, theta=values, u0=_vector(u0, n_inputs, "u0"),
             info=_checked_info(info, b.shape[1], c.shape[0]), matrices=matrices, operating=operating_point,
-            derivatives=derivatives,
+            feedthrough=len(given) == 4,
         )
+        if derivatives is not None:
+            model = dataclasses.replace(model, derivatives=derivatives)
+            _check_supplied_derivatives(model._linear_derivatives, dataclasses.replace(model, derivatives=None))
         return model
 
     @classmethod
@@ -240,20 +262,26 @@ class GreyBoxModel:
         info: ModelInfo | None = None,
         substeps: int = 10,
         vectorized: bool = False,
+        steady_state: bool = True,
     ) -> GreyBoxModel:
-        """A nonlinear model ``dx/dt = f(x, u, theta)``, ``y = g(x, theta)`` at the steady state for input ``u0``.
+        """A nonlinear model ``dx/dt = f(x, u, theta)``, ``y = g(x, theta)`` or ``g(x, u, theta)``, started at the
+        steady state for input ``u0`` or at a given state.
 
         Parameters
         ----------
         f, g
             Plain numpy functions of 1-D arrays ``x`` (n), ``u`` (m), ``theta`` (P); they must accept complex
-            arrays (see the module docstring).
+            arrays (see the module docstring). An output function of three arguments ``g(x, u, theta)`` has a
+            feedthrough: the sample at ``t_k`` sees the input held just before it, ``y_k = g(x_k, u_(k-1))``
+            (docs/method.md), as a bench that samples before it writes the next command does.
         theta
             Nominal parameter values by name.
         u0
-            Input at the operating point.
+            Input at the operating point; with ``steady_state=False`` the input held before the start (the
+            feedthrough's input of the first sample, and the first command's rate-limit reference).
         x0
-            Steady state at ``u0`` or a guess of it: Newton refines it (``f(x0, u0, theta) = 0``).
+            Steady state at ``u0`` or a guess of it: Newton refines it (``f(x0, u0, theta) = 0``); with
+            ``steady_state=False`` the start state as given.
         info
             Names, units, output scales and default limits.
         substeps
@@ -264,24 +292,78 @@ class GreyBoxModel:
             elementwise numpy on the rows ``x[0]``, ``theta[1]``, .. does). Every derivative is then one call on all
             its points instead of one call per point (see the module docstring): the same numbers to rounding, in
             a fraction of the time. Checked here on a few random points; a :class:`ModelError` if they differ.
+        steady_state
+            True (default): start at the steady state of ``u0``. False: start at ``x0`` as given, with state
+            sensitivities zero (the start does not depend on the parameters): integrating states (a cell's state of
+            charge), batch and fed-batch processes, any start that is not at rest. The predictions are linearised
+            along the trajectory, which needs no steady state.
+
+        The functions are checked here at the start point, each failure one :class:`ModelError` naming the
+        function: shapes, NaN or inf, derivatives that the complex step cannot see (``abs``, ``maximum``,
+        comparisons: checked against central differences), and, where ``info`` gives the sample time, one
+        integration step that explodes (raise ``substeps`` or shorten ``dt``).
         """
         names, values = _theta(theta)
         u0_arr = np.atleast_1d(np.asarray(u0, dtype=float))
         guess = np.atleast_1d(np.asarray(x0, dtype=float))
-        fx = np.asarray(f(guess, u0_arr, values))
-        y = np.asarray(g(guess, values))
+        _check_finite("x0", guess)
+        _check_finite("u0", u0_arr)
+        feedthrough = _takes_input(g)
+        out = (lambda x, u, th: g(x, u, th)) if feedthrough else (lambda x, u, th: g(x, th))
+        fx = np.asarray(_call("f(x0, u0, theta)", f, guess, u0_arr, values))
+        y = np.asarray(_call("g(x0, u0, theta)" if feedthrough else "g(x0, theta)", out, guess, u0_arr, values))
         if fx.shape != guess.shape or y.ndim != 1:
-            raise ModelError(f"f(x0, u0, theta) has shape {fx.shape} (expected {guess.shape}) and g(x0, theta) "
+            raise ModelError(f"f(x0, u0, theta) has shape {fx.shape} (expected {guess.shape}) and g "
                              f"{y.shape} (expected (p,)): return 1-D arrays")
+        _check_finite("f(x0, u0, theta)", fx)
+        _check_finite("g at x0", y)
         if not isinstance(substeps, int) or substeps < 1:
             raise ModelError(f"substeps = {substeps!r} must be an integer >= 1")
         if vectorized:
-            _check_broadcasting(f, g, guess, u0_arr, values)
+            _check_broadcasting(f, out, guess, u0_arr, values, feedthrough)
         model = cls(
             param_names=names, theta=values, u0=u0_arr, info=_checked_info(info, u0_arr.size, y.size), f=f, g=g,
-            substeps=substeps, vectorized=bool(vectorized),
+            substeps=substeps, vectorized=bool(vectorized), feedthrough=feedthrough, steady_state=bool(steady_state),
         )
-        return model._with_steady_state(guess)
+        model = model._with_steady_state(guess) if steady_state else dataclasses.replace(model, _x0=guess.copy())
+        model._check_functions()
+        return model
+
+    def _g(self, x: np.ndarray, u: np.ndarray, th: np.ndarray) -> np.ndarray:
+        """The output function with the input argument, whether or not the user's ``g`` takes one."""
+        return self.g(x, u, th) if self.feedthrough else self.g(x, th)
+
+    def _check_functions(self) -> None:
+        """At the start point: complex-step Jacobians of ``f`` and ``g`` against central differences (a function
+        the complex step cannot differentiate, such as ``abs``, gives wrong sensitivities silently), and one
+        integration step at the model's sample time, if it has one."""
+        x, u, th = self._x0, self.u0, self.theta
+        v = np.concatenate([x, u, th])
+        cuts = (x.size, x.size + u.size)
+        for name, user in (("f", self.f), ("g", self._g)):
+            def fun(z: np.ndarray, user: ArrayFn = user) -> np.ndarray:
+                return np.asarray(user(*np.split(z, cuts)))
+
+            exact = complex_step_jacobian(fun, v)
+            points, h = _fd_points(v, v)
+            values = [np.real(fun(points[:, j])) for j in range(points.shape[1])]
+            central = np.array([(values[j] - values[j + v.size]) / (2 * h[j]) for j in range(v.size)]).T
+            size = max(np.abs(central).max(initial=0.0), np.abs(exact).max(initial=0.0), 1e-300)
+            rounding = 1e-12 * max(float(np.abs(values).max(initial=0.0)), 1e-300) / h  # per column
+            if not np.all(np.isfinite(exact)) or np.any(np.abs(exact - central) > 1e-4 * size + rounding):
+                raise ModelError(f"{name}'s derivatives by the complex step disagree with central differences at the "
+                                 "start point: write it in real-analytic numpy (no abs, maximum, minimum, clip or "
+                                 "comparisons on x, u or theta; e.g. sqrt(x**2 + eps) for |x|)")
+        dt = self.info.sample_time_s
+        if dt is not None:
+            x1 = self._rk4(x, u, dt, th)
+            with np.errstate(all="ignore"):
+                moved = float(np.abs(x1 - x).max())
+                scale = 100 * dt * float(np.abs(self.f(x, u, th)).max()) + 1e-9 * (float(np.abs(x).max()) + 1.0)
+            if not np.all(np.isfinite(x1)) or moved > scale:
+                raise ModelError(f"one integration step of dt = {dt:g} {self.info.time_unit} from x0 gives "
+                                 f"{x1.tolist()}: the model is too stiff for {self.substeps} RK4 substeps; raise "
+                                 "substeps= or shorten the sample time")
 
     def _with_steady_state(self, guess: np.ndarray) -> GreyBoxModel:
         u0, th = self.u0, self.theta
@@ -291,11 +373,18 @@ class GreyBoxModel:
 
         import scipy.optimize  # lazy: a second of import (with scipy.stats), only for a nonlinear model's steady state
 
-        sol = scipy.optimize.root(residual, guess, jac=lambda x: complex_step_jacobian(residual, x), tol=1e-14)
-        scale = max(np.abs(residual(guess)).max(), 1e-300)
-        if not np.all(np.isfinite(sol.x)) or np.abs(residual(sol.x)).max() > 1e-9 * max(scale, 1.0):
-            raise ModelError(f"no steady state found near x0 = {guess.tolist()} for u0 = {u0.tolist()}: "
-                             "give a better x0 guess or an input with a steady state")
+        advice = ("give a better x0 guess or an input with a steady state, or start where the process is with "
+                  "steady_state=False (integrating states, batch processes)")
+        with np.errstate(all="ignore"):
+            sol = scipy.optimize.root(residual, guess, jac=lambda x: complex_step_jacobian(residual, x), tol=1e-14)
+            scale = max(np.abs(residual(guess)).max(), 1e-300)
+            solved = np.all(np.isfinite(sol.x)) and np.abs(residual(sol.x)).max() <= 1e-9 * max(scale, 1.0)
+            jac = complex_step_jacobian(residual, sol.x) if solved else None
+        if not solved:
+            raise ModelError(f"no steady state found near x0 = {guess.tolist()} for u0 = {u0.tolist()}: {advice}")
+        if not np.all(np.isfinite(jac)) or np.linalg.cond(jac) > 1e12:
+            raise ModelError(f"the steady state x0 = {sol.x.tolist()} for u0 = {u0.tolist()} is singular (df/dx is "
+                             f"not invertible there: an integrator, or a state that nothing pins): {advice}")
         return dataclasses.replace(self, _x0=sol.x)
 
     # --- LinearGreyBoxModel ------------------------------------------------------------------------------------
@@ -309,24 +398,24 @@ class GreyBoxModel:
     def state_space(self) -> StateSpace:
         """The deviation model at the operating point: the user's matrices or the Jacobians of ``f`` and ``g``."""
         if not self.is_nonlinear:
-            a, b, c = (np.asarray(m, dtype=float) for m in self.matrices(self.theta))
-            return StateSpace(A=a, B=b, C=c)
+            a, b, c, *d = (np.asarray(m, dtype=float) for m in self.matrices(self.theta))
+            return StateSpace(A=a, B=b, C=c, D=d[0] if d else None)
         ss, _ = self.linearise(self._x0, self.u0, np.zeros((len(self.param_names), self._x0.size)))
         return ss
 
     def state_space_derivative(self, name: str) -> StateSpace:
-        """``dA/dtheta, dB/dtheta, dC/dtheta`` at fixed ``u0`` (for nonlinear models including the shift of x0)."""
+        """``dA/dtheta, dB/dtheta, dC/dtheta, dD/dtheta`` at fixed ``u0`` (for nonlinear models including the shift of
+        a steady x0)."""
         i = self._index(name)
         if not self.is_nonlinear:
-            da, db, dc, _ = self._linear_derivatives
-            return StateSpace(A=da[i], B=db[i], C=dc[i])
+            da, db, dc, dd, _ = self._linear_derivatives
+            return StateSpace(A=da[i], B=db[i], C=dc[i], D=dd[i] if self.feedthrough else None)
         _, d = self.linearise(self._x0, self.u0, self.steady_state_sensitivity())
-        return StateSpace(A=d.A[i], B=d.B[i], C=d.C[i])
+        return StateSpace(A=d.A[i], B=d.B[i], C=d.C[i], D=None if d.D is None else d.D[i])
 
     def operating_point(self) -> OperatingPoint:
         if self.is_nonlinear:
-            return OperatingPoint(x0=self._x0.copy(), u0=self.u0.copy(), y0=np.asarray(self.g(self._x0, self.theta),
-                                                                                         dtype=float))
+            return OperatingPoint(x0=self._x0.copy(), u0=self.u0.copy(), y0=self.output(self._x0, u=self.u0)[0])
         if self.operating:
             x0, y0 = self.operating(self.theta)
         else:
@@ -339,9 +428,9 @@ class GreyBoxModel:
         i = self._index(name)
         if self.is_nonlinear:
             xi0 = self.steady_state_sensitivity()
-            _, psi = self.output(self._x0, xi0)
+            _, psi = self.output(self._x0, xi0, self.u0)
             return psi[i]
-        return self._linear_derivatives[3][i]
+        return self._linear_derivatives[4][i]
 
     def with_parameters(self, **values: float) -> Self:
         """A copy with some parameters replaced (for nonlinear models the steady state is solved again)."""
@@ -350,7 +439,7 @@ class GreyBoxModel:
             raise ModelError(f"unknown parameter {unknown[0]!r}; the model's parameters are {list(self.param_names)}")
         theta = np.array([float(values.get(n, v)) for n, v in zip(self.param_names, self.theta, strict=True)])
         copy = dataclasses.replace(self, theta=theta)
-        return copy._with_steady_state(self._x0) if self.is_nonlinear else copy
+        return copy._with_steady_state(self._x0) if self.is_nonlinear and self.steady_state else copy
 
     # --- metadata ------------------------------------------------------------------------------------------
     @property
@@ -367,33 +456,38 @@ class GreyBoxModel:
 
     # --- derivatives ----------------------------------------------------------------------------------------
     @functools.cached_property
-    def _linear_derivatives(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``dA, dB, dC, dy0`` stacked per parameter, computed once per model (read-only: every
+    def _linear_derivatives(self) -> tuple[np.ndarray, ...]:
+        """``dA, dB, dC, dD, dy0`` stacked per parameter, computed once per model (read-only: every
         :meth:`state_space_derivative` and :meth:`operating_point_sensitivity` returns views of them)."""
         stack = self._derivative_stack()
         for d in stack:
             d.setflags(write=False)
         return stack
 
-    def _derivative_stack(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _derivative_stack(self) -> tuple[np.ndarray, ...]:
+        """``dA, dB, dC, dD, dy0``: the user's ``derivatives`` (``dD`` zero without a feedthrough) or the complex
+        step of the matrices and the operating output."""
+        ss = self.state_space()
+        n, m, p, n_p = ss.n_states, ss.n_inputs, ss.n_outputs, len(self.theta)
         if self.derivatives is not None:
-            return tuple(np.array(d, dtype=float) for d in self.derivatives(self.theta))  # type: ignore[return-value]
+            given = [np.array(d, dtype=float) for d in self.derivatives(self.theta)]
+            if len(given) == 4:
+                given.insert(3, np.zeros((n_p, p, m)))
+            return tuple(given)
 
         def stacked(th: np.ndarray) -> np.ndarray:
-            a, b, c = (np.asarray(m) for m in self.matrices(th))
-            parts = [a.ravel(), b.ravel(), c.ravel()]
+            parts = [np.asarray(mat).ravel() for mat in self.matrices(th)]
+            if len(parts) == 3:
+                parts.append(np.zeros(p * m))
             if self.operating is not None:
                 parts.append(np.asarray(self.operating(th)[1]).ravel())
             return np.concatenate(parts)
 
-        ss = self.state_space()
-        n, m, p = ss.n_states, ss.n_inputs, ss.n_outputs
         jac = complex_step_jacobian(stacked, self.theta).T  # (P, entries)
-        da = jac[:, : n * n].reshape(-1, n, n)
-        db = jac[:, n * n : n * n + n * m].reshape(-1, n, m)
-        dc = jac[:, n * n + n * m : n * n + n * m + p * n].reshape(-1, p, n)
-        dy0 = jac[:, n * n + n * m + p * n :] if self.operating is not None else np.zeros((len(self.theta), p))
-        return da, db, dc, dy0
+        ends = np.cumsum([n * n, n * m, p * n, p * m])
+        da, db, dc, dd, rest = np.split(jac, ends, axis=1)
+        dy0 = rest if self.operating is not None else np.zeros((n_p, p))
+        return (da.reshape(-1, n, n), db.reshape(-1, n, m), dc.reshape(-1, p, n), dd.reshape(-1, p, m), dy0)
 
     @functools.cached_property
     def _theta_points(self) -> tuple[np.ndarray, np.ndarray]:
@@ -401,9 +495,12 @@ class GreyBoxModel:
         return _cs_points(self.theta)
 
     def steady_state_sensitivity(self) -> np.ndarray:
-        """``dx0/dtheta = -f_x^-1 f_theta`` at the operating point (implicit function theorem), shape (P, n)."""
+        """``dx0/dtheta`` of the start, shape (P, n): ``-f_x^-1 f_theta`` at a steady state (implicit function
+        theorem), zero at a start given with ``steady_state=False``."""
         x0, u0, th = self._x0, self.u0, self.theta
         n, n_p = x0.size, th.size
+        if not self.steady_state:
+            return np.zeros((n_p, n))
         (zx, hx), (zt, ht) = _cs_points(x0), self._theta_points
         fx, fth = _evaluate(self.f, [(zx, _columns(u0, n), _columns(th, n)),
                                      (_columns(x0, n_p), _columns(u0, n_p), zt)], self.vectorized)
@@ -428,9 +525,11 @@ class GreyBoxModel:
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray) -> tuple[StateSpace, StateSpace]:
         """Jacobians of the model and of its sensitivity equations at ``(x, u)`` with state sensitivities ``xi``.
 
-        Returns ``(A, B, C)`` and the stacked per-parameter ``(A_th, B_th, C_th)`` of the sensitivity model (eq. 4)
-        linearised there: ``A_th,i = d/dx (f_x xi_i + f_theta_i)``, ``B_th,i = d/du (..)``,
-        ``C_th,i = d/dx (g_x xi_i + g_theta_i)``. At the steady state with ``xi = dx0/dtheta`` these are the total
+        Returns ``(A, B, C, D)`` and the stacked per-parameter ``(A_th, B_th, C_th, D_th)`` of the sensitivity model
+        (eq. 4) linearised there: ``A_th,i = d/dx (f_x xi_i + f_theta_i)``, ``B_th,i = d/du (..)``,
+        ``C_th,i = d/dx (g_x xi_i + g_theta_i)``, ``D_th,i = d/du (..)``; ``D`` and ``D_th`` are None for an output
+        function without the input. ``u`` is the input held over the interval that ends at ``x`` (the
+        feedthrough's). At the steady state with ``xi = dx0/dtheta`` these are the total
         parameter derivatives of the deviation model; along a trajectory they give the velocity-form predictions
         of successive linearisation.
 
@@ -452,15 +551,24 @@ class GreyBoxModel:
             (x_shifted, _columns(u, 2 * n * n_p), th_x),
             (np.tile(x[:, None] + directions, (1, 2 * m)), np.repeat(su, n_p, axis=1), th_u),
         ], self.vectorized)
-        gc, gdc = _evaluate(self.g, [(zx, _columns(th, n)), (x_shifted, th_x)], self.vectorized)
 
         def central(values: np.ndarray, steps: np.ndarray) -> np.ndarray:
             """(P, rows, variables) central differences of the directional derivatives at the shifted points."""
             d = values.reshape(values.shape[0], 2, steps.size, n_p).imag / h
             return ((d[:, 0] - d[:, 1]) / (2 * steps)[:, None]).transpose(2, 0, 1)
 
-        return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx),
-                StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx)))
+        if not self.feedthrough:
+            gc, gdc = _evaluate(self.g, [(zx, _columns(th, n)), (x_shifted, th_x)], self.vectorized)
+            return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx),
+                    StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx)))
+        gc, gd, gdc, gdd = _evaluate(self.g, [
+            (zx, _columns(u, n), _columns(th, n)),
+            (_columns(x, m), zu, _columns(th, m)),
+            (x_shifted, _columns(u, 2 * n * n_p), th_x),
+            (np.tile(x[:, None] + directions, (1, 2 * m)), np.repeat(su, n_p, axis=1), th_u),
+        ], self.vectorized)
+        return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx, D=gd.imag / hu),
+                StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx), D=central(gdd, du)))
 
     # --- nonlinear simulation -------------------------------------------------------------------------------
     def rk4_step(self, x: np.ndarray, u: np.ndarray, dt: float, xi: np.ndarray | None = None
@@ -486,23 +594,52 @@ class GreyBoxModel:
             x = x + sixth * (k1 + 2 * k2 + 2 * k3 + k4)
         return x
 
-    def output(self, x: np.ndarray, xi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-        """``y = g(x, theta)`` and, with ``xi``, the total output sensitivities ``psi_i = g_x xi_i + g_theta_i``."""
+    def output(self, x: np.ndarray, xi: np.ndarray | None = None, u: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``y = g(x, [u,] theta)`` and, with ``xi``, the total output sensitivities ``psi_i = g_x xi_i + g_theta_i``.
+
+        ``u`` is the input held over the interval that ended at ``x`` (default ``u0``); only an output function
+        with a feedthrough reads it.
+        """
+        u = self.u0 if u is None else np.atleast_1d(np.asarray(u, dtype=float))
         if xi is None:
-            return np.asarray(self.g(x, self.theta), dtype=float), None
-        return self._total_derivative(self.g, x, xi)
+            return np.real(np.asarray(self._g(x, u, self.theta))).astype(float), None
+        return self._total_derivative(self._g, x, xi, u)
+
+    def transition(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The state after ``u`` held for ``dt`` from ``x`` and its Jacobian ``d x_next / d x`` (n, n), by the
+        complex step through the integrator (an extended Kalman filter's prediction)."""
+        x, u = np.asarray(x, dtype=float), np.atleast_1d(np.asarray(u, dtype=float))
+        zx, hx = _cs_points(x)
+        n = x.size
+        value, steps = _evaluate(lambda z, v, th: self._rk4(z, v, dt, th),
+                                 [(x[:, None], u[:, None], self.theta[:, None]),
+                                  (zx, _columns(u, n), _columns(self.theta, n))], self.vectorized)
+        return np.real(value[:, 0]), steps.imag / hx
+
+    def measurement(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The output at ``x`` after input ``u`` and its Jacobian ``dy/dx`` (p, n), by the complex step (an extended
+        Kalman filter's correction)."""
+        x, u = np.asarray(x, dtype=float), np.atleast_1d(np.asarray(u, dtype=float))
+        zx, hx = _cs_points(x)
+        n = x.size
+        value, steps = _evaluate(self._g, [(x[:, None], u[:, None], self.theta[:, None]),
+                                           (zx, _columns(u, n), _columns(self.theta, n))], self.vectorized)
+        return np.real(value[:, 0]), steps.imag / hx
 
     def simulate(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Outputs ``y_1..y_N`` (N, p), total sensitivities ``psi`` (N, P, p) and states (N, n) from the steady state.
+        """Outputs ``y_1..y_N`` (N, p), total sensitivities ``psi`` (N, P, p) and states (N, n) from the start.
 
-        The experiment starts at the steady state of ``u0`` for the model's ``theta``, so ``xi_0 = dx0/dtheta``.
+        The experiment starts at the model's start (the steady state of ``u0`` for its ``theta``, or the given
+        ``x0``), with ``xi_0 = dx0/dtheta``; sample ``k`` sees the input ``u_(k-1)`` (feedthrough).
         """
         x = self._x0.copy()
         xi = self.steady_state_sensitivity()
         ys, psis, xs = [], [], []
         for uk in u:
-            x, xi = self.rk4_step(x, np.atleast_1d(uk), dt, xi)
-            y, psi = self.output(x, xi)
+            uk = np.atleast_1d(uk)
+            x, xi = self.rk4_step(x, uk, dt, xi)
+            y, psi = self.output(x, xi, uk)
             ys.append(y)
             psis.append(psi)
             xs.append(x)
@@ -613,9 +750,12 @@ def _checked_info(info: ModelInfo | None, m: int, p: int) -> ModelInfo:
             raise ModelError(f"ModelInfo.{field_name} = {tuple(names)!r} repeats a name: the names label the "
                              "columns of tables and figures, give each channel its own")
     _output_scale(info, p)
+    if info.time_unit not in TIME_UNITS:
+        raise ModelError(f"ModelInfo.time_unit = {info.time_unit!r}: use one of {', '.join(TIME_UNITS)}")
     dt = info.sample_time_s
     if dt is not None and (isinstance(dt, bool) or not (np.isfinite(dt) and dt > 0)):
-        raise ModelError(f"ModelInfo.sample_time_s = {dt!r} must be a positive number of seconds or None")
+        raise ModelError(f"ModelInfo.sample_time_s = {dt!r} must be a positive number of seconds or None "
+                         "(of minutes or hours with time_unit='min' or 'h')")
     return info
 
 
@@ -624,3 +764,50 @@ def _output_scale(info: ModelInfo, p: int) -> np.ndarray:
     if scale.shape != (p,) or not np.all(scale > 0):
         raise ModelError(f"output_scale = {info.output_scale!r} must give one positive unit per output ({p})")
     return scale
+
+
+def _takes_input(g: ArrayFn) -> bool:
+    """Whether the output function is ``g(x, u, theta)`` (a feedthrough) rather than ``g(x, theta)``: by its
+    signature's positional parameters (without defaults)."""
+    import inspect
+
+    try:
+        params = inspect.signature(g).parameters.values()
+    except (TypeError, ValueError):  # a builtin without a signature: the documented two-argument form
+        return False
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
+    if any(p.kind is p.VAR_POSITIONAL for p in params):
+        return False
+    if len(positional) not in (2, 3):
+        raise ModelError(f"the output function g takes {len(positional)} arguments: write g(x, theta), or "
+                         "g(x, u, theta) for an output that the input feeds through")
+    return len(positional) == 3
+
+
+def _call(what: str, fun: Callable[..., object], *args: object) -> object:
+    """``fun(*args)``, a failure in the user's code turned into one :class:`ModelError` naming the call."""
+    try:
+        return fun(*args)
+    except Exception as exc:  # whatever the user's function raises
+        raise ModelError(f"{what} raised {type(exc).__name__}: {exc}".splitlines()[0]) from None
+
+
+def _check_finite(what: str, value: np.ndarray) -> None:
+    if not np.all(np.isfinite(value)):
+        raise ModelError(f"{what} = {np.asarray(value).tolist()} is not finite: check the function and the start "
+                         "point for NaN or inf (a division by zero, log or sqrt of a negative number)")
+
+
+def _check_supplied_derivatives(given: tuple[np.ndarray, ...], model: GreyBoxModel) -> None:
+    """Refuse user-supplied ``derivatives`` that differ from the complex-step ones of the same matrices."""
+    names = ("dA", "dB", "dC", "dD", "dy0")
+    for name, supplied, exact in zip(names, given, model._derivative_stack(), strict=True):
+        if supplied.shape != exact.shape:
+            raise ModelError(f"derivatives(theta)'s {name} has shape {supplied.shape}; expected {exact.shape}")
+        scale = max(float(np.abs(exact).max(initial=0.0)), 1e-300)
+        error = float(np.abs(supplied - exact).max(initial=0.0)) / scale
+        if not error <= 1e-6:
+            i = int(np.argmax(np.abs(supplied - exact).reshape(exact.shape[0], -1).max(axis=1)))
+            raise ModelError(f"derivatives(theta)'s {name} for parameter {model.param_names[i]!r} differs from the "
+                             f"complex-step derivative of matrices(theta) by {error:.1e} (relative): fix it, or "
+                             "leave derivatives= out")

@@ -565,6 +565,25 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def cathode_section(tree: dict[str, Any], path: Path, where: str) -> dict[str, Any]:
+    """``tree`` with a ``model: {kind: cathode, values: {...}}`` section in the cathode's own form (its keywords);
+    a study of this kind runs the cathode, so another kind is one line pointing to ``kind: multi``."""
+    model = tree.get("model")
+    if not isinstance(model, dict) or "kind" not in model:
+        return tree
+    if set(model) - {"kind", "values"}:
+        extra = sorted(set(model) - {"kind", "values"})[0]
+        raise ConfigError(f"{path}: {where}model.{extra}: unknown key; with model.kind give only kind and values")
+    kind, values = model["kind"], model.get("values") or {}
+    if kind != "cathode":
+        raise ConfigError(f"{path}: {where}model.kind = {kind!r}: this study kind runs the cathode model only; "
+                          "study another model with kind: multi (model: {kind: ..., values: {...}}, params, runs)")
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: {where}model.values = {_short(values)}: give a mapping of the cathode's "
+                          "keywords (c, V, T, stoichiometry, n_cells, u0, p_atm)")
+    return {**tree, "model": values}
+
+
 def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
     """Validate a parsed study mapping and expand its runs and sweep (see module docstring).
 
@@ -581,12 +600,14 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
     if "study" not in raw:
         raise ConfigError(f"{path}: missing key 'study' (the study's name, used for results/<study>/)")
     base_raw = {k: v for k, v in raw.items() if k not in STUDY_KEYS}
+    base_raw = cathode_section(base_raw, path, "")
     base = _validate_run(base_raw, path, "")
     runs_raw = raw.get("runs") or [{}]
     if not isinstance(runs_raw, list) or not all(isinstance(r, dict) for r in runs_raw):
         raise ConfigError(
             f"{path}: runs must be a list of mappings that override the base, e.g. - controller: {{q_I: 1}}"
         )
+    runs_raw = [cathode_section(r, path, f"runs[{i}].") for i, r in enumerate(runs_raw)]
     sweep = _sweep_grid(raw.get("sweep"), path, len(runs_raw))
     points: list[RunConfig] = []
     for i, override in enumerate(runs_raw):

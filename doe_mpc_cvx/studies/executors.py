@@ -6,19 +6,21 @@ distributed cluster.
 ``RunOptions(progress=False)``). :func:`open_executor` gives a kind that queues its own tasks (the validation
 study: closed loops, ceilings, Monte Carlo chunks) a ``concurrent.futures`` executor on the same choice of
 resources. Points are independent and carry their whole configuration, so a worker needs only the installed
-package; a point function must be a module-level function (workers and Dask pickle it by name) and return what
-the caller stores: workers never write the study's files.
+package and the model files loaded with ``--models`` (local workers load them when they start, a Dask task before
+it runs: :func:`~doe_mpc_cvx.workers.worker_setup`); a point function must be a module-level function (workers and
+Dask pickle it by name) and return what the caller stores: workers never write the study's files.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, as_completed
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from ..errors import ExecutorError
-from ..workers import raise_if_interrupted, reuse_or_start
+from ..workers import raise_if_interrupted, reuse_or_start, run_prepared, worker_setup
 
 if TYPE_CHECKING:
     from .runner import RunOptions
@@ -100,7 +102,7 @@ def open_executor(options: RunOptions, jobs: int | None = None) -> Iterator[Exec
     if options.executor == "dask":
         client = _dask_client(options.scheduler)
         try:
-            yield client.get_executor(pure=False)
+            yield _Prepared(client.get_executor(pure=False))
         finally:
             client.close()
     elif jobs == 1:
@@ -108,6 +110,18 @@ def open_executor(options: RunOptions, jobs: int | None = None) -> Iterator[Exec
     else:
         with reuse_or_start(options.pool, jobs) as workers:
             yield workers
+
+
+class _Prepared(Executor):
+    """An executor whose every task first runs this process's worker setups (the ``--models`` files; a Dask
+    worker was not started by this package, :func:`~doe_mpc_cvx.workers.run_prepared`)."""
+
+    def __init__(self, inner: Executor) -> None:
+        self._inner = inner
+        self._setup = worker_setup()
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
+        return self._inner.submit(run_prepared, self._setup, fn, *args, **kwargs)
 
 
 def _process_pool(run_point: PointRunner, configs: Sequence[Any], jobs: int, pool: Executor | None
@@ -138,7 +152,7 @@ def _dask(run_point: PointRunner, configs: Sequence[Any], scheduler: str | None)
     from distributed import as_completed as dask_completed
 
     try:
-        futures = client.map(run_point, list(configs), pure=False)
+        futures = client.map(functools.partial(run_prepared, worker_setup(), run_point), list(configs), pure=False)
         for future in dask_completed(futures):
             yield future.result()
     finally:

@@ -1,7 +1,9 @@
 """Several-parameter studies (``kind: multi`` YAML): D-, A-, E-optimal and trace designs against a benchmark.
 
-A study names a model (``cathode`` with its keywords, or ``quadtank``), a benchmark experiment (the polarization
-curve, or classic random steps scaled to stay within the output limits open loop), a reference, the parameters
+A study names a model (``cathode`` with its keywords, ``quadtank``, or a kind registered with
+:func:`~doe_mpc_cvx.models.registry.register_model` in a ``--models`` file, with its factory's values), a benchmark
+experiment (the polarization curve, or classic random steps or a PRBS scaled to stay within the output limits open
+loop), a reference (the benchmark's response, the operating point or steps), the parameters
 whose Fisher-information matrix is reported, and the runs (criterion, parameters optimised, ``q_I``). Every run
 has the benchmark's length and limits. It writes ``results/<study>/summary.csv`` and ``summary.md`` (log det,
 trace and smallest eigenvalue of the relative FIM, gains against the benchmark, tracking RMSE in the QP's output
@@ -26,15 +28,24 @@ from ..control.criteria import CRITERIA, lookup
 from ..errors import CacheEntryError, ConfigError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npz
 from ..keys import digest, plain
+from ..maths.excitation import prbs
 from ..maths.sensitivity import information_matrix, output_sensitivities
 from ..maths.signals import MAX_SAMPLES, polarization_curve, random_steps
-from ..models import LinearGreyBoxModel
+from ..models import Limits, LinearGreyBoxModel
 from ..models.greybox import ModelInfo
+from ..models.registry import model_source_digest
 from ..plots import new_figure
 from ..untrusted import discard, parse_json, parse_npz, read_capped
 from .executors import run_points
 from .mpc import build_controller
-from .multi_config import ControllerChoice, MultiStudyConfig, build_model, load_multi_config, parse_multi_study
+from .multi_config import (
+    ControllerChoice,
+    MultiStudyConfig,
+    ReferenceSteps,
+    build_model,
+    load_multi_config,
+    parse_multi_study,
+)
 from .outputs import FigureJob, markdown_table, render_figures, up_to_date
 from .runner import RunOptions, StudyReport, describe_refusals
 
@@ -44,14 +55,13 @@ if TYPE_CHECKING:
     from ..control.controller import DoeMpc
 
 
-def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel) -> np.ndarray:
+def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel, limits: Limits, dt: float) -> np.ndarray:
     """The benchmark's input (N, m), of the study's length, within the limits (see :class:`BenchmarkChoice`)."""
-    bench, dt = config.benchmark, config.dt
+    bench = config.benchmark
     if bench.kind == "polarization_curve":
         u = polarization_curve(model, dt=dt)[:, None]  # type: ignore[arg-type]
         n = config.n_steps or u.shape[0]
         return np.concatenate([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
-    limits = model.default_limits()  # type: ignore[attr-defined]
     op = model.operating_point()
     m, p = op.u0.size, op.y0.size
     u_min, u_max, rate = limits.inputs(m)
@@ -59,11 +69,40 @@ def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel) -> np.n
     n = config.n_steps or 600
     for shrink in 0.5 ** np.arange(8):  # largest amplitude whose open-loop response stays within the limits
         low, high = op.u0 - shrink * (op.u0 - u_min), op.u0 + shrink * (u_max - op.u0)
-        u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt=dt)
-        y, _ = output_sensitivities(model, u, model.param_names[:1], dt)
+        if bench.kind == "prbs":
+            u = prbs(n, float(op.u0[0]), limits, float(low[0]), float(high[0]), bench.bit_s, bench.seed, dt)[:, None]
+        else:
+            u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt=dt)
+        y, _ = output_sensitivities(model, _series(u), model.param_names[:1], dt)
+        y = np.asarray(y).reshape(n, -1)
         if np.all(y >= y_min) and np.all(y <= y_max):
             return u
-    raise ConfigError("benchmark.random_steps: no amplitude keeps the outputs within their limits")
+    raise ConfigError(f"benchmark.{bench.kind}: no amplitude keeps the outputs within their limits")
+
+
+def study_dt(config: MultiStudyConfig, model: LinearGreyBoxModel) -> float:
+    """The study's sample time: ``dt`` or the model's ``ModelInfo.sample_time_s`` (in the model's time unit)."""
+    dt = config.dt or getattr(getattr(model, "info", None), "sample_time_s", None)
+    if dt is None:
+        raise ConfigError(f"dt: model {config.model.kind!r} has no sample time (ModelInfo.sample_time_s); give dt")
+    return float(dt)
+
+
+def reference_steps(steps: ReferenceSteps, y0: np.ndarray, scale: np.ndarray, n: int, dt: float) -> np.ndarray:
+    """A steps reference (N, p) in the arrays' units: each row ``[t, y...]`` (output units) held from ``t`` on."""
+    p = y0.size
+    rows = [np.asarray(row, dtype=float) for row in steps.steps]
+    for i, row in enumerate(rows):
+        if row.size not in (2, p + 1):
+            raise ConfigError(f"reference.steps[{i}] = {list(row)}: give [t, y] or [t, y_1 .. y_{p}] (the model has "
+                              f"{p} output{'s' * (p > 1)})")
+    times = np.array([row[0] for row in rows])
+    if np.any(np.diff(times) <= 0) or times[0] < 0:
+        raise ConfigError(f"reference.steps: the times {times.tolist()} must be >= 0 and strictly increasing")
+    levels = np.array([np.broadcast_to(row[1:], (p,)) for row in rows]) * scale
+    t = (np.arange(n) + 1) * dt
+    index = np.searchsorted(times, t + 1e-9, side="right") - 1
+    return np.where((index >= 0)[:, None], levels[np.maximum(index, 0)], y0)
 
 
 def fim_stats(fim: np.ndarray) -> dict[str, float]:
@@ -90,16 +129,26 @@ class _Setting:
     y_max: np.ndarray
     bench_fim: np.ndarray
 
+    dt: float
+    limits: Limits
+
     @classmethod
     def build(cls, config: MultiStudyConfig) -> _Setting:
         model = build_model(config.model)
-        u_bench = benchmark_input(config, model)
+        dt = study_dt(config, model)
+        limits = _limits(config, model)
+        u_bench = benchmark_input(config, model, limits, dt)
         n = u_bench.shape[0]
-        y_bench, psi_bench = output_sensitivities(model, _series(u_bench), config.params, config.dt)
-        reference = y_bench if config.reference == "benchmark" else np.tile(model.operating_point().y0, (n, 1))
-        y_min, y_max = model.default_limits().outputs(reference.shape[1])  # type: ignore[attr-defined]
+        y_bench, psi_bench = output_sensitivities(model, _series(u_bench), config.params, dt)
+        y_bench = np.asarray(y_bench).reshape(n, -1)
+        y0 = model.operating_point().y0
         sigma = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
-        setting = cls(config, model, u_bench, y_bench, reference, sigma, y_min, y_max, np.empty((0, 0)))
+        if isinstance(config.reference, ReferenceSteps):
+            reference = reference_steps(config.reference, y0, sigma, n, dt)
+        else:
+            reference = y_bench if config.reference == "benchmark" else np.tile(y0, (n, 1))
+        y_min, y_max = limits.outputs(reference.shape[1])
+        setting = cls(config, model, u_bench, y_bench, reference, sigma, y_min, y_max, np.empty((0, 0)), dt, limits)
         return dataclasses.replace(setting, bench_fim=setting.fim_from(psi_bench))
 
     def fim_from(self, psi: np.ndarray) -> np.ndarray:
@@ -109,18 +158,45 @@ class _Setting:
 
     def fim_of(self, u: np.ndarray) -> np.ndarray:
         """Relative FIM of the study's parameters for an applied input (N, m)."""
-        _, psi = output_sensitivities(self.model, _series(u), self.config.params, self.config.dt)
+        _, psi = output_sensitivities(self.model, _series(u), self.config.params, self.dt)
         return self.fim_from(psi)
 
     def within_limits(self, y: np.ndarray, tol: float) -> bool:
         return bool(np.all(y >= self.y_min - tol) and np.all(y <= self.y_max + tol))
 
 
+def _limits(config: MultiStudyConfig, model: LinearGreyBoxModel) -> Limits:
+    """The study's ``limits`` (checked against the model's channels) or the model's own."""
+    if config.limits is None:
+        return model.default_limits()  # type: ignore[attr-defined]
+    op = model.operating_point()
+    try:
+        limits = config.limits.limits()
+        limits.inputs(op.u0.size)
+        limits.outputs(op.y0.size)
+    except DoeMpcError as exc:
+        raise ConfigError(f"limits: {exc}") from None
+    return limits
+
+
 @functools.lru_cache(maxsize=2)
-def _setting(config_json: str) -> _Setting:
+def _built(config_json: str, source: str | None) -> _Setting:
     """:meth:`_Setting.build` once per process and study (a worker runs several designs; the nonlinear benchmark
-    and its sensitivities cost about a second)."""
+    and its sensitivities cost about a second); ``source`` is the digest of the model's code
+    (:func:`~doe_mpc_cvx.models.registry.model_source_digest`), so an edited model file builds it again."""
     return _Setting.build(MultiStudyConfig.model_validate_json(config_json))
+
+
+def _setting(config: MultiStudyConfig) -> _Setting:
+    return _built(config.model_dump_json(), model_source_digest(config.model.kind))
+
+
+def study_key(config: MultiStudyConfig) -> str:
+    """The cache key of a study: its whole configuration and, for a model kind that is not built in, the digest of
+    the code that registered it (editing a ``--models`` file invalidates the study)."""
+    data = config.model_dump(mode="json")
+    source = model_source_digest(config.model.kind)
+    return digest(data if source is None else data | {"model_source": source})
 
 
 def _series(u: np.ndarray) -> np.ndarray:
@@ -130,7 +206,7 @@ def _series(u: np.ndarray) -> np.ndarray:
 def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object], np.ndarray | None,
                                                                 np.ndarray | None]:
     """One design of the study (in a worker process): its summary row and its applied input and outputs."""
-    setting = _setting(config.model_dump_json())
+    setting = _setting(config)
     run, c = config.runs[index], config.controller
     model, n = setting.model, setting.u_bench.shape[0]
     params = list(run.params or config.params)
@@ -169,14 +245,15 @@ def _controller(setting: _Setting, index: int) -> DoeMpc:
     prior: float | np.ndarray = c.prior if isinstance(c.prior, float) else 1.0
     if c.prior == "benchmark" and index_in_study is not None:
         prior = setting.bench_fim[np.ix_(index_in_study, index_in_study)]
-    return build_controller(setting.model, c, param=params, q_I=run.q_I, r=run.r or c.r, dt=config.dt,
+    limits = setting.limits if config.limits is not None else None
+    return build_controller(setting.model, c, limits, param=params, q_I=run.q_I, r=run.r or c.r, dt=setting.dt,
                             criterion=run.criterion, weights=run.weights, prior=prior)
 
 
 def check_multi_study(config: MultiStudyConfig) -> list[str]:
     """Build the benchmark and every design's controller without running: one message per distinct refusal."""
     try:
-        setting = _setting(config.model_dump_json())
+        setting = _setting(config)
     except DoeMpcError as exc:
         return [str(exc)]
     refused: dict[str, list[str]] = {}
@@ -190,7 +267,7 @@ def check_multi_study(config: MultiStudyConfig) -> list[str]:
 
 def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
     """The benchmark row and every design's row and trajectories (on ``options``' executor)."""
-    setting = _setting(config.model_dump_json())  # the same one the designs use when they run in this process
+    setting = _setting(config)  # the same one the designs use when they run in this process
     y_bench, n = setting.y_bench, setting.u_bench.shape[0]
     rows: list[dict[str, object]] = [{
         "run": "benchmark", "criterion": "-", "params": ",".join(config.params), "q_I": 0.0, "r": "-",
@@ -211,7 +288,7 @@ def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
     rows += [row for row, _, _ in outcomes]
     trajectories = {run.name: (u, y) for run, (_, u, y) in zip(config.runs, outcomes, strict=True) if u is not None}
     units = list(setting.model.info.output_units)  # type: ignore[attr-defined]
-    return _Computed(rows, trajectories, units)
+    return _Computed(rows, trajectories, units, time_unit(setting.model), setting.dt)
 
 
 @dataclass(frozen=True)
@@ -222,6 +299,8 @@ class _Computed:
     rows: list[dict[str, object]]
     trajectories: dict[str, tuple[np.ndarray, np.ndarray]]
     output_units: list[str]
+    time_unit: str = "s"
+    dt: float = 0.1
 
 
 def _cache_paths(folder: Path, key: str) -> tuple[Path, Path]:
@@ -235,7 +314,8 @@ def _store(computed: _Computed, folder: Path, key: str) -> None:
     shapes = {name: [list(u.shape), list(y.shape)] for name, (u, y) in computed.trajectories.items()}
     save_npz(arrays, {f"{kind}_{i}": values for i, (u, y) in enumerate(computed.trajectories.values())
                       for kind, values in (("u", u), ("y", y))}, root=folder)
-    record = {"rows": plain(computed.rows), "trajectories": shapes, "output_units": computed.output_units}
+    record = {"rows": plain(computed.rows), "trajectories": shapes, "output_units": computed.output_units,
+              "time_unit": computed.time_unit, "dt": computed.dt}
     atomic_write(meta, lambda p: p.write_text(json.dumps(record)), root=folder)
 
 
@@ -250,9 +330,16 @@ def _cached(config: MultiStudyConfig, folder: Path, key: str) -> _Computed | Non
         if data is None:
             return None
         record = parse_json(data)
-        if not isinstance(record, dict) or set(record) != {"rows", "trajectories", "output_units"}:
-            raise CacheEntryError("is not a record with exactly the keys rows, trajectories and output_units")
+        if not isinstance(record, dict) or set(record) != {"rows", "trajectories", "output_units", "time_unit",
+                                                           "dt"}:
+            raise CacheEntryError("is not a record with exactly the keys rows, trajectories, output_units, "
+                                  "time_unit and dt")
         rows, shapes, units = record["rows"], record["trajectories"], record["output_units"]
+        if not isinstance(record["time_unit"], str) or len(record["time_unit"]) > 10:
+            raise CacheEntryError("time_unit is not a short text")
+        dt = record["dt"]
+        if not isinstance(dt, int | float) or isinstance(dt, bool) or not 0 < dt < np.inf:
+            raise CacheEntryError("dt is not a positive number")
         if not isinstance(rows, list) or [r.get("run") if isinstance(r, dict) else None for r in rows] != names:
             raise CacheEntryError(f"does not hold one row per run in order ({', '.join(names)})")
         if not all(isinstance(v, str | int | float | bool) for r in rows for v in r.values()):
@@ -277,7 +364,7 @@ def _cached(config: MultiStudyConfig, folder: Path, key: str) -> _Computed | Non
         arrays.unlink(missing_ok=True)
         return None
     trajectories = {name: (loaded[f"u_{i}"], loaded[f"y_{i}"]) for i, name in enumerate(shapes)}
-    return _Computed(rows, trajectories, units)
+    return _Computed(rows, trajectories, units, record["time_unit"], float(dt))
 
 
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
@@ -289,7 +376,7 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     every design again. Its figures are keyed by the same digest and drawn only when missing or changed.
     """
     folder = prepare_study_folder(options.out_root, config.study)
-    key = digest(config.model_dump(mode="json"))
+    key = study_key(config)
     computed = None if options.force else _cached(config, folder, key)
     from_cache = computed is not None
     if computed is None:
@@ -297,11 +384,11 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
         _store(computed, folder, key)
     table = pd.DataFrame(computed.rows)
     atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False), root=folder)
-    markdown = _markdown(config, table, computed.output_units)
+    markdown = _markdown(config, table, computed)
     atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
     figure_keys = {name: digest({"study": key, "figure": name}) for name in FIGURES}
     if options.force or not all(up_to_date(folder / name, k, folder) for name, k in figure_keys.items()):
-        setting = _setting(config.model_dump_json())
+        setting = _setting(config)
         jobs = _figure_jobs(setting, computed.trajectories, table, folder)
         render_figures([replace(job, key=figure_keys[job.path.name]) for job in jobs], options.pool, root=folder,
                        force=options.force)
@@ -315,12 +402,19 @@ def _fmt(values: np.ndarray) -> str:
     return " ".join(f"{v:.4g}" for v in np.atleast_1d(values))
 
 
-def _markdown(config: MultiStudyConfig, table: pd.DataFrame, output_units: list[str]) -> str:
+def time_unit(model: LinearGreyBoxModel) -> str:
+    """The model's time unit (``ModelInfo.time_unit``: ``s``, ``min`` or ``h``)."""
+    return str(getattr(getattr(model, "info", None), "time_unit", "s"))
+
+
+def _markdown(config: MultiStudyConfig, table: pd.DataFrame, computed: _Computed) -> str:
+    output_units = computed.output_units
     cols = ["run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "trace", "lambda_min",
             "tracking_rmse", "outputs_within_limits", "solver_failures"]
     lines = [f"# {config.study}", "", config.description.strip(), "",
              f"Relative FIM of ({', '.join(config.params)}), noise one output-scale unit per output, "
-             f"{int(table['n_steps'].iloc[0])} samples of {config.dt:g} s; tracking RMSE per output in "
+             f"{int(table['n_steps'].iloc[0])} samples of {computed.dt:g} "
+             f"{computed.time_unit}; tracking RMSE per output in "
              f"{', '.join(output_units) or 'output-scale units'}.",
              "", *markdown_table(table[cols])]
     errors = table[table["error"] != ""]
@@ -336,9 +430,10 @@ def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np
                  folder: Path) -> list[FigureJob]:
     done = table[table["error"] == ""]
     channels = Channels(setting.model.info, setting.sigma, setting.y_min, setting.y_max)  # type: ignore[attr-defined]
-    t = np.arange(setting.u_bench.shape[0]) * setting.config.dt
+    t = np.arange(setting.u_bench.shape[0]) * setting.dt
     return [FigureJob(folder / FIGURES[0], plot_trajectories,
-                      (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories)),
+                      (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories,
+                       time_unit(setting.model))),
             FigureJob(folder / FIGURES[1], plot_logdet, (setting.config.study, done["run"].tolist(),
                                                             done["logdet"].to_numpy(float)))]
 
@@ -354,7 +449,8 @@ class Channels:
 
 
 def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, y_bench: np.ndarray,
-                      u_bench: np.ndarray, trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Figure:
+                      u_bench: np.ndarray, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
+                      unit: str = "s") -> Figure:
     """Outputs (with reference, benchmark and limits) and inputs of every design, one axis per channel."""
     info, scale = channels.info, channels.scale
     p, m = y_bench.shape[1], u_bench.shape[1]
@@ -375,7 +471,7 @@ def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, 
             ax.step(t, u[:, j], where="post", lw=0.7, label=name)
         ax.set_ylabel(f"{info.input_names[j]} ({info.input_units[j] if info.input_units else ''})")
     axes[0].legend(loc="upper right", fontsize=7, ncol=3)
-    axes[-1].set_xlabel("t (s)")
+    axes[-1].set_xlabel(f"t ({unit})")
     fig.tight_layout()
     return fig
 

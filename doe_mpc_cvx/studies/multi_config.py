@@ -7,40 +7,71 @@ the study itself is :mod:`~doe_mpc_cvx.studies.multi`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field, ValidationError
 
 from ..errors import ConfigError, DoeMpcError
 from ..maths.signals import MAX_SAMPLES, polarization_length
-from ..models import CathodeModel, LinearGreyBoxModel
+from ..models import CathodeModel, Limits, LinearGreyBoxModel, registry
 from ..models.quadtank import N_INPUTS as QUADTANK_INPUTS
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
-from ..models.quadtank import TANK_HEIGHT_CM, quadruple_tank, steady_levels
+from ..models.quadtank import TANK_HEIGHT_CM, steady_levels
 from ..models.quadtank import V0 as QUADTANK_V0
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
 from .config import ModelConfig, StudyName, one_line_error
 from .schema import _Strict
 from .studyfile import read_yaml
 
+#: A model's value or a user model's limit: any finite number (the model itself refuses what it cannot take).
+Finite = number(-1e300, 1e300)
+ModelKind = Annotated[str, Field(strict=True, pattern=r"^[A-Za-z][A-Za-z0-9_.-]{0,63}$")]
+
 
 class MultiModelConfig(_Strict):
-    """``kind`` and the model's keywords (cathode: ``c, V, T, stoichiometry, n_cells, u0, p_atm``; quadtank:
-    parameter values ``a1..a4, gamma1, gamma2``)."""
+    """``kind`` (``cathode``, ``quadtank`` or a kind registered with
+    :func:`~doe_mpc_cvx.models.registry.register_model`) and the keywords of its factory (cathode: ``c, V, T,
+    stoichiometry, n_cells, u0, p_atm`` in their physical ranges; quadtank: ``a1..a4, gamma1, gamma2``; a user
+    model: its factory's parameters, refused where the model refuses them)."""
 
-    kind: Literal["cathode", "quadtank"] = "cathode"
-    values: dict[str, number(0.0, 1e6)] = Field({}, max_length=50)
+    kind: ModelKind = "cathode"
+    values: dict[str, Finite] = Field({}, max_length=50)
+
+
+class LimitsChoice(_Strict):
+    """Limits in the model's own units (the arrays' units), replacing its ``ModelInfo`` limits: one value for every
+    channel or one per channel; ``y_min``, ``y_max`` optional (soft)."""
+
+    u_min: Finite | tuple[Finite, ...]
+    u_max: Finite | tuple[Finite, ...]
+    du_dt_max: Finite | tuple[Finite, ...]
+    y_min: Finite | tuple[Finite, ...] | None = None
+    y_max: Finite | tuple[Finite, ...] | None = None
+
+    def limits(self) -> Limits:
+        """These limits as :class:`~doe_mpc_cvx.models.Limits` (a ``ModelError`` if inconsistent)."""
+        return Limits(**self.model_dump())
+
+
+class ReferenceSteps(_Strict):
+    """``reference: {steps: [[t, y_1, ..., y_p], ...]}``: each output level held from time ``t`` on (the operating
+    point's before the first), in the model's time unit and output units (what tables show: ``y / output_scale``);
+    a row of ``[t, y]`` sets every output to ``y``."""
+
+    steps: tuple[tuple[Finite, ...], ...] = Field(min_length=1, max_length=100_000)
 
 
 class BenchmarkChoice(_Strict):
-    """``polarization_curve`` (cathode) or ``random_steps`` (APRBS within the input limits, amplitude halved until
-    the open-loop outputs stay within their limits)."""
+    """``polarization_curve`` (the cathode's), ``random_steps`` (APRBS within the input limits, a level held
+    ``min_dwell_s`` to ``max_dwell_s``) or ``prbs`` (one input: a PRBS of ``bit_s`` bits between the input limits);
+    the amplitude is halved until the open-loop outputs stay within their limits. Times in the model's time unit."""
 
-    kind: Literal["polarization_curve", "random_steps"] = "polarization_curve"
+    kind: Literal["polarization_curve", "random_steps", "prbs"] = "polarization_curve"
     seed: integer(0, 2**32 - 1) = 0
     min_dwell_s: number(1e-3, 1e5, "s") = 20.0
     max_dwell_s: number(1e-3, 1e5, "s") = 80.0
+    bit_s: number(1e-3, 1e5, "s") = 20.0
 
 
 InputPenalty = number(0.0, 1e12)
@@ -76,17 +107,19 @@ class MultiRun(_Strict):
 
 
 class MultiStudyConfig(_Strict):
-    """A validated ``kind: multi`` study."""
+    """A validated ``kind: multi`` study. ``dt`` is in the model's time unit (default: its
+    ``ModelInfo.sample_time_s``); ``limits`` replace the model's."""
 
     kind: Literal["multi"]
     study: StudyName
     description: str = ""
     model: MultiModelConfig = MultiModelConfig()
     params: tuple[str, ...] = Field(min_length=1, max_length=50)
-    dt: number(1e-3, 3600.0, "s") = 0.1
+    dt: number(1e-6, 1e6, optional=True) = None
     n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
     benchmark: BenchmarkChoice = BenchmarkChoice()
-    reference: Literal["benchmark", "operating_point"] = "benchmark"
+    reference: Literal["benchmark", "operating_point"] | ReferenceSteps = "benchmark"
+    limits: LimitsChoice | None = None
     controller: ControllerChoice = ControllerChoice()
     runs: tuple[MultiRun, ...] = Field(min_length=1, max_length=MAX_POINTS)
 
@@ -97,18 +130,17 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
         config = MultiStudyConfig.model_validate(raw)
     except ValidationError as exc:
         raise one_line_error(path, "", exc, MultiStudyConfig) from None
-    if config.model.kind == "cathode":  # the cathode's keywords in their physical ranges, as in a doe study
-        try:
-            ModelConfig.model_validate(raw["model"]["values"] if config.model.values else {})
-        except ValidationError as exc:
-            raise one_line_error(path, "model.values", exc, ModelConfig) from None
+    check_model_section(raw.get("model"), config.model, path)
     try:
         param_names, n_inputs, cathode = _model_outline(config.model)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    for name in config.params + tuple(p for run in config.runs for p in (run.params or ())):
-        if name not in param_names:
-            raise ConfigError(f"{path}: parameter {name!r} is not one of the model's {list(param_names)}")
+    for where, names in (("params", config.params), *((f"runs[{i}].params", run.params or ())
+                                                       for i, run in enumerate(config.runs))):
+        for name in names:
+            if name not in param_names:
+                raise ConfigError(f"{path}: {where}: {name!r} is not a parameter of model {config.model.kind!r}; "
+                                  f"its parameters are {', '.join(param_names)}")
     try:
         _check_sizes(config, n_inputs, cathode)
     except CrossFieldError as exc:
@@ -116,14 +148,30 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
     return config
 
 
+def check_model_section(raw: Any, model: MultiModelConfig, path: Path, where: str = "model") -> None:
+    """The built-in models' own ranges: the cathode's keywords as in a doe study (:class:`ModelConfig`), the
+    quadruple tank's values; a user model's values are checked by building it."""
+    if model.kind == "cathode":
+        try:
+            ModelConfig.model_validate(raw["values"] if model.values else {})
+        except ValidationError as exc:
+            raise one_line_error(path, f"{where}.values", exc, ModelConfig) from None
+    elif model.kind == "quadtank":
+        try:
+            _check_quadtank_values(model.values)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+
+
 def _model_outline(config: MultiModelConfig) -> tuple[tuple[str, ...], int, CathodeModel | None]:
     """What the schema checks of the study's model: its parameter names, its number of inputs and, for the cathode,
     the model. The quadruple tank is not built (its steady state needs scipy's root finder): its values are
     checked and its steady state, which exists for every value in range (:mod:`~doe_mpc_cvx.models.quadtank`), is
-    checked to lie within the tanks."""
-    if config.kind == "cathode":
+    checked to lie within the tanks. A user model is built (its factory refuses what it cannot take)."""
+    if config.kind != "quadtank":
         model = build_model(config)
-        return model.param_names, model.operating_point().u0.size, model  # type: ignore[return-value]
+        cathode = model if isinstance(model, CathodeModel) else None
+        return tuple(model.param_names), model.operating_point().u0.size, cathode
     _check_quadtank_values(config.values)
     with np.errstate(over="ignore"):
         levels = steady_levels({**QUADTANK_NOMINAL, **config.values}, QUADTANK_V0)
@@ -141,13 +189,17 @@ def _check_sizes(config: MultiStudyConfig, n_inputs: int, cathode: CathodeModel 
     if bench.min_dwell_s > bench.max_dwell_s:
         raise CrossFieldError("benchmark.min_dwell_s", bench.min_dwell_s,
                               f"must be at most benchmark.max_dwell_s = {bench.max_dwell_s:g}")
+    if bench.kind == "prbs" and n_inputs != 1:
+        raise CrossFieldError("benchmark.kind", bench.kind, f"a PRBS drives one input and this model has {n_inputs}; "
+                              "use random_steps")
     if bench.kind == "polarization_curve":
         if cathode is None:
             raise CrossFieldError("benchmark.kind", bench.kind, "the polarization curve is the cathode's benchmark; "
-                                  "use random_steps for this model")
-        n = polarization_length(cathode.u0, 350.0, 50.0, 8.0, 10.0, config.dt)
+                                  "use random_steps or prbs for this model")
+        dt = config.dt or cathode.info.sample_time_s
+        n = polarization_length(cathode.u0, 350.0, 50.0, 8.0, 10.0, dt)
         if n > MAX_SAMPLES:
-            raise CrossFieldError("dt", config.dt, f"the polarization curve would have {n:.4g} samples of {config.dt:g}"
+            raise CrossFieldError("dt", dt, f"the polarization curve would have {n:.4g} samples of {dt:g}"
                                   f" s, more than {MAX_SAMPLES:,}; raise dt")
     check_controller_size(config.controller.horizon, n_inputs)
 
@@ -167,13 +219,14 @@ def _check_quadtank_values(values: dict[str, float]) -> None:
                               "(0, 1000) cm^2 for an outlet area")
 
 
-def build_model(config: MultiModelConfig) -> LinearGreyBoxModel:
-    """The study's model from its configuration; a bad keyword or value is a :class:`ConfigError`."""
+def build_model(config: MultiModelConfig, where: str = "model") -> LinearGreyBoxModel:
+    """The study's model from its configuration (:func:`~doe_mpc_cvx.models.registry.build_model`: the registered
+    kind's factory at ``values``); a bad keyword or value is a :class:`ConfigError` naming ``model.values.<key>``."""
     if config.kind == "quadtank":
         _check_quadtank_values(config.values)
-    try:
-        if config.kind == "cathode":
+    if config.kind == "cathode":
+        try:  # the cathode's keywords are checked by ModelConfig; its messages name no key of its own
             return CathodeModel(**config.values)
-        return quadruple_tank(config.values)
-    except (TypeError, DoeMpcError) as exc:
-        raise ConfigError(f"model.values = {config.values!r}: {exc}") from None
+        except (TypeError, DoeMpcError) as exc:
+            raise ConfigError(f"{where}.values = {config.values!r}: {exc}") from None
+    return registry.build_model(config.kind, config.values, where)

@@ -21,6 +21,7 @@ from .config import (
     ModelConfig,
     PlantConfig,
     StudyName,
+    cathode_section,
     check_experiment,
     one_line_error,
 )
@@ -186,6 +187,7 @@ def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationC
     path = Path(path)
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
+    raw = cathode_section(raw, path, "")
     try:
         return ValidationConfig.model_validate(raw)
     except ValidationError as exc:
