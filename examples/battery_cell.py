@@ -64,7 +64,8 @@ def run(n_steps: int = 900, q_I: float = 1.0, seed: int = 0) -> dict[str, object
     model = cell()
     params = tuple(THETA)
     theta = np.array([THETA[p] for p in params])
-    ctrl = dmc.DoeMpc(model, q_R=0.0, q_I=q_I, r=1e-3, criterion="D", horizon=20, sigma=NOISE_V)
+    ctrl = dmc.DoeMpc(model, q_R=0.0, q_I=q_I, r=1e-3, criterion="D", horizon=20, sigma=NOISE_V,
+                      reversal_starts=2)  # at rest every sensitivity is 0: start the tangent off that saddle
     reference = np.full(n_steps, model.operating_point().y0[0])  # nothing to track: the limits bound the voltage
     session = ctrl.start(reference, n_steps=n_steps, measurement_noise=NOISE_V)
     rng = np.random.default_rng(seed)

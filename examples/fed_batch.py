@@ -26,7 +26,7 @@ YIELD, S_FEED = 0.5, 20.0  # g biomass per g substrate; g/L substrate in the fee
 START = [0.5, 2.0, 1.0]  # X (g/L), S (g/L), V (L): the inoculated batch
 NOISE = 0.02  # g/L, the biomass reading's standard deviation
 DT_H = 0.1  # h
-LIMITS = dmc.Limits(u_min=0.0, u_max=0.2, du_dt_max=0.5)  # L/h, L/h per h
+LIMITS = dmc.Limits(u_min=0.0, u_max=1.0, du_dt_max=2.0)  # L/h, L/h per h
 
 
 def f(x: np.ndarray, u: np.ndarray, th: np.ndarray) -> np.ndarray:
@@ -66,7 +66,7 @@ def run(n_steps: int = 120, seed: int = 0) -> dict[str, object]:
         x = model.rk4_step(x, u, DT_H)[0]
     session.finish(model.output(x)[0] + NOISE * rng.standard_normal(1))
     design = session.result()
-    feeds = np.linspace(LIMITS.u_min, LIMITS.u_max, 9)
+    feeds = np.linspace(LIMITS.u_min, LIMITS.u_max, 11)
     return {"design": design, "design_logdet": log_det(model, design.u),
             "constant_logdet": {float(q): log_det(model, np.full(n_steps, q)) for q in feeds}}
 
