@@ -16,8 +16,8 @@ import pytest
 import doe_mpc_cvx as dmc
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-import battery_cell  # noqa: E402
-import fed_batch  # noqa: E402
+import battery_cell
+import fed_batch
 
 pytestmark = pytest.mark.xdist_group("examples")
 
