@@ -58,11 +58,17 @@ def is_study_file(code: str) -> bool:
 
 
 def collect() -> list[pytest.param]:
+    """Every python block and whole study file; a study file that names ``--models`` gets the python block before
+    it as that models file."""
     params = []
     for path in DOCS:
+        previous = ""
         for language, line, code in code_blocks(path):
             if language == "python" or (language == "yaml" and is_study_file(code)):
-                params.append(pytest.param(language, code, id=f"{path.relative_to(ROOT)}:{line}"))
+                models = previous if language == "yaml" and "--models" in code else ""
+                params.append(pytest.param(language, code, models, id=f"{path.relative_to(ROOT)}:{line}"))
+            if language == "python":
+                previous = code
     return params
 
 
@@ -82,8 +88,8 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
                           timeout=TIMEOUT_S, check=False)
 
 
-@pytest.mark.parametrize(("language", "code"), BLOCKS)
-def test_block_runs_as_printed(language: str, code: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("language", "code", "models"), BLOCKS)
+def test_block_runs_as_printed(language: str, code: str, models: str, tmp_path: Path) -> None:
     if language == "python":
         script = tmp_path / "block.py"
         script.write_text(code, encoding="utf-8")
@@ -91,5 +97,9 @@ def test_block_runs_as_printed(language: str, code: str, tmp_path: Path) -> None
     else:
         study = tmp_path / "study.yaml"
         study.write_text(code, encoding="utf-8")
-        done = _run(["-m", "doe_mpc_cvx", "validate", str(study)], tmp_path)
+        extra = []
+        if models:
+            (tmp_path / "my_models.py").write_text(models, encoding="utf-8")
+            extra = ["--models", str(tmp_path / "my_models.py")]
+        done = _run(["-m", "doe_mpc_cvx", "validate", str(study), *extra], tmp_path)
     assert done.returncode == 0, f"exit {done.returncode}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
