@@ -545,28 +545,24 @@ class GreyBoxModel:
         # points (state, shift, parameter) flattened to columns: shift-major, parameter-minor
         x_shifted = (sx[:, :, None] + directions[:, None, :]).reshape(n, -1)
         th_x, th_u = np.tile(zt, (1, 2 * n)), np.tile(zt, (1, 2 * m))
-        fa, fb, fda, fdb = _evaluate(self.f, [
+        batches = [  # Jacobians in x and u, then the directional derivatives shifted in x and in u
             (zx, _columns(u, n), _columns(th, n)),
             (_columns(x, m), zu, _columns(th, m)),
             (x_shifted, _columns(u, 2 * n * n_p), th_x),
             (np.tile(x[:, None] + directions, (1, 2 * m)), np.repeat(su, n_p, axis=1), th_u),
-        ], self.vectorized)
+        ]
+        fa, fb, fda, fdb = _evaluate(self.f, batches, self.vectorized)
 
         def central(values: np.ndarray, steps: np.ndarray) -> np.ndarray:
             """(P, rows, variables) central differences of the directional derivatives at the shifted points."""
             d = values.reshape(values.shape[0], 2, steps.size, n_p).imag / h
             return ((d[:, 0] - d[:, 1]) / (2 * steps)[:, None]).transpose(2, 0, 1)
 
-        if not self.feedthrough:
-            gc, gdc = _evaluate(self.g, [(zx, _columns(th, n)), (x_shifted, th_x)], self.vectorized)
+        if not self.feedthrough:  # g(x, theta): the batches in x, without the input
+            gc, gdc = _evaluate(self.g, [(batch[0], batch[2]) for batch in batches[::2]], self.vectorized)
             return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx),
                     StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx)))
-        gc, gd, gdc, gdd = _evaluate(self.g, [
-            (zx, _columns(u, n), _columns(th, n)),
-            (_columns(x, m), zu, _columns(th, m)),
-            (x_shifted, _columns(u, 2 * n * n_p), th_x),
-            (np.tile(x[:, None] + directions, (1, 2 * m)), np.repeat(su, n_p, axis=1), th_u),
-        ], self.vectorized)
+        gc, gd, gdc, gdd = _evaluate(self.g, batches, self.vectorized)
         return (StateSpace(A=fa.imag / hx, B=fb.imag / hu, C=gc.imag / hx, D=gd.imag / hu),
                 StateSpace(A=central(fda, dx), B=central(fdb, du), C=central(gdc, dx), D=central(gdd, du)))
 
@@ -609,22 +605,20 @@ class GreyBoxModel:
     def transition(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The state after ``u`` held for ``dt`` from ``x`` and its Jacobian ``d x_next / d x`` (n, n), by the
         complex step through the integrator (an extended Kalman filter's prediction)."""
-        x, u = np.asarray(x, dtype=float), np.atleast_1d(np.asarray(u, dtype=float))
-        zx, hx = _cs_points(x)
-        n = x.size
-        value, steps = _evaluate(lambda z, v, th: self._rk4(z, v, dt, th),
-                                 [(x[:, None], u[:, None], self.theta[:, None]),
-                                  (zx, _columns(u, n), _columns(self.theta, n))], self.vectorized)
-        return np.real(value[:, 0]), steps.imag / hx
+        return self._value_and_state_jacobian(lambda z, v, th: self._rk4(z, v, dt, th), x, u)
 
     def measurement(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The output at ``x`` after input ``u`` and its Jacobian ``dy/dx`` (p, n), by the complex step (an extended
         Kalman filter's correction)."""
+        return self._value_and_state_jacobian(self._g, x, u)
+
+    def _value_and_state_jacobian(self, fun: ArrayFn, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``fun(x, u, theta)`` and its Jacobian in ``x`` by the complex step, one batch."""
         x, u = np.asarray(x, dtype=float), np.atleast_1d(np.asarray(u, dtype=float))
         zx, hx = _cs_points(x)
         n = x.size
-        value, steps = _evaluate(self._g, [(x[:, None], u[:, None], self.theta[:, None]),
-                                           (zx, _columns(u, n), _columns(self.theta, n))], self.vectorized)
+        value, steps = _evaluate(fun, [(x[:, None], u[:, None], self.theta[:, None]),
+                                       (zx, _columns(u, n), _columns(self.theta, n))], self.vectorized)
         return np.real(value[:, 0]), steps.imag / hx
 
     def simulate(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
