@@ -1,23 +1,35 @@
 """``q_I`` from a tracking tolerance: the information weight that spends the tracking error the user accepts.
 
-``q_I`` has no natural scale for a new model, so :func:`information_weight_for_rmse` finds it by short closed-loop
-runs: the RMSE of ``q_I = 0`` first (if it already exceeds the tolerance, no design can do better), then a start
-from the rule of thumb below, steps of 10x up or down until the tolerance is bracketed, and bisection in
-``log q_I`` until the RMSE lies within ``[(1 - tolerance) max_rmse, max_rmse]``. The answer is cached by the
-settings' digest. (The RMSE need not grow monotonically with ``q_I``: the bisection finds one crossing.)
+``q_I`` has no natural scale for a new model, so :func:`information_weight_for_rmse` finds it by closed-loop runs of
+the experiment itself (its reference, length, plant and disturbance): the RMSE of ``q_I = 0`` first (if it already
+exceeds the tolerance, no design can do better), then a start from the model's scale below, steps of 10x up or down
+until the tolerance is bracketed, and bisection in ``log q_I`` until the RMSE lies within
+``[(1 - tolerance) max_rmse, max_rmse]``. The RMSE need not grow monotonically with ``q_I``: every run is kept and
+the answer is the largest ``q_I`` tried whose RMSE is within ``max_rmse``; the bisection is between it and the
+smallest larger ``q_I`` that was not. The answer is cached by the settings' digest.
 
-Rule of thumb (the start): the information term ``q_I tr(M_pred)`` and the tracking term ``q_R |e|^2`` of a sample
-are of the same size when ``q_I = q_R e^2 / s^2``, with ``e`` the tolerated error in QP units (``y_scale``: kPa for
-the cathode) and ``s^2`` the mean relative, noise-whitened squared sensitivity ``sum_i (theta_i dy/dtheta_i /
-sigma)^2`` along the ``q_I = 0`` run. It is a start, not an answer: the design's own excitation raises ``s``, so
-the answer usually lies one or two decades above it (docs/method.md gives measured cases).
+The scale (the start, docs/method.md "The scale of q_I"): with the tangent method a weight ``q_I`` pushes the plan
+by ``dU = H^-1 q_I Phi_I' z`` against the tracking curvature ``H = q_R Phi_R' Phi_R``, which costs a tracking error
+``e ~ (q_I / q_R) s sqrt(lam_I / lam_R)``: ``lam_R, lam_I`` the largest eigenvalues of ``Phi_R' Phi_R`` and
+``Phi_I' Phi_I`` (the controller's condensed predictions, QP units) and ``s^2`` the mean per-sample information
+``tr(W M_k)`` of the ``q_I = 0`` run. Solved for the tolerated ``e`` (QP units, ``y_scale``), ``q_I =
+sqrt(q_e q_c)``, the geometric mean of ``q_e = q_R e^2 / s^2`` (information against tracking per sample) and
+``q_c = q_R lam_R / lam_I`` (the information term's curvature equals the tracking term's). Above ``q_c`` the
+information's curvature wins: the plan amplifies its own sensitivities until the limits bind, and the RMSE jumps.
+The start is therefore ``min(sqrt(q_e q_c), q_c)``, which also holds when the pure tracking run carries no
+information at all (``s = 0``: the start is ``q_c``). For a criterion whose ``W`` changes with the information (D,
+A, E), ``W`` at the prior says little about the weight the experiment sees (D's ``M^-1`` falls as information
+accrues, so a D design's ``q_I`` grows with the experiment's length): ``s^2`` is then weighed by ``W_e``, the
+criterion's weight at ``M_e``, the information of an experiment of the run's length whose plans spend ``e`` per
+sample along the stiffest tracking direction, and ``q_c`` is rescaled by ``tr(W M_e) / tr(W_e M_e)``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,19 +40,23 @@ from ..keys import array_digest, digest, model_fingerprint
 from ..models import LinearGreyBoxModel
 from .closed_loop import InputStep, run_closed_loop
 from .controller import DoeMpc
+from .criteria import criterion_weight, lookup
 from .result import ClosedLoopResult
 
 #: Version of the cached answers (bumped when the search changes).
-TUNING_CACHE_VERSION = 1
+TUNING_CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
 class InformationWeight:
-    """The chosen ``q_I`` with the tracking RMSE it gives, and every ``(q_I, rmse)`` tried.
+    """The chosen ``q_I`` with the tracking RMSE it gives, its closed-loop run and every ``(q_I, rmse)`` tried.
 
-    ``rmse`` is the largest per-output RMSE in the ModelInfo display units (kPa for the cathode).
-    ``within_tolerance`` is False when the runs ran out before the RMSE fell in the band (``q_I`` is then the
-    largest tried whose RMSE stays below ``max_rmse``).
+    ``rmse`` is the largest per-output RMSE in the ModelInfo display units (kPa for the cathode). ``q_I`` is the
+    largest weight tried whose RMSE is at most ``max_rmse``; ``within_tolerance`` says whether that RMSE is also
+    in the band ``[(1 - tolerance) max_rmse, max_rmse]`` (False when the runs ran out first, e.g. where the RMSE
+    jumps across the band). ``start`` is the model's scale the search started from.
+    ``result`` is the run at ``q_I`` (for an answer from the cache, ``from_cache``, that weight is run once more:
+    the same numbers); it is not part of the cached record.
     """
 
     q_I: float
@@ -50,6 +66,7 @@ class InformationWeight:
     runs: tuple[tuple[float, float], ...]
     within_tolerance: bool
     from_cache: bool = False
+    result: ClosedLoopResult | None = dataclasses.field(default=None, repr=False, compare=False)
 
 
 def information_weight_for_rmse(
@@ -66,6 +83,13 @@ def information_weight_for_rmse(
 ) -> InformationWeight:
     """The ``q_I`` whose closed loop tracks with an RMSE within ``[(1 - tolerance) max_rmse, max_rmse]``.
 
+    Every run of the search is the experiment the design will run: the same reference, length, plant and
+    disturbance, as :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` runs them. The RMSE at a given ``q_I``
+    depends on the length and the reference (a weight tuned on the first 300 samples can track far worse over
+    900), so give the real ones; a shorter proxy (a smaller ``n_steps``) is the caller's choice and gives the answer
+    for that shorter run. The search starts from the model's scale (the module docstring), needs no ``q_I`` guess,
+    and returns the chosen run (``result``).
+
     Parameters
     ----------
     model
@@ -74,21 +98,21 @@ def information_weight_for_rmse(
         The tracking RMSE the experiment may use, in the outputs' display units (ModelInfo ``output_units``;
         kPa for the cathode); with several outputs the largest per-output RMSE counts.
     reference, n_steps
-        The experiment of the short runs (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`); a few hundred
-        samples of the real reference are usually enough.
+        The experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`: the absolute reference, by
+        default the cathode's benchmark, and the length, by default the reference's).
     tolerance
         Relative width of the accepted band below ``max_rmse`` (0.1: within 10 %).
     plant
         The simulated plant (default the model).
     cache_dir
-        Folder for the answer (``<digest>.json``, written atomically); a cached answer is returned without runs.
+        Folder for the answer (``<digest>.json``, written atomically); a cached answer costs one run (``result``).
     max_runs
-        Budget of closed-loop runs.
+        Budget of closed-loop runs (the ``q_I = 0`` run included).
     controller
         Further :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``,
         ``dt``, ...).
     disturbance
-        The input disturbance of the short runs (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`).
+        The input disturbance of the experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`).
     """
     if not (np.isfinite(max_rmse) and max_rmse > 0):
         raise ControllerError(f"max_rmse = {max_rmse!r} must be a positive tracking RMSE in output units")
@@ -97,6 +121,10 @@ def information_weight_for_rmse(
     kwargs = dict(controller or {})
     if "q_I" in kwargs:
         raise ControllerError("controller must not give q_I: it is what information_weight_for_rmse chooses")
+
+    def run(ctrl: DoeMpc) -> ClosedLoopResult:
+        return run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
+
     path = None
     if cache_dir is not None:
         digest = _digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs, disturbance)
@@ -104,66 +132,84 @@ def information_weight_for_rmse(
         if path.exists():
             record = json.loads(path.read_text())
             record["runs"] = tuple(tuple(run) for run in record["runs"])
-            return InformationWeight(**{**record, "from_cache": True})
+            result = run(DoeMpc(model, q_I=record["q_I"], **kwargs))  # type: ignore[arg-type]
+            return InformationWeight(**record, from_cache=True, result=result)
 
-    runs: list[tuple[float, float]] = []
+    kept: dict[float, ClosedLoopResult] = {}  # the run of the largest q_I so far within max_rmse (memory: one run)
 
-    def rmse_at(q_i: float) -> tuple[float, ClosedLoopResult]:
-        ctrl = DoeMpc(model, q_I=q_i, **kwargs)  # type: ignore[arg-type]
-        res = run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
-        value = float(np.max(res.tracking_rmse_display))
-        runs.append((q_i, value))
-        return value, res
+    def rmse_at(q_i: float) -> float:
+        result = run(DoeMpc(model, q_I=q_i, **kwargs))  # type: ignore[arg-type]
+        value = _rmse(result)
+        if value <= max_rmse and q_i >= max(kept, default=0.0):
+            kept.clear()
+            kept[q_i] = result
+        return value
 
-    base, base_res = rmse_at(0.0)
+    base = rmse_at(0.0)
     if base > max_rmse:
         raise ControllerError(f"even q_I = 0 tracks with RMSE {base:.4g} > max_rmse = {max_rmse:g}: the reference "
                               "cannot be followed this closely; raise max_rmse or soften the reference")
-    start = _rule_of_thumb(model, max_rmse, base_res, kwargs)
-    low_band = (1.0 - tolerance) * max_rmse
-    below, above = 0.0, np.inf  # largest q_I with rmse <= max_rmse, smallest with rmse > max_rmse
-    q_i = start
-    chosen: tuple[float, float] | None = None
-    while len(runs) < max_runs:
-        value, _ = rmse_at(q_i)
-        if low_band <= value <= max_rmse:
-            chosen = (q_i, value)
-            break
-        if value < low_band:
-            below = max(below, q_i)
-        else:
-            above = min(above, q_i)
-        if np.isinf(above):
-            q_i *= 10.0
-        elif below == 0.0:
-            q_i /= 10.0
-        else:
-            q_i = float(np.sqrt(below * above))
-        if q_i > 1e15 or q_i < 1e-15:
-            break
-    within = chosen is not None
-    if chosen is None:
-        admissible = [run for run in runs if run[1] <= max_rmse]
-        chosen = max(admissible, key=lambda run: run[0])
-    answer = InformationWeight(q_I=chosen[0], rmse=chosen[1], max_rmse=float(max_rmse), start=float(start),
-                               runs=tuple(runs), within_tolerance=within)
+    start = _start(DoeMpc(model, q_I=0.0, **kwargs), kept[0.0], max_rmse)  # type: ignore[arg-type]
+    runs = [(0.0, base), *_search(rmse_at, start, max_rmse, (1.0 - tolerance) * max_rmse, max_runs - 1)]
+    q_i, value = max(run for run in runs if run[1] <= max_rmse)
+    answer = InformationWeight(q_I=q_i, rmse=value, max_rmse=float(max_rmse), start=start, runs=tuple(runs),
+                               within_tolerance=value >= (1.0 - tolerance) * max_rmse, result=kept[q_i])
     if path is not None:
-        record = asdict(answer)
-        record.pop("from_cache")
+        record = {key: item for key, item in vars(answer).items() if key not in ("from_cache", "result")}
         atomic_write(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
     return answer
 
 
-def _rule_of_thumb(model: LinearGreyBoxModel, max_rmse: float, base: ClosedLoopResult,
-                   kwargs: Mapping[str, object]) -> float:
-    """``q_R e^2 / s^2`` (module docstring) from the ``q_I = 0`` run's sensitivities."""
-    ctrl = DoeMpc(model, q_I=0.0, **kwargs)  # type: ignore[arg-type]
-    n_p = len(ctrl.params)
-    psi = np.asarray(base.psi).reshape(base.n_steps, n_p, ctrl.n_outputs)
-    s2 = float(np.mean([np.trace(ctrl.information_increment(psi_k)) for psi_k in psi]))
-    scale = float(np.max(base.channels.output_scale / ctrl.y_scale))  # display units -> QP units
-    e2 = (max_rmse * scale) ** 2
-    return float(ctrl.q_R * e2 / s2) if s2 > 0 else 1.0
+def _rmse(result: ClosedLoopResult) -> float:
+    """The search's measure of a run: the largest per-output tracking RMSE in display units."""
+    return float(np.max(result.tracking_rmse_display))
+
+
+def _search(rmse_at: Callable[[float], float], start: float, max_rmse: float, low_band: float,
+            budget: int) -> list[tuple[float, float]]:
+    """The ``(q_I, rmse)`` runs of the search from ``start`` (the module docstring), at most ``budget``.
+
+    After each run: ``low``, the largest ``q_I`` tried with ``rmse <= max_rmse`` (0: none yet), ends the search
+    when its RMSE is in the band; else the next weight is 10x above it while no larger weight failed, 10x below the
+    smallest failure while none passed, and otherwise the geometric mean of ``low`` and the smallest failure above
+    it."""
+    runs: list[tuple[float, float]] = []
+    q_i = start
+    while len(runs) < budget and 1e-15 <= q_i <= 1e15:
+        runs.append((q_i, rmse_at(q_i)))
+        low, low_rmse = max((run for run in runs if run[1] <= max_rmse), default=(0.0, 0.0))
+        if low_rmse >= low_band:
+            break
+        high = min((q for q, value in runs if value > max_rmse and q > low), default=np.inf)
+        if np.isinf(high):
+            q_i = 10.0 * low
+        elif low == 0.0:
+            q_i = high / 10.0
+        else:
+            q_i = float(np.sqrt(low * high))
+    return runs
+
+
+def _start(ctrl: DoeMpc, base: ClosedLoopResult, max_rmse: float) -> float:
+    """``min(sqrt(q_e q_c), q_c)`` of the module docstring from the rows ``Phi_R, Phi_I`` (QP units, the information
+    weighted by ``W^(1/2)``) of a new controller ``ctrl`` at ``q_I = 0`` (its rows at the start) and the information
+    ``M_k`` of the ``q_I = 0`` run ``base``; 1 where the model gives no scale (no sensitivity in the predictions).
+
+    A criterion whose ``W`` changes with the information (D, A, E) is weighed at ``M_e``, the information of an
+    experiment of the run's length whose plans spend ``e`` per sample along the stiffest tracking direction."""
+    qp, weight = ctrl.qp, ctrl.weight
+    psi = np.asarray(base.psi).reshape(base.n_steps, len(ctrl.params), ctrl.n_outputs)
+    e = max_rmse * float(np.max(base.channels.output_scale / ctrl.y_scale))  # display units -> QP units
+    _, sv, vt = np.linalg.svd(qp.Phi_R, full_matrices=False)
+    plan = vt[0] * e * np.sqrt(qp.Phi_R.shape[0]) / sv[0]  # |Phi_R plan|^2 = e^2 per predicted output
+    m_e = base.n_steps / ctrl.horizon * ctrl.predicted_information(np.zeros(ctrl.augmented.A.shape[0]), plan)
+    w_e = criterion_weight(ctrl.criterion, ctrl.prior + m_e) if lookup(ctrl.criterion).varies else weight
+    s2 = float(np.mean([np.trace(w_e @ ctrl.information_increment(psi_k)) for psi_k in psi]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q_c = ctrl.q_R * sv[0] ** 2 / np.linalg.norm(qp.Phi_I, 2) ** 2 * np.trace(weight @ m_e) / np.trace(w_e @ m_e)
+        q_e = ctrl.q_R * e**2 / s2 if s2 > 0 else np.inf
+    start = float(min(np.sqrt(q_e * q_c), q_c))
+    return start if np.isfinite(start) and start > 0 else 1.0
 
 
 def _digest(model: LinearGreyBoxModel, max_rmse: float, reference: np.ndarray | None, n_steps: int | None,
