@@ -67,7 +67,7 @@ from .settings import CONVEXIFY, ControllerSettings, Convexify
 from .status import StepStatus
 
 if TYPE_CHECKING:
-    from .estimator import KalmanFilter
+    from .estimator import OutputDisturbanceFilter
 
 __all__ = ["BACKENDS", "CLARABEL_OPTIONS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX",
            "R_AUTO_FACTOR", "R_AUTO_FLOOR", "SLACK_CURVATURE", "SOLVED", "DoeMpc", "Limits", "MpcStep", "QpData",
@@ -699,7 +699,7 @@ class DoeMpc:
             self._step_values["Phi_R"] = self._qp.Phi_R
 
     def start(self, reference: np.ndarray | None = None, n_steps: int | None = None,
-              retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
+              retune: Retune | None = None, observer: Observer | OutputDisturbanceFilter = "auto",
               measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied"
               ) -> ExperimentSession:
         """Start an online experiment: an :class:`~doe_mpc_cvx.control.session.ExperimentSession` to step once per

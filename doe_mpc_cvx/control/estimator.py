@@ -72,9 +72,14 @@ def noise_covariance(noise: float | np.ndarray, n_outputs: int, name: str = "noi
     arr = np.asarray(noise, dtype=float)
     if arr.ndim == 0 or arr.shape == (n_outputs,):
         std = np.full(n_outputs, float(arr)) if arr.ndim == 0 else arr
+        with np.errstate(over="ignore"):
+            variance = std**2
         if not np.all(np.isfinite(std)) or np.any(std < 0):
             raise SignalError(f"{name} = {noise!r}: standard deviations must be finite and >= 0")
-        return np.diag(std**2)
+        if not np.all(np.isfinite(variance)):
+            raise SignalError(f"{name} = {noise!r}: a standard deviation this large has no finite variance; give "
+                              "the sensor's noise in output units (below 1e150)")
+        return np.diag(variance)
     if arr.shape != (n_outputs, n_outputs) or not np.all(np.isfinite(arr)) or not np.allclose(arr, arr.T):
         raise SignalError(f"{name} has shape {arr.shape}: give a number, {n_outputs} standard deviations or a "
                           f"symmetric {n_outputs}x{n_outputs} covariance")

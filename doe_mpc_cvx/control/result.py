@@ -77,7 +77,9 @@ class ClosedLoopResult:
     the controller's predictions. ``theta`` holds the plant's value of every designed parameter (``param`` names
     them, comma-separated). ``slack_kpa`` is each step's largest output slack in the outputs' display units
     (``y / output_scale`` in ``output_units``: kPa for the cathode; the name is the cathode's).
-    Names and units of the channels come from the plant's ``ModelInfo`` (:attr:`channels`).
+    Names and units of the channels come from the plant's ``ModelInfo`` (:attr:`channels`). ``warnings`` says, one
+    line each, what the measurements looked like to the session: readings its filter rejected, a sensor that read
+    the same value while the input moved.
     """
 
     param: str
@@ -98,6 +100,7 @@ class ClosedLoopResult:
     limits: Limits | None = None
     fim: np.ndarray | None = None
     r: np.ndarray | None = None
+    warnings: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "theta", tuple(float(v) for v in np.atleast_1d(self.theta)))

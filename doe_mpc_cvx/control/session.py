@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import ControllerError, SignalError
 from ..maths.sensitivity import output_sensitivities
-from .estimator import ExtendedKalmanFilter, KalmanFilter, OutputDisturbanceFilter, filter_for, noise_covariance
+from .estimator import OutputDisturbanceFilter, filter_for, noise_covariance
 from .result import ClosedLoopResult
 from .safety import LIMIT_RTOL
 from .simulator import ModelSimulator, benchmark_reference, check_finite
@@ -43,6 +43,8 @@ if TYPE_CHECKING:
     from ..models import LinearGreyBoxModel
     from .controller import DoeMpc
 
+#: Identical consecutive readings, while the input moves, that the result reports as a stuck sensor.
+STUCK_SAMPLES = 20
 #: ``retune(k, u_applied[:k], y[:k])`` before step ``k``: a new controller (same parameters and horizon) or None.
 Retune = Callable[[int, np.ndarray, np.ndarray], "DoeMpc | None"]
 #: How a session gets the state when the bench does not measure it (see :class:`ExperimentSession`).
@@ -90,7 +92,7 @@ class ExperimentSession:
     """
 
     def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
-                 retune: Retune | None = None, observer: Observer | KalmanFilter = "auto",
+                 retune: Retune | None = None, observer: Observer | OutputDisturbanceFilter = "auto",
                  measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied") -> None:
         if not isinstance(observer, OutputDisturbanceFilter) and observer not in OBSERVERS:
             raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter "
@@ -233,6 +235,8 @@ class ExperimentSession:
             new = self._retune(k, self._measured.inputs, self._measured.outputs)
             if new is not None:
                 self.replace_controller(new)
+        if self._controller.model is not self._sim.model:  # ctrl.retarget(...) between two steps: as a retune
+            self.replace_controller(self._controller)
         ctrl, m = self._controller, self._controller.n_inputs
         psi_now = self._psi
         if ctrl.nonlinear:
@@ -332,7 +336,31 @@ class ExperimentSession:
             limits=ctrl.limits,
             fim=fim,
             r=np.array(self._r[:n]),
+            warnings=self._measurement_warnings(),
         )
+
+    def _measurement_warnings(self) -> tuple[str, ...]:
+        """One line per suspicious stretch of the measurements: the filter's rejected readings, and each run of at
+        least :data:`STUCK_SAMPLES` identical readings of an output during which the applied input moved (a stuck
+        sensor, which the filter cannot reject: it tells the filter that nothing happens)."""
+        notes = []
+        observer = self._observer
+        if isinstance(observer, OutputDisturbanceFilter) and observer.rejected:
+            notes.append(f"{observer.rejected} readings failed the filter's innovation test and were not used "
+                         f"({observer.resets} runs of them taken as a real change of the output)")
+        u, y = self._measured.input_rows, self._measured.output_rows
+        same = np.all(y[1:] == y[:-1], axis=1)  # reading k + 1 equals reading k
+        moved = np.any(u[1:] != u[:-1], axis=1)
+        start = 0
+        for k in range(same.size + 1):
+            if k < same.size and same[k]:
+                continue
+            if k - start + 1 >= STUCK_SAMPLES and moved[start:k].any():
+                notes.append(f"the outputs read {y[start].tolist()} for {k - start + 1} samples from sample "
+                             f"{start + 1} (t = {(start + 1) * self._controller.dt:g}) while the input moved: a stuck "
+                             "sensor? The design and its information assume the readings are real")
+            start = k + 1
+        return tuple(notes)
 
     # --- helpers ------------------------------------------------------------------------------------------------
     def _reference_rows(self, start: int, stop: int) -> np.ndarray:
@@ -404,7 +432,7 @@ class ExperimentSession:
         return self._observer.update(applied, y)
 
     @property
-    def observer(self) -> KalmanFilter | ExtendedKalmanFilter | str:
+    def observer(self) -> OutputDisturbanceFilter | str:
         """The state observer: the session's Kalman filter once it runs, else the option given."""
         return self._observer
 
@@ -438,7 +466,11 @@ class ExperimentSession:
 def _reference_matrix(reference: np.ndarray, n_outputs: int) -> np.ndarray:
     """The absolute reference as (N, p) rows: shape (N,) or (N, 1) for one output, (N, p) for p outputs; any other
     shape raises :class:`SignalError` (a flat array is not taken apart into the outputs)."""
-    arr = np.asarray(reference, dtype=float)
+    arr = np.asarray(reference) if not isinstance(reference, str | bytes) else np.asarray(None)
+    if arr.dtype.kind not in "iuf":
+        raise SignalError(f"reference has values of type {arr.dtype}: give absolute output values (numbers), one "
+                          "row per sample")
+    arr = arr.astype(float)
     if arr.ndim == 1 and n_outputs == 1:
         arr = arr[:, None]
     if arr.ndim != 2 or arr.shape[1] != n_outputs:
