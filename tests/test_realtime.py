@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 import doe_mpc_cvx as dmc
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from realtime import run_realtime
+from realtime import PlantLostError, run_realtime
 
 
 def test_a_few_seconds_against_a_real_time_plant_process(tmp_path):
@@ -47,6 +48,19 @@ def test_late_commands_are_discarded_and_the_held_current_only_moves_on_time():
     held = np.concatenate([[50.0], report.plant_applied])
     assert np.count_nonzero(np.diff(held)) <= 10 - report.deadline_misses
     assert np.all(np.abs(np.diff(held)) <= report.result.limits.du_dt_max * 0.1 + 1e-9)
+
+
+def test_a_plant_process_that_dies_mid_run_stops_the_experiment_with_its_record_kept():
+    report = run_realtime(seconds=3.0, param="V", seed=3, plant_dies_after=10)
+    assert report.stopped.startswith("the plant process ended before sample 10; stopped at sample 10")
+    assert report.result.n_steps == 9  # the intervals measured before the crash
+    u = np.concatenate([[50.0], report.result.u_cmd])
+    assert np.all(np.abs(np.diff(u)) <= report.result.limits.du_dt_max * 0.1 + 1e-9)
+
+
+def test_a_plant_process_that_dies_at_once_is_one_error():
+    with pytest.raises(PlantLostError, match="ended before sample 0"):
+        run_realtime(seconds=1.0, param="V", plant_dies_after=0)
 
 
 def test_a_schedule_names_every_input_with_its_unit():
