@@ -47,3 +47,11 @@ def test_unknown_parameter_is_refused(model):
 
 def test_cathode_satisfies_the_model_protocol(model):
     assert isinstance(model, dmc.LinearGreyBoxModel)
+
+
+@pytest.mark.parametrize("keywords", [{"T": 1e4}, {"c": 1e-300}, {"T": "300"}, {"V": float("nan")},
+                                      {"n_cells": 96.5}, {"stoichiometry": True}])
+def test_cathode_keywords_outside_their_physical_range_are_refused_by_the_api(keywords):
+    name = next(iter(keywords))
+    with pytest.raises(dmc.ModelError, match=rf"CathodeModel\.{name} = .* must be a (whole )?number from"):
+        dmc.CathodeModel(**keywords)

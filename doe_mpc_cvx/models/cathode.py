@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from functools import cached_property
+from numbers import Integral, Real
 from typing import Self
 
 import numpy as np
@@ -29,6 +30,13 @@ CATHODE_LIMITS = Limits(u_min=0.0, u_max=350.0, du_dt_max=10.0, y_min=101325.0, 
 CATHODE_SAMPLE_TIME_S = 0.1
 #: The cathode's input, the stack current, is in amperes (also the unit of a disturbance step's amplitude).
 CATHODE_CURRENT_UNIT = "A"
+#: The physical range of each keyword of :class:`CathodeModel` ``(low, high, unit)``, inclusive: the model refuses
+#: values outside it, and the study schema checks the same ranges before anything is built.
+CATHODE_RANGES: dict[str, tuple[float, float, str]] = {
+    "c": (1e-12, 1e-2, "kg/(s Pa)"), "V": (1e-6, 100.0, "m^3"), "T": (200.0, 500.0, "K"),
+    "stoichiometry": (1.0, 20.0, ""), "n_cells": (1, 10_000, "cells"), "u0": (0.0, 1e4, "A"),
+    "p_atm": (3e4, 2e5, "Pa"),
+}
 
 
 @dataclass(frozen=True)
@@ -50,12 +58,13 @@ class CathodeModel:
     p_atm: float = 101325.0
 
     def __post_init__(self) -> None:
-        for name in ("c", "V", "T", "stoichiometry", "n_cells", "p_atm"):
+        for name, (low, high, unit) in CATHODE_RANGES.items():
             value = getattr(self, name)
-            if not np.isfinite(value) or value <= 0:
-                raise ModelError(f"CathodeModel.{name} = {value!r} must be a positive finite number")
-        if not np.isfinite(self.u0) or self.u0 < 0:
-            raise ModelError(f"CathodeModel.u0 = {self.u0!r} must be a finite current >= 0 A")
+            kind = Integral if name == "n_cells" else Real
+            if isinstance(value, bool) or not isinstance(value, kind) or not low <= value <= high:
+                whole = "a whole number" if name == "n_cells" else "a number"
+                raise ModelError(f"CathodeModel.{name} = {value!r} must be {whole} from {low:g} to {high:g} "
+                                 f"{unit}".rstrip())
         if self.stoichiometry * MOLAR_MASS_O2 / MASS_FRACTION_O2 <= MOLAR_MASS_O2 - 2 * MOLAR_MASS_H2O:
             raise ModelError(f"CathodeModel.stoichiometry = {self.stoichiometry!r} gives no net inflow; raise it")
 
