@@ -81,9 +81,10 @@ class _Dumper(yaml.SafeDumper):
 
 
 def _install_resolver() -> None:
-    from doe_mpc_cvx.studies.studyfile import EXPONENT_FLOAT
+    from doe_mpc_cvx.studies.studyfile import YAML12_FLOAT, YAML12_INT
 
-    _Dumper.add_implicit_resolver("tag:yaml.org,2002:float", EXPONENT_FLOAT, list("-+.0123456789"))
+    _Dumper.add_implicit_resolver("tag:yaml.org,2002:float", YAML12_FLOAT, list("-+.0123456789"))
+    _Dumper.add_implicit_resolver("tag:yaml.org,2002:int", YAML12_INT, list("-+0123456789"))
 
 
 def _dump(tree: Any) -> str:

@@ -278,3 +278,11 @@ def test_validate_builds_the_signals_and_controllers_of_validation_and_multi_stu
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"error: {tmp_path / 'm.yaml'}: design E: input-increment penalty "
                                                    "r = 1e-09 makes the QP Hessian indefinite")
+
+
+@pytest.mark.parametrize(("text", "value"), [("1:40", "1:40"), ("1_00", "1_00"), ("017", 17), ("0o17", 15),
+                                             ("1e5", 1e5), ("2.5e4", 2.5e4), ("0b11", "0b11"), ("-.inf", -np.inf)])
+def test_study_files_read_numbers_as_yaml_1_2_does(text, value):
+    from doe_mpc_cvx.studies.studyfile import StudyLoader
+
+    assert yaml.load(f"a: {text}", StudyLoader)["a"] == value

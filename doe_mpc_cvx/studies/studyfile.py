@@ -111,10 +111,27 @@ def _refusal(mark: yaml.Mark | None, problem: str) -> _Refused:
     return _Refused(problem=problem, problem_mark=mark)
 
 
-#: YAML 1.2 numbers that PyYAML (YAML 1.1) reads as text: an exponent without a dot or without a sign, e.g. 1e5,
-#: 2.5e4, -2E-3, .5e3 (PyYAML reads only forms such as 2.5e+4 as numbers).
-EXPONENT_FLOAT = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
-StudyLoader.add_implicit_resolver("tag:yaml.org,2002:float", EXPONENT_FLOAT, list("-+.0123456789"))
+#: Numbers as YAML 1.2's core schema reads them, not PyYAML's YAML 1.1: ``1e5`` and ``2.5e4`` are floats (1.1 reads
+#: them as text), while ``1:40`` (1.1: sexagesimal 100), ``1_00`` (1.1: 100) and ``0b11`` are text, ``017`` is 17
+#: (1.1: octal 15), and octal is spelled ``0o17``.
+YAML12_INT = re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$")
+YAML12_FLOAT = re.compile(r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
+                          r"|\.(?:nan|NaN|NAN))$")
+_INT, _FLOAT = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+StudyLoader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag not in (_INT, _FLOAT)]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+StudyLoader.add_implicit_resolver(_INT, YAML12_INT, list("-+0123456789"))
+StudyLoader.add_implicit_resolver(_FLOAT, YAML12_FLOAT, list("-+0123456789."))
+
+
+def _construct_int(loader: StudyLoader, node: yaml.ScalarNode) -> int:
+    """A YAML 1.2 integer: decimal (leading zeros allowed), ``0o`` octal or ``0x`` hexadecimal."""
+    text = loader.construct_scalar(node)
+    return int(text, 0) if text[:2] in ("0o", "0x") else int(text, 10)
+
+
+StudyLoader.add_constructor(_INT, _construct_int)
 
 
 def _key_path(parent: str, key: object) -> str:
