@@ -345,10 +345,6 @@ class OfflineDesign:
     iterations: int
     starts: Mapping[str, float] = field(default_factory=dict)
 
-    @property
-    def final_objective(self) -> float:
-        return self.objective[-1]
-
 
 def majorise_minimise(
     qp: MajoriserQp, start_cmd: np.ndarray, q_R: float, q_I: float, r: float, tol: float = 1e-7,

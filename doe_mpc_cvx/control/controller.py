@@ -461,11 +461,6 @@ class DoeMpc:
         return self._predictions
 
     @property
-    def y_point(self) -> np.ndarray:
-        """The outputs the QP's deviations refer to (the operating point, or the last linearisation's)."""
-        return self._y_point
-
-    @property
     def problem(self) -> cp.Problem:
         """The cvxpy problem, compiled once; its Parameters hold the values of the last solve on either backend."""
         return self._compiled.problem
@@ -552,7 +547,7 @@ class DoeMpc:
                                         info)
 
     def _qp_data(self, weighted: tuple[np.ndarray, np.ndarray, np.ndarray]) -> QpData:
-        return QpData.build(self._rows, weighted, self._hessian, self._weight, self.n_inputs, self.horizon, self.q_R,
+        return QpData.build(self._rows, weighted, self._hessian, self.n_inputs, self.horizon, self.q_R,
                             self.q_I, self._r, self.slack_penalty, tangent=self.convexify == "tangent")
 
     def _output_bounds(self) -> dict[str, np.ndarray]:

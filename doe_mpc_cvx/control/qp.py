@@ -115,19 +115,17 @@ class QpData:
     w_I: float
     r: float
     rho: float
-    W: np.ndarray
     tangent: bool = False
 
     @classmethod
     def build(cls, rows: PredictionRows, weighted: tuple[np.ndarray, np.ndarray, np.ndarray], hessian: np.ndarray,
-              weight: np.ndarray, n_inputs: int, horizon: int, q_R: float, q_I: float, r: float, rho: float,
-              tangent: bool) -> QpData:
+              n_inputs: int, horizon: int, q_R: float, q_I: float, r: float, rho: float, tangent: bool) -> QpData:
         """The step's QP from the prediction rows and their weighted information rows (:meth:`PredictionRows.weighted`
-        at ``weight``)."""
+        at the criterion's weight)."""
         phi_i, f_i, off_i = weighted
         return cls(tangent=tangent, H=hessian, Phi_R=rows.Phi_R, F_R=rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
                    T=_cumulation(horizon, n_inputs), q_R=q_R, w_I=q_I, r=r,
-                   rho=rho, W=weight)
+                   rho=rho)
 
     def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray, plan: np.ndarray | None = None) -> np.ndarray:
         """``g`` for an augmented state and a reference (deviation, scaled units) over the horizon; with

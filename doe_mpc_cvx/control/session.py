@@ -167,22 +167,9 @@ class ExperimentSession:
         return self._information.copy()
 
     @property
-    def relative_information(self) -> np.ndarray:
-        """The information the controller's criterion uses: relative (``log theta``) and whitened by its
-        ``sigma`` (the sum of :meth:`DoeMpc.information_increment
-        <doe_mpc_cvx.control.controller.DoeMpc.information_increment>`)."""
-        return self._relative_information.copy()
-
-    @property
     def plan(self) -> np.ndarray:
         """The latest plan of input increments (N m, step-major) the last command was taken from."""
         return self._plan.copy()
-
-    @property
-    def fallback_command(self) -> float | np.ndarray:
-        """The command a failed solve would give now: the shifted plan's next move, within the hard limits."""
-        move = self._controller.fallback(self._plan, self._u_cmd_prev)[: self._controller.n_inputs]
-        return self._as_command(self._u_cmd_prev + move)
 
     # --- one sample ---------------------------------------------------------------------------------------------
     def step(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None = None,
