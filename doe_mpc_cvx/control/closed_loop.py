@@ -85,7 +85,7 @@ def run_closed_loop(
     seed: int = 0,
     observer: Observer = "auto",
 ) -> ClosedLoopResult:
-    """Simulate the DOE MPC on the plant for ``n_steps`` samples from the steady operating point.
+    """Simulate the DOE MPC on the plant for ``n_steps`` samples from the model's start (steady or given).
 
     A plain loop of a plant and an :class:`~doe_mpc_cvx.control.session.ExperimentSession`, the same object a bench
     runs: the plant applies ``clip(u_cmd + d, u_min, u_max)``, the session gets the measured output (and, without

@@ -182,7 +182,7 @@ def output_sensitivities(
     model: LinearGreyBoxModel, u: np.ndarray | Sequence[float], params: str | Sequence[str] | None = None,
     dt: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Outputs (N, p) and total output sensitivities (N, P, p) of an experiment from the steady operating point.
+    """Outputs (N, p) and total output sensitivities (N, P, p) of an experiment from the model's start.
 
     ``dt`` (s): default the model's own sample time (:func:`sample_time`).
 
@@ -227,7 +227,7 @@ def fisher_information(
     relative: bool = False,
     dt: float | None = None,
 ) -> float | np.ndarray:
-    """Sampled Fisher information of an experiment started at the steady operating point (eq. 5).
+    """Sampled Fisher information of an experiment started at the model's start (eq. 5).
 
     ``FIM = sum_{k=1..N} Psi_k' Sigma^-1 Psi_k`` with ``Psi_k`` (p, P) the total output sensitivities
     ``dy_k/dtheta`` after input ``u_{k-1}``; for one output and one parameter ``sum psi_k**2 / sigma**2``.
