@@ -6,7 +6,7 @@ by the input actually applied (eqs. 7a, 7c), the information collected so far (e
 by one step (where the criterion is linearised) and its fallback move. A bench loop is::
 
     session = ctrl.start(reference, n_steps=1560)
-    y = bench.read()                        # the output at t = 0 (the start: the steady operating point, or the given x0)
+    y = bench.read()                        # the output at t = 0 (the model's start)
     for k in range(1560):
         u = session.step(y)                 # command for [k dt, (k+1) dt), within the hard input limits
         bench.apply(u)
