@@ -42,7 +42,7 @@ def g(x: np.ndarray, th: np.ndarray) -> np.ndarray:
 def reactor(**theta: float) -> dmc.GreyBoxModel:
     """The batch at its start (no feed before it), with parameters ``theta`` (default THETA)."""
     info = dmc.ModelInfo(input_names=("F",), output_names=("X",), input_units=("L/h",), output_units=("g/L",),
-                         output_scale=(NOISE,), limits=LIMITS, sample_time_s=DT_H, time_unit="h")
+                         limits=LIMITS, sample_time_s=DT_H, time_unit="h")
     return dmc.GreyBoxModel.nonlinear(f, g, theta={**THETA, **theta}, u0=0.0, x0=START, info=info,
                                       steady_state=False)
 
@@ -56,7 +56,7 @@ def log_det(model: dmc.GreyBoxModel, u: np.ndarray) -> float:
 def run(n_steps: int = 120, seed: int = 0) -> dict[str, object]:
     """The design through the session from noisy biomass readings, and the constant feeds of the same range."""
     model = reactor()
-    ctrl = dmc.DoeMpc(model, q_R=0.0, q_I=1.0, r=1e-3, criterion="D", horizon=20, reversal_starts=2)
+    ctrl = dmc.DoeMpc(model, q_R=0.0, q_I=1.0, r=1e-3, criterion="D", horizon=20, reversal_starts=2, sigma=NOISE)
     reference = np.full(n_steps, START[0])  # unused (q_R = 0): the design only gathers information
     session = ctrl.start(reference, n_steps=n_steps, measurement_noise=NOISE)
     rng = np.random.default_rng(seed)
