@@ -31,8 +31,8 @@ __all__ = ["ClosedLoopResult", "InputStep", "applied_current", "benchmark_refere
 
 @dataclass(frozen=True)
 class InputStep:
-    """An input step of ``amplitude`` (in the input's unit: A for the cathode) from time ``t`` (s) on, added to every
-    input and unknown to the controller (paper section 3)."""
+    """An input step of ``amplitude`` (in the input's unit: A for the cathode) from time ``t`` (in the model's time
+    unit: s for the cathode) on, added to every input and unknown to the controller (paper section 3)."""
 
     t: float = 70.0
     amplitude: float = -50.0
@@ -44,15 +44,17 @@ class InputStep:
         d[max(first, 0) :] = self.amplitude
         return d
 
-    def describe(self, unit: str = "") -> str:
-        """``step -50 A at 70 s``: the amplitude in the inputs' ``unit`` (none where empty)."""
+    def describe(self, unit: str = "", time_unit: str = "s") -> str:
+        """``step -50 A at 70 s``: the amplitude in the inputs' ``unit`` (none where empty), the time in
+        ``time_unit``."""
         amplitude = f"{self.amplitude:g} {unit}".rstrip()
-        return f"step {amplitude} at {self.t:g} s"
+        return f"step {amplitude} at {self.t:g} {time_unit}"
 
 
-def describe_disturbance(disturbance: InputStep | None, unit: str = "") -> str:
-    """``none`` or the disturbance's short description in the inputs' ``unit``, as in ``summary.csv``."""
-    return "none" if disturbance is None else disturbance.describe(unit)
+def describe_disturbance(disturbance: InputStep | None, unit: str = "", time_unit: str = "s") -> str:
+    """``none`` or the disturbance's short description in the inputs' ``unit`` and ``time_unit``, as in
+    ``summary.csv``."""
+    return "none" if disturbance is None else disturbance.describe(unit, time_unit)
 
 
 def _common_unit(model: LinearGreyBoxModel) -> str:
@@ -157,7 +159,8 @@ def run_closed_loop(
         session.finish(y, x_measured=x, u_applied=u_applied)
     else:
         session.finish(sensor.read(y), u_applied=u_applied)
-    result = session.result(plant, describe_disturbance(disturbance, _common_unit(plant)),
+    time_unit = getattr(getattr(plant, "info", None), "time_unit", "s")
+    result = session.result(plant, describe_disturbance(disturbance, _common_unit(plant), time_unit),
                             None if disturbance is None else disturbance.t)
     return result if sensor is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)
 
