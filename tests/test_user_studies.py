@@ -201,18 +201,3 @@ def test_a_worker_not_started_by_the_package_loads_the_models_before_its_task(tm
         with pytest.raises(ConfigError, match="unknown model kind"):
             pool.submit(registry.factory_parameters, "heater_never").result()
     assert names == ("tau", "gain", "ambient", "u0")
-
-
-@pytest.mark.parametrize("kind", ["doe", "validation"])
-def test_cathode_only_kinds_take_the_kind_form_and_refuse_another_model_in_one_line(tmp_path, capsys, kind):
-    models, _ = _write(tmp_path)
-    config = tmp_path / "s.yaml"
-    body = "designs: [{signal: polarization}]\n" if kind == "validation" else ""
-    config.write_text(f"kind: {kind}\nstudy: s\nmodel: {{kind: cathode, values: {{V: 0.012}}}}\n{body}")
-    from doe_mpc_cvx.studies.registry import load
-
-    assert load(config)[1].model_dump()  # the cathode in the kind form is the cathode's keywords
-    config.write_text(f"kind: {kind}\nstudy: s\nmodel: {{kind: heater_t, values: {{tau: 3.0}}}}\n{body}")
-    assert main(["validate", str(config), "--models", str(models)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "model.kind = 'heater_t': this study kind runs the cathode model only" in err

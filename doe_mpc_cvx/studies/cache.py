@@ -1,8 +1,10 @@
 """Cache of finished study points: ``<digest>.json`` (summary row, scalars) and ``<digest>.npz`` (trajectories).
 
 A point is keyed by :meth:`~doe_mpc_cvx.studies.config.RunConfig.digest`, the hash of its resolved configuration, the
-package version and :data:`~doe_mpc_cvx.version.CACHE_VERSION`. Both files are written atomically, the arrays
-first, so a point counts as finished exactly when its JSON file exists; an interrupted run leaves no partial point.
+package version and :data:`~doe_mpc_cvx.version.CACHE_VERSION` (a registered model's point by
+:meth:`~doe_mpc_cvx.studies.config.ModelRunConfig.digest`, which also holds its kind's code). Both files are
+written atomically, the arrays first, so a point counts as finished exactly when its JSON file exists; an
+interrupted run leaves no partial point.
 
 Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`): an entry is used only if it is a regular file of
 bounded size, its JSON record has every field with the right type, its run id, parameter and weights are those of
@@ -26,8 +28,8 @@ from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, save_npz
 from ..untrusted import discard, parse_json, parse_npz, read_capped
 from ..version import CACHE_VERSION
-from .config import RunConfig
-from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome
+from .config import Point
+from .experiment import Experiment, RunOutcome, column, summary_columns
 
 ARRAYS = ("u_cmd", "u", "y", "y_ref", "psi", "slack_kpa", "solve_times_s")
 SCALARS = ("param", "dt", "fisher", "disturbance", "disturbance_t", "theta")
@@ -51,12 +53,13 @@ def _number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and not math.isinf(value)
 
 
-def check_row(row: Any, config: RunConfig, n_steps: int | None) -> dict[str, object]:
+def check_row(row: Any, config: Point, n_steps: int | None) -> dict[str, object]:
     """The cached summary row of ``config``, checked: every column, the right types, the configuration's run id,
     parameter and weights, finite numbers if the point ran (``n_steps`` its length; None if it was refused)."""
-    if not isinstance(row, dict) or set(row) != set(SUMMARY_COLUMNS):
-        raise CacheEntryError(f"row does not have exactly the columns {', '.join(SUMMARY_COLUMNS)}")
-    for key in SUMMARY_COLUMNS:
+    columns = summary_columns(config.cathode)
+    if not isinstance(row, dict) or set(row) != set(columns):
+        raise CacheEntryError(f"row does not have exactly the columns {', '.join(columns)}")
+    for key in columns:
         value = row[key]
         if key in TEXT_COLUMNS and not isinstance(value, str):
             raise CacheEntryError(f"row.{key} is a {type(value).__name__}, not text")
@@ -75,7 +78,7 @@ def check_row(row: Any, config: RunConfig, n_steps: int | None) -> dict[str, obj
         return row
     if row["error"]:
         raise CacheEntryError("has trajectories although its row is an error")
-    for key in FINITE_WHEN_RUN:
+    for key in (column(name, config.cathode) for name in FINITE_WHEN_RUN):
         if not _number(row[key]) or math.isnan(row[key]):
             raise CacheEntryError(f"row.{key} is not a finite number")
     if row["n_steps"] != n_steps:
@@ -83,7 +86,7 @@ def check_row(row: Any, config: RunConfig, n_steps: int | None) -> dict[str, obj
     return row
 
 
-def _check_scalars(scalars: Any, config: RunConfig, n_steps: int) -> dict[str, Any]:
+def _check_scalars(scalars: Any, config: Point, n_steps: int) -> dict[str, Any]:
     if not isinstance(scalars, dict) or set(scalars) != {*SCALARS, "status"}:
         raise CacheEntryError(f"result does not have exactly the fields {', '.join((*SCALARS, 'status'))}")
     if scalars["param"] != config.controller.param or not isinstance(scalars["disturbance"], str):
@@ -92,8 +95,8 @@ def _check_scalars(scalars: Any, config: RunConfig, n_steps: int) -> dict[str, A
     for key, value in (("dt", scalars["dt"]), ("fisher", scalars["fisher"]), *(("theta", v) for v in theta)):
         if not _number(value) or math.isnan(value):
             raise CacheEntryError(f"result.{key} is not a finite number")
-    if scalars["dt"] <= 0 or not theta or min(theta) <= 0 or scalars["fisher"] < 0:
-        raise CacheEntryError("result.dt, result.theta or result.fisher is out of range")
+    if scalars["dt"] <= 0 or not theta or (config.cathode and min(theta) <= 0) or scalars["fisher"] < 0:
+        raise CacheEntryError("result.dt, result.theta or result.fisher is out of range")  # a user's may be < 0
     t = scalars["disturbance_t"]
     if t is not None and not (_number(t) and not math.isnan(t)):
         raise CacheEntryError("result.disturbance_t is neither null nor a finite number")
@@ -101,6 +104,18 @@ def _check_scalars(scalars: Any, config: RunConfig, n_steps: int) -> dict[str, A
     if not isinstance(status, list) or len(status) != n_steps or not all(isinstance(s, str) for s in status):
         raise CacheEntryError(f"result.status is not a list of {n_steps} strings")
     return scalars
+
+
+def array_shapes(exp: Experiment) -> dict[str, tuple[int, ...]]:
+    """The shapes of a point's cached arrays: (N,) each for one input and one output (the cathode), else (N, m)
+    for the inputs, (N, p) for the outputs and (N, 1, p) for the output sensitivities (as the closed loop gives
+    them)."""
+    n, op = exp.n_steps, exp.model.operating_point()
+    m, p = op.u0.size, op.y0.size
+    inputs, outputs = ((n,) if m == 1 else (n, m)), ((n,) if p == 1 else (n, p))
+    psi = (n,) if m == p == 1 else (n, 1, p)
+    return {"u_cmd": inputs, "u": inputs, "y": outputs, "y_ref": outputs, "psi": psi, "slack_kpa": (n,),
+            "solve_times_s": (n,), "benchmark_u": inputs}
 
 
 def _check_arrays(arrays: dict[str, np.ndarray]) -> None:
@@ -118,7 +133,7 @@ class PointCache:
     folder: Path
     root: Path | None = None
 
-    def _paths(self, config: RunConfig) -> tuple[Path, Path]:
+    def _paths(self, config: Point) -> tuple[Path, Path]:
         digest = config.digest()
         return self.folder / f"{digest}.json", self.folder / f"{digest}.npz"
 
@@ -133,7 +148,7 @@ class PointCache:
             record["result"] = {name: getattr(result, name) for name in SCALARS} | {"status": list(result.status)}
         atomic_write(meta_path, lambda p: p.write_text(json.dumps(record, indent=1)), root=self.root)
 
-    def load(self, config: RunConfig) -> RunOutcome | None:
+    def load(self, config: Point) -> RunOutcome | None:
         """The cached outcome of a point, or None if it has not finished or its entry was discarded (malformed,
         truncated, too large, not a regular file, inconsistent: one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`
         line, and the entry is removed so that the point is computed again)."""
@@ -142,7 +157,7 @@ class PointCache:
             exp: Experiment | None = Experiment.from_config(config)
         except DoeMpcError:  # a point refused before its controller is built: only an error row can be cached
             exp = None
-        n_steps = 0 if exp is None else exp.benchmark_u.size
+        n_steps = 0 if exp is None else exp.n_steps
         try:
             data = read_capped(meta_path, max_json_bytes(n_steps))
             if data is None:
@@ -158,8 +173,8 @@ class PointCache:
                 raise CacheEntryError("has trajectories although its configuration is refused")
             row = check_row(record["row"], config, n_steps)
             scalars = _check_scalars(record["result"], config, n_steps)
-            shapes = {name: (n_steps,) for name in (*ARRAYS, "benchmark_u")}
-            npz = read_capped(arrays_path, 2**16 + 2 * 8 * len(shapes) * n_steps)
+            shapes = array_shapes(exp)
+            npz = read_capped(arrays_path, 2**16 + 2 * 8 * sum(math.prod(shape) for shape in shapes.values()))
             if npz is None:
                 raise CacheEntryError(f"has no trajectories ({arrays_path.name} is missing)")
             arrays = parse_npz(npz, shapes)

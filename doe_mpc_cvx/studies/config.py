@@ -5,6 +5,11 @@ a list of ``runs`` that each override part of it, and a ``sweep`` grid over dott
 (``controller.q_I: [..]``, ``disturbance: [null, {t: 70, amplitude: -50}]``). Every combination of a run and a grid
 point is one experiment. Unknown keys are refused; every mistake is reported as one line naming the file, the
 key path, the value and what is allowed (:class:`~doe_mpc_cvx.errors.ConfigError`).
+
+The model is the cathode (its keywords, or ``model: {kind: cathode, values: {...}}``: a point is a
+:class:`RunConfig`) or a registered kind (``model: {kind: <name>, values: {...}}``: a :class:`ModelRunConfig`, in
+the model's own units; its sections come from :mod:`~doe_mpc_cvx.studies.model_section`, and what needs the model
+built is checked by :func:`check_model_point` when the file is read).
 """
 
 from __future__ import annotations
@@ -14,8 +19,9 @@ import hashlib
 import io
 import itertools
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, get_args
 
 import numpy as np
 from pydantic import (
@@ -34,7 +40,23 @@ from ..errors import ConfigError, SignalError
 from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import MAX_SAMPLES, polarization_length
+from ..models import Limits, LinearGreyBoxModel
+from ..models.registry import model_source_digest
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, checked_number, integer, number
+from .model_section import (
+    EXCITATION_SAMPLES,
+    BenchmarkChoice,
+    Finite,
+    LimitsChoice,
+    MultiModelConfig,
+    ReferenceSteps,
+    build_model,
+    check_benchmark,
+    limits_for,
+    reference_steps,
+    study_dt,
+    time_unit,
+)
 from .schema import _Strict
 from .studyfile import read_capped, read_yaml
 
@@ -329,8 +351,45 @@ def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) 
                            f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
 
 
-class RunConfig(_Strict):
-    """Everything one experiment needs; a study's base and each of its runs resolve to one of these."""
+class _Point(_Strict):
+    """What every point of a ``doe`` study has, whatever its model: its run id, digest and values by dotted key."""
+
+    #: Whether the point runs the cathode (the kPa columns, the polarization-curve benchmark).
+    cathode: ClassVar[bool] = True
+    _named: tuple[str, ...] = PrivateAttr(())  # swept keys the run id names (:meth:`named`), not in the digest
+
+    def digest(self) -> str:
+        """A short stable hash of the point, its cache key and the end of its run id (each kind of point says what
+        it holds: :meth:`RunConfig.digest`, :meth:`ModelRunConfig.digest`)."""
+        raise NotImplementedError
+
+    def named(self, keys: Sequence[str]) -> Self:
+        """This point, its run id naming the swept ``keys`` as well (those :func:`id_keys` picks)."""
+        copy = self.model_copy()
+        copy._named = tuple(keys)
+        return copy
+
+    def run_id(self) -> str:
+        """Readable, unique name: parameter, q_I, disturbance, the swept keys the id does not name otherwise
+        (:func:`id_keys`, e.g. ``h20`` for ``controller.horizon``) and the digest, e.g. ``V_qI5e+04_none_1a2b3c4d``,
+        ``V_qI500_none_h20_1a2b3c4d``."""
+        ctrl = self.controller  # type: ignore[attr-defined]
+        dist = "none" if self.disturbance is None else "step"  # type: ignore[attr-defined]
+        weight = f"rmse{ctrl.q_I.max_rmse:g}" if isinstance(ctrl.q_I, RmseTarget) else f"{ctrl.q_I:g}"
+        swept = "".join(f"{key_label(key)}{_id_slug(value_label(self.value_at(key)))}_" for key in self._named)
+        return f"{_id_slug(str(ctrl.param))}_qI{weight}_{dist}_{swept}{self.digest()}"
+
+    def value_at(self, dotted: str) -> Any:
+        """The resolved value at a dotted key (``controller.q_I``), JSON-like (mappings, lists, None)."""
+        node: Any = self.model_dump(mode="json")
+        for part in dotted.split("."):
+            node = node[part]
+        return node
+
+
+class RunConfig(_Point):
+    """Everything one experiment of the cathode needs; a study's base and each of its runs resolve to one of these
+    (or, for another model, to a :class:`ModelRunConfig`)."""
 
     model: ModelConfig = ModelConfig()
     plant: PlantConfig = PlantConfig()
@@ -340,7 +399,6 @@ class RunConfig(_Strict):
     disturbance: DisturbanceConfig | None = None
     controller: ControllerConfig = ControllerConfig()
     n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
-    _named: tuple[str, ...] = PrivateAttr(())  # swept keys the run id names (:meth:`named`), not in the digest
 
     @model_validator(mode="after")
     def _consistent(self) -> RunConfig:
@@ -363,28 +421,163 @@ class RunConfig(_Strict):
                     del data["controller"][key]
         return digest(data, 8)  # the one key scheme (doe_mpc_cvx.keys): the run ids of committed results
 
-    def named(self, keys: Sequence[str]) -> RunConfig:
-        """This point, its run id naming the swept ``keys`` as well (those :func:`id_keys` picks)."""
-        copy = self.model_copy()
-        copy._named = tuple(keys)
-        return copy
 
-    def run_id(self) -> str:
-        """Readable, unique name: parameter, q_I, disturbance, the swept keys the id does not name otherwise
-        (:func:`id_keys`, e.g. ``h20`` for ``controller.horizon``) and the digest, e.g. ``V_qI5e+04_none_1a2b3c4d``,
-        ``V_qI500_none_h20_1a2b3c4d``."""
-        ctrl = self.controller
-        dist = "none" if self.disturbance is None else "step"
-        weight = f"rmse{ctrl.q_I.max_rmse:g}" if isinstance(ctrl.q_I, RmseTarget) else f"{ctrl.q_I:g}"
-        swept = "".join(f"{key_label(key)}{_id_slug(value_label(self.value_at(key)))}_" for key in self._named)
-        return f"{ctrl.param}_qI{weight}_{dist}_{swept}{self.digest()}"
+class ModelPlantConfig(_Strict):
+    """The true plant of a registered model: its factory's ``values`` where they differ from the guess's."""
 
-    def value_at(self, dotted: str) -> Any:
-        """The resolved value at a dotted key (``controller.q_I``), JSON-like (mappings, lists, None)."""
-        node: Any = self.model_dump(mode="json")
-        for part in dotted.split("."):
-            node = node[part]
-        return node
+    values: dict[str, Finite] = Field({}, max_length=50)
+
+
+class ModelReferenceConfig(_Strict):
+    """Output reference of a registered model: ``{kind: benchmark}`` (the benchmark's own output response),
+    ``{kind: operating_point}`` or ``{steps: [[t, y_1, ..., y_p], ...]}`` (:class:`ReferenceSteps`: the model's time
+    unit and output units, each level held from ``t`` on); ``kind`` is ``steps`` when ``steps`` is given."""
+
+    kind: Literal["benchmark", "operating_point", "steps"] = "benchmark"
+    steps: tuple[tuple[Finite, ...], ...] | None = Field(None, min_length=1, max_length=100_000)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _infer_kind(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "kind" not in data and "steps" in data:
+            data = {**data, "kind": "steps"}
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ModelReferenceConfig:
+        if (self.kind == "steps") != (self.steps is not None):
+            raise ValueError("give steps: [[t, y], ...] with kind steps (or no kind), and no steps otherwise")
+        return self
+
+
+class ModelDisturbanceConfig(_Strict):
+    """Input step unknown to the controller, added to every input: ``amplitude`` in the input's unit from ``t`` on
+    (the model's time unit); ``t`` inside the experiment, ``|amplitude|`` within the input range."""
+
+    t: number(0.0, 1e300)
+    amplitude: Finite
+
+
+class ModelControllerConfig(ControllerConfig):
+    """:class:`ControllerConfig` for a registered model: ``param`` any of the model's parameters (required), the
+    weights per output-scale unit (``y / output_scale``), ``sigma`` in output units (default one output-scale
+    unit per output)."""
+
+    param: str | None = Field(None, pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")
+    q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
+    sigma: number(0.0, 1e300, low_open=True, optional=True) = None
+    slack_penalty: number(1e-3, 1e9, "per output-scale unit") = 1e4
+
+
+class ExcitationChoice(BenchmarkChoice):
+    """A registered model's benchmark (:class:`BenchmarkChoice`): ``random_steps`` (the default, an APRBS) or
+    ``prbs``; the polarization curve is the cathode's."""
+
+    kind: Literal["random_steps", "prbs"] = "random_steps"
+
+
+class ModelRunConfig(_Point):
+    """One experiment of a registered model (``model: {kind, values}``, :class:`MultiModelConfig`): the same keys as
+    :class:`RunConfig` in the model's own units and time unit, the benchmark an excitation
+    (:class:`BenchmarkChoice`: ``random_steps`` or ``prbs``, :data:`EXCITATION_SAMPLES` long unless ``n_steps``),
+    ``limits`` default the model's ``ModelInfo`` ones, ``dt`` default its sample time. Whatever needs the model
+    built is checked by :func:`check_model_point`."""
+
+    cathode: ClassVar[bool] = False
+    model: MultiModelConfig
+    plant: ModelPlantConfig = ModelPlantConfig()
+    benchmark: ExcitationChoice = ExcitationChoice()
+    limits: LimitsChoice | None = None
+    reference: ModelReferenceConfig = ModelReferenceConfig()
+    disturbance: ModelDisturbanceConfig | None = None
+    controller: ModelControllerConfig = ModelControllerConfig()
+    n_steps: integer(1, MAX_SAMPLES, "samples", optional=True) = None
+    dt: number(1e-6, 1e6, optional=True) = None
+
+    def digest(self) -> str:
+        """A short stable hash of the resolved configuration and of the code that registered the model's kind
+        (:func:`~doe_mpc_cvx.models.registry.model_source_digest`: editing the ``--models`` file gives new keys)."""
+        data = self.model_dump(mode="json")
+        source = model_source_digest(self.model.kind)
+        return digest(data if source is None else data | {"model_source": source}, 8)
+
+
+#: A point of a ``doe`` study: the cathode's or a registered model's.
+Point = RunConfig | ModelRunConfig
+
+
+@dataclass(frozen=True)
+class ModelParts:
+    """What a registered model's point is built on: the controller's model, the plant, the sample time (the model's
+    time unit) and the limits (the model's units)."""
+
+    model: LinearGreyBoxModel
+    plant: LinearGreyBoxModel
+    dt: float
+    limits: Limits
+
+
+def model_parts(point: ModelRunConfig) -> ModelParts:
+    """Build a registered model's point's model and plant (its factory at ``model.values``, then with
+    ``plant.values`` over them), sample time and limits; a mistake is one :class:`ConfigError` line naming the
+    key (relative to the point)."""
+    model = build_model(point.model)
+    plant = model if not point.plant.values else build_model(
+        point.model.model_copy(update={"values": point.model.values | point.plant.values}), "plant")
+    return ModelParts(model, plant, study_dt(point, model), limits_for(point, model))
+
+
+def check_model_point(point: ModelRunConfig) -> None:
+    """What a registered model's point needs the model for: its values, the designed parameter, the limits'
+    channels, the benchmark, the controller's size, the disturbance inside the experiment and the reference within
+    the output limits. Raises :class:`ConfigError` (one line naming the key, relative to the point)."""
+    parts = model_parts(point)
+    model, kind = parts.model, point.model.kind
+    names = tuple(model.param_names)
+    param = point.controller.param
+    if param is None:
+        raise ConfigError(f"controller.param: missing; give the parameter to design for, one of the parameters of "
+                          f"model {kind!r}: {', '.join(names)}")
+    if param not in names:
+        raise ConfigError(f"controller.param = {param!r}: not a parameter of model {kind!r}; its parameters are "
+                          f"{', '.join(names)}")
+    op = model.operating_point()
+    m, p = op.u0.size, op.y0.size
+    try:
+        check_benchmark(point.benchmark, m, cathode=False)
+        check_controller_size(point.controller.horizon, m)
+    except CrossFieldError as exc:
+        raise ConfigError(str(exc)) from None
+    n, dt, unit = point.n_steps or EXCITATION_SAMPLES, parts.dt, time_unit(model)
+    u_min, u_max, _ = parts.limits.inputs(m)
+    if point.disturbance is not None:
+        if point.disturbance.t >= n * dt:
+            raise ConfigError(f"disturbance.t = {point.disturbance.t!r}: must lie inside the experiment, "
+                              f"[0, {n * dt:g}) {unit} ({n} samples of {dt:g} {unit}); move it earlier or lengthen "
+                              "n_steps")
+        span = float(np.max(u_max - u_min))
+        if abs(point.disturbance.amplitude) > span:
+            raise ConfigError(f"disturbance.amplitude = {point.disturbance.amplitude!r}: must be at most the input "
+                              f"range u_max - u_min = {span:g} in magnitude")
+    scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
+    levels: list[tuple[str, np.ndarray]] = []  # (key, levels in output units) that must lie within the limits
+    if point.reference.kind == "operating_point":
+        levels = [("reference.kind = 'operating_point'", op.y0 / scale)]
+    elif point.reference.steps is not None:  # the benchmark's response is kept within the limits by its amplitude
+        steps = point.reference.steps
+        reference_steps(ReferenceSteps(steps=steps), op.y0, scale, 1, dt)  # the rows' sizes and times
+        if steps[0][0] >= n * dt:
+            raise ConfigError(f"reference.steps[0] = {list(steps[0])}: the first step time must lie inside the "
+                              f"experiment, [0, {n * dt:g}) {unit}; move it earlier or lengthen n_steps")
+        levels = [(f"reference.steps[{i}] = {list(row)}", np.broadcast_to(np.asarray(row[1:], dtype=float), (p,)))
+                  for i, row in enumerate(steps)]
+    low, high = (bound / scale for bound in parts.limits.outputs(p))
+    for key, level in levels:
+        if np.any(level < low) or np.any(level > high):
+            units = ", ".join(model.info.output_units) or "output units"  # type: ignore[attr-defined]
+            bounds = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(low, high, strict=True))
+            raise ConfigError(f"{key}: the reference {', '.join(f'{v:g}' for v in level)} lies outside the output "
+                              f"limits {bounds} ({units}); give levels within them or widen limits.y_min/y_max")
 
 
 #: Swept keys a run id already names (parameter, q_I, disturbance) or, for the committed studies' run ids to stay
@@ -458,11 +651,16 @@ class StudyConfig(_Strict):
     study: StudyName
     kind: Literal["doe"] = "doe"
     description: str = ""
-    base: RunConfig
-    runs: tuple[RunConfig, ...]
+    base: Point
+    runs: tuple[Point, ...]
     sweep_keys: tuple[str, ...] = ()
     outputs: OutputsConfig = OutputsConfig()
     source: Path | None = None
+
+    @property
+    def cathode(self) -> bool:
+        """Whether the study runs the cathode (every point does, or none)."""
+        return self.base.cathode
 
 
 def _deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -525,7 +723,7 @@ def one_line_error(path: Path, where: str, error: ValidationError, root: type[Ba
     elif first["type"] == "extra_forbidden":
         parent = _submodel(root, parts[:-1])
         allowed = sorted(parent.model_fields) if parent is not None else []
-        if parent is RunConfig and not where:
+        if parent is not None and issubclass(parent, _Point) and not where:
             allowed = sorted({*allowed, *STUDY_KEYS})
         shown, message = "", "unknown key" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
     return ConfigError(f"{path}: {key or '(top level)'}{shown}: {message}")
@@ -536,11 +734,43 @@ def load_study(path: str | Path) -> StudyConfig:
     return study_from_dict(read_yaml(path), path)
 
 
-def _validate_run(tree: dict[str, Any], path: Path, where: str) -> RunConfig:
+_P = TypeVar("_P", RunConfig, ModelRunConfig)
+
+
+def _validate_run(tree: dict[str, Any], path: Path, where: str, point_type: type[_P]) -> _P:
     try:
-        return RunConfig.model_validate(tree, context={"base_dir": path.parent})
+        return point_type.model_validate(tree, context={"base_dir": path.parent})
     except ValidationError as exc:
-        raise one_line_error(path, where, exc, RunConfig) from None
+        raise one_line_error(path, where, exc, point_type) from None
+
+
+def _same_kind(override: dict[str, Any], path: Path, where: str, kind: str | None) -> dict[str, Any]:
+    """A run's override in the form :func:`split_model_section` gives; a run that names another model kind than the
+    study's is one line (a study's points share their model, its table's columns and figures)."""
+    override, named = split_model_section(override, path, where)
+    if named is not None and named != (kind or "cathode"):
+        raise ConfigError(f"{path}: {where}model.kind = {named!r}: every point of a doe study runs the study's model "
+                          f"({kind or 'cathode'}); study another model in its own file")
+    return override
+
+
+def _check_model_point(point: ModelRunConfig, base: ModelRunConfig, path: Path, run: str, swept: tuple[str, ...],
+                       checked: dict[str, None]) -> None:
+    """:func:`check_model_point` once per distinct model setting of a study's points (``checked``: what passed);
+    an error names the ``run`` it comes from (``runs[1]``, none for the base) or ``sweep`` for a swept key."""
+    key = point.model_dump_json(exclude={"controller"}) + repr((point.controller.param, point.controller.horizon))
+    if key in checked:
+        return
+    try:
+        if point.model.kind != base.model.kind:
+            raise ConfigError(f"model.kind = {point.model.kind!r}: every point of a doe study runs the study's model "
+                              f"({base.model.kind}); study another model in its own file")
+        check_model_point(point)
+    except ConfigError as exc:
+        text = str(exc)
+        where = "sweep" if any(text.startswith(name) for name in swept) else run
+        raise ConfigError(f"{path}: {where + '.' if where else ''}{text}") from None
+    checked[key] = None
 
 
 def _sweep_grid(raw: Any, path: Path, n_runs: int) -> dict[str, list[Any]]:
@@ -565,23 +795,32 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def cathode_section(tree: dict[str, Any], path: Path, where: str) -> dict[str, Any]:
-    """``tree`` with a ``model: {kind: cathode, values: {...}}`` section in the cathode's own form (its keywords);
-    a study of this kind runs the cathode, so another kind is one line pointing to ``kind: multi``."""
+def split_model_section(tree: dict[str, Any], path: Path, where: str) -> tuple[dict[str, Any], str | None]:
+    """``tree`` with a ``model: {kind: cathode, values: {...}}`` section in the cathode's own form (its keywords),
+    another kind's section as it is, and the kind it names (None where it names none: the cathode's keywords)."""
     model = tree.get("model")
     if not isinstance(model, dict) or "kind" not in model:
-        return tree
+        return tree, None
     if set(model) - {"kind", "values"}:
         extra = sorted(set(model) - {"kind", "values"})[0]
         raise ConfigError(f"{path}: {where}model.{extra}: unknown key; with model.kind give only kind and values")
     kind, values = model["kind"], model.get("values") or {}
     if kind != "cathode":
-        raise ConfigError(f"{path}: {where}model.kind = {kind!r}: this study kind runs the cathode model only; "
-                          "study another model with kind: multi (model: {kind: ..., values: {...}}, params, runs)")
+        return tree, kind
     if not isinstance(values, dict):
         raise ConfigError(f"{path}: {where}model.values = {_short(values)}: give a mapping of the cathode's "
                           "keywords (c, V, T, stoichiometry, n_cells, u0, p_atm)")
-    return {**tree, "model": values}
+    return {**tree, "model": values}, "cathode"
+
+
+def cathode_section(tree: dict[str, Any], path: Path, where: str) -> dict[str, Any]:
+    """:func:`split_model_section` for a study kind that runs the cathode only: another kind is one line pointing to
+    ``kind: multi``."""
+    tree, kind = split_model_section(tree, path, where)
+    if kind not in (None, "cathode"):
+        raise ConfigError(f"{path}: {where}model.kind = {kind!r}: this study kind runs the cathode model only; "
+                          "study another model with kind: multi (model: {kind: ..., values: {...}}, params, runs)")
+    return tree
 
 
 def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
@@ -600,18 +839,20 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
     if "study" not in raw:
         raise ConfigError(f"{path}: missing key 'study' (the study's name, used for results/<study>/)")
     base_raw = {k: v for k, v in raw.items() if k not in STUDY_KEYS}
-    base_raw = cathode_section(base_raw, path, "")
-    base = _validate_run(base_raw, path, "")
+    base_raw, kind = split_model_section(base_raw, path, "")
+    point_type: type[RunConfig | ModelRunConfig] = RunConfig if kind in (None, "cathode") else ModelRunConfig
+    base = _validate_run(base_raw, path, "", point_type)
     runs_raw = raw.get("runs") or [{}]
     if not isinstance(runs_raw, list) or not all(isinstance(r, dict) for r in runs_raw):
         raise ConfigError(
             f"{path}: runs must be a list of mappings that override the base, e.g. - controller: {{q_I: 1}}"
         )
-    runs_raw = [cathode_section(r, path, f"runs[{i}].") for i, r in enumerate(runs_raw)]
+    runs_raw = [_same_kind(r, path, f"runs[{i}].", kind) for i, r in enumerate(runs_raw)]
     sweep = _sweep_grid(raw.get("sweep"), path, len(runs_raw))
-    points: list[RunConfig] = []
+    points: list[RunConfig | ModelRunConfig] = []
+    checked: dict[str, None] = {}
     for i, override in enumerate(runs_raw):
-        run = _validate_run(_deep_merge(base_raw, override), path, f"runs[{i}]")
+        run = _validate_run(_deep_merge(base_raw, override), path, f"runs[{i}]", point_type)
         for combo in itertools.product(*sweep.values()):
             tree = run.model_dump(mode="python")
             for key, value in zip(sweep, combo, strict=True):
@@ -619,7 +860,11 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
                     tree = _set_dotted(tree, key, value)
                 except KeyError:
                     raise ConfigError(f"{path}: sweep.{key}: not a key of the run configuration") from None
-            points.append(_validate_run(tree, path, "sweep").named(id_keys(tuple(sweep))))
+            point = _validate_run(tree, path, "sweep", point_type).named(id_keys(tuple(sweep)))
+            if isinstance(point, ModelRunConfig):
+                _check_model_point(point, base, path, f"runs[{i}]" if raw.get("runs") else "", tuple(sweep),
+                                   checked)
+            points.append(point)
     try:
         return StudyConfig(
             study=raw["study"],

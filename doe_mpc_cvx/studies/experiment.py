@@ -1,13 +1,16 @@
 """One point of a study: its experiment built from the resolved configuration, run and compared with the benchmark.
 
-Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
-(applied open loop to the benchmark's current); the Fisher information of both is computed from the current actually
-applied, with the plant's exact sensitivity model. The types here are shared by the runner
-(:mod:`~doe_mpc_cvx.studies.runner`, which runs a point), the cache, the executors and the outputs.
+Every experiment is compared with its benchmark of the same length under the same disturbance (applied open loop to
+the benchmark's input): the cathode's polarization curve, or for a registered model its excitation (random steps
+or a PRBS, :func:`~doe_mpc_cvx.studies.model_section.benchmark_input`); the Fisher information of both is computed
+from the input actually applied, with the plant's exact sensitivity model (sigma = 1 output unit). The types here
+are shared by the runner (:mod:`~doe_mpc_cvx.studies.runner`, which runs a point), the cache, the executors and the
+outputs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
@@ -22,17 +25,24 @@ from ..control.closed_loop import (
 )
 from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
-from ..models import CathodeModel, Limits
+from ..models import CathodeModel, Limits, LinearGreyBoxModel
+from ..models.registry import model_source_digest
 from .config import (
     BenchmarkConfig,
     DisturbanceConfig,
     LimitsConfig,
     ModelConfig,
+    ModelDisturbanceConfig,
+    ModelParts,
+    ModelRunConfig,
     PlantConfig,
+    Point,
     RmseTarget,
     RunConfig,
+    model_parts,
     read_profile,
 )
+from .model_section import ReferenceSteps, benchmark_input, reference_steps, series
 from .mpc import controller_kwargs
 
 if TYPE_CHECKING:
@@ -43,6 +53,21 @@ SUMMARY_COLUMNS = (
     "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures",
     "hessian_min_eig", "error",
 )
+#: The summary columns of a registered model's study: the cathode's, the tracking RMSE and the largest slack in the
+#: outputs' display units (``y / output_scale``) instead of kPa.
+MODEL_SUMMARY_COLUMNS = tuple(name.removesuffix("_kpa") for name in SUMMARY_COLUMNS)
+
+
+def column(name: str, cathode: bool) -> str:
+    """A summary column's name (given as the cathode's) in a study of the cathode or of another model:
+    ``tracking_rmse_kpa`` or ``tracking_rmse``."""
+    return name if cathode else name.removesuffix("_kpa")
+
+
+def summary_columns(cathode: bool) -> tuple[str, ...]:
+    """The summary columns of a study of the cathode (:data:`SUMMARY_COLUMNS`) or of another model
+    (:data:`MODEL_SUMMARY_COLUMNS`)."""
+    return SUMMARY_COLUMNS if cathode else MODEL_SUMMARY_COLUMNS
 
 
 def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarray) -> np.ndarray:
@@ -95,7 +120,40 @@ def _benchmark_fisher(model_config: ModelConfig, plant_config: PlantConfig, benc
     return _read_only(applied), float(fisher_information(plant, applied, param))
 
 
-def input_step(disturbance: DisturbanceConfig | None) -> InputStep | None:
+@lru_cache(maxsize=16)
+def _model_setting(key: str, source: str | None) -> tuple[ModelParts, np.ndarray]:
+    """A registered model's point's parts (:func:`~doe_mpc_cvx.studies.config.model_parts`) and its benchmark
+    input (read-only, (N,) for one input), from the JSON of the point's model, plant, limits, sample time,
+    benchmark and length: built once per process for the points that share them; ``source`` is the digest of the
+    model's code, so an edited model file builds them again."""
+    config = ModelRunConfig.model_validate_json(key)
+    parts = model_parts(config)
+    u = benchmark_input(config, parts.model, parts.limits, parts.dt)
+    return parts, _read_only(series(u).copy())
+
+
+def model_setting(config: ModelRunConfig) -> tuple[ModelParts, np.ndarray]:
+    """:func:`_model_setting` of a registered model's point."""
+    key = config.model_dump_json(include={"model", "plant", "limits", "dt", "benchmark", "n_steps"})
+    return _model_setting(key, model_source_digest(config.model.kind))
+
+
+def _model_reference(config: ModelRunConfig, model: LinearGreyBoxModel, benchmark_u: np.ndarray, dt: float
+                     ) -> np.ndarray:
+    """A registered model's reference (absolute outputs, (N,) for one output): the model's response to the
+    benchmark, its operating point, or steps for samples ``1 .. n`` and the horizon's preview."""
+    ref, op, n = config.reference, model.operating_point(), benchmark_u.shape[0]
+    if ref.kind == "benchmark":
+        y = np.asarray(output_response(model, benchmark_u, dt)).reshape(n, -1)
+    elif ref.kind == "operating_point":
+        y = np.tile(op.y0, (n, 1))
+    else:
+        scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
+        y = reference_steps(ReferenceSteps(steps=ref.steps), op.y0, scale, n + config.controller.horizon, dt)
+    return _read_only(y[:, 0].copy() if y.shape[1] == 1 else y)
+
+
+def input_step(disturbance: DisturbanceConfig | ModelDisturbanceConfig | None) -> InputStep | None:
     """The input step of a run's ``disturbance`` section (None: undisturbed)."""
     return None if disturbance is None else InputStep(t=disturbance.t, amplitude=disturbance.amplitude)
 
@@ -103,23 +161,36 @@ def input_step(disturbance: DisturbanceConfig | None) -> InputStep | None:
 @dataclass(frozen=True)
 class Experiment:
     """One resolved experiment, ready to run: models, controller settings, benchmark and reference (simulated
-    when first used: a point read from the cache needs only the benchmark's length)."""
+    when first used: a point read from the cache needs only the benchmark's length). ``dt`` is in the model's time
+    unit; ``benchmark_u`` is (N,) for one input, else (N, m)."""
 
-    config: RunConfig
-    model: CathodeModel
-    plant: CathodeModel
+    config: Point
+    model: LinearGreyBoxModel
+    plant: LinearGreyBoxModel
     limits: Limits
     benchmark_u: np.ndarray
     disturbance: InputStep | None
+    dt: float = DEFAULT_DT
+
+    @property
+    def n_steps(self) -> int:
+        """The experiment's length in samples (the benchmark's)."""
+        return int(self.benchmark_u.shape[0])
 
     @cached_property
     def reference(self) -> np.ndarray:
-        """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (:func:`reference_for`)."""
-        return reference_for(self.config, self.model, self.benchmark_u)
+        """Absolute output reference for samples ``1 .. n`` and the horizon's preview (:func:`reference_for`)."""
+        if isinstance(self.config, ModelRunConfig):
+            return _model_reference(self.config, self.model, self.benchmark_u, self.dt)
+        return reference_for(self.config, self.model, self.benchmark_u)  # type: ignore[arg-type]
 
     @classmethod
-    def from_config(cls, config: RunConfig) -> Experiment:
+    def from_config(cls, config: Point) -> Experiment:
         """Build the models, limits, benchmark (padded or cut to ``n_steps``), reference and disturbance."""
+        if isinstance(config, ModelRunConfig):
+            parts, benchmark_u = model_setting(config)
+            return cls(config, parts.model, parts.plant, parts.limits, benchmark_u, input_step(config.disturbance),
+                       parts.dt)
         model = CathodeModel(**config.model.model_dump())
         plant = model.with_parameters(**config.plant.model_dump(exclude_none=True))
         limits = Limits(**config.limits.model_dump())
@@ -128,19 +199,20 @@ class Experiment:
 
     def controller_settings(self) -> dict[str, object]:
         """The :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords of this experiment, all but ``q_I``."""
-        return controller_kwargs(self.config.controller, self.limits)
+        kwargs = controller_kwargs(self.config.controller, self.limits)
+        return kwargs if self.config.cathode else kwargs | {"dt": self.dt}
 
     def information_weight(self) -> float:
         """``controller.q_I``; for ``{max_rmse: e}`` the weight whose run of this experiment tracks with an RMSE in
-        ``[(1 - tolerance) e, e]`` kPa, found by short closed-loop runs
-        (:func:`~doe_mpc_cvx.control.tuning.information_weight_for_rmse`)."""
+        ``[(1 - tolerance) e, e]`` (kPa for the cathode, the display units of another model), found by short
+        closed-loop runs (:func:`~doe_mpc_cvx.control.tuning.information_weight_for_rmse`)."""
         q_i = self.config.controller.q_I
         if not isinstance(q_i, RmseTarget):
             return q_i
         from ..control.tuning import information_weight_for_rmse  # lazy: builds controllers (cvxpy); only when run
 
         return information_weight_for_rmse(
-            self.model, q_i.max_rmse, reference=self.reference, n_steps=self.benchmark_u.size,
+            self.model, q_i.max_rmse, reference=self.reference, n_steps=self.n_steps,
             tolerance=q_i.tolerance, plant=self.plant, controller=self.controller_settings(),
             disturbance=self.disturbance).q_I
 
@@ -153,15 +225,19 @@ class Experiment:
         return DoeMpc(self.model, q_I=q_i, **self.controller_settings())  # type: ignore[arg-type]
 
     def benchmark_applied(self) -> np.ndarray:
-        """The benchmark's current under this experiment's disturbance, open loop (read-only)."""
-        return self._benchmark_fisher()[0]
+        """The benchmark's input under this experiment's disturbance, open loop (read-only)."""
+        return self._benchmark[0]
 
     def benchmark_fisher(self) -> float:
         """The plant's Fisher information of the controller's parameter for :meth:`benchmark_applied` (eq. 5)."""
-        return self._benchmark_fisher()[1]
+        return self._benchmark[1]
 
-    def _benchmark_fisher(self) -> tuple[np.ndarray, float]:
+    @cached_property
+    def _benchmark(self) -> tuple[np.ndarray, float]:
         c = self.config
+        if isinstance(c, ModelRunConfig):
+            applied = applied_current(self.benchmark_u, self.disturbance, self.limits, self.dt)
+            return _read_only(applied), float(fisher_information(self.plant, applied, c.controller.param, dt=self.dt))
         return _benchmark_fisher(c.model, c.plant, c.benchmark, c.n_steps, c.disturbance, c.limits,
                                  c.controller.param)
 
@@ -174,7 +250,7 @@ class RunOutcome:
     configuration): such a row is reported but not cached, so the next run tries the point again.
     """
 
-    config: RunConfig
+    config: Point
     row: dict[str, object]
     result: ClosedLoopResult | None
     benchmark_u: np.ndarray | None
@@ -184,3 +260,20 @@ class RunOutcome:
     def run_id(self) -> str:
         """The point's name, from its configuration's digest (never from a cache file's content)."""
         return self.config.run_id()
+
+    def __getstate__(self) -> dict[str, object]:
+        """A registered model's plant holds the user's functions, which do not pickle: its outcome travels between
+        processes (a worker's point, a figure drawn on a worker) without it, and :meth:`__setstate__` builds it
+        again from the configuration (memoised per process, :func:`model_setting`; every process loads the
+        ``--models`` files)."""
+        state = dict(self.__dict__)
+        if isinstance(self.config, ModelRunConfig) and self.result is not None:
+            state["result"] = dataclasses.replace(self.result, plant=None)
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        result = state["result"]
+        if isinstance(result, ClosedLoopResult) and result.plant is None:
+            plant = model_setting(state["config"])[0].plant  # type: ignore[arg-type]
+            state = state | {"result": dataclasses.replace(result, plant=plant)}
+        self.__dict__.update(state)

@@ -25,18 +25,20 @@ import pandas as pd
 
 from ..control.closed_loop import run_closed_loop
 from ..control.criteria import CRITERIA, lookup
-from ..errors import CacheEntryError, ConfigError, DoeMpcError
+from ..errors import CacheEntryError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npz
 from ..keys import digest, plain
-from ..maths.excitation import prbs
 from ..maths.sensitivity import information_matrix, output_sensitivities
-from ..maths.signals import MAX_SAMPLES, polarization_curve, random_steps
+from ..maths.signals import MAX_SAMPLES
 from ..models import Limits, LinearGreyBoxModel
 from ..models.greybox import ModelInfo
 from ..models.registry import model_source_digest
 from ..plots import new_figure
 from ..untrusted import discard, parse_json, parse_npz, read_capped
 from .executors import run_points
+from .model_section import benchmark_input, reference_steps, study_dt, time_unit
+from .model_section import limits_for as _limits
+from .model_section import series as _series
 from .mpc import build_controller
 from .multi_config import (
     ControllerChoice,
@@ -53,56 +55,6 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from ..control.controller import DoeMpc
-
-
-def benchmark_input(config: MultiStudyConfig, model: LinearGreyBoxModel, limits: Limits, dt: float) -> np.ndarray:
-    """The benchmark's input (N, m), of the study's length, within the limits (see :class:`BenchmarkChoice`)."""
-    bench = config.benchmark
-    if bench.kind == "polarization_curve":
-        u = polarization_curve(model, dt=dt)[:, None]  # type: ignore[arg-type]
-        n = config.n_steps or u.shape[0]
-        return np.concatenate([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
-    op = model.operating_point()
-    m, p = op.u0.size, op.y0.size
-    u_min, u_max, rate = limits.inputs(m)
-    y_min, y_max = limits.outputs(p)
-    n = config.n_steps or 600
-    for shrink in 0.5 ** np.arange(8):  # largest amplitude whose open-loop response stays within the limits
-        low, high = op.u0 - shrink * (op.u0 - u_min), op.u0 + shrink * (u_max - op.u0)
-        if bench.kind == "prbs":
-            u = prbs(n, float(op.u0[0]), limits, float(low[0]), float(high[0]), bench.bit_s, bench.seed, dt)[:, None]
-        else:
-            u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt=dt)
-        y, _ = output_sensitivities(model, _series(u), model.param_names[:1], dt)
-        y = np.asarray(y).reshape(n, -1)
-        if np.all(y >= y_min) and np.all(y <= y_max):
-            return u
-    raise ConfigError(f"benchmark.{bench.kind}: no amplitude keeps the outputs within their limits")
-
-
-def study_dt(config: MultiStudyConfig, model: LinearGreyBoxModel) -> float:
-    """The study's sample time: ``dt`` or the model's ``ModelInfo.sample_time_s`` (in the model's time unit)."""
-    dt = config.dt or getattr(getattr(model, "info", None), "sample_time_s", None)
-    if dt is None:
-        raise ConfigError(f"dt: model {config.model.kind!r} has no sample time (ModelInfo.sample_time_s); give dt")
-    return float(dt)
-
-
-def reference_steps(steps: ReferenceSteps, y0: np.ndarray, scale: np.ndarray, n: int, dt: float) -> np.ndarray:
-    """A steps reference (N, p) in the arrays' units: each row ``[t, y...]`` (output units) held from ``t`` on."""
-    p = y0.size
-    rows = [np.asarray(row, dtype=float) for row in steps.steps]
-    for i, row in enumerate(rows):
-        if row.size not in (2, p + 1):
-            raise ConfigError(f"reference.steps[{i}] = {list(row)}: give [t, y] or [t, y_1 .. y_{p}] (the model has "
-                              f"{p} output{'s' * (p > 1)})")
-    times = np.array([row[0] for row in rows])
-    if np.any(np.diff(times) <= 0) or times[0] < 0:
-        raise ConfigError(f"reference.steps: the times {times.tolist()} must be >= 0 and strictly increasing")
-    levels = np.array([np.broadcast_to(row[1:], (p,)) for row in rows]) * scale
-    t = (np.arange(n) + 1) * dt
-    index = np.searchsorted(times, t + 1e-9, side="right") - 1
-    return np.where((index >= 0)[:, None], levels[np.maximum(index, 0)], y0)
 
 
 def fim_stats(fim: np.ndarray) -> dict[str, float]:
@@ -165,20 +117,6 @@ class _Setting:
         return bool(np.all(y >= self.y_min - tol) and np.all(y <= self.y_max + tol))
 
 
-def _limits(config: MultiStudyConfig, model: LinearGreyBoxModel) -> Limits:
-    """The study's ``limits`` (checked against the model's channels) or the model's own."""
-    if config.limits is None:
-        return model.default_limits()  # type: ignore[attr-defined]
-    op = model.operating_point()
-    try:
-        limits = config.limits.limits()
-        limits.inputs(op.u0.size)
-        limits.outputs(op.y0.size)
-    except DoeMpcError as exc:
-        raise ConfigError(f"limits: {exc}") from None
-    return limits
-
-
 @functools.lru_cache(maxsize=2)
 def _built(config_json: str, source: str | None) -> _Setting:
     """:meth:`_Setting.build` once per process and study (a worker runs several designs; the nonlinear benchmark
@@ -197,10 +135,6 @@ def study_key(config: MultiStudyConfig) -> str:
     data = config.model_dump(mode="json")
     source = model_source_digest(config.model.kind)
     return digest(data if source is None else data | {"model_source": source})
-
-
-def _series(u: np.ndarray) -> np.ndarray:
-    return u if u.shape[1] > 1 else u[:, 0]
 
 
 def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object], np.ndarray | None,
@@ -400,11 +334,6 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
 
 def _fmt(values: np.ndarray) -> str:
     return " ".join(f"{v:.4g}" for v in np.atleast_1d(values))
-
-
-def time_unit(model: LinearGreyBoxModel) -> str:
-    """The model's time unit (``ModelInfo.time_unit``: ``s``, ``min`` or ``h``)."""
-    return str(getattr(getattr(model, "info", None), "time_unit", "s"))
 
 
 def _markdown(config: MultiStudyConfig, table: pd.DataFrame, computed: _Computed) -> str:

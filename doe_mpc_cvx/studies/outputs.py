@@ -21,7 +21,7 @@ from ..keys import data_digest
 from ..plots import DPI, plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
 from ..untrusted import read_capped
 from .config import StudyConfig, value_label
-from .experiment import SUMMARY_COLUMNS, RunOutcome
+from .experiment import RunOutcome, column, summary_columns
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -137,14 +137,14 @@ def _slug(text: str) -> str:
 
 def sweep_columns(study: StudyConfig) -> list[str]:
     """The study's sweep keys that are not already summary columns (``disturbance`` is one)."""
-    return [key for key in study.sweep_keys if key not in SUMMARY_COLUMNS]
+    return [key for key in study.sweep_keys if key not in summary_columns(study.cathode)]
 
 
 def summary_frame(study: StudyConfig, outcomes: Sequence[RunOutcome]) -> pd.DataFrame:
     """One row per point: the README's summary columns, ``hessian_min_eig``, the sweep keys, then ``error``."""
     extra = sweep_columns(study)
     rows = [o.row | {key: value_label(o.config.value_at(key)) for key in extra} for o in outcomes]
-    return pd.DataFrame(rows, columns=[*SUMMARY_COLUMNS[:-1], *extra, "error"])
+    return pd.DataFrame(rows, columns=[*summary_columns(study.cathode)[:-1], *extra, "error"])
 
 
 def short_label(value: object) -> str:
@@ -186,29 +186,49 @@ def best_rows(study: StudyConfig, table: pd.DataFrame) -> pd.DataFrame:
     ok = table[table["error"] == ""]
     limit = study.outputs.best_max_rmse_kpa
     if limit is not None:
-        ok = ok[ok["tracking_rmse_kpa"] <= limit]
+        ok = ok[ok[column("tracking_rmse_kpa", study.cathode)] <= limit]
     if ok.empty:
         return ok
     index = ok.groupby(["param", "disturbance"], sort=False)["fisher_gain_pct"].idxmax()
     return ok.loc[index]
 
 
-def summary_markdown(study: StudyConfig, table: pd.DataFrame) -> str:
-    """The table of Fisher-information gains against the benchmark, and the best run per parameter."""
+def summary_markdown(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome] = ()) -> str:
+    """The table of Fisher-information gains against the benchmark, and the best run per parameter; for a
+    registered model, a line with the table's units (from a ``finished`` point's model)."""
+    rmse, slack = column("tracking_rmse_kpa", study.cathode), column("max_slack_kpa", study.cathode)
     cols = ["run_id", "param", "disturbance", *sweep_columns(study), "q_I", "r", "fisher_gain_pct",
-            "tracking_rmse_kpa", "max_slack_kpa", "solve_ms_median", "solve_ms_p95", "solver_failures", "error"]
+            rmse, slack, "solve_ms_median", "solve_ms_p95", "solver_failures", "error"]
     cols = list(dict.fromkeys(cols))
+    benchmark, note, unit = "polarization-curve", [], "kPa"
+    if not study.cathode:
+        benchmark = BENCHMARK_NAMES[study.base.benchmark.kind]
+        if finished:
+            result, unit = finished[0].result, display_units(finished[0])
+            note = ["", f"{result.n_steps} samples of {result.dt:g} {result.channels.time_unit}; `fisher` with "  # type: ignore[union-attr]
+                    "sigma = 1 output unit (the model's arrays); `tracking_rmse` (over every sample and output) and "
+                    f"`max_slack` (the largest output-limit slack) in {unit}."]
     lines = [f"# Study `{study.study}`", "", study.description.strip(), "",
-             "Fisher-information gain of each DOE-MPC experiment over the polarization-curve benchmark of the same "
-             "length under the same disturbance.", "", *markdown_table(table[cols])]
+             f"Fisher-information gain of each DOE-MPC experiment over the {benchmark} benchmark of the same "
+             "length under the same disturbance.", *note, "", *markdown_table(table[cols])]
     best = best_rows(study, table)
     if len(table) > len(best) > 0:
         limit = study.outputs.best_max_rmse_kpa
-        within = "" if limit is None else f" with tracking RMSE <= {limit:g} kPa"
+        within = "" if limit is None else f" with tracking RMSE <= {limit:g} {unit}"
         lines += ["", f"## Best run per parameter and disturbance (largest gain{within})", "",
-                  *markdown_table(best[["param", "disturbance", "q_I", "r", "fisher_gain_pct", "tracking_rmse_kpa",
-                                        "run_id"]])]
+                  *markdown_table(best[["param", "disturbance", "q_I", "r", "fisher_gain_pct", rmse, "run_id"]])]
     return "\n".join(lines) + "\n"
+
+
+#: How ``summary.md`` names a registered model's benchmark.
+BENCHMARK_NAMES = {"random_steps": "random-steps (APRBS)", "prbs": "PRBS"}
+
+
+def display_units(outcome: RunOutcome) -> str:
+    """The outputs' display units of a finished point's model (``y / output_scale`` in ``ModelInfo.output_units``),
+    each once, or ``output-scale units`` where it gives none."""
+    units = dict.fromkeys(unit for unit in outcome.result.channels.output_units if unit)  # type: ignore[union-attr]
+    return ", ".join(units) or "output-scale units"
 
 
 def point_key(output: str, points: Sequence[RunOutcome]) -> str:
@@ -224,8 +244,9 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
     atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
-    atomic_write(folder / "summary.md", lambda p: p.write_text(summary_markdown(study, table)), root=folder)
     finished = [o for o in outcomes if o.result is not None]
+    markdown = summary_markdown(study, table, finished)
+    atomic_write(folder / "summary.md", lambda p: p.write_text(markdown), root=folder)
     if study.outputs.timeseries:  # each written again only when its point changed (a CSV costs 60 ms)
         for o in finished:
             path, key = folder / "timeseries" / f"{o.run_id}.csv", point_key("timeseries", [o])
@@ -236,27 +257,45 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     return folder
 
 
+def plot_points(outcomes: Sequence[RunOutcome]) -> Figure:
+    """:func:`~doe_mpc_cvx.plots.plot_paper_figure` of finished points of a registered model (one column each),
+    drawn from their outcomes, which pickle to a worker without the plant (:meth:`RunOutcome.__getstate__`)."""
+    return plot_paper_figure([o.result for o in outcomes], [o.benchmark_u for o in outcomes])
+
+
+def plot_pareto_in(unit: str, *args: Any) -> Figure:
+    """:func:`~doe_mpc_cvx.plots.plot_pareto` of a registered model, its tracking RMSE in the display ``unit``."""
+    fig = plot_pareto(*args)
+    fig.axes[0].set_xlabel(f"tracking RMSE ({unit})")
+    return fig
+
+
 def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
                  ) -> list[FigureJob]:
     def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
                   ) -> FigureJob:
         return FigureJob(path, draw, args, key=point_key(draw.__qualname__, points))
 
+    def closed_loops(path: Path, group: Sequence[RunOutcome]) -> FigureJob:  # the Fig. 2 layout of the points
+        if study.cathode:
+            draw, args = (plot_closed_loop, (group[0].result, group[0].benchmark_u)) if len(group) == 1 else (
+                plot_paper_figure, ([o.result for o in group], [o.benchmark_u for o in group]))
+            return of_points(path, draw, args, group)
+        return of_points(path, plot_points, (tuple(group),), group)  # outcomes: pickled without the plant
+
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []
     if "runs" in figures:
         for o in finished:
-            jobs.append(of_points(folder / "figures" / f"{o.run_id}.png", plot_closed_loop, (o.result, o.benchmark_u),
-                                  [o]))
+            jobs.append(closed_loops(folder / "figures" / f"{o.run_id}.png", [o]))
     by_disturbance: dict[str, list[RunOutcome]] = {}
     for o in finished:
         by_disturbance.setdefault(o.result.disturbance, []).append(o)
     if "paper" in figures:
         for dist, group in by_disturbance.items():
-            jobs.append(of_points(folder / f"fig2_{_slug(dist)}.png", plot_paper_figure,
-                                  ([o.result for o in group], [o.benchmark_u for o in group]), group))
+            jobs.append(closed_loops(folder / f"fig2_{_slug(dist)}.png", group))
     undisturbed = by_disturbance.get("none")
-    if "benchmark" in figures and undisturbed:
+    if "benchmark" in figures and undisturbed and study.cathode:  # the polarization curve's figure (Fig. 3)
         o = undisturbed[0]
         jobs.append(of_points(folder / "fig3_benchmark.png", plot_benchmark,
                               (o.benchmark_u, o.result.y_ref, o.result.dt), [o]))
@@ -268,9 +307,11 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         if "pareto" in figures and not ok.empty:
             labels = [", ".join(f"{short_key(key)} = {short_label(row[key])}" for key in legend_keys)
                       for _, row in ok.iterrows()]
-            jobs.append(FigureJob(folder / f"pareto_{name}.png", plot_pareto, (
-                ok["tracking_rmse_kpa"].to_numpy(float), ok["fisher_gain_pct"].to_numpy(float),
-                labels, ok["q_I"].to_numpy(float), f"{param}, {dist}{swept}")))
+            args = (ok[column("tracking_rmse_kpa", study.cathode)].to_numpy(float),
+                    ok["fisher_gain_pct"].to_numpy(float), labels, ok["q_I"].to_numpy(float),
+                    f"{param}, {dist}{swept}")
+            draw, args = (plot_pareto, args) if study.cathode else (plot_pareto_in, (display_units(finished[0]), *args))
+            jobs.append(FigureJob(folder / f"pareto_{name}.png", draw, args))
         if "heatmap" in figures and all(key in table for key in HEATMAP_KEYS):
             grid = group.pivot_table(index=HEATMAP_KEYS[0], columns=HEATMAP_KEYS[1], values="fisher_gain_pct",
                                      aggfunc="first", dropna=False, sort=False)
@@ -284,5 +325,5 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         for _, row in best_rows(study, table).iterrows():
             o = by_id[row["run_id"]]
             name = f"{row['param']}_{_slug(str(row['disturbance']))}"
-            jobs.append(of_points(folder / f"best_{name}.png", plot_closed_loop, (o.result, o.benchmark_u), [o]))
+            jobs.append(closed_loops(folder / f"best_{name}.png", [o]))
     return jobs

@@ -9,10 +9,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 
-from .bounds import integer, number
+from ..errors import ConfigError
+from ..maths.signals import MAX_SAMPLES
+from .bounds import CrossFieldError, check_controller_size, integer, number
 from .config import StudyName, one_line_error
+from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
+from .multi_config import _model_outline, check_model_section
 from .schema import _Strict
 
 if TYPE_CHECKING:
@@ -23,15 +27,24 @@ if TYPE_CHECKING:
 PARETO_CACHE_VERSION = 1
 FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct", "fisher",
                  "fisher_benchmark", "max_slack_kpa", "solver_failures", "start", "iterations", "error")
+#: The columns of a model other than the cathode: RMSE and slack in the outputs' QP units (``y / output_scale``).
+MODEL_FRONT_COLUMNS = tuple(c.removesuffix("_kpa") for c in FRONT_COLUMNS)
 Weight = number(0.0, 1e9)
-Penalty = number(0.0, 1e12, "per A^2")
+Penalty = number(0.0, 1e12, "per input unit^2")
+#: The keys that describe the experiment of a model other than the cathode (the cathode runs on its own).
+EXPERIMENT_KEYS = ("dt", "n_steps", "benchmark", "reference", "limits")
+
+
+def front_columns(cathode: bool) -> tuple[str, ...]:
+    """The columns of ``fronts.csv``: :data:`FRONT_COLUMNS` (kPa) for the cathode, else :data:`MODEL_FRONT_COLUMNS`."""
+    return FRONT_COLUMNS if cathode else MODEL_FRONT_COLUMNS
 
 
 class StepDisturbance(_Strict):
-    """An input step of ``amplitude`` (A) from ``t`` (s) on."""
+    """An input step of ``amplitude`` (the model's input unit: A for the cathode) from ``t`` (its time unit) on."""
 
-    t: number(0.0, 1e5, "s") = 70.0
-    amplitude: number(-350.0, 350.0, "A") = -50.0
+    t: number(0.0, 1e9, "in the model's time unit") = 70.0
+    amplitude: number(-1e12, 1e12, "in the model's input unit") = -50.0
 
 
 class FrontGrid(_Strict):
@@ -55,18 +68,41 @@ class OfflineChoice(_Strict):
     max_iter: integer(1, 1000, "iterations") = 60
 
 
-class ParetoConfig(_Strict):
-    """A validated ``kind: pareto`` study on the default cathode and its limits."""
+class ParetoModel(_Strict):
+    """The model and its experiment, which every point of a study shares: the default cathode (its polarization
+    curve, reference and limits), or ``model: {kind, values}`` (a registered kind, as in ``kind: multi``) with its
+    ``benchmark`` (random steps or a PRBS), ``reference``, ``n_steps``, ``dt`` and ``limits`` in its own units."""
+
+    model: MultiModelConfig = MultiModelConfig()
+    dt: number(1e-6, 1e6, optional=True) = None
+    n_steps: integer(2, MAX_SAMPLES, "samples", optional=True) = None
+    benchmark: BenchmarkChoice | None = None
+    reference: Literal["benchmark", "operating_point"] | ReferenceSteps = "benchmark"
+    limits: LimitsChoice | None = None
+
+    @property
+    def cathode(self) -> bool:
+        return self.model.kind == "cathode"
+
+
+class ParetoConfig(ParetoModel):
+    """A validated ``kind: pareto`` study: fronts of the parameters of the cathode (default) or of a registered
+    model."""
 
     kind: Literal["pareto"]
     study: StudyName
     description: str = ""
-    q_R: number(0.0, 1e6, "per kPa^2", low_open=True) = 1.0
+    q_R: number(0.0, 1e6, "per squared output unit (kPa for the cathode)", low_open=True) = 1.0
     horizon: integer(1, 500, "samples") = 50
     reversal_starts: integer(1, 50, "starts") = 5
     disturbances: tuple[Literal["none"] | StepDisturbance, ...] = ("none",)
-    fronts: dict[Literal["c", "V"], FrontGrid]
+    fronts: dict[str, FrontGrid] = Field(min_length=1)
     offline: OfflineChoice = OfflineChoice()
+
+    @property
+    def setting(self) -> ParetoModel:
+        """The model and experiment part of the study (what every point shares)."""
+        return ParetoModel(**{key: getattr(self, key) for key in ParetoModel.model_fields})
 
     @property
     def runs(self) -> list[ParetoPoint]:
@@ -79,6 +115,46 @@ class ParetoConfig(_Strict):
 def parse_pareto_study(raw: dict[str, Any], path: Path) -> ParetoConfig:
     """Validate a parsed ``kind: pareto`` study; raise :class:`ConfigError` with one line naming what to change."""
     try:
-        return ParetoConfig.model_validate(raw)
+        config = ParetoConfig.model_validate(raw)
     except ValidationError as exc:
         raise one_line_error(path, "", exc, ParetoConfig) from None
+    check_model_section(raw.get("model"), config.model, path)
+    given = [key for key in EXPERIMENT_KEYS if key in config.model_fields_set]
+    if config.cathode and given:
+        raise ConfigError(f"{path}: {given[0]}: the cathode's Pareto study runs on its polarization curve, its "
+                          f"pressure response, limits and 0.1 s samples; {', '.join(EXPERIMENT_KEYS)} are for "
+                          "another model (model: {kind: ...})")
+    try:
+        param_names, n_inputs, cathode = _model_outline(config.model)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    for name in config.fronts:
+        if name not in param_names:
+            raise ConfigError(f"{path}: fronts.{name}: not a parameter of model {config.model.kind!r}; its "
+                              f"parameters are {', '.join(param_names)}")
+    try:
+        if cathode is not None:
+            u_min, u_max, _ = cathode.default_limits().inputs(1)
+            check_disturbances(config, float(u_max[0] - u_min[0]), "A (the cathode's current range)")
+        else:
+            _check_experiment(config, n_inputs)
+    except CrossFieldError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return config
+
+
+def check_disturbances(config: ParetoConfig, span: float, unit: str) -> None:
+    """Every step's amplitude within the inputs' range ``span`` (the smallest ``u_max - u_min``)."""
+    for i, dist in enumerate(config.disturbances):
+        if dist != "none" and abs(dist.amplitude) > span:
+            raise CrossFieldError(f"disturbances.{i}.amplitude", dist.amplitude,
+                                  f"must be a finite number in [{-span:g}, {span:g}] {unit}")
+
+
+def _check_experiment(config: ParetoConfig, n_inputs: int) -> None:
+    """The experiment of a model other than the cathode: a benchmark it can run, a controller of bounded size."""
+    if config.benchmark is None:
+        raise CrossFieldError("benchmark", None, f"model {config.model.kind!r} needs a benchmark experiment: "
+                              "{kind: random_steps, seed, min_dwell_s, max_dwell_s} or {kind: prbs, bit_s, seed}")
+    check_benchmark(config.benchmark, n_inputs, cathode=False)
+    check_controller_size(config.horizon, n_inputs, "horizon")

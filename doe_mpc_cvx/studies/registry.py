@@ -11,12 +11,14 @@ mistaken file before it loads cvxpy.
 from __future__ import annotations
 
 import importlib
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
+from .bench_config import with_bench
 from .config import study_from_dict
 from .multi_config import parse_multi_study
 from .pareto_config import parse_pareto_study
@@ -30,10 +32,20 @@ if TYPE_CHECKING:
 
 
 def _doe_columns(table: pd.DataFrame) -> list[str]:
-    from .experiment import SUMMARY_COLUMNS  # lazy: the point module builds controllers; only `show` needs it
+    from .experiment import MODEL_SUMMARY_COLUMNS, SUMMARY_COLUMNS  # lazy: builds controllers; `show` only
 
-    first = [c for c in table.columns if c not in SUMMARY_COLUMNS]  # the sweep keys
+    first = [c for c in table.columns if c not in {*SUMMARY_COLUMNS, *MODEL_SUMMARY_COLUMNS}]  # the sweep keys
     return [*dict.fromkeys(["run_id", *first, *(c for c in DOE_SHOW_COLUMNS if c in table)])]
+
+
+def _validation_columns(table: pd.DataFrame) -> list[str]:
+    """The cathode's :data:`VALIDATION_SHOW_COLUMNS`, or the same kinds of columns of another model's table (named
+    by its parameters and outputs)."""
+    if all(c in table for c in VALIDATION_SHOW_COLUMNS):
+        return list(VALIDATION_SHOW_COLUMNS)
+    shown = re.compile(r"design|plant|(fisher_gain|std_error)_.+_pct|achieved_over_ceiling_.+|std_over_crb_.+|"
+                       r"std_.+_vs_benchmark|tracking_rmse_.+|limit_violation")
+    return [c for c in table if shown.fullmatch(c)]
 
 
 def _fixed(columns: tuple[str, ...]) -> Callable[[pd.DataFrame], list[str]]:
@@ -43,14 +55,14 @@ def _fixed(columns: tuple[str, ...]) -> Callable[[pd.DataFrame], list[str]]:
 
 
 DOE_SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
-                    "max_slack_kpa", "solver_failures", "error")
+                    "tracking_rmse", "max_slack_kpa", "max_slack", "solver_failures", "error")
 MULTI_SHOW_COLUMNS = ("run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "lambda_min",
                       "tracking_rmse", "outputs_within_limits", "solver_failures", "error")
 VALIDATION_SHOW_COLUMNS = ("design", "plant", "fisher_gain_c_pct", "achieved_over_ceiling_c", "fisher_gain_V_pct",
                            "achieved_over_ceiling_V", "std_over_crb_c", "std_over_crb_V", "std_V_vs_polarization",
                            "tracking_rmse_kpa", "limit_violation_a")
-PARETO_SHOW_COLUMNS = ("run_id", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct",
-                       "max_slack_kpa", "solver_failures", "start", "error")
+PARETO_SHOW_COLUMNS = ("run_id", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "tracking_rmse",
+                       "fisher_gain_pct", "max_slack_kpa", "max_slack", "solver_failures", "start", "error")
 
 
 @dataclass(frozen=True)
@@ -83,12 +95,12 @@ class StudyKind:
 
 _STUDIES = "doe_mpc_cvx.studies"
 STUDY_KINDS: dict[str, StudyKind] = {
-    "doe": StudyKind(study_from_dict, f"{_STUDIES}.runner", "check_study", "run_study", _doe_columns,
+    "doe": StudyKind(with_bench(study_from_dict), f"{_STUDIES}.runner", "check_study", "run_study", _doe_columns,
                      "hessian_min_eig"),
     "multi": StudyKind(parse_multi_study, f"{_STUDIES}.multi", "check_multi_study", "run_multi_study",
                        _fixed(MULTI_SHOW_COLUMNS), "criterion"),
     "validation": StudyKind(validation_from_dict, f"{_STUDIES}.validation", "check_validation", "run_validation",
-                            _fixed(VALIDATION_SHOW_COLUMNS), "achieved_over_ceiling_c"),
+                            _validation_columns, "fits_failed"),
     "pareto": StudyKind(parse_pareto_study, f"{_STUDIES}.pareto", "check_pareto_study", "run_pareto_study",
                         _fixed(PARETO_SHOW_COLUMNS), "method"),
 }

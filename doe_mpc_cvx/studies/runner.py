@@ -1,10 +1,11 @@
 """Run a DOE study: build each experiment from its resolved configuration, run it, compare it with the benchmark.
 
-Every experiment is compared with the polarization-curve benchmark of the same length under the same disturbance
-(applied open loop to the benchmark's current); the Fisher information of both is computed
-from the current actually applied, with the plant's exact sensitivity model. :func:`run_study` takes finished
-points from the study's cache (:mod:`~doe_mpc_cvx.studies.cache`), computes the others on an executor
-(:mod:`~doe_mpc_cvx.studies.executors`) and writes the outputs (:mod:`~doe_mpc_cvx.studies.outputs`).
+Every experiment is compared with its benchmark (the cathode's polarization curve, a registered model's
+excitation) of the same length under the same disturbance (applied open loop to the benchmark's input); the Fisher
+information of both is computed from the input actually applied, with the plant's exact sensitivity model.
+:func:`run_study` takes finished points from the study's cache (:mod:`~doe_mpc_cvx.studies.cache`), computes the
+others on an executor (:mod:`~doe_mpc_cvx.studies.executors`) and writes the outputs
+(:mod:`~doe_mpc_cvx.studies.outputs`).
 The types the four share are in :mod:`~doe_mpc_cvx.studies.experiment`.
 """
 
@@ -18,29 +19,51 @@ from typing import Literal
 
 import numpy as np
 
-from ..control.closed_loop import describe_disturbance, run_closed_loop
+from ..control.closed_loop import ClosedLoopResult, describe_disturbance, run_closed_loop
 from ..errors import DoeMpcError
 from ..files import prepare_study_folder
 from ..models.cathode import CATHODE_CURRENT_UNIT
 from .cache import PointCache
-from .config import RmseTarget, RunConfig, StudyConfig, value_label
+from .config import ModelRunConfig, Point, RmseTarget, StudyConfig, value_label
 from .executors import run_points
-from .experiment import SUMMARY_COLUMNS, Experiment, RunOutcome, input_step
+from .experiment import Experiment, RunOutcome, column, input_step, model_setting, summary_columns
 from .outputs import write_study
 
 
-def _base_row(config: RunConfig) -> dict[str, object]:
+def input_unit(config: Point) -> str:
+    """The unit of the point's inputs as its disturbance is described (``A`` for the cathode; a registered model's
+    common input unit, none where its inputs have different ones or it cannot be built)."""
+    if not isinstance(config, ModelRunConfig):
+        return CATHODE_CURRENT_UNIT
+    try:
+        info = getattr(model_setting(config)[0].model, "info", None)
+    except DoeMpcError:
+        return ""
+    units = set(getattr(info, "input_units", ()) or ())
+    return units.pop() if len(units) == 1 else ""
+
+
+def _base_row(config: Point) -> dict[str, object]:
     c = config.controller
-    row: dict[str, object] = {key: float("nan") for key in SUMMARY_COLUMNS}
+    row: dict[str, object] = {key: float("nan") for key in summary_columns(config.cathode)}
     return row | {
         "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": value_label(config.value_at("controller.q_I"))
         if isinstance(c.q_I, RmseTarget) else c.q_I,
         "r": value_label(config.value_at("controller.r")), "error": "",
-        "disturbance": describe_disturbance(input_step(config.disturbance), CATHODE_CURRENT_UNIT),
+        "disturbance": describe_disturbance(input_step(config.disturbance), input_unit(config)),
     }
 
 
-def run_experiment(config: RunConfig) -> RunOutcome:
+def tracking_rmse(result: ClosedLoopResult, cathode: bool) -> float:
+    """The summary's tracking RMSE over every sample and output: in kPa for the cathode
+    (:attr:`~doe_mpc_cvx.control.result.ClosedLoopResult.tracking_rmse_kpa`), in the outputs' display units
+    (``y / output_scale``) for another model."""
+    if cathode:
+        return result.tracking_rmse_kpa
+    return float(np.sqrt(np.mean(result.tracking_rmse_display**2)))
+
+
+def run_experiment(config: Point) -> RunOutcome:
     """Run one point; a refused configuration (for instance r below r_min) becomes a row with its error."""
     row = _base_row(config)
     try:
@@ -48,7 +71,7 @@ def run_experiment(config: RunConfig) -> RunOutcome:
         ctrl = exp.controller()
         row |= {"q_I": ctrl.q_I, "r": ctrl.r, "r_min": ctrl.r_min,
                 "hessian_min_eig": float(ctrl.hessian_eigenvalues[0])}
-        result = run_closed_loop(exp.model, ctrl, exp.disturbance, exp.reference, exp.benchmark_u.size, exp.plant)
+        result = run_closed_loop(exp.model, ctrl, exp.disturbance, exp.reference, exp.n_steps, exp.plant)
     except DoeMpcError as exc:
         row["error"] = str(exc)
         return RunOutcome(config, row, None, None)
@@ -59,8 +82,8 @@ def run_experiment(config: RunConfig) -> RunOutcome:
         "fisher": result.fisher,
         "fisher_benchmark": float(fisher_bench),
         "fisher_gain_pct": float(100.0 * (result.fisher / fisher_bench - 1.0)),
-        "tracking_rmse_kpa": result.tracking_rmse_kpa,
-        "max_slack_kpa": result.max_slack_kpa,
+        column("tracking_rmse_kpa", config.cathode): tracking_rmse(result, config.cathode),
+        column("max_slack_kpa", config.cathode): result.max_slack_kpa,
         "n_steps": result.n_steps,
         "solve_ms_median": float(np.median(solve_ms)),
         "solve_ms_p95": float(np.percentile(solve_ms, 95)),
@@ -69,7 +92,7 @@ def run_experiment(config: RunConfig) -> RunOutcome:
     return RunOutcome(config, row, result, bench_u)
 
 
-def run_point(config: RunConfig) -> RunOutcome:
+def run_point(config: Point) -> RunOutcome:
     """:func:`run_experiment` for an executor: an unexpected exception becomes a non-final row, never a crash."""
     try:
         return run_experiment(config)

@@ -15,6 +15,15 @@ For every experiment (the polarization-curve benchmark, DOE MPC designs, classic
   the oracle design (controller built on the true plant) and an adaptive design that re-estimates ``(c, V)`` from
   the noisy data every ``update_every_s`` and re-targets its controller (:func:`run_adaptive`).
 
+A study of another model kind (:class:`~doe_mpc_cvx.studies.validation_config.ModelValidationConfig`, a kind
+registered with :func:`~doe_mpc_cvx.models.registry.register_model` or built in) reports the same for the
+parameters it identifies, in the model's units and time unit and with its names in the columns (``fisher_tau``,
+``tracking_rmse_T``), its benchmark the study's random steps or PRBS, and beside the spread and the CRB the mean
+standard error the fits reported (``std_error_<p>_rel_pct``). The ceiling needs one input, one output and a linear
+model (the sensitivity affine in the input); for any other model its columns are left out and ``summary.md`` says
+why. A registered model's functions need not pickle: its tasks reach the workers with every plant replaced by its
+place in the study, and a worker rebuilds the study from its configuration once (:class:`_ByRecipe`).
+
 The closed loops, then the ceilings and the Monte Carlo chunks of all experiments, run on one pool of worker
 processes (``monte_carlo.workers``); every result is independent of the worker count.
 
@@ -28,6 +37,8 @@ Entry points: :func:`validation_from_dict` and :func:`run_validation`, registere
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import json
 import shutil
 from collections.abc import Callable, Iterable, Iterator
@@ -49,28 +60,33 @@ from ..analysis.identify import (
     realisation_rng,
 )
 from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
-from ..errors import CacheEntryError, DoeMpcError
+from ..errors import CacheEntryError, ConfigError, DoeMpcError
 from ..files import atomic_write, prepare_study_folder, save_npy, save_npz
-from ..keys import array_digest, data_digest, digest, model_fingerprint
+from ..keys import array_digest, data_digest, digest, model_fingerprint, plain
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
-from ..maths.sensitivity import DEFAULT_DT
+from ..maths.sensitivity import DEFAULT_DT, output_sensitivities
 from ..maths.signals import polarization_curve
-from ..models import CathodeModel, Limits
-from ..plots import new_figure, relative_sensitivity_kpa
+from ..models import CathodeModel, Limits, LinearGreyBoxModel
+from ..models.registry import model_source_digest
+from ..plots import new_figure
 from ..untrusted import discard, load_array, parse_json, parse_npz, read_capped
 from .executors import open_executor, progress_bar
+from .model_section import benchmark_input, build_model, limits_for, series, study_dt, time_unit
 from .mpc import build_controller
 from .outputs import FigureJob, markdown_table, stale_figures, up_to_date, write_keyed
 from .runner import RunOptions, StudyReport, describe_refusals
 from .validation_config import (
     AprbsDesign,
+    BenchmarkDesign,
     ChirpDesign,
     Design,
     DoeDesign,
+    ModelValidationConfig,
     MultisineDesign,
     PolarizationDesign,
     PrbsDesign,
     ValidationConfig,
+    _Levels,
 )
 from .validation_config import (  # the kind's parsers, also from here
     load_validation_config as load_validation_config,
@@ -83,10 +99,14 @@ if TYPE_CHECKING:
     from ..control.controller import DoeMpc
 
 PARAMS = ("c", "V")
+#: A validation study's configuration: the cathode's or another model kind's.
+Config = ValidationConfig | ModelValidationConfig
+#: An adaptive design's estimate: the sample ``k`` and the parameter values it switched to.
+Estimate = tuple[float, ...]
 
 
 # --- schema ----------------------------------------------------------------------------------------------------
-def check_validation(cfg: ValidationConfig) -> list[str]:
+def check_validation(cfg: Config) -> list[str]:
     """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
     message per distinct refusal."""
     try:
@@ -110,59 +130,66 @@ def check_validation(cfg: ValidationConfig) -> list[str]:
 class AdaptiveRetuner:
     """``retune`` hook of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` for the adaptive design.
 
-    Every ``every`` samples it fits ``(c, V)`` to the noisy pressure so far (output-error least squares from the
-    current guess) and returns the controller re-targeted to the new estimate (:meth:`DoeMpc.retarget`: the steps
-    of a controller built on it, without a new compilation). It is stateful: ``model`` is the current guess and
-    ``history`` the estimates ``(k, c, V)``.
+    Every ``every`` samples it fits ``params`` (the cathode's ``(c, V)``) to the noisy outputs so far (output-error
+    least squares from the current guess) and returns the controller re-targeted to the new estimate
+    (:meth:`DoeMpc.retarget`: the steps of a controller built on it, without a new compilation). It is stateful:
+    ``model`` is the current guess and ``history`` the estimates ``(k, *theta)``.
     """
 
-    model: CathodeModel
+    model: LinearGreyBoxModel
     controller: DoeMpc
     noise: np.ndarray
     every: int
-    sigma: float
-    history: list[tuple[int, float, float]] = field(default_factory=list)
+    sigma: float | np.ndarray
+    history: list[Estimate] = field(default_factory=list)
+    params: tuple[str, ...] = PARAMS
+    dt: float | None = None
 
     def __call__(self, k: int, u: np.ndarray, y: np.ndarray) -> DoeMpc | None:
         if k == 0 or k % self.every:
             return None
-        theta0 = [self.model.parameter(p) for p in PARAMS]
-        fit = fit_output_error(self.model, u, y + self.noise[:k], theta0, PARAMS, self.sigma)
+        theta0 = [self.model.parameter(p) for p in self.params]
+        fit = fit_output_error(self.model, u, y + self.noise[:k], theta0, self.params, self.sigma, self.dt)
         if not fit.success:
             return None
-        self.model = self.model.with_parameters(**dict(zip(PARAMS, fit.theta.tolist(), strict=True)))
+        self.model = self.model.with_parameters(**dict(zip(self.params, fit.theta.tolist(), strict=True)))
         self.history.append((k, *fit.theta.tolist()))
         return self.controller.retarget(self.model)
 
 
 @dataclass(frozen=True)
 class AdaptiveResult:
-    """An adaptive closed loop and the parameter estimates ``(k, c, V)`` it switched to."""
+    """An adaptive closed loop and the parameter estimates ``(k, *theta)`` it switched to."""
 
     result: ClosedLoopResult
-    history: tuple[tuple[int, float, float], ...]
+    history: tuple[Estimate, ...]
 
 
 def run_adaptive(
-    model: CathodeModel,
-    plant: CathodeModel,
-    make_controller: Callable[[CathodeModel], DoeMpc],
+    model: LinearGreyBoxModel,
+    plant: LinearGreyBoxModel,
+    make_controller: Callable[[LinearGreyBoxModel], DoeMpc],
     reference: np.ndarray,
     n_steps: int,
-    sigma: float,
+    sigma: float | np.ndarray,
     update_every_s: float,
     seed: int,
+    params: tuple[str, ...] = PARAMS,
+    dt: float | None = None,
 ) -> AdaptiveResult:
-    """DOE MPC that re-estimates ``(c, V)`` from noisy pressure every ``update_every_s`` and re-targets itself.
+    """DOE MPC that re-estimates ``params`` (the cathode's ``(c, V)``) from noisy outputs every ``update_every_s``
+    (the model's time unit) and re-targets itself.
 
     The controller starts from ``model`` (the guess) and runs on ``plant``; its measurements for control are
-    noise-free as in :func:`run_closed_loop`, while the estimator sees the pressure plus ``N(0, sigma^2)`` noise
-    drawn from ``seed``.
+    noise-free as in :func:`run_closed_loop`, while the estimator sees the outputs plus ``N(0, sigma^2)`` noise
+    (one standard deviation, or one per output) drawn from ``seed``; ``dt`` is the fits' sample time (default the
+    model's).
     """
     ctrl = make_controller(model)
-    noise = sigma * realisation_rng(seed, 0).standard_normal(n_steps)
+    p = ctrl.n_outputs
+    noise = sigma * realisation_rng(seed, 0).standard_normal(n_steps if p == 1 else (n_steps, p))
     every = max(1, round(update_every_s / ctrl.dt))
-    retuner = AdaptiveRetuner(model, ctrl, noise, every, sigma)
+    retuner = AdaptiveRetuner(model, ctrl, noise, every, sigma, params=tuple(params), dt=dt)
     result = run_closed_loop(model, ctrl, None, reference, n_steps, plant, retune=retuner)
     return AdaptiveResult(result, tuple(retuner.history))
 
@@ -175,9 +202,9 @@ class ValidationExperiment:
 
     name: str
     case: str
-    plant: CathodeModel
+    plant: LinearGreyBoxModel
     u: np.ndarray
-    adaptive_history: tuple[tuple[int, float, float], ...] = ()
+    adaptive_history: tuple[Estimate, ...] = ()
     loop_cached: bool = True  # its closed loop (if it has one) was read from the cache
 
 
@@ -187,7 +214,7 @@ class _ClosedLoop:
     plant itself (``oracle``) or re-estimated as it runs (``adaptive``)."""
 
     design: DoeDesign
-    plant: CathodeModel
+    plant: LinearGreyBoxModel
     mode: Literal["guess", "oracle", "adaptive"]
 
 
@@ -204,51 +231,180 @@ class _InProcess(Executor):
         return map(fn, *iterables)
 
 
-class _Study:
-    """Builds, runs and scores the experiments of one :class:`ValidationConfig`."""
+@dataclass(frozen=True)
+class _PlantRef:
+    """A plant of a study by its place in :attr:`_Study.plants`: how a task carries it to a worker."""
 
-    def __init__(self, cfg: ValidationConfig, folder: Path) -> None:
+    index: int
+
+
+class _ByRecipe(Executor):
+    """``pool`` for a study of a registered model, whose functions need not pickle. A task travels with every
+    plant of the study in its arguments (also inside lists, tuples, mappings and dataclasses, and the object of a
+    bound method) replaced by a :class:`_PlantRef`, and the study itself as its configuration: the worker rebuilds
+    the study once (:func:`_study_in_worker`, after the worker's setups have loaded the ``--models`` files) and puts
+    its own copies of the plants back (:func:`_with_plants`)."""
+
+    def __init__(self, pool: Executor, study: _Study) -> None:
+        self.pool, self.study = pool, study
+        self.recipe = (study.cfg.model_dump_json(), str(study.folder), study.source)
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        owner = fn.__self__ if inspect.ismethod(fn) else None
+        task = (fn, None) if owner is None else (None if owner is self.study else _swap(owner, self.study.plants),
+                                                 fn.__name__)
+        return self.pool.submit(_with_plants, self.recipe, task, _swap(args, self.study.plants),
+                                _swap(kwargs, self.study.plants))
+
+    def map(self, fn: Callable[..., Any], *iterables: Iterable[Any], timeout: float | None = None,
+            chunksize: int = 1) -> Iterator[Any]:
+        futures = [self.submit(fn, *args) for args in zip(*iterables, strict=True)]  # all queued now, as map does
+        return (future.result() for future in futures)
+
+
+def _swap(value: Any, plants: list[Any]) -> Any:
+    """``value`` with each of ``plants`` in it replaced by its :class:`_PlantRef` (:func:`_unswap` undoes it)."""
+    return _replaced(value, lambda v: next((_PlantRef(i) for i, plant in enumerate(plants) if v is plant), None))
+
+
+def _unswap(value: Any, plants: list[Any]) -> Any:
+    """``value`` with each :class:`_PlantRef` in it replaced by its plant."""
+    return _replaced(value, lambda v: plants[v.index] if isinstance(v, _PlantRef) else None)
+
+
+def _replaced(value: Any, new: Callable[[Any], Any]) -> Any:
+    """``value`` with every part for which ``new`` returns something replaced by it: through lists, tuples,
+    mappings and dataclass fields (a container without a replaced part is returned as it is)."""
+    found = new(value)
+    if found is not None:
+        return found
+    if type(value) in (list, tuple):
+        parts = [_replaced(v, new) for v in value]
+        return value if all(a is b for a, b in zip(parts, value, strict=True)) else type(value)(parts)
+    if type(value) is dict:
+        parts = {k: _replaced(v, new) for k, v in value.items()}
+        return value if all(parts[k] is v for k, v in value.items()) else parts
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        changed = {f.name: part for f in dataclasses.fields(value) if f.init
+                   and (part := _replaced(getattr(value, f.name), new)) is not getattr(value, f.name)}
+        return replace(value, **changed) if changed else value
+    return value
+
+
+@functools.lru_cache(maxsize=2)
+def _study_in_worker(config_json: str, folder: str, source: str | None) -> _Study:
+    """A registered model's study rebuilt from its configuration, once per worker process; ``source`` is the
+    digest of the model's code, so an edited models file builds it again."""
+    return _Study(ModelValidationConfig.model_validate_json(config_json), Path(folder))
+
+
+def _with_plants(recipe: tuple[str, str, str | None], task: tuple[Any, str | None], args: tuple[Any, ...],
+                 kwargs: dict[str, Any]) -> Any:
+    """Run a task of :class:`_ByRecipe` in a worker: ``task`` is a function (and None), or the object of a bound
+    method (None: the study) and the method's name."""
+    study = _study_in_worker(*recipe)
+    owner, name = task
+    fn = owner if name is None else getattr(study if owner is None else _unswap(owner, study.plants), name)
+    return fn(*_unswap(args, study.plants), **_unswap(kwargs, study.plants))
+
+
+class _Study:
+    """Builds, runs and scores the experiments of one :class:`ValidationConfig` (the cathode) or
+    :class:`ModelValidationConfig` (another model kind)."""
+
+    def __init__(self, cfg: Config, folder: Path) -> None:
         self.cfg = cfg
         self.folder = folder
         self.cache = folder / "cache"
-        self.model = CathodeModel(**cfg.model.model_dump())
-        self.limits = Limits(**cfg.limits.model_dump())
-        b = cfg.benchmark
-        self.benchmark_u = polarization_curve(self.model, b.high, b.step, b.dwell_s, b.rate_per_s, DEFAULT_DT)
-        self.n = self.benchmark_u.size
-        self.u0 = self.model.u0
+        self.cathode = isinstance(cfg, ValidationConfig)
+        if isinstance(cfg, ValidationConfig):
+            self.model: LinearGreyBoxModel = CathodeModel(**cfg.model.model_dump())
+            self.limits = Limits(**cfg.limits.model_dump())
+            self.dt, self.params, self.sigma = DEFAULT_DT, PARAMS, cfg.sigma
+            b = cfg.benchmark
+            self.benchmark_u = polarization_curve(self.model, b.high, b.step, b.dwell_s, b.rate_per_s, DEFAULT_DT)
+            plants = [case.plant.model_dump(exclude_none=True) for case in cfg.mismatch.cases]
+            self.source = None
+        else:
+            self.model = build_model(cfg.model)
+            self.dt, self.limits = study_dt(cfg, self.model), limits_for(cfg, self.model)
+            self.params = tuple(cfg.params or self.model.param_names)
+            self.sigma = float(np.ravel(cfg.sigma)[0]) if np.size(cfg.sigma) == 1 else np.asarray(cfg.sigma)
+            self.benchmark_u = series(benchmark_input(cfg, self.model, self.limits, self.dt))
+            plants = [case.plant for case in cfg.mismatch.cases]
+            self.source = model_source_digest(cfg.model.kind)
+        #: the nominal model, then the plant of each mismatch case (a task names a plant by its place here)
+        self.plants = [self.model, *(self.model.with_parameters(**values) for values in plants)]
+        self.n = self.benchmark_u.shape[0]
+        op = self.model.operating_point()
+        self.n_inputs, self.n_outputs = op.u0.size, op.y0.size
+        self.u0 = float(op.u0[0]) if self.n_inputs == 1 else op.u0
+        u_min, u_max, rate = self.limits.inputs(self.n_inputs)
+        #: each input's amplitude and rate limits (the excitation signals and the ceiling take one input's)
+        self.input_limits = [Limits(float(a), float(b), float(r)) for a, b, r in zip(u_min, u_max, rate, strict=True)]
+        self.bench = next(d for d in cfg.designs if isinstance(d, PolarizationDesign | BenchmarkDesign))
+        self.ceiling_skipped = None if self.cathode else _no_ceiling(self.model, self.n_inputs, self.n_outputs)
+        for i, design in enumerate(cfg.designs):
+            low, high = self.levels(design) if isinstance(design, _Levels) else (u_min[0], u_max[0])
+            if not float(u_min[0]) <= low < high <= float(u_max[0]):
+                raise ConfigError(f"designs[{i}] ({design.name}): the levels low {low:g}, high {high:g} must satisfy "
+                                  f"{u_min[0]:g} <= low < high <= {u_max[0]:g} (the input limits)")
 
     @cached_property
     def reference(self) -> np.ndarray:
-        """The benchmark's pressure response on the nominal model, the DOE loops' reference (simulated when a loop
+        """The benchmark's output response on the nominal model, the DOE loops' reference (simulated when a loop
         is computed: a rerun from the cache needs none)."""
-        return output_response(self.model, self.benchmark_u, DEFAULT_DT)
+        return output_response(self.model, self.benchmark_u, self.dt)
+
+    @property
+    def shown_param(self) -> str:
+        """The parameter whose sensitivity ``excitations.png`` shows: the cathode's V, another model's first DOE
+        design's parameter (or its first parameter)."""
+        if self.cathode:
+            return "V"
+        return next((d.param for d in self.cfg.designs if isinstance(d, DoeDesign)), self.params[0])
+
+    @property
+    def bench_label(self) -> str:
+        """How the columns name the benchmark: ``polarization`` (the cathode's), ``benchmark``."""
+        return "polarization" if self.cathode else "benchmark"
+
+    def key(self) -> str:
+        """The digest of the configuration (the summary's and figures' key) and of a registered model's code."""
+        data = self.cfg.model_dump(mode="json")
+        return digest(data if self.source is None else data | {"model_source": self.source})
 
     # experiments
-    def controller(self, model: CathodeModel, design: DoeDesign) -> DoeMpc:
-        return build_controller(model, self.cfg.controller, self.limits, param=design.param, q_I=design.q_I)
+    def controller(self, model: LinearGreyBoxModel, design: DoeDesign) -> DoeMpc:
+        return build_controller(model, self.cfg.controller, self.limits, param=design.param, q_I=design.q_I,
+                                dt=self.dt)
+
+    def levels(self, design: _Levels) -> tuple[float, float]:
+        """An excitation's levels ``low, high`` (a registered model's default: the input limits)."""
+        lim = self.input_limits[0]
+        return (lim.u_min if design.low is None else design.low), (lim.u_max if design.high is None else design.high)
 
     def design_u(self, design: Design) -> np.ndarray:
-        """The applied current of a fixed (open-loop) design."""
-        n, u0, lim = self.n, self.u0, self.limits
-        if isinstance(design, PolarizationDesign):
+        """The applied input of a fixed (open-loop) design."""
+        n, u0, lim, dt = self.n, self.u0, self.input_limits[0], self.dt
+        if isinstance(design, PolarizationDesign | BenchmarkDesign):
             return self.benchmark_u
+        if not isinstance(design, _Levels):
+            raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
+        low, high = self.levels(design)
         if isinstance(design, PrbsDesign):
-            return prbs(n, u0, lim, design.low, design.high, design.bit_s, design.seed, DEFAULT_DT)
+            return prbs(n, u0, lim, low, high, design.bit_s, design.seed, dt)
         if isinstance(design, AprbsDesign):
-            return aprbs(n, u0, lim, design.low, design.high, design.min_hold_s, design.max_hold_s, design.seed,
-                         DEFAULT_DT)
+            return aprbs(n, u0, lim, low, high, design.min_hold_s, design.max_hold_s, design.seed, dt)
         if isinstance(design, MultisineDesign):
-            return multisine(n, u0, lim, design.low, design.high, design.f_min_hz, design.f_max_hz, design.n_tones,
-                             DEFAULT_DT)
-        if isinstance(design, ChirpDesign):
-            return chirp(n, u0, lim, design.low, design.high, design.f0_hz, design.f1_hz, DEFAULT_DT)
-        raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
+            return multisine(n, u0, lim, low, high, design.f_min_hz, design.f_max_hz, design.n_tones, dt)
+        assert isinstance(design, ChirpDesign)
+        return chirp(n, u0, lim, low, high, design.f0_hz, design.f1_hz, dt)
 
     def open_loop(self, design: Design) -> np.ndarray:
         """:meth:`design_u`, cached under ``cache/inputs/`` (a rerun reads it: generating a PRBS or a chirp imports
         scipy.signal)."""
-        if isinstance(design, PolarizationDesign):
+        if isinstance(design, PolarizationDesign | BenchmarkDesign):
             return self.benchmark_u
         path = self.cache / "inputs" / f"{digest(self._design_key(design))}.npy"
         u = load_array(path, (self.n,), _loop_problem)
@@ -258,9 +414,9 @@ class _Study:
         return u
 
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
-        """Applied current of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
+        """Applied input of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
 
-        The pressure reference is the same for every variant: the benchmark's response on the nominal guess
+        The output reference is the same for every variant: the benchmark's response on the nominal guess
         (the profile the user asked for), so that only the controller's model differs. ``guess`` builds the
         controller on the nominal model, ``oracle`` on the plant itself; ``adaptive`` starts from the guess and
         re-estimates (:func:`run_adaptive`).
@@ -268,8 +424,9 @@ class _Study:
         if loop.mode == "adaptive":
             mc = self.cfg.monte_carlo
             res = run_adaptive(self.model, loop.plant, lambda m: self.controller(m, loop.design), self.reference,
-                               self.n, self.cfg.sigma, self.cfg.mismatch.update_every_s, mc.seed + 1)
-            return np.column_stack([res.result.u, _history_column(res.history, self.n)])
+                               self.n, self.sigma, self.cfg.mismatch.update_every_s, mc.seed + 1, self.params,
+                               self.dt)
+            return np.column_stack([res.result.u, _history_column(res.history, self.n, len(self.params))])
         guess = loop.plant if loop.mode == "oracle" else self.model
         ctrl = self.controller(guess, loop.design)
         return run_closed_loop(guess, ctrl, None, self.reference, self.n, loop.plant).u
@@ -284,10 +441,19 @@ class _Study:
 
     def _design_key(self, design: Design) -> dict[str, Any]:
         """What an experiment's input depends on: the design, the model, the limits and the benchmark (the keys of
-        the cached inputs and, with the controller, mode and plant, of the closed loops)."""
+        the cached inputs and, with the controller, mode and plant, of the closed loops); for a registered model
+        also the sample time, the length and its code's digest."""
         cfg = self.cfg
-        return {"design": design.model_dump(mode="json"), "model": cfg.model.model_dump(mode="json"),
-                "limits": cfg.limits.model_dump(mode="json"), "benchmark": cfg.benchmark.model_dump(mode="json")}
+        key = {"design": design.model_dump(mode="json"), "model": cfg.model.model_dump(mode="json"),
+               "limits": self._limits_key, "benchmark": cfg.benchmark.model_dump(mode="json")}
+        if not self.cathode:
+            key |= {"dt": self.dt, "n": self.n, "model_source": self.source}
+        return key
+
+    @property
+    def _limits_key(self) -> Any:
+        """The limits as cache keys hold them: the study's section, or the model's own limits' numbers."""
+        return plain(self.limits) if self.cfg.limits is None else self.cfg.limits.model_dump(mode="json")
 
     def closed_loops(self, loops: list[_ClosedLoop], executor: Executor | None, bar: Any = None
                      ) -> tuple[list[np.ndarray], list[bool]]:
@@ -296,8 +462,9 @@ class _Study:
         gets one tick per loop."""
         bar = bar if bar is not None else _no_bar()
         paths = [self._loop_path(loop) for loop in loops]
-        found = [load_array(path, self._loop_shape(loop), _loop_problem) for path, loop in zip(paths, loops,
-                                                                                              strict=True)]
+        found = [load_array(path, self._loop_shape(loop), functools.partial(
+            _loop_problem, flags=self.n_inputs if loop.mode == "adaptive" else None))
+            for path, loop in zip(paths, loops, strict=True)]
         todo = [i for i, u in enumerate(found) if u is None]
         todo.sort(key=lambda i: loops[i].mode != "adaptive")
         if todo:  # simulated here once, not in every worker's copy of the study
@@ -312,15 +479,17 @@ class _Study:
         return [u for u in found if u is not None], [i not in todo for i in range(len(loops))]
 
     def _loop_shape(self, loop: _ClosedLoop) -> tuple[int, ...]:
-        """Shape of a cached closed loop: the applied current, with the estimate columns for ``adaptive``."""
-        return (self.n, 4) if loop.mode == "adaptive" else (self.n,)
+        """Shape of a cached closed loop: the applied input, with the update flag and the estimates for
+        ``adaptive``."""
+        if loop.mode == "adaptive":
+            return (self.n, self.n_inputs + 1 + len(self.params))
+        return (self.n,) if self.n_inputs == 1 else (self.n, self.n_inputs)
 
     def experiments(self, executor: Executor | None = None, bar: Any = None) -> list[ValidationExperiment]:
         """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
         (once per plant) and the guess, oracle and adaptive DOE designs; closed loops run on ``executor``."""
         doe = {d.name: d for d in self.cfg.designs if isinstance(d, DoeDesign)}
-        plants = [self.model.with_parameters(**case.plant.model_dump(exclude_none=True))
-                  for case in self.cfg.mismatch.cases]
+        plants = self.plants[1:]
         modes = ("guess", "oracle", "adaptive") if self.cfg.mismatch.adaptive else ("guess", "oracle")
         loops = [_ClosedLoop(d, self.model, "guess") for d in doe.values()]
         loops += [_ClosedLoop(doe[case.design], plant, mode)
@@ -330,24 +499,33 @@ class _Study:
         out = [ValidationExperiment(d.name, "nominal", self.model, next(runs), loop_cached=next(hits))
                if isinstance(d, DoeDesign) else ValidationExperiment(d.name, "nominal", self.model, self.open_loop(d))
                for d in self.cfg.designs]
+        m = self.n_inputs
         for case, plant in zip(self.cfg.mismatch.cases, plants, strict=True):
             label = _case(plant, self.model)
             name = doe[case.design].name
-            if not any(e.case == label and e.name == "polarization" for e in out):
-                out.append(ValidationExperiment("polarization", label, plant, self.benchmark_u))
+            if not any(e.case == label and e.name == self.bench.name for e in out):
+                out.append(ValidationExperiment(self.bench.name, label, plant, self.benchmark_u))
             for mode in modes:
                 u, hit = next(runs), next(hits)
                 if mode == "adaptive":
-                    out.append(ValidationExperiment(f"{name} adaptive", label, plant, u[:, 0],
-                                                    _history_from_column(u[:, 1:]), loop_cached=hit))
+                    out.append(ValidationExperiment(f"{name} adaptive", label, plant, u[:, 0] if m == 1 else u[:, :m],
+                                                    _history_from_column(u[:, m:]), loop_cached=hit))
                 else:
                     out.append(ValidationExperiment(f"{name} {mode}", label, plant, u, loop_cached=hit))
         return out
 
     # scoring
+    def violation(self, u: np.ndarray) -> float:
+        """The largest violation of the amplitude or rate limits by an applied input (in its units; 0 if none)."""
+        columns = u.reshape(self.n, -1)
+        u0 = np.atleast_1d(self.u0)
+        return max(limit_violation(columns[:, j], float(u0[j]), lim, self.dt)
+                   for j, lim in enumerate(self.input_limits))
+
     def score(self, experiments: list[ValidationExperiment], executor: Executor | None = None,
               bar: Any = None) -> tuple[dict[tuple[str, str], InformationCeiling], list[MonteCarloResult]]:
-        """The ceiling of every plant and parameter and the Monte Carlo identification of every experiment.
+        """The ceiling of every plant and parameter (none where :attr:`ceiling_skipped` says why) and the Monte
+        Carlo identification of every experiment.
 
         On ``executor`` the ceilings are queued first and the Monte Carlo chunks of all experiments behind them,
         so both workers stay busy until the end.
@@ -355,30 +533,33 @@ class _Study:
         pool = executor or _InProcess()
         ceilings: dict[tuple[str, str], InformationCeiling | Future[InformationCeiling]] = {}
         paths: dict[tuple[str, str], Path] = {}
-        for case in dict.fromkeys(e.case for e in experiments):
+        for case in dict.fromkeys(e.case for e in experiments) if self.ceiling_skipped is None else ():
             group = [e for e in experiments if e.case == case]
-            starts = [e.u for e in group if limit_violation(e.u, self.u0, self.limits, DEFAULT_DT) <= 1e-9]
-            for p in PARAMS:
+            starts = [e.u for e in group if self.violation(e.u) <= 1e-9]
+            for p in self.params:
                 paths[(case, p)] = self._ceiling_path(group[0].plant, p, starts)
                 cached = self._cached_ceiling(paths[(case, p)], p)
                 ceilings[(case, p)] = cached or pool.submit(
-                    information_ceiling, group[0].plant, p, self.n, self.limits, self.cfg.sigma, starts,
-                    self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=DEFAULT_DT,
+                    information_ceiling, group[0].plant, p, self.n, self.limits, self.sigma, starts,
+                    self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=self.dt,
                 )
         mc = self.cfg.monte_carlo
         bar = bar if bar is not None else _no_bar()
         _grow(bar, len(experiments) * -(-mc.n_realisations // mc.chunk_size))
-        results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.cfg.sigma,
-                                          mc.seed, PARAMS, mc.guess_spread, mc.chunk_size, 1,
-                                          self.cache / "monte_carlo", executor=executor, on_chunk=bar.update)
+        cache = self.cache / "monte_carlo" / (self.source or "")[:16]  # a registered model's code: its own folder
+        results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.sigma,
+                                          mc.seed, self.params, mc.guess_spread, mc.chunk_size, 1, cache, self.dt,
+                                          executor=executor, on_chunk=bar.update)
         return {key: self._store_ceiling(paths[key], found) for key, found in ceilings.items()}, results
 
-    def _ceiling_path(self, plant: CathodeModel, param: str, starts: list[np.ndarray]) -> Path:
+    def _ceiling_path(self, plant: LinearGreyBoxModel, param: str, starts: list[np.ndarray]) -> Path:
         """Cache file of a ceiling: keyed by the plant's numbers, the parameter, the length, limits, noise, the
-        starting designs and the random starts."""
+        starting designs and the random starts (a registered model's: also its sample time and code)."""
         key = {"plant": model_fingerprint(plant), "param": param, "n": self.n,
-               "limits": self.cfg.limits.model_dump(mode="json"), "sigma": self.cfg.sigma,
+               "limits": self._limits_key, "sigma": self.cfg.sigma,
                "starts": [array_digest(u) for u in starts], "ceiling": self.cfg.ceiling.model_dump(mode="json")}
+        if not self.cathode:
+            key |= {"dt": self.dt, "model_source": self.source}
         return self.cache / "ceilings" / f"{digest(key)}.npz"
 
     def _cached_ceiling(self, path: Path, param: str) -> InformationCeiling | None:
@@ -398,7 +579,7 @@ class _Study:
         except CacheEntryError as exc:
             discard(path, str(exc))
             return None
-        return InformationCeiling(param, float(self.cfg.sigma), arrays["psi_max"], arrays["psi_min"], ceiling,
+        return InformationCeiling(param, float(self.sigma), arrays["psi_max"], arrays["psi_min"], ceiling,
                                   arrays["best_u"], best, int(window), int(n_lps))
 
     def _store_ceiling(self, path: Path, found: InformationCeiling | Future[InformationCeiling]
@@ -412,39 +593,67 @@ class _Study:
                         "scalars": scalars}, root=self.folder)
         return ceiling
 
+    # tables
+    @property
+    def channels(self) -> tuple[list[str], list[str]]:
+        """How the columns name the inputs and outputs: the cathode's ``a`` and ``kpa`` (its units), another
+        model's input and output names."""
+        if self.cathode:
+            return ["a"], ["kpa"]
+        info = self.model.info  # type: ignore[attr-defined]
+        return list(info.input_names), list(info.output_names)
+
     def row(self, exp: ValidationExperiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             y: np.ndarray, bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
-        """One line of ``summary.csv``; ``y`` is the experiment's pressure, ``bench`` and ``y_bench`` are the
-        benchmark's identification and pressure on the same plant."""
-        row: dict[str, object] = {
-            "design": exp.name, "plant": exp.case, "n_steps": exp.u.size,
-            "tracking_rmse_kpa": float(np.sqrt(np.mean((y - y_bench) ** 2)) / 1000.0),
-            "limit_violation_a": limit_violation(exp.u, self.u0, self.limits, DEFAULT_DT),
-            "u_min_a": float(exp.u.min()), "u_max_a": float(exp.u.max()),
-            "y_min_kpa": float(y.min() / 1000), "y_max_kpa": float(y.max() / 1000),
-            "log_det_fim": float(np.linalg.slogdet(mc.fim)[1]),
-        }
-        for i, p in enumerate(PARAMS):
-            ceil = ceilings[(exp.case, p)]
+        """One line of ``summary.csv``; ``y`` is the experiment's outputs, ``bench`` and ``y_bench`` are the
+        benchmark's identification and outputs on the same plant. Outputs are shown as ``y / output_scale`` (the
+        cathode's pressure in kPa), inputs in their units."""
+        inputs, outputs = self.channels
+        scale = np.asarray(self.model.output_scale, dtype=float)  # type: ignore[attr-defined]
+        u, y, y_bench = exp.u.reshape(self.n, -1), y.reshape(self.n, -1), y_bench.reshape(self.n, -1)
+        row: dict[str, object] = {"design": exp.name, "plant": exp.case, "n_steps": self.n}
+        for j, out in enumerate(outputs):
+            row[f"tracking_rmse_{out}"] = float(np.sqrt(np.mean((y[:, j] - y_bench[:, j]) ** 2)) / scale[j])
+        row["limit_violation_a" if self.cathode else "limit_violation"] = self.violation(exp.u)
+        for j, name in enumerate(inputs):
+            row |= {f"u_min_{name}": float(u[:, j].min()), f"u_max_{name}": float(u[:, j].max())}
+        for j, out in enumerate(outputs):
+            row |= {f"y_min_{out}": float(y[:, j].min() / scale[j]), f"y_max_{out}": float(y[:, j].max() / scale[j])}
+        row["log_det_fim"] = float(np.linalg.slogdet(mc.fim)[1])
+        vs = self.bench_label
+        for i, p in enumerate(self.params):
             fi = float(mc.fim[i, i])
+            row |= {f"fisher_{p}": fi, f"fisher_gain_{p}_pct": 100.0 * (fi / bench.fim[i, i] - 1.0)}
+            if (exp.case, p) in ceilings:
+                ceil = ceilings[(exp.case, p)]
+                row |= {f"ceiling_{p}": ceil.ceiling, f"achieved_over_ceiling_{p}": fi / ceil.ceiling}
+            row |= {f"crb_{p}_rel_pct": 100.0 * mc.crb[i] / mc.theta_true[i],
+                    f"std_{p}_rel_pct": 100.0 * mc.std[i] / mc.theta_true[i]}
+            if not self.cathode:  # the mean standard error the fits reported, beside the spread and the bound
+                row[f"std_error_{p}_rel_pct"] = 100.0 * mc.std_error_mean[i] / mc.theta_true[i]
             row |= {
-                f"fisher_{p}": fi,
-                f"fisher_gain_{p}_pct": 100.0 * (fi / bench.fim[i, i] - 1.0),
-                f"ceiling_{p}": ceil.ceiling,
-                f"achieved_over_ceiling_{p}": fi / ceil.ceiling,
-                f"crb_{p}_rel_pct": 100.0 * mc.crb[i] / mc.theta_true[i],
-                f"std_{p}_rel_pct": 100.0 * mc.std[i] / mc.theta_true[i],
                 f"bias_{p}_rel_pct": 100.0 * mc.bias[i] / mc.theta_true[i],
                 f"std_over_crb_{p}": float(mc.std_over_crb[i]),
-                f"std_{p}_vs_polarization": float(mc.std[i] / bench.std[i]),
-                f"crb_{p}_vs_polarization": float(mc.crb[i] / bench.crb[i]),
+                f"std_{p}_vs_{vs}": float(mc.std[i] / bench.std[i]),
+                f"crb_{p}_vs_{vs}": float(mc.crb[i] / bench.crb[i]),
                 f"fi_{p}_predicted_factor": float(np.sqrt(bench.fim[i, i] / fi)),
             }
         row |= {"n_realisations": mc.n_realisations, "fits_failed": mc.n_failed}
         if exp.adaptive_history:
-            k, c, v = exp.adaptive_history[-1]
-            row["adaptive_final_estimate"] = f"c={c:.4g}, V={v:.4g} at {k * DEFAULT_DT:g} s"
+            k, *theta = exp.adaptive_history[-1]
+            values = ", ".join(f"{p}={v:.4g}" for p, v in zip(self.params, theta, strict=True))
+            row["adaptive_final_estimate"] = f"{values} at {k * self.dt:g} {time_unit(self.model)}"
         return row
+
+
+def _no_ceiling(model: LinearGreyBoxModel, n_inputs: int, n_outputs: int) -> str | None:
+    """Why a model has no information ceiling (None if it has one)."""
+    if n_inputs != 1 or n_outputs != 1:
+        return (f"the information ceiling handles one input and one output; this model has {n_inputs} input"
+                f"{'s' * (n_inputs > 1)} and {n_outputs} output{'s' * (n_outputs > 1)}")
+    if getattr(model, "is_nonlinear", False):
+        return "the information ceiling needs a linear model (a sensitivity affine in the input); this one is nonlinear"
+    return None
 
 
 def _no_bar() -> Any:
@@ -459,30 +668,31 @@ def _grow(bar: Any, ticks: int) -> None:
     bar.refresh()
 
 
-def _case(plant: CathodeModel, guess: CathodeModel) -> str:
-    diffs = [f"{p}={plant.parameter(p):.4g}" for p in PARAMS if plant.parameter(p) != guess.parameter(p)]
+def _case(plant: LinearGreyBoxModel, guess: LinearGreyBoxModel) -> str:
+    diffs = [f"{p}={plant.parameter(p):.4g}" for p in guess.param_names if plant.parameter(p) != guess.parameter(p)]
     return "nominal" if not diffs else " ".join(diffs)
 
 
-def _history_column(history: tuple[tuple[int, float, float], ...], n: int) -> np.ndarray:
-    """Adaptive estimates as columns beside the current: rows ``k`` of an update hold ``(1, c, V)``."""
-    out = np.zeros((n, 3))
-    for k, c, v in history:
-        out[k] = (1.0, c, v)
+def _history_column(history: tuple[Estimate, ...], n: int, n_params: int) -> np.ndarray:
+    """Adaptive estimates as columns beside the input: rows ``k`` of an update hold ``(1, *theta)``."""
+    out = np.zeros((n, 1 + n_params))
+    for k, *theta in history:
+        out[int(k)] = (1.0, *theta)
     return out
 
 
-def _loop_problem(u: np.ndarray) -> str | None:
-    """What is wrong with a cached closed loop (None if nothing): finite, update flags 0 or 1 (adaptive)."""
+def _loop_problem(u: np.ndarray, flags: int | None = None) -> str | None:
+    """What is wrong with a cached closed loop (None if nothing): finite, update flags 0 or 1 in column ``flags``
+    (adaptive)."""
     if not np.isfinite(u).all():
         return "holds non-finite values"
-    if u.ndim == 2 and not np.isin(u[:, 1], (0.0, 1.0)).all():
+    if flags is not None and not np.isin(u[:, flags], (0.0, 1.0)).all():
         return "has update flags other than 0 and 1"
     return None
 
 
-def _history_from_column(cols: np.ndarray) -> tuple[tuple[int, float, float], ...]:
-    return tuple((int(k), float(cols[k, 1]), float(cols[k, 2])) for k in np.flatnonzero(cols[:, 0] > 0))
+def _history_from_column(cols: np.ndarray) -> tuple[Estimate, ...]:
+    return tuple((int(k), *(float(v) for v in cols[k, 1:])) for k in np.flatnonzero(cols[:, 0] > 0))
 
 
 SUMMARY_MD_COLUMNS = (
@@ -492,14 +702,37 @@ SUMMARY_MD_COLUMNS = (
 )
 
 
-def summary_markdown(cfg: ValidationConfig, table: pd.DataFrame, ceilings: dict[tuple[str, str], InformationCeiling],
+def summary_markdown(study: _Study, table: pd.DataFrame, ceilings: dict[tuple[str, str], InformationCeiling],
                      ) -> str:
-    """``summary.md``: the main columns of ``summary.csv`` and the ceilings with their best designs."""
+    """``summary.md``: the main columns of ``summary.csv`` and the ceilings with their best designs (or why there
+    are none)."""
+    cfg = study.cfg
+    if study.cathode:
+        noise, columns = f"sigma = {cfg.sigma:g} Pa", list(SUMMARY_MD_COLUMNS)
+        spread = "std/CRB in % of the true value"
+    else:
+        info, scale = study.model.info, np.asarray(study.model.output_scale, dtype=float)  # type: ignore[attr-defined]
+        units = [f"{u}/{s:g}" if s != 1 else u for u, s in zip(info.output_units or [""] * scale.size, scale,
+                                                                  strict=True)]
+        sigma = np.broadcast_to(study.sigma, scale.shape)
+        names = info.output_names if scale.size > 1 else ("",)
+        noise = "sigma = " + ", ".join(f"{name} {s:g} {unit}".strip()
+                                       for name, s, unit in zip(names, sigma, units, strict=True))
+        spread = (f"std (the estimates' spread), std_error (the mean standard error the fits reported) and CRB in % "
+                  f"of the true value; {study.n} samples of {study.dt:g} {time_unit(study.model)}; tracking RMSE "
+                  f"and output ranges in {', '.join(info.output_units) or 'output-scale units'} (y / output_scale)")
+        per_param = [f"{kind}_{p}{end}" for p in study.params for kind, end in (
+            ("fisher_gain", "_pct"), ("achieved_over_ceiling", ""), ("std", "_rel_pct"), ("std_error", "_rel_pct"),
+            ("crb", "_rel_pct"), ("std_over_crb", ""), ("std", "_vs_benchmark"), ("fi", "_predicted_factor"))]
+        columns = [c for c in ["design", "plant", *per_param] if c in table]
+        columns += [c for c in table if c.startswith("tracking_rmse_") or c == "limit_violation"]
+    ceiling = ("; achieved/ceiling is the Fisher information over the information ceiling of the same plant and "
+               "length" if study.ceiling_skipped is None else "")
     lines = [f"# {cfg.study}", "", cfg.description.strip(), "",
-             f"sigma = {cfg.sigma:g} Pa, {cfg.monte_carlo.n_realisations} noise realisations per experiment; "
-             "std/CRB in % of the true value; achieved/ceiling is the Fisher information over the information "
-             "ceiling of the same plant and length.", "",
-             *markdown_table(table[list(SUMMARY_MD_COLUMNS)])]
+             f"{noise}, {cfg.monte_carlo.n_realisations} noise realisations per experiment; {spread}{ceiling}.", "",
+             *markdown_table(table[columns])]
+    if study.ceiling_skipped is not None:
+        return "\n".join([*lines, "", f"No information ceiling: {study.ceiling_skipped}."]) + "\n"
     lines += ["", "| plant | param | ceiling | best design found | best / ceiling | window | window LPs |",
               "|---|---|---|---|---|---|---|"]
     for (case, p), c in ceilings.items():
@@ -507,16 +740,16 @@ def summary_markdown(cfg: ValidationConfig, table: pd.DataFrame, ceilings: dict[
     return "\n".join(lines) + "\n"
 
 
-def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
+def run_validation(cfg: Config, options: RunOptions) -> StudyReport:
     """Run a validated ``kind: validation`` study and write ``options.out_root/<study>/``.
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
-    currents), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and
-    ``ceiling.png``. Closed loops, open-loop inputs, Monte Carlo chunks and ceilings are cached under ``cache/``, so
-    a rerun resumes, and the summary under the configuration's digest, so a rerun with nothing missing scores
-    nothing; a cached file that is malformed, truncated, not a regular file or of the wrong shape is discarded with one
-    :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again. A figure is drawn only when missing or of
-    another configuration (:func:`~doe_mpc_cvx.studies.outputs.up_to_date`).
+    inputs), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and (where the model has
+    a ceiling) ``ceiling.png``. Closed loops, open-loop inputs, Monte Carlo chunks and ceilings are cached under
+    ``cache/``, so a rerun resumes, and the summary under the configuration's digest, so a rerun with nothing
+    missing scores nothing; a cached file that is malformed, truncated, not a regular file or of the wrong shape is
+    discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again. A figure is drawn only
+    when missing or of another configuration (:func:`~doe_mpc_cvx.studies.outputs.up_to_date`).
     """
     folder = prepare_study_folder(options.out_root, cfg.study)
     if options.force and (folder / "cache").is_dir():  # --force: recompute everything, as for the other kinds
@@ -528,29 +761,36 @@ def run_validation(cfg: ValidationConfig, options: RunOptions) -> StudyReport:
         options = replace(options, pool=None)
     jobs = (workers or options.jobs) if local else options.jobs  # monte_carlo.workers, else --jobs
     with open_executor(options, jobs) as pool, progress_bar(options, None, cfg.study) as bar:
+        if pool is not None and not study.cathode:  # a registered model's functions need not pickle
+            pool = _ByRecipe(pool, study)
         # figures are drawn where the study's files are: on the local workers, or here under Dask
         submit = (pool if local and pool is not None else _InProcess()).submit
         experiments = study.experiments(pool, bar)
         # the figures and the summary are functions of the configuration: keyed by its digest
-        study_key = digest(cfg.model_dump(mode="json"))
+        study_key = study.key()
+        scored_figures = SCORED_FIGURES if study.ceiling_skipped is None else SCORED_FIGURES[:-1]
         figure_keys = {name: digest({"study": study_key, "figure": name})
-                       for name in ("excitations.png", *SCORED_FIGURES)}
+                       for name in ("excitations.png", *scored_figures)}
         # queued before the scoring, which it does not need (a figure of the same configuration is kept)
         figures = [submit(job.run) for job in stale_figures([FigureJob(
             folder / "excitations.png", plot_excitations, ([e for e in experiments if e.case == "nominal"],
-                                                           study.limits), key=figure_keys["excitations.png"])],
-            options.force, folder)]
+                                                           study.limits, study.shown_param, study.dt,
+                                                           time_unit(study.model)),
+            key=figure_keys["excitations.png"])], options.force, folder)]
         summary = None if options.force else _cached_summary(folder, study_key)
         if summary is None or not all(e.loop_cached for e in experiments) or not all(
-                up_to_date(folder / name, figure_keys[name], folder) for name in SCORED_FIGURES):
+                up_to_date(folder / name, figure_keys[name], folder) for name in scored_figures):
             summary, n_cached = _score(study, experiments, pool, bar, submit, figure_keys, figures)
             _store_summary(folder, study_key, summary)
         else:  # every experiment, its identification and the ceilings are as when the summary was written
             n_cached = summary.n_rows
         atomic_write(folder / "summary.csv", lambda p: p.write_text(summary.csv), root=folder)
         atomic_write(folder / "summary.md", lambda p: p.write_text(summary.markdown), root=folder)
-        frame = pd.DataFrame({"t_s": np.arange(study.n) * DEFAULT_DT}
-                             | {f"{e.name} [{e.case}]": e.u for e in experiments})
+        inputs = study.model.info.input_names if study.n_inputs > 1 else ("",)  # type: ignore[attr-defined]
+        frame = pd.DataFrame({f"t_{time_unit(study.model)}": np.arange(study.n) * study.dt}
+                             | {f"{e.name} [{e.case}] {name}".rstrip(): u
+                                for e in experiments for name, u in zip(inputs, e.u.reshape(study.n, -1).T,
+                                                                        strict=True)})
         path, key = folder / "experiments.csv", data_digest(frame)
         if options.force or not up_to_date(path, key, folder):
             write_keyed(path, key, folder, lambda p: frame.to_csv(p, index=False))
@@ -579,24 +819,30 @@ def _score(study: _Study, experiments: list[ValidationExperiment], pool: Executo
     number of rows whose closed loop and every Monte Carlo chunk were read from the cache."""
     cfg, folder = study.cfg, study.folder
     ceilings, results = study.score(experiments, pool, bar)
+    for e, r in zip(experiments, results, strict=True):
+        if not np.all(np.linalg.eigvalsh(r.fim) > 0):
+            raise ConfigError(f"design {e.name} (plant {e.case}): its experiment carries no information on some of "
+                              f"{', '.join(study.params)} (a singular Fisher-information matrix), so there is no "
+                              "Cramer-Rao bound to compare with; a DOE design with q_R 0 stays at rest: give "
+                              "controller.reversal_starts or q_R > 0, or identify fewer params")
     nominal = [(e, r) for e, r in zip(experiments, results, strict=True) if e.case == "nominal"]
     names = [e.name for e, _ in nominal]
-    shown = {e.name: r for e, r in nominal if e.name == "polarization" or e.name in
+    shown = {e.name: r for e, r in nominal if e.name == study.bench.name or e.name in
              {d.name for d in cfg.designs if isinstance(d, DoeDesign)}}
     scored = [FigureJob(folder / name, plot, args, key=figure_keys[name]) for name, plot, args in (
         ("identification.png", plot_identification, (names, [r for _, r in nominal])),
         ("estimates.png", plot_estimates, (shown,)),
         ("ceiling.png", plot_ceiling, (names, [r for _, r in nominal], ceilings, "nominal")),
-    )]
+    ) if name in figure_keys]
     figures += [submit(job.run) for job in stale_figures(scored, False, folder)]
-    pressures = [output_response(e.plant, e.u, DEFAULT_DT) for e in experiments]
-    bench = {e.case: (r, y) for e, r, y in zip(experiments, results, pressures, strict=True)
-             if e.name == "polarization"}
+    outputs = [output_response(e.plant, e.u, study.dt) for e in experiments]
+    bench = {e.case: (r, y) for e, r, y in zip(experiments, results, outputs, strict=True)
+             if e.name == study.bench.name}
     rows = [study.row(e, r, ceilings, y, *bench[e.case])
-            for e, r, y in zip(experiments, results, pressures, strict=True)]
+            for e, r, y in zip(experiments, results, outputs, strict=True)]
     table = pd.DataFrame(rows)
     cached = sum(e.loop_cached and r.from_cache for e, r in zip(experiments, results, strict=True))
-    return _Summary(table.to_csv(index=False), summary_markdown(cfg, table, ceilings), len(rows)), cached
+    return _Summary(table.to_csv(index=False), summary_markdown(study, table, ceilings), len(rows)), cached
 
 
 def _summary_path(folder: Path, key: str) -> Path:
@@ -631,9 +877,10 @@ def _cached_summary(folder: Path, key: str) -> _Summary | None:
 # --- figures ---------------------------------------------------------------------------------------------------
 def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Figure:
     """Empirical standard deviation (bars) and Cramer-Rao bound (markers) of each parameter, in % of its value."""
-    fig, axes = new_figure(1, len(PARAMS), figsize=(11, 3.8))
+    params = results[0].params
+    fig, axes = new_figure(1, len(params), figsize=(5.5 * max(2, len(params)), 3.8), squeeze=False)
     x = np.arange(len(names))
-    for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
+    for i, (ax, p) in enumerate(zip(axes[0], params, strict=True)):
         std = [100 * r.std[i] / r.theta_true[i] for r in results]
         crb = [100 * r.crb[i] / r.theta_true[i] for r in results]
         ax.bar(x, std, color="tab:blue", alpha=0.7, label="empirical std (M noise realisations)")
@@ -641,25 +888,33 @@ def plot_identification(names: list[str], results: list[MonteCarloResult]) -> Fi
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(f"std of {p} estimate (% of {p})")
         ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=7)
+    axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     return fig
 
 
-def plot_excitations(experiments: list[ValidationExperiment], limits: Limits) -> Figure:
-    """Current of every experiment and its relative V sensitivity ``V dp/dV`` (kPa)."""
+def plot_excitations(experiments: list[ValidationExperiment], limits: Limits, param: str = "V",
+                     dt: float = DEFAULT_DT, unit: str = "s") -> Figure:
+    """Input of every experiment and the relative sensitivity ``theta dy/dtheta`` of ``param`` on its first
+    output, ``y / output_scale`` (the cathode's ``V dp/dV`` in kPa); time in the model's ``unit``."""
     fig, axes = new_figure(len(experiments), 1, figsize=(9, 1.6 * len(experiments)), sharex=True, squeeze=False)
     for ax, e in zip(axes[:, 0], experiments, strict=True):
-        t = np.arange(e.u.size) * DEFAULT_DT
-        ax.step(t, e.u, where="post", color="tab:blue", lw=0.8)
-        ax.set_ylim(limits.u_min - 10, limits.u_max + 10)
-        ax.set_ylabel("I (A)")
+        info, n = e.plant.info, e.u.shape[0]  # type: ignore[attr-defined]
+        u_min, u_max, _ = limits.inputs(e.u.reshape(n, -1).shape[1])
+        t = np.arange(n) * dt
+        ax.step(t, e.u, where="post", lw=0.8, **({"color": "tab:blue"} if e.u.ndim == 1 else {}))
+        margin = 0.03 * float(np.max(u_max) - np.min(u_min))
+        ax.set_ylim(float(np.min(u_min)) - margin, float(np.max(u_max)) + margin)
+        ax.set_ylabel(f"{info.input_names[0]} ({info.input_units[0] if info.input_units else ''})")
+        _, psi = output_sensitivities(e.plant, e.u, [param], dt)
+        scale = float(np.asarray(e.plant.output_scale)[0])  # type: ignore[attr-defined]
         twin = ax.twinx()
-        twin.plot(t + DEFAULT_DT, relative_sensitivity_kpa(e.plant, e.u, "V", DEFAULT_DT), color="tab:orange",
-                  lw=0.6)
-        twin.set_ylabel("V dp/dV (kPa)", fontsize=7, color="tab:orange")
+        twin.plot(t + dt, psi[:, 0, 0] * e.plant.parameter(param) / scale, color="tab:orange", lw=0.6)
+        out = info.output_names[0]
+        twin.set_ylabel(f"{param} d{out}/d{param} ({info.output_units[0] if info.output_units else ''})",
+                        fontsize=7, color="tab:orange")
         ax.set_title(e.name, fontsize=8, loc="left")
-    axes[-1, 0].set_xlabel("t (s)")
+    axes[-1, 0].set_xlabel(f"t ({unit})")
     fig.tight_layout()
     return fig
 
@@ -668,8 +923,9 @@ def plot_ceiling(names: list[str], results: list[MonteCarloResult],
                  ceilings: dict[tuple[str, str], InformationCeiling], case: str) -> Figure:
     """Fisher information of each experiment (the diagonal of its Fisher-information matrix) as a fraction of the
     ceiling, with the best design found."""
-    fig, axes = new_figure(1, len(PARAMS), figsize=(11, 3.6))
-    for i, (ax, p) in enumerate(zip(axes, PARAMS, strict=True)):
+    params = results[0].params
+    fig, axes = new_figure(1, len(params), figsize=(5.5 * max(2, len(params)), 3.6), squeeze=False)
+    for i, (ax, p) in enumerate(zip(axes[0], params, strict=True)):
         ceil = ceilings[(case, p)]
         values = [r.fim[i, i] / ceil.ceiling for r in results] + [ceil.gap]
         ax.barh([*names, "best found offline"], values, color=["tab:blue"] * len(names) + ["tab:green"])
@@ -678,6 +934,6 @@ def plot_ceiling(names: list[str], results: list[MonteCarloResult],
         ax.set_xlabel(f"Fisher information of {p} / ceiling")
         ax.tick_params(axis="y", labelsize=8)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, loc="lower right")
+    axes[0][0].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     return fig
