@@ -152,9 +152,10 @@ def pareto_front(rmse: np.ndarray, gain: np.ndarray) -> np.ndarray:
     return np.array(front, dtype=int)
 
 
-def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I: np.ndarray, title: str) -> Figure:
-    """Fisher-information gain against tracking RMSE, one marker per legend label (``r = 1.5``, naming the swept
-    keys: ``r = auto, horizon = 20``), each point labelled by ``q_I``.
+def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I: np.ndarray, title: str,
+                unit: str = "kPa") -> Figure:
+    """Fisher-information gain against tracking RMSE (in the outputs' display ``unit``), one marker per legend label
+    (``r = 1.5``, naming the swept keys: ``r = auto, horizon = 20``), each point labelled by ``q_I``.
 
     The Pareto front (the best gain for a given tracking error) is drawn as a line through its points.
     """
@@ -167,7 +168,7 @@ def plot_pareto(rmse: np.ndarray, gain: np.ndarray, r_labels: Sequence[str], q_I
     ax.plot(rmse[front], gain[front], color="0.3", lw=1.0, ls="--", label="Pareto front", zorder=2)
     for x, y, q in zip(rmse, gain, q_I, strict=True):
         ax.annotate(f"q_I={q:g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
-    ax.set_xlabel("tracking RMSE (kPa)")
+    ax.set_xlabel(f"tracking RMSE ({unit})")
     ax.set_ylabel("Fisher-information gain over benchmark (%)")
     ax.set_title(f"Information against tracking: {title}")
     ax.grid(alpha=0.3)

@@ -263,13 +263,6 @@ def plot_points(outcomes: Sequence[RunOutcome]) -> Figure:
     return plot_paper_figure([o.result for o in outcomes], [o.benchmark_u for o in outcomes])
 
 
-def plot_pareto_in(unit: str, *args: Any) -> Figure:
-    """:func:`~doe_mpc_cvx.plots.plot_pareto` of a registered model, its tracking RMSE in the display ``unit``."""
-    fig = plot_pareto(*args)
-    fig.axes[0].set_xlabel(f"tracking RMSE ({unit})")
-    return fig
-
-
 def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[RunOutcome], folder: Path
                  ) -> list[FigureJob]:
     def of_points(path: Path, draw: Callable[..., Figure], args: tuple[Any, ...], points: Sequence[RunOutcome]
@@ -309,9 +302,8 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
                       for _, row in ok.iterrows()]
             args = (ok[column("tracking_rmse_kpa", study.cathode)].to_numpy(float),
                     ok["fisher_gain_pct"].to_numpy(float), labels, ok["q_I"].to_numpy(float),
-                    f"{param}, {dist}{swept}")
-            draw, args = (plot_pareto, args) if study.cathode else (plot_pareto_in, (display_units(finished[0]), *args))
-            jobs.append(FigureJob(folder / f"pareto_{name}.png", draw, args))
+                    f"{param}, {dist}{swept}", "kPa" if study.cathode else display_units(finished[0]))
+            jobs.append(FigureJob(folder / f"pareto_{name}.png", plot_pareto, args))
         if "heatmap" in figures and all(key in table for key in HEATMAP_KEYS):
             grid = group.pivot_table(index=HEATMAP_KEYS[0], columns=HEATMAP_KEYS[1], values="fisher_gain_pct",
                                      aggfunc="first", dropna=False, sort=False)
