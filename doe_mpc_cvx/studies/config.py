@@ -41,6 +41,7 @@ from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import MAX_SAMPLES, polarization_length
 from ..models import Limits, LinearGreyBoxModel
+from ..models.cathode import CATHODE_RANGES
 from ..models.registry import model_source_digest
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, checked_number, integer, number
 from .model_section import (
@@ -61,23 +62,24 @@ from .schema import _Strict
 from .studyfile import read_capped, read_yaml
 
 # Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
-NozzleCoefficient = number(1e-12, 1e-2, "kg/(s Pa)")
-CathodeVolume = number(1e-6, 100.0, "m^3")
-Current = number(0.0, 1e4, "A")
+NozzleCoefficient = number(*CATHODE_RANGES["c"])
+CathodeVolume = number(*CATHODE_RANGES["V"])
+Current = number(*CATHODE_RANGES["u0"])
 
 
 class ModelConfig(_Strict):
-    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in a physical
-    range: ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to 100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20,
-    ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30 to 200 kPa."""
+    """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in the physical range the model
+    itself checks (:data:`~doe_mpc_cvx.models.cathode.CATHODE_RANGES`): ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to
+    100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20, ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30
+    to 200 kPa."""
 
     c: NozzleCoefficient = 4.665e-7
     V: CathodeVolume = 0.01
-    T: number(200.0, 500.0, "K") = 343.15
-    stoichiometry: number(1.0, 20.0) = 2.0
-    n_cells: integer(1, 10_000, "cells") = 96
+    T: number(*CATHODE_RANGES["T"]) = 343.15
+    stoichiometry: number(*CATHODE_RANGES["stoichiometry"]) = 2.0
+    n_cells: integer(*CATHODE_RANGES["n_cells"]) = 96
     u0: Current = 50.0
-    p_atm: number(3e4, 2e5, "Pa") = 101325.0
+    p_atm: number(*CATHODE_RANGES["p_atm"]) = 101325.0
 
 
 class PlantConfig(_Strict):
