@@ -257,3 +257,36 @@ def test_output_limited_bounds_contain_the_full_horizon_lp(param):
     assert capped.best == pytest.approx(dmc.fisher_information(MODEL, capped.best_u, param), rel=1e-9)
     assert capped.best <= capped.ceiling * (1 + 1e-9)  # ... and stays below the ceiling
 
+
+
+@pytest.mark.parametrize("amplitude", [-1.5, 3.0])
+@pytest.mark.parametrize("param", ["c", "V"])
+def test_the_disturbed_ceiling_bounds_every_applied_input_under_the_step(param, amplitude) -> None:
+    """Every command of the grid (every vertex of the polytope), disturbed by a step at sample 4 and clipped to the
+    limits as the plant applies it: its sensitivities stay within the per-sample bounds and its information below
+    the disturbed ceiling."""
+    limits = dataclasses.replace(dmc.CATHODE_LIMITS, u_min=48.0, u_max=52.0)
+    step = dmc.InputStep(t=0.4, amplitude=amplitude)
+    d = step.values(N_SHORT, DT)
+    applied = np.clip(_grid_inputs(limits, N_SHORT) + d, limits.u_min, limits.u_max)
+    psi = _psi_all(MODEL, param, applied)
+    affine = SensitivityAffine.from_model(MODEL, param, N_SHORT)
+    psi_max, psi_min, _, _ = sensitivity_bounds(affine, limits, disturbance=d)
+    scale = np.abs(psi).max()
+    assert np.all(psi_max >= psi.max(axis=0) - 1e-9 * scale) and np.all(psi_min <= psi.min(axis=0) + 1e-9 * scale)
+    ceil = information_ceiling(MODEL, param, N_SHORT, limits, disturbance=step)
+    assert np.sum(psi**2, axis=1).max() <= ceil.ceiling * (1 + 1e-9)
+    assert ceil.best <= ceil.ceiling
+
+
+def test_a_disturbed_design_is_compared_with_the_disturbed_ceiling() -> None:
+    """The online V design under the paper's -50 A step carries more information than the undisturbed ceiling
+    (the step is not rate-limited), but stays below the ceiling under that step."""
+    step = dmc.InputStep(t=70.0, amplitude=-50.0)
+    ctrl = dmc.DoeMpc(MODEL, param="V", q_I=1000.0, r=0.3)
+    res = dmc.run_closed_loop(MODEL, ctrl, disturbance=step)
+    undisturbed = information_ceiling(MODEL, "V", 1560, dmc.CATHODE_LIMITS, n_random_starts=0)
+    disturbed = information_ceiling(MODEL, "V", 1560, dmc.CATHODE_LIMITS, n_random_starts=0, disturbance=step,
+                                    starts=[res.u_cmd])
+    assert res.fisher > undisturbed.ceiling
+    assert disturbed.best >= res.fisher * (1 - 1e-12) and res.fisher <= disturbed.ceiling

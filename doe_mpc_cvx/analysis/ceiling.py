@@ -82,6 +82,17 @@ output limits; a design that beats all of those but violates them is refined by 
 iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent LP with the output limits as hard
 constraints), which makes it admissible.
 
+Under an input disturbance
+--------------------------
+An input disturbance ``d`` unknown to the design (the paper's -50 A step) is added to the command and the plant
+applies ``a = clip(u + d, u_min, u_max)``. Where ``d`` is constant the applied input keeps the rate limit (the clip
+is 1-Lipschitz), and it always keeps the amplitude limits; where ``d`` changes, ``a`` may jump. So the applied
+inputs lie in the chain polytope cut at every change of ``d``: each piece a chain of its own, the first input of a
+piece after a change anywhere in ``[u_min, u_max]``. Over a product of chains a linear function's maximum is the
+sum of the chains' maxima, so each per-sample bound is the suffix value of (C3) for the last piece plus one chain
+LP per earlier piece in the window: a valid (relaxed) ceiling for every disturbed experiment. Without it an
+undisturbed ceiling is no bound for a disturbed experiment: a step carries information no rate-limited input has.
+
 Lower bound (the best design found)
 -----------------------------------
 Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (a chain
@@ -295,12 +306,14 @@ def _auto_window(g: np.ndarray) -> int:
 
 
 def sensitivity_bounds(
-    affine: SensitivityAffine, limits: Limits, window: int | None = None
+    affine: SensitivityAffine, limits: Limits, window: int | None = None, disturbance: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed chain LPs (module docstring).
 
     Returns the two bounds (N,), the window used and the number of window LPs (a maximum and a minimum per
     distinct window length and first interval), all answered by the two recursions (C3) over the window's weights.
+    With an input ``disturbance`` (N,) the bounds hold for the applied inputs ``clip(u + d)`` of every admissible
+    command (module docstring, "Under an input disturbance").
     """
     g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
@@ -315,16 +328,64 @@ def sensitivity_bounds(
     psi_max = np.empty(n)
     psi_min = np.empty(n)
     lps = set()
+    d = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float).ravel()[:n]
+    splits = np.flatnonzero(np.diff(np.concatenate([[0.0], d])) != 0.0)  # where the applied input may jump
+    recursions = {0.0: (upper, lower)}
     for s in range(n):  # sample s + 1 depends on u_0 .. u_s
         width = min(s + 1, w_len)
         start = s - width + 1
-        first = reachable(start + 1, u0, limits, dt)
-        lps.add((width, *first))
         offset = affine.psi0 - u0 * g[:width].sum()
         tail = spread * (abs_cum[s + 1] - abs_cum[width])
-        psi_max[s] = offset + upper.value(w_len - width, first) + tail
-        psi_min[s] = offset - lower.value(w_len - width, first) - tail
+        if np.any((splits > start) & (splits <= s)):  # the window straddles a change of d: one exact LP pair
+            top, bottom = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
+            lps.add((s,))
+        else:
+            level = float(d[s])
+            if level not in recursions:
+                shifted = _applied_limits(limits, level)
+                recursions[level] = (chain_dp(w, shifted, dt, range(w_len)), chain_dp(-w, shifted, dt, range(w_len)))
+            high, low = recursions[level]
+            first = (high.lo, high.hi) if np.any(splits <= start) else reachable(start + 1, u0, limits, dt)
+            lps.add((width, level, *first))
+            top, bottom = high.value(w_len - width, first), -low.value(w_len - width, first)
+        psi_max[s] = offset + top + tail
+        psi_min[s] = offset + bottom - tail
     return psi_max, psi_min, w_len, 2 * len(lps)
+
+
+def _applied_limits(limits: Limits, level: float) -> Limits:
+    """The range of the applied input ``clip(u + level)`` of every admissible command ``u``, with its rate limit."""
+    low, high = (float(np.clip(v + level, limits.u_min, limits.u_max)) for v in (limits.u_min, limits.u_max))
+    if not low < high:
+        raise SignalError(f"a disturbance of {level:g} leaves the applied input no range within [{limits.u_min:g}, "
+                          f"{limits.u_max:g}]: give an amplitude smaller than the input range")
+    return Limits(u_min=low, u_max=high, du_dt_max=limits.du_dt_max)
+
+
+def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float, start: int, u0: float,
+                        splits: np.ndarray) -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'a`` over the applied inputs ``a = clip(u + d)`` of a window whose disturbance
+    changes inside it: each ``a_i`` in the applied range at ``d_i``, ``|a_i - a_(i-1)| <= r + |d_i - d_(i-1)|``
+    (the clip is 1-Lipschitz), the first in its reachable interval (HiGHS)."""
+    import scipy.optimize  # lazy: as in _window_lp_pair
+
+    rate = limits.du_dt_max * dt
+    ranges = [_applied_limits(limits, float(level)) for level in d]
+    bounds = [(r.u_min, r.u_max) for r in ranges]
+    if not np.any(splits <= start):  # no change before the window: the first input is reachable from u0
+        lo, hi = reachable(start + 1, u0, limits, dt)
+        bounds[0] = (max(lo, bounds[0][0]), min(hi, bounds[0][1]))
+    width = w.size
+    diff = np.eye(width)[1:] - np.eye(width)[:-1]
+    steps = rate + np.abs(np.diff(d))
+    a_ub, b_ub = np.vstack([diff, -diff]), np.concatenate([steps, steps])
+    values = []
+    for sign in (-1.0, 1.0):  # maximise (minimise -w'a), then minimise
+        result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+        if result.status != 0:
+            raise SignalError(f"the ceiling's window LP failed under the disturbance (HiGHS: {result.message})")
+        values.append(sign * result.fun)
+    return values[0], values[1]
 
 
 def limited_sensitivity_bounds(
@@ -443,6 +504,7 @@ def information_ceiling(
     window: int | None = None,
     dt: float | None = None,
     output_limits: bool = False,
+    disturbance: object | None = None,
 ) -> InformationCeiling:
     """Ceiling (C2) and best design found for ``param`` over ``n_steps`` samples within ``limits``.
 
@@ -466,10 +528,25 @@ def information_ceiling(
         design found keeps them (triangle-wave starts and an offline refinement, module docstring). A limit not
         given (None) is no constraint; with neither given the LPs are the chain LPs of ``output_limits=False``,
         which (C3) solves exactly, and the result is that ceiling (its ``output_limits`` False).
+    disturbance
+        An input disturbance unknown to the design, added to every command (an
+        :class:`~doe_mpc_cvx.control.closed_loop.InputStep`, or any object with ``values(n_steps, dt)``, or an
+        (N,) array): the ceiling then bounds the information of the applied input ``clip(u + d, u_min, u_max)`` of
+        every admissible command ``u``, and ``best`` is the best applied start (no linearisation through the clip).
+        A disturbed experiment's information must be compared with this ceiling: the undisturbed one does not bound
+        it (an unrate-limited step carries information no admissible command has).
     """
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     dt = affine.dt
     limits = scalar_limits(limits)
+    d = None
+    if disturbance is not None:
+        d = np.asarray(disturbance.values(n_steps, dt) if hasattr(disturbance, "values") else disturbance, float)
+        if d.shape != (n_steps,) or not np.all(np.isfinite(d)):
+            raise SignalError(f"disturbance gives {d.shape} values; give one finite value per sample ({n_steps})")
+        if output_limits:
+            raise SignalError("information_ceiling: output_limits=True with a disturbance is not available; leave "
+                              "output_limits out (the amplitude and rate limits alone give a valid ceiling)")
     rng = np.random.default_rng(seed)
     r = limits.du_dt_max * dt
     ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max),
@@ -481,6 +558,11 @@ def information_ceiling(
         h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
         psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, limits, window)
         best_u, best = limited_best_design(model, affine, h, y0, limits, [*starts, *ramps, *randoms], sigma)
+    elif d is not None:
+        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window, d)
+        applied = [np.clip(np.ravel(u) + d, limits.u_min, limits.u_max) for u in [*starts, *ramps, *randoms]]
+        information = [float(np.sum(affine.psi(a) ** 2)) / sigma**2 for a in applied]
+        best_u, best = [*starts, *ramps, *randoms][int(np.argmax(information))], max(information)
     else:
         psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window)
         best_u, best = best_design(affine, limits, [*starts, *ramps, *randoms], sigma)
