@@ -49,6 +49,7 @@ _LAZY: dict[str, tuple[str, ...]] = {
     ".models.greybox": ("DerivativeCheck", "GreyBoxModel", "ModelInfo", "check_derivatives"),
     ".models.quadtank": ("quadruple_tank",),
     ".models.registry": ("register_model",),
+    ".studies.bench": ("SimulatedBench",),
 }
 _MODULE_OF = {name: module for module, names in _LAZY.items() for name in names}
 
@@ -104,6 +105,7 @@ __all__ = [
     "QpData",
     "RMinFactor",
     "SignalError",
+    "SimulatedBench",
     "StateSpace",
     "StepStatus",
     "applied_current",

@@ -1,7 +1,10 @@
-"""Command line: ``doe-mpc run|validate|show`` (also ``python -m doe_mpc_cvx ...``).
+"""Command line: ``doe-mpc run|validate|show|bench|simulate-bench`` (also ``python -m doe_mpc_cvx ...``).
 
 ``run CONFIG...`` validates every file, then runs each study (cached points are reused); ``validate CONFIG...``
-checks files and every point's controller without running; ``show STUDY_OR_PATH`` prints a study's summary table.
+checks files and every point's controller without running; ``show STUDY_OR_PATH`` prints a study's summary table;
+``bench CONFIG --endpoint opc.tcp://HOST:PORT`` runs one run of a ``doe`` study on a test bench over OPC UA through
+the nodes of its ``bench:`` section, and ``simulate-bench CONFIG --port N`` serves the study's model as such a
+bench on 127.0.0.1 (:mod:`~doe_mpc_cvx.studies.bench`).
 ``--models PATH.py`` (each command, repeatable: a Python file or an importable module) loads the code that registers
 the model kinds a study file names (:func:`~doe_mpc_cvx.models.registry.load_models`); the person running the
 command names it, a study file never names code to import.
@@ -9,8 +12,10 @@ command names it, a study file never names code to import.
 Exit status: 0 when everything ran; 1 when some points failed or were refused (everything computed is written,
 and each distinct reason is printed once, ``error: <study>: <n> point(s): <reason>``); 2 for a user's mistake
 (a config file, ``--out``, a study folder), printed as one line ``error: ...`` before anything runs, never a
-traceback; 130 when interrupted. Warnings (a discarded cache entry, an ill-conditioned Hessian) are one line each,
-``warning: ...``.
+traceback; 130 when interrupted. ``bench`` exits 1 when the bench stopped answering or misbehaved during the
+experiment (it stops at the safe input, one line, the record kept) and 2 for a bench it cannot use before any
+command is written (endpoint, credentials, a node). Warnings (a discarded cache entry, an ill-conditioned
+Hessian) are one line each, ``warning: ...``.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from typing import TextIO
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 from .files import check_study_name, prepare_out_root, prepare_study_folder
 from .models.registry import load_models
-from .studies.registry import StudyKind, load, show_table
+from .studies.registry import STUDY_KINDS, StudyKind, load, show_table
 from .workers import pool_on_demand, remembered_interrupts
 
 
@@ -57,6 +62,22 @@ def _parser() -> argparse.ArgumentParser:
     show.add_argument("target", help="a study name, its results folder, its summary.csv or its YAML file")
     show.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
     _models_option(show)
+    bench = sub.add_parser("bench", help="run one experiment of a doe study on a test bench over OPC UA")
+    bench.add_argument("config", type=Path, help="a doe study YAML file with a bench: section")
+    bench.add_argument("--endpoint", required=True, help="the bench's OPC UA server, opc.tcp://HOST:PORT")
+    bench.add_argument("--run", type=int, default=0, help="index of the study's run to run (default 0, the first)")
+    bench.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
+    bench.add_argument("--force", action="store_true", help="overwrite the record of an earlier bench run")
+    _models_option(bench)
+    simulate = sub.add_parser("simulate-bench", help="serve a study's model as an OPC UA bench on 127.0.0.1")
+    simulate.add_argument("config", type=Path, help="a doe study YAML file with a bench: section")
+    simulate.add_argument("--port", type=int, required=True, help="TCP port to serve on")
+    simulate.add_argument("--run", type=int, default=0, help="index of the study's run whose plant to serve")
+    simulate.add_argument("--noise", type=float, default=None, help="output noise standard deviation (output units)")
+    simulate.add_argument("--seed", type=int, default=0, help="seed of the output noise")
+    simulate.add_argument("--fail-after", type=int, default=None, metavar="N",
+                          help="from the N-th sample on the outputs report BadSensorFailure (to try the stop)")
+    _models_option(simulate)
     return parser
 
 
@@ -74,6 +95,8 @@ def _run(args: argparse.Namespace) -> int:
         for kind, study in loaded:
             report = kind.run(study, options)
             print(report.describe(study.study))
+            for note, count in report.reasons(report.warnings):  # a point that ran and says more than its numbers
+                print(f"warning: {study.study}: {count} point{'s' * (count > 1)}: {note}", file=sys.stderr)
             reasons += [f"{study.study}: {count} point{'s' * (count > 1)}: {error}"
                         for error, count in report.reasons()]
     for line in reasons:
@@ -138,7 +161,32 @@ def _show(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": _run, "validate": _validate, "show": _show}
+def _doe_study(path: Path) -> object:
+    kind, study = load(path)
+    if kind.parse is not STUDY_KINDS["doe"].parse:
+        raise ConfigError(f"{path}: kind = {study.kind!r}: a bench runs a doe study (kind: doe)")
+    return study
+
+
+def _bench(args: argparse.Namespace) -> int:
+    study = _doe_study(args.config)
+    from .studies.bench import run_bench  # lazy: the controller, pandas and asyncua, only for this command
+
+    report = run_bench(study, args.endpoint, run=args.run, out_root=args.out, force=args.force)
+    if report.stopped is None:
+        print(report.describe())
+    return report.exit_code
+
+
+def _simulate_bench(args: argparse.Namespace) -> int:
+    study = _doe_study(args.config)
+    from .studies.bench import serve_simulated_bench  # lazy: the model, pandas and asyncua, only for this command
+
+    return serve_simulated_bench(study, args.port, run=args.run, noise=args.noise, seed=args.seed,
+                                 fail_after=args.fail_after, log=lambda line: print(line, flush=True))
+
+
+COMMANDS = {"run": _run, "validate": _validate, "show": _show, "bench": _bench, "simulate-bench": _simulate_bench}
 
 
 def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,

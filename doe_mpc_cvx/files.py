@@ -142,7 +142,7 @@ def atomic_write(path: Path, write: Callable[[Path], None], *, root: Path | None
         The file to write (a symbolic link there is replaced, its target untouched).
     write
         Writes the content to the path it is given, which exists, is empty and ends in ``.tmp`` (numpy's
-        ``np.save(path)`` would append ``.npy``: use :func:`save_npy` / :func:`save_npz`).
+        ``np.save(path)`` would append ``.npy``: use :func:`save_npz`).
     root
         The study folder: ``path`` must lie inside it and no folder on the way may be a symbolic link
         (:class:`~doe_mpc_cvx.errors.OutputPathError`). Without it, missing parent folders are created as usual.
@@ -157,18 +157,25 @@ def atomic_write(path: Path, write: Callable[[Path], None], *, root: Path | None
         tmp = _create_temp(path.parent, path.name)
         write(tmp)
         os.replace(tmp, path)
+    except OSError as exc:  # named by its target, not by the temporary file (a read-only folder, a full disk)
+        raise OSError(exc.errno, exc.strerror or type(exc).__name__, str(path)) from None
     finally:
         if tmp is not None and os.path.lexists(tmp):
             os.unlink(tmp)
 
 
-def save_npy(path: Path, array: np.ndarray, *, root: Path | None = None) -> None:
-    """:func:`atomic_write` of one array in the ``.npy`` format (no pickled objects)."""
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.save(f, np.asarray(array), allow_pickle=False)
-
-    atomic_write(path, write, root=root)
+def write_if_changed(path: Path, text: str, *, root: Path | None = None) -> bool:
+    """:func:`atomic_write` of ``text`` (UTF-8) unless ``path`` is a regular file that holds exactly it already, so
+    that a rerun that changes nothing writes nothing (and runs in a read-only results folder); whether it wrote."""
+    data = text.encode()
+    try:
+        info = os.lstat(path)
+        if stat.S_ISREG(info.st_mode) and info.st_size == len(data) and Path(path).read_bytes() == data:
+            return False
+    except OSError:
+        pass
+    atomic_write(path, lambda p: p.write_bytes(data), root=root)
+    return True
 
 
 def save_npz(path: Path, arrays: Mapping[str, np.ndarray], *, root: Path | None = None) -> None:

@@ -5,13 +5,13 @@ FIFO, or written by another version. Nothing read here is trusted:
 
 * :func:`read_capped` opens without following a final symbolic link and without blocking, accepts only a regular
   file, and reads at most ``max_bytes`` (a larger file is refused before it is read);
-* :func:`parse_json` and :func:`parse_npy` / :func:`parse_npz` turn the bytes into plain values, refusing anything
-  but UTF-8 JSON and float64 arrays of the expected shape (array headers are checked before any data is
-  allocated; no pickled objects, ``allow_pickle`` is never enabled);
-* :func:`discard` reports a bad entry with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` line (its path and
-  what is wrong, never its content) and removes it, so that the caller computes it again.
+* :func:`parse_json` and :func:`parse_npz` turn the bytes into plain values, refusing anything but UTF-8 JSON and
+  float64 arrays of the expected shape (array headers are checked before any data is allocated; no pickled
+  objects, ``allow_pickle`` is never enabled).
 
-Every failure is a :class:`~doe_mpc_cvx.errors.CacheEntryError` whose message says what is wrong.
+Every failure is a :class:`~doe_mpc_cvx.errors.CacheEntryError` whose message says what is wrong; the cache
+(:class:`~doe_mpc_cvx.studies.cache.EntryCache`) then discards the entry with one warning line and computes it
+again.
 """
 
 from __future__ import annotations
@@ -20,15 +20,14 @@ import io
 import json
 import os
 import stat
-import warnings
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-from .errors import CacheEntryError, CacheEntryWarning
+from .errors import CacheEntryError
 
 _FLAGS = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
 #: Size cap of a cache file whose expected size is not known from its configuration.
@@ -108,11 +107,6 @@ def _read_npy(f: IO[bytes], shape: tuple[int, ...], name: str) -> np.ndarray:
     return np.frombuffer(raw, dtype="<f8").reshape(shape, order="F" if fortran else "C").copy()
 
 
-def parse_npy(data: bytes, shape: tuple[int, ...], name: str = "array") -> np.ndarray:
-    """The float64 array of ``.npy`` bytes, which must have exactly ``shape`` (checked before reading the data)."""
-    return _read_npy(io.BytesIO(data), shape, name)
-
-
 def parse_npz(data: bytes, shapes: Mapping[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
     """The arrays of ``.npz`` bytes: exactly the names of ``shapes``, each float64 of its shape."""
     try:
@@ -137,29 +131,3 @@ def parse_npz(data: bytes, shapes: Mapping[str, tuple[int, ...]]) -> dict[str, n
                     raise
                 raise CacheEntryError(f"array {name}: cannot be read ({type(exc).__name__})") from None
     return out
-
-
-def discard(path: Path, reason: str) -> None:
-    """Warn once (:class:`~doe_mpc_cvx.errors.CacheEntryWarning`) that a cache entry is discarded, and remove it
-    (unless it is a folder, which is left for the user)."""
-    warnings.warn(CacheEntryWarning(f"cache entry {path} {reason}: discarded, computing it again"), stacklevel=2)
-    if not path.is_dir() or path.is_symlink():
-        path.unlink(missing_ok=True)
-
-
-def load_array(path: Path, shape: tuple[int, ...], check: Callable[[np.ndarray], str | None] | None = None,
-               ) -> np.ndarray | None:
-    """A cached ``.npy`` array of ``shape`` that passes ``check`` (which returns what is wrong, or None), or None
-    if there is none or it was discarded (:func:`discard`)."""
-    try:
-        data = read_capped(path, 4096 + 8 * int(np.prod(shape, dtype=np.int64)))
-        if data is None:
-            return None
-        array = parse_npy(data, shape)
-        problem = check(array) if check is not None else None
-        if problem is not None:
-            raise CacheEntryError(problem)
-    except CacheEntryError as exc:
-        discard(path, str(exc))
-        return None
-    return array

@@ -22,13 +22,55 @@ def _edit_json(path: Path, edit: Callable[[dict], object]) -> None:
 
 
 def _drop(record: dict, key: str) -> dict:
-    record.pop(key)
+    record["data"].pop(key)
     return record
 
 
 def _row(record: dict, **values: object) -> dict:
-    record["row"] |= values
+    record["data"]["row"] |= values
     return record
+
+
+def scaled(value: object, factor: float = 1.5) -> object:
+    """Every number in ``value`` (mappings and lists) times ``factor``: a forgery consistent within itself."""
+    if isinstance(value, dict):
+        return {k: scaled(v, factor) for k, v in value.items()}
+    if isinstance(value, list):
+        return [scaled(v, factor) for v in value]
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return value * factor
+    return value
+
+
+def forge(record_path: Path, factor: float = 1.5) -> None:
+    """A cache entry with every number of its data and arrays times ``factor``, its digest left as it was."""
+    _edit_json(record_path, lambda r: r | {"data": scaled(r["data"], factor)})
+    arrays = record_path.with_suffix(".npz")
+    if arrays.exists():
+        _rewrite_npz(arrays, lambda a: {k: v * factor for k, v in a.items()})
+
+
+def swap(first: Path, second: Path) -> None:
+    """Swap two cache entries' files (the record and, where there are any, the arrays)."""
+    for a, b in ((first, second), (first.with_suffix(".npz"), second.with_suffix(".npz"))):
+        if a.exists() and b.exists():
+            tmp = a.with_name("swap.tmp")
+            a.rename(tmp)
+            b.rename(a)
+            tmp.rename(b)
+
+
+def _copy_other(path: Path) -> None:
+    """The entry's files replaced by copies of another entry's in the same folder."""
+    other = next(q for q in sorted(path.parent.glob("*.json")) if q != path)
+    for suffix in (".json", ".npz"):
+        if other.with_suffix(suffix).exists():
+            path.with_suffix(suffix).write_bytes(other.with_suffix(suffix).read_bytes())
+
+
+def _folder(path: Path) -> None:
+    path.unlink()
+    (path / "inside").mkdir(parents=True)
 
 
 def _rewrite_npz(path: Path, change: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]) -> None:
@@ -58,7 +100,11 @@ def cache_damages(outside: Path) -> dict[str, tuple[str, Callable[[Path], None]]
         "npz symlink to /dev/zero": ("npz", lambda p: _replace_by(p, lambda q: q.symlink_to("/dev/zero"))),
         "fifo": ("json", lambda p: _replace_by(p, lambda q: os.mkfifo(q))),
         "too large": ("json", lambda p: p.write_text(p.read_text() + " " * (3 * 2**20))),
-        "tampered fisher": ("json", lambda p: _edit_json(p, lambda r: _row(r, fisher=r["row"]["fisher"] * 2))),
+        "tampered fisher": ("json", lambda p: _edit_json(p, lambda r: _row(r, fisher=r["data"]["row"]["fisher"] * 2))),
         "absolute run_id": ("json", lambda p: _edit_json(p, lambda r: _row(r, run_id=str(outside / "ESCAPED")))),
         "escaping run_id": ("json", lambda p: _edit_json(p, lambda r: _row(r, run_id="../../../../ESCAPED"))),
+        "every number x1.5": ("json", forge),
+        "copied from another entry": ("json", _copy_other),
+        "folder in place of the record": ("json", _folder),
+        "folder in place of the arrays": ("npz", _folder),
     }

@@ -1,15 +1,19 @@
 """A seeded generator of hostile study files, and a worker that runs each through ``doe-mpc validate`` under caps.
 
 :func:`generate` returns ``n`` cases (a fixed seed gives the same cases): huge, tiny, infinite and NaN numbers,
-wrong types, booleans and quoted numbers in every numeric field of the three study kinds; deep nesting; alias
-bombs; duplicate and unknown keys; huge sweeps; bad study names; bad file kinds (FIFO, ``/dev/zero``, directory,
-oversized, binary, not UTF-8) for the study file and its CSV reference; damaged text; Python tags and unreadable
-values. Each case is a dict (JSON-serialisable) that :func:`materialise` writes into a folder.
+wrong types, booleans and quoted numbers in every numeric field of the four study kinds; ``q_I: {max_rmse: e}``
+mappings; CSV reference profiles (in range, above the output limits, of 1 Pa or 1e-300 Pa, NaN, unordered);
+combinations of values each within its schema range; deep nesting; alias bombs; duplicate and unknown keys; huge
+sweeps; bad study names; bad file kinds (FIFO, ``/dev/zero``, directory, oversized, binary, not UTF-8) for the
+study file and its CSV reference; damaged text; Python tags and unreadable values. Each case is a dict
+(JSON-serialisable) that :func:`materialise` writes into a folder. The study files are short (100 samples, horizon
+5, two noise realisations), so that every one that ``validate`` accepts can be run.
 
 ``python hostile_configs.py CASES.json RESULTS.jsonl`` is the worker: it limits its own address space
 (``RLIMIT_AS``), then runs every case in-process through :func:`doe_mpc_cvx.cli.main` with a per-case deadline
-(``SIGALRM``), and writes one JSON line per case: exit code, stdout, stderr, seconds, and any exception that
-escaped (a traceback a user would see) or the deadline.
+(``SIGALRM``): ``validate``, and for a file it accepts ``run`` (unless :func:`too_costly` says it would take more
+than the campaign's budget), and writes one JSON line per case: exit codes, stdout, stderr, seconds, and any
+exception that escaped (a traceback a user would see) or the deadline.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import copy
 import io
 import itertools
 import json
+import math
 import os
 import random
 import re
@@ -35,9 +40,10 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 SECRET = "SECRET_TOKEN=abc123"
-#: Per-case deadline (s) and the worker's address-space cap (bytes; the interpreter with numpy and cvxpy
-#: imported reserves about 0.5 GB).
+#: Per-case deadline (s) of ``validate`` and of ``run``, and the worker's address-space cap (bytes; the interpreter
+#: with numpy and cvxpy imported reserves about 0.5 GB).
 DEADLINE_S = 30
+RUN_DEADLINE_S = 120
 ADDRESS_SPACE_BYTES = 3 * 1024**3
 
 HOSTILE_VALUES: list[Any] = [
@@ -65,6 +71,39 @@ VALIDATION_NUMBERS = [
 MULTI_NUMBERS = ["dt", "n_steps", "benchmark.min_dwell_s", "benchmark.seed", "controller.q_R", "controller.horizon",
                  "controller.prior", "runs[0].q_I", "runs[0].weights", "model.values.u0", "controller.r", "runs[1].r",
                  "model.values.n_cells", "params", "runs", "runs[0].name"]
+PARETO_NUMBERS = ["q_R", "horizon", "reversal_starts", "fronts.V.fold_q_I[0]", "fronts.V.tangent_q_I[0]",
+                  "fronts.V.tangent_r[0]", "disturbances[0]", "fronts.V", "fronts", "offline.tol"]
+#: Keys set to values within their schema ranges (log-uniform between the bounds), several at a time: what the
+#: schema accepts must run (or be refused by a cross-field check in one line).
+IN_RANGE = {
+    "doe": {"model.c": (1e-12, 1e-2), "model.V": (1e-6, 100.0), "model.T": (200.0, 500.0), "model.u0": (1.0, 340.0),
+            "model.stoichiometry": (1.0, 20.0), "model.p_atm": (3e4, 2e5), "plant.c": (1e-12, 1e-2),
+            "plant.V": (1e-6, 100.0), "limits.y_min": (1e3, 1.5e5), "limits.y_max": (1.1e5, 1e7),
+            "limits.du_dt_max": (1e-3, 1e6), "controller.q_R": (1e-6, 1e6), "runs[1].controller.q_I": (1e-6, 1e9),
+            "runs[0].controller.q_I": (1e-9, 1e9), "controller.sigma": (1.0, 1e6), "controller.slack_penalty":
+            (1e-3, 1e9), "reference": (1e3, 1e7), "benchmark.high": (60.0, 1e4), "limits.u_max": (60.0, 1e4)},
+    "validation": {"sigma": (1.0, 1e6), "mismatch.cases[0].plant.V": (1e-6, 100.0), "model.V": (1e-6, 100.0),
+                   "mismatch.cases[2].plant.c": (1e-12, 1e-2), "designs[1].q_I": (1e-9, 1e9),
+                   "model.c": (1e-12, 1e-2), "designs[2].q_I": (1e-6, 1e9), "controller.q_R": (1e-6, 1e6),
+                   "monte_carlo.guess_spread": (1e-3, 0.9)},
+    "multi_cathode": {"runs[0].q_I": (1e-9, 1e9), "runs[3].q_I": (1e-6, 1e9), "controller.q_R": (1e-6, 1e6),
+                      "controller.prior": (1e-12, 1e12), "model.values.V": (1e-6, 100.0),
+                      "model.values.c": (1e-12, 1e-2)},
+    "multi_quadtank": {"model.values.a1": (1e-3, 999.0), "model.values.a3": (1e-3, 999.0), "runs[0].q_I": (1e-6, 1e9),
+                       "model.values.gamma1": (1e-3, 0.999), "controller.q_R": (1e-6, 1e6)},
+    "pareto": {"fronts.V.tangent_q_I[0]": (1e-9, 1e9), "fronts.V.tangent_r[0]": (1e-9, 1e12), "q_R": (1e-6, 1e6),
+               "fronts.V.fold_q_I[0]": (1e-9, 1e9)},
+}
+#: ``q_I: {max_rmse: e}`` targets (kPa), reachable, loose and unreachable ones and hostile values.
+RMSE_TARGETS: list[Any] = [1e-6, 1e-3, 0.05, 0.5, 2.0, 5.0, 20.0, 50.0, 1000.0, 1001.0, 0.0, -1.0, float("nan"),
+                           float("inf"), True, "5", None, [], {}]
+#: CSV reference profiles (t_s, y_Pa rows).
+PROFILES = {
+    "in range": [(0, 110000), (3, 140000), (6, 120000)], "above y_max": [(0, 120000), (4, 200000)],
+    "one pascal": [(0, 1)], "1e-300 pascal": [(0, 1e-300), (5, 110000)], "ten MPa": [(0, 1e7)], "beyond": [(0, 2e7)],
+    "one row": [(2, 130000)], "unordered": [(5, 110000), (1, 120000)], "below y_min": [(0, 5e4), (2, 110000)],
+    "nan": [(0, "nan")], "long": [(0.05 * k, 110000 + 20000 * (k % 3)) for k in range(300)],
+}
 BAD_NAMES = ["..", ".", "...", "../escape", "a/b", "", "x" * 300, "ü", "-rf", 123, True, None, "a b", "/abs"]
 
 
@@ -119,23 +158,41 @@ def _set_path(tree: Any, dotted: str, value: Any) -> Any:
 
 
 def _small_doe() -> dict[str, Any]:
-    """The paper study with a short horizon (quick to validate), long enough for its disturbance at 70 s."""
+    """The paper study, short: 100 samples, horizon 5, its disturbance at 5 s."""
     tree = yaml.safe_load((ROOT / "experiments" / "paper.yaml").read_text())
-    tree["n_steps"] = 800
-    tree["controller"]["horizon"] = 10
+    tree["n_steps"] = 100
+    tree["controller"]["horizon"] = 5
+    tree["sweep"]["disturbance"][1]["t"] = 5.0
+    return tree
+
+
+def _small(kind: str) -> dict[str, Any]:
+    """A shipped study of ``kind``, short (see :func:`_small_doe`): the validation study on a 70 A polarization
+    curve with two noise realisations in this process, the multi studies over 100 and 60 samples, a Pareto study
+    of three V points."""
+    if kind == "doe":
+        return _small_doe()
+    if kind == "pareto":
+        return {"kind": "pareto", "study": "fronts", "horizon": 5, "reversal_starts": 1, "disturbances": ["none"],
+                "fronts": {"V": {"fold_q_I": [1.0e+3], "tangent_q_I": [300.0], "tangent_r": [0.3]}}}
+    name = {"validation": "validation", "multi_cathode": "cathode_joint", "multi_quadtank": "quadtank"}[kind]
+    tree = yaml.safe_load((ROOT / "experiments" / f"{name}.yaml").read_text())
+    tree["controller"]["horizon"] = 5
+    if kind == "validation":
+        tree["benchmark"] = {"high": 70.0, "step": 10.0, "dwell_s": 1.0, "rate_per_s": 10.0}
+        tree["monte_carlo"] = {"n_realisations": 2, "seed": 1, "guess_spread": 0.3, "chunk_size": 25, "workers": 1}
+    else:
+        tree["n_steps"] = 100 if kind == "multi_cathode" else 60
     return tree
 
 
 def _base(rng: random.Random) -> tuple[str, dict[str, Any]]:
-    kind = rng.choice(["doe", "doe", "doe", "validation", "multi_cathode", "multi_quadtank"])
-    if kind == "doe":
-        return kind, _small_doe()
-    name = {"validation": "validation", "multi_cathode": "cathode_joint", "multi_quadtank": "quadtank"}[kind]
-    return kind, yaml.safe_load((ROOT / "experiments" / f"{name}.yaml").read_text())
+    kind = rng.choice(["doe", "doe", "doe", "validation", "multi_cathode", "multi_quadtank", "pareto"])
+    return kind, _small(kind)
 
 
 def _numbers_of(kind: str) -> list[str]:
-    return {"doe": DOE_NUMBERS, "validation": VALIDATION_NUMBERS}.get(kind, MULTI_NUMBERS)
+    return {"doe": DOE_NUMBERS, "validation": VALIDATION_NUMBERS, "pareto": PARETO_NUMBERS}.get(kind, MULTI_NUMBERS)
 
 
 def _case_number(rng: random.Random) -> dict[str, Any]:
@@ -245,12 +302,56 @@ def _case_value(rng: random.Random) -> dict[str, Any]:
     return {"category": "value", "text": text}
 
 
+def _case_rmse(rng: random.Random) -> dict[str, Any]:
+    """``q_I: {max_rmse: e}``: reachable, loose and unreachable targets, a tolerance, hostile values and keys."""
+    tree = _small_doe()
+    target: dict[str, Any] = {"max_rmse": rng.choice(RMSE_TARGETS)}
+    if rng.random() < 0.3:
+        target["tolerance"] = rng.choice([0.01, 0.1, 0.5, 0.6, 0.0, "0.1"])
+    if rng.random() < 0.1:
+        target[rng.choice(["bogus", "max_rms"])] = 1.0
+    tree["runs"] = [{"controller": {"param": rng.choice(["c", "V"]), "q_I": target}}]
+    tree["controller"]["convexify"] = rng.choice(["fold", "tangent"])
+    if rng.random() < 0.4:
+        tree["reference"] = {"steps": [[0.0, rng.choice([110000.0, 130000.0, 150000.0, 170000.0])]]}
+    if rng.random() < 0.7:
+        tree.pop("sweep")
+    return {"category": "rmse", "text": _dump(tree)}
+
+
+def _case_csv(rng: random.Random) -> dict[str, Any]:
+    """A CSV reference profile of the kinds in :data:`PROFILES`."""
+    tree = _small_doe()
+    tree.pop("sweep")
+    tree["reference"] = {"path": "profile.csv"}
+    rows = PROFILES[rng.choice(sorted(PROFILES))]
+    return {"category": "csv", "text": _dump(tree), "profile": "t_s,y_Pa\n" + "".join(f"{t},{y}\n" for t, y in rows)}
+
+
+def _log_uniform(rng: random.Random, low: float, high: float) -> float:
+    return float(f"{math.exp(rng.uniform(math.log(low), math.log(high))):.4g}")
+
+
+def _case_in_range(rng: random.Random) -> dict[str, Any]:
+    """Two to four keys of one study set to values within their ranges (:data:`IN_RANGE`)."""
+    kind, tree = _base(rng)
+    ranges = IN_RANGE[kind]
+    for key in rng.sample(sorted(ranges), rng.randint(2, min(4, len(ranges)))):
+        value = _log_uniform(rng, *ranges[key])
+        if key == "reference":
+            tree["reference"] = {"steps": [[0.0, value]]}
+        else:
+            tree = _set_path(tree, key, value)
+    return {"category": "in_range", "text": _dump(tree)}
+
+
 GENERATORS = [_case_number, _case_number, _case_number, _case_type, _case_nesting, _case_alias, _case_duplicate,
-              _case_unknown, _case_sweep, _case_name, _case_file, _case_text, _case_value]
+              _case_unknown, _case_sweep, _case_name, _case_file, _case_text, _case_value, _case_rmse, _case_csv,
+              _case_in_range, _case_in_range]
 
 
 def generate(n: int, seed: int = 11) -> list[dict[str, Any]]:
-    """``n`` hostile cases, the same for the same seed; every category appears when ``n >= 13``."""
+    """``n`` hostile cases, the same for the same seed; every category appears when ``n >= 17``."""
     _install_resolver()
     rng = random.Random(seed)
     cases = []
@@ -266,6 +367,8 @@ def materialise(case: dict[str, Any], folder: Path) -> Path:
     config = folder / "study.yaml"
     special = case.get("special", "")
     text = case["text"]
+    if "profile" in case:
+        (folder / "profile.csv").write_text(case["profile"])
     if special.startswith("ref_"):
         name = {"ref_passwd": "/etc/passwd", "ref_missing": "absent.csv"}.get(special, "profile.csv")
         text += f"reference: {{path: '{name}'}}\n"
@@ -315,29 +418,78 @@ def _on_alarm(signum: int, frame: Any) -> None:
     raise _Deadline
 
 
-def run_case(case: dict[str, Any]) -> dict[str, Any]:
-    """Run one case through ``doe-mpc validate`` in this process; what a user would see, and how long it took."""
+def _invoke(argv: list[str], deadline_s: int) -> dict[str, Any]:
+    """``doe-mpc <argv>`` in this process: exit code, stdout, stderr, an exception that escaped, seconds."""
     from doe_mpc_cvx.cli import main
 
+    out, err = io.StringIO(), io.StringIO()
+    escaped = ""
+    start = time.perf_counter()
+    signal.alarm(deadline_s)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(argv)
+    except _Deadline:
+        code, escaped = -1, f"deadline of {deadline_s} s exceeded"
+    except BaseException as exc:  # what the command line would show as a traceback
+        code, escaped = -2, "".join(traceback.format_exception(exc))[-2000:]
+    finally:
+        signal.alarm(0)
+    return {"code": code, "stdout": out.getvalue(), "stderr": err.getvalue(), "escaped": escaped,
+            "seconds": time.perf_counter() - start}
+
+
+#: The campaign's budget of one run: points (each with its figures), closed-loop samples times the horizon, fitted
+#: samples, worker processes.
+RUN_BUDGET = {"points": 64, "loop": 2_000_000, "fits": 5_000_000, "processes": 1}
+
+
+def too_costly(config: Path) -> str | None:
+    """Why running a file ``validate`` accepted would exceed :data:`RUN_BUDGET` (None if it does not): a legitimate
+    study of a million samples, 100,000 noise realisations or 1024 worker processes is no campaign case."""
+    from doe_mpc_cvx.studies.experiment import Experiment
+    from doe_mpc_cvx.studies.registry import load
+
+    _, study = load(config)
+    kind = getattr(study, "kind", "doe")
+    points = len(getattr(study, "runs", None) or study.designs)
+    if kind == "doe":
+        loop = sum(Experiment.from_config(p).n_steps * p.controller.horizon * (1 if isinstance(
+            p.controller.q_I, float) else 25) for p in study.runs)
+        fits = processes = 0
+    elif kind == "validation":
+        from doe_mpc_cvx.studies.validation import _Study
+
+        n, mc = _Study(study, Path(".")).n, study.monte_carlo
+        loops = len(study.designs) + 3 * len(study.mismatch.cases)
+        loop, fits = n * loops * study.controller.horizon, n * mc.n_realisations * (loops + len(study.designs))
+        processes = mc.workers or 1
+    else:
+        n = getattr(study, "n_steps", None) or 1560
+        loop, fits, processes = n * len(study.runs) * study.controller.horizon if kind == "multi" else (
+            n * len(study.runs) * study.horizon * (1 + study.reversal_starts)), 0, 1
+    for what, value in (("points", points), ("loop", loop), ("fits", fits), ("processes", processes)):
+        if value > RUN_BUDGET[what]:
+            return f"{what} {value:,} > {RUN_BUDGET[what]:,}"
+    return None
+
+
+def run_case(case: dict[str, Any]) -> dict[str, Any]:
+    """Run one case through ``doe-mpc validate`` in this process, and a file it accepts through ``doe-mpc run``
+    (unless :func:`too_costly`): what a user would see, and how long it took."""
     with tempfile.TemporaryDirectory() as tmp:
         config = materialise(case, Path(tmp))
-        out, err = io.StringIO(), io.StringIO()
-        escaped = ""
-        start = time.perf_counter()
-        signal.alarm(DEADLINE_S)
-        try:
-            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-                code = main(["validate", str(config)])
-        except _Deadline:
-            code, escaped = -1, f"deadline of {DEADLINE_S} s exceeded"
-        except BaseException as exc:  # what the command line would show as a traceback
-            code, escaped = -2, "".join(traceback.format_exception(exc))[-2000:]
-        finally:
-            signal.alarm(0)
-        seconds = time.perf_counter() - start
-    return {"id": case["id"], "category": case["category"], "special": case.get("special", ""), "code": code,
-            "stdout": out.getvalue(), "stderr": err.getvalue(), "escaped": escaped, "seconds": seconds,
-            "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
+        result = {"id": case["id"], "category": case["category"], "special": case.get("special", ""),
+                  **_invoke(["validate", str(config)], DEADLINE_S)}
+        if result["code"] == 0:
+            skipped = too_costly(config)
+            if skipped:
+                result["run_skipped"] = skipped
+            else:
+                run = _invoke(["run", str(config), "--out", str(Path(tmp) / "out"), "--jobs", "1", "--quiet"],
+                              RUN_DEADLINE_S)
+                result |= {f"run_{key}": value for key, value in run.items()}
+    return result | {"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
 
 
 def worker(cases_file: Path, results_file: Path) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import shutil
 import subprocess
@@ -11,14 +13,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from hostile import cache_damages
+from hostile import cache_damages, forge, swap
 
 from doe_mpc_cvx.analysis import identify
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.errors import CacheEntryWarning, OutputPathError
-from doe_mpc_cvx.files import HOST_TAG, atomic_write, save_npy
+from doe_mpc_cvx.files import HOST_TAG, atomic_write
 from doe_mpc_cvx.maths.signals import polarization_curve
 from doe_mpc_cvx.models import CathodeModel
+from doe_mpc_cvx.studies.cache import EntryCache
 from doe_mpc_cvx.studies.config import load_study
 from doe_mpc_cvx.studies.runner import RunOptions, run_study
 from doe_mpc_cvx.studies.validation import _Study, validation_from_dict
@@ -97,14 +100,14 @@ def _small_validation(folder: Path) -> _Study:
 
 def test_truncated_validation_closed_loops_are_discarded_and_recomputed_identically(tmp_path, recwarn):
     first = [e.u for e in _small_validation(tmp_path).experiments()]
-    entries = sorted((tmp_path / "cache" / "experiments").glob("*.npy"))
+    entries = sorted((tmp_path / "cache" / "experiments").glob("*.npz"))
     assert len(entries) == 4  # the nominal design, then guess, oracle and adaptive on the mismatched plant
     for path in entries:
         path.write_bytes(path.read_bytes()[:-7])
     assert not [w for w in recwarn.list if w.category is CacheEntryWarning]
     again = [e.u for e in _small_validation(tmp_path).experiments()]
     messages = [str(w.message) for w in recwarn.list if w.category is CacheEntryWarning]
-    assert len(messages) == 4 and all("truncated" in m and "computing it again" in m for m in messages)
+    assert len(messages) == 4 and all("not a valid .npz" in m and "computing it again" in m for m in messages)
     for a, b in zip(again, first, strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -112,13 +115,15 @@ def test_truncated_validation_closed_loops_are_discarded_and_recomputed_identica
 def test_damaged_monte_carlo_chunks_are_discarded_and_refitted_identically(tmp_path, recwarn):
     model = CathodeModel()
     u = polarization_curve(model, high=70.0, step=10.0, dwell_s=1.0)
-    first = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache_dir=tmp_path)
-    chunks = sorted(tmp_path.rglob("chunk_*.npy"))
-    chunks[0].write_bytes(chunks[0].read_bytes()[:40])  # truncated inside the header
-    save_npy(chunks[1], np.full((2, 4), -1.0))  # well-formed but negative estimates (and standard errors)
-    again = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache_dir=tmp_path)
+    cache = EntryCache(tmp_path)
+    first = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache=cache)
+    chunks = sorted(tmp_path.glob("*.json"), key=lambda p: json.loads(p.read_text())["key"])
+    npz = chunks[0].with_suffix(".npz")
+    npz.write_bytes(npz.read_bytes()[:40])  # truncated inside the archive
+    cache.store(json.loads(chunks[1].read_text())["key"], {}, {"values": np.full((2, 4), -1.0)})  # negative
+    again = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache=cache)
     messages = [str(w.message) for w in recwarn.list if w.category is CacheEntryWarning]
-    assert len(messages) == 2 and "not a valid .npy" in messages[0] and "neither positive nor a failed" in messages[1]
+    assert len(messages) == 2 and "not a valid .npz" in messages[0] and "neither positive nor a failed" in messages[1]
     np.testing.assert_array_equal(again.estimates, first.estimates)
 
 
@@ -255,3 +260,111 @@ sweep:
     assert len(lines) == 2 and all(line.startswith("error: refused: 3 points: input-increment penalty r = 1 ")
                                    for line in lines)
     assert len(pd.read_csv(tmp_path / "refused" / "summary.csv")) == 6  # everything computed is written
+
+
+def _entries(folder: Path) -> list[Path]:
+    """A cache folder's records, in the order of their keys."""
+    return sorted(folder.glob("*.json"), key=lambda p: json.loads(p.read_text())["key"])
+
+
+def _numbers(folder: Path) -> pd.DataFrame:
+    """A study's summary without the wall-clock columns."""
+    table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
+    return table.drop(columns=[c for c in table if c.startswith("solve_ms")])
+
+
+MULTI = """
+kind: multi
+study: joint
+model: {kind: cathode}
+params: [c, V]
+n_steps: 40
+controller: {horizon: 5}
+runs: [{name: D, criterion: D, q_I: 1.0e+3}]
+"""
+PARETO = "kind: pareto\nstudy: fronts\nhorizon: 5\nfronts: {V: {}, c: {}}\n"
+
+
+@pytest.mark.parametrize("text, forgery", [(MULTI, "every number x1.5"), (PARETO, "every number x1.5"),
+                                            (PARETO, "swapped"), (PARETO, "NaN in every number")],
+                         ids=["multi x1.5", "pareto x1.5", "pareto swapped", "pareto NaN"])
+def test_a_forged_cache_entry_of_any_kind_is_caught_and_recomputed(tmp_path, capsys, text, forgery):
+    """A consistent forgery (every number of an entry x1.5, two entries swapped, a Pareto row of NaN with its digest
+    recomputed) changed the outputs of multi and Pareto studies silently, and the NaN row gave empty cells with
+    exit 0: every kind now reads the one cache, whose digest binds an entry's content to its key."""
+    config = tmp_path / "study.yaml"
+    config.write_text(text)
+    assert run(config, tmp_path / "out") == 0
+    folder = next((tmp_path / "out").iterdir())
+    first = _numbers(folder)
+    records = _entries(folder / "cache")
+    if forgery == "swapped":
+        swap(*records[:2])
+    elif forgery == "every number x1.5":
+        forge(records[0])
+    else:
+        record = json.loads(records[0].read_text())
+        nan = {k: float("nan") if isinstance(v, float) else v for k, v in record["data"].items()}
+        EntryCache(records[0].parent).store(record["key"], nan)  # a valid digest: caught by the row's own check
+    capsys.readouterr()
+    assert run(config, tmp_path / "out") == 0
+    warnings = capsys.readouterr().err.splitlines()
+    assert len(warnings) == (2 if forgery == "swapped" else 1), warnings
+    assert all(w.startswith("warning: cache entry ") and w.endswith("discarded, computing it again") for w in warnings)
+    pd.testing.assert_frame_equal(_numbers(folder), first)
+    assert run(config, tmp_path / "out") == 0 and capsys.readouterr().err == ""
+
+
+def test_forged_and_swapped_validation_entries_are_caught_and_recomputed(tmp_path, recwarn):
+    first = [e.u for e in _small_validation(tmp_path).experiments()]
+    loops = _entries(tmp_path / "cache" / "experiments")
+    swap(loops[0], loops[1])
+    forge(loops[2])
+    again = [e.u for e in _small_validation(tmp_path).experiments()]
+    messages = [str(w.message) for w in recwarn.list if w.category is CacheEntryWarning]
+    assert len(messages) == 3 and sum("another entry's record" in m for m in messages) == 2
+    assert "does not match its digest" in messages[2]
+    for a, b in zip(again, first, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@contextlib.contextmanager
+def read_only(folder: Path):
+    """``folder`` and every folder in it read-only: immutable for root (``chattr +i``), ``a-w`` for anyone else."""
+    folders = [folder, *(p for p in folder.rglob("*") if p.is_dir())]
+    if os.geteuid() == 0:
+        if subprocess.run(["chattr", "+i", *map(str, folders)], capture_output=True).returncode != 0:
+            pytest.skip("no way to make a folder read-only for root here (chattr +i)")
+        undo = ["chattr", "-i", *map(str, folders)]
+    else:
+        modes = {p: p.stat().st_mode for p in folders}
+        for p in folders:
+            p.chmod(0o555)
+    try:
+        yield
+    finally:
+        if os.geteuid() == 0:
+            subprocess.run(undo, check=True)
+        else:
+            for p, mode in modes.items():
+                p.chmod(mode)
+
+
+@pytest.mark.parametrize("text, change", [(STUDY, ("1.0e+4]", "2.0e+4]")), (MULTI, ("1.0e+3}", "2.0e+3}")),
+                                          (PARETO, ("c: {}", "c: {fold_q_I: [1]}"))], ids=["doe", "multi", "pareto"])
+def test_a_finished_study_reruns_in_a_read_only_folder_and_a_write_it_needs_is_one_line(tmp_path, capsys, text,
+                                                                                       change):
+    config = tmp_path / "study.yaml"
+    config.write_text(text)
+    assert run(config, tmp_path / "out") == 0
+    folder = next((tmp_path / "out").iterdir())
+    before = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
+    capsys.readouterr()
+    with read_only(folder):
+        assert run(config, tmp_path / "out") == 0  # nothing to write: nothing written
+        assert {p: p.stat().st_mtime_ns for p in folder.rglob("*")} == before
+        assert capsys.readouterr().err == ""
+        config.write_text(text.replace(*change))
+        assert run(config, tmp_path / "out") == 2  # a new point must be cached
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"error: {folder}/") and ".tmp" not in err

@@ -12,6 +12,7 @@ import pytest
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.errors import CacheEntryWarning, ConfigError
+from doe_mpc_cvx.studies.cache import EntryCache
 from doe_mpc_cvx.studies.pareto import (
     ParetoPoint,
     envelopes,
@@ -82,7 +83,7 @@ def test_a_damaged_cache_row_is_discarded_with_one_warning_and_recomputed(tmp_pa
     run_pareto_study(config, options)
     first = pd.read_csv(tmp_path / "p" / "fronts.csv")
     (point,) = study_points(config)
-    (tmp_path / "p" / "cache" / f"{point.key()}.json").write_bytes(damage)
+    EntryCache(tmp_path / "p" / "cache").paths(point.key())[0].write_bytes(damage)
     with pytest.warns(CacheEntryWarning, match="discarded, computing it again"):
         report = run_pareto_study(config, options)
     assert report.computed == 1 and report.cached == 0

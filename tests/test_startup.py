@@ -19,12 +19,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from doe_mpc_cvx import workers
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.studies import validation
+from doe_mpc_cvx.studies.cache import EntryCache
 
 # its module fixture is built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("startup")
@@ -229,8 +231,9 @@ def test_a_corrupted_multi_entry_is_discarded_and_computed_again(computed, tmp_p
     fresh = pd.read_csv(out / "warm_multi" / "summary.csv")
     (entry,) = (out / "warm_multi" / "cache").glob("*.json")
     record = json.loads(entry.read_text())
-    record["rows"][1]["run"] = "someone_else"
-    entry.write_text(json.dumps(record))
+    record["data"]["rows"][1]["run"] = "someone_else"  # with a valid digest: caught by the study's own checks
+    with np.load(entry.with_suffix(".npz")) as arrays:
+        EntryCache(entry.parent).store(record["key"], record["data"], dict(arrays))
     capsys.readouterr()
     _run(path, out)
     captured = capsys.readouterr()
@@ -245,7 +248,7 @@ def test_validation_ceilings_are_read_from_the_cache(computed, tmp_path, monkeyp
     out, path = _copy(computed, tmp_path)
     path.write_text(VALIDATION)
     fresh = pd.read_csv(out / "warm_validation" / "summary.csv")
-    assert len(list((out / "warm_validation" / "cache" / "ceilings").glob("*.npz"))) == 2  # c and V
+    assert len(list((out / "warm_validation" / "cache" / "ceilings").glob("*.json"))) == 2  # c and V
     def refuse(*args, **kwargs):
         raise AssertionError("a cached ceiling was computed again")
 

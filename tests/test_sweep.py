@@ -49,7 +49,7 @@ def test_a_3x3_grid_gives_9_rows_with_sweep_columns_and_refused_points(grid):
     _, folder = grid
     table = read(folder)
     assert len(table) == 9 and table["run_id"].is_unique
-    assert list(table.columns[-3:]) == ["controller.q_I", "controller.r", "error"]
+    assert list(table.columns[-4:]) == ["controller.q_I", "controller.r", "error", "warning"]
     assert sorted(set(table["controller.r"])) == ["1", "auto", "r_min_factor=2"]
     refused = table[table["error"] != ""]
     assert set(zip(refused["q_I"], refused["controller.r"], strict=True)) == {(1e4, "1"), (3e4, "1")}

@@ -10,6 +10,7 @@ from conftest import HEATER_DT, heater_reference
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.control import tuning
 from doe_mpc_cvx.control.tuning import information_weight_for_rmse
+from doe_mpc_cvx.studies.cache import EntryCache
 
 SETTINGS = {"horizon": 20, "dt": HEATER_DT}
 
@@ -21,17 +22,17 @@ def decades(answer: dmc.InformationWeight) -> float:
 
 def test_the_chosen_q_i_uses_the_tolerance_and_is_cached(heater, tmp_path):
     ref = heater_reference(120)
-    answer = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS, cache_dir=tmp_path)
+    answer = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS, cache=EntryCache(tmp_path))
     assert answer.within_tolerance and not answer.from_cache and answer.q_I > 0 and decades(answer) < 2
     # an independent closed loop at the chosen q_I tracks with the reported RMSE, inside the 10 % band
     res = dmc.run_closed_loop(heater, dmc.DoeMpc(heater, q_I=answer.q_I, **SETTINGS), reference=ref)
     assert res.tracking_rmse[0] == answer.rmse and 0.9 * 6.0 <= answer.rmse <= 6.0
     np.testing.assert_array_equal(answer.result.u, res.u)
     assert answer.runs[0][0] == 0.0 and answer.runs[0][1] < 6.0
-    cached = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS, cache_dir=tmp_path)
+    cached = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS, cache=EntryCache(tmp_path))
     assert cached.from_cache and cached.q_I == answer.q_I and cached.runs == answer.runs
     np.testing.assert_array_equal(cached.result.y, res.y)  # the cached weight run once more: the same run
-    other = information_weight_for_rmse(heater, 5.5, reference=ref, controller=SETTINGS, cache_dir=tmp_path)
+    other = information_weight_for_rmse(heater, 5.5, reference=ref, controller=SETTINGS, cache=EntryCache(tmp_path))
     assert not other.from_cache and other.rmse <= 5.5
 
 
@@ -81,13 +82,32 @@ def test_the_start_is_within_two_decades_on_another_model(settings):
     assert answer.within_tolerance and 0.027 <= answer.rmse <= 0.03 and decades(answer) < 2
 
 
-def fake_closed_loop(monkeypatch, curve):
-    """The search on a fake closed loop whose RMSE at q_I is ``curve(q_I)``, from the start 1."""
-    monkeypatch.setattr(tuning, "DoeMpc", lambda model, q_I, **kwargs: SimpleNamespace(q_I=q_I))
+def fake_closed_loop(monkeypatch, curve, refused_above=np.inf, **search):
+    """The search on a fake closed loop whose RMSE at q_I is ``curve(q_I)``, from the start 1; a controller above
+    ``refused_above`` is refused."""
+    def controller(model, q_I, **kwargs):
+        if q_I > refused_above:
+            raise dmc.ControllerError("the QP is numerically meaningless")
+        return SimpleNamespace(q_I=q_I)
+
+    monkeypatch.setattr(tuning, "DoeMpc", controller)
     monkeypatch.setattr(tuning, "run_closed_loop", lambda model, ctrl, *args, **kwargs: SimpleNamespace(
         q_I=ctrl.q_I, tracking_rmse_display=np.array([curve(ctrl.q_I)])))
     monkeypatch.setattr(tuning, "_start", lambda *args: 1.0)
-    return information_weight_for_rmse(None, 1.0)
+    return information_weight_for_rmse(None, 1.0, **search)
+
+
+@pytest.mark.parametrize("bound", ["q_max", "refused"])
+def test_a_loose_target_ends_at_the_largest_admissible_weight(monkeypatch, bound):
+    """Every weight tracks within half the target: the search ends at the bound (q_max) or just below the weights
+    whose controller is refused (it counts them as too large), with ``loose`` set; it never goes beyond either."""
+    answer = fake_closed_loop(monkeypatch, lambda q: 0.5, **({"q_max": 1e9} if bound == "q_max" else {}),
+                              refused_above=np.inf if bound == "q_max" else 3e4)
+    assert answer.loose and not answer.within_tolerance and answer.rmse == 0.5
+    if bound == "q_max":
+        assert answer.q_I == 1e9 and max(q for q, _ in answer.runs) == 1e9 and len(answer.runs) == 11
+    else:
+        assert 3e4 / (1 + 1e-3) < answer.q_I <= 3e4 and all(np.isinf(r) for q, r in answer.runs if q > 3e4)
 
 
 def test_a_non_monotone_rmse_gives_the_largest_weight_tried_within_the_tolerance(monkeypatch):

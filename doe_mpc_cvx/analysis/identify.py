@@ -39,17 +39,16 @@ same cores made them an order of magnitude slower.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
-from ..errors import SignalError
-from ..files import save_npy
+from ..errors import CacheEntryError, ModelError, SignalError
 from ..keys import array_digest, digest, model_fingerprint
 from ..maths.responses import impulse_responses, input_transform
 from ..maths.sensitivity import (
@@ -61,11 +60,12 @@ from ..maths.sensitivity import (
     sample_time,
 )
 from ..models import LinearGreyBoxModel
-from ..untrusted import load_array
 from ..workers import worker_pool
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+
+    from ..studies.cache import EntryCache
 
 #: Relative box ``theta / theta_ref`` the estimate is confined to (physical parameters stay positive).
 RELATIVE_BOUNDS = (0.05, 20.0)
@@ -101,7 +101,7 @@ class Fit:
     theta: np.ndarray
     cost: float
     nfev: int
-    success: bool
+    success: bool  # False also for a fit that left the model's range (theta and the errors NaN)
     message: str
     covariance: np.ndarray
     std_errors: np.ndarray
@@ -238,10 +238,15 @@ def fit_output_error(
     problem = _OutputError(model, names, u, y, 1.0 if sigma is None else sigma, dt, scale)
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
 
-    sol = scipy.optimize.least_squares(
-        problem.residuals, np.ones(len(names)), jac=problem.jacobian, bounds=RELATIVE_BOUNDS, method="trf",
-        x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-    )
+    try:
+        sol = scipy.optimize.least_squares(
+            problem.residuals, np.ones(len(names)), jac=problem.jacobian, bounds=RELATIVE_BOUNDS, method="trf",
+            x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+        )
+    except ModelError as exc:  # an iterate the model refuses (beyond its own ranges, e.g. the cathode's V > 100 m^3)
+        nan = np.full(len(names), np.nan)
+        return Fit(names, nan, np.nan, 0, False, f"the fit left the model's range: {exc}",
+                   np.full((len(names), len(names)), np.nan), nan, np.nan)
     residual_std = float(np.sqrt(2.0 * sol.cost / dof)) if dof > 0 else np.nan
     cov = _covariance(sol.jac, scale, residual_std**2 if sigma is None else 1.0)  # sol.jac is taken at sol.x
     return Fit(names, sol.x * scale, float(sol.cost), int(sol.nfev), bool(sol.success), str(sol.message), cov,
@@ -291,18 +296,18 @@ class MonteCarloResult:
 
     @property
     def std(self) -> np.ndarray:
-        """Empirical standard deviation of the estimates (``ddof = 1``)."""
-        return np.nanstd(self.estimates, axis=0, ddof=1)
+        """Empirical standard deviation of the estimates (``ddof = 1``; NaN with fewer than two fits)."""
+        return _over_fits(np.nanstd, self.estimates, ddof=1)
 
     @property
     def std_error_mean(self) -> np.ndarray:
         """Mean standard error the fits reported: close to :attr:`std` when the first-order covariance holds."""
-        return np.nanmean(self.std_errors, axis=0)
+        return _over_fits(np.nanmean, self.std_errors)
 
     @property
     def bias(self) -> np.ndarray:
-        """Mean estimate minus the true value."""
-        return np.nanmean(self.estimates, axis=0) - self.theta_true
+        """Mean estimate minus the true value (NaN without a fit)."""
+        return _over_fits(np.nanmean, self.estimates) - self.theta_true
 
     @property
     def std_over_crb(self) -> np.ndarray:
@@ -358,6 +363,13 @@ def _noise(rng: np.random.Generator, sigma: float | np.ndarray, shape: tuple[int
     return z @ np.linalg.cholesky(sigma).T if np.ndim(sigma) == 2 else sigma * z
 
 
+def _over_fits(statistic: Callable[..., np.ndarray], values: np.ndarray, **kwargs: int) -> np.ndarray:
+    """``statistic`` over the fits that succeeded (the rows without NaN), NaN where too few did (no warning)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return statistic(values, axis=0, **kwargs)
+
+
 def _run_chunk(chunk: _Chunk) -> np.ndarray:
     """Fit realisations ``start .. stop-1``: noise ``N(0, Sigma)``, guess ``theta_true (1 + U(-s, s))``; one row
     per realisation, its estimates then its standard errors (P + P)."""
@@ -382,34 +394,34 @@ def _chunk_key(chunk: _Chunk) -> str:
                    "guess_spread": chunk.guess_spread, "dt": chunk.dt, "u": array_digest(chunk.u)})
 
 
-def _chunk_path(chunk: _Chunk, cache_dir: Path) -> Path:
-    return cache_dir / _chunk_key(chunk) / f"chunk_{chunk.start:06d}_{chunk.stop:06d}.npy"
+def _chunk_entry(chunk: _Chunk) -> str:
+    return f"{_chunk_key(chunk)}_{chunk.start:06d}_{chunk.stop:06d}"
 
 
-def _chunk_problem(values: np.ndarray) -> str | None:
-    """What is wrong with a cached chunk (None if nothing): each row is a failed fit (all NaN) or positive finite
-    estimates with positive (possibly inf) standard errors."""
+def _check_chunk(_: object, arrays: dict[str, np.ndarray]) -> None:
+    """A cached chunk: each row a failed fit (all NaN) or positive finite estimates with positive (possibly inf)
+    standard errors (a :class:`~doe_mpc_cvx.errors.CacheEntryError` otherwise)."""
+    values = arrays["values"]
     fitted = values[~np.isnan(values).all(axis=1)]
     estimates, errors = np.split(fitted, 2, axis=1)
     if not (np.isfinite(estimates).all() and (estimates > 0).all() and (errors > 0).all()):
-        return ("holds estimates that are neither positive nor a failed fit (a row of NaN), or standard errors "
-                "that are not positive")
-    return None
+        raise CacheEntryError("holds estimates that are neither positive nor a failed fit (a row of NaN), or "
+                              "standard errors that are not positive")
 
 
-def _cached_chunk(chunk: _Chunk, cache_dir: Path | None) -> np.ndarray | None:
-    """A chunk's cached estimates and standard errors (rows of P + P), or None (none cached, or the file was
-    malformed and is discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`:
-    :func:`~doe_mpc_cvx.untrusted.load_array`)."""
-    if cache_dir is None:
+def _cached_chunk(chunk: _Chunk, cache: EntryCache | None) -> np.ndarray | None:
+    """A chunk's cached estimates and standard errors (rows of P + P), or None (none cached, or the entry was
+    discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`: :meth:`EntryCache.load`)."""
+    if cache is None:
         return None
-    return load_array(_chunk_path(chunk, cache_dir), (chunk.stop - chunk.start, 2 * len(chunk.params)),
-                      _chunk_problem)
+    shape = (chunk.stop - chunk.start, 2 * len(chunk.params))
+    found = cache.load(_chunk_entry(chunk), {"values": shape}, check=_check_chunk)
+    return None if found is None else found[1]["values"]
 
 
-def _store_chunk(chunk: _Chunk, cache_dir: Path | None, values: np.ndarray) -> None:
-    if cache_dir is not None:
-        save_npy(_chunk_path(chunk, cache_dir), values, root=cache_dir)
+def _store_chunk(chunk: _Chunk, cache: EntryCache | None, values: np.ndarray) -> None:
+    if cache is not None:
+        cache.store(_chunk_entry(chunk), {}, {"values": values})
 
 
 def monte_carlo(
@@ -422,7 +434,7 @@ def monte_carlo(
     guess_spread: float = 0.3,
     chunk_size: int = 25,
     n_workers: int | None = None,
-    cache_dir: Path | None = None,
+    cache: EntryCache | None = None,
     dt: float | None = None,
     executor: Executor | None = None,
 ) -> MonteCarloResult:
@@ -451,17 +463,17 @@ def monte_carlo(
         Initial guesses are ``theta_true (1 + U(-guess_spread, guess_spread))`` per parameter.
     chunk_size, n_workers
         Realisations per task and worker processes (default: the local core count; 1 runs in this process).
-    cache_dir
-        Folder for per-chunk results (written atomically, never through a symbolic link: the folder itself and
-        those inside it must be real folders); existing chunks are reused if they are well-formed (float64 of the
-        chunk's shape, each row positive estimates and standard errors or a failed fit's NaN), others are discarded
-        with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
+    cache
+        The cache of per-chunk results (a :class:`~doe_mpc_cvx.studies.cache.EntryCache`: written atomically,
+        checked when read); existing chunks are reused if they are well-formed (float64 of the chunk's shape, each
+        row positive estimates and standard errors or a failed fit's NaN), others are discarded with one
+        :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
     executor
         A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
         study); overrides ``n_workers``.
     """
     return monte_carlo_experiments([(plant, u)], n_realisations, sigma, seed, params, guess_spread, chunk_size,
-                                   n_workers, cache_dir, dt, executor)[0]
+                                   n_workers, cache, dt, executor)[0]
 
 
 def monte_carlo_experiments(
@@ -473,7 +485,7 @@ def monte_carlo_experiments(
     guess_spread: float = 0.3,
     chunk_size: int = 25,
     n_workers: int | None = None,
-    cache_dir: Path | None = None,
+    cache: EntryCache | None = None,
     dt: float | None = None,
     executor: Executor | None = None,
     on_chunk: Callable[[], object] | None = None,
@@ -507,7 +519,7 @@ def monte_carlo_experiments(
     todo: list[tuple[int, _Chunk]] = []
     for i, experiment_chunks in enumerate(chunks):
         for chunk in experiment_chunks:
-            cached = _cached_chunk(chunk, cache_dir)
+            cached = _cached_chunk(chunk, cache)
             if cached is None:
                 todo.append((i, chunk))
             else:
@@ -517,7 +529,7 @@ def monte_carlo_experiments(
 
     def finish(values: Iterable[np.ndarray]) -> None:
         for (i, chunk), fitted_chunk in zip(todo, values, strict=True):
-            _store_chunk(chunk, cache_dir, fitted_chunk)
+            _store_chunk(chunk, cache, fitted_chunk)
             results[(i, chunk.start)] = fitted_chunk
             if on_chunk is not None:
                 on_chunk()

@@ -46,10 +46,17 @@ def _trace(fim: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
 
 
 def _eigen(fim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues and vectors of a positive definite information (the prior, checked by :func:`prior_matrix`, plus
+    information). Where its smallest eigenvalues are lost in the rounding of the largest one (a cond beyond 1e16:
+    a sum of positive semidefinite terms then comes out with eigenvalues down to ``-P eps lam_max``), they are taken
+    at that level."""
     lam, vec = np.linalg.eigh(fim)
     if lam[0] <= 0:
-        raise ControllerError(f"the information matrix is singular (smallest eigenvalue {lam[0]:.3g}); "
-                              "use a positive prior for the D-, A- and E-criteria")
+        floor = lam[-1] * lam.size * np.finfo(float).eps
+        if not lam[0] >= -floor or floor <= 0:
+            raise ControllerError(f"the information matrix is singular (smallest eigenvalue {lam[0]:.3g}); "
+                                  "use a positive prior for the D-, A- and E-criteria")
+        lam = np.maximum(lam, floor)
     return lam, vec
 
 

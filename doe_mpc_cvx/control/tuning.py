@@ -2,11 +2,14 @@
 
 ``q_I`` has no natural scale for a new model, so :func:`information_weight_for_rmse` finds it by closed-loop runs of
 the experiment itself (its reference, length, plant and disturbance): the RMSE of ``q_I = 0`` first (if it already
-exceeds the tolerance, no design can do better), then a start from the model's scale below, steps of 10x up or down
-until the tolerance is bracketed, and bisection in ``log q_I`` until the RMSE lies within
-``[(1 - tolerance) max_rmse, max_rmse]``. The RMSE need not grow monotonically with ``q_I``: every run is kept and
-the answer is the largest ``q_I`` tried whose RMSE is within ``max_rmse``; the bisection is between it and the
-smallest larger ``q_I`` that was not. The answer is cached by the settings' digest.
+exceeds the tolerance, no design can do better: the target is unreachable), then a start from the model's scale
+below, steps of 10x up or down until the tolerance is bracketed, and bisection in ``log q_I`` until the RMSE lies
+within ``[(1 - tolerance) max_rmse, max_rmse]``. The weights stay within ``[0, q_max]``, and a weight whose
+controller is refused (a QP that would be numerically meaningless, a fold ``r`` below its ``r_min``) counts as one
+that fails the tolerance; a target that even the largest admissible weight does not reach is *loose*: the answer
+is that weight (``loose``). The RMSE need not grow monotonically with ``q_I``: every run is kept and the answer is
+the largest ``q_I`` tried whose RMSE is within ``max_rmse``; the bisection is between it and the smallest larger
+``q_I`` that was not. The answer is cached by the settings' digest.
 
 The scale (the start, docs/method.md "The scale of q_I"): with the tangent method a weight ``q_I`` pushes the plan
 by ``dU = H^-1 q_I Phi_I' z`` against the tracking curvature ``H = q_R Phi_R' Phi_R``, which costs a tracking error
@@ -27,15 +30,13 @@ sample along the stiffest tracking direction, and ``q_c`` is rescaled by ``tr(W 
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import ControllerError
-from ..files import atomic_write
+from ..errors import CacheEntryError, ControllerError
 from ..keys import array_digest, digest, model_fingerprint
 from ..models import LinearGreyBoxModel
 from .closed_loop import InputStep, run_closed_loop
@@ -43,8 +44,11 @@ from .controller import DoeMpc
 from .criteria import criterion_weight, lookup
 from .result import ClosedLoopResult
 
-#: Version of the cached answers (bumped when the search changes).
-TUNING_CACHE_VERSION = 2
+if TYPE_CHECKING:
+    from ..studies.cache import EntryCache
+
+#: Version of the cached answers (bumped when the search changes; 3: weights within q_max, refused ones, loose).
+TUNING_CACHE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,9 @@ class InformationWeight:
     ``rmse`` is the largest per-output RMSE in the ModelInfo display units (kPa for the cathode). ``q_I`` is the
     largest weight tried whose RMSE is at most ``max_rmse``; ``within_tolerance`` says whether that RMSE is also
     in the band ``[(1 - tolerance) max_rmse, max_rmse]`` (False when the runs ran out first, e.g. where the RMSE
-    jumps across the band). ``start`` is the model's scale the search started from.
+    jumps across the band, or a loose target). ``loose``: not even the largest admissible weight (``q_max``, or the
+    largest below a refused one) spends the band, so ``q_I`` is that weight. ``start`` is the model's scale the
+    search started from; a refused weight's RMSE is ``inf`` in ``runs``.
     ``result`` is the run at ``q_I`` (for an answer from the cache, ``from_cache``, that weight is run once more:
     the same numbers); it is not part of the cached record.
     """
@@ -65,6 +71,7 @@ class InformationWeight:
     start: float
     runs: tuple[tuple[float, float], ...]
     within_tolerance: bool
+    loose: bool = False
     from_cache: bool = False
     result: ClosedLoopResult | None = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -76,10 +83,11 @@ def information_weight_for_rmse(
     n_steps: int | None = None,
     tolerance: float = 0.1,
     plant: LinearGreyBoxModel | None = None,
-    cache_dir: Path | None = None,
+    cache: EntryCache | None = None,
     max_runs: int = 25,
     controller: Mapping[str, object] | None = None,
     disturbance: InputStep | None = None,
+    q_max: float = np.inf,
 ) -> InformationWeight:
     """The ``q_I`` whose closed loop tracks with an RMSE within ``[(1 - tolerance) max_rmse, max_rmse]``.
 
@@ -104,8 +112,9 @@ def information_weight_for_rmse(
         Relative width of the accepted band below ``max_rmse`` (0.1: within 10 %).
     plant
         The simulated plant (default the model).
-    cache_dir
-        Folder for the answer (``<digest>.json``, written atomically); a cached answer costs one run (``result``).
+    cache
+        Where the answer is kept (a :class:`~doe_mpc_cvx.studies.cache.EntryCache`, checked when read); a cached
+        answer costs one run (``result``).
     max_runs
         Budget of closed-loop runs (the ``q_I = 0`` run included).
     controller
@@ -113,6 +122,8 @@ def information_weight_for_rmse(
         ``dt``, ...).
     disturbance
         The input disturbance of the experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`).
+    q_max
+        The largest weight tried (a study's schema bound, 1e9).
     """
     if not (np.isfinite(max_rmse) and max_rmse > 0):
         raise ControllerError(f"max_rmse = {max_rmse!r} must be a positive tracking RMSE in output units")
@@ -125,20 +136,24 @@ def information_weight_for_rmse(
     def run(ctrl: DoeMpc) -> ClosedLoopResult:
         return run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
 
-    path = None
-    if cache_dir is not None:
-        digest = _digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs, disturbance)
-        path = Path(cache_dir) / f"{digest}.json"
-        if path.exists():
-            record = json.loads(path.read_text())
-            record["runs"] = tuple(tuple(run) for run in record["runs"])
-            result = run(DoeMpc(model, q_I=record["q_I"], **kwargs))  # type: ignore[arg-type]
-            return InformationWeight(**record, from_cache=True, result=result)
+    key = "" if cache is None else _digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs, disturbance,
+                                           q_max)
+    found = None if cache is None else cache.load(key, check=_check_record)
+    if found is not None:
+        record = found[0] | {"runs": tuple(tuple(run) for run in found[0]["runs"])}
+        result = run(DoeMpc(model, q_I=record["q_I"], **kwargs))  # type: ignore[arg-type]
+        return InformationWeight(**record, from_cache=True, result=result)
 
     kept: dict[float, ClosedLoopResult] = {}  # the run of the largest q_I so far within max_rmse (memory: one run)
 
     def rmse_at(q_i: float) -> float:
-        result = run(DoeMpc(model, q_I=q_i, **kwargs))  # type: ignore[arg-type]
+        try:
+            ctrl = DoeMpc(model, q_I=q_i, **kwargs)  # type: ignore[arg-type]
+        except ControllerError:
+            if q_i == 0.0:
+                raise
+            return np.inf  # beyond the admissible weights: counted as one that fails the tolerance
+        result = run(ctrl)
         value = _rmse(result)
         if value <= max_rmse and q_i >= max(kept, default=0.0):
             kept.clear()
@@ -147,17 +162,33 @@ def information_weight_for_rmse(
 
     base = rmse_at(0.0)
     if base > max_rmse:
-        raise ControllerError(f"even q_I = 0 tracks with RMSE {base:.4g} > max_rmse = {max_rmse:g}: the reference "
-                              "cannot be followed this closely; raise max_rmse or soften the reference")
+        units = set(getattr(getattr(model, "info", None), "output_units", None) or ())
+        unit = f" {units.pop()}" if len(units) == 1 and "" not in units else ""
+        raise ControllerError(f"max_rmse = {max_rmse:g}{unit} is unreachable: even q_I = 0 tracks with RMSE "
+                              f"{base:.4g}{unit}, so the reachable targets are max_rmse >= {base:.4g}{unit}; raise "
+                              "max_rmse or soften the reference")
     start = _start(DoeMpc(model, q_I=0.0, **kwargs), kept[0.0], max_rmse)  # type: ignore[arg-type]
-    runs = [(0.0, base), *_search(rmse_at, start, max_rmse, (1.0 - tolerance) * max_rmse, max_runs - 1)]
+    runs = [(0.0, base), *_search(rmse_at, start, max_rmse, (1.0 - tolerance) * max_rmse, max_runs - 1, q_max)]
     q_i, value = max(run for run in runs if run[1] <= max_rmse)
+    within = value >= (1.0 - tolerance) * max_rmse
+    above = [rmse for q, rmse in runs if q > q_i]  # loose: at the bound, or only refused weights above it
+    loose = not within and all(np.isinf(above)) and (bool(above) or q_i >= min(q_max, 1e15))
     answer = InformationWeight(q_I=q_i, rmse=value, max_rmse=float(max_rmse), start=start, runs=tuple(runs),
-                               within_tolerance=value >= (1.0 - tolerance) * max_rmse, result=kept[q_i])
-    if path is not None:
-        record = {key: item for key, item in vars(answer).items() if key not in ("from_cache", "result")}
-        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
+                               within_tolerance=within, loose=loose, result=kept[q_i])
+    if cache is not None:
+        cache.store(key, {name: item for name, item in vars(answer).items() if name not in ("from_cache", "result")})
     return answer
+
+
+def _check_record(record: object, arrays: object) -> None:
+    """A cached answer: exactly the fields of :class:`InformationWeight` that are kept, of their types."""
+    fields = {"q_I", "rmse", "max_rmse", "start", "runs", "within_tolerance", "loose"}
+    if not isinstance(record, dict) or set(record) != fields or not all(
+            isinstance(record[name], int | float) and not isinstance(record[name], bool)
+            for name in ("q_I", "rmse", "max_rmse", "start")) or not all(
+            isinstance(record[name], bool) for name in ("within_tolerance", "loose")) or not isinstance(
+            record["runs"], list) or not all(isinstance(run, list) and len(run) == 2 for run in record["runs"]):
+        raise CacheEntryError(f"is not an answer with exactly the fields {', '.join(sorted(fields))}")
 
 
 def _rmse(result: ClosedLoopResult) -> float:
@@ -166,23 +197,24 @@ def _rmse(result: ClosedLoopResult) -> float:
 
 
 def _search(rmse_at: Callable[[float], float], start: float, max_rmse: float, low_band: float,
-            budget: int) -> list[tuple[float, float]]:
+            budget: int, q_max: float = np.inf) -> list[tuple[float, float]]:
     """The ``(q_I, rmse)`` runs of the search from ``start`` (the module docstring), at most ``budget``.
 
     After each run: ``low``, the largest ``q_I`` tried with ``rmse <= max_rmse`` (0: none yet), ends the search
-    when its RMSE is in the band; else the next weight is 10x above it while no larger weight failed, 10x below the
-    smallest failure while none passed, and otherwise the geometric mean of ``low`` and the smallest failure above
-    it."""
+    when its RMSE is in the band; else the next weight is 10x above it (at most ``q_max``, each weight once) while
+    no larger weight failed, 10x below the smallest failure while none passed, and otherwise the geometric mean of
+    ``low`` and the smallest failure above it."""
     runs: list[tuple[float, float]] = []
-    q_i = start
-    while len(runs) < budget and 1e-15 <= q_i <= 1e15:
+    cap = min(q_max, 1e15)
+    q_i = min(start, cap)
+    while len(runs) < budget and q_i >= 1e-15 and all(q != q_i for q, _ in runs):
         runs.append((q_i, rmse_at(q_i)))
         low, low_rmse = max((run for run in runs if run[1] <= max_rmse), default=(0.0, 0.0))
         if low_rmse >= low_band:
             break
         high = min((q for q, value in runs if value > max_rmse and q > low), default=np.inf)
         if np.isinf(high):
-            q_i = 10.0 * low
+            q_i = min(10.0 * low, cap)
         elif low == 0.0:
             q_i = high / 10.0
         else:
@@ -214,10 +246,11 @@ def _start(ctrl: DoeMpc, base: ClosedLoopResult, max_rmse: float) -> float:
 
 def _digest(model: LinearGreyBoxModel, max_rmse: float, reference: np.ndarray | None, n_steps: int | None,
             tolerance: float, plant: LinearGreyBoxModel | None, kwargs: Mapping[str, object],
-            disturbance: InputStep | None) -> str:
+            disturbance: InputStep | None, q_max: float) -> str:
     """The answer's cache key (:mod:`doe_mpc_cvx.keys`): the search's settings and the models by their numbers."""
     return digest({
         "tuning_version": TUNING_CACHE_VERSION, "max_rmse": float(max_rmse), "n_steps": n_steps,
+        "q_max": str(float(q_max)),
         "tolerance": float(tolerance), "disturbance": disturbance, "controller": dict(kwargs),
         "model": model_fingerprint(model), "plant": model_fingerprint(plant or model),
         "reference": None if reference is None else array_digest(reference),

@@ -356,8 +356,8 @@ class GreyBoxModel:
                                  "comparisons on x, u or theta; e.g. sqrt(x**2 + eps) for |x|)")
         dt = self.info.sample_time_s
         if dt is not None:
-            x1 = self._rk4(x, u, dt, th)
-            with np.errstate(all="ignore"):
+            with np.errstate(all="ignore"):  # a trial step: a stiff model's NaN is the refusal below, not a warning
+                x1 = self._rk4(x, u, dt, th)
                 moved = float(np.abs(x1 - x).max())
                 scale = 100 * dt * float(np.abs(self.f(x, u, th)).max()) + 1e-9 * (float(np.abs(x).max()) + 1.0)
             if not np.all(np.isfinite(x1)) or moved > scale:

@@ -72,7 +72,9 @@ def _dynamics(h: np.ndarray, v: np.ndarray, th: np.ndarray) -> np.ndarray:
     """
     gains, crossed_gains, _ = _constants(np.result_type(th, _GAINS), h.ndim)
     v = np.asarray(v, dtype=np.result_type(gains, v))
-    outflow = th[:4] * np.sqrt(2.0 * GRAVITY * h)  # a_i sqrt(2 g h_i): Torricelli outflows, cm^3/s
+    # a_i sqrt(2 g h_i): Torricelli outflows, cm^3/s; an empty tank (a sample step may take a nearly dry upper tank
+    # below 0) has none (where h > 0 it is h itself, so the complex step and every positive level are unchanged)
+    outflow = th[:4] * np.sqrt(2.0 * GRAVITY * np.where(h.real > 0.0, h, 0.0))
     pumped = th[4:] * gains * v  # gamma1 k1 v1, gamma2 k2 v2: the pumps' flows to the lower tanks
     crossed = (1.0 - th[5:3:-1]) * crossed_gains * v[::-1]  # (1 - gamma2) k2 v2, (1 - gamma1) k1 v1
     rates = np.concatenate([outflow[2:] - outflow[:2] + pumped, crossed - outflow[2:]])

@@ -4,7 +4,8 @@
 the study against a bench through these nodes; everything else (model, controller, reference, ``n_steps``) is the
 study's. The section is checked when the file is read, without connecting (``doe-mpc validate``): node ids, that the
 outputs are as many as the model's, ``safe_input`` within every run's input limits, credentials given as the *name*
-of an environment variable, certificate files that exist. Imports no controller, solver or OPC UA library.
+of an environment variable, certificate files that exist. Imports no controller, solver or OPC UA library (a
+registered model is built to count its channels, as the ``doe`` kind's own checks do).
 """
 
 from __future__ import annotations
@@ -124,10 +125,23 @@ def check_bench(bench: BenchConfig, n_inputs: int, n_outputs: int, u_min: Any, u
                                   f"limits [{float(a):g}, {float(b):g}] of the study")
 
 
+def channels(point: Any) -> tuple[int, int, tuple[float, ...], tuple[float, ...]]:
+    """A ``doe`` point's numbers of inputs and outputs and its input limits ``u_min``, ``u_max`` (one per input):
+    the cathode's from its ``limits``, a registered model's from the model built (no controller)."""
+    if getattr(point, "cathode", True):
+        return 1, 1, (point.limits.u_min,), (point.limits.u_max,)
+    from .config import model_parts  # lazy: config imports this module for its field type (an import cycle)
+
+    parts = model_parts(point)
+    op = parts.model.operating_point()
+    u_min, u_max, _ = parts.limits.inputs(op.u0.size)
+    return op.u0.size, op.y0.size, tuple(map(float, u_min)), tuple(map(float, u_max))
+
+
 def with_bench(parse: Callable[[Any, Path], Any]) -> Callable[[Any, Path], Any]:
     """The ``doe`` kind's parser ``parse(raw, path)`` taking an optional ``bench:`` section: the study without it is
-    parsed as before, the section is validated (:class:`BenchConfig`, :func:`check_bench` against every run: the
-    ``doe`` kind's model is the cathode, one input and one output) and set as the study's ``bench``."""
+    parsed as before, the section is validated (:class:`BenchConfig`, then :func:`check_bench` against the
+    :func:`channels` of every run) and set as the study's ``bench``."""
 
     def parse_with_bench(raw: Any, path: Path | str = "<config>") -> Any:
         path = Path(path)
@@ -140,9 +154,14 @@ def with_bench(parse: Callable[[Any, Path], Any]) -> Callable[[Any, Path], Any]:
             bench = BenchConfig.model_validate(raw["bench"], context={"base_dir": path.parent})
         except ValidationError as exc:
             raise one_line_error(path, "bench", exc, BenchConfig) from None
+        checked = set()
         for run in study.runs:
+            key = repr((run.model, run.limits))  # the points of a sweep share them: each pair is built once
+            if key in checked:
+                continue
+            checked.add(key)
             try:
-                check_bench(bench, 1, 1, run.limits.u_min, run.limits.u_max)
+                check_bench(bench, *channels(run))
             except CrossFieldError as exc:
                 raise ConfigError(f"{path}: bench.{exc}") from None
         return study.model_copy(update={"bench": bench})

@@ -19,6 +19,8 @@ from pydantic import BeforeValidator
 
 #: Most points (runs x sweep grid) of one study.
 MAX_POINTS = 10_000
+#: The largest information weight a doe study takes (``controller.q_I``, and the one ``{max_rmse: e}`` may choose).
+MAX_Q_I = 1e9
 #: Controller build memory refused above this estimate (bytes), see :func:`controller_memory_bytes`.
 MAX_CONTROLLER_BYTES = 1_000_000_000
 #: Measured peak memory of building a controller per squared decision variable: horizon 200 took 148 MB, 400 took

@@ -1,22 +1,32 @@
-"""Cache of finished study points: ``<digest>.json`` (summary row, scalars) and ``<digest>.npz`` (trajectories).
+"""The cache of every study kind: one entry layout, read as untrusted input and bound to its key by a digest.
 
-A point is keyed by :meth:`~doe_mpc_cvx.studies.config.RunConfig.digest`, the hash of its resolved configuration, the
-package version and :data:`~doe_mpc_cvx.version.CACHE_VERSION` (a registered model's point by
-:meth:`~doe_mpc_cvx.studies.config.ModelRunConfig.digest`, which also holds its kind's code). Both files are
-written atomically, the arrays first, so a point counts as finished exactly when its JSON file exists; an
-interrupted run leaves no partial point.
+An entry is ``<stem>.json`` (a record of plain JSON: the entry format, its key, the digest of its content and the
+kind's data) and, if it holds arrays, ``<stem>.npz`` (float64 arrays), both written atomically, the arrays first, so
+an entry counts as finished exactly when its JSON file exists. ``stem`` is :func:`~doe_mpc_cvx.keys.digest` of the
+key and :data:`ENTRY_FORMAT`, so a new format never reads an old layout (its files are simply not looked up). Every
+kind uses :class:`EntryCache`: the doe points (:class:`PointCache` below, keyed by
+:meth:`~doe_mpc_cvx.studies.config.RunConfig.digest`), a ``multi`` study as a whole, each Pareto point, and the
+validation study's open-loop inputs, closed loops, ceilings, Monte Carlo chunks and summary.
 
-Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`): an entry is used only if it is a regular file of
-bounded size, its JSON record has every field with the right type, its run id, parameter and weights are those of
-the configuration it is looked up for, its arrays are float64 of the point's length and finite, and its summary
-numbers agree with its trajectories. Anything else is discarded with one warning line and computed again. File
-names and run ids always come from the configuration, never from a cache file.
+Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`). An entry is used only if both files are regular
+files of bounded size, the record has exactly its fields, names the key it is looked up for (a file copied or
+swapped from another entry names another), its arrays are float64 of the shapes the kind expects, the digest of the
+key, the data and the arrays' bytes equals the one recorded (an edit by hand, however consistent, changes it), and
+the kind's own checks pass (finite numbers, the configuration's run id, summary numbers that agree with the
+trajectories). Anything else prints one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` line, the entry is removed
+(a folder in its place too) and computed again; an entry that cannot be removed is one
+:class:`~doe_mpc_cvx.errors.OutputPathError` line. File names and run ids always come from the configuration,
+never from a cache file.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import shutil
+import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,19 +34,113 @@ from typing import Any
 import numpy as np
 
 from ..control.closed_loop import ClosedLoopResult
-from ..errors import CacheEntryError, DoeMpcError
+from ..errors import CacheEntryError, CacheEntryWarning, DoeMpcError, OutputPathError
 from ..files import atomic_write, save_npz
-from ..untrusted import discard, parse_json, parse_npz, read_capped
-from ..version import CACHE_VERSION
+from ..keys import digest, plain
+from ..untrusted import DEFAULT_MAX_BYTES, parse_json, parse_npz, read_capped
 from .config import Point
 from .experiment import Experiment, RunOutcome, column, summary_columns
+
+#: The layout of an entry (bump it when the layout changes: entries of another format are never looked up).
+ENTRY_FORMAT = 1
+RECORD_FIELDS = {"format", "key", "digest", "data"}
+#: The shapes of an entry's arrays, or how to get them from its data.
+Shapes = Mapping[str, tuple[int, ...]] | Callable[[Any], Mapping[str, tuple[int, ...]]]
+
+
+def content_digest(key: str, data: Any, arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 of an entry's key, data (JSON with sorted keys) and arrays (names, shapes, float64 bytes)."""
+    h = hashlib.sha256(json.dumps({"format": ENTRY_FORMAT, "key": key, "data": data}, sort_keys=True).encode())
+    for name in sorted(arrays):
+        values = np.ascontiguousarray(arrays[name], dtype="<f8")
+        h.update(json.dumps([name, list(values.shape)]).encode())
+        h.update(values.tobytes())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class EntryCache:
+    """Entries of one cache folder (module docstring); ``root`` is the study folder, which every write stays inside
+    (:func:`~doe_mpc_cvx.files.atomic_write`)."""
+
+    folder: Path
+    root: Path | None = None
+
+    def paths(self, key: str) -> tuple[Path, Path]:
+        """The entry's record and arrays files."""
+        stem = digest({"entry_format": ENTRY_FORMAT, "key": key})
+        return self.folder / f"{stem}.json", self.folder / f"{stem}.npz"
+
+    def store(self, key: str, data: Any, arrays: Mapping[str, np.ndarray] | None = None) -> None:
+        """Write an entry: its arrays (float64), then its record with the digest of its content."""
+        data = json.loads(json.dumps(plain(data)))  # as it is read back (tuples are lists)
+        values = {name: np.ascontiguousarray(a, dtype=float) for name, a in (arrays or {}).items()}
+        record_path, arrays_path = self.paths(key)
+        if values:
+            save_npz(arrays_path, values, root=self.root)
+        record = {"format": ENTRY_FORMAT, "key": key, "digest": content_digest(key, data, values), "data": data}
+        text = json.dumps(record)
+        atomic_write(record_path, lambda p: p.write_text(text), root=self.root)
+
+    def load(self, key: str, shapes: Shapes | None = None, *, max_bytes: int = DEFAULT_MAX_BYTES,
+             check: Callable[[Any, dict[str, np.ndarray]], None] | None = None
+             ) -> tuple[Any, dict[str, np.ndarray]] | None:
+        """The data and arrays of the entry ``key``, or None if there is none or it was discarded (module
+        docstring). ``shapes`` are those of its arrays (a function of its data where they depend on it; none: it
+        holds none), ``max_bytes`` caps its record, and ``check(data, arrays)`` raises
+        :class:`~doe_mpc_cvx.errors.CacheEntryError` for what the kind refuses."""
+        record_path, arrays_path = self.paths(key)
+        try:
+            raw = read_capped(record_path, max_bytes)
+            if raw is None:
+                return None
+            record = parse_json(raw)
+            if not isinstance(record, dict) or set(record) != RECORD_FIELDS:
+                raise CacheEntryError(f"is not a record with exactly the fields {', '.join(sorted(RECORD_FIELDS))}")
+            if record["format"] != ENTRY_FORMAT or record["key"] != key:
+                raise CacheEntryError("is another entry's record (copied or swapped): its key is not this one's")
+            data = record["data"]
+            wanted = dict((shapes(data) if callable(shapes) else shapes) or {})
+            arrays: dict[str, np.ndarray] = {}
+            if wanted:
+                cap = 2**16 + sum(2**10 + 8 * math.prod(shape) for shape in wanted.values())
+                npz = read_capped(arrays_path, cap)
+                if npz is None:
+                    raise CacheEntryError(f"has no arrays ({arrays_path.name} is missing)")
+                arrays = parse_npz(npz, wanted)
+            if record["digest"] != content_digest(key, data, arrays):
+                raise CacheEntryError("does not match its digest: edited, or another entry's arrays")
+            if check is not None:
+                check(data, arrays)
+        except CacheEntryError as exc:
+            self.discard(key, str(exc))
+            return None
+        return data, arrays
+
+    def discard(self, key: str, reason: str) -> None:
+        """Warn once (:class:`~doe_mpc_cvx.errors.CacheEntryWarning`) that an entry is discarded and remove its
+        files, a folder in their place too; one :class:`~doe_mpc_cvx.errors.OutputPathError` line if they cannot
+        be removed."""
+        record_path, arrays_path = self.paths(key)
+        for path in (record_path, arrays_path):
+            try:
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
+            except OSError as exc:
+                raise OutputPathError(f"cache entry {path} {reason} and cannot be removed ({exc.strerror or exc}); "
+                                      "remove it, or give --out a folder you can write to") from None
+        warnings.warn(CacheEntryWarning(f"cache entry {record_path} {reason}: discarded, computing it again"),
+                      stacklevel=3)
+
 
 ARRAYS = ("u_cmd", "u", "y", "y_ref", "psi", "slack_kpa", "solve_times_s")
 SCALARS = ("param", "dt", "fisher", "disturbance", "disturbance_t", "theta")
 #: Arrays that may hold NaN: the slack of a step whose solve failed is unknown.
 MAY_BE_NAN = ("slack_kpa",)
 #: Summary columns that are text.
-TEXT_COLUMNS = ("run_id", "param", "disturbance", "error")
+TEXT_COLUMNS = ("run_id", "param", "disturbance", "error", "warning")
 #: Summary columns that are a number, or the label asked for (``auto``, ``max_rmse=5``) when the point was refused.
 LABEL_COLUMNS = ("q_I", "r")
 #: Summary columns that must be finite numbers in the row of a point that ran.
@@ -127,70 +231,58 @@ def _check_arrays(arrays: dict[str, np.ndarray]) -> None:
 
 @dataclass(frozen=True)
 class PointCache:
-    """The cache folder of one study (``results/<study>/cache``); ``root`` is the study folder, which every
-    write stays inside (:func:`~doe_mpc_cvx.files.atomic_write`)."""
+    """The doe points of one study (``results/<study>/cache``), each an :class:`EntryCache` entry keyed by its
+    configuration's digest: ``{row, result}`` (the summary row; the scalars and step statuses, None for a refused
+    point) and the trajectories."""
 
-    folder: Path
-    root: Path | None = None
-
-    def _paths(self, config: Point) -> tuple[Path, Path]:
-        digest = config.digest()
-        return self.folder / f"{digest}.json", self.folder / f"{digest}.npz"
+    entries: EntryCache
 
     def store(self, outcome: RunOutcome) -> None:
-        """Write a finished point: its arrays (if it ran), then its JSON record."""
-        meta_path, arrays_path = self._paths(outcome.config)
-        record: dict[str, object] = {"cache_version": CACHE_VERSION, "row": outcome.row, "result": None}
-        result = outcome.result
+        """Write a finished point: its arrays (if it ran), then its record."""
+        result, arrays = outcome.result, None
+        scalars = None
         if result is not None:
             arrays = {name: getattr(result, name) for name in ARRAYS} | {"benchmark_u": outcome.benchmark_u}
-            save_npz(arrays_path, arrays, root=self.root)
-            record["result"] = {name: getattr(result, name) for name in SCALARS} | {"status": list(result.status)}
-        atomic_write(meta_path, lambda p: p.write_text(json.dumps(record, indent=1)), root=self.root)
+            scalars = {name: getattr(result, name) for name in SCALARS} | {"status": list(result.status)}
+        self.entries.store(outcome.config.digest(), {"row": outcome.row, "result": scalars}, arrays)
 
     def load(self, config: Point) -> RunOutcome | None:
-        """The cached outcome of a point, or None if it has not finished or its entry was discarded (malformed,
-        truncated, too large, not a regular file, inconsistent: one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`
-        line, and the entry is removed so that the point is computed again)."""
-        meta_path, arrays_path = self._paths(config)
+        """The cached outcome of a point, or None if it has not finished or its entry was discarded
+        (:meth:`EntryCache.load` and the point's checks: its row, scalars and arrays)."""
         try:
             exp: Experiment | None = Experiment.from_config(config)
         except DoeMpcError:  # a point refused before its controller is built: only an error row can be cached
             exp = None
         n_steps = 0 if exp is None else exp.n_steps
-        try:
-            data = read_capped(meta_path, max_json_bytes(n_steps))
-            if data is None:
-                return None
-            record = parse_json(data)
-            if not isinstance(record, dict) or set(record) != {"cache_version", "row", "result"}:
-                raise CacheEntryError("is not a record with exactly the keys cache_version, row and result")
-            if record["cache_version"] != CACHE_VERSION:
-                raise CacheEntryError(f"has cache_version {record['cache_version']!r}, not {CACHE_VERSION}")
-            if record["result"] is None:
-                return RunOutcome(config, check_row(record["row"], config, None), None, None)
+
+        def shapes(data: Any) -> dict[str, tuple[int, ...]]:
+            ran = isinstance(data, dict) and data.get("result") is not None
+            return array_shapes(exp) if ran and exp is not None else {}
+
+        def check(data: Any, arrays: dict[str, np.ndarray]) -> None:
+            if not isinstance(data, dict) or set(data) != {"row", "result"}:
+                raise CacheEntryError("does not hold exactly a row and a result")
+            if data["result"] is None:
+                check_row(data["row"], config, None)
+                return
             if exp is None:
                 raise CacheEntryError("has trajectories although its configuration is refused")
-            row = check_row(record["row"], config, n_steps)
-            scalars = _check_scalars(record["result"], config, n_steps)
-            shapes = array_shapes(exp)
-            npz = read_capped(arrays_path, 2**16 + 2 * 8 * sum(math.prod(shape) for shape in shapes.values()))
-            if npz is None:
-                raise CacheEntryError(f"has no trajectories ({arrays_path.name} is missing)")
-            arrays = parse_npz(npz, shapes)
+            row = check_row(data["row"], config, n_steps)
+            _check_scalars(data["result"], config, n_steps)
             _check_arrays(arrays)
-            result = ClosedLoopResult(
-                **{name: arrays[name] for name in ARRAYS},
-                **{name: scalars[name] for name in SCALARS},
-                status=tuple(scalars["status"]),
-                plant=exp.plant,
-                limits=exp.limits,
-            )
+            result = _result(exp, data["result"], arrays)
             if result.solver_failures != row["solver_failures"] or result.fisher != row["fisher"]:
                 raise CacheEntryError("row.solver_failures or row.fisher disagrees with the trajectories")
-        except CacheEntryError as exc:
-            discard(meta_path, str(exc))
-            if not arrays_path.is_dir():
-                arrays_path.unlink(missing_ok=True)
+
+        found = self.entries.load(config.digest(), shapes, max_bytes=max_json_bytes(n_steps), check=check)
+        if found is None:
             return None
-        return RunOutcome(config, row, result, arrays["benchmark_u"])
+        data, arrays = found
+        if data["result"] is None or exp is None:
+            return RunOutcome(config, data["row"], None, None)
+        return RunOutcome(config, data["row"], _result(exp, data["result"], arrays), arrays["benchmark_u"])
+
+
+def _result(exp: Experiment, scalars: dict[str, Any], arrays: dict[str, np.ndarray]) -> ClosedLoopResult:
+    return ClosedLoopResult(**{name: arrays[name] for name in ARRAYS}, **{name: scalars[name] for name in SCALARS},
+                            status=tuple(scalars["status"]), plant=exp.plant, limits=exp.limits)

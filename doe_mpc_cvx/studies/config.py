@@ -20,6 +20,7 @@ import io
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, get_args
 
@@ -40,10 +41,11 @@ from ..errors import ConfigError, SignalError
 from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
 from ..maths.signals import MAX_SAMPLES, polarization_length
-from ..models import Limits, LinearGreyBoxModel
+from ..models import CathodeModel, Limits, LinearGreyBoxModel
 from ..models.cathode import CATHODE_RANGES
 from ..models.registry import model_source_digest
-from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, checked_number, integer, number
+from .bench_config import BenchConfig
+from .bounds import MAX_POINTS, MAX_Q_I, CrossFieldError, check_controller_size, checked_number, integer, number
 from .model_section import (
     EXCITATION_SAMPLES,
     BenchmarkChoice,
@@ -53,8 +55,11 @@ from .model_section import (
     ReferenceSteps,
     build_model,
     check_benchmark,
+    check_levels,
     limits_for,
+    output_bounds,
     reference_steps,
+    steps_levels,
     study_dt,
     time_unit,
 )
@@ -212,8 +217,8 @@ def read_profile(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if len(values) == 0 or not np.all(np.isfinite(values)):
         raise ValueError(f"{path}: every row needs finite numeric t_s and y_Pa, and there must be at least one row")
     t, y = values[:, 0], values[:, 1]
-    if np.any(np.diff(t) <= 0) or np.any(y <= 0) or np.any(y > 1e7):
-        raise ValueError(f"{path}: t_s must be strictly increasing and y_Pa an absolute pressure in (0, 1e7] Pa")
+    if np.any(np.diff(t) <= 0) or np.any(y < 1e3) or np.any(y > 1e7):  # the bounds of reference.steps, limits.y_*
+        raise ValueError(f"{path}: t_s must be strictly increasing and y_Pa an absolute pressure in [1e3, 1e7] Pa")
     return t, y
 
 
@@ -295,7 +300,7 @@ class ControllerConfig(_Strict):
                 raise ValueError(f"q_I.{where}: {first['msg'].removeprefix('Value error, ')} (a mapping q_I is "
                                  "{max_rmse: e, tolerance: 0.1}, e the tracking RMSE in kPa)") from None
         try:
-            return checked_number(value, 0.0, 1e9, "per kPa^2", low_open=False, optional=False)
+            return checked_number(value, 0.0, MAX_Q_I, "per kPa^2", low_open=False, optional=False)
         except ValueError as exc:
             raise ValueError(f"{exc}, or {{max_rmse: e}} with e the tracking RMSE in kPa the design may use") from None
 
@@ -351,6 +356,25 @@ def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) 
     if steps[0][0] >= duration:
         raise CrossFieldError("reference.steps", steps[0][0], f"the first step time must lie inside the experiment, "
                            f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
+
+
+@lru_cache(maxsize=256)
+def _steady_pressure(model: ModelConfig, plant: PlantConfig) -> float:
+    cathode = CathodeModel(**model.model_dump()).with_parameters(**plant.model_dump(exclude_none=True))
+    return float(cathode.operating_point().y0[0])
+
+
+def check_plant_output(model: ModelConfig, plant: PlantConfig, limits: LimitsConfig) -> None:
+    """The plant (the model where ``plant`` gives no value) must rest within the output limits at ``model.u0``: a
+    plant whose steady pressure lies outside them is outside what the study can track (a 3.5e6 kPa RMSE)."""
+    pressure = _steady_pressure(model, plant)
+    if not limits.y_min <= pressure <= limits.y_max:
+        own = plant == PlantConfig() or not limits.y_min <= _steady_pressure(model, PlantConfig()) <= limits.y_max
+        raise CrossFieldError("model" if own else "plant", (model if own else plant).model_dump(exclude_none=True),
+                              f"the {'model' if own else 'plant'}'s steady pressure at u0 = {model.u0:g} A is "
+                              f"{pressure / 1e3:.4g} kPa, outside the output limits [{limits.y_min / 1e3:g}, "
+                              f"{limits.y_max / 1e3:g}] kPa; give values that rest within them or widen limits.y_min/"
+                              "y_max")
 
 
 class _Point(_Strict):
@@ -409,6 +433,7 @@ class RunConfig(_Point):
             check_disturbance(self.disturbance, self.limits, n)
         if self.reference.steps is not None:
             check_reference_steps(self.reference.steps, n)
+        check_plant_output(self.model, self.plant, self.limits)
         return self
 
     def digest(self) -> str:
@@ -571,15 +596,16 @@ def check_model_point(point: ModelRunConfig) -> None:
         if steps[0][0] >= n * dt:
             raise ConfigError(f"reference.steps[0] = {list(steps[0])}: the first step time must lie inside the "
                               f"experiment, [0, {n * dt:g}) {unit}; move it earlier or lengthen n_steps")
-        levels = [(f"reference.steps[{i}] = {list(row)}", np.broadcast_to(np.asarray(row[1:], dtype=float), (p,)))
-                  for i, row in enumerate(steps)]
-    low, high = (bound / scale for bound in parts.limits.outputs(p))
-    for key, level in levels:
-        if np.any(level < low) or np.any(level > high):
-            units = ", ".join(model.info.output_units) or "output units"  # type: ignore[attr-defined]
+        levels = steps_levels(steps, p)
+    check_levels(levels, model, parts.limits)
+    low, high = output_bounds(model, parts.limits)
+    for key, rest in (("model.values", model), ("plant.values", parts.plant)):  # a plant resting outside them
+        y0 = rest.operating_point().y0 / scale  # runs far outside them; a start given as x0 is no rest
+        if getattr(rest, "steady_state", True) and (np.any(y0 < low) or np.any(y0 > high)):
             bounds = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(low, high, strict=True))
-            raise ConfigError(f"{key}: the reference {', '.join(f'{v:g}' for v in level)} lies outside the output "
-                              f"limits {bounds} ({units}); give levels within them or widen limits.y_min/y_max")
+            raise ConfigError(f"{key}: the {key.split('.')[0]}'s steady output {', '.join(f'{v:g}' for v in y0)} "
+                              f"lies outside the output limits {bounds}; give values that rest within them or widen "
+                              "limits.y_min/y_max")
 
 
 #: Swept keys a run id already names (parameter, q_I, disturbance) or, for the committed studies' run ids to stay
@@ -658,6 +684,7 @@ class StudyConfig(_Strict):
     sweep_keys: tuple[str, ...] = ()
     outputs: OutputsConfig = OutputsConfig()
     source: Path | None = None
+    bench: BenchConfig | None = None
 
     @property
     def cathode(self) -> bool:

@@ -27,6 +27,7 @@ from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits, LinearGreyBoxModel
 from ..models.registry import model_source_digest
+from .bounds import MAX_Q_I
 from .config import (
     BenchmarkConfig,
     DisturbanceConfig,
@@ -47,11 +48,12 @@ from .mpc import controller_kwargs
 
 if TYPE_CHECKING:
     from ..control.controller import DoeMpc
+    from ..control.tuning import InformationWeight
 
 SUMMARY_COLUMNS = (
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
     "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures",
-    "hessian_min_eig", "error",
+    "hessian_min_eig", "error", "warning",
 )
 #: The summary columns of a registered model's study: the cathode's, the tracking RMSE and the largest slack in the
 #: outputs' display units (``y / output_scale``) instead of kPa.
@@ -203,18 +205,30 @@ class Experiment:
         return kwargs if self.config.cathode else kwargs | {"dt": self.dt}
 
     def information_weight(self) -> float:
-        """``controller.q_I``; for ``{max_rmse: e}`` the weight whose run of this experiment tracks with an RMSE in
-        ``[(1 - tolerance) e, e]`` (kPa for the cathode, the display units of another model), found by short
-        closed-loop runs (:func:`~doe_mpc_cvx.control.tuning.information_weight_for_rmse`)."""
+        """``controller.q_I``; for ``{max_rmse: e}`` the weight :attr:`information_search` found."""
+        q_i = self.config.controller.q_I
+        return q_i if not isinstance(q_i, RmseTarget) else self.information_search.q_I  # type: ignore[union-attr]
+
+    @cached_property
+    def information_search(self) -> InformationWeight | None:
+        """For ``q_I: {max_rmse: e}``, the search of the weight whose run of this experiment tracks with an RMSE in
+        ``[(1 - tolerance) e, e]`` (kPa for the cathode, the display units of another model), within the schema's
+        bound :data:`~doe_mpc_cvx.studies.bounds.MAX_Q_I` (:meth:`search_weight`); None for a fixed ``q_I``."""
+        return self.search_weight()
+
+    def search_weight(self, max_runs: int = 25) -> InformationWeight | None:
+        """:func:`~doe_mpc_cvx.control.tuning.information_weight_for_rmse` of this experiment's ``{max_rmse: e}``
+        (None for a fixed ``q_I``), in at most ``max_runs`` closed-loop runs: 1 runs ``q_I = 0`` only, which refuses
+        an unreachable target (what ``validate`` checks)."""
         q_i = self.config.controller.q_I
         if not isinstance(q_i, RmseTarget):
-            return q_i
+            return None
         from ..control.tuning import information_weight_for_rmse  # lazy: builds controllers (cvxpy); only when run
 
         return information_weight_for_rmse(
             self.model, q_i.max_rmse, reference=self.reference, n_steps=self.n_steps,
             tolerance=q_i.tolerance, plant=self.plant, controller=self.controller_settings(),
-            disturbance=self.disturbance).q_I
+            disturbance=self.disturbance, max_runs=max_runs, q_max=MAX_Q_I)
 
     def controller(self, q_I: float | None = None) -> DoeMpc:
         """The compiled DOE MPC of this experiment at ``q_I`` (default :meth:`information_weight`); raises

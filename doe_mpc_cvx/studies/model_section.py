@@ -202,6 +202,40 @@ def reference_steps(steps: ReferenceSteps, y0: np.ndarray, scale: np.ndarray, n:
     return np.where((index >= 0)[:, None], levels[np.maximum(index, 0)], y0)
 
 
+def output_bounds(model: LinearGreyBoxModel, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
+    """The output limits in output units (``y / output_scale``, what tables show), -inf/inf where not given."""
+    scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
+    low, high = limits.outputs(scale.size)
+    return low / scale, high / scale
+
+
+def steps_levels(steps: tuple[tuple[float, ...], ...], p: int) -> list[tuple[str, np.ndarray]]:
+    """The levels of a steps reference (output units) with their keys, ``reference.steps[i] = [t, y...]``."""
+    return [(f"reference.steps[{i}] = {list(row)}", np.broadcast_to(np.asarray(row[1:], dtype=float), (p,)))
+            for i, row in enumerate(steps)]
+
+
+def reference_levels(reference: object, start: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The levels a ``multi`` or ``pareto`` reference holds (output units): a steps reference's, the operating
+    point's (``start``); none for the benchmark's response, which its amplitude keeps within the limits."""
+    if isinstance(reference, ReferenceSteps):
+        return steps_levels(reference.steps, start.size)
+    return [("reference = 'operating_point'", start)] if reference == "operating_point" else []
+
+
+def check_levels(levels: list[tuple[str, np.ndarray]], model: LinearGreyBoxModel, limits: Limits) -> None:
+    """Every reference level (key, levels in output units) within the output limits: the same bounds for every
+    reference form and kind; one :class:`ConfigError` line naming the key otherwise."""
+    low, high = output_bounds(model, limits)
+    for key, level in levels:
+        if np.any(level < low) or np.any(level > high):
+            units = ", ".join(model.info.output_units) or "output units"  # type: ignore[attr-defined]
+            bounds = ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(low, high, strict=True))
+            raise ConfigError(f"{key}: the reference {', '.join(f'{v:g}' for v in level)} lies outside the output "
+                              f"limits {bounds} ({units}); give levels within them or widen limits.y_min/y_max")
+
+
 __all__ = ["EXCITATION_SAMPLES", "BenchmarkChoice", "Finite", "LimitsChoice", "ModelKind", "MultiModelConfig",
-           "ReferenceSteps", "StudySetting", "benchmark_input", "build_model", "check_benchmark",
-           "check_quadtank_values", "limits_for", "reference_steps", "series", "study_dt", "time_unit"]
+           "ReferenceSteps", "StudySetting", "benchmark_input", "build_model", "check_benchmark", "check_levels",
+           "check_quadtank_values", "limits_for", "output_bounds", "reference_levels", "reference_steps", "series",
+           "steps_levels", "study_dt", "time_unit"]

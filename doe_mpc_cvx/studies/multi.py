@@ -15,10 +15,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -26,17 +25,17 @@ import pandas as pd
 from ..control.closed_loop import run_closed_loop
 from ..control.criteria import CRITERIA, lookup
 from ..errors import CacheEntryError, DoeMpcError
-from ..files import atomic_write, prepare_study_folder, save_npz
-from ..keys import digest, plain
+from ..files import prepare_study_folder, write_if_changed
+from ..keys import digest
 from ..maths.sensitivity import information_matrix, output_sensitivities
 from ..maths.signals import MAX_SAMPLES
 from ..models import Limits, LinearGreyBoxModel
 from ..models.greybox import ModelInfo
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from ..untrusted import discard, parse_json, parse_npz, read_capped
+from .cache import EntryCache
 from .executors import run_points
-from .model_section import benchmark_input, reference_steps, study_dt, time_unit
+from .model_section import benchmark_input, check_levels, reference_levels, reference_steps, study_dt, time_unit
 from .model_section import limits_for as _limits
 from .model_section import series as _series
 from .mpc import build_controller
@@ -95,6 +94,7 @@ class _Setting:
         y_bench = np.asarray(y_bench).reshape(n, -1)
         y0 = model.operating_point().y0
         sigma = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
+        check_levels(reference_levels(config.reference, y0 / sigma), model, limits)
         if isinstance(config.reference, ReferenceSteps):
             reference = reference_steps(config.reference, y0, sigma, n, dt)
         else:
@@ -237,68 +237,77 @@ class _Computed:
     dt: float = 0.1
 
 
-def _cache_paths(folder: Path, key: str) -> tuple[Path, Path]:
-    return folder / "cache" / f"{key}.json", folder / "cache" / f"{key}.npz"
+def _entries(folder: Path) -> EntryCache:
+    return EntryCache(folder / "cache", root=folder)
 
 
 def _store(computed: _Computed, folder: Path, key: str) -> None:
-    """Write a study's result: the trajectories, then the JSON record (a study counts as cached exactly when its
-    record exists)."""
-    meta, arrays = _cache_paths(folder, key)
+    """Cache a study's result as one entry: its rows, units and the trajectories' shapes, and the trajectories."""
     shapes = {name: [list(u.shape), list(y.shape)] for name, (u, y) in computed.trajectories.items()}
-    save_npz(arrays, {f"{kind}_{i}": values for i, (u, y) in enumerate(computed.trajectories.values())
-                      for kind, values in (("u", u), ("y", y))}, root=folder)
-    record = {"rows": plain(computed.rows), "trajectories": shapes, "output_units": computed.output_units,
-              "time_unit": computed.time_unit, "dt": computed.dt}
-    atomic_write(meta, lambda p: p.write_text(json.dumps(record)), root=folder)
+    arrays = {f"{kind}_{i}": values for i, (u, y) in enumerate(computed.trajectories.values())
+              for kind, values in (("u", u), ("y", y))}
+    data = {"rows": computed.rows, "trajectories": shapes, "output_units": computed.output_units,
+            "time_unit": computed.time_unit, "dt": computed.dt}
+    _entries(folder).store(key, data, arrays)
+
+
+def _shapes(record: Any) -> dict[str, tuple[int, ...]]:
+    """The arrays' shapes a record names (none if it names none that could be: :func:`_check_record` refuses it)."""
+    shapes = record.get("trajectories") if isinstance(record, dict) else None
+    if not isinstance(shapes, dict) or not all(
+            isinstance(s, list) and len(s) == 2 and all(isinstance(d, list) and len(d) == 2 and all(
+                isinstance(k, int) and not isinstance(k, bool) and 0 < k <= MAX_SAMPLES for k in d) for d in s)
+            for s in shapes.values()):
+        return {}
+    return {f"{kind}_{i}": tuple(shape) for i, pair in enumerate(shapes.values())
+            for kind, shape in zip(("u", "y"), pair, strict=True)}
+
+
+#: The columns of a refused design's row, and of the benchmark's and a design's that ran.
+ERROR_ROW_KEYS = {"run", "criterion", "params", "q_I", "r", "error"}
+ROW_KEYS = ERROR_ROW_KEYS | {"logdet", "trace", "lambda_min", "logdet_gain_vs_benchmark", "tracking_rmse",
+                             "outputs_within_limits", "solver_failures", "n_steps", "solve_ms_median"}
+
+
+def _check_record(config: MultiStudyConfig, record: Any, arrays: dict[str, np.ndarray]) -> None:
+    """A cached study's record: this study's runs in order with text, number and flag values, the trajectories of
+    the runs without error, of the shapes named and finite (a :class:`CacheEntryError` otherwise)."""
+    names = ["benchmark", *(run.name for run in config.runs)]
+    if not isinstance(record, dict) or set(record) != {"rows", "trajectories", "output_units", "time_unit", "dt"}:
+        raise CacheEntryError("is not a record with exactly the keys rows, trajectories, output_units, time_unit "
+                              "and dt")
+    rows, shapes, units = record["rows"], record["trajectories"], record["output_units"]
+    if not isinstance(record["time_unit"], str) or len(record["time_unit"]) > 10:
+        raise CacheEntryError("time_unit is not a short text")
+    dt = record["dt"]
+    if not isinstance(dt, int | float) or isinstance(dt, bool) or not 0 < dt < np.inf:
+        raise CacheEntryError("dt is not a positive number")
+    if not isinstance(rows, list) or [r.get("run") if isinstance(r, dict) else None for r in rows] != names:
+        raise CacheEntryError(f"does not hold one row per run in order ({', '.join(names)})")
+    if not all(set(r) == (ROW_KEYS if r.get("error") == "" else ERROR_ROW_KEYS) for r in rows):
+        raise CacheEntryError("has a row without exactly the columns of a design that ran or was refused")
+    if not all(isinstance(v, str | int | float | bool) for r in rows for v in r.values()):
+        raise CacheEntryError("has a row value that is not text, a number or a flag")
+    if not isinstance(units, list) or not all(isinstance(u, str) for u in units):
+        raise CacheEntryError("output_units is not a list of text")
+    expected = {r["run"] for r in rows[1:] if r.get("error") == ""}
+    if not isinstance(shapes, dict) or set(shapes) != expected or len(_shapes(record)) != 2 * len(shapes):
+        raise CacheEntryError("trajectories are not the (n, m) and (n, p) shapes of the runs without error")
+    if not all(np.isfinite(a).all() for a in arrays.values()):
+        raise CacheEntryError("has trajectories with non-finite values")
 
 
 def _cached(config: MultiStudyConfig, folder: Path, key: str) -> _Computed | None:
-    """The cached result of a study, or None if there is none or it was discarded (not a record of this study's
-    runs in order with text, number and flag values, trajectories missing or of another shape or not finite: one
-    warning line, and the study is computed again)."""
-    meta, arrays = _cache_paths(folder, key)
-    names = ["benchmark", *(run.name for run in config.runs)]
-    try:
-        data = read_capped(meta, 2**20 + 2**12 * len(names))
-        if data is None:
-            return None
-        record = parse_json(data)
-        if not isinstance(record, dict) or set(record) != {"rows", "trajectories", "output_units", "time_unit",
-                                                           "dt"}:
-            raise CacheEntryError("is not a record with exactly the keys rows, trajectories, output_units, "
-                                  "time_unit and dt")
-        rows, shapes, units = record["rows"], record["trajectories"], record["output_units"]
-        if not isinstance(record["time_unit"], str) or len(record["time_unit"]) > 10:
-            raise CacheEntryError("time_unit is not a short text")
-        dt = record["dt"]
-        if not isinstance(dt, int | float) or isinstance(dt, bool) or not 0 < dt < np.inf:
-            raise CacheEntryError("dt is not a positive number")
-        if not isinstance(rows, list) or [r.get("run") if isinstance(r, dict) else None for r in rows] != names:
-            raise CacheEntryError(f"does not hold one row per run in order ({', '.join(names)})")
-        if not all(isinstance(v, str | int | float | bool) for r in rows for v in r.values()):
-            raise CacheEntryError("has a row value that is not text, a number or a flag")
-        if not isinstance(units, list) or not all(isinstance(u, str) for u in units):
-            raise CacheEntryError("output_units is not a list of text")
-        expected = {r["run"] for r in rows[1:] if r.get("error") == ""}
-        if not isinstance(shapes, dict) or set(shapes) != expected or not all(
-                isinstance(s, list) and len(s) == 2 and all(isinstance(d, list) and len(d) == 2 and all(
-                    isinstance(k, int) and 0 < k <= MAX_SAMPLES for k in d) for d in s) for s in shapes.values()):
-            raise CacheEntryError("trajectories are not the (n, m) and (n, p) shapes of the runs without error")
-        wanted = {f"{kind}_{i}": tuple(shape) for i, pair in enumerate(shapes.values())
-                  for kind, shape in zip(("u", "y"), pair, strict=True)}
-        npz = read_capped(arrays, 2**16 + 8 * sum(int(np.prod(s)) for s in wanted.values()) + 2**10 * len(wanted))
-        if npz is None:
-            raise CacheEntryError(f"has no trajectories ({arrays.name} is missing)")
-        loaded = parse_npz(npz, wanted)
-        if not all(np.isfinite(a).all() for a in loaded.values()):
-            raise CacheEntryError("has trajectories with non-finite values")
-    except CacheEntryError as exc:
-        discard(meta, str(exc))
-        arrays.unlink(missing_ok=True)
+    """The cached result of a study, or None if there is none or it was discarded (:meth:`EntryCache.load` and
+    :func:`_check_record`: one warning line, and the study is computed again)."""
+    n_runs = 1 + len(config.runs)
+    found = _entries(folder).load(key, _shapes, max_bytes=2**20 + 2**12 * n_runs,
+                                  check=lambda record, arrays: _check_record(config, record, arrays))
+    if found is None:
         return None
-    trajectories = {name: (loaded[f"u_{i}"], loaded[f"y_{i}"]) for i, name in enumerate(shapes)}
-    return _Computed(rows, trajectories, units, record["time_unit"], float(dt))
+    record, loaded = found
+    trajectories = {name: (loaded[f"u_{i}"], loaded[f"y_{i}"]) for i, name in enumerate(record["trajectories"])}
+    return _Computed(record["rows"], trajectories, record["output_units"], record["time_unit"], float(record["dt"]))
 
 
 def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyReport:
@@ -317,9 +326,9 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
         computed = _compute(config, options)
         _store(computed, folder, key)
     table = pd.DataFrame(computed.rows)
-    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False), root=folder)
+    write_if_changed(folder / "summary.csv", table.to_csv(index=False), root=folder)
     markdown = _markdown(config, table, computed)
-    atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
+    write_if_changed(folder / "summary.md", markdown, root=folder)
     figure_keys = {name: digest({"study": key, "figure": name}) for name in FIGURES}
     if options.force or not all(up_to_date(folder / name, k, folder) for name, k in figure_keys.items()):
         setting = _setting(config)

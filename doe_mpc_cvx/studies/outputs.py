@@ -6,6 +6,7 @@ so the table and the figures can be regenerated from the cache without solving a
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, replace
@@ -16,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import CacheEntryError
-from ..files import atomic_write
+from ..files import atomic_write, write_if_changed
 from ..keys import data_digest
 from ..plots import DPI, plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
 from ..untrusted import read_capped
@@ -94,7 +95,10 @@ def write_keyed(path: Path, key: str, root: Path, write: Callable[[Path], None])
     """Write the output file ``path`` of the study folder ``root`` atomically (``write(tmp)``, see
     :func:`~doe_mpc_cvx.files.atomic_write`) with its key (:func:`store_key`). The old key is removed first, so
     a write cut short (Ctrl-C, a full disk) never leaves a key that vouches for another content."""
-    _key_path(path, root).unlink(missing_ok=True)
+    stored = _key_path(path, root)
+    if stored.is_dir() and not stored.is_symlink():  # a folder in the place of a cache file: replaced
+        shutil.rmtree(stored)
+    stored.unlink(missing_ok=True)
     atomic_write(path, write, root=root)
     store_key(path, key, root)
 
@@ -141,10 +145,11 @@ def sweep_columns(study: StudyConfig) -> list[str]:
 
 
 def summary_frame(study: StudyConfig, outcomes: Sequence[RunOutcome]) -> pd.DataFrame:
-    """One row per point: the README's summary columns, ``hessian_min_eig``, the sweep keys, then ``error``."""
+    """One row per point: the README's summary columns, ``hessian_min_eig``, the sweep keys, then ``error`` and
+    ``warning``."""
     extra = sweep_columns(study)
     rows = [o.row | {key: value_label(o.config.value_at(key)) for key in extra} for o in outcomes]
-    return pd.DataFrame(rows, columns=[*summary_columns(study.cathode)[:-1], *extra, "error"])
+    return pd.DataFrame(rows, columns=[*summary_columns(study.cathode)[:-2], *extra, "error", "warning"])
 
 
 def short_label(value: object) -> str:
@@ -211,6 +216,9 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame, finished: Sequence
     lines = [f"# Study `{study.study}`", "", study.description.strip(), "",
              f"Fisher-information gain of each DOE-MPC experiment over the {benchmark} benchmark of the same "
              "length under the same disturbance.", *note, "", *markdown_table(table[cols])]
+    warned = table[table["warning"] != ""]
+    if not warned.empty:
+        lines += ["", "Warnings:", "", *(f"- {row['run_id']}: {row['warning']}" for _, row in warned.iterrows())]
     best = best_rows(study, table)
     if len(table) > len(best) > 0:
         limit = study.outputs.best_max_rmse_kpa
@@ -243,10 +251,10 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
     on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
-    atomic_write(folder / "summary.csv", lambda p: table.to_csv(p, index=False, float_format="%.10g"), root=folder)
+    write_if_changed(folder / "summary.csv", table.to_csv(index=False, float_format="%.10g"), root=folder)
     finished = [o for o in outcomes if o.result is not None]
     markdown = summary_markdown(study, table, finished)
-    atomic_write(folder / "summary.md", lambda p: p.write_text(markdown), root=folder)
+    write_if_changed(folder / "summary.md", markdown, root=folder)
     if study.outputs.timeseries:  # each written again only when its point changed (a CSV costs 60 ms)
         for o in finished:
             path, key = folder / "timeseries" / f"{o.run_id}.csv", point_key("timeseries", [o])

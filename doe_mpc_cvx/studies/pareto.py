@@ -29,9 +29,7 @@ the point and the study's shared settings), so a rerun only computes new points.
 from __future__ import annotations
 
 import functools
-import json
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -48,21 +46,23 @@ from ..control.closed_loop import (
 )
 from ..control.result import Channels
 from ..errors import CacheEntryError, ConfigError, DoeMpcError
-from ..files import atomic_write, prepare_study_folder
+from ..files import prepare_study_folder, write_if_changed
 from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT, fisher_information
 from ..maths.signals import polarization_curve
 from ..models import Limits
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from ..untrusted import discard, parse_json, read_capped
 from .bounds import CrossFieldError
+from .cache import EntryCache
 from .executors import run_points
 from .model_section import (
     ReferenceSteps,
     benchmark_input,
     build_model,
+    check_levels,
     limits_for,
+    reference_levels,
     reference_steps,
     series,
     study_dt,
@@ -99,10 +99,7 @@ class ParetoPoint:
     model_source: str | None = None
 
     def key(self) -> str:
-        data = asdict(self)
-        if not self.setting:  # the default cathode's points keep the keys they had before other models came
-            del data["setting"], data["model_source"]
-        return digest({"version": PARETO_CACHE_VERSION, **data}, 20)  # the one key scheme
+        return digest({"version": PARETO_CACHE_VERSION, **asdict(self)}, 20)  # the one key scheme
 
     def label(self) -> str:
         """A readable id: ``<param>-<method>-<disturbance>-qI<q_I>-r<r>`` (``r auto`` for the fold)."""
@@ -200,8 +197,9 @@ class _Setting:
             dt, limits = study_dt(section, model), limits_for(section, model)  # type: ignore[arg-type]
             bench = series(benchmark_input(section, model, limits, dt))  # type: ignore[arg-type]
             n, op = bench.shape[0], model.operating_point()
+            scale = np.asarray(model.output_scale, dtype=float)
+            check_levels(reference_levels(section.reference, op.y0 / scale), model, limits)
             if isinstance(section.reference, ReferenceSteps):
-                scale = np.asarray(model.output_scale, dtype=float)
                 reference = series(reference_steps(section.reference, op.y0, scale, n, dt))
             elif section.reference == "benchmark":
                 reference = output_response(model, bench, dt)
@@ -371,12 +369,12 @@ def envelopes(table: pd.DataFrame) -> pd.DataFrame:
 def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
     """Compute the points not in ``cache/`` on the shared pool, then write fronts, envelopes, summary and figure."""
     folder = prepare_study_folder(options.out_root, config.study)
-    cache = folder / "cache"
+    cache = EntryCache(folder / "cache", root=folder)
     points = study_points(config)
     rows: dict[str, dict[str, object]] = {}
     if not options.force:
         for point in points:
-            row = load_cached_row(cache / f"{point.key()}.json", point)
+            row = load_cached_row(cache, point)
             if row is not None:
                 rows[point.key()] = row
     n_cached = len(rows)
@@ -386,19 +384,17 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
 
     def keep(point: ParetoPoint, row: dict[str, object]) -> None:  # cached as soon as it is done
         rows[point.key()] = row
-        text = json.dumps(row)
-        atomic_write(cache / f"{point.key()}.json", lambda path: path.write_text(text), root=folder)
+        cache.store(point.key(), row)
 
     for point, row in run_points(point_task, todo, options, config.study):
         keep(point, row)
     table = pd.DataFrame([rows[p.key()] for p in points], columns=list(front_columns(config.cathode)))
     table.insert(0, "run_id", [p.label() for p in points])
     fronts = envelopes(table)
-    atomic_write(folder / "fronts.csv", lambda path: table.to_csv(path, index=False), root=folder)
-    atomic_write(folder / "summary.csv", lambda path: table.to_csv(path, index=False), root=folder)  # for `show`
-    atomic_write(folder / "envelopes.csv", lambda path: fronts.to_csv(path, index=False), root=folder)
+    for name, frame in (("fronts.csv", table), ("summary.csv", table), ("envelopes.csv", fronts)):  # summary: `show`
+        write_if_changed(folder / name, frame.to_csv(index=False), root=folder)
     markdown = summary_markdown(config, table)
-    atomic_write(folder / "summary.md", lambda path: path.write_text(markdown), root=folder)
+    write_if_changed(folder / "summary.md", markdown, root=folder)
     args = (table,) if config.cathode else (table, rmse_unit(config))
     render_figures([FigureJob(folder / "fronts.png", plot_fronts, args)], options.pool, root=folder,
                    force=options.force)
@@ -406,29 +402,33 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
     return StudyReport(folder=folder, computed=len(todo), cached=n_cached, failed=len(errors), errors=errors)
 
 
-def load_cached_row(path: Path, point: ParetoPoint) -> dict[str, object] | None:
-    """A point's cached row, or None if there is none or it was discarded (not a regular file of at most 64 kB of
-    JSON holding exactly the front's columns, with this point's parameter and method, numbers where numbers go):
-    one warning line, and the point is computed again. The file name is the point's key, never its content."""
+#: The columns of a point that ran that must be finite numbers (as the cathode's names them).
+FINITE_WHEN_RUN = ("q_I", "tracking_rmse_kpa", "fisher_gain_pct", "fisher", "fisher_benchmark", "max_slack_kpa",
+                   "solver_failures")
+
+
+def load_cached_row(cache: EntryCache, point: ParetoPoint) -> dict[str, object] | None:
+    """A point's cached row, or None if there is none or it was discarded (:meth:`EntryCache.load`, and not a row
+    of exactly the front's columns with this point's parameter, method and ``q_I``, text and numbers where they
+    go, finite numbers where the point ran): one warning line, and the point is computed again."""
     columns = front_columns(point.cathode)
-    try:
-        data = read_capped(path, 2**16)
-        if data is None:
-            return None
-        row = parse_json(data)
+    text = ("param", "method", "disturbance", "start", "error")
+
+    def check(row: Any, arrays: dict[str, np.ndarray]) -> None:
         if not isinstance(row, dict) or set(row) != set(columns):
             raise CacheEntryError(f"is not a row with exactly the columns {', '.join(columns)}")
-        if row["param"] != point.param or row["method"] != point.method:
-            raise CacheEntryError("belongs to another point (param or method differ)")
-        text = ("param", "method", "disturbance", "start", "error")
         if not all(isinstance(row[key], str) for key in text) or not all(
                 isinstance(row[key], int | float) and not isinstance(row[key], bool)
                 for key in columns if key not in text):
             raise CacheEntryError("has a value of the wrong type")
-    except CacheEntryError as exc:
-        discard(path, str(exc))
-        return None
-    return row
+        if row["param"] != point.param or row["method"] != point.method or row["q_I"] != point.q_I:
+            raise CacheEntryError("belongs to another point (param, method or q_I differ)")
+        finite = [key if point.cathode else key.removesuffix("_kpa") for key in FINITE_WHEN_RUN]
+        if not row["error"] and not all(np.isfinite(row[key]) for key in finite):
+            raise CacheEntryError(f"has a value of {', '.join(finite)} that is not a finite number")
+
+    found = cache.load(point.key(), max_bytes=2**16, check=check)
+    return None if found is None else found[0]
 
 
 def summary_markdown(config: ParetoConfig, table: pd.DataFrame) -> str:

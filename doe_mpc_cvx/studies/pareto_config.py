@@ -23,8 +23,9 @@ if TYPE_CHECKING:
     from .pareto import ParetoPoint
 
 
-#: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``).
-PARETO_CACHE_VERSION = 1
+#: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``; 2: every point's key
+#: holds its model setting).
+PARETO_CACHE_VERSION = 2
 FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct", "fisher",
                  "fisher_benchmark", "max_slack_kpa", "solver_failures", "start", "iterations", "error")
 #: The columns of a model other than the cathode: RMSE and slack in the outputs' QP units (``y / output_scale``).

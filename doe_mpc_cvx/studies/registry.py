@@ -55,7 +55,7 @@ def _fixed(columns: tuple[str, ...]) -> Callable[[pd.DataFrame], list[str]]:
 
 
 DOE_SHOW_COLUMNS = ("param", "disturbance", "q_I", "r", "r_min", "fisher_gain_pct", "tracking_rmse_kpa",
-                    "tracking_rmse", "max_slack_kpa", "max_slack", "solver_failures", "error")
+                    "tracking_rmse", "max_slack_kpa", "max_slack", "solver_failures", "error", "warning")
 MULTI_SHOW_COLUMNS = ("run", "criterion", "params", "q_I", "r", "logdet", "logdet_gain_vs_benchmark", "lambda_min",
                       "tracking_rmse", "outputs_within_limits", "solver_failures", "error")
 VALIDATION_SHOW_COLUMNS = ("design", "plant", "fisher_gain_c_pct", "achieved_over_ceiling_c", "fisher_gain_V_pct",

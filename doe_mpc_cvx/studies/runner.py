@@ -23,7 +23,7 @@ from ..control.closed_loop import ClosedLoopResult, describe_disturbance, run_cl
 from ..errors import DoeMpcError
 from ..files import prepare_study_folder
 from ..models.cathode import CATHODE_CURRENT_UNIT
-from .cache import PointCache
+from .cache import EntryCache, PointCache
 from .config import ModelRunConfig, Point, RmseTarget, StudyConfig, value_label
 from .executors import run_points
 from .experiment import Experiment, RunOutcome, column, input_step, model_setting, summary_columns
@@ -49,7 +49,7 @@ def _base_row(config: Point) -> dict[str, object]:
     return row | {
         "run_id": config.run_id(), "param": c.param, "q_R": c.q_R, "q_I": value_label(config.value_at("controller.q_I"))
         if isinstance(c.q_I, RmseTarget) else c.q_I,
-        "r": value_label(config.value_at("controller.r")), "error": "",
+        "r": value_label(config.value_at("controller.r")), "error": "", "warning": "",
         "disturbance": describe_disturbance(input_step(config.disturbance), input_unit(config)),
     }
 
@@ -79,6 +79,7 @@ def run_experiment(config: Point) -> RunOutcome:
     fisher_bench = exp.benchmark_fisher()
     solve_ms = result.solve_times_s * 1e3
     row |= {
+        "warning": "; ".join(run_warnings(exp, result)),
         "fisher": result.fisher,
         "fisher_benchmark": float(fisher_bench),
         "fisher_gain_pct": float(100.0 * (result.fisher / fisher_bench - 1.0)),
@@ -92,6 +93,34 @@ def run_experiment(config: Point) -> RunOutcome:
     return RunOutcome(config, row, result, bench_u)
 
 
+def run_warnings(exp: Experiment, result: ClosedLoopResult) -> list[str]:
+    """What a point that ran should say besides its numbers, one short sentence each: a ``{max_rmse: e}`` target
+    that is loose (even the largest admissible ``q_I`` tracks better) or whose band no weight met, a reference
+    outside the output limits, a plant output that left them (by more than 1e-6, the solver's tolerance)."""
+    found, search = [], exp.information_search
+    scale, units, names = result.channels.output_scale, result.channels.output_units, result.channels.output_names
+    unit = f" {units[0]}" if len(set(units)) == 1 and units[0] else ""
+    if search is not None and not search.within_tolerance:
+        target, tolerance = f"q_I: {{max_rmse: {search.max_rmse:g}}}", exp.config.controller.q_I.tolerance  # type: ignore[union-attr]
+        band = f"[{(1 - tolerance) * search.max_rmse:.4g}, {search.max_rmse:g}]{unit}"
+        found.append(f"{target} is loose: the largest admissible q_I, {search.q_I:g}, tracks with RMSE "
+                     f"{search.rmse:.4g}{unit}, below {band}" if search.loose else
+                     f"{target}: none of the {len(search.runs)} q_I tried tracks within {band}; q_I = "
+                     f"{search.q_I:g}, the largest within max_rmse, tracks with {search.rmse:.4g}{unit}")
+    n = result.n_steps
+    y_min, y_max = (bound / scale for bound in exp.limits.outputs(scale.size))
+    for what, values, tol in (("the reference", exp.reference[:n], 0.0), ("the plant's output", result.y, 1e-6)):
+        values = np.reshape(values, (n, -1)) / scale  # display units
+        for side, excess, bound, extreme in (("above the output limit y_max", values - y_max, y_max, np.max),
+                                             ("below the output limit y_min", y_min - values, y_min, np.min)):
+            j = int(np.argmax(np.max(excess, axis=0)))  # the channel that leaves its limit the most
+            if np.max(excess[:, j]) > tol:
+                channel = f" {names[j]}" if len(names) > 1 else ""
+                found.append(f"{what}{channel} reaches {extreme(values[:, j]):.4g}{unit}, {side} = "
+                             f"{bound[j]:.4g}{unit}")
+    return found
+
+
 def run_point(config: Point) -> RunOutcome:
     """:func:`run_experiment` for an executor: an unexpected exception becomes a non-final row, never a crash."""
     try:
@@ -102,13 +131,17 @@ def run_point(config: Point) -> RunOutcome:
 
 
 def check_study(study: StudyConfig) -> list[str]:
-    """Build every point's controller without running it; one message per distinct reason a point is refused,
-    naming the points it refuses (up to three, then their number)."""
+    """Build every point's controller without running it (a ``{max_rmse: e}`` point's: run it at ``q_I = 0``, which
+    tells whether the target is reachable); one message per distinct reason a point is refused, naming the points it
+    refuses (up to three, then their number)."""
     refused: dict[str, list[str]] = {}
     for config in study.runs:
-        try:  # a weight chosen by runs ({max_rmse: e}) is checked at q_I = 0: its other settings, without running
+        try:  # a weight chosen by runs ({max_rmse: e}): the run at q_I = 0 refuses an unreachable target
             exp = Experiment.from_config(config)
-            exp.controller(q_I=None if isinstance(config.controller.q_I, float) else 0.0)
+            if isinstance(config.controller.q_I, RmseTarget):
+                exp.search_weight(max_runs=1)
+            else:
+                exp.controller()
         except DoeMpcError as exc:
             refused.setdefault(str(exc), []).append(config.run_id())
     return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]
@@ -142,7 +175,9 @@ class StudyReport:
     """What a study run did: where its outputs are and how many points were computed, cached or failed.
 
     ``errors`` holds the error of every point that failed or was refused (one entry per point, in study order);
-    the command line lists each distinct one once with its count and exits non-zero if there is any.
+    the command line lists each distinct one once with its count and exits non-zero if there is any. ``warnings``
+    holds the warning of every point that ran but should say more than its numbers (its row's ``warning``); the
+    command line lists each distinct one once, ``warning: ...``, and they do not change the exit status.
     """
 
     folder: Path
@@ -150,15 +185,17 @@ class StudyReport:
     cached: int
     failed: int
     errors: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
     def describe(self, name: str) -> str:
         return (f"{name}: {self.computed} points computed, {self.cached} from cache, {self.failed} with errors; "
                 f"results in {self.folder}/")
 
-    def reasons(self) -> list[tuple[str, int]]:
-        """Each distinct error with the number of points that have it, in order of first appearance."""
+    def reasons(self, texts: tuple[str, ...] | None = None) -> list[tuple[str, int]]:
+        """Each distinct error (or text of ``texts``, e.g. :attr:`warnings`) with the number of points that have
+        it, in order of first appearance."""
         counts: dict[str, int] = {}
-        for error in self.errors:
+        for error in self.errors if texts is None else texts:
             counts[error] = counts.get(error, 0) + 1
         return list(counts.items())
 
@@ -166,7 +203,7 @@ class StudyReport:
 def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyReport:
     """Run every point of a study not in its cache, then write its outputs under ``options.out_root / study``."""
     folder = prepare_study_folder(options.out_root, study.study)
-    cache = PointCache(folder / "cache", root=folder)
+    cache = PointCache(EntryCache(folder / "cache", root=folder))
     done: dict[str, RunOutcome] = {}
     if not options.force:
         for config in study.runs:
@@ -182,4 +219,5 @@ def run_study(study: StudyConfig, options: RunOptions = RunOptions()) -> StudyRe
     outcomes = [done[c.run_id()] for c in study.runs]
     write_study(study, outcomes, folder, options.pool, options.force)
     errors = tuple(str(o.row["error"]) for o in outcomes if o.row["error"])
-    return StudyReport(folder, len(todo), n_cached, len(errors), errors)
+    notes = tuple(str(o.row["warning"]) for o in outcomes if o.row["warning"])
+    return StudyReport(folder, len(todo), n_cached, len(errors), errors, notes)

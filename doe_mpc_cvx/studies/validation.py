@@ -39,7 +39,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
-import json
 import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
@@ -61,7 +60,7 @@ from ..analysis.identify import (
 )
 from ..control.closed_loop import ClosedLoopResult, output_response, run_closed_loop
 from ..errors import CacheEntryError, ConfigError, DoeMpcError
-from ..files import atomic_write, prepare_study_folder, save_npy, save_npz
+from ..files import prepare_study_folder, write_if_changed
 from ..keys import array_digest, data_digest, digest, model_fingerprint, plain
 from ..maths.excitation import aprbs, chirp, limit_violation, multisine, prbs
 from ..maths.sensitivity import DEFAULT_DT, output_sensitivities
@@ -69,7 +68,7 @@ from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits, LinearGreyBoxModel
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from ..untrusted import discard, load_array, parse_json, parse_npz, read_capped
+from .cache import EntryCache
 from .executors import open_executor, progress_bar
 from .model_section import benchmark_input, build_model, limits_for, series, study_dt, time_unit
 from .mpc import build_controller
@@ -107,8 +106,8 @@ Estimate = tuple[float, ...]
 
 # --- schema ----------------------------------------------------------------------------------------------------
 def check_validation(cfg: Config) -> list[str]:
-    """Build the benchmark, every fixed design's signal and every DOE design's controller without running: one
-    message per distinct refusal."""
+    """Build the benchmark, every fixed design's signal and every DOE design's controller (also the oracle's, on each
+    mismatch case's plant) without running: one message per distinct refusal."""
     try:
         study = _Study(cfg, Path(cfg.study))
     except DoeMpcError as exc:
@@ -122,6 +121,12 @@ def check_validation(cfg: Config) -> list[str]:
                 study.design_u(design)
         except DoeMpcError as exc:
             refused.setdefault(str(exc), []).append(design.name)
+    doe = {d.name: d for d in cfg.designs if isinstance(d, DoeDesign)}
+    for case, plant in zip(cfg.mismatch.cases, study.plants[1:], strict=True):  # the oracle designs, on the plant
+        try:
+            study.controller(plant, doe[case.design])
+        except DoeMpcError as exc:
+            refused.setdefault(f"on the plant {_case(plant, study.model)}: {exc}", []).append(case.design)
     return describe_refusals(refused, "design")
 
 
@@ -132,8 +137,9 @@ class AdaptiveRetuner:
 
     Every ``every`` samples it fits ``params`` (the cathode's ``(c, V)``) to the noisy outputs so far (output-error
     least squares from the current guess) and returns the controller re-targeted to the new estimate
-    (:meth:`DoeMpc.retarget`: the steps of a controller built on it, without a new compilation). It is stateful:
-    ``model`` is the current guess and ``history`` the estimates ``(k, *theta)``.
+    (:meth:`DoeMpc.retarget`: the steps of a controller built on it, without a new compilation); an estimate that
+    the model (a value out of its range) or the controller (no sensitivity left) refuses is not taken up. It is
+    stateful: ``model`` is the current guess and ``history`` the estimates ``(k, *theta)`` taken up.
     """
 
     model: LinearGreyBoxModel
@@ -152,9 +158,18 @@ class AdaptiveRetuner:
         fit = fit_output_error(self.model, u, y + self.noise[:k], theta0, self.params, self.sigma, self.dt)
         if not fit.success:
             return None
-        self.model = self.model.with_parameters(**dict(zip(self.params, fit.theta.tolist(), strict=True)))
+        try:  # an estimate outside the model's ranges, or one the controller refuses, is not taken up
+            model = self.model.with_parameters(**dict(zip(self.params, fit.theta.tolist(), strict=True)))
+        except DoeMpcError:
+            return None
+        try:
+            self.controller.retarget(model)
+        except DoeMpcError:
+            self.controller.retarget(self.model)  # back to the estimate it had
+            return None
+        self.model = model
         self.history.append((k, *fit.theta.tolist()))
-        return self.controller.retarget(self.model)
+        return self.controller
 
 
 @dataclass(frozen=True)
@@ -406,12 +421,17 @@ class _Study:
         scipy.signal)."""
         if isinstance(design, PolarizationDesign | BenchmarkDesign):
             return self.benchmark_u
-        path = self.cache / "inputs" / f"{digest(self._design_key(design))}.npy"
-        u = load_array(path, (self.n,), _loop_problem)
-        if u is None:
-            u = self.design_u(design)
-            save_npy(path, u, root=self.folder)
+        inputs, key = self.entries("inputs"), digest(self._design_key(design))
+        found = inputs.load(key, {"u": (self.n,)}, check=lambda _, arrays: _check_loop(arrays["u"]))
+        if found is not None:
+            return found[1]["u"]
+        u = self.design_u(design)
+        inputs.store(key, {}, {"u": u})
         return u
+
+    def entries(self, kind: str) -> EntryCache:
+        """The study's cache of ``kind`` (``inputs``, ``experiments``, ``ceilings``, ``monte_carlo/<model code>``)."""
+        return EntryCache(self.cache / kind, root=self.folder)
 
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
         """Applied input of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
@@ -431,13 +451,13 @@ class _Study:
         ctrl = self.controller(guess, loop.design)
         return run_closed_loop(guess, ctrl, None, self.reference, self.n, loop.plant).u
 
-    def _loop_path(self, loop: _ClosedLoop) -> Path:
+    def _loop_key(self, loop: _ClosedLoop) -> str:
         mode = loop.mode
         if mode == "adaptive":
             mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
         key = {**self._design_key(loop.design), "controller": self.cfg.controller.model_dump(mode="json"),
                "mode": mode, "plant": model_fingerprint(loop.plant)}
-        return self.cache / "experiments" / f"{digest(key)}.npy"
+        return digest(key)
 
     def _design_key(self, design: Design) -> dict[str, Any]:
         """What an experiment's input depends on: the design, the model, the limits and the benchmark (the keys of
@@ -461,10 +481,15 @@ class _Study:
         the longest) and cached; with, for each, whether it came from the cache. ``bar`` (a ``tqdm`` progress bar)
         gets one tick per loop."""
         bar = bar if bar is not None else _no_bar()
-        paths = [self._loop_path(loop) for loop in loops]
-        found = [load_array(path, self._loop_shape(loop), functools.partial(
-            _loop_problem, flags=self.n_inputs if loop.mode == "adaptive" else None))
-            for path, loop in zip(paths, loops, strict=True)]
+        entries, keys = self.entries("experiments"), [self._loop_key(loop) for loop in loops]
+
+        def cached(key: str, loop: _ClosedLoop) -> np.ndarray | None:
+            flags = self.n_inputs if loop.mode == "adaptive" else None
+            found = entries.load(key, {"u": self._loop_shape(loop)},
+                                 check=lambda _, arrays: _check_loop(arrays["u"], flags))
+            return None if found is None else found[1]["u"]
+
+        found = [cached(key, loop) for key, loop in zip(keys, loops, strict=True)]
         todo = [i for i, u in enumerate(found) if u is None]
         todo.sort(key=lambda i: loops[i].mode != "adaptive")
         if todo:  # simulated here once, not in every worker's copy of the study
@@ -473,7 +498,7 @@ class _Study:
         bar.update(len(loops) - len(todo))
         computed = (executor or _InProcess()).map(self.closed_loop, [loops[i] for i in todo])
         for i, u in zip(todo, computed, strict=True):
-            save_npy(paths[i], u, root=self.folder)
+            entries.store(keys[i], {}, {"u": u})
             found[i] = u
             bar.update()
         return [u for u in found if u is not None], [i not in todo for i in range(len(loops))]
@@ -532,13 +557,13 @@ class _Study:
         """
         pool = executor or _InProcess()
         ceilings: dict[tuple[str, str], InformationCeiling | Future[InformationCeiling]] = {}
-        paths: dict[tuple[str, str], Path] = {}
+        keys: dict[tuple[str, str], str] = {}
         for case in dict.fromkeys(e.case for e in experiments) if self.ceiling_skipped is None else ():
             group = [e for e in experiments if e.case == case]
             starts = [e.u for e in group if self.violation(e.u) <= 1e-9]
             for p in self.params:
-                paths[(case, p)] = self._ceiling_path(group[0].plant, p, starts)
-                cached = self._cached_ceiling(paths[(case, p)], p)
+                keys[(case, p)] = self._ceiling_key(group[0].plant, p, starts)
+                cached = self._cached_ceiling(keys[(case, p)], p)
                 ceilings[(case, p)] = cached or pool.submit(
                     information_ceiling, group[0].plant, p, self.n, self.limits, self.sigma, starts,
                     self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=self.dt,
@@ -546,51 +571,50 @@ class _Study:
         mc = self.cfg.monte_carlo
         bar = bar if bar is not None else _no_bar()
         _grow(bar, len(experiments) * -(-mc.n_realisations // mc.chunk_size))
-        cache = self.cache / "monte_carlo" / (self.source or "")[:16]  # a registered model's code: its own folder
         results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.sigma,
-                                          mc.seed, self.params, mc.guess_spread, mc.chunk_size, 1, cache, self.dt,
-                                          executor=executor, on_chunk=bar.update)
-        return {key: self._store_ceiling(paths[key], found) for key, found in ceilings.items()}, results
+                                          mc.seed, self.params, mc.guess_spread, mc.chunk_size, 1,
+                                          self.entries(f"monte_carlo/{(self.source or '')[:16]}"), self.dt,
+                                          executor=executor, on_chunk=bar.update)  # a model's code: its own folder
+        return {key: self._store_ceiling(keys[key], found) for key, found in ceilings.items()}, results
 
-    def _ceiling_path(self, plant: LinearGreyBoxModel, param: str, starts: list[np.ndarray]) -> Path:
-        """Cache file of a ceiling: keyed by the plant's numbers, the parameter, the length, limits, noise, the
+    def _ceiling_key(self, plant: LinearGreyBoxModel, param: str, starts: list[np.ndarray]) -> str:
+        """Cache key of a ceiling: keyed by the plant's numbers, the parameter, the length, limits, noise, the
         starting designs and the random starts (a registered model's: also its sample time and code)."""
         key = {"plant": model_fingerprint(plant), "param": param, "n": self.n,
                "limits": self._limits_key, "sigma": self.cfg.sigma,
                "starts": [array_digest(u) for u in starts], "ceiling": self.cfg.ceiling.model_dump(mode="json")}
         if not self.cathode:
             key |= {"dt": self.dt, "model_source": self.source}
-        return self.cache / "ceilings" / f"{digest(key)}.npz"
+        return digest(key)
 
-    def _cached_ceiling(self, path: Path, param: str) -> InformationCeiling | None:
-        """A cached ceiling, or None if there is none or it was discarded (malformed, of the wrong shape, not
+    def _cached_ceiling(self, key: str, param: str) -> InformationCeiling | None:
+        """A cached ceiling, or None if there is none or it was discarded (:meth:`EntryCache.load`, and not
         finite, a ceiling below its best design: one warning line)."""
-        shapes = {"psi_max": (self.n,), "psi_min": (self.n,), "best_u": (self.n,), "scalars": (4,)}
-        try:
-            data = read_capped(path, 2**16 + 8 * (3 * self.n + 4))
-            if data is None:
-                return None
-            arrays = parse_npz(data, shapes)
+        def check(_: Any, arrays: dict[str, np.ndarray]) -> None:
             if not all(np.isfinite(a).all() for a in arrays.values()):
                 raise CacheEntryError("holds non-finite values")
             ceiling, best, window, n_lps = arrays["scalars"].tolist()
             if not 0 <= best <= ceiling * (1 + 1e-9) or window < 1 or n_lps < 0:
                 raise CacheEntryError("has a best design above its ceiling or a window below 1")
-        except CacheEntryError as exc:
-            discard(path, str(exc))
+
+        shapes = {"psi_max": (self.n,), "psi_min": (self.n,), "best_u": (self.n,), "scalars": (4,)}
+        found = self.entries("ceilings").load(key, shapes, check=check)
+        if found is None:
             return None
+        arrays = found[1]
+        ceiling, best, window, n_lps = arrays["scalars"].tolist()
         return InformationCeiling(param, float(self.sigma), arrays["psi_max"], arrays["psi_min"], ceiling,
                                   arrays["best_u"], best, int(window), int(n_lps))
 
-    def _store_ceiling(self, path: Path, found: InformationCeiling | Future[InformationCeiling]
+    def _store_ceiling(self, key: str, found: InformationCeiling | Future[InformationCeiling]
                        ) -> InformationCeiling:
         """``found`` (a computed ceiling is written to the cache first)."""
         if isinstance(found, InformationCeiling):
             return found
         ceiling = found.result()
         scalars = np.array([ceiling.ceiling, ceiling.best, ceiling.window, ceiling.n_window_lps], dtype=float)
-        save_npz(path, {"psi_max": ceiling.psi_max, "psi_min": ceiling.psi_min, "best_u": ceiling.best_u,
-                        "scalars": scalars}, root=self.folder)
+        self.entries("ceilings").store(key, {}, {"psi_max": ceiling.psi_max, "psi_min": ceiling.psi_min,
+                                                  "best_u": ceiling.best_u, "scalars": scalars})
         return ceiling
 
     # tables
@@ -681,14 +705,13 @@ def _history_column(history: tuple[Estimate, ...], n: int, n_params: int) -> np.
     return out
 
 
-def _loop_problem(u: np.ndarray, flags: int | None = None) -> str | None:
-    """What is wrong with a cached closed loop (None if nothing): finite, update flags 0 or 1 in column ``flags``
-    (adaptive)."""
+def _check_loop(u: np.ndarray, flags: int | None = None) -> None:
+    """A cached input or closed loop: finite, update flags 0 or 1 in column ``flags`` (adaptive); a
+    :class:`CacheEntryError` otherwise."""
     if not np.isfinite(u).all():
-        return "holds non-finite values"
+        raise CacheEntryError("holds non-finite values")
     if flags is not None and not np.isin(u[:, flags], (0.0, 1.0)).all():
-        return "has update flags other than 0 and 1"
-    return None
+        raise CacheEntryError("has update flags other than 0 and 1")
 
 
 def _history_from_column(cols: np.ndarray) -> tuple[Estimate, ...]:
@@ -784,8 +807,8 @@ def run_validation(cfg: Config, options: RunOptions) -> StudyReport:
             _store_summary(folder, study_key, summary)
         else:  # every experiment, its identification and the ceilings are as when the summary was written
             n_cached = summary.n_rows
-        atomic_write(folder / "summary.csv", lambda p: p.write_text(summary.csv), root=folder)
-        atomic_write(folder / "summary.md", lambda p: p.write_text(summary.markdown), root=folder)
+        write_if_changed(folder / "summary.csv", summary.csv, root=folder)
+        write_if_changed(folder / "summary.md", summary.markdown, root=folder)
         inputs = study.model.info.input_names if study.n_inputs > 1 else ("",)  # type: ignore[attr-defined]
         frame = pd.DataFrame({f"t_{time_unit(study.model)}": np.arange(study.n) * study.dt}
                              | {f"{e.name} [{e.case}] {name}".rstrip(): u
@@ -845,33 +868,28 @@ def _score(study: _Study, experiments: list[ValidationExperiment], pool: Executo
     return _Summary(table.to_csv(index=False), summary_markdown(study, table, ceilings), len(rows)), cached
 
 
-def _summary_path(folder: Path, key: str) -> Path:
-    return folder / "cache" / "summary" / f"{key}.json"
+def _summaries(folder: Path) -> EntryCache:
+    return EntryCache(folder / "cache" / "summary", root=folder)
 
 
 def _store_summary(folder: Path, key: str, summary: _Summary) -> None:
-    text = json.dumps(dataclasses.asdict(summary))
-    atomic_write(_summary_path(folder, key), lambda p: p.write_text(text), root=folder)
+    _summaries(folder).store(key, dataclasses.asdict(summary))
+
+
+def _check_summary(record: Any, arrays: dict[str, np.ndarray]) -> None:
+    if not isinstance(record, dict) or set(record) != {"csv", "markdown", "n_rows"} or not all(
+            isinstance(record[k], str) for k in ("csv", "markdown")) or not isinstance(record["n_rows"], int):
+        raise CacheEntryError("is not a record of the texts csv and markdown and the number n_rows")
+    if not record["csv"].startswith("design,plant,") or record["csv"].count("\n") != record["n_rows"] + 1:
+        raise CacheEntryError("csv is not a validation summary of n_rows rows")
 
 
 def _cached_summary(folder: Path, key: str) -> _Summary | None:
     """The cached summary of the study with configuration key ``key``, or None if there is none or it was
-    discarded (not exactly the texts of a validation summary and its row count: one warning line)."""
-    path = _summary_path(folder, key)
-    try:
-        data = read_capped(path, 2**24)
-        if data is None:
-            return None
-        record = parse_json(data)
-        if not isinstance(record, dict) or set(record) != {"csv", "markdown", "n_rows"} or not all(
-                isinstance(record[k], str) for k in ("csv", "markdown")) or not isinstance(record["n_rows"], int):
-            raise CacheEntryError("is not a record of the texts csv and markdown and the number n_rows")
-        if not record["csv"].startswith("design,plant,") or record["csv"].count("\n") != record["n_rows"] + 1:
-            raise CacheEntryError("csv is not a validation summary of n_rows rows")
-    except CacheEntryError as exc:
-        discard(path, str(exc))
-        return None
-    return _Summary(**record)
+    discarded (:meth:`EntryCache.load`, and not exactly the texts of a validation summary and its row count: one
+    warning line)."""
+    found = _summaries(folder).load(key, max_bytes=2**24, check=_check_summary)
+    return None if found is None else _Summary(**found[0])
 
 
 # --- figures ---------------------------------------------------------------------------------------------------
