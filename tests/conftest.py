@@ -7,6 +7,8 @@ import pytest
 import scipy.linalg
 
 import doe_mpc_cvx as dmc
+from doe_mpc_cvx import workers
+from doe_mpc_cvx.models import registry
 
 
 def exact_cathode_pressure(model: dmc.CathodeModel, u: np.ndarray, dt: float = 0.1) -> np.ndarray:
@@ -139,3 +141,39 @@ def heater_reference(n: int) -> np.ndarray:
     ref[n // 5 :] = 50.0
     ref[3 * n // 5 :] = 45.0
     return ref
+
+
+#: A first-order heater registered as ``{kind}`` (format it): the models file of the user-model study tests.
+HEATER_SOURCE = '''
+import numpy as np
+
+import doe_mpc_cvx as dmc
+
+
+@dmc.register_model("{kind}")
+def heater(tau=30.0, gain=0.5, ambient=20.0, u0=40.0):
+    if tau <= 0:
+        raise ValueError(f"tau = {{tau}} must be positive")
+
+    def matrices(th):
+        return np.array([[-1.0 / th[0]]]), np.array([[th[1] / th[0]]]), np.array([[1.0]])
+
+    def operating_point(th):
+        return np.array([th[1] * u0]), np.array([ambient + th[1] * u0])
+
+    limits = dmc.Limits(u_min=0.0, u_max=100.0, du_dt_max=5.0, y_min=20.0, y_max=80.0)
+    info = dmc.ModelInfo(input_names=("P",), output_names=("T",), input_units=("W",), output_units=("degC",),
+                         limits=limits, sample_time_s=1.0)
+    return dmc.GreyBoxModel.linear(matrices, {{"tau": tau, "gain": gain}}, 1, operating_point, u0=u0, info=info)
+'''
+
+
+@pytest.fixture
+def isolated_registry():
+    """Each test loads its own models file: the registry and the worker setups are restored afterwards."""
+    saved = (dict(registry._FACTORIES), dict(registry._SOURCES), dict(registry._LOADED), list(workers._SETUP))
+    yield
+    for current, old in zip((registry._FACTORIES, registry._SOURCES, registry._LOADED, workers._SETUP), saved,
+                            strict=True):
+        current.clear()
+        current.update(old) if isinstance(current, dict) else current.extend(old)

@@ -9,35 +9,16 @@ and reference.
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import HEATER_SOURCE
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx import workers
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.models import registry
 from doe_mpc_cvx.studies.config import load_study
 
-HEATER = '''
-import numpy as np
+pytestmark = pytest.mark.usefixtures("isolated_registry")  # conftest: each test its own models file
 
-import doe_mpc_cvx as dmc
-
-
-@dmc.register_model("heater_d")
-def heater(tau=30.0, gain=0.5, ambient=20.0, u0=40.0):
-    if tau <= 0:
-        raise ValueError(f"tau = {tau} must be positive")
-
-    def matrices(th):
-        return np.array([[-1.0 / th[0]]]), np.array([[th[1] / th[0]]]), np.array([[1.0]])
-
-    def operating_point(th):
-        return np.array([th[1] * u0]), np.array([ambient + th[1] * u0])
-
-    limits = dmc.Limits(u_min=0.0, u_max=100.0, du_dt_max=5.0, y_min=20.0, y_max=80.0)
-    info = dmc.ModelInfo(input_names=("P",), output_names=("T",), input_units=("W",), output_units=("degC",),
-                         limits=limits, sample_time_s=1.0)
-    return dmc.GreyBoxModel.linear(matrices, {"tau": tau, "gain": gain}, 1, operating_point, u0=u0, info=info)
-'''
+HEATER = HEATER_SOURCE.format(kind="heater_d")
 
 STUDY = """
 study: heater_doe
@@ -54,17 +35,6 @@ runs:
 sweep:
   controller.q_I: [0.5, 2.0]
 """
-
-
-@pytest.fixture(autouse=True)
-def _clean_registry():
-    """Each test loads its own models file: the registry and the worker setups are restored afterwards."""
-    saved = (dict(registry._FACTORIES), dict(registry._SOURCES), dict(registry._LOADED), list(workers._SETUP))
-    yield
-    for current, old in zip((registry._FACTORIES, registry._SOURCES, registry._LOADED, workers._SETUP), saved,
-                            strict=True):
-        current.clear()
-        current.update(old) if isinstance(current, dict) else current.extend(old)
 
 
 def _write(tmp_path, study=STUDY):

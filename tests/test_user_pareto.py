@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx import workers
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.models import registry
 from doe_mpc_cvx.studies.pareto_config import FRONT_COLUMNS, MODEL_FRONT_COLUMNS
+
+pytestmark = pytest.mark.usefixtures("isolated_registry")  # conftest: each test its own models file
 
 MODELS = '''
 import numpy as np
@@ -68,17 +68,6 @@ horizon: 6
 disturbances: [none, {t: 10, amplitude: -10}]
 fronts: {gain: {tangent_q_I: [10.0], tangent_r: [0.1], offline_q_I: [1.0, 2.0]}}
 """
-
-
-@pytest.fixture(autouse=True)
-def _clean_registry():
-    """Each test loads its own models file: the registry and the worker setups are restored afterwards."""
-    saved = (dict(registry._FACTORIES), dict(registry._SOURCES), dict(registry._LOADED), list(workers._SETUP))
-    yield
-    for current, old in zip((registry._FACTORIES, registry._SOURCES, registry._LOADED, workers._SETUP), saved,
-                            strict=True):
-        current.clear()
-        current.update(old) if isinstance(current, dict) else current.extend(old)
 
 
 def _write(tmp_path, study=STUDY):

@@ -10,6 +10,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import pandas as pd
 import pytest
+from conftest import HEATER_SOURCE
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx import workers
@@ -17,28 +18,8 @@ from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.errors import ConfigError
 from doe_mpc_cvx.models import registry
 
-HEATER = '''
-import numpy as np
+pytestmark = pytest.mark.usefixtures("isolated_registry")  # conftest: each test its own models file
 
-import doe_mpc_cvx as dmc
-
-
-@dmc.register_model("{kind}")
-def heater(tau=30.0, gain=0.5, ambient=20.0, u0=40.0):
-    if tau <= 0:
-        raise ValueError(f"tau = {{tau}} must be positive")
-
-    def matrices(th):
-        return np.array([[-1.0 / th[0]]]), np.array([[th[1] / th[0]]]), np.array([[1.0]])
-
-    def operating_point(th):
-        return np.array([th[1] * u0]), np.array([ambient + th[1] * u0])
-
-    limits = dmc.Limits(u_min=0.0, u_max=100.0, du_dt_max=5.0, y_min=20.0, y_max=80.0)
-    info = dmc.ModelInfo(input_names=("P",), output_names=("T",), input_units=("W",), output_units=("degC",),
-                         limits=limits, sample_time_s=1.0)
-    return dmc.GreyBoxModel.linear(matrices, {{"tau": tau, "gain": gain}}, 1, operating_point, u0=u0, info=info)
-'''
 
 MULTI = """
 kind: multi
@@ -55,20 +36,9 @@ runs:
 """
 
 
-@pytest.fixture(autouse=True)
-def _clean_registry():
-    """Each test loads its own models file: the registry and the worker setups are restored afterwards."""
-    saved = (dict(registry._FACTORIES), dict(registry._SOURCES), dict(registry._LOADED), list(workers._SETUP))
-    yield
-    for current, old in zip((registry._FACTORIES, registry._SOURCES, registry._LOADED, workers._SETUP), saved,
-                            strict=True):
-        current.clear()
-        current.update(old) if isinstance(current, dict) else current.extend(old)
-
-
 def _write(tmp_path, study=MULTI, kind="heater_t"):
     models = tmp_path / "heater_models.py"
-    models.write_text(HEATER.format(kind=kind))
+    models.write_text(HEATER_SOURCE.format(kind=kind))
     config = tmp_path / "study.yaml"
     config.write_text(study)
     return models, config
@@ -173,7 +143,8 @@ def test_register_model_is_public_and_keeps_the_built_in_kinds():
 
 def test_installed_package_registers_through_its_entry_point_on_first_lookup(tmp_path, monkeypatch):
     package = tmp_path / "heater_pkg.py"
-    package.write_text(HEATER.format(kind="unused") + "\n\ndef factory(**values):\n    return heater(**values)\n")
+    factory = "\n\ndef factory(**values):\n    return heater(**values)\n"
+    package.write_text(HEATER_SOURCE.format(kind="unused") + factory)
     monkeypatch.syspath_prepend(str(tmp_path))
     entry = importlib.metadata.EntryPoint("ep_heater", "heater_pkg:factory", registry.ENTRY_POINT_GROUP)
     asked = []

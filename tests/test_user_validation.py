@@ -9,9 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from doe_mpc_cvx import workers
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.models import registry
+
+pytestmark = pytest.mark.usefixtures("isolated_registry")  # conftest: each test its own models file
 
 MODELS = '''
 import numpy as np
@@ -79,17 +80,6 @@ designs:
   - {signal: doe, name: doe_t2, param: t2, q_I: 1.0e+3}
   - {signal: aprbs, min_hold_s: 5, max_hold_s: 20}
 """
-
-
-@pytest.fixture(autouse=True)
-def _clean_registry():
-    """Each test loads its own models file: the registry and the worker setups are restored afterwards."""
-    saved = (dict(registry._FACTORIES), dict(registry._SOURCES), dict(registry._LOADED), list(workers._SETUP))
-    yield
-    for current, old in zip((registry._FACTORIES, registry._SOURCES, registry._LOADED, workers._SETUP), saved,
-                            strict=True):
-        current.clear()
-        current.update(old) if isinstance(current, dict) else current.extend(old)
 
 
 def _write(tmp_path, study=STUDY):
