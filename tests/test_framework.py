@@ -95,9 +95,9 @@ def test_one_schema_base_for_every_kind():
 def test_one_backend_default_for_every_kind():
     assert DEFAULT_BACKEND == "daqp"
     assert config.ControllerConfig().backend == multi.ControllerChoice().backend == "daqp"
-    assert controller_kwargs(multi.ControllerChoice(backend="auto"))["backend"] == "daqp"
+    assert controller_kwargs(multi.ControllerChoice())["backend"] == "daqp"
     point = pareto.study_points(pareto.parse_pareto_study({"kind": "pareto", "study": "p",
-                                                           "fronts": {"V": {"fold_q_I": [1e3]}}}, Path("p")))[1]
+                                                           "fronts": {"V": {"fold_q_I": [1e3]}}}, Path("p")))[2]
     assert pareto._controller(point, CathodeModel()).backend == "daqp"
 
 
@@ -207,7 +207,7 @@ def test_dask_runs_a_pareto_and_a_multi_study_like_local_cores(first_runs, tmp_p
                                   dashboard_address=None) as cluster:
         assert main(["run", *map(str, paths), "--out", str(tmp_path / "dask"), "--quiet", "--executor", "dask",
                      "--scheduler", cluster.scheduler_address]) == 0
-    assert "tiny_pareto: 2 points computed" in capsys.readouterr().out
+    assert "tiny_pareto: 3 points computed" in capsys.readouterr().out  # benchmark, ceiling, fold
     for kind, drop in (("pareto", ()), ("multi", ("solve_ms_median",))):
         name = f"tiny_{kind}"
         local = pd.read_csv(first_runs[kind][1] / name / "summary.csv").drop(columns=list(drop))

@@ -31,7 +31,7 @@ RAW = {
 def test_points_cover_every_method_and_disturbance():
     config = parse_pareto_study(RAW, Path("p.yaml"))
     points = study_points(config)
-    per_disturbance = 1 + 2 + 2 + 1 + 1
+    per_disturbance = 1 + 1 + 2 + 2 + 1 + 1  # benchmark, ceiling, fold, tangent, multistart, offline
     assert len(points) == 2 * per_disturbance
     assert {p.disturbance for p in points} == {None, (70.0, -50.0)}
     assert len({p.key() for p in points}) == len(points)  # every point has its own cache file
@@ -39,7 +39,7 @@ def test_points_cover_every_method_and_disturbance():
 
 def test_benchmark_row_has_zero_gain_and_its_own_tracking_error():
     point = ParetoPoint("benchmark", "V", (70.0, -50.0), 0.0, float("nan"), 1.0, 50, 5, (4,), 1e-6, 10)
-    row = run_point(point)
+    (row,), _ = run_point(point)
     model = dmc.CathodeModel()
     bench = dmc.applied_current(dmc.polarization_curve(model), dmc.InputStep(), model.default_limits(), 0.1)
     y = dmc.output_response(model, bench, 0.1)
@@ -82,9 +82,23 @@ def test_a_damaged_cache_row_is_discarded_with_one_warning_and_recomputed(tmp_pa
     options = RunOptions(out_root=tmp_path, jobs=1, progress=False)
     run_pareto_study(config, options)
     first = pd.read_csv(tmp_path / "p" / "fronts.csv")
-    (point,) = study_points(config)
+    point = study_points(config)[0]
     EntryCache(tmp_path / "p" / "cache").paths(point.key())[0].write_bytes(damage)
     with pytest.warns(CacheEntryWarning, match="discarded, computing it again"):
         report = run_pareto_study(config, options)
-    assert report.computed == 1 and report.cached == 0
+    assert report.computed == 1 and report.cached == 1  # the benchmark again; the ceiling from the cache
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "p" / "fronts.csv"), first)
+
+
+@pytest.mark.parametrize(("grid", "expected"), [
+    ("{tangent_q_I: {max_rmse: [1.0, -2.0]}, tangent_r: [0.3]}", "fronts.V.tangent_q_I.max_rmse.1 = -2.0"),
+    ("{tangent_q_I: {max_rmse: []}}", "fronts.V.tangent_q_I.max_rmse"),
+    ("{tangent_q_I: {rmse: [1.0]}}", "fronts.V.tangent_q_I.max_rmse: Field required"),
+    ("{offline_q_I: {max_rmse: [1.0], tolerance: 0.9}}", "fronts.V.offline_q_I.tolerance = 0.9"),
+])
+def test_a_mistaken_rmse_target_is_one_line_naming_the_key(tmp_path, capsys, grid, expected):
+    path = tmp_path / "bad.yaml"
+    path.write_text(f"kind: pareto\nstudy: p\nfronts: {{V: {grid}}}\n")
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and expected in err and "Traceback" not in err

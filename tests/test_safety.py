@@ -6,15 +6,15 @@ import pytest
 from faults import assert_within_limits
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.control.safety import LIMIT_RTOL, limit_violation
+from doe_mpc_cvx.control.safety import LIMIT_RTOL, plan_violation
 
 LIMITS = dmc.Limits(u_min=0.0, u_max=350.0, du_dt_max=10.0)
 
 
 def test_a_plan_within_the_limits_and_round_off_beyond_them_pass():
     plan = np.array([1.0, -1.0, 1.0 + 0.5 * LIMIT_RTOL, 0.0])
-    assert limit_violation(plan, np.array([349.0]), LIMITS, 0.1) is None
-    assert limit_violation(np.full(5, -1.0), np.array([5.0]), LIMITS, 0.1) is None
+    assert plan_violation(plan, np.array([349.0]), LIMITS, 0.1) is None
+    assert plan_violation(np.full(5, -1.0), np.array([5.0]), LIMITS, 0.1) is None
 
 
 @pytest.mark.parametrize("plan,u_prev,match", [
@@ -26,7 +26,7 @@ def test_a_plan_within_the_limits_and_round_off_beyond_them_pass():
     ([0.0, np.inf], 50.0, "not finite"),
 ])
 def test_a_plan_outside_the_limits_is_named_with_its_worst_violation(plan, u_prev, match):
-    message = limit_violation(np.array(plan), np.array([u_prev]), LIMITS, 0.1)
+    message = plan_violation(np.array(plan), np.array([u_prev]), LIMITS, 0.1)
     assert message is not None and message.startswith("limit_violation")
     assert __import__("re").search(match, message), message
 
@@ -34,7 +34,7 @@ def test_a_plan_outside_the_limits_is_named_with_its_worst_violation(plan, u_pre
 def test_every_input_of_a_mimo_plan_is_checked():
     limits = dmc.Limits(u_min=(0.0, -1.0), u_max=(10.0, 1.0), du_dt_max=(1.0, 100.0), y_min=0.0, y_max=1.0)
     plan = np.array([0.1, 0.5, 0.1, 0.6])  # step-major: input 2 reaches 1.1 > 1 at step 1
-    assert "amplitude limit of input 2 at plan step 1" in limit_violation(plan, np.array([5.0, 0.0]), limits, 1.0)
+    assert "amplitude limit of input 2 at plan step 1" in plan_violation(plan, np.array([5.0, 0.0]), limits, 1.0)
 
 
 def test_the_reported_high_weight_case_is_refused_at_construction(model):

@@ -119,17 +119,33 @@ def test_a_non_monotone_rmse_gives_the_largest_weight_tried_within_the_tolerance
 
     answer = fake_closed_loop(monkeypatch, curve)
     passed = [q for q, rmse in answer.runs if rmse <= 1.0]
-    assert [rmse for _, rmse in answer.runs] == [0.1, 0.85, 0.85, 3.0, 0.6, 0.6, 0.95]
+    assert [rmse for _, rmse in answer.runs] == [0.1, 0.85, 0.85, 3.0, 0.85, 0.85, 0.6, 0.95]
     assert answer.q_I == max(passed) and 60 <= answer.q_I < 80 and answer.within_tolerance
     assert answer.rmse == 0.95 and answer.result.q_I == answer.q_I
 
 
 def test_an_rmse_that_jumps_across_the_band_spends_the_budget_on_the_jump(monkeypatch):
-    """No q_I is in the band when the RMSE jumps from 0.5 to 3 at q_I = 50: the budget of runs ends the search, not
-    within the tolerance, at the largest weight below the jump (the bisection has closed in on it)."""
+    """No q_I is in the band when the RMSE jumps from 0.5 to 3 at q_I = 50: the search ends, not within the
+    tolerance, at the largest weight below the jump once its bracket is narrower than the resolution, before the
+    budget of runs."""
     answer = fake_closed_loop(monkeypatch, lambda q: 0.5 if q < 50 else 3.0)
-    assert not answer.within_tolerance and answer.rmse == 0.5 and len(answer.runs) == 25
-    assert answer.q_I < 50 <= answer.q_I * (1 + 1e-5)
+    assert not answer.within_tolerance and answer.rmse == 0.5 and len(answer.runs) < 25
+    assert answer.q_I < 50 <= answer.q_I * (1 + tuning.RESOLUTION)
+
+
+def test_targets_of_one_front_share_their_runs(monkeypatch):
+    """A smooth RMSE curve rmse = 0.01 q^0.7: each of five targets is answered within its band by the same
+    search as one target alone, the later ones from the runs of the earlier (fewer runs than five searches), and a
+    target below the q_I = 0 RMSE by the q_I = 0 run itself."""
+    fake_closed_loop(monkeypatch, lambda q: 0.01 * q**0.7 + 0.05)
+    targets = [0.04, 0.5, 1.0, 2.0, 4.0]
+    answers = tuning.information_weights_for_rmse(None, targets)
+    assert answers[0].q_I == 0.0 and answers[0].rmse == 0.05 > answers[0].max_rmse
+    alone = [information_weight_for_rmse(None, e) for e in targets[1:]]
+    for answer, single in zip(answers[1:], alone, strict=True):
+        assert answer.within_tolerance and 0.9 * answer.max_rmse <= answer.rmse <= answer.max_rmse
+        assert single.within_tolerance
+    assert len(answers[-1].runs) < sum(len(single.runs) for single in alone)
 
 
 def test_a_tolerance_below_the_pure_tracking_error_is_refused(heater):

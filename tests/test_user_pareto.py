@@ -103,24 +103,27 @@ def test_pareto_study_of_a_user_model_equals_the_public_api_shows_and_reruns_fro
     models, config = _write(tmp_path)
     out = ["--out", str(tmp_path / "results"), "--jobs", "1", "--quiet"]
     assert main(["validate", str(config), "--models", str(models)]) == 0
-    assert "ok, study 'heater_pareto', 4 points" in capsys.readouterr().out
+    assert "ok, study 'heater_pareto', 5 points" in capsys.readouterr().out
     assert main(["run", str(config), "--models", str(models), *out]) == 0
-    assert "4 points computed, 0 from cache, 0 with errors" in capsys.readouterr().out
+    assert "5 points computed, 0 from cache, 0 with errors" in capsys.readouterr().out
     folder = tmp_path / "results" / "heater_pareto"
     table = pd.read_csv(folder / "fronts.csv", keep_default_na=False, na_values=[""])
     assert list(table.columns) == ["run_id", *MODEL_FRONT_COLUMNS]
     assert not any(c.endswith("_kpa") for c in table.columns)
-    assert table["method"].tolist() == ["benchmark", "tangent", "tangent", "offline"]
-    assert table["error"].isna().all() and (table["solver_failures"] == 0).all()
+    assert table["method"].tolist() == ["benchmark", "ceiling", "tangent", "tangent", "offline"]
+    assert table["error"].isna().all() and (table.drop(index=1)["solver_failures"] == 0).all()
+    ceiling = table.iloc[1]
+    assert ceiling["over_ceiling"] == 1.0 and (table["over_ceiling"].drop(index=1) < 1.0).all()
 
     rows, fisher_bench = _independent([0.1, 3.0])
-    online = table.iloc[:3]
+    online = table.iloc[[0, 2, 3]]
     assert online["fisher_gain_pct"].tolist() == pytest.approx([g for g, _ in rows], rel=1e-9, abs=1e-9)
     assert online["tracking_rmse"].tolist() == pytest.approx([e for _, e in rows], rel=1e-9)
-    assert table["fisher_benchmark"].tolist() == pytest.approx([fisher_bench] * 4, rel=1e-12)
-    assert table["fisher_gain_pct"].iloc[2] > table["fisher_gain_pct"].iloc[1]  # more q_I, more information
-    offline = table.iloc[3]
-    assert offline["start"] in ("benchmark", "triangle_2") and 1 <= offline["iterations"] <= 3
+    assert table["fisher_benchmark"].tolist() == pytest.approx([fisher_bench] * 5, rel=1e-12)
+    assert table["fisher_gain_pct"].iloc[3] > table["fisher_gain_pct"].iloc[2]  # more q_I, more information
+    offline = table.iloc[4]
+    assert offline["start"] in ("benchmark", "triangle_2", *table["run_id"].iloc[2:4])  # the online designs too
+    assert 1 <= offline["iterations"] <= 3
     assert offline["max_slack"] == 0.0 and np.isfinite(offline["tracking_rmse"])
 
     markdown = (folder / "summary.md").read_text()
@@ -135,12 +138,12 @@ def test_pareto_study_of_a_user_model_equals_the_public_api_shows_and_reruns_fro
     assert "tau-tangent-none-qI3-r0.1" in shown
 
     assert main(["run", str(config), "--models", str(models), *out]) == 0
-    assert "0 points computed, 4 from cache" in capsys.readouterr().out
+    assert "0 points computed, 5 from cache" in capsys.readouterr().out
     pd.testing.assert_frame_equal(pd.read_csv(folder / "fronts.csv", keep_default_na=False, na_values=[""]), table)
 
     models.write_text(models.read_text() + "\n# edited\n")  # the model's code changed: its points are computed again
     assert main(["run", str(config), "--models", str(models), *out]) == 0
-    assert "4 points computed, 0 from cache" in capsys.readouterr().out
+    assert "5 points computed, 0 from cache" in capsys.readouterr().out
 
 
 def test_a_nonlinear_model_leaves_out_the_offline_optimum_with_the_reason(tmp_path, capsys):
@@ -155,14 +158,15 @@ def test_a_nonlinear_model_leaves_out_the_offline_optimum_with_the_reason(tmp_pa
     assert table["error"].isna().all()
     assert table.loc[0, "fisher_gain_pct"] == 0.0 and table.loc[0, "tracking_rmse"] == 0.0  # it tracks itself
     markdown = (folder / "summary.md").read_text()
-    assert "Left out: offline (4 points): the offline optimum needs a linear model" in markdown
+    assert "Left out: offline: the offline optimum needs a linear model" in markdown
+    assert "Left out: ceiling: the information ceiling needs a linear model" in markdown
     assert "'heater_nl' is nonlinear" in markdown
 
 
 def test_the_cathode_keeps_its_columns():
-    assert FRONT_COLUMNS == ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct",
-                             "fisher", "fisher_benchmark", "max_slack_kpa", "solver_failures", "start", "iterations",
-                             "error")
+    assert FRONT_COLUMNS == ("param", "method", "disturbance", "q_I", "r", "max_rmse_kpa", "tracking_rmse_kpa",
+                             "fisher_gain_pct", "fisher", "fisher_benchmark", "over_ceiling", "max_slack_kpa",
+                             "solver_failures", "start", "iterations", "note", "error")
     assert tuple(c.removesuffix("_kpa") for c in FRONT_COLUMNS) == MODEL_FRONT_COLUMNS
 
 
@@ -209,3 +213,36 @@ def test_hostile_cathode_studies_are_one_line_and_exit_2(tmp_path, capsys, text,
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: ") and message in err and "Traceback" not in err, err
     assert not (tmp_path / "bad").exists()
+
+
+TARGETS = STUDY.replace("fronts: {tau: {tangent_q_I: [0.1, 3.0], tangent_r: [0.1], offline_q_I: [1.0], offline_r: [0.1]}}",
+                        "fronts: {tau: {tangent_q_I: {max_rmse: [0.3, 0.9, 1.5]}, tangent_r: [0.1], "
+                        "offline_q_I: {max_rmse: [0.3, 0.9, 1.5]}, offline_r: [0.0]}}")
+
+
+def test_points_by_rmse_target_track_within_it_and_the_offline_optimum_is_never_below_the_online_design(
+        tmp_path, capsys):
+    """Three RMSE targets of the heater, online and offline: each online row is the largest weight found within its
+    target (in the 2 % band below it, or a note says why not), and an independent closed loop at that q_I gives
+    its numbers; the offline optimum's epsilon form holds each target exactly and, started from the online designs
+    among others, is never below the online row of the same target; the ceiling bounds every row."""
+    models, config = _write(tmp_path, TARGETS)
+    out = ["--out", str(tmp_path / "results"), "--jobs", "1", "--quiet"]
+    assert main(["run", str(config), "--models", str(models), *out]) == 0
+    table = pd.read_csv(tmp_path / "results" / "heater_pareto" / "fronts.csv", keep_default_na=False,
+                        na_values=[""])
+    online, offline = table[table.method == "tangent"], table[table.method == "offline"]
+    assert online["max_rmse"].tolist() == offline["max_rmse"].tolist() == [0.3, 0.9, 1.5]
+    assert online["run_id"].tolist() == [f"tau-tangent-none-rmse{e:g}-r0.1" for e in (0.3, 0.9, 1.5)]
+    for rows in (online, offline):  # below the pure tracking optimum: a note and no numbers
+        assert rows["note"].iloc[0].startswith("unreachable") and np.isnan(rows["fisher"].iloc[0])
+    online, offline = online.iloc[1:], offline.iloc[1:]
+    for _, row in online.iterrows():
+        assert row["tracking_rmse"] <= row["max_rmse"]
+        assert row["tracking_rmse"] >= 0.98 * row["max_rmse"] or row["note"], row
+        (gain, rmse), = _independent([row["q_I"]])[0][1:]
+        assert gain == pytest.approx(row["fisher_gain_pct"], rel=1e-9) and rmse == pytest.approx(
+            row["tracking_rmse"], rel=1e-9)
+    assert (offline["tracking_rmse"].to_numpy() <= offline["max_rmse"].to_numpy() * (1 + 1e-9)).all()
+    assert (offline["fisher_gain_pct"].to_numpy() >= online["fisher_gain_pct"].to_numpy() - 1e-6).all()
+    assert (table["over_ceiling"].dropna() <= 1.0 + 1e-9).all() and table["over_ceiling"].notna().sum() == 6

@@ -617,3 +617,13 @@ def random_admissible(rng: np.random.Generator, n: int, u_start: float, limits: 
         previous = min(max(previous + du, limits.u_min), limits.u_max)
         out[k] = previous
     return out
+
+
+def no_ceiling(model: LinearGreyBoxModel, n_inputs: int, n_outputs: int) -> str | None:
+    """Why a model of ``n_inputs`` and ``n_outputs`` has no information ceiling here (None if it has one)."""
+    if n_inputs != 1 or n_outputs != 1:
+        return (f"the information ceiling handles one input and one output; this model has {n_inputs} input"
+                f"{'s' * (n_inputs > 1)} and {n_outputs} output{'s' * (n_outputs > 1)}")
+    if getattr(model, "is_nonlinear", False):
+        return "the information ceiling needs a linear model (a sensitivity affine in the input); this one is nonlinear"
+    return None

@@ -2,7 +2,7 @@
 
 A solver's status says what the solver believes, not what it returned: an active-set solver that cycled on a badly
 scaled QP, or an interior-point method stopped at its floating-point floor, can report ``optimal`` for moves far
-outside the rate and amplitude limits. :func:`limit_violation` recomputes, from the moves alone, the commanded inputs
+outside the rate and amplitude limits. :func:`plan_violation` recomputes, from the moves alone, the commanded inputs
 ``u_prev + cumsum(dU)`` over the whole plan (paper eq. 22, first two rows) and compares them with the limits, with a
 tolerance of :data:`LIMIT_RTOL` of each limit's range. A step whose plan fails the check is a counted failure (status
 ``limit_violation``) and the controller applies its fallback move, which is clipped to the limits by construction.
@@ -14,7 +14,7 @@ import numpy as np
 
 from ..models import Limits
 
-__all__ = ["LIMIT_RTOL", "LIMIT_VIOLATION", "LimitGuard", "limit_violation"]
+__all__ = ["LIMIT_RTOL", "LIMIT_VIOLATION", "LimitGuard", "plan_violation"]
 
 #: Tolerance of the check, relative to the range of each limit (``u_max - u_min`` for the amplitude, the largest
 #: move ``du_dt_max dt`` for the rate): far above a converged solver's round-off (about 1e-12 of the range), far
@@ -24,7 +24,7 @@ LIMIT_RTOL = 1e-9
 LIMIT_VIOLATION = "limit_violation"
 
 
-def limit_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt: float) -> str | None:
+def plan_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt: float) -> str | None:
     """Why the planned increments ``du_plan`` (flat, step-major) break the hard input limits, or None if they keep them.
 
     Parameters
@@ -49,7 +49,7 @@ def limit_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt:
 
 
 class LimitGuard:
-    """:func:`limit_violation` with the limits of one controller converted once (a controller checks every step)."""
+    """:func:`plan_violation` with the limits of one controller converted once (a controller checks every step)."""
 
     def __init__(self, limits: Limits, n_inputs: int, dt: float) -> None:
         self.u_min, self.u_max, du_dt_max = limits.inputs(n_inputs)

@@ -30,7 +30,7 @@ sample along the stiffest tracking direction, and ``q_c`` is rescaled by ``tr(W 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -125,26 +125,56 @@ def information_weight_for_rmse(
     q_max
         The largest weight tried (a study's schema bound, 1e9).
     """
-    if not (np.isfinite(max_rmse) and max_rmse > 0):
-        raise ControllerError(f"max_rmse = {max_rmse!r} must be a positive tracking RMSE in output units")
-    if not 0 < tolerance < 1:
-        raise ControllerError(f"tolerance = {tolerance!r} must be in (0, 1), e.g. 0.1 for within 10 %")
     kwargs = dict(controller or {})
-    if "q_I" in kwargs:
-        raise ControllerError("controller must not give q_I: it is what information_weight_for_rmse chooses")
-
-    def run(ctrl: DoeMpc) -> ClosedLoopResult:
-        return run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
-
     key = "" if cache is None else _digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs, disturbance,
                                            q_max)
     found = None if cache is None else cache.load(key, check=_check_record)
     if found is not None:
         record = found[0] | {"runs": tuple(tuple(run) for run in found[0]["runs"])}
-        result = run(DoeMpc(model, q_I=record["q_I"], **kwargs))  # type: ignore[arg-type]
+        ctrl = DoeMpc(model, q_I=record["q_I"], **kwargs)  # type: ignore[arg-type]
+        result = run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
         return InformationWeight(**record, from_cache=True, result=result)
 
-    kept: dict[float, ClosedLoopResult] = {}  # the run of the largest q_I so far within max_rmse (memory: one run)
+    answer = information_weights_for_rmse(model, [max_rmse], reference, n_steps, tolerance, plant, max_runs,
+                                          kwargs, disturbance, q_max)[0]
+    if answer.rmse > max_rmse:
+        units = set(getattr(getattr(model, "info", None), "output_units", None) or ())
+        unit = f" {units.pop()}" if len(units) == 1 and "" not in units else ""
+        raise ControllerError(f"max_rmse = {max_rmse:g}{unit} is unreachable: even q_I = 0 tracks with RMSE "
+                              f"{answer.rmse:.4g}{unit}, so the reachable targets are max_rmse >= "
+                              f"{answer.rmse:.4g}{unit}; raise max_rmse or soften the reference")
+    if cache is not None:
+        cache.store(key, {name: item for name, item in vars(answer).items() if name not in ("from_cache", "result")})
+    return answer
+
+
+def information_weights_for_rmse(
+    model: LinearGreyBoxModel,
+    max_rmse: Sequence[float],
+    reference: np.ndarray | None = None,
+    n_steps: int | None = None,
+    tolerance: float = 0.1,
+    plant: LinearGreyBoxModel | None = None,
+    max_runs: int = 25,
+    controller: Mapping[str, object] | None = None,
+    disturbance: InputStep | None = None,
+    q_max: float = np.inf,
+) -> list[InformationWeight]:
+    """:func:`information_weight_for_rmse` for several targets of one experiment (a front placed by RMSE), the
+    targets sharing their closed-loop runs: each target's search starts from the runs of the smaller ones, so a
+    front of ``n`` targets costs far fewer than ``n`` searches. ``max_runs`` is the budget of new runs per target.
+
+    One answer per target, in the order given; a target below the RMSE of ``q_I = 0`` (unreachable) is answered
+    by the ``q_I = 0`` run itself, whose ``rmse`` then exceeds its ``max_rmse``. Nothing is cached here."""
+    targets = [float(e) for e in max_rmse]
+    if not targets or not all(np.isfinite(e) and e > 0 for e in targets):
+        raise ControllerError(f"max_rmse = {max_rmse!r}: give positive tracking RMSEs in output units")
+    if not 0 < tolerance < 1:
+        raise ControllerError(f"tolerance = {tolerance!r} must be in (0, 1), e.g. 0.1 for within 10 %")
+    kwargs = dict(controller or {})
+    if "q_I" in kwargs:
+        raise ControllerError("controller must not give q_I: it is what information_weight_for_rmse chooses")
+    results: dict[float, ClosedLoopResult] = {}
 
     def rmse_at(q_i: float) -> float:
         try:
@@ -153,31 +183,27 @@ def information_weight_for_rmse(
             if q_i == 0.0:
                 raise
             return np.inf  # beyond the admissible weights: counted as one that fails the tolerance
-        result = run(ctrl)
-        value = _rmse(result)
-        if value <= max_rmse and q_i >= max(kept, default=0.0):
-            kept.clear()
-            kept[q_i] = result
-        return value
+        results[q_i] = run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
+        return _rmse(results[q_i])
 
     base = rmse_at(0.0)
-    if base > max_rmse:
-        units = set(getattr(getattr(model, "info", None), "output_units", None) or ())
-        unit = f" {units.pop()}" if len(units) == 1 and "" not in units else ""
-        raise ControllerError(f"max_rmse = {max_rmse:g}{unit} is unreachable: even q_I = 0 tracks with RMSE "
-                              f"{base:.4g}{unit}, so the reachable targets are max_rmse >= {base:.4g}{unit}; raise "
-                              "max_rmse or soften the reference")
-    start = _start(DoeMpc(model, q_I=0.0, **kwargs), kept[0.0], max_rmse)  # type: ignore[arg-type]
-    runs = [(0.0, base), *_search(rmse_at, start, max_rmse, (1.0 - tolerance) * max_rmse, max_runs - 1, q_max)]
-    q_i, value = max(run for run in runs if run[1] <= max_rmse)
-    within = value >= (1.0 - tolerance) * max_rmse
-    above = [rmse for q, rmse in runs if q > q_i]  # loose: at the bound, or only refused weights above it
-    loose = not within and all(np.isinf(above)) and (bool(above) or q_i >= min(q_max, 1e15))
-    answer = InformationWeight(q_I=q_i, rmse=value, max_rmse=float(max_rmse), start=start, runs=tuple(runs),
-                               within_tolerance=within, loose=loose, result=kept[q_i])
-    if cache is not None:
-        cache.store(key, {name: item for name, item in vars(answer).items() if name not in ("from_cache", "result")})
-    return answer
+    start = _start(DoeMpc(model, q_I=0.0, **kwargs), results[0.0], min(targets))  # type: ignore[arg-type]
+    runs: list[tuple[float, float]] = []  # every weight above 0 tried, shared by the targets
+    answers: dict[float, InformationWeight] = {}
+    for target in sorted(set(targets)):
+        if base > target:
+            answers[target] = InformationWeight(q_I=0.0, rmse=base, max_rmse=target, start=start,
+                                                runs=((0.0, base),), within_tolerance=False, result=results[0.0])
+            continue
+        _search(rmse_at, start, target, (1.0 - tolerance) * target, max_runs, q_max, runs)
+        tried = [(0.0, base), *runs]
+        q_i, value = max(run for run in tried if run[1] <= target)
+        within = value >= (1.0 - tolerance) * target
+        above = [rmse for q, rmse in tried if q > q_i]  # loose: at the bound, or only refused weights above it
+        loose = not within and all(np.isinf(above)) and (bool(above) or q_i >= min(q_max, 1e15))
+        answers[target] = InformationWeight(q_I=q_i, rmse=value, max_rmse=target, start=start, runs=tuple(tried),
+                                            within_tolerance=within, loose=loose, result=results[q_i])
+    return [answers[e] for e in targets]
 
 
 def _check_record(record: object, arrays: object) -> None:
@@ -197,29 +223,53 @@ def _rmse(result: ClosedLoopResult) -> float:
 
 
 def _search(rmse_at: Callable[[float], float], start: float, max_rmse: float, low_band: float,
-            budget: int, q_max: float = np.inf) -> list[tuple[float, float]]:
-    """The ``(q_I, rmse)`` runs of the search from ``start`` (the module docstring), at most ``budget``.
+            budget: int, q_max: float = np.inf, runs: list[tuple[float, float]] | None = None
+            ) -> list[tuple[float, float]]:
+    """The ``(q_I, rmse)`` runs above ``q_I = 0`` of the search from ``start`` (the module docstring): at most
+    ``budget`` new runs appended to ``runs`` (the runs of earlier targets, which the search starts from).
 
     After each run: ``low``, the largest ``q_I`` tried with ``rmse <= max_rmse`` (0: none yet), ends the search
     when its RMSE is in the band; else the next weight is 10x above it (at most ``q_max``, each weight once) while
-    no larger weight failed, 10x below the smallest failure while none passed, and otherwise the geometric mean of
-    ``low`` and the smallest failure above it."""
-    runs: list[tuple[float, float]] = []
+    no larger weight failed, 10x below the smallest failure while none passed, and otherwise between ``low`` and
+    the smallest failure above it: where the line through the two in ``log q_I, log rmse`` meets the band's
+    middle, kept within the inner 80 % of the bracket (the geometric mean after two runs on the same side of the
+    band, or where a failure was refused, so that the bracket at least halves every two runs). A bracket
+    narrower than :data:`RESOLUTION` ends it: the RMSE jumps across the band there."""
+    runs = [] if runs is None else runs
     cap = min(q_max, 1e15)
-    q_i = min(start, cap)
-    while len(runs) < budget and q_i >= 1e-15 and all(q != q_i for q, _ in runs):
-        runs.append((q_i, rmse_at(q_i)))
-        low, low_rmse = max((run for run in runs if run[1] <= max_rmse), default=(0.0, 0.0))
-        if low_rmse >= low_band:
+    for _ in range(budget):
+        q_i = _next_weight(runs, start, max_rmse, low_band, cap)
+        if q_i is None:
             break
-        high = min((q for q, value in runs if value > max_rmse and q > low), default=np.inf)
-        if np.isinf(high):
-            q_i = min(10.0 * low, cap)
-        elif low == 0.0:
-            q_i = high / 10.0
-        else:
-            q_i = float(np.sqrt(low * high))
+        runs.append((q_i, rmse_at(q_i)))
     return runs
+
+
+#: The relative width of a bracket of weights below which the search stops: the RMSE jumps across the band.
+RESOLUTION = 1e-3
+
+
+def _next_weight(runs: list[tuple[float, float]], start: float, max_rmse: float, low_band: float, cap: float
+                 ) -> float | None:
+    """The next weight of :func:`_search`, or None when it is done."""
+    low, low_rmse = max((run for run in runs if run[1] <= max_rmse), default=(0.0, 0.0))
+    if low_rmse >= low_band:
+        return None
+    high, high_rmse = min(((q, v) for q, v in runs if v > max_rmse and q > low), default=(np.inf, np.inf))
+    if np.isinf(high):
+        q_i = min(10.0 * low, cap) if low > 0 else min(start, cap)
+    elif low == 0.0:
+        q_i = high / 10.0
+    elif high <= low * (1.0 + RESOLUTION):
+        return None
+    else:
+        fraction = 0.5
+        same_side = len(runs) >= 2 and (runs[-1][1] <= max_rmse) == (runs[-2][1] <= max_rmse)
+        if np.isfinite(high_rmse) and low_rmse > 0 and not same_side:
+            aim = np.sqrt(low_band * max_rmse)
+            fraction = float(np.clip(np.log(aim / low_rmse) / np.log(high_rmse / low_rmse), 0.1, 0.9))
+        q_i = float(low * (high / low) ** fraction)
+    return q_i if q_i >= 1e-15 and all(q != q_i for q, _ in runs) else None
 
 
 def _start(ctrl: DoeMpc, base: ClosedLoopResult, max_rmse: float) -> float:

@@ -736,10 +736,14 @@ def _submodel(model: type[BaseModel], loc: Sequence[Any]) -> type[BaseModel] | N
     return model
 
 
+#: The tags of a schema's tagged unions (a key's value of one form or another): not keys, so not in a key path.
+UNION_TAGS = ("list of weights", "RMSE targets")
+
+
 def one_line_error(path: Path, where: str, error: ValidationError, root: type[BaseModel]) -> ConfigError:
     """One line naming the file, the key path, the value and what is allowed, for a pydantic error."""
     first = error.errors()[0]
-    parts = [p for p in first["loc"] if not str(p).startswith("function-")]
+    parts = [p for p in first["loc"] if not str(p).startswith("function-") and p not in UNION_TAGS]
     key = ".".join(str(p) for p in (where, *parts) if p != "")
     value = first.get("input")
     # whole sections are too long to repeat, and a missing key's input is its parent section

@@ -3,7 +3,7 @@
 :func:`controller_kwargs` maps a controller section (the doe and validation kinds' ``controller``, the multi kind's
 ``controller``, a Pareto point) to :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords; :func:`build_controller`
 builds it. Every kind has the same default backend, :data:`DEFAULT_BACKEND` (the package's: ``daqp``, whose moves
-equal ``cvxpy``'s to 1e-6, tests/test_fastqp.py); ``auto``, which the multi kind used to take, means it too.
+equal ``cvxpy``'s to 1e-6, tests/test_fastqp.py).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ _PLAIN = ("param", "q_R", "horizon", "sigma", "solver", "slack_penalty", "convex
 
 
 def resolve_backend(backend: str | None) -> str:
-    """``auto`` or None is :data:`DEFAULT_BACKEND`; ``cvxpy`` and ``daqp`` are themselves."""
-    return DEFAULT_BACKEND if backend in (None, "auto") else str(backend)
+    """None is :data:`DEFAULT_BACKEND`; ``cvxpy`` and ``daqp`` are themselves."""
+    return DEFAULT_BACKEND if backend is None else str(backend)
 
 
 def controller_kwargs(section: Any, limits: Limits | None = None, **overrides: Any) -> dict[str, Any]:

@@ -49,7 +49,7 @@ class ControllerChoice(_Strict):
     r: Literal["auto", "spectral"] | InputPenalty = "auto"
     solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
     prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
-    backend: Literal["auto", "cvxpy", "daqp"] = "daqp"
+    backend: Literal["cvxpy", "daqp"] = "daqp"
     convexify: Literal["fold", "tangent"] = "tangent"
 
 

@@ -29,13 +29,14 @@ the point and the study's shared settings), so a rerun only computes new points.
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
-from ..analysis.offline import default_starts, offline_optimum, pareto_envelope
+from ..analysis.ceiling import information_ceiling, no_ceiling
+from ..analysis.offline import MajoriserQp, OfflineProblem, default_starts, offline_optimum, pareto_envelope
 from ..control.closed_loop import (
     InputStep,
     applied_current,
@@ -53,7 +54,7 @@ from ..maths.signals import polarization_curve
 from ..models import Limits
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from .bounds import CrossFieldError
+from .bounds import MAX_Q_I, CrossFieldError
 from .cache import EntryCache
 from .executors import run_points
 from .model_section import (
@@ -67,9 +68,16 @@ from .model_section import (
     series,
     study_dt,
 )
-from .mpc import build_controller
+from .mpc import build_controller, controller_kwargs
 from .outputs import FigureJob, markdown_table, render_figures
-from .pareto_config import PARETO_CACHE_VERSION, ParetoConfig, ParetoModel, check_disturbances, front_columns
+from .pareto_config import (
+    PARETO_CACHE_VERSION,
+    ParetoConfig,
+    ParetoModel,
+    RmseLevels,
+    check_disturbances,
+    front_columns,
+)
 from .pareto_config import parse_pareto_study as parse_pareto_study  # the kind's parser, also from here
 from .runner import RunOptions, StudyReport, describe_refusals
 
@@ -97,15 +105,28 @@ class ParetoPoint:
     max_iter: int
     setting: str = ""
     model_source: str | None = None
+    #: RMSE targets (:class:`~doe_mpc_cvx.studies.pareto_config.RmseLevels`): one row each, ``q_I`` NaN here
+    targets: tuple[float, ...] = ()
+    tolerance: float = 0.0
+    #: the keys of the online points whose applied inputs start an offline point (the same parameter and
+    #: disturbance), so that its key changes with them
+    start_from: tuple[str, ...] = ()
 
     def key(self) -> str:
         return digest({"version": PARETO_CACHE_VERSION, **asdict(self)}, 20)  # the one key scheme
 
-    def label(self) -> str:
-        """A readable id: ``<param>-<method>-<disturbance>-qI<q_I>-r<r>`` (``r auto`` for the fold)."""
+    def label(self, target: float | None = None) -> str:
+        """A readable id: ``<param>-<method>-<disturbance>-qI<q_I>-r<r>`` (``r auto`` for the fold), with
+        ``rmse<target>`` in place of ``qI<q_I>`` for a point of an RMSE target."""
         dist = "none" if self.disturbance is None else f"step{self.disturbance[1]:g}at{self.disturbance[0]:g}"
         r = "auto" if self.method == "fold" else ("" if np.isnan(self.r) else f"{self.r:g}")
-        return f"{self.param}-{self.method}-{dist}-qI{self.q_I:g}" + (f"-r{r}" if r else "")
+        weight = "" if self.method == "ceiling" else (f"-rmse{target:g}" if target is not None else
+                                                       f"-qI{self.q_I:g}")
+        return f"{self.param}-{self.method}-{dist}{weight}" + (f"-r{r}" if r else "")
+
+    def labels(self) -> list[str]:
+        """The ids of the point's rows (one per target, or one)."""
+        return [self.label(t) for t in self.targets] if self.targets else [self.label()]
 
     def input_step(self) -> InputStep | None:
         return None if self.disturbance is None else InputStep(*self.disturbance)
@@ -130,13 +151,24 @@ def _setting_of(config: ParetoConfig) -> tuple[str, str | None]:
 
 def left_out(config: ParetoConfig) -> dict[str, str]:
     """The methods of the fronts that the study's model cannot have, with the reason (the offline optimum takes a
-    linear model only); their points are left out of the study and the reason is written in ``summary.md``."""
-    if config.cathode or not any(grid.offline_q_I for grid in config.fronts.values()):
+    linear model only; the ceiling a linear model of one input and one output); their points are left out of the
+    study and the reason is written in ``summary.md``."""
+    if config.cathode:
         return {}
-    if getattr(build_model(config.model), "is_nonlinear", False):
-        return {"offline": "the offline optimum needs a linear model (its QPs take the outputs as affine in the "
-                           f"input) and model {config.model.kind!r} is nonlinear"}
-    return {}
+    model = build_model(config.model)
+    op = model.operating_point()
+    reasons = {}
+    ceiling = no_ceiling(model, np.atleast_1d(op.u0).size, np.atleast_1d(op.y0).size)
+    if ceiling is not None:
+        reasons["ceiling"] = ceiling
+    if getattr(model, "is_nonlinear", False) and any(grid.offline_q_I for grid in config.fronts.values()):
+        reasons["offline"] = ("the offline optimum needs a linear model (its QPs take the outputs as affine in the "
+                              f"input) and model {config.model.kind!r} is nonlinear")
+    return reasons
+
+
+#: The online methods: their points are closed loops, whose applied inputs start the offline points.
+ONLINE = ("fold", "tangent", "tangent_multistart")
 
 
 def study_points(config: ParetoConfig) -> list[ParetoPoint]:
@@ -146,31 +178,47 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
               "reversals": config.offline.reversals, "tol": config.offline.tol, "max_iter": config.offline.max_iter,
               "setting": setting, "model_source": source}
     skipped = left_out(config)
+    nan = float("nan")
     points = []
     for dist in config.disturbances:
         d = None if dist == "none" else (float(dist.t), float(dist.amplitude))
         for param, grid in config.fronts.items():
-            def point(method: str, q_I: float, r: float, param: str = param, d: Any = d) -> ParetoPoint:
-                return ParetoPoint(method, param, d, float(q_I), float(r), **shared)
+            def point(method: str, q_I: float, r: float, param: str = param, d: Any = d, **extra: Any
+                      ) -> ParetoPoint:
+                return ParetoPoint(method, param, d, float(q_I), float(r), **shared, **extra)
 
-            points.append(point("benchmark", 0.0, float("nan")))
-            points += [point("fold", q, float("nan")) for q in grid.fold_q_I]
-            points += [point("tangent", q, r) for q in grid.tangent_q_I for r in grid.tangent_r]
-            points += [point("tangent_multistart", q, r) for q in grid.multistart_q_I for r in grid.multistart_r]
+            def grid_points(method: str, weights: Any, penalties: tuple[float, ...], **extra: Any
+                            ) -> list[ParetoPoint]:
+                if isinstance(weights, RmseLevels):
+                    return [point(method, nan, r, targets=weights.max_rmse, tolerance=weights.tolerance, **extra)
+                            for r in penalties]
+                return [point(method, q, r, **extra) for q in weights for r in penalties]
+
+            group = [point("benchmark", 0.0, nan), *([] if "ceiling" in skipped else [point("ceiling", nan, nan)])]
+            group += grid_points("fold", grid.fold_q_I, (nan,))
+            group += grid_points("tangent", grid.tangent_q_I, grid.tangent_r)
+            group += grid_points("tangent_multistart", grid.multistart_q_I, grid.multistart_r)
             if "offline" not in skipped:
-                points += [point("offline", q, r) for q in grid.offline_q_I for r in grid.offline_r]
+                online = tuple(p.key() for p in group if p.method in ONLINE)
+                group += grid_points("offline", grid.offline_q_I, grid.offline_r, start_from=online)
+            points += group
     return points
 
 
-def _controller(point: ParetoPoint, model: Any, limits: Limits | None = None, dt: float | None = None) -> DoeMpc:
-    """The online design of a ``fold``, ``tangent`` or ``tangent_multistart`` point (default: the model's limits
-    and sample time)."""
+def _controller_options(point: ParetoPoint, model: Any, limits: Limits | None, dt: float | None) -> dict[str, Any]:
+    """The :class:`DoeMpc` keywords, all but ``q_I``, of a ``fold``, ``tangent`` or ``tangent_multistart`` point
+    (default: the model's limits and sample time)."""
     options: dict[str, Any] = {"r": "auto", "convexify": "fold", "reversal_starts": 0} if point.method == "fold" else {
         "r": point.r, "convexify": "tangent",
         "reversal_starts": point.reversal_starts if point.method == "tangent_multistart" else 0}
     if dt is not None:
         options["dt"] = dt
-    return build_controller(model, point, limits or model.default_limits(), q_I=point.q_I, **options)
+    return controller_kwargs(point, limits or model.default_limits(), **options)
+
+
+def _controller(point: ParetoPoint, model: Any, limits: Limits | None = None, dt: float | None = None) -> DoeMpc:
+    """The online design of a point of weight ``q_I``."""
+    return build_controller(model, point, q_I=point.q_I, **_controller_options(point, model, limits, dt))
 
 
 @dataclass(frozen=True)
@@ -283,57 +331,118 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
         return [str(exc)]
     refused: dict[str, list[str]] = {}
     for point in study_points(config):
-        if point.method in ("fold", "tangent", "tangent_multistart"):
+        if point.method in ONLINE:
             try:
-                _controller(point, s.model, s.limits, s.dt)
+                build_controller(s.model, point, q_I=0.0 if point.targets else point.q_I,
+                                 **_controller_options(point, s.model, s.limits, s.dt))
             except DoeMpcError as exc:
                 refused.setdefault(str(exc), []).append(point.label())
     return describe_refusals(refused, "point")
 
 
-def run_point(point: ParetoPoint) -> dict[str, object]:
-    """Compute one point's row (a refused controller becomes a row with its error)."""
+Row = dict[str, object]
+
+
+def run_point(point: ParetoPoint, starts: dict[str, np.ndarray] | None = None
+              ) -> tuple[list[Row], dict[int, np.ndarray]]:
+    """Compute one point's rows (one per RMSE target, or one; a refused controller or an unreachable target is a
+    row with its error or note) and the applied input of each online row, by row index. ``starts``: the applied
+    inputs of the study's online points, which start an offline point beside the default starts."""
     s = _built(point.setting, point.model_source)
-    model, limits, dt = s.model, s.limits, s.dt
     disturbance = point.input_step()
     bench_applied, fisher_bench = _benchmark(point.setting, point.model_source, point.param, point.disturbance)
     suffix = "_kpa" if s.cathode else ""
-    row: dict[str, object] = {key: float("nan") for key in front_columns(s.cathode)} | {
+    targets = point.targets or (float("nan"),)
+    rows: list[Row] = [{key: float("nan") for key in front_columns(s.cathode)} | {
         "param": point.param, "method": point.method, "disturbance": s.describe(disturbance), "q_I": point.q_I,
-        "r": point.r, "fisher_benchmark": fisher_bench, "start": "", "error": "",
-    }
+        "r": point.r, f"max_rmse{suffix}": target, "fisher_benchmark": fisher_bench, "start": "", "note": "",
+        "error": "",
+    } for target in targets]
+    inputs: dict[int, np.ndarray] = {}
+
+    def fill(i: int, fisher: float, rmse: float, **more: object) -> None:
+        rows[i] |= more | {"fisher": float(fisher), f"tracking_rmse{suffix}": float(rmse),
+                           "fisher_gain_pct": float(100.0 * (fisher / fisher_bench - 1.0))}
+
+    def fill_run(i: int, result: Any, r: float) -> None:
+        rmse = result.tracking_rmse_kpa if s.cathode else s.rmse(result.y, result.y_ref)
+        fill(i, result.fisher, rmse, r=r, **{f"max_slack{suffix}": result.max_slack_kpa,
+                                            "solver_failures": result.solver_failures})
+        inputs[i] = np.asarray(result.u, dtype=float)
+
     try:
         if point.method == "benchmark":
-            y = output_response(model, bench_applied, dt)
-            fisher = fisher_information(model, bench_applied, point.param, dt=dt)
+            y = output_response(s.model, bench_applied, s.dt)
             rmse = _rmse_kpa(y, s.reference) if s.cathode else s.rmse(y, s.reference)
-            row |= {f"max_slack{suffix}": 0.0, "solver_failures": 0}
+            fill(0, fisher_information(s.model, bench_applied, point.param, dt=s.dt), rmse,
+                 **{f"max_slack{suffix}": 0.0, "solver_failures": 0})
+        elif point.method == "ceiling":
+            ceiling = information_ceiling(s.model, point.param, s.n_steps, s.limits, dt=s.dt,
+                                          starts=() if disturbance else (np.asarray(s.bench, dtype=float),),
+                                          disturbance=disturbance)
+            fill(0, ceiling.ceiling, float("nan"), note="no admissible input carries more information")
         elif point.method == "offline":
-            starts = default_starts(model, s.n_steps, limits, dt, point.reversals, benchmark=s.bench)
-            design = offline_optimum(model, point.param, point.q_R, point.q_I, point.r, reference=s.reference,
-                                     limits=limits, dt=dt, disturbance=disturbance, starts=starts, tol=point.tol,
-                                     max_iter=point.max_iter)
-            fisher, rmse = design.fisher, design.tracking_rmse_scaled
-            row |= {"start": design.start, "iterations": design.iterations, f"max_slack{suffix}": 0.0,
-                    "solver_failures": 0}
+            _offline_rows(point, s, disturbance, starts or {}, fill)
+        elif point.targets:
+            from ..control.tuning import information_weights_for_rmse  # lazy: builds controllers (cvxpy)
+
+            answers = information_weights_for_rmse(
+                s.model, point.targets, reference=s.reference, n_steps=s.n_steps, tolerance=point.tolerance,
+                controller=_controller_options(point, s.model, s.limits, s.dt), disturbance=disturbance,
+                q_max=MAX_Q_I)
+            for i, answer in enumerate(answers):
+                rows[i]["q_I"] = answer.q_I
+                if answer.rmse > answer.max_rmse:
+                    rows[i]["note"] = f"unreachable: q_I = 0 already tracks at {answer.rmse:.4g}"
+                    continue
+                r = point.r if point.method != "fold" else _controller(
+                    replace(point, q_I=answer.q_I), s.model, s.limits, s.dt).r  # the fold's r: r_min's, per q_I
+                fill_run(i, answer.result, r)
+                if not answer.within_tolerance:
+                    rows[i]["note"] = ("loose: the largest weight tracks below the band" if answer.loose else
+                                       "the RMSE jumps across the band here")
         else:
-            ctrl = _controller(point, model, limits, dt)
-            result = run_closed_loop(model, ctrl, disturbance, s.reference, s.n_steps)
-            fisher = result.fisher
-            rmse = result.tracking_rmse_kpa if s.cathode else s.rmse(result.y, result.y_ref)
-            row |= {"r": ctrl.r, f"max_slack{suffix}": result.max_slack_kpa,
-                    "solver_failures": result.solver_failures}
+            ctrl = _controller(point, s.model, s.limits, s.dt)
+            fill_run(0, run_closed_loop(s.model, ctrl, disturbance, s.reference, s.n_steps), ctrl.r)
     except DoeMpcError as exc:
-        row["error"] = str(exc)
-        return row
-    row |= {"fisher": float(fisher), f"tracking_rmse{suffix}": float(rmse),
-            "fisher_gain_pct": float(100.0 * (fisher / fisher_bench - 1.0))}
-    return row
+        for row in rows:
+            row["error"] = str(exc)
+        return rows, {}
+    return rows, inputs
 
 
-def point_task(point: ParetoPoint) -> tuple[ParetoPoint, dict[str, object]]:
-    """:func:`run_point` as an executor's point: the point with its row, so that rows in any order find it."""
-    return point, run_point(point)
+def _offline_rows(point: ParetoPoint, s: _Setting, disturbance: InputStep | None, online: dict[str, np.ndarray],
+                  fill: Any) -> None:
+    """The offline optimum of each target (the epsilon form) or of the point's weight, from the default starts,
+    the study's online designs and, along the targets, the previous target's optimum."""
+    starts = {**default_starts(s.model, s.n_steps, s.limits, s.dt, point.reversals, benchmark=s.bench),
+              **{name: u - (0.0 if disturbance is None else disturbance.values(s.n_steps, s.dt).reshape(
+                  u.shape[0], *([1] * (u.ndim - 1)))) for name, u in online.items()}}
+    problem = OfflineProblem.build(s.model, point.param, reference=s.reference, limits=s.limits, dt=s.dt,
+                                   disturbance=disturbance)
+    qp = MajoriserQp(problem, epsilon=bool(point.targets))
+    common = {"starts": starts, "tol": point.tol, "max_iter": point.max_iter, "qp": qp}
+    smallest = qp.smallest_rmse() if point.targets else 0.0
+    for i, target in enumerate(point.targets or (None,)):
+        if target is not None and target <= smallest:
+            fill(i, float("nan"), float("nan"), note=f"unreachable: no admissible input tracks below {smallest:.4g}")
+            continue
+        if target is None:
+            design = offline_optimum(s.model, point.param, point.q_R, point.q_I, point.r, **common)
+        else:  # along the targets, the previous target's optimum is one more start
+            design = offline_optimum(s.model, point.param, q_I=1.0, r=point.r, max_rmse=target, **common)
+            common["starts"] = {**starts, "previous target": design.u_cmd}
+        note = "" if design.converged else f"iteration cap {point.max_iter} reached"
+        fill(i, design.fisher, design.tracking_rmse_scaled, start=design.start, iterations=design.iterations,
+             note=note, **{("max_slack_kpa" if s.cathode else "max_slack"): 0.0, "solver_failures": 0})
+
+
+def point_task(task: tuple[ParetoPoint, dict[str, np.ndarray] | None]
+               ) -> tuple[ParetoPoint, list[Row], dict[int, np.ndarray]]:
+    """:func:`run_point` as an executor's task ``(point, starts)``: the point with its rows and inputs, so that
+    results in any order find their point."""
+    point, starts = task
+    return point, *run_point(point, starts)
 
 
 def _rmse_kpa(y: np.ndarray, reference: np.ndarray) -> float:
@@ -367,29 +476,31 @@ def envelopes(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
-    """Compute the points not in ``cache/`` on the shared pool, then write fronts, envelopes, summary and figure."""
+    """Compute the points not in ``cache/`` on the shared pool (the online points first: their applied inputs
+    start the offline points), then write fronts, envelopes, summary and figure."""
     folder = prepare_study_folder(options.out_root, config.study)
     cache = EntryCache(folder / "cache", root=folder)
     points = study_points(config)
-    rows: dict[str, dict[str, object]] = {}
+    done: dict[str, tuple[list[Row], dict[int, np.ndarray]]] = {}
     if not options.force:
         for point in points:
-            row = load_cached_row(cache, point)
-            if row is not None:
-                rows[point.key()] = row
-    n_cached = len(rows)
-    todo = [p for p in points if p.key() not in rows]
+            found = load_cached(cache, point)
+            if found is not None:
+                done[point.key()] = found
+    n_cached = len(done)
+    todo = [p for p in points if p.key() not in done]
     if todo:
         prepared(config)  # here first: a mistake in the model or its benchmark is one line before any worker starts
-
-    def keep(point: ParetoPoint, row: dict[str, object]) -> None:  # cached as soon as it is done
-        rows[point.key()] = row
-        cache.store(point.key(), row)
-
-    for point, row in run_points(point_task, todo, options, config.study):
-        keep(point, row)
-    table = pd.DataFrame([rows[p.key()] for p in points], columns=list(front_columns(config.cathode)))
-    table.insert(0, "run_id", [p.label() for p in points])
+    for wave in ([p for p in todo if p.method != "offline"], [p for p in todo if p.method == "offline"]):
+        tasks = [(p, _online_inputs(p, points, done) if p.method == "offline" else None) for p in wave]
+        for point, rows, inputs in run_points(point_task, tasks, options, config.study):
+            done[point.key()] = rows, inputs  # cached as soon as it is done
+            cache.store(point.key(), {"rows": rows, "inputs": sorted(inputs)},
+                        {f"u{i}": u for i, u in inputs.items()})
+    table = pd.DataFrame([row for p in points for row in done[p.key()][0]], columns=list(front_columns(
+        config.cathode)))
+    table.insert(0, "run_id", [label for p in points for label in p.labels()])
+    table["over_ceiling"] = table["fisher"] / _ceilings(table)
     fronts = envelopes(table)
     for name, frame in (("fronts.csv", table), ("summary.csv", table), ("envelopes.csv", fronts)):  # summary: `show`
         write_if_changed(folder / name, frame.to_csv(index=False), root=folder)
@@ -402,33 +513,70 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
     return StudyReport(folder=folder, computed=len(todo), cached=n_cached, failed=len(errors), errors=errors)
 
 
+def _online_inputs(point: ParetoPoint, points: list[ParetoPoint],
+                   done: dict[str, tuple[list[Row], dict[int, np.ndarray]]]) -> dict[str, np.ndarray]:
+    """The applied inputs of the online points an offline point starts from, by row id."""
+    starts = {}
+    for other in points:
+        if other.key() in point.start_from:
+            labels = other.labels()
+            starts |= {labels[i]: u for i, u in done[other.key()][1].items()}
+    return starts
+
+
+def _ceilings(table: pd.DataFrame) -> pd.Series:
+    """Each row's ceiling: the Fisher information of the ``ceiling`` row of its parameter and disturbance (NaN
+    where the study has none)."""
+    ceiling = table[table["method"] == "ceiling"].set_index(["param", "disturbance"])["fisher"]
+    index = pd.MultiIndex.from_frame(table[["param", "disturbance"]])
+    return pd.Series(ceiling.reindex(index).to_numpy(), index=table.index)
+
+
 #: The columns of a point that ran that must be finite numbers (as the cathode's names them).
-FINITE_WHEN_RUN = ("q_I", "tracking_rmse_kpa", "fisher_gain_pct", "fisher", "fisher_benchmark", "max_slack_kpa",
-                   "solver_failures")
+FINITE_WHEN_RUN = ("fisher_gain_pct", "fisher", "fisher_benchmark")
 
 
-def load_cached_row(cache: EntryCache, point: ParetoPoint) -> dict[str, object] | None:
-    """A point's cached row, or None if there is none or it was discarded (:meth:`EntryCache.load`, and not a row
-    of exactly the front's columns with this point's parameter, method and ``q_I``, text and numbers where they
-    go, finite numbers where the point ran): one warning line, and the point is computed again."""
+def load_cached(cache: EntryCache, point: ParetoPoint) -> tuple[list[Row], dict[int, np.ndarray]] | None:
+    """A point's cached rows and inputs, or None if there are none or they were discarded
+    (:meth:`EntryCache.load`, and not one row per target, or one, of exactly the front's columns with this point's
+    parameter, method and target, text and numbers where they go, finite numbers where a row ran, an input of the
+    experiment's length for every row listed): one warning line, and the point is computed again."""
     columns = front_columns(point.cathode)
-    text = ("param", "method", "disturbance", "start", "error")
+    text = ("param", "method", "disturbance", "start", "note", "error")
+    target_key = "max_rmse_kpa" if point.cathode else "max_rmse"
+    targets = point.targets or (float("nan"),)
+    def shapes(data: Any) -> dict[str, tuple[int, ...]]:
+        if not isinstance(data, dict) or not isinstance(data.get("inputs"), list) or not all(
+                isinstance(i, int) and not isinstance(i, bool) and 0 <= i < len(targets) for i in data["inputs"]):
+            raise CacheEntryError("is not a record of rows and the indices of their inputs")
+        shape = _built(point.setting, point.model_source).bench.shape
+        return {f"u{i}": shape for i in data["inputs"]}
 
-    def check(row: Any, arrays: dict[str, np.ndarray]) -> None:
-        if not isinstance(row, dict) or set(row) != set(columns):
-            raise CacheEntryError(f"is not a row with exactly the columns {', '.join(columns)}")
-        if not all(isinstance(row[key], str) for key in text) or not all(
-                isinstance(row[key], int | float) and not isinstance(row[key], bool)
-                for key in columns if key not in text):
-            raise CacheEntryError("has a value of the wrong type")
-        if row["param"] != point.param or row["method"] != point.method or row["q_I"] != point.q_I:
-            raise CacheEntryError("belongs to another point (param, method or q_I differ)")
-        finite = [key if point.cathode else key.removesuffix("_kpa") for key in FINITE_WHEN_RUN]
-        if not row["error"] and not all(np.isfinite(row[key]) for key in finite):
-            raise CacheEntryError(f"has a value of {', '.join(finite)} that is not a finite number")
+    def check(data: Any, arrays: dict[str, np.ndarray]) -> None:
+        rows = data.get("rows")
+        if not isinstance(rows, list) or len(rows) != len(targets):
+            raise CacheEntryError(f"does not hold {len(targets)} row(s)")
+        for row, target in zip(rows, targets, strict=True):
+            if not isinstance(row, dict) or set(row) != set(columns):
+                raise CacheEntryError(f"is not a row with exactly the columns {', '.join(columns)}")
+            if not all(isinstance(row[key], str) for key in text) or not all(
+                    isinstance(row[key], int | float) and not isinstance(row[key], bool)
+                    for key in columns if key not in text):
+                raise CacheEntryError("has a value of the wrong type")
+            same = row["param"] == point.param and row["method"] == point.method and (
+                row[target_key] == target if point.targets else row["q_I"] == point.q_I or point.method == "ceiling")
+            if not same:
+                raise CacheEntryError("belongs to another point (param, method, q_I or target differ)")
+            finite = [key if point.cathode else key.removesuffix("_kpa") for key in FINITE_WHEN_RUN]
+            if not row["error"] and not row["note"].startswith("unreachable") and not all(
+                    np.isfinite(row[key]) for key in finite):
+                raise CacheEntryError(f"has a value of {', '.join(finite)} that is not a finite number")
 
-    found = cache.load(point.key(), max_bytes=2**16, check=check)
-    return None if found is None else found[0]
+    found = cache.load(point.key(), shapes, max_bytes=2**16 * len(targets), check=check)
+    if found is None:
+        return None
+    data, arrays = found
+    return data["rows"], {i: arrays[f"u{i}"] for i in data["inputs"]}
 
 
 def summary_markdown(config: ParetoConfig, table: pd.DataFrame) -> str:
@@ -440,12 +588,13 @@ def summary_markdown(config: ParetoConfig, table: pd.DataFrame) -> str:
                  "(y / output_scale, the QP's output unit; q_R is per its square).")
     lines = [f"# {config.study}", "", config.description.strip(), "",
              f"Gain: Fisher information against the benchmark under the same disturbance; {units}", ""]
-    n_offline = len(config.disturbances) * sum(len(g.offline_q_I) * len(g.offline_r) for g in config.fronts.values())
     for method, reason in left_out(config).items():
-        lines += [f"Left out: {method} ({n_offline} points): {reason}.", ""]
-    shown = ["method", "q_I", "r", _rmse_column(table), "fisher_gain_pct", "start", "error"]
+        lines += [f"Left out: {method}: {reason}.", ""]
+    target = "max_rmse_kpa" if config.cathode else "max_rmse"
+    shown = ["method", "q_I", "r", target, _rmse_column(table), "fisher_gain_pct", "over_ceiling", "start", "note",
+             "error"]
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
-        lines += [f"## {param}, disturbance {dist}", "", *markdown_table(group[shown].fillna({"start": "",
+        lines += [f"## {param}, disturbance {dist}", "", *markdown_table(group[shown].fillna({"start": "", "note": "",
                                                                                             "error": ""})), ""]
     return "\n".join(lines)
 
@@ -468,6 +617,8 @@ def plot_fronts(table: pd.DataFrame, unit: str = "kPa") -> Figure:
                        alpha=0.6)
             front = pareto_envelope(points[column], points["fisher_gain_pct"], column)
             ax.plot(front[column], front["fisher_gain_pct"], color=color, label=method)
+        for gain in ok[ok["method"] == "ceiling"]["fisher_gain_pct"]:
+            ax.axhline(gain, color="0.4", linestyle="--", linewidth=1, label="ceiling")
         ax.set(title=f"{param}, {dist}", xlabel=f"tracking RMSE ({unit})", ylabel="FI gain vs benchmark (%)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

@@ -7,14 +7,14 @@ the study itself is :mod:`~doe_mpc_cvx.studies.pareto`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import Field, ValidationError
+from pydantic import Discriminator, Field, Tag, ValidationError
 
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES
 from .bounds import CrossFieldError, check_controller_size, integer, number
-from .config import StudyName, one_line_error
+from .config import UNION_TAGS, StudyName, one_line_error
 from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
 from .multi_config import _model_outline, check_model_section
 from .schema import _Strict
@@ -24,10 +24,11 @@ if TYPE_CHECKING:
 
 
 #: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``; 2: every point's key
-#: holds its model setting).
-PARETO_CACHE_VERSION = 2
-FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "tracking_rmse_kpa", "fisher_gain_pct", "fisher",
-                 "fisher_benchmark", "max_slack_kpa", "solver_failures", "start", "iterations", "error")
+#: holds its model setting; 3: points by RMSE target, the ceiling, the applied inputs).
+PARETO_CACHE_VERSION = 3
+FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "max_rmse_kpa", "tracking_rmse_kpa",
+                 "fisher_gain_pct", "fisher", "fisher_benchmark", "over_ceiling", "max_slack_kpa", "solver_failures",
+                 "start", "iterations", "note", "error")
 #: The columns of a model other than the cathode: RMSE and slack in the outputs' QP units (``y / output_scale``).
 MODEL_FRONT_COLUMNS = tuple(c.removesuffix("_kpa") for c in FRONT_COLUMNS)
 Weight = number(0.0, 1e9)
@@ -48,16 +49,36 @@ class StepDisturbance(_Strict):
     amplitude: number(-1e12, 1e12, "in the model's input unit") = -50.0
 
 
-class FrontGrid(_Strict):
-    """The weights of one parameter's fronts: ``q_I`` of the fold; ``q_I x r`` (r absolute) of the tangent methods
-    and the offline optimum."""
+class RmseLevels(_Strict):
+    """``<method>_q_I: {max_rmse: [e1, e2, ...]}``: one point per tracking RMSE target instead of per weight.
 
-    fold_q_I: tuple[Weight, ...] = ()
-    tangent_q_I: tuple[Weight, ...] = ()
+    An online method's point is the largest ``q_I`` whose closed loop tracks within ``e`` and, where the RMSE
+    allows, within ``[(1 - tolerance) e, e]`` (the targets of a front share their runs,
+    :func:`~doe_mpc_cvx.control.tuning.information_weights_for_rmse`); the offline optimum's is the epsilon form,
+    the most information with the RMSE at most ``e`` exactly. A target below the RMSE that ``q_I = 0`` already
+    has (a disturbed experiment's floor) is a row with a note and no numbers."""
+
+    max_rmse: tuple[number(1e-6, 1e6, "in the RMSE's unit (kPa for the cathode)", low_open=True), ...] = Field(
+        min_length=1)
+    tolerance: number(0.005, 0.5, "(relative band below each max_rmse)") = 0.02
+
+
+#: A front's weights: a list of ``q_I`` or ``{max_rmse: [...]}``, told apart by the form of the value.
+Weights = Annotated[Annotated[tuple[Weight, ...], Tag(UNION_TAGS[0])] | Annotated[RmseLevels, Tag(UNION_TAGS[1])],
+                    Discriminator(lambda value: UNION_TAGS[1] if isinstance(value, dict | RmseLevels) else
+                                  UNION_TAGS[0])]
+
+
+class FrontGrid(_Strict):
+    """The points of one parameter's fronts: ``q_I`` of the fold; ``q_I x r`` (r absolute) of the tangent methods
+    and the offline optimum; each ``q_I`` a list of weights or ``{max_rmse: [...]}`` (:class:`RmseLevels`)."""
+
+    fold_q_I: Weights = ()
+    tangent_q_I: Weights = ()
     tangent_r: tuple[Penalty, ...] = ()
-    multistart_q_I: tuple[Weight, ...] = ()
+    multistart_q_I: Weights = ()
     multistart_r: tuple[Penalty, ...] = ()
-    offline_q_I: tuple[Weight, ...] = ()
+    offline_q_I: Weights = ()
     offline_r: tuple[Penalty, ...] = (0.0,)
 
 

@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import pandas as pd
 
-from ..analysis.ceiling import InformationCeiling, information_ceiling
+from ..analysis.ceiling import InformationCeiling, information_ceiling, no_ceiling
 from ..analysis.identify import (
     MonteCarloResult,
     fit_output_error,
@@ -358,7 +358,7 @@ class _Study:
         #: each input's amplitude and rate limits (the excitation signals and the ceiling take one input's)
         self.input_limits = [Limits(float(a), float(b), float(r)) for a, b, r in zip(u_min, u_max, rate, strict=True)]
         self.bench = next(d for d in cfg.designs if isinstance(d, PolarizationDesign | BenchmarkDesign))
-        self.ceiling_skipped = None if self.cathode else _no_ceiling(self.model, self.n_inputs, self.n_outputs)
+        self.ceiling_skipped = None if self.cathode else no_ceiling(self.model, self.n_inputs, self.n_outputs)
         for i, design in enumerate(cfg.designs):
             low, high = self.levels(design) if isinstance(design, _Levels) else (u_min[0], u_max[0])
             if not float(u_min[0]) <= low < high <= float(u_max[0]):
@@ -668,16 +668,6 @@ class _Study:
             values = ", ".join(f"{p}={v:.4g}" for p, v in zip(self.params, theta, strict=True))
             row["adaptive_final_estimate"] = f"{values} at {k * self.dt:g} {time_unit(self.model)}"
         return row
-
-
-def _no_ceiling(model: LinearGreyBoxModel, n_inputs: int, n_outputs: int) -> str | None:
-    """Why a model has no information ceiling (None if it has one)."""
-    if n_inputs != 1 or n_outputs != 1:
-        return (f"the information ceiling handles one input and one output; this model has {n_inputs} input"
-                f"{'s' * (n_inputs > 1)} and {n_outputs} output{'s' * (n_outputs > 1)}")
-    if getattr(model, "is_nonlinear", False):
-        return "the information ceiling needs a linear model (a sensitivity affine in the input); this one is nonlinear"
-    return None
 
 
 def _no_bar() -> Any:
