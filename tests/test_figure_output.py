@@ -1,4 +1,5 @@
-"""A study figure is drawn once when saved, and its PNG is the one ``savefig`` writes by itself."""
+"""A study figure is drawn once when saved, and its PNG is the one ``savefig`` writes by itself (without
+metadata)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def test_a_saved_figure_is_drawn_once_with_the_pixels_savefig_gives(tmp_path, mo
 
     for i, make in enumerate(_figures()):
         reference = tmp_path / f"reference_{i}.png"
-        make().savefig(reference, dpi=DPI, format="png")  # savefig alone: a layout draw, then the drawing
+        make().savefig(reference, dpi=DPI, format="png", metadata={"Software": None})  # a layout draw, then the drawing
         monkeypatch.setattr(Figure, "draw", counted)
         draws.clear()
         fig = make()

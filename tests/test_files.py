@@ -37,7 +37,6 @@ outputs: {figures: []}
 sweep:
   controller.q_I: [0.0, 1.0e+4]
 """
-TIMING = ["solve_ms_median", "solve_ms_p95"]
 
 
 def run(config: Path, out: Path, *extra: str) -> int:
@@ -45,7 +44,7 @@ def run(config: Path, out: Path, *extra: str) -> int:
 
 
 def table(folder: Path) -> pd.DataFrame:
-    return pd.read_csv(folder / "summary.csv", keep_default_na=False).drop(columns=TIMING)
+    return pd.read_csv(folder / "summary.csv", keep_default_na=False)
 
 
 @pytest.fixture(scope="module")
@@ -268,9 +267,8 @@ def _entries(folder: Path) -> list[Path]:
 
 
 def _numbers(folder: Path) -> pd.DataFrame:
-    """A study's summary without the wall-clock columns."""
-    table = pd.read_csv(folder / "summary.csv", keep_default_na=False)
-    return table.drop(columns=[c for c in table if c.startswith("solve_ms")])
+    """A study's summary (no wall-clock column: those are in timing.csv)."""
+    return pd.read_csv(folder / "summary.csv", keep_default_na=False)
 
 
 MULTI = """
@@ -304,8 +302,10 @@ def test_a_forged_cache_entry_of_any_kind_is_caught_and_recomputed(tmp_path, cap
         forge(records[0])
     else:
         record = json.loads(records[0].read_text())
-        nan = {k: float("nan") if isinstance(v, float) else v for k, v in record["data"].items()}
-        EntryCache(records[0].parent).store(record["key"], nan)  # a valid digest: caught by the row's own check
+        rows = [{k: float("nan") if isinstance(v, float) else v for k, v in row.items()}
+                for row in record["data"]["rows"]]
+        EntryCache(records[0].parent).store(record["key"], {**record["data"], "rows": rows})  # a valid digest:
+        # caught by the rows' own check
     capsys.readouterr()
     assert run(config, tmp_path / "out") == 0
     warnings = capsys.readouterr().err.splitlines()

@@ -76,7 +76,6 @@ horizon: 10
 fronts: {V: {fold_q_I: [1000.0]}}
 """
 KINDS = {"doe": DOE, "multi": MULTI, "validation": VALIDATION, "pareto": PARETO}
-TIMING = ("solve_ms_median", "solve_ms_p95")
 
 
 def _write(tmp_path: Path, kind: str) -> Path:
@@ -156,6 +155,13 @@ def test_every_kind_shows_progress_and_honest_counts(kind, first_runs, tmp_path,
     assert show == 0 and capsys.readouterr().out.strip()
 
 
+def test_a_multi_study_writes_its_solve_times_to_timing_csv_only(first_runs):
+    folder = first_runs["multi"][1] / "tiny_multi"
+    summary, timing = pd.read_csv(folder / "summary.csv"), pd.read_csv(folder / "timing.csv")
+    assert "solve_ms_median" not in summary and "solve_ms" not in (folder / "summary.md").read_text()
+    assert list(timing) == ["run", "solve_ms_median"] and list(timing["run"]) == list(summary["run"])
+
+
 def _run_in_subprocess(path: Path, out: Path) -> str:
     env = os.environ | {"PYTHONHASHSEED": "random"}
     result = subprocess.run([sys.executable, "-m", "doe_mpc_cvx", "run", str(path), "--out", str(out), "--quiet",
@@ -208,10 +214,10 @@ def test_dask_runs_a_pareto_and_a_multi_study_like_local_cores(first_runs, tmp_p
         assert main(["run", *map(str, paths), "--out", str(tmp_path / "dask"), "--quiet", "--executor", "dask",
                      "--scheduler", cluster.scheduler_address]) == 0
     assert "tiny_pareto: 3 points computed" in capsys.readouterr().out  # benchmark, ceiling, fold
-    for kind, drop in (("pareto", ()), ("multi", ("solve_ms_median",))):
+    for kind in ("pareto", "multi"):
         name = f"tiny_{kind}"
-        local = pd.read_csv(first_runs[kind][1] / name / "summary.csv").drop(columns=list(drop))
-        dask = pd.read_csv(tmp_path / "dask" / name / "summary.csv").drop(columns=list(drop))
+        local = pd.read_csv(first_runs[kind][1] / name / "summary.csv")
+        dask = pd.read_csv(tmp_path / "dask" / name / "summary.csv")
         pd.testing.assert_frame_equal(dask, local)
 
 

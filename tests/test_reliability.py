@@ -121,7 +121,6 @@ sweep:
   controller.q_I: [0.0, 5.0e+3, 1.0e+4, 1.5e+4, 2.0e+4, 2.5e+4, 3.0e+4, 3.5e+4]
 """
 N_POINTS = 8
-TIMING = ["solve_ms_median", "solve_ms_p95"]
 
 
 def _cli(config, out, jobs):
@@ -184,4 +183,4 @@ def test_an_interrupted_parallel_sweep_exits_cleanly_and_resumes_to_identical_re
     assert main(["run", str(config), "--out", str(tmp_path / "cut"), "--jobs", "1", "--quiet"]) == 0  # resumes
     assert main(["run", str(config), "--out", str(tmp_path / "full"), "--jobs", "1", "--quiet"]) == 0
     resumed, full = assert_complete_files(tmp_path / "cut" / "grid"), assert_complete_files(tmp_path / "full" / "grid")
-    pd.testing.assert_frame_equal(resumed.drop(columns=TIMING), full.drop(columns=TIMING))
+    pd.testing.assert_frame_equal(resumed, full)

@@ -240,8 +240,7 @@ def test_a_corrupted_multi_entry_is_discarded_and_computed_again(computed, tmp_p
     assert "warning: cache entry" in captured.err and "one row per run" in captured.err
     assert "warm_multi: 2 points computed" in captured.out
     again = pd.read_csv(out / "warm_multi" / "summary.csv")
-    pd.testing.assert_frame_equal(again.drop(columns="solve_ms_median"), fresh.drop(columns="solve_ms_median"),
-                                  check_exact=True)  # computed again: the same numbers but the timing
+    pd.testing.assert_frame_equal(again, fresh, check_exact=True)  # computed again: the same numbers
 
 
 def test_validation_ceilings_are_read_from_the_cache(computed, tmp_path, monkeypatch):

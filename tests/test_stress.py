@@ -108,9 +108,8 @@ def test_an_interrupted_long_experiment_leaves_no_partial_file_and_reruns_identi
     for out in (tmp_path / "cut", full):
         assert subprocess.run([sys.executable, "-m", "doe_mpc_cvx", "run", str(config), "--out", str(out), "--jobs",
                                "1", "--quiet"]).returncode == 0
-    timing = ["solve_ms_median", "solve_ms_p95"]
     cut, ref = pd.read_csv(folder / "summary.csv"), pd.read_csv(full / "long" / "summary.csv")
-    pd.testing.assert_frame_equal(cut.drop(columns=timing), ref.drop(columns=timing))
+    pd.testing.assert_frame_equal(cut, ref)
     series = pd.read_csv(next((folder / "timeseries").glob("*.csv")))
     assert len(series) == 3000
     record(f"long experiment interrupted by {signal.Signals(sig).name}", "rerun identical (1 = yes)", 1)

@@ -1,16 +1,19 @@
 """The paper study as a user runs it: YAML in, summary.csv, summary.md, time series and figures out."""
 
+import io
 import subprocess
 import sys
 
 import pandas as pd
+from PIL import Image
 
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.studies.config import load_study
+from doe_mpc_cvx.studies.experiment import TIMING_COLUMNS
 
 DESIGN_COLUMNS = [
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
-    "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures",
+    "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solver_failures",
 ]
 
 SMALL = """
@@ -61,9 +64,41 @@ def test_same_config_gives_the_same_numbers(tmp_path):
     config.write_text(SMALL.replace("n_steps: 150", "n_steps: 60") + "outputs: {figures: [], timeseries: false}\n")
     for out in ("a", "b"):
         assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet", "--jobs", "1"]) == 1  # 2 refused
-    drop = ["solve_ms_median", "solve_ms_p95"]
-    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv").drop(columns=drop),
-                                  pd.read_csv(tmp_path / "b/small/summary.csv").drop(columns=drop))
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv"),
+                                  pd.read_csv(tmp_path / "b/small/summary.csv"))
+
+
+TINY = """
+study: tiny
+n_steps: 60
+controller: {param: V, horizon: 5}
+disturbance: {t: 2.0, amplitude: -50.0}
+outputs: {timeseries: false}
+sweep:
+  controller.q_I: [0.0, 1.0e+4]
+  controller.r: [auto]
+"""
+
+
+def test_timing_is_in_timing_csv_and_a_forced_rerun_gives_the_same_bytes(tmp_path):
+    """summary.csv, summary.md and the figures are the same bytes run after run (they are committed); the solve
+    times, which are not, are only in timing.csv."""
+    config = tmp_path / "tiny.yaml"
+    config.write_text(TINY)
+    written = {}
+    for out in ("a", "b"):
+        assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet", "--jobs", "1", "--force"]) == 0
+        folder = tmp_path / out / "tiny"
+        written[out] = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*")
+                        if p.is_file() and (p.suffix == ".png" or p.name in ("summary.csv", "summary.md"))}
+    folder = tmp_path / "a" / "tiny"
+    summary, timing = pd.read_csv(folder / "summary.csv"), pd.read_csv(folder / "timing.csv")
+    assert not set(TIMING_COLUMNS) & set(summary) and "solve_ms" not in (folder / "summary.md").read_text()
+    assert list(timing) == ["run_id", *TIMING_COLUMNS] and list(timing["run_id"]) == list(summary["run_id"])
+    assert (timing[list(TIMING_COLUMNS)] > 0).all().all()
+    pngs = [data for p, data in written["a"].items() if p.suffix == ".png"]
+    assert len(pngs) >= 5 and all(set(Image.open(io.BytesIO(data)).info) == {"dpi"} for data in pngs)  # no version
+    assert written["a"] == written["b"]
 
 
 def test_missing_file_and_module_entry_point(tmp_path):

@@ -27,8 +27,6 @@ sweep:
   controller.q_I: [0.0, 1.0e+4, 3.0e+4]
   controller.r: [auto, {r_min_factor: 2}, 1.0]
 """
-TIMING = ["solve_ms_median", "solve_ms_p95"]
-
 
 def read(folder):
     table = pd.read_csv(folder / "summary.csv")
@@ -110,7 +108,7 @@ def test_a_sweep_killed_mid_run_resumes_with_only_the_missing_points(grid, tmp_p
     assert f"{9 - finished} points computed, {finished} from cache" in capsys.readouterr().out
     assert len(calls) == 9 - finished
     resumed, uninterrupted = read(tmp_path / "grid"), read(folder)
-    pd.testing.assert_frame_equal(resumed.drop(columns=TIMING), uninterrupted.drop(columns=TIMING))
+    pd.testing.assert_frame_equal(resumed, uninterrupted)
 
 
 def test_dask_cluster_gives_the_same_rows_as_local_cores(grid, tmp_path, capsys):
@@ -124,8 +122,8 @@ def test_dask_cluster_gives_the_same_rows_as_local_cores(grid, tmp_path, capsys)
         assert main(["run", str(small), "--out", str(tmp_path), "--quiet", "--executor", "dask",
                      "--scheduler", cluster.scheduler_address]) == 1  # q_I 1e4 with r = 1 is refused
     assert "4 points computed" in capsys.readouterr().out
-    table = read(tmp_path / "small").drop(columns=TIMING).set_index("run_id")
-    local = read(folder).drop(columns=TIMING).set_index("run_id").loc[table.index]
+    table = read(tmp_path / "small").set_index("run_id")
+    local = read(folder).set_index("run_id").loc[table.index]
     pd.testing.assert_frame_equal(table, local)
 
 

@@ -215,8 +215,7 @@ def test_hostile_cathode_studies_are_one_line_and_exit_2(tmp_path, capsys, text,
     assert not (tmp_path / "bad").exists()
 
 
-TARGETS = STUDY.replace("fronts: {tau: {tangent_q_I: [0.1, 3.0], tangent_r: [0.1], offline_q_I: [1.0], offline_r: [0.1]}}",
-                        "fronts: {tau: {tangent_q_I: {max_rmse: [0.3, 0.9, 1.5]}, tangent_r: [0.1], "
+TARGETS = STUDY.replace(FRONTS, "fronts: {tau: {tangent_q_I: {max_rmse: [0.3, 0.9, 1.5]}, tangent_r: [0.1], "
                         "offline_q_I: {max_rmse: [0.3, 0.9, 1.5]}, offline_r: [0.0]}}")
 
 

@@ -39,7 +39,7 @@ from ..files import atomic_write, save_npz
 from ..keys import digest, plain
 from ..untrusted import DEFAULT_MAX_BYTES, parse_json, parse_npz, read_capped
 from .config import Point
-from .experiment import Experiment, RunOutcome, column, summary_columns
+from .experiment import TIMING_COLUMNS, Experiment, RunOutcome, column, summary_columns
 
 #: The layout of an entry (bump it when the layout changes: entries of another format are never looked up).
 ENTRY_FORMAT = 1
@@ -145,7 +145,7 @@ TEXT_COLUMNS = ("run_id", "param", "disturbance", "error", "warning")
 LABEL_COLUMNS = ("q_I", "r")
 #: Summary columns that must be finite numbers in the row of a point that ran.
 FINITE_WHEN_RUN = ("q_R", "q_I", "r", "fisher", "fisher_benchmark", "fisher_gain_pct", "tracking_rmse_kpa",
-                   "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures")
+                   "n_steps", *TIMING_COLUMNS, "solver_failures")
 
 
 def max_json_bytes(n_steps: int) -> int:

@@ -50,9 +50,13 @@ if TYPE_CHECKING:
     from ..control.controller import DoeMpc
     from ..control.tuning import InformationWeight
 
+#: The wall-clock columns of a point's row (a ``multi`` design's has the first): the only numbers that change between
+#: identical runs, so every writer puts them in ``timing.csv`` (not committed) instead of ``summary.csv``.
+TIMING_COLUMNS = ("solve_ms_median", "solve_ms_p95")
+#: The columns of a point's row (and of its cache record); ``summary.csv`` has them but :data:`TIMING_COLUMNS`.
 SUMMARY_COLUMNS = (
     "run_id", "param", "q_R", "q_I", "r", "r_min", "disturbance", "fisher", "fisher_benchmark", "fisher_gain_pct",
-    "tracking_rmse_kpa", "max_slack_kpa", "n_steps", "solve_ms_median", "solve_ms_p95", "solver_failures",
+    "tracking_rmse_kpa", "max_slack_kpa", "n_steps", *TIMING_COLUMNS, "solver_failures",
     "hessian_min_eig", "error", "warning",
 )
 #: The summary columns of a registered model's study: the cathode's, the tracking RMSE and the largest slack in the

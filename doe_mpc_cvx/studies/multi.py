@@ -7,8 +7,8 @@ loop), a reference (the benchmark's response, the operating point or steps), the
 whose Fisher-information matrix is reported, and the runs (criterion, parameters optimised, ``q_I``). Every run
 has the benchmark's length and limits. It writes ``results/<study>/summary.csv`` and ``summary.md`` (log det,
 trace and smallest eigenvalue of the relative FIM, gains against the benchmark, tracking RMSE in the QP's output
-units, limits kept) and figures (``timeseries.png``, ``logdet.png``). The FIM is computed from the input actually
-applied, with the plant's exact (or nonlinear) sensitivities.
+units, limits kept), ``timing.csv`` (the solve times) and figures (``timeseries.png``, ``logdet.png``). The FIM
+is computed from the input actually applied, with the plant's exact (or nonlinear) sensitivities.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ from .multi_config import (
     load_multi_config,
     parse_multi_study,
 )
-from .outputs import FigureJob, markdown_table, render_figures, up_to_date
+from .outputs import FigureJob, markdown_table, render_figures, up_to_date, write_summary
 from .runner import RunOptions, StudyReport, describe_refusals
 
 if TYPE_CHECKING:
@@ -326,7 +326,7 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
         computed = _compute(config, options)
         _store(computed, folder, key)
     table = pd.DataFrame(computed.rows)
-    write_if_changed(folder / "summary.csv", table.to_csv(index=False), root=folder)
+    write_summary(folder, table, "run")
     markdown = _markdown(config, table, computed)
     write_if_changed(folder / "summary.md", markdown, root=folder)
     figure_keys = {name: digest({"study": key, "figure": name}) for name in FIGURES}

@@ -1,4 +1,4 @@
-"""Study outputs, all written atomically: ``summary.csv``, ``summary.md``, time series and figures.
+"""Study outputs, all written atomically: ``summary.csv``, ``timing.csv``, ``summary.md``, time series and figures.
 
 Everything here is computed from finished points (:class:`~doe_mpc_cvx.studies.experiment.RunOutcome`, fresh or cached),
 so the table and the figures can be regenerated from the cache without solving again.
@@ -22,7 +22,7 @@ from ..keys import data_digest
 from ..plots import DPI, plot_benchmark, plot_closed_loop, plot_heatmap, plot_paper_figure, plot_pareto
 from ..untrusted import read_capped
 from .config import StudyConfig, value_label
-from .experiment import RunOutcome, column, summary_columns
+from .experiment import TIMING_COLUMNS, RunOutcome, column, summary_columns
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -36,10 +36,11 @@ def write_png(fig: Figure, path: Path) -> None:
 
     The figures of the package are laid out when they are made (``Figure.tight_layout``), which leaves a placeholder
     layout engine on the figure; ``savefig`` would then draw the whole figure once more before saving it, to lay it
-    out again, with no effect on the pixels. The placeholder is removed first.
+    out again, with no effect on the pixels. The placeholder is removed first. The PNG holds no metadata (not
+    matplotlib's ``Software`` version line), so the same figure gives the same bytes.
     """
     fig.set_layout_engine(None)
-    fig.savefig(path, dpi=DPI, format="png")
+    fig.savefig(path, dpi=DPI, format="png", metadata={"Software": None})
 
 
 def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
@@ -139,6 +140,14 @@ def _slug(text: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-." else "_" for ch in text).strip("_")
 
 
+def write_summary(folder: Path, table: pd.DataFrame, id_column: str, float_format: str | None = None) -> None:
+    """``summary.csv``: ``table`` without its :data:`~doe_mpc_cvx.studies.experiment.TIMING_COLUMNS`, the same for
+    identical runs; ``timing.csv``: ``id_column`` and those columns (each written only if it changed)."""
+    timing = [c for c in TIMING_COLUMNS if c in table]
+    for name, frame in (("summary.csv", table.drop(columns=timing)), ("timing.csv", table[[id_column, *timing]])):
+        write_if_changed(folder / name, frame.to_csv(index=False, float_format=float_format), root=folder)
+
+
 def sweep_columns(study: StudyConfig) -> list[str]:
     """The study's sweep keys that are not already summary columns (``disturbance`` is one)."""
     return [key for key in study.sweep_keys if key not in summary_columns(study.cathode)]
@@ -203,7 +212,7 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame, finished: Sequence
     registered model, a line with the table's units (from a ``finished`` point's model)."""
     rmse, slack = column("tracking_rmse_kpa", study.cathode), column("max_slack_kpa", study.cathode)
     cols = ["run_id", "param", "disturbance", *sweep_columns(study), "q_I", "r", "fisher_gain_pct",
-            rmse, slack, "solve_ms_median", "solve_ms_p95", "solver_failures", "error"]
+            rmse, slack, "solver_failures", "error"]
     cols = list(dict.fromkeys(cols))
     benchmark, note, unit = "polarization-curve", [], "kPa"
     if not study.cathode:
@@ -248,10 +257,10 @@ def point_key(output: str, points: Sequence[RunOutcome]) -> str:
 
 def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path, pool: Executor | None = None,
                 force: bool = False) -> Path:
-    """Write ``summary.csv``, ``summary.md``, the time series and the figures chosen in ``study.outputs`` (drawn
-    on ``pool``'s workers when given)."""
+    """Write ``summary.csv``, ``timing.csv``, ``summary.md``, the time series and the figures chosen in
+    ``study.outputs`` (drawn on ``pool``'s workers when given)."""
     table = summary_frame(study, outcomes)
-    write_if_changed(folder / "summary.csv", table.to_csv(index=False, float_format="%.10g"), root=folder)
+    write_summary(folder, table, "run_id", float_format="%.10g")
     finished = [o for o in outcomes if o.result is not None]
     markdown = summary_markdown(study, table, finished)
     write_if_changed(folder / "summary.md", markdown, root=folder)
