@@ -43,7 +43,6 @@ TEMP_SUFFIX = ".tmp"
 #: Host tag of temporary file names: a leftover is removed only by a run on the host that wrote it.
 HOST_TAG = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
 _TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}\.tmp$")
-_MKSTEMP_NAME = re.compile(r"^\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[A-Za-z0-9]+)?$")
 _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
 
 
@@ -200,10 +199,7 @@ def _process_runs(pid: int) -> bool:
 def is_leftover(name: str) -> bool:
     """Whether a file name is a temporary file of an interrupted write that no running process still owns."""
     match = _TEMP_NAME.match(name)
-    if match is not None:
-        return match["host"] == HOST_TAG and not _process_runs(int(match["pid"]))
-    legacy = _MKSTEMP_NAME.match(name)
-    return legacy is not None and Path(legacy["name"]).suffix == (legacy["suffix"] or "")
+    return match is not None and match["host"] == HOST_TAG and not _process_runs(int(match["pid"]))
 
 
 def prepare_study_folder(out_root: Path | str, name: str) -> Path:

@@ -216,9 +216,7 @@ def test_leftovers_of_interrupted_writes_are_removed_by_the_next_run_but_not_a_r
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead_pid = int(dead.stdout)
     leftovers = [folder / "cache" / f".abc.npz.{HOST_TAG}-{dead_pid}-0123abcd.tmp",
-                 folder / "timeseries" / f".x.csv.{HOST_TAG}-{dead_pid}-89abcdef.tmp",
-                 folder / ".best_V_none.png.k3j_5h6g.png",  # the tempfile.mkstemp name of earlier versions
-                 folder / "cache" / ".abc.json.a1b2c3d4.json"]
+                 folder / "timeseries" / f".x.csv.{HOST_TAG}-{dead_pid}-89abcdef.tmp"]
     kept = [folder / "cache" / f".abc.json.{HOST_TAG}-{os.getpid()}-00000000.tmp",  # a running process's write
             folder / "cache" / f".abc.json.00000000-{dead_pid}-00000000.tmp",  # another host's
             folder / ".notes", folder / "timeseries" / ".keep.a1b2c3d4.txt"]  # the user's

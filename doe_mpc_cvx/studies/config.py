@@ -437,15 +437,8 @@ class RunConfig(_Point):
         return self
 
     def digest(self) -> str:
-        """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`.
-
-        Controller keys at the values that reproduce the controller from before they existed (the paper's fold,
-        one solve per step) are left out, so that such runs keep their run ids and caches."""
+        """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`."""
         data = self.model_dump(mode="json") | {"reference": self.reference.fingerprint()}
-        if data["controller"]["convexify"] == "fold":
-            for key, legacy in (("convexify", "fold"), ("iterations", 1), ("reversal_starts", 0)):
-                if data["controller"][key] == legacy:
-                    del data["controller"][key]
         return digest(data, 8)  # the one key scheme (doe_mpc_cvx.keys): the run ids of committed results
 
 
