@@ -10,7 +10,6 @@ from conftest import HEATER_DT, heater_reference
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.control import tuning
 from doe_mpc_cvx.control.tuning import information_weight_for_rmse
-from doe_mpc_cvx.studies.cache import EntryCache
 
 SETTINGS = {"horizon": 20, "dt": HEATER_DT}
 
@@ -20,20 +19,15 @@ def decades(answer: dmc.InformationWeight) -> float:
     return abs(float(np.log10(answer.q_I / answer.start)))
 
 
-def test_the_chosen_q_i_uses_the_tolerance_and_is_cached(heater, tmp_path):
+def test_the_chosen_q_i_uses_the_tolerance(heater):
     ref = heater_reference(120)
-    answer = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS, cache=EntryCache(tmp_path))
-    assert answer.within_tolerance and not answer.from_cache and answer.q_I > 0 and decades(answer) < 2
+    answer = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS)
+    assert answer.within_tolerance and answer.q_I > 0 and decades(answer) < 2
     # an independent closed loop at the chosen q_I tracks with the reported RMSE, inside the 10 % band
     res = dmc.run_closed_loop(heater, dmc.DoeMpc(heater, q_I=answer.q_I, **SETTINGS), reference=ref)
     assert res.tracking_rmse[0] == answer.rmse and 0.9 * 6.0 <= answer.rmse <= 6.0
     np.testing.assert_array_equal(answer.result.u, res.u)
     assert answer.runs[0][0] == 0.0 and answer.runs[0][1] < 6.0
-    cached = information_weight_for_rmse(heater, 6.0, reference=ref, controller=SETTINGS, cache=EntryCache(tmp_path))
-    assert cached.from_cache and cached.q_I == answer.q_I and cached.runs == answer.runs
-    np.testing.assert_array_equal(cached.result.y, res.y)  # the cached weight run once more: the same run
-    other = information_weight_for_rmse(heater, 5.5, reference=ref, controller=SETTINGS, cache=EntryCache(tmp_path))
-    assert not other.from_cache and other.rmse <= 5.5
 
 
 def test_the_search_runs_the_experiment_and_starts_from_the_models_scale(model):

@@ -9,7 +9,7 @@ controller is refused (a QP that would be numerically meaningless, a fold ``r`` 
 that fails the tolerance; a target that even the largest admissible weight does not reach is *loose*: the answer
 is that weight (``loose``). The RMSE need not grow monotonically with ``q_I``: every run is kept and the answer is
 the largest ``q_I`` tried whose RMSE is within ``max_rmse``; the bisection is between it and the smallest larger
-``q_I`` that was not. The answer is cached by the settings' digest.
+``q_I`` that was not.
 
 The scale (the start, docs/method.md "The scale of q_I"): with the tangent method a weight ``q_I`` pushes the plan
 by ``dU = H^-1 q_I Phi_I' z`` against the tracking curvature ``H = q_R Phi_R' Phi_R``, which costs a tracking error
@@ -32,23 +32,15 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import CacheEntryError, ControllerError
-from ..keys import array_digest, digest, model_fingerprint
+from ..errors import ControllerError
 from ..models import LinearGreyBoxModel
 from .closed_loop import InputStep, run_closed_loop
 from .controller import DoeMpc
 from .criteria import criterion_weight, lookup
 from .result import ClosedLoopResult
-
-if TYPE_CHECKING:
-    from ..studies.cache import EntryCache
-
-#: Version of the cached answers (bumped when the search changes; 3: weights within q_max, refused ones, loose).
-TUNING_CACHE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -61,8 +53,7 @@ class InformationWeight:
     jumps across the band, or a loose target). ``loose``: not even the largest admissible weight (``q_max``, or the
     largest below a refused one) spends the band, so ``q_I`` is that weight. ``start`` is the model's scale the
     search started from; a refused weight's RMSE is ``inf`` in ``runs``.
-    ``result`` is the run at ``q_I`` (for an answer from the cache, ``from_cache``, that weight is run once more:
-    the same numbers); it is not part of the cached record.
+    ``result`` is the run at ``q_I``.
     """
 
     q_I: float
@@ -72,7 +63,6 @@ class InformationWeight:
     runs: tuple[tuple[float, float], ...]
     within_tolerance: bool
     loose: bool = False
-    from_cache: bool = False
     result: ClosedLoopResult | None = dataclasses.field(default=None, repr=False, compare=False)
 
 
@@ -83,7 +73,6 @@ def information_weight_for_rmse(
     n_steps: int | None = None,
     tolerance: float = 0.1,
     plant: LinearGreyBoxModel | None = None,
-    cache: EntryCache | None = None,
     max_runs: int = 25,
     controller: Mapping[str, object] | None = None,
     disturbance: InputStep | None = None,
@@ -112,9 +101,6 @@ def information_weight_for_rmse(
         Relative width of the accepted band below ``max_rmse`` (0.1: within 10 %).
     plant
         The simulated plant (default the model).
-    cache
-        Where the answer is kept (a :class:`~doe_mpc_cvx.studies.cache.EntryCache`, checked when read); a cached
-        answer costs one run (``result``).
     max_runs
         Budget of closed-loop runs (the ``q_I = 0`` run included).
     controller
@@ -125,26 +111,14 @@ def information_weight_for_rmse(
     q_max
         The largest weight tried (a study's schema bound, 1e9).
     """
-    kwargs = dict(controller or {})
-    key = "" if cache is None else _digest(model, max_rmse, reference, n_steps, tolerance, plant, kwargs, disturbance,
-                                           q_max)
-    found = None if cache is None else cache.load(key, check=_check_record)
-    if found is not None:
-        record = found[0] | {"runs": tuple(tuple(run) for run in found[0]["runs"])}
-        ctrl = DoeMpc(model, q_I=record["q_I"], **kwargs)  # type: ignore[arg-type]
-        result = run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
-        return InformationWeight(**record, from_cache=True, result=result)
-
     answer = information_weights_for_rmse(model, [max_rmse], reference, n_steps, tolerance, plant, max_runs,
-                                          kwargs, disturbance, q_max)[0]
+                                          controller, disturbance, q_max)[0]
     if answer.rmse > max_rmse:
         units = set(getattr(getattr(model, "info", None), "output_units", None) or ())
         unit = f" {units.pop()}" if len(units) == 1 and "" not in units else ""
         raise ControllerError(f"max_rmse = {max_rmse:g}{unit} is unreachable: even q_I = 0 tracks with RMSE "
                               f"{answer.rmse:.4g}{unit}, so the reachable targets are max_rmse >= "
                               f"{answer.rmse:.4g}{unit}; raise max_rmse or soften the reference")
-    if cache is not None:
-        cache.store(key, {name: item for name, item in vars(answer).items() if name not in ("from_cache", "result")})
     return answer
 
 
@@ -165,7 +139,7 @@ def information_weights_for_rmse(
     front of ``n`` targets costs far fewer than ``n`` searches. ``max_runs`` is the budget of new runs per target.
 
     One answer per target, in the order given; a target below the RMSE of ``q_I = 0`` (unreachable) is answered
-    by the ``q_I = 0`` run itself, whose ``rmse`` then exceeds its ``max_rmse``. Nothing is cached here."""
+    by the ``q_I = 0`` run itself, whose ``rmse`` then exceeds its ``max_rmse``."""
     targets = [float(e) for e in max_rmse]
     if not targets or not all(np.isfinite(e) and e > 0 for e in targets):
         raise ControllerError(f"max_rmse = {max_rmse!r}: give positive tracking RMSEs in output units")
@@ -204,17 +178,6 @@ def information_weights_for_rmse(
         answers[target] = InformationWeight(q_I=q_i, rmse=value, max_rmse=target, start=start, runs=tuple(tried),
                                             within_tolerance=within, loose=loose, result=results[q_i])
     return [answers[e] for e in targets]
-
-
-def _check_record(record: object, arrays: object) -> None:
-    """A cached answer: exactly the fields of :class:`InformationWeight` that are kept, of their types."""
-    fields = {"q_I", "rmse", "max_rmse", "start", "runs", "within_tolerance", "loose"}
-    if not isinstance(record, dict) or set(record) != fields or not all(
-            isinstance(record[name], int | float) and not isinstance(record[name], bool)
-            for name in ("q_I", "rmse", "max_rmse", "start")) or not all(
-            isinstance(record[name], bool) for name in ("within_tolerance", "loose")) or not isinstance(
-            record["runs"], list) or not all(isinstance(run, list) and len(run) == 2 for run in record["runs"]):
-        raise CacheEntryError(f"is not an answer with exactly the fields {', '.join(sorted(fields))}")
 
 
 def _rmse(result: ClosedLoopResult) -> float:
@@ -292,16 +255,3 @@ def _start(ctrl: DoeMpc, base: ClosedLoopResult, max_rmse: float) -> float:
         q_e = ctrl.q_R * e**2 / s2 if s2 > 0 else np.inf
     start = float(min(np.sqrt(q_e * q_c), q_c))
     return start if np.isfinite(start) and start > 0 else 1.0
-
-
-def _digest(model: LinearGreyBoxModel, max_rmse: float, reference: np.ndarray | None, n_steps: int | None,
-            tolerance: float, plant: LinearGreyBoxModel | None, kwargs: Mapping[str, object],
-            disturbance: InputStep | None, q_max: float) -> str:
-    """The answer's cache key (:mod:`doe_mpc_cvx.keys`): the search's settings and the models by their numbers."""
-    return digest({
-        "tuning_version": TUNING_CACHE_VERSION, "max_rmse": float(max_rmse), "n_steps": n_steps,
-        "q_max": str(float(q_max)),
-        "tolerance": float(tolerance), "disturbance": disturbance, "controller": dict(kwargs),
-        "model": model_fingerprint(model), "plant": model_fingerprint(plant or model),
-        "reference": None if reference is None else array_digest(reference),
-    })
