@@ -33,6 +33,11 @@ def test_points_cover_every_method_and_disturbance():
     points = study_points(config)
     per_disturbance = 1 + 1 + 2 + 2 + 1 + 1  # benchmark, ceiling, fold, tangent, multistart, offline
     assert len(points) == 2 * per_disturbance
+    grid = {**RAW["fronts"]["V"], "tangent_horizon": [50, 100], "multistart_horizon": [80]}
+    tangent = [p for p in study_points(parse_pareto_study({**RAW, "fronts": {"V": grid}}, Path("p.yaml")))
+               if p.method.startswith("tangent")]
+    assert sorted(p.horizon for p in tangent) == [50] * 4 + [80] * 2 + [100] * 4  # q_I x r x horizon
+    assert len({p.label() for p in tangent}) == len(tangent)
     assert {p.disturbance for p in points} == {None, (70.0, -50.0)}
     assert len({p.key() for p in points}) == len(points)  # every point has its own cache file
 

@@ -135,7 +135,7 @@ def test_pareto_study_of_a_user_model_equals_the_public_api_shows_and_reruns_fro
     assert main(["show", str(config), "--models", str(models), "--out", str(tmp_path / "results")]) == 0
     shown = capsys.readouterr().out
     assert shown.split()[0] == "run_id" and "tracking_rmse" in shown and "max_slack" in shown
-    assert "tau-tangent-none-qI3-r0.1" in shown
+    assert "tau-tangent-none-qI3-r0.1-N8" in shown
 
     assert main(["run", str(config), "--models", str(models), *out]) == 0
     assert "0 points computed, 5 from cache" in capsys.readouterr().out
@@ -164,7 +164,8 @@ def test_a_nonlinear_model_leaves_out_the_offline_optimum_with_the_reason(tmp_pa
 
 
 def test_the_cathode_keeps_its_columns():
-    assert FRONT_COLUMNS == ("param", "method", "disturbance", "q_I", "r", "max_rmse_kpa", "tracking_rmse_kpa",
+    assert FRONT_COLUMNS == ("param", "method", "disturbance", "q_I", "r", "horizon", "max_rmse_kpa",
+                             "tracking_rmse_kpa",
                              "fisher_gain_pct", "fisher", "fisher_benchmark", "over_ceiling", "max_slack_kpa",
                              "solver_failures", "start", "iterations", "note", "error")
     assert tuple(c.removesuffix("_kpa") for c in FRONT_COLUMNS) == MODEL_FRONT_COLUMNS
@@ -232,7 +233,7 @@ def test_points_by_rmse_target_track_within_it_and_the_offline_optimum_is_never_
                         na_values=[""])
     online, offline = table[table.method == "tangent"], table[table.method == "offline"]
     assert online["max_rmse"].tolist() == offline["max_rmse"].tolist() == [0.3, 0.9, 1.5]
-    assert online["run_id"].tolist() == [f"tau-tangent-none-rmse{e:g}-r0.1" for e in (0.3, 0.9, 1.5)]
+    assert online["run_id"].tolist() == [f"tau-tangent-none-rmse{e:g}-r0.1-N8" for e in (0.3, 0.9, 1.5)]
     for rows in (online, offline):  # below the pure tracking optimum: a note and no numbers
         assert rows["note"].iloc[0].startswith("unreachable") and np.isnan(rows["fisher"].iloc[0])
     online, offline = online.iloc[1:], offline.iloc[1:]

@@ -117,12 +117,14 @@ class ParetoPoint:
 
     def label(self, target: float | None = None) -> str:
         """A readable id: ``<param>-<method>-<disturbance>-qI<q_I>-r<r>`` (``r auto`` for the fold), with
-        ``rmse<target>`` in place of ``qI<q_I>`` for a point of an RMSE target."""
+        ``rmse<target>`` in place of ``qI<q_I>`` for a point of an RMSE target and ``-N<horizon>`` for an online
+        method."""
         dist = "none" if self.disturbance is None else f"step{self.disturbance[1]:g}at{self.disturbance[0]:g}"
         r = "auto" if self.method == "fold" else ("" if np.isnan(self.r) else f"{self.r:g}")
         weight = "" if self.method == "ceiling" else (f"-rmse{target:g}" if target is not None else
                                                        f"-qI{self.q_I:g}")
-        return f"{self.param}-{self.method}-{dist}{weight}" + (f"-r{r}" if r else "")
+        horizon = f"-N{self.horizon}" if self.method in ONLINE else ""
+        return f"{self.param}-{self.method}-{dist}{weight}" + (f"-r{r}" if r else "") + horizon
 
     def labels(self) -> list[str]:
         """The ids of the point's rows (one per target, or one)."""
@@ -174,7 +176,7 @@ ONLINE = ("fold", "tangent", "tangent_multistart")
 def study_points(config: ParetoConfig) -> list[ParetoPoint]:
     """Every point of the study, in the order of ``fronts.csv`` (tangent points only if the option exists)."""
     setting, source = _setting_of(config)
-    shared = {"q_R": config.q_R, "horizon": config.horizon, "reversal_starts": config.reversal_starts,
+    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts,
               "reversals": config.offline.reversals, "tol": config.offline.tol, "max_iter": config.offline.max_iter,
               "setting": setting, "model_source": source}
     skipped = left_out(config)
@@ -187,17 +189,19 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
                       ) -> ParetoPoint:
                 return ParetoPoint(method, param, d, float(q_I), float(r), **shared, **extra)
 
-            def grid_points(method: str, weights: Any, penalties: tuple[float, ...], **extra: Any
-                            ) -> list[ParetoPoint]:
+            def grid_points(method: str, weights: Any, penalties: tuple[float, ...], horizons: tuple[int, ...] = (),
+                            **extra: Any) -> list[ParetoPoint]:
+                horizons = horizons or (config.horizon,)
                 if isinstance(weights, RmseLevels):
-                    return [point(method, nan, r, targets=weights.max_rmse, tolerance=weights.tolerance, **extra)
-                            for r in penalties]
-                return [point(method, q, r, **extra) for q in weights for r in penalties]
+                    return [point(method, nan, r, targets=weights.max_rmse, tolerance=weights.tolerance,
+                                  horizon=h, **extra) for h in horizons for r in penalties]
+                return [point(method, q, r, horizon=h, **extra) for h in horizons for q in weights for r in penalties]
 
-            group = [point("benchmark", 0.0, nan), *([] if "ceiling" in skipped else [point("ceiling", nan, nan)])]
+            group = [point("benchmark", 0.0, nan, horizon=config.horizon),
+                     *([] if "ceiling" in skipped else [point("ceiling", nan, nan, horizon=config.horizon)])]
             group += grid_points("fold", grid.fold_q_I, (nan,))
-            group += grid_points("tangent", grid.tangent_q_I, grid.tangent_r)
-            group += grid_points("tangent_multistart", grid.multistart_q_I, grid.multistart_r)
+            group += grid_points("tangent", grid.tangent_q_I, grid.tangent_r, grid.tangent_horizon)
+            group += grid_points("tangent_multistart", grid.multistart_q_I, grid.multistart_r, grid.multistart_horizon)
             if "offline" not in skipped:
                 online = tuple(p.key() for p in group if p.method in ONLINE)
                 group += grid_points("offline", grid.offline_q_I, grid.offline_r, start_from=online)
@@ -355,7 +359,8 @@ def run_point(point: ParetoPoint, starts: dict[str, np.ndarray] | None = None
     targets = point.targets or (float("nan"),)
     rows: list[Row] = [{key: float("nan") for key in front_columns(s.cathode)} | {
         "param": point.param, "method": point.method, "disturbance": s.describe(disturbance), "q_I": point.q_I,
-        "r": point.r, f"max_rmse{suffix}": target, "fisher_benchmark": fisher_bench, "start": "", "note": "",
+        "r": point.r, "horizon": point.horizon if point.method in ONLINE else float("nan"),
+        f"max_rmse{suffix}": target, "fisher_benchmark": fisher_bench, "start": "", "note": "",
         "error": "",
     } for target in targets]
     inputs: dict[int, np.ndarray] = {}
@@ -591,8 +596,8 @@ def summary_markdown(config: ParetoConfig, table: pd.DataFrame) -> str:
     for method, reason in left_out(config).items():
         lines += [f"Left out: {method}: {reason}.", ""]
     target = "max_rmse_kpa" if config.cathode else "max_rmse"
-    shown = ["method", "q_I", "r", target, _rmse_column(table), "fisher_gain_pct", "over_ceiling", "start", "note",
-             "error"]
+    shown = ["method", "q_I", "r", "horizon", target, _rmse_column(table), "fisher_gain_pct", "over_ceiling",
+             "start", "note", "error"]
     for (param, dist), group in table.groupby(["param", "disturbance"], sort=False):
         lines += [f"## {param}, disturbance {dist}", "", *markdown_table(group[shown].fillna({"start": "", "note": "",
                                                                                             "error": ""})), ""]

@@ -26,12 +26,13 @@ if TYPE_CHECKING:
 #: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``; 2: every point's key
 #: holds its model setting; 3: points by RMSE target, the ceiling, the applied inputs).
 PARETO_CACHE_VERSION = 3
-FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "max_rmse_kpa", "tracking_rmse_kpa",
+FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "horizon", "max_rmse_kpa", "tracking_rmse_kpa",
                  "fisher_gain_pct", "fisher", "fisher_benchmark", "over_ceiling", "max_slack_kpa", "solver_failures",
                  "start", "iterations", "note", "error")
 #: The columns of a model other than the cathode: RMSE and slack in the outputs' QP units (``y / output_scale``).
 MODEL_FRONT_COLUMNS = tuple(c.removesuffix("_kpa") for c in FRONT_COLUMNS)
 Weight = number(0.0, 1e9)
+Horizon = integer(1, 500, "samples")
 Penalty = number(0.0, 1e12, "per input unit^2")
 #: The keys that describe the experiment of a model other than the cathode (the cathode runs on its own).
 EXPERIMENT_KEYS = ("dt", "n_steps", "benchmark", "reference", "limits")
@@ -70,14 +71,17 @@ Weights = Annotated[Annotated[tuple[Weight, ...], Tag(UNION_TAGS[0])] | Annotate
 
 
 class FrontGrid(_Strict):
-    """The points of one parameter's fronts: ``q_I`` of the fold; ``q_I x r`` (r absolute) of the tangent methods
-    and the offline optimum; each ``q_I`` a list of weights or ``{max_rmse: [...]}`` (:class:`RmseLevels`)."""
+    """The points of one parameter's fronts: ``q_I`` of the fold; ``q_I x r x horizon`` (r absolute; horizon
+    default the study's) of the tangent methods, ``q_I x r`` of the offline optimum; each ``q_I`` a list of weights
+    or ``{max_rmse: [...]}`` (:class:`RmseLevels`)."""
 
     fold_q_I: Weights = ()
     tangent_q_I: Weights = ()
     tangent_r: tuple[Penalty, ...] = ()
+    tangent_horizon: tuple[Horizon, ...] = ()
     multistart_q_I: Weights = ()
     multistart_r: tuple[Penalty, ...] = ()
+    multistart_horizon: tuple[Horizon, ...] = ()
     offline_q_I: Weights = ()
     offline_r: tuple[Penalty, ...] = (0.0,)
 
@@ -115,7 +119,7 @@ class ParetoConfig(ParetoModel):
     study: StudyName
     description: str = ""
     q_R: number(0.0, 1e6, "per squared output unit (kPa for the cathode)", low_open=True) = 1.0
-    horizon: integer(1, 500, "samples") = 50
+    horizon: Horizon = 50
     reversal_starts: integer(1, 50, "starts") = 5
     disturbances: tuple[Literal["none"] | StepDisturbance, ...] = ("none",)
     fronts: dict[str, FrontGrid] = Field(min_length=1)
@@ -179,4 +183,8 @@ def _check_experiment(config: ParetoConfig, n_inputs: int) -> None:
         raise CrossFieldError("benchmark", None, f"model {config.model.kind!r} needs a benchmark experiment: "
                               "{kind: random_steps, seed, min_dwell_s, max_dwell_s} or {kind: prbs, bit_s, seed}")
     check_benchmark(config.benchmark, n_inputs, cathode=False)
+    for name, grid in config.fronts.items():
+        for key in ("tangent_horizon", "multistart_horizon"):
+            for i, horizon in enumerate(getattr(grid, key)):
+                check_controller_size(horizon, n_inputs, f"fronts.{name}.{key}.{i}")
     check_controller_size(config.horizon, n_inputs, "horizon")
