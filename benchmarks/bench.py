@@ -1,7 +1,7 @@
 """Per-step latency of the DOE MPC's solve paths over the paper's closed loop, and scaling with the horizon.
 
 Writes ``results/bench/latency.csv``, ``results/bench/scaling.csv``, ``results/bench/latency.png`` and prints the
-README tables. Every variant replays the same QPs: the states, previous commands and references met by the fast
+tables. Every variant replays the same QPs: the states, previous commands and references met by the fast
 path over the paper's V experiment (q_I = 5e4, undisturbed, 1560 samples). Slow variants use the first
 ``steps`` samples only (column ``steps``). ``results/bench/nlp.csv`` compares the Fisher information and the
 per-step time of the NLP peer (CasADi + IPOPT, the DOE objective without convexification) with ours over the

@@ -138,7 +138,7 @@ class DoeMpc:
     q_I
         Weight of the information term ``tr(W M_pred)`` (eq. 17; :func:`criterion_weight` gives ``W``). Its scale
         depends on the method: on the cathode's V the tangent method reaches +104 % at q_I = 30 and +158 % at
-        1e3, the fold +98 % at 1e4 (see the README's rule of thumb).
+        1e3, the fold +98 % at 1e4 (docs/method.md, "Choosing q_I").
     r
         Under ``convexify="tangent"``: a plain move penalty per (input unit)^2, any number ``>= 0``
         (``"auto"``: 0). Under ``convexify="fold"``: ``R = r I`` with ``"auto"`` (just above ``r_min``, see
