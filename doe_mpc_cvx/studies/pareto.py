@@ -347,11 +347,15 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
 Row = dict[str, object]
 
 
-def run_point(point: ParetoPoint, starts: dict[str, np.ndarray] | None = None
-              ) -> tuple[list[Row], dict[int, np.ndarray]]:
+#: The applied inputs of a study's online rows, by row id, with the RMSE target of each (NaN for a weight's row).
+OnlineInputs = dict[str, tuple[float, np.ndarray]]
+
+
+def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[list[Row], dict[int, np.ndarray]]:
     """Compute one point's rows (one per RMSE target, or one; a refused controller or an unreachable target is a
     row with its error or note) and the applied input of each online row, by row index. ``starts``: the applied
-    inputs of the study's online points, which start an offline point beside the default starts."""
+    inputs of the study's online rows, which start an offline point beside the default starts (for a target,
+    those of the same target)."""
     s = _built(point.setting, point.model_source)
     disturbance = point.input_step()
     bench_applied, fisher_bench = _benchmark(point.setting, point.model_source, point.param, point.disturbance)
@@ -416,33 +420,40 @@ def run_point(point: ParetoPoint, starts: dict[str, np.ndarray] | None = None
     return rows, inputs
 
 
-def _offline_rows(point: ParetoPoint, s: _Setting, disturbance: InputStep | None, online: dict[str, np.ndarray],
+def _offline_rows(point: ParetoPoint, s: _Setting, disturbance: InputStep | None, online: OnlineInputs,
                   fill: Any) -> None:
     """The offline optimum of each target (the epsilon form) or of the point's weight, from the default starts,
-    the study's online designs and, along the targets, the previous target's optimum."""
-    starts = {**default_starts(s.model, s.n_steps, s.limits, s.dt, point.reversals, benchmark=s.bench),
-              **{name: u - (0.0 if disturbance is None else disturbance.values(s.n_steps, s.dt).reshape(
-                  u.shape[0], *([1] * (u.ndim - 1)))) for name, u in online.items()}}
+    the study's online designs (of the same target) and, along the targets, the previous target's optimum."""
+    base = default_starts(s.model, s.n_steps, s.limits, s.dt, point.reversals, benchmark=s.bench)
+    d = 0.0 if disturbance is None else disturbance.values(s.n_steps, s.dt)
+
+    def starts_for(target: float | None) -> dict[str, np.ndarray]:  # an online design's command: applied - d
+        return {**base, **{name: u - np.reshape(d, (-1, *([1] * (u.ndim - 1)))) for name, (t, u) in online.items()
+                           if target is None or t == target}}
+
     problem = OfflineProblem.build(s.model, point.param, reference=s.reference, limits=s.limits, dt=s.dt,
                                    disturbance=disturbance)
     qp = MajoriserQp(problem, epsilon=bool(point.targets))
-    common = {"starts": starts, "tol": point.tol, "max_iter": point.max_iter, "qp": qp}
+    common = {"tol": point.tol, "max_iter": point.max_iter, "qp": qp}
+    previous: dict[str, np.ndarray] = {}
     smallest = qp.smallest_rmse() if point.targets else 0.0
     for i, target in enumerate(point.targets or (None,)):
         if target is not None and target <= smallest:
             fill(i, float("nan"), float("nan"), note=f"unreachable: no admissible input tracks below {smallest:.4g}")
             continue
+        starts = {**starts_for(target), **previous}
         if target is None:
-            design = offline_optimum(s.model, point.param, point.q_R, point.q_I, point.r, **common)
+            design = offline_optimum(s.model, point.param, point.q_R, point.q_I, point.r, starts=starts, **common)
         else:  # along the targets, the previous target's optimum is one more start
-            design = offline_optimum(s.model, point.param, q_I=1.0, r=point.r, max_rmse=target, **common)
-            common["starts"] = {**starts, "previous target": design.u_cmd}
+            design = offline_optimum(s.model, point.param, q_I=1.0, r=point.r, max_rmse=target, starts=starts,
+                                     **common)
+            previous = {"previous target": np.reshape(design.u_cmd, (s.n_steps, -1))}
         note = "" if design.converged else f"iteration cap {point.max_iter} reached"
         fill(i, design.fisher, design.tracking_rmse_scaled, start=design.start, iterations=design.iterations,
              note=note, **{("max_slack_kpa" if s.cathode else "max_slack"): 0.0, "solver_failures": 0})
 
 
-def point_task(task: tuple[ParetoPoint, dict[str, np.ndarray] | None]
+def point_task(task: tuple[ParetoPoint, OnlineInputs | None]
                ) -> tuple[ParetoPoint, list[Row], dict[int, np.ndarray]]:
     """:func:`run_point` as an executor's task ``(point, starts)``: the point with its rows and inputs, so that
     results in any order find their point."""
@@ -519,13 +530,13 @@ def run_pareto_study(config: ParetoConfig, options: RunOptions) -> StudyReport:
 
 
 def _online_inputs(point: ParetoPoint, points: list[ParetoPoint],
-                   done: dict[str, tuple[list[Row], dict[int, np.ndarray]]]) -> dict[str, np.ndarray]:
-    """The applied inputs of the online points an offline point starts from, by row id."""
-    starts = {}
+                   done: dict[str, tuple[list[Row], dict[int, np.ndarray]]]) -> OnlineInputs:
+    """The applied inputs of the online rows an offline point starts from, by row id, with their targets."""
+    starts: OnlineInputs = {}
     for other in points:
         if other.key() in point.start_from:
-            labels = other.labels()
-            starts |= {labels[i]: u for i, u in done[other.key()][1].items()}
+            labels, targets = other.labels(), other.targets or (float("nan"),)
+            starts |= {labels[i]: (targets[i], u) for i, u in done[other.key()][1].items()}
     return starts
 
 
