@@ -43,7 +43,7 @@ def test_points_cover_every_method_and_disturbance():
 
 
 def test_benchmark_row_has_zero_gain_and_its_own_tracking_error():
-    point = ParetoPoint("benchmark", "V", (70.0, -50.0), 0.0, float("nan"), 1.0, 50, 5, (4,), 1e-6, 10)
+    point = ParetoPoint("benchmark", "V", (70.0, -50.0), 0.0, float("nan"), 1.0, 50, 5, (4,), (), 1e-6, 10)
     (row,), _ = run_point(point)
     model = dmc.CathodeModel()
     bench = dmc.applied_current(dmc.polarization_curve(model), dmc.InputStep(), model.default_limits(), 0.1)

@@ -216,8 +216,10 @@ def test_hostile_cathode_studies_are_one_line_and_exit_2(tmp_path, capsys, text,
     assert not (tmp_path / "bad").exists()
 
 
-TARGETS = STUDY.replace(FRONTS, "fronts: {tau: {tangent_q_I: {max_rmse: [0.3, 0.9, 1.5]}, tangent_r: [0.1], "
-                        "offline_q_I: {max_rmse: [0.3, 0.9, 1.5]}, offline_r: [0.0]}}")
+TARGETS = STUDY.replace("offline: {reversals: [2], max_iter: 3}",
+                        "offline: {reversals: [2], max_iter: 3, r_homotopy: [0.01]}").replace(
+    FRONTS, "fronts: {tau: {tangent_q_I: {max_rmse: [0.3, 0.9, 1.5]}, tangent_r: [0.1], "
+            "offline_q_I: {max_rmse: [0.3, 0.9, 1.5]}, offline_r: [0.0]}}")
 
 
 def test_points_by_rmse_target_track_within_it_and_the_offline_optimum_is_never_below_the_online_design(

@@ -101,6 +101,7 @@ class ParetoPoint:
     horizon: int
     reversal_starts: int
     reversals: tuple[int, ...]
+    r_homotopy: tuple[float, ...]
     tol: float
     max_iter: int
     setting: str = ""
@@ -176,8 +177,8 @@ ONLINE = ("fold", "tangent", "tangent_multistart")
 def study_points(config: ParetoConfig) -> list[ParetoPoint]:
     """Every point of the study, in the order of ``fronts.csv`` (tangent points only if the option exists)."""
     setting, source = _setting_of(config)
-    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts,
-              "reversals": config.offline.reversals, "tol": config.offline.tol, "max_iter": config.offline.max_iter,
+    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts, "reversals": config.offline.reversals,
+              "r_homotopy": config.offline.r_homotopy, "tol": config.offline.tol, "max_iter": config.offline.max_iter,
               "setting": setting, "model_source": source}
     skipped = left_out(config)
     nan = float("nan")
@@ -192,9 +193,10 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
             def grid_points(method: str, weights: Any, penalties: tuple[float, ...], horizons: tuple[int, ...] = (),
                             **extra: Any) -> list[ParetoPoint]:
                 horizons = horizons or (config.horizon,)
-                if isinstance(weights, RmseLevels):
-                    return [point(method, nan, r, targets=weights.max_rmse, tolerance=weights.tolerance,
-                                  horizon=h, **extra) for h in horizons for r in penalties]
+                if isinstance(weights, RmseLevels):  # an online front shares its runs; offline targets run apart
+                    fronts = [(e,) for e in weights.max_rmse] if method == "offline" else [weights.max_rmse]
+                    return [point(method, nan, r, targets=targets, tolerance=weights.tolerance, horizon=h, **extra)
+                            for h in horizons for r in penalties for targets in fronts]
                 return [point(method, q, r, horizon=h, **extra) for h in horizons for q in weights for r in penalties]
 
             group = [point("benchmark", 0.0, nan, horizon=config.horizon),
@@ -422,8 +424,8 @@ def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[l
 
 def _offline_rows(point: ParetoPoint, s: _Setting, disturbance: InputStep | None, online: OnlineInputs,
                   fill: Any) -> None:
-    """The offline optimum of each target (the epsilon form) or of the point's weight, from the default starts,
-    the study's online designs (of the same target) and, along the targets, the previous target's optimum."""
+    """The offline optimum of the point's target (the epsilon form) or weight, from the default starts and the
+    study's online designs (of the same target)."""
     base = default_starts(s.model, s.n_steps, s.limits, s.dt, point.reversals, benchmark=s.bench)
     d = 0.0 if disturbance is None else disturbance.values(s.n_steps, s.dt)
 
@@ -434,20 +436,18 @@ def _offline_rows(point: ParetoPoint, s: _Setting, disturbance: InputStep | None
     problem = OfflineProblem.build(s.model, point.param, reference=s.reference, limits=s.limits, dt=s.dt,
                                    disturbance=disturbance)
     qp = MajoriserQp(problem, epsilon=bool(point.targets))
-    common = {"tol": point.tol, "max_iter": point.max_iter, "qp": qp}
-    previous: dict[str, np.ndarray] = {}
+    common = {"tol": point.tol, "max_iter": point.max_iter, "qp": qp, "r_homotopy": point.r_homotopy}
     smallest = qp.smallest_rmse() if point.targets else 0.0
     for i, target in enumerate(point.targets or (None,)):
         if target is not None and target <= smallest:
             fill(i, float("nan"), float("nan"), note=f"unreachable: no admissible input tracks below {smallest:.4g}")
             continue
-        starts = {**starts_for(target), **previous}
+        starts = starts_for(target)
         if target is None:
             design = offline_optimum(s.model, point.param, point.q_R, point.q_I, point.r, starts=starts, **common)
-        else:  # along the targets, the previous target's optimum is one more start
+        else:
             design = offline_optimum(s.model, point.param, q_I=1.0, r=point.r, max_rmse=target, starts=starts,
                                      **common)
-            previous = {"previous target": np.reshape(design.u_cmd, (s.n_steps, -1))}
         note = "" if design.converged else f"iteration cap {point.max_iter} reached"
         fill(i, design.fisher, design.tracking_rmse_scaled, start=design.start, iterations=design.iterations,
              note=note, **{("max_slack_kpa" if s.cathode else "max_slack"): 0.0, "solver_failures": 0})

@@ -87,9 +87,12 @@ class FrontGrid(_Strict):
 
 
 class OfflineChoice(_Strict):
-    """Settings of the offline optimum: triangle-wave starts (reversals), tolerance and iteration cap per start."""
+    """Settings of the offline optimum: triangle-wave starts (reversals), the move penalties every start passes
+    through first (``r_homotopy``, :func:`~doe_mpc_cvx.analysis.offline.offline_optimum`), tolerance and iteration
+    cap per start and stage."""
 
     reversals: tuple[integer(1, 100, "reversals"), ...] = (3, 4)
+    r_homotopy: tuple[Penalty, ...] = ()
     tol: number(1e-12, 1.0, low_open=True) = 1e-6
     max_iter: integer(1, 1000, "iterations") = 60
 

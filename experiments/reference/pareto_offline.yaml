@@ -1,19 +1,28 @@
-# The offline optimum as the reference front of experiments/pareto.yaml: one majorise-minimise iteration of convex
-# QPs over the whole 156 s experiment (hard amplitude, rate and pressure limits; the disturbance known in advance,
-# an oracle), from the benchmark and triangle-wave starts, for V and c, undisturbed and with the -50 A step.
-# `make reference` runs it (several minutes on 2 cores); results/pareto_offline/ is committed.
+# The offline optimum as the reference front of experiments/pareto.yaml: the most information at each tracking-RMSE
+# target of the online front (the epsilon form, kept exactly), by majorise-minimise of convex problems over the whole
+# 156 s experiment (hard amplitude, rate and pressure limits; the disturbance known in advance, an oracle). Every
+# target starts from the benchmark, triangle waves at the rate limit and the online tangent designs of the same
+# target (computed here too, so the table holds both), first with a small move penalty (r_homotopy), then without.
+# `make reference` runs it (about an hour on 2 cores); results/pareto_offline/ is committed.
 kind: pareto
 study: pareto_offline
 description: >
-  Offline optimum (majorise-minimise over the whole experiment, hard limits) against the benchmark, for V and c,
-  undisturbed and with a -50 A step at 70 s.
+  Offline optimum (epsilon form: the most information within each tracking RMSE, majorise-minimise over the whole
+  experiment, hard limits) against the online tangent designs at the same targets and the information ceiling, for
+  V and c, undisturbed and with a -50 A step at 70 s.
 q_R: 1.0
+horizon: 50
 disturbances: [none, {t: 70.0, amplitude: -50.0}]
 fronts:
   V:
-    offline_q_I: [30.0, 100.0, 300.0, 1000.0]
+    tangent_q_I: {max_rmse: [0.5, 0.52, 0.75, 1.13, 1.6, 2.36, 3.5, 5.1, 7.5]}
+    tangent_r: [0.1, 0.3]
+    tangent_horizon: [50, 100]
+    offline_q_I: {max_rmse: [0.5, 0.52, 0.75, 1.13, 1.6, 2.36, 3.5, 5.1, 7.5]}
     offline_r: [0.0]
   c:
-    offline_q_I: [0.02, 0.06, 0.2]
+    tangent_q_I: {max_rmse: [0.5, 1.1, 2.4, 5.1, 7.5]}
+    tangent_r: [0.0]
+    offline_q_I: {max_rmse: [0.5, 1.1, 2.4, 5.1, 7.5]}
     offline_r: [0.0]
-offline: {reversals: [4], tol: 1.0e-6, max_iter: 30}
+offline: {reversals: [3, 5], r_homotopy: [0.02], tol: 1.0e-6, max_iter: 100}
