@@ -109,7 +109,7 @@ def test_same_fixed_point_as_a_dense_formulation():
     n, q_R, q_I, r = 80, 1.0, 300.0, 1.0
     start = triangle_wave(n, MODEL.u0, MODEL.default_limits(), 1, 0.1)
     problem = OfflineProblem.build(MODEL, "V", n_steps=n)
-    u_sparse, _, history = majorise_minimise(MajoriserQp(problem), start, q_R, q_I, r, tol=1e-12, max_iter=15)
+    u_sparse, _, history, _ = majorise_minimise(MajoriserQp(problem), start, q_R, q_I, r, tol=1e-12, max_iter=15)
     u_dense = _dense_mm(start, q_R, q_I, r, n, len(history))
     assert np.abs(u_sparse[:, 0] - u_dense).max() < 1e-3  # A; the sparse QP's limits are tightened by 1e-7
     j_dense = problem.objective(problem.project(u_dense), q_R, q_I, r)
@@ -175,3 +175,168 @@ def test_refuses_impossible_limits():
     with pytest.raises(ControllerError, match="limits"):
         offline_optimum(MODEL, "V", 1.0, 1.0, 0.0, n_steps=50,
                         limits=replace(dmc.CATHODE_LIMITS, y_max=102_000.0))
+
+
+# --- the epsilon-constraint form (O3) -------------------------------------------------------------------------------
+
+EPS_N = 200
+
+
+@pytest.fixture(scope="module")
+def eps_qp() -> MajoriserQp:
+    return MajoriserQp(OfflineProblem.build(MODEL, "V", n_steps=EPS_N), epsilon=True)
+
+
+def _eps_starts(n: int = EPS_N) -> dict[str, np.ndarray]:
+    return {"benchmark": dmc.polarization_curve(MODEL)[:n],
+            "triangle": triangle_wave(n, MODEL.u0, MODEL.default_limits(), 2, 0.1)}
+
+
+@pytest.fixture(scope="module")
+def eps_design(eps_qp) -> dmc.analysis.offline.OfflineDesign:
+    return offline_optimum(MODEL, "V", max_rmse=0.3, starts=_eps_starts(), qp=eps_qp)
+
+
+def test_epsilon_budget_holds_and_binds(eps_design):
+    assert eps_design.max_rmse == 0.3 and eps_design.converged
+    assert eps_design.tracking_rmse_scaled <= 0.3 * (1 + 1e-9)
+    assert eps_design.tracking_rmse_scaled >= 0.3 * (1 - 1e-6)  # active: more information needs more error
+    bench = dmc.fisher_information(MODEL, dmc.polarization_curve(MODEL)[:EPS_N], "V")
+    assert eps_design.fisher > 1.2 * bench
+    problem = OfflineProblem.build(MODEL, "V", n_steps=EPS_N)
+    assert max(problem.violation(eps_design.u_cmd).values()) == 0.0
+
+
+def test_epsilon_information_never_decreases(eps_design):
+    info = -np.array(eps_design.objective)  # r = 0, q_I = 1: J = -info
+    assert info.size >= 3
+    assert np.all(np.diff(info) >= -1e-9 * info[1:])
+    assert info[-1] > info[0]
+
+
+def test_epsilon_and_weighted_forms_share_their_fixed_point(eps_qp):
+    """A fixed point of (O1) at tracking T is one of (O3) at N p eps^2 = T with the same q_I and r (module
+    docstring): the epsilon iteration started there stays, to the budget's margin."""
+    q_I, r = 300.0, 0.1
+    weighted = offline_optimum(MODEL, "V", 1.0, q_I, r, n_steps=EPS_N, starts=_eps_starts(), tol=1e-12,
+                               max_iter=200)
+    eps = weighted.tracking_rmse_scaled
+    constrained = offline_optimum(MODEL, "V", q_I=q_I, r=r, max_rmse=eps, qp=eps_qp,
+                                  starts={"weighted": weighted.u_cmd}, tol=1e-12)
+    assert constrained.fisher == pytest.approx(weighted.fisher, rel=1e-6)
+    assert constrained.tracking_rmse_scaled == pytest.approx(eps, rel=1e-6)
+    assert np.abs(constrained.u - weighted.u).max() < 1e-2  # A
+
+
+def test_unreachable_budget_names_the_reachable_range():
+    n = 60
+    reference = dmc.benchmark_reference(MODEL, 0.1)[:n] + 3000.0  # 3 kPa above: the first samples cannot follow
+    qp = MajoriserQp(OfflineProblem.build(MODEL, "V", n_steps=n, reference=reference), epsilon=True)
+    smallest = qp.smallest_rmse()
+    assert smallest > 0.1
+    with pytest.raises(ControllerError, match=f"at least {smallest:.6g}"):
+        offline_optimum(MODEL, "V", max_rmse=0.5 * smallest, qp=qp, starts=_eps_starts(n))
+    design = offline_optimum(MODEL, "V", max_rmse=1.2 * smallest, qp=qp, starts=_eps_starts(n))
+    assert smallest < design.tracking_rmse_scaled <= 1.2 * smallest * (1 + 1e-9)
+
+
+def test_converged_flag_and_refusals(eps_qp):
+    capped = offline_optimum(MODEL, "V", max_rmse=0.3, starts=_eps_starts(), qp=eps_qp, max_iter=1)
+    assert not capped.converged and capped.iterations == 1
+    with pytest.raises(ControllerError, match="q_R has no role"):
+        offline_optimum(MODEL, "V", 1.0, max_rmse=0.3, qp=eps_qp)
+    with pytest.raises(ControllerError, match="q_R"):
+        offline_optimum(MODEL, "V", n_steps=EPS_N)
+    with pytest.raises(ControllerError, match="epsilon=False"):
+        offline_optimum(MODEL, "V", 1.0, 1.0, 0.0, qp=eps_qp)
+    with pytest.raises(ControllerError, match="max_rmse"):
+        offline_optimum(MODEL, "V", max_rmse=0.0, qp=eps_qp)
+
+
+def test_move_penalty_homotopy_ends_at_a_fixed_point_of_the_problem(eps_qp):
+    """r_homotopy only chooses the basin: its result is a fixed point of (O3) with the problem's own r = 0."""
+    start = {"triangle": _eps_starts()["triangle"]}
+    design = offline_optimum(MODEL, "V", max_rmse=0.3, starts=start, qp=eps_qp, r_homotopy=(0.03,))
+    assert design.converged and design.tracking_rmse_scaled <= 0.3 * (1 + 1e-9)
+    again = offline_optimum(MODEL, "V", max_rmse=0.3, starts={"it": design.u_cmd}, qp=eps_qp)
+    assert again.fisher == pytest.approx(design.fisher, rel=1e-6) and again.iterations <= 3
+    assert design.iterations > len(design.objective)  # the QPs of the r = 0.03 stage are counted
+    with pytest.raises(ControllerError, match="r_homotopy"):
+        offline_optimum(MODEL, "V", max_rmse=0.3, qp=eps_qp, r_homotopy=(-1.0,))
+
+
+def test_epsilon_front():
+    n = 120
+    front = offline_front(MODEL, "V", max_rmse=[0.2, 0.4], n_steps=n, starts=_eps_starts(n))
+    assert front.max_rmse.tolist() == [0.2, 0.4] and front.converged.all()
+    assert np.all(front.tracking_rmse_kpa <= front.max_rmse * (1 + 1e-9))
+    assert front.fisher_gain_pct.iloc[1] > front.fisher_gain_pct.iloc[0] > 0
+    assert front.start.iloc[1] in ("previous", "benchmark", "triangle")
+
+
+# --- the D-criterion (O4) -------------------------------------------------------------------------------------------
+
+D_N = 200
+
+
+@pytest.fixture(scope="module")
+def joint() -> tuple[MajoriserQp, dict[str, np.ndarray], dmc.analysis.offline.OfflineDesign,
+                     dmc.analysis.offline.OfflineDesign]:
+    qp = MajoriserQp(OfflineProblem.build(MODEL, ["c", "V"], n_steps=D_N), epsilon=True)
+    starts = _eps_starts(D_N)
+    trace = offline_optimum(MODEL, ["c", "V"], max_rmse=0.5, qp=qp, starts=starts)
+    d_opt = offline_optimum(MODEL, ["c", "V"], max_rmse=0.5, criterion="D", qp=qp,
+                            starts={**starts, "trace": trace.u_cmd})
+    return qp, {**starts, "trace": trace.u_cmd}, trace, d_opt
+
+
+def test_d_optimal_beats_the_trace_design_and_its_starts(joint):
+    qp, starts, trace, d_opt = joint
+    problem = qp.problem
+    assert d_opt.criterion == "D" and d_opt.converged
+    assert d_opt.tracking_rmse_scaled <= 0.5 * (1 + 1e-9)
+    assert d_opt.logdet > trace.logdet + 0.1  # W = I is all c: its log det is far from the best
+    for name, u in starts.items():
+        if problem.rmse(u) <= 0.5:
+            assert d_opt.logdet >= np.linalg.slogdet(problem.information_matrix(u))[1], name
+    np.testing.assert_allclose(d_opt.relative_fim, d_opt.predicted_fim, rtol=1e-7)
+    outer = np.array(d_opt.objective)  # J_D = -log det of the accepted outer iterates
+    assert np.all(np.diff(outer) < 0) and -outer[-1] == pytest.approx(d_opt.logdet, rel=1e-12)
+
+
+def test_d_optimal_is_stationary(joint):
+    """(O4): at the D-optimum u*, u* is optimal for the trace criterion weighted by W* = M(u*)^-1, so one more
+    tangent step with W* finds no first-order gain: max over the admissible set of 2 sum z*' W* (z - z*) = 0."""
+    qp, _, _, d_opt = joint
+    problem = qp.problem
+    u_star = np.asarray(d_opt.u_cmd).reshape(-1, 1)
+    _, z_star = problem.respond(u_star)
+    w_star = np.linalg.inv(problem.information_matrix(u_star))
+    tangent = -2.0 * np.einsum("ij,kjo->kio", w_star, z_star)
+    u_next, _ = qp.solve(0.0, 0.0, tangent, max_rmse=0.5)
+    _, z_next = problem.respond(problem.project(u_next))
+    gain = 2.0 * np.einsum("kio,ij,kjo->", z_star, w_star, z_next - z_star)
+    assert gain < 1e-4 * 2  # relative to tr(W* M*) = P = 2
+    assert gain > -1e-8
+
+
+def test_weighted_d_optimal(joint):
+    """The D-criterion in the weighted form (O1): J_D = q_R tracking - q_I log det M decreases over the outer
+    iterations, and the design beats the benchmark's log det."""
+    qp, starts, _, _ = joint
+    bench = np.linalg.slogdet(qp.problem.information_matrix(starts["benchmark"]))[1]
+    design = offline_optimum(MODEL, ["c", "V"], 1.0, 30.0, 0.0, criterion="D", n_steps=D_N,
+                             starts={"benchmark": starts["benchmark"]})
+    outer = np.array(design.objective)
+    assert np.all(np.diff(outer) < 0)
+    tracking = D_N * design.tracking_rmse_scaled**2
+    assert outer[-1] == pytest.approx(tracking - 30.0 * design.logdet, rel=1e-9)
+    assert design.logdet > bench + 0.1
+
+
+def test_d_criterion_refusals(joint):
+    qp, starts, _, _ = joint
+    with pytest.raises(ControllerError, match="invariant"):
+        offline_optimum(MODEL, ["c", "V"], max_rmse=0.5, criterion="D", weights=[1.0, 2.0], qp=qp, starts=starts)
+    with pytest.raises(ControllerError, match="criterion"):
+        offline_optimum(MODEL, ["c", "V"], max_rmse=0.5, criterion="A", qp=qp, starts=starts)

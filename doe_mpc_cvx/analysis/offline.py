@@ -28,8 +28,11 @@ tracking and move terms of (O1) are convex and the information term is concave. 
 is a majoriser of ``J``: replacing the concave term by it gives a convex QP whose minimiser ``u^{j+1}`` satisfies
 ``J(u^{j+1}) <= J(u^j)`` (majorise-minimise, the convex-concave procedure). The iteration stops when ``J`` improves
 by less than ``tol`` relative, and is run from several starts (the benchmark, triangle waves at the rate limit with
-1 .. k reversals, and whatever the caller adds: an online design, the ceiling's best input); the best fixed point
-is kept. A start need not be admissible (the first QP's solution is); ``J`` is only recorded from it on.
+2 .. 6 reversals, and whatever the caller adds: an online design, the ceiling's best input); the best fixed point
+is kept. A start need not be admissible (the first QP's solution is); ``J`` is only recorded from it on. The
+fixed points are local: with little or no move penalty the optimal inputs are bang-bang in the rate, and which
+switching pattern the iteration ends in depends on the start. A path of larger move penalties first
+(``r_homotopy``: strictly convex, shorter steps) leads it, in practice, to better ones.
 
 Sparse formulation: the states ``x`` and sensitivity states ``xi_i`` of every sample are variables, the exact ZOH
 dynamics are equality constraints (eqs. 7a, 7c) and the outputs and sensitivities linear maps of them (7b, 7d), so
@@ -41,12 +44,41 @@ tightened by :data:`LIMIT_MARGIN` of their range (a one-sided output limit: of o
 interior-point solution, after an exact projection of the input on the amplitude and rate limits, satisfies every
 limit exactly.
 
+Epsilon-constraint form
+-----------------------
+A front is also traced by keeping the tracking as a constraint instead of a weight:
+
+    minimise r sum_k |u_k - u_{k-1}|^2 - q_I sum_k sum_i w_i |z_ik|^2
+    subject to sum_k |(y_k - ref_k) / y_scale|^2 <= N p eps^2 and the limits of (O1),                  (O3)
+
+i.e. the most information at a tracking RMSE (over all ``p`` outputs, in ``y_scale`` units) of at most ``eps``.
+The same tangent (O2) makes every step a convex problem (a linear objective plus the move term over the limits and
+the ball of the budget), so the iteration is again monotone, and with ``r = 0`` monotone in the information. The
+budget is a Parameter of the compiled problem, so one compilation serves every ``eps`` of a front. A start need
+not satisfy the budget: the first step's solution does. Both forms share their fixed points: a fixed point of
+(O1) with tracking ``T`` is one of (O3) at ``N p eps^2 = T`` with the same ``q_I`` and ``r`` (its multiplier of
+the budget is ``q_R``).
+
+D-optimal design
+----------------
+For several parameters the D-criterion replaces the information term of (O1) or (O3) by ``q_I log det M(u)``,
+``M = sum_k z_k z_k'`` (P x P). It is not concave in ``u``, and its tangent is no majoriser; instead an outer
+iteration fixes ``W_j = M(u^j)^{-1}`` and runs the majorise-minimise iteration (O2) of the trace criterion
+``q_I tr(W_j M(u))`` (tangent coefficients ``-2 q_I W_j z(u^j)``) to its fixed point ``u^{j+1}``.
+
+    d/du log det M(u) = tr(M(u)^{-1} dM/du),                                                           (O4)
+
+so a fixed point of the outer iteration (``u`` optimal for the trace criterion weighted by its own ``M^{-1}``) is
+a stationary point of the D-criterion. The outer iteration is not monotone in general: the iterate with the best
+exact criterion is kept, and it stops when that improves by less than ``tol``.
+
 The reported Fisher information is recomputed from the applied input with the exact sensitivity model
 (:func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`), never taken from the QP.
 """
 
 from __future__ import annotations
 
+import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -67,9 +99,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LIMIT_MARGIN",
+    "START_REVERSALS",
     "MajoriserQp",
     "OfflineDesign",
     "OfflineProblem",
+    "d_optimal",
     "default_starts",
     "interpolate_front",
     "offline_front",
@@ -84,8 +118,21 @@ LIMIT_MARGIN = 1e-7
 #: Clarabel's settings for the offline QPs: tight enough that the majorise-minimise iteration is monotone to
 #: round-off (a loose solve can move ``J`` up by its own tolerance).
 OFFLINE_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200}
-#: Default reversals of the triangle-wave starts.
+#: A rise of ``J`` by this much (relative) is the solver's round-off at a fixed point, not a failed step.
+ROUNDOFF = 1e-9
+#: The next tries after Clarabel stopped short of those (``InsufficientProgress`` or ``NumericalError`` on a
+#: degenerate step of (O3), a linear program when ``r = 0`` and the budget is inactive): looser, taking the last
+#: iterate, then also without equilibration. :func:`majorise_minimise` takes such a solution only if it keeps every
+#: limit and the budget and does not raise ``J``.
+RELAXED_CLARABEL = (
+    {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-9, "max_iter": 400, "accept_unknown": True},
+    {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-9, "max_iter": 400, "accept_unknown": True,
+     "equilibrate_enable": False},
+)
+#: Reversals of the triangle waves the information ceiling starts from.
 TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
+#: Default reversals of the triangle-wave starts of :func:`default_starts` (one reversal never won a front point).
+START_REVERSALS = (2, 3, 4, 5, 6)
 
 
 @dataclass(frozen=True)
@@ -170,19 +217,34 @@ class OfflineProblem:
         """``theta_i S^-1 psi_i`` for total sensitivities (N, P, p)."""
         return np.einsum("ab,kib->kia", self.whitener, psi) * self.disc.theta[None, :, None]
 
-    def evaluate(self, u_cmd: np.ndarray) -> tuple[float, float, float]:
-        """The three terms of (O1) for a command: tracking, moves and information ``sum w |z|^2``, unweighted."""
+    def evaluate(self, u_cmd: np.ndarray, weight: np.ndarray | None = None) -> tuple[float, float, float]:
+        """The three terms of (O1) for a command: tracking, moves and information ``sum w |z|^2``, unweighted;
+        with a (P, P) ``weight`` matrix ``W`` the information is ``tr(W M)`` (the inner criterion of (O4))."""
         u_cmd = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1)
         y, z = self.respond(u_cmd + self.disturbance)
         tracking = float(np.sum(((y - self.reference) / self.y_scale) ** 2))
         moves = float(np.sum(np.diff(np.vstack([self.u0, u_cmd]), axis=0) ** 2))
-        info = float(np.einsum("i,kio,kio->", self.weights, z, z))
+        if weight is None:
+            info = float(np.einsum("i,kio,kio->", self.weights, z, z))
+        else:
+            info = float(np.einsum("ij,kio,kjo->", weight, z, z))
         return tracking, moves, info
 
-    def objective(self, u_cmd: np.ndarray, q_R: float, q_I: float, r: float) -> float:
-        """``J(u)`` of (O1), exact."""
-        tracking, moves, info = self.evaluate(u_cmd)
+    def objective(self, u_cmd: np.ndarray, q_R: float, q_I: float, r: float,
+                  weight: np.ndarray | None = None) -> float:
+        """``J(u)`` of (O1) (of (O3) with ``q_R = 0``), exact; ``weight`` as in :meth:`evaluate`."""
+        tracking, moves, info = self.evaluate(u_cmd, weight)
         return q_R * tracking + r * moves - q_I * info
+
+    def information_matrix(self, u_cmd: np.ndarray) -> np.ndarray:
+        """The exact relative, whitened information ``M = sum_k z_k z_k'`` (P, P) of a command."""
+        _, z = self.respond(np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1) + self.disturbance)
+        return np.einsum("kio,kjo->ij", z, z)
+
+    def rmse(self, u_cmd: np.ndarray) -> float:
+        """The tracking RMSE of a command over all outputs, in ``y_scale`` units (the measure of (O3))."""
+        tracking, _, _ = self.evaluate(u_cmd)
+        return float(np.sqrt(tracking / self.reference.size))
 
     def project(self, u_cmd: np.ndarray) -> np.ndarray:
         """The command clipped, sample by sample, to the rate limit and to the amplitude limits of ``u + d``.
@@ -218,13 +280,20 @@ class MajoriserQp:
     """The convex QP of one majorise-minimise step of (O1), sparse in states, compiled once (module docstring).
 
     ``minimise q_R |(y - ref) / y_scale|^2 + r |Delta u|^2 + c' z`` subject to the ZOH dynamics and the hard
-    limits, with ``c = -2 q_I w z(u^j)`` the tangent (O2) at the current iterate.
+    limits, with ``c = -2 q_I w z(u^j)`` the tangent (O2) at the current iterate. With ``epsilon`` it also has the
+    budget of (O3), ``|(y - ref) / y_scale|^2 <= budget`` (a Parameter; the form (O3) sets ``q_R = 0``); without,
+    it is exactly the QP of (O1). ``solves`` and ``solve_seconds`` count the solves and their wall time.
     """
 
-    def __init__(self, problem: OfflineProblem) -> None:
+    def __init__(self, problem: OfflineProblem, epsilon: bool = False) -> None:
         import cvxpy as cp  # lazy: a second of import; reading a cached front or envelope needs no QP
 
         self.problem = problem
+        self.epsilon = epsilon
+        self.solves = 0
+        self.solve_seconds = 0.0
+        self.relaxed = False  # whether the last solve needed RELAXED_CLARABEL
+        self._tracking_qp: MajoriserQp | None = None
         disc, n = problem.disc, problem.n_steps
         ns, m, p, n_par = disc.n_states, disc.n_inputs, disc.n_outputs, len(disc.params)
         x_scale, xi_scale = _state_scales(problem)
@@ -270,29 +339,70 @@ class MajoriserQp:
             cp.abs(moves) <= step * (1.0 - LIMIT_MARGIN),
             *_output_limits(y_dev, y_min - disc.y0 + y_pad, y_max - disc.y0 - y_pad),
         ]
+        self.budget = cp.Parameter(nonneg=True, name="budget", value=1.0) if epsilon else None
+        if self.budget is not None:
+            constraints.append(cp.sum_squares(error) <= self.budget)
         linear = sum(cp.sum(cp.multiply(c, z)) for c, z in zip(self.tangent, z_rows, strict=True))
         objective = self.q_R * cp.sum_squares(error) + self.r * cp.sum_squares(moves) + linear
         self.qp = cp.Problem(cp.Minimize(objective), constraints)
         if not self.qp.is_dpp():
             raise NotDppError("the offline QP is not DPP: it would be recompiled at every iteration")
 
-    def solve(self, q_R: float, r: float, tangent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Minimise the QP for the tangent coefficients ``tangent`` (N, P, p); the command (N, m) and the QP's
-        own prediction of ``z`` (N, P, p)."""
+    def solve(self, q_R: float, r: float, tangent: np.ndarray, max_rmse: float | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Minimise the QP for the tangent coefficients ``tangent`` (N, P, p), within the RMSE budget ``max_rmse``
+        (``y_scale`` units; only for an ``epsilon`` QP, and required there); the command (N, m) and the QP's own
+        prediction of ``z`` (N, P, p).
+
+        The budget is tightened by :data:`LIMIT_MARGIN`, like the limits, so the exact RMSE of the returned
+        command stays below ``max_rmse``. An infeasible budget raises ControllerError with the smallest reachable
+        RMSE (:meth:`smallest_rmse`).
+        """
         import cvxpy as cp  # lazy: see __init__
 
+        if self.epsilon != (max_rmse is not None):
+            raise ControllerError("max_rmse is the budget of the epsilon form: give it to (only to) a "
+                                  "MajoriserQp(problem, epsilon=True)")
         self.q_R.value = float(q_R)
         self.r.value = float(r)
+        if self.budget is not None and max_rmse is not None:
+            self.budget.value = self.problem.reference.size * (max_rmse * (1.0 - LIMIT_MARGIN)) ** 2
         for i, par in enumerate(self.tangent):
             par.value = tangent[:, i]
+        started = time.perf_counter()
         with warnings.catch_warnings():  # "solution may be inaccurate": J is recomputed exactly and must decrease
             warnings.simplefilter("ignore", UserWarning)
-            self.qp.solve(solver=cp.CLARABEL, **OFFLINE_CLARABEL)
+            for attempt, settings in enumerate((OFFLINE_CLARABEL, *RELAXED_CLARABEL)):
+                self.relaxed = attempt > 0
+                try:
+                    self.qp.solve(solver=cp.CLARABEL, **settings)
+                    break
+                except cp.error.SolverError as exc:
+                    if attempt == len(RELAXED_CLARABEL):
+                        raise ControllerError(f"Clarabel failed on the offline QP, also at relaxed settings: "
+                                              f"{exc}") from exc
+        self.solves += 1
+        self.solve_seconds += time.perf_counter() - started
+        if self.epsilon and self.qp.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+            smallest = self.smallest_rmse()
+            raise ControllerError(f"max_rmse = {max_rmse:g} is not reachable: the tracking RMSE (y_scale units) "
+                                  f"of an admissible input is at least {smallest:.6g} (the pure tracking optimum); "
+                                  f"give max_rmse > {smallest:.6g}")
         if self.qp.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.u.value is None:
             raise ControllerError(f"the offline QP ended with status {self.qp.status}: the limits may leave no "
                                   "admissible input (check limits.y_min/y_max against the operating point)")
         z = np.stack([np.asarray(zi.value) for zi in self.z], axis=1)
         return np.asarray(self.u.value), z
+
+    def smallest_rmse(self) -> float:
+        """The smallest tracking RMSE (``y_scale`` units) of an admissible input: the pure tracking optimum of
+        (O1) (``q_I = r = 0``), the lower end of the budgets (O3) can be given. Compiles a QP without the budget
+        the first time."""
+        if self._tracking_qp is None:
+            self._tracking_qp = MajoriserQp(self.problem)
+        n, n_par, p = self.problem.n_steps, len(self.problem.disc.params), self.problem.disc.n_outputs
+        u_cmd, _ = self._tracking_qp.solve(1.0, 0.0, np.zeros((n, n_par, p)))
+        return self.problem.rmse(self.problem.project(u_cmd))
 
 
 @dataclass(frozen=True)
@@ -315,6 +425,8 @@ class OfflineDesign:
     predicted_fim
         The relative, whitened information ``sum_k z_k z_k'`` predicted by the last QP (a consistency check with
         ``fisher_information(..., sigma, relative=True)``).
+    relative_fim
+        The same ``M``, exact (recomputed from ``u``): the matrix of the D-criterion and of :attr:`logdet`.
     y
         Exact outputs (N, p) of ``u``.
     tracking_rmse
@@ -322,11 +434,18 @@ class OfflineDesign:
     tracking_rmse_scaled
         The same over all outputs in ``y_scale`` units (kPa for the cathode).
     objective
-        ``J`` of (O1) after each majorise-minimise iteration of the best start (non-increasing).
+        ``J`` of (O1), or of (O3) (no tracking term), after each majorise-minimise iteration of the best start
+        (non-increasing); for the D-criterion ``J_D`` (information term ``q_I log det M``) of each outer iterate.
     start
         Name of the start that gave the best fixed point.
     iterations
-        QPs solved from that start.
+        QPs solved from that start (every stage of ``r_homotopy``, every inner iteration of D).
+    converged
+        Whether that start's iteration stopped by ``tol`` rather than at ``max_iter``.
+    max_rmse
+        The budget of (O3) (``y_scale`` units), None for the weighted form (O1).
+    criterion
+        ``"trace"`` or ``"D"``.
     starts
         Final ``J`` of every start tried.
     """
@@ -337,37 +456,114 @@ class OfflineDesign:
     fisher: float
     fim: np.ndarray
     predicted_fim: np.ndarray
+    relative_fim: np.ndarray
     y: np.ndarray
     tracking_rmse: np.ndarray
     tracking_rmse_scaled: float
     objective: tuple[float, ...]
     start: str
     iterations: int
+    converged: bool
+    max_rmse: float | None = None
+    criterion: str = "trace"
     starts: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def logdet(self) -> float:
+        """``log det`` of the exact relative FIM :attr:`relative_fim` (the D-criterion; ``-inf`` if singular), as
+        the several-parameter studies report it."""
+        sign, value = np.linalg.slogdet(self.relative_fim)
+        return float(value) if sign > 0 else -np.inf
 
 
 def majorise_minimise(
     qp: MajoriserQp, start_cmd: np.ndarray, q_R: float, q_I: float, r: float, tol: float = 1e-7,
-    max_iter: int = 200,
-) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    max_iter: int = 200, *, max_rmse: float | None = None, weight: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, list[float], bool]:
     """Iterate (O2) from a command ``start_cmd`` (N, m) until ``J`` improves by less than ``tol`` relative.
 
-    Returns the last command, the QP's predicted ``z`` for it and ``J`` after each iteration. With ``q_I = 0``
-    the first QP is already the optimum.
+    ``max_rmse`` makes it the form (O3) (``qp`` must be an epsilon QP; pass ``q_R = 0``); ``weight`` a (P, P)
+    matrix ``W`` of the trace criterion ``tr(W M)`` (the inner iteration of (O4)) instead of the problem's
+    per-parameter weights. Returns the last command, the QP's predicted ``z`` for it, ``J`` after each iteration
+    and whether ``tol`` (not ``max_iter``) stopped it. With ``q_I = 0`` the first QP is already the optimum.
     """
     problem = qp.problem
     u_cmd = np.asarray(start_cmd, dtype=float).reshape(problem.n_steps, -1)
     _, z = problem.respond(u_cmd + problem.disturbance)
     history: list[float] = []
+    converged = False
     for _ in range(max_iter):
-        tangent = -2.0 * q_I * problem.weights[None, :, None] * z
-        u_cmd, z_pred = qp.solve(q_R, r, tangent)
-        u_cmd = problem.project(u_cmd)
+        if weight is None:
+            tangent = -2.0 * q_I * problem.weights[None, :, None] * z
+        else:
+            tangent = -2.0 * q_I * np.einsum("ij,kjo->kio", weight, z)
+        candidate, z_next = qp.solve(q_R, r, tangent, max_rmse)
+        candidate = problem.project(candidate)
+        tracking, moves, info = problem.evaluate(candidate, weight)
+        j = q_R * tracking + r * moves - q_I * info
+        rejected = qp.relaxed and not _admissible(problem, candidate, tracking, max_rmse)
+        if rejected and not history:
+            raise ControllerError("the first offline QP was solved only inaccurately, and its solution violates "
+                                  "a limit or the budget: try another start")
+        if history and (rejected or j - history[-1] > max(tol, ROUNDOFF) * max(abs(history[-1]), 1e-300)):
+            break  # an inaccurate solve: keep the last iterate, not certified as a fixed point
+        u_cmd, z_pred = candidate, z_next
         _, z = problem.respond(u_cmd + problem.disturbance)
-        history.append(problem.objective(u_cmd, q_R, q_I, r))
+        history.append(j)
         if q_I == 0 or (len(history) > 1 and history[-2] - history[-1] <= tol * max(abs(history[-1]), 1e-300)):
+            converged = True
             break
-    return u_cmd, z_pred, history
+    return u_cmd, z_pred, history, converged
+
+
+def d_optimal(
+    qp: MajoriserQp, start_cmd: np.ndarray, q_R: float, q_I: float, r: float, tol: float = 1e-7,
+    max_iter: int = 200, *, max_rmse: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, list[float], bool, int]:
+    """The outer iteration of (O4) from a command ``start_cmd``: ``W_j = M(u^j)^{-1}``, then
+    :func:`majorise_minimise` of ``tr(W_j M)`` (same ``tol``, ``max_iter``, ``max_rmse``) from ``u^j``.
+
+    ``J_D = q_R tracking + r moves - q_I log det M`` is evaluated exactly at every outer iterate; the best one is
+    kept and the iteration stops when it improves ``J_D`` by less than ``tol`` (relative, at least absolute), or
+    after ``max_iter`` outer iterations. Returns the best command, its QP's ``z``, ``J_D`` of every accepted
+    iterate (decreasing), whether ``tol`` stopped it, and the QPs solved.
+    """
+    problem = qp.problem
+    u_cmd = np.asarray(start_cmd, dtype=float).reshape(problem.n_steps, -1)
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    history: list[float] = []
+    solves, converged = 0, False
+    for _ in range(max_iter):
+        u_cmd, z_pred, inner, _ = majorise_minimise(qp, u_cmd, q_R, q_I, r, tol, max_iter, max_rmse=max_rmse,
+                                                    weight=_inverse(problem.information_matrix(u_cmd)))
+        solves += len(inner)
+        tracking, moves, _ = problem.evaluate(u_cmd)
+        sign, logdet = np.linalg.slogdet(problem.information_matrix(u_cmd))
+        j_d = q_R * tracking + r * moves - q_I * (logdet if sign > 0 else -np.inf)
+        if best is not None and not best[0] - j_d > tol * max(abs(best[0]), 1.0):
+            converged = True
+            if j_d < best[0]:
+                best = (j_d, u_cmd, z_pred)
+                history.append(j_d)
+            break
+        best = (j_d, u_cmd, z_pred)
+        history.append(j_d)
+    assert best is not None
+    return best[1], best[2], history, converged, solves
+
+
+def _admissible(problem: OfflineProblem, u_cmd: np.ndarray, tracking: float, max_rmse: float | None) -> bool:
+    """Whether a projected command keeps the output limits and the budget of (O3) (the input limits it keeps by
+    its projection)."""
+    within = max_rmse is None or tracking <= problem.reference.size * max_rmse**2
+    return within and problem.violation(u_cmd)["output"] == 0.0
+
+
+def _inverse(m: np.ndarray) -> np.ndarray:
+    """``M^{-1}`` of a relative FIM, regularised by ``1e-12 tr(M) / P`` so that a start with (nearly) singular
+    information, a constant input say, still gives finite weights."""
+    ridge = 1e-12 * max(float(np.trace(m)), 1e-300) / m.shape[0]
+    return np.linalg.inv(m + ridge * np.eye(m.shape[0]))
 
 
 def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: float) -> np.ndarray:
@@ -393,7 +589,7 @@ def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: f
 
 
 def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: float | None = None,
-                   reversals: Sequence[int] = TRIANGLE_REVERSALS,
+                   reversals: Sequence[int] = START_REVERSALS,
                    benchmark: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The benchmark (cut or held to ``n_steps``) and triangle waves (:func:`triangle_wave`) as named starts;
     ``dt`` defaults to the model's sample time.
@@ -417,10 +613,12 @@ def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: 
 def offline_optimum(
     model: LinearGreyBoxModel,
     param: str | Sequence[str],
-    q_R: float,
-    q_I: float,
-    r: float,
+    q_R: float | None = None,
+    q_I: float = 1.0,
+    r: float = 0.0,
     *,
+    max_rmse: float | None = None,
+    criterion: str = "trace",
     reference: np.ndarray | None = None,
     n_steps: int | None = None,
     limits: Limits | None = None,
@@ -430,11 +628,16 @@ def offline_optimum(
     disturbance: InputStep | np.ndarray | None = None,
     starts: Mapping[str, np.ndarray] | None = None,
     weights: Sequence[float] | None = None,
+    r_homotopy: Sequence[float] = (),
     tol: float = 1e-7,
     max_iter: int = 200,
     qp: MajoriserQp | None = None,
 ) -> OfflineDesign:
-    """The best experiment over the whole horizon for (O1), by majorise-minimise from several starts.
+    """The best experiment over the whole horizon for (O1) or (O3), by majorise-minimise from several starts.
+
+    Two forms: the weighted one (O1), ``q_R`` given, and the epsilon-constraint one (O3), ``max_rmse`` given: the
+    most information at a tracking RMSE of at most ``max_rmse``, with ``r |Delta u|^2 - q_I info`` as objective.
+    ``q_R`` has no role in (O3) and is refused there, so a call says which form it means.
 
     Parameters
     ----------
@@ -442,10 +645,18 @@ def offline_optimum(
         A linear grey-box model at the parameter values where the information is evaluated (its own names and
         units; nonlinear models are refused: their outputs are not affine in the input).
     param
-        Parameter name(s) whose (relative) information enters the trace criterion ``sum_i w_i |z_i|^2``.
+        Parameter name(s) whose (relative) information enters the criterion.
     q_R, q_I, r
-        The weights of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: tracking per (y_scale unit)^2, information, and
-        the move penalty per (input unit)^2 in absolute units (any ``r >= 0``; no convexity condition).
+        The weights of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: tracking per (y_scale unit)^2 (only in the
+        weighted form), information, and the move penalty per (input unit)^2 in absolute units (any ``r >= 0``; no
+        convexity condition). In (O3) only the ratio ``r / q_I`` matters; ``r = 0`` is the plain most information.
+    max_rmse
+        The budget of (O3): tracking RMSE over all outputs in ``y_scale`` units (kPa for the cathode; the measure of
+        :attr:`OfflineDesign.tracking_rmse_scaled`), kept exactly. Below the smallest reachable RMSE (the pure
+        tracking optimum, :meth:`MajoriserQp.smallest_rmse`) it raises ControllerError.
+    criterion
+        ``"trace"``: ``sum_i w_i |z_i|^2`` (eq. 17's ``tr(W M)`` with diagonal ``W``); ``"D"``: ``log det M``, by the
+        outer iteration of (O4) (several parameters; with one it is the trace criterion at a re-scaled ``q_I``).
     reference
         Absolute output reference of samples ``1 .. N``, (N,) or (N, p); default (one output): the benchmark's
         pressure response.
@@ -458,15 +669,27 @@ def offline_optimum(
         An :class:`~doe_mpc_cvx.control.closed_loop.InputStep` (or an (N, m) array) added to the command, known in
         advance; the applied input ``u_cmd + d`` must stay within the amplitude limits.
     starts
-        Named start commands (N,) or (N, m) (an online design's input, the ceiling's best input, ...); default
-        :func:`default_starts` (the benchmark and triangle waves). Starts need not be admissible.
+        Named start commands (N,) or (N, m) (an online design's command, i.e. its applied input minus ``d``, the
+        ceiling's best input, ...); default :func:`default_starts` (the benchmark and triangle waves). They replace
+        the default, so a caller adds to it with ``{**default_starts(...), **extra}``. Starts need not be
+        admissible, nor within the budget of (O3).
     weights
-        Per-parameter weights of the trace criterion (default ones). The D-criterion is not offered here: its
-        linearisation is not a majoriser, so the iteration would lose its monotonicity.
+        Per-parameter weights of the trace criterion (default ones); not with the D-criterion, which is invariant
+        to them.
+    r_homotopy
+        Move penalties to pass through before ``r``: from every start the iteration runs with ``r_homotopy[0]``,
+        from its fixed point with the next, ..., and last with ``r``; same units as ``r``. With ``r = 0`` every
+        step of (O3) is a linear objective over the admissible set, solved at one of its vertices: the steps jump
+        between distant bang-bang inputs and stop at the first fixed point they meet. A move penalty makes the
+        steps strictly convex and shorter, and its fixed point is a start in a better basin (a continuation: a
+        better optimum is found in practice, not guaranteed; the result is a fixed point of the problem's own
+        ``r`` either way).
     tol, max_iter
-        Stop when ``J`` improves by less than ``tol`` relative, or after ``max_iter`` QPs per start.
+        Stop when ``J`` improves by less than ``tol`` relative, or after ``max_iter`` QPs per start and stage (D:
+        the same for every inner iteration, and ``max_iter`` outer iterations); :attr:`OfflineDesign.converged`
+        tells which (for the last stage).
     qp
-        A compiled :class:`MajoriserQp` of the same problem, to reuse over a grid of weights.
+        A compiled :class:`MajoriserQp` of the same problem, to reuse over a front: ``epsilon=True`` for (O3).
 
     Returns
     -------
@@ -476,82 +699,121 @@ def offline_optimum(
     if getattr(model, "is_nonlinear", False):
         raise ControllerError("offline_optimum needs a linear model: a nonlinear model's outputs are not affine "
                               "in the input; linearise it at its operating point first")
-    for name, value in (("q_R", q_R), ("q_I", q_I), ("r", r)):
+    epsilon = max_rmse is not None
+    if epsilon and q_R is not None:
+        raise ControllerError("q_R has no role with max_rmse: the tracking is the constraint of the epsilon form "
+                              "(O3); leave q_R out, or leave out max_rmse for the weighted form (O1)")
+    if not epsilon and q_R is None:
+        raise ControllerError("give q_R (the weighted form O1) or max_rmse (the epsilon-constraint form O3)")
+    q_track = 0.0 if q_R is None else q_R
+    for name, value in (("q_R", q_track), ("q_I", q_I), ("r", r), *(("r_homotopy", v) for v in r_homotopy)):
         if not (np.isfinite(value) and value >= 0):
             raise ControllerError(f"{name} = {value!r} must be a finite number >= 0")
-    if q_R == 0 and q_I == 0 and r == 0:
-        raise ControllerError("q_R, q_I and r are all 0: the offline problem has no objective")
+    if max_rmse is not None and not (np.isfinite(max_rmse) and max_rmse > 0):
+        raise ControllerError(f"max_rmse = {max_rmse!r} must be a finite RMSE > 0 (y_scale units)")
+    if q_track == 0 and q_I == 0 and r == 0:
+        raise ControllerError(f"{'q_I and r are' if epsilon else 'q_R, q_I and r are all'} 0: the offline problem "
+                              "has no objective")
+    if criterion not in ("trace", "D"):
+        raise ControllerError(f"criterion = {criterion!r}: the offline optimum offers 'trace' and 'D'")
+    if criterion == "D" and weights is not None:
+        raise ControllerError("weights belong to the trace criterion; the D-criterion is invariant to them")
     if qp is None:
         problem = OfflineProblem.build(model, param, reference=reference, n_steps=n_steps, limits=limits,
                                        sigma=sigma, y_scale=y_scale, dt=dt, disturbance=disturbance, weights=weights)
-        qp = MajoriserQp(problem)
+        qp = MajoriserQp(problem, epsilon=epsilon)
+    elif qp.epsilon != epsilon:
+        raise ControllerError(f"qp is {'an epsilon' if qp.epsilon else 'a weighted'} QP: build "
+                              f"MajoriserQp(problem, epsilon={epsilon}) for {'max_rmse' if epsilon else 'q_R'}")
     problem = qp.problem
     named = dict(starts) if starts is not None else default_starts(model, problem.n_steps, problem.limits,
                                                                     problem.dt)
     if not named:
         raise SignalError("starts is empty: give at least one named start input")
-    best: tuple[float, str, np.ndarray, np.ndarray, list[float]] | None = None
+    best: tuple[float, str, np.ndarray, np.ndarray, list[float], bool, int] | None = None
     finals: dict[str, float] = {}
     for name, start in named.items():
-        cmd0 = _fit_length(np.asarray(start, dtype=float).reshape(-1, problem.disc.n_inputs), problem.n_steps)
-        u_cmd, z_pred, history = majorise_minimise(qp, cmd0, q_R, q_I, r, tol, max_iter)
+        u_cmd = _fit_length(np.asarray(start, dtype=float).reshape(-1, problem.disc.n_inputs), problem.n_steps)
+        solves = 0
+        for r_stage in (*r_homotopy, r):  # the move-penalty path, then the problem's own r
+            if criterion == "D":
+                u_cmd, z_pred, history, converged, n_qp = d_optimal(qp, u_cmd, q_track, q_I, r_stage, tol,
+                                                                    max_iter, max_rmse=max_rmse)
+            else:
+                u_cmd, z_pred, history, converged = majorise_minimise(qp, u_cmd, q_track, q_I, r_stage, tol,
+                                                                      max_iter, max_rmse=max_rmse)
+                n_qp = len(history)
+            solves += n_qp
         finals[name] = history[-1]
         if best is None or history[-1] < best[0]:
-            best = (history[-1], name, u_cmd, z_pred, history)
+            best = (history[-1], name, u_cmd, z_pred, history, converged, solves)
     assert best is not None
-    _, name, u_cmd, z_pred, history = best
-    return _design(model, problem, u_cmd, z_pred, history, name, finals)
+    _, name, u_cmd, z_pred, history, converged, solves = best
+    return _design(model, problem, u_cmd, z_pred, history, name, finals, converged=converged, solves=solves,
+                   max_rmse=max_rmse, criterion=criterion)
 
 
 def _design(model: LinearGreyBoxModel, problem: OfflineProblem, u_cmd: np.ndarray, z_pred: np.ndarray,
-            history: list[float], start: str, finals: dict[str, float]) -> OfflineDesign:
+            history: list[float], start: str, finals: dict[str, float], *, converged: bool, solves: int,
+            max_rmse: float | None, criterion: str) -> OfflineDesign:
     params = problem.disc.params
     applied = u_cmd + problem.disturbance
     u_out = applied[:, 0] if applied.shape[1] == 1 else applied
     fim = np.atleast_2d(fisher_information(model, u_out, list(params), 1.0, dt=problem.dt))
     theta = problem.disc.theta
     fisher = float(fim[0, 0]) if len(params) == 1 else float(np.sum(problem.weights * theta**2 * np.diag(fim)))
-    y, _ = problem.respond(applied)
+    y, z = problem.respond(applied)
     err = y - problem.reference
     return OfflineDesign(
         param=params, u=u_out, u_cmd=u_cmd[:, 0] if u_cmd.shape[1] == 1 else u_cmd, fisher=fisher, fim=fim,
-        predicted_fim=np.einsum("kio,kjo->ij", z_pred, z_pred), y=y,
+        predicted_fim=np.einsum("kio,kjo->ij", z_pred, z_pred), relative_fim=np.einsum("kio,kjo->ij", z, z), y=y,
         tracking_rmse=np.sqrt(np.mean(err**2, axis=0)),
         tracking_rmse_scaled=float(np.sqrt(np.mean((err / problem.y_scale) ** 2))),
-        objective=tuple(history), start=start, iterations=len(history), starts=finals,
+        objective=tuple(history), start=start, iterations=solves, converged=converged, max_rmse=max_rmse,
+        criterion=criterion, starts=finals,
     )
 
 
 def offline_front(
     model: LinearGreyBoxModel,
     param: str,
-    q_R: float,
-    q_I: Sequence[float],
-    r: Sequence[float],
+    q_R: float | None = None,
+    q_I: float | Sequence[float] = 1.0,
+    r: float | Sequence[float] = 0.0,
     *,
+    max_rmse: Sequence[float] | None = None,
     benchmark: np.ndarray | None = None,
     continuation: bool = True,
     **options: object,
 ) -> pd.DataFrame:
-    """Offline optima over the grid ``q_I x r`` (one compiled QP for all), one row per point.
+    """Offline optima over a grid (one compiled QP for all), one row per point.
+
+    The weighted form (O1), ``q_R`` given: the grid ``q_I x r``. The epsilon form (O3), ``max_rmse`` given (a
+    sequence of budgets, ``y_scale`` units): the grid ``max_rmse x r`` at one ``q_I``, every budget a value of the
+    compiled QP's Parameter.
 
     Columns ``param, q_I, r``, ``tracking_rmse_<unit>`` (the RMSE over all outputs in the display units of the
     model's ``ModelInfo``, ``y / output_scale``, named after their unit when the outputs share one, as the slack
     column of :meth:`~doe_mpc_cvx.control.result.ClosedLoopResult.to_frame`: ``tracking_rmse_kpa`` for the
     cathode, ``tracking_rmse_display`` where the outputs' units differ), ``fisher``, ``fisher_benchmark``,
     ``fisher_gain_pct`` (against ``benchmark``, under the same disturbance, clipped to the amplitude limits),
-    ``start`` and ``iterations``.
+    ``start``, ``iterations``, ``converged`` and ``max_rmse`` (NaN in the weighted form).
     ``benchmark`` defaults to the polarization curve for the cathode; any other model needs one, and it must carry
     information about ``param``. With ``continuation`` the best input of the previous point (grid order: ``q_I``
-    outer, ``r`` inner) is an extra start of the next. ``options`` are the keywords of :func:`offline_optimum`
-    (reference, n_steps, limits, sigma, y_scale, dt, disturbance, starts, tol, max_iter).
+    or ``max_rmse`` outer, ``r`` inner) is an extra start of the next; in (O3) the previous optimum is within
+    every larger budget, so increasing budgets continue best. ``options`` are the keywords of
+    :func:`offline_optimum` (reference, n_steps, limits, sigma, y_scale, dt, disturbance, starts, tol, max_iter).
     """
     if benchmark is None and not isinstance(model, CathodeModel):
         raise SignalError(f"offline_front compares with a benchmark experiment: give benchmark= (an input sequence "
                           f"for this {type(model).__name__}; only the cathode has a default, its polarization curve)")
+    epsilon = max_rmse is not None
+    q_I_grid = [float(q) for q in np.atleast_1d(q_I)]
+    if epsilon and len(q_I_grid) != 1:
+        raise ControllerError("with max_rmse the grid is max_rmse x r at one q_I: give a single q_I")
     build_keys = ("reference", "n_steps", "limits", "sigma", "y_scale", "dt", "disturbance")
     problem = OfflineProblem.build(model, param, **{k: options.pop(k) for k in build_keys if k in options})
-    qp = MajoriserQp(problem)
+    qp = MajoriserQp(problem, epsilon=epsilon)
     m = problem.disc.n_inputs
     bench = _fit_length(np.asarray(polarization_curve(model, dt=problem.dt) if benchmark is None else benchmark,
                                    dtype=float).reshape(-1, m), problem.n_steps)
@@ -564,20 +826,23 @@ def offline_front(
                           "so no gain can be relative to it: give a benchmark= that excites the parameter")
     channels = Channels.of(model, m, problem.disc.n_outputs, problem.disc.params)
     base = dict(options.pop("starts", None) or default_starts(model, problem.n_steps, problem.limits, problem.dt))
+    outer = [(q_I_grid[0], float(eps)) for eps in max_rmse] if max_rmse is not None else [
+        (q, None) for q in q_I_grid]
     rows = []
     previous: np.ndarray | None = None
-    for q_i in q_I:
-        for r_j in r:
+    for q_i, eps in outer:
+        for r_j in np.atleast_1d(r):
             starts = base if previous is None or not continuation else {**base, "previous": previous}
-            design = offline_optimum(model, param, q_R, float(q_i), float(r_j), starts=starts, qp=qp,
+            design = offline_optimum(model, param, q_R, q_i, float(r_j), max_rmse=eps, starts=starts, qp=qp,
                                      **options)  # type: ignore[arg-type]
             previous = design.u_cmd
             rmse = np.sqrt(np.mean(((design.y - problem.reference) / channels.output_scale) ** 2))
-            rows.append({"param": param, "q_I": float(q_i), "r": float(r_j),
+            rows.append({"param": param, "q_I": q_i, "r": float(r_j),
                          f"tracking_rmse_{channels.display_unit}": float(rmse), "fisher": design.fisher,
                          "fisher_benchmark": fisher_bench,
                          "fisher_gain_pct": 100.0 * (design.fisher / fisher_bench - 1.0),
-                         "start": design.start, "iterations": design.iterations})
+                         "start": design.start, "iterations": design.iterations, "converged": design.converged,
+                         "max_rmse": np.nan if eps is None else eps})
     return pd.DataFrame(rows)
 
 
