@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -66,53 +67,12 @@ class InformationWeight:
     result: ClosedLoopResult | None = dataclasses.field(default=None, repr=False, compare=False)
 
 
-def information_weight_for_rmse(
-    model: LinearGreyBoxModel,
-    max_rmse: float,
-    reference: np.ndarray | None = None,
-    n_steps: int | None = None,
-    tolerance: float = 0.1,
-    plant: LinearGreyBoxModel | None = None,
-    max_runs: int = 25,
-    controller: Mapping[str, object] | None = None,
-    disturbance: InputStep | None = None,
-    q_max: float = np.inf,
-) -> InformationWeight:
-    """The ``q_I`` whose closed loop tracks with an RMSE within ``[(1 - tolerance) max_rmse, max_rmse]``.
-
-    Every run of the search is the experiment the design will run: the same reference, length, plant and
-    disturbance, as :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` runs them. The RMSE at a given ``q_I``
-    depends on the length and the reference (a weight tuned on the first 300 samples can track far worse over
-    900), so give the real ones; a shorter proxy (a smaller ``n_steps``) is the caller's choice and gives the answer
-    for that shorter run. The search starts from the model's scale (the module docstring), needs no ``q_I`` guess,
-    and returns the chosen run (``result``).
-
-    Parameters
-    ----------
-    model
-        The controller's model.
-    max_rmse
-        The tracking RMSE the experiment may use, in the outputs' display units (ModelInfo ``output_units``;
-        kPa for the cathode); with several outputs the largest per-output RMSE counts.
-    reference, n_steps
-        The experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`: the absolute reference, by
-        default the cathode's benchmark, and the length, by default the reference's).
-    tolerance
-        Relative width of the accepted band below ``max_rmse`` (0.1: within 10 %).
-    plant
-        The simulated plant (default the model).
-    max_runs
-        Budget of closed-loop runs (the ``q_I = 0`` run included).
-    controller
-        Further :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``,
-        ``dt``, ...).
-    disturbance
-        The input disturbance of the experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`).
-    q_max
-        The largest weight tried (a study's schema bound, 1e9).
+def information_weight_for_rmse(model: LinearGreyBoxModel, max_rmse: float, **search: Any) -> InformationWeight:
+    """The ``q_I`` whose closed loop tracks with an RMSE within ``[(1 - tolerance) max_rmse, max_rmse]``: the
+    search of :func:`information_weights_for_rmse` (its keywords, ``search``) for one target, which refuses an
+    unreachable target (one that even ``q_I = 0`` exceeds) with a :class:`~doe_mpc_cvx.errors.ControllerError`.
     """
-    answer = information_weights_for_rmse(model, [max_rmse], reference, n_steps, tolerance, plant, max_runs,
-                                          controller, disturbance, q_max)[0]
+    answer = information_weights_for_rmse(model, [max_rmse], **search)[0]
     if answer.rmse > max_rmse:
         units = set(getattr(getattr(model, "info", None), "output_units", None) or ())
         unit = f" {units.pop()}" if len(units) == 1 and "" not in units else ""
@@ -134,9 +94,41 @@ def information_weights_for_rmse(
     disturbance: InputStep | None = None,
     q_max: float = np.inf,
 ) -> list[InformationWeight]:
-    """:func:`information_weight_for_rmse` for several targets of one experiment (a front placed by RMSE), the
-    targets sharing their closed-loop runs: each target's search starts from the runs of the smaller ones, so a
-    front of ``n`` targets costs far fewer than ``n`` searches. ``max_runs`` is the budget of new runs per target.
+    """For each target ``max_rmse``, the ``q_I`` whose closed loop tracks with an RMSE within ``[(1 - tolerance)
+    max_rmse, max_rmse]`` (:func:`information_weight_for_rmse` for one). The targets of one experiment (a front
+    placed by RMSE) share their closed-loop runs: each target's search starts from the runs of the smaller ones, so
+    a front of ``n`` targets costs far fewer than ``n`` searches.
+
+    Every run of the search is the experiment the design will run: the same reference, length, plant and
+    disturbance, as :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` runs them. The RMSE at a given ``q_I``
+    depends on the length and the reference (a weight tuned on the first 300 samples can track far worse over
+    900), so give the real ones; a shorter proxy (a smaller ``n_steps``) is the caller's choice and gives the answer
+    for that shorter run. The search starts from the model's scale (the module docstring), needs no ``q_I`` guess,
+    and returns the chosen run (``result``).
+
+    Parameters
+    ----------
+    model
+        The controller's model.
+    max_rmse
+        The tracking RMSEs the experiment may use, in the outputs' display units (ModelInfo ``output_units``;
+        kPa for the cathode); with several outputs the largest per-output RMSE counts.
+    reference, n_steps
+        The experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`: the absolute reference, by
+        default the cathode's benchmark, and the length, by default the reference's).
+    tolerance
+        Relative width of the accepted band below ``max_rmse`` (0.1: within 10 %).
+    plant
+        The simulated plant (default the model).
+    max_runs
+        Budget of new closed-loop runs per target (the first target's includes the ``q_I = 0`` run).
+    controller
+        Further :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``,
+        ``dt``, ...).
+    disturbance
+        The input disturbance of the experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`).
+    q_max
+        The largest weight tried (a study's schema bound, 1e9).
 
     One answer per target, in the order given; a target below the RMSE of ``q_I = 0`` (unreachable) is answered
     by the ``q_I = 0`` run itself, whose ``rmse`` then exceeds its ``max_rmse``."""
@@ -169,7 +161,7 @@ def information_weights_for_rmse(
             answers[target] = InformationWeight(q_I=0.0, rmse=base, max_rmse=target, start=start,
                                                 runs=((0.0, base),), within_tolerance=False, result=results[0.0])
             continue
-        _search(rmse_at, start, target, (1.0 - tolerance) * target, max_runs, q_max, runs)
+        _search(rmse_at, start, target, (1.0 - tolerance) * target, max_runs - (not runs), q_max, runs)
         tried = [(0.0, base), *runs]
         q_i, value = max(run for run in tried if run[1] <= target)
         within = value >= (1.0 - tolerance) * target
