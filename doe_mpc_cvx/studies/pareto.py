@@ -100,10 +100,11 @@ class ParetoPoint:
     q_R: float
     horizon: int
     reversal_starts: int
-    reversals: tuple[int, ...]
-    r_homotopy: tuple[float, ...]
-    tol: float
-    max_iter: int
+    #: the offline optimum's settings (``offline:``), on offline points only, so that they key no other point
+    reversals: tuple[int, ...] = ()
+    r_homotopy: tuple[float, ...] = ()
+    tol: float = 0.0
+    max_iter: int = 0
     setting: str = ""
     model_source: str | None = None
     #: RMSE targets (:class:`~doe_mpc_cvx.studies.pareto_config.RmseLevels`): one row each, ``q_I`` NaN here
@@ -177,9 +178,10 @@ ONLINE = ("fold", "tangent", "tangent_multistart")
 def study_points(config: ParetoConfig) -> list[ParetoPoint]:
     """Every point of the study, in the order of ``fronts.csv`` (tangent points only if the option exists)."""
     setting, source = _setting_of(config)
-    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts, "reversals": config.offline.reversals,
-              "r_homotopy": config.offline.r_homotopy, "tol": config.offline.tol, "max_iter": config.offline.max_iter,
-              "setting": setting, "model_source": source}
+    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts, "setting": setting,
+              "model_source": source}
+    offline = {"reversals": config.offline.reversals, "r_homotopy": config.offline.r_homotopy,
+               "tol": config.offline.tol, "max_iter": config.offline.max_iter}
     skipped = left_out(config)
     nan = float("nan")
     points = []
@@ -206,7 +208,7 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
             group += grid_points("tangent_multistart", grid.multistart_q_I, grid.multistart_r, grid.multistart_horizon)
             if "offline" not in skipped:
                 online = tuple(p.key() for p in group if p.method in ONLINE)
-                group += grid_points("offline", grid.offline_q_I, grid.offline_r, start_from=online)
+                group += grid_points("offline", grid.offline_q_I, grid.offline_r, start_from=online, **offline)
             points += group
     return points
 
