@@ -3,7 +3,7 @@
 # 156 s experiment (hard amplitude, rate and pressure limits; the disturbance known in advance, an oracle). Every
 # target starts from the benchmark, triangle waves at the rate limit and the online tangent designs of the same
 # target (computed here too, so the table holds both), first with a small move penalty (r_homotopy), then without.
-# `make reference` runs it (about an hour on 2 cores); results/pareto_offline/ is committed. The offline V points
+# `make reference` runs it (about half an hour on 2 cores); results/pareto_offline/ is committed. The offline V points
 # are the four levels the independent optimum was measured at (0.52, 1.13, 2.36, 5.1 kPa) and the low end.
 kind: pareto
 study: pareto_offline
@@ -26,4 +26,4 @@ fronts:
     tangent_r: [0.0]
     offline_q_I: {max_rmse: [0.5, 1.1, 2.4, 5.1, 7.5]}
     offline_r: [0.0]
-offline: {reversals: [3, 4, 5], r_homotopy: [0.02], tol: 1.0e-6, max_iter: 100}
+offline: {reversals: [3, 5], r_homotopy: [0.02], tol: 1.0e-6, max_iter: 100}
