@@ -33,6 +33,9 @@ import pandas as pd
 
 import doe_mpc_cvx as dmc
 
+sys.path.insert(0, str(Path(__file__).parent))
+from minimal_loop import sample_ratio
+
 OUT = Path("results/bench")
 STEPS = {"cvxpy + Clarabel, compiled once": 300, "cvxpy + OSQP, compiled once": 300, "cvxpy rebuilt every step": 40,
          "fast path (backend='daqp')": 1560, "raw DAQP on the extracted QP": 1560,
@@ -381,10 +384,16 @@ def controller_rows(model: dmc.CathodeModel, calls: list) -> pd.DataFrame:
     """The controller's own figures (``--controller``): the paper step against raw DAQP, the several-parameter
     and nonlinear steps, and re-target against rebuild."""
     ratio = paper_ratio(model, calls)
+    sample = sample_ratio()
     rows = [{"variant": "paper step, fast path (min of 5 replays per step)", "steps": len(calls),
              "median_ms": ratio["fast_ms"], "vs_raw_daqp": ratio["ratio"]},
             {"variant": "paper step, raw DAQP on the extracted QP (min of 5 replays per step)", "steps": len(calls),
-             "median_ms": ratio["raw_daqp_ms"], "vs_raw_daqp": 1.0}]
+             "median_ms": ratio["raw_daqp_ms"], "vs_raw_daqp": 1.0},
+            {"variant": "closed-loop sample, run_closed_loop (paper V design, best of 5 runs)", "steps": len(calls),
+             "median_ms": sample["package_ms"], "vs_minimal_loop": sample["ratio"]},
+            {"variant": "closed-loop sample, minimal Python + DAQP loop of the same QP (benchmarks/minimal_loop.py)",
+             "steps": len(calls), "median_ms": sample["minimal_ms"], "vs_minimal_loop": 1.0}]
+    assert sample["max_command_gap"] < 1e-6, sample  # the two loops must solve the same QPs
     for name, kwargs in CONTROLLER_DESIGNS.items():
         t = design_steps(model, CONTROLLER_STEPS, **kwargs) * 1e3
         rows.append({"variant": name, "steps": t.size, "median_ms": np.median(t), "p95_ms": np.percentile(t, 95)})

@@ -17,8 +17,10 @@ one. The rules a bench operator can rely on:
 * **No leftovers.** Temporary files are named ``.<name>.<host>-<pid>-<random>.tmp``: hidden and ending in ``.tmp``,
   so no glob of finished files (``*.json``, ``*.csv``) matches them. A process killed mid-write (SIGKILL, power
   loss) leaves one behind; :func:`prepare_study_folder`, at the start of every study run, removes those of this
-  host whose process no longer runs (a concurrent run's files are left alone), and the ``.<name>.<8 chars><suffix>``
-  files of the :func:`tempfile.mkstemp` writer of earlier versions.
+  host whose process no longer runs (a concurrent run's files are left alone).
+* **Unchanged tables stay untouched.** :func:`write_if_changed` leaves a ``.csv`` file alone when the new table
+  differs from it only by round-off (every number within :data:`ROUND_OFF_RTOL`, every other cell equal): a rerun on
+  another machine's BLAS changes no committed table, so a changed file means a changed result.
 
 The checks are made by path, just before each write: they keep mistakes, stale links and hostile cache contents
 from sending files elsewhere, not another local user who swaps a folder for a link while the write runs.
@@ -26,7 +28,9 @@ from sending files elsewhere, not another local user who swaps a folder for a li
 
 from __future__ import annotations
 
+import csv
 import hashlib
+import math
 import os
 import re
 import secrets
@@ -38,6 +42,10 @@ from pathlib import Path
 import numpy as np
 
 from .errors import OutputPathError
+
+#: Relative difference up to which two numbers of a result table are round-off (:func:`write_if_changed`): far above
+#: what another machine's BLAS or summation order changes (about 1e-12), far below any figure a study reports.
+ROUND_OFF_RTOL = 1e-9
 
 TEMP_SUFFIX = ".tmp"
 #: Host tag of temporary file names: a leftover is removed only by a run on the host that wrote it.
@@ -164,17 +172,48 @@ def atomic_write(path: Path, write: Callable[[Path], None], *, root: Path | None
 
 
 def write_if_changed(path: Path, text: str, *, root: Path | None = None) -> bool:
-    """:func:`atomic_write` of ``text`` (UTF-8) unless ``path`` is a regular file that holds exactly it already, so
-    that a rerun that changes nothing writes nothing (and runs in a read-only results folder); whether it wrote."""
+    """:func:`atomic_write` of ``text`` (UTF-8) unless ``path`` is a regular file that holds it already (a ``.csv``
+    table: up to round-off, :func:`same_table`), so that a rerun that changes nothing writes nothing (and runs in a
+    read-only results folder); whether it wrote."""
     data = text.encode()
     try:
         info = os.lstat(path)
-        if stat.S_ISREG(info.st_mode) and info.st_size == len(data) and Path(path).read_bytes() == data:
-            return False
+        if stat.S_ISREG(info.st_mode):
+            old = Path(path).read_bytes()
+            if old == data or (Path(path).suffix == ".csv" and same_table(old.decode(errors="replace"), text)):
+                return False
     except OSError:
         pass
     atomic_write(path, lambda p: p.write_bytes(data), root=root)
     return True
+
+
+def same_table(old: str, new: str) -> bool:
+    """Whether two CSV texts hold the same table: the same lines and cells, numbers equal within
+    :data:`ROUND_OFF_RTOL` relative (NaN equal to NaN), every other cell identical."""
+    old_rows, new_rows = old.splitlines(), new.splitlines()
+    if len(old_rows) != len(new_rows):
+        return False
+    for old_row, new_row in zip(old_rows, new_rows, strict=True):
+        if old_row == new_row:
+            continue
+        old_cells, new_cells = next(csv.reader([old_row])), next(csv.reader([new_row]))
+        if len(old_cells) != len(new_cells):
+            return False
+        for a, b in zip(old_cells, new_cells, strict=True):
+            if a != b and not _same_number(a, b):
+                return False
+    return True
+
+
+def _same_number(a: str, b: str) -> bool:
+    try:
+        x, y = float(a), float(b)
+    except ValueError:
+        return False
+    if math.isnan(x) or math.isnan(y):
+        return math.isnan(x) and math.isnan(y)
+    return math.isclose(x, y, rel_tol=ROUND_OFF_RTOL, abs_tol=0.0)
 
 
 def save_npz(path: Path, arrays: Mapping[str, np.ndarray], *, root: Path | None = None) -> None:

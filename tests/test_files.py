@@ -18,7 +18,7 @@ from hostile import cache_damages, forge, swap
 from doe_mpc_cvx.analysis import identify
 from doe_mpc_cvx.cli import main
 from doe_mpc_cvx.errors import CacheEntryWarning, OutputPathError
-from doe_mpc_cvx.files import HOST_TAG, atomic_write
+from doe_mpc_cvx.files import HOST_TAG, atomic_write, write_if_changed
 from doe_mpc_cvx.maths.signals import polarization_curve
 from doe_mpc_cvx.models import CathodeModel
 from doe_mpc_cvx.studies.cache import EntryCache
@@ -366,3 +366,19 @@ def test_a_finished_study_reruns_in_a_read_only_folder_and_a_write_it_needs_is_o
         assert run(config, tmp_path / "out") == 2  # a new point must be cached
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith(f"error: {folder}/") and ".tmp" not in err
+
+
+def test_a_table_that_moved_only_by_round_off_is_not_rewritten(tmp_path):
+    path = tmp_path / "summary.csv"
+    assert write_if_changed(path, "run,fisher,note\na,1.234567891e+11,x\nb,nan,\n")
+    stamp = path.stat().st_mtime_ns
+    # another machine's last digits (1e-10 relative), the same NaN and text: the committed file stays as it was
+    assert not write_if_changed(path, "run,fisher,note\na,1.234567891123e+11,x\nb,nan,\n")
+    assert path.stat().st_mtime_ns == stamp and "1.234567891e+11" in path.read_text()
+    # a real change of a number (1e-8), of a text cell or of the shape is written
+    for text in ("run,fisher,note\na,1.23456790e+11,x\nb,nan,\n", "run,fisher,note\na,1.234567891e+11,y\nb,nan,\n",
+                 "run,fisher,note\na,1.234567891e+11,x\n"):
+        assert write_if_changed(path, text) and path.read_text() == text
+    md = tmp_path / "summary.md"  # any other file is compared byte for byte
+    write_if_changed(md, "| 1.0000000001 |\n")
+    assert write_if_changed(md, "| 1.0000000002 |\n")

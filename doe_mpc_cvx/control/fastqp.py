@@ -478,17 +478,20 @@ def _valid_data(H: np.ndarray, mapped: np.ndarray, A: np.ndarray, lower: np.ndar
 @dataclass(frozen=True)
 class _Recovery:
     """The map ``x_from_z z + x_from_p p`` of one user variable: sparse products, or an index into ``z`` where the
-    variable is a part of ``z`` (the usual case; ``+ 0.0`` gives the sparse product's signed zeros)."""
+    variable is a part of ``z`` (the usual case, a slice where it is a contiguous one; ``+ 0.0`` gives the sparse
+    product's signed zeros)."""
 
     from_z: sp.csr_array
     from_p: sp.csr_array
-    index: np.ndarray | None
+    index: np.ndarray | slice | None
 
     @classmethod
     def of(cls, from_z: np.ndarray, from_p: np.ndarray) -> _Recovery:
         selects = (not from_p.any() and np.all(np.count_nonzero(from_z, axis=1) == 1)
                    and np.all(from_z[from_z != 0] == 1.0))
         index = np.argmax(from_z != 0, axis=1) if selects else None
+        if index is not None and index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+            index = slice(int(index[0]), int(index[0]) + index.size)
         return cls(sp.csr_array(from_z), sp.csr_array(from_p), index)
 
     def at(self, z: np.ndarray, param_vector: np.ndarray) -> np.ndarray:

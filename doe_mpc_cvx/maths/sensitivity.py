@@ -98,16 +98,19 @@ class DiscreteSensitivityModel:
             (N, P, p), sample ``k`` taken after ``u_{k-1}`` was held for one ``dt``.
         """
         u_dev = as_input_matrix(u, self.n_inputs) - self.u0
-        n_samples = u_dev.shape[0]
-        x = np.zeros(self.n_states)
-        xi = np.zeros((len(self.params), self.n_states))
-        y = np.empty((n_samples, self.n_outputs))
-        psi = np.empty((n_samples, len(self.params), self.n_outputs))
-        for k in range(n_samples):
-            xi = self.Ad_th @ x + xi @ self.Ad.T + self.Bd_th @ u_dev[k]  # eq. (7c), uses x_k
-            x = self.Ad @ x + self.Bd @ u_dev[k]  # eq. (7a)
-            y[k] = self.y0 + self.C @ x + self.D @ u_dev[k]  # eq. (7b) with the feedthrough of u_k
-            psi[k] = self.psi0 + self.C_th @ x + xi @ self.C.T + self.D_th @ u_dev[k]  # eq. (7d), errata
+        n, n_p = self.n_states, len(self.params)
+        # eqs. (7a, 7c) as one recursion w_{k+1} = Phi w_k + Gamma u_k of w = [x; xi_1; ..; xi_P]: one product a sample
+        phi = np.kron(np.eye(n_p + 1), self.Ad)
+        phi[n:, :n] = self.Ad_th.reshape(n_p * n, n)
+        drive = u_dev @ np.vstack([self.Bd, self.Bd_th.reshape(n_p * n, -1)]).T
+        w = np.empty_like(drive)
+        w_k = np.zeros(drive.shape[1])
+        for k, drive_k in enumerate(drive):
+            w[k] = w_k = phi @ w_k + drive_k
+        x, xi = w[:, :n], w[:, n:].reshape(-1, n_p, n)
+        y = self.y0 + x @ self.C.T + u_dev @ self.D.T  # eq. (7b) with the feedthrough of u_k
+        psi = (self.psi0 + np.einsum("ipn,kn->kip", self.C_th, x) + np.einsum("kin,pn->kip", xi, self.C)
+               + np.einsum("ipm,km->kip", self.D_th, u_dev))  # eq. (7d), errata
         return y, psi
 
 
