@@ -4,11 +4,16 @@ Every process pool of the package (study points, Monte Carlo chunks, several-par
 these pieces; the command line starts one and shares it between all the studies it runs. The models and QPs are
 small, so BLAS threads only compete for the same cores; and a worker that receives a terminal's Ctrl-C itself dies
 mid-queue, while a parent that waits for busy workers after an interrupt was measured to hang for minutes.
+
+On Linux the workers are forked from a ``forkserver`` that has imported :data:`WORKER_PRELOAD` once (cvxpy, DAQP,
+scipy, pandas, matplotlib and the controller: seconds of imports that each spawned worker would repeat); elsewhere
+(macOS, whose system libraries are not safe to fork, and Windows, which has no fork) they are spawned.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.context
 import os
 import signal
 import sys
@@ -20,6 +25,10 @@ from typing import Any
 
 #: Environment of worker processes: one BLAS/OpenMP thread each (set before their numpy is imported).
 SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: What the forkserver imports before it forks the workers (the modules every study's tasks use).
+WORKER_PRELOAD = ("numpy", "scipy.linalg", "scipy.optimize", "scipy.signal", "cvxpy", "daqp", "pandas",
+                  "matplotlib.figure", "matplotlib.backends.backend_agg", "doe_mpc_cvx.control.closed_loop",
+                  "doe_mpc_cvx.control.tuning", "doe_mpc_cvx.analysis.identify", "doe_mpc_cvx.plots")
 
 
 _INTERRUPTED = threading.Event()
@@ -106,6 +115,15 @@ def run_prepared(setup: tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...], 
     return fn(*args, **kwargs)
 
 
+def worker_context() -> multiprocessing.context.BaseContext:
+    """How workers start: forked from the preloaded ``forkserver`` on Linux, spawned elsewhere."""
+    if sys.platform.startswith("linux"):
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(list(WORKER_PRELOAD))  # read when the server starts, once per process
+        return context
+    return multiprocessing.get_context("spawn")
+
+
 def terminate(pool: ProcessPoolExecutor) -> None:
     """Stop a pool's workers now, dropping what they run (the parent stops early: Ctrl-C, an error)."""
     # ProcessPoolExecutor has no public terminate before Python 3.14 (terminate_workers)
@@ -116,9 +134,11 @@ def terminate(pool: ProcessPoolExecutor) -> None:
 
 @contextmanager
 def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
-    """A pool of ``n_workers`` (default: the local core count) spawned with :data:`SINGLE_THREAD_ENV`.
+    """A pool of ``n_workers`` (default: the local core count) started (:func:`worker_context`) with
+    :data:`SINGLE_THREAD_ENV`.
 
-    The variables are set only while the pool starts its workers and restored afterwards. The workers ignore
+    The variables are set only while the pool starts its workers and restored afterwards (the forkserver, started
+    by the first pool, keeps them for every worker it forks). The workers ignore
     SIGINT and run the setups (:func:`add_worker_setup`: the ``--models`` files) before their first task; if the
     body raises (including ``KeyboardInterrupt``) they are terminated instead of awaited.
     """
@@ -126,7 +146,7 @@ def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
     saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
     os.environ.update(SINGLE_THREAD_ENV)
     try:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(),
                                    initializer=prepare_worker, initargs=(worker_setup(),))
         list(pool.map(int, range(workers)))  # start every worker now, under the single-thread environment
     finally:

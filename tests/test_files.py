@@ -21,7 +21,7 @@ from doe_mpc_cvx.errors import CacheEntryWarning, OutputPathError
 from doe_mpc_cvx.files import HOST_TAG, atomic_write, write_if_changed
 from doe_mpc_cvx.maths.signals import polarization_curve
 from doe_mpc_cvx.models import CathodeModel
-from doe_mpc_cvx.studies.cache import EntryCache
+from doe_mpc_cvx.studies.cache import EntryCache, MonteCarloCache
 from doe_mpc_cvx.studies.config import load_study
 from doe_mpc_cvx.studies.runner import RunOptions, run_study
 from doe_mpc_cvx.studies.validation import _Study, validation_from_dict
@@ -114,12 +114,12 @@ def test_truncated_validation_closed_loops_are_discarded_and_recomputed_identica
 def test_damaged_monte_carlo_chunks_are_discarded_and_refitted_identically(tmp_path, recwarn):
     model = CathodeModel()
     u = polarization_curve(model, high=70.0, step=10.0, dwell_s=1.0)
-    cache = EntryCache(tmp_path)
+    cache = MonteCarloCache(EntryCache(tmp_path))
     first = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache=cache)
     chunks = sorted(tmp_path.glob("*.json"), key=lambda p: json.loads(p.read_text())["key"])
     npz = chunks[0].with_suffix(".npz")
     npz.write_bytes(npz.read_bytes()[:40])  # truncated inside the archive
-    cache.store(json.loads(chunks[1].read_text())["key"], {}, {"values": np.full((2, 4), -1.0)})  # negative
+    cache.entries.store(json.loads(chunks[1].read_text())["key"], {}, {"values": np.full((2, 4), -1.0)})  # negative
     again = identify.monte_carlo(model, u, 4, 100.0, seed=3, chunk_size=2, n_workers=1, cache=cache)
     messages = [str(w.message) for w in recwarn.list if w.category is CacheEntryWarning]
     assert len(messages) == 2 and "not a valid .npz" in messages[0] and "neither positive nor a failed" in messages[1]

@@ -11,7 +11,7 @@ from conftest import exact_cathode_pressure, random_input
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.analysis.identify import _OutputError, fit_output_error, monte_carlo
 from doe_mpc_cvx.maths.responses import impulse_responses
-from doe_mpc_cvx.studies.cache import EntryCache
+from doe_mpc_cvx.studies.cache import EntryCache, MonteCarloCache
 
 PLANT = dmc.CathodeModel(c=5.1e-7, V=0.012, T=350.0)
 
@@ -76,7 +76,7 @@ def test_monte_carlo_spread_matches_the_cramer_rao_bound() -> None:
 
 def test_monte_carlo_is_independent_of_chunking_workers_and_resumes_from_cache(tmp_path) -> None:
     u = dmc.polarization_curve(PLANT)[:200]
-    cache = EntryCache(tmp_path)
+    cache = MonteCarloCache(EntryCache(tmp_path))
     a = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=5, n_workers=1, cache=cache)
     b = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=12, n_workers=2)
     np.testing.assert_array_equal(a.estimates, b.estimates)
@@ -85,7 +85,7 @@ def test_monte_carlo_is_independent_of_chunking_workers_and_resumes_from_cache(t
     chunks[1].unlink()
     first = json.loads(chunks[0].read_text())["key"]
     poisoned = np.ones((5, 4))  # a cached chunk is reused as is, not recomputed
-    cache.store(first, {}, {"values": poisoned})
+    cache.entries.store(first, {}, {"values": poisoned})
     c = monte_carlo(PLANT, u, 12, sigma=100.0, seed=3, chunk_size=5, n_workers=1, cache=cache)
     np.testing.assert_array_equal(np.hstack([c.estimates[:5], c.std_errors[:5]]), poisoned)
     np.testing.assert_array_equal(c.estimates[5:], a.estimates[5:])

@@ -12,7 +12,7 @@ import pytest
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.analysis.identify import fit_output_error, monte_carlo
-from doe_mpc_cvx.studies.cache import EntryCache
+from doe_mpc_cvx.studies.cache import EntryCache, MonteCarloCache
 
 THETA = {"a": 0.5, "b": 0.8, "k": 1.5}
 SIGMA = np.array([0.02, 0.05])  # one standard deviation per output (mV)
@@ -86,10 +86,10 @@ def test_monte_carlo_reported_standard_errors_match_the_spread_and_the_bound(tmp
     """50 realisations of correlated noise: the spread is the CRB and the mean reported standard error within the
     sampling error of a standard deviation (~10 %); the reported errors are the CRB at nearby estimates. The
     standard errors are cached with the estimates."""
-    model, u = two_by_two(), steps(np.random.default_rng(2))
-    res = monte_carlo(model, u, 50, sigma=CORRELATED, seed=5, n_workers=1, cache=EntryCache(tmp_path))
+    model, u, cache = two_by_two(), steps(np.random.default_rng(2)), MonteCarloCache(EntryCache(tmp_path))
+    res = monte_carlo(model, u, 50, sigma=CORRELATED, seed=5, n_workers=1, cache=cache)
     assert res.n_failed == 0
-    again = monte_carlo(model, u, 50, sigma=CORRELATED, seed=5, n_workers=1, cache=EntryCache(tmp_path))
+    again = monte_carlo(model, u, 50, sigma=CORRELATED, seed=5, n_workers=1, cache=cache)
     assert again.from_cache and not res.from_cache
     np.testing.assert_array_equal(again.std_errors, res.std_errors)
     np.testing.assert_allclose(res.std_error_mean / res.std, 1.0, atol=0.25)

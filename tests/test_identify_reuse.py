@@ -16,7 +16,7 @@ import scipy.optimize
 from conftest import random_input
 
 import doe_mpc_cvx as dmc
-from doe_mpc_cvx.analysis.identify import RELATIVE_BOUNDS, _OutputError, fit_output_error
+from doe_mpc_cvx.analysis.identify import FIT_TOLERANCE, _OutputError, fit_output_error
 from doe_mpc_cvx.errors import SignalError
 from doe_mpc_cvx.maths.responses import impulse_responses, input_transform
 from doe_mpc_cvx.models import OperatingPoint
@@ -43,8 +43,8 @@ def test_a_fit_equals_the_fit_on_plain_responses() -> None:
     def jacobian(z: np.ndarray) -> np.ndarray:
         return plain_response(MODEL, z * theta0, u)[1][:, :, 0] * theta0 / 100.0
 
-    ref = scipy.optimize.least_squares(residuals, np.ones(2), jac=jacobian, bounds=RELATIVE_BOUNDS, method="trf",
-                                       x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    ref = scipy.optimize.least_squares(residuals, np.ones(2), jac=jacobian, method="lm", x_scale="jac",
+                                       xtol=FIT_TOLERANCE, ftol=FIT_TOLERANCE, gtol=FIT_TOLERANCE)
     fit = fit_output_error(MODEL, u, y_meas, theta0, PARAMS, 100.0, 0.1)
     assert ref.success and fit.success
     np.testing.assert_array_equal(fit.theta, ref.x * theta0)

@@ -275,7 +275,7 @@ def test_the_shared_pool_starts_at_its_first_task_and_only_once(monkeypatch):
     started: list[int] = []
 
     @contextmanager
-    def fake_pool(n_workers=None):
+    def fake_pool(n_workers=None, preload=()):
         started.append(n_workers)
         with ThreadPoolExecutor(n_workers) as pool:
             yield pool

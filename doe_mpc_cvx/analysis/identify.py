@@ -10,9 +10,9 @@ estimate is the nonlinear least-squares solution
     theta_hat = argmin_theta  sum_k |S^-1 (y_k(theta) - y_meas,k)|^2,    S S' = Sigma,
 
 all outputs stacked (:func:`~doe_mpc_cvx.maths.sensitivity.noise_whitener`), computed by
-:func:`scipy.optimize.least_squares` with the exact Jacobian ``dr_k/dtheta = S^-1 Psi_k`` (the total output
-sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that every parameter is of order
-one. A linear model's outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d, by
+:func:`scipy.optimize.least_squares` (:data:`FIT_TOLERANCE`) with the exact Jacobian ``dr_k/dtheta = S^-1 Psi_k``
+(the total output sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that every
+parameter is of order one. A linear model's outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d, by
 :func:`~doe_mpc_cvx.maths.responses.impulse_responses`, any number of inputs and outputs); a nonlinear model's are
 those of its nonlinear equations, the sensitivities propagated through the integrator
 (:func:`~doe_mpc_cvx.maths.sensitivity.output_sensitivities`), never its linearisation.
@@ -30,8 +30,9 @@ estimates should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))`` at the truth 
 error, and a design that raises the Fisher information of a parameter should shrink its empirical spread by
 ``sqrt`` of the information ratio. Realisation ``j`` draws its noise and its perturbed initial guess from
 ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is split; chunks of realisations
-run in parallel on local cores and each finished chunk (estimates and standard errors) is cached atomically, so an
-interrupted study resumes where it stopped. The workers are spawned with single-threaded BLAS
+run in parallel on local cores, and each finished chunk (estimates and standard errors) goes to the caller's
+:class:`ChunkStore` (a study's cache, :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`), so an interrupted
+study resumes where it stopped. The workers are spawned with single-threaded BLAS
 (:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the
 same cores made them an order of magnitude slower.
 """
@@ -43,13 +44,12 @@ import warnings
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import pandas as pd
 
-from ..errors import CacheEntryError, ModelError, SignalError
-from ..keys import array_digest, digest, model_fingerprint
+from ..errors import ModelError, SignalError
 from ..maths.responses import impulse_responses, input_transform
 from ..maths.sensitivity import (
     as_input_matrix,
@@ -63,14 +63,16 @@ from ..models import LinearGreyBoxModel
 from ..workers import worker_pool
 
 if TYPE_CHECKING:
+    import scipy.optimize
     from matplotlib.figure import Figure
-
-    from ..studies.cache import EntryCache
 
 #: Relative box ``theta / theta_ref`` the estimate is confined to (physical parameters stay positive).
 RELATIVE_BOUNDS = (0.05, 20.0)
-#: Version of what a cached Monte Carlo chunk holds (2: estimates and their standard errors side by side).
-MONTE_CARLO_CACHE_VERSION = 2
+#: The fits' tolerance (``xtol``, ``ftol`` and ``gtol``) and their method: MINPACK's Levenberg-Marquardt, or the
+#: bounded trust-region ``trf`` where it fails, leaves :data:`RELATIVE_BOUNDS` or meets an iterate the model refuses.
+#: Against ``trf`` at 1e-12, on the validation study's 4600 fits and the tests' fits, the estimates move by less than
+#: 1e-5 of their Cramer-Rao bound (standard deviation) in 1.4 times less CPU time (issue 30).
+FIT_TOLERANCE = 1e-10
 
 #: A noise level: one standard deviation for every output, one per output, or the (p, p) covariance.
 Noise = float | Sequence[float] | np.ndarray
@@ -236,13 +238,8 @@ def fit_output_error(
         raise SignalError(f"{y.size} measurements for {len(names)} parameters: estimating the noise level "
                           "(sigma=None) needs more measurements than parameters")
     problem = _OutputError(model, names, u, y, 1.0 if sigma is None else sigma, dt, scale)
-    import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
-
     try:
-        sol = scipy.optimize.least_squares(
-            problem.residuals, np.ones(len(names)), jac=problem.jacobian, bounds=RELATIVE_BOUNDS, method="trf",
-            x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-        )
+        sol = _solve(problem, len(names))
     except ModelError as exc:  # an iterate the model refuses (beyond its own ranges, e.g. the cathode's V > 100 m^3)
         nan = np.full(len(names), np.nan)
         return Fit(names, nan, np.nan, 0, False, f"the fit left the model's range: {exc}",
@@ -251,6 +248,22 @@ def fit_output_error(
     cov = _covariance(sol.jac, scale, residual_std**2 if sigma is None else 1.0)  # sol.jac is taken at sol.x
     return Fit(names, sol.x * scale, float(sol.cost), int(sol.nfev), bool(sol.success), str(sol.message), cov,
                np.sqrt(np.diag(cov)), residual_std)
+
+
+def _solve(problem: _OutputError, n: int) -> scipy.optimize.OptimizeResult:
+    """The least-squares solution from ``z = 1`` by the method of :data:`FIT_TOLERANCE`."""
+    import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
+
+    tol = {"x_scale": "jac", "xtol": FIT_TOLERANCE, "ftol": FIT_TOLERANCE, "gtol": FIT_TOLERANCE}
+    if problem.y_meas.size >= n:  # MINPACK needs as many residuals as parameters
+        try:
+            sol = scipy.optimize.least_squares(problem.residuals, np.ones(n), jac=problem.jacobian, method="lm", **tol)
+            if sol.success and np.all((sol.x >= RELATIVE_BOUNDS[0]) & (sol.x <= RELATIVE_BOUNDS[1])):
+                return sol
+        except ModelError:
+            pass
+    return scipy.optimize.least_squares(problem.residuals, np.ones(n), jac=problem.jacobian, bounds=RELATIVE_BOUNDS,
+                                        method="trf", **tol)
 
 
 @dataclass(frozen=True)
@@ -345,7 +358,9 @@ def realisation_rng(seed: int, index: int) -> np.random.Generator:
 
 
 @dataclass(frozen=True)
-class _Chunk:
+class MonteCarloChunk:
+    """Realisations ``start .. stop-1`` of one experiment: one task, and what its fits depend on."""
+
     plant: LinearGreyBoxModel
     u: np.ndarray
     params: tuple[str, ...]
@@ -370,7 +385,7 @@ def _over_fits(statistic: Callable[..., np.ndarray], values: np.ndarray, **kwarg
         return statistic(values, axis=0, **kwargs)
 
 
-def _run_chunk(chunk: _Chunk) -> np.ndarray:
+def _run_chunk(chunk: MonteCarloChunk) -> np.ndarray:
     """Fit realisations ``start .. stop-1``: noise ``N(0, Sigma)``, guess ``theta_true (1 + U(-s, s))``; one row
     per realisation, its estimates then its standard errors (P + P)."""
     theta_true = np.array([chunk.plant.parameter(p) for p in chunk.params])
@@ -386,42 +401,13 @@ def _run_chunk(chunk: _Chunk) -> np.ndarray:
     return out
 
 
-def _chunk_key(chunk: _Chunk) -> str:
-    """Digest of everything a chunk's estimates depend on (:func:`~doe_mpc_cvx.keys.digest`: with the package and
-    cache versions and :data:`MONTE_CARLO_CACHE_VERSION`; the plant by its numbers, the same in every process)."""
-    return digest({"version": MONTE_CARLO_CACHE_VERSION, "plant": model_fingerprint(chunk.plant),
-                   "params": list(chunk.params), "sigma": chunk.sigma, "seed": chunk.seed,
-                   "guess_spread": chunk.guess_spread, "dt": chunk.dt, "u": array_digest(chunk.u)})
+class ChunkStore(Protocol):
+    """Where the finished chunks of a Monte Carlo are kept: ``load`` gives a chunk's rows (estimates then standard
+    errors, P + P; NaN rows for failed fits) or None, ``store`` keeps them."""
 
+    def load(self, chunk: MonteCarloChunk) -> np.ndarray | None: ...
 
-def _chunk_entry(chunk: _Chunk) -> str:
-    return f"{_chunk_key(chunk)}_{chunk.start:06d}_{chunk.stop:06d}"
-
-
-def _check_chunk(_: object, arrays: dict[str, np.ndarray]) -> None:
-    """A cached chunk: each row a failed fit (all NaN) or positive finite estimates with positive (possibly inf)
-    standard errors (a :class:`~doe_mpc_cvx.errors.CacheEntryError` otherwise)."""
-    values = arrays["values"]
-    fitted = values[~np.isnan(values).all(axis=1)]
-    estimates, errors = np.split(fitted, 2, axis=1)
-    if not (np.isfinite(estimates).all() and (estimates > 0).all() and (errors > 0).all()):
-        raise CacheEntryError("holds estimates that are neither positive nor a failed fit (a row of NaN), or "
-                              "standard errors that are not positive")
-
-
-def _cached_chunk(chunk: _Chunk, cache: EntryCache | None) -> np.ndarray | None:
-    """A chunk's cached estimates and standard errors (rows of P + P), or None (none cached, or the entry was
-    discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`: :meth:`EntryCache.load`)."""
-    if cache is None:
-        return None
-    shape = (chunk.stop - chunk.start, 2 * len(chunk.params))
-    found = cache.load(_chunk_entry(chunk), {"values": shape}, check=_check_chunk)
-    return None if found is None else found[1]["values"]
-
-
-def _store_chunk(chunk: _Chunk, cache: EntryCache | None, values: np.ndarray) -> None:
-    if cache is not None:
-        cache.store(_chunk_entry(chunk), {}, {"values": values})
+    def store(self, chunk: MonteCarloChunk, values: np.ndarray) -> None: ...
 
 
 def monte_carlo(
@@ -434,7 +420,7 @@ def monte_carlo(
     guess_spread: float = 0.3,
     chunk_size: int = 25,
     n_workers: int | None = None,
-    cache: EntryCache | None = None,
+    cache: ChunkStore | None = None,
     dt: float | None = None,
     executor: Executor | None = None,
 ) -> MonteCarloResult:
@@ -464,10 +450,9 @@ def monte_carlo(
     chunk_size, n_workers
         Realisations per task and worker processes (default: the local core count; 1 runs in this process).
     cache
-        The cache of per-chunk results (a :class:`~doe_mpc_cvx.studies.cache.EntryCache`: written atomically,
-        checked when read); existing chunks are reused if they are well-formed (float64 of the chunk's shape, each
-        row positive estimates and standard errors or a failed fit's NaN), others are discarded with one
-        :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and fitted again.
+        Where finished chunks are kept (:class:`ChunkStore`, e.g. a study's
+        :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`): the chunks it has are taken from it, the others are
+        fitted and stored one by one as they finish.
     executor
         A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
         study); overrides ``n_workers``.
@@ -485,7 +470,7 @@ def monte_carlo_experiments(
     guess_spread: float = 0.3,
     chunk_size: int = 25,
     n_workers: int | None = None,
-    cache: EntryCache | None = None,
+    cache: ChunkStore | None = None,
     dt: float | None = None,
     executor: Executor | None = None,
     on_chunk: Callable[[], object] | None = None,
@@ -510,16 +495,16 @@ def monte_carlo_experiments(
     for plant, _ in arrays:
         noise_whitener(sigma, plant.operating_point().y0.size)  # refuses a noise level that is not one
     chunks = [
-        [_Chunk(plant, u, names, sigma, int(seed), float(guess_spread), float(dt), s,
+        [MonteCarloChunk(plant, u, names, sigma, int(seed), float(guess_spread), float(dt), s,
                 min(s + chunk_size, n_realisations))
          for s in range(0, n_realisations, max(1, chunk_size))]
         for plant, u in arrays
     ]
     results: dict[tuple[int, int], np.ndarray] = {}
-    todo: list[tuple[int, _Chunk]] = []
+    todo: list[tuple[int, MonteCarloChunk]] = []
     for i, experiment_chunks in enumerate(chunks):
         for chunk in experiment_chunks:
-            cached = _cached_chunk(chunk, cache)
+            cached = None if cache is None else cache.load(chunk)
             if cached is None:
                 todo.append((i, chunk))
             else:
@@ -529,7 +514,8 @@ def monte_carlo_experiments(
 
     def finish(values: Iterable[np.ndarray]) -> None:
         for (i, chunk), fitted_chunk in zip(todo, values, strict=True):
-            _store_chunk(chunk, cache, fitted_chunk)
+            if cache is not None:
+                cache.store(chunk, fitted_chunk)
             results[(i, chunk.start)] = fitted_chunk
             if on_chunk is not None:
                 on_chunk()

@@ -6,7 +6,8 @@ an entry counts as finished exactly when its JSON file exists. ``stem`` is :func
 key and :data:`ENTRY_FORMAT`, so a new format never reads an old layout (its files are simply not looked up). Every
 kind uses :class:`EntryCache`: the doe points (:class:`PointCache` below, keyed by
 :meth:`~doe_mpc_cvx.studies.config.RunConfig.digest`), a ``multi`` study as a whole, each Pareto point, and the
-validation study's open-loop inputs, closed loops, ceilings, Monte Carlo chunks and summary.
+validation study's open-loop inputs, closed loops, ceilings, Monte Carlo chunks (:class:`MonteCarloCache`) and
+summary.
 
 Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`). An entry is used only if both files are regular
 files of bounded size, the record has exactly its fields, names the key it is looked up for (a file copied or
@@ -29,21 +30,27 @@ import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..control.closed_loop import ClosedLoopResult
 from ..errors import CacheEntryError, CacheEntryWarning, DoeMpcError, OutputPathError
 from ..files import atomic_write, save_npz
-from ..keys import digest, plain
+from ..keys import array_digest, digest, model_fingerprint, plain
 from ..untrusted import DEFAULT_MAX_BYTES, parse_json, parse_npz, read_capped
 from .config import Point
 from .experiment import TIMING_COLUMNS, Experiment, RunOutcome, column, summary_columns
 
+if TYPE_CHECKING:
+    from ..analysis.identify import MonteCarloChunk
+
 #: The layout of an entry (bump it when the layout changes: entries of another format are never looked up).
 ENTRY_FORMAT = 1
 RECORD_FIELDS = {"format", "key", "digest", "data"}
+#: Version of the numbers of the fits, in the keys of the Monte Carlo chunks and of the validation study's adaptive
+#: closed loops (3: :data:`~doe_mpc_cvx.analysis.identify.FIT_TOLERANCE` and Levenberg-Marquardt).
+FIT_VERSION = 3
 #: The shapes of an entry's arrays, or how to get them from its data.
 Shapes = Mapping[str, tuple[int, ...]] | Callable[[Any], Mapping[str, tuple[int, ...]]]
 
@@ -286,3 +293,37 @@ class PointCache:
 def _result(exp: Experiment, scalars: dict[str, Any], arrays: dict[str, np.ndarray]) -> ClosedLoopResult:
     return ClosedLoopResult(**{name: arrays[name] for name in ARRAYS}, **{name: scalars[name] for name in SCALARS},
                             status=tuple(scalars["status"]), plant=exp.plant, limits=exp.limits)
+
+
+@dataclass(frozen=True)
+class MonteCarloCache:
+    """The finished Monte Carlo chunks of a study (an :class:`~doe_mpc_cvx.analysis.identify.ChunkStore`), each an
+    :class:`EntryCache` entry of its fits' rows, estimates then standard errors, keyed by everything they depend on:
+    :data:`FIT_VERSION`, the plant by its numbers (the same in every process), ``source`` (the digest of a registered
+    model's code) and the chunk's settings and realisations. A chunk read is used only if each row is a failed fit
+    (all NaN) or positive finite estimates with positive (possibly inf) standard errors."""
+
+    entries: EntryCache
+    source: str | None = None
+
+    def key(self, chunk: MonteCarloChunk) -> str:
+        key = digest({"version": FIT_VERSION, "plant": model_fingerprint(chunk.plant), "source": self.source,
+                      "params": list(chunk.params), "sigma": chunk.sigma, "seed": chunk.seed,
+                      "guess_spread": chunk.guess_spread, "dt": chunk.dt, "u": array_digest(chunk.u)})
+        return f"{key}_{chunk.start:06d}_{chunk.stop:06d}"
+
+    def load(self, chunk: MonteCarloChunk) -> np.ndarray | None:
+        found = self.entries.load(self.key(chunk), {"values": (chunk.stop - chunk.start, 2 * len(chunk.params))},
+                                  check=_check_chunk)
+        return None if found is None else found[1]["values"]
+
+    def store(self, chunk: MonteCarloChunk, values: np.ndarray) -> None:
+        self.entries.store(self.key(chunk), {}, {"values": values})
+
+
+def _check_chunk(_: object, arrays: dict[str, np.ndarray]) -> None:
+    values = arrays["values"]
+    estimates, errors = np.split(values[~np.isnan(values).all(axis=1)], 2, axis=1)
+    if not (np.isfinite(estimates).all() and (estimates > 0).all() and (errors > 0).all()):
+        raise CacheEntryError("holds estimates that are neither positive nor a failed fit (a row of NaN), or "
+                              "standard errors that are not positive")

@@ -68,7 +68,7 @@ from ..maths.signals import polarization_curve
 from ..models import CathodeModel, Limits, LinearGreyBoxModel
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from .cache import EntryCache
+from .cache import FIT_VERSION, EntryCache, MonteCarloCache
 from .executors import open_executor, progress_bar
 from .model_section import benchmark_input, build_model, limits_for, series, study_dt, time_unit
 from .mpc import build_controller
@@ -430,7 +430,7 @@ class _Study:
         return u
 
     def entries(self, kind: str) -> EntryCache:
-        """The study's cache of ``kind`` (``inputs``, ``experiments``, ``ceilings``, ``monte_carlo/<model code>``)."""
+        """The study's cache of ``kind`` (``inputs``, ``experiments``, ``ceilings``, ``monte_carlo``)."""
         return EntryCache(self.cache / kind, root=self.folder)
 
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
@@ -454,7 +454,8 @@ class _Study:
     def _loop_key(self, loop: _ClosedLoop) -> str:
         mode = loop.mode
         if mode == "adaptive":
-            mode = f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
+            mode = (f"adaptive_{self.cfg.mismatch.update_every_s}_{self.cfg.sigma}_{self.cfg.monte_carlo.seed}"
+                    f"_fits{FIT_VERSION}")
         key = {**self._design_key(loop.design), "controller": self.cfg.controller.model_dump(mode="json"),
                "mode": mode, "plant": model_fingerprint(loop.plant)}
         return digest(key)
@@ -573,8 +574,8 @@ class _Study:
         _grow(bar, len(experiments) * -(-mc.n_realisations // mc.chunk_size))
         results = monte_carlo_experiments([(e.plant, e.u) for e in experiments], mc.n_realisations, self.sigma,
                                           mc.seed, self.params, mc.guess_spread, mc.chunk_size, 1,
-                                          self.entries(f"monte_carlo/{(self.source or '')[:16]}"), self.dt,
-                                          executor=executor, on_chunk=bar.update)  # a model's code: its own folder
+                                          MonteCarloCache(self.entries("monte_carlo"), self.source), self.dt,
+                                          executor=executor, on_chunk=bar.update)
         return {key: self._store_ceiling(keys[key], found) for key, found in ceilings.items()}, results
 
     def _ceiling_key(self, plant: LinearGreyBoxModel, param: str, starts: list[np.ndarray]) -> str:
