@@ -233,38 +233,51 @@ def _controller(point: ParetoPoint, model: Any, limits: Limits | None = None, dt
 class _Setting:
     """What every point of a study shares: the model, its sample time and limits, the benchmark's command and the
     absolute reference (each (N,) for one channel, else (N, m) and (N, p); read-only) and the channels' names,
-    units and output scale. The cathode's: its polarization curve and pressure response at 0.1 s, its limits."""
+    units and output scale. The cathode's: its polarization curve and pressure response at 0.1 s, its limits. The
+    reference is simulated when first asked for (a rerun from the cache needs only the benchmark's shape)."""
 
     model: Any
     dt: float
     limits: Limits
     bench: np.ndarray
-    reference: np.ndarray
     channels: Channels
-    cathode: bool
+    section: ParetoModel
+
+    @property
+    def cathode(self) -> bool:
+        return self.section.cathode
 
     @classmethod
     def build(cls, section: ParetoModel) -> _Setting:
         model = build_model(section.model)
         if section.cathode:
             dt, limits = DEFAULT_DT, model.default_limits()
-            bench, reference = polarization_curve(model, dt=dt), benchmark_reference(model, dt)
+            bench = polarization_curve(model, dt=dt)
         else:  # the builders the multi kind uses: its benchmark, sample time, limits and steps reference
             dt, limits = study_dt(section, model), limits_for(section, model)  # type: ignore[arg-type]
             bench = series(benchmark_input(section, model, limits, dt))  # type: ignore[arg-type]
-            n, op = bench.shape[0], model.operating_point()
             scale = np.asarray(model.output_scale, dtype=float)
-            check_levels(reference_levels(section.reference, op.y0 / scale), model, limits)
-            if isinstance(section.reference, ReferenceSteps):
-                reference = series(reference_steps(section.reference, op.y0, scale, n, dt))
-            elif section.reference == "benchmark":
-                reference = output_response(model, bench, dt)
-            else:
-                reference = series(np.tile(op.y0, (n, 1)))
-        for values in (bench, reference):
-            values.setflags(write=False)
-        channels = Channels.of(model, _width(bench), _width(reference), tuple(model.param_names))
-        return cls(model, dt, limits, bench, reference, channels, section.cathode)
+            check_levels(reference_levels(section.reference, model.operating_point().y0 / scale), model, limits)
+        bench.setflags(write=False)
+        n_outputs = int(np.size(model.operating_point().y0))
+        channels = Channels.of(model, _width(bench), n_outputs, tuple(model.param_names))
+        return cls(model, dt, limits, bench, channels, section)
+
+    @functools.cached_property
+    def reference(self) -> np.ndarray:
+        model, section, n, dt = self.model, self.section, self.n_steps, self.dt
+        if section.cathode:
+            reference = benchmark_reference(model, dt)
+        elif isinstance(section.reference, ReferenceSteps):
+            op = model.operating_point()
+            reference = series(reference_steps(section.reference, op.y0, np.asarray(model.output_scale, dtype=float),
+                                               n, dt))
+        elif section.reference == "benchmark":
+            reference = output_response(model, self.bench, dt)
+        else:
+            reference = series(np.tile(model.operating_point().y0, (n, 1)))
+        reference.setflags(write=False)
+        return reference
 
     @property
     def n_steps(self) -> int:
