@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .maths.sensitivity import discretise, output_sensitivities
+from .maths.sensitivity import output_sensitivities
 from .models import CathodeModel, LinearGreyBoxModel
 
 if TYPE_CHECKING:
@@ -44,13 +44,6 @@ def relative_sensitivity(model: LinearGreyBoxModel, u: np.ndarray, param: str, d
     _, psi = output_sensitivities(model, u, param, dt)
     scale = np.asarray(getattr(model, "output_scale", np.ones(psi.shape[2])), dtype=float)
     return psi[:, 0, :] * model.parameter(param) / scale
-
-
-def relative_sensitivity_kpa(model: LinearGreyBoxModel, u: np.ndarray, param: str, dt: float) -> np.ndarray:
-    """``theta dy/dtheta`` in kPa along an input sequence of a one-output model in Pa (the cathode)."""
-    disc = discretise(model, param, dt)
-    _, psi = disc.simulate(u)
-    return psi[:, 0, 0] * disc.theta[0] / 1000.0
 
 
 def _draw_column(axes: Sequence[Axes], result: ClosedLoopResult, benchmark_u: np.ndarray | None) -> None:

@@ -282,10 +282,10 @@ class DoeMpc:
         # initial W at the steady operating point, no information so far and a zero plan
         self._weight = self._weight_at(np.zeros(self._augmented.A.shape[0]), None, np.zeros(self.n_vars))
         weighted = self._rows.weighted(self._weight)
-        self._r_min, folded, lam_max = self._bound(weighted[0])
+        self._r_min, folded, lam_max, eig = self._bound(weighted[0])
         self._floor = R_AUTO_FLOOR * lam_max
         self._r = choose_r(s.r, s.convexify, self._r_min, self._floor)
-        self._set_hessian(folded)
+        self._set_hessian(folded, eig)
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(self._r, self._r_min)
         self._check_conditioning(s.slack_penalty, weighted[0])
@@ -510,14 +510,16 @@ class DoeMpc:
             fim = fim + information
         return self._criterion.weight(fim, self._trace_weights)
 
-    def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float]:
-        rows = self._rows
-        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon)
+    def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float, tuple[np.ndarray, np.ndarray] | None]:
+        """:func:`~doe_mpc_cvx.control.penalty.r_min`, with the eigenvectors where ``r="spectral"`` needs them."""
+        rows, spectral = self._rows, self.settings.r == "spectral" and self.convexify == "fold"
+        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon,
+                     vectors=spectral)
 
-    def _set_hessian(self, folded: np.ndarray) -> None:
-        """``H`` at the folded matrix and ``r``; its eigenvalues are computed when first asked for."""
-        self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify,
-                                          spectral=self.settings.r == "spectral")
+    def _set_hessian(self, folded: np.ndarray, eig: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """``H`` at the folded matrix (its eigendecomposition where ``r="spectral"``) and ``r``; its eigenvalues
+        are computed when first asked for."""
+        self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify, eig)
         self._hessian_eigenvalues: np.ndarray | None = None
 
     def _step_hessian_factor(self) -> np.ndarray:
@@ -684,10 +686,10 @@ class DoeMpc:
             self._weight = self._weight_at(state, information, plan)
         weighted = self._rows.weighted(self._weight)
         if self._hessian_varies:
-            self._r_min, folded, lam_max = self._bound(weighted[0])
+            self._r_min, folded, lam_max, eig = self._bound(weighted[0])
             self._floor = R_AUTO_FLOOR * lam_max
             self._r = choose_r(self.settings.r, self.convexify, self._r_min, self._floor, strict=False)
-            self._set_hessian(folded)
+            self._set_hessian(folded, eig)
             self._step_values["hessian_factor"] = self._step_hessian_factor()
         self._qp = self._qp_data(weighted)
         if self.nonlinear:

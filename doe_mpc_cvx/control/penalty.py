@@ -46,23 +46,27 @@ PenaltyChoice = float | Literal["auto", "spectral"] | RMinFactor
 
 
 def r_min(tracking: np.ndarray, tracking_lambda_max: float, info_rows: np.ndarray, q_I: float, q_R: float, dt: float,
-          horizon: int) -> tuple[float, np.ndarray, float]:
+          horizon: int, vectors: bool = False
+          ) -> tuple[float, np.ndarray, float, tuple[np.ndarray, np.ndarray] | None]:
     """The paper's bound ``r_min`` for the weighted information rows ``info_rows`` (the folded ``Phi' Q Phi`` is
-    ``tracking - q_I info_rows' info_rows``), that folded matrix and ``lambda_max`` of the tracking term (given:
-    ``tracking_lambda_max``; of the folded matrix where ``q_R = 0``), the scale of the floor."""
+    ``tracking - q_I info_rows' info_rows``), that folded matrix, ``lambda_max`` of the tracking term (given:
+    ``tracking_lambda_max``; of the folded matrix where ``q_R = 0``), the scale of the floor, and with ``vectors``
+    the folded matrix's eigendecomposition ``(lam, vec)`` (one decomposition for ``r_min`` and
+    :func:`penalised_hessian`'s spectral ``R``; else None)."""
     with np.errstate(over="ignore", invalid="ignore"):
         folded = tracking - q_I * info_rows.T @ info_rows
     if not np.all(np.isfinite(folded)):
         raise ControllerError(f"q_I = {q_I:.6g} times the squared sensitivities overflows double precision: "
                               "lower q_I (the information weight per squared y_scale unit of relative output "
                               "sensitivity) or rescale y_scale and sigma (both in the model's output units)")
-    lam = np.linalg.eigvalsh(folded)
+    eig = np.linalg.eigh(folded) if vectors else None
+    lam = np.linalg.eigvalsh(folded) if eig is None else eig[0]
     lam_max_tracking = tracking_lambda_max if q_R > 0 else float(abs(lam).max())
     if lam_max_tracking == 0.0:
         raise ControllerError("the model's output does not respond to the input within the horizon (every "
                               "predicted output increment is 0): check the model's parameters and time constants "
                               f"against dt = {dt:g} s and horizon = {horizon}")
-    return max(0.0, float(-lam[0])), folded, lam_max_tracking
+    return max(0.0, float(-lam[0])), folded, lam_max_tracking, eig
 
 
 def choose_r(given: PenaltyChoice, convexify: str, bound: float, floor: float, *, strict: bool = True) -> float:
@@ -95,15 +99,15 @@ def choose_r(given: PenaltyChoice, convexify: str, bound: float, floor: float, *
 
 
 def penalised_hessian(folded: np.ndarray, tracking: np.ndarray, r: float, floor: float, convexify: str,
-                      spectral: bool) -> np.ndarray:
-    """``H`` of the QP: the folded ``Phi' Q Phi + r I`` (paper eq. 21), with ``spectral`` the folded matrix with each
-    concave direction compensated by itself, or under the tangent method the tracking term plus ``r I`` and the
-    floor (the information term is then linear, in ``g``)."""
+                      eig: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """``H`` of the QP: the folded ``Phi' Q Phi + r I`` (paper eq. 21), with the folded matrix's eigendecomposition
+    (``r="spectral"``, :func:`r_min`) that matrix with each concave direction compensated by itself, or under the
+    tangent method the tracking term plus ``r I`` and the floor (the information term is then linear, in ``g``)."""
     n = tracking.shape[0]
     if convexify == "tangent":
         return tracking + (r + floor) * np.eye(n)
-    if spectral:
-        lam, vec = np.linalg.eigh(folded)
+    if eig is not None:
+        lam, vectors = eig
         margin = np.where(lam < 0, (R_AUTO_FACTOR - 1.0) * -lam, lam) + floor
-        return (vec * margin) @ vec.T
+        return (vectors * margin) @ vectors.T
     return folded + r * np.eye(n)

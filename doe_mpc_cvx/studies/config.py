@@ -839,16 +839,6 @@ def split_model_section(tree: dict[str, Any], path: Path, where: str) -> tuple[d
     return {**tree, "model": values}, "cathode"
 
 
-def cathode_section(tree: dict[str, Any], path: Path, where: str) -> dict[str, Any]:
-    """:func:`split_model_section` for a study kind that runs the cathode only: another kind is one line pointing to
-    ``kind: multi``."""
-    tree, kind = split_model_section(tree, path, where)
-    if kind not in (None, "cathode"):
-        raise ConfigError(f"{path}: {where}model.kind = {kind!r}: this study kind runs the cathode model only; "
-                          "study another model with kind: multi (model: {kind: ..., values: {...}}, params, runs)")
-    return tree
-
-
 def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
     """Validate a parsed study mapping and expand its runs and sweep (see module docstring).
 
