@@ -48,8 +48,8 @@ CONTROL_PIECES: dict[str, set[str]] = {
     "criteria": set(),  # the optimality criteria (one place to add one)
     "penalty": set(),  # r_min, the choice of r and the Hessian it makes
     "qp": set(),  # the condensed QP and its cvxpy statement (one place to add a cost term)
-    "backends": {"fastqp", "qp", "status"},  # cvxpy's problem.solve and the DAQP fast path
-    "settings": {"backends", "criteria", "penalty"},  # the model-independent options, checked
+    "backends": {"fastqp", "qp", "settings", "status"},  # cvxpy's problem.solve and the DAQP fast path
+    "settings": {"criteria", "penalty"},  # the model-independent options: defaults, meaning, checks
 }
 
 

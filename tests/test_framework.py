@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 from doe_mpc_cvx.cli import main
+from doe_mpc_cvx.control.settings import DEFAULTS
 from doe_mpc_cvx.keys import digest, model_fingerprint
 from doe_mpc_cvx.models import CathodeModel
 from doe_mpc_cvx.studies import (
@@ -28,7 +29,7 @@ from doe_mpc_cvx.studies import (
     validation_config,
 )
 from doe_mpc_cvx.studies.config import study_from_dict
-from doe_mpc_cvx.studies.mpc import DEFAULT_BACKEND, controller_kwargs
+from doe_mpc_cvx.studies.mpc import controller_kwargs
 from doe_mpc_cvx.studies.registry import STUDY_KINDS
 
 # its module fixture is built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
@@ -92,7 +93,7 @@ def test_one_schema_base_for_every_kind():
 
 
 def test_one_backend_default_for_every_kind():
-    assert DEFAULT_BACKEND == "daqp"
+    assert DEFAULTS["backend"] == "daqp"
     assert config.ControllerConfig().backend == multi.ControllerChoice().backend == "daqp"
     assert controller_kwargs(multi.ControllerChoice())["backend"] == "daqp"
     point = pareto.study_points(pareto.parse_pareto_study({"kind": "pareto", "study": "p",

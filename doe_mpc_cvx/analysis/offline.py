@@ -82,7 +82,7 @@ import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -159,7 +159,28 @@ class OfflineProblem:
         y_scale: float | Sequence[float] | None = None, dt: float | None = None,
         disturbance: InputStep | np.ndarray | None = None, weights: Sequence[float] | None = None,
     ) -> OfflineProblem:
-        """Resolve the defaults of :func:`offline_optimum` (see there) and check shapes."""
+        """The problem of :func:`offline_optimum` with its defaults resolved and its shapes checked.
+
+        Parameters
+        ----------
+        model, param
+            As in :func:`offline_optimum`.
+        reference
+            Absolute output reference of samples ``1 .. N``, (N,) or (N, p); default (one output): the benchmark's
+            pressure response.
+        n_steps
+            Experiment length (default the reference's; a shorter reference holds its last value).
+        limits, sigma, y_scale, dt
+            As in :class:`~doe_mpc_cvx.control.controller.DoeMpc`: default the model's limits, one ``y_scale``
+            unit of noise, the model's ``output_scale``, the model's sample time (``ModelInfo.sample_time_s``; 0.1 s
+            for the cathode).
+        disturbance
+            An :class:`~doe_mpc_cvx.control.closed_loop.InputStep` (or an (N, m) array) added to the command, known
+            in advance; the applied input ``u_cmd + d`` must stay within the amplitude limits.
+        weights
+            Per-parameter weights of the trace criterion (default ones); not with the D-criterion, which is
+            invariant to them.
+        """
         step = sample_time(model, dt)
         disc = discretise(model, param, step)
         m, p, n_par = disc.n_inputs, disc.n_outputs, len(disc.params)
@@ -619,19 +640,12 @@ def offline_optimum(
     *,
     max_rmse: float | None = None,
     criterion: str = "trace",
-    reference: np.ndarray | None = None,
-    n_steps: int | None = None,
-    limits: Limits | None = None,
-    sigma: float | Sequence[float] | None = None,
-    y_scale: float | Sequence[float] | None = None,
-    dt: float | None = None,
-    disturbance: InputStep | np.ndarray | None = None,
     starts: Mapping[str, np.ndarray] | None = None,
-    weights: Sequence[float] | None = None,
     r_homotopy: Sequence[float] = (),
     tol: float = 1e-7,
     max_iter: int = 200,
     qp: MajoriserQp | None = None,
+    **experiment: Any,
 ) -> OfflineDesign:
     """The best experiment over the whole horizon for (O1) or (O3), by majorise-minimise from several starts.
 
@@ -657,25 +671,11 @@ def offline_optimum(
     criterion
         ``"trace"``: ``sum_i w_i |z_i|^2`` (eq. 17's ``tr(W M)`` with diagonal ``W``); ``"D"``: ``log det M``, by the
         outer iteration of (O4) (several parameters; with one it is the trace criterion at a re-scaled ``q_I``).
-    reference
-        Absolute output reference of samples ``1 .. N``, (N,) or (N, p); default (one output): the benchmark's
-        pressure response.
-    n_steps
-        Experiment length (default the reference's; a shorter reference holds its last value).
-    limits, sigma, y_scale, dt
-        As in :class:`DoeMpc`: default the model's limits, one ``y_scale`` unit of noise, the model's
-        ``output_scale``, the model's sample time (``ModelInfo.sample_time_s``; 0.1 s for the cathode).
-    disturbance
-        An :class:`~doe_mpc_cvx.control.closed_loop.InputStep` (or an (N, m) array) added to the command, known in
-        advance; the applied input ``u_cmd + d`` must stay within the amplitude limits.
     starts
         Named start commands (N,) or (N, m) (an online design's command, i.e. its applied input minus ``d``, the
         ceiling's best input, ...); default :func:`default_starts` (the benchmark and triangle waves). They replace
         the default, so a caller adds to it with ``{**default_starts(...), **extra}``. Starts need not be
         admissible, nor within the budget of (O3).
-    weights
-        Per-parameter weights of the trace criterion (default ones); not with the D-criterion, which is invariant
-        to them.
     r_homotopy
         Move penalties to pass through before ``r``: from every start the iteration runs with ``r_homotopy[0]``,
         from its fixed point with the next, ..., and last with ``r``; same units as ``r``. With ``r = 0`` every
@@ -690,6 +690,9 @@ def offline_optimum(
         tells which (for the last stage).
     qp
         A compiled :class:`MajoriserQp` of the same problem, to reuse over a front: ``epsilon=True`` for (O3).
+    **experiment
+        The experiment, when ``qp`` is not given: the keywords of :meth:`OfflineProblem.build` (``reference``,
+        ``n_steps``, ``limits``, ``sigma``, ``y_scale``, ``dt``, ``disturbance``, ``weights``).
 
     Returns
     -------
@@ -716,12 +719,10 @@ def offline_optimum(
                               "has no objective")
     if criterion not in ("trace", "D"):
         raise ControllerError(f"criterion = {criterion!r}: the offline optimum offers 'trace' and 'D'")
-    if criterion == "D" and weights is not None:
+    if criterion == "D" and experiment.get("weights") is not None:
         raise ControllerError("weights belong to the trace criterion; the D-criterion is invariant to them")
     if qp is None:
-        problem = OfflineProblem.build(model, param, reference=reference, n_steps=n_steps, limits=limits,
-                                       sigma=sigma, y_scale=y_scale, dt=dt, disturbance=disturbance, weights=weights)
-        qp = MajoriserQp(problem, epsilon=epsilon)
+        qp = MajoriserQp(OfflineProblem.build(model, param, **experiment), epsilon=epsilon)
     elif qp.epsilon != epsilon:
         raise ControllerError(f"qp is {'an epsilon' if qp.epsilon else 'a weighted'} QP: build "
                               f"MajoriserQp(problem, epsilon={epsilon}) for {'max_rmse' if epsilon else 'q_R'}")

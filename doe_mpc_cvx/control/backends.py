@@ -21,14 +21,11 @@ import numpy as np
 
 from .fastqp import DenseQp, FastQp
 from .qp import CompiledQp
+from .settings import TIME_LIMIT_OPTION
 from .status import StepStatus
 
-__all__ = ["BACKENDS", "CLARABEL_OPTIONS", "TIME_LIMIT_OPTION", "Backend", "BackendSolution", "CvxpyBackend",
-           "DaqpBackend"]
+__all__ = ["CLARABEL_OPTIONS", "Backend", "BackendSolution", "CvxpyBackend", "DaqpBackend"]
 
-#: Solve paths of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: ``"cvxpy"`` (:class:`CvxpyBackend`) and
-#: ``"daqp"`` (:class:`DaqpBackend`); docs/performance.md compares their step times.
-BACKENDS = ("cvxpy", "daqp")
 #: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
 #: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
 #: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A (docs/performance.md gives
@@ -36,8 +33,6 @@ BACKENDS = ("cvxpy", "daqp")
 #: are reported ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a ``tol_feas`` below 1e-10 makes
 #: Clarabel fail.
 CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
-#: cvxpy solvers whose per-solve time budget a controller can set (``time_limit_s``), and the option's name.
-TIME_LIMIT_OPTION = {"CLARABEL": "time_limit"}
 
 #: ``(status, du, slack)`` of one solve; ``du`` and ``slack`` are None when the solver returned no solution.
 BackendSolution = tuple[StepStatus, np.ndarray | None, np.ndarray | None]

@@ -31,8 +31,9 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from dataclasses import dataclass, replace
+from operator import attrgetter
+from typing import TYPE_CHECKING, Any
 
 import cvxpy as cp
 import numpy as np
@@ -56,14 +57,14 @@ from ..maths.sensitivity import (
 )
 from ..models import Limits, LinearGreyBoxModel, StateSpace
 from ..models.greybox import NonlinearModel
-from .backends import BACKENDS, CLARABEL_OPTIONS, Backend, CvxpyBackend, DaqpBackend
-from .criteria import CRITERIA, Criterion, InformationCriterion, criterion_weight, lookup, prior_matrix
+from .backends import CLARABEL_OPTIONS, Backend, CvxpyBackend, DaqpBackend
+from .criteria import CRITERIA, InformationCriterion, criterion_weight, lookup, prior_matrix
 from .fastqp import DenseQp, FastQp
-from .penalty import R_AUTO_FACTOR, R_AUTO_FLOOR, PenaltyChoice, RMinFactor, choose_r, penalised_hessian, r_min
+from .penalty import R_AUTO_FACTOR, R_AUTO_FLOOR, RMinFactor, choose_r, penalised_hessian, r_min
 from .qp import NO_OUTPUT_LIMIT, SLACK_CURVATURE, CompiledQp, PredictionRows, QpData, compile_problem
 from .safety import LimitGuard
 from .session import ExperimentSession, Observer, PlanFrom, Retune
-from .settings import CONVEXIFY, ControllerSettings, Convexify
+from .settings import BACKENDS, CONVEXIFY, OPTIONS, ControllerSettings
 from .status import StepStatus
 
 if TYPE_CHECKING:
@@ -116,14 +117,10 @@ class MpcStep:
     r_min: float = float("nan")
 
 
-def _setting(name: str, doc: str) -> property:
-    return property(lambda self: getattr(self.settings, name), doc=doc)
-
-
 class DoeMpc:
     """DOE MPC for one or several parameters of a (MIMO, possibly nonlinear) grey-box model (eqs. 17-22).
 
-    The paper's single-parameter SISO controller is ``DoeMpc(model, param="V", q_R, q_I, r="auto",
+    The paper's single-parameter SISO controller is ``DoeMpc(model, param="V", q_R=..., q_I=..., r="auto",
     convexify="fold")``; the default ``convexify="tangent"`` reaches more information at the same tracking
     (docs/method.md).
 
@@ -133,121 +130,53 @@ class DoeMpc:
         The controller's model at the current parameter guess.
     param
         Parameter name(s) whose information is maximised; default all of the model's.
-    q_R
-        Weight of the squared tracking error, per (y_scale unit)^2 (kPa^2 for the cathode).
-    q_I
-        Weight of the information term ``tr(W M_pred)`` (eq. 17; :func:`criterion_weight` gives ``W``). Its scale
-        depends on the method: on the cathode's V the tangent method reaches +104 % at q_I = 30 and +158 % at
-        1e3, the fold +98 % at 1e4 (docs/method.md, "Choosing q_I").
-    r
-        Under ``convexify="tangent"``: a plain move penalty per (input unit)^2, any number ``>= 0``
-        (``"auto"``: 0). Under ``convexify="fold"``: ``R = r I`` with ``"auto"`` (just above ``r_min``, see
-        :data:`R_AUTO_FACTOR`), a
-        multiple of ``r_min`` (:class:`RMinFactor`) or a number that must exceed
-        ``r_min = max(0, -lambda_min(Phi' Q Phi))``. ``"spectral"``: the smallest ``R >= 0`` with the same margin
-        in every direction, ``R = sum over the concave eigendirections v_i of Phi' Q Phi of
-        R_AUTO_FACTOR |lambda_i| v_i v_i'`` plus the floor: a scalar ``r`` set by the most concave direction (one
-        parameter's) over-damps every other (another parameter's); ``ctrl.r`` then reports the largest eigenvalue
-        of ``R``. With a changing ``W`` a number is a floor: at a step where it does not exceed ``r_min`` the
-        automatic value is used (reported in the step).
-    horizon
-        Prediction and control horizon N (paper: 50).
+    settings
+        The model-independent options (:class:`~doe_mpc_cvx.control.settings.ControllerSettings`, which says what
+        each means); default its defaults.
     sigma
         Output noise: a standard deviation (all outputs), one per output, or the covariance, in output units;
         default one ``y_scale`` unit per output (1 kPa for the cathode).
     limits
         Bench limits; default the model's ``default_limits()``.
-    solver
-        Any cvxpy QP solver name; Clarabel by default (with :data:`CLARABEL_OPTIONS`). Used by ``backend="cvxpy"``
-        only: another solver with the default backend is refused.
-    backend
-        ``"daqp"`` (default: the compiled problem's matrices and Parameter maps extracted once, solved by a
-        warm-started DAQP model; see :mod:`doe_mpc_cvx.control.fastqp`) or ``"cvxpy"`` (``problem.solve`` with
-        ``solver``: the reference the tests compare the fast path with; docs/performance.md compares their step
-        times). Both solve the one cvxpy problem in :attr:`problem`, for every criterion and model, to the same
-        moves within 1e-6. The fast path stores each step's Parameter values without cvxpy's checks; either way the
-        Parameters of :attr:`problem` hold the values of the last solve.
-    slack_penalty
-        Exact L1 penalty ``rho`` per scaled output unit of output-limit violation and prediction step (plus the
-        small quadratic term :data:`~doe_mpc_cvx.control.qp.SLACK_CURVATURE` ``* rho * s**2``, see
-        :mod:`doe_mpc_cvx.control.qp`).
     y_scale
         Output units per QP unit, per output; default the model's ``output_scale`` (1000 Pa: kPa).
     dt
         Sample time (s); default the model's own (``model.info.sample_time_s``: 0.1 s for the cathode, 1 s for
         the quadruple tank); a model without one needs it.
-    criterion
-        ``"trace"`` (the paper's for one parameter), ``"D"``, ``"A"`` or ``"E"`` (:mod:`doe_mpc_cvx.control.criteria`).
     weights
         Per-parameter weights of the trace criterion (default ones).
-    time_limit_s
-        Wall-clock budget of one solve in seconds (default none): a step that exceeds it ends with status
-        ``user_limit`` and applies the fallback move (:meth:`fallback`). Passed to DAQP (``backend="daqp"``) or to
-        Clarabel (``backend="cvxpy"``; other cvxpy solvers are refused).
     prior
         Prior relative information added to ``M0`` for D, A, E: a number ``s`` means ``s I`` (1: each parameter
         known to +-100 % before the experiment, which keeps ``M0`` invertible at the start), or a (P, P) matrix,
         e.g. the information of the nominal experiment the design replaces, which linearises the criterion
         around the experiment's expected final information rather than its first samples.
-    convexify
-        ``"tangent"`` (default) or ``"fold"`` (the paper's eq. 21: the concave information term is folded into
-        ``H``, which is convex only for ``r > r_min``; ``r_min`` grows with ``q_I``). ``"tangent"``: the concave part
-        ``-q_I |Y_I|^2`` is replaced by its tangent at the shifted previous plan (a majoriser, since a concave
-        function lies below its tangents), so ``H = q_R Phi_R' Phi_R + r I`` holds only the tracking term, is
-        constant, and every QP is convex for any ``r >= 0``; the information enters the linear term ``g``. ``r`` is
-        then a free move penalty (``"auto"``: 0). For D, A, E the criterion's weight ``W`` is linearised at the
-        same plan as under the fold.
-    iterations
-        Tangent method only: re-linearisations per step (default 1). Each re-solves the QP with the tangent taken
-        at the previous solution; the true step objective (:meth:`QpData.objective`) never increases over them.
-    reversal_starts
-        Tangent method only (default 0): also linearise at ``2 k`` plans that run at the rate limit and reverse
-        once, at ``k`` times spread over the horizon (up then down and down then up), and keep the admissible
-        solution with the lowest true step objective, slack cost included (a multi-start convex-concave
-        procedure). The tangent at the shifted previous plan keeps the previous plan's reversal times; these let a
-        step move a reversal, at ``2 k + 1`` QP solves per step.
+    **options
+        Any :class:`~doe_mpc_cvx.control.settings.ControllerSettings` option (``q_R=``, ``q_I=``, ``r=``,
+        ``convexify=``, ...), replacing that of ``settings``. Each is also a read-only attribute (``ctrl.q_I``),
+        except ``r``: :attr:`r` is the penalty the option chose.
     """
-
-
-    q_R = _setting("q_R", "Weight of the squared tracking error.")
-    q_I = _setting("q_I", "Weight of the information term.")
-    horizon = _setting("horizon", "Prediction and control horizon N.")
-    solver = _setting("solver", "The cvxpy solver of the cvxpy backend (upper case).")
-    backend = _setting("backend", "``'daqp'`` (the fast path) or ``'cvxpy'``.")
-    criterion = _setting("criterion", "The optimality criterion's name.")
-    convexify = _setting("convexify", "``'tangent'`` or ``'fold'``.")
-    iterations = _setting("iterations", "Re-linearisations per step (tangent method).")
-    time_limit_s = _setting("time_limit_s", "Wall-clock budget of one solve (s), or None.")
-    slack_penalty = _setting("slack_penalty", "Exact L1 penalty ``rho`` of the soft output limits.")
 
     def __init__(
         self,
         model: LinearGreyBoxModel,
         param: str | Sequence[str] | None = None,
-        q_R: float = 1.0,
-        q_I: float = 0.0,
-        r: PenaltyChoice = "auto",
-        horizon: int = 50,
+        settings: ControllerSettings | None = None,
+        *,
         sigma: float | Sequence[float] | np.ndarray | None = None,
         limits: Limits | None = None,
-        solver: str = "CLARABEL",
-        slack_penalty: float = 1e4,
         y_scale: float | Sequence[float] | None = None,
         dt: float | None = None,
-        criterion: Criterion = "trace",
         weights: Sequence[float] | None = None,
         prior: float | np.ndarray = 1.0,
-        backend: Literal["cvxpy", "daqp"] = "daqp",
-        time_limit_s: float | None = None,
-        convexify: Convexify = "tangent",
-        iterations: int = 1,
-        reversal_starts: int = 0,
+        **options: Any,
     ) -> None:
-        self.settings = s = ControllerSettings.checked(
-            q_R=q_R, q_I=q_I, r=r, horizon=horizon, solver=solver, slack_penalty=slack_penalty, criterion=criterion,
-            backend=backend, time_limit_s=time_limit_s, convexify=convexify, iterations=iterations,
-            reversal_starts=reversal_starts)
-        self._criterion: InformationCriterion = lookup(criterion)
+        unknown = sorted(set(options) - set(OPTIONS))
+        if unknown:
+            raise ControllerError(f"DoeMpc takes no option {', '.join(map(repr, unknown))}; its keywords are "
+                                  f"{', '.join(OPTIONS)}, settings, sigma, limits, y_scale, dt, weights and prior")
+        self.settings = s = (ControllerSettings(**options) if settings is None
+                             else replace(settings, **options))
+        self._criterion: InformationCriterion = lookup(s.criterion)
         self.param = param
         self.params: tuple[str, ...] = tuple(model.param_names) if param is None else (
             (param,) if isinstance(param, str) else tuple(param))
@@ -725,6 +654,12 @@ class DoeMpc:
         u_prev = np.atleast_1d(u_prev)
         plan[:m] = np.clip(u_prev + first, u_min, u_max) - u_prev
         return plan
+
+
+# each option of the settings is a read-only attribute of the controller, but r: DoeMpc.r is the penalty it chose
+for _option in OPTIONS:
+    if _option != "r":
+        setattr(DoeMpc, _option, property(attrgetter(f"settings.{_option}"), doc=f"``settings.{_option}``."))
 
 
 def _largest_slack(slack: np.ndarray | None, p: int, to_display: np.ndarray | None) -> float:

@@ -123,8 +123,8 @@ def information_weights_for_rmse(
     max_runs
         Budget of new closed-loop runs per target (the first target's includes the ``q_I = 0`` run).
     controller
-        Further :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords (``param``, ``horizon``, ``r``, ``sigma``,
-        ``dt``, ...).
+        Further :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords: the model's (``param``, ``sigma``, ``dt``,
+        ...), ``settings`` and any of its options but ``q_I``.
     disturbance
         The input disturbance of the experiment (as in :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`).
     q_max

@@ -37,6 +37,7 @@ from pydantic import (
 )
 
 from ..control.penalty import RMinFactor
+from ..control.settings import DEFAULTS
 from ..errors import ConfigError, SignalError
 from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
@@ -246,32 +247,28 @@ class RmseTarget(_Strict):
 
 
 class ControllerConfig(_Strict):
-    """:class:`~doe_mpc_cvx.control.controller.DoeMpc` settings; weights in kPa units (docs/method.md).
+    """:class:`~doe_mpc_cvx.control.controller.DoeMpc` settings, weights in kPa units: each option means what
+    :class:`~doe_mpc_cvx.control.settings.ControllerSettings` says, with its default.
 
-    ``convexify`` is ``tangent`` (default: the information term linearised at the previous plan, any ``r >= 0``)
-    or ``fold`` (the paper's: folded into the Hessian, ``r > r_min``). With ``fold``, ``r`` is ``auto`` (just above
-    ``r_min``), a number (refused at run time if not above ``r_min``) or ``{r_min_factor: f}`` (``f`` times
-    ``r_min``, ``f > 1``); with ``tangent`` it is a plain move penalty per A^2 (``auto``: 0). ``iterations`` (1-50)
-    and ``reversal_starts`` (0 to the horizon) refine the tangent step
-    (:class:`~doe_mpc_cvx.control.controller.DoeMpc`).
+    ``r`` is ``auto``, a number (per A^2 of increment) or ``{r_min_factor: f}`` (``f`` times ``r_min``, ``f > 1``).
     ``q_I`` is a number or ``{max_rmse: e, tolerance: 0.1}`` (:class:`RmseTarget`: chosen per point by short runs).
     Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
     (:func:`~doe_mpc_cvx.studies.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
-    ``slack_penalty`` 1e-3 to 1e9.
+    ``slack_penalty`` 1e-3 to 1e9, ``iterations`` 1 to 50, ``reversal_starts`` 0 to the horizon.
     """
 
     param: Literal["c", "V"] = "V"
-    q_R: number(0.0, 1e6, "per kPa^2") = 1.0
-    q_I: float | RmseTarget = 0.0
-    r: Literal["auto"] | float | RFactorConfig = "auto"
-    horizon: integer(1, 2000, "samples") = 50
+    q_R: number(0.0, 1e6, "per kPa^2") = DEFAULTS["q_R"]
+    q_I: float | RmseTarget = DEFAULTS["q_I"]
+    r: Literal["auto"] | float | RFactorConfig = DEFAULTS["r"]
+    horizon: integer(1, 2000, "samples") = DEFAULTS["horizon"]
     sigma: number(1.0, 1e6, "Pa") = 1000.0
-    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
-    slack_penalty: number(1e-3, 1e9, "per kPa") = 1e4
-    backend: Literal["cvxpy", "daqp"] = "daqp"  # the fast path: same moves as cvxpy to 1e-6, ~100x faster
-    convexify: Literal["fold", "tangent"] = "tangent"
-    iterations: integer(1, 50, "re-linearisations per step") = 1
-    reversal_starts: integer(0, 2000, "extra tangent starts per step") = 0
+    solver: str = Field(DEFAULTS["solver"], pattern=r"^[A-Za-z0-9_]{1,40}$")
+    slack_penalty: number(1e-3, 1e9, "per kPa") = DEFAULTS["slack_penalty"]
+    backend: Literal["cvxpy", "daqp"] = DEFAULTS["backend"]
+    convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
+    iterations: integer(1, 50, "re-linearisations per step") = DEFAULTS["iterations"]
+    reversal_starts: integer(0, 2000, "extra tangent starts per step") = DEFAULTS["reversal_starts"]
 
     @field_validator("r", mode="before")
     @classmethod
@@ -484,9 +481,9 @@ class ModelControllerConfig(ControllerConfig):
     unit per output)."""
 
     param: str | None = Field(None, pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")
-    q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
+    q_R: number(0.0, 1e6, "per output-scale unit^2") = DEFAULTS["q_R"]
     sigma: number(0.0, 1e300, low_open=True, optional=True) = None
-    slack_penalty: number(1e-3, 1e9, "per output-scale unit") = 1e4
+    slack_penalty: number(1e-3, 1e9, "per output-scale unit") = DEFAULTS["slack_penalty"]
 
 
 class ExcitationChoice(BenchmarkChoice):

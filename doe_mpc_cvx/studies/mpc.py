@@ -2,7 +2,8 @@
 
 :func:`controller_kwargs` maps a controller section (the doe and validation kinds' ``controller``, the multi kind's
 ``controller``, a Pareto point) to :class:`~doe_mpc_cvx.control.controller.DoeMpc` keywords; :func:`build_controller`
-builds it. Every kind has the same default backend, :data:`DEFAULT_BACKEND` (the package's: ``daqp``, whose moves
+builds it. An option a section leaves out takes its default from
+:class:`~doe_mpc_cvx.control.settings.ControllerSettings`, the same for every kind (backend ``daqp``, whose moves
 equal ``cvxpy``'s to 1e-6, tests/test_fastqp.py).
 """
 
@@ -10,30 +11,23 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from ..control.settings import OPTIONS
 from ..models import Limits
 
 if TYPE_CHECKING:
     from ..control.controller import DoeMpc
 
-#: The backend of every study kind when its file names none.
-DEFAULT_BACKEND = "daqp"
-
-#: Keywords a controller section may hold that :class:`DoeMpc` takes as they are.
-_PLAIN = ("param", "q_R", "horizon", "sigma", "solver", "slack_penalty", "convexify", "iterations", "reversal_starts")
-
-
-def resolve_backend(backend: str | None) -> str:
-    """None is :data:`DEFAULT_BACKEND`; ``cvxpy`` and ``daqp`` are themselves."""
-    return DEFAULT_BACKEND if backend is None else str(backend)
+#: The keywords a section may hold that :class:`DoeMpc` takes as they are: the designed parameters, the noise and
+#: every option but ``q_I`` (a section's ``q_I`` may be a search target: the caller gives the weight).
+_TAKEN = ("param", "sigma", *(name for name in OPTIONS if name != "q_I"))
 
 
 def controller_kwargs(section: Any, limits: Limits | None = None, **overrides: Any) -> dict[str, Any]:
     """:class:`DoeMpc` keywords of a controller section: its fields that ``DoeMpc`` takes (``r`` through its
-    ``penalty()`` where it has one), the backend (:func:`resolve_backend`) and ``limits``; ``overrides`` win."""
-    kwargs: dict[str, Any] = {name: getattr(section, name) for name in _PLAIN if hasattr(section, name)}
-    if hasattr(section, "r"):
-        kwargs["r"] = section.penalty() if hasattr(section, "penalty") else section.r
-    kwargs["backend"] = resolve_backend(getattr(section, "backend", None))
+    ``penalty()`` where it has one) and ``limits``; ``overrides`` win."""
+    kwargs: dict[str, Any] = {name: getattr(section, name) for name in _TAKEN if hasattr(section, name)}
+    if hasattr(section, "penalty"):
+        kwargs["r"] = section.penalty()
     if limits is not None:
         kwargs["limits"] = limits
     return kwargs | overrides

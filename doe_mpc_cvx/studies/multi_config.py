@@ -12,6 +12,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, ValidationError
 
+from ..control.settings import DEFAULTS
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES, polarization_length
 from ..models import CathodeModel
@@ -37,20 +38,17 @@ InputPenalty = number(0.0, 1e12)
 
 
 class ControllerChoice(_Strict):
-    """Settings shared by the runs; ``prior: benchmark`` linearises D, A, E around the benchmark's information
-    (see :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``. ``backend``: ``daqp``
-    (default, every kind's: :data:`~doe_mpc_cvx.studies.mpc.DEFAULT_BACKEND`), whose moves equal ``cvxpy``'s to
-    1e-6 for every criterion and model (tests/test_fastqp.py), or ``cvxpy``; ``auto`` is accepted and means ``daqp``.
-    ``convexify``: ``tangent`` (default) or the paper's ``fold`` (see
-    :class:`~doe_mpc_cvx.control.controller.DoeMpc`)."""
+    """Settings shared by the runs: each option means what :class:`~doe_mpc_cvx.control.settings.ControllerSettings`
+    says, with its default. ``prior: benchmark`` linearises D, A, E around the benchmark's information (see
+    :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``."""
 
-    q_R: number(0.0, 1e6, "per output-scale unit^2") = 1.0
-    horizon: integer(1, 500, "samples") = 50
-    r: Literal["auto", "spectral"] | InputPenalty = "auto"
-    solver: str = Field("CLARABEL", pattern=r"^[A-Za-z0-9_]{1,40}$")
+    q_R: number(0.0, 1e6, "per output-scale unit^2") = DEFAULTS["q_R"]
+    horizon: integer(1, 500, "samples") = DEFAULTS["horizon"]
+    r: Literal["auto", "spectral"] | InputPenalty = DEFAULTS["r"]
+    solver: str = Field(DEFAULTS["solver"], pattern=r"^[A-Za-z0-9_]{1,40}$")
     prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
-    backend: Literal["cvxpy", "daqp"] = "daqp"
-    convexify: Literal["fold", "tangent"] = "tangent"
+    backend: Literal["cvxpy", "daqp"] = DEFAULTS["backend"]
+    convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
 
 
 class MultiRun(_Strict):

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import Discriminator, Field, Tag, ValidationError
 
+from ..control.settings import DEFAULTS
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES
 from .bounds import CrossFieldError, check_controller_size, integer, number
@@ -121,8 +122,8 @@ class ParetoConfig(ParetoModel):
     kind: Literal["pareto"]
     study: StudyName
     description: str = ""
-    q_R: number(0.0, 1e6, "per squared output unit (kPa for the cathode)", low_open=True) = 1.0
-    horizon: Horizon = 50
+    q_R: number(0.0, 1e6, "per squared output unit (kPa for the cathode)", low_open=True) = DEFAULTS["q_R"]
+    horizon: Horizon = DEFAULTS["horizon"]
     reversal_starts: integer(1, 50, "starts") = 5
     disturbances: tuple[Literal["none"] | StepDisturbance, ...] = ("none",)
     fronts: dict[str, FrontGrid] = Field(min_length=1)
