@@ -1,6 +1,6 @@
 """Start-up and the rerun from cache: what is imported before a file passed, and what a warm rerun redoes.
 
-Properties, never timings (the timings are in docs/performance.md): ``import doe_mpc_cvx`` and ``doe-mpc
+Properties, never timings (those are in results/bench/pipeline.csv): ``import doe_mpc_cvx`` and ``doe-mpc
 validate`` of a file with a schema error load no solver, table or plotting library; a rerun of finished studies
 computes no point, draws no figure and loads no solver, root finder, signal or plotting library; a removed figure
 is drawn again, and only it; a changed configuration value computes again and redraws what depends on it;

@@ -70,8 +70,8 @@ if TYPE_CHECKING:
 RELATIVE_BOUNDS = (0.05, 20.0)
 #: The fits' tolerance (``xtol``, ``ftol`` and ``gtol``) and their method: MINPACK's Levenberg-Marquardt, or the
 #: bounded trust-region ``trf`` where it fails, leaves :data:`RELATIVE_BOUNDS` or meets an iterate the model refuses.
-#: Against ``trf`` at 1e-12, on the validation study's 4600 fits and the tests' fits, the estimates move by less than
-#: 1e-5 of their Cramer-Rao bound (standard deviation) in 1.4 times less CPU time (issue 30).
+#: Against ``trf`` at 1e-12 the estimates move by less than 1e-5 of their Cramer-Rao bound (standard deviation), in
+#: less time: these problems have two or three parameters, where MINPACK's dense steps are cheapest.
 FIT_TOLERANCE = 1e-10
 
 #: A noise level: one standard deviation for every output, one per output, or the (p, p) covariance.
