@@ -3,6 +3,9 @@
 Every mutation goes through the same loader the command line uses (``studies.load``); a sample of them is run end
 to end through ``doe-mpc run`` on a short experiment. A Python exception other than the package's own
 ``DoeMpcError`` fails the test: that would be a traceback for a user's mistake.
+
+The mutations are drawn by hypothesis, derandomized (the same examples at every run): 100 in ``make test``,
+400 in ``make stress``.
 """
 
 from __future__ import annotations
@@ -66,9 +69,8 @@ def _assert_user_error(exc: DoeMpcError, path: Path) -> None:
     assert str(path) in text, text
 
 
-@settings(max_examples=400, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data())
-def test_mutated_study_files_load_or_give_one_line_errors(tmp_path_factory, data):
+def check_mutation(tmp_path_factory, data) -> None:
+    """One drawn mutation of a shipped study file loads or gives a one-line error naming the file."""
     source = data.draw(st.sampled_from(SHIPPED))
     tree = yaml.safe_load(source.read_text())
     path_in_tree = data.draw(st.sampled_from(_paths(tree)))
@@ -85,6 +87,22 @@ def test_mutated_study_files_load_or_give_one_line_errors(tmp_path_factory, data
         load(target)
     except DoeMpcError as exc:
         _assert_user_error(exc, target)
+
+
+FUZZ = {"deadline": None, "derandomize": True, "suppress_health_check": [HealthCheck.too_slow]}
+
+
+@settings(max_examples=100, **FUZZ)
+@given(data=st.data())
+def test_mutated_study_files_load_or_give_one_line_errors(tmp_path_factory, data):
+    check_mutation(tmp_path_factory, data)
+
+
+@pytest.mark.stress
+@settings(max_examples=400, **FUZZ)
+@given(data=st.data())
+def test_400_mutated_study_files_load_or_give_one_line_errors(tmp_path_factory, data):
+    check_mutation(tmp_path_factory, data)
 
 
 MUTATIONS_TO_RUN = [

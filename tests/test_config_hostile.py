@@ -3,23 +3,33 @@ the worker's address space capped: every one ends in success or in ``error:`` li
 traceback, a hang or a blow-up, and no error quotes a file's content; every file ``validate`` accepts then runs
 (``doe-mpc run``) to exit 0, ``warning:`` lines allowed.
 
-``make test`` runs the first 85 generated cases (every category), ``make stress`` all 680.
+``make test`` runs a seeded sample of the 680 generated cases: three of each of the 17 generators (every category),
+drawn with ``random.Random(QUICK_SEED)`` from the whole campaign; ``make stress`` runs all 680.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
-from hostile_configs import DEADLINE_S, RUN_DEADLINE_S, SECRET, generate
+from hostile_configs import DEADLINE_S, GENERATORS, RUN_DEADLINE_S, SECRET, generate
 
 WORKER = Path(__file__).with_name("hostile_configs.py")
-N_FULL, N_QUICK = 680, 85
+N_FULL = 680
+#: The quick sample: this many cases of each generator (case ``i`` comes from generator ``i % len(GENERATORS)``).
+QUICK_PER_GENERATOR, QUICK_SEED = 3, 0
+
+
+def quick_ids() -> list[int]:
+    """The ids of ``make test``'s sample of the full campaign, the same at every run."""
+    rng, step = random.Random(QUICK_SEED), len(GENERATORS)
+    return sorted(i for g in range(step) for i in rng.sample(range(g, N_FULL, step), QUICK_PER_GENERATOR))
 
 
 def run_hostile(cases: list[dict[str, Any]], folder: Path) -> list[dict[str, Any]]:
@@ -64,8 +74,9 @@ def problem(result: dict[str, Any]) -> str | None:
     return None
 
 
-def _check(n: int, tmp_path: Path) -> list[dict[str, Any]]:
-    cases = generate(N_FULL)[:n]
+def _check(ids: list[int], tmp_path: Path) -> list[dict[str, Any]]:
+    everything = generate(N_FULL)
+    cases = [everything[i] for i in ids]
     results = run_hostile(cases, tmp_path)
     assert [r["id"] for r in results] == [c["id"] for c in cases]
     bad = {r["id"]: (r["category"], problem(r)) for r in results if problem(r)}
@@ -78,12 +89,12 @@ def _check(n: int, tmp_path: Path) -> list[dict[str, Any]]:
 
 
 def test_hostile_configs_quick(tmp_path):
-    _check(N_QUICK, tmp_path)
+    _check(quick_ids(), tmp_path)
 
 
 @pytest.mark.stress
 def test_hostile_configs_full(tmp_path):
-    results = _check(N_FULL, tmp_path)
+    results = _check(list(range(N_FULL)), tmp_path)
     ran = [r for r in results if "run_code" in r]
     summary = {
         "cases": len(results), "ok": sum(r["code"] == 0 for r in results),

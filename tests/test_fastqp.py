@@ -5,8 +5,10 @@ Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by C
 experiment is driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the
 same study.
 A cvxpy solve costs 8-30 ms here: re-solving all 4 x 1560 states took 110 s on this (shared) 2-core machine, so
-each run re-solves every STRIDE-th state (about 40 s for the four), with a different offset per run, so that
-together the four runs check every sample index.
+in ``make test`` each run re-solves every STRIDE-th state (about 8 s for the four), at an offset of STRIDE / 4 per
+run, so that together the four runs check every fourth sample index; ``make stress`` re-solves every state of the
+four runs. (DAQP's working set changes at a third to two thirds of these states: the plan alternates at the rate
+limit and shifts by a sample each step, so re-solving where it changes would cost more than every 4th state.)
 """
 
 from __future__ import annotations
@@ -23,18 +25,19 @@ from doe_mpc_cvx.control import fastqp
 from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS, DaqpBackend
 from doe_mpc_cvx.control.fastqp import FastQp
 
-STRIDE = 4
+STRIDE = 16
 PAPER_RUNS = [("c", 0.06, None), ("c", 0.06, dmc.InputStep(70.0, -50.0)), ("V", 2.5e4, None),
               ("V", 2.5e4, dmc.InputStep(70.0, -50.0))]
 
 
 class Checked:
-    """A fast controller whose states are re-solved by a cvxpy-backend twin at samples ``offset + k STRIDE``."""
+    """A fast controller whose states are re-solved by a cvxpy-backend twin at samples ``offset + k stride``."""
 
-    def __init__(self, fast: dmc.DoeMpc, reference: dmc.DoeMpc, offset: int) -> None:
+    def __init__(self, fast: dmc.DoeMpc, reference: dmc.DoeMpc, offset: int, stride: int = STRIDE) -> None:
         self.fast = fast
         self.reference = reference
         self.offset = offset
+        self.stride = stride
         self.gaps: list[float] = []
         self.calls = 0
 
@@ -44,7 +47,7 @@ class Checked:
     def solve(self, state: np.ndarray, u_prev: np.ndarray, y_ref: np.ndarray, information: np.ndarray | None = None,
               plan: np.ndarray | None = None) -> dmc.MpcStep:
         step = self.fast.solve(state, u_prev, y_ref, information, plan)
-        if self.calls % STRIDE == self.offset:
+        if self.calls % self.stride == self.offset:
             expected = self.reference.solve(state, u_prev, y_ref, information, plan)
             assert step.ok and expected.ok, (step.status, expected.status)
             m = self.fast.n_inputs
@@ -58,15 +61,28 @@ class Checked:
         self.reference.linearise(*args)
 
 
-@pytest.mark.parametrize("offset", range(len(PAPER_RUNS)))
-def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, offset):
-    param, q_I, disturbance = PAPER_RUNS[offset]
+def check_paper_run(model: dmc.CathodeModel, run: int, stride: int) -> None:
+    """Run ``run`` of PAPER_RUNS on the fast path, every ``stride``-th state re-solved by cvxpy (offset
+    ``run stride / 4``): the same first moves to 1e-6 A."""
+    param, q_I, disturbance = PAPER_RUNS[run]
+    offset = run * stride // len(PAPER_RUNS)
     checked = Checked(dmc.DoeMpc(model, param=param, q_I=q_I, backend="daqp", convexify="fold"),
-                      dmc.DoeMpc(model, param=param, q_I=q_I, backend="cvxpy", convexify="fold"), offset % STRIDE)
+                      dmc.DoeMpc(model, param=param, q_I=q_I, backend="cvxpy", convexify="fold"), offset, stride)
     result = dmc.run_closed_loop(model, checked, disturbance=disturbance)
     assert result.n_steps == 1560 and result.solver_failures == 0
-    assert len(checked.gaps) == 1560 // STRIDE
+    assert len(checked.gaps) == len(range(offset, 1560, stride))
     assert max(checked.gaps) <= 1e-6
+
+
+@pytest.mark.parametrize("run", range(len(PAPER_RUNS)))
+def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, run):
+    check_paper_run(model, run, STRIDE)
+
+
+@pytest.mark.stress
+@pytest.mark.parametrize("run", range(len(PAPER_RUNS)))
+def test_fast_moves_equal_cvxpy_at_every_state_of_the_paper_experiment(model, run):
+    check_paper_run(model, run, 1)
 
 
 def test_both_backends_give_the_same_experiment(model):
