@@ -26,4 +26,4 @@ fronts:
     tangent_r: [0.0]
     offline_q_I: {max_rmse: [0.5, 1.1, 2.4, 5.1, 7.5]}
     offline_r: [0.0]
-offline: {reversals: [3, 5], r_homotopy: [0.02], tol: 1.0e-6, max_iter: 100}
+offline: {reversals: [3, 4, 5], r_homotopy: [0.02], tol: 1.0e-6, max_iter: 100}
