@@ -339,8 +339,8 @@ FOLD_STEP_PARTS = (
     ("fastqp", "confirmed_optimum", "KKT check of the guessed working set (every step after the first)"),
     ("fastqp", "FastQp._update_matrices",
      "DAQP update with the new H, where the check failed (factorisation, products with the rows)"),
-    ("penalty", "penalised_hessian", "H from the folded matrix (r spectral: its eigendecomposition)"),
-    ("penalty", "r_min", "r_min (eigenvalues of the folded matrix)"),
+    ("penalty", "penalised_hessian", "H from the folded matrix (r spectral: from its eigendecomposition)"),
+    ("penalty", "r_min", "r_min (the folded matrix's eigendecomposition, r spectral: with its vectors)"),
     ("qp", "PredictionRows.weighted", "information rows weighted by W^(1/2)"),
     ("fastqp", "_Varying.apply", "reduced H and f from the Hessian factor"),
 )
