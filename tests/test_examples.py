@@ -7,6 +7,7 @@ pulse test, constant feeds). The glitch cases compare one run with and without a
 
 from __future__ import annotations
 
+import copy
 import sys
 from pathlib import Path
 
@@ -92,12 +93,24 @@ def glitched_run(model, ctrl, reference, glitch: float | None, k_glitch: int, no
     return session.result(), session.observer
 
 
-@pytest.mark.parametrize("glitch", [np.finfo(np.float32).max, 1e9])
-def test_one_absurd_pressure_reading_barely_changes_the_cathode_design(glitch):
+def cathode_glitch_setup():
+    """The model, a fresh controller and the reference of the cathode glitch test."""
     model = dmc.CathodeModel()
-    ctrl = dmc.DoeMpc(model, param="V", q_I=500.0, r=0.3)
-    reference = dmc.benchmark_reference(model, 0.1)[:450]
-    clean, _ = glitched_run(model, ctrl, reference, None, 100, 100.0)
+    return model, dmc.DoeMpc(model, param="V", q_I=500.0, r=0.3), dmc.benchmark_reference(model, 0.1)[:450]
+
+
+@pytest.fixture(scope="module")
+def cathode_clean_run():
+    """The glitch-free noisy cathode loop both glitch tests compare with (the same seed, so the same run): computed
+    once; each test gets its own copy."""
+    model, ctrl, reference = cathode_glitch_setup()
+    return glitched_run(model, ctrl, reference, None, 100, 100.0)[0]
+
+
+@pytest.mark.parametrize("glitch", [np.finfo(np.float32).max, 1e9])
+def test_one_absurd_pressure_reading_barely_changes_the_cathode_design(glitch, cathode_clean_run):
+    model, ctrl, reference = cathode_glitch_setup()
+    clean = copy.deepcopy(cathode_clean_run)
     hit, observer = glitched_run(model, ctrl, reference, glitch, 100, 100.0)
     assert observer.rejected >= 1 and hit.solver_failures == 0
     rms = np.sqrt(np.mean((hit.u_cmd[130:] - clean.u_cmd[130:]) ** 2))

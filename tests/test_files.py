@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -97,8 +98,30 @@ def _small_validation(folder: Path) -> _Study:
     return _Study(cfg, folder)
 
 
-def test_truncated_validation_closed_loops_are_discarded_and_recomputed_identically(tmp_path, recwarn):
-    first = [e.u for e in _small_validation(tmp_path).experiments()]
+@pytest.fixture(scope="module")
+def small_validation_first(tmp_path_factory) -> tuple[Path, tuple[np.ndarray, ...]]:
+    """The small validation study's closed loops computed once, with no cache warning: its folder and the inputs
+    (read-only). Tests damage copies of the folder."""
+    folder = tmp_path_factory.mktemp("small_validation")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        first = [e.u.copy() for e in _small_validation(folder).experiments()]
+    assert not [w for w in caught if w.category is CacheEntryWarning]
+    for u in first:
+        u.flags.writeable = False
+    return folder, tuple(first)
+
+
+def _copy_of_small_validation(small_validation_first, tmp_path: Path) -> list[np.ndarray]:
+    """This test's copy of the first computation's folder (in ``tmp_path``) and the inputs it computed."""
+    folder, first = small_validation_first
+    shutil.copytree(folder, tmp_path, dirs_exist_ok=True)
+    return list(first)
+
+
+def test_truncated_validation_closed_loops_are_discarded_and_recomputed_identically(tmp_path, recwarn,
+                                                                                   small_validation_first):
+    first = _copy_of_small_validation(small_validation_first, tmp_path)
     entries = sorted((tmp_path / "cache" / "experiments").glob("*.npz"))
     assert len(entries) == 4  # the nominal design, then guess, oracle and adaptive on the mismatched plant
     for path in entries:
@@ -281,17 +304,34 @@ runs: [{name: D, criterion: D, q_I: 1.0e+3}]
 PARETO = "kind: pareto\nstudy: fronts\nhorizon: 5\nfronts: {V: {}, c: {}}\n"
 
 
+@pytest.fixture(scope="module")
+def first_runs(tmp_path_factory):
+    """The first run of a study text (exit 0), computed once per text: text -> its study folder. Tests damage
+    copies of it only."""
+    done: dict[str, Path] = {}
+
+    def first_run(text: str) -> Path:
+        if text not in done:
+            root = tmp_path_factory.mktemp("first")
+            config = root / "study.yaml"
+            config.write_text(text)
+            assert run(config, root / "out") == 0
+            done[text] = next((root / "out").iterdir())
+        return done[text]
+
+    return first_run
+
+
 @pytest.mark.parametrize("text, forgery", [(MULTI, "every number x1.5"), (PARETO, "every number x1.5"),
                                             (PARETO, "swapped"), (PARETO, "NaN in every number")],
                          ids=["multi x1.5", "pareto x1.5", "pareto swapped", "pareto NaN"])
-def test_a_forged_cache_entry_of_any_kind_is_caught_and_recomputed(tmp_path, capsys, text, forgery):
+def test_a_forged_cache_entry_of_any_kind_is_caught_and_recomputed(tmp_path, capsys, first_runs, text, forgery):
     """A consistent forgery (every number of an entry x1.5, two entries swapped, a Pareto row of NaN with its digest
     recomputed) changed the outputs of multi and Pareto studies silently, and the NaN row gave empty cells with
     exit 0: every kind now reads the one cache, whose digest binds an entry's content to its key."""
     config = tmp_path / "study.yaml"
     config.write_text(text)
-    assert run(config, tmp_path / "out") == 0
-    folder = next((tmp_path / "out").iterdir())
+    folder = copy_of(first_runs(text), tmp_path / "out")  # the study's first run (exit 0), this test's copy
     first = _numbers(folder)
     records = _entries(folder / "cache")
     if forgery == "swapped":
@@ -313,8 +353,8 @@ def test_a_forged_cache_entry_of_any_kind_is_caught_and_recomputed(tmp_path, cap
     assert run(config, tmp_path / "out") == 0 and capsys.readouterr().err == ""
 
 
-def test_forged_and_swapped_validation_entries_are_caught_and_recomputed(tmp_path, recwarn):
-    first = [e.u for e in _small_validation(tmp_path).experiments()]
+def test_forged_and_swapped_validation_entries_are_caught_and_recomputed(tmp_path, recwarn, small_validation_first):
+    first = _copy_of_small_validation(small_validation_first, tmp_path)
     loops = _entries(tmp_path / "cache" / "experiments")
     swap(loops[0], loops[1])
     forge(loops[2])
@@ -350,12 +390,11 @@ def read_only(folder: Path):
 
 @pytest.mark.parametrize("text, change", [(STUDY, ("1.0e+4]", "2.0e+4]")), (MULTI, ("1.0e+3}", "2.0e+3}")),
                                           (PARETO, ("c: {}", "c: {fold_q_I: [1]}"))], ids=["doe", "multi", "pareto"])
-def test_a_finished_study_reruns_in_a_read_only_folder_and_a_write_it_needs_is_one_line(tmp_path, capsys, text,
-                                                                                       change):
+def test_a_finished_study_reruns_in_a_read_only_folder_and_a_write_it_needs_is_one_line(tmp_path, capsys, first_runs,
+                                                                                       text, change):
     config = tmp_path / "study.yaml"
     config.write_text(text)
-    assert run(config, tmp_path / "out") == 0
-    folder = next((tmp_path / "out").iterdir())
+    folder = copy_of(first_runs(text), tmp_path / "out")  # the finished study (its first run), this test's copy
     before = {p: p.stat().st_mtime_ns for p in folder.rglob("*")}
     capsys.readouterr()
     with read_only(folder):

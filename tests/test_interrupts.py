@@ -43,8 +43,12 @@ def test_an_interrupt_dropped_in_a_finalizer_still_exits_130_with_one_line(tmp_p
     assert done.stderr == "interrupted: finished points are cached; run the same command again to continue\n"
 
 
-def test_without_an_interrupt_the_command_is_unchanged(tmp_path):
+def test_without_an_interrupt_the_command_is_unchanged(tmp_path, capsys):
+    """The same command, with no interrupt, in this process (the exit status is ``main``'s return value)."""
+    from doe_mpc_cvx import cli
+
     study = tmp_path / "ok.yaml"
     study.write_text("study: ok\nn_steps: 20\ncontroller: {param: V, q_I: 1.0e+3, horizon: 10}\n")
-    done = _run("import sys; from doe_mpc_cvx import cli; sys.exit(cli.main(['validate', sys.argv[1]]))", study)
-    assert done.returncode == 0 and "ok, study 'ok'" in done.stdout and done.stderr == ""
+    code = cli.main(["validate", str(study)])
+    out, err = capsys.readouterr()
+    assert code == 0 and "ok, study 'ok'" in out and err == ""
