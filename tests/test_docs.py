@@ -5,8 +5,10 @@
   and must exit 0.
 * A fenced ```yaml block that is a whole study file, i.e. a mapping with a top-level ``study:`` key (every study
   kind needs one; a fragment such as a single section or the keys of one run has none), is written to the temporary
-  folder and checked with ``python -m doe_mpc_cvx validate <file>``, which must exit 0 (it builds every point's
-  controller). Other yaml blocks are fragments and are not run.
+  folder and checked with ``doe-mpc validate <file>`` in this process, with the temporary folder as working
+  directory (``doe_mpc_cvx.cli.main``, the function ``python -m doe_mpc_cvx`` exits with; a ``--models`` file's
+  registrations are undone afterwards), which must return 0 (it builds every point's controller). Other yaml
+  blocks are fragments and are not run.
 * Shell blocks (```sh) and unlabelled blocks are not run.
 
 One test per block, its id ``<file>:<line of the opening fence>``.
@@ -89,17 +91,24 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.parametrize(("language", "code", "models"), BLOCKS)
-def test_block_runs_as_printed(language: str, code: str, models: str, tmp_path: Path) -> None:
+def test_block_runs_as_printed(language: str, code: str, models: str, tmp_path: Path, request: pytest.FixtureRequest,
+                               monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     if language == "python":
         script = tmp_path / "block.py"
         script.write_text(code, encoding="utf-8")
         done = _run([str(script)], tmp_path)
-    else:
-        study = tmp_path / "study.yaml"
-        study.write_text(code, encoding="utf-8")
-        extra = []
-        if models:
-            (tmp_path / "my_models.py").write_text(models, encoding="utf-8")
-            extra = ["--models", str(tmp_path / "my_models.py")]
-        done = _run(["-m", "doe_mpc_cvx", "validate", str(study), *extra], tmp_path)
-    assert done.returncode == 0, f"exit {done.returncode}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
+        assert done.returncode == 0, f"exit {done.returncode}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
+        return
+    from doe_mpc_cvx.cli import main
+
+    study = tmp_path / "study.yaml"
+    study.write_text(code, encoding="utf-8")
+    extra = []
+    if models:
+        request.getfixturevalue("isolated_registry")  # conftest: the models file's kinds are unregistered after
+        (tmp_path / "my_models.py").write_text(models, encoding="utf-8")
+        extra = ["--models", str(tmp_path / "my_models.py")]
+    monkeypatch.chdir(tmp_path)
+    exit_code = main(["validate", str(study), *extra])
+    out, err = capsys.readouterr()
+    assert exit_code == 0, f"exit {exit_code}\n--- stdout\n{out}\n--- stderr\n{err}"
