@@ -8,6 +8,7 @@ told to (for the gate), and the true simulated state.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -261,17 +262,17 @@ def test_filter_for_picks_the_filter_and_the_extended_filter_refuses_a_linear_mo
 
 
 @pytest.mark.parametrize("kind", FILTERS)
-def test_a_shallow_copy_of_the_filters_attributes_is_a_checkpoint(kind):
-    """The session rolls a failed step back by restoring ``vars(filter)``: an update must replace, not write into,
-    the arrays it changes."""
+def test_a_shallow_copy_of_a_filter_runs_on_without_changing_the_original(kind):
+    """A session filters each reading on a shallow copy of its filter (the session's next state, the previous one
+    kept until the step ends): an update must replace, not write into, the arrays it changes."""
     u, _, y = experiment(12, seed=6)
     y[8] = 1e9
     filt = FILTERS[kind]()
     run(filt, u[:5], y[:6])
-    saved = dict(vars(filt))
-    first = [filt.update(u[k - 1], y[k]) for k in range(6, 12)]
-    vars(filt).update(saved)
+    work = copy.copy(filt)
+    first = [work.update(u[k - 1], y[k]) for k in range(6, 12)]
     again = [filt.update(u[k - 1], y[k]) for k in range(6, 12)]
+    assert work.rejected == filt.rejected >= 1
     for (x1, y1), (x2, y2) in zip(first, again, strict=True):
         np.testing.assert_array_equal(x1, x2)
         np.testing.assert_array_equal(y1, y2)

@@ -149,7 +149,7 @@ def run_closed_loop(
             u_cmd = session.step(y, x_measured=x, u_applied=u_applied)
         else:
             u_cmd = session.step(sensor.read(y), u_applied=u_applied)
-        u_applied = np.clip(np.atleast_1d(u_cmd) + d[k], u_min, u_max)
+        u_applied = np.minimum(np.maximum(np.atleast_1d(u_cmd) + d[k], u_min), u_max)  # np.clip, cheaper
         x = plant_sim.step(x, u_applied)
         y = plant_sim.output(x, u_applied)
         check_finite("measured plant state", x[None], dt, k + 1)

@@ -109,8 +109,8 @@ class OutputDisturbanceFilter:
 
     A subclass sets ``measurement_noise`` (R), ``disturbance_noise`` (Q_d) and ``state_noise`` (Q_x) and calls
     :meth:`_start`; its ``update`` predicts with :meth:`_predict` and corrects with :meth:`_correct`. Every step
-    replaces the arrays it changes rather than writing into them, so a shallow copy of ``vars(filter)`` is a
-    checkpoint (the session's rollback of a step that raises).
+    replaces the arrays it changes rather than writing into them, so a shallow copy of a filter runs on without
+    changing the original (a session filters each reading on a copy: its next state).
 
     Attributes
     ----------

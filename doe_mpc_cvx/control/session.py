@@ -28,7 +28,8 @@ readings (:mod:`~doe_mpc_cvx.control.estimator`).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Literal
+from copy import copy as shallow_copy
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from ..maths.sensitivity import output_sensitivities
 from .estimator import OutputDisturbanceFilter, filter_for, noise_covariance
 from .result import ClosedLoopResult
 from .safety import LIMIT_RTOL
-from .simulator import ModelSimulator, benchmark_reference, check_finite
+from .simulator import ModelSimulator, SensitivityCopy, benchmark_reference, check_finite
 
 if TYPE_CHECKING:
     from ..models import LinearGreyBoxModel
@@ -100,8 +101,6 @@ class ExperimentSession:
         if plan_from not in ("applied", "command"):
             raise ControllerError(f"plan_from = {plan_from!r}: use 'applied' or 'command'")
         self._plan_from = plan_from
-        self._controller = controller
-        self._observer = observer
         self._measurement_noise = measurement_noise
         dt, p = controller.dt, controller.n_outputs
         if reference is None:
@@ -124,52 +123,54 @@ class ExperimentSession:
             raise ControllerError(f"retune = {retune!r} must be a function retune(k, u_applied, y) returning a "
                                   "controller or None")
         self._retune = retune
-        self._sim = ModelSimulator(controller.model, controller.params, dt)
-        self._x = self._x_prev = self._sim.x.copy()
-        self._xi = self._xi_prev = self._sim.xi.copy()
-        self._psi = self._sim.psi(self._xi)  # the model copy's output sensitivities now (eq. 7d)
         model = controller.model
-        u0 = model.operating_point().u0 if controller.nonlinear else controller.disc.u0
-        self._u_cmd_prev = np.array(u0, dtype=float)
-        self._input_range = _input_range(controller)
-        _check_within_limits("the model's operating input u0", self._u_cmd_prev, self._input_range,
+        u0 = np.array(model.operating_point().u0 if controller.nonlinear else controller.disc.u0, dtype=float)
+        limits = _input_range(controller)
+        _check_within_limits("the model's operating input u0", u0, limits,
                              "the experiment starts there: give limits that contain it, or a model whose operating "
                              "point is within them")
-        self._u_applied_prev = self._u_cmd_prev.copy()
-        self._plan = np.zeros(controller.n_vars)
-        n_p = len(controller.params)
-        self._relative_information = np.zeros((n_p, n_p))
-        self._information = np.zeros((n_p, n_p))
-        self._u_cmd: list[np.ndarray] = []
-        self._measured = _History(controller.n_inputs, controller.n_outputs)  # applied inputs, measured outputs
-        self._slack: list[float] = []
-        self._times: list[float] = []
-        self._r: list[float] = []
-        self._status: list[str] = []
-        self._finished = False
+        sim = ModelSimulator(model, controller.params, dt)
+        copy = sim.start_copy()
+        n_p, m = len(controller.params), controller.n_inputs
+        self._state = _Sample(
+            k=0, measured=0, finished=False, controller=controller, limits=limits, sim=sim, copy=copy,
+            xi_prev=copy.xi, x=copy.x, x_prev=copy.x, relative_information=np.zeros((n_p, n_p)),
+            information=np.zeros((n_p, n_p)), u_applied_prev=u0, u_cmd_prev=u0, plan=np.zeros(controller.n_vars),
+            observer=shallow_copy(observer) if isinstance(observer, OutputDisturbanceFilter) else observer)
+        # the record: rows at and beyond the committed counts are scratch a step writes before it commits
+        self._u_cmd, self._u_applied = np.empty((n, m)), np.empty((n, m))
+        self._y = np.empty((n, p))
+        self._slack, self._times, self._r = np.empty(n), np.empty(n), np.empty(n)
+        self._status = [""] * n
 
     # --- what the experiment has so far -------------------------------------------------------------------------
     @property
     def controller(self) -> DoeMpc:
         """The controller in charge (the latest one after a retune)."""
-        return self._controller
+        return self._state.controller
 
     @property
     def k(self) -> int:
         """Number of commands given so far (the index of the next one)."""
-        return len(self._u_cmd)
+        return self._state.k
 
     @property
     def information(self) -> np.ndarray:
         """Fisher-information matrix (P, P) of the samples measured so far (eq. 5), from the controller's model
         driven by the applied input, with ``sigma = 1`` output unit (the convention of
         :attr:`ClosedLoopResult.fim <doe_mpc_cvx.control.result.ClosedLoopResult.fim>`)."""
-        return self._information.copy()
+        return self._state.information.copy()
 
     @property
     def plan(self) -> np.ndarray:
         """The latest plan of input increments (N m, step-major) the last command was taken from."""
-        return self._plan.copy()
+        return self._state.plan.copy()
+
+    @property
+    def observer(self) -> OutputDisturbanceFilter | str:
+        """The state observer: the session's Kalman filter once it runs (a copy of one given), else the option
+        given."""
+        return self._state.observer
 
     # --- one sample ---------------------------------------------------------------------------------------------
     def step(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None = None,
@@ -191,94 +192,83 @@ class ExperimentSession:
         -------
         The absolute command (a float for one input, an array for several) within the hard amplitude and rate
         limits; after a failed solve the fallback move (the step's status says why).
+
+        The step builds the session's next state and assigns it once, at its end: an error or an interrupt
+        mid-step books nothing, and the step can be called again.
         """
-        if self._finished:
+        s = self._state
+        if s.finished:
             raise SignalError("the session is finished; start a new one with ctrl.start(...)")
-        if self.k >= self.n_steps:
+        if s.k >= self.n_steps:
             raise SignalError(f"the session has given its n_steps = {self.n_steps} commands: call finish(y) and "
                               "result(), or start it with a larger n_steps")
-        y_meas, x_meas = self._measurement(y_measured, x_measured)
-        applied = self._applied(u_applied) if self.k > 0 else None
-        saved = self._checkpoint()
-        try:
-            return self._advance(y_meas, x_meas, applied)
-        except BaseException:  # an error or an interrupt mid-step books nothing: the step can be called again
-            self._rollback(saved)
-            raise
-
-    def _advance(self, y_meas: np.ndarray, x_meas: np.ndarray | None, applied: np.ndarray | None
-                 ) -> float | np.ndarray:
-        """:meth:`step` after its arguments were checked: book the interval, retune, solve, record the command."""
-        x, y = self._estimate(y_meas, x_meas, applied)
+        y_meas, x_meas = self._measurement(s, y_measured, x_measured)
+        applied = self._applied(s, u_applied) if s.k > 0 else None
+        x, y, observer = self._estimate(s, y_meas, x_meas, applied)
         if applied is not None:
-            self._book(applied, y_meas)
-            self._x_prev, self._x = self._x, x
+            s = self._booked(s, applied, y_meas)._replace(x=x, x_prev=s.x, observer=observer)
         else:  # the experiment starts at the first measured state, at rest unless the model's start is given
-            drift, drift_xi = self._sim.start_increment()
-            self._x, self._x_prev = x, x - drift
-            self._xi_prev = self._xi - drift_xi
-        k = self.k
+            drift, drift_xi = s.sim.start_increment()
+            s = s._replace(x=x, x_prev=x - drift, xi_prev=s.copy.xi - drift_xi, observer=observer)
+        k = s.k
         if self._retune is not None:
-            new = self._retune(k, self._measured.inputs, self._measured.outputs)
+            new = self._retune(k, _view(self._u_applied[: s.measured]), _view(self._y[: s.measured]))
             if new is not None:
-                self.replace_controller(new)
-        if self._controller.model is not self._sim.model:  # ctrl.retarget(...) between two steps: as a retune
-            self.replace_controller(self._controller)
-        ctrl, m = self._controller, self._controller.n_inputs
-        psi_now = self._psi
+                s = self._replayed(s, new)
+        if s.controller.model is not s.sim.model:  # ctrl.retarget(...) between two steps: as a retune
+            s = self._replayed(s, s.controller)
+        ctrl, m = s.controller, s.controller.n_inputs
         if ctrl.nonlinear:
-            ctrl.linearise(x, self._u_applied_prev, self._xi, psi_now)
-            state = ctrl.augmented.state(x - self._x_prev, self._xi - self._xi_prev, np.zeros(ctrl.n_outputs),
-                                         np.zeros(psi_now.shape))
+            ctrl.linearise(x, s.u_applied_prev, s.copy.xi, s.copy.psi)
+            state = ctrl.augmented.state(x - s.x_prev, s.copy.xi - s.xi_prev, np.zeros(ctrl.n_outputs),
+                                         np.zeros(s.copy.psi.shape))
         else:
             sens = ctrl.disc
-            state = ctrl.augmented.state(x - self._x_prev, self._xi - self._xi_prev, y - sens.y0,
-                                         psi_now - sens.psi0)
-        shifted = np.append(self._plan[m:], np.zeros(m))
-        u_prev = applied if applied is not None and self._plan_from == "applied" else self._u_cmd_prev
+            state = ctrl.augmented.state(x - s.x_prev, s.copy.xi - s.xi_prev, y - sens.y0, s.copy.psi - sens.psi0)
+        shifted = np.concatenate((s.plan[m:], np.zeros(m)))
+        u_prev = applied if applied is not None and self._plan_from == "applied" else s.u_cmd_prev
         result = ctrl.solve(state, u_prev, self._reference_rows(k, k + ctrl.horizon),
-                            information=self._relative_information, plan=shifted)
-        self._plan = result.du_plan if result.ok else ctrl.fallback(self._plan, u_prev)
-        self._status.append(str(result.status))
-        self._slack.append(result.slack_max if result.ok else np.nan)
-        self._times.append(result.solve_time_s)
-        self._r.append(ctrl.r)
-        u_min, u_max, du_max, _, _ = self._input_range
+                            information=s.relative_information, plan=shifted)
+        plan = result.du_plan if result.ok else ctrl.fallback(s.plan, u_prev)
+        u_min, u_max, du_max, _, _ = s.limits
         # the plan keeps the limits to the solver's round-off (the limit guard's tolerance); the command keeps them
         # exactly, so that a bench's own strict interlock never sees u_max + 1e-15
-        u_cmd = np.clip(u_prev + np.clip(self._plan[:m], -du_max, du_max), u_min, u_max)
-        self._u_cmd.append(u_cmd)
-        self._u_cmd_prev = u_cmd
-        return self._as_command(u_cmd)
+        u_cmd = np.minimum(np.maximum(u_prev + np.minimum(np.maximum(plan[:m], -du_max), du_max), u_min), u_max)
+        self._u_cmd[k], self._status[k] = u_cmd, str(result.status)
+        self._slack[k] = result.slack_max if result.ok else np.nan
+        self._times[k], self._r[k] = result.solve_time_s, ctrl.r
+        self._state = s._replace(k=k + 1, plan=plan, u_cmd_prev=u_cmd)
+        return float(u_cmd[0]) if m == 1 else u_cmd.copy()
 
     def finish(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None = None,
                u_applied: float | np.ndarray | None = None) -> None:
         """Book the last interval (its measured output and applied input, as in :meth:`step`) without a command."""
-        if self._finished or self.k == 0:
+        s = self._state
+        if s.finished or s.k == 0:
             raise SignalError("finish() books the interval after the last command: call step() first, once")
-        y, _ = self._measurement(y_measured, x_measured)
-        self._book(self._applied(u_applied), y)
-        self._finished = True
+        y, _ = self._measurement(s, y_measured, x_measured)
+        self._state = self._booked(s, self._applied(s, u_applied), y)._replace(finished=True)
 
     def replace_controller(self, controller: DoeMpc) -> None:
         """Hand the experiment to another controller (same parameters and horizon, e.g. rebuilt on re-estimated
         parameters): its sensitivity-model copy and the information so far are replayed over the inputs applied so
         far (adaptive design)."""
-        _check_replacement(self._controller, controller)
+        self._state = self._replayed(self._state, controller)
+
+    def _replayed(self, s: _Sample, controller: DoeMpc) -> _Sample:
+        """:meth:`replace_controller` as the next state, the session's own left as it is."""
+        _check_replacement(s.controller, controller)
         sim = ModelSimulator(controller.model, controller.params, controller.dt)
-        xi = xi_prev = sim.xi.copy()
+        copy = sim.start_copy()
+        xi_prev = copy.xi
         n_p = len(controller.params)
         relative, absolute = np.zeros((n_p, n_p)), np.zeros((n_p, n_p))
-        for u_k in self._measured.input_rows:
-            xi_prev, xi = xi, sim.step_sensitivity(u_k)
-            psi = sim.psi(xi)
-            relative = relative + controller.information_increment(psi)
-            absolute = absolute + psi @ psi.T
-        self._controller = controller
-        self._input_range = _input_range(controller)
-        self._sim, self._xi, self._xi_prev = sim, xi, xi_prev
-        self._psi = sim.psi(xi)
-        self._relative_information, self._information = relative, absolute
+        for u_k in self._u_applied[: s.measured]:
+            xi_prev, copy = copy.xi, sim.advance(copy, u_k)
+            relative = relative + controller.information_increment(copy.psi)
+            absolute = absolute + copy.psi @ copy.psi.T
+        return s._replace(controller=controller, limits=_input_range(controller), sim=sim, copy=copy,
+                          xi_prev=xi_prev, relative_information=relative, information=absolute)
 
     # --- the record ---------------------------------------------------------------------------------------------
     def result(self, plant: LinearGreyBoxModel | None = None, disturbance: str = "none",
@@ -293,14 +283,15 @@ class ExperimentSession:
         disturbance, disturbance_t
             Description and time of a disturbance, for the record (a simulation's :class:`InputStep`).
         """
-        n = self._measured.n
+        s = self._state
+        n = s.measured
         if n == 0:
             raise SignalError("no interval has been measured yet: call step() and then step() or finish() with the "
                               "output after the command")
-        ctrl = self._controller
+        ctrl = s.controller
         plant = plant or ctrl.model
         m, p, params = ctrl.n_inputs, ctrl.n_outputs, ctrl.params
-        u_cmd, u_app, y = np.array(self._u_cmd[:n]), self._measured.input_rows.copy(), self._measured.output_rows.copy()
+        u_cmd, u_app, y = self._u_cmd[:n].copy(), self._u_applied[:n].copy(), self._y[:n].copy()
         _, psi = output_sensitivities(plant, u_app if m > 1 else u_app[:, 0], params, ctrl.dt)
         fim = np.einsum("kio,kjo->ij", psi, psi)
         single = m == 1 and p == 1 and len(params) == 1
@@ -312,8 +303,8 @@ class ExperimentSession:
             y=y[:, 0] if p == 1 else y,
             y_ref=self._reference_rows(0, n)[:, 0] if p == 1 else self._reference_rows(0, n),
             psi=psi[:, 0, 0] if single else psi,
-            slack_kpa=np.array(self._slack[:n]),
-            solve_times_s=np.array(self._times[:n]),
+            slack_kpa=self._slack[:n].copy(),
+            solve_times_s=self._times[:n].copy(),
             status=tuple(self._status[:n]),
             fisher=float(fim[0, 0]) if len(params) == 1 else None,
             disturbance=disturbance,
@@ -322,7 +313,7 @@ class ExperimentSession:
             plant=plant,
             limits=ctrl.limits,
             fim=fim,
-            r=np.array(self._r[:n]),
+            r=self._r[:n].copy(),
             warnings=self._measurement_warnings(),
         )
 
@@ -331,11 +322,12 @@ class ExperimentSession:
         least :data:`STUCK_SAMPLES` identical readings of an output during which the applied input moved (a stuck
         sensor, which the filter cannot reject: it tells the filter that nothing happens)."""
         notes = []
-        observer = self._observer
+        s = self._state
+        observer = s.observer
         if isinstance(observer, OutputDisturbanceFilter) and observer.rejected:
             notes.append(f"{observer.rejected} readings failed the filter's innovation test and were not used "
                          f"({observer.resets} runs of them taken as a real change of the output)")
-        u, y = self._measured.input_rows, self._measured.output_rows
+        u, y = self._u_applied[: s.measured], self._y[: s.measured]
         same = np.all(y[1:] == y[:-1], axis=1)  # reading k + 1 equals reading k
         moved = np.any(u[1:] != u[:-1], axis=1)
         start = 0
@@ -344,7 +336,7 @@ class ExperimentSession:
                 continue
             if k - start + 1 >= STUCK_SAMPLES and moved[start:k].any():
                 notes.append(f"the outputs read {y[start].tolist()} for {k - start + 1} samples from sample "
-                             f"{start + 1} (t = {(start + 1) * self._controller.dt:g}) while the input moved: a stuck "
+                             f"{start + 1} (t = {(start + 1) * s.controller.dt:g}) while the input moved: a stuck "
                              "sensor? The design and its information assume the readings are real")
             start = k + 1
         return tuple(notes)
@@ -356,98 +348,99 @@ class ExperimentSession:
             return self._ref[start:stop]
         return self._ref[np.minimum(np.arange(start, stop), self._ref.shape[0] - 1)]
 
-    #: What a step replaces (arrays are replaced, never written in place) and the record lists it appends to.
-    _STEP_STATE = ("_x", "_x_prev", "_xi", "_xi_prev", "_psi", "_relative_information", "_information",
-                   "_u_applied_prev", "_plan", "_u_cmd_prev", "_controller", "_input_range", "_sim", "_observer")
-    _RECORD = ("_status", "_slack", "_times", "_r", "_u_cmd")
-
-    def _checkpoint(self) -> tuple:
-        """What a step changes: :data:`_STEP_STATE`, the record lists' lengths and the number of measured
-        intervals, and the attributes of the two objects a step updates (the sensitivity-model copy, a Kalman
-        filter); :meth:`_rollback` puts them back."""
-        return (tuple(getattr(self, name) for name in self._STEP_STATE),
-                tuple(len(getattr(self, name)) for name in self._RECORD), self._measured.n,
-                dict(vars(self._sim)),
-                dict(vars(self._observer)) if isinstance(self._observer, OutputDisturbanceFilter) else None)
-
-    def _rollback(self, saved: tuple) -> None:
-        state, lengths, measured, sim, observer = saved
-        for name, value in zip(self._STEP_STATE, state, strict=True):
-            setattr(self, name, value)
-        for name, length in zip(self._RECORD, lengths, strict=True):
-            del getattr(self, name)[length:]
-        self._measured.n = measured
-        vars(self._sim).update(sim)
-        if observer is not None:
-            vars(self._observer).update(observer)
-
-    def _measurement(self, y_measured: float | np.ndarray, x_measured: np.ndarray | None
+    def _measurement(self, s: _Sample, y_measured: float | np.ndarray, x_measured: np.ndarray | None
                      ) -> tuple[np.ndarray, np.ndarray | None]:
-        ctrl, sample = self._controller, self.k
+        ctrl = s.controller
         y = _real_values(y_measured, "y_measured")
         if y.shape != (ctrl.n_outputs,):
             raise SignalError(f"y_measured has shape {np.shape(y_measured)}; give one value per output "
                               f"({ctrl.n_outputs})")
-        check_finite("measured output", y[None], ctrl.dt, sample)
+        check_finite("measured output", y[None], ctrl.dt, s.k)
         if x_measured is None:
             return y, None
         x = _real_values(x_measured, "x_measured")
-        if x.shape != self._x.shape:
-            raise SignalError(f"x_measured has shape {np.shape(x_measured)}; the model has {self._x.size} states")
-        check_finite("measured state", x[None], ctrl.dt, sample)
+        if x.shape != s.x.shape:
+            raise SignalError(f"x_measured has shape {np.shape(x_measured)}; the model has {s.x.size} states")
+        check_finite("measured state", x[None], ctrl.dt, s.k)
         return y, x
 
-    def _estimate(self, y: np.ndarray, x_measured: np.ndarray | None, applied: np.ndarray | None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        """The state and output the MPC starts from: measured, recovered from the outputs, or filtered."""
+    def _estimate(self, s: _Sample, y: np.ndarray, x_measured: np.ndarray | None, applied: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray, OutputDisturbanceFilter | str]:
+        """The state and output the MPC starts from (measured, recovered from the outputs, or filtered) and the
+        observer after this reading (a filter's next state is a new copy: the session's own is left as it is)."""
+        observer = s.observer
         if x_measured is not None:
-            return x_measured, y
-        ctrl = self._controller
+            return x_measured, y, observer
+        ctrl = s.controller
         c = ctrl.disc.C
         invertible = not ctrl.nonlinear and c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
-        if self._observer == "output" or (self._observer == "auto" and invertible):
+        if observer == "output" or (observer == "auto" and invertible):
             if not invertible:
                 raise ControllerError("this model's state cannot be recovered from its outputs (a nonlinear model, "
                                       "or fewer outputs than states): pass x_measured to step(), or start the "
                                       "session with observer='kalman'")
             disc = ctrl.disc
             u_held = disc.u0 if applied is None else applied
-            return self._sim.x0 + np.linalg.solve(c, y - disc.y0 - disc.D @ (u_held - disc.u0)), y
-        if not isinstance(self._observer, OutputDisturbanceFilter):
+            return s.sim.x0 + np.linalg.solve(c, y - disc.y0 - disc.D @ (u_held - disc.u0)), y, observer
+        if isinstance(observer, OutputDisturbanceFilter):
+            observer = shallow_copy(observer)
+        else:
             noise = ctrl.sigma if self._measurement_noise is None else self._measurement_noise
-            self._observer = filter_for(ctrl, noise_covariance(noise, ctrl.n_outputs, "measurement_noise"))
-        return self._observer.update(applied, y)
+            observer = filter_for(ctrl, noise_covariance(noise, ctrl.n_outputs, "measurement_noise"))
+        return *observer.update(applied, y), observer
 
-    @property
-    def observer(self) -> OutputDisturbanceFilter | str:
-        """The state observer: the session's Kalman filter once it runs, else the option given."""
-        return self._observer
-
-    def _applied(self, u_applied: float | np.ndarray | None) -> np.ndarray:
+    def _applied(self, s: _Sample, u_applied: float | np.ndarray | None) -> np.ndarray:
         if u_applied is None:
-            return self._u_cmd_prev.copy()
-        ctrl = self._controller
+            return s.u_cmd_prev
+        ctrl = s.controller
         u = _real_values(u_applied, "u_applied")
         if u.shape != (ctrl.n_inputs,):
             raise SignalError(f"u_applied has shape {np.shape(u_applied)}; give one value per input ({ctrl.n_inputs})")
-        check_finite("applied input", u[None], ctrl.dt, self.k - 1)
-        _check_within_limits(f"u_applied at sample {self.k - 1}", u, self._input_range,
+        check_finite("applied input", u[None], ctrl.dt, s.k - 1)
+        _check_within_limits(f"u_applied at sample {s.k - 1}", u, s.limits,
                              "no next command could then keep both the amplitude and the rate limit: bring the "
                              "bench back within its limits (or widen them) and call step() again")
         return u
 
-    def _book(self, u_applied: np.ndarray, y: np.ndarray) -> None:
-        """The interval that just ended: applied input, output after it, and the sensitivity copy (eqs. 7a, 7c)."""
-        self._measured.append(u_applied, y)
-        self._xi_prev = self._xi
-        self._xi = self._sim.step_sensitivity(u_applied)
-        psi = self._psi = self._sim.psi(self._xi)
-        self._relative_information = self._relative_information + self._controller.information_increment(psi)
-        self._information = self._information + psi @ psi.T
-        self._u_applied_prev = u_applied
+    def _booked(self, s: _Sample, u_applied: np.ndarray, y: np.ndarray) -> _Sample:
+        """The state with the interval that just ended booked: its applied input and the output after it (record
+        rows written, counted by the new state), the sensitivity copy advanced (eqs. 7a, 7c) and its information
+        (eq. 5)."""
+        n = s.measured
+        self._u_applied[n], self._y[n] = u_applied, y
+        copy = s.sim.advance(s.copy, u_applied)
+        psi = copy.psi
+        return s._replace(measured=n + 1, copy=copy, xi_prev=s.copy.xi, u_applied_prev=u_applied,
+                          relative_information=s.relative_information + s.controller.information_increment(psi),
+                          information=s.information + psi @ psi.T)
 
-    def _as_command(self, u: np.ndarray) -> float | np.ndarray:
-        return float(u[0]) if u.size == 1 else u.copy()
+
+class _Sample(NamedTuple):
+    """What an :class:`ExperimentSession` carries from one sample to the next, replaced whole by each step.
+
+    ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); the controller
+    in charge and its amplitude and rate limits (:func:`_input_range`); the sensitivity-model copy (``sim``,
+    ``copy``, with its output sensitivities; ``xi_prev`` its state sensitivities one sample earlier); the
+    measured state ``x`` now and one sample earlier; the information so far, relative (the criterion's) and
+    absolute; the last applied input and command; the last plan; the observer (a filter is replaced by a new
+    copy at each reading)."""
+
+    k: int
+    measured: int
+    finished: bool
+    controller: DoeMpc
+    limits: tuple[np.ndarray, ...]
+    sim: ModelSimulator
+    copy: SensitivityCopy
+    xi_prev: np.ndarray
+    x: np.ndarray
+    x_prev: np.ndarray
+    relative_information: np.ndarray
+    information: np.ndarray
+    u_applied_prev: np.ndarray
+    u_cmd_prev: np.ndarray
+    plan: np.ndarray
+    observer: OutputDisturbanceFilter | str
 
 
 def _reference_matrix(reference: np.ndarray, n_outputs: int) -> np.ndarray:
@@ -468,44 +461,6 @@ def _reference_matrix(reference: np.ndarray, n_outputs: int) -> np.ndarray:
     return arr
 
 
-class _History:
-    """The applied inputs and measured outputs of the intervals booked so far: the first :attr:`n` rows of arrays
-    that double when full (appending is amortised constant time, and nothing is allocated for samples not yet
-    measured). Rows below :attr:`n` are never written again, so a view handed out stays valid."""
-
-    def __init__(self, n_inputs: int, n_outputs: int) -> None:
-        self.n = 0
-        self._u = np.empty((64, n_inputs))
-        self._y = np.empty((64, n_outputs))
-
-    def append(self, u_applied: np.ndarray, y: np.ndarray) -> None:
-        if self.n == self._u.shape[0]:
-            self._u = np.concatenate([self._u, np.empty_like(self._u)])
-            self._y = np.concatenate([self._y, np.empty_like(self._y)])
-        self._u[self.n], self._y[self.n] = u_applied, y
-        self.n += 1
-
-    @property
-    def input_rows(self) -> np.ndarray:
-        """(n, m): one applied input per booked interval."""
-        return self._u[: self.n]
-
-    @property
-    def output_rows(self) -> np.ndarray:
-        """(n, p): the output measured after each booked interval."""
-        return self._y[: self.n]
-
-    @property
-    def inputs(self) -> np.ndarray:
-        """The applied inputs as the retune hook gets them (see :func:`_view`)."""
-        return _view(self.input_rows)
-
-    @property
-    def outputs(self) -> np.ndarray:
-        """The measured outputs as the retune hook gets them (see :func:`_view`)."""
-        return _view(self.output_rows)
-
-
 def _view(rows: np.ndarray) -> np.ndarray:
     """Rows as (k, width), one-dimensional for one channel as in :class:`ClosedLoopResult`; read-only."""
     view = rows[:, 0] if rows.shape[1] == 1 else rows[:]
@@ -519,7 +474,7 @@ def _real_values(value: object, what: str) -> np.ndarray:
     arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
     if arr.dtype.kind not in "iuf":
         raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
-    return np.atleast_1d(arr.astype(float))  # a copy: a bench may reuse its buffer for the next reading
+    return np.array(arr, dtype=float, ndmin=1)  # a copy: a bench may reuse its buffer for the next reading
 
 
 def _input_range(controller: DoeMpc) -> tuple[np.ndarray, ...]:

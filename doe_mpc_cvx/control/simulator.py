@@ -7,6 +7,8 @@ input actually applied, that an :class:`~doe_mpc_cvx.control.session.ExperimentS
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..errors import SignalError
@@ -15,12 +17,27 @@ from ..maths.signals import polarization_curve
 from ..models import CathodeModel, LinearGreyBoxModel
 
 
+class SensitivityCopy(NamedTuple):
+    """The state of a model copy driven by the applied input (eqs. 7a-7d): absolute state ``x``, the chosen
+    parameters' state sensitivities ``xi`` (P, n), the input ``u`` held over the last interval and the total output
+    sensitivities ``psi`` (P, p) there; ``full_xi`` is every parameter's (a nonlinear model's RK4 propagates them
+    all), else None. Immutable: a step makes a new one."""
+
+    x: np.ndarray
+    xi: np.ndarray
+    u: np.ndarray
+    psi: np.ndarray
+    full_xi: np.ndarray | None
+
+
 class ModelSimulator:
     """A model started at its start point, stepped by exact ZOH (linear) or RK4 (nonlinear), with sensitivities.
 
-    ``x`` is the absolute state; ``xi`` (P, n) the total state sensitivities for a nonlinear model (from
-    ``dx0/dtheta``) and the deviation sensitivities of eq. (7c) for a linear one (from 0). ``u`` is the input held
-    over the last interval (``u0`` at the start), which an output with a feedthrough sees.
+    As a plant, :meth:`step` and :meth:`output` map an absolute state and input to the next state and the output.
+    As the controller's sensitivity-model copy, :meth:`start_copy` and :meth:`advance` give a
+    :class:`SensitivityCopy`: ``xi`` holds the total state sensitivities for a nonlinear model (from
+    ``dx0/dtheta``) and the deviation sensitivities of eq. (7c) for a linear one (from 0). ``x`` and ``u`` are the
+    start state and the start input (``u0``, which an output with a feedthrough sees).
 
     Parameters
     ----------
@@ -40,22 +57,33 @@ class ModelSimulator:
         self.u = np.array(op.u0, dtype=float)
         if self.nonlinear:
             self.index = [model.param_names.index(name) for name in params]
-            self.full_xi = model.steady_state_sensitivity()
-            self.xi = self.full_xi[self.index]
-        else:
-            self.disc = discretise(model, params, dt)
-            self.x0 = self.x.copy()
-            self.xi = np.zeros((len(params), self.disc.n_states))
-        self._xs = self.x.copy()
+            return
+        disc = self.disc = discretise(model, params, dt)
+        self.x0 = self.x.copy()
+        n, n_p, p = disc.n_states, len(params), disc.n_outputs
+        # eqs. (7a, 7c) and (7d) as one matrix each on the deviations [x - x0, xi (parameter-major), u - u0]
+        eye = np.eye(n_p)
+        self._advance = np.block([[disc.Ad, np.zeros((n, n_p * n)), disc.Bd],
+                                  [disc.Ad_th.reshape(n_p * n, n), np.kron(eye, disc.Ad),
+                                   disc.Bd_th.reshape(n_p * n, -1)]])
+        self._psi = np.hstack([disc.C_th.reshape(n_p * p, n), np.kron(eye, disc.C), disc.D_th.reshape(n_p * p, -1)])
+
+    def start_copy(self) -> SensitivityCopy:
+        """The model copy at the start: the start state and input, the start's sensitivities."""
+        if self.nonlinear:
+            return self._nonlinear_copy(self.x.copy(), self.u.copy(), self.model.steady_state_sensitivity())
+        return SensitivityCopy(self.x.copy(), np.zeros((len(self.disc.params), self.disc.n_states)), self.u.copy(),
+                               self.disc.psi0.copy(), None)
 
     def start_increment(self) -> tuple[np.ndarray, np.ndarray]:
         """The state and sensitivity increments ``(dx (n,), dxi (P, n))`` of one sample at the start input from
         the start: zero at a steady start, the free drift at a start given with ``steady_state=False`` (the
         velocity form's increments of the first step, eq. 18)."""
+        start = self.start_copy()
         if not self.nonlinear or getattr(self.model, "steady_state", True):
-            return np.zeros_like(self.x), np.zeros_like(self.xi)
-        x1, xi1 = self.model.rk4_step(self.x, self.u, self.dt, self.full_xi)
-        return x1 - self.x, (xi1 - self.full_xi)[self.index]
+            return np.zeros_like(start.x), np.zeros_like(start.xi)
+        x1, xi1 = self.model.rk4_step(start.x, start.u, self.dt, start.full_xi)
+        return x1 - start.x, (xi1 - start.full_xi)[self.index]
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The next absolute state after input ``u`` held for ``dt``."""
@@ -71,26 +99,21 @@ class ModelSimulator:
         disc = self.disc
         return disc.y0 + disc.C @ (x - self.x0) + disc.D @ (u - disc.u0)
 
-    def step_sensitivity(self, u: np.ndarray) -> np.ndarray:
-        """Advance the model's own state and sensitivities by input ``u``; return the new ``xi`` (P, n)."""
-        self.u = u
+    def advance(self, copy: SensitivityCopy, u: np.ndarray) -> SensitivityCopy:
+        """The model copy after input ``u`` held for one sample (eqs. 7a, 7c) and its output sensitivities (7d)."""
         if self.nonlinear:
-            self._xs, self.full_xi = self.model.rk4_step(self._xs, u, self.dt, self.full_xi)
-            self.xi = self.full_xi[self.index]
-            return self.xi
-        disc, x_dev = self.disc, self._xs - self.x0
+            x, full_xi = self.model.rk4_step(copy.x, u, self.dt, copy.full_xi)
+            return self._nonlinear_copy(x, u, full_xi)
+        disc, n = self.disc, self.disc.n_states
         u_dev = u - disc.u0
-        self.xi = disc.Ad_th @ x_dev + self.xi @ disc.Ad.T + disc.Bd_th @ u_dev  # eq. (7c), uses x_k
-        self._xs = self.x0 + disc.Ad @ x_dev + disc.Bd @ u_dev  # eq. (7a)
-        return self.xi
+        moved = self._advance @ np.concatenate((copy.x - self.x0, copy.xi.ravel(), u_dev))  # eq. (7c) uses x_k
+        xi = moved[n:].reshape(copy.xi.shape)
+        psi = disc.psi0 + (self._psi @ np.concatenate((moved, u_dev))).reshape(disc.psi0.shape)
+        return SensitivityCopy(self.x0 + moved[:n], xi, u, psi, None)
 
-    def psi(self, xi: np.ndarray) -> np.ndarray:
-        """Total output sensitivities (P, p) of the model's own state with state sensitivities ``xi``."""
-        if self.nonlinear:
-            _, psi = self.model.output(self._xs, self.full_xi, self.u)
-            return psi[self.index]
-        disc = self.disc
-        return disc.psi0 + disc.C_th @ (self._xs - self.x0) + xi @ disc.C.T + disc.D_th @ (self.u - disc.u0)
+    def _nonlinear_copy(self, x: np.ndarray, u: np.ndarray, full_xi: np.ndarray) -> SensitivityCopy:
+        _, psi = self.model.output(x, full_xi, u)
+        return SensitivityCopy(x, full_xi[self.index], u, psi[self.index], full_xi)
 
 
 def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int = 1) -> None:
