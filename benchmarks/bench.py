@@ -339,8 +339,9 @@ FOLD_STEP_PARTS = (
     ("fastqp", "confirmed_optimum", "KKT check of the guessed working set (every step after the first)"),
     ("fastqp", "FastQp._update_matrices",
      "DAQP update with the new H, where the check failed (factorisation, products with the rows)"),
-    ("penalty", "penalised_hessian", "H from the folded matrix (r spectral: from its eigendecomposition)"),
-    ("penalty", "r_min", "r_min (the folded matrix's eigendecomposition, r spectral: with its vectors)"),
+    ("penalty", "penalised_hessian",
+     "H from the folded matrix (r spectral: the eigenvectors of its concave or convex side, the smaller)"),
+    ("penalty", "r_min", "r_min (the folded matrix's eigenvalues)"),
     ("qp", "PredictionRows.weighted", "information rows weighted by W^(1/2)"),
     ("fastqp", "_Varying.apply", "reduced H and f from the Hessian factor"),
 )

@@ -211,10 +211,10 @@ class DoeMpc:
         # initial W at the steady operating point, no information so far and a zero plan
         self._weight = self._weight_at(np.zeros(self._augmented.A.shape[0]), None, np.zeros(self.n_vars))
         weighted = self._rows.weighted(self._weight)
-        self._r_min, folded, lam_max, eig = self._bound(weighted[0])
+        self._r_min, folded, lam_max, lam = self._bound(weighted[0])
         self._floor = R_AUTO_FLOOR * lam_max
         self._r = choose_r(s.r, s.convexify, self._r_min, self._floor)
-        self._set_hessian(folded, eig)
+        self._set_hessian(folded, lam)
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(self._r, self._r_min)
         self._check_conditioning(s.slack_penalty, weighted[0])
@@ -439,16 +439,17 @@ class DoeMpc:
             fim = fim + information
         return self._criterion.weight(fim, self._trace_weights)
 
-    def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float, tuple[np.ndarray, np.ndarray] | None]:
-        """:func:`~doe_mpc_cvx.control.penalty.r_min`, with the eigenvectors where ``r="spectral"`` needs them."""
-        rows, spectral = self._rows, self.settings.r == "spectral" and self.convexify == "fold"
-        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon,
-                     vectors=spectral)
+    def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float, np.ndarray]:
+        """:func:`~doe_mpc_cvx.control.penalty.r_min` at the weighted information rows."""
+        rows = self._rows
+        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon)
 
-    def _set_hessian(self, folded: np.ndarray, eig: tuple[np.ndarray, np.ndarray] | None) -> None:
-        """``H`` at the folded matrix (its eigendecomposition where ``r="spectral"``) and ``r``; its eigenvalues
-        are computed when first asked for."""
-        self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify, eig)
+    def _set_hessian(self, folded: np.ndarray, lam: np.ndarray) -> None:
+        """``H`` at the folded matrix (with its eigenvalues ``lam`` where ``r="spectral"``) and ``r``; its
+        eigenvalues are computed when first asked for."""
+        spectral = self.settings.r == "spectral" and self.convexify == "fold"
+        self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify,
+                                          lam if spectral else None)
         self._hessian_eigenvalues: np.ndarray | None = None
 
     def _step_hessian_factor(self) -> np.ndarray:
@@ -615,10 +616,10 @@ class DoeMpc:
             self._weight = self._weight_at(state, information, plan)
         weighted = self._rows.weighted(self._weight)
         if self._hessian_varies:
-            self._r_min, folded, lam_max, eig = self._bound(weighted[0])
+            self._r_min, folded, lam_max, lam = self._bound(weighted[0])
             self._floor = R_AUTO_FLOOR * lam_max
             self._r = choose_r(self.settings.r, self.convexify, self._r_min, self._floor, strict=False)
-            self._set_hessian(folded, eig)
+            self._set_hessian(folded, lam)
             self._step_values["hessian_factor"] = self._step_hessian_factor()
         self._qp = self._qp_data(weighted)
         if self.nonlinear:

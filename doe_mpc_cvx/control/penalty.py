@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import scipy.linalg
 
 from ..errors import ControllerError, HessianNotPositiveDefiniteError
 
@@ -46,27 +47,24 @@ PenaltyChoice = float | Literal["auto", "spectral"] | RMinFactor
 
 
 def r_min(tracking: np.ndarray, tracking_lambda_max: float, info_rows: np.ndarray, q_I: float, q_R: float, dt: float,
-          horizon: int, vectors: bool = False
-          ) -> tuple[float, np.ndarray, float, tuple[np.ndarray, np.ndarray] | None]:
+          horizon: int) -> tuple[float, np.ndarray, float, np.ndarray]:
     """The paper's bound ``r_min`` for the weighted information rows ``info_rows`` (the folded ``Phi' Q Phi`` is
     ``tracking - q_I info_rows' info_rows``), that folded matrix, ``lambda_max`` of the tracking term (given:
-    ``tracking_lambda_max``; of the folded matrix where ``q_R = 0``), the scale of the floor, and with ``vectors``
-    the folded matrix's eigendecomposition ``(lam, vec)`` (one decomposition for ``r_min`` and
-    :func:`penalised_hessian`'s spectral ``R``; else None)."""
+    ``tracking_lambda_max``; of the folded matrix where ``q_R = 0``), the scale of the floor, and the folded
+    matrix's eigenvalues (ascending; :func:`penalised_hessian`'s spectral ``R`` takes them)."""
     with np.errstate(over="ignore", invalid="ignore"):
         folded = tracking - q_I * info_rows.T @ info_rows
     if not np.all(np.isfinite(folded)):
         raise ControllerError(f"q_I = {q_I:.6g} times the squared sensitivities overflows double precision: "
                               "lower q_I (the information weight per squared y_scale unit of relative output "
                               "sensitivity) or rescale y_scale and sigma (both in the model's output units)")
-    eig = np.linalg.eigh(folded) if vectors else None
-    lam = np.linalg.eigvalsh(folded) if eig is None else eig[0]
+    lam = np.linalg.eigvalsh(folded)
     lam_max_tracking = tracking_lambda_max if q_R > 0 else float(abs(lam).max())
     if lam_max_tracking == 0.0:
         raise ControllerError("the model's output does not respond to the input within the horizon (every "
                               "predicted output increment is 0): check the model's parameters and time constants "
                               f"against dt = {dt:g} s and horizon = {horizon}")
-    return max(0.0, float(-lam[0])), folded, lam_max_tracking, eig
+    return max(0.0, float(-lam[0])), folded, lam_max_tracking, lam
 
 
 def choose_r(given: PenaltyChoice, convexify: str, bound: float, floor: float, *, strict: bool = True) -> float:
@@ -99,15 +97,27 @@ def choose_r(given: PenaltyChoice, convexify: str, bound: float, floor: float, *
 
 
 def penalised_hessian(folded: np.ndarray, tracking: np.ndarray, r: float, floor: float, convexify: str,
-                      eig: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
-    """``H`` of the QP: the folded ``Phi' Q Phi + r I`` (paper eq. 21), with the folded matrix's eigendecomposition
-    (``r="spectral"``, :func:`r_min`) that matrix with each concave direction compensated by itself, or under the
-    tangent method the tracking term plus ``r I`` and the floor (the information term is then linear, in ``g``)."""
+                      lam: np.ndarray | None) -> np.ndarray:
+    """``H`` of the QP: the folded ``Phi' Q Phi + r I`` (paper eq. 21); with the folded matrix's eigenvalues
+    ``lam`` (``r="spectral"``, from :func:`r_min`) that matrix with each concave direction compensated by itself;
+    under the tangent method the tracking term plus ``r I`` and the floor (the information term is then linear, in
+    ``g``).
+
+    The spectral ``H = sum_i margin_i v_i v_i' + floor I`` (``margin_i = lam_i``, or ``(R_AUTO_FACTOR - 1) |lam_i|``
+    where ``lam_i < 0``) is written ``a folded + floor I + sum_S (margin_i - a lam_i) v_i v_i'`` with ``a = 1`` and
+    ``S`` the concave directions, or ``a = 1 - R_AUTO_FACTOR`` and ``S`` the convex ones, whichever ``S`` is
+    smaller: only its eigenvectors are computed (none where every direction is concave, as in the cathode's
+    several-parameter designs at a large ``q_I``)."""
     n = tracking.shape[0]
     if convexify == "tangent":
         return tracking + (r + floor) * np.eye(n)
-    if eig is not None:
-        lam, vectors = eig
-        margin = np.where(lam < 0, (R_AUTO_FACTOR - 1.0) * -lam, lam) + floor
-        return (vectors * margin) @ vectors.T
-    return folded + r * np.eye(n)
+    if lam is None:
+        return folded + r * np.eye(n)
+    n_concave = int(np.searchsorted(lam, 0.0))
+    a, first, last = (1.0, 0, n_concave) if 2 * n_concave <= n else (1.0 - R_AUTO_FACTOR, n_concave, n)
+    hessian = a * folded + floor * np.eye(n)
+    if first < last:
+        lam_s, vectors = scipy.linalg.eigh(folded, subset_by_index=(first, last - 1), check_finite=False)
+        margin = np.where(lam_s < 0, (R_AUTO_FACTOR - 1.0) * -lam_s, lam_s)
+        hessian += (vectors * (margin - a * lam_s)) @ vectors.T
+    return hessian
