@@ -27,9 +27,9 @@ The reduced QP (a handful of dense matrices) is set up once in a persistent :cla
 Parameter values to the linear term and the bounds (two matrix-vector products), updates the model and solves it
 from the previous working set. The cost per solve is then the active-set iterations themselves. When a Parameter
 multiplies a variable, a solve also recomputes the entries of the reduced ``H`` and the rows of ``A`` that change
-(:class:`_Varying`, products of the size of those entries only). It then first checks the working set the last
-solves predict by its KKT conditions (:func:`~.working_set.confirmed_optimum`: one small dense solve on the free
-variables); only if they fail does DAQP refactor ``H`` and solve, from that working set (docs/performance.md gives
+(:class:`_Varying`, products of the size of those entries only). It then first checks the working sets the last
+solves predict by their KKT conditions (:func:`~.working_set.confirmed_optimum`: one small dense solve on the free
+variables); only if they fail does DAQP refactor ``H`` and solve, from the likeliest one (docs/performance.md gives
 the step times against cvxpy + Clarabel).
 """
 
@@ -301,12 +301,13 @@ class FastQp:
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
         if failed is None and red.varying is not None:
-            guess = self._guessed_working_set()
-            z = None if guess is None else confirmed_optimum(H, f, A, lower, upper, guess, self._settings["primal_tol"])
-            if z is not None:
-                self._working_sets = (*self._working_sets[1:], guess)
-                return FastSolution(cp.OPTIMAL, True, time.perf_counter() - start, z, vec)
-            failed = self._update_matrices(H, f, A, lower, upper, guess)
+            guesses = self._guessed_working_sets()
+            for guess in guesses:
+                z = confirmed_optimum(H, f, A, lower, upper, guess, self._settings["primal_tol"])
+                if z is not None:
+                    self._working_sets = (*self._working_sets[1:], guess)
+                    return FastSolution(cp.OPTIMAL, True, time.perf_counter() - start, z, vec)
+            failed = self._update_matrices(H, f, A, lower, upper, guesses[0] if guesses else None)
         if failed is not None:
             return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
         if red.varying is None:
@@ -338,21 +339,26 @@ class FastQp:
             return f"solver_error: DAQP could not take the new QP (exit flag {exitflag})"
         return None
 
-    def _guessed_working_set(self) -> np.ndarray | None:
-        """The working set a QP whose ``H`` changed most likely ends at (signs: -1 lower bound active, +1 upper,
-        0 inactive): the last solve's or, where the last three solves alternated between two working sets (A, B,
-        A), the other one (B); None before the first solve.
+    def _guessed_working_sets(self) -> tuple[np.ndarray, ...]:
+        """The working sets a QP whose ``H`` changed most likely ends at (signs: -1 lower bound active, +1 upper,
+        0 inactive), most likely first: the last solve's and the one before it, that one first where the last three
+        solves alternated between two working sets (A, B, A); none before the first solve.
 
-        The guess is first checked by the KKT conditions (:func:`~.working_set.confirmed_optimum`), and if they
-        fail DAQP starts from it. A D-optimal cathode plan runs at the rate limit, up at one step and down at the
+        Each is checked by the KKT conditions (:func:`~.working_set.confirmed_optimum`) in turn, and if they fail
+        DAQP starts from the first. A D-optimal cathode plan runs at the rate limit, up at one step and down at the
         next: started from the last working set, DAQP removes and adds every rate bound (about 200 iterations at
-        N = 50); from the other one it only confirms it. The optimum is the same (the QP is strictly convex);
+        N = 50); from the other one it only confirms it. When one bound of the alternation changes (A, B, A'), the
+        next optimum is still B: the second guess. The optimum is the same (the QP is strictly convex);
         docs/performance.md gives the iterations and the effect on the studies' numbers.
         """
         oldest, before, last = self._working_sets
-        if oldest is None or not np.array_equal(oldest, last) or np.array_equal(before, last):
-            return last
-        return before
+        if last is None:
+            return ()
+        if before is None or np.array_equal(before, last):
+            return (last,)
+        if oldest is not None and np.array_equal(oldest, last):
+            return (before, last)
+        return (last, before)
 
     def value(self, variable: cp.Variable, solution: FastSolution) -> np.ndarray:
         """The value of one of the problem's variables at a solution (shape of the variable, column-major)."""
