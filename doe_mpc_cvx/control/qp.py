@@ -82,8 +82,8 @@ class PredictionRows:
         lam, vec = np.linalg.eigh(weight)
         root = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
 
-        def flat(blocks: np.ndarray) -> np.ndarray:
-            weighted = np.einsum("ij,kjo...->kio...", root, blocks)
+        def flat(blocks: np.ndarray) -> np.ndarray:  # root times each step's (P, p ...) block, one batched matmul
+            weighted = root @ blocks.reshape(*blocks.shape[:2], -1)
             return weighted.reshape(-1, *blocks.shape[3:])
 
         return flat(self.Phi_Z), flat(self.F_Z), flat(self.off_Z)
