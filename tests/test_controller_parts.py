@@ -7,7 +7,7 @@ from conftest import augmented_trajectory
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.control.criteria import CRITERION_TABLE, InformationCriterion
-from doe_mpc_cvx.control.penalty import R_AUTO_FACTOR, RMinFactor, choose_r
+from doe_mpc_cvx.control.penalty import R_AUTO_FACTOR, RMinFactor, choose_r, penalised_hessian
 from doe_mpc_cvx.control.qp import PredictionRows
 from doe_mpc_cvx.control.status import StepStatus
 
@@ -91,6 +91,23 @@ def test_after_a_fast_path_step_the_parameters_hold_the_values_it_was_solved_wit
     solved, public = ctrl.dense_qp(), fast.dense_qp(fast.param_vector())  # the last solve's QP, the Parameters'
     for name in ("H", "f", "A", "lower", "upper"):
         np.testing.assert_array_equal(getattr(public, name), getattr(solved, name))
+
+
+@pytest.mark.parametrize("n_concave", [0, 3, 9, 12])
+def test_the_spectral_hessian_is_the_eigendecomposition_with_each_concave_direction_compensated(n_concave):
+    """r = "spectral": ``H = sum_i margin_i v_i v_i' + floor I`` with ``margin_i = lam_i`` for a convex direction and
+    ``(R_AUTO_FACTOR - 1) |lam_i|`` for a concave one, from a full eigendecomposition (the reference); the
+    function computes at most the eigenvectors of the smaller side, none where every direction is concave."""
+    rng = np.random.default_rng(n_concave)
+    vectors, _ = np.linalg.qr(rng.standard_normal((12, 12)))
+    lam = np.sort(np.concatenate([-rng.uniform(0.5, 50.0, n_concave), rng.uniform(0.5, 50.0, 12 - n_concave)]))
+    folded = (vectors * lam) @ vectors.T
+    floor = 1e-3
+    margin = np.where(lam < 0, (R_AUTO_FACTOR - 1.0) * -lam, lam) + floor
+    expected = (vectors * margin) @ vectors.T
+    got = penalised_hessian(folded, np.eye(12), 0.0, floor, "fold", np.linalg.eigvalsh(folded))
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * abs(lam).max())
+    assert np.linalg.eigvalsh(got)[0] >= floor * (1 - 1e-9)
 
 
 def test_the_information_rows_are_weighted_once_per_step(model, monkeypatch):
