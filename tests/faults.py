@@ -12,6 +12,7 @@ import pytest
 
 from doe_mpc_cvx.control.backends import CvxpyBackend, DaqpBackend
 from doe_mpc_cvx.control.closed_loop import ClosedLoopResult
+from doe_mpc_cvx.control.controller import DoeMpc
 from doe_mpc_cvx.control.status import StepStatus
 
 #: The faults, and the status prefix each one leaves in the step.
@@ -67,8 +68,11 @@ class FaultInjector:
         return faulty
 
     def install(self, monkeypatch: pytest.MonkeyPatch) -> FaultInjector:
+        """Wrap both backends' solves; every step solves the QP with the soft output limits (one solve per step: a
+        failed solve of the QP without them would be solved again with them, absorbing the fault)."""
         monkeypatch.setattr(CvxpyBackend, "solve", self.wrap(CvxpyBackend.solve))
         monkeypatch.setattr(DaqpBackend, "solve", self.wrap(DaqpBackend.solve))
+        monkeypatch.setattr(DoeMpc, "_outputs_free", lambda ctrl, u_prev: False)
         return self
 
 

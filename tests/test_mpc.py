@@ -1,3 +1,5 @@
+from functools import partial
+
 import daqp
 import numpy as np
 import pytest
@@ -287,14 +289,22 @@ def test_the_fast_path_is_the_default_and_another_solver_needs_the_cvxpy_backend
         dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", convexify="fold")
 
 
-def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(model):
-    """The first step of the q_I = 0 V controller (every rate limit active from rest) makes DAQP cycle: the step
-    is re-solved by the cvxpy backend instead of failing, and counted."""
+def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(model, monkeypatch):
+    """The first step of the q_I = 0 V controller (every rate limit active from rest) makes DAQP cycle on the QP
+    with the soft output limits: the step is re-solved by the cvxpy backend instead of failing, and counted.
+    Without the limits (they cannot bind there: the step's usual QP) DAQP does not cycle, and its plan is at least
+    as good as Clarabel's."""
     fast = dmc.DoeMpc(model, param="V", q_I=0.0, convexify="fold")
     reference = dmc.DoeMpc(model, param="V", q_I=0.0, backend="cvxpy", convexify="fold")
     y_ref = dmc.benchmark_reference(model, 0.1)[:50]
     state = np.zeros(fast.augmented.A.shape[0])
-    a, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
+    screened, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
+    objective = partial(fast._qp.objective, state=state, y_ref_dev=fast.reference_deviation(y_ref))
+    assert screened.ok and fast.fast_path_retries == 0 and fast.fast_qp is fast._free_backends[0].fast
+    assert objective(screened.du_plan) <= objective(b.du_plan) * (1 + 1e-9)
+    monkeypatch.setattr(fast, "_outputs_free", lambda u_prev: False)
+    fast._backends[0].restart()
+    a = fast.solve(state, 50.0, y_ref)
     assert a.ok and a.status.ok
     np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
     assert fast.fast_path_retries == 1

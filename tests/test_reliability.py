@@ -67,9 +67,11 @@ def test_injected_faults_are_counted_in_the_study_summary(tmp_path, monkeypatch,
 
 
 @pytest.mark.parametrize("backend", ["daqp", "cvxpy"])
-def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend):
-    """1 ns: Clarabel stops every step; DAQP at least its cold first step (warm starts may need no iteration)."""
+def test_a_real_time_budget_ends_slow_steps_as_user_limit(model, backend, monkeypatch):
+    """1 ns: Clarabel stops every step; DAQP at least its cold first step on the QP with the soft output limits
+    (warm starts may need no iteration, nor does the QP without them here)."""
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=50, backend=backend, time_limit_s=1e-9, convexify="fold")
+    monkeypatch.setattr(ctrl, "_outputs_free", lambda u_prev: False)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", "Solution may be inaccurate")  # cvxpy's word on user_limit
         res = dmc.run_closed_loop(model, ctrl, n_steps=20)

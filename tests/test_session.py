@@ -317,12 +317,13 @@ def test_a_measurement_that_is_not_real_numbers_is_refused(heater, value):
 def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model, monkeypatch):
     from doe_mpc_cvx.control.fastqp import FastQp, FastSolution
 
-    original, count = FastQp.solve, []
+    original, steps, step = FastQp.solve, [], dmc.DoeMpc.solve
+    monkeypatch.setattr(dmc.DoeMpc, "solve", lambda self, *args, **kwargs: steps.append(1) or step(self, *args,
+                                                                                                  **kwargs))
 
     def solve(self, values=None):
         solution = original(self, values)
-        count.append(1)
-        if len(count) == 5:  # DAQP's exit flag 1 (optimal) with a NaN solution
+        if len(steps) == 5:  # every solve of step 5: DAQP's exit flag 1 (optimal) with a NaN solution
             return FastSolution(solution.status, False, solution.solve_time_s, solution.z * np.nan,
                                 solution.param_vector)
         return solution
@@ -333,9 +334,35 @@ def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model,
     assert res.solver_failures == 1 and np.isnan(res.slack_kpa[4])
 
 
+def test_a_failed_solve_without_the_output_limits_is_solved_again_with_them(model, monkeypatch):
+    """Where the soft output limits cannot bind, a step solves the QP without them (the same optimum); if that
+    solve fails, the QP with them solves the step: the failure costs nothing."""
+    from doe_mpc_cvx.control.fastqp import FastQp, FastSolution
+
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
+    free, original, calls = ctrl._free_backends[0].fast, FastQp.solve, []
+
+    def solve(self, values=None):
+        solution = original(self, values)
+        if self is free:
+            calls.append(1)
+            if len(calls) == 5:
+                return FastSolution(solution.status, False, solution.solve_time_s, solution.z * np.nan,
+                                    solution.param_vector)
+        return solution
+
+    monkeypatch.setattr(FastQp, "solve", solve)
+    res = dmc.run_closed_loop(model, ctrl, n_steps=10)
+    assert res.solver_failures == 0 and len(calls) == 10
+    whole = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
+    monkeypatch.setattr(whole, "_outputs_free", lambda u_prev: False)
+    np.testing.assert_allclose(res.u_cmd, dmc.run_closed_loop(model, whole, n_steps=10).u_cmd, rtol=0, atol=1e-9)
+
+
 def test_one_absurd_measurement_costs_one_step_not_the_experiment(model):
-    """A sensor's error code (the largest float32) once: that step fails within the limits, every later step is
-    solved again (the failed solve's DAQP model is replaced)."""
+    """A sensor's error code (the largest float32) once: at most one step fails (that reading's, or the next one,
+    whose state increment still holds it), within the limits; every later step is solved again (the failed solve's
+    DAQP model is replaced)."""
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
     disc = ctrl.disc
     session, x = ctrl.start(dmc.benchmark_reference(model, 0.1), n_steps=120), np.zeros(1)
@@ -344,8 +371,8 @@ def test_one_absurd_measurement_costs_one_step_not_the_experiment(model):
         x = disc.Ad @ x + disc.Bd @ (np.atleast_1d(session.step(y)) - disc.u0)
     session.finish(float(disc.y0[0] + disc.C[0] @ x))
     status = session.result().status
-    assert not dmc.StepStatus.parse(status[50]).ok
-    assert all(dmc.StepStatus.parse(s).ok for k, s in enumerate(status) if k != 50)
+    failed = [k for k, s in enumerate(status) if not dmc.StepStatus.parse(s).ok]
+    assert len(failed) <= 1 and set(failed) <= {50, 51}
 
 
 def test_a_bench_that_reuses_its_buffers_for_every_reading_gets_the_same_record(heater):

@@ -103,13 +103,17 @@ class DaqpBackend:
             parameters[name].save_value(value)  # cvxpy's own unchecked store; ``.value = `` would check shape and sign
 
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
+        parameters = self.compiled.parameters  # a problem without output limits has no y_free, y_lo, y_hi, Phi_R
+        values = {name: value for name, value in values.items() if name in parameters}
         self.write(values)
-        parameters = self.compiled.parameters  # the step's values given by id: always copied, even a reused array
+        # the step's values given by id: always copied, even a reused array
         solution = self.fast.solve({parameters[name].id: value for name, value in values.items()})
         status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None
-        return status, self.fast.value(self.compiled.du, solution), self.fast.value(self.compiled.slack, solution)
+        slack = self.compiled.slack
+        return (status, self.fast.value(self.compiled.du, solution),
+                None if slack is None else self.fast.value(slack, solution))
 
     def restart(self) -> None:
         """A new DAQP model (:meth:`FastQp.restart`): a failed solve may have left any working set in the old one."""

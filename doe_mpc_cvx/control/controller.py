@@ -32,6 +32,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import partial
 from operator import attrgetter
 from typing import TYPE_CHECKING, Any
 
@@ -79,6 +80,9 @@ FAST_PATH_RETRY = StepStatus("solver_error", "cycling")
 #: The solved statuses as text (:class:`~doe_mpc_cvx.control.status.StepStatus` kinds ``optimal`` and
 #: ``optimal_inaccurate``), as a closed-loop result's ``status`` holds them.
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+#: How far inside the soft output limits (QP units, ``y_scale``) every admissible plan's predicted outputs must stay
+#: for a step to be solved without them (:meth:`DoeMpc._outputs_free`): far above round-off.
+OUTPUT_SCREEN_MARGIN = 1e-9
 #: Exceptions of a solver call that end the step as a counted failure (the fallback move is applied and the
 #: exception's type and text become the step's status detail) instead of ending the experiment: the solver's own
 #: error and the numerical errors a solver binding raises (``ArithmeticError``, ``ValueError`` and numpy's
@@ -250,15 +254,16 @@ class DoeMpc:
             raise ControllerError("retarget() needs a model with the same states, inputs and outputs; build a new "
                                   "DoeMpc for another model")
         self._set_model(model, disc, self.limits, None)
-        parameters = self._compiled.parameters
-        parameters["hessian_factor"].value = self._step_hessian_factor()
-        parameters["Phi_R"].value = self._qp.Phi_R
+        factor = self._step_hessian_factor()
+        for compiled in (self._compiled, self._compiled_free):
+            if compiled is not None:
+                compiled.parameters["hessian_factor"].value = factor
+        self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
-        first = self._backends[0]
-        if isinstance(first, DaqpBackend):
-            first.fast.retarget()
-            self._backends = [first, *(first.twin() for _ in self._backends[1:])]
+        if isinstance(self._backends[0], DaqpBackend):
+            self._backends, self._free_backends = (_retargeted(self._backends), _retargeted(self._free_backends))
+            self._solved_on = self._backends
         return self
 
     def _set_noise_and_weights(self, sigma: float | Sequence[float] | np.ndarray | None,
@@ -283,12 +288,14 @@ class DoeMpc:
 
     def _compile(self) -> None:
         """The cvxpy problem, compiled once, its output bounds, and one backend per linearisation start (one
-        warm-started DAQP model each: each start's active set stays close to its last one)."""
+        warm-started DAQP model each: each start's active set stays close to its last one). The fast path also
+        compiles the problem without the soft output limits, which it solves at the steps where they cannot bind
+        (:meth:`_outputs_free`)."""
         s, m = self.settings, self.n_inputs
         u_min, u_max, du_dt_max = self.limits.inputs(m)
-        self._compiled: CompiledQp = compile_problem(
-            self._qp, self.horizon, m, self.n_outputs, u_min, u_max, du_dt_max * self.dt,
-            hessian_varies=self._hessian_varies, response_varies=self.nonlinear)
+        problem = partial(compile_problem, self._qp, self.horizon, m, self.n_outputs, u_min, u_max,
+                          du_dt_max * self.dt, hessian_varies=self._hessian_varies, response_varies=self.nonlinear)
+        self._compiled: CompiledQp = problem()
         if not self._compiled.problem.is_dpp():
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         # this step's values of the Parameters that change per step, by name; every solve writes them all
@@ -296,11 +303,16 @@ class DoeMpc:
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         n_starts = 1 + s.reversal_starts * 2
+        # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
+        self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
+        self._compiled_free: CompiledQp | None = None
         if s.backend == "daqp":
-            first = DaqpBackend(self._compiled, s.time_limit_s)
-            self._backends: list[Backend] = [first, *(first.twin() for _ in range(n_starts - 1))]
+            self._compiled_free = problem(output_limits=False)
+            self._backends: list[Backend] = _starts(DaqpBackend(self._compiled, s.time_limit_s), n_starts)
+            self._free_backends = _starts(DaqpBackend(self._compiled_free, s.time_limit_s), n_starts)
         else:
-            self._backends = [self._cvxpy] * n_starts
+            self._backends = self._free_backends = [self._cvxpy] * n_starts
+        self._solved_on = self._backends  # the backends of the last step (fast_qp)
 
     def _check_sensitive(self) -> None:
         """Refuse a designed parameter that no output depends on at the start, and that no input over the horizon
@@ -396,9 +408,10 @@ class DoeMpc:
 
     @property
     def fast_qp(self) -> FastQp | None:
-        """The fast path's :class:`~doe_mpc_cvx.control.fastqp.FastQp` of the main linearisation start
-        (``backend="daqp"``), else None."""
-        backend = self._backends[0]
+        """The fast path's :class:`~doe_mpc_cvx.control.fastqp.FastQp` of the main linearisation start that solved
+        the last step (the problem with or without the soft output limits, :meth:`_outputs_free`;
+        ``backend="daqp"``), else None."""
+        backend = self._solved_on[0]
         return backend.fast if isinstance(backend, DaqpBackend) else None
 
     def dense_qp(self) -> DenseQp:
@@ -491,8 +504,22 @@ class DoeMpc:
         return {"y_lo": np.tile(lo, self.horizon), "y_hi": np.tile(hi, self.horizon)}
 
     def _set_output_bounds(self) -> None:
-        for name, value in self._output_bounds().items():
+        self._y_bounds = self._output_bounds()
+        for name, value in self._y_bounds.items():
             self._compiled.parameters[name].value = value
+
+    def _outputs_free(self, u_prev: np.ndarray) -> bool:
+        """Whether no plan within the input limits can reach this step's soft output limits: the predicted outputs
+        ``y_free + G (u - u_prev)`` (:attr:`PredictionRows.output_reach`) stay strictly inside them for every
+        command within the amplitude limits and the rate limit's reach (a box that contains every admissible
+        plan). The QP without the limits and their slack then has the same optimum (the slack is 0)."""
+        rise_part, fall_part = self._rows.output_reach
+        with np.errstate(invalid="ignore"):  # an unlimited input: 0 * inf, no screen (NaN fails the test)
+            hi = np.minimum(self._guard.u_max - u_prev, self._reach).ravel()
+            lo = np.maximum(self._guard.u_min - u_prev, -self._reach).ravel()
+            y_free, bounds = self._step_values["y_free"], self._y_bounds
+            return bool(np.all(y_free + (rise_part @ hi + fall_part @ lo) < bounds["y_hi"] - OUTPUT_SCREEN_MARGIN)
+                        and np.all(y_free + (rise_part @ lo + fall_part @ hi) > bounds["y_lo"] + OUTPUT_SCREEN_MARGIN))
 
     # --- per step ---------------------------------------------------------------------------------------------
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray, psi: np.ndarray) -> None:
@@ -514,7 +541,8 @@ class DoeMpc:
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
                                                   u0=np.atleast_1d(u), y0=y))
-        self._step_values.update(self._output_bounds())  # the step's values, like the others (no cvxpy checks)
+        self._y_bounds = self._output_bounds()
+        self._step_values.update(self._y_bounds)  # the step's values, like the others (no cvxpy checks)
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
@@ -551,23 +579,21 @@ class DoeMpc:
         start = time.perf_counter()
         best: tuple[float, StepStatus, np.ndarray, np.ndarray | None] | None = None
         failure: StepStatus | None = None
-        for start_plan, backend in zip([plan, *self._reversal_plans], self._backends, strict=True):
-            status, du, slack = self._iterate(state, ref, start_plan, backend)
-            if status.ok and du is None:  # an optimal status without a finite solution is a failure
-                status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
-            if status.ok and du is not None:
-                # the solver's word is not trusted: the plan itself is checked against the hard limits
-                violation = self._guard.check(du, u_prev)
-                if violation is not None:
-                    status = StepStatus("limit_violation", f"{violation} (solver status {status})")
+        free = self._backends is not self._free_backends and self._outputs_free(u_prev)
+        self._solved_on = self._free_backends if free else self._backends
+        for i, start_plan in enumerate([plan, *self._reversal_plans]):
+            status, du, slack = self._checked(state, ref, start_plan, self._solved_on[i], u_prev)
+            if free and (not status.ok or du is None):  # the QP without the output limits failed: the whole one
+                status, du, slack = self._checked(state, ref, start_plan, self._backends[i], u_prev)
             if not status.ok or du is None:
                 failure = failure or status
-                backend.restart()  # whatever the failed solve left in the solver, the next one starts afresh
                 continue
             value = self._qp.objective(du, state, ref) + self._qp.slack_cost(slack) if self._reversal_plans else 0.0
             if best is None or value < best[0]:
                 best = (value, status, du, slack)
         elapsed = time.perf_counter() - start
+        if free:  # the problem's Parameters hold the values of the last solve (problem)
+            self._backends[0].write(self._step_values)
         if best is None:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False,
                            failure or StepStatus("solver_error"), float("nan"), elapsed, self._r, self._r_min)
@@ -582,6 +608,22 @@ class DoeMpc:
             r=self._r,
             r_min=self._r_min,
         )
+
+    def _checked(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend, u_prev: np.ndarray
+                 ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
+        """:meth:`_iterate` from ``plan`` on ``backend``, its plan checked against the hard limits (the solver's word
+        is not trusted); a failed solve restarts the backend (whatever it left in the solver, the next solve
+        starts afresh)."""
+        status, du, slack = self._iterate(state, ref, plan, backend)
+        if status.ok and du is None:  # an optimal status without a finite solution is a failure
+            status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
+        if status.ok and du is not None:
+            violation = self._guard.check(du, u_prev)
+            if violation is not None:
+                status = StepStatus("limit_violation", f"{violation} (solver status {status})")
+        if not status.ok or du is None:
+            backend.restart()
+        return status, du, slack
 
     def _iterate(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
@@ -668,6 +710,18 @@ def _largest_slack(slack: np.ndarray | None, p: int, to_display: np.ndarray | No
     if slack is None:
         return 0.0
     return float(slack.max() if to_display is None else (slack.reshape(-1, p) * to_display).max())
+
+
+def _starts(backend: DaqpBackend, n_starts: int) -> list[Backend]:
+    """One backend per linearisation start: ``backend`` and its twins (a DAQP model each)."""
+    return [backend, *(backend.twin() for _ in range(n_starts - 1))]
+
+
+def _retargeted(backends: list[Backend]) -> list[Backend]:
+    """The backends of a re-targeted controller: the first one's QP reduced again, twins of it for the others."""
+    first = backends[0]
+    first.fast.retarget()
+    return _starts(first, len(backends))
 
 
 def _default_limits(model: LinearGreyBoxModel, m: int, p: int) -> Limits:

@@ -63,6 +63,18 @@ class PredictionRows:
                    tracking=tracking)
 
     @cached_property
+    def output_reach(self) -> tuple[np.ndarray, np.ndarray]:
+        """The positive and negative parts of ``G = Phi_R T^-1``, the outputs' response to the commands relative to
+        the previous one (``Phi_R dU = G (u - u_prev)``, ``T`` the cumulation of :class:`QpData`): over commands
+        within ``[lo, hi]`` (per step and input) the predicted outputs rise by at most ``G+ hi + G- lo`` and fall
+        by at most ``G+ lo + G- hi`` (the screen of the soft output limits, :meth:`DoeMpc.solve
+        <doe_mpc_cvx.control.controller.DoeMpc.solve>`)."""
+        m = self.Phi_R.shape[1] // self.off_Z.shape[0]
+        g = self.Phi_R.copy()
+        g[:, :-m] -= self.Phi_R[:, m:]  # T^-1 differences consecutive commands
+        return np.maximum(g, 0.0), np.minimum(g, 0.0)
+
+    @cached_property
     def tracking_lambda_max(self) -> float:
         """The largest eigenvalue of :attr:`tracking` (the scale of ``r``'s floor), computed once per set of rows
         (a linear model's rows are those of the whole experiment); NaN where the term is not finite, which
@@ -181,47 +193,51 @@ class CompiledQp:
 
     problem: cp.Problem
     du: cp.Variable
-    slack: cp.Variable
+    slack: cp.Variable | None
     parameters: dict[str, cp.Parameter]
     model_constant: tuple[str, ...]
     layout: tuple
 
 
 def compile_problem(qp: QpData, horizon: int, n_inputs: int, n_outputs: int, u_min: np.ndarray, u_max: np.ndarray,
-                    du_max: np.ndarray, hessian_varies: bool, response_varies: bool) -> CompiledQp:
+                    du_max: np.ndarray, hessian_varies: bool, response_varies: bool,
+                    output_limits: bool = True) -> CompiledQp:
     """The DPP cvxpy problem of :class:`QpData`. DCP has no concave quadratic, so ``H`` enters through its Cholesky
     factor (``sum_squares(L' dU)``). The factor and ``Phi_R`` are Parameters: they change per step where
     ``hessian_varies`` and ``response_varies`` (a nonlinear model, re-linearised every step), else only with the
-    model (:attr:`CompiledQp.model_constant`)."""
+    model (:attr:`CompiledQp.model_constant`).
+
+    Without ``output_limits`` the problem has neither the soft output limits nor their slack (``slack`` None): the
+    same optimum at a step where no admissible plan reaches the output limits (the slack is then 0), in a QP of
+    half the variables and rows."""
     n, m, p = horizon, n_inputs, n_outputs
     nu = n * m
     repeat = np.kron(np.ones((n, 1)), np.eye(m))  # one value per input -> every step
     du = cp.Variable(nu, name="du")
-    slack = cp.Variable(n * p, nonneg=True, name="slack")
     par = {
         "g": cp.Parameter(nu, name="g"),
         "u_prev": cp.Parameter(m, name="u_prev"),
-        "y_free": cp.Parameter(n * p, name="y_free"),
         "u_min": cp.Parameter(m, value=u_min, name="u_min"),
         "u_max": cp.Parameter(m, value=u_max, name="u_max"),
         "du_max": cp.Parameter(m, nonneg=True, value=du_max, name="du_max"),
-        "y_lo": cp.Parameter(n * p, name="y_lo"),
-        "y_hi": cp.Parameter(n * p, name="y_hi"),
     }
     factor = par["hessian_factor"] = cp.Parameter((nu, nu), name="hessian_factor", value=np.linalg.cholesky(qp.H).T)
-    phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
-    slack_cost = qp.rho * (cp.sum(slack) + SLACK_CURVATURE * cp.sum_squares(slack))
-    objective = cp.sum_squares(factor @ du) + par["g"] @ du + slack_cost
+    objective = cp.sum_squares(factor @ du) + par["g"] @ du
     u_cmd = repeat @ par["u_prev"] + qp.T @ du
-    y_pred = par["y_free"] + phi_r @ du
     constraints = [
         cp.abs(du) <= repeat @ par["du_max"],
         u_cmd >= repeat @ par["u_min"],
         u_cmd <= repeat @ par["u_max"],
-        y_pred >= par["y_lo"] - slack,
-        y_pred <= par["y_hi"] + slack,
     ]
+    slack = None
+    if output_limits:
+        slack = cp.Variable(n * p, nonneg=True, name="slack")
+        par |= {name: cp.Parameter(n * p, name=name) for name in ("y_free", "y_lo", "y_hi")}
+        phi_r = par["Phi_R"] = cp.Parameter(qp.Phi_R.shape, name="Phi_R", value=qp.Phi_R)
+        objective = objective + qp.rho * (cp.sum(slack) + SLACK_CURVATURE * cp.sum_squares(slack))
+        y_pred = par["y_free"] + phi_r @ du
+        constraints += [y_pred >= par["y_lo"] - slack, y_pred <= par["y_hi"] + slack]
     model_constant = tuple(name for name, varies in (("hessian_factor", hessian_varies), ("Phi_R", response_varies))
-                           if not varies)
-    layout = ("compile_problem", n, m, p, float(qp.rho), SLACK_CURVATURE)
+                           if not varies and name in par)
+    layout = ("compile_problem", n, m, p, float(qp.rho), SLACK_CURVATURE, output_limits)
     return CompiledQp(cp.Problem(cp.Minimize(objective), constraints), du, slack, par, model_constant, layout)
