@@ -305,6 +305,7 @@ class DoeMpc:
         n_starts = 1 + s.reversal_starts * 2
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
+        self._screened = bool(np.all(np.isfinite(u_max - u_min)))
         self._compiled_free: CompiledQp | None = None
         if s.backend == "daqp":
             self._compiled_free = problem(output_limits=False)
@@ -504,22 +505,26 @@ class DoeMpc:
         return {"y_lo": np.tile(lo, self.horizon), "y_hi": np.tile(hi, self.horizon)}
 
     def _set_output_bounds(self) -> None:
-        self._y_bounds = self._output_bounds()
-        for name, value in self._y_bounds.items():
+        bounds = self._output_bounds()
+        self._y_window = bounds["y_lo"] + OUTPUT_SCREEN_MARGIN, bounds["y_hi"] - OUTPUT_SCREEN_MARGIN
+        for name, value in bounds.items():
             self._compiled.parameters[name].value = value
 
     def _outputs_free(self, u_prev: np.ndarray) -> bool:
         """Whether no plan within the input limits can reach this step's soft output limits: the predicted outputs
         ``y_free + G (u - u_prev)`` (:attr:`PredictionRows.output_reach`) stay strictly inside them for every
         command within the amplitude limits and the rate limit's reach (a box that contains every admissible
-        plan). The QP without the limits and their slack then has the same optimum (the slack is 0)."""
-        rise_part, fall_part = self._rows.output_reach
-        with np.errstate(invalid="ignore"):  # an unlimited input: 0 * inf, no screen (NaN fails the test)
-            hi = np.minimum(self._guard.u_max - u_prev, self._reach).ravel()
-            lo = np.maximum(self._guard.u_min - u_prev, -self._reach).ravel()
-            y_free, bounds = self._step_values["y_free"], self._y_bounds
-            return bool(np.all(y_free + (rise_part @ hi + fall_part @ lo) < bounds["y_hi"] - OUTPUT_SCREEN_MARGIN)
-                        and np.all(y_free + (rise_part @ lo + fall_part @ hi) > bounds["y_lo"] + OUTPUT_SCREEN_MARGIN))
+        plan; none without finite amplitude limits). The QP without the limits and their slack then has the same
+        optimum (the slack is 0)."""
+        if not self._screened:
+            return False
+        guard = self._guard
+        hi = np.minimum(guard.u_max - u_prev, self._reach).ravel()
+        lo = np.maximum(guard.u_min - u_prev, -self._reach).ravel()
+        rise, fall = (self._rows.output_reach @ np.stack((np.concatenate((hi, lo)), np.concatenate((lo, hi))),
+                                                         axis=1)).T
+        y_free, (low, high) = self._step_values["y_free"], self._y_window
+        return bool((y_free + rise < high).all() and (y_free + fall > low).all())
 
     # --- per step ---------------------------------------------------------------------------------------------
     def linearise(self, x: np.ndarray, u: np.ndarray, xi: np.ndarray, psi: np.ndarray) -> None:
@@ -541,8 +546,9 @@ class DoeMpc:
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
                                                   u0=np.atleast_1d(u), y0=y))
-        self._y_bounds = self._output_bounds()
-        self._step_values.update(self._y_bounds)  # the step's values, like the others (no cvxpy checks)
+        bounds = self._output_bounds()
+        self._y_window = bounds["y_lo"] + OUTPUT_SCREEN_MARGIN, bounds["y_hi"] - OUTPUT_SCREEN_MARGIN
+        self._step_values.update(bounds)  # the step's values, like the others (no cvxpy checks)
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""

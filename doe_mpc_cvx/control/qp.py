@@ -63,16 +63,16 @@ class PredictionRows:
                    tracking=tracking)
 
     @cached_property
-    def output_reach(self) -> tuple[np.ndarray, np.ndarray]:
-        """The positive and negative parts of ``G = Phi_R T^-1``, the outputs' response to the commands relative to
-        the previous one (``Phi_R dU = G (u - u_prev)``, ``T`` the cumulation of :class:`QpData`): over commands
-        within ``[lo, hi]`` (per step and input) the predicted outputs rise by at most ``G+ hi + G- lo`` and fall
-        by at most ``G+ lo + G- hi`` (the screen of the soft output limits, :meth:`DoeMpc.solve
-        <doe_mpc_cvx.control.controller.DoeMpc.solve>`)."""
+    def output_reach(self) -> np.ndarray:
+        """``[G+, G-]``, the positive and negative parts of ``G = Phi_R T^-1``, the outputs' response to the
+        commands relative to the previous one (``Phi_R dU = G (u - u_prev)``, ``T`` the cumulation of
+        :class:`QpData`): over commands within ``[lo, hi]`` (per step and input) the predicted outputs rise by at
+        most ``[G+, G-] @ [hi; lo]`` and fall by at most ``[G+, G-] @ [lo; hi]`` (the screen of the soft output
+        limits, :meth:`DoeMpc._outputs_free <doe_mpc_cvx.control.controller.DoeMpc._outputs_free>`)."""
         m = self.Phi_R.shape[1] // self.off_Z.shape[0]
         g = self.Phi_R.copy()
         g[:, :-m] -= self.Phi_R[:, m:]  # T^-1 differences consecutive commands
-        return np.maximum(g, 0.0), np.minimum(g, 0.0)
+        return np.hstack([np.maximum(g, 0.0), np.minimum(g, 0.0)])
 
     @cached_property
     def tracking_lambda_max(self) -> float:
