@@ -311,11 +311,11 @@ def test_a_problem_of_a_compiled_layout_gives_the_reduced_qp_of_its_own_compilat
     """A second controller of the same structure (another q_I: other frozen values) takes the first one's compiled
     program, mapped by name: its reduced QP and its solution equal those of a FastQp that cvxpy compiles for its
     own problem."""
-    dmc.DoeMpc(model, **kwargs)  # compiles the layout
+    assert dmc.DoeMpc(model, **kwargs).fast_qp is not None  # compiles the layout (the fast path, first needed)
     ctrl = dmc.DoeMpc(model, **{**kwargs, "q_I": kwargs["q_I"] * 3})
     compiled = ctrl._compiled
     stored = fastqp._CompiledLayout._stored[compiled.layout].prog
-    assert ctrl._backends[0].fast._prog is stored
+    assert ctrl.fast_qp._prog is stored
     result = dmc.run_closed_loop(model, ctrl, n_steps=40)  # the Parameters then hold the last step's values
     assert result.solver_failures == 0
     frozen = [compiled.parameters[name] for name in compiled.model_constant]
@@ -372,12 +372,12 @@ def test_a_multi_start_controller_shares_one_reduction_and_steps_as_with_a_fresh
     loop, before and after a re-target, equals that of a controller whose starts each reduce their own QP."""
     kwargs = {"param": "V", "q_I": 200.0, "r": 0.3, "convexify": "tangent", "reversal_starts": 2}
     shared, own = dmc.DoeMpc(model, **kwargs), dmc.DoeMpc(model, **kwargs)
-    fasts = [backend.fast for backend in shared._backends]
+    fasts = [backend.fast for backend in shared._starts_of(True)]  # the cathode's output limits never bind
     assert len(fasts) == 5 and all(f._reduction is fasts[0]._reduction for f in fasts)
     assert len({id(f._model) for f in fasts}) == 5
 
     def fresh_starts():
-        own._backends = [DaqpBackend(own._compiled) for _ in own._backends]
+        own._daqp = {True: [DaqpBackend(own._compiled_free) for _ in range(5)]}
 
     fresh_starts()
     for volume in (None, 0.011):
@@ -387,4 +387,5 @@ def test_a_multi_start_controller_shares_one_reduction_and_steps_as_with_a_fresh
             fresh_starts()
         runs = [dmc.run_closed_loop(model, ctrl, n_steps=60) for ctrl in (shared, own)]
         assert runs[0].u_cmd.tobytes() == runs[1].u_cmd.tobytes()
-    assert all(b.fast._reduction is shared._backends[0].fast._reduction for b in shared._backends)
+    backends = shared._starts_of(True)
+    assert all(b.fast._reduction is backends[0].fast._reduction for b in backends) and set(shared._daqp) == {True}

@@ -300,10 +300,10 @@ def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(mo
     state = np.zeros(fast.augmented.A.shape[0])
     screened, b = fast.solve(state, 50.0, y_ref), reference.solve(state, 50.0, y_ref)
     objective = partial(fast._qp.objective, state=state, y_ref_dev=fast.reference_deviation(y_ref))
-    assert screened.ok and fast.fast_path_retries == 0 and fast.fast_qp is fast._free_backends[0].fast
+    assert screened.ok and fast.fast_path_retries == 0 and fast.fast_qp is fast._starts_of(True)[0].fast
     assert objective(screened.du_plan) <= objective(b.du_plan) * (1 + 1e-9)
     monkeypatch.setattr(fast, "_outputs_free", lambda u_prev: False)
-    fast._backends[0].restart()
+    fast._starts_of(False)[0].restart()
     a = fast.solve(state, 50.0, y_ref)
     assert a.ok and a.status.ok
     np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)

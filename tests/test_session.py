@@ -340,7 +340,7 @@ def test_a_failed_solve_without_the_output_limits_is_solved_again_with_them(mode
     from doe_mpc_cvx.control.fastqp import FastQp, FastSolution
 
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
-    free, original, calls = ctrl._free_backends[0].fast, FastQp.solve, []
+    free, original, calls = ctrl._starts_of(True)[0].fast, FastQp.solve, []
 
     def solve(self, values=None):
         solution = original(self, values)

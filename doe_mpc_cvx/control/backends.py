@@ -24,7 +24,7 @@ from .qp import CompiledQp
 from .settings import TIME_LIMIT_OPTION
 from .status import StepStatus
 
-__all__ = ["CLARABEL_OPTIONS", "Backend", "BackendSolution", "CvxpyBackend", "DaqpBackend"]
+__all__ = ["CLARABEL_OPTIONS", "Backend", "BackendSolution", "CvxpyBackend", "DaqpBackend", "write_values"]
 
 #: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
 #: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
@@ -98,9 +98,7 @@ class DaqpBackend:
         return other
 
     def write(self, values: Mapping[str, np.ndarray]) -> None:
-        parameters = self.compiled.parameters
-        for name, value in values.items():
-            parameters[name].save_value(value)  # cvxpy's own unchecked store; ``.value = `` would check shape and sign
+        write_values(self.compiled, values)
 
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         parameters = self.compiled.parameters  # a problem without output limits has no y_free, y_lo, y_hi, Phi_R
@@ -128,3 +126,11 @@ class DaqpBackend:
 def _parsed(text: str) -> StepStatus:
     """:meth:`StepStatus.parse` of a fast-path status (a few distinct texts, each parsed once)."""
     return StepStatus.parse(text)
+
+
+def write_values(compiled: CompiledQp, values: Mapping[str, np.ndarray]) -> None:
+    """The step's values into the problem's Parameters by cvxpy's own unchecked store (``.value =`` would check
+    shape and sign: the fast path's values are the controller's own, of the right shape)."""
+    parameters = compiled.parameters
+    for name, value in values.items():
+        parameters[name].save_value(value)

@@ -58,7 +58,7 @@ from ..maths.sensitivity import (
 )
 from ..models import Limits, LinearGreyBoxModel, StateSpace
 from ..models.greybox import NonlinearModel
-from .backends import CLARABEL_OPTIONS, Backend, CvxpyBackend, DaqpBackend
+from .backends import CLARABEL_OPTIONS, Backend, CvxpyBackend, DaqpBackend, write_values
 from .criteria import CRITERIA, InformationCriterion, criterion_weight, lookup, prior_matrix
 from .fastqp import DenseQp, FastQp
 from .penalty import R_AUTO_FACTOR, R_AUTO_FLOOR, RMinFactor, choose_r, penalised_hessian, r_min
@@ -261,9 +261,9 @@ class DoeMpc:
         self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
-        if isinstance(self._backends[0], DaqpBackend):
-            self._backends, self._free_backends = (_retargeted(self._backends), _retargeted(self._free_backends))
-            self._solved_on = self._backends
+        if self._daqp is not None:
+            self._daqp = {free: _retargeted(backends) for free, backends in self._daqp.items()}
+            self._solved_on = None
         return self
 
     def _set_noise_and_weights(self, sigma: float | Sequence[float] | np.ndarray | None,
@@ -287,10 +287,9 @@ class DoeMpc:
             raise ControllerError(f"weights = {weights!r}: give one weight >= 0 per parameter {self.params}")
 
     def _compile(self) -> None:
-        """The cvxpy problem, compiled once, its output bounds, and one backend per linearisation start (one
-        warm-started DAQP model each: each start's active set stays close to its last one). The fast path also
-        compiles the problem without the soft output limits, which it solves at the steps where they cannot bind
-        (:meth:`_outputs_free`)."""
+        """The cvxpy problem, compiled once, and its output bounds; the fast path also compiles the problem without
+        the soft output limits, which it solves at the steps where they cannot bind (:meth:`_outputs_free`). The
+        backends of each are :meth:`_starts_of`."""
         s, m = self.settings, self.n_inputs
         u_min, u_max, du_dt_max = self.limits.inputs(m)
         problem = partial(compile_problem, self._qp, self.horizon, m, self.n_outputs, u_min, u_max,
@@ -302,18 +301,25 @@ class DoeMpc:
         self._step_values: dict[str, np.ndarray] = {}
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
-        n_starts = 1 + s.reversal_starts * 2
+        self._n_starts = 1 + s.reversal_starts * 2
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
         self._screened = bool(np.all(np.isfinite(u_max - u_min)))
-        self._compiled_free: CompiledQp | None = None
-        if s.backend == "daqp":
-            self._compiled_free = problem(output_limits=False)
-            self._backends: list[Backend] = _starts(DaqpBackend(self._compiled, s.time_limit_s), n_starts)
-            self._free_backends = _starts(DaqpBackend(self._compiled_free, s.time_limit_s), n_starts)
-        else:
-            self._backends = self._free_backends = [self._cvxpy] * n_starts
-        self._solved_on = self._backends  # the backends of the last step (fast_qp)
+        self._compiled_free = problem(output_limits=False) if s.backend == "daqp" else None
+        # the fast path's backends with (False) and without (True) the soft output limits, built when first needed
+        self._daqp: dict[bool, list[Backend]] | None = {} if s.backend == "daqp" else None
+        self._solved_on: list[Backend] | None = None  # the backends of the last step (fast_qp)
+
+    def _starts_of(self, free: bool) -> list[Backend]:
+        """One backend per linearisation start (each start's active set stays close to its last one) for the problem
+        with the soft output limits, or without them (``free``): the cvxpy backend, or fast-path backends built when
+        first needed (a reduction of cvxpy's program each: a model whose output limits never bind needs one)."""
+        if self._daqp is None:
+            return [self._cvxpy] * self._n_starts
+        if free not in self._daqp:
+            compiled = self._compiled_free if free else self._compiled
+            self._daqp[free] = _starts(DaqpBackend(compiled, self.settings.time_limit_s), self._n_starts)
+        return self._daqp[free]
 
     def _check_sensitive(self) -> None:
         """Refuse a designed parameter that no output depends on at the start, and that no input over the horizon
@@ -412,8 +418,9 @@ class DoeMpc:
         """The fast path's :class:`~doe_mpc_cvx.control.fastqp.FastQp` of the main linearisation start that solved
         the last step (the problem with or without the soft output limits, :meth:`_outputs_free`;
         ``backend="daqp"``), else None."""
-        backend = self._solved_on[0]
-        return backend.fast if isinstance(backend, DaqpBackend) else None
+        if self._daqp is None:
+            return None
+        return (self._solved_on or self._starts_of(False))[0].fast
 
     def dense_qp(self) -> DenseQp:
         """The reduced QP the fast path solved at the last step (``backend="daqp"`` only), for raw-solver
@@ -585,12 +592,12 @@ class DoeMpc:
         start = time.perf_counter()
         best: tuple[float, StepStatus, np.ndarray, np.ndarray | None] | None = None
         failure: StepStatus | None = None
-        free = self._backends is not self._free_backends and self._outputs_free(u_prev)
-        self._solved_on = self._free_backends if free else self._backends
+        free = self._daqp is not None and self._outputs_free(u_prev)
+        backends = self._solved_on = self._starts_of(free)
         for i, start_plan in enumerate([plan, *self._reversal_plans]):
-            status, du, slack = self._checked(state, ref, start_plan, self._solved_on[i], u_prev)
+            status, du, slack = self._checked(state, ref, start_plan, backends[i], u_prev)
             if free and (not status.ok or du is None):  # the QP without the output limits failed: the whole one
-                status, du, slack = self._checked(state, ref, start_plan, self._backends[i], u_prev)
+                status, du, slack = self._checked(state, ref, start_plan, self._starts_of(False)[i], u_prev)
             if not status.ok or du is None:
                 failure = failure or status
                 continue
@@ -599,7 +606,7 @@ class DoeMpc:
                 best = (value, status, du, slack)
         elapsed = time.perf_counter() - start
         if free:  # the problem's Parameters hold the values of the last solve (problem)
-            self._backends[0].write(self._step_values)
+            write_values(self._compiled, self._step_values)
         if best is None:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False,
                            failure or StepStatus("solver_error"), float("nan"), elapsed, self._r, self._r_min)
