@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BeforeValidator, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import BeforeValidator, Field, ValidationInfo, field_validator, model_validator
 
 from ..errors import ConfigError
 from .bounds import CrossFieldError, number
@@ -148,12 +148,9 @@ def with_bench(parse: Callable[[Any, Path], Any]) -> Callable[[Any, Path], Any]:
         if not isinstance(raw, dict) or raw.get("bench") is None:
             return parse({k: v for k, v in raw.items() if k != "bench"} if isinstance(raw, dict) else raw, path)
         study = parse({k: v for k, v in raw.items() if k != "bench"}, path)
-        from .config import one_line_error  # lazy: config imports this module for its field type (an import cycle)
+        from .config import validated  # lazy: config imports this module for its field type (an import cycle)
 
-        try:
-            bench = BenchConfig.model_validate(raw["bench"], context={"base_dir": path.parent})
-        except ValidationError as exc:
-            raise one_line_error(path, "bench", exc, BenchConfig) from None
+        bench = validated(BenchConfig, raw["bench"], path, "bench", base_dir=path.parent)
         checked = set()
         for run in study.runs:
             key = repr((run.model, run.limits))  # the points of a sweep share them: each pair is built once

@@ -757,14 +757,19 @@ def load_study(path: str | Path) -> StudyConfig:
     return study_from_dict(read_yaml(path), path)
 
 
-_P = TypeVar("_P", RunConfig, ModelRunConfig)
+_M = TypeVar("_M", bound=BaseModel)
 
 
-def _validate_run(tree: dict[str, Any], path: Path, where: str, point_type: type[_P]) -> _P:
+def validated(schema: type[_M], tree: Any, path: Path, where: str = "", **context: Any) -> _M:
+    """``schema.model_validate(tree, context=...)``, a pydantic error as one line (:func:`one_line_error`)."""
     try:
-        return point_type.model_validate(tree, context={"base_dir": path.parent})
+        return schema.model_validate(tree, context=context or None)
     except ValidationError as exc:
-        raise one_line_error(path, where, exc, point_type) from None
+        raise one_line_error(path, where, exc, schema) from None
+
+
+def _validate_run(tree: dict[str, Any], path: Path, where: str, point_type: type[_M]) -> _M:
+    return validated(point_type, tree, path, where, base_dir=path.parent)
 
 
 def _same_kind(override: dict[str, Any], path: Path, where: str, kind: str | None) -> dict[str, Any]:
@@ -878,16 +883,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
                 _check_model_point(point, base, path, f"runs[{i}]" if raw.get("runs") else "", tuple(sweep),
                                    checked)
             points.append(point)
-    try:
-        return StudyConfig(
-            study=raw["study"],
-            kind=raw.get("kind", "doe"),
-            description=raw.get("description", ""),
-            base=base,
-            runs=tuple(points),
-            sweep_keys=tuple(sweep),
-            outputs=raw.get("outputs") or {},
-            source=path,
-        )
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, StudyConfig) from None
+    return validated(StudyConfig, {"study": raw["study"], "kind": raw.get("kind", "doe"),
+                                   "description": raw.get("description", ""), "base": base, "runs": tuple(points),
+                                   "sweep_keys": tuple(sweep), "outputs": raw.get("outputs") or {}, "source": path},
+                     path)

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError
+from pydantic import Field
 
 from ..control.settings import DEFAULTS
 from ..errors import ConfigError
@@ -21,7 +21,7 @@ from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from ..models.quadtank import TANK_HEIGHT_CM, steady_levels
 from ..models.quadtank import V0 as QUADTANK_V0
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
-from .config import ModelConfig, StudyName, one_line_error
+from .config import ModelConfig, StudyName, validated
 from .model_section import (
     BenchmarkChoice,
     LimitsChoice,
@@ -83,10 +83,7 @@ class MultiStudyConfig(_Strict):
 
 def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
     """Validate a parsed ``kind: multi`` study; raise :class:`ConfigError` with one line naming what to change."""
-    try:
-        config = MultiStudyConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, MultiStudyConfig) from None
+    config = validated(MultiStudyConfig, raw, path)
     check_model_section(raw.get("model"), config.model, path)
     try:
         param_names, n_inputs, cathode = _model_outline(config.model)
@@ -109,10 +106,7 @@ def check_model_section(raw: Any, model: MultiModelConfig, path: Path, where: st
     """The built-in models' own ranges: the cathode's keywords as in a doe study (:class:`ModelConfig`), the
     quadruple tank's values; a user model's values are checked by building it."""
     if model.kind == "cathode":
-        try:
-            ModelConfig.model_validate(raw["values"] if model.values else {})
-        except ValidationError as exc:
-            raise one_line_error(path, f"{where}.values", exc, ModelConfig) from None
+        validated(ModelConfig, raw["values"] if model.values else {}, path, f"{where}.values")
     elif model.kind == "quadtank":
         try:
             check_quadtank_values(model.values)

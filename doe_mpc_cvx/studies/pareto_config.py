@@ -9,13 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import Discriminator, Field, Tag, ValidationError
+from pydantic import Discriminator, Field, Tag
 
 from ..control.settings import DEFAULTS
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES
 from .bounds import CrossFieldError, check_controller_size, integer, number
-from .config import UNION_TAGS, StudyName, one_line_error
+from .config import UNION_TAGS, StudyName, validated
 from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
 from .multi_config import _model_outline, check_model_section
 from .schema import _Strict
@@ -144,10 +144,7 @@ class ParetoConfig(ParetoModel):
 
 def parse_pareto_study(raw: dict[str, Any], path: Path) -> ParetoConfig:
     """Validate a parsed ``kind: pareto`` study; raise :class:`ConfigError` with one line naming what to change."""
-    try:
-        config = ParetoConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, ParetoConfig) from None
+    config = validated(ParetoConfig, raw, path)
     check_model_section(raw.get("model"), config.model, path)
     given = [key for key in EXPERIMENT_KEYS if key in config.model_fields_set]
     if config.cathode and given:

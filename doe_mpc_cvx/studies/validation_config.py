@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES
@@ -32,8 +32,8 @@ from .config import (
     PlantConfig,
     StudyName,
     check_experiment,
-    one_line_error,
     split_model_section,
+    validated,
 )
 from .model_section import BenchmarkChoice, Finite, LimitsChoice, MultiModelConfig, build_model, check_benchmark
 from .multi_config import check_model_section
@@ -351,10 +351,7 @@ def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationC
         raise ConfigError(f"{path}: the file must be a mapping with kind: validation, study and designs")
     tree, kind = split_model_section(raw, path, "")
     schema = ValidationConfig if kind in (None, "cathode") else ModelValidationConfig
-    try:
-        config = schema.model_validate(tree)
-    except ValidationError as exc:
-        raise one_line_error(path, "", exc, schema) from None
+    config = validated(schema, tree, path)
     if isinstance(config, ModelValidationConfig):
         check_model_section(raw.get("model"), config.model, path)
         try:
