@@ -57,7 +57,7 @@ def describe_disturbance(disturbance: InputStep | None, unit: str = "", time_uni
     return "none" if disturbance is None else disturbance.describe(unit, time_unit)
 
 
-def _common_unit(model: LinearGreyBoxModel) -> str:
+def common_input_unit(model: LinearGreyBoxModel) -> str:
     """The unit of a model's inputs where they share one (the disturbance is added to every input), else none."""
     units = set(getattr(getattr(model, "info", None), "input_units", ()) or ())
     return units.pop() if len(units) == 1 else ""
@@ -160,7 +160,7 @@ def run_closed_loop(
     else:
         session.finish(sensor.read(y), u_applied=u_applied)
     time_unit = getattr(getattr(plant, "info", None), "time_unit", "s")
-    result = session.result(plant, describe_disturbance(disturbance, _common_unit(plant), time_unit),
+    result = session.result(plant, describe_disturbance(disturbance, common_input_unit(plant), time_unit),
                             None if disturbance is None else disturbance.t)
     return result if sensor is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)
 

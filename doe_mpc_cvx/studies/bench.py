@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..control.closed_loop import common_input_unit
 from ..control.simulator import ModelSimulator
 from ..errors import ConfigError, DoeMpcError, SignalError
 from ..files import atomic_write, ensure_folder, prepare_study_folder
@@ -152,7 +153,6 @@ class _OpcUaBench:
         if bench.held is not None:
             self._names.append(f"bench.held {bench.held}")
         self._variant = ua.VariantType.Double
-        self.connected = False
 
     async def connect(self) -> None:
         """Log in (with the section's credentials and security); :class:`BenchError` if refused or unreachable."""
@@ -173,7 +173,6 @@ class _OpcUaBench:
             with contextlib.suppress(Exception):
                 client.disconnect_socket()
             raise BenchError(f"cannot connect to {self.endpoint}: {_describe(exc, timeout)}") from None
-        self.connected = True
 
     async def _secure(self) -> None:
         from asyncua.crypto import security_policies, uacrypto  # lazy: asyncua only when a bench is reached
@@ -390,7 +389,7 @@ class _Experiment:
         if target is None:
             holding = " before any command was written"
         else:
-            shown = ", ".join(f"{v:.6g}" for v in target) + f" {_unit(self.ctrl)}".rstrip()
+            shown = ", ".join(f"{v:.6g}" for v in target) + f" {common_input_unit(self.ctrl.model)}".rstrip()
             what, again = ("the safe input", "") if self.safe_input is not None else ("the last command", " again")
             try:
                 await self.bench.write(target)
@@ -400,11 +399,6 @@ class _Experiment:
                 holding = f"; {what} {shown} could not be written{again} ({why})"
         where = f"stopped at sample {k} (t = {k * self.ctrl.dt:g} s){holding}"
         return where if reason is None else f"the bench at {self.bench.endpoint}: {reason}; {where}"
-
-
-def _unit(ctrl: DoeMpc) -> str:
-    units = set(getattr(getattr(ctrl.model, "info", None), "input_units", ()) or ())
-    return units.pop() if len(units) == 1 else ""
 
 
 def run_bench(study: StudyConfig | str | Path, endpoint: str, run: int = 0, out_root: Path | str = "results",

@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..control.closed_loop import ClosedLoopResult, describe_disturbance, run_closed_loop
+from ..control.closed_loop import ClosedLoopResult, common_input_unit, describe_disturbance, run_closed_loop
 from ..errors import DoeMpcError
 from ..files import prepare_study_folder
 from ..models.cathode import CATHODE_CURRENT_UNIT
@@ -36,11 +36,9 @@ def input_unit(config: Point) -> str:
     if not isinstance(config, ModelRunConfig):
         return CATHODE_CURRENT_UNIT
     try:
-        info = getattr(model_setting(config)[0].model, "info", None)
+        return common_input_unit(model_setting(config)[0].model)
     except DoeMpcError:
         return ""
-    units = set(getattr(info, "input_units", ()) or ())
-    return units.pop() if len(units) == 1 else ""
 
 
 def _base_row(config: Point) -> dict[str, object]:
