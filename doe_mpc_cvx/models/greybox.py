@@ -798,8 +798,7 @@ def _check_supplied_derivatives(given: tuple[np.ndarray, ...], model: GreyBoxMod
     for name, supplied, exact in zip(names, given, model._derivative_stack(), strict=True):
         if supplied.shape != exact.shape:
             raise ModelError(f"derivatives(theta)'s {name} has shape {supplied.shape}; expected {exact.shape}")
-        scale = max(float(np.abs(exact).max(initial=0.0)), 1e-300)
-        error = float(np.abs(supplied - exact).max(initial=0.0)) / scale
+        error = _rel_error(supplied, exact, 0.0)
         if not error <= 1e-6:
             i = int(np.argmax(np.abs(supplied - exact).reshape(exact.shape[0], -1).max(axis=1)))
             raise ModelError(f"derivatives(theta)'s {name} for parameter {model.param_names[i]!r} differs from the "
