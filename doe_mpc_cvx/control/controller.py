@@ -89,15 +89,14 @@ OUTPUT_SCREEN_MARGIN = 1e-9
 #: ``LinAlgError``). Anything else (``TypeError``, ``AttributeError``, ...) is a programming error and propagates.
 SOLVER_EXCEPTIONS = (cp.error.SolverError, ArithmeticError, ValueError)
 #: :class:`~doe_mpc_cvx.errors.IllConditionedHessianWarning` is emitted when ``cond(H)`` exceeds this at
-#: construction. Measured on the paper's V controller (``r = r_min (1 + eps)``, N = 30, 80 closed-loop steps): the
-#: DAQP and Clarabel moves still agree to 1e-6 A at ``cond = 1e13`` (the rate limits are active), but ``lambda_min``
-#: is computed only to about ``1e-16 cond`` relative, so above 1e10 the positive-definiteness margin that ``r``
-#: states is known to worse than 1e-6 and, a few decades on, the Cholesky factor of ``H`` fails.
+#: construction: ``lambda_min`` is computed only to about ``1e-16 cond`` relative, so above 1e10 the
+#: positive-definiteness margin that ``r`` states is known to worse than 1e-6 (a few decades on, the Cholesky factor
+#: of ``H`` fails), even where the solvers' moves still agree.
 HESSIAN_COND_WARN = 1e10
 #: A controller is refused (:class:`~doe_mpc_cvx.errors.IllConditionedQpError`) when the ratio between the largest
 #: and the smallest curvature of its QP (the Hessian's eigenvalues and the slacks' ``SLACK_CURVATURE rho``) exceeds
-#: this: measured on the cathode's c design, DAQP returned plans of 15 kA under an optimal status from 1e14 on (q_I
-#: 3e11) and Clarabel reported the bounded QP unbounded; at 2e13 (q_I 1e10) every step still solved.
+#: this: beyond it DAQP returns plans far outside the limits under an optimal status and Clarabel reports the
+#: bounded QP unbounded (the cathode's c design; at 2e13 every step still solved).
 QP_COND_MAX = 1e14
 
 
