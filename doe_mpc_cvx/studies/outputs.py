@@ -211,9 +211,8 @@ def summary_markdown(study: StudyConfig, table: pd.DataFrame, finished: Sequence
     """The table of Fisher-information gains against the benchmark, and the best run per parameter; for a
     registered model, a line with the table's units (from a ``finished`` point's model)."""
     rmse, slack = column("tracking_rmse_kpa", study.cathode), column("max_slack_kpa", study.cathode)
-    cols = ["run_id", "param", "disturbance", *sweep_columns(study), "q_I", "r", "fisher_gain_pct",
-            rmse, slack, "solver_failures", "error"]
-    cols = list(dict.fromkeys(cols))
+    cols = list(dict.fromkeys(["run_id", "param", "disturbance", *sweep_columns(study), "q_I", "r", "fisher_gain_pct",
+                               rmse, slack, "solver_failures", "error"]))
     benchmark, note, unit = "polarization-curve", [], "kPa"
     if not study.cathode:
         benchmark = BENCHMARK_NAMES[study.base.benchmark.kind]
@@ -296,14 +295,12 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
     figures = set(study.outputs.figures)
     jobs: list[FigureJob] = []
     if "runs" in figures:
-        for o in finished:
-            jobs.append(closed_loops(folder / "figures" / f"{o.run_id}.png", [o]))
+        jobs += [closed_loops(folder / "figures" / f"{o.run_id}.png", [o]) for o in finished]
     by_disturbance: dict[str, list[RunOutcome]] = {}
     for o in finished:
         by_disturbance.setdefault(o.result.disturbance, []).append(o)
     if "paper" in figures:
-        for dist, group in by_disturbance.items():
-            jobs.append(closed_loops(folder / f"fig2_{_slug(dist)}.png", group))
+        jobs += [closed_loops(folder / f"fig2_{_slug(dist)}.png", group) for dist, group in by_disturbance.items()]
     undisturbed = by_disturbance.get("none")
     if "benchmark" in figures and undisturbed and study.cathode:  # the polarization curve's figure (Fig. 3)
         o = undisturbed[0]
