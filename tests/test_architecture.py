@@ -214,6 +214,12 @@ def test_every_exported_name_resolves(name):
     assert getattr(doe_mpc_cvx, name) is not None
 
 
+def test_the_lazy_table_names_each_public_name_once_and_only_exported_ones():
+    """A name listed under two modules resolves from the last one (``filter_for`` once did, and raised)."""
+    names = [name for names in doe_mpc_cvx._LAZY.values() for name in names]
+    assert len(names) == len(set(names)) and set(names) <= set(doe_mpc_cvx.__all__)
+
+
 def test_the_checks_catch_a_violation():
     """A made-up cycle, an upward import and an unmarked lazy import are each reported."""
     fake = [
