@@ -391,3 +391,15 @@ def test_a_bench_that_reuses_its_buffers_for_every_reading_gets_the_same_record(
     y_buf[:], x_buf[:] = plant.y, plant.x
     session.finish(y_buf, x_measured=x_buf, u_applied=applied)
     assert record(session.result()) == record(fresh)
+
+
+def test_a_session_builds_the_solvers_before_its_first_step(model):
+    """A bench's first command is on time: the fast path of both problems (with and without the soft output limits)
+    is built when the session starts, not by a step (a controller alone builds none)."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
+    assert ctrl._daqp == {}
+    session = ctrl.start(n_steps=5)
+    built = dict(ctrl._daqp)
+    assert set(built) == {False, True}
+    session.step(float(ctrl.disc.y0[0]))
+    assert all(ctrl._daqp[free] is backends for free, backends in built.items())

@@ -309,6 +309,15 @@ class DoeMpc:
         self._daqp: dict[bool, list[Backend]] | None = {} if s.backend == "daqp" else None
         self._solved_on: list[Backend] | None = None  # the backends of the last step (fast_qp)
 
+    def prepare(self) -> DoeMpc:
+        """Build the fast path's solvers of both problems (with and without the soft output limits) now rather than
+        at the first step that needs each, so that no step of an experiment pays for them (an
+        :class:`~doe_mpc_cvx.control.session.ExperimentSession` calls it when it starts and when it takes over a
+        controller); returns the controller."""
+        self._starts_of(False)
+        self._starts_of(True)
+        return self
+
     def _starts_of(self, free: bool) -> list[Backend]:
         """One backend per linearisation start (each start's active set stays close to its last one) for the problem
         with the soft output limits, or without them (``free``): the cvxpy backend, or fast-path backends built when
