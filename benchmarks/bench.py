@@ -388,11 +388,12 @@ def controller_rows(model: dmc.CathodeModel, calls: list) -> pd.DataFrame:
     sample = sample_ratio()
     rows = [{"variant": "paper step, fast path (min of 5 replays per step)", "steps": len(calls),
              "median_ms": ratio["fast_ms"], "vs_raw_daqp": ratio["ratio"]},
-            {"variant": "paper step, raw DAQP on the extracted QP (min of 5 replays per step)", "steps": len(calls),
-             "median_ms": ratio["raw_daqp_ms"], "vs_raw_daqp": 1.0},
+            {"variant": "paper step, raw DAQP on the QP the fast path solved (min of 5 replays per step)",
+             "steps": len(calls), "median_ms": ratio["raw_daqp_ms"], "vs_raw_daqp": 1.0},
             {"variant": "closed-loop sample, run_closed_loop (paper V design, best of 5 runs)", "steps": len(calls),
              "median_ms": sample["package_ms"], "vs_minimal_loop": sample["ratio"]},
-            {"variant": "closed-loop sample, minimal Python + DAQP loop of the same QP (benchmarks/minimal_loop.py)",
+            {"variant": "closed-loop sample, minimal Python + DAQP loop of the paper's QP, soft output limits included "
+                        "(benchmarks/minimal_loop.py)",
              "steps": len(calls), "median_ms": sample["minimal_ms"], "vs_minimal_loop": 1.0}]
     assert sample["max_command_gap"] < 1e-6, sample  # the two loops must solve the same QPs
     for name, kwargs in CONTROLLER_DESIGNS.items():

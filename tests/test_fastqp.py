@@ -388,4 +388,4 @@ def test_a_multi_start_controller_shares_one_reduction_and_steps_as_with_a_fresh
         runs = [dmc.run_closed_loop(model, ctrl, n_steps=60) for ctrl in (shared, own)]
         assert runs[0].u_cmd.tobytes() == runs[1].u_cmd.tobytes()
     backends = shared._starts_of(True)
-    assert all(b.fast._reduction is backends[0].fast._reduction for b in backends)
+    assert all(b.fast._reduction is backends[0].fast._reduction for b in backends) and set(shared._daqp) == {True}

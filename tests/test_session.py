@@ -393,9 +393,12 @@ def test_a_bench_that_reuses_its_buffers_for_every_reading_gets_the_same_record(
     assert record(session.result()) == record(fresh)
 
 
-def test_a_session_builds_the_solvers_before_its_first_step(model):
-    """A bench's first command is on time: the fast path of both problems (with and without the soft output limits)
-    is built when the session starts, not by a step (a controller alone builds none)."""
+def test_a_started_session_builds_the_solvers_before_its_first_step(model):
+    """A bench's first command is on time: ``ctrl.start`` builds the fast path of both problems (with and without
+    the soft output limits), not a step; a controller alone builds none, a simulation only the one its steps use."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
+    dmc.run_closed_loop(model, ctrl, n_steps=5)
+    assert set(ctrl._daqp) == {True}  # the cathode's output limits never bind
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
     assert ctrl._daqp == {}
     session = ctrl.start(n_steps=5)

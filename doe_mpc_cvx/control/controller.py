@@ -311,9 +311,9 @@ class DoeMpc:
 
     def prepare(self) -> DoeMpc:
         """Build the fast path's solvers of both problems (with and without the soft output limits) now rather than
-        at the first step that needs each, so that no step of an experiment pays for them (an
-        :class:`~doe_mpc_cvx.control.session.ExperimentSession` calls it when it starts and when it takes over a
-        controller); returns the controller."""
+        at the first step that needs each, so that no step of an experiment pays for them; returns the controller.
+        :meth:`start` calls it (a bench's commands are on time from the first); a simulation builds each solver
+        when a step first needs it. A ``retune`` hook that builds a controller for a bench can call it there."""
         self._starts_of(False)
         self._starts_of(True)
         return self
@@ -705,7 +705,7 @@ class DoeMpc:
         determine the state) and ``plan_from`` (commands rate-limited from the input the bench held, default): see
         :class:`~doe_mpc_cvx.control.session.ExperimentSession`.
         """
-        return ExperimentSession(self, reference, n_steps=n_steps, retune=retune, observer=observer,
+        return ExperimentSession(self.prepare(), reference, n_steps=n_steps, retune=retune, observer=observer,
                                  measurement_noise=measurement_noise, plan_from=plan_from)
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:

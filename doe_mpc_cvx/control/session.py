@@ -131,7 +131,6 @@ class ExperimentSession:
                              "point is within them")
         sim = ModelSimulator(model, controller.params, dt)
         copy = sim.start_copy()
-        controller.prepare()  # the first command on time: no solver is built during the experiment
         n_p, m = len(controller.params), controller.n_inputs
         self._state = _Sample(
             k=0, measured=0, finished=False, controller=controller, limits=limits, sim=sim, copy=copy,
@@ -259,7 +258,6 @@ class ExperimentSession:
     def _replayed(self, s: _Sample, controller: DoeMpc) -> _Sample:
         """:meth:`replace_controller` as the next state, the session's own left as it is."""
         _check_replacement(s.controller, controller)
-        controller.prepare()
         sim = ModelSimulator(controller.model, controller.params, controller.dt)
         copy = sim.start_copy()
         xi_prev = copy.xi
@@ -500,7 +498,7 @@ def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, ...
 def _check_replacement(old: DoeMpc, new: object) -> None:
     """A retune's controller must run the same experiment: parameters, horizon, sample time, channels, limits."""
     if not all(hasattr(new, name) for name in ("params", "horizon", "dt", "n_inputs", "n_outputs", "limits",
-                                                "solve", "fallback", "prepare")):
+                                                "solve", "fallback")):
         raise SignalError(f"retune returned {new!r}: give a DoeMpc (or None to keep the current controller)")
     same = {"parameters": new.params == old.params, "horizon": new.horizon == old.horizon, "dt": new.dt == old.dt,
             "inputs": new.n_inputs == old.n_inputs, "outputs": new.n_outputs == old.n_outputs}
