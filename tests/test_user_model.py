@@ -275,3 +275,22 @@ def test_the_cathodes_benchmark_is_refused_for_another_model(heater):
     with pytest.raises(dmc.SignalError, match=r"polarization curve is the cathode's benchmark .* GreyBoxModel needs "
                                               r"its own excitation"):
         dmc.polarization_curve(heater)
+
+
+def test_where_the_output_limits_bind_the_screened_steps_equal_those_of_the_whole_qp(monkeypatch):
+    """The heater tracks 50 degC under a 48 degC output limit: the steps the screen lets go without the soft output
+    limits (where no admissible plan reaches them) and those it keeps give the closed loop of a controller that
+    solves the whole QP at every step, slack included."""
+    heater, ref = heater_model(), heater_reference(120)
+    limits = dmc.Limits(u_min=0.0, u_max=400.0, du_dt_max=2.0, y_min=20.0, y_max=48.0)
+    screened = dmc.DoeMpc(heater, q_I=1.0, horizon=20, dt=HEATER_DT, limits=limits, convexify="fold")
+    whole = dmc.DoeMpc(heater, q_I=1.0, horizon=20, dt=HEATER_DT, limits=limits, convexify="fold")
+    monkeypatch.setattr(whole, "_outputs_free", lambda u_prev: False)
+    decisions, screen = [], screened._outputs_free
+    monkeypatch.setattr(screened, "_outputs_free", lambda u_prev: decisions.append(screen(u_prev)) or decisions[-1])
+    a = dmc.run_closed_loop(heater, screened, reference=ref)
+    b = dmc.run_closed_loop(heater, whole, reference=ref)
+    assert 0.2 < np.mean(decisions) < 0.9 and np.nanmax(b.slack_kpa) > 0.5  # both kinds of step; the limit binds
+    assert a.solver_failures == b.solver_failures == 0
+    np.testing.assert_allclose(a.u_cmd, b.u_cmd, rtol=0, atol=1e-6)  # W
+    np.testing.assert_allclose(a.slack_kpa, b.slack_kpa, rtol=0, atol=1e-6)
