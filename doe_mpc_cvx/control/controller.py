@@ -513,16 +513,15 @@ class DoeMpc:
 
     def _output_bounds(self) -> dict[str, np.ndarray]:
         """The soft output limits over the horizon in QP units about the current output point (Parameters ``y_lo``
-        and ``y_hi``)."""
+        and ``y_hi``); also kept as the window :meth:`_outputs_free` tests, :data:`OUTPUT_SCREEN_MARGIN` inside."""
         y_min, y_max = self.limits.outputs(self.n_outputs)  # no output limit: NO_OUTPUT_LIMIT QP units away
-        lo = np.clip((y_min - self._y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None)
-        hi = np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT)
-        return {"y_lo": np.tile(lo, self.horizon), "y_hi": np.tile(hi, self.horizon)}
+        lo = np.tile(np.clip((y_min - self._y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None), self.horizon)
+        hi = np.tile(np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT), self.horizon)
+        self._y_window = lo + OUTPUT_SCREEN_MARGIN, hi - OUTPUT_SCREEN_MARGIN
+        return {"y_lo": lo, "y_hi": hi}
 
     def _set_output_bounds(self) -> None:
-        bounds = self._output_bounds()
-        self._y_window = bounds["y_lo"] + OUTPUT_SCREEN_MARGIN, bounds["y_hi"] - OUTPUT_SCREEN_MARGIN
-        for name, value in bounds.items():
+        for name, value in self._output_bounds().items():
             self._compiled.parameters[name].value = value
 
     def _outputs_free(self, u_prev: np.ndarray) -> bool:
@@ -561,9 +560,7 @@ class DoeMpc:
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
                                                   u0=np.atleast_1d(u), y0=y))
-        bounds = self._output_bounds()
-        self._y_window = bounds["y_lo"] + OUTPUT_SCREEN_MARGIN, bounds["y_hi"] - OUTPUT_SCREEN_MARGIN
-        self._step_values.update(bounds)  # the step's values, like the others (no cvxpy checks)
+        self._step_values.update(self._output_bounds())  # the step's values, like the others (no cvxpy checks)
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
