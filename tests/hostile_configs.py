@@ -467,7 +467,7 @@ def too_costly(config: Path) -> str | None:
     else:
         n = getattr(study, "n_steps", None) or 1560
         loop, fits, processes = n * len(study.runs) * study.controller.horizon if kind == "multi" else (
-            n * len(study.runs) * study.horizon * (1 + study.reversal_starts)), 0, 1
+            n * len(study.runs) * study.horizon * (1 + study.reversal_starts + len(study.pulse_starts))), 0, 1
     for what, value in (("points", points), ("loop", loop), ("fits", fits), ("processes", processes)):
         if value > RUN_BUDGET[what]:
             return f"{what} {value:,} > {RUN_BUDGET[what]:,}"

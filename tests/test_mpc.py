@@ -250,8 +250,38 @@ def test_reversal_starts_keep_the_best_admissible_local_solution(model, backend)
     assert min(values) < values[0]  # a reversal start wins here: the option does something
 
 
+def test_a_pulse_start_begins_an_excitation_where_the_tangent_is_flat(model):
+    """At rest on the reference the sensitivity to V is zero, so is the tangent at the shifted (zero) plan: the
+    single start stays at rest. The pulse starts (up at the rate limit for their rise, down again, and the mirror)
+    are solved as well and the best true objective kept, equal to the best of the starts solved one by one, and a
+    pulse wins: the step moves."""
+    kwargs = {"param": "V", "q_I": 60.0, "r": 0.4, "horizon": 40, "convexify": "tangent"}
+    multi = dmc.DoeMpc(model, pulse_starts=[0.5, 1.0], **kwargs)
+    single = dmc.DoeMpc(model, **kwargs)
+    states, _ = augmented_trajectory(single.disc, single.augmented, np.full(200, 150.0))
+    state = states[-1]
+    y_ref = np.full(40, float(np.ravel(dmc.output_response(model, np.full(400, 150.0), 0.1))[-1]))
+    ref = single.reference_deviation(y_ref)
+    rate, k = single.limits.du_dt_max * single.dt, np.arange(40)
+    pulses = [sign * rate * np.where(k < rise, 1.0, np.where(k < 2 * rise, -1.0, 0.0))
+              for rise in (5, 10) for sign in (1.0, -1.0)]
+    values = [single.qp.objective(single.solve(state, 150.0, y_ref, plan=p).du_plan, state, ref)
+              for p in [np.zeros(40), *pulses]]
+    chosen = multi.solve(state, 150.0, y_ref)
+    assert chosen.ok
+    assert single.qp.objective(chosen.du_plan, state, ref) == pytest.approx(min(values), rel=1e-7)
+    assert abs(values[0]) < 1e-9 * abs(min(values)) and min(values) < 0  # at rest alone; a pulse gains
+    assert np.max(np.abs(chosen.du_plan)) > 0.5 * rate
+
+
 @pytest.mark.parametrize("kwargs,match", [
     ({"reversal_starts": 2}, "reversal_starts needs convexify='tangent'"),
+    ({"pulse_starts": [1.0]}, "pulse_starts needs convexify='tangent'"),
+    ({"convexify": "tangent", "pulse_starts": [-1.0]}, "must be positive rise times"),
+    ({"convexify": "tangent", "pulse_starts": "long"}, "must be positive rise times"),
+    ({"convexify": "tangent", "pulse_starts": [3.0]}, "30 samples of 0.1; a pulse must rise for 1 to 25 samples"),
+    ({"convexify": "tangent", "pulse_starts": [1.0], "limits": dmc.Limits(50.0, 350.0, np.inf)},
+     "run at the rate limit: give every input a finite du_dt_max"),
     ({"convexify": "tangent", "reversal_starts": 51}, "from 0 to the horizon"),
     ({"convexify": "tangent", "r": "spectral"}, "plain move penalty"),
     ({"convexify": "tangent", "r": -1.0}, "plain move penalty"),

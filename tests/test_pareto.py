@@ -43,7 +43,7 @@ def test_points_cover_every_method_and_disturbance():
 
 
 def test_benchmark_row_has_zero_gain_and_its_own_tracking_error():
-    point = ParetoPoint("benchmark", "V", (70.0, -50.0), 0.0, float("nan"), 1.0, 50, 5, (4,), (), 1e-6, 10)
+    point = ParetoPoint("benchmark", "V", (70.0, -50.0), 0.0, float("nan"), 1.0, 50, 5, (), (4,), (), 1e-6, 10)
     (row,), _ = run_point(point)
     model = dmc.CathodeModel()
     bench = dmc.applied_current(dmc.polarization_curve(model), dmc.InputStep(), model.default_limits(), 0.1)
@@ -67,6 +67,9 @@ def test_envelopes_per_method():
     ("kind: pareto\nstudy: p\nfronts: {V: {fold_q_I: [-1.0]}}\n", "fronts.V.fold_q_I.0 = -1.0"),
     ("kind: pareto\nstudy: p\nfronts: {x: {}}\n", "fronts.x"),
     ("kind: pareto\nstudy: p\nfronts: {V: {}}\noffline: {max_iter: 0}\n", "offline.max_iter = 0"),
+    ("kind: pareto\nstudy: p\nreversal_starts: 0\nfronts: {V: {multistart_q_I: [10.0], multistart_r: [0.3]}}\n",
+     "fronts.V.multistart_q_I: the multi-start front needs extra starts: give reversal_starts >= 1 or pulse_starts"),
+    ("kind: pareto\nstudy: p\npulse_starts: [0.0]\nfronts: {V: {}}\n", "pulse_starts.0 = 0.0"),
 ])
 def test_a_mistake_is_one_line(tmp_path, capsys, text, expected):
     path = tmp_path / "bad.yaml"

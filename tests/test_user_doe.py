@@ -143,3 +143,23 @@ def test_user_model_doe_mistakes_are_one_line_and_exit_2(tmp_path, capsys, chang
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: ") and message in err and "Traceback" not in err, err
     assert not (tmp_path / "heater_doe").exists()
+
+
+def test_pulse_starts_in_the_models_time_unit_leave_the_rest_where_the_tangent_is_flat(tmp_path, capsys):
+    """On the operating point the heater's sensitivity to tau is zero and so is the tangent at the shifted plan:
+    the single start stays at rest (no information); a 2 s pulse start (two samples of 1 s) begins an excitation.
+    A rise beyond half the horizon is that point's error row (exit 1), naming the option and the sample counts."""
+    study = STUDY.replace("reference: {kind: benchmark}", "reference: {kind: operating_point}").replace(
+        "disturbance: {t: 40.0, amplitude: -10.0}\n", "").replace("controller: {param: tau, q_I: 0.5, horizon: 8}",
+                                                                 "controller: {param: tau, q_I: 5.0, horizon: 8}")
+    study = study[:study.index("runs:")] + ("runs:\n  - controller: {pulse_starts: []}\n"
+                                            "  - controller: {pulse_starts: [2.0]}\n"
+                                            "  - controller: {pulse_starts: [5.0]}\n")
+    models, config = _write(tmp_path, study)
+    assert main(["run", str(config), "--models", str(models), "--out", str(tmp_path), "--quiet", "--jobs", "1"]) == 1
+    assert "1 point: pulse_starts: a rise of 5" in capsys.readouterr().err
+    table = pd.read_csv(tmp_path / "heater_doe" / "summary.csv", keep_default_na=False)
+    rest, pulse, too_long = (table.iloc[i] for i in range(3))
+    assert rest["error"] == "" and float(rest["fisher"]) == 0.0
+    assert pulse["error"] == "" and float(pulse["fisher"]) > 1.0 and float(pulse["tracking_rmse"]) > 1.0
+    assert "pulse_starts: a rise of 5 is 5 samples of 1; a pulse must rise for 1 to 4 samples" in too_long["error"]

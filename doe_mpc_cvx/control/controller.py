@@ -192,7 +192,7 @@ class DoeMpc:
         self._check_sensitive()
         self._compile()
         self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
-        self._reversal_plans = self._bang_bang_plans(s.reversal_starts)
+        self._reversal_plans = self._start_plans(s.reversal_starts, s.pulse_starts)
 
     def _set_model(self, model: LinearGreyBoxModel, disc: DiscreteSensitivityModel, limits: Limits,
                    noise: tuple | None) -> None:
@@ -300,7 +300,7 @@ class DoeMpc:
         self._step_values: dict[str, np.ndarray] = {}
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
-        self._n_starts = 1 + s.reversal_starts * 2
+        self._n_starts = 1 + 2 * (s.reversal_starts + len(s.pulse_starts))
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
         self._screened = bool(np.all(np.isfinite(u_max - u_min)))
@@ -339,16 +339,25 @@ class DoeMpc:
                                       f"at the start and over the horizon of {self.horizon} samples): design for "
                                       "another parameter, or check the model's equations and units")
 
-    def _bang_bang_plans(self, count: int) -> list[np.ndarray]:
-        """``2 count`` plans at the rate limit that reverse once, at ``count`` times spread over the horizon (up then
-        down, and down then up; every input alike): the tangent method's extra linearisation points."""
+    def _start_plans(self, reversals: int, pulses: tuple[float, ...]) -> list[np.ndarray]:
+        """The tangent method's extra linearisation points, every input alike, each with its mirror: ``reversals``
+        plans at the rate limit that reverse once, at times spread over the horizon, and for each rise time of
+        ``pulses`` a pulse at the rate limit that returns to the previous command."""
         _, _, du_dt_max = self.limits.inputs(self.n_inputs)
-        steps = np.arange(self.horizon)[:, None]
+        if (reversals or pulses) and not np.all(np.isfinite(du_dt_max)):
+            raise ControllerError("reversal_starts and pulse_starts run at the rate limit: give every input a finite "
+                                  "du_dt_max, or drop them")
+        steps, move = np.arange(self.horizon)[:, None], du_dt_max * self.dt
         plans = []
-        for switch in np.linspace(0, self.horizon, count, endpoint=False).round().astype(int):
-            up_then_down = np.where(steps < switch, 1.0, -1.0) * du_dt_max * self.dt
-            plans += [up_then_down.ravel(), -up_then_down.ravel()]
-        return plans
+        for switch in np.linspace(0, self.horizon, reversals, endpoint=False).round().astype(int):
+            plans.append(np.where(steps < switch, 1.0, -1.0) * move)
+        for rise in pulses:
+            k = round(rise / self.dt)
+            if not 1 <= k <= self.horizon // 2:
+                raise ControllerError(f"pulse_starts: a rise of {rise:g} is {k} samples of {self.dt:g}; a pulse "
+                                      f"must rise for 1 to {self.horizon // 2} samples (half the horizon)")
+            plans.append(np.where(steps < k, 1.0, np.where(steps < 2 * k, -1.0, 0.0)) * move)
+        return [sign * plan.ravel() for plan in plans for sign in (1.0, -1.0)]
 
     # --- what users read ---------------------------------------------------------------------------------------
     @property

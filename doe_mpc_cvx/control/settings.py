@@ -105,6 +105,13 @@ class ControllerSettings:
         solution with the lowest true step objective, slack cost included (a multi-start convex-concave
         procedure). The tangent at the shifted previous plan keeps the previous plan's reversal times; these let a
         step move a reversal, at ``2 k + 1`` QP solves per step.
+    pulse_starts
+        Tangent method only (default none): rise times ``T`` (the model's time unit, at least one sample) of more
+        starts kept the same way: for each, a pulse at the rate limit from the first step, up for ``T`` and down
+        again for ``T`` to the previous command (and its mirror), two QP solves more per step. Where the tangent at
+        a steady plan is flat (the information of a transient has zero slope there), a pulse lets a step begin an
+        excitation; on the cathode a 2 s pulse (20 A) finds the excitations of the offline optimum that the
+        shifted plan misses. Both kinds of start need finite rate limits.
     """
 
     q_R: float = 1.0
@@ -119,6 +126,7 @@ class ControllerSettings:
     convexify: Convexify = "tangent"
     iterations: int = 1
     reversal_starts: int = 0
+    pulse_starts: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         """Refuse the first bad option with a :class:`~doe_mpc_cvx.errors.ControllerError`, then normalise."""
@@ -149,9 +157,16 @@ class ControllerSettings:
                 or not 0 <= reversal_starts <= horizon):
             raise ControllerError(f"reversal_starts = {reversal_starts!r} must be an integer from 0 to the horizon "
                                   f"({horizon})")
-        if convexify == "fold" and reversal_starts:
-            raise ControllerError("reversal_starts needs convexify='tangent': the folded QP does not depend on where "
-                                  "it is linearised")
+        try:
+            pulse_starts = tuple(float(t) for t in np.atleast_1d(np.asarray(self.pulse_starts, dtype=float)))
+        except (TypeError, ValueError):
+            pulse_starts = (float("nan"),)
+        if not all(np.isfinite(t) and t > 0 for t in pulse_starts):
+            raise ControllerError(f"pulse_starts = {self.pulse_starts!r} must be positive rise times (the model's "
+                                  "time unit)")
+        if convexify == "fold" and (reversal_starts or pulse_starts):
+            raise ControllerError(f"{'reversal_starts' if reversal_starts else 'pulse_starts'} needs "
+                                  "convexify='tangent': the folded QP does not depend on where it is linearised")
         if isinstance(slack_penalty, bool) or not (np.isfinite(slack_penalty) and slack_penalty > 0):
             raise ControllerError(f"slack_penalty = {slack_penalty!r} must be a positive finite number (the exact L1 "
                                   "price per y_scale unit of output-limit violation, kPa for the cathode; default 1e4)")
@@ -166,7 +181,8 @@ class ControllerSettings:
                                   f"solver {solver!r} has no time budget here: drop time_limit_s or change solver")
         for name, value in (("q_R", float(q_R)), ("q_I", float(q_I)), ("horizon", int(horizon)),
                             ("solver", solver.upper()), ("slack_penalty", float(slack_penalty)),
-                            ("iterations", int(iterations)), ("reversal_starts", int(reversal_starts))):
+                            ("iterations", int(iterations)), ("reversal_starts", int(reversal_starts)),
+                            ("pulse_starts", pulse_starts)):
             object.__setattr__(self, name, value)  # frozen: normalised once, here
 
 

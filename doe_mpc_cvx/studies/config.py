@@ -246,6 +246,10 @@ class RmseTarget(_Strict):
     tolerance: number(0.01, 0.5, "(relative band below max_rmse)") = 0.1
 
 
+#: A pulse start's rise time (:class:`~doe_mpc_cvx.control.settings.ControllerSettings`'s ``pulse_starts``).
+RiseTime = number(0.0, 1e9, "in the model's time unit", low_open=True)
+
+
 class ControllerConfig(_Strict):
     """:class:`~doe_mpc_cvx.control.controller.DoeMpc` settings, weights in kPa units: each option means what
     :class:`~doe_mpc_cvx.control.settings.ControllerSettings` says, with its default.
@@ -254,7 +258,8 @@ class ControllerConfig(_Strict):
     ``q_I`` is a number or ``{max_rmse: e, tolerance: 0.1}`` (:class:`RmseTarget`: chosen per point by short runs).
     Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
     (:func:`~doe_mpc_cvx.studies.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
-    ``slack_penalty`` 1e-3 to 1e9, ``iterations`` 1 to 50, ``reversal_starts`` 0 to the horizon.
+    ``slack_penalty`` 1e-3 to 1e9, ``iterations`` 1 to 50, ``reversal_starts`` 0 to the horizon, ``pulse_starts``
+    rise times in seconds (the model's time unit) of 1 sample to half the horizon.
     """
 
     param: Literal["c", "V"] = "V"
@@ -269,6 +274,7 @@ class ControllerConfig(_Strict):
     convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
     iterations: integer(1, 50, "re-linearisations per step") = DEFAULTS["iterations"]
     reversal_starts: integer(0, 2000, "extra tangent starts per step") = DEFAULTS["reversal_starts"]
+    pulse_starts: tuple[RiseTime, ...] = DEFAULTS["pulse_starts"]
 
     @field_validator("r", mode="before")
     @classmethod

@@ -7,8 +7,9 @@ For each parameter and disturbance of the study it computes one point per weight
 * ``fold``: :class:`~doe_mpc_cvx.control.controller.DoeMpc` with the paper's convexity condition (``convexify="fold"``,
   ``r = "auto"``), over ``q_I``;
 * ``tangent``: ``DoeMpc(convexify="tangent")`` over ``q_I x r`` with ``r`` absolute (any ``r >= 0``);
-* ``tangent_multistart``: the same with ``reversal_starts`` extra linearisation points per step (rate-limit
-  plans that reverse once), keeping the best local solution, over ``q_I x r``;
+* ``tangent_multistart``: the same with the study's ``reversal_starts`` and ``pulse_starts`` extra linearisation
+  points per step (rate-limit plans that reverse once, rate-limit pulses), keeping the best local solution, over
+  ``q_I x r``;
 * ``offline``: the offline optimum over the whole experiment (:func:`~doe_mpc_cvx.analysis.offline.offline_optimum`,
   hard limits, the disturbance known in advance), over ``q_I x r``.
 
@@ -100,6 +101,7 @@ class ParetoPoint:
     q_R: float
     horizon: int
     reversal_starts: int
+    pulse_starts: tuple[float, ...]
     #: the offline optimum's settings (``offline:``), on offline points only, so that they key no other point
     reversals: tuple[int, ...] = ()
     r_homotopy: tuple[float, ...] = ()
@@ -178,8 +180,8 @@ ONLINE = ("fold", "tangent", "tangent_multistart")
 def study_points(config: ParetoConfig) -> list[ParetoPoint]:
     """Every point of the study, in the order of ``fronts.csv`` (tangent points only if the option exists)."""
     setting, source = _setting_of(config)
-    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts, "setting": setting,
-              "model_source": source}
+    shared = {"q_R": config.q_R, "reversal_starts": config.reversal_starts, "pulse_starts": config.pulse_starts,
+              "setting": setting, "model_source": source}
     offline = {"reversals": config.offline.reversals, "r_homotopy": config.offline.r_homotopy,
                "tol": config.offline.tol, "max_iter": config.offline.max_iter}
     skipped = left_out(config)
@@ -216,9 +218,11 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
 def _controller_options(point: ParetoPoint, model: Any, limits: Limits | None, dt: float | None) -> dict[str, Any]:
     """The :class:`DoeMpc` keywords, all but ``q_I``, of a ``fold``, ``tangent`` or ``tangent_multistart`` point
     (default: the model's limits and sample time)."""
-    options: dict[str, Any] = {"r": "auto", "convexify": "fold", "reversal_starts": 0} if point.method == "fold" else {
-        "r": point.r, "convexify": "tangent",
-        "reversal_starts": point.reversal_starts if point.method == "tangent_multistart" else 0}
+    multistart = point.method == "tangent_multistart"
+    options: dict[str, Any] = {"r": "auto", "convexify": "fold"} if point.method == "fold" else {
+        "r": point.r, "convexify": "tangent"}
+    options |= {"reversal_starts": point.reversal_starts if multistart else 0,
+                "pulse_starts": point.pulse_starts if multistart else ()}
     if dt is not None:
         options["dt"] = dt
     return controller_kwargs(point, limits or model.default_limits(), **options)

@@ -15,7 +15,7 @@ from ..control.settings import DEFAULTS
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES
 from .bounds import CrossFieldError, check_controller_size, integer, number
-from .config import UNION_TAGS, StudyName, validated
+from .config import UNION_TAGS, RiseTime, StudyName, validated
 from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
 from .multi_config import _model_outline, check_model_section
 from .schema import _Strict
@@ -124,7 +124,8 @@ class ParetoConfig(ParetoModel):
     description: str = ""
     q_R: number(0.0, 1e6, "per squared output unit (kPa for the cathode)", low_open=True) = DEFAULTS["q_R"]
     horizon: Horizon = DEFAULTS["horizon"]
-    reversal_starts: integer(1, 50, "starts") = 5
+    reversal_starts: integer(0, 50, "starts") = 5
+    pulse_starts: tuple[RiseTime, ...] = ()
     disturbances: tuple[Literal["none"] | StepDisturbance, ...] = ("none",)
     fronts: dict[str, FrontGrid] = Field(min_length=1)
     offline: OfflineChoice = OfflineChoice()
@@ -155,7 +156,10 @@ def parse_pareto_study(raw: dict[str, Any], path: Path) -> ParetoConfig:
         param_names, n_inputs, cathode = _model_outline(config.model)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    for name in config.fronts:
+    for name, grid in config.fronts.items():
+        if grid.multistart_q_I and not (config.reversal_starts or config.pulse_starts):
+            raise ConfigError(f"{path}: fronts.{name}.multistart_q_I: the multi-start front needs extra starts: "
+                              "give reversal_starts >= 1 or pulse_starts (rise times), or use tangent_q_I")
         if name not in param_names:
             raise ConfigError(f"{path}: fronts.{name}: not a parameter of model {config.model.kind!r}; its "
                               f"parameters are {', '.join(param_names)}")
