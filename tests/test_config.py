@@ -102,3 +102,15 @@ def test_csv_reference_is_resolved_beside_the_study_file_and_hashed_by_content(t
     assert load_study(moved / "p.yaml").runs[0].digest() != run.digest()
     outcome = run_experiment(run)
     assert outcome.row["error"] == "" and outcome.row["n_steps"] == 30
+
+
+def test_an_option_added_later_names_only_the_points_that_give_it():
+    """``pulse_starts`` came after the committed run ids: at its default it leaves a point's id as it was (the
+    committed studies' ids are held by test_the_committed_cathode_studies_keep_their_run_ids), given it is a
+    different point with its own id."""
+    from doe_mpc_cvx.studies.config import RunConfig
+
+    tangent = RunConfig(controller={"convexify": "tangent", "q_I": 50.0})
+    explicit = RunConfig(controller={"convexify": "tangent", "q_I": 50.0, "pulse_starts": []})
+    pulsed = RunConfig(controller={"convexify": "tangent", "q_I": 50.0, "pulse_starts": [2.0]})
+    assert tangent.run_id() == explicit.run_id() != pulsed.run_id()

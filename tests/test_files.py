@@ -361,7 +361,7 @@ def test_forged_and_swapped_validation_entries_are_caught_and_recomputed(tmp_pat
     again = [e.u for e in _small_validation(tmp_path).experiments()]
     messages = [str(w.message) for w in recwarn.list if w.category is CacheEntryWarning]
     assert len(messages) == 3 and sum("another entry's record" in m for m in messages) == 2
-    assert "does not match its digest" in messages[2]
+    assert sum("does not match its digest" in m for m in messages) == 1  # in the order the entries are read
     for a, b in zip(again, first, strict=True):
         np.testing.assert_array_equal(a, b)
 

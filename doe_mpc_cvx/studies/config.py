@@ -246,6 +246,9 @@ class RmseTarget(_Strict):
     tolerance: number(0.01, 0.5, "(relative band below max_rmse)") = 0.1
 
 
+#: Controller options added after the committed run ids: a point's digest leaves them out at their default, so that
+#: adding an option keeps every run id and cache key.
+LATER_OPTIONS = ("pulse_starts",)
 #: A pulse start's rise time (:class:`~doe_mpc_cvx.control.settings.ControllerSettings`'s ``pulse_starts``).
 RiseTime = number(0.0, 1e9, "in the model's time unit", low_open=True)
 
@@ -392,6 +395,15 @@ class _Point(_Strict):
         it holds: :meth:`RunConfig.digest`, :meth:`ModelRunConfig.digest`)."""
         raise NotImplementedError
 
+    def _hashed(self) -> dict[str, Any]:
+        """The point as its digest sees it: the JSON dump without the :data:`LATER_OPTIONS` at their default."""
+        data = self.model_dump(mode="json")
+        ctrl = self.controller  # type: ignore[attr-defined]
+        for name in LATER_OPTIONS:
+            if getattr(ctrl, name) == type(ctrl).model_fields[name].default:
+                del data["controller"][name]
+        return data
+
     def named(self, keys: Sequence[str]) -> Self:
         """This point, its run id naming the swept ``keys`` as well (those :func:`id_keys` picks)."""
         copy = self.model_copy()
@@ -441,7 +453,7 @@ class RunConfig(_Point):
 
     def digest(self) -> str:
         """A short stable hash of the resolved configuration, the package version and :data:`CACHE_VERSION`."""
-        data = self.model_dump(mode="json") | {"reference": self.reference.fingerprint()}
+        data = self._hashed() | {"reference": self.reference.fingerprint()}
         return digest(data, 8)  # the one key scheme (doe_mpc_cvx.keys): the run ids of committed results
 
 
@@ -520,7 +532,7 @@ class ModelRunConfig(_Point):
     def digest(self) -> str:
         """A short stable hash of the resolved configuration and of the code that registered the model's kind
         (:func:`~doe_mpc_cvx.models.registry.model_source_digest`: editing the ``--models`` file gives new keys)."""
-        data = self.model_dump(mode="json")
+        data = self._hashed()
         source = model_source_digest(self.model.kind)
         return digest(data if source is None else data | {"model_source": source}, 8)
 
