@@ -13,12 +13,17 @@ description: >
   V and c, undisturbed and with a -50 A step at 70 s.
 q_R: 1.0
 horizon: 50
+reversal_starts: 0
+pulse_starts: [2.0]
 disturbances: [none, {t: 70.0, amplitude: -50.0}]
 fronts:
   V:
     tangent_q_I: {max_rmse: [0.5, 0.52, 0.75, 1.13, 1.6, 2.36, 3.5, 5.1, 7.5]}
     tangent_r: [0.1, 0.3]
     tangent_horizon: [50, 100]
+    multistart_q_I: {max_rmse: [1.1, 1.13]}
+    multistart_r: [0.4]
+    multistart_horizon: [100]
     offline_q_I: {max_rmse: [0.5, 0.52, 0.75, 1.13, 2.36, 5.1]}
     offline_r: [0.0]
   c:
