@@ -303,6 +303,7 @@ class DoeMpc:
         self._n_starts = 1 + 2 * (s.reversal_starts + len(s.pulse_starts))
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
+        self._widest: tuple[PredictionRows | None, np.ndarray] = (None, np.empty(0))  # rows, their widest bound
         self._screened = bool(np.all(np.isfinite(u_max - u_min)))
         self._compiled_free = problem(output_limits=False) if s.backend == "daqp" else None
         # the fast path's backends with (False) and without (True) the soft output limits, built when first needed
@@ -541,12 +542,19 @@ class DoeMpc:
         optimum (the slack is 0)."""
         if not self._screened:
             return False
+        y_free, (low, high) = self._step_values["y_free"], self._y_window
+        rows = self._rows
+        if self._widest[0] is not rows:  # the bound over the rate limit's reach alone, once per set of rows
+            reach = self._reach.ravel()
+            self._widest = rows, rows.output_reach @ np.concatenate((reach, -reach))
+        widest = self._widest[1]
+        if (y_free + widest < high).all() and (y_free - widest > low).all():
+            return True  # it contains the box's bound: most steps end here
         guard = self._guard
         hi = np.minimum(guard.u_max - u_prev, self._reach).ravel()
         lo = np.maximum(guard.u_min - u_prev, -self._reach).ravel()
-        rise, fall = (self._rows.output_reach @ np.stack((np.concatenate((hi, lo)), np.concatenate((lo, hi))),
-                                                         axis=1)).T
-        y_free, (low, high) = self._step_values["y_free"], self._y_window
+        rise, fall = (rows.output_reach @ np.stack((np.concatenate((hi, lo)), np.concatenate((lo, hi))),
+                                                   axis=1)).T
         return bool((y_free + rise < high).all() and (y_free + fall > low).all())
 
     # --- per step ---------------------------------------------------------------------------------------------
