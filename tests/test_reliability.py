@@ -107,7 +107,7 @@ def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(mod
 
     monkeypatch.setattr(simulator.ModelSimulator, "step", sensor_fault)
     ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp", convexify="fold")
-    with pytest.raises(dmc.SignalError, match=r"measured plant state is \[(nan|inf)\] at sample 25 \(t = 2.5 s\)"):
+    with pytest.raises(dmc.SignalError, match=r"measured output is \[(nan|inf)\] at sample 25 \(t = 2.5 s\)"):
         dmc.run_closed_loop(model, ctrl, n_steps=40)
 
 

@@ -20,7 +20,7 @@ from ..models import Limits, LinearGreyBoxModel
 from .estimator import noise_covariance
 from .result import ClosedLoopResult
 from .session import ExperimentSession, Observer, Retune
-from .simulator import ModelSimulator, benchmark_reference, check_finite, output_response
+from .simulator import ModelSimulator, benchmark_reference, output_response
 
 if TYPE_CHECKING:
     from .controller import DoeMpc
@@ -151,9 +151,7 @@ def run_closed_loop(
             u_cmd = session.step(sensor.read(y), u_applied=u_applied)
         u_applied = np.minimum(np.maximum(np.atleast_1d(u_cmd) + d[k], u_min), u_max)  # np.clip, cheaper
         x = plant_sim.step(x, u_applied)
-        y = plant_sim.output(x, u_applied)
-        check_finite("measured plant state", x[None], dt, k + 1)
-        check_finite("measured plant output", y[None], dt, k + 1)
+        y = plant_sim.output(x, u_applied)  # checked by the session's next step, as a bench's readings
         y_true[k] = y
     if sensor is None:
         session.finish(y, x_measured=x, u_applied=u_applied)
