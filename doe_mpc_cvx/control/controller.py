@@ -300,7 +300,6 @@ class DoeMpc:
         self._step_values: dict[str, np.ndarray] = {}
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
-        self._n_starts = 1 + 2 * (s.reversal_starts + len(s.pulse_starts))
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
         self._widest: tuple[PredictionRows | None, np.ndarray] = (None, np.empty(0))  # rows, their widest bound
@@ -324,10 +323,10 @@ class DoeMpc:
         with the soft output limits, or without them (``free``): the cvxpy backend, or fast-path backends built when
         first needed (a reduction of cvxpy's program each: a model whose output limits never bind needs one)."""
         if self._daqp is None:
-            return [self._cvxpy] * self._n_starts
+            return [self._cvxpy] * (1 + len(self._reversal_plans))
         if free not in self._daqp:
             compiled = self._compiled_free if free else self._compiled
-            self._daqp[free] = _starts(DaqpBackend(compiled, self.settings.time_limit_s), self._n_starts)
+            self._daqp[free] = _starts(DaqpBackend(compiled, self.settings.time_limit_s), 1 + len(self._reversal_plans))
         return self._daqp[free]
 
     def _check_sensitive(self) -> None:
@@ -343,7 +342,8 @@ class DoeMpc:
     def _start_plans(self, reversals: int, pulses: tuple[float, ...]) -> list[np.ndarray]:
         """The tangent method's extra linearisation points, every input alike, each with its mirror: ``reversals``
         plans at the rate limit that reverse once, at times spread over the horizon, and for each rise time of
-        ``pulses`` a pulse at the rate limit that returns to the previous command."""
+        ``pulses`` a pulse at the rate limit that returns to the previous command. None at ``q_I = 0``: without the
+        information term every start's QP is the same."""
         _, _, du_dt_max = self.limits.inputs(self.n_inputs)
         if (reversals or pulses) and not np.all(np.isfinite(du_dt_max)):
             raise ControllerError("reversal_starts and pulse_starts run at the rate limit: give every input a finite "
@@ -358,7 +358,7 @@ class DoeMpc:
                 raise ControllerError(f"pulse_starts: a rise of {rise:g} is {k} samples of {self.dt:g}; a pulse "
                                       f"must rise for 1 to {self.horizon // 2} samples (half the horizon)")
             plans.append(np.where(steps < k, 1.0, np.where(steps < 2 * k, -1.0, 0.0)) * move)
-        return [sign * plan.ravel() for plan in plans for sign in (1.0, -1.0)]
+        return [sign * plan.ravel() for plan in plans for sign in (1.0, -1.0)] if self.q_I > 0 else []
 
     # --- what users read ---------------------------------------------------------------------------------------
     @property
