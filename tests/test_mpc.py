@@ -274,6 +274,16 @@ def test_a_pulse_start_begins_an_excitation_where_the_tangent_is_flat(model):
     assert np.max(np.abs(chosen.du_plan)) > 0.5 * rate
 
 
+def test_at_q_i_zero_the_extra_starts_are_one_qp(model):
+    """Without the information term the tangent is zero at every start: one QP a step, the same commands."""
+    kwargs = {"param": "V", "q_I": 0.0, "r": 0.4, "horizon": 30, "convexify": "tangent"}
+    multi = dmc.DoeMpc(model, reversal_starts=2, pulse_starts=[1.0], **kwargs)
+    runs = [dmc.run_closed_loop(model, c, disturbance=dmc.InputStep(), n_steps=200)
+            for c in (multi, dmc.DoeMpc(model, **kwargs))]
+    np.testing.assert_array_equal(runs[0].u_cmd, runs[1].u_cmd)
+    assert len(multi.prepare()._starts_of(True)) == 1
+
+
 @pytest.mark.parametrize("kwargs,match", [
     ({"reversal_starts": 2}, "reversal_starts needs convexify='tangent'"),
     ({"pulse_starts": [1.0]}, "pulse_starts needs convexify='tangent'"),
