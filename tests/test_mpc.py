@@ -6,6 +6,8 @@ import pytest
 from conftest import augmented_trajectory, independent_predictions, random_input
 
 import doe_mpc_cvx as dmc
+from doe_mpc_cvx.control import fastqp
+from doe_mpc_cvx.control.fastqp import CYCLE_TOL
 
 
 def solve_independently(model, param, u_hist, u_cmd_prev, y_ref, q_R, q_I, r, horizon, limits, sigma=1000.0, rho=1e4,
@@ -329,11 +331,14 @@ def test_the_fast_path_is_the_default_and_another_solver_needs_the_cvxpy_backend
         dmc.DoeMpc(model, param="V", horizon=5, solver="OSQP", convexify="fold")
 
 
-def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(model, monkeypatch):
-    """The first step of the q_I = 0 V controller (every rate limit active from rest) makes DAQP cycle on the QP
-    with the soft output limits: the step is re-solved by the cvxpy backend instead of failing, and counted.
-    Without the limits (they cannot bind there: the step's usual QP) DAQP does not cycle, and its plan is at least
-    as good as Clarabel's."""
+@pytest.mark.parametrize("cycle_tol", [10, CYCLE_TOL])
+def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(model, monkeypatch, cycle_tol):
+    """The first step of the q_I = 0 V controller (every rate limit active from rest) stalls DAQP at that degenerate
+    vertex on the QP with the soft output limits. With DAQP's default patience (10 iterations without progress) it
+    reports cycling: the step is re-solved by the cvxpy backend instead of failing, and counted; with the fast
+    path's (CYCLE_TOL) DAQP converges there, at least as well as Clarabel. Without the limits (they cannot bind
+    there: the step's usual QP) DAQP does not stall, and its plan is at least as good as Clarabel's."""
+    monkeypatch.setattr(fastqp, "CYCLE_TOL", cycle_tol)
     fast = dmc.DoeMpc(model, param="V", q_I=0.0, convexify="fold")
     reference = dmc.DoeMpc(model, param="V", q_I=0.0, backend="cvxpy", convexify="fold")
     y_ref = dmc.benchmark_reference(model, 0.1)[:50]
@@ -346,5 +351,9 @@ def test_a_fast_path_step_whose_daqp_working_set_cycles_is_re_solved_by_cvxpy(mo
     fast._starts_of(False)[0].restart()
     a = fast.solve(state, 50.0, y_ref)
     assert a.ok and a.status.ok
-    np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
-    assert fast.fast_path_retries == 1
+    if cycle_tol == 10:  # Clarabel's plan
+        assert fast.fast_path_retries == 1
+        np.testing.assert_allclose(a.du_plan, b.du_plan, atol=1e-6)
+    else:  # DAQP's, at the vertex itself (Clarabel stops 2e-5 inside it)
+        assert fast.fast_path_retries == 0
+        assert objective(a.du_plan) <= objective(b.du_plan) * (1 + 1e-9)

@@ -64,6 +64,10 @@ DAQP_STATUS = {
     -6: cp.INFEASIBLE,
     -7: cp.USER_LIMIT,  # time limit reached
 }
+#: DAQP's iterations without progress before it reports cycling (its default 10): a start where every rate limit
+#: is active (the first step of a horizon-100 cathode design at r 0.1, 400 constraints) stalls for more than 10 at
+#: that degenerate vertex and then converges; reported as cycling, the step was solved again by cvxpy.
+CYCLE_TOL = 100
 #: Relative tolerance below which a coefficient counts as zero during the reduction.
 ZERO_TOL = 1e-12
 #: DAQP treats bounds at or beyond this magnitude as absent.
@@ -144,7 +148,7 @@ class FastQp:
         self._prog = prog = compiled.prog
         # this problem's Parameters in the order of cvxpy's parameter vector, with their first columns
         params = compiled.parameters_of(problem)
-        self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit,
+        self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit, "cycle_tol": CYCLE_TOL,
                           "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
         frozen_ids = {p.id for p in frozen}
         self._frozen = [(p, col) for p, col in params if p.id in frozen_ids]
