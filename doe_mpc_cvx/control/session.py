@@ -32,6 +32,7 @@ from copy import copy as shallow_copy
 from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import numpy as np
+from scipy.linalg.lapack import dgetrf, dgetrs
 
 from ..errors import ControllerError, SignalError
 from ..maths.sensitivity import output_sensitivities
@@ -142,6 +143,7 @@ class ExperimentSession:
         self._y = np.empty((n, p))
         self._slack, self._times, self._r = np.empty(n), np.empty(n), np.empty(n)
         self._status = [""] * n
+        self._output_factor: tuple[object, tuple[np.ndarray, np.ndarray] | None] = (None, None)
 
     # --- what the experiment has so far -------------------------------------------------------------------------
     @property
@@ -372,16 +374,19 @@ class ExperimentSession:
         if x_measured is not None:
             return x_measured, y, observer
         ctrl = s.controller
-        c = ctrl.disc.C
-        invertible = not ctrl.nonlinear and c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
-        if observer == "output" or (observer == "auto" and invertible):
-            if not invertible:
+        disc = ctrl.disc
+        if self._output_factor[0] is not disc:  # once per model: C's condition and LU factors
+            c = disc.C
+            invertible = not ctrl.nonlinear and c.shape[0] == c.shape[1] and np.linalg.cond(c) < 1e12
+            self._output_factor = disc, dgetrf(c)[:2] if invertible else None
+        factor = self._output_factor[1]
+        if observer == "output" or (observer == "auto" and factor is not None):
+            if factor is None:
                 raise ControllerError("this model's state cannot be recovered from its outputs (a nonlinear model, "
                                       "or fewer outputs than states): pass x_measured to step(), or start the "
                                       "session with observer='kalman'")
-            disc = ctrl.disc
-            u_held = disc.u0 if applied is None else applied
-            return s.sim.x0 + np.linalg.solve(c, y - disc.y0 - disc.D @ (u_held - disc.u0)), y, observer
+            u_held = disc.u0 if applied is None else applied  # C x = y - y0 - D du, as np.linalg.solve (gesv) does
+            return s.sim.x0 + dgetrs(*factor, y - disc.y0 - disc.D @ (u_held - disc.u0))[0], y, observer
         if isinstance(observer, OutputDisturbanceFilter):
             observer = shallow_copy(observer)
         else:
