@@ -40,8 +40,8 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Hashable, Iterable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Hashable, Iterable, Mapping
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import cvxpy as cp
@@ -144,7 +144,7 @@ class FastQp:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
         self.problem = problem
-        compiled = _CompiledLayout.of(problem, layout)
+        self._layout = compiled = _CompiledLayout.of(problem, layout)
         self._prog = prog = compiled.prog
         # this problem's Parameters in the order of cvxpy's parameter vector, with their first columns
         params = compiled.parameters_of(problem)
@@ -192,27 +192,34 @@ class FastQp:
         return other
 
     def _reduce(self) -> None:
-        """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it."""
+        """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it. The program
+        reduced at the same frozen values before (another controller of the same structure and model, e.g. another
+        ``q_I`` of the tangent method) gives the same arrays: they are shared (read only), not reduced again."""
+        frozen = self._frozen_vector()
+        key = (self._kept_cols.tobytes(), frozen.tobytes(), tuple(sorted(self._var_cols.values())))
+        (self._reduction, recovery, self._n_z, self._data_map, self._split,
+         self._upper) = self._layout.reduction(key, lambda: self._reduced(frozen))
+        self._recovery = {vid: recovery[cols] for vid, cols in self._var_cols.items()}  # this problem's variables
+        self._new_model()
+
+    def _reduced(self, frozen: np.ndarray) -> tuple:
+        """:meth:`_reduce`'s arrays: the reduction, the recovery of each user variable (by its columns), the number
+        of reduced variables, the data map, its split and the constant upper bounds."""
         prog = self._prog
         n = prog.x.size
         user = np.zeros(n, dtype=bool)
         for col, size in self._var_cols.values():
             user[col : col + size] = True
-        program = _Program.from_cvxpy(prog, n, self._kept_cols, self._frozen_vector())
-        reduced = _Reduction.from_program(program, user)
-        self._reduction = reduced
+        reduced = _Reduction.from_program(_Program.from_cvxpy(prog, n, self._kept_cols, frozen), user)
         # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
         # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
-        self._recovery = {
-            vid: _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
-            for vid, (col, size) in self._var_cols.items()
-        }
-        self._n_z = reduced.H.shape[0]
+        recovery = {(col, size): _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
+                    for col, size in self._var_cols.values()}
+        n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
-        self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
-        self._split = (self._n_z, 2 * self._n_z + reduced.A.shape[0])
-        self._upper = np.full(self._n_z + reduced.A.shape[0], DAQP_INF)
-        self._new_model()
+        data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
+        return (reduced, recovery, n_z, data_map, (n_z, 2 * n_z + reduced.A.shape[0]),
+                np.full(n_z + reduced.A.shape[0], DAQP_INF))
 
     def _new_model(self) -> None:
         """A new DAQP model (empty working set) on the reduced QP."""
@@ -372,8 +379,10 @@ class FastQp:
         return flat if flat.shape == variable.shape else flat.reshape(variable.shape, order="F")
 
 
-#: How many compiled layouts :class:`_CompiledLayout` keeps for reuse (the most recently used ones).
+#: How many compiled layouts :class:`_CompiledLayout` keeps for reuse (the most recently used ones), and how many
+#: reductions of each (at different frozen Parameter values).
 LAYOUT_CACHE_SIZE = 8
+REDUCTIONS_PER_LAYOUT = 2
 
 
 @dataclass(frozen=True)
@@ -385,11 +394,13 @@ class _CompiledLayout:
     the objects' ids: problems that the same code builds from the same constants share one compilation. Their
     builder names that structure by a ``layout`` key (:func:`~doe_mpc_cvx.control.qp.compile_problem` does); a
     problem of a known key whose Parameters and variables (names, shapes) match the stored ones is mapped onto the
-    stored program by name, without cvxpy's compilation, and gives the same reduced QP to the bit.
+    stored program by name, without cvxpy's compilation, and gives the same reduced QP to the bit. The program's
+    last reductions (:meth:`reduction`) are kept with it.
     """
 
     prog: object
     signature: tuple | None
+    _reductions: OrderedDict[Hashable, tuple] = field(default_factory=OrderedDict, compare=False, repr=False)
     _stored: ClassVar[OrderedDict[Hashable, _CompiledLayout]] = OrderedDict()
     _lock: ClassVar[threading.Lock] = threading.Lock()
 
@@ -413,6 +424,21 @@ class _CompiledLayout:
                 while len(cls._stored) > LAYOUT_CACHE_SIZE:
                     cls._stored.popitem(last=False)
         return compiled
+
+    def reduction(self, key: Hashable, reduce: Callable[[], tuple]) -> tuple:
+        """The reduction of this program stored under ``key`` (the frozen Parameters' columns and values), else
+        ``reduce()``, stored."""
+        with self._lock:
+            stored = self._reductions.get(key)
+            if stored is not None:
+                self._reductions.move_to_end(key)
+                return stored
+        stored = reduce()
+        with self._lock:
+            self._reductions[key] = stored
+            while len(self._reductions) > REDUCTIONS_PER_LAYOUT:
+                self._reductions.popitem(last=False)
+        return stored
 
     def parameters_of(self, problem: cp.Problem) -> list[tuple[cp.Parameter, int]]:
         """``problem``'s Parameters in the order of the program's parameter vector, each with its first column."""
