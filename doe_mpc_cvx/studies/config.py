@@ -344,24 +344,21 @@ def check_experiment(model: ModelConfig, benchmark: BenchmarkConfig, limits: Lim
     return n_steps or int(n_bench)
 
 
-def check_disturbance(disturbance: DisturbanceConfig, limits: LimitsConfig, n_steps: int) -> None:
-    """The disturbance must start inside the experiment and its amplitude be at most the input range."""
-    duration = n_steps * DEFAULT_DT
-    if disturbance.t >= duration:
-        raise CrossFieldError("disturbance.t", disturbance.t, f"must lie inside the experiment, [0, {duration:g}) s "
-                           f"({n_steps} samples of {DEFAULT_DT:g} s); move it earlier or lengthen n_steps")
-    span = limits.u_max - limits.u_min
-    if abs(disturbance.amplitude) > span:
-        raise CrossFieldError("disturbance.amplitude", disturbance.amplitude, f"must be at most the input range "
-                           f"limits.u_max - limits.u_min = {span:g} A in magnitude")
-
-
-def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) -> None:
-    """The first step of a steps reference must come inside the experiment (later ones are never reached)."""
-    duration = n_steps * DEFAULT_DT
-    if steps[0][0] >= duration:
-        raise CrossFieldError("reference.steps", steps[0][0], f"the first step time must lie inside the experiment, "
-                           f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
+def check_in_experiment(disturbance: Any, steps: Any, n: int, dt: float, unit: str, span: float, cathode: bool
+                        ) -> None:
+    """The disturbance must start inside the experiment (``n`` samples of ``dt`` ``unit``) and its amplitude be at
+    most the input range ``span``; so must a steps reference's first step (``steps``; later ones are never reached)."""
+    if disturbance is not None and disturbance.t >= n * dt:
+        raise CrossFieldError("disturbance.t", disturbance.t, f"must lie inside the experiment, [0, {n * dt:g}) "
+                              f"{unit} ({n} samples of {dt:g} {unit}); move it earlier or lengthen n_steps")
+    if disturbance is not None and abs(disturbance.amplitude) > span:
+        named = f"limits.u_max - limits.u_min = {span:g} A" if cathode else f"u_max - u_min = {span:g}"
+        raise CrossFieldError("disturbance.amplitude", disturbance.amplitude,
+                              f"must be at most the input range {named} in magnitude")
+    if steps is not None and steps[0][0] >= n * dt:
+        key, value = ("reference.steps", steps[0][0]) if cathode else ("reference.steps[0]", list(steps[0]))
+        raise CrossFieldError(key, value, f"the first step time must lie inside the experiment, [0, {n * dt:g}) "
+                              f"{unit}; move it earlier or lengthen n_steps")
 
 
 @lru_cache(maxsize=256)
@@ -444,10 +441,8 @@ class RunConfig(_Point):
     @model_validator(mode="after")
     def _consistent(self) -> RunConfig:
         n = check_experiment(self.model, self.benchmark, self.limits, self.controller, self.n_steps)
-        if self.disturbance is not None:
-            check_disturbance(self.disturbance, self.limits, n)
-        if self.reference.steps is not None:
-            check_reference_steps(self.reference.steps, n)
+        check_in_experiment(self.disturbance, self.reference.steps, n, DEFAULT_DT, "s",
+                            self.limits.u_max - self.limits.u_min, cathode=True)
         check_plant_output(self.model, self.plant, self.limits)
         return self
 
@@ -578,32 +573,23 @@ def check_model_point(point: ModelRunConfig) -> None:
                           f"{', '.join(names)}")
     op = model.operating_point()
     m, p = op.u0.size, op.y0.size
+    n, dt, unit = point.n_steps or EXCITATION_SAMPLES, parts.dt, time_unit(model)
+    u_min, u_max, _ = parts.limits.inputs(m)
+    steps, span = point.reference.steps, float(np.max(u_max - u_min))
+    scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
     try:
         check_benchmark(point.benchmark, m, cathode=False)
         check_controller_size(point.controller.horizon, m)
+        check_in_experiment(point.disturbance, None, n, dt, unit, span, cathode=False)
+        if steps is not None:
+            reference_steps(ReferenceSteps(steps=steps), op.y0, scale, 1, dt)  # the rows' sizes and times
+            check_in_experiment(None, steps, n, dt, unit, span, cathode=False)
     except CrossFieldError as exc:
         raise ConfigError(str(exc)) from None
-    n, dt, unit = point.n_steps or EXCITATION_SAMPLES, parts.dt, time_unit(model)
-    u_min, u_max, _ = parts.limits.inputs(m)
-    if point.disturbance is not None:
-        if point.disturbance.t >= n * dt:
-            raise ConfigError(f"disturbance.t = {point.disturbance.t!r}: must lie inside the experiment, "
-                              f"[0, {n * dt:g}) {unit} ({n} samples of {dt:g} {unit}); move it earlier or lengthen "
-                              "n_steps")
-        span = float(np.max(u_max - u_min))
-        if abs(point.disturbance.amplitude) > span:
-            raise ConfigError(f"disturbance.amplitude = {point.disturbance.amplitude!r}: must be at most the input "
-                              f"range u_max - u_min = {span:g} in magnitude")
-    scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
     levels: list[tuple[str, np.ndarray]] = []  # (key, levels in output units) that must lie within the limits
     if point.reference.kind == "operating_point":
         levels = [("reference.kind = 'operating_point'", op.y0 / scale)]
-    elif point.reference.steps is not None:  # the benchmark's response is kept within the limits by its amplitude
-        steps = point.reference.steps
-        reference_steps(ReferenceSteps(steps=steps), op.y0, scale, 1, dt)  # the rows' sizes and times
-        if steps[0][0] >= n * dt:
-            raise ConfigError(f"reference.steps[0] = {list(steps[0])}: the first step time must lie inside the "
-                              f"experiment, [0, {n * dt:g}) {unit}; move it earlier or lengthen n_steps")
+    elif steps is not None:  # the benchmark's response is kept within the limits by its amplitude
         levels = steps_levels(steps, p)
     check_levels(levels, model, parts.limits)
     low, high = output_bounds(model, parts.limits)

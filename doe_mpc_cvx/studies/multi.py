@@ -48,7 +48,7 @@ from .multi_config import (
     parse_multi_study,
 )
 from .outputs import FigureJob, markdown_table, render_figures, up_to_date, write_summary
-from .runner import RunOptions, StudyReport, describe_refusals
+from .runner import RunOptions, StudyReport, refusals
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -190,13 +190,8 @@ def check_multi_study(config: MultiStudyConfig) -> list[str]:
         setting = _setting(config)
     except DoeMpcError as exc:
         return [str(exc)]
-    refused: dict[str, list[str]] = {}
-    for index, run in enumerate(config.runs):
-        try:
-            _controller(setting, index)
-        except DoeMpcError as exc:
-            refused.setdefault(str(exc), []).append(run.name)
-    return describe_refusals(refused, "design")
+    return refusals(range(len(config.runs)), functools.partial(_controller, setting),
+                    lambda i: config.runs[i].name, "design")
 
 
 def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:

@@ -80,7 +80,7 @@ from .pareto_config import (
     front_columns,
 )
 from .pareto_config import parse_pareto_study as parse_pareto_study  # the kind's parser, also from here
-from .runner import RunOptions, StudyReport, describe_refusals
+from .runner import RunOptions, StudyReport, refusals
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -354,15 +354,11 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
         s = prepared(config)
     except DoeMpcError as exc:
         return [str(exc)]
-    refused: dict[str, list[str]] = {}
-    for point in study_points(config):
-        if point.method in ONLINE:
-            try:
-                build_controller(s.model, point, q_I=0.0 if point.targets else point.q_I,
-                                 **_controller_options(point, s.model, s.limits, s.dt))
-            except DoeMpcError as exc:
-                refused.setdefault(str(exc), []).append(point.label())
-    return describe_refusals(refused, "point")
+    def build(point: ParetoPoint) -> DoeMpc:
+        options = _controller_options(point, s.model, s.limits, s.dt)
+        return build_controller(s.model, point, q_I=0.0 if point.targets else point.q_I, **options)
+
+    return refusals([p for p in study_points(config) if p.method in ONLINE], build, ParetoPoint.label, "point")
 
 
 Row = dict[str, object]

@@ -12,10 +12,11 @@ The types the four share are in :mod:`~doe_mpc_cvx.studies.experiment`.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterable
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 
@@ -28,6 +29,8 @@ from .config import ModelRunConfig, Point, RmseTarget, StudyConfig, value_label
 from .executors import run_points
 from .experiment import Experiment, RunOutcome, column, input_step, model_setting, summary_columns
 from .outputs import write_study
+
+T = TypeVar("T")
 
 
 def input_unit(config: Point) -> str:
@@ -130,23 +133,26 @@ def run_point(config: Point) -> RunOutcome:
 
 def check_study(study: StudyConfig) -> list[str]:
     """Build every point's controller without running it (a ``{max_rmse: e}`` point's: run it at ``q_I = 0``, which
-    tells whether the target is reachable); one message per distinct reason a point is refused, naming the points it
-    refuses (up to three, then their number)."""
+    tells whether the target is reachable); one message per distinct reason a point is refused."""
+    def build(config: Point) -> None:
+        exp = Experiment.from_config(config)
+        if isinstance(config.controller.q_I, RmseTarget):
+            exp.search_weight(max_runs=1)
+        else:
+            exp.controller()
+
+    return [f"{study.source}: {line}" for line in refusals(study.runs, build, lambda c: c.run_id(), "point")]
+
+
+def refusals(items: Iterable[T], build: Callable[[T], object], name: Callable[[T], str], noun: str) -> list[str]:
+    """``build(item)`` of each item; one line per distinct :class:`~doe_mpc_cvx.errors.DoeMpcError` it raised,
+    naming the items it refuses: ``3 points (a, b, c): reason`` (up to three names, then ``...``)."""
     refused: dict[str, list[str]] = {}
-    for config in study.runs:
-        try:  # a weight chosen by runs ({max_rmse: e}): the run at q_I = 0 refuses an unreachable target
-            exp = Experiment.from_config(config)
-            if isinstance(config.controller.q_I, RmseTarget):
-                exp.search_weight(max_runs=1)
-            else:
-                exp.controller()
+    for item in items:
+        try:
+            build(item)
         except DoeMpcError as exc:
-            refused.setdefault(str(exc), []).append(config.run_id())
-    return [f"{study.source}: {line}" for line in describe_refusals(refused, "point")]
-
-
-def describe_refusals(refused: dict[str, list[str]], noun: str) -> list[str]:
-    """One line per distinct reason, naming what it refuses: ``3 points (a, b, c): reason`` (up to three names)."""
+            refused.setdefault(str(exc), []).append(name(item))
     lines = []
     for reason, names in refused.items():
         named = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")

@@ -73,7 +73,7 @@ from .executors import open_executor, progress_bar
 from .model_section import benchmark_input, build_model, limits_for, series, study_dt, time_unit
 from .mpc import build_controller
 from .outputs import FigureJob, markdown_table, stale_figures, up_to_date, write_keyed
-from .runner import RunOptions, StudyReport, describe_refusals
+from .runner import RunOptions, StudyReport, refusals
 from .validation_config import (
     AprbsDesign,
     BenchmarkDesign,
@@ -112,22 +112,19 @@ def check_validation(cfg: Config) -> list[str]:
         study = _Study(cfg, Path(cfg.study))
     except DoeMpcError as exc:
         return [str(exc)]
-    refused: dict[str, list[str]] = {}
-    for design in cfg.designs:
+
+    def build(item: tuple[Design, LinearGreyBoxModel | None]) -> object:
+        design, plant = item
+        if plant is None:
+            return study.controller(study.model, design) if isinstance(design, DoeDesign) else study.design_u(design)
         try:
-            if isinstance(design, DoeDesign):
-                study.controller(study.model, design)
-            else:
-                study.design_u(design)
+            return study.controller(plant, design)  # type: ignore[arg-type]
         except DoeMpcError as exc:
-            refused.setdefault(str(exc), []).append(design.name)
+            raise DoeMpcError(f"on the plant {_case(plant, study.model)}: {exc}") from None
+
     doe = {d.name: d for d in cfg.designs if isinstance(d, DoeDesign)}
-    for case, plant in zip(cfg.mismatch.cases, study.plants[1:], strict=True):  # the oracle designs, on the plant
-        try:
-            study.controller(plant, doe[case.design])
-        except DoeMpcError as exc:
-            refused.setdefault(f"on the plant {_case(plant, study.model)}: {exc}", []).append(case.design)
-    return describe_refusals(refused, "design")
+    oracles = [(doe[case.design], plant) for case, plant in zip(cfg.mismatch.cases, study.plants[1:], strict=True)]
+    return refusals([(d, None) for d in cfg.designs] + oracles, build, lambda item: item[0].name, "design")
 
 
 # --- adaptive design -------------------------------------------------------------------------------------------
