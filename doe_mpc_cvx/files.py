@@ -10,7 +10,7 @@ one. The rules a bench operator can rely on:
   anything runs (:func:`prepare_study_folder`) and again at write time; a *file* that is a link is replaced by the
   written file (a rename replaces the link itself, never its target). ``--out`` itself may be a link: it is the
   user's own choice of where results go.
-* **Plain study names.** :func:`study_folder` refuses a study name that is empty, ``.``, ``..`` or holds a path
+* **Plain study names.** :func:`check_study_name` refuses a study name that is empty, ``.``, ``..`` or holds a path
   separator, whatever the schema allowed, so no name can place results outside ``--out``.
 * **Permissions.** Files are created with mode ``0o666`` filtered by the process umask, as any program's files
   (``-rw-r--r--`` under umask 022), not the ``0o600`` of :func:`tempfile.mkstemp`.
@@ -62,11 +62,6 @@ def check_study_name(name: str) -> str:
         raise OutputPathError(f"study = {name!r}: not a plain folder name, so its results could land outside the "
                               "results folder; use letters, digits, _ . - (not '.' or '..')")
     return name
-
-
-def study_folder(out_root: Path | str, name: str) -> Path:
-    """``<out_root>/<name>``, the folder of a study's results (the name checked by :func:`check_study_name`)."""
-    return Path(out_root) / check_study_name(name)
 
 
 def prepare_out_root(out_root: Path | str) -> Path:
@@ -249,7 +244,7 @@ def prepare_study_folder(out_root: Path | str, name: str) -> Path:
     to a folder; removes the temporary files that interrupted runs left in it (:func:`is_leftover`).
     """
     check_study_name(name)
-    folder = study_folder(prepare_out_root(out_root), name)
+    folder = prepare_out_root(out_root) / name
     if folder.is_symlink():
         _refuse_link(folder, folder)
     _real_folder(folder, folder)

@@ -56,20 +56,23 @@ def read_capped(path: Path, max_bytes: int = DEFAULT_MAX_BYTES) -> bytes | None:
             raise CacheEntryError("is not a regular file")
         if info.st_size > max_bytes:
             raise CacheEntryError(f"has {info.st_size} bytes, more than the {max_bytes} an entry can have")
-        chunks, size = [], 0
-        while size <= max_bytes:
-            chunk = os.read(fd, min(2**20, max_bytes + 1 - size))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-        if size > max_bytes:
+        data = read_at_most(fd, max_bytes)
+        if len(data) > max_bytes:
             raise CacheEntryError(f"grew beyond the {max_bytes} bytes an entry can have while it was read")
-        return b"".join(chunks)
+        return data
     except OSError as exc:
         raise CacheEntryError(f"cannot be read ({exc.strerror or type(exc).__name__})") from None
     finally:
         os.close(fd)
+
+
+def read_at_most(fd: int, limit: int) -> bytes:
+    """At most ``limit + 1`` bytes of an open file (one more than ``limit`` tells that it is larger)."""
+    chunks, size = [], 0
+    while size <= limit and (chunk := os.read(fd, min(2**20, limit + 1 - size))):
+        chunks.append(chunk)
+        size += len(chunk)
+    return b"".join(chunks)
 
 
 def parse_json(data: bytes) -> Any:

@@ -3,7 +3,7 @@
 Every process pool of the package (study points, Monte Carlo chunks, several-parameter designs) is built from
 these pieces; the command line starts one and shares it between all the studies it runs. The models and QPs are
 small, so BLAS threads only compete for the same cores; and a worker that receives a terminal's Ctrl-C itself dies
-mid-queue, while a parent that waits for busy workers after an interrupt was measured to hang for minutes.
+mid-queue, while a parent that waits for busy workers after an interrupt hangs.
 
 On Linux the workers are forked from a ``forkserver`` that has imported :data:`WORKER_PRELOAD` once (cvxpy, DAQP,
 scipy, pandas, matplotlib and the controller: seconds of imports that each spawned worker would repeat); elsewhere
@@ -165,9 +165,8 @@ def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
 
 @contextmanager
 def reuse_or_start(pool: Executor | None, n_workers: int) -> Iterator[Executor]:
-    """``pool`` (one pool shared by the studies of a command: workers start once, about 3 s of imports each
-    time) or, without one, a new :func:`pool_on_demand` of ``n_workers`` for the duration of the block (its
-    workers start at the first task)."""
+    """``pool`` (one pool shared by the studies of a command: workers start once) or, without one, a new
+    :func:`pool_on_demand` of ``n_workers`` for the duration of the block (its workers start at the first task)."""
     if pool is not None:
         yield pool
         return

@@ -25,7 +25,8 @@ from doe_mpc_cvx.models import CathodeModel
 from doe_mpc_cvx.studies.cache import EntryCache, MonteCarloCache
 from doe_mpc_cvx.studies.config import load_study
 from doe_mpc_cvx.studies.runner import RunOptions, run_study
-from doe_mpc_cvx.studies.validation import _Study, validation_from_dict
+from doe_mpc_cvx.studies.validation import _Study
+from doe_mpc_cvx.studies.validation_config import validation_from_dict
 
 # its module fixtures are built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
 pytestmark = pytest.mark.xdist_group("files")

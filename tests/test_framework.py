@@ -20,7 +20,6 @@ from doe_mpc_cvx.keys import digest, model_fingerprint
 from doe_mpc_cvx.models import CathodeModel
 from doe_mpc_cvx.studies import (
     config,
-    multi,
     multi_config,
     pareto,
     pareto_config,
@@ -87,17 +86,17 @@ def _write(tmp_path: Path, kind: str) -> Path:
 
 def test_one_schema_base_for_every_kind():
     for module in (config, multi_config, validation_config, pareto_config):  # each kind's schema module
-        assert module._Strict is schema.Strict
+        assert module.Strict is schema.Strict
     assert validation.ValidationExperiment is not __import__("doe_mpc_cvx.studies.experiment").studies.experiment.\
         Experiment
 
 
 def test_one_backend_default_for_every_kind():
     assert DEFAULTS["backend"] == "daqp"
-    assert config.ControllerConfig().backend == multi.ControllerChoice().backend == "daqp"
-    assert controller_kwargs(multi.ControllerChoice())["backend"] == "daqp"
-    point = pareto.study_points(pareto.parse_pareto_study({"kind": "pareto", "study": "p",
-                                                           "fronts": {"V": {"fold_q_I": [1e3]}}}, Path("p")))[2]
+    assert config.ControllerConfig().backend == multi_config.ControllerChoice().backend == "daqp"
+    assert controller_kwargs(multi_config.ControllerChoice())["backend"] == "daqp"
+    point = pareto.study_points(pareto_config.parse_pareto_study({"kind": "pareto", "study": "p",
+                                                                  "fronts": {"V": {"fold_q_I": [1e3]}}}, Path("p")))[2]
     assert pareto._controller(point, CathodeModel()).backend == "daqp"
 
 

@@ -16,10 +16,10 @@ from doe_mpc_cvx.studies.cache import EntryCache
 from doe_mpc_cvx.studies.pareto import (
     ParetoPoint,
     envelopes,
-    parse_pareto_study,
     run_point,
     study_points,
 )
+from doe_mpc_cvx.studies.pareto_config import parse_pareto_study
 
 RAW = {
     "kind": "pareto", "study": "p", "disturbances": ["none", {"t": 70.0, "amplitude": -50.0}],

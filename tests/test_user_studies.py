@@ -78,7 +78,8 @@ def test_user_model_study_takes_its_limits_reference_steps_and_a_prbs(tmp_path, 
     models, config = _write(tmp_path, study)
     assert main(["run", str(config), "--models", str(models), "--jobs", "1", "--out", str(tmp_path), "--quiet"]) == 0
     capsys.readouterr()
-    from doe_mpc_cvx.studies.multi import _setting, load_multi_config
+    from doe_mpc_cvx.studies.multi import _setting
+    from doe_mpc_cvx.studies.multi_config import load_multi_config
 
     setting = _setting(load_multi_config(config))
     assert setting.limits.inputs(1)[0][0] == 10.0 and setting.y_max[0] == 70.0  # the study's, not the model's

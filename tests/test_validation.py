@@ -13,13 +13,8 @@ import yaml
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.cli import main
-from doe_mpc_cvx.studies.validation import (
-    _ClosedLoop,
-    _Study,
-    load_validation_config,
-    run_adaptive,
-    validation_from_dict,
-)
+from doe_mpc_cvx.studies.validation import _ClosedLoop, _Study, run_adaptive
+from doe_mpc_cvx.studies.validation_config import load_validation_config, validation_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 

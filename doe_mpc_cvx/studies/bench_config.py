@@ -19,7 +19,7 @@ from pydantic import BeforeValidator, Field, ValidationInfo, field_validator, mo
 
 from ..errors import ConfigError
 from .bounds import CrossFieldError, number
-from .schema import _Strict
+from .schema import Strict
 
 _NODE_ID = re.compile(r"^(?:ns=\d{1,5};)?(?:i=\d{1,10}|s=[^\x00-\x1f]{1,512}|b=[A-Za-z0-9+/=]{1,1024}"
                       r"|g=[0-9A-Fa-f]{8}(?:-[0-9A-Fa-f]{4}){3}-[0-9A-Fa-f]{12})$")
@@ -45,7 +45,7 @@ def _security(value: Any) -> Any:
     return "None" if value is None else value
 
 
-class BenchConfig(_Strict):
+class BenchConfig(Strict):
     """Where the bench takes its command and reports its outputs, its period and how to log in.
 
     ``command``: the node the command is written to (a Double, an array of them for several inputs); ``outputs``:

@@ -23,8 +23,8 @@ MAX_POINTS = 10_000
 MAX_Q_I = 1e9
 #: Controller build memory refused above this estimate (bytes), see :func:`controller_memory_bytes`.
 MAX_CONTROLLER_BYTES = 1_000_000_000
-#: Measured peak memory of building a controller per squared decision variable: horizon 200 took 148 MB, 400 took
-#: 560 MB above the interpreter's (daqp backend, one input), i.e. about 3.6 kB per (horizon x inputs)^2.
+#: Peak memory of building a controller per squared decision variable (horizon x inputs)^2, from its build at
+#: horizons 200 and 400 (daqp backend, one input).
 BYTES_PER_VARIABLE_SQUARED = 3_600
 
 

@@ -64,7 +64,7 @@ from .model_section import (
     study_dt,
     time_unit,
 )
-from .schema import _Strict
+from .schema import Strict
 from .studyfile import read_capped, read_yaml
 
 # Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
@@ -73,7 +73,7 @@ CathodeVolume = number(*CATHODE_RANGES["V"])
 Current = number(*CATHODE_RANGES["u0"])
 
 
-class ModelConfig(_Strict):
+class ModelConfig(Strict):
     """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in the physical range the model
     itself checks (:data:`~doe_mpc_cvx.models.cathode.CATHODE_RANGES`): ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to
     100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20, ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30
@@ -88,14 +88,14 @@ class ModelConfig(_Strict):
     p_atm: number(*CATHODE_RANGES["p_atm"]) = 101325.0
 
 
-class PlantConfig(_Strict):
+class PlantConfig(Strict):
     """The true plant's parameters where they differ from the controller's guess (plant-model mismatch)."""
 
     c: number(1e-12, 1e-2, "kg/(s Pa)", optional=True) = None
     V: number(1e-6, 100.0, "m^3", optional=True) = None
 
 
-class BenchmarkConfig(_Strict):
+class BenchmarkConfig(Strict):
     """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (the paper's Fig. 3).
 
     With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.maths.signals.MAX_SAMPLES`
@@ -110,7 +110,7 @@ class BenchmarkConfig(_Strict):
 Pressure = number(1e3, 1e7, "Pa")
 
 
-class LimitsConfig(_Strict):
+class LimitsConfig(Strict):
     """Bench limits in absolute units: current (A, 0 to 10 kA), current rate (A/s, 1e-3 to 1e6), cathode pressure
     (Pa, 1 kPa to 10 MPa)."""
 
@@ -129,7 +129,7 @@ class LimitsConfig(_Strict):
         return self
 
 
-class DisturbanceConfig(_Strict):
+class DisturbanceConfig(Strict):
     """Input step unknown to the controller: ``amplitude`` A from ``t`` s on; ``t`` must lie inside the experiment
     and ``|amplitude|`` within the input range ``u_max - u_min`` (checked with the run, :func:`check_experiment`)."""
 
@@ -137,7 +137,7 @@ class DisturbanceConfig(_Strict):
     amplitude: number(-1e4, 1e4, "A") = -50.0
 
 
-class ReferenceConfig(_Strict):
+class ReferenceConfig(Strict):
     """Pressure reference: the benchmark's own pressure response (default), steps, or a CSV profile.
 
     ``kind`` may be left out: it is ``steps`` when ``steps`` is given, ``csv`` when ``path`` is given and
@@ -228,13 +228,13 @@ PROFILE_COLUMNS = ("t_s", "y_Pa")
 MAX_PROFILE_BYTES = 32_000_000
 
 
-class RFactorConfig(_Strict):
+class RFactorConfig(Strict):
     """``r: {r_min_factor: f}``: the input-increment penalty as ``f`` times ``r_min`` (``f > 1``)."""
 
     r_min_factor: number(1.0, 1e6, low_open=True)
 
 
-class RmseTarget(_Strict):
+class RmseTarget(Strict):
     """``q_I: {max_rmse: e}``: the information weight that spends a tracking RMSE of ``e`` kPa.
 
     The weight is found by short closed-loop runs of the point's own experiment
@@ -253,7 +253,7 @@ LATER_OPTIONS = ("pulse_starts",)
 RiseTime = number(0.0, 1e9, "in the model's time unit", low_open=True)
 
 
-class ControllerConfig(_Strict):
+class ControllerConfig(Strict):
     """:class:`~doe_mpc_cvx.control.controller.DoeMpc` settings, weights in kPa units: each option means what
     :class:`~doe_mpc_cvx.control.settings.ControllerSettings` says, with its default.
 
@@ -380,7 +380,7 @@ def check_plant_output(model: ModelConfig, plant: PlantConfig, limits: LimitsCon
                               "y_max")
 
 
-class _Point(_Strict):
+class _Point(Strict):
     """What every point of a ``doe`` study has, whatever its model: its run id, digest and values by dotted key."""
 
     #: Whether the point runs the cathode (the kPa columns, the polarization-curve benchmark).
@@ -452,13 +452,13 @@ class RunConfig(_Point):
         return digest(data, 8)  # the one key scheme (doe_mpc_cvx.keys): the run ids of committed results
 
 
-class ModelPlantConfig(_Strict):
+class ModelPlantConfig(Strict):
     """The true plant of a registered model: its factory's ``values`` where they differ from the guess's."""
 
     values: dict[str, Finite] = Field({}, max_length=50)
 
 
-class ModelReferenceConfig(_Strict):
+class ModelReferenceConfig(Strict):
     """Output reference of a registered model: ``{kind: benchmark}`` (the benchmark's own output response),
     ``{kind: operating_point}`` or ``{steps: [[t, y_1, ..., y_p], ...]}`` (:class:`ReferenceSteps`: the model's time
     unit and output units, each level held from ``t`` on); ``kind`` is ``steps`` when ``steps`` is given."""
@@ -480,7 +480,7 @@ class ModelReferenceConfig(_Strict):
         return self
 
 
-class ModelDisturbanceConfig(_Strict):
+class ModelDisturbanceConfig(Strict):
     """Input step unknown to the controller, added to every input: ``amplitude`` in the input's unit from ``t`` on
     (the model's time unit); ``t`` inside the experiment, ``|amplitude|`` within the input range."""
 
@@ -641,7 +641,7 @@ FigureName = Literal["runs", "paper", "benchmark", "pareto", "heatmap", "best"]
 FIGURES: tuple[FigureName, ...] = get_args(FigureName)
 
 
-class OutputsConfig(_Strict):
+class OutputsConfig(Strict):
     """What a study writes besides ``summary.csv`` and ``summary.md``.
 
     ``figures``: ``runs`` (each run in the Fig. 2 layout), ``paper`` (``fig2_<disturbance>.png``), ``benchmark``
@@ -667,7 +667,7 @@ StudyName = Annotated[str, Field(strict=True, min_length=1, max_length=100, patt
 STUDY_KEYS = {"study", "kind", "description", "runs", "sweep", "outputs"}
 
 
-class StudyConfig(_Strict):
+class StudyConfig(Strict):
     """A validated study: its name, the base run and every expanded experiment (runs x sweep grid) in ``runs``."""
 
     study: StudyName

@@ -26,7 +26,7 @@ from ..maths.signals import polarization_curve, random_steps
 from ..models import CathodeModel, Limits, LinearGreyBoxModel, registry
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from .bounds import CrossFieldError, integer, number
-from .schema import _Strict
+from .schema import Strict
 
 #: A model's value or a user model's limit: any finite number (the model itself refuses what it cannot take).
 Finite = number(-1e300, 1e300)
@@ -35,7 +35,7 @@ ModelKind = Annotated[str, Field(strict=True, pattern=r"^[A-Za-z][A-Za-z0-9_.-]{
 EXCITATION_SAMPLES = 600
 
 
-class MultiModelConfig(_Strict):
+class MultiModelConfig(Strict):
     """``kind`` (``cathode``, ``quadtank`` or a kind registered with
     :func:`~doe_mpc_cvx.models.registry.register_model`) and the keywords of its factory (cathode: ``c, V, T,
     stoichiometry, n_cells, u0, p_atm`` in their physical ranges; quadtank: ``a1..a4, gamma1, gamma2``; a user
@@ -45,7 +45,7 @@ class MultiModelConfig(_Strict):
     values: dict[str, Finite] = Field({}, max_length=50)
 
 
-class LimitsChoice(_Strict):
+class LimitsChoice(Strict):
     """Limits in the model's own units (the arrays' units), replacing its ``ModelInfo`` limits: one value for every
     channel or one per channel; ``y_min``, ``y_max`` optional (soft)."""
 
@@ -60,7 +60,7 @@ class LimitsChoice(_Strict):
         return Limits(**self.model_dump())
 
 
-class ReferenceSteps(_Strict):
+class ReferenceSteps(Strict):
     """``reference: {steps: [[t, y_1, ..., y_p], ...]}``: each output level held from time ``t`` on (the operating
     point's before the first), in the model's time unit and output units (what tables show: ``y / output_scale``);
     a row of ``[t, y]`` sets every output to ``y``."""
@@ -68,7 +68,7 @@ class ReferenceSteps(_Strict):
     steps: tuple[tuple[Finite, ...], ...] = Field(min_length=1, max_length=100_000)
 
 
-class BenchmarkChoice(_Strict):
+class BenchmarkChoice(Strict):
     """``polarization_curve`` (the cathode's), ``random_steps`` (APRBS within the input limits, a level held
     ``min_dwell_s`` to ``max_dwell_s``) or ``prbs`` (one input: a PRBS of ``bit_s`` bits between the input limits);
     the amplitude is halved until the open-loop outputs stay within their limits. Times in the model's time unit."""

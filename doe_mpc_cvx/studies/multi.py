@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from ..control.closed_loop import run_closed_loop
-from ..control.criteria import CRITERIA, lookup
+from ..control.criteria import lookup
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import prepare_study_folder, write_if_changed
 from ..keys import digest
@@ -40,12 +40,9 @@ from .model_section import limits_for as _limits
 from .model_section import series as _series
 from .mpc import build_controller
 from .multi_config import (
-    ControllerChoice,
     MultiStudyConfig,
     ReferenceSteps,
     build_model,
-    load_multi_config,
-    parse_multi_study,
 )
 from .outputs import FigureJob, markdown_table, render_figures, up_to_date, write_summary
 from .runner import RunOptions, StudyReport, refusals
@@ -119,9 +116,8 @@ class _Setting:
 
 @functools.lru_cache(maxsize=2)
 def _built(config_json: str, source: str | None) -> _Setting:
-    """:meth:`_Setting.build` once per process and study (a worker runs several designs; the nonlinear benchmark
-    and its sensitivities cost about a second); ``source`` is the digest of the model's code
-    (:func:`~doe_mpc_cvx.models.registry.model_source_digest`), so an edited model file builds it again."""
+    """:meth:`_Setting.build` once per process and study (a worker runs several designs); ``source`` is the digest
+    of the model's code, so an edited model file builds it again."""
     return _Setting.build(MultiStudyConfig.model_validate_json(config_json))
 
 
@@ -362,30 +358,19 @@ FIGURES = ("timeseries.png", "logdet.png")
 def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
                  folder: Path) -> list[FigureJob]:
     done = table[table["error"] == ""]
-    channels = Channels(setting.model.info, setting.sigma, setting.y_min, setting.y_max)  # type: ignore[attr-defined]
     t = np.arange(setting.u_bench.shape[0]) * setting.dt
     return [FigureJob(folder / FIGURES[0], plot_trajectories,
-                      (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories,
-                       time_unit(setting.model))),
+                      (t, setting.model.info, setting.sigma, (setting.y_min, setting.y_max),  # type: ignore[attr-defined]
+                       setting.reference, setting.y_bench, setting.u_bench, trajectories, time_unit(setting.model))),
             FigureJob(folder / FIGURES[1], plot_logdet, (setting.config.study, done["run"].tolist(),
                                                             done["logdet"].to_numpy(float)))]
 
 
-@dataclass(frozen=True)
-class Channels:
-    """Names and units of a model's channels, its output scale and output limits (what a figure labels)."""
-
-    info: ModelInfo
-    scale: np.ndarray
-    y_min: np.ndarray
-    y_max: np.ndarray
-
-
-def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, y_bench: np.ndarray,
-                      u_bench: np.ndarray, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
-                      unit: str = "s") -> Figure:
-    """Outputs (with reference, benchmark and limits) and inputs of every design, one axis per channel."""
-    info, scale = channels.info, channels.scale
+def plot_trajectories(t: np.ndarray, info: ModelInfo, scale: np.ndarray, y_limits: tuple[np.ndarray, np.ndarray],
+                      reference: np.ndarray, y_bench: np.ndarray, u_bench: np.ndarray,
+                      trajectories: dict[str, tuple[np.ndarray, np.ndarray]], unit: str = "s") -> Figure:
+    """Outputs (with reference, benchmark and the output limits ``y_limits``, each divided by ``scale``) and inputs
+    of every design, one axis per channel, labelled with ``info``'s names and units."""
     p, m = y_bench.shape[1], u_bench.shape[1]
     fig, axes = new_figure(p + m, 1, figsize=(10, 2.2 * (p + m)), sharex=True)
     for j in range(p):
@@ -394,7 +379,7 @@ def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, 
         ax.plot(t, y_bench[:, j] / scale[j], color="0.5", lw=1.0, label="benchmark")
         for name, (_, y) in trajectories.items():
             ax.plot(t, y[:, j] / scale[j], lw=0.7, label=name)
-        for bound in (channels.y_min[j], channels.y_max[j]):
+        for bound in (y_limits[0][j], y_limits[1][j]):
             ax.axhline(bound / scale[j], color="0.7", lw=0.6, ls=":")
         ax.set_ylabel(f"{info.output_names[j]} ({info.output_units[j] if info.output_units else ''})")
     for j in range(m):
@@ -418,7 +403,3 @@ def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
     ax.set_title(f"{study}: D-criterion of every design against the benchmark")
     fig.tight_layout()
     return fig
-
-
-__all__ = ["CRITERIA", "ControllerChoice", "MultiStudyConfig", "check_multi_study", "load_multi_config",
-           "parse_multi_study", "run_multi_study"]

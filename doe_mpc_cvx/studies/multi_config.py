@@ -31,13 +31,13 @@ from .model_section import (
     check_benchmark,
     check_quadtank_values,
 )
-from .schema import _Strict
+from .schema import Strict
 from .studyfile import read_yaml
 
 InputPenalty = number(0.0, 1e12)
 
 
-class ControllerChoice(_Strict):
+class ControllerChoice(Strict):
     """Settings shared by the runs: each option means what :class:`~doe_mpc_cvx.control.settings.ControllerSettings`
     says, with its default. ``prior: benchmark`` linearises D, A, E around the benchmark's information (see
     :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``."""
@@ -51,7 +51,7 @@ class ControllerChoice(_Strict):
     convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
 
 
-class MultiRun(_Strict):
+class MultiRun(Strict):
     """One design: its name, criterion, the parameters it optimises (default: the study's), ``q_I`` and optionally
     its own input penalty ``r``."""
 
@@ -63,7 +63,7 @@ class MultiRun(_Strict):
     r: Literal["auto", "spectral"] | InputPenalty | None = None
 
 
-class MultiStudyConfig(_Strict):
+class MultiStudyConfig(Strict):
     """A validated ``kind: multi`` study. ``dt`` is in the model's time unit (default: its
     ``ModelInfo.sample_time_s``); ``limits`` replace the model's."""
 

@@ -43,11 +43,6 @@ def write_png(fig: Figure, path: Path) -> None:
     fig.savefig(path, dpi=DPI, format="png", metadata={"Software": None})
 
 
-def save_figure(path: Path, fig: Figure, root: Path | None = None) -> None:
-    """Save a figure as PNG atomically (inside ``root`` when given, see :func:`~doe_mpc_cvx.files.atomic_write`)."""
-    atomic_write(path, lambda p: write_png(fig, p), root=root)
-
-
 @dataclass(frozen=True)
 class FigureJob:
     """A figure to draw and save: ``draw(*args)`` (a module-level function, so that a worker can run it) returns
@@ -76,7 +71,7 @@ class FigureJob:
     def run(self) -> Path:
         figure = self.draw(*self.args)
         if self.root is None:
-            save_figure(self.path, figure)
+            atomic_write(self.path, lambda p: write_png(figure, p))
         else:
             write_keyed(self.path, self.digest(), self.root, lambda p: write_png(figure, p))
         return self.path
@@ -126,8 +121,7 @@ def stale_figures(jobs: Sequence[FigureJob], force: bool = False, root: Path | N
 def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None,
                    force: bool = False) -> None:
     """Draw and save the figures whose inputs changed or whose PNG is missing (every one with ``force``), on
-    ``pool``'s workers when given (a figure costs 0.3-0.7 s of matplotlib layout, text and PNG encoding, a third
-    of a sweep's wall time on one core), inside the study folder ``root``."""
+    ``pool``'s workers when given, inside the study folder ``root``."""
     jobs = stale_figures(jobs, force, root)
     if pool is None or len(jobs) < 2:
         for job in jobs:
@@ -263,7 +257,7 @@ def write_study(study: StudyConfig, outcomes: Sequence[RunOutcome], folder: Path
     finished = [o for o in outcomes if o.result is not None]
     markdown = summary_markdown(study, table, finished)
     write_if_changed(folder / "summary.md", markdown, root=folder)
-    if study.outputs.timeseries:  # each written again only when its point changed (a CSV costs 60 ms)
+    if study.outputs.timeseries:  # each written again only when its point changed
         for o in finished:
             path, key = folder / "timeseries" / f"{o.run_id}.csv", point_key("timeseries", [o])
             if force or not up_to_date(path, key, folder):

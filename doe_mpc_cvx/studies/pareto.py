@@ -79,7 +79,6 @@ from .pareto_config import (
     check_disturbances,
     front_columns,
 )
-from .pareto_config import parse_pareto_study as parse_pareto_study  # the kind's parser, also from here
 from .runner import RunOptions, StudyReport, refusals
 
 if TYPE_CHECKING:

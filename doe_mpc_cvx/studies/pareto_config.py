@@ -18,7 +18,7 @@ from .bounds import CrossFieldError, check_controller_size, integer, number
 from .config import UNION_TAGS, RiseTime, StudyName, validated
 from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
 from .multi_config import _model_outline, check_model_section
-from .schema import _Strict
+from .schema import Strict
 
 if TYPE_CHECKING:
     from .pareto import ParetoPoint
@@ -44,14 +44,14 @@ def front_columns(cathode: bool) -> tuple[str, ...]:
     return FRONT_COLUMNS if cathode else MODEL_FRONT_COLUMNS
 
 
-class StepDisturbance(_Strict):
+class StepDisturbance(Strict):
     """An input step of ``amplitude`` (the model's input unit: A for the cathode) from ``t`` (its time unit) on."""
 
     t: number(0.0, 1e9, "in the model's time unit") = 70.0
     amplitude: number(-1e12, 1e12, "in the model's input unit") = -50.0
 
 
-class RmseLevels(_Strict):
+class RmseLevels(Strict):
     """``<method>_q_I: {max_rmse: [e1, e2, ...]}``: one point per tracking RMSE target instead of per weight.
 
     An online method's point is the largest ``q_I`` whose closed loop tracks within ``e`` and, where the RMSE
@@ -71,7 +71,7 @@ Weights = Annotated[Annotated[tuple[Weight, ...], Tag(UNION_TAGS[0])] | Annotate
                                   UNION_TAGS[0])]
 
 
-class FrontGrid(_Strict):
+class FrontGrid(Strict):
     """The points of one parameter's fronts: ``q_I`` of the fold; ``q_I x r x horizon`` (r absolute; horizon
     default the study's) of the tangent methods, ``q_I x r`` of the offline optimum; each ``q_I`` a list of weights
     or ``{max_rmse: [...]}`` (:class:`RmseLevels`)."""
@@ -87,7 +87,7 @@ class FrontGrid(_Strict):
     offline_r: tuple[Penalty, ...] = (0.0,)
 
 
-class OfflineChoice(_Strict):
+class OfflineChoice(Strict):
     """Settings of the offline optimum: triangle-wave starts (reversals), the move penalties every start passes
     through first (``r_homotopy``, :func:`~doe_mpc_cvx.analysis.offline.offline_optimum`), tolerance and iteration
     cap per start and stage."""
@@ -98,7 +98,7 @@ class OfflineChoice(_Strict):
     max_iter: integer(1, 1000, "iterations") = 60
 
 
-class ParetoModel(_Strict):
+class ParetoModel(Strict):
     """The model and its experiment, which every point of a study shares: the default cathode (its polarization
     curve, reference and limits), or ``model: {kind, values}`` (a registered kind, as in ``kind: multi``) with its
     ``benchmark`` (random steps or a PRBS), ``reference``, ``n_steps``, ``dt`` and ``limits`` in its own units."""

@@ -14,6 +14,3 @@ class Strict(BaseModel):
     """Pydantic base of every study schema: unknown keys refused, instances frozen."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-_Strict = Strict  # the name the schema modules use

@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 
 from ..errors import ConfigError
+from ..untrusted import read_at_most
 
 #: Largest study file read (bytes); the shipped ones are about 2 kB.
 MAX_STUDY_BYTES = 256_000
@@ -57,15 +58,11 @@ def read_capped(path: Path, limit: int, what: str) -> bytes:
             kind = "a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else (
                 "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file")
             raise ConfigError(f"{path}: is {kind}, not a regular file; give the path of {what}")
-        chunks, size = [], 0
-        while size <= limit and (chunk := os.read(fd, min(1 << 20, limit + 1 - size))):
-            chunks.append(chunk)
-            size += len(chunk)
+        data = read_at_most(fd, limit)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot be read ({exc.strerror}); give the path of {what}") from None
     finally:
         os.close(fd)
-    data = b"".join(chunks)
     if len(data) > limit:
         raise ConfigError(f"{path}: larger than {limit:,} bytes; give {what} of at most that size")
     return data

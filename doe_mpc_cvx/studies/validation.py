@@ -87,10 +87,6 @@ from .validation_config import (
     ValidationConfig,
     _Levels,
 )
-from .validation_config import (  # the kind's parsers, also from here
-    load_validation_config as load_validation_config,
-)
-from .validation_config import validation_from_dict as validation_from_dict
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

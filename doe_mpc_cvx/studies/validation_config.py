@@ -37,11 +37,11 @@ from .config import (
 )
 from .model_section import BenchmarkChoice, Finite, LimitsChoice, MultiModelConfig, build_model, check_benchmark
 from .multi_config import check_model_section
-from .schema import _Strict
+from .schema import Strict
 from .studyfile import read_yaml
 
 
-class PolarizationDesign(_Strict):
+class PolarizationDesign(Strict):
     """The benchmark itself (its shape comes from the study's ``benchmark`` section)."""
 
     signal: Literal["polarization"]
@@ -53,7 +53,7 @@ Hold = number(0.1, 1e5, "s")
 Frequency = number(1e-6, 5.0, "Hz")  # 5 Hz: the Nyquist frequency of the 0.1 s samples
 
 
-class DoeDesign(_Strict):
+class DoeDesign(Strict):
     """A DOE MPC experiment for ``param`` with information weight ``q_I`` (other settings: ``controller``)."""
 
     signal: Literal["doe"]
@@ -62,7 +62,7 @@ class DoeDesign(_Strict):
     q_I: number(0.0, 1e9, "per kPa^2")
 
 
-class _Levels(_Strict):
+class _Levels(Strict):
     """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
 
     unit: ClassVar[str] = " A"
@@ -114,7 +114,7 @@ Design = Annotated[
 ]
 
 
-class BenchmarkDesign(_Strict):
+class BenchmarkDesign(Strict):
     """A registered model's benchmark experiment, the study's ``benchmark`` (random steps or a PRBS), which the
     other designs are compared with (the cathode's is ``polarization``)."""
 
@@ -135,7 +135,7 @@ class ModelDoeDesign(DoeDesign):
     q_I: number(0.0, 1e9, "per output-scale unit^2")
 
 
-class _ModelLevels(_Strict):
+class _ModelLevels(Strict):
     """The levels of a registered model's excitation in its input unit (default: the input limits)."""
 
     unit: ClassVar[str] = ""
@@ -170,7 +170,7 @@ ModelDesign = Annotated[
 EXCITATIONS = (PrbsDesign, AprbsDesign, MultisineDesign, ChirpDesign)
 
 
-class MonteCarloConfig(_Strict):
+class MonteCarloConfig(Strict):
     """Noise realisations per experiment and how they run (see :func:`doe_mpc_cvx.analysis.identify.monte_carlo`).
 
     ``workers`` is the size of the study's one process pool, which runs the closed loops, the ceilings and the
@@ -184,14 +184,14 @@ class MonteCarloConfig(_Strict):
     workers: integer(1, 1024, "processes", optional=True) = None
 
 
-class MismatchCase(_Strict):
+class MismatchCase(Strict):
     """A DOE design of ``designs`` (by name) run on a plant whose parameters differ from the guess."""
 
     design: str
     plant: PlantConfig
 
 
-class MismatchConfig(_Strict):
+class MismatchConfig(Strict):
     """Mismatch cases and the adaptive design's re-estimation period."""
 
     cases: tuple[MismatchCase, ...] = Field((), max_length=100)
@@ -212,7 +212,7 @@ class ModelMismatchConfig(MismatchConfig):
     update_every_s: ModelTime = 10.0
 
 
-class CeilingConfig(_Strict):
+class CeilingConfig(Strict):
     """Random admissible starts of the offline best design
     (:func:`doe_mpc_cvx.analysis.ceiling.information_ceiling`)."""
 
@@ -220,7 +220,7 @@ class CeilingConfig(_Strict):
     seed: Seed = 0
 
 
-class _ValidationStudy(_Strict):
+class _ValidationStudy(Strict):
     """What a validation study of every model has."""
 
     kind: Literal["validation"]
