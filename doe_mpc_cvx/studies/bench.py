@@ -123,6 +123,11 @@ def _describe(exc: BaseException, timeout_s: float) -> str:
     return f"{type(exc).__name__}: {exc}".splitlines()[0]
 
 
+def _node_value(u: np.ndarray) -> float | list[float]:
+    """An input as a node holds it: a Double, an array of them for several inputs."""
+    return float(u[0]) if u.size == 1 else [float(v) for v in u]
+
+
 def _check_endpoint(endpoint: str) -> None:
     from urllib.parse import urlparse
 
@@ -248,8 +253,7 @@ class _OpcUaBench:
     async def write(self, u: np.ndarray) -> None:
         """Write the command within one period; :class:`_LostError` if the bench does not take it."""
         ua = self._ua
-        value = float(u[0]) if self.m == 1 else [float(v) for v in u]
-        data = ua.DataValue(ua.Variant(value, self._variant))
+        data = ua.DataValue(ua.Variant(_node_value(u), self._variant))
         try:
             status = (await asyncio.wait_for(self._client.uaclient.write_attributes(
                 [self._command], [data], ua.AttributeIds.Value), self.period))[0]
@@ -635,12 +639,9 @@ class SimulatedBench:
         sim = self._sim
         u0, y0 = sim.u.copy(), sim.output(sim.x, sim.u)
 
-        def value(v: np.ndarray) -> Any:
-            return float(v[0]) if v.size == 1 else [float(x) for x in v]
-
         async def variable(node_id: Any, name: str, v: np.ndarray) -> Any:
             try:
-                return await server.nodes.objects.add_variable(node_id, name, value(v),
+                return await server.nodes.objects.add_variable(node_id, name, _node_value(v),
                                                                varianttype=ua.VariantType.Double)
             except ua.UaStatusCodeError as exc:
                 raise ConfigError(f"node {node_id.to_string()}: the simulated bench cannot serve it "
@@ -692,8 +693,8 @@ class SimulatedBench:
                 await server.write_attribute_value(node.nodeid, data if status is None else ua.DataValue(
                     data.Value, StatusCode=status))
             if held is not None:
-                data = float(u[0]) if u.size == 1 else [float(v) for v in u]
-                await server.write_attribute_value(held.nodeid, ua.DataValue(ua.Variant(data, ua.VariantType.Double)))
+                await server.write_attribute_value(held.nodeid, ua.DataValue(ua.Variant(_node_value(u),
+                                                                                        ua.VariantType.Double)))
             self.ticks += 1
             tick += self.period
 

@@ -17,9 +17,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BeforeValidator, Field, ValidationInfo, field_validator, model_validator
 
-from ..errors import ConfigError
 from .bounds import CrossFieldError, number
-from .schema import Strict
+from .schema import Strict, one_line
 
 _NODE_ID = re.compile(r"^(?:ns=\d{1,5};)?(?:i=\d{1,10}|s=[^\x00-\x1f]{1,512}|b=[A-Za-z0-9+/=]{1,1024}"
                       r"|g=[0-9A-Fa-f]{8}(?:-[0-9A-Fa-f]{4}){3}-[0-9A-Fa-f]{12})$")
@@ -157,10 +156,9 @@ def with_bench(parse: Callable[[Any, Path], Any]) -> Callable[[Any, Path], Any]:
             if key in checked:
                 continue
             checked.add(key)
-            try:
-                check_bench(bench, *channels(run))
-            except CrossFieldError as exc:
-                raise ConfigError(f"{path}: bench.{exc}") from None
+            found = channels(run)
+            with one_line(f"{path}: bench."):
+                check_bench(bench, *found)
         return study.model_copy(update={"bench": bench})
 
     return parse_with_bench

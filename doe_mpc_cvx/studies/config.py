@@ -64,7 +64,7 @@ from .model_section import (
     study_dt,
     time_unit,
 )
-from .schema import Strict
+from .schema import Strict, one_line
 from .studyfile import read_capped, read_yaml
 
 # Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
@@ -577,15 +577,13 @@ def check_model_point(point: ModelRunConfig) -> None:
     u_min, u_max, _ = parts.limits.inputs(m)
     steps, span = point.reference.steps, float(np.max(u_max - u_min))
     scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
-    try:
+    with one_line():
         check_benchmark(point.benchmark, m, cathode=False)
         check_controller_size(point.controller.horizon, m)
         check_in_experiment(point.disturbance, None, n, dt, unit, span, cathode=False)
         if steps is not None:
             reference_steps(ReferenceSteps(steps=steps), op.y0, scale, 1, dt)  # the rows' sizes and times
             check_in_experiment(None, steps, n, dt, unit, span, cathode=False)
-    except CrossFieldError as exc:
-        raise ConfigError(str(exc)) from None
     levels: list[tuple[str, np.ndarray]] = []  # (key, levels in output units) that must lie within the limits
     if point.reference.kind == "operating_point":
         levels = [("reference.kind = 'operating_point'", op.y0 / scale)]

@@ -31,7 +31,7 @@ from .model_section import (
     check_benchmark,
     check_quadtank_values,
 )
-from .schema import Strict
+from .schema import Strict, one_line
 from .studyfile import read_yaml
 
 InputPenalty = number(0.0, 1e12)
@@ -85,20 +85,15 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
     """Validate a parsed ``kind: multi`` study; raise :class:`ConfigError` with one line naming what to change."""
     config = validated(MultiStudyConfig, raw, path)
     check_model_section(raw.get("model"), config.model, path)
-    try:
+    with one_line(f"{path}: "):
         param_names, n_inputs, cathode = _model_outline(config.model)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    for where, names in (("params", config.params), *((f"runs[{i}].params", run.params or ())
-                                                       for i, run in enumerate(config.runs))):
-        for name in names:
-            if name not in param_names:
-                raise ConfigError(f"{path}: {where}: {name!r} is not a parameter of model {config.model.kind!r}; "
-                                  f"its parameters are {', '.join(param_names)}")
-    try:
+        for where, names in (("params", config.params), *((f"runs[{i}].params", run.params or ())
+                                                           for i, run in enumerate(config.runs))):
+            for name in names:
+                if name not in param_names:
+                    raise ConfigError(f"{where}: {name!r} is not a parameter of model {config.model.kind!r}; its "
+                                      f"parameters are {', '.join(param_names)}")
         _check_sizes(config, n_inputs, cathode)
-    except CrossFieldError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
     return config
 
 
@@ -108,10 +103,8 @@ def check_model_section(raw: Any, model: MultiModelConfig, path: Path, where: st
     if model.kind == "cathode":
         validated(ModelConfig, raw["values"] if model.values else {}, path, f"{where}.values")
     elif model.kind == "quadtank":
-        try:
+        with one_line(f"{path}: "):
             check_quadtank_values(model.values)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
 
 
 def _model_outline(config: MultiModelConfig) -> tuple[tuple[str, ...], int, CathodeModel | None]:

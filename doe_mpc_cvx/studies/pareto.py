@@ -55,7 +55,7 @@ from ..maths.signals import polarization_curve
 from ..models import Limits
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from .bounds import MAX_Q_I, CrossFieldError
+from .bounds import MAX_Q_I
 from .cache import EntryCache
 from .executors import run_points
 from .model_section import (
@@ -80,6 +80,7 @@ from .pareto_config import (
     front_columns,
 )
 from .runner import RunOptions, StudyReport, refusals
+from .schema import one_line
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -334,10 +335,8 @@ def prepared(config: ParetoConfig) -> _Setting:
         u_min, u_max, _ = s.limits.inputs(_width(s.bench))
         units = set(s.channels.input_units)
         unit = f"{units.pop()} " if len(units) == 1 else ""
-        try:
+        with one_line():
             check_disturbances(config, float(np.min(u_max - u_min)), f"{unit}(the inputs' range)")
-        except CrossFieldError as exc:
-            raise ConfigError(str(exc)) from None
     for param in config.fronts:
         _, fisher = _benchmark(setting, source, param, None)
         if not fisher > 0:

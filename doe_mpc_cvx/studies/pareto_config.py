@@ -18,7 +18,7 @@ from .bounds import CrossFieldError, check_controller_size, integer, number
 from .config import UNION_TAGS, RiseTime, StudyName, validated
 from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
 from .multi_config import _model_outline, check_model_section
-from .schema import Strict
+from .schema import Strict, one_line
 
 if TYPE_CHECKING:
     from .pareto import ParetoPoint
@@ -152,25 +152,20 @@ def parse_pareto_study(raw: dict[str, Any], path: Path) -> ParetoConfig:
         raise ConfigError(f"{path}: {given[0]}: the cathode's Pareto study runs on its polarization curve, its "
                           f"pressure response, limits and 0.1 s samples; {', '.join(EXPERIMENT_KEYS)} are for "
                           "another model (model: {kind: ...})")
-    try:
+    with one_line(f"{path}: "):
         param_names, n_inputs, cathode = _model_outline(config.model)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    for name, grid in config.fronts.items():
-        if grid.multistart_q_I and not (config.reversal_starts or config.pulse_starts):
-            raise ConfigError(f"{path}: fronts.{name}.multistart_q_I: the multi-start front needs extra starts: "
-                              "give reversal_starts >= 1 or pulse_starts (rise times), or use tangent_q_I")
-        if name not in param_names:
-            raise ConfigError(f"{path}: fronts.{name}: not a parameter of model {config.model.kind!r}; its "
-                              f"parameters are {', '.join(param_names)}")
-    try:
+        for name, grid in config.fronts.items():
+            if grid.multistart_q_I and not (config.reversal_starts or config.pulse_starts):
+                raise ConfigError(f"fronts.{name}.multistart_q_I: the multi-start front needs extra starts: give "
+                                  "reversal_starts >= 1 or pulse_starts (rise times), or use tangent_q_I")
+            if name not in param_names:
+                raise ConfigError(f"fronts.{name}: not a parameter of model {config.model.kind!r}; its parameters "
+                                  f"are {', '.join(param_names)}")
         if cathode is not None:
             u_min, u_max, _ = cathode.default_limits().inputs(1)
             check_disturbances(config, float(u_max[0] - u_min[0]), "A (the cathode's current range)")
         else:
             _check_experiment(config, n_inputs)
-    except CrossFieldError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
     return config
 
 

@@ -37,7 +37,7 @@ from .config import (
 )
 from .model_section import BenchmarkChoice, Finite, LimitsChoice, MultiModelConfig, build_model, check_benchmark
 from .multi_config import check_model_section
-from .schema import Strict
+from .schema import Strict, one_line
 from .studyfile import read_yaml
 
 
@@ -331,11 +331,9 @@ def check_model_validation(config: ModelValidationConfig) -> None:
     if np.size(config.sigma) not in (1, p):
         raise ConfigError(f"sigma = {config.sigma!r}: give one standard deviation for every output or one per "
                           f"output (model {kind!r} has {p})")
-    try:
+    with one_line():
         check_benchmark(config.benchmark, m, cathode=False)
         check_controller_size(config.controller.horizon, m)
-    except CrossFieldError as exc:
-        raise ConfigError(str(exc)) from None
 
 
 def load_validation_config(path: Path) -> ValidationConfig | ModelValidationConfig:
@@ -354,8 +352,6 @@ def validation_from_dict(raw: Any, path: Path | str = "<config>") -> ValidationC
     config = validated(schema, tree, path)
     if isinstance(config, ModelValidationConfig):
         check_model_section(raw.get("model"), config.model, path)
-        try:
+        with one_line(f"{path}: "):
             check_model_validation(config)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
     return config
