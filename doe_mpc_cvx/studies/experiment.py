@@ -43,7 +43,7 @@ from .config import (
     model_parts,
     read_profile,
 )
-from .model_section import ReferenceSteps, benchmark_input, reference_steps, series
+from .model_section import ReferenceSteps, benchmark_input, reference_output, series
 from .mpc import controller_kwargs
 
 if TYPE_CHECKING:
@@ -148,14 +148,9 @@ def _model_reference(config: ModelRunConfig, model: LinearGreyBoxModel, benchmar
                      ) -> np.ndarray:
     """A registered model's reference (absolute outputs, (N,) for one output): the model's response to the
     benchmark, its operating point, or steps for samples ``1 .. n`` and the horizon's preview."""
-    ref, op, n = config.reference, model.operating_point(), benchmark_u.shape[0]
-    if ref.kind == "benchmark":
-        y = np.asarray(output_response(model, benchmark_u, dt)).reshape(n, -1)
-    elif ref.kind == "operating_point":
-        y = np.tile(op.y0, (n, 1))
-    else:
-        scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
-        y = reference_steps(ReferenceSteps(steps=ref.steps), op.y0, scale, n + config.controller.horizon, dt)
+    ref = config.reference
+    y = reference_output(ref.kind if ref.steps is None else ReferenceSteps(steps=ref.steps), model, benchmark_u, dt,
+                         preview=config.controller.horizon)
     return _read_only(y[:, 0].copy() if y.shape[1] == 1 else y)
 
 

@@ -19,6 +19,7 @@ from typing import Annotated, Literal, Protocol
 import numpy as np
 from pydantic import Field
 
+from ..control.simulator import output_response
 from ..errors import ConfigError, DoeMpcError
 from ..maths.excitation import prbs
 from ..maths.sensitivity import output_sensitivities
@@ -202,6 +203,19 @@ def reference_steps(steps: ReferenceSteps, y0: np.ndarray, scale: np.ndarray, n:
     return np.where((index >= 0)[:, None], levels[np.maximum(index, 0)], y0)
 
 
+def reference_output(reference: object, model: LinearGreyBoxModel, u: np.ndarray, dt: float, preview: int = 0
+                     ) -> np.ndarray:
+    """A registered model's absolute output reference (N, p) for the N samples of the benchmark input ``u``: the
+    model's response to it (``benchmark``), its operating point (``operating_point``) or a :class:`ReferenceSteps`
+    (``preview`` samples longer, for the horizon's preview)."""
+    op, n = model.operating_point(), u.shape[0]
+    if isinstance(reference, ReferenceSteps):
+        return reference_steps(reference, op.y0, np.asarray(model.output_scale, dtype=float), n + preview, dt)
+    if reference == "benchmark":
+        return np.asarray(output_response(model, u, dt)).reshape(n, -1)
+    return np.tile(op.y0, (n, 1))
+
+
 def output_bounds(model: LinearGreyBoxModel, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
     """The output limits in output units (``y / output_scale``, what tables show), -inf/inf where not given."""
     scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
@@ -234,8 +248,3 @@ def check_levels(levels: list[tuple[str, np.ndarray]], model: LinearGreyBoxModel
             raise ConfigError(f"{key}: the reference {', '.join(f'{v:g}' for v in level)} lies outside the output "
                               f"limits {bounds} ({units}); give levels within them or widen limits.y_min/y_max")
 
-
-__all__ = ["EXCITATION_SAMPLES", "BenchmarkChoice", "Finite", "LimitsChoice", "ModelKind", "MultiModelConfig",
-           "ReferenceSteps", "StudySetting", "benchmark_input", "build_model", "check_benchmark", "check_levels",
-           "check_quadtank_values", "limits_for", "output_bounds", "reference_levels", "reference_steps", "series",
-           "steps_levels", "study_dt", "time_unit"]

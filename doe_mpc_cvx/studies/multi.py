@@ -35,15 +35,19 @@ from ..models.registry import model_source_digest
 from ..plots import new_figure
 from .cache import EntryCache
 from .executors import run_points
-from .model_section import benchmark_input, check_levels, reference_levels, reference_steps, study_dt, time_unit
-from .model_section import limits_for as _limits
-from .model_section import series as _series
-from .mpc import build_controller
-from .multi_config import (
-    MultiStudyConfig,
-    ReferenceSteps,
+from .model_section import (
+    benchmark_input,
     build_model,
+    check_levels,
+    limits_for,
+    reference_levels,
+    reference_output,
+    series,
+    study_dt,
+    time_unit,
 )
+from .mpc import build_controller
+from .multi_config import MultiStudyConfig
 from .outputs import FigureJob, markdown_table, render_figures, up_to_date, write_summary
 from .runner import RunOptions, StudyReport, refusals
 
@@ -84,18 +88,16 @@ class _Setting:
     def build(cls, config: MultiStudyConfig) -> _Setting:
         model = build_model(config.model)
         dt = study_dt(config, model)
-        limits = _limits(config, model)
+        limits = limits_for(config, model)
         u_bench = benchmark_input(config, model, limits, dt)
         n = u_bench.shape[0]
-        y_bench, psi_bench = output_sensitivities(model, _series(u_bench), config.params, dt)
+        y_bench, psi_bench = output_sensitivities(model, series(u_bench), config.params, dt)
         y_bench = np.asarray(y_bench).reshape(n, -1)
         y0 = model.operating_point().y0
         sigma = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
         check_levels(reference_levels(config.reference, y0 / sigma), model, limits)
-        if isinstance(config.reference, ReferenceSteps):
-            reference = reference_steps(config.reference, y0, sigma, n, dt)
-        else:
-            reference = y_bench if config.reference == "benchmark" else np.tile(y0, (n, 1))
+        reference = y_bench if config.reference == "benchmark" else reference_output(config.reference, model,
+                                                                                      u_bench, dt)
         y_min, y_max = limits.outputs(reference.shape[1])
         setting = cls(config, model, u_bench, y_bench, reference, sigma, y_min, y_max, np.empty((0, 0)), dt, limits)
         return dataclasses.replace(setting, bench_fim=setting.fim_from(psi_bench))
@@ -107,7 +109,7 @@ class _Setting:
 
     def fim_of(self, u: np.ndarray) -> np.ndarray:
         """Relative FIM of the study's parameters for an applied input (N, m)."""
-        _, psi = output_sensitivities(self.model, _series(u), self.config.params, self.dt)
+        _, psi = output_sensitivities(self.model, series(u), self.config.params, self.dt)
         return self.fim_from(psi)
 
     def within_limits(self, y: np.ndarray, tol: float) -> bool:

@@ -59,13 +59,12 @@ from .bounds import MAX_Q_I
 from .cache import EntryCache
 from .executors import run_points
 from .model_section import (
-    ReferenceSteps,
     benchmark_input,
     build_model,
     check_levels,
     limits_for,
     reference_levels,
-    reference_steps,
+    reference_output,
     series,
     study_dt,
 )
@@ -269,17 +268,10 @@ class _Setting:
 
     @functools.cached_property
     def reference(self) -> np.ndarray:
-        model, section, n, dt = self.model, self.section, self.n_steps, self.dt
-        if section.cathode:
-            reference = benchmark_reference(model, dt)
-        elif isinstance(section.reference, ReferenceSteps):
-            op = model.operating_point()
-            reference = series(reference_steps(section.reference, op.y0, np.asarray(model.output_scale, dtype=float),
-                                               n, dt))
-        elif section.reference == "benchmark":
-            reference = output_response(model, self.bench, dt)
+        if self.section.cathode:
+            reference = benchmark_reference(self.model, self.dt)
         else:
-            reference = series(np.tile(model.operating_point().y0, (n, 1)))
+            reference = series(reference_output(self.section.reference, self.model, self.bench, self.dt))
         reference.setflags(write=False)
         return reference
 
