@@ -64,7 +64,7 @@ from .model_section import (
     study_dt,
     time_unit,
 )
-from .schema import _Strict
+from .schema import Strict, one_line
 from .studyfile import read_capped, read_yaml
 
 # Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
@@ -73,7 +73,7 @@ CathodeVolume = number(*CATHODE_RANGES["V"])
 Current = number(*CATHODE_RANGES["u0"])
 
 
-class ModelConfig(_Strict):
+class ModelConfig(Strict):
     """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in the physical range the model
     itself checks (:data:`~doe_mpc_cvx.models.cathode.CATHODE_RANGES`): ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to
     100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20, ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30
@@ -88,14 +88,14 @@ class ModelConfig(_Strict):
     p_atm: number(*CATHODE_RANGES["p_atm"]) = 101325.0
 
 
-class PlantConfig(_Strict):
+class PlantConfig(Strict):
     """The true plant's parameters where they differ from the controller's guess (plant-model mismatch)."""
 
     c: number(1e-12, 1e-2, "kg/(s Pa)", optional=True) = None
     V: number(1e-6, 100.0, "m^3", optional=True) = None
 
 
-class BenchmarkConfig(_Strict):
+class BenchmarkConfig(Strict):
     """Polarization-curve staircase: from ``u0`` up to ``high`` in ``step`` levels and back (the paper's Fig. 3).
 
     With the operating point it must give an experiment of at most :data:`~doe_mpc_cvx.maths.signals.MAX_SAMPLES`
@@ -110,7 +110,7 @@ class BenchmarkConfig(_Strict):
 Pressure = number(1e3, 1e7, "Pa")
 
 
-class LimitsConfig(_Strict):
+class LimitsConfig(Strict):
     """Bench limits in absolute units: current (A, 0 to 10 kA), current rate (A/s, 1e-3 to 1e6), cathode pressure
     (Pa, 1 kPa to 10 MPa)."""
 
@@ -129,7 +129,7 @@ class LimitsConfig(_Strict):
         return self
 
 
-class DisturbanceConfig(_Strict):
+class DisturbanceConfig(Strict):
     """Input step unknown to the controller: ``amplitude`` A from ``t`` s on; ``t`` must lie inside the experiment
     and ``|amplitude|`` within the input range ``u_max - u_min`` (checked with the run, :func:`check_experiment`)."""
 
@@ -137,7 +137,7 @@ class DisturbanceConfig(_Strict):
     amplitude: number(-1e4, 1e4, "A") = -50.0
 
 
-class ReferenceConfig(_Strict):
+class ReferenceConfig(Strict):
     """Pressure reference: the benchmark's own pressure response (default), steps, or a CSV profile.
 
     ``kind`` may be left out: it is ``steps`` when ``steps`` is given, ``csv`` when ``path`` is given and
@@ -228,13 +228,13 @@ PROFILE_COLUMNS = ("t_s", "y_Pa")
 MAX_PROFILE_BYTES = 32_000_000
 
 
-class RFactorConfig(_Strict):
+class RFactorConfig(Strict):
     """``r: {r_min_factor: f}``: the input-increment penalty as ``f`` times ``r_min`` (``f > 1``)."""
 
     r_min_factor: number(1.0, 1e6, low_open=True)
 
 
-class RmseTarget(_Strict):
+class RmseTarget(Strict):
     """``q_I: {max_rmse: e}``: the information weight that spends a tracking RMSE of ``e`` kPa.
 
     The weight is found by short closed-loop runs of the point's own experiment
@@ -253,7 +253,7 @@ LATER_OPTIONS = ("pulse_starts",)
 RiseTime = number(0.0, 1e9, "in the model's time unit", low_open=True)
 
 
-class ControllerConfig(_Strict):
+class ControllerConfig(Strict):
     """:class:`~doe_mpc_cvx.control.controller.DoeMpc` settings, weights in kPa units: each option means what
     :class:`~doe_mpc_cvx.control.settings.ControllerSettings` says, with its default.
 
@@ -344,24 +344,21 @@ def check_experiment(model: ModelConfig, benchmark: BenchmarkConfig, limits: Lim
     return n_steps or int(n_bench)
 
 
-def check_disturbance(disturbance: DisturbanceConfig, limits: LimitsConfig, n_steps: int) -> None:
-    """The disturbance must start inside the experiment and its amplitude be at most the input range."""
-    duration = n_steps * DEFAULT_DT
-    if disturbance.t >= duration:
-        raise CrossFieldError("disturbance.t", disturbance.t, f"must lie inside the experiment, [0, {duration:g}) s "
-                           f"({n_steps} samples of {DEFAULT_DT:g} s); move it earlier or lengthen n_steps")
-    span = limits.u_max - limits.u_min
-    if abs(disturbance.amplitude) > span:
-        raise CrossFieldError("disturbance.amplitude", disturbance.amplitude, f"must be at most the input range "
-                           f"limits.u_max - limits.u_min = {span:g} A in magnitude")
-
-
-def check_reference_steps(steps: tuple[tuple[float, float], ...], n_steps: int) -> None:
-    """The first step of a steps reference must come inside the experiment (later ones are never reached)."""
-    duration = n_steps * DEFAULT_DT
-    if steps[0][0] >= duration:
-        raise CrossFieldError("reference.steps", steps[0][0], f"the first step time must lie inside the experiment, "
-                           f"[0, {duration:g}) s; move it earlier or lengthen n_steps")
+def check_in_experiment(disturbance: Any, steps: Any, n: int, dt: float, unit: str, span: float, cathode: bool
+                        ) -> None:
+    """The disturbance must start inside the experiment (``n`` samples of ``dt`` ``unit``) and its amplitude be at
+    most the input range ``span``; so must a steps reference's first step (``steps``; later ones are never reached)."""
+    if disturbance is not None and disturbance.t >= n * dt:
+        raise CrossFieldError("disturbance.t", disturbance.t, f"must lie inside the experiment, [0, {n * dt:g}) "
+                              f"{unit} ({n} samples of {dt:g} {unit}); move it earlier or lengthen n_steps")
+    if disturbance is not None and abs(disturbance.amplitude) > span:
+        named = f"limits.u_max - limits.u_min = {span:g} A" if cathode else f"u_max - u_min = {span:g}"
+        raise CrossFieldError("disturbance.amplitude", disturbance.amplitude,
+                              f"must be at most the input range {named} in magnitude")
+    if steps is not None and steps[0][0] >= n * dt:
+        key, value = ("reference.steps", steps[0][0]) if cathode else ("reference.steps[0]", list(steps[0]))
+        raise CrossFieldError(key, value, f"the first step time must lie inside the experiment, [0, {n * dt:g}) "
+                              f"{unit}; move it earlier or lengthen n_steps")
 
 
 @lru_cache(maxsize=256)
@@ -383,7 +380,7 @@ def check_plant_output(model: ModelConfig, plant: PlantConfig, limits: LimitsCon
                               "y_max")
 
 
-class _Point(_Strict):
+class _Point(Strict):
     """What every point of a ``doe`` study has, whatever its model: its run id, digest and values by dotted key."""
 
     #: Whether the point runs the cathode (the kPa columns, the polarization-curve benchmark).
@@ -444,10 +441,8 @@ class RunConfig(_Point):
     @model_validator(mode="after")
     def _consistent(self) -> RunConfig:
         n = check_experiment(self.model, self.benchmark, self.limits, self.controller, self.n_steps)
-        if self.disturbance is not None:
-            check_disturbance(self.disturbance, self.limits, n)
-        if self.reference.steps is not None:
-            check_reference_steps(self.reference.steps, n)
+        check_in_experiment(self.disturbance, self.reference.steps, n, DEFAULT_DT, "s",
+                            self.limits.u_max - self.limits.u_min, cathode=True)
         check_plant_output(self.model, self.plant, self.limits)
         return self
 
@@ -457,13 +452,13 @@ class RunConfig(_Point):
         return digest(data, 8)  # the one key scheme (doe_mpc_cvx.keys): the run ids of committed results
 
 
-class ModelPlantConfig(_Strict):
+class ModelPlantConfig(Strict):
     """The true plant of a registered model: its factory's ``values`` where they differ from the guess's."""
 
     values: dict[str, Finite] = Field({}, max_length=50)
 
 
-class ModelReferenceConfig(_Strict):
+class ModelReferenceConfig(Strict):
     """Output reference of a registered model: ``{kind: benchmark}`` (the benchmark's own output response),
     ``{kind: operating_point}`` or ``{steps: [[t, y_1, ..., y_p], ...]}`` (:class:`ReferenceSteps`: the model's time
     unit and output units, each level held from ``t`` on); ``kind`` is ``steps`` when ``steps`` is given."""
@@ -485,7 +480,7 @@ class ModelReferenceConfig(_Strict):
         return self
 
 
-class ModelDisturbanceConfig(_Strict):
+class ModelDisturbanceConfig(Strict):
     """Input step unknown to the controller, added to every input: ``amplitude`` in the input's unit from ``t`` on
     (the model's time unit); ``t`` inside the experiment, ``|amplitude|`` within the input range."""
 
@@ -578,32 +573,21 @@ def check_model_point(point: ModelRunConfig) -> None:
                           f"{', '.join(names)}")
     op = model.operating_point()
     m, p = op.u0.size, op.y0.size
-    try:
-        check_benchmark(point.benchmark, m, cathode=False)
-        check_controller_size(point.controller.horizon, m)
-    except CrossFieldError as exc:
-        raise ConfigError(str(exc)) from None
     n, dt, unit = point.n_steps or EXCITATION_SAMPLES, parts.dt, time_unit(model)
     u_min, u_max, _ = parts.limits.inputs(m)
-    if point.disturbance is not None:
-        if point.disturbance.t >= n * dt:
-            raise ConfigError(f"disturbance.t = {point.disturbance.t!r}: must lie inside the experiment, "
-                              f"[0, {n * dt:g}) {unit} ({n} samples of {dt:g} {unit}); move it earlier or lengthen "
-                              "n_steps")
-        span = float(np.max(u_max - u_min))
-        if abs(point.disturbance.amplitude) > span:
-            raise ConfigError(f"disturbance.amplitude = {point.disturbance.amplitude!r}: must be at most the input "
-                              f"range u_max - u_min = {span:g} in magnitude")
+    steps, span = point.reference.steps, float(np.max(u_max - u_min))
     scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
+    with one_line():
+        check_benchmark(point.benchmark, m, cathode=False)
+        check_controller_size(point.controller.horizon, m)
+        check_in_experiment(point.disturbance, None, n, dt, unit, span, cathode=False)
+        if steps is not None:
+            reference_steps(ReferenceSteps(steps=steps), op.y0, scale, 1, dt)  # the rows' sizes and times
+            check_in_experiment(None, steps, n, dt, unit, span, cathode=False)
     levels: list[tuple[str, np.ndarray]] = []  # (key, levels in output units) that must lie within the limits
     if point.reference.kind == "operating_point":
         levels = [("reference.kind = 'operating_point'", op.y0 / scale)]
-    elif point.reference.steps is not None:  # the benchmark's response is kept within the limits by its amplitude
-        steps = point.reference.steps
-        reference_steps(ReferenceSteps(steps=steps), op.y0, scale, 1, dt)  # the rows' sizes and times
-        if steps[0][0] >= n * dt:
-            raise ConfigError(f"reference.steps[0] = {list(steps[0])}: the first step time must lie inside the "
-                              f"experiment, [0, {n * dt:g}) {unit}; move it earlier or lengthen n_steps")
+    elif steps is not None:  # the benchmark's response is kept within the limits by its amplitude
         levels = steps_levels(steps, p)
     check_levels(levels, model, parts.limits)
     low, high = output_bounds(model, parts.limits)
@@ -655,7 +639,7 @@ FigureName = Literal["runs", "paper", "benchmark", "pareto", "heatmap", "best"]
 FIGURES: tuple[FigureName, ...] = get_args(FigureName)
 
 
-class OutputsConfig(_Strict):
+class OutputsConfig(Strict):
     """What a study writes besides ``summary.csv`` and ``summary.md``.
 
     ``figures``: ``runs`` (each run in the Fig. 2 layout), ``paper`` (``fig2_<disturbance>.png``), ``benchmark``
@@ -681,7 +665,7 @@ StudyName = Annotated[str, Field(strict=True, min_length=1, max_length=100, patt
 STUDY_KEYS = {"study", "kind", "description", "runs", "sweep", "outputs"}
 
 
-class StudyConfig(_Strict):
+class StudyConfig(Strict):
     """A validated study: its name, the base run and every expanded experiment (runs x sweep grid) in ``runs``."""
 
     study: StudyName

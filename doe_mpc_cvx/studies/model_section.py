@@ -19,6 +19,7 @@ from typing import Annotated, Literal, Protocol
 import numpy as np
 from pydantic import Field
 
+from ..control.simulator import output_response
 from ..errors import ConfigError, DoeMpcError
 from ..maths.excitation import prbs
 from ..maths.sensitivity import output_sensitivities
@@ -26,7 +27,7 @@ from ..maths.signals import polarization_curve, random_steps
 from ..models import CathodeModel, Limits, LinearGreyBoxModel, registry
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from .bounds import CrossFieldError, integer, number
-from .schema import _Strict
+from .schema import Strict
 
 #: A model's value or a user model's limit: any finite number (the model itself refuses what it cannot take).
 Finite = number(-1e300, 1e300)
@@ -35,7 +36,7 @@ ModelKind = Annotated[str, Field(strict=True, pattern=r"^[A-Za-z][A-Za-z0-9_.-]{
 EXCITATION_SAMPLES = 600
 
 
-class MultiModelConfig(_Strict):
+class MultiModelConfig(Strict):
     """``kind`` (``cathode``, ``quadtank`` or a kind registered with
     :func:`~doe_mpc_cvx.models.registry.register_model`) and the keywords of its factory (cathode: ``c, V, T,
     stoichiometry, n_cells, u0, p_atm`` in their physical ranges; quadtank: ``a1..a4, gamma1, gamma2``; a user
@@ -45,7 +46,7 @@ class MultiModelConfig(_Strict):
     values: dict[str, Finite] = Field({}, max_length=50)
 
 
-class LimitsChoice(_Strict):
+class LimitsChoice(Strict):
     """Limits in the model's own units (the arrays' units), replacing its ``ModelInfo`` limits: one value for every
     channel or one per channel; ``y_min``, ``y_max`` optional (soft)."""
 
@@ -60,7 +61,7 @@ class LimitsChoice(_Strict):
         return Limits(**self.model_dump())
 
 
-class ReferenceSteps(_Strict):
+class ReferenceSteps(Strict):
     """``reference: {steps: [[t, y_1, ..., y_p], ...]}``: each output level held from time ``t`` on (the operating
     point's before the first), in the model's time unit and output units (what tables show: ``y / output_scale``);
     a row of ``[t, y]`` sets every output to ``y``."""
@@ -68,7 +69,7 @@ class ReferenceSteps(_Strict):
     steps: tuple[tuple[Finite, ...], ...] = Field(min_length=1, max_length=100_000)
 
 
-class BenchmarkChoice(_Strict):
+class BenchmarkChoice(Strict):
     """``polarization_curve`` (the cathode's), ``random_steps`` (APRBS within the input limits, a level held
     ``min_dwell_s`` to ``max_dwell_s``) or ``prbs`` (one input: a PRBS of ``bit_s`` bits between the input limits);
     the amplitude is halved until the open-loop outputs stay within their limits. Times in the model's time unit."""
@@ -202,6 +203,19 @@ def reference_steps(steps: ReferenceSteps, y0: np.ndarray, scale: np.ndarray, n:
     return np.where((index >= 0)[:, None], levels[np.maximum(index, 0)], y0)
 
 
+def reference_output(reference: object, model: LinearGreyBoxModel, u: np.ndarray, dt: float, preview: int = 0
+                     ) -> np.ndarray:
+    """A registered model's absolute output reference (N, p) for the N samples of the benchmark input ``u``: the
+    model's response to it (``benchmark``), its operating point (``operating_point``) or a :class:`ReferenceSteps`
+    (``preview`` samples longer, for the horizon's preview)."""
+    op, n = model.operating_point(), u.shape[0]
+    if isinstance(reference, ReferenceSteps):
+        return reference_steps(reference, op.y0, np.asarray(model.output_scale, dtype=float), n + preview, dt)
+    if reference == "benchmark":
+        return np.asarray(output_response(model, u, dt)).reshape(n, -1)
+    return np.tile(op.y0, (n, 1))
+
+
 def output_bounds(model: LinearGreyBoxModel, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
     """The output limits in output units (``y / output_scale``, what tables show), -inf/inf where not given."""
     scale = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
@@ -234,8 +248,3 @@ def check_levels(levels: list[tuple[str, np.ndarray]], model: LinearGreyBoxModel
             raise ConfigError(f"{key}: the reference {', '.join(f'{v:g}' for v in level)} lies outside the output "
                               f"limits {bounds} ({units}); give levels within them or widen limits.y_min/y_max")
 
-
-__all__ = ["EXCITATION_SAMPLES", "BenchmarkChoice", "Finite", "LimitsChoice", "ModelKind", "MultiModelConfig",
-           "ReferenceSteps", "StudySetting", "benchmark_input", "build_model", "check_benchmark", "check_levels",
-           "check_quadtank_values", "limits_for", "output_bounds", "reference_levels", "reference_steps", "series",
-           "steps_levels", "study_dt", "time_unit"]

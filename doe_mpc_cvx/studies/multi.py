@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from ..control.closed_loop import run_closed_loop
-from ..control.criteria import CRITERIA, lookup
+from ..control.criteria import lookup
 from ..errors import CacheEntryError, DoeMpcError
 from ..files import prepare_study_folder, write_if_changed
 from ..keys import digest
@@ -35,20 +35,21 @@ from ..models.registry import model_source_digest
 from ..plots import new_figure
 from .cache import EntryCache
 from .executors import run_points
-from .model_section import benchmark_input, check_levels, reference_levels, reference_steps, study_dt, time_unit
-from .model_section import limits_for as _limits
-from .model_section import series as _series
-from .mpc import build_controller
-from .multi_config import (
-    ControllerChoice,
-    MultiStudyConfig,
-    ReferenceSteps,
+from .model_section import (
+    benchmark_input,
     build_model,
-    load_multi_config,
-    parse_multi_study,
+    check_levels,
+    limits_for,
+    reference_levels,
+    reference_output,
+    series,
+    study_dt,
+    time_unit,
 )
+from .mpc import build_controller
+from .multi_config import MultiStudyConfig
 from .outputs import FigureJob, markdown_table, render_figures, up_to_date, write_summary
-from .runner import RunOptions, StudyReport, describe_refusals
+from .runner import RunOptions, StudyReport, refusals
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -87,18 +88,16 @@ class _Setting:
     def build(cls, config: MultiStudyConfig) -> _Setting:
         model = build_model(config.model)
         dt = study_dt(config, model)
-        limits = _limits(config, model)
+        limits = limits_for(config, model)
         u_bench = benchmark_input(config, model, limits, dt)
         n = u_bench.shape[0]
-        y_bench, psi_bench = output_sensitivities(model, _series(u_bench), config.params, dt)
+        y_bench, psi_bench = output_sensitivities(model, series(u_bench), config.params, dt)
         y_bench = np.asarray(y_bench).reshape(n, -1)
         y0 = model.operating_point().y0
         sigma = np.asarray(model.output_scale, dtype=float)  # type: ignore[attr-defined]
         check_levels(reference_levels(config.reference, y0 / sigma), model, limits)
-        if isinstance(config.reference, ReferenceSteps):
-            reference = reference_steps(config.reference, y0, sigma, n, dt)
-        else:
-            reference = y_bench if config.reference == "benchmark" else np.tile(y0, (n, 1))
+        reference = y_bench if config.reference == "benchmark" else reference_output(config.reference, model,
+                                                                                      u_bench, dt)
         y_min, y_max = limits.outputs(reference.shape[1])
         setting = cls(config, model, u_bench, y_bench, reference, sigma, y_min, y_max, np.empty((0, 0)), dt, limits)
         return dataclasses.replace(setting, bench_fim=setting.fim_from(psi_bench))
@@ -110,7 +109,7 @@ class _Setting:
 
     def fim_of(self, u: np.ndarray) -> np.ndarray:
         """Relative FIM of the study's parameters for an applied input (N, m)."""
-        _, psi = output_sensitivities(self.model, _series(u), self.config.params, self.dt)
+        _, psi = output_sensitivities(self.model, series(u), self.config.params, self.dt)
         return self.fim_from(psi)
 
     def within_limits(self, y: np.ndarray, tol: float) -> bool:
@@ -119,9 +118,8 @@ class _Setting:
 
 @functools.lru_cache(maxsize=2)
 def _built(config_json: str, source: str | None) -> _Setting:
-    """:meth:`_Setting.build` once per process and study (a worker runs several designs; the nonlinear benchmark
-    and its sensitivities cost about a second); ``source`` is the digest of the model's code
-    (:func:`~doe_mpc_cvx.models.registry.model_source_digest`), so an edited model file builds it again."""
+    """:meth:`_Setting.build` once per process and study (a worker runs several designs); ``source`` is the digest
+    of the model's code, so an edited model file builds it again."""
     return _Setting.build(MultiStudyConfig.model_validate_json(config_json))
 
 
@@ -190,13 +188,8 @@ def check_multi_study(config: MultiStudyConfig) -> list[str]:
         setting = _setting(config)
     except DoeMpcError as exc:
         return [str(exc)]
-    refused: dict[str, list[str]] = {}
-    for index, run in enumerate(config.runs):
-        try:
-            _controller(setting, index)
-        except DoeMpcError as exc:
-            refused.setdefault(str(exc), []).append(run.name)
-    return describe_refusals(refused, "design")
+    return refusals(range(len(config.runs)), functools.partial(_controller, setting),
+                    lambda i: config.runs[i].name, "design")
 
 
 def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
@@ -367,30 +360,19 @@ FIGURES = ("timeseries.png", "logdet.png")
 def _figure_jobs(setting: _Setting, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], table: pd.DataFrame,
                  folder: Path) -> list[FigureJob]:
     done = table[table["error"] == ""]
-    channels = Channels(setting.model.info, setting.sigma, setting.y_min, setting.y_max)  # type: ignore[attr-defined]
     t = np.arange(setting.u_bench.shape[0]) * setting.dt
     return [FigureJob(folder / FIGURES[0], plot_trajectories,
-                      (t, channels, setting.reference, setting.y_bench, setting.u_bench, trajectories,
-                       time_unit(setting.model))),
+                      (t, setting.model.info, setting.sigma, (setting.y_min, setting.y_max),  # type: ignore[attr-defined]
+                       setting.reference, setting.y_bench, setting.u_bench, trajectories, time_unit(setting.model))),
             FigureJob(folder / FIGURES[1], plot_logdet, (setting.config.study, done["run"].tolist(),
                                                             done["logdet"].to_numpy(float)))]
 
 
-@dataclass(frozen=True)
-class Channels:
-    """Names and units of a model's channels, its output scale and output limits (what a figure labels)."""
-
-    info: ModelInfo
-    scale: np.ndarray
-    y_min: np.ndarray
-    y_max: np.ndarray
-
-
-def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, y_bench: np.ndarray,
-                      u_bench: np.ndarray, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
-                      unit: str = "s") -> Figure:
-    """Outputs (with reference, benchmark and limits) and inputs of every design, one axis per channel."""
-    info, scale = channels.info, channels.scale
+def plot_trajectories(t: np.ndarray, info: ModelInfo, scale: np.ndarray, y_limits: tuple[np.ndarray, np.ndarray],
+                      reference: np.ndarray, y_bench: np.ndarray, u_bench: np.ndarray,
+                      trajectories: dict[str, tuple[np.ndarray, np.ndarray]], unit: str = "s") -> Figure:
+    """Outputs (with reference, benchmark and the output limits ``y_limits``, each divided by ``scale``) and inputs
+    of every design, one axis per channel, labelled with ``info``'s names and units."""
     p, m = y_bench.shape[1], u_bench.shape[1]
     fig, axes = new_figure(p + m, 1, figsize=(10, 2.2 * (p + m)), sharex=True)
     for j in range(p):
@@ -399,7 +381,7 @@ def plot_trajectories(t: np.ndarray, channels: Channels, reference: np.ndarray, 
         ax.plot(t, y_bench[:, j] / scale[j], color="0.5", lw=1.0, label="benchmark")
         for name, (_, y) in trajectories.items():
             ax.plot(t, y[:, j] / scale[j], lw=0.7, label=name)
-        for bound in (channels.y_min[j], channels.y_max[j]):
+        for bound in (y_limits[0][j], y_limits[1][j]):
             ax.axhline(bound / scale[j], color="0.7", lw=0.6, ls=":")
         ax.set_ylabel(f"{info.output_names[j]} ({info.output_units[j] if info.output_units else ''})")
     for j in range(m):
@@ -423,7 +405,3 @@ def plot_logdet(study: str, runs: list[str], logdet: np.ndarray) -> Figure:
     ax.set_title(f"{study}: D-criterion of every design against the benchmark")
     fig.tight_layout()
     return fig
-
-
-__all__ = ["CRITERIA", "ControllerChoice", "MultiStudyConfig", "check_multi_study", "load_multi_config",
-           "parse_multi_study", "run_multi_study"]

@@ -31,13 +31,13 @@ from .model_section import (
     check_benchmark,
     check_quadtank_values,
 )
-from .schema import _Strict
+from .schema import Strict, one_line
 from .studyfile import read_yaml
 
 InputPenalty = number(0.0, 1e12)
 
 
-class ControllerChoice(_Strict):
+class ControllerChoice(Strict):
     """Settings shared by the runs: each option means what :class:`~doe_mpc_cvx.control.settings.ControllerSettings`
     says, with its default. ``prior: benchmark`` linearises D, A, E around the benchmark's information (see
     :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``."""
@@ -51,7 +51,7 @@ class ControllerChoice(_Strict):
     convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
 
 
-class MultiRun(_Strict):
+class MultiRun(Strict):
     """One design: its name, criterion, the parameters it optimises (default: the study's), ``q_I`` and optionally
     its own input penalty ``r``."""
 
@@ -63,7 +63,7 @@ class MultiRun(_Strict):
     r: Literal["auto", "spectral"] | InputPenalty | None = None
 
 
-class MultiStudyConfig(_Strict):
+class MultiStudyConfig(Strict):
     """A validated ``kind: multi`` study. ``dt`` is in the model's time unit (default: its
     ``ModelInfo.sample_time_s``); ``limits`` replace the model's."""
 
@@ -85,20 +85,15 @@ def parse_multi_study(raw: dict[str, Any], path: Path) -> MultiStudyConfig:
     """Validate a parsed ``kind: multi`` study; raise :class:`ConfigError` with one line naming what to change."""
     config = validated(MultiStudyConfig, raw, path)
     check_model_section(raw.get("model"), config.model, path)
-    try:
+    with one_line(f"{path}: "):
         param_names, n_inputs, cathode = _model_outline(config.model)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
-    for where, names in (("params", config.params), *((f"runs[{i}].params", run.params or ())
-                                                       for i, run in enumerate(config.runs))):
-        for name in names:
-            if name not in param_names:
-                raise ConfigError(f"{path}: {where}: {name!r} is not a parameter of model {config.model.kind!r}; "
-                                  f"its parameters are {', '.join(param_names)}")
-    try:
+        for where, names in (("params", config.params), *((f"runs[{i}].params", run.params or ())
+                                                           for i, run in enumerate(config.runs))):
+            for name in names:
+                if name not in param_names:
+                    raise ConfigError(f"{where}: {name!r} is not a parameter of model {config.model.kind!r}; its "
+                                      f"parameters are {', '.join(param_names)}")
         _check_sizes(config, n_inputs, cathode)
-    except CrossFieldError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
     return config
 
 
@@ -108,10 +103,8 @@ def check_model_section(raw: Any, model: MultiModelConfig, path: Path, where: st
     if model.kind == "cathode":
         validated(ModelConfig, raw["values"] if model.values else {}, path, f"{where}.values")
     elif model.kind == "quadtank":
-        try:
+        with one_line(f"{path}: "):
             check_quadtank_values(model.values)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
 
 
 def _model_outline(config: MultiModelConfig) -> tuple[tuple[str, ...], int, CathodeModel | None]:

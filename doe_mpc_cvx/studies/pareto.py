@@ -55,17 +55,16 @@ from ..maths.signals import polarization_curve
 from ..models import Limits
 from ..models.registry import model_source_digest
 from ..plots import new_figure
-from .bounds import MAX_Q_I, CrossFieldError
+from .bounds import MAX_Q_I
 from .cache import EntryCache
 from .executors import run_points
 from .model_section import (
-    ReferenceSteps,
     benchmark_input,
     build_model,
     check_levels,
     limits_for,
     reference_levels,
-    reference_steps,
+    reference_output,
     series,
     study_dt,
 )
@@ -79,8 +78,8 @@ from .pareto_config import (
     check_disturbances,
     front_columns,
 )
-from .pareto_config import parse_pareto_study as parse_pareto_study  # the kind's parser, also from here
-from .runner import RunOptions, StudyReport, describe_refusals
+from .runner import RunOptions, StudyReport, refusals
+from .schema import one_line
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -269,17 +268,10 @@ class _Setting:
 
     @functools.cached_property
     def reference(self) -> np.ndarray:
-        model, section, n, dt = self.model, self.section, self.n_steps, self.dt
-        if section.cathode:
-            reference = benchmark_reference(model, dt)
-        elif isinstance(section.reference, ReferenceSteps):
-            op = model.operating_point()
-            reference = series(reference_steps(section.reference, op.y0, np.asarray(model.output_scale, dtype=float),
-                                               n, dt))
-        elif section.reference == "benchmark":
-            reference = output_response(model, self.bench, dt)
+        if self.section.cathode:
+            reference = benchmark_reference(self.model, self.dt)
         else:
-            reference = series(np.tile(model.operating_point().y0, (n, 1)))
+            reference = series(reference_output(self.section.reference, self.model, self.bench, self.dt))
         reference.setflags(write=False)
         return reference
 
@@ -335,10 +327,8 @@ def prepared(config: ParetoConfig) -> _Setting:
         u_min, u_max, _ = s.limits.inputs(_width(s.bench))
         units = set(s.channels.input_units)
         unit = f"{units.pop()} " if len(units) == 1 else ""
-        try:
+        with one_line():
             check_disturbances(config, float(np.min(u_max - u_min)), f"{unit}(the inputs' range)")
-        except CrossFieldError as exc:
-            raise ConfigError(str(exc)) from None
     for param in config.fronts:
         _, fisher = _benchmark(setting, source, param, None)
         if not fisher > 0:
@@ -354,15 +344,11 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
         s = prepared(config)
     except DoeMpcError as exc:
         return [str(exc)]
-    refused: dict[str, list[str]] = {}
-    for point in study_points(config):
-        if point.method in ONLINE:
-            try:
-                build_controller(s.model, point, q_I=0.0 if point.targets else point.q_I,
-                                 **_controller_options(point, s.model, s.limits, s.dt))
-            except DoeMpcError as exc:
-                refused.setdefault(str(exc), []).append(point.label())
-    return describe_refusals(refused, "point")
+    def build(point: ParetoPoint) -> DoeMpc:
+        options = _controller_options(point, s.model, s.limits, s.dt)
+        return build_controller(s.model, point, q_I=0.0 if point.targets else point.q_I, **options)
+
+    return refusals([p for p in study_points(config) if p.method in ONLINE], build, ParetoPoint.label, "point")
 
 
 Row = dict[str, object]
