@@ -119,13 +119,15 @@ from ..maths.excitation import limit_violation, scalar_limits
 from ..maths.responses import impulse_responses
 from ..maths.sensitivity import discretise, sample_time
 from ..models import Limits, LinearGreyBoxModel
-from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
+from .offline import offline_optimum, triangle_wave
 
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
 #: Gradient entries of the successive linearisation below this fraction of the largest are round-off and set to 0
 #: (module docstring); about ``N eps`` for the ``N = 1560`` terms of the convolution.
 GRADIENT_ROUNDOFF = 1e-12
+#: Reversals of the triangle waves the best design under output limits starts from.
+TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
 
 
 @dataclass(frozen=True)
@@ -305,6 +307,19 @@ def _auto_window(g: np.ndarray) -> int:
     return int(small[0]) if small.size else g.size
 
 
+def _window(affine: SensitivityAffine, limits: Limits, window: int | None) -> tuple[int, np.ndarray, np.ndarray]:
+    """The window length (default: the tail below :data:`WINDOW_TAIL_TOL`) and, per sample, the offset
+    ``psi0 - u0 sum g`` of the window's inputs and the bound ``tau`` of the older ones (module docstring)."""
+    g, u0 = affine.g, affine.u0
+    w_len = min(g.size, window or _auto_window(g))
+    if w_len < 1:
+        raise SignalError(f"window = {window} must be at least 1 sample")
+    widths = np.minimum(np.arange(1, g.size + 1), w_len)
+    offset = np.array([affine.psi0 - u0 * g[:width].sum() for width in widths])
+    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
+    return w_len, offset, max(limits.u_max - u0, u0 - limits.u_min) * (abs_cum[1:] - abs_cum[widths])
+
+
 def sensitivity_bounds(
     affine: SensitivityAffine, limits: Limits, window: int | None = None, disturbance: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -317,27 +332,18 @@ def sensitivity_bounds(
     """
     g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
-    w_len = min(n, window or _auto_window(g))
-    if w_len < 1:
-        raise SignalError(f"window = {window} must be at least 1 sample")
+    w_len, offset, tail = _window(affine, limits, window)
     w = g[:w_len][::-1]  # stage w_len - width is the LP of the last `width` inputs: weights g_{width-1} .. g_0
-    upper = chain_dp(w, limits, dt, range(w_len))
-    lower = chain_dp(-w, limits, dt, range(w_len))
-    spread = max(limits.u_max - u0, u0 - limits.u_min)
-    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
-    psi_max = np.empty(n)
-    psi_min = np.empty(n)
+    top, bottom = np.empty(n), np.empty(n)
     lps = set()
     d = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float).ravel()[:n]
     splits = np.flatnonzero(np.diff(np.concatenate([[0.0], d])) != 0.0)  # where the applied input may jump
-    recursions = {0.0: (upper, lower)}
+    recursions: dict[float, tuple[ChainValue, ChainValue]] = {}  # per level of d: the recursions (C3) of +-w
     for s in range(n):  # sample s + 1 depends on u_0 .. u_s
         width = min(s + 1, w_len)
         start = s - width + 1
-        offset = affine.psi0 - u0 * g[:width].sum()
-        tail = spread * (abs_cum[s + 1] - abs_cum[width])
         if np.any((splits > start) & (splits <= s)):  # the window straddles a change of d: one exact LP pair
-            top, bottom = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
+            top[s], bottom[s] = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
             lps.add((s,))
         else:
             level = float(d[s])
@@ -347,10 +353,8 @@ def sensitivity_bounds(
             high, low = recursions[level]
             first = (high.lo, high.hi) if np.any(splits <= start) else reachable(start + 1, u0, limits, dt)
             lps.add((width, level, *first))
-            top, bottom = high.value(w_len - width, first), -low.value(w_len - width, first)
-        psi_max[s] = offset + top + tail
-        psi_min[s] = offset + bottom - tail
-    return psi_max, psi_min, w_len, 2 * len(lps)
+            top[s], bottom[s] = high.value(w_len - width, first), -low.value(w_len - width, first)
+    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(lps)
 
 
 def _applied_limits(limits: Limits, level: float) -> Limits:
@@ -367,8 +371,6 @@ def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
     """``max`` and ``min`` of ``w'a`` over the applied inputs ``a = clip(u + d)`` of a window whose disturbance
     changes inside it: each ``a_i`` in the applied range at ``d_i``, ``|a_i - a_(i-1)| <= r + |d_i - d_(i-1)|``
     (the clip is 1-Lipschitz), the first in its reachable interval (HiGHS)."""
-    import scipy.optimize  # lazy: as in _window_lp_pair
-
     rate = limits.du_dt_max * dt
     ranges = [_applied_limits(limits, float(level)) for level in d]
     bounds = [(r.u_min, r.u_max) for r in ranges]
@@ -378,14 +380,8 @@ def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
     width = w.size
     diff = np.eye(width)[1:] - np.eye(width)[:-1]
     steps = rate + np.abs(np.diff(d))
-    a_ub, b_ub = np.vstack([diff, -diff]), np.concatenate([steps, steps])
-    values = []
-    for sign in (-1.0, 1.0):  # maximise (minimise -w'a), then minimise
-        result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
-        if result.status != 0:
-            raise SignalError(f"the ceiling's window LP failed under the disturbance (HiGHS: {result.message})")
-        values.append(sign * result.fun)
-    return values[0], values[1]
+    return _lp_pair(w, np.vstack([diff, -diff]), np.concatenate([steps, steps]), bounds,
+                    "the ceiling's window LP failed under the disturbance")
 
 
 def limited_sensitivity_bounds(
@@ -399,20 +395,15 @@ def limited_sensitivity_bounds(
     """
     g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
-    w_len = min(n, window or _auto_window(g))
-    if w_len < 1:
-        raise SignalError(f"window = {window} must be at least 1 sample")
+    w_len, offset, tail = _window(affine, limits, window)
     a, b = limits.u_min - u0, limits.u_max - u0
     low_part = np.minimum(h * a, h * b)
     high_part = np.maximum(h * a, h * b)
     pre_lo = np.append(np.cumsum(low_part[::-1])[::-1], 0.0)  # pre_lo[j] = sum_{i >= j} min(h_i a, h_i b)
     pre_hi = np.append(np.cumsum(high_part[::-1])[::-1], 0.0)
-    spread = max(limits.u_max - u0, u0 - limits.u_min)
-    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
     rate = limits.du_dt_max * dt
     solved: dict[tuple[int, float, float, bool], tuple[float, float]] = {}
-    psi_max = np.empty(n)
-    psi_min = np.empty(n)
+    top, bottom = np.empty(n), np.empty(n)
     for s in range(n):
         width = min(s + 1, w_len)
         start = s - width + 1
@@ -421,12 +412,8 @@ def limited_sensitivity_bounds(
         if key not in solved:
             solved[key] = _window_lp_pair(g[:width][::-1], h[:width], y0, u0, limits, rate, first,
                                           (pre_lo[1 : width + 1], pre_hi[1 : width + 1]) if start > 0 else None)
-        top, bottom = solved[key]
-        offset = affine.psi0 - u0 * g[:width].sum()
-        tail = spread * (abs_cum[s + 1] - abs_cum[width])
-        psi_max[s] = offset + top + tail
-        psi_min[s] = offset + bottom - tail
-    return psi_max, psi_min, w_len, 2 * len(solved)
+        top[s], bottom[s] = solved[key]
+    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(solved)
 
 
 def _window_lp_pair(
@@ -449,14 +436,21 @@ def _window_lp_pair(
     a_ub, b_ub = a_ub[bounded], b_ub[bounded]
     bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
         width - 1)
+    return _lp_pair(w, a_ub, b_ub, bounds, f"the output limits [{limits.y_min}, {limits.y_max}] leave no "
+                    "admissible input", "; widen limits.y_min/y_max")
+
+
+def _lp_pair(w: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray, bounds: list[tuple[float, float]], failure: str,
+             advice: str = "") -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'v`` subject to ``a_ub v <= b_ub`` within ``bounds`` (HiGHS); a failed LP raises
+    :class:`SignalError` ``failure (HiGHS: ...)advice``."""
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a ceiling is computed
 
     values = []
     for sign in (-1.0, 1.0):  # maximise (minimise -w'v), then minimise
         result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
         if result.status != 0:
-            raise SignalError(f"the output limits [{limits.y_min}, {limits.y_max}] leave no admissible input "
-                              f"(HiGHS: {result.message}); widen limits.y_min/y_max")
+            raise SignalError(f"{failure} (HiGHS: {result.message}){advice}")
         values.append(sign * result.fun)
     return values[0], values[1]
 
@@ -549,23 +543,23 @@ def information_ceiling(
                               "output_limits out (the amplitude and rate limits alone give a valid ceiling)")
     rng = np.random.default_rng(seed)
     r = limits.du_dt_max * dt
-    ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max),
-             np.clip(affine.u0 - r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max)]
-    randoms = [random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts)]
+    candidates = [*starts, *(np.clip(affine.u0 + sign * r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max)
+                             for sign in (1.0, -1.0)),
+                  *(random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts))]
     output_limits = output_limits and bool(np.isfinite([limits.y_min, limits.y_max]).any())
     if output_limits:
         resp = impulse_responses(discretise(model, param, dt), n_steps)
         h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
         psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, limits, window)
-        best_u, best = limited_best_design(model, affine, h, y0, limits, [*starts, *ramps, *randoms], sigma)
+        best_u, best = limited_best_design(model, affine, h, y0, limits, candidates, sigma)
     elif d is not None:
         psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window, d)
-        applied = [np.clip(np.ravel(u) + d, limits.u_min, limits.u_max) for u in [*starts, *ramps, *randoms]]
-        information = [float(np.sum(affine.psi(a) ** 2)) / sigma**2 for a in applied]
-        best_u, best = [*starts, *ramps, *randoms][int(np.argmax(information))], max(information)
+        information = [float(np.sum(affine.psi(np.clip(np.ravel(u) + d, limits.u_min, limits.u_max)) ** 2))
+                       / sigma**2 for u in candidates]
+        best_u, best = candidates[int(np.argmax(information))], max(information)
     else:
         psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window)
-        best_u, best = best_design(affine, limits, [*starts, *ramps, *randoms], sigma)
+        best_u, best = best_design(affine, limits, candidates, sigma)
     ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
     return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps,
                               output_limits)

@@ -78,7 +78,6 @@ The reported Fisher information is recomputed from the applied input with the ex
 
 from __future__ import annotations
 
-import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -124,13 +123,8 @@ ROUNDOFF = 1e-9
 #: degenerate step of (O3), a linear program when ``r = 0`` and the budget is inactive): looser, taking the last
 #: iterate, then also without equilibration. :func:`majorise_minimise` takes such a solution only if it keeps every
 #: limit and the budget and does not raise ``J``.
-RELAXED_CLARABEL = (
-    {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-9, "max_iter": 400, "accept_unknown": True},
-    {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-9, "max_iter": 400, "accept_unknown": True,
-     "equilibrate_enable": False},
-)
-#: Reversals of the triangle waves the information ceiling starts from.
-TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
+_RELAXED = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-9, "max_iter": 400, "accept_unknown": True}
+RELAXED_CLARABEL = (_RELAXED, {**_RELAXED, "equilibrate_enable": False})
 #: Default reversals of the triangle-wave starts of :func:`default_starts` (one reversal never won a front point).
 START_REVERSALS = (2, 3, 4, 5, 6)
 
@@ -195,8 +189,6 @@ class OfflineProblem:
         n = ref.shape[0] if n_steps is None else int(n_steps)
         if n < 2:
             raise SignalError(f"n_steps = {n_steps} must be at least 2 samples")
-        if ref.shape[0] < n:  # hold the last value
-            ref = np.vstack([ref, np.repeat(ref[-1:], n - ref.shape[0], axis=0)])
         from ..control.controller import (  # lazy: the controller module loads cvxpy; only when a design is solved
             _default_limits,
             _per_output,
@@ -214,7 +206,7 @@ class OfflineProblem:
             d = np.repeat(disturbance.values(n, step)[:, None], m, axis=1)
         else:
             d = np.asarray(disturbance, dtype=float).reshape(n, m)
-        return cls(disc, ref[:n], lim, d, scale, whitener, w, step)
+        return cls(disc, _fit_length(ref, n), lim, d, scale, whitener, w, step)
 
     @property
     def n_steps(self) -> int:
@@ -232,11 +224,7 @@ class OfflineProblem:
     def respond(self, u_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact outputs (N, p) and relative whitened sensitivities ``z`` (N, P, p) of an applied input."""
         y, psi = self.disc.simulate(np.asarray(u_applied, dtype=float).reshape(self.n_steps, -1))
-        return y, self.relative(psi)
-
-    def relative(self, psi: np.ndarray) -> np.ndarray:
-        """``theta_i S^-1 psi_i`` for total sensitivities (N, P, p)."""
-        return np.einsum("ab,kib->kia", self.whitener, psi) * self.disc.theta[None, :, None]
+        return y, np.einsum("ab,kib->kia", self.whitener, psi) * self.disc.theta[None, :, None]
 
     def evaluate(self, u_cmd: np.ndarray, weight: np.ndarray | None = None) -> tuple[float, float, float]:
         """The three terms of (O1) for a command: tracking, moves and information ``sum w |z|^2``, unweighted;
@@ -303,7 +291,7 @@ class MajoriserQp:
     ``minimise q_R |(y - ref) / y_scale|^2 + r |Delta u|^2 + c' z`` subject to the ZOH dynamics and the hard
     limits, with ``c = -2 q_I w z(u^j)`` the tangent (O2) at the current iterate. With ``epsilon`` it also has the
     budget of (O3), ``|(y - ref) / y_scale|^2 <= budget`` (a Parameter; the form (O3) sets ``q_R = 0``); without,
-    it is exactly the QP of (O1). ``solves`` and ``solve_seconds`` count the solves and their wall time.
+    it is exactly the QP of (O1).
     """
 
     def __init__(self, problem: OfflineProblem, epsilon: bool = False) -> None:
@@ -311,8 +299,6 @@ class MajoriserQp:
 
         self.problem = problem
         self.epsilon = epsilon
-        self.solves = 0
-        self.solve_seconds = 0.0
         self.relaxed = False  # whether the last solve needed RELAXED_CLARABEL
         self._tracking_qp: MajoriserQp | None = None
         disc, n = problem.disc, problem.n_steps
@@ -390,7 +376,6 @@ class MajoriserQp:
             self.budget.value = self.problem.reference.size * (max_rmse * (1.0 - LIMIT_MARGIN)) ** 2
         for i, par in enumerate(self.tangent):
             par.value = tangent[:, i]
-        started = time.perf_counter()
         with warnings.catch_warnings():  # "solution may be inaccurate": J is recomputed exactly and must decrease
             warnings.simplefilter("ignore", UserWarning)
             for attempt, settings in enumerate((OFFLINE_CLARABEL, *RELAXED_CLARABEL)):
@@ -402,8 +387,6 @@ class MajoriserQp:
                     if attempt == len(RELAXED_CLARABEL):
                         raise ControllerError(f"Clarabel failed on the offline QP, also at relaxed settings: "
                                               f"{exc}") from exc
-        self.solves += 1
-        self.solve_seconds += time.perf_counter() - started
         if self.epsilon and self.qp.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
             smallest = self.smallest_rmse()
             raise ControllerError(f"max_rmse = {max_rmse:g} is not reachable: the tracking RMSE (y_scale units) "
@@ -561,14 +544,12 @@ def d_optimal(
         tracking, moves, _ = problem.evaluate(u_cmd)
         sign, logdet = np.linalg.slogdet(problem.information_matrix(u_cmd))
         j_d = q_R * tracking + r * moves - q_I * (logdet if sign > 0 else -np.inf)
-        if best is not None and not best[0] - j_d > tol * max(abs(best[0]), 1.0):
-            converged = True
-            if j_d < best[0]:
-                best = (j_d, u_cmd, z_pred)
-                history.append(j_d)
+        converged = best is not None and not best[0] - j_d > tol * max(abs(best[0]), 1.0)
+        if best is None or j_d < best[0]:
+            best = (j_d, u_cmd, z_pred)
+            history.append(j_d)
+        if converged:
             break
-        best = (j_d, u_cmd, z_pred)
-        history.append(j_d)
     assert best is not None
     return best[1], best[2], history, converged, solves
 
@@ -626,7 +607,8 @@ def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: 
     if benchmark is not None:
         starts["benchmark"] = _fit_length(np.asarray(benchmark, dtype=float).reshape(-1, u0.size), n_steps)
     for k in reversals:
-        wave = [triangle_wave(n_steps, float(u), _input_limits(limits, j), k, dt) for j, u in enumerate(u0)]
+        wave = [triangle_wave(n_steps, float(u), Limits(lo, hi, rate), k, dt)
+                for u, lo, hi, rate in zip(u0, *limits.inputs(u0.size), strict=True)]
         starts[f"triangle_{k}"] = np.stack(wave, axis=1)
     return starts
 
@@ -750,13 +732,6 @@ def offline_optimum(
             best = (history[-1], name, u_cmd, z_pred, history, converged, solves)
     assert best is not None
     _, name, u_cmd, z_pred, history, converged, solves = best
-    return _design(model, problem, u_cmd, z_pred, history, name, finals, converged=converged, solves=solves,
-                   max_rmse=max_rmse, criterion=criterion)
-
-
-def _design(model: LinearGreyBoxModel, problem: OfflineProblem, u_cmd: np.ndarray, z_pred: np.ndarray,
-            history: list[float], start: str, finals: dict[str, float], *, converged: bool, solves: int,
-            max_rmse: float | None, criterion: str) -> OfflineDesign:
     params = problem.disc.params
     applied = u_cmd + problem.disturbance
     u_out = applied[:, 0] if applied.shape[1] == 1 else applied
@@ -770,7 +745,7 @@ def _design(model: LinearGreyBoxModel, problem: OfflineProblem, u_cmd: np.ndarra
         predicted_fim=np.einsum("kio,kjo->ij", z_pred, z_pred), relative_fim=np.einsum("kio,kjo->ij", z, z), y=y,
         tracking_rmse=np.sqrt(np.mean(err**2, axis=0)),
         tracking_rmse_scaled=float(np.sqrt(np.mean((err / problem.y_scale) ** 2))),
-        objective=tuple(history), start=start, iterations=solves, converged=converged, max_rmse=max_rmse,
+        objective=tuple(history), start=name, iterations=solves, converged=converged, max_rmse=max_rmse,
         criterion=criterion, starts=finals,
     )
 
@@ -917,12 +892,3 @@ def _fit_length(u: np.ndarray, n: int) -> np.ndarray:
     if u.shape[0] >= n:
         return u[:n]
     return np.vstack([u, np.repeat(u[-1:], n - u.shape[0], axis=0)])
-
-
-def _input_limits(limits: Limits, j: int) -> Limits:
-    u_min = np.atleast_1d(limits.u_min)
-    u_max = np.atleast_1d(limits.u_max)
-    rate = np.atleast_1d(limits.du_dt_max)
-    pick = lambda arr: float(arr[j] if arr.size > 1 else arr[0])  # noqa: E731
-    return Limits(u_min=pick(u_min), u_max=pick(u_max), du_dt_max=pick(rate),
-                  y_min=limits.y_min, y_max=limits.y_max)

@@ -71,18 +71,14 @@ def limit_violation(u: np.ndarray, u_start: float, limits: Limits, dt: float) ->
     return float(max(0.0, (du - limits.du_dt_max * dt).max(), (limits.u_min - u).max(), (u - limits.u_max).max()))
 
 
-def _check_levels(low: float, high: float, limits: Limits) -> None:
-    limits = scalar_limits(limits)
-    if not limits.u_min <= low < high <= limits.u_max:
-        raise SignalError(
-            f"levels low = {low}, high = {high} must satisfy {limits.u_min} <= low < high <= {limits.u_max} "
-            "(the input limits)"
-        )
-
-
-def _check_length(n: int) -> None:
+def _check(n: int, low: float, high: float, limits: Limits) -> None:
+    """Refuse a signal of no samples, or levels outside the input limits."""
     if n < 1:
         raise SignalError(f"signal length n = {n} must be at least 1 sample")
+    limits = scalar_limits(limits)
+    if not limits.u_min <= low < high <= limits.u_max:
+        raise SignalError(f"levels low = {low}, high = {high} must satisfy {limits.u_min} <= low < high <= "
+                          f"{limits.u_max} (the input limits)")
 
 
 def prbs(n: int, u_start: float, limits: Limits, low: float, high: float, bit_s: float, seed: int,
@@ -92,8 +88,7 @@ def prbs(n: int, u_start: float, limits: Limits, low: float, high: float, bit_s:
     The register length is the smallest giving a period of at least the number of bits; the seed sets its
     (non-zero) initial state.
     """
-    _check_length(n)
-    _check_levels(low, high, limits)
+    _check(n, low, high, limits)
     hold = max(1, round(bit_s / dt))
     n_bits = -(-n // hold)
     order = max(2, int(np.ceil(np.log2(n_bits + 1))))
@@ -109,8 +104,7 @@ def prbs(n: int, u_start: float, limits: Limits, low: float, high: float, bit_s:
 def aprbs(n: int, u_start: float, limits: Limits, low: float, high: float, min_hold_s: float, max_hold_s: float,
           seed: int, dt: float) -> np.ndarray:
     """Amplitude-modulated PRBS: levels uniform in ``[low, high]``, each held ``U[min_hold_s, max_hold_s]``."""
-    _check_length(n)
-    _check_levels(low, high, limits)
+    _check(n, low, high, limits)
     if not 0 < min_hold_s <= max_hold_s:
         raise SignalError(f"hold times must satisfy 0 < min_hold_s <= max_hold_s (got {min_hold_s}, {max_hold_s})")
     steps = aprbs_column(np.random.default_rng(seed), n, low, high, min_hold_s, max_hold_s, dt)  # the one APRBS
@@ -131,8 +125,7 @@ def multisine(n: int, u_start: float, limits: Limits, low: float, high: float, f
     reduced, if needed, until its largest increment respects the rate limit, so that the slew-rate limiter only
     shapes the start-up ramp from ``u_start``, not the spectrum.
     """
-    _check_length(n)
-    _check_levels(low, high, limits)
+    _check(n, low, high, limits)
     if not 0 < f_min_hz <= f_max_hz < 0.5 / dt or n_tones < 1:
         raise SignalError(f"multisine needs 0 < f_min_hz <= f_max_hz < {0.5 / dt} Hz and n_tones >= 1")
     t = np.arange(n) * dt
@@ -147,8 +140,7 @@ def chirp(n: int, u_start: float, limits: Limits, low: float, high: float, f0_hz
           dt: float) -> np.ndarray:
     """Linear chirp between ``low`` and ``high`` from ``f0_hz`` to ``f1_hz``; the rate limit bends it into a
     triangle wave where ``pi (high - low) f`` exceeds ``du_dt_max``."""
-    _check_length(n)
-    _check_levels(low, high, limits)
+    _check(n, low, high, limits)
     if not (0 < f0_hz < 0.5 / dt and 0 < f1_hz < 0.5 / dt):
         raise SignalError(f"chirp needs positive frequencies below the Nyquist frequency {0.5 / dt} Hz")
     t = np.arange(n) * dt

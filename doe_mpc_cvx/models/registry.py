@@ -101,12 +101,6 @@ register_model("cathode")(CathodeModel)
 register_model("quadtank")(_quadtank)
 
 
-def known_kinds() -> list[str]:
-    """Every registered kind (after loading the installed packages' entry points)."""
-    _load_entry_points()
-    return sorted(_FACTORIES)
-
-
 def _load_entry_points() -> None:
     global _ENTRY_POINTS_LOADED
     if _ENTRY_POINTS_LOADED:
@@ -185,16 +179,12 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def _looks_like_path(spec: str) -> bool:
-    return spec.endswith(".py") or "/" in spec or "\\" in spec or Path(spec).is_file()
-
-
 def load_models(spec: str | Path) -> None:
     """Import a Python file (a path) or an importable module (a dotted name), whose import registers model kinds
     (:func:`register_model`); worker processes started later load it too. A missing file, a syntax error or an
     exception while importing it is one :class:`ConfigError` line."""
     spec = str(spec)
-    if _looks_like_path(spec):
+    if spec.endswith(".py") or "/" in spec or "\\" in spec or Path(spec).is_file():
         path = Path(spec).expanduser()
         try:
             text = path.read_text(encoding="utf-8")
@@ -243,5 +233,5 @@ def load_source(path: str, text: str) -> None:
     _LOADED[path] = key
 
 
-__all__ = ["BUILT_IN", "ENTRY_POINT_GROUP", "build_model", "factory_parameters", "known_kinds", "load_models",
+__all__ = ["BUILT_IN", "ENTRY_POINT_GROUP", "build_model", "factory_parameters", "load_models",
            "load_source", "model_factory", "model_source_digest", "register_model"]
