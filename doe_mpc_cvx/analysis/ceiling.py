@@ -7,9 +7,8 @@ admissible polytope (the bench limits of eq. 23)
 
     P = { u : u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= r  (k = 0 .. N-1, u_{-1} = u0) },   r = du_dt_max dt.
 
-The pressure limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (on the
-default cathode they are implied anyway, since the steady pressure at 350 A is 153.7 kPa < 160 kPa and the first-
-order response does not overshoot).
+The output limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (but see
+``output_limits=True`` below).
 
 For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.maths.responses`):
 
@@ -53,8 +52,7 @@ two linear programs per sample. They are made cheap by three exact structural fa
   in order of decreasing slope, a step is one sorted insertion and two trims (:func:`chain_dp`). The window LP of
   length ``k`` has the weights ``g_{k-1} .. g_0``, the last ``k`` of ``g_{W-1} .. g_0``, so the stages of one
   recursion over the full window are the value functions of every window length: two recursions of ``W`` steps
-  (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs. The tests check (C3) against HiGHS's LP solution and
-  the whole bound against brute-force vertex enumeration.
+  (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs.
 
 If ``g`` has one sign (the nozzle coefficient ``c`` of the cathode: more current, more pressure, more information),
 the componentwise largest admissible input (a ramp at the rate limit to ``u_max``) maximises every ``psi_k`` at
@@ -70,17 +68,14 @@ the pre-window inputs replaced by its interval ``[lo_j, hi_j]``, ``lo_j = sum_{i
 (``a, b = u_min - u0, u_max - u0``; summed to the end of the experiment, a superset), i.e. ``y_min - hi_j <=
 y0 + window part <= y_max - lo_j``. Dropping the later outputs and enlarging the earlier ones' constraints only
 relaxes the problem, so the per-sample maxima and the ceiling (C2) stay rigorous upper bounds under the output
-limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). On a first-order plant such as the cathode the
-pre-window contribution has decayed a few samples into the window, so the constraints near sample ``k`` are
-exact. Where the limits are implied (the default cathode: every admissible current keeps the pressure between its
-steady values at 0 and 350 A) this ceiling equals the one above.
+limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). Where the limits are implied this ceiling equals
+the one above.
 
 The best design found then has to keep the output limits: successive linearisation as below from the same starts
-plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`, 1 .. 6 reversals: on the
-default cathode a triangle with 4 reversals is the best start for ``V``), keeping the designs that respect the
-output limits; a design that beats all of those but violates them is refined by the offline majorise-minimise
-iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent LP with the output limits as hard
-constraints), which makes it admissible.
+plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`, 1 .. 6 reversals),
+keeping the designs that respect the output limits; a design that beats all of those but violates them is refined
+by the offline majorise-minimise iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent
+LP with the output limits as hard constraints), which makes it admissible.
 
 Under an input disturbance
 --------------------------
@@ -99,9 +94,8 @@ Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u i
 LP of ``N`` variables, solved by (C3); ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j)
 + grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls (a step
 is only taken if it raises the information). Gradient entries below :data:`GRADIENT_ROUNDOFF` of the largest are
-set to 0: they are round-off (at a constant current ``psi`` of ``V`` decays to a cancellation of terms about 1e-16
-of its scale), and their signs would otherwise choose among nearly tied vertices, so that the path, and the best
-design found, changed with the last bits of ``g``; at 0 the recursion's tie-break (leftmost maximisers) chooses.
+set to 0: they are round-off, and their signs would otherwise choose among nearly tied vertices (the best design
+found would change with the last bits of ``g``); at 0 the recursion's tie-break (leftmost maximisers) chooses.
 Run from several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs),
 the best result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
 """
@@ -124,7 +118,7 @@ from .offline import offline_optimum, triangle_wave
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
 #: Gradient entries of the successive linearisation below this fraction of the largest are round-off and set to 0
-#: (module docstring); about ``N eps`` for the ``N = 1560`` terms of the convolution.
+#: (module docstring).
 GRADIENT_ROUNDOFF = 1e-12
 #: Reversals of the triangle waves the best design under output limits starts from.
 TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
@@ -132,14 +126,16 @@ TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
 
 @dataclass(frozen=True)
 class SensitivityAffine:
-    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), over ``len(g)`` samples of
-    ``dt`` seconds."""
+    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), and the output's
+    ``y_k(u) = y0 + sum_i h_i (u_{k-1-i} - u0)``, over ``len(g)`` samples of ``dt`` seconds."""
 
     param: str
     g: np.ndarray
     psi0: float
     u0: float
     dt: float
+    h: np.ndarray
+    y0: float
 
     @classmethod
     def from_model(cls, model: LinearGreyBoxModel, param: str, n: int, dt: float | None = None
@@ -149,7 +145,8 @@ class SensitivityAffine:
         resp = impulse_responses(discretise(model, param, dt), n)
         if resp.h_psi.shape[2:] != (1, 1):
             raise SignalError("the information ceiling handles one input and one output")
-        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]), dt)
+        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]), dt,
+                   resp.h_y[:, 0, 0].copy(), float(resp.y0[0]))
 
     def psi(self, u: np.ndarray) -> np.ndarray:
         """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g)).
@@ -385,15 +382,15 @@ def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
 
 
 def limited_sensitivity_bounds(
-    affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits, window: int | None = None,
+    affine: SensitivityAffine, limits: Limits, window: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-sample ``(psi_max, psi_min)`` bounds over the polytope *and* the output limits (module docstring).
 
-    ``h`` is the output impulse response (``y_j = y0 + sum_i h_i (u_{j-1-i} - u0)``). One LP pair per distinct
+    One LP pair per distinct
     (window length, first interval, whether inputs precede the window), solved by HiGHS; returns the bounds, the
     window and the number of LPs solved.
     """
-    g, u0, dt = affine.g, affine.u0, affine.dt
+    g, h, u0, dt = affine.g, affine.h, affine.u0, affine.dt
     n = g.size
     w_len, offset, tail = _window(affine, limits, window)
     a, b = limits.u_min - u0, limits.u_max - u0
@@ -410,7 +407,7 @@ def limited_sensitivity_bounds(
         first = reachable(start + 1, u0, limits, dt)
         key = (width, *first, start > 0)
         if key not in solved:
-            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], y0, u0, limits, rate, first,
+            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], affine.y0, u0, limits, rate, first,
                                           (pre_lo[1 : width + 1], pre_hi[1 : width + 1]) if start > 0 else None)
         top[s], bottom[s] = solved[key]
     return offset + top + tail, offset + bottom - tail, w_len, 2 * len(solved)
@@ -527,8 +524,7 @@ def information_ceiling(
         :class:`~doe_mpc_cvx.control.closed_loop.InputStep`, or any object with ``values(n_steps, dt)``, or an
         (N,) array): the ceiling then bounds the information of the applied input ``clip(u + d, u_min, u_max)`` of
         every admissible command ``u``, and ``best`` is the best applied start (no linearisation through the clip).
-        A disturbed experiment's information must be compared with this ceiling: the undisturbed one does not bound
-        it (an unrate-limited step carries information no admissible command has).
+        The undisturbed ceiling does not bound a disturbed experiment (module docstring).
     """
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     dt = affine.dt
@@ -548,10 +544,8 @@ def information_ceiling(
                   *(random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts))]
     output_limits = output_limits and bool(np.isfinite([limits.y_min, limits.y_max]).any())
     if output_limits:
-        resp = impulse_responses(discretise(model, param, dt), n_steps)
-        h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
-        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, limits, window)
-        best_u, best = limited_best_design(model, affine, h, y0, limits, candidates, sigma)
+        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, limits, window)
+        best_u, best = limited_best_design(model, affine, limits, candidates, sigma)
     elif d is not None:
         psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window, d)
         information = [float(np.sum(affine.psi(np.clip(np.ravel(u) + d, limits.u_min, limits.u_max)) ** 2))
@@ -565,14 +559,14 @@ def information_ceiling(
                               output_limits)
 
 
-def output_violation(u: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits) -> float:
+def output_violation(u: np.ndarray, affine: SensitivityAffine, limits: Limits) -> float:
     """Largest violation of the output limits by the response ``y0 + h * (u - u0)`` of an input (0 if none)."""
-    y = y0 + np.convolve(h[: u.size], np.asarray(u, dtype=float) - u0)[: u.size]
+    y = affine.y0 + np.convolve(affine.h[: u.size], np.asarray(u, dtype=float) - affine.u0)[: u.size]
     return float(max(0.0, (limits.y_min - y).max(), (y - limits.y_max).max()))
 
 
 def limited_best_design(
-    model: LinearGreyBoxModel, affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits,
+    model: LinearGreyBoxModel, affine: SensitivityAffine, limits: Limits,
     starts: Sequence[np.ndarray], sigma: float = 1.0, n_refine: int = 2,
 ) -> tuple[np.ndarray, float]:
     """The best design found that also keeps the output limits (module docstring).
@@ -585,12 +579,12 @@ def limited_best_design(
     triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]
     found = [best_design(affine, limits, [start], sigma) for start in [*starts, *triangles]]
     found.sort(key=lambda pair: -pair[1])
-    admissible = [pair for pair in found if output_violation(pair[0], h, y0, affine.u0, limits) <= 1e-9]
+    admissible = [pair for pair in found if output_violation(pair[0], affine, limits) <= 1e-9]
     best_u, best = admissible[0] if admissible else (np.empty(0), -np.inf)
-    to_refine = [u for u, fi in found if fi > best and output_violation(u, h, y0, affine.u0, limits) > 1e-9]
+    to_refine = [u for u, fi in found if fi > best and output_violation(u, affine, limits) > 1e-9]
     for u in to_refine[:n_refine]:
         design = offline_optimum(model, affine.param, 0.0, 1.0, 0.0, n_steps=n, limits=limits,
-                                 reference=np.full(n, y0), dt=dt, starts={"refined": u})
+                                 reference=np.full(n, affine.y0), dt=dt, starts={"refined": u})
         fi = float(np.sum(affine.psi(design.u) ** 2)) / sigma**2
         if fi > best:
             best_u, best = np.asarray(design.u, dtype=float), fi

@@ -33,8 +33,7 @@ error, and a design that raises the Fisher information of a parameter should shr
 run in parallel on local cores, and each finished chunk (estimates and standard errors) goes to the caller's
 :class:`ChunkStore` (a study's cache, :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`), so an interrupted
 study resumes where it stopped. The workers are spawned with single-threaded BLAS
-(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the
-same cores made them an order of magnitude slower.
+(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, where BLAS threads only compete.
 """
 
 from __future__ import annotations
@@ -68,10 +67,9 @@ if TYPE_CHECKING:
 
 #: Relative box ``theta / theta_ref`` the estimate is confined to (physical parameters stay positive).
 RELATIVE_BOUNDS = (0.05, 20.0)
-#: The fits' tolerance (``xtol``, ``ftol`` and ``gtol``) and their method: MINPACK's Levenberg-Marquardt, or the
-#: bounded trust-region ``trf`` where it fails, leaves :data:`RELATIVE_BOUNDS` or meets an iterate the model refuses.
-#: Against ``trf`` at 1e-12 the estimates move by less than 1e-5 of their Cramer-Rao bound (standard deviation), in
-#: less time: these problems have two or three parameters, where MINPACK's dense steps are cheapest.
+#: The fits' tolerance (``xtol``, ``ftol`` and ``gtol``) and their method: MINPACK's Levenberg-Marquardt (dense
+#: steps, cheapest for a few parameters), or the bounded trust-region ``trf`` where it fails, leaves
+#: :data:`RELATIVE_BOUNDS` or meets an iterate the model refuses.
 FIT_TOLERANCE = 1e-10
 
 #: A noise level: one standard deviation for every output, one per output, or the (p, p) covariance.

@@ -660,12 +660,9 @@ def offline_optimum(
         admissible, nor within the budget of (O3).
     r_homotopy
         Move penalties to pass through before ``r``: from every start the iteration runs with ``r_homotopy[0]``,
-        from its fixed point with the next, ..., and last with ``r``; same units as ``r``. With ``r = 0`` every
-        step of (O3) is a linear objective over the admissible set, solved at one of its vertices: the steps jump
-        between distant bang-bang inputs and stop at the first fixed point they meet. A move penalty makes the
-        steps strictly convex and shorter, and its fixed point is a start in a better basin (a continuation: a
-        better optimum is found in practice, not guaranteed; the result is a fixed point of the problem's own
-        ``r`` either way).
+        from its fixed point with the next, ..., and last with ``r``; same units as ``r``. A continuation (module
+        docstring): it tends to lead to a better fixed point, not guaranteed; the result is a fixed point of the
+        problem's own ``r`` either way.
     tol, max_iter
         Stop when ``J`` improves by less than ``tol`` relative, or after ``max_iter`` QPs per start and stage (D:
         the same for every inner iteration, and ``max_iter`` outer iterations); :attr:`OfflineDesign.converged`
