@@ -10,11 +10,10 @@ so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j}
 ``H_0 = C_z B_z + D_z`` and ``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence.
 This module computes the Markov parameters (the columns ``A_z^i B_z`` by doubling, a few matrix products instead of
 one Python step per sample) and the responses of all outputs and sensitivities in one FFT convolution
-(:func:`causal_convolution`, zero-padded to the full linear convolution, so exact up to rounding). It gives the same
-numbers as :meth:`~doe_mpc_cvx.maths.sensitivity.DiscreteSensitivityModel.simulate` (tested to 1e-10 relative) much
-faster, which is what the Monte Carlo identification (:mod:`doe_mpc_cvx.analysis.identify`) needs, and the affine
-structure ``psi = psi_free + G u`` is what the information ceiling (:mod:`doe_mpc_cvx.analysis.ceiling`) is built
-on.
+(:meth:`ImpulseResponses.respond`, zero-padded to the full linear convolution, so exact up to rounding): the numbers of
+:meth:`~doe_mpc_cvx.maths.sensitivity.DiscreteSensitivityModel.simulate` to rounding, for the many responses of the
+Monte Carlo identification (:mod:`doe_mpc_cvx.analysis.identify`); the affine structure ``psi = psi_free + G u`` is
+what the information ceiling (:mod:`doe_mpc_cvx.analysis.ceiling`) is built on.
 """
 
 from __future__ import annotations
@@ -76,16 +75,20 @@ class ImpulseResponses:
         n = u.n_samples
         if n > self.n_samples:
             raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
-        out = causal_convolution(self.markov[:, :, :n], u).T
+        import scipy.fft  # lazy: with scipy.special, a second of import; a study read from its cache convolves nothing
+
+        # out_k = sum_{i<=k} H_i u~_{k-i}, all channels in one FFT: zero-padded, the circular convolution is linear
+        spectrum = (scipy.fft.rfft(self.markov[:, :, :n], u.size) * u.spectrum).sum(axis=1)
+        out = scipy.fft.irfft(spectrum, u.size)[:, :n].T
         p = self.y0.size
         return self.y0 + out[:, :p], self.psi0 + out[:, p:].reshape(n, *self.psi0.shape)
 
 
 @dataclass(frozen=True)
 class InputTransform:
-    """The zero-padded real FFT of an input deviation ``u~ = u - u0``, the part of :func:`causal_convolution`
-    that depends on the input alone: computed once for an input that many responses share (the fits of an
-    identification), it gives the same numbers as the input itself.
+    """The zero-padded real FFT of an input deviation ``u~ = u - u0``, the part of :meth:`ImpulseResponses.respond`'s
+    convolution that depends on the input alone: computed once for an input that many responses share (the fits of
+    an identification), it gives the same numbers as the input itself.
 
     Attributes
     ----------
@@ -94,19 +97,15 @@ class InputTransform:
     n_samples
         Length ``N`` of the input.
     spectrum
-        ``rfft(u~, size)`` per input, shape (m, size // 2 + 1), with ``size >= 2 N - 1`` (:func:`fft_size`).
+        ``rfft(u~, size)`` per input, shape (m, size // 2 + 1).
+    size
+        The transform length, at least ``2 N - 1``: a linear convolution, not a circular one.
     """
 
     u0: np.ndarray
     n_samples: int
     spectrum: np.ndarray
-
-
-def fft_size(n: int) -> int:
-    """Transform length of a causal convolution of ``n`` samples: at least ``2 n - 1`` (linear, not circular)."""
-    import scipy.fft  # lazy: as in causal_convolution
-
-    return scipy.fft.next_fast_len(2 * n - 1, real=True)
+    size: int
 
 
 def input_transform(u: np.ndarray, u0: np.ndarray) -> InputTransform:
@@ -114,26 +113,10 @@ def input_transform(u: np.ndarray, u0: np.ndarray) -> InputTransform:
     u0 = np.asarray(u0, dtype=float)
     u_dev = (as_input_matrix(u, u0.size) - u0).T
     n = u_dev.shape[1]
-    import scipy.fft  # lazy: as in causal_convolution
+    import scipy.fft  # lazy: see ImpulseResponses.respond
 
-    return InputTransform(u0, n, scipy.fft.rfft(u_dev, fft_size(n)))
-
-
-def causal_convolution(h: np.ndarray, u: np.ndarray | InputTransform) -> np.ndarray:
-    """``out_k = sum_{i=0}^{k} h_i u_{k-i}`` (summed over inputs) for ``k = 0 .. N-1``, all channels in one FFT.
-
-    ``h`` has shape (q, m, N) (q output channels, m inputs, time last) and ``u`` (m, N), or its transform
-    (:class:`InputTransform`, ``u`` being the deviation ``u~``); returns (q, N). Both are zero-padded to
-    :func:`fft_size`, so the circular convolution of the transforms is the linear one.
-    """
-    import scipy.fft  # lazy: with scipy.special, a second of import; a study read from its cache convolves nothing
-
-    given = isinstance(u, InputTransform)
-    n = u.n_samples if given else u.shape[-1]
-    size = fft_size(n)
-    u_spectrum = u.spectrum if given else scipy.fft.rfft(u, size)
-    spectrum = (scipy.fft.rfft(h, size) * u_spectrum).sum(axis=1)
-    return scipy.fft.irfft(spectrum, size)[:, :n]
+    size = scipy.fft.next_fast_len(2 * n - 1, real=True)
+    return InputTransform(u0, n, scipy.fft.rfft(u_dev, size), size)
 
 
 def impulse_responses(disc: DiscreteSensitivityModel, n: int) -> ImpulseResponses:

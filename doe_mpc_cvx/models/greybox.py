@@ -22,13 +22,10 @@ Every derivative is a set of evaluation *points*: the total derivative along the
 is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per parameter ``i``; a Jacobian is one point per
 variable; a second derivative is two central-difference shifts of every such point. By default ``f`` and ``g`` are
 called once per point on 1-D arrays. With ``GreyBoxModel.nonlinear(..., vectorized=True)`` (as
-``scipy.integrate.solve_ivp(vectorized=True)``) the user declares that ``f`` and ``g`` broadcast over a batch of
-points, one per column: ``x`` (n, B), ``u`` (m, B), ``theta`` (P, B) give (n, B) and (p, B). Then all points of a
-derivative are one call: an RK4 step with sensitivities integrates the nominal state and its P complex-step copies
-as one (n, P + 1) state (one ``f`` call per stage instead of P + 1), the output sensitivities are one ``g`` call and a
-linearisation one ``f`` and one ``g`` call. The arithmetic per point is the same, so the results agree with the
-point-by-point ones to rounding (the nominal state is carried as the real part of a complex column); the flag is
-checked at construction on a few random complex points against the point-by-point calls.
+``scipy.integrate.solve_ivp(vectorized=True)``) ``f`` and ``g`` broadcast over a batch of points, one per column,
+and all points of a derivative are one call: an RK4 step with sensitivities integrates the nominal state and its P
+complex-step copies as one (n, P + 1) state, a linearisation is one ``f`` and one ``g`` call. The arithmetic per
+point is the same, so the results agree with the point-by-point ones to rounding.
 """
 
 from __future__ import annotations
