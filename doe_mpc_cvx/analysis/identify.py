@@ -487,6 +487,7 @@ def monte_carlo_experiments(
     if not experiments:
         return []
     names = tuple(experiments[0][0].param_names if params is None else params)
+    on_chunk = (lambda: None) if on_chunk is None else on_chunk
     dt = sample_time(experiments[0][0], dt)
     sigma = float(sigma) if np.ndim(sigma) == 0 else np.asarray(sigma, dtype=float)
     arrays = [(plant, as_input_matrix(u, plant.operating_point().u0.size)) for plant, u in experiments]
@@ -507,16 +508,14 @@ def monte_carlo_experiments(
                 todo.append((i, chunk))
             else:
                 results[(i, chunk.start)] = cached
-                if on_chunk is not None:
-                    on_chunk()
+                on_chunk()
 
     def finish(values: Iterable[np.ndarray]) -> None:
         for (i, chunk), fitted_chunk in zip(todo, values, strict=True):
             if cache is not None:
                 cache.store(chunk, fitted_chunk)
             results[(i, chunk.start)] = fitted_chunk
-            if on_chunk is not None:
-                on_chunk()
+            on_chunk()
 
     tasks = [chunk for _, chunk in todo]
     fitted = {i for i, _ in todo}

@@ -886,6 +886,4 @@ def _output_limits(y_dev: cp.Expression, lower: np.ndarray, upper: np.ndarray) -
 
 def _fit_length(u: np.ndarray, n: int) -> np.ndarray:
     """Cut an (N', m) input to ``n`` samples or hold its last value."""
-    if u.shape[0] >= n:
-        return u[:n]
-    return np.vstack([u, np.repeat(u[-1:], n - u.shape[0], axis=0)])
+    return np.vstack([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
