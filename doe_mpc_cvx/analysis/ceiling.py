@@ -7,9 +7,8 @@ admissible polytope (the bench limits of eq. 23)
 
     P = { u : u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= r  (k = 0 .. N-1, u_{-1} = u0) },   r = du_dt_max dt.
 
-The pressure limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (on the
-default cathode they are implied anyway, since the steady pressure at 350 A is 153.7 kPa < 160 kPa and the first-
-order response does not overshoot).
+The output limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (but see
+``output_limits=True`` below).
 
 For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.maths.responses`):
 
@@ -53,8 +52,7 @@ two linear programs per sample. They are made cheap by three exact structural fa
   in order of decreasing slope, a step is one sorted insertion and two trims (:func:`chain_dp`). The window LP of
   length ``k`` has the weights ``g_{k-1} .. g_0``, the last ``k`` of ``g_{W-1} .. g_0``, so the stages of one
   recursion over the full window are the value functions of every window length: two recursions of ``W`` steps
-  (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs. The tests check (C3) against HiGHS's LP solution and
-  the whole bound against brute-force vertex enumeration.
+  (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs.
 
 If ``g`` has one sign (the nozzle coefficient ``c`` of the cathode: more current, more pressure, more information),
 the componentwise largest admissible input (a ramp at the rate limit to ``u_max``) maximises every ``psi_k`` at
@@ -70,17 +68,14 @@ the pre-window inputs replaced by its interval ``[lo_j, hi_j]``, ``lo_j = sum_{i
 (``a, b = u_min - u0, u_max - u0``; summed to the end of the experiment, a superset), i.e. ``y_min - hi_j <=
 y0 + window part <= y_max - lo_j``. Dropping the later outputs and enlarging the earlier ones' constraints only
 relaxes the problem, so the per-sample maxima and the ceiling (C2) stay rigorous upper bounds under the output
-limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). On a first-order plant such as the cathode the
-pre-window contribution has decayed a few samples into the window, so the constraints near sample ``k`` are
-exact. Where the limits are implied (the default cathode: every admissible current keeps the pressure between its
-steady values at 0 and 350 A) this ceiling equals the one above.
+limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). Where the limits are implied this ceiling equals
+the one above.
 
 The best design found then has to keep the output limits: successive linearisation as below from the same starts
-plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`, 1 .. 6 reversals: on the
-default cathode a triangle with 4 reversals is the best start for ``V``), keeping the designs that respect the
-output limits; a design that beats all of those but violates them is refined by the offline majorise-minimise
-iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent LP with the output limits as hard
-constraints), which makes it admissible.
+plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`, 1 .. 6 reversals),
+keeping the designs that respect the output limits; a design that beats all of those but violates them is refined
+by the offline majorise-minimise iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent
+LP with the output limits as hard constraints), which makes it admissible.
 
 Under an input disturbance
 --------------------------
@@ -99,9 +94,8 @@ Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u i
 LP of ``N`` variables, solved by (C3); ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j)
 + grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls (a step
 is only taken if it raises the information). Gradient entries below :data:`GRADIENT_ROUNDOFF` of the largest are
-set to 0: they are round-off (at a constant current ``psi`` of ``V`` decays to a cancellation of terms about 1e-16
-of its scale), and their signs would otherwise choose among nearly tied vertices, so that the path, and the best
-design found, changed with the last bits of ``g``; at 0 the recursion's tie-break (leftmost maximisers) chooses.
+set to 0: they are round-off, and their signs would otherwise choose among nearly tied vertices (the best design
+found would change with the last bits of ``g``); at 0 the recursion's tie-break (leftmost maximisers) chooses.
 Run from several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs),
 the best result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
 """
@@ -119,25 +113,29 @@ from ..maths.excitation import limit_violation, scalar_limits
 from ..maths.responses import impulse_responses
 from ..maths.sensitivity import discretise, sample_time
 from ..models import Limits, LinearGreyBoxModel
-from .offline import TRIANGLE_REVERSALS, offline_optimum, triangle_wave
+from .offline import offline_optimum, triangle_wave
 
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
 #: Gradient entries of the successive linearisation below this fraction of the largest are round-off and set to 0
-#: (module docstring); about ``N eps`` for the ``N = 1560`` terms of the convolution.
+#: (module docstring).
 GRADIENT_ROUNDOFF = 1e-12
+#: Reversals of the triangle waves the best design under output limits starts from.
+TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
 
 
 @dataclass(frozen=True)
 class SensitivityAffine:
-    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), over ``len(g)`` samples of
-    ``dt`` seconds."""
+    """``psi_k(u) = psi0 + sum_i g_i (u_{k-1-i} - u0)`` of one parameter (eq. C1), and the output's
+    ``y_k(u) = y0 + sum_i h_i (u_{k-1-i} - u0)``, over ``len(g)`` samples of ``dt`` seconds."""
 
     param: str
     g: np.ndarray
     psi0: float
     u0: float
     dt: float
+    h: np.ndarray
+    y0: float
 
     @classmethod
     def from_model(cls, model: LinearGreyBoxModel, param: str, n: int, dt: float | None = None
@@ -147,7 +145,8 @@ class SensitivityAffine:
         resp = impulse_responses(discretise(model, param, dt), n)
         if resp.h_psi.shape[2:] != (1, 1):
             raise SignalError("the information ceiling handles one input and one output")
-        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]), dt)
+        return cls(param, resp.h_psi[:, 0, 0, 0].copy(), float(resp.psi0[0, 0]), float(resp.u0[0]), dt,
+                   resp.h_y[:, 0, 0].copy(), float(resp.y0[0]))
 
     def psi(self, u: np.ndarray) -> np.ndarray:
         """Sensitivities ``psi_1 .. psi_N`` for absolute inputs ``u_0 .. u_{N-1}`` (N <= len(g)).
@@ -305,6 +304,19 @@ def _auto_window(g: np.ndarray) -> int:
     return int(small[0]) if small.size else g.size
 
 
+def _window(affine: SensitivityAffine, limits: Limits, window: int | None) -> tuple[int, np.ndarray, np.ndarray]:
+    """The window length (default: the tail below :data:`WINDOW_TAIL_TOL`) and, per sample, the offset
+    ``psi0 - u0 sum g`` of the window's inputs and the bound ``tau`` of the older ones (module docstring)."""
+    g, u0 = affine.g, affine.u0
+    w_len = min(g.size, window or _auto_window(g))
+    if w_len < 1:
+        raise SignalError(f"window = {window} must be at least 1 sample")
+    widths = np.minimum(np.arange(1, g.size + 1), w_len)
+    offset = np.array([affine.psi0 - u0 * g[:width].sum() for width in widths])
+    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
+    return w_len, offset, max(limits.u_max - u0, u0 - limits.u_min) * (abs_cum[1:] - abs_cum[widths])
+
+
 def sensitivity_bounds(
     affine: SensitivityAffine, limits: Limits, window: int | None = None, disturbance: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -317,27 +329,18 @@ def sensitivity_bounds(
     """
     g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
-    w_len = min(n, window or _auto_window(g))
-    if w_len < 1:
-        raise SignalError(f"window = {window} must be at least 1 sample")
+    w_len, offset, tail = _window(affine, limits, window)
     w = g[:w_len][::-1]  # stage w_len - width is the LP of the last `width` inputs: weights g_{width-1} .. g_0
-    upper = chain_dp(w, limits, dt, range(w_len))
-    lower = chain_dp(-w, limits, dt, range(w_len))
-    spread = max(limits.u_max - u0, u0 - limits.u_min)
-    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
-    psi_max = np.empty(n)
-    psi_min = np.empty(n)
+    top, bottom = np.empty(n), np.empty(n)
     lps = set()
     d = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float).ravel()[:n]
     splits = np.flatnonzero(np.diff(np.concatenate([[0.0], d])) != 0.0)  # where the applied input may jump
-    recursions = {0.0: (upper, lower)}
+    recursions: dict[float, tuple[ChainValue, ChainValue]] = {}  # per level of d: the recursions (C3) of +-w
     for s in range(n):  # sample s + 1 depends on u_0 .. u_s
         width = min(s + 1, w_len)
         start = s - width + 1
-        offset = affine.psi0 - u0 * g[:width].sum()
-        tail = spread * (abs_cum[s + 1] - abs_cum[width])
         if np.any((splits > start) & (splits <= s)):  # the window straddles a change of d: one exact LP pair
-            top, bottom = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
+            top[s], bottom[s] = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
             lps.add((s,))
         else:
             level = float(d[s])
@@ -347,10 +350,8 @@ def sensitivity_bounds(
             high, low = recursions[level]
             first = (high.lo, high.hi) if np.any(splits <= start) else reachable(start + 1, u0, limits, dt)
             lps.add((width, level, *first))
-            top, bottom = high.value(w_len - width, first), -low.value(w_len - width, first)
-        psi_max[s] = offset + top + tail
-        psi_min[s] = offset + bottom - tail
-    return psi_max, psi_min, w_len, 2 * len(lps)
+            top[s], bottom[s] = high.value(w_len - width, first), -low.value(w_len - width, first)
+    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(lps)
 
 
 def _applied_limits(limits: Limits, level: float) -> Limits:
@@ -367,8 +368,6 @@ def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
     """``max`` and ``min`` of ``w'a`` over the applied inputs ``a = clip(u + d)`` of a window whose disturbance
     changes inside it: each ``a_i`` in the applied range at ``d_i``, ``|a_i - a_(i-1)| <= r + |d_i - d_(i-1)|``
     (the clip is 1-Lipschitz), the first in its reachable interval (HiGHS)."""
-    import scipy.optimize  # lazy: as in _window_lp_pair
-
     rate = limits.du_dt_max * dt
     ranges = [_applied_limits(limits, float(level)) for level in d]
     bounds = [(r.u_min, r.u_max) for r in ranges]
@@ -378,55 +377,40 @@ def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
     width = w.size
     diff = np.eye(width)[1:] - np.eye(width)[:-1]
     steps = rate + np.abs(np.diff(d))
-    a_ub, b_ub = np.vstack([diff, -diff]), np.concatenate([steps, steps])
-    values = []
-    for sign in (-1.0, 1.0):  # maximise (minimise -w'a), then minimise
-        result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
-        if result.status != 0:
-            raise SignalError(f"the ceiling's window LP failed under the disturbance (HiGHS: {result.message})")
-        values.append(sign * result.fun)
-    return values[0], values[1]
+    return _lp_pair(w, np.vstack([diff, -diff]), np.concatenate([steps, steps]), bounds,
+                    "the ceiling's window LP failed under the disturbance")
 
 
 def limited_sensitivity_bounds(
-    affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits, window: int | None = None,
+    affine: SensitivityAffine, limits: Limits, window: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Per-sample ``(psi_max, psi_min)`` bounds over the polytope *and* the output limits (module docstring).
 
-    ``h`` is the output impulse response (``y_j = y0 + sum_i h_i (u_{j-1-i} - u0)``). One LP pair per distinct
+    One LP pair per distinct
     (window length, first interval, whether inputs precede the window), solved by HiGHS; returns the bounds, the
     window and the number of LPs solved.
     """
-    g, u0, dt = affine.g, affine.u0, affine.dt
+    g, h, u0, dt = affine.g, affine.h, affine.u0, affine.dt
     n = g.size
-    w_len = min(n, window or _auto_window(g))
-    if w_len < 1:
-        raise SignalError(f"window = {window} must be at least 1 sample")
+    w_len, offset, tail = _window(affine, limits, window)
     a, b = limits.u_min - u0, limits.u_max - u0
     low_part = np.minimum(h * a, h * b)
     high_part = np.maximum(h * a, h * b)
     pre_lo = np.append(np.cumsum(low_part[::-1])[::-1], 0.0)  # pre_lo[j] = sum_{i >= j} min(h_i a, h_i b)
     pre_hi = np.append(np.cumsum(high_part[::-1])[::-1], 0.0)
-    spread = max(limits.u_max - u0, u0 - limits.u_min)
-    abs_cum = np.concatenate([[0.0], np.cumsum(np.abs(g))])
     rate = limits.du_dt_max * dt
     solved: dict[tuple[int, float, float, bool], tuple[float, float]] = {}
-    psi_max = np.empty(n)
-    psi_min = np.empty(n)
+    top, bottom = np.empty(n), np.empty(n)
     for s in range(n):
         width = min(s + 1, w_len)
         start = s - width + 1
         first = reachable(start + 1, u0, limits, dt)
         key = (width, *first, start > 0)
         if key not in solved:
-            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], y0, u0, limits, rate, first,
+            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], affine.y0, u0, limits, rate, first,
                                           (pre_lo[1 : width + 1], pre_hi[1 : width + 1]) if start > 0 else None)
-        top, bottom = solved[key]
-        offset = affine.psi0 - u0 * g[:width].sum()
-        tail = spread * (abs_cum[s + 1] - abs_cum[width])
-        psi_max[s] = offset + top + tail
-        psi_min[s] = offset + bottom - tail
-    return psi_max, psi_min, w_len, 2 * len(solved)
+        top[s], bottom[s] = solved[key]
+    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(solved)
 
 
 def _window_lp_pair(
@@ -449,14 +433,21 @@ def _window_lp_pair(
     a_ub, b_ub = a_ub[bounded], b_ub[bounded]
     bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
         width - 1)
+    return _lp_pair(w, a_ub, b_ub, bounds, f"the output limits [{limits.y_min}, {limits.y_max}] leave no "
+                    "admissible input", "; widen limits.y_min/y_max")
+
+
+def _lp_pair(w: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray, bounds: list[tuple[float, float]], failure: str,
+             advice: str = "") -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'v`` subject to ``a_ub v <= b_ub`` within ``bounds`` (HiGHS); a failed LP raises
+    :class:`SignalError` ``failure (HiGHS: ...)advice``."""
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a ceiling is computed
 
     values = []
     for sign in (-1.0, 1.0):  # maximise (minimise -w'v), then minimise
         result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
         if result.status != 0:
-            raise SignalError(f"the output limits [{limits.y_min}, {limits.y_max}] leave no admissible input "
-                              f"(HiGHS: {result.message}); widen limits.y_min/y_max")
+            raise SignalError(f"{failure} (HiGHS: {result.message}){advice}")
         values.append(sign * result.fun)
     return values[0], values[1]
 
@@ -533,8 +524,7 @@ def information_ceiling(
         :class:`~doe_mpc_cvx.control.closed_loop.InputStep`, or any object with ``values(n_steps, dt)``, or an
         (N,) array): the ceiling then bounds the information of the applied input ``clip(u + d, u_min, u_max)`` of
         every admissible command ``u``, and ``best`` is the best applied start (no linearisation through the clip).
-        A disturbed experiment's information must be compared with this ceiling: the undisturbed one does not bound
-        it (an unrate-limited step carries information no admissible command has).
+        The undisturbed ceiling does not bound a disturbed experiment (module docstring).
     """
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     dt = affine.dt
@@ -549,36 +539,34 @@ def information_ceiling(
                               "output_limits out (the amplitude and rate limits alone give a valid ceiling)")
     rng = np.random.default_rng(seed)
     r = limits.du_dt_max * dt
-    ramps = [np.clip(affine.u0 + r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max),
-             np.clip(affine.u0 - r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max)]
-    randoms = [random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts)]
+    candidates = [*starts, *(np.clip(affine.u0 + sign * r * np.arange(1, n_steps + 1), limits.u_min, limits.u_max)
+                             for sign in (1.0, -1.0)),
+                  *(random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts))]
     output_limits = output_limits and bool(np.isfinite([limits.y_min, limits.y_max]).any())
     if output_limits:
-        resp = impulse_responses(discretise(model, param, dt), n_steps)
-        h, y0 = resp.h_y[:, 0, 0].copy(), float(resp.y0[0])
-        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, h, y0, limits, window)
-        best_u, best = limited_best_design(model, affine, h, y0, limits, [*starts, *ramps, *randoms], sigma)
+        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, limits, window)
+        best_u, best = limited_best_design(model, affine, limits, candidates, sigma)
     elif d is not None:
         psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window, d)
-        applied = [np.clip(np.ravel(u) + d, limits.u_min, limits.u_max) for u in [*starts, *ramps, *randoms]]
-        information = [float(np.sum(affine.psi(a) ** 2)) / sigma**2 for a in applied]
-        best_u, best = [*starts, *ramps, *randoms][int(np.argmax(information))], max(information)
+        information = [float(np.sum(affine.psi(np.clip(np.ravel(u) + d, limits.u_min, limits.u_max)) ** 2))
+                       / sigma**2 for u in candidates]
+        best_u, best = candidates[int(np.argmax(information))], max(information)
     else:
         psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window)
-        best_u, best = best_design(affine, limits, [*starts, *ramps, *randoms], sigma)
+        best_u, best = best_design(affine, limits, candidates, sigma)
     ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
     return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps,
                               output_limits)
 
 
-def output_violation(u: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits) -> float:
+def output_violation(u: np.ndarray, affine: SensitivityAffine, limits: Limits) -> float:
     """Largest violation of the output limits by the response ``y0 + h * (u - u0)`` of an input (0 if none)."""
-    y = y0 + np.convolve(h[: u.size], np.asarray(u, dtype=float) - u0)[: u.size]
+    y = affine.y0 + np.convolve(affine.h[: u.size], np.asarray(u, dtype=float) - affine.u0)[: u.size]
     return float(max(0.0, (limits.y_min - y).max(), (y - limits.y_max).max()))
 
 
 def limited_best_design(
-    model: LinearGreyBoxModel, affine: SensitivityAffine, h: np.ndarray, y0: float, limits: Limits,
+    model: LinearGreyBoxModel, affine: SensitivityAffine, limits: Limits,
     starts: Sequence[np.ndarray], sigma: float = 1.0, n_refine: int = 2,
 ) -> tuple[np.ndarray, float]:
     """The best design found that also keeps the output limits (module docstring).
@@ -591,12 +579,12 @@ def limited_best_design(
     triangles = [triangle_wave(n, affine.u0, limits, k, dt) for k in TRIANGLE_REVERSALS]
     found = [best_design(affine, limits, [start], sigma) for start in [*starts, *triangles]]
     found.sort(key=lambda pair: -pair[1])
-    admissible = [pair for pair in found if output_violation(pair[0], h, y0, affine.u0, limits) <= 1e-9]
+    admissible = [pair for pair in found if output_violation(pair[0], affine, limits) <= 1e-9]
     best_u, best = admissible[0] if admissible else (np.empty(0), -np.inf)
-    to_refine = [u for u, fi in found if fi > best and output_violation(u, h, y0, affine.u0, limits) > 1e-9]
+    to_refine = [u for u, fi in found if fi > best and output_violation(u, affine, limits) > 1e-9]
     for u in to_refine[:n_refine]:
         design = offline_optimum(model, affine.param, 0.0, 1.0, 0.0, n_steps=n, limits=limits,
-                                 reference=np.full(n, y0), dt=dt, starts={"refined": u})
+                                 reference=np.full(n, affine.y0), dt=dt, starts={"refined": u})
         fi = float(np.sum(affine.psi(design.u) ** 2)) / sigma**2
         if fi > best:
             best_u, best = np.asarray(design.u, dtype=float), fi

@@ -33,8 +33,7 @@ error, and a design that raises the Fisher information of a parameter should shr
 run in parallel on local cores, and each finished chunk (estimates and standard errors) goes to the caller's
 :class:`ChunkStore` (a study's cache, :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`), so an interrupted
 study resumes where it stopped. The workers are spawned with single-threaded BLAS
-(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, and BLAS threads competing for the
-same cores made them an order of magnitude slower.
+(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, where BLAS threads only compete.
 """
 
 from __future__ import annotations
@@ -68,10 +67,9 @@ if TYPE_CHECKING:
 
 #: Relative box ``theta / theta_ref`` the estimate is confined to (physical parameters stay positive).
 RELATIVE_BOUNDS = (0.05, 20.0)
-#: The fits' tolerance (``xtol``, ``ftol`` and ``gtol``) and their method: MINPACK's Levenberg-Marquardt, or the
-#: bounded trust-region ``trf`` where it fails, leaves :data:`RELATIVE_BOUNDS` or meets an iterate the model refuses.
-#: Against ``trf`` at 1e-12 the estimates move by less than 1e-5 of their Cramer-Rao bound (standard deviation), in
-#: less time: these problems have two or three parameters, where MINPACK's dense steps are cheapest.
+#: The fits' tolerance (``xtol``, ``ftol`` and ``gtol``) and their method: MINPACK's Levenberg-Marquardt (dense
+#: steps, cheapest for a few parameters), or the bounded trust-region ``trf`` where it fails, leaves
+#: :data:`RELATIVE_BOUNDS` or meets an iterate the model refuses.
 FIT_TOLERANCE = 1e-10
 
 #: A noise level: one standard deviation for every output, one per output, or the (p, p) covariance.
@@ -489,6 +487,7 @@ def monte_carlo_experiments(
     if not experiments:
         return []
     names = tuple(experiments[0][0].param_names if params is None else params)
+    on_chunk = (lambda: None) if on_chunk is None else on_chunk
     dt = sample_time(experiments[0][0], dt)
     sigma = float(sigma) if np.ndim(sigma) == 0 else np.asarray(sigma, dtype=float)
     arrays = [(plant, as_input_matrix(u, plant.operating_point().u0.size)) for plant, u in experiments]
@@ -509,16 +508,14 @@ def monte_carlo_experiments(
                 todo.append((i, chunk))
             else:
                 results[(i, chunk.start)] = cached
-                if on_chunk is not None:
-                    on_chunk()
+                on_chunk()
 
     def finish(values: Iterable[np.ndarray]) -> None:
         for (i, chunk), fitted_chunk in zip(todo, values, strict=True):
             if cache is not None:
                 cache.store(chunk, fitted_chunk)
             results[(i, chunk.start)] = fitted_chunk
-            if on_chunk is not None:
-                on_chunk()
+            on_chunk()
 
     tasks = [chunk for _, chunk in todo]
     fitted = {i for i, _ in todo}
