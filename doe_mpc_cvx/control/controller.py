@@ -190,8 +190,8 @@ class DoeMpc:
         self._set_model(model, disc, limits or _default_limits(model, disc.n_inputs, disc.n_outputs),
                         (sigma, y_scale, weights, prior))
         self._check_sensitive()
-        self._compile()
         self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
+        self._compile()
         self._reversal_plans = self._start_plans(s.reversal_starts, s.pulse_starts)
 
     def _set_model(self, model: LinearGreyBoxModel, disc: DiscreteSensitivityModel, limits: Limits,
@@ -214,10 +214,7 @@ class DoeMpc:
         # initial W at the steady operating point, no information so far and a zero plan
         self._weight = self._weight_at(np.zeros(self._augmented.A.shape[0]), None, np.zeros(self.n_vars))
         weighted = self._rows.weighted(self._weight)
-        self._r_min, folded, lam_max, lam = self._bound(weighted[0])
-        self._floor = R_AUTO_FLOOR * lam_max
-        self._r = choose_r(s.r, s.convexify, self._r_min, self._floor)
-        self._set_hessian(folded, lam)
+        self._set_penalty(weighted[0], strict=True)
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(self._r, self._r_min)
         self._check_conditioning(s.slack_penalty, weighted[0])
@@ -260,8 +257,10 @@ class DoeMpc:
         self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
-        if self._daqp is not None:
-            self._daqp = {free: _retargeted(backends) for free, backends in self._daqp.items()}
+        if self._daqp is not None:  # the first start's QP reduced again, twins of it for the others
+            for backends in self._daqp.values():
+                backends[0].fast.retarget()
+            self._daqp = {free: _starts(backends[0], len(backends)) for free, backends in self._daqp.items()}
             self._solved_on = None
         return self
 
@@ -289,10 +288,9 @@ class DoeMpc:
         """The cvxpy problem, compiled once, and its output bounds; the fast path also compiles the problem without
         the soft output limits, which it solves at the steps where they cannot bind (:meth:`_outputs_free`). The
         backends of each are :meth:`_starts_of`."""
-        s, m = self.settings, self.n_inputs
-        u_min, u_max, du_dt_max = self.limits.inputs(m)
-        problem = partial(compile_problem, self._qp, self.horizon, m, self.n_outputs, u_min, u_max,
-                          du_dt_max * self.dt, hessian_varies=self._hessian_varies, response_varies=self.nonlinear)
+        s, guard = self.settings, self._guard
+        problem = partial(compile_problem, self._qp, self.horizon, self.n_inputs, self.n_outputs, guard.u_min,
+                          guard.u_max, guard.du_max, self._hessian_varies, self.nonlinear)
         self._compiled: CompiledQp = problem()
         if not self._compiled.problem.is_dpp():
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
@@ -301,9 +299,9 @@ class DoeMpc:
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
-        self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
+        self._reach = np.arange(1, self.horizon + 1)[:, None] * guard.du_max[None, :]
         self._widest: tuple[PredictionRows | None, np.ndarray] = (None, np.empty(0))  # rows, their widest bound
-        self._screened = bool(np.all(np.isfinite(u_max - u_min)))
+        self._screened = bool(np.all(np.isfinite(guard.u_max - guard.u_min)))
         self._compiled_free = problem(output_limits=False) if s.backend == "daqp" else None
         # the fast path's backends with (False) and without (True) the soft output limits, built when first needed
         self._daqp: dict[bool, list[Backend]] | None = {} if s.backend == "daqp" else None
@@ -344,11 +342,11 @@ class DoeMpc:
         plans at the rate limit that reverse once, at times spread over the horizon, and for each rise time of
         ``pulses`` a pulse at the rate limit that returns to the previous command. None at ``q_I = 0``: without the
         information term every start's QP is the same."""
-        _, _, du_dt_max = self.limits.inputs(self.n_inputs)
-        if (reversals or pulses) and not np.all(np.isfinite(du_dt_max)):
+        move = self._guard.du_max
+        if (reversals or pulses) and not np.all(np.isfinite(move)):
             raise ControllerError("reversal_starts and pulse_starts run at the rate limit: give every input a finite "
                                   "du_dt_max, or drop them")
-        steps, move = np.arange(self.horizon)[:, None], du_dt_max * self.dt
+        steps = np.arange(self.horizon)[:, None]
         plans = []
         for switch in np.linspace(0, self.horizon, reversals, endpoint=False).round().astype(int):
             plans.append(np.where(steps < switch, 1.0, -1.0) * move)
@@ -478,16 +476,16 @@ class DoeMpc:
             fim = fim + information
         return self._criterion.weight(fim, self._trace_weights)
 
-    def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float, np.ndarray]:
-        """:func:`~doe_mpc_cvx.control.penalty.r_min` at the weighted information rows."""
-        rows = self._rows
-        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon)
-
-    def _set_hessian(self, folded: np.ndarray, lam: np.ndarray) -> None:
-        """``H`` at the folded matrix (with its eigenvalues ``lam`` where ``r="spectral"``) and ``r``; its
-        eigenvalues are computed when first asked for."""
-        spectral = self.settings.r == "spectral" and self.convexify == "fold"
-        self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify,
+    def _set_penalty(self, info_rows: np.ndarray, strict: bool) -> None:
+        """``r_min`` at the weighted information rows, ``r`` (``strict``: see :func:`~.penalty.choose_r`) and ``H``
+        (:mod:`~doe_mpc_cvx.control.penalty`); ``H``'s eigenvalues are computed when first asked for."""
+        rows, s = self._rows, self.settings
+        self._r_min, folded, lam_max, lam = r_min(rows.tracking, rows.tracking_lambda_max, info_rows, s.q_I, s.q_R,
+                                                  self.dt, s.horizon)
+        self._floor = R_AUTO_FLOOR * lam_max
+        self._r = choose_r(s.r, s.convexify, self._r_min, self._floor, strict=strict)
+        spectral = s.r == "spectral" and s.convexify == "fold"
+        self._hessian = penalised_hessian(folded, rows.tracking, self._r, self._floor, s.convexify,
                                           lam if spectral else None)
         self._hessian_eigenvalues: np.ndarray | None = None
 
@@ -693,10 +691,7 @@ class DoeMpc:
             self._weight = self._weight_at(state, information, plan)
         weighted = self._rows.weighted(self._weight)
         if self._hessian_varies:
-            self._r_min, folded, lam_max, lam = self._bound(weighted[0])
-            self._floor = R_AUTO_FLOOR * lam_max
-            self._r = choose_r(self.settings.r, self.convexify, self._r_min, self._floor, strict=False)
-            self._set_hessian(folded, lam)
+            self._set_penalty(weighted[0], strict=False)
             self._step_values["hessian_factor"] = self._step_hessian_factor()
         self._qp = self._qp_data(weighted)
         if self.nonlinear:
@@ -725,12 +720,9 @@ class DoeMpc:
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""
         m = self.n_inputs
-        u_min, u_max, du_dt_max = self.limits.inputs(m)
         plan = np.append(np.nan_to_num(previous_plan[m:]), np.zeros(m))
-        du_max = du_dt_max * self.dt
-        first = np.clip(plan[:m], -du_max, du_max)
         u_prev = np.atleast_1d(u_prev)
-        plan[:m] = np.clip(u_prev + first, u_min, u_max) - u_prev
+        plan[:m] = self._guard.command(u_prev, plan[:m]) - u_prev
         return plan
 
 
@@ -750,13 +742,6 @@ def _largest_slack(slack: np.ndarray | None, p: int, to_display: np.ndarray | No
 def _starts(backend: DaqpBackend, n_starts: int) -> list[Backend]:
     """One backend per linearisation start: ``backend`` and its twins (a DAQP model each)."""
     return [backend, *(backend.twin() for _ in range(n_starts - 1))]
-
-
-def _retargeted(backends: list[Backend]) -> list[Backend]:
-    """The backends of a re-targeted controller: the first one's QP reduced again, twins of it for the others."""
-    first = backends[0]
-    first.fast.retarget()
-    return _starts(first, len(backends))
 
 
 def _default_limits(model: LinearGreyBoxModel, m: int, p: int) -> Limits:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SignalError
 from ..models import Limits
 
 __all__ = ["LIMIT_RTOL", "LIMIT_VIOLATION", "LimitGuard", "plan_violation"]
@@ -49,19 +50,38 @@ def plan_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt: 
 
 
 class LimitGuard:
-    """:func:`plan_violation` with the limits of one controller converted once (a controller checks every step)."""
+    """A controller's input limits per sample, converted once: the check of a plan (:func:`plan_violation`, every
+    step), the exact clip of a command and the tolerant check of an input a bench reports."""
 
     def __init__(self, limits: Limits, n_inputs: int, dt: float) -> None:
         self.u_min, self.u_max, du_dt_max = limits.inputs(n_inputs)
         self.du_max = du_dt_max * dt
         self.n_inputs = n_inputs
-        spans = np.concatenate([self.du_max, self.u_max - self.u_min])
+        span = self.u_max - self.u_min
+        tolerance = LIMIT_RTOL * np.where(np.isfinite(span), span, 1.0)
+        #: the amplitude limits widened by the tolerance (:meth:`check_input`)
+        self.low, self.high = self.u_min - tolerance, self.u_max + tolerance
         # with finite limits the tolerant bounds are fixed: a plan within them passes with five array operations
-        self._fixed = bool(np.isfinite(spans).all())
+        self._fixed = bool(np.isfinite(np.concatenate([self.du_max, span])).all())
         if self._fixed:  # per input: bounds of [moves, commands] (|move| <= a  <=>  -a <= move <= a)
             rate_hi = self.du_max * (1.0 + LIMIT_RTOL)
-            self._upper = np.concatenate([rate_hi, self.u_max + LIMIT_RTOL * (self.u_max - self.u_min)])
-            self._lower = np.concatenate([-rate_hi, self.u_min - LIMIT_RTOL * (self.u_max - self.u_min)])
+            self._upper = np.concatenate([rate_hi, self.high])
+            self._lower = np.concatenate([-rate_hi, self.low])
+
+    def command(self, u_prev: np.ndarray, move: np.ndarray) -> np.ndarray:
+        """``u_prev + move`` with the move clipped to the rate limit, then clipped to the amplitude limits: exactly
+        within them (np.clip's result, cheaper)."""
+        du_max = self.du_max
+        return np.minimum(np.maximum(u_prev + np.minimum(np.maximum(move, -du_max), du_max), self.u_min), self.u_max)
+
+    def check_input(self, what: str, u: np.ndarray, consequence: str) -> None:
+        """Raise :class:`~doe_mpc_cvx.errors.SignalError` where an input lies outside the amplitude limits (beyond
+        the tolerance)."""
+        inside = (u >= self.low) & (u <= self.high)
+        if not inside.all():
+            j = int(np.flatnonzero(~inside)[0])
+            raise SignalError(f"{what} = {u.tolist()} is outside the input limits: input {j + 1} must be within "
+                              f"[{self.u_min[j]:.6g}, {self.u_max[j]:.6g}]; {consequence}")
 
     def check(self, du_plan: np.ndarray, u_prev: np.ndarray) -> str | None:
         """Why the plan ``du_plan`` from the previous command ``u_prev`` breaks the limits (its worst violation, in

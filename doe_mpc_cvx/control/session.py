@@ -38,7 +38,7 @@ from ..errors import ControllerError, SignalError
 from ..maths.sensitivity import output_sensitivities
 from .estimator import OutputDisturbanceFilter, filter_for, noise_covariance
 from .result import ClosedLoopResult
-from .safety import LIMIT_RTOL
+from .safety import LimitGuard
 from .simulator import ModelSimulator, SensitivityCopy, benchmark_reference, check_finite
 
 if TYPE_CHECKING:
@@ -126,10 +126,9 @@ class ExperimentSession:
         self._retune = retune
         model = controller.model
         u0 = np.array(model.operating_point().u0 if controller.nonlinear else controller.disc.u0, dtype=float)
-        limits = _input_range(controller)
-        _check_within_limits("the model's operating input u0", u0, limits,
-                             "the experiment starts there: give limits that contain it, or a model whose operating "
-                             "point is within them")
+        limits = LimitGuard(controller.limits, controller.n_inputs, controller.dt)
+        limits.check_input("the model's operating input u0", u0, "the experiment starts there: give limits that "
+                           "contain it, or a model whose operating point is within them")
         sim = ModelSimulator(model, controller.params, dt)
         copy = sim.start_copy()
         n_p, m = len(controller.params), controller.n_inputs
@@ -232,10 +231,9 @@ class ExperimentSession:
         result = ctrl.solve(state, u_prev, self._reference_rows(k, k + ctrl.horizon),
                             information=s.relative_information, plan=shifted)
         plan = result.du_plan if result.ok else ctrl.fallback(s.plan, u_prev)
-        u_min, u_max, du_max, _, _ = s.limits
         # the plan keeps the limits to the solver's round-off (the limit guard's tolerance); the command keeps them
         # exactly, so that a bench's own strict interlock never sees u_max + 1e-15
-        u_cmd = np.minimum(np.maximum(u_prev + np.minimum(np.maximum(plan[:m], -du_max), du_max), u_min), u_max)
+        u_cmd = s.limits.command(u_prev, plan[:m])
         self._u_cmd[k], self._status[k] = u_cmd, str(result.status)
         self._slack[k] = result.slack_max if result.ok else np.nan
         self._times[k], self._r[k] = result.solve_time_s, ctrl.r
@@ -269,8 +267,9 @@ class ExperimentSession:
             xi_prev, copy = copy.xi, sim.advance(copy, u_k)
             relative = relative + controller.information_increment(copy.psi)
             absolute = absolute + copy.psi @ copy.psi.T
-        return s._replace(controller=controller, limits=_input_range(controller), sim=sim, copy=copy,
-                          xi_prev=xi_prev, relative_information=relative, information=absolute)
+        # the limits are the same (checked): the guard stays
+        return s._replace(controller=controller, sim=sim, copy=copy, xi_prev=xi_prev, relative_information=relative,
+                          information=absolute)
 
     # --- the record ---------------------------------------------------------------------------------------------
     def result(self, plant: LinearGreyBoxModel | None = None, disturbance: str = "none",
@@ -353,18 +352,12 @@ class ExperimentSession:
     def _measurement(self, s: _Sample, y_measured: float | np.ndarray, x_measured: np.ndarray | None
                      ) -> tuple[np.ndarray, np.ndarray | None]:
         ctrl = s.controller
-        y = _real_values(y_measured, "y_measured")
-        if y.shape != (ctrl.n_outputs,):
-            raise SignalError(f"y_measured has shape {np.shape(y_measured)}; give one value per output "
-                              f"({ctrl.n_outputs})")
-        check_finite("measured output", y[None], ctrl.dt, s.k)
+        y = _reading(y_measured, "y_measured", ctrl.n_outputs, "give one value per output ({})", "measured output",
+                     ctrl.dt, s.k)
         if x_measured is None:
             return y, None
-        x = _real_values(x_measured, "x_measured")
-        if x.shape != s.x.shape:
-            raise SignalError(f"x_measured has shape {np.shape(x_measured)}; the model has {s.x.size} states")
-        check_finite("measured state", x[None], ctrl.dt, s.k)
-        return y, x
+        return y, _reading(x_measured, "x_measured", s.x.size, "the model has {} states", "measured state", ctrl.dt,
+                           s.k)
 
     def _estimate(self, s: _Sample, y: np.ndarray, x_measured: np.ndarray | None, applied: np.ndarray | None
                   ) -> tuple[np.ndarray, np.ndarray, OutputDisturbanceFilter | str]:
@@ -398,13 +391,11 @@ class ExperimentSession:
         if u_applied is None:
             return s.u_cmd_prev
         ctrl = s.controller
-        u = _real_values(u_applied, "u_applied")
-        if u.shape != (ctrl.n_inputs,):
-            raise SignalError(f"u_applied has shape {np.shape(u_applied)}; give one value per input ({ctrl.n_inputs})")
-        check_finite("applied input", u[None], ctrl.dt, s.k - 1)
-        _check_within_limits(f"u_applied at sample {s.k - 1}", u, s.limits,
-                             "no next command could then keep both the amplitude and the rate limit: bring the "
-                             "bench back within its limits (or widen them) and call step() again")
+        u = _reading(u_applied, "u_applied", ctrl.n_inputs, "give one value per input ({})", "applied input", ctrl.dt,
+                     s.k - 1)
+        s.limits.check_input(f"u_applied at sample {s.k - 1}", u, "no next command could then keep both the "
+                             "amplitude and the rate limit: bring the bench back within its limits (or widen them) "
+                             "and call step() again")
         return u
 
     def _booked(self, s: _Sample, u_applied: np.ndarray, y: np.ndarray) -> _Sample:
@@ -424,7 +415,7 @@ class _Sample(NamedTuple):
     """What an :class:`ExperimentSession` carries from one sample to the next, replaced whole by each step.
 
     ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); the controller
-    in charge and its amplitude and rate limits (:func:`_input_range`); the sensitivity-model copy (``sim``,
+    in charge and its input limits; the sensitivity-model copy (``sim``,
     ``copy``, with its output sensitivities; ``xi_prev`` its state sensitivities one sample earlier); the
     measured state ``x`` now and one sample earlier; the information so far, relative (the criterion's) and
     absolute; the last applied input and command; the last plan; the observer (a filter is replaced by a new
@@ -434,7 +425,7 @@ class _Sample(NamedTuple):
     measured: int
     finished: bool
     controller: DoeMpc
-    limits: tuple[np.ndarray, ...]
+    limits: LimitGuard
     sim: ModelSimulator
     copy: SensitivityCopy
     xi_prev: np.ndarray
@@ -473,31 +464,19 @@ def _view(rows: np.ndarray) -> np.ndarray:
     return view
 
 
-def _real_values(value: object, what: str) -> np.ndarray:
-    """``value`` (a number or one per channel) as a new 1-D float array (the session keeps it); text, booleans,
-    complex numbers and other objects are refused with :class:`SignalError`."""
+def _reading(value: object, what: str, size: int, expected: str, quantity: str, dt: float, sample: int
+             ) -> np.ndarray:
+    """``value`` (a number or one per channel) as a new 1-D float array of ``size`` finite values (the session keeps
+    it); text, booleans, complex numbers, another shape (``expected``: what to give, formatted with ``size``) and
+    non-finite values (:func:`check_finite` of ``quantity`` at ``sample``) are refused with :class:`SignalError`."""
     arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
     if arr.dtype.kind not in "iuf":
         raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
-    return np.array(arr, dtype=float, ndmin=1)  # a copy: a bench may reuse its buffer for the next reading
-
-
-def _input_range(controller: DoeMpc) -> tuple[np.ndarray, ...]:
-    """The controller's amplitude limits per input, the largest move per sample, and the amplitude limits widened
-    by the limit guard's tolerance (:data:`~doe_mpc_cvx.control.safety.LIMIT_RTOL` of the range)."""
-    u_min, u_max, du_dt_max = controller.limits.inputs(controller.n_inputs)
-    tolerance = LIMIT_RTOL * np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
-    return u_min, u_max, du_dt_max * controller.dt, u_min - tolerance, u_max + tolerance
-
-
-def _check_within_limits(what: str, u: np.ndarray, limits: tuple[np.ndarray, ...], consequence: str) -> None:
-    """Raise :class:`SignalError` where an input lies outside the amplitude ``limits`` (:func:`_input_range`)."""
-    u_min, u_max, _, low, high = limits
-    inside = (u >= low) & (u <= high)
-    if not inside.all():
-        j = int(np.flatnonzero(~inside)[0])
-        raise SignalError(f"{what} = {u.tolist()} is outside the input limits: input {j + 1} must be within "
-                          f"[{u_min[j]:.6g}, {u_max[j]:.6g}]; {consequence}")
+    arr = np.array(arr, dtype=float, ndmin=1)  # a copy: a bench may reuse its buffer for the next reading
+    if arr.shape != (size,):
+        raise SignalError(f"{what} has shape {np.shape(value)}; {expected.format(size)}")
+    check_finite(quantity, arr[None], dt, sample)
+    return arr
 
 
 def _check_replacement(old: DoeMpc, new: object) -> None:
@@ -508,9 +487,8 @@ def _check_replacement(old: DoeMpc, new: object) -> None:
     same = {"parameters": new.params == old.params, "horizon": new.horizon == old.horizon, "dt": new.dt == old.dt,
             "inputs": new.n_inputs == old.n_inputs, "outputs": new.n_outputs == old.n_outputs}
     if all(same.values()):
-        limits = [(c.limits.inputs(c.n_inputs), c.limits.outputs(c.n_outputs)) for c in (old, new)]
-        same["limits"] = all(np.array_equal(a, b) for a, b in zip((*limits[0][0], *limits[0][1]),
-                                                               (*limits[1][0], *limits[1][1]), strict=True))
+        arrays = [(*c.limits.inputs(c.n_inputs), *c.limits.outputs(c.n_outputs)) for c in (old, new)]
+        same["limits"] = all(map(np.array_equal, *arrays))
     differ = [name for name, ok in same.items() if not ok]
     if differ:
         raise SignalError(f"retune must return a controller of the same {', '.join(differ)} as the session's "
