@@ -19,7 +19,7 @@ from typing import Protocol
 import cvxpy as cp
 import numpy as np
 
-from .fastqp import DenseQp, FastQp
+from .fastqp import FastQp
 from .qp import CompiledQp
 from .settings import TIME_LIMIT_OPTION
 from .status import StepStatus
@@ -116,10 +116,6 @@ class DaqpBackend:
     def restart(self) -> None:
         """A new DAQP model (:meth:`FastQp.restart`): a failed solve may have left any working set in the old one."""
         self.fast.restart()
-
-    def dense_qp(self) -> DenseQp:
-        """The reduced QP DAQP solved last (:meth:`FastQp.dense_qp`)."""
-        return self.fast.dense_qp()
 
 
 @lru_cache(maxsize=64)

@@ -174,12 +174,7 @@ class FastQp:
         if self._frozen:
             self._reduce()
         else:  # the reduction holds no Parameter value: only the working set starts afresh
-            self._new_model()
-
-    def restart(self) -> None:
-        """A new DAQP model with an empty working set, as after a build: the next solve starts cold (after a failed
-        solve, whose model may hold a working set or factorisation from absurd data)."""
-        self._new_model()
+            self.restart()
 
     def twin(self) -> FastQp:
         """A FastQp of the same problem and reduced QP with its own DAQP model, working set and Parameter values:
@@ -188,7 +183,7 @@ class FastQp:
         other = copy.copy(self)
         other._vector = self._vector.copy()
         other._seen = [None] * len(self._seen)  # every value is read afresh at its first solve
-        other._new_model()
+        other.restart()
         return other
 
     def _reduce(self) -> None:
@@ -212,10 +207,11 @@ class FastQp:
         self._data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
         self._split = (self._n_z, 2 * self._n_z + reduced.A.shape[0])
         self._upper = np.full(self._n_z + reduced.A.shape[0], DAQP_INF)
-        self._new_model()
+        self.restart()
 
-    def _new_model(self) -> None:
-        """A new DAQP model (empty working set) on the reduced QP."""
+    def restart(self) -> None:
+        """A new DAQP model with an empty working set on the reduced QP, as after a build: the next solve starts cold
+        (after a failed solve, whose model may hold a working set or factorisation from absurd data)."""
         reduced = self._reduction
         self._model = daqp.Model()
         self._model.settings = {**self._model.settings, **self._settings}

@@ -30,7 +30,7 @@ sample along the stiffest tracking direction, and ``q_c`` is rescaled by ``tr(W 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -150,54 +150,31 @@ def information_weights_for_rmse(
                 raise
             return np.inf  # beyond the admissible weights: counted as one that fails the tolerance
         results[q_i] = run_closed_loop(model, ctrl, disturbance, reference=reference, n_steps=n_steps, plant=plant)
-        return _rmse(results[q_i])
+        return float(np.max(results[q_i].tracking_rmse_display))  # the largest per-output RMSE, display units
 
     base = rmse_at(0.0)
     start = _start(DoeMpc(model, q_I=0.0, **kwargs), results[0.0], min(targets))  # type: ignore[arg-type]
     runs: list[tuple[float, float]] = []  # every weight above 0 tried, shared by the targets
     answers: dict[float, InformationWeight] = {}
+    cap = min(q_max, 1e15)
     for target in sorted(set(targets)):
         if base > target:
             answers[target] = InformationWeight(q_I=0.0, rmse=base, max_rmse=target, start=start,
                                                 runs=((0.0, base),), within_tolerance=False, result=results[0.0])
             continue
-        _search(rmse_at, start, target, (1.0 - tolerance) * target, max_runs - (not runs), q_max, runs)
+        for _ in range(max_runs - (not runs)):  # the budget of new runs; this target starts from the earlier ones
+            q_i = _next_weight(runs, start, target, (1.0 - tolerance) * target, cap)
+            if q_i is None:
+                break
+            runs.append((q_i, rmse_at(q_i)))
         tried = [(0.0, base), *runs]
         q_i, value = max(run for run in tried if run[1] <= target)
         within = value >= (1.0 - tolerance) * target
         above = [rmse for q, rmse in tried if q > q_i]  # loose: at the bound, or only refused weights above it
-        loose = not within and all(np.isinf(above)) and (bool(above) or q_i >= min(q_max, 1e15))
+        loose = not within and all(np.isinf(above)) and (bool(above) or q_i >= cap)
         answers[target] = InformationWeight(q_I=q_i, rmse=value, max_rmse=target, start=start, runs=tuple(tried),
                                             within_tolerance=within, loose=loose, result=results[q_i])
     return [answers[e] for e in targets]
-
-
-def _rmse(result: ClosedLoopResult) -> float:
-    """The search's measure of a run: the largest per-output tracking RMSE in display units."""
-    return float(np.max(result.tracking_rmse_display))
-
-
-def _search(rmse_at: Callable[[float], float], start: float, max_rmse: float, low_band: float,
-            budget: int, q_max: float = np.inf, runs: list[tuple[float, float]] | None = None
-            ) -> list[tuple[float, float]]:
-    """The ``(q_I, rmse)`` runs above ``q_I = 0`` of the search from ``start`` (the module docstring): at most
-    ``budget`` new runs appended to ``runs`` (the runs of earlier targets, which the search starts from).
-
-    After each run: ``low``, the largest ``q_I`` tried with ``rmse <= max_rmse`` (0: none yet), ends the search
-    when its RMSE is in the band; else the next weight is 10x above it (at most ``q_max``, each weight once) while
-    no larger weight failed, 10x below the smallest failure while none passed, and otherwise between ``low`` and
-    the smallest failure above it: where the line through the two in ``log q_I, log rmse`` meets the band's
-    middle, kept within the inner 80 % of the bracket (the geometric mean after two runs on the same side of the
-    band, or where a failure was refused, so that the bracket at least halves every two runs). A bracket
-    narrower than :data:`RESOLUTION` ends it: the RMSE jumps across the band there."""
-    runs = [] if runs is None else runs
-    cap = min(q_max, 1e15)
-    for _ in range(budget):
-        q_i = _next_weight(runs, start, max_rmse, low_band, cap)
-        if q_i is None:
-            break
-        runs.append((q_i, rmse_at(q_i)))
-    return runs
 
 
 #: The relative width of a bracket of weights below which the search stops: the RMSE jumps across the band.
@@ -206,7 +183,16 @@ RESOLUTION = 1e-3
 
 def _next_weight(runs: list[tuple[float, float]], start: float, max_rmse: float, low_band: float, cap: float
                  ) -> float | None:
-    """The next weight of :func:`_search`, or None when it is done."""
+    """The next weight of the search from ``start`` (the module docstring) after ``runs`` (``(q_I, rmse)`` above
+    ``q_I = 0``), or None when it is done.
+
+    ``low``, the largest ``q_I`` tried with ``rmse <= max_rmse`` (0: none yet), ends the search when its RMSE is in
+    the band; else the next weight is 10x above it (at most ``cap``, each weight once) while no larger weight failed,
+    10x below the smallest failure while none passed, and otherwise between ``low`` and the smallest failure above
+    it: where the line through the two in ``log q_I, log rmse`` meets the band's middle, kept within the inner 80 %
+    of the bracket (the geometric mean after two runs on the same side of the band, or where a failure was refused,
+    so that the bracket at least halves every two runs). A bracket narrower than :data:`RESOLUTION` ends it: the
+    RMSE jumps across the band there."""
     low, low_rmse = max((run for run in runs if run[1] <= max_rmse), default=(0.0, 0.0))
     if low_rmse >= low_band:
         return None
