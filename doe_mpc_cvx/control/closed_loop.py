@@ -144,19 +144,17 @@ def run_closed_loop(
     y = plant_sim.output(x, plant_sim.u)
     u_applied = None
     y_true = np.empty((n, p))
+
+    def reading(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:  # the session's measurement
+        return (y, x) if sensor is None else (sensor.read(y), None)
+
     for k in range(n):
-        if sensor is None:
-            u_cmd = session.step(y, x_measured=x, u_applied=u_applied)
-        else:
-            u_cmd = session.step(sensor.read(y), u_applied=u_applied)
+        u_cmd = session.step(*reading(y, x), u_applied)
         u_applied = np.minimum(np.maximum(np.atleast_1d(u_cmd) + d[k], u_min), u_max)  # np.clip, cheaper
         x = plant_sim.step(x, u_applied)
         y = plant_sim.output(x, u_applied)  # checked by the session's next step, as a bench's readings
         y_true[k] = y
-    if sensor is None:
-        session.finish(y, x_measured=x, u_applied=u_applied)
-    else:
-        session.finish(sensor.read(y), u_applied=u_applied)
+    session.finish(*reading(y, x), u_applied)
     time_unit = getattr(getattr(plant, "info", None), "time_unit", "s")
     result = session.result(plant, describe_disturbance(disturbance, common_input_unit(plant), time_unit),
                             None if disturbance is None else disturbance.t)

@@ -14,16 +14,9 @@ and ``W`` the weight of the optimality criterion (:func:`~doe_mpc_cvx.control.cr
 gradient at ``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex
 QP).
 
-:class:`DoeMpc` puts together pieces that each read alone:
-
-* :mod:`~doe_mpc_cvx.control.settings`: the model-independent options, checked;
-* :mod:`~doe_mpc_cvx.control.criteria`: the optimality criteria (the weight ``W``) and the prior;
-* :mod:`~doe_mpc_cvx.control.penalty`: ``r_min``, the choice of ``r`` and the Hessian it makes;
-* :mod:`~doe_mpc_cvx.control.qp`: the condensed QP (:class:`~doe_mpc_cvx.control.qp.QpData`) and its cvxpy
-  statement, compiled once (DPP: a step only sets Parameter values);
-* :mod:`~doe_mpc_cvx.control.backends`: cvxpy's ``problem.solve`` or the DAQP fast path;
-* :mod:`~doe_mpc_cvx.control.status`: the typed step status;
-* :mod:`~doe_mpc_cvx.control.safety`: every plan is checked against the hard limits, whatever the solver says.
+:class:`DoeMpc` puts together the pieces of this package (docs/architecture.md): the checked options (``settings``),
+the criteria (``criteria``), ``r`` (``penalty``), the QP and its cvxpy statement, compiled once (``qp``), its solvers
+(``backends``) and the check of every plan against the hard limits, whatever the solver says (``safety``).
 """
 
 from __future__ import annotations
@@ -75,7 +68,7 @@ __all__ = ["BACKENDS", "CLARABEL_OPTIONS", "CONVEXIFY", "CRITERIA", "HESSIAN_CON
            "R_AUTO_FACTOR", "R_AUTO_FLOOR", "SLACK_CURVATURE", "SOLVED", "DoeMpc", "Limits", "MpcStep", "QpData",
            "RMinFactor", "StepStatus", "criterion_weight"]
 
-#: The step status after which a fast-path step is re-solved by the cvxpy backend (:meth:`DoeMpc._solve_on`).
+#: The step status after which a fast-path step is re-solved by the cvxpy backend (:meth:`DoeMpc._iterate`).
 FAST_PATH_RETRY = StepStatus("solver_error", "cycling")
 #: The solved statuses as text (:class:`~doe_mpc_cvx.control.status.StepStatus` kinds ``optimal`` and
 #: ``optimal_inaccurate``), as a closed-loop result's ``status`` holds them.
@@ -228,12 +221,10 @@ class DoeMpc:
         returns the controller.
 
         ``model`` must have the structure of :attr:`model` (same class, parameter names, inputs, outputs, states and
-        sample time; e.g. ``ctrl.model.with_parameters(V=...)``, the adaptive design's re-estimate). Everything that
-        depends on the values is recomputed exactly as a new ``DoeMpc(model, ...)`` with the same arguments would
-        (sensitivities, predictions, ``W``, ``r_min``, ``r`` by :mod:`~doe_mpc_cvx.control.penalty` and ``H``, with
-        the same checks and errors); the compiled problem keeps its statement and takes the new values of its
-        Parameters, and the fast path reduces its QP again from cvxpy's compiled program with a new DAQP model, so
-        the steps are those of the new controller. The limits, noise, weights and prior are kept.
+        sample time; e.g. ``ctrl.model.with_parameters(V=...)``, the adaptive design's re-estimate). Its steps are those
+        of a new ``DoeMpc(model, ...)`` with the same arguments, built with the same checks and errors (the compiled
+        problem takes new Parameter values, the fast path reduces its QP again); the limits, noise, weights and prior
+        are kept.
 
         Raises
         ------
@@ -631,16 +622,8 @@ class DoeMpc:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False,
                            failure or StepStatus("solver_error"), float("nan"), elapsed, self._r, self._r_min)
         _, status, du, slack = best
-        return MpcStep(
-            du_plan=np.array(du),
-            u_cmd=u_prev + du[: self.n_inputs],
-            ok=True,
-            status=status,
-            slack_max=_largest_slack(slack, self.n_outputs, self._slack_to_display),
-            solve_time_s=elapsed,
-            r=self._r,
-            r_min=self._r_min,
-        )
+        return MpcStep(np.array(du), u_prev + du[: self.n_inputs], True, status,
+                       _largest_slack(slack, self.n_outputs, self._slack_to_display), elapsed, self._r, self._r_min)
 
     def _checked(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend, u_prev: np.ndarray
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
@@ -661,27 +644,22 @@ class DoeMpc:
     def _iterate(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
         """Solve the step's QP on ``backend``; under the tangent method re-linearise ``iterations`` times from
-        ``plan``."""
+        ``plan``. A fast-path solve whose DAQP working set cycled (seen at a degenerate cold start, e.g. the first
+        step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted in
+        :attr:`fast_path_retries`."""
         status, du, slack = StepStatus("solver_error"), plan, None
         for _ in range(self.iterations):
             self._step_values["g"] = self._qp.linear_term(state, ref, du)
             try:
-                status, du, slack = self._solve_on(backend)
+                status, du, slack = backend.solve(self._step_values)
+                if status == FAST_PATH_RETRY and backend is not self._cvxpy:
+                    self._fast_path_retries += 1
+                    status, du, slack = self._cvxpy.solve(self._step_values)
             except SOLVER_EXCEPTIONS as exc:
                 detail = f"{type(exc).__name__}: {exc}".splitlines()[0]
                 status, du, slack = StepStatus("solver_error", detail), None, None
             if not status.ok or du is None:
                 break
-        return status, du, slack
-
-    def _solve_on(self, backend: Backend) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
-        """One solve; a fast-path step whose DAQP working set cycled (seen at a degenerate cold start, e.g. the
-        first step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted
-        in :attr:`fast_path_retries`."""
-        status, du, slack = backend.solve(self._step_values)
-        if status == FAST_PATH_RETRY and backend is not self._cvxpy:
-            self._fast_path_retries += 1
-            return self._cvxpy.solve(self._step_values)
         return status, du, slack
 
     def _update_step_data(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> None:
@@ -701,19 +679,9 @@ class DoeMpc:
               retune: Retune | None = None, observer: Observer | OutputDisturbanceFilter = "auto",
               measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied"
               ) -> ExperimentSession:
-        """Start an online experiment: an :class:`~doe_mpc_cvx.control.session.ExperimentSession` to step once per
-        sample.
-
-        ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
-        the hard limits; ``session.information`` is the information so far; ``session.result()`` the
-        :class:`~doe_mpc_cvx.control.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.control.session` for a bench loop).
-        ``reference``: absolute outputs for samples ``1 .. n_steps`` and the horizon beyond (default, the cathode
-        only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
-        of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`; ``observer`` and ``measurement_noise``: how the
-        state is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
-        determine the state) and ``plan_from`` (commands rate-limited from the input the bench held, default): see
-        :class:`~doe_mpc_cvx.control.session.ExperimentSession`.
-        """
+        """Start an online experiment: an :class:`~doe_mpc_cvx.control.session.ExperimentSession` (which describes
+        the arguments; :mod:`~doe_mpc_cvx.control.session` shows a bench loop) to step once per sample, its solvers
+        built first (:meth:`prepare`)."""
         return ExperimentSession(self.prepare(), reference, n_steps=n_steps, retune=retune, observer=observer,
                                  measurement_noise=measurement_noise, plan_from=plan_from)
 
