@@ -285,17 +285,8 @@ class ExtendedKalmanFilter(OutputDisturbanceFilter):
     prediction integrates the model over one sample, ``x+ = model.transition(x, u_applied, dt)``, and propagates the
     covariance with that step's Jacobian; the correction linearises the output at the prediction,
     ``H = [dg/dx (x, u_applied), I]``, and the filtered output is ``g(x, u_applied) + d`` at the corrected state.
-
-    Attributes
-    ----------
-    model
-        The nonlinear model (``is_nonlinear``; :class:`~doe_mpc_cvx.models.GreyBoxModel`).
-    dt
-        The sample time, in the model's time unit.
-    x0, u0
-        The start state and the start input (the input held before the first sample).
-    measurement_noise, disturbance_noise, state_noise
-        ``R`` (p, p), ``Q_d`` (p, p) per sample and ``Q_x`` (n, n) per sample.
+    ``x0`` and ``u0`` are the start state and input (the input held before the first sample); the covariances
+    ``R`` (p, p), ``Q_d`` (p, p) and ``Q_x`` (n, n) are per sample, ``dt`` in the model's time unit.
     """
 
     model: GreyBoxModel
@@ -340,14 +331,8 @@ class ExtendedKalmanFilter(OutputDisturbanceFilter):
         return cls(model, sample_time(model, dt), x0, u0, r, q_d, q_x)
 
     def update(self, u_applied: np.ndarray | None, y_measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predict over the interval that ended with ``u_applied`` (skip at the first sample), correct with
-        ``y_measured`` unless the gate rejects it; the interface of :meth:`KalmanFilter.update`.
-
-        Returns
-        -------
-        x, y
-            The absolute state estimate (n,) and the filtered absolute output ``g(x, u_applied) + d`` (p,).
-        """
+        """:meth:`KalmanFilter.update`: the absolute state estimate (n,) and the filtered absolute output
+        ``g(x, u_applied) + d`` (p,)."""
         model, n = self.model, self._n
         y_measured = np.atleast_1d(np.asarray(y_measured, dtype=float))
         if u_applied is None:

@@ -5,9 +5,6 @@ Under ``convexify="fold"`` (the paper's eq. 21) the information term is folded i
 ``"auto"`` (just above ``r_min``), a multiple of ``r_min`` (:class:`RMinFactor`), ``"spectral"`` (a matrix ``R``
 with the same margin in every concave direction) or a number above ``r_min``. Under ``convexify="tangent"`` the
 Hessian holds only the tracking term, and ``r`` is a plain move penalty ``>= 0`` (``"auto"``: 0).
-
-:func:`choose_r` is used both when the controller is built and, where ``W`` or the model changes the Hessian, at
-every step: there a number that no longer exceeds ``r_min`` is a floor and the automatic value is used.
 """
 
 from __future__ import annotations

@@ -26,24 +26,9 @@ LIMIT_VIOLATION = "limit_violation"
 
 
 def plan_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt: float) -> str | None:
-    """Why the planned increments ``du_plan`` (flat, step-major) break the hard input limits, or None if they keep them.
-
-    Parameters
-    ----------
-    du_plan
-        The planned input increments of the horizon, ``N m`` values, step-major.
-    u_prev
-        The previous commanded input (``m`` values, absolute), to which the first increment is added.
-    limits
-        The bench limits; only the input amplitude and rate limits are hard (the output limits are soft).
-    dt
-        Sample time in seconds (the rate limit is per second).
-
-    Returns
-    -------
-    str or None
-        A one-line description of the worst violation (``limit_violation: ...``), or None.
-    """
+    """Why the planned increments ``du_plan`` (``N m`` values, step-major) from the previous command ``u_prev`` (``m``
+    absolute values) break the hard input limits (amplitude and rate; the output limits are soft) with sample time
+    ``dt``: a one-line description of the worst violation (``limit_violation: ...``), or None if they keep them."""
     u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
     reason = LimitGuard(limits, u_prev.size, dt).check(du_plan, u_prev)
     return None if reason is None else f"{LIMIT_VIOLATION}: {reason}"

@@ -414,12 +414,9 @@ class ExperimentSession:
 class _Sample(NamedTuple):
     """What an :class:`ExperimentSession` carries from one sample to the next, replaced whole by each step.
 
-    ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); the controller
-    in charge and its input limits; the sensitivity-model copy (``sim``,
-    ``copy``, with its output sensitivities; ``xi_prev`` its state sensitivities one sample earlier); the
-    measured state ``x`` now and one sample earlier; the information so far, relative (the criterion's) and
-    absolute; the last applied input and command; the last plan; the observer (a filter is replaced by a new
-    copy at each reading)."""
+    ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); ``xi_prev``: the
+    copy's state sensitivities one sample earlier; the information so far, relative (the criterion's) and absolute;
+    the observer (a filter is replaced by a new copy at each reading)."""
 
     k: int
     measured: int

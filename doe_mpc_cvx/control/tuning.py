@@ -216,10 +216,8 @@ def _next_weight(runs: list[tuple[float, float]], start: float, max_rmse: float,
 def _start(ctrl: DoeMpc, base: ClosedLoopResult, max_rmse: float) -> float:
     """``min(sqrt(q_e q_c), q_c)`` of the module docstring from the rows ``Phi_R, Phi_I`` (QP units, the information
     weighted by ``W^(1/2)``) of a new controller ``ctrl`` at ``q_I = 0`` (its rows at the start) and the information
-    ``M_k`` of the ``q_I = 0`` run ``base``; 1 where the model gives no scale (no sensitivity in the predictions).
-
-    A criterion whose ``W`` changes with the information (D, A, E) is weighed at ``M_e``, the information of an
-    experiment of the run's length whose plans spend ``e`` per sample along the stiffest tracking direction."""
+    ``M_k`` of the ``q_I = 0`` run ``base`` (``W_e`` at ``M_e`` for D, A, E); 1 where the model gives no scale (no
+    sensitivity in the predictions)."""
     qp, weight = ctrl.qp, ctrl.weight
     psi = np.asarray(base.psi).reshape(base.n_steps, len(ctrl.params), ctrl.n_outputs)
     e = max_rmse * float(np.max(base.channels.output_scale / ctrl.y_scale))  # display units -> QP units

@@ -31,10 +31,7 @@ def confirmed_optimum(H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.nda
                       working_set: np.ndarray, primal_tol: float) -> np.ndarray | None:
     """The QP's optimum if ``working_set`` is its optimal working set (module docstring), else None.
 
-    ``lower`` and ``upper`` hold the bounds of ``z`` first, then those of the rows of ``A``. The free variables and
-    the multipliers of the active rows come from one solve of their KKT system
-    ``[[H_FF, A_RF'], [A_RF, 0]] [z_F; mu_R] = [-f_F - H_FB z_B; b_R - A_RB z_B]``.
-    """
+    ``lower`` and ``upper`` hold the bounds of ``z`` first, then those of the rows of ``A``."""
     n = H.shape[0]
     on_bounds = working_set[:n]
     free = np.flatnonzero(on_bounds == 0)
