@@ -113,10 +113,8 @@ def run_closed_loop(
     plant
         The true plant; default ``model`` (no mismatch).
     retune
-        Optional hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``; if it returns a controller
-        (same parameters and horizon, e.g. rebuilt on re-estimated parameters), that controller takes over and its
-        sensitivity-model copy and the information so far are replayed over the inputs applied so far (adaptive
-        design).
+        Optional adaptive hook ``retune(k, u_applied[:k], y[:k])`` called before step ``k``: a controller it returns
+        takes over (:class:`~doe_mpc_cvx.control.session.ExperimentSession`).
     noise
         Measurement noise on what the controller sees: a standard deviation (every output), one per output or a
         covariance, in output units (Pa for the cathode), drawn from ``seed``. With noise the controller gets the

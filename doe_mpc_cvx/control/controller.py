@@ -59,7 +59,7 @@ from .qp import NO_OUTPUT_LIMIT, SLACK_CURVATURE, CompiledQp, PredictionRows, Qp
 from .safety import LimitGuard
 from .session import ExperimentSession, Observer, PlanFrom, Retune
 from .settings import BACKENDS, CONVEXIFY, OPTIONS, ControllerSettings
-from .status import StepStatus
+from .status import SOLVED_KINDS, StepStatus
 
 if TYPE_CHECKING:
     from .estimator import OutputDisturbanceFilter
@@ -70,9 +70,8 @@ __all__ = ["BACKENDS", "CLARABEL_OPTIONS", "CONVEXIFY", "CRITERIA", "HESSIAN_CON
 
 #: The step status after which a fast-path step is re-solved by the cvxpy backend (:meth:`DoeMpc._iterate`).
 FAST_PATH_RETRY = StepStatus("solver_error", "cycling")
-#: The solved statuses as text (:class:`~doe_mpc_cvx.control.status.StepStatus` kinds ``optimal`` and
-#: ``optimal_inaccurate``), as a closed-loop result's ``status`` holds them.
-SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+#: The solved statuses as text, as a closed-loop result's ``status`` holds them.
+SOLVED = SOLVED_KINDS
 #: How far inside the soft output limits (QP units, ``y_scale``) every admissible plan's predicted outputs must stay
 #: for a step to be solved without them (:meth:`DoeMpc._outputs_free`): far above round-off.
 OUTPUT_SCREEN_MARGIN = 1e-9

@@ -532,48 +532,43 @@ class _Program:
         their values in ``frozen`` (cvxpy's parameter vector, zeros elsewhere) are folded into the constant part.
         """
         try:
-            return cls._read(prog, n, kept, frozen)
+            n_con = prog.constr_size
+            folded = np.setdiff1d(np.arange(frozen.size), kept[:-1])  # the frozen columns and the trailing 1
+
+            def fold(tensor: object) -> sp.csc_array:  # the kept columns; the frozen ones' products in the last one
+                full = sp.csc_array(tensor)
+                if folded.size == 1:
+                    return full
+                constant = full[:, folded] @ frozen[folded]
+                return sp.hstack([full[:, kept[:-1]], sp.csc_array(constant[:, None])], format="csc")
+
+            a_tensor = fold(prog.A)
+            p_tensor = fold(prog.P)
+            if p_tensor[:, :-1].nnz:
+                names = ", ".join(p.name() for p in prog.parameters)
+                raise ControllerError(f"the fast backend needs a constant quadratic term, but one of ({names}) enters "
+                                      "it; use backend='cvxpy'")
+            matrix = sp.csr_array(a_tensor[: n * n_con])
+            varies = np.zeros(n * n_con, dtype=bool)
+            varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
+            n_cols = kept.size
+            return cls(
+                P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
+                q_map=fold(prog.q).toarray()[:n],
+                A=matrix[:, [-1]].toarray().reshape((n_con, n), order="F"),
+                varies=varies.reshape((n_con, n), order="F"),
+                tensor=matrix,
+                b_map=a_tensor[n * n_con :, :].toarray(),
+                lb_map=_bound_map(None if prog.lb_tensor is None else fold(prog.lb_tensor), prog.lower_bounds, n,
+                                  n_cols, -np.inf),
+                ub_map=_bound_map(None if prog.ub_tensor is None else fold(prog.ub_tensor), prog.upper_bounds, n,
+                                  n_cols, np.inf),
+                n_eq=prog.cone_dims.zero,
+            )
         except AttributeError as exc:
             raise ControllerError(f"the fast backend cannot read cvxpy {cp.__version__}'s compiled problem ({exc}); "
                                   f"it is tested with cvxpy {TESTED_CVXPY}: install that or use backend='cvxpy'"
                                   ) from None
-
-    @classmethod
-    def _read(cls, prog: object, n: int, kept: np.ndarray, frozen: np.ndarray) -> _Program:
-        n_con = prog.constr_size
-
-        folded = np.setdiff1d(np.arange(frozen.size), kept[:-1])  # the frozen columns and the trailing 1
-
-        def fold(tensor: object) -> sp.csc_array:  # the kept columns; the frozen ones' products in the last one
-            full = sp.csc_array(tensor)
-            if folded.size == 1:
-                return full
-            constant = full[:, folded] @ frozen[folded]
-            return sp.hstack([full[:, kept[:-1]], sp.csc_array(constant[:, None])], format="csc")
-
-        a_tensor = fold(prog.A)
-        p_tensor = fold(prog.P)
-        if p_tensor[:, :-1].nnz:
-            names = ", ".join(p.name() for p in prog.parameters)
-            raise ControllerError(f"the fast backend needs a constant quadratic term, but one of ({names}) enters "
-                                  "it; use backend='cvxpy'")
-        matrix = sp.csr_array(a_tensor[: n * n_con])
-        varies = np.zeros(n * n_con, dtype=bool)
-        varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
-        n_cols = kept.size
-        return cls(
-            P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
-            q_map=fold(prog.q).toarray()[:n],
-            A=matrix[:, [-1]].toarray().reshape((n_con, n), order="F"),
-            varies=varies.reshape((n_con, n), order="F"),
-            tensor=matrix,
-            b_map=a_tensor[n * n_con :, :].toarray(),
-            lb_map=_bound_map(None if prog.lb_tensor is None else fold(prog.lb_tensor), prog.lower_bounds, n, n_cols,
-                              -np.inf),
-            ub_map=_bound_map(None if prog.ub_tensor is None else fold(prog.ub_tensor), prog.upper_bounds, n, n_cols,
-                              np.inf),
-            n_eq=prog.cone_dims.zero,
-        )
 
     def block(self, rows: np.ndarray, cols: np.ndarray) -> _MatrixMap:
         """The map from ``p`` to the dense block ``A(p)[rows][:, cols]``."""

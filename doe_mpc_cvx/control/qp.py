@@ -136,8 +136,7 @@ class QpData:
         at the criterion's weight)."""
         phi_i, f_i, off_i = weighted
         return cls(tangent=tangent, H=hessian, Phi_R=rows.Phi_R, F_R=rows.F_R, Phi_I=phi_i, F_I=f_i, offset_I=off_i,
-                   T=_cumulation(horizon, n_inputs), q_R=q_R, w_I=q_I, r=r,
-                   rho=rho)
+                   T=_cumulation(horizon, n_inputs), q_R=q_R, w_I=q_I, r=r, rho=rho)
 
     def linear_term(self, state: np.ndarray, y_ref_dev: np.ndarray, plan: np.ndarray | None = None) -> np.ndarray:
         """``g`` for an augmented state and a reference (deviation, scaled units) over the horizon; with

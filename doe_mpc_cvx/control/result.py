@@ -192,10 +192,9 @@ class ClosedLoopResult:
         """The designed input as a time table for a bench that only plays schedules.
 
         One row per sample: ``t_s`` (s from the start; ``t_h`` etc. in the model's time unit) and the commanded input
-        per input, named ``<input>_<unit>``
-        from the ModelInfo (``I_A`` for the cathode), each value held from ``t_s`` until the next row's time; a
-        last row at the experiment's end holds the final command. With ``path`` the table is also written there as
-        CSV (atomically: a reader never sees half a file).
+        per input, named ``<input>_<unit>`` from the ModelInfo (``I_A`` for the cathode), each value held from ``t_s``
+        until the next row's time; a last row at the experiment's end holds the final command. With ``path`` the
+        table is also written there as CSV (atomically: a reader never sees half a file).
         """
         ch = self.channels
         u = np.asarray(self.u_cmd).reshape(self.n_steps, -1)
