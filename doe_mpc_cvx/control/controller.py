@@ -14,16 +14,9 @@ and ``W`` the weight of the optimality criterion (:func:`~doe_mpc_cvx.control.cr
 gradient at ``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex
 QP).
 
-:class:`DoeMpc` puts together pieces that each read alone:
-
-* :mod:`~doe_mpc_cvx.control.settings`: the model-independent options, checked;
-* :mod:`~doe_mpc_cvx.control.criteria`: the optimality criteria (the weight ``W``) and the prior;
-* :mod:`~doe_mpc_cvx.control.penalty`: ``r_min``, the choice of ``r`` and the Hessian it makes;
-* :mod:`~doe_mpc_cvx.control.qp`: the condensed QP (:class:`~doe_mpc_cvx.control.qp.QpData`) and its cvxpy
-  statement, compiled once (DPP: a step only sets Parameter values);
-* :mod:`~doe_mpc_cvx.control.backends`: cvxpy's ``problem.solve`` or the DAQP fast path;
-* :mod:`~doe_mpc_cvx.control.status`: the typed step status;
-* :mod:`~doe_mpc_cvx.control.safety`: every plan is checked against the hard limits, whatever the solver says.
+:class:`DoeMpc` puts together the pieces of this package (docs/architecture.md): the checked options (``settings``),
+the criteria (``criteria``), ``r`` (``penalty``), the QP and its cvxpy statement, compiled once (``qp``), its solvers
+(``backends``) and the check of every plan against the hard limits, whatever the solver says (``safety``).
 """
 
 from __future__ import annotations
@@ -66,7 +59,7 @@ from .qp import NO_OUTPUT_LIMIT, SLACK_CURVATURE, CompiledQp, PredictionRows, Qp
 from .safety import LimitGuard
 from .session import ExperimentSession, Observer, PlanFrom, Retune
 from .settings import BACKENDS, CONVEXIFY, OPTIONS, ControllerSettings
-from .status import StepStatus
+from .status import SOLVED_KINDS, StepStatus
 
 if TYPE_CHECKING:
     from .estimator import OutputDisturbanceFilter
@@ -75,11 +68,10 @@ __all__ = ["BACKENDS", "CLARABEL_OPTIONS", "CONVEXIFY", "CRITERIA", "HESSIAN_CON
            "R_AUTO_FACTOR", "R_AUTO_FLOOR", "SLACK_CURVATURE", "SOLVED", "DoeMpc", "Limits", "MpcStep", "QpData",
            "RMinFactor", "StepStatus", "criterion_weight"]
 
-#: The step status after which a fast-path step is re-solved by the cvxpy backend (:meth:`DoeMpc._solve_on`).
+#: The step status after which a fast-path step is re-solved by the cvxpy backend (:meth:`DoeMpc._iterate`).
 FAST_PATH_RETRY = StepStatus("solver_error", "cycling")
-#: The solved statuses as text (:class:`~doe_mpc_cvx.control.status.StepStatus` kinds ``optimal`` and
-#: ``optimal_inaccurate``), as a closed-loop result's ``status`` holds them.
-SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+#: The solved statuses as text, as a closed-loop result's ``status`` holds them.
+SOLVED = SOLVED_KINDS
 #: How far inside the soft output limits (QP units, ``y_scale``) every admissible plan's predicted outputs must stay
 #: for a step to be solved without them (:meth:`DoeMpc._outputs_free`): far above round-off.
 OUTPUT_SCREEN_MARGIN = 1e-9
@@ -190,8 +182,8 @@ class DoeMpc:
         self._set_model(model, disc, limits or _default_limits(model, disc.n_inputs, disc.n_outputs),
                         (sigma, y_scale, weights, prior))
         self._check_sensitive()
-        self._compile()
         self._guard = LimitGuard(self.limits, self.n_inputs, self.dt)
+        self._compile()
         self._reversal_plans = self._start_plans(s.reversal_starts, s.pulse_starts)
 
     def _set_model(self, model: LinearGreyBoxModel, disc: DiscreteSensitivityModel, limits: Limits,
@@ -214,10 +206,7 @@ class DoeMpc:
         # initial W at the steady operating point, no information so far and a zero plan
         self._weight = self._weight_at(np.zeros(self._augmented.A.shape[0]), None, np.zeros(self.n_vars))
         weighted = self._rows.weighted(self._weight)
-        self._r_min, folded, lam_max, lam = self._bound(weighted[0])
-        self._floor = R_AUTO_FLOOR * lam_max
-        self._r = choose_r(s.r, s.convexify, self._r_min, self._floor)
-        self._set_hessian(folded, lam)
+        self._set_penalty(weighted[0], strict=True)
         if self.hessian_eigenvalues[0] <= 0:
             raise HessianNotPositiveDefiniteError(self._r, self._r_min)
         self._check_conditioning(s.slack_penalty, weighted[0])
@@ -231,12 +220,10 @@ class DoeMpc:
         returns the controller.
 
         ``model`` must have the structure of :attr:`model` (same class, parameter names, inputs, outputs, states and
-        sample time; e.g. ``ctrl.model.with_parameters(V=...)``, the adaptive design's re-estimate). Everything that
-        depends on the values is recomputed exactly as a new ``DoeMpc(model, ...)`` with the same arguments would
-        (sensitivities, predictions, ``W``, ``r_min``, ``r`` by :mod:`~doe_mpc_cvx.control.penalty` and ``H``, with
-        the same checks and errors); the compiled problem keeps its statement and takes the new values of its
-        Parameters, and the fast path reduces its QP again from cvxpy's compiled program with a new DAQP model, so
-        the steps are those of the new controller. The limits, noise, weights and prior are kept.
+        sample time; e.g. ``ctrl.model.with_parameters(V=...)``, the adaptive design's re-estimate). Its steps are those
+        of a new ``DoeMpc(model, ...)`` with the same arguments, built with the same checks and errors (the compiled
+        problem takes new Parameter values, the fast path reduces its QP again); the limits, noise, weights and prior
+        are kept.
 
         Raises
         ------
@@ -260,8 +247,10 @@ class DoeMpc:
         self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
         self._set_output_bounds()
-        if self._daqp is not None:
-            self._daqp = {free: _retargeted(backends) for free, backends in self._daqp.items()}
+        if self._daqp is not None:  # the first start's QP reduced again, twins of it for the others
+            for backends in self._daqp.values():
+                backends[0].fast.retarget()
+            self._daqp = {free: _starts(backends[0], len(backends)) for free, backends in self._daqp.items()}
             self._solved_on = None
         return self
 
@@ -289,10 +278,9 @@ class DoeMpc:
         """The cvxpy problem, compiled once, and its output bounds; the fast path also compiles the problem without
         the soft output limits, which it solves at the steps where they cannot bind (:meth:`_outputs_free`). The
         backends of each are :meth:`_starts_of`."""
-        s, m = self.settings, self.n_inputs
-        u_min, u_max, du_dt_max = self.limits.inputs(m)
-        problem = partial(compile_problem, self._qp, self.horizon, m, self.n_outputs, u_min, u_max,
-                          du_dt_max * self.dt, hessian_varies=self._hessian_varies, response_varies=self.nonlinear)
+        s, guard = self.settings, self._guard
+        problem = partial(compile_problem, self._qp, self.horizon, self.n_inputs, self.n_outputs, guard.u_min,
+                          guard.u_max, guard.du_max, self._hessian_varies, self.nonlinear)
         self._compiled: CompiledQp = problem()
         if not self._compiled.problem.is_dpp():
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
@@ -301,9 +289,9 @@ class DoeMpc:
         self._set_output_bounds()
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
-        self._reach = np.arange(1, self.horizon + 1)[:, None] * (du_dt_max * self.dt)[None, :]
+        self._reach = np.arange(1, self.horizon + 1)[:, None] * guard.du_max[None, :]
         self._widest: tuple[PredictionRows | None, np.ndarray] = (None, np.empty(0))  # rows, their widest bound
-        self._screened = bool(np.all(np.isfinite(u_max - u_min)))
+        self._screened = bool(np.all(np.isfinite(guard.u_max - guard.u_min)))
         self._compiled_free = problem(output_limits=False) if s.backend == "daqp" else None
         # the fast path's backends with (False) and without (True) the soft output limits, built when first needed
         self._daqp: dict[bool, list[Backend]] | None = {} if s.backend == "daqp" else None
@@ -344,11 +332,11 @@ class DoeMpc:
         plans at the rate limit that reverse once, at times spread over the horizon, and for each rise time of
         ``pulses`` a pulse at the rate limit that returns to the previous command. None at ``q_I = 0``: without the
         information term every start's QP is the same."""
-        _, _, du_dt_max = self.limits.inputs(self.n_inputs)
-        if (reversals or pulses) and not np.all(np.isfinite(du_dt_max)):
+        move = self._guard.du_max
+        if (reversals or pulses) and not np.all(np.isfinite(move)):
             raise ControllerError("reversal_starts and pulse_starts run at the rate limit: give every input a finite "
                                   "du_dt_max, or drop them")
-        steps, move = np.arange(self.horizon)[:, None], du_dt_max * self.dt
+        steps = np.arange(self.horizon)[:, None]
         plans = []
         for switch in np.linspace(0, self.horizon, reversals, endpoint=False).round().astype(int):
             plans.append(np.where(steps < switch, 1.0, -1.0) * move)
@@ -478,16 +466,16 @@ class DoeMpc:
             fim = fim + information
         return self._criterion.weight(fim, self._trace_weights)
 
-    def _bound(self, info_rows: np.ndarray) -> tuple[float, np.ndarray, float, np.ndarray]:
-        """:func:`~doe_mpc_cvx.control.penalty.r_min` at the weighted information rows."""
-        rows = self._rows
-        return r_min(rows.tracking, rows.tracking_lambda_max, info_rows, self.q_I, self.q_R, self.dt, self.horizon)
-
-    def _set_hessian(self, folded: np.ndarray, lam: np.ndarray) -> None:
-        """``H`` at the folded matrix (with its eigenvalues ``lam`` where ``r="spectral"``) and ``r``; its
-        eigenvalues are computed when first asked for."""
-        spectral = self.settings.r == "spectral" and self.convexify == "fold"
-        self._hessian = penalised_hessian(folded, self._rows.tracking, self._r, self._floor, self.convexify,
+    def _set_penalty(self, info_rows: np.ndarray, strict: bool) -> None:
+        """``r_min`` at the weighted information rows, ``r`` (``strict``: see :func:`~.penalty.choose_r`) and ``H``
+        (:mod:`~doe_mpc_cvx.control.penalty`); ``H``'s eigenvalues are computed when first asked for."""
+        rows, s = self._rows, self.settings
+        self._r_min, folded, lam_max, lam = r_min(rows.tracking, rows.tracking_lambda_max, info_rows, s.q_I, s.q_R,
+                                                  self.dt, s.horizon)
+        self._floor = R_AUTO_FLOOR * lam_max
+        self._r = choose_r(s.r, s.convexify, self._r_min, self._floor, strict=strict)
+        spectral = s.r == "spectral" and s.convexify == "fold"
+        self._hessian = penalised_hessian(folded, rows.tracking, self._r, self._floor, s.convexify,
                                           lam if spectral else None)
         self._hessian_eigenvalues: np.ndarray | None = None
 
@@ -633,16 +621,8 @@ class DoeMpc:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False,
                            failure or StepStatus("solver_error"), float("nan"), elapsed, self._r, self._r_min)
         _, status, du, slack = best
-        return MpcStep(
-            du_plan=np.array(du),
-            u_cmd=u_prev + du[: self.n_inputs],
-            ok=True,
-            status=status,
-            slack_max=_largest_slack(slack, self.n_outputs, self._slack_to_display),
-            solve_time_s=elapsed,
-            r=self._r,
-            r_min=self._r_min,
-        )
+        return MpcStep(np.array(du), u_prev + du[: self.n_inputs], True, status,
+                       _largest_slack(slack, self.n_outputs, self._slack_to_display), elapsed, self._r, self._r_min)
 
     def _checked(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend, u_prev: np.ndarray
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
@@ -663,27 +643,22 @@ class DoeMpc:
     def _iterate(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
         """Solve the step's QP on ``backend``; under the tangent method re-linearise ``iterations`` times from
-        ``plan``."""
+        ``plan``. A fast-path solve whose DAQP working set cycled (seen at a degenerate cold start, e.g. the first
+        step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted in
+        :attr:`fast_path_retries`."""
         status, du, slack = StepStatus("solver_error"), plan, None
         for _ in range(self.iterations):
             self._step_values["g"] = self._qp.linear_term(state, ref, du)
             try:
-                status, du, slack = self._solve_on(backend)
+                status, du, slack = backend.solve(self._step_values)
+                if status == FAST_PATH_RETRY and backend is not self._cvxpy:
+                    self._fast_path_retries += 1
+                    status, du, slack = self._cvxpy.solve(self._step_values)
             except SOLVER_EXCEPTIONS as exc:
                 detail = f"{type(exc).__name__}: {exc}".splitlines()[0]
                 status, du, slack = StepStatus("solver_error", detail), None, None
             if not status.ok or du is None:
                 break
-        return status, du, slack
-
-    def _solve_on(self, backend: Backend) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
-        """One solve; a fast-path step whose DAQP working set cycled (seen at a degenerate cold start, e.g. the
-        first step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted
-        in :attr:`fast_path_retries`."""
-        status, du, slack = backend.solve(self._step_values)
-        if status == FAST_PATH_RETRY and backend is not self._cvxpy:
-            self._fast_path_retries += 1
-            return self._cvxpy.solve(self._step_values)
         return status, du, slack
 
     def _update_step_data(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> None:
@@ -693,10 +668,7 @@ class DoeMpc:
             self._weight = self._weight_at(state, information, plan)
         weighted = self._rows.weighted(self._weight)
         if self._hessian_varies:
-            self._r_min, folded, lam_max, lam = self._bound(weighted[0])
-            self._floor = R_AUTO_FLOOR * lam_max
-            self._r = choose_r(self.settings.r, self.convexify, self._r_min, self._floor, strict=False)
-            self._set_hessian(folded, lam)
+            self._set_penalty(weighted[0], strict=False)
             self._step_values["hessian_factor"] = self._step_hessian_factor()
         self._qp = self._qp_data(weighted)
         if self.nonlinear:
@@ -706,31 +678,18 @@ class DoeMpc:
               retune: Retune | None = None, observer: Observer | OutputDisturbanceFilter = "auto",
               measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied"
               ) -> ExperimentSession:
-        """Start an online experiment: an :class:`~doe_mpc_cvx.control.session.ExperimentSession` to step once per
-        sample.
-
-        ``u = session.step(y_measured, x_measured=None, u_applied=None)`` returns the next absolute command within
-        the hard limits; ``session.information`` is the information so far; ``session.result()`` the
-        :class:`~doe_mpc_cvx.control.result.ClosedLoopResult` (see :mod:`doe_mpc_cvx.control.session` for a bench loop).
-        ``reference``: absolute outputs for samples ``1 .. n_steps`` and the horizon beyond (default, the cathode
-        only: its benchmark's response); ``n_steps``: default the reference's length; ``retune``: the adaptive hook
-        of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop`; ``observer`` and ``measurement_noise``: how the
-        state is obtained when the bench measures only the outputs (a Kalman filter by default when the outputs do not
-        determine the state) and ``plan_from`` (commands rate-limited from the input the bench held, default): see
-        :class:`~doe_mpc_cvx.control.session.ExperimentSession`.
-        """
+        """Start an online experiment: an :class:`~doe_mpc_cvx.control.session.ExperimentSession` (which describes
+        the arguments; :mod:`~doe_mpc_cvx.control.session` shows a bench loop) to step once per sample, its solvers
+        built first (:meth:`prepare`)."""
         return ExperimentSession(self.prepare(), reference, n_steps=n_steps, retune=retune, observer=observer,
                                  measurement_noise=measurement_noise, plan_from=plan_from)
 
     def fallback(self, previous_plan: np.ndarray, u_prev: float | np.ndarray) -> np.ndarray:
         """The shifted previous plan, clipped to the rate and amplitude limits, for a step whose solve failed."""
         m = self.n_inputs
-        u_min, u_max, du_dt_max = self.limits.inputs(m)
         plan = np.append(np.nan_to_num(previous_plan[m:]), np.zeros(m))
-        du_max = du_dt_max * self.dt
-        first = np.clip(plan[:m], -du_max, du_max)
         u_prev = np.atleast_1d(u_prev)
-        plan[:m] = np.clip(u_prev + first, u_min, u_max) - u_prev
+        plan[:m] = self._guard.command(u_prev, plan[:m]) - u_prev
         return plan
 
 
@@ -750,13 +709,6 @@ def _largest_slack(slack: np.ndarray | None, p: int, to_display: np.ndarray | No
 def _starts(backend: DaqpBackend, n_starts: int) -> list[Backend]:
     """One backend per linearisation start: ``backend`` and its twins (a DAQP model each)."""
     return [backend, *(backend.twin() for _ in range(n_starts - 1))]
-
-
-def _retargeted(backends: list[Backend]) -> list[Backend]:
-    """The backends of a re-targeted controller: the first one's QP reduced again, twins of it for the others."""
-    first = backends[0]
-    first.fast.retarget()
-    return _starts(first, len(backends))
 
 
 def _default_limits(model: LinearGreyBoxModel, m: int, p: int) -> Limits:
