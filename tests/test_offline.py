@@ -253,9 +253,12 @@ def test_converged_flag_and_refusals(eps_qp):
         offline_optimum(MODEL, "V", max_rmse=0.0, qp=eps_qp)
 
 
-def test_move_penalty_homotopy_ends_at_a_fixed_point_of_the_problem(eps_qp):
-    """r_homotopy only chooses the basin: its result is a fixed point of (O3) with the problem's own r = 0."""
-    start = {"triangle": _eps_starts()["triangle"]}
+def test_move_penalty_homotopy_ends_at_a_fixed_point_of_the_problem():
+    """r_homotopy only chooses the basin: its result is a fixed point of (O3) with the problem's own r = 0. On 120
+    samples (the property does not depend on the length; on EPS_N = 200 the r = 0.03 stage takes 150 QPs)."""
+    n = 120
+    eps_qp = MajoriserQp(OfflineProblem.build(MODEL, "V", n_steps=n), epsilon=True)
+    start = {"triangle": _eps_starts(n)["triangle"]}
     design = offline_optimum(MODEL, "V", max_rmse=0.3, starts=start, qp=eps_qp, r_homotopy=(0.03,))
     assert design.converged and design.tracking_rmse_scaled <= 0.3 * (1 + 1e-9)
     again = offline_optimum(MODEL, "V", max_rmse=0.3, starts={"it": design.u_cmd}, qp=eps_qp)
@@ -266,7 +269,7 @@ def test_move_penalty_homotopy_ends_at_a_fixed_point_of_the_problem(eps_qp):
 
 
 def test_epsilon_front():
-    n = 120
+    n = 80
     front = offline_front(MODEL, "V", max_rmse=[0.2, 0.4], n_steps=n, starts=_eps_starts(n))
     assert front.max_rmse.tolist() == [0.2, 0.4] and front.converged.all()
     assert np.all(front.tracking_rmse_kpa <= front.max_rmse * (1 + 1e-9))
@@ -276,7 +279,7 @@ def test_epsilon_front():
 
 # --- the D-criterion (O4) -------------------------------------------------------------------------------------------
 
-D_N = 200
+D_N = 100  # 10 s: the benchmark's first ramp already informs both parameters (log det finite)
 
 
 @pytest.fixture(scope="module")
