@@ -100,32 +100,65 @@ def _loaded_after(code: str) -> tuple[list[str], subprocess.CompletedProcess[str
     return eval(line.removeprefix("LOADED ")), done
 
 
-def test_importing_the_package_loads_no_solver_table_or_plotting_library():
-    loaded, _ = _loaded_after("import doe_mpc_cvx")
-    assert loaded == []
-    loaded, _ = _loaded_after("from doe_mpc_cvx import CathodeModel, prbs")
-    assert "cvxpy" not in loaded and "matplotlib" not in loaded
+#: Runs each probe of a JSON list ``[name, code]`` in turn, each in its own namespace with its output captured and
+#: the warnings filters restored, and prints one JSON line per probe: what it printed and the heavy modules loaded.
+_PROBE_RUNNER = """
+import contextlib, io, json, sys, warnings
+for name, code in json.loads(sys.argv[1]):
+    out, err = io.StringIO(), io.StringIO()
+    with warnings.catch_warnings(), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        exec(compile(code, name, "exec"), {"__name__": "__main__"})
+    loaded = [m for m in HEAVY if m in sys.modules]
+    print(json.dumps({"name": name, "stdout": out.getvalue(), "stderr": err.getvalue(), "loaded": loaded}))
+"""
 
-
-@pytest.mark.parametrize("text, message", [
+SCHEMA_ERRORS = [
     ("study: bad\ncontroller: {horizon: -3}\n", "controller.horizon = -3"),
     ("kind: multi\nstudy: bad\nparams: [c]\nruns: []\n", "runs"),
     ("kind: validation\nstudy: bad\ndesigns: [{signal: chirp, low: 1.0e+9}]\n", "designs"),
     ("kind: pareto\nstudy: bad\nfronts: {W: {}}\n", "fronts"),
-])
-def test_validate_of_a_schema_error_loads_no_controller(tmp_path, text, message):
-    path = tmp_path / "bad.yaml"
-    path.write_text(text)
-    loaded, done = _loaded_after(f"from doe_mpc_cvx.cli import main\nprint('EXIT', main(['validate', {str(path)!r}]))")
-    assert "EXIT 2" in done.stdout
-    assert len(done.stderr.strip().splitlines()) == 1 and message in done.stderr, done.stderr
-    assert loaded == [], f"imported before the schema passed: {loaded}"
+]
 
 
-def test_help_loads_no_controller():
-    loaded, done = _loaded_after("from doe_mpc_cvx.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n"
-                                 "    pass")
-    assert "validate" in done.stdout and loaded == []
+@pytest.fixture(scope="module")
+def start_up(tmp_path_factory) -> dict[str, dict]:
+    """The start-up probes, one after the other in one fresh interpreter: ``import doe_mpc_cvx``, ``--help``,
+    ``validate`` of each file of :data:`SCHEMA_ERRORS`, and last the import of two names (which may load
+    scipy.signal). Each probe but the last must leave no heavy module loaded, so each starts from an interpreter in
+    which nothing heavy was imported either: what it loads is what it loads in an interpreter of its own (one
+    interpreter instead of seven; a heavy module a probe loads is still seen after it, and after every later one)."""
+    folder = tmp_path_factory.mktemp("start_up")
+    cli = "from doe_mpc_cvx.cli import main\n"
+    probes = [("import", "import doe_mpc_cvx"),
+              ("help", f"{cli}try:\n    main(['--help'])\nexcept SystemExit:\n    pass")]
+    for i, (text, _) in enumerate(SCHEMA_ERRORS):
+        (folder / f"bad{i}.yaml").write_text(text)
+        probes.append((f"validate{i}", f"{cli}print('EXIT', main(['validate', {str(folder / f'bad{i}.yaml')!r}]))"))
+    probes.append(("names", "from doe_mpc_cvx import CathodeModel, prbs"))
+    done = subprocess.run([sys.executable, "-c", f"HEAVY = {HEAVY!r}\n{_PROBE_RUNNER}", json.dumps(probes)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stderr == "", done.stderr  # every probe's output is in its own record
+    results = [json.loads(line) for line in done.stdout.splitlines()]
+    assert [r["name"] for r in results] == [name for name, _ in probes]
+    return {r["name"]: r for r in results}
+
+
+def test_importing_the_package_loads_no_solver_table_or_plotting_library(start_up):
+    assert start_up["import"]["loaded"] == []
+    loaded = start_up["names"]["loaded"]
+    assert "cvxpy" not in loaded and "matplotlib" not in loaded
+
+
+@pytest.mark.parametrize("case", range(len(SCHEMA_ERRORS)), ids=[m for _, m in SCHEMA_ERRORS])
+def test_validate_of_a_schema_error_loads_no_controller(start_up, case):
+    done, message = start_up[f"validate{case}"], SCHEMA_ERRORS[case][1]
+    assert "EXIT 2" in done["stdout"]
+    assert len(done["stderr"].strip().splitlines()) == 1 and message in done["stderr"], done["stderr"]
+    assert done["loaded"] == [], f"imported before the schema passed: {done['loaded']}"
+
+
+def test_help_loads_no_controller(start_up):
+    assert "validate" in start_up["help"]["stdout"] and start_up["help"]["loaded"] == []
 
 
 #: Every study of this file, by its file name in the folder of the fixture ``computed``.
