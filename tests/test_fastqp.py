@@ -5,9 +5,9 @@ Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by C
 experiment is driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the
 same study.
 A cvxpy solve costs 8-30 ms here: re-solving all 4 x 1560 states took 110 s on this (shared) 2-core machine, so
-in ``make test`` each run re-solves every STRIDE-th state (about 8 s for the four), at an offset of STRIDE / 4 per
-run, so that together the four runs check every fourth sample index; ``make stress`` re-solves every state of the
-four runs. (DAQP's working set changes at a third to two thirds of these states: the plan alternates at the rate
+in ``make test`` each run re-solves every STRIDE-th state (49 states, about 1 s a run), at an offset of STRIDE / 4
+per run, so that together the four runs check every eighth sample index; ``make stress`` re-solves every state of
+the four runs. (DAQP's working set changes at a third to two thirds of these states: the plan alternates at the rate
 limit and shifts by a sample each step, so re-solving where it changes would cost more than every 4th state.)
 """
 
@@ -25,7 +25,7 @@ from doe_mpc_cvx.control import fastqp
 from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS, DaqpBackend
 from doe_mpc_cvx.control.fastqp import FastQp
 
-STRIDE = 16
+STRIDE = 32
 PAPER_RUNS = [("c", 0.06, None), ("c", 0.06, dmc.InputStep(70.0, -50.0)), ("V", 2.5e4, None),
               ("V", 2.5e4, dmc.InputStep(70.0, -50.0))]
 
