@@ -30,7 +30,7 @@ def within_limits(u_cmd: np.ndarray, u0: float, limits: dmc.Limits, dt: float) -
 
 
 def test_battery_cell_design_from_noisy_voltages_beats_a_pulse_test_with_smaller_error_bars():
-    out = battery_cell.run(n_steps=200)
+    out = battery_cell.run(n_steps=120)  # 2 min of the 15: the comparison holds with margin (its log det +4, not +1)
     design = out["design"]
     assert design.solver_failures == 0
     assert within_limits(design.u_cmd, 0.0, battery_cell.LIMITS, 1.0)
