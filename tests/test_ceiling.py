@@ -209,7 +209,7 @@ def test_random_admissible_designs_never_exceed_the_ceiling(full_ceilings, seed,
 
 # --- the ceiling with the output limits -----------------------------------------------------------------------
 PRESSURE_CAP = dataclasses.replace(dmc.CATHODE_LIMITS, y_max=113_000.0)  # binds after ~50 samples of the fastest ramp
-N_CAP = 120
+N_CAP = 80  # the cap binds from sample ~50 on: 30 samples of bound outputs (the window is 53)
 
 
 def _full_horizon_lp(param: str, sample: int, sign: float) -> float:
@@ -240,7 +240,7 @@ def test_output_limited_bounds_contain_the_full_horizon_lp(param):
     free = information_ceiling(MODEL, param, N_CAP, PRESSURE_CAP, n_random_starts=0)
     capped = information_ceiling(MODEL, param, N_CAP, PRESSURE_CAP, n_random_starts=0, output_limits=True)
     short = information_ceiling(MODEL, param, N_CAP, PRESSURE_CAP, n_random_starts=0, window=12, output_limits=True)
-    for k in (5, 60, 100, N_CAP - 1):
+    for k in (5, 40, 60, N_CAP - 1):
         top, bottom = _full_horizon_lp(param, k, 1.0), _full_horizon_lp(param, k, -1.0)
         tol = 1e-7 * max(abs(top), abs(bottom))
         for ceil in (capped, short):  # both windows are relaxations of the full LP
