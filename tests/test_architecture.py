@@ -17,6 +17,9 @@ import pytest
 
 import doe_mpc_cvx
 
+# its module fixture is built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("architecture")
+
 PACKAGE = "doe_mpc_cvx"
 ROOT = Path(doe_mpc_cvx.__file__).parent
 
@@ -135,7 +138,10 @@ def collect_imports() -> list[Import]:
     return found
 
 
-IMPORTS = collect_imports()
+@pytest.fixture(scope="module")
+def imports() -> list[Import]:
+    """Every import of the package (parsed when a test needs it, not when an xdist worker collects this file)."""
+    return collect_imports()
 
 
 def find_cycle(edges: dict[str, set[str]]) -> list[str] | None:
@@ -186,26 +192,26 @@ def test_every_module_has_a_layer():
         layer_of(module)
 
 
-def test_the_parser_sees_the_kinds_of_import():
-    kinds = {(i.source, i.target): i.kind for i in IMPORTS}
+def test_the_parser_sees_the_kinds_of_import(imports):
+    kinds = {(i.source, i.target): i.kind for i in imports}
     assert kinds[("doe_mpc_cvx.studies.runner", "doe_mpc_cvx.studies.cache")] == "runtime"
     assert kinds[("doe_mpc_cvx.control.session", "doe_mpc_cvx.control.controller")] == "typing"
     assert kinds[("doe_mpc_cvx.control.result", "doe_mpc_cvx.plots")] == "lazy"
-    assert len(IMPORTS) > 100
+    assert len(imports) > 100
 
 
-def test_no_import_cycle_among_runtime_imports():
-    cycle = find_cycle(runtime_graph(IMPORTS))
+def test_no_import_cycle_among_runtime_imports(imports):
+    cycle = find_cycle(runtime_graph(imports))
     assert cycle is None, "import cycle: " + " -> ".join(cycle or ())
 
 
-def test_no_module_imports_a_higher_layer():
-    bad = upward(IMPORTS)
+def test_no_module_imports_a_higher_layer(imports):
+    bad = upward(imports)
     assert not bad, "imports of a higher layer:\n" + "\n".join(bad)
 
 
-def test_every_function_level_import_of_the_package_says_why_it_is_lazy():
-    bad = unmarked_lazy(IMPORTS)
+def test_every_function_level_import_of_the_package_says_why_it_is_lazy(imports):
+    bad = unmarked_lazy(imports)
     assert not bad, "function-level imports without '# lazy: <reason>':\n" + "\n".join(bad)
 
 
@@ -232,9 +238,9 @@ def test_the_checks_catch_a_violation():
     assert unmarked_lazy(fake) == ["doe_mpc_cvx.maths.signals:9: from ..errors import E"]
 
 
-def test_the_controller_pieces_import_only_the_pieces_they_build_on():
+def test_the_controller_pieces_import_only_the_pieces_they_build_on(imports):
     bad = []
-    for imp in IMPORTS:
+    for imp in imports:
         source, target = imp.source.split("."), imp.target.split(".")
         if imp.kind == "typing" or source[:2] != [PACKAGE, "control"] or source[-1] not in CONTROL_PIECES:
             continue
