@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import io
 import itertools
 import json
@@ -33,6 +34,7 @@ import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +132,14 @@ def _dump(tree: Any) -> str:
     return yaml.dump(tree, Dumper=_Dumper, sort_keys=False, allow_unicode=True)
 
 
+class _Later:
+    """A case's study file text, dumped from ``tree`` only if the case is kept (:func:`generate`): drawing a case
+    takes no random number after its tree, so a dropped case needs no text."""
+
+    def __init__(self, tree: Any) -> None:
+        self.tree = tree
+
+
 _PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
 
 
@@ -157,9 +167,15 @@ def _set_path(tree: Any, dotted: str, value: Any) -> Any:
     return tree
 
 
+@functools.cache
+def _shipped(name: str) -> dict[str, Any]:
+    """``experiments/<name>.yaml`` as parsed, read once (copy it before changing it)."""
+    return yaml.safe_load((ROOT / "experiments" / f"{name}.yaml").read_text())
+
+
 def _small_doe() -> dict[str, Any]:
     """The paper study, short: 100 samples, horizon 5, its disturbance at 5 s."""
-    tree = yaml.safe_load((ROOT / "experiments" / "paper.yaml").read_text())
+    tree = copy.deepcopy(_shipped("paper"))
     tree["n_steps"] = 100
     tree["controller"]["horizon"] = 5
     tree["sweep"]["disturbance"][1]["t"] = 5.0
@@ -176,7 +192,7 @@ def _small(kind: str) -> dict[str, Any]:
         return {"kind": "pareto", "study": "fronts", "horizon": 5, "reversal_starts": 1, "disturbances": ["none"],
                 "fronts": {"V": {"fold_q_I": [1.0e+3], "tangent_q_I": [300.0], "tangent_r": [0.3]}}}
     name = {"validation": "validation", "multi_cathode": "cathode_joint", "multi_quadtank": "quadtank"}[kind]
-    tree = yaml.safe_load((ROOT / "experiments" / f"{name}.yaml").read_text())
+    tree = copy.deepcopy(_shipped(name))
     tree["controller"]["horizon"] = 5
     if kind == "validation":
         tree["benchmark"] = {"high": 70.0, "step": 10.0, "dwell_s": 1.0, "rate_per_s": 10.0}
@@ -199,12 +215,12 @@ def _case_number(rng: random.Random) -> dict[str, Any]:
     kind, tree = _base(rng)
     for _ in range(rng.choice([1, 1, 1, 2, 3])):
         tree = _set_path(tree, rng.choice(_numbers_of(kind)), rng.choice(HOSTILE_VALUES))
-    return {"category": "numbers", "text": _dump(tree)}
+    return {"category": "numbers", "text": _Later(tree)}
 
 
 def _case_type(rng: random.Random) -> dict[str, Any]:
     tree = _set_path(_small_doe(), rng.choice(DOE_OTHERS), rng.choice(HOSTILE_VALUES))
-    return {"category": "types", "text": _dump(tree)}
+    return {"category": "types", "text": _Later(tree)}
 
 
 def _case_nesting(rng: random.Random) -> dict[str, Any]:
@@ -248,7 +264,7 @@ def _case_unknown(rng: random.Random) -> dict[str, Any]:
         tree[key] = rng.choice(HOSTILE_VALUES)
     else:
         tree[section] = {**tree[section], key: rng.choice(HOSTILE_VALUES)}
-    return {"category": "unknown", "text": _dump(tree)}
+    return {"category": "unknown", "text": _Later(tree)}
 
 
 def _case_sweep(rng: random.Random) -> dict[str, Any]:
@@ -266,13 +282,13 @@ def _case_sweep(rng: random.Random) -> dict[str, Any]:
         tree["sweep"] = rng.choice([5, "controller.q_I", [], {"controller.q_I": 5}, {"nope.q_I": [1]},
                                     {"controller": [1]}, {"controller.q_I": []}, {"study": ["a", "b"]},
                                     {"controller.q_I.x": [1]}, {"runs": [[]]}])
-    return {"category": "sweep", "text": _dump(tree)}
+    return {"category": "sweep", "text": _Later(tree)}
 
 
 def _case_name(rng: random.Random) -> dict[str, Any]:
     _, tree = _base(rng)
     tree["study"] = rng.choice(BAD_NAMES)
-    return {"category": "name", "text": _dump(tree)}
+    return {"category": "name", "text": _Later(tree)}
 
 
 def _case_file(rng: random.Random) -> dict[str, Any]:
@@ -316,7 +332,7 @@ def _case_rmse(rng: random.Random) -> dict[str, Any]:
         tree["reference"] = {"steps": [[0.0, rng.choice([110000.0, 130000.0, 150000.0, 170000.0])]]}
     if rng.random() < 0.7:
         tree.pop("sweep")
-    return {"category": "rmse", "text": _dump(tree)}
+    return {"category": "rmse", "text": _Later(tree)}
 
 
 def _case_csv(rng: random.Random) -> dict[str, Any]:
@@ -325,7 +341,7 @@ def _case_csv(rng: random.Random) -> dict[str, Any]:
     tree.pop("sweep")
     tree["reference"] = {"path": "profile.csv"}
     rows = PROFILES[rng.choice(sorted(PROFILES))]
-    return {"category": "csv", "text": _dump(tree), "profile": "t_s,y_Pa\n" + "".join(f"{t},{y}\n" for t, y in rows)}
+    return {"category": "csv", "text": _Later(tree), "profile": "t_s,y_Pa\n" + "".join(f"{t},{y}\n" for t, y in rows)}
 
 
 def _log_uniform(rng: random.Random, low: float, high: float) -> float:
@@ -342,7 +358,7 @@ def _case_in_range(rng: random.Random) -> dict[str, Any]:
             tree["reference"] = {"steps": [[0.0, value]]}
         else:
             tree = _set_path(tree, key, value)
-    return {"category": "in_range", "text": _dump(tree)}
+    return {"category": "in_range", "text": _Later(tree)}
 
 
 GENERATORS = [_case_number, _case_number, _case_number, _case_type, _case_nesting, _case_alias, _case_duplicate,
@@ -350,15 +366,19 @@ GENERATORS = [_case_number, _case_number, _case_number, _case_type, _case_nestin
               _case_in_range, _case_in_range]
 
 
-def generate(n: int, seed: int = 11) -> list[dict[str, Any]]:
-    """``n`` hostile cases, the same for the same seed; every category appears when ``n >= 17``."""
+def generate(n: int, seed: int = 11, keep: Iterable[int] | None = None) -> list[dict[str, Any]]:
+    """``n`` hostile cases, the same for the same seed; every category appears when ``n >= 17``. With ``keep``,
+    only the cases of those ids (in id order): all ``n`` are drawn, so each is the case ``generate(n)`` gives."""
     _install_resolver()
     rng = random.Random(seed)
+    kept = set(range(n) if keep is None else keep)
     cases = []
     for i in range(n):
         case = GENERATORS[i % len(GENERATORS)](rng)
-        case["id"] = i
-        cases.append(case)
+        if i in kept:
+            if isinstance(case["text"], _Later):
+                case["text"] = _dump(case["text"].tree)
+            cases.append(case | {"id": i})
     return cases
 
 

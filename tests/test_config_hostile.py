@@ -75,8 +75,7 @@ def problem(result: dict[str, Any]) -> str | None:
 
 
 def _check(ids: list[int], tmp_path: Path) -> list[dict[str, Any]]:
-    everything = generate(N_FULL)
-    cases = [everything[i] for i in ids]
+    cases = generate(N_FULL, keep=ids)  # each the case of the full campaign, only these written out
     results = run_hostile(cases, tmp_path)
     assert [r["id"] for r in results] == [c["id"] for c in cases]
     bad = {r["id"]: (r["category"], problem(r)) for r in results if problem(r)}
