@@ -11,6 +11,7 @@ The mutations are drawn by hypothesis, derandomized (the same examples at every 
 from __future__ import annotations
 
 import copy
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -69,10 +70,16 @@ def _assert_user_error(exc: DoeMpcError, path: Path) -> None:
     assert str(path) in text, text
 
 
+@functools.cache
+def _parsed(source: Path) -> Any:
+    """A shipped study file as parsed, read once (:func:`_mutate` changes a copy)."""
+    return yaml.safe_load(source.read_text())
+
+
 def check_mutation(tmp_path_factory, data) -> None:
     """One drawn mutation of a shipped study file loads or gives a one-line error naming the file."""
     source = data.draw(st.sampled_from(SHIPPED))
-    tree = yaml.safe_load(source.read_text())
+    tree = _parsed(source)
     path_in_tree = data.draw(st.sampled_from(_paths(tree)))
     action = data.draw(st.sampled_from(["replace", "delete", "unknown_key", "text"]))
     target = tmp_path_factory.mktemp("fuzz") / source.name
