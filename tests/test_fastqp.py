@@ -18,7 +18,7 @@ import dataclasses
 import cvxpy as cp
 import numpy as np
 import pytest
-from conftest import augmented_trajectory
+from conftest import HEATER_DT, augmented_trajectory, heater_reference
 
 import doe_mpc_cvx as dmc
 from doe_mpc_cvx.control import fastqp
@@ -329,23 +329,32 @@ def test_a_problem_of_a_compiled_layout_gives_the_reduced_qp_of_its_own_compilat
     assert mapped.value(compiled.du, one).tobytes() == own.value(compiled.du, other).tobytes()
 
 
-def test_controllers_of_the_same_frozen_values_share_one_reduction_and_step_as_a_fresh_one(model):
+@pytest.mark.parametrize("case", ["cathode", "heater"])
+def test_controllers_of_the_same_frozen_values_share_one_reduction_and_step_as_a_fresh_one(model, heater, case):
     """Tangent controllers that differ only in q_I have the same frozen Parameters (the Hessian factor and the
     output response): the second one takes the first one's reduced QP, mapped onto its own variables, and its
     closed loop equals, bit for bit, that of a controller reduced afresh; re-targeting one of them reduces its QP
-    again and leaves the other's as it was."""
-    kwargs = {"param": "V", "convexify": "tangent", "r": 0.3, "horizon": 30}
-    first = dmc.DoeMpc(model, q_I=10.0, **kwargs).prepare()
-    shared = dmc.DoeMpc(model, q_I=30.0, **kwargs).prepare()
+    again and leaves the other's as it was. The heater (two states, degC, dt 5 s) is measured by its output only,
+    through the session's Kalman filter."""
+    if case == "cathode":
+        plant, q_i, kwargs, run = model, 10.0, {"param": "V"}, {}
+        retargeted = model.with_parameters(V=model.V * 1.5)
+    else:
+        plant, q_i, kwargs = heater, 1e-3, {"param": ("k", "h"), "dt": HEATER_DT}
+        run = {"reference": heater_reference(60), "noise": 0.05, "seed": 3}
+        retargeted = heater.with_parameters(k=15.0)
+    kwargs |= {"convexify": "tangent", "r": 0.3, "horizon": 30}
+    first = dmc.DoeMpc(plant, q_I=q_i, **kwargs).prepare()
+    shared = dmc.DoeMpc(plant, q_I=3 * q_i, **kwargs).prepare()
     for free in (False, True):
         assert shared._starts_of(free)[0].fast._reduction is first._starts_of(free)[0].fast._reduction
-    first.retarget(model.with_parameters(V=model.V * 1.5))
+    first.retarget(retargeted)
     assert first.fast_qp._reduction is not shared.fast_qp._reduction
-    runs = [dmc.run_closed_loop(model, shared, n_steps=60)]
+    runs = [dmc.run_closed_loop(plant, shared, n_steps=60, **run)]
     fastqp._CompiledLayout._stored.clear()  # nothing to share: compiled and reduced afresh
-    runs.append(dmc.run_closed_loop(model, dmc.DoeMpc(model, q_I=30.0, **kwargs), n_steps=60))
+    runs.append(dmc.run_closed_loop(plant, dmc.DoeMpc(plant, q_I=3 * q_i, **kwargs), n_steps=60, **run))
     assert runs[0].solver_failures == 0 and runs[0].status == runs[1].status
-    assert runs[0].u_cmd.tobytes() == runs[1].u_cmd.tobytes()
+    assert runs[0].u_cmd.tobytes() == runs[1].u_cmd.tobytes() and np.any(runs[0].u_cmd != runs[0].u_cmd[0])
 
 
 def test_a_layout_key_whose_problem_does_not_match_is_compiled_afresh_and_the_store_is_bounded():
