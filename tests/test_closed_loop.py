@@ -41,7 +41,7 @@ def test_disturbed_run_solves_every_step_within_the_limits(disturbed):
     lim = res.limits
     assert res.solver_failures == 0
     # at CLARABEL_OPTIONS' tight gap, Clarabel stops a few V steps at the floating-point floor ("optimal_inaccurate")
-    assert all(s in dmc.control.controller.SOLVED for s in res.status)
+    assert all(s in dmc.control.status.SOLVED_KINDS for s in res.status)
     rate = np.abs(np.diff(np.concatenate([[50.0], res.u_cmd])))
     assert rate.max() <= lim.du_dt_max * res.dt + 1e-6
     assert res.u_cmd.min() >= lim.u_min - 1e-6 and res.u_cmd.max() <= lim.u_max + 1e-6

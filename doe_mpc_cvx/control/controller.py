@@ -59,19 +59,17 @@ from .qp import NO_OUTPUT_LIMIT, SLACK_CURVATURE, CompiledQp, PredictionRows, Qp
 from .safety import LimitGuard
 from .session import ExperimentSession, Observer, PlanFrom, Retune
 from .settings import BACKENDS, CONVEXIFY, OPTIONS, ControllerSettings
-from .status import SOLVED_KINDS, StepStatus
+from .status import StepStatus
 
 if TYPE_CHECKING:
     from .estimator import OutputDisturbanceFilter
 
 __all__ = ["BACKENDS", "CLARABEL_OPTIONS", "CONVEXIFY", "CRITERIA", "HESSIAN_COND_WARN", "QP_COND_MAX",
-           "R_AUTO_FACTOR", "R_AUTO_FLOOR", "SLACK_CURVATURE", "SOLVED", "DoeMpc", "Limits", "MpcStep", "QpData",
+           "R_AUTO_FACTOR", "R_AUTO_FLOOR", "SLACK_CURVATURE", "DoeMpc", "Limits", "MpcStep", "QpData",
            "RMinFactor", "StepStatus", "criterion_weight"]
 
 #: The step status after which a fast-path step is re-solved by the cvxpy backend (:meth:`DoeMpc._iterate`).
 FAST_PATH_RETRY = StepStatus("solver_error", "cycling")
-#: The solved statuses as text, as a closed-loop result's ``status`` holds them.
-SOLVED = SOLVED_KINDS
 #: How far inside the soft output limits (QP units, ``y_scale``) every admissible plan's predicted outputs must stay
 #: for a step to be solved without them (:meth:`DoeMpc._outputs_free`): far above round-off.
 OUTPUT_SCREEN_MARGIN = 1e-9

@@ -192,14 +192,16 @@ class FastQp:
         ``q_I`` of the tangent method) gives the same arrays: they are shared (read only), not reduced again."""
         frozen = self._frozen_vector()
         key = (self._kept_cols.tobytes(), frozen.tobytes(), tuple(sorted(self._var_cols.values())))
-        (self._reduction, recovery, self._n_z, self._data_map, self._split,
-         self._upper) = self._layout.reduction(key, lambda: self._reduced(frozen))
+        self._reduction, recovery, self._data_map = self._layout.reduction(key, lambda: self._reduced(frozen))
         self._recovery = {vid: recovery[cols] for vid, cols in self._var_cols.items()}  # this problem's variables
+        self._n_z, n_rows = self._reduction.H.shape[0], self._reduction.A.shape[0]
+        self._split = (self._n_z, 2 * self._n_z + n_rows)
+        self._upper = np.full(self._n_z + n_rows, DAQP_INF)
         self.restart()
 
     def _reduced(self, frozen: np.ndarray) -> tuple:
-        """:meth:`_reduce`'s arrays: the reduction, the recovery of each user variable (by its columns), the number
-        of reduced variables, the data map, its split and the constant upper bounds."""
+        """:meth:`_reduce`'s shared arrays: the reduction, the recovery of each user variable (by its columns) and the
+        data map."""
         prog = self._prog
         n = prog.x.size
         user = np.zeros(n, dtype=bool)
@@ -210,11 +212,9 @@ class FastQp:
         # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
         recovery = {(col, size): _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
                     for col, size in self._var_cols.values()}
-        n_z = reduced.H.shape[0]
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
-        data_map = sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map, reduced.ub_map]))
-        return (reduced, recovery, n_z, data_map, (n_z, 2 * n_z + reduced.A.shape[0]),
-                np.full(n_z + reduced.A.shape[0], DAQP_INF))
+        return reduced, recovery, sp.csr_array(np.vstack([reduced.f_map, reduced.lb_map, reduced.row_map,
+                                                          reduced.ub_map]))
 
     def restart(self) -> None:
         """A new DAQP model with an empty working set on the reduced QP, as after a build: the next solve starts cold
