@@ -191,6 +191,21 @@ def test_infinite_data_gives_a_failed_solve(model):
     assert not solution.ok and solution.status.startswith("invalid_data")
 
 
+def test_a_parameter_left_without_a_value_is_an_error_not_a_failed_step(model):
+    """The package's own refusal inside a fast solve (here a limit Parameter emptied by hand) propagates as the
+    ControllerError it is, as cvxpy's ParameterError does on the cvxpy backend, instead of ending the step as a
+    solver failure with a fallback move (ControllerError is also a ValueError, which a solver binding's numerical
+    errors are caught as)."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp", convexify="fold")
+    state = np.zeros(ctrl.augmented.A.shape[0])
+    assert ctrl.solve(state, 50.0, np.full(10, ctrl.disc.y0[0])).ok
+    for compiled in (ctrl._compiled, ctrl._compiled_free):
+        if compiled is not None:
+            compiled.parameters["u_max"].value = None
+    with pytest.raises(dmc.ControllerError, match="u_max"):
+        ctrl.solve(state, 50.0, np.full(10, ctrl.disc.y0[0]))
+
+
 def test_a_generic_dpp_qp_with_equalities_abs_and_parametric_bounds():
     """FastQp knows nothing about the MPC: a least-squares problem with norm1, equality, bounds and Parameters."""
     rng = np.random.default_rng(3)

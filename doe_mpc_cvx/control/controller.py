@@ -34,6 +34,7 @@ import numpy as np
 
 from ..errors import (
     ControllerError,
+    DoeMpcError,
     HessianNotPositiveDefiniteError,
     IllConditionedHessianWarning,
     IllConditionedQpError,
@@ -76,7 +77,9 @@ OUTPUT_SCREEN_MARGIN = 1e-9
 #: Exceptions of a solver call that end the step as a counted failure (the fallback move is applied and the
 #: exception's type and text become the step's status detail) instead of ending the experiment: the solver's own
 #: error and the numerical errors a solver binding raises (``ArithmeticError``, ``ValueError`` and numpy's
-#: ``LinAlgError``). Anything else (``TypeError``, ``AttributeError``, ...) is a programming error and propagates.
+#: ``LinAlgError``). Anything else (``TypeError``, ``AttributeError``, ...) is a programming error and propagates, and
+#: so is the package's own refusal (a :class:`~doe_mpc_cvx.errors.DoeMpcError`, such as a Parameter left without a
+#: value), although :class:`~doe_mpc_cvx.errors.ControllerError` is also a ``ValueError``.
 SOLVER_EXCEPTIONS = (cp.error.SolverError, ArithmeticError, ValueError)
 #: :class:`~doe_mpc_cvx.errors.IllConditionedHessianWarning` is emitted when ``cond(H)`` exceeds this at
 #: construction: ``lambda_min`` is computed only to about ``1e-16 cond`` relative, so above 1e10 the
@@ -652,6 +655,8 @@ class DoeMpc:
                 if status == FAST_PATH_RETRY and backend is not self._cvxpy:
                     self._fast_path_retries += 1
                     status, du, slack = self._cvxpy.solve(self._step_values)
+            except DoeMpcError:
+                raise
             except SOLVER_EXCEPTIONS as exc:
                 detail = f"{type(exc).__name__}: {exc}".splitlines()[0]
                 status, du, slack = StepStatus("solver_error", detail), None, None

@@ -7,6 +7,7 @@ input actually applied, that an :class:`~doe_mpc_cvx.control.session.ExperimentS
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -121,7 +122,7 @@ def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int =
 
     ``rows`` has one row per sample, from sample ``first_sample`` on (sample ``k`` is at ``t = k dt``).
     """
-    if np.isfinite(rows).all():  # the usual case, in one test
+    if math.isfinite(rows.sum()) or np.isfinite(rows).all():  # the usual case, in one sum
         return
     finite = np.isfinite(rows).all(axis=1)
     row = int(np.flatnonzero(~finite)[0])

@@ -319,7 +319,7 @@ class AugmentedModel:
         self, dx: np.ndarray, dxi: np.ndarray, y_dev: np.ndarray, psi_dev: np.ndarray
     ) -> np.ndarray:
         """Stack ``[dx, dxi, y~, psi~]``; ``dxi`` (P, n) and ``psi_dev`` (P, p) are per parameter."""
-        return np.concatenate([np.ravel(dx), np.ravel(dxi), np.ravel(y_dev), np.ravel(psi_dev)])
+        return np.concatenate((dx, dxi, y_dev, psi_dev), axis=None)
 
 
 @dataclass(frozen=True)
