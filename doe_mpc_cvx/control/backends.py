@@ -102,10 +102,12 @@ class DaqpBackend:
 
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         parameters = self.compiled.parameters  # a problem without output limits has no y_free, y_lo, y_hi, Phi_R
-        values = {name: value for name, value in values.items() if name in parameters}
-        self.write(values)
-        # the step's values given by id: always copied, even a reused array
-        solution = self.fast.solve({parameters[name].id: value for name, value in values.items()})
+        given = {}  # the step's values by Parameter id, stored unchecked as write() does: always copied by the solve
+        for name, value in values.items():
+            if name in parameters:
+                parameters[name].save_value(value)
+                given[parameters[name].id] = value
+        solution = self.fast.solve(given)
         status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None

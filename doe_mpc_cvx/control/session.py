@@ -207,7 +207,7 @@ class ExperimentSession:
         applied = self._applied(s, u_applied) if s.k > 0 else None
         x, y, observer = self._estimate(s, y_meas, x_meas, applied)
         if applied is not None:
-            s = self._booked(s, applied, y_meas)._replace(x=x, x_prev=s.x, observer=observer)
+            s = self._booked(s, applied, y_meas, x=x, x_prev=s.x, observer=observer)
         else:  # the experiment starts at the first measured state, at rest unless the model's start is given
             drift, drift_xi = s.sim.start_increment()
             s = s._replace(x=x, x_prev=x - drift, xi_prev=s.copy.xi - drift_xi, observer=observer)
@@ -247,7 +247,7 @@ class ExperimentSession:
         if s.finished or s.k == 0:
             raise SignalError("finish() books the interval after the last command: call step() first, once")
         y, _ = self._measurement(s, y_measured, x_measured)
-        self._state = self._booked(s, self._applied(s, u_applied), y)._replace(finished=True)
+        self._state = self._booked(s, self._applied(s, u_applied), y, finished=True)
 
     def replace_controller(self, controller: DoeMpc) -> None:
         """Hand the experiment to another controller (same parameters and horizon, e.g. rebuilt on re-estimated
@@ -398,17 +398,17 @@ class ExperimentSession:
                              "and call step() again")
         return u
 
-    def _booked(self, s: _Sample, u_applied: np.ndarray, y: np.ndarray) -> _Sample:
-        """The state with the interval that just ended booked: its applied input and the output after it (record
-        rows written, counted by the new state), the sensitivity copy advanced (eqs. 7a, 7c) and its information
-        (eq. 5)."""
+    def _booked(self, s: _Sample, u_applied: np.ndarray, y: np.ndarray, **fields: object) -> _Sample:
+        """The state with the interval that just ended booked, and ``fields`` replaced: its applied input and the
+        output after it (record rows written, counted by the new state), the sensitivity copy advanced (eqs. 7a, 7c)
+        and its information (eq. 5)."""
         n = s.measured
         self._u_applied[n], self._y[n] = u_applied, y
         copy = s.sim.advance(s.copy, u_applied)
         psi = copy.psi
         return s._replace(measured=n + 1, copy=copy, xi_prev=s.copy.xi, u_applied_prev=u_applied,
                           relative_information=s.relative_information + s.controller.information_increment(psi),
-                          information=s.information + psi @ psi.T)
+                          information=s.information + psi @ psi.T, **fields)
 
 
 class _Sample(NamedTuple):
