@@ -95,9 +95,9 @@ def test_one_backend_default_for_every_kind():
     assert DEFAULTS["backend"] == "daqp"
     assert config.ControllerConfig().backend == multi_config.ControllerChoice().backend == "daqp"
     assert controller_kwargs(multi_config.ControllerChoice())["backend"] == "daqp"
-    point = pareto.study_points(pareto_config.parse_pareto_study({"kind": "pareto", "study": "p",
-                                                                  "fronts": {"V": {"fold_q_I": [1e3]}}}, Path("p")))[2]
-    assert pareto._controller(point, CathodeModel()).backend == "daqp"
+    study = pareto_config.parse_pareto_study({"kind": "pareto", "study": "p", "fronts": {"V": {"fold_q_I": [1e3]}}},
+                                             Path("p"))
+    assert pareto._controller(pareto.study_points(study)[2], pareto.prepared(study)).backend == "daqp"
 
 
 @pytest.mark.parametrize("study", ["paper", "sweep_V", "cathode_joint", "quadtank", "validation", "pareto"])

@@ -37,7 +37,7 @@ from pydantic import (
 )
 
 from ..control.penalty import RMinFactor
-from ..control.settings import DEFAULTS
+from ..control.settings import BACKENDS, DEFAULTS, Convexify
 from ..errors import ConfigError, SignalError
 from ..keys import digest
 from ..maths.sensitivity import DEFAULT_DT
@@ -249,8 +249,14 @@ class RmseTarget(Strict):
 #: Controller options added after the committed run ids: a point's digest leaves them out at their default, so that
 #: adding an option keeps every run id and cache key.
 LATER_OPTIONS = ("pulse_starts",)
-#: A pulse start's rise time (:class:`~doe_mpc_cvx.control.settings.ControllerSettings`'s ``pulse_starts``).
-RiseTime = number(0.0, 1e9, "in the model's time unit", low_open=True)
+#: The field types of the controller options that several study kinds take as they are (what each option means:
+#: :class:`~doe_mpc_cvx.control.settings.ControllerSettings`); a kind whose range differs spells its own.
+SolverName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_]{1,40}$")]
+Backend = Literal[BACKENDS]
+#: ``pulse_starts``: rise times, each in ``(0, 1e9]`` (the controller refuses one shorter than a sample).
+PulseStarts = tuple[number(0.0, 1e9, "in the model's time unit", low_open=True), ...]
+#: ``q_R`` of a registered model (the doe and multi kinds), per output-scale unit squared.
+ScaledTrackingWeight = number(0.0, 1e6, "per output-scale unit^2")
 
 
 class ControllerConfig(Strict):
@@ -259,10 +265,8 @@ class ControllerConfig(Strict):
 
     ``r`` is ``auto``, a number (per A^2 of increment) or ``{r_min_factor: f}`` (``f`` times ``r_min``, ``f > 1``).
     ``q_I`` is a number or ``{max_rmse: e, tolerance: 0.1}`` (:class:`RmseTarget`: chosen per point by short runs).
-    Ranges: ``q_R`` 0 to 1e6, ``q_I`` 0 to 1e9, ``r`` 0 to 1e12, ``horizon`` 1 to 2000 and within the build-memory limit
-    (:func:`~doe_mpc_cvx.studies.bounds.check_controller_size`: horizon <= 527 for one input), ``sigma`` 1 Pa to 1 MPa,
-    ``slack_penalty`` 1e-3 to 1e9, ``iterations`` 1 to 50, ``reversal_starts`` 0 to the horizon, ``pulse_starts``
-    rise times in seconds (the model's time unit) of 1 sample to half the horizon.
+    Each field's type states its range; the horizon must also fit the build-memory limit
+    (:func:`~doe_mpc_cvx.studies.bounds.check_controller_size`), docs/configuration.md lists them all.
     """
 
     param: Literal["c", "V"] = "V"
@@ -271,13 +275,13 @@ class ControllerConfig(Strict):
     r: Literal["auto"] | float | RFactorConfig = DEFAULTS["r"]
     horizon: integer(1, 2000, "samples") = DEFAULTS["horizon"]
     sigma: number(1.0, 1e6, "Pa") = 1000.0
-    solver: str = Field(DEFAULTS["solver"], pattern=r"^[A-Za-z0-9_]{1,40}$")
+    solver: SolverName = DEFAULTS["solver"]
     slack_penalty: number(1e-3, 1e9, "per kPa") = DEFAULTS["slack_penalty"]
-    backend: Literal["cvxpy", "daqp"] = DEFAULTS["backend"]
-    convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
+    backend: Backend = DEFAULTS["backend"]
+    convexify: Convexify = DEFAULTS["convexify"]
     iterations: integer(1, 50, "re-linearisations per step") = DEFAULTS["iterations"]
     reversal_starts: integer(0, 2000, "extra tangent starts per step") = DEFAULTS["reversal_starts"]
-    pulse_starts: tuple[RiseTime, ...] = DEFAULTS["pulse_starts"]
+    pulse_starts: PulseStarts = DEFAULTS["pulse_starts"]
 
     @field_validator("r", mode="before")
     @classmethod
@@ -494,7 +498,7 @@ class ModelControllerConfig(ControllerConfig):
     unit per output)."""
 
     param: str | None = Field(None, pattern=r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")
-    q_R: number(0.0, 1e6, "per output-scale unit^2") = DEFAULTS["q_R"]
+    q_R: ScaledTrackingWeight = DEFAULTS["q_R"]
     sigma: number(0.0, 1e300, low_open=True, optional=True) = None
     slack_penalty: number(1e-3, 1e9, "per output-scale unit") = DEFAULTS["slack_penalty"]
 
@@ -770,10 +774,6 @@ def validated(schema: type[_M], tree: Any, path: Path, where: str = "", **contex
         raise one_line_error(path, where, exc, schema) from None
 
 
-def _validate_run(tree: dict[str, Any], path: Path, where: str, point_type: type[_M]) -> _M:
-    return validated(point_type, tree, path, where, base_dir=path.parent)
-
-
 def _same_kind(override: dict[str, Any], path: Path, where: str, kind: str | None) -> dict[str, Any]:
     """A run's override in the form :func:`split_model_section` gives; a run that names another model kind than the
     study's is one line (a study's points share their model, its table's columns and figures)."""
@@ -861,7 +861,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
     base_raw = {k: v for k, v in raw.items() if k not in STUDY_KEYS}
     base_raw, kind = split_model_section(base_raw, path, "")
     point_type: type[RunConfig | ModelRunConfig] = RunConfig if kind in (None, "cathode") else ModelRunConfig
-    base = _validate_run(base_raw, path, "", point_type)
+    base = validated(point_type, base_raw, path, base_dir=path.parent)
     runs_raw = raw.get("runs") or [{}]
     if not isinstance(runs_raw, list) or not all(isinstance(r, dict) for r in runs_raw):
         raise ConfigError(
@@ -872,7 +872,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
     points: list[RunConfig | ModelRunConfig] = []
     checked: dict[str, None] = {}
     for i, override in enumerate(runs_raw):
-        run = _validate_run(_deep_merge(base_raw, override), path, f"runs[{i}]", point_type)
+        run = validated(point_type, _deep_merge(base_raw, override), path, f"runs[{i}]", base_dir=path.parent)
         for combo in itertools.product(*sweep.values()):
             tree = run.model_dump(mode="python")
             for key, value in zip(sweep, combo, strict=True):
@@ -880,7 +880,7 @@ def study_from_dict(raw: Any, path: str | Path = "<config>") -> StudyConfig:
                     tree = _set_dotted(tree, key, value)
                 except KeyError:
                     raise ConfigError(f"{path}: sweep.{key}: not a key of the run configuration") from None
-            point = _validate_run(tree, path, "sweep", point_type).named(id_keys(tuple(sweep)))
+            point = validated(point_type, tree, path, "sweep", base_dir=path.parent).named(id_keys(tuple(sweep)))
             if isinstance(point, ModelRunConfig):
                 _check_model_point(point, base, path, f"runs[{i}]" if raw.get("runs") else "", tuple(sweep),
                                    checked)

@@ -203,11 +203,6 @@ class Experiment:
         kwargs = controller_kwargs(self.config.controller, self.limits)
         return kwargs if self.config.cathode else kwargs | {"dt": self.dt}
 
-    def information_weight(self) -> float:
-        """``controller.q_I``; for ``{max_rmse: e}`` the weight :attr:`information_search` found."""
-        q_i = self.config.controller.q_I
-        return q_i if not isinstance(q_i, RmseTarget) else self.information_search.q_I  # type: ignore[union-attr]
-
     @cached_property
     def information_search(self) -> InformationWeight | None:
         """For ``q_I: {max_rmse: e}``, the search of the weight whose run of this experiment tracks with an RMSE in
@@ -230,23 +225,18 @@ class Experiment:
             disturbance=self.disturbance, max_runs=max_runs, q_max=MAX_Q_I)
 
     def controller(self, q_I: float | None = None) -> DoeMpc:
-        """The compiled DOE MPC of this experiment at ``q_I`` (default :meth:`information_weight`); raises
-        :class:`~doe_mpc_cvx.errors.ControllerError`."""
+        """The compiled DOE MPC of this experiment at ``q_I`` (default ``controller.q_I``, for ``{max_rmse: e}`` the
+        weight :attr:`information_search` found); raises :class:`~doe_mpc_cvx.errors.ControllerError`."""
         from ..control.controller import DoeMpc  # lazy: cvxpy, only when a point is computed (not read from a cache)
 
-        q_i = self.information_weight() if q_I is None else q_I
-        return DoeMpc(self.model, q_I=q_i, **self.controller_settings())  # type: ignore[arg-type]
-
-    def benchmark_applied(self) -> np.ndarray:
-        """The benchmark's input under this experiment's disturbance, open loop (read-only)."""
-        return self._benchmark[0]
-
-    def benchmark_fisher(self) -> float:
-        """The plant's Fisher information of the controller's parameter for :meth:`benchmark_applied` (eq. 5)."""
-        return self._benchmark[1]
+        if q_I is None:
+            q_I = self.information_search.q_I if self.information_search is not None else self.config.controller.q_I
+        return DoeMpc(self.model, q_I=q_I, **self.controller_settings())  # type: ignore[arg-type]
 
     @cached_property
-    def _benchmark(self) -> tuple[np.ndarray, float]:
+    def benchmark(self) -> tuple[np.ndarray, float]:
+        """The benchmark's input under this experiment's disturbance, open loop (read-only), and the plant's Fisher
+        information of the controller's parameter for it (eq. 5)."""
         c = self.config
         if isinstance(c, ModelRunConfig):
             applied = applied_current(self.benchmark_u, self.disturbance, self.limits, self.dt)

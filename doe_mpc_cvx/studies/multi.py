@@ -135,9 +135,11 @@ def study_key(config: MultiStudyConfig) -> str:
     return digest(data if source is None else data | {"model_source": source})
 
 
-def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object], np.ndarray | None,
-                                                                np.ndarray | None]:
-    """One design of the study (in a worker process): its summary row and its applied input and outputs."""
+def _run_design(task: tuple[MultiStudyConfig, int]) -> tuple[int, dict[str, object], np.ndarray | None,
+                                                             np.ndarray | None]:
+    """One design ``(study, index)`` of the study (an executor's point, in a worker process): its index (outcomes
+    come in any order), its summary row and its applied input and outputs."""
+    config, index = task
     setting = _setting(config)
     run, c = config.runs[index], config.controller
     model, n = setting.model, setting.u_bench.shape[0]
@@ -148,24 +150,17 @@ def _run_design(config: MultiStudyConfig, index: int) -> tuple[dict[str, object]
         ctrl = _controller(setting, index)
         res = run_closed_loop(model, ctrl, reference=setting.reference, n_steps=n)
     except DoeMpcError as exc:
-        return row | {"error": str(exc)}, None, None
+        return index, row | {"error": str(exc)}, None, None
     u, y = np.asarray(res.u).reshape(n, -1), np.asarray(res.y).reshape(n, -1)
     # the closed loop's sensitivities already are those of the applied input, when its parameters are the study's
     stats = fim_stats(setting.fim_from(res.psi) if params == list(config.params) else setting.fim_of(u))
-    return row | stats | {
+    return index, row | stats | {
         "logdet_gain_vs_benchmark": stats["logdet"] - fim_stats(setting.bench_fim)["logdet"],
         "tracking_rmse": _fmt(res.tracking_rmse / setting.sigma),
         "outputs_within_limits": setting.within_limits(y, 1e-6),
         "solver_failures": res.solver_failures, "n_steps": res.n_steps,
         "solve_ms_median": float(np.median(res.solve_times_s) * 1e3),
     }, u, y
-
-
-def _design_task(task: tuple[MultiStudyConfig, int]) -> tuple[int, dict[str, object], np.ndarray | None,
-                                                            np.ndarray | None]:
-    """:func:`_run_design` as an executor's point: ``(index, row, u, y)``, so that outcomes in any order find
-    their design."""
-    return (task[1], *_run_design(*task))
 
 
 def _controller(setting: _Setting, index: int) -> DoeMpc:
@@ -209,7 +204,7 @@ def _compute(config: MultiStudyConfig, options: RunOptions) -> _Computed:
     # queued first, they are not the last ones left running on one core while the others idle
     order = sorted(range(len(config.runs)), key=lambda i: not lookup(config.runs[i].criterion).varies)
     tasks = [(config, i) for i in order]
-    for index, *outcome in run_points(_design_task, tasks, options, config.study):  # a core per design
+    for index, *outcome in run_points(_run_design, tasks, options, config.study):  # a core per design
         found[index] = tuple(outcome)  # type: ignore[assignment]
     outcomes = [found[i] for i in range(len(config.runs))]
     rows += [row for row, _, _ in outcomes]
@@ -230,10 +225,6 @@ class _Computed:
     dt: float = 0.1
 
 
-def _entries(folder: Path) -> EntryCache:
-    return EntryCache(folder / "cache", root=folder)
-
-
 def _store(computed: _Computed, folder: Path, key: str) -> None:
     """Cache a study's result as one entry: its rows, units and the trajectories' shapes, and the trajectories."""
     shapes = {name: [list(u.shape), list(y.shape)] for name, (u, y) in computed.trajectories.items()}
@@ -241,7 +232,7 @@ def _store(computed: _Computed, folder: Path, key: str) -> None:
               for kind, values in (("u", u), ("y", y))}
     data = {"rows": computed.rows, "trajectories": shapes, "output_units": computed.output_units,
             "time_unit": computed.time_unit, "dt": computed.dt}
-    _entries(folder).store(key, data, arrays)
+    EntryCache(folder / "cache", root=folder).store(key, data, arrays)
 
 
 def _shapes(record: Any) -> dict[str, tuple[int, ...]]:
@@ -294,7 +285,7 @@ def _cached(config: MultiStudyConfig, folder: Path, key: str) -> _Computed | Non
     """The cached result of a study, or None if there is none or it was discarded (:meth:`EntryCache.load` and
     :func:`_check_record`: one warning line, and the study is computed again)."""
     n_runs = 1 + len(config.runs)
-    found = _entries(folder).load(key, _shapes, max_bytes=2**20 + 2**12 * n_runs,
+    found = EntryCache(folder / "cache", root=folder).load(key, _shapes, max_bytes=2**20 + 2**12 * n_runs,
                                   check=lambda record, arrays: _check_record(config, record, arrays))
     if found is None:
         return None

@@ -12,7 +12,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field
 
-from ..control.settings import DEFAULTS
+from ..control.criteria import Criterion
+from ..control.settings import DEFAULTS, Convexify
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES, polarization_length
 from ..models import CathodeModel
@@ -21,7 +22,7 @@ from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from ..models.quadtank import TANK_HEIGHT_CM, steady_levels
 from ..models.quadtank import V0 as QUADTANK_V0
 from .bounds import MAX_POINTS, CrossFieldError, check_controller_size, integer, number
-from .config import ModelConfig, StudyName, validated
+from .config import Backend, ModelConfig, ScaledTrackingWeight, SolverName, StudyName, validated
 from .model_section import (
     BenchmarkChoice,
     LimitsChoice,
@@ -34,7 +35,12 @@ from .model_section import (
 from .schema import Strict, one_line
 from .studyfile import read_yaml
 
-InputPenalty = number(0.0, 1e12)
+#: ``r`` of the multi kind: ``auto``, ``spectral`` or a number.
+Penalty = Literal["auto", "spectral"] | number(0.0, 1e12)
+#: ``horizon`` of the multi and Pareto kinds (the doe kind's goes to 2000).
+Horizon = integer(1, 500, "samples")
+#: ``q_I`` of the multi and Pareto kinds.
+Weight = number(0.0, 1e9)
 
 
 class ControllerChoice(Strict):
@@ -42,13 +48,13 @@ class ControllerChoice(Strict):
     says, with its default. ``prior: benchmark`` linearises D, A, E around the benchmark's information (see
     :class:`~doe_mpc_cvx.control.controller.DoeMpc`), a number ``s`` around ``s I``."""
 
-    q_R: number(0.0, 1e6, "per output-scale unit^2") = DEFAULTS["q_R"]
-    horizon: integer(1, 500, "samples") = DEFAULTS["horizon"]
-    r: Literal["auto", "spectral"] | InputPenalty = DEFAULTS["r"]
-    solver: str = Field(DEFAULTS["solver"], pattern=r"^[A-Za-z0-9_]{1,40}$")
+    q_R: ScaledTrackingWeight = DEFAULTS["q_R"]
+    horizon: Horizon = DEFAULTS["horizon"]
+    r: Penalty = DEFAULTS["r"]
+    solver: SolverName = DEFAULTS["solver"]
     prior: number(1e-12, 1e12) | Literal["benchmark"] = 1.0
-    backend: Literal["cvxpy", "daqp"] = DEFAULTS["backend"]
-    convexify: Literal["fold", "tangent"] = DEFAULTS["convexify"]
+    backend: Backend = DEFAULTS["backend"]
+    convexify: Convexify = DEFAULTS["convexify"]
 
 
 class MultiRun(Strict):
@@ -56,11 +62,11 @@ class MultiRun(Strict):
     its own input penalty ``r``."""
 
     name: StudyName
-    criterion: Literal["trace", "D", "A", "E"] = "D"
+    criterion: Criterion = "D"
     params: tuple[str, ...] | None = None
-    q_I: number(0.0, 1e9)
+    q_I: Weight
     weights: tuple[number(0.0, 1e6, low_open=True), ...] | None = None
-    r: Literal["auto", "spectral"] | InputPenalty | None = None
+    r: Penalty | None = None
 
 
 class MultiStudyConfig(Strict):

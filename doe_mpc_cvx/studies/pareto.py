@@ -214,22 +214,20 @@ def study_points(config: ParetoConfig) -> list[ParetoPoint]:
     return points
 
 
-def _controller_options(point: ParetoPoint, model: Any, limits: Limits | None, dt: float | None) -> dict[str, Any]:
-    """The :class:`DoeMpc` keywords, all but ``q_I``, of a ``fold``, ``tangent`` or ``tangent_multistart`` point
-    (default: the model's limits and sample time)."""
-    multistart = point.method == "tangent_multistart"
+def _controller_options(point: ParetoPoint, s: _Setting) -> dict[str, Any]:
+    """The :class:`DoeMpc` keywords, all but ``q_I``, of a ``fold``, ``tangent`` or ``tangent_multistart`` point of
+    the study ``s``: the fold's ``r`` automatic, the tangent's absolute, the extra starts of the multi-start front
+    only."""
     options: dict[str, Any] = {"r": "auto", "convexify": "fold"} if point.method == "fold" else {
         "r": point.r, "convexify": "tangent"}
-    options |= {"reversal_starts": point.reversal_starts if multistart else 0,
-                "pulse_starts": point.pulse_starts if multistart else ()}
-    if dt is not None:
-        options["dt"] = dt
-    return controller_kwargs(point, limits or model.default_limits(), **options)
+    if point.method != "tangent_multistart":
+        options |= {"reversal_starts": 0, "pulse_starts": ()}
+    return controller_kwargs(point, s.limits, dt=s.dt, **options)
 
 
-def _controller(point: ParetoPoint, model: Any, limits: Limits | None = None, dt: float | None = None) -> DoeMpc:
+def _controller(point: ParetoPoint, s: _Setting) -> DoeMpc:
     """The online design of a point of weight ``q_I``."""
-    return build_controller(model, point, q_I=point.q_I, **_controller_options(point, model, limits, dt))
+    return build_controller(s.model, point, q_I=point.q_I, **_controller_options(point, s))
 
 
 @dataclass(frozen=True)
@@ -345,8 +343,7 @@ def check_pareto_study(config: ParetoConfig) -> list[str]:
     except DoeMpcError as exc:
         return [str(exc)]
     def build(point: ParetoPoint) -> DoeMpc:
-        options = _controller_options(point, s.model, s.limits, s.dt)
-        return build_controller(s.model, point, q_I=0.0 if point.targets else point.q_I, **options)
+        return _controller(replace(point, q_I=0.0) if point.targets else point, s)
 
     return refusals([p for p in study_points(config) if p.method in ONLINE], build, ParetoPoint.label, "point")
 
@@ -404,7 +401,7 @@ def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[l
 
             answers = information_weights_for_rmse(
                 s.model, point.targets, reference=s.reference, n_steps=s.n_steps, tolerance=point.tolerance,
-                controller=_controller_options(point, s.model, s.limits, s.dt), disturbance=disturbance,
+                controller=_controller_options(point, s), disturbance=disturbance,
                 q_max=MAX_Q_I)
             for i, answer in enumerate(answers):
                 rows[i]["q_I"] = answer.q_I
@@ -412,13 +409,13 @@ def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[l
                     rows[i]["note"] = f"unreachable: q_I = 0 already tracks at {answer.rmse:.4g}"
                     continue
                 r = point.r if point.method != "fold" else _controller(
-                    replace(point, q_I=answer.q_I), s.model, s.limits, s.dt).r  # the fold's r: r_min's, per q_I
+                    replace(point, q_I=answer.q_I), s).r  # the fold's r: r_min's, per q_I
                 fill_run(i, answer.result, r)
                 if not answer.within_tolerance:
                     rows[i]["note"] = ("loose: the largest weight tracks below the band" if answer.loose else
                                        "the RMSE jumps across the band here")
         else:
-            ctrl = _controller(point, s.model, s.limits, s.dt)
+            ctrl = _controller(point, s)
             fill_run(0, run_closed_loop(s.model, ctrl, disturbance, s.reference, s.n_steps), ctrl.r)
     except DoeMpcError as exc:
         for row in rows:

@@ -15,9 +15,9 @@ from ..control.settings import DEFAULTS
 from ..errors import ConfigError
 from ..maths.signals import MAX_SAMPLES
 from .bounds import CrossFieldError, check_controller_size, integer, number
-from .config import UNION_TAGS, RiseTime, StudyName, validated
+from .config import UNION_TAGS, PulseStarts, StudyName, validated
 from .model_section import BenchmarkChoice, LimitsChoice, MultiModelConfig, ReferenceSteps, check_benchmark
-from .multi_config import _model_outline, check_model_section
+from .multi_config import Horizon, Weight, _model_outline, check_model_section
 from .schema import Strict, one_line
 
 if TYPE_CHECKING:
@@ -32,8 +32,6 @@ FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "horizon", "max_r
                  "start", "iterations", "note", "error")
 #: The columns of a model other than the cathode: RMSE and slack in the outputs' QP units (``y / output_scale``).
 MODEL_FRONT_COLUMNS = tuple(c.removesuffix("_kpa") for c in FRONT_COLUMNS)
-Weight = number(0.0, 1e9)
-Horizon = integer(1, 500, "samples")
 Penalty = number(0.0, 1e12, "per input unit^2")
 #: The keys that describe the experiment of a model other than the cathode (the cathode runs on its own).
 EXPERIMENT_KEYS = ("dt", "n_steps", "benchmark", "reference", "limits")
@@ -125,7 +123,7 @@ class ParetoConfig(ParetoModel):
     q_R: number(0.0, 1e6, "per squared output unit (kPa for the cathode)", low_open=True) = DEFAULTS["q_R"]
     horizon: Horizon = DEFAULTS["horizon"]
     reversal_starts: integer(0, 50, "starts") = 5
-    pulse_starts: tuple[RiseTime, ...] = ()
+    pulse_starts: PulseStarts = DEFAULTS["pulse_starts"]
     disturbances: tuple[Literal["none"] | StepDisturbance, ...] = ("none",)
     fronts: dict[str, FrontGrid] = Field(min_length=1)
     offline: OfflineChoice = OfflineChoice()

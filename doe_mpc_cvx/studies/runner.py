@@ -76,8 +76,7 @@ def run_experiment(config: Point) -> RunOutcome:
     except DoeMpcError as exc:
         row["error"] = str(exc)
         return RunOutcome(config, row, None, None)
-    bench_u = exp.benchmark_applied()
-    fisher_bench = exp.benchmark_fisher()
+    bench_u, fisher_bench = exp.benchmark
     solve_ms = result.solve_times_s * 1e3
     row |= {
         "warning": "; ".join(run_warnings(exp, result)),
