@@ -43,7 +43,7 @@ from .config import (
     model_parts,
     read_profile,
 )
-from .model_section import ReferenceSteps, benchmark_input, reference_output, series
+from .model_section import ReferenceSteps, benchmark_input, reference_output, reference_steps, series
 from .mpc import controller_kwargs
 
 if TYPE_CHECKING:
@@ -83,9 +83,8 @@ def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarra
         return _benchmark_response(config.model, config.benchmark, config.n_steps)
     t = (np.arange(benchmark_u.size + config.controller.horizon) + 1) * DEFAULT_DT
     if ref.kind == "steps":
-        times, values = np.array(ref.steps, dtype=float).T
-        index = np.searchsorted(times, t + 1e-9, side="right") - 1
-        return np.where(index >= 0, values[np.maximum(index, 0)], model.operating_point().y0[0])
+        return reference_steps(ReferenceSteps(steps=ref.steps), model.operating_point().y0, np.ones(1), t.size,
+                               DEFAULT_DT)[:, 0]
     times, values = read_profile(ref.path)
     return np.interp(t, times, values)
 
@@ -144,16 +143,6 @@ def model_setting(config: ModelRunConfig) -> tuple[ModelParts, np.ndarray]:
     return _model_setting(key, model_source_digest(config.model.kind))
 
 
-def _model_reference(config: ModelRunConfig, model: LinearGreyBoxModel, benchmark_u: np.ndarray, dt: float
-                     ) -> np.ndarray:
-    """A registered model's reference (absolute outputs, (N,) for one output): the model's response to the
-    benchmark, its operating point, or steps for samples ``1 .. n`` and the horizon's preview."""
-    ref = config.reference
-    y = reference_output(ref.kind if ref.steps is None else ReferenceSteps(steps=ref.steps), model, benchmark_u, dt,
-                         preview=config.controller.horizon)
-    return _read_only(y[:, 0].copy() if y.shape[1] == 1 else y)
-
-
 def input_step(disturbance: DisturbanceConfig | ModelDisturbanceConfig | None) -> InputStep | None:
     """The input step of a run's ``disturbance`` section (None: undisturbed)."""
     return None if disturbance is None else InputStep(t=disturbance.t, amplitude=disturbance.amplitude)
@@ -180,10 +169,15 @@ class Experiment:
 
     @cached_property
     def reference(self) -> np.ndarray:
-        """Absolute output reference for samples ``1 .. n`` and the horizon's preview (:func:`reference_for`)."""
-        if isinstance(self.config, ModelRunConfig):
-            return _model_reference(self.config, self.model, self.benchmark_u, self.dt)
-        return reference_for(self.config, self.model, self.benchmark_u)  # type: ignore[arg-type]
+        """Absolute output reference for samples ``1 .. n`` and the horizon's preview: the cathode's
+        (:func:`reference_for`), or a registered model's response to the benchmark, its operating point or steps
+        (:func:`~doe_mpc_cvx.studies.model_section.reference_output`; (N,) for one output)."""
+        if not isinstance(self.config, ModelRunConfig):
+            return reference_for(self.config, self.model, self.benchmark_u)
+        ref = self.config.reference
+        y = reference_output(ref.kind if ref.steps is None else ReferenceSteps(steps=ref.steps), self.model,
+                             self.benchmark_u, self.dt, preview=self.config.controller.horizon)
+        return _read_only(y[:, 0].copy() if y.shape[1] == 1 else y)
 
     @classmethod
     def from_config(cls, config: Point) -> Experiment:

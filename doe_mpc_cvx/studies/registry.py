@@ -106,19 +106,14 @@ STUDY_KINDS: dict[str, StudyKind] = {
 }
 
 
-def kind_of_table(table: pd.DataFrame, path: Path | str) -> StudyKind:
-    """The kind whose summary ``table`` is (by its :attr:`StudyKind.marker` column)."""
-    for kind in STUDY_KINDS.values():
-        if kind.marker in table:
-            return kind
-    raise ConfigError(f"{path}: not the summary table of a study kind ({', '.join(STUDY_KINDS)})")
-
-
 def show_table(table: pd.DataFrame, path: Path | str, kind: StudyKind | None = None) -> str:
-    """The columns of a summary table that ``doe-mpc show`` prints, as text (numbers to four digits)."""
+    """The columns of a summary table that ``doe-mpc show`` prints, as text (numbers to four digits); ``kind``
+    default: the kind whose summary ``table`` is (by its :attr:`StudyKind.marker` column)."""
     import pandas as pd  # lazy: half a second of import, only for `show`
 
-    kind = kind or kind_of_table(table, path)
+    kind = kind or next((kind for kind in STUDY_KINDS.values() if kind.marker in table), None)
+    if kind is None:
+        raise ConfigError(f"{path}: not the summary table of a study kind ({', '.join(STUDY_KINDS)})")
     with pd.option_context("display.width", 200, "display.max_columns", None, "display.max_colwidth", 60):
         return table[kind.show_columns(table)].to_string(index=False, na_rep="", float_format=lambda v: f"{v:.4g}")
 
