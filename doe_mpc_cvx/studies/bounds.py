@@ -21,7 +21,7 @@ from pydantic import BeforeValidator
 MAX_POINTS = 10_000
 #: The largest information weight a doe study takes (``controller.q_I``, and the one ``{max_rmse: e}`` may choose).
 MAX_Q_I = 1e9
-#: Controller build memory refused above this estimate (bytes), see :func:`controller_memory_bytes`.
+#: Controller build memory refused above this estimate (bytes), see :func:`check_controller_size`.
 MAX_CONTROLLER_BYTES = 1_000_000_000
 #: Peak memory of building a controller per squared decision variable (horizon x inputs)^2, from its build at
 #: horizons 200 and 400 (daqp backend, one input).
@@ -36,10 +36,6 @@ class CrossFieldError(ValueError):
         self.key = key
         self.value = value
         self.message = message
-
-
-def _interval(low: float, high: float, low_open: bool) -> str:
-    return f"{'(' if low_open else '['}{low:g}, {high:g}]"
 
 
 def _is_plain_number(value: Any) -> bool:
@@ -63,7 +59,7 @@ def _type_problem(value: Any, wanted: str) -> str:
 def checked_number(value: Any, low: float, high: float, unit: str, low_open: bool, optional: bool) -> Any:
     if value is None and optional:
         return None
-    allowed = f"a finite number in {_interval(low, high, low_open)}{' ' + unit if unit else ''}"
+    allowed = f"a finite number in {'(' if low_open else '['}{low:g}, {high:g}]{' ' + unit if unit else ''}"
     if not _is_plain_number(value):
         raise ValueError(_type_problem(value, allowed))
     try:
@@ -101,15 +97,11 @@ def integer(low: int, high: int, unit: str = "", *, optional: bool = False) -> A
     return Annotated[kind, BeforeValidator(lambda v: _checked_integer(v, low, high, unit, optional))]
 
 
-def controller_memory_bytes(horizon: int, n_inputs: int) -> int:
-    """Estimated peak memory of building a :class:`~doe_mpc_cvx.control.controller.DoeMpc` (see
-    :data:`BYTES_PER_VARIABLE_SQUARED`)."""
-    return BYTES_PER_VARIABLE_SQUARED * (horizon * n_inputs) ** 2
-
-
 def check_controller_size(horizon: int, n_inputs: int, key: str = "controller.horizon") -> None:
-    """Raise :class:`CrossFieldError` at ``key`` if the controller's estimated build memory exceeds the limit."""
-    need = controller_memory_bytes(horizon, n_inputs)
+    """Raise :class:`CrossFieldError` at ``key`` if the estimated peak memory of building the
+    :class:`~doe_mpc_cvx.control.controller.DoeMpc` (:data:`BYTES_PER_VARIABLE_SQUARED` per squared decision
+    variable) exceeds :data:`MAX_CONTROLLER_BYTES`."""
+    need = BYTES_PER_VARIABLE_SQUARED * (horizon * n_inputs) ** 2
     if need > MAX_CONTROLLER_BYTES:
         largest = math.isqrt(MAX_CONTROLLER_BYTES // BYTES_PER_VARIABLE_SQUARED) // n_inputs
         raise CrossFieldError(key, horizon, (

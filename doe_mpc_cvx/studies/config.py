@@ -67,20 +67,16 @@ from .model_section import (
 from .schema import Strict, one_line
 from .studyfile import read_capped, read_yaml
 
-# Physical ranges of the cathode's parameters (around the defaults of ``CathodeModel``); plant mismatch uses the same.
-NozzleCoefficient = number(*CATHODE_RANGES["c"])
-CathodeVolume = number(*CATHODE_RANGES["V"])
+#: A current in the cathode's range (A).
 Current = number(*CATHODE_RANGES["u0"])
 
 
 class ModelConfig(Strict):
     """Keywords of :class:`~doe_mpc_cvx.models.CathodeModel` (its defaults), each in the physical range the model
-    itself checks (:data:`~doe_mpc_cvx.models.cathode.CATHODE_RANGES`): ``c`` 1e-12 to 1e-2 kg/(s Pa), ``V`` 1e-6 to
-    100 m^3, ``T`` 200 to 500 K, ``stoichiometry`` 1 to 20, ``n_cells`` 1 to 10,000, ``u0`` 0 to 10 kA, ``p_atm`` 30
-    to 200 kPa."""
+    itself checks (:data:`~doe_mpc_cvx.models.cathode.CATHODE_RANGES`)."""
 
-    c: NozzleCoefficient = 4.665e-7
-    V: CathodeVolume = 0.01
+    c: number(*CATHODE_RANGES["c"]) = 4.665e-7
+    V: number(*CATHODE_RANGES["V"]) = 0.01
     T: number(*CATHODE_RANGES["T"]) = 343.15
     stoichiometry: number(*CATHODE_RANGES["stoichiometry"]) = 2.0
     n_cells: integer(*CATHODE_RANGES["n_cells"]) = 96
@@ -89,10 +85,11 @@ class ModelConfig(Strict):
 
 
 class PlantConfig(Strict):
-    """The true plant's parameters where they differ from the controller's guess (plant-model mismatch)."""
+    """The true plant's parameters where they differ from the controller's guess (plant-model mismatch), in the
+    model's ranges."""
 
-    c: number(1e-12, 1e-2, "kg/(s Pa)", optional=True) = None
-    V: number(1e-6, 100.0, "m^3", optional=True) = None
+    c: number(*CATHODE_RANGES["c"], optional=True) = None
+    V: number(*CATHODE_RANGES["V"], optional=True) = None
 
 
 class BenchmarkConfig(Strict):

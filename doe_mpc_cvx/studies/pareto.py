@@ -147,8 +147,9 @@ def _section(setting: str) -> ParetoModel:
 
 
 def _setting_of(config: ParetoConfig) -> tuple[str, str | None]:
-    """The ``setting`` and ``model_source`` of a study's points."""
-    section = config.setting
+    """The ``setting`` (the study's model and experiment, what every point shares) and ``model_source`` of a
+    study's points."""
+    section = ParetoModel(**{key: getattr(config, key) for key in ParetoModel.model_fields})
     if section == ParetoModel():
         return "", None
     return section.model_dump_json(), model_source_digest(config.model.kind)

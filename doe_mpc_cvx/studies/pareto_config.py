@@ -129,11 +129,6 @@ class ParetoConfig(ParetoModel):
     offline: OfflineChoice = OfflineChoice()
 
     @property
-    def setting(self) -> ParetoModel:
-        """The model and experiment part of the study (what every point shares)."""
-        return ParetoModel(**{key: getattr(self, key) for key in ParetoModel.model_fields})
-
-    @property
     def runs(self) -> list[ParetoPoint]:
         """Every point of the study (:func:`~doe_mpc_cvx.studies.pareto.study_points`)."""
         from .pareto import study_points  # lazy: the points module builds controllers; not needed to parse a file
