@@ -233,19 +233,24 @@ class GreyBoxModel:
         if len(given) not in (3, 4):
             raise ModelError(f"matrices(theta) returned {len(given)} arrays: return (A, B, C) or (A, B, C, D)")
         a, b, c = given[:3]
-        _check_shapes(a, b, c, n_inputs)
+        n = a.shape[0] if a.ndim == 2 else -1
+        if a.shape != (n, n) or b.shape != (n, n_inputs) or c.ndim != 2 or c.shape[1] != n:
+            raise ModelError(f"matrices(theta) returned A {a.shape}, B {b.shape}, C {c.shape}: expected (n, n), "
+                             f"(n, {n_inputs}), (p, n)")
         if len(given) == 4 and given[3].shape != (c.shape[0], n_inputs):
             raise ModelError(f"matrices(theta) returned D {given[3].shape}: expected ({c.shape[0]}, {n_inputs})")
         for what, arr in zip("ABCD", given, strict=False):
             _check_finite(f"matrices(theta)'s {what}", arr)
+        start = np.atleast_1d(np.asarray(u0, dtype=float))
+        start = np.full(n_inputs, start[0]) if start.size == 1 else start
+        if start.shape != (n_inputs,):
+            raise ModelError(f"u0 has shape {start.shape}; expected ({n_inputs},)")
         model = cls(
-            param_names=names, theta=values, u0=_vector(u0, n_inputs, "u0"),
-            info=_checked_info(info, b.shape[1], c.shape[0]), matrices=matrices, operating=operating_point,
-            feedthrough=len(given) == 4,
+            param_names=names, theta=values, u0=start, info=_checked_info(info, b.shape[1], c.shape[0]),
+            matrices=matrices, operating=operating_point, derivatives=derivatives, feedthrough=len(given) == 4,
         )
         if derivatives is not None:
-            model = dataclasses.replace(model, derivatives=derivatives)
-            _check_supplied_derivatives(model._linear_derivatives, dataclasses.replace(model, derivatives=None))
+            _check_supplied_derivatives(model)
         return model
 
     @classmethod
@@ -454,37 +459,31 @@ class GreyBoxModel:
     # --- derivatives ----------------------------------------------------------------------------------------
     @functools.cached_property
     def _linear_derivatives(self) -> tuple[np.ndarray, ...]:
-        """``dA, dB, dC, dD, dy0`` stacked per parameter, computed once per model (read-only: every
-        :meth:`state_space_derivative` and :meth:`operating_point_sensitivity` returns views of them)."""
-        stack = self._derivative_stack()
-        for d in stack:
-            d.setflags(write=False)
-        return stack
-
-    def _derivative_stack(self) -> tuple[np.ndarray, ...]:
-        """``dA, dB, dC, dD, dy0``: the user's ``derivatives`` (``dD`` zero without a feedthrough) or the complex
-        step of the matrices and the operating output."""
+        """``dA, dB, dC, dD, dy0`` stacked per parameter: the user's ``derivatives`` (``dD`` zero without a
+        feedthrough) or the complex step of the matrices and the operating output; computed once per model and
+        read-only (every :meth:`state_space_derivative` and :meth:`operating_point_sensitivity` returns views)."""
         ss = self.state_space()
         n, m, p, n_p = ss.n_states, ss.n_inputs, ss.n_outputs, len(self.theta)
         if self.derivatives is not None:
-            given = [np.array(d, dtype=float) for d in self.derivatives(self.theta)]
-            if len(given) == 4:
-                given.insert(3, np.zeros((n_p, p, m)))
-            return tuple(given)
+            stack = [np.array(d, dtype=float) for d in self.derivatives(self.theta)]
+            if len(stack) == 4:
+                stack.insert(3, np.zeros((n_p, p, m)))
+        else:
+            def stacked(th: np.ndarray) -> np.ndarray:
+                parts = [np.asarray(mat).ravel() for mat in self.matrices(th)]
+                if len(parts) == 3:
+                    parts.append(np.zeros(p * m))
+                if self.operating is not None:
+                    parts.append(np.asarray(self.operating(th)[1]).ravel())
+                return np.concatenate(parts)
 
-        def stacked(th: np.ndarray) -> np.ndarray:
-            parts = [np.asarray(mat).ravel() for mat in self.matrices(th)]
-            if len(parts) == 3:
-                parts.append(np.zeros(p * m))
-            if self.operating is not None:
-                parts.append(np.asarray(self.operating(th)[1]).ravel())
-            return np.concatenate(parts)
-
-        jac = complex_step_jacobian(stacked, self.theta).T  # (P, entries)
-        ends = np.cumsum([n * n, n * m, p * n, p * m])
-        da, db, dc, dd, rest = np.split(jac, ends, axis=1)
-        dy0 = rest if self.operating is not None else np.zeros((n_p, p))
-        return (da.reshape(-1, n, n), db.reshape(-1, n, m), dc.reshape(-1, p, n), dd.reshape(-1, p, m), dy0)
+            jac = complex_step_jacobian(stacked, self.theta).T  # (P, entries)
+            da, db, dc, dd, rest = np.split(jac, np.cumsum([n * n, n * m, p * n, p * m]), axis=1)
+            stack = [da.reshape(-1, n, n), db.reshape(-1, n, m), dc.reshape(-1, p, n), dd.reshape(-1, p, m),
+                     rest if self.operating is not None else np.zeros((n_p, p))]
+        for d in stack:
+            d.setflags(write=False)
+        return tuple(stack)
 
     @functools.cached_property
     def _theta_points(self) -> tuple[np.ndarray, np.ndarray]:
@@ -704,22 +703,6 @@ def _theta(theta: dict[str, float]) -> tuple[tuple[str, ...], np.ndarray]:
     return tuple(theta), values
 
 
-def _vector(value: Sequence[float] | float, size: int, what: str) -> np.ndarray:
-    arr = np.atleast_1d(np.asarray(value, dtype=float))
-    if arr.size == 1:
-        arr = np.full(size, arr[0])
-    if arr.shape != (size,):
-        raise ModelError(f"{what} has shape {arr.shape}; expected ({size},)")
-    return arr
-
-
-def _check_shapes(a: np.ndarray, b: np.ndarray, c: np.ndarray, m: int) -> None:
-    n = a.shape[0] if a.ndim == 2 else -1
-    if a.shape != (n, n) or b.shape != (n, m) or c.ndim != 2 or c.shape[1] != n:
-        raise ModelError(f"matrices(theta) returned A {a.shape}, B {b.shape}, C {c.shape}: expected (n, n), "
-                         f"(n, {m}), (p, n)")
-
-
 def _checked_info(info: ModelInfo | None, m: int, p: int) -> ModelInfo:
     """``info`` checked against the model's ``m`` inputs and ``p`` outputs (one unique name per channel, units and
     output scales per channel or none, a positive sample time or none); default names ``u1..``, ``y1..``."""
@@ -789,10 +772,11 @@ def _check_finite(what: str, value: np.ndarray) -> None:
                          "point for NaN or inf (a division by zero, log or sqrt of a negative number)")
 
 
-def _check_supplied_derivatives(given: tuple[np.ndarray, ...], model: GreyBoxModel) -> None:
-    """Refuse user-supplied ``derivatives`` that differ from the complex-step ones of the same matrices."""
+def _check_supplied_derivatives(model: GreyBoxModel) -> None:
+    """Refuse the user's ``derivatives`` where they differ from the complex-step ones of the same matrices."""
     names = ("dA", "dB", "dC", "dD", "dy0")
-    for name, supplied, exact in zip(names, given, model._derivative_stack(), strict=True):
+    exact_stack = dataclasses.replace(model, derivatives=None)._linear_derivatives
+    for name, supplied, exact in zip(names, model._linear_derivatives, exact_stack, strict=True):
         if supplied.shape != exact.shape:
             raise ModelError(f"derivatives(theta)'s {name} has shape {supplied.shape}; expected {exact.shape}")
         error = _rel_error(supplied, exact, 0.0)

@@ -47,7 +47,7 @@ from ..errors import ConfigError, DoeMpcError, SignalError
 from ..files import atomic_write, ensure_folder, prepare_study_folder
 from ..maths.sensitivity import fisher_information
 from .bench_config import BenchConfig, check_bench
-from .config import RunConfig, StudyConfig
+from .config import StudyConfig
 from .experiment import Experiment, column
 
 if TYPE_CHECKING:
@@ -82,7 +82,13 @@ def _quiet_asyncua() -> None:
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)
 
 
-def _bench_of(study: StudyConfig, run: int) -> tuple[BenchConfig, RunConfig]:
+def _study_run(study: StudyConfig | str | Path, run: int) -> tuple[StudyConfig, BenchConfig, Experiment]:
+    """The study (loaded if given by path), its ``bench:`` section checked against run ``run``'s model and input
+    limits (:func:`~doe_mpc_cvx.studies.bench_config.check_bench`), and that run's experiment."""
+    if not isinstance(study, StudyConfig):
+        from .registry import load  # lazy: the registry imports every kind's schema; only for a study given by path
+
+        study = load(study)[1]
     bench = getattr(study, "bench", None)
     if bench is None:
         raise ConfigError(f"{study.source}: no bench: section; add one with the command and output nodes "
@@ -90,15 +96,15 @@ def _bench_of(study: StudyConfig, run: int) -> tuple[BenchConfig, RunConfig]:
     if not 0 <= run < len(study.runs):
         raise ConfigError(f"--run {run}: the study has {len(study.runs)} run{'s' * (len(study.runs) > 1)} "
                           f"(0 to {len(study.runs) - 1})")
-    return bench, study.runs[run]
-
-
-def _as_study(study: StudyConfig | str | Path) -> StudyConfig:
-    if isinstance(study, StudyConfig):
-        return study
-    from .registry import load  # lazy: the registry imports every kind's schema; only for a study given by path
-
-    return load(study)[1]
+    exp = Experiment.from_config(study.runs[run])
+    op = exp.model.operating_point()
+    m = op.u0.size
+    u_min, u_max, _ = exp.limits.inputs(m)
+    try:
+        check_bench(bench, m, np.atleast_1d(op.y0).size, tuple(u_min), tuple(u_max))
+    except ValueError as exc:
+        raise ConfigError(f"{study.source}: bench.{exc}") from None
+    return study, bench, exp
 
 
 def _describe(exc: BaseException, timeout_s: float) -> str:
@@ -417,21 +423,15 @@ def run_bench(study: StudyConfig | str | Path, endpoint: str, run: int = 0, out_
     import sys
 
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-    study = _as_study(study)
-    bench, config = _bench_of(study, run)
+    study, bench, exp = _study_run(study, run)
     _check_endpoint(endpoint)
     folder = prepare_study_folder(out_root, study.study)
     if (folder / "bench" / "summary.csv").exists() and not force:
         raise ConfigError(f"{folder / 'bench'}/ holds the record of an earlier bench run; move it away or pass "
                           "--force to overwrite it")
-    exp = Experiment.from_config(config)
     ctrl = exp.controller()
-    m, p = ctrl.n_inputs, ctrl.n_outputs
+    m = ctrl.n_inputs
     u_min, u_max, _ = ctrl.limits.inputs(m)
-    try:
-        check_bench(bench, m, p, tuple(u_min), tuple(u_max))
-    except ValueError as exc:
-        raise ConfigError(f"{study.source}: bench.{exc}") from None
     period = bench.period_s or ctrl.dt
     noise = bench.measurement_noise
     session = ctrl.start(exp.reference, n_steps=exp.n_steps, observer="auto" if noise is None else "kalman",
@@ -560,16 +560,11 @@ class SimulatedBench:
 
     def __init__(self, study: StudyConfig | str | Path, port: int, run: int = 0, noise: float | None = None,
                  seed: int = 0, host: str = "127.0.0.1", fail_after: int | None = None) -> None:
-        self.study = _as_study(study)
-        self.bench, config = _bench_of(self.study, run)
-        exp = Experiment.from_config(config)
-        self.plant, self.limits = exp.plant, exp.limits
-        self.dt = exp.dt
+        self.study, self.bench, exp = _study_run(study, run)
+        self.plant, self.limits, self.dt = exp.plant, exp.limits, exp.dt
         self.period = self.bench.period_s or self.dt
-        self._sim = ModelSimulator(self.plant, (config.controller.param,), self.dt)
+        self._sim = ModelSimulator(self.plant, (exp.config.controller.param,), self.dt)
         self.n_inputs, self.n_outputs = self._sim.u.size, self._sim.output(self._sim.x, self._sim.u).size
-        check_bench(self.bench, self.n_inputs, self.n_outputs, *(tuple(v) for v in self.limits.inputs(
-            self.n_inputs)[:2]))
         self.endpoint = f"opc.tcp://{host}:{int(port)}/"
         self._password = None
         if self.bench.username is not None:

@@ -11,7 +11,7 @@ registered model is built to count its channels, as the ``doe`` kind's own check
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -100,9 +100,10 @@ class BenchConfig(Strict):
         return self
 
 
-def check_bench(bench: BenchConfig, n_inputs: int, n_outputs: int, u_min: Any, u_max: Any) -> None:
-    """The section against a model of ``n_inputs`` and ``n_outputs`` and its input limits: as many output nodes
-    and noise levels as outputs, ``safe_input`` one value (or one per input) within the limits;
+def check_bench(bench: BenchConfig, n_inputs: int, n_outputs: int, u_min: Sequence[float],
+                u_max: Sequence[float]) -> None:
+    """The section against a model of ``n_inputs`` and ``n_outputs`` and its input limits (one per input): as many
+    output nodes and noise levels as outputs, ``safe_input`` one value (or one per input) within the limits;
     :class:`~doe_mpc_cvx.studies.bounds.CrossFieldError` naming the key."""
     if len(bench.outputs) != n_outputs:
         raise CrossFieldError("outputs", list(bench.outputs), f"the model has {n_outputs} output"
@@ -114,11 +115,9 @@ def check_bench(bench: BenchConfig, n_inputs: int, n_outputs: int, u_min: Any, u
     if bench.safe_input is None:
         return
     safe = bench.safe_input if isinstance(bench.safe_input, tuple) else (bench.safe_input,) * n_inputs
-    low = u_min if isinstance(u_min, tuple | list) else (u_min,) * n_inputs
-    high = u_max if isinstance(u_max, tuple | list) else (u_max,) * n_inputs
     if len(safe) != n_inputs:
         raise CrossFieldError("safe_input", list(safe), f"give one value, or one per input ({n_inputs})")
-    for j, (value, a, b) in enumerate(zip(safe, low, high, strict=True)):
+    for j, (value, a, b) in enumerate(zip(safe, u_min, u_max, strict=True)):
         if not float(a) <= value <= float(b):
             raise CrossFieldError("safe_input", bench.safe_input, f"input {j + 1} must lie within the input "
                                   f"limits [{float(a):g}, {float(b):g}] of the study")
@@ -144,18 +143,17 @@ def with_bench(parse: Callable[[Any, Path], Any]) -> Callable[[Any, Path], Any]:
 
     def parse_with_bench(raw: Any, path: Path | str = "<config>") -> Any:
         path = Path(path)
-        if not isinstance(raw, dict) or raw.get("bench") is None:
-            return parse({k: v for k, v in raw.items() if k != "bench"} if isinstance(raw, dict) else raw, path)
-        study = parse({k: v for k, v in raw.items() if k != "bench"}, path)
+        section = raw.get("bench") if isinstance(raw, dict) else None
+        study = parse({k: v for k, v in raw.items() if k != "bench"} if isinstance(raw, dict) else raw, path)
+        if section is None:
+            return study
         from .config import validated  # lazy: config imports this module for its field type (an import cycle)
 
-        bench = validated(BenchConfig, raw["bench"], path, "bench", base_dir=path.parent)
-        checked = set()
+        bench = validated(BenchConfig, section, path, "bench", base_dir=path.parent)
+        distinct: dict[str, Any] = {}  # the points of a sweep share their model and limits: each pair built once
         for run in study.runs:
-            key = repr((run.model, run.limits))  # the points of a sweep share them: each pair is built once
-            if key in checked:
-                continue
-            checked.add(key)
+            distinct.setdefault(repr((run.model, run.limits)), run)
+        for run in distinct.values():
             found = channels(run)
             with one_line(f"{path}: bench."):
                 check_bench(bench, *found)
