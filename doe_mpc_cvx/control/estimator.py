@@ -174,13 +174,9 @@ class OutputDisturbanceFilter:
             self.last_rejected = True
             self._run += 1
             if self._run >= RESET_AFTER:
-                n = self._n
+                n, p = self._n, innovation.size
                 self._z = np.concatenate([self._z[:n], self._z[n:] + innovation])
-                p_new = self._P.copy()
-                p_new[n:, :] = 0.0
-                p_new[:, n:] = 0.0
-                p_new[n:, n:] = self._P0_d
-                self._P = p_new
+                self._P = np.block([[self._P[:n, :n], np.zeros((n, p))], [np.zeros((p, n)), self._P0_d]])
                 self.resets += 1
                 self._run = 0
             return False
