@@ -20,12 +20,9 @@ output sensitivities of that simulation are exact derivatives of it (the complex
 
 Every derivative is a set of evaluation *points*: the total derivative along the state sensitivities ``xi`` (P, n)
 is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per parameter ``i``; a Jacobian is one point per
-variable; a second derivative is two central-difference shifts of every such point. By default ``f`` and ``g`` are
-called once per point on 1-D arrays. With ``GreyBoxModel.nonlinear(..., vectorized=True)`` (as
-``scipy.integrate.solve_ivp(vectorized=True)``) ``f`` and ``g`` broadcast over a batch of points, one per column,
-and all points of a derivative are one call: an RK4 step with sensitivities integrates the nominal state and its P
-complex-step copies as one (n, P + 1) state, a linearisation is one ``f`` and one ``g`` call. The arithmetic per
-point is the same, so the results agree with the point-by-point ones to rounding.
+variable; a second derivative is two central-difference shifts of every such point. ``f`` and ``g`` are called once
+per point, or once per derivative on all its points as columns with ``vectorized=True`` (docs/method.md, "Nonlinear
+models").
 """
 
 from __future__ import annotations
@@ -292,8 +289,8 @@ class GreyBoxModel:
             Declare that ``f`` and ``g`` also broadcast over a batch of points, one per column: ``x`` (n, B), ``u``
             (m, B) and ``theta`` (P, B) give (n, B) and (p, B), column ``j`` equal to the call on column ``j`` (plain
             elementwise numpy on the rows ``x[0]``, ``theta[1]``, .. does). Every derivative is then one call on all
-            its points instead of one call per point (see the module docstring): the same numbers to rounding, in
-            a fraction of the time. Checked here on a few random points; a :class:`ModelError` if they differ.
+            its points (the same numbers to rounding). Checked here on a few random points; a :class:`ModelError`
+            if they differ.
         steady_state
             True (default): start at the steady state of ``u0``. False: start at ``x0`` as given, with state
             sensitivities zero (the start does not depend on the parameters): integrating states (a cell's state of
@@ -436,9 +433,8 @@ class GreyBoxModel:
 
     def with_parameters(self, **values: float) -> Self:
         """A copy with some parameters replaced (for nonlinear models the steady state is solved again)."""
-        unknown = sorted(set(values) - set(self.param_names))
-        if unknown:
-            raise ModelError(f"unknown parameter {unknown[0]!r}; the model's parameters are {list(self.param_names)}")
+        for name in sorted(values):  # an unknown one is a ModelError naming it
+            self._index(name)
         theta = np.array([float(values.get(n, v)) for n, v in zip(self.param_names, self.theta, strict=True)])
         copy = dataclasses.replace(self, theta=theta)
         return copy._with_steady_state(self._x0) if self.is_nonlinear and self.steady_state else copy

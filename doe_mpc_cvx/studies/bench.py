@@ -602,10 +602,7 @@ class SimulatedBench:
                 server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
             else:
                 server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
-            if hasattr(server, "set_identity_tokens"):
-                server.set_identity_tokens([ua.UserNameIdentityToken if self._password else ua.AnonymousIdentityToken])
-            else:  # asyncua < 1.1.5
-                server.set_security_IDs(["Username" if self._password else "Anonymous"])
+            server.set_identity_tokens([ua.UserNameIdentityToken if self._password else ua.AnonymousIdentityToken])
             nodes = await self._add_nodes(server)
             async with server:
                 if ready is not None:
