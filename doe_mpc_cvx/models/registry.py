@@ -50,7 +50,7 @@ F = TypeVar("F", bound=Factory)
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_.-]{0,63}$")
 _FACTORIES: dict[str, Factory] = {}
 _SOURCES: dict[str, str | None] = {}  # kind -> sha256 of the code that registered it (None: built in)
-_LOADED: dict[str, str] = {}  # --models spec -> sha256 of the file or module it loaded
+_LOADED: dict[str, str] = {}  # --models file (resolved path) -> sha256 of the text it executed
 _LOADING: list[str] = []  # digest of the file being executed by load_models (its registrations carry it)
 _ENTRY_POINTS_LOADED = False
 
@@ -198,11 +198,9 @@ def load_models(spec: str | Path) -> None:
     if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$", spec):
         raise ConfigError(f"--models {spec}: neither a Python file (.py) nor a module name")
     try:
-        module = importlib.import_module(spec)
+        importlib.import_module(spec)
     except Exception as exc:
         raise ConfigError(f"--models {spec}: cannot be imported ({_first_line(exc)})") from None
-    source = getattr(module, "__file__", None)
-    _LOADED[spec] = hashlib.sha256(Path(source).read_bytes()).hexdigest() if source else spec
     add_worker_setup(importlib.import_module, spec)
 
 
