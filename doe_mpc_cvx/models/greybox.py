@@ -705,12 +705,9 @@ def _checked_info(info: ModelInfo | None, m: int, p: int) -> ModelInfo:
     if info is None:
         return ModelInfo(input_names=tuple(f"u{j + 1}" for j in range(m)),
                          output_names=tuple(f"y{j + 1}" for j in range(p)))
-    for field_name, values, n, what in (("input_names", info.input_names, m, "input"),
-                                        ("output_names", info.output_names, p, "output"),
-                                        ("input_units", info.input_units, m, "input"),
-                                        ("output_units", info.output_units, p, "output"),
-                                        ("output_scale", info.output_scale, p, "output")):
-        optional = not field_name.endswith("names")
+    for field_name in ("input_names", "output_names", "input_units", "output_units", "output_scale"):
+        values, what = getattr(info, field_name), field_name.split("_")[0]
+        n, optional = m if what == "input" else p, not field_name.endswith("names")
         if len(values) != n and not (optional and len(values) == 0):
             entries = f"{len(values)} {'entry' if len(values) == 1 else 'entries'}"
             raise ModelError(f"ModelInfo.{field_name} = {tuple(values)!r} has {entries}; the model has {n} {what}"

@@ -7,15 +7,9 @@ the study's model, controller, reference and ``n_steps``, stepped by an
 at ``t_0 + k period``: read the outputs and the input the bench holds, ``session.step(y, u_applied=held)``, write the
 command. A command written later than half a period after its sample is a missed deadline: counted, logged, and
 never made up by a double move, since the next command is planned and rate-limited from what the bench reports it
-held (``plan_from="applied"``).
-
-Before any command is written the endpoint, the credentials and every node are checked (reachable, Good, finite
-numbers, the command node writable, the bench holding the model's operating input): any problem is a
-:class:`BenchError`, one line, exit status 2. During the experiment a bench that does not answer within one period,
-loses the connection, reports a status other than Good or a value that is not a finite number (or a held input
-outside the limits) stops it: the safe input (``safe_input``, else the last command, which kept the limits) is
-written once if the connection allows, the record so far is written and the command exits 1 with one line. SIGINT
-and SIGTERM stop it the same way at the next sample (exit 130). The record goes to ``<out>/<study>/bench/``
+held (``plan_from="applied"``). What is checked before the first command (a :class:`BenchError`, one line, exit 2),
+what stops a run (the safe input written once, the record kept, exit 1; SIGINT and SIGTERM: 130) and what the record
+holds: docs/reliability.md, "A bench that dies or misbehaves". The record goes to ``<out>/<study>/bench/``
 (:func:`write_record`), atomically.
 
 :class:`SimulatedBench` (``doe-mpc simulate-bench STUDY.yaml --port N``) serves the study's plant on 127.0.0.1 with
@@ -157,12 +151,11 @@ class _OpcUaBench:
         self.endpoint, self.bench, self.m, self.period = endpoint, bench, n_inputs, period_s
         self._ua = ua
         self._client = Client(endpoint, timeout=max(period_s, 1.0))
-        self._outputs = [ua.NodeId.from_string(node) for node in bench.outputs]
-        self._held = None if bench.held is None else ua.NodeId.from_string(bench.held)
         self._command = ua.NodeId.from_string(bench.command)
-        self._names = [f"bench.outputs[{i}] {node}" for i, node in enumerate(bench.outputs)]
-        if bench.held is not None:
-            self._names.append(f"bench.held {bench.held}")
+        held = [bench.held] if bench.held is not None else []
+        self._read = [ua.NodeId.from_string(node) for node in (*bench.outputs, *held)]  # the outputs, the held input
+        self._names = [*(f"bench.outputs[{i}] {node}" for i, node in enumerate(bench.outputs)),
+                       *(f"bench.held {node}" for node in held)]
         self._variant = ua.VariantType.Double
 
     async def connect(self) -> None:
@@ -245,16 +238,15 @@ class _OpcUaBench:
 
     async def read(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The measured outputs and the held input (None without a held node), within one period."""
-        nodes = [*self._outputs, *([self._held] if self._held is not None else [])]
+        p = len(self.bench.outputs)
         try:
-            values = await asyncio.wait_for(self._client.uaclient.read_attributes(nodes, self._ua.AttributeIds.Value),
-                                            self.period)
+            values = await asyncio.wait_for(self._client.uaclient.read_attributes(
+                self._read, self._ua.AttributeIds.Value), self.period)
         except Exception as exc:
             raise _LostError(f"reading the outputs: {_describe(exc, self.period)}") from None
-        numbers = [self._number(v, name, self.m if i == len(self._outputs) else 1)
+        numbers = [self._number(v, name, self.m if i == p else 1)
                    for i, (v, name) in enumerate(zip(values, self._names, strict=True))]
-        y = np.concatenate(numbers[: len(self._outputs)])
-        return y, (numbers[-1] if self._held is not None else None)
+        return np.concatenate(numbers[:p]), (numbers[p] if len(numbers) > p else None)
 
     async def write(self, u: np.ndarray) -> None:
         """Write the command within one period; :class:`_LostError` if the bench does not take it."""
