@@ -308,7 +308,7 @@ class GreyBoxModel:
         _check_finite("x0", guess)
         _check_finite("u0", u0_arr)
         feedthrough = _takes_input(g)
-        out = (lambda x, u, th: g(x, u, th)) if feedthrough else (lambda x, u, th: g(x, th))
+        out = g if feedthrough else (lambda x, u, th: g(x, th))
         fx = np.asarray(_call("f(x0, u0, theta)", f, guess, u0_arr, values))
         y = np.asarray(_call("g(x0, u0, theta)" if feedthrough else "g(x0, theta)", out, guess, u0_arr, values))
         if fx.shape != guess.shape or y.ndim != 1:

@@ -40,7 +40,7 @@ from ..control.simulator import ModelSimulator
 from ..errors import ConfigError, DoeMpcError, SignalError
 from ..files import atomic_write, ensure_folder, prepare_study_folder
 from ..maths.sensitivity import fisher_information
-from .bench_config import BenchConfig, check_bench
+from .bench_config import BenchConfig, channels, check_bench
 from .config import StudyConfig
 from .experiment import Experiment, column
 
@@ -90,15 +90,11 @@ def _study_run(study: StudyConfig | str | Path, run: int) -> tuple[StudyConfig, 
     if not 0 <= run < len(study.runs):
         raise ConfigError(f"--run {run}: the study has {len(study.runs)} run{'s' * (len(study.runs) > 1)} "
                           f"(0 to {len(study.runs) - 1})")
-    exp = Experiment.from_config(study.runs[run])
-    op = exp.model.operating_point()
-    m = op.u0.size
-    u_min, u_max, _ = exp.limits.inputs(m)
     try:
-        check_bench(bench, m, np.atleast_1d(op.y0).size, tuple(u_min), tuple(u_max))
+        check_bench(bench, *channels(study.runs[run]))
     except ValueError as exc:
         raise ConfigError(f"{study.source}: bench.{exc}") from None
-    return study, bench, exp
+    return study, bench, Experiment.from_config(study.runs[run])
 
 
 def _describe(exc: BaseException, timeout_s: float) -> str:
