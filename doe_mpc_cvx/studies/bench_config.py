@@ -40,10 +40,6 @@ EnvName = Annotated[str, Field(strict=True, pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,1
 UserName = Annotated[str, Field(strict=True, min_length=1, max_length=256, pattern=r"^[^\x00-\x1f]+$")]
 
 
-def _security(value: Any) -> Any:
-    return "None" if value is None else value
-
-
 class BenchConfig(Strict):
     """Where the bench takes its command and reports its outputs, its period and how to log in.
 
@@ -65,7 +61,8 @@ class BenchConfig(Strict):
     measurement_noise: _Sigma | tuple[_Sigma, ...] | None = None
     username: UserName | None = None
     password_env: EnvName | None = None
-    security: Annotated[Literal["None", "Basic256Sha256"], BeforeValidator(_security)] = "None"
+    security: Annotated[Literal["None", "Basic256Sha256"],
+                        BeforeValidator(lambda v: "None" if v is None else v)] = "None"  # YAML null: no security
     certificate: Path | None = None
     private_key: Path | None = None
     safe_input: _Value | tuple[_Value, ...] | None = None
