@@ -20,12 +20,9 @@ output sensitivities of that simulation are exact derivatives of it (the complex
 
 Every derivative is a set of evaluation *points*: the total derivative along the state sensitivities ``xi`` (P, n)
 is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per parameter ``i``; a Jacobian is one point per
-variable; a second derivative is two central-difference shifts of every such point. By default ``f`` and ``g`` are
-called once per point on 1-D arrays. With ``GreyBoxModel.nonlinear(..., vectorized=True)`` (as
-``scipy.integrate.solve_ivp(vectorized=True)``) ``f`` and ``g`` broadcast over a batch of points, one per column,
-and all points of a derivative are one call: an RK4 step with sensitivities integrates the nominal state and its P
-complex-step copies as one (n, P + 1) state, a linearisation is one ``f`` and one ``g`` call. The arithmetic per
-point is the same, so the results agree with the point-by-point ones to rounding.
+variable; a second derivative is two central-difference shifts of every such point. ``f`` and ``g`` are called once
+per point, or once per derivative on all its points as columns with ``vectorized=True`` (docs/method.md, "Nonlinear
+models").
 """
 
 from __future__ import annotations
@@ -233,19 +230,24 @@ class GreyBoxModel:
         if len(given) not in (3, 4):
             raise ModelError(f"matrices(theta) returned {len(given)} arrays: return (A, B, C) or (A, B, C, D)")
         a, b, c = given[:3]
-        _check_shapes(a, b, c, n_inputs)
+        n = a.shape[0] if a.ndim == 2 else -1
+        if a.shape != (n, n) or b.shape != (n, n_inputs) or c.ndim != 2 or c.shape[1] != n:
+            raise ModelError(f"matrices(theta) returned A {a.shape}, B {b.shape}, C {c.shape}: expected (n, n), "
+                             f"(n, {n_inputs}), (p, n)")
         if len(given) == 4 and given[3].shape != (c.shape[0], n_inputs):
             raise ModelError(f"matrices(theta) returned D {given[3].shape}: expected ({c.shape[0]}, {n_inputs})")
         for what, arr in zip("ABCD", given, strict=False):
             _check_finite(f"matrices(theta)'s {what}", arr)
+        start = np.atleast_1d(np.asarray(u0, dtype=float))
+        start = np.full(n_inputs, start[0]) if start.size == 1 else start
+        if start.shape != (n_inputs,):
+            raise ModelError(f"u0 has shape {start.shape}; expected ({n_inputs},)")
         model = cls(
-            param_names=names, theta=values, u0=_vector(u0, n_inputs, "u0"),
-            info=_checked_info(info, b.shape[1], c.shape[0]), matrices=matrices, operating=operating_point,
-            feedthrough=len(given) == 4,
+            param_names=names, theta=values, u0=start, info=_checked_info(info, b.shape[1], c.shape[0]),
+            matrices=matrices, operating=operating_point, derivatives=derivatives, feedthrough=len(given) == 4,
         )
         if derivatives is not None:
-            model = dataclasses.replace(model, derivatives=derivatives)
-            _check_supplied_derivatives(model._linear_derivatives, dataclasses.replace(model, derivatives=None))
+            _check_supplied_derivatives(model)
         return model
 
     @classmethod
@@ -287,8 +289,8 @@ class GreyBoxModel:
             Declare that ``f`` and ``g`` also broadcast over a batch of points, one per column: ``x`` (n, B), ``u``
             (m, B) and ``theta`` (P, B) give (n, B) and (p, B), column ``j`` equal to the call on column ``j`` (plain
             elementwise numpy on the rows ``x[0]``, ``theta[1]``, .. does). Every derivative is then one call on all
-            its points instead of one call per point (see the module docstring): the same numbers to rounding, in
-            a fraction of the time. Checked here on a few random points; a :class:`ModelError` if they differ.
+            its points (the same numbers to rounding). Checked here on a few random points; a :class:`ModelError`
+            if they differ.
         steady_state
             True (default): start at the steady state of ``u0``. False: start at ``x0`` as given, with state
             sensitivities zero (the start does not depend on the parameters): integrating states (a cell's state of
@@ -306,7 +308,7 @@ class GreyBoxModel:
         _check_finite("x0", guess)
         _check_finite("u0", u0_arr)
         feedthrough = _takes_input(g)
-        out = (lambda x, u, th: g(x, u, th)) if feedthrough else (lambda x, u, th: g(x, th))
+        out = g if feedthrough else (lambda x, u, th: g(x, th))
         fx = np.asarray(_call("f(x0, u0, theta)", f, guess, u0_arr, values))
         y = np.asarray(_call("g(x0, u0, theta)" if feedthrough else "g(x0, theta)", out, guess, u0_arr, values))
         if fx.shape != guess.shape or y.ndim != 1:
@@ -431,9 +433,8 @@ class GreyBoxModel:
 
     def with_parameters(self, **values: float) -> Self:
         """A copy with some parameters replaced (for nonlinear models the steady state is solved again)."""
-        unknown = sorted(set(values) - set(self.param_names))
-        if unknown:
-            raise ModelError(f"unknown parameter {unknown[0]!r}; the model's parameters are {list(self.param_names)}")
+        for name in sorted(values):  # an unknown one is a ModelError naming it
+            self._index(name)
         theta = np.array([float(values.get(n, v)) for n, v in zip(self.param_names, self.theta, strict=True)])
         copy = dataclasses.replace(self, theta=theta)
         return copy._with_steady_state(self._x0) if self.is_nonlinear and self.steady_state else copy
@@ -454,37 +455,31 @@ class GreyBoxModel:
     # --- derivatives ----------------------------------------------------------------------------------------
     @functools.cached_property
     def _linear_derivatives(self) -> tuple[np.ndarray, ...]:
-        """``dA, dB, dC, dD, dy0`` stacked per parameter, computed once per model (read-only: every
-        :meth:`state_space_derivative` and :meth:`operating_point_sensitivity` returns views of them)."""
-        stack = self._derivative_stack()
-        for d in stack:
-            d.setflags(write=False)
-        return stack
-
-    def _derivative_stack(self) -> tuple[np.ndarray, ...]:
-        """``dA, dB, dC, dD, dy0``: the user's ``derivatives`` (``dD`` zero without a feedthrough) or the complex
-        step of the matrices and the operating output."""
+        """``dA, dB, dC, dD, dy0`` stacked per parameter: the user's ``derivatives`` (``dD`` zero without a
+        feedthrough) or the complex step of the matrices and the operating output; computed once per model and
+        read-only (every :meth:`state_space_derivative` and :meth:`operating_point_sensitivity` returns views)."""
         ss = self.state_space()
         n, m, p, n_p = ss.n_states, ss.n_inputs, ss.n_outputs, len(self.theta)
         if self.derivatives is not None:
-            given = [np.array(d, dtype=float) for d in self.derivatives(self.theta)]
-            if len(given) == 4:
-                given.insert(3, np.zeros((n_p, p, m)))
-            return tuple(given)
+            stack = [np.array(d, dtype=float) for d in self.derivatives(self.theta)]
+            if len(stack) == 4:
+                stack.insert(3, np.zeros((n_p, p, m)))
+        else:
+            def stacked(th: np.ndarray) -> np.ndarray:
+                parts = [np.asarray(mat).ravel() for mat in self.matrices(th)]
+                if len(parts) == 3:
+                    parts.append(np.zeros(p * m))
+                if self.operating is not None:
+                    parts.append(np.asarray(self.operating(th)[1]).ravel())
+                return np.concatenate(parts)
 
-        def stacked(th: np.ndarray) -> np.ndarray:
-            parts = [np.asarray(mat).ravel() for mat in self.matrices(th)]
-            if len(parts) == 3:
-                parts.append(np.zeros(p * m))
-            if self.operating is not None:
-                parts.append(np.asarray(self.operating(th)[1]).ravel())
-            return np.concatenate(parts)
-
-        jac = complex_step_jacobian(stacked, self.theta).T  # (P, entries)
-        ends = np.cumsum([n * n, n * m, p * n, p * m])
-        da, db, dc, dd, rest = np.split(jac, ends, axis=1)
-        dy0 = rest if self.operating is not None else np.zeros((n_p, p))
-        return (da.reshape(-1, n, n), db.reshape(-1, n, m), dc.reshape(-1, p, n), dd.reshape(-1, p, m), dy0)
+            jac = complex_step_jacobian(stacked, self.theta).T  # (P, entries)
+            da, db, dc, dd, rest = np.split(jac, np.cumsum([n * n, n * m, p * n, p * m]), axis=1)
+            stack = [da.reshape(-1, n, n), db.reshape(-1, n, m), dc.reshape(-1, p, n), dd.reshape(-1, p, m),
+                     rest if self.operating is not None else np.zeros((n_p, p))]
+        for d in stack:
+            d.setflags(write=False)
+        return tuple(stack)
 
     @functools.cached_property
     def _theta_points(self) -> tuple[np.ndarray, np.ndarray]:
@@ -704,34 +699,15 @@ def _theta(theta: dict[str, float]) -> tuple[tuple[str, ...], np.ndarray]:
     return tuple(theta), values
 
 
-def _vector(value: Sequence[float] | float, size: int, what: str) -> np.ndarray:
-    arr = np.atleast_1d(np.asarray(value, dtype=float))
-    if arr.size == 1:
-        arr = np.full(size, arr[0])
-    if arr.shape != (size,):
-        raise ModelError(f"{what} has shape {arr.shape}; expected ({size},)")
-    return arr
-
-
-def _check_shapes(a: np.ndarray, b: np.ndarray, c: np.ndarray, m: int) -> None:
-    n = a.shape[0] if a.ndim == 2 else -1
-    if a.shape != (n, n) or b.shape != (n, m) or c.ndim != 2 or c.shape[1] != n:
-        raise ModelError(f"matrices(theta) returned A {a.shape}, B {b.shape}, C {c.shape}: expected (n, n), "
-                         f"(n, {m}), (p, n)")
-
-
 def _checked_info(info: ModelInfo | None, m: int, p: int) -> ModelInfo:
     """``info`` checked against the model's ``m`` inputs and ``p`` outputs (one unique name per channel, units and
     output scales per channel or none, a positive sample time or none); default names ``u1..``, ``y1..``."""
     if info is None:
         return ModelInfo(input_names=tuple(f"u{j + 1}" for j in range(m)),
                          output_names=tuple(f"y{j + 1}" for j in range(p)))
-    for field_name, values, n, what in (("input_names", info.input_names, m, "input"),
-                                        ("output_names", info.output_names, p, "output"),
-                                        ("input_units", info.input_units, m, "input"),
-                                        ("output_units", info.output_units, p, "output"),
-                                        ("output_scale", info.output_scale, p, "output")):
-        optional = not field_name.endswith("names")
+    for field_name in ("input_names", "output_names", "input_units", "output_units", "output_scale"):
+        values, what = getattr(info, field_name), field_name.split("_")[0]
+        n, optional = m if what == "input" else p, not field_name.endswith("names")
         if len(values) != n and not (optional and len(values) == 0):
             entries = f"{len(values)} {'entry' if len(values) == 1 else 'entries'}"
             raise ModelError(f"ModelInfo.{field_name} = {tuple(values)!r} has {entries}; the model has {n} {what}"
@@ -789,10 +765,11 @@ def _check_finite(what: str, value: np.ndarray) -> None:
                          "point for NaN or inf (a division by zero, log or sqrt of a negative number)")
 
 
-def _check_supplied_derivatives(given: tuple[np.ndarray, ...], model: GreyBoxModel) -> None:
-    """Refuse user-supplied ``derivatives`` that differ from the complex-step ones of the same matrices."""
+def _check_supplied_derivatives(model: GreyBoxModel) -> None:
+    """Refuse the user's ``derivatives`` where they differ from the complex-step ones of the same matrices."""
     names = ("dA", "dB", "dC", "dD", "dy0")
-    for name, supplied, exact in zip(names, given, model._derivative_stack(), strict=True):
+    exact_stack = dataclasses.replace(model, derivatives=None)._linear_derivatives
+    for name, supplied, exact in zip(names, model._linear_derivatives, exact_stack, strict=True):
         if supplied.shape != exact.shape:
             raise ModelError(f"derivatives(theta)'s {name} has shape {supplied.shape}; expected {exact.shape}")
         error = _rel_error(supplied, exact, 0.0)

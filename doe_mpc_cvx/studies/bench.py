@@ -7,15 +7,9 @@ the study's model, controller, reference and ``n_steps``, stepped by an
 at ``t_0 + k period``: read the outputs and the input the bench holds, ``session.step(y, u_applied=held)``, write the
 command. A command written later than half a period after its sample is a missed deadline: counted, logged, and
 never made up by a double move, since the next command is planned and rate-limited from what the bench reports it
-held (``plan_from="applied"``).
-
-Before any command is written the endpoint, the credentials and every node are checked (reachable, Good, finite
-numbers, the command node writable, the bench holding the model's operating input): any problem is a
-:class:`BenchError`, one line, exit status 2. During the experiment a bench that does not answer within one period,
-loses the connection, reports a status other than Good or a value that is not a finite number (or a held input
-outside the limits) stops it: the safe input (``safe_input``, else the last command, which kept the limits) is
-written once if the connection allows, the record so far is written and the command exits 1 with one line. SIGINT
-and SIGTERM stop it the same way at the next sample (exit 130). The record goes to ``<out>/<study>/bench/``
+held (``plan_from="applied"``). What is checked before the first command (a :class:`BenchError`, one line, exit 2),
+what stops a run (the safe input written once, the record kept, exit 1; SIGINT and SIGTERM: 130) and what the record
+holds: docs/reliability.md, "A bench that dies or misbehaves". The record goes to ``<out>/<study>/bench/``
 (:func:`write_record`), atomically.
 
 :class:`SimulatedBench` (``doe-mpc simulate-bench STUDY.yaml --port N``) serves the study's plant on 127.0.0.1 with
@@ -46,8 +40,8 @@ from ..control.simulator import ModelSimulator
 from ..errors import ConfigError, DoeMpcError, SignalError
 from ..files import atomic_write, ensure_folder, prepare_study_folder
 from ..maths.sensitivity import fisher_information
-from .bench_config import BenchConfig, check_bench
-from .config import RunConfig, StudyConfig
+from .bench_config import BenchConfig, channels, check_bench
+from .config import StudyConfig
 from .experiment import Experiment, column
 
 if TYPE_CHECKING:
@@ -82,7 +76,13 @@ def _quiet_asyncua() -> None:
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)
 
 
-def _bench_of(study: StudyConfig, run: int) -> tuple[BenchConfig, RunConfig]:
+def _study_run(study: StudyConfig | str | Path, run: int) -> tuple[StudyConfig, BenchConfig, Experiment]:
+    """The study (loaded if given by path), its ``bench:`` section checked against run ``run``'s model and input
+    limits (:func:`~doe_mpc_cvx.studies.bench_config.check_bench`), and that run's experiment."""
+    if not isinstance(study, StudyConfig):
+        from .registry import load  # lazy: the registry imports every kind's schema; only for a study given by path
+
+        study = load(study)[1]
     bench = getattr(study, "bench", None)
     if bench is None:
         raise ConfigError(f"{study.source}: no bench: section; add one with the command and output nodes "
@@ -90,15 +90,11 @@ def _bench_of(study: StudyConfig, run: int) -> tuple[BenchConfig, RunConfig]:
     if not 0 <= run < len(study.runs):
         raise ConfigError(f"--run {run}: the study has {len(study.runs)} run{'s' * (len(study.runs) > 1)} "
                           f"(0 to {len(study.runs) - 1})")
-    return bench, study.runs[run]
-
-
-def _as_study(study: StudyConfig | str | Path) -> StudyConfig:
-    if isinstance(study, StudyConfig):
-        return study
-    from .registry import load  # lazy: the registry imports every kind's schema; only for a study given by path
-
-    return load(study)[1]
+    try:
+        check_bench(bench, *channels(study.runs[run]))
+    except ValueError as exc:
+        raise ConfigError(f"{study.source}: bench.{exc}") from None
+    return study, bench, Experiment.from_config(study.runs[run])
 
 
 def _describe(exc: BaseException, timeout_s: float) -> str:
@@ -151,12 +147,11 @@ class _OpcUaBench:
         self.endpoint, self.bench, self.m, self.period = endpoint, bench, n_inputs, period_s
         self._ua = ua
         self._client = Client(endpoint, timeout=max(period_s, 1.0))
-        self._outputs = [ua.NodeId.from_string(node) for node in bench.outputs]
-        self._held = None if bench.held is None else ua.NodeId.from_string(bench.held)
         self._command = ua.NodeId.from_string(bench.command)
-        self._names = [f"bench.outputs[{i}] {node}" for i, node in enumerate(bench.outputs)]
-        if bench.held is not None:
-            self._names.append(f"bench.held {bench.held}")
+        held = [bench.held] if bench.held is not None else []
+        self._read = [ua.NodeId.from_string(node) for node in (*bench.outputs, *held)]  # the outputs, the held input
+        self._names = [*(f"bench.outputs[{i}] {node}" for i, node in enumerate(bench.outputs)),
+                       *(f"bench.held {node}" for node in held)]
         self._variant = ua.VariantType.Double
 
     async def connect(self) -> None:
@@ -239,16 +234,15 @@ class _OpcUaBench:
 
     async def read(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The measured outputs and the held input (None without a held node), within one period."""
-        nodes = [*self._outputs, *([self._held] if self._held is not None else [])]
+        p = len(self.bench.outputs)
         try:
-            values = await asyncio.wait_for(self._client.uaclient.read_attributes(nodes, self._ua.AttributeIds.Value),
-                                            self.period)
+            values = await asyncio.wait_for(self._client.uaclient.read_attributes(
+                self._read, self._ua.AttributeIds.Value), self.period)
         except Exception as exc:
             raise _LostError(f"reading the outputs: {_describe(exc, self.period)}") from None
-        numbers = [self._number(v, name, self.m if i == len(self._outputs) else 1)
+        numbers = [self._number(v, name, self.m if i == p else 1)
                    for i, (v, name) in enumerate(zip(values, self._names, strict=True))]
-        y = np.concatenate(numbers[: len(self._outputs)])
-        return y, (numbers[-1] if self._held is not None else None)
+        return np.concatenate(numbers[:p]), (numbers[p] if len(numbers) > p else None)
 
     async def write(self, u: np.ndarray) -> None:
         """Write the command within one period; :class:`_LostError` if the bench does not take it."""
@@ -417,21 +411,15 @@ def run_bench(study: StudyConfig | str | Path, endpoint: str, run: int = 0, out_
     import sys
 
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-    study = _as_study(study)
-    bench, config = _bench_of(study, run)
+    study, bench, exp = _study_run(study, run)
     _check_endpoint(endpoint)
     folder = prepare_study_folder(out_root, study.study)
     if (folder / "bench" / "summary.csv").exists() and not force:
         raise ConfigError(f"{folder / 'bench'}/ holds the record of an earlier bench run; move it away or pass "
                           "--force to overwrite it")
-    exp = Experiment.from_config(config)
     ctrl = exp.controller()
-    m, p = ctrl.n_inputs, ctrl.n_outputs
+    m = ctrl.n_inputs
     u_min, u_max, _ = ctrl.limits.inputs(m)
-    try:
-        check_bench(bench, m, p, tuple(u_min), tuple(u_max))
-    except ValueError as exc:
-        raise ConfigError(f"{study.source}: bench.{exc}") from None
     period = bench.period_s or ctrl.dt
     noise = bench.measurement_noise
     session = ctrl.start(exp.reference, n_steps=exp.n_steps, observer="auto" if noise is None else "kalman",
@@ -560,16 +548,11 @@ class SimulatedBench:
 
     def __init__(self, study: StudyConfig | str | Path, port: int, run: int = 0, noise: float | None = None,
                  seed: int = 0, host: str = "127.0.0.1", fail_after: int | None = None) -> None:
-        self.study = _as_study(study)
-        self.bench, config = _bench_of(self.study, run)
-        exp = Experiment.from_config(config)
-        self.plant, self.limits = exp.plant, exp.limits
-        self.dt = exp.dt
+        self.study, self.bench, exp = _study_run(study, run)
+        self.plant, self.limits, self.dt = exp.plant, exp.limits, exp.dt
         self.period = self.bench.period_s or self.dt
-        self._sim = ModelSimulator(self.plant, (config.controller.param,), self.dt)
+        self._sim = ModelSimulator(self.plant, (exp.config.controller.param,), self.dt)
         self.n_inputs, self.n_outputs = self._sim.u.size, self._sim.output(self._sim.x, self._sim.u).size
-        check_bench(self.bench, self.n_inputs, self.n_outputs, *(tuple(v) for v in self.limits.inputs(
-            self.n_inputs)[:2]))
         self.endpoint = f"opc.tcp://{host}:{int(port)}/"
         self._password = None
         if self.bench.username is not None:
@@ -607,10 +590,7 @@ class SimulatedBench:
                 server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
             else:
                 server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
-            if hasattr(server, "set_identity_tokens"):
-                server.set_identity_tokens([ua.UserNameIdentityToken if self._password else ua.AnonymousIdentityToken])
-            else:  # asyncua < 1.1.5
-                server.set_security_IDs(["Username" if self._password else "Anonymous"])
+            server.set_identity_tokens([ua.UserNameIdentityToken if self._password else ua.AnonymousIdentityToken])
             nodes = await self._add_nodes(server)
             async with server:
                 if ready is not None:
