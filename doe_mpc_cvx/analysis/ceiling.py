@@ -68,7 +68,7 @@ the pre-window inputs replaced by its interval ``[lo_j, hi_j]``, ``lo_j = sum_{i
 (``a, b = u_min - u0, u_max - u0``; summed to the end of the experiment, a superset), i.e. ``y_min - hi_j <=
 y0 + window part <= y_max - lo_j``. Dropping the later outputs and enlarging the earlier ones' constraints only
 relaxes the problem, so the per-sample maxima and the ceiling (C2) stay rigorous upper bounds under the output
-limits (:func:`limited_sensitivity_bounds`, LPs solved by HiGHS). Where the limits are implied this ceiling equals
+limits (:func:`sensitivity_bounds`, LPs solved by HiGHS). Where the limits are implied this ceiling equals
 the one above.
 
 The best design found then has to keep the output limits: successive linearisation as below from the same starts
@@ -298,17 +298,16 @@ def reachable(steps: int, u_start: float, limits: Limits, dt: float) -> tuple[fl
     return max(limits.u_min, u_start - span), min(limits.u_max, u_start + span)
 
 
-def _auto_window(g: np.ndarray) -> int:
-    tail = np.cumsum(np.abs(g)[::-1])[::-1]  # tail[i] = sum_{j >= i} |g_j|
-    small = np.flatnonzero(tail <= WINDOW_TAIL_TOL * tail[0])
-    return int(small[0]) if small.size else g.size
-
-
 def _window(affine: SensitivityAffine, limits: Limits, window: int | None) -> tuple[int, np.ndarray, np.ndarray]:
-    """The window length (default: the tail below :data:`WINDOW_TAIL_TOL`) and, per sample, the offset
-    ``psi0 - u0 sum g`` of the window's inputs and the bound ``tau`` of the older ones (module docstring)."""
+    """The window length (default: the shortest whose tail ``sum_{i >= W} |g_i|`` is below :data:`WINDOW_TAIL_TOL`
+    of the total) and, per sample, the offset ``psi0 - u0 sum g`` of the window's inputs and the bound ``tau`` of
+    the older ones (module docstring)."""
     g, u0 = affine.g, affine.u0
-    w_len = min(g.size, window or _auto_window(g))
+    if not window:
+        tail = np.cumsum(np.abs(g)[::-1])[::-1]  # tail[i] = sum_{j >= i} |g_j|
+        small = np.flatnonzero(tail <= WINDOW_TAIL_TOL * tail[0])
+        window = int(small[0]) if small.size else g.size
+    w_len = min(g.size, window)
     if w_len < 1:
         raise SignalError(f"window = {window} must be at least 1 sample")
     widths = np.minimum(np.arange(1, g.size + 1), w_len)
@@ -319,39 +318,50 @@ def _window(affine: SensitivityAffine, limits: Limits, window: int | None) -> tu
 
 def sensitivity_bounds(
     affine: SensitivityAffine, limits: Limits, window: int | None = None, disturbance: np.ndarray | None = None,
+    output_limits: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed chain LPs (module docstring).
+    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope by windowed LPs (module docstring).
 
     Returns the two bounds (N,), the window used and the number of window LPs (a maximum and a minimum per
-    distinct window length and first interval), all answered by the two recursions (C3) over the window's weights.
-    With an input ``disturbance`` (N,) the bounds hold for the applied inputs ``clip(u + d)`` of every admissible
-    command (module docstring, "Under an input disturbance").
+    distinct window length and first interval). The chain LPs are all answered by the two recursions (C3) over
+    the window's weights. With an input ``disturbance`` (N,) the bounds hold for the applied inputs ``clip(u + d)``
+    of every admissible command (module docstring, "Under an input disturbance"); a window across a change of
+    ``d`` is an LP pair of its own (HiGHS). With ``output_limits`` (no disturbance) the output limits are
+    constraints of every window LP too: one pair per distinct (window length, first interval, whether inputs
+    precede the window), solved by HiGHS.
     """
     g, u0, dt = affine.g, affine.u0, affine.dt
     n = g.size
     w_len, offset, tail = _window(affine, limits, window)
     w = g[:w_len][::-1]  # stage w_len - width is the LP of the last `width` inputs: weights g_{width-1} .. g_0
     top, bottom = np.empty(n), np.empty(n)
-    lps = set()
+    solved: dict[tuple[float, ...], tuple[float, float]] = {}  # per distinct window LP: its maximum and minimum
     d = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float).ravel()[:n]
     splits = np.flatnonzero(np.diff(np.concatenate([[0.0], d])) != 0.0)  # where the applied input may jump
     recursions: dict[float, tuple[ChainValue, ChainValue]] = {}  # per level of d: the recursions (C3) of +-w
     for s in range(n):  # sample s + 1 depends on u_0 .. u_s
         width = min(s + 1, w_len)
         start = s - width + 1
-        if np.any((splits > start) & (splits <= s)):  # the window straddles a change of d: one exact LP pair
-            top[s], bottom[s] = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
-            lps.add((s,))
+        first = reachable(start + 1, u0, limits, dt)
+        if output_limits:
+            key: tuple[float, ...] = (width, *first, start > 0)
+            if key not in solved:
+                solved[key] = _window_lp_pair(affine, limits, width, first, start > 0)
+        elif np.any((splits > start) & (splits <= s)):  # the window straddles a change of d: one exact LP pair
+            key = (s,)
+            solved[key] = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
         else:
             level = float(d[s])
             if level not in recursions:
                 shifted = _applied_limits(limits, level)
                 recursions[level] = (chain_dp(w, shifted, dt, range(w_len)), chain_dp(-w, shifted, dt, range(w_len)))
             high, low = recursions[level]
-            first = (high.lo, high.hi) if np.any(splits <= start) else reachable(start + 1, u0, limits, dt)
-            lps.add((width, level, *first))
-            top[s], bottom[s] = high.value(w_len - width, first), -low.value(w_len - width, first)
-    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(lps)
+            if np.any(splits <= start):  # after a change of d the first input may be anywhere in the applied range
+                first = (high.lo, high.hi)
+            key = (width, level, *first)
+            solved[key] = high.value(w_len - width, first), -low.value(w_len - width, first)
+        top[s], bottom[s] = solved[key]
+    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(solved)
 
 
 def _applied_limits(limits: Limits, level: float) -> Limits:
@@ -368,81 +378,48 @@ def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
     """``max`` and ``min`` of ``w'a`` over the applied inputs ``a = clip(u + d)`` of a window whose disturbance
     changes inside it: each ``a_i`` in the applied range at ``d_i``, ``|a_i - a_(i-1)| <= r + |d_i - d_(i-1)|``
     (the clip is 1-Lipschitz), the first in its reachable interval (HiGHS)."""
-    rate = limits.du_dt_max * dt
     ranges = [_applied_limits(limits, float(level)) for level in d]
     bounds = [(r.u_min, r.u_max) for r in ranges]
     if not np.any(splits <= start):  # no change before the window: the first input is reachable from u0
         lo, hi = reachable(start + 1, u0, limits, dt)
         bounds[0] = (max(lo, bounds[0][0]), min(hi, bounds[0][1]))
-    width = w.size
-    diff = np.eye(width)[1:] - np.eye(width)[:-1]
-    steps = rate + np.abs(np.diff(d))
-    return _lp_pair(w, np.vstack([diff, -diff]), np.concatenate([steps, steps]), bounds,
+    return _lp_pair(w, limits.du_dt_max * dt + np.abs(np.diff(d)), bounds,
                     "the ceiling's window LP failed under the disturbance")
 
 
-def limited_sensitivity_bounds(
-    affine: SensitivityAffine, limits: Limits, window: int | None = None,
-) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Per-sample ``(psi_max, psi_min)`` bounds over the polytope *and* the output limits (module docstring).
-
-    One LP pair per distinct
-    (window length, first interval, whether inputs precede the window), solved by HiGHS; returns the bounds, the
-    window and the number of LPs solved.
-    """
-    g, h, u0, dt = affine.g, affine.h, affine.u0, affine.dt
-    n = g.size
-    w_len, offset, tail = _window(affine, limits, window)
-    a, b = limits.u_min - u0, limits.u_max - u0
-    low_part = np.minimum(h * a, h * b)
-    high_part = np.maximum(h * a, h * b)
-    pre_lo = np.append(np.cumsum(low_part[::-1])[::-1], 0.0)  # pre_lo[j] = sum_{i >= j} min(h_i a, h_i b)
-    pre_hi = np.append(np.cumsum(high_part[::-1])[::-1], 0.0)
-    rate = limits.du_dt_max * dt
-    solved: dict[tuple[int, float, float, bool], tuple[float, float]] = {}
-    top, bottom = np.empty(n), np.empty(n)
-    for s in range(n):
-        width = min(s + 1, w_len)
-        start = s - width + 1
-        first = reachable(start + 1, u0, limits, dt)
-        key = (width, *first, start > 0)
-        if key not in solved:
-            solved[key] = _window_lp_pair(g[:width][::-1], h[:width], affine.y0, u0, limits, rate, first,
-                                          (pre_lo[1 : width + 1], pre_hi[1 : width + 1]) if start > 0 else None)
-        top[s], bottom[s] = solved[key]
-    return offset + top + tail, offset + bottom - tail, w_len, 2 * len(solved)
-
-
-def _window_lp_pair(
-    w: np.ndarray, h: np.ndarray, y0: float, u0: float, limits: Limits, rate: float, first: tuple[float, float],
-    pre: tuple[np.ndarray, np.ndarray] | None,
-) -> tuple[float, float]:
-    """``max`` and ``min`` of ``w'v`` over one window: chain constraints, ``v_0`` in ``first`` and the outputs of
-    the window within their limits widened by the pre-window interval ``pre`` (None: no input before)."""
-    width = w.size
+def _window_lp_pair(affine: SensitivityAffine, limits: Limits, width: int, first: tuple[float, float],
+                    preceded: bool) -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'v`` over the window of the last ``width`` inputs: chain constraints, ``v_0`` in
+    ``first`` and the outputs of the window within their limits, widened by the interval of the contribution of
+    the inputs before the window (if ``preceded``)."""
+    h, u0 = affine.h, affine.u0
     lag = np.arange(width)[:, None] - np.arange(width)[None, :]
     toeplitz = np.where(lag >= 0, h[np.maximum(lag, 0)], 0.0)  # row j': output y_{s+1+j'}
-    free = y0 - u0 * toeplitz.sum(axis=1)  # the window part of y without the pre-window inputs
-    lo_pre, hi_pre = (np.zeros(width), np.zeros(width)) if pre is None else pre
-    y_hi = limits.y_max - lo_pre - free
-    y_lo = limits.y_min - hi_pre - free
-    diff = np.eye(width)[1:] - np.eye(width)[:-1]
-    a_ub = np.vstack([toeplitz, -toeplitz, diff, -diff])
-    b_ub = np.concatenate([y_hi, -y_lo, np.full(width - 1, rate), np.full(width - 1, rate)])
-    bounded = np.isfinite(b_ub)  # an infinite output limit (none given) is no constraint
-    a_ub, b_ub = a_ub[bounded], b_ub[bounded]
+    free = affine.y0 - u0 * toeplitz.sum(axis=1)  # the window part of y without the pre-window inputs
+    lo_pre, hi_pre = np.zeros(width), np.zeros(width)
+    if preceded:  # lo_pre[j] = sum_{i > j} min(h_i a, h_i b), a, b = u_min - u0, u_max - u0 (hi_pre: max)
+        a, b = limits.u_min - u0, limits.u_max - u0
+        lo_pre = np.append(np.cumsum(np.minimum(h * a, h * b)[::-1])[::-1], 0.0)[1 : width + 1]
+        hi_pre = np.append(np.cumsum(np.maximum(h * a, h * b)[::-1])[::-1], 0.0)[1 : width + 1]
+    a_out = np.vstack([toeplitz, -toeplitz])
+    b_out = np.concatenate([limits.y_max - lo_pre - free, -(limits.y_min - hi_pre - free)])
+    bounded = np.isfinite(b_out)  # an infinite output limit (none given) is no constraint
     bounds = [(max(first[0], limits.u_min), min(first[1], limits.u_max))] + [(limits.u_min, limits.u_max)] * (
         width - 1)
-    return _lp_pair(w, a_ub, b_ub, bounds, f"the output limits [{limits.y_min}, {limits.y_max}] leave no "
-                    "admissible input", "; widen limits.y_min/y_max")
+    return _lp_pair(affine.g[:width][::-1], np.full(width - 1, limits.du_dt_max * affine.dt), bounds,
+                    f"the output limits [{limits.y_min}, {limits.y_max}] leave no admissible input",
+                    "; widen limits.y_min/y_max", a_out[bounded], b_out[bounded])
 
 
-def _lp_pair(w: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray, bounds: list[tuple[float, float]], failure: str,
-             advice: str = "") -> tuple[float, float]:
-    """``max`` and ``min`` of ``w'v`` subject to ``a_ub v <= b_ub`` within ``bounds`` (HiGHS); a failed LP raises
-    :class:`SignalError` ``failure (HiGHS: ...)advice``."""
+def _lp_pair(w: np.ndarray, steps: np.ndarray, bounds: list[tuple[float, float]], failure: str, advice: str = "",
+             a_out: np.ndarray | None = None, b_out: np.ndarray | None = None) -> tuple[float, float]:
+    """``max`` and ``min`` of ``w'v`` subject to ``a_out v <= b_out`` (if given), ``|v_t - v_(t-1)| <= steps_t``
+    and ``bounds`` (HiGHS); a failed LP raises :class:`SignalError` ``failure (HiGHS: ...)advice``."""
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a ceiling is computed
 
+    diff = np.eye(w.size)[1:] - np.eye(w.size)[:-1]
+    a_ub = np.vstack([*([] if a_out is None else [a_out]), diff, -diff])
+    b_ub = np.concatenate([*([] if b_out is None else [b_out]), steps, steps])
     values = []
     for sign in (-1.0, 1.0):  # maximise (minimise -w'v), then minimise
         result = scipy.optimize.linprog(sign * w, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
@@ -543,16 +520,14 @@ def information_ceiling(
                              for sign in (1.0, -1.0)),
                   *(random_admissible(rng, n_steps, affine.u0, limits, dt) for _ in range(n_random_starts))]
     output_limits = output_limits and bool(np.isfinite([limits.y_min, limits.y_max]).any())
+    psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window, d, output_limits)
     if output_limits:
-        psi_max, psi_min, w_len, n_window_lps = limited_sensitivity_bounds(affine, limits, window)
         best_u, best = limited_best_design(model, affine, limits, candidates, sigma)
     elif d is not None:
-        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window, d)
         information = [float(np.sum(affine.psi(np.clip(np.ravel(u) + d, limits.u_min, limits.u_max)) ** 2))
                        / sigma**2 for u in candidates]
         best_u, best = candidates[int(np.argmax(information))], max(information)
     else:
-        psi_max, psi_min, w_len, n_window_lps = sensitivity_bounds(affine, limits, window)
         best_u, best = best_design(affine, limits, candidates, sigma)
     ceiling = float(np.sum(np.maximum(psi_max**2, psi_min**2))) / sigma**2
     return InformationCeiling(param, float(sigma), psi_max, psi_min, ceiling, best_u, best, w_len, n_window_lps,
