@@ -112,7 +112,8 @@ def test_same_fixed_point_as_a_dense_formulation():
     u_sparse, _, history, _ = majorise_minimise(MajoriserQp(problem), start, q_R, q_I, r, tol=1e-12, max_iter=15)
     u_dense = _dense_mm(start, q_R, q_I, r, n, len(history))
     assert np.abs(u_sparse[:, 0] - u_dense).max() < 1e-3  # A; the sparse QP's limits are tightened by 1e-7
-    j_dense = problem.objective(problem.project(u_dense), q_R, q_I, r)
+    tracking, moves, info = problem.evaluate(problem.project(u_dense))
+    j_dense = q_R * tracking + r * moves - q_I * info  # J of (O1), exact
     assert history[-1] == pytest.approx(j_dense, rel=1e-6)  # the margin moves J by about 2e-7
 
 

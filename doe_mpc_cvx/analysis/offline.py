@@ -212,10 +212,6 @@ class OfflineProblem:
     def n_steps(self) -> int:
         return self.reference.shape[0]
 
-    @property
-    def u0(self) -> np.ndarray:
-        return self.disc.u0
-
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``u_min, u_max`` (per input) and the largest step ``du_dt_max dt`` of the command."""
         u_min, u_max, rate = self.limits.inputs(self.disc.n_inputs)
@@ -232,18 +228,12 @@ class OfflineProblem:
         u_cmd = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1)
         y, z = self.respond(u_cmd + self.disturbance)
         tracking = float(np.sum(((y - self.reference) / self.y_scale) ** 2))
-        moves = float(np.sum(np.diff(np.vstack([self.u0, u_cmd]), axis=0) ** 2))
+        moves = float(np.sum(np.diff(np.vstack([self.disc.u0, u_cmd]), axis=0) ** 2))
         if weight is None:
             info = float(np.einsum("i,kio,kio->", self.weights, z, z))
         else:
             info = float(np.einsum("ij,kio,kjo->", weight, z, z))
         return tracking, moves, info
-
-    def objective(self, u_cmd: np.ndarray, q_R: float, q_I: float, r: float,
-                  weight: np.ndarray | None = None) -> float:
-        """``J(u)`` of (O1) (of (O3) with ``q_R = 0``), exact; ``weight`` as in :meth:`evaluate`."""
-        tracking, moves, info = self.evaluate(u_cmd, weight)
-        return q_R * tracking + r * moves - q_I * info
 
     def information_matrix(self, u_cmd: np.ndarray) -> np.ndarray:
         """The exact relative, whitened information ``M = sum_k z_k z_k'`` (P, P) of a command."""
@@ -262,7 +252,7 @@ class OfflineProblem:
         """
         u_min, u_max, step = self.input_bounds()
         out = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1).copy()
-        previous = self.u0.astype(float)
+        previous = self.disc.u0.astype(float)
         for k in range(self.n_steps):
             out[k] = np.minimum(np.maximum(out[k], previous - step), previous + step)
             out[k] = np.minimum(np.maximum(out[k], u_min - self.disturbance[k]), u_max - self.disturbance[k])
@@ -275,7 +265,7 @@ class OfflineProblem:
         u_min, u_max, step = self.input_bounds()
         u_cmd = np.asarray(u_cmd, dtype=float).reshape(self.n_steps, -1)
         applied = u_cmd + self.disturbance
-        moves = np.abs(np.diff(np.vstack([self.u0, u_cmd]), axis=0))
+        moves = np.abs(np.diff(np.vstack([self.disc.u0, u_cmd]), axis=0))
         y, _ = self.respond(applied)
         y_min, y_max = self.limits.outputs(self.disc.n_outputs)
         return {
@@ -505,7 +495,9 @@ def majorise_minimise(
         candidate = problem.project(candidate)
         tracking, moves, info = problem.evaluate(candidate, weight)
         j = q_R * tracking + r * moves - q_I * info
-        rejected = qp.relaxed and not _admissible(problem, candidate, tracking, max_rmse)
+        # a relaxed solve counts only if it keeps the output limits and the budget (the projection keeps the rest)
+        rejected = qp.relaxed and not ((max_rmse is None or tracking <= problem.reference.size * max_rmse**2)
+                                       and problem.violation(candidate)["output"] == 0.0)
         if rejected and not history:
             raise ControllerError("the first offline QP was solved only inaccurately, and its solution violates "
                                   "a limit or the budget: try another start")
@@ -537,12 +529,16 @@ def d_optimal(
     best: tuple[float, np.ndarray, np.ndarray] | None = None
     history: list[float] = []
     solves, converged = 0, False
+    m = problem.information_matrix(u_cmd)
     for _ in range(max_iter):
+        # W_j = M^-1, regularised by 1e-12 tr(M) / P: a start with (nearly) singular information still gives weights
+        ridge = 1e-12 * max(float(np.trace(m)), 1e-300) / m.shape[0]
         u_cmd, z_pred, inner, _ = majorise_minimise(qp, u_cmd, q_R, q_I, r, tol, max_iter, max_rmse=max_rmse,
-                                                    weight=_inverse(problem.information_matrix(u_cmd)))
+                                                    weight=np.linalg.inv(m + ridge * np.eye(m.shape[0])))
         solves += len(inner)
         tracking, moves, _ = problem.evaluate(u_cmd)
-        sign, logdet = np.linalg.slogdet(problem.information_matrix(u_cmd))
+        m = problem.information_matrix(u_cmd)
+        sign, logdet = np.linalg.slogdet(m)
         j_d = q_R * tracking + r * moves - q_I * (logdet if sign > 0 else -np.inf)
         converged = best is not None and not best[0] - j_d > tol * max(abs(best[0]), 1.0)
         if best is None or j_d < best[0]:
@@ -552,20 +548,6 @@ def d_optimal(
             break
     assert best is not None
     return best[1], best[2], history, converged, solves
-
-
-def _admissible(problem: OfflineProblem, u_cmd: np.ndarray, tracking: float, max_rmse: float | None) -> bool:
-    """Whether a projected command keeps the output limits and the budget of (O3) (the input limits it keeps by
-    its projection)."""
-    within = max_rmse is None or tracking <= problem.reference.size * max_rmse**2
-    return within and problem.violation(u_cmd)["output"] == 0.0
-
-
-def _inverse(m: np.ndarray) -> np.ndarray:
-    """``M^{-1}`` of a relative FIM, regularised by ``1e-12 tr(M) / P`` so that a start with (nearly) singular
-    information, a constant input say, still gives finite weights."""
-    ridge = 1e-12 * max(float(np.trace(m)), 1e-300) / m.shape[0]
-    return np.linalg.inv(m + ridge * np.eye(m.shape[0]))
 
 
 def triangle_wave(n_steps: int, u0: float, limits: Limits, reversals: int, dt: float) -> np.ndarray:
@@ -845,30 +827,24 @@ def interpolate_front(front: pd.DataFrame, rmse: float | Sequence[float], column
 
 
 def _state_scales(problem: OfflineProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Largest excursion of each state and sensitivity state over a ramp across the input range and back
-    (floored where a state does not move), so that the QP's variables are of order one."""
+    """Largest excursion of each state and sensitivity state (eqs. 7a, 7c) over a ramp across the input range and
+    back (floored where a state does not move), so that the QP's variables are of order one."""
     disc = problem.disc
     u_min, u_max, step = problem.input_bounds()
     k = np.arange(1, problem.n_steps + 1)[:, None]
     up = np.clip(disc.u0 + step * k, u_min, u_max)
     down = np.clip(u_max - step * k, u_min, u_max)
-    x_big, xi_big = _largest_states(disc, np.vstack([up, down])[: problem.n_steps] - disc.u0)
-    floor_x = max(x_big.max(), 1e-300)
-    floor_xi = max(xi_big.max(), 1e-300)
-    return (np.where(x_big > 1e-12 * floor_x, x_big, floor_x), np.where(xi_big > 1e-12 * floor_xi, xi_big, floor_xi))
-
-
-def _largest_states(disc: DiscreteSensitivityModel, u_dev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Run eqs. (7a), (7c) over input deviations (N, m); the largest ``|x|`` (n,) and ``|xi|`` (P, n) reached."""
     x = np.zeros(disc.n_states)
     xi = np.zeros((len(disc.params), disc.n_states))
     x_big, xi_big = np.zeros_like(x), np.zeros_like(xi)
-    for uk in u_dev:
+    for uk in np.vstack([up, down])[: problem.n_steps] - disc.u0:
         xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ uk
         x = disc.Ad @ x + disc.Bd @ uk
         x_big = np.maximum(x_big, np.abs(x))
         xi_big = np.maximum(xi_big, np.abs(xi))
-    return x_big, xi_big
+    floor_x = max(x_big.max(), 1e-300)
+    floor_xi = max(xi_big.max(), 1e-300)
+    return (np.where(x_big > 1e-12 * floor_x, x_big, floor_x), np.where(xi_big > 1e-12 * floor_xi, xi_big, floor_xi))
 
 
 def _output_limits(y_dev: cp.Expression, lower: np.ndarray, upper: np.ndarray) -> list[cp.Constraint]:
