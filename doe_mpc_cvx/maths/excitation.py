@@ -23,7 +23,6 @@ import numpy as np
 
 from ..errors import SignalError
 from ..models import Limits
-from .signals import aprbs_column
 
 _LIMIT_FIELDS = ("u_min", "u_max", "du_dt_max", "y_min", "y_max")
 
@@ -107,8 +106,14 @@ def aprbs(n: int, u_start: float, limits: Limits, low: float, high: float, min_h
     _check(n, low, high, limits)
     if not 0 < min_hold_s <= max_hold_s:
         raise SignalError(f"hold times must satisfy 0 < min_hold_s <= max_hold_s (got {min_hold_s}, {max_hold_s})")
-    steps = aprbs_column(np.random.default_rng(seed), n, low, high, min_hold_s, max_hold_s, dt)  # the one APRBS
-    return rate_limit(steps, u_start, limits, dt)
+    rng = np.random.default_rng(seed)
+    pieces: list[np.ndarray] = []
+    total = 0
+    while total < n:  # the dwell, then its level (random_steps draws the level first: each keeps its numbers)
+        hold = max(1, round(rng.uniform(min_hold_s, max_hold_s) / dt))
+        pieces.append(np.full(hold, rng.uniform(low, high)))
+        total += hold
+    return rate_limit(np.concatenate(pieces)[:n], u_start, limits, dt)
 
 
 def schroeder_phases(n_tones: int) -> np.ndarray:

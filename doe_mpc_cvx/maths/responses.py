@@ -46,10 +46,6 @@ class ImpulseResponses:
     u0: np.ndarray
 
     @property
-    def n_samples(self) -> int:
-        return self.markov.shape[2]
-
-    @property
     def h_y(self) -> np.ndarray:
         """``dy_{k}/du_{k-1-i}`` for ``i = 0 .. n-1``, shape (n, p, m)."""
         return self.markov[: self.y0.size].transpose(2, 0, 1)
@@ -73,8 +69,8 @@ class ImpulseResponses:
             raise SignalError(f"the input transform is about u0 = {u.u0.tolist()}, the model's u0 is "
                               f"{self.u0.tolist()}")
         n = u.n_samples
-        if n > self.n_samples:
-            raise SignalError(f"input has {n} samples; these impulse responses cover {self.n_samples}")
+        if n > self.markov.shape[2]:
+            raise SignalError(f"input has {n} samples; these impulse responses cover {self.markov.shape[2]}")
         import scipy.fft  # lazy: with scipy.special, a second of import; a study read from its cache convolves nothing
 
         # out_k = sum_{i<=k} H_i u~_{k-i}, all channels in one FFT: zero-padded, the circular convolution is linear

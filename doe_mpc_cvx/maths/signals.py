@@ -140,41 +140,15 @@ def random_steps(
         raise SignalError(f"random_steps needs n_steps >= 1, low < high, rate > 0 and 0 < min_dwell <= max_dwell "
                           f"(got {n_steps}, {low}, {high}, {rate_per_s}, {min_dwell_s}, {max_dwell_s})")
     rng = np.random.default_rng(seed)
-    return np.column_stack([aprbs_column(rng, n_steps, low_a[j], high_a[j], min_dwell_s, max_dwell_s, dt,
-                                         rate=rate[j], start=first[j]) for j in range(low_a.size)])
-
-
-def aprbs_column(rng: np.random.Generator, n_steps: int, low: float, high: float, min_dwell_s: float,
-                 max_dwell_s: float, dt: float, rate: float | None = None, start: float | None = None) -> np.ndarray:
-    """The package's one APRBS generator: one input's levels uniform in ``[low, high]``, each held for a dwell
-    uniform in ``[min_dwell_s, max_dwell_s]``, drawn from ``rng``.
-
-    Two forms, kept so that each caller's numbers stay those of its committed results:
-
-    * with ``rate`` and ``start`` (:func:`random_steps`, the multi kind's benchmark): the level is drawn, then
-      its dwell; the input moves to the level at ``rate`` per second from ``start`` and holds it for the dwell
-      counted from its arrival;
-    * without (:func:`~doe_mpc_cvx.maths.excitation.aprbs`, the validation kind's design): the dwell is drawn,
-      then the level; the dwell counts from the switch, and the steps are returned raw for the caller's slew-rate
-      limiter.
-    """
-    if rate is None or start is None:
-        pieces: list[np.ndarray] = []
-        total = 0
-        while total < n_steps:
-            hold = max(1, round(rng.uniform(min_dwell_s, max_dwell_s) / dt))
-            pieces.append(np.full(hold, rng.uniform(low, high)))
-            total += hold
-        return np.concatenate(pieces)[:n_steps]
-    out = np.empty(n_steps)
-    u, k, target, hold = start, 0, start, 0
-    while k < n_steps:
-        if hold == 0:
-            target = rng.uniform(low, high)
-            hold = max(1, round(rng.uniform(min_dwell_s, max_dwell_s) / dt))
-        u = u + np.clip(target - u, -rate * dt, rate * dt)
-        out[k] = u
-        k += 1
-        if np.isclose(u, target):
-            hold -= 1
+    out = np.empty((n_steps, low_a.size))
+    for j in range(low_a.size):  # input by input: its level, then its dwell, counted from the level's arrival
+        u, target, hold = first[j], first[j], 0
+        for k in range(n_steps):
+            if hold == 0:
+                target = rng.uniform(low_a[j], high_a[j])
+                hold = max(1, round(rng.uniform(min_dwell_s, max_dwell_s) / dt))
+            u = u + np.clip(target - u, -rate[j] * dt, rate[j] * dt)
+            out[k, j] = u
+            if np.isclose(u, target):
+                hold -= 1
     return out
