@@ -349,7 +349,8 @@ def sensitivity_bounds(
                 solved[key] = _window_lp_pair(affine, limits, width, first, start > 0)
         elif np.any((splits > start) & (splits <= s)):  # the window straddles a change of d: one exact LP pair
             key = (s,)
-            solved[key] = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt, start, u0, splits)
+            solved[key] = _straddling_lp_pair(g[:width][::-1], d[start : s + 1], limits, dt,
+                                              None if np.any(splits <= start) else first)
         else:
             level = float(d[s])
             if level not in recursions:
@@ -373,16 +374,16 @@ def _applied_limits(limits: Limits, level: float) -> Limits:
     return Limits(u_min=low, u_max=high, du_dt_max=limits.du_dt_max)
 
 
-def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float, start: int, u0: float,
-                        splits: np.ndarray) -> tuple[float, float]:
+def _straddling_lp_pair(w: np.ndarray, d: np.ndarray, limits: Limits, dt: float,
+                        first: tuple[float, float] | None) -> tuple[float, float]:
     """``max`` and ``min`` of ``w'a`` over the applied inputs ``a = clip(u + d)`` of a window whose disturbance
     changes inside it: each ``a_i`` in the applied range at ``d_i``, ``|a_i - a_(i-1)| <= r + |d_i - d_(i-1)|``
-    (the clip is 1-Lipschitz), the first in its reachable interval (HiGHS)."""
+    (the clip is 1-Lipschitz), the first also in ``first``, its interval reachable from ``u0`` (None after a change
+    of ``d`` before the window), by HiGHS."""
     ranges = [_applied_limits(limits, float(level)) for level in d]
     bounds = [(r.u_min, r.u_max) for r in ranges]
-    if not np.any(splits <= start):  # no change before the window: the first input is reachable from u0
-        lo, hi = reachable(start + 1, u0, limits, dt)
-        bounds[0] = (max(lo, bounds[0][0]), min(hi, bounds[0][1]))
+    if first is not None:
+        bounds[0] = (max(first[0], bounds[0][0]), min(first[1], bounds[0][1]))
     return _lp_pair(w, limits.du_dt_max * dt + np.abs(np.diff(d)), bounds,
                     "the ceiling's window LP failed under the disturbance")
 
