@@ -75,11 +75,6 @@ def raise_if_interrupted() -> None:
         raise KeyboardInterrupt
 
 
-def ignore_interrupt() -> None:
-    """Ctrl-C is for the parent, which stops the pool."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 #: What every worker process runs before its first task: ``(function, args)`` pairs in order (the model files of
 #: ``--models``, :func:`~doe_mpc_cvx.models.registry.load_models`); module-level functions, pickled by name.
 _SETUP: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
@@ -97,22 +92,20 @@ def worker_setup() -> tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...]:
     return tuple(_SETUP)
 
 
-def prepare_worker(setup: tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...] = ()) -> None:
-    """Worker initializer: Ctrl-C ignored (:func:`ignore_interrupt`), then the setups (:func:`add_worker_setup`)
-    of the parent, recorded here so that this process passes them on to pools it starts itself."""
-    ignore_interrupt()
-    for fn, args in setup:
-        add_worker_setup(fn, *args)
-        fn(*args)
-
-
 def run_prepared(setup: tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...], fn: Callable[..., Any],
                  *args: Any, **kwargs: Any) -> Any:
-    """``fn(*args, **kwargs)`` after the setups (a Dask task: its worker was not started by this package)."""
+    """``fn(*args, **kwargs)`` after the parent's setups (:func:`add_worker_setup`; a Dask task: its worker was not
+    started by this package), recorded here so that this process passes them on to pools it starts itself."""
     for setup_fn, setup_args in setup:
         add_worker_setup(setup_fn, *setup_args)
         setup_fn(*setup_args)
     return fn(*args, **kwargs)
+
+
+def prepare_worker(setup: tuple[tuple[Callable[..., Any], tuple[Any, ...]], ...] = ()) -> None:
+    """Worker initializer: Ctrl-C ignored (it is for the parent, which stops the pool), then the setups."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    run_prepared(setup, lambda: None)
 
 
 def worker_context() -> multiprocessing.context.BaseContext:
@@ -124,23 +117,15 @@ def worker_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context("spawn")
 
 
-def terminate(pool: ProcessPoolExecutor) -> None:
-    """Stop a pool's workers now, dropping what they run (the parent stops early: Ctrl-C, an error)."""
-    # ProcessPoolExecutor has no public terminate before Python 3.14 (terminate_workers)
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        process.terminate()
-    pool.shutdown(wait=False, cancel_futures=True)
-
-
 @contextmanager
 def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
     """A pool of ``n_workers`` (default: the local core count) started (:func:`worker_context`) with
     :data:`SINGLE_THREAD_ENV`.
 
     The variables are set only while the pool starts its workers and restored afterwards (the forkserver, started
-    by the first pool, keeps them for every worker it forks). The workers ignore
-    SIGINT and run the setups (:func:`add_worker_setup`: the ``--models`` files) before their first task; if the
-    body raises (including ``KeyboardInterrupt``) they are terminated instead of awaited.
+    by the first pool, keeps them for every worker it forks). The workers ignore SIGINT and run the setups
+    (:func:`add_worker_setup`: the ``--models`` files) before their first task; if the body raises (including
+    ``KeyboardInterrupt``) they are terminated instead of awaited.
     """
     workers = n_workers or os.cpu_count() or 1
     saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
@@ -157,21 +142,13 @@ def worker_pool(n_workers: int | None = None) -> Iterator[ProcessPoolExecutor]:
                 os.environ[key] = value
     try:
         yield pool
-    except BaseException:
-        terminate(pool)
+    except BaseException:  # the parent stops early (Ctrl-C, an error): the workers stop now, dropping their tasks
+        # ProcessPoolExecutor has no public terminate before Python 3.14 (terminate_workers)
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
-
-
-@contextmanager
-def reuse_or_start(pool: Executor | None, n_workers: int) -> Iterator[Executor]:
-    """``pool`` (one pool shared by the studies of a command: workers start once) or, without one, a new
-    :func:`pool_on_demand` of ``n_workers`` for the duration of the block (its workers start at the first task)."""
-    if pool is not None:
-        yield pool
-        return
-    with pool_on_demand(n_workers) as new:
-        yield new
 
 
 class _OnDemand(Executor):
