@@ -36,10 +36,8 @@ import re
 import secrets
 import socket
 import stat
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
-
-import numpy as np
 
 from .errors import OutputPathError
 
@@ -47,7 +45,6 @@ from .errors import OutputPathError
 #: what another machine's BLAS or summation order changes (about 1e-12), far below any figure a study reports.
 ROUND_OFF_RTOL = 1e-9
 
-TEMP_SUFFIX = ".tmp"
 #: Host tag of temporary file names: a leftover is removed only by a run on the host that wrote it.
 HOST_TAG = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
 _TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}\.tmp$")
@@ -57,8 +54,7 @@ _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
 def check_study_name(name: str) -> str:
     """``name`` if it is a plain folder name (not empty, ``.`` or ``..``, no path separator or NUL), else raise
     :class:`~doe_mpc_cvx.errors.OutputPathError`."""
-    separators = {"/", "\\", "\0", os.sep, os.altsep or "/"}
-    if name in {"", ".", ".."} or any(sep in name for sep in separators) or Path(name).name != name:
+    if name in {"", ".", ".."} or any(sep in name for sep in "/\\\0") or Path(name).name != name:
         raise OutputPathError(f"study = {name!r}: not a plain folder name, so its results could land outside the "
                               "results folder; use letters, digits, _ . - (not '.' or '..')")
     return name
@@ -127,7 +123,7 @@ def _inside(path: Path, root: Path) -> Path:
 def _create_temp(folder: Path, name: str) -> Path:
     """A new empty temporary file beside ``folder / name``, created with ``0o666 & ~umask``."""
     while True:
-        tmp = folder / f".{name}.{HOST_TAG}-{os.getpid()}-{secrets.token_hex(4)}{TEMP_SUFFIX}"
+        tmp = folder / f".{name}.{HOST_TAG}-{os.getpid()}-{secrets.token_hex(4)}.tmp"
         try:
             os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW, 0o666))
         except FileExistsError:
@@ -144,7 +140,7 @@ def atomic_write(path: Path, write: Callable[[Path], None], *, root: Path | None
         The file to write (a symbolic link there is replaced, its target untouched).
     write
         Writes the content to the path it is given, which exists, is empty and ends in ``.tmp`` (numpy's
-        ``np.save(path)`` would append ``.npy``: use :func:`save_npz`).
+        ``np.save(path)`` would append ``.npy``: write to an open file instead).
     root
         The study folder: ``path`` must lie inside it and no folder on the way may be a symbolic link
         (:class:`~doe_mpc_cvx.errors.OutputPathError`). Without it, missing parent folders are created as usual.
@@ -211,29 +207,18 @@ def _same_number(a: str, b: str) -> bool:
     return math.isclose(x, y, rel_tol=ROUND_OFF_RTOL, abs_tol=0.0)
 
 
-def save_npz(path: Path, arrays: Mapping[str, np.ndarray], *, root: Path | None = None) -> None:
-    """:func:`atomic_write` of named arrays in the (uncompressed) ``.npz`` format."""
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.savez(f, **{name: np.asarray(value) for name, value in arrays.items()})
-
-    atomic_write(path, write, root=root)
-
-
-def _process_runs(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
-
-
 def is_leftover(name: str) -> bool:
     """Whether a file name is a temporary file of an interrupted write that no running process still owns."""
     match = _TEMP_NAME.match(name)
-    return match is not None and match["host"] == HOST_TAG and not _process_runs(int(match["pid"]))
+    if match is None or match["host"] != HOST_TAG:
+        return False
+    try:
+        os.kill(int(match["pid"]), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # another user's process
+        pass
+    return False
 
 
 def prepare_study_folder(out_root: Path | str, name: str) -> Path:
@@ -245,8 +230,6 @@ def prepare_study_folder(out_root: Path | str, name: str) -> Path:
     """
     check_study_name(name)
     folder = prepare_out_root(out_root) / name
-    if folder.is_symlink():
-        _refuse_link(folder, folder)
     _real_folder(folder, folder)
     for dirpath, dirnames, filenames in os.walk(folder):
         here = Path(dirpath)

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..control.closed_loop import ClosedLoopResult
 from ..errors import CacheEntryError, CacheEntryWarning, DoeMpcError, OutputPathError
-from ..files import atomic_write, save_npz
+from ..files import atomic_write
 from ..keys import array_digest, digest, model_fingerprint, plain
 from ..untrusted import DEFAULT_MAX_BYTES, parse_json, parse_npz, read_capped
 from .config import Point
@@ -84,7 +84,11 @@ class EntryCache:
         values = {name: np.ascontiguousarray(a, dtype=float) for name, a in (arrays or {}).items()}
         record_path, arrays_path = self.paths(key)
         if values:
-            save_npz(arrays_path, values, root=self.root)
+            def write_npz(tmp: Path) -> None:
+                with open(tmp, "wb") as f:  # np.savez(path) would append ".npz" to the temporary name
+                    np.savez(f, **values)
+
+            atomic_write(arrays_path, write_npz, root=self.root)
         record = {"format": ENTRY_FORMAT, "key": key, "digest": content_digest(key, data, values), "data": data}
         text = json.dumps(record)
         atomic_write(record_path, lambda p: p.write_text(text), root=self.root)
@@ -153,11 +157,6 @@ LABEL_COLUMNS = ("q_I", "r")
 #: Summary columns that must be finite numbers in the row of a point that ran.
 FINITE_WHEN_RUN = ("q_R", "q_I", "r", "fisher", "fisher_benchmark", "fisher_gain_pct", "tracking_rmse_kpa",
                    "n_steps", *TIMING_COLUMNS, "solver_failures")
-
-
-def max_json_bytes(n_steps: int) -> int:
-    """Size cap of a point's JSON record: the row, the scalars and one status string per step."""
-    return 2**20 + 1024 * n_steps
 
 
 def _number(value: Any) -> bool:
@@ -281,7 +280,8 @@ class PointCache:
             if result.solver_failures != row["solver_failures"] or result.fisher != row["fisher"]:
                 raise CacheEntryError("row.solver_failures or row.fisher disagrees with the trajectories")
 
-        found = self.entries.load(config.digest(), shapes, max_bytes=max_json_bytes(n_steps), check=check)
+        # the record's size cap: the row, the scalars and one status string per step
+        found = self.entries.load(config.digest(), shapes, max_bytes=2**20 + 1024 * n_steps, check=check)
         if found is None:
             return None
         data, arrays = found

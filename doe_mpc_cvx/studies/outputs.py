@@ -50,30 +50,23 @@ class FigureJob:
 
     Its key is :func:`~doe_mpc_cvx.keys.data_digest` of ``draw``'s name and ``args`` (or ``key``, given when the
     figure is a function of a configuration whose digest is at hand). :meth:`run` stores the key after the PNG
-    (:func:`write_keyed`); a figure is :meth:`current` when it is :func:`up_to_date`, and :func:`render_figures` draws
-    only the figures that are not.
+    (:func:`write_keyed`); :func:`stale_figures` keeps the jobs whose figure is not :func:`up_to_date`.
     """
 
     path: Path
     draw: Callable[..., Figure]
     args: tuple[Any, ...]
-    root: Path | None = None  # the study folder the figure must stay inside (and whose cache holds its key)
+    root: Path | None = None  # the study folder the figure stays inside (and whose cache holds its key)
     key: str | None = None
 
     def digest(self) -> str:
         return self.key or data_digest({"draw": f"{self.draw.__module__}.{self.draw.__qualname__}",
                                         "args": self.args})
 
-    def current(self) -> bool:
-        """Whether the PNG exists and was drawn from the same inputs (:func:`up_to_date`)."""
-        return self.root is not None and up_to_date(self.path, self.digest(), self.root)
-
     def run(self) -> Path:
+        """Draw the figure and write it, with its key, inside :attr:`root` (set by :func:`stale_figures`)."""
         figure = self.draw(*self.args)
-        if self.root is None:
-            atomic_write(self.path, lambda p: write_png(figure, p))
-        else:
-            write_keyed(self.path, self.digest(), self.root, lambda p: write_png(figure, p))
+        write_keyed(self.path, self.digest(), self.root, lambda p: write_png(figure, p))  # type: ignore[arg-type]
         return self.path
 
 
@@ -81,27 +74,22 @@ def _key_path(path: Path, root: Path) -> Path:
     return root / "cache" / "outputs" / f"{path.relative_to(root)}.key"
 
 
-def store_key(path: Path, key: str, root: Path) -> None:
-    """Remember that the file ``path`` of the study folder ``root`` was just written from inputs of key ``key``
-    (in ``cache/outputs/<path>.key``, written after the file)."""
-    atomic_write(_key_path(path, root), lambda p: p.write_text(key), root=root)
-
-
 def write_keyed(path: Path, key: str, root: Path, write: Callable[[Path], None]) -> None:
     """Write the output file ``path`` of the study folder ``root`` atomically (``write(tmp)``, see
-    :func:`~doe_mpc_cvx.files.atomic_write`) with its key (:func:`store_key`). The old key is removed first, so
-    a write cut short (Ctrl-C, a full disk) never leaves a key that vouches for another content."""
+    :func:`~doe_mpc_cvx.files.atomic_write`), then its key ``key``, the key of the inputs it was written from (in
+    ``cache/outputs/<path>.key``). The old key is removed first, so a write cut short (Ctrl-C, a full disk) never
+    leaves a key that vouches for another content."""
     stored = _key_path(path, root)
     if stored.is_dir() and not stored.is_symlink():  # a folder in the place of a cache file: replaced
         shutil.rmtree(stored)
     stored.unlink(missing_ok=True)
     atomic_write(path, write, root=root)
-    store_key(path, key, root)
+    atomic_write(stored, lambda p: p.write_text(key), root=root)
 
 
 def up_to_date(path: Path, key: str, root: Path) -> bool:
     """Whether the output file ``path`` of the study folder ``root`` exists and was written from inputs of key
-    ``key`` (:func:`store_key`): it need not be written again."""
+    ``key`` (:func:`write_keyed`): it need not be written again."""
     if not path.is_file():
         return False
     try:
@@ -111,15 +99,14 @@ def up_to_date(path: Path, key: str, root: Path) -> bool:
     return stored == key.encode()
 
 
-def stale_figures(jobs: Sequence[FigureJob], force: bool = False, root: Path | None = None) -> list[FigureJob]:
-    """The jobs (placed inside the study folder ``root`` when given) whose figure must be drawn: all with
-    ``force``, else those not :meth:`~FigureJob.current`."""
-    jobs = [job if root is None else replace(job, root=root) for job in jobs]
-    return jobs if force else [job for job in jobs if not job.current()]
+def stale_figures(jobs: Sequence[FigureJob], force: bool, root: Path) -> list[FigureJob]:
+    """The jobs, placed inside the study folder ``root``, whose figure must be drawn: all with ``force``, else
+    those whose PNG is missing or was drawn from other inputs (:func:`up_to_date`)."""
+    jobs = [replace(job, root=root) for job in jobs]
+    return jobs if force else [job for job in jobs if not up_to_date(job.path, job.digest(), root)]
 
 
-def render_figures(jobs: Sequence[FigureJob], pool: Executor | None = None, root: Path | None = None,
-                   force: bool = False) -> None:
+def render_figures(jobs: Sequence[FigureJob], pool: Executor | None, root: Path, force: bool = False) -> None:
     """Draw and save the figures whose inputs changed or whose PNG is missing (every one with ``force``), on
     ``pool``'s workers when given, inside the study folder ``root``."""
     jobs = stale_figures(jobs, force, root)
@@ -162,11 +149,6 @@ def short_label(value: object) -> str:
     if isinstance(value, int | float | np.integer | np.floating):
         return "" if pd.isna(value) else f"{value:.4g}"
     return str(value)
-
-
-def short_key(key: str) -> str:
-    """A dotted key's last part, for legends: ``controller.horizon`` is ``horizon``."""
-    return key.rsplit(".", 1)[-1]
 
 
 def legend_columns(study: StudyConfig) -> list[str]:
@@ -306,7 +288,7 @@ def _figure_jobs(study: StudyConfig, table: pd.DataFrame, finished: Sequence[Run
         name = f"{param}_{_slug(str(dist))}"
         ok = group[group["error"] == ""]
         if "pareto" in figures and not ok.empty:
-            labels = [", ".join(f"{short_key(key)} = {short_label(row[key])}" for key in legend_keys)
+            labels = [", ".join(f"{key.rsplit('.', 1)[-1]} = {short_label(row[key])}" for key in legend_keys)
                       for _, row in ok.iterrows()]
             args = (ok[column("tracking_rmse_kpa", study.cathode)].to_numpy(float),
                     ok["fisher_gain_pct"].to_numpy(float), labels, ok["q_I"].to_numpy(float),
