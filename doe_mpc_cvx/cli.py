@@ -32,7 +32,7 @@ from typing import TextIO
 from .errors import CacheEntryWarning, ConfigError, DoeMpcError, OutputPathError
 from .files import check_study_name, prepare_out_root, prepare_study_folder
 from .models.registry import load_models
-from .studies.registry import STUDY_KINDS, StudyKind, load, show_table
+from .studies.registry import STUDY_KINDS, load, show_table
 from .workers import pool_on_demand, remembered_interrupts
 
 
@@ -138,20 +138,15 @@ def _validate(args: argparse.Namespace) -> int:
     return 2 if problems else 0
 
 
-def summary_path(target: str, out_root: Path) -> tuple[Path, StudyKind | None]:
-    """``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file, with its
-    kind when the YAML file says it."""
-    path = Path(target)
+def _show(args: argparse.Namespace) -> int:
+    """The ``summary.csv`` of a study given by name, results folder, the CSV itself or the study's YAML file (which
+    also gives its kind's table layout)."""
+    path, kind = Path(args.target), None
     if path.suffix in (".yaml", ".yml"):
         kind, study = load(path)
-        return out_root / study.study / "summary.csv", kind
-    if path.suffix == ".csv":
-        return path, None
-    return (path if path.is_dir() else out_root / target) / "summary.csv", None
-
-
-def _show(args: argparse.Namespace) -> int:
-    path, kind = summary_path(args.target, args.out)
+        path = args.out / study.study / "summary.csv"
+    elif path.suffix != ".csv":
+        path = (path if path.is_dir() else args.out / args.target) / "summary.csv"
     if not path.is_file():
         raise ConfigError(f"{path}: no summary table; run the study first (doe-mpc run <study>.yaml)")
     import pandas as pd  # lazy: half a second of import, only for `show`

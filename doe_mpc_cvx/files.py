@@ -2,25 +2,20 @@
 
 Every file of a study is written by :func:`atomic_write`: to a hidden temporary file beside its target, then
 renamed into place, so a reader (or a rerun after a kill) sees either the old file or the new one, never half of
-one. The rules a bench operator can rely on:
+one. The rules a bench operator can rely on (docs/reliability.md):
 
 * **Inside the study folder.** Given ``root`` (the study folder ``<--out>/<study>/``), a write refuses a target
-  outside it and never goes through a symbolic link: a *folder* inside the study folder that is a link (say
-  ``timeseries -> /elsewhere``) is refused with an :class:`~doe_mpc_cvx.errors.OutputPathError` naming it, before
-  anything runs (:func:`prepare_study_folder`) and again at write time; a *file* that is a link is replaced by the
-  written file (a rename replaces the link itself, never its target). ``--out`` itself may be a link: it is the
-  user's own choice of where results go.
-* **Plain study names.** :func:`check_study_name` refuses a study name that is empty, ``.``, ``..`` or holds a path
-  separator, whatever the schema allowed, so no name can place results outside ``--out``.
-* **Permissions.** Files are created with mode ``0o666`` filtered by the process umask, as any program's files
-  (``-rw-r--r--`` under umask 022), not the ``0o600`` of :func:`tempfile.mkstemp`.
-* **No leftovers.** Temporary files are named ``.<name>.<host>-<pid>-<random>.tmp``: hidden and ending in ``.tmp``,
-  so no glob of finished files (``*.json``, ``*.csv``) matches them. A process killed mid-write (SIGKILL, power
-  loss) leaves one behind; :func:`prepare_study_folder`, at the start of every study run, removes those of this
-  host whose process no longer runs (a concurrent run's files are left alone).
+  outside it and never goes through a folder that is a symbolic link (an
+  :class:`~doe_mpc_cvx.errors.OutputPathError` naming it, before anything runs, :func:`prepare_study_folder`, and
+  again at write time); a *file* that is a link is replaced (a rename replaces the link, never its target).
+  ``--out`` itself may be a link. :func:`check_study_name` refuses a name that could place results outside it.
+* **Permissions.** Files are created ``0o666 & ~umask``, as any program's, not :func:`tempfile.mkstemp`'s ``0o600``.
+* **No leftovers.** Temporary files are named ``.<name>.<host>-<pid>-<random>.tmp``, so no glob of finished files
+  (``*.json``, ``*.csv``) matches them; :func:`prepare_study_folder` removes those of this host whose process no
+  longer runs (a write killed by SIGKILL or a power loss; a concurrent run's files are left alone).
 * **Unchanged tables stay untouched.** :func:`write_if_changed` leaves a ``.csv`` file alone when the new table
-  differs from it only by round-off (every number within :data:`ROUND_OFF_RTOL`, every other cell equal): a rerun on
-  another machine's BLAS changes no committed table, so a changed file means a changed result.
+  differs from it only by round-off (:data:`ROUND_OFF_RTOL`): a rerun on another machine's BLAS changes no
+  committed table, so a changed file means a changed result.
 
 The checks are made by path, just before each write: they keep mistakes, stale links and hostile cache contents
 from sending files elsewhere, not another local user who swaps a folder for a link while the write runs.

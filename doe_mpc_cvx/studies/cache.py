@@ -9,15 +9,13 @@ kind uses :class:`EntryCache`: the doe points (:class:`PointCache` below, keyed 
 validation study's open-loop inputs, closed loops, ceilings, Monte Carlo chunks (:class:`MonteCarloCache`) and
 summary.
 
-Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`). An entry is used only if both files are regular
-files of bounded size, the record has exactly its fields, names the key it is looked up for (a file copied or
-swapped from another entry names another), its arrays are float64 of the shapes the kind expects, the digest of the
-key, the data and the arrays' bytes equals the one recorded (an edit by hand, however consistent, changes it), and
-the kind's own checks pass (finite numbers, the configuration's run id, summary numbers that agree with the
-trajectories). Anything else prints one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` line, the entry is removed
-(a folder in its place too) and computed again; an entry that cannot be removed is one
-:class:`~doe_mpc_cvx.errors.OutputPathError` line. File names and run ids always come from the configuration,
-never from a cache file.
+Cache files are untrusted input (:mod:`~doe_mpc_cvx.untrusted`; docs/reliability.md). An entry is used only if
+both files are regular files of bounded size, the record has exactly its fields and names the key it is looked up
+for (a file copied or swapped from another entry names another), its arrays are float64 of the kind's shapes, the
+digest of key, data and arrays' bytes is the recorded one (an edit by hand, however consistent, changes it), and
+the kind's own checks pass. Anything else is one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` line, and the
+entry is removed (a folder in its place too) and computed again. File names and run ids always come from the
+configuration, never from a cache file.
 """
 
 from __future__ import annotations
