@@ -110,11 +110,7 @@ def render_figures(jobs: Sequence[FigureJob], pool: Executor | None, root: Path,
     """Draw and save the figures whose inputs changed or whose PNG is missing (every one with ``force``), on
     ``pool``'s workers when given, inside the study folder ``root``."""
     jobs = stale_figures(jobs, force, root)
-    if pool is None or len(jobs) < 2:
-        for job in jobs:
-            job.run()
-        return
-    list(pool.map(FigureJob.run, jobs))
+    list(map(FigureJob.run, jobs) if pool is None or len(jobs) < 2 else pool.map(FigureJob.run, jobs))
 
 
 def _slug(text: str) -> str:
