@@ -38,9 +38,10 @@ study resumes where it stopped. The workers are spawned with single-threaded BLA
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
@@ -175,14 +176,6 @@ def _covariance(jac: np.ndarray, scale: np.ndarray, variance: float) -> np.ndarr
     blind = np.any(np.abs(vectors[:, ~seen]) > np.sqrt(np.finfo(float).eps), axis=1)
     cov[blind, :] = cov[:, blind] = np.inf
     return cov
-
-
-def _noise_free_output(model: LinearGreyBoxModel, params: tuple[str, ...], u: np.ndarray, dt: float) -> np.ndarray:
-    """Noise-free outputs ``y_1 .. y_N`` (N, p) of an experiment from the model's start: the exact ZOH response of
-    a linear model, the nonlinear equations of a nonlinear one."""
-    if getattr(model, "is_nonlinear", False):
-        return output_sensitivities(model, u, params, dt)[0]
-    return impulse_responses(discretise(model, params, dt), u.shape[0]).respond(u)[0]
 
 
 def fit_output_error(
@@ -386,14 +379,17 @@ def _over_fits(statistic: Callable[..., np.ndarray], values: np.ndarray, **kwarg
 def _run_chunk(chunk: MonteCarloChunk) -> np.ndarray:
     """Fit realisations ``start .. stop-1``: noise ``N(0, Sigma)``, guess ``theta_true (1 + U(-s, s))``; one row
     per realisation, its estimates then its standard errors (P + P)."""
-    theta_true = np.array([chunk.plant.parameter(p) for p in chunk.params])
-    y_true = _noise_free_output(chunk.plant, chunk.params, chunk.u, chunk.dt)
-    out = np.full((chunk.stop - chunk.start, 2 * len(chunk.params)), np.nan)
+    plant, u, params = chunk.plant, chunk.u, chunk.params
+    theta_true = np.array([plant.parameter(p) for p in params])
+    # the noise-free outputs (N, p): the exact ZOH response of a linear plant, the nonlinear equations of another
+    y_true = (output_sensitivities(plant, u, params, chunk.dt)[0] if getattr(plant, "is_nonlinear", False) else
+              impulse_responses(discretise(plant, params, chunk.dt), u.shape[0]).respond(u)[0])
+    out = np.full((chunk.stop - chunk.start, 2 * len(params)), np.nan)
     for row, j in enumerate(range(chunk.start, chunk.stop)):
         rng = realisation_rng(chunk.seed, j)
         y_meas = y_true + _noise(rng, chunk.sigma, y_true.shape)
-        theta0 = theta_true * (1.0 + rng.uniform(-chunk.guess_spread, chunk.guess_spread, len(chunk.params)))
-        fit = fit_output_error(chunk.plant, chunk.u, y_meas, theta0, chunk.params, chunk.sigma, chunk.dt)
+        theta0 = theta_true * (1.0 + rng.uniform(-chunk.guess_spread, chunk.guess_spread, len(params)))
+        fit = fit_output_error(plant, u, y_meas, theta0, params, chunk.sigma, chunk.dt)
         if fit.success:
             out[row] = np.concatenate([fit.theta, fit.std_errors])
     return out
@@ -499,43 +495,29 @@ def monte_carlo_experiments(
          for s in range(0, n_realisations, max(1, chunk_size))]
         for plant, u in arrays
     ]
-    results: dict[tuple[int, int], np.ndarray] = {}
-    todo: list[tuple[int, MonteCarloChunk]] = []
-    for i, experiment_chunks in enumerate(chunks):
-        for chunk in experiment_chunks:
-            cached = None if cache is None else cache.load(chunk)
-            if cached is None:
-                todo.append((i, chunk))
-            else:
-                results[(i, chunk.start)] = cached
-                on_chunk()
-
-    def finish(values: Iterable[np.ndarray]) -> None:
-        for (i, chunk), fitted_chunk in zip(todo, values, strict=True):
-            if cache is not None:
-                cache.store(chunk, fitted_chunk)
-            results[(i, chunk.start)] = fitted_chunk
-            on_chunk()
-
-    tasks = [chunk for _, chunk in todo]
-    fitted = {i for i, _ in todo}
+    # each chunk's rows (estimates then standard errors), None until fitted
+    results = [[None if cache is None else cache.load(chunk) for chunk in row] for row in chunks]
+    todo = [(i, j) for i, row in enumerate(results) for j, values in enumerate(row) if values is None]
+    for _ in range(sum(len(row) for row in chunks) - len(todo)):
+        on_chunk()
+    tasks = [chunks[i][j] for i, j in todo]
     workers = min(n_workers or os.cpu_count() or 1, len(todo))
-    queued = executor.map(_run_chunk, tasks) if executor is not None and todo else None
-    # the Fisher information is computed here while the executor's workers fit
-    fims = [np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt)) for plant, u in arrays]
-    if queued is not None:
-        finish(queued)
-    elif workers > 1:
-        with worker_pool(workers) as pool:
-            finish(pool.map(_run_chunk, tasks))
-    else:
-        finish(map(_run_chunk, tasks))
+    own_pool = executor is None and workers > 1
+    with worker_pool(workers) if own_pool else contextlib.nullcontext(executor) as pool:
+        fitted = pool.map(_run_chunk, tasks) if pool is not None and todo else map(_run_chunk, tasks)
+        # the Fisher information is computed here while the workers fit
+        fims = [np.atleast_2d(fisher_information(plant, u, list(names), sigma=sigma, dt=dt)) for plant, u in arrays]
+        for (i, j), values in zip(todo, fitted, strict=True):
+            if cache is not None:
+                cache.store(chunks[i][j], values)
+            results[i][j] = values
+            on_chunk()
     out = []
     for i, (plant, _) in enumerate(arrays):
-        estimates, std_errors = np.split(np.concatenate([results[(i, c.start)] for c in chunks[i]]), 2, axis=1)
+        estimates, std_errors = np.split(np.concatenate(results[i]), 2, axis=1)
         theta_true = np.array([plant.parameter(p) for p in names])
         out.append(MonteCarloResult(names, theta_true, estimates, std_errors, fims[i], sigma,
-                                    from_cache=i not in fitted))
+                                    from_cache=all(k != i for k, _ in todo)))
     return out
 
 
