@@ -42,7 +42,7 @@ import inspect
 import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -124,47 +124,6 @@ def check_validation(cfg: Config) -> list[str]:
 
 
 # --- adaptive design -------------------------------------------------------------------------------------------
-@dataclass
-class AdaptiveRetuner:
-    """``retune`` hook of :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` for the adaptive design.
-
-    Every ``every`` samples it fits ``params`` (the cathode's ``(c, V)``) to the noisy outputs so far (output-error
-    least squares from the current guess) and returns the controller re-targeted to the new estimate
-    (:meth:`DoeMpc.retarget`: the steps of a controller built on it, without a new compilation); an estimate that
-    the model (a value out of its range) or the controller (no sensitivity left) refuses is not taken up. It is
-    stateful: ``model`` is the current guess and ``history`` the estimates ``(k, *theta)`` taken up.
-    """
-
-    model: LinearGreyBoxModel
-    controller: DoeMpc
-    noise: np.ndarray
-    every: int
-    sigma: float | np.ndarray
-    history: list[Estimate] = field(default_factory=list)
-    params: tuple[str, ...] = PARAMS
-    dt: float | None = None
-
-    def __call__(self, k: int, u: np.ndarray, y: np.ndarray) -> DoeMpc | None:
-        if k == 0 or k % self.every:
-            return None
-        theta0 = [self.model.parameter(p) for p in self.params]
-        fit = fit_output_error(self.model, u, y + self.noise[:k], theta0, self.params, self.sigma, self.dt)
-        if not fit.success:
-            return None
-        try:  # an estimate outside the model's ranges, or one the controller refuses, is not taken up
-            model = self.model.with_parameters(**dict(zip(self.params, fit.theta.tolist(), strict=True)))
-        except DoeMpcError:
-            return None
-        try:
-            self.controller.retarget(model)
-        except DoeMpcError:
-            self.controller.retarget(self.model)  # back to the estimate it had
-            return None
-        self.model = model
-        self.history.append((k, *fit.theta.tolist()))
-        return self.controller
-
-
 @dataclass(frozen=True)
 class AdaptiveResult:
     """An adaptive closed loop and the parameter estimates ``(k, *theta)`` it switched to."""
@@ -191,15 +150,41 @@ def run_adaptive(
     The controller starts from ``model`` (the guess) and runs on ``plant``; its measurements for control are
     noise-free as in :func:`run_closed_loop`, while the estimator sees the outputs plus ``N(0, sigma^2)`` noise
     (one standard deviation, or one per output) drawn from ``seed``; ``dt`` is the fits' sample time (default the
-    model's).
+    model's). At every update the outputs so far are fitted by output-error least squares from the current guess
+    and the controller is re-targeted to the estimate (:meth:`DoeMpc.retarget`: the steps of a controller built on
+    it, without a new compilation); an estimate that the model (a value out of its range) or the controller (no
+    sensitivity left) refuses is not taken up.
     """
     ctrl = make_controller(model)
     p = ctrl.n_outputs
     noise = sigma * realisation_rng(seed, 0).standard_normal(n_steps if p == 1 else (n_steps, p))
     every = max(1, round(update_every_s / ctrl.dt))
-    retuner = AdaptiveRetuner(model, ctrl, noise, every, sigma, params=tuple(params), dt=dt)
-    result = run_closed_loop(model, ctrl, None, reference, n_steps, plant, retune=retuner)
-    return AdaptiveResult(result, tuple(retuner.history))
+    params, guess = tuple(params), model
+    history: list[Estimate] = []
+
+    def retune(k: int, u: np.ndarray, y: np.ndarray) -> DoeMpc | None:
+        nonlocal guess
+        if k == 0 or k % every:
+            return None
+        theta0 = [guess.parameter(name) for name in params]
+        fit = fit_output_error(guess, u, y + noise[:k], theta0, params, sigma, dt)
+        if not fit.success:
+            return None
+        try:
+            estimate = guess.with_parameters(**dict(zip(params, fit.theta.tolist(), strict=True)))
+        except DoeMpcError:
+            return None
+        try:
+            ctrl.retarget(estimate)
+        except DoeMpcError:
+            ctrl.retarget(guess)  # back to the estimate it had
+            return None
+        guess = estimate
+        history.append((k, *fit.theta.tolist()))
+        return ctrl
+
+    result = run_closed_loop(model, ctrl, None, reference, n_steps, plant, retune=retune)
+    return AdaptiveResult(result, tuple(history))
 
 
 # --- the study -------------------------------------------------------------------------------------------------
@@ -323,7 +308,6 @@ class _Study:
     def __init__(self, cfg: Config, folder: Path) -> None:
         self.cfg = cfg
         self.folder = folder
-        self.cache = folder / "cache"
         self.cathode = isinstance(cfg, ValidationConfig)
         if isinstance(cfg, ValidationConfig):
             self.model: LinearGreyBoxModel = CathodeModel(**cfg.model.model_dump())
@@ -372,11 +356,6 @@ class _Study:
             return "V"
         return next((d.param for d in self.cfg.designs if isinstance(d, DoeDesign)), self.params[0])
 
-    @property
-    def bench_label(self) -> str:
-        """How the columns name the benchmark: ``polarization`` (the cathode's), ``benchmark``."""
-        return "polarization" if self.cathode else "benchmark"
-
     def key(self) -> str:
         """The digest of the configuration (the summary's and figures' key) and of a registered model's code."""
         data = self.cfg.model_dump(mode="json")
@@ -393,12 +372,10 @@ class _Study:
         return (lim.u_min if design.low is None else design.low), (lim.u_max if design.high is None else design.high)
 
     def design_u(self, design: Design) -> np.ndarray:
-        """The applied input of a fixed (open-loop) design."""
+        """The applied input of a fixed (open-loop) design: the benchmark or an excitation."""
         n, u0, lim, dt = self.n, self.u0, self.input_limits[0], self.dt
         if isinstance(design, PolarizationDesign | BenchmarkDesign):
             return self.benchmark_u
-        if not isinstance(design, _Levels):
-            raise TypeError(f"{design.signal} designs are closed loops (closed_loop)")
         low, high = self.levels(design)
         if isinstance(design, PrbsDesign):
             return prbs(n, u0, lim, low, high, design.bit_s, design.seed, dt)
@@ -423,8 +400,8 @@ class _Study:
         return u
 
     def entries(self, kind: str) -> EntryCache:
-        """The study's cache of ``kind`` (``inputs``, ``experiments``, ``ceilings``, ``monte_carlo``)."""
-        return EntryCache(self.cache / kind, root=self.folder)
+        """The study's cache of ``kind`` (``inputs``, ``experiments``, ``ceilings``, ``monte_carlo``, ``summary``)."""
+        return EntryCache(self.folder / "cache" / kind, root=self.folder)
 
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
         """Applied input of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
@@ -478,9 +455,11 @@ class _Study:
         entries, keys = self.entries("experiments"), [self._loop_key(loop) for loop in loops]
 
         def cached(key: str, loop: _ClosedLoop) -> np.ndarray | None:
+            # the applied input; an adaptive loop's with the update flags (column ``flags``) and the estimates
             flags = self.n_inputs if loop.mode == "adaptive" else None
-            found = entries.load(key, {"u": self._loop_shape(loop)},
-                                 check=lambda _, arrays: _check_loop(arrays["u"], flags))
+            shape = ((self.n, self.n_inputs + 1 + len(self.params)) if flags is not None else
+                     (self.n,) if self.n_inputs == 1 else (self.n, self.n_inputs))
+            found = entries.load(key, {"u": shape}, check=lambda _, arrays: _check_loop(arrays["u"], flags))
             return None if found is None else found[1]["u"]
 
         found = [cached(key, loop) for key, loop in zip(keys, loops, strict=True)]
@@ -496,13 +475,6 @@ class _Study:
             found[i] = u
             bar.update()
         return [u for u in found if u is not None], [i not in todo for i in range(len(loops))]
-
-    def _loop_shape(self, loop: _ClosedLoop) -> tuple[int, ...]:
-        """Shape of a cached closed loop: the applied input, with the update flag and the estimates for
-        ``adaptive``."""
-        if loop.mode == "adaptive":
-            return (self.n, self.n_inputs + 1 + len(self.params))
-        return (self.n,) if self.n_inputs == 1 else (self.n, self.n_inputs)
 
     def experiments(self, executor: Executor | None = None, bar: Any = None) -> list[ValidationExperiment]:
         """Every experiment of the study: the designs on the nominal plant, then per mismatch case the benchmark
@@ -612,21 +584,14 @@ class _Study:
         return ceiling
 
     # tables
-    @property
-    def channels(self) -> tuple[list[str], list[str]]:
-        """How the columns name the inputs and outputs: the cathode's ``a`` and ``kpa`` (its units), another
-        model's input and output names."""
-        if self.cathode:
-            return ["a"], ["kpa"]
-        info = self.model.info  # type: ignore[attr-defined]
-        return list(info.input_names), list(info.output_names)
-
     def row(self, exp: ValidationExperiment, mc: MonteCarloResult, ceilings: dict[tuple[str, str], InformationCeiling],
             y: np.ndarray, bench: MonteCarloResult, y_bench: np.ndarray) -> dict[str, object]:
         """One line of ``summary.csv``; ``y`` is the experiment's outputs, ``bench`` and ``y_bench`` are the
         benchmark's identification and outputs on the same plant. Outputs are shown as ``y / output_scale`` (the
-        cathode's pressure in kPa), inputs in their units."""
-        inputs, outputs = self.channels
+        cathode's pressure in kPa), inputs in their units; the columns name them by the cathode's units (``a``,
+        ``kpa``) or another model's input and output names."""
+        info = self.model.info  # type: ignore[attr-defined]
+        inputs, outputs = (["a"], ["kpa"]) if self.cathode else (info.input_names, info.output_names)
         scale = np.asarray(self.model.output_scale, dtype=float)  # type: ignore[attr-defined]
         u, y, y_bench = exp.u.reshape(self.n, -1), y.reshape(self.n, -1), y_bench.reshape(self.n, -1)
         row: dict[str, object] = {"design": exp.name, "plant": exp.case, "n_steps": self.n}
@@ -638,7 +603,7 @@ class _Study:
         for j, out in enumerate(outputs):
             row |= {f"y_min_{out}": float(y[:, j].min() / scale[j]), f"y_max_{out}": float(y[:, j].max() / scale[j])}
         row["log_det_fim"] = float(np.linalg.slogdet(mc.fim)[1])
-        vs = self.bench_label
+        vs = self.bench.signal  # polarization (the cathode's) or benchmark
         for i, p in enumerate(self.params):
             fi = float(mc.fim[i, i])
             row |= {f"fisher_{p}": fi, f"fisher_gain_{p}_pct": 100.0 * (fi / bench.fim[i, i] - 1.0)}
@@ -784,11 +749,11 @@ def run_validation(cfg: Config, options: RunOptions) -> StudyReport:
                                                            study.limits, study.shown_param, study.dt,
                                                            time_unit(study.model)),
             key=figure_keys["excitations.png"])], options.force, folder)]
-        summary = None if options.force else _cached_summary(folder, study_key)
+        summary = None if options.force else _cached_summary(study, study_key)
         if summary is None or not all(e.loop_cached for e in experiments) or not all(
                 up_to_date(folder / name, figure_keys[name], folder) for name in scored_figures):
             summary, n_cached = _score(study, experiments, pool, bar, submit, figure_keys, figures)
-            _store_summary(folder, study_key, summary)
+            study.entries("summary").store(study_key, dataclasses.asdict(summary))
         else:  # every experiment, its identification and the ceilings are as when the summary was written
             n_cached = summary.n_rows
         write_if_changed(folder / "summary.csv", summary.csv, root=folder)
@@ -852,14 +817,6 @@ def _score(study: _Study, experiments: list[ValidationExperiment], pool: Executo
     return _Summary(table.to_csv(index=False), summary_markdown(study, table, ceilings), len(rows)), cached
 
 
-def _summaries(folder: Path) -> EntryCache:
-    return EntryCache(folder / "cache" / "summary", root=folder)
-
-
-def _store_summary(folder: Path, key: str, summary: _Summary) -> None:
-    _summaries(folder).store(key, dataclasses.asdict(summary))
-
-
 def _check_summary(record: Any, arrays: dict[str, np.ndarray]) -> None:
     if not isinstance(record, dict) or set(record) != {"csv", "markdown", "n_rows"} or not all(
             isinstance(record[k], str) for k in ("csv", "markdown")) or not isinstance(record["n_rows"], int):
@@ -868,11 +825,11 @@ def _check_summary(record: Any, arrays: dict[str, np.ndarray]) -> None:
         raise CacheEntryError("csv is not a validation summary of n_rows rows")
 
 
-def _cached_summary(folder: Path, key: str) -> _Summary | None:
+def _cached_summary(study: _Study, key: str) -> _Summary | None:
     """The cached summary of the study with configuration key ``key``, or None if there is none or it was
     discarded (:meth:`EntryCache.load`, and not exactly the texts of a validation summary and its row count: one
     warning line)."""
-    found = _summaries(folder).load(key, max_bytes=2**24, check=_check_summary)
+    found = study.entries("summary").load(key, max_bytes=2**24, check=_check_summary)
     return None if found is None else _Summary(**found[0])
 
 
