@@ -25,15 +25,14 @@ level. With ``sigma=None`` the noise level is unknown: the residuals are left in
 errors, so one experiment on the bench gives its uncertainty; a direction of the parameters that the data do not
 see (``J' J`` singular) gets an infinite standard error instead of an exception.
 
-:func:`monte_carlo` repeats the fit for ``M`` noise realisations: the empirical standard deviation of the
-estimates should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))`` at the truth and the mean reported standard
-error, and a design that raises the Fisher information of a parameter should shrink its empirical spread by
-``sqrt`` of the information ratio. Realisation ``j`` draws its noise and its perturbed initial guess from
+:func:`monte_carlo` repeats the fit for ``M`` noise realisations: the empirical standard deviation of the estimates
+should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))`` at the truth and the mean reported standard error, and a
+design that raises the Fisher information of a parameter should shrink its empirical spread by ``sqrt`` of the
+information ratio. Realisation ``j`` draws its noise and its perturbed initial guess from
 ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is split; chunks of realisations
-run in parallel on local cores, and each finished chunk (estimates and standard errors) goes to the caller's
-:class:`ChunkStore` (a study's cache, :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`), so an interrupted
-study resumes where it stopped. The workers are spawned with single-threaded BLAS
-(:func:`~doe_mpc_cvx.workers.worker_pool`): the fits multiply tiny matrices, where BLAS threads only compete.
+run in parallel on local cores (:func:`~doe_mpc_cvx.workers.worker_pool`), and each finished chunk (estimates and
+standard errors) goes to the caller's :class:`ChunkStore` (a study's cache,
+:class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`), so an interrupted study resumes where it stopped.
 """
 
 from __future__ import annotations

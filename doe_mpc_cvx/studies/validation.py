@@ -38,7 +38,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
+import io
+import pickle
 import shutil
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future
@@ -224,30 +225,21 @@ class _InProcess(Executor):
         return map(fn, *iterables)
 
 
-@dataclass(frozen=True)
-class _PlantRef:
-    """A plant of a study by its place in :attr:`_Study.plants`: how a task carries it to a worker."""
-
-    index: int
-
-
 class _ByRecipe(Executor):
-    """``pool`` for a study of a registered model, whose functions need not pickle. A task travels with every
-    plant of the study in its arguments (also inside lists, tuples, mappings and dataclasses, and the object of a
-    bound method) replaced by a :class:`_PlantRef`, and the study itself as its configuration: the worker rebuilds
-    the study once (:func:`_study_in_worker`, after the worker's setups have loaded the ``--models`` files) and puts
-    its own copies of the plants back (:func:`_with_plants`)."""
+    """``pool`` for a study of a registered model, whose functions need not pickle. A task is pickled with every
+    plant of the study in it (wherever it is: in the arguments, the object of a bound method, the study itself)
+    replaced by its place in :attr:`_Study.plants` (:class:`_PlantPickler`), and the study's configuration beside it:
+    the worker rebuilds the study once (:func:`_study_in_worker`, after the worker's setups have loaded the
+    ``--models`` files) and puts its own copies of the plants back (:func:`_with_plants`)."""
 
     def __init__(self, pool: Executor, study: _Study) -> None:
-        self.pool, self.study = pool, study
+        self.pool, self.plants = pool, study.plants
         self.recipe = (study.cfg.model_dump_json(), str(study.folder), study.source)
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
-        owner = fn.__self__ if inspect.ismethod(fn) else None
-        task = (fn, None) if owner is None else (None if owner is self.study else _swap(owner, self.study.plants),
-                                                 fn.__name__)
-        return self.pool.submit(_with_plants, self.recipe, task, _swap(args, self.study.plants),
-                                _swap(kwargs, self.study.plants))
+        task = io.BytesIO()
+        _PlantPickler(task, self.plants).dump((fn, args, kwargs))
+        return self.pool.submit(_with_plants, self.recipe, task.getvalue())
 
     def map(self, fn: Callable[..., Any], *iterables: Iterable[Any], timeout: float | None = None,
             chunksize: int = 1) -> Iterator[Any]:
@@ -255,33 +247,15 @@ class _ByRecipe(Executor):
         return (future.result() for future in futures)
 
 
-def _swap(value: Any, plants: list[Any]) -> Any:
-    """``value`` with each of ``plants`` in it replaced by its :class:`_PlantRef` (:func:`_unswap` undoes it)."""
-    return _replaced(value, lambda v: next((_PlantRef(i) for i, plant in enumerate(plants) if v is plant), None))
+class _PlantPickler(pickle.Pickler):
+    """Pickles each of ``plants`` as its index in the list."""
 
+    def __init__(self, file: io.BytesIO, plants: list[LinearGreyBoxModel]) -> None:
+        super().__init__(file)
+        self.plants = plants
 
-def _unswap(value: Any, plants: list[Any]) -> Any:
-    """``value`` with each :class:`_PlantRef` in it replaced by its plant."""
-    return _replaced(value, lambda v: plants[v.index] if isinstance(v, _PlantRef) else None)
-
-
-def _replaced(value: Any, new: Callable[[Any], Any]) -> Any:
-    """``value`` with every part for which ``new`` returns something replaced by it: through lists, tuples,
-    mappings and dataclass fields (a container without a replaced part is returned as it is)."""
-    found = new(value)
-    if found is not None:
-        return found
-    if type(value) in (list, tuple):
-        parts = [_replaced(v, new) for v in value]
-        return value if all(a is b for a, b in zip(parts, value, strict=True)) else type(value)(parts)
-    if type(value) is dict:
-        parts = {k: _replaced(v, new) for k, v in value.items()}
-        return value if all(parts[k] is v for k, v in value.items()) else parts
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        changed = {f.name: part for f in dataclasses.fields(value) if f.init
-                   and (part := _replaced(getattr(value, f.name), new)) is not getattr(value, f.name)}
-        return replace(value, **changed) if changed else value
-    return value
+    def persistent_id(self, obj: Any) -> int | None:
+        return next((i for i, plant in enumerate(self.plants) if obj is plant), None)
 
 
 @functools.lru_cache(maxsize=2)
@@ -291,14 +265,12 @@ def _study_in_worker(config_json: str, folder: str, source: str | None) -> _Stud
     return _Study(ModelValidationConfig.model_validate_json(config_json), Path(folder))
 
 
-def _with_plants(recipe: tuple[str, str, str | None], task: tuple[Any, str | None], args: tuple[Any, ...],
-                 kwargs: dict[str, Any]) -> Any:
-    """Run a task of :class:`_ByRecipe` in a worker: ``task`` is a function (and None), or the object of a bound
-    method (None: the study) and the method's name."""
-    study = _study_in_worker(*recipe)
-    owner, name = task
-    fn = owner if name is None else getattr(study if owner is None else _unswap(owner, study.plants), name)
-    return fn(*_unswap(args, study.plants), **_unswap(kwargs, study.plants))
+def _with_plants(recipe: tuple[str, str, str | None], task: bytes) -> Any:
+    """Run a task of :class:`_ByRecipe` in a worker, with the plants of the study rebuilt from ``recipe``."""
+    unpickler = pickle.Unpickler(io.BytesIO(task))
+    unpickler.persistent_load = _study_in_worker(*recipe).plants.__getitem__  # type: ignore[method-assign]
+    fn, args, kwargs = unpickler.load()
+    return fn(*args, **kwargs)
 
 
 class _Study:

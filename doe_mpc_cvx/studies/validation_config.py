@@ -63,7 +63,8 @@ class DoeDesign(Strict):
 
 
 class _Levels(Strict):
-    """A classic excitation between the currents ``low < high`` (A), both within the study's input limits."""
+    """A classic excitation (every design with levels) between the currents ``low < high`` (A), both within the
+    study's input limits."""
 
     unit: ClassVar[str] = " A"
     low: Current = 50.0
@@ -166,8 +167,6 @@ ModelDesign = Annotated[
     BenchmarkDesign | ModelDoeDesign | ModelPrbsDesign | ModelAprbsDesign | ModelMultisineDesign | ModelChirpDesign,
     Field(discriminator="signal"),
 ]
-#: The designs that are one classic excitation signal of one input.
-EXCITATIONS = (PrbsDesign, AprbsDesign, MultisineDesign, ChirpDesign)
 
 
 class MonteCarloConfig(Strict):
@@ -320,7 +319,7 @@ def check_model_validation(config: ModelValidationConfig) -> None:
         if isinstance(design, DoeDesign) and design.param not in params:
             raise ConfigError(f"designs[{i}].param: {design.param!r} is not among the parameters identified "
                               f"(params: {', '.join(params)}); add it to params or design for one of them")
-        if isinstance(design, EXCITATIONS) and m != 1:
+        if isinstance(design, _Levels) and m != 1:  # a classic excitation: one signal of one input
             raise ConfigError(f"designs[{i}].signal: a {design.signal} drives one input and model {kind!r} has {m}; "
                               "use doe designs and the benchmark (random_steps)")
     for i, case in enumerate(config.mismatch.cases):
