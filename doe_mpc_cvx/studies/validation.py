@@ -494,15 +494,14 @@ class _Study:
         so both workers stay busy until the end.
         """
         pool = executor or _InProcess()
-        ceilings: dict[tuple[str, str], InformationCeiling | Future[InformationCeiling]] = {}
-        keys: dict[tuple[str, str], str] = {}
+        # each plant's and parameter's cache key and ceiling (read from the cache or queued)
+        ceilings: dict[tuple[str, str], tuple[str, InformationCeiling | Future[InformationCeiling]]] = {}
         for case in dict.fromkeys(e.case for e in experiments) if self.ceiling_skipped is None else ():
             group = [e for e in experiments if e.case == case]
             starts = [e.u for e in group if self.violation(e.u) <= 1e-9]
             for p in self.params:
-                keys[(case, p)] = self._ceiling_key(group[0].plant, p, starts)
-                cached = self._cached_ceiling(keys[(case, p)], p)
-                ceilings[(case, p)] = cached or pool.submit(
+                key = self._ceiling_key(group[0].plant, p, starts)
+                ceilings[(case, p)] = key, self._cached_ceiling(key, p) or pool.submit(
                     information_ceiling, group[0].plant, p, self.n, self.limits, self.sigma, starts,
                     self.cfg.ceiling.n_random_starts, self.cfg.ceiling.seed, dt=self.dt,
                 )
@@ -513,7 +512,7 @@ class _Study:
                                           mc.seed, self.params, mc.guess_spread, mc.chunk_size, 1,
                                           MonteCarloCache(self.entries("monte_carlo"), self.source), self.dt,
                                           executor=executor, on_chunk=bar.update)
-        return {key: self._store_ceiling(keys[key], found) for key, found in ceilings.items()}, results
+        return {case_p: self._store_ceiling(*found) for case_p, found in ceilings.items()}, results
 
     def _ceiling_key(self, plant: LinearGreyBoxModel, param: str, starts: list[np.ndarray]) -> str:
         """Cache key of a ceiling: keyed by the plant's numbers, the parameter, the length, limits, noise, the
