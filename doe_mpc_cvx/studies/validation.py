@@ -239,12 +239,7 @@ class _ByRecipe(Executor):
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
         task = io.BytesIO()
         _PlantPickler(task, self.plants).dump((fn, args, kwargs))
-        return self.pool.submit(_with_plants, self.recipe, task.getvalue())
-
-    def map(self, fn: Callable[..., Any], *iterables: Iterable[Any], timeout: float | None = None,
-            chunksize: int = 1) -> Iterator[Any]:
-        futures = [self.submit(fn, *args) for args in zip(*iterables, strict=True)]  # all queued now, as map does
-        return (future.result() for future in futures)
+        return self.pool.submit(_with_plants, self.recipe, task.getvalue())  # Executor.map queues by submit
 
 
 class _PlantPickler(pickle.Pickler):
