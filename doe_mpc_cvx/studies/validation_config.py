@@ -257,15 +257,19 @@ class ValidationConfig(_ValidationStudy):
     @model_validator(mode="after")
     def _consistent(self) -> ValidationConfig:
         check_experiment(self.model, self.benchmark, self.limits, self.controller)
-        if self.controller.q_I != 0.0:
-            raise CrossFieldError("controller.q_I", self.controller.q_I, "a validation study weighs each DOE design "
-                                  "itself: give q_I under designs (kind: doe_mpc) and remove controller.q_I")
+        _check_controller_weight(self.controller.q_I)
         for i, design in enumerate(self.designs):
             if isinstance(design, _Levels) and not self.limits.u_min <= design.low < design.high <= self.limits.u_max:
                 raise CrossFieldError(f"designs.{i}", f"low {design.low:g}, high {design.high:g}", (
                     f"the levels must lie within the input limits [{self.limits.u_min:g}, {self.limits.u_max:g}] A"))
         _check_designs(self.designs, self.mismatch, PolarizationDesign, "polarization")
         return self
+
+
+def _check_controller_weight(q_I: float) -> None:
+    if q_I != 0.0:
+        raise CrossFieldError("controller.q_I", q_I, "a validation study weighs each DOE design itself: give q_I "
+                              "under designs (signal: doe) and remove controller.q_I")
 
 
 #: A noise standard deviation of a registered model's output (its arrays' units).
@@ -295,9 +299,7 @@ class ModelValidationConfig(_ValidationStudy):
 
     @model_validator(mode="after")
     def _consistent(self) -> ModelValidationConfig:
-        if self.controller.q_I != 0.0:
-            raise CrossFieldError("controller.q_I", self.controller.q_I, "a validation study weighs each DOE design "
-                                  "itself: give q_I under designs (signal: doe) and remove controller.q_I")
+        _check_controller_weight(self.controller.q_I)
         _check_designs(self.designs, self.mismatch, BenchmarkDesign, "benchmark")
         return self
 
