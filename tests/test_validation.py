@@ -59,7 +59,8 @@ def test_shipped_study_file_is_valid() -> None:
         ("kind: validation\nstudy: x\ndesigns: [{signal: polarization}]\nextra: 1\n", "extra"),
         ("kind: validation\nstudy: [x\n", "YAML syntax error"),
         ("kind: validation\nstudy: x\ndesigns: [{signal: polarization}]\ncontroller: {q_I: 3.0}\n",
-         "controller.q_I = 3.0: a validation study weighs each DOE design itself: give q_I under designs (signal: doe)"),
+         "controller.q_I = 3.0: a validation study weighs each DOE design itself: give q_I under designs (signal: "
+         "doe)"),
     ],
 )
 def test_config_errors_are_one_line(tmp_path, text, message) -> None:
