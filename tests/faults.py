@@ -10,7 +10,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from doe_mpc_cvx.control.backends import CvxpyBackend, DaqpBackend
+from doe_mpc_cvx.control.backends import CvxpyBackend, DaqpBackend, write_values
 from doe_mpc_cvx.control.closed_loop import ClosedLoopResult
 from doe_mpc_cvx.control.controller import DoeMpc
 from doe_mpc_cvx.control.status import StepStatus
@@ -49,7 +49,7 @@ class FaultInjector:
                 return solve(backend, values)
             kind = str(self._rng.choice(list(FAULTS)))
             self.injected.append(kind)
-            backend.write(values)  # the Parameters hold the step's values, as after a real solve
+            write_values(backend.compiled, values)  # the Parameters hold the step's values, as after a real solve
             n_du, n_slack = backend.compiled.du.size, backend.compiled.slack.size
             if kind == "value_error":
                 raise ValueError("injected: binding rejected the data")

@@ -43,11 +43,9 @@ class Backend(Protocol):
 
     compiled: CompiledQp
 
-    def write(self, values: Mapping[str, np.ndarray]) -> None:
-        """Store the step's Parameter values (by Parameter name) in the problem's Parameters."""
-
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
-        """:meth:`write` the values, then solve the QP at the Parameters' values."""
+        """Store the step's Parameter values (by Parameter name) in the problem's Parameters, then solve the QP at
+        them."""
 
     def restart(self) -> None:
         """Forget the solver's state after a failed solve (the next solve starts cold)."""
@@ -64,13 +62,10 @@ class CvxpyBackend:
             options = {**options, TIME_LIMIT_OPTION[solver]: time_limit_s}
         self._options = options
 
-    def write(self, values: Mapping[str, np.ndarray]) -> None:
+    def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         parameters = self.compiled.parameters
         for name, value in values.items():
             parameters[name].value = value
-
-    def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
-        self.write(values)
         problem = self.compiled.problem
         with warnings.catch_warnings():  # "solution may be inaccurate": the status says so, step by step
             warnings.simplefilter("ignore", UserWarning)
@@ -97,12 +92,9 @@ class DaqpBackend:
         other.fast = self.fast.twin()
         return other
 
-    def write(self, values: Mapping[str, np.ndarray]) -> None:
-        write_values(self.compiled, values)
-
     def solve(self, values: Mapping[str, np.ndarray]) -> BackendSolution:
         parameters = self.compiled.parameters  # a problem without output limits has no y_free, y_lo, y_hi, Phi_R
-        given = {}  # the step's values by Parameter id, stored unchecked as write() does: always copied by the solve
+        given = {}  # the step's values by Parameter id, stored unchecked (write_values): always copied by the solve
         for name, value in values.items():
             if name in parameters:
                 parameters[name].save_value(value)

@@ -89,7 +89,7 @@ HESSIAN_COND_WARN = 1e10
 #: A controller is refused (:class:`~doe_mpc_cvx.errors.IllConditionedQpError`) when the ratio between the largest
 #: and the smallest curvature of its QP (the Hessian's eigenvalues and the slacks' ``SLACK_CURVATURE rho``) exceeds
 #: this: beyond it DAQP returns plans far outside the limits under an optimal status and Clarabel reports the
-#: bounded QP unbounded (the cathode's c design; at 2e13 every step still solved).
+#: bounded QP unbounded.
 QP_COND_MAX = 1e14
 
 
@@ -493,9 +493,8 @@ class DoeMpc:
 
         The solver sees the moves with Hessian ``H`` and the output slacks with curvature ``SLACK_CURVATURE rho``;
         under the tangent method the information term enters the linear term with the curvature ``q_I |Phi_I|^2``
-        (``info_rows``: the weighted ``Phi_I``) it would have in ``H``. Above :data:`QP_COND_MAX` between the largest
-        and smallest of these the solvers' answers are noise (measured: DAQP cycles, reports the QP infeasible or
-        returns plans far outside the limits with an optimal status; Clarabel reports it unbounded).
+        (``info_rows``: the weighted ``Phi_I``) it would have in ``H``; :data:`QP_COND_MAX` bounds the ratio of the
+        largest and smallest of these.
         """
         slack = SLACK_CURVATURE * rho
         lam = self.hessian_eigenvalues
@@ -559,13 +558,13 @@ class DoeMpc:
         index = [self.model.param_names.index(name) for name in self.params]
         full_xi = np.zeros((len(self.model.param_names), np.size(x)))
         full_xi[index] = xi
-        u = np.atleast_1d(np.asarray(u, float))
-        ss, d = self.model.linearise(np.asarray(x, float), u, full_xi)
+        x, u = np.asarray(x, float), np.atleast_1d(np.asarray(u, float))
+        ss, d = self.model.linearise(x, u, full_xi)
         sub = StateSpace(A=d.A[index], B=d.B[index], C=d.C[index], D=None if d.D is None else d.D[index])
-        y, _ = self.model.output(np.asarray(x, float), u=u)
+        y, _ = self.model.output(x, u=u)
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
-                                                  u0=np.atleast_1d(u), y0=y))
+                                                  u0=u, y0=y))
         self._step_values.update(self._output_bounds())  # the step's values, like the others (no cvxpy checks)
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
@@ -607,9 +606,9 @@ class DoeMpc:
         backends = self._solved_on = self._starts_of(free)
         for i, start_plan in enumerate([plan, *self._reversal_plans]):
             status, du, slack = self._checked(state, ref, start_plan, backends[i], u_prev)
-            if free and (not status.ok or du is None):  # the QP without the output limits failed: the whole one
+            if free and not status.ok:  # the QP without the output limits failed: the whole one
                 status, du, slack = self._checked(state, ref, start_plan, self._starts_of(False)[i], u_prev)
-            if not status.ok or du is None:
+            if not status.ok:
                 failure = failure or status
                 continue
             value = self._qp.objective(du, state, ref) + self._qp.slack_cost(slack) if self._reversal_plans else 0.0
@@ -629,15 +628,15 @@ class DoeMpc:
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
         """:meth:`_iterate` from ``plan`` on ``backend``, its plan checked against the hard limits (the solver's word
         is not trusted); a failed solve restarts the backend (whatever it left in the solver, the next solve
-        starts afresh)."""
+        starts afresh). A solved status comes with a plan."""
         status, du, slack = self._iterate(state, ref, plan, backend)
         if status.ok and du is None:  # an optimal status without a finite solution is a failure
             status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
-        if status.ok and du is not None:
+        elif status.ok:
             violation = self._guard.check(du, u_prev)
             if violation is not None:
                 status = StepStatus("limit_violation", f"{violation} (solver status {status})")
-        if not status.ok or du is None:
+        if not status.ok:
             backend.restart()
         return status, du, slack
 

@@ -2,10 +2,11 @@
 
 A solver's status says what the solver believes, not what it returned: an active-set solver that cycled on a badly
 scaled QP, or an interior-point method stopped at its floating-point floor, can report ``optimal`` for moves far
-outside the rate and amplitude limits. :func:`plan_violation` recomputes, from the moves alone, the commanded inputs
-``u_prev + cumsum(dU)`` over the whole plan (paper eq. 22, first two rows) and compares them with the limits, with a
-tolerance of :data:`LIMIT_RTOL` of each limit's range. A step whose plan fails the check is a counted failure (status
-``limit_violation``) and the controller applies its fallback move, which is clipped to the limits by construction.
+outside the rate and amplitude limits. :meth:`LimitGuard.check` recomputes, from the moves alone, the commanded
+inputs ``u_prev + cumsum(dU)`` over the whole plan (paper eq. 22, first two rows) and compares them with the limits,
+with a tolerance of :data:`LIMIT_RTOL` of each limit's range. A step whose plan fails the check is a counted failure
+(status ``limit_violation``) and the controller applies its fallback move, which is clipped to the limits by
+construction.
 """
 
 from __future__ import annotations
@@ -15,28 +16,17 @@ import numpy as np
 from ..errors import SignalError
 from ..models import Limits
 
-__all__ = ["LIMIT_RTOL", "LIMIT_VIOLATION", "LimitGuard", "plan_violation"]
+__all__ = ["LIMIT_RTOL", "LimitGuard"]
 
 #: Tolerance of the check, relative to the range of each limit (``u_max - u_min`` for the amplitude, the largest
 #: move ``du_dt_max dt`` for the rate): far above a converged solver's round-off (about 1e-12 of the range), far
 #: below anything a bench could notice.
 LIMIT_RTOL = 1e-9
-#: Status prefix of a step whose solver returned a plan outside the hard limits (or a non-finite one).
-LIMIT_VIOLATION = "limit_violation"
-
-
-def plan_violation(du_plan: np.ndarray, u_prev: np.ndarray, limits: Limits, dt: float) -> str | None:
-    """Why the planned increments ``du_plan`` (``N m`` values, step-major) from the previous command ``u_prev`` (``m``
-    absolute values) break the hard input limits (amplitude and rate; the output limits are soft) with sample time
-    ``dt``: a one-line description of the worst violation (``limit_violation: ...``), or None if they keep them."""
-    u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
-    reason = LimitGuard(limits, u_prev.size, dt).check(du_plan, u_prev)
-    return None if reason is None else f"{LIMIT_VIOLATION}: {reason}"
 
 
 class LimitGuard:
-    """A controller's input limits per sample, converted once: the check of a plan (:func:`plan_violation`, every
-    step), the exact clip of a command and the tolerant check of an input a bench reports."""
+    """A controller's input limits per sample, converted once: the check of a plan (every step), the exact clip of a
+    command and the tolerant check of an input a bench reports."""
 
     def __init__(self, limits: Limits, n_inputs: int, dt: float) -> None:
         self.u_min, self.u_max, du_dt_max = limits.inputs(n_inputs)
@@ -69,8 +59,9 @@ class LimitGuard:
                               f"[{self.u_min[j]:.6g}, {self.u_max[j]:.6g}]; {consequence}")
 
     def check(self, du_plan: np.ndarray, u_prev: np.ndarray) -> str | None:
-        """Why the plan ``du_plan`` from the previous command ``u_prev`` breaks the limits (its worst violation, in
-        words), or None."""
+        """Why the planned increments ``du_plan`` (``N m`` values, step-major) from the previous command ``u_prev``
+        (``m`` absolute values) break the hard input limits (amplitude and rate; the output limits are soft): a
+        one-line description of the worst violation, or None if they keep them."""
         moves = np.asarray(du_plan, dtype=float).reshape(-1, self.n_inputs)
         if self._fixed:
             # moves and commands side by side, their largest excess over the bounds (NaN propagates: no pass)

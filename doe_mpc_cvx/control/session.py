@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from copy import copy as shallow_copy
-from typing import TYPE_CHECKING, Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple, get_args
 
 import numpy as np
 from scipy.linalg.lapack import dgetrf, dgetrs
@@ -51,7 +51,6 @@ STUCK_SAMPLES = 20
 Retune = Callable[[int, np.ndarray, np.ndarray], "DoeMpc | None"]
 #: How a session gets the state when the bench does not measure it (see :class:`ExperimentSession`).
 Observer = Literal["auto", "kalman", "output"]
-OBSERVERS: tuple[str, ...] = ("auto", "kalman", "output")
 #: Which input the next command is planned (and rate-limited) from (see :class:`ExperimentSession`).
 PlanFrom = Literal["applied", "command"]
 
@@ -96,7 +95,7 @@ class ExperimentSession:
     def __init__(self, controller: DoeMpc, reference: np.ndarray | None = None, n_steps: int | None = None,
                  retune: Retune | None = None, observer: Observer | OutputDisturbanceFilter = "auto",
                  measurement_noise: float | np.ndarray | None = None, plan_from: PlanFrom = "applied") -> None:
-        if not isinstance(observer, OutputDisturbanceFilter) and observer not in OBSERVERS:
+        if not isinstance(observer, OutputDisturbanceFilter) and observer not in get_args(Observer):
             raise ControllerError(f"observer = {observer!r}: use 'auto', 'kalman', 'output' or a KalmanFilter "
                                   "(ExtendedKalmanFilter for a nonlinear model)")
         if plan_from not in ("applied", "command"):

@@ -11,20 +11,13 @@ is that weight (``loose``). The RMSE need not grow monotonically with ``q_I``: e
 the largest ``q_I`` tried whose RMSE is within ``max_rmse``; the bisection is between it and the smallest larger
 ``q_I`` that was not.
 
-The scale (the start, docs/method.md "The scale of q_I"): with the tangent method a weight ``q_I`` pushes the plan
-by ``dU = H^-1 q_I Phi_I' z`` against the tracking curvature ``H = q_R Phi_R' Phi_R``, which costs a tracking error
-``e ~ (q_I / q_R) s sqrt(lam_I / lam_R)``: ``lam_R, lam_I`` the largest eigenvalues of ``Phi_R' Phi_R`` and
-``Phi_I' Phi_I`` (the controller's condensed predictions, QP units) and ``s^2`` the mean per-sample information
-``tr(W M_k)`` of the ``q_I = 0`` run. Solved for the tolerated ``e`` (QP units, ``y_scale``), ``q_I =
-sqrt(q_e q_c)``, the geometric mean of ``q_e = q_R e^2 / s^2`` (information against tracking per sample) and
-``q_c = q_R lam_R / lam_I`` (the information term's curvature equals the tracking term's). Above ``q_c`` the
-information's curvature wins: the plan amplifies its own sensitivities until the limits bind, and the RMSE jumps.
-The start is therefore ``min(sqrt(q_e q_c), q_c)``, which also holds when the pure tracking run carries no
-information at all (``s = 0``: the start is ``q_c``). For a criterion whose ``W`` changes with the information (D,
-A, E), ``W`` at the prior says little about the weight the experiment sees (D's ``M^-1`` falls as information
-accrues, so a D design's ``q_I`` grows with the experiment's length): ``s^2`` is then weighed by ``W_e``, the
-criterion's weight at ``M_e``, the information of an experiment of the run's length whose plans spend ``e`` per
-sample along the stiffest tracking direction, and ``q_c`` is rescaled by ``tr(W M_e) / tr(W_e M_e)``.
+The start is the model's scale ``min(sqrt(q_e q_c), q_c)`` (docs/method.md, "The scale of q_I", derives it):
+``q_c = q_R lam_R / lam_I``, where the information term's curvature equals the tracking term's (``lam_R, lam_I``
+the largest eigenvalues of ``Phi_R' Phi_R`` and ``Phi_I' Phi_I``, QP units), and ``q_e = q_R e^2 / s^2``, the
+tolerated tracking error ``e`` (QP units) against ``s^2``, the mean per-sample information ``tr(W M_k)`` of the
+``q_I = 0`` run. For D, A, E ``s^2`` is weighed by ``W_e``, the criterion's weight at ``M_e``, the information of
+an experiment of the run's length whose plans spend ``e`` per sample along the stiffest tracking direction, and
+``q_c`` is rescaled by ``tr(W M_e) / tr(W_e M_e)``.
 """
 
 from __future__ import annotations

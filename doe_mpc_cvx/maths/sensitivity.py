@@ -156,10 +156,9 @@ def discretise_matrices(
     ``expm([[A, 0, B], [A_th, A, B_th], [0, 0, 0]] dt)`` holds ``Ad`` and ``Bd`` in its first block row and
     ``Ad_th`` and ``Bd_th`` in its second, exactly. Also used at every step of successive linearisation, with
     the sensitivity model linearised along the trajectory (:meth:`GreyBoxModel.linearise`). The P block
-    exponentials are one call of ``scipy.linalg.expm`` on their stack (each is computed as on its own).
+    exponentials are one call of ``scipy.linalg.expm`` on their stack (each is computed as on its own). ``dt`` is
+    a checked sample time (:func:`sample_time`).
     """
-    if not np.isfinite(dt) or dt <= 0:
-        raise SignalError(f"sample time dt = {dt!r} s must be positive")
     n, m = ss.n_states, ss.n_inputs
     block = np.zeros((len(params), 2 * n + m, 2 * n + m))
     block[:, :n, :n] = ss.A
