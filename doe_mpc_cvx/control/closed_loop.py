@@ -137,14 +137,16 @@ def run_closed_loop(
     d = np.zeros(n) if disturbance is None else disturbance.values(n, dt)
     u_min, u_max, _ = controller.limits.inputs(controller.n_inputs)
     plant_sim = ModelSimulator(plant, controller.params, dt)
-    sensor = None if covariance is None else _Sensor(covariance, seed)
+    if covariance is not None:  # the sensor: N(0, covariance) added to the plant's output, a draw per sample
+        lam, vec = np.linalg.eigh(covariance)
+        root, rng = vec * np.sqrt(np.clip(lam, 0.0, None)), np.random.default_rng(seed)
     x = plant_sim.x.copy()
     y = plant_sim.output(x, plant_sim.u)
     u_applied = None
     y_true = np.empty((n, p))
 
     def reading(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:  # the session's measurement
-        return (y, x) if sensor is None else (sensor.read(y), None)
+        return (y, x) if covariance is None else (y + root @ rng.standard_normal(y.size), None)
 
     for k in range(n):
         u_cmd = session.step(*reading(y, x), u_applied)
@@ -156,16 +158,4 @@ def run_closed_loop(
     time_unit = getattr(getattr(plant, "info", None), "time_unit", "s")
     result = session.result(plant, describe_disturbance(disturbance, common_input_unit(plant), time_unit),
                             None if disturbance is None else disturbance.t)
-    return result if sensor is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)
-
-
-class _Sensor:
-    """Measurement noise ``N(0, covariance)`` added to the plant's output, one draw per sample from ``seed``."""
-
-    def __init__(self, covariance: np.ndarray, seed: int) -> None:
-        lam, vec = np.linalg.eigh(covariance)
-        self._root = vec * np.sqrt(np.clip(lam, 0.0, None))
-        self._rng = np.random.default_rng(seed)
-
-    def read(self, y: np.ndarray) -> np.ndarray:
-        return y + self._root @ self._rng.standard_normal(y.size)
+    return result if covariance is None else dataclasses.replace(result, y=y_true[:, 0] if p == 1 else y_true)

@@ -194,7 +194,6 @@ class DoeMpc:
         ``(sigma, y_scale, weights, prior)`` (None: keep the current ones)."""
         s = self.settings
         self.model = model
-        self._disc: DiscreteSensitivityModel = disc
         self.n_inputs, self.n_outputs = disc.n_inputs, disc.n_outputs
         self.limits = limits
         if noise is not None:
@@ -202,8 +201,8 @@ class DoeMpc:
         # H changes with W under the fold, and with the linearisation (nonlinear)
         self._hessian_varies = self.nonlinear or (self._criterion.varies and s.convexify == "fold")
         self._fast_path_retries = 0
-        self._y_point = self._disc.y0
-        self._set_predictions(self._disc)
+        self._y_point = disc.y0
+        self._set_predictions(disc)
         # initial W at the steady operating point, no information so far and a zero plan
         self._weight = self._weight_at(np.zeros(self._augmented.A.shape[0]), None, np.zeros(self.n_vars))
         weighted = self._rows.weighted(self._weight)
@@ -247,7 +246,7 @@ class DoeMpc:
                 compiled.parameters["hessian_factor"].value = factor
         self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
-        self._set_output_bounds()
+        write_values(self._compiled, self._output_bounds())
         if self._daqp is not None:  # the first start's QP reduced again, twins of it for the others
             for backends in self._daqp.values():
                 backends[0].fast.retarget()
@@ -287,7 +286,7 @@ class DoeMpc:
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         # this step's values of the Parameters that change per step, by name; every solve writes them all
         self._step_values: dict[str, np.ndarray] = {}
-        self._set_output_bounds()
+        write_values(self._compiled, self._output_bounds())
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * guard.du_max[None, :]
@@ -443,7 +442,7 @@ class DoeMpc:
 
     # --- predictions, criterion and Hessian ---------------------------------------------------------------------
     def _set_predictions(self, disc: DiscreteSensitivityModel) -> None:
-        self._disc = disc
+        self._disc: DiscreteSensitivityModel = disc
         self._augmented = AugmentedModel.from_discrete(disc)
         self._predictions = condense(self._augmented, self.horizon)
         self._rows = PredictionRows.from_predictions(self._predictions, len(self.params), self.n_outputs,
@@ -517,10 +516,6 @@ class DoeMpc:
         hi = np.tile(np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT), self.horizon)
         self._y_window = lo + OUTPUT_SCREEN_MARGIN, hi - OUTPUT_SCREEN_MARGIN
         return {"y_lo": lo, "y_hi": hi}
-
-    def _set_output_bounds(self) -> None:
-        for name, value in self._output_bounds().items():
-            self._compiled.parameters[name].value = value
 
     def _outputs_free(self, u_prev: np.ndarray) -> bool:
         """Whether no plan within the input limits can reach this step's soft output limits: the predicted outputs

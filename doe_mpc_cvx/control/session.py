@@ -125,14 +125,15 @@ class ExperimentSession:
         self._retune = retune
         model = controller.model
         u0 = np.array(model.operating_point().u0 if controller.nonlinear else controller.disc.u0, dtype=float)
-        limits = LimitGuard(controller.limits, controller.n_inputs, controller.dt)
-        limits.check_input("the model's operating input u0", u0, "the experiment starts there: give limits that "
-                           "contain it, or a model whose operating point is within them")
+        # the hard input limits: a retune's controller has the same (_check_replacement), so the guard stays
+        self._limits = LimitGuard(controller.limits, controller.n_inputs, controller.dt)
+        self._limits.check_input("the model's operating input u0", u0, "the experiment starts there: give limits "
+                                 "that contain it, or a model whose operating point is within them")
         sim = ModelSimulator(model, controller.params, dt)
         copy = sim.start_copy()
         n_p, m = len(controller.params), controller.n_inputs
         self._state = _Sample(
-            k=0, measured=0, finished=False, controller=controller, limits=limits, sim=sim, copy=copy,
+            k=0, measured=0, finished=False, controller=controller, sim=sim, copy=copy,
             xi_prev=copy.xi, x=copy.x, x_prev=copy.x, relative_information=np.zeros((n_p, n_p)),
             information=np.zeros((n_p, n_p)), u_applied_prev=u0, u_cmd_prev=u0, plan=np.zeros(controller.n_vars),
             observer=shallow_copy(observer) if isinstance(observer, OutputDisturbanceFilter) else observer)
@@ -232,7 +233,7 @@ class ExperimentSession:
         plan = result.du_plan if result.ok else ctrl.fallback(s.plan, u_prev)
         # the plan keeps the limits to the solver's round-off (the limit guard's tolerance); the command keeps them
         # exactly, so that a bench's own strict interlock never sees u_max + 1e-15
-        u_cmd = s.limits.command(u_prev, plan[:m])
+        u_cmd = self._limits.command(u_prev, plan[:m])
         self._u_cmd[k], self._status[k] = u_cmd, str(result.status)
         self._slack[k] = result.slack_max if result.ok else np.nan
         self._times[k], self._r[k] = result.solve_time_s, ctrl.r
@@ -266,7 +267,6 @@ class ExperimentSession:
             xi_prev, copy = copy.xi, sim.advance(copy, u_k)
             relative = relative + controller.information_increment(copy.psi)
             absolute = absolute + copy.psi @ copy.psi.T
-        # the limits are the same (checked): the guard stays
         return s._replace(controller=controller, sim=sim, copy=copy, xi_prev=xi_prev, relative_information=relative,
                           information=absolute)
 
@@ -392,7 +392,7 @@ class ExperimentSession:
         ctrl = s.controller
         u = _reading(u_applied, "u_applied", ctrl.n_inputs, "give one value per input ({})", "applied input", ctrl.dt,
                      s.k - 1)
-        s.limits.check_input(f"u_applied at sample {s.k - 1}", u, "no next command could then keep both the "
+        self._limits.check_input(f"u_applied at sample {s.k - 1}", u, "no next command could then keep both the "
                              "amplitude and the rate limit: bring the bench back within its limits (or widen them) "
                              "and call step() again")
         return u
@@ -421,7 +421,6 @@ class _Sample(NamedTuple):
     measured: int
     finished: bool
     controller: DoeMpc
-    limits: LimitGuard
     sim: ModelSimulator
     copy: SensitivityCopy
     xi_prev: np.ndarray
