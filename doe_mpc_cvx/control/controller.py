@@ -8,15 +8,10 @@ ways make it one convex QP ``dU' H dU + g' dU`` (``convexify``, docs/method.md):
 * ``"fold"`` (the paper's eq. 21): negative weights on the sensitivity rows of ``Q`` fold it into
   ``H = Phi' Q Phi + r I``, positive definite only for ``r > r_min``.
 
-Several parameters: the information term is ``q_I tr(W M_pred(dU))`` with ``M_pred`` the predicted
-Fisher-information matrix of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``)
-and ``W`` the weight of the optimality criterion (:func:`~doe_mpc_cvx.control.criteria.criterion_weight`), its
-gradient at ``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex
-QP).
-
-:class:`DoeMpc` puts together the pieces of this package (docs/architecture.md): the checked options (``settings``),
-the criteria (``criteria``), ``r`` (``penalty``), the QP and its cvxpy statement, compiled once (``qp``), its solvers
-(``backends``) and the check of every plan against the hard limits, whatever the solver says (``safety``).
+Several parameters: the information term is ``q_I tr(W M_pred(dU))``, ``M_pred`` the predicted Fisher information
+of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``) and ``W`` the criterion's
+gradient (:mod:`~doe_mpc_cvx.control.criteria`) at ``M0 = prior I + M_so_far + M_pred(previous plan)``, so that
+every step stays one convex QP. :class:`DoeMpc` puts together the pieces of this package (docs/architecture.md).
 """
 
 from __future__ import annotations
