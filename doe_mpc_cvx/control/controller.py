@@ -8,15 +8,10 @@ ways make it one convex QP ``dU' H dU + g' dU`` (``convexify``, docs/method.md):
 * ``"fold"`` (the paper's eq. 21): negative weights on the sensitivity rows of ``Q`` fold it into
   ``H = Phi' Q Phi + r I``, positive definite only for ``r > r_min``.
 
-Several parameters: the information term is ``q_I tr(W M_pred(dU))`` with ``M_pred`` the predicted
-Fisher-information matrix of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``)
-and ``W`` the weight of the optimality criterion (:func:`~doe_mpc_cvx.control.criteria.criterion_weight`), its
-gradient at ``M0 = prior I + M_so_far + M_pred(previous plan)`` (its linearisation, so every step stays one convex
-QP).
-
-:class:`DoeMpc` puts together the pieces of this package (docs/architecture.md): the checked options (``settings``),
-the criteria (``criteria``), ``r`` (``penalty``), the QP and its cvxpy statement, compiled once (``qp``), its solvers
-(``backends``) and the check of every plan against the hard limits, whatever the solver says (``safety``).
+Several parameters: the information term is ``q_I tr(W M_pred(dU))``, ``M_pred`` the predicted Fisher information
+of the horizon (relative, noise-whitened: ``theta_i theta_j sum psi_i' Sigma^-1 psi_j``) and ``W`` the criterion's
+gradient (:mod:`~doe_mpc_cvx.control.criteria`) at ``M0 = prior I + M_so_far + M_pred(previous plan)``, so that
+every step stays one convex QP. :class:`DoeMpc` puts together the pieces of this package (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -89,7 +84,7 @@ HESSIAN_COND_WARN = 1e10
 #: A controller is refused (:class:`~doe_mpc_cvx.errors.IllConditionedQpError`) when the ratio between the largest
 #: and the smallest curvature of its QP (the Hessian's eigenvalues and the slacks' ``SLACK_CURVATURE rho``) exceeds
 #: this: beyond it DAQP returns plans far outside the limits under an optimal status and Clarabel reports the
-#: bounded QP unbounded (the cathode's c design; at 2e13 every step still solved).
+#: bounded QP unbounded.
 QP_COND_MAX = 1e14
 
 
@@ -194,7 +189,6 @@ class DoeMpc:
         ``(sigma, y_scale, weights, prior)`` (None: keep the current ones)."""
         s = self.settings
         self.model = model
-        self._disc: DiscreteSensitivityModel = disc
         self.n_inputs, self.n_outputs = disc.n_inputs, disc.n_outputs
         self.limits = limits
         if noise is not None:
@@ -202,8 +196,8 @@ class DoeMpc:
         # H changes with W under the fold, and with the linearisation (nonlinear)
         self._hessian_varies = self.nonlinear or (self._criterion.varies and s.convexify == "fold")
         self._fast_path_retries = 0
-        self._y_point = self._disc.y0
-        self._set_predictions(self._disc)
+        self._y_point = disc.y0
+        self._set_predictions(disc)
         # initial W at the steady operating point, no information so far and a zero plan
         self._weight = self._weight_at(np.zeros(self._augmented.A.shape[0]), None, np.zeros(self.n_vars))
         weighted = self._rows.weighted(self._weight)
@@ -247,7 +241,7 @@ class DoeMpc:
                 compiled.parameters["hessian_factor"].value = factor
         self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
         self._step_values = {}
-        self._set_output_bounds()
+        write_values(self._compiled, self._output_bounds())
         if self._daqp is not None:  # the first start's QP reduced again, twins of it for the others
             for backends in self._daqp.values():
                 backends[0].fast.retarget()
@@ -287,7 +281,7 @@ class DoeMpc:
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         # this step's values of the Parameters that change per step, by name; every solve writes them all
         self._step_values: dict[str, np.ndarray] = {}
-        self._set_output_bounds()
+        write_values(self._compiled, self._output_bounds())
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * guard.du_max[None, :]
@@ -443,7 +437,7 @@ class DoeMpc:
 
     # --- predictions, criterion and Hessian ---------------------------------------------------------------------
     def _set_predictions(self, disc: DiscreteSensitivityModel) -> None:
-        self._disc = disc
+        self._disc: DiscreteSensitivityModel = disc
         self._augmented = AugmentedModel.from_discrete(disc)
         self._predictions = condense(self._augmented, self.horizon)
         self._rows = PredictionRows.from_predictions(self._predictions, len(self.params), self.n_outputs,
@@ -493,9 +487,8 @@ class DoeMpc:
 
         The solver sees the moves with Hessian ``H`` and the output slacks with curvature ``SLACK_CURVATURE rho``;
         under the tangent method the information term enters the linear term with the curvature ``q_I |Phi_I|^2``
-        (``info_rows``: the weighted ``Phi_I``) it would have in ``H``. Above :data:`QP_COND_MAX` between the largest
-        and smallest of these the solvers' answers are noise (measured: DAQP cycles, reports the QP infeasible or
-        returns plans far outside the limits with an optimal status; Clarabel reports it unbounded).
+        (``info_rows``: the weighted ``Phi_I``) it would have in ``H``; :data:`QP_COND_MAX` bounds the ratio of the
+        largest and smallest of these.
         """
         slack = SLACK_CURVATURE * rho
         lam = self.hessian_eigenvalues
@@ -518,10 +511,6 @@ class DoeMpc:
         hi = np.tile(np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT), self.horizon)
         self._y_window = lo + OUTPUT_SCREEN_MARGIN, hi - OUTPUT_SCREEN_MARGIN
         return {"y_lo": lo, "y_hi": hi}
-
-    def _set_output_bounds(self) -> None:
-        for name, value in self._output_bounds().items():
-            self._compiled.parameters[name].value = value
 
     def _outputs_free(self, u_prev: np.ndarray) -> bool:
         """Whether no plan within the input limits can reach this step's soft output limits: the predicted outputs
@@ -559,13 +548,13 @@ class DoeMpc:
         index = [self.model.param_names.index(name) for name in self.params]
         full_xi = np.zeros((len(self.model.param_names), np.size(x)))
         full_xi[index] = xi
-        u = np.atleast_1d(np.asarray(u, float))
-        ss, d = self.model.linearise(np.asarray(x, float), u, full_xi)
+        x, u = np.asarray(x, float), np.atleast_1d(np.asarray(u, float))
+        ss, d = self.model.linearise(x, u, full_xi)
         sub = StateSpace(A=d.A[index], B=d.B[index], C=d.C[index], D=None if d.D is None else d.D[index])
-        y, _ = self.model.output(np.asarray(x, float), u=u)
+        y, _ = self.model.output(x, u=u)
         self._y_point = y
         self._set_predictions(discretise_matrices(ss, sub, self.params, self.dt, psi0=psi, theta=self._disc.theta,
-                                                  u0=np.atleast_1d(u), y0=y))
+                                                  u0=u, y0=y))
         self._step_values.update(self._output_bounds())  # the step's values, like the others (no cvxpy checks)
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
@@ -607,9 +596,9 @@ class DoeMpc:
         backends = self._solved_on = self._starts_of(free)
         for i, start_plan in enumerate([plan, *self._reversal_plans]):
             status, du, slack = self._checked(state, ref, start_plan, backends[i], u_prev)
-            if free and (not status.ok or du is None):  # the QP without the output limits failed: the whole one
+            if free and not status.ok:  # the QP without the output limits failed: the whole one
                 status, du, slack = self._checked(state, ref, start_plan, self._starts_of(False)[i], u_prev)
-            if not status.ok or du is None:
+            if not status.ok:
                 failure = failure or status
                 continue
             value = self._qp.objective(du, state, ref) + self._qp.slack_cost(slack) if self._reversal_plans else 0.0
@@ -629,15 +618,15 @@ class DoeMpc:
                  ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
         """:meth:`_iterate` from ``plan`` on ``backend``, its plan checked against the hard limits (the solver's word
         is not trusted); a failed solve restarts the backend (whatever it left in the solver, the next solve
-        starts afresh)."""
+        starts afresh). A solved status comes with a plan."""
         status, du, slack = self._iterate(state, ref, plan, backend)
         if status.ok and du is None:  # an optimal status without a finite solution is a failure
             status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
-        if status.ok and du is not None:
+        elif status.ok:
             violation = self._guard.check(du, u_prev)
             if violation is not None:
                 status = StepStatus("limit_violation", f"{violation} (solver status {status})")
-        if not status.ok or du is None:
+        if not status.ok:
             backend.restart()
         return status, du, slack
 
