@@ -39,7 +39,6 @@ from .config import (
     PlantConfig,
     Point,
     RmseTarget,
-    RunConfig,
     model_parts,
     read_profile,
 )
@@ -74,19 +73,6 @@ def summary_columns(cathode: bool) -> tuple[str, ...]:
     """The summary columns of a study of the cathode (:data:`SUMMARY_COLUMNS`) or of another model
     (:data:`MODEL_SUMMARY_COLUMNS`)."""
     return SUMMARY_COLUMNS if cathode else MODEL_SUMMARY_COLUMNS
-
-
-def reference_for(config: RunConfig, model: CathodeModel, benchmark_u: np.ndarray) -> np.ndarray:
-    """Absolute pressure reference (Pa) for samples ``1 .. n`` and the horizon's preview (``t = (k+1) dt``)."""
-    ref = config.reference
-    if ref.kind == "benchmark":
-        return _benchmark_response(config.model, config.benchmark, config.n_steps)
-    t = (np.arange(benchmark_u.size + config.controller.horizon) + 1) * DEFAULT_DT
-    if ref.kind == "steps":
-        return reference_steps(ReferenceSteps(steps=ref.steps), model.operating_point().y0, np.ones(1), t.size,
-                               DEFAULT_DT)[:, 0]
-    times, values = read_profile(ref.path)
-    return np.interp(t, times, values)
 
 
 def _read_only(values: np.ndarray) -> np.ndarray:
@@ -169,12 +155,20 @@ class Experiment:
 
     @cached_property
     def reference(self) -> np.ndarray:
-        """Absolute output reference for samples ``1 .. n`` and the horizon's preview: the cathode's
-        (:func:`reference_for`), or a registered model's response to the benchmark, its operating point or steps
+        """Absolute output reference for samples ``1 .. n`` and the horizon's preview (``t = (k+1) dt``): the
+        cathode's pressure (Pa: the benchmark's response, steps or a profile file), or a registered model's response
+        to the benchmark, its operating point or steps
         (:func:`~doe_mpc_cvx.studies.model_section.reference_output`; (N,) for one output)."""
-        if not isinstance(self.config, ModelRunConfig):
-            return reference_for(self.config, self.model, self.benchmark_u)
-        ref = self.config.reference
+        c, ref = self.config, self.config.reference
+        if not isinstance(c, ModelRunConfig):
+            if ref.kind == "benchmark":
+                return _benchmark_response(c.model, c.benchmark, c.n_steps)
+            t = (np.arange(self.n_steps + c.controller.horizon) + 1) * DEFAULT_DT
+            if ref.kind == "steps":
+                return reference_steps(ReferenceSteps(steps=ref.steps), self.model.operating_point().y0, np.ones(1),
+                                       t.size, DEFAULT_DT)[:, 0]
+            times, values = read_profile(ref.path)
+            return np.interp(t, times, values)
         y = reference_output(ref.kind if ref.steps is None else ReferenceSteps(steps=ref.steps), self.model,
                              self.benchmark_u, self.dt, preview=self.config.controller.horizon)
         return _read_only(y[:, 0].copy() if y.shape[1] == 1 else y)

@@ -1,12 +1,9 @@
 """Run a DOE study: build each experiment from its resolved configuration, run it, compare it with the benchmark.
 
-Every experiment is compared with its benchmark (the cathode's polarization curve, a registered model's
-excitation) of the same length under the same disturbance (applied open loop to the benchmark's input); the Fisher
-information of both is computed from the input actually applied, with the plant's exact sensitivity model.
 :func:`run_study` takes finished points from the study's cache (:mod:`~doe_mpc_cvx.studies.cache`), computes the
 others on an executor (:mod:`~doe_mpc_cvx.studies.executors`) and writes the outputs
-(:mod:`~doe_mpc_cvx.studies.outputs`).
-The types the four share are in :mod:`~doe_mpc_cvx.studies.experiment`.
+(:mod:`~doe_mpc_cvx.studies.outputs`). The experiment, its benchmark and the types the four share are in
+:mod:`~doe_mpc_cvx.studies.experiment`.
 """
 
 from __future__ import annotations
@@ -55,15 +52,6 @@ def _base_row(config: Point) -> dict[str, object]:
     }
 
 
-def tracking_rmse(result: ClosedLoopResult, cathode: bool) -> float:
-    """The summary's tracking RMSE over every sample and output: in kPa for the cathode
-    (:attr:`~doe_mpc_cvx.control.result.ClosedLoopResult.tracking_rmse_kpa`), in the outputs' display units
-    (``y / output_scale``) for another model."""
-    if cathode:
-        return result.tracking_rmse_kpa
-    return float(np.sqrt(np.mean(result.tracking_rmse_display**2)))
-
-
 def run_experiment(config: Point) -> RunOutcome:
     """Run one point; a refused configuration (for instance r below r_min) becomes a row with its error."""
     row = _base_row(config)
@@ -83,7 +71,9 @@ def run_experiment(config: Point) -> RunOutcome:
         "fisher": result.fisher,
         "fisher_benchmark": float(fisher_bench),
         "fisher_gain_pct": float(100.0 * (result.fisher / fisher_bench - 1.0)),
-        column("tracking_rmse_kpa", config.cathode): tracking_rmse(result, config.cathode),
+        # over every sample and output: kPa for the cathode, the outputs' display units (y / output_scale) else
+        column("tracking_rmse_kpa", config.cathode): result.tracking_rmse_kpa if config.cathode else float(
+            np.sqrt(np.mean(result.tracking_rmse_display**2))),
         column("max_slack_kpa", config.cathode): result.max_slack_kpa,
         "n_steps": result.n_steps,
         "solve_ms_median": float(np.median(solve_ms)),
