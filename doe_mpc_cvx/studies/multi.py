@@ -13,7 +13,6 @@ is computed from the input actually applied, with the plant's exact (or nonlinea
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -100,7 +99,7 @@ class _Setting:
                                                                                       u_bench, dt)
         y_min, y_max = limits.outputs(reference.shape[1])
         setting = cls(config, model, u_bench, y_bench, reference, sigma, y_min, y_max, np.empty((0, 0)), dt, limits)
-        return dataclasses.replace(setting, bench_fim=setting.fim_from(psi_bench))
+        return replace(setting, bench_fim=setting.fim_from(psi_bench))
 
     def fim_from(self, psi: np.ndarray) -> np.ndarray:
         """Relative FIM of the study's parameters from the total output sensitivities (N, P, p) of an experiment."""
@@ -221,18 +220,18 @@ class _Computed:
     rows: list[dict[str, object]]
     trajectories: dict[str, tuple[np.ndarray, np.ndarray]]
     output_units: list[str]
-    time_unit: str = "s"
-    dt: float = 0.1
+    time_unit: str
+    dt: float
 
 
-def _store(computed: _Computed, folder: Path, key: str) -> None:
+def _store(computed: _Computed, cache: EntryCache, key: str) -> None:
     """Cache a study's result as one entry: its rows, units and the trajectories' shapes, and the trajectories."""
     shapes = {name: [list(u.shape), list(y.shape)] for name, (u, y) in computed.trajectories.items()}
     arrays = {f"{kind}_{i}": values for i, (u, y) in enumerate(computed.trajectories.values())
               for kind, values in (("u", u), ("y", y))}
     data = {"rows": computed.rows, "trajectories": shapes, "output_units": computed.output_units,
             "time_unit": computed.time_unit, "dt": computed.dt}
-    EntryCache(folder / "cache", root=folder).store(key, data, arrays)
+    cache.store(key, data, arrays)
 
 
 def _shapes(record: Any) -> dict[str, tuple[int, ...]]:
@@ -281,12 +280,12 @@ def _check_record(config: MultiStudyConfig, record: Any, arrays: dict[str, np.nd
         raise CacheEntryError("has trajectories with non-finite values")
 
 
-def _cached(config: MultiStudyConfig, folder: Path, key: str) -> _Computed | None:
+def _cached(config: MultiStudyConfig, cache: EntryCache, key: str) -> _Computed | None:
     """The cached result of a study, or None if there is none or it was discarded (:meth:`EntryCache.load` and
     :func:`_check_record`: one warning line, and the study is computed again)."""
     n_runs = 1 + len(config.runs)
-    found = EntryCache(folder / "cache", root=folder).load(key, _shapes, max_bytes=2**20 + 2**12 * n_runs,
-                                  check=lambda record, arrays: _check_record(config, record, arrays))
+    found = cache.load(key, _shapes, max_bytes=2**20 + 2**12 * n_runs,
+                       check=lambda record, arrays: _check_record(config, record, arrays))
     if found is None:
         return None
     record, loaded = found
@@ -303,12 +302,12 @@ def run_multi_study(config: MultiStudyConfig, options: RunOptions) -> StudyRepor
     every design again. Its figures are keyed by the same digest and drawn only when missing or changed.
     """
     folder = prepare_study_folder(options.out_root, config.study)
-    key = study_key(config)
-    computed = None if options.force else _cached(config, folder, key)
+    key, cache = study_key(config), EntryCache(folder / "cache", root=folder)
+    computed = None if options.force else _cached(config, cache, key)
     from_cache = computed is not None
     if computed is None:
         computed = _compute(config, options)
-        _store(computed, folder, key)
+        _store(computed, cache, key)
     table = pd.DataFrame(computed.rows)
     write_summary(folder, table, "run")
     markdown = _markdown(config, table, computed)
