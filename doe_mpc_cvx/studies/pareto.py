@@ -388,8 +388,7 @@ def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[l
         if point.method == "benchmark":
             y = output_response(s.model, bench_applied, s.dt)
             rmse = _rmse_kpa(y, s.reference) if s.cathode else s.rmse(y, s.reference)
-            fill(0, fisher_information(s.model, bench_applied, point.param, dt=s.dt), rmse,
-                 **{f"max_slack{suffix}": 0.0, "solver_failures": 0})
+            fill(0, fisher_bench, rmse, **{f"max_slack{suffix}": 0.0, "solver_failures": 0})
         elif point.method == "ceiling":
             ceiling = information_ceiling(s.model, point.param, s.n_steps, s.limits, dt=s.dt,
                                           starts=() if disturbance else (np.asarray(s.bench, dtype=float),),
@@ -445,12 +444,8 @@ def _offline_rows(point: ParetoPoint, s: _Setting, disturbance: InputStep | None
         if target is not None and target <= smallest:
             fill(i, float("nan"), float("nan"), note=f"unreachable: no admissible input tracks below {smallest:.4g}")
             continue
-        starts = starts_for(target)
-        if target is None:
-            design = offline_optimum(s.model, point.param, point.q_R, point.q_I, point.r, starts=starts, **common)
-        else:
-            design = offline_optimum(s.model, point.param, q_I=1.0, r=point.r, max_rmse=target, starts=starts,
-                                     **common)
+        weights = {"q_R": point.q_R, "q_I": point.q_I} if target is None else {"q_I": 1.0, "max_rmse": target}
+        design = offline_optimum(s.model, point.param, r=point.r, starts=starts_for(target), **weights, **common)
         note = "" if design.converged else f"iteration cap {point.max_iter} reached"
         fill(i, design.fisher, design.tracking_rmse_scaled, start=design.start, iterations=design.iterations,
              note=note, **{("max_slack_kpa" if s.cathode else "max_slack"): 0.0, "solver_failures": 0})
@@ -563,7 +558,9 @@ def load_cached(cache: EntryCache, point: ParetoPoint) -> tuple[list[Row], dict[
     columns = front_columns(point.cathode)
     text = ("param", "method", "disturbance", "start", "note", "error")
     target_key = "max_rmse_kpa" if point.cathode else "max_rmse"
+    finite = [key if point.cathode else key.removesuffix("_kpa") for key in FINITE_WHEN_RUN]
     targets = point.targets or (float("nan"),)
+
     def shapes(data: Any) -> dict[str, tuple[int, ...]]:
         if not isinstance(data, dict) or not isinstance(data.get("inputs"), list) or not all(
                 isinstance(i, int) and not isinstance(i, bool) and 0 <= i < len(targets) for i in data["inputs"]):
@@ -586,7 +583,6 @@ def load_cached(cache: EntryCache, point: ParetoPoint) -> tuple[list[Row], dict[
                 row[target_key] == target if point.targets else row["q_I"] == point.q_I or point.method == "ceiling")
             if not same:
                 raise CacheEntryError("belongs to another point (param, method, q_I or target differ)")
-            finite = [key if point.cathode else key.removesuffix("_kpa") for key in FINITE_WHEN_RUN]
             if not row["error"] and not row["note"].startswith("unreachable") and not all(
                     np.isfinite(row[key]) for key in finite):
                 raise CacheEntryError(f"has a value of {', '.join(finite)} that is not a finite number")
