@@ -1,5 +1,7 @@
 """The online session: a bench loop driven by hand against run_closed_loop, the applied input, limits, errors."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -315,7 +317,7 @@ def test_a_measurement_that_is_not_real_numbers_is_refused(heater, value):
 
 
 def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model, monkeypatch):
-    from doe_mpc_cvx.control.fastqp import FastQp, FastSolution
+    from doe_mpc_cvx.control.fastqp import FastQp
 
     original, steps, step = FastQp.solve, [], dmc.DoeMpc.solve
     monkeypatch.setattr(dmc.DoeMpc, "solve", lambda self, *args, **kwargs: steps.append(1) or step(self, *args,
@@ -324,8 +326,7 @@ def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model,
     def solve(self, values=None):
         solution = original(self, values)
         if len(steps) == 5:  # every solve of step 5: DAQP's exit flag 1 (optimal) with a NaN solution
-            return FastSolution(solution.status, False, solution.solve_time_s, solution.z * np.nan,
-                                solution.param_vector)
+            return dataclasses.replace(solution, ok=False, z=solution.z * np.nan)
         return solution
 
     monkeypatch.setattr(FastQp, "solve", solve)
@@ -337,7 +338,7 @@ def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model,
 def test_a_failed_solve_without_the_output_limits_is_solved_again_with_them(model, monkeypatch):
     """Where the soft output limits cannot bind, a step solves the QP without them (the same optimum); if that
     solve fails, the QP with them solves the step: the failure costs nothing."""
-    from doe_mpc_cvx.control.fastqp import FastQp, FastSolution
+    from doe_mpc_cvx.control.fastqp import FastQp
 
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
     free, original, calls = ctrl._starts_of(True)[0].fast, FastQp.solve, []
@@ -347,8 +348,7 @@ def test_a_failed_solve_without_the_output_limits_is_solved_again_with_them(mode
         if self is free:
             calls.append(1)
             if len(calls) == 5:
-                return FastSolution(solution.status, False, solution.solve_time_s, solution.z * np.nan,
-                                    solution.param_vector)
+                return dataclasses.replace(solution, ok=False, z=solution.z * np.nan)
         return solution
 
     monkeypatch.setattr(FastQp, "solve", solve)

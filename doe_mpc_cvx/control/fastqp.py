@@ -38,7 +38,6 @@ from __future__ import annotations
 import copy
 import math
 import threading
-import time
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -68,6 +67,9 @@ DAQP_STATUS = {
 #: is active (the first step of a horizon-100 cathode design at r 0.1, 400 constraints) stalls for more than 10 at
 #: that degenerate vertex and then converges; reported as cycling, the step was solved again by cvxpy.
 CYCLE_TOL = 100
+#: DAQP's settings: its primal feasibility tolerance, and an iteration limit, which a solve that reaches reports as
+#: ``user_limit`` (not ``ok``).
+DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 1000, "cycle_tol": CYCLE_TOL}
 #: Relative tolerance below which a coefficient counts as zero during the reduction.
 ZERO_TOL = 1e-12
 #: DAQP treats bounds at or beyond this magnitude as absent.
@@ -101,7 +103,6 @@ class FastSolution:
 
     status: str
     ok: bool
-    solve_time_s: float
     z: np.ndarray
     param_vector: np.ndarray
 
@@ -115,10 +116,6 @@ class FastQp:
         A DPP cvxpy problem that cvxpy canonicalises to a QP (quadratic objective, affine constraints). Every
         Parameter must have a value at construction (any value; it fixes nothing). A Parameter may multiply a
         variable (module docstring), but not in an equality that would define one of the problem's own variables.
-    primal_tol
-        DAQP's primal feasibility tolerance.
-    iter_limit
-        DAQP's iteration limit; a solve that reaches it reports ``user_limit`` and ``ok=False``.
     time_limit_s
         DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
     frozen
@@ -138,8 +135,8 @@ class FastQp:
     """
 
     def __init__(
-        self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
-        frozen: Iterable[cp.Parameter] = (), layout: Hashable | None = None,
+        self, problem: cp.Problem, time_limit_s: float | None = None, frozen: Iterable[cp.Parameter] = (),
+        layout: Hashable | None = None,
     ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
@@ -148,8 +145,7 @@ class FastQp:
         self._prog = prog = compiled.prog
         # this problem's Parameters in the order of cvxpy's parameter vector, with their first columns
         params = compiled.parameters_of(problem)
-        self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit, "cycle_tol": CYCLE_TOL,
-                          "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
+        self._settings = {**DAQP_SETTINGS, "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
         frozen_ids = {p.id for p in frozen}
         self._frozen = [(p, col) for p, col in params if p.id in frozen_ids]
         # the parameter vector of a solve leaves the frozen Parameters out: columns of cvxpy's, renumbered
@@ -298,7 +294,6 @@ class FastQp:
     def solve(self, values: Mapping[int, np.ndarray] | None = None) -> FastSolution:
         """Solve at the current Parameter values (or ``values``, see :meth:`param_vector`) from the previous
         working set; never raises on solver failure."""
-        start = time.perf_counter()
         vec = self._last_vector = self.param_vector(values)
         red = self._reduction
         mapped, H, f, A, lower, upper = self._data(vec)
@@ -307,26 +302,24 @@ class FastQp:
             failed = "invalid_data: a Parameter value makes the QP data infinite or NaN"
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
-        if failed is None and red.varying is not None:
+        elif red.varying is None:
+            self._model.update(f=f, bupper=upper, blower=lower)
+        else:
             guesses = self._guessed_working_sets()
             for guess in guesses:
-                z = confirmed_optimum(H, f, A, lower, upper, guess, self._settings["primal_tol"])
+                z = confirmed_optimum(H, f, A, lower, upper, guess, DAQP_SETTINGS["primal_tol"])
                 if z is not None:
                     self._working_sets = (*self._working_sets[1:], guess)
-                    return FastSolution(cp.OPTIMAL, True, time.perf_counter() - start, z, vec)
+                    return FastSolution(cp.OPTIMAL, True, z, vec)
             failed = self._update_matrices(H, f, A, lower, upper, guesses[0] if guesses else None)
         if failed is not None:
-            return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
-        if red.varying is None:
-            self._model.update(f=f, bupper=upper, blower=lower)
+            return FastSolution(failed, False, np.full(self._n_z, np.nan), vec)
         z, _, exitflag, info = self._model.solve()
-        elapsed = time.perf_counter() - start
         if red.varying is not None:
             self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        ok = status == cp.OPTIMAL and _all_finite(z)
-        return FastSolution(status, ok, elapsed, z, vec)
+        return FastSolution(status, status == cp.OPTIMAL and _all_finite(z), z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
                          upper: np.ndarray, guess: np.ndarray | None) -> str | None:
@@ -405,36 +398,32 @@ class _CompiledLayout:
         """The compiled program of ``problem``: stored under ``layout`` when the signatures match, else compiled
         (and stored under ``layout``, if given)."""
         signature = _signature(problem)
-        if signature is None:
-            layout = None
-        if layout is not None:
-            with cls._lock:  # controllers may be built in several threads (a bench's)
-                stored = cls._stored.get(layout)
-                if stored is not None and stored.signature == signature:
-                    cls._stored.move_to_end(layout)
-                    return stored
-        compiled = cls(_compile(problem), signature)
-        if layout is not None:
-            with cls._lock:
-                cls._stored[layout] = compiled
-                while len(cls._stored) > LAYOUT_CACHE_SIZE:
-                    cls._stored.popitem(last=False)
-        return compiled
+        if layout is None or signature is None:
+            return cls(_compile(problem), signature)
+        return cls._stored_or_made(cls._stored, layout, LAYOUT_CACHE_SIZE, lambda: cls(_compile(problem), signature),
+                                   lambda stored: stored.signature == signature)
 
     def reduction(self, key: Hashable, reduce: Callable[[], tuple]) -> tuple:
         """The reduction of this program stored under ``key`` (the frozen Parameters' columns and values), else
         ``reduce()``, stored."""
-        with self._lock:
-            stored = self._reductions.get(key)
-            if stored is not None:
-                self._reductions.move_to_end(key)
+        return self._stored_or_made(self._reductions, key, REDUCTIONS_PER_LAYOUT, reduce)
+
+    @classmethod
+    def _stored_or_made(cls, store: OrderedDict, key: Hashable, size: int, make: Callable[[], object],
+                        fits: Callable[[object], bool] = lambda stored: True) -> object:
+        """``store[key]`` where it ``fits``, else ``make()``, stored under ``key`` (the ``size`` most recently
+        used are kept). Controllers may be built in several threads (a bench's)."""
+        with cls._lock:
+            stored = store.get(key)
+            if stored is not None and fits(stored):
+                store.move_to_end(key)
                 return stored
-        stored = reduce()
-        with self._lock:
-            self._reductions[key] = stored
-            while len(self._reductions) > REDUCTIONS_PER_LAYOUT:
-                self._reductions.popitem(last=False)
-        return stored
+        made = make()
+        with cls._lock:
+            store[key] = made
+            while len(store) > size:
+                store.popitem(last=False)
+        return made
 
     def parameters_of(self, problem: cp.Problem) -> list[tuple[cp.Parameter, int]]:
         """``problem``'s Parameters in the order of the program's parameter vector, each with its first column."""
@@ -878,8 +867,11 @@ def _eliminate_auxiliaries(
         new_G, new_h = [], []
         for j in batch:
             rows = np.flatnonzero(np.abs(G[:, j]) > tol)
-            bound_rows, bound_h = _bounds_as_rows(j, G.shape[1], lb[j], ub[j], has_lb[j], has_ub[j])
-            G_j, h_j = np.vstack([G[rows], bound_rows]), np.vstack([h[rows], bound_h])
+            exists = [has_lb[j], has_ub[j]]  # its simple bounds lb(p) <= z_j <= ub(p) as rows g z + h(p) >= 0
+            bound_rows = np.zeros((2, G.shape[1]))
+            bound_rows[:, j] = 1.0, -1.0
+            G_j = np.vstack([G[rows], bound_rows[exists]])
+            h_j = np.vstack([h[rows], np.stack([-lb[j], ub[j]])[exists]])
             col = G_j[:, j]
             pos, neg = np.flatnonzero(col > 0), np.flatnonzero(col < 0)
             if pos.size * neg.size > pos.size + neg.size:
@@ -893,21 +885,6 @@ def _eliminate_auxiliaries(
         G[:, removed] = 0.0
         remaining = np.setdiff1d(remaining, batch)
     return G, h, removed
-
-
-def _bounds_as_rows(
-    j: int, n_z: int, lb: np.ndarray, ub: np.ndarray, has_lb: bool, has_ub: bool
-) -> tuple[np.ndarray, np.ndarray]:
-    """The simple bounds ``lb(p) <= z_j <= ub(p)`` that exist, as rows ``g z + h(p) >= 0``."""
-    rows, rhs = [], []
-    for sign, bound, exists in ((1.0, lb, has_lb), (-1.0, ub, has_ub)):
-        if exists:
-            e = np.zeros(n_z)
-            e[j] = sign
-            rows.append(e)
-            rhs.append(-sign * bound)
-    width = lb.size
-    return np.array(rows).reshape(-1, n_z), np.array(rhs).reshape(-1, width)
 
 
 def _pick_basis(A_eq: np.ndarray, order: Iterable[int]) -> np.ndarray:
