@@ -204,8 +204,7 @@ class FastQp:
         for col, size in self._var_cols.values():
             user[col : col + size] = True
         reduced = _Reduction.from_program(_Program.from_cvxpy(prog, n, self._kept_cols, frozen), user)
-        # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
-        # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
+        # sparse maps from (z, p) to each user variable: a dense product would wake multi-threaded BLAS at every step
         recovery = {(col, size): _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
                     for col, size in self._var_cols.values()}
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
@@ -346,10 +345,8 @@ class FastQp:
 
         Each is checked by the KKT conditions (:func:`~.working_set.confirmed_optimum`) in turn, and if they fail
         DAQP starts from the first. A D-optimal cathode plan runs at the rate limit, up at one step and down at the
-        next: started from the last working set, DAQP removes and adds every rate bound (about 200 iterations at
-        N = 50); from the other one it only confirms it. When one bound of the alternation changes (A, B, A'), the
-        next optimum is still B: the second guess. The optimum is the same (the QP is strictly convex);
-        docs/performance.md gives the iterations and the effect on the studies' numbers.
+        next; when one bound of the alternation changes (A, B, A'), the next optimum is still B: the second guess
+        (docs/performance.md).
         """
         oldest, before, last = self._working_sets
         if last is None:
@@ -615,8 +612,8 @@ def _bound_map(tensor: object, constant: np.ndarray | None, n: int, n_cols: int,
 
 
 def _reaches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool; sparse, since
-    the patterns are: a dense integer product took a minute at N = 400)."""
+    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool; a sparse product,
+    since the patterns are sparse and large)."""
     product = sp.csr_array(a, dtype=np.float64) @ sp.csr_array(b.reshape(b.shape[0], -1), dtype=np.float64)
     return (product.toarray() > 0).reshape(a.shape[:1] + b.shape[1:])
 

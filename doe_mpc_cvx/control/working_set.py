@@ -17,9 +17,8 @@ optimum of a strictly convex QP: it is the optimum DAQP would return from the sa
 Otherwise the guess is refused and the caller solves the QP with DAQP.
 
 Where the Hessian changes at every solve (the D-, A- and E-optimal designs, a nonlinear model), DAQP refactors
-``H`` and re-adds every constraint of its working set, in operations on the full matrices; the D-optimal cathode
-design keeps about 100 constraints active at N = 50, and the check costs one small dense solve on the few free
-variables instead (docs/performance.md gives both times).
+``H`` and re-adds every constraint of its working set, in operations on the full matrices; the check is one small
+dense solve on the few free variables instead (docs/performance.md).
 """
 
 from __future__ import annotations
