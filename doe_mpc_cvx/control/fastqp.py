@@ -69,7 +69,7 @@ DAQP_STATUS = {
 CYCLE_TOL = 100
 #: DAQP's settings: its primal feasibility tolerance, and an iteration limit, which a solve that reaches reports as
 #: ``user_limit`` (not ``ok``).
-DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 1000, "cycle_tol": CYCLE_TOL}
+DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 1000}
 #: Relative tolerance below which a coefficient counts as zero during the reduction.
 ZERO_TOL = 1e-12
 #: DAQP treats bounds at or beyond this magnitude as absent.
@@ -140,12 +140,11 @@ class FastQp:
     ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
-        self.problem = problem
         self._layout = compiled = _CompiledLayout.of(problem, layout)
         self._prog = prog = compiled.prog
         # this problem's Parameters in the order of cvxpy's parameter vector, with their first columns
         params = compiled.parameters_of(problem)
-        self._settings = {**DAQP_SETTINGS, "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
+        self._settings = {**DAQP_SETTINGS, "cycle_tol": CYCLE_TOL, "time_limit": time_limit_s or 0.0}  # 0: no limit
         frozen_ids = {p.id for p in frozen}
         self._frozen = [(p, col) for p, col in params if p.id in frozen_ids]
         # the parameter vector of a solve leaves the frozen Parameters out: columns of cvxpy's, renumbered
