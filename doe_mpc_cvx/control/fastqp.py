@@ -113,8 +113,8 @@ class FastQp:
     Parameters
     ----------
     problem
-        A DPP cvxpy problem that cvxpy canonicalises to a QP (quadratic objective, affine constraints). Every
-        Parameter must have a value at construction (any value; it fixes nothing). A Parameter may multiply a
+        A DPP cvxpy problem that cvxpy canonicalises to a QP (quadratic objective, affine constraints). The
+        ``frozen`` Parameters need values at construction, the others at each solve. A Parameter may multiply a
         variable (module docstring), but not in an equality that would define one of the problem's own variables.
     time_limit_s
         DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
@@ -185,7 +185,10 @@ class FastQp:
         """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it. The program
         reduced at the same frozen values before (another controller of the same structure and model, e.g. another
         ``q_I`` of the tangent method) gives the same arrays: they are shared (read only), not reduced again."""
-        frozen = self._frozen_vector()
+        frozen = np.zeros(self._prog.total_param_size + 1)  # cvxpy's parameter vector: the frozen values, the 1
+        frozen[-1] = 1.0
+        for param, col in self._frozen:
+            frozen[col : col + param.size] = np.ravel(param.value, order="F")
         key = (self._kept_cols.tobytes(), frozen.tobytes(), tuple(sorted(self._var_cols.values())))
         self._reduction, recovery, self._data_map = self._layout.reduction(key, lambda: self._reduced(frozen))
         self._recovery = {vid: recovery[cols] for vid, cols in self._var_cols.items()}  # this problem's variables
@@ -228,17 +231,6 @@ class FastQp:
                 raise ControllerError(f"DAQP could not set up the reduced QP (exit flag {exitflag}); "
                                       "use backend='cvxpy'")
             self._set_up = True
-
-    def _frozen_vector(self) -> np.ndarray:
-        """cvxpy's parameter vector with the frozen Parameters' values, zeros elsewhere and the trailing 1."""
-        prog = self._prog
-        vec = np.zeros(prog.total_param_size + 1)
-        vec[-1] = 1.0
-        for param, col in self._frozen:
-            if param.value is None:
-                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
-            vec[col : col + param.size] = np.ravel(param.value, order="F")
-        return vec
 
     # --- per solve ------------------------------------------------------------------------------------------
     def param_vector(self, values: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
@@ -553,6 +545,15 @@ class _Program:
                 constant = full[:, folded] @ frozen[folded]
                 return sp.hstack([full[:, kept[:-1]], sp.csc_array(constant[:, None])], format="csc")
 
+            def bounds(tensor: object, constant: np.ndarray | None, default: float) -> np.ndarray:
+                if tensor is None:  # a constant bound (or none), in the last column
+                    out = np.zeros((n, kept.size))
+                    out[:, -1] = default if constant is None else constant
+                else:
+                    out = fold(tensor).toarray()
+                out[:, -1] = np.clip(out[:, -1], -DAQP_INF, DAQP_INF)
+                return out
+
             a_tensor = fold(prog.A)
             p_tensor = fold(prog.P)
             if p_tensor[:, :-1].nnz:
@@ -562,7 +563,6 @@ class _Program:
             matrix = sp.csr_array(a_tensor[: n * n_con])
             varies = np.zeros(n * n_con, dtype=bool)
             varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
-            n_cols = kept.size
             return cls(
                 P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
                 q_map=fold(prog.q).toarray()[:n],
@@ -570,10 +570,8 @@ class _Program:
                 varies=varies.reshape((n_con, n), order="F"),
                 tensor=matrix,
                 b_map=a_tensor[n * n_con :, :].toarray(),
-                lb_map=_bound_map(None if prog.lb_tensor is None else fold(prog.lb_tensor), prog.lower_bounds, n,
-                                  n_cols, -np.inf),
-                ub_map=_bound_map(None if prog.ub_tensor is None else fold(prog.ub_tensor), prog.upper_bounds, n,
-                                  n_cols, np.inf),
+                lb_map=bounds(prog.lb_tensor, prog.lower_bounds, -np.inf),
+                ub_map=bounds(prog.ub_tensor, prog.upper_bounds, np.inf),
                 n_eq=prog.cone_dims.zero,
             )
         except AttributeError as exc:
@@ -597,17 +595,6 @@ class _MatrixMap:
 
     def at(self, param_vector: np.ndarray) -> np.ndarray:
         return (self.tensor @ param_vector).reshape(self.shape)
-
-
-def _bound_map(tensor: object, constant: np.ndarray | None, n: int, n_cols: int, default: float) -> np.ndarray:
-    """Affine map from the parameter vector to variable bounds (a constant bound sits in the last column)."""
-    if tensor is not None:
-        out = sp.csr_array(tensor).toarray()
-    else:
-        out = np.zeros((n, n_cols))
-        out[:, -1] = default if constant is None else constant
-    out[:, -1] = np.clip(out[:, -1], -DAQP_INF, DAQP_INF)
-    return out
 
 
 def _reaches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
