@@ -38,7 +38,6 @@ from __future__ import annotations
 import copy
 import math
 import threading
-import time
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -68,6 +67,9 @@ DAQP_STATUS = {
 #: is active (the first step of a horizon-100 cathode design at r 0.1, 400 constraints) stalls for more than 10 at
 #: that degenerate vertex and then converges; reported as cycling, the step was solved again by cvxpy.
 CYCLE_TOL = 100
+#: DAQP's settings: its primal feasibility tolerance, and an iteration limit, which a solve that reaches reports as
+#: ``user_limit`` (not ``ok``).
+DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 1000}
 #: Relative tolerance below which a coefficient counts as zero during the reduction.
 ZERO_TOL = 1e-12
 #: DAQP treats bounds at or beyond this magnitude as absent.
@@ -101,7 +103,6 @@ class FastSolution:
 
     status: str
     ok: bool
-    solve_time_s: float
     z: np.ndarray
     param_vector: np.ndarray
 
@@ -112,13 +113,9 @@ class FastQp:
     Parameters
     ----------
     problem
-        A DPP cvxpy problem that cvxpy canonicalises to a QP (quadratic objective, affine constraints). Every
-        Parameter must have a value at construction (any value; it fixes nothing). A Parameter may multiply a
+        A DPP cvxpy problem that cvxpy canonicalises to a QP (quadratic objective, affine constraints). The
+        ``frozen`` Parameters need values at construction, the others at each solve. A Parameter may multiply a
         variable (module docstring), but not in an equality that would define one of the problem's own variables.
-    primal_tol
-        DAQP's primal feasibility tolerance.
-    iter_limit
-        DAQP's iteration limit; a solve that reaches it reports ``user_limit`` and ``ok=False``.
     time_limit_s
         DAQP's wall-clock limit per solve in seconds (default none); a solve that reaches it reports ``user_limit``.
     frozen
@@ -138,18 +135,16 @@ class FastQp:
     """
 
     def __init__(
-        self, problem: cp.Problem, primal_tol: float = 1e-9, iter_limit: int = 1000, time_limit_s: float | None = None,
-        frozen: Iterable[cp.Parameter] = (), layout: Hashable | None = None,
+        self, problem: cp.Problem, time_limit_s: float | None = None, frozen: Iterable[cp.Parameter] = (),
+        layout: Hashable | None = None,
     ) -> None:
         if not problem.is_dpp():
             raise ControllerError("the fast backend needs a DPP problem (see cvxpy's DPP rules); use backend='cvxpy'")
-        self.problem = problem
         self._layout = compiled = _CompiledLayout.of(problem, layout)
         self._prog = prog = compiled.prog
         # this problem's Parameters in the order of cvxpy's parameter vector, with their first columns
         params = compiled.parameters_of(problem)
-        self._settings = {"primal_tol": primal_tol, "iter_limit": iter_limit, "cycle_tol": CYCLE_TOL,
-                          "time_limit": time_limit_s or 0.0}  # DAQP: 0 means no limit
+        self._settings = {**DAQP_SETTINGS, "cycle_tol": CYCLE_TOL, "time_limit": time_limit_s or 0.0}  # 0: no limit
         frozen_ids = {p.id for p in frozen}
         self._frozen = [(p, col) for p, col in params if p.id in frozen_ids]
         # the parameter vector of a solve leaves the frozen Parameters out: columns of cvxpy's, renumbered
@@ -190,7 +185,10 @@ class FastQp:
         """The reduced QP at the frozen Parameters' values, its maps, and the DAQP model set up on it. The program
         reduced at the same frozen values before (another controller of the same structure and model, e.g. another
         ``q_I`` of the tangent method) gives the same arrays: they are shared (read only), not reduced again."""
-        frozen = self._frozen_vector()
+        frozen = np.zeros(self._prog.total_param_size + 1)  # cvxpy's parameter vector: the frozen values, the 1
+        frozen[-1] = 1.0
+        for param, col in self._frozen:
+            frozen[col : col + param.size] = np.ravel(param.value, order="F")
         key = (self._kept_cols.tobytes(), frozen.tobytes(), tuple(sorted(self._var_cols.values())))
         self._reduction, recovery, self._data_map = self._layout.reduction(key, lambda: self._reduced(frozen))
         self._recovery = {vid: recovery[cols] for vid, cols in self._var_cols.items()}  # this problem's variables
@@ -208,8 +206,7 @@ class FastQp:
         for col, size in self._var_cols.values():
             user[col : col + size] = True
         reduced = _Reduction.from_program(_Program.from_cvxpy(prog, n, self._kept_cols, frozen), user)
-        # sparse maps from (z, p) to each user variable: single-threaded and cheap, where a dense BLAS product would
-        # wake (multi-threaded) BLAS at every step, which on a loaded 2-core machine costs milliseconds at N = 400
+        # sparse maps from (z, p) to each user variable: a dense product would wake multi-threaded BLAS at every step
         recovery = {(col, size): _Recovery.of(reduced.x_from_z[col : col + size], reduced.x_from_p[col : col + size])
                     for col, size in self._var_cols.values()}
         # one sparse product gives the linear term, the lower bounds of z and rows, and the upper bounds of z
@@ -234,17 +231,6 @@ class FastQp:
                 raise ControllerError(f"DAQP could not set up the reduced QP (exit flag {exitflag}); "
                                       "use backend='cvxpy'")
             self._set_up = True
-
-    def _frozen_vector(self) -> np.ndarray:
-        """cvxpy's parameter vector with the frozen Parameters' values, zeros elsewhere and the trailing 1."""
-        prog = self._prog
-        vec = np.zeros(prog.total_param_size + 1)
-        vec[-1] = 1.0
-        for param, col in self._frozen:
-            if param.value is None:
-                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
-            vec[col : col + param.size] = np.ravel(param.value, order="F")
-        return vec
 
     # --- per solve ------------------------------------------------------------------------------------------
     def param_vector(self, values: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
@@ -298,7 +284,6 @@ class FastQp:
     def solve(self, values: Mapping[int, np.ndarray] | None = None) -> FastSolution:
         """Solve at the current Parameter values (or ``values``, see :meth:`param_vector`) from the previous
         working set; never raises on solver failure."""
-        start = time.perf_counter()
         vec = self._last_vector = self.param_vector(values)
         red = self._reduction
         mapped, H, f, A, lower, upper = self._data(vec)
@@ -307,26 +292,24 @@ class FastQp:
             failed = "invalid_data: a Parameter value makes the QP data infinite or NaN"
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
-        if failed is None and red.varying is not None:
+        elif red.varying is None:
+            self._model.update(f=f, bupper=upper, blower=lower)
+        else:
             guesses = self._guessed_working_sets()
             for guess in guesses:
-                z = confirmed_optimum(H, f, A, lower, upper, guess, self._settings["primal_tol"])
+                z = confirmed_optimum(H, f, A, lower, upper, guess, DAQP_SETTINGS["primal_tol"])
                 if z is not None:
                     self._working_sets = (*self._working_sets[1:], guess)
-                    return FastSolution(cp.OPTIMAL, True, time.perf_counter() - start, z, vec)
+                    return FastSolution(cp.OPTIMAL, True, z, vec)
             failed = self._update_matrices(H, f, A, lower, upper, guesses[0] if guesses else None)
         if failed is not None:
-            return FastSolution(failed, False, time.perf_counter() - start, np.full(self._n_z, np.nan), vec)
-        if red.varying is None:
-            self._model.update(f=f, bupper=upper, blower=lower)
+            return FastSolution(failed, False, np.full(self._n_z, np.nan), vec)
         z, _, exitflag, info = self._model.solve()
-        elapsed = time.perf_counter() - start
         if red.varying is not None:
             self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        ok = status == cp.OPTIMAL and _all_finite(z)
-        return FastSolution(status, ok, elapsed, z, vec)
+        return FastSolution(status, status == cp.OPTIMAL and _all_finite(z), z, vec)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
                          upper: np.ndarray, guess: np.ndarray | None) -> str | None:
@@ -353,10 +336,8 @@ class FastQp:
 
         Each is checked by the KKT conditions (:func:`~.working_set.confirmed_optimum`) in turn, and if they fail
         DAQP starts from the first. A D-optimal cathode plan runs at the rate limit, up at one step and down at the
-        next: started from the last working set, DAQP removes and adds every rate bound (about 200 iterations at
-        N = 50); from the other one it only confirms it. When one bound of the alternation changes (A, B, A'), the
-        next optimum is still B: the second guess. The optimum is the same (the QP is strictly convex);
-        docs/performance.md gives the iterations and the effect on the studies' numbers.
+        next; when one bound of the alternation changes (A, B, A'), the next optimum is still B: the second guess
+        (docs/performance.md).
         """
         oldest, before, last = self._working_sets
         if last is None:
@@ -405,36 +386,32 @@ class _CompiledLayout:
         """The compiled program of ``problem``: stored under ``layout`` when the signatures match, else compiled
         (and stored under ``layout``, if given)."""
         signature = _signature(problem)
-        if signature is None:
-            layout = None
-        if layout is not None:
-            with cls._lock:  # controllers may be built in several threads (a bench's)
-                stored = cls._stored.get(layout)
-                if stored is not None and stored.signature == signature:
-                    cls._stored.move_to_end(layout)
-                    return stored
-        compiled = cls(_compile(problem), signature)
-        if layout is not None:
-            with cls._lock:
-                cls._stored[layout] = compiled
-                while len(cls._stored) > LAYOUT_CACHE_SIZE:
-                    cls._stored.popitem(last=False)
-        return compiled
+        if layout is None or signature is None:
+            return cls(_compile(problem), signature)
+        return cls._stored_or_made(cls._stored, layout, LAYOUT_CACHE_SIZE, lambda: cls(_compile(problem), signature),
+                                   lambda stored: stored.signature == signature)
 
     def reduction(self, key: Hashable, reduce: Callable[[], tuple]) -> tuple:
         """The reduction of this program stored under ``key`` (the frozen Parameters' columns and values), else
         ``reduce()``, stored."""
-        with self._lock:
-            stored = self._reductions.get(key)
-            if stored is not None:
-                self._reductions.move_to_end(key)
+        return self._stored_or_made(self._reductions, key, REDUCTIONS_PER_LAYOUT, reduce)
+
+    @classmethod
+    def _stored_or_made(cls, store: OrderedDict, key: Hashable, size: int, make: Callable[[], object],
+                        fits: Callable[[object], bool] = lambda stored: True) -> object:
+        """``store[key]`` where it ``fits``, else ``make()``, stored under ``key`` (the ``size`` most recently
+        used are kept). Controllers may be built in several threads (a bench's)."""
+        with cls._lock:
+            stored = store.get(key)
+            if stored is not None and fits(stored):
+                store.move_to_end(key)
                 return stored
-        stored = reduce()
-        with self._lock:
-            self._reductions[key] = stored
-            while len(self._reductions) > REDUCTIONS_PER_LAYOUT:
-                self._reductions.popitem(last=False)
-        return stored
+        made = make()
+        with cls._lock:
+            store[key] = made
+            while len(store) > size:
+                store.popitem(last=False)
+        return made
 
     def parameters_of(self, problem: cp.Problem) -> list[tuple[cp.Parameter, int]]:
         """``problem``'s Parameters in the order of the program's parameter vector, each with its first column."""
@@ -568,6 +545,15 @@ class _Program:
                 constant = full[:, folded] @ frozen[folded]
                 return sp.hstack([full[:, kept[:-1]], sp.csc_array(constant[:, None])], format="csc")
 
+            def bounds(tensor: object, constant: np.ndarray | None, default: float) -> np.ndarray:
+                if tensor is None:  # a constant bound (or none), in the last column
+                    out = np.zeros((n, kept.size))
+                    out[:, -1] = default if constant is None else constant
+                else:
+                    out = fold(tensor).toarray()
+                out[:, -1] = np.clip(out[:, -1], -DAQP_INF, DAQP_INF)
+                return out
+
             a_tensor = fold(prog.A)
             p_tensor = fold(prog.P)
             if p_tensor[:, :-1].nnz:
@@ -577,7 +563,6 @@ class _Program:
             matrix = sp.csr_array(a_tensor[: n * n_con])
             varies = np.zeros(n * n_con, dtype=bool)
             varies[np.unique(matrix[:, :-1].nonzero()[0])] = True
-            n_cols = kept.size
             return cls(
                 P=p_tensor[:, [-1]].toarray().reshape((n, n), order="F"),
                 q_map=fold(prog.q).toarray()[:n],
@@ -585,10 +570,8 @@ class _Program:
                 varies=varies.reshape((n_con, n), order="F"),
                 tensor=matrix,
                 b_map=a_tensor[n * n_con :, :].toarray(),
-                lb_map=_bound_map(None if prog.lb_tensor is None else fold(prog.lb_tensor), prog.lower_bounds, n,
-                                  n_cols, -np.inf),
-                ub_map=_bound_map(None if prog.ub_tensor is None else fold(prog.ub_tensor), prog.upper_bounds, n,
-                                  n_cols, np.inf),
+                lb_map=bounds(prog.lb_tensor, prog.lower_bounds, -np.inf),
+                ub_map=bounds(prog.ub_tensor, prog.upper_bounds, np.inf),
                 n_eq=prog.cone_dims.zero,
             )
         except AttributeError as exc:
@@ -614,20 +597,9 @@ class _MatrixMap:
         return (self.tensor @ param_vector).reshape(self.shape)
 
 
-def _bound_map(tensor: object, constant: np.ndarray | None, n: int, n_cols: int, default: float) -> np.ndarray:
-    """Affine map from the parameter vector to variable bounds (a constant bound sits in the last column)."""
-    if tensor is not None:
-        out = sp.csr_array(tensor).toarray()
-    else:
-        out = np.zeros((n, n_cols))
-        out[:, -1] = default if constant is None else constant
-    out[:, -1] = np.clip(out[:, -1], -DAQP_INF, DAQP_INF)
-    return out
-
-
 def _reaches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool; sparse, since
-    the patterns are: a dense integer product took a minute at N = 400)."""
+    """Boolean product of sparsity patterns: where ``a @ b`` can be nonzero (``a``, ``b`` bool; a sparse product,
+    since the patterns are sparse and large)."""
     product = sp.csr_array(a, dtype=np.float64) @ sp.csr_array(b.reshape(b.shape[0], -1), dtype=np.float64)
     return (product.toarray() > 0).reshape(a.shape[:1] + b.shape[1:])
 
@@ -878,8 +850,11 @@ def _eliminate_auxiliaries(
         new_G, new_h = [], []
         for j in batch:
             rows = np.flatnonzero(np.abs(G[:, j]) > tol)
-            bound_rows, bound_h = _bounds_as_rows(j, G.shape[1], lb[j], ub[j], has_lb[j], has_ub[j])
-            G_j, h_j = np.vstack([G[rows], bound_rows]), np.vstack([h[rows], bound_h])
+            exists = [has_lb[j], has_ub[j]]  # its simple bounds lb(p) <= z_j <= ub(p) as rows g z + h(p) >= 0
+            bound_rows = np.zeros((2, G.shape[1]))
+            bound_rows[:, j] = 1.0, -1.0
+            G_j = np.vstack([G[rows], bound_rows[exists]])
+            h_j = np.vstack([h[rows], np.stack([-lb[j], ub[j]])[exists]])
             col = G_j[:, j]
             pos, neg = np.flatnonzero(col > 0), np.flatnonzero(col < 0)
             if pos.size * neg.size > pos.size + neg.size:
@@ -893,21 +868,6 @@ def _eliminate_auxiliaries(
         G[:, removed] = 0.0
         remaining = np.setdiff1d(remaining, batch)
     return G, h, removed
-
-
-def _bounds_as_rows(
-    j: int, n_z: int, lb: np.ndarray, ub: np.ndarray, has_lb: bool, has_ub: bool
-) -> tuple[np.ndarray, np.ndarray]:
-    """The simple bounds ``lb(p) <= z_j <= ub(p)`` that exist, as rows ``g z + h(p) >= 0``."""
-    rows, rhs = [], []
-    for sign, bound, exists in ((1.0, lb, has_lb), (-1.0, ub, has_ub)):
-        if exists:
-            e = np.zeros(n_z)
-            e[j] = sign
-            rows.append(e)
-            rhs.append(-sign * bound)
-    width = lb.size
-    return np.array(rows).reshape(-1, n_z), np.array(rhs).reshape(-1, width)
 
 
 def _pick_basis(A_eq: np.ndarray, order: Iterable[int]) -> np.ndarray:
