@@ -252,6 +252,8 @@ def test_converged_flag_and_refusals(eps_qp):
         offline_optimum(MODEL, "V", 1.0, 1.0, 0.0, qp=eps_qp)
     with pytest.raises(ControllerError, match="max_rmse"):
         offline_optimum(MODEL, "V", max_rmse=0.0, qp=eps_qp)
+    with pytest.raises(ControllerError, match=r"n_steps, reference: the experiment is the one qp was built for"):
+        offline_optimum(MODEL, "V", max_rmse=0.3, qp=eps_qp, n_steps=50, reference=np.zeros(50))  # not ignored
 
 
 def test_move_penalty_homotopy_ends_at_a_fixed_point_of_the_problem():

@@ -684,6 +684,9 @@ def offline_optimum(
         raise ControllerError("weights belong to the trace criterion; the D-criterion is invariant to them")
     if qp is None:
         qp = MajoriserQp(OfflineProblem.build(model, param, **experiment), epsilon=epsilon)
+    elif experiment:
+        raise ControllerError(f"{', '.join(sorted(experiment))}: the experiment is the one qp was built for; give "
+                              "these to OfflineProblem.build, or leave out qp")
     elif qp.epsilon != epsilon:
         raise ControllerError(f"qp is {'an epsilon' if qp.epsilon else 'a weighted'} QP: build "
                               f"MajoriserQp(problem, epsilon={epsilon}) for {'max_rmse' if epsilon else 'q_R'}")
@@ -757,7 +760,8 @@ def offline_front(
     information about ``param``. With ``continuation`` the best input of the previous point (grid order: ``q_I``
     or ``max_rmse`` outer, ``r`` inner) is an extra start of the next; in (O3) the previous optimum is within
     every larger budget, so increasing budgets continue best. ``options`` are the keywords of
-    :func:`offline_optimum` (reference, n_steps, limits, sigma, y_scale, dt, disturbance, starts, tol, max_iter).
+    :func:`offline_optimum` (reference, n_steps, limits, sigma, y_scale, dt, disturbance, weights, starts, tol,
+    max_iter).
     """
     if benchmark is None and not isinstance(model, CathodeModel):
         raise SignalError(f"offline_front compares with a benchmark experiment: give benchmark= (an input sequence "
@@ -766,7 +770,7 @@ def offline_front(
     q_I_grid = [float(q) for q in np.atleast_1d(q_I)]
     if epsilon and len(q_I_grid) != 1:
         raise ControllerError("with max_rmse the grid is max_rmse x r at one q_I: give a single q_I")
-    build_keys = ("reference", "n_steps", "limits", "sigma", "y_scale", "dt", "disturbance")
+    build_keys = ("reference", "n_steps", "limits", "sigma", "y_scale", "dt", "disturbance", "weights")
     problem = OfflineProblem.build(model, param, **{k: options.pop(k) for k in build_keys if k in options})
     qp = MajoriserQp(problem, epsilon=epsilon)
     m = problem.disc.n_inputs
