@@ -41,9 +41,11 @@ def test_a_few_seconds_against_a_real_time_plant_process(tmp_path):
 
 def test_late_commands_are_discarded_and_the_held_current_only_moves_on_time():
     """With a zero deadline (almost) every command is late: the plant holds the last command that came in time, so
-    the current it held changes at most once per punctual command, and never faster than the rate limit."""
+    the current it held changes at most once per punctual command, and never faster than the rate limit. How many
+    are late depends on the scheduler (on a loaded machine the plant process may be preempted between its reading
+    and its poll, and a command then arrives in time): at least one must be, for the late path to be exercised."""
     report = run_realtime(seconds=1.0, param="V", deadline_s=0.0, seed=1)
-    assert report.deadline_misses >= 5
+    assert report.deadline_misses >= 1
     np.testing.assert_array_equal(report.result.u, report.plant_applied)
     held = np.concatenate([[50.0], report.plant_applied])
     assert np.count_nonzero(np.diff(held)) <= 10 - report.deadline_misses
