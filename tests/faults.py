@@ -10,7 +10,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from doe_mpc_cvx.control.backends import CvxpyBackend, DaqpBackend, write_values
+from doe_mpc_cvx.control.backends import CvxpyBackend, DaqpBackend
 from doe_mpc_cvx.control.closed_loop import ClosedLoopResult
 from doe_mpc_cvx.control.controller import DoeMpc
 from doe_mpc_cvx.control.status import StepStatus
@@ -29,10 +29,10 @@ FAULTS = {
 
 @dataclass
 class FaultInjector:
-    """Replaces ``CvxpyBackend.solve`` and ``DaqpBackend.solve``: at each call a seeded draw decides whether the
-    real solve runs or one of :data:`FAULTS` happens instead (a raise, an infeasible or user_limit status as the
-    solver reports it, NaN moves with an optimal status, or an optimal status for moves of 15 kA, far beyond the rate
-    and amplitude limits, as a cycling active-set solver once returned)."""
+    """Replaces ``CvxpyBackend.solve`` and ``DaqpBackend.solve`` and ``solve_step``: at each call a seeded draw
+    decides whether the real solve runs or one of :data:`FAULTS` happens instead (a raise, an infeasible or
+    user_limit status as the solver reports it, NaN moves with an optimal status, or an optimal status for moves
+    of 15 kA, far beyond the rate and amplitude limits, as a cycling active-set solver once returned)."""
 
     rate: float
     seed: int = 0
@@ -43,13 +43,12 @@ class FaultInjector:
         self._rng = np.random.default_rng(self.seed)
 
     def wrap(self, solve: Callable[..., tuple]) -> Callable[..., tuple]:
-        def faulty(backend: CvxpyBackend | DaqpBackend, values: dict) -> tuple:
+        def faulty(backend: CvxpyBackend | DaqpBackend, *step: object) -> tuple:
             self.calls += 1
             if self._rng.random() >= self.rate:
-                return solve(backend, values)
+                return solve(backend, *step)
             kind = str(self._rng.choice(list(FAULTS)))
             self.injected.append(kind)
-            write_values(backend.compiled, values)  # the Parameters hold the step's values, as after a real solve
             n_du, n_slack = backend.compiled.du.size, backend.compiled.slack.size
             if kind == "value_error":
                 raise ValueError("injected: binding rejected the data")
@@ -72,6 +71,7 @@ class FaultInjector:
         failed solve of the QP without them would be solved again with them, absorbing the fault)."""
         monkeypatch.setattr(CvxpyBackend, "solve", self.wrap(CvxpyBackend.solve))
         monkeypatch.setattr(DaqpBackend, "solve", self.wrap(DaqpBackend.solve))
+        monkeypatch.setattr(DaqpBackend, "solve_step", self.wrap(DaqpBackend.solve_step))
         monkeypatch.setattr(DoeMpc, "_outputs_free", lambda ctrl, u_prev: False)
         return self
 

@@ -89,8 +89,8 @@ def test_after_a_fast_path_step_the_parameters_hold_the_values_it_was_solved_wit
     fast = ctrl.fast_qp
     assert fast is not None
     solved, public = ctrl.dense_qp(), fast.dense_qp(fast.param_vector())  # the last solve's QP, the Parameters'
-    for name in ("H", "f", "A", "lower", "upper"):
-        np.testing.assert_array_equal(getattr(public, name), getattr(solved, name))
+    for name in ("H", "f", "A", "lower", "upper"):  # equal to round-off where the step map gave DAQP its data
+        np.testing.assert_allclose(getattr(public, name), getattr(solved, name), rtol=1e-13, atol=0)
 
 
 @pytest.mark.parametrize("n_concave", [0, 3, 9, 12])

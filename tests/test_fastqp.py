@@ -191,14 +191,19 @@ def test_infinite_data_gives_a_failed_solve(model):
     assert not solution.ok and solution.status.startswith("invalid_data")
 
 
-def test_a_parameter_left_without_a_value_is_an_error_not_a_failed_step(model):
+@pytest.mark.parametrize("kwargs", [{"param": "V", "q_I": 1e3},  # the step map's path, and the per-solve one
+                                    {"param": ["c", "V"], "criterion": "D", "q_I": 5e6, "r": "spectral"}])
+def test_a_parameter_left_without_a_value_is_an_error_not_a_failed_step(model, kwargs):
     """The package's own refusal inside a fast solve (here a limit Parameter emptied by hand) propagates as the
     ControllerError it is, as cvxpy's ParameterError does on the cvxpy backend, instead of ending the step as a
     solver failure with a fallback move (ControllerError is also a ValueError, which a solver binding's numerical
     errors are caught as)."""
-    ctrl = dmc.DoeMpc(model, param="V", q_I=1e3, horizon=10, backend="daqp", convexify="fold")
-    state = np.zeros(ctrl.augmented.A.shape[0])
-    assert ctrl.solve(state, 50.0, np.full(10, ctrl.disc.y0[0])).ok
+    def controller() -> dmc.DoeMpc:
+        return dmc.DoeMpc(model, horizon=10, backend="daqp", convexify="fold", **kwargs)
+
+    state = np.zeros(controller().augmented.A.shape[0])
+    assert controller().solve(state, 50.0, np.full(10, controller().disc.y0[0])).ok
+    ctrl = controller()  # its fast path reads the limit Parameters at its first solve (the step map's constants)
     for compiled in (ctrl._compiled, ctrl._compiled_free):
         if compiled is not None:
             compiled.parameters["u_max"].value = None
@@ -331,11 +336,12 @@ def test_a_problem_of_a_compiled_layout_gives_the_reduced_qp_of_its_own_compilat
     compiled = ctrl._compiled
     stored = fastqp._CompiledLayout._stored[compiled.layout].prog
     assert ctrl.fast_qp._prog is stored
-    result = dmc.run_closed_loop(model, ctrl, n_steps=40)  # the Parameters then hold the last step's values
+    result = dmc.run_closed_loop(model, ctrl, n_steps=40)
     assert result.solver_failures == 0
+    problem = ctrl.problem  # its Parameters hold the last step's values
     frozen = [compiled.parameters[name] for name in compiled.model_constant]
-    mapped = FastQp(compiled.problem, frozen=frozen, layout=compiled.layout)
-    own = FastQp(compiled.problem, frozen=frozen)
+    mapped = FastQp(problem, frozen=frozen, layout=compiled.layout)
+    own = FastQp(problem, frozen=frozen)
     assert mapped._prog is stored and own._prog is not stored
     for got, expected in zip(_dense_arrays(mapped.dense_qp()), _dense_arrays(own.dense_qp()), strict=True):
         assert got.tobytes() == expected.tobytes()

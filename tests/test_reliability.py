@@ -44,10 +44,11 @@ def test_injected_solver_faults_fall_back_are_counted_and_keep_the_limits(model,
 
 
 def test_a_programming_error_in_the_solver_call_is_not_swallowed(model, monkeypatch):
-    def broken(self, values):
+    def broken(self, *step):
         raise TypeError("a bug, not a solver failure")
 
     monkeypatch.setattr(DaqpBackend, "solve", broken)
+    monkeypatch.setattr(DaqpBackend, "solve_step", broken)
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.0e4, horizon=10, backend="daqp", convexify="fold")
     with pytest.raises(TypeError, match="a bug"):
         dmc.run_closed_loop(model, ctrl, n_steps=5)

@@ -319,17 +319,17 @@ def test_a_measurement_that_is_not_real_numbers_is_refused(heater, value):
 def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model, monkeypatch):
     from doe_mpc_cvx.control.fastqp import FastQp
 
-    original, steps, step = FastQp.solve, [], dmc.DoeMpc.solve
+    original, steps, step = FastQp.solve_mapped, [], dmc.DoeMpc.solve
     monkeypatch.setattr(dmc.DoeMpc, "solve", lambda self, *args, **kwargs: steps.append(1) or step(self, *args,
                                                                                                   **kwargs))
 
-    def solve(self, values=None):
-        solution = original(self, values)
+    def solve(self, step_map, x):
+        solution = original(self, step_map, x)
         if len(steps) == 5:  # every solve of step 5: DAQP's exit flag 1 (optimal) with a NaN solution
             return dataclasses.replace(solution, ok=False, z=solution.z * np.nan)
         return solution
 
-    monkeypatch.setattr(FastQp, "solve", solve)
+    monkeypatch.setattr(FastQp, "solve_mapped", solve)
     res = dmc.run_closed_loop(model, dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold"), n_steps=10)
     assert res.status[4] == "solver_error: the solver reported optimal without a finite solution"
     assert res.solver_failures == 1 and np.isnan(res.slack_kpa[4])
@@ -341,17 +341,17 @@ def test_a_failed_solve_without_the_output_limits_is_solved_again_with_them(mode
     from doe_mpc_cvx.control.fastqp import FastQp
 
     ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")
-    free, original, calls = ctrl._starts_of(True)[0].fast, FastQp.solve, []
+    free, original, calls = ctrl._starts_of(True)[0].fast, FastQp.solve_mapped, []
 
-    def solve(self, values=None):
-        solution = original(self, values)
+    def solve(self, step_map, x):
+        solution = original(self, step_map, x)
         if self is free:
             calls.append(1)
             if len(calls) == 5:
                 return dataclasses.replace(solution, ok=False, z=solution.z * np.nan)
         return solution
 
-    monkeypatch.setattr(FastQp, "solve", solve)
+    monkeypatch.setattr(FastQp, "solve_mapped", solve)
     res = dmc.run_closed_loop(model, ctrl, n_steps=10)
     assert res.solver_failures == 0 and len(calls) == 10
     whole = dmc.DoeMpc(model, param="V", q_I=2.5e4, convexify="fold")

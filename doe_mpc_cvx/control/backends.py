@@ -19,8 +19,8 @@ from typing import Protocol
 import cvxpy as cp
 import numpy as np
 
-from .fastqp import FastQp
-from .qp import CompiledQp
+from .fastqp import FastQp, FastSolution, StepMap
+from .qp import CompiledQp, QpData
 from .settings import TIME_LIMIT_OPTION
 from .status import StepStatus
 
@@ -85,6 +85,7 @@ class DaqpBackend:
         self.fast = FastQp(compiled.problem, time_limit_s=time_limit_s,
                            frozen=[compiled.parameters[name] for name in compiled.model_constant],
                            layout=compiled.layout)
+        self._step_map: tuple[QpData | None, StepMap | None] = (None, None)  # solve_step's, for one QP
 
     def twin(self) -> DaqpBackend:
         """Another backend of the same compiled problem with its own DAQP model (:meth:`FastQp.twin`)."""
@@ -99,7 +100,20 @@ class DaqpBackend:
             if name in parameters:
                 parameters[name].save_value(value)
                 given[parameters[name].id] = value
-        solution = self.fast.solve(given)
+        return self._solution(self.fast.solve(given))
+
+    def solve_step(self, qp: QpData, x: np.ndarray) -> BackendSolution:
+        """Solve ``qp`` at a step input ``x`` (:meth:`QpData.step_input`) in one product from it to DAQP's data
+        (:meth:`FastQp.solve_mapped`; the map is made once per QP, whose ``H`` must be constant). The Parameters
+        are not written: the controller writes them when they are read."""
+        if self._step_map[0] is not qp:
+            parameters = self.compiled.parameters
+            maps = qp.step_maps(parameters["u_prev"].size)
+            self._step_map = (qp, self.fast.step_map({parameters[name].id: matrix for name, matrix in maps.items()
+                                                      if name in parameters}))
+        return self._solution(self.fast.solve_mapped(self._step_map[1], x))
+
+    def _solution(self, solution: FastSolution) -> BackendSolution:
         status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None

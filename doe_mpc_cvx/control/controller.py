@@ -195,6 +195,8 @@ class DoeMpc:
             self._set_noise_and_weights(*noise)
         # H changes with W under the fold, and with the linearisation (nonlinear)
         self._hessian_varies = self.nonlinear or (self._criterion.varies and s.convexify == "fold")
+        # the step's QP is the same at every step: the fast path maps a step's input into DAQP's data directly
+        self._qp_constant = not (self._hessian_varies or self._criterion.varies)
         self._fast_path_retries = 0
         self._y_point = disc.y0
         self._set_predictions(disc)
@@ -240,7 +242,7 @@ class DoeMpc:
             if compiled is not None:
                 compiled.parameters["hessian_factor"].value = factor
         self._compiled.parameters["Phi_R"].value = self._qp.Phi_R
-        self._step_values = {}
+        self._step_values, self._pending, self._unwritten = {}, None, False
         write_values(self._compiled, self._output_bounds())
         if self._daqp is not None:  # the first start's QP reduced again, twins of it for the others
             for backends in self._daqp.values():
@@ -281,6 +283,8 @@ class DoeMpc:
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         # this step's values of the Parameters that change per step, by name; every solve writes them all
         self._step_values: dict[str, np.ndarray] = {}
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (_step_parameters)
+        self._unwritten = False  # the last step's values are not yet in the Parameters (_write_step_values)
         write_values(self._compiled, self._output_bounds())
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
@@ -412,6 +416,7 @@ class DoeMpc:
     @property
     def problem(self) -> cp.Problem:
         """The cvxpy problem, compiled once; its Parameters hold the values of the last solve on either backend."""
+        self._write_step_values()
         return self._compiled.problem
 
     @property
@@ -421,7 +426,26 @@ class DoeMpc:
         ``backend="daqp"``), else None."""
         if self._daqp is None:
             return None
+        self._write_step_values()
         return (self._solved_on or self._starts_of(False))[0].fast
+
+    def _step_parameters(self) -> dict[str, np.ndarray]:
+        """The last solve's Parameter values by name, its linear term ``g`` computed here where the fast path
+        solved from its step input (:meth:`DaqpBackend.solve_step`, which needs no ``g``)."""
+        if self._pending is not None:
+            state, ref, plan = self._pending
+            self._step_values["g"] = self._qp.linear_term(state, ref, plan)
+            self._pending = None
+        return self._step_values
+
+    def _write_step_values(self) -> None:
+        """The last fast-path step's Parameter values into both compiled problems (with and without the soft output
+        limits), where they are read: the fast path itself does not need them."""
+        if self._unwritten:
+            values = self._step_parameters()
+            for compiled in (self._compiled, self._compiled_free):
+                write_values(compiled, {name: v for name, v in values.items() if name in compiled.parameters})
+            self._unwritten = False
 
     def dense_qp(self) -> DenseQp:
         """The reduced QP the fast path solved at the last step (``backend="daqp"`` only), for raw-solver
@@ -449,8 +473,8 @@ class DoeMpc:
 
     def information_increment(self, psi: np.ndarray) -> np.ndarray:
         """Relative FIM of one sample with total sensitivities ``psi`` (P, p) (one term of eq. 5)."""
-        z = self._whiten @ (np.asarray(psi).reshape(len(self.params), self.n_outputs) * self._disc.theta[:, None]).T
-        return z.T @ z
+        z = (np.asarray(psi).reshape(len(self.params), self.n_outputs) * self._disc.theta[:, None]) @ self._whiten.T
+        return z @ z.T
 
     def _weight_at(self, state: np.ndarray, information: np.ndarray | None, plan: np.ndarray) -> np.ndarray:
         """``W`` of the criterion at ``M0 = prior + M_so_far + M_pred(plan)`` (constant where it does not vary)."""
@@ -605,8 +629,7 @@ class DoeMpc:
             if best is None or value < best[0]:
                 best = (value, status, du, slack)
         elapsed = time.perf_counter() - start
-        if free:  # the problem's Parameters hold the values of the last solve (problem)
-            write_values(self._compiled, self._step_values)
+        self._unwritten = self._daqp is not None  # the Parameters take the values when read (problem)
         if best is None:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False,
                            failure or StepStatus("solver_error"), float("nan"), elapsed, self._r, self._r_min)
@@ -637,13 +660,21 @@ class DoeMpc:
         step of a q_I = 0 controller with every rate limit active) is re-solved by the cvxpy backend, counted in
         :attr:`fast_path_retries`."""
         status, du, slack = StepStatus("solver_error"), plan, None
+        mapped = self._qp_constant and backend is not self._cvxpy
         for _ in range(self.iterations):
-            self._step_values["g"] = self._qp.linear_term(state, ref, du)
+            if mapped:
+                self._pending = state, ref, du
+            else:
+                self._step_values["g"] = self._qp.linear_term(state, ref, du)
             try:
-                status, du, slack = backend.solve(self._step_values)
+                if mapped:
+                    x = self._qp.step_input(state, ref, self._step_values["u_prev"], du)
+                    status, du, slack = backend.solve_step(self._qp, x)
+                else:
+                    status, du, slack = backend.solve(self._step_values)
                 if status == FAST_PATH_RETRY and backend is not self._cvxpy:
                     self._fast_path_retries += 1
-                    status, du, slack = self._cvxpy.solve(self._step_values)
+                    status, du, slack = self._cvxpy.solve(self._step_parameters())
             except DoeMpcError:
                 raise
             except SOLVER_EXCEPTIONS as exc:

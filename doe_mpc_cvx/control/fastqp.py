@@ -99,12 +99,25 @@ class DenseQp:
 
 @dataclass(frozen=True)
 class FastSolution:
-    """The outcome of one :meth:`FastQp.solve`: cvxpy-style status, and the reduced primal solution ``z``."""
+    """The outcome of one :meth:`FastQp.solve`: cvxpy-style status, and the reduced primal solution ``z``
+    (``param_vector``: the Parameter values it was solved at, where a variable's recovery needs them, else None)."""
 
     status: str
     ok: bool
     z: np.ndarray
-    param_vector: np.ndarray
+    param_vector: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class StepMap:
+    """The reduced QP's data as one affine map of a step's input ``x`` (its last entry 1), for a QP whose ``H`` and
+    ``A`` no Parameter changes (:meth:`FastQp.step_map`): ``matrix @ x`` is what :meth:`FastQp.solve` computes from
+    the Parameter values, DAQP's ``f``, lower and upper bounds one after the other, so that a step's numbers go
+    into DAQP's vectors in one product; ``embed @ x`` is the parameter vector, kept where a variable's recovery
+    needs it (else None)."""
+
+    matrix: np.ndarray
+    embed: np.ndarray | None
 
 
 class FastQp:
@@ -192,6 +205,8 @@ class FastQp:
         key = (self._kept_cols.tobytes(), frozen.tobytes(), tuple(sorted(self._var_cols.values())))
         self._reduction, recovery, self._data_map = self._layout.reduction(key, lambda: self._reduced(frozen))
         self._recovery = {vid: recovery[cols] for vid, cols in self._var_cols.items()}  # this problem's variables
+        self._vector_needed = (bool(self._reduction.conditions.shape[0])
+                               or any(r.index is None for r in self._recovery.values()))
         self._n_z, n_rows = self._reduction.H.shape[0], self._reduction.A.shape[0]
         self._split = (self._n_z, 2 * self._n_z + n_rows)
         self._upper = np.full(self._n_z + n_rows, DAQP_INF)
@@ -220,7 +235,7 @@ class FastQp:
         self._model = daqp.Model()
         self._model.settings = {**self._model.settings, **self._settings}
         self._A = reduced.A.copy()  # the rows that Parameters change are rewritten here at every solve
-        self._last_vector: np.ndarray | None = None
+        self._last: tuple[np.ndarray | None, np.ndarray | None] = (None, None)  # the last solve's data and vector
         # the working sets (-1 lower, +1 upper bound active, 0 inactive) of the last three solves, where H varies
         self._working_sets: tuple[np.ndarray | None, ...] = (None, None, None)
         self._set_up = False
@@ -260,35 +275,76 @@ class FastQp:
     def dense_qp(self, param_vector: np.ndarray | None = None) -> DenseQp:
         """The reduced QP at a parameter vector (default: the last solve's, else the current Parameter values),
         for raw-solver comparisons."""
-        if param_vector is None:
-            param_vector = self.param_vector() if self._last_vector is None else self._last_vector
-        _, H, f, A, lower, upper = self._data(param_vector)
+        data, vector = self._last  # the vector, where kept, is mapped afresh: a varying H rewrites the data's f
+        if param_vector is not None or data is None:
+            vector = self.param_vector() if param_vector is None else param_vector
+        H, f, A, lower, upper = self._data(data.copy() if vector is None else self._mapped(vector), vector)
         return DenseQp(H=H, f=f, A=A, upper=upper, lower=lower)
 
-    def _data(self, param_vector: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The mapped data and DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` at a parameter vector (``H``
-        and ``A`` are the reduction's own arrays unless a Parameter multiplies a variable; ``f`` and ``blower`` are
-        views of the mapped data, whose other entries are the bounds of ``bupper`` that are not constant)."""
+    def step_map(self, maps: Mapping[int, np.ndarray]) -> StepMap:
+        """The :class:`StepMap` of a step input ``x``: ``maps[id] @ x`` is the value of the Parameter of that id (a
+        vector; rows as its entries), every other Parameter keeps its current value. Only for a QP whose ``H`` and
+        ``A`` are constant (``frozen`` the Parameters that would change them)."""
+        if self._reduction.varying is not None:
+            raise ControllerError("a step map needs a QP whose matrices no Parameter changes")
+        width = next(iter(maps.values())).shape[1]
+        embed = np.zeros((self._n_params, width))
+        embed[-1, -1] = 1.0
+        for pid, param, cols, matrix in self._param_slots:
+            if pid in maps:
+                embed[cols] = maps[pid]
+            elif param.value is None:
+                raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
+            else:
+                embed[cols, -1] = np.ravel(param.value, order="F") if matrix else param.value
+        # the data's infinite constants (absent bounds) as DAQP's own infinity: an inf would make the product NaN
+        data = self._data_map.copy()
+        data.data = np.clip(data.data, -DAQP_INF, DAQP_INF)
+        n_z, n_lower = self._split
+        with_rows = np.vstack([data @ embed, np.zeros((self._upper.size - n_z, width))])
+        with_rows[n_lower + n_z :, -1] = DAQP_INF  # the rows' upper bounds: absent
+        return StepMap(with_rows, embed if self._vector_needed else None)
+
+    def solve_mapped(self, step_map: StepMap, x: np.ndarray) -> FastSolution:
+        """:meth:`solve` at the Parameter values ``step_map`` gives for the step input ``x``: one product gives DAQP
+        its data. The Parameters' own values are left as they are."""
+        return self._solve_data(step_map.matrix @ x, None if step_map.embed is None else step_map.embed @ x)
+
+    def _mapped(self, param_vector: np.ndarray) -> np.ndarray:
+        """The data at a parameter vector in :class:`StepMap`'s layout: ``f``, the lower and the upper bounds."""
         out = self._data_map @ param_vector
         n_z, n_lower = self._split
         upper = self._upper.copy()
         upper[:n_z] = out[n_lower:]
-        f, lower = out[:n_z], out[n_z:n_lower]
+        return np.concatenate((out[:n_lower], upper))
+
+    def _data(self, data: np.ndarray, param_vector: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """DAQP's ``H``, ``f``, ``A``, ``blower`` and ``bupper`` from the mapped data (``f``, ``blower`` and
+        ``bupper`` are views of it; ``H`` and ``A`` are the reduction's own arrays unless a Parameter multiplies a
+        variable, at ``param_vector``)."""
+        n_z, n_lower = self._split
+        f, lower, upper = data[:n_z], data[n_z:n_lower], data[n_lower:]
         varying = self._reduction.varying
         if varying is None:
-            return out, self._reduction.H, f, self._reduction.A, lower, upper
+            return self._reduction.H, f, self._reduction.A, lower, upper
         H = varying.apply(param_vector, f, self._A, lower)
-        return out, H, f, self._A, lower, upper
+        return H, f, self._A, lower, upper
 
     def solve(self, values: Mapping[int, np.ndarray] | None = None) -> FastSolution:
         """Solve at the current Parameter values (or ``values``, see :meth:`param_vector`) from the previous
         working set; never raises on solver failure."""
-        vec = self._last_vector = self.param_vector(values)
+        vec = self.param_vector(values)
+        return self._solve_data(self._mapped(vec), vec)
+
+    def _solve_data(self, data: np.ndarray, vec: np.ndarray | None) -> FastSolution:
+        """Solve at the mapped ``data`` (:meth:`_mapped`) of the parameter vector ``vec`` (None where neither the
+        recovery nor the feasibility conditions need it)."""
+        self._last = data, vec
         red = self._reduction
-        mapped, H, f, A, lower, upper = self._data(vec)
+        H, f, A, lower, upper = self._data(data, vec)
         failed = None
-        if not _valid_data(H, mapped, A, lower, upper, red.varying is not None):
+        if not _valid_data(H, data, A, f, red.varying is not None):
             failed = "invalid_data: a Parameter value makes the QP data infinite or NaN"
         elif red.conditions.shape[0] and np.any(red.conditions @ vec < -red.condition_tol):
             failed = cp.INFEASIBLE
@@ -469,19 +525,15 @@ def _all_finite(values: np.ndarray) -> bool:
     return math.isfinite(values.sum()) or bool(np.isfinite(values).all())
 
 
-def _valid_data(H: np.ndarray, mapped: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                matrices: bool) -> bool:
+def _valid_data(H: np.ndarray, data: np.ndarray, A: np.ndarray, f: np.ndarray, matrices: bool) -> bool:
     """The QP data DAQP may take: ``f`` finite, no NaN bound (an infinite bound is no bound) and, where
-    ``matrices`` (a Parameter changes them), ``H`` and ``A`` finite. ``mapped`` is the array ``f`` and ``lower``
-    are views of (:meth:`FastQp._data`), with the bounds of ``upper`` that are not constant: where its sum is
-    finite, so is all of the data."""
+    ``matrices`` (a Parameter changes them), ``H`` and ``A`` finite. ``data`` is the array ``f`` and the bounds are
+    views of (:meth:`FastQp._data`): where its sum is finite, so is all of the data."""
     if matrices and not (_all_finite(H) and _all_finite(A)):
         return False
-    if math.isfinite(mapped.sum()):  # the usual case, in one test
+    if math.isfinite(data.sum()):  # the usual case, in one test
         return True
-    n_z = upper.size - A.shape[0]
-    f = mapped[:n_z]
-    return bool(np.isfinite(f).all() and not np.isnan(lower).any() and not np.isnan(upper).any())
+    return bool(np.isfinite(f).all() and not np.isnan(data).any())
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,10 @@ class LimitGuard:
         tolerance = LIMIT_RTOL * np.where(np.isfinite(span), span, 1.0)
         #: the amplitude limits widened by the tolerance (:meth:`check_input`)
         self.low, self.high = self.u_min - tolerance, self.u_max + tolerance
-        # with finite limits the tolerant bounds are fixed: a plan within them passes with five array operations
-        self._fixed = bool(np.isfinite(np.concatenate([self.du_max, span])).all())
-        if self._fixed:  # per input: bounds of [moves, commands] (|move| <= a  <=>  -a <= move <= a)
-            rate_hi = self.du_max * (1.0 + LIMIT_RTOL)
-            self._upper = np.concatenate([rate_hi, self.high])
-            self._lower = np.concatenate([-rate_hi, self.low])
+        # with finite limits the tolerant bounds are fixed: a plan within them passes with a few array operations
+        self._half = np.concatenate([self.du_max * (1.0 + LIMIT_RTOL), (self.high - self.low) / 2.0])
+        self._fixed = bool(np.isfinite(self._half).all() and (self._half > 0).all())
+        self._rows: tuple[int, np.ndarray, np.ndarray] = (0, np.empty((0, 0)), np.empty(0))  # _scaled_rows
 
     def command(self, u_prev: np.ndarray, move: np.ndarray) -> np.ndarray:
         """``u_prev + move`` with the move clipped to the rate limit, then clipped to the amplitude limits: exactly
@@ -62,12 +60,11 @@ class LimitGuard:
         """Why the planned increments ``du_plan`` (``N m`` values, step-major) from the previous command ``u_prev``
         (``m`` absolute values) break the hard input limits (amplitude and rate; the output limits are soft): a
         one-line description of the worst violation, or None if they keep them."""
-        moves = np.asarray(du_plan, dtype=float).reshape(-1, self.n_inputs)
-        if self._fixed:
-            # moves and commands side by side, their largest excess over the bounds (NaN propagates: no pass)
-            planned = np.concatenate([moves, np.add.accumulate(moves, axis=0) + u_prev], axis=1)
-            if np.maximum(planned - self._upper, self._lower - planned).max() <= 0.0:
+        if self._fixed:  # every move and command, centred and scaled by its tolerant bounds: |.| <= 1 passes
+            rows, centre = self._scaled_rows(du_plan.size)  # (NaN propagates: no pass)
+            if np.abs(rows @ np.concatenate((du_plan, u_prev)) - centre).max() <= 1.0:
                 return None
+        moves = np.asarray(du_plan, dtype=float).reshape(-1, self.n_inputs)
         if not (np.isfinite(moves).all() and np.isfinite(u_prev).all()):
             return "the planned moves are not finite"
         commanded = u_prev + np.cumsum(moves, axis=0)
@@ -78,6 +75,20 @@ class LimitGuard:
             if excess.max() > 0:
                 return self._describe(excess, what, moves, commanded)
         return None
+
+    def _scaled_rows(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """For plans of ``size`` moves: the rows giving ``[moves; commands]`` from ``[moves; u_prev]``, and the
+        centres of their tolerant bounds, both divided by the bounds' half widths (made once per plan size)."""
+        if self._rows[0] != size:
+            m = self.n_inputs
+            steps = size // m
+            cumulation = np.kron(np.tril(np.ones((steps, steps))), np.eye(m))
+            repeat = np.kron(np.ones((steps, 1)), np.eye(m))  # u_prev in every command
+            rows = np.block([[np.eye(size), np.zeros((size, m))], [cumulation, repeat]])
+            half = np.concatenate([np.tile(self._half[:m], steps), np.tile(self._half[m:], steps)])
+            centre = np.concatenate([np.zeros(size), np.tile((self.high + self.low) / 2.0, steps)])
+            self._rows = size, rows / half[:, None], centre / half
+        return self._rows[1], self._rows[2]
 
     def _describe(self, excess: np.ndarray, what: str, moves: np.ndarray, commanded: np.ndarray) -> str:
         step, channel = np.unravel_index(int(np.argmax(excess)), excess.shape)

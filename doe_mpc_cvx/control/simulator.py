@@ -62,12 +62,14 @@ class ModelSimulator:
         disc = self.disc = discretise(model, params, dt)
         self.x0 = self.x.copy()
         n, n_p, p = disc.n_states, len(params), disc.n_outputs
-        # eqs. (7a, 7c) and (7d) as one matrix each on the deviations [x - x0, xi (parameter-major), u - u0]
+        # eqs. (7a, 7c) and then (7d) as one matrix on the deviations [x - x0, xi (parameter-major), u - u0]: the
+        # next ones, then the output sensitivities' deviations from psi0 at them
         eye = np.eye(n_p)
-        self._advance = np.block([[disc.Ad, np.zeros((n, n_p * n)), disc.Bd],
-                                  [disc.Ad_th.reshape(n_p * n, n), np.kron(eye, disc.Ad),
-                                   disc.Bd_th.reshape(n_p * n, -1)]])
-        self._psi = np.hstack([disc.C_th.reshape(n_p * p, n), np.kron(eye, disc.C), disc.D_th.reshape(n_p * p, -1)])
+        advance = np.block([[disc.Ad, np.zeros((n, n_p * n)), disc.Bd],
+                            [disc.Ad_th.reshape(n_p * n, n), np.kron(eye, disc.Ad), disc.Bd_th.reshape(n_p * n, -1)]])
+        psi = np.hstack([disc.C_th.reshape(n_p * p, n), np.kron(eye, disc.C)])
+        feedthrough = np.hstack([np.zeros((n_p * p, advance.shape[1] - disc.n_inputs)), disc.D_th.reshape(n_p * p, -1)])
+        self._advance = np.vstack([advance, psi @ advance + feedthrough])
 
     def start_copy(self) -> SensitivityCopy:
         """The model copy at the start: the start state and input, the start's sensitivities."""
@@ -106,11 +108,10 @@ class ModelSimulator:
             x, full_xi = self.model.rk4_step(copy.x, u, self.dt, copy.full_xi)
             return self._nonlinear_copy(x, u, full_xi)
         disc, n = self.disc, self.disc.n_states
-        u_dev = u - disc.u0
-        moved = self._advance @ np.concatenate((copy.x - self.x0, copy.xi.ravel(), u_dev))  # eq. (7c) uses x_k
-        xi = moved[n:].reshape(copy.xi.shape)
-        psi = disc.psi0 + (self._psi @ np.concatenate((moved, u_dev))).reshape(disc.psi0.shape)
-        return SensitivityCopy(self.x0 + moved[:n], xi, u, psi, None)
+        moved = self._advance @ np.concatenate((copy.x - self.x0, copy.xi.ravel(), u - disc.u0))  # (7c) uses x_k
+        n_xi = copy.xi.size + n
+        psi = disc.psi0 + moved[n_xi:].reshape(disc.psi0.shape)
+        return SensitivityCopy(self.x0 + moved[:n], moved[n:n_xi].reshape(copy.xi.shape), u, psi, None)
 
     def _nonlinear_copy(self, x: np.ndarray, u: np.ndarray, full_xi: np.ndarray) -> SensitivityCopy:
         _, psi = self.model.output(x, full_xi, u)
