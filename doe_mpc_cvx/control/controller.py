@@ -289,7 +289,6 @@ class DoeMpc:
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
         # the reach of the rate limit: a command k + 1 steps ahead is within (k + 1) du_max of the previous one
         self._reach = np.arange(1, self.horizon + 1)[:, None] * guard.du_max[None, :]
-        self._widest: tuple[PredictionRows | None, np.ndarray] = (None, np.empty(0))  # rows, their widest bound
         self._screened = bool(np.all(np.isfinite(guard.u_max - guard.u_min)))
         self._compiled_free = problem(output_limits=False) if s.backend == "daqp" else None
         # the fast path's backends with (False) and without (True) the soft output limits, built when first needed
@@ -534,6 +533,7 @@ class DoeMpc:
         lo = np.tile(np.clip((y_min - self._y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None), self.horizon)
         hi = np.tile(np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT), self.horizon)
         self._y_window = lo + OUTPUT_SCREEN_MARGIN, hi - OUTPUT_SCREEN_MARGIN
+        self._widest = None, None  # its centres and room (_outputs_free)
         return {"y_lo": lo, "y_hi": hi}
 
     def _outputs_free(self, u_prev: np.ndarray) -> bool:
@@ -548,9 +548,10 @@ class DoeMpc:
         rows = self._rows
         if self._widest[0] is not rows:  # the bound over the rate limit's reach alone, once per set of rows
             reach = self._reach.ravel()
-            self._widest = rows, rows.output_reach @ np.concatenate((reach, -reach))
-        widest = self._widest[1]
-        if (y_free + widest < high).all() and (y_free - widest > low).all():
+            room = (high - low) / 2.0 - rows.output_reach @ np.concatenate((reach, -reach))
+            self._widest = rows, ((high + low) / 2.0, room)  # the window's centres, the room about them
+        centre, room = self._widest[1]
+        if np.maximum.reduce(np.abs(y_free - centre) - room) < 0.0:
             return True  # it contains the box's bound: most steps end here
         guard = self._guard
         hi = np.minimum(guard.u_max - u_prev, self._reach).ravel()
@@ -584,7 +585,7 @@ class DoeMpc:
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
         ref = np.asarray(y_ref, dtype=float).reshape(self.horizon, self.n_outputs)
-        return ((ref - self._y_point) / self.y_scale).ravel()
+        return np.divide(ref - self._y_point, self.y_scale).ravel()
 
     def solve(
         self, state: np.ndarray, u_prev: float | np.ndarray, y_ref: np.ndarray,
@@ -606,7 +607,8 @@ class DoeMpc:
         plan
             The previous plan shifted by one step (N m), where the criterion is linearised; default zeros.
         """
-        u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
+        if not (isinstance(u_prev, np.ndarray) and u_prev.ndim == 1 and u_prev.dtype == float):
+            u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
         plan = np.zeros(self.n_vars) if plan is None else np.asarray(plan, dtype=float)
         if self._hessian_varies or self._criterion.varies:
             self._update_step_data(state, information, plan)

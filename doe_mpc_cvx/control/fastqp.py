@@ -522,7 +522,7 @@ def _compile(problem: cp.Problem) -> object:
 
 def _all_finite(values: np.ndarray) -> bool:
     """No inf or NaN in ``values``: one sum where it is finite (the usual case), else the elementwise test."""
-    return math.isfinite(values.sum()) or bool(np.isfinite(values).all())
+    return math.isfinite(np.add.reduce(values, axis=None)) or bool(np.isfinite(values).all())
 
 
 def _valid_data(H: np.ndarray, data: np.ndarray, A: np.ndarray, f: np.ndarray, matrices: bool) -> bool:
@@ -531,7 +531,7 @@ def _valid_data(H: np.ndarray, data: np.ndarray, A: np.ndarray, f: np.ndarray, m
     views of (:meth:`FastQp._data`): where its sum is finite, so is all of the data."""
     if matrices and not (_all_finite(H) and _all_finite(A)):
         return False
-    if math.isfinite(data.sum()):  # the usual case, in one test
+    if math.isfinite(np.add.reduce(data, axis=None)):  # the usual case, in one test
         return True
     return bool(np.isfinite(f).all() and not np.isnan(data).any())
 

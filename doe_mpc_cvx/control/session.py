@@ -36,6 +36,7 @@ from scipy.linalg.lapack import dgetrf, dgetrs
 
 from ..errors import ControllerError, SignalError
 from ..maths.sensitivity import output_sensitivities
+from .criteria import lookup
 from .estimator import OutputDisturbanceFilter, filter_for, noise_covariance
 from .result import ClosedLoopResult
 from .safety import LimitGuard
@@ -404,18 +405,20 @@ class ExperimentSession:
         n = s.measured
         self._u_applied[n], self._y[n] = u_applied, y
         copy = s.sim.advance(s.copy, u_applied)
-        psi = copy.psi
+        psi, relative = copy.psi, s.relative_information
+        if lookup(s.controller.criterion).varies:  # only a criterion whose weight varies reads it
+            relative = relative + s.controller.information_increment(psi)
         return s._replace(measured=n + 1, copy=copy, xi_prev=s.copy.xi, u_applied_prev=u_applied,
-                          relative_information=s.relative_information + s.controller.information_increment(psi),
-                          information=s.information + psi @ psi.T, **fields)
+                          relative_information=relative, information=s.information + psi @ psi.T, **fields)
 
 
 class _Sample(NamedTuple):
     """What an :class:`ExperimentSession` carries from one sample to the next, replaced whole by each step.
 
     ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); ``xi_prev``: the
-    copy's state sensitivities one sample earlier; the information so far, relative (the criterion's) and absolute;
-    the observer (a filter is replaced by a new copy at each reading)."""
+    copy's state sensitivities one sample earlier; the information so far, relative (what a criterion whose weight
+    varies reads; zero under the others) and absolute; the observer (a filter is replaced by a new copy at each
+    reading)."""
 
     k: int
     measured: int
@@ -464,12 +467,15 @@ def _reading(value: object, what: str, size: int, expected: str, quantity: str, 
     """``value`` (a number or one per channel) as a new 1-D float array of ``size`` finite values (the session keeps
     it); text, booleans, complex numbers, another shape (``expected``: what to give, formatted with ``size``) and
     non-finite values (:func:`check_finite` of ``quantity`` at ``sample``) are refused with :class:`SignalError`."""
-    arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
-    if arr.dtype.kind not in "iuf":
-        raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
-    arr = np.array(arr, dtype=float, ndmin=1)  # a copy: a bench may reuse its buffer for the next reading
-    if arr.shape != (size,):
-        raise SignalError(f"{what} has shape {np.shape(value)}; {expected.format(size)}")
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,):
+        arr = value.copy()  # the usual reading; a copy: a bench may reuse its buffer for the next one
+    else:
+        arr = np.asarray(value) if not isinstance(value, str | bytes) else np.asarray(None)
+        if arr.dtype.kind not in "iuf":
+            raise SignalError(f"{what} = {value!r} is not real numbers: give a float, or one float per channel")
+        arr = np.array(arr, dtype=float, ndmin=1)
+        if arr.shape != (size,):
+            raise SignalError(f"{what} has shape {np.shape(value)}; {expected.format(size)}")
     check_finite(quantity, arr[None], dt, sample)
     return arr
 

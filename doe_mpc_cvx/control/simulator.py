@@ -123,7 +123,7 @@ def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int =
 
     ``rows`` has one row per sample, from sample ``first_sample`` on (sample ``k`` is at ``t = k dt``).
     """
-    if math.isfinite(rows.sum()) or np.isfinite(rows).all():  # the usual case, in one sum
+    if math.isfinite(np.add.reduce(rows, axis=None)) or np.isfinite(rows).all():  # the usual case, in one sum
         return
     finite = np.isfinite(rows).all(axis=1)
     row = int(np.flatnonzero(~finite)[0])
