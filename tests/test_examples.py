@@ -88,7 +88,7 @@ def glitched_run(model, ctrl, reference, glitch: float | None, k_glitch: int, no
         if glitch is not None and k == k_glitch:
             y = np.full_like(y, glitch)
         u = np.atleast_1d(session.step(y))
-        x = sim.step(x, u)
+        x, _ = sim.step(x, u)
     session.finish(sim.output(x, u))
     return session.result(), session.observer
 

@@ -104,7 +104,8 @@ def test_a_non_finite_measurement_stops_the_run_naming_the_step_and_quantity(mod
 
     def sensor_fault(self, x, u):
         calls.append(1)
-        return np.full_like(x, bad) if len(calls) == 25 else step(self, x, u)
+        x_next, y = step(self, x, u)
+        return (np.full_like(x_next, bad), np.full_like(y, bad)) if len(calls) == 25 else (x_next, y)
 
     monkeypatch.setattr(simulator.ModelSimulator, "step", sensor_fault)
     ctrl = dmc.DoeMpc(model, param="V", horizon=5, backend="daqp", convexify="fold")

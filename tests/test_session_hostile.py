@@ -25,7 +25,7 @@ def run(session: dmc.ExperimentSession, model, n: int, reading=None) -> None:
     for k in range(n):
         y = sim.output(x, u)
         u = np.atleast_1d(session.step(y if reading is None else reading(k, y)))
-        x = sim.step(x, u)
+        x, _ = sim.step(x, u)
     session.finish(sim.output(x, u))
 
 
@@ -38,7 +38,7 @@ def test_a_controller_retargeted_mid_session_is_booked_like_a_retune(model):
         if k == 40:
             ctrl.retarget(model.with_parameters(V=0.012))
         u = np.atleast_1d(session.step(sim.output(x, u)))
-        x = sim.step(x, u)
+        x, _ = sim.step(x, u)
     session.finish(sim.output(x, u))
     np.testing.assert_allclose(session.information, session.result().fim, rtol=1e-9)
 

@@ -151,8 +151,7 @@ def run_closed_loop(
     for k in range(n):
         u_cmd = session.step(*reading(y, x), u_applied)
         u_applied = np.minimum(np.maximum(u_cmd + d[k], u_min), u_max)  # np.clip, cheaper; shape (m,)
-        x = plant_sim.step(x, u_applied)
-        y = plant_sim.output(x, u_applied)  # checked by the session's next step, as a bench's readings
+        x, y = plant_sim.step(x, u_applied)  # y is checked by the session's next step, as a bench's readings
         y_true[k] = y
     session.finish(*reading(y, x), u_applied)
     time_unit = getattr(getattr(plant, "info", None), "time_unit", "s")

@@ -283,7 +283,7 @@ class DoeMpc:
             raise NotDppError("the DOE MPC problem is not DPP: it would be recompiled at every step")
         # this step's values of the Parameters that change per step, by name; every solve writes them all
         self._step_values: dict[str, np.ndarray] = {}
-        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (_step_parameters)
+        self._pending: np.ndarray | None = None  # the plan the last fast solve was linearised at (_step_parameters)
         self._unwritten = False  # the last step's values are not yet in the Parameters (_write_step_values)
         write_values(self._compiled, self._output_bounds())
         self._cvxpy = CvxpyBackend(self._compiled, s.solver, s.time_limit_s)
@@ -432,8 +432,8 @@ class DoeMpc:
         """The last solve's Parameter values by name, its linear term ``g`` computed here where the fast path
         solved from its step input (:meth:`DaqpBackend.solve_step`, which needs no ``g``)."""
         if self._pending is not None:
-            state, ref, plan = self._pending
-            self._step_values["g"] = self._qp.linear_term(state, ref, plan)
+            state, y_ref, _ = self._step_input
+            self._step_values["g"] = self._qp.linear_term(state, self.reference_deviation(y_ref), self._pending)
             self._pending = None
         return self._step_values
 
@@ -526,6 +526,18 @@ class DoeMpc:
         return QpData.build(self._rows, weighted, self._hessian, self.n_inputs, self.horizon, self.q_R,
                             self.q_I, self._r, self.slack_penalty, tangent=self.convexify == "tangent")
 
+    def _step_maps(self) -> dict[str, np.ndarray]:
+        """The fast path's step maps (:meth:`QpData.step_maps`) of the step input ``[state; y_ref; u_prev; plan
+        (tangent only); 1]`` with the absolute reference ``y_ref`` (:meth:`reference_deviation` folded in)."""
+        maps = self._qp.step_maps(self.n_inputs)
+        n_x, n_y = self._qp.F_R.shape[1], self._qp.F_R.shape[0]
+        scale = np.tile(self.y_scale, self.horizon)
+        for matrix in maps.values():
+            deviation = matrix[:, n_x : n_x + n_y]
+            matrix[:, -1] -= deviation @ (np.tile(self._y_point, self.horizon) / scale)
+            matrix[:, n_x : n_x + n_y] = deviation / scale
+        return maps
+
     def _output_bounds(self) -> dict[str, np.ndarray]:
         """The soft output limits over the horizon in QP units about the current output point (Parameters ``y_lo``
         and ``y_hi``); also kept as the window :meth:`_outputs_free` tests, :data:`OUTPUT_SCREEN_MARGIN` inside."""
@@ -612,7 +624,14 @@ class DoeMpc:
         plan = np.zeros(self.n_vars) if plan is None else np.asarray(plan, dtype=float)
         if self._hessian_varies or self._criterion.varies:
             self._update_step_data(state, information, plan)
-        ref = self.reference_deviation(y_ref)
+        y_ref = np.asarray(y_ref, dtype=float)
+        if y_ref.size != self.horizon * self.n_outputs:
+            raise ControllerError(f"y_ref has {y_ref.size} values: give {self.horizon} rows (the horizon) of "
+                                  f"{self.n_outputs} outputs")
+        # the fast path's step input takes the absolute reference (_step_maps); the deviation where it is read
+        self._step_input = state, y_ref, u_prev
+        mapped = self._qp_constant and self._daqp is not None
+        ref = None if mapped and not self._reversal_plans else self.reference_deviation(y_ref)
         self._step_values["u_prev"] = u_prev
         self._step_values["y_free"] = self._qp.F_R @ state
         start = time.perf_counter()
@@ -665,13 +684,14 @@ class DoeMpc:
         mapped = self._qp_constant and backend is not self._cvxpy
         for _ in range(self.iterations):
             if mapped:
-                self._pending = state, ref, du
+                self._pending = du
             else:
                 self._step_values["g"] = self._qp.linear_term(state, ref, du)
             try:
                 if mapped:
-                    x = self._qp.step_input(state, ref, self._step_values["u_prev"], du)
-                    status, du, slack = backend.solve_step(self._qp, x)
+                    head = self._step_input
+                    x = np.concatenate((*head, du, _ONE) if self._qp.tangent else (*head, _ONE), axis=None)
+                    status, du, slack = backend.solve_step(self._qp, x, self._step_maps)
                 else:
                     status, du, slack = backend.solve(self._step_values)
                 if status == FAST_PATH_RETRY and backend is not self._cvxpy:
@@ -722,6 +742,10 @@ class DoeMpc:
 for _option in OPTIONS:
     if _option != "r":
         setattr(DoeMpc, _option, property(attrgetter(f"settings.{_option}"), doc=f"``settings.{_option}``."))
+
+
+#: The step input's last entry (:meth:`DoeMpc._step_maps`).
+_ONE = np.ones(1)
 
 
 def _largest_slack(slack: np.ndarray | None, p: int, to_display: np.ndarray | None) -> float:

@@ -148,17 +148,10 @@ class QpData:
         tracking_t, information_t = self._gradient_rows
         return 2.0 * (tracking_t @ e_r - information_t @ psi)
 
-    def step_input(self, state: np.ndarray, y_ref_dev: np.ndarray, u_prev: np.ndarray,
-                   plan: np.ndarray | None = None) -> np.ndarray:
-        """The step's input ``x = [state; y_ref_dev; u_prev; plan (tangent only); 1]`` of :meth:`step_maps`."""
-        if self.tangent:
-            return np.concatenate((state, y_ref_dev, u_prev, np.zeros(self.T.shape[0]) if plan is None else plan,
-                                   _ONE))
-        return np.concatenate((state, y_ref_dev, u_prev, _ONE))
-
     def step_maps(self, n_inputs: int) -> dict[str, np.ndarray]:
-        """The step's Parameter values ``g``, ``y_free`` and ``u_prev`` as matrices of :meth:`step_input` (``g`` is
-        :meth:`linear_term`), from which the fast path maps a step into DAQP's data in one product."""
+        """The step's Parameter values ``g``, ``y_free`` and ``u_prev`` as matrices of the step input
+        ``[state; y_ref_dev; u_prev; plan (tangent only); 1]`` (``g`` is :meth:`linear_term`), from which the fast
+        path maps a step into DAQP's data in one product."""
         n_x, n_y, n_u, n_m = self.F_R.shape[1], self.F_R.shape[0], self.T.shape[0], n_inputs
         tracking_t, information_t = self._gradient_rows
         g = [2.0 * (tracking_t @ self.F_R - information_t @ self.F_I), -2.0 * tracking_t, np.zeros((n_u, n_m))]
@@ -190,9 +183,6 @@ class QpData:
         if slack is None:
             return 0.0
         return float(self.rho * (np.sum(slack) + SLACK_CURVATURE * slack @ slack))
-
-
-_ONE = np.ones(1)
 
 
 @lru_cache(maxsize=8)

@@ -27,6 +27,7 @@ readings (:mod:`~doe_mpc_cvx.control.estimator`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from copy import copy as shallow_copy
 from typing import TYPE_CHECKING, Literal, NamedTuple, get_args
@@ -476,7 +477,8 @@ def _reading(value: object, what: str, size: int, expected: str, quantity: str, 
         arr = np.array(arr, dtype=float, ndmin=1)
         if arr.shape != (size,):
             raise SignalError(f"{what} has shape {np.shape(value)}; {expected.format(size)}")
-    check_finite(quantity, arr[None], dt, sample)
+    if not math.isfinite(np.add.reduce(arr)):
+        check_finite(quantity, arr[None], dt, sample)
     return arr
 
 

@@ -70,6 +70,7 @@ class ModelSimulator:
         psi = np.hstack([disc.C_th.reshape(n_p * p, n), np.kron(eye, disc.C)])
         feedthrough = np.hstack([np.zeros((n_p * p, advance.shape[1] - disc.n_inputs)), disc.D_th.reshape(n_p * p, -1)])
         self._advance = np.vstack([advance, psi @ advance + feedthrough])
+        self._plant = np.block([[disc.Ad, disc.Bd], [disc.C @ disc.Ad, disc.C @ disc.Bd + disc.D]])  # (step)
 
     def start_copy(self) -> SensitivityCopy:
         """The model copy at the start: the start state and input, the start's sensitivities."""
@@ -88,12 +89,15 @@ class ModelSimulator:
         x1, xi1 = self.model.rk4_step(start.x, start.u, self.dt, start.full_xi)
         return x1 - start.x, (xi1 - start.full_xi)[self.index]
 
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The next absolute state after input ``u`` held for ``dt``."""
+    def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next absolute state after input ``u`` held for ``dt``, and the absolute output there (the
+        feedthrough's of ``u``)."""
         if self.nonlinear:
-            return self.model.rk4_step(x, u, self.dt)[0]
-        disc = self.disc
-        return self.x0 + disc.Ad @ (x - self.x0) + disc.Bd @ (u - disc.u0)
+            x_next = self.model.rk4_step(x, u, self.dt)[0]
+            return x_next, self.model.output(x_next, u=u)[0]
+        disc, n = self.disc, self.disc.n_states
+        moved = self._plant @ np.concatenate((x - self.x0, u - disc.u0))  # [x+ - x0; y+ - y0] in one product
+        return self.x0 + moved[:n], disc.y0 + moved[n:]
 
     def output(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The absolute output at absolute state ``x`` after input ``u`` (the feedthrough's)."""

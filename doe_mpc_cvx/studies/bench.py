@@ -663,8 +663,7 @@ class SimulatedBench:
             written = self.last_command
             if written is not None and written.shape == u.shape and np.all(np.isfinite(written)):
                 u = np.clip(written, u_min, u_max)
-            x = sim.step(x, u)
-            y = sim.output(x, u)
+            x, y = sim.step(x, u)
             if self._noise is not None:
                 y = y + self._noise * self._rng.standard_normal(y.size)
             status = failed if self._fail_after is not None and self.ticks >= self._fail_after else None
