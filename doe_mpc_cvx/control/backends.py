@@ -70,7 +70,8 @@ class CvxpyBackend:
         with warnings.catch_warnings():  # "solution may be inaccurate": the status says so, step by step
             warnings.simplefilter("ignore", UserWarning)
             problem.solve(solver=self.solver, warm_start=True, **self._options)
-        return StepStatus.parse(str(problem.status)), self.compiled.du.value, self.compiled.slack.value
+        du = self.compiled.du.value  # a copy: the plan outlives the Variable's next value
+        return StepStatus.parse(str(problem.status)), None if du is None else du.copy(), self.compiled.slack.value
 
     def restart(self) -> None:
         """cvxpy re-creates the solver's data from the problem at every solve: nothing to forget."""
@@ -86,6 +87,7 @@ class DaqpBackend:
                            frozen=[compiled.parameters[name] for name in compiled.model_constant],
                            layout=compiled.layout)
         self._step_map: tuple[QpData | None, StepMap | None] = (None, None)  # solve_step's, for one QP
+        self._last: tuple[FastSolution | None, np.ndarray | None] = (None, None)  # (at_active_bounds)
 
     def twin(self) -> DaqpBackend:
         """Another backend of the same compiled problem with its own DAQP model (:meth:`FastQp.twin`)."""
@@ -113,13 +115,20 @@ class DaqpBackend:
                                                       for name, matrix in step_maps().items() if name in parameters}))
         return self._solution(self.fast.solve_mapped(self._step_map[1], x))
 
+    def at_active_bounds(self, du: np.ndarray) -> BackendSolution | None:
+        """The plan and slack of the last solve, whose plan ``du`` is, with DAQP's active simple bounds at their
+        values (:meth:`FastQp.at_active_bounds`); None where ``du`` is not the last solve's plan."""
+        solution, plan = self._last
+        snapped = self.fast.at_active_bounds(solution) if plan is du else None
+        return None if snapped is None else self._solution(snapped)
+
     def _solution(self, solution: FastSolution) -> BackendSolution:
         status = _parsed(solution.status)
         if not solution.ok:
             return status, None, None
-        slack = self.compiled.slack
-        return (status, self.fast.value(self.compiled.du, solution),
-                None if slack is None else self.fast.value(slack, solution))
+        slack, du = self.compiled.slack, self.fast.value(self.compiled.du, solution)
+        self._last = solution, du
+        return status, du, None if slack is None else self.fast.value(slack, solution)
 
     def restart(self) -> None:
         """A new DAQP model (:meth:`FastQp.restart`): a failed solve may have left any working set in the old one."""

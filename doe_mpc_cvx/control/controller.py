@@ -432,7 +432,7 @@ class DoeMpc:
         """The last solve's Parameter values by name, its linear term ``g`` computed here where the fast path
         solved from its step input (:meth:`DaqpBackend.solve_step`, which needs no ``g``)."""
         if self._pending is not None:
-            state, y_ref, _ = self._step_input
+            state, _, y_ref = self._step_input
             self._step_values["g"] = self._qp.linear_term(state, self.reference_deviation(y_ref), self._pending)
             self._pending = None
         return self._step_values
@@ -527,15 +527,16 @@ class DoeMpc:
                             self.q_I, self._r, self.slack_penalty, tangent=self.convexify == "tangent")
 
     def _step_maps(self) -> dict[str, np.ndarray]:
-        """The fast path's step maps (:meth:`QpData.step_maps`) of the step input ``[state; y_ref; u_prev; plan
-        (tangent only); 1]`` with the absolute reference ``y_ref`` (:meth:`reference_deviation` folded in)."""
+        """The fast path's step maps (:meth:`QpData.step_maps`) of the step input ``[1; state; u_prev; y_ref; plan
+        (tangent only)]`` with the absolute reference ``y_ref`` (:meth:`reference_deviation` folded in)."""
         maps = self._qp.step_maps(self.n_inputs)
-        n_x, n_y = self._qp.F_R.shape[1], self._qp.F_R.shape[0]
+        first = 1 + self._qp.F_R.shape[1] + self.n_inputs  # the reference's columns
+        ref = slice(first, first + self._qp.F_R.shape[0])
         scale = np.tile(self.y_scale, self.horizon)
         for matrix in maps.values():
-            deviation = matrix[:, n_x : n_x + n_y]
-            matrix[:, -1] -= deviation @ (np.tile(self._y_point, self.horizon) / scale)
-            matrix[:, n_x : n_x + n_y] = deviation / scale
+            deviation = matrix[:, ref]
+            matrix[:, 0] -= deviation @ (np.tile(self._y_point, self.horizon) / scale)
+            matrix[:, ref] = deviation / scale
         return maps
 
     def _output_bounds(self) -> dict[str, np.ndarray]:
@@ -629,7 +630,7 @@ class DoeMpc:
             raise ControllerError(f"y_ref has {y_ref.size} values: give {self.horizon} rows (the horizon) of "
                                   f"{self.n_outputs} outputs")
         # the fast path's step input takes the absolute reference (_step_maps); the deviation where it is read
-        self._step_input = state, y_ref, u_prev
+        self._step_input = state, u_prev, y_ref
         mapped = self._qp_constant and self._daqp is not None
         ref = None if mapped and not self._reversal_plans else self.reference_deviation(y_ref)
         self._step_values["u_prev"] = u_prev
@@ -655,7 +656,7 @@ class DoeMpc:
             return MpcStep(np.full(self.n_vars, np.nan), np.full(self.n_inputs, np.nan), False,
                            failure or StepStatus("solver_error"), float("nan"), elapsed, self._r, self._r_min)
         _, status, du, slack = best
-        return MpcStep(np.array(du), u_prev + du[: self.n_inputs], True, status,
+        return MpcStep(du, u_prev + du[: self.n_inputs], True, status,
                        _largest_slack(slack, self.n_outputs, self._slack_to_display), elapsed, self._r, self._r_min)
 
     def _checked(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend, u_prev: np.ndarray
@@ -668,6 +669,9 @@ class DoeMpc:
             status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
         elif status.ok:
             violation = self._guard.check(du, u_prev)
+            snapped = None if violation is None or backend is self._cvxpy else backend.at_active_bounds(du)
+            if snapped is not None and self._guard.check(snapped[1], u_prev) is None:  # DAQP's round-off at its
+                violation, (_, du, slack) = None, snapped  # active bounds, not a plan beyond the limits
             if violation is not None:
                 status = StepStatus("limit_violation", f"{violation} (solver status {status})")
         if not status.ok:
@@ -690,7 +694,7 @@ class DoeMpc:
             try:
                 if mapped:
                     head = self._step_input
-                    x = np.concatenate((*head, du, _ONE) if self._qp.tangent else (*head, _ONE), axis=None)
+                    x = np.concatenate((_ONE, *head, du) if self._qp.tangent else (_ONE, *head), axis=None)
                     status, du, slack = backend.solve_step(self._qp, x, self._step_maps)
                 else:
                     status, du, slack = backend.solve(self._step_values)
@@ -744,7 +748,7 @@ for _option in OPTIONS:
         setattr(DoeMpc, _option, property(attrgetter(f"settings.{_option}"), doc=f"``settings.{_option}``."))
 
 
-#: The step input's last entry (:meth:`DoeMpc._step_maps`).
+#: The step input's first entry (:meth:`DoeMpc._step_maps`).
 _ONE = np.ones(1)
 
 

@@ -36,6 +36,7 @@ the step times against cvxpy + Clarabel).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import threading
 from collections import OrderedDict
@@ -110,13 +111,18 @@ class FastSolution:
 
 @dataclass(frozen=True)
 class StepMap:
-    """The reduced QP's data as one affine map of a step's input ``x`` (its last entry 1), for a QP whose ``H`` and
-    ``A`` no Parameter changes (:meth:`FastQp.step_map`): ``matrix @ x`` is what :meth:`FastQp.solve` computes from
-    the Parameter values, DAQP's ``f``, lower and upper bounds one after the other, so that a step's numbers go
-    into DAQP's vectors in one product; ``embed @ x`` is the parameter vector, kept where a variable's recovery
-    needs it (else None)."""
+    """The reduced QP's data as an affine map of a step's input ``x`` (its first entry 1), for a QP whose ``H`` and
+    ``A`` no Parameter changes (:meth:`FastQp.step_map`): what :meth:`FastQp.solve` computes from the Parameter
+    values (DAQP's ``f``, lower and upper bounds one after the other), so that a step's numbers go into DAQP's
+    vectors directly. ``f`` is ``linear @ x``; the bounds that vary are ``bounds @ x[:width]`` at ``rows`` (they
+    depend on the first ``width`` entries of ``x`` only), the others are ``constant``'s; ``embed @ x`` is the
+    parameter vector, kept where a variable's recovery needs it (else None)."""
 
-    matrix: np.ndarray
+    linear: np.ndarray
+    bounds: np.ndarray
+    rows: np.ndarray
+    width: int
+    constant: np.ndarray
     embed: np.ndarray | None
 
 
@@ -235,6 +241,7 @@ class FastQp:
         self._model = daqp.Model()
         self._model.settings = {**self._model.settings, **self._settings}
         self._A = reduced.A.copy()  # the rows that Parameters change are rewritten here at every solve
+        self._active: tuple | None = None  # DAQP's last solution and working set (at_active_bounds)
         self._last: tuple[np.ndarray | None, np.ndarray | None] = (None, None)  # the last solve's data and vector
         # the working sets (-1 lower, +1 upper bound active, 0 inactive) of the last three solves, where H varies
         self._working_sets: tuple[np.ndarray | None, ...] = (None, None, None)
@@ -282,33 +289,39 @@ class FastQp:
         return DenseQp(H=H, f=f, A=A, upper=upper, lower=lower)
 
     def step_map(self, maps: Mapping[int, np.ndarray]) -> StepMap:
-        """The :class:`StepMap` of a step input ``x``: ``maps[id] @ x`` is the value of the Parameter of that id (a
-        vector; rows as its entries), every other Parameter keeps its current value. Only for a QP whose ``H`` and
-        ``A`` are constant (``frozen`` the Parameters that would change them)."""
+        """The :class:`StepMap` of a step input ``x`` (its first entry 1): ``maps[id] @ x`` is the value of the
+        Parameter of that id (a vector; rows as its entries), every other Parameter keeps its current value. Only
+        for a QP whose ``H`` and ``A`` are constant (``frozen`` the Parameters that would change them)."""
         if self._reduction.varying is not None:
             raise ControllerError("a step map needs a QP whose matrices no Parameter changes")
         width = next(iter(maps.values())).shape[1]
         embed = np.zeros((self._n_params, width))
-        embed[-1, -1] = 1.0
+        embed[-1, 0] = 1.0
         for pid, param, cols, matrix in self._param_slots:
             if pid in maps:
                 embed[cols] = maps[pid]
             elif param.value is None:
                 raise ControllerError(f"parameter {param.name()!r} has no value; set it before solving")
             else:
-                embed[cols, -1] = np.ravel(param.value, order="F") if matrix else param.value
+                embed[cols, 0] = np.ravel(param.value, order="F") if matrix else param.value
         # the data's infinite constants (absent bounds) as DAQP's own infinity: an inf would make the product NaN
         data = self._data_map.copy()
         data.data = np.clip(data.data, -DAQP_INF, DAQP_INF)
         n_z, n_lower = self._split
-        with_rows = np.vstack([data @ embed, np.zeros((self._upper.size - n_z, width))])
-        with_rows[n_lower + n_z :, -1] = DAQP_INF  # the rows' upper bounds: absent
-        return StepMap(with_rows, embed if self._vector_needed else None)
+        full = np.vstack([data @ embed, np.zeros((self._upper.size - n_z, width))])
+        full[n_lower + n_z :, 0] = DAQP_INF  # the rows' upper bounds: absent
+        rows = n_z + np.flatnonzero(full[n_z:, 1:].any(axis=1))  # the bounds that vary, and the entries they read
+        used = 1 + int(np.flatnonzero(full[rows].any(axis=0)).max(initial=0))
+        return StepMap(full[:n_z].copy(), full[rows, :used].copy(), rows, used, full[:, 0].copy(),
+                       embed if self._vector_needed else None)
 
     def solve_mapped(self, step_map: StepMap, x: np.ndarray) -> FastSolution:
-        """:meth:`solve` at the Parameter values ``step_map`` gives for the step input ``x``: one product gives DAQP
+        """:meth:`solve` at the Parameter values ``step_map`` gives for the step input ``x``: two products give DAQP
         its data. The Parameters' own values are left as they are."""
-        return self._solve_data(step_map.matrix @ x, None if step_map.embed is None else step_map.embed @ x)
+        data = step_map.constant.copy()
+        data[: self._n_z] = step_map.linear @ x
+        data[step_map.rows] = step_map.bounds @ x[: step_map.width]
+        return self._solve_data(data, None if step_map.embed is None else step_map.embed @ x)
 
     def _mapped(self, param_vector: np.ndarray) -> np.ndarray:
         """The data at a parameter vector in :class:`StepMap`'s layout: ``f``, the lower and the upper bounds."""
@@ -340,7 +353,7 @@ class FastQp:
     def _solve_data(self, data: np.ndarray, vec: np.ndarray | None) -> FastSolution:
         """Solve at the mapped ``data`` (:meth:`_mapped`) of the parameter vector ``vec`` (None where neither the
         recovery nor the feasibility conditions need it)."""
-        self._last = data, vec
+        self._last, self._active = (data, vec), None
         red = self._reduction
         H, f, A, lower, upper = self._data(data, vec)
         failed = None
@@ -365,7 +378,20 @@ class FastQp:
             self._working_sets = (*self._working_sets[1:], np.sign(info["lam"]).astype(np.intc))
         status = DAQP_STATUS.get(int(exitflag), f"solver_error: DAQP exit flag {exitflag}")
         z = np.asarray(z, dtype=float)
-        return FastSolution(status, status == cp.OPTIMAL and _all_finite(z), z, vec)
+        solution = FastSolution(status, status == cp.OPTIMAL and _all_finite(z), z, vec)
+        self._active = solution, info["lam"][: self._n_z], lower, upper  # (at_active_bounds)
+        return solution
+
+    def at_active_bounds(self, solution: FastSolution) -> FastSolution | None:
+        """``solution``, the last solve's by DAQP, with each simple bound of DAQP's working set at the bound's value
+        (None for a solution DAQP did not give last). DAQP computes ``z`` from the working set's KKT system, so on
+        an ill-conditioned QP an active bound holds only to that system's round-off (on a slow heater's QP, 4e-8 of
+        a 10 W rate bound); in exact arithmetic it holds exactly."""
+        if self._active is None or self._active[0] is not solution:
+            return None
+        _, lam, lower, upper = self._active
+        z = np.where(lam > 0, upper[: self._n_z], np.where(lam < 0, lower[: self._n_z], solution.z))
+        return dataclasses.replace(solution, z=z)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
                          upper: np.ndarray, guess: np.ndarray | None) -> str | None:

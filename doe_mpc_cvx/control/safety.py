@@ -31,6 +31,7 @@ class LimitGuard:
     def __init__(self, limits: Limits, n_inputs: int, dt: float) -> None:
         self.u_min, self.u_max, du_dt_max = limits.inputs(n_inputs)
         self.du_max = du_dt_max * dt
+        self._du_min = -self.du_max
         self.n_inputs = n_inputs
         span = self.u_max - self.u_min
         tolerance = LIMIT_RTOL * np.where(np.isfinite(span), span, 1.0)
@@ -44,8 +45,8 @@ class LimitGuard:
     def command(self, u_prev: np.ndarray, move: np.ndarray) -> np.ndarray:
         """``u_prev + move`` with the move clipped to the rate limit, then clipped to the amplitude limits: exactly
         within them (np.clip's result, cheaper)."""
-        du_max = self.du_max
-        return np.minimum(np.maximum(u_prev + np.minimum(np.maximum(move, -du_max), du_max), self.u_min), self.u_max)
+        return np.minimum(np.maximum(u_prev + np.minimum(np.maximum(move, self._du_min), self.du_max), self.u_min),
+                          self.u_max)
 
     def check_input(self, what: str, u: np.ndarray, consequence: str) -> None:
         """Raise :class:`~doe_mpc_cvx.errors.SignalError` where an input lies outside the amplitude limits (beyond

@@ -145,6 +145,7 @@ class ExperimentSession:
         self._slack, self._times, self._r = np.empty(n), np.empty(n), np.empty(n)
         self._status = [""] * n
         self._output_factor: tuple[object, tuple[np.ndarray, np.ndarray] | None] = (None, None)
+        self._no_move = np.zeros(m)  # the shifted plan's last step
 
     # --- what the experiment has so far -------------------------------------------------------------------------
     @property
@@ -228,7 +229,7 @@ class ExperimentSession:
         else:
             sens = ctrl.disc
             state = ctrl.augmented.state(x - s.x_prev, s.copy.xi - s.xi_prev, y - sens.y0, s.copy.psi - sens.psi0)
-        shifted = np.concatenate((s.plan[m:], np.zeros(m)))
+        shifted = np.concatenate((s.plan[m:], self._no_move))
         u_prev = applied if applied is not None and self._plan_from == "applied" else s.u_cmd_prev
         result = ctrl.solve(state, u_prev, self._reference_rows(k, k + ctrl.horizon),
                             information=s.relative_information, plan=shifted)
