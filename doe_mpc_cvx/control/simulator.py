@@ -62,6 +62,7 @@ class ModelSimulator:
         disc = self.disc = discretise(model, params, dt)
         self.x0 = self.x.copy()
         n, n_p, p = disc.n_states, len(params), disc.n_outputs
+        self._n, self._n_xi = n, n + n_p * n  # the state's and the state sensitivities' ends in a deviation vector
         # eqs. (7a, 7c) and then (7d) as one matrix on the deviations [x - x0, xi (parameter-major), u - u0]: the
         # next ones, then the output sensitivities' deviations from psi0 at them
         eye = np.eye(n_p)
@@ -95,9 +96,9 @@ class ModelSimulator:
         if self.nonlinear:
             x_next = self.model.rk4_step(x, u, self.dt)[0]
             return x_next, self.model.output(x_next, u=u)[0]
-        disc, n = self.disc, self.disc.n_states
-        moved = self._plant @ np.concatenate((x - self.x0, u - disc.u0))  # [x+ - x0; y+ - y0] in one product
-        return self.x0 + moved[:n], disc.y0 + moved[n:]
+        n = self._n
+        moved = self._plant @ np.concatenate((x - self.x0, u - self.disc.u0))  # [x+ - x0; y+ - y0] in one product
+        return self.x0 + moved[:n], self.disc.y0 + moved[n:]
 
     def output(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The absolute output at absolute state ``x`` after input ``u`` (the feedthrough's)."""
@@ -111,9 +112,8 @@ class ModelSimulator:
         if self.nonlinear:
             x, full_xi = self.model.rk4_step(copy.x, u, self.dt, copy.full_xi)
             return self._nonlinear_copy(x, u, full_xi)
-        disc, n = self.disc, self.disc.n_states
+        disc, n, n_xi = self.disc, self._n, self._n_xi
         moved = self._advance @ np.concatenate((copy.x - self.x0, copy.xi.ravel(), u - disc.u0))  # (7c) uses x_k
-        n_xi = copy.xi.size + n
         psi = disc.psi0 + moved[n_xi:].reshape(disc.psi0.shape)
         return SensitivityCopy(self.x0 + moved[:n], moved[n:n_xi].reshape(copy.xi.shape), u, psi, None)
 
