@@ -598,7 +598,7 @@ class DoeMpc:
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
         ref = np.asarray(y_ref, dtype=float).reshape(self.horizon, self.n_outputs)
-        return np.divide(ref - self._y_point, self.y_scale).ravel()
+        return ((ref - self._y_point) / self.y_scale).ravel()
 
     def solve(
         self, state: np.ndarray, u_prev: float | np.ndarray, y_ref: np.ndarray,
@@ -620,8 +620,7 @@ class DoeMpc:
         plan
             The previous plan shifted by one step (N m), where the criterion is linearised; default zeros.
         """
-        if not (isinstance(u_prev, np.ndarray) and u_prev.ndim == 1 and u_prev.dtype == float):
-            u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
+        u_prev = np.atleast_1d(np.asarray(u_prev, dtype=float))
         plan = np.zeros(self.n_vars) if plan is None else np.asarray(plan, dtype=float)
         if self._hessian_varies or self._criterion.varies:
             self._update_step_data(state, information, plan)
