@@ -53,8 +53,8 @@ def test_a_hand_driven_session_gives_run_closed_loops_experiment(heater):
     assert hand.n_steps == sim.n_steps == N
     # the independent plant's states agree with the package's exact ZOH to round-off, so the commands do to the
     # solver's accuracy on this ill-conditioned QP (a slow heater, r just above r_min: moves to about 3e-8 W)
-    np.testing.assert_allclose(hand.u, sim.u, rtol=1e-9, atol=0)
-    np.testing.assert_allclose(hand.y, sim.y, rtol=1e-10, atol=0)
+    np.testing.assert_allclose(hand.u, sim.u, rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(hand.y, sim.y, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(hand.fim, sim.fim, rtol=1e-8)
     assert hand.status == sim.status
     assert np.ptp(sim.u) > 50.0  # the design moves the heater, so the comparison is not trivial

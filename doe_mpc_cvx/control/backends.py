@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import copy
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from functools import lru_cache
 from typing import Protocol
 
@@ -104,15 +104,15 @@ class DaqpBackend:
                 given[parameters[name].id] = value
         return self._solution(self.fast.solve(given))
 
-    def solve_step(self, qp: QpData, x: np.ndarray, step_maps: Callable[[], Mapping[str, np.ndarray]]
-                   ) -> BackendSolution:
-        """Solve ``qp`` at a step input ``x`` in one product from it to DAQP's data (:meth:`FastQp.solve_mapped`):
-        ``step_maps()`` gives the step's Parameter values as matrices of ``x`` (by name), read once per QP, whose
-        ``H`` must be constant. The Parameters are not written: the controller writes them when they are read."""
+    def solve_step(self, qp: QpData, x: np.ndarray) -> BackendSolution:
+        """Solve ``qp`` at a step input ``x`` (:meth:`QpData.step_maps`) with the step's numbers mapped straight
+        into DAQP's data (:meth:`FastQp.solve_mapped`; the map is made once per QP, whose ``H`` must be constant).
+        The Parameters are not written: the controller writes them when they are read."""
         if self._step_map[0] is not qp:
             parameters = self.compiled.parameters
-            self._step_map = (qp, self.fast.step_map({parameters[name].id: matrix
-                                                      for name, matrix in step_maps().items() if name in parameters}))
+            maps = qp.step_maps(parameters["u_prev"].size)
+            self._step_map = (qp, self.fast.step_map({parameters[name].id: matrix for name, matrix in maps.items()
+                                                      if name in parameters}))
         return self._solution(self.fast.solve_mapped(self._step_map[1], x))
 
     def at_active_bounds(self, du: np.ndarray) -> BackendSolution | None:

@@ -432,8 +432,8 @@ class DoeMpc:
         """The last solve's Parameter values by name, its linear term ``g`` computed here where the fast path
         solved from its step input (:meth:`DaqpBackend.solve_step`, which needs no ``g``)."""
         if self._pending is not None:
-            state, _, y_ref = self._step_input
-            self._step_values["g"] = self._qp.linear_term(state, self.reference_deviation(y_ref), self._pending)
+            state, _, _, ref = self._step_input
+            self._step_values["g"] = self._qp.linear_term(state, ref, self._pending)
             self._pending = None
         return self._step_values
 
@@ -526,19 +526,6 @@ class DoeMpc:
         return QpData.build(self._rows, weighted, self._hessian, self.n_inputs, self.horizon, self.q_R,
                             self.q_I, self._r, self.slack_penalty, tangent=self.convexify == "tangent")
 
-    def _step_maps(self) -> dict[str, np.ndarray]:
-        """The fast path's step maps (:meth:`QpData.step_maps`) of the step input ``[1; state; u_prev; y_ref; plan
-        (tangent only)]`` with the absolute reference ``y_ref`` (:meth:`reference_deviation` folded in)."""
-        maps = self._qp.step_maps(self.n_inputs)
-        first = 1 + self._qp.F_R.shape[1] + self.n_inputs  # the reference's columns
-        ref = slice(first, first + self._qp.F_R.shape[0])
-        scale = np.tile(self.y_scale, self.horizon)
-        for matrix in maps.values():
-            deviation = matrix[:, ref]
-            matrix[:, 0] -= deviation @ (np.tile(self._y_point, self.horizon) / scale)
-            matrix[:, ref] = deviation / scale
-        return maps
-
     def _output_bounds(self) -> dict[str, np.ndarray]:
         """The soft output limits over the horizon in QP units about the current output point (Parameters ``y_lo``
         and ``y_hi``); also kept as the window :meth:`_outputs_free` tests, :data:`OUTPUT_SCREEN_MARGIN` inside."""
@@ -624,23 +611,17 @@ class DoeMpc:
         plan = np.zeros(self.n_vars) if plan is None else np.asarray(plan, dtype=float)
         if self._hessian_varies or self._criterion.varies:
             self._update_step_data(state, information, plan)
-        y_ref = np.asarray(y_ref, dtype=float)
-        if y_ref.size != self.horizon * self.n_outputs:
-            raise ControllerError(f"y_ref has {y_ref.size} values: give {self.horizon} rows (the horizon) of "
-                                  f"{self.n_outputs} outputs")
-        # the fast path's step input takes the absolute reference (_step_maps); the deviation where it is read
-        self._step_input = state, u_prev, y_ref
-        mapped = self._qp_constant and self._daqp is not None
-        ref = None if mapped and not self._reversal_plans else self.reference_deviation(y_ref)
+        ref = self.reference_deviation(y_ref)
         self._step_values["u_prev"] = u_prev
-        self._step_values["y_free"] = self._qp.F_R @ state
+        y_free = self._step_values["y_free"] = self._qp.F_R @ state
+        self._step_input = state, u_prev, y_free - ref, ref  # the fast path's (QpData.step_maps), and ref
         start = time.perf_counter()
         best: tuple[float, StepStatus, np.ndarray, np.ndarray | None] | None = None
         failure: StepStatus | None = None
         free = self._daqp is not None and self._outputs_free(u_prev)
         backends = self._solved_on = self._starts_of(free)
         for i, start_plan in enumerate([plan, *self._reversal_plans]):
-            status, du, slack = self._checked(state, ref, start_plan, backends[i], u_prev)
+            status, du, slack = self._checked(state, ref, start_plan, backends[i], u_prev, at_bounds=not free)
             if free and not status.ok:  # the QP without the output limits failed: the whole one
                 status, du, slack = self._checked(state, ref, start_plan, self._starts_of(False)[i], u_prev)
             if not status.ok:
@@ -658,17 +639,20 @@ class DoeMpc:
         return MpcStep(du, u_prev + du[: self.n_inputs], True, status,
                        _largest_slack(slack, self.n_outputs, self._slack_to_display), elapsed, self._r, self._r_min)
 
-    def _checked(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend, u_prev: np.ndarray
-                 ) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
+    def _checked(self, state: np.ndarray, ref: np.ndarray, plan: np.ndarray, backend: Backend, u_prev: np.ndarray,
+                 at_bounds: bool = True) -> tuple[StepStatus, np.ndarray | None, np.ndarray | None]:
         """:meth:`_iterate` from ``plan`` on ``backend``, its plan checked against the hard limits (the solver's word
-        is not trusted); a failed solve restarts the backend (whatever it left in the solver, the next solve
-        starts afresh). A solved status comes with a plan."""
+        is not trusted; with ``at_bounds``, a refused fast-path plan is checked again with DAQP's active bounds at
+        their values, :meth:`DaqpBackend.at_active_bounds`: a step without the soft output limits is solved again
+        whole instead); a failed solve restarts the backend (whatever it left in the solver, the next solve starts
+        afresh). A solved status comes with a plan."""
         status, du, slack = self._iterate(state, ref, plan, backend)
         if status.ok and du is None:  # an optimal status without a finite solution is a failure
             status = StepStatus("solver_error", f"the solver reported {status} without a finite solution")
         elif status.ok:
             violation = self._guard.check(du, u_prev)
-            snapped = None if violation is None or backend is self._cvxpy else backend.at_active_bounds(du)
+            snapped = None if violation is None or not at_bounds or backend is self._cvxpy else (
+                backend.at_active_bounds(du))
             if snapped is not None and self._guard.check(snapped[1], u_prev) is None:  # DAQP's round-off at its
                 violation, (_, du, slack) = None, snapped  # active bounds, not a plan beyond the limits
             if violation is not None:
@@ -692,12 +676,12 @@ class DoeMpc:
                 self._step_values["g"] = self._qp.linear_term(state, ref, du)
             try:
                 if mapped:
-                    head = self._step_input
+                    head = self._step_input[:3]
                     x = np.concatenate((_ONE, *head, du) if self._qp.tangent else (_ONE, *head), axis=None)
-                    status, du, slack = backend.solve_step(self._qp, x, self._step_maps)
+                    status, du, slack = backend.solve_step(self._qp, x)
                 else:
                     status, du, slack = backend.solve(self._step_values)
-                if status == FAST_PATH_RETRY and backend is not self._cvxpy:
+                if status.kind == "solver_error" and status == FAST_PATH_RETRY and backend is not self._cvxpy:
                     self._fast_path_retries += 1
                     status, du, slack = self._cvxpy.solve(self._step_parameters())
             except DoeMpcError:
@@ -747,7 +731,7 @@ for _option in OPTIONS:
         setattr(DoeMpc, _option, property(attrgetter(f"settings.{_option}"), doc=f"``settings.{_option}``."))
 
 
-#: The step input's first entry (:meth:`DoeMpc._step_maps`).
+#: The step input's first entry (:meth:`QpData.step_maps`).
 _ONE = np.ones(1)
 
 

@@ -150,12 +150,13 @@ class QpData:
 
     def step_maps(self, n_inputs: int) -> dict[str, np.ndarray]:
         """The step's Parameter values ``g``, ``y_free`` and ``u_prev`` as matrices of the step input
-        ``[1; state; u_prev; y_ref_dev; plan (tangent only)]`` (``g`` is :meth:`linear_term`), from which the fast
-        path maps a step into DAQP's data (:class:`~doe_mpc_cvx.control.fastqp.StepMap`)."""
+        ``[1; state; u_prev; e_R; plan (tangent only)]``, ``e_R = F_R state - y_ref_dev`` the free tracking error
+        (``g`` is :meth:`linear_term`, in the same order of operations), from which the fast path maps a step into
+        DAQP's data (:class:`~doe_mpc_cvx.control.fastqp.StepMap`)."""
         n_x, n_y, n_u, n_m = self.F_R.shape[1], self.F_R.shape[0], self.T.shape[0], n_inputs
         tracking_t, information_t = self._gradient_rows
-        g = [-2.0 * information_t @ self.offset_I[:, None], 2.0 * (tracking_t @ self.F_R - information_t @ self.F_I),
-             np.zeros((n_u, n_m)), -2.0 * tracking_t]
+        g = [-2.0 * information_t @ self.offset_I[:, None], -2.0 * information_t @ self.F_I, np.zeros((n_u, n_m)),
+             2.0 * tracking_t]
         y_free = [np.zeros((n_y, 1)), self.F_R, np.zeros((n_y, n_m + n_y))]
         u_prev = [np.zeros((n_m, 1 + n_x)), np.eye(n_m), np.zeros((n_m, n_y))]
         if self.tangent:

@@ -227,8 +227,9 @@ class ExperimentSession:
             state = ctrl.augmented.state(x - s.x_prev, s.copy.xi - s.xi_prev, np.zeros(ctrl.n_outputs),
                                          np.zeros(s.copy.psi.shape))
         else:
-            sens = ctrl.disc
-            state = ctrl.augmented.state(x - s.x_prev, s.copy.xi - s.xi_prev, y - sens.y0, s.copy.psi - sens.psi0)
+            sens = ctrl.disc  # the augmented state [dx, dxi, y~, psi~] (AugmentedModel.state) in one subtraction
+            state = (np.concatenate((x, s.copy.xi, y, s.copy.psi), axis=None)
+                     - np.concatenate((s.x_prev, s.xi_prev, sens.y0, sens.psi0), axis=None))
         shifted = np.concatenate((s.plan[m:], self._no_move))
         u_prev = applied if applied is not None and self._plan_from == "applied" else s.u_cmd_prev
         result = ctrl.solve(state, u_prev, self._reference_rows(k, k + ctrl.horizon),
