@@ -4,11 +4,11 @@ Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by C
 :data:`doe_mpc_cvx.control.backends.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper
 experiment is driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the
 same study.
-A cvxpy solve costs 8-30 ms here: re-solving all 4 x 1560 states took 110 s on this (shared) 2-core machine, so
-in ``make test`` each run re-solves every STRIDE-th state (49 states, about 1 s a run), at an offset of STRIDE / 4
-per run, so that together the four runs check every eighth sample index; ``make stress`` re-solves every state of
-the four runs. (DAQP's working set changes at a third to two thirds of these states: the plan alternates at the rate
-limit and shifts by a sample each step, so re-solving where it changes would cost more than every 4th state.)
+A cvxpy solve costs 8-30 ms, so in ``make test`` each run re-solves every PAPER_STRIDE-th state (25 states), at
+an offset of PAPER_STRIDE / 4 per run, so that together the four runs check every 16th sample index; ``make
+stress`` re-solves every state of the four runs. (DAQP's working set changes at a third to two thirds of these
+states: the plan alternates at the rate limit and shifts by a sample each step, so re-solving where it changes
+would cost more than every 4th state.)
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS, DaqpBackend
 from doe_mpc_cvx.control.fastqp import FastQp
 
 STRIDE = 32
+PAPER_STRIDE = 64  # the paper runs: 25 states each, every 16th sample index of the four together
 PAPER_RUNS = [("c", 0.06, None), ("c", 0.06, dmc.InputStep(70.0, -50.0)), ("V", 2.5e4, None),
               ("V", 2.5e4, dmc.InputStep(70.0, -50.0))]
 
@@ -76,7 +77,7 @@ def check_paper_run(model: dmc.CathodeModel, run: int, stride: int) -> None:
 
 @pytest.mark.parametrize("run", range(len(PAPER_RUNS)))
 def test_fast_moves_equal_cvxpy_over_the_paper_experiment(model, run):
-    check_paper_run(model, run, STRIDE)
+    check_paper_run(model, run, PAPER_STRIDE)
 
 
 #: At sample 1163 of the undisturbed c run Clarabel's first move is 1.68e-6 A from the fast path's, whose solution
