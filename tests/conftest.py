@@ -63,6 +63,17 @@ def augmented_trajectory(disc, aug, u):
 
 
 @pytest.fixture(scope="session")
+def launcher():
+    """Fresh-process programs forked from one preloaded interpreter (tests/launcher.py), one per xdist worker; the
+    files that use it are in the xdist group ``launcher``, so that one worker runs them all and starts it once."""
+    from launcher import Launcher
+
+    forks = Launcher()
+    yield forks
+    forks.close()
+
+
+@pytest.fixture(scope="session")
 def model() -> dmc.CathodeModel:
     return dmc.CathodeModel()
 

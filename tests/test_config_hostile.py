@@ -10,15 +10,14 @@ drawn with ``random.Random(QUICK_SEED)`` from the whole campaign; ``make stress`
 from __future__ import annotations
 
 import json
-import os
 import random
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 from hostile_configs import DEADLINE_S, GENERATORS, RUN_DEADLINE_S, SECRET, generate
+
+pytestmark = pytest.mark.xdist_group("launcher")  # one launcher per worker (conftest; make test: --dist loadgroup)
 
 WORKER = Path(__file__).with_name("hostile_configs.py")
 N_FULL = 680
@@ -32,14 +31,14 @@ def quick_ids() -> list[int]:
     return sorted(i for g in range(step) for i in rng.sample(range(g, N_FULL, step), QUICK_PER_GENERATOR))
 
 
-def run_hostile(cases: list[dict[str, Any]], folder: Path) -> list[dict[str, Any]]:
-    """Run the cases in one capped worker process; one result per case, in order."""
+def run_hostile(launcher, cases: list[dict[str, Any]], folder: Path) -> list[dict[str, Any]]:
+    """Run the cases in one capped worker process (forked by the launcher, conftest); one result per case, in
+    order."""
     cases_file, results_file = folder / "cases.json", folder / "results.jsonl"
     cases_file.write_text(json.dumps(cases))
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(WORKER), str(cases_file), str(results_file)], env=env,
-                          capture_output=True, text=True, timeout=(DEADLINE_S + RUN_DEADLINE_S) * len(cases) + 120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    worker = launcher.start(folder, [str(cases_file), str(results_file)], script=WORKER, name="worker")
+    code = worker.wait((DEADLINE_S + RUN_DEADLINE_S) * len(cases) + 120)
+    assert code == 0, worker.output()[1][-3000:]
     return [json.loads(line) for line in results_file.read_text().splitlines()]
 
 
@@ -74,9 +73,9 @@ def problem(result: dict[str, Any]) -> str | None:
     return None
 
 
-def _check(ids: list[int], tmp_path: Path) -> list[dict[str, Any]]:
+def _check(launcher, ids: list[int], tmp_path: Path) -> list[dict[str, Any]]:
     cases = generate(N_FULL, keep=ids)  # each the case of the full campaign, only these written out
-    results = run_hostile(cases, tmp_path)
+    results = run_hostile(launcher, cases, tmp_path)
     assert [r["id"] for r in results] == [c["id"] for c in cases]
     bad = {r["id"]: (r["category"], problem(r)) for r in results if problem(r)}
     assert not bad, json.dumps(bad, indent=1)[:6000]
@@ -87,13 +86,13 @@ def _check(ids: list[int], tmp_path: Path) -> list[dict[str, Any]]:
     return results
 
 
-def test_hostile_configs_quick(tmp_path):
-    _check(quick_ids(), tmp_path)
+def test_hostile_configs_quick(tmp_path, launcher):
+    _check(launcher, quick_ids(), tmp_path)
 
 
 @pytest.mark.stress
-def test_hostile_configs_full(tmp_path):
-    results = _check(list(range(N_FULL)), tmp_path)
+def test_hostile_configs_full(tmp_path, launcher):
+    results = _check(launcher, list(range(N_FULL)), tmp_path)
     ran = [r for r in results if "run_code" in r]
     summary = {
         "cases": len(results), "ok": sum(r["code"] == 0 for r in results),

@@ -6,9 +6,11 @@ dropped, and the command would run on to exit 0. The command line remembers the 
 (:func:`doe_mpc_cvx.workers.remembered_interrupts`).
 """
 
-import subprocess
-import sys
 import textwrap
+
+import pytest
+
+pytestmark = pytest.mark.xdist_group("launcher")  # one launcher per worker (conftest; make test: --dist loadgroup)
 
 DROPPED_INTERRUPT = """
 import os, signal, sys
@@ -29,18 +31,17 @@ sys.exit(cli.main(["validate", sys.argv[1]]))
 """
 
 
-def _run(script, *args):
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(script), *map(str, args)], capture_output=True,
-                          text=True, timeout=300, check=False)
-
-
-def test_an_interrupt_dropped_in_a_finalizer_still_exits_130_with_one_line(tmp_path):
+def test_an_interrupt_dropped_in_a_finalizer_still_exits_130_with_one_line(tmp_path, launcher):
+    """In a process of its own (forked by the launcher, conftest): the interrupt is the whole process's."""
     study = tmp_path / "ok.yaml"
     study.write_text("study: ok\nn_steps: 20\ncontroller: {param: V, q_I: 1.0e+3, horizon: 10}\n")
-    done = _run(DROPPED_INTERRUPT, study)
-    assert "ran on after the interrupt" in done.stdout  # the interrupt was dropped where it landed ...
-    assert done.returncode == 130  # ... and remembered: the command reports it
-    assert done.stderr == "interrupted: finished points are cached; run the same command again to continue\n"
+    script = tmp_path / "dropped.py"
+    script.write_text(textwrap.dedent(DROPPED_INTERRUPT))
+    program = launcher.start(tmp_path, [str(study)], script=script)
+    code, (out, err) = program.wait(300), program.output()
+    assert "ran on after the interrupt" in out  # the interrupt was dropped where it landed ...
+    assert code == 130  # ... and remembered: the command reports it
+    assert err == "interrupted: finished points are cached; run the same command again to continue\n"
 
 
 def test_without_an_interrupt_the_command_is_unchanged(tmp_path, capsys):
