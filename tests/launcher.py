@@ -2,13 +2,13 @@
 
 A test that needs a program in a fresh process (a documentation block, a ``python -m doe_mpc_cvx`` command, a
 script) would pay the import of cvxpy, scipy, pandas, matplotlib, asyncua and the package, about 3 s of CPU, in each
-one. The
-launcher (:data:`SERVER`, started once with ``sys.executable``) imports :data:`PRELOAD` and runs nothing else; each
-program is a fork of it: its own process, with an empty ``__main__`` namespace, and nothing another program did
-(each is a fork of the same untouched interpreter). It runs as Python would run it: ``__main__``, ``sys.argv``,
-``sys.path[0]``, the exit status of ``SystemExit`` (1 and the traceback for another exception), the atexit
-functions and non-daemon threads finished; stdin is ``/dev/null``, stdout and stderr go to files, and the
-environment is the launcher's (single-threaded BLAS, matplotlib's Agg backend) plus what the test adds.
+one. The launcher (:data:`SERVER`, started once with ``sys.executable``) imports :data:`PRELOAD` and runs nothing
+else; each program is a fork of it: its own process, with an empty ``__main__`` namespace, and nothing another
+program did (each is a fork of the same untouched interpreter). It runs as Python would run it: ``__main__``,
+``sys.argv``, ``sys.path[0]``, the exit status of ``SystemExit`` (1 and the traceback for another exception), the
+atexit functions and non-daemon threads finished; stdin is ``/dev/null``, stdout and stderr go to files, and the
+environment is the launcher's (single-threaded BLAS, matplotlib's Agg backend, a random hash seed, not the test
+process's) plus what the test adds.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ class Launcher:
 
     def __init__(self) -> None:
         env = os.environ | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                            "MPLBACKEND": "Agg"}
+                            "MPLBACKEND": "Agg", "PYTHONHASHSEED": "random"}
         # a session of its own: a test's killpg of its own process group never reaches it
         self.proc = subprocess.Popen([sys.executable, "-c", SERVER, json.dumps(PRELOAD)], env=env,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)

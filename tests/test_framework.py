@@ -4,10 +4,7 @@ run ids, one cache-key scheme stable across processes, one controller-from-confi
 import contextlib
 import io
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +28,9 @@ from doe_mpc_cvx.studies.config import study_from_dict
 from doe_mpc_cvx.studies.mpc import controller_kwargs
 from doe_mpc_cvx.studies.registry import STUDY_KINDS
 
-# its module fixture is built once: the whole file runs on one xdist worker (make test: --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("framework")
+# its module fixture is built once and the launcher (conftest) started once: the whole file runs on one xdist worker
+# with the other files of the group (make test: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("launcher")
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -162,20 +160,17 @@ def test_a_multi_study_writes_its_solve_times_to_timing_csv_only(first_runs):
     assert list(timing) == ["run", "solve_ms_median"] and list(timing["run"]) == list(summary["run"])
 
 
-def _run_in_subprocess(path: Path, out: Path) -> str:
-    env = os.environ | {"PYTHONHASHSEED": "random"}
-    result = subprocess.run([sys.executable, "-m", "doe_mpc_cvx", "run", str(path), "--out", str(out), "--quiet",
-                             "--jobs", "1"], capture_output=True, text=True, env=env, check=True, timeout=600)
-    return result.stdout
-
-
-def test_validation_cache_hits_in_a_new_process(first_runs, tmp_path):
-    """The cache the first run wrote (in this process) is hit by a new process with another hash seed."""
+def test_validation_cache_hits_in_a_new_process(first_runs, tmp_path, launcher):
+    """The cache the first run wrote (in this process) is hit by a new process with another hash seed (forked by
+    the launcher, conftest, which was started with ``PYTHONHASHSEED=random``)."""
     path, out = _copy_of_first_run(first_runs, "validation", tmp_path)
     table = pd.read_csv(out / "tiny_validation" / "summary.csv")
     n = len(table)
     assert f"{n} points computed, 0 from cache" in first_runs["validation"][2]
-    second = _run_in_subprocess(path, out)
+    program = launcher.start(tmp_path, ["run", str(path), "--out", str(out), "--quiet", "--jobs", "1"],
+                             module="doe_mpc_cvx")
+    code, (second, err) = program.wait(600), program.output()
+    assert code == 0, err
     assert f"0 points computed, {n} from cache" in second, second
     pd.testing.assert_frame_equal(pd.read_csv(out / "tiny_validation" / "summary.csv"), table)
 
