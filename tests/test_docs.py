@@ -90,8 +90,8 @@ def test_block_runs_as_printed(language: str, code: str, models: str, tmp_path: 
         script = tmp_path / "block.py"
         script.write_text(code, encoding="utf-8")
         program = request.getfixturevalue("launcher").start(tmp_path, [], script=script)
-        code, (out, err) = program.wait(TIMEOUT_S), program.output()
-        assert code == 0, f"exit {code}\n--- stdout\n{out}\n--- stderr\n{err}"
+        status, (out, err) = program.wait(TIMEOUT_S), program.output()
+        assert status == 0, f"exit {status}\n--- stdout\n{out}\n--- stderr\n{err}"
         return
     from doe_mpc_cvx.cli import main
 

@@ -4,7 +4,7 @@ Both backends solve the controller's one cvxpy problem: ``backend="cvxpy"`` by C
 :data:`doe_mpc_cvx.control.backends.CLARABEL_OPTIONS`, ``backend="daqp"`` through :class:`FastQp`. The paper
 experiment is driven by the fast path and the states it meets are re-solved by a cvxpy-backend controller of the
 same study.
-A cvxpy solve costs 8-30 ms, so in ``make test`` each run re-solves every PAPER_STRIDE-th state (25 states), at
+A cvxpy solve costs 8-30 ms, so in ``make test`` each run re-solves every PAPER_STRIDE-th state (24 or 25), at
 an offset of PAPER_STRIDE / 4 per run, so that together the four runs check every 16th sample index; ``make
 stress`` re-solves every state of the four runs. (DAQP's working set changes at a third to two thirds of these
 states: the plan alternates at the rate limit and shifts by a sample each step, so re-solving where it changes
@@ -26,7 +26,7 @@ from doe_mpc_cvx.control.backends import CLARABEL_OPTIONS, DaqpBackend
 from doe_mpc_cvx.control.fastqp import FastQp
 
 STRIDE = 32
-PAPER_STRIDE = 64  # the paper runs: 25 states each, every 16th sample index of the four together
+PAPER_STRIDE = 64  # the paper runs: 24 or 25 states each, every 16th sample index of the four together
 PAPER_RUNS = [("c", 0.06, None), ("c", 0.06, dmc.InputStep(70.0, -50.0)), ("V", 2.5e4, None),
               ("V", 2.5e4, dmc.InputStep(70.0, -50.0))]
 
