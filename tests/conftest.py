@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -60,6 +62,17 @@ def augmented_trajectory(disc, aug, u):
         xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ np.atleast_1d(u_dev[k])
         x = disc.Ad @ x + disc.Bd @ np.atleast_1d(u_dev[k])
     return np.array(states), np.array(outputs)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def python_ctrl_c():
+    """Ctrl-C raises ``KeyboardInterrupt`` in the test process, as in any Python program. An xdist worker starts
+    with SIGINT ignored, and a process it starts inherits that across exec: the command line then keeps ignoring the
+    interrupt a test sends it (``remembered_interrupts``), and the interrupt tests failed or passed by the order in
+    which a worker ran them."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 @pytest.fixture(scope="session")

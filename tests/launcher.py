@@ -33,11 +33,7 @@ PRELOAD = ("numpy", "scipy.linalg", "scipy.optimize", "scipy.signal", "cvxpy", "
 #: ``{"pid": pid, "exit": code}`` (a signal's ``-N`` as subprocess gives it). It ends when stdin closes and its
 #: programs have ended. No thread: a fork holds no lock another thread took.
 SERVER = r"""
-import atexit, importlib, json, os, runpy, select, signal, sys, threading, time, traceback
-# the signals of an interpreter started from a shell, whatever the test process blocked or ignored when it started
-# this one (both are inherited across exec): none blocked, Ctrl-C raises KeyboardInterrupt
-signal.pthread_sigmask(signal.SIG_SETMASK, [])
-signal.signal(signal.SIGINT, signal.default_int_handler)
+import atexit, importlib, json, os, runpy, select, sys, threading, time, traceback
 for name in json.loads(sys.argv[1]):
     importlib.import_module(name)
 
