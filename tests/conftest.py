@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -60,6 +62,28 @@ def augmented_trajectory(disc, aug, u):
         xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ np.atleast_1d(u_dev[k])
         x = disc.Ad @ x + disc.Bd @ np.atleast_1d(u_dev[k])
     return np.array(states), np.array(outputs)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def python_ctrl_c():
+    """Ctrl-C raises ``KeyboardInterrupt`` in the test process, as in any Python program. An xdist worker starts
+    with SIGINT ignored, and a process it starts inherits that across exec: the command line then keeps ignoring the
+    interrupt a test sends it (``remembered_interrupts``), and the interrupt tests failed or passed by the order in
+    which a worker ran them."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+@pytest.fixture(scope="session")
+def launcher():
+    """Fresh-process programs forked from one preloaded interpreter (tests/launcher.py), one per xdist worker; the
+    files that use it are in the xdist group ``launcher``, so that one worker runs them all and starts it once."""
+    from launcher import Launcher
+
+    forks = Launcher()
+    yield forks
+    forks.close()
 
 
 @pytest.fixture(scope="session")

@@ -1,8 +1,10 @@
 """Every code block of README.md and docs/*.md runs as printed.
 
-* A fenced ```python block is a complete program: it runs in a fresh interpreter (``sys.executable``) with a
+* A fenced ```python block is a complete program: it runs as ``__main__`` in a process of its own, with a
   temporary folder as working directory, single-threaded BLAS and the Agg backend of matplotlib, under a timeout,
-  and must exit 0.
+  and must exit 0. The process is forked from an interpreter (``sys.executable``) that has imported the libraries
+  and the package and run nothing else (tests/launcher.py): a block starts from an empty namespace and sees nothing
+  another block did, only the imports are not paid once per block.
 * A fenced ```yaml block that is a whole study file, i.e. a mapping with a top-level ``study:`` key (every study
   kind needs one; a fragment such as a single section or the keys of one run has none), is written to the temporary
   folder and checked with ``doe-mpc validate <file>`` in this process, with the temporary folder as working
@@ -16,10 +18,7 @@ One test per block, its id ``<file>:<line of the opening fence>``.
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -28,6 +27,7 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w*)\s*$")
+pytestmark = pytest.mark.xdist_group("launcher")  # one launcher per worker (conftest; make test: --dist loadgroup)
 TIMEOUT_S = 120  # generous for a loaded 2-core machine; each block takes a few seconds when quiet
 #: At least this many blocks of each language are collected, so that the test cannot pass by collecting nothing
 #: (a renamed file, a changed fence). Raise it when blocks are added.
@@ -83,21 +83,15 @@ def test_blocks_are_collected() -> None:
         assert len(found) >= minimum, f"only {len(found)} {language} blocks found in {[p.name for p in DOCS]}"
 
 
-def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = os.environ | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                        "MPLBACKEND": "Agg"}
-    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=TIMEOUT_S, check=False)
-
-
 @pytest.mark.parametrize(("language", "code", "models"), BLOCKS)
 def test_block_runs_as_printed(language: str, code: str, models: str, tmp_path: Path, request: pytest.FixtureRequest,
                                monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     if language == "python":
         script = tmp_path / "block.py"
         script.write_text(code, encoding="utf-8")
-        done = _run([str(script)], tmp_path)
-        assert done.returncode == 0, f"exit {done.returncode}\n--- stdout\n{done.stdout}\n--- stderr\n{done.stderr}"
+        program = request.getfixturevalue("launcher").start(tmp_path, [], script=script)
+        status, (out, err) = program.wait(TIMEOUT_S), program.output()
+        assert status == 0, f"exit {status}\n--- stdout\n{out}\n--- stderr\n{err}"
         return
     from doe_mpc_cvx.cli import main
 
