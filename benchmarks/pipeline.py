@@ -26,7 +26,10 @@ import pandas as pd
 
 OUT = Path("results/bench")
 STUDIES = sorted(Path("experiments").glob("*.yaml"))
-ENV = os.environ | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: One BLAS thread (the Makefile's setting) and Python's bytecode cache on, as on a user's machine: with
+#: PYTHONDONTWRITEBYTECODE set, every module edited since its cache was written compiles again at every start.
+ENV = {name: value for name, value in os.environ.items() if name != "PYTHONDONTWRITEBYTECODE"} | {
+    "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: A study file with one mistake in its schema: ``validate`` must refuse it before building any controller.
 SCHEMA_ERROR = "study: broken\ncontroller: {param: V, q_I: 1.0e+4, horizon: -5}\n"
 

@@ -1,6 +1,5 @@
 """The online session: a bench loop driven by hand against run_closed_loop, the applied input, limits, errors."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -327,7 +326,7 @@ def test_an_optimal_status_without_a_finite_solution_is_a_counted_failure(model,
     def solve(self, step_map, x):
         solution = original(self, step_map, x)
         if len(steps) == 5:  # every solve of step 5: DAQP's exit flag 1 (optimal) with a NaN solution
-            return dataclasses.replace(solution, ok=False, z=solution.z * np.nan)
+            return solution._replace(ok=False, z=solution.z * np.nan)
         return solution
 
     monkeypatch.setattr(FastQp, "solve_mapped", solve)
@@ -349,7 +348,7 @@ def test_a_failed_solve_without_the_output_limits_is_solved_again_with_them(mode
         if self is free:
             calls.append(1)
             if len(calls) == 5:
-                return dataclasses.replace(solution, ok=False, z=solution.z * np.nan)
+                return solution._replace(ok=False, z=solution.z * np.nan)
         return solution
 
     monkeypatch.setattr(FastQp, "solve_mapped", solve)

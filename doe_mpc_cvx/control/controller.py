@@ -19,10 +19,10 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from functools import partial
 from operator import attrgetter
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import cvxpy as cp
 import numpy as np
@@ -88,9 +88,9 @@ HESSIAN_COND_WARN = 1e10
 QP_COND_MAX = 1e14
 
 
-@dataclass(frozen=True)
-class MpcStep:
-    """The outcome of one QP solve: the planned increments (flat, step-major), the command and the solver's word.
+class MpcStep(NamedTuple):
+    """The outcome of one QP solve: the planned increments (flat, step-major), the command and the solver's word
+    (immutable, a named tuple: made at every step).
 
     ``status`` is typed (``status.kind``, ``status.detail``; ``str(status)`` is the text a result records); ``ok``
     is ``status.ok``. ``slack_max`` is the plan's largest output-limit slack in the outputs' display units

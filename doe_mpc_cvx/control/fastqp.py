@@ -36,13 +36,12 @@ the step times against cvxpy + Clarabel).
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import cvxpy as cp
 import daqp
@@ -98,8 +97,7 @@ class DenseQp:
     lower: np.ndarray
 
 
-@dataclass(frozen=True)
-class FastSolution:
+class FastSolution(NamedTuple):
     """The outcome of one :meth:`FastQp.solve`: cvxpy-style status, and the reduced primal solution ``z``
     (``param_vector``: the Parameter values it was solved at, where a variable's recovery needs them, else None)."""
 
@@ -391,7 +389,7 @@ class FastQp:
             return None
         _, lam, lower, upper = self._active
         z = np.where(lam > 0, upper[: self._n_z], np.where(lam < 0, lower[: self._n_z], solution.z))
-        return dataclasses.replace(solution, z=z)
+        return solution._replace(z=z)
 
     def _update_matrices(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, lower: np.ndarray,
                          upper: np.ndarray, guess: np.ndarray | None) -> str | None:
