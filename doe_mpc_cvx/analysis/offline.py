@@ -2,75 +2,66 @@
 
 Problem
 -------
-Over the whole experiment of ``N`` samples (1560 for the benchmark), in the units and weights of
+Over the whole experiment of ``N`` samples, in the units and weights of
 :class:`~doe_mpc_cvx.control.controller.DoeMpc` (tracking rows in ``y_scale`` units, information rows the relative,
 noise-whitened sensitivities ``theta_i S^-1 psi_i`` with ``S S' = Sigma``, by default one ``y_scale`` unit):
 
     J(u) = q_R sum_k |(y_k - ref_k) / y_scale|^2 + r sum_k |u_k - u_{k-1}|^2
            - q_I sum_k sum_i w_i |theta_i S^-1 psi_ik|^2,                                              (O1)
 
-with ``u_{-1} = u0`` the steady operating point, ``w_i`` the per-parameter weights of the trace criterion (ones by
-default) and the information term ``q_I tr(W M)`` of eq. (17) summed over the whole experiment. The bench limits
-(eq. 23) are hard constraints: ``u_min <= u_k + d_k <= u_max`` for the applied current, ``|u_k - u_{k-1}| <=
-du_dt_max dt`` for the command, and, unlike the online design's soft limits, ``y_min <= y_k <= y_max`` for every
-output limit given (a limit left out, None, is no constraint). ``d`` is a disturbance the offline optimiser knows
-in advance (an oracle): the result is a reference for what a design that knew it could reach, not something an
-online controller can achieve.
+with ``u_{-1} = u0`` the steady operating point, ``w_i`` the trace criterion's weights (ones by default) and the
+information term ``q_I tr(W M)`` of eq. (17) summed over the whole experiment. The bench limits (eq. 23) are hard
+constraints: ``u_min <= u_k + d_k <= u_max`` for the applied input, ``|u_k - u_{k-1}| <= du_dt_max dt`` for the
+command and, unlike the online design's soft limits, ``y_min <= y_k <= y_max`` for every output limit given. ``d``
+is a disturbance known in advance (an oracle): the result is a reference, not something an online controller can
+achieve.
 
 Method
 ------
 For a linear model, outputs and sensitivities are affine in the input (the ZOH dynamics of eqs. 7a-7d), so the
-tracking and move terms of (O1) are convex and the information term is concave. Its tangent at the current iterate
-``u^j`` (with ``z = theta S^-1 psi`` stacked over samples and parameters)
+tracking and move terms of (O1) are convex and the information term is concave. Its tangent at the iterate ``u^j``
+(``z = theta S^-1 psi`` stacked over samples and parameters)
 
     -q_I |z(u)|^2 <= -q_I |z(u^j)|^2 - 2 q_I z(u^j)' (z(u) - z(u^j))                                   (O2)
 
-is a majoriser of ``J``: replacing the concave term by it gives a convex QP whose minimiser ``u^{j+1}`` satisfies
-``J(u^{j+1}) <= J(u^j)`` (majorise-minimise, the convex-concave procedure). The iteration stops when ``J`` improves
-by less than ``tol`` relative, and is run from several starts (the benchmark, triangle waves at the rate limit with
-2 .. 6 reversals, and whatever the caller adds: an online design, the ceiling's best input); the best fixed point
-is kept. A start need not be admissible (the first QP's solution is); ``J`` is only recorded from it on. The
-fixed points are local: with little or no move penalty the optimal inputs are bang-bang in the rate, and which
-switching pattern the iteration ends in depends on the start. A path of larger move penalties first
-(``r_homotopy``: strictly convex, shorter steps) leads it, in practice, to better ones.
+majorises ``J``: with it in place of the concave term the QP's minimiser ``u^{j+1}`` has ``J(u^{j+1}) <= J(u^j)``
+(the convex-concave procedure). The iteration stops when ``J`` improves by less than ``tol`` relative and is run
+from several starts (the benchmark, triangle waves at the rate limit, whatever the caller adds); the best fixed
+point is kept. A start need not be admissible (the first QP's solution is). The fixed points are local: with
+little move penalty the optimal inputs are bang-bang in the rate and the switching pattern depends on the start; a
+path of larger move penalties first (``r_homotopy``) tends to lead to better ones.
 
 Sparse formulation: the states ``x`` and sensitivity states ``xi_i`` of every sample are variables, the exact ZOH
-dynamics are equality constraints (eqs. 7a, 7c) and the outputs and sensitivities linear maps of them (7b, 7d), so
-the QP has ``N (m + n (1 + P))`` variables and a banded structure instead of the dense ``N x N`` Hessian of the
-condensed form. States are scaled by their excursion over a ramp across the input range, so every variable is of
-order one. The tangent's coefficients ``-2 q_I w z(u^j)`` and the weights ``q_R`` and ``r`` are cvxpy Parameters:
-the problem is DPP (checked) and compiled once for every iteration, start and weight of a front. The limits are
-tightened by :data:`LIMIT_MARGIN` of their range (a one-sided output limit: of one ``y_scale`` unit) so that the
-interior-point solution, after an exact projection of the input on the amplitude and rate limits, satisfies every
-limit exactly.
+dynamics equality constraints (eqs. 7a, 7c) and the outputs and sensitivities linear maps of them (7b, 7d): ``N (m
++ n (1 + P))`` variables in a banded structure instead of the condensed form's dense ``N x N`` Hessian. States are
+scaled by their excursion over a ramp across the input range. The tangent's coefficients and the weights are cvxpy
+Parameters, so the problem (DPP, checked) is compiled once for every iteration, start and weight of a front. The
+limits are tightened by :data:`LIMIT_MARGIN` of their range (a one-sided output limit: of one ``y_scale`` unit), so
+that the interior-point solution, projected exactly on the input limits, keeps every limit.
 
 Epsilon-constraint form
 -----------------------
-A front is also traced by keeping the tracking as a constraint instead of a weight:
+A front is also traced with the tracking as a constraint instead of a weight:
 
     minimise r sum_k |u_k - u_{k-1}|^2 - q_I sum_k sum_i w_i |z_ik|^2
     subject to sum_k |(y_k - ref_k) / y_scale|^2 <= N p eps^2 and the limits of (O1),                  (O3)
 
-i.e. the most information at a tracking RMSE (over all ``p`` outputs, in ``y_scale`` units) of at most ``eps``.
-The same tangent (O2) makes every step a convex problem (a linear objective plus the move term over the limits and
-the ball of the budget), so the iteration is again monotone, and with ``r = 0`` monotone in the information. The
-budget is a Parameter of the compiled problem, so one compilation serves every ``eps`` of a front. A start need
-not satisfy the budget: the first step's solution does. Both forms share their fixed points: a fixed point of
-(O1) with tracking ``T`` is one of (O3) at ``N p eps^2 = T`` with the same ``q_I`` and ``r`` (its multiplier of
-the budget is ``q_R``).
+the most information at a tracking RMSE (over all ``p`` outputs, ``y_scale`` units) of at most ``eps``. The same
+tangent (O2) makes every step convex, so the iteration is again monotone (with ``r = 0``, in the information). The
+budget is a Parameter, so one compilation serves every ``eps`` of a front; a start need not satisfy it. A fixed
+point of (O1) with tracking ``T`` is one of (O3) at ``N p eps^2 = T`` with the same ``q_I`` and ``r`` (its
+budget's multiplier is ``q_R``).
 
 D-optimal design
 ----------------
-For several parameters the D-criterion replaces the information term of (O1) or (O3) by ``q_I log det M(u)``,
-``M = sum_k z_k z_k'`` (P x P). It is not concave in ``u``, and its tangent is no majoriser; instead an outer
-iteration fixes ``W_j = M(u^j)^{-1}`` and runs the majorise-minimise iteration (O2) of the trace criterion
-``q_I tr(W_j M(u))`` (tangent coefficients ``-2 q_I W_j z(u^j)``) to its fixed point ``u^{j+1}``.
+For several parameters the D-criterion replaces the information term by ``q_I log det M(u)``, ``M = sum_k z_k
+z_k'`` (P x P). It is not concave in ``u`` and its tangent is no majoriser; an outer iteration fixes ``W_j =
+M(u^j)^{-1}`` and runs (O2) of the trace criterion ``q_I tr(W_j M(u))`` to its fixed point ``u^{j+1}``. Since
 
     d/du log det M(u) = tr(M(u)^{-1} dM/du),                                                           (O4)
 
-so a fixed point of the outer iteration (``u`` optimal for the trace criterion weighted by its own ``M^{-1}``) is
-a stationary point of the D-criterion. The outer iteration is not monotone in general: the iterate with the best
-exact criterion is kept, and it stops when that improves by less than ``tol``.
+a fixed point of the outer iteration is a stationary point of the D-criterion. The outer iteration need not be
+monotone: the iterate with the best exact criterion is kept, and it stops when that improves by less than ``tol``.
 
 The reported Fisher information is recomputed from the applied input with the exact sensitivity model
 (:func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`), never taken from the QP.
@@ -166,8 +157,7 @@ class OfflineProblem:
             Experiment length (default the reference's; a shorter reference holds its last value).
         limits, sigma, y_scale, dt
             As in :class:`~doe_mpc_cvx.control.controller.DoeMpc`: default the model's limits, one ``y_scale``
-            unit of noise, the model's ``output_scale``, the model's sample time (``ModelInfo.sample_time_s``; 0.1 s
-            for the cathode).
+            unit of noise, the model's ``output_scale`` and sample time.
         disturbance
             An :class:`~doe_mpc_cvx.control.closed_loop.InputStep` (or an (N, m) array) added to the command, known
             in advance; the applied input ``u_cmd + d`` must stay within the amplitude limits.
@@ -405,41 +395,28 @@ class OfflineDesign:
 
     Attributes
     ----------
-    u
-        Applied input ``u_cmd + d``, shape (N, m), or (N,) for one input: what the plant sees; within every
-        limit.
-    u_cmd
-        The command (rate-limited), same shape.
+    u, u_cmd
+        Applied input ``u_cmd + d`` (within every limit) and the command, (N, m), or (N,) for one input.
     fisher
         Exact Fisher information of ``u`` (:func:`~doe_mpc_cvx.maths.sensitivity.fisher_information`, sigma = 1 output
-        unit, as ``ClosedLoopResult.fisher``); several parameters: ``sum_i w_i theta_i^2 FIM_ii``, the relative
-        trace criterion at that sigma.
+        unit, as ``ClosedLoopResult.fisher``); several parameters: ``sum_i w_i theta_i^2 FIM_ii``.
     fim
         The exact (absolute) Fisher-information matrix (P, P) of ``u`` at sigma = 1 output unit.
-    predicted_fim
-        The relative, whitened information ``sum_k z_k z_k'`` predicted by the last QP (a consistency check with
-        ``fisher_information(..., sigma, relative=True)``).
-    relative_fim
-        The same ``M``, exact (recomputed from ``u``): the matrix of the D-criterion and of :attr:`logdet`.
+    predicted_fim, relative_fim
+        The relative, whitened information ``M = sum_k z_k z_k'`` predicted by the last QP, and the same recomputed
+        exactly from ``u`` (the matrix of the D-criterion and of :attr:`logdet`).
     y
         Exact outputs (N, p) of ``u``.
-    tracking_rmse
-        Root-mean-square tracking error per output, in output units (Pa for the cathode).
-    tracking_rmse_scaled
-        The same over all outputs in ``y_scale`` units (kPa for the cathode).
+    tracking_rmse, tracking_rmse_scaled
+        Tracking RMSE per output in output units, and over all outputs in ``y_scale`` units.
     objective
-        ``J`` of (O1), or of (O3) (no tracking term), after each majorise-minimise iteration of the best start
-        (non-increasing); for the D-criterion ``J_D`` (information term ``q_I log det M``) of each outer iterate.
-    start
-        Name of the start that gave the best fixed point.
-    iterations
-        QPs solved from that start (every stage of ``r_homotopy``, every inner iteration of D).
-    converged
-        Whether that start's iteration stopped by ``tol`` rather than at ``max_iter``.
-    max_rmse
-        The budget of (O3) (``y_scale`` units), None for the weighted form (O1).
-    criterion
-        ``"trace"`` or ``"D"``.
+        ``J`` of (O1) or (O3) after each iteration of the best start (non-increasing); for the D-criterion ``J_D``
+        (information term ``q_I log det M``) of each outer iterate.
+    start, iterations, converged
+        The start that gave the best fixed point, the QPs solved from it (every stage, every inner iteration of D)
+        and whether its iteration stopped by ``tol`` rather than at ``max_iter``.
+    max_rmse, criterion
+        The budget of (O3) (None for (O1)); ``"trace"`` or ``"D"``.
     starts
         Final ``J`` of every start tried.
     """
@@ -613,42 +590,38 @@ def offline_optimum(
 ) -> OfflineDesign:
     """The best experiment over the whole horizon for (O1) or (O3), by majorise-minimise from several starts.
 
-    Two forms: the weighted one (O1), ``q_R`` given, and the epsilon-constraint one (O3), ``max_rmse`` given: the
-    most information at a tracking RMSE of at most ``max_rmse``, with ``r |Delta u|^2 - q_I info`` as objective.
-    ``q_R`` has no role in (O3) and is refused there, so a call says which form it means.
+    The weighted form (O1) takes ``q_R``; the epsilon-constraint form (O3) takes ``max_rmse`` and refuses ``q_R``
+    (it has no role there), so a call says which form it means.
 
     Parameters
     ----------
     model
-        A linear grey-box model at the parameter values where the information is evaluated (its own names and
-        units; nonlinear models are refused: their outputs are not affine in the input).
+        A linear grey-box model at the parameter values where the information is evaluated (a nonlinear one is
+        refused: its outputs are not affine in the input).
     param
         Parameter name(s) whose (relative) information enters the criterion.
     q_R, q_I, r
-        The weights of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: tracking per (y_scale unit)^2 (only in the
-        weighted form), information, and the move penalty per (input unit)^2 in absolute units (any ``r >= 0``; no
-        convexity condition). In (O3) only the ratio ``r / q_I`` matters; ``r = 0`` is the plain most information.
+        The weights of :class:`~doe_mpc_cvx.control.controller.DoeMpc`: tracking per (y_scale unit)^2 (weighted form
+        only), information, and the move penalty per (input unit)^2, absolute (any ``r >= 0``). In (O3) only ``r /
+        q_I`` matters.
     max_rmse
-        The budget of (O3): tracking RMSE over all outputs in ``y_scale`` units (kPa for the cathode; the measure of
-        :attr:`OfflineDesign.tracking_rmse_scaled`), kept exactly. Below the smallest reachable RMSE (the pure
-        tracking optimum, :meth:`MajoriserQp.smallest_rmse`) it raises ControllerError.
+        The budget of (O3): tracking RMSE over all outputs in ``y_scale`` units (the measure of
+        :attr:`OfflineDesign.tracking_rmse_scaled`), kept exactly; below the smallest reachable RMSE
+        (:meth:`MajoriserQp.smallest_rmse`) a ControllerError.
     criterion
         ``"trace"``: ``sum_i w_i |z_i|^2`` (eq. 17's ``tr(W M)`` with diagonal ``W``); ``"D"``: ``log det M``, by the
-        outer iteration of (O4) (several parameters; with one it is the trace criterion at a re-scaled ``q_I``).
+        outer iteration of (O4).
     starts
-        Named start commands (N,) or (N, m) (an online design's command, i.e. its applied input minus ``d``, the
-        ceiling's best input, ...); default :func:`default_starts` (the benchmark and triangle waves). They replace
-        the default, so a caller adds to it with ``{**default_starts(...), **extra}``. Starts need not be
-        admissible, nor within the budget of (O3).
+        Named start commands (N,) or (N, m) (e.g. an online design's applied input minus ``d``); default
+        :func:`default_starts`. They replace the default: add to it with ``{**default_starts(...), **extra}``. They
+        need not be admissible, nor within the budget of (O3).
     r_homotopy
-        Move penalties to pass through before ``r``: from every start the iteration runs with ``r_homotopy[0]``,
-        from its fixed point with the next, ..., and last with ``r``; same units as ``r``. A continuation (module
-        docstring): it tends to lead to a better fixed point, not guaranteed; the result is a fixed point of the
-        problem's own ``r`` either way.
+        Move penalties (units of ``r``) to pass through before ``r``: from every start the iteration runs with
+        ``r_homotopy[0]``, from its fixed point with the next, ..., last with ``r``. It tends to reach a better fixed
+        point of the problem's own ``r`` (module docstring), not guaranteed.
     tol, max_iter
         Stop when ``J`` improves by less than ``tol`` relative, or after ``max_iter`` QPs per start and stage (D:
-        the same for every inner iteration, and ``max_iter`` outer iterations); :attr:`OfflineDesign.converged`
-        tells which (for the last stage).
+        per inner iteration, and ``max_iter`` outer iterations); :attr:`OfflineDesign.converged` tells which.
     qp
         A compiled :class:`MajoriserQp` of the same problem, to reuse over a front: ``epsilon=True`` for (O3).
     **experiment
@@ -750,18 +723,14 @@ def offline_front(
     sequence of budgets, ``y_scale`` units): the grid ``max_rmse x r`` at one ``q_I``, every budget a value of the
     compiled QP's Parameter.
 
-    Columns ``param, q_I, r``, ``tracking_rmse_<unit>`` (the RMSE over all outputs in the display units of the
-    model's ``ModelInfo``, ``y / output_scale``, named after their unit when the outputs share one, as the slack
-    column of :meth:`~doe_mpc_cvx.control.result.ClosedLoopResult.to_frame`: ``tracking_rmse_kpa`` for the
-    cathode, ``tracking_rmse_display`` where the outputs' units differ), ``fisher``, ``fisher_benchmark``,
-    ``fisher_gain_pct`` (against ``benchmark``, under the same disturbance, clipped to the amplitude limits),
-    ``start``, ``iterations``, ``converged`` and ``max_rmse`` (NaN in the weighted form).
-    ``benchmark`` defaults to the polarization curve for the cathode; any other model needs one, and it must carry
-    information about ``param``. With ``continuation`` the best input of the previous point (grid order: ``q_I``
-    or ``max_rmse`` outer, ``r`` inner) is an extra start of the next; in (O3) the previous optimum is within
-    every larger budget, so increasing budgets continue best. ``options`` are the keywords of
-    :func:`offline_optimum` (reference, n_steps, limits, sigma, y_scale, dt, disturbance, weights, starts, tol,
-    max_iter).
+    Columns ``param, q_I, r``, ``tracking_rmse_<unit>`` (over all outputs in ``y / output_scale``, named as the
+    slack column of :meth:`~doe_mpc_cvx.control.result.ClosedLoopResult.to_frame`: ``tracking_rmse_kpa`` for the
+    cathode), ``fisher``, ``fisher_benchmark``, ``fisher_gain_pct`` (against ``benchmark`` under the same
+    disturbance, clipped to the amplitude limits), ``start``, ``iterations``, ``converged`` and ``max_rmse`` (NaN
+    in the weighted form). ``benchmark`` defaults to the cathode's polarization curve; any other model needs one
+    that carries information about ``param``. With ``continuation`` the best input of the previous point (``q_I``
+    or ``max_rmse`` outer, ``r`` inner) is an extra start of the next (in (O3) it lies within every larger
+    budget). ``options`` are the other keywords of :func:`offline_optimum`.
     """
     if benchmark is None and not isinstance(model, CathodeModel):
         raise SignalError(f"offline_front compares with a benchmark experiment: give benchmark= (an input sequence "
