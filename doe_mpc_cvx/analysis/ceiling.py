@@ -7,16 +7,16 @@ admissible polytope (the bench limits of eq. 23)
 
     P = { u : u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= r  (k = 0 .. N-1, u_{-1} = u0) },   r = du_dt_max dt.
 
-The output limits are left out: ``P`` is then a relaxation, so the ceiling stays an upper bound (but see
-``output_limits=True`` below).
+Without the output limits ``P`` is a relaxation, so the ceiling stays an upper bound (``output_limits=True``:
+below).
 
 For one parameter, the total output sensitivity is affine in ``u`` (:mod:`doe_mpc_cvx.maths.responses`):
 
     psi_k(u) = psi0 + sum_{i=0}^{k-1} g_i (u_{k-1-i} - u0),         k = 1 .. N,                      (C1)
 
 with ``g_i`` the sensitivity impulse response. The Fisher information ``FI(u) = sum_k psi_k(u)^2 / sigma^2``
-(eq. 5) is a convex quadratic, so its maximum over ``P`` is attained at a vertex; maximising a convex function over
-a polytope is NP-hard in general, hence an upper bound and an achievable design.
+(eq. 5) is a convex quadratic, so its maximum over ``P`` is at a vertex; maximising a convex function over a
+polytope is NP-hard in general, hence an upper bound and an achievable design.
 
 Upper bound (the ceiling)
 -------------------------
@@ -29,15 +29,15 @@ of an affine function on an interval peaks at an end). So the ceiling is
 two linear programs per sample. They are made cheap by three exact structural facts:
 
 * *Window with a rigorous tail.* ``g_i`` decays geometrically (the plant is stable), so split (C1) at a window
-  ``W``: the last ``W`` inputs enter the LP, and the older ones contribute at most
-  ``tau_k = sum_{i=W}^{k-1} |g_i| max(u_max - u0, u0 - u_min)`` in magnitude. ``M_k`` is bounded by the window LP's
-  maximum plus ``tau_k`` (``m_k`` by its minimum minus ``tau_k``), so (C2) stays a valid upper bound for any ``W``;
-  ``W`` is chosen so that ``tau`` is below ``1e-9`` of the total (the bound is then tight to that accuracy).
-* *Projection of a chain.* The constraints of ``P`` only couple consecutive samples, so the projection of ``P`` on
-  the window ``(u_s .. u_{k-1})`` is the window's own chain constraints plus ``u_s`` in its reachable interval
-  ``[max(u_min, u0 - r (s+1)), min(u_max, u0 + r (s+1))]``. The window LP is therefore exact, it only depends on
-  the window length and that interval, and once the interval covers ``[u_min, u_max]`` every later sample has the
-  same LP: about ``W + (u_max - u_min) / r`` distinct LPs of at most ``W`` variables.
+  ``W``: the last ``W`` inputs enter the LP, the older ones contribute at most ``tau_k = sum_{i=W}^{k-1} |g_i|
+  max(u_max - u0, u0 - u_min)`` in magnitude. ``M_k`` is bounded by the window LP's maximum plus ``tau_k`` (``m_k``
+  by its minimum minus ``tau_k``), a valid bound for any ``W``; ``W`` is chosen so that ``tau`` is below
+  :data:`WINDOW_TAIL_TOL` of the total.
+* *Projection of a chain.* The constraints of ``P`` couple consecutive samples only, so the projection of ``P`` on
+  the window ``(u_s .. u_{k-1})`` is the window's chain constraints plus ``u_s`` in its reachable interval
+  ``[max(u_min, u0 - r (s+1)), min(u_max, u0 + r (s+1))]``: the window LP is exact and depends only on the window
+  length and that interval, which covers ``[u_min, u_max]`` from some sample on: about ``W + (u_max - u_min) / r``
+  distinct LPs of at most ``W`` variables.
 * *One dynamic program for all of them.* Each is a chain LP: ``max w'v`` over ``v_0 in [a, b]``,
   ``lo <= v_t <= hi``, ``|v_t - v_{t-1}| <= r`` (``lo, hi = u_min, u_max``, ``[a, b]`` inside). The backward
   recursion on the value functions
@@ -54,10 +54,9 @@ two linear programs per sample. They are made cheap by three exact structural fa
   recursion over the full window are the value functions of every window length: two recursions of ``W`` steps
   (``w`` for ``M_k``, ``-w`` for ``m_k``) answer all the LPs.
 
-If ``g`` has one sign (the nozzle coefficient ``c`` of the cathode: more current, more pressure, more information),
-the componentwise largest admissible input (a ramp at the rate limit to ``u_max``) maximises every ``psi_k`` at
-once, and the smallest one minimises every ``psi_k``; the bound is then attained whenever one side gives the larger
-square at every sample, and the best design below meets it.
+If ``g`` has one sign (the cathode's ``c``), the ramp at the rate limit to ``u_max`` maximises every ``psi_k`` at
+once and the ramp to ``u_min`` minimises them; the bound is then attained whenever one side gives the larger square
+at every sample, and the best design below meets it.
 
 With the output limits (``output_limits=True``)
 -----------------------------------------------
@@ -67,37 +66,33 @@ The output is affine in the input too, ``y_j(u) = y0 + sum_{i<j} h_i (u_{j-1-i} 
 the pre-window inputs replaced by its interval ``[lo_j, hi_j]``, ``lo_j = sum_{i >= j - s} min(h_i a, h_i b)``
 (``a, b = u_min - u0, u_max - u0``; summed to the end of the experiment, a superset), i.e. ``y_min - hi_j <=
 y0 + window part <= y_max - lo_j``. Dropping the later outputs and enlarging the earlier ones' constraints only
-relaxes the problem, so the per-sample maxima and the ceiling (C2) stay rigorous upper bounds under the output
-limits (:func:`sensitivity_bounds`, LPs solved by HiGHS). Where the limits are implied this ceiling equals
-the one above.
+relaxes the problem, so the ceiling (C2) stays a rigorous upper bound under the output limits
+(:func:`sensitivity_bounds`, LPs solved by HiGHS).
 
 The best design found then has to keep the output limits: successive linearisation as below from the same starts
-plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`, 1 .. 6 reversals),
-keeping the designs that respect the output limits; a design that beats all of those but violates them is refined
-by the offline majorise-minimise iteration with ``q_R = r = 0`` (:mod:`doe_mpc_cvx.analysis.offline`: the tangent
-LP with the output limits as hard constraints), which makes it admissible.
+plus triangle waves at the rate limit (:func:`~doe_mpc_cvx.analysis.offline.triangle_wave`), keeping the designs
+within the output limits; a better one that violates them is refined by the offline majorise-minimise iteration
+with ``q_R = r = 0`` and the output limits as hard constraints (:mod:`doe_mpc_cvx.analysis.offline`).
 
 Under an input disturbance
 --------------------------
 An input disturbance ``d`` unknown to the design (the paper's -50 A step) is added to the command and the plant
-applies ``a = clip(u + d, u_min, u_max)``. Where ``d`` is constant the applied input keeps the rate limit (the clip
-is 1-Lipschitz), and it always keeps the amplitude limits; where ``d`` changes, ``a`` may jump. So the applied
-inputs lie in the chain polytope cut at every change of ``d``: each piece a chain of its own, the first input of a
-piece after a change anywhere in ``[u_min, u_max]``. Over a product of chains a linear function's maximum is the
-sum of the chains' maxima, so each per-sample bound is the suffix value of (C3) for the last piece plus one chain
-LP per earlier piece in the window: a valid (relaxed) ceiling for every disturbed experiment. Without it an
-undisturbed ceiling is no bound for a disturbed experiment: a step carries information no rate-limited input has.
+applies ``a = clip(u + d, u_min, u_max)``. Where ``d`` is constant ``a`` keeps the rate limit (the clip is
+1-Lipschitz); where ``d`` changes, ``a`` may jump. So the applied inputs lie in the chain polytope cut at every
+change of ``d``, the first input of each piece anywhere in ``[u_min, u_max]``. A linear function's maximum over a
+product of chains is the sum of the chains' maxima, so each per-sample bound is the suffix value of (C3) for the
+last piece plus one chain LP per earlier piece in the window. The undisturbed ceiling is no bound for a disturbed
+experiment: a step carries information no rate-limited input has.
 
 Lower bound (the best design found)
 -----------------------------------
 Successive linearisation: from a start ``u^0`` in ``P``, ``u^{j+1} = argmax_{u in P} grad FI(u^j)' u`` (a chain
 LP of ``N`` variables, solved by (C3); ``grad FI = 2 G' psi / sigma^2``). Convexity gives ``FI(u^{j+1}) >= FI(u^j)
-+ grad'(u^{j+1} - u^j) >= FI(u^j)``, so the information never decreases; iterations stop when it stalls (a step
-is only taken if it raises the information). Gradient entries below :data:`GRADIENT_ROUNDOFF` of the largest are
-set to 0: they are round-off, and their signs would otherwise choose among nearly tied vertices (the best design
-found would change with the last bits of ``g``); at 0 the recursion's tie-break (leftmost maximisers) chooses.
-Run from several starts (the benchmark, designed experiments, ramps to either limit, random admissible inputs),
-the best result is an admissible experiment: ``FI(best) <= max_P FI <= FI_ceil``.
++ grad'(u^{j+1} - u^j) >= FI(u^j)``; a step is taken only if it raises the information. Gradient entries below
+:data:`GRADIENT_ROUNDOFF` of the largest are round-off and set to 0, so that their signs do not choose among nearly
+tied vertices (the recursion's tie-break, leftmost maximisers, does). Run from several starts (the benchmark,
+designed experiments, ramps to either limit, random admissible inputs), the best result is an admissible
+experiment: ``FI(best) <= max_P FI <= FI_ceil``.
 """
 
 from __future__ import annotations
@@ -117,8 +112,7 @@ from .offline import offline_optimum, triangle_wave
 
 #: Relative size of the neglected tail ``tau`` when the window is chosen automatically.
 WINDOW_TAIL_TOL = 1e-9
-#: Gradient entries of the successive linearisation below this fraction of the largest are round-off and set to 0
-#: (module docstring).
+#: Gradient entries of the successive linearisation below this fraction of the largest are set to 0 (round-off).
 GRADIENT_ROUNDOFF = 1e-12
 #: Reversals of the triangle waves the best design under output limits starts from.
 TRIANGLE_REVERSALS = (1, 2, 3, 4, 5, 6)
@@ -492,17 +486,14 @@ def information_ceiling(
     dt
         Sample time, s (default the model's own, ``model.info.sample_time_s``).
     output_limits
-        False (default): the amplitude and rate limits only (a relaxation when the output limits bind).
-        True: the output limits ``y_min, y_max`` are constraints of every window LP too (HiGHS), and the best
-        design found keeps them (triangle-wave starts and an offline refinement, module docstring). A limit not
-        given (None) is no constraint; with neither given the LPs are the chain LPs of ``output_limits=False``,
-        which (C3) solves exactly, and the result is that ceiling (its ``output_limits`` False).
+        False (default): the amplitude and rate limits only (a relaxation when the output limits bind). True: the
+        output limits given are constraints of every window LP too (HiGHS), and the best design found keeps them
+        (module docstring); with neither limit given the result is the ceiling of ``output_limits=False``.
     disturbance
         An input disturbance unknown to the design, added to every command (an
-        :class:`~doe_mpc_cvx.control.closed_loop.InputStep`, or any object with ``values(n_steps, dt)``, or an
-        (N,) array): the ceiling then bounds the information of the applied input ``clip(u + d, u_min, u_max)`` of
-        every admissible command ``u``, and ``best`` is the best applied start (no linearisation through the clip).
-        The undisturbed ceiling does not bound a disturbed experiment (module docstring).
+        :class:`~doe_mpc_cvx.control.closed_loop.InputStep`, any object with ``values(n_steps, dt)``, or an (N,)
+        array): the ceiling then bounds the information of the applied input ``clip(u + d, u_min, u_max)`` of
+        every admissible command, and ``best`` is the best applied start (no linearisation through the clip).
     """
     affine = SensitivityAffine.from_model(model, param, n_steps, dt)
     dt = affine.dt
