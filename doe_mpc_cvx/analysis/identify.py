@@ -11,28 +11,23 @@ estimate is the nonlinear least-squares solution
 
 all outputs stacked (:func:`~doe_mpc_cvx.maths.sensitivity.noise_whitener`), computed by
 :func:`scipy.optimize.least_squares` (:data:`FIT_TOLERANCE`) with the exact Jacobian ``dr_k/dtheta = S^-1 Psi_k``
-(the total output sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref`` so that every
-parameter is of order one. A linear model's outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d, by
-:func:`~doe_mpc_cvx.maths.responses.impulse_responses`, any number of inputs and outputs); a nonlinear model's are
-those of its nonlinear equations, the sensitivities propagated through the integrator
-(:func:`~doe_mpc_cvx.maths.sensitivity.output_sensitivities`), never its linearisation.
+(the total output sensitivities of eq. 7d), in the relative coordinates ``theta / theta_ref``. A linear model's
+outputs and sensitivities are its exact ZOH responses (eqs. 7a-7d); a nonlinear model's those of its nonlinear
+equations, the sensitivities propagated through the integrator, never its linearisation.
 
-For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance is
-``s^2 (J' J)^-1`` with ``J`` the Jacobian of the whitened residuals at the estimate: ``J' J`` is the Fisher
-information ``FIM = sum_k Psi_k' Sigma^-1 Psi_k`` (eq. 5) there, and ``s^2 = 1`` when ``sigma`` is the true noise
-level. With ``sigma=None`` the noise level is unknown: the residuals are left in output units and
-``s^2 = RSS / (N p - P)`` estimates a common variance. Each :class:`Fit` reports this covariance and its standard
-errors, so one experiment on the bench gives its uncertainty; a direction of the parameters that the data do not
-see (``J' J`` singular) gets an infinite standard error instead of an exception.
+For Gaussian noise this is the maximum-likelihood estimate, and to first order its covariance is ``s^2 (J' J)^-1``
+with ``J`` the Jacobian of the whitened residuals at the estimate: ``J' J`` is the Fisher information ``FIM = sum_k
+Psi_k' Sigma^-1 Psi_k`` (eq. 5) there, and ``s^2 = 1`` when ``sigma`` is the true noise level. With ``sigma=None``
+the noise level is unknown: the residuals stay in output units and ``s^2 = RSS / (N p - P)``. Each :class:`Fit`
+reports this covariance and its standard errors; a direction of the parameters that the data do not see (``J' J``
+singular) gets an infinite standard error instead of an exception.
 
 :func:`monte_carlo` repeats the fit for ``M`` noise realisations: the empirical standard deviation of the estimates
-should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))`` at the truth and the mean reported standard error, and a
-design that raises the Fisher information of a parameter should shrink its empirical spread by ``sqrt`` of the
-information ratio. Realisation ``j`` draws its noise and its perturbed initial guess from
-``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on how the work is split; chunks of realisations
-run in parallel on local cores (:func:`~doe_mpc_cvx.workers.worker_pool`), and each finished chunk (estimates and
-standard errors) goes to the caller's :class:`ChunkStore` (a study's cache,
-:class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`), so an interrupted study resumes where it stopped.
+should match the Cramer-Rao bound ``sqrt(diag(FIM^-1))`` and the mean reported standard error, and a design that
+raises a parameter's Fisher information should shrink its spread by ``sqrt`` of the information ratio. Realisation
+``j`` draws its noise and initial guess from ``SeedSequence(seed, spawn_key=(j,))``, so results do not depend on
+how the work is split; chunks run in parallel (:func:`~doe_mpc_cvx.workers.worker_pool`), and each finished chunk
+goes to the caller's :class:`ChunkStore` (a study's cache), so an interrupted study resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -192,8 +187,7 @@ def fit_output_error(
     Parameters
     ----------
     model
-        Model structure, linear or nonlinear, of any number of inputs and outputs; its other fields (temperature,
-        operating current, start state, ...) are taken as known.
+        Model structure, linear or nonlinear; its other fields (operating point, start state, ...) are known.
     u
         Applied input ``u_0 .. u_{N-1}`` (absolute), shape (N,) for one input or (N, m), the experiment starting
         at the model's start state.
@@ -205,11 +199,11 @@ def fit_output_error(
         Parameters to estimate; default all of the model's.
     sigma
         Output noise in output units: one standard deviation for every output, one per output, or the (p, p)
-        covariance. It weighs the outputs against each other (a scalar does not change the estimate) and, as the
-        true noise level, sets the covariance ``(J' J)^-1``. None: the noise level is unknown, the estimate is that
-        of ``sigma=1`` and the covariance is scaled by the residual variance ``RSS / (N p - P)``.
+        covariance. It weighs the outputs against each other and, as the true noise level, sets the covariance
+        ``(J' J)^-1``. None: unknown, the estimate is that of ``sigma=1`` and the covariance is scaled by ``RSS /
+        (N p - P)``.
     dt
-        Sample time (s); default the model's own (``model.info.sample_time_s``).
+        Sample time; default the model's own.
     """
     names = tuple(model.param_names if params is None else params)
     dt = sample_time(model, dt)
@@ -422,33 +416,28 @@ def monte_carlo(
     Parameters
     ----------
     plant
-        The true plant, linear or nonlinear, of any number of inputs and outputs; its parameters are the truth and
-        the point where the Fisher information is evaluated.
+        The true plant, linear or nonlinear: its parameters are the truth, where the information is evaluated.
     u
         Applied input of the experiment (absolute), (N,) or (N, m), from the plant's start state.
     n_realisations
         Number ``M`` of noise realisations.
     sigma
-        Output noise in output units (Pa for the cathode): one standard deviation for every output, one per output,
-        or the (p, p) covariance. The call says what the bench's sensors give, there is no default; the fits take
-        it as known (their standard errors are those of :func:`fit_output_error` with this ``sigma``).
+        Output noise in output units (no default: what the bench's sensors give): one standard deviation for every
+        output, one per output, or the (p, p) covariance; the fits take it as known.
     seed
         Root seed; realisation ``j`` uses ``SeedSequence(seed, spawn_key=(j,))``.
-    params
-        Parameters to identify; default all of the plant's.
-    dt
-        Sample time (s); default the plant's own (``model.info.sample_time_s``).
+    params, dt
+        Parameters to identify (default all of the plant's) and sample time (default the plant's own).
     guess_spread
         Initial guesses are ``theta_true (1 + U(-guess_spread, guess_spread))`` per parameter.
     chunk_size, n_workers
         Realisations per task and worker processes (default: the local core count; 1 runs in this process).
     cache
         Where finished chunks are kept (:class:`ChunkStore`, e.g. a study's
-        :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`): the chunks it has are taken from it, the others are
-        fitted and stored one by one as they finish.
+        :class:`~doe_mpc_cvx.studies.cache.MonteCarloCache`): the chunks it has are read, the others stored as
+        they finish.
     executor
-        A pool to run the chunks on (e.g. one :func:`~doe_mpc_cvx.workers.worker_pool` shared by a whole
-        study); overrides ``n_workers``.
+        A pool to run the chunks on (e.g. one shared by a whole study); overrides ``n_workers``.
     """
     return monte_carlo_experiments([(plant, u)], n_realisations, sigma, seed, params, guess_spread, chunk_size,
                                    n_workers, cache, dt, executor)[0]
