@@ -7,22 +7,18 @@ A user describes the continuous-time model as plain numpy functions of the param
 * :meth:`GreyBoxModel.nonlinear`: ``dx/dt = f(x, u, theta)``, ``y = g(x, theta)`` and an input operating point
   ``u0``; the steady state ``x0`` is solved (Newton, from a guess) and the model is linearised there.
 
-Missing derivatives are computed by the **complex step** ``dF/dv = Im F(v + i h) / h``: it has no subtractive
-cancellation, so for real-analytic numpy code (``+ - * / **, sqrt, exp, log, sin..``; not ``abs``, ``maximum`` or
-comparisons on the variable) it is exact to machine precision with ``h = 1e-30``, needs no extra dependency and no
-change to the user's code. Automatic differentiation (jax, casadi) would force the user to write in its namespace.
-Second derivatives (only nonlinear models need them: the parameter derivative of the Jacobian) are central
-differences of exact complex-step first derivatives, about 1e-10 relative. :func:`check_derivatives` reports every
-derivative against central finite differences of the model itself.
+Missing derivatives are computed by the **complex step** ``dF/dv = Im F(v + i h) / h``: without subtractive
+cancellation it is exact to machine precision (``h = 1e-30``) for real-analytic numpy code (not ``abs``, ``maximum``
+or comparisons on the variable), with no extra dependency and no change to the user's code (automatic
+differentiation would force the user to write in its namespace). Second derivatives (nonlinear models: the
+parameter derivative of the Jacobian) are central differences of complex-step first derivatives.
+:func:`check_derivatives` reports every derivative against central differences of the model itself.
 
-Nonlinear plants are simulated by classical Runge-Kutta 4 with ``substeps`` steps per zero-order-hold interval; the
-output sensitivities of that simulation are exact derivatives of it (the complex step goes through the integrator).
-
-Every derivative is a set of evaluation *points*: the total derivative along the state sensitivities ``xi`` (P, n)
-is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per parameter ``i``; a Jacobian is one point per
-variable; a second derivative is two central-difference shifts of every such point. ``f`` and ``g`` are called once
-per point, or once per derivative on all its points as columns with ``vectorized=True`` (docs/method.md, "Nonlinear
-models").
+Nonlinear plants are simulated by Runge-Kutta 4 with ``substeps`` steps per zero-order-hold interval, the complex
+step going through the integrator. Every derivative is a set of evaluation *points* (the total derivative along
+the state sensitivities ``xi`` (P, n) is ``Im F(x + i h_i xi_i, u, theta + i h_i e_i) / h_i``, one point per
+parameter), evaluated one call per point, or one call per derivative with ``vectorized=True`` (docs/method.md,
+"Nonlinear models").
 """
 
 from __future__ import annotations
@@ -269,10 +265,9 @@ class GreyBoxModel:
         Parameters
         ----------
         f, g
-            Plain numpy functions of 1-D arrays ``x`` (n), ``u`` (m), ``theta`` (P); they must accept complex
-            arrays (see the module docstring). An output function of three arguments ``g(x, u, theta)`` has a
-            feedthrough: the sample at ``t_k`` sees the input held just before it, ``y_k = g(x_k, u_(k-1))``
-            (docs/method.md), as a bench that samples before it writes the next command does.
+            Plain numpy functions of 1-D arrays ``x`` (n), ``u`` (m), ``theta`` (P) that accept complex arrays. An
+            output function of three arguments ``g(x, u, theta)`` has a feedthrough: the sample at ``t_k`` sees the
+            input held just before it, ``y_k = g(x_k, u_(k-1))`` (docs/method.md).
         theta
             Nominal parameter values by name.
         u0
@@ -287,20 +282,16 @@ class GreyBoxModel:
             Runge-Kutta 4 steps per sample interval for the plant simulation.
         vectorized
             Declare that ``f`` and ``g`` also broadcast over a batch of points, one per column: ``x`` (n, B), ``u``
-            (m, B) and ``theta`` (P, B) give (n, B) and (p, B), column ``j`` equal to the call on column ``j`` (plain
-            elementwise numpy on the rows ``x[0]``, ``theta[1]``, .. does). Every derivative is then one call on all
-            its points (the same numbers to rounding). Checked here on a few random points; a :class:`ModelError`
-            if they differ.
+            (m, B) and ``theta`` (P, B) give (n, B) and (p, B), column ``j`` equal to the call on column ``j``. Every
+            derivative is then one call on all its points; checked here on a few random points.
         steady_state
-            True (default): start at the steady state of ``u0``. False: start at ``x0`` as given, with state
-            sensitivities zero (the start does not depend on the parameters): integrating states (a cell's state of
-            charge), batch and fed-batch processes, any start that is not at rest. The predictions are linearised
-            along the trajectory, which needs no steady state.
+            True (default): start at the steady state of ``u0``. False: start at ``x0`` as given, with zero state
+            sensitivities: integrating states, batch processes, any start not at rest (the predictions are
+            linearised along the trajectory, which needs no steady state).
 
-        The functions are checked here at the start point, each failure one :class:`ModelError` naming the
-        function: shapes, NaN or inf, derivatives that the complex step cannot see (``abs``, ``maximum``,
-        comparisons: checked against central differences), and, where ``info`` gives the sample time, one
-        integration step that explodes (raise ``substeps`` or shorten ``dt``).
+        The functions are checked at the start point, each failure one :class:`ModelError` naming the function:
+        shapes, NaN or inf, derivatives the complex step cannot see (against central differences) and, given the
+        sample time, one integration step that explodes.
         """
         names, values = _theta(theta)
         u0_arr = np.atleast_1d(np.asarray(u0, dtype=float))
@@ -520,14 +511,12 @@ class GreyBoxModel:
         Returns ``(A, B, C, D)`` and the stacked per-parameter ``(A_th, B_th, C_th, D_th)`` of the sensitivity model
         (eq. 4) linearised there: ``A_th,i = d/dx (f_x xi_i + f_theta_i)``, ``B_th,i = d/du (..)``,
         ``C_th,i = d/dx (g_x xi_i + g_theta_i)``, ``D_th,i = d/du (..)``; ``D`` and ``D_th`` are None for an output
-        function without the input. ``u`` is the input held over the interval that ends at ``x`` (the
-        feedthrough's). At the steady state with ``xi = dx0/dtheta`` these are the total
-        parameter derivatives of the deviation model; along a trajectory they give the velocity-form predictions
-        of successive linearisation.
+        function without the input. ``u`` is the input held over the interval that ends at ``x``. At the steady
+        state with ``xi = dx0/dtheta`` these are the total parameter derivatives of the deviation model; along a
+        trajectory they give the velocity-form predictions of successive linearisation.
 
-        ``A, B, C`` are complex steps in ``x`` and ``u``; the second derivatives are central differences in ``x``
-        and ``u`` of the complex-step directional derivatives ``f_x xi_i + f_theta_i``: for each parameter and
-        each shift one point, all of them (and the first-derivative points) one batch for ``f`` and one for ``g``.
+        ``A, B, C`` are complex steps in ``x`` and ``u``; the second derivatives central differences in ``x`` and
+        ``u`` of the complex-step directional derivatives ``f_x xi_i + f_theta_i``, all points one batch per function.
         """
         x, u, th = np.asarray(x, dtype=float), np.asarray(u, dtype=float), self.theta
         n, m, n_p = x.size, u.size, th.size
