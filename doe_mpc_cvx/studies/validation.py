@@ -3,33 +3,27 @@
 For every experiment (the polarization-curve benchmark, DOE MPC designs, classic excitations of
 :mod:`doe_mpc_cvx.maths.excitation`) of the benchmark's length and within the same limits, the study reports
 
-* the Fisher information of each parameter (eq. 5) with the pressure-noise ``sigma`` and the D-criterion
-  ``log det FIM``, the gain over the benchmark on the same plant, and *achieved / ceiling*: the information as a
-  fraction of the information ceiling of :mod:`doe_mpc_cvx.analysis.ceiling` (no admissible experiment can exceed 1);
-* the identification check of :mod:`doe_mpc_cvx.analysis.identify`: ``M`` noisy repetitions identified by output-error
-  least squares, empirical standard deviation and bias next to the Cramer-Rao bound, and the ratio of each
-  design's empirical spread to the benchmark's next to the factor its information predicts;
-* tracking (RMSE of the plant's pressure against the benchmark's pressure response on the same plant, kPa) and
-  the limits (largest amplitude or rate violation, pressure range);
+* the Fisher information of each parameter (eq. 5) with the pressure-noise ``sigma``, ``log det FIM``, the gain
+  over the benchmark on the same plant and *achieved / ceiling* (:mod:`doe_mpc_cvx.analysis.ceiling`: no
+  admissible experiment exceeds 1);
+* the identification check of :mod:`doe_mpc_cvx.analysis.identify`: ``M`` noisy repetitions identified by
+  output-error least squares, empirical spread and bias next to the Cramer-Rao bound, and each design's spread
+  relative to the benchmark's next to the factor its information predicts;
+* tracking (RMSE against the benchmark's pressure response on the same plant, kPa) and the limits;
 * plant-model mismatch: a DOE design built on the nominal guess run on a plant whose parameters differ, next to
-  the oracle design (controller built on the true plant) and an adaptive design that re-estimates ``(c, V)`` from
-  the noisy data every ``update_every_s`` and re-targets its controller (:func:`run_adaptive`).
+  the oracle design (built on the true plant) and an adaptive one that re-estimates the parameters every
+  ``update_every_s`` and re-targets its controller (:func:`run_adaptive`).
 
-A study of another model kind (:class:`~doe_mpc_cvx.studies.validation_config.ModelValidationConfig`, a kind
-registered with :func:`~doe_mpc_cvx.models.registry.register_model` or built in) reports the same for the
-parameters it identifies, in the model's units and time unit and with its names in the columns (``fisher_tau``,
-``tracking_rmse_T``), its benchmark the study's random steps or PRBS, and beside the spread and the CRB the mean
-standard error the fits reported (``std_error_<p>_rel_pct``). The ceiling needs one input, one output and a linear
-model (the sensitivity affine in the input); for any other model its columns are left out and ``summary.md`` says
-why. A registered model's functions need not pickle: its tasks reach the workers with every plant replaced by its
-place in the study, and a worker rebuilds the study from its configuration once (:class:`_ByRecipe`).
+A study of another model kind (:class:`~doe_mpc_cvx.studies.validation_config.ModelValidationConfig`) reports the
+same in the model's units and names (``fisher_tau``, ``tracking_rmse_T``), against the study's random steps or
+PRBS, with the fits' mean standard error beside the spread (``std_error_<p>_rel_pct``). The ceiling needs one
+input, one output and a linear model; otherwise its columns are left out and ``summary.md`` says why. A registered
+model's functions need not pickle: its tasks reach the workers with every plant replaced by its place in the study,
+which a worker rebuilds from the configuration once (:class:`_ByRecipe`).
 
-The closed loops, then the ceilings and the Monte Carlo chunks of all experiments, run on one pool of worker
-processes (``monte_carlo.workers``); every result is independent of the worker count.
-
-Experiments are undisturbed (the input disturbance of the paper study is not admissible: it is an unrate-limited
-step), so every applied current lies in the admissible polytope and the ceiling applies. The DOE closed loop runs
-on noise-free measurements; the Monte Carlo adds noise to the pressure of the resulting fixed experiment.
+The closed loops, ceilings and Monte Carlo chunks run on one pool (``monte_carlo.workers``); no result depends on
+the worker count. Experiments are undisturbed (an unrate-limited input step is not admissible), so the ceiling
+applies. The DOE closed loop runs on noise-free measurements; the Monte Carlo adds noise to the fixed experiment.
 
 Entry points: :func:`validation_from_dict` and :func:`run_validation`, registered as the ``validation`` study kind.
 """
@@ -148,13 +142,11 @@ def run_adaptive(
     """DOE MPC that re-estimates ``params`` (the cathode's ``(c, V)``) from noisy outputs every ``update_every_s``
     (the model's time unit) and re-targets itself.
 
-    The controller starts from ``model`` (the guess) and runs on ``plant``; its measurements for control are
-    noise-free as in :func:`run_closed_loop`, while the estimator sees the outputs plus ``N(0, sigma^2)`` noise
-    (one standard deviation, or one per output) drawn from ``seed``; ``dt`` is the fits' sample time (default the
-    model's). At every update the outputs so far are fitted by output-error least squares from the current guess
-    and the controller is re-targeted to the estimate (:meth:`DoeMpc.retarget`: the steps of a controller built on
-    it, without a new compilation); an estimate that the model (a value out of its range) or the controller (no
-    sensitivity left) refuses is not taken up.
+    The controller starts from ``model`` (the guess) and runs on ``plant`` with noise-free measurements, as in
+    :func:`run_closed_loop`; the estimator sees the outputs plus ``N(0, sigma^2)`` noise drawn from ``seed`` (``dt``:
+    the fits' sample time). At every update the outputs so far are fitted by output-error least squares from the
+    current guess and the controller is re-targeted to the estimate (:meth:`DoeMpc.retarget`, no new compilation);
+    an estimate that the model or the controller refuses is not taken up.
     """
     ctrl = make_controller(model)
     p = ctrl.n_outputs
@@ -373,10 +365,8 @@ class _Study:
     def closed_loop(self, loop: _ClosedLoop) -> np.ndarray:
         """Applied input of one DOE closed loop (for ``adaptive``: with the estimate columns beside it).
 
-        The output reference is the same for every variant: the benchmark's response on the nominal guess
-        (the profile the user asked for), so that only the controller's model differs. ``guess`` builds the
-        controller on the nominal model, ``oracle`` on the plant itself; ``adaptive`` starts from the guess and
-        re-estimates (:func:`run_adaptive`).
+        Every variant tracks the benchmark's response on the nominal guess, so that only the controller's model
+        differs: the nominal model (``guess``), the plant (``oracle``) or re-estimated (``adaptive``).
         """
         if loop.mode == "adaptive":
             mc = self.cfg.monte_carlo
@@ -682,12 +672,11 @@ def run_validation(cfg: Config, options: RunOptions) -> StudyReport:
     """Run a validated ``kind: validation`` study and write ``options.out_root/<study>/``.
 
     Writes ``summary.csv`` and ``summary.md`` (one row per experiment and plant), ``experiments.csv`` (the applied
-    inputs), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and (where the model has
-    a ceiling) ``ceiling.png``. Closed loops, open-loop inputs, Monte Carlo chunks and ceilings are cached under
-    ``cache/``, so a rerun resumes, and the summary under the configuration's digest, so a rerun with nothing
-    missing scores nothing; a cached file that is malformed, truncated, not a regular file or of the wrong shape is
-    discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning` and computed again. A figure is drawn only
-    when missing or of another configuration (:func:`~doe_mpc_cvx.studies.outputs.up_to_date`).
+    inputs), and the figures ``identification.png``, ``estimates.png``, ``excitations.png`` and (with a ceiling)
+    ``ceiling.png``. Closed loops, inputs, Monte Carlo chunks and ceilings are cached under ``cache/``, so a rerun
+    resumes, and the summary under the configuration's digest, so a complete rerun scores nothing; a bad cached
+    file is discarded with one :class:`~doe_mpc_cvx.errors.CacheEntryWarning`. A figure is drawn only when missing
+    or of another configuration.
     """
     folder = prepare_study_folder(options.out_root, cfg.study)
     if options.force and (folder / "cache").is_dir():  # --force: recompute everything, as for the other kinds
