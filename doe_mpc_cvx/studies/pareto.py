@@ -13,18 +13,14 @@ For each parameter and disturbance of the study it computes one point per weight
 * ``offline``: the offline optimum over the whole experiment (:func:`~doe_mpc_cvx.analysis.offline.offline_optimum`,
   hard limits, the disturbance known in advance), over ``q_I x r``.
 
-The model is the default cathode (its polarization curve, pressure reference and limits) or a registered kind
-(``model: {kind, values}``, as in ``kind: multi``) with its ``benchmark`` (random steps or a PRBS, which also is
-the ``benchmark`` row), ``reference``, ``n_steps`` and ``limits`` in its own units; the offline optimum is left out
-(with the reason in ``summary.md``) for a model it cannot handle (a nonlinear one). Every gain is against the
-benchmark under the same disturbance; every Fisher information is computed from the input actually applied with
-the exact sensitivity model. It writes ``results/<study>/fronts.csv`` (also as ``summary.csv``, for ``doe-mpc
-show``; one row per point: ``param, method, disturbance, q_I, r, tracking_rmse_kpa, fisher_gain_pct, ...``;
-another model's RMSE and slack are ``tracking_rmse`` and ``max_slack``, over all outputs in the QP's output units
-``y / output_scale``), ``envelopes.csv`` (the
-upper envelope of each method's points, :func:`~doe_mpc_cvx.analysis.offline.pareto_envelope`), ``summary.md`` and
-``fronts.png``. Points run on the command's worker pool and are cached one JSON file each under ``cache/`` (key:
-the point and the study's shared settings), so a rerun only computes new points.
+The model is the default cathode or a registered kind (``model: {kind, values}``, as in ``kind: multi``) with its
+``benchmark`` (random steps or a PRBS), ``reference``, ``n_steps`` and ``limits`` in its own units; a method the
+model cannot have (the offline optimum of a nonlinear one) is left out, with the reason in ``summary.md``. Every
+gain is against the benchmark under the same disturbance, every Fisher information from the input actually
+applied. It writes ``fronts.csv`` (also as ``summary.csv``, for ``doe-mpc show``; one row per point; another
+model's RMSE and slack are ``tracking_rmse`` and ``max_slack`` in ``y / output_scale``), ``envelopes.csv`` (each
+method's upper envelope), ``summary.md`` and ``fronts.png``. Points run on the command's worker pool and are cached
+one file each under ``cache/``, so a rerun only computes new points.
 """
 
 from __future__ import annotations

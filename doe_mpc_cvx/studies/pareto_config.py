@@ -24,8 +24,7 @@ if TYPE_CHECKING:
     from .pareto import ParetoPoint
 
 
-#: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``; 2: every point's key
-#: holds its model setting; 3: points by RMSE target, the ceiling, the applied inputs).
+#: Bump when a point's numbers would change for the same configuration (invalidates ``cache/``).
 PARETO_CACHE_VERSION = 3
 FRONT_COLUMNS = ("param", "method", "disturbance", "q_I", "r", "horizon", "max_rmse_kpa", "tracking_rmse_kpa",
                  "fisher_gain_pct", "fisher", "fisher_benchmark", "over_ceiling", "max_slack_kpa", "solver_failures",
