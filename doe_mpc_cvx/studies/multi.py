@@ -1,14 +1,13 @@
 """Several-parameter studies (``kind: multi`` YAML): D-, A-, E-optimal and trace designs against a benchmark.
 
-A study names a model (``cathode`` with its keywords, ``quadtank``, or a kind registered with
-:func:`~doe_mpc_cvx.models.registry.register_model` in a ``--models`` file, with its factory's values), a benchmark
-experiment (the polarization curve, or classic random steps or a PRBS scaled to stay within the output limits open
-loop), a reference (the benchmark's response, the operating point or steps), the parameters
-whose Fisher-information matrix is reported, and the runs (criterion, parameters optimised, ``q_I``). Every run
-has the benchmark's length and limits. It writes ``results/<study>/summary.csv`` and ``summary.md`` (log det,
-trace and smallest eigenvalue of the relative FIM, gains against the benchmark, tracking RMSE in the QP's output
-units, limits kept), ``timing.csv`` (the solve times) and figures (``timeseries.png``, ``logdet.png``). The FIM
-is computed from the input actually applied, with the plant's exact (or nonlinear) sensitivities.
+A study names a model (``cathode``, ``quadtank`` or a registered kind, with its factory's values), a benchmark
+experiment (the polarization curve, or random steps or a PRBS scaled to keep the outputs within their limits open
+loop), a reference (the benchmark's response, the operating point or steps), the parameters whose
+Fisher-information matrix is reported, and the runs (criterion, parameters optimised, ``q_I``), each of the
+benchmark's length and limits. It writes ``summary.csv`` and ``summary.md`` (log det, trace and smallest eigenvalue
+of the relative FIM, gains against the benchmark, tracking RMSE in the QP's output units, limits kept),
+``timing.csv`` and figures (``timeseries.png``, ``logdet.png``). The FIM is computed from the input actually
+applied, with the plant's exact (or nonlinear) sensitivities.
 """
 
 from __future__ import annotations

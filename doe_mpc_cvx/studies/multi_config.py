@@ -115,14 +115,13 @@ def check_model_section(raw: Any, model: MultiModelConfig, path: Path, where: st
 
 def _model_outline(config: MultiModelConfig) -> tuple[tuple[str, ...], int, CathodeModel | None]:
     """What the schema checks of the study's model: its parameter names, its number of inputs and, for the cathode,
-    the model. The quadruple tank is not built (its steady state needs scipy's root finder): its values are
-    checked and its steady state, which exists for every value in range (:mod:`~doe_mpc_cvx.models.quadtank`), is
-    checked to lie within the tanks. A user model is built (its factory refuses what it cannot take)."""
+    the model. The quadruple tank is not built (its steady state needs scipy's root finder): its steady state,
+    which exists for every value in range (:func:`check_model_section` checked them), must lie within the tanks. A
+    user model is built (its factory refuses what it cannot take)."""
     if config.kind != "quadtank":
         model = build_model(config)
         cathode = model if isinstance(model, CathodeModel) else None
         return tuple(model.param_names), model.operating_point().u0.size, cathode
-    check_quadtank_values(config.values)
     with np.errstate(over="ignore"):
         levels = steady_levels({**QUADTANK_NOMINAL, **config.values}, QUADTANK_V0)
     if not np.all(levels <= TANK_HEIGHT_CM):  # also refuses an overflow to inf or NaN
