@@ -81,7 +81,7 @@ from ..control.closed_loop import InputStep, benchmark_reference
 from ..control.result import Channels
 from ..errors import ControllerError, NotDppError, SignalError
 from ..maths.sensitivity import DiscreteSensitivityModel, discretise, fisher_information, noise_whitener, sample_time
-from ..maths.signals import polarization_curve
+from ..maths.signals import hold_last, polarization_curve
 from ..models import CathodeModel, Limits, LinearGreyBoxModel
 
 if TYPE_CHECKING:
@@ -196,7 +196,7 @@ class OfflineProblem:
             d = np.repeat(disturbance.values(n, step)[:, None], m, axis=1)
         else:
             d = np.asarray(disturbance, dtype=float).reshape(n, m)
-        return cls(disc, _fit_length(ref, n), lim, d, scale, whitener, w, step)
+        return cls(disc, hold_last(ref, n), lim, d, scale, whitener, w, step)
 
     @property
     def n_steps(self) -> int:
@@ -564,7 +564,7 @@ def default_starts(model: LinearGreyBoxModel, n_steps: int, limits: Limits, dt: 
     if benchmark is None and isinstance(model, CathodeModel):
         benchmark = polarization_curve(model, dt=dt)
     if benchmark is not None:
-        starts["benchmark"] = _fit_length(np.asarray(benchmark, dtype=float).reshape(-1, u0.size), n_steps)
+        starts["benchmark"] = hold_last(np.asarray(benchmark, dtype=float).reshape(-1, u0.size), n_steps)
     for k in reversals:
         wave = [triangle_wave(n_steps, float(u), Limits(lo, hi, rate), k, dt)
                 for u, lo, hi, rate in zip(u0, *limits.inputs(u0.size), strict=True)]
@@ -671,7 +671,7 @@ def offline_optimum(
     best: tuple[float, str, np.ndarray, np.ndarray, list[float], bool, int] | None = None
     finals: dict[str, float] = {}
     for name, start in named.items():
-        u_cmd = _fit_length(np.asarray(start, dtype=float).reshape(-1, problem.disc.n_inputs), problem.n_steps)
+        u_cmd = hold_last(np.asarray(start, dtype=float).reshape(-1, problem.disc.n_inputs), problem.n_steps)
         solves = 0
         for r_stage in (*r_homotopy, r):  # the move-penalty path, then the problem's own r
             if criterion == "D":
@@ -743,7 +743,7 @@ def offline_front(
     problem = OfflineProblem.build(model, param, **{k: options.pop(k) for k in build_keys if k in options})
     qp = MajoriserQp(problem, epsilon=epsilon)
     m = problem.disc.n_inputs
-    bench = _fit_length(np.asarray(polarization_curve(model, dt=problem.dt) if benchmark is None else benchmark,
+    bench = hold_last(np.asarray(polarization_curve(model, dt=problem.dt) if benchmark is None else benchmark,
                                    dtype=float).reshape(-1, m), problem.n_steps)
     u_min, u_max, _ = problem.input_bounds()
     bench_applied = np.clip(bench + problem.disturbance, u_min, u_max)
@@ -831,8 +831,3 @@ def _output_limits(y_dev: cp.Expression, lower: np.ndarray, upper: np.ndarray) -
         rows, values = (y_dev, bound) if finite.all() else (y_dev[:, np.flatnonzero(finite)], bound[finite])
         constraints.append(rows <= values if below else rows >= values)
     return constraints
-
-
-def _fit_length(u: np.ndarray, n: int) -> np.ndarray:
-    """Cut an (N', m) input to ``n`` samples or hold its last value."""
-    return np.vstack([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]

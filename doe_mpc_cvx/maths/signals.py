@@ -18,6 +18,11 @@ from .sensitivity import sample_time
 MAX_SAMPLES = 1_000_000
 
 
+def hold_last(u: np.ndarray, n: int) -> np.ndarray:
+    """A signal (N',) or (N', m) cut to ``n`` samples, or held at its last value up to ``n``."""
+    return np.concatenate([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
+
+
 def _ramp_samples(start: float, levels: np.ndarray, max_step: float) -> np.ndarray:
     """Samples of each ramp to a level at ``max_step`` per sample: ``ceil(|step| / max_step)``."""
     steps = np.abs(np.diff(np.concatenate([[start], levels])))

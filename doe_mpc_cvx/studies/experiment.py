@@ -24,7 +24,7 @@ from ..control.closed_loop import (
     output_response,
 )
 from ..maths.sensitivity import DEFAULT_DT, fisher_information
-from ..maths.signals import polarization_curve
+from ..maths.signals import hold_last, polarization_curve
 from ..models import CathodeModel, Limits, LinearGreyBoxModel
 from ..models.registry import model_source_digest
 from .bounds import MAX_Q_I
@@ -86,9 +86,7 @@ def _benchmark_current(model_config: ModelConfig, bench: BenchmarkConfig, n_step
     (like :func:`_benchmark_response` and :func:`_benchmark_fisher`): the points of a study share it."""
     model = CathodeModel(**model_config.model_dump())
     benchmark_u = polarization_curve(model, bench.high, bench.step, bench.dwell_s, bench.rate_per_s, DEFAULT_DT)
-    n_steps = n_steps or benchmark_u.size
-    benchmark_u = np.concatenate([benchmark_u, np.full(max(0, n_steps - benchmark_u.size), benchmark_u[-1])])
-    return _read_only(benchmark_u[:n_steps])
+    return _read_only(hold_last(benchmark_u, n_steps or benchmark_u.size))
 
 
 @lru_cache(maxsize=16)

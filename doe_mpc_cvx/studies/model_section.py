@@ -23,7 +23,7 @@ from ..control.simulator import output_response
 from ..errors import ConfigError, DoeMpcError
 from ..maths.excitation import prbs
 from ..maths.sensitivity import output_sensitivities
-from ..maths.signals import polarization_curve, random_steps
+from ..maths.signals import hold_last, polarization_curve, random_steps
 from ..models import CathodeModel, Limits, LinearGreyBoxModel, registry
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from .bounds import CrossFieldError, integer, number
@@ -166,8 +166,7 @@ def benchmark_input(config: StudySetting, model: LinearGreyBoxModel, limits: Lim
     bench = config.benchmark
     if bench.kind == "polarization_curve":
         u = polarization_curve(model, dt=dt)[:, None]  # type: ignore[arg-type]
-        n = config.n_steps or u.shape[0]
-        return np.concatenate([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
+        return hold_last(u, config.n_steps or u.shape[0])
     op = model.operating_point()
     m, p = op.u0.size, op.y0.size
     u_min, u_max, rate = limits.inputs(m)
