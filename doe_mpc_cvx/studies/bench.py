@@ -528,22 +528,19 @@ class SimulatedBench:
     """A study's plant served as an OPC UA test bench on ``host`` (127.0.0.1), with the nodes of its ``bench:``
     section, for tests and demos.
 
-    It starts at the model's start (outputs ``y0``, command and held input ``u0``) and integrates the plant
-    (:class:`~doe_mpc_cvx.control.simulator.ModelSimulator`, the study's ``plant`` parameters) one sample per
-    period, holding the command clipped to the input limits. Its clock starts half a period after the first
-    command arrives, so a client that writes each command within half a period of its sample runs in lockstep
-    with it: the command is held over exactly its interval. A later command is held from the next tick on, and the
-    held node says so. It serves one experiment: restart it for the next. The study's ``disturbance`` is a
-    simulation's and is not applied; ``noise`` adds seeded Gaussian noise (a standard deviation per output, output
-    units) to the outputs it serves; from its ``fail_after``-th sample on, the outputs report ``BadSensorFailure``
-    (a sensor that fails, to try the client's stop). With ``bench.username`` only that user is let in, with the
-    password in the variable ``bench.password_env``; with ``security: Basic256Sha256`` the server signs and
-    encrypts with a self-signed certificate of its own (any client certificate is accepted).
+    It starts at the model's start (outputs ``y0``, command and held input ``u0``) and integrates the plant (the
+    study's ``plant`` parameters) one sample per period, holding the command clipped to the input limits. Its
+    clock starts half a period after the first command arrives, so a client that writes each command within half a
+    period of its sample holds it over exactly its interval; a later command is held from the next tick on, and the
+    held node says so. It serves one experiment. The study's ``disturbance`` is not applied; ``noise`` adds seeded
+    Gaussian noise (a standard deviation per output) to the outputs it serves; from the ``fail_after``-th sample on
+    the outputs report ``BadSensorFailure``. With ``bench.username`` only that user is let in, with the password
+    in the variable ``bench.password_env``; with ``security: Basic256Sha256`` the server signs and encrypts with a
+    self-signed certificate (any client certificate is accepted).
 
-    ``serve()`` runs it in the current thread until cancelled (the ``simulate-bench`` command); ``with
-    SimulatedBench(study, port) as sim:`` runs it in a background thread for the block. ``started`` is set when
-    the first command arrives, ``ticks`` counts the samples integrated since, ``writes`` the commands received and
-    ``last_command`` is the latest.
+    ``serve()`` runs it in the current thread until cancelled; ``with SimulatedBench(study, port) as sim:`` in a
+    background thread for the block. ``started`` is set when the first command arrives, ``ticks`` counts the
+    samples integrated since, ``writes`` the commands received, ``last_command`` is the latest.
     """
 
     def __init__(self, study: StudyConfig | str | Path, port: int, run: int = 0, noise: float | None = None,
