@@ -8,12 +8,11 @@ deviation ``u~_k = u_k - u0`` with state ``z = [x, xi_1, .., xi_P]``:
 
 so sample ``k`` (after ``u_{k-1}`` was held) is ``y_k = y0 + sum_{j<k} H_{k-1-j} u~_j`` with Markov parameters
 ``H_0 = C_z B_z + D_z`` and ``H_i = C_z A_z^i B_z``: outputs and sensitivities are *affine* in the input sequence.
-This module computes the Markov parameters (the columns ``A_z^i B_z`` by doubling, a few matrix products instead of
-one Python step per sample) and the responses of all outputs and sensitivities in one FFT convolution
-(:meth:`ImpulseResponses.respond`, zero-padded to the full linear convolution, so exact up to rounding): the numbers of
+This module computes the Markov parameters (by doubling, :func:`impulse_responses`) and the responses of all
+outputs and sensitivities in one zero-padded FFT convolution (:meth:`ImpulseResponses.respond`): the numbers of
 :meth:`~doe_mpc_cvx.maths.sensitivity.DiscreteSensitivityModel.simulate` to rounding, for the many responses of the
-Monte Carlo identification (:mod:`doe_mpc_cvx.analysis.identify`); the affine structure ``psi = psi_free + G u`` is
-what the information ceiling (:mod:`doe_mpc_cvx.analysis.ceiling`) is built on.
+identification (:mod:`doe_mpc_cvx.analysis.identify`); the information ceiling (:mod:`doe_mpc_cvx.analysis.ceiling`)
+is built on the affine structure.
 """
 
 from __future__ import annotations
@@ -82,9 +81,8 @@ class ImpulseResponses:
 
 @dataclass(frozen=True)
 class InputTransform:
-    """The zero-padded real FFT of an input deviation ``u~ = u - u0``, the part of :meth:`ImpulseResponses.respond`'s
-    convolution that depends on the input alone: computed once for an input that many responses share (the fits of
-    an identification), it gives the same numbers as the input itself.
+    """The zero-padded real FFT of an input deviation ``u~ = u - u0``: the input's part of
+    :meth:`ImpulseResponses.respond`'s convolution, computed once for an input that many responses share.
 
     Attributes
     ----------

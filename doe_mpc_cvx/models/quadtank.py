@@ -13,13 +13,12 @@ Unknown parameters: the outlet areas ``a1..a4`` (cm^2) and the valve ratios ``ga
 paper's minimum-phase operating point P-: ``A1 = A3 = 28``, ``A2 = A4 = 32`` cm^2, ``a1 = a3 = 0.071``,
 ``a2 = a4 = 0.057`` cm^2, ``k1 = 3.33``, ``k2 = 3.35`` cm^3/(V s), ``gamma1 = 0.70``, ``gamma2 = 0.60``,
 ``g = 981`` cm/s^2, ``v1 = v2 = 3`` V (levels about 12.3, 12.8, 1.6, 1.4 cm). The model uses only the general
-API (:meth:`~doe_mpc_cvx.models.greybox.GreyBoxModel.nonlinear`): no derivative is written by hand, and its equations
-broadcast over a batch of points (``vectorized=True``), so every derivative is one call of them.
+API (:meth:`~doe_mpc_cvx.models.greybox.GreyBoxModel.nonlinear`, ``vectorized=True``): no derivative by hand.
 
 At rest the equations solve upward from the upper tanks (:func:`steady_levels`): every parameter set with positive
 areas and valve ratios in (0, 1) has one steady state, with positive levels. Newton refines it from the fixed guess
-``(12, 12, 2, 1.5)`` cm, which gives the nominal model's numbers; where that guess is too far off (outlet areas far
-from the nominal ones), from :func:`steady_levels` itself, so the model is built for every such parameter set.
+``(12, 12, 2, 1.5)`` cm (the nominal model's numbers), or, where that guess is too far off, from
+:func:`steady_levels` itself.
 """
 
 from __future__ import annotations
