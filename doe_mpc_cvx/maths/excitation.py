@@ -7,10 +7,9 @@ Every generator returns an absolute input sequence of ``n`` samples that starts 
 
     u_k = clip(clip(r_k, u_min, u_max), u_{k-1} - du_max, u_{k-1} + du_max).
 
-Proof of admissibility: the rate holds by construction; if ``u_{k-1}`` lies in ``[u_min, u_max]`` then ``u_k``
-lies between ``u_{k-1}`` and the clipped ``r_k``, both in the interval, so by induction (from ``u_start`` in the
-interval) every sample does. The limiter is the identity on admissible signals, and among all admissible signals
-it follows ``r`` as fast as the rate allows, which is what a bench does with a signal too fast for it.
+Admissibility: the rate holds by construction; if ``u_{k-1}`` lies in ``[u_min, u_max]`` then ``u_k`` lies between
+``u_{k-1}`` and the clipped ``r_k``, both in the interval, so by induction from ``u_start`` every sample does. The
+limiter is the identity on admissible signals and follows ``r`` as fast as the rate allows, as a bench does.
 
 Signals: the polarization staircase (:func:`doe_mpc_cvx.maths.signals.polarization_curve`, the benchmark), PRBS (a
 maximum-length binary sequence between two levels), APRBS (random levels held for random times), a multisine with

@@ -154,10 +154,9 @@ def discretise_matrices(
     """Block exponential (eq. 6) of a model ``ss`` and its stacked parameter derivatives ``derivs`` (P, ..).
 
     ``expm([[A, 0, B], [A_th, A, B_th], [0, 0, 0]] dt)`` holds ``Ad`` and ``Bd`` in its first block row and
-    ``Ad_th`` and ``Bd_th`` in its second, exactly. Also used at every step of successive linearisation, with
-    the sensitivity model linearised along the trajectory (:meth:`GreyBoxModel.linearise`). The P block
-    exponentials are one call of ``scipy.linalg.expm`` on their stack (each is computed as on its own). ``dt`` is
-    a checked sample time (:func:`sample_time`).
+    ``Ad_th`` and ``Bd_th`` in its second, exactly; the P block exponentials are one ``scipy.linalg.expm`` call on
+    their stack. Also used at every step of successive linearisation (:meth:`GreyBoxModel.linearise`). ``dt`` is a
+    checked sample time (:func:`sample_time`).
     """
     n, m = ss.n_states, ss.n_inputs
     block = np.zeros((len(params), 2 * n + m, 2 * n + m))
@@ -248,8 +247,7 @@ def fisher_information(
     relative
         If true, the information of ``log theta``: ``theta_i theta_j FIM_ij``.
     dt
-        Sample time (s); default the model's own (``model.info.sample_time_s``: 0.1 s for the cathode). A model
-        without one needs ``dt``: the information depends on it.
+        Sample time; default the model's own (``model.info.sample_time_s``), else required.
     """
     _, psi = output_sensitivities(model, u, param, dt)
     theta = np.array([model.parameter(p) for p in _param_tuple(model, param)]) if relative else None
