@@ -588,7 +588,8 @@ def offline_optimum(
     qp: MajoriserQp | None = None,
     **experiment: Any,
 ) -> OfflineDesign:
-    """The best experiment over the whole horizon for (O1) or (O3), by majorise-minimise from several starts.
+    """The best experiment over the whole horizon for (O1) or (O3): the best fixed point of majorise-minimise from
+    several starts, with exact information and tracking.
 
     The weighted form (O1) takes ``q_R``; the epsilon-constraint form (O3) takes ``max_rmse`` and refuses ``q_R``
     (it has no role there), so a call says which form it means.
@@ -627,11 +628,6 @@ def offline_optimum(
     **experiment
         The experiment, when ``qp`` is not given: the keywords of :meth:`OfflineProblem.build` (``reference``,
         ``n_steps``, ``limits``, ``sigma``, ``y_scale``, ``dt``, ``disturbance``, ``weights``).
-
-    Returns
-    -------
-    OfflineDesign
-        The best fixed point over the starts, with exact information and tracking.
     """
     if getattr(model, "is_nonlinear", False):
         raise ControllerError("offline_optimum needs a linear model: a nonlinear model's outputs are not affine "

@@ -83,20 +83,9 @@ class DiscreteSensitivityModel:
         return self.C.shape[0]
 
     def simulate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Outputs and total output sensitivities for an absolute input sequence from the operating point.
-
-        Parameters
-        ----------
-        u
-            Absolute inputs ``u_0 .. u_{N-1}``, shape (N,) for one input or (N, m); ``u_k`` is held over
-            ``[k dt, (k+1) dt)``.
-
-        Returns
-        -------
-        y, psi
-            Absolute outputs ``y_1 .. y_N`` (N, p) and total sensitivities ``psi_k = dy_k/dtheta``
-            (N, P, p), sample ``k`` taken after ``u_{k-1}`` was held for one ``dt``.
-        """
+        """Absolute outputs ``y_1 .. y_N`` (N, p) and total sensitivities ``psi_k = dy_k/dtheta`` (N, P, p) for
+        absolute inputs ``u_0 .. u_{N-1}`` ((N,) or (N, m)) from the operating point; ``u_k`` is held over ``[k dt,
+        (k+1) dt)``, so sample ``k`` follows ``u_{k-1}``."""
         u_dev = as_input_matrix(u, self.n_inputs) - self.u0
         n, n_p = self.n_states, len(self.params)
         # eqs. (7a, 7c) as one recursion w_{k+1} = Phi w_k + Gamma u_k of w = [x; xi_1; ..; xi_P]: one product a sample

@@ -5,9 +5,8 @@ A study names its model as ``model: {kind: <name>, values: {...}}`` (:class:`Mul
 ``limits`` in the model's own units (:class:`LimitsChoice`), a benchmark experiment (:class:`BenchmarkChoice`) and a
 steps reference (:class:`ReferenceSteps`). This module holds those schema pieces and the one way to build what they
 name: the model (:func:`build_model`), its limits (:func:`limits_for`), sample time (:func:`study_dt`), benchmark
-input (:func:`benchmark_input`) and steps reference (:func:`reference_steps`). The ``multi`` and ``doe`` kinds use
-them; every mistake is one :class:`~doe_mpc_cvx.errors.ConfigError` or
-:class:`~doe_mpc_cvx.studies.bounds.CrossFieldError` line naming the key.
+input (:func:`benchmark_input`) and steps reference (:func:`reference_steps`). Every mistake is one
+:class:`~doe_mpc_cvx.errors.ConfigError` or :class:`~doe_mpc_cvx.studies.bounds.CrossFieldError` line naming the key.
 
 Imports no controller, solver or plotting module (``doe-mpc validate`` checks a file with it before cvxpy loads).
 """
