@@ -257,11 +257,9 @@ class MonteCarloResult:
 
     Attributes
     ----------
-    estimates
-        (M, P) estimates; rows of failed fits are NaN.
-    std_errors
-        (M, P) standard errors each fit reported (:attr:`Fit.std_errors`, ``sigma`` taken as known); NaN rows for
-        failed fits.
+    estimates, std_errors
+        (M, P) estimates and the standard errors each fit reported (:attr:`Fit.std_errors`, ``sigma`` taken as
+        known); NaN rows for failed fits.
     theta_true
         The plant's parameters (P,).
     fim
