@@ -383,7 +383,8 @@ def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[l
     try:
         if point.method == "benchmark":
             y = output_response(s.model, bench_applied, s.dt)
-            rmse = _rmse_kpa(y, s.reference) if s.cathode else s.rmse(y, s.reference)
+            rmse = (float(np.sqrt(np.mean((np.ravel(y) - s.reference[: np.size(y)]) ** 2)) / 1000.0) if s.cathode
+                    else s.rmse(y, s.reference))
             fill(0, fisher_bench, rmse, **{f"max_slack{suffix}": 0.0, "solver_failures": 0})
         elif point.method == "ceiling":
             ceiling = information_ceiling(s.model, point.param, s.n_steps, s.limits, dt=s.dt,
@@ -453,10 +454,6 @@ def point_task(task: tuple[ParetoPoint, OnlineInputs | None]
     results in any order find their point."""
     point, starts = task
     return point, *run_point(point, starts)
-
-
-def _rmse_kpa(y: np.ndarray, reference: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((np.ravel(y) - reference[: np.size(y)]) ** 2)) / 1000.0)
 
 
 def _rmse_column(table: pd.DataFrame) -> str:
