@@ -83,20 +83,9 @@ class DiscreteSensitivityModel:
         return self.C.shape[0]
 
     def simulate(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Outputs and total output sensitivities for an absolute input sequence from the operating point.
-
-        Parameters
-        ----------
-        u
-            Absolute inputs ``u_0 .. u_{N-1}``, shape (N,) for one input or (N, m); ``u_k`` is held over
-            ``[k dt, (k+1) dt)``.
-
-        Returns
-        -------
-        y, psi
-            Absolute outputs ``y_1 .. y_N`` (N, p) and total sensitivities ``psi_k = dy_k/dtheta``
-            (N, P, p), sample ``k`` taken after ``u_{k-1}`` was held for one ``dt``.
-        """
+        """Absolute outputs ``y_1 .. y_N`` (N, p) and total sensitivities ``psi_k = dy_k/dtheta`` (N, P, p) for
+        absolute inputs ``u_0 .. u_{N-1}`` ((N,) or (N, m)) from the operating point; ``u_k`` is held over ``[k dt,
+        (k+1) dt)``, so sample ``k`` follows ``u_{k-1}``."""
         u_dev = as_input_matrix(u, self.n_inputs) - self.u0
         n, n_p = self.n_states, len(self.params)
         # eqs. (7a, 7c) as one recursion w_{k+1} = Phi w_k + Gamma u_k of w = [x; xi_1; ..; xi_P]: one product a sample
@@ -154,10 +143,9 @@ def discretise_matrices(
     """Block exponential (eq. 6) of a model ``ss`` and its stacked parameter derivatives ``derivs`` (P, ..).
 
     ``expm([[A, 0, B], [A_th, A, B_th], [0, 0, 0]] dt)`` holds ``Ad`` and ``Bd`` in its first block row and
-    ``Ad_th`` and ``Bd_th`` in its second, exactly. Also used at every step of successive linearisation, with
-    the sensitivity model linearised along the trajectory (:meth:`GreyBoxModel.linearise`). The P block
-    exponentials are one call of ``scipy.linalg.expm`` on their stack (each is computed as on its own). ``dt`` is
-    a checked sample time (:func:`sample_time`).
+    ``Ad_th`` and ``Bd_th`` in its second, exactly; the P block exponentials are one ``scipy.linalg.expm`` call on
+    their stack. Also used at every step of successive linearisation (:meth:`GreyBoxModel.linearise`). ``dt`` is a
+    checked sample time (:func:`sample_time`).
     """
     n, m = ss.n_states, ss.n_inputs
     block = np.zeros((len(params), 2 * n + m, 2 * n + m))
@@ -248,8 +236,7 @@ def fisher_information(
     relative
         If true, the information of ``log theta``: ``theta_i theta_j FIM_ij``.
     dt
-        Sample time (s); default the model's own (``model.info.sample_time_s``: 0.1 s for the cathode). A model
-        without one needs ``dt``: the information depends on it.
+        Sample time; default the model's own (``model.info.sample_time_s``), else required.
     """
     _, psi = output_sensitivities(model, u, param, dt)
     theta = np.array([model.parameter(p) for p in _param_tuple(model, param)]) if relative else None

@@ -5,9 +5,8 @@ A study names its model as ``model: {kind: <name>, values: {...}}`` (:class:`Mul
 ``limits`` in the model's own units (:class:`LimitsChoice`), a benchmark experiment (:class:`BenchmarkChoice`) and a
 steps reference (:class:`ReferenceSteps`). This module holds those schema pieces and the one way to build what they
 name: the model (:func:`build_model`), its limits (:func:`limits_for`), sample time (:func:`study_dt`), benchmark
-input (:func:`benchmark_input`) and steps reference (:func:`reference_steps`). The ``multi`` and ``doe`` kinds use
-them; every mistake is one :class:`~doe_mpc_cvx.errors.ConfigError` or
-:class:`~doe_mpc_cvx.studies.bounds.CrossFieldError` line naming the key.
+input (:func:`benchmark_input`) and steps reference (:func:`reference_steps`). Every mistake is one
+:class:`~doe_mpc_cvx.errors.ConfigError` or :class:`~doe_mpc_cvx.studies.bounds.CrossFieldError` line naming the key.
 
 Imports no controller, solver or plotting module (``doe-mpc validate`` checks a file with it before cvxpy loads).
 """
@@ -23,7 +22,7 @@ from ..control.simulator import output_response
 from ..errors import ConfigError, DoeMpcError
 from ..maths.excitation import prbs
 from ..maths.sensitivity import output_sensitivities
-from ..maths.signals import polarization_curve, random_steps
+from ..maths.signals import hold_last, polarization_curve, random_steps
 from ..models import CathodeModel, Limits, LinearGreyBoxModel, registry
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
 from .bounds import CrossFieldError, integer, number
@@ -166,8 +165,7 @@ def benchmark_input(config: StudySetting, model: LinearGreyBoxModel, limits: Lim
     bench = config.benchmark
     if bench.kind == "polarization_curve":
         u = polarization_curve(model, dt=dt)[:, None]  # type: ignore[arg-type]
-        n = config.n_steps or u.shape[0]
-        return np.concatenate([u, np.repeat(u[-1:], max(0, n - u.shape[0]), axis=0)])[:n]
+        return hold_last(u, config.n_steps or u.shape[0])
     op = model.operating_point()
     m, p = op.u0.size, op.y0.size
     u_min, u_max, rate = limits.inputs(m)

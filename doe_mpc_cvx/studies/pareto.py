@@ -13,18 +13,14 @@ For each parameter and disturbance of the study it computes one point per weight
 * ``offline``: the offline optimum over the whole experiment (:func:`~doe_mpc_cvx.analysis.offline.offline_optimum`,
   hard limits, the disturbance known in advance), over ``q_I x r``.
 
-The model is the default cathode (its polarization curve, pressure reference and limits) or a registered kind
-(``model: {kind, values}``, as in ``kind: multi``) with its ``benchmark`` (random steps or a PRBS, which also is
-the ``benchmark`` row), ``reference``, ``n_steps`` and ``limits`` in its own units; the offline optimum is left out
-(with the reason in ``summary.md``) for a model it cannot handle (a nonlinear one). Every gain is against the
-benchmark under the same disturbance; every Fisher information is computed from the input actually applied with
-the exact sensitivity model. It writes ``results/<study>/fronts.csv`` (also as ``summary.csv``, for ``doe-mpc
-show``; one row per point: ``param, method, disturbance, q_I, r, tracking_rmse_kpa, fisher_gain_pct, ...``;
-another model's RMSE and slack are ``tracking_rmse`` and ``max_slack``, over all outputs in the QP's output units
-``y / output_scale``), ``envelopes.csv`` (the
-upper envelope of each method's points, :func:`~doe_mpc_cvx.analysis.offline.pareto_envelope`), ``summary.md`` and
-``fronts.png``. Points run on the command's worker pool and are cached one JSON file each under ``cache/`` (key:
-the point and the study's shared settings), so a rerun only computes new points.
+The model is the default cathode or a registered kind (``model: {kind, values}``, as in ``kind: multi``) with its
+``benchmark`` (random steps or a PRBS), ``reference``, ``n_steps`` and ``limits`` in its own units; a method the
+model cannot have (the offline optimum of a nonlinear one) is left out, with the reason in ``summary.md``. Every
+gain is against the benchmark under the same disturbance, every Fisher information from the input actually
+applied. It writes ``fronts.csv`` (also as ``summary.csv``, for ``doe-mpc show``; one row per point; another
+model's RMSE and slack are ``tracking_rmse`` and ``max_slack`` in ``y / output_scale``), ``envelopes.csv`` (each
+method's upper envelope), ``summary.md`` and ``fronts.png``. Points run on the command's worker pool and are cached
+one file each under ``cache/``, so a rerun only computes new points.
 """
 
 from __future__ import annotations
@@ -387,7 +383,8 @@ def run_point(point: ParetoPoint, starts: OnlineInputs | None = None) -> tuple[l
     try:
         if point.method == "benchmark":
             y = output_response(s.model, bench_applied, s.dt)
-            rmse = _rmse_kpa(y, s.reference) if s.cathode else s.rmse(y, s.reference)
+            rmse = (float(np.sqrt(np.mean((np.ravel(y) - s.reference[: np.size(y)]) ** 2)) / 1000.0) if s.cathode
+                    else s.rmse(y, s.reference))
             fill(0, fisher_bench, rmse, **{f"max_slack{suffix}": 0.0, "solver_failures": 0})
         elif point.method == "ceiling":
             ceiling = information_ceiling(s.model, point.param, s.n_steps, s.limits, dt=s.dt,
@@ -457,10 +454,6 @@ def point_task(task: tuple[ParetoPoint, OnlineInputs | None]
     results in any order find their point."""
     point, starts = task
     return point, *run_point(point, starts)
-
-
-def _rmse_kpa(y: np.ndarray, reference: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((np.ravel(y) - reference[: np.size(y)]) ** 2)) / 1000.0)
 
 
 def _rmse_column(table: pd.DataFrame) -> str:
