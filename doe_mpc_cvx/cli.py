@@ -36,17 +36,23 @@ from .studies.registry import STUDY_KINDS, load, show_table
 from .workers import pool_on_demand, remembered_interrupts
 
 
-def _models_option(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--models", action="append", default=[], metavar="PATH.py",
-                        help="a Python file or importable module registering model kinds (repeatable)")
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="doe-mpc", description="Optimal design of experiments MPC studies.")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run study files and write results/<study>/")
-    run.add_argument("configs", nargs="+", type=Path, help="study YAML files")
-    run.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
+    validate = sub.add_parser("validate", help="check study files and every point's controller without running")
+    show = sub.add_parser("show", help="print a study's summary table")
+    bench = sub.add_parser("bench", help="run one experiment of a doe study on a test bench over OPC UA")
+    simulate = sub.add_parser("simulate-bench", help="serve a study's model as an OPC UA bench on 127.0.0.1")
+    for command in (run, validate):
+        command.add_argument("configs", nargs="+", type=Path, help="study YAML files")
+    show.add_argument("target", help="a study name, its results folder, its summary.csv or its YAML file")
+    for command in (bench, simulate):
+        command.add_argument("config", type=Path, help="a doe study YAML file with a bench: section")
+    bench.add_argument("--endpoint", required=True, help="the bench's OPC UA server, opc.tcp://HOST:PORT")
+    bench.add_argument("--run", type=int, default=0, help="index of the study's run to run (default 0, the first)")
+    for command in (run, show, bench):
+        command.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
     run.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                      help="local worker processes (default: number of cores)")
     run.add_argument("--force", action="store_true", help="recompute every point, ignoring the cache")
@@ -54,30 +60,16 @@ def _parser() -> argparse.ArgumentParser:
                      help="local cores (default) or a Dask distributed cluster")
     run.add_argument("--scheduler", help="Dask scheduler address for --executor dask, e.g. tcp://host:8786")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    _models_option(run)
-    validate = sub.add_parser("validate", help="check study files and every point's controller without running")
-    validate.add_argument("configs", nargs="+", type=Path, help="study YAML files")
-    _models_option(validate)
-    show = sub.add_parser("show", help="print a study's summary table")
-    show.add_argument("target", help="a study name, its results folder, its summary.csv or its YAML file")
-    show.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
-    _models_option(show)
-    bench = sub.add_parser("bench", help="run one experiment of a doe study on a test bench over OPC UA")
-    bench.add_argument("config", type=Path, help="a doe study YAML file with a bench: section")
-    bench.add_argument("--endpoint", required=True, help="the bench's OPC UA server, opc.tcp://HOST:PORT")
-    bench.add_argument("--run", type=int, default=0, help="index of the study's run to run (default 0, the first)")
-    bench.add_argument("--out", type=Path, default=Path("results"), help="results root (default: results)")
     bench.add_argument("--force", action="store_true", help="overwrite the record of an earlier bench run")
-    _models_option(bench)
-    simulate = sub.add_parser("simulate-bench", help="serve a study's model as an OPC UA bench on 127.0.0.1")
-    simulate.add_argument("config", type=Path, help="a doe study YAML file with a bench: section")
     simulate.add_argument("--port", type=int, required=True, help="TCP port to serve on")
     simulate.add_argument("--run", type=int, default=0, help="index of the study's run whose plant to serve")
     simulate.add_argument("--noise", type=float, default=None, help="output noise standard deviation (output units)")
     simulate.add_argument("--seed", type=int, default=0, help="seed of the output noise")
     simulate.add_argument("--fail-after", type=int, default=None, metavar="N",
                           help="from the N-th sample on the outputs report BadSensorFailure (to try the stop)")
-    _models_option(simulate)
+    for command in sub.choices.values():
+        command.add_argument("--models", action="append", default=[], metavar="PATH.py",
+                             help="a Python file or importable module registering model kinds (repeatable)")
     return parser
 
 
