@@ -26,12 +26,9 @@ from .status import StepStatus
 
 __all__ = ["CLARABEL_OPTIONS", "Backend", "BackendSolution", "CvxpyBackend", "DaqpBackend", "write_values"]
 
-#: Clarabel's settings in the cvxpy backend. At its default tolerances (1e-8) the c study's QP (``r`` just above
-#: ``r_min``, Hessian condition number about 1e5, a flat objective along its weakest directions) is solved to a few
-#: mA only; a duality gap of 1e-12 absolute or 1e-13 relative gives its moves to 1e-7 A (docs/performance.md gives
-#: the cost in solve time). On the V study (larger objective) a few steps then stop at the floating-point floor and
-#: are reported ``optimal_inaccurate`` (moves still within 1e-10 A of DAQP's); a ``tol_feas`` below 1e-10 makes
-#: Clarabel fail.
+#: Clarabel's settings in the cvxpy backend: tighter than its defaults (1e-8), which solve an ill-conditioned QP (``r``
+#: just above ``r_min``, a flat objective along its weakest directions) to a few mA only; a ``tol_feas`` below 1e-10
+#: makes Clarabel fail.
 CLARABEL_OPTIONS = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-13, "tol_feas": 1e-10, "max_iter": 400}
 
 #: ``(status, du, slack)`` of one solve; ``du`` and ``slack`` are None when the solver returned no solution.

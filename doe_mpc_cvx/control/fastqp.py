@@ -29,8 +29,7 @@ from the previous working set. The cost per solve is then the active-set iterati
 multiplies a variable, a solve also recomputes the entries of the reduced ``H`` and the rows of ``A`` that change
 (:class:`_Varying`, products of the size of those entries only). It then first checks the working sets the last
 solves predict by their KKT conditions (:func:`~.working_set.confirmed_optimum`: one small dense solve on the free
-variables); only if they fail does DAQP refactor ``H`` and solve, from the likeliest one (docs/performance.md gives
-the step times against cvxpy + Clarabel).
+variables); only if they fail does DAQP refactor ``H`` and solve, from the likeliest one.
 """
 
 from __future__ import annotations
@@ -63,9 +62,8 @@ DAQP_STATUS = {
     -6: cp.INFEASIBLE,
     -7: cp.USER_LIMIT,  # time limit reached
 }
-#: DAQP's iterations without progress before it reports cycling (its default 10): a start where every rate limit
-#: is active (the first step of a horizon-100 cathode design at r 0.1, 400 constraints) stalls for more than 10 at
-#: that degenerate vertex and then converges; reported as cycling, the step was solved again by cvxpy.
+#: DAQP's iterations without progress before it reports cycling (its default 10): a degenerate start where every
+#: rate limit is active may stall longer than that and then converge.
 CYCLE_TOL = 100
 #: DAQP's settings: its primal feasibility tolerance, and an iteration limit, which a solve that reaches reports as
 #: ``user_limit`` (not ``ok``).
@@ -257,9 +255,9 @@ class FastQp:
         """The Parameter values stacked as cvxpy does (column-major), with a trailing 1.
 
         ``values`` maps some Parameters' ids to values used for this call instead of their ``.value``; they are
-        taken as they are (shape and sign are the caller's to guarantee), which saves cvxpy's per-assignment
-        checks (docs/performance.md gives their cost). The other Parameters' values are copied when their value
-        object changes (``.value = ...`` or ``save_value``); a value array changed in place is not seen.
+        taken as they are (shape and sign are the caller's to guarantee), without cvxpy's per-assignment checks.
+        The other Parameters' values are copied when their value object changes (``.value = ...`` or
+        ``save_value``); a value array changed in place is not seen.
         """
         vec, seen = self._vector, self._seen
         given = values or {}
@@ -383,8 +381,7 @@ class FastQp:
     def at_active_bounds(self, solution: FastSolution) -> FastSolution | None:
         """``solution``, the last solve's by DAQP, with each simple bound of DAQP's working set at the bound's value
         (None for a solution DAQP did not give last). DAQP computes ``z`` from the working set's KKT system, so on
-        an ill-conditioned QP an active bound holds only to that system's round-off (on a slow heater's QP, 4e-8 of
-        a 10 W rate bound); in exact arithmetic it holds exactly."""
+        an ill-conditioned QP an active bound holds only to that system's round-off; in exact arithmetic exactly."""
         if self._active is None or self._active[0] is not solution:
             return None
         _, lam, lower, upper = self._active
@@ -415,9 +412,8 @@ class FastQp:
         solves alternated between two working sets (A, B, A); none before the first solve.
 
         Each is checked by the KKT conditions (:func:`~.working_set.confirmed_optimum`) in turn, and if they fail
-        DAQP starts from the first. A D-optimal cathode plan runs at the rate limit, up at one step and down at the
-        next; when one bound of the alternation changes (A, B, A'), the next optimum is still B: the second guess
-        (docs/performance.md).
+        DAQP starts from the first. A plan at the rate limit may alternate, up at one step and down at the next;
+        when one bound of the alternation changes (A, B, A'), the next optimum is still B: the second guess.
         """
         oldest, before, last = self._working_sets
         if last is None:

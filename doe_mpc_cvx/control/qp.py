@@ -8,8 +8,7 @@ changes per step a :class:`cvxpy.Parameter`. A new cost term is added to both he
 The slack's L1 term is the exact penalty: no step that can keep the limits uses slack, and such steps are unchanged
 by the small quadratic term (its gradient vanishes at ``s = 0``). A step that needs slack pays the marginal price
 ``rho (1 + 2e-6 s)`` instead of ``rho``, i.e. under 0.02 % more for ``s < 100`` kPa. The quadratic term makes the
-Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no proximal iterations
-(docs/performance.md gives the measured effect).
+Hessian in ``(dU, s)`` positive definite, so a dense active-set solver needs no proximal iterations.
 """
 
 from __future__ import annotations

@@ -50,8 +50,7 @@ class ControllerSettings:
         Weight of the squared tracking error, per (y_scale unit)^2 (kPa^2 for the cathode).
     q_I
         Weight of the information term ``tr(W M_pred)`` (eq. 17;
-        :func:`~doe_mpc_cvx.control.criteria.criterion_weight` gives ``W``). Its scale depends on the method: on the
-        cathode's V the tangent method reaches +104 % at q_I = 30 and +158 % at 1e3, the fold +98 % at 1e4
+        :func:`~doe_mpc_cvx.control.criteria.criterion_weight` gives ``W``). Its scale depends on the method
         (docs/method.md, "Choosing q_I").
     r
         Under ``convexify="tangent"``: a plain move penalty per (input unit)^2, any number ``>= 0``
@@ -79,10 +78,10 @@ class ControllerSettings:
     backend
         ``"daqp"`` (default: the compiled problem's matrices and Parameter maps extracted once, solved by a
         warm-started DAQP model; see :mod:`doe_mpc_cvx.control.fastqp`) or ``"cvxpy"`` (``problem.solve`` with
-        ``solver``: the reference the tests compare the fast path with; docs/performance.md compares their step
-        times). Both solve the one cvxpy problem in :attr:`~doe_mpc_cvx.control.controller.DoeMpc.problem`, for
-        every criterion and model, to the same moves within 1e-6. The fast path stores each step's Parameter values
-        without cvxpy's checks; either way the Parameters of that problem hold the values of the last solve.
+        ``solver``: the reference the tests compare the fast path with). Both solve the one cvxpy problem in
+        :attr:`~doe_mpc_cvx.control.controller.DoeMpc.problem`, for every criterion and model, to the same moves
+        within 1e-6. The fast path stores each step's Parameter values without cvxpy's checks; either way the
+        Parameters of that problem hold the values of the last solve.
     time_limit_s
         Wall-clock budget of one solve in seconds (default none): a step that exceeds it ends with status
         ``user_limit`` and applies the fallback move (:meth:`~doe_mpc_cvx.control.controller.DoeMpc.fallback`).
@@ -110,8 +109,7 @@ class ControllerSettings:
         starts kept the same way: for each, a pulse at the rate limit from the first step, up for ``T`` and down
         again for ``T`` to the previous command (and its mirror), two QP solves more per step. Where the tangent at
         a steady plan is flat (the information of a transient has zero slope there), a pulse lets a step begin an
-        excitation; on the cathode a 2 s pulse (20 A) finds the excitations of the offline optimum that the
-        shifted plan misses. Both kinds of start need finite rate limits.
+        excitation. Both kinds of start need finite rate limits.
     """
 
     q_R: float = 1.0

@@ -18,7 +18,7 @@ Otherwise the guess is refused and the caller solves the QP with DAQP.
 
 Where the Hessian changes at every solve (the D-, A- and E-optimal designs, a nonlinear model), DAQP refactors
 ``H`` and re-adds every constraint of its working set, in operations on the full matrices; the check is one small
-dense solve on the few free variables instead (docs/performance.md).
+dense solve on the few free variables instead.
 """
 
 from __future__ import annotations

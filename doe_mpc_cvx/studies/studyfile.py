@@ -4,9 +4,9 @@ A study file is read only if it is a regular file (a FIFO, a device such as ``/d
 symlink to one of them is refused before reading) of at most :data:`MAX_STUDY_BYTES`, in UTF-8. Its YAML is parsed
 by :class:`StudyLoader`, a ``yaml.SafeLoader`` (no Python objects) that also refuses anchors and aliases (so no
 "billion laughs" expansion), duplicate keys at any level, keys that are not text, nesting deeper than
-:data:`MAX_DEPTH` and more than :data:`MAX_NODES` values (the caps bound the parse time: the worst accepted file
-parses in about 2 s). Unquoted numbers in exponent notation without a dot (``1e5``, ``1e-3``) are
-numbers, as in YAML 1.2 (PyYAML alone reads them as text). Every refusal is one
+:data:`MAX_DEPTH` and more than :data:`MAX_NODES` values (the caps bound the parse time). Unquoted numbers in
+exponent notation without a dot (``1e5``, ``1e-3``) are numbers, as in YAML 1.2 (PyYAML alone reads them as
+text). Every refusal is one
 :class:`~doe_mpc_cvx.errors.ConfigError` line naming the file, where in it, and what to change.
 """
 
