@@ -105,11 +105,9 @@ def run_closed_loop(
         A compiled :class:`DoeMpc`.
     disturbance
         Input disturbance unknown to the controller (added to every input), or None.
-    reference
-        Absolute output reference for samples ``1 .. n_steps`` and the horizon's preview beyond (held at its last
-        value where it ends), shape (N,) or (N, p); default (the cathode only): the benchmark's response.
-    n_steps
-        Experiment length; default: the reference's length (1560 samples for the benchmark).
+    reference, n_steps
+        As for :class:`~doe_mpc_cvx.control.session.ExperimentSession`: the absolute output reference (default, the
+        cathode only: the benchmark's response) and the experiment's length (default the reference's).
     plant
         The true plant; default ``model`` (no mismatch).
     retune

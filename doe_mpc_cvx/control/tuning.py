@@ -94,10 +94,9 @@ def information_weights_for_rmse(
 
     Every run of the search is the experiment the design will run: the same reference, length, plant and
     disturbance, as :func:`~doe_mpc_cvx.control.closed_loop.run_closed_loop` runs them. The RMSE at a given ``q_I``
-    depends on the length and the reference (a weight tuned on the first 300 samples can track far worse over
-    900), so give the real ones; a shorter proxy (a smaller ``n_steps``) is the caller's choice and gives the answer
-    for that shorter run. The search starts from the model's scale (the module docstring), needs no ``q_I`` guess,
-    and returns the chosen run (``result``).
+    depends on the length and the reference, so give the real ones; a shorter proxy (a smaller ``n_steps``) gives
+    the answer for that shorter run. The search starts from the model's scale (the module docstring), needs no
+    ``q_I`` guess, and returns the chosen run (``result``).
 
     Parameters
     ----------
