@@ -3,11 +3,14 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# The QPs and models here are small: multithreaded BLAS only adds overhead (measured on this 2-core machine:
-# 200 steps of the D-optimal cathode design took 18.6 s with the default threads, 8.1 s with one).
+# The QPs and models here are small: multithreaded BLAS only adds overhead (the D-optimal cathode design runs
+# more than twice as slow with the default threads).
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
+# Python's bytecode cache on: the suite and the workers start many interpreters, and with PYTHONDONTWRITEBYTECODE
+# set each would compile the package from source again.
+export PYTHONDONTWRITEBYTECODE :=
 
 .PHONY: experiments reference test stress lint bench bench-pipeline bench-controller bench-libraries clean
 
