@@ -12,7 +12,7 @@ export MKL_NUM_THREADS ?= 1
 # set each would compile the package from source again.
 export PYTHONDONTWRITEBYTECODE :=
 
-.PHONY: experiments reference test stress lint bench bench-pipeline bench-controller bench-libraries clean
+.PHONY: experiments reference test stress lint bench bench-pipeline bench-controller bench-libraries bench-against clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -55,6 +55,11 @@ bench-libraries: $(STAMP)
 bench-controller: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
 	$(PY) benchmarks/bench.py --controller
+
+# A cold run of the base's study files (in one process and with workers) and the suite, alternating with an earlier
+# commit: make bench-against BASE=<commit> (results/bench/against.csv).
+bench-against: $(STAMP)
+	$(PY) benchmarks/against.py --base $(BASE)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
