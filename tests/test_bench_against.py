@@ -15,7 +15,7 @@ SPEC.loader.exec_module(against)
 
 
 def test_the_clock_counts_the_cpu_of_the_job_and_its_children(tmp_path):
-    loop = "import os, time; sum(range(20_000_000)); open('own.txt', 'w').write(repr(time.process_time()))"
+    loop = "import time; sum(range(20_000_000)); open('own.txt', 'w').write(repr(time.process_time()))"
     job = f"import subprocess, sys; subprocess.run([sys.executable, '-c', {loop!r}], check=True)"
     seconds, passed = against.timed(tmp_path, [sys.executable, "-c", job], against.children_cpu_s, must_pass=True)
     assert passed and seconds >= float((tmp_path / "own.txt").read_text())  # the grandchild's own CPU, and more
