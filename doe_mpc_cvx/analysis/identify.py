@@ -235,19 +235,27 @@ def fit_output_error(
 
 
 def _solve(problem: _OutputError, n: int) -> scipy.optimize.OptimizeResult:
-    """The least-squares solution from ``z = 1`` by the method of :data:`FIT_TOLERANCE`."""
+    """The least-squares solution from ``z = 1`` by the method of :data:`FIT_TOLERANCE`.
+
+    The Levenberg-Marquardt step calls MINPACK through :func:`scipy.optimize.leastsq`, the same ``lmder`` with
+    the same scaling (``diag=None``: by the Jacobian's columns) and evaluation budget as ``least_squares(method=
+    "lm")``, so the same iterates, without that function's wrapping of every evaluation."""
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
 
-    tol = {"x_scale": "jac", "xtol": FIT_TOLERANCE, "ftol": FIT_TOLERANCE, "gtol": FIT_TOLERANCE}
+    tol = FIT_TOLERANCE
     if problem.y_meas.size >= n:  # MINPACK needs as many residuals as parameters
         try:
-            sol = scipy.optimize.least_squares(problem.residuals, np.ones(n), jac=problem.jacobian, method="lm", **tol)
-            if sol.success and np.all((sol.x >= RELATIVE_BOUNDS[0]) & (sol.x <= RELATIVE_BOUNDS[1])):
-                return sol
+            x, _, info, message, status = scipy.optimize.leastsq(
+                problem.residuals, np.ones(n), Dfun=problem.jacobian, full_output=True, ftol=tol, xtol=tol,
+                gtol=tol, maxfev=100 * n, diag=None)
+            if status in (1, 2, 3, 4) and np.all((x >= RELATIVE_BOUNDS[0]) & (x <= RELATIVE_BOUNDS[1])):
+                residuals = info["fvec"]
+                return scipy.optimize.OptimizeResult(x=x, cost=0.5 * residuals @ residuals, jac=problem.jacobian(x),
+                                                     nfev=info["nfev"], success=True, message=message)
         except ModelError:
             pass
     return scipy.optimize.least_squares(problem.residuals, np.ones(n), jac=problem.jacobian, bounds=RELATIVE_BOUNDS,
-                                        method="trf", **tol)
+                                        method="trf", x_scale="jac", xtol=tol, ftol=tol, gtol=tol)
 
 
 @dataclass(frozen=True)
