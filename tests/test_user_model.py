@@ -213,7 +213,8 @@ def test_output_response_is_every_output_of_the_model_as_simulated(model):
     tank = dmc.quadruple_tank()
     u = np.tile(tank.operating_point().u0 + np.array([0.3, -0.2]), (40, 1))
     y, _ = dmc.output_sensitivities(tank, u, dt=1.0)  # the nonlinear simulation, not a linearisation
-    np.testing.assert_array_equal(dmc.output_response(tank, u, 1.0), y)
+    # the same RK4 steps, in real arithmetic instead of the complex steps' batch: equal to round-off
+    np.testing.assert_allclose(dmc.output_response(tank, u, 1.0), y, rtol=1e-14, atol=0)
     current = dmc.polarization_curve(model)[:200]
     np.testing.assert_array_equal(dmc.output_response(model, current, 0.1),
                                   dmc.output_sensitivities(model, current, "c", 0.1)[0][:, 0])

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import SignalError
-from ..maths.sensitivity import discretise, output_sensitivities
+from ..maths.sensitivity import discretise
 from ..maths.signals import polarization_curve
 from ..models import CathodeModel, LinearGreyBoxModel
 
@@ -138,10 +138,15 @@ def check_finite(quantity: str, rows: np.ndarray, dt: float, first_sample: int =
 
 def output_response(model: LinearGreyBoxModel, u: np.ndarray, dt: float) -> np.ndarray:
     """Output ``y_1 .. y_N`` of the model for absolute inputs ``u_0 .. u_{N-1}`` (shape (N,) or (N, m)) from its
-    start: exact (ZOH) for a linear model, the RK4 simulation of a nonlinear one; shape (N,) for one
-    output, else (N, p)."""
+    start: exact (ZOH) for a linear model, the RK4 simulation of a nonlinear one (as a plant, without
+    sensitivities); shape (N,) for one output, else (N, p)."""
     if getattr(model, "is_nonlinear", False):
-        y, _ = output_sensitivities(model, u, model.param_names[:1], dt)
+        sim = ModelSimulator(model, (), dt)
+        x, rows = sim.x, []
+        for u_k in np.reshape(np.asarray(u, dtype=float), (len(u), -1)):
+            x, y_k = sim.step(x, u_k)
+            rows.append(y_k)
+        y = np.array(rows)
     else:
         y, _ = discretise(model, model.param_names[0], dt).simulate(u)
     return y[:, 0] if y.shape[1] == 1 else y

@@ -21,7 +21,6 @@ from pydantic import Field
 from ..control.simulator import output_response
 from ..errors import ConfigError, DoeMpcError
 from ..maths.excitation import prbs
-from ..maths.sensitivity import output_sensitivities
 from ..maths.signals import hold_last, polarization_curve, random_steps
 from ..models import CathodeModel, Limits, LinearGreyBoxModel, registry
 from ..models.quadtank import NOMINAL as QUADTANK_NOMINAL
@@ -177,8 +176,7 @@ def benchmark_input(config: StudySetting, model: LinearGreyBoxModel, limits: Lim
             u = prbs(n, float(op.u0[0]), limits, float(low[0]), float(high[0]), bench.bit_s, bench.seed, dt)[:, None]
         else:
             u = random_steps(n, low, high, bench.min_dwell_s, bench.max_dwell_s, rate, op.u0, bench.seed, dt=dt)
-        y, _ = output_sensitivities(model, series(u), model.param_names[:1], dt)
-        y = np.asarray(y).reshape(n, -1)
+        y = np.asarray(output_response(model, series(u), dt)).reshape(n, -1)
         if np.all(y >= y_min) and np.all(y <= y_max):
             return u
     raise ConfigError(f"benchmark.{bench.kind}: no amplitude keeps the outputs within their limits")
