@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import signal
 
 import numpy as np
@@ -62,6 +63,14 @@ def augmented_trajectory(disc, aug, u):
         xi = disc.Ad_th @ x + xi @ disc.Ad.T + disc.Bd_th @ np.atleast_1d(u_dev[k])
         x = disc.Ad @ x + disc.Bd @ np.atleast_1d(u_dev[k])
     return np.array(states), np.array(outputs)
+
+
+def pytest_collection_finish(session):
+    """Every test module is imported (cvxpy, SciPy, pandas and the package with them): their objects live as long as
+    the process, so they are moved out of the collector's view (``gc.freeze``). A full collection then no longer
+    walks those hundreds of thousands of objects each time, only what the tests create."""
+    gc.collect()
+    gc.freeze()
 
 
 @pytest.fixture(scope="session", autouse=True)
