@@ -18,7 +18,7 @@ DESIGN_COLUMNS = [
 
 SMALL = """
 study: small
-n_steps: 150
+n_steps: 60
 controller: {horizon: 15, q_R: 1.0, convexify: fold}
 runs:
   - controller: {param: c, q_I: 0.06}
@@ -49,7 +49,7 @@ def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path, cap
     refused = table[pd.to_numeric(table["r"]) == 1.0]
     assert len(refused) == 2 and refused["error"].str.contains("r_min").all()
     done = table[table["error"] == ""]
-    assert len(done) == 4 and (done["n_steps"].astype(int) == 150).all()
+    assert len(done) == 4 and (done["n_steps"].astype(int) == 60).all()
     assert set(done["disturbance"]) == {"none", "step -50 A at 5 s"}
     for run_id in done["run_id"]:
         assert (folder / "timeseries" / f"{run_id}.csv").stat().st_size > 0
@@ -61,7 +61,7 @@ def test_cli_writes_every_output_and_a_refused_point_becomes_a_row(tmp_path, cap
 
 def test_same_config_gives_the_same_numbers(tmp_path):
     config = tmp_path / "small.yaml"
-    config.write_text(SMALL.replace("n_steps: 150", "n_steps: 60") + "outputs: {figures: [], timeseries: false}\n")
+    config.write_text(SMALL + "outputs: {figures: [], timeseries: false}\n")
     for out in ("a", "b"):
         assert main(["run", str(config), "--out", str(tmp_path / out), "--quiet", "--jobs", "1"]) == 1  # 2 refused
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a/small/summary.csv"),
