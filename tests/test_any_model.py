@@ -175,7 +175,7 @@ def test_time_unit_names_the_time_columns_and_is_checked():
 
 def test_the_cell_design_keeps_its_limits_and_beats_a_pulse_test():
     model = cell()
-    n = 240
+    n = 120  # 2 min: the design's log det is 4.2 above the pulses' (5.2 on 240 samples), the test asks for 1
     ctrl = dmc.DoeMpc(model, q_R=0.0, q_I=1.0, r=1e-3, criterion="D", horizon=20, sigma=1e-3, reversal_starts=2)
     res = dmc.run_closed_loop(model, ctrl, reference=np.full(n, 3.5616), noise=1e-3, seed=1)
     u = np.concatenate([[0.0], res.u_cmd])
