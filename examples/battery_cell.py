@@ -45,7 +45,7 @@ def cell(soc: float = 0.6, **theta: float) -> dmc.GreyBoxModel:
     info = dmc.ModelInfo(input_names=("I",), output_names=("V",), input_units=("A",), output_units=("mV",),
                          output_scale=(1e-3,), limits=LIMITS, sample_time_s=1.0)
     return dmc.GreyBoxModel.nonlinear(f, g, theta={**THETA, **theta}, u0=0.0, x0=[soc, 0.0], info=info,
-                                      steady_state=False)
+                                      steady_state=False, vectorized=True)  # f, g broadcast over points
 
 
 def pulse_test(n: int) -> np.ndarray:

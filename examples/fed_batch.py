@@ -44,7 +44,7 @@ def reactor(**theta: float) -> dmc.GreyBoxModel:
     info = dmc.ModelInfo(input_names=("F",), output_names=("X",), input_units=("L/h",), output_units=("g/L",),
                          limits=LIMITS, sample_time_s=DT_H, time_unit="h")
     return dmc.GreyBoxModel.nonlinear(f, g, theta={**THETA, **theta}, u0=0.0, x0=START, info=info,
-                                      steady_state=False)
+                                      steady_state=False, vectorized=True)  # f, g broadcast over points
 
 
 def log_det(model: dmc.GreyBoxModel, u: np.ndarray) -> float:
