@@ -91,3 +91,31 @@ def test_monte_carlo_is_independent_of_chunking_workers_and_resumes_from_cache(t
     np.testing.assert_array_equal(c.estimates[5:], a.estimates[5:])
     np.testing.assert_array_equal(c.std_errors[5:], a.std_errors[5:])
     assert len(list(tmp_path.glob("*.json"))) == 3
+
+
+def test_a_missing_reading_is_refused_by_sample_and_a_guess_the_model_cannot_simulate_is_a_failed_fit() -> None:
+    """A non-finite measurement is the user's to fix (named by its sample); a guess where the model's outputs are
+    not finite is a failed fit, not MINPACK's "success" at the guess."""
+    tank = dmc.quadruple_tank()
+    u = np.tile(tank.operating_point().u0 + np.array([0.3, -0.2]), (40, 1))
+    y = dmc.output_response(tank, u, 1.0)
+    y[7, 1] = np.nan
+    with pytest.raises(dmc.SignalError, match="y_meas is not finite at sample 7"):
+        fit_output_error(tank, u, y, [0.071], params=["a1"], sigma=0.1)
+
+    def f(x, u, th):
+        return np.array([-x[0] + u[0]])
+
+    def g(x, th):
+        return np.array([x[0] * np.log(th[0] - 1.0)])  # defined for k > 1 only
+
+    info = dmc.ModelInfo(input_names=("q",), output_names=("T",), input_units=("W",), output_units=("K",),
+                         limits=dmc.Limits(u_min=0.0, u_max=2.0, du_dt_max=1.0), sample_time_s=0.5)
+    heater = dmc.GreyBoxModel.nonlinear(f, g, theta={"k": 3.0}, u0=1.0, x0=[1.0], info=info)
+    u = np.linspace(0.5, 1.5, 30)
+    y = dmc.output_response(heater, u, 0.5)
+    good = fit_output_error(heater, u, y, [2.5], sigma=0.01)
+    assert good.success and abs(good.theta[0] - 3.0) < 1e-6
+    with np.errstate(invalid="ignore"):
+        refused = fit_output_error(heater, u, y, [0.5], sigma=0.01)
+    assert not refused.success and np.isnan(refused.theta).all() and "initial guess" in refused.message

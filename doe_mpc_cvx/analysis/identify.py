@@ -214,6 +214,10 @@ def fit_output_error(
     if y.shape != (u.shape[0], op.y0.size):
         raise SignalError(f"u has {u.shape[0]} samples and y_meas shape {np.shape(y_meas)}; give one measurement "
                           f"per input, of shape ({u.shape[0]}, {op.y0.size})")
+    bad = np.flatnonzero(~np.isfinite(y).all(axis=1))
+    if bad.size:
+        raise SignalError(f"y_meas is not finite at sample {bad[0]} (value {y[bad[0]].tolist()}); drop or replace "
+                          "the missing readings (and their inputs) before fitting")
     scale = np.asarray(theta0, dtype=float)
     if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
         raise SignalError(f"theta0 = {scale.tolist()} must hold one positive value per parameter {list(names)}")
@@ -242,6 +246,8 @@ def _solve(problem: _OutputError, n: int) -> scipy.optimize.OptimizeResult:
     "lm")``, so the same iterates, without that function's wrapping of every evaluation."""
     import scipy.optimize  # lazy: a second of import (with scipy.stats), only when a fit runs
 
+    if not np.isfinite(problem.residuals(np.ones(n))).all():  # MINPACK would stop there and report success
+        raise ModelError("the model's outputs at the initial guess theta0 are not finite")
     tol = FIT_TOLERANCE
     if problem.y_meas.size >= n:  # MINPACK needs as many residuals as parameters
         try:
