@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import doe_mpc_cvx as dmc
+from doe_mpc_cvx.control.simulator import ModelSimulator
 from doe_mpc_cvx.studies.config import load_study
 from doe_mpc_cvx.studies.runner import run_experiment
 
@@ -122,3 +123,22 @@ def test_the_paper_study_reproduces_its_committed_summary(paper_runs):
             assert run[column] == pytest.approx(row[column], rel=1e-8, abs=1e-12), column
         assert run["max_slack_kpa"] == pytest.approx(row["max_slack_kpa"], abs=1e-9)
         assert run["solver_failures"] == row["solver_failures"] == 0
+
+
+def test_an_undisturbed_run_is_a_bench_loop_that_reports_every_applied_input(model):
+    """run_closed_loop tells the session the applied input only under a disturbance (without one it is the command);
+    a loop that reports it at every step, as a bench does, gives the same record to the bit."""
+    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=15, convexify="fold")
+    result = dmc.run_closed_loop(model, ctrl, n_steps=200)
+    session = ctrl.start(dmc.benchmark_reference(model, ctrl.dt), n_steps=200, plan_from="command")
+    plant = ModelSimulator(model, ctrl.params, ctrl.dt)
+    x, u_applied = plant.x.copy(), None
+    y = plant.output(x, plant.u)
+    for _ in range(200):
+        u_applied = np.atleast_1d(session.step(y, x, u_applied))
+        x, y = plant.step(x, u_applied)
+    session.finish(y, x, u_applied)
+    reported = session.result(model)
+    for name in ("u_cmd", "u", "y", "psi"):
+        np.testing.assert_array_equal(getattr(reported, name), getattr(result, name), err_msg=name)
+    assert reported.fisher == result.fisher

@@ -91,7 +91,8 @@ def run_closed_loop(
 
     A plain loop of a plant and an :class:`~doe_mpc_cvx.control.session.ExperimentSession`, the same object a bench
     runs: the plant applies ``clip(u_cmd + d, u_min, u_max)``, the session gets the measured output (and, without
-    ``noise``, the exact state) and the applied input. Linear plants are simulated exactly (ZOH), nonlinear ones
+    ``noise``, the exact state) and, under a disturbance, the applied input (without one it is the command, which
+    the session already holds). Linear plants are simulated exactly (ZOH), nonlinear ones
     by their equations (RK4 within the ZOH interval); a nonlinear controller model is re-linearised at every step
     (successive linearisation, :meth:`DoeMpc.linearise`). The reported information is the plant's, along the
     applied input, and ``y`` is the plant's noise-free output.
@@ -140,18 +141,19 @@ def run_closed_loop(
         root, rng = vec * np.sqrt(np.clip(lam, 0.0, None)), np.random.default_rng(seed)
     x = plant_sim.x.copy()
     y = plant_sim.output(x, plant_sim.u)
-    u_applied = None
     y_true = np.empty((n, p))
 
     def reading(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:  # the session's measurement
         return (y, x) if covariance is None else (y + root @ rng.standard_normal(y.size), None)
 
+    held = None  # the input the plant held, where a disturbance makes it differ from the command
     for k in range(n):
-        u_cmd = session.step(*reading(y, x), u_applied)
+        u_cmd = session.step(*reading(y, x), held)
         u_applied = np.minimum(np.maximum(u_cmd + d[k], u_min), u_max)  # np.clip, cheaper; shape (m,)
         x, y = plant_sim.step(x, u_applied)  # y is checked by the session's next step, as a bench's readings
         y_true[k] = y
-    session.finish(*reading(y, x), u_applied)
+        held = None if disturbance is None else u_applied  # else it is u_cmd exactly: u_cmd keeps the limits
+    session.finish(*reading(y, x), held)
     time_unit = getattr(getattr(plant, "info", None), "time_unit", "s")
     result = session.result(plant, describe_disturbance(disturbance, common_input_unit(plant), time_unit),
                             None if disturbance is None else disturbance.t)
