@@ -528,7 +528,9 @@ class DoeMpc:
 
     def _output_bounds(self) -> dict[str, np.ndarray]:
         """The soft output limits over the horizon in QP units about the current output point (Parameters ``y_lo``
-        and ``y_hi``); also kept as the window :meth:`_outputs_free` tests, :data:`OUTPUT_SCREEN_MARGIN` inside."""
+        and ``y_hi``); also kept as the window :meth:`_outputs_free` tests, :data:`OUTPUT_SCREEN_MARGIN` inside, with
+        the point and the scale over the horizon (:meth:`reference_deviation`)."""
+        self._horizon_point = np.tile(self._y_point, self.horizon), np.tile(self.y_scale, self.horizon)
         y_min, y_max = self.limits.outputs(self.n_outputs)  # no output limit: NO_OUTPUT_LIMIT QP units away
         lo = np.tile(np.clip((y_min - self._y_point) / self.y_scale, -NO_OUTPUT_LIMIT, None), self.horizon)
         hi = np.tile(np.clip((y_max - self._y_point) / self.y_scale, None, NO_OUTPUT_LIMIT), self.horizon)
@@ -584,8 +586,8 @@ class DoeMpc:
 
     def reference_deviation(self, y_ref: np.ndarray) -> np.ndarray:
         """Absolute reference over the horizon (output units, (N,) or (N, p)) to scaled deviations, flat."""
-        ref = np.asarray(y_ref, dtype=float).reshape(self.horizon, self.n_outputs)
-        return ((ref - self._y_point) / self.y_scale).ravel()
+        point, scale = self._horizon_point  # step-major, as the flat reference
+        return (np.asarray(y_ref, dtype=float).reshape(point.size) - point) / scale
 
     def solve(
         self, state: np.ndarray, u_prev: float | np.ndarray, y_ref: np.ndarray,
