@@ -4,8 +4,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import HEATER_DT, heater_reference
 
 import doe_mpc_cvx as dmc
+from doe_mpc_cvx.control.estimator import noise_covariance
 from doe_mpc_cvx.control.simulator import ModelSimulator
 from doe_mpc_cvx.studies.config import load_study
 from doe_mpc_cvx.studies.runner import run_experiment
@@ -125,20 +127,36 @@ def test_the_paper_study_reproduces_its_committed_summary(paper_runs):
         assert run["solver_failures"] == row["solver_failures"] == 0
 
 
-def test_an_undisturbed_run_is_a_bench_loop_that_reports_every_applied_input(model):
+@pytest.mark.parametrize("case", ["cathode, state measured", "heater, output only"])
+def test_an_undisturbed_run_is_a_bench_loop_that_reports_every_applied_input(model, heater, case):
     """run_closed_loop tells the session the applied input only under a disturbance (without one it is the command);
-    a loop that reports it at every step, as a bench does, gives the same record to the bit."""
-    ctrl = dmc.DoeMpc(model, param="V", q_I=2.5e4, horizon=15, convexify="fold")
-    result = dmc.run_closed_loop(model, ctrl, n_steps=200)
-    session = ctrl.start(dmc.benchmark_reference(model, ctrl.dt), n_steps=200, plan_from="command")
-    plant = ModelSimulator(model, ctrl.params, ctrl.dt)
-    x, u_applied = plant.x.copy(), None
-    y = plant.output(x, plant.u)
-    for _ in range(200):
-        u_applied = np.atleast_1d(session.step(y, x, u_applied))
-        x, y = plant.step(x, u_applied)
-    session.finish(y, x, u_applied)
-    reported = session.result(model)
-    for name in ("u_cmd", "u", "y", "psi"):
+    a loop that reports it at every step, as a bench does, gives the same record to the bit: the cathode with its
+    state measured, and a two-state heater (its own units and 5 s samples) measured by its noisy output only."""
+    n = 200
+    if case.startswith("cathode"):
+        plant, noise, reference = model, None, dmc.benchmark_reference(model, 0.1)
+        options = {"param": "V", "q_I": 2.5e4, "horizon": 15, "convexify": "fold"}
+    else:
+        plant, noise, reference = heater, 0.05, heater_reference(n)
+        options = {"param": "k", "q_I": 1e2, "horizon": 10, "sigma": noise, "dt": HEATER_DT}
+    result = dmc.run_closed_loop(plant, dmc.DoeMpc(plant, **options), reference=reference, n_steps=n, noise=noise,
+                                 seed=3)
+    ctrl = dmc.DoeMpc(plant, **options)  # a new one: a controller's solver starts where its last run ended
+    covariance = None if noise is None else noise_covariance(noise, 1)  # the sensor of run_closed_loop, seed 3
+    session = ctrl.start(reference, n_steps=n, plan_from="command", measurement_noise=covariance)
+    sim, rng = ModelSimulator(plant, ctrl.params, ctrl.dt), np.random.default_rng(3)
+    root = None if noise is None else np.sqrt(np.linalg.eigh(covariance)[0])[None, :]
+    x, u_applied = sim.x.copy(), None
+    y = sim.output(x, sim.u)
+
+    def reading():
+        return (y, x) if noise is None else (y + root @ rng.standard_normal(y.size), None)
+
+    for _ in range(n):
+        u_applied = np.atleast_1d(session.step(*reading(), u_applied))
+        x, y = sim.step(x, u_applied)
+    session.finish(*reading(), u_applied)
+    reported = session.result(plant)
+    for name in ("u_cmd", "u", "psi"):
         np.testing.assert_array_equal(getattr(reported, name), getattr(result, name), err_msg=name)
-    assert reported.fisher == result.fisher
+    assert reported.fisher == result.fisher and np.ptp(result.u_cmd) > 0  # the design moved the input
