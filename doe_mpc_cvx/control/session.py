@@ -137,7 +137,7 @@ class ExperimentSession:
         self._state = _Sample(
             k=0, measured=0, finished=False, controller=controller, sim=sim, copy=copy,
             xi_prev=copy.xi, x=copy.x, x_prev=copy.x, relative_information=np.zeros((n_p, n_p)),
-            information=np.zeros((n_p, n_p)), u_applied_prev=u0, u_cmd_prev=u0, plan=np.zeros(controller.n_vars),
+            information=np.zeros((n_p, n_p)), u_cmd_prev=u0, plan=np.zeros(controller.n_vars),
             observer=shallow_copy(observer) if isinstance(observer, OutputDisturbanceFilter) else observer)
         # the record: rows at and beyond the committed counts are scratch a step writes before it commits
         self._u_cmd, self._u_applied = np.empty((n, m)), np.empty((n, m))
@@ -223,7 +223,7 @@ class ExperimentSession:
             s = self._replayed(s, s.controller)
         ctrl, m = s.controller, s.controller.n_inputs
         if ctrl.nonlinear:
-            ctrl.linearise(x, s.u_applied_prev, s.copy.xi, s.copy.psi)
+            ctrl.linearise(x, s.copy.u, s.copy.xi, s.copy.psi)
             state = ctrl.augmented.state(x - s.x_prev, s.copy.xi - s.xi_prev, np.zeros(ctrl.n_outputs),
                                          np.zeros(s.copy.psi.shape))
         else:
@@ -411,17 +411,17 @@ class ExperimentSession:
         psi, relative = copy.psi, s.relative_information
         if lookup(s.controller.criterion).varies:  # only a criterion whose weight varies reads it
             relative = relative + s.controller.information_increment(psi)
-        return s._replace(measured=n + 1, copy=copy, xi_prev=s.copy.xi, u_applied_prev=u_applied,
-                          relative_information=relative, information=s.information + psi @ psi.T, **fields)
+        return s._replace(measured=n + 1, copy=copy, xi_prev=s.copy.xi, relative_information=relative,
+                          information=s.information + psi @ psi.T, **fields)
 
 
 class _Sample(NamedTuple):
     """What an :class:`ExperimentSession` carries from one sample to the next, replaced whole by each step.
 
-    ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); ``xi_prev``: the
-    copy's state sensitivities one sample earlier; the information so far, relative (what a criterion whose weight
-    varies reads; zero under the others) and absolute; the observer (a filter is replaced by a new copy at each
-    reading)."""
+    ``k`` commands given and ``measured`` intervals booked (the record's rows below them are final); the copy holds
+    the input applied last (``copy.u``); ``xi_prev``: the copy's state sensitivities one sample earlier; the
+    information so far, relative (what a criterion whose weight varies reads; zero under the others) and absolute;
+    the observer (a filter is replaced by a new copy at each reading)."""
 
     k: int
     measured: int
@@ -434,7 +434,6 @@ class _Sample(NamedTuple):
     x_prev: np.ndarray
     relative_information: np.ndarray
     information: np.ndarray
-    u_applied_prev: np.ndarray
     u_cmd_prev: np.ndarray
     plan: np.ndarray
     observer: OutputDisturbanceFilter | str
