@@ -135,7 +135,7 @@ class ExperimentSession:
         copy = sim.start_copy()
         n_p, m = len(controller.params), controller.n_inputs
         self._state = _Sample(
-            k=0, measured=0, finished=False, controller=controller, sim=sim, copy=copy,
+            k=0, measured=0, controller=controller, sim=sim, copy=copy,
             xi_prev=copy.xi, x=copy.x, x_prev=copy.x, relative_information=np.zeros((n_p, n_p)),
             information=np.zeros((n_p, n_p)), u_cmd_prev=u0, plan=np.zeros(controller.n_vars),
             observer=shallow_copy(observer) if isinstance(observer, OutputDisturbanceFilter) else observer)
@@ -251,7 +251,7 @@ class ExperimentSession:
         if s.finished or s.k == 0:
             raise SignalError("finish() books the interval after the last command: call step() first, once")
         y, _ = self._measurement(s, y_measured, x_measured)
-        self._state = self._booked(s, self._applied(s, u_applied), y, finished=True)
+        self._state = self._booked(s, self._applied(s, u_applied), y)
 
     def replace_controller(self, controller: DoeMpc) -> None:
         """Hand the experiment to another controller (same parameters and horizon, e.g. rebuilt on re-estimated
@@ -425,7 +425,6 @@ class _Sample(NamedTuple):
 
     k: int
     measured: int
-    finished: bool
     controller: DoeMpc
     sim: ModelSimulator
     copy: SensitivityCopy
@@ -437,6 +436,11 @@ class _Sample(NamedTuple):
     u_cmd_prev: np.ndarray
     plan: np.ndarray
     observer: OutputDisturbanceFilter | str
+
+    @property
+    def finished(self) -> bool:
+        """``finish()`` booked the interval after the last command: as many intervals booked as commands given."""
+        return self.measured == self.k > 0
 
 
 def _reference_matrix(reference: np.ndarray, n_outputs: int) -> np.ndarray:
