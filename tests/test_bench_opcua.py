@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import os
-import queue
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -33,7 +30,7 @@ from doe_mpc_cvx.studies.bench import run_bench
 from doe_mpc_cvx.studies.experiment import Experiment
 from doe_mpc_cvx.studies.registry import load
 
-pytestmark = pytest.mark.xdist_group("bench_opcua")  # real time: one worker, one server at a time
+pytestmark = pytest.mark.xdist_group("launcher")  # one launcher per worker (conftest); real time: one server at a time
 
 PERIOD = 0.1
 STUDY = """
@@ -61,36 +58,25 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-class _Server:
-    """A ``doe-mpc simulate-bench`` process and the lines it prints."""
-
-    def __init__(self, proc: subprocess.Popen[str]) -> None:
-        self.proc, self.lines = proc, queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.put(line)
-        self.lines.put("")
-
-    def wait_for(self, text: str, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while (line := self.lines.get(timeout=max(0.0, deadline - time.monotonic()))) and text not in line:
-            pass
-        assert text in line, f"the server ended without printing {text!r}: {self.proc.stderr.read()}"
+def _wait_for(server, text: str, timeout: float = 60.0) -> None:
+    """Until the forked ``simulate-bench`` (tests/launcher.py) has printed ``text``."""
+    deadline = time.monotonic() + timeout
+    while text not in server.output()[0]:
+        assert time.monotonic() < deadline, f"the server did not print {text!r}: {server.output()[1][-2000:]}"
+        time.sleep(0.01)
 
 
 @contextmanager
-def _served(study: Path, port: int):
-    proc = subprocess.Popen([sys.executable, "-m", "doe_mpc_cvx", "simulate-bench", str(study), "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    server = _Server(proc)
+def _served(launcher, study: Path, port: int):
+    """A ``doe-mpc simulate-bench`` process (forked by the launcher, conftest), serving once it says so."""
+    server = launcher.start(study.parent, ["simulate-bench", str(study), "--port", str(port)], module="doe_mpc_cvx",
+                            name="server")
     try:
-        server.wait_for("serving study")
+        _wait_for(server, "serving study")
         yield server
     finally:
-        proc.kill()
-        proc.wait(10)
+        server.kill()
+        server.wait(10)
 
 
 def _within_limits(u: np.ndarray) -> bool:
@@ -98,10 +84,10 @@ def _within_limits(u: np.ndarray) -> bool:
     return bool(path.min() >= 0.0 and path.max() <= 350.0 and np.all(np.abs(np.diff(path)) <= 10.0 * 0.1 + 1e-9))
 
 
-def test_the_paper_design_on_the_simulated_bench_is_the_simulated_closed_loop(tmp_path):
+def test_the_paper_design_on_the_simulated_bench_is_the_simulated_closed_loop(tmp_path, launcher):
     study = _study(tmp_path)
     port, lines = _free_port(), []
-    with _served(study, port):
+    with _served(launcher, study, port):
         report = run_bench(study, f"opc.tcp://127.0.0.1:{port}", out_root=tmp_path / "out", log=lines.append)
     res, row = report.result, report.row
     assert report.exit_code == 0 and report.stopped is None and res.n_steps == 80 and row["n_commands"] == 80
@@ -125,16 +111,16 @@ def test_the_paper_design_on_the_simulated_bench_is_the_simulated_closed_loop(tm
     assert row["fisher_gain_pct"] == pytest.approx(100 * (sim.fisher / row["fisher_benchmark"] - 1), rel=1e-9)
 
 
-def test_a_killed_server_stops_the_client_within_about_one_period_with_the_record_kept(tmp_path):
+def test_a_killed_server_stops_the_client_within_about_one_period_with_the_record_kept(tmp_path, launcher):
     study = _study(tmp_path, n_steps=300)
     port, lines, killed = _free_port(), [], {}
-    with _served(study, port) as server:
+    with _served(launcher, study, port) as server:
 
         def kill() -> None:
-            server.wait_for("the first command arrived")
+            _wait_for(server, "the first command arrived")
             time.sleep(1.0)
             killed["t"] = time.monotonic()
-            server.proc.kill()
+            server.kill()
 
         threading.Thread(target=kill, daemon=True).start()
         report = run_bench(study, f"opc.tcp://127.0.0.1:{port}", out_root=tmp_path / "out",
